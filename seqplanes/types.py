@@ -1,0 +1,110 @@
+"""Frozen dataclasses that cross stage boundaries: input frames, per-frame planes, pair predictions, tracks, scenes.
+
+Every array field states its shape and the frame it lives in. numpy float64 for geometry, as geometry.py says.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Frames:
+    """An input image sequence as read and validated by ``io.frames``.
+
+    ``images`` may be a list of arrays or a lazy loader (``ImageSource``) so long sequences stream.
+    """
+
+    images: object  # Sequence[np.ndarray [H, W, 3] uint8] or an ImageSource with __len__ / __getitem__
+    names: tuple[str, ...]  # file names, in sequence order (natural sort)
+    K: np.ndarray  # [3, 3] intrinsics of the images as given
+    width: int
+    height: int
+    gt_world_from_cam: np.ndarray | None = None  # [n, 4, 4] ground truth, or None
+    intrinsics_source: str = "cameras.json"  # how K was obtained: cameras.json | --intrinsics FILE | --fov DEG
+    root: str | None = None  # folder the frames came from
+    gt_plane_ids: object | None = None  # optional lazy [n] of [H, W] uint16 ground-truth plane id maps (synthetic)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+
+@dataclass(frozen=True)
+class FramePlanes:
+    """Planes detected in one frame (output of ``model.postprocess.frame_planes``), camera frame of that image.
+
+    Plane index ``k`` runs over the kept queries, ``0 .. P-1``.
+    """
+
+    segmentation: np.ndarray  # [H, W] int32: plane index k per pixel, -1 = non-plane
+    normals: np.ndarray  # [P, 3] unit normals in the camera frame (pointing away from the camera centre)
+    offsets: np.ndarray  # [P] distances d > 0 (n . X = d)
+    scores: np.ndarray  # [P] plane probabilities
+    depth: np.ndarray  # [H, W] float32 planar depth (metres, 0 where undefined)
+    K: np.ndarray  # [3, 3] intrinsics of the segmentation / depth resolution
+    query_index: np.ndarray  # [P] int: index of the network query each plane came from
+    areas: np.ndarray = field(default=None)  # [P] pixel counts of each plane in ``segmentation``
+
+    def __post_init__(self):
+        if self.areas is None:
+            P = len(self.offsets)
+            counts = np.bincount(self.segmentation[self.segmentation >= 0].ravel(), minlength=P)[:P]
+            object.__setattr__(self, "areas", counts.astype(np.int64))
+
+    @property
+    def num_planes(self) -> int:
+        return int(len(self.offsets))
+
+    @property
+    def params(self) -> np.ndarray:
+        """``p = n / d`` ``[P, 3]``."""
+        return self.normals / self.offsets[:, None]
+
+
+@dataclass(frozen=True)
+class PairPrediction:
+    """What the pair model says about frames ``a`` then ``b`` (output of ``model.postprocess.pair_prediction``)."""
+
+    a: int
+    b: int
+    cam_a_from_cam_b: np.ndarray  # [4, 4]
+    matches: np.ndarray  # [M, 2] int: (k_a, k_b) plane indices of FramePlanes a and b
+    match_scores: np.ndarray  # [M] float in [0, 1]: correspondence-matrix values of the matches
+
+
+@dataclass(frozen=True)
+class PlaneTrack:
+    """One global plane: the observations (frame, k) that see it and its merged world plane and extent."""
+
+    track_id: int
+    normal: np.ndarray  # [3] unit normal in the world frame
+    offset: float  # n . X = offset in the world frame (may be negative: the world origin is one camera only)
+    observations: tuple[tuple[int, int], ...]  # (frame index, plane index k) pairs, one per frame at most
+    vertices: np.ndarray  # [V, 3] world-frame mesh vertices of the extent (on the plane)
+    faces: np.ndarray  # [F, 3] int triangles
+    color: np.ndarray  # [3] uint8 mean colour (or per-vertex colours in vertex_colors)
+    area_m2: float
+    vertex_colors: np.ndarray | None = None  # [V, 3] uint8 or None
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A reconstruction: cameras, pairs with matches, plane tracks (scene.json is its serialised form)."""
+
+    K: np.ndarray  # [3, 3] intrinsics of the frames as given by the user
+    width: int
+    height: int
+    names: tuple[str, ...]
+    world_from_cam: np.ndarray  # [n, 4, 4], world = camera 0
+    pairs: tuple[PairPrediction, ...]
+    tracks: tuple[PlaneTrack, ...]
+    frame_planes: tuple[FramePlanes, ...] = ()  # per-frame planes (kept for rerun and previews; may be empty)
+    gt_world_from_cam: np.ndarray | None = None  # [n, 4, 4] ground truth if the input had it
+    timings: dict = field(default_factory=dict)  # stage name -> seconds
+    info: dict = field(default_factory=dict)  # free-form extras (weights name, options, intrinsics source)
+
+    @property
+    def num_frames(self) -> int:
+        return int(len(self.names))
