@@ -216,8 +216,9 @@ def so3_log(R: np.ndarray) -> np.ndarray:
         elif th < math.pi - 1e-4:
             out[i] = w * th / (2.0 * math.sin(th))
         else:
-            # Near pi the skew part vanishes: take the axis from the symmetric part (R + I) / 2 = a a^T.
-            S = (M + np.eye(3)) / 2.0
+            # Near pi the skew part vanishes: the symmetric part is c I + (1 - c) a a^T; take the axis from it.
+            c = math.cos(th)
+            S = ((M + M.T) / 2.0 - c * np.eye(3)) / (1.0 - c)
             k = int(np.argmax(np.diag(S)))
             a = S[:, k] / math.sqrt(max(S[k, k], 1e-300))
             if np.dot(a, w) < 0:

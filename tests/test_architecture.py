@@ -1,0 +1,72 @@
+"""The one-way architecture: a module imports only the layers before it; importing the package has no side effects."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parents[1] / "seqplanes"
+
+# layer of each top-level piece (docs/architecture.md); a module may import layers <= its own
+LAYERS = {
+    "types": 0, "geometry": 0, "errors": 0, "__init__": 0,
+    "synth": 1, "datasets": 1, "io.frames": 1, "io.atomic": 1,
+    "model": 2,
+    "train": 3, "eval.metrics": 3, "eval.plots": 3, "eval.tables": 3, "fusion": 3, "synth.oracle": 3,
+    "pipeline": 4,
+    "io": 5, "eval": 5,
+    "cli": 6,
+}
+# pieces at the same layer that must not see each other
+FORBIDDEN = {("fusion", "model"), ("fusion", "train"), ("fusion", "synth"), ("model", "synth"),
+             ("model", "train"), ("pipeline", "train"), ("synth", "model")}
+
+
+def layer_of(mod: str) -> tuple[str, int]:
+    parts = mod.split(".")
+    for n in range(len(parts), 0, -1):
+        key = ".".join(parts[:n])
+        if key in LAYERS:
+            return key, LAYERS[key]
+    raise AssertionError(f"module seqplanes.{mod} has no layer in tests/test_architecture.py")
+
+
+def imports_of(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("seqplanes"):
+            base = node.module.removeprefix("seqplanes").lstrip(".")
+            if base:
+                out.add(base)
+            else:
+                out.update(a.name for a in node.names)
+        elif isinstance(node, ast.Import):
+            out.update(a.name.removeprefix("seqplanes.") for a in node.names if a.name.startswith("seqplanes."))
+    return out
+
+
+def test_imports_flow_one_way():
+    bad = []
+    for path in PKG.rglob("*.py"):
+        mod = ".".join(path.relative_to(PKG).with_suffix("").parts)
+        mod = mod.removesuffix(".__init__") if mod != "__init__" else mod
+        key, level = layer_of(mod)
+        for dep in imports_of(path):
+            dkey, dlevel = layer_of(dep)
+            top, dtop = key.split(".")[0], dkey.split(".")[0]
+            if dlevel > level or (top, dtop) in FORBIDDEN:
+                bad.append(f"seqplanes.{mod} (layer {level}) imports seqplanes.{dep} (layer {dlevel})")
+    assert not bad, "\n".join(bad)
+
+
+def test_import_has_no_side_effects():
+    code = (
+        "import logging, torch; n = torch.get_num_threads(); import importlib, pkgutil, seqplanes\n"
+        "for m in pkgutil.walk_packages(seqplanes.__path__, 'seqplanes.'): importlib.import_module(m.name)\n"
+        "assert torch.get_num_threads() == n, 'threads changed'\n"
+        "assert not logging.getLogger().handlers, 'root logging handlers installed'\n"
+        "assert not logging.getLogger('seqplanes').handlers, 'seqplanes handlers installed'\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
