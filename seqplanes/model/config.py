@@ -144,16 +144,33 @@ class ModelConfig:
 
     @classmethod
     def cpu(cls, **overrides) -> ModelConfig:
-        """The preset trained on a 2-core CPU: ResNet-18 (full width, GroupNorm, from scratch), hidden 128,
-        a 2-layer deformable pixel decoder, 6 query-decoder layers, N = 20 queries.
+        """The preset trained on a 2-core CPU: ResNet-18 at half width (32-64-128-256 channels, GroupNorm,
+        trained from scratch), hidden 128, the released configs' deformable pixel decoder with 2 layers
+        (8 heads, 4 points, FFN 512), 6 query-decoder layers (8 heads, FFN 512), N = 20 queries, pair head
+        with unsplit Q/K, 4 V heads (32 x 32 bilinear features) and the (512, 512) pose MLP. 9.8 M parameters.
 
-        Measured forward + backward per image (2 threads, torch 2.13 CPU, batch 2, median of 3;
-        ``python -m seqplanes.model.config``-style timing in the report of this preset):
-        see the table in docs of this module's ``CPU_TIMINGS`` string.
+        Chosen by measurement: forward + backward per image of a pair batch (2 pairs, 2 threads, torch 2.13
+        CPU on the shared 2-core machine, median of 3 after a warm-up; ``/tmp``-script timing, see the
+        model report):
+
+        ========================================  ======  ===============  ==============
+        candidate                                 params  256x192 ms/img   128x96 ms/img
+        ========================================  ======  ===============  ==============
+        R18 w64, hidden 128, deformable 2, dec 6  18.3 M  138-144          42-43
+        R18 w64, hidden 128, FPN, dec 6           18.8 M  102              40
+        R18 w32, hidden 128, FPN, dec 6           10.1 M   64              27
+        **R18 w32, hidden 128, deformable 2**      9.8 M   93              32
+        R18 w64, hidden 192, deformable 3, dec 6  26.8 M  243              64
+        ========================================  ======  ===============  ==============
+
+        Half width saves ~35% against full-width ResNet-18 (whose ImageNet weights we cannot use here anyway:
+        training is from scratch on synthetic data); keeping the deformable encoder costs ~30 ms/img at
+        256x192 over the FPN and keeps the architecture of the released configs. ~0.1 s per image at 256x192
+        is ~35k image passes per hour on 2 cores, enough for a few epochs of a synthetic set per hour.
         """
         base = {
             "hidden": 128,
-            "backbone": {"depth": 18, "width": 64, "norm": "gn"},
+            "backbone": {"depth": 18, "width": 32, "norm": "gn"},
             "pixel_decoder": {"kind": "deformable", "num_layers": 2, "heads": 8, "points": 4, "ffn": 512},
             "decoder": {"num_layers": 6, "heads": 8, "ffn": 512, "num_queries": 20},
             "pair": {"qk_heads": 1, "v_heads": 4, "cross_embed": True, "mlp_hidden": (512, 512)},
