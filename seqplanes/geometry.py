@@ -523,3 +523,37 @@ def absolute_trajectory_error(est_world_from_cam: np.ndarray, gt_world_from_cam:
         s = float((e0 * g0).sum() / max((e0**2).sum(), 1e-12)) if len(est) > 1 else 1.0
         aligned = s * e0 + gt.mean(0)
     return float(np.sqrt(((aligned - gt) ** 2).sum(-1).mean()))
+
+
+def align_sim3_poses(src_world_from_cam: np.ndarray, dst_world_from_cam: np.ndarray, min_spread: float = 0.05):
+    """Similarity ``(s, R, t)`` taking trajectory ``src`` ``[n, 4, 4]`` onto ``dst`` (``dst ~ s R src + t``).
+
+    Umeyama on the camera centres when they span a plane; when they are nearly collinear (second singular value
+    of the centred centres below ``min_spread`` times the first) or n < 3, the roll about the line is left free
+    by the centres, so the rotation is the chordal mean of ``R_dst_i R_src_i^T`` and ``s, t`` follow by least
+    squares on the centres. Apply it with :func:`apply_sim3_to_poses`.
+    """
+    src = np.asarray(src_world_from_cam, dtype=np.float64)
+    dst = np.asarray(dst_world_from_cam, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 3 or src.shape[1:] != (4, 4) or len(src) == 0:
+        raise ValueError(f"align_sim3_poses needs two [n, 4, 4] arrays of equal shape, got {src.shape}, {dst.shape}")
+    c_src, c_dst = src[:, :3, 3], dst[:, :3, 3]
+    sv = np.linalg.svd(c_src - c_src.mean(0), compute_uv=False)
+    if len(src) >= 3 and sv[0] > 1e-12 and sv[1] >= min_spread * sv[0]:
+        return umeyama_sim3(c_src, c_dst)
+    R = orthonormalize(np.einsum("nij,nkj->ik", dst[:, :3, :3], src[:, :3, :3]))
+    e0 = (c_src - c_src.mean(0)) @ R.T
+    g0 = c_dst - c_dst.mean(0)
+    denom = float((e0**2).sum())
+    s = float((e0 * g0).sum() / denom) if denom > 1e-18 else 1.0
+    return s, R, c_dst.mean(0) - s * R @ c_src.mean(0)
+
+
+def frustum_corners(K: np.ndarray, width: int, height: int, depth: float) -> np.ndarray:
+    """Camera-frame (OpenCV) points ``[4, 3]`` at z = ``depth`` on the rays through the image's outer corners.
+
+    Order: top-left, top-right, bottom-right, bottom-left (pixel edges 0 and W, 0 and H, not pixel centres).
+    """
+    uv = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
+    pix = np.concatenate([uv, np.ones((4, 1))], axis=1)
+    return (pix @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T) * float(depth)

@@ -1,0 +1,384 @@
+"""Read and validate the input of ``seqplanes reconstruct``: a sequence folder (``rgb/`` + ``cameras.json``) or a
+bare folder of images, with intrinsics, optional ground-truth poses and plane-id maps, as lazy ``types.Frames``.
+
+Every image header is checked up front (cheap: no pixel decoding), so a bad input fails before anything is written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from seqplanes import geometry
+from seqplanes.errors import InputError
+from seqplanes.types import Frames
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+# Pillow modes we turn into 8-bit RGB; anything else (16-bit, float) is not a colour frame.
+_COLOUR_MODES = {"RGB", "RGBA", "RGBX", "L", "LA", "P", "PA", "CMYK", "YCbCr"}
+
+Progress = Callable[..., Iterable]
+
+
+def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
+    return iterable
+
+
+def natural_key(name: str) -> list:
+    """Sort key that orders ``frame2.png`` before ``frame10.png`` (digit runs compare as numbers)."""
+    return [(0, int(part), part) if part.isdigit() else (1, 0, part.lower()) for part in re.split(r"(\d+)", name)]
+
+
+def list_images(folder: Path) -> list[Path]:
+    """PNG/JPEG files of ``folder`` (not recursive, no hidden files) in natural order."""
+    files = [
+        p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
+    ]
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+# --------------------------------------------------------------------------------------------------
+# lazy image access
+# --------------------------------------------------------------------------------------------------
+
+
+def _decode_rgb(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            im.load()
+            rgb = im.convert("RGB")
+    except (OSError, SyntaxError, ValueError) as e:  # Pillow signals truncated / corrupt data with these
+        raise InputError(f"cannot decode image {path} ({e}); re-export it as an 8-bit PNG or JPEG or remove it") from e
+    return np.asarray(rgb, dtype=np.uint8)
+
+
+class ImageSource(Sequence):
+    """Lazy, read-only sequence of ``[H, W, 3]`` uint8 frames: ``source[i]`` decodes file ``i`` on demand.
+
+    Keeps only paths, so a long sequence streams through the pipeline with constant memory.
+    """
+
+    def __init__(self, paths: Sequence[str | Path], width: int, height: int):
+        self.paths = tuple(Path(p) for p in paths)
+        self.width = int(width)
+        self.height = int(height)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        path = self.paths[i]
+        image = _decode_rgb(path)
+        if image.shape[:2] != (self.height, self.width):
+            raise InputError(
+                f"{path} is {image.shape[1]}x{image.shape[0]} but the sequence is {self.width}x{self.height}; "
+                "resize it to match or remove it"
+            )
+        return image
+
+    def __repr__(self) -> str:
+        return f"ImageSource({len(self)} images, {self.width}x{self.height})"
+
+
+class PlaneIdSource(Sequence):
+    """Lazy ``[H, W]`` uint16 ground-truth plane-id maps (``planes/*.png`` of a synthetic sequence)."""
+
+    def __init__(self, paths: Sequence[str | Path]):
+        self.paths = tuple(Path(p) for p in paths)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        from PIL import Image
+
+        with Image.open(self.paths[i]) as im:
+            return np.asarray(im).astype(np.uint16)
+
+
+def _check_header(path: Path) -> tuple[int, int]:
+    """``(width, height)`` of an image, reading the header only (PNG chunks are CRC-checked, JPEG markers parsed)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            size, mode, fmt = im.size, im.mode, im.format
+            if fmt == "PNG":
+                im.verify()  # walks the chunk CRCs without inflating pixels: catches truncation and corruption
+    except UnidentifiedImageError as e:
+        raise InputError(f"{path} is not a readable PNG or JPEG image; replace or remove it") from e
+    except (OSError, SyntaxError, ValueError) as e:
+        raise InputError(f"{path} is corrupt or truncated ({e}); re-export it or remove it") from e
+    if fmt not in ("PNG", "JPEG", "MPO"):
+        raise InputError(f"{path} is a {fmt} file with an image suffix; convert it to PNG or JPEG")
+    if mode not in _COLOUR_MODES:
+        raise InputError(
+            f"{path} has pixel mode {mode} (not 8-bit colour; a depth or id map?); give 8-bit RGB frames"
+        )
+    if size[0] <= 0 or size[1] <= 0:
+        raise InputError(f"{path} has an empty image size {size}; replace or remove it")
+    return int(size[0]), int(size[1])
+
+
+# --------------------------------------------------------------------------------------------------
+# intrinsics and poses
+# --------------------------------------------------------------------------------------------------
+
+
+def check_intrinsics(K, where: str) -> np.ndarray:
+    """``K`` as a float64 3x3 pinhole matrix, or ``InputError`` naming ``where``."""
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: K is not a 3x3 matrix of numbers; give [[fx,0,cx],[0,fy,cy],[0,0,1]]") from None
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise InputError(f"{where}: K must be a finite 3x3 matrix [[fx,0,cx],[0,fy,cy],[0,0,1]], got shape {K.shape}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"{where}: focal lengths must be positive, got fx={K[0, 0]:g} fy={K[1, 1]:g}")
+    if not np.allclose(K[2], [0, 0, 1]) or abs(K[1, 0]) > 1e-9 or abs(K[0, 1]) > 1e-6 * K[0, 0]:
+        raise InputError(f"{where}: K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew), got {K.tolist()}")
+    return K
+
+
+def read_intrinsics_file(path: str | Path) -> np.ndarray:
+    """``K`` from a text file holding a 3x3 matrix (9 numbers) or ``fx fy cx cy`` (4 numbers).
+
+    Numbers may be separated by spaces, commas, brackets or newlines; ``#`` starts a comment.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"intrinsics file {path} does not exist; give a file with fx fy cx cy or a 3x3 K") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read intrinsics file {path} ({e}); give a text file with fx fy cx cy") from None
+    body = "\n".join(line.split("#", 1)[0] for line in text.splitlines())
+    tokens = [t for t in re.split(r"[\s,;\[\]()]+", body) if t]
+    try:
+        values = [float(t) for t in tokens]
+    except ValueError:
+        raise InputError(
+            f"intrinsics file {path} holds non-numbers ({tokens[:6]}...); write 'fx fy cx cy' or a 3x3 matrix"
+        ) from None
+    if len(values) == 4:
+        fx, fy, cx, cy = values
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif len(values) == 9:
+        K = np.array(values).reshape(3, 3)
+    else:
+        raise InputError(
+            f"intrinsics file {path} holds {len(values)} numbers; write 4 ('fx fy cx cy') or 9 (a 3x3 matrix)"
+        )
+    return check_intrinsics(K, f"intrinsics file {path}")
+
+
+def _check_pose(T, where: str) -> np.ndarray:
+    try:
+        T = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: world_from_cam is not a 4x4 matrix of numbers") from None
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"{where}: world_from_cam must be a finite 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise InputError(f"{where}: world_from_cam is not a rigid transform [R t; 0 0 0 1] with R a rotation")
+    T = T.copy()
+    T[:3, :3] = geometry.orthonormalize(R)  # files keep ~6 digits; make R exactly orthonormal
+    return T
+
+
+def read_tum_poses(path: str | Path) -> dict[float, np.ndarray]:
+    """``{timestamp: world_from_cam [4, 4]}`` from a TUM trajectory file (``t tx ty tz qx qy qz qw`` per line).
+
+    TUM poses are camera-to-world (the camera centre and orientation in the world), i.e. ``world_from_cam``.
+    """
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        raise InputError(f"pose file {path} does not exist; give a TUM file 'timestamp tx ty tz qx qy qz qw'") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read pose file {path} ({e})") from None
+    poses = {}
+    for lineno, line in enumerate(lines, 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.replace(",", " ").split()
+        try:
+            values = [float(v) for v in parts]
+        except ValueError:
+            values = []
+        if len(values) != 8 or not all(map(math.isfinite, values)):
+            raise InputError(f"{path}:{lineno}: expected 'timestamp tx ty tz qx qy qz qw' (8 numbers), got {line!r}")
+        t, tx, ty, tz, qx, qy, qz, qw = values
+        if abs(math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw) - 1.0) > 1e-2:
+            raise InputError(f"{path}:{lineno}: the quaternion (qx qy qz qw) is not unit length")
+        poses[t] = geometry.make_pose(geometry.quat_to_matrix([qx, qy, qz, qw]), [tx, ty, tz])
+    if not poses:
+        raise InputError(f"pose file {path} holds no poses; expected lines 'timestamp tx ty tz qx qy qz qw'")
+    return poses
+
+
+def _tum_poses_for(names: Sequence[str], path: Path, tolerance_s: float = 0.02) -> np.ndarray:
+    """Poses for frames whose file stem is a timestamp, matched to the nearest line within ``tolerance_s``."""
+    poses = read_tum_poses(path)
+    stamps = np.array(sorted(poses))
+    out = []
+    for name in names:
+        try:
+            t = float(Path(name).stem)
+        except ValueError:
+            raise InputError(
+                f"frame {name}: --gt-poses-tum matches frames by timestamp, but the file name is not one "
+                "(expected e.g. 1341847980.722988.png)"
+            ) from None
+        j = int(np.argmin(np.abs(stamps - t)))
+        if abs(stamps[j] - t) > tolerance_s:
+            raise InputError(
+                f"{path} has no pose within {tolerance_s * 1000:.0f} ms of frame {name} (nearest {stamps[j]:.6f}); "
+                "give the poses at the frame timestamps"
+            )
+        out.append(poses[float(stamps[j])])
+    return np.stack(out)
+
+
+def _read_cameras_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read {path} ({e})") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path} is not valid JSON ({e}); fix it (see docs/formats.md)") from None
+    if not isinstance(data, dict) or "K" not in data:
+        raise InputError(f"{path} has no 'K'; it needs width, height, K and frames (see docs/formats.md)")
+    for key in ("width", "height"):
+        if not isinstance(data.get(key), int) or data[key] <= 0:
+            raise InputError(f"{path}: '{key}' must be a positive integer, got {data.get(key)!r}")
+    frames = data.get("frames", [])
+    if not isinstance(frames, list) or not all(isinstance(f, dict) and isinstance(f.get("name"), str) for f in frames):
+        raise InputError(f"{path}: 'frames' must be a list of {{\"name\": ..., \"world_from_cam\": ...}} objects")
+    return data
+
+
+# --------------------------------------------------------------------------------------------------
+# the reader
+# --------------------------------------------------------------------------------------------------
+
+
+def read_frames(
+    path: str | Path,
+    *,
+    intrinsics: str | Path | None = None,
+    fov_deg: float | None = None,
+    stride: int = 1,
+    max_frames: int | None = None,
+    gt_poses_tum: str | Path | None = None,
+    progress: Progress | None = None,
+) -> Frames:
+    """Read a sequence folder or a bare folder of images into lazy :class:`~seqplanes.types.Frames`.
+
+    ``path`` is a sequence folder (``rgb/`` + ``cameras.json``, docs/formats.md) or a folder of PNG/JPEG files.
+    Intrinsics come from ``intrinsics`` (a file: 3x3 or ``fx fy cx cy``), else ``fov_deg`` (horizontal field of
+    view), else ``cameras.json``; ``Frames.intrinsics_source`` records which. Frames are taken in natural order,
+    every ``stride``-th, at most ``max_frames``. Ground-truth poses come from ``cameras.json`` (when every kept
+    frame has one) or ``gt_poses_tum`` (TUM file, frames matched by timestamp = file stem). Every kept image's
+    header is verified here; pixels are decoded lazily by ``Frames.images[i]``.
+
+    Raises ``InputError`` naming the file and the fix for every problem a user can correct.
+    """
+    progress = progress or _identity_progress
+    root = Path(path)
+    if intrinsics is not None and fov_deg is not None:
+        raise InputError("give either --intrinsics or --fov, not both")
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise InputError(f"--stride must be a positive integer, got {stride!r}")
+    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
+        raise InputError(f"--max-frames must be a positive integer, got {max_frames!r}")
+    if not root.exists():
+        raise InputError(f"input folder {root} does not exist; give a sequence folder or a folder of images")
+    if not root.is_dir():
+        raise InputError(f"input {root} is not a folder; give the folder holding the images (or rgb/ + cameras.json)")
+
+    cameras_path = root / "cameras.json"
+    image_dir = root / "rgb" if (root / "rgb").is_dir() else root
+    if cameras_path.exists() and image_dir == root:
+        raise InputError(f"{root} has cameras.json but no rgb/ folder; put the frames in {root / 'rgb'}")
+    all_paths = list_images(image_dir)
+    if not all_paths:
+        raise InputError(f"no PNG or JPEG images in {image_dir}; give a folder of frames (or a sequence folder)")
+    paths = all_paths[::stride]
+    if max_frames is not None:
+        paths = paths[:max_frames]
+    names = tuple(p.name for p in paths)
+
+    # headers first: nothing is decoded and nothing written before every file is known to be sound
+    sizes = [_check_header(p) for p in progress(paths, desc="reading", total=len(paths))]
+    width, height = sizes[0]
+    for p, size in zip(paths, sizes):
+        if size != (width, height):
+            raise InputError(
+                f"mixed resolutions: {p} is {size[0]}x{size[1]} but {paths[0].name} is {width}x{height}; "
+                "resize the frames to one size"
+            )
+
+    cameras = _read_cameras_json(cameras_path) if cameras_path.exists() else None
+    if intrinsics is not None:
+        K = read_intrinsics_file(intrinsics)
+        source = f"--intrinsics {intrinsics}"
+    elif fov_deg is not None:
+        if not (isinstance(fov_deg, int | float) and 1.0 <= float(fov_deg) <= 179.0):
+            raise InputError(f"--fov must be a horizontal field of view in degrees between 1 and 179, got {fov_deg!r}")
+        K = geometry.intrinsics_from_fov(float(fov_deg), width, height)
+        source = f"--fov {float(fov_deg):g}"
+    elif cameras is not None:
+        K = check_intrinsics(cameras["K"], str(cameras_path))
+        if (cameras["width"], cameras["height"]) != (width, height):
+            raise InputError(
+                f"{cameras_path} says {cameras['width']}x{cameras['height']} but the frames are {width}x{height}; "
+                "fix width/height and K there"
+            )
+        source = "cameras.json"
+    else:
+        raise InputError(
+            f"no intrinsics for the images in {image_dir}: add cameras.json (a sequence folder), or pass "
+            "--intrinsics K.txt (3x3 or 'fx fy cx cy') or --fov DEGREES"
+        )
+
+    gt = None
+    if gt_poses_tum is not None:
+        gt = _tum_poses_for(names, Path(gt_poses_tum))
+    elif cameras is not None:
+        by_name = {f["name"]: f for f in cameras.get("frames", [])}
+        if all("world_from_cam" in by_name.get(n, {}) for n in names):
+            gt = np.stack([_check_pose(by_name[n]["world_from_cam"], f"{cameras_path} frame {n}") for n in names])
+
+    plane_ids = None
+    plane_dir = root / "planes"
+    if image_dir != root and plane_dir.is_dir():
+        plane_paths = [plane_dir / (Path(n).stem + ".png") for n in names]
+        if all(p.is_file() for p in plane_paths):
+            plane_ids = PlaneIdSource(plane_paths)
+
+    return Frames(
+        images=ImageSource(paths, width, height),
+        names=names,
+        K=K,
+        width=width,
+        height=height,
+        gt_world_from_cam=gt,
+        intrinsics_source=source,
+        root=str(root),
+        gt_plane_ids=plane_ids,
+    )

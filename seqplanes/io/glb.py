@@ -1,0 +1,137 @@
+"""``scene.glb``: a ``types.Scene`` as a glTF 2.0 binary (plane meshes, camera frustums, trajectory, extras).
+
+Every trimesh call of the project lives here, and so does the one OpenCV-to-OpenGL axis flip (see ``GL_FROM_CV``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from seqplanes import geometry
+from seqplanes.io.atomic import atomic_path
+from seqplanes.io.scene_json import scene_to_dict
+from seqplanes.types import PlaneTrack, Scene
+
+# glTF is y-up with cameras looking along -z (OpenGL); our world is an OpenCV camera frame (y down, z forward).
+# The exporter maps every world point X_cv to X_gl = GL_FROM_CV @ X_cv, i.e. (x, y, z) -> (x, -y, -z): a rotation
+# by 180 degrees about x (det +1, so triangle winding and handedness are kept). A camera node's transform is then
+# GL_FROM_CV @ world_from_cam @ GL_FROM_CV: the node's local frame is that camera's OpenGL frame (x right, y up,
+# looking along -z), as glTF cameras are, and its frustum lines are given in that local frame.
+GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+AXES_NOTE = (
+    "glTF axes (x right, y up, -z forward). World = the reconstruction's OpenCV world (camera 0: x right, y down, "
+    "z forward) rotated by diag(1, -1, -1): X_gltf = diag(1,-1,-1) X_world. Camera nodes: transform = "
+    "F world_from_cam F with F = diag(1,-1,-1,1)."
+)
+
+CAMERA_COLOR = np.array([40, 90, 220, 255], np.uint8)
+FIRST_CAMERA_COLOR = np.array([220, 40, 40, 255], np.uint8)
+TRAJECTORY_COLOR = np.array([255, 150, 0, 255], np.uint8)
+
+
+def frustum_depth(scene: Scene) -> float:
+    """A frustum size (metres) that reads well: 1/20 of the scene's extent, between 5 cm and 50 cm."""
+    pts = [np.asarray(scene.world_from_cam)[:, :3, 3]]
+    pts += [np.asarray(t.vertices).reshape(-1, 3) for t in scene.tracks]
+    pts = np.concatenate(pts)
+    extent = float(np.linalg.norm(pts.max(0) - pts.min(0))) if len(pts) > 1 else 0.0
+    return float(np.clip(0.05 * extent, 0.05, 0.5)) if extent > 0 else 0.2
+
+
+def frustum_segments_cv(K: np.ndarray, width: int, height: int, depth: float) -> np.ndarray:
+    """Line segments ``[9, 2, 3]`` of a camera frustum in its own OpenCV frame: 4 edges from the centre to the
+    image corners at z = ``depth``, the image rectangle, and a tick above the top edge that marks "up" (-y)."""
+    c = geometry.frustum_corners(K, width, height, depth)  # TL, TR, BR, BL
+    o = np.zeros(3)
+    segs = [(o, c[i]) for i in range(4)] + [(c[i], c[(i + 1) % 4]) for i in range(4)]
+    top_mid = (c[0] + c[1]) / 2
+    segs.append((top_mid, top_mid + np.array([0.0, -0.25 * np.linalg.norm(c[1] - c[0]), 0.0])))
+    return np.array(segs, dtype=np.float64)
+
+
+def _flip_points(X_cv: np.ndarray) -> np.ndarray:
+    return np.asarray(X_cv, dtype=np.float64).reshape(-1, 3) * GL_FROM_CV.diagonal()[:3]
+
+
+def _plane_mesh(track: PlaneTrack):
+    import trimesh
+    from trimesh.visual.material import PBRMaterial
+
+    V = _flip_points(track.vertices)
+    F = np.asarray(track.faces, dtype=np.int64).reshape(-1, 3)
+    if track.vertex_colors is not None and len(track.vertex_colors) == len(V):
+        rgb = np.asarray(track.vertex_colors, dtype=np.uint8).reshape(-1, 3)
+    else:
+        rgb = np.tile(np.asarray(track.color, dtype=np.uint8).reshape(1, 3), (len(V), 1))
+    mesh = trimesh.Trimesh(V, F, process=False)
+    # a plane is seen from both sides (rooms are looked into from outside): double-sided, matte, white base so the
+    # vertex colours are what shows
+    material = PBRMaterial(baseColorFactor=[255, 255, 255, 255], metallicFactor=0.0, roughnessFactor=1.0,
+                           doubleSided=True, name=f"plane_{track.track_id}")
+    mesh.visual = trimesh.visual.TextureVisuals(material=material)
+    mesh.visual.vertex_attributes["color"] = np.concatenate([rgb, np.full((len(V), 1), 255, np.uint8)], axis=1)
+    mesh.metadata.update(
+        track_id=int(track.track_id),
+        normal_world_cv=np.asarray(track.normal, dtype=float).tolist(),
+        offset=float(track.offset),
+        area_m2=float(track.area_m2),
+        num_observations=len(track.observations),
+    )
+    return mesh
+
+
+def _path(segments: np.ndarray, color: np.ndarray):
+    import trimesh
+
+    path = trimesh.load_path(np.asarray(segments, dtype=np.float64))
+    path.colors = np.tile(color, (len(path.entities), 1))
+    return path
+
+
+def build_glb_scene(scene: Scene):
+    """The ``trimesh.Scene`` written by :func:`write_glb` (nodes ``plane_<track_id>``, ``camera_<i>``,
+    ``trajectory``; scene extras = the scene.json summary without meshes, plus the axis note)."""
+    import trimesh
+
+    extras = scene_to_dict(scene, geometry=False)
+    extras["axes"] = AXES_NOTE
+    out = trimesh.Scene(metadata=extras)
+    for track in scene.tracks:
+        if len(track.faces) == 0:
+            continue  # glTF has no empty meshes; the track is still listed in the extras
+        name = f"plane_{track.track_id}"
+        out.add_geometry(_plane_mesh(track), node_name=name, geom_name=name)
+
+    depth = frustum_depth(scene)
+    local = frustum_segments_cv(scene.K, scene.width, scene.height, depth).reshape(-1, 3)
+    local_gl = _flip_points(local).reshape(-1, 2, 3)
+    poses = np.asarray(scene.world_from_cam, dtype=np.float64)
+    for i, world_from_cam in enumerate(poses):
+        color = FIRST_CAMERA_COLOR if i == 0 else CAMERA_COLOR
+        node_transform = GL_FROM_CV @ world_from_cam @ GL_FROM_CV
+        out.add_geometry(_path(local_gl, color), node_name=f"camera_{i}", geom_name=f"camera_{i}_frustum",
+                         transform=node_transform)
+    if len(poses) >= 2:
+        centres = _flip_points(poses[:, :3, 3])
+        segs = np.stack([centres[:-1], centres[1:]], axis=1)
+        out.add_geometry(_path(segs, TRAJECTORY_COLOR), node_name="trajectory", geom_name="trajectory")
+    return out
+
+
+def write_glb(scene: Scene, path: str | Path) -> Path:
+    """Write ``scene`` as a GLB at ``path`` atomically (temporary file beside it, then rename)."""
+    path = Path(path)
+    data = build_glb_scene(scene).export(file_type="glb")
+    with atomic_path(path, "scene.glb") as tmp:
+        Path(tmp).write_bytes(data)
+    return path
+
+
+def read_glb(path: str | Path):
+    """The ``trimesh.Scene`` of a GLB (for tests and tools: node names, geometry, extras)."""
+    import trimesh
+
+    return trimesh.load_scene(str(path), file_type="glb")
