@@ -368,12 +368,20 @@ def transform_plane(a_from_b: np.ndarray, normal_b: np.ndarray, offset_b: np.nda
     ``n_a = R n_b``, ``d_a = d_b + n_a . t``. If ``d_a`` comes out negative (frame a's origin lies on the
     other side), both are negated so ``d_a >= 0`` holds as the convention requires.
     """
-    T = np.asarray(a_from_b, dtype=np.float64)
-    n_b = np.asarray(normal_b, dtype=np.float64)
-    n_a = n_b @ T[:3, :3].T
-    d_a = np.asarray(offset_b, dtype=np.float64) + n_a @ T[:3, 3]
+    n_a, d_a = transform_plane_oriented(a_from_b, normal_b, offset_b)
     sign = np.where(d_a < 0, -1.0, 1.0)
     return n_a * sign[..., None], d_a * sign
+
+
+def transform_plane_oriented(a_from_b: np.ndarray, normal_b: np.ndarray, offset_b: np.ndarray):
+    """:func:`transform_plane` without the sign flip: ``n_a = R n_b``, ``d_a = d_b + n_a . t`` (``d_a`` may be < 0).
+
+    For frames that are not the observing camera (a reconstruction's world), where keeping the normal's
+    orientation (away from the camera that saw the plane) matters more than a positive offset.
+    """
+    T = np.asarray(a_from_b, dtype=np.float64)
+    n_a = np.asarray(normal_b, dtype=np.float64) @ T[:3, :3].T
+    return n_a, np.asarray(offset_b, dtype=np.float64) + n_a @ T[:3, 3]
 
 
 def plane_to_param(normal: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -427,6 +435,18 @@ def planar_depth_torch(p: torch.Tensor, K: torch.Tensor, height: int, width: int
     """
     rays = pixel_rays_torch(K, height, width)  # [B, H, W, 3]
     dots = torch.einsum("bnc,bhwc->bnhw", p, rays)
+    return 1.0 / dots.clamp_min(eps)
+
+
+def planar_depth_at_pixels_torch(p: torch.Tensor, K: torch.Tensor, u: torch.Tensor, v: torch.Tensor, eps: float = 1e-4):
+    """Differentiable planar depth ``[B, N, P]`` of planes ``p [B, N, 3]`` at pixels ``(u [B, P], v [B, P])``.
+
+    ``u`` (column) and ``v`` (row) are pixel indices (the +0.5 centre offset is added here), so this equals
+    ``planar_depth_torch(p, K, H, W)[b, n, v, u]`` at a bounded cost; the same ``eps`` clamp applies.
+    """
+    pix = torch.stack([u.to(K.dtype) + 0.5, v.to(K.dtype) + 0.5, torch.ones_like(u, dtype=K.dtype)], -1)
+    rays = torch.einsum("bij,bpj->bpi", torch.linalg.inv(K), pix)  # [B, P, 3]
+    dots = torch.einsum("bnc,bpc->bnp", p, rays)
     return 1.0 / dots.clamp_min(eps)
 
 
@@ -489,6 +509,24 @@ def umeyama_sim3(src: np.ndarray, dst: np.ndarray, with_scale: bool = True):
     s = float(np.trace(np.diag(S) @ D) / var_s) if with_scale and var_s > 0 else 1.0
     t = mu_d - s * R @ mu_s
     return s, R, t
+
+
+def kabsch_rotation(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Rotation ``R`` minimising ``sum_i w_i |dst_i - R src_i|^2`` for direction sets ``[M, 3]`` (no centring).
+
+    Used for unit normals, where translation does not enter. ``R`` is only unique when the directions span
+    at least two dimensions; the caller checks that.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3:
+        raise ValueError(f"kabsch_rotation needs two [M, 3] arrays of equal shape, got {src.shape} and {dst.shape}")
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if w.shape != (len(src),):
+        raise ValueError(f"kabsch_rotation weights must be [{len(src)}], got {w.shape}")
+    U, _, Vt = np.linalg.svd((dst * w[:, None]).T @ src)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    return U @ D @ Vt
 
 
 def sim3_matrix(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -1,0 +1,269 @@
+"""Training losses of PlaneRecTR++: matched per-query plane losses over every decoder layer, and the pose loss.
+
+Weights follow REFERENCE.md "Training"; every function returns named, already weighted terms whose sum is the
+total, so a metrics log shows exactly what the optimiser sees.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from seqplanes.geometry import (
+    invert_torch,
+    planar_depth_at_pixels_torch,
+    pose_from_rt_torch,
+    quat_to_matrix_torch,
+    se3_log_torch,
+)
+from seqplanes.train.matcher import (
+    NO_OBJECT,
+    FrameTarget,
+    HungarianMatcher,
+    MatchCosts,
+    point_sample,
+    prepare_targets,
+    uncertain_points,
+)
+
+MONO_TERMS = ("cls", "mask_bce", "mask_dice", "param_l1", "param_cos", "depth_planar", "depth_plane")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights and sampling sizes. Defaults are the paper's (REFERENCE.md "Training")."""
+
+    w_class: float = 2.0
+    no_object_weight: float = 0.1
+    w_bce: float = 5.0
+    w_dice: float = 5.0
+    w_param_l1: float = 1.0
+    w_param_cos: float = 5.0
+    w_depth_planar: float = 2.0  # planar depth from p and K vs ground-truth depth inside the mask
+    w_depth_plane: float = 2.0  # the plane-level depth head vs ground-truth depth inside the mask
+    w_pose_t: float = 5.0
+    w_pose_r: float = 15.0
+    w_corr: float = 0.0  # auxiliary correspondence loss on C (not in the paper: 0 keeps pose-only supervision)
+    mono_weight_in_pairs: float = 0.1  # phase 2 scales the monocular losses by this
+    deep_supervision: bool = True  # also supervise every earlier decoder layer (``aux``)
+    num_points: int = 12544  # importance-sampled mask points per matched mask (Mask2Former's 112 x 112)
+    oversample: float = 3.0
+    importance: float = 0.75
+    num_depth_points: int = 1024  # depth pixels sampled inside each plane target's mask
+    max_depth: float = 20.0  # planar depth cap (metres) where a predicted plane misses a ray
+    match: MatchCosts = field(default_factory=MatchCosts)
+
+
+# --------------------------------------------------------------------------------------------------
+# per-layer monocular losses
+# --------------------------------------------------------------------------------------------------
+
+
+def layer_losses(
+    pred: dict,
+    frames: list[FrameTarget],
+    indices: list[tuple[torch.Tensor, torch.Tensor]],
+    config: LossConfig,
+    generator: torch.Generator | None = None,
+) -> dict[str, torch.Tensor]:
+    """Weighted monocular terms (keys :data:`MONO_TERMS`) of one decoder layer's predictions.
+
+    Args:
+        pred: ``logits [B, N, 3]``, ``params [B, N, 3]``, ``mask_logits [B, N, h, w]``, ``depth_maps [B, N, h, w]``.
+        frames: B prepared targets (full-resolution masks ``[M, H, W]``).
+        indices: per frame ``(query_index, target_index)`` from the matcher.
+    """
+    logits, params = pred["logits"], pred["params"]
+    mask_logits, depth_maps = pred["mask_logits"], pred["depth_maps"]
+    B, N, _ = logits.shape
+    dev = logits.device
+    zero = logits.sum() * 0.0  # keeps the graph connected when a batch has no targets
+
+    # class: matched queries take their target's label, all others no-object
+    tgt_cls = torch.full((B, N), NO_OBJECT, dtype=torch.long, device=dev)
+    for b, (q, k) in enumerate(indices):
+        tgt_cls[b, q.to(dev)] = frames[b].labels[k.to(frames[b].labels.device)].to(dev)
+    weight = torch.ones(3, dtype=logits.dtype, device=dev)
+    weight[NO_OBJECT] = config.no_object_weight
+    cls = F.cross_entropy(logits.reshape(B * N, 3).float(), tgt_cls.reshape(-1), weight=weight.float())
+
+    bq = [(b, q, k) for b, (q, k) in enumerate(indices) if len(q)]
+    num_masks = max(sum(len(q) for _, q, _ in bq), 1)
+    if not bq:
+        terms = dict.fromkeys(MONO_TERMS, zero)
+        terms["cls"] = config.w_class * cls
+        return terms
+
+    # masks: importance-sampled points on the matched predictions, ground truth sampled at the same points
+    src = torch.cat([mask_logits[b, q] for b, q, _ in bq])  # [Mt, h, w]
+    tgt = torch.cat([frames[b].masks[k] for b, _, k in bq])  # [Mt, H, W]
+    pts = uncertain_points(src, config.num_points, config.oversample, config.importance, generator)
+    src_pts = point_sample(src[:, None].float(), pts)[:, 0]
+    with torch.no_grad():
+        tgt_pts = point_sample(tgt[:, None].to(src_pts.dtype), pts)[:, 0]
+    bce = F.binary_cross_entropy_with_logits(src_pts, tgt_pts, reduction="none").mean(1).sum() / num_masks
+    x = src_pts.sigmoid()
+    dice = (1.0 - (2.0 * (x * tgt_pts).sum(1) + 1.0) / (x.sum(1) + tgt_pts.sum(1) + 1.0)).sum() / num_masks
+
+    # plane parameters and depths: plane targets only
+    l1 = cos = d_planar = d_plane = zero
+    n_planes = 0
+    for b, q, k in bq:
+        f = frames[b]
+        plane = f.is_plane[k]
+        if not bool(plane.any()):
+            continue
+        qp, kp = q[plane], k[plane]
+        n_planes += len(kp)
+        p_pred, p_gt = params[b, qp].float(), f.params[kp]
+        l1 = l1 + (p_pred - p_gt).abs().sum()
+        cos = cos + (1.0 - F.cosine_similarity(p_pred, p_gt, dim=-1, eps=1e-8)).sum()
+        ok = f.depth_ok[kp]
+        if bool(ok.any()):
+            qd, kd = qp[ok], kp[ok]
+            u, v, gt = f.depth_u[kd], f.depth_v[kd], f.depth_gt[kd]  # [m, P]
+            # each matched query against its own target's pixels: a batch of m single-plane frames
+            z = planar_depth_at_pixels_torch(
+                params[b, qd].float()[:, None], f.K.expand(len(kd), 3, 3), u, v, 1.0 / config.max_depth
+            )[:, 0]
+            d_planar = d_planar + (z - gt).abs().mean(1).sum()
+            H, W = f.masks.shape[-2:]
+            coords = torch.stack([(u.float() + 0.5) / W, (v.float() + 0.5) / H], -1)  # [m, P, 2]
+            dm = point_sample(depth_maps[b, qd][:, None].float(), coords)[:, 0]  # [m, P]
+            d_plane = d_plane + (dm - gt).abs().mean(1).sum()
+    n_planes = max(n_planes, 1)
+    return {
+        "cls": config.w_class * cls,
+        "mask_bce": config.w_bce * bce,
+        "mask_dice": config.w_dice * dice,
+        "param_l1": config.w_param_l1 * l1 / n_planes,
+        "param_cos": config.w_param_cos * cos / n_planes,
+        "depth_planar": config.w_depth_planar * d_planar / n_planes,
+        "depth_plane": config.w_depth_plane * d_plane / n_planes,
+    }
+
+
+def frame_losses(
+    enc: dict,
+    frames: list[FrameTarget],
+    config: LossConfig,
+    matcher: HungarianMatcher | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[dict[str, torch.Tensor], list[tuple[torch.Tensor, torch.Tensor]]]:
+    """Monocular terms summed over the final layer and (with deep supervision) every ``aux`` layer.
+
+    Each layer is matched on its own, as in Mask2Former. Returns the weighted terms and the final layer's matches.
+    """
+    matcher = matcher or HungarianMatcher(config.match)
+    layers = [enc] + (list(enc.get("aux", [])) if config.deep_supervision else [])
+    total: dict[str, torch.Tensor] = {}
+    final_indices = None
+    for i, layer in enumerate(layers):
+        indices = matcher(layer, frames, generator)
+        if i == 0:
+            final_indices = indices
+        for name, v in layer_losses(layer, frames, indices, config, generator).items():
+            total[name] = total[name] + v if name in total else v
+    return total, final_indices
+
+
+# --------------------------------------------------------------------------------------------------
+# pair losses
+# --------------------------------------------------------------------------------------------------
+
+
+def pose_from_prediction(translation: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
+    """``cam_a_from_cam_b [B, 4, 4]`` from ``translation [B, 3]`` and ``quaternion [B, 4]`` (xyzw), differentiably."""
+    return pose_from_rt_torch(quat_to_matrix_torch(quaternion), translation)
+
+
+def pose_loss_terms(pred_a_from_b: torch.Tensor, gt_a_from_b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unweighted ``(|G_t|, |G_r|)`` batch means of ``G = log(inv(T_pred) T_gt)`` (translation, rotation parts).
+
+    ``|.|`` is the Euclidean norm; its gradient is 0 (not NaN) at the ground truth, and ``se3_log_torch`` keeps
+    it finite at 180-degree errors.
+    """
+    if pred_a_from_b.shape[-2:] != (4, 4) or pred_a_from_b.shape != gt_a_from_b.shape:
+        raise ValueError(
+            f"pose loss needs two [B, 4, 4] poses, got {tuple(pred_a_from_b.shape)} and {tuple(gt_a_from_b.shape)}"
+        )
+    G = se3_log_torch(invert_torch(pred_a_from_b) @ gt_a_from_b.to(pred_a_from_b.dtype))
+    return torch.linalg.vector_norm(G[..., :3], dim=-1).mean(), torch.linalg.vector_norm(G[..., 3:], dim=-1).mean()
+
+
+def correspondence_loss(
+    corr: torch.Tensor,
+    indices_a: list[tuple[torch.Tensor, torch.Tensor]],
+    indices_b: list[tuple[torch.Tensor, torch.Tensor]],
+    gt_corr: list[torch.Tensor],
+    eps: float = 1e-6,
+) -> torch.Tensor:
+    """Mean ``-log C[q_a, q_b]`` over ground-truth plane correspondences, mapped to queries by the matchings.
+
+    Args:
+        corr: ``[B, N, N]`` dual-softmax matrix (rows: queries of a).
+        indices_a / indices_b: final-layer matches ``(query, target)`` of each frame.
+        gt_corr: B tensors ``[C, 2]`` of (target index in a, target index in b).
+    """
+    terms = []
+    for b, pairs in enumerate(gt_corr):
+        if len(pairs) == 0:
+            continue
+        qa_of = {int(k): int(q) for q, k in zip(*indices_a[b])}
+        qb_of = {int(k): int(q) for q, k in zip(*indices_b[b])}
+        sel = [(qa_of[int(i)], qb_of[int(j)]) for i, j in pairs.tolist() if int(i) in qa_of and int(j) in qb_of]
+        if sel:
+            qa, qb = torch.tensor(sel, dtype=torch.long, device=corr.device).T
+            terms.append(-torch.log(corr[b, qa, qb].float() + eps))
+    if not terms:
+        return corr.sum() * 0.0
+    return torch.cat(terms).mean()
+
+
+# --------------------------------------------------------------------------------------------------
+# the criterion the training loop calls
+# --------------------------------------------------------------------------------------------------
+
+
+class Criterion:
+    """Losses of a monocular batch (:meth:`frames`) or a pair batch (:meth:`pairs`).
+
+    Both return a dict of weighted terms plus ``total`` (their sum), a scalar tensor with gradient.
+    """
+
+    def __init__(self, config: LossConfig | None = None):
+        self.config = config or LossConfig()
+        self.matcher = HungarianMatcher(self.config.match)
+
+    def _targets(self, batch: dict, generator) -> list[FrameTarget]:
+        return prepare_targets(
+            batch["targets"], batch["depth"], batch["K"], self.config.num_depth_points, generator
+        )
+
+    def frames(self, outputs: dict, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """``outputs = network(images, K)`` (key ``a``), ``batch = collate_frames(...)``."""
+        terms, _ = frame_losses(outputs["a"], self._targets(batch, generator), self.config, self.matcher, generator)
+        terms["total"] = sum(terms.values())
+        return terms
+
+    def pairs(self, outputs: dict, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """``outputs = network(images_a, K_a, images_b, K_b)``, ``batch = collate_pairs(...)``.
+
+        Monocular terms are the mean over views a and b times ``mono_weight_in_pairs``; then the pose terms
+        (and the correspondence term when ``w_corr > 0``).
+        """
+        c = self.config
+        ta, ia = frame_losses(outputs["a"], self._targets(batch["a"], generator), c, self.matcher, generator)
+        tb, ib = frame_losses(outputs["b"], self._targets(batch["b"], generator), c, self.matcher, generator)
+        terms = {k: c.mono_weight_in_pairs * 0.5 * (ta[k] + tb[k]) for k in ta}
+        pair = outputs["pair"]
+        pred = pose_from_prediction(pair["translation"], pair["quaternion"])
+        t_err, r_err = pose_loss_terms(pred, batch["cam_a_from_cam_b"])
+        terms["pose_t"] = c.w_pose_t * t_err
+        terms["pose_r"] = c.w_pose_r * r_err
+        if c.w_corr > 0:
+            terms["corr"] = c.w_corr * correspondence_loss(pair["corr"], ia, ib, batch["corr"])
+        terms["total"] = sum(terms.values())
+        return terms
