@@ -198,5 +198,5 @@ def read_scene_json(path: str | Path) -> Scene:
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read {path} ({e})") from None
     except json.JSONDecodeError as e:
-        raise InputError(f"{path} is not valid JSON ({e}); give the scene.json that seqplanes reconstruct wrote") from None
+        raise InputError(f"{path} is not valid JSON ({e}); give a scene.json written by seqplanes") from None
     return scene_from_dict(data, str(path))

@@ -1,0 +1,209 @@
+"""A ``types.Scene`` as a rerun recording on a ``frame`` timeline (camera, image, plane segmentation, planar depth,
+matches, plane meshes, trajectory); every rerun call of the project lives here.
+
+Entity layout (stable paths, conventions logged once as static):
+
+* ``world``: ``ViewCoordinates.RDF`` (the world is camera 0's OpenCV frame) and the one ``AnnotationContext``:
+  class 0 = non-plane, class ``track_id + 1`` = track ``track_id`` (label ``plane_<track_id>``), class
+  ``UNTRACKED`` = a plane that no track holds. A segmentation below ``world`` finds it, so a plane keeps its
+  colour in every frame and in 3D.
+* ``world/camera``: ``Transform3D`` (world_from_cam) + ``Pinhole`` (RDF), per frame; ``world/camera/rgb``,
+  ``world/camera/seg`` (class ids as above), ``world/camera/depth`` (planar depth, metres, 0 = none), all at the
+  input resolution (segmentation and depth are upsampled nearest-neighbour from the predictor's resolution).
+* ``world/matches``: per frame, 3D segments between the centroids of the planes matched to the previous frame.
+* ``world/planes/plane_<track_id>``: the track's mesh, logged at the frame where the track is first seen.
+* ``world/trajectory`` (and ``world/gt_trajectory``, Sim(3)-aligned to ours, when ground truth is known): the
+  camera path up to the current frame. ``log``: one line of text per frame.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import uuid
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+
+from seqplanes import geometry
+from seqplanes.io.atomic import atomic_path
+from seqplanes.io.glb import frustum_depth
+from seqplanes.io.palette import track_color
+from seqplanes.types import FramePlanes, Frames, Scene
+
+UNTRACKED = 65535
+NON_PLANE_COLOR = (40, 40, 40)
+UNTRACKED_COLOR = (128, 128, 128)
+TRAJECTORY_COLOR = (255, 150, 0)
+GT_TRAJECTORY_COLOR = (40, 200, 80)
+
+
+def display_available() -> bool:
+    """Whether a viewer window can open here (an X11 or Wayland display is set)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
+    return iterable
+
+
+def class_ids(scene: Scene, i: int) -> np.ndarray:
+    """``[P_i + 1]`` lookup table: entry ``k + 1`` is the class id of plane ``k`` of frame ``i``, entry 0 (for
+    segmentation value -1) is 0 = non-plane."""
+    P = scene.frame_planes[i].num_planes
+    table = np.full(P + 1, UNTRACKED, np.uint16)
+    table[0] = 0
+    for t in scene.tracks:
+        for f, k in t.observations:
+            if f == i and 0 <= k < P:
+                table[k + 1] = t.track_id + 1
+    return table
+
+
+def _upsample_nearest(a: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Nearest-neighbour resize of ``[h, w]`` to ``[height, width]`` with pixel centres aligned."""
+    h, w = a.shape
+    if (h, w) == (height, width):
+        return a
+    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
+    return a[rows[:, None], cols[None, :]]
+
+
+def plane_centroids_cam(fp: FramePlanes) -> np.ndarray:
+    """``[P, 3]`` camera-frame centroids of each plane's pixels on its plane (NaN for a plane with no pixels)."""
+    X = geometry.depth_to_points(fp.depth, fp.K)
+    seg = fp.segmentation
+    out = np.full((fp.num_planes, 3), np.nan)
+    for k in range(fp.num_planes):
+        m = (seg == k) & (fp.depth > 0)
+        if m.any():
+            out[k] = X[m].mean(0)
+    return out
+
+
+def _annotation_context(rr, scene: Scene):
+    infos = [rr.AnnotationInfo(id=0, label="non-plane", color=NON_PLANE_COLOR)]
+    infos += [
+        rr.AnnotationInfo(id=int(t.track_id) + 1, label=f"plane_{t.track_id}", color=tuple(track_color(t.track_id)))
+        for t in scene.tracks
+    ]
+    infos.append(rr.AnnotationInfo(id=UNTRACKED, label="untracked plane", color=UNTRACKED_COLOR))
+    return rr.AnnotationContext(infos)
+
+
+def _log_all(rec, rr, scene: Scene, frames: Frames | None, progress, jpeg_quality: int | None) -> None:
+    n = scene.num_frames
+    poses = np.asarray(scene.world_from_cam, dtype=np.float64)
+    rec.log("world", rr.ViewCoordinates.RDF, static=True)
+    rec.log("world", _annotation_context(rr, scene), static=True)
+
+    first_seen: dict[int, list] = {}
+    for t in scene.tracks:
+        if t.observations and len(t.faces):
+            first_seen.setdefault(min(f for f, _ in t.observations), []).append(t)
+    pair_into = {p.b: p for p in scene.pairs if p.b == p.a + 1}
+    track_of = {(f, k): t.track_id for t in scene.tracks for f, k in t.observations}
+    has_planes = len(scene.frame_planes) == n
+    centroids = [None] * n
+
+    gt_aligned = None
+    if scene.gt_world_from_cam is not None and np.all(np.isfinite(scene.gt_world_from_cam)):
+        s, R, t = geometry.align_sim3_poses(scene.gt_world_from_cam, poses)
+        gt_aligned = geometry.apply_sim3_to_poses(s, R, t, scene.gt_world_from_cam)
+
+    plane_distance = frustum_depth(scene)
+    for i in progress(range(n), desc="rerun", total=n):
+        rec.set_time("frame", sequence=i)
+        rec.log("world/camera", rr.Transform3D(translation=poses[i, :3, 3], mat3x3=poses[i, :3, :3]))
+        rec.log("world/camera", rr.Pinhole(image_from_camera=scene.K, resolution=[scene.width, scene.height],
+                                           camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=plane_distance))
+        if frames is not None:
+            image = rr.Image(np.asarray(frames.images[i]))
+            rec.log("world/camera/rgb", image.compress(jpeg_quality=jpeg_quality) if jpeg_quality else image)
+        text = f"frame {i}: {scene.names[i]}"
+        if has_planes:
+            fp = scene.frame_planes[i]
+            seg = class_ids(scene, i)[fp.segmentation.astype(np.int64) + 1]
+            rec.log("world/camera/seg", rr.SegmentationImage(_upsample_nearest(seg, scene.height, scene.width)))
+            depth = _upsample_nearest(np.asarray(fp.depth, dtype=np.float32), scene.height, scene.width)
+            rec.log("world/camera/depth", rr.DepthImage(depth, meter=1.0))
+            centroids[i] = geometry.transform_points(poses[i], plane_centroids_cam(fp))
+            text += f", {fp.num_planes} planes"
+            pair = pair_into.get(i)
+            strips, colors = [], []
+            if pair is not None and centroids[i - 1] is not None:
+                for ka, kb in np.asarray(pair.matches, dtype=np.int64).reshape(-1, 2):
+                    a, b = centroids[i - 1][ka], centroids[i][kb]
+                    if np.all(np.isfinite(a)) and np.all(np.isfinite(b)):
+                        strips.append([a, b])
+                        tid = track_of.get((i, int(kb)))
+                        colors.append(track_color(tid) if tid is not None else UNTRACKED_COLOR)
+                text += f", {len(pair.matches)} matches to frame {i - 1}"
+            if strips:
+                rec.log("world/matches", rr.LineStrips3D(strips, colors=colors, radii=0.01))
+            else:
+                rec.log("world/matches", rr.Clear(recursive=False))
+        for t in first_seen.get(i, []):
+            V = np.asarray(t.vertices, dtype=np.float32)
+            rec.log(f"world/planes/plane_{t.track_id}", rr.Mesh3D(
+                vertex_positions=V, triangle_indices=np.asarray(t.faces, dtype=np.uint32),
+                vertex_colors=np.tile(track_color(t.track_id), (len(V), 1))))
+        if i >= 1:
+            rec.log("world/trajectory", rr.LineStrips3D([poses[: i + 1, :3, 3]], colors=[TRAJECTORY_COLOR]))
+            if gt_aligned is not None:
+                rec.log("world/gt_trajectory", rr.LineStrips3D([gt_aligned[: i + 1, :3, 3]],
+                                                               colors=[GT_TRAJECTORY_COLOR]))
+        rec.log("log", rr.TextLog(text, level=rr.TextLogLevel.INFO))
+
+
+def log_scene(
+    scene: Scene,
+    frames: Frames | None = None,
+    path: str | Path | None = None,
+    *,
+    spawn: bool = False,
+    jpeg_quality: int | None = 90,
+    recording_id: str | None = None,
+    progress: Callable[..., Iterable] | None = None,
+) -> Path | None:
+    """Log ``scene`` (and the colour frames, if given) to a recording at ``path`` and/or a spawned viewer.
+
+    ``path``: an ``.rrd`` written atomically (the stream is closed first, so the footer is there). ``spawn``: also
+    start a viewer and stream to it (the caller checks :func:`display_available`). ``jpeg_quality=None`` keeps
+    the colour images uncompressed. Returns ``path`` (or None when only streaming to the viewer).
+    """
+    if path is None and not spawn:
+        raise ValueError("log_scene needs a path, spawn=True, or both")
+    n = scene.num_frames
+    if frames is not None and len(frames) != n:
+        raise ValueError(f"frames has {len(frames)} images but the scene has {n} frames")
+    import rerun as rr
+
+    progress = progress or _identity_progress
+    rec = rr.RecordingStream("seqplanes", recording_id=recording_id or str(uuid.uuid4()))
+    with atomic_path(path, "rerun recording") if path is not None else contextlib.nullcontext() as tmp:
+        try:
+            if spawn:
+                rec.spawn(connect=False)
+                sinks = [rr.GrpcSink()] + ([rr.FileSink(str(tmp))] if tmp is not None else [])
+                rec.set_sinks(*sinks)
+            else:
+                rec.save(str(tmp))
+            _log_all(rec, rr, scene, frames, progress, jpeg_quality)
+        finally:
+            # closing the stream writes the footer; an .rrd without it reads only as a "legacy" file
+            rec.disconnect()
+    return Path(path) if path is not None else None
+
+
+def read_frames_per_entity(path: str | Path) -> dict[str, set[int]]:
+    """``{entity path: set of frame indices}`` of an .rrd (for tests and checks)."""
+    from rerun.chunk import RrdReader
+
+    frames: dict[str, set[int]] = {}
+    for chunk in RrdReader(str(path)).store().stream():
+        if "frame" in chunk.timeline_names:
+            frames.setdefault(chunk.entity_path, set()).update(chunk.to_record_batch().column("frame").to_pylist())
+    return frames
