@@ -189,8 +189,8 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
 def load_torchvision_resnet(model: ResNet, path: str | os.PathLike) -> list[str]:
     """Copy torchvision/timm ResNet weights from a local file into ``model`` (in place).
 
-    Keys are renamed (wrapper prefixes such as ``module.`` stripped; the classifier ``fc.*`` and
-    ``num_batches_tracked`` dropped) and every shape is checked. Returns the ignored source keys.
+    Keys are renamed (wrapper prefixes such as ``module.`` stripped; the classifier ``fc.*`` dropped;
+    ``num_batches_tracked`` optional) and every shape is checked. Returns the ignored source keys.
     Raises ``InputError`` for an unreadable file, a missing key or a shape mismatch (e.g. a ResNet-50 file
     for a ResNet-18 model, or a reduced-width model), naming the first offending key.
     """
@@ -205,11 +205,14 @@ def load_torchvision_resnet(model: ResNet, path: str | os.PathLike) -> list[str]
         for prefix in _PREFIXES:
             if k.startswith(prefix):
                 k = k[len(prefix):]
-        if k.startswith("fc.") or k.endswith("num_batches_tracked"):
+        if k.startswith("fc."):
             ignored.append(key)
             continue
         renamed[k] = value
     target = model.state_dict()
+    for k in target:  # a counter only (BatchNorm2d); absent in timm files, meaningless for our weights
+        if k.endswith("num_batches_tracked"):
+            renamed.setdefault(k, target[k])
     missing = sorted(set(target) - set(renamed))
     if missing:
         raise InputError(f"ResNet weights {path} lack {len(missing)} key(s) of this backbone, first {missing[0]!r}; "
