@@ -1,0 +1,534 @@
+"""The training loop: phase 1 (monocular) or phase 2 (pairs), AdamW with warm-up and step decay, checkpoints that
+resume exactly, a JSON-lines metrics log, and DistributedDataParallel under ``torchrun``.
+
+Every random draw (data order, augmentation, loss point sampling) is a function of (seed, step, rank), so a run
+killed and resumed from its last checkpoint repeats exactly what an uninterrupted run would have done.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import random
+import shutil
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from seqplanes.errors import InputError
+from seqplanes.geometry import rotation_angle
+from seqplanes.io.atomic import write_json_atomic
+from seqplanes.train.augment import GeometricAugment, PhotometricAugment
+from seqplanes.train.losses import Criterion, LossConfig, pose_from_prediction
+from seqplanes.train.matcher import MatchCosts
+
+log = logging.getLogger("seqplanes.train")
+
+PHASES = ("mono", "pair")
+CHECKPOINTS = "checkpoints"
+WEIGHTS_FILE = "weights.safetensors"
+STATE_FILE = "state.pt"
+METRICS_FILE = "metrics.jsonl"
+RUN_FILE = "run.json"
+
+
+# --------------------------------------------------------------------------------------------------
+# configuration
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a training run besides the model and the data (stored in ``run.json``)."""
+
+    phase: str = "mono"  # "mono" (phase 1, frames) or "pair" (phase 2, pairs)
+    steps: int = 1000  # optimizer steps in total (a resumed run continues up to this)
+    batch: int = 8  # frames (mono) or pairs (pair) per step and per rank
+    lr: float = 1e-4
+    weight_decay: float = 0.05
+    backbone_lr_mult: float = 0.1
+    warmup_steps: int = 100  # linear warm-up from warmup_factor * lr
+    warmup_factor: float = 0.01
+    decay_at: tuple[float, ...] = (0.8, 0.95)  # step decay at these fractions of ``steps``
+    decay_gamma: float = 0.1
+    clip_norm: float = 0.01  # full-model gradient L2 clipping (Mask2Former's released value); 0 = off
+    seed: int = 0
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 2
+    log_every: int = 10
+    workers: int = 0  # DataLoader worker processes
+    geometric_aug: bool = True  # mono phase only (pairs are never flipped or cropped)
+    photometric_aug: bool = False
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def __post_init__(self):
+        object.__setattr__(self, "decay_at", tuple(float(v) for v in self.decay_at))
+        if self.phase not in PHASES:
+            raise InputError(f"phase must be one of {PHASES}, got {self.phase!r}")
+        for name in ("steps", "batch", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.workers < 0:
+            raise InputError(f"--workers must be >= 0, got {self.workers}")
+
+    @classmethod
+    def for_phase(cls, phase: str, **kw) -> TrainConfig:
+        """Phase defaults: mono = geometric augmentation; pair = photometric only (REFERENCE.md "Training")."""
+        base = {"geometric_aug": phase == "mono", "photometric_aug": phase == "pair"}
+        base.update(kw)
+        return cls(phase=phase, **base)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        d = dict(d)
+        loss = dict(d.pop("loss", {}))
+        match = MatchCosts(**loss.pop("match", {}))
+        return cls(**d, loss=LossConfig(**loss, match=match))
+
+
+# --------------------------------------------------------------------------------------------------
+# data: a deterministic, resumable, sharded stream of (index, augmentation seed)
+# --------------------------------------------------------------------------------------------------
+
+
+class StepSampler(Sampler):
+    """Yields ``(dataset index, augmentation seed)`` for global steps ``start_step .. steps-1`` of one rank.
+
+    Global position ``pos = step * batch * world + rank * batch + j`` walks an endless sequence of per-epoch
+    permutations of the dataset (epoch ``e`` shuffled with seed ``(seed, e)``), so ranks see disjoint shards and a
+    resumed run continues exactly where the checkpoint was taken.
+    """
+
+    def __init__(self, size: int, batch: int, steps: int, start_step: int = 0, rank: int = 0, world: int = 1,
+                 seed: int = 0, shuffle: bool = True):
+        if size < 1:
+            raise InputError("the training set is empty; check --data / --synth-seed and --num")
+        self.size, self.batch, self.steps, self.start = size, batch, steps, start_step
+        self.rank, self.world, self.seed, self.shuffle = rank, world, seed, shuffle
+
+    def __len__(self) -> int:
+        return max(self.steps - self.start, 0) * self.batch
+
+    def _perm(self, epoch: int) -> torch.Tensor:
+        if not self.shuffle:
+            return torch.arange(self.size)
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+        return torch.randperm(self.size, generator=g)
+
+    def __iter__(self):
+        epoch, perm = -1, None
+        per_step = self.batch * self.world
+        for step in range(self.start, self.steps):
+            for j in range(self.batch):
+                pos = step * per_step + self.rank * self.batch + j
+                e, i = divmod(pos, self.size)
+                if e != epoch:
+                    epoch, perm = e, self._perm(e)
+                yield int(perm[i]), (self.seed * 7_919 + 1) * 1_000_000_007 + pos
+
+
+class AugmentedDataset(Dataset):
+    """Applies the phase's augmentation to samples of ``base`` with a generator seeded per sample."""
+
+    def __init__(self, base: Dataset, phase: str, geometric: GeometricAugment | None,
+                 photometric: PhotometricAugment | None):
+        self.base, self.phase = base, phase
+        self.geometric, self.photometric = geometric, photometric
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def _frame(self, frame: dict, g: torch.Generator) -> dict:
+        if self.geometric is not None:
+            frame = self.geometric(frame, g)
+        if self.photometric is not None:
+            frame = dict(frame, image=self.photometric(frame["image"], g))
+        return frame
+
+    def __getitem__(self, item):
+        index, seed = item
+        sample = self.base[index]
+        g = torch.Generator().manual_seed(int(seed) % (2**63))
+        if self.phase == "mono":
+            return self._frame(sample, g)
+        # pairs: photometric only, each view on its own draw; geometry (and so corr) stays as given
+        out = dict(sample)
+        if self.photometric is not None:
+            for view in ("a", "b"):
+                out[view] = dict(sample[view], image=self.photometric(sample[view]["image"], g))
+        return out
+
+
+# --------------------------------------------------------------------------------------------------
+# distributed helpers
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str = "cpu") -> DistInfo:
+    """Join the ``torchrun`` process group when ``WORLD_SIZE > 1`` (gloo on CPU, nccl on CUDA); else single process."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
+    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def _all_true(flag: bool, dist_info: DistInfo) -> bool:
+    """Whether ``flag`` holds on every rank (ranks must agree on when to stop)."""
+    if dist_info.world == 1:
+        return flag
+    import torch.distributed as dist
+
+    t = torch.tensor([0 if flag else 1], dtype=torch.int64)
+    if dist.get_backend() == "nccl":
+        t = t.cuda()
+    dist.all_reduce(t)
+    return int(t.item()) == 0
+
+
+def _any_true(flag: bool, dist_info: DistInfo) -> bool:
+    return not _all_true(not flag, dist_info)
+
+
+def _barrier(dist_info: DistInfo) -> None:
+    if dist_info.world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+# --------------------------------------------------------------------------------------------------
+# optimiser and schedule
+# --------------------------------------------------------------------------------------------------
+
+
+def build_optimizer(network: torch.nn.Module, config: TrainConfig) -> torch.optim.AdamW:
+    """AdamW with four groups: backbone / rest x decayed / not decayed (norms, biases and embeddings get no
+    weight decay, as in Mask2Former); the backbone's learning rate is ``lr * backbone_lr_mult``."""
+    no_decay = set()
+    for mname, module in network.named_modules():
+        if isinstance(module, torch.nn.Embedding):
+            no_decay.add(f"{mname}.weight" if mname else "weight")
+    groups: dict[tuple[bool, bool], list] = {}
+    for name, p in network.named_parameters():
+        if not p.requires_grad:
+            continue
+        key = (name.startswith("backbone."), p.ndim <= 1 or name in no_decay)
+        groups.setdefault(key, []).append(p)
+    param_groups = []
+    for (is_backbone, is_nodecay), params in sorted(groups.items()):
+        param_groups.append({
+            "params": params,
+            "lr": config.lr * (config.backbone_lr_mult if is_backbone else 1.0),
+            "weight_decay": 0.0 if is_nodecay else config.weight_decay,
+        })
+    return torch.optim.AdamW(param_groups, lr=config.lr, weight_decay=config.weight_decay)
+
+
+def lr_factor(step: int, config: TrainConfig) -> float:
+    """Learning-rate multiplier after ``step`` optimizer steps: linear warm-up, then step decay."""
+    f = 1.0
+    if config.warmup_steps > 0 and step < config.warmup_steps:
+        a = step / config.warmup_steps
+        f = config.warmup_factor * (1 - a) + a
+    for frac in config.decay_at:
+        if step >= int(frac * config.steps):
+            f *= config.decay_gamma
+    return f
+
+
+# --------------------------------------------------------------------------------------------------
+# checkpoints
+# --------------------------------------------------------------------------------------------------
+
+
+def checkpoint_dirs(run_dir: str | os.PathLike) -> list[Path]:
+    """Complete checkpoints of a run, oldest first (a checkpoint folder appears only once fully written)."""
+    root = Path(run_dir) / CHECKPOINTS
+    if not root.is_dir():
+        return []
+    dirs = [d for d in root.glob("step_*") if (d / WEIGHTS_FILE).is_file() and (d / STATE_FILE).is_file()]
+    return sorted(dirs, key=lambda d: int(d.name.split("_")[1]))
+
+
+def save_checkpoint(run_dir: Path, network: torch.nn.Module, optimizer, scheduler, state: dict,
+                    keep: int = 2) -> Path:
+    """Write ``checkpoints/step_XXXXXXXX/{weights.safetensors, state.pt}`` atomically (temp folder, rename)."""
+    from seqplanes.model import weights
+
+    root = run_dir / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"step_{state['step']:08d}"
+    tmp = root / f".{final.name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    weights.save(network, tmp / WEIGHTS_FILE, {"step": str(state["step"]), "phase": state["train"]["phase"]})
+    # plain dicts and tensors only, so torch.load(weights_only=True) reads it back
+    torch.save({**state, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                "rng": _rng_state()}, tmp / STATE_FILE)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    for old in checkpoint_dirs(run_dir)[:-keep] if keep > 0 else []:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def load_state(checkpoint: Path) -> dict:
+    return torch.load(checkpoint / STATE_FILE, map_location="cpu", weights_only=True)
+
+
+def _rng_state() -> dict:
+    # the legacy global numpy RNG is what third-party code may draw from; save it so resumes are exact
+    np_state = np.random.get_state()  # noqa: NPY002
+    return {
+        "torch": torch.get_rng_state(),
+        "python": random.getstate(),
+        "numpy": {"key": torch.as_tensor(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+    }
+
+
+def _set_rng_state(rng: dict) -> None:
+    torch.set_rng_state(rng["torch"])
+    py = rng["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    n = rng["numpy"]
+    np.random.set_state(  # noqa: NPY002
+        ("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
+    )
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop log lines written after the checkpoint we resume from (they will be recomputed)."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["step"] <= step:
+                kept.append(line)
+        except (ValueError, KeyError):
+            continue  # a line cut by the kill
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(s + "\n" for s in kept))
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------------------
+# the loop
+# --------------------------------------------------------------------------------------------------
+
+
+def _to(batch, device):
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, dict):
+        return {k: _to(v, device) for k, v in batch.items()}
+    if isinstance(batch, list):
+        return [_to(v, device) for v in batch]
+    return batch
+
+
+def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None):
+    return iterable
+
+
+def train(
+    network: torch.nn.Module,
+    dataset: Dataset,
+    config: TrainConfig,
+    run_dir: str | os.PathLike,
+    *,
+    collate: Callable,
+    resume: bool = False,
+    max_minutes: float | None = None,
+    device: str = "cpu",
+    dist_info: DistInfo | None = None,
+    run_info: dict | None = None,
+    progress: Callable = _identity_progress,
+) -> dict:
+    """Train ``network`` on ``dataset`` (frame samples for ``mono``, pair samples for ``pair``) into ``run_dir``.
+
+    Writes (rank 0 only) ``run.json`` (configs and ``run_info``), ``metrics.jsonl`` (one JSON object per logged
+    step: ``step``, ``time`` (training seconds so far), ``lr``, ``images_per_s``, each loss term, ``total``),
+    checkpoints every ``config.checkpoint_every`` steps, and ``weights.safetensors`` at the end.
+    With ``resume``, the latest checkpoint of ``run_dir`` restores weights, optimiser, schedule, step and RNG state.
+    ``max_minutes`` stops cleanly (final checkpoint) after that much wall time in this call.
+    ``progress(iterable, desc=, total=)`` wraps the step loop; if what it returns has ``set_postfix`` (tqdm),
+    loss terms and images/s are shown there.
+
+    Returns a summary: ``{"step", "stopped_early", "last": last logged metrics, "checkpoint": path}``.
+    """
+    dist_info = dist_info or DistInfo()
+    run_dir = Path(run_dir)
+    t_start = time.perf_counter()
+    network.to(device)
+    optimizer = build_optimizer(network, config)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
+    start_step, elapsed_before = 0, 0.0
+    if resume:
+        ckpts = checkpoint_dirs(run_dir)
+        if not ckpts:
+            raise InputError(f"--resume {run_dir}: no complete checkpoint under {run_dir / CHECKPOINTS}")
+        from seqplanes.model import weights
+
+        loaded = weights.load(ckpts[-1] / WEIGHTS_FILE)
+        if loaded.config != getattr(network, "config", loaded.config):
+            raise InputError(f"--resume {run_dir}: the checkpoint's model config differs from this run's")
+        network.load_state_dict(loaded.state_dict(), strict=True)
+        state = load_state(ckpts[-1])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        _set_rng_state(state["rng"])
+        start_step, elapsed_before = int(state["step"]), float(state["elapsed"])
+        if dist_info.is_main:
+            _truncate_metrics(run_dir / METRICS_FILE, start_step)
+        log.info("resumed %s at step %d", ckpts[-1], start_step)
+    elif dist_info.is_main and (run_dir / METRICS_FILE).exists():
+        raise InputError(f"{run_dir} already holds a training run; pass --resume {run_dir} or choose a new --out")
+    if dist_info.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        info = {"train": config.to_dict(), "model": network.config.to_dict(), **(run_info or {})}
+        write_json_atomic(run_dir / RUN_FILE, info)
+    _barrier(dist_info)
+
+    model = network
+    if dist_info.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        # phase 1 never uses the pair head: DDP must then look for unused parameters
+        model = DistributedDataParallel(
+            network, device_ids=[dist_info.local_rank] if device.startswith("cuda") else None,
+            find_unused_parameters=config.phase == "mono",
+        )
+    model.train()
+    criterion = Criterion(config.loss)
+
+    geometric = GeometricAugment() if config.geometric_aug and config.phase == "mono" else None
+    photometric = PhotometricAugment() if config.photometric_aug else None
+    data = AugmentedDataset(dataset, config.phase, geometric, photometric)
+    sampler = StepSampler(len(dataset), config.batch, config.steps, start_step, dist_info.rank, dist_info.world,
+                          config.seed)
+    loader = DataLoader(data, batch_size=config.batch, sampler=sampler, collate_fn=collate,
+                        num_workers=config.workers, persistent_workers=False,
+                        prefetch_factor=2 if config.workers else None)
+    views = 2 if config.phase == "pair" else 1
+    images_per_step = config.batch * views * dist_info.world
+
+    window: dict[str, float] = {}
+    window_n, window_t0 = 0, time.perf_counter()
+    last: dict = {}
+    step = start_step
+    stopped_early = False
+    checkpoint = None
+    bar = progress(range(start_step, config.steps), desc=f"train ({config.phase})",
+                   total=config.steps - start_step)
+    batches = iter(loader)
+
+    def state_dict_now() -> dict:
+        return {"step": step, "elapsed": elapsed_before + time.perf_counter() - t_start, "train": config.to_dict()}
+
+    for _ in bar:
+        batch = _to(next(batches), device)
+        gen = torch.Generator().manual_seed((config.seed * 1_000_003 + step) * 64 + dist_info.rank)
+        if config.phase == "mono":
+            out = model(batch["image"], batch["K"])
+            terms = criterion.frames(out, batch, gen)
+        else:
+            a, b = batch["a"], batch["b"]
+            out = model(a["image"], a["K"], b["image"], b["K"])
+            terms = criterion.pairs(out, batch, gen)
+        optimizer.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        if config.clip_norm > 0:
+            torch.nn.utils.clip_grad_norm_(network.parameters(), config.clip_norm)
+        optimizer.step()
+        scheduler.step()
+        step += 1
+
+        for k, v in terms.items():
+            window[k] = window.get(k, 0.0) + float(v.detach())
+        if config.phase == "pair":
+            with torch.no_grad():
+                pair = out["pair"]
+                R = pose_from_prediction(pair["translation"], pair["quaternion"])[:, :3, :3]
+                R_err = R.transpose(-1, -2) @ batch["cam_a_from_cam_b"][:, :3, :3]
+                err = rotation_angle(R_err.double().cpu().numpy())
+            window["rot_err_deg"] = window.get("rot_err_deg", 0.0) + float(np.degrees(err).mean())
+        window_n += 1
+
+        over_time = max_minutes is not None and (time.perf_counter() - t_start) > 60.0 * max_minutes
+        stop = _any_true(over_time, dist_info) and step < config.steps
+        do_ckpt = step % config.checkpoint_every == 0 or step == config.steps or stop
+        if step % config.log_every == 0 or do_ckpt:
+            dt = max(time.perf_counter() - window_t0, 1e-9)
+            last = {"step": step, "time": round(elapsed_before + time.perf_counter() - t_start, 3),
+                    "lr": max(g["lr"] for g in optimizer.param_groups),
+                    "images_per_s": round(images_per_step * window_n / dt, 3),
+                    **{k: v / window_n for k, v in window.items()}}
+            if dist_info.is_main:
+                with open(run_dir / METRICS_FILE, "a") as fh:
+                    fh.write(json.dumps(last) + "\n")
+            if hasattr(bar, "set_postfix"):
+                bar.set_postfix({k: f"{v:.3g}" for k, v in last.items()
+                                 if k in ("total", "pose_r", "mask_dice", "images_per_s", "rot_err_deg")})
+            window, window_n, window_t0 = {}, 0, time.perf_counter()
+        if do_ckpt:
+            if dist_info.is_main:
+                checkpoint = save_checkpoint(run_dir, network, optimizer, scheduler, state_dict_now(),
+                                             config.keep_checkpoints)
+            _barrier(dist_info)
+        if stop:
+            stopped_early = True
+            log.info("stopping after %d steps: --max-minutes %.3g reached", step, max_minutes)
+            break
+
+    if hasattr(bar, "close"):
+        bar.close()
+    if dist_info.is_main:
+        from seqplanes.model import weights
+
+        if step == start_step and checkpoint is None and checkpoint_dirs(run_dir):
+            checkpoint = checkpoint_dirs(run_dir)[-1]  # nothing left to do: keep the existing final state
+        weights.save(network, run_dir / WEIGHTS_FILE, {"step": str(step), "phase": config.phase})
+    _barrier(dist_info)
+    return {"step": step, "stopped_early": stopped_early, "last": last,
+            "checkpoint": str(checkpoint) if checkpoint else None,
+            "wall_s": time.perf_counter() - t_start}
+
+
+def state_dict_hash(network: torch.nn.Module) -> str:
+    """A SHA-256 of a network's parameters and buffers (name order), for cross-rank equality checks."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, t in sorted(network.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
