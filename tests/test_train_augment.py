@@ -38,7 +38,8 @@ def planar_frame(seed: int = 0) -> dict:
     params.append(np.zeros(3))
     image = torch.as_tensor(rng.uniform(size=(3, H, W)), dtype=torch.float32)
     return {
-        "image": image, "K": torch.as_tensor(K, dtype=torch.float32), "depth": torch.as_tensor(depth, dtype=torch.float32),
+        "image": image, "K": torch.as_tensor(K, dtype=torch.float32),
+        "depth": torch.as_tensor(depth, dtype=torch.float32),
         "masks": torch.as_tensor(np.stack(masks)), "labels": torch.tensor([1, 1, 1, 0]),
         "params": torch.as_tensor(np.stack(params), dtype=torch.float32), "plane_ids": torch.tensor([5, 6, 7, 0]),
         "world_from_cam": torch.eye(4),
