@@ -39,6 +39,37 @@ def room_poses(n: int) -> np.ndarray:
     return np.stack(poses)
 
 
+def _value_noise(X: np.ndarray, scale: float, seed: int) -> np.ndarray:
+    """Smooth 3D value noise ``[...]`` in [0, 1] of points ``[..., 3]`` (a lattice of hashed values, trilinear)."""
+    P = X / scale
+    i0 = np.floor(P).astype(np.int64)
+    f = P - i0
+    f = f * f * (3 - 2 * f)
+
+    def h(ix, iy, iz):
+        v = (ix * 73856093) ^ (iy * 19349663) ^ (iz * 83492791) ^ (seed * 2654435761)
+        return ((v * 2654435761) % 4294967296 / 4294967296.0) % 1.0
+
+    out = 0.0
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                w = (f[..., 0] if dx else 1 - f[..., 0]) * (f[..., 1] if dy else 1 - f[..., 1]) * (
+                    f[..., 2] if dz else 1 - f[..., 2])
+                out = out + w * h(i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz)
+    return out
+
+
+def textured_image(world_from_cam, K, width, height, ids, depth) -> np.ndarray:
+    """Colour frame with a view-independent texture (value noise of the world point), enough for SIFT."""
+    X = geometry.transform_points(world_from_cam, geometry.depth_to_points(depth, K))
+    base = COLORS[np.clip(ids, 0, len(COLORS) - 1)].astype(np.float64)
+    tex = 0.5 * _value_noise(X, 0.08, 1) + 0.3 * _value_noise(X, 0.02, 2) + 0.2 * _value_noise(X, 0.3, 3)
+    img = base * (0.35 + 1.0 * tex[..., None])
+    img[ids < 0] = 0
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
 def _raycast(world_from_cam, K, width, height):
     import open3d as o3d
 
@@ -56,7 +87,7 @@ def _raycast(world_from_cam, K, width, height):
     return ids, depth
 
 
-def room(n_frames: int = 4, width: int = 64, height: int = 48, world_is_cam0: bool = True):
+def room(n_frames: int = 4, width: int = 64, height: int = 48, world_is_cam0: bool = True, textured: bool = False):
     """``(scene, frames)``: an exact reconstruction of the room and matching in-memory frames with GT poses."""
     K = geometry.intrinsics_from_fov(70.0, width, height)
     gt = room_poses(n_frames)
@@ -80,11 +111,14 @@ def room(n_frames: int = 4, width: int = 64, height: int = 48, world_is_cam0: bo
         frame_planes.append(FramePlanes(
             segmentation=seg, normals=np.array(normals).reshape(-1, 3), offsets=np.array(offsets),
             scores=np.ones(len(visible)), depth=depth, K=K, query_index=np.arange(len(visible))))
-        img = np.zeros((height, width, 3), np.uint8)
-        for k, g in enumerate(visible):
-            img[seg == k] = COLORS[g]
-        # a little texture so images are not flat
-        img = np.clip(img.astype(int) + ((np.indices((height, width)).sum(0) % 7) * 3)[..., None], 0, 255)
+        if textured:
+            img = textured_image(gt[i], K, width, height, ids, depth)
+        else:
+            img = np.zeros((height, width, 3), np.uint8)
+            for k, g in enumerate(visible):
+                img[seg == k] = COLORS[g]
+            # a little pattern so images are not flat
+            img = np.clip(img.astype(int) + ((np.indices((height, width)).sum(0) % 7) * 3)[..., None], 0, 255)
         images.append(img.astype(np.uint8))
         seen.append(visible)
 

@@ -289,7 +289,8 @@ def run_sequence_sfm(
         timings[f"colmap_{stage}"] = time.perf_counter() - t
     if not models:
         return SequenceSfM(
-            names=tuple(names), world_from_cam=np.full((len(names), 4, 4), np.nan), registered=np.zeros(len(names), bool),
+            names=tuple(names), world_from_cam=np.full((len(names), 4, 4), np.nan),
+            registered=np.zeros(len(names), bool),
             camera_params=(), num_points=0, mean_reprojection_error_px=float("nan"), num_models=0, timings=timings,
         )
     best = max(models.values(), key=lambda r: r.num_reg_images())

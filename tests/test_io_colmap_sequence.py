@@ -1,0 +1,120 @@
+"""COLMAP sequence check: our poses exported as a COLMAP model read back exactly; COLMAP (fixed K) registers a
+small textured synthetic sequence with small rotation error; trajectory comparison and Sim(3) alignment."""
+
+import numpy as np
+import pytest
+from _io_helpers import room
+
+from seqplanes import geometry
+from seqplanes.errors import InputError
+from seqplanes.io import colmap
+
+
+def _random_pose(rng, scale=1.0):
+    return geometry.make_pose(geometry.so3_exp(rng.normal(size=3)), rng.normal(size=3) * scale)
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_export_round_trip(tmp_path, text):
+    import pycolmap
+
+    scene, _ = room(n_frames=4)
+    out = colmap.write_colmap_model(scene, tmp_path / "model", text=text)
+    suffix = "txt" if text else "bin"
+    assert (out / f"cameras.{suffix}").is_file() and (out / f"images.{suffix}").is_file()
+    rec = pycolmap.Reconstruction(str(out))
+    assert rec.num_images() == 4 and rec.num_cameras() == 1
+    cam = rec.cameras[1]
+    assert cam.model.name == "PINHOLE" and (cam.width, cam.height) == (scene.width, scene.height)
+    np.testing.assert_allclose(cam.calibration_matrix(), scene.K, atol=1e-12)
+    back = colmap.read_sequence_model(out, scene.names)
+    assert back.registered.all()
+    np.testing.assert_allclose(back.world_from_cam, scene.world_from_cam, atol=1e-9)
+
+
+def test_export_refuses_a_non_empty_folder(tmp_path):
+    scene, _ = room(n_frames=2)
+    (tmp_path / "model").mkdir()
+    (tmp_path / "model" / "keep.txt").write_text("user data")
+    with pytest.raises(InputError, match="not an empty folder"):
+        colmap.write_colmap_model(scene, tmp_path / "model")
+    assert (tmp_path / "model" / "keep.txt").read_text() == "user data"
+
+
+def test_colmap_registers_a_textured_synthetic_sequence(tmp_path):
+    scene, frames = room(n_frames=6, width=256, height=192, textured=True)
+    colmap.quiet_logging()
+    sfm = colmap.run_sequence_sfm(frames, tmp_path / "work")
+    assert sfm.num_registered == 6 and sfm.unregistered == ()
+    # intrinsics held fixed: exactly ours
+    np.testing.assert_allclose(sfm.camera_params, [scene.K[0, 0], scene.K[1, 1], scene.K[0, 2], scene.K[1, 2]])
+    report = colmap.colmap_report(scene, sfm)
+    gt = report["vs_gt"]
+    assert gt["frames"] == 6 and gt["pairs"] == 5
+    assert gt["rel_rot_deg_max"] < 0.5 and gt["abs_rot_deg_median"] < 0.5 and gt["rel_tdir_deg_median"] < 2.0
+    # GT centres span 1.6 m; after Sim(3) alignment COLMAP's are within a centimetre
+    assert gt["ate"] < 0.01
+    # our scene is exact here, so COLMAP vs ours equals COLMAP vs GT
+    assert abs(report["vs_ours"]["ate"] - gt["ate"]) < 1e-6
+    # the model it wrote reads back through --colmap-model
+    again = colmap.read_sequence_model(tmp_path / "work" / "sparse", scene.names)
+    assert again.num_registered == 6
+    np.testing.assert_allclose(again.world_from_cam, sfm.world_from_cam, atol=1e-6)
+
+
+def test_unregistered_frames_are_reported(tmp_path):
+    scene, _ = room(n_frames=3)
+    out = colmap.write_colmap_model(scene, tmp_path / "model")
+    sfm = colmap.read_sequence_model(out, scene.names + ("extra.png",))
+    assert sfm.unregistered == ("extra.png",) and sfm.num_registered == 3
+    assert np.isnan(sfm.world_from_cam[3]).all()
+
+
+@pytest.mark.parametrize("make, needle", [
+    (lambda d: d / "absent", "does not exist"),
+    (lambda d: (d / "empty").mkdir() or d / "empty", "holds no COLMAP model"),
+])
+def test_bad_model_folder(tmp_path, make, needle):
+    with pytest.raises(InputError, match=needle):
+        colmap.read_sequence_model(make(tmp_path), ("a.png",))
+
+
+def test_model_of_other_images_is_an_error(tmp_path):
+    scene, _ = room(n_frames=2)
+    out = colmap.write_colmap_model(scene, tmp_path / "model")
+    with pytest.raises(InputError, match="none of the input frames"):
+        colmap.read_sequence_model(out, ("other.png",))
+
+
+def test_compare_trajectories_is_invariant_to_a_similarity():
+    rng = np.random.default_rng(3)
+    ref = np.stack([_random_pose(rng) for _ in range(6)])
+    S = (2.5, geometry.so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    est = geometry.apply_sim3_to_poses(*S, ref)
+    r = colmap.compare_trajectories(est, ref, metric=False)
+    assert r["frames"] == 6 and r["pairs"] == 5
+    assert r["ate"] < 1e-9 and r["rel_rot_deg_median"] < 1e-6 and r["rel_tdir_deg_median"] < 1e-5
+    assert r["rel_t_median"] < 1e-9 and abs(r["sim3_scale"] - 1 / 2.5) < 1e-9
+    # metric=True keeps est's own (wrong) scale in the translation errors
+    assert colmap.compare_trajectories(est, ref, metric=True)["rel_t_median"] > 0.1
+    # a frame missing from est is skipped, with its pairs
+    est[2] = np.nan
+    r = colmap.compare_trajectories(est, ref)
+    assert r["frames"] == 5 and r["pairs"] == 3
+    assert colmap.compare_trajectories(est[:1], ref[:1]) is None
+
+
+def test_align_sim3_poses_fixes_the_roll_of_collinear_centres():
+    rng = np.random.default_rng(5)
+    # centres on a line (x axis), rotations varied: the centres alone leave the roll about x free
+    ref = np.stack([geometry.make_pose(geometry.so3_exp(rng.normal(size=3) * 0.3), [i * 0.5, 0, 0]) for i in range(5)])
+    s, R, t = 0.7, geometry.so3_exp(np.array([0.4, -0.2, 1.1])), np.array([1.0, 2.0, 3.0])
+    est = geometry.apply_sim3_to_poses(s, R, t, ref)
+    s2, R2, t2 = geometry.align_sim3_poses(est, ref)
+    aligned = geometry.apply_sim3_to_poses(s2, R2, t2, est)
+    np.testing.assert_allclose(aligned, ref, atol=1e-9)
+    # and with well-spread centres it is Umeyama's answer
+    ref2 = np.stack([_random_pose(rng) for _ in range(5)])
+    est2 = geometry.apply_sim3_to_poses(s, R, t, ref2)
+    np.testing.assert_allclose(geometry.apply_sim3_to_poses(*geometry.align_sim3_poses(est2, ref2), est2), ref2,
+                               atol=1e-9)
