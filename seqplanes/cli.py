@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="seqplanes", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_synth,):
+    for add in (_add_synth, _add_train):
         add(sub)
     return parser
 
@@ -68,6 +68,75 @@ def _add_synth(sub) -> None:
 
 def _cmd_synth(args) -> int:
     raise InputError("seqplanes synth is not available yet")
+
+
+def _add_train(sub) -> None:
+    p = sub.add_parser(
+        "train", help="train the network: phase 1 (monocular) or phase 2 (pairs); resumable, DDP under torchrun",
+        description="Train PlaneRecTR++ on synthetic scenes (generated on the fly from a seed range) or on sequence "
+        "folders. Run under `torchrun --nproc_per_node K` for DistributedDataParallel (gloo on CPU, nccl on GPU).",
+    )
+    p.add_argument("--out", help="new run folder: run.json, metrics.jsonl, checkpoints/, weights.safetensors")
+    p.add_argument("--resume", metavar="DIR",
+                   help="continue the run in DIR from its latest checkpoint (its configs and data come from DIR)")
+    p.add_argument("--phase", choices=("mono", "pair"), default="mono",
+                   help="mono = phase 1 (single views), pair = phase 2 (pairs; from --init or from scratch)")
+    p.add_argument("--preset", choices=("tiny", "cpu", "paper"), default="cpu", help="model preset (default cpu)")
+    p.add_argument("--init", metavar="WEIGHTS", help="start from these weights (e.g. phase 1's weights.safetensors)")
+    src = p.add_argument_group("data (synthetic by default)")
+    src.add_argument("--synth-seed", type=int, default=0, help="first synthetic scene seed (default 0)")
+    src.add_argument("--num", type=int, default=100_000, help="synthetic samples in the seed range (default 100000)")
+    src.add_argument("--size", default="256x192", help="training resolution WxH, multiples of 32 (default 256x192)")
+    src.add_argument("--mode", default="sparse", help="synthetic pair mode (default sparse)")
+    src.add_argument("--data", metavar="DIR", help="train on sequence folders under DIR instead")
+    opt = p.add_argument_group("optimisation")
+    opt.add_argument("--steps", type=int, help="total optimizer steps (default 1000)")
+    opt.add_argument("--batch", type=int, default=8, help="frames (mono) or pairs (pair) per step and rank")
+    opt.add_argument("--lr", type=float, default=1e-4)
+    opt.add_argument("--warmup", type=int, default=100, help="linear warm-up steps")
+    opt.add_argument("--clip", type=float, default=0.01, help="gradient-norm clip (0 = off)")
+    opt.add_argument("--corr-weight", type=float, default=0.0,
+                     help="auxiliary correspondence loss on C from ground-truth plane ids (0 = the paper's pose-only)")
+    opt.add_argument("--seed", type=int, default=0)
+    run = p.add_argument_group("running")
+    run.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default 500)")
+    run.add_argument("--log-every", type=int, help="steps between metrics lines (default 10)")
+    run.add_argument("--max-minutes", type=float, help="stop cleanly (final checkpoint) after this many minutes")
+    run.add_argument("--workers", type=int, help="DataLoader worker processes (default 0)")
+    run.add_argument("--threads", type=int, help="torch CPU threads per process")
+    run.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
+
+
+def _cmd_train(args) -> int:
+    from seqplanes.train import loop
+    from seqplanes.train.losses import LossConfig
+
+    set_threads(args.threads)
+    if bool(args.out) == bool(args.resume):
+        raise InputError("pass either --out DIR (a new run) or --resume DIR (continue one), not both or neither")
+    out = args.out or args.resume
+    overrides = {"steps": args.steps, "workers": args.workers, "checkpoint_every": args.checkpoint_every,
+                 "log_every": args.log_every}
+    config = data = None
+    if not args.resume:
+        W, H = parse_size(args.size)
+        data = loop.DataSpec(source="folder" if args.data else "synth", synth_seed=args.synth_seed, num=args.num,
+                             size=(W, H), mode=args.mode, data=args.data)
+        config = loop.TrainConfig.for_phase(
+            args.phase, batch=args.batch, lr=args.lr, warmup_steps=args.warmup, clip_norm=args.clip, seed=args.seed,
+            loss=LossConfig(w_corr=args.corr_weight), **{k: v for k, v in overrides.items() if v is not None},
+        )
+    summary = loop.run(out, preset=args.preset, init=args.init, data=data, config=config, resume=bool(args.resume),
+                       overrides=overrides, max_minutes=args.max_minutes, device=args.device,
+                       progress=progress_factory(args.quiet))
+    last = summary["last"]
+    terms = " ".join(f"{k}={v:.4g}" for k, v in last.items() if k not in ("step", "time", "lr"))
+    print(f"trained to step {summary['step']}{' (stopped by --max-minutes)' if summary['stopped_early'] else ''} "
+          f"in {summary['wall_s']:.0f} s: {terms}")
+    print(f"weights: {out}/weights.safetensors")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -532,3 +532,115 @@ def state_dict_hash(network: torch.nn.Module) -> str:
         h.update(t.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
 
+
+
+# --------------------------------------------------------------------------------------------------
+# runs as the CLI starts them: model preset, data source, resume from a run folder
+# --------------------------------------------------------------------------------------------------
+
+PRESETS = ("tiny", "cpu", "paper")
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """Where training samples come from: on-the-fly synthetic scenes from a seed range, or sequence folders."""
+
+    source: str = "synth"  # "synth" or "folder"
+    synth_seed: int = 0  # first scene seed; samples use seeds synth_seed .. synth_seed + num - 1
+    num: int = 100_000  # number of synthetic samples in the seed range
+    size: tuple[int, int] = (256, 192)  # W, H of the training tensors
+    mode: str = "sparse"  # synthetic pair sampling mode
+    data: str | None = None  # folder of sequence folders (source "folder")
+
+    def __post_init__(self):
+        object.__setattr__(self, "size", tuple(int(v) for v in self.size))
+        if self.source not in ("synth", "folder"):
+            raise InputError(f"data source must be 'synth' or 'folder', got {self.source!r}")
+        if self.source == "folder" and not self.data:
+            raise InputError("--data DIR is needed for sequence-folder training")
+        W, H = self.size
+        if W % 32 or H % 32:
+            raise InputError(f"--size {W}x{H}: width and height must be multiples of 32 (e.g. 256x192, 128x96)")
+        if self.num < 1:
+            raise InputError(f"--num must be >= 1, got {self.num}")
+
+
+def build_dataset(spec: DataSpec, phase: str) -> tuple[Dataset, Callable]:
+    """``(dataset, collate)`` of frames (phase ``mono``) or pairs (phase ``pair``) for ``spec``."""
+    from seqplanes.synth import dataset as ds
+
+    if spec.source == "synth":
+        if phase == "mono":
+            return ds.SynthFrameDataset(seed=spec.synth_seed, num=spec.num, size=spec.size), ds.collate_frames
+        return ds.SynthPairDataset(seed=spec.synth_seed, num=spec.num, size=spec.size, mode=spec.mode), ds.collate_pairs
+    return (ds.SequenceFolderDataset(spec.data, size=spec.size, pairs=phase == "pair"),
+            ds.collate_pairs if phase == "pair" else ds.collate_frames)
+
+
+def build_network(preset: str, init: str | None = None):
+    """A fresh network of ``preset`` (``tiny``, ``cpu``, ``paper``), or the weights ``init`` (its own config)."""
+    from seqplanes.model import weights
+    from seqplanes.model.config import ModelConfig
+    from seqplanes.model.network import Network
+
+    if init:
+        return weights.load(init).train()
+    if preset not in PRESETS:
+        raise InputError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+    return Network(getattr(ModelConfig, preset)())
+
+
+def run(
+    out: str | os.PathLike,
+    *,
+    preset: str = "cpu",
+    init: str | None = None,
+    data: DataSpec | None = None,
+    config: TrainConfig | None = None,
+    resume: bool = False,
+    overrides: dict | None = None,
+    max_minutes: float | None = None,
+    device: str = "auto",
+    progress: Callable = _identity_progress,
+) -> dict:
+    """Build model and data and :func:`train` into ``out``; under ``torchrun`` every rank calls this.
+
+    With ``resume``, model, data and training configs come from ``out/run.json``; ``overrides`` may change
+    ``steps``, ``workers``, ``checkpoint_every`` and ``log_every`` there (a changed ``steps`` moves the decay steps).
+    """
+    from seqplanes.model.config import ModelConfig
+    from seqplanes.model.network import Network
+
+    out = Path(out)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dist_info = init_distributed(device)
+    if device.startswith("cuda"):
+        device = f"cuda:{dist_info.local_rank}"
+        torch.cuda.set_device(dist_info.local_rank)
+    if resume:
+        info_path = out / RUN_FILE
+        if not info_path.is_file():
+            raise InputError(f"--resume {out}: {info_path} not found; pass the --out folder of an earlier run")
+        info = json.loads(info_path.read_text())
+        tdict = dict(info["train"])
+        allowed = {"steps", "workers", "checkpoint_every", "log_every"}
+        for k, v in (overrides or {}).items():
+            if k not in allowed:
+                raise InputError(f"--resume cannot change {k!r}; only {sorted(allowed)}")
+            if v is not None:
+                tdict[k] = v
+        config = TrainConfig.from_dict(tdict)
+        data = DataSpec(**info["data"])
+        preset, init = info.get("preset", preset), info.get("init")
+        network = Network(ModelConfig.from_dict(info["model"]))
+    else:
+        config = config or TrainConfig()
+        data = data or DataSpec()
+        torch.manual_seed(config.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
+        network = build_network(preset, init)
+    dataset, collate = build_dataset(data, config.phase)
+    run_info = {"data": dataclasses.asdict(data), "preset": preset, "init": init, "world_size": dist_info.world}
+    return train(network, dataset, config, out, collate=collate, resume=resume, max_minutes=max_minutes,
+                 device=device, dist_info=dist_info, run_info=run_info,
+                 progress=progress if dist_info.is_main else _identity_progress)
