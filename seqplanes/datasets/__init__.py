@@ -1,0 +1,47 @@
+"""Readers of the public plane benchmarks (ScanNetv2 and Matterport3D two-view, ScanNetv1 single-view) that yield
+the same samples as the synthetic datasets; docs/datasets.md says where to get them and how to lay them out.
+"""
+
+from __future__ import annotations
+
+import os
+
+from seqplanes.errors import InputError
+
+#: dataset name -> (kind of sample, its splits)
+DATASETS = {
+    "scannetv2": ("pair", ("train", "test")),
+    "mp3d": ("pair", ("train", "val", "test")),
+    "scannetv1": ("frame", ("train", "val", "test")),
+}
+
+
+def build_dataset(name: str, root: str | os.PathLike, split: str, **options):
+    """The torch ``Dataset`` of ``name`` (``scannetv2`` | ``mp3d`` | ``scannetv1``) under ``root``.
+
+    Pair datasets yield pair samples (``a`` = the papers' reference view), ``scannetv1`` frame samples, both
+    exactly the synthetic datasets' type (docs/architecture.md). ``options`` go to the reader: ``size=(w, h)``,
+    ``max_planes``, ``min_area``, and ``mask_source`` (pair datasets) or ``depth_key`` (scannetv1).
+    """
+    if name not in DATASETS:
+        raise InputError(f"unknown dataset {name!r}; choose one of {', '.join(DATASETS)}")
+    if not os.path.isdir(root):
+        raise InputError(f"dataset root {root} is not a folder; pass --root DIR with the {name} data")
+    if name == "scannetv2":
+        from seqplanes.datasets.scannetv2 import ScanNetV2Pairs
+
+        return ScanNetV2Pairs(root, split, **options)
+    if name == "mp3d":
+        from seqplanes.datasets.mp3d import MP3DPairs
+
+        return MP3DPairs(root, split, **options)
+    from seqplanes.datasets.scannetv1 import ScanNetV1Frames
+
+    return ScanNetV1Frames(root, split, **options)
+
+
+def sample_kind(name: str) -> str:
+    """``"pair"`` or ``"frame"``: what ``build_dataset(name, ...)`` yields."""
+    if name not in DATASETS:
+        raise InputError(f"unknown dataset {name!r}; choose one of {', '.join(DATASETS)}")
+    return DATASETS[name][0]
