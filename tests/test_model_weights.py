@@ -1,0 +1,142 @@
+"""Weights files (safetensors + config metadata) and the NetworkPredictor wrapper."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from seqplanes import geometry
+from seqplanes.errors import InputError
+from seqplanes.model import weights
+from seqplanes.model.config import ModelConfig
+from seqplanes.model.network import Network
+from seqplanes.model.predictor import NetworkPredictor, resize_image
+
+
+def _net(seed: int = 0, **overrides) -> Network:
+    torch.manual_seed(seed)
+    net = Network(ModelConfig.tiny(**overrides)).eval()
+    with torch.no_grad():  # move the pose head off its near-identity init so the comparison is meaningful
+        for p in net.pair_head.mlp.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    return net
+
+
+def _outputs(net: Network):
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(2, 3, 64, 96, generator=g)
+    K = torch.tensor([[80.0, 0, 48], [0, 80, 32], [0, 0, 1]]).expand(2, 3, 3)
+    with torch.no_grad():
+        return net(x, K, x.flip(-1), K)
+
+
+def test_round_trip_is_exact(tmp_path):
+    net = _net(pixel_decoder={"kind": "deformable"})
+    path = weights.save(net, tmp_path / "w.safetensors", metadata={"steps": 12, "note": "test"})
+    meta = weights.read_metadata(path)
+    assert meta["format"] == "seqplanes.weights/1" and meta["dtype"] == "float32"
+    assert json.loads(meta["steps"]) == 12 and meta["note"] == "test"
+    assert ModelConfig.from_json(meta["config"]) == net.config
+    loaded = weights.load(path)
+    assert loaded.config == net.config and not loaded.training
+    a, b = _outputs(net), _outputs(loaded)
+    for key in ("mask_logits", "params", "logits", "depth_maps"):
+        assert torch.equal(a["a"][key], b["a"][key])
+    assert torch.equal(a["pair"]["cam_a_from_cam_b"], b["pair"]["cam_a_from_cam_b"])
+
+
+def test_fp16_file_is_smaller_and_close(tmp_path):
+    net = _net()
+    p32 = weights.save(net, tmp_path / "w32.safetensors")
+    p16 = weights.save(net, tmp_path / "w16.safetensors", fp16=True)
+    assert p16.stat().st_size < 0.6 * p32.stat().st_size
+    assert weights.read_metadata(p16)["dtype"] == "float16"
+    loaded = weights.load(p16)
+    assert all(p.dtype == torch.float32 for p in loaded.parameters())
+    a, b = _outputs(net), _outputs(loaded)
+    assert torch.allclose(a["a"]["mask_logits"], b["a"]["mask_logits"], atol=0.05, rtol=0.02)
+    assert torch.allclose(a["pair"]["cam_a_from_cam_b"], b["pair"]["cam_a_from_cam_b"], atol=0.02)
+
+
+def test_bad_files_are_input_errors(tmp_path):
+    from safetensors.torch import save_file
+
+    with pytest.raises(InputError, match="neither an existing file nor a shipped"):
+        weights.load(tmp_path / "missing.safetensors")
+    with pytest.raises(InputError, match="neither an existing file nor a shipped"):
+        weights.load("no-such-weights-name")
+    (tmp_path / "corrupt.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{garbage")
+    with pytest.raises(InputError, match="not a readable safetensors"):
+        weights.load(tmp_path / "corrupt.safetensors")
+    save_file({"x": torch.zeros(2)}, str(tmp_path / "other.safetensors"), metadata={"format": "pt"})
+    with pytest.raises(InputError, match="not a seqplanes weights file"):
+        weights.load(tmp_path / "other.safetensors")
+    # a file whose tensors do not fit its own config
+    net = _net()
+    state = {k: v.contiguous() for k, v in net.state_dict().items()}
+    meta = {"format": weights.FORMAT, "config": ModelConfig.tiny(hidden=64).to_json()}
+    save_file(state, str(tmp_path / "mismatch.safetensors"), metadata=meta)
+    with pytest.raises(InputError, match="do not match its own config"):
+        weights.load(tmp_path / "mismatch.safetensors")
+    meta["config"] = json.dumps({"hidden": 32, "colour": "red"})
+    save_file(state, str(tmp_path / "badcfg.safetensors"), metadata=meta)
+    with pytest.raises(InputError, match="invalid model config"):
+        weights.load(tmp_path / "badcfg.safetensors")
+
+
+def test_shipped_names_resolve(tmp_path, monkeypatch):
+    monkeypatch.setattr(weights, "WEIGHTS_DIR", tmp_path)
+    weights.save(_net(), tmp_path / "mine.safetensors")
+    assert weights.shipped_weights() == ["mine"]
+    assert weights.resolve("mine") == tmp_path / "mine.safetensors"
+    assert isinstance(weights.load("mine"), Network)
+
+
+def test_reserved_metadata_keys_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="reserved"):
+        weights.save(_net(), tmp_path / "w.safetensors", metadata={"config": "x"})
+
+
+# -- predictor -----------------------------------------------------------------------------------------
+
+
+def test_resize_image_keeps_values_and_shape():
+    img = np.full((48, 64, 3), 200, dtype=np.uint8)
+    x = resize_image(img, (32, 32))
+    assert tuple(x.shape) == (1, 3, 32, 32) and torch.allclose(x, torch.full_like(x, 200 / 255))
+    with pytest.raises(ValueError, match="uint8"):
+        resize_image(img.astype(np.float32), (32, 32))
+
+
+def test_network_predictor_encode_and_pair():
+    net = _net()
+    pred = NetworkPredictor(net, input_size=(96, 64), theta=0.0)
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    K = np.array([[150.0, 0, 80], [0, 150, 60], [0, 0, 1]])
+    planes, enc = pred.encode(0, img, K)
+    np.testing.assert_allclose(planes.K, geometry.scale_intrinsics(K, 96 / 160, 64 / 120))
+    assert planes.segmentation.shape == (64, 96)
+    assert planes.num_planes >= 0 and len(planes.query_index) == planes.num_planes
+    planes_b, enc_b = pred.encode(1, img[:, ::-1].copy(), K)
+    pair = pred.pair(0, enc, 1, enc_b, planes, planes_b)
+    assert (pair.a, pair.b) == (0, 1) and pair.cam_a_from_cam_b.shape == (4, 4)
+    R = pair.cam_a_from_cam_b[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-5)
+    assert pair.matches.shape[1] == 2 and len(pair.match_scores) == len(pair.matches)
+    assert (pair.matches[:, 0] < planes.num_planes).all() and (pair.matches[:, 1] < planes_b.num_planes).all()
+    # the same frame through the predictor equals the network on the resized image
+    x = resize_image(img, (96, 64))
+    with torch.no_grad():
+        ref = net.encode(x, torch.tensor(planes.K, dtype=torch.float32)[None])["plane_embed"]
+    assert torch.allclose(enc["plane_embed"], ref)
+
+
+def test_network_predictor_rejects_bad_sizes():
+    with pytest.raises(InputError, match="multiples of 32"):
+        NetworkPredictor(_net(), input_size=(100, 64))
+    with pytest.raises(InputError, match="theta"):
+        NetworkPredictor(_net(), theta=1.5)
