@@ -1,0 +1,204 @@
+"""``--preview scene.png``: a picture of a reconstruction, the plane meshes ray-cast with open3d in track colours
+from a bird's-eye view and from the first camera (beside the first frame), frustums and trajectory drawn on top.
+
+Planes are drawn one-sided, facing the cameras that saw them, so the dollhouse view looks into the room through
+walls and ceilings that face away from the viewer.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from seqplanes import geometry
+from seqplanes.io.atomic import atomic_path
+from seqplanes.io.glb import frustum_depth
+from seqplanes.io.palette import track_color
+from seqplanes.types import Scene
+
+BACKGROUND = (246, 246, 244)
+CAMERA_COLOR = (40, 90, 220)
+FIRST_CAMERA_COLOR = (220, 40, 40)
+TRAJECTORY_COLOR = (255, 140, 0)
+GT_TRAJECTORY_COLOR = (40, 170, 70)
+_MAX_PASSES = 8  # how many back faces a ray may pass through before giving up
+
+
+def scene_up(world_from_cam: np.ndarray) -> np.ndarray:
+    """World "up" ``[3]``: minus the mean of the cameras' y axes (OpenCV y points down; people hold cameras level)."""
+    down = np.asarray(world_from_cam)[:, :3, 1].mean(0)
+    n = np.linalg.norm(down)
+    return -down / n if n > 1e-9 else np.array([0.0, -1.0, 0.0])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """``world_from_cam`` ``[4, 4]`` of an OpenCV camera at ``eye`` looking at ``target`` with ``up`` roughly up."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(-np.asarray(up, float), z)
+    if np.linalg.norm(x) < 1e-9:  # looking straight along up: any right vector will do
+        x = np.cross(z, [1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return geometry.make_pose(np.stack([x, y, z], axis=1), eye)
+
+
+def _facing_normals(scene: Scene) -> np.ndarray:
+    """``[T, 3]`` track normals flipped to point towards the mean centre of the cameras that observed them."""
+    centres = np.asarray(scene.world_from_cam)[:, :3, 3]
+    out = []
+    for t in scene.tracks:
+        n = np.asarray(t.normal, dtype=np.float64)
+        frames = [f for f, _ in t.observations if 0 <= f < len(centres)] or [0]
+        side = float(np.mean(centres[frames] @ n - t.offset))
+        out.append(n if side >= 0 else -n)
+    return np.array(out).reshape(-1, 3)
+
+
+def render_planes(scene: Scene, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``[H, W, 3]`` uint8 ray-cast of the track meshes seen by a pinhole camera (headlight shading)."""
+    import open3d as o3d
+
+    image = np.empty((height, width, 3), np.uint8)
+    image[:] = BACKGROUND
+    tracks = [t for t in scene.tracks if len(t.faces)]
+    if not tracks:
+        return image
+    rs = o3d.t.geometry.RaycastingScene()
+    for t in tracks:
+        rs.add_triangles(o3d.core.Tensor(np.asarray(t.vertices, np.float32)),
+                         o3d.core.Tensor(np.asarray(t.faces, np.uint32)))
+    facing = _facing_normals(scene)[[scene.tracks.index(t) for t in tracks]]
+    colors = np.stack([track_color(t.track_id) for t in tracks]).astype(np.float64)
+
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor(np.asarray(K, np.float64)), o3d.core.Tensor(geometry.invert(world_from_cam)), width, height
+    ).numpy().reshape(-1, 6).astype(np.float64)
+    origins, dirs = rays[:, :3].copy(), rays[:, 3:] / np.linalg.norm(rays[:, 3:], axis=1, keepdims=True)
+    hit_id = np.full(len(rays), -1, np.int64)
+    todo = np.arange(len(rays))
+    eps = 1e-4 * max(1.0, float(np.linalg.norm(np.asarray(world_from_cam)[:3, 3])))
+    for _ in range(_MAX_PASSES):
+        if len(todo) == 0:
+            break
+        cast = rs.cast_rays(o3d.core.Tensor(np.concatenate([origins[todo], dirs[todo]], 1).astype(np.float32)))
+        gid = cast["geometry_ids"].numpy().astype(np.int64)
+        thit = cast["t_hit"].numpy().astype(np.float64)
+        hit = gid != o3d.t.geometry.RaycastingScene.INVALID_ID
+        gid[~hit] = -1
+        front = hit.copy()
+        front[hit] = np.einsum("ij,ij->i", facing[gid[hit]], dirs[todo[hit]]) < 0
+        hit_id[todo[front]] = gid[front]
+        back = hit & ~front
+        # a back face: go on from just behind it
+        origins[todo[back]] += dirs[todo[back]] * (thit[back, None] + eps)
+        todo = todo[back]
+    got = hit_id >= 0
+    shade = np.abs(np.einsum("ij,ij->i", facing[hit_id[got]], dirs[got]))
+    flat = image.reshape(-1, 3)
+    flat[got] = np.clip(colors[hit_id[got]] * (0.45 + 0.55 * shade)[:, None], 0, 255).astype(np.uint8)
+    return image
+
+
+def _clip_and_project(P0: np.ndarray, P1: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray, near: float):
+    """2D segments ``[M, 2, 2]`` of world segments ``[M, 3]`` -> ``[M, 3]``, clipped to z > near."""
+    A = geometry.transform_points(cam_from_world, P0)
+    B = geometry.transform_points(cam_from_world, P1)
+    keep = (A[:, 2] > near) | (B[:, 2] > near)
+    A, B = A[keep], B[keep]
+    for X, Y in ((A, B), (B, A)):
+        behind = X[:, 2] <= near
+        s = (near - X[behind, 2]) / (Y[behind, 2] - X[behind, 2])
+        X[behind] = X[behind] + s[:, None] * (Y[behind] - X[behind])
+    ua, _ = geometry.project_points(K, A)
+    ub, _ = geometry.project_points(K, B)
+    return np.stack([ua, ub], axis=1)
+
+
+def _draw_overlay(draw, scene: Scene, world_from_view: np.ndarray, K: np.ndarray, gt_aligned,
+                  skip_camera: int | None = None) -> None:
+    cam_from_world = geometry.invert(world_from_view)
+    near = 0.02
+    depth = frustum_depth(scene)
+    poses = np.asarray(scene.world_from_cam)
+    corners = geometry.frustum_corners(scene.K, scene.width, scene.height, depth)
+    edges = [(4, i) for i in range(4)] + [(i, (i + 1) % 4) for i in range(4)]
+    for trajectory, color in ((gt_aligned, GT_TRAJECTORY_COLOR), (poses, TRAJECTORY_COLOR)):
+        if trajectory is None or len(trajectory) < 2:
+            continue
+        c = trajectory[:, :3, 3]
+        for (x0, y0), (x1, y1) in _clip_and_project(c[:-1], c[1:], cam_from_world, K, near):
+            draw.line([(x0, y0), (x1, y1)], fill=color, width=3)
+    # cameras last-to-first so the first one (red) is on top
+    for i in reversed(range(len(poses))):
+        if i == skip_camera:
+            continue  # the view's own camera would only outline the image border
+        pts = geometry.transform_points(poses[i], np.vstack([corners, np.zeros(3)]))
+        P0 = np.array([pts[a] for a, _ in edges])
+        P1 = np.array([pts[b] for _, b in edges])
+        color = FIRST_CAMERA_COLOR if i == 0 else CAMERA_COLOR
+        for (x0, y0), (x1, y1) in _clip_and_project(P0, P1, cam_from_world, K, near):
+            draw.line([(x0, y0), (x1, y1)], fill=color, width=2 if i == 0 else 1)
+
+
+def birds_eye_pose(scene: Scene, fov_deg: float = 55.0, elevation_deg: float = 60.0) -> np.ndarray:
+    """``world_from_cam`` of a view from above and behind the first camera that frames planes and cameras."""
+    poses = np.asarray(scene.world_from_cam)
+    pts = [poses[:, :3, 3]] + [np.asarray(t.vertices).reshape(-1, 3) for t in scene.tracks if len(t.vertices)]
+    pts = np.concatenate(pts)
+    lo, hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
+    centre = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 0.5)
+    up = scene_up(poses)
+    forward = poses[0, :3, 2] - np.dot(poses[0, :3, 2], up) * up  # first camera's view, made horizontal
+    forward = forward / np.linalg.norm(forward) if np.linalg.norm(forward) > 1e-6 else np.cross(up, [1.0, 0, 0])
+    dist = 1.15 * radius / math.sin(math.radians(fov_deg) / 2)
+    el = math.radians(elevation_deg)
+    eye = centre + dist * (math.sin(el) * up - math.cos(el) * forward)
+    return look_at(eye, centre, up)
+
+
+def render_preview(scene: Scene, path: str | Path, *, first_image: np.ndarray | None = None,
+                   panel_width: int = 480) -> Path:
+    """Write the preview PNG of ``scene`` at ``path`` atomically: bird's-eye view | first camera view | the first
+    frame (when ``first_image`` ``[H, W, 3]`` uint8 is given). Returns the path."""
+    from PIL import Image, ImageDraw
+
+    pw = int(panel_width)
+    ph = max(1, round(pw * scene.height / scene.width))
+    sx, sy = pw / scene.width, ph / scene.height
+    gt_aligned = None
+    if scene.gt_world_from_cam is not None and np.all(np.isfinite(scene.gt_world_from_cam)):
+        gt_aligned = geometry.apply_sim3_to_poses(
+            *geometry.align_sim3_poses(scene.gt_world_from_cam, scene.world_from_cam), scene.gt_world_from_cam)
+
+    f = (pw / 2) / math.tan(math.radians(55.0) / 2)
+    K_bird = np.array([[f, 0, pw / 2], [0, f, ph / 2], [0, 0, 1.0]])
+    bird = birds_eye_pose(scene)
+    K_cam = geometry.scale_intrinsics(scene.K, sx, sy)
+    panels = []
+    views = ((bird, K_bird, "bird's-eye", None), (np.asarray(scene.world_from_cam)[0], K_cam, "camera 0", 0))
+    for pose, K, title, skip in views:
+        im = Image.fromarray(render_planes(scene, pose, K, pw, ph))
+        draw = ImageDraw.Draw(im)
+        _draw_overlay(draw, scene, pose, K, gt_aligned, skip_camera=skip)
+        draw.text((8, 6), title, fill=(0, 0, 0))
+        panels.append(im)
+    if first_image is not None:
+        im = Image.fromarray(np.asarray(first_image, np.uint8)).resize((pw, ph), Image.BILINEAR)
+        ImageDraw.Draw(im).text((8, 6), f"frame 0: {scene.names[0]}", fill=(255, 255, 255))
+        panels.append(im)
+    footer = 22
+    out = Image.new("RGB", (pw * len(panels) + 4 * (len(panels) - 1), ph + footer), (255, 255, 255))
+    for j, im in enumerate(panels):
+        out.paste(im, (j * (pw + 4), 0))
+    legend = (f"{scene.num_frames} frames, {len(scene.pairs)} pairs, {len(scene.tracks)} plane tracks   "
+              "red: camera 0, blue: cameras, orange: trajectory" + (", green: ground truth" if gt_aligned is not None
+                                                                    else ""))
+    ImageDraw.Draw(out).text((8, ph + 5), legend, fill=(0, 0, 0))
+    path = Path(path)
+    with atomic_path(path, "preview") as tmp:
+        out.save(tmp, format="PNG")
+    return path
