@@ -1,0 +1,439 @@
+"""Per-track world planes and extents: robust merging of the observations' planes, mask polygons, meshes.
+
+A frame is reduced to a :class:`FrameSummary` (planes, mask outlines, colours) as soon as it is encoded, so
+fusion never needs the images again; a track's extent is the union of its outlines back-projected onto its plane.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+import shapely.affinity
+import trimesh
+from shapely.geometry import MultiPolygon, Polygon
+
+from seqplanes import geometry
+from seqplanes.fusion.tracks import FrameDisjointUnionFind
+from seqplanes.types import FramePlanes, PlaneTrack
+
+Observation = tuple[int, int]
+
+_EMPTY = Polygon()
+
+
+@dataclass(frozen=True)
+class FrameSummary:
+    """What fusion keeps of one frame after its image and encoding are released (a few kB per frame)."""
+
+    K: np.ndarray  # [3, 3] intrinsics of the segmentation the outlines come from
+    width: int  # segmentation size
+    height: int
+    normals: np.ndarray  # [P, 3] camera-frame unit normals
+    offsets: np.ndarray  # [P] camera-frame offsets (> 0)
+    weights: np.ndarray  # [P] merge weights: pixel area x plane score
+    outlines: tuple  # P shapely (Multi)Polygons in pixel coordinates (corner of pixel (u, v) at (u, v))
+    colors: np.ndarray  # [P, 3] float mean colour of each plane's pixels in the image (0-255)
+
+    @property
+    def num_planes(self) -> int:
+        return int(len(self.offsets))
+
+
+# --------------------------------------------------------------------------------------------------
+# Per-frame: outlines and colours
+# --------------------------------------------------------------------------------------------------
+
+
+def _drop_small(geom, min_area: float):
+    """Remove polygon parts and holes smaller than ``min_area`` from a (Multi)Polygon."""
+    parts = geom.geoms if isinstance(geom, MultiPolygon) else [geom]
+    kept = []
+    for part in parts:
+        if part.is_empty or part.area < min_area:
+            continue
+        holes = [h for h in part.interiors if Polygon(h).area >= min_area]
+        kept.append(Polygon(part.exterior, holes))
+    if not kept:
+        return _EMPTY
+    return kept[0] if len(kept) == 1 else MultiPolygon(kept)
+
+
+def mask_outlines(segmentation: np.ndarray, num_planes: int, simplify_px: float = 1.0, min_area_px: float = 4.0):
+    """Outline of every plane's mask as a shapely (Multi)Polygon with holes, in pixel coordinates.
+
+    Args:
+        segmentation: ``[H, W]`` int plane index per pixel, ``-1`` (or anything outside ``[0, P)``) elsewhere.
+        num_planes: ``P``.
+        simplify_px: Douglas-Peucker tolerance (pixels); 1 px removes the pixel staircase of slanted edges
+            while keeping the outline within a pixel of the mask.
+        min_area_px: parts and holes smaller than this (pixels) are dropped (speckle).
+
+    Returns:
+        a tuple of ``P`` geometries; pixel ``(u, v)`` covers ``[u, u+1] x [v, v+1]``, so a mask of columns
+        ``u0..u1-1`` and rows ``v0..v1-1`` has the outline ``box(u0, v0, u1, v1)``.
+    """
+    seg = np.asarray(segmentation)
+    if seg.ndim != 2:
+        raise ValueError(f"segmentation must be [H, W], got {seg.shape}")
+    H, W = seg.shape
+    padded = np.full((H, W + 2), -1, dtype=np.int64)
+    padded[:, 1:-1] = seg
+    padded[(padded < 0) | (padded >= num_planes)] = -1
+    # horizontal runs: a boundary at x between columns x-1 and x; consecutive boundaries of a row bound a run
+    rows, xs = np.nonzero(padded[:, 1:] != padded[:, :-1])
+    same_row = rows[:-1] == rows[1:]
+    v, u0, u1 = rows[:-1][same_row], xs[:-1][same_row], xs[1:][same_row]
+    label = padded[v, u0 + 1]
+    keep = label >= 0
+    v, u0, u1, label = v[keep], u0[keep], u1[keep], label[keep]
+    # stack identical runs of consecutive rows into one rectangle: far fewer boxes for the union
+    order = np.lexsort((v, u1, u0, label))
+    v, u0, u1, label = v[order], u0[order], u1[order], label[order]
+    new = np.ones(len(v), dtype=bool)
+    new[1:] = (label[1:] != label[:-1]) | (u0[1:] != u0[:-1]) | (u1[1:] != u1[:-1]) | (v[1:] != v[:-1] + 1)
+    group = np.cumsum(new) - 1
+    first = np.flatnonzero(new)
+    last_v = np.zeros(len(first), dtype=np.int64)
+    np.maximum.at(last_v, group, v)
+    boxes = shapely.box(u0[first], v[first], u1[first], last_v + 1)
+    box_label = label[first]
+    out = []
+    for k in range(num_planes):
+        sel = boxes[box_label == k]
+        if len(sel) == 0:
+            out.append(_EMPTY)
+            continue
+        geom = shapely.union_all(sel)
+        if simplify_px > 0:
+            geom = geom.simplify(simplify_px, preserve_topology=True)
+        out.append(_drop_small(geom, min_area_px))
+    return tuple(out)
+
+
+def plane_colors(image: np.ndarray, segmentation: np.ndarray, num_planes: int) -> np.ndarray:
+    """Mean colour ``[P, 3]`` (float, 0-255) of each plane's pixels; the image is sampled at the nearest pixel
+    when its size differs from the segmentation's. Planes without pixels get grey (128)."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must be [H, W, 3], got {image.shape}")
+    h, w = segmentation.shape
+    H, W = image.shape[:2]
+    if (H, W) != (h, w):
+        rows = np.minimum(((np.arange(h) + 0.5) * H / h).astype(np.int64), H - 1)
+        cols = np.minimum(((np.arange(w) + 0.5) * W / w).astype(np.int64), W - 1)
+        image = image[rows][:, cols]
+    seg = segmentation.ravel()
+    ok = (seg >= 0) & (seg < num_planes)
+    lab = seg[ok]
+    count = np.bincount(lab, minlength=num_planes)[:num_planes].astype(np.float64)
+    pix = image.reshape(-1, 3)[ok].astype(np.float64)
+    sums = np.stack([np.bincount(lab, weights=pix[:, c], minlength=num_planes)[:num_planes] for c in range(3)], 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count[:, None] > 0, sums / count[:, None], 128.0)
+
+
+def summarize_frame(
+    planes: FramePlanes, image: np.ndarray, simplify_px: float = 1.0, min_area_px: float = 4.0
+) -> FrameSummary:
+    """Reduce one frame to what fusion needs: planes, merge weights, mask outlines and colours."""
+    P = planes.num_planes
+    h, w = planes.segmentation.shape
+    return FrameSummary(
+        K=np.asarray(planes.K, dtype=np.float64),
+        width=int(w),
+        height=int(h),
+        normals=np.asarray(planes.normals, dtype=np.float64).reshape(P, 3),
+        offsets=np.asarray(planes.offsets, dtype=np.float64).reshape(P),
+        weights=np.asarray(planes.areas, dtype=np.float64) * np.asarray(planes.scores, dtype=np.float64),
+        outlines=mask_outlines(planes.segmentation, P, simplify_px, min_area_px),
+        colors=plane_colors(image, planes.segmentation, P),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# Per-track: robust world plane
+# --------------------------------------------------------------------------------------------------
+
+
+def robust_plane(
+    normals: np.ndarray, offsets: np.ndarray, weights: np.ndarray, max_angle_deg: float = 20.0,
+    max_offset: float = 0.3,
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """Area-weighted consensus plane of several observations of one plane, outliers rejected.
+
+    Args:
+        normals: ``[m, 3]`` unit normals (same frame, oriented consistently), offsets ``[m]``, weights ``[m] >= 0``.
+        max_angle_deg, max_offset: an observation is an inlier when its normal is within the angle and its
+            offset within ``max_offset`` (metres) of the plane.
+
+    Returns:
+        ``(normal [3], offset, inliers [m] bool)``. Every observation is tried as a hypothesis; the one with
+        the largest inlier weight wins (ties: the first) and the plane is the weighted mean of its inliers,
+        refit once against its own inlier set.
+    """
+    N = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(offsets, dtype=np.float64).reshape(-1)
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if not (len(N) == len(d) == len(w)) or len(N) == 0:
+        raise ValueError(f"robust_plane needs m >= 1 matching normals {N.shape}, offsets {d.shape}, weights {w.shape}")
+    w = np.maximum(w, 1e-12)  # a zero-area observation still counts as itself
+    cos_thr = np.cos(np.radians(max_angle_deg))
+
+    def inliers_of(n, off):
+        return (N @ n >= cos_thr) & (np.abs(d - off) <= max_offset)
+
+    ok = (N @ N.T >= cos_thr) & (np.abs(d[:, None] - d[None, :]) <= max_offset)  # [m, m]: i inlier of hypothesis j
+    support = w @ ok
+    inl = ok[:, int(np.argmax(support))]
+    n, off = None, 0.0
+    for _ in range(2):
+        s = N[inl].T @ w[inl]
+        n = s / max(np.linalg.norm(s), 1e-12)
+        off = float(w[inl] @ d[inl] / w[inl].sum())
+        new = inliers_of(n, off)
+        if not new.any():  # the mean left every observation: keep the hypothesis' set
+            break
+        inl = new
+    return n, off, inl
+
+
+def merge_track_planes(
+    tracks: Sequence[tuple[Observation, ...]], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
+    max_angle_deg: float = 20.0, max_offset: float = 0.3, split_outliers: bool = True,
+) -> list[tuple[tuple[Observation, ...], np.ndarray, float]]:
+    """World plane of every track: ``[(observations, normal [3], offset), ...]`` ordered by first observation.
+
+    Each observation's camera-frame plane is moved into the world by its frame's pose and the track's plane
+    is :func:`robust_plane` of them. With ``split_outliers`` the observations it rejects leave the track and
+    form tracks of their own (the same consensus, repeated on what is left): a wrong match then costs a split
+    track instead of a wrong plane. Without it they stay in the track but do not shape its plane.
+    """
+    out = []
+    for obs in tracks:
+        frames = [f for f, _ in obs]
+        ks = [k for _, k in obs]
+        nc = np.stack([summaries[f].normals[k] for f, k in obs])
+        dc = np.array([summaries[f].offsets[k] for f, k in obs])
+        w = np.array([summaries[f].weights[k] for f, k in obs])
+        nw = np.einsum("mij,mj->mi", world_from_cam[frames, :3, :3], nc)
+        dw = dc + np.einsum("mi,mi->m", nw, world_from_cam[frames, :3, 3])
+        idx = np.arange(len(obs))
+        while len(idx):
+            n, off, inl = robust_plane(nw[idx], dw[idx], w[idx], max_angle_deg, max_offset)
+            if not split_outliers:
+                out.append((tuple(obs), n, off))
+                break
+            out.append((tuple((frames[i], ks[i]) for i in idx[inl]), n, off))
+            idx = idx[~inl]
+    out.sort(key=lambda t: t[0][0])
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Per-track: extent polygons and meshes
+# --------------------------------------------------------------------------------------------------
+
+
+def plane_basis(normal: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(origin [3], e1 [3], e2 [3])`` of plane ``n . X = offset``: the foot of the world origin and an
+    orthonormal basis with ``e1 x e2 = n``, chosen deterministically from ``n``."""
+    n = np.asarray(normal, dtype=np.float64)
+    helper = np.eye(3)[int(np.argmin(np.abs(n)))]
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1)
+    return n * offset, e1, np.cross(n, e1)
+
+
+def _clip_halfplane(geom, g: np.ndarray, c: float):
+    """``geom`` intersected with ``{(x, y): g0 x + g1 y + g2 >= c}`` (Sutherland-Hodgman on its bounding box)."""
+    if geom.is_empty:
+        return geom
+    x0, y0, x1, y1 = geom.bounds
+    box = [(x0 - 1, y0 - 1), (x1 + 1, y0 - 1), (x1 + 1, y1 + 1), (x0 - 1, y1 + 1)]
+    val = [g[0] * x + g[1] * y + g[2] - c for x, y in box]
+    if min(val) >= 0:
+        return geom
+    clipped = []
+    for i in range(4):
+        (p, vp), (q, vq) = (box[i], val[i]), (box[(i + 1) % 4], val[(i + 1) % 4])
+        if vp >= 0:
+            clipped.append(p)
+        if (vp >= 0) != (vq >= 0):
+            s = vp / (vp - vq)
+            clipped.append((p[0] + s * (q[0] - p[0]), p[1] + s * (q[1] - p[1])))
+    if len(clipped) < 3:
+        return _EMPTY
+    return geom.intersection(Polygon(clipped))
+
+
+def outline_on_plane(
+    outline, K: np.ndarray, world_from_cam: np.ndarray, normal: np.ndarray, offset: float,
+    basis: tuple[np.ndarray, np.ndarray, np.ndarray], max_depth: float = 10.0,
+):
+    """Back-project a pixel-coordinate outline onto the world plane ``(normal, offset)``.
+
+    The rays through the outline's vertices are intersected with the plane (a homography, so straight edges
+    stay straight) and expressed in the plane's 2D ``basis`` (see :func:`plane_basis`), in metres. The part of
+    the outline whose depth on the plane is beyond ``max_depth`` (or behind the camera) is clipped first, so a
+    mask reaching the plane's horizon does not become an unbounded polygon. Returns a shapely geometry
+    (empty when the camera sees the plane's back).
+    """
+    n_c, d_c = geometry.transform_plane_oriented(geometry.invert(world_from_cam), normal, offset)
+    if outline.is_empty or d_c <= 1e-9:
+        return _EMPTY
+    Kinv = np.linalg.inv(np.asarray(K, dtype=np.float64))
+    g = Kinv.T @ n_c  # n_c . ray(x, y) = g . [x, y, 1]; depth = d_c / that
+    geom = _clip_halfplane(outline, g, d_c / max_depth)
+    if geom.is_empty:
+        return _EMPTY
+    origin, e1, e2 = basis
+    R, t = world_from_cam[:3, :3], world_from_cam[:3, 3]
+
+    def to_plane(xy: np.ndarray) -> np.ndarray:
+        rays = np.column_stack([xy, np.ones(len(xy))]) @ Kinv.T
+        X_w = (rays * (d_c / (rays @ n_c))[:, None]) @ R.T + t - origin
+        return np.column_stack([X_w @ e1, X_w @ e2])
+
+    return shapely.make_valid(shapely.transform(geom, to_plane))
+
+
+def triangulate_extent(geom, basis: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles of a plane-coordinate (Multi)Polygon with holes, lifted to 3D.
+
+    Returns ``(vertices [V, 3], faces [F, 3] int64)``; faces are wound so their normal is ``-e1 x e2`` (it
+    faces the cameras, which look along ``+normal``).
+    """
+    origin, e1, e2 = basis
+    parts = [p for p in getattr(geom, "geoms", [geom]) if isinstance(p, Polygon) and not p.is_empty]
+    verts, faces, base = [], [], 0
+    for part in parts:
+        v2, f = trimesh.creation.triangulate_polygon(part)
+        if len(f) == 0:
+            continue
+        # earcut keeps each ring's closing vertex twice; merge exact duplicates
+        v2, inverse = np.unique(np.asarray(v2, dtype=np.float64), axis=0, return_inverse=True)
+        f = inverse.reshape(-1)[np.asarray(f)]
+        a, b, c = v2[f[:, 0]], v2[f[:, 1]], v2[f[:, 2]]
+        ccw = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]) > 0
+        f = np.where(ccw[:, None], f[:, ::-1], f)
+        verts.append(origin + v2[:, :1] * e1 + v2[:, 1:] * e2)
+        faces.append(f + base)
+        base += len(v2)
+    if not faces:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    return np.concatenate(verts), np.concatenate(faces).astype(np.int64)
+
+
+def track_outline(
+    obs: Sequence[Observation], normal: np.ndarray, offset: float, summaries: Sequence[FrameSummary],
+    world_from_cam: np.ndarray, max_depth: float = 10.0, simplify_m: float = 0.01,
+):
+    """``(outline, basis)``: union of the observations' outlines on the plane, in the plane's 2D ``basis``."""
+    basis = plane_basis(normal, offset)
+    pieces = [
+        outline_on_plane(summaries[f].outlines[k], summaries[f].K, world_from_cam[f], normal, offset, basis, max_depth)
+        for f, k in obs
+    ]
+    pieces = [p for p in pieces if not p.is_empty]
+    union = shapely.union_all(pieces) if pieces else _EMPTY
+    if simplify_m > 0 and not union.is_empty:
+        union = union.simplify(simplify_m, preserve_topology=True)
+    return _polygonal(union), basis
+
+
+def track_extents(
+    merged: Sequence[tuple[tuple[Observation, ...], np.ndarray, float]], summaries: Sequence[FrameSummary],
+    world_from_cam: np.ndarray, max_depth: float = 10.0, simplify_m: float = 0.01, progress=None,
+) -> list[PlaneTrack]:
+    """:class:`PlaneTrack` of every merged track: extent = union of the observations' outlines on its plane.
+
+    ``simplify_m`` is the Douglas-Peucker tolerance (metres) of the union. The colour is the weight-averaged
+    mean colour of the observations; ``area_m2`` the area of the union.
+    """
+    progress = progress or (lambda it, **_: it)
+    tracks = []
+    for track_id, (obs, n, off) in enumerate(progress(merged, desc="extents", total=len(merged))):
+        union, basis = track_outline(obs, n, off, summaries, world_from_cam, max_depth, simplify_m)
+        vertices, faces = triangulate_extent(union, basis)
+        w = np.array([summaries[f].weights[k] for f, k in obs]) + 1e-12
+        color = np.stack([summaries[f].colors[k] for f, k in obs]).T @ w / w.sum()
+        tracks.append(
+            PlaneTrack(
+                track_id=track_id, normal=np.asarray(n, dtype=np.float64), offset=float(off), observations=obs,
+                vertices=vertices, faces=faces, color=np.clip(np.round(color), 0, 255).astype(np.uint8),
+                area_m2=float(union.area),
+            )
+        )
+    return tracks
+
+
+def reassociate_tracks(
+    merged: Sequence[tuple[tuple[Observation, ...], np.ndarray, float]], summaries: Sequence[FrameSummary],
+    world_from_cam: np.ndarray, max_angle_deg: float = 10.0, max_offset: float = 0.15, min_overlap: float = 0.2,
+    max_depth: float = 10.0, merge_max_angle_deg: float = 20.0, merge_max_offset: float = 0.3,
+) -> tuple[list[tuple[tuple[Observation, ...], np.ndarray, float]], dict]:
+    """Join tracks of one plane that the pair matches left apart (a missed match, a plane seen again later).
+
+    Two tracks are joined when they share no frame, their world planes agree (within ``max_angle_deg`` and
+    ``max_offset`` metres) and their extents overlap by at least ``min_overlap`` of the smaller one; strongest
+    overlaps first, never two planes of one frame in a track. Joined tracks get their plane re-merged
+    (:func:`merge_track_planes`, which may split them again). Returns ``(merged tracks, {"joined": count})``.
+    """
+    T = len(merged)
+    if T < 2:
+        return list(merged), {"joined": 0}
+    N = np.stack([n for _, n, _ in merged])
+    D = np.array([d for _, _, d in merged])
+    close = (N @ N.T >= np.cos(np.radians(max_angle_deg))) & (np.abs(D[:, None] - D[None, :]) <= max_offset)
+    frame_sets = [{f for f, _ in obs} for obs, _, _ in merged]
+    cand_i, cand_j = np.nonzero(np.triu(close, 1))
+    cand = [(i, j) for i, j in zip(cand_i.tolist(), cand_j.tolist()) if frame_sets[i].isdisjoint(frame_sets[j])]
+    if not cand:
+        return list(merged), {"joined": 0}
+    outlines: dict[int, tuple] = {}
+
+    def outline(i):
+        if i not in outlines:
+            obs, n, d = merged[i]
+            outlines[i] = track_outline(obs, n, d, summaries, world_from_cam, max_depth, simplify_m=0.0)
+        return outlines[i]
+
+    scored = []
+    for i, j in cand:
+        (gi, (oi, e1i, e2i)), (gj, (oj, e1j, e2j)) = outline(i), outline(j)
+        if gi.is_empty or gj.is_empty:
+            continue
+        # j's plane coordinates -> i's: both planes are nearly the same, so the orthogonal projection is safe
+        m = [e1j @ e1i, e2j @ e1i, e1j @ e2i, e2j @ e2i, (oj - oi) @ e1i, (oj - oi) @ e2i]
+        inter = gi.intersection(shapely.affinity.affine_transform(gj, m)).area
+        ratio = inter / max(min(gi.area, gj.area), 1e-12)
+        if ratio >= min_overlap:
+            scored.append((ratio, i, j))
+    scored.sort(key=lambda s: (-s[0], s[1], s[2]))
+    uf = FrameDisjointUnionFind(frame_sets)
+    joined = sum(1 for _, i, j in scored if uf.find(i) != uf.find(j) and uf.union(i, j))
+    if not joined:
+        return list(merged), {"joined": 0}
+    groups: dict[int, list[int]] = {}
+    for i in range(T):
+        groups.setdefault(uf.find(i), []).append(i)
+    out = []
+    for members in groups.values():
+        if len(members) == 1:
+            out.append(merged[members[0]])
+            continue
+        obs = tuple(sorted(o for i in members for o in merged[i][0]))
+        out.extend(merge_track_planes([obs], summaries, world_from_cam, merge_max_angle_deg, merge_max_offset, True))
+    out.sort(key=lambda t: t[0][0])
+    return out, {"joined": joined}
+
+
+def _polygonal(geom):
+    """Only the polygon parts of a geometry (``make_valid`` and unions can leave lines and points behind)."""
+    if geom.is_empty or isinstance(geom, Polygon | MultiPolygon):
+        return geom
+    polys = [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon | MultiPolygon)]
+    return shapely.union_all(polys) if polys else _EMPTY

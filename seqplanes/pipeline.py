@@ -1,0 +1,250 @@
+"""``reconstruct(frames, predictor, options) -> Scene``: the one place the stages are chained.
+
+Streams the sequence (each frame read, encoded, paired with its predecessors and released), chains the pair
+poses, builds plane tracks, optionally refines and adjusts, and fuses every track into a world plane with a mesh.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from seqplanes.errors import InputError
+from seqplanes.fusion.adjust import adjust_poses_and_planes
+from seqplanes.fusion.merge import (
+    FrameSummary,
+    merge_track_planes,
+    reassociate_tracks,
+    summarize_frame,
+    track_extents,
+)
+from seqplanes.fusion.poses import chain_poses
+from seqplanes.fusion.refine import refine_pair_pose
+from seqplanes.fusion.tracks import build_tracks
+from seqplanes.types import FramePlanes, Frames, PairPrediction, Scene
+
+
+class Predictor(Protocol):
+    """What the pipeline runs (docs/architecture.md): a per-frame encoder and a pair head."""
+
+    def encode(self, index: int, image: np.ndarray, K: np.ndarray) -> tuple[FramePlanes, object]: ...
+
+    def pair(self, a: int, enc_a: object, b: int, enc_b: object, planes_a: FramePlanes,
+             planes_b: FramePlanes) -> PairPrediction: ...
+
+
+@dataclass(frozen=True)
+class ReconstructOptions:
+    """Options of :func:`reconstruct`; defaults are the paper's pipeline (adjacent pairs, no refinement)."""
+
+    extra_pairs: tuple[int, ...] = ()  # offsets k >= 2: pair (i, i + k) as extra edges besides (i, i + 1)
+    refine_poses: bool = False  # per-pair plane-based pose refinement (fusion/refine.py)
+    global_adjust: bool = False  # joint least squares over poses and track planes (fusion/adjust.py)
+    # track planes (fusion/merge.py): an observation within both limits of the consensus is an inlier
+    merge_max_angle_deg: float = 20.0
+    merge_max_offset_m: float = 0.3
+    split_outliers: bool = True  # rejected observations leave the track and form their own
+    # joining tracks of one plane that the matches left apart (same world plane, overlapping extents)
+    reassociate: bool = True
+    reassociate_max_angle_deg: float = 10.0
+    reassociate_max_offset_m: float = 0.15
+    reassociate_min_overlap: float = 0.2  # share of the smaller extent
+    # extents
+    max_depth_m: float = 10.0  # outlines are clipped where the plane is farther than this from the camera
+    simplify_px: float = 1.0  # mask outline tolerance, pixels of the segmentation
+    min_outline_px: float = 4.0  # mask parts and holes smaller than this are dropped
+    simplify_m: float = 0.01  # tolerance of the fused world outline, metres
+    keep_frame_planes: bool = True  # keep every frame's FramePlanes in Scene.frame_planes (rerun, previews)
+    # refinement
+    refine_sigma_angle_deg: float = 2.0
+    refine_sigma_offset_m: float = 0.05
+    # global adjustment
+    adjust_sigma_normal: float = 0.02  # about 1.1 degrees
+    adjust_sigma_offset_m: float = 0.03
+    adjust_sigma_rel_translation_m: float = 0.1
+    adjust_sigma_rel_rotation_deg: float = 3.0
+    adjust_max_nfev: int = 50
+    extra: dict = field(default_factory=dict, compare=False)  # free-form, copied into Scene.info
+
+    def __post_init__(self):
+        ks = tuple(self.extra_pairs)
+        if any(isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 2 for k in ks):
+            raise InputError(f"extra pairs must be frame offsets >= 2 (e.g. 2 for pairs (i, i+2)), got {ks}")
+        object.__setattr__(self, "extra_pairs", tuple(sorted({int(k) for k in ks})))
+        positive = ("merge_max_angle_deg", "merge_max_offset_m", "reassociate_max_angle_deg",
+                    "reassociate_max_offset_m", "reassociate_min_overlap", "max_depth_m", "refine_sigma_angle_deg",
+                    "refine_sigma_offset_m", "adjust_sigma_normal", "adjust_sigma_offset_m",
+                    "adjust_sigma_rel_translation_m", "adjust_sigma_rel_rotation_deg", "adjust_max_nfev")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise InputError(f"option {name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("simplify_px", "min_outline_px", "simplify_m"):
+            if not getattr(self, name) >= 0:
+                raise InputError(f"option {name} must be >= 0, got {getattr(self, name)!r}")
+
+
+def _identity_progress(iterable, desc: str = "", total: int | None = None):
+    return iterable
+
+
+def _adjust(world_from_cam, merged, summaries, pairs, options: ReconstructOptions):
+    """Global adjustment over the tracks seen at least twice (single observations cannot move a pose)."""
+    multi = [(obs, n, d) for obs, n, d in merged if len(obs) >= 2]
+    if not multi:
+        return world_from_cam, {"skipped": "no track seen twice"}
+    obs_ft, obs_n, obs_d, obs_w = [], [], [], []
+    for t, (obs, _, _) in enumerate(multi):
+        for f, k in obs:
+            s = summaries[f]
+            obs_ft.append((f, t))
+            obs_n.append(s.normals[k])
+            obs_d.append(s.offsets[k])
+            # a plane covering 2% of the image counts fully; smaller ones (noisier parameters) less
+            obs_w.append(np.clip(s.weights[k] / (0.02 * s.width * s.height), 0.05, 1.0))
+    res = adjust_poses_and_planes(
+        world_from_cam, np.array(obs_ft), np.array(obs_n), np.array(obs_d), np.array(obs_w),
+        np.stack([n for _, n, _ in multi]), np.array([d for _, _, d in multi]), pairs,
+        sigma_normal=options.adjust_sigma_normal, sigma_offset=options.adjust_sigma_offset_m,
+        sigma_rel_translation=options.adjust_sigma_rel_translation_m,
+        sigma_rel_rotation_deg=options.adjust_sigma_rel_rotation_deg, max_nfev=options.adjust_max_nfev,
+    )
+    info = {"cost_before": res.cost_before, "cost_after": res.cost_after, "nfev": res.nfev,
+            "residuals": res.num_residuals, "params": res.num_params, "tracks": len(multi)}
+    return res.world_from_cam, info
+
+
+def reconstruct(
+    frames: Frames, predictor: Predictor, options: ReconstructOptions | None = None, progress=None
+) -> Scene:
+    """Reconstruct a planar scene from a frame sequence.
+
+    Args:
+        frames: the input (``frames.images[i]`` is ``[H, W, 3]`` uint8, read lazily), ``frames.K`` its intrinsics.
+        predictor: per-frame ``encode`` and per-pair ``pair`` (``model.predictor.NetworkPredictor``, or
+            ``synth.oracle.OraclePredictor`` for ground truth).
+        options: :class:`ReconstructOptions`.
+        progress: optional ``progress(iterable, desc=, total=)`` wrapper (the CLI passes tqdm).
+
+    Returns:
+        a :class:`~seqplanes.types.Scene`: ``world_from_cam [n, 4, 4]`` (world = camera 0), the pairs (with
+        refined poses where refinement was accepted), the plane tracks with meshes and colours, per-stage
+        ``timings`` (seconds) and ``info`` (options, track / refinement / adjustment statistics).
+
+    Memory: a frame's image is dropped once its planes and outline summary are computed; encodings (and
+    FramePlanes when ``keep_frame_planes`` is off) are kept only as long as a later pair needs them, so memory
+    grows with ``n`` only by the per-frame summaries (and the FramePlanes when kept).
+    """
+    options = options or ReconstructOptions()
+    progress = progress or _identity_progress
+    n = len(frames)
+    if n == 0:
+        raise InputError("there are no frames to reconstruct; give a folder with at least one image")
+    K = np.asarray(frames.K, dtype=np.float64)
+    offsets = (1, *options.extra_pairs)
+    window = max(offsets)
+    timings: dict[str, float] = defaultdict(float)
+    t_start = time.perf_counter()
+
+    summaries: list[FrameSummary] = []
+    kept_planes: list[FramePlanes] = []
+    recent: dict[int, tuple[FramePlanes, object]] = {}  # the last `window` frames: planes and encoding
+    pairs: list[PairPrediction] = []
+    refine_log = []
+    for i in progress(range(n), desc="frames", total=n):
+        t0 = time.perf_counter()
+        image = frames.images[i]
+        t1 = time.perf_counter()
+        planes, enc = predictor.encode(i, image, K)
+        t2 = time.perf_counter()
+        summaries.append(summarize_frame(planes, image, options.simplify_px, options.min_outline_px))
+        del image  # the only reference: the image is released here
+        t3 = time.perf_counter()
+        timings["read"] += t1 - t0
+        timings["encode"] += t2 - t1
+        timings["summarize"] += t3 - t2
+        for k in offsets:
+            j = i - k
+            if j < 0:
+                continue
+            planes_j, enc_j = recent[j]
+            t4 = time.perf_counter()
+            pair = predictor.pair(j, enc_j, i, enc, planes_j, planes)
+            t5 = time.perf_counter()
+            timings["pair"] += t5 - t4
+            if options.refine_poses:
+                r = refine_pair_pose(pair, planes_j, planes, sigma_angle_deg=options.refine_sigma_angle_deg,
+                                     sigma_offset=options.refine_sigma_offset_m)
+                if r.accepted:
+                    pair = PairPrediction(pair.a, pair.b, r.cam_a_from_cam_b, pair.matches, pair.match_scores)
+                refine_log.append({"a": j, "b": i, "accepted": r.accepted, "reason": r.reason,
+                                   "residual_before": r.residual_before, "residual_after": r.residual_after,
+                                   "inliers": r.num_inliers})
+                timings["refine"] += time.perf_counter() - t5
+            pairs.append(pair)
+        recent[i] = (planes, enc)
+        recent.pop(i - window, None)  # frame i - window is paired with nothing after i
+        if options.keep_frame_planes:
+            kept_planes.append(planes)
+        del planes, enc
+    recent.clear()
+    pairs.sort(key=lambda p: (p.a, p.b))
+
+    t0 = time.perf_counter()
+    world_from_cam = chain_poses(pairs, n)
+    t1 = time.perf_counter()
+    tracks, track_stats = build_tracks([s.num_planes for s in summaries], pairs)
+    merge_kw = dict(max_angle_deg=options.merge_max_angle_deg, max_offset=options.merge_max_offset_m,
+                    split_outliers=options.split_outliers)
+    merged = merge_track_planes(tracks, summaries, world_from_cam, **merge_kw)
+    t2 = time.perf_counter()
+    timings["chain"] += t1 - t0
+    timings["tracks"] += t2 - t1
+    reassoc_info = None
+    if options.reassociate:
+        merged, reassoc_info = reassociate_tracks(
+            merged, summaries, world_from_cam, options.reassociate_max_angle_deg, options.reassociate_max_offset_m,
+            options.reassociate_min_overlap, options.max_depth_m, options.merge_max_angle_deg,
+            options.merge_max_offset_m,
+        )
+        timings["reassociate"] += time.perf_counter() - t2
+        t2 = time.perf_counter()
+    adjust_info = None
+    if options.global_adjust:
+        world_from_cam, adjust_info = _adjust(world_from_cam, merged, summaries, pairs, options)
+        merged = merge_track_planes([obs for obs, _, _ in merged], summaries, world_from_cam, **merge_kw)
+        timings["adjust"] += time.perf_counter() - t2
+    t3 = time.perf_counter()
+    plane_tracks = track_extents(merged, summaries, world_from_cam, options.max_depth_m, options.simplify_m,
+                                 progress)
+    timings["extents"] += time.perf_counter() - t3
+    timings["total"] = time.perf_counter() - t_start
+
+    info = {
+        "options": {k: v for k, v in asdict(options).items() if k != "extra"} | dict(options.extra),
+        "predictor": type(predictor).__name__,
+        "num_pairs": len(pairs),
+        "tracks": track_stats | {"from_matches": len(tracks), "final": len(merged)}
+        | ({"reassociated": reassoc_info["joined"]} if reassoc_info else {}),
+        "intrinsics_source": frames.intrinsics_source,
+    }
+    if options.refine_poses:
+        info["refine"] = {"accepted": sum(r["accepted"] for r in refine_log), "pairs": refine_log}
+    if adjust_info is not None:
+        info["adjust"] = adjust_info
+    return Scene(
+        K=K,
+        width=int(frames.width),
+        height=int(frames.height),
+        names=tuple(frames.names),
+        world_from_cam=world_from_cam,
+        pairs=tuple(pairs),
+        tracks=tuple(plane_tracks),
+        frame_planes=tuple(kept_planes),
+        gt_world_from_cam=frames.gt_world_from_cam,
+        timings=dict(timings),
+        info=info,
+    )
