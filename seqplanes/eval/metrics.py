@@ -84,6 +84,40 @@ class FrameGT:
         return g.plane_to_param(self.normals, self.offsets)
 
 
+def planar_depth_map(segmentation: np.ndarray, params: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Per-pixel planar depth ``[H, W]`` of the plane each pixel is labelled with (``p = n / d`` ``[P, 3]``);
+    0 off planes and where the ray misses its plane."""
+    seg = np.asarray(segmentation)
+    H, W = seg.shape
+    depth = np.zeros((H, W))
+    on = seg >= 0
+    if on.any():
+        rays = g.pixel_rays(K, H, W)[on]
+        dots = np.einsum("mc,mc->m", rays, np.asarray(params, np.float64).reshape(-1, 3)[seg[on]])
+        depth[on] = np.where(dots > 1e-12, 1.0 / np.maximum(dots, 1e-12), 0.0)
+    return depth
+
+
+def resample_planes(planes: FramePlanes, K: np.ndarray, height: int, width: int) -> FramePlanes:
+    """``planes`` at another resolution: nearest-neighbour labels (pixel centres), planar depth recomputed from the
+    plane parameters with ``K`` of the new resolution. Returned unchanged when the size already matches."""
+    h, w = planes.segmentation.shape
+    if (h, w) == (height, width):
+        return planes
+    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
+    seg = np.asarray(planes.segmentation)[rows][:, cols].astype(np.int32)
+    return FramePlanes(
+        segmentation=seg,
+        normals=planes.normals,
+        offsets=planes.offsets,
+        scores=planes.scores,
+        depth=planar_depth_map(seg, planes.params, K).astype(np.float32),
+        K=np.asarray(K, np.float64).copy(),
+        query_index=planes.query_index,
+    )
+
+
 # --------------------------------------------------------------------------------------------------
 # Relative pose
 # --------------------------------------------------------------------------------------------------

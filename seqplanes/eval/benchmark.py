@@ -1,0 +1,432 @@
+"""Runs a Predictor (and optionally the COLMAP two-view peer) over evaluation pairs and accumulates every metric of
+``eval.metrics`` into the JSON summary ``seqplanes evaluate`` writes and prints.
+
+Pairs come from the synthetic pair dataset (a held-out seed) or from sequence folders on disk (``pairs.json`` or
+adjacent frames). Frame ``2 i`` / ``2 i + 1`` are the two views of pair ``i`` as far as the predictor is concerned.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from seqplanes import geometry as g
+from seqplanes.errors import InputError
+from seqplanes.eval import metrics as em
+from seqplanes.types import FramePlanes, PairPrediction
+
+Progress = Callable[..., Iterable]
+
+
+def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
+    return iterable
+
+
+# --------------------------------------------------------------------------------------------------
+# Evaluation pairs
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EvalPair:
+    """Two views with their ground truth, as the benchmark consumes them (numpy, float64 geometry)."""
+
+    name: str
+    image_a: np.ndarray  # [H, W, 3] uint8
+    image_b: np.ndarray
+    K_a: np.ndarray  # [3, 3]
+    K_b: np.ndarray
+    gt_a: em.FrameGT
+    gt_b: em.FrameGT
+    cam_a_from_cam_b: np.ndarray  # [4, 4] ground truth
+    corr: np.ndarray  # [C, 2] corresponding GT plane indices (m_a, m_b)
+    overlap: float = float("nan")
+
+
+def _to_numpy(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def frame_gt_from_sample(frame: dict) -> tuple[em.FrameGT, np.ndarray, np.ndarray, np.ndarray]:
+    """``(FrameGT, image [H, W, 3] uint8, K, instance_to_plane [M_inst])`` from a dataset frame sample.
+
+    Only ``labels == 1`` instances are planes; ``instance_to_plane`` maps instance indices to GT plane indices
+    (-1 for the non-plane instance), so the sample's ``corr`` can be re-indexed.
+    """
+    image = _to_numpy(frame["image"]).astype(np.float32)
+    if image.ndim != 3 or image.shape[0] != 3:
+        raise ValueError(f"frame image must be [3, H, W], got {image.shape}")
+    image = np.clip(np.rint(image.transpose(1, 2, 0) * 255.0), 0, 255).astype(np.uint8)
+    H, W = image.shape[:2]
+    masks = _to_numpy(frame["masks"]).astype(bool)
+    labels = _to_numpy(frame["labels"]).astype(np.int64)
+    params = _to_numpy(frame["params"]).astype(np.float64)
+    if masks.shape[1:] != (H, W) or len(labels) != len(masks) or params.shape != (len(masks), 3):
+        raise ValueError(f"frame masks {masks.shape}, labels {labels.shape}, params {params.shape} do not fit {H}x{W}")
+    is_plane = labels == 1
+    instance_to_plane = np.full(len(labels), -1, dtype=np.int64)
+    instance_to_plane[is_plane] = np.arange(int(is_plane.sum()))
+    seg = np.full((H, W), -1, dtype=np.int64)
+    for inst in np.flatnonzero(is_plane):
+        seg[masks[inst]] = instance_to_plane[inst]
+    normals, offsets = g.param_to_plane(params[is_plane])
+    K = _to_numpy(frame["K"]).astype(np.float64)
+    depth = _to_numpy(frame["depth"]).astype(np.float64)
+    return em.FrameGT(seg, normals.reshape(-1, 3), offsets.reshape(-1), depth, K), image, K, instance_to_plane
+
+
+def pair_from_sample(sample: dict, name: str) -> EvalPair:
+    """An :class:`EvalPair` from a pair sample of the dataset (docs/architecture.md)."""
+    gt_a, img_a, K_a, map_a = frame_gt_from_sample(sample["a"])
+    gt_b, img_b, K_b, map_b = frame_gt_from_sample(sample["b"])
+    corr = _to_numpy(sample["corr"]).astype(np.int64).reshape(-1, 2)
+    corr = np.stack([map_a[corr[:, 0]], map_b[corr[:, 1]]], 1) if len(corr) else corr
+    corr = corr[(corr >= 0).all(1)]  # correspondences of planes only
+    overlap = float(_to_numpy(sample.get("overlap", float("nan"))))
+    T = _to_numpy(sample["cam_a_from_cam_b"]).astype(np.float64)
+    return EvalPair(name, img_a, img_b, K_a, K_b, gt_a, gt_b, T, corr, overlap)
+
+
+class SynthPairs(Sequence):
+    """Held-out synthetic pairs ``0 .. n-1`` of ``SynthPairDataset`` at ``seed``, converted on access."""
+
+    def __init__(self, seed: int, num_pairs: int, size: tuple[int, int], mode: str = "sparse", **dataset_options):
+        from seqplanes.synth.dataset import SynthPairDataset
+
+        if num_pairs <= 0:
+            raise InputError(f"--pairs must be positive, got {num_pairs}")
+        self.seed, self.mode, self.size = int(seed), mode, tuple(size)
+        self.dataset = SynthPairDataset(seed=seed, length=num_pairs, size=size, mode=mode, **dataset_options)
+        self._n = int(num_pairs)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> EvalPair:
+        if not 0 <= i < self._n:
+            raise IndexError(i)
+        return pair_from_sample(self.dataset[i], f"synth-{self.seed}-{i:05d}")
+
+
+# --- sequence folders ------------------------------------------------------------------------------
+
+
+def _sequence_dirs(root: Path) -> list[Path]:
+    if (root / "cameras.json").is_file():
+        return [root]
+    dirs = sorted(p for p in root.iterdir() if p.is_dir() and (p / "cameras.json").is_file()) if root.is_dir() else []
+    if not dirs:
+        raise InputError(
+            f"{root} is neither a sequence folder (cameras.json, rgb/, planes/, depth/, planes.json) nor a folder of "
+            "them; make one with `seqplanes synth -o DIR ...`"
+        )
+    return dirs
+
+
+def _pairs_of(seq: Path, n: int) -> list[tuple[int, int]]:
+    """(a, b) frame indices from ``pairs.json`` (its ``a``/``b`` entries, or frame names), else adjacent frames."""
+    path = seq / "pairs.json"
+    if not path.is_file():
+        return [(i, i + 1) for i in range(n - 1)]
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path} is not valid JSON ({e}); regenerate it with `seqplanes synth`") from e
+    entries = data.get("pairs", data) if isinstance(data, dict) else data
+    out = []
+    for e in entries:
+        try:
+            a, b = int(e["a"]), int(e["b"])
+        except (KeyError, TypeError, ValueError):
+            raise InputError(f"{path}: each pair needs integer 'a' and 'b' frame indices, got {e!r}") from None
+        if not (0 <= a < n and 0 <= b < n and a != b):
+            raise InputError(f"{path}: pair ({a}, {b}) is outside the {n} frames of {seq}")
+        out.append((a, b))
+    return out
+
+
+class _SequenceGT:
+    """Ground truth of one sequence folder: frames, plane-id maps, world planes, depth maps."""
+
+    def __init__(self, seq: Path, min_area: int):
+        from seqplanes.io.frames import read_frames
+
+        frames = read_frames(seq)
+        planes_json = seq / "planes.json"
+        depth_dir = seq / "depth"
+        if frames.gt_plane_ids is None or frames.gt_world_from_cam is None or not planes_json.is_file():
+            raise InputError(
+                f"{seq} lacks the ground truth evaluation needs (planes/*.png, planes.json, world_from_cam in "
+                "cameras.json); generate it with `seqplanes synth`"
+            )
+        if not depth_dir.is_dir():
+            raise InputError(f"{seq} has no depth/ folder (16-bit PNG, mm); generate it with `seqplanes synth`")
+        self.frames = frames
+        self.planes = {
+            int(p["id"]): (np.asarray(p["normal"], np.float64), float(p["offset"]))
+            for p in json.loads(planes_json.read_text())["planes"]
+        }
+        self.depth_paths = [depth_dir / (Path(nm).stem + ".png") for nm in frames.names]
+        self.min_area = int(min_area)
+
+    def frame(self, i: int) -> tuple[em.FrameGT, np.ndarray, np.ndarray]:
+        """``(FrameGT, GT plane ids [M], image)`` of frame ``i``; planes ordered by decreasing area."""
+        from PIL import Image
+
+        ids_map = np.asarray(self.frames.gt_plane_ids[i]).astype(np.int64)
+        ids, counts = np.unique(ids_map[ids_map > 0], return_counts=True)
+        keep = counts >= self.min_area
+        ids, counts = ids[keep], counts[keep]
+        missing = [int(v) for v in ids if int(v) not in self.planes]
+        if missing:
+            raise InputError(f"frame {self.frames.names[i]}: plane ids {missing[:5]} are missing from planes.json")
+        ids = ids[np.lexsort((ids, -counts))]
+        lut = np.full(int(ids_map.max()) + 1, -1, dtype=np.int64)
+        lut[ids] = np.arange(len(ids))
+        seg = lut[ids_map]
+        world_n = np.array([self.planes[int(v)][0] for v in ids]).reshape(-1, 3)
+        world_d = np.array([self.planes[int(v)][1] for v in ids])
+        normals, offsets = g.transform_plane(g.invert(self.frames.gt_world_from_cam[i]), world_n, world_d)
+        path = self.depth_paths[i]
+        if not path.is_file():
+            raise InputError(f"{path} is missing; every frame needs a depth map for evaluation")
+        depth = np.asarray(Image.open(path)).astype(np.float64) / 1000.0
+        if depth.shape != seg.shape:
+            raise InputError(
+                f"{path} is {depth.shape[1]}x{depth.shape[0]} but the frames are {seg.shape[1]}x{seg.shape[0]}"
+            )
+        gt = em.FrameGT(seg, normals.reshape(-1, 3), offsets.reshape(-1), depth, self.frames.K.copy())
+        return gt, ids, np.asarray(self.frames.images[i])
+
+
+class FolderPairs(Sequence):
+    """Pairs of sequence folders (``DIR`` itself or its sub-folders): ``pairs.json`` pairs, else adjacent frames."""
+
+    def __init__(self, root: str | Path, min_area: int = 1, max_pairs: int | None = None):
+        root = Path(root)
+        if not root.exists():
+            raise InputError(f"--data {root} does not exist")
+        self._seqs: list[_SequenceGT] = []
+        self._index: list[tuple[int, int, int]] = []
+        for seq in _sequence_dirs(root):
+            gt = _SequenceGT(seq, min_area)
+            s = len(self._seqs)
+            self._seqs.append(gt)
+            self._index += [(s, a, b) for a, b in _pairs_of(seq, len(gt.frames))]
+        if max_pairs is not None:
+            self._index = self._index[: int(max_pairs)]
+        if not self._index:
+            raise InputError(f"{root} holds no frame pairs (sequences need at least 2 frames)")
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __getitem__(self, i: int) -> EvalPair:
+        s, a, b = self._index[i]
+        seq = self._seqs[s]
+        gt_a, ids_a, img_a = seq.frame(a)
+        gt_b, ids_b, img_b = seq.frame(b)
+        _, ka, kb = np.intersect1d(ids_a, ids_b, return_indices=True)
+        corr = np.stack([ka, kb], 1).astype(np.int64).reshape(-1, 2)
+        T = g.relative_pose(seq.frames.gt_world_from_cam[a], seq.frames.gt_world_from_cam[b])
+        root = seq.frames.root or "seq"
+        name = f"{Path(root).name}:{seq.frames.names[a]}-{seq.frames.names[b]}"
+        return EvalPair(name, img_a, img_b, gt_a.K, gt_b.K, gt_a, gt_b, T, corr)
+
+
+# --------------------------------------------------------------------------------------------------
+# The ground truth as a predictor (checks the benchmark: every metric must come out perfect)
+# --------------------------------------------------------------------------------------------------
+
+
+def planes_from_gt(gt: em.FrameGT) -> FramePlanes:
+    """The ground truth of a frame as ``FramePlanes`` (score 1, planar depth from the plane parameters)."""
+    H, W = gt.segmentation.shape
+    return FramePlanes(
+        segmentation=gt.segmentation.astype(np.int32),
+        normals=gt.normals.copy(),
+        offsets=gt.offsets.copy(),
+        scores=np.ones(gt.num_planes),
+        depth=em.planar_depth_map(gt.segmentation, gt.params, gt.K).astype(np.float32),
+        K=gt.K.copy(),
+        query_index=np.arange(gt.num_planes),
+    )
+
+
+class GroundTruthPredictor:
+    """``Predictor`` answering from the pairs' ground truth: frame ``2 i`` / ``2 i + 1`` is view a / b of pair
+    ``i``; exact planes, the true pose and the true correspondences. Keeps the last pair it loaded."""
+
+    def __init__(self, pairs: Sequence[EvalPair]):
+        self.pairs = pairs
+        self._cached: tuple[int, EvalPair] | None = None
+
+    def _pair(self, i: int) -> EvalPair:
+        if self._cached is None or self._cached[0] != i:
+            self._cached = (i, self.pairs[i])
+        return self._cached[1]
+
+    def encode(self, index: int, image: np.ndarray, K: np.ndarray) -> tuple[FramePlanes, object]:
+        p = self._pair(index // 2)
+        return planes_from_gt(p.gt_a if index % 2 == 0 else p.gt_b), index
+
+    def pair(self, a: int, enc_a: object, b: int, enc_b: object, planes_a: FramePlanes,
+             planes_b: FramePlanes) -> PairPrediction:
+        if (a // 2, a % 2, b) != (b // 2, 0, a + 1):
+            raise ValueError(f"GroundTruthPredictor pairs frames 2i and 2i+1, got ({a}, {b})")
+        p = self._pair(a // 2)
+        return PairPrediction(a, b, p.cam_a_from_cam_b.copy(), p.corr.copy(), np.ones(len(p.corr)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Accumulating the metrics
+# --------------------------------------------------------------------------------------------------
+
+
+class Accumulator:
+    """Collects per-pair results; :meth:`summary` turns them into the JSON layout of ``seqplanes evaluate``."""
+
+    def __init__(self, with_colmap: bool = False):
+        self.with_colmap = with_colmap
+        self.t_err: list[float] = []
+        self.r_err: list[float] = []
+        self.detections: list[em.PairDetections] = []
+        self.corr = np.zeros(3, dtype=np.int64)  # correct, predicted, ground truth
+        self.seg: list[tuple[float, float, float]] = []
+        self.recall = em.RecallCounts.empty()
+        self.param_err: list[tuple[float, float]] = []
+        self.colmap_r_err: list[float] = []
+        self.colmap_t_dir_err: list[float] = []
+        self.per_pair: list[dict] = []
+        self.predictor_seconds = 0.0
+        self.colmap_seconds = 0.0
+
+    def add(self, pair: EvalPair, planes_a: FramePlanes, planes_b: FramePlanes, pred: PairPrediction,
+            colmap=None) -> dict:
+        """Score one pair (``planes_*`` at the GT resolution, ``colmap`` a ``TwoViewPose`` or None)."""
+        t_err, r_err = em.relative_pose_errors(pred.cam_a_from_cam_b[None], pair.cam_a_from_cam_b[None])
+        self.t_err.append(float(t_err[0]))
+        self.r_err.append(float(r_err[0]))
+        gt_a, gt_b = pair.gt_a, pair.gt_b
+        iou_a = em.mask_iou(planes_a.segmentation, planes_a.num_planes, gt_a.segmentation, gt_a.num_planes)
+        iou_b = em.mask_iou(planes_b.segmentation, planes_b.num_planes, gt_b.segmentation, gt_b.num_planes)
+        counts = em.correspondence_counts(pred.matches, iou_a, iou_b, pair.corr)
+        self.corr += np.array(counts)
+        pm = em.merge_two_views(planes_a.normals, planes_a.offsets, planes_b.normals, planes_b.offsets,
+                                pred.cam_a_from_cam_b, pred.matches, planes_a.scores, planes_b.scores)
+        gm = em.merge_two_views(gt_a.normals, gt_a.offsets, gt_b.normals, gt_b.offsets, pair.cam_a_from_cam_b,
+                                pair.corr)
+        self.detections.append(em.ap_detections(pm, gm, em.merged_mask_iou(pm, gm, iou_a, iou_b)))
+        for planes, gt in ((planes_a, gt_a), (planes_b, gt_b)):
+            s = em.segmentation_scores(planes.segmentation, gt.segmentation)
+            if s is not None:
+                self.seg.append(s)
+            self.recall.add_frame(planes, gt)
+            e = em.best_match_plane_errors(planes.params, gt.params)
+            if e is not None:
+                self.param_err.append(e)
+        record = {
+            "name": pair.name, "overlap": None if np.isnan(pair.overlap) else round(pair.overlap, 4),
+            "t_err_m": round(float(t_err[0]), 5), "r_err_deg": round(float(r_err[0]), 4),
+            "matches": counts[1], "correct_matches": counts[0], "gt_matches": counts[2],
+        }
+        if self.with_colmap:
+            if colmap is not None and colmap.success:
+                gt_T = pair.cam_a_from_cam_b
+                re = float(g.rotation_error_deg(colmap.cam_a_from_cam_b[:3, :3], gt_T[:3, :3]))
+                t_gt = gt_T[:3, 3] / max(np.linalg.norm(gt_T[:3, 3]), 1e-12)
+                td = float(np.degrees(np.arccos(np.clip(colmap.cam_a_from_cam_b[:3, 3] @ t_gt, -1.0, 1.0))))
+            else:
+                re, td = float("inf"), float("inf")
+            self.colmap_r_err.append(re)
+            self.colmap_t_dir_err.append(td)
+            record["colmap_r_err_deg"] = round(re, 4) if np.isfinite(re) else None
+            record["colmap_inliers"] = 0 if colmap is None else int(colmap.num_inliers)
+        self.per_pair.append(record)
+        return record
+
+    def summary(self, config: dict | None = None, per_pair: bool = True) -> dict:
+        """The evaluation JSON: shares and recalls as fractions in [0, 1], AP in percent (the paper's units)."""
+        n = len(self.t_err)
+        if n == 0:
+            raise ValueError("no pairs were evaluated")
+        seg = np.array(self.seg).reshape(-1, 3)
+        par = np.array(self.param_err).reshape(-1, 2)
+        out = {
+            "pairs": n,
+            "pose": {
+                "translation": em.translation_stats(np.array(self.t_err)),
+                "rotation": em.rotation_stats(np.array(self.r_err)),
+            },
+            "ap": em.plane_ap(self.detections),
+            "correspondence": {
+                **em.correspondence_scores(*(int(v) for v in self.corr)),
+                "predicted": int(self.corr[1]), "ground_truth": int(self.corr[2]),
+            },
+            "segmentation": {
+                "vi": float(seg[:, 0].mean()) if len(seg) else float("nan"),
+                "ri": float(seg[:, 1].mean()) if len(seg) else float("nan"),
+                "sc": float(seg[:, 2].mean()) if len(seg) else float("nan"),
+                "frames": int(len(seg)),
+            },
+            "recall": self.recall.curves(),
+            "plane_params": {
+                "normal_error_deg": float(par[:, 0].mean()) if len(par) else float("nan"),
+                "offset_error_mm": float(par[:, 1].mean()) if len(par) else float("nan"),
+                "frames": int(len(par)),
+            },
+            "colmap": None,
+            "timing": {"predictor_s_per_pair": self.predictor_seconds / n},
+        }
+        if self.with_colmap:
+            r = np.array(self.colmap_r_err)
+            failures = int((~np.isfinite(r)).sum())
+            td = np.array(self.colmap_t_dir_err)
+            out["colmap"] = {
+                "rotation": em.rotation_stats(r),
+                "failures": failures,
+                "failure_rate": failures / n,
+                "translation_direction_median_deg": float(np.median(np.where(np.isfinite(td), td, 180.0))),
+                "note": "failed pairs count as 180 deg in median/mean and miss every threshold",
+            }
+            out["timing"]["colmap_s_per_pair"] = self.colmap_seconds / n
+        if config is not None:
+            out["config"] = config
+        if per_pair:
+            out["per_pair"] = self.per_pair
+        return out
+
+
+def evaluate_pairs(
+    predictor,
+    pairs: Sequence[EvalPair],
+    colmap=None,
+    progress: Progress = _identity_progress,
+) -> Accumulator:
+    """Run ``predictor`` (and the ``colmap`` two-view estimator, if given) over ``pairs``; return the accumulator.
+
+    Predictions at another resolution than the ground truth are resampled to it (nearest-neighbour labels, planar
+    depth recomputed from the plane parameters with the GT ``K``).
+    """
+    acc = Accumulator(with_colmap=colmap is not None)
+    for i in progress(range(len(pairs)), desc="evaluate", total=len(pairs)):
+        pair = pairs[i]
+        t0 = time.perf_counter()
+        planes_a, enc_a = predictor.encode(2 * i, pair.image_a, pair.K_a)
+        planes_b, enc_b = predictor.encode(2 * i + 1, pair.image_b, pair.K_b)
+        pred = predictor.pair(2 * i, enc_a, 2 * i + 1, enc_b, planes_a, planes_b)
+        acc.predictor_seconds += time.perf_counter() - t0
+        planes_a = em.resample_planes(planes_a, pair.gt_a.K, *pair.gt_a.segmentation.shape)
+        planes_b = em.resample_planes(planes_b, pair.gt_b.K, *pair.gt_b.segmentation.shape)
+        two_view = None
+        if colmap is not None:
+            t0 = time.perf_counter()
+            two_view = colmap.estimate(pair.image_a, pair.image_b, pair.K_a, pair.K_b)
+            acc.colmap_seconds += time.perf_counter() - t0
+        acc.add(pair, planes_a, planes_b, pred, two_view)
+    return acc
