@@ -10,10 +10,12 @@ storage serialised by ``torch.save``, which we reload with ``torch.load(weights_
 
 from __future__ import annotations
 
+import _compat_pickle
 import collections
 import io
 import os
 import pickle
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +63,9 @@ def _load_storage_from_bytes(data: bytes):
     if not isinstance(data, (bytes, bytearray)):
         raise UnsafePickleError(f"a torch storage must be given as bytes, got {type(data).__name__}")
     try:
-        return torch.load(io.BytesIO(bytes(data)), weights_only=True, map_location="cpu")
+        with warnings.catch_warnings():  # torch warns about legacy TypedStorage and old protocols on every load
+            warnings.simplefilter("ignore", UserWarning)
+            return torch.load(io.BytesIO(bytes(data)), weights_only=True, map_location="cpu")
     except pickle.UnpicklingError as e:
         raise UnsafePickleError(f"a torch storage inside the pickle was refused by torch's weights-only loader: {e}") \
             from None
@@ -76,8 +80,10 @@ def _rebuild_tensor(storage, storage_offset, size, stride, requires_grad=False, 
         raise UnsafePickleError(f"a tensor must be rebuilt from a torch storage, got {type(storage).__name__}")
     if backward_hooks:
         raise UnsafePickleError("a pickled tensor carries backward hooks; refusing to restore them")
-    dtype = storage.dtype if isinstance(storage, torch.TypedStorage) else torch.uint8
-    untyped = storage._untyped_storage if isinstance(storage, torch.TypedStorage) else storage
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # TypedStorage deprecation
+        dtype = storage.dtype if isinstance(storage, torch.TypedStorage) else torch.uint8
+        untyped = storage._untyped_storage if isinstance(storage, torch.TypedStorage) else storage
     return torch.empty((0,), dtype=dtype).set_(untyped, int(storage_offset), tuple(size), tuple(stride))
 
 
@@ -138,6 +144,10 @@ class RestrictedUnpickler(pickle.Unpickler):
             RestrictedUnpickler._ALLOWED = _allowed()
 
     def find_class(self, module: str, name: str):
+        # Python 2 names (protocol <= 2 pickles written with fix_imports), as pickle's own find_class maps them
+        if (module, name) in _compat_pickle.NAME_MAPPING:
+            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
         obj = self._ALLOWED.get((module, name))
         if obj is None:
             raise UnsafePickleError(
