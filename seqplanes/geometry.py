@@ -595,3 +595,40 @@ def frustum_corners(K: np.ndarray, width: int, height: int, depth: float) -> np.
     uv = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
     pix = np.concatenate([uv, np.ones((4, 1))], axis=1)
     return (pix @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T) * float(depth)
+
+
+# --------------------------------------------------------------------------------------------------
+# View overlap from depth maps
+# --------------------------------------------------------------------------------------------------
+
+
+def covisible_fraction(depth_src: np.ndarray, depth_dst: np.ndarray, K: np.ndarray, dst_from_src: np.ndarray,
+                       tol: float = 0.05) -> float:
+    """Share of the valid pixels of ``depth_src [H, W]`` whose 3D point projects inside ``depth_dst [H', W']``
+    (same ``K``) and agrees with the depth seen there (nearest pixel) within ``tol`` metres."""
+    depth_src = np.asarray(depth_src)
+    depth_dst = np.asarray(depth_dst)
+    if depth_src.ndim != 2 or depth_dst.ndim != 2:
+        raise ValueError(f"depth maps must be [H, W], got {depth_src.shape} and {depth_dst.shape}")
+    valid = depth_src > 0
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        return 0.0
+    X = depth_to_points(depth_src, K)[valid]
+    uv, z = project_points(K, transform_points(dst_from_src, X))
+    H, W = depth_dst.shape
+    with np.errstate(invalid="ignore"):
+        inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    iu = np.floor(uv[inside, 0]).astype(np.int64)
+    iv = np.floor(uv[inside, 1]).astype(np.int64)
+    seen = depth_dst[iv, iu]
+    ok = (seen > 0) & (np.abs(seen - z[inside]) < tol)
+    return float(np.count_nonzero(ok)) / n_valid
+
+
+def pair_overlap(depth_a: np.ndarray, depth_b: np.ndarray, K: np.ndarray, a_from_b: np.ndarray,
+                 tol: float = 0.05) -> float:
+    """Overlap of two views: the mean over both directions of :func:`covisible_fraction` (5 cm depth test)."""
+    a_from_b = np.asarray(a_from_b, dtype=np.float64)
+    return 0.5 * (covisible_fraction(depth_a, depth_b, K, invert(a_from_b), tol)
+                  + covisible_fraction(depth_b, depth_a, K, a_from_b, tol))

@@ -1,0 +1,245 @@
+"""Ray-cast rendering of a generated room with open3d: colour, z-depth, global plane ids and per-frame planes.
+
+One ``RaycastingScene`` geometry per surface, so a hit's geometry id is the surface index and its plane id.
+Shading is Lambertian from the room's point lights (with shadow rays) plus ambient, then a camera model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from seqplanes.geometry import invert, transform_plane
+from seqplanes.synth.materials import Texture, build_texture, sample_texture
+from seqplanes.synth.scenes import Room
+
+INVALID = o3d.t.geometry.RaycastingScene.INVALID_ID
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    """One rendered view with its exact ground truth (all in the camera frame of this view unless named)."""
+
+    image: np.ndarray  # [H, W, 3] uint8 sRGB
+    depth: np.ndarray  # [H, W] float32 z-depth in metres, 0 = no hit
+    plane_ids: np.ndarray  # [H, W] uint16 global plane id, 0 = non-plane or no hit
+    K: np.ndarray  # [3, 3]
+    world_from_cam: np.ndarray  # [4, 4]
+    ids: np.ndarray  # [P] int64 visible plane ids, ascending
+    areas: np.ndarray  # [P] int64 pixel count of each visible plane
+    normals: np.ndarray  # [P, 3] camera-frame unit normals (pointing away from the camera)
+    offsets: np.ndarray  # [P] camera-frame distances d > 0 (n . X = d)
+
+    @property
+    def params(self) -> np.ndarray:
+        """``p = n / d`` ``[P, 3]`` of the visible planes."""
+        return self.normals / self.offsets[:, None]
+
+
+class RoomRenderer:
+    """Renders views of one room. Textures are built lazily (first time a surface is seen) and cached.
+
+    ``texel`` is the finest texture detail in metres (match it to the pixel footprint: ~1 cm at 640x480,
+    ~2.5 cm at 256x192); ``nthreads`` is passed to open3d (0 = all cores).
+    """
+
+    def __init__(self, room: Room, texel: float = 0.01, nthreads: int = 0):
+        self.room = room
+        self.texel = float(texel)
+        self.nthreads = int(nthreads)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        for k, s in enumerate(room.surfaces):
+            gid = self.scene.add_triangles(o3d.core.Tensor(s.vertices.astype(np.float32)),
+                                           o3d.core.Tensor(s.triangles.astype(np.uint32)))
+            if gid != k:  # pragma: no cover - open3d numbers geometries 0, 1, 2, ... in order
+                raise RuntimeError(f"open3d gave geometry id {gid} to surface {k}")
+        self.plane_id_of = np.array([s.plane_id for s in room.surfaces] + [0], np.uint16)  # last entry: no hit
+        self.world_normals = np.array([s.normal for s in room.surfaces], np.float64)
+        self._textures: dict[int, Texture] = {}
+        lo, hi = room.floor_polygon.min(axis=0), room.floor_polygon.max(axis=0)
+        zs = (0.0, room.height)
+        self._room_box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in zs])
+        planes = [s for s in room.surfaces if s.is_plane]
+        self._plane_normals = np.zeros((int(self.plane_id_of.max()) + 1, 3))
+        self._plane_offsets = np.zeros(int(self.plane_id_of.max()) + 1)
+        for s in planes:
+            self._plane_normals[s.plane_id] = s.normal
+            self._plane_offsets[s.plane_id] = s.offset
+
+    # ---------------------------------------------------------------------------------------------
+
+    def texture(self, k: int) -> Texture:
+        """The (cached) texture of surface ``k``, clipped to the room's bounding box."""
+        tex = self._textures.get(k)
+        if tex is None:
+            s = self.room.surfaces[k]
+            (u0, u1), (v0, v1) = s.uv_extent()
+            if s.is_plane:  # overhanging helper quads (slopes, steps) reach far outside the room: clip them
+                bu, bv = s.uv(self._room_box)
+                u0, u1 = max(u0, float(bu.min())), min(u1, float(bu.max()))
+                v0, v1 = max(v0, float(bv.min())), min(v1, float(bv.max()))
+            tex = build_texture(s.material, (u0, u1), (v0, v1), self.texel)
+            self._textures[k] = tex
+        return tex
+
+    def cast(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> dict:
+        """Raw ray cast: ``rays [H, W, 6]``, ``t_hit [H, W]`` (= z-depth, inf = miss), ``gid [H, W]`` (-1 = miss),
+        ``prim [H, W]`` triangle index, ``bary [H, W, 2]``."""
+        if width <= 0 or height <= 0:
+            raise ValueError(f"image size must be positive, got {width}x{height}")
+        cam_from_world = invert(world_from_cam)
+        rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+            o3d.core.Tensor(np.asarray(K, np.float64)), o3d.core.Tensor(cam_from_world), int(width), int(height))
+        out = self.scene.cast_rays(rays, nthreads=self.nthreads)
+        gid = out["geometry_ids"].numpy().astype(np.int64)
+        gid[gid == INVALID] = -1
+        return {"rays": rays.numpy(), "t_hit": out["t_hit"].numpy(), "gid": gid,
+                "prim": out["primitive_ids"].numpy(), "bary": out["primitive_uvs"].numpy()}
+
+    def probe(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int):
+        """Geometry only: ``(depth [H, W] float32, 0 = no hit; surface index [H, W] int64, -1 = no hit)``, the
+        cheap render used to measure view overlap and view quality."""
+        cam_from_world = invert(world_from_cam)
+        rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+            o3d.core.Tensor(np.asarray(K, np.float64)), o3d.core.Tensor(cam_from_world), int(width), int(height))
+        out = self.scene.cast_rays(rays, nthreads=self.nthreads)
+        t = out["t_hit"].numpy()
+        gid = out["geometry_ids"].numpy().astype(np.int64)
+        gid[gid == INVALID] = -1
+        return np.where(np.isfinite(t), t, 0.0).astype(np.float32), gid
+
+    def camera_planes(self, world_from_cam: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame ``(normals [P, 3], offsets [P])`` of global plane ids ``[P]`` (d > 0 convention)."""
+        ids = np.asarray(ids, np.int64)
+        return transform_plane(invert(world_from_cam), self._plane_normals[ids], self._plane_offsets[ids])
+
+    # ---------------------------------------------------------------------------------------------
+
+    def render(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+               rng: np.random.Generator | None = None, shadows: bool = True) -> RenderedFrame:
+        """Render colour and ground truth. ``rng`` drives the per-frame camera effects (exposure, white balance,
+        noise); ``None`` gives a clean image with fixed exposure."""
+        world_from_cam = np.asarray(world_from_cam, np.float64)
+        c = self.cast(world_from_cam, K, width, height)
+        t = c["t_hit"].reshape(-1)
+        gid = c["gid"].reshape(-1)
+        hit = gid >= 0
+        depth = np.where(hit, t, 0.0).astype(np.float32)
+        plane_ids = self.plane_id_of[gid]  # gid -1 indexes the trailing 0
+        rays = c["rays"].reshape(-1, 6)
+        radiance = self._shade(rays, t, gid, c["prim"].reshape(-1), c["bary"].reshape(-1, 2), K, shadows)
+        image = _camera_model(radiance.reshape(height, width, 3), rng)
+
+        ids, areas = np.unique(plane_ids[plane_ids > 0], return_counts=True)
+        normals, offsets = self.camera_planes(world_from_cam, ids)
+        return RenderedFrame(image=image, depth=depth.reshape(height, width),
+                             plane_ids=plane_ids.reshape(height, width), K=np.asarray(K, np.float64),
+                             world_from_cam=world_from_cam, ids=ids.astype(np.int64), areas=areas.astype(np.int64),
+                             normals=normals, offsets=offsets)
+
+    def _shade(self, rays, t, gid, prim, bary, K, shadows: bool) -> np.ndarray:
+        """Linear radiance ``[P, 3]`` of every ray: albedo x (ambient + sum of lit, unshadowed point lights)."""
+        n_px = len(t)
+        out = np.zeros((n_px, 3), np.float32)
+        # work on hit pixels sorted by surface, so each surface is one contiguous slice (no fancy indexing)
+        order = np.argsort(gid, kind="stable")
+        first = int(np.searchsorted(gid[order], 0))
+        order = order[first:]
+        if order.size == 0:
+            return out
+        g = gid[order]
+        d = rays[order, 3:6]
+        th = t[order]
+        X = rays[order, 0:3] + th[:, None] * d
+        dnorm = np.sqrt((d * d).sum(1))
+        f = float(K[0, 0])
+        normal = np.empty_like(X)
+        albedo = np.empty((len(order), 3), np.float32)
+        uniq, starts = np.unique(g, return_index=True)
+        ends = np.append(starts[1:], len(order))
+        for k, a, b in zip(uniq, starts, ends):
+            s = self.room.surfaces[int(k)]
+            if s.is_plane:
+                n = s.normal.astype(np.float32)
+                normal[a:b] = n
+                cos = np.abs(d[a:b] @ n) / dnorm[a:b]
+            else:  # smooth shading: barycentric blend of the vertex normals
+                tri = s.triangles[prim[order[a:b]]]
+                w1, w2 = bary[order[a:b], 0:1], bary[order[a:b], 1:2]
+                vn = s.vertex_normals.astype(np.float32)
+                n = (1 - w1 - w2) * vn[tri[:, 0]] + w1 * vn[tri[:, 1]] + w2 * vn[tri[:, 2]]
+                n /= np.maximum(np.sqrt((n * n).sum(1, keepdims=True)), 1e-12)
+                normal[a:b] = n
+                cos = np.abs((n * d[a:b]).sum(1)) / dnorm[a:b]
+            u, v = s.uv(X[a:b])
+            # metres of surface per pixel: z |d| / f, growing by 1/cos at grazing angles (capped: mips are isotropic)
+            footprint = th[a:b] * dnorm[a:b] / (f * np.maximum(cos, 0.25))
+            albedo[a:b] = sample_texture(self.texture(int(k)), u, v, footprint)
+        # face the normals towards the camera
+        flip = (normal * d).sum(1) > 0
+        normal[flip] *= -1
+        amb = self.room.ambient.astype(np.float32)
+        irr = amb[None, :] * (0.85 + 0.15 * normal[:, 2:3])  # a hint of sky-from-above in the ambient term
+        origin = X + normal * np.float32(1e-3)  # leave the surface before testing for occluders
+        for Lp, Lrgb in zip(self.room.lights.astype(np.float32), self.room.light_rgb.astype(np.float32)):
+            Lv = Lp - X
+            dist2 = np.einsum("ij,ij->i", Lv, Lv)
+            ndotl = np.einsum("ij,ij->i", normal, Lv) / np.sqrt(dist2)
+            lit = np.flatnonzero(ndotl > 0)
+            if lit.size == 0:
+                continue
+            # softened inverse-square falloff: a lamp is not a mathematical point next to the ceiling
+            e = np.zeros(len(X), np.float32)
+            e[lit] = ndotl[lit] / (dist2[lit] + np.float32(0.25))
+            if shadows:
+                sray = np.concatenate([origin[lit], Lv[lit]], axis=1)
+                occ = self.scene.test_occlusions(o3d.core.Tensor(sray), tnear=0.0, tfar=0.999,
+                                                 nthreads=self.nthreads).numpy()
+                e[lit[occ]] = 0.0
+            irr += e[:, None] * Lrgb[None, :]
+        out[order] = albedo * irr
+        return out
+
+
+def _tone_lut(n: int = 4096) -> np.ndarray:
+    """uint8 sRGB of linear values ``4 (i / (n - 1))^2``: soft shoulder above 0.8, then the sRGB curve."""
+    x = 4.0 * (np.arange(n) / (n - 1)) ** 2
+    x = np.where(x < 0.8, x, 0.8 + 0.2 * np.tanh((x - 0.8) / 0.2))
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return np.clip(np.round(srgb * 255.0), 0, 255).astype(np.uint8)
+
+
+_LUT = _tone_lut()
+
+
+def _camera_model(radiance: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+    """Exposure, white balance, vignetting, optical blur, sensor noise and sRGB encoding -> ``[H, W, 3]`` uint8."""
+    H, W, _ = radiance.shape
+    lum = radiance[::2, ::2] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    ref = float(np.percentile(lum, 80)) if lum.size else 1.0
+    if rng is None:
+        exposure, gains, vign, blur, shot, read = 0.6, np.ones(3, np.float32), 0.0, 0.0, 0.0, 0.0
+    else:
+        exposure = 0.6 * float(np.exp(rng.normal(0.0, 0.25)))
+        gains = np.exp(rng.normal(0.0, 0.05, 3)).astype(np.float32)
+        gains /= gains.mean()
+        vign = rng.uniform(0.0, 0.35)
+        blur = rng.uniform(0.0, 0.2)
+        shot, read = rng.uniform(2e-4, 3e-3), rng.uniform(1e-6, 2e-5)
+    x = radiance * (gains * np.float32(exposure / max(ref, 1e-6)))
+    if vign > 0:
+        xx = ((np.arange(W, dtype=np.float32) + 0.5 - W / 2) / (W / 2)) ** 2
+        yy = ((np.arange(H, dtype=np.float32) + 0.5 - H / 2) / (H / 2)) ** 2
+        x *= (1.0 - np.float32(vign / 2) * (yy[:, None] + xx[None, :]))[..., None]
+    if blur > 0:  # a slight optical blur also softens the one-ray-per-pixel jaggies
+        b = np.float32(blur)
+        x[:, 1:-1] = (1 - 2 * b) * x[:, 1:-1] + b * (x[:, :-2] + x[:, 2:])
+        x[1:-1] = (1 - 2 * b) * x[1:-1] + b * (x[:-2] + x[2:])
+    if rng is not None:
+        np.maximum(x, 0, out=x)
+        x += np.sqrt(x * np.float32(shot) + np.float32(read)) * rng.standard_normal(x.shape, dtype=np.float32)
+    # tone curve + sRGB through a table indexed in the square-root domain (fine steps in the shadows)
+    idx = np.sqrt(np.clip(x, 0.0, 4.0) * np.float32(0.25)) * np.float32(len(_LUT) - 1)
+    return _LUT[(idx + np.float32(0.5)).astype(np.int32)]

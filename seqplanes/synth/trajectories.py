@@ -1,0 +1,234 @@
+"""Camera paths inside a room's free space: smooth `video` paths (adjacent overlap >= 70%) and `sparse` view
+sequences whose adjacent overlaps are drawn into [10%, 50%] (mean ~25%), chosen by measured overlap.
+
+Overlap is measured on cheap depth-only renders at a probe resolution (``geometry.pair_overlap``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from seqplanes.geometry import make_pose, pair_overlap, relative_pose, rotation_angle, scale_intrinsics
+from seqplanes.synth.render import RoomRenderer
+from seqplanes.synth.scenes import Room
+
+MODES = ("video", "sparse")
+
+
+@dataclass(frozen=True)
+class TrajectoryTargets:
+    """What the paths aim at. Sparse overlaps are drawn from ``lo + (hi - lo) * Beta(a, b)`` and the candidate
+    closest to the draw (inside ``[accept_lo, accept_hi]`` on the probe render) is taken."""
+
+    video_min_overlap: float = 0.72  # at the probe resolution; adjacent frames then measure >= 70%
+    sparse_lo: float = 0.12
+    sparse_hi: float = 0.47
+    sparse_beta: tuple[float, float] = (1.6, 3.0)  # mean of the draw: 0.12 + 0.35 * 0.348 = 0.24
+    max_rotation_deg: float = 58.0  # relative rotation of adjacent sparse views (the target says <= 60)
+    height_range: tuple[float, float] = (1.0, 2.0)  # camera height above the floor
+    probe_width: int = 96  # depth-only probe renders used to measure overlap
+
+
+DEFAULT_TARGETS = TrajectoryTargets()
+
+
+def camera_pose(position: np.ndarray, yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
+    """``world_from_cam [4, 4]`` of an OpenCV camera at ``position`` looking along heading ``yaw`` (about world z,
+    0 = +x), tilted up by ``pitch`` and rolled by ``roll`` about its optical axis (radians)."""
+    f = np.array([math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), math.sin(pitch)])
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(f, right)
+    c, s = math.cos(roll), math.sin(roll)
+    x = c * right + s * down
+    y = -s * right + c * down
+    return make_pose(np.stack([x, y, f], axis=1), position)
+
+
+def _probe(K: np.ndarray, width: int, height: int, probe_width: int):
+    pw = min(probe_width, width)
+    ph = max(1, round(height * pw / width))
+    return scale_intrinsics(K, pw / width, ph / height), pw, ph
+
+
+def _view_ok(depth: np.ndarray, gid: np.ndarray, strict: bool = True) -> bool:
+    """A usable view: the room is closed (every ray hits), the camera is not staring into a surface close by,
+    and at least three surfaces cover 3% of the view each (a bare wall teaches nothing). Video steps use the
+    loose form (only not too close), so a smooth walk is never forced to jump."""
+    if not np.all(depth > 0):
+        return False
+    if not strict:
+        return float(np.mean(depth < 0.5)) < 0.5
+    if float(np.mean(depth < 0.8)) > 0.2 or float(np.median(depth)) < 1.3:
+        return False
+    counts = np.bincount(gid.ravel())
+    return int(np.count_nonzero(counts >= 0.03 * gid.size)) >= 3
+
+
+def _random_state(room: Room, rng: np.random.Generator, targets: TrajectoryTargets, tries: int = 2000):
+    lo, hi = room.floor_polygon.min(axis=0), room.floor_polygon.max(axis=0)
+    for _ in range(tries):
+        p = np.array([*rng.uniform(lo, hi), rng.uniform(*targets.height_range)])
+        if room.free(p[None])[0]:
+            # look roughly across the room (towards a random point inside), then tilt and roll a little
+            q = rng.uniform(lo, hi)
+            yaw = math.atan2(q[1] - p[1], q[0] - p[0]) + rng.normal(0, 0.6)
+            pitch = float(np.clip(rng.normal(-0.2, 0.15), -0.7, 0.25))
+            roll = float(np.clip(rng.normal(0, 0.04), -0.12, 0.12))
+            return p, yaw, pitch, roll
+    raise RuntimeError(f"room {room.seed}: no free camera position found")
+
+
+def random_view(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int,
+                rng: np.random.Generator, targets: TrajectoryTargets = DEFAULT_TARGETS, tries: int = 200):
+    """A random usable ``(world_from_cam, (position, yaw, pitch, roll))`` in free space."""
+    Kp, pw, ph = _probe(K, width, height, targets.probe_width)
+    for _ in range(tries):
+        st = _random_state(room, rng, targets)
+        T = camera_pose(*st)
+        if _view_ok(*renderer.probe(T, Kp, pw, ph)):
+            return T, st
+    raise RuntimeError(f"room {room.seed}: no usable view found")
+
+
+def video_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int, n_frames: int,
+                     rng: np.random.Generator, targets: TrajectoryTargets = DEFAULT_TARGETS) -> np.ndarray:
+    """A smooth walk ``[n, 4, 4]`` (world_from_cam): heading, tilt and walking direction drift slowly, the step
+    shrinks until the adjacent probe overlap is at least ``targets.video_min_overlap``."""
+    Kp, pw, ph = _probe(K, width, height, targets.probe_width)
+    T, (p, yaw, pitch, roll) = random_view(room, renderer, K, width, height, rng, targets)
+    poses = [T]
+    depth_prev = renderer.probe(T, Kp, pw, ph)[0]
+    move_dir = yaw + rng.normal(0, 1.0)
+    speed = rng.uniform(0.04, 0.12)
+    yaw_rate, pitch_rate = rng.normal(0, 0.03), 0.0
+    while len(poses) < n_frames:
+        accepted = False
+        scale = 1.0
+        for attempt in range(40):
+            if attempt and attempt % 8 == 0:  # blocked: turn the walk around
+                move_dir += rng.uniform(0.5 * math.pi, 1.5 * math.pi)
+            md = move_dir + rng.normal(0, 0.25)
+            yr = float(np.clip(yaw_rate + rng.normal(0, 0.015), -0.07, 0.07))
+            pr = float(np.clip(0.8 * pitch_rate + rng.normal(0, 0.01) - 0.05 * (pitch + 0.2), -0.04, 0.04))
+            step = speed * scale
+            p2 = p + np.array([math.cos(md) * step, math.sin(md) * step, rng.normal(0, 0.005)])
+            p2[2] = np.clip(p2[2], *targets.height_range)
+            y2 = yaw + yr * scale
+            pi2 = float(np.clip(pitch + pr * scale, -0.7, 0.3))
+            r2 = float(np.clip(0.9 * roll + rng.normal(0, 0.005), -0.12, 0.12))
+            if not room.free(p2[None])[0]:
+                scale = max(scale * 0.7, 0.2)
+                continue
+            T2 = camera_pose(p2, y2, pi2, r2)
+            d2 = renderer.probe(T2, Kp, pw, ph)
+            if not _view_ok(*d2, strict=False):
+                yaw_rate = -yaw_rate + rng.normal(0, 0.02)  # steer away from what blocks the view
+                scale = max(scale * 0.7, 0.2)
+                continue
+            if pair_overlap(depth_prev, d2[0], Kp, relative_pose(poses[-1], T2)) < targets.video_min_overlap:
+                scale *= 0.6
+                continue
+            p, yaw, pitch, roll, move_dir, yaw_rate, pitch_rate = p2, y2, pi2, r2, md, yr, pr
+            poses.append(T2)
+            depth_prev = d2[0]
+            accepted = True
+            break
+        if not accepted:  # cornered: turn on the spot a little (still smooth, overlap checked)
+            for _ in range(20):
+                y2 = yaw + rng.uniform(-0.08, 0.08)
+                T2 = camera_pose(p, y2, pitch, roll)
+                d2 = renderer.probe(T2, Kp, pw, ph)
+                ov = pair_overlap(depth_prev, d2[0], Kp, relative_pose(poses[-1], T2))
+                if _view_ok(*d2, strict=False) and ov >= targets.video_min_overlap:
+                    yaw, yaw_rate = y2, 0.0
+                    poses.append(T2)
+                    depth_prev = d2[0]
+                    break
+            else:
+                poses.append(poses[-1].copy())  # hold still rather than jump (overlap 100%)
+    return np.stack(poses)
+
+
+def sparse_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int, n_frames: int,
+                      rng: np.random.Generator, targets: TrajectoryTargets = DEFAULT_TARGETS) -> np.ndarray:
+    """Widely spaced views ``[n, 4, 4]``: each next view is chosen among random candidates (moves up to ~2 m,
+    turns up to ``max_rotation_deg``) as the one whose probe overlap with the previous view is closest to a
+    target drawn from ``targets.sparse_beta`` inside ``[sparse_lo, sparse_hi]``."""
+    Kp, pw, ph = _probe(K, width, height, targets.probe_width)
+    T, st = random_view(room, renderer, K, width, height, rng, targets)
+    poses = [T]
+    states = [st]
+    depth_prev = renderer.probe(T, Kp, pw, ph)[0]
+    a, b = targets.sparse_beta
+    max_rot = math.radians(targets.max_rotation_deg)
+    lo, hi = room.floor_polygon.min(axis=0), room.floor_polygon.max(axis=0)
+    while len(poses) < n_frames:
+        goal = targets.sparse_lo + (targets.sparse_hi - targets.sparse_lo) * rng.beta(a, b)
+        p, yaw, pitch, roll = states[-1]
+        best = None
+        for rnd in range(12):
+            for _ in range(8):
+                kind = rng.random()
+                if kind < 0.4:  # walk somewhere nearby and look about
+                    step = rng.uniform(0.2, 2.0)
+                    ang = rng.uniform(-math.pi, math.pi)
+                    p2 = p + np.array([math.cos(ang) * step, math.sin(ang) * step, 0.0])
+                    y2 = yaw + rng.uniform(-1, 1) * max_rot * 0.9
+                elif kind < 0.7:  # turn, with a small step
+                    step = rng.uniform(0.0, 0.6)
+                    ang = rng.uniform(-math.pi, math.pi)
+                    p2 = p + np.array([math.cos(ang) * step, math.sin(ang) * step, 0.0])
+                    y2 = yaw + rng.choice([-1, 1]) * rng.uniform(0.3, 0.95) * max_rot
+                else:  # a fresh spot of the room that looks back at what the previous view saw
+                    p2 = np.array([*rng.uniform(lo, hi), 0.0])
+                    target = p + np.array([math.cos(yaw), math.sin(yaw), 0.0]) * rng.uniform(1.0, 3.0)
+                    y2 = math.atan2(target[1] - p2[1], target[0] - p2[0]) + rng.normal(0, 0.3)
+                p2[2] = rng.uniform(*targets.height_range)
+                pi2 = float(np.clip(rng.normal(-0.2, 0.15), -0.7, 0.25))
+                r2 = float(np.clip(rng.normal(0, 0.04), -0.12, 0.12))
+                if not room.free(p2[None])[0]:
+                    continue
+                T2 = camera_pose(p2, y2, pi2, r2)
+                rel = relative_pose(poses[-1], T2)
+                if float(rotation_angle(rel[:3, :3])) > max_rot:
+                    continue
+                d2 = renderer.probe(T2, Kp, pw, ph)
+                if not _view_ok(*d2):
+                    continue
+                ov = pair_overlap(depth_prev, d2[0], Kp, rel)
+                if not targets.sparse_lo <= ov <= targets.sparse_hi:
+                    continue
+                err = abs(ov - goal)
+                if best is None or err < best[0]:
+                    best = (err, T2, (p2, y2, pi2, r2), d2[0])
+            if best is not None and (best[0] < 0.03 or rnd >= 3):
+                break
+        if best is None:  # very cramped spot: restart from a fresh random view (rare); keeps the band exact
+            if len(poses) == 1:
+                T, st = random_view(room, renderer, K, width, height, rng, targets)
+                poses, states, depth_prev = [T], [st], renderer.probe(T, Kp, pw, ph)[0]
+                continue
+            poses.pop()
+            states.pop()
+            depth_prev = renderer.probe(poses[-1], Kp, pw, ph)[0]
+            continue
+        _, T2, st2, d2 = best
+        poses.append(T2)
+        states.append(st2)
+        depth_prev = d2
+    return np.stack(poses)
+
+
+def make_trajectory(mode: str, room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int,
+                    n_frames: int, rng: np.random.Generator,
+                    targets: TrajectoryTargets = DEFAULT_TARGETS) -> np.ndarray:
+    """``video_trajectory`` or ``sparse_trajectory`` by ``mode``."""
+    if mode == "video":
+        return video_trajectory(room, renderer, K, width, height, n_frames, rng, targets)
+    if mode == "sparse":
+        return sparse_trajectory(room, renderer, K, width, height, n_frames, rng, targets)
+    raise ValueError(f"trajectory mode must be one of {MODES}, got {mode!r}")

@@ -1,0 +1,166 @@
+"""Synthetic sequences end to end: room + trajectory + renders in memory, and the on-disk sequence folder
+(rgb/, depth/, planes/, cameras.json, planes.json, pairs.json) of docs/formats.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from seqplanes.errors import InputError
+from seqplanes.geometry import intrinsics_from_fov, pair_overlap, relative_pose, rotation_angle
+from seqplanes.io.atomic import atomic_dir
+from seqplanes.synth.render import RenderedFrame, RoomRenderer
+from seqplanes.synth.scenes import Room, make_room
+from seqplanes.synth.trajectories import DEFAULT_TARGETS, MODES, TrajectoryTargets, make_trajectory
+
+FORMAT = "seqplanes.synth/1"
+
+
+def _identity(iterable, desc: str = "", total: int | None = None):
+    return iterable
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """A rendered sequence in memory: the room, intrinsics and every frame with its ground truth."""
+
+    room: Room
+    K: np.ndarray  # [3, 3]
+    width: int
+    height: int
+    fov_deg: float
+    mode: str
+    frames: tuple[RenderedFrame, ...]
+    overlaps: tuple[float, ...]  # adjacent pairs (i, i + 1), measured at full resolution
+
+    @property
+    def world_from_cam(self) -> np.ndarray:
+        """``[n, 4, 4]``."""
+        return np.stack([f.world_from_cam for f in self.frames])
+
+
+def texel_for(K: np.ndarray) -> float:
+    """Texture detail that matches the pixel footprint at 2 m (clipped to 0.8-4 cm)."""
+    return float(np.clip(2.0 / float(K[0, 0]), 0.008, 0.04))
+
+
+def sequence_rngs(seed: int, index: int) -> tuple[int, np.random.Generator, np.random.Generator]:
+    """(room seed, trajectory generator, photometric generator) of sequence ``index`` of a run with ``seed``."""
+    ss = np.random.SeedSequence([int(seed), int(index), 0x51AB])
+    room_ss, traj_ss, photo_ss = ss.spawn(3)
+    room_seed = int(room_ss.generate_state(1, np.uint32)[0])
+    return room_seed, np.random.default_rng(traj_ss), np.random.default_rng(photo_ss)
+
+
+def render_sequence(seed: int, index: int, n_frames: int, mode: str, size: tuple[int, int],
+                    fov_deg: float | None = None, targets: TrajectoryTargets = DEFAULT_TARGETS,
+                    progress: Callable = _identity) -> Sequence:
+    """Sequence ``index`` of a run with ``seed``: ``n_frames`` views of one room at ``size = (W, H)``.
+
+    The field of view is drawn from 55-75 degrees unless given. Deterministic in (seed, index, n_frames, mode,
+    size, fov_deg).
+    """
+    width, height = int(size[0]), int(size[1])
+    if width <= 0 or height <= 0 or n_frames < 1:
+        raise ValueError(f"need a positive size and n_frames >= 1, got {size} and {n_frames}")
+    room_seed, traj_rng, photo_rng = sequence_rngs(seed, index)
+    room = make_room(room_seed)
+    if fov_deg is None:
+        fov_deg = float(traj_rng.uniform(55.0, 75.0))
+    K = intrinsics_from_fov(fov_deg, width, height)
+    renderer = RoomRenderer(room, texel=texel_for(K))
+    poses = make_trajectory(mode, room, renderer, K, width, height, n_frames, traj_rng, targets)
+    frames = tuple(renderer.render(T, K, width, height, photo_rng)
+                   for T in progress(poses, desc=f"seq {index:04d}", total=len(poses)))
+    overlaps = tuple(pair_overlap(a.depth, b.depth, K, relative_pose(a.world_from_cam, b.world_from_cam))
+                     for a, b in zip(frames[:-1], frames[1:]))
+    return Sequence(room=room, K=K, width=width, height=height, fov_deg=float(fov_deg), mode=mode, frames=frames,
+                    overlaps=overlaps)
+
+
+def _matrix(T: np.ndarray) -> list[list[float]]:
+    return [[float(x) for x in row] for row in np.asarray(T)]
+
+
+def _save_png(arr: np.ndarray, path: Path) -> None:
+    Image.fromarray(arr).save(path, format="PNG", compress_level=6)
+
+
+def depth_to_png(depth: np.ndarray) -> np.ndarray:
+    """Metres ``[H, W]`` -> uint16 millimetres (0 stays 0 = no depth; beyond 65.535 m saturates)."""
+    return np.clip(np.round(np.asarray(depth, np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
+    """Write ``seq`` into the existing (empty) ``folder`` as a sequence folder (docs/formats.md)."""
+    folder = Path(folder)
+    for sub in ("rgb", "depth", "planes"):
+        (folder / sub).mkdir()
+    frames_json = []
+    for i, f in enumerate(seq.frames):
+        name = f"{i:06d}.png"
+        _save_png(f.image, folder / "rgb" / name)
+        _save_png(depth_to_png(f.depth), folder / "depth" / name)
+        _save_png(f.plane_ids.astype(np.uint16), folder / "planes" / name)
+        frames_json.append({
+            "name": name,
+            "world_from_cam": _matrix(f.world_from_cam),
+            # the planes this frame sees, in its camera frame (n . X = d, d > 0), with pixel counts
+            "planes": [{"id": int(k), "normal": [float(x) for x in n], "offset": float(d), "area": int(a)}
+                       for k, n, d, a in zip(f.ids, f.normals, f.offsets, f.areas)],
+        })
+    cameras = {"width": seq.width, "height": seq.height, "K": _matrix(seq.K), "fov_deg": seq.fov_deg,
+               "frames": frames_json}
+    room = seq.room
+    planes = {"format": FORMAT, "planes": room.plane_table(),
+              "room": {"seed": room.seed, "manhattan": room.manhattan, "height": room.height,
+                       "floor_polygon": [[float(x), float(y)] for x, y in room.floor_polygon],
+                       **{k: (bool(v) if isinstance(v, bool | np.bool_) else int(v)) for k, v in room.info.items()}}}
+    pairs = []
+    for i, ov in enumerate(seq.overlaps):
+        a, b = seq.frames[i], seq.frames[i + 1]
+        rel = relative_pose(a.world_from_cam, b.world_from_cam)
+        pairs.append({"a": i, "b": i + 1, "overlap": float(ov),
+                      "rotation_deg": float(math.degrees(rotation_angle(rel[:3, :3]))),
+                      "translation_m": float(np.linalg.norm(rel[:3, 3])),
+                      "cam_a_from_cam_b": _matrix(rel),
+                      "plane_ids": [int(k) for k in np.intersect1d(a.ids, b.ids)]})
+    for name, obj in (("cameras.json", cameras), ("planes.json", planes),
+                      ("pairs.json", {"mode": seq.mode, "pairs": pairs})):
+        (folder / name).write_text(json.dumps(obj, indent=1) + "\n")
+
+
+def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, int]) -> None:
+    """Raise ``InputError`` naming the bad argument and the fix."""
+    if sequences < 1:
+        raise InputError(f"--sequences must be at least 1, got {sequences}")
+    if frames < 1:
+        raise InputError(f"--frames must be at least 1, got {frames}")
+    if mode not in MODES:
+        raise InputError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
+    w, h = size
+    if w < 8 or h < 8:
+        raise InputError(f"--size must be at least 8x8 pixels, got {w}x{h} (e.g. 256x192 or 640x480)")
+
+
+def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str, size: tuple[int, int],
+                  seed: int = 0, fov_deg: float | None = None, progress: Callable = _identity) -> list[Path]:
+    """Write ``out/seq_0000 ...``: ``sequences`` sequences of ``frames`` frames each. ``out`` must not exist or be
+    an empty folder; it appears only when every sequence is written (atomically), so a failure leaves nothing."""
+    check_synth_args(sequences, frames, mode, size)
+    out = Path(out)
+    with atomic_dir(out, "synth output folder") as tmp:
+        for i in progress(range(sequences), desc="sequences", total=sequences):
+            seq = render_sequence(seed, i, frames, mode, size, fov_deg=fov_deg)
+            d = Path(tmp) / f"seq_{i:04d}"
+            d.mkdir()
+            write_sequence(seq, d)
+    return [out / f"seq_{i:04d}" for i in range(sequences)]
