@@ -47,9 +47,9 @@ class Sequence:
         return np.stack([f.world_from_cam for f in self.frames])
 
 
-def texel_for(K: np.ndarray) -> float:
-    """Texture detail that matches the pixel footprint at 2 m (clipped to 0.8-4 cm)."""
-    return float(np.clip(2.0 / float(K[0, 0]), 0.008, 0.04))
+def texel_for(K: np.ndarray, distance: float = 2.0) -> float:
+    """Texture detail that matches the pixel footprint at ``distance`` metres (clipped to 0.8-4 cm)."""
+    return float(np.clip(distance / float(K[0, 0]), 0.008, 0.04))
 
 
 def sequence_rngs(seed: int, index: int) -> tuple[int, np.random.Generator, np.random.Generator]:

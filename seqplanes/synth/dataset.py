@@ -1,0 +1,400 @@
+"""torch datasets of frames and frame pairs in the network's target form: generated on the fly from (seed, index)
+by the synthetic engine, or read from sequence folders on disk; plus their collate functions.
+
+Sample format: docs/architecture.md, "Training / dataset samples".
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from seqplanes.geometry import (
+    intrinsics_from_fov,
+    invert,
+    pair_overlap,
+    relative_pose,
+    scale_intrinsics,
+    transform_plane,
+)
+from seqplanes.synth.render import RenderedFrame, RoomRenderer
+from seqplanes.synth.scenes import Room, make_room
+from seqplanes.synth.trajectories import MODES, TrajectoryTargets, make_trajectory, random_view
+from seqplanes.synth.writer import texel_for
+
+# --------------------------------------------------------------------------------------------------
+# target construction shared by every dataset
+# --------------------------------------------------------------------------------------------------
+
+
+def default_min_area(width: int, height: int, fraction: float = 0.01) -> int:
+    """The default minimum plane area: ``fraction`` (1%) of the image, in pixels."""
+    return max(1, int(round(fraction * width * height)))
+
+
+def frame_sample(image: np.ndarray, K: np.ndarray, depth: np.ndarray, plane_ids: np.ndarray,
+                 world_from_cam: np.ndarray, plane_params: dict[int, np.ndarray], max_planes: int,
+                 min_area: int | None = None) -> dict:
+    """One frame sample (dict of tensors, architecture.md) from arrays.
+
+    ``image [H, W, 3]`` uint8, ``depth [H, W]`` metres (0 = invalid), ``plane_ids [H, W]`` global ids (0 =
+    non-plane), ``plane_params``: global id -> ``p = n / d`` ``[3]`` in this camera's frame. Planes of at least
+    ``min_area`` pixels (default 1% of the image) are kept, largest first (ties: smaller id first), at most
+    ``max_planes``; then one non-plane instance covering the valid non-plane pixels, if there are any. Pixels
+    of planes that were dropped belong to no instance.
+    """
+    H, W = plane_ids.shape
+    if image.shape != (H, W, 3) or depth.shape != (H, W):
+        raise ValueError(f"image {image.shape}, depth {depth.shape} and plane_ids {plane_ids.shape} disagree")
+    if min_area is None:
+        min_area = default_min_area(W, H)
+    ids = plane_ids.astype(np.int64)
+    counts = np.bincount(ids.ravel())
+    cand = np.flatnonzero(counts >= min_area)
+    cand = cand[(cand > 0) & np.isin(cand, np.fromiter(plane_params.keys(), np.int64, len(plane_params)))]
+    order = np.lexsort((cand, -counts[cand]))
+    keep = cand[order][:max_planes]
+    masks = [ids == k for k in keep]
+    labels = [1] * len(keep)
+    params = [np.asarray(plane_params[int(k)], np.float64) for k in keep]
+    gids = [int(k) for k in keep]
+    nonplane = (ids == 0) & (depth > 0)
+    if nonplane.any():
+        masks.append(nonplane)
+        labels.append(0)
+        params.append(np.zeros(3))
+        gids.append(0)
+    M = len(masks)
+    return {
+        "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))).float().div_(255.0),
+        "K": torch.as_tensor(np.asarray(K), dtype=torch.float32),
+        "depth": torch.as_tensor(np.asarray(depth), dtype=torch.float32),
+        "masks": torch.from_numpy(np.stack(masks)) if M else torch.zeros((0, H, W), dtype=torch.bool),
+        "labels": torch.tensor(labels, dtype=torch.int64),
+        "params": torch.as_tensor(np.stack(params) if M else np.zeros((0, 3)), dtype=torch.float32),
+        "plane_ids": torch.tensor(gids, dtype=torch.int64),
+        "world_from_cam": torch.as_tensor(np.asarray(world_from_cam), dtype=torch.float32),
+    }
+
+
+def rendered_sample(frame: RenderedFrame, max_planes: int, min_area: int | None = None) -> dict:
+    """:func:`frame_sample` of a rendered frame."""
+    params = {int(k): p for k, p in zip(frame.ids, frame.params)}
+    return frame_sample(frame.image, frame.K, frame.depth, frame.plane_ids, frame.world_from_cam, params,
+                        max_planes, min_area)
+
+
+def pair_sample(a: dict, b: dict, overlap: float, cam_a_from_cam_b: np.ndarray | None = None) -> dict:
+    """A pair sample from two frame samples: relative pose (from the float64 poses when given, else from the
+    samples' float32 poses) and instance correspondences ``[C, 2]`` by global plane id."""
+    if cam_a_from_cam_b is None:
+        rel = torch.linalg.inv(a["world_from_cam"].double()) @ b["world_from_cam"].double()
+    else:
+        rel = torch.as_tensor(np.asarray(cam_a_from_cam_b, np.float64))
+    ia = {int(g): k for k, g in enumerate(a["plane_ids"].tolist()) if g > 0}
+    corr = [(ia[int(g)], k) for k, g in enumerate(b["plane_ids"].tolist()) if g > 0 and int(g) in ia]
+    corr.sort()
+    return {"a": a, "b": b, "cam_a_from_cam_b": rel.float(),
+            "corr": torch.tensor(corr, dtype=torch.int64).reshape(-1, 2), "overlap": float(overlap)}
+
+
+def collate_frames(frames: list[dict]) -> dict:
+    """Stack ``image [B, 3, H, W]``, ``K [B, 3, 3]``, ``depth [B, H, W]``, ``world_from_cam [B, 4, 4]``; keep
+    ``targets``: a list of per-frame dicts with ``masks``, ``labels``, ``params``, ``plane_ids``."""
+    if not frames:
+        raise ValueError("collate_frames needs at least one frame")
+    shapes = {tuple(f["image"].shape) for f in frames}
+    if len(shapes) != 1:
+        raise ValueError(f"collate_frames needs frames of one size, got image shapes {sorted(shapes)}")
+    out = {k: torch.stack([f[k] for f in frames]) for k in ("image", "K", "depth", "world_from_cam")}
+    out["targets"] = [{k: f[k] for k in ("masks", "labels", "params", "plane_ids")} for f in frames]
+    return out
+
+
+def collate_pairs(pairs: list[dict]) -> dict:
+    """``{"a": collate_frames(...), "b": collate_frames(...), "cam_a_from_cam_b": [B, 4, 4], "corr": [[C, 2]],
+    "overlap": [B]}``."""
+    if not pairs:
+        raise ValueError("collate_pairs needs at least one pair")
+    return {"a": collate_frames([p["a"] for p in pairs]), "b": collate_frames([p["b"] for p in pairs]),
+            "cam_a_from_cam_b": torch.stack([p["cam_a_from_cam_b"] for p in pairs]),
+            "corr": [p["corr"] for p in pairs],
+            "overlap": torch.tensor([p["overlap"] for p in pairs], dtype=torch.float32)}
+
+
+# --------------------------------------------------------------------------------------------------
+# on-the-fly synthetic datasets
+# --------------------------------------------------------------------------------------------------
+
+
+class _RoomCache:
+    """A few recently used rooms with their renderers (textures are built lazily and kept with them)."""
+
+    def __init__(self, size: int, nthreads: int):
+        self.size = size
+        self.nthreads = nthreads
+        self._cache: OrderedDict[tuple, tuple[Room, RoomRenderer]] = OrderedDict()
+
+    def get(self, room_seed: int, texel: float) -> tuple[Room, RoomRenderer]:
+        key = (room_seed, texel)
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        room = make_room(room_seed)
+        value = (room, RoomRenderer(room, texel=texel, nthreads=self.nthreads))
+        self._cache[key] = value
+        while len(self._cache) > self.size:
+            self._cache.popitem(last=False)
+        return value
+
+
+def _check_common(length: int, size, max_planes: int) -> tuple[int, int]:
+    if length < 0:
+        raise ValueError(f"length must be >= 0, got {length}")
+    if len(size) != 2 or int(size[0]) < 8 or int(size[1]) < 8:
+        raise ValueError(f"size must be (W, H) with both >= 8, got {size}")
+    if max_planes < 1:
+        raise ValueError(f"max_planes must be >= 1, got {max_planes}")
+    return int(size[0]), int(size[1])
+
+
+class _SynthBase(torch.utils.data.Dataset):
+    def __init__(self, seed: int, length: int, size: tuple[int, int], views_per_room: int, fov_range, nthreads,
+                 cache_rooms, probe_width):
+        self.width, self.height = _check_common(length, size, 1)
+        if views_per_room < 1:
+            raise ValueError(f"views_per_room must be >= 1, got {views_per_room}")
+        self.seed = int(seed)
+        self.length = int(length)
+        self.views_per_room = int(views_per_room)
+        self.fov_range = (float(fov_range[0]), float(fov_range[1]))
+        self.targets = TrajectoryTargets(probe_width=probe_width)
+        self._rooms = _RoomCache(cache_rooms, nthreads)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def _check_index(self, index: int) -> int:
+        if not -self.length <= index < self.length:
+            raise IndexError(f"index {index} out of range for a dataset of length {self.length}")
+        return index % self.length
+
+    def _room_for(self, index: int):
+        """(room, renderer, K, room index) of sample ``index``: rooms are shared by ``views_per_room`` samples."""
+        r = index // self.views_per_room
+        ss = np.random.SeedSequence([self.seed, r, 0xD5])
+        room_seed = int(ss.generate_state(1, np.uint32)[0])
+        fov = float(np.random.default_rng(ss.spawn(1)[0]).uniform(*self.fov_range))
+        K = intrinsics_from_fov(fov, self.width, self.height)
+        # datasets trade a little texture detail (pixel footprint at 4 m) for generation speed
+        room, renderer = self._rooms.get(room_seed, texel_for(K, distance=4.0))
+        return room, renderer, K, r
+
+    def _rng(self, index: int, stream: int) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence([self.seed, index, stream]))
+
+
+class SynthFrameDataset(_SynthBase):
+    """Single frames generated on the fly, deterministic in ``(seed, index)`` (whatever the access order).
+
+    Samples ``views_per_room`` consecutive indices share one room (cached, so sequential or block-shuffled
+    access is fastest). ``mode``: ``"random"`` independent views of the room, ``"video"`` / ``"sparse"``
+    consecutive frames of one trajectory of that mode. ``min_area`` in pixels (default 1% of the image).
+    """
+
+    def __init__(self, seed: int, length: int, size: tuple[int, int] = (256, 192), max_planes: int = 20,
+                 min_area: int | None = None, mode: str = "random", views_per_room: int = 8,
+                 fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
+                 cache_rooms: int = 2, probe_width: int = 64):
+        super().__init__(seed, length, size, views_per_room, fov_range, nthreads, cache_rooms, probe_width)
+        if mode not in ("random",) + MODES:
+            raise ValueError(f"mode must be 'random', 'video' or 'sparse', got {mode!r}")
+        _check_common(length, size, max_planes)
+        self.mode = mode
+        self.max_planes = int(max_planes)
+        self.min_area = default_min_area(self.width, self.height) if min_area is None else int(min_area)
+        self.photometric = bool(photometric)
+        self._traj: OrderedDict[int, np.ndarray] = OrderedDict()
+
+    def pose(self, index: int) -> tuple[np.ndarray, np.ndarray, RoomRenderer]:
+        """``(world_from_cam, K, renderer)`` of sample ``index``."""
+        room, renderer, K, r = self._room_for(index)
+        view = index % self.views_per_room
+        if self.mode == "random":
+            T, _ = random_view(room, renderer, K, self.width, self.height, self._rng(index, 1), self.targets)
+            return T, K, renderer
+        poses = self._traj.get(r)
+        if poses is None:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, r, 0x7A]))
+            poses = make_trajectory(self.mode, room, renderer, K, self.width, self.height, self.views_per_room,
+                                    rng, self.targets)
+            self._traj[r] = poses
+            while len(self._traj) > 4:
+                self._traj.popitem(last=False)
+        return poses[view], K, renderer
+
+    def render(self, index: int) -> RenderedFrame:
+        """The rendered frame (with full ground truth) behind sample ``index``."""
+        index = self._check_index(index)
+        T, K, renderer = self.pose(index)
+        rng = self._rng(index, 2) if self.photometric else None
+        return renderer.render(T, K, self.width, self.height, rng)
+
+    def __getitem__(self, index: int) -> dict:
+        return rendered_sample(self.render(index), self.max_planes, self.min_area)
+
+
+class SynthPairDataset(_SynthBase):
+    """Frame pairs generated on the fly, deterministic in ``(seed, index)``: each pair is two adjacent views of a
+    ``mode`` trajectory (``sparse``: overlap 10-50%, rotations up to 60 deg; ``video``: overlap >= 70%).
+    ``pairs_per_room`` consecutive indices share a room."""
+
+    def __init__(self, seed: int, length: int, size: tuple[int, int] = (256, 192), mode: str = "sparse",
+                 max_planes: int = 30, min_area: int | None = None, pairs_per_room: int = 4,
+                 fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
+                 cache_rooms: int = 2, probe_width: int = 64):
+        super().__init__(seed, length, size, pairs_per_room, fov_range, nthreads, cache_rooms, probe_width)
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        _check_common(length, size, max_planes)
+        self.mode = mode
+        self.max_planes = int(max_planes)
+        self.min_area = default_min_area(self.width, self.height) if min_area is None else int(min_area)
+        self.photometric = bool(photometric)
+
+    def render(self, index: int) -> tuple[RenderedFrame, RenderedFrame, float]:
+        """The two rendered frames of pair ``index`` and their overlap (full resolution)."""
+        index = self._check_index(index)
+        room, renderer, K, _ = self._room_for(index)
+        poses = make_trajectory(self.mode, room, renderer, K, self.width, self.height, 2, self._rng(index, 1),
+                                self.targets)
+        rng = self._rng(index, 2) if self.photometric else None
+        fa = renderer.render(poses[0], K, self.width, self.height, rng)
+        fb = renderer.render(poses[1], K, self.width, self.height, rng)
+        ov = pair_overlap(fa.depth, fb.depth, K, relative_pose(poses[0], poses[1]))
+        return fa, fb, ov
+
+    def __getitem__(self, index: int) -> dict:
+        fa, fb, ov = self.render(index)
+        return pair_sample(rendered_sample(fa, self.max_planes, self.min_area),
+                           rendered_sample(fb, self.max_planes, self.min_area), ov,
+                           relative_pose(fa.world_from_cam, fb.world_from_cam))
+
+
+# --------------------------------------------------------------------------------------------------
+# sequence folders on disk
+# --------------------------------------------------------------------------------------------------
+
+
+def _nearest_resize(arr: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Nearest-neighbour resize that samples source pixel centres (keeps ids and depths exact)."""
+    H, W = arr.shape[:2]
+    rows = np.minimum(((np.arange(height) + 0.5) * H / height).astype(np.int64), H - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * W / width).astype(np.int64), W - 1)
+    return arr[rows][:, cols]
+
+
+def find_sequences(root: str | os.PathLike) -> list[Path]:
+    """``root`` itself if it is a sequence folder (has cameras.json), else its sub-folders that are, sorted."""
+    root = Path(root)
+    if (root / "cameras.json").is_file():
+        return [root]
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root} is not a folder")
+    seqs = sorted(p for p in root.iterdir() if (p / "cameras.json").is_file())
+    if not seqs:
+        raise FileNotFoundError(f"no sequence folders (with cameras.json) in {root}")
+    return seqs
+
+
+class SequenceFolderDataset(torch.utils.data.Dataset):
+    """Frames (``pairs=False``) or adjacent frame pairs (``pairs=True``, the pairs of pairs.json when present)
+    of sequence folders (docs/formats.md) under ``root``, in the same sample format as the synthetic datasets.
+
+    ``size=(W, H)`` resizes (colour bilinear, depth and plane ids nearest, ``K`` scaled); frames without
+    depth/ or planes/ get zero depth and no plane targets. Per-frame planes come from planes.json and the
+    frame's ground-truth ``world_from_cam``.
+    """
+
+    def __init__(self, root: str | os.PathLike, pairs: bool = True, size: tuple[int, int] | None = None,
+                 max_planes: int = 30, min_area: int | None = None):
+        self.sequences = find_sequences(root)
+        self.pairs = bool(pairs)
+        self.size = None if size is None else (int(size[0]), int(size[1]))
+        if self.size is not None:
+            _check_common(0, self.size, max_planes)
+        self.max_planes = int(max_planes)
+        self.min_area = min_area
+        self._meta = []
+        self.items: list[tuple] = []
+        for s, seq in enumerate(self.sequences):
+            cams = json.loads((seq / "cameras.json").read_text())
+            planes = {}
+            if (seq / "planes.json").is_file():
+                for p in json.loads((seq / "planes.json").read_text())["planes"]:
+                    planes[int(p["id"])] = (np.asarray(p["normal"], np.float64), float(p["offset"]))
+            overlaps = {}
+            if (seq / "pairs.json").is_file():
+                for p in json.loads((seq / "pairs.json").read_text())["pairs"]:
+                    overlaps[(int(p["a"]), int(p["b"]))] = float(p["overlap"])
+            self._meta.append((cams, planes))
+            n = len(cams["frames"])
+            if self.pairs:
+                keys = sorted(overlaps) if overlaps else [(i, i + 1) for i in range(n - 1)]
+                self.items += [(s, a, b, overlaps.get((a, b))) for a, b in keys]
+            else:
+                self.items += [(s, i) for i in range(n)]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _frame(self, s: int, i: int) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
+        seq = self.sequences[s]
+        cams, planes = self._meta[s]
+        fr = cams["frames"][i]
+        name = fr["name"]
+        image = np.asarray(Image.open(seq / "rgb" / name).convert("RGB"))
+        H, W = image.shape[:2]
+        K = np.asarray(cams["K"], np.float64)
+        dpath, ppath = seq / "depth" / name, seq / "planes" / name
+        depth = np.asarray(Image.open(dpath), np.float64) / 1000.0 if dpath.is_file() else np.zeros((H, W))
+        ids = np.asarray(Image.open(ppath)).astype(np.int64) if ppath.is_file() else np.zeros((H, W), np.int64)
+        if "world_from_cam" in fr:
+            world_from_cam = np.asarray(fr["world_from_cam"], np.float64)
+        else:
+            world_from_cam = np.eye(4)
+        if self.size is not None and self.size != (W, H):
+            w, h = self.size
+            image = np.asarray(Image.fromarray(image).resize((w, h), Image.BILINEAR))
+            depth = _nearest_resize(depth, w, h)
+            ids = _nearest_resize(ids, w, h)
+            K = scale_intrinsics(K, w / W, h / H)
+        present = [k for k in np.unique(ids) if k > 0 and int(k) in planes]
+        params = {}
+        if present:
+            n_w = np.stack([planes[int(k)][0] for k in present])
+            d_w = np.array([planes[int(k)][1] for k in present])
+            n_c, d_c = transform_plane(invert(world_from_cam), n_w, d_w)
+            params = {int(k): n / d for k, n, d in zip(present, n_c, d_c)}
+        min_area = default_min_area(image.shape[1], image.shape[0]) if self.min_area is None else self.min_area
+        sample = frame_sample(image, K, depth.astype(np.float32), ids, world_from_cam, params, self.max_planes,
+                              min_area)
+        return sample, depth, K, world_from_cam
+
+    def __getitem__(self, index: int) -> dict:
+        item = self.items[index]
+        if not self.pairs:
+            return self._frame(*item)[0]
+        s, a, b, ov = item
+        fa, da, K, Ta = self._frame(s, a)
+        fb, db, _, Tb = self._frame(s, b)
+        if ov is None or self.size is not None:
+            ov = pair_overlap(da, db, K, relative_pose(Ta, Tb)) if (da > 0).any() else float("nan")
+        return pair_sample(fa, fb, ov, relative_pose(Ta, Tb))
