@@ -1,0 +1,131 @@
+"""Plain-text tables of an evaluation summary in the paper's layout: relative pose (with the COLMAP row beside ours),
+3D plane AP, correspondence, segmentation and the per-pixel / per-plane recall table."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from seqplanes.eval.metrics import AP_SETTINGS
+
+
+def _num(v, digits: int = 2) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v:.{digits}f}"
+
+
+def _pct(v) -> str:
+    return "-" if v is None else f"{100.0 * v:.1f}%"
+
+
+def render_table(title: str, groups: Sequence[tuple[str, int]], header: Sequence[str],
+                 rows: Sequence[Sequence[str]]) -> str:
+    """A text table: ``groups`` are (label, number of columns) spanning ``header`` after the first (row-name) column."""
+    cols = len(header)
+    if any(len(r) != cols for r in rows) or sum(n for _, n in groups) not in (0, cols - 1):
+        raise ValueError(f"table {title!r}: {cols} header columns, rows of {[len(r) for r in rows]}, groups {groups}")
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
+    # widen columns so each group label fits over its span
+    start = 1
+    for label, n in groups:
+        span = sum(widths[start : start + n]) + 3 * (n - 1)
+        if len(label) > span:
+            widths[start + n - 1] += len(label) - span
+        start += n
+
+    def line(cells):
+        parts = [str(cells[0]).ljust(widths[0])] + [str(c).rjust(w) for c, w in zip(cells[1:], widths[1:])]
+        return " | ".join(parts)
+
+    out = [title]
+    if groups:
+        start, parts = 1, [" " * widths[0]]
+        for label, n in groups:
+            span = sum(widths[start : start + n]) + 3 * (n - 1)
+            parts.append(label.center(span))
+            start += n
+        out.append(" | ".join(parts))
+    out.append(line(header))
+    out.append("-+-".join("-" * w for w in widths))
+    out += [line(r) for r in rows]
+    return "\n".join(out)
+
+
+def pose_table(summary: dict, name: str = "seqplanes") -> str:
+    """Relative pose: translation and rotation median / mean / shares; COLMAP (rotation only) first if present."""
+    header = ["Method", "Med.", "Mean", "<=1m", "<=0.5m", "<=0.2m", "Med.", "Mean", "<=30deg", "<=15deg", "<=10deg"]
+    rows = []
+    colmap = summary.get("colmap")
+    if colmap:
+        r = colmap["rotation"]
+        label = f"COLMAP SIFT+E (rot. only, {colmap['failures']} fail)"
+        rows.append([label, "-", "-", "-", "-", "-", _num(r["median_deg"]), _num(r["mean_deg"]),
+                     _pct(r["le_30deg"]), _pct(r["le_15deg"]), _pct(r["le_10deg"])])
+    t, r = summary["pose"]["translation"], summary["pose"]["rotation"]
+    rows.append([name, _num(t["median_m"]), _num(t["mean_m"]), _pct(t["le_1m"]), _pct(t["le_0.5m"]), _pct(t["le_0.2m"]),
+                 _num(r["median_deg"]), _num(r["mean_deg"]), _pct(r["le_30deg"]), _pct(r["le_15deg"]),
+                 _pct(r["le_10deg"])])
+    title = f"Relative camera pose ({summary['pairs']} pairs)"
+    if colmap:
+        title += "; COLMAP failures count as 180 deg in Med./Mean and miss every threshold"
+    return render_table(title, [("Translation (m)", 5), ("Rotation (deg)", 5)], header, rows)
+
+
+def ap_table(summary: dict, name: str = "seqplanes") -> str:
+    """3D plane AP (percent) at the three (offset, normal) settings with All / -Offset / -Normal."""
+    groups, header, row = [], ["Method"], [name]
+    for key, beta, alpha in AP_SETTINGS:
+        groups.append((f"Offset<={beta:g}m, Normal<={alpha:g}deg", 3))
+        header += ["All", "-Offset", "-Normal"]
+        ap = summary["ap"][key]
+        row += [_num(ap["all"]), _num(ap["no_offset"]), _num(ap["no_normal"])]
+    return render_table("Average precision of 3D plane reconstruction (mask IoU >= 0.5)", groups, header, [row])
+
+
+def correspondence_table(summary: dict, name: str = "seqplanes") -> str:
+    c = summary["correspondence"]
+    return render_table(
+        "Plane correspondence", [("Correspondence", 4)], ["Method", "Precision", "Recall", "F-score", "TP"],
+        [[name, _num(c["precision"], 3), _num(c["recall"], 3), _num(c["f_score"], 3), str(c["tp"])]],
+    )
+
+
+def segmentation_table(summary: dict, name: str = "seqplanes") -> str:
+    s = summary["segmentation"]
+    return render_table(
+        "Plane segmentation (inside the ground-truth planar region)", [], ["Method", "VI (lower)", "RI", "SC"],
+        [[name, _num(s["vi"], 3), _num(s["ri"], 3), _num(s["sc"], 3)]],
+    )
+
+
+def _at(thresholds: Sequence[float], values: Sequence[float], t: float):
+    for x, v in zip(thresholds, values):
+        if abs(x - t) < 1e-9:
+            return v
+    return None
+
+
+def recall_table(summary: dict, name: str = "seqplanes") -> str:
+    """Per-pixel / per-plane recall (percent) at depth 0.10 / 0.60 m and normal 5 / 30 deg, and the plane errors."""
+    rc, pp = summary["recall"], summary["plane_params"]
+
+    def pair(kind: str, t: float) -> str:
+        th = rc["depth_thresholds_m"] if kind == "depth" else rc["normal_thresholds_deg"]
+        px, pl = _at(th, rc[f"per_pixel_{kind}"], t), _at(th, rc[f"per_plane_{kind}"], t)
+        return "-" if px is None or pl is None else f"{100 * px:.2f}/{100 * pl:.2f}"
+
+    row = [name, pair("depth", 0.10), pair("depth", 0.60), pair("normal", 5.0), pair("normal", 30.0),
+           _num(pp["normal_error_deg"]), _num(pp["offset_error_mm"])]
+    return render_table(
+        "Per-pixel/per-plane recall (percent) and plane parameter errors (Hungarian-matched)",
+        [("Depth", 2), ("Normal", 2), ("Errors", 2)],
+        ["Method", "@0.10m", "@0.60m", "@5deg", "@30deg", "Normal(deg)", "Offset(mm)"], [row],
+    )
+
+
+def format_tables(summary: dict, name: str = "seqplanes") -> str:
+    """Every table of a summary, separated by blank lines."""
+    return "\n\n".join(
+        f(summary, name) for f in (pose_table, ap_table, correspondence_table, segmentation_table, recall_table)
+    )
