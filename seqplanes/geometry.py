@@ -438,16 +438,30 @@ def planar_depth_torch(p: torch.Tensor, K: torch.Tensor, height: int, width: int
     return 1.0 / dots.clamp_min(eps)
 
 
+def pixel_rays_at_torch(K: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rays ``[B, P, 3]`` (z = 1) of pixels with column / row indices ``u, v [B, P]`` (centre offset +0.5 added)."""
+    Kinv = torch.linalg.inv(K)  # [B, 3, 3]
+    x = u.to(K.dtype) + 0.5
+    y = v.to(K.dtype) + 0.5
+    return Kinv[:, None, :, 0] * x[..., None] + Kinv[:, None, :, 1] * y[..., None] + Kinv[:, None, :, 2]
+
+
+def planar_depth_from_rays_torch(p: torch.Tensor, rays: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
+    """Differentiable planar depth ``[B, N, P]`` of planes ``p [B, N, 3]`` along rays ``[B, P, 3]`` (z = 1).
+
+    ``1 / max(p . ray, eps)``: the same clamp as :func:`planar_depth_torch`.
+    """
+    dots = (p[:, :, None, :] * rays[:, None, :, :]).sum(-1)
+    return 1.0 / dots.clamp_min(eps)
+
+
 def planar_depth_at_pixels_torch(p: torch.Tensor, K: torch.Tensor, u: torch.Tensor, v: torch.Tensor, eps: float = 1e-4):
     """Differentiable planar depth ``[B, N, P]`` of planes ``p [B, N, 3]`` at pixels ``(u [B, P], v [B, P])``.
 
-    ``u`` (column) and ``v`` (row) are pixel indices (the +0.5 centre offset is added here), so this equals
-    ``planar_depth_torch(p, K, H, W)[b, n, v, u]`` at a bounded cost; the same ``eps`` clamp applies.
+    ``u`` (column) and ``v`` (row) are pixel indices, so this equals ``planar_depth_torch(p, K, H, W)[b, n, v, u]``
+    at a bounded cost.
     """
-    pix = torch.stack([u.to(K.dtype) + 0.5, v.to(K.dtype) + 0.5, torch.ones_like(u, dtype=K.dtype)], -1)
-    rays = torch.einsum("bij,bpj->bpi", torch.linalg.inv(K), pix)  # [B, P, 3]
-    dots = torch.einsum("bnc,bpc->bnp", p, rays)
-    return 1.0 / dots.clamp_min(eps)
+    return planar_depth_from_rays_torch(p, pixel_rays_at_torch(K, u, v), eps)
 
 
 def depth_to_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:

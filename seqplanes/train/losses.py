@@ -13,7 +13,7 @@ import torch.nn.functional as F
 
 from seqplanes.geometry import (
     invert_torch,
-    planar_depth_at_pixels_torch,
+    planar_depth_from_rays_torch,
     pose_from_rt_torch,
     quat_to_matrix_torch,
     se3_log_torch,
@@ -48,7 +48,8 @@ class LossConfig:
     w_corr: float = 0.0  # auxiliary correspondence loss on C (not in the paper: 0 keeps pose-only supervision)
     mono_weight_in_pairs: float = 0.1  # phase 2 scales the monocular losses by this
     deep_supervision: bool = True  # also supervise every earlier decoder layer (``aux``)
-    num_points: int = 12544  # importance-sampled mask points per matched mask (Mask2Former's 112 x 112)
+    num_points: int = 12544  # importance-sampled mask points per matched mask (Mask2Former's 112 x 112),
+    # capped at the number of cells of the predicted mask (H/4 x W/4)
     oversample: float = 3.0
     importance: float = 0.75
     num_depth_points: int = 1024  # depth pixels sampled inside each plane target's mask
@@ -99,7 +100,9 @@ def layer_losses(
     # masks: importance-sampled points on the matched predictions, ground truth sampled at the same points
     src = torch.cat([mask_logits[b, q] for b, q, _ in bq])  # [Mt, h, w]
     tgt = torch.cat([frames[b].masks[k] for b, _, k in bq])  # [Mt, H, W]
-    pts = uncertain_points(src, config.num_points, config.oversample, config.importance, generator)
+    # no more points than the prediction has cells: at low training resolutions more would only cost time
+    num_points = min(config.num_points, src.shape[-2] * src.shape[-1])
+    pts = uncertain_points(src, num_points, config.oversample, config.importance, generator)
     src_pts = point_sample(src[:, None].float(), pts)[:, 0]
     with torch.no_grad():
         tgt_pts = point_sample(tgt[:, None].to(src_pts.dtype), pts)[:, 0]
@@ -125,9 +128,8 @@ def layer_losses(
             qd, kd = qp[ok], kp[ok]
             u, v, gt = f.depth_u[kd], f.depth_v[kd], f.depth_gt[kd]  # [m, P]
             # each matched query against its own target's pixels: a batch of m single-plane frames
-            z = planar_depth_at_pixels_torch(
-                params[b, qd].float()[:, None], f.K.expand(len(kd), 3, 3), u, v, 1.0 / config.max_depth
-            )[:, 0]
+            z = planar_depth_from_rays_torch(params[b, qd].float()[:, None], f.depth_rays[kd], 1.0 / config.max_depth)
+            z = z[:, 0]
             d_planar = d_planar + (z - gt).abs().mean(1).sum()
             H, W = f.masks.shape[-2:]
             coords = torch.stack([(u.float() + 0.5) / W, (v.float() + 0.5) / H], -1)  # [m, P, 2]

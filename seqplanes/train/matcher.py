@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
-from seqplanes.geometry import planar_depth_at_pixels_torch
+from seqplanes.geometry import pixel_rays_at_torch, planar_depth_from_rays_torch
 
 PLANE, NON_PLANE, NO_OBJECT = 1, 0, 2
 
@@ -82,7 +82,8 @@ class FrameTarget:
     """Ground truth of one frame, with depth pixels sampled inside each target mask.
 
     ``depth_u / depth_v`` are column / row pixel indices ``[M, P]`` inside target ``k``'s mask where the
-    ground-truth depth is valid; ``depth_ok [M]`` says a plane target has such pixels (non-plane targets never do).
+    ground-truth depth is valid, ``depth_rays`` their rays; ``depth_ok [M]`` says a plane target has such pixels
+    (non-plane targets never do).
     """
 
     masks: torch.Tensor  # [M, H, W] float32 in {0, 1}
@@ -93,6 +94,7 @@ class FrameTarget:
     depth_v: torch.Tensor  # [M, P] int64 rows
     depth_gt: torch.Tensor  # [M, P] metres
     depth_ok: torch.Tensor  # [M] bool
+    depth_rays: torch.Tensor  # [M, P, 3] rays (z = 1) of the depth pixels
 
     @property
     def num_targets(self) -> int:
@@ -144,10 +146,11 @@ def prepare_targets(
             flat = torch.zeros(M, P, dtype=torch.long, device=depth.device)
         u, v = flat % W, flat // W
         gt = depth[b].reshape(-1)[flat]
+        rays = pixel_rays_at_torch(K[b][None], u.reshape(1, -1), v.reshape(1, -1)).reshape(M, P, 3)
         out.append(
             FrameTarget(
                 masks=masks.float(), labels=labels, params=t["params"].float(), K=K[b],
-                depth_u=u, depth_v=v, depth_gt=gt, depth_ok=ok,
+                depth_u=u, depth_v=v, depth_gt=gt, depth_ok=ok, depth_rays=rays,
             )
         )
     return out
@@ -159,9 +162,7 @@ def pred_depth_at_targets(params: torch.Tensor, target: FrameTarget, max_depth: 
     Depth is ``1 / max(p . ray, 1 / max_depth)``: capped at ``max_depth`` metres where a plane misses the ray.
     """
     M, P = target.depth_u.shape
-    z = planar_depth_at_pixels_torch(
-        params[None], target.K[None], target.depth_u.reshape(1, -1), target.depth_v.reshape(1, -1), 1.0 / max_depth
-    )[0]
+    z = planar_depth_from_rays_torch(params[None], target.depth_rays.reshape(1, M * P, 3), 1.0 / max_depth)[0]
     return z.reshape(-1, M, P)
 
 
