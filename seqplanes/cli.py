@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="seqplanes", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_synth, _add_train):
+    for add in (_add_synth, _add_train, _add_bench):
         add(sub)
     return parser
 
@@ -136,6 +136,40 @@ def _cmd_train(args) -> int:
     print(f"trained to step {summary['step']}{' (stopped by --max-minutes)' if summary['stopped_early'] else ''} "
           f"in {summary['wall_s']:.0f} s: {terms}")
     print(f"weights: {out}/weights.safetensors")
+    return 0
+
+
+def _add_bench(sub) -> None:
+    p = sub.add_parser("bench", help="parameters, GFLOPs and CPU latency of the network per preset and size")
+    p.add_argument("--presets", default="paper,cpu", help="comma-separated presets: paper, cpu, tiny")
+    p.add_argument("--sizes", default="256x192,640x480", help="comma-separated input sizes WxH (multiples of 32)")
+    p.add_argument("--json", metavar="FILE", help="also write the report as JSON")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs per measurement (median)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_bench)
+
+
+def _cmd_bench(args) -> int:
+    from seqplanes.eval.flops import PRESETS, bench, format_table
+    from seqplanes.io.atomic import write_json_atomic
+
+    presets = [v.strip() for v in args.presets.split(",") if v.strip()]
+    bad = [v for v in presets if v not in PRESETS]
+    if bad or not presets:
+        raise InputError(f"--presets {args.presets!r}: choose from {', '.join(PRESETS)}")
+    sizes = [parse_size(v) for v in args.sizes.split(",") if v.strip()]
+    odd = [f"{w}x{h}" for w, h in sizes if w % 32 or h % 32]
+    if odd or not sizes:
+        raise InputError(f"--sizes {args.sizes!r}: width and height must be multiples of 32 (e.g. 256x192)")
+    if args.repeats < 1:
+        raise InputError("--repeats must be at least 1")
+    set_threads(args.threads)
+    report = bench(presets, sizes, repeats=args.repeats, progress=progress_factory(args.quiet))
+    report["threads"] = args.threads
+    print(format_table(report))
+    if args.json:
+        write_json_atomic(args.json, report)
     return 0
 
 

@@ -86,8 +86,10 @@ class MaskedAttentionDecoder(nn.Module):
             sizes.append((h, w))
             poss.append(sine_position_encoding(h, w, C, x.device, x.dtype).flatten(2).transpose(1, 2))
             srcs.append(x.flatten(2).transpose(1, 2) + self.level_embed.weight[lvl])
-        query_pos = self.query_embed.weight[None].expand(B, -1, -1)
-        out = self.query_feat.weight[None].expand(B, -1, -1)
+        # repeat, not expand: a view of a parameter made under no_grad claims requires_grad without a
+        # grad_fn, which trips module hooks (e.g. torch's flop counter)
+        query_pos = self.query_embed.weight.unsqueeze(0).repeat(B, 1, 1)
+        out = self.query_feat.weight.unsqueeze(0).repeat(B, 1, 1)
 
         def predict(x, next_level):
             e_plane = self.norm(x)
