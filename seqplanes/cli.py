@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Iterable
+from pathlib import Path
 
 from seqplanes.errors import InputError
 
@@ -56,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="seqplanes", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_synth, _add_train, _add_bench):
+    for add in (_add_synth, _add_train, _add_bench, _add_reconstruct, _add_export_colmap):
         add(sub)
     return parser
 
@@ -170,6 +172,234 @@ def _cmd_bench(args) -> int:
     print(format_table(report))
     if args.json:
         write_json_atomic(args.json, report)
+    return 0
+
+
+# --- reconstruct / export-colmap (input, scene files, rerun, preview, COLMAP check) --------------------------
+
+
+def _add_reconstruct(sub) -> None:
+    p = sub.add_parser(
+        "reconstruct", help="planar 3D scene from an image sequence: scene.glb + scene.json (+ .rrd, preview, COLMAP)",
+        description="Reconstruct planes and camera poses from a sequence folder (rgb/ + cameras.json) or a bare "
+        "folder of images. Writes OUTPUT (.glb) and scene.json beside it (same stem); nothing is written when the "
+        "input is bad (exit code 2), and the input is never modified.",
+    )
+    p.add_argument("input", help="sequence folder (rgb/ + cameras.json) or a folder of PNG/JPEG images")
+    p.add_argument("-o", "--output", required=True, metavar="SCENE.glb", help="output GLB; SCENE.json goes beside it")
+    p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
+                   "(default: the shipped default)")
+    p.add_argument("--size", default="256x192", metavar="WxH",
+                   help="network input size, multiples of 32 (default 256x192); K is scaled with the images")
+    k = p.add_mutually_exclusive_group()
+    k.add_argument("--intrinsics", metavar="FILE", help="intrinsics: a 3x3 matrix or 'fx fy cx cy' (overrides "
+                   "cameras.json)")
+    k.add_argument("--fov", type=float, metavar="DEG", help="horizontal field of view in degrees (principal point "
+                   "at the centre)")
+    p.add_argument("--stride", type=int, default=1, help="use every S-th frame (default 1)")
+    p.add_argument("--max-frames", type=int, metavar="N", help="use at most N frames (after --stride)")
+    p.add_argument("--gt-poses-tum", metavar="FILE", help="ground-truth poses in TUM format (timestamp tx ty tz qx "
+                   "qy qz qw, camera-to-world), matched to frames by timestamp = file stem; pose errors are reported")
+    p.add_argument("--rrd", metavar="PATH", help="write a rerun recording (frame timeline)")
+    p.add_argument("--rerun", action="store_true", help="open the rerun viewer when a display exists (else write "
+                   "SCENE.rrd and say how to open it)")
+    p.add_argument("--preview", metavar="PNG", help="write a rendered picture: bird's-eye and first-camera views")
+    p.add_argument("--colmap", action="store_true", help="also run COLMAP (pycolmap, SIFT on CPU, same fixed K) and "
+                   "compare its poses with ours and with ground truth")
+    p.add_argument("--colmap-model", metavar="DIR", help="compare with an existing COLMAP model instead of running it")
+    p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement")
+    p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
+    p.add_argument("--oracle", action="store_true", help="testing/diagnostics: use the ground-truth predictor "
+                   "(needs a synthetic sequence with planes/ and planes.json) instead of the network")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars and no summary (for scripts)")
+    p.set_defaults(func=_cmd_reconstruct)
+
+
+def _output_paths(args, input_dir: Path) -> dict[str, Path]:
+    """The files this run writes: a .glb output and its siblings, none inside INPUT (checked without touching
+    the file system; writability is checked by ``check_writable_dir`` once the input is known to be good)."""
+    from seqplanes.io.rerun_log import display_available
+    from seqplanes.io.scene_json import scene_json_path
+
+    out = Path(args.output)
+    if out.suffix.lower() != ".glb":
+        raise InputError(f"output {out} must end in .glb (scene.json is written beside it); e.g. -o out/scene.glb")
+    paths = {"glb": out, "json": scene_json_path(out)}
+    if args.rrd:
+        paths["rrd"] = Path(args.rrd)
+    elif args.rerun and not display_available():
+        paths["rrd"] = out.with_suffix(".rrd")
+    if args.preview:
+        paths["preview"] = Path(args.preview)
+    root = input_dir.resolve()
+    for what, path in paths.items():
+        if path.is_dir():
+            raise InputError(f"{path} is a folder; give a file name for the {what} output")
+        if path.resolve().is_relative_to(root):
+            raise InputError(f"{path} is inside the input folder {input_dir}; write outputs elsewhere so the input "
+                             "stays untouched")
+    return paths
+
+
+def _predictor(args, frames):
+    """The ground-truth oracle (``--oracle``) or the network with ``--weights``."""
+    if args.oracle:
+        import json
+
+        from seqplanes.synth.oracle import OraclePredictor
+
+        planes_json = Path(frames.root or ".") / "planes.json"
+        if frames.gt_plane_ids is None or frames.gt_world_from_cam is None or not planes_json.is_file():
+            raise InputError(f"--oracle needs a synthetic sequence with planes/*.png, planes.json and poses in "
+                             f"cameras.json, which {frames.root} lacks; drop --oracle or run `seqplanes synth`")
+        try:
+            planes = {int(p["id"]): (p["normal"], float(p["offset"]))
+                      for p in json.loads(planes_json.read_text())["planes"]}
+        except (ValueError, KeyError, TypeError) as e:
+            raise InputError(f"{planes_json} is not a planes.json of docs/formats.md ({e})") from None
+        return OraclePredictor(frames.gt_plane_ids, planes, frames.gt_world_from_cam, frames.K), "oracle"
+    from seqplanes.model import weights
+    from seqplanes.model.predictor import NetworkPredictor
+
+    name = args.weights or weights.DEFAULT_WEIGHTS
+    network = weights.load(name)
+    return NetworkPredictor(network, input_size=parse_size(args.size)), str(name)
+
+
+def _stage_times(timings: dict) -> dict[str, float]:
+    """The pipeline's fine timings grouped into the stages users see."""
+    groups = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "pairing": ("pair", "refine"),
+              "fusion": ("chain", "tracks", "adjust", "extents"), "colmap": ("colmap",), "writing": ("writing",)}
+    return {stage: sum(float(timings.get(k, 0.0)) for k in keys) for stage, keys in groups.items()
+            if any(k in timings for k in keys)}
+
+
+def _pose_line(label: str, r: dict | None, unit: str) -> str:
+    if r is None:
+        return f"  {label}: fewer than 2 frames in common, no errors"
+    return (f"  {label}: ATE {r['ate']:.3f} {unit} (Sim(3)-aligned, {r['frames']} frames); per pair ({r['pairs']}): "
+            f"median rotation {r['rel_rot_deg_median']:.2f} deg, translation {r['rel_t_median']:.3f} {unit}, "
+            f"translation direction {r['rel_tdir_deg_median']:.1f} deg")
+
+
+def format_summary(scene, paths: dict, wall_s: float) -> str:
+    """The end-of-run summary: counts, time per stage, pose errors against GT and COLMAP when known."""
+    info = scene.info
+    lines = [f"{scene.num_frames} frames ({scene.width}x{scene.height}, K from {info.get('intrinsics_source', '?')}), "
+             f"{len(scene.pairs)} pairs, {len(scene.tracks)} plane tracks "
+             f"[{info.get('predictor_name', info.get('predictor', '?'))}]"]
+    if scene.num_frames == 1:
+        lines[0] += " (single view)"
+    times = _stage_times(scene.timings)
+    lines.append("  time: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + f", total {wall_s:.2f} s")
+    if "pose_errors" in info:
+        lines.append(_pose_line("ours vs ground truth", info["pose_errors"], "m"))
+    col = info.get("colmap")
+    if col is not None:
+        if "error" in col:
+            lines.append(f"  COLMAP failed: {col['error']}")
+        else:
+            src = f"model {col['model_dir']}" if col.get("model_dir") else \
+                f"{sum(col['timings'].values()):.1f} s"
+            reproj = col["mean_reprojection_error_px"]
+            lines.append(f"  COLMAP ({src}): {col['registered']}/{col['frames']} frames registered, "
+                         f"{col['num_points']} points" + (f", {reproj:.2f} px" if reproj == reproj else ""))
+            if col["unregistered"]:
+                lines.append(f"    not registered: {', '.join(col['unregistered'])}")
+            if "vs_gt" in col:
+                lines.append("  " + _pose_line("COLMAP vs ground truth", col["vs_gt"], "m"))
+            lines.append("  " + _pose_line("COLMAP vs ours", col["vs_ours"], "(our units)"))
+    lines.append("  wrote " + ", ".join(str(p) for p in paths.values()))
+    return "\n".join(lines)
+
+
+def _colmap_report(args, scene, frames, progress) -> dict:
+    import tempfile
+
+    from seqplanes.io import colmap
+
+    if args.colmap_model:
+        sfm = colmap.read_sequence_model(args.colmap_model, frames.names)
+    else:
+        colmap.quiet_logging()
+        with tempfile.TemporaryDirectory(prefix="seqplanes-colmap-") as work:
+            try:
+                sfm = colmap.run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1),
+                                              progress=progress)
+            except (RuntimeError, ValueError) as e:  # COLMAP gives up on some inputs: report, do not fail the run
+                return {"error": str(e)}
+    return colmap.colmap_report(scene, sfm)
+
+
+def _cmd_reconstruct(args) -> int:
+    import contextlib
+    import dataclasses
+    import time
+
+    from seqplanes import pipeline
+    from seqplanes.io import colmap, glb, preview, rerun_log, scene_json
+    from seqplanes.io.atomic import atomic_path, check_writable_dir
+    from seqplanes.io.frames import read_frames
+
+    t_start = time.perf_counter()
+    set_threads(args.threads)
+    progress = progress_factory(args.quiet)
+    paths = _output_paths(args, Path(args.input))
+    frames = read_frames(args.input, intrinsics=args.intrinsics, fov_deg=args.fov, stride=args.stride,
+                         max_frames=args.max_frames, gt_poses_tum=args.gt_poses_tum, progress=progress)
+    t_read = time.perf_counter() - t_start
+    predictor, predictor_name = _predictor(args, frames)
+    for what, path in paths.items():  # creates missing output folders: only now that the input is good
+        check_writable_dir(path, f"{what} output")
+    options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust)
+    scene = pipeline.reconstruct(frames, predictor, options, progress)
+
+    info = dict(scene.info) | {"predictor_name": predictor_name, "input": str(args.input), "stride": args.stride,
+                               "max_frames": args.max_frames}
+    timings = dict(scene.timings) | {"reading": t_read}
+    if frames.gt_world_from_cam is not None:
+        info["pose_errors"] = colmap.compare_trajectories(scene.world_from_cam, frames.gt_world_from_cam)
+    if args.colmap or args.colmap_model:
+        t = time.perf_counter()
+        info["colmap"] = _colmap_report(args, scene, frames, progress)
+        timings["colmap"] = time.perf_counter() - t
+    t = time.perf_counter()
+    scene = dataclasses.replace(scene, info=info, timings=timings)
+    spawn = args.rerun and rerun_log.display_available()
+    # every output goes to a temporary file first; all are renamed only once all were written
+    with contextlib.ExitStack() as stack:
+        tmp = {k: stack.enter_context(atomic_path(p, f"{k} output")) for k, p in paths.items()}
+        glb.write_glb(scene, tmp["glb"])
+        if "rrd" in tmp or spawn:
+            rerun_log.log_scene(scene, frames, tmp.get("rrd"), spawn=spawn, progress=progress)
+        if "preview" in tmp:
+            preview.render_preview(scene, tmp["preview"], first_image=frames.images[0])
+        scene = dataclasses.replace(scene, timings=scene.timings | {"writing": time.perf_counter() - t})
+        scene_json.write_scene_json(scene, tmp["json"])
+    if not args.quiet:
+        print(format_summary(scene, paths, time.perf_counter() - t_start))
+        if args.rerun and not spawn:
+            print(f"  no display for the rerun viewer; open the recording with: rerun {paths['rrd']}")
+    return 0
+
+
+def _add_export_colmap(sub) -> None:
+    p = sub.add_parser("export-colmap", help="write a scene.json's cameras and poses as a COLMAP model",
+                       description="Write one PINHOLE camera (our K) and one image per frame (cam_from_world = "
+                       "inverse(world_from_cam)) as a COLMAP model that COLMAP and pycolmap read; no 3D points.")
+    p.add_argument("scene", help="scene.json written by seqplanes reconstruct")
+    p.add_argument("out", help="new (or empty) folder for cameras/images/points3D/rigs/frames files")
+    p.add_argument("--text", action="store_true", help="write .txt files instead of .bin")
+    p.set_defaults(func=_cmd_export_colmap)
+
+
+def _cmd_export_colmap(args) -> int:
+    from seqplanes.io import colmap, scene_json
+
+    scene = scene_json.read_scene_json(args.scene)
+    out = colmap.write_colmap_model(scene, args.out, text=args.text)
+    print(f"wrote a COLMAP model of {scene.num_frames} images to {out}")
     return 0
 
 

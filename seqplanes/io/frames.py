@@ -56,7 +56,7 @@ def _decode_rgb(path: Path) -> np.ndarray:
             rgb = im.convert("RGB")
     except (OSError, SyntaxError, ValueError) as e:  # Pillow signals truncated / corrupt data with these
         raise InputError(f"cannot decode image {path} ({e}); re-export it as an 8-bit PNG or JPEG or remove it") from e
-    return np.asarray(rgb, dtype=np.uint8)
+    return np.array(rgb, dtype=np.uint8)  # a writable copy (np.asarray of a Pillow image is read-only)
 
 
 class ImageSource(Sequence):

@@ -118,7 +118,7 @@ def _clip_and_project(P0: np.ndarray, P1: np.ndarray, cam_from_world: np.ndarray
 
 
 def _draw_overlay(draw, scene: Scene, world_from_view: np.ndarray, K: np.ndarray, gt_aligned,
-                  skip_camera: int | None = None) -> None:
+                  frustums: bool = True) -> None:
     cam_from_world = geometry.invert(world_from_view)
     near = 0.02
     depth = frustum_depth(scene)
@@ -131,10 +131,10 @@ def _draw_overlay(draw, scene: Scene, world_from_view: np.ndarray, K: np.ndarray
         c = trajectory[:, :3, 3]
         for (x0, y0), (x1, y1) in _clip_and_project(c[:-1], c[1:], cam_from_world, K, near):
             draw.line([(x0, y0), (x1, y1)], fill=color, width=3)
+    if not frustums:
+        return
     # cameras last-to-first so the first one (red) is on top
     for i in reversed(range(len(poses))):
-        if i == skip_camera:
-            continue  # the view's own camera would only outline the image border
         pts = geometry.transform_points(poses[i], np.vstack([corners, np.zeros(3)]))
         P0 = np.array([pts[a] for a, _ in edges])
         P1 = np.array([pts[b] for _, b in edges])
@@ -179,11 +179,12 @@ def render_preview(scene: Scene, path: str | Path, *, first_image: np.ndarray | 
     bird = birds_eye_pose(scene)
     K_cam = geometry.scale_intrinsics(scene.K, sx, sy)
     panels = []
-    views = ((bird, K_bird, "bird's-eye", None), (np.asarray(scene.world_from_cam)[0], K_cam, "camera 0", 0))
-    for pose, K, title, skip in views:
+    # from camera 0 the next cameras' frustums would fill the picture: the trajectory alone is drawn there
+    views = ((bird, K_bird, "bird's-eye", True), (np.asarray(scene.world_from_cam)[0], K_cam, "camera 0", False))
+    for pose, K, title, frustums in views:
         im = Image.fromarray(render_planes(scene, pose, K, pw, ph))
         draw = ImageDraw.Draw(im)
-        _draw_overlay(draw, scene, pose, K, gt_aligned, skip_camera=skip)
+        _draw_overlay(draw, scene, pose, K, gt_aligned, frustums=frustums)
         draw.text((8, 6), title, fill=(0, 0, 0))
         panels.append(im)
     if first_image is not None:
