@@ -171,8 +171,8 @@ def robust_plane(
 
     Returns:
         ``(normal [3], offset, inliers [m] bool)``. Every observation is tried as a hypothesis; the one with
-        the largest inlier weight wins (ties: the first) and the plane is the weighted mean of its inliers,
-        refit once against its own inlier set.
+        the most inliers wins (ties: the larger inlier weight, then the first) and the plane is the
+        weighted mean of its inliers, refit once against its own inlier set.
     """
     N = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     d = np.asarray(offsets, dtype=np.float64).reshape(-1)
@@ -186,7 +186,9 @@ def robust_plane(
         return (N @ n >= cos_thr) & (np.abs(d - off) <= max_offset)
 
     ok = (N @ N.T >= cos_thr) & (np.abs(d[:, None] - d[None, :]) <= max_offset)  # [m, m]: i inlier of hypothesis j
-    support = w @ ok
+    # consensus counts observations (one large but wrong observation must not outvote several agreeing ones);
+    # the inlier weight only breaks ties
+    support = ok.sum(0) + (w @ ok) / (w.sum() * 1.001)
     inl = ok[:, int(np.argmax(support))]
     n, off = None, 0.0
     for _ in range(2):

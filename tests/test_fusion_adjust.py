@@ -1,0 +1,122 @@
+"""Pose chaining and the global adjustment of poses and track planes (exact recovery, drift removal, robustness)."""
+
+import numpy as np
+import pytest
+
+from seqplanes import geometry
+from seqplanes.fusion.adjust import adjust_poses_and_planes
+from seqplanes.fusion.poses import chain_poses
+from seqplanes.types import PairPrediction
+
+# a room: floor, ceiling, four walls, a table top and one slanted panel (world frame, normals pointing out of
+# the room, i.e. away from cameras inside it)
+WORLD_N = np.array([[0, 0, -1.0], [0, 0, 1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, -1],
+                    [0.6, 0.8, 0]])
+WORLD_D = np.array([0.0, 2.6, 2.5, 2.5, 2.0, 2.0, -0.8, 2.4])
+
+
+def trajectory(n):
+    poses = []
+    for i in range(n):
+        a = 0.15 * i
+        yaw = 0.5 * np.sin(a)
+        R = geometry.so3_exp(np.array([0, 0, yaw])) @ np.array([[0, 0, 1.0], [-1, 0, 0], [0, -1, 0]])
+        poses.append(geometry.make_pose(R, [0.3 * np.cos(a), 0.3 * np.sin(a), 1.4]))
+    return np.stack(poses)
+
+
+def camera_planes(world_from_cam):
+    T = geometry.invert(world_from_cam)
+    return geometry.transform_plane_oriented(T, WORLD_N, WORLD_D)
+
+
+def pair(a, b, T):
+    return PairPrediction(a, b, T, np.zeros((0, 2), np.int64), np.zeros(0))
+
+
+def test_chain_poses_composes_adjacent_pairs():
+    gt = trajectory(6)
+    rel = [pair(i, i + 1, geometry.relative_pose(gt[i], gt[i + 1])) for i in range(5)]
+    chained = chain_poses(rel[::-1] + [pair(0, 2, np.eye(4))], 6)  # order and extra edges do not matter
+    np.testing.assert_allclose(chained, geometry.invert(gt[0]) @ gt, atol=1e-12)
+    assert chain_poses([], 1).shape == (1, 4, 4)
+    with pytest.raises(ValueError, match=r"adjacent pair \(2, 3\)"):
+        chain_poses(rel[:2] + rel[3:], 6)
+
+
+def build(gt, noise_t=0.05, noise_deg=2.0, seed=0):
+    """Observations of every plane in every frame, and noisy adjacent pair poses chained into initial poses."""
+    rng = np.random.default_rng(seed)
+    n = len(gt)
+    obs, on, od = [], [], []
+    for i in range(n):
+        n_c, d_c = camera_planes(gt[i])
+        for t in range(len(WORLD_N)):
+            obs.append((i, t))
+            on.append(n_c[t])
+            od.append(d_c[t])
+    pairs = []
+    for i in range(n - 1):
+        xi = np.concatenate([rng.normal(0, noise_t, 3), rng.normal(0, np.radians(noise_deg), 3)])
+        pairs.append(pair(i, i + 1, geometry.relative_pose(gt[i], gt[i + 1]) @ geometry.se3_exp(xi)))
+    chained = chain_poses(pairs, n)
+    # initial track planes from frame 0 (world = camera 0)
+    n0, d0 = camera_planes(gt[0])
+    return np.array(obs), np.array(on), np.array(od), n0, d0, pairs, chained
+
+
+def ate(est, gt):
+    return geometry.absolute_trajectory_error(est, gt)
+
+
+def test_exact_planes_remove_the_chaining_drift():
+    gt = trajectory(12)
+    obs, on, od, n0, d0, pairs, chained = build(gt)
+    res = adjust_poses_and_planes(chained, obs, on, od, np.ones(len(obs)), n0, d0, pairs=(),
+                                  max_nfev=100)
+    gt0 = geometry.invert(gt[0]) @ gt
+    before, after = ate(chained, gt), ate(res.world_from_cam, gt)
+    assert before > 0.05
+    np.testing.assert_allclose(res.world_from_cam, gt0, atol=1e-6)  # planes alone fix every pose exactly
+    np.testing.assert_array_equal(res.world_from_cam[0], np.eye(4))
+    assert after < 1e-6 and res.cost_after < 1e-12 < res.cost_before
+    np.testing.assert_allclose(res.normals, n0, atol=1e-9)
+    # with the (noisy) pair priors too the planes dominate
+    res2 = adjust_poses_and_planes(chained, obs, on, od, np.ones(len(obs)), n0, d0, pairs=pairs)
+    assert ate(res2.world_from_cam, gt) < 0.2 * before
+
+
+def test_wrong_observation_is_down_weighted_by_the_robust_loss():
+    gt = trajectory(10)
+    obs, on, od, n0, d0, pairs, chained = build(gt, seed=1)
+    bad = 4 * len(WORLD_N) + 2  # frame 4's wall 2 is reported 0.6 m off and tilted by 20 degrees
+    on[bad] = geometry.so3_exp(np.array([0, np.radians(20), 0])) @ on[bad]
+    od[bad] += 0.6
+    res = adjust_poses_and_planes(chained, obs, on, od, np.ones(len(obs)), n0, d0, pairs=pairs)
+    assert ate(res.world_from_cam, gt) < 0.02
+    t4, r4 = geometry.pose_errors(res.world_from_cam[4], geometry.relative_pose(gt[0], gt[4]))
+    assert t4 < 0.03 and r4 < 1.0
+
+
+def test_frame_without_planes_follows_its_pair_priors():
+    # frames 0-4 see the planes, frame 5 nothing; every pair pose is noisy except (4, 5): after the adjustment
+    # frames 0-4 are exact (planes) and frame 5 is exact too, through its prior from frame 4
+    gt = trajectory(6)
+    obs, on, od, n0, d0, pairs, _ = build(gt, seed=2)
+    pairs[4] = pair(4, 5, geometry.relative_pose(gt[4], gt[5]))
+    chained = chain_poses(pairs, 6)
+    keep = obs[:, 0] != 5
+    res = adjust_poses_and_planes(chained, obs[keep], on[keep], od[keep], np.ones(keep.sum()), n0, d0, pairs=pairs,
+                                  sigma_rel_translation=1.0, sigma_rel_rotation_deg=30.0)
+    gt0 = geometry.invert(gt[0]) @ gt
+    assert np.abs(chained[5] - gt0[5]).max() > 0.05
+    np.testing.assert_allclose(res.world_from_cam, gt0, atol=1e-4)
+
+
+def test_adjust_rejects_inconsistent_inputs():
+    with pytest.raises(ValueError, match="outside"):
+        adjust_poses_and_planes(np.tile(np.eye(4), (2, 1, 1)), np.array([[3, 0]]), np.zeros((1, 3)), np.ones(1),
+                                np.ones(1), np.array([[0, 0, 1.0]]), np.ones(1))
+    with pytest.raises(ValueError, match="disagree"):
+        adjust_poses_and_planes(np.tile(np.eye(4), (2, 1, 1)), np.array([[1, 0]]), np.zeros((2, 3)), np.ones(1),
+                                np.ones(1), np.array([[0, 0, 1.0]]), np.ones(1))

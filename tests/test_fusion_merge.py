@@ -1,0 +1,212 @@
+"""Track planes and extents: mask outlines, back-projection onto planes, triangulation, robust merging."""
+
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import Polygon
+
+from seqplanes import geometry
+from seqplanes.fusion.merge import (
+    FrameSummary,
+    mask_outlines,
+    merge_track_planes,
+    outline_on_plane,
+    plane_basis,
+    plane_colors,
+    reassociate_tracks,
+    robust_plane,
+    track_extents,
+    triangulate_extent,
+)
+
+W, H = 64, 48
+K = np.array([[50.0, 0, 32.0], [0, 50.0, 24.0], [0, 0, 1]])
+
+
+def summary(seg, normals, offsets, colors=None, K_=K):
+    P = len(offsets)
+    areas = np.bincount(seg[seg >= 0].ravel(), minlength=P)[:P].astype(float)
+    return FrameSummary(
+        K=K_, width=seg.shape[1], height=seg.shape[0], normals=np.asarray(normals, float).reshape(P, 3),
+        offsets=np.asarray(offsets, float), weights=areas, outlines=mask_outlines(seg, P),
+        colors=np.full((P, 3), 100.0) if colors is None else np.asarray(colors, float),
+    )
+
+
+def test_rectangle_mask_outline_is_the_exact_pixel_box():
+    seg = np.full((H, W), -1)
+    seg[5:20, 10:40] = 0
+    seg[30:44, 2:60] = 1
+    seg[34:38, 20:30] = -1  # a hole
+    seg[0:1, 0:1] = 2  # a 1-pixel speck: dropped (min_area_px = 4)
+    out = mask_outlines(seg, 3)
+    assert out[0].equals(shapely.box(10, 5, 40, 20))
+    assert isinstance(out[1], Polygon) and len(out[1].interiors) == 1
+    assert out[1].area == pytest.approx(14 * 58 - 4 * 10)
+    assert out[2].is_empty
+
+
+def test_slanted_edge_outline_stays_within_a_pixel_of_the_mask():
+    yy, xx = np.mgrid[0:H, 0:W]
+    seg = np.where(yy + 0.37 * xx < 40, 0, -1)
+    raw = mask_outlines(seg, 1, simplify_px=0.0)[0]
+    poly = mask_outlines(seg, 1, simplify_px=1.0)[0]
+    assert raw.area == (seg == 0).sum()
+    assert len(poly.exterior.coords) < len(raw.exterior.coords) / 3  # most of the staircase is gone
+    # the ideal edge y + 0.37 x = 40 (pixel centres at +0.5) clipped to the image
+    x_end = (40 - 0.5 - 0.185) / 0.37
+    ideal = Polygon([(0, 0), (x_end, 0), (0, 40 - 0.5 - 0.185)]).intersection(shapely.box(0, 0, W, H))
+    assert poly.hausdorff_distance(raw) <= 1.0 + 1e-9  # Douglas-Peucker's guarantee
+    assert poly.hausdorff_distance(ideal) < 2.0  # plus the staircase's own pixel
+
+
+def test_plane_colors_nearest_sampling_of_a_larger_image():
+    seg = np.full((H, W), -1)
+    seg[:, : W // 2] = 0
+    seg[:, W // 2:] = 1
+    image = np.zeros((2 * H, 2 * W, 3), np.uint8)
+    image[:, :W] = (200, 10, 30)
+    image[:, W:] = (5, 6, 7)
+    np.testing.assert_allclose(plane_colors(image, seg, 3), [[200, 10, 30], [5, 6, 7], [128, 128, 128]])
+
+
+def test_extent_of_a_rectangle_on_a_fronto_parallel_plane_has_the_known_area():
+    # the plane z = 2 in front of camera 0; a 30 x 15 pixel mask covers (30 * 2 / fx) x (15 * 2 / fy) metres
+    seg = np.full((H, W), -1)
+    seg[5:20, 10:40] = 0
+    s = summary(seg, [[0, 0, 1]], [2.0])
+    T = geometry.make_pose(geometry.so3_exp(np.array([0.1, -0.2, 0.3])), [0.5, -1.0, 2.0])  # world_from_cam
+    n_w, d_w = geometry.transform_plane_oriented(T, np.array([0, 0, 1.0]), 2.0)
+    (track,) = track_extents([(((0, 0),), n_w, d_w)], [s], T[None])
+    assert track.area_m2 == pytest.approx((30 * 2 / 50) * (15 * 2 / 50), rel=1e-9)
+    # every vertex lies on the world plane and inside the camera's view of the rectangle
+    assert np.abs(track.vertices @ n_w - d_w).max() < 1e-9
+    uv, z = geometry.project_points(K, geometry.transform_points(geometry.invert(T), track.vertices))
+    np.testing.assert_allclose(z, 2.0, atol=1e-9)
+    assert uv[:, 0].min() == pytest.approx(10) and uv[:, 0].max() == pytest.approx(40)
+    assert uv[:, 1].min() == pytest.approx(5) and uv[:, 1].max() == pytest.approx(20)
+    # triangles tile the polygon and face the camera (their normal is -n_w)
+    v, f = track.vertices, track.faces
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    assert 0.5 * np.linalg.norm(cross, axis=1).sum() == pytest.approx(track.area_m2, rel=1e-9)
+    assert (cross @ n_w < 0).all()
+
+
+def test_extent_of_a_floor_rectangle_seen_in_perspective():
+    # a camera 1.5 m above a floor, tilted down 30 degrees; a 1 m x 0.8 m floor rectangle is rasterised into its
+    # view (pixel centres inside the projected quad), and its extent must come back within the pixel quantisation
+    Wb, Hb = 320, 240
+    Kb = geometry.intrinsics_from_fov(70, Wb, Hb)
+    tilt = np.radians(30)
+    R = np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])  # cam_from_world
+    world_from_cam = geometry.invert(geometry.make_pose(R, -R @ np.array([0.0, -1.5, 0.0])))
+    # world: y down, floor y = 0 ... plane n = (0, 1, 0), n . X = 0 with the camera at y = -1.5
+    corners = np.array([[-0.5, 0, 2.0], [0.5, 0, 2.0], [0.5, 0, 2.8], [-0.5, 0, 2.8]])
+    uv, _ = geometry.project_points(Kb, geometry.transform_points(geometry.invert(world_from_cam), corners))
+    quad = Polygon(uv)
+    yy, xx = np.mgrid[0:Hb, 0:Wb]
+    inside = shapely.contains_xy(quad, xx.ravel() + 0.5, yy.ravel() + 0.5).reshape(Hb, Wb)
+    seg = np.where(inside, 0, -1)
+    n_w, d_w = np.array([0.0, 1.0, 0.0]), 0.0
+    n_c, d_c = geometry.transform_plane_oriented(geometry.invert(world_from_cam), n_w, d_w)
+    s = summary(seg, [n_c], [d_c], K_=Kb)
+    (track,) = track_extents([(((0, 0),), n_w, d_w)], [s], world_from_cam[None])
+    assert track.area_m2 == pytest.approx(0.8, rel=0.03)
+    assert np.abs(track.vertices[:, 1]).max() < 1e-9
+    assert track.vertices[:, 0].min() == pytest.approx(-0.5, abs=0.02)
+    assert track.vertices[:, 2].max() == pytest.approx(2.8, abs=0.04)
+
+
+def test_union_of_two_views_and_holes_filled_by_the_other_view():
+    # two cameras side by side (x = 0 and x = 0.4) look at the plane z = 2; each sees a square with a hole
+    seg = np.full((H, W), -1)
+    seg[10:40, 10:40] = 0
+    seg[20:30, 20:30] = -1
+    s = summary(seg, [[0, 0, 1]], [2.0])
+    poses = np.stack([np.eye(4), geometry.make_pose(np.eye(3), [0.4, 0, 0])])
+    (track,) = track_extents([(((0, 0), (1, 0)), np.array([0, 0, 1.0]), 2.0)], [s, s], poses)
+    px = 2.0 / 50  # metres per pixel on the plane
+    one, shift = 30 * px, 0.4
+    # each hole (10 px = 0.4 m wide, 0.4 m apart) lies on the other view's solid part: the union has no hole
+    assert track.area_m2 == pytest.approx((one + shift) * one, rel=1e-9)
+    assert track_extents([(((0, 0),), np.array([0, 0, 1.0]), 2.0)], [s], poses[:1])[0].area_m2 == pytest.approx(
+        one * one - (10 * px) ** 2, rel=1e-9
+    )
+
+
+def test_outline_reaching_the_horizon_is_clipped_at_max_depth():
+    # a floor 1.5 m below a level camera: the lower half of the image up to the horizon row
+    seg = np.full((H, W), -1)
+    seg[24:, :] = 0
+    n_c, d_c = np.array([0, 1.0, 0]), 1.5
+    s = summary(seg, [n_c], [d_c])
+    (t5,) = track_extents([(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], max_depth=5.0)
+    (t10,) = track_extents([(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], max_depth=10.0)
+    assert np.isfinite(t5.area_m2) and t5.area_m2 < t10.area_m2
+    assert t5.vertices[:, 2].max() == pytest.approx(5.0, rel=1e-6)
+    # a camera behind the plane sees nothing of it
+    assert outline_on_plane(s.outlines[0], K, np.eye(4), -n_c, -d_c, plane_basis(-n_c, -d_c)).is_empty
+
+
+def test_triangulate_extent_square_with_hole():
+    basis = plane_basis(np.array([0, 0, 1.0]), 1.0)
+    poly = Polygon([(0, 0), (4, 0), (4, 3), (0, 3)], holes=[[(1, 1), (2, 1), (2, 2), (1, 2)]])
+    v, f = triangulate_extent(poly, basis)
+    assert len(v) == 8  # earcut's duplicated ring-closing vertices are merged
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    assert 0.5 * np.linalg.norm(cross, axis=1).sum() == pytest.approx(11.0)
+    np.testing.assert_allclose(v[:, 2], 1.0)
+    assert triangulate_extent(Polygon(), basis)[1].shape == (0, 3)
+
+
+def test_robust_plane_rejects_outliers_and_weights_by_area():
+    rng = np.random.default_rng(0)
+    n = np.array([0.0, 0.6, 0.8])
+    normals = np.stack([n] * 5 + [np.array([1.0, 0, 0])])
+    normals[:5] += rng.normal(0, 0.01, (5, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    offsets = np.array([2.0, 2.01, 1.99, 2.0, 2.02, 2.0])
+    w = np.array([1, 1, 1, 1, 1, 100.0])  # the outlier is large, but alone
+    nm, d, inl = robust_plane(normals, offsets, w)
+    np.testing.assert_array_equal(inl, [True] * 5 + [False])
+    assert np.degrees(np.arccos(nm @ n)) < 1.0 and d == pytest.approx(2.004, abs=1e-6)
+    # among inliers the mean is area-weighted
+    _, d2, _ = robust_plane(normals[:2], offsets[:2], np.array([3.0, 1.0]))
+    assert d2 == pytest.approx((3 * 2.0 + 2.01) / 4)
+    with pytest.raises(ValueError):
+        robust_plane(np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+
+
+def test_wrong_observation_is_split_off_into_its_own_track():
+    seg = np.full((H, W), -1)
+    seg[:, :32] = 0
+    seg[:, 32:] = 1
+    s = summary(seg, [[0, 0, 1], [1, 0, 0]], [2.0, 1.0])
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    track = ((0, 0), (1, 0), (2, 1))  # frame 2's plane 1 is another plane
+    merged = merge_track_planes([track], [s, s, s], poses)
+    assert [m[0] for m in merged] == [((0, 0), (1, 0)), ((2, 1),)]
+    kept = merge_track_planes([track], [s, s, s], poses, split_outliers=False)
+    assert len(kept) == 1 and kept[0][0] == track and kept[0][1] @ [0, 0, 1] > 0.999
+
+
+def test_reassociation_joins_a_plane_seen_again_but_not_coplanar_neighbours():
+    # frames 0-1 and 3-4 see the wall z = 2 (track broken at frame 2); frames 3-4 also see a coplanar panel
+    # far to the side (x > 3 m), which must stay separate: its extent does not overlap.
+    wall = np.full((H, W), -1)
+    wall[10:40, 10:50] = 0
+    both = wall.copy()
+    both[10:40, 55:64] = 1
+    n = np.array([0, 0, 1.0])
+    s_wall = summary(wall, [n], [2.0])
+    s_both = summary(both, [n, n], [2.0, 2.0])
+    poses = np.stack([geometry.make_pose(np.eye(3), [0.1 * i, 0, 0]) for i in range(5)])
+    summaries = [s_wall, s_wall, s_wall, s_both, s_both]
+    # the panel starts at x = (55 - 32) * 2 / 50 + 0.3 = 1.22 m; frames 0-1 see the wall up to x = 0.82 m, so the
+    # panel, though coplanar and seen in other frames than the first wall track, does not overlap it
+    merged = [(((0, 0), (1, 0)), n, 2.0), (((3, 0), (4, 0)), n, 2.0), (((3, 1), (4, 1)), n, 2.0),
+              (((2, 0),), np.array([1.0, 0, 0]), 2.0)]
+    out, stats = reassociate_tracks(merged, summaries, poses)
+    obs = sorted(m[0] for m in out)
+    assert ((0, 0), (1, 0), (3, 0), (4, 0)) in obs and ((3, 1), (4, 1)) in obs and ((2, 0),) in obs
+    assert stats["joined"] == 1
