@@ -41,11 +41,17 @@ def counted_gflops(fn: Callable[[], object]) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def matmul_peak_gflops(n: int = 2048, repeats: int = 5) -> float:
-    """Practical fp32 peak: GFLOP/s of an ``n x n`` matmul (2 n^3 FLOPs), median of ``repeats``."""
+def matmul_peak_gflops(n: int = 4096, repeats: int = 5) -> float:
+    """Practical fp32 peak: GFLOP/s of the fastest of ``repeats`` ``n x n`` matmuls (2 n^3 FLOPs) after a
+    warm-up. The best run, not the median: on a shared machine it is the closest to what the cores can do."""
     a, b = torch.randn(n, n), torch.randn(n, n)
-    ms = median_ms(lambda: a @ b, repeats=repeats, warmup=1)
-    return 2 * n**3 / (ms * 1e-3) / 1e9
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best / 1e9
 
 
 def bench_network(network: Network, size: tuple[int, int], repeats: int = 5) -> dict:
@@ -69,7 +75,7 @@ def bench_network(network: Network, size: tuple[int, int], repeats: int = 5) -> 
 
 
 def bench(presets: Sequence[str], sizes: Sequence[tuple[int, int]], repeats: int = 5,
-          progress: Callable = _identity, peak_n: int = 2048) -> dict:
+          progress: Callable = _identity, peak_n: int = 4096) -> dict:
     """``{"peak_gflops": G, "results": [{"preset", "size", "params", "gflops_encode", "gflops_pair",
     "ms_encode", "ms_pair"}, ...]}`` for every preset x size (randomly initialised networks: cost does not
     depend on the weights). Threads are whatever the caller set (the CLI uses 2); ``peak_n`` is the size of

@@ -139,7 +139,11 @@ class ModelConfig:
     def paper(cls, **overrides) -> ModelConfig:
         """The released PlaneRecTR++ configuration: ResNet-50, 6-layer deformable pixel decoder, hidden 256,
         9 decoder layers, 8 heads, FFN 2048, N = 30 queries (pass ``decoder={"num_queries": 20}`` for the
-        single-view setting), V heads 4, unsplit Q/K, pose MLP (512, 512)."""
+        single-view setting), V heads 4, unsplit Q/K, pose MLP (512, 512).
+
+        The backbone uses frozen BatchNorm and expects ImageNet weights
+        (``backbone.load_torchvision_resnet(network.backbone, path)``); to train it from scratch pass
+        ``backbone={"norm": "gn"}`` (frozen BN at its identity init leaves a ResNet-50 unnormalised)."""
         return _merge(cls(), overrides)
 
     @classmethod

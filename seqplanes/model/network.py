@@ -38,7 +38,9 @@ class Network(nn.Module):
     ``encode(images [B, 3, H, W] in [0, 1], K [B, 3, 3])`` -> dict (docs/architecture.md):
     ``logits [B, N, 3]``, ``params [B, N, 3]``, ``mask_logits [B, N, H/4, W/4]``,
     ``depth_maps [B, N, H/4, W/4]``, ``plane_embed [B, N, C]``, ``aux`` (list of ``num_layers`` dicts with the
-    four prediction keys, earliest first) and ``K``.
+    four prediction keys, earliest first: ``aux[0]`` from the learned queries before the first layer,
+    ``aux[i]`` after layer ``i``; the top level holds the prediction after the last layer, as in
+    Mask2Former) and ``K``.
     ``pair(enc_a, enc_b)`` -> ``cam_a_from_cam_b [B, 4, 4]``, ``translation [B, 3]``, ``quaternion [B, 4]``,
     ``corr [B, N, N]``.
     """
