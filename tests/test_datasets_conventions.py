@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from _datasets_fixtures import nopesac_rel_pose
 from scipy.spatial.transform import Rotation
 
 from seqplanes import geometry as g
@@ -51,26 +52,11 @@ def test_opengl_to_opencv_yaw_flips_sign():
         conv.opencv_from_opengl_relative(np.eye(3))
 
 
-def _nopesac_rel_pose(world_from_cam0_cv, world_from_cam1_cv):
-    """rel_pose exactly as NOPE-SAC's generate_scannetv2_data_final.py derives it from ScanNet's OpenCV
-    camera-to-world poses (re-derived here with scipy, independently of the code under test)."""
-    extr0, extr1 = np.linalg.inv(world_from_cam0_cv), np.linalg.inv(world_from_cam1_cv)
-    T_rel = extr1 @ np.linalg.inv(extr0)  # poses[1] @ poses_inv[0]
-    mA = np.diag([1.0, -1.0, -1.0])
-    R_ = mA @ T_rel[:3, :3] @ np.linalg.inv(mA)
-    t_ = mA @ T_rel[:3, 3]
-    x, y, z, w = Rotation.from_matrix(R_).as_quat()
-    q = np.array([w, x, y, z])
-    if q[0] < 0:
-        q = -q
-    return {"position": t_.tolist(), "rotation": q.tolist()}
-
-
 def test_rel_pose_of_nopesac_is_cam_a_from_cam_b_with_view1_as_a():
     rng = np.random.default_rng(0)
     for _ in range(5):
         P0, P1 = _random_pose(rng), _random_pose(rng)
-        rel = _nopesac_rel_pose(P0, P1)
+        rel = nopesac_rel_pose(P0, P1)
         T = conv.cam_a_from_cam_b_from_rel_pose(rel)
         # a = view "1", b = view "0": cam_a_from_cam_b = inv(world_from_cam1) @ world_from_cam0
         np.testing.assert_allclose(T, g.relative_pose(P1, P0), atol=1e-12)
