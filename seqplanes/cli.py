@@ -58,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="seqplanes", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_synth, _add_train, _add_bench, _add_reconstruct, _add_export_colmap):
+    for add in (_add_synth, _add_train, _add_bench, _add_reconstruct, _add_export_colmap, _add_evaluate):
         add(sub)
     return parser
 
@@ -400,6 +400,89 @@ def _cmd_export_colmap(args) -> int:
     scene = scene_json.read_scene_json(args.scene)
     out = colmap.write_colmap_model(scene, args.out, text=args.text)
     print(f"wrote a COLMAP model of {scene.num_frames} images to {out}")
+    return 0
+
+
+# --- evaluate (the paper's metrics on held-out pairs, COLMAP two-view peer) ----------------------------------
+
+
+def _add_evaluate(sub) -> None:
+    p = sub.add_parser(
+        "evaluate", help="the paper's metrics on held-out pairs: pose, plane AP, correspondence, segmentation, recall",
+        description="Evaluate the pair model on a held-out synthetic split generated from --synth-seed (use a seed "
+        "never used in training) or on sequence folders (--data). Prints the paper's tables, writes them as JSON "
+        "(--json; shares and recalls as fractions, AP in percent) and the recall curves as PNG (--plots).",
+    )
+    p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
+                   "(default: the shipped default)")
+    p.add_argument("--oracle", action="store_true", help="score the ground truth itself (a check of the benchmark: "
+                   "every metric must come out perfect)")
+    src = p.add_argument_group("pairs (synthetic by default)")
+    src.add_argument("--synth-seed", type=int, default=1000, help="seed of the held-out synthetic split "
+                     "(default 1000)")
+    src.add_argument("--pairs", type=int, default=300, help="number of pairs (default 300; with --data: at most)")
+    src.add_argument("--mode", choices=("sparse", "video"), default="sparse", help="synthetic trajectory mode")
+    src.add_argument("--size", default="256x192", metavar="WxH", help="evaluation resolution and network input "
+                     "size, multiples of 32 for the network (default 256x192)")
+    src.add_argument("--data", metavar="DIR", help="sequence folder(s) with synthetic ground truth instead "
+                     "(pairs.json pairs, else adjacent frames)")
+    p.add_argument("--theta", type=float, default=0.17, help="correspondence threshold of the pair inference "
+                   "(default 0.17, the paper's ScanNetv2 value)")
+    p.add_argument("--colmap", action="store_true", help="also run COLMAP's two-view peer (SIFT on CPU, matching, "
+                   "essential matrix with the known K) on the same pairs; failures count as failures")
+    p.add_argument("--colmap-features", type=int, default=4096, help="SIFT features per image (default 4096)")
+    p.add_argument("--json", metavar="FILE", help="write the summary (and per-pair errors) as JSON")
+    p.add_argument("--plots", metavar="DIR", help="write depth_recall.png and normal_recall.png into DIR")
+    p.add_argument("--name", default="seqplanes", help="method name in the tables")
+    p.add_argument("--device", default="cpu", help="torch device of the network (default cpu)")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_evaluate)
+
+
+def _cmd_evaluate(args) -> int:
+    from seqplanes.eval import benchmark, plots, tables
+    from seqplanes.io.atomic import check_writable_dir, write_json_atomic
+
+    set_threads(args.threads)
+    size = parse_size(args.size)
+    if args.pairs <= 0:
+        raise InputError(f"--pairs must be positive, got {args.pairs}")
+    if args.colmap_features <= 0:
+        raise InputError(f"--colmap-features must be positive, got {args.colmap_features}")
+    for path, what in ((args.json, "JSON output"), (args.plots and Path(args.plots) / "x.png", "plots")):
+        if path:
+            check_writable_dir(path, what)
+    if args.data:
+        pairs = benchmark.FolderPairs(args.data, size=size, max_pairs=args.pairs)
+    else:
+        pairs = benchmark.SynthPairs(args.synth_seed, args.pairs, size, args.mode)
+    if args.oracle:
+        predictor, predictor_name = benchmark.GroundTruthPredictor(pairs), "oracle (ground truth)"
+    else:
+        from seqplanes.model import weights
+        from seqplanes.model.predictor import NetworkPredictor
+
+        predictor_name = args.weights or weights.DEFAULT_WEIGHTS
+        predictor = NetworkPredictor(weights.load(predictor_name), input_size=size, theta=args.theta,
+                                     device=args.device)
+    estimator = None
+    if args.colmap:
+        from seqplanes.io import colmap
+
+        colmap.quiet_logging()
+        estimator = colmap.TwoViewEstimator(max_features=args.colmap_features, num_threads=args.threads or 1)
+    acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress_factory(args.quiet))
+    config = {"predictor": str(predictor_name), "size": list(size), "theta": args.theta, "colmap": args.colmap}
+    config |= {"data": str(args.data)} if args.data else {"synth_seed": args.synth_seed, "mode": args.mode}
+    summary = acc.summary(config=config)
+    print(tables.format_tables(summary, args.name))
+    if args.json:
+        write_json_atomic(args.json, summary)
+        print(f"wrote {args.json}")
+    if args.plots:
+        written = plots.plot_recall_curves(summary["recall"], args.plots, args.name)
+        print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
 

@@ -302,6 +302,71 @@ def test_folder_pairs_bad_inputs(tmp_path):
     with pytest.raises(InputError, match="sequence folder"):
         eb.FolderPairs(tmp_path)
     write_sequence(tmp_path / "s", [POSES[0][0], POSES[0][1]])
-    (tmp_path / "s" / "pairs.json").write_text(json.dumps({"pairs": [{"a": 0, "b": 5}]}))
+    (tmp_path / "s" / "pairs.json").write_text(json.dumps({"pairs": [{"a": 0, "b": 5, "overlap": 0.2}]}))
     with pytest.raises(InputError, match="outside"):
         eb.FolderPairs(tmp_path / "s")
+    (tmp_path / "s" / "pairs.json").write_text(json.dumps({"pairs": [{"a": 0}]}))
+    with pytest.raises(InputError, match="malformed"):
+        eb.FolderPairs(tmp_path / "s")
+    (tmp_path / "s" / "pairs.json").unlink()
+    (tmp_path / "s" / "planes.json").unlink()
+    with pytest.raises(InputError, match="planes.json"):
+        eb.FolderPairs(tmp_path / "s")
+
+
+# ------------------------------------------------------------------------------------------------
+# the `seqplanes evaluate` command
+# ------------------------------------------------------------------------------------------------
+
+
+def test_cli_evaluate_oracle_on_folders_writes_json_and_plots(tmp_path, capsys):
+    from seqplanes.cli import main
+
+    write_sequence(tmp_path / "data" / "s0", [POSES[0][0], POSES[0][1], POSES[1][0]])
+    out = tmp_path / "out"
+    rc = main(["evaluate", "--oracle", "--data", str(tmp_path / "data"), "--size", f"{W}x{H}", "--json",
+               str(out / "eval.json"), "--plots", str(out / "plots"), "-q"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "Relative camera pose (2 pairs)" in text and "Average precision" in text and "VI" in text
+    summary = json.loads((out / "eval.json").read_text())
+    assert_perfect(summary, 2)
+    assert summary["config"]["data"] == str(tmp_path / "data") and summary["colmap"] is None
+    assert len(summary["per_pair"]) == 2
+    assert sorted(p.name for p in (out / "plots").iterdir()) == ["depth_recall.png", "normal_recall.png"]
+
+
+def test_cli_evaluate_network_weights(tmp_path):
+    """A tiny random network through NetworkPredictor: every number of the layout is present and in range."""
+    from seqplanes.cli import main
+    from seqplanes.model import weights
+    from seqplanes.model.config import ModelConfig
+    from seqplanes.model.network import Network
+
+    torch.manual_seed(0)
+    weights.save(Network(ModelConfig.tiny()), tmp_path / "tiny.safetensors")
+    write_sequence(tmp_path / "s", [POSES[0][0], POSES[0][1], POSES[1][0]])
+    rc = main(["evaluate", "--weights", str(tmp_path / "tiny.safetensors"), "--data", str(tmp_path / "s"),
+               "--size", "64x64", "--json", str(tmp_path / "e.json"), "-q"])
+    assert rc == 0
+    s = json.loads((tmp_path / "e.json").read_text())
+    assert s["pairs"] == 2 and s["config"]["size"] == [64, 64]
+    for share in ("le_1m", "le_0.5m", "le_0.2m"):
+        assert 0.0 <= s["pose"]["translation"][share] <= 1.0
+    for setting in s["ap"].values():
+        for v in setting.values():
+            assert 0.0 <= v <= 100.0
+    assert 0.0 <= s["correspondence"]["precision"] <= 1.0
+    assert s["timing"]["predictor_s_per_pair"] > 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--pairs", "0"], "--pairs"),
+    (["--data", "/nonexistent/seqplanes"], "does not exist"),
+    (["--size", "64"], "WxH"),
+])
+def test_cli_evaluate_bad_arguments_exit_2(argv, message, capsys):
+    from seqplanes.cli import main
+
+    assert main(["evaluate", "--oracle", *argv]) == 2
+    assert message in capsys.readouterr().err

@@ -116,127 +116,63 @@ class SynthPairs(Sequence):
 # --- sequence folders ------------------------------------------------------------------------------
 
 
-def _sequence_dirs(root: Path) -> list[Path]:
-    if (root / "cameras.json").is_file():
-        return [root]
-    dirs = sorted(p for p in root.iterdir() if p.is_dir() and (p / "cameras.json").is_file()) if root.is_dir() else []
-    if not dirs:
-        raise InputError(
-            f"{root} is neither a sequence folder (cameras.json, rgb/, planes/, depth/, planes.json) nor a folder of "
-            "them; make one with `seqplanes synth -o DIR ...`"
-        )
-    return dirs
-
-
-def _pairs_of(seq: Path, n: int) -> list[tuple[int, int]]:
-    """(a, b) frame indices from ``pairs.json`` (its ``a``/``b`` entries, or frame names), else adjacent frames."""
-    path = seq / "pairs.json"
-    if not path.is_file():
-        return [(i, i + 1) for i in range(n - 1)]
+def _check_sequence_gt(seq: Path) -> int:
+    """Number of frames of a sequence folder that has the ground truth evaluation needs (else ``InputError``)."""
+    missing = [x for x in ("planes.json", "planes", "depth") if not (seq / x).exists()]
     try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path} is not valid JSON ({e}); regenerate it with `seqplanes synth`") from e
-    entries = data.get("pairs", data) if isinstance(data, dict) else data
-    out = []
-    for e in entries:
-        try:
-            a, b = int(e["a"]), int(e["b"])
-        except (KeyError, TypeError, ValueError):
-            raise InputError(f"{path}: each pair needs integer 'a' and 'b' frame indices, got {e!r}") from None
-        if not (0 <= a < n and 0 <= b < n and a != b):
-            raise InputError(f"{path}: pair ({a}, {b}) is outside the {n} frames of {seq}")
-        out.append((a, b))
-    return out
-
-
-class _SequenceGT:
-    """Ground truth of one sequence folder: frames, plane-id maps, world planes, depth maps."""
-
-    def __init__(self, seq: Path, min_area: int):
-        from seqplanes.io.frames import read_frames
-
-        frames = read_frames(seq)
-        planes_json = seq / "planes.json"
-        depth_dir = seq / "depth"
-        if frames.gt_plane_ids is None or frames.gt_world_from_cam is None or not planes_json.is_file():
-            raise InputError(
-                f"{seq} lacks the ground truth evaluation needs (planes/*.png, planes.json, world_from_cam in "
-                "cameras.json); generate it with `seqplanes synth`"
-            )
-        if not depth_dir.is_dir():
-            raise InputError(f"{seq} has no depth/ folder (16-bit PNG, mm); generate it with `seqplanes synth`")
-        self.frames = frames
-        self.planes = {
-            int(p["id"]): (np.asarray(p["normal"], np.float64), float(p["offset"]))
-            for p in json.loads(planes_json.read_text())["planes"]
-        }
-        self.depth_paths = [depth_dir / (Path(nm).stem + ".png") for nm in frames.names]
-        self.min_area = int(min_area)
-
-    def frame(self, i: int) -> tuple[em.FrameGT, np.ndarray, np.ndarray]:
-        """``(FrameGT, GT plane ids [M], image)`` of frame ``i``; planes ordered by decreasing area."""
-        from PIL import Image
-
-        ids_map = np.asarray(self.frames.gt_plane_ids[i]).astype(np.int64)
-        ids, counts = np.unique(ids_map[ids_map > 0], return_counts=True)
-        keep = counts >= self.min_area
-        ids, counts = ids[keep], counts[keep]
-        missing = [int(v) for v in ids if int(v) not in self.planes]
-        if missing:
-            raise InputError(f"frame {self.frames.names[i]}: plane ids {missing[:5]} are missing from planes.json")
-        ids = ids[np.lexsort((ids, -counts))]
-        lut = np.full(int(ids_map.max()) + 1, -1, dtype=np.int64)
-        lut[ids] = np.arange(len(ids))
-        seg = lut[ids_map]
-        world_n = np.array([self.planes[int(v)][0] for v in ids]).reshape(-1, 3)
-        world_d = np.array([self.planes[int(v)][1] for v in ids])
-        normals, offsets = g.transform_plane(g.invert(self.frames.gt_world_from_cam[i]), world_n, world_d)
-        path = self.depth_paths[i]
-        if not path.is_file():
-            raise InputError(f"{path} is missing; every frame needs a depth map for evaluation")
-        depth = np.asarray(Image.open(path)).astype(np.float64) / 1000.0
-        if depth.shape != seg.shape:
-            raise InputError(
-                f"{path} is {depth.shape[1]}x{depth.shape[0]} but the frames are {seg.shape[1]}x{seg.shape[0]}"
-            )
-        gt = em.FrameGT(seg, normals.reshape(-1, 3), offsets.reshape(-1), depth, self.frames.K.copy())
-        return gt, ids, np.asarray(self.frames.images[i])
+        frames = json.loads((seq / "cameras.json").read_text())["frames"]
+    except (OSError, ValueError, KeyError) as e:
+        raise InputError(f"{seq / 'cameras.json'} is unreadable or has no 'frames' ({e})") from e
+    if any("world_from_cam" not in f for f in frames):
+        missing.append("world_from_cam of every frame in cameras.json")
+    if missing:
+        raise InputError(
+            f"{seq} lacks the ground truth evaluation needs ({', '.join(missing)}); generate it with `seqplanes synth`"
+        )
+    return len(frames)
 
 
 class FolderPairs(Sequence):
-    """Pairs of sequence folders (``DIR`` itself or its sub-folders): ``pairs.json`` pairs, else adjacent frames."""
+    """Pairs of sequence folders (``DIR`` itself or its sub-folders, FORMATS.md, with synthetic ground truth):
+    the pairs of ``pairs.json``, else adjacent frames; read by ``synth.dataset.SequenceFolderDataset`` (same
+    target rules as training: planes of >= ``min_area`` pixels, largest ``max_planes``), resized to ``size``."""
 
-    def __init__(self, root: str | Path, min_area: int = 1, max_pairs: int | None = None):
+    def __init__(self, root: str | Path, size: tuple[int, int] | None = None, max_pairs: int | None = None,
+                 **dataset_options):
+        from seqplanes.synth.dataset import SequenceFolderDataset
+
         root = Path(root)
         if not root.exists():
             raise InputError(f"--data {root} does not exist")
-        self._seqs: list[_SequenceGT] = []
-        self._index: list[tuple[int, int, int]] = []
-        for seq in _sequence_dirs(root):
-            gt = _SequenceGT(seq, min_area)
-            s = len(self._seqs)
-            self._seqs.append(gt)
-            self._index += [(s, a, b) for a, b in _pairs_of(seq, len(gt.frames))]
-        if max_pairs is not None:
-            self._index = self._index[: int(max_pairs)]
-        if not self._index:
+        try:
+            self.dataset = SequenceFolderDataset(root, pairs=True, size=size, **dataset_options)
+        except FileNotFoundError:
+            raise InputError(
+                f"{root} is neither a sequence folder (cameras.json, rgb/, planes/, depth/, planes.json) nor a folder "
+                "of them; make one with `seqplanes synth -o DIR ...`"
+            ) from None
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(
+                f"{root}: a cameras.json / planes.json / pairs.json is malformed ({type(e).__name__}: {e}); "
+                "regenerate the sequences with `seqplanes synth`"
+            ) from e
+        counts = [_check_sequence_gt(seq) for seq in self.dataset.sequences]
+        for s, a, b, _ in self.dataset.items:
+            if not (0 <= a < counts[s] and 0 <= b < counts[s] and a != b):
+                raise InputError(f"{self.dataset.sequences[s] / 'pairs.json'}: pair ({a}, {b}) is outside its "
+                                 f"{counts[s]} frames")
+        self._n = len(self.dataset) if max_pairs is None else min(len(self.dataset), int(max_pairs))
+        if self._n == 0:
             raise InputError(f"{root} holds no frame pairs (sequences need at least 2 frames)")
 
     def __len__(self) -> int:
-        return len(self._index)
+        return self._n
 
     def __getitem__(self, i: int) -> EvalPair:
-        s, a, b = self._index[i]
-        seq = self._seqs[s]
-        gt_a, ids_a, img_a = seq.frame(a)
-        gt_b, ids_b, img_b = seq.frame(b)
-        _, ka, kb = np.intersect1d(ids_a, ids_b, return_indices=True)
-        corr = np.stack([ka, kb], 1).astype(np.int64).reshape(-1, 2)
-        T = g.relative_pose(seq.frames.gt_world_from_cam[a], seq.frames.gt_world_from_cam[b])
-        root = seq.frames.root or "seq"
-        name = f"{Path(root).name}:{seq.frames.names[a]}-{seq.frames.names[b]}"
-        return EvalPair(name, img_a, img_b, gt_a.K, gt_b.K, gt_a, gt_b, T, corr)
+        if not 0 <= i < self._n:
+            raise IndexError(i)
+        s, a, b, _ = self.dataset.items[i]
+        return pair_from_sample(self.dataset[i], f"{self.dataset.sequences[s].name}:{a}-{b}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -351,7 +287,8 @@ class Accumulator:
         return record
 
     def summary(self, config: dict | None = None, per_pair: bool = True) -> dict:
-        """The evaluation JSON: shares and recalls as fractions in [0, 1], AP in percent (the paper's units)."""
+        """The evaluation JSON: shares and recalls as fractions in [0, 1], AP in percent (the paper's units);
+        metrics with nothing to average over (e.g. no GT plane in any frame) are ``None``, never NaN."""
         n = len(self.t_err)
         if n == 0:
             raise ValueError("no pairs were evaluated")
@@ -369,15 +306,15 @@ class Accumulator:
                 "predicted": int(self.corr[1]), "ground_truth": int(self.corr[2]),
             },
             "segmentation": {
-                "vi": float(seg[:, 0].mean()) if len(seg) else float("nan"),
-                "ri": float(seg[:, 1].mean()) if len(seg) else float("nan"),
-                "sc": float(seg[:, 2].mean()) if len(seg) else float("nan"),
+                "vi": float(seg[:, 0].mean()) if len(seg) else None,
+                "ri": float(seg[:, 1].mean()) if len(seg) else None,
+                "sc": float(seg[:, 2].mean()) if len(seg) else None,
                 "frames": int(len(seg)),
             },
             "recall": self.recall.curves(),
             "plane_params": {
-                "normal_error_deg": float(par[:, 0].mean()) if len(par) else float("nan"),
-                "offset_error_mm": float(par[:, 1].mean()) if len(par) else float("nan"),
+                "normal_error_deg": float(par[:, 0].mean()) if len(par) else None,
+                "offset_error_mm": float(par[:, 1].mean()) if len(par) else None,
                 "frames": int(len(par)),
             },
             "colmap": None,
