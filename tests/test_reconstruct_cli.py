@@ -1,0 +1,264 @@
+"""`seqplanes reconstruct` and `seqplanes export-colmap` end to end: synthetic sequences (oracle and a network with
+random weights), the real TUM frames, single-view input, and every bad input -> exit 2 with no output file."""
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from seqplanes import cli
+from seqplanes.io import glb, rerun_log, scene_json
+
+TUM = Path(__file__).resolve().parents[1] / "examples" / "tum_fr3_office_17"
+
+
+def _tree_digest(folder: Path) -> dict:
+    """{relative path: (sha256, mtime)} of every file under ``folder``."""
+    return {str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_mtime_ns)
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    from seqplanes.synth.writer import synth_dataset
+
+    root = tmp_path_factory.mktemp("synth")
+    return synth_dataset(root / "data", sequences=1, frames=4, mode="video", size=(128, 96), seed=1)[0]
+
+
+@pytest.fixture(scope="module")
+def random_weights(tmp_path_factory):
+    import torch
+
+    from seqplanes.model import weights
+    from seqplanes.model.config import ModelConfig
+    from seqplanes.model.network import Network
+
+    torch.manual_seed(0)
+    return weights.save(Network(ModelConfig.tiny()).eval(), tmp_path_factory.mktemp("w") / "tiny.safetensors")
+
+
+def _run(argv, capsys):
+    rc = cli.main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _check_outputs(out: Path, n_frames: int, rrd: bool = True):
+    loaded = glb.read_glb(out / "scene.glb")
+    nodes = set(loaded.graph.nodes_geometry)
+    scene = scene_json.read_scene_json(out / "scene.json")
+    assert scene.num_frames == n_frames
+    assert {f"camera_{i}" for i in range(n_frames)} <= nodes
+    assert {f"plane_{t.track_id}" for t in scene.tracks if len(t.faces)} <= nodes
+    assert ("trajectory" in nodes) == (n_frames > 1)
+    assert loaded.metadata["format"] == "seqplanes.scene/1" and len(loaded.metadata["frames"]) == n_frames
+    if rrd:
+        frames = rerun_log.read_frames_per_entity(out / "scene.rrd")
+        for entity in ("/world/camera", "/world/camera/rgb", "/world/camera/seg", "/world/camera/depth"):
+            assert frames[entity] == set(range(n_frames)), entity
+    assert not [p for p in out.iterdir() if p.name.startswith(".")], "temporary files left behind"
+    return scene
+
+
+def test_oracle_end_to_end(synthetic, tmp_path, capsys):
+    before = _tree_digest(synthetic)
+    out = tmp_path / "out"
+    rc, stdout, err = _run(["reconstruct", str(synthetic), "-o", str(out / "scene.glb"), "--oracle",
+                            "--rrd", str(out / "scene.rrd"), "--preview", str(out / "scene.png")], capsys)
+    assert rc == 0, err
+    assert _tree_digest(synthetic) == before, "the input was modified"
+    scene = _check_outputs(out, 4)
+    assert sorted(p.name for p in out.iterdir()) == ["scene.glb", "scene.json", "scene.png", "scene.rrd"]
+    # ground-truth predictions give ground-truth poses (up to the choice of world = camera 0)
+    errors = scene.info["pose_errors"]
+    assert errors["ate"] < 1e-6 and errors["rel_rot_deg_median"] < 1e-6 and errors["rel_t_median"] < 1e-6
+    assert len(scene.pairs) == 3 and len(scene.tracks) > 0
+    assert "4 frames (128x96, K from cameras.json), 3 pairs" in stdout and "ours vs ground truth: ATE 0.000 m" in stdout
+    for stage in ("reading", "encoding", "pairing", "fusion", "writing"):
+        assert stage in stdout
+    with Image.open(out / "scene.png") as im:
+        assert im.format == "PNG" and im.width > im.height
+
+
+def test_network_end_to_end_with_random_weights(synthetic, random_weights, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc, stdout, err = _run(["reconstruct", str(synthetic), "-o", str(out / "scene.glb"), "--weights",
+                            str(random_weights), "--size", "64x64", "--rrd", str(out / "scene.rrd"), "-q"], capsys)
+    assert rc == 0, err
+    assert stdout == "" and "frames" not in err  # --quiet: no summary, no progress bars
+    scene = _check_outputs(out, 4)
+    assert scene.info["predictor_name"] == str(random_weights)
+    # the pose errors are reported (random weights: large, but finite)
+    assert np.isfinite(scene.info["pose_errors"]["ate"])
+
+
+def test_real_tum_frames_bare_folder(random_weights, tmp_path, capsys):
+    before = _tree_digest(TUM)
+    out = tmp_path / "tum"
+    rc, stdout, err = _run(["reconstruct", str(TUM / "rgb"), "-o", str(out / "scene.glb"), "--intrinsics",
+                            str(TUM / "K.txt"), "--gt-poses-tum", str(TUM / "poses_at_frames.txt"), "--weights",
+                            str(random_weights), "--size", "64x64", "--max-frames", "3", "--stride", "2",
+                            "--rrd", str(out / "scene.rrd"), "--preview", str(out / "scene.png")], capsys)
+    assert rc == 0, err
+    assert _tree_digest(TUM) == before
+    scene = _check_outputs(out, 3)
+    assert scene.names == ("1341847980.722988.png", "1341847982.730674.png", "1341847984.743352.png")
+    assert f"K from --intrinsics {TUM / 'K.txt'}" in stdout and "ours vs ground truth" in stdout
+    np.testing.assert_allclose(scene.K, [[535.4, 0, 320.1], [0, 539.2, 247.6], [0, 0, 1]])
+    assert scene.gt_world_from_cam is not None and scene.gt_world_from_cam.shape == (3, 4, 4)
+
+
+def test_single_frame_is_a_single_view_reconstruction(synthetic, tmp_path, capsys):
+    out = tmp_path / "one"
+    rc, stdout, err = _run(["reconstruct", str(synthetic), "-o", str(out / "scene.glb"), "--oracle",
+                            "--max-frames", "1", "--rrd", str(out / "scene.rrd")], capsys)
+    assert rc == 0, err
+    scene = _check_outputs(out, 1)
+    assert scene.pairs == () and len(scene.tracks) > 0 and "(single view)" in stdout
+
+
+def test_rerun_without_display_writes_a_recording(synthetic, tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    out = tmp_path / "r"
+    rc, stdout, err = _run(["reconstruct", str(synthetic), "-o", str(out / "s.glb"), "--oracle", "--rerun",
+                            "--max-frames", "2"], capsys)
+    assert rc == 0, err
+    assert (out / "s.rrd").is_file() and "rerun " + str(out / "s.rrd") in stdout
+    assert rerun_log.read_frames_per_entity(out / "s.rrd")["/world/camera/rgb"] == {0, 1}
+
+
+def test_export_colmap_round_trip_and_colmap_model(synthetic, tmp_path, capsys):
+    import pycolmap
+
+    out = tmp_path / "o"
+    assert _run(["reconstruct", str(synthetic), "-o", str(out / "scene.glb"), "--oracle", "-q"], capsys)[0] == 0
+    rc, stdout, err = _run(["export-colmap", str(out / "scene.json"), str(tmp_path / "model")], capsys)
+    assert rc == 0, err
+    scene = scene_json.read_scene_json(out / "scene.json")
+    rec = pycolmap.Reconstruction(str(tmp_path / "model"))
+    assert rec.num_reg_images() == 4
+    for i, name in enumerate(scene.names):
+        cam_from_world = np.eye(4)
+        cam_from_world[:3] = rec.find_image_with_name(name).cam_from_world().matrix()
+        np.testing.assert_allclose(np.linalg.inv(cam_from_world), scene.world_from_cam[i], atol=1e-9)
+    # our own model given as the "COLMAP" model: it agrees with us exactly, and with the ground truth
+    rc, stdout, err = _run(["reconstruct", str(synthetic), "-o", str(tmp_path / "p" / "scene.glb"), "--oracle",
+                            "--colmap-model", str(tmp_path / "model")], capsys)
+    assert rc == 0, err
+    col = scene_json.read_scene_json(tmp_path / "p" / "scene.json").info["colmap"]
+    assert col["registered"] == 4 and col["unregistered"] == []
+    assert col["vs_ours"]["ate"] < 1e-6 and col["vs_gt"]["rel_rot_deg_median"] < 1e-6
+    assert "COLMAP (model" in stdout and "4/4 frames registered" in stdout
+    # an existing non-empty folder is refused
+    rc, _, err = _run(["export-colmap", str(out / "scene.json"), str(tmp_path / "model")], capsys)
+    assert rc == 2 and "not an empty folder" in err
+
+
+@pytest.mark.slow
+def test_colmap_on_the_real_frames(random_weights, tmp_path, capsys):
+    out = tmp_path / "c"
+    rc, stdout, err = _run(["reconstruct", str(TUM / "rgb"), "-o", str(out / "scene.glb"), "--intrinsics",
+                            str(TUM / "K.txt"), "--gt-poses-tum", str(TUM / "poses_at_frames.txt"), "--weights",
+                            str(random_weights), "--size", "64x64", "--max-frames", "4", "--colmap"], capsys)
+    assert rc == 0, err
+    col = scene_json.read_scene_json(out / "scene.json").info["colmap"]
+    assert col["registered"] >= 3, col
+    assert col["camera_params"] == [535.4, 539.2, 320.1, 247.6]
+    # COLMAP on real frames ~1 s apart: relative rotations within a degree of the motion capture
+    assert col["vs_gt"]["rel_rot_deg_median"] < 1.0, col["vs_gt"]
+    assert "COLMAP vs ground truth" in stdout
+
+
+# ------------------------------------------------------------------------------------------------
+# bad input: exit code 2, a message naming the file and the fix, and no output at all
+# ------------------------------------------------------------------------------------------------
+
+
+def _png(path: Path, size=(32, 24)):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (size[1], size[0], 3), dtype=np.uint8)).save(path)
+
+
+def _bad(tmp_path: Path, kind: str, synthetic: Path):
+    """(argv after `reconstruct`, a part of the message)."""
+    d = tmp_path / "in"
+    if kind == "missing_folder":
+        return [str(tmp_path / "absent"), "--fov", "60", "--oracle"], "does not exist"
+    if kind == "empty_folder":
+        d.mkdir()
+        return [str(d), "--fov", "60", "--oracle"], "no PNG or JPEG"
+    if kind == "corrupt_image":
+        _png(d / "a.png")
+        (d / "b.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 50)
+        return [str(d), "--fov", "60", "--oracle"], "b.png"
+    if kind == "mixed_resolutions":
+        _png(d / "a.png")
+        _png(d / "b.png", (40, 24))
+        return [str(d), "--fov", "60", "--oracle"], "mixed resolutions"
+    if kind == "no_intrinsics":
+        _png(d / "a.png")
+        return [str(d), "--oracle"], "--intrinsics"
+    if kind == "bad_intrinsics":
+        _png(d / "a.png")
+        (tmp_path / "K.txt").write_text("500 500")
+        return [str(d), "--intrinsics", str(tmp_path / "K.txt"), "--oracle"], "K.txt"
+    if kind == "weights_missing":
+        return [str(synthetic), "--weights", str(tmp_path / "none.safetensors")], "none.safetensors"
+    if kind == "weights_corrupt":
+        (tmp_path / "bad.safetensors").write_bytes(os.urandom(300))
+        return [str(synthetic), "--weights", str(tmp_path / "bad.safetensors")], "bad.safetensors"
+    if kind == "weights_other_format":
+        from safetensors.numpy import save_file
+
+        save_file({"x": np.zeros(3, np.float32)}, str(tmp_path / "other.safetensors"), metadata={"format": "pt"})
+        return [str(synthetic), "--weights", str(tmp_path / "other.safetensors")], "not a seqplanes weights file"
+    if kind == "oracle_without_ground_truth":
+        _png(d / "a.png")
+        return [str(d), "--fov", "60", "--oracle"], "--oracle needs"
+    raise AssertionError(kind)
+
+
+BAD = ["missing_folder", "empty_folder", "corrupt_image", "mixed_resolutions", "no_intrinsics", "bad_intrinsics",
+       "weights_missing", "weights_corrupt", "weights_other_format", "oracle_without_ground_truth"]
+
+
+@pytest.mark.parametrize("kind", BAD)
+def test_bad_input_exits_2_and_writes_nothing(synthetic, tmp_path, capsys, kind):
+    argv, needle = _bad(tmp_path, kind, synthetic)
+    out = tmp_path / "out"
+    rc, stdout, err = _run(["reconstruct", *argv, "-o", str(out / "scene.glb"), "--rrd", str(out / "scene.rrd"),
+                            "--preview", str(out / "scene.png")], capsys)
+    assert rc == 2, (stdout, err)
+    assert needle in err and "seqplanes reconstruct: error:" in err, err
+    assert not out.exists(), "no output (not even its folder) after bad input"
+
+
+@pytest.mark.parametrize("kind", ["parent_is_a_file", "not_glb", "inside_input"])
+def test_bad_output_exits_2_and_writes_nothing(synthetic, tmp_path, capsys, kind):
+    before = _tree_digest(synthetic)
+    if kind == "parent_is_a_file":
+        (tmp_path / "file").write_text("x")
+        output, needle = tmp_path / "file" / "scene.glb", "cannot create the folder"
+    elif kind == "not_glb":
+        output, needle = tmp_path / "scene.obj", "must end in .glb"
+    else:
+        output, needle = synthetic / "scene.glb", "inside the input folder"
+    rc, _, err = _run(["reconstruct", str(synthetic), "-o", str(output), "--oracle"], capsys)
+    assert rc == 2 and needle in err, err
+    assert not output.exists() and not output.with_suffix(".json").exists()
+    assert _tree_digest(synthetic) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["file"] if kind == "parent_is_a_file" else [])
+
+
+def test_json_is_the_same_stem(synthetic, tmp_path, capsys):
+    rc, _, err = _run(["reconstruct", str(synthetic), "-o", str(tmp_path / "my.scene.glb"), "--oracle", "-q",
+                       "--max-frames", "2"], capsys)
+    assert rc == 0, err
+    data = json.loads((tmp_path / "my.scene.json").read_text())
+    assert data["format"] == "seqplanes.scene/1" and len(data["frames"]) == 2
