@@ -22,6 +22,7 @@ from PIL import Image
 
 from seqplanes import geometry as g
 from seqplanes.datasets import conventions as conv
+from seqplanes.datasets.samples import encode_rle
 
 # --------------------------------------------------------------------------------------------------
 # An exact box room: every ray from inside hits exactly one wall first
@@ -183,3 +184,120 @@ def nopesac_rel_pose(world_from_cam0: np.ndarray, world_from_cam1: np.ndarray) -
 def gt_corrs(ids0: list[int], ids1: list[int]) -> list[list[int]]:
     """NOPE-SAC's gt_corrs: [local index in view "0", local index in view "1"] of equal global ids."""
     return [[i, j] for i, a in enumerate(ids0) for j, b in enumerate(ids1) if a == b]
+
+
+# --------------------------------------------------------------------------------------------------
+# SparsePlanes Matterport3D layout
+# --------------------------------------------------------------------------------------------------
+
+
+def habitat_camera(world_from_cam: np.ndarray) -> dict:
+    """The json ``camera`` of a view: Habitat agent pose (OpenGL camera axes), quaternion (w, x, y, z)."""
+    R_gl = world_from_cam[:3, :3] @ conv.OPENGL_FROM_OPENCV
+    q = conv.quat_wxyz_from_xyzw(g.matrix_to_quat(R_gl))
+    return {"position": world_from_cam[:3, 3].tolist(), "rotation": q.tolist()}
+
+
+def write_mp3d_view(root: Path, house: str, img: str, view: View, annotated: set[int], instance_ids: dict,
+                    obs_dir: str = "observations", write_rgb: bool = True,
+                    color_in_obs: bool = True) -> tuple[dict, list]:
+    """One view's files in the SparsePlanes layout; returns (json entry, world ids in annotation order).
+
+    The semantic map holds house-level instance ids ``instance_ids[world id]`` (0 = non-plane); annotations
+    are written in increasing instance id, as ``render_plane.py`` numbers the planes of a view.
+    """
+    H, W = view.depth.shape
+    visible = [int(i) for i in np.unique(view.ids) if int(i) in annotated]
+    visible.sort(key=lambda i: instance_ids[i])
+    semantic = np.zeros((H, W), np.uint32)
+    for i in visible:
+        semantic[view.ids == i] = instance_ids[i]
+    rgba = np.concatenate([view.image, np.full((H, W, 1), 255, np.uint8)], axis=2)
+    if write_rgb:
+        (root / "rgb" / house).mkdir(parents=True, exist_ok=True)
+        Image.fromarray(rgba, mode="RGBA").save(root / "rgb" / house / f"{img}.png")
+    obs = {"depth_sensor": view.depth.astype(np.float32), "semantic_sensor": semantic}
+    if color_in_obs:
+        obs["color_sensor"] = rgba
+    (root / obs_dir / house).mkdir(parents=True, exist_ok=True)
+    with open(root / obs_dir / house / f"{img}.pkl", "wb") as f:
+        pickle.dump(obs, f)
+    anns = []
+    for k, i in enumerate(visible):
+        m = view.ids == i
+        ys, xs = np.nonzero(m)
+        anns.append({"id": k, "image_id": f"{house}_{img}", "category_id": 0, "iscrowd": 0, "area": int(m.sum()),
+                     "bbox": [int(xs.min()), int(ys.min()), int(np.ptp(xs) + 1), int(np.ptp(ys) + 1)],
+                     "bbox_mode": 1, "width": W, "height": H, "segmentation": encode_rle(m),
+                     "plane": conv.nd_from_param(view.plane_params(i)).tolist()})
+    entry = {"file_name": f"/Pool1/users/jinlinyi/dataset/mp3d_rpnet_v4_sep20/rgb/{house}/{img}.png",
+             "image_id": f"{house}_{img}", "height": H, "width": W, "camera": habitat_camera(view.world_from_cam),
+             "annotations": anns}
+    return entry, visible
+
+
+def write_mp3d_json(root: Path, split: str, pairs: list[dict]) -> Path:
+    path = root / "mp3d_planercnn_json" / f"cached_set_{split}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"info": "test", "categories": [{"id": 0, "name": "plane"}], "data": pairs}))
+    return path
+
+
+def sparseplanes_rel_pose(cam0: dict, cam1: dict) -> dict:
+    """SparsePlanes' rel_pose from the two json cameras: A's (view "0") pose in B's (view "1") frame."""
+    from scipy.spatial.transform import Rotation
+
+    def mat(cam):
+        w, x, y, z = cam["rotation"]
+        return g.make_pose(Rotation.from_quat([x, y, z, w]).as_matrix(), cam["position"])
+
+    T = np.linalg.inv(mat(cam1)) @ mat(cam0)
+    x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
+    return {"position": T[:3, 3].tolist(), "rotation": [w, x, y, z]}
+
+
+# --------------------------------------------------------------------------------------------------
+# PlaneRecTR ScanNetv1 layout
+# --------------------------------------------------------------------------------------------------
+
+SCANNETV1_K640 = [[517.97, 0.0, 320.0], [0.0, 517.97, 240.0], [0.0, 0.0, 1.0]]
+
+
+def planerectr_depth(params: np.ndarray, seg: np.ndarray, raw: np.ndarray) -> np.ndarray:
+    """PlaneRecTR's plane2depth: rays at ``K640^-1 [x / w * 640, y / h * 480, 1]``, sensor depth off planes."""
+    H, W = seg.shape
+    x, y = np.meshgrid(np.arange(W) / W * 640.0, np.arange(H) / H * 480.0)
+    rays = np.stack([x, y, np.ones_like(x)], -1) @ np.linalg.inv(np.array(SCANNETV1_K640)).T
+    depth = raw.astype(np.float64).copy()
+    for k, p in enumerate(params):
+        m = seg == k
+        depth[m] = 1.0 / (rays[m] @ p)
+    return depth
+
+
+def write_scannetv1(root: Path, split: str, views: list[View], annotated: set[int]) -> Path:
+    """npz files and the json index as generate_scannetv1_plane_dataset.py writes them (BGR images, n/d planes
+    in OpenCV axes, planar depth from their formula, 20 = non-plane)."""
+    (root / split).mkdir(parents=True, exist_ok=True)
+    anns = []
+    for i, view in enumerate(views):
+        ids = [int(k) for k in np.unique(view.ids) if int(k) in annotated]
+        ids.sort(key=lambda k: -int((view.ids == k).sum()))
+        seg = np.full(view.ids.shape, 20, np.uint8)
+        for k, wid in enumerate(ids):
+            seg[view.ids == wid] = k
+        params = np.array([view.plane_params(w) for w in ids]).reshape(-1, 3)
+        raw = view.depth.copy()
+        raw[::7, ::5] = 0.0  # sensor holes
+        depth = planerectr_depth(params, seg, raw)[None].astype(np.float32)
+        np.savez(root / split / f"{i}_d2.npz", image=view.image[..., ::-1].copy(), plane=params.astype(np.float32),
+                 depth=depth, raw_depth=raw, segmentation=seg, num_planes=np.array([len(ids)]))
+        anns.append({"image_id": f"scene0000_00_frame-{i:06d}", "image_format": "CV2_BGR",
+                     "width": view.depth.shape[1], "height": view.depth.shape[0],
+                     "npz_file_name": f"/home/jingjia/data/planerecon/scannetv1_plane/{split}/{i}_d2.npz",
+                     "segments_info": [{"id": k, "bbox": [0, 0, 1, 1], "bbox_mode": 1, "iscrowd": 0,
+                                        "area": int((seg == k).sum())} for k in range(len(ids))]})
+    path = root / f"scannetv1_plane_len{len(views)}_{split}.json"
+    path.write_text(json.dumps({"info": {"description": "test"}, "camera": SCANNETV1_K640,
+                                "categories": [{"id": 1, "name": "plane"}], "annotations": anns}))
+    return path
