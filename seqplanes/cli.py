@@ -83,7 +83,8 @@ def _add_train(sub) -> None:
                    help="continue the run in DIR from its latest checkpoint (its configs and data come from DIR)")
     p.add_argument("--phase", choices=("mono", "pair"), default="mono",
                    help="mono = phase 1 (single views), pair = phase 2 (pairs; from --init or from scratch)")
-    p.add_argument("--preset", choices=("tiny", "cpu", "paper"), default="cpu", help="model preset (default cpu)")
+    p.add_argument("--preset", choices=("tiny", "cpu", "paper"),
+                   help="model preset (default cpu; with --init, the weights' own config is used)")
     p.add_argument("--init", metavar="WEIGHTS", help="start from these weights (e.g. phase 1's weights.safetensors)")
     src = p.add_argument_group("data (synthetic by default)")
     src.add_argument("--synth-seed", type=int, default=0, help="first synthetic scene seed (default 0)")

@@ -106,15 +106,18 @@ class StepSampler(Sampler):
 
     Global position ``pos = step * batch * world + rank * batch + j`` walks an endless sequence of per-epoch
     permutations of the dataset (epoch ``e`` shuffled with seed ``(seed, e)``), so ranks see disjoint shards and a
-    resumed run continues exactly where the checkpoint was taken.
+    resumed run continues exactly where the checkpoint was taken. With ``block > 1`` whole blocks of ``block``
+    consecutive indices are shuffled (the synthetic datasets share one room between consecutive indices and
+    cache it, so this keeps generation fast).
     """
 
     def __init__(self, size: int, batch: int, steps: int, start_step: int = 0, rank: int = 0, world: int = 1,
-                 seed: int = 0, shuffle: bool = True):
+                 seed: int = 0, shuffle: bool = True, block: int = 1):
         if size < 1:
             raise InputError("the training set is empty; check --data / --synth-seed and --num")
         self.size, self.batch, self.steps, self.start = size, batch, steps, start_step
         self.rank, self.world, self.seed, self.shuffle = rank, world, seed, shuffle
+        self.block = max(1, int(block))
 
     def __len__(self) -> int:
         return max(self.steps - self.start, 0) * self.batch
@@ -123,7 +126,10 @@ class StepSampler(Sampler):
         if not self.shuffle:
             return torch.arange(self.size)
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
-        return torch.randperm(self.size, generator=g)
+        nb = -(-self.size // self.block)
+        blocks = torch.randperm(nb, generator=g)
+        order = (blocks[:, None] * self.block + torch.arange(self.block)[None]).flatten()
+        return order[order < self.size]
 
     def __iter__(self):
         epoch, perm = -1, None
@@ -375,7 +381,8 @@ def train(
     """Train ``network`` on ``dataset`` (frame samples for ``mono``, pair samples for ``pair``) into ``run_dir``.
 
     Writes (rank 0 only) ``run.json`` (configs and ``run_info``), ``metrics.jsonl`` (one JSON object per logged
-    step: ``step``, ``time`` (training seconds so far), ``lr``, ``images_per_s``, each loss term, ``total``),
+    step: ``step``, ``time`` (training seconds so far), ``lr``, ``images_per_s``, each loss term, ``total``, and
+    window means of ``data_s`` (seconds per step waiting for data) and, for pairs, ``rot_err_deg``),
     checkpoints every ``config.checkpoint_every`` steps, and ``weights.safetensors`` at the end.
     With ``resume``, the latest checkpoint of ``run_dir`` restores weights, optimiser, schedule, step and RNG state.
     ``max_minutes`` stops cleanly (final checkpoint) after that much wall time in this call.
@@ -433,7 +440,7 @@ def train(
     photometric = PhotometricAugment() if config.photometric_aug else None
     data = AugmentedDataset(dataset, config.phase, geometric, photometric)
     sampler = StepSampler(len(dataset), config.batch, config.steps, start_step, dist_info.rank, dist_info.world,
-                          config.seed)
+                          config.seed, block=getattr(dataset, "views_per_room", 1))
     loader = DataLoader(data, batch_size=config.batch, sampler=sampler, collate_fn=collate,
                         num_workers=config.workers, persistent_workers=False,
                         prefetch_factor=2 if config.workers else None)
@@ -454,7 +461,9 @@ def train(
         return {"step": step, "elapsed": elapsed_before + time.perf_counter() - t_start, "train": config.to_dict()}
 
     for _ in bar:
+        t_data = time.perf_counter()
         batch = _to(next(batches), device)
+        window["data_s"] = window.get("data_s", 0.0) + time.perf_counter() - t_data
         gen = torch.Generator().manual_seed((config.seed * 1_000_003 + step) * 64 + dist_info.rank)
         if config.phase == "mono":
             out = model(batch["image"], batch["K"])
@@ -571,20 +580,30 @@ def build_dataset(spec: DataSpec, phase: str) -> tuple[Dataset, Callable]:
 
     if spec.source == "synth":
         if phase == "mono":
-            return ds.SynthFrameDataset(seed=spec.synth_seed, num=spec.num, size=spec.size), ds.collate_frames
-        return ds.SynthPairDataset(seed=spec.synth_seed, num=spec.num, size=spec.size, mode=spec.mode), ds.collate_pairs
-    return (ds.SequenceFolderDataset(spec.data, size=spec.size, pairs=phase == "pair"),
-            ds.collate_pairs if phase == "pair" else ds.collate_frames)
+            # independent random views (several per room) for single-view training
+            return ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random"), ds.collate_frames
+        return ds.SynthPairDataset(spec.synth_seed, spec.num, spec.size, mode=spec.mode), ds.collate_pairs
+    try:
+        folder = ds.SequenceFolderDataset(spec.data, pairs=phase == "pair", size=spec.size)
+    except FileNotFoundError as e:
+        raise InputError(f"--data {spec.data}: {e}; pass a sequence folder or a folder of them") from e
+    return folder, ds.collate_pairs if phase == "pair" else ds.collate_frames
 
 
-def build_network(preset: str, init: str | None = None):
-    """A fresh network of ``preset`` (``tiny``, ``cpu``, ``paper``), or the weights ``init`` (its own config)."""
+def build_network(preset: str | None, init: str | None = None):
+    """A fresh network of ``preset`` (``tiny``, ``cpu``, ``paper``; default ``cpu``), or the weights ``init``
+    (with their own config, which must then equal ``preset`` if one is given)."""
     from seqplanes.model import weights
     from seqplanes.model.config import ModelConfig
     from seqplanes.model.network import Network
 
     if init:
-        return weights.load(init).train()
+        network = weights.load(init).train()
+        if preset is not None and network.config != getattr(ModelConfig, preset)():
+            raise InputError(f"--init {init} holds a model that is not the {preset!r} preset; drop --preset "
+                             "(the weights bring their own config) or pass matching weights")
+        return network
+    preset = preset or "cpu"
     if preset not in PRESETS:
         raise InputError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
     return Network(getattr(ModelConfig, preset)())
@@ -593,7 +612,7 @@ def build_network(preset: str, init: str | None = None):
 def run(
     out: str | os.PathLike,
     *,
-    preset: str = "cpu",
+    preset: str | None = None,
     init: str | None = None,
     data: DataSpec | None = None,
     config: TrainConfig | None = None,
