@@ -64,12 +64,36 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_synth(sub) -> None:
-    p = sub.add_parser("synth", help="generate synthetic planar indoor sequences with exact ground truth")
+    p = sub.add_parser(
+        "synth", help="generate synthetic planar indoor sequences with exact ground truth",
+        description="Write OUT/seq_0000, OUT/seq_0001, ...: procedural rooms rendered along video or sparse "
+        "trajectories, with rgb/, depth/ (16-bit mm), planes/ (16-bit global plane ids), cameras.json, planes.json "
+        "and pairs.json (docs/formats.md). The same seed gives byte-identical output.",
+    )
+    p.add_argument("-o", "--out", required=True, help="new (or empty) output folder")
+    p.add_argument("--sequences", type=int, default=1, help="number of sequences (default 1)")
+    p.add_argument("--frames", type=int, default=10, help="frames per sequence (default 10)")
+    p.add_argument("--mode", default="video", help="video (adjacent overlap >= 70%%) or sparse (10-50%%, mean "
+                   "20-30%%, rotations up to 60 deg); default video")
+    p.add_argument("--size", default="640x480", metavar="WxH", help="image size (default 640x480)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--fov", type=float, metavar="DEG", help="horizontal field of view (default: drawn from 55-75)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_synth)
 
 
 def _cmd_synth(args) -> int:
-    raise InputError("seqplanes synth is not available yet")
+    from seqplanes.synth.writer import synth_dataset
+
+    size = parse_size(args.size)
+    if args.fov is not None and not 10.0 <= args.fov <= 150.0:
+        raise InputError(f"--fov must be between 10 and 150 degrees, got {args.fov}")
+    paths = synth_dataset(args.out, args.sequences, args.frames, args.mode, size, seed=args.seed, fov_deg=args.fov,
+                          progress=progress_factory(args.quiet))
+    if not args.quiet:
+        print(f"wrote {len(paths)} sequence(s) of {args.frames} frames ({args.mode}, {size[0]}x{size[1]}) to "
+              f"{args.out}")
+    return 0
 
 
 def _add_train(sub) -> None:

@@ -251,23 +251,34 @@ def albedo_map(material: Material, u0: float, v0: float, nu: int, nv: int, texel
     return np.clip(img, 0.0, 1.0).astype(np.float32)
 
 
-def build_texture(material: Material, u_range: tuple[float, float], v_range: tuple[float, float], texel: float,
-                  max_texels: int = 1 << 18) -> Texture:
-    """Texture over a surface's (u, v) extent with a mip pyramid; ``texel`` grows if the surface is very large."""
+def texture_grid(u_range: tuple[float, float], v_range: tuple[float, float], texel: float,
+                 max_texels: int = 1 << 18) -> tuple[float, float, int, int, float]:
+    """``(u0, v0, nu, nv, texel)`` of a texel grid covering a surface's (u, v) extent with a one-texel border;
+    ``texel`` grows for very large surfaces so the grid stays under ``max_texels``."""
     du = max(u_range[1] - u_range[0], texel)
     dv = max(v_range[1] - v_range[0], texel)
     texel = max(texel, float(np.sqrt(du * dv / max_texels)))
     nu = int(np.ceil(du / texel)) + 2
     nv = int(np.ceil(dv / texel)) + 2
-    u0 = u_range[0] - texel
-    v0 = v_range[0] - texel
-    level = albedo_map(material, u0, v0, nu, nv, texel)
+    return u_range[0] - texel, v_range[0] - texel, nu, nv, texel
+
+
+def mip_texture(level0: np.ndarray, u0: float, v0: float, texel: float, max_levels: int = 6) -> Texture:
+    """A :class:`Texture` with box-filtered mip levels of ``level0 [nv, nu, 3]``."""
+    level = np.ascontiguousarray(level0, np.float32)
     levels = [level]
-    while min(level.shape[:2]) >= 4 and len(levels) < 6:
+    while min(level.shape[:2]) >= 4 and len(levels) < max_levels:
         h, w = (level.shape[0] // 2) * 2, (level.shape[1] // 2) * 2
-        level = level[:h, :w].reshape(h // 2, 2, w // 2, 2, 3).mean(axis=(1, 3))
+        level = np.ascontiguousarray(level[:h, :w].reshape(h // 2, 2, w // 2, 2, 3).mean(axis=(1, 3)))
         levels.append(level)
     return Texture(levels=tuple(levels), u0=float(u0), v0=float(v0), texel=float(texel))
+
+
+def build_texture(material: Material, u_range: tuple[float, float], v_range: tuple[float, float], texel: float,
+                  max_texels: int = 1 << 18) -> Texture:
+    """Albedo texture over a surface's (u, v) extent with a mip pyramid (see :func:`texture_grid`)."""
+    u0, v0, nu, nv, texel = texture_grid(u_range, v_range, texel, max_texels)
+    return mip_texture(albedo_map(material, u0, v0, nu, nv, texel), u0, v0, texel)
 
 
 def sample_texture(tex: Texture, u: np.ndarray, v: np.ndarray, footprint: np.ndarray | None = None) -> np.ndarray:
@@ -279,20 +290,23 @@ def sample_texture(tex: Texture, u: np.ndarray, v: np.ndarray, footprint: np.nda
     else:
         ratio = np.maximum(footprint / tex.texel, 1e-6)
         lvl = np.clip(np.floor(np.log2(ratio) + 0.5), 0, len(tex.levels) - 1).astype(np.int64)
-    for level in np.unique(lvl):
-        sel = lvl == level if len(tex.levels) > 1 else slice(None)
+    levels = np.unique(lvl) if len(tex.levels) > 1 else np.zeros(1, np.int64)
+    for level in levels:
+        sel = np.flatnonzero(lvl == level) if len(levels) > 1 else slice(None)
         img = tex.levels[level]
         t = tex.texel * (1 << int(level))
-        x = (u[sel] - tex.u0) / t - 0.5
-        y = (v[sel] - tex.v0) / t - 0.5
         h, w = img.shape[:2]
-        x = np.clip(x, 0, w - 1.001)
-        y = np.clip(y, 0, h - 1.001)
+        x = np.clip((u[sel] - tex.u0) / t - 0.5, 0, w - 1.001)
+        y = np.clip((v[sel] - tex.v0) / t - 0.5, 0, h - 1.001)
         i = x.astype(np.int64)
         j = y.astype(np.int64)
         fx = (x - i).astype(np.float32)[:, None]
         fy = (y - j).astype(np.float32)[:, None]
-        top = img[j, i] * (1 - fx) + img[j, i + 1] * fx
-        bot = img[j + 1, i] * (1 - fx) + img[j + 1, i + 1] * fx
-        out[sel] = top * (1 - fy) + bot * fy
+        flat = img.reshape(-1, 3)
+        k = j * w + i  # flat gathers are much cheaper than 2D fancy indexing
+        top = np.take(flat, k, axis=0)
+        top += (np.take(flat, k + 1, axis=0) - top) * fx
+        bot = np.take(flat, k + w, axis=0)
+        bot += (np.take(flat, k + w + 1, axis=0) - bot) * fx
+        out[sel] = top + (bot - top) * fy
     return out

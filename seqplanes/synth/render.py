@@ -1,7 +1,11 @@
 """Ray-cast rendering of a generated room with open3d: colour, z-depth, global plane ids and per-frame planes.
 
 One ``RaycastingScene`` geometry per surface, so a hit's geometry id is the surface index and its plane id.
-Shading is Lambertian from the room's point lights (with shadow rays) plus ambient, then a camera model.
+Shading is Lambertian from the room's point lights (with shadow rays) plus ambient, then a camera model. The
+lights are static, so a planar surface's irradiance is view-independent: it is baked once per surface (shadow
+rays from a coarse grid of surface points, bilinear in between: soft shadow edges and a little contact
+darkening) into that surface's texture, and a frame costs one ray cast plus one texture lookup per pixel.
+Curved objects are shaded per pixel (smooth normals, their own shadow rays).
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ import numpy as np
 import open3d as o3d
 
 from seqplanes.geometry import invert, transform_plane
-from seqplanes.synth.materials import Texture, build_texture, sample_texture
+from seqplanes.synth.materials import Texture, albedo_map, build_texture, mip_texture, sample_texture, texture_grid
 from seqplanes.synth.scenes import Room
 
 INVALID = o3d.t.geometry.RaycastingScene.INVALID_ID
@@ -42,12 +46,14 @@ class RoomRenderer:
     """Renders views of one room. Textures are built lazily (first time a surface is seen) and cached.
 
     ``texel`` is the finest texture detail in metres (match it to the pixel footprint: ~1 cm at 640x480,
-    ~2.5 cm at 256x192); ``nthreads`` is passed to open3d (0 = all cores).
+    ~2.5 cm at 256x192); ``lightmap_texel`` the spacing of baked irradiance samples (default max(3 texel,
+    3 cm)); ``nthreads`` is passed to open3d (0 = all cores).
     """
 
-    def __init__(self, room: Room, texel: float = 0.01, nthreads: int = 0):
+    def __init__(self, room: Room, texel: float = 0.01, nthreads: int = 0, lightmap_texel: float | None = None):
         self.room = room
         self.texel = float(texel)
+        self.lightmap_texel = float(lightmap_texel) if lightmap_texel is not None else max(3 * self.texel, 0.03)
         self.nthreads = int(nthreads)
         self.scene = o3d.t.geometry.RaycastingScene()
         for k, s in enumerate(room.surfaces):
@@ -71,18 +77,76 @@ class RoomRenderer:
     # ---------------------------------------------------------------------------------------------
 
     def texture(self, k: int) -> Texture:
-        """The (cached) texture of surface ``k``, clipped to the room's bounding box."""
+        """The (cached) texture of surface ``k``: baked radiance (albedo x irradiance) for planes, albedo for
+        curved objects; planar ones are clipped to the room's bounding box."""
         tex = self._textures.get(k)
         if tex is None:
             s = self.room.surfaces[k]
             (u0, u1), (v0, v1) = s.uv_extent()
-            if s.is_plane:  # overhanging helper quads (slopes, steps) reach far outside the room: clip them
+            if not s.is_plane:
+                tex = build_texture(s.material, (u0, u1), (v0, v1), self.texel)
+            else:
+                # overhanging helper quads (slopes, steps) reach far outside the room: clip them
                 bu, bv = s.uv(self._room_box)
                 u0, u1 = max(u0, float(bu.min())), min(u1, float(bu.max()))
                 v0, v1 = max(v0, float(bv.min())), min(v1, float(bv.max()))
-            tex = build_texture(s.material, (u0, u1), (v0, v1), self.texel)
+                gu0, gv0, nu, nv, texel = texture_grid((u0, u1), (v0, v1), self.texel)
+                albedo = albedo_map(s.material, gu0, gv0, nu, nv, texel)
+                tex = mip_texture(albedo * self._baked_irradiance(s, gu0, gv0, nu, nv, texel), gu0, gv0, texel)
             self._textures[k] = tex
         return tex
+
+    def _baked_irradiance(self, s, u0: float, v0: float, nu: int, nv: int, texel: float) -> np.ndarray:
+        """Irradiance ``[nv, nu, 3]`` on the texel grid of plane ``s``, computed every ``step`` texels (about
+        ``lightmap_texel``) and bilinearly interpolated: shadow edges come out soft, as under real lamps."""
+        step = max(1, int(round(self.lightmap_texel / texel)))
+        ku = (nu - 1 + step - 1) // step + 1
+        kv = (nv - 1 + step - 1) // step + 1
+        uc = u0 + texel * (0.5 + step * np.arange(ku))
+        vc = v0 + texel * (0.5 + step * np.arange(kv))
+        X = (s.origin[None, None, :] + uc[None, :, None] * s.axis_u[None, None, :]
+             + vc[:, None, None] * s.axis_v[None, None, :]).reshape(-1, 3)
+        facing = np.broadcast_to(-s.normal, X.shape)  # the stored normal points away from the visible side
+        coarse = self.irradiance(X.astype(np.float32), facing.astype(np.float32)).reshape(kv, ku, 3)
+        fi = np.arange(nu) / step
+        i0 = np.minimum(fi.astype(np.int64), ku - 2) if ku > 1 else np.zeros(nu, np.int64)
+        fx = (fi - i0).astype(np.float32)[None, :, None] if ku > 1 else np.zeros((1, nu, 1), np.float32)
+        fj = np.arange(nv) / step
+        j0 = np.minimum(fj.astype(np.int64), kv - 2) if kv > 1 else np.zeros(nv, np.int64)
+        fy = (fj - j0).astype(np.float32)[:, None, None] if kv > 1 else np.zeros((nv, 1, 1), np.float32)
+        i1 = np.minimum(i0 + 1, ku - 1)
+        j1 = np.minimum(j0 + 1, kv - 1)
+        rows0 = coarse[j0]
+        rows1 = coarse[j1]
+        top = rows0[:, i0] * (1 - fx) + rows0[:, i1] * fx
+        bot = rows1[:, i0] * (1 - fx) + rows1[:, i1] * fx
+        return top * (1 - fy) + bot * fy
+
+    def irradiance(self, X: np.ndarray, normal: np.ndarray, shadows: bool = True) -> np.ndarray:
+        """Irradiance ``[P, 3]`` at world points ``X [P, 3]`` with unit normals ``[P, 3]`` facing the lit side:
+        ambient plus every point light that the normal faces and no geometry blocks."""
+        X = np.asarray(X, np.float32)
+        normal = np.asarray(normal, np.float32)
+        amb = self.room.ambient.astype(np.float32)
+        irr = amb[None, :] * (0.85 + 0.15 * normal[:, 2:3])  # a hint of sky-from-above in the ambient term
+        origin = X + normal * np.float32(1e-3)  # leave the surface before testing for occluders
+        for Lp, Lrgb in zip(self.room.lights.astype(np.float32), self.room.light_rgb.astype(np.float32)):
+            Lv = Lp - X
+            dist2 = np.einsum("ij,ij->i", Lv, Lv)
+            ndotl = np.einsum("ij,ij->i", normal, Lv) / np.sqrt(dist2)
+            lit = np.flatnonzero(ndotl > 0)
+            if lit.size == 0:
+                continue
+            # softened inverse-square falloff: a lamp is not a mathematical point next to the ceiling
+            e = np.zeros(len(X), np.float32)
+            e[lit] = ndotl[lit] / (dist2[lit] + np.float32(0.25))
+            if shadows:
+                sray = np.concatenate([origin[lit], Lv[lit]], axis=1)
+                occ = self.scene.test_occlusions(o3d.core.Tensor(sray), tnear=0.0, tfar=0.999,
+                                                 nthreads=self.nthreads).numpy()
+                e[lit[occ]] = 0.0
+            irr += e[:, None] * Lrgb[None, :]
+        return irr
 
     def cast(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> dict:
         """Raw ray cast: ``rays [H, W, 6]``, ``t_hit [H, W]`` (= z-depth, inf = miss), ``gid [H, W]`` (-1 = miss),
@@ -132,7 +196,10 @@ class RoomRenderer:
         radiance = self._shade(rays, t, gid, c["prim"].reshape(-1), c["bary"].reshape(-1, 2), K, shadows)
         image = _camera_model(radiance.reshape(height, width, 3), rng)
 
-        ids, areas = np.unique(plane_ids[plane_ids > 0], return_counts=True)
+        counts = np.bincount(plane_ids, minlength=len(self._plane_offsets))
+        counts[0] = 0
+        ids = np.flatnonzero(counts)
+        areas = counts[ids]
         normals, offsets = self.camera_planes(world_from_cam, ids)
         return RenderedFrame(image=image, depth=depth.reshape(height, width),
                              plane_ids=plane_ids.reshape(height, width), K=np.asarray(K, np.float64),
@@ -140,7 +207,8 @@ class RoomRenderer:
                              normals=normals, offsets=offsets)
 
     def _shade(self, rays, t, gid, prim, bary, K, shadows: bool) -> np.ndarray:
-        """Linear radiance ``[P, 3]`` of every ray: albedo x (ambient + sum of lit, unshadowed point lights)."""
+        """Linear radiance ``[P, 3]`` of every ray: baked radiance for planes, albedo x irradiance (per pixel) for
+        curved objects."""
         n_px = len(t)
         out = np.zeros((n_px, 3), np.float32)
         # work on hit pixels sorted by surface, so each surface is one contiguous slice (no fancy indexing)
@@ -153,53 +221,30 @@ class RoomRenderer:
         d = rays[order, 3:6]
         th = t[order]
         X = rays[order, 0:3] + th[:, None] * d
-        dnorm = np.sqrt((d * d).sum(1))
+        dnorm = np.sqrt(np.einsum("ij,ij->i", d, d))
         f = float(K[0, 0])
-        normal = np.empty_like(X)
-        albedo = np.empty((len(order), 3), np.float32)
+        rad = np.empty((len(order), 3), np.float32)
         uniq, starts = np.unique(g, return_index=True)
         ends = np.append(starts[1:], len(order))
         for k, a, b in zip(uniq, starts, ends):
             s = self.room.surfaces[int(k)]
             if s.is_plane:
-                n = s.normal.astype(np.float32)
-                normal[a:b] = n
-                cos = np.abs(d[a:b] @ n) / dnorm[a:b]
+                cos = np.abs(d[a:b] @ s.normal.astype(np.float32)) / dnorm[a:b]
             else:  # smooth shading: barycentric blend of the vertex normals
                 tri = s.triangles[prim[order[a:b]]]
                 w1, w2 = bary[order[a:b], 0:1], bary[order[a:b], 1:2]
                 vn = s.vertex_normals.astype(np.float32)
                 n = (1 - w1 - w2) * vn[tri[:, 0]] + w1 * vn[tri[:, 1]] + w2 * vn[tri[:, 2]]
                 n /= np.maximum(np.sqrt((n * n).sum(1, keepdims=True)), 1e-12)
-                normal[a:b] = n
+                n[(n * d[a:b]).sum(1) > 0] *= -1  # face the camera
                 cos = np.abs((n * d[a:b]).sum(1)) / dnorm[a:b]
             u, v = s.uv(X[a:b])
             # metres of surface per pixel: z |d| / f, growing by 1/cos at grazing angles (capped: mips are isotropic)
             footprint = th[a:b] * dnorm[a:b] / (f * np.maximum(cos, 0.25))
-            albedo[a:b] = sample_texture(self.texture(int(k)), u, v, footprint)
-        # face the normals towards the camera
-        flip = (normal * d).sum(1) > 0
-        normal[flip] *= -1
-        amb = self.room.ambient.astype(np.float32)
-        irr = amb[None, :] * (0.85 + 0.15 * normal[:, 2:3])  # a hint of sky-from-above in the ambient term
-        origin = X + normal * np.float32(1e-3)  # leave the surface before testing for occluders
-        for Lp, Lrgb in zip(self.room.lights.astype(np.float32), self.room.light_rgb.astype(np.float32)):
-            Lv = Lp - X
-            dist2 = np.einsum("ij,ij->i", Lv, Lv)
-            ndotl = np.einsum("ij,ij->i", normal, Lv) / np.sqrt(dist2)
-            lit = np.flatnonzero(ndotl > 0)
-            if lit.size == 0:
-                continue
-            # softened inverse-square falloff: a lamp is not a mathematical point next to the ceiling
-            e = np.zeros(len(X), np.float32)
-            e[lit] = ndotl[lit] / (dist2[lit] + np.float32(0.25))
-            if shadows:
-                sray = np.concatenate([origin[lit], Lv[lit]], axis=1)
-                occ = self.scene.test_occlusions(o3d.core.Tensor(sray), tnear=0.0, tfar=0.999,
-                                                 nthreads=self.nthreads).numpy()
-                e[lit[occ]] = 0.0
-            irr += e[:, None] * Lrgb[None, :]
-        out[order] = albedo * irr
+            rad[a:b] = sample_texture(self.texture(int(k)), u, v, footprint)
+            if not s.is_plane:
+                rad[a:b] *= self.irradiance(X[a:b], n, shadows)
+        out[order] = rad
         return out
 
 
