@@ -118,3 +118,24 @@ def test_bad_inputs_raise():
         two_view_pose(img, img, K, K)
     with pytest.raises(ValueError, match="positive"):
         TwoViewEstimator(max_features=0)
+
+
+@pytest.mark.slow
+def test_synthetic_engine_pairs():
+    """Pairs rendered by the synthetic engine (video mode, 320x240): most succeed with sub-degree rotation errors.
+
+    Measured (seed 7, pairs 0-7): 7 of 8 succeed, median rotation error 0.6 deg. Sparse-mode pairs of this engine
+    (10-50% overlap, low-texture walls) all fail at 256x192: the regime where the paper's classical peers fail.
+    """
+    from seqplanes.eval.benchmark import SynthPairs
+
+    pairs = SynthPairs(seed=7, num_pairs=8, size=(320, 240), mode="video")
+    est = TwoViewEstimator()
+    errors = []
+    for i in range(len(pairs)):
+        p = pairs[i]
+        res = est.estimate(p.image_a, p.image_b, p.K_a, p.K_b)
+        if res.success:
+            errors.append(float(g.rotation_error_deg(res.cam_a_from_cam_b[:3, :3], p.cam_a_from_cam_b[:3, :3])))
+    assert len(errors) >= 5
+    assert np.median(errors) < 1.5

@@ -370,3 +370,21 @@ def test_cli_evaluate_bad_arguments_exit_2(argv, message, capsys):
 
     assert main(["evaluate", "--oracle", *argv]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_ground_truth_on_the_synthetic_pair_dataset_scores_perfectly():
+    pairs = eb.SynthPairs(seed=12345, num_pairs=3, size=(128, 96), mode="sparse")
+    summary = eb.evaluate_pairs(eb.GroundTruthPredictor(pairs), pairs).summary()
+    assert_perfect(summary, 3)
+    assert all(0.05 <= p["overlap"] <= 0.6 for p in summary["per_pair"])
+
+
+def test_cli_evaluate_oracle_synthetic(tmp_path, capsys):
+    from seqplanes.cli import main
+
+    rc = main(["evaluate", "--oracle", "--synth-seed", "77", "--pairs", "2", "--size", "96x64", "--json",
+               str(tmp_path / "e.json"), "-q"])
+    assert rc == 0
+    s = json.loads((tmp_path / "e.json").read_text())
+    assert_perfect(s, 2)
+    assert s["config"]["synth_seed"] == 77 and s["config"]["mode"] == "sparse"
