@@ -61,6 +61,22 @@ def test_birds_eye_sees_the_floor_through_the_ceiling():
     assert (got[~background] == floor).mean() > 0.2
 
 
+def test_dollhouse_falls_back_to_two_sided_planes():
+    scene, _ = room(n_frames=3)
+    pose = preview.birds_eye_pose(scene)
+    K = geometry.intrinsics_from_fov(55, 160, 120)
+    img, two_sided = preview.render_dollhouse(scene, pose, K, 160, 120)
+    assert not two_sided  # the room's floor and walls face the cameras: culling keeps most of them
+    # cameras moved below the floor (y points down) see the floor from underneath: from above it faces away
+    below = scene.world_from_cam.copy()
+    below[:, 1, 3] += 5.0
+    under = replace(scene, world_from_cam=below, tracks=scene.tracks[:1], gt_world_from_cam=None)
+    pose = preview.birds_eye_pose(under)
+    culled = preview.render_planes(under, pose, K, 160, 120)
+    img, two_sided = preview.render_dollhouse(under, pose, K, 160, 120)
+    assert two_sided and preview._drawn(culled) == 0 and preview._drawn(img) > 1000
+
+
 def test_preview_png(tmp_path):
     scene, frames = room(n_frames=3, width=64, height=48)
     path = preview.render_preview(scene, tmp_path / "scene.png", first_image=frames.images[0], panel_width=200)

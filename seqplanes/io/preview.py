@@ -57,8 +57,12 @@ def _facing_normals(scene: Scene) -> np.ndarray:
     return np.array(out).reshape(-1, 3)
 
 
-def render_planes(scene: Scene, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """``[H, W, 3]`` uint8 ray-cast of the track meshes seen by a pinhole camera (headlight shading)."""
+def render_planes(scene: Scene, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                  cull_back: bool = True) -> np.ndarray:
+    """``[H, W, 3]`` uint8 ray-cast of the track meshes seen by a pinhole camera (headlight shading).
+
+    With ``cull_back`` a plane is only seen from the side of the cameras that observed it; rays pass through its
+    back (how a dollhouse view sees into a room)."""
     import open3d as o3d
 
     image = np.empty((height, width, 3), np.uint8)
@@ -89,7 +93,8 @@ def render_planes(scene: Scene, world_from_cam: np.ndarray, K: np.ndarray, width
         hit = gid != o3d.t.geometry.RaycastingScene.INVALID_ID
         gid[~hit] = -1
         front = hit.copy()
-        front[hit] = np.einsum("ij,ij->i", facing[gid[hit]], dirs[todo[hit]]) < 0
+        if cull_back:
+            front[hit] = np.einsum("ij,ij->i", facing[gid[hit]], dirs[todo[hit]]) < 0
         hit_id[todo[front]] = gid[front]
         back = hit & ~front
         # a back face: go on from just behind it
@@ -143,6 +148,20 @@ def _draw_overlay(draw, scene: Scene, world_from_view: np.ndarray, K: np.ndarray
             draw.line([(x0, y0), (x1, y1)], fill=color, width=2 if i == 0 else 1)
 
 
+def _drawn(image: np.ndarray) -> int:
+    return int(np.any(image != BACKGROUND, axis=-1).sum())
+
+
+def render_dollhouse(scene: Scene, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int):
+    """``(image, two_sided)``: :func:`render_planes` with back faces culled, unless that leaves under 30% of
+    what a two-sided render shows (planes whose normals all face away, e.g. from a poor model): then two-sided."""
+    culled = render_planes(scene, world_from_cam, K, width, height)
+    both = render_planes(scene, world_from_cam, K, width, height, cull_back=False)
+    if _drawn(culled) < 0.3 * _drawn(both):
+        return both, True
+    return culled, False
+
+
 def birds_eye_pose(scene: Scene, fov_deg: float = 55.0, elevation_deg: float = 60.0) -> np.ndarray:
     """``world_from_cam`` of a view from above and behind the first camera that frames planes and cameras."""
     poses = np.asarray(scene.world_from_cam)
@@ -182,7 +201,12 @@ def render_preview(scene: Scene, path: str | Path, *, first_image: np.ndarray | 
     # from camera 0 the next cameras' frustums would fill the picture: the trajectory alone is drawn there
     views = ((bird, K_bird, "bird's-eye", True), (np.asarray(scene.world_from_cam)[0], K_cam, "camera 0", False))
     for pose, K, title, frustums in views:
-        im = Image.fromarray(render_planes(scene, pose, K, pw, ph))
+        if frustums:
+            pixels, two_sided = render_dollhouse(scene, pose, K, pw, ph)
+            title += " (two-sided)" if two_sided else ""
+        else:
+            pixels = render_planes(scene, pose, K, pw, ph)
+        im = Image.fromarray(pixels)
         draw = ImageDraw.Draw(im)
         _draw_overlay(draw, scene, pose, K, gt_aligned, frustums=frustums)
         draw.text((8, 6), title, fill=(0, 0, 0))
