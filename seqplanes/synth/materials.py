@@ -22,6 +22,7 @@ _FAMILIES_FOR = {
     "door": {"wood": 0.6, "paint": 0.4},
     "picture": {"wallpaper": 0.35, "carpet": 0.25, "tiles": 0.2, "concrete": 0.2},
     "board": {"paint": 0.7, "carpet": 0.3},
+    "window": {"paint": 1.0},
     "object": {"paint": 0.4, "concrete": 0.2, "wood": 0.2, "carpet": 0.2},
 }
 
@@ -68,19 +69,27 @@ def sample_material(rng: np.random.Generator, kind: str) -> Material:
     family = names[int(rng.choice(len(names), p=w / w.sum()))]
     seed = int(rng.integers(0, 2**31 - 1))
     if family == "paint":
-        base = _color(rng, sat=(0.0, 0.35), val=(0.55, 0.95)) if kind in ("wall", "ceiling", "board") else _color(rng)
+        if kind == "window":  # daylight through glass: pale blue to white
+            base = _color(rng, hue=rng.uniform(0.52, 0.62), sat=(0.02, 0.3), val=(0.85, 1.0))
+        elif kind in ("wall", "ceiling", "board"):
+            # most real walls are white, off-white or greige; a few carry a light tint
+            sat = (0.0, 0.08) if rng.random() < 0.7 else (0.08, 0.3)
+            base = _color(rng, hue=rng.uniform(0.05, 0.15) if rng.random() < 0.6 else None, sat=sat,
+                          val=(0.65, 0.95))
+        else:
+            base = _color(rng, sat=(0.0, 0.55), val=(0.2, 0.9))
         strength = rng.uniform(0.01, 0.06)
         scale = rng.uniform(0.4, 1.5)
         colors = np.stack([base, base * 0.92, base * 0.85])
     elif family == "wood":
         hue = rng.uniform(0.05, 0.11)
-        light = _color(rng, hue=hue, sat=(0.35, 0.7), val=(0.45, 0.9))
+        light = _color(rng, hue=hue, sat=(0.3, 0.6), val=(0.35, 0.8))
         dark = light * rng.uniform(0.45, 0.75)
         colors = np.stack([light, dark, dark * 0.5])
         scale = rng.uniform(0.08, 0.25) if kind == "floor" else rng.uniform(0.4, 1.0)  # plank width
         strength = rng.uniform(0.4, 1.0)
     elif family == "tiles":
-        base = _color(rng, sat=(0.0, 0.5), val=(0.5, 0.95))
+        base = _color(rng, sat=(0.0, 0.35), val=(0.5, 0.95))
         grout = _color(rng, sat=(0.0, 0.1), val=(0.3, 0.9))
         colors = np.stack([base, base * rng.uniform(0.8, 1.0), grout])
         scale = rng.uniform(0.1, 0.6)
@@ -94,14 +103,14 @@ def sample_material(rng: np.random.Generator, kind: str) -> Material:
         scale = rng.uniform(0.2, 0.3)  # brick length
         strength = rng.uniform(0.08, 0.25)
     elif family == "carpet":
-        base = _color(rng, sat=(0.0, 0.6), val=(0.2, 0.8))
-        other = _color(rng, sat=(0.0, 0.6), val=(0.2, 0.8)) if rng.random() < 0.4 else base * 0.7
+        base = _color(rng, sat=(0.0, 0.45), val=(0.2, 0.8))
+        other = _color(rng, sat=(0.0, 0.45), val=(0.2, 0.8)) if rng.random() < 0.4 else base * 0.7
         colors = np.stack([base, other, base * 1.2])
         scale = rng.uniform(0.2, 0.8)
         strength = rng.uniform(0.1, 0.35)
     elif family == "wallpaper":
-        a = _color(rng, sat=(0.0, 0.5), val=(0.5, 0.95))
-        b = _color(rng, hue=rng.random(), sat=(0.0, 0.6), val=(0.3, 0.95))
+        a = _color(rng, sat=(0.0, 0.3), val=(0.55, 0.95))
+        b = _color(rng, hue=rng.random(), sat=(0.0, 0.45), val=(0.3, 0.9))
         c = (a + b) / 2
         colors = np.stack([a, b, c])
         scale = rng.uniform(0.02, 0.15)  # stripe width or motif size
@@ -122,36 +131,63 @@ def sample_material(rng: np.random.Generator, kind: str) -> Material:
 # --------------------------------------------------------------------------------------------------
 
 
-def _value_noise(rng: np.random.Generator, u: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
-    """Smooth lattice noise ``[nv, nu]`` in [0, 1] with lattice spacing ``cell`` (separable bilinear + smoothstep)."""
-    x = (u - u[0]) / cell
-    y = (v - v[0]) / cell
-    lat = rng.random((int(y[-1]) + 2, int(x[-1]) + 2)).astype(np.float32)
-    i = x.astype(np.int64)
-    fx = (x - i).astype(np.float32)
+_H1, _H2 = np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F)
+_H3, _H4 = np.uint64(0xFF51AFD7ED558CCD), np.uint64(0xC4CEB9FE1A85EC53)
+
+
+def _hash01(i: np.ndarray, j: np.ndarray, key: int) -> np.ndarray:
+    """Uniform [0, 1) float32 per integer lattice point (i, j) (broadcast), an exact integer hash (the same on
+    every CPU), so patterns are anchored to the plane's coordinates and not to a texture's extent."""
+    h = (np.asarray(i, np.int64).astype(np.uint64) * _H1) ^ (np.asarray(j, np.int64).astype(np.uint64) * _H2)
+    h ^= np.uint64(key & 0xFFFFFFFFFFFF)
+    h ^= h >> np.uint64(33)
+    h *= _H3
+    h ^= h >> np.uint64(33)
+    h *= _H4
+    h ^= h >> np.uint64(33)
+    return (h >> np.uint64(40)).astype(np.float32) * np.float32(2.0**-24)
+
+
+def _value_noise(key: int, u: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
+    """Smooth lattice noise ``[nv, nu]`` in [0, 1], lattice spacing ``cell`` anchored at u = v = 0 (separable
+    bilinear with smoothstep weights; ``u``, ``v`` increasing)."""
+    x = u / cell
+    y = v / cell
+    fx0, fy0 = np.floor(x), np.floor(y)
+    i0, j0 = int(fx0[0]), int(fy0[0])
+    cols = np.arange(i0, int(fx0[-1]) + 2)
+    rows = np.arange(j0, int(fy0[-1]) + 2)
+    lat = _hash01(cols[None, :], rows[:, None], key)  # [gv, gu]
+    i = fx0.astype(np.int64) - i0
+    fx = (x - fx0).astype(np.float32)
     fx = fx * fx * (3 - 2 * fx)
-    rows = lat[:, i] * (1 - fx) + lat[:, i + 1] * fx  # [gv, nu]
-    j = y.astype(np.int64)
-    fy = (y - j).astype(np.float32)[:, None]
+    r = lat[:, i] * (1 - fx) + lat[:, i + 1] * fx  # [gv, nu]
+    j = fy0.astype(np.int64) - j0
+    fy = (y - fy0).astype(np.float32)[:, None]
     fy = fy * fy * (3 - 2 * fy)
-    return rows[j] * (1 - fy) + rows[j + 1] * fy
+    return r[j] * (1 - fy) + r[j + 1] * fy
 
 
-def _fbm(rng: np.random.Generator, u: np.ndarray, v: np.ndarray, cell: float, octaves: int, texel: float):
-    """Sum of noise octaves ``[nv, nu]`` (cells ``cell / 2^k`` down to the texel), normalised to [0, 1]."""
+def _fbm(key: int, u: np.ndarray, v: np.ndarray, cell: float, octaves: int, texel: float):
+    """Sum of noise octaves ``[nv, nu]`` (cells ``cell / 2^k`` down to two texels), normalised to [0, 1]."""
     out = np.zeros((len(v), len(u)), np.float32)
     total = 0.0
     amp = 1.0
-    for _ in range(octaves):
+    for k in range(octaves):
         if cell < 2 * texel:
             break
-        out += amp * _value_noise(rng, u, v, cell)
+        out += amp * _value_noise(key * 31 + k, u, v, cell)
         total += amp
         cell /= 2.0
         amp *= 0.5
     if total == 0.0:
         return np.full((len(v), len(u)), 0.5, np.float32)
     return out / total
+
+
+def _speckle(key: int, u: np.ndarray, v: np.ndarray, texel: float) -> np.ndarray:
+    """Per-texel white noise ``[nv, nu]`` in [0, 1), anchored to the texel lattice."""
+    return _hash01(np.floor(u / texel)[None, :], np.floor(v / texel)[:, None], key)
 
 
 def _line_mask(coord: np.ndarray, period: float, width: float, texel: float) -> np.ndarray:
@@ -173,29 +209,29 @@ def albedo_map(material: Material, u0: float, v0: float, nu: int, nv: int, texel
     """
     if nu < 1 or nv < 1 or texel <= 0:
         raise ValueError(f"albedo_map needs nu, nv >= 1 and texel > 0, got {nu}, {nv}, {texel}")
-    rng = np.random.default_rng(material.seed)
+    rng = np.random.default_rng(material.seed)  # scalar pattern parameters only (drawn in a fixed order)
+    key = material.seed
     u = (u0 + (np.arange(nu) + 0.5) * texel).astype(np.float64)
     v = (v0 + (np.arange(nv) + 0.5) * texel).astype(np.float64)
     c = material.colors.astype(np.float32)
     s = material.strength
     fam = material.family
     if fam == "paint":
-        n = _fbm(rng, u, v, material.scale, 3, texel)
+        n = _fbm(key, u, v, material.scale, 3, texel)
         img = c[0][None, None, :] * (1 + s * (n - 0.5) * 2)[..., None]
     elif fam == "concrete":
-        n = _fbm(rng, u, v, material.scale, 5, texel)
-        blot = _value_noise(rng, u, v, material.scale * 4)
+        n = _fbm(key, u, v, material.scale, 5, texel)
+        blot = _value_noise(key + 1, u, v, material.scale * 4)
         img = _mix(c[0], c[1], np.clip(n * 1.4 - 0.2 + 0.4 * (blot - 0.5), 0, 1) * s * 4)
-        img *= (1 + 0.08 * (rng.random((nv, nu), dtype=np.float32) - 0.5))[..., None]
+        img *= (1 + 0.08 * (_speckle(key + 2, u, v, texel) - 0.5))[..., None]
     elif fam == "wood":
         w = material.scale  # plank width across v; planks run along u
         row = np.floor(v / w).astype(np.int64)
         plank_len = w * rng.uniform(4, 10)
         shift = (np.abs(row) * 0.618034 % 1.0) * plank_len  # staggered plank ends
         uu = u[None, :] + shift[:, None]
-        plank = row[:, None] * 7919 + np.floor(uu / plank_len).astype(np.int64)
-        jitter = (np.sin(plank * 12.9898) * 43758.5453) % 1.0  # per-plank tone, deterministic hash
-        warp = _value_noise(rng, u / 6.0, v, 0.05)  # grain meanders slowly along the plank
+        jitter = _hash01(np.floor(uu / plank_len), row[:, None], key + 3)  # per-plank tone
+        warp = _value_noise(key + 4, u / 6.0, v, 0.05)  # grain meanders slowly along the plank
         period = rng.uniform(0.006, 0.02)
         rings = 0.5 + 0.5 * np.sin(2 * np.pi * (v[:, None] + 0.03 * warp) / period)
         rings = rings**3 if period > 2 * texel else np.full_like(rings, 0.35)
@@ -208,10 +244,9 @@ def albedo_map(material: Material, u0: float, v0: float, nu: int, nv: int, texel
         aspect = 1.0 if material.seed % 3 else 2.0
         su, sv = size * aspect, size
         grout_w = 0.002 + 0.02 * size
-        tile = np.floor(u / su)[None, :] * 131 + np.floor(v / sv)[:, None] * 977
-        jitter = (np.sin(tile * 12.9898) * 43758.5453) % 1.0
+        jitter = _hash01(np.floor(u / su)[None, :], np.floor(v / sv)[:, None], key + 3)
         img = _mix(c[0], c[1], (jitter * s * 5).clip(0, 1).astype(np.float32))
-        img *= (1 + s * 0.5 * (_fbm(rng, u, v, size / 2, 3, texel) - 0.5))[..., None]
+        img *= (1 + s * 0.5 * (_fbm(key, u, v, size / 2, 3, texel) - 0.5))[..., None]
         grout = np.maximum(_line_mask(u, su, grout_w, texel)[None, :], _line_mask(v, sv, grout_w, texel)[:, None])
         img = img * (1 - grout[..., None]) + c[2][None, None, :] * grout[..., None]
     elif fam == "bricks":
@@ -220,15 +255,14 @@ def albedo_map(material: Material, u0: float, v0: float, nu: int, nv: int, texel
         mortar = 0.01
         row = np.floor(v / bh).astype(np.int64)
         uu = u[None, :] + (row[:, None] % 2) * bl / 2
-        brick = row[:, None] * 7919 + np.floor(uu / bl).astype(np.int64)
-        jitter = (np.sin(brick * 12.9898) * 43758.5453) % 1.0
-        n = _fbm(rng, u, v, bl / 3, 3, texel)
+        jitter = _hash01(np.floor(uu / bl), row[:, None], key + 3)
+        n = _fbm(key, u, v, bl / 3, 3, texel)
         img = _mix(c[0], c[1], np.clip(jitter * s * 3 + (n - 0.5) * s, 0, 1).astype(np.float32))
         m = np.maximum(_line_mask(v, bh, mortar, texel)[:, None], _line_mask(uu, bl, mortar, texel))
         img = img * (1 - m[..., None]) + c[2][None, None, :] * m[..., None]
     elif fam == "carpet":
-        low = _fbm(rng, u, v, material.scale, 3, texel)
-        speck = rng.random((nv, nu), dtype=np.float32)
+        low = _fbm(key, u, v, material.scale, 3, texel)
+        speck = _speckle(key + 2, u, v, texel)
         t = np.clip(0.5 * low + s * (speck - 0.5) * 1.5, 0, 1)
         img = _mix(c[0], c[1], t.astype(np.float32))
     elif fam == "wallpaper":
@@ -245,7 +279,7 @@ def albedo_map(material: Material, u0: float, v0: float, nu: int, nv: int, texel
             r = np.sqrt(du * du + dv * dv)
             t = np.clip((0.45 * w + texel / 2 - r) / texel, 0, 1) * s
         img = _mix(c[0], c[1], np.asarray(t, np.float32))
-        img *= (1 + 0.02 * (_fbm(rng, u, v, 0.5, 2, texel) - 0.5))[..., None]
+        img *= (1 + 0.02 * (_fbm(key, u, v, 0.5, 2, texel) - 0.5))[..., None]
     else:
         raise ValueError(f"unknown material family {fam!r}")
     return np.clip(img, 0.0, 1.0).astype(np.float32)

@@ -92,7 +92,8 @@ class RoomRenderer:
                 v0, v1 = max(v0, float(bv.min())), min(v1, float(bv.max()))
                 gu0, gv0, nu, nv, texel = texture_grid((u0, u1), (v0, v1), self.texel)
                 albedo = albedo_map(s.material, gu0, gv0, nu, nv, texel)
-                tex = mip_texture(albedo * self._baked_irradiance(s, gu0, gv0, nu, nv, texel), gu0, gv0, texel)
+                light = s.emission if s.emission > 0 else self._baked_irradiance(s, gu0, gv0, nu, nv, texel)
+                tex = mip_texture(albedo * light, gu0, gv0, texel)
             self._textures[k] = tex
         return tex
 

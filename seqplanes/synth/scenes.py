@@ -39,6 +39,7 @@ class Surface:
     axis_v: np.ndarray  # [3] texture v direction (planes)
     vertex_normals: np.ndarray | None = None  # [V, 3] outward normals for smooth shading of curved objects
     radius: float = 0.0  # curved objects: radius that turns the azimuth into a texture u (metres)
+    emission: float = 0.0  # > 0: self-lit (a window onto daylight): radiance = albedo x emission, no shading
 
     @property
     def is_plane(self) -> bool:
@@ -260,7 +261,7 @@ class _Builder:
         self.next_id = 1
 
     def plane(self, kind: str, obj: str, verts: np.ndarray, tris: np.ndarray, material: Material,
-              viewer: np.ndarray, axes: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+              viewer: np.ndarray, axes: tuple[np.ndarray, np.ndarray] | None = None, emission: float = 0.0) -> None:
         """Add a planar face; ``viewer`` is a point on the side it is seen from (orients the normal)."""
         verts = np.asarray(verts, float)
         n = np.cross(verts[1] - verts[0], verts[2] - verts[0])
@@ -271,13 +272,14 @@ class _Builder:
         u, v = axes if axes is not None else _frame_for(n)
         self.surfaces.append(Surface(
             plane_id=self.next_id, kind=kind, obj=obj, vertices=verts, triangles=np.asarray(tris, np.int32),
-            material=material, normal=n, offset=offset, origin=verts[0].copy(), axis_u=u, axis_v=v))
+            material=material, normal=n, offset=offset, origin=verts[0].copy(), axis_u=u, axis_v=v,
+            emission=float(emission)))
         self.next_id += 1
 
-    def quad(self, kind, obj, p0, du, dv, material, viewer, axes=None) -> None:
+    def quad(self, kind, obj, p0, du, dv, material, viewer, axes=None, emission: float = 0.0) -> None:
         p0, du, dv = (np.asarray(x, float) for x in (p0, du, dv))
         verts = np.stack([p0, p0 + du, p0 + du + dv, p0 + dv])
-        self.plane(kind, obj, verts, [[0, 1, 2], [0, 2, 3]], material, viewer, axes)
+        self.plane(kind, obj, verts, [[0, 1, 2], [0, 2, 3]], material, viewer, axes, emission)
 
     def curved(self, kind, obj, verts, tris, vnormals, material, center_xy, radius) -> None:
         self.surfaces.append(Surface(
@@ -507,7 +509,7 @@ def make_room(seed: int, *, max_furniture: int = 10, min_furniture: int = 2, max
     wall_items: dict[int, list[tuple[float, float, float, float]]] = {i: [] for i in range(n_walls)}
     door_zones: list[Obstacle] = []
 
-    def place_on_wall(kind, width, z0, z1, proud, material, blockers=(), tries=20) -> bool:
+    def place_on_wall(kind, width, z0, z1, proud, material, blockers=(), tries=20, emission=0.0) -> bool:
         for _ in range(tries):
             i = int(rng.choice(n_walls, p=np.array([ed[3] for ed in edges]) / sum(ed[3] for ed in edges)))
             a, e, m, L = edges[i]
@@ -529,7 +531,7 @@ def make_room(seed: int, *, max_furniture: int = 10, min_furniture: int = 2, max
             viewer = np.array([*(a + e * (t0 + width / 2) + m * 1.0), (z0 + z1) / 2])
             name = f"{kind}_{sum(len(v) for v in wall_items.values()) - 1}"
             B.quad(kind, name, p0, [*(e * width), 0.0], [0.0, 0.0, z1 - z0], material, viewer,
-                   axes=(np.array([e[0], e[1], 0.0]), np.array([0, 0, 1.0])))
+                   axes=(np.array([e[0], e[1], 0.0]), np.array([0, 0, 1.0])), emission=emission)
             if kind == "door":
                 zone = np.array([a + e * t0, a + e * (t0 + width), a + e * (t0 + width) + m * 0.9,
                                  a + e * t0 + m * 0.9])
@@ -594,6 +596,23 @@ def make_room(seed: int, *, max_furniture: int = 10, min_furniture: int = 2, max
         z0 = rng.uniform(0.8, 1.0)
         place_on_wall("board", wdt, z0, z0 + rng.uniform(0.8, 1.2), rng.uniform(0.01, 0.03),
                       sample_material(rng, "board"), blockers=obstacles_all)
+    for _ in range(int(rng.choice(3, p=[0.3, 0.5, 0.2]))):  # windows: bright, nearly textureless panes
+        sill = rng.uniform(0.8, 1.1)
+        place_on_wall("window", rng.uniform(0.7, 1.6), sill, min(sill + rng.uniform(0.9, 1.3), H - 0.2),
+                      rng.uniform(0.01, 0.03), sample_material(rng, "window"), blockers=obstacles_all,
+                      emission=float(rng.uniform(1.0, 2.5)))
+    if rng.random() < 0.5:  # skirting boards along the walls, interrupted by doors
+        mat = sample_material(rng, "board")
+        hb, proud = rng.uniform(0.06, 0.12), rng.uniform(0.01, 0.02)
+        for i, (a, e, m, L) in enumerate(edges):
+            cuts = sorted((b0, b1) for b0, b1, c0, _ in wall_items[i] if c0 < hb)
+            t = 0.0
+            for b0, b1 in cuts + [(L, L)]:
+                if b0 - t > 0.2:
+                    B.quad("baseboard", f"baseboard_{i}", [*(a + e * t + m * proud), 0.0], [*(e * (b0 - t)), 0.0],
+                           [0.0, 0.0, hb], mat, np.array([*(a + e * (t + b0) / 2 + m), hb / 2]),
+                           axes=(np.array([e[0], e[1], 0.0]), np.array([0, 0, 1.0])))
+                t = max(t, b1)
 
     # curved, non-planar objects on the floor or on furniture tops
     n_curved = int(rng.integers(1, max_curved + 1))
