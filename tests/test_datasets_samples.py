@@ -97,13 +97,14 @@ def _frame_inputs():
 
 def test_frame_sample_selection_order_and_non_plane():
     image, K, depth, masks, params = _frame_inputs()
-    sample, kept = s.frame_sample(image, K, depth, masks, params, np.array([5, 6, 7, 8]), np.eye(4),
-                                  max_planes=2, min_area=3)
-    assert kept.tolist() == [2, 0]  # largest first, ties by source order, at most 2
+    sample = s.frame_sample(image, K, depth, masks, params, np.array([5, 6, 7, 8]), np.eye(4),
+                            max_planes=2, min_area=3)
     assert sample["labels"].tolist() == [1, 1, 0]
-    assert sample["plane_ids"].tolist() == [7, 5, 0]
-    # non-plane = pixels of no source plane (not those of the dropped planes 1 and 3)
-    expected_np = ~masks.any(0)
+    assert sample["plane_ids"].tolist() == [7, 5, 0]  # largest first (30 px), ties by smaller id, at most 2
+    np.testing.assert_array_equal(sample["masks"][0].numpy(), masks[2])
+    # non-plane = valid-depth pixels of no source plane (not those of the dropped planes 6 and 8, nor the
+    # two invalid-depth pixels)
+    expected_np = ~masks.any(0) & (sample["depth"].numpy() > 0)
     np.testing.assert_array_equal(sample["masks"][2].numpy(), expected_np)
     np.testing.assert_allclose(sample["params"].numpy(), np.vstack([params[2], params[0], np.zeros(3)]))
     assert sample["image"].shape == (3, 8, 10) and sample["image"].dtype == torch.float32
@@ -116,15 +117,17 @@ def test_frame_sample_selection_order_and_non_plane():
 def test_frame_sample_invalid_planes_and_fully_planar():
     image, K, depth, masks, params = _frame_inputs()
     masks[3] = ~masks[:3].any(0)  # now the planes cover the image
-    sample, kept = s.frame_sample(image, K, depth, masks, params, np.arange(1, 5), np.eye(4), max_planes=10,
-                                  min_area=1, valid=np.array([True, False, True, True]))
-    assert kept.tolist() == [2, 0, 3]  # 30, 20 and 10 pixels
-    assert sample["labels"].tolist() == [1, 1, 1]  # plane 1 is invalid but its pixels are not non-plane
-    empty, kept = s.frame_sample(image, K, depth, masks[:0], params[:0], np.zeros(0, int), np.eye(4),
-                                 max_planes=10, min_area=1)
-    assert kept.tolist() == [] and empty["labels"].tolist() == [0] and bool(empty["masks"].all())
+    sample = s.frame_sample(image, K, depth, masks, params, np.arange(1, 5), np.eye(4), max_planes=10,
+                            min_area=1, valid=np.array([True, False, True, True]))
+    assert sample["plane_ids"].tolist() == [3, 1, 4]  # 30, 20 and 10 pixels; plane 2 is invalid
+    assert sample["labels"].tolist() == [1, 1, 1]  # plane 2's pixels are not non-plane either
+    empty = s.frame_sample(image, K, depth, masks[:0], params[:0], np.zeros(0, int), np.eye(4),
+                           max_planes=10, min_area=1)
+    assert empty["labels"].tolist() == [0] and int(empty["masks"].sum()) == int((depth > 0).sum())
     with pytest.raises(ValueError, match="do not fit"):
         s.frame_sample(image, K, depth, masks[:2], params, np.arange(4), np.eye(4), max_planes=1, min_area=1)
+    with pytest.raises(ValueError, match="distinct"):
+        s.frame_sample(image, K, depth, masks, params, np.array([1, 1, 2, 3]), np.eye(4), max_planes=1, min_area=1)
 
 
 def test_frame_sample_resize_scales_K_and_keeps_planar_depth():
@@ -134,29 +137,31 @@ def test_frame_sample_resize_scales_K_and_keeps_planar_depth():
     depth = g.planar_depth(p, K, H, W).astype(np.float32)
     masks = np.ones((1, H, W), bool)
     image = np.zeros((H, W, 3), np.uint8)
-    sample, _ = s.frame_sample(image, K, depth, masks, p[None], np.array([1]), np.eye(4), max_planes=5,
-                               min_area=1, size=(16, 12))
+    sample = s.frame_sample(image, K, depth, masks, p[None], np.array([1]), np.eye(4), max_planes=5,
+                            min_area=1, size=(16, 12))
     np.testing.assert_allclose(sample["K"].numpy(), g.scale_intrinsics(K, 0.5, 0.5), atol=1e-6)
-    # nearest-neighbour depth keeps values of the source pixels: planar depth of the resized K at those
-    # pixels' centres differs by less than the depth change over half a source pixel
+    # nearest-neighbour depth keeps values of source pixels: within the depth change over half a source pixel
     resized = g.planar_depth(p, sample["K"].double().numpy(), 12, 16)
     np.testing.assert_allclose(sample["depth"].numpy(), resized, rtol=0.03)
     assert sample["masks"].shape == (1, 12, 16)
 
 
-def test_instance_corr_keeps_pairs_of_kept_planes():
-    corr = s.instance_corr(np.array([2, 0]), np.array([1, 3, 0]), [[0, 0], [1, 1], [2, 3]])
-    assert corr.dtype == torch.int64 and corr.tolist() == [[0, 1], [1, 2]]
-    assert s.instance_corr(np.array([0]), np.array([0]), np.zeros((0, 2))).shape == (0, 2)
-
-
-def test_covisible_fraction_known_cases():
-    K = np.array([[20.0, 0, 16], [0, 20, 12], [0, 0, 1]])
-    depth = np.full((24, 32), 3.0)
-    assert s.covisible_fraction(depth, K, K, np.eye(4), (32, 24), stride=1) == 1.0
-    turned = g.make_pose(g.so3_exp(np.array([0.0, np.pi, 0.0])), np.zeros(3))  # b looks backwards
-    assert s.covisible_fraction(depth, K, K, turned, (32, 24), stride=1) == 0.0
-    # a shifted right by half the image width at 3 m: the right half of b falls outside a
-    shift = g.make_pose(np.eye(3), [-3.0 * 16 / 20, 0.0, 0.0])
-    assert s.covisible_fraction(depth, K, K, shift, (32, 24), stride=1) == pytest.approx(0.5)
-    assert s.covisible_fraction(np.zeros((24, 32)), K, K, np.eye(4), (32, 24)) == 0.0
+def test_build_pair_correspondences_and_overlap():
+    H, W = 24, 32
+    K = np.array([[30.0, 0, 16], [0, 30, 12], [0, 0, 1]])
+    masks = np.zeros((3, H, W), bool)
+    masks[0, :8] = masks[1, 8:16] = masks[2, 16:] = True
+    view = {"image": np.zeros((H, W, 3), np.uint8), "K": K, "depth": np.full((H, W), 2.0, np.float32),
+            "masks": masks, "params": np.array([[0, 0, 0.5], [0, 0.1, 0.5], [0.1, 0, 0.5]]), "valid": None}
+    # b's planes are a's in reverse size order; a's plane 0 <-> b's plane 2, a's 2 <-> b's 1
+    vb = dict(view, masks=masks[[2, 0, 1]].copy())
+    vb["masks"][0, 16:20] = False  # b's plane 0 (a's 2) shrinks: b's instance order is 1, 2, 0
+    pair = s.build_pair(view, vb, np.array([[0, 2], [2, 1]]), np.eye(4), size=None, max_planes=10, min_area=1)
+    ids_a, ids_b = pair["a"]["plane_ids"].tolist(), pair["b"]["plane_ids"].tolist()
+    for i, j in pair["corr"].tolist():
+        assert ids_a[i] == ids_b[j] > 0
+    assert len(pair["corr"]) == 2
+    assert pair["overlap"] == pytest.approx(1.0)  # the same depth from the same place
+    moved = g.make_pose(np.eye(3), [2.0 * 16 / 30, 0.0, 0.0])  # b seen from a shifted by half an image
+    assert s.build_pair(view, vb, np.zeros((0, 2)), moved, size=None, max_planes=10,
+                        min_area=1)["overlap"] == pytest.approx(0.5, abs=0.05)

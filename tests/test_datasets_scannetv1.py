@@ -44,7 +44,8 @@ def test_reads_frames_in_our_conventions(v1root):
         np.testing.assert_allclose(s["world_from_cam"].numpy(), np.eye(4))
         labels = s["labels"].tolist()
         assert labels[-1] == 0 and set(labels[:-1]) == {1}
-        np.testing.assert_array_equal(s["masks"][-1].numpy(), view.ids == 2)  # label 20 = non-plane
+        # label 20 = non-plane; as in the synthetic datasets, only its pixels with a depth reading
+        np.testing.assert_array_equal(s["masks"][-1].numpy(), (view.ids == 2) & (_holes() > 0))
         assert s["plane_ids"].tolist() == list(range(1, len(labels))) + [0]
         for m in range(len(labels) - 1):
             mask = s["masks"][m].numpy()

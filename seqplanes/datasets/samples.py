@@ -10,12 +10,12 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import torch
 from PIL import Image, ImageDraw
 
 from seqplanes import geometry
 from seqplanes.datasets import conventions as conv
 from seqplanes.errors import InputError
+from seqplanes.synth import dataset as synth_dataset
 
 # --------------------------------------------------------------------------------------------------
 # Mask formats of the jsons (COCO-style polygons and run-length encodings)
@@ -186,19 +186,19 @@ def frame_sample(
     min_area: int,
     size: tuple[int, int] | None = None,
     valid: np.ndarray | None = None,
-) -> tuple[dict, np.ndarray]:
-    """One frame sample (architecture.md) and the source plane index of each plane instance.
+) -> dict:
+    """One frame sample (architecture.md), built by the synthetic datasets' own target code.
 
     Args:
         image: ``[H, W, 3]`` uint8 RGB. K: ``[3, 3]`` ours. depth: ``[H, W]`` metres, 0 = invalid.
-        plane_masks: ``[P, H, W]`` bool. plane_params: ``[P, 3]`` ``p = n / d``. plane_ids: ``[P]`` int >= 1.
-        world_from_cam: ``[4, 4]``. size: ``(w, h)`` to resize to (``K`` scaled with it), or None.
+        plane_masks: ``[P, H, W]`` bool. plane_params: ``[P, 3]`` ``p = n / d``. plane_ids: ``[P]`` distinct
+            global ids >= 1. world_from_cam: ``[4, 4]``. size: ``(w, h)`` to resize to (``K`` scaled), or None.
         valid: ``[P]`` bool, or None for all; an invalid plane (undefined parameters) is never an instance,
-            and its pixels are not non-plane either (they are left out of every target).
-    Returns:
-        ``(sample, kept)``: ``kept[m]`` is the source index of plane instance ``m`` (planes only, largest
-        first, at most ``max_planes``, each at least ``min_area`` pixels after resizing). The non-plane
-        instance (label 0) covers the pixels of no source plane, if any.
+            and its pixels are not non-plane either.
+
+    The masks are painted into a plane-id map (where masks overlap, the later plane wins) and handed to
+    ``synth.dataset.frame_sample``: planes of at least ``min_area`` pixels, largest first, at most
+    ``max_planes``, then one non-plane instance over the valid-depth pixels of no plane.
     """
     H, W = image.shape[:2]
     P = len(plane_params)
@@ -209,6 +209,9 @@ def frame_sample(
             f"masks {plane_masks.shape}, depth {depth.shape}, ids {np.shape(plane_ids)} do not fit "
             f"{P} planes of an image {H}x{W}"
         )
+    plane_ids = np.asarray(plane_ids, dtype=np.int64)
+    if P and (plane_ids.min() < 1 or len(np.unique(plane_ids)) != P):
+        raise ValueError(f"plane ids must be distinct and >= 1, got {plane_ids.tolist()}")
     K = np.asarray(K, dtype=np.float64)
     if size is not None and tuple(size) != (W, H):
         w, h = (int(v) for v in size)
@@ -218,76 +221,15 @@ def frame_sample(
         K = geometry.scale_intrinsics(K, w / W, h / H)
         H, W = h, w
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-    areas = plane_masks.reshape(P, -1).sum(1) if P else np.zeros(0, dtype=np.int64)
-    order = np.argsort(-areas, kind="stable")
     ok = np.ones(P, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
-    kept = np.array([k for k in order if ok[k] and areas[k] >= max(min_area, 1)][:max_planes], dtype=np.int64)
-    non_plane = ~plane_masks.any(0) if P else np.ones((H, W), dtype=bool)
-    masks = [plane_masks[k] for k in kept]
-    labels = [1] * len(kept)
-    params = [np.asarray(plane_params[k], dtype=np.float64) for k in kept]
-    ids = [int(plane_ids[k]) for k in kept]
-    if non_plane.any():
-        masks.append(non_plane)
-        labels.append(0)
-        params.append(np.zeros(3))
-        ids.append(0)
-    sample = {
-        "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))).float().div_(255.0),
-        "K": torch.as_tensor(K, dtype=torch.float32),
-        "depth": torch.from_numpy(depth),
-        "masks": torch.from_numpy(np.stack(masks)) if masks else torch.zeros((0, H, W), dtype=torch.bool),
-        "labels": torch.tensor(labels, dtype=torch.int64),
-        "params": torch.as_tensor(np.array(params).reshape(-1, 3), dtype=torch.float32),
-        "plane_ids": torch.tensor(ids, dtype=torch.int64),
-        "world_from_cam": torch.as_tensor(np.asarray(world_from_cam, dtype=np.float64), dtype=torch.float32),
-    }
-    return sample, kept
-
-
-def instance_corr(kept_a: np.ndarray, kept_b: np.ndarray, corr) -> torch.Tensor:
-    """Source-plane correspondences ``[C, 2]`` -> instance-index correspondences of two frame samples
-    (pairs whose planes were both kept), sorted by the instance index in a. ``[C', 2]`` int64."""
-    pos_a = {int(k): m for m, k in enumerate(kept_a)}
-    pos_b = {int(k): m for m, k in enumerate(kept_b)}
-    out = sorted(
-        (pos_a[int(i)], pos_b[int(j)]) for i, j in np.asarray(corr, dtype=np.int64).reshape(-1, 2)
-        if int(i) in pos_a and int(j) in pos_b
-    )
-    return torch.tensor(out, dtype=torch.int64).reshape(-1, 2)
-
-
-def covisible_fraction(depth_b: np.ndarray, K_b: np.ndarray, K_a: np.ndarray, cam_a_from_cam_b: np.ndarray,
-                       size_a: tuple[int, int], stride: int = 4) -> float:
-    """Share of b's pixels with valid depth whose 3D point projects inside image a, in front of camera a
-    (no occlusion test). ``size_a = (W, H)``; pixels are sampled every ``stride`` rows and columns."""
-    d = np.asarray(depth_b, dtype=np.float64)[::stride, ::stride]
-    rays = geometry.pixel_rays(K_b, depth_b.shape[0], depth_b.shape[1])[::stride, ::stride]
-    valid = d > 0
-    if not valid.any():
-        return 0.0
-    X_b = rays[valid] * d[valid][:, None]
-    X_a = geometry.transform_points(cam_a_from_cam_b, X_b)
-    uv, z = geometry.project_points(K_a, X_a)
-    W, H = size_a
-    inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-    return float(inside.mean())
-
-
-def pair_sample(frame_a: dict, kept_a, frame_b: dict, kept_b, corr, cam_a_from_cam_b: np.ndarray) -> dict:
-    """A pair sample (architecture.md) from two frame samples, their ``kept`` source indices and the
-    source-plane correspondences ``[C, 2]`` (plane in a, plane in b)."""
-    T = np.asarray(cam_a_from_cam_b, dtype=np.float64)
-    H_a, W_a = frame_a["depth"].shape
-    overlap = covisible_fraction(frame_b["depth"].numpy(), frame_b["K"].double().numpy(),
-                                 frame_a["K"].double().numpy(), T, (W_a, H_a))
-    return {
-        "a": frame_a,
-        "b": frame_b,
-        "cam_a_from_cam_b": torch.as_tensor(T, dtype=torch.float32),
-        "corr": instance_corr(kept_a, kept_b, corr),
-        "overlap": overlap,
-    }
+    # invalid planes get ids above every real one and no parameters: in no instance, and not non-plane
+    paint = np.where(ok, plane_ids, plane_ids.max(initial=0) + 1 + np.arange(P))
+    id_map = np.zeros((H, W), dtype=np.int64)
+    for k in range(P):
+        id_map[plane_masks[k]] = paint[k]
+    params = {int(plane_ids[k]): np.asarray(plane_params[k], dtype=np.float64) for k in range(P) if ok[k]}
+    return synth_dataset.frame_sample(image, K, depth, id_map, np.asarray(world_from_cam, dtype=np.float64),
+                                      params, int(max_planes), max(int(min_area), 1))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -339,12 +281,21 @@ def view_planes(view: dict, source: str) -> tuple[np.ndarray, np.ndarray]:
 
 def build_pair(va: dict, vb: dict, corr: np.ndarray, cam_a_from_cam_b: np.ndarray, *, size, max_planes: int,
                min_area: int) -> dict:
-    """A pair sample from two decoded views (``image``, ``K``, ``depth``, ``masks``, ``params``, ``valid``), the
-    correspondences ``[C, 2]`` (plane in a, plane in b) and ``cam_a_from_cam_b``; world = camera a."""
+    """A pair sample from two decoded views (``image``, ``K``, ``depth``, ``masks``, ``params``, ``valid``),
+    the correspondences ``[C, 2]`` (plane in a, plane in b) and ``cam_a_from_cam_b``; world = camera a.
+
+    Correspondences become shared global plane ids, so ``corr`` of the sample follows from them exactly as in
+    the synthetic datasets; ``overlap`` is ``geometry.pair_overlap`` of the two depth maps (view a's ``K``).
+    """
     ids_a, ids_b = plane_ids_from_corr(len(va["params"]), len(vb["params"]), corr)
     kw = {"max_planes": max_planes, "min_area": min_area, "size": size}
-    fa, kept_a = frame_sample(va["image"], va["K"], va["depth"], va["masks"], va["params"], ids_a, np.eye(4),
-                              valid=va.get("valid"), **kw)
-    fb, kept_b = frame_sample(vb["image"], vb["K"], vb["depth"], vb["masks"], vb["params"], ids_b,
-                              cam_a_from_cam_b, valid=vb.get("valid"), **kw)
-    return pair_sample(fa, kept_a, fb, kept_b, corr, cam_a_from_cam_b)
+    fa = frame_sample(va["image"], va["K"], va["depth"], va["masks"], va["params"], ids_a, np.eye(4),
+                      valid=va.get("valid"), **kw)
+    fb = frame_sample(vb["image"], vb["K"], vb["depth"], vb["masks"], vb["params"], ids_b, cam_a_from_cam_b,
+                      valid=vb.get("valid"), **kw)
+    T = np.asarray(cam_a_from_cam_b, dtype=np.float64)
+    depth_b = fb["depth"].numpy()
+    if depth_b.shape != fa["depth"].shape:
+        raise ValueError(f"the two views differ in size: {tuple(fa['depth'].shape)} and {depth_b.shape}")
+    overlap = geometry.pair_overlap(fa["depth"].numpy(), depth_b, fa["K"].double().numpy(), T)
+    return synth_dataset.pair_sample(fa, fb, overlap, T)

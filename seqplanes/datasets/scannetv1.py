@@ -102,7 +102,6 @@ class ScanNetV1Frames(Dataset):
         masks = seg[None] == np.arange(P)[:, None, None]
         valid = np.isfinite(planes).all(1) & (np.linalg.norm(planes, axis=1) > 1e-9)
         K = conv.scannetv1_intrinsics(self.K640, W, H)
-        sample, _ = frame_sample(image, K, depth, masks, np.where(valid[:, None], planes, 0.0),
-                                 np.arange(1, P + 1), np.eye(4), max_planes=self.max_planes,
-                                 min_area=self.min_area, size=self.size, valid=valid)
-        return sample
+        return frame_sample(image, K, depth, masks, np.where(valid[:, None], planes, 0.0), np.arange(1, P + 1),
+                            np.eye(4), max_planes=self.max_planes, min_area=self.min_area, size=self.size,
+                            valid=valid)
