@@ -226,3 +226,17 @@ def test_mask_count_mismatch_is_an_error(room):
     path.write_text(json.dumps(data))
     with pytest.raises(InputError, match="do not belong together"):
         build_dataset("scannetv2", root, "test")[0]
+
+
+def test_single_views_equal_the_pair_sample_frames(room):
+    root, _, _ = room
+    pair = build_dataset("scannetv2", root, "test")[0]
+    views = build_dataset("scannetv2", root, "test", frames=True)
+    assert len(views) == 2
+    for i, key in enumerate(("a", "b")):
+        frame = views[i]
+        assert set(frame) == set(pair[key])
+        for k in frame:
+            assert torch.equal(frame[k], pair[key][k]), k
+    with pytest.raises(IndexError):
+        views[2]

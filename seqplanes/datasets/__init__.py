@@ -16,12 +16,14 @@ DATASETS = {
 }
 
 
-def build_dataset(name: str, root: str | os.PathLike, split: str, **options):
+def build_dataset(name: str, root: str | os.PathLike, split: str, *, frames: bool = False, **options):
     """The torch ``Dataset`` of ``name`` (``scannetv2`` | ``mp3d`` | ``scannetv1``) under ``root``.
 
     Pair datasets yield pair samples (``a`` = the papers' reference view), ``scannetv1`` frame samples, both
-    exactly the synthetic datasets' type (docs/architecture.md). ``options`` go to the reader: ``size=(w, h)``,
-    ``max_planes``, ``min_area``, and ``mask_source`` (pair datasets) or ``depth_key`` (scannetv1).
+    exactly the synthetic datasets' type (docs/architecture.md). With ``frames=True`` a pair dataset yields its
+    single views instead (item ``2 i`` / ``2 i + 1`` = view a / b of pair ``i``), for monocular training.
+    ``options`` go to the reader: ``size=(w, h)``, ``max_planes``, ``min_area``, and ``mask_source`` (pair
+    datasets) or ``depth_key`` (scannetv1).
     """
     if name not in DATASETS:
         raise InputError(f"unknown dataset {name!r}; choose one of {', '.join(DATASETS)}")
@@ -30,14 +32,20 @@ def build_dataset(name: str, root: str | os.PathLike, split: str, **options):
     if name == "scannetv2":
         from seqplanes.datasets.scannetv2 import ScanNetV2Pairs
 
-        return ScanNetV2Pairs(root, split, **options)
-    if name == "mp3d":
+        pairs = ScanNetV2Pairs(root, split, **options)
+    elif name == "mp3d":
         from seqplanes.datasets.mp3d import MP3DPairs
 
-        return MP3DPairs(root, split, **options)
-    from seqplanes.datasets.scannetv1 import ScanNetV1Frames
+        pairs = MP3DPairs(root, split, **options)
+    else:
+        from seqplanes.datasets.scannetv1 import ScanNetV1Frames
 
-    return ScanNetV1Frames(root, split, **options)
+        return ScanNetV1Frames(root, split, **options)
+    if frames:
+        from seqplanes.datasets.samples import PairViews
+
+        return PairViews(pairs)
+    return pairs
 
 
 def sample_kind(name: str) -> str:

@@ -19,12 +19,11 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from torch.utils.data import Dataset
 
 from seqplanes import geometry
 from seqplanes.datasets import conventions as conv
 from seqplanes.datasets import safe_pickle
-from seqplanes.datasets.samples import annotation_mask, build_pair, find_json, load_pairs_json, view_planes
+from seqplanes.datasets.samples import TwoViewJsonDataset, annotation_mask, find_json, load_pairs_json, view_planes
 from seqplanes.errors import InputError
 
 SPLITS = ("train", "val", "test")
@@ -40,7 +39,7 @@ def semantic_masks(semantic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return semantic[None] == ids[:, None, None], ids
 
 
-class MP3DPairs(Dataset):
+class MP3DPairs(TwoViewJsonDataset):
     """Matterport3D two-view split of SparsePlanes (``split`` = ``"train"``, ``"val"`` or ``"test"``).
 
     Args:
@@ -69,14 +68,6 @@ class MP3DPairs(Dataset):
         self.pairs = load_pairs_json(self.json_path)
         obs = [self.root / name for name in ("observations", "obversions")]
         self.observations_dir = next((p for p in obs if p.is_dir()), obs[0])
-
-    def __len__(self) -> int:
-        return len(self.pairs)
-
-    def pair_id(self, index: int) -> str:
-        """``"<image_id of a>__<image_id of b>"`` of pair ``index``."""
-        p = self.pairs[index]
-        return f"{p[conv.REFERENCE_VIEW]['image_id']}__{p[conv.OTHER_VIEW]['image_id']}"
 
     def _house_and_id(self, view: dict) -> tuple[str, str]:
         parts = Path(str(view.get("file_name", ""))).parts
@@ -121,12 +112,3 @@ class MP3DPairs(Dataset):
             masks = np.stack([annotation_mask(a["segmentation"], H, W) for a in anns]) if anns else \
                 np.zeros((0, H, W), dtype=bool)
         return {"image": image, "K": K, "depth": depth, "masks": masks, "params": params, "valid": valid}
-
-    def __getitem__(self, index: int) -> dict:
-        pair = self.pairs[index]
-        va = self._read_view(pair[conv.REFERENCE_VIEW])
-        vb = self._read_view(pair[conv.OTHER_VIEW])
-        cam_a_from_cam_b = conv.cam_a_from_cam_b_from_rel_pose(pair["rel_pose"])
-        corr = np.asarray(pair["gt_corrs"], dtype=np.int64).reshape(-1, 2)[:, ::-1]  # (in "0", in "1") -> (a, b)
-        return build_pair(va, vb, corr, cam_a_from_cam_b, size=self.size, max_planes=self.max_planes,
-                          min_area=self.min_area)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw
+from torch.utils.data import Dataset
 
 from seqplanes import geometry
 from seqplanes.datasets import conventions as conv
@@ -299,3 +300,74 @@ def build_pair(va: dict, vb: dict, corr: np.ndarray, cam_a_from_cam_b: np.ndarra
         raise ValueError(f"the two views differ in size: {tuple(fa['depth'].shape)} and {depth_b.shape}")
     overlap = geometry.pair_overlap(fa["depth"].numpy(), depth_b, fa["K"].double().numpy(), T)
     return synth_dataset.pair_sample(fa, fb, overlap, T)
+
+
+def pair_corr_and_pose(pair: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``(corr [C, 2] as (plane in a, plane in b), cam_a_from_cam_b)`` of a json pair (a = view "1")."""
+    # gt_corrs rows are (plane in view "0", plane in view "1"): swap into (plane in a, plane in b)
+    corr = np.asarray(pair["gt_corrs"], dtype=np.int64).reshape(-1, 2)[:, ::-1]
+    return corr, conv.cam_a_from_cam_b_from_rel_pose(pair["rel_pose"])
+
+
+class TwoViewJsonDataset(Dataset):
+    """Base of the readers of NOPE-SAC / SparsePlanes two-view jsons: pair samples, or single views of them.
+
+    Subclasses set ``json_path``, ``pairs``, ``size``, ``max_planes``, ``min_area`` and implement
+    ``_read_view(view_json) -> {"image", "K", "depth", "masks", "params", "valid"}``.
+    """
+
+    pairs: list[dict]
+    size: tuple[int, int] | None
+    max_planes: int
+    min_area: int
+
+    def _read_view(self, view: dict) -> dict:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def pair_id(self, index: int) -> str:
+        """``"<image_id of a>__<image_id of b>"`` of pair ``index``."""
+        p = self.pairs[index]
+        return f"{p[conv.REFERENCE_VIEW]['image_id']}__{p[conv.OTHER_VIEW]['image_id']}"
+
+    def __getitem__(self, index: int) -> dict:
+        pair = self.pairs[index]
+        va = self._read_view(pair[conv.REFERENCE_VIEW])
+        vb = self._read_view(pair[conv.OTHER_VIEW])
+        corr, cam_a_from_cam_b = pair_corr_and_pose(pair)
+        return build_pair(va, vb, corr, cam_a_from_cam_b, size=self.size, max_planes=self.max_planes,
+                          min_area=self.min_area)
+
+    def view_sample(self, index: int, which: str) -> dict:
+        """Frame sample of view ``which`` (``"a"`` or ``"b"``) of pair ``index``, reading only that view; plane
+        ids and ``world_from_cam`` are those of the pair sample."""
+        if which not in ("a", "b"):
+            raise ValueError(f"which must be 'a' or 'b', got {which!r}")
+        pair = self.pairs[index]
+        corr, cam_a_from_cam_b = pair_corr_and_pose(pair)
+        n_a = len(pair[conv.REFERENCE_VIEW].get("annotations", []))
+        n_b = len(pair[conv.OTHER_VIEW].get("annotations", []))
+        ids_a, ids_b = plane_ids_from_corr(n_a, n_b, corr)
+        key, ids, pose = ((conv.REFERENCE_VIEW, ids_a, np.eye(4)) if which == "a"
+                          else (conv.OTHER_VIEW, ids_b, cam_a_from_cam_b))
+        v = self._read_view(pair[key])
+        return frame_sample(v["image"], v["K"], v["depth"], v["masks"], v["params"], ids, pose, valid=v["valid"],
+                            max_planes=self.max_planes, min_area=self.min_area, size=self.size)
+
+
+class PairViews(Dataset):
+    """The single views of a two-view dataset as frame samples: item ``2 i`` is view a of pair ``i``, item
+    ``2 i + 1`` its view b (for monocular training on a two-view split)."""
+
+    def __init__(self, pairs: TwoViewJsonDataset):
+        self.pairs = pairs
+
+    def __len__(self) -> int:
+        return 2 * len(self.pairs)
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        return self.pairs.view_sample(index // 2, "ab"[index % 2])

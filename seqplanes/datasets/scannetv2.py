@@ -19,13 +19,12 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from torch.utils.data import Dataset
 
 from seqplanes.datasets import conventions as conv
 from seqplanes.datasets import safe_pickle
 from seqplanes.datasets.samples import (
+    TwoViewJsonDataset,
     annotation_mask,
-    build_pair,
     find_json,
     load_pairs_json,
     resize_image,
@@ -37,7 +36,7 @@ SPLITS = ("train", "test")
 _SCENE = re.compile(r"scene\d{4}_\d{2}")
 
 
-class ScanNetV2Pairs(Dataset):
+class ScanNetV2Pairs(TwoViewJsonDataset):
     """ScanNetv2 two-view split of NOPE-SAC (``split`` = ``"train"`` or ``"test"``).
 
     Args:
@@ -63,14 +62,6 @@ class ScanNetV2Pairs(Dataset):
         self.mask_source = mask_source
         self.json_path = find_json(self.root, f"cached_set_{split}V2.json", "scannet_json")
         self.pairs = load_pairs_json(self.json_path)
-
-    def __len__(self) -> int:
-        return len(self.pairs)
-
-    def pair_id(self, index: int) -> str:
-        """``"<image_id of a>__<image_id of b>"`` of pair ``index``."""
-        p = self.pairs[index]
-        return f"{p[conv.REFERENCE_VIEW]['image_id']}__{p[conv.OTHER_VIEW]['image_id']}"
 
     # -- files ---------------------------------------------------------------------------------------
 
@@ -130,13 +121,3 @@ class ScanNetV2Pairs(Dataset):
         return {"image": image, "K": K, "depth": depth, "masks": masks.astype(bool), "params": params, "valid": valid}
 
     # -- samples -------------------------------------------------------------------------------------
-
-    def __getitem__(self, index: int) -> dict:
-        pair = self.pairs[index]
-        va = self._read_view(pair[conv.REFERENCE_VIEW])
-        vb = self._read_view(pair[conv.OTHER_VIEW])
-        cam_a_from_cam_b = conv.cam_a_from_cam_b_from_rel_pose(pair["rel_pose"])
-        # gt_corrs rows are (plane in view "0", plane in view "1"): swap into (plane in a, plane in b)
-        corr = np.asarray(pair["gt_corrs"], dtype=np.int64).reshape(-1, 2)[:, ::-1]
-        return build_pair(va, vb, corr, cam_a_from_cam_b, size=self.size, max_planes=self.max_planes,
-                          min_area=self.min_area)
