@@ -63,6 +63,21 @@ def test_natural_sort_jpeg_stride_and_max_frames(tmp_path):
     assert sorted(["a10", "a9", "a100"], key=natural_key) == ["a9", "a10", "a100"]
 
 
+def test_exif_orientation_is_applied(tmp_path):
+    d = tmp_path / "imgs"
+    d.mkdir()
+    pixels = np.zeros((24, 32, 3), np.uint8)
+    pixels[0, 0] = 255  # a marker in the stored top-left corner
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 degrees clockwise to display"
+    Image.fromarray(pixels).save(d / "portrait.jpg", exif=exif, quality=100)
+    f = read_frames(d, fov_deg=60)
+    assert (f.width, f.height) == (24, 32)
+    img = f.images[0]
+    assert img.shape == (32, 24, 3)
+    assert img[0, -1].mean() > 100 and img[0, 0].mean() < 60  # the marker moved to the displayed top-right
+
+
 def test_intrinsics_file_forms(tmp_path):
     d = _images(tmp_path / "imgs", ["0.png"])
     (tmp_path / "k4.txt").write_text("# fx fy cx cy\n500, 510, 16 12\n")

@@ -20,6 +20,7 @@ from seqplanes.types import Frames
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 # Pillow modes we turn into 8-bit RGB; anything else (16-bit, float) is not a colour frame.
+_EXIF_ORIENTATION = 0x0112
 _COLOUR_MODES = {"RGB", "RGBA", "RGBX", "L", "LA", "P", "PA", "CMYK", "YCbCr"}
 
 Progress = Callable[..., Iterable]
@@ -48,12 +49,13 @@ def list_images(folder: Path) -> list[Path]:
 
 
 def _decode_rgb(path: Path) -> np.ndarray:
-    from PIL import Image
+    from PIL import Image, ImageOps
 
     try:
         with Image.open(path) as im:
             im.load()
-            rgb = im.convert("RGB")
+            # phone JPEGs store portrait shots sideways plus an EXIF orientation: show them as people see them
+            rgb = ImageOps.exif_transpose(im).convert("RGB")
     except (OSError, SyntaxError, ValueError) as e:  # Pillow signals truncated / corrupt data with these
         raise InputError(f"cannot decode image {path} ({e}); re-export it as an 8-bit PNG or JPEG or remove it") from e
     return np.array(rgb, dtype=np.uint8)  # a writable copy (np.asarray of a Pillow image is read-only)
@@ -114,6 +116,9 @@ def _check_header(path: Path) -> tuple[int, int]:
     try:
         with Image.open(path) as im:
             size, mode, fmt = im.size, im.mode, im.format
+            # JPEG EXIF orientation 5-8 turns the picture by 90 degrees when decoded (PNG: verify must come first)
+            if fmt in ("JPEG", "MPO") and im.getexif().get(_EXIF_ORIENTATION, 1) in (5, 6, 7, 8):
+                size = size[::-1]
             if fmt == "PNG":
                 im.verify()  # walks the chunk CRCs without inflating pixels: catches truncation and corruption
     except UnidentifiedImageError as e:
