@@ -122,20 +122,20 @@ def test_bad_inputs_raise():
 
 @pytest.mark.slow
 def test_synthetic_engine_pairs():
-    """Pairs rendered by the synthetic engine (video mode, 320x240): most succeed with sub-degree rotation errors.
+    """Frames rendered by the synthetic engine (a video trajectory at 320x240, frames 3 apart: 5-8 deg, ~0.2 m).
 
-    Measured (seed 7, pairs 0-7): 7 of 8 succeed, median rotation error 0.6 deg. Sparse-mode pairs of this engine
-    (10-50% overlap, low-texture walls) all fail at 256x192: the regime where the paper's classical peers fail.
+    Measured (seed 7): all three succeed with 0.4 deg rotation error; an inverted pose would be off by twice the
+    rotation. Adjacent sparse-mode pairs of this engine (10-50% overlap, rotations up to 60 deg, plain walls)
+    all fail at 256x192: the regime where the paper's classical peers fail too.
     """
-    from seqplanes.eval.benchmark import SynthPairs
+    from seqplanes.synth.dataset import SynthFrameDataset
 
-    pairs = SynthPairs(seed=7, num_pairs=8, size=(320, 240), mode="video")
+    frames = SynthFrameDataset(seed=7, length=8, size=(320, 240), mode="video", views_per_room=8)
     est = TwoViewEstimator()
-    errors = []
-    for i in range(len(pairs)):
-        p = pairs[i]
-        res = est.estimate(p.image_a, p.image_b, p.K_a, p.K_b)
-        if res.success:
-            errors.append(float(g.rotation_error_deg(res.cam_a_from_cam_b[:3, :3], p.cam_a_from_cam_b[:3, :3])))
-    assert len(errors) >= 5
-    assert np.median(errors) < 1.5
+    for i in (0, 2, 4):
+        a, b = frames.render(i), frames.render(i + 3)
+        gt = g.relative_pose(a.world_from_cam, b.world_from_cam)
+        res = est.estimate(a.image, b.image, a.K, b.K)
+        assert res.success, res.reason
+        err = float(g.rotation_error_deg(res.cam_a_from_cam_b[:3, :3], gt[:3, :3]))
+        assert err < min(1.5, 0.3 * math.degrees(g.rotation_angle(gt[:3, :3])))
