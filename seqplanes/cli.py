@@ -502,6 +502,9 @@ def _cmd_evaluate(args) -> int:
     config |= {"data": str(args.data)} if args.data else {"synth_seed": args.synth_seed, "mode": args.mode}
     summary = acc.summary(config=config)
     print(tables.format_tables(summary, args.name))
+    timing = summary["timing"]
+    print(f"\n{summary['pairs']} pairs; {predictor_name}: {timing['predictor_s_per_pair']:.3f} s per pair"
+          + (f", COLMAP two-view: {timing['colmap_s_per_pair']:.3f} s per pair" if args.colmap else ""))
     if args.json:
         write_json_atomic(args.json, summary)
         print(f"wrote {args.json}")
