@@ -445,14 +445,20 @@ def _add_evaluate(sub) -> None:
     src = p.add_argument_group("pairs (synthetic by default)")
     src.add_argument("--synth-seed", type=int, default=1000, help="seed of the held-out synthetic split "
                      "(default 1000)")
-    src.add_argument("--pairs", type=int, default=300, help="number of pairs (default 300; with --data: at most)")
+    src.add_argument("--pairs", type=int, help="number of pairs (default 300; with --data / --dataset: at most, "
+                     "default all)")
     src.add_argument("--mode", choices=("sparse", "video"), default="sparse", help="synthetic trajectory mode")
     src.add_argument("--size", default="256x192", metavar="WxH", help="evaluation resolution and network input "
                      "size, multiples of 32 for the network (default 256x192)")
     src.add_argument("--data", metavar="DIR", help="sequence folder(s) with synthetic ground truth instead "
                      "(pairs.json pairs, else adjacent frames)")
-    p.add_argument("--theta", type=float, default=0.17, help="correspondence threshold of the pair inference "
-                   "(default 0.17, the paper's ScanNetv2 value)")
+    src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"), help="a public two-view benchmark "
+                     "split under --root instead (docs/datasets.md); ground truth at its own resolution, view 1 as "
+                     "the reference frame; --size is then the network input size only")
+    src.add_argument("--root", metavar="DIR", help="folder of the --dataset files")
+    src.add_argument("--split", default="test", help="split of --dataset (default test)")
+    p.add_argument("--theta", type=float, help="correspondence threshold of the pair inference (default the "
+                   "paper's: 0.08 with --dataset mp3d, else 0.17 as on ScanNetv2)")
     p.add_argument("--colmap", action="store_true", help="also run COLMAP's two-view peer (SIFT on CPU, matching, "
                    "essential matrix with the known K) on the same pairs; failures count as failures")
     p.add_argument("--colmap-features", type=int, default=4096, help="SIFT features per image (default 4096)")
@@ -471,17 +477,21 @@ def _cmd_evaluate(args) -> int:
 
     set_threads(args.threads)
     size = parse_size(args.size)
-    if args.pairs <= 0:
+    if args.pairs is not None and args.pairs <= 0:
         raise InputError(f"--pairs must be positive, got {args.pairs}")
+    if args.theta is None:
+        args.theta = 0.08 if args.dataset == "mp3d" else 0.17
     if args.colmap_features <= 0:
         raise InputError(f"--colmap-features must be positive, got {args.colmap_features}")
     for path, what in ((args.json, "JSON output"), (args.plots and Path(args.plots) / "x.png", "plots")):
         if path:
             check_writable_dir(path, what)
-    if args.data:
+    if args.dataset:
+        pairs = _public_pairs(args.dataset, args.root, args.split, args.pairs)
+    elif args.data:
         pairs = benchmark.FolderPairs(args.data, size=size, max_pairs=args.pairs)
     else:
-        pairs = benchmark.SynthPairs(args.synth_seed, args.pairs, size, args.mode)
+        pairs = benchmark.SynthPairs(args.synth_seed, args.pairs or 300, size, args.mode)
     if args.oracle:
         predictor, predictor_name = benchmark.GroundTruthPredictor(pairs), "oracle (ground truth)"
     else:
@@ -499,7 +509,10 @@ def _cmd_evaluate(args) -> int:
         estimator = colmap.TwoViewEstimator(max_features=args.colmap_features, num_threads=args.threads or 1)
     acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress_factory(args.quiet))
     config = {"predictor": str(predictor_name), "size": list(size), "theta": args.theta, "colmap": args.colmap}
-    config |= {"data": str(args.data)} if args.data else {"synth_seed": args.synth_seed, "mode": args.mode}
+    if args.dataset:
+        config |= {"dataset": args.dataset, "root": str(args.root), "split": args.split}
+    else:
+        config |= {"data": str(args.data)} if args.data else {"synth_seed": args.synth_seed, "mode": args.mode}
     summary = acc.summary(config=config)
     print(tables.format_tables(summary, args.name))
     timing = summary["timing"]
@@ -512,6 +525,32 @@ def _cmd_evaluate(args) -> int:
         written = plots.plot_recall_curves(summary["recall"], args.plots, args.name)
         print("wrote " + ", ".join(str(p) for p in written))
     return 0
+
+
+def _public_pairs(name: str, root: str | None, split: str, max_pairs: int | None):
+    """Evaluation pairs (lazy ``EvalPair`` sequence) of a public two-view split, at its own resolution."""
+    from collections.abc import Sequence
+
+    from seqplanes.datasets import build_dataset, sample_kind
+    from seqplanes.eval.benchmark import pair_from_sample
+
+    if not root:
+        raise InputError(f"--dataset {name} needs --root DIR, the folder of its files (docs/datasets.md)")
+    if sample_kind(name) != "pair":
+        raise InputError(f"--dataset {name} is a single-view split; seqplanes evaluate scores pairs "
+                         "(use scannetv2 or mp3d)")
+    dataset = build_dataset(name, root, split)
+
+    class PublicPairs(Sequence):
+        def __len__(self) -> int:
+            return len(dataset) if max_pairs is None else min(len(dataset), max_pairs)
+
+        def __getitem__(self, i: int):
+            if not 0 <= i < len(self):
+                raise IndexError(i)
+            return pair_from_sample(dataset[i], dataset.pair_id(i))
+
+    return PublicPairs()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -181,6 +181,22 @@ def nopesac_rel_pose(world_from_cam0: np.ndarray, world_from_cam1: np.ndarray) -
     return {"position": t_.tolist(), "rotation": q.tolist()}
 
 
+def write_nopesac_room(root: Path, monkeypatch, split: str = "test", scene: str = "scene0707_00",
+                       annotated: frozenset = frozenset({1, 3, 4, 5, 6})) -> tuple[View, View]:
+    """The box-room pair of :func:`two_views` written in the NOPE-SAC layout (views "0" = frame 20, "1" = frame
+    60; the ceiling, plane 2, unannotated; annotations in shuffled order). Returns the two rendered views."""
+    BitMasks = fake_detectron2(monkeypatch)
+    v0, v1 = two_views()
+    ids0, masks0, params0 = view_planes_of(v0, set(annotated), order_seed=3)
+    ids1, masks1, params1 = view_planes_of(v1, set(annotated), order_seed=4)
+    j0 = write_nopesac_view(root, BitMasks, scene, 20, v0.image, v0.depth, masks0, params0, v0.K)
+    j1 = write_nopesac_view(root, BitMasks, scene, 60, v1.image, v1.depth, masks1, params1, v1.K)
+    pair = {"0": j0, "1": j1, "rel_pose": nopesac_rel_pose(v0.world_from_cam, v1.world_from_cam),
+            "gt_corrs": gt_corrs(ids0, ids1)}
+    write_nopesac_json(root, split, [pair])
+    return v0, v1
+
+
 def gt_corrs(ids0: list[int], ids1: list[int]) -> list[list[int]]:
     """NOPE-SAC's gt_corrs: [local index in view "0", local index in view "1"] of equal global ids."""
     return [[i, j] for i, a in enumerate(ids0) for j, b in enumerate(ids1) if a == b]

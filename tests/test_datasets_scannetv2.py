@@ -11,11 +11,8 @@ from _datasets_fixtures import (
     COLOURS,
     box_polygon,
     fake_detectron2,
-    gt_corrs,
-    nopesac_rel_pose,
-    two_views,
-    view_planes_of,
     write_nopesac_json,
+    write_nopesac_room,
     write_nopesac_view,
 )
 
@@ -31,15 +28,7 @@ ANNOTATED = {1, 3, 4, 5, 6}  # the ceiling (2) is not annotated: its pixels are 
 
 @pytest.fixture
 def room(tmp_path, monkeypatch):
-    BitMasks = fake_detectron2(monkeypatch)
-    v0, v1 = two_views()
-    ids0, masks0, params0 = view_planes_of(v0, ANNOTATED, order_seed=3)
-    ids1, masks1, params1 = view_planes_of(v1, ANNOTATED, order_seed=4)
-    j0 = write_nopesac_view(tmp_path, BitMasks, SCENE, 20, v0.image, v0.depth, masks0, params0, v0.K)
-    j1 = write_nopesac_view(tmp_path, BitMasks, SCENE, 60, v1.image, v1.depth, masks1, params1, v1.K)
-    pair = {"0": j0, "1": j1, "rel_pose": nopesac_rel_pose(v0.world_from_cam, v1.world_from_cam),
-            "gt_corrs": gt_corrs(ids0, ids1)}
-    write_nopesac_json(tmp_path, "test", [pair])
+    v0, v1 = write_nopesac_room(tmp_path, monkeypatch, scene=SCENE, annotated=frozenset(ANNOTATED))
     return tmp_path, v0, v1
 
 
