@@ -207,6 +207,13 @@ class RoomRenderer:
                              world_from_cam=world_from_cam, ids=ids.astype(np.int64), areas=areas.astype(np.int64),
                              normals=normals, offsets=offsets)
 
+    def radiance(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+        """Linear scene radiance ``[H, W, 3]`` float32 before the camera model (view-consistent by design)."""
+        c = self.cast(np.asarray(world_from_cam, np.float64), K, width, height)
+        rad = self._shade(c["rays"].reshape(-1, 6), c["t_hit"].reshape(-1), c["gid"].reshape(-1),
+                          c["prim"].reshape(-1), c["bary"].reshape(-1, 2), K, True)
+        return rad.reshape(height, width, 3)
+
     def _shade(self, rays, t, gid, prim, bary, K, shadows: bool) -> np.ndarray:
         """Linear radiance ``[P, 3]`` of every ray: baked radiance for planes, albedo x irradiance (per pixel) for
         curved objects."""

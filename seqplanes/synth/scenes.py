@@ -200,10 +200,10 @@ def _plan_manhattan(rng: np.random.Generator) -> np.ndarray:
 def _plan_general(rng: np.random.Generator) -> np.ndarray:
     r = rng.random()
     w, d = rng.uniform(3.2, 7.0), rng.uniform(3.0, 6.0)
-    if r < 0.35:  # rectangle with 1-2 chamfered corners (5-6 walls)
+    if r < 0.35:  # rectangle with 1-3 chamfered corners (5-7 walls)
         pts = [[0, 0], [w, 0], [w, d], [0, d]]
         out = []
-        cut = set(rng.choice(4, size=int(rng.integers(1, 3)), replace=False).tolist())
+        cut = set(rng.choice(4, size=int(rng.integers(1, 4)), replace=False).tolist())
         for i, p in enumerate(pts):
             if i in cut:
                 prev, nxt = np.array(pts[i - 1], float), np.array(pts[(i + 1) % 4], float)
@@ -548,8 +548,12 @@ def make_room(seed: int, *, max_furniture: int = 10, min_furniture: int = 2, max
     placed: list[Obstacle] = []
     tops: list[tuple[np.ndarray, float]] = []  # (footprint of a horizontal top, height): supports for objects
     count = 0
-    for _ in range(n_furn):
-        kind = str(rng.choice(_FURNITURE, p=[0.17, 0.12, 0.2, 0.17, 0.12, 0.1, 0.12]))
+    for attempt in range(n_furn + 8):
+        if count >= n_furn or (attempt >= n_furn and count >= min_furniture):
+            break
+        # after n_furn attempts (crowded room) only small pieces are tried, to reach the minimum count
+        kind = str(rng.choice(_FURNITURE, p=[0.17, 0.12, 0.2, 0.17, 0.12, 0.1, 0.12])) if attempt < n_furn \
+            else str(rng.choice(["crate", "cabinet"]))
         w, d, h, parts = _furniture_boxes(rng, kind)
         against = rng.random() < (0.3 if kind in ("table", "crate") else 0.9)
         mats = {"a": sample_material(rng, "furniture"), "b": sample_material(rng, "furniture"),
@@ -617,7 +621,9 @@ def make_room(seed: int, *, max_furniture: int = 10, min_furniture: int = 2, max
     # curved, non-planar objects on the floor or on furniture tops
     n_curved = int(rng.integers(1, max_curved + 1))
     k_obj = 0
-    for _ in range(n_curved):
+    for attempt in range(n_curved + 4):
+        if k_obj >= n_curved or (attempt >= n_curved and k_obj >= 1):
+            break
         shape = str(rng.choice(["sphere", "cylinder", "blob"]))
         for _try in range(25):
             on_top = tops and rng.random() < 0.5

@@ -1,0 +1,70 @@
+"""`seqplanes synth`: byte-identical output for a seed, and bad arguments -> exit 2 with nothing left behind."""
+
+import hashlib
+import json
+
+import pytest
+
+from seqplanes.cli import main
+
+
+def digest(root):
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_gives_byte_identical_output(tmp_path):
+    args = ["synth", "--sequences", "2", "--frames", "3", "--mode", "sparse", "--size", "64x48", "-q"]
+    assert main(args + ["-o", str(tmp_path / "a"), "--seed", "4"]) == 0
+    assert main(args + ["-o", str(tmp_path / "b"), "--seed", "4"]) == 0
+    assert main(args + ["-o", str(tmp_path / "c"), "--seed", "5"]) == 0
+    a, b, c = digest(tmp_path / "a"), digest(tmp_path / "b"), digest(tmp_path / "c")
+    assert len(a) == 2 * (3 * 3 + 3)  # per sequence: 3 frames x (rgb, depth, planes) + 3 json files
+    assert a == b
+    assert a["seq_0000/rgb/000000.png"] != c["seq_0000/rgb/000000.png"]
+    assert a["seq_0000/rgb/000000.png"] != a["seq_0001/rgb/000000.png"]
+    cams = json.loads((tmp_path / "a" / "seq_0001" / "cameras.json").read_text())
+    assert (cams["width"], cams["height"]) == (64, 48) and len(cams["frames"]) == 3
+
+
+def test_into_an_existing_empty_folder(tmp_path):
+    (tmp_path / "out").mkdir()
+    assert main(["synth", "-o", str(tmp_path / "out"), "--frames", "1", "--size", "32x24", "-q"]) == 0
+    assert (tmp_path / "out" / "seq_0000" / "rgb" / "000000.png").is_file()
+    assert json.loads((tmp_path / "out" / "seq_0000" / "pairs.json").read_text())["pairs"] == []  # one frame
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--size", "0x48"], "size"),
+    (["--size", "64x0"], "size"),
+    (["--size", "64"], "WxH"),
+    (["--sequences", "-1"], "--sequences"),
+    (["--sequences", "0"], "--sequences"),
+    (["--frames", "-3"], "--frames"),
+    (["--mode", "walk"], "--mode"),
+    (["--fov", "0"], "--fov"),
+])
+def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys, extra, message):
+    out = tmp_path / "out"
+    assert main(["synth", "-o", str(out), "--size", "32x24", "--frames", "2", "-q"] + extra) == 2
+    err = capsys.readouterr().err
+    assert "error" in err and message in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unwritable_output_exits_2(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    assert main(["synth", "-o", str(blocker / "out"), "--frames", "2", "--size", "32x24", "-q"]) == 2
+    assert "error" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+def test_existing_output_is_refused_and_kept(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mine.txt").write_text("keep me")
+    assert main(["synth", "-o", str(out), "--frames", "2", "--size", "32x24", "-q"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["mine.txt"] and (out / "mine.txt").read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporary folder left beside it
