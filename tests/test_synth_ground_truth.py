@@ -161,11 +161,11 @@ def test_pairs_json_agrees_with_frames(seq_dir):
 
 def test_same_surface_same_radiance_across_views():
     """Textures live in each plane's own coordinates: a surface point has the same radiance in every view."""
+    from seqplanes.geometry import intrinsics_from_fov
     from seqplanes.synth.render import RoomRenderer
     from seqplanes.synth.scenes import make_room
     from seqplanes.synth.trajectories import make_trajectory
     from seqplanes.synth.writer import texel_for
-    from seqplanes.geometry import intrinsics_from_fov
 
     room = make_room(21)
     W, H = 160, 120
