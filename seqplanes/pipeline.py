@@ -52,7 +52,7 @@ class ReconstructOptions:
     reassociate: bool = True
     reassociate_max_angle_deg: float = 10.0
     reassociate_max_offset_m: float = 0.15
-    reassociate_min_overlap: float = 0.2  # share of the smaller extent
+    reassociate_min_overlap: float = 0.5  # share of the smaller extent
     # extents
     max_depth_m: float = 10.0  # outlines are clipped where the plane is farther than this from the camera
     simplify_px: float = 1.0  # mask outline tolerance, pixels of the segmentation
@@ -76,9 +76,10 @@ class ReconstructOptions:
             raise InputError(f"extra pairs must be frame offsets >= 2 (e.g. 2 for pairs (i, i+2)), got {ks}")
         object.__setattr__(self, "extra_pairs", tuple(sorted({int(k) for k in ks})))
         positive = ("merge_max_angle_deg", "merge_max_offset_m", "reassociate_max_angle_deg",
-                    "reassociate_max_offset_m", "reassociate_min_overlap", "max_depth_m", "refine_sigma_angle_deg",
-                    "refine_sigma_offset_m", "adjust_sigma_normal", "adjust_sigma_offset_m",
-                    "adjust_sigma_rel_translation_m", "adjust_sigma_rel_rotation_deg", "adjust_max_nfev")
+                    "reassociate_max_offset_m", "reassociate_min_overlap",
+                    "max_depth_m", "refine_sigma_angle_deg", "refine_sigma_offset_m", "adjust_sigma_normal",
+                    "adjust_sigma_offset_m", "adjust_sigma_rel_translation_m", "adjust_sigma_rel_rotation_deg",
+                    "adjust_max_nfev")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise InputError(f"option {name} must be > 0, got {getattr(self, name)!r}")
@@ -173,6 +174,7 @@ def reconstruct(
             planes_j, enc_j = recent[j]
             t4 = time.perf_counter()
             pair = predictor.pair(j, enc_j, i, enc, planes_j, planes)
+            del enc_j  # a stale local would keep frame j's encoding alive into the next frame
             t5 = time.perf_counter()
             timings["pair"] += t5 - t4
             if options.refine_poses:
@@ -185,6 +187,7 @@ def reconstruct(
                                    "inliers": r.num_inliers})
                 timings["refine"] += time.perf_counter() - t5
             pairs.append(pair)
+            del planes_j
         recent[i] = (planes, enc)
         recent.pop(i - window, None)  # frame i - window is paired with nothing after i
         if options.keep_frame_planes:

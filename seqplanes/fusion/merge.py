@@ -346,6 +346,12 @@ def track_outline(
     return _polygonal(union), basis
 
 
+def track_color(obs: Sequence[Observation], summaries: Sequence[FrameSummary]) -> np.ndarray:
+    """Mean colour ``[3]`` (float, 0-255) of a track: its observations' colours weighted like its plane."""
+    w = np.array([summaries[f].weights[k] for f, k in obs]) + 1e-12
+    return np.stack([summaries[f].colors[k] for f, k in obs]).T @ w / w.sum()
+
+
 def track_extents(
     merged: Sequence[tuple[tuple[Observation, ...], np.ndarray, float]], summaries: Sequence[FrameSummary],
     world_from_cam: np.ndarray, max_depth: float = 10.0, simplify_m: float = 0.01, progress=None,
@@ -360,8 +366,7 @@ def track_extents(
     for track_id, (obs, n, off) in enumerate(progress(merged, desc="extents", total=len(merged))):
         union, basis = track_outline(obs, n, off, summaries, world_from_cam, max_depth, simplify_m)
         vertices, faces = triangulate_extent(union, basis)
-        w = np.array([summaries[f].weights[k] for f, k in obs]) + 1e-12
-        color = np.stack([summaries[f].colors[k] for f, k in obs]).T @ w / w.sum()
+        color = track_color(obs, summaries)
         tracks.append(
             PlaneTrack(
                 track_id=track_id, normal=np.asarray(n, dtype=np.float64), offset=float(off), observations=obs,
@@ -374,15 +379,20 @@ def track_extents(
 
 def reassociate_tracks(
     merged: Sequence[tuple[tuple[Observation, ...], np.ndarray, float]], summaries: Sequence[FrameSummary],
-    world_from_cam: np.ndarray, max_angle_deg: float = 10.0, max_offset: float = 0.15, min_overlap: float = 0.2,
+    world_from_cam: np.ndarray, max_angle_deg: float = 10.0, max_offset: float = 0.15, min_overlap: float = 0.5,
     max_depth: float = 10.0, merge_max_angle_deg: float = 20.0, merge_max_offset: float = 0.3,
 ) -> tuple[list[tuple[tuple[Observation, ...], np.ndarray, float]], dict]:
     """Join tracks of one plane that the pair matches left apart (a missed match, a plane seen again later).
 
     Two tracks are joined when they share no frame, their world planes agree (within ``max_angle_deg`` and
-    ``max_offset`` metres) and their extents overlap by at least ``min_overlap`` of the smaller one; strongest
-    overlaps first, never two planes of one frame in a track. Joined tracks get their plane re-merged
+    ``max_offset`` metres) and their extents overlap by at least ``min_overlap`` of the smaller one; the most
+    alike candidates (plane distance relative to the limits, plus ``1 - IoU`` of the extents) are joined first,
+    never two planes of one frame in a track. Joined tracks get their plane re-merged
     (:func:`merge_track_planes`, which may split them again). Returns ``(merged tracks, {"joined": count})``.
+
+    Surfaces a few millimetres proud of another (a picture on its wall, a rug) seen in different frames are
+    joined too: no plane threshold a predictor can meet tells them apart. (Their mean colours do not either: on
+    synthetic sparse sequences colour distances of same-plane and different-plane candidates overlap widely.)
     """
     T = len(merged)
     if T < 2:
@@ -411,10 +421,14 @@ def reassociate_tracks(
         # j's plane coordinates -> i's: both planes are nearly the same, so the orthogonal projection is safe
         m = [e1j @ e1i, e2j @ e1i, e1j @ e2i, e2j @ e2i, (oj - oi) @ e1i, (oj - oi) @ e2i]
         inter = gi.intersection(shapely.affinity.affine_transform(gj, m)).area
-        ratio = inter / max(min(gi.area, gj.area), 1e-12)
-        if ratio >= min_overlap:
-            scored.append((ratio, i, j))
-    scored.sort(key=lambda s: (-s[0], s[1], s[2]))
+        if inter < min_overlap * min(gi.area, gj.area):
+            continue
+        # best candidates first: most alike planes, then largest IoU (a picture inside its wall overlaps the
+        # wall's other track completely, but with a small IoU and a slightly different offset)
+        iou = inter / max(gi.area + gj.area - inter, 1e-12)
+        angle = np.degrees(np.arccos(np.clip(N[i] @ N[j], -1.0, 1.0)))
+        scored.append((angle / max_angle_deg + abs(D[i] - D[j]) / max_offset + (1.0 - iou), i, j))
+    scored.sort()
     uf = FrameDisjointUnionFind(frame_sets)
     joined = sum(1 for _, i, j in scored if uf.find(i) != uf.find(j) and uf.union(i, j))
     if not joined:

@@ -15,22 +15,23 @@ import numpy as np
 from seqplanes import geometry
 from seqplanes.errors import InputError
 from seqplanes.eval.metrics import mask_iou
-from seqplanes.types import FramePlanes, PairPrediction, PlaneTrack
+from seqplanes.io.frames import read_frames
+from seqplanes.types import FramePlanes, Frames, PairPrediction, PlaneTrack
 
 
-def _read_ground_truth(root: Path):
-    """``(plane_ids, planes, world_from_cam, K)`` of a sequence folder (FORMATS.md) with its ground truth."""
-    from seqplanes.io.frames import read_frames
-
-    frames = read_frames(root)
-    planes_json = root / "planes.json"
+def _ground_truth_of(frames: Frames):
+    """``(plane_ids, planes, world_from_cam, K)`` of frames read from a synthetic sequence folder."""
+    planes_json = Path(frames.root or ".") / "planes.json"
     if frames.gt_plane_ids is None or frames.gt_world_from_cam is None or not planes_json.is_file():
         raise InputError(
-            f"{root} lacks ground truth for the oracle (planes/*.png, planes.json and world_from_cam in "
-            "cameras.json); generate it with `seqplanes synth`"
+            f"{frames.root} lacks ground truth for the oracle (planes/*.png, planes.json and world_from_cam in "
+            "cameras.json); generate a sequence with `seqplanes synth`"
         )
-    planes = {int(p["id"]): (np.asarray(p["normal"], dtype=np.float64), float(p["offset"]))
-              for p in json.loads(planes_json.read_text())["planes"]}
+    try:
+        planes = {int(p["id"]): (np.asarray(p["normal"], dtype=np.float64), float(p["offset"]))
+                  for p in json.loads(planes_json.read_text())["planes"]}
+    except (ValueError, KeyError, TypeError) as e:
+        raise InputError(f"{planes_json} is not a planes.json of FORMATS.md ({e}); regenerate the sequence") from None
     return frames.gt_plane_ids, planes, frames.gt_world_from_cam, frames.K
 
 
@@ -66,7 +67,7 @@ class OraclePredictor:
         plane_noise_m: float = 0.0, wrong_match_fraction: float = 0.0, min_area: int = 1, seed: int = 0,
     ):
         if isinstance(plane_ids, str | Path):  # OraclePredictor(sequence_dir)
-            plane_ids, planes, world_from_cam, K = _read_ground_truth(Path(plane_ids))
+            plane_ids, planes, world_from_cam, K = _ground_truth_of(read_frames(plane_ids))
         if planes is None or world_from_cam is None or K is None:
             raise ValueError("OraclePredictor needs a sequence folder or all of plane_ids, planes, world_from_cam, K")
         self.plane_id_maps = plane_ids
@@ -97,6 +98,12 @@ class OraclePredictor:
         self.wrong_match_fraction = float(wrong_match_fraction)
         self.min_area = int(min_area)
         self.seed = int(seed)
+
+    @classmethod
+    def from_frames(cls, frames: Frames, **kwargs) -> OraclePredictor:
+        """An oracle for :class:`Frames` read by ``io.frames.read_frames`` from a synthetic sequence folder
+        (its stride / max-frames selection kept); raises ``InputError`` when the ground truth is missing."""
+        return cls(*_ground_truth_of(frames), **kwargs)
 
     # ---------------------------------------------------------------------------------------------
 

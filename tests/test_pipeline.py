@@ -1,0 +1,328 @@
+"""reconstruct() end to end with the ground-truth oracle on synthetic sequences: exact poses and tracks, noise,
+streaming memory, options and edge cases."""
+
+import gc
+import json
+import tracemalloc
+import weakref
+
+import numpy as np
+import pytest
+
+from seqplanes import geometry
+from seqplanes.errors import InputError
+from seqplanes.io.frames import read_frames
+from seqplanes.pipeline import ReconstructOptions, reconstruct
+from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
+from seqplanes.synth.writer import render_sequence, write_sequence
+from seqplanes.types import Frames, PairPrediction
+
+SIZE = (128, 96)
+
+
+def in_memory(seq):
+    """(Frames, oracle arguments) of a rendered sequence."""
+    n = len(seq.frames)
+    frames = Frames(images=[f.image for f in seq.frames], names=tuple(f"{i:06d}.png" for i in range(n)), K=seq.K,
+                    width=seq.width, height=seq.height, gt_world_from_cam=seq.world_from_cam)
+    planes = {p["id"]: (np.array(p["normal"]), p["offset"]) for p in seq.room.plane_table()}
+    return frames, ([f.plane_ids for f in seq.frames], planes, seq.world_from_cam, seq.K)
+
+
+@pytest.fixture(scope="module")
+def video_sequences():
+    return [render_sequence(0, i, 10, "video", SIZE) for i in (0, 5)]
+
+
+def gt_relative(world_from_cam):
+    return geometry.invert(world_from_cam[0]) @ world_from_cam
+
+
+def test_oracle_planes_equal_the_renderer_ground_truth(video_sequences):
+    seq = video_sequences[0]
+    _, args = in_memory(seq)
+    oracle = OraclePredictor(*args)
+    for i in (0, 7):
+        f = seq.frames[i]
+        planes, _ = oracle.encode(i, f.image, seq.K)
+        ids = oracle.frame_plane_ids(i)
+        order = np.searchsorted(f.ids, ids)
+        np.testing.assert_array_equal(f.ids[order], ids)
+        np.testing.assert_allclose(planes.normals, f.normals[order], atol=1e-9)
+        np.testing.assert_allclose(planes.offsets, f.offsets[order], atol=1e-9)
+        np.testing.assert_array_equal(planes.areas, f.areas[order])
+        assert (np.diff(planes.areas) <= 0).all()  # largest first
+        on = planes.segmentation >= 0
+        np.testing.assert_array_equal(on, f.plane_ids > 0)
+        assert np.percentile(np.abs(planes.depth[on] - f.depth[on]), 99) < 1e-3
+        # each plane's mask is its id's pixels: the IoU association gives the ids back
+        np.testing.assert_array_equal(gt_ids_by_iou(planes.segmentation, planes.num_planes, f.plane_ids), ids)
+
+
+@pytest.mark.parametrize("options", [
+    ReconstructOptions(extra_pairs=(2, 3)),
+    ReconstructOptions(extra_pairs=(2, 3), refine_poses=True, global_adjust=True),
+], ids=["plain", "refine+adjust"])
+def test_oracle_recovers_ground_truth_poses_and_plane_ids(video_sequences, options):
+    # GT planes of >= 16 pixels; edges (i, i+2), (i, i+3) bridge planes that vanish behind furniture for a frame
+    # or two (adjacent pairs alone leave 1-2 % of observations in a second track on these sequences)
+    for seq in video_sequences:
+        frames, args = in_memory(seq)
+        oracle = OraclePredictor(*args, min_area=16)
+        scene = reconstruct(frames, oracle, options)
+        assert np.abs(scene.world_from_cam - gt_relative(seq.world_from_cam)).max() < 1e-6
+        n = len(seq.frames)
+        gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
+        scores = track_scores(scene.tracks, gt_ids)
+        assert scores["purity"] == 1.0 and scores["completeness"] == 1.0
+        assert scores["num_tracks"] == scores["num_gt_planes"] == len(np.unique(np.concatenate(gt_ids)))
+        for t in scene.tracks:
+            (gid,) = {int(gt_ids[f][k]) for f, k in t.observations}
+            # the track's world plane is the GT plane moved into camera 0's world
+            n_gt, d_gt = geometry.transform_plane_oriented(geometry.invert(seq.world_from_cam[0]), *args[1][gid])
+            sign = np.sign(n_gt @ t.normal)
+            np.testing.assert_allclose(t.normal, sign * n_gt, atol=1e-9)
+            assert t.offset == pytest.approx(sign * d_gt, abs=1e-9)
+            if len(t.vertices):
+                assert np.abs(t.vertices @ t.normal - t.offset).max() < 1e-9
+        assert len(scene.pairs) == (n - 1) + (n - 2) + (n - 3)
+        if options.refine_poses:
+            assert scene.info["refine"]["accepted"] == 0  # exact poses leave nothing to improve
+
+
+def test_default_options_on_adjacent_pairs_only(video_sequences):
+    frames, args = in_memory(video_sequences[0])
+    oracle = OraclePredictor(*args, min_area=16)
+    scene = reconstruct(frames, oracle)
+    n = len(frames)
+    assert len(scene.pairs) == n - 1 and [(p.a, p.b) for p in scene.pairs] == [(i, i + 1) for i in range(n - 1)]
+    scores = track_scores(scene.tracks, [oracle.frame_plane_ids(i) for i in range(n)])
+    assert scores["purity"] == 1.0 and scores["completeness"] > 0.98
+    assert set(scene.timings) >= {"read", "encode", "pair", "chain", "tracks", "reassociate", "extents", "total"}
+    assert len(scene.frame_planes) == n and scene.info["predictor"] == "OraclePredictor"
+
+
+class DroppedPair:
+    """The oracle with every match of one pair removed (a pair where the matcher found nothing)."""
+
+    def __init__(self, oracle, dropped):
+        self.oracle, self.dropped = oracle, dropped
+
+    def encode(self, index, image, K):
+        return self.oracle.encode(index, image, K)
+
+    def pair(self, a, enc_a, b, enc_b, planes_a, planes_b):
+        p = self.oracle.pair(a, enc_a, b, enc_b, planes_a, planes_b)
+        if (a, b) == self.dropped:
+            p = PairPrediction(a, b, p.cam_a_from_cam_b, np.zeros((0, 2), np.int64), np.zeros(0))
+        return p
+
+
+def test_reassociation_joins_tracks_a_matchless_pair_broke(video_sequences):
+    frames, args = in_memory(video_sequences[0])
+    oracle = OraclePredictor(*args, min_area=16)
+    n = len(frames)
+    gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
+    broken = DroppedPair(oracle, (4, 5))
+    off = track_scores(reconstruct(frames, broken, ReconstructOptions(reassociate=False)).tracks, gt_ids)
+    on_scene = reconstruct(frames, broken)
+    on = track_scores(on_scene.tracks, gt_ids)
+    assert off["completeness"] < 0.9 and off["purity"] == 1.0
+    assert on["completeness"] > 0.98 and on["purity"] == 1.0
+    assert on_scene.info["tracks"]["reassociated"] > 0
+
+
+def test_oracle_on_a_sequence_folder(tmp_path, video_sequences):
+    seq = video_sequences[1]
+    write_sequence(seq, tmp_path)
+    frames = read_frames(tmp_path)
+    oracle = OraclePredictor(tmp_path)
+    scene = reconstruct(frames, oracle)
+    assert np.abs(scene.world_from_cam - gt_relative(seq.world_from_cam)).max() < 1e-6
+    # the matches are exactly the shared ids pairs.json lists
+    listed = {(p["a"], p["b"]): p["plane_ids"] for p in json.loads((tmp_path / "pairs.json").read_text())["pairs"]}
+    for p in scene.pairs:
+        ids_a = oracle.frame_plane_ids(p.a)
+        assert sorted(ids_a[p.matches[:, 0]].tolist()) == listed[(p.a, p.b)]
+    assert OraclePredictor.from_frames(read_frames(tmp_path, stride=2)).world_from_cam.shape == (5, 4, 4)
+    with pytest.raises(InputError, match="ground truth"):
+        OraclePredictor.from_frames(Frames(images=[], names=(), K=np.eye(3), width=1, height=1, root=str(tmp_path)))
+
+
+def pose_error(scene, seq):
+    return geometry.absolute_trajectory_error(scene.world_from_cam, seq.world_from_cam)
+
+
+@pytest.mark.slow
+def test_noise_refinement_and_global_adjustment_each_reduce_pose_error():
+    """GT predictions with 1 deg / 3 cm pose noise per pair and 15 % wrong matches (report: -s)."""
+    seq = render_sequence(0, 3, 20, "video", SIZE)
+    frames, args = in_memory(seq)
+    oracle = OraclePredictor(*args, min_area=16, pose_noise_m=0.03, pose_noise_deg=1.0, wrong_match_fraction=0.15,
+                             seed=7)
+    n = len(frames)
+    gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
+    results = {}
+    for name, opts in [("chained", ReconstructOptions()), ("refine", ReconstructOptions(refine_poses=True)),
+                       ("adjust", ReconstructOptions(global_adjust=True)),
+                       ("both", ReconstructOptions(refine_poses=True, global_adjust=True))]:
+        scene = reconstruct(frames, oracle, opts)
+        results[name] = (pose_error(scene, seq), track_scores(scene.tracks, gt_ids))
+        for t in scene.tracks:  # the property, on real data: never two planes of one frame
+            assert len({f for f, _ in t.observations}) == len(t.observations)
+    print({k: (round(v[0], 4), round(v[1]["purity"], 3), round(v[1]["completeness"], 3)) for k, v in results.items()})
+    base = results["chained"][0]
+    assert results["refine"][0] < 0.5 * base
+    assert results["adjust"][0] < 0.5 * base
+    assert results["both"][0] < 0.5 * base
+    # a wrong match joins two tracks; the robust merge splits the odd observations off again, except between
+    # near-coplanar surfaces (a bed side beside its wall), so tracks stay mostly pure
+    assert min(r[1]["purity"] for r in results.values()) > 0.85
+    unsplit = reconstruct(frames, oracle, ReconstructOptions(split_outliers=False, reassociate=False))
+    split = reconstruct(frames, oracle, ReconstructOptions(reassociate=False))
+    assert track_scores(split.tracks, gt_ids)["purity"] > track_scores(unsplit.tracks, gt_ids)["purity"]
+
+
+class CountingImages:
+    """Lazy images that remember (weakly) every array they handed out."""
+
+    def __init__(self, images):
+        self.images = images
+        self.handed: list[weakref.ref] = []
+
+    def __len__(self):
+        return len(self.images)
+
+    def __getitem__(self, i):
+        image = self.images[i].copy()
+        self.handed.append(weakref.ref(image))
+        return image
+
+    def alive(self):
+        gc.collect()
+        return sum(r() is not None for r in self.handed)
+
+
+class Encoding:
+    """An encoding object that can be weakly referenced."""
+
+    def __init__(self, payload):
+        self.payload = payload
+
+
+class CountingPredictor:
+    """Wraps the oracle; at every encode records how many images and encodings of earlier frames are alive."""
+
+    def __init__(self, oracle, images):
+        self.oracle, self.images = oracle, images
+        self.encodings: list[weakref.ref] = []
+        self.max_images = self.max_encodings = 0
+
+    def encode(self, index, image, K):
+        self.max_images = max(self.max_images, self.images.alive())
+        self.max_encodings = max(self.max_encodings, sum(r() is not None for r in self.encodings))
+        planes, enc = self.oracle.encode(index, image, K)
+        e = Encoding(enc)
+        self.encodings.append(weakref.ref(e))
+        return planes, e
+
+    def pair(self, a, enc_a, b, enc_b, planes_a, planes_b):
+        return self.oracle.pair(a, enc_a.payload, b, enc_b.payload, planes_a, planes_b)
+
+
+@pytest.mark.parametrize("extra", [(), (3,)])
+def test_streaming_keeps_no_old_images_or_encodings(video_sequences, extra):
+    seq = video_sequences[0]
+    frames, args = in_memory(seq)
+    images = CountingImages(frames.images)
+    frames = Frames(images=images, names=frames.names, K=frames.K, width=frames.width, height=frames.height)
+    pred = CountingPredictor(OraclePredictor(*args), images)
+    scene = reconstruct(frames, pred, ReconstructOptions(extra_pairs=extra))
+    assert len(images.handed) == len(frames)  # each frame read exactly once
+    assert pred.max_images == 1  # only the frame being encoded
+    assert pred.max_encodings == max((1, *extra))  # the frames a later pair still needs
+    assert images.alive() == 0 and not any(r() is not None for r in pred.encodings)
+    assert len(scene.pairs) == (len(frames) - 1) + (len(frames) - 3 if extra else 0)
+
+
+def test_peak_memory_does_not_grow_with_sequence_length(video_sequences):
+    """Peak traced memory of reconstruct() over 10 and 60 frames (without kept FramePlanes): flat."""
+    seq = video_sequences[0]
+    _, (ids, planes, poses, K) = in_memory(seq)
+    palette = np.random.default_rng(0).integers(0, 255, (int(max(planes)) + 1, 3), dtype=np.uint8)
+
+    class Cycled:
+        def __init__(self, n):
+            self.n = n
+
+        def __len__(self):
+            return self.n
+
+        def __getitem__(self, i):
+            return palette[ids[i % len(ids)]]
+
+    def peak(n):
+        frames = Frames(images=Cycled(n), names=tuple(str(i) for i in range(n)), K=K, width=SIZE[0], height=SIZE[1])
+        oracle = OraclePredictor([ids[i % len(ids)] for i in range(n)], planes, np.stack([poses[i % 10]
+                                 for i in range(n)]), K)
+        tracemalloc.start()
+        reconstruct(frames, oracle, ReconstructOptions(keep_frame_planes=False, reassociate=False))
+        _, top = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        return top
+
+    p10, p60 = peak(10), peak(60)
+    # one frame's image + id maps + depth at 128x96 is ~0.3 MB; 50 more frames held would add > 15 MB
+    assert p60 < 1.5 * p10 + 1e6, (p10, p60)
+
+
+def test_track_colours_come_from_the_frames(video_sequences):
+    seq = video_sequences[0]
+    _, (ids, planes, poses, K) = in_memory(seq)
+    palette = np.random.default_rng(1).integers(0, 255, (int(max(planes)) + 1, 3), dtype=np.uint8)
+    n = len(ids)
+    frames = Frames(images=[palette[m] for m in ids], names=tuple(str(i) for i in range(n)), K=K, width=SIZE[0],
+                    height=SIZE[1])
+    oracle = OraclePredictor(ids, planes, poses, K)
+    scene = reconstruct(frames, oracle)
+    gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
+    for t in scene.tracks:
+        gid = int(gt_ids[t.observations[0][0]][t.observations[0][1]])
+        np.testing.assert_array_equal(t.color, palette[gid])
+
+
+def test_single_frame_empty_input_and_bad_options(video_sequences):
+    frames, args = in_memory(video_sequences[0])
+    one = Frames(images=frames.images[:1], names=frames.names[:1], K=frames.K, width=frames.width,
+                 height=frames.height)
+    scene = reconstruct(one, OraclePredictor(args[0][:1], args[1], args[2][:1], args[3]),
+                        ReconstructOptions(refine_poses=True, global_adjust=True))
+    np.testing.assert_array_equal(scene.world_from_cam, np.eye(4)[None])
+    assert scene.pairs == () and all(len(t.observations) == 1 for t in scene.tracks) and scene.tracks
+    empty = Frames(images=[], names=(), K=frames.K, width=frames.width, height=frames.height)
+    with pytest.raises(InputError, match="no frames"):
+        reconstruct(empty, OraclePredictor(*args))
+    for bad in (dict(extra_pairs=(1,)), dict(extra_pairs=(2.5,)), dict(merge_max_angle_deg=0),
+                dict(simplify_px=-1), dict(adjust_sigma_offset_m=-0.1)):
+        with pytest.raises(InputError):
+            ReconstructOptions(**bad)
+    assert ReconstructOptions(extra_pairs=(3, 2, 3)).extra_pairs == (2, 3)
+
+
+def test_oracle_noise_is_seeded_and_wrong_matches_are_wrong(video_sequences):
+    _, args = in_memory(video_sequences[0])
+    a = OraclePredictor(*args, pose_noise_m=0.05, pose_noise_deg=2, wrong_match_fraction=1.0, seed=3)
+    b = OraclePredictor(*args, pose_noise_m=0.05, pose_noise_deg=2, wrong_match_fraction=1.0, seed=3)
+    pa0, ea0 = a.encode(0, None, None)
+    pa1, ea1 = a.encode(1, None, None)
+    p = a.pair(0, ea0, 1, ea1, pa0, pa1)
+    q = b.pair(0, ea0, 1, ea1, pa0, pa1)
+    np.testing.assert_array_equal(p.cam_a_from_cam_b, q.cam_a_from_cam_b)
+    np.testing.assert_array_equal(p.matches, q.matches)
+    ids0, ids1 = a.frame_plane_ids(0), a.frame_plane_ids(1)
+    assert len(p.matches) and (ids0[p.matches[:, 0]] != ids1[p.matches[:, 1]]).all()
+    gt = geometry.relative_pose(args[2][0], args[2][1])
+    t_err, r_err = geometry.pose_errors(p.cam_a_from_cam_b, gt)
+    assert 0 < t_err < 0.3 and 0 < r_err < 12
+    with pytest.raises(ValueError, match="encodings"):
+        a.pair(1, ea0, 2, ea1, pa0, pa1)
