@@ -53,3 +53,18 @@ def sample_kind(name: str) -> str:
     if name not in DATASETS:
         raise InputError(f"unknown dataset {name!r}; choose one of {', '.join(DATASETS)}")
     return DATASETS[name][0]
+
+
+def training_dataset(name: str, root: str | os.PathLike, split: str, phase: str, size: tuple[int, int],
+                     **options):
+    """``(dataset, collate)`` for ``seqplanes.train.loop.train``: frame samples for phase ``"mono"`` (a pair
+    split's single views, or ScanNetv1's frames), pair samples for phase ``"pair"``, resized to ``size = (w, h)``.
+    """
+    from seqplanes.synth.dataset import collate_frames, collate_pairs
+
+    if phase not in ("mono", "pair"):
+        raise InputError(f"phase must be 'mono' or 'pair', got {phase!r}")
+    if phase == "pair" and sample_kind(name) != "pair":
+        raise InputError(f"--dataset {name} is single-view; train phase 'pair' needs scannetv2 or mp3d")
+    dataset = build_dataset(name, root, split, frames=phase == "mono", size=tuple(size), **options)
+    return dataset, collate_pairs if phase == "pair" else collate_frames
