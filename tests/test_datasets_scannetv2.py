@@ -229,3 +229,30 @@ def test_single_views_equal_the_pair_sample_frames(room):
             assert torch.equal(frame[k], pair[key][k]), k
     with pytest.raises(IndexError):
         views[2]
+
+
+def test_synthetic_pair_round_trip_through_the_nopesac_layout(tmp_path, monkeypatch):
+    from seqplanes.synth.dataset import SynthPairDataset
+
+    synth = SynthPairDataset(seed=5, length=1, size=(128, 96))[0]
+    write_pair_sample(tmp_path, fake_detectron2(monkeypatch), synth, split="test")
+    back = build_dataset("scannetv2", tmp_path, "test")[0]
+    np.testing.assert_allclose(back["cam_a_from_cam_b"].double().numpy(),
+                               synth["cam_a_from_cam_b"].double().numpy(), atol=1e-6)
+    for key in ("a", "b"):
+        src, got = synth[key], back[key]
+        src_planes = {tuple(np.flatnonzero(m).tolist()): (p, i) for m, p, i, lab in zip(
+            src["masks"].flatten(1).numpy(), src["params"].double().numpy(), src["plane_ids"].tolist(),
+            src["labels"].tolist()) if lab == 1}
+        got_planes = [(tuple(np.flatnonzero(m).tolist()), p) for m, p, lab in zip(
+            got["masks"].flatten(1).numpy(), got["params"].double().numpy(), got["labels"].tolist()) if lab == 1]
+        assert len(got_planes) == len(src_planes)
+        for pixels, p in got_planes:
+            np.testing.assert_allclose(p, src_planes[pixels][0], atol=1e-6)  # same mask -> same plane
+        np.testing.assert_allclose(got["K"].numpy(), src["K"].numpy(), atol=1e-4)
+        np.testing.assert_allclose(got["depth"].numpy(), src["depth"].numpy(), atol=6e-4)
+    # correspondences: the same pairs of planes (compared through their masks)
+    def pairs_of(s):
+        ma, mb = s["a"]["masks"].flatten(1).numpy(), s["b"]["masks"].flatten(1).numpy()
+        return {(tuple(np.flatnonzero(ma[i])), tuple(np.flatnonzero(mb[j]))) for i, j in s["corr"].tolist()}
+    assert pairs_of(back) == pairs_of(synth) and len(pairs_of(synth)) > 0
