@@ -628,16 +628,26 @@ def covisible_fraction(depth_src: np.ndarray, depth_dst: np.ndarray, K: np.ndarr
     n_valid = int(valid.sum())
     if n_valid == 0:
         return 0.0
-    X = depth_to_points(depth_src, K)[valid]
-    uv, z = project_points(K, transform_points(dst_from_src, X))
+    H0, W0 = depth_src.shape
+    K = np.asarray(K, dtype=np.float64)
+    T = np.asarray(dst_from_src, dtype=np.float64)
+    # K (R z K^-1 pix + t) = z (A pix) + K t with A = K R K^-1: separable in pixel rows and columns, so the
+    # whole map is a few broadcasts instead of [N, 3] matrix products
+    A = K @ T[:3, :3] @ np.linalg.inv(K)
+    c = K @ T[:3, 3]
+    u = np.arange(W0, dtype=np.float64) + 0.5
+    v = np.arange(H0, dtype=np.float64) + 0.5
+    z = np.where(valid, depth_src, 0.0).astype(np.float64)
+    x, y, w = ((A[i, 0] * u[None, :] + A[i, 1] * v[:, None] + A[i, 2]) * z + c[i] for i in range(3))
     H, W = depth_dst.shape
-    with np.errstate(invalid="ignore"):
-        inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-    iu = np.floor(uv[inside, 0]).astype(np.int64)
-    iv = np.floor(uv[inside, 1]).astype(np.int64)
-    seen = depth_dst[iv, iu]
-    ok = (seen > 0) & (np.abs(seen - z[inside]) < tol)
-    return float(np.count_nonzero(ok)) / n_valid
+    ok = valid & (w > 1e-6)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pu = np.where(ok, x / w, -1.0)
+        pv = np.where(ok, y / w, -1.0)
+    ok &= (pu >= 0) & (pu < W) & (pv >= 0) & (pv < H)
+    seen = depth_dst[pv[ok].astype(np.int64), pu[ok].astype(np.int64)]
+    hit = (seen > 0) & (np.abs(seen - w[ok]) < tol)
+    return float(np.count_nonzero(hit)) / n_valid
 
 
 def pair_overlap(depth_a: np.ndarray, depth_b: np.ndarray, K: np.ndarray, a_from_b: np.ndarray,

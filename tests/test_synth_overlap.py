@@ -107,3 +107,23 @@ def test_probe_depth_is_the_rendered_depth():
         d, _ = r.probe(f.world_from_cam, seq.K, W, H)
         np.testing.assert_array_equal(d, f.depth)
     assert 0.10 <= seq.overlaps[0] <= 0.50
+
+
+def test_covisible_fraction_matches_the_direct_computation():
+    """The separable fast path equals back-project / transform / project / nearest-pixel depth test."""
+    from seqplanes.geometry import depth_to_points, project_points, so3_exp, transform_points
+
+    rng = np.random.default_rng(5)
+    K = intrinsics_from_fov(65, W, H)
+    for _ in range(5):
+        src = 2.0 + rng.uniform(0, 0.08, (H, W))
+        src[rng.random((H, W)) < 0.1] = 0.0  # some invalid pixels
+        dst = 2.0 + rng.uniform(0, 0.08, (H, W))
+        T = make_pose(so3_exp(rng.normal(0, 0.2, 3)), rng.normal(0, 0.3, 3))
+        uv, z = project_points(K, transform_points(T, depth_to_points(src, K)))
+        valid = src > 0
+        ins = valid & (z > 1e-6) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
+        seen = dst[np.floor(uv[ins][:, 1]).astype(int), np.floor(uv[ins][:, 0]).astype(int)]
+        expected = np.count_nonzero(np.abs(seen - z[ins]) < 0.05) / valid.sum()
+        assert 0.02 < expected < 0.98
+        assert abs(covisible_fraction(src, dst, K, T) - expected) < 1e-12

@@ -1,0 +1,124 @@
+"""Speed of the synthetic engine (frames/s with all ground truth) and the sparse-mode overlap histogram.
+
+Run: ``.venv/bin/python benchmarks/bench_synth.py`` (``--quick`` for a short run). Prints, per resolution:
+steady-state rendering (colour, depth, plane ids, per-frame planes; textures and baked light warm), end to end
+per sequence (room, texture baking, trajectory search, renders, overlaps; amortised over its frames), and the
+on-the-fly training dataset on one thread; then the sparse-mode overlap histogram over >= 200 pairs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import time
+
+import numpy as np
+
+from seqplanes.geometry import intrinsics_from_fov, pair_overlap, relative_pose, rotation_angle
+from seqplanes.synth.dataset import SynthFrameDataset
+from seqplanes.synth.render import RoomRenderer
+from seqplanes.synth.scenes import make_room
+from seqplanes.synth.trajectories import make_trajectory
+from seqplanes.synth.writer import render_sequence, sequence_rngs, texel_for
+
+
+def steady_fps(size, runs: int, frames: int, seed: int = 0) -> list[float]:
+    """Median-able frames/s of ``renderer.render`` over a prepared video trajectory (textures warm)."""
+    W, H = size
+    out = []
+    for run in range(runs):
+        room_seed, rng, photo = sequence_rngs(seed, run)
+        room = make_room(room_seed)
+        K = intrinsics_from_fov(65.0, W, H)
+        r = RoomRenderer(room, texel=texel_for(K))
+        poses = make_trajectory("video", room, r, K, W, H, frames, rng)
+        for T in poses:  # warm-up: bake the textures this path sees
+            r.render(T, K, W, H, photo)
+        t = time.perf_counter()
+        for T in poses:
+            r.render(T, K, W, H, photo)
+        out.append(frames / (time.perf_counter() - t))
+    return out
+
+
+def sequence_fps(size, runs: int, frames: int, mode: str, seed: int = 100) -> list[float]:
+    """Frames/s of ``render_sequence`` end to end (new room each run)."""
+    out = []
+    for run in range(runs):
+        t = time.perf_counter()
+        render_sequence(seed, run, frames, mode, size)
+        out.append(frames / (time.perf_counter() - t))
+    return out
+
+
+def dataset_rate(size, samples: int, views_per_room: int = 8) -> tuple[float, float]:
+    """(samples/s, ms per sample) of SynthFrameDataset on one open3d thread, indices in order."""
+    ds = SynthFrameDataset(seed=1, length=samples, size=size, views_per_room=views_per_room, nthreads=1)
+    t = time.perf_counter()
+    for i in range(samples):
+        ds[i]
+    dt = time.perf_counter() - t
+    return samples / dt, 1000 * dt / samples
+
+
+def sparse_overlaps(n_seq: int, n_frames: int, size=(128, 96), seed: int = 7):
+    """Adjacent-pair overlaps and rotations (deg) of ``n_seq`` sparse trajectories (depth-only renders)."""
+    W, H = size
+    ovs, rots = [], []
+    for i in range(n_seq):
+        room_seed, rng, _ = sequence_rngs(seed, i)
+        room = make_room(room_seed)
+        K = intrinsics_from_fov(float(rng.uniform(55, 75)), W, H)
+        r = RoomRenderer(room, texel=texel_for(K))
+        poses = make_trajectory("sparse", room, r, K, W, H, n_frames, rng)
+        depths = [r.probe(T, K, W, H)[0] for T in poses]
+        for a in range(n_frames - 1):
+            rel = relative_pose(poses[a], poses[a + 1])
+            ovs.append(pair_overlap(depths[a], depths[a + 1], K, rel))
+            rots.append(math.degrees(float(rotation_angle(rel[:3, :3]))))
+    return np.array(ovs), np.array(rots)
+
+
+def text_histogram(values: np.ndarray, lo: float, hi: float, bins: int, width: int = 50, fmt="{:.2f}") -> str:
+    counts, edges = np.histogram(values, bins=bins, range=(lo, hi))
+    scale = width / max(1, counts.max())
+    return "\n".join(f"  [{fmt.format(a)}, {fmt.format(b)}) {c:4d} {'#' * int(round(c * scale))}"
+                     for a, b, c in zip(edges[:-1], edges[1:], counts))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer runs and pairs (not for reported numbers)")
+    args = ap.parse_args()
+    runs = 2 if args.quick else 5
+    print(f"machine: {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at start "
+          "(other processes share the cores; numbers are medians)")
+    for size, frames in (((256, 192), 20), ((640, 480), 10)):
+        tag = f"{size[0]}x{size[1]}"
+        s = steady_fps(size, runs, frames)
+        e = sequence_fps(size, runs, 10, "video")
+        print(f"{tag}: rendering with all ground truth {statistics.median(s):6.1f} frames/s "
+              f"(median of {runs} runs of {frames} frames; runs {', '.join(f'{x:.1f}' for x in s)})")
+        print(f"{tag}: end to end, video sequence of 10 frames {statistics.median(e):6.1f} frames/s "
+              f"(room + textures + trajectory + renders + overlaps; runs {', '.join(f'{x:.1f}' for x in e)})")
+    es = sequence_fps((256, 192), runs, 10, "sparse")
+    print(f"256x192: end to end, sparse sequence of 10 frames {statistics.median(es):6.1f} frames/s "
+          f"(runs {', '.join(f'{x:.1f}' for x in es)})")
+    rate, ms = dataset_rate((256, 192), 24 if args.quick else 64)
+    print(f"256x192: SynthFrameDataset on one thread {rate:.1f} samples/s ({ms:.1f} ms per sample, 8 views per room)")
+
+    n_seq = 6 if args.quick else 20
+    ovs, rots = sparse_overlaps(n_seq, 11)
+    print(f"\nsparse mode: {len(ovs)} adjacent pairs ({n_seq} sequences x 10 pairs, 128x96 depth): overlap "
+          f"min {ovs.min():.3f} max {ovs.max():.3f} mean {ovs.mean():.3f} median {np.median(ovs):.3f}; "
+          f"rotation mean {rots.mean():.1f} max {rots.max():.1f} deg")
+    print("overlap histogram:")
+    print(text_histogram(ovs, 0.0, 0.6, 12))
+    print("relative rotation histogram (deg):")
+    print(text_histogram(rots, 0.0, 60.0, 6, fmt="{:.0f}"))
+
+
+if __name__ == "__main__":
+    main()
