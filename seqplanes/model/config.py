@@ -153,9 +153,9 @@ class ModelConfig:
         (8 heads, 4 points, FFN 512), 6 query-decoder layers (8 heads, FFN 512), N = 20 queries, pair head
         with unsplit Q/K, 4 V heads (32 x 32 bilinear features) and the (512, 512) pose MLP. 9.8 M parameters.
 
-        Chosen by measurement: forward + backward per image of a pair batch (2 pairs, 2 threads, torch 2.13
-        CPU on the shared 2-core machine, median of 3 after a warm-up; ``/tmp``-script timing, see the
-        model report):
+        Chosen by measurement: forward + backward per image of a pair batch (``net(a, K, b, K)`` on 2 pairs,
+        then backward of a loss touching every output of every decoder layer and the pose; 2 threads, torch
+        2.13 CPU on the shared 2-core machine, median of 3 after a warm-up):
 
         ========================================  ======  ===============  ==============
         candidate                                 params  256x192 ms/img   128x96 ms/img
