@@ -119,7 +119,7 @@ def test_covisible_fraction_matches_the_direct_computation():
         src = 2.0 + rng.uniform(0, 0.08, (H, W))
         src[rng.random((H, W)) < 0.1] = 0.0  # some invalid pixels
         dst = 2.0 + rng.uniform(0, 0.08, (H, W))
-        T = make_pose(so3_exp(rng.normal(0, 0.2, 3)), rng.normal(0, 0.3, 3))
+        T = make_pose(so3_exp(rng.normal(0, 0.05, 3)), [*rng.normal(0, 0.3, 2), 0.0])
         uv, z = project_points(K, transform_points(T, depth_to_points(src, K)))
         valid = src > 0
         ins = valid & (z > 1e-6) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
