@@ -108,9 +108,9 @@ class ScanNetV2Pairs(TwoViewJsonDataset):
         if self.mask_source == "pickle":
             pm = ann.get("plane_masks")
             masks = pm.numpy() if isinstance(pm, safe_pickle.MaskStack) else np.asarray(pm, dtype=bool)
-            if masks.shape[0] != P:
+            if masks.ndim != 3 or masks.shape[0] != P:
                 raise InputError(
-                    f"twoView_Anns/{scene}/{frame}.pkl has {masks.shape[0]} masks but the json {P} planes; "
+                    f"twoView_Anns/{scene}/{frame}.pkl has masks of shape {masks.shape} but the json {P} planes; "
                     "the annotation files do not belong together (use mask_source='polygons' or re-download)"
                 )
             if masks.shape[1:] != (H, W):
@@ -119,5 +119,3 @@ class ScanNetV2Pairs(TwoViewJsonDataset):
             masks = np.stack([annotation_mask(a["segmentation"], H, W) for a in view["annotations"]]) if P else \
                 np.zeros((0, H, W), dtype=bool)
         return {"image": image, "K": K, "depth": depth, "masks": masks.astype(bool), "params": params, "valid": valid}
-
-    # -- samples -------------------------------------------------------------------------------------
