@@ -1,0 +1,350 @@
+"""Benchmarks of seqplanes.pipeline.reconstruct: scaling in time and memory, the encode-once saving, and the
+quality table of a trained model on held-out synthetic sequences.
+
+    python benchmarks/bench_pipeline.py scaling [--predictor oracle|network] [--frames 10,50,200] [--size 256x192]
+    python benchmarks/bench_pipeline.py encode-once [--frames 10] [--size 256x192] [--preset cpu]
+    python benchmarks/bench_pipeline.py quality --weights NAME_OR_PATH [--sequences 10] [--frames 20] [--json F]
+
+Every scaling run is a fresh subprocess, so its peak RSS (``ru_maxrss``) and traced peak are its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, h = (int(v) for v in text.lower().split("x"))
+    return w, h
+
+
+def _make_sequence(folder: Path, n: int, size: tuple[int, int], mode: str = "video", seed: int = 0, index: int = 0):
+    from seqplanes.synth.writer import render_sequence, write_sequence
+
+    folder.mkdir(parents=True, exist_ok=True)
+    if not (folder / "cameras.json").exists():
+        write_sequence(render_sequence(seed, index, n, mode, size), folder)
+    return folder
+
+
+def _network_predictor(weights: str | None, preset: str, size: tuple[int, int]):
+    import torch
+
+    from seqplanes.model import weights as W
+    from seqplanes.model.config import ModelConfig
+    from seqplanes.model.network import Network
+    from seqplanes.model.predictor import NetworkPredictor
+
+    if weights:
+        network = W.load(weights)
+    else:
+        torch.manual_seed(0)
+        network = Network(getattr(ModelConfig, preset)())
+    return NetworkPredictor(network, input_size=size)
+
+
+# --------------------------------------------------------------------------------------------------
+# scaling: one reconstruct per fresh process
+# --------------------------------------------------------------------------------------------------
+
+
+def _run_one(args) -> None:
+    """(subprocess) reconstruct the first ``n`` frames of ``seq`` and print one JSON line of measurements."""
+    import psutil
+    import torch
+
+    from seqplanes.io.frames import read_frames
+    from seqplanes.pipeline import ReconstructOptions, reconstruct
+    from seqplanes.synth.oracle import OraclePredictor
+
+    torch.set_num_threads(args.threads)
+    frames = read_frames(args.seq, max_frames=args.n)
+    if args.predictor == "oracle":
+        predictor = OraclePredictor.from_frames(frames)
+    else:
+        predictor = _network_predictor(args.weights, args.preset, _size(args.size))
+    options = ReconstructOptions(keep_frame_planes=not args.drop_frame_planes, refine_poses=args.refine,
+                                 global_adjust=args.adjust)
+    proc = psutil.Process()
+    rss_before = proc.memory_info().rss
+    peak = [rss_before]
+    stop = threading.Event()
+
+    def sample():  # ru_maxrss is the process' lifetime peak (imports included); this is reconstruct's own
+        while not stop.wait(0.005):
+            peak[0] = max(peak[0], proc.memory_info().rss)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    if args.tracemalloc:
+        import tracemalloc
+
+        tracemalloc.start()
+    t0 = time.perf_counter()
+    scene = reconstruct(frames, predictor, options)
+    wall = time.perf_counter() - t0
+    stop.set()
+    sampler.join()
+    peak[0] = max(peak[0], proc.memory_info().rss)
+    out = {"n": len(frames), "wall_s": wall, "timings": scene.timings, "tracks": len(scene.tracks),
+           "rss_before_mb": rss_before / 2**20, "rss_peak_during_mb": peak[0] / 2**20,
+           "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if args.tracemalloc:
+        out["traced_peak_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+    print(json.dumps(out))
+
+
+def _subprocess(args, n: int, seq: Path, tracemalloc: bool, drop: bool) -> dict:
+    cmd = [sys.executable, __file__, "_run", "--seq", str(seq), "--n", str(n), "--predictor", args.predictor,
+           "--size", args.size, "--preset", args.preset, "--threads", str(args.threads)]
+    cmd += ["--weights", args.weights] if args.weights else []
+    cmd += ["--tracemalloc"] if tracemalloc else []
+    cmd += ["--drop-frame-planes"] if drop else []
+    cmd += ["--refine"] if args.refine else []
+    cmd += ["--adjust"] if args.adjust else []
+    res = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def scaling(args) -> None:
+    ns = [int(v) for v in args.frames.split(",")]
+    size = _size(args.size)
+    data = Path(args.data or tempfile.mkdtemp(prefix="seqplanes_bench_"))
+    seq = data / f"video_{max(ns)}_{size[0]}x{size[1]}"
+    t0 = time.perf_counter()
+    _make_sequence(seq, max(ns), size)
+    print(f"# sequence {seq} ({max(ns)} frames, {size[0]}x{size[1]}, video) ready in {time.perf_counter() - t0:.1f} s")
+    print(f"# predictor {args.predictor}" + (f" ({args.weights or 'random ' + args.preset})"
+                                            if args.predictor == "network" else "")
+          + f", {args.threads} torch threads, refine={args.refine}, adjust={args.adjust}")
+    print("| frames | wall s | s / frame | read s | encode s | summarize s | pair s | fusion s | tracks "
+          "| RSS before MB | RSS peak during MB | traced peak MB (FramePlanes kept) | traced peak MB (not kept) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for n in ns:
+        timed = _subprocess(args, n, seq, tracemalloc=False, drop=False)
+        traced = {} if args.no_trace else _subprocess(args, n, seq, tracemalloc=True, drop=False)
+        traced_drop = {} if args.no_trace else _subprocess(args, n, seq, tracemalloc=True, drop=True)
+        tm = timed["timings"]
+        fusion = sum(tm.get(k, 0.0) for k in ("chain", "tracks", "reassociate", "adjust", "extents"))
+        rows.append({"timed": timed, "traced": traced, "traced_drop": traced_drop})
+        pair = tm.get("pair", 0) + tm.get("refine", 0)
+        nan = float("nan")
+        print(f"| {n} | {timed['wall_s']:.2f} | {timed['wall_s'] / n:.4f} | {tm.get('read', 0):.2f} | "
+              f"{tm.get('encode', 0):.2f} | {tm.get('summarize', 0):.2f} | {pair:.2f} | {fusion:.2f} | "
+              f"{timed['tracks']} | {timed['rss_before_mb']:.0f} | {timed['rss_peak_during_mb']:.0f} | "
+              f"{traced.get('traced_peak_mb', nan):.1f} | {traced_drop.get('traced_peak_mb', nan):.1f} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1, default=str))
+
+
+# --------------------------------------------------------------------------------------------------
+# encode once vs twice per pair
+# --------------------------------------------------------------------------------------------------
+
+
+def encode_once(args) -> None:
+    import torch
+
+    from seqplanes import geometry
+    from seqplanes.io.frames import read_frames
+    from seqplanes.model.predictor import resize_image
+
+    torch.set_num_threads(args.threads)
+    size = _size(args.size)
+    data = Path(args.data or tempfile.mkdtemp(prefix="seqplanes_bench_"))
+    seq = _make_sequence(data / f"video_{args.frames}_{size[0]}x{size[1]}", args.frames, size)
+    frames = read_frames(seq)
+    pred = _network_predictor(args.weights, args.preset, size)
+    net = pred.network
+    n = len(frames)
+    images = [frames.images[i] for i in range(n)]
+
+    def streaming():  # what reconstruct does: n encodes, n - 1 pair heads
+        prev = None
+        for i in range(n):
+            planes, enc = pred.encode(i, images[i], frames.K)
+            if prev is not None:
+                pred.pair(i - 1, prev[1], i, enc, prev[0], planes)
+            prev = (planes, enc)
+
+    def naive_separate():  # every pair encodes both of its frames: 2 (n - 1) encodes
+        for i in range(n - 1):
+            pa, ea = pred.encode(i, images[i], frames.K)
+            pb, eb = pred.encode(i + 1, images[i + 1], frames.K)
+            pred.pair(i, ea, i + 1, eb, pa, pb)
+
+    K_net = torch.as_tensor(geometry.scale_intrinsics(frames.K, size[0] / frames.width, size[1] / frames.height),
+                            dtype=torch.float32)[None]
+
+    def naive_forward():  # Network.forward on both views of each pair (one batch of two through the backbone)
+        with torch.no_grad():
+            for i in range(n - 1):
+                net(resize_image(images[i], size), K_net, resize_image(images[i + 1], size), K_net)
+
+    def timed(fn, reps):
+        fn()  # warm-up
+        out = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+        return statistics.median(out)
+
+    x = resize_image(images[0], size)
+    with torch.no_grad():
+        t_enc = timed(lambda: net.encode(x, K_net), 5)
+        e = net.encode(x, K_net)
+        t_pair = timed(lambda: net.pair(e, e), 5)
+    s, ns_, nf = timed(streaming, args.reps), timed(naive_separate, args.reps), timed(naive_forward, args.reps)
+    print(f"# {args.preset if not args.weights else args.weights} network, {size[0]}x{size[1]}, {n} frames, "
+          f"{args.threads} threads; medians of {args.reps} runs after a warm-up")
+    print(f"network.encode {t_enc * 1e3:.1f} ms, network.pair {t_pair * 1e3:.2f} ms per call")
+    print("| schedule | encodes | wall s | vs streaming |")
+    print("|---|---|---|---|")
+    print(f"| streaming (encode once, reconstruct's loop) | {n} | {s:.2f} | 1.00x |")
+    print(f"| naive: two encodes per pair | {2 * (n - 1)} | {ns_:.2f} | {ns_ / s:.2f}x |")
+    print(f"| naive: Network.forward(a, b) per pair (batched) | {2 * (n - 1)} | {nf:.2f} | {nf / s:.2f}x |")
+
+
+# --------------------------------------------------------------------------------------------------
+# quality table of a trained model on held-out synthetic sequences
+# --------------------------------------------------------------------------------------------------
+
+VARIANTS = {
+    "paper (chain)": dict(),
+    "+ refine": dict(refine_poses=True),
+    "+ adjust": dict(global_adjust=True),
+    "+ refine + adjust": dict(refine_poses=True, global_adjust=True),
+}
+
+
+def quality(args) -> None:
+    import torch
+
+    from seqplanes import geometry
+    from seqplanes.eval.metrics import relative_pose_errors, rotation_stats, translation_stats
+    from seqplanes.pipeline import ReconstructOptions, reconstruct
+    from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
+    from seqplanes.synth.writer import render_sequence
+    from seqplanes.types import Frames
+
+    torch.set_num_threads(args.threads)
+    size = _size(args.size)
+    if args.weights == "oracle":
+        predictor = None
+    else:
+        predictor = _network_predictor(args.weights, "cpu", size)
+    results = {}
+    rng = np.random.default_rng(args.seed)
+    for mode in args.modes.split(","):
+        for s in range(args.sequences):
+            n = int(rng.integers(args.frames_min, args.frames_max + 1))
+            seq = render_sequence(args.seed, 10_000 + s, n, mode, size)
+            frames = Frames(images=[f.image for f in seq.frames], names=tuple(f"{i:06d}.png" for i in range(n)),
+                            K=seq.K, width=seq.width, height=seq.height, gt_world_from_cam=seq.world_from_cam)
+            planes = {p["id"]: (np.array(p["normal"]), p["offset"]) for p in seq.room.plane_table()}
+            pred = predictor or OraclePredictor([f.plane_ids for f in seq.frames], planes, seq.world_from_cam, seq.K,
+                                                min_area=16)
+            gt_planes_seen = len({int(i) for f in seq.frames for i, a in zip(f.ids, f.areas) if a >= 16})
+            for name, kw in VARIANTS.items():
+                scene = reconstruct(frames, pred, ReconstructOptions(**kw))
+                gt = seq.world_from_cam
+                ate = geometry.absolute_trajectory_error(scene.world_from_cam, gt)
+                adj = [(p.a, p.b) for p in scene.pairs if p.b == p.a + 1]
+                est_rel = np.stack([geometry.relative_pose(scene.world_from_cam[a], scene.world_from_cam[b])
+                                    for a, b in adj])
+                gt_rel = np.stack([geometry.relative_pose(gt[a], gt[b]) for a, b in adj])
+                t_err, r_err = relative_pose_errors(est_rel, gt_rel)
+                gt_ids = [gt_ids_by_iou(fp.segmentation, fp.num_planes, seq.frames[i].plane_ids)
+                          for i, fp in enumerate(scene.frame_planes)]
+                ts = track_scores(scene.tracks, gt_ids)
+                r = results.setdefault((mode, name), {"ate": [], "t": [], "r": [], "purity": [], "completeness": [],
+                                                      "tracks": [], "tracks_multi": [], "gt_planes": [], "time": []})
+                r["ate"].append(ate)
+                r["t"].extend(t_err.tolist())
+                r["r"].extend(r_err.tolist())
+                r["purity"].append(ts["purity"])
+                r["completeness"].append(ts["completeness"])
+                r["tracks"].append(ts["num_tracks"])
+                r["tracks_multi"].append(ts["num_tracks_multi"])
+                r["gt_planes"].append(gt_planes_seen)
+                r["time"].append(scene.timings["total"])
+            print(f"# {mode} sequence {s} ({n} frames) done", file=sys.stderr)
+    print(f"# weights {args.weights}; {args.sequences} held-out sequences per mode (synth seed {args.seed}, "
+          f"indices 10000+), {args.frames_min}-{args.frames_max} frames, {size[0]}x{size[1]}")
+    print("| mode | variant | ATE m (mean / median) | pair t med m | pair R med deg | R <= 10 deg | purity | "
+          "completeness | tracks (seen twice) | GT planes | s / seq |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    table = {}
+    for (mode, name), r in results.items():
+        ts_, rs_ = translation_stats(np.array(r["t"])), rotation_stats(np.array(r["r"]))
+        row = {"ate_mean": float(np.mean(r["ate"])), "ate_median": float(np.median(r["ate"])), **ts_, **rs_,
+               "purity": float(np.nanmean(r["purity"])), "completeness": float(np.nanmean(r["completeness"])),
+               "tracks": float(np.mean(r["tracks"])), "tracks_multi": float(np.mean(r["tracks_multi"])),
+               "gt_planes": float(np.mean(r["gt_planes"])), "seconds": float(np.mean(r["time"]))}
+        table[f"{mode}/{name}"] = row
+        print(f"| {mode} | {name} | {row['ate_mean']:.3f} / {row['ate_median']:.3f} | {row['median_m']:.3f} | "
+              f"{row['median_deg']:.2f} | {100 * row['le_10deg']:.0f}% | {row['purity']:.3f} | "
+              f"{row['completeness']:.3f} | {row['tracks']:.1f} ({row['tracks_multi']:.1f}) | {row['gt_planes']:.1f} | "
+              f"{row['seconds']:.1f} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "table": table}, indent=1))
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    for name in ("scaling", "_run", "encode-once", "quality"):
+        s = sub.add_parser(name)
+        s.add_argument("--size", default="256x192")
+        s.add_argument("--threads", type=int, default=int(os.environ.get("SEQPLANES_THREADS", 2)))
+        s.add_argument("--weights", default=None, help="weights name or file (network predictor); 'oracle' in quality")
+        s.add_argument("--preset", default="cpu", help="random-weight network preset when --weights is not given")
+        s.add_argument("--data", default=None, help="folder to keep generated sequences in")
+        s.add_argument("--json", default=None)
+        if name in ("scaling", "_run"):
+            s.add_argument("--predictor", choices=("oracle", "network"), default="oracle")
+            s.add_argument("--refine", action="store_true")
+            s.add_argument("--adjust", action="store_true")
+        if name == "scaling":
+            s.add_argument("--frames", default="10,50,200")
+            s.add_argument("--no-trace", action="store_true", help="skip the tracemalloc runs")
+        if name == "_run":
+            s.add_argument("--seq", required=True)
+            s.add_argument("--n", type=int, required=True)
+            s.add_argument("--tracemalloc", action="store_true")
+            s.add_argument("--drop-frame-planes", action="store_true")
+        if name == "encode-once":
+            s.add_argument("--frames", type=int, default=10)
+            s.add_argument("--reps", type=int, default=3)
+        if name == "quality":
+            s.add_argument("--sequences", type=int, default=10)
+            s.add_argument("--frames-min", type=int, default=10)
+            s.add_argument("--frames-max", type=int, default=30)
+            s.add_argument("--modes", default="video,sparse")
+            s.add_argument("--seed", type=int, default=4242)
+    args = p.parse_args(argv)
+    if args.cmd == "quality" and not args.weights:
+        p.error("quality needs --weights NAME_OR_PATH (or --weights oracle for the ground-truth reference)")
+    {"scaling": scaling, "_run": _run_one, "encode-once": encode_once, "quality": quality}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()
