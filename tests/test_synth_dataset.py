@@ -84,7 +84,7 @@ def test_frame_dataset_trajectory_modes(mode):
     ds = SynthFrameDataset(seed=1, length=4, size=(W, H), mode=mode, views_per_room=4)
     poses = np.stack([ds[i]["world_from_cam"].double().numpy() for i in range(4)])
     steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
-    assert (steps < 0.2).all() if mode == "video" else (steps > 0).all()
+    assert (steps < 0.25).all() if mode == "video" else (steps > 0).all()
 
 
 def test_pair_dataset_samples():

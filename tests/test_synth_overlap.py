@@ -83,7 +83,7 @@ def test_video_mode_overlap_and_smoothness():
         c = poses[:, :3, 3]
         assert room.free(c).all()
         assert (c[:, 2] >= 1.0).all() and (c[:, 2] <= 2.0).all()
-        assert np.linalg.norm(np.diff(c, axis=0), axis=1).max() < 0.2
+        assert np.linalg.norm(np.diff(c, axis=0), axis=1).max() < 0.25
 
 
 @pytest.mark.slow

@@ -275,12 +275,12 @@ def _camera_model(radiance: np.ndarray, rng: np.random.Generator | None) -> np.n
     if rng is None:
         exposure, gains, vign, blur, shot, read = 0.6, np.ones(3, np.float32), 0.0, 0.0, 0.0, 0.0
     else:
-        exposure = 0.6 * float(np.exp(rng.normal(0.0, 0.25)))
-        gains = np.exp(rng.normal(0.0, 0.05, 3)).astype(np.float32)
+        exposure = 0.6 * float(np.exp(rng.normal(0.0, 0.12)))
+        gains = np.exp(rng.normal(0.0, 0.03, 3)).astype(np.float32)
         gains /= gains.mean()
         vign = rng.uniform(0.0, 0.35)
         blur = rng.uniform(0.0, 0.2)
-        shot, read = rng.uniform(2e-4, 3e-3), rng.uniform(1e-6, 2e-5)
+        shot, read = rng.uniform(1e-4, 1.5e-3), rng.uniform(1e-6, 1e-5)
     x = radiance * (gains * np.float32(exposure / max(ref, 1e-6)))
     if vign > 0:
         xx = ((np.arange(W, dtype=np.float32) + 0.5 - W / 2) / (W / 2)) ** 2

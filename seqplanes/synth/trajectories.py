@@ -61,7 +61,7 @@ def _view_ok(depth: np.ndarray, gid: np.ndarray, strict: bool = True) -> bool:
     if not np.all(depth > 0):
         return False
     if not strict:
-        return float(np.mean(depth < 0.5)) < 0.5
+        return float(np.mean(depth < 0.6)) < 0.35
     if float(np.mean(depth < 0.8)) > 0.2 or float(np.median(depth)) < 1.3:
         return False
     counts = np.bincount(gid.ravel())
@@ -83,42 +83,69 @@ def _random_state(room: Room, rng: np.random.Generator, targets: TrajectoryTarge
 
 
 def random_view(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int,
-                rng: np.random.Generator, targets: TrajectoryTargets = DEFAULT_TARGETS, tries: int = 200):
-    """A random usable ``(world_from_cam, (position, yaw, pitch, roll))`` in free space."""
+                rng: np.random.Generator, targets: TrajectoryTargets = DEFAULT_TARGETS, tries: int = 200,
+                candidates: int = 6):
+    """A random usable ``(world_from_cam, (position, yaw, pitch, roll))`` in free space: the best of
+    ``candidates`` usable views, scored by how many surfaces they show and how deep they look into the room."""
     Kp, pw, ph = _probe(K, width, height, targets.probe_width)
+    best = None
+    found = 0
     for _ in range(tries):
         st = _random_state(room, rng, targets)
         T = camera_pose(*st)
-        if _view_ok(*renderer.probe(T, Kp, pw, ph)):
-            return T, st
-    raise RuntimeError(f"room {room.seed}: no usable view found")
+        depth, gid = renderer.probe(T, Kp, pw, ph)
+        if not _view_ok(depth, gid):
+            continue
+        counts = np.bincount(gid.ravel())
+        score = int(np.count_nonzero(counts >= 0.01 * gid.size)) + 2.0 * min(float(np.median(depth)), 3.0)
+        if best is None or score > best[0]:
+            best = (score, T, st)
+        found += 1
+        if found >= candidates:
+            break
+    if best is None:
+        raise RuntimeError(f"room {room.seed}: no usable view found")
+    return best[1], best[2]
+
+
+def _angle_diff(a: float, b: float) -> float:
+    return (a - b + math.pi) % (2 * math.pi) - math.pi
 
 
 def video_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int, n_frames: int,
                      rng: np.random.Generator, targets: TrajectoryTargets = DEFAULT_TARGETS) -> np.ndarray:
-    """A smooth walk ``[n, 4, 4]`` (world_from_cam): heading, tilt and walking direction drift slowly, the step
-    shrinks until the adjacent probe overlap is at least ``targets.video_min_overlap``."""
+    """A smooth hand-held scan ``[n, 4, 4]`` (world_from_cam): the camera walks with momentum through free space
+    while looking at a slowly drifting point of interest inside the room (as a person scanning a room does);
+    heading and tilt turn at bounded rates, and the step shrinks until the adjacent probe overlap is at least
+    ``targets.video_min_overlap``."""
     Kp, pw, ph = _probe(K, width, height, targets.probe_width)
     T, (p, yaw, pitch, roll) = random_view(room, renderer, K, width, height, rng, targets)
     poses = [T]
     depth_prev = renderer.probe(T, Kp, pw, ph)[0]
-    move_dir = yaw + rng.normal(0, 1.0)
-    speed = rng.uniform(0.04, 0.12)
-    yaw_rate, pitch_rate = rng.normal(0, 0.03), 0.0
+    fwd = T[:3, 2]
+    poly = room.floor_polygon
+    centre = np.array([*poly.mean(axis=0), 1.0])
+    look = p + fwd * min(2.5, float(np.median(depth_prev)) * 0.7)  # the point of interest
+    move_dir = yaw + rng.choice([-1, 1]) * rng.uniform(0.5, 2.0)  # walk across the view, not into it
+    speed = rng.uniform(0.06, 0.2)
+    max_turn = 0.09  # rad per frame
     while len(poses) < n_frames:
         accepted = False
         scale = 1.0
         for attempt in range(40):
             if attempt and attempt % 8 == 0:  # blocked: turn the walk around
                 move_dir += rng.uniform(0.5 * math.pi, 1.5 * math.pi)
-            md = move_dir + rng.normal(0, 0.25)
-            yr = float(np.clip(yaw_rate + rng.normal(0, 0.015), -0.07, 0.07))
-            pr = float(np.clip(0.8 * pitch_rate + rng.normal(0, 0.01) - 0.05 * (pitch + 0.2), -0.04, 0.04))
+            md = move_dir + rng.normal(0, 0.2)
             step = speed * scale
             p2 = p + np.array([math.cos(md) * step, math.sin(md) * step, rng.normal(0, 0.005)])
             p2[2] = np.clip(p2[2], *targets.height_range)
-            y2 = yaw + yr * scale
-            pi2 = float(np.clip(pitch + pr * scale, -0.7, 0.3))
+            # the point of interest drifts, pulled gently towards the middle of the room
+            look2 = look + rng.normal(0, 0.06, 3) * scale + 0.03 * (centre - look)
+            to = look2 - p2
+            want_yaw = math.atan2(to[1], to[0])
+            want_pitch = float(np.clip(math.atan2(to[2], float(np.linalg.norm(to[:2]))), -0.6, 0.2))
+            y2 = yaw + float(np.clip(_angle_diff(want_yaw, yaw), -max_turn, max_turn)) * scale
+            pi2 = pitch + float(np.clip(want_pitch - pitch, -0.04, 0.04)) * scale
             r2 = float(np.clip(0.9 * roll + rng.normal(0, 0.005), -0.12, 0.12))
             if not room.free(p2[None])[0]:
                 scale = max(scale * 0.7, 0.2)
@@ -126,13 +153,14 @@ def video_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: i
             T2 = camera_pose(p2, y2, pi2, r2)
             d2 = renderer.probe(T2, Kp, pw, ph)
             if not _view_ok(*d2, strict=False):
-                yaw_rate = -yaw_rate + rng.normal(0, 0.02)  # steer away from what blocks the view
+                move_dir += rng.uniform(0.5, 1.5) * rng.choice([-1, 1])  # walk away from what blocks the view
+                look = 0.5 * (look + centre)
                 scale = max(scale * 0.7, 0.2)
                 continue
             if pair_overlap(depth_prev, d2[0], Kp, relative_pose(poses[-1], T2)) < targets.video_min_overlap:
                 scale *= 0.6
                 continue
-            p, yaw, pitch, roll, move_dir, yaw_rate, pitch_rate = p2, y2, pi2, r2, md, yr, pr
+            p, yaw, pitch, roll, move_dir, look = p2, y2, pi2, r2, md, look2
             poses.append(T2)
             depth_prev = d2[0]
             accepted = True
@@ -144,7 +172,7 @@ def video_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: i
                 d2 = renderer.probe(T2, Kp, pw, ph)
                 ov = pair_overlap(depth_prev, d2[0], Kp, relative_pose(poses[-1], T2))
                 if _view_ok(*d2, strict=False) and ov >= targets.video_min_overlap:
-                    yaw, yaw_rate = y2, 0.0
+                    yaw = y2
                     poses.append(T2)
                     depth_prev = d2[0]
                     break
