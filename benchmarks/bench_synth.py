@@ -24,8 +24,9 @@ from seqplanes.synth.trajectories import make_trajectory
 from seqplanes.synth.writer import render_sequence, sequence_rngs, texel_for
 
 
-def steady_fps(size, runs: int, frames: int, seed: int = 0) -> list[float]:
-    """Median-able frames/s of ``renderer.render`` over a prepared video trajectory (textures warm)."""
+def steady_fps(size, runs: int, frames: int, seed: int = 0) -> list[tuple[float, float]]:
+    """Per run: (frames/s, CPU seconds per frame) of ``renderer.render`` over a prepared video trajectory
+    (textures warm)."""
     W, H = size
     out = []
     for run in range(runs):
@@ -36,20 +37,20 @@ def steady_fps(size, runs: int, frames: int, seed: int = 0) -> list[float]:
         poses = make_trajectory("video", room, r, K, W, H, frames, rng)
         for T in poses:  # warm-up: bake the textures this path sees
             r.render(T, K, W, H, photo)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for T in poses:
             r.render(T, K, W, H, photo)
-        out.append(frames / (time.perf_counter() - t))
+        out.append((frames / (time.perf_counter() - t), (time.process_time() - c) / frames))
     return out
 
 
-def sequence_fps(size, runs: int, frames: int, mode: str, seed: int = 100) -> list[float]:
-    """Frames/s of ``render_sequence`` end to end (new room each run)."""
+def sequence_fps(size, runs: int, frames: int, mode: str, seed: int = 100) -> list[tuple[float, float]]:
+    """Per run: (frames/s, CPU seconds per frame) of ``render_sequence`` end to end (new room each run)."""
     out = []
     for run in range(runs):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         render_sequence(seed, run, frames, mode, size)
-        out.append(frames / (time.perf_counter() - t))
+        out.append((frames / (time.perf_counter() - t), (time.process_time() - c) / frames))
     return out
 
 
@@ -95,17 +96,18 @@ def main() -> None:
     runs = 2 if args.quick else 5
     print(f"machine: {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at start "
           "(other processes share the cores; numbers are medians)")
+    def line(what, runs_out):
+        fps = [f for f, _ in runs_out]
+        cpu = statistics.median(c for _, c in runs_out)
+        return (f"{what} {statistics.median(fps):6.1f} frames/s, {1000 * cpu:.0f} CPU-ms/frame "
+                f"(median of {len(fps)} runs: {', '.join(f'{x:.1f}' for x in fps)})")
+
     for size, frames in (((256, 192), 20), ((640, 480), 10)):
         tag = f"{size[0]}x{size[1]}"
-        s = steady_fps(size, runs, frames)
-        e = sequence_fps(size, runs, 10, "video")
-        print(f"{tag}: rendering with all ground truth {statistics.median(s):6.1f} frames/s "
-              f"(median of {runs} runs of {frames} frames; runs {', '.join(f'{x:.1f}' for x in s)})")
-        print(f"{tag}: end to end, video sequence of 10 frames {statistics.median(e):6.1f} frames/s "
-              f"(room + textures + trajectory + renders + overlaps; runs {', '.join(f'{x:.1f}' for x in e)})")
-    es = sequence_fps((256, 192), runs, 10, "sparse")
-    print(f"256x192: end to end, sparse sequence of 10 frames {statistics.median(es):6.1f} frames/s "
-          f"(runs {', '.join(f'{x:.1f}' for x in es)})")
+        print(line(f"{tag}: rendering with all ground truth,", steady_fps(size, runs, frames)))
+        print(line(f"{tag}: end to end (room, textures, trajectory, renders, overlaps), 10-frame video,",
+                   sequence_fps(size, runs, 10, "video")))
+    print(line("256x192: end to end, 10-frame sparse,", sequence_fps((256, 192), runs, 10, "sparse")))
     rate, ms = dataset_rate((256, 192), 24 if args.quick else 64)
     print(f"256x192: SynthFrameDataset on one thread {rate:.1f} samples/s ({ms:.1f} ms per sample, 8 views per room)")
 

@@ -148,7 +148,8 @@ class _RoomCache:
             self._cache.move_to_end(key)
             return hit
         room = make_room(room_seed)
-        value = (room, RoomRenderer(room, texel=texel, nthreads=self.nthreads))
+        # coarse baked light (10 cm samples, soft shadows) keeps per-sample cost low
+        value = (room, RoomRenderer(room, texel=texel, nthreads=self.nthreads, lightmap_texel=max(0.1, 3 * texel)))
         self._cache[key] = value
         while len(self._cache) > self.size:
             self._cache.popitem(last=False)

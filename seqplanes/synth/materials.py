@@ -324,7 +324,7 @@ def sample_texture(tex: Texture, u: np.ndarray, v: np.ndarray, footprint: np.nda
     else:
         ratio = np.maximum(footprint / tex.texel, 1e-6)
         lvl = np.clip(np.floor(np.log2(ratio) + 0.5), 0, len(tex.levels) - 1).astype(np.int64)
-    levels = np.unique(lvl) if len(tex.levels) > 1 else np.zeros(1, np.int64)
+    levels = np.flatnonzero(np.bincount(lvl)) if len(tex.levels) > 1 else np.zeros(1, np.int64)
     for level in levels:
         sel = np.flatnonzero(lvl == level) if len(levels) > 1 else slice(None)
         img = tex.levels[level]

@@ -10,6 +10,7 @@ Curved objects are shaded per pixel (smooth normals, their own shadow rays).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -232,9 +233,9 @@ class RoomRenderer:
         dnorm = np.sqrt(np.einsum("ij,ij->i", d, d))
         f = float(K[0, 0])
         rad = np.empty((len(order), 3), np.float32)
-        uniq, starts = np.unique(g, return_index=True)
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(g)) + 1])  # g is sorted: runs of one surface
         ends = np.append(starts[1:], len(order))
-        for k, a, b in zip(uniq, starts, ends):
+        for k, a, b in zip(g[starts], starts, ends):
             s = self.room.surfaces[int(k)]
             if s.is_plane:
                 cos = np.abs(d[a:b] @ s.normal.astype(np.float32)) / dnorm[a:b]
@@ -282,17 +283,34 @@ def _camera_model(radiance: np.ndarray, rng: np.random.Generator | None) -> np.n
         blur = rng.uniform(0.0, 0.2)
         shot, read = rng.uniform(1e-4, 1.5e-3), rng.uniform(1e-6, 1e-5)
     x = radiance * (gains * np.float32(exposure / max(ref, 1e-6)))
+    # in-place steps from here on: this runs once per frame on W x H x 3 floats
     if vign > 0:
         xx = ((np.arange(W, dtype=np.float32) + 0.5 - W / 2) / (W / 2)) ** 2
         yy = ((np.arange(H, dtype=np.float32) + 0.5 - H / 2) / (H / 2)) ** 2
         x *= (1.0 - np.float32(vign / 2) * (yy[:, None] + xx[None, :]))[..., None]
     if blur > 0:  # a slight optical blur also softens the one-ray-per-pixel jaggies
         b = np.float32(blur)
-        x[:, 1:-1] = (1 - 2 * b) * x[:, 1:-1] + b * (x[:, :-2] + x[:, 2:])
-        x[1:-1] = (1 - 2 * b) * x[1:-1] + b * (x[:-2] + x[2:])
+        for axis in (1, 0):
+            core = x[:, 1:-1] if axis == 1 else x[1:-1]
+            tmp = (x[:, :-2] + x[:, 2:]) if axis == 1 else (x[:-2] + x[2:])
+            tmp *= b
+            core *= 1 - 2 * b
+            core += tmp
     if rng is not None:
+        # shot + read noise with the variance of a Gaussian; uniform draws are ~10x cheaper than normal ones
         np.maximum(x, 0, out=x)
-        x += np.sqrt(x * np.float32(shot) + np.float32(read)) * rng.standard_normal(x.shape, dtype=np.float32)
+        sigma = x * np.float32(shot)
+        sigma += np.float32(read)
+        np.sqrt(sigma, out=sigma)
+        n = rng.random(x.shape, dtype=np.float32)
+        n -= np.float32(0.5)
+        n *= sigma
+        n *= np.float32(math.sqrt(12.0))
+        x += n
     # tone curve + sRGB through a table indexed in the square-root domain (fine steps in the shadows)
-    idx = np.sqrt(np.clip(x, 0.0, 4.0) * np.float32(0.25)) * np.float32(len(_LUT) - 1)
-    return _LUT[(idx + np.float32(0.5)).astype(np.int32)]
+    np.clip(x, 0.0, 4.0, out=x)
+    x *= np.float32(0.25)
+    np.sqrt(x, out=x)
+    x *= np.float32(len(_LUT) - 1)
+    x += np.float32(0.5)
+    return _LUT[x.astype(np.int32)]

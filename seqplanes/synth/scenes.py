@@ -9,6 +9,7 @@ separate ids: an id is one connected planar face, as in the ScanNet plane annota
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -110,10 +111,25 @@ class Room:
         ok = point_in_polygon(xy, self.floor_polygon) & (polygon_edge_distance(xy, self.floor_polygon) >= wall_margin)
         ok &= X[:, 2] <= self.ceiling_at(xy) - margin
         ok &= X[:, 2] >= margin
-        for ob in self.obstacles:
-            near = convex_signed_distance(xy, ob.polygon) < margin
-            ok &= ~(near & (ob.top > X[:, 2] - margin))
+        for origins, normals, tops in self._obstacle_edges:
+            # signed distance (lower bound) to every obstacle at once: [N, O]
+            d = np.einsum("nokc,okc->nok", xy[:, None, None, :] - origins[None], normals).max(axis=2)
+            ok &= ~((d < margin) & (tops[None, :] > X[:, 2:3] - margin)).any(axis=1)
         return ok
+
+    @functools.cached_property
+    def _obstacle_edges(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Obstacles grouped by vertex count: (edge origins [O, k, 2], outward unit normals [O, k, 2], tops [O])."""
+        groups: dict[int, list[Obstacle]] = {}
+        for ob in self.obstacles:
+            groups.setdefault(len(ob.polygon), []).append(ob)
+        out = []
+        for obs in groups.values():
+            a = np.stack([o.polygon for o in obs])
+            e = np.roll(a, -1, axis=1) - a
+            n = np.stack([e[..., 1], -e[..., 0]], -1) / np.linalg.norm(e, axis=-1, keepdims=True)
+            out.append((a, n, np.array([o.top for o in obs])))
+        return out
 
 
 # --------------------------------------------------------------------------------------------------

@@ -68,11 +68,14 @@ def _view_ok(depth: np.ndarray, gid: np.ndarray, strict: bool = True) -> bool:
     return int(np.count_nonzero(counts >= 0.03 * gid.size)) >= 3
 
 
-def _random_state(room: Room, rng: np.random.Generator, targets: TrajectoryTargets, tries: int = 2000):
+def _random_state(room: Room, rng: np.random.Generator, targets: TrajectoryTargets, tries: int = 16):
     lo, hi = room.floor_polygon.min(axis=0), room.floor_polygon.max(axis=0)
     for _ in range(tries):
-        p = np.array([*rng.uniform(lo, hi), rng.uniform(*targets.height_range)])
-        if room.free(p[None])[0]:
+        # a batch of candidate positions at once (free-space tests are vectorised); the first free one wins
+        P = np.c_[rng.uniform(lo, hi, (128, 2)), rng.uniform(*targets.height_range, 128)]
+        free = np.flatnonzero(room.free(P))
+        if free.size:
+            p = P[free[0]]
             # look roughly across the room (towards a random point inside), then tilt and roll a little
             q = rng.uniform(lo, hi)
             yaw = math.atan2(q[1] - p[1], q[0] - p[0]) + rng.normal(0, 0.6)
