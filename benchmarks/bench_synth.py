@@ -54,14 +54,14 @@ def sequence_fps(size, runs: int, frames: int, mode: str, seed: int = 100) -> li
     return out
 
 
-def dataset_rate(size, samples: int, views_per_room: int = 8) -> tuple[float, float]:
-    """(samples/s, ms per sample) of SynthFrameDataset on one open3d thread, indices in order."""
+def dataset_rate(size, samples: int, views_per_room: int = 8) -> tuple[float, float, float]:
+    """(samples/s, wall ms and CPU ms per sample) of SynthFrameDataset on one open3d thread, indices in order."""
     ds = SynthFrameDataset(seed=1, length=samples, size=size, views_per_room=views_per_room, nthreads=1)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for i in range(samples):
         ds[i]
-    dt = time.perf_counter() - t
-    return samples / dt, 1000 * dt / samples
+    dt, dc = time.perf_counter() - t, time.process_time() - c
+    return samples / dt, 1000 * dt / samples, 1000 * dc / samples
 
 
 def sparse_overlaps(n_seq: int, n_frames: int, size=(128, 96), seed: int = 7):
@@ -108,8 +108,9 @@ def main() -> None:
         print(line(f"{tag}: end to end (room, textures, trajectory, renders, overlaps), 10-frame video,",
                    sequence_fps(size, runs, 10, "video")))
     print(line("256x192: end to end, 10-frame sparse,", sequence_fps((256, 192), runs, 10, "sparse")))
-    rate, ms = dataset_rate((256, 192), 24 if args.quick else 64)
-    print(f"256x192: SynthFrameDataset on one thread {rate:.1f} samples/s ({ms:.1f} ms per sample, 8 views per room)")
+    rate, ms, cpu = dataset_rate((256, 192), 24 if args.quick else 64)
+    print(f"256x192: SynthFrameDataset on one thread {rate:.1f} samples/s ({ms:.1f} ms, {cpu:.1f} CPU-ms per sample, "
+          "8 views per room)")
 
     n_seq = 6 if args.quick else 20
     ovs, rots = sparse_overlaps(n_seq, 11)

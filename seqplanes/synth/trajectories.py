@@ -21,7 +21,8 @@ MODES = ("video", "sparse")
 @dataclass(frozen=True)
 class TrajectoryTargets:
     """What the paths aim at. Sparse overlaps are drawn from ``lo + (hi - lo) * Beta(a, b)`` and the candidate
-    closest to the draw (inside ``[accept_lo, accept_hi]`` on the probe render) is taken."""
+    closest to the draw (inside ``[sparse_lo, sparse_hi]`` on the probe render) is taken; the margins to the
+    10%/50% targets absorb the difference between probe and full-resolution overlap."""
 
     video_min_overlap: float = 0.72  # at the probe resolution; adjacent frames then measure >= 70%
     sparse_lo: float = 0.12
