@@ -37,6 +37,7 @@ WEIGHTS_FILE = "weights.safetensors"
 STATE_FILE = "state.pt"
 METRICS_FILE = "metrics.jsonl"
 RUN_FILE = "run.json"
+SUMMARY_FILE = "summary.json"
 
 
 # --------------------------------------------------------------------------------------------------
@@ -390,7 +391,8 @@ def train(
     ``progress(iterable, desc=, total=)`` wraps the step loop; if what it returns has ``set_postfix`` (tqdm),
     loss terms and images/s are shown there.
 
-    Returns a summary: ``{"step", "stopped_early", "last": last logged metrics, "checkpoint": path}``.
+    Returns (and writes to ``summary.json``) ``{"step", "stopped_early", "last": last logged metrics,
+    "checkpoint": path, "wall_s", "world_size", "weights_sha256": one per rank, "ranks_identical"}``.
     """
     dist_info = dist_info or DistInfo()
     run_dir = Path(run_dir)
@@ -520,16 +522,29 @@ def train(
 
     if hasattr(bar, "close"):
         bar.close()
+    # every rank hashes its weights: DDP must have kept them identical (recorded in summary.json)
+    digest = state_dict_hash(network)
+    hashes = [digest]
+    if dist_info.world > 1:
+        import torch.distributed as dist
+
+        hashes = [None] * dist_info.world
+        dist.all_gather_object(hashes, digest)
+    summary = {"step": step, "stopped_early": stopped_early, "last": last,
+               "checkpoint": str(checkpoint) if checkpoint else None, "wall_s": time.perf_counter() - t_start,
+               "world_size": dist_info.world, "weights_sha256": hashes, "ranks_identical": len(set(hashes)) == 1}
     if dist_info.is_main:
         from seqplanes.model import weights
 
         if step == start_step and checkpoint is None and checkpoint_dirs(run_dir):
             checkpoint = checkpoint_dirs(run_dir)[-1]  # nothing left to do: keep the existing final state
+            summary["checkpoint"] = str(checkpoint)
         weights.save(network, run_dir / WEIGHTS_FILE, {"step": str(step), "phase": config.phase})
+        write_json_atomic(run_dir / SUMMARY_FILE, summary)
     _barrier(dist_info)
-    return {"step": step, "stopped_early": stopped_early, "last": last,
-            "checkpoint": str(checkpoint) if checkpoint else None,
-            "wall_s": time.perf_counter() - t_start}
+    if not summary["ranks_identical"]:
+        raise RuntimeError(f"ranks finished with different weights ({hashes}); distributed training went wrong")
+    return summary
 
 
 def state_dict_hash(network: torch.nn.Module) -> str:
