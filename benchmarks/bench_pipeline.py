@@ -134,8 +134,9 @@ def scaling(args) -> None:
                                             if args.predictor == "network" else "")
           + f", {args.threads} torch threads, refine={args.refine}, adjust={args.adjust}")
     print("| frames | wall s | s / frame | read s | encode s | summarize s | pair s | fusion s | tracks "
-          "| RSS before MB | RSS peak during MB | traced peak MB (FramePlanes kept) | traced peak MB (not kept) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| RSS before MB | RSS peak MB (FramePlanes kept) | RSS peak MB (not kept, traced run) "
+          "| traced peak MB (kept) | traced peak MB (not kept) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for n in ns:
         timed = _subprocess(args, n, seq, tracemalloc=False, drop=False)
@@ -149,7 +150,8 @@ def scaling(args) -> None:
         print(f"| {n} | {timed['wall_s']:.2f} | {timed['wall_s'] / n:.4f} | {tm.get('read', 0):.2f} | "
               f"{tm.get('encode', 0):.2f} | {tm.get('summarize', 0):.2f} | {pair:.2f} | {fusion:.2f} | "
               f"{timed['tracks']} | {timed['rss_before_mb']:.0f} | {timed['rss_peak_during_mb']:.0f} | "
-              f"{traced.get('traced_peak_mb', nan):.1f} | {traced_drop.get('traced_peak_mb', nan):.1f} |")
+              f"{traced_drop.get('rss_peak_during_mb', nan):.0f} | {traced.get('traced_peak_mb', nan):.1f} | "
+              f"{traced_drop.get('traced_peak_mb', nan):.1f} |")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1, default=str))
 
@@ -198,29 +200,36 @@ def encode_once(args) -> None:
             for i in range(n - 1):
                 net(resize_image(images[i], size), K_net, resize_image(images[i + 1], size), K_net)
 
-    def timed(fn, reps):
-        fn()  # warm-up
-        out = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            fn()
-            out.append(time.perf_counter() - t0)
-        return statistics.median(out)
+    def interleaved(fns: dict, reps: int) -> dict:
+        """Per schedule (min, median) seconds over ``reps`` rounds, the schedules alternating within each round
+        so that load from other processes on a shared machine hits them alike; one warm-up round first."""
+        times = {k: [] for k in fns}
+        for r in range(reps + 1):
+            keys = list(fns)[r % len(fns):] + list(fns)[: r % len(fns)]
+            for k in keys:
+                t0 = time.perf_counter()
+                fns[k]()
+                if r:
+                    times[k].append(time.perf_counter() - t0)
+        return {k: (min(v), statistics.median(v)) for k, v in times.items()}
 
     x = resize_image(images[0], size)
     with torch.no_grad():
-        t_enc = timed(lambda: net.encode(x, K_net), 5)
         e = net.encode(x, K_net)
-        t_pair = timed(lambda: net.pair(e, e), 5)
-    s, ns_, nf = timed(streaming, args.reps), timed(naive_separate, args.reps), timed(naive_forward, args.reps)
+        calls = interleaved({"encode": lambda: net.encode(x, K_net), "pair": lambda: net.pair(e, e)}, 10)
+    t = interleaved({"streaming": streaming, "separate": naive_separate, "forward": naive_forward}, args.reps)
+    s = t["streaming"][0]
     print(f"# {args.preset if not args.weights else args.weights} network, {size[0]}x{size[1]}, {n} frames, "
-          f"{args.threads} threads; medians of {args.reps} runs after a warm-up")
-    print(f"network.encode {t_enc * 1e3:.1f} ms, network.pair {t_pair * 1e3:.2f} ms per call")
-    print("| schedule | encodes | wall s | vs streaming |")
+          f"{args.threads} threads; min (median) of {args.reps} interleaved rounds after a warm-up")
+    print(f"network.encode {calls['encode'][0] * 1e3:.1f} ({calls['encode'][1] * 1e3:.1f}) ms, network.pair "
+          f"{calls['pair'][0] * 1e3:.2f} ({calls['pair'][1] * 1e3:.2f}) ms per call (10 calls each)")
+    print("| schedule | encodes | wall s min (median) | min vs streaming |")
     print("|---|---|---|---|")
-    print(f"| streaming (encode once, reconstruct's loop) | {n} | {s:.2f} | 1.00x |")
-    print(f"| naive: two encodes per pair | {2 * (n - 1)} | {ns_:.2f} | {ns_ / s:.2f}x |")
-    print(f"| naive: Network.forward(a, b) per pair (batched) | {2 * (n - 1)} | {nf:.2f} | {nf / s:.2f}x |")
+    for key, label, encodes in (("streaming", "streaming (encode once, reconstruct's loop)", n),
+                                ("separate", "naive: two encodes per pair", 2 * (n - 1)),
+                                ("forward", "naive: Network.forward(a, b) per pair (2-image batch)", 2 * (n - 1))):
+        lo, med = t[key]
+        print(f"| {label} | {encodes} | {lo:.2f} ({med:.2f}) | {lo / s:.2f}x |")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -314,7 +323,8 @@ def main(argv=None) -> None:
     for name in ("scaling", "_run", "encode-once", "quality"):
         s = sub.add_parser(name)
         s.add_argument("--size", default="256x192")
-        s.add_argument("--threads", type=int, default=int(os.environ.get("SEQPLANES_THREADS", 2)))
+        s.add_argument("--threads", type=int, default=int(os.environ.get("SEQPLANES_THREADS", 1)),
+                       help="torch threads (1: timings on a shared 2-core machine are stable only with 1)")
         s.add_argument("--weights", default=None, help="weights name or file (network predictor); 'oracle' in quality")
         s.add_argument("--preset", default="cpu", help="random-weight network preset when --weights is not given")
         s.add_argument("--data", default=None, help="folder to keep generated sequences in")
@@ -333,7 +343,7 @@ def main(argv=None) -> None:
             s.add_argument("--drop-frame-planes", action="store_true")
         if name == "encode-once":
             s.add_argument("--frames", type=int, default=10)
-            s.add_argument("--reps", type=int, default=3)
+            s.add_argument("--reps", type=int, default=5)
         if name == "quality":
             s.add_argument("--sequences", type=int, default=10)
             s.add_argument("--frames-min", type=int, default=10)

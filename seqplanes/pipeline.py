@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Protocol
 
 import numpy as np
@@ -68,7 +68,6 @@ class ReconstructOptions:
     adjust_sigma_rel_translation_m: float = 0.1
     adjust_sigma_rel_rotation_deg: float = 3.0
     adjust_max_nfev: int = 50
-    extra: dict = field(default_factory=dict, compare=False)  # free-form, copied into Scene.info
 
     def __post_init__(self):
         ks = tuple(self.extra_pairs)
@@ -227,7 +226,7 @@ def reconstruct(
     timings["total"] = time.perf_counter() - t_start
 
     info = {
-        "options": {k: v for k, v in asdict(options).items() if k != "extra"} | dict(options.extra),
+        "options": asdict(options),
         "predictor": type(predictor).__name__,
         "num_pairs": len(pairs),
         "tracks": track_stats | {"from_matches": len(tracks), "final": len(merged)}

@@ -60,6 +60,14 @@ def test_slanted_edge_outline_stays_within_a_pixel_of_the_mask():
     assert poly.hausdorff_distance(ideal) < 2.0  # plus the staircase's own pixel
 
 
+def test_thin_sliver_keeps_its_pixel_outline():
+    # a 2-pixel-wide diagonal band: Douglas-Peucker at 1 px would flatten it to almost nothing
+    yy, xx = np.mgrid[0:H, 0:W]
+    seg = np.where(np.abs(yy - 0.5 * xx - 5) < 1.0, 0, -1)
+    poly = mask_outlines(seg, 1, simplify_px=1.0, min_area_px=0)[0]
+    assert poly.area >= 0.5 * (seg == 0).sum()
+
+
 def test_plane_colors_nearest_sampling_of_a_larger_image():
     seg = np.full((H, W), -1)
     seg[:, : W // 2] = 0

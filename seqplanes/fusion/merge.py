@@ -108,7 +108,9 @@ def mask_outlines(segmentation: np.ndarray, num_planes: int, simplify_px: float 
             continue
         geom = shapely.union_all(sel)
         if simplify_px > 0:
-            geom = geom.simplify(simplify_px, preserve_topology=True)
+            simple = geom.simplify(simplify_px, preserve_topology=True)
+            # a sliver one or two pixels wide collapses under simplification: keep its pixel outline then
+            geom = simple if simple.area >= 0.5 * geom.area else geom
         out.append(_drop_small(geom, min_area_px))
     return tuple(out)
 
