@@ -61,11 +61,12 @@ def test_slanted_edge_outline_stays_within_a_pixel_of_the_mask():
 
 
 def test_thin_sliver_keeps_its_pixel_outline():
-    # a 2-pixel-wide diagonal band: Douglas-Peucker at 1 px would flatten it to almost nothing
+    # a 1-pixel-wide slanted band: Douglas-Peucker at 1 px halves its area (runs become triangles)
     yy, xx = np.mgrid[0:H, 0:W]
-    seg = np.where(np.abs(yy - 0.5 * xx - 5) < 1.0, 0, -1)
-    poly = mask_outlines(seg, 1, simplify_px=1.0, min_area_px=0)[0]
-    assert poly.area >= 0.5 * (seg == 0).sum()
+    seg = np.where(np.abs(yy - 0.3 * xx - 5) < 0.5, 0, -1)
+    raw = mask_outlines(seg, 1, simplify_px=0.0, min_area_px=0)[0]
+    assert raw.simplify(1.0, preserve_topology=True).area < 0.6 * raw.area
+    assert mask_outlines(seg, 1, simplify_px=1.0, min_area_px=0)[0].equals(raw)
 
 
 def test_plane_colors_nearest_sampling_of_a_larger_image():

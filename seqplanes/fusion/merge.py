@@ -110,7 +110,7 @@ def mask_outlines(segmentation: np.ndarray, num_planes: int, simplify_px: float 
         if simplify_px > 0:
             simple = geom.simplify(simplify_px, preserve_topology=True)
             # a sliver one or two pixels wide collapses under simplification: keep its pixel outline then
-            geom = simple if simple.area >= 0.5 * geom.area else geom
+            geom = simple if simple.area >= 0.8 * geom.area else geom
         out.append(_drop_small(geom, min_area_px))
     return tuple(out)
 
