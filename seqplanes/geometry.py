@@ -377,11 +377,13 @@ def transform_plane_oriented(a_from_b: np.ndarray, normal_b: np.ndarray, offset_
     """:func:`transform_plane` without the sign flip: ``n_a = R n_b``, ``d_a = d_b + n_a . t`` (``d_a`` may be < 0).
 
     For frames that are not the observing camera (a reconstruction's world), where keeping the normal's
-    orientation (away from the camera that saw the plane) matters more than a positive offset.
+    orientation (away from the camera that saw the plane) matters more than a positive offset. Poses
+    ``[..., 4, 4]`` broadcast against planes ``[..., 3]``.
     """
     T = np.asarray(a_from_b, dtype=np.float64)
-    n_a = np.asarray(normal_b, dtype=np.float64) @ T[:3, :3].T
-    return n_a, np.asarray(offset_b, dtype=np.float64) + n_a @ T[:3, 3]
+    # einsum with ellipses broadcasts one pose over many planes, or one pose per plane ([..., 4, 4])
+    n_a = np.einsum("...ij,...j->...i", T[..., :3, :3], np.asarray(normal_b, dtype=np.float64))
+    return n_a, np.asarray(offset_b, dtype=np.float64) + np.einsum("...i,...i->...", n_a, T[..., :3, 3])
 
 
 def plane_to_param(normal: np.ndarray, offset: np.ndarray) -> np.ndarray:

@@ -120,3 +120,24 @@ def test_adjust_rejects_inconsistent_inputs():
     with pytest.raises(ValueError, match="disagree"):
         adjust_poses_and_planes(np.tile(np.eye(4), (2, 1, 1)), np.array([[1, 0]]), np.zeros((2, 3)), np.ones(1),
                                 np.ones(1), np.array([[0, 0, 1.0]]), np.ones(1))
+
+
+def test_transform_plane_oriented_batched_keeps_orientation_and_points():
+    rng = np.random.default_rng(5)
+    poses = np.stack([geometry.make_pose(geometry.so3_exp(rng.normal(size=3)), rng.normal(size=3) * 3)
+                      for _ in range(6)])
+    n = rng.normal(size=(6, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    d = rng.uniform(-2, 2, 6)
+    n_a, d_a = geometry.transform_plane_oriented(poses, n, d)  # one pose per plane
+    for i in range(6):
+        ni, di = geometry.transform_plane_oriented(poses[i], n[i], d[i])
+        np.testing.assert_allclose(n_a[i], ni, atol=1e-12)
+        assert d_a[i] == pytest.approx(di, abs=1e-12)
+        np.testing.assert_allclose(ni, poses[i][:3, :3] @ n[i], atol=1e-12)  # orientation kept, d may be < 0
+        X = rng.normal(size=(4, 3))
+        X -= (X @ n[i] - d[i])[:, None] * n[i]  # points on the plane in frame b
+        np.testing.assert_allclose(geometry.transform_points(poses[i], X) @ ni, di, atol=1e-9)
+        # transform_plane is the same plane with d >= 0
+        nf, df = geometry.transform_plane(poses[i], n[i], d[i])
+        assert df >= 0 and np.allclose(np.sign(di) * ni, nf) and df == pytest.approx(abs(di))

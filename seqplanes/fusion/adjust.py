@@ -104,9 +104,7 @@ def adjust_poses_and_planes(
 
     def residuals(x):
         poses, nt, dt = unpack(x)
-        R, t = poses[of, :3, :3], poses[of, :3, 3]
-        n_pred = np.einsum("oji,oj->oi", R, nt[ot])  # R^T n
-        d_pred = dt[ot] - np.einsum("oi,oi->o", nt[ot], t)
+        n_pred, d_pred = geometry.transform_plane_oriented(geometry.invert(poses[of]), nt[ot], dt[ot])
         r_plane = np.concatenate(
             [(n_pred - N_obs) / sigma_normal * sw[:, None], ((d_pred - d_obs) / sigma_offset * sw)[:, None]], 1
         )

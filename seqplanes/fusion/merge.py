@@ -222,8 +222,7 @@ def merge_track_planes(
         nc = np.stack([summaries[f].normals[k] for f, k in obs])
         dc = np.array([summaries[f].offsets[k] for f, k in obs])
         w = np.array([summaries[f].weights[k] for f, k in obs])
-        nw = np.einsum("mij,mj->mi", world_from_cam[frames, :3, :3], nc)
-        dw = dc + np.einsum("mi,mi->m", nw, world_from_cam[frames, :3, 3])
+        nw, dw = geometry.transform_plane_oriented(world_from_cam[frames], nc, dc)
         idx = np.arange(len(obs))
         while len(idx):
             n, off, inl = robust_plane(nw[idx], dw[idx], w[idx], max_angle_deg, max_offset)
