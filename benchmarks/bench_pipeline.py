@@ -269,8 +269,11 @@ def quality(args) -> None:
             frames = Frames(images=[f.image for f in seq.frames], names=tuple(f"{i:06d}.png" for i in range(n)),
                             K=seq.K, width=seq.width, height=seq.height, gt_world_from_cam=seq.world_from_cam)
             planes = {p["id"]: (np.array(p["normal"]), p["offset"]) for p in seq.room.plane_table()}
-            pred = predictor or OraclePredictor([f.plane_ids for f in seq.frames], planes, seq.world_from_cam, seq.K,
-                                                min_area=16)
+            pred = predictor or OraclePredictor(
+                [f.plane_ids for f in seq.frames], planes, seq.world_from_cam, seq.K, min_area=16,
+                pose_noise_m=args.pose_noise_m, pose_noise_deg=args.pose_noise_deg,
+                plane_noise_deg=args.plane_noise_deg, plane_noise_m=args.plane_noise_m,
+                wrong_match_fraction=args.wrong_matches, seed=s)
             gt_planes_seen = len({int(i) for f in seq.frames for i, a in zip(f.ids, f.areas) if a >= 16})
             for name, kw in VARIANTS.items():
                 scene = reconstruct(frames, pred, ReconstructOptions(**kw))
@@ -296,7 +299,10 @@ def quality(args) -> None:
                 r["gt_planes"].append(gt_planes_seen)
                 r["time"].append(scene.timings["total"])
             print(f"# {mode} sequence {s} ({n} frames) done", file=sys.stderr)
-    print(f"# weights {args.weights}; {args.sequences} held-out sequences per mode (synth seed {args.seed}, "
+    noise = (f" with pose noise {args.pose_noise_deg} deg / {args.pose_noise_m} m per axis, plane noise "
+             f"{args.plane_noise_deg} deg / {args.plane_noise_m} m, {args.wrong_matches:.0%} wrong matches"
+             if args.weights == "oracle" else "")
+    print(f"# weights {args.weights}{noise}; {args.sequences} held-out sequences per mode (synth seed {args.seed}, "
           f"indices 10000+), {args.frames_min}-{args.frames_max} frames, {size[0]}x{size[1]}")
     print("| mode | variant | ATE m (mean / median) | pair t med m | pair R med deg | R <= 10 deg | purity | "
           "completeness | tracks (seen twice) | GT planes | s / seq |")
@@ -350,6 +356,8 @@ def main(argv=None) -> None:
             s.add_argument("--frames-max", type=int, default=30)
             s.add_argument("--modes", default="video,sparse")
             s.add_argument("--seed", type=int, default=4242)
+            for flag in ("pose-noise-m", "pose-noise-deg", "plane-noise-m", "plane-noise-deg", "wrong-matches"):
+                s.add_argument(f"--{flag}", type=float, default=0.0, help="oracle noise (with --weights oracle)")
     args = p.parse_args(argv)
     if args.cmd == "quality" and not args.weights:
         p.error("quality needs --weights NAME_OR_PATH (or --weights oracle for the ground-truth reference)")

@@ -205,20 +205,30 @@ def reconstruct(
     t2 = time.perf_counter()
     timings["chain"] += t1 - t0
     timings["tracks"] += t2 - t1
-    reassoc_info = None
-    if options.reassociate:
-        merged, reassoc_info = reassociate_tracks(
+    joined = 0
+
+    def reassociate(merged):
+        nonlocal joined
+        t = time.perf_counter()
+        merged, stats = reassociate_tracks(
             merged, summaries, world_from_cam, options.reassociate_max_angle_deg, options.reassociate_max_offset_m,
             options.reassociate_min_overlap, options.max_depth_m, options.merge_max_angle_deg,
             options.merge_max_offset_m,
         )
-        timings["reassociate"] += time.perf_counter() - t2
-        t2 = time.perf_counter()
+        joined += stats["joined"]
+        timings["reassociate"] += time.perf_counter() - t
+        return merged
+
+    if options.reassociate:
+        merged = reassociate(merged)
     adjust_info = None
     if options.global_adjust:
+        t2 = time.perf_counter()
         world_from_cam, adjust_info = _adjust(world_from_cam, merged, summaries, pairs, options)
         merged = merge_track_planes([obs for obs, _, _ in merged], summaries, world_from_cam, **merge_kw)
         timings["adjust"] += time.perf_counter() - t2
+        if options.reassociate:  # adjusted poses put planes seen again closer together: a second pass
+            merged = reassociate(merged)
     t3 = time.perf_counter()
     plane_tracks = track_extents(merged, summaries, world_from_cam, options.max_depth_m, options.simplify_m,
                                  progress)
@@ -230,7 +240,7 @@ def reconstruct(
         "predictor": type(predictor).__name__,
         "num_pairs": len(pairs),
         "tracks": track_stats | {"from_matches": len(tracks), "final": len(merged)}
-        | ({"reassociated": reassoc_info["joined"]} if reassoc_info else {}),
+        | ({"reassociated": joined} if options.reassociate else {}),
         "intrinsics_source": frames.intrinsics_source,
     }
     if options.refine_poses:
