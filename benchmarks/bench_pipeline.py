@@ -5,7 +5,8 @@ quality table of a trained model on held-out synthetic sequences.
     python benchmarks/bench_pipeline.py encode-once [--frames 10] [--size 256x192] [--preset cpu]
     python benchmarks/bench_pipeline.py quality --weights NAME_OR_PATH [--sequences 10] [--frames 20] [--json F]
 
-Every scaling run is a fresh subprocess, so its peak RSS (``ru_maxrss``) and traced peak are its own.
+Every scaling run is a fresh subprocess, so its peak RSS (``ru_maxrss``) and traced peak are its own. On a shared
+machine run the other commands with ``OPENBLAS_NUM_THREADS=1`` (the scaling runs set it themselves).
 """
 
 from __future__ import annotations
@@ -118,7 +119,10 @@ def _subprocess(args, n: int, seq: Path, tracemalloc: bool, drop: bool) -> dict:
     cmd += ["--drop-frame-planes"] if drop else []
     cmd += ["--refine"] if args.refine else []
     cmd += ["--adjust"] if args.adjust else []
-    res = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT)
+    # BLAS threads as many as torch threads: OpenBLAS spinning on a loaded 2-core machine slowed scipy's lsmr
+    # (the global adjustment) tenfold in our runs
+    env = os.environ | {v: str(args.threads) for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    res = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT, env=env)
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 

@@ -68,6 +68,7 @@ class ReconstructOptions:
     adjust_sigma_rel_translation_m: float = 0.1
     adjust_sigma_rel_rotation_deg: float = 3.0
     adjust_max_nfev: int = 50
+    adjust_rounds: int = 3  # adjust -> re-merge -> re-associate, repeated while re-association joins tracks
 
     def __post_init__(self):
         ks = tuple(self.extra_pairs)
@@ -78,7 +79,7 @@ class ReconstructOptions:
                     "reassociate_max_offset_m", "reassociate_min_overlap",
                     "max_depth_m", "refine_sigma_angle_deg", "refine_sigma_offset_m", "adjust_sigma_normal",
                     "adjust_sigma_offset_m", "adjust_sigma_rel_translation_m", "adjust_sigma_rel_rotation_deg",
-                    "adjust_max_nfev")
+                    "adjust_max_nfev", "adjust_rounds")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise InputError(f"option {name} must be > 0, got {getattr(self, name)!r}")
@@ -223,12 +224,21 @@ def reconstruct(
         merged = reassociate(merged)
     adjust_info = None
     if options.global_adjust:
-        t2 = time.perf_counter()
-        world_from_cam, adjust_info = _adjust(world_from_cam, merged, summaries, pairs, options)
-        merged = merge_track_planes([obs for obs, _, _ in merged], summaries, world_from_cam, **merge_kw)
-        timings["adjust"] += time.perf_counter() - t2
-        if options.reassociate:  # adjusted poses put planes seen again closer together: a second pass
+        adjust_info = []
+        for _ in range(options.adjust_rounds):
+            t2 = time.perf_counter()
+            world_from_cam, info = _adjust(world_from_cam, merged, summaries, pairs, options)
+            adjust_info.append(info)
+            merged = merge_track_planes([obs for obs, _, _ in merged], summaries, world_from_cam, **merge_kw)
+            timings["adjust"] += time.perf_counter() - t2
+            if not options.reassociate:
+                break
+            # adjusted poses bring the pieces of a plane that drift had split closer together: join them, and
+            # adjust again only if that changed the tracks
+            before = joined
             merged = reassociate(merged)
+            if joined == before:
+                break
     t3 = time.perf_counter()
     plane_tracks = track_extents(merged, summaries, world_from_cam, options.max_depth_m, options.simplify_m,
                                  progress)
