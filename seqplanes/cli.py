@@ -124,6 +124,11 @@ def _add_train(sub) -> None:
     opt.add_argument("--clip", type=float, default=0.01, help="gradient-norm clip (0 = off)")
     opt.add_argument("--corr-weight", type=float, default=0.0,
                      help="auxiliary correspondence loss on C from ground-truth plane ids (0 = the paper's pose-only)")
+    opt.add_argument("--backbone-lr-mult", type=float, default=0.1,
+                     help="backbone learning-rate factor (paper 0.1 for an ImageNet backbone; 1 from scratch)")
+    opt.add_argument("--mono-weight", type=float, default=0.1,
+                     help="phase 2: weight of the monocular losses beside the pose loss (paper 0.1, after phase 1; "
+                     "from scratch a larger weight lets the plane heads learn)")
     opt.add_argument("--seed", type=int, default=0)
     run = p.add_argument_group("running")
     run.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default 500)")
@@ -153,7 +158,9 @@ def _cmd_train(args) -> int:
                              size=(W, H), mode=args.mode, data=args.data)
         config = loop.TrainConfig.for_phase(
             args.phase, batch=args.batch, lr=args.lr, warmup_steps=args.warmup, clip_norm=args.clip, seed=args.seed,
-            loss=LossConfig(w_corr=args.corr_weight), **{k: v for k, v in overrides.items() if v is not None},
+            backbone_lr_mult=args.backbone_lr_mult,
+            loss=LossConfig(w_corr=args.corr_weight, mono_weight_in_pairs=args.mono_weight),
+            **{k: v for k, v in overrides.items() if v is not None},
         )
     summary = loop.run(out, preset=args.preset, init=args.init, data=data, config=config, resume=bool(args.resume),
                        overrides=overrides, max_minutes=args.max_minutes, device=args.device,
