@@ -142,6 +142,10 @@ def _add_train(sub) -> None:
 
 
 def _cmd_train(args) -> int:
+    # Before torch loads OpenMP: spinning OpenMP threads steal the cores from each other on a shared machine
+    # (training steps measured 10x slower at load 4 on 2 cores than with passive waiting). OMP_WAIT_POLICY=ACTIVE
+    # in the environment restores spinning.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from seqplanes.train import loop
     from seqplanes.train.losses import LossConfig
 
