@@ -590,17 +590,23 @@ class DataSpec:
             raise InputError(f"--num must be >= 1, got {self.num}")
 
 
-def build_dataset(spec: DataSpec, phase: str) -> tuple[Dataset, Callable]:
-    """``(dataset, collate)`` of frames (phase ``mono``) or pairs (phase ``pair``) for ``spec``."""
+def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19) -> tuple[Dataset, Callable]:
+    """``(dataset, collate)`` of frames (phase ``mono``) or pairs (phase ``pair``) for ``spec``.
+
+    ``max_planes`` (largest first) should leave one query for the non-plane instance: ``num_queries - 1``, so
+    every target can be matched.
+    """
     from seqplanes.synth import dataset as ds
 
     if spec.source == "synth":
         if phase == "mono":
             # independent random views (several per room) for single-view training
-            return ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random"), ds.collate_frames
-        return ds.SynthPairDataset(spec.synth_seed, spec.num, spec.size, mode=spec.mode), ds.collate_pairs
+            return (ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random", max_planes=max_planes),
+                    ds.collate_frames)
+        return (ds.SynthPairDataset(spec.synth_seed, spec.num, spec.size, mode=spec.mode, max_planes=max_planes),
+                ds.collate_pairs)
     try:
-        folder = ds.SequenceFolderDataset(spec.data, pairs=phase == "pair", size=spec.size)
+        folder = ds.SequenceFolderDataset(spec.data, pairs=phase == "pair", size=spec.size, max_planes=max_planes)
     except FileNotFoundError as e:
         raise InputError(f"--data {spec.data}: {e}; pass a sequence folder or a folder of them") from e
     return folder, ds.collate_pairs if phase == "pair" else ds.collate_frames
@@ -674,7 +680,7 @@ def run(
         data = data or DataSpec()
         torch.manual_seed(config.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
         network = build_network(preset, init)
-    dataset, collate = build_dataset(data, config.phase)
+    dataset, collate = build_dataset(data, config.phase, max_planes=network.num_queries - 1)
     run_info = {"data": dataclasses.asdict(data), "preset": preset, "init": init, "world_size": dist_info.world}
     return train(network, dataset, config, out, collate=collate, resume=resume, max_minutes=max_minutes,
                  device=device, dist_info=dist_info, run_info=run_info,
