@@ -116,6 +116,10 @@ def _add_train(sub) -> None:
     src.add_argument("--size", default="256x192", help="training resolution WxH, multiples of 32 (default 256x192)")
     src.add_argument("--mode", default="sparse", help="synthetic pair mode (default sparse)")
     src.add_argument("--data", metavar="DIR", help="train on sequence folders under DIR instead")
+    src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"),
+                     help="train on a public split instead (docs/datasets.md); its folder is --root")
+    src.add_argument("--root", metavar="DIR", help="folder of the --dataset")
+    src.add_argument("--split", default="train", help="split of the --dataset (default train)")
     opt = p.add_argument_group("optimisation")
     opt.add_argument("--steps", type=int, help="total optimizer steps (default 1000)")
     opt.add_argument("--batch", type=int, default=8, help="frames (mono) or pairs (pair) per step and rank")
@@ -158,8 +162,11 @@ def _cmd_train(args) -> int:
     config = data = None
     if not args.resume:
         W, H = parse_size(args.size)
-        data = loop.DataSpec(source="folder" if args.data else "synth", synth_seed=args.synth_seed, num=args.num,
-                             size=(W, H), mode=args.mode, data=args.data)
+        if args.dataset and args.data:
+            raise InputError("pass either --data DIR (sequence folders) or --dataset NAME --root DIR, not both")
+        source = "dataset" if args.dataset else ("folder" if args.data else "synth")
+        data = loop.DataSpec(source=source, synth_seed=args.synth_seed, num=args.num, size=(W, H), mode=args.mode,
+                             data=args.root if args.dataset else args.data, dataset=args.dataset, split=args.split)
         config = loop.TrainConfig.for_phase(
             args.phase, batch=args.batch, lr=args.lr, warmup_steps=args.warmup, clip_norm=args.clip, seed=args.seed,
             backbone_lr_mult=args.backbone_lr_mult,

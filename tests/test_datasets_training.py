@@ -41,3 +41,20 @@ def test_training_dataset_errors(tmp_path):
         training_dataset("scannetv1", tmp_path, "train", "pair", (64, 64))
     with pytest.raises(InputError, match="phase"):
         training_dataset("scannetv2", tmp_path, "train", "both", (64, 64))
+
+
+def test_train_cli_reads_a_public_split(tmp_path, monkeypatch):
+    from seqplanes.cli import main
+
+    root = tmp_path / "scannet"
+    write_nopesac_room(root, monkeypatch, split="train")
+    rc = main(["train", "--out", str(tmp_path / "run"), "--phase", "pair", "--preset", "tiny", "--dataset",
+               "scannetv2", "--root", str(root), "--size", "64x64", "--steps", "2", "--batch", "1", "--warmup", "1",
+               "--threads", "1", "-q"])
+    assert rc == 0
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["data"]["source"] == "dataset" and run["data"]["dataset"] == "scannetv2"
+    assert (tmp_path / "run" / "weights.safetensors").is_file()
+    # a missing --root is a clear error, not a crash
+    assert main(["train", "--out", str(tmp_path / "run2"), "--dataset", "scannetv2", "--steps", "1", "-q"]) == 2
+    assert not (tmp_path / "run2").exists()

@@ -570,19 +570,23 @@ PRESETS = ("tiny", "cpu", "paper")
 class DataSpec:
     """Where training samples come from: on-the-fly synthetic scenes from a seed range, or sequence folders."""
 
-    source: str = "synth"  # "synth" or "folder"
+    source: str = "synth"  # "synth", "folder" or "dataset" (a public split read by seqplanes.datasets)
     synth_seed: int = 0  # first scene seed; samples use seeds synth_seed .. synth_seed + num - 1
     num: int = 100_000  # number of synthetic samples in the seed range
     size: tuple[int, int] = (256, 192)  # W, H of the training tensors
     mode: str = "sparse"  # synthetic pair sampling mode
-    data: str | None = None  # folder of sequence folders (source "folder")
+    data: str | None = None  # folder of sequence folders (source "folder") or the dataset root (source "dataset")
+    dataset: str | None = None  # scannetv2 | mp3d | scannetv1 (source "dataset")
+    split: str = "train"  # split of the public dataset
 
     def __post_init__(self):
         object.__setattr__(self, "size", tuple(int(v) for v in self.size))
-        if self.source not in ("synth", "folder"):
-            raise InputError(f"data source must be 'synth' or 'folder', got {self.source!r}")
+        if self.source not in ("synth", "folder", "dataset"):
+            raise InputError(f"data source must be 'synth', 'folder' or 'dataset', got {self.source!r}")
         if self.source == "folder" and not self.data:
             raise InputError("--data DIR is needed for sequence-folder training")
+        if self.source == "dataset" and not (self.dataset and self.data):
+            raise InputError("--dataset NAME needs --root DIR (the dataset's folder); see docs/datasets.md")
         W, H = self.size
         if W % 32 or H % 32:
             raise InputError(f"--size {W}x{H}: width and height must be multiples of 32 (e.g. 256x192, 128x96)")
@@ -598,6 +602,10 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19) -> tuple[Dat
     """
     from seqplanes.synth import dataset as ds
 
+    if spec.source == "dataset":
+        from seqplanes.datasets import training_dataset
+
+        return training_dataset(spec.dataset, spec.data, spec.split, phase, spec.size, max_planes=max_planes)
     if spec.source == "synth":
         if phase == "mono":
             # independent random views (several per room) for single-view training
