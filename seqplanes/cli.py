@@ -232,8 +232,8 @@ def _add_reconstruct(sub) -> None:
     p.add_argument("-o", "--output", required=True, metavar="SCENE.glb", help="output GLB; SCENE.json goes beside it")
     p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
                    "(default: the shipped default)")
-    p.add_argument("--size", default="256x192", metavar="WxH",
-                   help="network input size, multiples of 32 (default 256x192); K is scaled with the images")
+    p.add_argument("--size", metavar="WxH", help="network input size, multiples of 32 (default: the resolution "
+                   "the weights were trained at, else 256x192); K is scaled with the images")
     k = p.add_mutually_exclusive_group()
     k.add_argument("--intrinsics", metavar="FILE", help="intrinsics: a 3x3 matrix or 'fx fy cx cy' (overrides "
                    "cameras.json)")
@@ -307,7 +307,16 @@ def _predictor(args, frames):
 
     name = args.weights or weights.DEFAULT_WEIGHTS
     network = weights.load(name)
-    return NetworkPredictor(network, input_size=parse_size(args.size)), str(name)
+    return NetworkPredictor(network, input_size=network_input_size(args.size, name)), str(name)
+
+
+def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
+    """``--size`` if given, else the resolution recorded in the weights, else 256x192."""
+    if size_arg:
+        return parse_size(size_arg)
+    from seqplanes.model import weights
+
+    return weights.input_size(weights_name) or (256, 192)
 
 
 def _stage_times(timings: dict) -> dict[str, float]:
@@ -466,8 +475,8 @@ def _add_evaluate(sub) -> None:
     src.add_argument("--pairs", type=int, help="number of pairs (default 300; with --data / --dataset: at most, "
                      "default all)")
     src.add_argument("--mode", choices=("sparse", "video"), default="sparse", help="synthetic trajectory mode")
-    src.add_argument("--size", default="256x192", metavar="WxH", help="evaluation resolution and network input "
-                     "size, multiples of 32 for the network (default 256x192)")
+    src.add_argument("--size", metavar="WxH", help="evaluation resolution and network input size, multiples of 32 "
+                     "(default: the resolution the weights were trained at, else 256x192)")
     src.add_argument("--data", metavar="DIR", help="sequence folder(s) with synthetic ground truth instead "
                      "(pairs.json pairs, else adjacent frames)")
     src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"), help="a public two-view benchmark "
@@ -494,7 +503,12 @@ def _cmd_evaluate(args) -> int:
     from seqplanes.io.atomic import check_writable_dir, write_json_atomic
 
     set_threads(args.threads)
-    size = parse_size(args.size)
+    if args.oracle:
+        size = parse_size(args.size or "256x192")
+    else:
+        from seqplanes.model import weights
+
+        size = network_input_size(args.size, args.weights or weights.DEFAULT_WEIGHTS)
     if args.pairs is not None and args.pairs <= 0:
         raise InputError(f"--pairs must be positive, got {args.pairs}")
     if args.theta is None:

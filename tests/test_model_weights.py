@@ -140,3 +140,19 @@ def test_network_predictor_rejects_bad_sizes():
         NetworkPredictor(_net(), input_size=(100, 64))
     with pytest.raises(InputError, match="theta"):
         NetworkPredictor(_net(), theta=1.5)
+
+
+def test_input_size_metadata_sets_the_predictor_default(tmp_path):
+    from seqplanes.cli import network_input_size
+
+    net = Network(ModelConfig.tiny())
+    with_size = weights.save(net, tmp_path / "a.safetensors", {"input_size": "128x96"})
+    without = weights.save(net, tmp_path / "b.safetensors")
+    assert weights.input_size(with_size) == (128, 96)
+    assert weights.input_size(without) is None
+    assert network_input_size(None, with_size) == (128, 96)
+    assert network_input_size(None, without) == (256, 192)
+    assert network_input_size("320x224", with_size) == (320, 224)
+    bad = weights.save(net, tmp_path / "c.safetensors", {"input_size": "big"})
+    with pytest.raises(InputError, match="input_size"):
+        weights.input_size(bad)

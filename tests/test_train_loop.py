@@ -120,6 +120,7 @@ def test_train_writes_checkpoints_metrics_and_loadable_weights(tmp_path, capsys)
     assert summary["ranks_identical"] and summary["weights_sha256"] == [state_dict_hash(net)]
     info = json.loads((run / "run.json").read_text())
     assert info["data"]["size"] == [64, 64] and info["train"]["phase"] == "mono"
+    assert weights.input_size(run / "weights.safetensors") == (64, 64)  # the predictor's default input size
     # a second --out into the same folder is refused rather than mixing two runs
     assert main(["train", "--out", str(run), "--steps", "4", *TINY]) == 2
 

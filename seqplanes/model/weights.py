@@ -79,6 +79,18 @@ def read_metadata(name_or_path: str | os.PathLike) -> dict[str, str]:
     return meta
 
 
+def input_size(name_or_path: str | os.PathLike) -> tuple[int, int] | None:
+    """The ``(W, H)`` the weights were trained at (metadata ``input_size``, ``"WxH"``), or None if not recorded."""
+    text = read_metadata(name_or_path).get("input_size")
+    if not text:
+        return None
+    try:
+        W, H = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"{resolve(name_or_path)} has a malformed input_size {text!r} in its metadata") from None
+    return W, H
+
+
 def load(name_or_path: str | os.PathLike = DEFAULT_WEIGHTS, device: str | torch.device = "cpu") -> Network:
     """Rebuild the network from the file's stored config and load its tensors with ``strict=True``
     (float16 files are cast to float32). Returns the network in eval mode. Never unpickles anything."""

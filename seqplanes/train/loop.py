@@ -362,6 +362,15 @@ def _to(batch, device):
     return batch
 
 
+def _weights_metadata(step: int, phase: str, run_info: dict | None) -> dict:
+    """Metadata of a trained weights file: step, phase and the training resolution (the predictor's default)."""
+    meta = {"step": str(step), "phase": phase}
+    size = ((run_info or {}).get("data") or {}).get("size")
+    if size:
+        meta["input_size"] = f"{int(size[0])}x{int(size[1])}"
+    return meta
+
+
 def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None):
     return iterable
 
@@ -539,7 +548,7 @@ def train(
         if step == start_step and checkpoint is None and checkpoint_dirs(run_dir):
             checkpoint = checkpoint_dirs(run_dir)[-1]  # nothing left to do: keep the existing final state
             summary["checkpoint"] = str(checkpoint)
-        weights.save(network, run_dir / WEIGHTS_FILE, {"step": str(step), "phase": config.phase})
+        weights.save(network, run_dir / WEIGHTS_FILE, _weights_metadata(step, config.phase, run_info))
         write_json_atomic(run_dir / SUMMARY_FILE, summary)
     _barrier(dist_info)
     if not summary["ranks_identical"]:
