@@ -146,10 +146,6 @@ def _add_train(sub) -> None:
 
 
 def _cmd_train(args) -> int:
-    # Before torch loads OpenMP: spinning OpenMP threads steal the cores from each other on a shared machine
-    # (training steps measured 10x slower at load 4 on 2 cores than with passive waiting). OMP_WAIT_POLICY=ACTIVE
-    # in the environment restores spinning.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from seqplanes.train import loop
     from seqplanes.train.losses import LossConfig
 
@@ -586,6 +582,10 @@ def _public_pairs(name: str, root: str | None, split: str, max_pairs: int | None
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Before torch loads OpenMP: spinning OpenMP threads steal the cores from each other on a shared machine
+    # (training steps measured 10x slower at load 4 on 2 cores than with passive waiting). OMP_WAIT_POLICY=ACTIVE
+    # in the environment restores spinning.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
