@@ -5,33 +5,14 @@ import collections
 import os
 import pickle
 import sys
-import types
 
 import numpy as np
 import pytest
 import torch
+from _datasets_fixtures import fake_detectron2
 
 from seqplanes.datasets import safe_pickle
 from seqplanes.errors import InputError
-
-
-def _fake_detectron2(monkeypatch):
-    """A stand-in ``detectron2.structures.masks.BitMasks`` (same module path, same attributes as detectron2's:
-    ``tensor`` and ``image_size = tensor.shape[1:]``) so tests can write pickles like NOPE-SAC's."""
-    mod = types.ModuleType("detectron2.structures.masks")
-
-    class BitMasks:
-        def __init__(self, tensor):
-            self.tensor = torch.as_tensor(tensor, dtype=torch.bool)
-            self.image_size = self.tensor.shape[1:]
-
-    BitMasks.__module__ = "detectron2.structures.masks"
-    BitMasks.__qualname__ = "BitMasks"
-    mod.BitMasks = BitMasks
-    for name in ("detectron2", "detectron2.structures"):
-        monkeypatch.setitem(sys.modules, name, types.ModuleType(name))
-    monkeypatch.setitem(sys.modules, "detectron2.structures.masks", mod)
-    return BitMasks
 
 
 @pytest.mark.parametrize("protocol", [2, 4, 5])
@@ -52,7 +33,7 @@ def test_habitat_observation_dict_round_trips(protocol):
 
 @pytest.mark.parametrize("protocol", [0, 2, 4])
 def test_nopesac_annotation_pickle_with_bitmasks(monkeypatch, protocol):
-    BitMasks = _fake_detectron2(monkeypatch)
+    BitMasks = fake_detectron2(monkeypatch)
     masks = np.zeros((3, 6, 8), dtype=bool)
     masks[0, :3] = masks[1, 3:, :4] = masks[2, 3:, 4:] = True
     K = np.array([[577.0, 0, 319.5], [0, 578.0, 239.5], [0, 0, 1]])
@@ -137,7 +118,7 @@ def test_reconstructor_only_for_bitmasks():
 
 
 def test_bitmasks_state_is_checked(monkeypatch):
-    BitMasks = _fake_detectron2(monkeypatch)
+    BitMasks = fake_detectron2(monkeypatch)
     m = BitMasks(torch.zeros(1, 2, 2))
     m.command = "rm -rf"
     with pytest.raises(safe_pickle.UnsafePickleError, match="unexpected attributes"):
