@@ -14,14 +14,6 @@ from seqplanes.model.network import Network
 from seqplanes.train.loop import TrainConfig, train
 
 
-@pytest.fixture
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.mark.parametrize("phase", ["pair", "mono"])
 def test_loop_trains_on_a_public_split(tmp_path, monkeypatch, one_thread, phase):
     root = tmp_path / "scannet"

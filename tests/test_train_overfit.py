@@ -16,15 +16,6 @@ from seqplanes.train.loop import TrainConfig, train
 from seqplanes.train.losses import Criterion, LossConfig, pose_from_prediction
 
 
-@pytest.fixture
-def one_thread():
-    # small tensors on a shared 2-core machine: one thread avoids OpenMP contention (measured 5x faster)
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _best_ious(seg: np.ndarray, num_planes: int, target: dict) -> list[float]:
     """For each ground-truth plane, the best IoU of a kept plane's segment with its mask, inside the labelled
     region (pixels of planes the dataset dropped for ``max_planes`` belong to no instance: no ground truth)."""
