@@ -23,7 +23,7 @@ from PIL import Image
 from seqplanes import geometry
 from seqplanes.datasets import conventions as conv
 from seqplanes.datasets import safe_pickle
-from seqplanes.datasets.samples import TwoViewJsonDataset, annotation_mask, find_json, load_pairs_json, view_planes
+from seqplanes.datasets.samples import TwoViewJsonDataset, annotation_mask, view_planes
 from seqplanes.errors import InputError
 
 SPLITS = ("train", "val", "test")
@@ -58,14 +58,9 @@ class MP3DPairs(TwoViewJsonDataset):
             raise InputError(f"Matterport3D split {split!r} is not one of {SPLITS}")
         if mask_source not in MASK_SOURCES:
             raise InputError(f"mask_source {mask_source!r} is not one of {MASK_SOURCES}")
-        self.root = Path(root)
-        self.split = split
-        self.size = size
-        self.max_planes = int(max_planes)
-        self.min_area = int(min_area)
         self.mask_source = mask_source
-        self.json_path = find_json(self.root, f"cached_set_{split}.json", "mp3d_planercnn_json")
-        self.pairs = load_pairs_json(self.json_path)
+        super().__init__(root, split, f"cached_set_{split}.json", "mp3d_planercnn_json", size=size,
+                         max_planes=max_planes, min_area=min_area)
         obs = [self.root / name for name in ("observations", "obversions")]
         self.observations_dir = next((p for p in obs if p.is_dir()), obs[0])
 

@@ -6,6 +6,7 @@ Samples follow docs/architecture.md "Training / dataset samples" exactly (the sy
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from pathlib import Path
 
@@ -312,14 +313,21 @@ def pair_corr_and_pose(pair: dict) -> tuple[np.ndarray, np.ndarray]:
 class TwoViewJsonDataset(Dataset):
     """Base of the readers of NOPE-SAC / SparsePlanes two-view jsons: pair samples, or single views of them.
 
-    Subclasses set ``json_path``, ``pairs``, ``size``, ``max_planes``, ``min_area`` and implement
+    Subclasses check their own arguments, call ``__init__`` and implement
     ``_read_view(view_json) -> {"image", "K", "depth", "masks", "params", "valid"}``.
     """
 
-    pairs: list[dict]
-    size: tuple[int, int] | None
-    max_planes: int
-    min_area: int
+    def __init__(self, root: str | os.PathLike, split: str, json_name: str, json_subdir: str, *,
+                 size: tuple[int, int] | None, max_planes: int, min_area: int):
+        """Loads the pairs of ``root/json_subdir/json_name`` (or ``root/json_name``); ``size`` ``(w, h)`` or None
+        (the files' size), ``max_planes`` / ``min_area`` the instance selection of the samples."""
+        self.root = Path(root)
+        self.split = split
+        self.size = size
+        self.max_planes = int(max_planes)
+        self.min_area = int(min_area)
+        self.json_path = find_json(self.root, json_name, json_subdir)
+        self.pairs = load_pairs_json(self.json_path)
 
     def _read_view(self, view: dict) -> dict:  # pragma: no cover - abstract
         raise NotImplementedError

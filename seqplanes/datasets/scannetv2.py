@@ -25,8 +25,6 @@ from seqplanes.datasets import safe_pickle
 from seqplanes.datasets.samples import (
     TwoViewJsonDataset,
     annotation_mask,
-    find_json,
-    load_pairs_json,
     resize_image,
     view_planes,
 )
@@ -54,14 +52,9 @@ class ScanNetV2Pairs(TwoViewJsonDataset):
             raise InputError(f"ScanNetv2 split {split!r} is not one of {SPLITS}")
         if mask_source not in ("pickle", "polygons"):
             raise InputError(f"mask_source {mask_source!r} is not 'pickle' or 'polygons'")
-        self.root = Path(root)
-        self.split = split
-        self.size = size
-        self.max_planes = int(max_planes)
-        self.min_area = int(min_area)
         self.mask_source = mask_source
-        self.json_path = find_json(self.root, f"cached_set_{split}V2.json", "scannet_json")
-        self.pairs = load_pairs_json(self.json_path)
+        super().__init__(root, split, f"cached_set_{split}V2.json", "scannet_json", size=size,
+                         max_planes=max_planes, min_area=min_area)
 
     # -- files ---------------------------------------------------------------------------------------
 
