@@ -167,14 +167,17 @@ def _check_common(length: int, size, max_planes: int) -> tuple[int, int]:
 
 
 class _SynthBase(torch.utils.data.Dataset):
-    def __init__(self, seed: int, length: int, size: tuple[int, int], views_per_room: int, fov_range, nthreads,
-                 cache_rooms, probe_width):
-        self.width, self.height = _check_common(length, size, 1)
+    def __init__(self, seed: int, length: int, size: tuple[int, int], views_per_room: int, max_planes: int,
+                 min_area: int | None, photometric: bool, fov_range, nthreads, cache_rooms, probe_width):
+        self.width, self.height = _check_common(length, size, max_planes)
         if views_per_room < 1:
             raise ValueError(f"views_per_room must be >= 1, got {views_per_room}")
         self.seed = int(seed)
         self.length = int(length)
         self.views_per_room = int(views_per_room)
+        self.max_planes = int(max_planes)
+        self.min_area = default_min_area(self.width, self.height) if min_area is None else int(min_area)
+        self.photometric = bool(photometric)
         self.fov_range = (float(fov_range[0]), float(fov_range[1]))
         self.targets = TrajectoryTargets(probe_width=probe_width)
         self._rooms = _RoomCache(cache_rooms, nthreads)
@@ -214,14 +217,11 @@ class SynthFrameDataset(_SynthBase):
                  min_area: int | None = None, mode: str = "random", views_per_room: int = 8,
                  fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
                  cache_rooms: int = 2, probe_width: int = 64):
-        super().__init__(seed, length, size, views_per_room, fov_range, nthreads, cache_rooms, probe_width)
+        super().__init__(seed, length, size, views_per_room, max_planes, min_area, photometric, fov_range, nthreads,
+                         cache_rooms, probe_width)
         if mode not in ("random",) + MODES:
             raise ValueError(f"mode must be 'random', 'video' or 'sparse', got {mode!r}")
-        _check_common(length, size, max_planes)
         self.mode = mode
-        self.max_planes = int(max_planes)
-        self.min_area = default_min_area(self.width, self.height) if min_area is None else int(min_area)
-        self.photometric = bool(photometric)
         self._traj: OrderedDict[int, np.ndarray] = OrderedDict()
 
     def pose(self, index: int) -> tuple[np.ndarray, np.ndarray, RoomRenderer]:
@@ -261,14 +261,11 @@ class SynthPairDataset(_SynthBase):
                  max_planes: int = 30, min_area: int | None = None, pairs_per_room: int = 4,
                  fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
                  cache_rooms: int = 2, probe_width: int = 64):
-        super().__init__(seed, length, size, pairs_per_room, fov_range, nthreads, cache_rooms, probe_width)
+        super().__init__(seed, length, size, pairs_per_room, max_planes, min_area, photometric, fov_range, nthreads,
+                         cache_rooms, probe_width)
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        _check_common(length, size, max_planes)
         self.mode = mode
-        self.max_planes = int(max_planes)
-        self.min_area = default_min_area(self.width, self.height) if min_area is None else int(min_area)
-        self.photometric = bool(photometric)
 
     def render(self, index: int) -> tuple[RenderedFrame, RenderedFrame, float]:
         """The two rendered frames of pair ``index`` and their overlap (full resolution)."""
