@@ -215,3 +215,24 @@ def test_intrinsics_reader_rejects_skew(tmp_path):
     (tmp_path / "K.txt").write_text("500 3 16\n0 500 12\n0 0 1")
     with pytest.raises(InputError, match="no skew"):
         read_intrinsics_file(tmp_path / "K.txt")
+
+
+@pytest.mark.parametrize(("key", "value", "fix"), [
+    ("K", "fx fy cx cy", "matrix of numbers"), ("K", [[500, 0, 16], [0, 500, 12]], "got shape (2, 3)"),
+    ("K", [[500, 0, 16], [0, float("nan"), 12], [0, 0, 1]], "finite 3x3"),
+    ("world_from_cam", [["a"] * 4] * 4, "matrix of numbers"),
+    ("world_from_cam", np.eye(3).tolist(), "got shape (3, 3)"),
+])
+def test_cameras_json_matrices_must_be_finite_numbers_of_the_right_shape(tmp_path, key, value, fix):
+    _, frames = room(n_frames=2)
+    seq = write_sequence(tmp_path / "seq", frames)
+    cams = json.loads((seq / "cameras.json").read_text())
+    if key == "K":
+        cams["K"] = value
+    else:
+        for f in cams["frames"]:
+            f["world_from_cam"] = value
+    (seq / "cameras.json").write_text(json.dumps(cams))
+    with pytest.raises(InputError, match=r"cameras\.json") as e:
+        read_frames(seq)
+    assert key in str(e.value) and fix in str(e.value), str(e.value)

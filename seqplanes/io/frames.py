@@ -141,14 +141,21 @@ def _check_header(path: Path) -> tuple[int, int]:
 # --------------------------------------------------------------------------------------------------
 
 
+def _finite_matrix(value, n: int, where: str, name: str, form: str) -> np.ndarray:
+    """``value`` as a finite float64 ``[n, n]`` array, or ``InputError`` naming ``where`` and ``name`` and showing
+    ``form`` (how to write it)."""
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: {name} is not a {n}x{n} matrix of numbers; give {form}") from None
+    if m.shape != (n, n) or not np.all(np.isfinite(m)):
+        raise InputError(f"{where}: {name} must be a finite {n}x{n} matrix {form}, got shape {m.shape}")
+    return m
+
+
 def check_intrinsics(K, where: str) -> np.ndarray:
     """``K`` as a float64 3x3 pinhole matrix, or ``InputError`` naming ``where``."""
-    try:
-        K = np.asarray(K, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: K is not a 3x3 matrix of numbers; give [[fx,0,cx],[0,fy,cy],[0,0,1]]") from None
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise InputError(f"{where}: K must be a finite 3x3 matrix [[fx,0,cx],[0,fy,cy],[0,0,1]], got shape {K.shape}")
+    K = _finite_matrix(K, 3, where, "K", "[[fx,0,cx],[0,fy,cy],[0,0,1]]")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError(f"{where}: focal lengths must be positive, got fx={K[0, 0]:g} fy={K[1, 1]:g}")
     if not np.allclose(K[2], [0, 0, 1]) or abs(K[1, 0]) > 1e-9 or abs(K[0, 1]) > 1e-6 * K[0, 0]:
@@ -189,12 +196,7 @@ def read_intrinsics_file(path: str | Path) -> np.ndarray:
 
 
 def _check_pose(T, where: str) -> np.ndarray:
-    try:
-        T = np.asarray(T, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: world_from_cam is not a 4x4 matrix of numbers") from None
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise InputError(f"{where}: world_from_cam must be a finite 4x4 matrix, got shape {T.shape}")
+    T = _finite_matrix(T, 4, where, "world_from_cam", "[[R, t], [0, 0, 0, 1]]")
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
         raise InputError(f"{where}: world_from_cam is not a rigid transform [R t; 0 0 0 1] with R a rotation")
