@@ -25,7 +25,8 @@ def main() -> None:
     ap.add_argument("--mode", default="sparse")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--every", type=int, default=1, help="evaluate every k-th checkpoint")
-    ap.add_argument("--extra", type=Path, nargs="*", default=[], help="more weights files to evaluate")
+    ap.add_argument("--extra", type=Path, nargs="*", default=[], help="more weights files to evaluate (e.g. copies "
+                    "of checkpoints that the run's keep-last-2 policy has since removed)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
 
@@ -41,7 +42,8 @@ def main() -> None:
     size = tuple(run["data"]["size"])
     out = args.out or args.run / "curve"
     out.mkdir(parents=True, exist_ok=True)
-    pairs = benchmark.SynthPairs(args.synth_seed, args.pairs, size, args.mode)
+    synth = benchmark.SynthPairs(args.synth_seed, args.pairs, size, args.mode)
+    pairs = [synth[i] for i in range(len(synth))]  # generated once, shared by every checkpoint
     files = [c / "weights.safetensors" for c in checkpoint_dirs(args.run)[:: args.every]] + list(args.extra)
     rows = []
     for path in files:
