@@ -451,21 +451,24 @@ def _cmd_export_colmap(args) -> int:
     return 0
 
 
-# --- evaluate (the paper's metrics on held-out pairs, COLMAP two-view peer) ----------------------------------
+# --- evaluate (the paper's metrics on held-out pairs, COLMAP two-view peer; single frames of ScanNetv1) --------
 
 
 def _add_evaluate(sub) -> None:
     p = sub.add_parser(
-        "evaluate", help="the paper's metrics on held-out pairs: pose, plane AP, correspondence, segmentation, recall",
+        "evaluate", help="the paper's metrics on held-out pairs (pose, plane AP, correspondence, segmentation, "
+        "recall) or single frames",
         description="Evaluate the pair model on a held-out synthetic split generated from --synth-seed (use a seed "
-        "never used in training) or on sequence folders (--data). Prints the paper's tables, writes them as JSON "
-        "(--json; shares and recalls as fractions, AP in percent) and the recall curves as PNG (--plots).",
+        "never used in training), on sequence folders (--data) or on a public split (--dataset). Prints the paper's "
+        "tables, writes them as JSON (--json; shares and recalls as fractions, AP in percent) and the recall curves "
+        "as PNG (--plots). --dataset scannetv1 is single-view: PlaneRecTR's protocol (segmentation VI / RI / SC, "
+        "per-pixel / per-plane depth and normal recall, plane parameter errors) over its frames.",
     )
     p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
                    "(default: the shipped default)")
     p.add_argument("--oracle", action="store_true", help="score the ground truth itself (a check of the benchmark: "
                    "every metric must come out perfect)")
-    src = p.add_argument_group("pairs (synthetic by default)")
+    src = p.add_argument_group("data (synthetic pairs by default)")
     src.add_argument("--synth-seed", type=int, default=1000, help="seed of the held-out synthetic split "
                      "(default 1000)")
     src.add_argument("--pairs", type=int, help="number of pairs (default 300; with --data / --dataset: at most, "
@@ -475,9 +478,11 @@ def _add_evaluate(sub) -> None:
                      "(default: the resolution the weights were trained at, else 256x192)")
     src.add_argument("--data", metavar="DIR", help="sequence folder(s) with synthetic ground truth instead "
                      "(pairs.json pairs, else adjacent frames)")
-    src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"), help="a public two-view benchmark "
-                     "split under --root instead (docs/datasets.md); ground truth at its own resolution, view 1 as "
-                     "the reference frame; --size is then the network input size only")
+    src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"), help="a public benchmark split "
+                     "under --root instead (docs/datasets.md): scannetv2 / mp3d pairs with view 1 as the reference "
+                     "frame, scannetv1 single frames; ground truth at its own resolution, --size is then the "
+                     "network input size only")
+    src.add_argument("--frames", type=int, help="with --dataset scannetv1: at most this many frames (default all)")
     src.add_argument("--root", metavar="DIR", help="folder of the --dataset files")
     src.add_argument("--split", default="test", help="split of --dataset (default test)")
     p.add_argument("--theta", type=float, help="correspondence threshold of the pair inference (default the "
@@ -495,8 +500,8 @@ def _add_evaluate(sub) -> None:
 
 
 def _cmd_evaluate(args) -> int:
-    from seqplanes.eval import benchmark, plots, tables
-    from seqplanes.io.atomic import check_writable_dir, write_json_atomic
+    from seqplanes.eval import benchmark, tables
+    from seqplanes.io.atomic import check_writable_dir
 
     set_threads(args.threads)
     if args.oracle:
@@ -515,20 +520,20 @@ def _cmd_evaluate(args) -> int:
         if path:
             check_writable_dir(path, what)
     if args.dataset:
+        from seqplanes.datasets import sample_kind
+
+        if sample_kind(args.dataset) == "frame":
+            return _evaluate_frames(args, size)
+    if args.frames is not None:
+        raise InputError("--frames counts the frames of a single-view split (--dataset scannetv1); count pairs "
+                         "with --pairs")
+    if args.dataset:
         pairs = _public_pairs(args.dataset, args.root, args.split, args.pairs)
     elif args.data:
         pairs = benchmark.FolderPairs(args.data, size=size, max_pairs=args.pairs)
     else:
         pairs = benchmark.SynthPairs(args.synth_seed, args.pairs or 300, size, args.mode)
-    if args.oracle:
-        predictor, predictor_name = benchmark.GroundTruthPredictor(pairs), "oracle (ground truth)"
-    else:
-        from seqplanes.model import weights
-        from seqplanes.model.predictor import NetworkPredictor
-
-        predictor_name = args.weights or weights.DEFAULT_WEIGHTS
-        predictor = NetworkPredictor(weights.load(predictor_name), input_size=size, theta=args.theta,
-                                     device=args.device)
+    predictor, predictor_name = _evaluation_predictor(args, size, pairs=pairs)
     estimator = None
     if args.colmap:
         from seqplanes.io import colmap
@@ -546,12 +551,57 @@ def _cmd_evaluate(args) -> int:
     timing = summary["timing"]
     print(f"\n{summary['pairs']} pairs; {predictor_name}: {timing['predictor_s_per_pair']:.3f} s per pair"
           + (f", COLMAP two-view: {timing['colmap_s_per_pair']:.3f} s per pair" if args.colmap else ""))
+    _write_evaluation(args, summary)
+    return 0
+
+
+def _evaluation_predictor(args, size: tuple[int, int], *, pairs=None, frames=None):
+    """``(predictor, its name)``: the ground truth of ``pairs`` / ``frames`` with --oracle, else the network."""
+    from seqplanes.eval import benchmark
+
+    if args.oracle:
+        return benchmark.GroundTruthPredictor(pairs, frames=frames), "oracle (ground truth)"
+    from seqplanes.model import weights
+    from seqplanes.model.predictor import NetworkPredictor
+
+    name = args.weights or weights.DEFAULT_WEIGHTS
+    return NetworkPredictor(weights.load(name), input_size=size, theta=args.theta, device=args.device), name
+
+
+def _write_evaluation(args, summary: dict) -> None:
+    """The --json summary and the --plots recall curves of an evaluation."""
+    from seqplanes.eval import plots
+    from seqplanes.io.atomic import write_json_atomic
+
     if args.json:
         write_json_atomic(args.json, summary)
         print(f"wrote {args.json}")
     if args.plots:
         written = plots.plot_recall_curves(summary["recall"], args.plots, args.name)
         print("wrote " + ", ".join(str(p) for p in written))
+
+
+def _evaluate_frames(args, size: tuple[int, int]) -> int:
+    """``evaluate`` on a single-view split (ScanNetv1): PlaneRecTR's protocol over its frames, at their resolution."""
+    from seqplanes.datasets import build_dataset
+    from seqplanes.eval import benchmark, tables
+
+    if not args.root:
+        raise InputError(f"--dataset {args.dataset} needs --root DIR, the folder of its files (docs/datasets.md)")
+    if args.pairs is not None:
+        raise InputError(f"--dataset {args.dataset} is single-view: limit the frames with --frames N, not --pairs")
+    if args.colmap:
+        raise InputError(f"--colmap is a two-view peer; --dataset {args.dataset} is single-view")
+    frames = benchmark.DatasetFrames(build_dataset(args.dataset, args.root, args.split), args.frames)
+    predictor, predictor_name = _evaluation_predictor(args, size, frames=frames)
+    acc = benchmark.evaluate_frames(predictor, frames, progress=progress_factory(args.quiet))
+    config = {"predictor": str(predictor_name), "size": list(size), "dataset": args.dataset, "root": str(args.root),
+              "split": args.split, "protocol": "single-view"}
+    summary = acc.summary(config=config)
+    print(tables.format_tables(summary, args.name))
+    print(f"\n{summary['frames']} frames; {predictor_name}: {summary['timing']['predictor_s_per_frame']:.3f} s "
+          "per frame")
+    _write_evaluation(args, summary)
     return 0
 
 
@@ -565,8 +615,7 @@ def _public_pairs(name: str, root: str | None, split: str, max_pairs: int | None
     if not root:
         raise InputError(f"--dataset {name} needs --root DIR, the folder of its files (docs/datasets.md)")
     if sample_kind(name) != "pair":
-        raise InputError(f"--dataset {name} is a single-view split; seqplanes evaluate scores pairs "
-                         "(use scannetv2 or mp3d)")
+        raise ValueError(f"--dataset {name} is single-view; _cmd_evaluate sends it to _evaluate_frames")
     dataset = build_dataset(name, root, split)
 
     class PublicPairs(Sequence):

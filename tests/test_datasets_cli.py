@@ -1,4 +1,5 @@
-"""`seqplanes evaluate --dataset ... --root DIR` on a tiny NOPE-SAC-layout split: the oracle scores perfectly."""
+"""`seqplanes evaluate --dataset ... --root DIR` on a tiny NOPE-SAC-layout split: the oracle scores perfectly
+(the single-view ScanNetv1 path is tests/test_eval_single_view.py)."""
 
 import json
 
@@ -23,7 +24,7 @@ def test_evaluate_public_split_oracle_is_perfect(tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--dataset", "scannetv1", "--root", "."], "single-view split"),
+    (["--dataset", "scannetv1", "--root", "."], "scannetv1_plane_len<N>_val.json"),
     (["--dataset", "mp3d"], "needs --root"),
     (["--dataset", "scannetv2", "--root", "MISSING"], "not a folder"),
 ])

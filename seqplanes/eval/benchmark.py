@@ -1,8 +1,10 @@
-"""Runs a Predictor (and optionally the COLMAP two-view peer) over evaluation pairs and accumulates every metric of
-``eval.metrics`` into the JSON summary ``seqplanes evaluate`` writes and prints.
+"""Runs a Predictor (and optionally the COLMAP two-view peer) over evaluation pairs, or over single frames, and
+accumulates the metrics of ``eval.metrics`` into the JSON summary ``seqplanes evaluate`` writes and prints.
 
-Pairs come from the synthetic pair dataset (a held-out seed) or from sequence folders on disk (``pairs.json`` or
-adjacent frames). Frame ``2 i`` / ``2 i + 1`` are the two views of pair ``i`` as far as the predictor is concerned.
+Pairs come from the synthetic pair dataset (a held-out seed), from sequence folders on disk (``pairs.json`` or
+adjacent frames) or from a public two-view split; frame ``2 i`` / ``2 i + 1`` are the two views of pair ``i`` as far
+as the predictor is concerned. Single frames (ScanNetv1, PlaneRecTR's single-view protocol) are frame ``i``; both
+paths share :class:`FrameMetrics`, the per-frame part (segmentation, recall curves, plane parameter errors).
 """
 
 from __future__ import annotations
@@ -90,6 +92,44 @@ def pair_from_sample(sample: dict, name: str) -> EvalPair:
     overlap = float(_to_numpy(sample.get("overlap", float("nan"))))
     T = _to_numpy(sample["cam_a_from_cam_b"]).astype(np.float64)
     return EvalPair(name, img_a, img_b, K_a, K_b, gt_a, gt_b, T, corr, overlap)
+
+
+@dataclass(frozen=True)
+class EvalFrame:
+    """One view with its ground truth, for the single-view protocol (numpy, float64 geometry)."""
+
+    name: str
+    image: np.ndarray  # [H, W, 3] uint8
+    K: np.ndarray  # [3, 3]
+    gt: em.FrameGT
+
+
+def frame_from_sample(frame: dict, name: str) -> EvalFrame:
+    """An :class:`EvalFrame` from a frame sample of a dataset (docs/architecture.md)."""
+    gt, image, K, _ = frame_gt_from_sample(frame)
+    return EvalFrame(name, image, K, gt)
+
+
+class DatasetFrames(Sequence):
+    """The first ``max_frames`` (default all) frame samples of ``dataset`` as :class:`EvalFrame`, converted on access;
+    named by ``dataset.frame_id(i)`` where the reader has it (e.g. ``datasets.scannetv1.ScanNetV1Frames``)."""
+
+    def __init__(self, dataset, max_frames: int | None = None):
+        if max_frames is not None and max_frames <= 0:
+            raise InputError(f"--frames must be positive, got {max_frames}")
+        self.dataset = dataset
+        self._n = len(dataset) if max_frames is None else min(len(dataset), int(max_frames))
+        if self._n == 0:
+            raise InputError("the split holds no frames")
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> EvalFrame:
+        if not 0 <= i < self._n:
+            raise IndexError(i)
+        name = self.dataset.frame_id(i) if hasattr(self.dataset, "frame_id") else f"frame-{i:05d}"
+        return frame_from_sample(self.dataset[i], name)
 
 
 class SynthPairs(Sequence):
@@ -195,33 +235,90 @@ def planes_from_gt(gt: em.FrameGT) -> FramePlanes:
 
 
 class GroundTruthPredictor:
-    """``Predictor`` answering from the pairs' ground truth: frame ``2 i`` / ``2 i + 1`` is view a / b of pair
-    ``i``; exact planes, the true pose and the true correspondences. Keeps the last pair it loaded."""
+    """``Predictor`` answering from the ground truth: exact planes, and for pairs the true pose and the true
+    correspondences. Built on ``pairs``, frame ``2 i`` / ``2 i + 1`` is view a / b of pair ``i``; built on
+    ``frames`` (single-view evaluation), frame ``i`` is ``frames[i]`` and there is no pair head. Keeps the last
+    item it loaded."""
 
-    def __init__(self, pairs: Sequence[EvalPair]):
-        self.pairs = pairs
-        self._cached: tuple[int, EvalPair] | None = None
+    def __init__(self, pairs: Sequence[EvalPair] | None = None, *, frames: Sequence[EvalFrame] | None = None):
+        if (pairs is None) == (frames is None):
+            raise ValueError("GroundTruthPredictor needs either pairs or frames")
+        self.items = pairs if pairs is not None else frames
+        self.views_per_item = 2 if pairs is not None else 1
+        self._cached: tuple[int, EvalPair | EvalFrame] | None = None
 
-    def _pair(self, i: int) -> EvalPair:
+    def _item(self, i: int) -> EvalPair | EvalFrame:
         if self._cached is None or self._cached[0] != i:
-            self._cached = (i, self.pairs[i])
+            self._cached = (i, self.items[i])
         return self._cached[1]
 
     def encode(self, index: int, image: np.ndarray, K: np.ndarray) -> tuple[FramePlanes, object]:
-        p = self._pair(index // 2)
-        return planes_from_gt(p.gt_a if index % 2 == 0 else p.gt_b), index
+        item = self._item(index // self.views_per_item)
+        if self.views_per_item == 1:
+            return planes_from_gt(item.gt), index
+        return planes_from_gt(item.gt_a if index % 2 == 0 else item.gt_b), index
 
     def pair(self, a: int, enc_a: object, b: int, enc_b: object, planes_a: FramePlanes,
              planes_b: FramePlanes) -> PairPrediction:
+        if self.views_per_item != 2:
+            raise ValueError("GroundTruthPredictor built on single frames has no pairs")
         if (a // 2, a % 2, b) != (b // 2, 0, a + 1):
             raise ValueError(f"GroundTruthPredictor pairs frames 2i and 2i+1, got ({a}, {b})")
-        p = self._pair(a // 2)
+        p = self._item(a // 2)
         return PairPrediction(a, b, p.cam_a_from_cam_b.copy(), p.corr.copy(), np.ones(len(p.corr)))
 
 
 # --------------------------------------------------------------------------------------------------
 # Accumulating the metrics
 # --------------------------------------------------------------------------------------------------
+
+
+def _rounded(v: float | None, digits: int) -> float | None:
+    return None if v is None else round(float(v), digits)
+
+
+class FrameMetrics:
+    """The single-view metrics over frames: VI / RI / SC inside the GT planar region, the depth / normal recall
+    curves and the Hungarian-matched plane parameter errors (the per-frame part pair and frame evaluation share)."""
+
+    def __init__(self):
+        self.seg: list[tuple[float, float, float]] = []
+        self.recall = em.RecallCounts.empty()
+        self.param_err: list[tuple[float, float]] = []
+
+    def add(self, planes: FramePlanes, gt: em.FrameGT) -> dict:
+        """Score one frame (``planes`` at the GT resolution); its ``vi`` / ``ri`` / ``sc`` and
+        ``normal_error_deg`` / ``offset_error_mm``, ``None`` where undefined (no GT or no predicted plane)."""
+        s = em.segmentation_scores(planes.segmentation, gt.segmentation)
+        if s is not None:
+            self.seg.append(s)
+        self.recall.add_frame(planes, gt)
+        e = em.best_match_plane_errors(planes.params, gt.params)
+        if e is not None:
+            self.param_err.append(e)
+        vi, ri, sc = (None, None, None) if s is None else s
+        n_err, d_err = (None, None) if e is None else e
+        return {"vi": vi, "ri": ri, "sc": sc, "normal_error_deg": n_err, "offset_error_mm": d_err}
+
+    def summary(self) -> dict:
+        """The ``segmentation``, ``recall`` and ``plane_params`` blocks of the evaluation JSON (frame means; ``None``
+        with nothing to average over)."""
+        seg = np.array(self.seg).reshape(-1, 3)
+        par = np.array(self.param_err).reshape(-1, 2)
+        return {
+            "segmentation": {
+                "vi": float(seg[:, 0].mean()) if len(seg) else None,
+                "ri": float(seg[:, 1].mean()) if len(seg) else None,
+                "sc": float(seg[:, 2].mean()) if len(seg) else None,
+                "frames": int(len(seg)),
+            },
+            "recall": self.recall.curves(),
+            "plane_params": {
+                "normal_error_deg": float(par[:, 0].mean()) if len(par) else None,
+                "offset_error_mm": float(par[:, 1].mean()) if len(par) else None,
+                "frames": int(len(par)),
+            },
+        }
 
 
 class Accumulator:
@@ -233,9 +330,7 @@ class Accumulator:
         self.r_err: list[float] = []
         self.detections: list[em.PairDetections] = []
         self.corr = np.zeros(3, dtype=np.int64)  # correct, predicted, ground truth
-        self.seg: list[tuple[float, float, float]] = []
-        self.recall = em.RecallCounts.empty()
-        self.param_err: list[tuple[float, float]] = []
+        self.frames = FrameMetrics()  # both views of every pair
         self.colmap_r_err: list[float] = []
         self.colmap_t_dir_err: list[float] = []
         self.per_pair: list[dict] = []
@@ -258,14 +353,8 @@ class Accumulator:
         gm = em.merge_two_views(gt_a.normals, gt_a.offsets, gt_b.normals, gt_b.offsets, pair.cam_a_from_cam_b,
                                 pair.corr)
         self.detections.append(em.ap_detections(pm, gm, em.merged_mask_iou(pm, gm, iou_a, iou_b)))
-        for planes, gt in ((planes_a, gt_a), (planes_b, gt_b)):
-            s = em.segmentation_scores(planes.segmentation, gt.segmentation)
-            if s is not None:
-                self.seg.append(s)
-            self.recall.add_frame(planes, gt)
-            e = em.best_match_plane_errors(planes.params, gt.params)
-            if e is not None:
-                self.param_err.append(e)
+        self.frames.add(planes_a, gt_a)
+        self.frames.add(planes_b, gt_b)
         record = {
             "name": pair.name, "overlap": None if np.isnan(pair.overlap) else round(pair.overlap, 4),
             "t_err_m": round(float(t_err[0]), 5), "r_err_deg": round(float(r_err[0]), 4),
@@ -292,8 +381,6 @@ class Accumulator:
         n = len(self.t_err)
         if n == 0:
             raise ValueError("no pairs were evaluated")
-        seg = np.array(self.seg).reshape(-1, 3)
-        par = np.array(self.param_err).reshape(-1, 2)
         out = {
             "pairs": n,
             "pose": {
@@ -305,18 +392,7 @@ class Accumulator:
                 **em.correspondence_scores(*(int(v) for v in self.corr)),
                 "predicted": int(self.corr[1]), "ground_truth": int(self.corr[2]),
             },
-            "segmentation": {
-                "vi": float(seg[:, 0].mean()) if len(seg) else None,
-                "ri": float(seg[:, 1].mean()) if len(seg) else None,
-                "sc": float(seg[:, 2].mean()) if len(seg) else None,
-                "frames": int(len(seg)),
-            },
-            "recall": self.recall.curves(),
-            "plane_params": {
-                "normal_error_deg": float(par[:, 0].mean()) if len(par) else None,
-                "offset_error_mm": float(par[:, 1].mean()) if len(par) else None,
-                "frames": int(len(par)),
-            },
+            **self.frames.summary(),
             "colmap": None,
             "timing": {"predictor_s_per_pair": self.predictor_seconds / n},
         }
@@ -366,4 +442,59 @@ def evaluate_pairs(
             two_view = colmap.estimate(pair.image_a, pair.image_b, pair.K_a, pair.K_b)
             acc.colmap_seconds += time.perf_counter() - t0
         acc.add(pair, planes_a, planes_b, pred, two_view)
+    return acc
+
+
+class FrameAccumulator:
+    """Collects per-frame results of the single-view protocol (PlaneRecTR on ScanNetv1); :meth:`summary` has the
+    pair summary's ``segmentation`` / ``recall`` / ``plane_params`` blocks, ``frames`` instead of ``pairs``, and
+    ``pose`` / ``ap`` / ``correspondence`` / ``colmap`` ``None`` (no second view)."""
+
+    def __init__(self):
+        self.metrics = FrameMetrics()
+        self.per_frame: list[dict] = []
+        self.predictor_seconds = 0.0
+
+    def add(self, frame: EvalFrame, planes: FramePlanes) -> dict:
+        """Score one frame (``planes`` at the GT resolution)."""
+        scores = self.metrics.add(planes, frame.gt)
+        record = {"name": frame.name, "planes": planes.num_planes, "gt_planes": frame.gt.num_planes}
+        record |= {k: _rounded(v, 4) for k, v in scores.items()}
+        self.per_frame.append(record)
+        return record
+
+    def summary(self, config: dict | None = None, per_frame: bool = True) -> dict:
+        """The single-view evaluation JSON (recalls as fractions in [0, 1], VI in bits, errors in deg / mm)."""
+        n = len(self.per_frame)
+        if n == 0:
+            raise ValueError("no frames were evaluated")
+        out = {
+            "frames": n, "pose": None, "ap": None, "correspondence": None,
+            **self.metrics.summary(),
+            "colmap": None,
+            "timing": {"predictor_s_per_frame": self.predictor_seconds / n},
+        }
+        if config is not None:
+            out["config"] = config
+        if per_frame:
+            out["per_frame"] = self.per_frame
+        return out
+
+
+def evaluate_frames(
+    predictor,
+    frames: Sequence[EvalFrame],
+    progress: Progress = _identity_progress,
+) -> FrameAccumulator:
+    """Run ``predictor.encode`` over single ``frames`` (frame ``i`` = index ``i``); return the accumulator.
+
+    Predictions at another resolution than the ground truth are resampled to it as in :func:`evaluate_pairs`.
+    """
+    acc = FrameAccumulator()
+    for i in progress(range(len(frames)), desc="evaluate", total=len(frames)):
+        frame = frames[i]
+        t0 = time.perf_counter()
+        planes, _ = predictor.encode(i, frame.image, frame.K)
+        acc.predictor_seconds += time.perf_counter() - t0
+        acc.add(frame, em.resample_planes(planes, frame.gt.K, *frame.gt.segmentation.shape))
     return acc

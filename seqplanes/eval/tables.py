@@ -1,5 +1,5 @@
-"""Plain-text tables of an evaluation summary in the paper's layout: relative pose (with the COLMAP row beside ours),
-3D plane AP, correspondence, segmentation and the per-pixel / per-plane recall table."""
+"""Plain-text tables of an evaluation summary in the paper's layout: relative pose (COLMAP row beside ours), 3D plane
+AP, correspondence, segmentation and per-pixel / per-plane recall (the last two alone for single-view summaries)."""
 
 from __future__ import annotations
 
@@ -125,7 +125,8 @@ def recall_table(summary: dict, name: str = "seqplanes") -> str:
 
 
 def format_tables(summary: dict, name: str = "seqplanes") -> str:
-    """Every table of a summary, separated by blank lines."""
-    return "\n\n".join(
-        f(summary, name) for f in (pose_table, ap_table, correspondence_table, segmentation_table, recall_table)
-    )
+    """Every table of a summary, separated by blank lines; a single-view summary (``pose`` / ``ap`` /
+    ``correspondence`` ``None``) gives PlaneRecTR's ScanNetv1 tables only: segmentation, then recall and errors."""
+    tables = (("pose", pose_table), ("ap", ap_table), ("correspondence", correspondence_table),
+              ("segmentation", segmentation_table), ("recall", recall_table))
+    return "\n\n".join(f(summary, name) for key, f in tables if summary.get(key) is not None)
