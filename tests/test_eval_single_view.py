@@ -140,3 +140,25 @@ def test_cli_single_view_errors(v1root, argv, message, capsys):
 def test_cli_frames_needs_a_single_view_split(capsys):
     assert main(["evaluate", "--oracle", "--frames", "3", "-q"]) == 2
     assert "--dataset scannetv1" in capsys.readouterr().err
+
+
+def test_cli_network_on_frames_resamples_to_the_ground_truth(v1root, tmp_path, one_thread):
+    """A tiny random network at another input size (64 x 64 against 64 x 48 ground truth): every number is in range."""
+    import torch
+
+    from seqplanes.model import weights
+    from seqplanes.model.config import ModelConfig
+    from seqplanes.model.network import Network
+
+    torch.manual_seed(0)
+    weights.save(Network(ModelConfig.tiny()), tmp_path / "tiny.safetensors")
+    out = tmp_path / "e.json"
+    assert main(["evaluate", "--dataset", "scannetv1", "--root", str(v1root), "--weights",
+                 str(tmp_path / "tiny.safetensors"), "--size", "64x64", "--json", str(out), "-q"]) == 0
+    s = json.loads(out.read_text())
+    assert s["frames"] == 3 and s["config"]["size"] == [64, 64] and s["timing"]["predictor_s_per_frame"] > 0
+    assert s["segmentation"]["frames"] == 3 and s["segmentation"]["vi"] >= 0.0
+    assert 0.0 <= s["segmentation"]["ri"] <= 1.0 and 0.0 <= s["segmentation"]["sc"] <= 1.0
+    for key in ("per_pixel_depth", "per_plane_depth", "per_pixel_normal", "per_plane_normal"):
+        curve = np.array(s["recall"][key])
+        assert curve.shape == (12,) and (curve >= 0).all() and (curve <= 1).all() and (np.diff(curve) >= 0).all()
