@@ -25,8 +25,8 @@ def main() -> None:
     ap.add_argument("--mode", default="sparse")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--every", type=int, default=1, help="evaluate every k-th checkpoint")
-    ap.add_argument("--extra", type=Path, nargs="*", default=[], help="more weights files to evaluate (e.g. copies "
-                    "of checkpoints that the run's keep-last-2 policy has since removed)")
+    ap.add_argument("--extra", type=Path, nargs="*", default=[], help="weights files to evaluate instead of the run's "
+                    "remaining checkpoints (e.g. copies of checkpoints its keep-last-2 policy has since removed)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
 
@@ -44,7 +44,9 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     synth = benchmark.SynthPairs(args.synth_seed, args.pairs, size, args.mode)
     pairs = [synth[i] for i in range(len(synth))]  # generated once, shared by every checkpoint
-    files = [c / "weights.safetensors" for c in checkpoint_dirs(args.run)[:: args.every]] + list(args.extra)
+    # the run keeps only its last checkpoints: copies made while it trained can be passed with --extra instead
+    files = list(args.extra) or [c / "weights.safetensors" for c in checkpoint_dirs(args.run)]
+    files = files[:: args.every]
     rows = []
     for path in files:
         network = weights.load(path)
