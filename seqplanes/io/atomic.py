@@ -19,7 +19,9 @@ def check_writable_dir(path: str | os.PathLike, what: str = "output") -> Path:
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise InputError(f"cannot create the folder {parent} for the {what} ({e.strerror}); choose a writable path") from e
+        raise InputError(
+            f"cannot create the folder {parent} for the {what} ({e.strerror}); choose a writable path"
+        ) from e
     if not os.access(parent, os.W_OK):
         raise InputError(f"the folder {parent} for the {what} is not writable; choose a writable path")
     return path
