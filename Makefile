@@ -25,10 +25,11 @@ demo: setup
 	$(SEQ) reconstruct examples/room -o $(OUT)/scene.glb --rrd $(OUT)/scene.rrd --preview $(OUT)/scene.png
 
 test: setup
+	$(VENV)/bin/ruff check seqplanes tests benchmarks examples
 	$(PY) -m pytest -q
 
 lint: setup
-	$(VENV)/bin/ruff check seqplanes tests examples
+	$(VENV)/bin/ruff check seqplanes tests benchmarks examples
 
 clean:
 	rm -rf $(VENV) $(OUT)
