@@ -185,3 +185,35 @@ def test_bad_dataset_arguments(tmp_path):
         SynthPairDataset(seed=0, length=2, mode="random")
     with pytest.raises(FileNotFoundError):
         SequenceFolderDataset(tmp_path)
+
+
+@pytest.mark.parametrize("kind", ["pair", "frame"])
+def test_a_room_without_usable_views_is_replaced_deterministically(monkeypatch, kind):
+    """A training run once died on a room whose view search failed: such a room is now replaced by another,
+    the same one every time, and samples of rooms that work are unchanged."""
+    import seqplanes.synth.dataset as sd
+    from seqplanes.synth.trajectories import NoUsableView
+
+    def make():
+        if kind == "pair":
+            return sd.SynthPairDataset(seed=3, length=8, size=(64, 48))  # 4 pairs per room
+        return sd.SynthFrameDataset(seed=3, length=16, size=(64, 48))  # 8 views per room
+
+    other = 4 if kind == "pair" else 8  # first sample of the second room
+    image = (lambda s: s["a"]["image"]) if kind == "pair" else (lambda s: s["image"])
+    before, other_before = image(make()[0]), image(make()[other])
+    bad_room = make()._room_for(0)[0].seed
+    name = "make_trajectory" if kind == "pair" else "random_view"
+    real = getattr(sd, name)
+
+    def failing(*args, **kw):
+        room = args[1] if kind == "pair" else args[0]
+        if room.seed == bad_room:
+            raise NoUsableView(f"room {room.seed}: no usable view found")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(sd, name, failing)
+    first, second = image(make()[0]), image(make()[0])
+    assert torch.equal(first, second)  # deterministic replacement
+    assert not torch.equal(first, before)  # another room stands in
+    assert torch.equal(image(make()[other]), other_before)  # working rooms keep their samples

@@ -25,7 +25,7 @@ from seqplanes.geometry import (
 )
 from seqplanes.synth.render import RenderedFrame, RoomRenderer
 from seqplanes.synth.scenes import Room, make_room
-from seqplanes.synth.trajectories import MODES, TrajectoryTargets, make_trajectory, random_view
+from seqplanes.synth.trajectories import MODES, NoUsableView, TrajectoryTargets, make_trajectory, random_view
 from seqplanes.synth.writer import texel_for
 
 # --------------------------------------------------------------------------------------------------
@@ -166,6 +166,18 @@ def _check_common(length: int, size, max_planes: int) -> tuple[int, int]:
     return int(size[0]), int(size[1])
 
 
+def _with_room_retries(make, attempts: int = 8):
+    """``make(attempt)`` for attempt 0, 1, ...: a room whose view search fails is replaced by another
+    (deterministic in the attempt), so one odd room never stops a training run."""
+    for attempt in range(attempts):
+        try:
+            return make(attempt)
+        except NoUsableView:
+            if attempt == attempts - 1:
+                raise
+    raise AssertionError("unreachable")
+
+
 class _SynthBase(torch.utils.data.Dataset):
     def __init__(self, seed: int, length: int, size: tuple[int, int], views_per_room: int, max_planes: int,
                  min_area: int | None, photometric: bool, fov_range, nthreads, cache_rooms, probe_width):
@@ -190,10 +202,11 @@ class _SynthBase(torch.utils.data.Dataset):
             raise IndexError(f"index {index} out of range for a dataset of length {self.length}")
         return index % self.length
 
-    def _room_for(self, index: int):
-        """(room, renderer, K, room index) of sample ``index``: rooms are shared by ``views_per_room`` samples."""
+    def _room_for(self, index: int, attempt: int = 0):
+        """(room, renderer, K, room index) of sample ``index``: rooms are shared by ``views_per_room`` samples.
+        ``attempt`` > 0 draws a replacement room (deterministically) when the view search fails in the first."""
         r = index // self.views_per_room
-        ss = np.random.SeedSequence([self.seed, r, 0xD5])
+        ss = np.random.SeedSequence([self.seed, r, 0xD5] + ([attempt] if attempt else []))
         room_seed = int(ss.generate_state(1, np.uint32)[0])
         fov = float(np.random.default_rng(ss.spawn(1)[0]).uniform(*self.fov_range))
         K = intrinsics_from_fov(fov, self.width, self.height)
@@ -226,17 +239,22 @@ class SynthFrameDataset(_SynthBase):
 
     def pose(self, index: int) -> tuple[np.ndarray, np.ndarray, RoomRenderer]:
         """``(world_from_cam, K, renderer)`` of sample ``index``."""
-        room, renderer, K, r = self._room_for(index)
+        return _with_room_retries(lambda attempt: self._pose(index, attempt))
+
+    def _pose(self, index: int, attempt: int) -> tuple[np.ndarray, np.ndarray, RoomRenderer]:
+        room, renderer, K, r = self._room_for(index, attempt)
         view = index % self.views_per_room
+        extra = [attempt] if attempt else []  # attempt 0 keeps the original streams
         if self.mode == "random":
-            T, _ = random_view(room, renderer, K, self.width, self.height, self._rng(index, 1), self.targets)
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, index, 1] + extra))
+            T, _ = random_view(room, renderer, K, self.width, self.height, rng, self.targets)
             return T, K, renderer
-        poses = self._traj.get(r)
+        poses = self._traj.get((r, attempt))
         if poses is None:
-            rng = np.random.default_rng(np.random.SeedSequence([self.seed, r, 0x7A]))
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, r, 0x7A] + extra))
             poses = make_trajectory(self.mode, room, renderer, K, self.width, self.height, self.views_per_room,
                                     rng, self.targets)
-            self._traj[r] = poses
+            self._traj[(r, attempt)] = poses
             while len(self._traj) > 4:
                 self._traj.popitem(last=False)
         return poses[view], K, renderer
@@ -270,9 +288,14 @@ class SynthPairDataset(_SynthBase):
     def render(self, index: int) -> tuple[RenderedFrame, RenderedFrame, float]:
         """The two rendered frames of pair ``index`` and their overlap (full resolution)."""
         index = self._check_index(index)
-        room, renderer, K, _ = self._room_for(index)
-        poses = make_trajectory(self.mode, room, renderer, K, self.width, self.height, 2, self._rng(index, 1),
-                                self.targets)
+
+        def trajectory(attempt: int):
+            room, renderer, K, _ = self._room_for(index, attempt)
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, index, 1] + ([attempt] if attempt else [])))
+            return make_trajectory(self.mode, room, renderer, K, self.width, self.height, 2, rng, self.targets), \
+                renderer, K
+
+        poses, renderer, K = _with_room_retries(trajectory)
         rng = self._rng(index, 2) if self.photometric else None
         fa = renderer.render(poses[0], K, self.width, self.height, rng)
         fb = renderer.render(poses[1], K, self.width, self.height, rng)

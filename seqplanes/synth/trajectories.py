@@ -36,6 +36,11 @@ class TrajectoryTargets:
 DEFAULT_TARGETS = TrajectoryTargets()
 
 
+class NoUsableView(RuntimeError):
+    """A room where the view search found no camera that meets the targets (rare: a cramped or odd layout)."""
+
+
+
 def camera_pose(position: np.ndarray, yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
     """``world_from_cam [4, 4]`` of an OpenCV camera at ``position`` looking along heading ``yaw`` (about world z,
     0 = +x), tilted up by ``pitch`` and rolled by ``roll`` about its optical axis (radians)."""
@@ -83,7 +88,7 @@ def _random_state(room: Room, rng: np.random.Generator, targets: TrajectoryTarge
             pitch = float(np.clip(rng.normal(-0.2, 0.15), -0.7, 0.25))
             roll = float(np.clip(rng.normal(0, 0.04), -0.12, 0.12))
             return p, yaw, pitch, roll
-    raise RuntimeError(f"room {room.seed}: no free camera position found")
+    raise NoUsableView(f"room {room.seed}: no free camera position found")
 
 
 def random_view(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int,
@@ -108,7 +113,7 @@ def random_view(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, h
         if found >= candidates:
             break
     if best is None:
-        raise RuntimeError(f"room {room.seed}: no usable view found")
+        raise NoUsableView(f"room {room.seed}: no usable view found")
     return best[1], best[2]
 
 
