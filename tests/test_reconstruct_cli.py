@@ -262,3 +262,24 @@ def test_json_is_the_same_stem(synthetic, tmp_path, capsys):
     assert rc == 0, err
     data = json.loads((tmp_path / "my.scene.json").read_text())
     assert data["format"] == "seqplanes.scene/1" and len(data["frames"]) == 2
+
+
+def test_shipped_weights_reconstruct_the_example(tmp_path):
+    """The demo path: the default shipped weights on examples/room (3 frames, to stay fast)."""
+    import json as _json
+    from pathlib import Path as _Path
+
+    import trimesh
+
+    from seqplanes.cli import main
+    from seqplanes.model import weights
+
+    assert weights.input_size(weights.DEFAULT_WEIGHTS) == (128, 96)
+    example = _Path(__file__).resolve().parents[1] / "examples" / "room"
+    out = tmp_path / "scene.glb"
+    assert main(["reconstruct", str(example), "-o", str(out), "--max-frames", "3", "--threads", "1", "-q"]) == 0
+    scene = _json.loads(out.with_suffix(".json").read_text())
+    assert len(scene["frames"]) == 3 and len(scene["pairs"]) == 2
+    names = set(trimesh.load_scene(out).graph.nodes_geometry)
+    assert {f"camera_{i}" for i in range(3)} <= names
+    assert any(n.startswith("plane_") for n in names) and len(scene["tracks"]) > 0
