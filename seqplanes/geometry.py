@@ -545,11 +545,6 @@ def kabsch_rotation(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None
     return U @ D @ Vt
 
 
-def sim3_matrix(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """4x4 similarity ``[sR t; 0 1]``."""
-    return make_pose(s * np.asarray(R), t)
-
-
 def apply_sim3_to_poses(s: float, R: np.ndarray, t: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
     """Poses ``[n, 4, 4]`` moved by a similarity: centres ``s R c + t``, rotations ``R R_i`` (stay rigid)."""
     P = np.asarray(world_from_cam, dtype=np.float64)

@@ -169,13 +169,12 @@ def _check_common(length: int, size, max_planes: int) -> tuple[int, int]:
 def _with_room_retries(make, attempts: int = 8):
     """``make(attempt)`` for attempt 0, 1, ...: a room whose view search fails is replaced by another
     (deterministic in the attempt), so one odd room never stops a training run."""
-    for attempt in range(attempts):
+    for attempt in range(attempts - 1):
         try:
             return make(attempt)
         except NoUsableView:
-            if attempt == attempts - 1:
-                raise
-    raise AssertionError("unreachable")
+            pass
+    return make(attempts - 1)  # the last attempt's failure propagates
 
 
 class _SynthBase(torch.utils.data.Dataset):
