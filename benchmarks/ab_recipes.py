@@ -1,0 +1,161 @@
+"""Accuracy per CPU-hour of training recipes: matched wall-clock budgets from scratch, scored on held-out pairs.
+
+    python benchmarks/ab_recipes.py --minutes 20 --out runs/ab            # every arm, two at a time
+    python benchmarks/ab_recipes.py --minutes 20 --out runs/ab --arms base no_corr
+
+Each arm trains from scratch for the same wall-clock budget (``--max-minutes``; arms run ``--parallel`` at a time with
+one torch thread each, so arms of one round share the machine equally), then its final weights are evaluated with
+`seqplanes evaluate` on the same held-out sparse pairs (``--synth-seed``, never used in training) at the arm's own
+training resolution. CPU seconds of each training process (its data workers included) come from ``os.wait4``.
+``base_seed1`` repeats ``base`` with other data and initialisation seeds: the spread between the two is the noise
+floor against which the other differences should be read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+COMMON = ["--batch", "4", "--lr", "1e-4", "--warmup", "200", "--backbone-lr-mult", "1.0", "--steps", "1000000",
+          "--checkpoint-every", "1000000", "--log-every", "25", "--workers", "1", "--threads", "1", "-q"]
+BASE = {"preset": "cpu", "size": "128x96", "corr": "1.0", "mono": "1.0", "synth_seed": "0", "seed": "0"}
+
+# arm -> (description, overrides of BASE, phase split: fraction of the budget spent in phase 1 or None)
+ARMS = {
+    "base": ("shipped recipe: cpu preset, 128x96, phase 2 from scratch, corr loss 1.0", {}, None),
+    "no_corr": ("as base, correspondence loss off (the paper's pose-only supervision)", {"corr": "0"}, None),
+    "res256": ("as base at 256x192", {"size": "256x192"}, None),
+    "tiny": ("as base with the tiny preset", {"preset": "tiny"}, None),
+    "phase_split": ("half the budget phase 1 (8 frames/step), then phase 2 from it", {}, 0.5),
+    "base_seed1": ("as base, other data and init seeds (noise floor)", {"synth_seed": "7", "seed": "1"}, None),
+}
+
+
+def train_cmd(out: Path, arm: dict, phase: str, minutes: float, init: Path | None) -> list[str]:
+    cmd = [sys.executable, "-m", "seqplanes.cli", "train", "--out", str(out), "--phase", phase, "--size", arm["size"],
+           "--synth-seed", arm["synth_seed"], "--seed", arm["seed"], "--max-minutes", f"{minutes:.3f}", *COMMON]
+    if phase == "mono":
+        cmd[cmd.index("--batch") + 1] = "8"  # the same images per step as 4 pairs
+    else:
+        cmd += ["--corr-weight", arm["corr"], "--mono-weight", arm["mono"]]
+    return cmd + (["--init", str(init)] if init else ["--preset", arm["preset"]])
+
+
+def last_metrics(run: Path) -> dict:
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    return lines[-1] if lines else {}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=20.0, help="training wall-clock budget per arm")
+    ap.add_argument("--arms", nargs="*", default=list(ARMS), choices=list(ARMS))
+    ap.add_argument("--parallel", type=int, default=2)
+    ap.add_argument("--pairs", type=int, default=100)
+    ap.add_argument("--synth-seed", type=int, default=1000)
+    ap.add_argument("--out", type=Path, default=Path("runs/ab"))
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    results_path = args.out / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    todo = [a for a in args.arms if a not in results]  # finished arms are kept: the script can be rerun after a stop
+
+    for r in range(0, len(todo), args.parallel):
+        group = todo[r: r + args.parallel]
+        arms = {name: {**BASE, **ARMS[name][1]} for name in group}
+        usage = {name: {"wall_s": 0.0, "cpu_s": 0.0} for name in group}
+        plans, finals, chains = {}, {}, []
+        for name in group:  # each arm is a chain of stages; the arms of a round run side by side
+            split = ARMS[name][2]
+            plans[name] = [("mono", args.minutes * split), ("pair", args.minutes * (1 - split))] if split else \
+                [("pair", args.minutes)]
+            cmds, init = [], None
+            for phase, minutes in plans[name]:
+                run_dir = args.out / name / phase
+                cmds.append(train_cmd(run_dir, arms[name], phase, minutes, init))
+                init = run_dir / "weights.safetensors"
+            finals[name] = init
+            chains.append((name, cmds, [args.out / name / f"{p}.log" for p, _ in plans[name]]))
+        _run_chains(chains, usage)
+
+        # evaluate the round's arms side by side, one thread each
+        evals = []
+        for name in group:
+            size = arms[name]["size"]
+            cmd = [sys.executable, "-m", "seqplanes.cli", "evaluate", "--weights", str(finals[name]),
+                   "--synth-seed", str(args.synth_seed), "--pairs", str(args.pairs), "--mode", "sparse",
+                   "--size", size, "--json", str(args.out / name / "heldout.json"), "--threads", "1", "-q"]
+            evals.append((name, [cmd], [args.out / name / "evaluate.log"]))
+        _run_chains(evals, {name: {"wall_s": 0.0, "cpu_s": 0.0} for name in group})
+        for name in group:
+            s = json.loads((args.out / name / "heldout.json").read_text())
+            final_run = finals[name].parent
+            m = last_metrics(final_run)
+            steps = {p: last_metrics(args.out / name / p).get("step") for p, _ in plans[name]}
+            results[name] = {
+                "description": ARMS[name][0], "recipe": arms[name], "minutes": args.minutes, "steps": steps,
+                "train_wall_s": round(usage[name]["wall_s"], 1), "train_cpu_s": round(usage[name]["cpu_s"], 1),
+                "images_per_s_last": m.get("images_per_s"),
+                "heldout": {"pairs": s["pairs"], "rot_median_deg": s["pose"]["rotation"]["median_deg"],
+                            "rot_mean_deg": s["pose"]["rotation"]["mean_deg"],
+                            "rot_le_15deg": s["pose"]["rotation"]["le_15deg"],
+                            "trans_median_m": s["pose"]["translation"]["median_m"],
+                            "ap_1m_30deg": s["ap"]["1m_30deg"]["all"], "corr_f": s["correspondence"]["f_score"],
+                            "sc": s["segmentation"]["sc"]},
+            }
+            results_path.write_text(json.dumps(results, indent=1) + "\n")
+            print(json.dumps({name: results[name]}), flush=True)
+    print_table(results)
+
+
+def _run_chains(chains: list[tuple[str, list[list[str]], list[Path]]], usage: dict) -> None:
+    """Run each arm's commands back to back, the arms side by side."""
+    errors = []
+
+    def worker(name, cmds, logs):
+        try:
+            for cmd, log in zip(cmds, logs):
+                log.parent.mkdir(parents=True, exist_ok=True)
+                t0 = time.perf_counter()
+                with open(log, "ab") as fh:
+                    p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
+                    _, status, ru = os.wait4(p.pid, 0)
+                    p.returncode = os.waitstatus_to_exitcode(status)
+                usage[name]["wall_s"] += time.perf_counter() - t0
+                usage[name]["cpu_s"] += ru.ru_utime + ru.ru_stime
+                if p.returncode != 0:
+                    raise RuntimeError(f"{' '.join(cmd)} failed with {p.returncode}; see {log}")
+        except Exception as e:  # reported after the other arms finished
+            errors.append(e)
+
+    threads = [threading.Thread(target=worker, args=c) for c in chains]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise SystemExit(str(errors[0]))
+
+
+def print_table(results: dict) -> None:
+    head = f"{'arm':<12} {'steps':>10} {'cpu h':>6} {'R med':>6} {'R mean':>6} {'R<=15':>6} {'t med':>6} " \
+           f"{'AP1m':>5} {'corrF':>6} {'SC':>5}"
+    print(head)
+    for name, r in results.items():
+        h = r["heldout"]
+        steps = "+".join(str(v) for v in r["steps"].values())
+        print(f"{name:<12} {steps:>10} {r['train_cpu_s'] / 3600:6.2f} {h['rot_median_deg']:6.1f} "
+              f"{h['rot_mean_deg']:6.1f} {h['rot_le_15deg']:6.2f} {h['trans_median_m']:6.2f} "
+              f"{h['ap_1m_30deg'] or 0:5.1f} {h['corr_f'] or 0:6.3f} {h['sc'] or 0:5.3f}")
+
+
+if __name__ == "__main__":
+    main()
