@@ -284,20 +284,12 @@ def _output_paths(args, input_dir: Path) -> dict[str, Path]:
 def _predictor(args, frames):
     """The ground-truth oracle (``--oracle``) or the network with ``--weights``."""
     if args.oracle:
-        import json
-
         from seqplanes.synth.oracle import OraclePredictor
 
-        planes_json = Path(frames.root or ".") / "planes.json"
-        if frames.gt_plane_ids is None or frames.gt_world_from_cam is None or not planes_json.is_file():
-            raise InputError(f"--oracle needs a synthetic sequence with planes/*.png, planes.json and poses in "
-                             f"cameras.json, which {frames.root} lacks; drop --oracle or run `seqplanes synth`")
         try:
-            planes = {int(p["id"]): (p["normal"], float(p["offset"]))
-                      for p in json.loads(planes_json.read_text())["planes"]}
-        except (ValueError, KeyError, TypeError) as e:
-            raise InputError(f"{planes_json} is not a planes.json of docs/formats.md ({e})") from None
-        return OraclePredictor(frames.gt_plane_ids, planes, frames.gt_world_from_cam, frames.K), "oracle"
+            return OraclePredictor.from_frames(frames), "oracle"
+        except InputError as e:
+            raise InputError(f"--oracle needs a synthetic sequence: {e}; or drop --oracle") from None
     from seqplanes.model import weights
     from seqplanes.model.predictor import NetworkPredictor
 
