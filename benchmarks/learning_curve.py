@@ -28,6 +28,8 @@ def main() -> None:
     ap.add_argument("--extra", type=Path, nargs="*", default=[], help="weights files to evaluate instead of the run's "
                     "remaining checkpoints (e.g. copies of checkpoints its keep-last-2 policy has since removed)")
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--continues", type=Path, help="curve.json of the run this one was started from (--init): its "
+                    "rows come first and this run's steps are counted on from its last step")
     args = ap.parse_args()
 
     import torch
@@ -60,9 +62,17 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row), flush=True)
     rows.sort(key=lambda r: r["step"])
+    metrics = [json.loads(line) for line in (args.run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    if args.continues:
+        prior = json.loads(args.continues.read_text())
+        offset = max(r["step"] for r in prior)
+        for r in rows:
+            r["step"] += offset
+        for m in metrics:
+            m["step"] += offset
+        rows = prior + rows
     (out / "curve.json").write_text(json.dumps(rows, indent=1) + "\n")
 
-    metrics = [json.loads(line) for line in (args.run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     steps = [m["step"] for m in metrics]
     plots.line_plot(out / "train_loss.png", [("total", steps, [m["total"] for m in metrics]),
                                              ("mask dice", steps, [m["mask_dice"] for m in metrics]),
