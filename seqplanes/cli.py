@@ -466,8 +466,12 @@ def _add_evaluate(sub) -> None:
     src.add_argument("--pairs", type=int, help="number of pairs (default 300; with --data / --dataset: at most, "
                      "default all)")
     src.add_argument("--mode", choices=("sparse", "video"), default="sparse", help="synthetic trajectory mode")
-    src.add_argument("--size", metavar="WxH", help="evaluation resolution and network input size, multiples of 32 "
+    src.add_argument("--size", metavar="WxH", help="evaluation resolution and (without --input-size) network "
+                     "input size, multiples of 32 "
                      "(default: the resolution the weights were trained at, else 256x192)")
+    src.add_argument("--input-size", metavar="WxH", help="network input size when it differs from --size, e.g. "
+                     "--size 512x384 --input-size 128x96: COLMAP sees 512x384 images, the network its own 128x96 "
+                     "(images resized as in reconstruct; default: --size)")
     src.add_argument("--data", metavar="DIR", help="sequence folder(s) with synthetic ground truth instead "
                      "(pairs.json pairs, else adjacent frames)")
     src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"), help="a public benchmark split "
@@ -533,7 +537,8 @@ def _cmd_evaluate(args) -> int:
         colmap.quiet_logging()
         estimator = colmap.TwoViewEstimator(max_features=args.colmap_features, num_threads=args.threads or 1)
     acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress_factory(args.quiet))
-    config = {"predictor": str(predictor_name), "size": list(size), "theta": args.theta, "colmap": args.colmap}
+    config = {"predictor": str(predictor_name), "size": list(size), "theta": args.theta, "colmap": args.colmap,
+              "input_size": list(getattr(predictor, "input_size", size))}
     if args.dataset:
         config |= {"dataset": args.dataset, "root": str(args.root), "split": args.split}
     else:
@@ -557,7 +562,8 @@ def _evaluation_predictor(args, size: tuple[int, int], *, pairs=None, frames=Non
     from seqplanes.model.predictor import NetworkPredictor
 
     name = args.weights or weights.DEFAULT_WEIGHTS
-    return NetworkPredictor(weights.load(name), input_size=size, theta=args.theta, device=args.device), name
+    input_size = parse_size(args.input_size) if args.input_size else size
+    return NetworkPredictor(weights.load(name), input_size=input_size, theta=args.theta, device=args.device), name
 
 
 def _write_evaluation(args, summary: dict) -> None:

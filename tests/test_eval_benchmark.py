@@ -360,6 +360,29 @@ def test_cli_evaluate_network_weights(tmp_path):
     assert s["timing"]["predictor_s_per_pair"] > 0
 
 
+def test_cli_evaluate_input_size_decouples_network_from_evaluation_resolution(tmp_path, capsys):
+    """--input-size runs the network at its own size on images evaluated (and given to COLMAP) at --size."""
+    from seqplanes.cli import main
+    from seqplanes.model import weights
+    from seqplanes.model.config import ModelConfig
+    from seqplanes.model.network import Network
+
+    torch.manual_seed(0)
+    weights.save(Network(ModelConfig.tiny()), tmp_path / "tiny.safetensors")
+    write_sequence(tmp_path / "s", [POSES[0][0], POSES[0][1]])
+    base = ["evaluate", "--weights", str(tmp_path / "tiny.safetensors"), "--data", str(tmp_path / "s"), "--size",
+            "64x64", "-q"]
+    assert main(base + ["--input-size", "32x32", "--json", str(tmp_path / "e.json")]) == 0
+    s = json.loads((tmp_path / "e.json").read_text())
+    assert s["config"]["size"] == [64, 64] and s["config"]["input_size"] == [32, 32]
+    assert main(base + ["--json", str(tmp_path / "f.json")]) == 0
+    assert json.loads((tmp_path / "f.json").read_text())["config"]["input_size"] == [64, 64]
+    capsys.readouterr()
+    assert main(base + ["--input-size", "50x50", "--json", str(tmp_path / "g.json")]) == 2
+    assert "multiples of 32" in capsys.readouterr().err
+    assert not (tmp_path / "g.json").exists()
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--pairs", "0"], "--pairs"),
     (["--data", "/nonexistent/seqplanes"], "does not exist"),
