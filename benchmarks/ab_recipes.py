@@ -4,8 +4,8 @@
     python benchmarks/ab_recipes.py --minutes 20 --out runs/ab --arms base no_corr
 
 Each arm trains from scratch for the same wall-clock budget (``--max-minutes``; arms run ``--parallel`` at a time with
-one torch thread each, so arms of one round share the machine equally), then its final weights are evaluated with
-`seqplanes evaluate` on the same held-out sparse pairs (``--synth-seed``, never used in training) at the arm's own
+one torch thread each and share the machine, how evenly their CPU seconds say), then its final weights are evaluated
+with `seqplanes evaluate` on the same held-out sparse pairs (``--synth-seed``, never used in training) at the arm's own
 training resolution. CPU seconds of each training process (its data workers included) come from ``os.wait4``.
 ``base_seed1`` repeats ``base`` with other data and initialisation seeds: the spread between the two is the noise
 floor against which the other differences should be read.
@@ -23,6 +23,10 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from learning_curve import heldout_row  # noqa: E402  (benchmarks/ is on sys.path when this script runs)
+
+from seqplanes.train.loop import read_metrics  # noqa: E402
 
 COMMON = ["--batch", "4", "--lr", "1e-4", "--warmup", "200", "--backbone-lr-mult", "1.0", "--steps", "1000000",
           "--checkpoint-every", "1000000", "--log-every", "25", "--workers", "1", "--threads", "1", "-q"]
@@ -47,11 +51,6 @@ def train_cmd(out: Path, arm: dict, phase: str, minutes: float, init: Path | Non
     else:
         cmd += ["--corr-weight", arm["corr"], "--mono-weight", arm["mono"]]
     return cmd + (["--init", str(init)] if init else ["--preset", arm["preset"]])
-
-
-def last_metrics(run: Path) -> dict:
-    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
-    return lines[-1] if lines else {}
 
 
 def main() -> None:
@@ -94,30 +93,25 @@ def main() -> None:
                    "--synth-seed", str(args.synth_seed), "--pairs", str(args.pairs), "--mode", "sparse",
                    "--size", size, "--json", str(args.out / name / "heldout.json"), "--threads", "1", "-q"]
             evals.append((name, [cmd], [args.out / name / "evaluate.log"]))
-        _run_chains(evals, {name: {"wall_s": 0.0, "cpu_s": 0.0} for name in group})
+        _run_chains(evals)
         for name in group:
             s = json.loads((args.out / name / "heldout.json").read_text())
-            final_run = finals[name].parent
-            m = last_metrics(final_run)
-            steps = {p: last_metrics(args.out / name / p).get("step") for p, _ in plans[name]}
+            last = {p: read_metrics(args.out / name / p)[-1] for p, _ in plans[name]}  # each stage's last log line
             results[name] = {
-                "description": ARMS[name][0], "recipe": arms[name], "minutes": args.minutes, "steps": steps,
+                "description": ARMS[name][0], "recipe": arms[name], "minutes": args.minutes,
+                "steps": {p: m["step"] for p, m in last.items()},
                 "train_wall_s": round(usage[name]["wall_s"], 1), "train_cpu_s": round(usage[name]["cpu_s"], 1),
-                "images_per_s_last": m.get("images_per_s"),
-                "heldout": {"pairs": s["pairs"], "rot_median_deg": s["pose"]["rotation"]["median_deg"],
-                            "rot_mean_deg": s["pose"]["rotation"]["mean_deg"],
-                            "rot_le_15deg": s["pose"]["rotation"]["le_15deg"],
-                            "trans_median_m": s["pose"]["translation"]["median_m"],
-                            "ap_1m_30deg": s["ap"]["1m_30deg"]["all"], "corr_f": s["correspondence"]["f_score"],
-                            "sc": s["segmentation"]["sc"]},
+                "images_per_s_last": last["pair"]["images_per_s"],
+                "heldout": {"pairs": s["pairs"], **heldout_row(s)},
             }
             results_path.write_text(json.dumps(results, indent=1) + "\n")
             print(json.dumps({name: results[name]}), flush=True)
     print_table(results)
 
 
-def _run_chains(chains: list[tuple[str, list[list[str]], list[Path]]], usage: dict) -> None:
-    """Run each arm's commands back to back, the arms side by side."""
+def _run_chains(chains: list[tuple[str, list[list[str]], list[Path]]], usage: dict | None = None) -> None:
+    """Run each arm's commands back to back, the arms side by side; add wall and CPU seconds to ``usage[arm]``."""
+    usage = usage if usage is not None else {name: {"wall_s": 0.0, "cpu_s": 0.0} for name, _, _ in chains}
     errors = []
 
     def worker(name, cmds, logs):

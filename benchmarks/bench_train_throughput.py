@@ -19,6 +19,8 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from seqplanes.train.loop import read_metrics  # noqa: E402
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -40,7 +42,7 @@ def main() -> None:
             launcher = [sys.executable] if ranks == 1 else \
                 [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(ranks)]
             subprocess.run(launcher + train, check=True, stdout=subprocess.DEVNULL)
-            lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x.strip()]
+            lines = read_metrics(out)
         ips = [m["images_per_s"] for m in lines[2:]] or [m["images_per_s"] for m in lines]
         rows.append({"config": cfg, "ranks": ranks, "threads": threads, "steps": lines[-1]["step"],
                      "images_per_s_median": statistics.median(ips)})

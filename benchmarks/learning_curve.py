@@ -17,6 +17,14 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+def heldout_row(s: dict) -> dict:
+    """The headline held-out numbers of an evaluation summary (``seqplanes evaluate --json``)."""
+    return {"rot_median_deg": s["pose"]["rotation"]["median_deg"], "rot_mean_deg": s["pose"]["rotation"]["mean_deg"],
+            "rot_le_15deg": s["pose"]["rotation"]["le_15deg"], "trans_median_m": s["pose"]["translation"]["median_m"],
+            "ap_1m_30deg": s["ap"]["1m_30deg"]["all"], "corr_f": s["correspondence"]["f_score"],
+            "sc": s["segmentation"]["sc"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
@@ -37,7 +45,7 @@ def main() -> None:
     from seqplanes.eval import benchmark, plots
     from seqplanes.model import weights
     from seqplanes.model.predictor import NetworkPredictor
-    from seqplanes.train.loop import checkpoint_dirs
+    from seqplanes.train.loop import checkpoint_dirs, read_metrics
 
     torch.set_num_threads(args.threads)
     run = json.loads((args.run / "run.json").read_text())
@@ -54,15 +62,11 @@ def main() -> None:
         network = weights.load(path)
         step = int(weights.read_metadata(path).get("step", -1))
         acc = benchmark.evaluate_pairs(NetworkPredictor(network, input_size=size), pairs)
-        s = acc.summary(per_pair=False)
-        row = {"step": step, "file": str(path), "rot_median_deg": s["pose"]["rotation"]["median_deg"],
-               "trans_median_m": s["pose"]["translation"]["median_m"],
-               "rot_le_15deg": s["pose"]["rotation"]["le_15deg"], "ap_1m_30deg": s["ap"]["1m_30deg"]["all"],
-               "corr_f": s["correspondence"]["f_score"], "sc": s["segmentation"]["sc"]}
+        row = {"step": step, "file": str(path), **heldout_row(acc.summary(per_pair=False))}
         rows.append(row)
         print(json.dumps(row), flush=True)
     rows.sort(key=lambda r: r["step"])
-    metrics = [json.loads(line) for line in (args.run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    metrics = read_metrics(args.run)
     if args.continues:
         prior = json.loads(args.continues.read_text())
         offset = max(r["step"] for r in prior)

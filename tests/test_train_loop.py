@@ -204,3 +204,10 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(tmp_path):
             assert rb[key] == pytest.approx(ra[key], rel=1e-5, abs=1e-7), (ra["step"], key)
     assert state_dict_hash(weights.load(ref / "weights.safetensors")) == \
         state_dict_hash(weights.load(run / "weights.safetensors"))
+
+
+def test_read_metrics_skips_a_line_cut_by_a_kill(tmp_path):
+    from seqplanes.train.loop import read_metrics
+
+    (tmp_path / "metrics.jsonl").write_text('{"step": 10, "total": 2.5}\n{"step": 20, "total": 2.0}\n{"step": 3')
+    assert read_metrics(tmp_path) == [{"step": 10, "total": 2.5}, {"step": 20, "total": 2.0}]

@@ -331,6 +331,17 @@ def _set_rng_state(rng: dict) -> None:
     )
 
 
+def read_metrics(run_dir: str | os.PathLike) -> list[dict]:
+    """The lines of a run's ``metrics.jsonl`` (oldest first; a line cut by a kill is skipped)."""
+    rows = []
+    for line in (Path(run_dir) / METRICS_FILE).read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            continue
+    return rows
+
+
 def _truncate_metrics(path: Path, step: int) -> None:
     """Drop log lines written after the checkpoint we resume from (they will be recomputed)."""
     if not path.exists():
