@@ -246,7 +246,12 @@ def _add_reconstruct(sub) -> None:
     p.add_argument("--colmap", action="store_true", help="also run COLMAP (pycolmap, SIFT on CPU, same fixed K) and "
                    "compare its poses with ours and with ground truth")
     p.add_argument("--colmap-model", metavar="DIR", help="compare with an existing COLMAP model instead of running it")
-    p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement")
+    p.add_argument("--poses", choices=("auto", "network", "keypoints"), default="auto",
+                   help="pair poses: auto (default) verifies the network's pose of every pair against SIFT keypoint "
+                   "matches and takes the keypoint pose where the rule of docs/architecture.md trusts it; network "
+                   "(the paper's pipeline); keypoints (whenever RANSAC finds a pose)")
+    p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (of the pairs whose "
+                   "pose is the network's)")
     p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
     p.add_argument("--oracle", action="store_true", help="testing/diagnostics: use the ground-truth predictor "
                    "(needs a synthetic sequence with planes/ and planes.json) instead of the network")
@@ -309,8 +314,10 @@ def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
 
 def _stage_times(timings: dict) -> dict[str, float]:
     """The pipeline's fine timings grouped into the stages users see."""
-    groups = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "pairing": ("pair", "refine"),
-              "fusion": ("chain", "tracks", "adjust", "extents"), "colmap": ("colmap",), "writing": ("writing",)}
+    groups = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "keypoints": ("keypoints",),
+              "pairing": ("pair", "verify", "refine"),
+              "fusion": ("chain", "tracks", "reassociate", "planes", "adjust", "extents"), "colmap": ("colmap",),
+              "writing": ("writing",)}
     return {stage: sum(float(timings.get(k, 0.0)) for k in keys) for stage, keys in groups.items()
             if any(k in timings for k in keys)}
 
@@ -331,6 +338,8 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
              f"[{info.get('predictor_name', info.get('predictor', '?'))}]"]
     if scene.num_frames == 1:
         lines[0] += " (single view)"
+    if "pose_sources" in info:
+        lines.append("  pair poses: " + ", ".join(f"{v} {k}" for k, v in info["pose_sources"].items() if v))
     times = _stage_times(scene.timings)
     lines.append("  time: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + f", total {wall_s:.2f} s")
     if "pose_errors" in info:
@@ -392,7 +401,12 @@ def _cmd_reconstruct(args) -> int:
     predictor, predictor_name = _predictor(args, frames)
     for what, path in paths.items():  # creates missing output folders: only now that the input is good
         check_writable_dir(path, f"{what} output")
-    options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust)
+    from seqplanes.fusion.verify import VerifyOptions
+
+    if not args.verbose:
+        colmap.quiet_logging()
+    options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust,
+                                          verify=VerifyOptions(poses=args.poses))
     scene = pipeline.reconstruct(frames, predictor, options, progress)
 
     info = dict(scene.info) | {"predictor_name": predictor_name, "input": str(args.input), "stride": args.stride,
@@ -486,6 +500,10 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--colmap", action="store_true", help="also run COLMAP's two-view peer (SIFT on CPU, matching, "
                    "essential matrix with the known K) on the same pairs; failures count as failures")
     p.add_argument("--colmap-features", type=int, default=4096, help="SIFT features per image (default 4096)")
+    p.add_argument("--poses", choices=("network", "keypoints", "auto"), default="network",
+                   help="pose scored per pair: network (default, the paper's protocol), keypoints (SIFT + essential "
+                   "matrix whenever RANSAC finds one, else the network's) or auto (the verified choice reconstruct "
+                   "makes); run it once per value to compare them on the same pairs")
     p.add_argument("--json", metavar="FILE", help="write the summary (and per-pair errors) as JSON")
     p.add_argument("--plots", metavar="DIR", help="write depth_recall.png and normal_recall.png into DIR")
     p.add_argument("--name", default="seqplanes", help="method name in the tables")
@@ -536,9 +554,16 @@ def _cmd_evaluate(args) -> int:
 
         colmap.quiet_logging()
         estimator = colmap.TwoViewEstimator(max_features=args.colmap_features, num_threads=args.threads or 1)
-    acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress_factory(args.quiet))
+    from seqplanes.fusion.verify import VerifyOptions
+
+    if args.poses != "network":
+        from seqplanes.io import colmap
+
+        colmap.quiet_logging()
+    acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress_factory(args.quiet),
+                                   verify=VerifyOptions(poses=args.poses))
     config = {"predictor": str(predictor_name), "size": list(size), "theta": args.theta, "colmap": args.colmap,
-              "input_size": list(getattr(predictor, "input_size", size))}
+              "input_size": list(getattr(predictor, "input_size", size)), "poses": args.poses}
     if args.dataset:
         config |= {"dataset": args.dataset, "root": str(args.root), "split": args.split}
     else:

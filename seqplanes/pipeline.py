@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -22,9 +22,19 @@ from seqplanes.fusion.merge import (
     summarize_frame,
     track_extents,
 )
+from seqplanes.fusion.point_planes import (
+    frame_points,
+    plane_hits,
+    refit_frame_offsets,
+    refit_track_planes,
+    with_keypoint_matches,
+)
 from seqplanes.fusion.poses import chain_poses
 from seqplanes.fusion.refine import refine_pair_pose
+from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.tracks import build_tracks
+from seqplanes.fusion.verify import VerifyOptions, choose_pose
+from seqplanes.io.keypoints import SiftMatcher, SiftOptions
 from seqplanes.types import FramePlanes, Frames, PairPrediction, Scene
 
 
@@ -39,9 +49,16 @@ class Predictor(Protocol):
 
 @dataclass(frozen=True)
 class ReconstructOptions:
-    """Options of :func:`reconstruct`; defaults are the paper's pipeline (adjacent pairs, no refinement)."""
+    """Options of :func:`reconstruct`: adjacent pairs, every pair's pose verified by keypoints (``verify``), no
+    plane-based refinement and no global adjustment. ``verify=VerifyOptions(poses="network")`` is the paper's
+    pipeline (the network's poses only)."""
 
     extra_pairs: tuple[int, ...] = ()  # offsets k >= 2: pair (i, i + k) as extra edges besides (i, i + 1)
+    verify: VerifyOptions = field(default_factory=VerifyOptions)  # per-pair keypoint verification (fusion/verify.py)
+    sift: SiftOptions = field(default_factory=SiftOptions)  # keypoints of every frame (io/keypoints.py)
+    # with verification: keypoint matches vote for plane correspondences, and planes are refit to triangulated
+    # keypoints (fusion/point_planes.py)
+    planes_from_points: bool = True
     refine_poses: bool = False  # per-pair plane-based pose refinement (fusion/refine.py)
     global_adjust: bool = False  # joint least squares over poses and track planes (fusion/adjust.py)
     # track planes (fusion/merge.py): an observation within both limits of the consensus is an inlier
@@ -71,6 +88,9 @@ class ReconstructOptions:
     adjust_rounds: int = 3  # adjust -> re-merge -> re-associate, repeated while re-association joins tracks
 
     def __post_init__(self):
+        if not isinstance(self.verify, VerifyOptions) or not isinstance(self.sift, SiftOptions):
+            raise InputError("options verify and sift must be VerifyOptions and SiftOptions "
+                             f"(got {type(self.verify).__name__}, {type(self.sift).__name__})")
         ks = tuple(self.extra_pairs)
         if any(isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 2 for k in ks):
             raise InputError(f"extra pairs must be frame offsets >= 2 (e.g. 2 for pairs (i, i+2)), got {ks}")
@@ -90,6 +110,38 @@ class ReconstructOptions:
 
 def _identity_progress(iterable, desc: str = "", total: int | None = None):
     return iterable
+
+
+class FrameFeatures:
+    """A frame's keypoints while later pairs need them: the default ones, and finer ones made on demand."""
+
+    def __init__(self, sift: SiftMatcher, image: np.ndarray):
+        self._sift = sift
+        self._image = image  # kept only while the frame is in the pairing window
+        self._by_octave = {sift.options.first_octave: sift.extract(image)}
+
+    def at(self, octave: int):
+        if octave not in self._by_octave:
+            self._by_octave[octave] = self._sift.extract(self._image, first_octave=octave)
+        return self._by_octave[octave]
+
+
+def verify_pair(pair: PairPrediction, sift: SiftMatcher, feats_a: FrameFeatures, feats_b: FrameFeatures,
+                planes_a: FramePlanes, K_a: np.ndarray, K_b: np.ndarray, size_a: tuple[int, int],
+                options: VerifyOptions) -> PairPrediction:
+    """The pair with its pose chosen by :func:`~seqplanes.fusion.verify.choose_pose` (``size_a = (W, H)`` of frame
+    a's image); a pair the default keypoints leave to the network is tried once more with the finer keypoints of
+    ``SiftOptions.retry_first_octave``. The pipeline and ``seqplanes evaluate --poses`` both verify through this."""
+    octaves = [sift.options.first_octave]
+    if sift.options.retry_first_octave is not None and sift.options.retry_first_octave != octaves[0]:
+        octaves.append(sift.options.retry_first_octave)
+    v = None
+    for octave in octaves:
+        hyp = sift.hypotheses(feats_a.at(octave), feats_b.at(octave), K_a, K_b, options.sampson_px, seed=pair.a)
+        v = choose_pose(pair.cam_a_from_cam_b, hyp, K_a, K_b, planes_a, size_a, options)
+        if v.evidence.source != "network" or options.poses == "network":
+            break
+    return replace(pair, cam_a_from_cam_b=v.cam_a_from_cam_b, evidence=v.evidence)
 
 
 def _adjust(world_from_cam, merged, summaries, pairs, options: ReconstructOptions):
@@ -152,9 +204,12 @@ def reconstruct(
 
     summaries: list[FrameSummary] = []
     kept_planes: list[FramePlanes] = []
-    recent: dict[int, tuple[FramePlanes, object]] = {}  # the last `window` frames: planes and encoding
+    recent: dict[int, tuple] = {}  # the last `window` frames: planes, encoding, keypoints
     pairs: list[PairPrediction] = []
     refine_log = []
+    sift = SiftMatcher(options.sift) if options.verify.poses != "network" else None
+    hits = {}  # (a, b) -> PlaneHits of the verified pairs
+    size = (int(frames.width), int(frames.height))
     for i in progress(range(n), desc="frames", total=n):
         t0 = time.perf_counter()
         image = frames.images[i]
@@ -162,49 +217,70 @@ def reconstruct(
         planes, enc = predictor.encode(i, image, K)
         t2 = time.perf_counter()
         summaries.append(summarize_frame(planes, image, options.simplify_px, options.min_outline_px))
-        del image  # the only reference: the image is released here
         t3 = time.perf_counter()
+        keypoints = FrameFeatures(sift, image) if sift is not None else None
+        del image  # the only reference: the image is released here
         timings["read"] += t1 - t0
         timings["encode"] += t2 - t1
         timings["summarize"] += t3 - t2
+        if sift is not None:
+            timings["keypoints"] += time.perf_counter() - t3
         for k in offsets:
             j = i - k
             if j < 0:
                 continue
-            planes_j, enc_j = recent[j]
+            planes_j, enc_j, keypoints_j = recent[j]
             t4 = time.perf_counter()
             pair = predictor.pair(j, enc_j, i, enc, planes_j, planes)
             del enc_j  # a stale local would keep frame j's encoding alive into the next frame
             t5 = time.perf_counter()
             timings["pair"] += t5 - t4
-            if options.refine_poses:
+            if sift is not None:
+                pair = verify_pair(pair, sift, keypoints_j, keypoints, planes_j, K, K, size, options.verify)
+                if options.planes_from_points:
+                    hits[(j, i)] = plane_hits(pair, planes_j, planes, size)
+                t6 = time.perf_counter()
+                timings["verify"] += t6 - t5
+                t5 = t6
+            if options.refine_poses and (pair.evidence is None or pair.evidence.source == "network"):
                 r = refine_pair_pose(pair, planes_j, planes, sigma_angle_deg=options.refine_sigma_angle_deg,
                                      sigma_offset=options.refine_sigma_offset_m)
                 if r.accepted:
-                    pair = PairPrediction(pair.a, pair.b, r.cam_a_from_cam_b, pair.matches, pair.match_scores)
+                    pair = replace(pair, cam_a_from_cam_b=r.cam_a_from_cam_b)
                 refine_log.append({"a": j, "b": i, "accepted": r.accepted, "reason": r.reason,
                                    "residual_before": r.residual_before, "residual_after": r.residual_after,
                                    "inliers": r.num_inliers})
                 timings["refine"] += time.perf_counter() - t5
             pairs.append(pair)
             del planes_j
-        recent[i] = (planes, enc)
+        recent[i] = (planes, enc, keypoints)
         recent.pop(i - window, None)  # frame i - window is paired with nothing after i
         if options.keep_frame_planes:
             kept_planes.append(planes)
-        del planes, enc
+        del planes, enc, keypoints
     recent.clear()
     pairs.sort(key=lambda p: (p.a, p.b))
-
+    scale_report = None
+    if sift is not None:
+        t0 = time.perf_counter()
+        pairs, scale_report = consistent_scales(pairs, K)
+        timings["verify"] += time.perf_counter() - t0
     t0 = time.perf_counter()
     world_from_cam = chain_poses(pairs, n)
+    timings["chain"] += time.perf_counter() - t0
+    points = None
+    if hits:
+        t0 = time.perf_counter()
+        pairs = [with_keypoint_matches(p, hits.get((p.a, p.b))) for p in pairs]
+        points = frame_points(pairs, hits, K, n)
+        summaries, frame_refits = refit_frame_offsets(summaries, points)
+        timings["planes"] += time.perf_counter() - t0
     t1 = time.perf_counter()
     tracks, track_stats = build_tracks([s.num_planes for s in summaries], pairs)
     merge_kw = dict(max_angle_deg=options.merge_max_angle_deg, max_offset=options.merge_max_offset_m,
                     split_outliers=options.split_outliers)
     merged = merge_track_planes(tracks, summaries, world_from_cam, **merge_kw)
     t2 = time.perf_counter()
-    timings["chain"] += t1 - t0
     timings["tracks"] += t2 - t1
     joined = 0
 
@@ -239,6 +315,11 @@ def reconstruct(
             merged = reassociate(merged)
             if joined == before:
                 break
+    track_refits = None
+    if points is not None:
+        t_p = time.perf_counter()
+        merged, track_refits = refit_track_planes(merged, points, world_from_cam)
+        timings["planes"] += time.perf_counter() - t_p
     t3 = time.perf_counter()
     plane_tracks = track_extents(merged, summaries, world_from_cam, options.max_depth_m, options.simplify_m,
                                  progress)
@@ -253,6 +334,13 @@ def reconstruct(
         | ({"reassociated": joined} if options.reassociate else {}),
         "intrinsics_source": frames.intrinsics_source,
     }
+    if sift is not None:
+        sources = [p.evidence.source for p in pairs if p.evidence is not None]
+        info["pose_sources"] = {src: sources.count(src) for src in ("keypoints", "keypoints-rotation", "network")}
+        info["scale"] = asdict(scale_report)
+    if points is not None:
+        info["planes_from_points"] = {"points": int(sum(len(p.k) for p in points)), "frame_planes_refit": frame_refits}
+        info["planes_from_points"] |= track_refits
     if options.refine_poses:
         info["refine"] = {"accepted": sum(r["accepted"] for r in refine_log), "pairs": refine_log}
     if adjust_info is not None:

@@ -64,6 +64,60 @@ class FramePlanes:
 
 
 @dataclass(frozen=True)
+class MatchedPixels:
+    """Keypoint matches of one pair: ``xy_a[i]`` in frame a matches ``xy_b[i]`` in frame b (image pixels)."""
+
+    xy_a: np.ndarray  # [M, 2] float64 pixel positions in frame a's image (pixel centres at +0.5)
+    xy_b: np.ndarray  # [M, 2] float64 in frame b's image
+
+    def __post_init__(self):
+        a = np.asarray(self.xy_a, dtype=np.float64).reshape(-1, 2)
+        b = np.asarray(self.xy_b, dtype=np.float64).reshape(-1, 2)
+        if len(a) != len(b):
+            raise ValueError(f"matched pixels must pair up, got {a.shape} and {b.shape}")
+        object.__setattr__(self, "xy_a", a)
+        object.__setattr__(self, "xy_b", b)
+
+    def __len__(self) -> int:
+        return int(len(self.xy_a))
+
+    def subset(self, mask: np.ndarray) -> MatchedPixels:
+        return MatchedPixels(self.xy_a[mask], self.xy_b[mask])
+
+
+@dataclass(frozen=True)
+class TwoViewHypotheses:
+    """What keypoints say about a pair (output of ``io.keypoints.SiftMatcher.hypotheses``), frames a then b.
+
+    Poses have a unit-norm translation (a calibrated two-view geometry fixes its direction only); ``None`` where
+    RANSAC found no model (too few matches, texture-less views).
+    """
+
+    matches: MatchedPixels
+    essential: np.ndarray | None = None  # [4, 4] cam_a_from_cam_b of the essential matrix, |t| = 1
+    essential_inliers: np.ndarray | None = None  # [M] bool
+    homography: np.ndarray | None = None  # [4, 4] cam_a_from_cam_b from the homography's decomposition, |t| = 1
+    homography_inliers: np.ndarray | None = None  # [M] bool
+
+
+@dataclass(frozen=True)
+class PoseEvidence:
+    """Why a pair has the pose it has (``fusion.verify.choose_pose``); recorded per pair in scene.json."""
+
+    source: str  # network | keypoints | keypoints-rotation (keypoint rotation, network translation)
+    reason: str  # one short phrase
+    num_matches: int  # keypoint matches scored
+    inliers_keypoints: int  # Sampson inliers of the keypoint pose on those matches (0 without one)
+    inliers_network: int  # Sampson inliers of the network's pose on the same matches
+    parallax_px: float  # median parallax of the keypoint inliers after rotation compensation (nan without)
+    scale_m: float  # |t| of the chosen pose
+    scale_source: str  # network (its |t|) | depth (triangulated matches against the network's planar depth) |
+    # chain (depth, made consistent with the neighbouring pairs through shared keypoints: fusion/scale.py)
+    scale_points: int  # triangulated points behind a depth scale (0 otherwise)
+    inliers: MatchedPixels | None = None  # matches consistent with the chosen pose (not written to scene.json)
+
+
+@dataclass(frozen=True)
 class PairPrediction:
     """What the pair model says about frames ``a`` then ``b`` (output of ``model.postprocess.pair_prediction``)."""
 
@@ -72,6 +126,7 @@ class PairPrediction:
     cam_a_from_cam_b: np.ndarray  # [4, 4]
     matches: np.ndarray  # [M, 2] int: (k_a, k_b) plane indices of FramePlanes a and b
     match_scores: np.ndarray  # [M] float in [0, 1]: correspondence-matrix values of the matches
+    evidence: PoseEvidence | None = None  # how the pose was chosen (None: the predictor's pose, unverified)
 
 
 @dataclass(frozen=True)

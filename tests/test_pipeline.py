@@ -11,6 +11,7 @@ import pytest
 
 from seqplanes import geometry
 from seqplanes.errors import InputError
+from seqplanes.fusion.verify import VerifyOptions
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import ReconstructOptions, reconstruct
 from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
@@ -18,6 +19,12 @@ from seqplanes.synth.writer import render_sequence, write_sequence
 from seqplanes.types import Frames, PairPrediction
 
 SIZE = (128, 96)
+
+
+def NetworkPoses(**kw):
+    """Options that keep the predictor's poses: these tests check fusion of the oracle's exact predictions (keypoint
+    verification of the pairs has its own tests in test_verify.py and below)."""
+    return ReconstructOptions(verify=VerifyOptions(poses="network"), **kw)
 
 
 def in_memory(seq):
@@ -60,8 +67,8 @@ def test_oracle_planes_equal_the_renderer_ground_truth(video_sequences):
 
 
 @pytest.mark.parametrize("options", [
-    ReconstructOptions(extra_pairs=(2, 3)),
-    ReconstructOptions(extra_pairs=(2, 3), refine_poses=True, global_adjust=True),
+    NetworkPoses(extra_pairs=(2, 3)),
+    NetworkPoses(extra_pairs=(2, 3), refine_poses=True, global_adjust=True),
 ], ids=["plain", "refine+adjust"])
 def test_oracle_recovers_ground_truth_poses_and_plane_ids(video_sequences, options):
     # GT planes of >= 16 pixels; edges (i, i+2), (i, i+3) bridge planes that vanish behind furniture for a frame
@@ -93,7 +100,7 @@ def test_oracle_recovers_ground_truth_poses_and_plane_ids(video_sequences, optio
 def test_default_options_on_adjacent_pairs_only(video_sequences):
     frames, args = in_memory(video_sequences[0])
     oracle = OraclePredictor(*args, min_area=16)
-    scene = reconstruct(frames, oracle)
+    scene = reconstruct(frames, oracle, NetworkPoses())
     n = len(frames)
     assert len(scene.pairs) == n - 1 and [(p.a, p.b) for p in scene.pairs] == [(i, i + 1) for i in range(n - 1)]
     scores = track_scores(scene.tracks, [oracle.frame_plane_ids(i) for i in range(n)])
@@ -124,8 +131,8 @@ def test_reassociation_joins_tracks_a_matchless_pair_broke(video_sequences):
     n = len(frames)
     gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
     broken = DroppedPair(oracle, (4, 5))
-    off = track_scores(reconstruct(frames, broken, ReconstructOptions(reassociate=False)).tracks, gt_ids)
-    on_scene = reconstruct(frames, broken)
+    off = track_scores(reconstruct(frames, broken, NetworkPoses(reassociate=False)).tracks, gt_ids)
+    on_scene = reconstruct(frames, broken, NetworkPoses())
     on = track_scores(on_scene.tracks, gt_ids)
     # (planes whose pixels are only specks in every frame have no extent to compare and stay apart)
     assert off["completeness"] < 0.9 and off["purity"] == 1.0
@@ -138,7 +145,7 @@ def test_oracle_on_a_sequence_folder(tmp_path, video_sequences):
     write_sequence(seq, tmp_path)
     frames = read_frames(tmp_path)
     oracle = OraclePredictor(tmp_path)
-    scene = reconstruct(frames, oracle)
+    scene = reconstruct(frames, oracle, NetworkPoses())
     assert np.abs(scene.world_from_cam - gt_relative(seq.world_from_cam)).max() < 1e-6
     # the matches are exactly the shared ids pairs.json lists
     listed = {(p["a"], p["b"]): p["plane_ids"] for p in json.loads((tmp_path / "pairs.json").read_text())["pairs"]}
@@ -164,9 +171,9 @@ def test_noise_refinement_and_global_adjustment_each_reduce_pose_error():
     n = len(frames)
     gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
     results = {}
-    for name, opts in [("chained", ReconstructOptions()), ("refine", ReconstructOptions(refine_poses=True)),
-                       ("adjust", ReconstructOptions(global_adjust=True)),
-                       ("both", ReconstructOptions(refine_poses=True, global_adjust=True))]:
+    for name, opts in [("chained", NetworkPoses()), ("refine", NetworkPoses(refine_poses=True)),
+                       ("adjust", NetworkPoses(global_adjust=True)),
+                       ("both", NetworkPoses(refine_poses=True, global_adjust=True))]:
         scene = reconstruct(frames, oracle, opts)
         results[name] = (pose_error(scene, seq), track_scores(scene.tracks, gt_ids))
         for t in scene.tracks:  # the property, on real data: never two planes of one frame
@@ -179,8 +186,8 @@ def test_noise_refinement_and_global_adjustment_each_reduce_pose_error():
     # a wrong match joins two tracks; the robust merge splits the odd observations off again, except between
     # near-coplanar surfaces (a bed side beside its wall), so tracks stay mostly pure
     assert min(r[1]["purity"] for r in results.values()) > 0.85
-    unsplit = reconstruct(frames, oracle, ReconstructOptions(split_outliers=False, reassociate=False))
-    split = reconstruct(frames, oracle, ReconstructOptions(reassociate=False))
+    unsplit = reconstruct(frames, oracle, NetworkPoses(split_outliers=False, reassociate=False))
+    split = reconstruct(frames, oracle, NetworkPoses(reassociate=False))
     assert track_scores(split.tracks, gt_ids)["purity"] > track_scores(unsplit.tracks, gt_ids)["purity"]
 
 
@@ -238,7 +245,7 @@ def test_streaming_keeps_no_old_images_or_encodings(video_sequences, extra):
     images = CountingImages(frames.images)
     frames = Frames(images=images, names=frames.names, K=frames.K, width=frames.width, height=frames.height)
     pred = CountingPredictor(OraclePredictor(*args), images)
-    scene = reconstruct(frames, pred, ReconstructOptions(extra_pairs=extra))
+    scene = reconstruct(frames, pred, NetworkPoses(extra_pairs=extra))
     assert len(images.handed) == len(frames)  # each frame read exactly once
     assert pred.max_images == 1  # only the frame being encoded
     assert pred.max_encodings == max((1, *extra))  # the frames a later pair still needs
@@ -267,7 +274,7 @@ def test_peak_memory_does_not_grow_with_sequence_length(video_sequences):
         oracle = OraclePredictor([ids[i % len(ids)] for i in range(n)], planes, np.stack([poses[i % 10]
                                  for i in range(n)]), K)
         tracemalloc.start()
-        reconstruct(frames, oracle, ReconstructOptions(keep_frame_planes=False, reassociate=False))
+        reconstruct(frames, oracle, NetworkPoses(keep_frame_planes=False, reassociate=False))
         _, top = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         return top
@@ -285,7 +292,7 @@ def test_track_colours_come_from_the_frames(video_sequences):
     frames = Frames(images=[palette[m] for m in ids], names=tuple(str(i) for i in range(n)), K=K, width=SIZE[0],
                     height=SIZE[1])
     oracle = OraclePredictor(ids, planes, poses, K)
-    scene = reconstruct(frames, oracle)
+    scene = reconstruct(frames, oracle, NetworkPoses())
     gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
     for t in scene.tracks:
         gid = int(gt_ids[t.observations[0][0]][t.observations[0][1]])
@@ -297,7 +304,7 @@ def test_single_frame_empty_input_and_bad_options(video_sequences):
     one = Frames(images=frames.images[:1], names=frames.names[:1], K=frames.K, width=frames.width,
                  height=frames.height)
     scene = reconstruct(one, OraclePredictor(args[0][:1], args[1], args[2][:1], args[3]),
-                        ReconstructOptions(refine_poses=True, global_adjust=True))
+                        NetworkPoses(refine_poses=True, global_adjust=True))
     np.testing.assert_array_equal(scene.world_from_cam, np.eye(4)[None])
     assert scene.pairs == () and all(len(t.observations) == 1 for t in scene.tracks) and scene.tracks
     # a frame that sees no plane at all (a camera facing a non-planar object) is fine too
@@ -305,7 +312,7 @@ def test_single_frame_empty_input_and_bad_options(video_sequences):
     three = Frames(images=frames.images[:3], names=frames.names[:3], K=frames.K, width=frames.width,
                    height=frames.height)
     scene = reconstruct(three, OraclePredictor(ids, args[1], args[2][:3], args[3]),
-                        ReconstructOptions(refine_poses=True, global_adjust=True))
+                        NetworkPoses(refine_poses=True, global_adjust=True))
     assert scene.frame_planes[1].num_planes == 0 and all(f != 1 for t in scene.tracks for f, _ in t.observations)
     assert np.abs(scene.world_from_cam - gt_relative(args[2][:3])).max() < 1e-6
     empty = Frames(images=[], names=(), K=frames.K, width=frames.width, height=frames.height)

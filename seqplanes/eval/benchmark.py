@@ -20,6 +20,9 @@ import numpy as np
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
 from seqplanes.eval import metrics as em
+from seqplanes.fusion.verify import VerifyOptions
+from seqplanes.io.keypoints import SiftMatcher
+from seqplanes.pipeline import FrameFeatures, verify_pair
 from seqplanes.types import FramePlanes, PairPrediction
 
 Progress = Callable[..., Iterable]
@@ -360,6 +363,9 @@ class Accumulator:
             "t_err_m": round(float(t_err[0]), 5), "r_err_deg": round(float(r_err[0]), 4),
             "matches": counts[1], "correct_matches": counts[0], "gt_matches": counts[2],
         }
+        if pred.evidence is not None:
+            record |= {"pose_source": pred.evidence.source, "keypoint_inliers": pred.evidence.inliers_keypoints,
+                       "network_inliers": pred.evidence.inliers_network}
         if self.with_colmap:
             if colmap is not None and colmap.success:
                 gt_T = pair.cam_a_from_cam_b
@@ -396,6 +402,9 @@ class Accumulator:
             "colmap": None,
             "timing": {"predictor_s_per_pair": self.predictor_seconds / n},
         }
+        sources = [r["pose_source"] for r in self.per_pair if "pose_source" in r]
+        if sources:
+            out["pose_sources"] = {s: sources.count(s) for s in ("keypoints", "keypoints-rotation", "network")}
         if self.with_colmap:
             r = np.array(self.colmap_r_err)
             failures = int((~np.isfinite(r)).sum())
@@ -420,19 +429,27 @@ def evaluate_pairs(
     pairs: Sequence[EvalPair],
     colmap=None,
     progress: Progress = _identity_progress,
+    verify: VerifyOptions | None = None,
 ) -> Accumulator:
     """Run ``predictor`` (and the ``colmap`` two-view estimator, if given) over ``pairs``; return the accumulator.
 
+    With ``verify`` (``VerifyOptions(poses="auto" | "keypoints")``) every pair's pose is chosen as the pipeline
+    chooses it (:func:`seqplanes.pipeline.verify_pair`); the default scores the network's pose, the paper's protocol.
     Predictions at another resolution than the ground truth are resampled to it (nearest-neighbour labels, planar
     depth recomputed from the plane parameters with the GT ``K``).
     """
     acc = Accumulator(with_colmap=colmap is not None)
+    sift = SiftMatcher() if verify is not None and verify.poses != "network" else None
     for i in progress(range(len(pairs)), desc="evaluate", total=len(pairs)):
         pair = pairs[i]
         t0 = time.perf_counter()
         planes_a, enc_a = predictor.encode(2 * i, pair.image_a, pair.K_a)
         planes_b, enc_b = predictor.encode(2 * i + 1, pair.image_b, pair.K_b)
         pred = predictor.pair(2 * i, enc_a, 2 * i + 1, enc_b, planes_a, planes_b)
+        if sift is not None:
+            size_a = (pair.image_a.shape[1], pair.image_a.shape[0])
+            pred = verify_pair(pred, sift, FrameFeatures(sift, pair.image_a), FrameFeatures(sift, pair.image_b),
+                               planes_a, pair.K_a, pair.K_b, size_a, verify)
         acc.predictor_seconds += time.perf_counter() - t0
         planes_a = em.resample_planes(planes_a, pair.gt_a.K, *pair.gt_a.segmentation.shape)
         planes_b = em.resample_planes(planes_b, pair.gt_b.K, *pair.gt_b.segmentation.shape)

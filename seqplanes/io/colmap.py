@@ -1,5 +1,6 @@
-"""Every pycolmap call of seqplanes: the classical two-view peer (SIFT, matching, calibrated relative pose) used by
-the evaluation, and (in its own section below) whole-sequence structure from motion.
+"""COLMAP for seqplanes: the classical two-view peer of the evaluation (built on ``io/keypoints.py``, which owns the
+feature, matching and two-view RANSAC calls) and, in its own section below, whole-sequence structure from motion and
+COLMAP model files.
 
 pycolmap 4.2 on CPU. Conventions converted here and nowhere else: pycolmap's ``cam2_from_cam1`` is our
 ``cam_b_from_cam_a``; COLMAP's pixel origin is the corner of the top-left pixel, so pixel centres sit at +0.5 as in
@@ -18,6 +19,7 @@ import numpy as np
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import atomic_dir
+from seqplanes.io.keypoints import SiftMatcher, SiftOptions, pinhole_camera
 from seqplanes.types import Frames, Scene
 
 # --------------------------------------------------------------------------------------------------
@@ -30,31 +32,6 @@ def quiet_logging() -> None:
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
-
-
-def pinhole_camera(K: np.ndarray, width: int, height: int):
-    """A pycolmap ``PINHOLE`` camera from ``K [3, 3]`` (skew must be 0) and the image size."""
-    import pycolmap
-
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"K must be [3, 3], got {K.shape}")
-    if abs(K[0, 1]) > 1e-9:
-        raise ValueError(f"K has skew {K[0, 1]}; COLMAP's PINHOLE model has none")
-    return pycolmap.Camera(
-        model="PINHOLE", width=int(width), height=int(height), params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
-    )
-
-
-def _grey_uint8(image: np.ndarray) -> np.ndarray:
-    """``[H, W]`` uint8 luminance of an ``[H, W, 3]`` uint8 (or already grey) image; SIFT runs on grey."""
-    image = np.asarray(image)
-    if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
-        raise ValueError(f"image must be [H, W, 3] or [H, W] uint8, got {image.shape} {image.dtype}")
-    if image.ndim == 2:
-        return np.ascontiguousarray(image)
-    grey = image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
-    return np.ascontiguousarray(np.clip(np.rint(grey), 0, 255).astype(np.uint8))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -85,65 +62,43 @@ class TwoViewEstimator:
     (``estimate_calibrated_two_view_geometry``) is not used: at indoor baselines it often prefers the homography
     and its decomposition was 100x less accurate on a rendered test pair (2.9 vs 0.03 degrees).
     A pair fails when there are fewer than ``min_inliers`` keypoints, matches or inliers. RANSAC is seeded, so a run
-    is repeatable. Build one estimator and reuse it: creating the extractor and matcher is the slow part.
+    is repeatable. The peer keeps COLMAP's own SIFT defaults (first octave -1, full resolution); the pipeline's
+    verification uses :class:`seqplanes.io.keypoints.SiftMatcher` with its faster defaults.
     """
 
     def __init__(
         self, max_features: int = 4096, num_threads: int = 1, min_inliers: int = 15, max_error_px: float = 1.0,
         seed: int = 0,
     ):
-        import pycolmap
-
         if max_features <= 0 or num_threads <= 0 or min_inliers <= 0 or max_error_px <= 0:
             raise ValueError(
                 f"max_features ({max_features}), num_threads ({num_threads}), min_inliers ({min_inliers}) and "
                 f"max_error_px ({max_error_px}) must be positive"
             )
-        ext = pycolmap.FeatureExtractionOptions()
-        ext.use_gpu = False
-        ext.num_threads = num_threads
-        ext.sift.max_num_features = max_features
-        self._extractor = pycolmap.FeatureExtractor.create(ext, pycolmap.Device.cpu)
-        mo = pycolmap.FeatureMatchingOptions()
-        mo.use_gpu = False
-        mo.num_threads = num_threads
-        self._matcher = pycolmap.FeatureMatcher.create(mo, pycolmap.Device.cpu)
-        ransac = pycolmap.RANSACOptions()
-        ransac.max_error = max_error_px
-        ransac.random_seed = seed
-        self._ransac = ransac
+        self._sift = SiftMatcher(SiftOptions(max_features=max_features, first_octave=-1, retry_first_octave=None,
+                                             max_image_size=100_000,
+                                             num_threads=num_threads))
+        self._max_error_px, self._seed = max_error_px, seed
         self._min_inliers = min_inliers
-
-    def _features(self, image: np.ndarray):
-        keypoints, descriptors = self._extractor.extract_from_uint8_array(_grey_uint8(image))
-        xy = np.array([[k.x, k.y] for k in keypoints], dtype=np.float64).reshape(-1, 2)
-        return keypoints, descriptors, xy
 
     def estimate(self, image_a: np.ndarray, image_b: np.ndarray, K_a: np.ndarray, K_b: np.ndarray) -> TwoViewPose:
         """Relative pose of ``image_b`` in ``image_a``'s camera (``[H, W, 3]`` uint8 images, their ``K``)."""
-        import pycolmap
-
-        cam_a = pinhole_camera(K_a, image_a.shape[1], image_a.shape[0])
-        cam_b = pinhole_camera(K_b, image_b.shape[1], image_b.shape[0])
-        kp_a, desc_a, xy_a = self._features(image_a)
-        kp_b, desc_b, xy_b = self._features(image_b)
-        counts = (len(xy_a), len(xy_b))
+        pinhole_camera(K_a, image_a.shape[1], image_a.shape[0])  # checks K (shape, no skew) before the work
+        pinhole_camera(K_b, image_b.shape[1], image_b.shape[0])
+        kp_a, kp_b = self._sift.extract(image_a), self._sift.extract(image_b)
+        counts = (len(kp_a), len(kp_b))
         if min(counts) < self._min_inliers:
             return TwoViewPose(False, None, counts, 0, 0, f"too few SIFT keypoints {counts}")
-        matches = np.asarray(self._matcher.match(kp_a, desc_a, kp_b, desc_b), dtype=np.int64).reshape(-1, 2)
+        matches = self._sift.match(kp_a, kp_b)
         if len(matches) < self._min_inliers:
             return TwoViewPose(False, None, counts, len(matches), 0, f"only {len(matches)} matches")
-        est = pycolmap.estimate_relative_pose(cam_a, xy_a[matches[:, 0]], cam_b, xy_b[matches[:, 1]], self._ransac)
-        inliers = 0 if est is None else int(est["num_inliers"])
+        est = self._sift.relative_pose(kp_a.xy[matches[:, 0]], kp_b.xy[matches[:, 1]], K_a, K_b,
+                                       (kp_a.width, kp_a.height), (kp_b.width, kp_b.height), self._max_error_px,
+                                       self._seed)
+        inliers = 0 if est is None else int(est.inliers.sum())
         if est is None or inliers < self._min_inliers:
             return TwoViewPose(False, None, counts, len(matches), inliers, f"no relative pose ({inliers} inliers)")
-        b_from_a = np.eye(4)
-        b_from_a[:3, :] = est["cam2_from_cam1"].matrix()
-        a_from_b = g.invert(b_from_a)
-        norm = np.linalg.norm(a_from_b[:3, 3])
-        if norm > 0:
-            a_from_b[:3, 3] /= norm
-        return TwoViewPose(True, a_from_b, counts, len(matches), inliers)
+        return TwoViewPose(True, est.cam_a_from_cam_b, counts, len(matches), inliers)
 
 
 def two_view_pose(image_a: np.ndarray, image_b: np.ndarray, K_a: np.ndarray, K_b: np.ndarray, **options) -> TwoViewPose:

@@ -37,6 +37,8 @@ NON_PLANE_COLOR = (40, 40, 40)
 UNTRACKED_COLOR = (128, 128, 128)
 TRAJECTORY_COLOR = (255, 150, 0)
 GT_TRAJECTORY_COLOR = (40, 200, 80)
+# keypoint matches of a pair by the source its pose was taken from
+KEYPOINT_COLORS = {"keypoints": (0, 220, 255), "keypoints-rotation": (200, 120, 255), "network": (255, 80, 80)}
 
 
 def display_available() -> bool:
@@ -145,6 +147,20 @@ def _log_all(rec, rr, scene: Scene, frames: Frames | None, progress, jpeg_qualit
                 rec.log("world/matches", rr.LineStrips3D(strips, colors=colors, radii=0.01))
             else:
                 rec.log("world/matches", rr.Clear(recursive=False))
+        pair = pair_into.get(i)
+        ev = None if pair is None else pair.evidence
+        if ev is not None and ev.inliers is not None and len(ev.inliers):
+            # the keypoint matches that support the pair's pose, drawn on this frame as motion from frame i - 1
+            color = KEYPOINT_COLORS.get(ev.source, UNTRACKED_COLOR)
+            rec.log("world/camera/rgb/keypoint_matches", rr.LineStrips2D(
+                np.stack([ev.inliers.xy_b, ev.inliers.xy_a], 1), colors=[color], radii=0.5))
+            rec.log("world/camera/rgb/keypoints", rr.Points2D(ev.inliers.xy_b, colors=[color], radii=1.5))
+        else:
+            rec.log("world/camera/rgb/keypoint_matches", rr.Clear(recursive=False))
+            rec.log("world/camera/rgb/keypoints", rr.Clear(recursive=False))
+        if ev is not None:
+            text += (f", pose from {ev.source} ({ev.inliers_keypoints}/{ev.num_matches} keypoint inliers, network "
+                     f"{ev.inliers_network}; {ev.reason})")
         for t in first_seen.get(i, []):
             V = np.asarray(t.vertices, dtype=np.float32)
             rec.log(f"world/planes/plane_{t.track_id}", rr.Mesh3D(

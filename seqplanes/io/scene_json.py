@@ -12,7 +12,7 @@ import numpy as np
 
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import write_json_atomic
-from seqplanes.types import PairPrediction, PlaneTrack, Scene
+from seqplanes.types import PairPrediction, PlaneTrack, PoseEvidence, Scene
 
 FORMAT = "seqplanes.scene/1"
 
@@ -46,6 +46,32 @@ def _matrix(T: np.ndarray) -> list:
     return np.asarray(T, dtype=np.float64).tolist()
 
 
+_EVIDENCE_FIELDS = ("source", "reason", "num_matches", "inliers_keypoints", "inliers_network", "parallax_px",
+                    "scale_m", "scale_source", "scale_points")
+
+
+def _evidence_to_dict(e: PoseEvidence) -> dict:
+    """A pair's ``"pose"`` object: where its pose came from and the keypoint evidence (not the matched pixels)."""
+    return {k: _plain(getattr(e, k)) for k in _EVIDENCE_FIELDS}
+
+
+def _evidence_from_dict(d, where: str) -> PoseEvidence | None:
+    if d is None:
+        return None
+    if not isinstance(d, dict):
+        raise InputError(f"{where} is not an object")
+
+    def num(key, cast):
+        v = d.get(key)
+        return float("nan") if v is None and cast is float else cast(v if v is not None else 0)
+
+    return PoseEvidence(source=str(d.get("source", "network")), reason=str(d.get("reason", "")),
+                        num_matches=num("num_matches", int), inliers_keypoints=num("inliers_keypoints", int),
+                        inliers_network=num("inliers_network", int), parallax_px=num("parallax_px", float),
+                        scale_m=num("scale_m", float), scale_source=str(d.get("scale_source", "network")),
+                        scale_points=num("scale_points", int))
+
+
 def scene_to_dict(scene: Scene, *, geometry: bool = True) -> dict:
     """The scene.json object of ``scene``. ``geometry=False`` leaves out the per-track meshes (the GLB's extras)."""
     n = scene.num_frames
@@ -65,7 +91,7 @@ def scene_to_dict(scene: Scene, *, geometry: bool = True) -> dict:
             "cam_a_from_cam_b": _matrix(p.cam_a_from_cam_b),
             "matches": np.asarray(p.matches, dtype=np.int64).reshape(-1, 2).tolist(),
             "match_scores": np.asarray(p.match_scores, dtype=np.float64).reshape(-1).tolist(),
-        }
+        } | ({} if p.evidence is None else {"pose": _evidence_to_dict(p.evidence)})
         for p in scene.pairs
     ]
     tracks = []
@@ -148,6 +174,7 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
                 match_scores=_array(
                     p.get("match_scores", [1.0] * len(p.get("matches", []))), (-1,), f"{where} pair scores"
                 ),
+                evidence=_evidence_from_dict(p.get("pose"), f"{where} pair {p['a']}-{p['b']} pose"),
             )
             for p in data["pairs"]
         )

@@ -1,0 +1,205 @@
+"""Fit and validate the pose choice rule of ``seqplanes.fusion.verify`` on synthetic pairs (never on real frames).
+
+    python benchmarks/fit_pose_rule.py collect --out runs/rule/fit.jsonl --seed 7000 [--sequences 6]
+    python benchmarks/fit_pose_rule.py collect --out runs/rule/val.jsonl --seed 7200
+    python benchmarks/fit_pose_rule.py fit runs/rule/fit.jsonl --validate runs/rule/val.jsonl [--json F]
+
+``collect`` renders synthetic sequences (video trajectories, pairs at frame offsets 1-5; sparse trajectories,
+adjacent pairs), each also in a texture-less version (every ground-truth plane flattened to its mean colour), runs
+the shipped network on every frame and pair, and records for each pair and each SIFT octave of the pipeline
+(the default one and the retry one) the keypoint evidence (matches, Sampson inliers of the keypoint pose and of
+the network's pose on the same matches, parallax) and the rotation errors of both hypotheses against ground truth.
+``fit`` scores a grid of rules (minimum inliers, minimum inlier ratio, largest rotation disagreement with the
+network) by the rotation error of the pose each rule
+picks, on the fit pairs, and reports the chosen rule on the validation pairs beside network-only and
+keypoints-only, overall and per condition (video / sparse, textured / texture-less).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+THRESHOLDS_DEG = (1.0, 2.0, 5.0, 10.0, 15.0, 30.0)
+
+
+def _flatten(image: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Every plane of the id map painted in its mean colour: a texture-less version of the frame."""
+    out = image.copy()
+    flat_ids = ids.ravel()
+    for pid in np.unique(flat_ids):
+        if pid == 0:
+            continue
+        m = ids == pid
+        out[m] = image[m].reshape(-1, 3).mean(0).round().astype(np.uint8)
+    return out
+
+
+def _pairs_of(mode: str, n: int) -> list[tuple[int, int]]:
+    if mode == "video":
+        return [(i, i + k) for k in (1, 2, 3, 5) for i in range(0, n - k, max(1, k // 2))]
+    return [(i, i + 1) for i in range(n - 1)]
+
+
+def collect(args) -> None:
+    import pycolmap
+    import torch
+
+    from seqplanes import geometry as g
+    from seqplanes.fusion.verify import VerifyOptions, choose_pose
+    from seqplanes.io.frames import read_frames
+    from seqplanes.io.keypoints import SiftMatcher, SiftOptions
+    from seqplanes.model import weights as W
+    from seqplanes.model.predictor import NetworkPredictor
+    from seqplanes.synth.writer import render_sequence, write_sequence
+
+    pycolmap.logging.minloglevel = 2
+    torch.set_num_threads(1)
+    name = args.weights or W.DEFAULT_WEIGHTS
+    predictor = NetworkPredictor(W.load(name), input_size=W.input_size(name) or (256, 192))
+    sift = SiftMatcher(SiftOptions())
+    octaves = (SiftOptions().first_octave, SiftOptions().retry_first_octave)
+    keypoints_only = VerifyOptions(poses="keypoints")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    size = tuple(int(v) for v in args.size.split("x"))
+    with open(out, "w") as fh, tempfile.TemporaryDirectory() as tmp:
+        for mode in ("video", "sparse"):
+            for s in range(args.sequences):
+                folder = Path(tmp) / f"{mode}_{s}"
+                folder.mkdir()
+                n = args.frames if mode == "video" else max(4, args.frames // 2)
+                write_sequence(render_sequence(args.seed + (0 if mode == "video" else 100), s, n, mode, size), folder)
+                frames = read_frames(folder)
+                K = frames.K
+                for texture in ("textured", "textureless"):
+                    images = [frames.images[i] for i in range(len(frames))]
+                    if texture == "textureless":
+                        images = [_flatten(im, np.asarray(frames.gt_plane_ids[i])) for i, im in enumerate(images)]
+                    enc = [predictor.encode(i, im, K) for i, im in enumerate(images)]
+                    kps = {o: [sift.extract(im, first_octave=o) for im in images] for o in octaves}
+                    for a, b in _pairs_of(mode, len(images)):
+                        pred = predictor.pair(a, enc[a][1], b, enc[b][1], enc[a][0], enc[b][0])
+                        gt = g.relative_pose(frames.gt_world_from_cam[a], frames.gt_world_from_cam[b])
+                        rec = {"mode": mode, "texture": texture, "seq": s, "a": a, "b": b,
+                               "net_rot": float(g.rotation_error_deg(pred.cam_a_from_cam_b[:3, :3], gt[:3, :3])),
+                               "gt_t": float(np.linalg.norm(gt[:3, 3])), "octaves": {}}
+                        for o in octaves:
+                            hyp = sift.hypotheses(kps[o][a], kps[o][b], K, K, 1.0, seed=a)
+                            v = choose_pose(pred.cam_a_from_cam_b, hyp, K, K, enc[a][0],
+                                            (frames.width, frames.height), keypoints_only)
+                            e = v.evidence
+                            rec["octaves"][str(o)] = {
+                                "matches": e.num_matches, "kp_inliers": e.inliers_keypoints,
+                                "net_inliers": e.inliers_network, "parallax_px": e.parallax_px,
+                                "source": e.source,
+                                "kp_rot": float(g.rotation_error_deg(v.cam_a_from_cam_b[:3, :3], gt[:3, :3]))
+                                if e.source != "network" else None,
+                                "kp_net_deg": float(g.rotation_error_deg(v.cam_a_from_cam_b[:3, :3],
+                                                                         pred.cam_a_from_cam_b[:3, :3])),
+                            }
+                        fh.write(json.dumps(rec) + "\n")
+                        fh.flush()
+                print(f"{mode} sequence {s}: done", flush=True)
+
+
+def _load(path) -> list[dict]:
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
+def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement: float = 180.0) -> float:
+    """Rotation error of the pose the rule picks (``min_inliers=None``: network only; ``-1``: keypoints whenever
+    RANSAC found a pose), with the pipeline's retry on the second octave."""
+    if min_inliers is None:
+        return rec["net_rot"]
+    for o in rec["octaves"].values():
+        if o["kp_rot"] is None:
+            continue
+        if min_inliers < 0:
+            return o["kp_rot"]
+        if (o["kp_inliers"] >= min_inliers and o["kp_inliers"] >= min_ratio * o["matches"]
+                and o["net_inliers"] < 0.9 * o["kp_inliers"] and o["kp_net_deg"] <= max_disagreement):
+            return o["kp_rot"]
+    return rec["net_rot"]
+
+
+def _score(errors: np.ndarray) -> dict:
+    return {"median": float(np.median(errors)), "mean": float(np.mean(errors)),
+            **{f"le_{t:g}": float(np.mean(errors <= t)) for t in THRESHOLDS_DEG}}
+
+
+def _table(recs, rule) -> dict:
+    out = {"all": _score(np.array([_pick(r, *rule) for r in recs]))}
+    for cond in sorted({(r["mode"], r["texture"]) for r in recs}):
+        sel = [r for r in recs if (r["mode"], r["texture"]) == cond]
+        out[f"{cond[0]}/{cond[1]}"] = _score(np.array([_pick(r, *rule) for r in sel])) | {"pairs": len(sel)}
+    return out
+
+
+def fit(args) -> None:
+    recs = _load(args.fit)
+    grid = [(n, r, d) for n in (8, 10, 15, 20, 30, 40, 60, 80) for r in (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
+            for d in (180.0, 60.0, 45.0, 30.0, 20.0)]
+    # objective: mean rotation error clipped at 30 degrees (a wrong pose is wrong, however wrong), over the
+    # conditions equally weighted so the many video pairs do not drown the sparse ones
+    conds = sorted({(r["mode"], r["texture"]) for r in recs})
+
+    def objective(rule):
+        per = [np.mean(np.minimum([_pick(r, *rule) for r in recs if (r["mode"], r["texture"]) == c], 30.0))
+               for c in conds]
+        return float(np.mean(per))
+
+    scored = sorted(((objective(rule), rule) for rule in grid), key=lambda t: (round(t[0], 3), -t[1][0]))
+    print("best rules on the fit pairs (objective: mean over conditions of the mean rotation error clipped at 30):")
+    for obj, rule in scored[:8]:
+        print(f"  min_inliers {rule[0]:3d} min_ratio {rule[1]:.1f} max_disagreement {rule[2]:5.1f}: {obj:.3f}")
+    best = scored[0][1]
+    report = {"fit_pairs": len(recs),
+              "rule": {"min_inliers": best[0], "min_inlier_ratio": best[1], "max_disagreement_deg": best[2]},
+              "grid": [{"min_inliers": r[0], "min_inlier_ratio": r[1], "max_disagreement_deg": r[2], "objective": o}
+                       for o, r in scored]}
+    for label, path in (("fit", args.fit), ("validation", args.validate)):
+        if not path:
+            continue
+        rs = _load(path)
+        rows = {"network": _table(rs, (None, 0.0)), "keypoints": _table(rs, (-1, 0.0)), "auto": _table(rs, best)}
+        report[label] = rows | {"pairs": len(rs)}
+        print(f"\n{label} ({len(rs)} pairs), rotation error:")
+        for cond in rows["auto"]:
+            print(f"  {cond}")
+            for name, tab in rows.items():
+                sc = tab[cond]
+                print(f"    {name:9s} med {sc['median']:6.2f} mean {sc['mean']:6.2f}  " +
+                      "  ".join(f"<={t:g}: {100 * sc[f'le_{t:g}']:5.1f}%" for t in THRESHOLDS_DEG))
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1))
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("collect")
+    c.add_argument("--out", required=True)
+    c.add_argument("--seed", type=int, default=7000)
+    c.add_argument("--sequences", type=int, default=6)
+    c.add_argument("--frames", type=int, default=12)
+    c.add_argument("--size", default="640x480")
+    c.add_argument("--weights", default=None)
+    f = sub.add_parser("fit")
+    f.add_argument("fit")
+    f.add_argument("--validate")
+    f.add_argument("--json")
+    args = p.parse_args(argv)
+    {"collect": collect, "fit": fit}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()

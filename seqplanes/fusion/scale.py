@@ -1,0 +1,95 @@
+"""One scale along the sequence: the translations of keypoint-posed adjacent pairs made consistent with each other.
+
+Each keypoint pose's metric scale comes from the network's planar depth (``fusion/verify.py``), which is noisy frame
+by frame (tens of percent on real frames), so chained poses would wobble in scale. Consecutive pairs
+``(i - 1, i)`` and ``(i, i + 1)`` see the same keypoints of frame ``i``: their triangulated depths in frame ``i``
+fix the ratio of the two translations to about a percent. One linear least squares in log-scale then combines
+those ratios (tight) with every pair's own network scale (loose prior), as monocular visual odometry does with a
+metric prior: the shape of the trajectory comes from the keypoints, its metres from the network.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from seqplanes.fusion.verify import triangulate
+from seqplanes.types import MatchedPixels, PairPrediction
+
+KEYPOINT_SOURCES = ("keypoints",)
+
+
+@dataclass(frozen=True)
+class ScaleReport:
+    """What :func:`consistent_scales` did: pairs rescaled, links between them, and the factors applied."""
+
+    pairs: int  # keypoint-posed adjacent pairs whose scale was solved
+    links: int  # consecutive pairs tied by shared keypoints
+    factors: tuple[float, ...]  # multiplier applied to each solved pair's translation, in pair order
+
+
+def _depths(inliers: MatchedPixels, K: np.ndarray, cam_a_from_cam_b: np.ndarray, min_angle_deg: float):
+    """Depths of the inlier matches in both cameras: ``({xy_a: z_a}, {xy_b: z_b})`` of well-triangulated points."""
+    X, angle = triangulate(inliers, K, K, cam_a_from_cam_b)
+    T = np.asarray(cam_a_from_cam_b, np.float64)
+    X_b = (X - T[:3, 3]) @ T[:3, :3]  # X_b = R^T (X_a - t)
+    ok = (angle >= min_angle_deg) & np.isfinite(X[:, 2]) & (X[:, 2] > 0) & (X_b[:, 2] > 0)
+    za = {tuple(p): z for p, z in zip(inliers.xy_a[ok], X[ok, 2])}
+    zb = {tuple(p): z for p, z in zip(inliers.xy_b[ok], X_b[ok, 2])}
+    return za, zb
+
+
+def consistent_scales(pairs: Sequence[PairPrediction], K: np.ndarray, *, min_points: int = 8,
+                      min_angle_deg: float = 0.25, sigma_prior: float = 0.3) -> tuple[list[PairPrediction],
+                                                                                          ScaleReport]:
+    """Rescale the translations of the keypoint-posed adjacent pairs (``evidence.source == "keypoints"``).
+
+    Unknowns ``x_k = log`` of pair ``k``'s scale factor. Residuals: ``x_k / sigma_prior`` (the network's scale of
+    that pair, loose) and, for consecutive pairs sharing at least ``min_points`` well-triangulated keypoints of
+    their common frame, ``(x_{k+1} - x_k - log rho_k) / sigma_k`` with ``rho_k`` the median ratio of the two
+    depth estimates and ``sigma_k`` its robust standard error. Other pairs are returned unchanged.
+    """
+    K = np.asarray(K, np.float64)
+    order = sorted(range(len(pairs)), key=lambda i: (pairs[i].a, pairs[i].b))
+    solved = [i for i in order if pairs[i].b == pairs[i].a + 1 and pairs[i].evidence is not None
+              and pairs[i].evidence.source in KEYPOINT_SOURCES and pairs[i].evidence.inliers is not None
+              and np.linalg.norm(np.asarray(pairs[i].cam_a_from_cam_b)[:3, 3]) > 0]
+    if not solved:
+        return list(pairs), ScaleReport(0, 0, ())
+    depths = [_depths(pairs[i].evidence.inliers, K, pairs[i].cam_a_from_cam_b, min_angle_deg) for i in solved]
+    n = len(solved)
+    rows, rhs = [], []
+    for k in range(n):
+        r = np.zeros(n)
+        r[k] = 1.0 / sigma_prior
+        rows.append(r)
+        rhs.append(0.0)
+    links = 0
+    for k in range(n - 1):
+        if pairs[solved[k + 1]].a != pairs[solved[k]].b:
+            continue  # not consecutive: no common frame
+        zb_prev, za_next = depths[k][1], depths[k + 1][0]
+        common = zb_prev.keys() & za_next.keys()
+        if len(common) < min_points:
+            continue
+        logs = np.log([zb_prev[c] / za_next[c] for c in common])
+        med = float(np.median(logs))
+        sigma = max(1.4826 * float(np.median(np.abs(logs - med))) / np.sqrt(len(logs)), 0.005)
+        r = np.zeros(n)
+        r[k + 1], r[k] = 1.0 / sigma, -1.0 / sigma
+        rows.append(r)
+        rhs.append(med / sigma)
+        links += 1
+    x = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
+    factors = np.exp(x)
+    out = list(pairs)
+    for k, i in enumerate(solved):
+        p = pairs[i]
+        T = np.array(p.cam_a_from_cam_b, dtype=np.float64)
+        T[:3, 3] *= factors[k]
+        ev = replace(p.evidence, scale_m=float(np.linalg.norm(T[:3, 3])),
+                     scale_source="chain" if links else p.evidence.scale_source)
+        out[i] = replace(p, cam_a_from_cam_b=T, evidence=ev)
+    return out, ScaleReport(n, links, tuple(float(f) for f in factors))

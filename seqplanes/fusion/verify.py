@@ -1,0 +1,241 @@
+"""Per-pair keypoint verification: two pose hypotheses (the network's and the essential matrix's), one choice.
+
+Pure numpy geometry (no pycolmap here: ``io/keypoints.py`` matches and runs RANSAC, the pipeline hands the matched
+pixels in). For a pair ``(a, b)`` with matched pixels ``xy_a``, ``xy_b``:
+
+1. both hypotheses are scored on the same matches: inliers under a Sampson threshold (pixels);
+2. the rule (:func:`choose_pose`, documented in docs/architecture.md, fitted by ``benchmarks/fit_pose_rule.py``)
+   takes the keypoint pose only with enough inliers, at least as many as the network's, and not degenerate;
+3. near-pure rotation (median parallax after rotation compensation under ``min_parallax_px``) keeps the keypoint
+   rotation (refit on the rays) and the network's translation; a scene one homography explains (planar, where the
+   essential-matrix decomposition is two-fold ambiguous) takes the candidate closest to the network's rotation;
+4. the essential matrix has no scale: the inliers are triangulated with the unit baseline and compared with the
+   network's planar depth at those pixels (median ratio), falling back to the network's ``|t|``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from seqplanes import geometry as g
+from seqplanes.errors import InputError
+from seqplanes.types import FramePlanes, MatchedPixels, PoseEvidence, TwoViewHypotheses
+
+PoseMode = Literal["auto", "network", "keypoints"]
+POSE_MODES: tuple[str, ...] = ("auto", "network", "keypoints")
+
+
+@dataclass(frozen=True)
+class VerifyOptions:
+    """The choice rule and its thresholds (defaults fitted on synthetic pairs, docs/architecture.md)."""
+
+    poses: PoseMode = "auto"  # auto: the rule below; network: never keypoints; keypoints: whenever RANSAC succeeds
+    sampson_px: float = 1.0  # inlier threshold of both hypotheses (Sampson distance, pixels)
+    min_inliers: int = 20  # a keypoint pose with fewer inliers is never taken
+    min_inlier_ratio: float = 0.25  # ... nor one that explains a smaller share of the matches
+    max_disagreement_deg: float = 180.0  # a keypoint rotation this far from the network's is not taken
+    network_share: float = 0.9  # the network's pose is kept when it explains this share of the keypoint inliers
+    min_parallax_px: float = 1.0  # median parallax below this: near-pure rotation
+    planar_share: float = 0.9  # homography inliers / essential inliers at or above this: planar scene
+    min_scale_points: int = 8  # triangulated points needed to take the scale from the network's depth
+    min_triangulation_deg: float = 0.25  # points seen under a smaller angle give no scale
+
+    def __post_init__(self):
+        if self.poses not in POSE_MODES:
+            raise InputError(f"pose source {self.poses!r} is not one of {', '.join(POSE_MODES)}")
+        for name in ("sampson_px", "min_parallax_px", "min_triangulation_deg", "max_disagreement_deg"):
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
+                raise InputError(f"verification option {name} must be a positive number, got {getattr(self, name)!r}")
+        for name in ("min_inliers", "min_scale_points"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 5:
+                raise InputError(f"verification option {name} must be an integer >= 5, got {v!r}")
+        for name in ("min_inlier_ratio", "planar_share", "network_share"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise InputError(f"verification option {name} must be in [0, 1], got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class VerifiedPose:
+    """The chosen pose of a pair and the evidence behind it."""
+
+    cam_a_from_cam_b: np.ndarray  # [4, 4] metric
+    evidence: PoseEvidence
+
+
+# --------------------------------------------------------------------------------------------------
+# Two-view geometry
+# --------------------------------------------------------------------------------------------------
+
+
+def _rays(K: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``[M, 3]`` camera-frame rays (z = 1) through pixel positions ``[M, 2]``."""
+    K = np.asarray(K, np.float64)
+    return np.column_stack([(xy[:, 0] - K[0, 2] - K[0, 1] * (xy[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0],
+                            (xy[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(xy))])
+
+
+def fundamental(K_a: np.ndarray, K_b: np.ndarray, cam_a_from_cam_b: np.ndarray) -> np.ndarray:
+    """``F [3, 3]`` with ``x_a^T F x_b = 0`` for homogeneous pixels, from ``E = [t]x R`` of ``cam_a_from_cam_b``."""
+    T = np.asarray(cam_a_from_cam_b, np.float64)
+    t = T[:3, 3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    E = tx @ T[:3, :3]
+    return np.linalg.inv(K_a).T @ E @ np.linalg.inv(K_b)
+
+
+def sampson_distance(m: MatchedPixels, K_a: np.ndarray, K_b: np.ndarray, cam_a_from_cam_b: np.ndarray) -> np.ndarray:
+    """``[M]`` Sampson distances in pixels of the matches under the pose's epipolar geometry (its ``|t|`` is
+    irrelevant; a zero translation makes every distance 0 unless rotation alone is scored elsewhere)."""
+    F = fundamental(K_a, K_b, cam_a_from_cam_b)
+    xa = np.column_stack([m.xy_a, np.ones(len(m))])
+    xb = np.column_stack([m.xy_b, np.ones(len(m))])
+    Fxb = xb @ F.T  # [M, 3] = F x_b
+    Ftxa = xa @ F  # [M, 3] = F^T x_a
+    num = np.einsum("ij,ij->i", xa, Fxb) ** 2
+    den = Fxb[:, 0] ** 2 + Fxb[:, 1] ** 2 + Ftxa[:, 0] ** 2 + Ftxa[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300))
+
+
+def rotation_residual_px(m: MatchedPixels, K_a: np.ndarray, K_b: np.ndarray, R_ab: np.ndarray) -> np.ndarray:
+    """``[M]`` pixel distance in frame a between ``x_a`` and ``x_b`` moved by the rotation alone: the parallax
+    that the translation has to explain (0 for a pure rotation)."""
+    ray = _rays(K_b, m.xy_b) @ np.asarray(R_ab, np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = ray @ np.asarray(K_a, np.float64).T
+        uv = p[:, :2] / p[:, 2:3]
+    d = np.linalg.norm(uv - m.xy_a, axis=1)
+    return np.where(np.isfinite(d) & (p[:, 2] > 0), d, np.inf)
+
+
+def rotation_from_rays(m: MatchedPixels, K_a: np.ndarray, K_b: np.ndarray) -> np.ndarray:
+    """``R_ab [3, 3]`` best aligning frame b's unit rays onto frame a's (Kabsch): the pure-rotation pose."""
+    ra = _rays(K_a, m.xy_a)
+    rb = _rays(K_b, m.xy_b)
+    ra /= np.linalg.norm(ra, axis=1, keepdims=True)
+    rb /= np.linalg.norm(rb, axis=1, keepdims=True)
+    return g.kabsch_rotation(rb, ra)
+
+
+def triangulate(m: MatchedPixels, K_a: np.ndarray, K_b: np.ndarray, cam_a_from_cam_b: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Mid-point triangulation in camera a: ``(X_a [M, 3], angle_deg [M])``; points behind either camera (or with
+    parallel rays) get NaN coordinates and angle 0."""
+    T = np.asarray(cam_a_from_cam_b, np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    ra = _rays(K_a, m.xy_a)
+    rb = _rays(K_b, m.xy_b) @ R.T  # frame b's rays in camera a, from centre t
+    # minimise |la ra - (t + lb rb)|: [ra, -rb] [la, lb]^T = t
+    aa = np.einsum("ij,ij->i", ra, ra)
+    bb = np.einsum("ij,ij->i", rb, rb)
+    ab = np.einsum("ij,ij->i", ra, rb)
+    at = ra @ t
+    bt = rb @ t
+    det = aa * bb - ab**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        la = (bb * at - ab * bt) / det
+        lb = (ab * at - aa * bt) / det
+        cos = ab / np.sqrt(aa * bb)
+    X = 0.5 * (la[:, None] * ra + t + lb[:, None] * rb)
+    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    ok = (det > 1e-12 * aa * bb) & (la > 0) & (lb > 0) & np.isfinite(X).all(1)
+    X[~ok] = np.nan
+    return X, np.where(ok, angle, 0.0)
+
+
+def depth_scale(m: MatchedPixels, K_a: np.ndarray, K_b: np.ndarray, unit_pose: np.ndarray, planes_a: FramePlanes,
+                image_size_a: tuple[int, int], min_angle_deg: float = 0.25) -> tuple[float, int]:
+    """Metric scale of a unit-baseline pose: median over the triangulated matches of the network's planar depth in
+    frame a at the pixel over the triangulated depth. ``(scale, points used)``; ``(nan, n)`` with no usable point.
+
+    ``image_size_a = (W, H)`` of the image the pixels are in; ``planes_a.depth`` is at the network's resolution.
+    """
+    X, angle = triangulate(m, K_a, K_b, unit_pose)
+    depth = np.asarray(planes_a.depth)
+    h, w = depth.shape
+    u = np.floor(m.xy_a[:, 0] * w / image_size_a[0]).astype(np.int64)
+    v = np.floor(m.xy_a[:, 1] * h / image_size_a[1]).astype(np.int64)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    d_net = np.zeros(len(m))
+    d_net[inside] = depth[v[inside], u[inside]]
+    ok = (angle >= min_angle_deg) & (d_net > 0) & np.isfinite(X[:, 2]) & (X[:, 2] > 0)
+    if not ok.any():
+        return float("nan"), 0
+    return float(np.median(d_net[ok] / X[ok, 2])), int(ok.sum())
+
+
+# --------------------------------------------------------------------------------------------------
+# The choice
+# --------------------------------------------------------------------------------------------------
+
+
+def _closer_rotation(candidates: list[np.ndarray], R_ref: np.ndarray) -> np.ndarray:
+    errs = [float(g.rotation_error_deg(T[:3, :3], R_ref)) for T in candidates]
+    return candidates[int(np.argmin(errs))]
+
+
+def choose_pose(network_pose: np.ndarray, hyp: TwoViewHypotheses, K_a: np.ndarray, K_b: np.ndarray,
+                planes_a: FramePlanes, image_size_a: tuple[int, int], options: VerifyOptions | None = None
+                ) -> VerifiedPose:
+    """The pose of a pair from the network's ``cam_a_from_cam_b [4, 4]`` (metric) and the keypoint hypotheses.
+
+    See the module docstring for the rule; ``options.poses = "network"`` returns the network's pose (still scored)
+    and ``"keypoints"`` takes the keypoint pose whenever RANSAC produced one, degenerate cases included.
+    """
+    options = options or VerifyOptions()
+    net = np.asarray(network_pose, np.float64)
+    m = hyp.matches
+    net_inl = sampson_distance(m, K_a, K_b, net) <= options.sampson_px if len(m) else np.zeros(0, bool)
+    net_scale = float(np.linalg.norm(net[:3, 3]))
+
+    def verified(T, source, reason, scale_source="network", scale_points=0, inliers=None) -> VerifiedPose:
+        return VerifiedPose(T, PoseEvidence(
+            source=source, reason=reason, num_matches=len(m), inliers_keypoints=kp_count,
+            inliers_network=int(net_inl.sum()), parallax_px=parallax, scale_m=float(np.linalg.norm(T[:3, 3])),
+            scale_source=scale_source, scale_points=scale_points,
+            inliers=m.subset(net_inl) if inliers is None else inliers))
+
+    def network(reason: str) -> VerifiedPose:
+        return verified(net, "network", reason)
+
+    kp_count, parallax = 0, float("nan")
+    if hyp.essential is None:
+        return network("no keypoint pose" if len(m) else "no matches")
+    kp = np.asarray(hyp.essential, np.float64)
+    if hyp.homography is not None and hyp.homography_inliers is not None and hyp.essential_inliers is not None:
+        e_count = int(hyp.essential_inliers.sum())
+        if e_count and int(hyp.homography_inliers.sum()) >= options.planar_share * e_count:
+            kp = _closer_rotation([kp, np.asarray(hyp.homography, np.float64)], net[:3, :3])
+    kp_inl = sampson_distance(m, K_a, K_b, kp) <= options.sampson_px
+    kp_count = int(kp_inl.sum())
+    inl = m.subset(kp_inl)
+    # parallax: what is left of the inliers' motion once the best rotation alone is taken out
+    R_rays = rotation_from_rays(inl, K_a, K_b) if kp_count >= 3 else kp[:3, :3]
+    parallax = float(np.median(rotation_residual_px(inl, K_a, K_b, R_rays))) if kp_count else float("nan")
+    if options.poses == "network":
+        return network("network poses requested")
+    if options.poses == "auto":
+        if kp_count < options.min_inliers:
+            return network(f"{kp_count} keypoint inliers < {options.min_inliers}")
+        if kp_count < options.min_inlier_ratio * len(m):
+            return network(f"keypoint inliers {kp_count}/{len(m)} below {options.min_inlier_ratio:.0%}")
+        if int(net_inl.sum()) >= options.network_share * kp_count:
+            return network(f"the network's pose explains {int(net_inl.sum())} of the {kp_count} matches")
+        if float(g.rotation_error_deg(kp[:3, :3], net[:3, :3])) > options.max_disagreement_deg:
+            return network(f"keypoint rotation more than {options.max_disagreement_deg:g} deg from the network's")
+    if kp_count and parallax < options.min_parallax_px:
+        # near-pure rotation: the essential matrix's translation is noise; the rays fix the rotation
+        T = g.make_pose(R_rays, net[:3, 3])
+        return verified(T, "keypoints-rotation", f"parallax {parallax:.2f} px: near-pure rotation", inliers=inl)
+    scale, used = depth_scale(inl, K_a, K_b, kp, planes_a, image_size_a, options.min_triangulation_deg)
+    if used >= options.min_scale_points and np.isfinite(scale) and scale > 0:
+        scale_source = "depth"
+    else:
+        scale, scale_source = net_scale, "network"
+    T = kp.copy()
+    T[:3, 3] = T[:3, 3] * scale
+    return verified(T, "keypoints", f"{kp_count}/{len(m)} inliers (network {int(net_inl.sum())})", scale_source,
+                    used if scale_source == "depth" else 0, inl)

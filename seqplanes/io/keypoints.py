@@ -1,0 +1,250 @@
+"""Keypoints of seqplanes: SIFT per frame, descriptor matching, calibrated relative pose and homography by LO-RANSAC.
+
+The pycolmap feature calls of the whole package (``io/colmap.py`` keeps whole-sequence SfM and model files, and
+builds its two-view peer on this module). Layer 1, beside ``io/frames.py``, so the pipeline can verify every pair
+with keypoints without importing the exporters.
+
+Conventions converted here and nowhere else: pycolmap's ``cam2_from_cam1`` is our ``cam_b_from_cam_a``; COLMAP's
+pixel origin is the corner of the top-left pixel, so keypoint coordinates use seqplanes' pixel centres at +0.5 and
+``K`` passes through unchanged as a ``PINHOLE`` camera.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from seqplanes import geometry as g
+from seqplanes.errors import InputError
+from seqplanes.types import MatchedPixels, TwoViewHypotheses
+
+
+@dataclass(frozen=True)
+class SiftOptions:
+    """SIFT extraction and matching settings (defaults chosen by ``benchmarks/bench_keypoints.py``).
+
+    ``first_octave = 0`` starts SIFT at the image's own resolution (COLMAP's default ``-1`` first doubles the image:
+    2-4x slower here for features at a scale the pose does not need); ``max_image_size`` downsizes larger images
+    before extraction (keypoints are reported in the input image's pixels).
+    """
+
+    max_features: int = 4096
+    first_octave: int = 0
+    retry_first_octave: int | None = -1  # a pair these keypoints cannot pose is retried with this octave's (or None)
+    max_image_size: int = 1024  # the longer image side SIFT runs at; larger images are resized first
+    max_ratio: float = 0.8  # Lowe's ratio test
+    max_distance: float = 0.7  # descriptor distance limit (normalised descriptors)
+    cross_check: bool = True
+    num_threads: int = 1
+
+    def __post_init__(self):
+        for name in ("max_features", "max_image_size", "num_threads"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
+                raise InputError(f"SIFT option {name} must be a positive integer, got {v!r}")
+        for name in ("first_octave", "retry_first_octave"):
+            v = getattr(self, name)
+            if (v is not None or name == "first_octave") and (
+                    isinstance(v, bool) or not isinstance(v, int | np.integer) or not -1 <= v <= 3):
+                raise InputError(f"SIFT option {name} must be an integer in -1 .. 3, got {v!r}")
+        for name in ("max_ratio", "max_distance"):
+            v = getattr(self, name)
+            if not 0 < v <= 1:
+                raise InputError(f"SIFT option {name} must be in (0, 1], got {v!r}")
+
+
+@dataclass(frozen=True)
+class FrameKeypoints:
+    """One frame's SIFT keypoints: pixel positions in the input image and the descriptors (opaque to callers)."""
+
+    xy: np.ndarray  # [N, 2] float64 pixel coordinates of the input image (pixel centres at +0.5)
+    width: int  # input image size
+    height: int
+    native: object = None  # pycolmap (keypoints, descriptors) at the extraction resolution, for matching
+
+    def __len__(self) -> int:
+        return int(len(self.xy))
+
+
+@dataclass(frozen=True)
+class EssentialPose:
+    """A calibrated two-view pose from LO-RANSAC on matches: frames a then b, unit-norm translation."""
+
+    cam_a_from_cam_b: np.ndarray  # [4, 4], |t| = 1 (direction only)
+    inliers: np.ndarray  # [M] bool over the matches it was estimated from
+
+
+def _grey_uint8(image: np.ndarray) -> np.ndarray:
+    """``[H, W]`` uint8 luminance of an ``[H, W, 3]`` uint8 (or already grey) image; SIFT runs on grey."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+        raise ValueError(f"image must be [H, W, 3] or [H, W] uint8, got {image.shape} {image.dtype}")
+    if image.ndim == 2:
+        return np.ascontiguousarray(image)
+    grey = image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+    return np.ascontiguousarray(np.clip(np.rint(grey), 0, 255).astype(np.uint8))
+
+
+def pinhole_camera(K: np.ndarray, width: int, height: int):
+    """A pycolmap ``PINHOLE`` camera from ``K [3, 3]`` (skew must be 0) and the image size."""
+    import pycolmap
+
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be [3, 3], got {K.shape}")
+    if abs(K[0, 1]) > 1e-9:
+        raise ValueError(f"K has skew {K[0, 1]}; COLMAP's PINHOLE model has none")
+    return pycolmap.Camera(
+        model="PINHOLE", width=int(width), height=int(height), params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+    )
+
+
+def _ransac(max_error_px: float, seed: int):
+    import pycolmap
+
+    ransac = pycolmap.RANSACOptions()
+    ransac.max_error = float(max_error_px)
+    ransac.random_seed = int(seed)
+    return ransac
+
+
+class SiftMatcher:
+    """SIFT on CPU, brute-force matching (ratio test, cross check), relative pose and homography by LO-RANSAC.
+
+    Build one and reuse it: creating pycolmap's extractor and matcher is the slow part. RANSAC is seeded, so a run
+    is repeatable.
+    """
+
+    def __init__(self, options: SiftOptions | None = None):
+        import pycolmap
+
+        self.options = options = options or SiftOptions()
+        self._extractors = {}  # first octave -> pycolmap extractor, made when first used
+        mo = pycolmap.FeatureMatchingOptions()
+        mo.use_gpu = False
+        mo.num_threads = options.num_threads
+        mo.sift.max_ratio = options.max_ratio
+        mo.sift.max_distance = options.max_distance
+        mo.sift.cross_check = options.cross_check
+        self._matcher = pycolmap.FeatureMatcher.create(mo, pycolmap.Device.cpu)
+
+    def _extractor(self, first_octave: int):
+        import pycolmap
+
+        if first_octave not in self._extractors:
+            ext = pycolmap.FeatureExtractionOptions()
+            ext.use_gpu = False
+            ext.num_threads = self.options.num_threads
+            ext.sift.max_num_features = self.options.max_features
+            ext.sift.first_octave = int(first_octave)
+            self._extractors[first_octave] = pycolmap.FeatureExtractor.create(ext, pycolmap.Device.cpu)
+        return self._extractors[first_octave]
+
+    def extract(self, image: np.ndarray, first_octave: int | None = None) -> FrameKeypoints:
+        """SIFT keypoints of an ``[H, W, 3]`` (or ``[H, W]``) uint8 image, positions in its own pixels; from
+        ``first_octave`` (default ``options.first_octave``; -1 doubles the image first: finer, slower)."""
+        octave = self.options.first_octave if first_octave is None else first_octave
+        grey = _grey_uint8(image)
+        H, W = grey.shape
+        scale = min(1.0, self.options.max_image_size / max(H, W))
+        if scale < 1.0:
+            from PIL import Image
+
+            w, h = max(1, round(W * scale)), max(1, round(H * scale))
+            grey = np.asarray(Image.fromarray(grey).resize((w, h), Image.Resampling.BILINEAR, reducing_gap=None))
+            sx, sy = W / w, H / h
+        else:
+            sx = sy = 1.0
+        keypoints, descriptors = self._extractor(octave).extract_from_uint8_array(np.ascontiguousarray(grey))
+        xy = np.array([[k.x, k.y] for k in keypoints], dtype=np.float64).reshape(-1, 2) * [sx, sy]
+        return FrameKeypoints(xy=xy, width=int(W), height=int(H), native=(keypoints, descriptors))
+
+    def match(self, kp_a: FrameKeypoints, kp_b: FrameKeypoints) -> np.ndarray:
+        """``[M, 2]`` int64 index pairs (into ``kp_a.xy``, ``kp_b.xy``) of mutually consistent descriptor matches."""
+        if len(kp_a) == 0 or len(kp_b) == 0:
+            return np.zeros((0, 2), np.int64)
+        (ka, da), (kb, db) = kp_a.native, kp_b.native
+        return np.asarray(self._matcher.match(ka, da, kb, db), dtype=np.int64).reshape(-1, 2)
+
+    @staticmethod
+    def relative_pose(xy_a: np.ndarray, xy_b: np.ndarray, K_a: np.ndarray, K_b: np.ndarray, size_a: tuple[int, int],
+                      size_b: tuple[int, int], max_error_px: float = 1.0, seed: int = 0) -> EssentialPose | None:
+        """Calibrated relative pose of b in a from matched pixels ``[M, 2]`` (five-point LO-RANSAC, cheirality).
+
+        ``size_*`` are ``(width, height)``. ``None`` when RANSAC finds no model.
+        """
+        import pycolmap
+
+        if len(xy_a) < 5:
+            return None
+        est = pycolmap.estimate_relative_pose(pinhole_camera(K_a, *size_a), np.asarray(xy_a, np.float64),
+                                              pinhole_camera(K_b, *size_b), np.asarray(xy_b, np.float64),
+                                              _ransac(max_error_px, seed))
+        if est is None:
+            return None
+        b_from_a = np.eye(4)
+        b_from_a[:3, :] = est["cam2_from_cam1"].matrix()
+        a_from_b = g.invert(b_from_a)
+        norm = np.linalg.norm(a_from_b[:3, 3])
+        if norm > 0:
+            a_from_b[:3, 3] /= norm
+        return EssentialPose(cam_a_from_cam_b=a_from_b, inliers=np.asarray(est["inlier_mask"], bool).reshape(-1))
+
+    @staticmethod
+    def homography_inliers(xy_a: np.ndarray, xy_b: np.ndarray, max_error_px: float = 1.0, seed: int = 0) -> np.ndarray:
+        """``[M] bool``: the matches one homography explains (LO-RANSAC); all False when none is found."""
+        import pycolmap
+
+        if len(xy_a) < 4:
+            return np.zeros(len(xy_a), bool)
+        est = pycolmap.estimate_homography_matrix(np.asarray(xy_a, np.float64), np.asarray(xy_b, np.float64),
+                                                  _ransac(max_error_px, seed))
+        if est is None:
+            return np.zeros(len(xy_a), bool)
+        return np.asarray(est["inlier_mask"], bool).reshape(-1)
+
+    @staticmethod
+    def homography_pose(xy_a: np.ndarray, xy_b: np.ndarray, K_a: np.ndarray, K_b: np.ndarray,
+                        max_error_px: float = 1.0, seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
+        """``(cam_a_from_cam_b [4, 4] with |t| = 1 or None, inliers [M] bool)`` of the homography LO-RANSAC finds,
+        decomposed by pycolmap (the most probable of its solutions by cheirality)."""
+        import pycolmap
+
+        inliers = np.zeros(len(xy_a), bool)
+        if len(xy_a) < 4:
+            return None, inliers
+        xy_a, xy_b = np.asarray(xy_a, np.float64), np.asarray(xy_b, np.float64)
+        est = pycolmap.estimate_homography_matrix(xy_a, xy_b, _ransac(max_error_px, seed))
+        if est is None:
+            return None, inliers
+        inliers = np.asarray(est["inlier_mask"], bool).reshape(-1)
+        if inliers.sum() < 4:
+            return None, inliers
+        rays_a = np.column_stack([xy_a[inliers], np.ones(inliers.sum())]) @ np.linalg.inv(K_a).T
+        rays_b = np.column_stack([xy_b[inliers], np.ones(inliers.sum())]) @ np.linalg.inv(K_b).T
+        dec = pycolmap.pose_from_homography_matrix(est["H"], np.asarray(K_a, np.float64),
+                                                   np.asarray(K_b, np.float64), rays_a, rays_b)
+        b_from_a = np.eye(4)
+        b_from_a[:3, :] = dec["cam2_from_cam1"].matrix()
+        a_from_b = g.invert(b_from_a)
+        norm = np.linalg.norm(a_from_b[:3, 3])
+        if not np.isfinite(a_from_b).all() or norm < 1e-12:
+            return None, inliers
+        a_from_b[:3, 3] /= norm
+        return a_from_b, inliers
+
+    def hypotheses(self, kp_a: FrameKeypoints, kp_b: FrameKeypoints, K_a: np.ndarray, K_b: np.ndarray,
+                   max_error_px: float = 1.0, seed: int = 0) -> TwoViewHypotheses:
+        """Match two frames and fit both two-view models on the matches (the input of ``fusion.verify``)."""
+        m = self.match(kp_a, kp_b)
+        pix = MatchedPixels(kp_a.xy[m[:, 0]], kp_b.xy[m[:, 1]])
+        if len(pix) < 5:
+            return TwoViewHypotheses(pix)
+        size_a, size_b = (kp_a.width, kp_a.height), (kp_b.width, kp_b.height)
+        ess = self.relative_pose(pix.xy_a, pix.xy_b, K_a, K_b, size_a, size_b, max_error_px, seed)
+        if ess is None:
+            return TwoViewHypotheses(pix)
+        hom, hom_inliers = self.homography_pose(pix.xy_a, pix.xy_b, K_a, K_b, max_error_px, seed)
+        return TwoViewHypotheses(pix, essential=ess.cam_a_from_cam_b, essential_inliers=ess.inliers,
+                                 homography=hom, homography_inliers=hom_inliers)

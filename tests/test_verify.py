@@ -1,0 +1,330 @@
+"""Per-pair keypoint verification: the choice rule on hand-made hypotheses, degenerate pairs, metric scale from depth,
+scale consistency along a chain, keypoint poses on rendered pairs, planes fitted to points, plane votes."""
+
+import numpy as np
+import pytest
+
+from seqplanes import geometry as g
+from seqplanes.errors import InputError
+from seqplanes.fusion.merge import FrameSummary
+from seqplanes.fusion.point_planes import (
+    PlaneHits,
+    PlanePoints,
+    refit_frame_offsets,
+    refit_track_planes,
+    vote_matches,
+    with_keypoint_matches,
+)
+from seqplanes.fusion.scale import consistent_scales
+from seqplanes.fusion.verify import (
+    VerifyOptions,
+    choose_pose,
+    rotation_residual_px,
+    sampson_distance,
+    triangulate,
+)
+from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction, PoseEvidence, TwoViewHypotheses
+
+W, H = 640, 480
+K = g.intrinsics_from_fov(60.0, W, H)
+
+
+def _project(X_cam):
+    uv, z = g.project_points(K, X_cam)
+    return uv, z
+
+
+def corner_scene(rng, n=200):
+    """Points on two walls of a corner (x = -1 and z = 4 in camera a) and the depth map camera a sees of them."""
+    pts = []
+    for _ in range(n):
+        if rng.random() < 0.5:
+            pts.append([-1.0, rng.uniform(-1, 1), rng.uniform(2.5, 4.0)])
+        else:
+            pts.append([rng.uniform(-1, 1.5), rng.uniform(-1, 1), 4.0])
+    X = np.array(pts)
+    # planes in camera a: n . X = d with d > 0 (normals away from the camera)
+    normals = np.array([[-1.0, 0, 0], [0, 0, 1.0]])
+    offsets = np.array([1.0, 4.0])
+    depth = np.stack([g.planar_depth(g.plane_to_param(normals[k], offsets[k])[None], K, H, W)[0] for k in range(2)])
+    d = np.where(depth > 0, depth, np.inf).min(0)
+    seg = np.where(depth[0] > 0, 0, -1)
+    seg = np.where((depth[1] > 0) & (depth[1] <= np.where(depth[0] > 0, depth[0], np.inf)), 1, seg)
+    planes = FramePlanes(segmentation=seg.astype(np.int32), normals=normals, offsets=offsets, scores=np.ones(2),
+                         depth=np.where(np.isfinite(d), d, 0).astype(np.float32), K=K, query_index=np.arange(2))
+    return X, planes
+
+
+def pair_matches(X_a, a_from_b, noise_px=0.0, rng=None):
+    X_b = g.transform_points(g.invert(a_from_b), X_a)
+    uv_a, za = _project(X_a)
+    uv_b, zb = _project(X_b)
+    ok = (za > 0) & (zb > 0) & (uv_a[:, 0] > 0) & (uv_a[:, 0] < W) & (uv_a[:, 1] > 0) & (uv_a[:, 1] < H) \
+        & (uv_b[:, 0] > 0) & (uv_b[:, 0] < W) & (uv_b[:, 1] > 0) & (uv_b[:, 1] < H)
+    if noise_px:
+        uv_a = uv_a + rng.normal(0, noise_px, uv_a.shape)
+        uv_b = uv_b + rng.normal(0, noise_px, uv_b.shape)
+    return MatchedPixels(uv_a[ok], uv_b[ok]), ok
+
+
+def unit(T):
+    T = np.array(T, dtype=np.float64)
+    T[:3, 3] /= np.linalg.norm(T[:3, 3])
+    return T
+
+
+def rot(deg, axis=(0, 1, 0)):
+    a = np.asarray(axis, np.float64)
+    return g.so3_exp(np.radians(deg) * a / np.linalg.norm(a))
+
+
+@pytest.fixture
+def corner():
+    rng = np.random.default_rng(0)
+    X, planes = corner_scene(rng)
+    gt = g.make_pose(rot(5.0), np.array([0.3, 0.02, 0.1]))
+    m, _ = pair_matches(X, gt, 0.3, rng)
+    return X, planes, gt, m
+
+
+def test_sampson_distance_and_triangulation_are_exact_on_clean_matches(corner):
+    X, planes, gt, _ = corner
+    m, ok = pair_matches(X, gt)
+    assert np.max(sampson_distance(m, K, K, gt)) < 1e-6
+    shifted = MatchedPixels(m.xy_a + [0.0, 3.0], m.xy_b)  # moved 3 px off its epipolar line, roughly
+    assert np.median(sampson_distance(shifted, K, K, gt)) > 0.5
+    Xt, angle = triangulate(m, K, K, gt)
+    np.testing.assert_allclose(Xt, X[ok], atol=1e-6)
+    assert np.all(angle > 0)
+    # parallax after compensating the rotation alone is what the translation explains
+    assert np.median(rotation_residual_px(m, K, K, gt[:3, :3])) > 5.0
+
+
+def test_keypoint_pose_wins_and_takes_its_metres_from_the_network_depth(corner):
+    X, planes, gt, m = corner
+    net = g.make_pose(rot(15.0) @ gt[:3, :3], gt[:3, 3] * 1.4)  # 15 degrees off, 40% too long
+    hyp = TwoViewHypotheses(m, essential=unit(gt), essential_inliers=np.ones(len(m), bool))
+    v = choose_pose(net, hyp, K, K, planes, (W, H))
+    assert v.evidence.source == "keypoints" and v.evidence.scale_source == "depth"
+    assert g.rotation_error_deg(v.cam_a_from_cam_b[:3, :3], gt[:3, :3]) < 1e-6
+    # scale from the depth of the matches: exact up to the 0.3 px noise (<= 2%)
+    assert abs(np.linalg.norm(v.cam_a_from_cam_b[:3, 3]) / np.linalg.norm(gt[:3, 3]) - 1) < 0.02
+    assert v.evidence.inliers_keypoints > 0.95 * len(m) > v.evidence.inliers_network
+    assert len(v.evidence.inliers) == v.evidence.inliers_keypoints
+
+
+def test_rule_falls_back_to_the_network(corner):
+    X, planes, gt, m = corner
+    net = g.make_pose(rot(3.0) @ gt[:3, :3], gt[:3, 3])
+    # no keypoint pose (RANSAC found none): the network's pose, scored on the matches
+    v = choose_pose(net, TwoViewHypotheses(m), K, K, planes, (W, H))
+    assert v.evidence.source == "network" and np.array_equal(v.cam_a_from_cam_b, net)
+    # too few matches for the minimum inlier count
+    few = m.subset(np.arange(len(m)) < 10)
+    v = choose_pose(net, TwoViewHypotheses(few, essential=unit(gt), essential_inliers=np.ones(10, bool)), K, K,
+                    planes, (W, H), VerifyOptions(min_inliers=20))
+    assert v.evidence.source == "network" and "inliers" in v.evidence.reason
+    # a keypoint pose that explains as few matches as the network's (here: the network's pose is exact)
+    hyp = TwoViewHypotheses(m, essential=unit(net @ g.make_pose(rot(0.8, (1, 0, 0)), np.zeros(3))),
+                            essential_inliers=np.ones(len(m), bool))
+    v = choose_pose(gt, hyp, K, K, planes, (W, H))
+    assert v.evidence.source == "network" and v.evidence.inliers_network >= v.evidence.inliers_keypoints
+    # a keypoint rotation far from the network's
+    v = choose_pose(net, TwoViewHypotheses(m, essential=unit(gt), essential_inliers=np.ones(len(m), bool)), K, K,
+                    planes, (W, H), VerifyOptions(max_disagreement_deg=2.0))
+    assert v.evidence.source == "network" and "deg" in v.evidence.reason
+    # ... unless keypoints are forced; and "network" never takes them
+    forced = choose_pose(net, TwoViewHypotheses(few, essential=unit(gt)), K, K, planes, (W, H),
+                         VerifyOptions(poses="keypoints"))
+    assert forced.evidence.source == "keypoints"
+    never = choose_pose(net, TwoViewHypotheses(m, essential=unit(gt)), K, K, planes, (W, H),
+                        VerifyOptions(poses="network"))
+    assert never.evidence.source == "network" and never.evidence.inliers_keypoints > 100
+
+
+def test_pure_rotation_keeps_keypoint_rotation_and_network_translation(corner):
+    X, planes, _, _ = corner
+    gt = g.make_pose(rot(4.0, (0.2, 1, 0)), np.zeros(3))
+    m, _ = pair_matches(X, gt, 0.2, np.random.default_rng(1))
+    net = g.make_pose(rot(10.0) @ gt[:3, :3], np.array([0.05, 0.0, 0.0]))
+    # the five-point solver returns some rotation and a meaningless translation direction
+    ess = g.make_pose(gt[:3, :3] @ rot(0.3, (1, 0, 0)), np.array([0.0, 1.0, 0.0]))
+    v = choose_pose(net, TwoViewHypotheses(m, essential=ess, essential_inliers=np.ones(len(m), bool)), K, K, planes,
+                    (W, H))
+    assert v.evidence.source == "keypoints-rotation" and v.evidence.parallax_px < 1.0
+    assert g.rotation_error_deg(v.cam_a_from_cam_b[:3, :3], gt[:3, :3]) < 0.05
+    np.testing.assert_array_equal(v.cam_a_from_cam_b[:3, 3], net[:3, 3])
+
+
+def test_identical_frames_give_the_identity_rotation(corner):
+    X, planes, _, _ = corner
+    uv, _ = _project(X)
+    m = MatchedPixels(uv, uv.copy())
+    net = g.make_pose(rot(6.0), np.array([0.1, 0.0, 0.0]))
+    v = choose_pose(net, TwoViewHypotheses(m, essential=g.make_pose(np.eye(3), np.array([1.0, 0, 0])),
+                                           essential_inliers=np.ones(len(m), bool)), K, K, planes, (W, H))
+    assert v.evidence.source == "keypoints-rotation"
+    assert g.rotation_error_deg(v.cam_a_from_cam_b[:3, :3], np.eye(3)) < 1e-6
+
+
+def test_planar_scene_takes_the_decomposition_closest_to_the_network(corner):
+    X, planes, gt, _ = corner
+    wall = X[X[:, 2] == 4.0]
+    m, _ = pair_matches(wall, gt)
+    twisted = g.make_pose(rot(20.0, (1, 0, 0)) @ gt[:3, :3], np.array([0.0, 1.0, 0.0]))
+    net = g.make_pose(rot(4.0) @ gt[:3, :3], gt[:3, 3])
+    everything = np.ones(len(m), bool)
+    hyp = TwoViewHypotheses(m, essential=twisted, essential_inliers=everything, homography=unit(gt),
+                            homography_inliers=everything)
+    v = choose_pose(net, hyp, K, K, planes, (W, H))
+    assert v.evidence.source == "keypoints"
+    assert g.rotation_error_deg(v.cam_a_from_cam_b[:3, :3], gt[:3, :3]) < 1e-6
+
+
+def test_options_are_validated():
+    for bad in (dict(poses="both"), dict(sampson_px=0), dict(min_inliers=2), dict(min_inlier_ratio=1.5),
+                dict(max_disagreement_deg=float("nan"))):
+        with pytest.raises(InputError):
+            VerifyOptions(**bad)
+
+
+def _evidence(inliers):
+    return PoseEvidence("keypoints", "", len(inliers), len(inliers), 0, 5.0, 1.0, "depth", len(inliers), inliers)
+
+
+def test_consistent_scales_recover_the_ratio_of_consecutive_translations():
+    rng = np.random.default_rng(3)
+    world_from_cam = [np.eye(4), g.make_pose(rot(2.0), np.array([0.2, 0.0, 0.05])),
+                      g.make_pose(rot(4.0), np.array([0.5, 0.01, 0.1]))]
+    X_w = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-1, 1, 300), rng.uniform(3, 6, 300)])
+    pairs = []
+    for a, wrong_scale in ((0, 1.3), (1, 0.6)):  # each pair's scale off by its own factor
+        T = g.relative_pose(world_from_cam[a], world_from_cam[a + 1])
+        m, _ = pair_matches(g.transform_points(g.invert(world_from_cam[a]), X_w), T)
+        bad = T.copy()
+        bad[:3, 3] *= wrong_scale
+        pairs.append(PairPrediction(a, a + 1, bad, np.zeros((0, 2), np.int64), np.zeros(0), _evidence(m)))
+    out, report = consistent_scales(pairs, K, sigma_prior=0.3)
+    assert report.pairs == 2 and report.links == 1
+    t0, t1 = (np.linalg.norm(p.cam_a_from_cam_b[:3, 3]) for p in out)
+    g0, g1 = (np.linalg.norm(g.relative_pose(world_from_cam[a], world_from_cam[a + 1])[:3, 3]) for a in (0, 1))
+    assert abs((t1 / t0) / (g1 / g0) - 1) < 0.01  # the ratio is fixed by the shared points
+    # the overall scale is the geometric mean of the two priors (1.3 and 0.6 cancel to 0.88)
+    assert abs(t0 / g0 - np.sqrt(1.3 * 0.6)) < 0.05
+    assert {p.evidence.scale_source for p in out} == {"chain"}
+
+
+def _summary(normals, offsets):
+    P = len(offsets)
+    return FrameSummary(K=K, width=W, height=H, normals=np.asarray(normals, float), offsets=np.asarray(offsets, float),
+                        weights=np.ones(P), outlines=(None,) * P, colors=np.zeros((P, 3)))
+
+
+def test_plane_refit_recovers_the_ground_truth_offset_from_a_perturbed_start():
+    rng = np.random.default_rng(4)
+    n = np.array([0.0, 0.0, 1.0])
+    X = np.column_stack([rng.uniform(-1, 1, 40), rng.uniform(-1, 1, 40), np.full(40, 2.0) + rng.normal(0, 0.01, 40)])
+    X[:5, 2] = 1.2  # a few points on something in front of the wall
+    pts = PlanePoints(k=np.zeros(40, np.int64), X=X)
+    (s,), refit = refit_frame_offsets([_summary([n], [2.6])], [pts])
+    assert refit == 1 and abs(s.offsets[0] - 2.0) < 0.01
+    # tracks: offset and, from points spanning the plane, the normal too (start 8 degrees off)
+    n_off = rot(8.0, (1, 0, 0)) @ n
+    merged, stats = refit_track_planes([(((0, 0),), n_off, 2.5)], [pts], np.eye(4)[None])
+    (_, n_fit, d_fit), = merged
+    assert stats == {"offset_refit": 1, "normal_refit": 1}
+    assert np.degrees(np.arccos(n_fit @ n)) < 1.0 and abs(d_fit - 2.0) < 0.02
+    # too few points: the prior stays
+    few = PlanePoints(k=np.zeros(2, np.int64), X=X[5:7])
+    (s,), refit = refit_frame_offsets([_summary([n], [2.6])], [few])
+    assert refit == 0 and s.offsets[0] == 2.6
+
+
+def test_keypoint_votes_join_planes_the_network_did_not_match():
+    m = MatchedPixels(np.zeros((30, 2)), np.zeros((30, 2)))
+    k_a = np.array([0] * 12 + [1] * 10 + [2] * 3 + [-1] * 5)
+    k_b = np.array([3] * 11 + [0] + [1] * 10 + [2] * 3 + [-1] * 5)
+    hits = PlaneHits(0, 1, m, k_a, k_b)
+    votes, share = vote_matches(hits, min_votes=5)
+    assert votes.tolist() == [[0, 3], [1, 1]]  # plane 2 has too few votes
+    np.testing.assert_allclose(share, [11 / 12, 1.0])
+    net = PairPrediction(0, 1, np.eye(4), np.array([[0, 0], [2, 2], [1, 3]]), np.array([0.9, 0.4, 0.3]))
+    joined = with_keypoint_matches(net, hits)
+    # keypoint votes first, then the network's matches that touch none of their planes
+    assert joined.matches.tolist() == [[0, 3], [1, 1], [2, 2]]
+    assert joined.match_scores[0] > 1.0 and joined.match_scores[2] == 0.4
+
+
+@pytest.mark.slow
+def test_keypoint_pose_on_rendered_frames_and_a_textureless_pair():
+    """examples/room frames 0 and 1 (rendered 640x480): within 0.5 deg; the same pair with every plane painted its
+    mean colour (texture-less walls) and a blank pair."""
+    from PIL import Image
+
+    from seqplanes.io.frames import read_frames
+    from seqplanes.io.keypoints import SiftMatcher
+
+    frames = read_frames("examples/room")
+    sift = SiftMatcher()
+    gt = g.relative_pose(frames.gt_world_from_cam[0], frames.gt_world_from_cam[1])
+    planes = FramePlanes(segmentation=np.zeros((96, 128), np.int32), normals=np.array([[0, 0, 1.0]]),
+                         offsets=np.array([3.0]), scores=np.ones(1), depth=np.full((96, 128), 3.0, np.float32),
+                         K=g.scale_intrinsics(frames.K, 0.2, 0.2), query_index=np.zeros(1, int))
+    net = g.make_pose(rot(8.0) @ gt[:3, :3], gt[:3, 3])
+    a, b = frames.images[0], frames.images[1]
+    hyp = sift.hypotheses(sift.extract(a), sift.extract(b), frames.K, frames.K)
+    v = choose_pose(net, hyp, frames.K, frames.K, planes, (frames.width, frames.height))
+    assert v.evidence.source == "keypoints"
+    assert g.rotation_error_deg(v.cam_a_from_cam_b[:3, :3], gt[:3, :3]) < 0.5
+    ids = [np.asarray(Image.open(f"examples/room/planes/{n}")) for n in frames.names[:2]]
+    flat = []
+    for im, pid in zip((a, b), ids):
+        im = im.copy()
+        for i in np.unique(pid):
+            im[pid == i] = im[pid == i].mean(0)
+        flat.append(im)
+    hyp = sift.hypotheses(sift.extract(flat[0]), sift.extract(flat[1]), frames.K, frames.K)
+    v = choose_pose(net, hyp, frames.K, frames.K, planes, (frames.width, frames.height))
+    # the corners and edges of flat planes still fix the pose when there are enough of them; else the network's
+    if v.evidence.source == "keypoints":
+        assert v.evidence.inliers_keypoints >= 20
+        assert g.rotation_error_deg(v.cam_a_from_cam_b[:3, :3], gt[:3, :3]) < 2.0
+    else:
+        assert np.array_equal(v.cam_a_from_cam_b, net)
+    # a wall without any texture: no keypoints at all, the network's pose
+    blank = np.full_like(a, 128)
+    hyp = sift.hypotheses(sift.extract(blank), sift.extract(blank), frames.K, frames.K)
+    v = choose_pose(net, hyp, frames.K, frames.K, planes, (frames.width, frames.height))
+    assert v.evidence.source == "network" and v.evidence.num_matches == 0
+    assert np.array_equal(v.cam_a_from_cam_b, net)
+
+
+@pytest.mark.slow
+def test_reconstruct_verifies_pairs_and_records_the_pose_source(tmp_path):
+    """examples/room with the oracle's poses spoiled by 5 degrees of noise: auto takes the keypoint poses (each pair
+    within 1 deg), the network mode keeps the noise; every pair's evidence goes to scene.json and comes back."""
+    from seqplanes.io.frames import read_frames
+    from seqplanes.io.scene_json import read_scene_json, write_scene_json
+    from seqplanes.pipeline import ReconstructOptions, reconstruct
+    from seqplanes.synth.oracle import OraclePredictor
+
+    frames = read_frames("examples/room", max_frames=5)
+    noisy = OraclePredictor.from_frames(frames, pose_noise_deg=5.0, seed=1)
+    gt = frames.gt_world_from_cam
+
+    def rot_errors(scene):
+        return [float(g.rotation_error_deg(p.cam_a_from_cam_b[:3, :3], g.relative_pose(gt[p.a], gt[p.b])[:3, :3]))
+                for p in scene.pairs]
+
+    auto = reconstruct(frames, noisy)
+    assert auto.info["pose_sources"]["keypoints"] == 4 and max(rot_errors(auto)) < 1.0
+    assert all(p.evidence.inliers_keypoints >= 20 and p.evidence.scale_m > 0 for p in auto.pairs)
+    assert auto.info["planes_from_points"]["points"] > 0
+    network = reconstruct(frames, noisy, ReconstructOptions(verify=VerifyOptions(poses="network")))
+    assert all(p.evidence is None for p in network.pairs) and min(rot_errors(network)) > 2.0
+    assert "pose_sources" not in network.info
+    path = write_scene_json(auto, tmp_path / "scene.json")
+    back = read_scene_json(path)
+    for a, b in zip(auto.pairs, back.pairs):
+        assert b.evidence.source == a.evidence.source and b.evidence.inliers_keypoints == a.evidence.inliers_keypoints
+        assert b.evidence.scale_source == a.evidence.scale_source and b.evidence.inliers is None
