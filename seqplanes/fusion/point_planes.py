@@ -110,7 +110,7 @@ def with_keypoint_matches(pair: PairPrediction, hits: PlaneHits | None, min_vote
 
 
 def frame_points(pairs: Sequence[PairPrediction], hits: dict[tuple[int, int], PlaneHits], K: np.ndarray,
-                 num_frames: int, min_angle_deg: float = 1.0) -> list[PlanePoints]:
+                 num_frames: int, min_angle_deg: float = 2.0) -> list[PlanePoints]:
     """Every frame's triangulated keypoints on its planes, from all pairs with hits (their final relative poses)."""
     ks: list[list[np.ndarray]] = [[] for _ in range(num_frames)]
     Xs: list[list[np.ndarray]] = [[] for _ in range(num_frames)]
