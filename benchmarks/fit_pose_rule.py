@@ -158,15 +158,17 @@ def fit(args) -> None:
         return float(np.mean(per))
 
     scored = sorted(((objective(rule), rule) for rule in grid), key=lambda t: t[0])
-    # rules within 1% of the best objective are a tie on this much data: take the most conservative of them
-    # (most inliers required, then the highest inlier ratio, then the tightest agreement with the network)
+    # rules within 1% of the best objective are a tie on this much data. Of them: the most inliers required, then
+    # the highest inlier ratio (both judge the keypoints by their own evidence), then the loosest agreement with
+    # the network: a veto by the network must earn its place by more than noise, because on real frames the
+    # network is much further off than on the synthetic pairs it was fitted on
     ties = [t for t in scored if t[0] <= 1.01 * scored[0][0]]
-    chosen = min(ties, key=lambda t: (-t[1][0], -t[1][1], t[1][2]))
+    chosen = min(ties, key=lambda t: (-t[1][0], -t[1][1], -t[1][2]))
     print("best rules on the fit pairs (objective: mean over conditions of the mean rotation error clipped at 30):")
     for obj, rule in scored[:8]:
         print(f"  min_inliers {rule[0]:3d} min_ratio {rule[1]:.1f} max_disagreement {rule[2]:5.1f}: {obj:.3f}")
     best = chosen[1]
-    print(f"chosen (most conservative within 1% of the best): min_inliers {best[0]} min_ratio {best[1]} "
+    print(f"chosen (within 1% of the best, see the comment above): min_inliers {best[0]} min_ratio {best[1]} "
           f"max_disagreement {best[2]}: {chosen[0]:.3f}")
     report = {"fit_pairs": len(recs),
               "rule": {"min_inliers": best[0], "min_inlier_ratio": best[1], "max_disagreement_deg": best[2]},

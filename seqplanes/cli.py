@@ -246,10 +246,11 @@ def _add_reconstruct(sub) -> None:
     p.add_argument("--colmap", action="store_true", help="also run COLMAP (pycolmap, SIFT on CPU, same fixed K) and "
                    "compare its poses with ours and with ground truth")
     p.add_argument("--colmap-model", metavar="DIR", help="compare with an existing COLMAP model instead of running it")
-    p.add_argument("--poses", choices=("auto", "network", "keypoints"), default="auto",
+    p.add_argument("--poses", choices=("auto", "network", "keypoints"),
                    help="pair poses: auto (default) verifies the network's pose of every pair against SIFT keypoint "
                    "matches and takes the keypoint pose where the rule of docs/architecture.md trusts it; network "
-                   "(the paper's pipeline); keypoints (whenever RANSAC finds a pose)")
+                   "(the paper's pipeline; the default with --oracle, whose poses are exact); keypoints (whenever "
+                   "RANSAC finds a pose)")
     p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (of the pairs whose "
                    "pose is the network's)")
     p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
@@ -312,13 +313,16 @@ def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
     return weights.input_size(weights_name) or (256, 192)
 
 
+# the pipeline's fine timings (Scene.timings keys) grouped into the stages users see; every key but "total" has one
+STAGE_GROUPS = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "keypoints": ("keypoints",),
+                "pairing": ("pair", "verify", "refine"),
+                "fusion": ("chain", "tracks", "reassociate", "planes", "adjust", "extents"), "colmap": ("colmap",),
+                "writing": ("writing",)}
+
+
 def _stage_times(timings: dict) -> dict[str, float]:
-    """The pipeline's fine timings grouped into the stages users see."""
-    groups = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "keypoints": ("keypoints",),
-              "pairing": ("pair", "verify", "refine"),
-              "fusion": ("chain", "tracks", "reassociate", "planes", "adjust", "extents"), "colmap": ("colmap",),
-              "writing": ("writing",)}
-    return {stage: sum(float(timings.get(k, 0.0)) for k in keys) for stage, keys in groups.items()
+    """The pipeline's fine timings grouped into the stages users see (:data:`STAGE_GROUPS`)."""
+    return {stage: sum(float(timings.get(k, 0.0)) for k in keys) for stage, keys in STAGE_GROUPS.items()
             if any(k in timings for k in keys)}
 
 
@@ -406,7 +410,8 @@ def _cmd_reconstruct(args) -> int:
     if not args.verbose:
         colmap.quiet_logging()
     options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust,
-                                          verify=VerifyOptions(poses=args.poses))
+                                          verify=VerifyOptions(poses=args.poses or ("network" if args.oracle
+                                                                                    else "auto")))
     scene = pipeline.reconstruct(frames, predictor, options, progress)
 
     info = dict(scene.info) | {"predictor_name": predictor_name, "input": str(args.input), "stride": args.stride,

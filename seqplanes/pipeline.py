@@ -290,7 +290,7 @@ def reconstruct(
         merged, stats = reassociate_tracks(
             merged, summaries, world_from_cam, options.reassociate_max_angle_deg, options.reassociate_max_offset_m,
             options.reassociate_min_overlap, options.max_depth_m, options.merge_max_angle_deg,
-            options.merge_max_offset_m,
+            options.merge_max_offset_m, split_outliers=options.split_outliers,
         )
         joined += stats["joined"]
         timings["reassociate"] += time.perf_counter() - t

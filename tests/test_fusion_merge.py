@@ -219,3 +219,22 @@ def test_reassociation_joins_a_plane_seen_again_but_not_coplanar_neighbours():
     obs = sorted(m[0] for m in out)
     assert ((0, 0), (1, 0), (3, 0), (4, 0)) in obs and ((3, 1), (4, 1)) in obs and ((2, 0),) in obs
     assert stats["joined"] == 1
+
+
+def test_reassociation_keeps_split_outliers_off_when_asked():
+    """Regression (issue 11): reassociate_tracks re-merged joined tracks with outlier splitting hard-wired on, so
+    ``ReconstructOptions(split_outliers=False)`` was ignored as soon as re-association ran."""
+    wall = np.full((H, W), -1)
+    wall[10:40, 10:50] = 0
+    n = np.array([0, 0, 1.0])
+    s_wall = summary(wall, [n], [2.0])
+    s_off = summary(wall, [n], [2.25])  # within the re-association limit of the first track, an outlier of the merge
+    poses = np.stack([geometry.make_pose(np.eye(3), [0.1 * i, 0, 0]) for i in range(4)])
+    summaries = [s_wall, s_wall, s_off, s_off]
+    merged = [(((0, 0), (1, 0)), n, 2.0), (((2, 0), (3, 0)), n, 2.14)]
+    kw = dict(max_offset=0.15, merge_max_offset=0.1)
+    split, _ = reassociate_tracks(merged, summaries, poses, **kw)
+    kept, stats = reassociate_tracks(merged, summaries, poses, split_outliers=False, **kw)
+    assert stats["joined"] == 1
+    assert len(split) == 2  # joined, then the merge split frames 2-3 off again
+    assert len(kept) == 1 and len(kept[0][0]) == 4  # joined and kept together

@@ -283,3 +283,11 @@ def test_shipped_weights_reconstruct_the_example(tmp_path):
     names = set(trimesh.load_scene(out).graph.nodes_geometry)
     assert {f"camera_{i}" for i in range(3)} <= names
     assert any(n.startswith("plane_") for n in names) and len(scene["tracks"]) > 0
+    # the default verifies every pair by keypoints: the poses are the keypoints', within a degree of the truth
+    assert [p["pose"]["source"] for p in scene["pairs"]] == ["keypoints", "keypoints"]
+    assert scene["info"]["pose_errors"]["rel_rot_deg_median"] < 1.0
+    # every stage the pipeline timed is in one of the groups the summary prints (a missing group made the
+    # printed stage times not add up to the total: issue 11)
+    grouped = cli._stage_times(scene["timings"])
+    assert set(scene["timings"]) - {"total"} <= {k for keys in cli.STAGE_GROUPS.values() for k in keys}
+    assert sum(grouped.values()) == pytest.approx(sum(v for k, v in scene["timings"].items() if k != "total"))

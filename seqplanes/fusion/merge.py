@@ -381,7 +381,8 @@ def track_extents(
 def reassociate_tracks(
     merged: Sequence[tuple[tuple[Observation, ...], np.ndarray, float]], summaries: Sequence[FrameSummary],
     world_from_cam: np.ndarray, max_angle_deg: float = 10.0, max_offset: float = 0.15, min_overlap: float = 0.5,
-    max_depth: float = 10.0, merge_max_angle_deg: float = 20.0, merge_max_offset: float = 0.3,
+    max_depth: float = 10.0, merge_max_angle_deg: float = 20.0, merge_max_offset: float = 0.3, *,
+    split_outliers: bool = True,
 ) -> tuple[list[tuple[tuple[Observation, ...], np.ndarray, float]], dict]:
     """Join tracks of one plane that the pair matches left apart (a missed match, a plane seen again later).
 
@@ -389,7 +390,8 @@ def reassociate_tracks(
     ``max_offset`` metres) and their extents overlap by at least ``min_overlap`` of the smaller one; the most
     alike candidates (plane distance relative to the limits, plus ``1 - IoU`` of the extents) are joined first,
     never two planes of one frame in a track. Joined tracks get their plane re-merged
-    (:func:`merge_track_planes`, which may split them again). Returns ``(merged tracks, {"joined": count})``.
+    (:func:`merge_track_planes`, which with ``split_outliers`` may split them again). Returns ``(merged tracks,
+    {"joined": count})``.
 
     Surfaces a few millimetres proud of another (a picture on its wall, a rug) seen in different frames are
     joined too: no plane threshold a predictor can meet tells them apart. (Their mean colours do not either: on
@@ -443,7 +445,8 @@ def reassociate_tracks(
             out.append(merged[members[0]])
             continue
         obs = tuple(sorted(o for i in members for o in merged[i][0]))
-        out.extend(merge_track_planes([obs], summaries, world_from_cam, merge_max_angle_deg, merge_max_offset, True))
+        out.extend(merge_track_planes([obs], summaries, world_from_cam, merge_max_angle_deg, merge_max_offset,
+                                      split_outliers))
     out.sort(key=lambda t: t[0][0])
     return out, {"joined": joined}
 

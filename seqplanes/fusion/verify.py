@@ -37,7 +37,7 @@ class VerifyOptions:
     # the rule's thresholds: fitted by benchmarks/fit_pose_rule.py on synthetic pairs (docs/model/pose_rule.json)
     min_inliers: int = 10  # a keypoint pose with fewer inliers is never taken
     min_inlier_ratio: float = 0.5  # ... nor one that explains a smaller share of the matches
-    max_disagreement_deg: float = 45.0  # a keypoint rotation this far from the network's is not taken
+    max_disagreement_deg: float = 180.0  # a keypoint rotation this far from the network's is not taken (off: fitted)
     network_share: float = 0.9  # the network's pose is kept when it explains this share of the keypoint inliers
     min_parallax_px: float = 1.0  # median parallax below this: near-pure rotation
     planar_share: float = 0.9  # homography inliers / essential inliers at or above this: planar scene
