@@ -480,6 +480,17 @@ def project_points(K: np.ndarray, X_cam: np.ndarray) -> tuple[np.ndarray, np.nda
     return uv, z
 
 
+def nearest_resize(arr: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``arr [H, W, ...]`` at ``width x height``, nearest neighbour at pixel centres: output pixel (u, v) takes the
+    source pixel holding the point ``((u + 0.5) W / width, (v + 0.5) H / height)``, so labels and depths stay
+    exact values of the source (no mixing across edges or with invalid zeros) and ``scale_intrinsics`` holds."""
+    arr = np.asarray(arr)
+    H, W = arr.shape[:2]
+    rows = np.minimum(((np.arange(height) + 0.5) * H / height).astype(np.int64), H - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * W / width).astype(np.int64), W - 1)
+    return arr[rows][:, cols]
+
+
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """``K`` of an image resized by (sx, sy) (new size / old size), pixel-centre convention kept."""
     K2 = np.array(K, dtype=np.float64)
@@ -596,6 +607,31 @@ def align_sim3_poses(src_world_from_cam: np.ndarray, dst_world_from_cam: np.ndar
     denom = float((e0**2).sum())
     s = float((e0 * g0).sum() / denom) if denom > 1e-18 else 1.0
     return s, R, c_dst.mean(0) - s * R @ c_src.mean(0)
+
+
+def centre_spread(world_from_cam: np.ndarray) -> float:
+    """RMS distance of the camera centres of ``world_from_cam [n, 4, 4]`` from their mean."""
+    c = np.asarray(world_from_cam, dtype=np.float64)[:, :3, 3]
+    return float(np.sqrt(((c - c.mean(0)) ** 2).sum(1).mean()))
+
+
+def align_sim3_orientations(src_world_from_cam: np.ndarray, dst_world_from_cam: np.ndarray,
+                            with_scale: bool = True):
+    """Similarity ``(s, R, t)`` taking trajectory ``src`` ``[n, 4, 4]`` onto ``dst`` by the camera orientations:
+    ``R`` the chordal mean of ``R_dst_i R_src_i^T``, ``s`` the ratio of the centres' RMS spreads
+    (:func:`centre_spread`; 1 without ``with_scale`` or when ``src`` does not move), ``t`` matching the centroids.
+
+    Unlike :func:`align_sim3_poses` (Umeyama on the centres), the rotation does not depend on the translations, so
+    a trajectory with good rotations and poor translation directions still looks where the reference looks."""
+    src = np.asarray(src_world_from_cam, dtype=np.float64)
+    dst = np.asarray(dst_world_from_cam, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 3 or src.shape[1:] != (4, 4) or len(src) == 0:
+        raise ValueError(f"align_sim3_orientations needs two [n, 4, 4] arrays of equal shape, got {src.shape}, "
+                         f"{dst.shape}")
+    R = orthonormalize(np.einsum("nij,nkj->ik", dst[:, :3, :3], src[:, :3, :3]))
+    spread = centre_spread(src)
+    s = centre_spread(dst) / spread if with_scale and spread > 1e-12 else 1.0
+    return float(s), R, dst[:, :3, 3].mean(0) - s * R @ src[:, :3, 3].mean(0)
 
 
 def frustum_corners(K: np.ndarray, width: int, height: int, depth: float) -> np.ndarray:

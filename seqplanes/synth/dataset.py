@@ -18,6 +18,7 @@ from PIL import Image
 from seqplanes.geometry import (
     intrinsics_from_fov,
     invert,
+    nearest_resize,
     pair_overlap,
     relative_pose,
     scale_intrinsics,
@@ -313,14 +314,6 @@ class SynthPairDataset(_SynthBase):
 # --------------------------------------------------------------------------------------------------
 
 
-def _nearest_resize(arr: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Nearest-neighbour resize that samples source pixel centres (keeps ids and depths exact)."""
-    H, W = arr.shape[:2]
-    rows = np.minimum(((np.arange(height) + 0.5) * H / height).astype(np.int64), H - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * W / width).astype(np.int64), W - 1)
-    return arr[rows][:, cols]
-
-
 def find_sequences(root: str | os.PathLike) -> list[Path]:
     """``root`` itself if it is a sequence folder (has cameras.json), else its sub-folders that are, sorted."""
     root = Path(root)
@@ -393,8 +386,8 @@ class SequenceFolderDataset(torch.utils.data.Dataset):
         if self.size is not None and self.size != (W, H):
             w, h = self.size
             image = np.asarray(Image.fromarray(image).resize((w, h), Image.BILINEAR))
-            depth = _nearest_resize(depth, w, h)
-            ids = _nearest_resize(ids, w, h)
+            depth = nearest_resize(depth, w, h)
+            ids = nearest_resize(ids, w, h)
             K = scale_intrinsics(K, w / W, h / H)
         present = [k for k in np.unique(ids) if k > 0 and int(k) in planes]
         params = {}
