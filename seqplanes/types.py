@@ -26,6 +26,9 @@ class Frames:
     intrinsics_source: str = "cameras.json"  # how K was obtained: cameras.json | --intrinsics FILE | --fov DEG
     root: str | None = None  # folder the frames came from
     gt_plane_ids: object | None = None  # optional lazy [n] of [H, W] uint16 ground-truth plane id maps (synthetic)
+    # optional lazy [n] of [h, w] float32 ground-truth z-depth in metres, 0 = invalid (depth/*.png: synthetic or a
+    # depth sensor); h x w may differ from the images' (then K scales with it)
+    gt_depth: object | None = None
 
     def __len__(self) -> int:
         return len(self.names)

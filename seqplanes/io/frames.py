@@ -109,6 +109,60 @@ class PlaneIdSource(Sequence):
             return np.asarray(im).astype(np.uint16)
 
 
+class DepthSource(Sequence):
+    """Lazy ``[h, w]`` float32 depth maps in metres, 0 = invalid (``depth/*.png``: 16-bit PNG in millimetres)."""
+
+    def __init__(self, paths: Sequence[str | Path], width: int, height: int):
+        self.paths = tuple(Path(p) for p in paths)
+        self.width = int(width)
+        self.height = int(height)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        from PIL import Image
+
+        path = self.paths[i]
+        try:
+            with Image.open(path) as im:
+                mm = np.asarray(im)
+        except (OSError, ValueError) as e:
+            raise InputError(f"cannot decode depth map {path} ({e}); re-export it as a 16-bit PNG") from e
+        if mm.dtype.kind not in "ui" or mm.shape != (self.height, self.width):
+            raise InputError(f"{path} is {mm.shape[::-1]} {mm.dtype}, not a {self.width}x{self.height} 16-bit PNG "
+                             "like the other depth maps; fix or remove it")
+        return mm.astype(np.float32) / 1000.0
+
+    def __repr__(self) -> str:
+        return f"DepthSource({len(self)} depth maps, {self.width}x{self.height})"
+
+
+def _depth_source(depth_dir: Path, names: Sequence[str]) -> DepthSource | None:
+    """Depth maps of ``names`` (``depth/<stem>.png``) when every one exists, headers checked; else None."""
+    paths = [depth_dir / (Path(n).stem + ".png") for n in names]
+    if not depth_dir.is_dir() or not all(p.is_file() for p in paths):
+        return None
+    from PIL import Image
+
+    sizes = set()
+    for p in paths:
+        try:
+            with Image.open(p) as im:
+                mode, size = im.mode, im.size
+        except (OSError, ValueError) as e:
+            raise InputError(f"cannot read depth map {p} ({e}); re-export it as a 16-bit PNG or remove depth/") from e
+        if mode not in ("I;16", "I;16B", "I;16L", "I"):
+            raise InputError(f"{p} has pixel mode {mode}; depth maps are 16-bit PNGs in millimetres (docs/formats.md)")
+        sizes.add(size)
+    if len(sizes) > 1:
+        raise InputError(f"the depth maps in {depth_dir} have mixed sizes {sorted(sizes)}; give them one size")
+    (width, height), = sizes
+    return DepthSource(paths, width, height)
+
+
 def _check_header(path: Path) -> tuple[int, int]:
     """``(width, height)`` of an image, reading the header only (PNG chunks are CRC-checked, JPEG markers parsed)."""
     from PIL import Image, UnidentifiedImageError
@@ -378,6 +432,8 @@ def read_frames(
         if all(p.is_file() for p in plane_paths):
             plane_ids = PlaneIdSource(plane_paths)
 
+    gt_depth = _depth_source(root / "depth", names) if image_dir != root else None
+
     return Frames(
         images=ImageSource(paths, width, height),
         names=names,
@@ -388,4 +444,5 @@ def read_frames(
         intrinsics_source=source,
         root=str(root),
         gt_plane_ids=plane_ids,
+        gt_depth=gt_depth,
     )
