@@ -1,5 +1,6 @@
 """``--preview scene.png``: a picture of a reconstruction, the plane meshes ray-cast with open3d in track colours
 from a bird's-eye view and from the first camera (beside the first frame), frustums and trajectory drawn on top.
+:class:`TrackCaster` is the one ray-caster of track meshes (the scene-depth metric, ``eval.scene_depth``, uses it).
 
 Planes are drawn one-sided, facing the cameras that saw them, so the dollhouse view looks into the room through
 walls and ceilings that face away from the viewer.
@@ -8,6 +9,7 @@ walls and ceilings that face away from the viewer.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -57,53 +59,102 @@ def _facing_normals(scene: Scene) -> np.ndarray:
     return np.array(out).reshape(-1, 3)
 
 
+@dataclass(frozen=True)
+class TrackHits:
+    """What each pixel's ray hits in a ray cast of a scene's track meshes (:func:`cast_tracks`)."""
+
+    track: np.ndarray  # [H, W] int64: index into scene.tracks of the plane hit first, -1 = no hit
+    depth: np.ndarray  # [H, W] float64: z-depth of that hit in the view's camera frame (scene units), 0 = no hit
+    facing: np.ndarray  # [H, W] float64: |cos| of the angle between the ray and the plane's normal, 0 = no hit
+
+
+class TrackCaster:
+    """The track meshes of a scene (world frame) in an open3d ``RaycastingScene``, built once and cast from any
+    number of pinhole views (:meth:`cast`)."""
+
+    def __init__(self, scene: Scene):
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.with_faces = np.array([i for i, t in enumerate(scene.tracks) if len(t.faces)], np.int64)
+        self.facing = _facing_normals(scene)  # [T, 3], all tracks
+        self._rs = None
+        if len(self.with_faces):
+            self._rs = o3d.t.geometry.RaycastingScene()
+            for i in self.with_faces:
+                t = scene.tracks[i]
+                self._rs.add_triangles(o3d.core.Tensor(np.asarray(t.vertices, np.float32)),
+                                       o3d.core.Tensor(np.asarray(t.faces, np.uint32)))
+
+    def cast(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+             cull_back: bool = True) -> TrackHits:
+        """One ray per pixel centre of the camera ``world_from_cam`` with ``K`` at ``width x height``: the first
+        plane each ray hits and its depth.
+
+        With ``cull_back`` a plane is only seen from the side of the cameras that observed it; rays pass through
+        its back (how a dollhouse view sees into a room). Without, every mesh is two-sided."""
+        n_rays = height * width
+        track = np.full(n_rays, -1, np.int64)
+        depth = np.zeros(n_rays)
+        cos = np.zeros(n_rays)
+        if self._rs is not None:
+            o3d = self._o3d
+            cam_from_world = geometry.invert(world_from_cam)
+            # float32 [N, 6]: origin, direction; the directions' camera-frame z is 1, so a t_hit is z-depth gained
+            rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+                o3d.core.Tensor(np.asarray(K, np.float64)), o3d.core.Tensor(cam_from_world), width, height
+            ).numpy().reshape(-1, 6)
+            eps = 1e-4 * max(1.0, float(np.linalg.norm(np.asarray(world_from_cam)[:3, 3])))
+            todo = np.arange(n_rays)
+            travelled = np.zeros(n_rays)  # z-depth of the restart point of rays that passed a back face
+            current = rays
+            for _ in range(_MAX_PASSES):
+                out = self._rs.cast_rays(o3d.core.Tensor(current))
+                gid = out["geometry_ids"].numpy().astype(np.int64)
+                hit = gid != o3d.t.geometry.RaycastingScene.INVALID_ID
+                thit = out["t_hit"].numpy().astype(np.float64)
+                front = hit.copy()
+                if cull_back:
+                    normals = self.facing[self.with_faces[gid[hit]]]
+                    front[hit] = np.einsum("ij,ij->i", normals, current[hit, 3:]) < 0
+                done = todo[front]
+                track[done] = self.with_faces[gid[front]]
+                depth[done] = travelled[done] + thit[front]
+                back = hit & ~front
+                if not back.any():
+                    break
+                # a back face: go on from just behind it
+                step = thit[back] + eps
+                todo = todo[back]
+                travelled[todo] += step
+                current = current[back].copy()
+                current[:, :3] += current[:, 3:] * step[:, None].astype(np.float32)
+            got = np.flatnonzero(track >= 0)
+            d = rays[got, 3:].astype(np.float64)
+            cos[got] = np.abs(np.einsum("ij,ij->i", self.facing[track[got]], d)) / np.sqrt(np.einsum("ij,ij->i", d, d))
+        shape = (height, width)
+        return TrackHits(track.reshape(shape), depth.reshape(shape), cos.reshape(shape))
+
+
+def cast_tracks(scene: Scene, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                cull_back: bool = True) -> TrackHits:
+    """:meth:`TrackCaster.cast` of a caster built for this one view."""
+    return TrackCaster(scene).cast(world_from_cam, K, width, height, cull_back=cull_back)
+
+
 def render_planes(scene: Scene, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
                   cull_back: bool = True) -> np.ndarray:
-    """``[H, W, 3]`` uint8 ray-cast of the track meshes seen by a pinhole camera (headlight shading).
-
-    With ``cull_back`` a plane is only seen from the side of the cameras that observed it; rays pass through its
-    back (how a dollhouse view sees into a room)."""
-    import open3d as o3d
-
+    """``[H, W, 3]`` uint8 ray-cast of the track meshes seen by a pinhole camera (headlight shading), culled as
+    :meth:`TrackCaster.cast` says."""
     image = np.empty((height, width, 3), np.uint8)
     image[:] = BACKGROUND
-    tracks = [t for t in scene.tracks if len(t.faces)]
-    if not tracks:
+    if not scene.tracks:
         return image
-    rs = o3d.t.geometry.RaycastingScene()
-    for t in tracks:
-        rs.add_triangles(o3d.core.Tensor(np.asarray(t.vertices, np.float32)),
-                         o3d.core.Tensor(np.asarray(t.faces, np.uint32)))
-    facing = _facing_normals(scene)[[scene.tracks.index(t) for t in tracks]]
-    colors = np.stack([track_color(t.track_id) for t in tracks]).astype(np.float64)
-
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor(np.asarray(K, np.float64)), o3d.core.Tensor(geometry.invert(world_from_cam)), width, height
-    ).numpy().reshape(-1, 6).astype(np.float64)
-    origins, dirs = rays[:, :3].copy(), rays[:, 3:] / np.linalg.norm(rays[:, 3:], axis=1, keepdims=True)
-    hit_id = np.full(len(rays), -1, np.int64)
-    todo = np.arange(len(rays))
-    eps = 1e-4 * max(1.0, float(np.linalg.norm(np.asarray(world_from_cam)[:3, 3])))
-    for _ in range(_MAX_PASSES):
-        if len(todo) == 0:
-            break
-        cast = rs.cast_rays(o3d.core.Tensor(np.concatenate([origins[todo], dirs[todo]], 1).astype(np.float32)))
-        gid = cast["geometry_ids"].numpy().astype(np.int64)
-        thit = cast["t_hit"].numpy().astype(np.float64)
-        hit = gid != o3d.t.geometry.RaycastingScene.INVALID_ID
-        gid[~hit] = -1
-        front = hit.copy()
-        if cull_back:
-            front[hit] = np.einsum("ij,ij->i", facing[gid[hit]], dirs[todo[hit]]) < 0
-        hit_id[todo[front]] = gid[front]
-        back = hit & ~front
-        # a back face: go on from just behind it
-        origins[todo[back]] += dirs[todo[back]] * (thit[back, None] + eps)
-        todo = todo[back]
-    got = hit_id >= 0
-    shade = np.abs(np.einsum("ij,ij->i", facing[hit_id[got]], dirs[got]))
-    flat = image.reshape(-1, 3)
-    flat[got] = np.clip(colors[hit_id[got]] * (0.45 + 0.55 * shade)[:, None], 0, 255).astype(np.uint8)
+    hits = cast_tracks(scene, world_from_cam, K, width, height, cull_back=cull_back)
+    colors = np.stack([track_color(t.track_id) for t in scene.tracks]).astype(np.float64)
+    got = hits.track >= 0
+    shade = hits.facing[got]
+    image[got] = np.clip(colors[hits.track[got]] * (0.45 + 0.55 * shade)[:, None], 0, 255).astype(np.uint8)
     return image
 
 
