@@ -27,6 +27,12 @@ Protocol choices (one reading of the released SparsePlanes / NOPE-SAC / PlaneRec
   per-plane recall = recalled planes / GT planes over the whole set. Thresholds use ``<=``.
 * Plane parameter errors: Hungarian matching on the L1 distance of ``p = n / d``, then the mean normal angle (deg)
   and mean offset error (mm) of the matched planes per frame, averaged over frames.
+* Depth agreement (scene depth and single-view planar depth against sensor depth, not from the papers): on the
+  ground-truth pixels with depth > 0, coverage = share with a predicted depth (> 0); delta1 = share whose
+  prediction is within a factor 1.25 (``max(z / z_gt, z_gt / z) < 1.25``, the depth-estimation convention) with
+  uncovered pixels counted as failures; ``delta1_covered`` the same share among covered pixels only; AbsRel =
+  mean ``|z - z_gt| / z_gt`` over covered pixels. Over several views each figure is the mean of the per-view
+  figures (views where it is undefined left out), so every view counts alike whatever its valid area.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ FAILED_ROTATION_DEG = 180.0
 AP_SETTINGS = (("1m_30deg", 1.0, 30.0), ("0.5m_15deg", 0.5, 15.0), ("0.2m_5deg", 0.2, 5.0))
 AP_COLUMNS = ("all", "no_offset", "no_normal")
 MASK_IOU_THRESHOLD = 0.5
+DEPTH_DELTA1_RATIO = 1.25
 DEPTH_RECALL_THRESHOLDS_M = tuple(round(0.05 * i, 2) for i in range(1, 13))  # 0.05 .. 0.60
 NORMAL_RECALL_THRESHOLDS_DEG = tuple(2.5 * i for i in range(1, 13))  # 2.5 .. 30
 
@@ -101,12 +108,9 @@ def planar_depth_map(segmentation: np.ndarray, params: np.ndarray, K: np.ndarray
 def resample_planes(planes: FramePlanes, K: np.ndarray, height: int, width: int) -> FramePlanes:
     """``planes`` at another resolution: nearest-neighbour labels (pixel centres), planar depth recomputed from the
     plane parameters with ``K`` of the new resolution. Returned unchanged when the size already matches."""
-    h, w = planes.segmentation.shape
-    if (h, w) == (height, width):
+    if planes.segmentation.shape == (height, width):
         return planes
-    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
-    seg = np.asarray(planes.segmentation)[rows][:, cols].astype(np.int32)
+    seg = g.nearest_resize(planes.segmentation, width, height).astype(np.int32)
     return FramePlanes(
         segmentation=seg,
         normals=planes.normals,
@@ -521,3 +525,85 @@ def correspondence_scores(correct: int, predicted: int, ground_truth: int) -> di
     r = correct / ground_truth if ground_truth else 0.0
     f = 2 * p * r / (p + r) if p + r > 0 else 0.0
     return {"precision": float(p), "recall": float(r), "f_score": float(f), "tp": int(correct)}
+
+
+# --------------------------------------------------------------------------------------------------
+# Depth agreement (scene depth, single-view planar depth against sensor depth)
+# --------------------------------------------------------------------------------------------------
+
+
+def _ratio(num: int | float, den: int) -> float | None:
+    return float(num) / den if den else None
+
+
+@dataclass(frozen=True)
+class DepthScores:
+    """Agreement of a predicted depth map with ground truth on one view, kept as counts (module docstring)."""
+
+    valid: int  # ground-truth pixels with depth > 0
+    covered: int  # of those, pixels with a predicted depth > 0
+    within: int  # of the covered ones, pixels within a factor DEPTH_DELTA1_RATIO of the ground truth
+    abs_rel_sum: float  # sum of |z - z_gt| / z_gt over the covered pixels
+
+    @property
+    def coverage(self) -> float | None:
+        return _ratio(self.covered, self.valid)
+
+    @property
+    def delta1(self) -> float | None:
+        """Share of valid pixels within 1.25 of the ground truth, uncovered pixels failing."""
+        return _ratio(self.within, self.valid)
+
+    @property
+    def delta1_covered(self) -> float | None:
+        """Share of covered pixels within 1.25 of the ground truth."""
+        return _ratio(self.within, self.covered)
+
+    @property
+    def abs_rel(self) -> float | None:
+        return _ratio(self.abs_rel_sum, self.covered)
+
+    def as_dict(self) -> dict:
+        return {"coverage": self.coverage, "delta1": self.delta1, "delta1_covered": self.delta1_covered,
+                "abs_rel": self.abs_rel, "valid_px": self.valid, "covered_px": self.covered}
+
+
+def depth_scores(pred_depth: np.ndarray, gt_depth: np.ndarray, ratio: float = DEPTH_DELTA1_RATIO) -> DepthScores:
+    """:class:`DepthScores` of ``pred_depth [H, W]`` against ``gt_depth [H, W]`` (z-depth, same units, 0 = none)."""
+    pred = np.asarray(pred_depth, dtype=np.float64)
+    gt = np.asarray(gt_depth, dtype=np.float64)
+    if pred.shape != gt.shape or pred.ndim != 2:
+        raise ValueError(f"depth_scores needs two [H, W] maps of one size, got {pred.shape} and {gt.shape}")
+    valid = np.isfinite(gt) & (gt > 0)
+    covered = valid & np.isfinite(pred) & (pred > 0)
+    z, z_gt = pred[covered], gt[covered]
+    within = np.maximum(z / z_gt, z_gt / z) < ratio
+    return DepthScores(valid=int(valid.sum()), covered=int(covered.sum()), within=int(within.sum()),
+                       abs_rel_sum=float((np.abs(z - z_gt) / z_gt).sum()))
+
+
+@dataclass(frozen=True)
+class DepthSummary:
+    """Means over views of the per-view :class:`DepthScores` figures (``None`` where no view defines one)."""
+
+    views: int
+    coverage: float | None
+    delta1: float | None
+    delta1_covered: float | None
+    abs_rel: float | None
+
+    def as_dict(self) -> dict:
+        return {"views": self.views, "coverage": self.coverage, "delta1": self.delta1,
+                "delta1_covered": self.delta1_covered, "abs_rel": self.abs_rel}
+
+
+def summarize_depth(scores) -> DepthSummary:
+    """:class:`DepthSummary` of a sequence of :class:`DepthScores` (one per view)."""
+    scores = list(scores)
+
+    def mean(key: str) -> float | None:
+        values = [v for v in (getattr(s, key) for s in scores) if v is not None]
+        return float(np.mean(values)) if values else None
+
+    return DepthSummary(views=len(scores), coverage=mean("coverage"), delta1=mean("delta1"),
+                        delta1_covered=mean("delta1_covered"), abs_rel=mean("abs_rel"))

@@ -1,0 +1,194 @@
+"""Scene depth, the end-to-end figure: a reconstruction's fused plane meshes ray-cast into ground-truth views and
+compared with their ground-truth depth (coverage, delta1 with misses failing, AbsRel; ``eval.metrics``).
+
+The protocol:
+
+* The estimated trajectory (the reconstruction's ``world_from_cam``, one per used frame) is aligned onto the ground
+  truth of the same frames by a similarity fitted on the poses (``geometry.align_sim3_orientations``): rotation
+  from the camera orientations (chordal mean), scale from the RMS spread of the camera centres, translation
+  matching their centroids. Not Umeyama on the centres (the ATE's alignment): a scene is seen through its cameras'
+  orientations, and where the translation directions are poor the centres turn the views away from the scene
+  (the shipped weights on ``examples/room`` at stride 2: translation directions 92 deg off, Umeyama turned every
+  camera by more than 100 deg and scene depth came out 0 coverage; rotations are within 11 deg).
+  ``alignment="centres"`` uses Umeyama on the centres instead, for figures measured that way.
+* A single frame, or a near-static trajectory (the centres of the estimate or of the ground truth within
+  ``min_spread_m`` RMS of their centroid, 5 cm by default), does not determine a scale: the alignment is then rigid
+  (scale 1, the predictor's own metric units, which the network regresses in metres); ``TrajectoryAlignment.mode``
+  says which one was used.
+* The aligned meshes (vertices, normals and offsets moved by the similarity) are ray-cast two-sided (a plane is a
+  surface from either side; the first hit along each ray counts) from every ground-truth view at its
+  ground-truth pose, at the resolution of its depth map (``K`` scaled to it). Views of the reconstruction are
+  *used* views; the others (e.g. the frames ``--stride 2`` left out) are *novel* views, placed by the alignment
+  computed from the used ones only.
+* Every valid ground-truth pixel counts, non-planar surfaces too: a planar reconstruction cannot score 1 where the
+  scene is not planar (the ground-truth oracle on ``examples/room`` scores delta1 0.99, its curved object and the
+  simplified mesh outlines being the rest).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from seqplanes import geometry as g
+from seqplanes.eval.metrics import DepthScores, DepthSummary, depth_scores, summarize_depth
+from seqplanes.io.preview import TrackCaster
+from seqplanes.types import Frames, Scene
+
+MIN_SPREAD_M = 0.05  # RMS distance of the camera centres from their mean below which a trajectory is near-static
+ALIGNMENTS = ("orientations", "centres")
+
+Progress = Callable[..., Iterable]
+
+
+def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
+    return iterable
+
+
+@dataclass(frozen=True)
+class TrajectoryAlignment:
+    """The similarity ``X_gt = scale R X_est + t`` from a reconstruction's world into the ground-truth world."""
+
+    scale: float
+    R: np.ndarray  # [3, 3]
+    t: np.ndarray  # [3], ground-truth world units (metres)
+    method: str  # "orientations" (rotation from the camera orientations) or "centres" (Umeyama on the centres)
+    mode: str  # "sim3", or "rigid: single frame" / "rigid: near-static trajectory" (scale fixed to 1)
+    frames: int  # frames the alignment was fitted on
+    spread_est: float  # RMS distance of the estimated centres from their mean (reconstruction units)
+    spread_gt: float  # the same of the ground-truth centres (metres)
+
+    def as_dict(self) -> dict:
+        return {"method": self.method, "mode": self.mode, "scale": self.scale, "frames": self.frames,
+                "spread_est": self.spread_est, "spread_gt_m": self.spread_gt}
+
+
+def align_trajectory(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray,
+                     min_spread_m: float = MIN_SPREAD_M, method: str = "orientations") -> TrajectoryAlignment:
+    """Align ``est [n, 4, 4]`` onto ``gt [n, 4, 4]`` (same frames; module docstring): a similarity, or a rigid
+    transform when the trajectory cannot give a scale (one frame, or either spread below ``min_spread_m``).
+    ``method`` is one of :data:`ALIGNMENTS`."""
+    if method not in ALIGNMENTS:
+        raise ValueError(f"alignment method must be one of {ALIGNMENTS}, got {method!r}")
+    est = np.asarray(est_world_from_cam, dtype=np.float64)
+    gt = np.asarray(gt_world_from_cam, dtype=np.float64)
+    if est.shape != gt.shape or est.ndim != 3 or est.shape[1:] != (4, 4) or len(est) == 0:
+        raise ValueError(f"align_trajectory needs two [n, 4, 4] arrays of equal shape, got {est.shape}, {gt.shape}")
+    if not (np.all(np.isfinite(est)) and np.all(np.isfinite(gt))):
+        raise ValueError("align_trajectory needs finite poses")
+    spread_est, spread_gt = g.centre_spread(est), g.centre_spread(gt)
+    if len(est) == 1:
+        mode = "rigid: single frame"
+    elif min(spread_est, spread_gt) < min_spread_m:
+        mode = "rigid: near-static trajectory"
+    else:
+        mode = "sim3"
+    if method == "centres" and mode == "sim3":
+        s, R, t = g.align_sim3_poses(est, gt)
+    else:  # a rigid fit takes its rotation from the orientations either way (one or static centres fix none)
+        s, R, t = g.align_sim3_orientations(est, gt, with_scale=mode == "sim3")
+    return TrajectoryAlignment(scale=float(s), R=R, t=np.asarray(t, np.float64), method=method, mode=mode,
+                               frames=len(est),
+                               spread_est=spread_est, spread_gt=spread_gt)
+
+
+def align_scene(scene: Scene, alignment: TrajectoryAlignment) -> Scene:
+    """``scene`` moved into the ground-truth world: poses, track meshes and track planes (``n' = R n``,
+    ``d' = s d + n' . t``)."""
+    s, R, t = alignment.scale, alignment.R, alignment.t
+    tracks = []
+    for track in scene.tracks:
+        normal = R @ np.asarray(track.normal, np.float64)
+        vertices = np.asarray(track.vertices, np.float64).reshape(-1, 3)
+        tracks.append(dataclasses.replace(
+            track, normal=normal, offset=float(s * track.offset + normal @ t), vertices=s * vertices @ R.T + t,
+            area_m2=float(track.area_m2) * s * s))
+    return dataclasses.replace(scene, tracks=tuple(tracks),
+                               world_from_cam=g.apply_sim3_to_poses(s, R, t, scene.world_from_cam))
+
+
+def render_depth(caster: TrackCaster, world_from_cam: np.ndarray, K: np.ndarray, width: int,
+                 height: int) -> np.ndarray:
+    """``[H, W]`` z-depth of the caster's track meshes seen two-sided from ``world_from_cam`` (0 = no plane hit)."""
+    return caster.cast(world_from_cam, K, width, height, cull_back=False).depth
+
+
+@dataclass(frozen=True)
+class ViewDepth:
+    """One ground-truth view's scene-depth scores."""
+
+    index: int  # index into the ground-truth views
+    name: str
+    used: bool  # a frame of the reconstruction (else a novel view)
+    scores: DepthScores
+
+    def as_dict(self) -> dict:
+        return {"index": self.index, "name": self.name, "used": self.used, **self.scores.as_dict()}
+
+
+@dataclass(frozen=True)
+class SceneDepth:
+    """Scene depth of a reconstruction over ground-truth views (module docstring)."""
+
+    alignment: TrajectoryAlignment
+    views: tuple[ViewDepth, ...]
+    tracks: int  # tracks with a mesh that were ray-cast
+    resolution: tuple[int, int]  # (W, H) of the ground-truth depth maps
+
+    @property
+    def used(self) -> DepthSummary:
+        return summarize_depth(v.scores for v in self.views if v.used)
+
+    @property
+    def novel(self) -> DepthSummary | None:
+        """Means over the novel views, ``None`` when every view was used."""
+        novel = [v.scores for v in self.views if not v.used]
+        return summarize_depth(novel) if novel else None
+
+    def as_dict(self, per_view: bool = True) -> dict:
+        out = {"used": self.used.as_dict(), "novel": None if self.novel is None else self.novel.as_dict(),
+               "alignment": self.alignment.as_dict(), "tracks": self.tracks, "resolution": list(self.resolution)}
+        if per_view:
+            out["per_view"] = [v.as_dict() for v in self.views]
+        return out
+
+
+def scene_depth(scene: Scene, views: Frames, used: Sequence[int] | None = None, *,
+                alignment: str = "orientations", min_spread_m: float = MIN_SPREAD_M,
+                progress: Progress = _identity_progress) -> SceneDepth:
+    """Score ``scene`` in the ground-truth ``views`` (``Frames`` with ``gt_world_from_cam`` and ``gt_depth``).
+
+    ``used[j]`` is the index in ``views`` of the scene's frame ``j`` (default: the scene's frames are ``views``
+    themselves); the trajectory alignment is fitted on those frames and every view is scored, the others as
+    novel views; ``alignment`` names the method of :func:`align_trajectory`. Raises ``ValueError`` when the views
+    lack ground truth or ``used`` does not fit.
+    """
+    if views.gt_depth is None or views.gt_world_from_cam is None:
+        raise ValueError("scene_depth needs views with ground-truth depth and poses (Frames.gt_depth, "
+                         "Frames.gt_world_from_cam)")
+    used = tuple(range(len(views))) if used is None else tuple(int(i) for i in used)
+    if len(used) != scene.num_frames or len(set(used)) != len(used) or not all(0 <= i < len(views) for i in used):
+        raise ValueError(f"used must name {scene.num_frames} distinct views of {len(views)}, got {used}")
+    mismatched = [(j, i) for j, i in enumerate(used) if views.names[i] != scene.names[j]]
+    if mismatched:
+        j, i = mismatched[0]
+        raise ValueError(f"scene frame {j} is {scene.names[j]} but view {i} is {views.names[i]}")
+    gt_poses = np.asarray(views.gt_world_from_cam, dtype=np.float64)
+    fit = align_trajectory(scene.world_from_cam, gt_poses[list(used)], min_spread_m, alignment)
+    caster = TrackCaster(align_scene(scene, fit))
+    used_set = set(used)
+    results = []
+    resolution = None
+    for i in progress(range(len(views)), desc="scene depth", total=len(views)):
+        gt = np.asarray(views.gt_depth[i], dtype=np.float64)
+        h, w = gt.shape
+        resolution = resolution or (w, h)
+        K = g.scale_intrinsics(views.K, w / views.width, h / views.height)
+        pred = render_depth(caster, gt_poses[i], K, w, h)
+        results.append(ViewDepth(index=i, name=views.names[i], used=i in used_set, scores=depth_scores(pred, gt)))
+    return SceneDepth(alignment=fit, views=tuple(results), tracks=sum(1 for t in scene.tracks if len(t.faces)),
+                      resolution=resolution or (0, 0))
+
