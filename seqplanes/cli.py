@@ -454,7 +454,13 @@ def _add_evaluate(sub) -> None:
         "never used in training), on sequence folders (--data) or on a public split (--dataset). Prints the paper's "
         "tables, writes them as JSON (--json; shares and recalls as fractions, AP in percent) and the recall curves "
         "as PNG (--plots). --dataset scannetv1 is single-view: PlaneRecTR's protocol (segmentation VI / RI / SC, "
-        "per-pixel / per-plane depth and normal recall, plane parameter errors) over its frames.",
+        "per-pixel / per-plane depth and normal recall, plane parameter errors) over its frames. "
+        "The scene protocol (--data SEQ --scene; the only one for a sequence folder with depth/ and poses but no "
+        "plane ground truth, e.g. real RGB-D frames) reconstructs every --stride-th frame and reports scene depth "
+        "(the fused plane meshes ray-cast into the ground-truth views after the Sim(3) alignment of the trajectory: "
+        "coverage, delta1 with misses failing, AbsRel; on the used views and on the novel views the stride "
+        "skipped), single-view planar depth against the ground-truth depth, and pose errors (ATE, per-pair "
+        "rotation / translation).",
     )
     p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
                    "(default: the shipped default)")
@@ -481,6 +487,19 @@ def _add_evaluate(sub) -> None:
     src.add_argument("--frames", type=int, help="with --dataset scannetv1: at most this many frames (default all)")
     src.add_argument("--root", metavar="DIR", help="folder of the --dataset files")
     src.add_argument("--split", default="test", help="split of --dataset (default test)")
+    sc = p.add_argument_group("scene protocol (--data SEQ: a sequence folder with depth/ and world_from_cam)")
+    sc.add_argument("--scene", action="store_true", help="reconstruct SEQ and score scene depth, single-view planar "
+                    "depth and poses instead of the pair benchmark (automatic when SEQ has depth/ but no planes/ + "
+                    "planes.json)")
+    sc.add_argument("--stride", type=int, help="reconstruct every S-th frame; the frames in between are the novel "
+                    "views of scene depth (default 1: no novel views)")
+    sc.add_argument("--max-frames", type=int, metavar="N", help="reconstruct at most N frames (after --stride)")
+    sc.add_argument("--align", choices=("orientations", "centres"), help="how scene depth aligns the trajectory "
+                    "to the ground truth: orientations (default: rotation from the camera orientations, scale from "
+                    "the spread of the centres) or centres (Umeyama on the camera centres, as the ATE)")
+    sc.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (as reconstruct)")
+    sc.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes (as "
+                    "reconstruct)")
     p.add_argument("--theta", type=float, help="correspondence threshold of the pair inference (default the "
                    "paper's: 0.08 with --dataset mp3d, else 0.17 as on ScanNetv2)")
     p.add_argument("--colmap", action="store_true", help="also run COLMAP's two-view peer (SIFT on CPU, matching, "
@@ -512,9 +531,17 @@ def _cmd_evaluate(args) -> int:
         args.theta = 0.08 if args.dataset == "mp3d" else 0.17
     if args.colmap_features <= 0:
         raise InputError(f"--colmap-features must be positive, got {args.colmap_features}")
+    if args.json and Path(args.json).is_dir():
+        raise InputError(f"--json {args.json} is a folder; give a file name, e.g. {Path(args.json) / 'eval.json'}")
     for path, what in ((args.json, "JSON output"), (args.plots and Path(args.plots) / "x.png", "plots")):
         if path:
             check_writable_dir(path, what)
+    if args.scene or _depth_only_sequence(args.data):
+        return _evaluate_scene(args, size)
+    scene_flags = [f for f, v in (("--stride", args.stride is not None), ("--max-frames", args.max_frames is not None),
+                                  ("--align", args.align), ("--refine", args.refine), ("--adjust", args.adjust)) if v]
+    if scene_flags:
+        raise InputError(f"{', '.join(scene_flags)} belong to the scene protocol: add --scene (with --data SEQ)")
     if args.dataset:
         from seqplanes.datasets import sample_kind
 
@@ -549,6 +576,55 @@ def _cmd_evaluate(args) -> int:
     print(f"\n{summary['pairs']} pairs; {predictor_name}: {timing['predictor_s_per_pair']:.3f} s per pair"
           + (f", COLMAP two-view: {timing['colmap_s_per_pair']:.3f} s per pair" if args.colmap else ""))
     _write_evaluation(args, summary)
+    return 0
+
+
+def _depth_only_sequence(data: str | None) -> bool:
+    """``--data`` is one sequence folder without plane ground truth: the scene protocol is all it can have."""
+    from seqplanes.eval.sequence import has_plane_ground_truth
+
+    return bool(data) and (Path(data) / "cameras.json").is_file() and not has_plane_ground_truth(data)
+
+
+def _evaluate_scene(args, size: tuple[int, int]) -> int:
+    """``evaluate --data SEQ --scene``: reconstruct SEQ, then scene depth, single-view planar depth, pose errors."""
+    from seqplanes import pipeline
+    from seqplanes.eval import sequence, tables
+    from seqplanes.io.atomic import write_json_atomic
+
+    if not args.data or args.dataset:
+        raise InputError("the scene protocol (--scene) runs on one sequence folder: give --data SEQ, not --dataset")
+    unused = [f for f, v in (("--pairs", args.pairs is not None), ("--frames", args.frames is not None),
+                             ("--colmap", args.colmap), ("--plots", args.plots)) if v]
+    if unused:
+        raise InputError(f"{', '.join(unused)} belong to the pair benchmark, not to the scene protocol of --data "
+                         f"{args.data}")
+    progress = progress_factory(args.quiet)
+    seq = sequence.read_sequence_views(args.data, stride=1 if args.stride is None else args.stride,
+                                       max_frames=args.max_frames, progress=progress)
+    if args.oracle:
+        from seqplanes.synth.oracle import OraclePredictor
+
+        try:
+            predictor, predictor_name = OraclePredictor.from_frames(seq.used), "oracle (ground truth)"
+        except InputError as e:
+            raise InputError(f"--oracle needs a synthetic sequence: {e}; or drop --oracle") from None
+    else:
+        predictor, predictor_name = _evaluation_predictor(args, size)
+    options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust)
+    result = sequence.evaluate_sequence(seq, predictor, options, alignment=args.align or "orientations",
+                                        progress=progress)
+    config = {"predictor": str(predictor_name), "data": str(args.data), "stride": seq.stride,
+              "max_frames": args.max_frames, "input_size": list(getattr(predictor, "input_size", size)),
+              "theta": args.theta, "refine": args.refine, "adjust": args.adjust}
+    summary = result.as_dict(config=config)
+    print(tables.scene_tables(summary, args.name))
+    timing = summary["timing"]
+    print(f"\nreconstruct {timing['reconstruct_s']:.1f} s, scene depth {timing['scene_depth_s']:.1f} s "
+          f"({predictor_name})")
+    if args.json:
+        write_json_atomic(args.json, summary)
+        print(f"wrote {args.json}")
     return 0
 
 

@@ -1,5 +1,6 @@
 """Plain-text tables of an evaluation summary in the paper's layout: relative pose (COLMAP row beside ours), 3D plane
-AP, correspondence, segmentation and per-pixel / per-plane recall (the last two alone for single-view summaries)."""
+AP, correspondence, segmentation and per-pixel / per-plane recall (the last two alone for single-view summaries);
+and the scene protocol's scene depth, single-view planar depth and pose errors."""
 
 from __future__ import annotations
 
@@ -130,3 +131,39 @@ def format_tables(summary: dict, name: str = "seqplanes") -> str:
     tables = (("pose", pose_table), ("ap", ap_table), ("correspondence", correspondence_table),
               ("segmentation", segmentation_table), ("recall", recall_table))
     return "\n\n".join(f(summary, name) for key, f in tables if summary.get(key) is not None)
+
+
+def _depth_row(label: str, d: dict) -> list[str]:
+    return [label, str(d["views"]), _num(d["coverage"], 3), _num(d["delta1"], 3), _num(d["delta1_covered"], 3),
+            _num(d["abs_rel"], 3)]
+
+
+_DEPTH_HEADER = ["Views", "n", "Coverage", "delta1", "delta1 (covered)", "AbsRel"]
+
+
+def scene_tables(summary: dict, name: str = "seqplanes") -> str:
+    """The scene protocol (``SequenceEvaluation.as_dict``): scene depth on used / novel views, single-view planar
+    depth, pose errors."""
+    sd, sv, poses = summary["scene_depth"], summary["single_view_depth"], summary["poses"]
+    al = sd["alignment"]
+    w, h = sd["resolution"]
+    rows = [_depth_row("used", sd["used"])] + ([_depth_row("novel", sd["novel"])] if sd["novel"] else [])
+    title = (f"Scene depth of {name} ({summary['frames_used']} of {summary['views']} views used, stride "
+             f"{summary['stride']}; {sd['tracks']} plane meshes ray-cast at {w}x{h}; alignment {al['mode']} by "
+             f"{al['method']}, scale {al['scale']:.3f})\ndelta1: share of the valid ground-truth pixels within a "
+             "factor 1.25 (misses fail); delta1 (covered) and AbsRel: on the pixels a plane covers")
+    out = [render_table(title, [], _DEPTH_HEADER, rows)]
+    sw, sh = sv["resolution"]
+    out.append(render_table(
+        f"Single-view planar depth against ground-truth depth (predictions at {sw}x{sh}, ground truth resampled)",
+        [], _DEPTH_HEADER, [_depth_row("used", sv)]))
+    if poses is None:
+        out.append("Poses: a single frame, no pose errors")
+    else:
+        out.append(
+            f"Poses ({poses['frames']} frames, {poses['pairs']} adjacent pairs): ATE {poses['ate_m']:.3f} m "
+            f"(Sim(3)-aligned, scale {poses['sim3_scale']:.3f}); per pair rotation median "
+            f"{poses['rotation_median_deg']:.2f} deg (max {poses['rotation_max_deg']:.2f}), translation median "
+            f"{poses['translation_median_m']:.3f} m, direction median "
+            f"{poses['translation_direction_median_deg']:.1f} deg")
+    return "\n\n".join(out)
