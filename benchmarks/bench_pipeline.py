@@ -5,6 +5,10 @@ quality table of a trained model on held-out synthetic sequences.
     python benchmarks/bench_pipeline.py encode-once [--frames 10] [--size 256x192] [--preset cpu]
     python benchmarks/bench_pipeline.py quality --weights NAME_OR_PATH [--sequences 10] [--frames 20] [--json F]
 
+``quality`` reports, beside pose and track scores, the scene depth of every reconstruction on its own views
+(``seqplanes.eval.scene_depth``: the fused meshes ray-cast into the ground-truth views after the trajectory alignment;
+delta1 with misses failing, coverage, AbsRel).
+
 Every scaling run is a fresh subprocess, so its peak RSS (``ru_maxrss``) and traced peak are its own. On a shared
 machine run the other commands with ``OPENBLAS_NUM_THREADS=1`` (the scaling runs set it themselves).
 """
@@ -253,6 +257,7 @@ def quality(args) -> None:
 
     from seqplanes import geometry
     from seqplanes.eval.metrics import relative_pose_errors, rotation_stats, translation_stats
+    from seqplanes.eval.scene_depth import scene_depth
     from seqplanes.pipeline import ReconstructOptions, reconstruct
     from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
     from seqplanes.synth.writer import render_sequence
@@ -271,7 +276,8 @@ def quality(args) -> None:
             n = int(rng.integers(args.frames_min, args.frames_max + 1))
             seq = render_sequence(args.seed, 10_000 + s, n, mode, size)
             frames = Frames(images=[f.image for f in seq.frames], names=tuple(f"{i:06d}.png" for i in range(n)),
-                            K=seq.K, width=seq.width, height=seq.height, gt_world_from_cam=seq.world_from_cam)
+                            K=seq.K, width=seq.width, height=seq.height, gt_world_from_cam=seq.world_from_cam,
+                            gt_depth=[f.depth for f in seq.frames])
             planes = {p["id"]: (np.array(p["normal"]), p["offset"]) for p in seq.room.plane_table()}
             pred = predictor or OraclePredictor(
                 [f.plane_ids for f in seq.frames], planes, seq.world_from_cam, seq.K, min_area=16,
@@ -291,8 +297,13 @@ def quality(args) -> None:
                 gt_ids = [gt_ids_by_iou(fp.segmentation, fp.num_planes, seq.frames[i].plane_ids)
                           for i, fp in enumerate(scene.frame_planes)]
                 ts = track_scores(scene.tracks, gt_ids)
+                depth = scene_depth(scene, frames).used
                 r = results.setdefault((mode, name), {"ate": [], "t": [], "r": [], "purity": [], "completeness": [],
-                                                      "tracks": [], "tracks_multi": [], "gt_planes": [], "time": []})
+                                                      "tracks": [], "tracks_multi": [], "gt_planes": [], "time": [],
+                                                      "scene_delta1": [], "scene_coverage": [], "scene_abs_rel": []})
+                r["scene_delta1"].append(depth.delta1)
+                r["scene_coverage"].append(depth.coverage)
+                r["scene_abs_rel"].append(np.nan if depth.abs_rel is None else depth.abs_rel)
                 r["ate"].append(ate)
                 r["t"].extend(t_err.tolist())
                 r["r"].extend(r_err.tolist())
@@ -309,19 +320,22 @@ def quality(args) -> None:
     print(f"# weights {args.weights}{noise}; {args.sequences} held-out sequences per mode (synth seed {args.seed}, "
           f"indices 10000+), {args.frames_min}-{args.frames_max} frames, {size[0]}x{size[1]}")
     print("| mode | variant | ATE m (mean / median) | pair t med m | pair R med deg | R <= 10 deg | purity | "
-          "completeness | tracks (seen twice) | GT planes | s / seq |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "completeness | tracks (seen twice) | GT planes | scene delta1 | scene coverage | scene AbsRel | s / seq |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     table = {}
     for (mode, name), r in results.items():
         ts_, rs_ = translation_stats(np.array(r["t"])), rotation_stats(np.array(r["r"]))
         row = {"ate_mean": float(np.mean(r["ate"])), "ate_median": float(np.median(r["ate"])), **ts_, **rs_,
                "purity": float(np.nanmean(r["purity"])), "completeness": float(np.nanmean(r["completeness"])),
                "tracks": float(np.mean(r["tracks"])), "tracks_multi": float(np.mean(r["tracks_multi"])),
-               "gt_planes": float(np.mean(r["gt_planes"])), "seconds": float(np.mean(r["time"]))}
+               "gt_planes": float(np.mean(r["gt_planes"])), "seconds": float(np.mean(r["time"])),
+               "scene_delta1": float(np.mean(r["scene_delta1"])), "scene_coverage": float(np.mean(r["scene_coverage"])),
+               "scene_abs_rel": float(np.nanmean(r["scene_abs_rel"]))}
         table[f"{mode}/{name}"] = row
         print(f"| {mode} | {name} | {row['ate_mean']:.3f} / {row['ate_median']:.3f} | {row['median_m']:.3f} | "
               f"{row['median_deg']:.2f} | {100 * row['le_10deg']:.0f}% | {row['purity']:.3f} | "
               f"{row['completeness']:.3f} | {row['tracks']:.1f} ({row['tracks_multi']:.1f}) | {row['gt_planes']:.1f} | "
+              f"{row['scene_delta1']:.3f} | {row['scene_coverage']:.3f} | {row['scene_abs_rel']:.3f} | "
               f"{row['seconds']:.1f} |")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "table": table}, indent=1))
