@@ -41,11 +41,7 @@ from seqplanes.types import Frames, Scene
 MIN_SPREAD_M = 0.05  # RMS distance of the camera centres from their mean below which a trajectory is near-static
 ALIGNMENTS = ("orientations", "centres")
 
-Progress = Callable[..., Iterable]
-
-
-def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
-    return iterable
+Progress = Callable[..., Iterable]  # progress(iterable, desc=, total=), docs/architecture.md
 
 
 @dataclass(frozen=True)
@@ -158,7 +154,7 @@ class SceneDepth:
 
 def scene_depth(scene: Scene, views: Frames, used: Sequence[int] | None = None, *,
                 alignment: str = "orientations", min_spread_m: float = MIN_SPREAD_M,
-                progress: Progress = _identity_progress) -> SceneDepth:
+                progress: Progress | None = None) -> SceneDepth:
     """Score ``scene`` in the ground-truth ``views`` (``Frames`` with ``gt_world_from_cam`` and ``gt_depth``).
 
     ``used[j]`` is the index in ``views`` of the scene's frame ``j`` (default: the scene's frames are ``views``
@@ -182,7 +178,10 @@ def scene_depth(scene: Scene, views: Frames, used: Sequence[int] | None = None, 
     used_set = set(used)
     results = []
     resolution = None
-    for i in progress(range(len(views)), desc="scene depth", total=len(views)):
+    views_to_score = range(len(views))
+    if progress is not None:
+        views_to_score = progress(views_to_score, desc="scene depth", total=len(views))
+    for i in views_to_score:
         gt = np.asarray(views.gt_depth[i], dtype=np.float64)
         h, w = gt.shape
         resolution = resolution or (w, h)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,18 +24,11 @@ import numpy as np
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
 from seqplanes.eval.metrics import DepthScores, DepthSummary, depth_scores, summarize_depth
-from seqplanes.eval.scene_depth import MIN_SPREAD_M, SceneDepth, scene_depth
+from seqplanes.eval.scene_depth import MIN_SPREAD_M, Progress, SceneDepth, scene_depth
 from seqplanes.io.colmap import compare_trajectories
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import Predictor, ReconstructOptions, reconstruct
 from seqplanes.types import FramePlanes, Frames
-
-Progress = Callable[..., Iterable]
-
-
-def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
-    return iterable
-
 
 # --------------------------------------------------------------------------------------------------
 # The sequence folder, split into the frames reconstructed and the ground-truth views scored
@@ -219,7 +212,6 @@ def evaluate_sequence(seq: SequenceViews, predictor: Predictor, options: Reconst
     """Reconstruct ``seq.used`` with ``predictor`` and ``options`` (``keep_frame_planes`` is forced on: the single-view
     figure needs each frame's planes) and score it (module docstring; ``alignment`` and ``min_spread_m`` as in
     ``eval.scene_depth.scene_depth``)."""
-    progress = progress or _identity_progress
     options = dataclasses.replace(options or ReconstructOptions(), keep_frame_planes=True)
     t0 = time.perf_counter()
     scene = reconstruct(seq.used, predictor, options, progress)

@@ -61,11 +61,9 @@ def _decode_rgb(path: Path) -> np.ndarray:
     return np.array(rgb, dtype=np.uint8)  # a writable copy (np.asarray of a Pillow image is read-only)
 
 
-class ImageSource(Sequence):
-    """Lazy, read-only sequence of ``[H, W, 3]`` uint8 frames: ``source[i]`` decodes file ``i`` on demand.
-
-    Keeps only paths, so a long sequence streams through the pipeline with constant memory.
-    """
+class _FileSource(Sequence):
+    """Lazy, read-only sequence over files of one size ``width x height``: ``source[i]`` decodes file ``i`` on
+    demand (``_load``). Keeps only paths, so a long sequence streams with constant memory."""
 
     def __init__(self, paths: Sequence[str | Path], width: int, height: int):
         self.paths = tuple(Path(p) for p in paths)
@@ -78,7 +76,16 @@ class ImageSource(Sequence):
     def __getitem__(self, i):
         if isinstance(i, slice):
             return [self[j] for j in range(*i.indices(len(self)))]
-        path = self.paths[i]
+        return self._load(self.paths[i])
+
+    def _load(self, path: Path) -> np.ndarray:
+        raise NotImplementedError
+
+
+class ImageSource(_FileSource):
+    """Lazy ``[H, W, 3]`` uint8 frames: ``source[i]`` decodes file ``i`` on demand."""
+
+    def _load(self, path: Path) -> np.ndarray:
         image = _decode_rgb(path)
         if image.shape[:2] != (self.height, self.width):
             raise InputError(
@@ -109,23 +116,12 @@ class PlaneIdSource(Sequence):
             return np.asarray(im).astype(np.uint16)
 
 
-class DepthSource(Sequence):
+class DepthSource(_FileSource):
     """Lazy ``[h, w]`` float32 depth maps in metres, 0 = invalid (``depth/*.png``: 16-bit PNG in millimetres)."""
 
-    def __init__(self, paths: Sequence[str | Path], width: int, height: int):
-        self.paths = tuple(Path(p) for p in paths)
-        self.width = int(width)
-        self.height = int(height)
-
-    def __len__(self) -> int:
-        return len(self.paths)
-
-    def __getitem__(self, i):
-        if isinstance(i, slice):
-            return [self[j] for j in range(*i.indices(len(self)))]
+    def _load(self, path: Path) -> np.ndarray:
         from PIL import Image
 
-        path = self.paths[i]
         try:
             with Image.open(path) as im:
                 mm = np.asarray(im)
