@@ -457,7 +457,8 @@ def _add_evaluate(sub) -> None:
         "per-pixel / per-plane depth and normal recall, plane parameter errors) over its frames. "
         "The scene protocol (--data SEQ --scene; the only one for a sequence folder with depth/ and poses but no "
         "plane ground truth, e.g. real RGB-D frames) reconstructs every --stride-th frame and reports scene depth "
-        "(the fused plane meshes ray-cast into the ground-truth views after the Sim(3) alignment of the trajectory: "
+        "(the fused plane meshes ray-cast into the ground-truth views after a similarity alignment of the trajectory, "
+        "--align: "
         "coverage, delta1 with misses failing, AbsRel; on the used views and on the novel views the stride "
         "skipped), single-view planar depth against the ground-truth depth, and pose errors (ATE, per-pair "
         "rotation / translation).",
@@ -465,7 +466,8 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
                    "(default: the shipped default)")
     p.add_argument("--oracle", action="store_true", help="score the ground truth itself (a check of the benchmark: "
-                   "every metric must come out perfect)")
+                   "every metric must come out perfect; in the scene protocol about 1, the non-planar surfaces and "
+                   "what no used frame saw being the rest)")
     src = p.add_argument_group("data (synthetic pairs by default)")
     src.add_argument("--synth-seed", type=int, default=1000, help="seed of the held-out synthetic split "
                      "(default 1000)")
