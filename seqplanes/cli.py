@@ -515,9 +515,9 @@ def _add_evaluate(sub) -> None:
     sc.add_argument("--stride", type=int, help="reconstruct every S-th frame; the frames in between are the novel "
                     "views of scene depth (default 1: no novel views)")
     sc.add_argument("--max-frames", type=int, metavar="N", help="reconstruct at most N frames (after --stride)")
-    sc.add_argument("--align", choices=("orientations", "centres"), help="how scene depth aligns the trajectory "
-                    "to the ground truth: orientations (default: rotation from the camera orientations, scale from "
-                    "the spread of the centres) or centres (Umeyama on the camera centres, as the ATE)")
+    sc.add_argument("--align", choices=("centres", "orientations"), help="how scene depth aligns the trajectory "
+                    "to the ground truth: centres (default: Umeyama on the camera centres, as the ATE) or orientations "
+                    "(diagnostic: rotation from the camera orientations, scale from the spread of the centres)")
     sc.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (as reconstruct)")
     sc.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes (as "
                     "reconstruct)")
@@ -526,10 +526,11 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--colmap", action="store_true", help="also run COLMAP's two-view peer (SIFT on CPU, matching, "
                    "essential matrix with the known K) on the same pairs; failures count as failures")
     p.add_argument("--colmap-features", type=int, default=4096, help="SIFT features per image (default 4096)")
-    p.add_argument("--poses", choices=("network", "keypoints", "auto"), default="network",
-                   help="pose scored per pair: network (default, the paper's protocol), keypoints (SIFT + essential "
-                   "matrix whenever RANSAC finds one, else the network's) or auto (the verified choice reconstruct "
-                   "makes); run it once per value to compare them on the same pairs")
+    p.add_argument("--poses", choices=("network", "keypoints", "auto"),
+                   help="pose of each pair: network (the pair benchmark's default, the paper's protocol), keypoints "
+                   "(SIFT + essential matrix whenever RANSAC finds one, else the network's) or auto (the verified "
+                   "choice; the default of --scene, as reconstruct, and network there with --oracle); run the pair "
+                   "benchmark once per value to compare them on the same pairs")
     p.add_argument("--json", metavar="FILE", help="write the summary (and per-pair errors) as JSON")
     p.add_argument("--plots", metavar="DIR", help="write depth_recall.png and normal_recall.png into DIR")
     p.add_argument("--name", default="seqplanes", help="method name in the tables")
@@ -594,10 +595,11 @@ def _cmd_evaluate(args) -> int:
         from seqplanes.io import colmap
 
         colmap.quiet_logging()
+    poses = args.poses or "network"
     acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress_factory(args.quiet),
-                                   verify=VerifyOptions(poses=args.poses))
+                                   verify=VerifyOptions(poses=poses))
     config = {"predictor": str(predictor_name), "size": list(size), "theta": args.theta, "colmap": args.colmap,
-              "input_size": list(getattr(predictor, "input_size", size)), "poses": args.poses}
+              "input_size": list(getattr(predictor, "input_size", size)), "poses": poses}
     if args.dataset:
         config |= {"dataset": args.dataset, "root": str(args.root), "split": args.split}
     else:
@@ -643,12 +645,20 @@ def _evaluate_scene(args, size: tuple[int, int]) -> int:
             raise InputError(f"--oracle needs a synthetic sequence: {e}; or drop --oracle") from None
     else:
         predictor, predictor_name = _evaluation_predictor(args, size)
-    options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust)
-    result = sequence.evaluate_sequence(seq, predictor, options, alignment=args.align or "orientations",
+    from seqplanes.fusion.verify import VerifyOptions
+    from seqplanes.io import colmap
+
+    poses = args.poses or ("network" if args.oracle else "auto")  # as reconstruct: the scene a user gets
+    if poses != "network":
+        colmap.quiet_logging()
+    options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust,
+                                          verify=VerifyOptions(poses=poses))
+    result = sequence.evaluate_sequence(seq, predictor, options, alignment=args.align or "centres",
                                         progress=progress)
     config = {"predictor": str(predictor_name), "data": str(args.data), "stride": seq.stride,
               "max_frames": args.max_frames, "input_size": list(getattr(predictor, "input_size", size)),
-              "theta": args.theta, "refine": args.refine, "adjust": args.adjust}
+              "theta": args.theta, "refine": args.refine, "adjust": args.adjust, "poses": poses,
+              "align": args.align or "centres"}
     summary = result.as_dict(config=config)
     print(tables.scene_tables(summary, args.name))
     timing = summary["timing"]

@@ -11,7 +11,8 @@ import pytest
 from seqplanes import geometry as g
 from seqplanes.eval import metrics as em
 from seqplanes.eval import scene_depth as sd
-from seqplanes.pipeline import reconstruct
+from seqplanes.fusion.verify import VerifyOptions
+from seqplanes.pipeline import ReconstructOptions, reconstruct
 from seqplanes.synth.oracle import OraclePredictor
 from seqplanes.synth.render import RoomRenderer
 from seqplanes.synth.writer import render_sequence, texel_for
@@ -40,7 +41,8 @@ def oracle_scene(seq, index=None):
     fs = [seq.frames[i] for i in (range(len(seq.frames)) if index is None else index)]
     planes = {p["id"]: (np.array(p["normal"]), p["offset"]) for p in seq.room.plane_table()}
     oracle = OraclePredictor([f.plane_ids for f in fs], planes, frames.gt_world_from_cam, seq.K)
-    return reconstruct(frames, oracle)
+    # the oracle's exact poses, unverified (keypoint verification has its own tests)
+    return reconstruct(frames, oracle, ReconstructOptions(verify=VerifyOptions(poses="network")))
 
 
 @pytest.fixture(scope="module")

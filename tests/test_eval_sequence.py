@@ -16,12 +16,16 @@ from seqplanes.cli import main
 from seqplanes.errors import InputError
 from seqplanes.eval import metrics as em
 from seqplanes.eval import sequence as es
+from seqplanes.fusion.verify import VerifyOptions
 from seqplanes.io.frames import read_frames
+from seqplanes.pipeline import ReconstructOptions
 from seqplanes.synth.oracle import OraclePredictor
 from seqplanes.synth.writer import render_sequence, write_sequence
 
 SIZE = (128, 96)
 N = 6
+# the oracle's exact poses, unverified (keypoint verification has its own tests)
+EXACT = ReconstructOptions(verify=VerifyOptions(poses="network"))
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +115,7 @@ class PlaneScale:
 
 def test_oracle_sequence_evaluation_is_perfect(folder, rendered):
     seq = es.read_sequence_views(folder, stride=2)
-    ev = es.evaluate_sequence(seq, OraclePredictor.from_frames(seq.used))
+    ev = es.evaluate_sequence(seq, OraclePredictor.from_frames(seq.used), EXACT)
     assert ev.frames_used == 3 and ev.stride == 2
     planar = np.mean([((f.plane_ids > 0) & (f.depth > 0)).sum() / (f.depth > 0).sum() for f in rendered.frames[::2]])
     sdepth = ev.scene_depth
@@ -133,7 +137,7 @@ def test_single_view_depth_of_a_known_offset_error(folder, factor, shrink):
     """Planes ``factor`` times as far: AbsRel = |factor - 1|, delta1 on the covered pixels 1 within 1.25, else 0;
     the same at half the resolution (ground-truth depth resampled to the predictions)."""
     seq = es.read_sequence_views(folder)
-    ev = es.evaluate_sequence(seq, PlaneScale(OraclePredictor.from_frames(seq.used), factor, shrink))
+    ev = es.evaluate_sequence(seq, PlaneScale(OraclePredictor.from_frames(seq.used), factor, shrink), EXACT)
     sv = ev.single_view
     assert sv.resolution == (SIZE[0] // shrink, SIZE[1] // shrink)
     tol = 0.002 if shrink == 1 else 0.01
@@ -158,7 +162,7 @@ def test_cli_scene_protocol_on_a_synthetic_folder(folder, tmp_path, capsys):
     s = json.loads(out.read_text())
     assert s["protocol"] == "scene" and s["stride"] == 2 and s["views"] == N
     assert s["scene_depth"]["novel"]["delta1"] > 0.9 and s["single_view_depth"]["delta1_covered"] == 1.0
-    assert s["config"]["predictor"].startswith("oracle") and s["scene_depth"]["alignment"]["method"] == "orientations"
+    assert s["config"]["predictor"].startswith("oracle") and s["scene_depth"]["alignment"]["method"] == "centres"
     # without --scene the same folder still gets the pair benchmark
     assert main(["evaluate", "--data", str(folder), "--oracle", "--size", "128x96", "--json",
                  str(tmp_path / "pairs.json"), "-q"]) == 0

@@ -4,13 +4,14 @@ compared with their ground-truth depth (coverage, delta1 with misses failing, Ab
 The protocol:
 
 * The estimated trajectory (the reconstruction's ``world_from_cam``, one per used frame) is aligned onto the ground
-  truth of the same frames by a similarity fitted on the poses (``geometry.align_sim3_orientations``): rotation
-  from the camera orientations (chordal mean), scale from the RMS spread of the camera centres, translation
-  matching their centroids. Not Umeyama on the centres (the ATE's alignment): a scene is seen through its cameras'
-  orientations, and where the translation directions are poor the centres turn the views away from the scene
-  (the shipped weights on ``examples/room`` at stride 2: translation directions 92 deg off, Umeyama turned every
-  camera by more than 100 deg and scene depth came out 0 coverage; rotations are within 11 deg).
-  ``alignment="centres"`` uses Umeyama on the centres instead, for figures measured that way.
+  truth of the same frames by the ATE's similarity (``alignment="centres"``, the default: Umeyama on the camera
+  centres, ``geometry.align_sim3_poses``), so the figure judges poses and planes together as a user sees them: a
+  trajectory whose translations are wrong places the scene wrongly. ``alignment="orientations"``
+  (``geometry.align_sim3_orientations``: rotation from the camera orientations, scale from the RMS spread of the
+  centres, translation matching their centroids) is the diagnostic that judges the planes with the poses' error
+  mostly taken out: with the network's poses on ``examples/room`` (translation directions 85-92 deg off) Umeyama
+  turns every camera by 77-140 deg (delta1 0.12 at stride 1, coverage 0 at stride 2), the orientations alignment
+  does not (0.78).
 * A single frame, or a near-static trajectory (the centres of the estimate or of the ground truth within
   ``min_spread_m`` RMS of their centroid, 5 cm by default), does not determine a scale: the alignment is then rigid
   (scale 1, the predictor's own metric units, which the network regresses in metres); ``TrajectoryAlignment.mode``
@@ -63,7 +64,7 @@ class TrajectoryAlignment:
 
 
 def align_trajectory(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray,
-                     min_spread_m: float = MIN_SPREAD_M, method: str = "orientations") -> TrajectoryAlignment:
+                     min_spread_m: float = MIN_SPREAD_M, method: str = "centres") -> TrajectoryAlignment:
     """Align ``est [n, 4, 4]`` onto ``gt [n, 4, 4]`` (same frames; module docstring): a similarity, or a rigid
     transform when the trajectory cannot give a scale (one frame, or either spread below ``min_spread_m``).
     ``method`` is one of :data:`ALIGNMENTS`."""
@@ -153,7 +154,7 @@ class SceneDepth:
 
 
 def scene_depth(scene: Scene, views: Frames, used: Sequence[int] | None = None, *,
-                alignment: str = "orientations", min_spread_m: float = MIN_SPREAD_M,
+                alignment: str = "centres", min_spread_m: float = MIN_SPREAD_M,
                 progress: Progress | None = None) -> SceneDepth:
     """Score ``scene`` in the ground-truth ``views`` (``Frames`` with ``gt_world_from_cam`` and ``gt_depth``).
 

@@ -207,7 +207,7 @@ class _Picked(Sequence):
 
 
 def evaluate_sequence(seq: SequenceViews, predictor: Predictor, options: ReconstructOptions | None = None, *,
-                      alignment: str = "orientations", min_spread_m: float = MIN_SPREAD_M,
+                      alignment: str = "centres", min_spread_m: float = MIN_SPREAD_M,
                       progress: Progress | None = None) -> SequenceEvaluation:
     """Reconstruct ``seq.used`` with ``predictor`` and ``options`` (``keep_frame_planes`` is forced on: the single-view
     figure needs each frame's planes) and score it (module docstring; ``alignment`` and ``min_spread_m`` as in
