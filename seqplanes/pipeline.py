@@ -56,9 +56,11 @@ class ReconstructOptions:
     extra_pairs: tuple[int, ...] = ()  # offsets k >= 2: pair (i, i + k) as extra edges besides (i, i + 1)
     verify: VerifyOptions = field(default_factory=VerifyOptions)  # per-pair keypoint verification (fusion/verify.py)
     sift: SiftOptions = field(default_factory=SiftOptions)  # keypoints of every frame (io/keypoints.py)
-    # with verification: keypoint matches vote for plane correspondences, and planes are refit to triangulated
-    # keypoints (fusion/point_planes.py)
-    planes_from_points: bool = True
+    # with verification (fusion/point_planes.py): keypoint matches vote for plane correspondences; planes refit to
+    # triangulated keypoints is opt-in: on synthetic video it helped where the keypoint poses were right and hurt
+    # where they were not, and lost on average (scene depth, docs/architecture.md)
+    plane_votes: bool = True
+    planes_from_points: bool = False
     refine_poses: bool = False  # per-pair plane-based pose refinement (fusion/refine.py)
     global_adjust: bool = False  # joint least squares over poses and track planes (fusion/adjust.py)
     # track planes (fusion/merge.py): an observation within both limits of the consensus is an inlier
@@ -237,7 +239,7 @@ def reconstruct(
             timings["pair"] += t5 - t4
             if sift is not None:
                 pair = verify_pair(pair, sift, keypoints_j, keypoints, planes_j, K, K, size, options.verify)
-                if options.planes_from_points:
+                if options.plane_votes or options.planes_from_points:
                     hits[(j, i)] = plane_hits(pair, planes_j, planes, size)
                 t6 = time.perf_counter()
                 timings["verify"] += t6 - t5
@@ -271,9 +273,11 @@ def reconstruct(
     points = None
     if hits:
         t0 = time.perf_counter()
-        pairs = [with_keypoint_matches(p, hits.get((p.a, p.b))) for p in pairs]
-        points = frame_points(pairs, hits, K, n)
-        summaries, frame_refits = refit_frame_offsets(summaries, points)
+        if options.plane_votes:
+            pairs = [with_keypoint_matches(p, hits.get((p.a, p.b))) for p in pairs]
+        if options.planes_from_points:
+            points = frame_points(pairs, hits, K, n)
+            summaries, frame_refits = refit_frame_offsets(summaries, points)
         timings["planes"] += time.perf_counter() - t0
     t1 = time.perf_counter()
     tracks, track_stats = build_tracks([s.num_planes for s in summaries], pairs)

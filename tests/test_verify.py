@@ -319,7 +319,11 @@ def test_reconstruct_verifies_pairs_and_records_the_pose_source(tmp_path):
     auto = reconstruct(frames, noisy)
     assert auto.info["pose_sources"]["keypoints"] == 4 and max(rot_errors(auto)) < 1.0
     assert all(p.evidence.inliers_keypoints >= 20 and p.evidence.scale_m > 0 for p in auto.pairs)
-    assert auto.info["planes_from_points"]["points"] > 0
+    # keypoint votes join planes: matches scored above 1 come first in every pair
+    assert all(len(p.match_scores) and p.match_scores[0] > 1.0 for p in auto.pairs)
+    assert "planes_from_points" not in auto.info  # the refit is opt-in
+    refit = reconstruct(frames, noisy, ReconstructOptions(planes_from_points=True))
+    assert refit.info["planes_from_points"]["points"] > 0 and refit.info["planes_from_points"]["frame_planes_refit"] > 0
     network = reconstruct(frames, noisy, ReconstructOptions(verify=VerifyOptions(poses="network")))
     assert all(p.evidence is None for p in network.pairs) and min(rot_errors(network)) > 2.0
     assert "pose_sources" not in network.info

@@ -42,12 +42,14 @@ class VerifyOptions:
     min_parallax_px: float = 1.0  # median parallax below this: near-pure rotation
     planar_share: float = 0.9  # homography inliers / essential inliers at or above this: planar scene
     min_scale_points: int = 8  # triangulated points needed to take the scale from the network's depth
+    max_scale_ratio: float = 3.0  # a depth scale further than this factor from the network's |t| is not taken
     min_triangulation_deg: float = 0.25  # points seen under a smaller angle give no scale
 
     def __post_init__(self):
         if self.poses not in POSE_MODES:
             raise InputError(f"pose source {self.poses!r} is not one of {', '.join(POSE_MODES)}")
-        for name in ("sampson_px", "min_parallax_px", "min_triangulation_deg", "max_disagreement_deg"):
+        for name in ("sampson_px", "min_parallax_px", "min_triangulation_deg", "max_disagreement_deg",
+                     "max_scale_ratio"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise InputError(f"verification option {name} must be a positive number, got {getattr(self, name)!r}")
         for name in ("min_inliers", "min_scale_points"):
@@ -232,7 +234,10 @@ def choose_pose(network_pose: np.ndarray, hyp: TwoViewHypotheses, K_a: np.ndarra
         T = g.make_pose(R_rays, net[:3, 3])
         return verified(T, "keypoints-rotation", f"parallax {parallax:.2f} px: near-pure rotation", inliers=inl)
     scale, used = depth_scale(inl, K_a, K_b, kp, planes_a, image_size_a, options.min_triangulation_deg)
-    if used >= options.min_scale_points and np.isfinite(scale) and scale > 0:
+    # a triangulation that puts the points at several times the network's depth comes from a wrong pose or wrong
+    # matches (texture-poor views): its scale is not taken, the network's |t| is
+    plausible = net_scale <= 0 or 1.0 / options.max_scale_ratio <= scale / net_scale <= options.max_scale_ratio
+    if used >= options.min_scale_points and np.isfinite(scale) and scale > 0 and plausible:
         scale_source = "depth"
     else:
         scale, scale_source = net_scale, "network"
