@@ -66,7 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_synth(sub) -> None:
     p = sub.add_parser(
         "synth", help="generate synthetic planar indoor sequences with exact ground truth",
-        description="Write OUT/seq_0000, OUT/seq_0001, ...: procedural rooms rendered along video or sparse "
+        description="Write OUT/seq_0000, OUT/seq_0001, ...: rooms (furnished from the Sweet Home 3D catalogue "
+        "when one is installed, else procedural) rendered along video or sparse "
         "trajectories, with rgb/, depth/ (16-bit mm), planes/ (16-bit global plane ids), cameras.json, planes.json "
         "and pairs.json (docs/formats.md). The same seed gives byte-identical output.",
     )
@@ -78,6 +79,12 @@ def _add_synth(sub) -> None:
     p.add_argument("--size", default="640x480", metavar="WxH", help="image size (default 640x480)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--fov", type=float, metavar="DEG", help="horizontal field of view (default: drawn from 55-75)")
+    p.add_argument("--style", default="auto", help="catalogue (rooms furnished from the Sweet Home 3D catalogue, "
+                   "photographic textures), procedural (box furniture, procedural materials) or auto: catalogue when "
+                   "one is installed (`make assets`), else procedural; default auto")
+    p.add_argument("--assets", metavar="DIR", help="folder (or archive) holding the Sweet Home 3D catalogues "
+                   "(sweethome3d.jar, *.sh3f); default: $SEQPLANES_ASSETS, then data/assets/, "
+                   "~/.cache/seqplanes/assets, /usr/share/sweethome3d")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_synth)
 
@@ -89,7 +96,7 @@ def _cmd_synth(args) -> int:
     if args.fov is not None and not 10.0 <= args.fov <= 150.0:
         raise InputError(f"--fov must be between 10 and 150 degrees, got {args.fov}")
     paths = synth_dataset(args.out, args.sequences, args.frames, args.mode, size, seed=args.seed, fov_deg=args.fov,
-                          progress=progress_factory(args.quiet))
+                          progress=progress_factory(args.quiet), style=args.style, assets=args.assets)
     if not args.quiet:
         print(f"wrote {len(paths)} sequence(s) of {args.frames} frames ({args.mode}, {size[0]}x{size[1]}) to "
               f"{args.out}")

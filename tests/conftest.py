@@ -6,6 +6,17 @@ import os
 import pytest
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# tests never depend on what catalogues this machine has installed: `synth --style auto` is procedural unless a
+# test points SEQPLANES_ASSETS (or --assets) at the tiny catalogue it writes itself (tests/_catalog_fixture.py)
+os.environ["SEQPLANES_ASSETS"] = "none"
+
+
+@pytest.fixture(scope="session")
+def tiny_catalog(tmp_path_factory):
+    """Path of the tiny Sweet Home 3D catalogue archive the tests write (tests/_catalog_fixture.py)."""
+    from _catalog_fixture import write_tiny_catalog
+
+    return write_tiny_catalog(tmp_path_factory.mktemp("catalog"))
 
 
 @pytest.fixture

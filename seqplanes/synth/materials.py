@@ -1,4 +1,5 @@
-"""Procedural material families (paint, wood, tiles, bricks, carpet, wallpaper, concrete) as texture maps.
+"""Material families as texture maps: procedural ones (paint, wood, tiles, bricks, carpet, wallpaper, concrete) and
+photographic ones (a catalogue image tiled at its real-world size, see ``synth/assets.py``).
 
 A texture is computed once per surface on a grid in that surface's own 2D coordinates (metres), so a surface
 looks the same from every view; a small mip pyramid keeps distant patterns from aliasing.
@@ -10,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-FAMILIES = ("paint", "wood", "tiles", "bricks", "carpet", "wallpaper", "concrete")
+FAMILIES = ("paint", "wood", "tiles", "bricks", "carpet", "wallpaper", "concrete")  # the procedural ones
+PHOTO = "photo"  # a photographic texture (``photo_material``)
 
 # Which families suit which kind of surface, with weights (walls are mostly near-textureless paint, as in real rooms).
 _FAMILIES_FOR = {
@@ -36,6 +38,8 @@ class Material:
     scale: float  # tile size, plank width, stripe width or noise cell size (metres)
     strength: float  # contrast of the pattern's variation (0 = flat)
     seed: int  # seed of the texture content (lattice noise, per-tile jitter)
+    image: tuple[np.ndarray, ...] | None = None  # photo: mip pyramid of the linear image, level l [h/2^l, w/2^l, 3]
+    image_size: tuple[float, float] = (0.0, 0.0)  # photo: metres of surface one image covers (width, height)
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,52 @@ class Texture:
     u0: float
     v0: float
     texel: float
+
+
+def image_pyramid(image: np.ndarray, min_size: int = 4) -> tuple[np.ndarray, ...]:
+    """Box-filtered mip levels of an ``[h, w, 3]`` image (level 0 = the image), down to ``min_size`` pixels."""
+    level = np.ascontiguousarray(image, np.float32)
+    levels = [level]
+    while min(level.shape[:2]) >= 2 * min_size:
+        h, w = (level.shape[0] // 2) * 2, (level.shape[1] // 2) * 2
+        level = np.ascontiguousarray(level[:h, :w].reshape(h // 2, 2, w // 2, 2, 3).mean(axis=(1, 3)))
+        levels.append(level)
+    return tuple(levels)
+
+
+def photo_material(levels: tuple[np.ndarray, ...], size: tuple[float, float], tint: np.ndarray,
+                   seed: int = 0) -> Material:
+    """A photographic material: ``levels`` (:func:`image_pyramid` of a linear image) tiled every ``size`` metres
+    (width along u, height along v), times ``tint [3]`` (colour and brightness variation)."""
+    tint = np.asarray(tint, np.float64).reshape(3)
+    if size[0] <= 0 or size[1] <= 0:
+        raise ValueError(f"a photo material needs a positive size in metres, got {size}")
+    return Material(family=PHOTO, colors=np.stack([tint, tint, tint]), scale=float(size[0]), strength=0.0,
+                    seed=int(seed), image=tuple(levels), image_size=(float(size[0]), float(size[1])))
+
+
+def _photo_albedo(material: Material, u: np.ndarray, v: np.ndarray, texel: float) -> np.ndarray:
+    """A photo material on a texel grid: the mip level whose pixels are just finer than a texel, bilinear with
+    wrap-around; image rows run down the surface (v up on walls), so the photo is upright."""
+    levels = material.image
+    w_m, h_m = material.image_size
+    px = w_m / levels[0].shape[1]  # metres per pixel at level 0
+    lvl = int(np.clip(np.floor(np.log2(max(texel / px, 1.0))), 0, len(levels) - 1))
+    img = levels[lvl]
+    h, w = img.shape[:2]
+    x = (u / w_m) * w - 0.5
+    y = (-v / h_m) * h - 0.5
+    i0 = np.floor(x).astype(np.int64)
+    j0 = np.floor(y).astype(np.int64)
+    fx = (x - i0).astype(np.float32)[None, :, None]
+    fy = (y - j0).astype(np.float32)[:, None, None]
+    i0, i1 = i0 % w, (i0 + 1) % w
+    j0, j1 = j0 % h, (j0 + 1) % h
+    r0, r1 = img[j0], img[j1]
+    top = r0[:, i0] * (1 - fx) + r0[:, i1] * fx
+    bot = r1[:, i0] * (1 - fx) + r1[:, i1] * fx
+    out = top * (1 - fy) + bot * fy
+    return out * material.colors[0].astype(np.float32)[None, None, :]
 
 
 def _hsv_to_rgb(h: float, s: float, v: float) -> np.ndarray:
@@ -216,7 +266,9 @@ def albedo_map(material: Material, u0: float, v0: float, nu: int, nv: int, texel
     c = material.colors.astype(np.float32)
     s = material.strength
     fam = material.family
-    if fam == "paint":
+    if fam == PHOTO:
+        img = _photo_albedo(material, u, v, texel)
+    elif fam == "paint":
         n = _fbm(key, u, v, material.scale, 3, texel)
         img = c[0][None, None, :] * (1 + s * (n - 0.5) * 2)[..., None]
     elif fam == "concrete":

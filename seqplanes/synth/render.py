@@ -5,7 +5,11 @@ Shading is Lambertian from the room's point lights (with shadow rays) plus ambie
 lights are static, so a planar surface's irradiance is view-independent: it is baked once per surface (shadow
 rays from a coarse grid of surface points, bilinear in between: soft shadow edges and a little contact
 darkening) into that surface's texture, and a frame costs one ray cast plus one texture lookup per pixel.
-Curved objects are shaded per pixel (smooth normals, their own shadow rays).
+Curved objects are shaded per pixel (smooth normals, their own shadow rays). Meshes (catalogue furniture) are
+planes (baked as above, their albedo per triangle or from a material) plus non-planar parts whose light is baked
+per triangle corner, on both sides, and interpolated. Surfaces with ``gloss`` add a mild view-dependent highlight
+of the point lights (no shadow test). ``CameraDrift`` is the camera of one video: its exposure follows the scene
+with a lag and its white balance drifts, instead of independent per-frame jitter.
 """
 
 from __future__ import annotations
@@ -65,6 +69,7 @@ class RoomRenderer:
         self.plane_id_of = np.array([s.plane_id for s in room.surfaces] + [0], np.uint16)  # last entry: no hit
         self.world_normals = np.array([s.normal for s in room.surfaces], np.float64)
         self._textures: dict[int, Texture] = {}
+        self._corner_light: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         lo, hi = room.floor_polygon.min(axis=0), room.floor_polygon.max(axis=0)
         zs = (0.0, room.height)
         self._room_box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in zs])
@@ -92,7 +97,10 @@ class RoomRenderer:
                 u0, u1 = max(u0, float(bu.min())), min(u1, float(bu.max()))
                 v0, v1 = max(v0, float(bv.min())), min(v1, float(bv.max()))
                 gu0, gv0, nu, nv, texel = texture_grid((u0, u1), (v0, v1), self.texel)
-                albedo = albedo_map(s.material, gu0, gv0, nu, nv, texel)
+                if s.tri_albedo is not None:  # albedo per triangle, applied per pixel: bake light only
+                    albedo = np.ones((nv, nu, 3), np.float32)
+                else:
+                    albedo = albedo_map(s.material, gu0, gv0, nu, nv, texel)
                 light = s.emission if s.emission > 0 else self._baked_irradiance(s, gu0, gv0, nu, nv, texel)
                 tex = mip_texture(albedo * light, gu0, gv0, texel)
             self._textures[k] = tex
@@ -123,6 +131,23 @@ class RoomRenderer:
         top = rows0[:, i0] * (1 - fx) + rows0[:, i1] * fx
         bot = rows1[:, i0] * (1 - fx) + rows1[:, i1] * fx
         return top * (1 - fy) + bot * fy
+
+    def corner_light(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cached light of non-planar mesh surface ``k``: ``(front [V, 3], back [V, 3], face normals [T, 3])``,
+        irradiance at each triangle corner (pulled 5% towards the triangle's centre, so a shadow edge along a
+        crease does not catch it) for the corner normal and its opposite."""
+        hit = self._corner_light.get(k)
+        if hit is None:
+            s = self.room.surfaces[k]
+            V = s.vertices.reshape(-1, 3, 3)
+            X = (V + 0.05 * (V.mean(axis=1, keepdims=True) - V)).reshape(-1, 3)
+            N = np.asarray(s.vertex_normals, np.float32)
+            front = self.irradiance(X.astype(np.float32), N)
+            back = self.irradiance(X.astype(np.float32), -N)
+            fn = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
+            hit = (front, back, fn.astype(np.float32))
+            self._corner_light[k] = hit
+        return hit
 
     def irradiance(self, X: np.ndarray, normal: np.ndarray, shadows: bool = True) -> np.ndarray:
         """Irradiance ``[P, 3]`` at world points ``X [P, 3]`` with unit normals ``[P, 3]`` facing the lit side:
@@ -184,9 +209,11 @@ class RoomRenderer:
     # ---------------------------------------------------------------------------------------------
 
     def render(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-               rng: np.random.Generator | None = None, shadows: bool = True) -> RenderedFrame:
+               rng: np.random.Generator | None = None, shadows: bool = True,
+               camera: CameraDrift | None = None) -> RenderedFrame:
         """Render colour and ground truth. ``rng`` drives the per-frame camera effects (exposure, white balance,
-        noise); ``None`` gives a clean image with fixed exposure."""
+        noise); ``None`` gives a clean image with fixed exposure. ``camera`` (one per video) replaces the
+        per-frame draws with a camera whose settings drift along the video (then ``rng`` is not used)."""
         world_from_cam = np.asarray(world_from_cam, np.float64)
         c = self.cast(world_from_cam, K, width, height)
         t = c["t_hit"].reshape(-1)
@@ -196,7 +223,7 @@ class RoomRenderer:
         plane_ids = self.plane_id_of[gid]  # gid -1 indexes the trailing 0
         rays = c["rays"].reshape(-1, 6)
         radiance = self._shade(rays, t, gid, c["prim"].reshape(-1), c["bary"].reshape(-1, 2), K, shadows)
-        image = _camera_model(radiance.reshape(height, width, 3), rng)
+        image = _camera_model(radiance.reshape(height, width, 3), rng, camera)
 
         counts = np.bincount(plane_ids, minlength=len(self._plane_offsets))
         counts[0] = 0
@@ -237,6 +264,9 @@ class RoomRenderer:
         ends = np.append(starts[1:], len(order))
         for k, a, b in zip(g[starts], starts, ends):
             s = self.room.surfaces[int(k)]
+            if s.is_mesh:
+                rad[a:b] = self._shade_mesh(int(k), order[a:b], prim, bary, d[a:b])
+                continue
             if s.is_plane:
                 cos = np.abs(d[a:b] @ s.normal.astype(np.float32)) / dnorm[a:b]
             else:  # smooth shading: barycentric blend of the vertex normals
@@ -251,10 +281,45 @@ class RoomRenderer:
             # metres of surface per pixel: z |d| / f, growing by 1/cos at grazing angles (capped: mips are isotropic)
             footprint = th[a:b] * dnorm[a:b] / (f * np.maximum(cos, 0.25))
             rad[a:b] = sample_texture(self.texture(int(k)), u, v, footprint)
+            if s.tri_albedo is not None:
+                rad[a:b] *= s.tri_albedo[prim[order[a:b]]]
+            if s.gloss > 0:
+                rad[a:b] += self._specular(s, X[a:b], d[a:b] / dnorm[a:b, None])
             if not s.is_plane:
                 rad[a:b] *= self.irradiance(X[a:b], n, shadows)
         out[order] = rad
         return out
+
+    def _shade_mesh(self, k: int, idx: np.ndarray, prim: np.ndarray, bary: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Radiance of the pixels ``idx`` on non-planar mesh surface ``k``: triangle albedo x the corner light of
+        the side seen, blended barycentrically."""
+        s = self.room.surfaces[k]
+        front, back, fn = self.corner_light(k)
+        tri = prim[idx]
+        back_side = np.einsum("ij,ij->i", fn[tri], d) > 0
+        w1, w2 = bary[idx, 0:1], bary[idx, 1:2]
+        c = 3 * tri
+        irr = np.where(back_side[:, None],
+                       (1 - w1 - w2) * back[c] + w1 * back[c + 1] + w2 * back[c + 2],
+                       (1 - w1 - w2) * front[c] + w1 * front[c + 1] + w2 * front[c + 2])
+        return s.tri_albedo[tri] * irr
+
+    def _specular(self, s, X: np.ndarray, view_dir: np.ndarray, shininess: float = 40.0) -> np.ndarray:
+        """``gloss x`` Blinn-Phong highlights ``[P, 3]`` of the point lights on plane ``s`` (unshadowed: mild)."""
+        n = (-s.normal).astype(np.float32)  # facing the seen side
+        if float(np.mean(view_dir @ n)) > 0:
+            n = -n
+        out = np.zeros((len(X), 3), np.float32)
+        for Lp, Lrgb in zip(self.room.lights.astype(np.float32), self.room.light_rgb.astype(np.float32)):
+            Lv = Lp - X
+            dist2 = np.einsum("ij,ij->i", Lv, Lv)
+            ld = Lv / np.sqrt(dist2)[:, None]
+            ndl = ld @ n
+            h = ld - view_dir
+            h /= np.maximum(np.sqrt(np.einsum("ij,ij->i", h, h)), 1e-6)[:, None]
+            ndh = np.maximum(h @ n, 0.0)
+            out += (np.where(ndl > 0, ndh**shininess * ndl, 0.0) / (dist2 + np.float32(0.25)))[:, None] * Lrgb
+        return out * np.float32(s.gloss)
 
 
 def _tone_lut(n: int = 4096) -> np.ndarray:
@@ -268,21 +333,59 @@ def _tone_lut(n: int = 4096) -> np.ndarray:
 _LUT = _tone_lut()
 
 
-def _camera_model(radiance: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+class CameraDrift:
+    """The camera of one video: vignetting, blur and noise levels fixed, white balance drifting slowly, and an
+    auto-exposure that moves a fraction ``lag`` of the way to the scene's target each frame (turning towards a
+    bright window darkens the next frames gradually) plus a slowly wandering exposure bias. Real captures vary
+    like this along a video; independent per-frame jitter does not. Deterministic in ``rng`` and the frames."""
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+        self.vign = float(rng.uniform(0.0, 0.35))
+        self.blur = float(rng.uniform(0.0, 0.2))
+        self.shot, self.read = float(rng.uniform(1e-4, 1.5e-3)), float(rng.uniform(1e-6, 1e-5))
+        self.log_gains = rng.normal(0.0, 0.03, 3)
+        self.lag = float(rng.uniform(0.3, 0.7))
+        self.bias = float(rng.normal(0.0, 0.12))
+        self.log_exposure: float | None = None
+        self.exposures: list[float] = []  # the exposure of every frame so far (for tests and reports)
+
+    def next(self, ref: float) -> tuple[float, np.ndarray]:
+        """``(scale, gains [3])`` of the next frame whose 80th-percentile radiance is ``ref``."""
+        target = math.log(0.6 / max(ref, 1e-6)) + self.bias
+        if self.log_exposure is None:
+            self.log_exposure = target
+        else:
+            self.log_exposure += self.lag * (target - self.log_exposure)
+        self.bias += float(self.rng.normal(0.0, 0.03))
+        self.log_gains = self.log_gains + self.rng.normal(0.0, 0.004, 3)
+        gains = np.exp(self.log_gains).astype(np.float32)
+        self.exposures.append(math.exp(self.log_exposure))
+        return math.exp(self.log_exposure), gains / gains.mean()
+
+
+def _camera_model(radiance: np.ndarray, rng: np.random.Generator | None,
+                  camera: CameraDrift | None = None) -> np.ndarray:
     """Exposure, white balance, vignetting, optical blur, sensor noise and sRGB encoding -> ``[H, W, 3]`` uint8."""
     H, W, _ = radiance.shape
     lum = radiance[::2, ::2] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
     ref = float(np.percentile(lum, 80)) if lum.size else 1.0
-    if rng is None:
-        exposure, gains, vign, blur, shot, read = 0.6, np.ones(3, np.float32), 0.0, 0.0, 0.0, 0.0
+    if camera is not None:
+        scale, gains = camera.next(ref)
+        vign, blur, shot, read = camera.vign, camera.blur, camera.shot, camera.read
+        rng = camera.rng
+        x = radiance * (gains * np.float32(scale))
     else:
-        exposure = 0.6 * float(np.exp(rng.normal(0.0, 0.12)))
-        gains = np.exp(rng.normal(0.0, 0.03, 3)).astype(np.float32)
-        gains /= gains.mean()
-        vign = rng.uniform(0.0, 0.35)
-        blur = rng.uniform(0.0, 0.2)
-        shot, read = rng.uniform(1e-4, 1.5e-3), rng.uniform(1e-6, 1e-5)
-    x = radiance * (gains * np.float32(exposure / max(ref, 1e-6)))
+        if rng is None:
+            exposure, gains, vign, blur, shot, read = 0.6, np.ones(3, np.float32), 0.0, 0.0, 0.0, 0.0
+        else:
+            exposure = 0.6 * float(np.exp(rng.normal(0.0, 0.12)))
+            gains = np.exp(rng.normal(0.0, 0.03, 3)).astype(np.float32)
+            gains /= gains.mean()
+            vign = rng.uniform(0.0, 0.35)
+            blur = rng.uniform(0.0, 0.2)
+            shot, read = rng.uniform(1e-4, 1.5e-3), rng.uniform(1e-6, 1e-5)
+        x = radiance * (gains * np.float32(exposure / max(ref, 1e-6)))
     # in-place steps from here on: this runs once per frame on W x H x 3 floats
     if vign > 0:
         xx = ((np.arange(W, dtype=np.float32) + 0.5 - W / 2) / (W / 2)) ** 2

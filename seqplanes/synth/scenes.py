@@ -41,10 +41,19 @@ class Surface:
     vertex_normals: np.ndarray | None = None  # [V, 3] outward normals for smooth shading of curved objects
     radius: float = 0.0  # curved objects: radius that turns the azimuth into a texture u (metres)
     emission: float = 0.0  # > 0: self-lit (a window onto daylight): radiance = albedo x emission, no shading
+    # meshes (catalogue furniture): per-triangle linear albedo [T, 3] that replaces the material's texture (planes
+    # then bake light only); a non-planar mesh part also needs vertex_normals [V, 3] per corner (unindexed)
+    tri_albedo: np.ndarray | None = None
+    gloss: float = 0.0  # strength of a mild specular highlight of the point lights (planes; 0 = matte)
 
     @property
     def is_plane(self) -> bool:
         return self.plane_id > 0
+
+    @property
+    def is_mesh(self) -> bool:
+        """A non-planar part of a mesh object: shaded with baked per-corner light and per-triangle albedo."""
+        return not self.is_plane and self.tri_albedo is not None
 
     def uv(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Texture coordinates (metres) of world points ``X [P, 3]`` on this surface."""
@@ -86,18 +95,23 @@ class Room:
     manhattan: bool
     slope: tuple | None = None  # (edge point [2], inward unit normal [2], low height, tan(angle)) or None
     info: dict = field(default_factory=dict)
+    placements: tuple = ()  # furnished rooms: the placed objects (``synth.furnish.Placement``)
 
     @property
     def num_planes(self) -> int:
-        return sum(1 for s in self.surfaces if s.is_plane)
+        return len({s.plane_id for s in self.surfaces if s.is_plane})
 
     def plane_table(self) -> list[dict]:
-        """planes.json entries: ``{"id", "normal", "offset", "kind", "object"}`` for every planar surface."""
-        return [
-            {"id": s.plane_id, "normal": [float(x) for x in s.normal], "offset": float(s.offset), "kind": s.kind,
-             "object": s.obj}
-            for s in self.surfaces if s.is_plane
-        ]
+        """planes.json entries: ``{"id", "normal", "offset", "kind", "object"}`` for every plane, by id (a plane
+        of a mesh may be drawn as several surfaces, one per material; it is listed once)."""
+        seen: set[int] = set()
+        out = []
+        for s in self.surfaces:
+            if s.is_plane and s.plane_id not in seen:
+                seen.add(s.plane_id)
+                out.append({"id": s.plane_id, "normal": [float(x) for x in s.normal], "offset": float(s.offset),
+                            "kind": s.kind, "object": s.obj})
+        return out
 
     def ceiling_at(self, xy: np.ndarray) -> np.ndarray:
         """Ceiling height ``[N]`` above floor points ``xy [N, 2]`` (the sloped part included)."""

@@ -17,9 +17,11 @@ from PIL import Image
 from seqplanes.errors import InputError
 from seqplanes.geometry import intrinsics_from_fov, pair_overlap, relative_pose, rotation_angle
 from seqplanes.io.atomic import atomic_dir
-from seqplanes.synth.render import RenderedFrame, RoomRenderer
-from seqplanes.synth.scenes import Room, make_room
-from seqplanes.synth.trajectories import DEFAULT_TARGETS, MODES, TrajectoryTargets, make_trajectory
+from seqplanes.synth.assets import Catalog
+from seqplanes.synth.furnish import STYLES, build_room, resolve_style
+from seqplanes.synth.render import CameraDrift, RenderedFrame, RoomRenderer
+from seqplanes.synth.scenes import Room
+from seqplanes.synth.trajectories import DEFAULT_TARGETS, MODES, NoUsableView, TrajectoryTargets, make_trajectory
 
 FORMAT = "seqplanes.synth/1"
 
@@ -62,23 +64,37 @@ def sequence_rngs(seed: int, index: int) -> tuple[int, np.random.Generator, np.r
 
 def render_sequence(seed: int, index: int, n_frames: int, mode: str, size: tuple[int, int],
                     fov_deg: float | None = None, targets: TrajectoryTargets = DEFAULT_TARGETS,
-                    progress: Callable = _identity) -> Sequence:
+                    progress: Callable = _identity, style: str = "procedural", catalog: Catalog | None = None,
+                    room_attempts: int = 4) -> Sequence:
     """Sequence ``index`` of a run with ``seed``: ``n_frames`` views of one room at ``size = (W, H)``.
 
-    The field of view is drawn from 55-75 degrees unless given. Deterministic in (seed, index, n_frames, mode,
-    size, fov_deg).
+    The field of view is drawn from 55-75 degrees unless given. ``style``: ``procedural`` rooms
+    (``scenes.make_room``, per-frame camera jitter) or ``catalogue`` rooms furnished from ``catalog``
+    (``furnish.make_furnished_room``, a camera whose exposure drifts along the video). A room where no usable
+    camera path exists is replaced by another, at most ``room_attempts - 1`` times. Deterministic in (seed, index,
+    n_frames, mode, size, fov_deg, style, catalogue).
     """
     width, height = int(size[0]), int(size[1])
     if width <= 0 or height <= 0 or n_frames < 1:
         raise ValueError(f"need a positive size and n_frames >= 1, got {size} and {n_frames}")
     room_seed, traj_rng, photo_rng = sequence_rngs(seed, index)
-    room = make_room(room_seed)
     if fov_deg is None:
         fov_deg = float(traj_rng.uniform(55.0, 75.0))
     K = intrinsics_from_fov(fov_deg, width, height)
-    renderer = RoomRenderer(room, texel=texel_for(K))
-    poses = make_trajectory(mode, room, renderer, K, width, height, n_frames, traj_rng, targets)
-    frames = tuple(renderer.render(T, K, width, height, photo_rng)
+    for attempt in range(room_attempts):
+        if attempt:  # a replacement room and path, drawn from (room seed, attempt) only
+            ss = np.random.SeedSequence([room_seed, attempt, 0x2E])
+            room_seed, traj_rng = int(ss.generate_state(1, np.uint32)[0]), np.random.default_rng(ss.spawn(1)[0])
+        room = build_room(room_seed, style, catalog)
+        renderer = RoomRenderer(room, texel=texel_for(K))
+        try:
+            poses = make_trajectory(mode, room, renderer, K, width, height, n_frames, traj_rng, targets)
+            break
+        except NoUsableView:
+            if attempt == room_attempts - 1:
+                raise
+    camera = CameraDrift(photo_rng) if style == "catalogue" else None
+    frames = tuple(renderer.render(T, K, width, height, photo_rng, camera=camera)
                    for T in progress(poses, desc=f"seq {index:04d}", total=len(poses)))
     overlaps = tuple(pair_overlap(a.depth, b.depth, K, relative_pose(a.world_from_cam, b.world_from_cam))
                      for a, b in zip(frames[:-1], frames[1:]))
@@ -97,6 +113,14 @@ def _save_png(arr: np.ndarray, path: Path) -> None:
 def depth_to_png(depth: np.ndarray) -> np.ndarray:
     """Metres ``[H, W]`` -> uint16 millimetres (0 stays 0 = no depth; beyond 65.535 m saturates)."""
     return np.clip(np.round(np.asarray(depth, np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def _info_value(v):
+    if isinstance(v, bool | np.bool_):
+        return bool(v)
+    if isinstance(v, str):
+        return v
+    return int(v)
 
 
 def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
@@ -123,7 +147,7 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
     planes = {"format": FORMAT, "planes": room.plane_table(),
               "room": {"seed": room.seed, "manhattan": room.manhattan, "height": room.height,
                        "floor_polygon": [[float(x), float(y)] for x, y in room.floor_polygon],
-                       **{k: (bool(v) if isinstance(v, bool | np.bool_) else int(v)) for k, v in room.info.items()}}}
+                       **{k: _info_value(v) for k, v in room.info.items()}}}
     pairs = []
     for i, ov in enumerate(seq.overlaps):
         a, b = seq.frames[i], seq.frames[i + 1]
@@ -138,8 +162,10 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
         (folder / name).write_text(json.dumps(obj, indent=1) + "\n")
 
 
-def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, int]) -> None:
+def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, int], style: str = "auto") -> None:
     """Raise ``InputError`` naming the bad argument and the fix."""
+    if style not in STYLES:
+        raise InputError(f"--style must be one of {', '.join(STYLES)}, got {style!r}")
     if sequences < 1:
         raise InputError(f"--sequences must be at least 1, got {sequences}")
     if frames < 1:
@@ -152,14 +178,21 @@ def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, in
 
 
 def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str, size: tuple[int, int],
-                  seed: int = 0, fov_deg: float | None = None, progress: Callable = _identity) -> list[Path]:
+                  seed: int = 0, fov_deg: float | None = None, progress: Callable = _identity, style: str = "auto",
+                  assets: str | os.PathLike | None = None) -> list[Path]:
     """Write ``out/seq_0000 ...``: ``sequences`` sequences of ``frames`` frames each. ``out`` must not exist or be
-    an empty folder; it appears only when every sequence is written (atomically), so a failure leaves nothing."""
-    check_synth_args(sequences, frames, mode, size)
+    an empty folder; it appears only when every sequence is written (atomically), so a failure leaves nothing.
+    ``style`` / ``assets``: see ``furnish.resolve_style`` (``auto``: furnished catalogue rooms when a catalogue is
+    installed, else procedural ones)."""
+    check_synth_args(sequences, frames, mode, size, style)
+    try:
+        style, catalog = resolve_style(style, assets)
+    except FileNotFoundError as e:
+        raise InputError(f"{e}; run `make assets` or give --assets DIR (a folder holding sweethome3d.jar)") from None
     out = Path(out)
     with atomic_dir(out, "synth output folder") as tmp:
         for i in progress(range(sequences), desc="sequences", total=sequences):
-            seq = render_sequence(seed, i, frames, mode, size, fov_deg=fov_deg)
+            seq = render_sequence(seed, i, frames, mode, size, fov_deg=fov_deg, style=style, catalog=catalog)
             d = Path(tmp) / f"seq_{i:04d}"
             d.mkdir()
             write_sequence(seq, d)
