@@ -2,9 +2,9 @@
 properties files and loads (and caches) OBJ models and texture images with their physical sizes.
 
 Where catalogues are looked for, first hit wins: an explicit folder (``synth --assets DIR``), the
-``SEQPLANES_ASSETS`` environment variable (a folder, or ``none`` to use none), ``data/assets/`` beside the
-package (what ``make assets`` fills), ``~/.cache/seqplanes/assets`` and ``/usr/share/sweethome3d`` (the Debian
-packages installed with apt). In a folder every ``*.jar`` / ``*.zip`` / ``*.sh3f`` archive that holds a
+``SEQPLANES_ASSETS`` environment variable (a folder, or ``none`` to use none), ``data/assets/`` of the repository,
+``~/.cache/seqplanes/assets`` (what ``make assets`` fills) and ``/usr/share/sweethome3d`` (the Debian packages
+installed with apt). In a folder every ``*.jar`` / ``*.zip`` / ``*.sh3f`` archive that holds a
 ``DefaultFurnitureCatalog.properties``, ``PluginFurnitureCatalog.properties`` or their textures counterparts is
 read with ``zipfile`` (no Java involved): ``sweethome3d.jar`` of the ``sweethome3d`` package carries the default
 catalogues, ``sweethome3d-furniture`` adds ``furniture/*.sh3f`` libraries in the same format.
@@ -43,7 +43,8 @@ _RECTANGLE = "M0,0 v1 h1 v-1 z"  # Sweet Home 3D's cut-out shape of a rectangula
 
 
 def default_locations() -> list[Path]:
-    """Folders searched when neither an explicit folder nor ``SEQPLANES_ASSETS`` is given, in order."""
+    """Folders searched when neither an explicit folder nor ``SEQPLANES_ASSETS`` is given, in order: ``data/assets``
+    of the repository, ``~/.cache/seqplanes/assets`` (where ``make assets`` unpacks) and the apt install."""
     return [Path(__file__).resolve().parents[2] / "data" / "assets", Path.home() / ".cache" / "seqplanes" / "assets",
             Path("/usr/share/sweethome3d")]
 
@@ -253,7 +254,7 @@ class Catalog:
 
 
 def find_archives(folder: str | os.PathLike) -> list[Path]:
-    """Catalogue archives under ``folder`` (at most four levels deep), sorted; ``folder`` may be an archive."""
+    """Catalogue archives under ``folder`` (at most five levels deep), sorted; ``folder`` may be an archive."""
     folder = Path(folder)
     if folder.is_file():
         cands = [folder]
@@ -310,7 +311,7 @@ def find_catalog(assets: str | os.PathLike | None = None, required: bool = False
         if os.environ.get(ENV_VAR, "").strip().lower() != DISABLED:
             log.warning("no Sweet Home 3D furniture catalogue found (%s): synthetic rooms use the procedural "
                         "furniture and materials; run `make assets` (Debian's sweethome3d package, unpacked into "
-                        "data/assets/) or point --assets / %s at a folder holding sweethome3d.jar", reason, ENV_VAR)
+                        "~/.cache/seqplanes/assets) or point --assets / %s at a folder holding sweethome3d.jar", reason, ENV_VAR)
     return None
 
 
