@@ -122,6 +122,9 @@ def _add_train(sub) -> None:
     src.add_argument("--num", type=int, default=100_000, help="synthetic samples in the seed range (default 100000)")
     src.add_argument("--size", default="256x192", help="training resolution WxH, multiples of 32 (default 256x192)")
     src.add_argument("--mode", default="sparse", help="synthetic pair mode (default sparse)")
+    src.add_argument("--style", default="auto", help="synthetic rooms: catalogue (furnished from the Sweet Home 3D "
+                     "catalogue), procedural, or auto (catalogue when installed, see `make assets`); default auto")
+    src.add_argument("--assets", metavar="DIR", help="folder holding the Sweet Home 3D catalogue (see synth --help)")
     src.add_argument("--data", metavar="DIR", help="train on sequence folders under DIR instead")
     src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"),
                      help="train on a public split instead (docs/datasets.md); its folder is --root")
@@ -169,7 +172,8 @@ def _cmd_train(args) -> int:
             raise InputError("pass either --data DIR (sequence folders) or --dataset NAME --root DIR, not both")
         source = "dataset" if args.dataset else ("folder" if args.data else "synth")
         data = loop.DataSpec(source=source, synth_seed=args.synth_seed, num=args.num, size=(W, H), mode=args.mode,
-                             data=args.root if args.dataset else args.data, dataset=args.dataset, split=args.split)
+                             data=args.root if args.dataset else args.data, dataset=args.dataset, split=args.split,
+                             style=args.style, assets=args.assets)
         config = loop.TrainConfig.for_phase(
             args.phase, batch=args.batch, lr=args.lr, warmup_steps=args.warmup, clip_norm=args.clip, seed=args.seed,
             backbone_lr_mult=args.backbone_lr_mult,
@@ -473,6 +477,10 @@ def _add_evaluate(sub) -> None:
     src.add_argument("--pairs", type=int, help="number of pairs (default 300; with --data / --dataset: at most, "
                      "default all)")
     src.add_argument("--mode", choices=("sparse", "video"), default="sparse", help="synthetic trajectory mode")
+    src.add_argument("--style", choices=("procedural", "catalogue"), default="procedural", help="synthetic rooms of "
+                     "the held-out split (default procedural, the split the model card reports; catalogue: rooms "
+                     "furnished from the Sweet Home 3D catalogue, see `make assets`)")
+    src.add_argument("--assets", metavar="DIR", help="folder holding the Sweet Home 3D catalogue (see synth --help)")
     src.add_argument("--size", metavar="WxH", help="evaluation resolution and (without --input-size) network "
                      "input size, multiples of 32 "
                      "(default: the resolution the weights were trained at, else 256x192)")
@@ -535,7 +543,11 @@ def _cmd_evaluate(args) -> int:
     elif args.data:
         pairs = benchmark.FolderPairs(args.data, size=size, max_pairs=args.pairs)
     else:
-        pairs = benchmark.SynthPairs(args.synth_seed, args.pairs or 300, size, args.mode)
+        try:
+            pairs = benchmark.SynthPairs(args.synth_seed, args.pairs or 300, size, args.mode, style=args.style,
+                                         assets=args.assets)
+        except FileNotFoundError as e:
+            raise InputError(f"{e}; run `make assets` or give --assets DIR") from None
     predictor, predictor_name = _evaluation_predictor(args, size, pairs=pairs)
     estimator = None
     if args.colmap:
@@ -549,7 +561,8 @@ def _cmd_evaluate(args) -> int:
     if args.dataset:
         config |= {"dataset": args.dataset, "root": str(args.root), "split": args.split}
     else:
-        config |= {"data": str(args.data)} if args.data else {"synth_seed": args.synth_seed, "mode": args.mode}
+        config |= {"data": str(args.data)} if args.data else {"synth_seed": args.synth_seed, "mode": args.mode,
+                                                              "style": args.style}
     summary = acc.summary(config=config)
     print(tables.format_tables(summary, args.name))
     timing = summary["timing"]

@@ -311,7 +311,8 @@ def find_catalog(assets: str | os.PathLike | None = None, required: bool = False
         if os.environ.get(ENV_VAR, "").strip().lower() != DISABLED:
             log.warning("no Sweet Home 3D furniture catalogue found (%s): synthetic rooms use the procedural "
                         "furniture and materials; run `make assets` (Debian's sweethome3d package, unpacked into "
-                        "~/.cache/seqplanes/assets) or point --assets / %s at a folder holding sweethome3d.jar", reason, ENV_VAR)
+                        "~/.cache/seqplanes/assets) or point --assets / %s at a folder holding sweethome3d.jar",
+                        reason, ENV_VAR)
     return None
 
 

@@ -23,8 +23,9 @@ from seqplanes.geometry import (
     scale_intrinsics,
     transform_plane,
 )
-from seqplanes.synth.render import RenderedFrame, RoomRenderer
-from seqplanes.synth.scenes import Room, make_room
+from seqplanes.synth.furnish import STYLES, build_room, resolve_style
+from seqplanes.synth.render import CameraDrift, RenderedFrame, RoomRenderer
+from seqplanes.synth.scenes import Room
 from seqplanes.synth.trajectories import MODES, NoUsableView, TrajectoryTargets, make_trajectory, random_view
 from seqplanes.synth.writer import texel_for
 
@@ -136,9 +137,10 @@ def collate_pairs(pairs: list[dict]) -> dict:
 class _RoomCache:
     """A few recently used rooms with their renderers (textures are built lazily and kept with them)."""
 
-    def __init__(self, size: int, nthreads: int):
+    def __init__(self, size: int, nthreads: int, style: str = "procedural", assets: str | None = None):
         self.size = size
         self.nthreads = nthreads
+        self.style, self.assets = style, assets
         self._cache: OrderedDict[tuple, tuple[Room, RoomRenderer]] = OrderedDict()
 
     def get(self, room_seed: int, texel: float) -> tuple[Room, RoomRenderer]:
@@ -147,7 +149,9 @@ class _RoomCache:
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        room = make_room(room_seed)
+        # the catalogue is looked up here, in each worker process (loaded once per process), not pickled along
+        style, catalog = resolve_style(self.style, self.assets)
+        room = build_room(room_seed, style, catalog)
         # coarse baked light (10 cm samples, soft shadows) keeps per-sample cost low
         value = (room, RoomRenderer(room, texel=texel, nthreads=self.nthreads, lightmap_texel=max(0.1, 3 * texel)))
         self._cache[key] = value
@@ -179,10 +183,16 @@ def _with_room_retries(make, attempts: int = 8):
 
 class _SynthBase(torch.utils.data.Dataset):
     def __init__(self, seed: int, length: int, size: tuple[int, int], views_per_room: int, max_planes: int,
-                 min_area: int | None, photometric: bool, fov_range, nthreads, cache_rooms, probe_width):
+                 min_area: int | None, photometric: bool, fov_range, nthreads, cache_rooms, probe_width,
+                 style: str = "procedural", assets: str | None = None):
         self.width, self.height = _check_common(length, size, max_planes)
         if views_per_room < 1:
             raise ValueError(f"views_per_room must be >= 1, got {views_per_room}")
+        if style not in STYLES:
+            raise ValueError(f"style must be one of {', '.join(STYLES)}, got {style!r}")
+        # "auto" is resolved now, so every worker builds the same kind of room (and a missing catalogue fails early)
+        self.style = resolve_style(style, assets)[0]
+        self.assets = None if assets is None else str(assets)
         self.seed = int(seed)
         self.length = int(length)
         self.views_per_room = int(views_per_room)
@@ -191,7 +201,7 @@ class _SynthBase(torch.utils.data.Dataset):
         self.photometric = bool(photometric)
         self.fov_range = (float(fov_range[0]), float(fov_range[1]))
         self.targets = TrajectoryTargets(probe_width=probe_width)
-        self._rooms = _RoomCache(cache_rooms, nthreads)
+        self._rooms = _RoomCache(cache_rooms, nthreads, self.style, self.assets)
 
     def __len__(self) -> int:
         return self.length
@@ -216,6 +226,10 @@ class _SynthBase(torch.utils.data.Dataset):
     def _rng(self, index: int, stream: int) -> np.random.Generator:
         return np.random.default_rng(np.random.SeedSequence([self.seed, index, stream]))
 
+    def _camera(self, rng: np.random.Generator | None) -> CameraDrift | None:
+        """Catalogue rooms: one drifting camera per sample (a pair's two frames share it); procedural: None."""
+        return CameraDrift(rng) if rng is not None and self.style == "catalogue" else None
+
 
 class SynthFrameDataset(_SynthBase):
     """Single frames generated on the fly, deterministic in ``(seed, index)`` (whatever the access order).
@@ -223,14 +237,15 @@ class SynthFrameDataset(_SynthBase):
     Samples ``views_per_room`` consecutive indices share one room (cached, so sequential or block-shuffled
     access is fastest). ``mode``: ``"random"`` independent views of the room, ``"video"`` / ``"sparse"``
     consecutive frames of one trajectory of that mode. ``min_area`` in pixels (default 1% of the image).
+    ``style`` / ``assets``: which rooms (``furnish.resolve_style``: procedural, catalogue, or auto).
     """
 
     def __init__(self, seed: int, length: int, size: tuple[int, int] = (256, 192), max_planes: int = 20,
                  min_area: int | None = None, mode: str = "random", views_per_room: int = 8,
                  fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
-                 cache_rooms: int = 2, probe_width: int = 64):
+                 cache_rooms: int = 2, probe_width: int = 64, style: str = "procedural", assets: str | None = None):
         super().__init__(seed, length, size, views_per_room, max_planes, min_area, photometric, fov_range, nthreads,
-                         cache_rooms, probe_width)
+                         cache_rooms, probe_width, style, assets)
         if mode not in ("random",) + MODES:
             raise ValueError(f"mode must be 'random', 'video' or 'sparse', got {mode!r}")
         self.mode = mode
@@ -263,7 +278,7 @@ class SynthFrameDataset(_SynthBase):
         index = self._check_index(index)
         T, K, renderer = self.pose(index)
         rng = self._rng(index, 2) if self.photometric else None
-        return renderer.render(T, K, self.width, self.height, rng)
+        return renderer.render(T, K, self.width, self.height, rng, camera=self._camera(rng))
 
     def __getitem__(self, index: int) -> dict:
         return rendered_sample(self.render(index), self.max_planes, self.min_area)
@@ -272,14 +287,14 @@ class SynthFrameDataset(_SynthBase):
 class SynthPairDataset(_SynthBase):
     """Frame pairs generated on the fly, deterministic in ``(seed, index)``: each pair is two adjacent views of a
     ``mode`` trajectory (``sparse``: overlap 10-50%, rotations up to 60 deg; ``video``: overlap >= 70%).
-    ``pairs_per_room`` consecutive indices share a room."""
+    ``pairs_per_room`` consecutive indices share a room; ``style`` / ``assets`` as for ``SynthFrameDataset``."""
 
     def __init__(self, seed: int, length: int, size: tuple[int, int] = (256, 192), mode: str = "sparse",
                  max_planes: int = 30, min_area: int | None = None, pairs_per_room: int = 4,
                  fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
-                 cache_rooms: int = 2, probe_width: int = 64):
+                 cache_rooms: int = 2, probe_width: int = 64, style: str = "procedural", assets: str | None = None):
         super().__init__(seed, length, size, pairs_per_room, max_planes, min_area, photometric, fov_range, nthreads,
-                         cache_rooms, probe_width)
+                         cache_rooms, probe_width, style, assets)
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         self.mode = mode
@@ -296,8 +311,9 @@ class SynthPairDataset(_SynthBase):
 
         poses, renderer, K = _with_room_retries(trajectory)
         rng = self._rng(index, 2) if self.photometric else None
-        fa = renderer.render(poses[0], K, self.width, self.height, rng)
-        fb = renderer.render(poses[1], K, self.width, self.height, rng)
+        camera = self._camera(rng)
+        fa = renderer.render(poses[0], K, self.width, self.height, rng, camera=camera)
+        fb = renderer.render(poses[1], K, self.width, self.height, rng, camera=camera)
         ov = pair_overlap(fa.depth, fb.depth, K, relative_pose(poses[0], poses[1]))
         return fa, fb, ov
 

@@ -186,19 +186,25 @@ def _supports(mesh: PieceMesh, regions: PlanarRegions) -> tuple[Support, ...]:
     return tuple(out)
 
 
-def make_model(mesh: PieceMesh, source: str, albedo: np.ndarray | None = None) -> Model:
-    """A :class:`Model` of a mesh (glass triangles dropped); ``albedo [M, 3]`` overrides the materials' colours."""
+def make_model(mesh: PieceMesh, source: str, albedo: np.ndarray | None = None, planar: bool = True,
+               supports: bool = True) -> Model:
+    """A :class:`Model` of a mesh (glass triangles dropped); ``albedo [M, 3]`` overrides the materials' colours.
+    ``planar=False``: no planes at all (cloth, whose flat-ish facets are not planes); ``supports=False``: no
+    support surfaces (small objects nothing stands on)."""
     keep = ~mesh.glass
     if not keep.all():
         mesh = mesh.subset(keep)
-    regions = planar_regions(mesh.vertices, mesh.triangles, min_area=MIN_PLANE_AREA)
+    if planar:
+        regions = planar_regions(mesh.vertices, mesh.triangles, min_area=MIN_PLANE_AREA)
+    else:
+        regions = PlanarRegions(np.full(len(mesh.triangles), -1, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
     if albedo is None:
         albedo = np.stack([m.diffuse for m in mesh.materials]).astype(np.float64)
     _, areas = face_normals_areas(mesh.vertices, mesh.triangles)
     planar = regions.labels >= 0
     plane_area = np.bincount(mesh.tri_material[planar], weights=areas[planar], minlength=len(mesh.materials))
-    return Model(mesh=mesh, regions=regions, supports=_supports(mesh, regions), albedo=np.asarray(albedo),
-                 plane_area=plane_area, source=source)
+    return Model(mesh=mesh, regions=regions, supports=_supports(mesh, regions) if supports else (),
+                 albedo=np.asarray(albedo), plane_area=plane_area, source=source)
 
 
 def catalog_model(catalog: Catalog, piece: CatalogPiece) -> Model | None:
@@ -215,9 +221,9 @@ def catalog_model(catalog: Catalog, piece: CatalogPiece) -> Model | None:
     return catalog.cached(("model", piece.archive, piece.id), make)
 
 
-def _box_mesh(boxes: list[tuple[np.ndarray, np.ndarray, int]], n_materials: int, colors: np.ndarray,
-              bottoms: bool = False) -> PieceMesh:
-    """Axis-aligned boxes ``(lo [3], hi [3], material)`` as one mesh (outward windings; no bottoms unless asked)."""
+def _box_mesh(boxes: list[tuple], n_materials: int, colors: np.ndarray, bottoms: bool = False) -> PieceMesh:
+    """Axis-aligned boxes ``(lo [3], hi [3], material[, front material])`` as one mesh (outward windings; no
+    bottoms unless asked); the optional front material is the +y face's (a picture's canvas, a screen)."""
     from seqplanes.synth.assets import ObjMaterial
 
     V, T, M = [], [], []
@@ -228,13 +234,14 @@ def _box_mesh(boxes: list[tuple[np.ndarray, np.ndarray, int]], n_materials: int,
              ((1, 0, 0), (1, 1, 0), (1, 1, 1), (1, 0, 1))]  # +x
     if bottoms:
         quads.append(((0, 1, 0), (1, 1, 0), (1, 0, 0), (0, 0, 0)))
-    for lo, hi, mat in boxes:
-        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-        for q in quads:
+    for box in boxes:
+        lo, hi, mat = np.asarray(box[0], float), np.asarray(box[1], float), box[2]
+        front = box[3] if len(box) > 3 else mat
+        for f, q in enumerate(quads):
             base = len(V)
             V += [lo + (hi - lo) * np.array(c, float) for c in q]
             T += [(base, base + 1, base + 2), (base, base + 2, base + 3)]
-            M += [mat, mat]
+            M += [front, front] if f == 2 else [mat, mat]
     nT = len(T)
     mats = tuple(ObjMaterial(name=f"m{k}", diffuse=np.asarray(colors[k], np.float32)) for k in range(n_materials))
     return PieceMesh(vertices=np.asarray(V), triangles=np.asarray(T, np.int64), tri_material=np.asarray(M, np.int64),
@@ -321,6 +328,7 @@ class _Layout:
         self.blockers: list[tuple[np.ndarray, float, float, str]] = []  # (footprint, z0, z1, owner)
         self.placements: list[Placement] = []
         self.openings: list[dict] = []
+        self.models: dict[str, tuple[Model, dict | None]] = {}
         self.wall_items: dict[int, list[tuple[float, float, float, float]]] = {i: [] for i in range(len(poly))}
 
     def fits(self, fp: np.ndarray, z0: float, z1: float, ignore: tuple[str, ...] = (), gap: float = 0.02) -> bool:
@@ -337,10 +345,20 @@ class _Layout:
                 return False
         return True
 
-    def add(self, p: Placement, block: bool = True) -> None:
+    def add(self, p: Placement, block: bool = True, model: Model | None = None, force: dict | None = None) -> None:
+        """Place ``p`` (drawn with ``model``, materials ``force`` d as in ``_look``); ``block``: later pieces avoid
+        its box."""
         self.placements.append(p)
+        if model is not None:
+            self.models[p.name] = (model, force)
         if block:
             self.blockers.append((p.footprint(), p.z0, p.z1, p.name))
+
+    def floor_coverage(self) -> float:
+        """Share of the floor under pieces standing on it."""
+        a = sum(p.size[0] * p.size[1] for p in self.placements if p.support is None and p.z0 < 0.3
+                and p.role not in ("door", "window", "picture", "curtain"))
+        return a / abs(_polygon_area(self.poly))
 
     def name(self, role: str) -> str:
         return f"{role}_{len(self.placements)}"
@@ -423,14 +441,35 @@ def _textures(catalog: Catalog, category: str) -> list[CatalogTexture]:
     return [t for t in catalog.textures if t.category.lower() == category and not _BAD_TEXTURES.search(t.name.lower())]
 
 
+def _wall_paint(rng: np.random.Generator) -> Material:
+    """Paint as most real walls have it: white, off-white or greige, now and then a light tint."""
+    if rng.random() < 0.75:
+        v = rng.uniform(0.78, 0.95)
+        warm = rng.uniform(-0.02, 0.05)
+        base = np.array([v * (1 + warm), v, v * (1 - warm)])
+    else:
+        base = np.asarray(sample_material(rng, "wall").colors[0]) ** (1 / 2.2)
+        base = 0.55 * base + 0.45 * rng.uniform(0.75, 0.92)  # a tint, not a saturated colour
+    return _paint(rng, np.clip(base, 0, 1) ** 2.2)
+
+
 def surface_material(rng: np.random.Generator, kind: str, catalog: Catalog) -> Material:
     """Wall, floor or ceiling material: a photographic catalogue texture at its real size (floors more often than
     walls: most real walls are plain paint) or a procedural family, with colour and brightness variation."""
-    p_photo = {"wall": 0.2, "floor": 0.6, "ceiling": 0.08}.get(kind, 0.0)
     pool = _textures(catalog, "wall" if kind == "ceiling" else kind)
     if kind == "ceiling":
         pool = [t for t in pool if "rough" in t.name.lower()]
-    if pool and rng.random() < p_photo:
+        if pool and rng.random() < 0.08:
+            return _photo(catalog, pool[int(rng.integers(len(pool)))], rng, brightness=(0.9, 1.2))
+        return _wall_paint(rng) if rng.random() < 0.85 else sample_material(rng, "ceiling")
+    if kind == "wall":
+        r = rng.random()
+        if pool and r < 0.15:
+            return _photo(catalog, pool[int(rng.integers(len(pool)))], rng)
+        if r < 0.9:
+            return _wall_paint(rng)
+        return sample_material(rng, "wall")
+    if pool and rng.random() < 0.6:
         return _photo(catalog, pool[int(rng.integers(len(pool)))], rng)
     return sample_material(rng, kind)
 
@@ -461,9 +500,11 @@ class _Look:
     gloss: np.ndarray  # [M]
 
 
-def _look(model: Model, role: str, rng: np.random.Generator, catalog: Catalog | None) -> _Look:
+def _look(model: Model, role: str, rng: np.random.Generator, catalog: Catalog | None,
+          force: dict | None = None) -> _Look:
     """Colours and materials of one placed copy: brightness and hue jitter, new fabric colours for soft pieces,
-    large planar faces of wood-like or plain materials textured at physical scale."""
+    large planar faces of wood-like or plain materials textured at physical scale; ``force`` maps a material
+    index to the :class:`Material` it must have (a picture's canvas)."""
     M = len(model.albedo)
     albedo = model.albedo * _tint(rng, (0.8, 1.15), 0.04)[None, :]
     mats: list = [None] * M
@@ -474,19 +515,23 @@ def _look(model: Model, role: str, rng: np.random.Generator, catalog: Catalog | 
         h, s, v = _hsv(model.albedo[k])
         m = model.mesh.materials[k]
         gloss[k] = float(np.clip(0.25 * m.specular, 0.0, 0.08)) if m.shininess > 20 else 0.0
+        if force and k in force:
+            mats[k] = force[k]
+            albedo[k] = np.asarray(force[k].colors[0])
+            continue
         if role in _SOFT and fabric and not (0.03 < h < 0.13 and s > 0.3) and v > 0.15:
             albedo[k] = sample_material(rng, "fabric").colors[0] * rng.uniform(0.7, 1.1)
         if model.plane_area[k] < 0.08:
             continue
         if 0.02 < h < 0.14 and s > 0.25 and rng.random() < 0.8:  # wood-like: grain at real scale
-            if woods and rng.random() < 0.4:
+            if woods and rng.random() < 0.15:
                 mats[k] = _photo(catalog, woods[int(rng.integers(len(woods)))], rng, brightness=(0.6, 1.0))
             else:
                 mats[k] = _wood(rng, albedo[k])
         elif s < 0.2 and rng.random() < 0.5:
             mats[k] = _paint(rng, albedo[k])
-        if mats[k] is not None:
-            albedo[k] = mats[k].colors[0] if mats[k].family != "photo" else albedo[k]
+        if mats[k] is not None and mats[k].family != "photo":
+            albedo[k] = mats[k].colors[0]
     return _Look(albedo=np.clip(albedo, 0.005, 0.92), materials=mats, gloss=gloss)
 
 
@@ -593,7 +638,8 @@ def _wall_triangles(L: float, H: float, openings: list[dict]) -> tuple[np.ndarra
 def make_furnished_room(seed: int, catalog: Catalog, *, room_type: str | None = None) -> Room:
     """The furnished room of ``seed`` (deterministic for a given catalogue): a floor plan as in
     ``scenes.make_room`` (no slopes or steps), doors and windows of the catalogue in the walls, furniture of
-    ``room_type`` (drawn when None), clutter on support surfaces, ceiling lights, daylight from the windows."""
+    ``room_type`` (drawn when None) filled up to a floor coverage, pictures, curtains, objects on every support
+    surface and a few on the floor, ceiling lights (some under catalogue lamps), daylight through the windows."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xCA7A]))
     roles = catalog_roles(catalog)
     if room_type is None:
@@ -610,7 +656,10 @@ def make_furnished_room(seed: int, catalog: Catalog, *, room_type: str | None = 
     L = _Layout(poly, H, rng)
     S = _Surfaces()
 
-    _place_openings(L, roles, rng)
+    def model_of(piece: CatalogPiece) -> Model | None:
+        return catalog_model(catalog, piece)
+
+    _place_openings(L, roles, model_of, rng)
     wall_mat = surface_material(rng, "wall", catalog)
     for i, (a, e, m, Lw) in enumerate(L.edges):
         ops = [o for o in L.openings if o["wall"] == i]
@@ -620,40 +669,31 @@ def make_furnished_room(seed: int, catalog: Catalog, *, room_type: str | None = 
         S.plane("wall", "room", V, tris, mat, np.array([-m[0], -m[1], 0.0]),
                 axes=(np.array([e[0], e[1], 0.0]), _UP.copy()))
     tris = mapbox_earcut.triangulate_float64(poly, np.array([len(poly)], np.uint32)).reshape(-1, 3)
-    S.plane("floor", "room", np.c_[poly, np.zeros(len(poly))], tris, surface_material(rng, "floor", catalog),
-            np.array([0.0, 0.0, -1.0]), axes=(np.array([1.0, 0, 0]), np.array([0, 1.0, 0])))
+    floor_mat = surface_material(rng, "floor", catalog)
+    S.plane("floor", "room", np.c_[poly, np.zeros(len(poly))], tris, floor_mat, np.array([0.0, 0.0, -1.0]),
+            axes=(np.array([1.0, 0, 0]), np.array([0, 1.0, 0])),
+            gloss=0.06 if floor_mat.family in ("photo", "tiles", "wood") else 0.0)
     S.plane("ceiling", "room", np.c_[poly, np.full(len(poly), H)], tris, surface_material(rng, "ceiling", catalog),
             np.array([0.0, 0.0, 1.0]), axes=(np.array([1.0, 0, 0]), np.array([0, 1.0, 0])))
     window_lights = _emit_openings(L, S, catalog, rng)
 
-    looks: dict[str, tuple[Model, _Look]] = {}
-
-    def model_of(piece: CatalogPiece) -> Model | None:
-        return catalog_model(catalog, piece)
-
     _furnish(L, roles, room_type, model_of, rng)
+    _curtains(L, rng)
+    _wall_decor(L, rng, room_type)
+    _floor_clutter(L, rng)
     supports = []
     for p in list(L.placements):
-        if p.role in ("door", "window"):
-            continue
-        piece = _piece_by_id(roles, p.source)
-        model = model_of(piece) if piece is not None else None
-        if model is None:
-            continue
-        looks[p.name] = (model, _look(model, p.role, rng, catalog))
-        R = _rot(p.yaw)[:2, :2]
-        for s in model.supports:
-            tri = s.triangles @ R.T + np.asarray(p.center)
-            supports.append((p, tri, p.z0 + s.z, s.clearance, s.area))
-    clutter = _clutter(L, supports, roles, model_of, rng, room_type)
-    for p, model in clutter:
-        looks[p.name] = (model, _look(model, p.role, rng, catalog))
+        if p.support is None and p.name in L.models:
+            R = _rot(p.yaw)[:2, :2]
+            for sp in L.models[p.name][0].supports:
+                supports.append((p, sp.triangles @ R.T + np.asarray(p.center), p.z0 + sp.z, sp.clearance, sp.area))
+    _clutter(L, supports, roles, model_of, rng, room_type)
+    lights, rgbs = _lights(L, roles, model_of, rng, window_lights)
     for p in L.placements:
-        if p.name in looks:
-            model, look = looks[p.name]
-            S.model(model, p, look)
+        if p.name in L.models:
+            model, force = L.models[p.name]
+            S.model(model, p, _look(model, p.role, rng, catalog, force))
     _baseboards(L, S, rng)
-    lights, rgbs = _lights(L, roles, model_of, looks, S, rng, window_lights)
     ambient = rgbs.mean(axis=0) * rng.uniform(0.1, 0.3) * (0.9 + 0.2 * rng.random(3))
     obstacles = tuple(Obstacle(p.footprint(), top=p.z1) for p in L.placements if p.role not in ("door", "window"))
     n_furniture = sum(1 for p in L.placements if p.support is None and p.role not in ("door", "window"))
@@ -668,14 +708,6 @@ def make_furnished_room(seed: int, catalog: Catalog, *, room_type: str | None = 
                       "catalog": catalog.fingerprint})
 
 
-def _piece_by_id(roles: dict, source: str) -> CatalogPiece | None:
-    for pieces in roles.values():
-        for p in pieces:
-            if p.id == source:
-                return p
-    return None
-
-
 def _choose(rng: np.random.Generator, pieces, fit=None) -> CatalogPiece | None:
     cand = [p for p in pieces if fit is None or fit(p)]
     return cand[int(rng.integers(len(cand)))] if cand else None
@@ -685,15 +717,15 @@ def _size(p: CatalogPiece) -> tuple[float, float, float]:
     return (p.width, p.depth, p.height)
 
 
-def _place_openings(L: _Layout, roles: dict, rng: np.random.Generator) -> None:
+def _place_openings(L: _Layout, roles: dict, model_of, rng: np.random.Generator) -> None:
     """Doors (1-2) and windows (0-3) on the walls, not overlapping each other or the room's corners."""
     plan = [("door", int(rng.choice([1, 2], p=[0.7, 0.3])))]
     plan.append(("window", int(rng.choice(4, p=[0.12, 0.43, 0.33, 0.12]))))
     for role, n in plan:
         for _ in range(n):
             piece = _choose(rng, roles.get(role, ()))
-            if piece is None:
-                break
+            if piece is None or model_of(piece) is None:
+                continue
             for _try in range(20):
                 i = L.random_wall(piece.width + 0.5)
                 if i is None:
@@ -718,9 +750,9 @@ def _place_openings(L: _Layout, roles: dict, rng: np.random.Generator) -> None:
                 yaw = math.atan2(m[1], m[0]) - math.pi / 2
                 p = Placement(L.name(role), role, piece.id, (float(c[0]), float(c[1])), yaw, z0, _size(piece))
                 L.openings.append({"wall": i, "t0": t0, "t1": t0 + piece.width, "z0": z0, "z1": z1, "role": role,
-                                   "depth": y_wall + piece.depth / 2, "placement": p.name, "piece": piece})
+                                   "depth": y_wall + piece.depth / 2, "placement": p.name})
                 L.wall_items[i].append((t0, t0 + piece.width, z0, z1))
-                L.add(p, block=False)
+                L.add(p, block=False, model=model_of(piece))
                 # keep what stands in front clear: a door's swing, a window's sill (taller pieces stay away)
                 reach = 0.95 if role == "door" else 0.3
                 strip = np.array([a + e * (t0 - 0.05), a + e * (t0 + piece.width + 0.05),
@@ -730,8 +762,8 @@ def _place_openings(L: _Layout, roles: dict, rng: np.random.Generator) -> None:
 
 
 def _emit_openings(L: _Layout, S: _Surfaces, catalog: Catalog, rng: np.random.Generator) -> list[tuple]:
-    """Reveals (jambs, sill, lintel) through the wall, the view behind each opening (daylight for windows, a dark
-    corridor for doors) and the catalogue models in them; returns window lights ``(position, rgb)``."""
+    """Reveals (jambs, sill, lintel) through the wall and the view behind each opening (daylight for windows, a
+    dark corridor for doors); returns window lights ``(position, rgb)``, set just outside each window."""
     sky = _textures(catalog, "sky")
     reveal_mat = sample_material(rng, "wall")
     lights = []
@@ -772,25 +804,21 @@ def _emit_openings(L: _Layout, S: _Surfaces, catalog: Catalog, rng: np.random.Ge
         else:
             S.quad("opening", o["placement"] + "_view", view, du, dv, sample_material(rng, "wall"), mid + m3 * 0.5,
                    axes=(e3, _UP.copy()))
-        p = next(q for q in L.placements if q.name == o["placement"])
-        model = catalog_model(catalog, o["piece"])
-        if model is not None:
-            S.model(model, p, _look(model, o["role"], rng, catalog))
     return lights
 
 
-def _run_along_wall(L: _Layout, pieces: list[CatalogPiece], i: int, t_start: float, z0: float = 0.0,
-                    role: str = "kitchen_base") -> list[Placement]:
+def _run_along_wall(L: _Layout, pieces: list[CatalogPiece], models: list[Model], i: int, t_start: float,
+                    z0: float = 0.0, role: str = "kitchen_base") -> list[Placement]:
     out = []
     t = t_start
-    for piece in pieces:
+    for piece, model in zip(pieces, models):
         w, d, h = _size(piece)
         if t + w > L.edges[i][3] - 0.02:
             break
         c, yaw = L.wall_pose(i, t + w / 2, d)
         p = Placement(L.name(role), role, piece.id, (float(c[0]), float(c[1])), yaw, z0, (w, d, h))
         if L.fits(p.footprint(), z0, z0 + h, gap=0.005):
-            L.add(p)
+            L.add(p, model=model)
             out.append(p)
             t += w + 0.002
         else:
@@ -798,17 +826,17 @@ def _run_along_wall(L: _Layout, pieces: list[CatalogPiece], i: int, t_start: flo
     return out
 
 
-def _chairs_around(L: _Layout, table: Placement, chairs: tuple, rng: np.random.Generator, max_n: int) -> None:
+def _chairs_around(L: _Layout, table: Placement, chairs: tuple, model_of, rng: np.random.Generator,
+                   max_n: int) -> None:
     chair = _choose(rng, chairs)
-    if chair is None:
+    if chair is None or model_of(chair) is None:
         return
     w, d, h = _size(chair)
     tw, td, _ = table.size
     R = _rot(table.yaw)[:2, :2]
     sides = [((0, 1), tw, td), ((0, -1), tw, td), ((1, 0), td, tw), ((-1, 0), td, tw)]
-    order = rng.permutation(4)
     n = 0
-    for k in order:
+    for k in rng.permutation(4):
         (sx, sy), along, across = sides[k]
         count = max(1, int((along + 0.1) // (w + 0.15))) if along >= w + 0.05 else 0
         count = min(count, int(rng.integers(1, 3)))
@@ -821,37 +849,52 @@ def _chairs_around(L: _Layout, table: Placement, chairs: tuple, rng: np.random.G
             local = nrm * (across / 2 + 0.04 + d / 2) + tang * off
             c = np.asarray(table.center) + R @ local
             out = R @ nrm
-            yaw = math.atan2(-out[1], -out[0]) - math.pi / 2  # the chair's front (+y) faces the table
+            yaw = math.atan2(-out[1], -out[0]) - math.pi / 2 + float(rng.normal(0, 0.12))  # front (+y) to the table
             p = Placement(L.name("chair"), "chair", chair.id, (float(c[0]), float(c[1])), yaw, 0.0, (w, d, h))
             if L.fits(p.footprint(), 0.0, h, gap=0.01):
-                L.add(p)
+                L.add(p, model=model_of(chair))
                 n += 1
 
 
+# what else stands in a room of each type, tried until the floor is covered enough
+_FILL = {"bedroom": ("dresser", "bookcase", "armchair", "plant", "wardrobe", "chair"),
+         "living": ("bookcase", "dresser", "armchair", "plant", "chair", "floor_lamp"),
+         "kitchen": ("dresser", "chair", "plant", "kitchen_base"),
+         "office": ("bookcase", "dresser", "plant", "chair", "desk", "wardrobe")}
+
+
 def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.Generator) -> None:
-    """Furniture of the room type, most constrained pieces first."""
+    """Furniture of the room type, most constrained pieces first, then more until the floor is covered."""
     R = lambda role: roles.get(role, ())  # noqa: E731
     u = rng.random
 
     def wall_piece(role, fit=None, **kw):
         piece = _choose(rng, R(role), fit)
-        if piece is None or model_of(piece) is None:
+        model = model_of(piece) if piece is not None else None
+        if model is None:
             return None
         z0 = piece.elevation if role in ("kitchen_upper", "radiator") else 0.0
         p = L.against_wall(role, piece.id, _size(piece), z0=z0, **kw)
         if p is not None:
-            L.add(p)
+            L.add(p, model=model)
         return p
 
-    def table_with_chairs(role="table", max_chairs=4, near=None):
+    def table_with_chairs(role="table", max_chairs=4):
         piece = _choose(rng, R(role))
-        if piece is None or model_of(piece) is None:
+        model = model_of(piece) if piece is not None else None
+        if model is None:
             return None
-        p = L.free_standing(role, piece.id, _size(piece), near=near, margin=0.6 + piece.depth / 2)
+        p = L.free_standing(role, piece.id, _size(piece), margin=0.6 + piece.depth / 2)
         if p is not None:
-            L.add(p)
-            _chairs_around(L, p, R("chair"), rng, max_chairs)
+            L.add(p, model=model)
+            _chairs_around(L, p, R("chair"), model_of, rng, max_chairs)
         return p
+
+    def desk_with_chair():
+        desk = wall_piece("desk") or wall_piece("table")
+        if desk is not None:
+            _chair_at_desk(L, desk, R("chair"), model_of, rng)
+        return desk
 
     if room_type == "bedroom":
         bed = wall_piece("bed")
@@ -860,23 +903,17 @@ def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.G
             if side is not None and model_of(side) is not None:
                 a, e, m, _ = _nearest_wall(L, bed)
                 for sgn in (-1, 1):
-                    if u() < 0.7:
+                    if u() < 0.75:
                         c = np.asarray(bed.center) + (sgn * (bed.size[0] / 2 + side.width / 2 + 0.03)) * e + \
                             m * (side.depth / 2 - bed.size[1] / 2)
                         q = Placement(L.name("bedside"), "bedside", side.id, (float(c[0]), float(c[1])), bed.yaw, 0.0,
                                       _size(side))
                         if L.fits(q.footprint(), 0.0, side.height):
-                            L.add(q)
+                            L.add(q, model=model_of(side))
         for _ in range(int(rng.integers(1, 3))):
             wall_piece("wardrobe")
         if u() < 0.5:
-            wall_piece("dresser")
-        if u() < 0.4:
-            desk = wall_piece("desk")
-            if desk is not None:
-                _chair_at_desk(L, desk, R("chair"), rng)
-        if u() < 0.4:
-            wall_piece("bookcase")
+            desk_with_chair()
     elif room_type == "living":
         sofa = wall_piece("sofa")
         if sofa is not None:
@@ -887,7 +924,7 @@ def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.G
                 q = Placement(L.name("coffee_table"), "coffee_table", ct.id, (float(c[0]), float(c[1])), sofa.yaw,
                               0.0, _size(ct))
                 if L.fits(q.footprint(), 0.0, ct.height):
-                    L.add(q)
+                    L.add(q, model=model_of(ct))
             if u() < 0.8:  # a TV unit on the wall facing the sofa
                 opposite = int(np.argmin([ed[2] @ m for ed in L.edges]))
                 tvu = wall_piece("tv_unit", wall=opposite)
@@ -897,53 +934,48 @@ def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.G
                         q = Placement(L.name("tv"), "tv", tv.id, tvu.center, tvu.yaw, tvu.z1, _size(tv),
                                       support=tvu.name, support_z=tvu.z1, support_clearance=L.H - tvu.z1)
                         if L.fits(q.footprint(), q.z0, q.z1, ignore=(tvu.name,)):
-                            L.add(q)
-        for _ in range(int(rng.integers(0, 3))):
+                            L.add(q, model=model_of(tv))
+        for _ in range(int(rng.integers(1, 3))):
             wall_piece("armchair")
-        for _ in range(int(rng.integers(0, 3))):
-            wall_piece("bookcase")
-        if u() < 0.4:
-            wall_piece("dresser")
-        if u() < 0.35:
+        if u() < 0.45:
             table_with_chairs()
     elif room_type == "kitchen":
-        i = L.random_wall(2.0)
-        if i is not None:
+        walls = np.argsort([-ed[3] for ed in L.edges])[: 1 + int(u() < 0.5)]  # one or two runs (an L)
+        for i in walls:
+            if L.edges[i][3] < 1.5:
+                continue
             base = R("kitchen_base")
-            if base:
-                run = [base[int(rng.integers(len(base)))] for _ in range(12)]
-                run = [p for p in run if model_of(p) is not None]
-                placed = _run_along_wall(L, run, i, float(rng.uniform(0.02, 0.4)))
-                up = _choose(rng, R("kitchen_upper"))
-                if up is not None and model_of(up) is not None and placed and u() < 0.8:
-                    a, e, m, _ = L.edges[i]
-                    t0 = float((np.asarray(placed[0].center) - a) @ e - placed[0].size[0] / 2)
-                    _run_along_wall(L, [up] * 12, i, t0, z0=max(up.elevation, placed[0].z1 + 0.5),
-                                    role="kitchen_upper")
+            if not base:
+                break
+            run = [base[int(rng.integers(len(base)))] for _ in range(12)]
+            models = [model_of(p) for p in run]
+            run, models = [p for p, m in zip(run, models) if m is not None], [m for m in models if m is not None]
+            placed = _run_along_wall(L, run, models, int(i), float(rng.uniform(0.02, 0.4)))
+            up = _choose(rng, R("kitchen_upper"))
+            if up is not None and model_of(up) is not None and placed and u() < 0.8:
+                a, e, m, _ = L.edges[i]
+                t0 = float((np.asarray(placed[0].center) - a) @ e - placed[0].size[0] / 2)
+                _run_along_wall(L, [up] * 12, [model_of(up)] * 12, int(i), t0,
+                                z0=max(up.elevation, placed[0].z1 + 0.5), role="kitchen_upper")
         if u() < 0.7:
             wall_piece("fridge")
         table_with_chairs(max_chairs=int(rng.integers(2, 5)))
-        if u() < 0.4:
-            wall_piece("dresser")
     else:  # office
-        for _ in range(int(rng.integers(1, 4))):
-            desk = wall_piece("desk") or wall_piece("table")
-            if desk is not None:
-                _chair_at_desk(L, desk, R("chair"), rng)
-        for _ in range(int(rng.integers(0, 3))):
+        for _ in range(int(rng.integers(2, 5))):
+            desk_with_chair()
+        for _ in range(int(rng.integers(1, 3))):
             wall_piece("bookcase")
-        for _ in range(int(rng.integers(0, 3))):
-            wall_piece("dresser")
-        if u() < 0.3:
+        if u() < 0.35:
             table_with_chairs(max_chairs=4)
-    for _ in range(int(rng.choice(3, p=[0.4, 0.4, 0.2]))):
-        wall_piece("plant")
-    if u() < 0.3:
-        wall_piece("floor_lamp")
-    if u() < 0.5:  # radiators under windows
+    target = float(rng.uniform(0.2, 0.4))
+    fails = 0
+    while L.floor_coverage() < target and fails < 10:
+        if wall_piece(str(rng.choice(_FILL[room_type]))) is None:
+            fails += 1
+    if u() < 0.6:  # radiators under windows
         rad = _choose(rng, R("radiator"))
         for o in L.openings:
-            if rad is None or o["role"] != "window" or model_of(rad) is None or u() < 0.4:
+            if rad is None or o["role"] != "window" or model_of(rad) is None or u() < 0.3:
                 continue
             t = (o["t0"] + o["t1"]) / 2
             if rad.width < o["t1"] - o["t0"] and 0.12 + rad.height < o["z0"] - 0.03:
@@ -951,7 +983,7 @@ def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.G
                 p = Placement(L.name("radiator"), "radiator", rad.id, (float(c[0]), float(c[1])), yaw, 0.12,
                               _size(rad))
                 if L.fits(p.footprint(), p.z0, p.z1, ignore=(o["placement"],)):
-                    L.add(p)
+                    L.add(p, model=model_of(rad))
 
 
 def _nearest_wall(L: _Layout, p: Placement):
@@ -960,16 +992,107 @@ def _nearest_wall(L: _Layout, p: Placement):
     return L.edges[int(np.argmin(d))]
 
 
-def _chair_at_desk(L: _Layout, desk: Placement, chairs: tuple, rng: np.random.Generator) -> None:
+def _chair_at_desk(L: _Layout, desk: Placement, chairs: tuple, model_of, rng: np.random.Generator) -> None:
     chair = _choose(rng, chairs)
-    if chair is None:
+    if chair is None or model_of(chair) is None:
         return
     R = _rot(desk.yaw)[:2, :2]
     c = np.asarray(desk.center) + R @ np.array([rng.uniform(-0.15, 0.15), desk.size[1] / 2 + 0.05 + chair.depth / 2])
     p = Placement(L.name("chair"), "chair", chair.id, (float(c[0]), float(c[1])),
                   desk.yaw + math.pi + float(rng.normal(0, 0.15)), 0.0, _size(chair))
     if L.fits(p.footprint(), 0.0, chair.height, gap=0.01):
-        L.add(p)
+        L.add(p, model=model_of(chair))
+
+
+# --------------------------------------------------------------------------------------------------
+# decor: curtains, pictures, whiteboards, things on the floor
+# --------------------------------------------------------------------------------------------------
+
+
+def _curtain_mesh(rng: np.random.Generator, width: float, height: float, color: np.ndarray) -> PieceMesh:
+    """A hanging curtain: a sheet folded in vertical waves (smooth normals), centred on its box, front +y."""
+    from seqplanes.synth.assets import ObjMaterial
+
+    n = 48
+    x = np.linspace(-width / 2, width / 2, n)
+    period = width / max(2, round(width / float(rng.uniform(0.1, 0.16))))
+    amp = float(rng.uniform(0.015, 0.035))
+    y = amp * np.sin(2 * np.pi * (x + width / 2) / period)
+    dy = amp * 2 * np.pi / period * np.cos(2 * np.pi * (x + width / 2) / period)
+    V = np.concatenate([np.c_[x, y, np.zeros(n)], np.c_[x, y, np.full(n, height)]])
+    T = [(k, k + 1, n + k + 1) for k in range(n - 1)] + [(k, n + k + 1, n + k) for k in range(n - 1)]
+    T = np.asarray(T, np.int64)
+    nrm = np.c_[-dy, np.ones(n), np.zeros(n)]
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    nrm = np.concatenate([nrm, nrm]).astype(np.float32)
+    return PieceMesh(vertices=V, triangles=T, tri_material=np.zeros(len(T), np.int64),
+                     tri_group=np.zeros(len(T), np.int64), corner_normals=nrm[T], corner_uv=None,
+                     materials=(ObjMaterial(name="curtain", diffuse=np.asarray(color, np.float32)),), groups=("",))
+
+
+def _curtains(L: _Layout, rng: np.random.Generator) -> None:
+    """Curtains beside some windows, from above the window to the floor or the sill (cloth: non-plane)."""
+    for o in L.openings:
+        if o["role"] != "window" or rng.random() < 0.55:
+            continue
+        color = np.clip(sample_material(rng, "fabric").colors[0] * rng.uniform(0.8, 1.3), 0.01, 0.9)
+        top = min(o["z1"] + float(rng.uniform(0.05, 0.2)), L.H - 0.06)
+        bottom = 0.02 if rng.random() < 0.6 else max(0.02, o["z0"] - 0.1)
+        w = float(rng.uniform(0.25, 0.5))
+        for t in (o["t0"] - w / 2 - 0.03, o["t1"] + w / 2 + 0.03):
+            if t - w / 2 < 0.02 or t + w / 2 > L.edges[o["wall"]][3] - 0.02:
+                continue
+            mesh = _recentre(_curtain_mesh(rng, w, top - bottom, color))
+            size = tuple(float(v) for v in mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0))
+            p = L.against_wall("curtain", "procedural:curtain", size, z0=bottom, wall=o["wall"], t=t)
+            if p is not None:
+                L.add(p, model=make_model(mesh, "procedural:curtain", planar=False, supports=False))
+
+
+def _wall_decor(L: _Layout, rng: np.random.Generator, room_type: str) -> None:
+    """Framed pictures at eye height above what stands below, a whiteboard in most offices."""
+    items = []
+    if room_type == "office" and rng.random() < 0.6:
+        w = float(rng.uniform(1.0, 2.0))
+        items.append(("whiteboard", w, float(rng.uniform(0.8, 1.2)), float(rng.uniform(0.85, 1.0)), 0.02))
+    for _ in range(int(rng.integers(1, 5))):
+        w = float(rng.uniform(0.25, 1.0))
+        h = float(min(1.0, w * rng.uniform(0.6, 1.4)))
+        items.append(("picture", w, h, float(rng.uniform(1.25, 1.7)) - h / 2, float(rng.uniform(0.015, 0.04))))
+    for role, w, h, z0, d in items:
+        frame = float(rng.uniform(0.01, 0.04))
+        fcol = np.clip(sample_material(rng, "object").colors[0] * rng.uniform(0.3, 1.0), 0.01, 0.9)
+        if role == "whiteboard":
+            canvas = _paint(rng, np.full(3, rng.uniform(0.75, 0.88)))
+            fcol = np.full(3, rng.uniform(0.4, 0.6))
+        else:
+            canvas = sample_material(rng, "picture")
+        boxes = [((-w / 2, -d / 2, 0), (w / 2, d / 2 - 0.004, h), 0),  # frame
+                 ((-w / 2 + frame, d / 2 - 0.004, frame), (w / 2 - frame, d / 2, h - frame), 0, 1)]  # canvas
+        mesh = _box_mesh(boxes, 2, np.stack([fcol, canvas.colors[0]]))
+        p = L.against_wall(role, f"procedural:{role}", (w, d, h), z0=z0, tries=15)
+        if p is not None:
+            L.add(p, model=make_model(mesh, f"procedural:{role}", supports=False), force={1: canvas})
+
+
+def _floor_clutter(L: _Layout, rng: np.random.Generator) -> None:
+    """A few things standing on the floor along the walls: bins, boxes, bags."""
+    for _ in range(int(rng.integers(0, 4))):
+        kind = str(rng.choice(["bin", "box", "bag"]))
+        col = np.clip(sample_material(rng, "object").colors[0], 0.01, 0.9)
+        if kind == "bin":
+            mesh = _cylinder_mesh(float(rng.uniform(0.12, 0.18)), float(rng.uniform(0.28, 0.45)), col, hollow=True)
+        elif kind == "box":
+            w, d, h = rng.uniform(0.3, 0.6), rng.uniform(0.25, 0.5), rng.uniform(0.2, 0.5)
+            mesh = _box_mesh([((-w / 2, -d / 2, 0), (w / 2, d / 2, h), 0)], 1, col[None])
+        else:
+            w, d, h = rng.uniform(0.3, 0.45), rng.uniform(0.12, 0.2), rng.uniform(0.25, 0.4)
+            mesh = _box_mesh([((-w / 2, -d / 2, 0), (w / 2, d / 2, h), 0)], 1, col[None])
+        mesh = _recentre(mesh)
+        size = tuple(float(v) for v in mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0))
+        p = L.against_wall(kind, f"procedural:{kind}", size, tries=15)
+        if p is not None:
+            L.add(p, model=make_model(mesh, f"procedural:{kind}", supports=kind == "box"))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1047,20 +1170,33 @@ def _procedural_object(rng: np.random.Generator, max_w: float, max_d: float, max
     return kind, mesh
 
 
-def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.Generator, room_type: str):
-    """Small objects on support surfaces: rows of books on shelf boards, catalogue objects, stacks, boxes, mugs,
-    vases and papers on tables, desks, counters and cabinets. Returns ``[(placement, model)]``."""
-    out = []
+def _desk_items(rng: np.random.Generator) -> list[tuple[str, PieceMesh, float]]:
+    """A monitor (stand, neck, screen) and a keyboard, with where they go across the desk (0 back, 1 front)."""
+    sw, sh = float(rng.uniform(0.45, 0.62)), float(rng.uniform(0.28, 0.38))
+    neck = float(rng.uniform(0.08, 0.15))
+    dark = np.full(3, rng.uniform(0.01, 0.05))
+    body = np.full(3, rng.uniform(0.02, 0.5))
+    monitor = _box_mesh([((-0.11, -0.09, 0.0), (0.11, 0.09, 0.012), 0),
+                         ((-0.025, -0.03, 0.012), (0.025, -0.01, neck + 0.05), 0),
+                         ((-sw / 2, -0.01, neck), (sw / 2, 0.02, neck + sh), 0, 1)], 2, np.stack([body, dark]))
+    kw = float(rng.uniform(0.36, 0.46))
+    keyboard = _box_mesh([((-kw / 2, -0.07, 0.0), (kw / 2, 0.07, 0.02), 0)], 1, body[None] * rng.uniform(0.5, 2.0))
+    return [("monitor", _recentre(monitor), 0.2), ("keyboard", _recentre(keyboard), 0.65)]
+
+
+def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.Generator, room_type: str) -> None:
+    """Small objects on support surfaces: rows of books on shelf boards, monitors and keyboards on office desks,
+    catalogue objects, stacks, boxes, mugs, vases and papers on tables, desks, counters and cabinets."""
     small = roles.get("small", ())
     for support, tri, z, clear, area in supports:
         if z + 0.05 > L.H - 0.1:
             continue
         lo, hi = tri.reshape(-1, 2).min(axis=0), tri.reshape(-1, 2).max(axis=0)
-        shelf = support.role in ("bookcase",) and clear < 0.6
-        if shelf and rng.random() < 0.75:  # a row of books along the board, in the board's frame
-            R = _rot(support.yaw)[:2, :2]
-            local = (tri.reshape(-1, 2) - np.asarray(support.center)) @ R
-            llo, lhi = local.min(axis=0), local.max(axis=0)
+        R = _rot(support.yaw)[:2, :2]
+        local = (tri.reshape(-1, 2) - np.asarray(support.center)) @ R
+        llo, lhi = local.min(axis=0), local.max(axis=0)
+        if support.role in ("bookcase", "wardrobe") and clear < 0.6 and rng.random() < 0.75:
+            # a row of books along the board, in the board's frame
             length = float(lhi[0] - llo[0]) * rng.uniform(0.5, 0.95)
             depth = float(lhi[1] - llo[1]) - 0.01
             mesh = _books(rng, length, depth, clear - 0.01)
@@ -1072,12 +1208,22 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                               (length, depth, float(ext[2])), support=support.name, support_z=z,
                               support_clearance=clear)
                 if _fits_on(L, p, tri, support):
-                    model = make_model(mesh, "procedural:books")
-                    L.add(p)
-                    out.append((p, model))
+                    L.add(p, model=make_model(mesh, "procedural:books", supports=False))
             continue
-        n = int(rng.poisson(min(4.0, 1.0 + 3.0 * area)))
+        if support.role in ("desk", "table") and (room_type == "office" or rng.random() < 0.25) and rng.random() < 0.8:
+            x = float(rng.uniform(llo[0] + 0.3, lhi[0] - 0.3)) if lhi[0] - llo[0] > 0.6 else float(llo[0] + lhi[0]) / 2
+            for role, mesh, across in _desk_items(rng):
+                ext = mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)
+                y = float(llo[1] + (lhi[1] - llo[1]) * across)  # the desk's front (+y) is its user's side
+                c = np.asarray(support.center) + R @ np.array([x, y])
+                p = Placement(L.name(role), role, f"procedural:{role}", (float(c[0]), float(c[1])),
+                              support.yaw + float(rng.normal(0, 0.1)), z, tuple(float(v) for v in ext),
+                              support=support.name, support_z=z, support_clearance=clear)
+                if _fits_on(L, p, tri, support):
+                    L.add(p, model=make_model(mesh, f"procedural:{role}", supports=False))
+        n = int(rng.poisson(min(5.0, 1.0 + 4.0 * area)))
         for _ in range(n):
+            mesh = None
             if small and rng.random() < 0.45:
                 span = float(max(hi - lo)) * 0.9
                 piece = _choose(rng, small,
@@ -1090,12 +1236,12 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                 if made is None:
                     continue
                 role, mesh = made
-                ext = mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)
-                # centre the made mesh on its box like catalogue models
                 mesh = _recentre(mesh)
+                ext = mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)
                 model, size, src = None, tuple(float(x) for x in ext), f"procedural:{role}"
+            areas = _tri_areas(tri)
             for _try in range(12):
-                k = int(rng.choice(len(tri), p=_tri_areas(tri) / _tri_areas(tri).sum()))
+                k = int(rng.choice(len(tri), p=areas / areas.sum()))
                 r1, r2 = rng.random(2)
                 if r1 + r2 > 1:
                     r1, r2 = 1 - r1, 1 - r2
@@ -1105,12 +1251,9 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                               support_z=z, support_clearance=clear)
                 if _fits_on(L, p, tri, support):
                     if model is None:
-                        model = make_model(mesh, src)
-                    L.add(p)
-                    out.append((p, model))
+                        model = make_model(mesh, src, supports=False)
+                    L.add(p, model=model)
                     break
-    # a few boxes on top of wardrobes and bookcases happen where the support search found their tops
-    return out
 
 
 def _tri_areas(tri: np.ndarray) -> np.ndarray:
@@ -1119,6 +1262,7 @@ def _tri_areas(tri: np.ndarray) -> np.ndarray:
 
 
 def _recentre(mesh: PieceMesh) -> PieceMesh:
+    """A made mesh moved onto its box like a catalogue model: centred in x and y, bottom at z = 0."""
     lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
     shift = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
     return PieceMesh(vertices=mesh.vertices - shift, triangles=mesh.triangles, tri_material=mesh.tri_material,
@@ -1159,9 +1303,9 @@ def _baseboards(L: _Layout, S: _Surfaces, rng: np.random.Generator) -> None:
             t = max(t, b1)
 
 
-def _lights(L: _Layout, roles: dict, model_of, looks: dict, S: _Surfaces, rng: np.random.Generator,
+def _lights(L: _Layout, roles: dict, model_of, rng: np.random.Generator,
             window_lights: list) -> tuple[np.ndarray, np.ndarray]:
-    """1-3 ceiling lights (sometimes under a catalogue pendant lamp), the windows' daylight, lamps' bulbs."""
+    """1-3 ceiling lights (sometimes under a catalogue pendant lamp), the windows' daylight."""
     poly, H = L.poly, L.H
     n = int(rng.integers(1, 4))
     lights, rgbs = [], []
@@ -1177,13 +1321,11 @@ def _lights(L: _Layout, roles: dict, model_of, looks: dict, S: _Surfaces, rng: n
         z = H - rng.uniform(0.15, 0.5)
         lamp = _choose(rng, lamps) if lamps and rng.random() < 0.5 else None
         if lamp is not None and lamp.height < H - 1.9 and model_of(lamp) is not None:
-            z = H - lamp.height - 0.05
             q = Placement(L.name("lamp"), "lamp", lamp.id, (float(p[0]), float(p[1])),
                           float(rng.uniform(-np.pi, np.pi)), H - lamp.height, _size(lamp))
-            if L.fits(q.footprint(), q.z0, q.z1 + 0.04):
-                model = model_of(lamp)
-                L.add(q)
-                S.model(model, q, _look(model, "lamp", rng, None))
+            if L.fits(q.footprint(), q.z0, H - 0.06):
+                L.add(q, model=model_of(lamp))
+                z = H - lamp.height - 0.05  # the bulb just under the shade, which would shadow all else
         lights.append([p[0], p[1], z])
         warm = rng.uniform(0, 1)
         tint = np.array([1.0, 0.86, 0.68]) * warm + np.array([0.9, 0.95, 1.0]) * (1 - warm)

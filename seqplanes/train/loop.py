@@ -598,9 +598,20 @@ class DataSpec:
     data: str | None = None  # folder of sequence folders (source "folder") or the dataset root (source "dataset")
     dataset: str | None = None  # scannetv2 | mp3d | scannetv1 (source "dataset")
     split: str = "train"  # split of the public dataset
+    style: str = "procedural"  # synthetic rooms: procedural or catalogue ("auto" is resolved here, see synth.furnish)
+    assets: str | None = None  # folder of the Sweet Home 3D catalogue (default: synth.assets' search)
 
     def __post_init__(self):
         object.__setattr__(self, "size", tuple(int(v) for v in self.size))
+        if self.source == "synth":
+            from seqplanes.synth.furnish import STYLES, resolve_style
+
+            if self.style not in STYLES:
+                raise InputError(f"--style must be one of {', '.join(STYLES)}, got {self.style!r}")
+            try:  # recorded resolved in run.json, so a resumed run keeps its kind of rooms
+                object.__setattr__(self, "style", resolve_style(self.style, self.assets)[0])
+            except FileNotFoundError as e:
+                raise InputError(f"{e}; run `make assets` or give --assets DIR") from None
         if self.source not in ("synth", "folder", "dataset"):
             raise InputError(f"data source must be 'synth', 'folder' or 'dataset', got {self.source!r}")
         if self.source == "folder" and not self.data:
@@ -629,10 +640,10 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19) -> tuple[Dat
     if spec.source == "synth":
         if phase == "mono":
             # independent random views (several per room) for single-view training
-            return (ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random", max_planes=max_planes),
-                    ds.collate_frames)
-        return (ds.SynthPairDataset(spec.synth_seed, spec.num, spec.size, mode=spec.mode, max_planes=max_planes),
-                ds.collate_pairs)
+            return (ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random", max_planes=max_planes,
+                                         style=spec.style, assets=spec.assets), ds.collate_frames)
+        return (ds.SynthPairDataset(spec.synth_seed, spec.num, spec.size, mode=spec.mode, max_planes=max_planes,
+                                    style=spec.style, assets=spec.assets), ds.collate_pairs)
     try:
         folder = ds.SequenceFolderDataset(spec.data, pairs=phase == "pair", size=spec.size, max_planes=max_planes)
     except FileNotFoundError as e:
