@@ -1,9 +1,12 @@
 """Speed of the synthetic engine (frames/s with all ground truth) and the sparse-mode overlap histogram.
 
-Run: ``.venv/bin/python benchmarks/bench_synth.py`` (``--quick`` for a short run). Prints, per resolution:
+Run: ``.venv/bin/python benchmarks/bench_synth.py`` (``--quick`` for a short run). Prints, per room style
+(``--styles procedural,catalogue``: both in one run, so the shared machine's load hits both alike) and resolution:
 steady-state rendering (colour, depth, plane ids, per-frame planes; textures and baked light warm), end to end
 per sequence (room, texture baking, trajectory search, renders, overlaps; amortised over its frames), and the
 on-the-fly training dataset on one thread; then the sparse-mode overlap histogram over >= 200 pairs.
+Catalogue rooms need an installed catalogue (``make assets``); loading each model the first time is part of
+"end to end" for the first rooms only (models are cached per process, as in training).
 """
 
 from __future__ import annotations
@@ -18,45 +21,54 @@ import numpy as np
 
 from seqplanes.geometry import intrinsics_from_fov, pair_overlap, relative_pose, rotation_angle
 from seqplanes.synth.dataset import SynthFrameDataset
-from seqplanes.synth.render import RoomRenderer
+from seqplanes.synth.furnish import build_room, resolve_style
+from seqplanes.synth.render import CameraDrift, RoomRenderer
 from seqplanes.synth.scenes import make_room
-from seqplanes.synth.trajectories import make_trajectory
+from seqplanes.synth.trajectories import NoUsableView, make_trajectory
 from seqplanes.synth.writer import render_sequence, sequence_rngs, texel_for
 
 
-def steady_fps(size, runs: int, frames: int, seed: int = 0) -> list[tuple[float, float]]:
+def steady_fps(size, runs: int, frames: int, seed: int = 0, style: str = "procedural",
+               catalog=None) -> list[tuple[float, float]]:
     """Per run: (frames/s, CPU seconds per frame) of ``renderer.render`` over a prepared video trajectory
     (textures warm)."""
     W, H = size
     out = []
-    for run in range(runs):
+    run = 0
+    while len(out) < runs:
         room_seed, rng, photo = sequence_rngs(seed, run)
-        room = make_room(room_seed)
+        run += 1
+        room = build_room(room_seed, style, catalog)
         K = intrinsics_from_fov(65.0, W, H)
         r = RoomRenderer(room, texel=texel_for(K))
-        poses = make_trajectory("video", room, r, K, W, H, frames, rng)
+        try:
+            poses = make_trajectory("video", room, r, K, W, H, frames, rng)
+        except NoUsableView:
+            continue
+        camera = CameraDrift(photo) if style == "catalogue" else None
         for T in poses:  # warm-up: bake the textures this path sees
-            r.render(T, K, W, H, photo)
+            r.render(T, K, W, H, photo, camera=camera)
         t, c = time.perf_counter(), time.process_time()
         for T in poses:
-            r.render(T, K, W, H, photo)
+            r.render(T, K, W, H, photo, camera=camera)
         out.append((frames / (time.perf_counter() - t), (time.process_time() - c) / frames))
     return out
 
 
-def sequence_fps(size, runs: int, frames: int, mode: str, seed: int = 100) -> list[tuple[float, float]]:
+def sequence_fps(size, runs: int, frames: int, mode: str, seed: int = 100, style: str = "procedural",
+                 catalog=None) -> list[tuple[float, float]]:
     """Per run: (frames/s, CPU seconds per frame) of ``render_sequence`` end to end (new room each run)."""
     out = []
     for run in range(runs):
         t, c = time.perf_counter(), time.process_time()
-        render_sequence(seed, run, frames, mode, size)
+        render_sequence(seed, run, frames, mode, size, style=style, catalog=catalog)
         out.append((frames / (time.perf_counter() - t), (time.process_time() - c) / frames))
     return out
 
 
-def dataset_rate(size, samples: int, views_per_room: int = 8) -> tuple[float, float, float]:
+def dataset_rate(size, samples: int, views_per_room: int = 8, style: str = "procedural") -> tuple[float, float, float]:
     """(samples/s, wall ms and CPU ms per sample) of SynthFrameDataset on one open3d thread, indices in order."""
-    ds = SynthFrameDataset(seed=1, length=samples, size=size, views_per_room=views_per_room, nthreads=1)
+    ds = SynthFrameDataset(seed=1, length=samples, size=size, views_per_room=views_per_room, nthreads=1, style=style)
     t, c = time.perf_counter(), time.process_time()
     for i in range(samples):
         ds[i]
@@ -82,6 +94,13 @@ def sparse_overlaps(n_seq: int, n_frames: int, size=(128, 96), seed: int = 7):
     return np.array(ovs), np.array(rots)
 
 
+def line(what, runs_out):
+    fps = [f for f, _ in runs_out]
+    cpu = statistics.median(c for _, c in runs_out)
+    return (f"{what} {statistics.median(fps):6.1f} frames/s, {1000 * cpu:.0f} CPU-ms/frame "
+            f"(median of {len(fps)} runs: {', '.join(f'{x:.1f}' for x in fps)})")
+
+
 def text_histogram(values: np.ndarray, lo: float, hi: float, bins: int, width: int = 50, fmt="{:.2f}") -> str:
     counts, edges = np.histogram(values, bins=bins, range=(lo, hi))
     scale = width / max(1, counts.max())
@@ -92,35 +111,47 @@ def text_histogram(values: np.ndarray, lo: float, hi: float, bins: int, width: i
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer runs and pairs (not for reported numbers)")
+    ap.add_argument("--styles", default="procedural,catalogue", help="room styles to time, comma-separated "
+                    "(default procedural,catalogue; catalogue is left out when no catalogue is installed)")
+    ap.add_argument("--sizes", default="256x192,640x480", help="resolutions, comma-separated")
+    ap.add_argument("--no-histogram", action="store_true", help="skip the sparse-mode overlap histogram")
     args = ap.parse_args()
     runs = 2 if args.quick else 5
     print(f"machine: {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at start "
           "(other processes share the cores; numbers are medians)")
-    def line(what, runs_out):
-        fps = [f for f, _ in runs_out]
-        cpu = statistics.median(c for _, c in runs_out)
-        return (f"{what} {statistics.median(fps):6.1f} frames/s, {1000 * cpu:.0f} CPU-ms/frame "
-                f"(median of {len(fps)} runs: {', '.join(f'{x:.1f}' for x in fps)})")
-
-    for size, frames in (((256, 192), 20), ((640, 480), 10)):
-        tag = f"{size[0]}x{size[1]}"
-        print(line(f"{tag}: rendering with all ground truth,", steady_fps(size, runs, frames)))
-        print(line(f"{tag}: end to end (room, textures, trajectory, renders, overlaps), 10-frame video,",
-                   sequence_fps(size, runs, 10, "video")))
-    print(line("256x192: end to end, 10-frame sparse,", sequence_fps((256, 192), runs, 10, "sparse")))
-    rate, ms, cpu = dataset_rate((256, 192), 24 if args.quick else 64)
-    print(f"256x192: SynthFrameDataset on one thread {rate:.1f} samples/s ({ms:.1f} ms, {cpu:.1f} CPU-ms per sample, "
-          "8 views per room)")
-
+    sizes = [tuple(int(v) for v in t.split("x")) for t in args.sizes.split(",")]
+    for style in args.styles.split(","):
+        resolved, catalog = resolve_style(style if style == "procedural" else "auto")
+        if resolved != style:
+            print(f"{style}: no catalogue installed (make assets), skipped")
+            continue
+        bench_style(style, catalog, sizes, runs, args.quick)
+    if args.no_histogram:
+        return
     n_seq = 6 if args.quick else 20
     ovs, rots = sparse_overlaps(n_seq, 11)
-    print(f"\nsparse mode: {len(ovs)} adjacent pairs ({n_seq} sequences x 10 pairs, 128x96 depth): overlap "
-          f"min {ovs.min():.3f} max {ovs.max():.3f} mean {ovs.mean():.3f} median {np.median(ovs):.3f}; "
+    print(f"\nsparse mode (procedural rooms): {len(ovs)} adjacent pairs ({n_seq} sequences x 10 pairs, 128x96 depth): "
+          f"overlap min {ovs.min():.3f} max {ovs.max():.3f} mean {ovs.mean():.3f} median {np.median(ovs):.3f}; "
           f"rotation mean {rots.mean():.1f} max {rots.max():.1f} deg")
     print("overlap histogram:")
     print(text_histogram(ovs, 0.0, 0.6, 12))
     print("relative rotation histogram (deg):")
     print(text_histogram(rots, 0.0, 60.0, 6, fmt="{:.0f}"))
+
+
+def bench_style(style: str, catalog, sizes, runs: int, quick: bool) -> None:
+    for size in sizes:
+        frames = 20 if size[0] <= 320 else 10
+        tag = f"{style} {size[0]}x{size[1]}"
+        print(line(f"{tag}: rendering with all ground truth,", steady_fps(size, runs, frames, style=style,
+                                                                          catalog=catalog)), flush=True)
+        print(line(f"{tag}: end to end (room, textures, trajectory, renders, overlaps), 10-frame video,",
+                   sequence_fps(size, runs, 10, "video", style=style, catalog=catalog)), flush=True)
+    print(line(f"{style} 256x192: end to end, 10-frame sparse,",
+               sequence_fps((256, 192), runs, 10, "sparse", style=style, catalog=catalog)))
+    rate, ms, cpu = dataset_rate((256, 192), 24 if quick else 64, style=style)
+    print(f"{style} 256x192: SynthFrameDataset on one thread {rate:.1f} samples/s ({ms:.1f} ms, {cpu:.1f} CPU-ms "
+          "per sample, 8 views per room)", flush=True)
 
 
 if __name__ == "__main__":

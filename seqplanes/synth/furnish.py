@@ -591,9 +591,10 @@ class _Surfaces:
             else:
                 axes = _frame_for(normal)
             single = look.materials[int(used[0])] if len(used) == 1 else None
+            # highlights only on large faces (table tops, cabinet doors): they are what one sees shine
             self.plane(p.role, p.name, verts, tris, single if single is not None else _FLAT, normal, axes,
                        tri_albedo=None if single is not None else alb[sel].astype(np.float32),
-                       gloss=float(look.gloss[used].max()))
+                       gloss=float(look.gloss[used].max()) if reg.areas[r] >= 0.25 else 0.0)
         rest = np.flatnonzero(reg.labels < 0)
         if rest.size:
             V = X[T[rest]].reshape(-1, 3)

@@ -1,6 +1,7 @@
 """Ray-cast rendering of a generated room with open3d: colour, z-depth, global plane ids and per-frame planes.
 
-One ``RaycastingScene`` geometry per surface, so a hit's geometry id is the surface index and its plane id.
+All surfaces form one ``RaycastingScene`` geometry (one BVH: much faster to trace than hundreds of small
+geometries); a hit's triangle maps to its surface index (and plane id) and to the triangle within the surface.
 Shading is Lambertian from the room's point lights (with shadow rays) plus ambient, then a camera model. The
 lights are static, so a planar surface's irradiance is view-independent: it is baked once per surface (shadow
 rays from a coarse grid of surface points, bilinear in between: soft shadow edges and a little contact
@@ -61,11 +62,14 @@ class RoomRenderer:
         self.lightmap_texel = float(lightmap_texel) if lightmap_texel is not None else max(3 * self.texel, 0.03)
         self.nthreads = int(nthreads)
         self.scene = o3d.t.geometry.RaycastingScene()
-        for k, s in enumerate(room.surfaces):
-            gid = self.scene.add_triangles(o3d.core.Tensor(s.vertices.astype(np.float32)),
-                                           o3d.core.Tensor(s.triangles.astype(np.uint32)))
-            if gid != k:  # pragma: no cover - open3d numbers geometries 0, 1, 2, ... in order
-                raise RuntimeError(f"open3d gave geometry id {gid} to surface {k}")
+        counts = np.array([len(s.vertices) for s in room.surfaces], np.int64)
+        offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        V = np.concatenate([s.vertices for s in room.surfaces]).astype(np.float32)
+        T = np.concatenate([s.triangles.astype(np.int64) + o for s, o in zip(room.surfaces, offsets)])
+        ntri = np.array([len(s.triangles) for s in room.surfaces], np.int64)
+        self.tri_surface = np.repeat(np.arange(len(room.surfaces)), ntri)  # [T_all] surface of each triangle
+        self.tri_local = np.arange(len(T)) - np.repeat(np.cumsum(ntri) - ntri, ntri)  # its index in the surface
+        self.scene.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(T.astype(np.uint32)))
         self.plane_id_of = np.array([s.plane_id for s in room.surfaces] + [0], np.uint16)  # last entry: no hit
         self.world_normals = np.array([s.normal for s in room.surfaces], np.float64)
         self._textures: dict[int, Texture] = {}
@@ -177,17 +181,22 @@ class RoomRenderer:
 
     def cast(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> dict:
         """Raw ray cast: ``rays [H, W, 6]``, ``t_hit [H, W]`` (= z-depth, inf = miss), ``gid [H, W]`` (-1 = miss),
-        ``prim [H, W]`` triangle index, ``bary [H, W, 2]``."""
+        ``prim [H, W]`` triangle index within the surface, ``bary [H, W, 2]``."""
         if width <= 0 or height <= 0:
             raise ValueError(f"image size must be positive, got {width}x{height}")
         cam_from_world = invert(world_from_cam)
         rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
             o3d.core.Tensor(np.asarray(K, np.float64)), o3d.core.Tensor(cam_from_world), int(width), int(height))
         out = self.scene.cast_rays(rays, nthreads=self.nthreads)
-        gid = out["geometry_ids"].numpy().astype(np.int64)
-        gid[gid == INVALID] = -1
-        return {"rays": rays.numpy(), "t_hit": out["t_hit"].numpy(), "gid": gid,
-                "prim": out["primitive_ids"].numpy(), "bary": out["primitive_uvs"].numpy()}
+        gid, prim = self._surface_hits(out)
+        return {"rays": rays.numpy(), "t_hit": out["t_hit"].numpy(), "gid": gid, "prim": prim,
+                "bary": out["primitive_uvs"].numpy()}
+
+    def _surface_hits(self, out) -> tuple[np.ndarray, np.ndarray]:
+        """``(surface index, triangle within that surface)`` of cast results (-1 and 0 where nothing is hit)."""
+        hit = out["geometry_ids"].numpy() != INVALID
+        tri = np.where(hit, out["primitive_ids"].numpy(), 0).astype(np.int64)
+        return np.where(hit, self.tri_surface[tri], -1), np.where(hit, self.tri_local[tri], 0)
 
     def probe(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int):
         """Geometry only: ``(depth [H, W] float32, 0 = no hit; surface index [H, W] int64, -1 = no hit)``, the
@@ -197,8 +206,7 @@ class RoomRenderer:
             o3d.core.Tensor(np.asarray(K, np.float64)), o3d.core.Tensor(cam_from_world), int(width), int(height))
         out = self.scene.cast_rays(rays, nthreads=self.nthreads)
         t = out["t_hit"].numpy()
-        gid = out["geometry_ids"].numpy().astype(np.int64)
-        gid[gid == INVALID] = -1
+        gid, _ = self._surface_hits(out)
         return np.where(np.isfinite(t), t, 0.0).astype(np.float32), gid
 
     def camera_planes(self, world_from_cam: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -260,6 +268,7 @@ class RoomRenderer:
         dnorm = np.sqrt(np.einsum("ij,ij->i", d, d))
         f = float(K[0, 0])
         rad = np.empty((len(order), 3), np.float32)
+        glossy: list = []  # (start, end, surface) of planes with a highlight, shaded together after the loop
         starts = np.concatenate([[0], np.flatnonzero(np.diff(g)) + 1])  # g is sorted: runs of one surface
         ends = np.append(starts[1:], len(order))
         for k, a, b in zip(g[starts], starts, ends):
@@ -284,9 +293,14 @@ class RoomRenderer:
             if s.tri_albedo is not None:
                 rad[a:b] *= s.tri_albedo[prim[order[a:b]]]
             if s.gloss > 0:
-                rad[a:b] += self._specular(s, X[a:b], d[a:b] / dnorm[a:b, None])
+                glossy.append((a, b, s))
             if not s.is_plane:
                 rad[a:b] *= self.irradiance(X[a:b], n, shadows)
+        if glossy:
+            idx = np.concatenate([np.arange(a, b) for a, b, _ in glossy])
+            n = np.concatenate([np.broadcast_to(-s.normal.astype(np.float32), (b - a, 3)) for a, b, s in glossy])
+            g = np.concatenate([np.full(b - a, s.gloss, np.float32) for a, b, s in glossy])
+            rad[idx] += self._specular(X[idx], d[idx] / dnorm[idx, None], n, g)
         out[order] = rad
         return out
 
@@ -304,22 +318,22 @@ class RoomRenderer:
                        (1 - w1 - w2) * front[c] + w1 * front[c + 1] + w2 * front[c + 2])
         return s.tri_albedo[tri] * irr
 
-    def _specular(self, s, X: np.ndarray, view_dir: np.ndarray, shininess: float = 40.0) -> np.ndarray:
-        """``gloss x`` Blinn-Phong highlights ``[P, 3]`` of the point lights on plane ``s`` (unshadowed: mild)."""
-        n = (-s.normal).astype(np.float32)  # facing the seen side
-        if float(np.mean(view_dir @ n)) > 0:
-            n = -n
+    def _specular(self, X: np.ndarray, view_dir: np.ndarray, n: np.ndarray, gloss: np.ndarray,
+                  shininess: float = 40.0) -> np.ndarray:
+        """Blinn-Phong highlights ``[P, 3]`` of the point lights at points ``X`` of planes with normals ``n``
+        (either side), times ``gloss [P]``; unshadowed, so kept mild."""
+        n = np.where((np.einsum("ij,ij->i", view_dir, n) > 0)[:, None], -n, n)  # towards the camera
         out = np.zeros((len(X), 3), np.float32)
         for Lp, Lrgb in zip(self.room.lights.astype(np.float32), self.room.light_rgb.astype(np.float32)):
             Lv = Lp - X
             dist2 = np.einsum("ij,ij->i", Lv, Lv)
             ld = Lv / np.sqrt(dist2)[:, None]
-            ndl = ld @ n
+            ndl = np.einsum("ij,ij->i", ld, n)
             h = ld - view_dir
             h /= np.maximum(np.sqrt(np.einsum("ij,ij->i", h, h)), 1e-6)[:, None]
-            ndh = np.maximum(h @ n, 0.0)
+            ndh = np.maximum(np.einsum("ij,ij->i", h, n), 0.0)
             out += (np.where(ndl > 0, ndh**shininess * ndl, 0.0) / (dist2 + np.float32(0.25)))[:, None] * Lrgb
-        return out * np.float32(s.gloss)
+        return out * gloss[:, None]
 
 
 def _tone_lut(n: int = 4096) -> np.ndarray:
