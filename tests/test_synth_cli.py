@@ -13,8 +13,10 @@ def digest(root):
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def test_same_seed_gives_byte_identical_output(tmp_path):
-    args = ["synth", "--sequences", "2", "--frames", "3", "--mode", "sparse", "--size", "64x48", "-q"]
+@pytest.mark.parametrize("style", ["procedural", "catalogue"])
+def test_same_seed_gives_byte_identical_output(tmp_path, style, tiny_catalog):
+    args = ["synth", "--sequences", "2", "--frames", "3", "--mode", "sparse", "--size", "64x48", "-q",
+            "--style", style] + (["--assets", str(tiny_catalog.parent)] if style == "catalogue" else [])
     assert main(args + ["-o", str(tmp_path / "a"), "--seed", "4"]) == 0
     assert main(args + ["-o", str(tmp_path / "b"), "--seed", "4"]) == 0
     assert main(args + ["-o", str(tmp_path / "c"), "--seed", "5"]) == 0
@@ -25,6 +27,30 @@ def test_same_seed_gives_byte_identical_output(tmp_path):
     assert a["seq_0000/rgb/000000.png"] != a["seq_0001/rgb/000000.png"]
     cams = json.loads((tmp_path / "a" / "seq_0001" / "cameras.json").read_text())
     assert (cams["width"], cams["height"]) == (64, 48) and len(cams["frames"]) == 3
+    room = json.loads((tmp_path / "a" / "seq_0000" / "planes.json").read_text())["room"]
+    assert room["style"] == style and (style == "procedural" or room["catalog"] and room["room_type"])
+
+
+def test_auto_style_without_a_catalogue_is_procedural(tmp_path, tiny_catalog, monkeypatch):
+    """--style auto: procedural where none is installed (the tests set SEQPLANES_ASSETS=none), the catalogue when
+    SEQPLANES_ASSETS points at one."""
+    args = ["synth", "--frames", "1", "--size", "32x24", "-q"]
+    assert main(args + ["-o", str(tmp_path / "a")]) == 0
+    assert json.loads((tmp_path / "a" / "seq_0000" / "planes.json").read_text())["room"]["style"] == "procedural"
+    monkeypatch.setenv("SEQPLANES_ASSETS", str(tiny_catalog.parent))
+    assert main(args + ["-o", str(tmp_path / "b")]) == 0
+    assert json.loads((tmp_path / "b" / "seq_0000" / "planes.json").read_text())["room"]["style"] == "catalogue"
+
+
+def test_catalogue_style_without_a_catalogue_exits_2(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    out = tmp_path / "out"
+    assert main(["synth", "-o", str(out), "--frames", "1", "--size", "32x24", "-q", "--style", "catalogue",
+                 "--assets", str(empty)]) == 2
+    err = capsys.readouterr().err
+    assert "no Sweet Home 3D catalogue" in err and "make assets" in err
+    assert not out.exists()
 
 
 def test_into_an_existing_empty_folder(tmp_path):
@@ -43,6 +69,7 @@ def test_into_an_existing_empty_folder(tmp_path):
     (["--frames", "-3"], "--frames"),
     (["--mode", "walk"], "--mode"),
     (["--fov", "0"], "--fov"),
+    (["--style", "cartoon"], "--style"),
 ])
 def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys, extra, message):
     out = tmp_path / "out"

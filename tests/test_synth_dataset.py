@@ -115,6 +115,30 @@ def test_pair_dataset_samples():
             assert (n_b / d_b - pb).abs().max() < 1e-4 * pb.norm() + 1e-5
 
 
+def test_catalogue_rooms_in_the_datasets(tiny_catalog):
+    """Furnished catalogue rooms give the same sample format, deterministic in (seed, index) whatever the access
+    order; a pair's two frames share one drifting camera."""
+    a = SynthFrameDataset(seed=9, length=8, size=(W, H), views_per_room=4, style="catalogue", assets=tiny_catalog)
+    b = SynthFrameDataset(seed=9, length=8, size=(W, H), views_per_room=4, style="catalogue", assets=tiny_catalog)
+    assert a.style == "catalogue"
+    first = {i: a[i] for i in (5, 1)}
+    for i in (1, 5):
+        s = b[i]
+        check_frame(s, 20, a.min_area)
+        for k in FRAME_KEYS:
+            assert torch.equal(s[k], first[i][k]), (i, k)
+    procedural = SynthFrameDataset(seed=9, length=8, size=(W, H), views_per_room=4)
+    assert procedural.style == "procedural" and not torch.equal(procedural[1]["image"], first[1]["image"])
+    pairs = SynthPairDataset(seed=2, length=2, size=(W, H), mode="video", style="catalogue", assets=tiny_catalog)
+    p = pairs[0]
+    check_frame(p["a"], 30, pairs.min_area)
+    assert p["overlap"] >= 0.7 and len(p["corr"]) >= 1
+    with pytest.raises(ValueError, match="style"):
+        SynthFrameDataset(seed=1, length=2, size=(W, H), style="cartoon")
+    with pytest.raises(FileNotFoundError):  # asked for catalogue rooms, none installed (SEQPLANES_ASSETS=none)
+        SynthFrameDataset(seed=1, length=2, size=(W, H), style="catalogue")
+
+
 def test_collate():
     frames = SynthFrameDataset(seed=4, length=3, size=(W, H))
     batch = collate_frames([frames[0], frames[1], frames[2]])

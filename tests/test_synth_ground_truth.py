@@ -1,5 +1,7 @@
 """Ground truth of generated sequences is exact: depths warp between frames, plane pixels lie on their planes,
-per-frame planes agree with planes.json, pairs.json agrees with the frames, files follow docs/formats.md."""
+per-frame planes agree with planes.json, pairs.json agrees with the frames, files follow docs/formats.md; for
+procedural rooms and for rooms furnished from the (tiny, test-written) catalogue, whose mesh planes come from
+clustering coplanar faces."""
 
 import json
 
@@ -17,15 +19,20 @@ from seqplanes.geometry import (
     transform_plane,
     transform_points,
 )
+from seqplanes.synth.assets import Catalog
 from seqplanes.synth.writer import render_sequence, synth_dataset
 
 SIZE = (160, 120)
 
 
-@pytest.fixture(scope="module")
-def seq_dir(tmp_path_factory):
+@pytest.fixture(scope="module", params=["procedural", "catalogue"])
+def seq_dir(request, tmp_path_factory, tiny_catalog):
     root = tmp_path_factory.mktemp("synth") / "out"
-    return synth_dataset(root, sequences=1, frames=5, mode="video", size=SIZE, seed=11)[0]
+    assets = tiny_catalog if request.param == "catalogue" else None
+    seq = synth_dataset(root, sequences=1, frames=5, mode="video", size=SIZE, seed=11, style=request.param,
+                        assets=assets)[0]
+    assert json.loads((seq / "planes.json").read_text())["room"]["style"] == request.param
+    return seq
 
 
 def load(seq):
@@ -114,8 +121,10 @@ def test_plane_pixels_satisfy_their_plane(seq_dir):
         assert np.percentile(np.abs((nw * Xw).sum(1) - ow), 99) < 1e-3
 
 
-def test_plane_equation_exact_in_memory():
-    seq = render_sequence(seed=5, index=0, n_frames=2, mode="sparse", size=(128, 96))
+@pytest.mark.parametrize("style", ["procedural", "catalogue"])
+def test_plane_equation_exact_in_memory(style, tiny_catalog):
+    catalog = Catalog.load(tiny_catalog) if style == "catalogue" else None
+    seq = render_sequence(seed=5, index=0, n_frames=2, mode="sparse", size=(128, 96), style=style, catalog=catalog)
     for f in seq.frames:
         rays = pixel_rays(seq.K, 96, 128)
         lookup = {int(k): (n, d) for k, n, d in zip(f.ids, f.normals, f.offsets)}
@@ -159,15 +168,17 @@ def test_pairs_json_agrees_with_frames(seq_dir):
         assert p["overlap"] >= 0.70
 
 
-def test_same_surface_same_radiance_across_views():
-    """Textures live in each plane's own coordinates: a surface point has the same radiance in every view."""
+@pytest.mark.parametrize("style", ["procedural", "catalogue"])
+def test_same_surface_same_radiance_across_views(style, tiny_catalog):
+    """Textures live in each plane's own coordinates: a surface point has the same radiance in every view (up to
+    the mild highlights of glossy catalogue surfaces)."""
     from seqplanes.geometry import intrinsics_from_fov
+    from seqplanes.synth.furnish import build_room
     from seqplanes.synth.render import RoomRenderer
-    from seqplanes.synth.scenes import make_room
     from seqplanes.synth.trajectories import make_trajectory
     from seqplanes.synth.writer import texel_for
 
-    room = make_room(21)
+    room = build_room(21, style, Catalog.load(tiny_catalog) if style == "catalogue" else None)
     W, H = 160, 120
     K = intrinsics_from_fov(65, W, H)
     r = RoomRenderer(room, texel=texel_for(K))

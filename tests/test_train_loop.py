@@ -211,3 +211,21 @@ def test_read_metrics_skips_a_line_cut_by_a_kill(tmp_path):
 
     (tmp_path / "metrics.jsonl").write_text('{"step": 10, "total": 2.5}\n{"step": 20, "total": 2.0}\n{"step": 3')
     assert read_metrics(tmp_path) == [{"step": 10, "total": 2.5}, {"step": 20, "total": 2.0}]
+
+
+def test_data_spec_resolves_the_room_style(tiny_catalog):
+    """The kind of synthetic rooms is resolved when the run is defined (and so recorded in run.json): auto is
+    procedural without a catalogue (SEQPLANES_ASSETS=none in tests), catalogue rooms reach the datasets."""
+    from seqplanes.errors import InputError
+    from seqplanes.train.loop import DataSpec, build_dataset
+
+    assert DataSpec(style="auto").style == "procedural"
+    spec = DataSpec(style="catalogue", assets=str(tiny_catalog), num=4, size=(64, 64))
+    assert spec.style == "catalogue"
+    frames, _ = build_dataset(spec, "mono")
+    pairs, _ = build_dataset(spec, "pair")
+    assert frames.style == pairs.style == "catalogue" and frames.assets == str(tiny_catalog)
+    with pytest.raises(InputError, match="make assets"):
+        DataSpec(style="catalogue")
+    with pytest.raises(InputError, match="--style"):
+        DataSpec(style="cartoon")

@@ -1198,12 +1198,13 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
         llo, lhi = local.min(axis=0), local.max(axis=0)
         if support.role in ("bookcase", "wardrobe") and clear < 0.6 and rng.random() < 0.75:
             # a row of books along the board, in the board's frame
-            length = float(lhi[0] - llo[0]) * rng.uniform(0.5, 0.95)
-            depth = float(lhi[1] - llo[1]) - 0.01
-            mesh = _books(rng, length, depth, clear - 0.01)
+            # a margin of 2 cm all round: _fits_on wants the footprint grown by 1 cm on the board
+            length = float(lhi[0] - llo[0] - 0.04) * rng.uniform(0.5, 1.0)
+            depth = float(lhi[1] - llo[1]) - 0.04
+            mesh = _books(rng, length, depth, clear - 0.02) if length > 0.1 and depth > 0.1 else None
             if mesh is not None:
                 ext = mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)
-                cx = rng.uniform(llo[0] + length / 2, lhi[0] - length / 2)
+                cx = rng.uniform(llo[0] + 0.02 + length / 2, lhi[0] - 0.02 - length / 2)
                 c = np.asarray(support.center) + R @ np.array([cx, (llo[1] + lhi[1]) / 2])
                 p = Placement(L.name("books"), "books", "procedural:books", (float(c[0]), float(c[1])), support.yaw, z,
                               (length, depth, float(ext[2])), support=support.name, support_z=z,

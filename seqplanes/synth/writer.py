@@ -147,7 +147,7 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
     planes = {"format": FORMAT, "planes": room.plane_table(),
               "room": {"seed": room.seed, "manhattan": room.manhattan, "height": room.height,
                        "floor_polygon": [[float(x), float(y)] for x, y in room.floor_polygon],
-                       **{k: _info_value(v) for k, v in room.info.items()}}}
+                       "style": "procedural", **{k: _info_value(v) for k, v in room.info.items()}}}
     pairs = []
     for i, ov in enumerate(seq.overlaps):
         a, b = seq.frames[i], seq.frames[i + 1]

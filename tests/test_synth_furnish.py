@@ -1,0 +1,269 @@
+"""Rooms furnished from the (tiny, test-written) catalogue: room types choose their furniture, pieces keep their
+catalogue sizes and turn about the vertical only, stand as people place them, never interpenetrate; doors and
+windows sit in holes in the walls; planes of meshes are exact; photographic materials; window light; the camera's
+exposure drifts along a video."""
+
+import collections
+import math
+
+import numpy as np
+import pytest
+
+from seqplanes.synth.assets import Catalog
+from seqplanes.synth.furnish import (
+    ROOM_TYPES,
+    boxes_overlap,
+    build_room,
+    catalog_roles,
+    make_furnished_room,
+    piece_role,
+    resolve_style,
+)
+from seqplanes.synth.render import CameraDrift, RoomRenderer
+from seqplanes.synth.scenes import point_in_polygon, polygon_edge_distance
+
+SEEDS = range(4)
+
+
+@pytest.fixture(scope="module")
+def catalog(tiny_catalog):
+    return Catalog.load(tiny_catalog)
+
+
+@pytest.fixture(scope="module")
+def rooms(catalog):
+    return {t: [make_furnished_room(s, catalog, room_type=t) for s in SEEDS] for t in ROOM_TYPES}
+
+
+def all_rooms(rooms):
+    return [r for rs in rooms.values() for r in rs]
+
+
+def pieces_by_id(catalog):
+    return {p.id: p for p in catalog.pieces}
+
+
+def test_roles_of_catalogue_pieces(catalog):
+    roles = {p.name: piece_role(p) for p in catalog.pieces}
+    assert roles["Bed 140x190"] == "bed" and roles["Bedside table"] == "bedside" and roles["Sofa"] == "sofa"
+    assert roles["Wardrobe"] == "wardrobe" and roles["Bookcase"] == "bookcase" and roles["Desk"] == "desk"
+    assert roles["Table"] == "table" and roles["Chair"] == "chair"
+    assert roles["Kitchen cabinet"] == roles["Cooker"] == "kitchen_base"
+    assert roles["Mug"] == roles["Vase"] == "small"
+    assert roles["Door"] == "door" and roles["Window"] == "window"
+    assert roles["Round window"] == roles["Staircase"] == "skip"  # not a rectangular hole; a staircase
+    assert set(catalog_roles(catalog)) == set(roles.values()) - {"skip"}
+
+
+def test_room_types_choose_their_furniture(rooms):
+    need = {"bedroom": "bed", "living": "sofa", "kitchen": "kitchen_base", "office": "desk"}
+    for t, rs in rooms.items():
+        for r in rs:
+            roles = collections.Counter(p.role for p in r.placements)
+            assert roles[need[t]] >= 1, (t, roles)
+            assert roles["door"] >= 1 and r.info["room_type"] == t and r.info["style"] == "catalogue"
+            assert r.info["furniture"] >= 3, (t, roles)
+    offices = [collections.Counter(p.role for p in r.placements) for r in rooms["office"]]
+    assert sum(c["chair"] for c in offices) >= len(offices)  # desks come with chairs
+    # clutter: objects on supports in every room, books on bookcase shelves somewhere
+    assert all(r.info["objects"] >= 1 for r in all_rooms(rooms))
+    assert any(p.role == "books" for r in all_rooms(rooms) for p in r.placements)
+
+
+def local_vertices(room, p):
+    """Vertices of a placement's surfaces in its own frame (undoing its yaw and position)."""
+    V = np.concatenate([s.vertices for s in room.surfaces if s.obj == p.name])
+    c, s = math.cos(-p.yaw), math.sin(-p.yaw)
+    d = V - np.array([p.center[0], p.center[1], p.z0])
+    return np.c_[c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]]
+
+
+def test_pieces_at_catalogue_size_turned_about_the_vertical(rooms, catalog):
+    by_id = pieces_by_id(catalog)
+    n = 0
+    for r in all_rooms(rooms):
+        for p in r.placements:
+            piece = by_id.get(p.source)
+            if piece is None or p.role in ("door", "window"):
+                continue
+            assert p.size == (piece.width, piece.depth, piece.height)
+            X = local_vertices(r, p)
+            lo, hi = X.min(axis=0), X.max(axis=0)
+            # the drawn model fills its catalogue box exactly: any tilt would change these extents
+            np.testing.assert_allclose(lo, [-piece.width / 2, -piece.depth / 2, 0.0], atol=1e-6)
+            np.testing.assert_allclose(hi, [piece.width / 2, piece.depth / 2, piece.height], atol=1e-6)
+            n += 1
+    assert n > 50
+
+
+def test_no_interpenetration(rooms):
+    """Placed boxes are disjoint, except an object inside its support's box, standing on the support surface
+    with its height under the free space measured there."""
+    checked = 0
+    for r in all_rooms(rooms):
+        by_name = {p.name: p for p in r.placements}
+        for i, a in enumerate(r.placements):
+            for b in r.placements[i + 1:]:
+                if not boxes_overlap(a, b, gap=-1e-6):
+                    continue
+                child, parent = (a, b) if a.support == b.name else (b, a)
+                assert child.support == parent.name, f"{a.name} and {b.name} interpenetrate"
+                assert child.z0 == pytest.approx(child.support_z) and child.support_z >= parent.z0
+                assert child.size[2] <= child.support_clearance - 0.01 + 1e-9
+                assert point_in_polygon(child.footprint(), parent.footprint(grow=1e-6)).all()
+                checked += 1
+        for p in r.placements:
+            if p.support is not None:
+                assert p.support in by_name
+    assert checked > 10  # shelves and table tops hold objects
+
+
+def test_pieces_against_walls_face_the_room(rooms):
+    n = 0
+    for r in all_rooms(rooms):
+        poly = r.floor_polygon
+        for p in r.placements:
+            if p.role not in ("bed", "wardrobe", "bookcase", "sofa", "kitchen_base", "desk"):
+                continue
+            c, s = math.cos(p.yaw), math.sin(p.yaw)
+            front = np.array([-s, c])  # the local +y axis
+            back_mid = np.asarray(p.center) - front * p.size[1] / 2
+            assert polygon_edge_distance(back_mid[None], poly)[0] < 0.02 + 1e-6, p.name  # back to the wall
+            assert point_in_polygon((np.asarray(p.center) + front * (p.size[1] / 2 + 0.2))[None], poly)[0]
+            n += 1
+    assert n >= 16
+
+
+def gap(a, b):
+    """Smallest distance between two placements' footprints (0 if they touch)."""
+    pa, pb = a.footprint(), b.footprint()
+    return min(polygon_edge_distance(pa, pb).min(), polygon_edge_distance(pb, pa).min())
+
+
+def test_chairs_face_their_table(rooms):
+    n = 0
+    for r in all_rooms(rooms):
+        tables = [p for p in r.placements if p.role in ("table", "desk")]
+        for p in r.placements:
+            if p.role != "chair" or not tables:
+                continue
+            front = np.array([-math.sin(p.yaw), math.cos(p.yaw)])
+            back_mid = np.asarray(p.center) - front * p.size[1] / 2
+            if polygon_edge_distance(back_mid[None], r.floor_polygon)[0] < 0.05:
+                continue  # a chair standing against a wall, not at a table or desk
+            t = min(tables, key=lambda q: gap(p, q))
+            assert gap(p, t) < 0.1, p.name  # a free-standing chair is at a table
+            to_table = np.subtract(t.center, p.center)
+            assert front @ to_table / np.linalg.norm(to_table) > 0.7, p.name
+            n += 1
+    assert n >= 4
+
+
+def test_walls_have_holes_for_doors_and_windows(rooms):
+    n = 0
+    for r in all_rooms(rooms)[:8]:
+        renderer = RoomRenderer(r, texel=0.05)
+        inside = np.r_[r.floor_polygon.mean(axis=0), 1.2]
+        for p in r.placements:
+            if p.role not in ("door", "window"):
+                continue
+            target = np.array([p.center[0], p.center[1], p.z0 + p.size[2] / 2])
+            # from 0.6 m in front of the opening, straight at its centre
+            front = np.array([-math.sin(p.yaw), math.cos(p.yaw), 0.0])
+            origin = target + front * 0.6
+            rays = np.r_[origin, target - origin][None].astype(np.float32)
+            import open3d as o3d
+
+            hit = renderer.scene.cast_rays(o3d.core.Tensor(rays))
+            gid, _ = renderer._surface_hits(hit)
+            kind = r.surfaces[int(gid[0])].kind
+            assert kind != "wall", (p.name, kind)  # the opening's model, or the view behind it
+            n += 1
+        # closed rooms: rays in every direction from the middle hit something
+        d = np.random.default_rng(0).normal(size=(500, 3))
+        rays = np.c_[np.tile(inside, (500, 1)), d].astype(np.float32)
+        import open3d as o3d
+
+        assert np.isfinite(renderer.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()).all()
+    assert n >= 8
+
+
+def test_mesh_planes_are_exact_and_curved_parts_non_plane(rooms):
+    kinds = collections.Counter()
+    for r in all_rooms(rooms):
+        ids = [s.plane_id for s in r.surfaces if s.is_plane]
+        assert len(set(ids)) == len(ids) and sorted(ids) == list(range(1, len(ids) + 1))
+        for s in r.surfaces:
+            if s.is_plane:
+                assert np.abs(s.vertices @ s.normal - s.offset).max() < 3.1e-4  # the clustering tolerance
+                kinds[s.kind] += 1
+            elif s.kind in ("object", "mug", "vase", "curtain"):
+                assert s.is_mesh and s.vertex_normals.shape == s.vertices.shape
+    for k in ("table", "wardrobe", "bookcase", "bed", "door", "window", "reveal", "wall", "floor"):
+        assert kinds[k] > 0, k
+    # a table top is one plane facing up, at the table's height
+    r = rooms["kitchen"][0]
+    table = next(p for p in r.placements if p.role == "table")
+    tops = [s for s in r.surfaces if s.obj == table.name and s.is_plane and s.normal[2] < -0.99]
+    assert any(abs(-s.offset - table.z1) < 1e-6 for s in tops)
+
+
+def test_photographic_and_procedural_materials(rooms, catalog):
+    more = [make_furnished_room(s, catalog) for s in range(10, 18)]  # other seeds: other materials
+    fams = collections.Counter((s.kind, s.material.family) for r in all_rooms(rooms) + more for s in r.surfaces
+                               if s.kind in ("floor", "wall"))
+    assert fams[("floor", "photo")] >= 2 and fams[("wall", "paint")] >= 10
+    assert any(f != "photo" for (k, f) in fams if k == "floor")  # mixed with the procedural families
+    # colour and brightness vary between copies of one piece
+    tints = [s.tri_albedo.mean(axis=0) for r in all_rooms(rooms) for s in r.surfaces
+             if s.kind == "chair" and s.tri_albedo is not None]
+    assert np.std([t.sum() for t in tints]) > 0.01
+
+
+def test_window_light_and_lights(rooms):
+    for r in all_rooms(rooms):
+        windows = sum(1 for p in r.placements if p.role == "window")
+        outside = ~point_in_polygon(r.lights[:, :2], r.floor_polygon)
+        assert outside.sum() == windows  # one daylight source behind each window
+        assert 1 <= (~outside).sum() <= 3
+        assert (r.light_rgb > 0).all()
+    assert any(p.role == "window" for r in all_rooms(rooms) for p in r.placements)
+
+
+def test_same_seed_same_room_and_styles(catalog):
+    a, b = make_furnished_room(7, catalog), make_furnished_room(7, catalog)
+    assert len(a.surfaces) == len(b.surfaces)
+    for s, t in zip(a.surfaces, b.surfaces):
+        assert s.kind == t.kind and np.array_equal(s.vertices, t.vertices) and s.plane_id == t.plane_id
+    assert a.placements == b.placements
+    c = make_furnished_room(8, catalog)
+    assert c.placements != a.placements
+    assert build_room(7, "catalogue", catalog).placements == a.placements
+    assert build_room(7, "procedural").info.get("style", "procedural") == "procedural"
+    with pytest.raises(ValueError, match="needs a catalogue"):
+        build_room(7, "catalogue", None)
+    with pytest.raises(ValueError, match="room_type"):
+        make_furnished_room(7, catalog, room_type="garage")
+    with pytest.raises(ValueError, match="style"):
+        resolve_style("fancy")
+    assert resolve_style("procedural") == ("procedural", None)
+    assert resolve_style("auto") == ("procedural", None)  # SEQPLANES_ASSETS=none in the tests
+
+
+def test_camera_exposure_drifts_along_a_video():
+    cam = CameraDrift(np.random.default_rng(3))
+    for _ in range(5):
+        cam.next(0.2)
+    before = cam.exposures[-1]
+    scale, gains = cam.next(0.8)  # the view turns to something 4x brighter
+    target = before / 4
+    assert target < scale < before  # it moves towards the new exposure, not all the way
+    for _ in range(30):
+        cam.next(0.8)
+    assert abs(math.log(cam.exposures[-1] / target)) < 0.6  # it settles near it (bias wanders slowly)
+    steps = np.abs(np.diff(np.log(cam.exposures[20:])))
+    assert steps.max() < 0.15  # at constant brightness: small steps, unlike independent per-frame jitter
+    assert gains.shape == (3,) and abs(gains.mean() - 1) < 1e-6
+    # the same generator gives the same camera
+    a, b = CameraDrift(np.random.default_rng(5)), CameraDrift(np.random.default_rng(5))
+    assert [a.next(0.3)[0] for _ in range(4)] == [b.next(0.3)[0] for _ in range(4)]
