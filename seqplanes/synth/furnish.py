@@ -83,7 +83,7 @@ _SOFT = ("bed", "sofa", "armchair")
 def piece_role(piece: CatalogPiece) -> str:
     """What a room uses a catalogue piece for: door, window, bed, wardrobe, bookcase, kitchen_base, kitchen_upper,
     fridge, tv_unit, tv, sofa, armchair, coffee_table, desk, table, chair, dresser, radiator, plant, lamp
-    (pendant), floor_lamp, small (an object for tables and shelves), or skip."""
+    (pendant), floor_lamp, table_lamp, small (an object for tables and shelves), or skip."""
     name = piece.name.lower()
     cat = piece.category.lower()
     if piece.staircase or (piece.model_size > MAX_MODEL_BYTES) or cat in _SKIP_CATEGORIES or _SKIP_NAMES.search(name):
@@ -103,7 +103,7 @@ def piece_role(piece: CatalogPiece) -> str:
         if piece.elevation < 0.05 and 1.2 <= piece.height <= 2.0 and side <= 0.6:
             return "floor_lamp"
         if piece.elevation < 0.05 and piece.height <= 0.7 and side <= 0.5:
-            return "small"
+            return "table_lamp"
         return "skip"
     for role, pat, (h0, h1), (s0, s1) in _ROLE_PATTERNS:
         if pat.search(name):
@@ -695,7 +695,12 @@ def make_furnished_room(seed: int, catalog: Catalog, *, room_type: str | None = 
             model, force = L.models[p.name]
             S.model(model, p, _look(model, p.role, rng, catalog, force))
     _baseboards(L, S, rng)
-    ambient = rgbs.mean(axis=0) * rng.uniform(0.1, 0.3) * (0.9 + 0.2 * rng.random(3))
+    # light bouncing off walls fills real rooms: a stronger ambient term than procedural rooms', which the renderer
+    # darkens in corners and under furniture (ambient occlusion)
+    n_ceiling = len(rgbs) - len(window_lights)
+    ambient = rgbs[:n_ceiling].sum(axis=0) / 3 * rng.uniform(0.35, 0.7) * (0.9 + 0.2 * rng.random(3))
+    if window_lights:
+        ambient = ambient + rgbs[n_ceiling:].sum(axis=0) * rng.uniform(0.05, 0.1)
     obstacles = tuple(Obstacle(p.footprint(), top=p.z1) for p in L.placements if p.role not in ("door", "window"))
     n_furniture = sum(1 for p in L.placements if p.support is None and p.role not in ("door", "window"))
     return Room(seed=int(seed), surfaces=tuple(S.surfaces), floor_polygon=poly, height=H, obstacles=obstacles,
@@ -786,9 +791,9 @@ def _emit_openings(L: _Layout, S: _Surfaces, catalog: Catalog, rng: np.random.Ge
                axes=(-m3, _UP.copy()))
         S.quad("reveal", name, P(t0, z1, -5e-4), e3 * (t1 - t0), -m3 * (depth + 5e-4), reveal_mat, mid,
                axes=(e3, -m3))
-        if z0 > 1e-6:
-            S.quad("sill", name, P(t0, z0, -5e-4), e3 * (t1 - t0), -m3 * (depth + 5e-4), reveal_mat, mid,
-                   axes=(e3, -m3))
+        # the sill of a window, the threshold of a door (which also closes the gap under it, at floor level)
+        S.quad("sill" if z0 > 1e-6 else "threshold", name, P(t0, z0, -5e-4), e3 * (t1 - t0), -m3 * (depth + 5e-4),
+               reveal_mat, mid, axes=(e3, -m3))
         view = P(t0 - 0.03, z0 - 0.03, depth)
         du, dv = e3 * (t1 - t0 + 0.06), np.array([0.0, 0.0, z1 - z0 + 0.06])
         if window:
@@ -952,12 +957,23 @@ def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.G
             models = [model_of(p) for p in run]
             run, models = [p for p, m in zip(run, models) if m is not None], [m for m in models if m is not None]
             placed = _run_along_wall(L, run, models, int(i), float(rng.uniform(0.02, 0.4)))
-            up = _choose(rng, R("kitchen_upper"))
-            if up is not None and model_of(up) is not None and placed and u() < 0.8:
+            uppers = R("kitchen_upper")
+            cab = _choose(rng, uppers, lambda q: "hood" not in q.name.lower())
+            hood = _choose(rng, uppers, lambda q: "hood" in q.name.lower())
+            if placed and (cab or hood) and u() < 0.8:  # wall cabinets above the run, a hood above a cooker
+                by_id = {q.id: q for q in base}
                 a, e, m, _ = L.edges[i]
-                t0 = float((np.asarray(placed[0].center) - a) @ e - placed[0].size[0] / 2)
-                _run_along_wall(L, [up] * 12, [model_of(up)] * 12, int(i), t0,
-                                z0=max(up.elevation, placed[0].z1 + 0.5), role="kitchen_upper")
+                z0 = max(placed[0].z1 + 0.55, 1.4)
+                for q in placed:
+                    cooker = re.search(r"cooker|stove|hob", by_id[q.source].name.lower()) is not None
+                    up = hood if cooker and hood is not None else cab
+                    if up is None or model_of(up) is None or up.width > q.size[0] + 1e-9:
+                        continue
+                    t0 = float((np.asarray(q.center) - a) @ e - q.size[0] / 2)
+                    n_up = int((q.size[0] + 1e-9) // up.width)
+                    _run_along_wall(L, [up] * n_up, [model_of(up)] * n_up, int(i), t0,
+                                    z0=max(up.elevation, z0) if "hood" not in up.name.lower() else z0 + 0.1,
+                                    role="kitchen_upper")
         if u() < 0.7:
             wall_piece("fridge")
         table_with_chairs(max_chairs=int(rng.integers(2, 5)))
@@ -1224,9 +1240,15 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                 if _fits_on(L, p, tri, support):
                     L.add(p, model=make_model(mesh, f"procedural:{role}", supports=False))
         n = int(rng.poisson(min(5.0, 1.0 + 4.0 * area)))
-        for _ in range(n):
+        lamp = support.role in ("bedside", "desk", "dresser") and rng.random() < 0.4  # one lamp, on these only
+        for j in range(n + lamp):
             mesh = None
-            if small and rng.random() < 0.45:
+            if j == 0 and lamp:
+                piece = _choose(rng, roles.get("table_lamp", ()), lambda q, c=clear: q.height < c - 0.01)
+                if piece is None or model_of(piece) is None:
+                    continue
+                model, size, src, role = model_of(piece), _size(piece), piece.id, "lamp"
+            elif small and rng.random() < min(0.45, 0.1 * len(small)):  # a small catalogue: its few pieces, less often
                 span = float(max(hi - lo)) * 0.9
                 piece = _choose(rng, small,
                                 lambda q, c=clear, s=span: q.height < c - 0.01 and max(q.width, q.depth) < s)

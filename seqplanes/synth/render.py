@@ -56,8 +56,14 @@ class RoomRenderer:
     3 cm)); ``nthreads`` is passed to open3d (0 = all cores).
     """
 
-    def __init__(self, room: Room, texel: float = 0.01, nthreads: int = 0, lightmap_texel: float | None = None):
+    def __init__(self, room: Room, texel: float = 0.01, nthreads: int = 0, lightmap_texel: float | None = None,
+                 occlusion_rays: int | None = None):
         self.room = room
+        # ambient occlusion of the ambient term (corners, under tables, behind furniture): catalogue rooms only by
+        # default, so procedural rooms render as they always did
+        if occlusion_rays is None:
+            occlusion_rays = 12 if room.info.get("style") == "catalogue" else 0
+        self.occlusion_rays = int(occlusion_rays)
         self.texel = float(texel)
         self.lightmap_texel = float(lightmap_texel) if lightmap_texel is not None else max(3 * self.texel, 0.03)
         self.nthreads = int(nthreads)
@@ -112,29 +118,31 @@ class RoomRenderer:
 
     def _baked_irradiance(self, s, u0: float, v0: float, nu: int, nv: int, texel: float) -> np.ndarray:
         """Irradiance ``[nv, nu, 3]`` on the texel grid of plane ``s``, computed every ``step`` texels (about
-        ``lightmap_texel``) and bilinearly interpolated: shadow edges come out soft, as under real lamps."""
+        ``lightmap_texel``) and bilinearly interpolated: shadow edges come out soft, as under real lamps. Ambient
+        occlusion, smoother still, is sampled every ``2 step`` texels or 8 cm, whichever is coarser."""
         step = max(1, int(round(self.lightmap_texel / texel)))
+        facing = (-s.normal).astype(np.float32)  # the stored normal points away from the visible side
+        openness = None
+        if self.occlusion_rays:
+            ao_step = max(2 * step, int(round(0.08 / texel)))
+            Xa, ka, kva = self._plane_grid(s, u0, v0, nu, nv, texel, ao_step)
+            ao = self.openness(Xa, np.broadcast_to(facing, Xa.shape)).reshape(kva, ka, 1)
+            Xc, ku, kv = self._plane_grid(s, u0, v0, nu, nv, texel, step)
+            openness = _upsample(ao, ao_step / step, kv, ku).reshape(-1)
+        X, ku, kv = self._plane_grid(s, u0, v0, nu, nv, texel, step)
+        coarse = self.irradiance(X, np.broadcast_to(facing, X.shape), openness=openness).reshape(kv, ku, 3)
+        return _upsample(coarse, step, nv, nu)
+
+    @staticmethod
+    def _plane_grid(s, u0: float, v0: float, nu: int, nv: int, texel: float, step: int):
+        """World points ``[kv * ku, 3]`` float32 every ``step`` texels of plane ``s``'s texel grid, ``ku``, ``kv``."""
         ku = (nu - 1 + step - 1) // step + 1
         kv = (nv - 1 + step - 1) // step + 1
         uc = u0 + texel * (0.5 + step * np.arange(ku))
         vc = v0 + texel * (0.5 + step * np.arange(kv))
         X = (s.origin[None, None, :] + uc[None, :, None] * s.axis_u[None, None, :]
              + vc[:, None, None] * s.axis_v[None, None, :]).reshape(-1, 3)
-        facing = np.broadcast_to(-s.normal, X.shape)  # the stored normal points away from the visible side
-        coarse = self.irradiance(X.astype(np.float32), facing.astype(np.float32)).reshape(kv, ku, 3)
-        fi = np.arange(nu) / step
-        i0 = np.minimum(fi.astype(np.int64), ku - 2) if ku > 1 else np.zeros(nu, np.int64)
-        fx = (fi - i0).astype(np.float32)[None, :, None] if ku > 1 else np.zeros((1, nu, 1), np.float32)
-        fj = np.arange(nv) / step
-        j0 = np.minimum(fj.astype(np.int64), kv - 2) if kv > 1 else np.zeros(nv, np.int64)
-        fy = (fj - j0).astype(np.float32)[:, None, None] if kv > 1 else np.zeros((nv, 1, 1), np.float32)
-        i1 = np.minimum(i0 + 1, ku - 1)
-        j1 = np.minimum(j0 + 1, kv - 1)
-        rows0 = coarse[j0]
-        rows1 = coarse[j1]
-        top = rows0[:, i0] * (1 - fx) + rows0[:, i1] * fx
-        bot = rows1[:, i0] * (1 - fx) + rows1[:, i1] * fx
-        return top * (1 - fy) + bot * fy
+        return X.astype(np.float32), ku, kv
 
     def corner_light(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cached light of non-planar mesh surface ``k``: ``(front [V, 3], back [V, 3], face normals [T, 3])``,
@@ -146,20 +154,28 @@ class RoomRenderer:
             V = s.vertices.reshape(-1, 3, 3)
             X = (V + 0.05 * (V.mean(axis=1, keepdims=True) - V)).reshape(-1, 3)
             N = np.asarray(s.vertex_normals, np.float32)
-            front = self.irradiance(X.astype(np.float32), N)
-            back = self.irradiance(X.astype(np.float32), -N)
+            X = X.astype(np.float32)
+            k_ao = 6  # corners are dense: fewer occlusion rays each
+            front = self.irradiance(X, N, openness=self.openness(X, N, rays=k_ao) if self.occlusion_rays else None)
+            back = self.irradiance(X, -N, openness=self.openness(X, -N, rays=k_ao) if self.occlusion_rays else None)
             fn = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
             hit = (front, back, fn.astype(np.float32))
             self._corner_light[k] = hit
         return hit
 
-    def irradiance(self, X: np.ndarray, normal: np.ndarray, shadows: bool = True) -> np.ndarray:
+    def irradiance(self, X: np.ndarray, normal: np.ndarray, shadows: bool = True,
+                   openness: np.ndarray | None = None) -> np.ndarray:
         """Irradiance ``[P, 3]`` at world points ``X [P, 3]`` with unit normals ``[P, 3]`` facing the lit side:
-        ambient plus every point light that the normal faces and no geometry blocks."""
+        ambient (times ``0.3 + 0.7 openness``: ambient occlusion, computed here when the renderer has occlusion
+        rays and none is given) plus every point light that the normal faces and no geometry blocks."""
         X = np.asarray(X, np.float32)
         normal = np.asarray(normal, np.float32)
         amb = self.room.ambient.astype(np.float32)
         irr = amb[None, :] * (0.85 + 0.15 * normal[:, 2:3])  # a hint of sky-from-above in the ambient term
+        if openness is None and self.occlusion_rays and shadows and len(X):
+            openness = self.openness(X, normal)
+        if openness is not None:
+            irr *= (0.3 + 0.7 * np.asarray(openness, np.float32))[:, None]
         origin = X + normal * np.float32(1e-3)  # leave the surface before testing for occluders
         for Lp, Lrgb in zip(self.room.lights.astype(np.float32), self.room.light_rgb.astype(np.float32)):
             Lv = Lp - X
@@ -178,6 +194,32 @@ class RoomRenderer:
                 e[lit[occ]] = 0.0
             irr += e[:, None] * Lrgb[None, :]
         return irr
+
+    def openness(self, X: np.ndarray, normal: np.ndarray, reach: float = 0.5, rays: int | None = None) -> np.ndarray:
+        """Share ``[P]`` of ``rays`` (default ``occlusion_rays``) cosine-distributed rays over each point's
+        hemisphere that travel ``reach`` metres unblocked: 1 in the open, less in corners and under furniture
+        (ambient occlusion). The ray pattern is fixed, turned about the normal by a golden-angle step per point:
+        deterministic."""
+        k = int(rays or self.occlusion_rays)
+        X = np.asarray(X, np.float32)
+        normal = np.asarray(normal, np.float32)
+        i = np.arange(k) + 0.5
+        r, phi = np.sqrt(i / k), i * 2.399963  # a spiral: cosine-weighted directions
+        local = np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(1 - r * r)], -1).astype(np.float32)  # [k, 3]
+        n = normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+        a = np.where(np.abs(n[:, 2:3]) < 0.9, np.array([[0, 0, 1.0]], np.float32), np.array([[1.0, 0, 0]], np.float32))
+        t1 = np.cross(n, a)
+        t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-12)
+        t2 = np.cross(n, t1)
+        turn = (np.arange(len(X)) * 2.399963).astype(np.float32)
+        c, s = np.cos(turn)[:, None], np.sin(turn)[:, None]
+        u1, u2 = c * t1 + s * t2, -s * t1 + c * t2
+        d = (local[None, :, 0:1] * u1[:, None] + local[None, :, 1:2] * u2[:, None] + local[None, :, 2:3] * n[:, None])
+        o = np.broadcast_to((X + n * np.float32(2e-3))[:, None], d.shape)
+        rays = np.concatenate([o, d], axis=-1).reshape(-1, 6).astype(np.float32)
+        occ = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=float(reach),
+                                         nthreads=self.nthreads).numpy().reshape(len(X), k)
+        return 1.0 - occ.mean(axis=1, dtype=np.float32)
 
     def cast(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> dict:
         """Raw ray cast: ``rays [H, W, 6]``, ``t_hit [H, W]`` (= z-depth, inf = miss), ``gid [H, W]`` (-1 = miss),
@@ -334,6 +376,24 @@ class RoomRenderer:
             ndh = np.maximum(np.einsum("ij,ij->i", h, n), 0.0)
             out += (np.where(ndl > 0, ndh**shininess * ndl, 0.0) / (dist2 + np.float32(0.25)))[:, None] * Lrgb
         return out * gloss[:, None]
+
+
+def _upsample(coarse: np.ndarray, step: float, nv: int, nu: int) -> np.ndarray:
+    """Bilinear interpolation of samples ``[kv, ku, C]`` taken every ``step`` cells onto ``[nv, nu, C]`` cells."""
+    kv, ku = coarse.shape[:2]
+    fi = np.arange(nu) / step
+    i0 = np.minimum(fi.astype(np.int64), ku - 2) if ku > 1 else np.zeros(nu, np.int64)
+    fx = (fi - i0).astype(np.float32)[None, :, None] if ku > 1 else np.zeros((1, nu, 1), np.float32)
+    fj = np.arange(nv) / step
+    j0 = np.minimum(fj.astype(np.int64), kv - 2) if kv > 1 else np.zeros(nv, np.int64)
+    fy = (fj - j0).astype(np.float32)[:, None, None] if kv > 1 else np.zeros((nv, 1, 1), np.float32)
+    i1 = np.minimum(i0 + 1, ku - 1)
+    j1 = np.minimum(j0 + 1, kv - 1)
+    rows0 = coarse[j0]
+    rows1 = coarse[j1]
+    top = rows0[:, i0] * (1 - fx) + rows0[:, i1] * fx
+    bot = rows1[:, i0] * (1 - fx) + rows1[:, i1] * fx
+    return top * (1 - fy) + bot * fy
 
 
 def _tone_lut(n: int = 4096) -> np.ndarray:
