@@ -175,6 +175,7 @@ def test_find_archives_and_locations(tmp_path, tiny_catalog, monkeypatch):
 
 def test_find_catalog_falls_back_with_one_message(tmp_path, tiny_catalog, monkeypatch, caplog):
     monkeypatch.setattr(assets, "_warned", set())
+    monkeypatch.setattr(assets, "_found", {})
     monkeypatch.delenv(assets.ENV_VAR)
     monkeypatch.setattr(assets, "default_locations", lambda: [tmp_path / "empty"])
     with caplog.at_level(logging.WARNING, logger="seqplanes"):

@@ -127,6 +127,12 @@ def test_catalogue_rooms_in_the_datasets(tiny_catalog):
         check_frame(s, 20, a.min_area)
         for k in FRAME_KEYS:
             assert torch.equal(s[k], first[i][k]), (i, k)
+    # what a data-loader worker gets: no rooms, no catalogue (no open archives); it builds the same samples
+    import pickle
+
+    worker = pickle.loads(pickle.dumps(a))
+    assert worker._rooms._resolved is None and not worker._rooms._cache
+    assert torch.equal(worker[5]["image"], first[5]["image"])
     procedural = SynthFrameDataset(seed=9, length=8, size=(W, H), views_per_room=4)
     assert procedural.style == "procedural" and not torch.equal(procedural[1]["image"], first[1]["image"])
     pairs = SynthPairDataset(seed=2, length=2, size=(W, H), mode="video", style="catalogue", assets=tiny_catalog)

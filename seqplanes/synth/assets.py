@@ -294,15 +294,21 @@ def _load_cached(location: str) -> Catalog:
 
 
 _warned: set[str] = set()
+_found: dict[tuple, str] = {}
 
 
 def find_catalog(assets: str | os.PathLike | None = None, required: bool = False) -> Catalog | None:
     """The catalogue of :func:`catalog_location` (loaded once per process), or None with one warning naming the
     fix when none is installed. ``required`` (an explicit ``assets`` folder) turns "none" into
     ``FileNotFoundError``."""
+    key = (None if assets is None else str(assets), os.environ.get(ENV_VAR))
+    found = _found.get(key)
+    if found is not None:  # searched before in this process (searching opens every archive it finds)
+        return _load_cached(found)
     loc = catalog_location(assets)
     if loc is not None and find_archives(loc):
-        return _load_cached(str(loc.resolve()))
+        _found[key] = str(loc.resolve())
+        return _load_cached(_found[key])
     if required or assets is not None:
         raise FileNotFoundError(f"no Sweet Home 3D catalogue (sweethome3d.jar, *.sh3f) under {loc}")
     reason = f"{ENV_VAR}={os.environ.get(ENV_VAR)}" if os.environ.get(ENV_VAR) else "none installed"

@@ -142,6 +142,12 @@ class _RoomCache:
         self.nthreads = nthreads
         self.style, self.assets = style, assets
         self._cache: OrderedDict[tuple, tuple[Room, RoomRenderer]] = OrderedDict()
+        self._resolved: tuple | None = None  # (style, catalogue), looked up in the process that builds rooms
+
+    def __getstate__(self):  # data-loader workers get no rooms and no catalogue: they build and look up their own
+        state = dict(self.__dict__)
+        state["_cache"], state["_resolved"] = OrderedDict(), None
+        return state
 
     def get(self, room_seed: int, texel: float) -> tuple[Room, RoomRenderer]:
         key = (room_seed, texel)
@@ -149,9 +155,9 @@ class _RoomCache:
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        # the catalogue is looked up here, in each worker process (loaded once per process), not pickled along
-        style, catalog = resolve_style(self.style, self.assets)
-        room = build_room(room_seed, style, catalog)
+        if self._resolved is None:  # the catalogue is loaded once per process, not pickled along
+            self._resolved = resolve_style(self.style, self.assets)
+        room = build_room(room_seed, *self._resolved)
         # coarse baked light (10 cm samples, soft shadows) keeps per-sample cost low
         value = (room, RoomRenderer(room, texel=texel, nthreads=self.nthreads, lightmap_texel=max(0.1, 3 * texel)))
         self._cache[key] = value
