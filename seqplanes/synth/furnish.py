@@ -186,15 +186,28 @@ def _supports(mesh: PieceMesh, regions: PlanarRegions) -> tuple[Support, ...]:
     return tuple(out)
 
 
-def make_model(mesh: PieceMesh, source: str, albedo: np.ndarray | None = None, planar: bool = True,
+def make_model(mesh: PieceMesh, source: str, albedo: np.ndarray | None = None, planar: bool | str = True,
                supports: bool = True) -> Model:
     """A :class:`Model` of a mesh (glass triangles dropped); ``albedo [M, 3]`` overrides the materials' colours.
-    ``planar=False``: no planes at all (cloth, whose flat-ish facets are not planes); ``supports=False``: no
+    ``planar=False``: no planes at all (cloth, whose flat-ish facets are not planes); ``"boxes"``: a mesh of
+    ``_box_mesh``, each quad its own plane when large enough (no clustering needed); ``supports=False``: no
     support surfaces (small objects nothing stands on)."""
     keep = ~mesh.glass
     if not keep.all():
         mesh = mesh.subset(keep)
-    if planar:
+    if planar == "boxes":  # made of _box_mesh quads: each quad (two triangles) is one flat face
+        _, areas = face_normals_areas(mesh.vertices, mesh.triangles)
+        quad = np.arange(len(mesh.triangles)) // 2
+        qa = np.bincount(quad, weights=areas)
+        big = np.flatnonzero(qa >= MIN_PLANE_AREA)
+        big = big[np.argsort(-qa[big], kind="stable")]
+        remap = np.full(len(qa), -1, np.int64)
+        remap[big] = np.arange(len(big))
+        labels = remap[quad]
+        n, _ = face_normals_areas(mesh.vertices, mesh.triangles[2 * big])
+        regions = PlanarRegions(labels, n, np.einsum("ij,ij->i", n, mesh.vertices[mesh.triangles[2 * big, 0]]),
+                                qa[big])
+    elif planar:
         regions = planar_regions(mesh.vertices, mesh.triangles, min_area=MIN_PLANE_AREA)
     else:
         regions = PlanarRegions(np.full(len(mesh.triangles), -1, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
@@ -326,24 +339,37 @@ class _Layout:
             e = (b - a) / L
             self.edges.append((a, e, np.array([-e[1], e[0]]), L))
         self.blockers: list[tuple[np.ndarray, float, float, str]] = []  # (footprint, z0, z1, owner)
+        self._boxes: list[list[float]] = []  # their bounding boxes, for a quick first test
         self.placements: list[Placement] = []
         self.openings: list[dict] = []
         self.models: dict[str, tuple[Model, dict | None]] = {}
         self.wall_items: dict[int, list[tuple[float, float, float, float]]] = {i: [] for i in range(len(poly))}
 
     def fits(self, fp: np.ndarray, z0: float, z1: float, ignore: tuple[str, ...] = (), gap: float = 0.02) -> bool:
+        """Whether a footprint ``fp`` occupied from ``z0`` to ``z1`` stands inside the room, under the ceiling and
+        ``gap`` clear of every blocker (but those named in ``ignore``)."""
         if not np.all(point_in_polygon(fp, self.poly)):
             return False
         if np.any(point_in_polygon(self.poly, fp)):  # a reflex corner of the room inside the footprint
             return False
         if z1 > self.H - 0.05:
             return False
-        for bfp, b0, b1, owner in self.blockers:
-            if owner in ignore or z0 >= b1 or b0 >= z1:
-                continue
-            if _convex_overlap(fp, bfp, gap):
+        if not self.blockers:
+            return True
+        lo, hi = fp.min(axis=0) - gap, fp.max(axis=0) + gap
+        b = np.asarray(self._boxes)  # [n, 6]: x0, y0, x1, y1, z0, z1 of each blocker
+        near = np.flatnonzero((b[:, 0] < hi[0]) & (b[:, 2] > lo[0]) & (b[:, 1] < hi[1]) & (b[:, 3] > lo[1])
+                              & (b[:, 4] < z1) & (b[:, 5] > z0))
+        for k in near:  # the exact (separating axes) test only where the bounding boxes meet
+            bfp, _, _, owner = self.blockers[k]
+            if owner not in ignore and _convex_overlap(fp, bfp, gap):
                 return False
         return True
+
+    def block(self, fp: np.ndarray, z0: float, z1: float, owner: str) -> None:
+        """Keep later pieces out of the box ``fp x [z0, z1]``."""
+        self.blockers.append((fp, z0, z1, owner))
+        self._boxes.append([*fp.min(axis=0), *fp.max(axis=0), z0, z1])
 
     def add(self, p: Placement, block: bool = True, model: Model | None = None, force: dict | None = None) -> None:
         """Place ``p`` (drawn with ``model``, materials ``force`` d as in ``_look``); ``block``: later pieces avoid
@@ -352,7 +378,7 @@ class _Layout:
         if model is not None:
             self.models[p.name] = (model, force)
         if block:
-            self.blockers.append((p.footprint(), p.z0, p.z1, p.name))
+            self.block(p.footprint(), p.z0, p.z1, p.name)
 
     def floor_coverage(self) -> float:
         """Share of the floor under pieces standing on it."""
@@ -377,7 +403,7 @@ class _Layout:
         return int(self.rng.choice(len(lengths), p=w / w.sum()))
 
     def against_wall(self, role: str, source: str, size, z0: float = 0.0, wall: int | None = None,
-                     t: float | None = None, tries: int = 30) -> Placement | None:
+                     t: float | None = None, tries: int = 30, ignore: tuple[str, ...] = ()) -> Placement | None:
         w, d, h = size
         for _ in range(tries if t is None else 1):
             i = wall if wall is not None else self.random_wall(w + 0.1)
@@ -391,7 +417,7 @@ class _Layout:
             tt = t if t is not None else float(self.rng.uniform(w / 2 + 0.02, L - w / 2 - 0.02))
             c, yaw = self.wall_pose(i, tt, d)
             p = Placement(self.name(role), role, source, (float(c[0]), float(c[1])), yaw, z0, tuple(size))
-            if self.fits(p.footprint(), z0, z0 + h):
+            if self.fits(p.footprint(), z0, z0 + h, ignore=ignore):
                 return p
         return None
 
@@ -763,7 +789,7 @@ def _place_openings(L: _Layout, roles: dict, model_of, rng: np.random.Generator)
                 reach = 0.95 if role == "door" else 0.3
                 strip = np.array([a + e * (t0 - 0.05), a + e * (t0 + piece.width + 0.05),
                                   a + e * (t0 + piece.width + 0.05) + m * reach, a + e * (t0 - 0.05) + m * reach])
-                L.blockers.append((strip, z0 if role == "window" else 0.0, z1, p.name))
+                L.block(strip, z0 if role == "window" else 0.0, z1, p.name)
                 break
 
 
@@ -1061,7 +1087,9 @@ def _curtains(L: _Layout, rng: np.random.Generator) -> None:
                 continue
             mesh = _recentre(_curtain_mesh(rng, w, top - bottom, color))
             size = tuple(float(v) for v in mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0))
-            p = L.against_wall("curtain", "procedural:curtain", size, z0=bottom, wall=o["wall"], t=t)
+            # beside the window, inside the strip kept clear in front of it (the window model itself is in the wall)
+            p = L.against_wall("curtain", "procedural:curtain", size, z0=bottom, wall=o["wall"], t=t,
+                               ignore=(o["placement"],))
             if p is not None:
                 L.add(p, model=make_model(mesh, "procedural:curtain", planar=False, supports=False))
 
@@ -1089,7 +1117,7 @@ def _wall_decor(L: _Layout, rng: np.random.Generator, room_type: str) -> None:
         mesh = _box_mesh(boxes, 2, np.stack([fcol, canvas.colors[0]]))
         p = L.against_wall(role, f"procedural:{role}", (w, d, h), z0=z0, tries=15)
         if p is not None:
-            L.add(p, model=make_model(mesh, f"procedural:{role}", supports=False), force={1: canvas})
+            L.add(p, model=make_model(mesh, f"procedural:{role}", planar="boxes", supports=False), force={1: canvas})
 
 
 def _floor_clutter(L: _Layout, rng: np.random.Generator) -> None:
@@ -1109,7 +1137,8 @@ def _floor_clutter(L: _Layout, rng: np.random.Generator) -> None:
         size = tuple(float(v) for v in mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0))
         p = L.against_wall(kind, f"procedural:{kind}", size, tries=15)
         if p is not None:
-            L.add(p, model=make_model(mesh, f"procedural:{kind}", supports=kind == "box"))
+            L.add(p, model=make_model(mesh, f"procedural:{kind}", planar=kind == "bin" or "boxes",
+                                      supports=kind == "box"))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1226,7 +1255,7 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                               (length, depth, float(ext[2])), support=support.name, support_z=z,
                               support_clearance=clear)
                 if _fits_on(L, p, tri, support):
-                    L.add(p, model=make_model(mesh, "procedural:books", supports=False))
+                    L.add(p, model=make_model(mesh, "procedural:books", planar="boxes", supports=False))
             continue
         if support.role in ("desk", "table") and (room_type == "office" or rng.random() < 0.25) and rng.random() < 0.8:
             x = float(rng.uniform(llo[0] + 0.3, lhi[0] - 0.3)) if lhi[0] - llo[0] > 0.6 else float(llo[0] + lhi[0]) / 2
@@ -1238,7 +1267,7 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                               support.yaw + float(rng.normal(0, 0.1)), z, tuple(float(v) for v in ext),
                               support=support.name, support_z=z, support_clearance=clear)
                 if _fits_on(L, p, tri, support):
-                    L.add(p, model=make_model(mesh, f"procedural:{role}", supports=False))
+                    L.add(p, model=make_model(mesh, f"procedural:{role}", planar="boxes", supports=False))
         n = int(rng.poisson(min(5.0, 1.0 + 4.0 * area)))
         lamp = support.role in ("bedside", "desk", "dresser") and rng.random() < 0.4  # one lamp, on these only
         for j in range(n + lamp):
@@ -1275,7 +1304,8 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                               support_z=z, support_clearance=clear)
                 if _fits_on(L, p, tri, support):
                     if model is None:
-                        model = make_model(mesh, src, supports=False)
+                        model = make_model(mesh, src, planar="boxes" if role in ("stack", "box", "papers") else True,
+                                           supports=False)
                     L.add(p, model=model)
                     break
 

@@ -155,9 +155,10 @@ class RoomRenderer:
             X = (V + 0.05 * (V.mean(axis=1, keepdims=True) - V)).reshape(-1, 3)
             N = np.asarray(s.vertex_normals, np.float32)
             X = X.astype(np.float32)
-            k_ao = 6  # corners are dense: fewer occlusion rays each
-            front = self.irradiance(X, N, openness=self.openness(X, N, rays=k_ao) if self.occlusion_rays else None)
-            back = self.irradiance(X, -N, openness=self.openness(X, -N, rays=k_ao) if self.occlusion_rays else None)
+            # corners are dense: fewer occlusion rays each, and the (mostly hidden) back side reuses the front's
+            ao = self.openness(X, N, rays=6) if self.occlusion_rays else None
+            front = self.irradiance(X, N, openness=ao)
+            back = self.irradiance(X, -N, openness=ao)
             fn = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
             hit = (front, back, fn.astype(np.float32))
             self._corner_light[k] = hit
