@@ -54,7 +54,8 @@ _UP = np.array([0.0, 0.0, 1.0])
 _SKIP_CATEGORIES = {"exterior", "vehicles", "characters", "staircases", "bathroom"}
 _SKIP_NAMES = re.compile(r"stair|railing|light source|mannequin|garage|fireplace|piano|aquarium|loft|bunk|corner|"
                          r"triangle|spotlight|hatch|blind|curtain|swing|pool|tent|escalator|elevator|goal|"
-                         r"trampoline|dog|cat\b|horse|statue|christmas|hammock|sign\b|money|billet|car\b")
+                         r"trampoline|dog|cat\b|horse|statue|christmas|hammock|sign\b|money|billet|car\b|"
+                         r"\boven|\bhob\b|cooktop|induction")  # the last: built-in appliances, not table objects
 # (role, name pattern, (height range), (largest footprint side range)), first match wins
 _ROLE_RULES = (
     ("bedside", r"bedside|night ?stand|night table", (0.3, 0.8), (0.25, 0.7)),
@@ -1279,8 +1280,10 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                 model, size, src, role = model_of(piece), _size(piece), piece.id, "lamp"
             elif small and rng.random() < min(0.45, 0.1 * len(small)):  # a small catalogue: its few pieces, less often
                 span = float(max(hi - lo)) * 0.9
-                piece = _choose(rng, small,
-                                lambda q, c=clear, s=span: q.height < c - 0.01 and max(q.width, q.depth) < s)
+                counter = support.role in ("kitchen_base", "kitchen_upper")
+                # kitchen things (microwaves, kettles, toasters) stand on counters
+                piece = _choose(rng, small, lambda q, c=clear, s=span, k=counter: q.height < c - 0.01 and max(
+                    q.width, q.depth) < s and (k or q.category.lower() != "kitchen" or max(q.width, q.depth) < 0.2))
                 if piece is None or model_of(piece) is None:
                     continue
                 model, size, src, role = model_of(piece), _size(piece), piece.id, "object"
