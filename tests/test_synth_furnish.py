@@ -7,6 +7,7 @@ import collections
 import math
 
 import numpy as np
+import open3d as o3d
 import pytest
 
 from seqplanes.synth.assets import Catalog
@@ -172,8 +173,6 @@ def test_walls_have_holes_for_doors_and_windows(rooms):
             front = np.array([-math.sin(p.yaw), math.cos(p.yaw), 0.0])
             origin = target + front * 0.6
             rays = np.r_[origin, target - origin][None].astype(np.float32)
-            import open3d as o3d
-
             hit = renderer.scene.cast_rays(o3d.core.Tensor(rays))
             gid, _ = renderer._surface_hits(hit)
             kind = r.surfaces[int(gid[0])].kind
@@ -182,8 +181,6 @@ def test_walls_have_holes_for_doors_and_windows(rooms):
         # closed rooms: rays in every direction from the middle hit something
         d = np.random.default_rng(0).normal(size=(500, 3))
         rays = np.c_[np.tile(inside, (500, 1)), d].astype(np.float32)
-        import open3d as o3d
-
         assert np.isfinite(renderer.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()).all()
     assert n >= 8
 
@@ -287,3 +284,42 @@ def test_made_objects_planes_and_supports():
     sups = sorted(make_model(shelf, "s").supports, key=lambda s: s.z)
     assert [round(s.z, 3) for s in sups] == [0.42, 0.82]  # the bottom board, 2 cm up, is floor: not a support
     assert [s.clearance for s in sups] == pytest.approx([0.38, 2.0], abs=2e-3)
+
+
+def test_a_sparse_catalogue_still_gives_closed_rooms(tmp_path):
+    """A catalogue with only textures and one chair: no doors, windows or beds to place; rooms are still built,
+    closed, with the chair and procedural clutter, and render with exact planes."""
+    import zipfile
+
+    from _catalog_fixture import IO, RES, _image, _properties, obj_boxes
+
+    from seqplanes.geometry import intrinsics_from_fov, pixel_rays
+    from seqplanes.synth.trajectories import random_view
+
+    chair = {"id": "c#1", "name": "Chair", "category": "Living room", "model": "/" + RES + "chair.obj",
+             "width": 44, "depth": 44, "height": 90}
+    tex = {"id": "t#1", "name": "Wooden floor", "category": "Floor", "image": "/" + RES + "wood.png", "width": 40,
+           "height": 40}
+    path = tmp_path / "small.zip"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr(IO + "DefaultFurnitureCatalog.properties", _properties([chair], {}))
+        z.writestr(IO + "DefaultTexturesCatalog.properties", _properties([tex], {}))
+        z.writestr(RES + "chair.obj", obj_boxes([((-0.2, 0, -0.2), (0.2, 0.45, 0.2), "white", "seat")]))
+        z.writestr(RES + "wood.png", _image("wood"))
+    cat = Catalog.load(path)
+    assert not cat.default_materials  # no OBJLoader.class: unknown material names get neutral tones
+    for seed in range(3):
+        room = make_furnished_room(seed, cat, room_type="office")
+        assert room.info["doors"] == room.info["windows"] == 0
+        assert not any(p.role in ("door", "window", "desk") for p in room.placements)
+        r = RoomRenderer(room, texel=0.04)
+        K = intrinsics_from_fov(70, 64, 48)
+        T, _ = random_view(room, r, K, 64, 48, np.random.default_rng(seed))
+        f = r.render(T, K, 64, 48)
+        assert (f.depth > 0).all()
+        rays = pixel_rays(K, 48, 64)
+        planes = {int(k): (n, d) for k, n, d in zip(f.ids, f.normals, f.offsets)}
+        m = f.plane_ids > 0
+        X = rays[m] * f.depth[m, None].astype(np.float64)
+        res = [abs(planes[int(k)][0] @ x - planes[int(k)][1]) for k, x in zip(f.plane_ids[m], X)]
+        assert np.percentile(res, 99) < 1e-3
