@@ -269,17 +269,17 @@ def test_camera_exposure_drifts_along_a_video():
 def test_made_objects_planes_and_supports():
     """Objects made here: a box's faces are its planes whether clustered or taken quad by quad, cloth has none,
     a shelf's boards are support surfaces with the free height to the board above."""
-    from seqplanes.synth.furnish import _box_mesh, _curtain_mesh, make_model
+    from seqplanes.synth.objects import box_mesh, curtain_mesh, make_model
 
-    box = _box_mesh([((-0.3, -0.2, 0.0), (0.3, 0.2, 0.5), 0)], 1, np.full((1, 3), 0.5))
+    box = box_mesh([((-0.3, -0.2, 0.0), (0.3, 0.2, 0.5), 0)], 1, np.full((1, 3), 0.5))
     fast, general = make_model(box, "t", planar="boxes"), make_model(box, "t")
     assert fast.regions.count == general.regions.count == 5  # no bottom on the floor
     np.testing.assert_allclose(sorted(fast.regions.areas), sorted(general.regions.areas))
     assert (fast.regions.labels == general.regions.labels).all()
     assert [s.z for s in fast.supports] == [0.5] and fast.supports[0].clearance == 2.0  # nothing above: capped
-    cloth = make_model(_curtain_mesh(np.random.default_rng(0), 0.5, 2.0, np.full(3, 0.4)), "c", planar=False)
+    cloth = make_model(curtain_mesh(np.random.default_rng(0), 0.5, 2.0, np.full(3, 0.4)), "c", planar=False)
     assert cloth.regions.count == 0 and (cloth.regions.labels == -1).all()
-    shelf = _box_mesh([((-0.4, -0.15, z), (0.4, 0.15, z + 0.02), 0) for z in (0.0, 0.4, 0.8)], 1,
+    shelf = box_mesh([((-0.4, -0.15, z), (0.4, 0.15, z + 0.02), 0) for z in (0.0, 0.4, 0.8)], 1,
                       np.full((1, 3), 0.5), bottoms=True)
     sups = sorted(make_model(shelf, "s").supports, key=lambda s: s.z)
     assert [round(s.z, 3) for s in sups] == [0.42, 0.82]  # the bottom board, 2 cm up, is floor: not a support

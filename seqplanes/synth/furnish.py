@@ -21,9 +21,11 @@ from dataclasses import dataclass
 import mapbox_earcut
 import numpy as np
 
-from seqplanes.synth.assets import Catalog, CatalogPiece, CatalogTexture, PieceMesh
+from seqplanes.synth import objects
+from seqplanes.synth.assets import Catalog, CatalogPiece, CatalogTexture
 from seqplanes.synth.materials import Material, image_pyramid, photo_material, sample_material
-from seqplanes.synth.planar import PlanarRegions, face_normals_areas, planar_regions
+from seqplanes.synth.objects import Model, catalog_model, make_model
+from seqplanes.synth.planar import face_normals_areas
 from seqplanes.synth.scenes import (
     Obstacle,
     Room,
@@ -43,7 +45,6 @@ from seqplanes.synth.scenes import (
 ROOM_TYPES = ("bedroom", "living", "kitchen", "office")
 _ROOM_TYPE_P = (0.3, 0.3, 0.2, 0.2)
 MAX_MODEL_BYTES = 1_500_000  # larger OBJ files (over ~30 000 triangles; 5% of the furniture package) are left out
-MIN_PLANE_AREA = 0.02  # m^2: coplanar regions of a mesh smaller than this are non-plane
 _FLAT = Material(family="paint", colors=np.full((3, 3), 0.5), scale=1.0, strength=0.0, seed=0)
 _UP = np.array([0.0, 0.0, 1.0])
 
@@ -132,156 +133,6 @@ def catalog_roles(catalog: Catalog) -> dict[str, tuple[CatalogPiece, ...]]:
         return {k: tuple(v) for k, v in out.items()}
 
     return catalog.cached(("roles",), make)
-
-
-# --------------------------------------------------------------------------------------------------
-# models: mesh, planar regions, support surfaces
-# --------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Support:
-    """A horizontal, upward-facing planar region of a model (a table top, a shelf board), in the model frame."""
-
-    triangles: np.ndarray  # [k, 3, 2] x, y of its triangles
-    z: float  # height
-    clearance: float  # free height above it (ray cast to the next surface of the model; capped at 2 m)
-    area: float
-
-
-@dataclass(frozen=True)
-class Model:
-    """A mesh ready to place: glass removed, planar regions, supports, per-material albedo and planar area."""
-
-    mesh: PieceMesh
-    regions: PlanarRegions
-    supports: tuple[Support, ...]
-    albedo: np.ndarray  # [M, 3] linear albedo per material (a textured material: its image's mean colour)
-    plane_area: np.ndarray  # [M] square metres of planar regions drawn with each material
-    source: str  # catalogue id or "procedural:<what>"
-
-
-def _supports(mesh: PieceMesh, regions: PlanarRegions) -> tuple[Support, ...]:
-    import open3d as o3d
-
-    up = np.flatnonzero((regions.normals[:, 2] > 0.995) & (regions.areas >= 0.03) & (regions.offsets > 0.15))
-    if up.size == 0:
-        return ()
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
-    out = []
-    V, T = mesh.vertices, mesh.triangles
-    for r in up:
-        tris = V[T[regions.labels == r]]  # [k, 3, 3]
-        z = float(regions.offsets[r] / regions.normals[r, 2])
-        # sample points: centroids and points halfway to each corner
-        c = tris.mean(axis=1, keepdims=True)
-        pts = np.concatenate([c, (tris + c) / 2], axis=1).reshape(-1, 3)
-        rays = np.concatenate([pts + [0, 0, 1e-3], np.tile([0.0, 0.0, 1.0], (len(pts), 1))], axis=1)
-        t = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
-        clear = float(np.minimum(np.min(t), 2.0))
-        if clear < 0.08:
-            continue
-        out.append(Support(triangles=tris[:, :, :2].copy(), z=z, clearance=clear, area=float(regions.areas[r])))
-    return tuple(out)
-
-
-def make_model(mesh: PieceMesh, source: str, albedo: np.ndarray | None = None, planar: bool | str = True,
-               supports: bool = True) -> Model:
-    """A :class:`Model` of a mesh (glass triangles dropped); ``albedo [M, 3]`` overrides the materials' colours.
-    ``planar=False``: no planes at all (cloth, whose flat-ish facets are not planes); ``"boxes"``: a mesh of
-    ``_box_mesh``, each quad its own plane when large enough (no clustering needed); ``supports=False``: no
-    support surfaces (small objects nothing stands on)."""
-    keep = ~mesh.glass
-    if not keep.all():
-        mesh = mesh.subset(keep)
-    if planar == "boxes":  # made of _box_mesh quads: each quad (two triangles) is one flat face
-        _, areas = face_normals_areas(mesh.vertices, mesh.triangles)
-        quad = np.arange(len(mesh.triangles)) // 2
-        qa = np.bincount(quad, weights=areas)
-        big = np.flatnonzero(qa >= MIN_PLANE_AREA)
-        big = big[np.argsort(-qa[big], kind="stable")]
-        remap = np.full(len(qa), -1, np.int64)
-        remap[big] = np.arange(len(big))
-        labels = remap[quad]
-        n, _ = face_normals_areas(mesh.vertices, mesh.triangles[2 * big])
-        regions = PlanarRegions(labels, n, np.einsum("ij,ij->i", n, mesh.vertices[mesh.triangles[2 * big, 0]]),
-                                qa[big])
-    elif planar:
-        regions = planar_regions(mesh.vertices, mesh.triangles, min_area=MIN_PLANE_AREA)
-    else:
-        regions = PlanarRegions(np.full(len(mesh.triangles), -1, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
-    if albedo is None:
-        albedo = np.stack([m.diffuse for m in mesh.materials]).astype(np.float64)
-    _, areas = face_normals_areas(mesh.vertices, mesh.triangles)
-    planar = regions.labels >= 0
-    plane_area = np.bincount(mesh.tri_material[planar], weights=areas[planar], minlength=len(mesh.materials))
-    return Model(mesh=mesh, regions=regions, supports=_supports(mesh, regions) if supports else (),
-                 albedo=np.asarray(albedo), plane_area=plane_area, source=source)
-
-
-def catalog_model(catalog: Catalog, piece: CatalogPiece) -> Model | None:
-    """The (cached) :class:`Model` of a catalogue piece, None when its model cannot be read."""
-    def make():
-        try:
-            mesh = catalog.mesh(piece)
-        except (ValueError, KeyError, OSError, IndexError):
-            return None
-        albedo = np.stack([catalog.mean_color(piece.archive, m.texture) * np.maximum(m.diffuse, 0.2) / 0.8
-                           if m.texture else m.diffuse for m in mesh.materials])
-        return make_model(mesh, piece.id, np.clip(albedo, 0.0, 1.0))
-
-    return catalog.cached(("model", piece.archive, piece.id), make)
-
-
-def _box_mesh(boxes: list[tuple], n_materials: int, colors: np.ndarray, bottoms: bool = False) -> PieceMesh:
-    """Axis-aligned boxes ``(lo [3], hi [3], material[, front material])`` as one mesh (outward windings; no
-    bottoms unless asked); the optional front material is the +y face's (a picture's canvas, a screen)."""
-    from seqplanes.synth.assets import ObjMaterial
-
-    V, T, M = [], [], []
-    quads = [((0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)),  # top
-             ((0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 1)),  # -y
-             ((1, 1, 0), (0, 1, 0), (0, 1, 1), (1, 1, 1)),  # +y
-             ((0, 1, 0), (0, 0, 0), (0, 0, 1), (0, 1, 1)),  # -x
-             ((1, 0, 0), (1, 1, 0), (1, 1, 1), (1, 0, 1))]  # +x
-    if bottoms:
-        quads.append(((0, 1, 0), (1, 1, 0), (1, 0, 0), (0, 0, 0)))
-    for box in boxes:
-        lo, hi, mat = np.asarray(box[0], float), np.asarray(box[1], float), box[2]
-        front = box[3] if len(box) > 3 else mat
-        for f, q in enumerate(quads):
-            base = len(V)
-            V += [lo + (hi - lo) * np.array(c, float) for c in q]
-            T += [(base, base + 1, base + 2), (base, base + 2, base + 3)]
-            M += [front, front] if f == 2 else [mat, mat]
-    nT = len(T)
-    mats = tuple(ObjMaterial(name=f"m{k}", diffuse=np.asarray(colors[k], np.float32)) for k in range(n_materials))
-    return PieceMesh(vertices=np.asarray(V), triangles=np.asarray(T, np.int64), tri_material=np.asarray(M, np.int64),
-                     tri_group=np.zeros(nT, np.int64), corner_normals=np.full((nT, 3, 3), np.nan, np.float32),
-                     corner_uv=None, materials=mats, groups=("",))
-
-
-def _cylinder_mesh(radius: float, height: float, color: np.ndarray, n: int = 20, hollow: bool = False) -> PieceMesh:
-    """A vertical cylinder (mug, vase, bin) with smooth side normals and a top cap (or an open top)."""
-    from seqplanes.synth.assets import ObjMaterial
-
-    az = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    ring = np.stack([np.cos(az), np.sin(az)], -1) * radius
-    V = np.concatenate([np.c_[ring, np.zeros(n)], np.c_[ring, np.full(n, height)], [[0.0, 0.0, height]]])
-    T = [(k, (k + 1) % n, n + (k + 1) % n) for k in range(n)] + [(k, n + (k + 1) % n, n + k) for k in range(n)]
-    if not hollow:
-        T += [(2 * n, n + k, n + (k + 1) % n) for k in range(n)]
-    T = np.asarray(T, np.int64)
-    N = np.full((len(T), 3, 3), np.nan, np.float32)
-    side = np.c_[np.cos(az), np.sin(az), np.zeros(n)].astype(np.float32)
-    for k in range(n):
-        N[k] = side[[k, (k + 1) % n, (k + 1) % n]]
-        N[n + k] = side[[k, (k + 1) % n, k]]
-    mats = (ObjMaterial(name="m0", diffuse=np.asarray(color, np.float32)),)
-    return PieceMesh(vertices=V, triangles=T, tri_material=np.zeros(len(T), np.int64), tri_group=np.zeros(len(T),
-                     np.int64), corner_normals=N, corner_uv=None, materials=mats, groups=("",))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1053,27 +904,6 @@ def _chair_at_desk(L: _Layout, desk: Placement, chairs: tuple, model_of, rng: np
 # --------------------------------------------------------------------------------------------------
 
 
-def _curtain_mesh(rng: np.random.Generator, width: float, height: float, color: np.ndarray) -> PieceMesh:
-    """A hanging curtain: a sheet folded in vertical waves (smooth normals), centred on its box, front +y."""
-    from seqplanes.synth.assets import ObjMaterial
-
-    n = 48
-    x = np.linspace(-width / 2, width / 2, n)
-    period = width / max(2, round(width / float(rng.uniform(0.1, 0.16))))
-    amp = float(rng.uniform(0.015, 0.035))
-    y = amp * np.sin(2 * np.pi * (x + width / 2) / period)
-    dy = amp * 2 * np.pi / period * np.cos(2 * np.pi * (x + width / 2) / period)
-    V = np.concatenate([np.c_[x, y, np.zeros(n)], np.c_[x, y, np.full(n, height)]])
-    T = [(k, k + 1, n + k + 1) for k in range(n - 1)] + [(k, n + k + 1, n + k) for k in range(n - 1)]
-    T = np.asarray(T, np.int64)
-    nrm = np.c_[-dy, np.ones(n), np.zeros(n)]
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    nrm = np.concatenate([nrm, nrm]).astype(np.float32)
-    return PieceMesh(vertices=V, triangles=T, tri_material=np.zeros(len(T), np.int64),
-                     tri_group=np.zeros(len(T), np.int64), corner_normals=nrm[T], corner_uv=None,
-                     materials=(ObjMaterial(name="curtain", diffuse=np.asarray(color, np.float32)),), groups=("",))
-
-
 def _curtains(L: _Layout, rng: np.random.Generator) -> None:
     """Curtains beside some windows, from above the window to the floor or the sill (cloth: non-plane)."""
     for o in L.openings:
@@ -1086,7 +916,7 @@ def _curtains(L: _Layout, rng: np.random.Generator) -> None:
         for t in (o["t0"] - w / 2 - 0.03, o["t1"] + w / 2 + 0.03):
             if t - w / 2 < 0.02 or t + w / 2 > L.edges[o["wall"]][3] - 0.02:
                 continue
-            mesh = _recentre(_curtain_mesh(rng, w, top - bottom, color))
+            mesh = objects.recentre(objects.curtain_mesh(rng, w, top - bottom, color))
             size = tuple(float(v) for v in mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0))
             # beside the window, inside the strip kept clear in front of it (the window model itself is in the wall)
             p = L.against_wall("curtain", "procedural:curtain", size, z0=bottom, wall=o["wall"], t=t,
@@ -1115,7 +945,7 @@ def _wall_decor(L: _Layout, rng: np.random.Generator, room_type: str) -> None:
             canvas = sample_material(rng, "picture")
         boxes = [((-w / 2, -d / 2, 0), (w / 2, d / 2 - 0.004, h), 0),  # frame
                  ((-w / 2 + frame, d / 2 - 0.004, frame), (w / 2 - frame, d / 2, h - frame), 0, 1)]  # canvas
-        mesh = _box_mesh(boxes, 2, np.stack([fcol, canvas.colors[0]]))
+        mesh = objects.box_mesh(boxes, 2, np.stack([fcol, canvas.colors[0]]))
         p = L.against_wall(role, f"procedural:{role}", (w, d, h), z0=z0, tries=15)
         if p is not None:
             L.add(p, model=make_model(mesh, f"procedural:{role}", planar="boxes", supports=False), force={1: canvas})
@@ -1127,14 +957,15 @@ def _floor_clutter(L: _Layout, rng: np.random.Generator) -> None:
         kind = str(rng.choice(["bin", "box", "bag"]))
         col = np.clip(sample_material(rng, "object").colors[0], 0.01, 0.9)
         if kind == "bin":
-            mesh = _cylinder_mesh(float(rng.uniform(0.12, 0.18)), float(rng.uniform(0.28, 0.45)), col, hollow=True)
+            r, h = float(rng.uniform(0.12, 0.18)), float(rng.uniform(0.28, 0.45))
+            mesh = objects.cylinder_mesh(r, h, col, hollow=True)
         elif kind == "box":
             w, d, h = rng.uniform(0.3, 0.6), rng.uniform(0.25, 0.5), rng.uniform(0.2, 0.5)
-            mesh = _box_mesh([((-w / 2, -d / 2, 0), (w / 2, d / 2, h), 0)], 1, col[None])
+            mesh = objects.box_mesh([((-w / 2, -d / 2, 0), (w / 2, d / 2, h), 0)], 1, col[None])
         else:
             w, d, h = rng.uniform(0.3, 0.45), rng.uniform(0.12, 0.2), rng.uniform(0.25, 0.4)
-            mesh = _box_mesh([((-w / 2, -d / 2, 0), (w / 2, d / 2, h), 0)], 1, col[None])
-        mesh = _recentre(mesh)
+            mesh = objects.box_mesh([((-w / 2, -d / 2, 0), (w / 2, d / 2, h), 0)], 1, col[None])
+        mesh = objects.recentre(mesh)
         size = tuple(float(v) for v in mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0))
         p = L.against_wall(kind, f"procedural:{kind}", size, tries=15)
         if p is not None:
@@ -1161,76 +992,6 @@ def _inside_triangles(pts: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return (~(neg & pos)).any(axis=1)
 
 
-def _books(rng: np.random.Generator, length: float, depth: float, max_h: float) -> PieceMesh | None:
-    """A row of upright books along x (``length`` long, at most ``depth`` deep and ``max_h`` tall)."""
-    boxes, colors = [], []
-    x = -length / 2
-    while True:
-        t = float(rng.uniform(0.015, 0.05))
-        if x + t > length / 2:
-            break
-        if rng.random() < 0.08:  # a gap in the row
-            x += float(rng.uniform(0.03, 0.12))
-            continue
-        h = float(rng.uniform(0.14, max(0.15, min(0.33, max_h))))
-        h = min(h, max_h)
-        d = float(rng.uniform(0.11, max(0.12, min(0.24, depth))))
-        d = min(d, depth)
-        k = len(colors)
-        boxes.append(((x, depth / 2 - d, 0.0), (x + t, depth / 2, h), k))
-        colors.append(sample_material(rng, "object").colors[0] * rng.uniform(0.5, 1.1))
-        x += t + 0.001
-    if not boxes:
-        return None
-    return _box_mesh(boxes, len(colors), np.clip(np.array(colors), 0.01, 0.9))
-
-
-def _procedural_object(rng: np.random.Generator, max_w: float, max_d: float, max_h: float):
-    """(role, mesh) of a small object made here: a stack of books, a box, a mug or vase, papers."""
-    kind = str(rng.choice(["stack", "box", "mug", "vase", "papers"], p=[0.3, 0.2, 0.2, 0.15, 0.15]))
-    col = lambda: np.clip(sample_material(rng, "object").colors[0], 0.01, 0.9)  # noqa: E731
-    if kind == "stack":
-        n = int(rng.integers(2, 6))
-        boxes, colors, z = [], [], 0.0
-        w0, d0 = float(rng.uniform(0.15, 0.3)), float(rng.uniform(0.2, 0.3))
-        for k in range(n):
-            t = float(rng.uniform(0.015, 0.05))
-            w, d = w0 * rng.uniform(0.8, 1.0), d0 * rng.uniform(0.8, 1.0)
-            boxes.append(((-w / 2, -d / 2, z), (w / 2, d / 2, z + t), k))
-            colors.append(col())
-            z += t
-        mesh = _box_mesh(boxes, n, np.array(colors))
-    elif kind == "box":
-        w, d, h = rng.uniform(0.15, 0.5), rng.uniform(0.15, 0.4), rng.uniform(0.08, 0.35)
-        mesh = _box_mesh([((-w / 2, -d / 2, 0), (w / 2, d / 2, h), 0)], 1, col()[None])
-    elif kind == "papers":
-        w, d = rng.uniform(0.2, 0.32), rng.uniform(0.28, 0.4)
-        c = np.full(3, rng.uniform(0.6, 0.85))
-        mesh = _box_mesh([((-w / 2, -d / 2, 0), (w / 2, d / 2, float(rng.uniform(0.002, 0.02))), 0)], 1, c[None])
-    else:
-        r = rng.uniform(0.035, 0.05) if kind == "mug" else rng.uniform(0.05, 0.1)
-        h = rng.uniform(0.08, 0.12) if kind == "mug" else rng.uniform(0.15, 0.35)
-        mesh = _cylinder_mesh(float(r), float(h), col(), hollow=kind == "vase")
-    ext = mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)
-    if ext[0] > max_w or ext[1] > max_d or ext[2] > max_h:
-        return None
-    return kind, mesh
-
-
-def _desk_items(rng: np.random.Generator) -> list[tuple[str, PieceMesh, float]]:
-    """A monitor (stand, neck, screen) and a keyboard, with where they go across the desk (0 back, 1 front)."""
-    sw, sh = float(rng.uniform(0.45, 0.62)), float(rng.uniform(0.28, 0.38))
-    neck = float(rng.uniform(0.08, 0.15))
-    dark = np.full(3, rng.uniform(0.01, 0.05))
-    body = np.full(3, rng.uniform(0.02, 0.5))
-    monitor = _box_mesh([((-0.11, -0.09, 0.0), (0.11, 0.09, 0.012), 0),
-                         ((-0.025, -0.03, 0.012), (0.025, -0.01, neck + 0.05), 0),
-                         ((-sw / 2, -0.01, neck), (sw / 2, 0.02, neck + sh), 0, 1)], 2, np.stack([body, dark]))
-    kw = float(rng.uniform(0.36, 0.46))
-    keyboard = _box_mesh([((-kw / 2, -0.07, 0.0), (kw / 2, 0.07, 0.02), 0)], 1, body[None] * rng.uniform(0.5, 2.0))
-    return [("monitor", _recentre(monitor), 0.2), ("keyboard", _recentre(keyboard), 0.65)]
-
-
 def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.Generator, room_type: str) -> None:
     """Small objects on support surfaces: rows of books on shelf boards, monitors and keyboards on office desks,
     catalogue objects, stacks, boxes, mugs, vases and papers on tables, desks, counters and cabinets."""
@@ -1247,7 +1008,7 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
             # a margin of 2 cm all round: _fits_on wants the footprint grown by 1 cm on the board
             length = float(lhi[0] - llo[0] - 0.04) * rng.uniform(0.5, 1.0)
             depth = float(lhi[1] - llo[1]) - 0.04
-            mesh = _books(rng, length, depth, clear - 0.02) if length > 0.1 and depth > 0.1 else None
+            mesh = objects.books_mesh(rng, length, depth, clear - 0.02) if length > 0.1 and depth > 0.1 else None
             if mesh is not None:
                 ext = mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)
                 cx = rng.uniform(llo[0] + 0.02 + length / 2, lhi[0] - 0.02 - length / 2)
@@ -1260,7 +1021,7 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
             continue
         if support.role in ("desk", "table") and (room_type == "office" or rng.random() < 0.25) and rng.random() < 0.8:
             x = float(rng.uniform(llo[0] + 0.3, lhi[0] - 0.3)) if lhi[0] - llo[0] > 0.6 else float(llo[0] + lhi[0]) / 2
-            for role, mesh, across in _desk_items(rng):
+            for role, mesh, across in objects.desk_items(rng):
                 ext = mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)
                 y = float(llo[1] + (lhi[1] - llo[1]) * across)  # the desk's front (+y) is its user's side
                 c = np.asarray(support.center) + R @ np.array([x, y])
@@ -1288,11 +1049,11 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                     continue
                 model, size, src, role = model_of(piece), _size(piece), piece.id, "object"
             else:
-                made = _procedural_object(rng, float(max(hi - lo)) * 0.8, float(max(hi - lo)) * 0.8, clear - 0.01)
+                made = objects.small_object(rng, float(max(hi - lo)) * 0.8, float(max(hi - lo)) * 0.8, clear - 0.01)
                 if made is None:
                     continue
                 role, mesh = made
-                mesh = _recentre(mesh)
+                mesh = objects.recentre(mesh)
                 ext = mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)
                 model, size, src = None, tuple(float(x) for x in ext), f"procedural:{role}"
             areas = _tri_areas(tri)
@@ -1316,15 +1077,6 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
 def _tri_areas(tri: np.ndarray) -> np.ndarray:
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     return 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])) + 1e-12
-
-
-def _recentre(mesh: PieceMesh) -> PieceMesh:
-    """A made mesh moved onto its box like a catalogue model: centred in x and y, bottom at z = 0."""
-    lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
-    shift = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
-    return PieceMesh(vertices=mesh.vertices - shift, triangles=mesh.triangles, tri_material=mesh.tri_material,
-                     tri_group=mesh.tri_group, corner_normals=mesh.corner_normals, corner_uv=mesh.corner_uv,
-                     materials=mesh.materials, groups=mesh.groups)
 
 
 def _fits_on(L: _Layout, p: Placement, tri: np.ndarray, support: Placement) -> bool:
