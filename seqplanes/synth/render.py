@@ -1,11 +1,16 @@
 """Ray-cast rendering of a generated room with open3d: colour, z-depth, global plane ids and per-frame planes.
 
-One ``RaycastingScene`` geometry per surface, so a hit's geometry id is the surface index and its plane id.
+All surfaces form one ``RaycastingScene`` geometry (one BVH: much faster to trace than hundreds of small
+geometries); a hit's triangle maps to its surface index (and plane id) and to the triangle within the surface.
 Shading is Lambertian from the room's point lights (with shadow rays) plus ambient, then a camera model. The
 lights are static, so a planar surface's irradiance is view-independent: it is baked once per surface (shadow
 rays from a coarse grid of surface points, bilinear in between: soft shadow edges and a little contact
 darkening) into that surface's texture, and a frame costs one ray cast plus one texture lookup per pixel.
-Curved objects are shaded per pixel (smooth normals, their own shadow rays).
+Curved objects are shaded per pixel (smooth normals, their own shadow rays). Meshes (catalogue furniture) are
+planes (baked as above, their albedo per triangle or from a material) plus non-planar parts whose light is baked
+per triangle corner, on both sides, and interpolated. Surfaces with ``gloss`` add a mild view-dependent highlight
+of the point lights (no shadow test). ``CameraDrift`` is the camera of one video: its exposure follows the scene
+with a lag and its white balance drifts, instead of independent per-frame jitter.
 """
 
 from __future__ import annotations
@@ -51,20 +56,30 @@ class RoomRenderer:
     3 cm)); ``nthreads`` is passed to open3d (0 = all cores).
     """
 
-    def __init__(self, room: Room, texel: float = 0.01, nthreads: int = 0, lightmap_texel: float | None = None):
+    def __init__(self, room: Room, texel: float = 0.01, nthreads: int = 0, lightmap_texel: float | None = None,
+                 occlusion_rays: int | None = None):
         self.room = room
+        # ambient occlusion of the ambient term (corners, under tables, behind furniture): catalogue rooms only by
+        # default, so procedural rooms render as they always did
+        if occlusion_rays is None:
+            occlusion_rays = 12 if room.info.get("style") == "catalogue" else 0
+        self.occlusion_rays = int(occlusion_rays)
         self.texel = float(texel)
         self.lightmap_texel = float(lightmap_texel) if lightmap_texel is not None else max(3 * self.texel, 0.03)
         self.nthreads = int(nthreads)
         self.scene = o3d.t.geometry.RaycastingScene()
-        for k, s in enumerate(room.surfaces):
-            gid = self.scene.add_triangles(o3d.core.Tensor(s.vertices.astype(np.float32)),
-                                           o3d.core.Tensor(s.triangles.astype(np.uint32)))
-            if gid != k:  # pragma: no cover - open3d numbers geometries 0, 1, 2, ... in order
-                raise RuntimeError(f"open3d gave geometry id {gid} to surface {k}")
+        counts = np.array([len(s.vertices) for s in room.surfaces], np.int64)
+        offsets = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        V = np.concatenate([s.vertices for s in room.surfaces]).astype(np.float32)
+        T = np.concatenate([s.triangles.astype(np.int64) + o for s, o in zip(room.surfaces, offsets)])
+        ntri = np.array([len(s.triangles) for s in room.surfaces], np.int64)
+        self.tri_surface = np.repeat(np.arange(len(room.surfaces)), ntri)  # [T_all] surface of each triangle
+        self.tri_local = np.arange(len(T)) - np.repeat(np.cumsum(ntri) - ntri, ntri)  # its index in the surface
+        self.scene.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(T.astype(np.uint32)))
         self.plane_id_of = np.array([s.plane_id for s in room.surfaces] + [0], np.uint16)  # last entry: no hit
         self.world_normals = np.array([s.normal for s in room.surfaces], np.float64)
         self._textures: dict[int, Texture] = {}
+        self._corner_light: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         lo, hi = room.floor_polygon.min(axis=0), room.floor_polygon.max(axis=0)
         zs = (0.0, room.height)
         self._room_box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in zs])
@@ -92,7 +107,10 @@ class RoomRenderer:
                 u0, u1 = max(u0, float(bu.min())), min(u1, float(bu.max()))
                 v0, v1 = max(v0, float(bv.min())), min(v1, float(bv.max()))
                 gu0, gv0, nu, nv, texel = texture_grid((u0, u1), (v0, v1), self.texel)
-                albedo = albedo_map(s.material, gu0, gv0, nu, nv, texel)
+                if s.tri_albedo is not None:  # albedo per triangle, applied per pixel: bake light only
+                    albedo = np.ones((nv, nu, 3), np.float32)
+                else:
+                    albedo = albedo_map(s.material, gu0, gv0, nu, nv, texel)
                 light = s.emission if s.emission > 0 else self._baked_irradiance(s, gu0, gv0, nu, nv, texel)
                 tex = mip_texture(albedo * light, gu0, gv0, texel)
             self._textures[k] = tex
@@ -100,37 +118,65 @@ class RoomRenderer:
 
     def _baked_irradiance(self, s, u0: float, v0: float, nu: int, nv: int, texel: float) -> np.ndarray:
         """Irradiance ``[nv, nu, 3]`` on the texel grid of plane ``s``, computed every ``step`` texels (about
-        ``lightmap_texel``) and bilinearly interpolated: shadow edges come out soft, as under real lamps."""
+        ``lightmap_texel``) and bilinearly interpolated: shadow edges come out soft, as under real lamps. Ambient
+        occlusion, smoother still, is sampled every ``2 step`` texels or 8 cm, whichever is coarser."""
         step = max(1, int(round(self.lightmap_texel / texel)))
+        facing = (-s.normal).astype(np.float32)  # the stored normal points away from the visible side
+        openness = None
+        if self.occlusion_rays:
+            ao_step = max(2 * step, int(round(0.08 / texel)))
+            Xa, ka, kva = self._plane_grid(s, u0, v0, nu, nv, texel, ao_step)
+            ao = self.openness(Xa, np.broadcast_to(facing, Xa.shape)).reshape(kva, ka, 1)
+            Xc, ku, kv = self._plane_grid(s, u0, v0, nu, nv, texel, step)
+            openness = _upsample(ao, ao_step / step, kv, ku).reshape(-1)
+        X, ku, kv = self._plane_grid(s, u0, v0, nu, nv, texel, step)
+        coarse = self.irradiance(X, np.broadcast_to(facing, X.shape), openness=openness).reshape(kv, ku, 3)
+        return _upsample(coarse, step, nv, nu)
+
+    @staticmethod
+    def _plane_grid(s, u0: float, v0: float, nu: int, nv: int, texel: float, step: int):
+        """World points ``[kv * ku, 3]`` float32 every ``step`` texels of plane ``s``'s texel grid, ``ku``, ``kv``."""
         ku = (nu - 1 + step - 1) // step + 1
         kv = (nv - 1 + step - 1) // step + 1
         uc = u0 + texel * (0.5 + step * np.arange(ku))
         vc = v0 + texel * (0.5 + step * np.arange(kv))
         X = (s.origin[None, None, :] + uc[None, :, None] * s.axis_u[None, None, :]
              + vc[:, None, None] * s.axis_v[None, None, :]).reshape(-1, 3)
-        facing = np.broadcast_to(-s.normal, X.shape)  # the stored normal points away from the visible side
-        coarse = self.irradiance(X.astype(np.float32), facing.astype(np.float32)).reshape(kv, ku, 3)
-        fi = np.arange(nu) / step
-        i0 = np.minimum(fi.astype(np.int64), ku - 2) if ku > 1 else np.zeros(nu, np.int64)
-        fx = (fi - i0).astype(np.float32)[None, :, None] if ku > 1 else np.zeros((1, nu, 1), np.float32)
-        fj = np.arange(nv) / step
-        j0 = np.minimum(fj.astype(np.int64), kv - 2) if kv > 1 else np.zeros(nv, np.int64)
-        fy = (fj - j0).astype(np.float32)[:, None, None] if kv > 1 else np.zeros((nv, 1, 1), np.float32)
-        i1 = np.minimum(i0 + 1, ku - 1)
-        j1 = np.minimum(j0 + 1, kv - 1)
-        rows0 = coarse[j0]
-        rows1 = coarse[j1]
-        top = rows0[:, i0] * (1 - fx) + rows0[:, i1] * fx
-        bot = rows1[:, i0] * (1 - fx) + rows1[:, i1] * fx
-        return top * (1 - fy) + bot * fy
+        return X.astype(np.float32), ku, kv
 
-    def irradiance(self, X: np.ndarray, normal: np.ndarray, shadows: bool = True) -> np.ndarray:
+    def corner_light(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cached light of non-planar mesh surface ``k``: ``(front [V, 3], back [V, 3], face normals [T, 3])``,
+        irradiance at each triangle corner (pulled 5% towards the triangle's centre, so a shadow edge along a
+        crease does not catch it) for the corner normal and its opposite."""
+        hit = self._corner_light.get(k)
+        if hit is None:
+            s = self.room.surfaces[k]
+            V = s.vertices.reshape(-1, 3, 3)
+            X = (V + 0.05 * (V.mean(axis=1, keepdims=True) - V)).reshape(-1, 3)
+            N = np.asarray(s.vertex_normals, np.float32)
+            X = X.astype(np.float32)
+            # corners are dense: fewer occlusion rays each, and the (mostly hidden) back side reuses the front's
+            ao = self.openness(X, N, rays=6) if self.occlusion_rays else None
+            front = self.irradiance(X, N, openness=ao)
+            back = self.irradiance(X, -N, openness=ao)
+            fn = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
+            hit = (front, back, fn.astype(np.float32))
+            self._corner_light[k] = hit
+        return hit
+
+    def irradiance(self, X: np.ndarray, normal: np.ndarray, shadows: bool = True,
+                   openness: np.ndarray | None = None) -> np.ndarray:
         """Irradiance ``[P, 3]`` at world points ``X [P, 3]`` with unit normals ``[P, 3]`` facing the lit side:
-        ambient plus every point light that the normal faces and no geometry blocks."""
+        ambient (times ``0.3 + 0.7 openness``: ambient occlusion, computed here when the renderer has occlusion
+        rays and none is given) plus every point light that the normal faces and no geometry blocks."""
         X = np.asarray(X, np.float32)
         normal = np.asarray(normal, np.float32)
         amb = self.room.ambient.astype(np.float32)
         irr = amb[None, :] * (0.85 + 0.15 * normal[:, 2:3])  # a hint of sky-from-above in the ambient term
+        if openness is None and self.occlusion_rays and shadows and len(X):
+            openness = self.openness(X, normal)
+        if openness is not None:
+            irr *= (0.3 + 0.7 * np.asarray(openness, np.float32))[:, None]
         origin = X + normal * np.float32(1e-3)  # leave the surface before testing for occluders
         for Lp, Lrgb in zip(self.room.lights.astype(np.float32), self.room.light_rgb.astype(np.float32)):
             Lv = Lp - X
@@ -150,19 +196,50 @@ class RoomRenderer:
             irr += e[:, None] * Lrgb[None, :]
         return irr
 
+    def openness(self, X: np.ndarray, normal: np.ndarray, reach: float = 0.5, rays: int | None = None) -> np.ndarray:
+        """Share ``[P]`` of ``rays`` (default ``occlusion_rays``) cosine-distributed rays over each point's
+        hemisphere that travel ``reach`` metres unblocked: 1 in the open, less in corners and under furniture
+        (ambient occlusion). The ray pattern is fixed, turned about the normal by a golden-angle step per point:
+        deterministic."""
+        k = int(rays or self.occlusion_rays)
+        X = np.asarray(X, np.float32)
+        normal = np.asarray(normal, np.float32)
+        i = np.arange(k) + 0.5
+        r, phi = np.sqrt(i / k), i * 2.399963  # a spiral: cosine-weighted directions
+        local = np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(1 - r * r)], -1).astype(np.float32)  # [k, 3]
+        n = normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+        a = np.where(np.abs(n[:, 2:3]) < 0.9, np.array([[0, 0, 1.0]], np.float32), np.array([[1.0, 0, 0]], np.float32))
+        t1 = np.cross(n, a)
+        t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-12)
+        t2 = np.cross(n, t1)
+        turn = (np.arange(len(X)) * 2.399963).astype(np.float32)
+        c, s = np.cos(turn)[:, None], np.sin(turn)[:, None]
+        u1, u2 = c * t1 + s * t2, -s * t1 + c * t2
+        d = (local[None, :, 0:1] * u1[:, None] + local[None, :, 1:2] * u2[:, None] + local[None, :, 2:3] * n[:, None])
+        o = np.broadcast_to((X + n * np.float32(2e-3))[:, None], d.shape)
+        rays = np.concatenate([o, d], axis=-1).reshape(-1, 6).astype(np.float32)
+        occ = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=float(reach),
+                                         nthreads=self.nthreads).numpy().reshape(len(X), k)
+        return 1.0 - occ.mean(axis=1, dtype=np.float32)
+
     def cast(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> dict:
         """Raw ray cast: ``rays [H, W, 6]``, ``t_hit [H, W]`` (= z-depth, inf = miss), ``gid [H, W]`` (-1 = miss),
-        ``prim [H, W]`` triangle index, ``bary [H, W, 2]``."""
+        ``prim [H, W]`` triangle index within the surface, ``bary [H, W, 2]``."""
         if width <= 0 or height <= 0:
             raise ValueError(f"image size must be positive, got {width}x{height}")
         cam_from_world = invert(world_from_cam)
         rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
             o3d.core.Tensor(np.asarray(K, np.float64)), o3d.core.Tensor(cam_from_world), int(width), int(height))
         out = self.scene.cast_rays(rays, nthreads=self.nthreads)
-        gid = out["geometry_ids"].numpy().astype(np.int64)
-        gid[gid == INVALID] = -1
-        return {"rays": rays.numpy(), "t_hit": out["t_hit"].numpy(), "gid": gid,
-                "prim": out["primitive_ids"].numpy(), "bary": out["primitive_uvs"].numpy()}
+        gid, prim = self._surface_hits(out)
+        return {"rays": rays.numpy(), "t_hit": out["t_hit"].numpy(), "gid": gid, "prim": prim,
+                "bary": out["primitive_uvs"].numpy()}
+
+    def _surface_hits(self, out) -> tuple[np.ndarray, np.ndarray]:
+        """``(surface index, triangle within that surface)`` of cast results (-1 and 0 where nothing is hit)."""
+        hit = out["geometry_ids"].numpy() != INVALID
+        tri = np.where(hit, out["primitive_ids"].numpy(), 0).astype(np.int64)
+        return np.where(hit, self.tri_surface[tri], -1), np.where(hit, self.tri_local[tri], 0)
 
     def probe(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int):
         """Geometry only: ``(depth [H, W] float32, 0 = no hit; surface index [H, W] int64, -1 = no hit)``, the
@@ -172,8 +249,7 @@ class RoomRenderer:
             o3d.core.Tensor(np.asarray(K, np.float64)), o3d.core.Tensor(cam_from_world), int(width), int(height))
         out = self.scene.cast_rays(rays, nthreads=self.nthreads)
         t = out["t_hit"].numpy()
-        gid = out["geometry_ids"].numpy().astype(np.int64)
-        gid[gid == INVALID] = -1
+        gid, _ = self._surface_hits(out)
         return np.where(np.isfinite(t), t, 0.0).astype(np.float32), gid
 
     def camera_planes(self, world_from_cam: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -184,9 +260,11 @@ class RoomRenderer:
     # ---------------------------------------------------------------------------------------------
 
     def render(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
-               rng: np.random.Generator | None = None, shadows: bool = True) -> RenderedFrame:
+               rng: np.random.Generator | None = None, shadows: bool = True,
+               camera: CameraDrift | None = None) -> RenderedFrame:
         """Render colour and ground truth. ``rng`` drives the per-frame camera effects (exposure, white balance,
-        noise); ``None`` gives a clean image with fixed exposure."""
+        noise); ``None`` gives a clean image with fixed exposure. ``camera`` (one per video) replaces the
+        per-frame draws with a camera whose settings drift along the video (then ``rng`` is not used)."""
         world_from_cam = np.asarray(world_from_cam, np.float64)
         c = self.cast(world_from_cam, K, width, height)
         t = c["t_hit"].reshape(-1)
@@ -196,7 +274,7 @@ class RoomRenderer:
         plane_ids = self.plane_id_of[gid]  # gid -1 indexes the trailing 0
         rays = c["rays"].reshape(-1, 6)
         radiance = self._shade(rays, t, gid, c["prim"].reshape(-1), c["bary"].reshape(-1, 2), K, shadows)
-        image = _camera_model(radiance.reshape(height, width, 3), rng)
+        image = _camera_model(radiance.reshape(height, width, 3), rng, camera)
 
         counts = np.bincount(plane_ids, minlength=len(self._plane_offsets))
         counts[0] = 0
@@ -233,10 +311,14 @@ class RoomRenderer:
         dnorm = np.sqrt(np.einsum("ij,ij->i", d, d))
         f = float(K[0, 0])
         rad = np.empty((len(order), 3), np.float32)
+        glossy: list = []  # (start, end, surface) of planes with a highlight, shaded together after the loop
         starts = np.concatenate([[0], np.flatnonzero(np.diff(g)) + 1])  # g is sorted: runs of one surface
         ends = np.append(starts[1:], len(order))
         for k, a, b in zip(g[starts], starts, ends):
             s = self.room.surfaces[int(k)]
+            if s.is_mesh:
+                rad[a:b] = self._shade_mesh(int(k), order[a:b], prim, bary, d[a:b])
+                continue
             if s.is_plane:
                 cos = np.abs(d[a:b] @ s.normal.astype(np.float32)) / dnorm[a:b]
             else:  # smooth shading: barycentric blend of the vertex normals
@@ -251,10 +333,68 @@ class RoomRenderer:
             # metres of surface per pixel: z |d| / f, growing by 1/cos at grazing angles (capped: mips are isotropic)
             footprint = th[a:b] * dnorm[a:b] / (f * np.maximum(cos, 0.25))
             rad[a:b] = sample_texture(self.texture(int(k)), u, v, footprint)
+            if s.tri_albedo is not None:
+                rad[a:b] *= s.tri_albedo[prim[order[a:b]]]
+            if s.gloss > 0:
+                glossy.append((a, b, s))
             if not s.is_plane:
                 rad[a:b] *= self.irradiance(X[a:b], n, shadows)
+        if glossy:
+            idx = np.concatenate([np.arange(a, b) for a, b, _ in glossy])
+            n = np.concatenate([np.broadcast_to(-s.normal.astype(np.float32), (b - a, 3)) for a, b, s in glossy])
+            g = np.concatenate([np.full(b - a, s.gloss, np.float32) for a, b, s in glossy])
+            rad[idx] += self._specular(X[idx], d[idx] / dnorm[idx, None], n, g)
         out[order] = rad
         return out
+
+    def _shade_mesh(self, k: int, idx: np.ndarray, prim: np.ndarray, bary: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Radiance of the pixels ``idx`` on non-planar mesh surface ``k``: triangle albedo x the corner light of
+        the side seen, blended barycentrically."""
+        s = self.room.surfaces[k]
+        front, back, fn = self.corner_light(k)
+        tri = prim[idx]
+        back_side = np.einsum("ij,ij->i", fn[tri], d) > 0
+        w1, w2 = bary[idx, 0:1], bary[idx, 1:2]
+        c = 3 * tri
+        irr = np.where(back_side[:, None],
+                       (1 - w1 - w2) * back[c] + w1 * back[c + 1] + w2 * back[c + 2],
+                       (1 - w1 - w2) * front[c] + w1 * front[c + 1] + w2 * front[c + 2])
+        return s.tri_albedo[tri] * irr
+
+    def _specular(self, X: np.ndarray, view_dir: np.ndarray, n: np.ndarray, gloss: np.ndarray,
+                  shininess: float = 40.0) -> np.ndarray:
+        """Blinn-Phong highlights ``[P, 3]`` of the point lights at points ``X`` of planes with normals ``n``
+        (either side), times ``gloss [P]``; unshadowed, so kept mild."""
+        n = np.where((np.einsum("ij,ij->i", view_dir, n) > 0)[:, None], -n, n)  # towards the camera
+        out = np.zeros((len(X), 3), np.float32)
+        for Lp, Lrgb in zip(self.room.lights.astype(np.float32), self.room.light_rgb.astype(np.float32)):
+            Lv = Lp - X
+            dist2 = np.einsum("ij,ij->i", Lv, Lv)
+            ld = Lv / np.sqrt(dist2)[:, None]
+            ndl = np.einsum("ij,ij->i", ld, n)
+            h = ld - view_dir
+            h /= np.maximum(np.sqrt(np.einsum("ij,ij->i", h, h)), 1e-6)[:, None]
+            ndh = np.maximum(np.einsum("ij,ij->i", h, n), 0.0)
+            out += (np.where(ndl > 0, ndh**shininess * ndl, 0.0) / (dist2 + np.float32(0.25)))[:, None] * Lrgb
+        return out * gloss[:, None]
+
+
+def _upsample(coarse: np.ndarray, step: float, nv: int, nu: int) -> np.ndarray:
+    """Bilinear interpolation of samples ``[kv, ku, C]`` taken every ``step`` cells onto ``[nv, nu, C]`` cells."""
+    kv, ku = coarse.shape[:2]
+    fi = np.arange(nu) / step
+    i0 = np.minimum(fi.astype(np.int64), ku - 2) if ku > 1 else np.zeros(nu, np.int64)
+    fx = (fi - i0).astype(np.float32)[None, :, None] if ku > 1 else np.zeros((1, nu, 1), np.float32)
+    fj = np.arange(nv) / step
+    j0 = np.minimum(fj.astype(np.int64), kv - 2) if kv > 1 else np.zeros(nv, np.int64)
+    fy = (fj - j0).astype(np.float32)[:, None, None] if kv > 1 else np.zeros((nv, 1, 1), np.float32)
+    i1 = np.minimum(i0 + 1, ku - 1)
+    j1 = np.minimum(j0 + 1, kv - 1)
+    rows0 = coarse[j0]
+    rows1 = coarse[j1]
+    top = rows0[:, i0] * (1 - fx) + rows0[:, i1] * fx
+    bot = rows1[:, i0] * (1 - fx) + rows1[:, i1] * fx
+    return top * (1 - fy) + bot * fy
 
 
 def _tone_lut(n: int = 4096) -> np.ndarray:
@@ -268,21 +408,59 @@ def _tone_lut(n: int = 4096) -> np.ndarray:
 _LUT = _tone_lut()
 
 
-def _camera_model(radiance: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+class CameraDrift:
+    """The camera of one video: vignetting, blur and noise levels fixed, white balance drifting slowly, and an
+    auto-exposure that moves a fraction ``lag`` of the way to the scene's target each frame (turning towards a
+    bright window darkens the next frames gradually) plus a slowly wandering exposure bias. Real captures vary
+    like this along a video; independent per-frame jitter does not. Deterministic in ``rng`` and the frames."""
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+        self.vign = float(rng.uniform(0.0, 0.35))
+        self.blur = float(rng.uniform(0.0, 0.2))
+        self.shot, self.read = float(rng.uniform(1e-4, 1.5e-3)), float(rng.uniform(1e-6, 1e-5))
+        self.log_gains = rng.normal(0.0, 0.03, 3)
+        self.lag = float(rng.uniform(0.3, 0.7))
+        self.bias = float(rng.normal(0.0, 0.12))
+        self.log_exposure: float | None = None
+        self.exposures: list[float] = []  # the exposure of every frame so far (for tests and reports)
+
+    def next(self, ref: float) -> tuple[float, np.ndarray]:
+        """``(scale, gains [3])`` of the next frame whose 80th-percentile radiance is ``ref``."""
+        target = math.log(0.6 / max(ref, 1e-6)) + self.bias
+        if self.log_exposure is None:
+            self.log_exposure = target
+        else:
+            self.log_exposure += self.lag * (target - self.log_exposure)
+        self.bias += float(self.rng.normal(0.0, 0.03))
+        self.log_gains = self.log_gains + self.rng.normal(0.0, 0.004, 3)
+        gains = np.exp(self.log_gains).astype(np.float32)
+        self.exposures.append(math.exp(self.log_exposure))
+        return math.exp(self.log_exposure), gains / gains.mean()
+
+
+def _camera_model(radiance: np.ndarray, rng: np.random.Generator | None,
+                  camera: CameraDrift | None = None) -> np.ndarray:
     """Exposure, white balance, vignetting, optical blur, sensor noise and sRGB encoding -> ``[H, W, 3]`` uint8."""
     H, W, _ = radiance.shape
     lum = radiance[::2, ::2] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
     ref = float(np.percentile(lum, 80)) if lum.size else 1.0
-    if rng is None:
-        exposure, gains, vign, blur, shot, read = 0.6, np.ones(3, np.float32), 0.0, 0.0, 0.0, 0.0
+    if camera is not None:
+        scale, gains = camera.next(ref)
+        vign, blur, shot, read = camera.vign, camera.blur, camera.shot, camera.read
+        rng = camera.rng
+        x = radiance * (gains * np.float32(scale))
     else:
-        exposure = 0.6 * float(np.exp(rng.normal(0.0, 0.12)))
-        gains = np.exp(rng.normal(0.0, 0.03, 3)).astype(np.float32)
-        gains /= gains.mean()
-        vign = rng.uniform(0.0, 0.35)
-        blur = rng.uniform(0.0, 0.2)
-        shot, read = rng.uniform(1e-4, 1.5e-3), rng.uniform(1e-6, 1e-5)
-    x = radiance * (gains * np.float32(exposure / max(ref, 1e-6)))
+        if rng is None:
+            exposure, gains, vign, blur, shot, read = 0.6, np.ones(3, np.float32), 0.0, 0.0, 0.0, 0.0
+        else:
+            exposure = 0.6 * float(np.exp(rng.normal(0.0, 0.12)))
+            gains = np.exp(rng.normal(0.0, 0.03, 3)).astype(np.float32)
+            gains /= gains.mean()
+            vign = rng.uniform(0.0, 0.35)
+            blur = rng.uniform(0.0, 0.2)
+            shot, read = rng.uniform(1e-4, 1.5e-3), rng.uniform(1e-6, 1e-5)
+        x = radiance * (gains * np.float32(exposure / max(ref, 1e-6)))
     # in-place steps from here on: this runs once per frame on W x H x 3 floats
     if vign > 0:
         xx = ((np.arange(W, dtype=np.float32) + 0.5 - W / 2) / (W / 2)) ** 2
