@@ -23,6 +23,7 @@ from seqplanes.train.matcher import (
     FrameTarget,
     HungarianMatcher,
     MatchCosts,
+    TargetBatch,
     point_sample,
     prepare_targets,
     uncertain_points,
@@ -58,8 +59,126 @@ class LossConfig:
 
 
 # --------------------------------------------------------------------------------------------------
-# per-layer monocular losses
+# monocular losses of every decoder layer at once
 # --------------------------------------------------------------------------------------------------
+
+
+def stack_layers(layers: list[dict]) -> dict[str, torch.Tensor]:
+    """The prediction keys of ``L`` decoder layers stacked into ``[L, B, N, ...]`` tensors (with gradient)."""
+    keys = ("logits", "params", "mask_logits", "depth_maps")
+    return {k: torch.stack([layer[k] for layer in layers]) for k in keys if k in layers[0]}
+
+
+def _per_layer_sum(values: torch.Tensor, layer: torch.Tensor, L: int) -> torch.Tensor:
+    """``[L]`` sums of per-row ``values [R]`` by their ``layer [R]`` index."""
+    return values.new_zeros(L).index_add_(0, layer, values)
+
+
+def stacked_layer_losses(
+    pred: dict,
+    targets: TargetBatch,
+    indices: list[list[tuple[torch.Tensor, torch.Tensor]]],
+    config: LossConfig,
+    generator: torch.Generator | None = None,
+) -> dict[str, torch.Tensor]:
+    """Weighted monocular terms (keys :data:`MONO_TERMS`) summed over ``L`` stacked decoder layers.
+
+    Each layer's terms are normalised as on their own (per-layer number of matched masks and planes) and then
+    summed, as in Mask2Former's deep supervision; random mask points are drawn layer after layer.
+
+    Args:
+        pred: ``logits [L, B, N, 3]``, ``params [L, B, N, 3]``, ``mask_logits [L, B, N, h, w]``,
+            ``depth_maps [L, B, N, h', w']`` (:func:`stack_layers`).
+        targets: the B frames' prepared targets.
+        indices: ``[L][B]`` matches ``(query_index, target_index)`` from ``HungarianMatcher.match_layers``.
+    """
+    logits, params = pred["logits"], pred["params"]
+    mask_logits, depth_maps = pred["mask_logits"], pred["depth_maps"]
+    L, B, N, _ = logits.shape
+    if len(indices) != L or any(len(row) != B for row in indices) or targets.num_frames != B:
+        raise ValueError(f"losses: {L} layers x {B} frames of predictions, {targets.num_frames} targets and "
+                         f"indices for {[len(r) for r in indices]} frames per layer")
+    dev = logits.device
+    zero = logits.sum() * 0.0  # keeps the graph connected when a batch has no targets
+
+    # matched rows, layer-major, then frame, then query (the order of the per-layer code, so draws line up)
+    lidx, bidx, qidx, gidx = [], [], [], []
+    for layer, row in enumerate(indices):
+        for b, (q, k) in enumerate(row):
+            if len(q):
+                lidx.append(torch.full((len(q),), layer, dtype=torch.long))
+                bidx.append(torch.full((len(q),), b, dtype=torch.long))
+                qidx.append(q.long().cpu())
+                gidx.append(k.long().cpu() + int(targets.offsets[b]))
+    if lidx:
+        lidx, bidx, qidx, gidx = (torch.cat(v).to(dev) for v in (lidx, bidx, qidx, gidx))
+    R = len(lidx)
+
+    # class: matched queries take their target's label, all others no-object; a weighted mean per layer
+    tgt_cls = torch.full((L, B, N), NO_OBJECT, dtype=torch.long, device=dev)
+    if R:
+        tgt_cls[lidx, bidx, qidx] = targets.labels_cat[gidx].to(dev)
+    weight = torch.ones(3, dtype=torch.float32, device=dev)
+    weight[NO_OBJECT] = config.no_object_weight
+    nll = F.cross_entropy(logits.reshape(L * B * N, 3).float(), tgt_cls.reshape(-1), weight=weight,
+                          reduction="none").view(L, B * N)
+    cls = (nll.sum(1) / weight[tgt_cls.view(L, B * N)].sum(1)).sum()
+    if not R:
+        terms = dict.fromkeys(MONO_TERMS, zero)
+        terms["cls"] = config.w_class * cls
+        return terms
+    if R % L:
+        raise ValueError("losses: every layer must match the same number of queries")
+    num_masks = max(R // L, 1)
+
+    # masks: importance-sampled points on the matched predictions, ground truth sampled at the same points
+    src = mask_logits[lidx, bidx, qidx]  # [R, h, w]
+    # no more points than the prediction has cells: at low training resolutions more would only cost time
+    num_points = min(config.num_points, src.shape[-2] * src.shape[-1])
+    pts = uncertain_points(src, num_points, config.oversample, config.importance, generator, groups=L)
+    src_pts = point_sample(src[:, None].float(), pts)[:, 0]
+    with torch.no_grad():
+        # ground truth in one grid_sample: row r reads its target's map at slot (target, layer), which is unique
+        # (a target is matched at most once per layer); empty slots sample outside the image
+        G, P = targets.masks_cat.shape[0], pts.shape[1]
+        slot = gidx * L + lidx
+        grid = pts.new_full((G * L, P, 2), -1.0)
+        grid[slot] = pts
+        tgt_pts = point_sample(targets.masks_cat[:, None].to(src_pts.dtype), grid.view(G, L * P, 2))
+        tgt_pts = tgt_pts.view(G * L, P)[slot]
+    bce = F.binary_cross_entropy_with_logits(src_pts, tgt_pts, reduction="none").mean(1).sum() / num_masks
+    x = src_pts.sigmoid()
+    dice = (1.0 - (2.0 * (x * tgt_pts).sum(1) + 1.0) / (x.sum(1) + tgt_pts.sum(1) + 1.0)).sum() / num_masks
+
+    # plane parameters and depths: plane targets only, each layer normalised by its own number of planes
+    l1 = cos = d_planar = d_plane = zero
+    plane = targets.plane_cat[gidx]
+    if bool(plane.any()):
+        lp, bp, qp, gp = lidx[plane], bidx[plane], qidx[plane], gidx[plane]
+        n_planes = torch.bincount(lp, minlength=L).clamp_min(1).to(torch.float32)
+        p_pred, p_gt = params[lp, bp, qp].float(), targets.params_cat[gp]
+        l1 = (_per_layer_sum((p_pred - p_gt).abs().sum(1), lp, L) / n_planes).sum()
+        cos = (_per_layer_sum(1.0 - F.cosine_similarity(p_pred, p_gt, dim=-1, eps=1e-8), lp, L) / n_planes).sum()
+        ok = targets.depth_ok_cat[gp]
+        if bool(ok.any()):
+            ld, gd = lp[ok], gp[ok]
+            u, v, gt = targets.depth_u_cat[gd], targets.depth_v_cat[gd], targets.depth_gt_cat[gd]  # [m, P]
+            # each matched query against its own target's pixels: a batch of m single-plane frames
+            z = planar_depth_from_rays_torch(p_pred[ok][:, None], targets.depth_rays_cat[gd], 1.0 / config.max_depth)
+            d_planar = (_per_layer_sum((z[:, 0] - gt).abs().mean(1), ld, L) / n_planes).sum()
+            H, W = targets.masks_cat.shape[-2:]
+            coords = torch.stack([(u.float() + 0.5) / W, (v.float() + 0.5) / H], -1)  # [m, P, 2]
+            dm = point_sample(depth_maps[ld, bp[ok], qp[ok]][:, None].float(), coords)[:, 0]  # [m, P]
+            d_plane = (_per_layer_sum((dm - gt).abs().mean(1), ld, L) / n_planes).sum()
+    return {
+        "cls": config.w_class * cls,
+        "mask_bce": config.w_bce * bce,
+        "mask_dice": config.w_dice * dice,
+        "param_l1": config.w_param_l1 * l1,
+        "param_cos": config.w_param_cos * cos,
+        "depth_planar": config.w_depth_planar * d_planar,
+        "depth_plane": config.w_depth_plane * d_plane,
+    }
 
 
 def layer_losses(
@@ -69,82 +188,8 @@ def layer_losses(
     config: LossConfig,
     generator: torch.Generator | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Weighted monocular terms (keys :data:`MONO_TERMS`) of one decoder layer's predictions.
-
-    Args:
-        pred: ``logits [B, N, 3]``, ``params [B, N, 3]``, ``mask_logits [B, N, h, w]``, ``depth_maps [B, N, h, w]``.
-        frames: B prepared targets (full-resolution masks ``[M, H, W]``).
-        indices: per frame ``(query_index, target_index)`` from the matcher.
-    """
-    logits, params = pred["logits"], pred["params"]
-    mask_logits, depth_maps = pred["mask_logits"], pred["depth_maps"]
-    B, N, _ = logits.shape
-    dev = logits.device
-    zero = logits.sum() * 0.0  # keeps the graph connected when a batch has no targets
-
-    # class: matched queries take their target's label, all others no-object
-    tgt_cls = torch.full((B, N), NO_OBJECT, dtype=torch.long, device=dev)
-    for b, (q, k) in enumerate(indices):
-        tgt_cls[b, q.to(dev)] = frames[b].labels[k.to(frames[b].labels.device)].to(dev)
-    weight = torch.ones(3, dtype=logits.dtype, device=dev)
-    weight[NO_OBJECT] = config.no_object_weight
-    cls = F.cross_entropy(logits.reshape(B * N, 3).float(), tgt_cls.reshape(-1), weight=weight.float())
-
-    bq = [(b, q, k) for b, (q, k) in enumerate(indices) if len(q)]
-    num_masks = max(sum(len(q) for _, q, _ in bq), 1)
-    if not bq:
-        terms = dict.fromkeys(MONO_TERMS, zero)
-        terms["cls"] = config.w_class * cls
-        return terms
-
-    # masks: importance-sampled points on the matched predictions, ground truth sampled at the same points
-    src = torch.cat([mask_logits[b, q] for b, q, _ in bq])  # [Mt, h, w]
-    tgt = torch.cat([frames[b].masks[k] for b, _, k in bq])  # [Mt, H, W]
-    # no more points than the prediction has cells: at low training resolutions more would only cost time
-    num_points = min(config.num_points, src.shape[-2] * src.shape[-1])
-    pts = uncertain_points(src, num_points, config.oversample, config.importance, generator)
-    src_pts = point_sample(src[:, None].float(), pts)[:, 0]
-    with torch.no_grad():
-        tgt_pts = point_sample(tgt[:, None].to(src_pts.dtype), pts)[:, 0]
-    bce = F.binary_cross_entropy_with_logits(src_pts, tgt_pts, reduction="none").mean(1).sum() / num_masks
-    x = src_pts.sigmoid()
-    dice = (1.0 - (2.0 * (x * tgt_pts).sum(1) + 1.0) / (x.sum(1) + tgt_pts.sum(1) + 1.0)).sum() / num_masks
-
-    # plane parameters and depths: plane targets only
-    l1 = cos = d_planar = d_plane = zero
-    n_planes = 0
-    for b, q, k in bq:
-        f = frames[b]
-        plane = f.is_plane[k]
-        if not bool(plane.any()):
-            continue
-        qp, kp = q[plane], k[plane]
-        n_planes += len(kp)
-        p_pred, p_gt = params[b, qp].float(), f.params[kp]
-        l1 = l1 + (p_pred - p_gt).abs().sum()
-        cos = cos + (1.0 - F.cosine_similarity(p_pred, p_gt, dim=-1, eps=1e-8)).sum()
-        ok = f.depth_ok[kp]
-        if bool(ok.any()):
-            qd, kd = qp[ok], kp[ok]
-            u, v, gt = f.depth_u[kd], f.depth_v[kd], f.depth_gt[kd]  # [m, P]
-            # each matched query against its own target's pixels: a batch of m single-plane frames
-            z = planar_depth_from_rays_torch(params[b, qd].float()[:, None], f.depth_rays[kd], 1.0 / config.max_depth)
-            z = z[:, 0]
-            d_planar = d_planar + (z - gt).abs().mean(1).sum()
-            H, W = f.masks.shape[-2:]
-            coords = torch.stack([(u.float() + 0.5) / W, (v.float() + 0.5) / H], -1)  # [m, P, 2]
-            dm = point_sample(depth_maps[b, qd][:, None].float(), coords)[:, 0]  # [m, P]
-            d_plane = d_plane + (dm - gt).abs().mean(1).sum()
-    n_planes = max(n_planes, 1)
-    return {
-        "cls": config.w_class * cls,
-        "mask_bce": config.w_bce * bce,
-        "mask_dice": config.w_dice * dice,
-        "param_l1": config.w_param_l1 * l1 / n_planes,
-        "param_cos": config.w_param_cos * cos / n_planes,
-        "depth_planar": config.w_depth_planar * d_planar / n_planes,
-        "depth_plane": config.w_depth_plane * d_plane / n_planes,
-    }
+    """Weighted monocular terms of one decoder layer (``logits [B, N, 3]`` ...; :func:`stacked_layer_losses`)."""
+    return stacked_layer_losses(stack_layers([pred]), TargetBatch.of(frames), [indices], config, generator)
 
 
 def frame_losses(
@@ -156,19 +201,15 @@ def frame_losses(
 ) -> tuple[dict[str, torch.Tensor], list[tuple[torch.Tensor, torch.Tensor]]]:
     """Monocular terms summed over the final layer and (with deep supervision) every ``aux`` layer.
 
-    Each layer is matched on its own, as in Mask2Former. Returns the weighted terms and the final layer's matches.
+    Each layer is matched on its own, as in Mask2Former (all layers' cost matrices in one batched pass).
+    Returns the weighted terms and the final layer's matches.
     """
     matcher = matcher or HungarianMatcher(config.match)
     layers = [enc] + (list(enc.get("aux", [])) if config.deep_supervision else [])
-    total: dict[str, torch.Tensor] = {}
-    final_indices = None
-    for i, layer in enumerate(layers):
-        indices = matcher(layer, frames, generator)
-        if i == 0:
-            final_indices = indices
-        for name, v in layer_losses(layer, frames, indices, config, generator).items():
-            total[name] = total[name] + v if name in total else v
-    return total, final_indices
+    stacked = stack_layers(layers)
+    targets = TargetBatch.of(frames)
+    indices = matcher.match_layers(stacked, targets, generator)
+    return stacked_layer_losses(stacked, targets, indices, config, generator), indices[0]
 
 
 # --------------------------------------------------------------------------------------------------
