@@ -114,7 +114,21 @@ def _add_train(sub) -> None:
     src.add_argument("--synth-seed", type=int, default=0, help="first synthetic scene seed (default 0)")
     src.add_argument("--num", type=int, default=100_000, help="synthetic samples in the seed range (default 100000)")
     src.add_argument("--size", default="256x192", help="training resolution WxH, multiples of 32 (default 256x192)")
-    src.add_argument("--mode", default="sparse", help="synthetic pair mode (default sparse)")
+    src.add_argument("--mode", default="sparse", choices=("sparse", "video", "mix"),
+                     help="synthetic pairs: sparse, video, or mix (a --video-fraction of the rooms gives video pairs, "
+                     "the rest sparse pairs; default sparse)")
+    src.add_argument("--video-fraction", type=float, metavar="F", help="--mode mix: fraction of video pairs")
+    src.add_argument("--max-offset", type=int, metavar="D",
+                     help="video pairs are frames 0 and d of a scan, d uniform in 1..D (default 5 with --mode mix, "
+                     "else 1: adjacent frames)")
+    src.add_argument("--reuse", type=int, default=1, metavar="K",
+                     help="render synthetic pairs ahead into shards (a producer process) and train on each K times, "
+                     "with a fresh order and augmentation each time (default 1: rendered in the loop)")
+    src.add_argument("--shards", metavar="DIR",
+                     help="shard folder (default OUT/shards with --reuse > 1; also made ahead at --reuse 1)")
+    src.add_argument("--shard-size", type=int, default=32, help="pairs per shard (default 32)")
+    src.add_argument("--keep-shards", action="store_true",
+                     help="keep used shards (a --shards folder shared by several runs); default: deleted behind")
     src.add_argument("--data", metavar="DIR", help="train on sequence folders under DIR instead")
     src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"),
                      help="train on a public split instead (docs/datasets.md); its folder is --root")
@@ -134,6 +148,9 @@ def _add_train(sub) -> None:
                      help="phase 2: weight of the monocular losses beside the pose loss (paper 0.1, after phase 1; "
                      "from scratch a larger weight lets the plane heads learn)")
     opt.add_argument("--seed", type=int, default=0)
+    opt.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                     help="forward in float32, or under bfloat16 autocast (attention in float32; losses, gradients "
+                     "and optimiser in float32)")
     run = p.add_argument_group("running")
     run.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default 500)")
     run.add_argument("--log-every", type=int, help="steps between metrics lines (default 10)")
@@ -162,10 +179,12 @@ def _cmd_train(args) -> int:
             raise InputError("pass either --data DIR (sequence folders) or --dataset NAME --root DIR, not both")
         source = "dataset" if args.dataset else ("folder" if args.data else "synth")
         data = loop.DataSpec(source=source, synth_seed=args.synth_seed, num=args.num, size=(W, H), mode=args.mode,
-                             data=args.root if args.dataset else args.data, dataset=args.dataset, split=args.split)
+                             data=args.root if args.dataset else args.data, dataset=args.dataset, split=args.split,
+                             video_fraction=args.video_fraction, max_offset=args.max_offset, reuse=args.reuse,
+                             shards=args.shards, shard_size=args.shard_size, keep_shards=args.keep_shards)
         config = loop.TrainConfig.for_phase(
             args.phase, batch=args.batch, lr=args.lr, warmup_steps=args.warmup, clip_norm=args.clip, seed=args.seed,
-            backbone_lr_mult=args.backbone_lr_mult,
+            backbone_lr_mult=args.backbone_lr_mult, precision=args.precision,
             loss=LossConfig(w_corr=args.corr_weight, mono_weight_in_pairs=args.mono_weight),
             **{k: v for k, v in overrides.items() if v is not None},
         )

@@ -11,6 +11,7 @@ from seqplanes.model.config import ModelConfig
 from seqplanes.model.heads import PlaneHeads
 from seqplanes.model.pair_head import PairHead
 from seqplanes.model.pixel_decoder import build_pixel_decoder
+from seqplanes.model.precision import cpu_float32
 from seqplanes.model.query_decoder import MaskedAttentionDecoder
 
 PREDICTION_KEYS = ("logits", "params", "mask_logits", "depth_maps")
@@ -70,7 +71,8 @@ class Network(nn.Module):
         if e_a.shape != e_b.shape or e_a.ndim != 3:
             raise ValueError(f"pair needs two encodings with equal plane_embed [B, N, C], got {tuple(e_a.shape)} "
                              f"and {tuple(e_b.shape)}")
-        return self.pair_head(e_a, e_b)
+        with cpu_float32(e_a):  # see model/precision.py
+            return self.pair_head(e_a.float(), e_b.float())
 
     def forward(self, images_a: torch.Tensor, K_a: torch.Tensor, images_b: torch.Tensor | None = None,
                 K_b: torch.Tensor | None = None) -> dict:

@@ -12,6 +12,7 @@ from torch import nn
 from seqplanes.geometry import pose_from_rt_torch, quat_to_matrix_torch
 from seqplanes.model.config import PairHeadConfig
 from seqplanes.model.heads import MLP
+from seqplanes.model.precision import attend
 
 
 def dual_softmax(scores: torch.Tensor) -> torch.Tensor:
@@ -37,7 +38,7 @@ class CrossBlock(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
-        x = self.norm1(x + self.attn(x, other, other, need_weights=False)[0])
+        x = self.norm1(x + attend(self.attn, x, other, other, need_weights=False)[0])
         return self.norm2(x + self.ffn(x))
 
 

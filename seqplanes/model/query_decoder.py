@@ -11,6 +11,7 @@ from torch import nn
 
 from seqplanes.model.config import DecoderConfig
 from seqplanes.model.pixel_decoder import sine_position_encoding
+from seqplanes.model.precision import attend
 
 
 class CrossAttentionLayer(nn.Module):
@@ -22,7 +23,7 @@ class CrossAttentionLayer(nn.Module):
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, tgt, memory, pos, query_pos, mask=None):
-        out = self.attn(tgt + query_pos, memory + pos, memory, attn_mask=mask, need_weights=False)[0]
+        out = attend(self.attn, tgt + query_pos, memory + pos, memory, attn_mask=mask, need_weights=False)[0]
         return self.norm(tgt + out)
 
 
@@ -34,7 +35,7 @@ class SelfAttentionLayer(nn.Module):
 
     def forward(self, tgt, query_pos):
         q = tgt + query_pos
-        return self.norm(tgt + self.attn(q, q, tgt, need_weights=False)[0])
+        return self.norm(tgt + attend(self.attn, q, q, tgt, need_weights=False)[0])
 
 
 class FFNLayer(nn.Module):

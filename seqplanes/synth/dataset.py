@@ -270,29 +270,54 @@ class SynthFrameDataset(_SynthBase):
 
 
 class SynthPairDataset(_SynthBase):
-    """Frame pairs generated on the fly, deterministic in ``(seed, index)``: each pair is two adjacent views of a
-    ``mode`` trajectory (``sparse``: overlap 10-50%, rotations up to 60 deg; ``video``: overlap >= 70%).
-    ``pairs_per_room`` consecutive indices share a room."""
+    """Frame pairs generated on the fly, deterministic in ``(seed, index)``: each pair is two views of a ``mode``
+    trajectory (``sparse``: adjacent views, overlap 10-50%, rotations up to 60 deg; ``video``: frames 0 and ``d``
+    of a smooth scan, ``d`` uniform in ``1 .. max_offset``, adjacent overlap >= 70%; ``mix``: a room's pairs are
+    video pairs for a fraction ``video_fraction`` of the rooms, sparse pairs otherwise). ``pairs_per_room``
+    consecutive indices share a room."""
 
     def __init__(self, seed: int, length: int, size: tuple[int, int] = (256, 192), mode: str = "sparse",
                  max_planes: int = 30, min_area: int | None = None, pairs_per_room: int = 4,
                  fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
-                 cache_rooms: int = 2, probe_width: int = 64):
+                 cache_rooms: int = 2, probe_width: int = 64, video_fraction: float | None = None,
+                 max_offset: int = 1):
         super().__init__(seed, length, size, pairs_per_room, max_planes, min_area, photometric, fov_range, nthreads,
                          cache_rooms, probe_width)
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode not in MODES + ("mix",):
+            raise ValueError(f"mode must be one of {MODES + ('mix',)}, got {mode!r}")
+        if (mode == "mix") != (video_fraction is not None):
+            raise ValueError("video_fraction is needed with mode 'mix' and only there")
+        if video_fraction is not None and not 0.0 <= video_fraction <= 1.0:
+            raise ValueError(f"video_fraction must be in [0, 1], got {video_fraction}")
+        if max_offset < 1:
+            raise ValueError(f"max_offset must be >= 1, got {max_offset}")
         self.mode = mode
+        self.video_fraction = None if video_fraction is None else float(video_fraction)
+        self.max_offset = int(max_offset)
+
+    def pair_mode(self, index: int) -> str:
+        """``video`` or ``sparse``: the kind of pair ``index`` is. In ``mix`` mode room ``r`` is a video room when
+        ``frac(u0 + r * golden)`` is below ``video_fraction`` (``u0`` from the seed): a low-discrepancy sequence,
+        so every run of rooms holds the fraction closely, and a room that is video at one fraction stays video at
+        every larger one (arms of a fraction sweep differ only in the rooms they must)."""
+        if self.mode != "mix":
+            return self.mode
+        u0 = np.random.default_rng(np.random.SeedSequence([self.seed, 0x319])).random()
+        u = (u0 + (index // self.views_per_room) * 0.6180339887498949) % 1.0
+        return "video" if u < self.video_fraction else "sparse"
 
     def render(self, index: int) -> tuple[RenderedFrame, RenderedFrame, float]:
         """The two rendered frames of pair ``index`` and their overlap (full resolution)."""
         index = self._check_index(index)
+        mode = self.pair_mode(index)
 
         def trajectory(attempt: int):
             room, renderer, K, _ = self._room_for(index, attempt)
             rng = np.random.default_rng(np.random.SeedSequence([self.seed, index, 1] + ([attempt] if attempt else [])))
-            return make_trajectory(self.mode, room, renderer, K, self.width, self.height, 2, rng, self.targets), \
-                renderer, K
+            # offsets > 1 only draw when asked for, so max_offset 1 keeps the pairs of earlier versions
+            n = 1 + (int(rng.integers(1, self.max_offset + 1)) if mode == "video" and self.max_offset > 1 else 1)
+            poses = make_trajectory(mode, room, renderer, K, self.width, self.height, n, rng, self.targets)
+            return poses[[0, -1]], renderer, K
 
         poses, renderer, K = _with_room_retries(trajectory)
         rng = self._rng(index, 2) if self.photometric else None

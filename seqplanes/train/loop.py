@@ -32,6 +32,7 @@ from seqplanes.train.matcher import MatchCosts
 log = logging.getLogger("seqplanes.train")
 
 PHASES = ("mono", "pair")
+PRECISIONS = ("fp32", "bf16")
 CHECKPOINTS = "checkpoints"
 WEIGHTS_FILE = "weights.safetensors"
 STATE_FILE = "state.pt"
@@ -67,6 +68,8 @@ class TrainConfig:
     workers: int = 0  # DataLoader worker processes
     geometric_aug: bool = True  # mono phase only (pairs are never flipped or cropped)
     photometric_aug: bool = False
+    # forward under bfloat16 autocast (attention stays float32 on the CPU; losses and the optimiser are float32)
+    precision: str = "fp32"
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self):
@@ -78,6 +81,8 @@ class TrainConfig:
                 raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.workers < 0:
             raise InputError(f"--workers must be >= 0, got {self.workers}")
+        if self.precision not in PRECISIONS:
+            raise InputError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
     @classmethod
     def for_phase(cls, phase: str, **kw) -> TrainConfig:
@@ -92,6 +97,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
         d = dict(d)
+        d.setdefault("precision", "fp32")  # runs from before the option trained in float32
         loss = dict(d.pop("loss", {}))
         match = MatchCosts(**loss.pop("match", {}))
         return cls(**d, loss=LossConfig(**loss, match=match))
@@ -109,16 +115,18 @@ class StepSampler(Sampler):
     permutations of the dataset (epoch ``e`` shuffled with seed ``(seed, e)``), so ranks see disjoint shards and a
     resumed run continues exactly where the checkpoint was taken. With ``block > 1`` whole blocks of ``block``
     consecutive indices are shuffled (the synthetic datasets share one room between consecutive indices and
-    cache it, so this keeps generation fast).
+    cache it, so this keeps generation fast). With ``positions`` the global position itself is yielded in place of
+    a dataset index (for datasets that map positions to samples themselves, like ``train.data.ShardedPairs``).
     """
 
     def __init__(self, size: int, batch: int, steps: int, start_step: int = 0, rank: int = 0, world: int = 1,
-                 seed: int = 0, shuffle: bool = True, block: int = 1):
+                 seed: int = 0, shuffle: bool = True, block: int = 1, positions: bool = False):
         if size < 1:
             raise InputError("the training set is empty; check --data / --synth-seed and --num")
         self.size, self.batch, self.steps, self.start = size, batch, steps, start_step
         self.rank, self.world, self.seed, self.shuffle = rank, world, seed, shuffle
         self.block = max(1, int(block))
+        self.positions = bool(positions)
 
     def __len__(self) -> int:
         return max(self.steps - self.start, 0) * self.batch
@@ -138,6 +146,9 @@ class StepSampler(Sampler):
         for step in range(self.start, self.steps):
             for j in range(self.batch):
                 pos = step * per_step + self.rank * self.batch + j
+                if self.positions:
+                    yield pos, (self.seed * 7_919 + 1) * 1_000_000_007 + pos
+                    continue
                 e, i = divmod(pos, self.size)
                 if e != epoch:
                     epoch, perm = e, self._perm(e)
@@ -373,6 +384,23 @@ def _to(batch, device):
     return batch
 
 
+def as_float32(outputs):
+    """Network outputs with every floating tensor in float32 (autocast leaves some in bfloat16): the losses and
+    the pose maths then run as in a float32 run."""
+    if isinstance(outputs, torch.Tensor):
+        return outputs.float() if outputs.is_floating_point() else outputs
+    if isinstance(outputs, dict):
+        return {k: as_float32(v) for k, v in outputs.items()}
+    if isinstance(outputs, list):
+        return [as_float32(v) for v in outputs]
+    return outputs
+
+
+def precision_autocast(device: str, precision: str):
+    """The forward's autocast context: bfloat16 for ``precision == "bf16"``, a no-op for ``fp32``."""
+    return torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
 def _weights_metadata(step: int, phase: str, run_info: dict | None) -> dict:
     """Metadata of a trained weights file: step, phase and the training resolution (the predictor's default)."""
     meta = {"step": str(step), "phase": phase}
@@ -404,10 +432,14 @@ def train(
 
     Writes (rank 0 only) ``run.json`` (configs and ``run_info``), ``metrics.jsonl`` (one JSON object per logged
     step: ``step``, ``time`` (training seconds so far), ``lr``, ``images_per_s``, each loss term, ``total``, and
-    window means of ``data_s`` (seconds per step waiting for data) and, for pairs, ``rot_err_deg``),
+    window means of the seconds per step spent waiting for data (``data_s``), in the forward (``forward_s``), the
+    losses and matching (``loss_s``), the backward (``backward_s``, with DDP's gradient all-reduce) and the
+    clip + optimiser step (``optim_s``), and, for pairs, ``rot_err_deg``),
     checkpoints every ``config.checkpoint_every`` steps, and ``weights.safetensors`` at the end.
     With ``resume``, the latest checkpoint of ``run_dir`` restores weights, optimiser, schedule, step and RNG state.
     ``max_minutes`` stops cleanly (final checkpoint) after that much wall time in this call.
+    A dataset with ``positional = True`` (``train.data.ShardedPairs``) gets global sample positions, and rank 0
+    starts its shard producer for the positions this call will use (stopped on return).
     ``progress(iterable, desc=, total=)`` wraps the step loop; if what it returns has ``set_postfix`` (tqdm),
     loss terms and images/s are shown there.
 
@@ -462,14 +494,35 @@ def train(
     geometric = GeometricAugment() if config.geometric_aug and config.phase == "mono" else None
     photometric = PhotometricAugment() if config.photometric_aug else None
     data = AugmentedDataset(dataset, config.phase, geometric, photometric)
+    positional = getattr(dataset, "positional", False)
     sampler = StepSampler(len(dataset), config.batch, config.steps, start_step, dist_info.rank, dist_info.world,
-                          config.seed, block=getattr(dataset, "views_per_room", 1))
+                          config.seed, block=getattr(dataset, "views_per_room", 1), positions=positional)
     loader = DataLoader(data, batch_size=config.batch, sampler=sampler, collate_fn=collate,
                         num_workers=config.workers, persistent_workers=False,
                         prefetch_factor=2 if config.workers else None)
     views = 2 if config.phase == "pair" else 1
     images_per_step = config.batch * views * dist_info.world
+    producer = None
+    if positional and dist_info.is_main and start_step < config.steps:
+        from seqplanes.train.data import start_producer
 
+        per_step = config.batch * dist_info.world
+        producer = start_producer(dataset, start_step * per_step, config.steps * per_step - 1)
+    _barrier(dist_info)
+    try:
+        return _loop(network=network, model=model, config=config, run_dir=run_dir, loader=loader,
+                     optimizer=optimizer, scheduler=scheduler, criterion=criterion, device=device,
+                     dist_info=dist_info, run_info=run_info, progress=progress, max_minutes=max_minutes,
+                     start_step=start_step, elapsed_before=elapsed_before, t_start=t_start,
+                     images_per_step=images_per_step)
+    finally:
+        if producer is not None:
+            producer.stop()
+
+
+def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, criterion, device, dist_info,
+          run_info, progress, max_minutes, start_step, elapsed_before, t_start, images_per_step) -> dict:
+    """The step loop of :func:`train` (its state set up there)."""
     window: dict[str, float] = {}
     window_n, window_t0 = 0, time.perf_counter()
     last: dict = {}
@@ -483,24 +536,34 @@ def train(
     def state_dict_now() -> dict:
         return {"step": step, "elapsed": elapsed_before + time.perf_counter() - t_start, "train": config.to_dict()}
 
+    def clock(name: str, since: float) -> float:
+        now = time.perf_counter()
+        window[name] = window.get(name, 0.0) + now - since
+        return now
+
     for _ in bar:
-        t_data = time.perf_counter()
+        t = time.perf_counter()
         batch = _to(next(batches), device)
-        window["data_s"] = window.get("data_s", 0.0) + time.perf_counter() - t_data
+        t = clock("data_s", t)
         gen = torch.Generator().manual_seed((config.seed * 1_000_003 + step) * 64 + dist_info.rank)
-        if config.phase == "mono":
-            out = model(batch["image"], batch["K"])
-            terms = criterion.frames(out, batch, gen)
-        else:
-            a, b = batch["a"], batch["b"]
-            out = model(a["image"], a["K"], b["image"], b["K"])
-            terms = criterion.pairs(out, batch, gen)
+        with precision_autocast(device, config.precision):
+            if config.phase == "mono":
+                out = model(batch["image"], batch["K"])
+            else:
+                a, b = batch["a"], batch["b"]
+                out = model(a["image"], a["K"], b["image"], b["K"])
+        out = as_float32(out)
+        t = clock("forward_s", t)
+        terms = criterion.frames(out, batch, gen) if config.phase == "mono" else criterion.pairs(out, batch, gen)
+        t = clock("loss_s", t)
         optimizer.zero_grad(set_to_none=True)
         terms["total"].backward()
+        t = clock("backward_s", t)
         if config.clip_norm > 0:
             torch.nn.utils.clip_grad_norm_(network.parameters(), config.clip_norm)
         optimizer.step()
         scheduler.step()
+        clock("optim_s", t)
         step += 1
 
         for k, v in terms.items():
@@ -594,10 +657,16 @@ class DataSpec:
     synth_seed: int = 0  # first scene seed; samples use seeds synth_seed .. synth_seed + num - 1
     num: int = 100_000  # number of synthetic samples in the seed range
     size: tuple[int, int] = (256, 192)  # W, H of the training tensors
-    mode: str = "sparse"  # synthetic pair sampling mode
+    mode: str = "sparse"  # synthetic pair sampling mode: sparse, video or mix
     data: str | None = None  # folder of sequence folders (source "folder") or the dataset root (source "dataset")
     dataset: str | None = None  # scannetv2 | mp3d | scannetv1 (source "dataset")
     split: str = "train"  # split of the public dataset
+    video_fraction: float | None = None  # mode "mix": fraction of rooms whose pairs are video pairs
+    max_offset: int | None = None  # video pairs: frames 0 and d, d in 1..max_offset (default 5 in mix, else 1)
+    reuse: int = 1  # synthetic pairs: > 1 renders them into shards ahead of the steps and uses each this often
+    shards: str | None = None  # shard store folder (default <run>/shards when reuse > 1); set: shards at any reuse
+    shard_size: int = 32  # pairs per shard (small: the first one is rendered while the run waits)
+    keep_shards: bool = False  # keep used shards (a store shared by several runs); default: delete behind the run
 
     def __post_init__(self):
         object.__setattr__(self, "size", tuple(int(v) for v in self.size))
@@ -612,13 +681,35 @@ class DataSpec:
             raise InputError(f"--size {W}x{H}: width and height must be multiples of 32 (e.g. 256x192, 128x96)")
         if self.num < 1:
             raise InputError(f"--num must be >= 1, got {self.num}")
+        if self.mode not in ("sparse", "video", "mix"):
+            raise InputError(f"--mode must be sparse, video or mix, got {self.mode!r}")
+        if (self.mode == "mix") != (self.video_fraction is not None):
+            raise InputError("--video-fraction F is needed with --mode mix, and only there")
+        if self.video_fraction is not None and not 0.0 <= self.video_fraction <= 1.0:
+            raise InputError(f"--video-fraction must be in [0, 1], got {self.video_fraction}")
+        if self.max_offset is not None and self.max_offset < 1:
+            raise InputError(f"--max-offset must be >= 1, got {self.max_offset}")
+        if self.reuse < 1 or self.shard_size < 1:
+            raise InputError(f"--reuse and --shard-size must be >= 1, got {self.reuse} and {self.shard_size}")
+        if self.uses_shards and self.source != "synth":
+            raise InputError("--reuse / --shards apply to synthetic pairs only")
+
+    @property
+    def uses_shards(self) -> bool:
+        return self.reuse > 1 or self.shards is not None
+
+    @property
+    def video_max_offset(self) -> int:
+        return self.max_offset if self.max_offset is not None else (5 if self.mode == "mix" else 1)
 
 
-def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19) -> tuple[Dataset, Callable]:
+def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str | os.PathLike = ".",
+                  rank: int = 0) -> tuple[Dataset, Callable]:
     """``(dataset, collate)`` of frames (phase ``mono``) or pairs (phase ``pair``) for ``spec``.
 
     ``max_planes`` (largest first) should leave one query for the non-plane instance: ``num_queries - 1``, so
-    every target can be matched.
+    every target can be matched. Synthetic pairs with shards (``spec.uses_shards``) come from a
+    ``train.data.ShardedPairs`` over ``spec.shards`` (default ``run_dir/shards``), read as consumer ``rank``.
     """
     from seqplanes.synth import dataset as ds
 
@@ -631,8 +722,16 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19) -> tuple[Dat
             # independent random views (several per room) for single-view training
             return (ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random", max_planes=max_planes),
                     ds.collate_frames)
-        return (ds.SynthPairDataset(spec.synth_seed, spec.num, spec.size, mode=spec.mode, max_planes=max_planes),
-                ds.collate_pairs)
+        pairs = ds.SynthPairDataset(spec.synth_seed, spec.num, spec.size, mode=spec.mode, max_planes=max_planes,
+                                    video_fraction=spec.video_fraction, max_offset=spec.video_max_offset)
+        if not spec.uses_shards:
+            return pairs, ds.collate_pairs
+        from seqplanes.synth.shards import ShardStore
+        from seqplanes.train.data import ShardedPairs, run_token
+
+        store = ShardStore.for_dataset(spec.shards or Path(run_dir) / "shards", pairs, spec.shard_size)
+        return ShardedPairs(store, spec.reuse, max_planes, seed=spec.synth_seed, run=run_token(run_dir),
+                            consumer=str(rank), keep=spec.keep_shards), ds.collate_pairs
     try:
         folder = ds.SequenceFolderDataset(spec.data, pairs=phase == "pair", size=spec.size, max_planes=max_planes)
     except FileNotFoundError as e:
@@ -708,7 +807,8 @@ def run(
         data = data or DataSpec()
         torch.manual_seed(config.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
         network = build_network(preset, init)
-    dataset, collate = build_dataset(data, config.phase, max_planes=network.num_queries - 1)
+    dataset, collate = build_dataset(data, config.phase, max_planes=network.num_queries - 1, run_dir=out,
+                                     rank=dist_info.rank)
     run_info = {"data": dataclasses.asdict(data), "preset": preset, "init": init, "world_size": dist_info.world}
     return train(network, dataset, config, out, collate=collate, resume=resume, max_minutes=max_minutes,
                  device=device, dist_info=dist_info, run_info=run_info,

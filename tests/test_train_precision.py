@@ -1,0 +1,71 @@
+"""`train --precision bf16`: the forward runs under CPU bfloat16 autocast with attention and the pair head kept in
+float32, the losses see float32 outputs close to the float32 forward's, and old runs resume in float32."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from torch import nn
+
+from seqplanes.cli import main
+from seqplanes.errors import InputError
+from seqplanes.model.config import ModelConfig
+from seqplanes.model.network import Network
+from seqplanes.model.precision import attend
+from seqplanes.synth.dataset import SynthPairDataset, collate_pairs
+from seqplanes.train.loop import TrainConfig, as_float32, precision_autocast
+from seqplanes.train.losses import Criterion, LossConfig
+
+
+def test_attention_stays_float32_under_cpu_autocast():
+    torch.manual_seed(0)
+    attn = nn.MultiheadAttention(16, 4, batch_first=True)
+    q, k = torch.randn(2, 5, 16), torch.randn(2, 7, 16)
+    want = attn(q, k, k, need_weights=False)[0]
+    with precision_autocast("cpu", "bf16"):
+        got = attend(attn, q, k, k, need_weights=False)[0]
+        plain = attn(q, k, k, need_weights=False)[0]  # what autocast alone does
+    assert got.dtype == torch.float32 and torch.equal(got, want)
+    assert plain.dtype == torch.bfloat16
+    with precision_autocast("cpu", "fp32"):  # fp32: autocast off
+        assert attn(q, k, k, need_weights=False)[0].dtype == torch.float32
+
+
+def test_bf16_forward_gives_float32_outputs_and_losses_close_to_fp32(one_thread):
+    ds = SynthPairDataset(seed=1, length=4, size=(64, 64), max_planes=9)
+    batch = collate_pairs([ds[i] for i in range(2)])
+    torch.manual_seed(0)
+    net = Network(ModelConfig.tiny()).train()
+    a, b = batch["a"], batch["b"]
+    crit = Criterion(LossConfig(w_corr=1.0, mono_weight_in_pairs=1.0))
+    terms = {}
+    for precision in ("fp32", "bf16"):
+        with precision_autocast("cpu", precision):
+            out = net(a["image"], a["K"], b["image"], b["K"])
+        if precision == "bf16":
+            assert out["a"]["mask_logits"].dtype == torch.bfloat16  # the convolutional part did run in bf16
+            assert out["pair"]["corr"].dtype == torch.float32  # the pair head did not
+        out = as_float32(out)
+        assert all(v.dtype == torch.float32 for v in out["a"].values() if torch.is_tensor(v))
+        terms[precision] = crit.pairs(out, batch, torch.Generator().manual_seed(0))
+        net.zero_grad()
+        terms[precision]["total"].backward()
+        assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+    f32, b16 = terms["fp32"]["total"].item(), terms["bf16"]["total"].item()
+    assert b16 == pytest.approx(f32, rel=0.02)
+    assert terms["bf16"]["pose_r"].item() == pytest.approx(terms["fp32"]["pose_r"].item(), rel=0.02)
+
+
+def test_precision_option_is_checked_and_old_runs_resume_in_fp32(tmp_path, capsys):
+    with pytest.raises(InputError, match="--precision"):
+        TrainConfig(precision="fp16")
+    old = TrainConfig().to_dict()
+    del old["precision"]
+    assert TrainConfig.from_dict(old).precision == "fp32"
+    run = tmp_path / "run"
+    assert main(["train", "--out", str(run), "--phase", "pair", "--preset", "tiny", "--size", "64x64", "--batch", "1",
+                 "--steps", "2", "--threads", "1", "--warmup", "1", "--precision", "bf16", "-q"]) == 0
+    assert json.loads((run / "run.json").read_text())["train"]["precision"] == "bf16"
+    assert "trained to step 2" in capsys.readouterr().out
