@@ -2,11 +2,15 @@
 
     python benchmarks/ab_recipes.py --minutes 20 --out runs/ab            # every arm, two at a time
     python benchmarks/ab_recipes.py --minutes 20 --out runs/ab --arms base no_corr
+    # the video / sparse mixture (train --mode mix --video-fraction F), scored on held-out sparse and video pairs
+    python benchmarks/ab_recipes.py --minutes 60 --out runs/mix --arms mix_f0 mix_f25 mix_f50 mix_f75 mix_f100 \
+        mix_f25_seed1 --eval-modes sparse video --pairs 300 --extra "--precision bf16 --reuse 4 --workers 0"
 
 Each arm trains from scratch for the same wall-clock budget (``--max-minutes``; arms run ``--parallel`` at a time with
 one torch thread each and share the machine, how evenly their CPU seconds say), then its final weights are evaluated
-with `seqplanes evaluate` on the same held-out sparse pairs (``--synth-seed``, never used in training) at the arm's own
-training resolution. CPU seconds of each training process (its data workers included) come from ``os.wait4``.
+with `seqplanes evaluate` on the same held-out pairs (``--synth-seed``, never used in training; each mode of
+``--eval-modes``) at the arm's own training resolution. CPU seconds of each training process (its data workers and
+shard producer included) come from ``os.wait4``.
 ``base_seed1`` repeats ``base`` with other data and initialisation seeds: the spread between the two is the noise
 floor against which the other differences should be read.
 """
@@ -30,7 +34,8 @@ from seqplanes.train.loop import read_metrics  # noqa: E402
 
 COMMON = ["--batch", "4", "--lr", "1e-4", "--warmup", "200", "--backbone-lr-mult", "1.0", "--steps", "1000000",
           "--checkpoint-every", "1000000", "--log-every", "25", "--workers", "1", "--threads", "1", "-q"]
-BASE = {"preset": "cpu", "size": "128x96", "corr": "1.0", "mono": "1.0", "synth_seed": "0", "seed": "0"}
+BASE = {"preset": "cpu", "size": "128x96", "corr": "1.0", "mono": "1.0", "synth_seed": "0", "seed": "0",
+        "mode": "sparse", "video_fraction": None}
 
 # arm -> (description, overrides of BASE, phase split: fraction of the budget spent in phase 1 or None)
 ARMS = {
@@ -41,27 +46,48 @@ ARMS = {
     "phase_split": ("half the budget phase 1 (8 frames/step), then phase 2 from it", {}, 0.5),
     "base_seed1": ("as base, other data and init seeds (noise floor)", {"synth_seed": "7", "seed": "1"}, None),
 }
+# the pair mixture: a fraction F of the rooms gives video pairs (frames 0 and d, d in 1..5), the rest sparse pairs;
+# the rooms are the same in every arm and a room that is video at one F is video at every larger F
+for _f in (0, 25, 50, 75, 100):
+    ARMS[f"mix_f{_f}"] = (f"as base, {_f}% video pairs (--mode mix --video-fraction {_f / 100:g})",
+                          {"mode": "mix", "video_fraction": f"{_f / 100:g}"}, None)
+ARMS["mix_f25_seed1"] = ("as mix_f25, other data and init seeds (noise floor of the mixture arms)",
+                         {"mode": "mix", "video_fraction": "0.25", "synth_seed": "7", "seed": "1"}, None)
+DEFAULT_ARMS = ["base", "no_corr", "res256", "tiny", "phase_split", "base_seed1"]
 
 
-def train_cmd(out: Path, arm: dict, phase: str, minutes: float, init: Path | None) -> list[str]:
+def train_cmd(out: Path, arm: dict, phase: str, minutes: float, init: Path | None,
+              extra: list[str] = ()) -> list[str]:
+    """The `seqplanes train` command of one arm's stage; ``extra`` flags (every arm alike) come last and win."""
     cmd = [sys.executable, "-m", "seqplanes.cli", "train", "--out", str(out), "--phase", phase, "--size", arm["size"],
            "--synth-seed", arm["synth_seed"], "--seed", arm["seed"], "--max-minutes", f"{minutes:.3f}", *COMMON]
     if phase == "mono":
         cmd[cmd.index("--batch") + 1] = "8"  # the same images per step as 4 pairs
     else:
-        cmd += ["--corr-weight", arm["corr"], "--mono-weight", arm["mono"]]
-    return cmd + (["--init", str(init)] if init else ["--preset", arm["preset"]])
+        cmd += ["--corr-weight", arm["corr"], "--mono-weight", arm["mono"], "--mode", arm["mode"]]
+        if arm["video_fraction"] is not None:
+            cmd += ["--video-fraction", arm["video_fraction"]]
+    return cmd + (["--init", str(init)] if init else ["--preset", arm["preset"]]) + list(extra)
+
+
+def heldout_file(out: Path, name: str, mode: str) -> Path:
+    """Where an arm's held-out evaluation in ``mode`` is kept (sparse keeps the name of earlier results)."""
+    return out / name / ("heldout.json" if mode == "sparse" else f"heldout_{mode}.json")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=20.0, help="training wall-clock budget per arm")
-    ap.add_argument("--arms", nargs="*", default=list(ARMS), choices=list(ARMS))
+    ap.add_argument("--arms", nargs="*", default=DEFAULT_ARMS, choices=list(ARMS))
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--pairs", type=int, default=100)
     ap.add_argument("--synth-seed", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=Path("runs/ab"))
+    ap.add_argument("--eval-modes", nargs="+", default=["sparse"], choices=["sparse", "video"],
+                    help="held-out pair modes every arm is scored on")
+    ap.add_argument("--extra", default="", help="more `seqplanes train` flags for every arm, e.g. \"--precision bf16\"")
     args = ap.parse_args()
+    extra = args.extra.split()
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
@@ -79,7 +105,7 @@ def main() -> None:
             cmds, init = [], None
             for phase, minutes in plans[name]:
                 run_dir = args.out / name / phase
-                cmds.append(train_cmd(run_dir, arms[name], phase, minutes, init))
+                cmds.append(train_cmd(run_dir, arms[name], phase, minutes, init, extra))
                 init = run_dir / "weights.safetensors"
             finals[name] = init
             chains.append((name, cmds, [args.out / name / f"{p}.log" for p, _ in plans[name]]))
@@ -89,21 +115,24 @@ def main() -> None:
         evals = []
         for name in group:
             size = arms[name]["size"]
-            cmd = [sys.executable, "-m", "seqplanes.cli", "evaluate", "--weights", str(finals[name]),
-                   "--synth-seed", str(args.synth_seed), "--pairs", str(args.pairs), "--mode", "sparse",
-                   "--size", size, "--json", str(args.out / name / "heldout.json"), "--threads", "1", "-q"]
-            evals.append((name, [cmd], [args.out / name / "evaluate.log"]))
+            cmds = [[sys.executable, "-m", "seqplanes.cli", "evaluate", "--weights", str(finals[name]),
+                     "--synth-seed", str(args.synth_seed), "--pairs", str(args.pairs), "--mode", mode,
+                     "--size", size, "--json", str(heldout_file(args.out, name, mode)), "--threads", "1", "-q"]
+                    for mode in args.eval_modes]
+            evals.append((name, cmds, [args.out / name / "evaluate.log"] * len(cmds)))
         _run_chains(evals)
         for name in group:
-            s = json.loads((args.out / name / "heldout.json").read_text())
             last = {p: read_metrics(args.out / name / p)[-1] for p, _ in plans[name]}  # each stage's last log line
             results[name] = {
-                "description": ARMS[name][0], "recipe": arms[name], "minutes": args.minutes,
+                "description": ARMS[name][0], "recipe": arms[name], "extra": extra, "minutes": args.minutes,
                 "steps": {p: m["step"] for p, m in last.items()},
                 "train_wall_s": round(usage[name]["wall_s"], 1), "train_cpu_s": round(usage[name]["cpu_s"], 1),
                 "images_per_s_last": last["pair"]["images_per_s"],
-                "heldout": {"pairs": s["pairs"], **heldout_row(s)},
             }
+            for mode in args.eval_modes:
+                s = json.loads(heldout_file(args.out, name, mode).read_text())
+                key = "heldout" if mode == "sparse" else f"heldout_{mode}"
+                results[name][key] = {"pairs": s["pairs"], **heldout_row(s)}
             results_path.write_text(json.dumps(results, indent=1) + "\n")
             print(json.dumps({name: results[name]}), flush=True)
     print_table(results)
@@ -140,15 +169,17 @@ def _run_chains(chains: list[tuple[str, list[list[str]], list[Path]]], usage: di
 
 
 def print_table(results: dict) -> None:
-    head = f"{'arm':<12} {'steps':>10} {'cpu h':>6} {'R med':>6} {'R mean':>6} {'R<=15':>6} {'t med':>6} " \
-           f"{'AP1m':>5} {'corrF':>6} {'SC':>5}"
+    head = f"{'arm':<14} {'held-out':<8} {'steps':>10} {'cpu h':>6} {'R med':>6} {'R mean':>6} {'R<=15':>6} " \
+           f"{'t med':>6} {'AP1m':>5} {'corrF':>6} {'SC':>5}"
     print(head)
     for name, r in results.items():
-        h = r["heldout"]
         steps = "+".join(str(v) for v in r["steps"].values())
-        print(f"{name:<12} {steps:>10} {r['train_cpu_s'] / 3600:6.2f} {h['rot_median_deg']:6.1f} "
-              f"{h['rot_mean_deg']:6.1f} {h['rot_le_15deg']:6.2f} {h['trans_median_m']:6.2f} "
-              f"{h['ap_1m_30deg'] or 0:5.1f} {h['corr_f'] or 0:6.3f} {h['sc'] or 0:5.3f}")
+        for key in [k for k in r if k.startswith("heldout")]:
+            h = r[key]
+            mode = key.removeprefix("heldout").lstrip("_") or "sparse"
+            print(f"{name:<14} {mode:<8} {steps:>10} {r['train_cpu_s'] / 3600:6.2f} {h['rot_median_deg']:6.1f} "
+                  f"{h['rot_mean_deg']:6.1f} {h['rot_le_15deg']:6.2f} {h['trans_median_m']:6.2f} "
+                  f"{h['ap_1m_30deg'] or 0:5.1f} {h['corr_f'] or 0:6.3f} {h['sc'] or 0:5.3f}")
 
 
 if __name__ == "__main__":

@@ -1,9 +1,17 @@
-"""Training throughput on this machine: one process with T torch threads vs `torchrun` with K single-thread ranks.
+"""Training throughput on this machine: layouts (one process with T threads, `torchrun` with K single-thread ranks)
+and recipe switches (precision, data made ahead), run in rounds (A B A B ...) so load drift hits them alike.
 
-    python benchmarks/bench_train_throughput.py --minutes 1.5 --size 128x96
+    python benchmarks/bench_train_throughput.py --minutes 1.5 --rounds 2 --json throughput.json
 
-Each configuration trains the `cpu` preset (phase 2, synthetic sparse pairs, batch 4 pairs per rank) from scratch
-for ``--minutes`` and reports the median images/s of its metrics log after the first two log windows (warm-up).
+A configuration is ``RANKSxTHREADS`` plus ``+`` options: ``bf16`` (``--precision bf16``), ``reuseK`` (pairs
+rendered ahead into shards by a producer process and used K times), ``wN`` (N DataLoader workers per rank;
+default 1 without shards, 0 with them), ``old`` (the source tree of ``--baseline-src``, e.g. an exported earlier
+commit, trained with the same recipe). Each run trains the `cpu` preset (phase 2, synthetic sparse pairs, 4 pairs per
+rank and step) from scratch for ``--minutes``; a configuration's figure is the median images/s of its metrics-log
+windows after the first ``--warmup`` windows, pooled over rounds, with the per-step seconds of each component
+(data wait, forward, losses, backward with the all-reduce, optimiser) as medians of the same windows.
+``--json`` writes every configuration and, as ``images_per_s``, the figure of ``--recommended``; ``uptime``'s load
+average before and after each run is kept beside it (the 2 cores are shared).
 """
 
 from __future__ import annotations
@@ -21,35 +29,110 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from seqplanes.train.loop import read_metrics  # noqa: E402
 
+COMPONENTS = ("data_s", "forward_s", "loss_s", "backward_s", "optim_s")
+RECOMMENDED = "2x1+bf16+reuse4"
+
+
+def parse_config(text: str) -> dict:
+    """``{"name", "ranks", "threads", "precision", "reuse", "workers", "old"}`` of a configuration string."""
+    layout, *opts = text.split("+")
+    ranks, threads = (int(v) for v in layout.split("x"))
+    cfg = {"name": text, "ranks": ranks, "threads": threads, "precision": "fp32", "reuse": 1, "workers": None,
+           "old": False}
+    for o in opts:
+        if o == "bf16":
+            cfg["precision"] = "bf16"
+        elif o == "old":
+            cfg["old"] = True
+        elif o.startswith("reuse"):
+            cfg["reuse"] = int(o[5:])
+        elif o.startswith("w"):
+            cfg["workers"] = int(o[1:])
+        else:
+            raise SystemExit(f"unknown option {o!r} in configuration {text!r}")
+    if cfg["workers"] is None:
+        cfg["workers"] = 0 if cfg["reuse"] > 1 else 1
+    if cfg["old"] and (cfg["precision"] != "fp32" or cfg["reuse"] > 1):
+        raise SystemExit(f"{text}: the baseline tree knows neither --precision nor --reuse")
+    return cfg
+
+
+def load_average() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def run_once(cfg: dict, args, tmp: Path) -> dict:
+    out = tmp / "run"
+    train = ["-m", "seqplanes.cli", "train", "--out", str(out), "--phase", "pair", "--preset", args.preset,
+             "--size", args.size, "--batch", str(args.batch), "--steps", "100000", "--warmup", "10",
+             "--checkpoint-every", "100000", "--log-every", str(args.log_every), "--workers", str(cfg["workers"]),
+             "--threads", str(cfg["threads"]), "--max-minutes", str(args.minutes), "--corr-weight", "1.0",
+             "--mono-weight", "1.0", "--backbone-lr-mult", "1.0", "-q"]
+    if not cfg["old"]:
+        train += ["--precision", cfg["precision"]]
+        if cfg["reuse"] > 1:
+            train += ["--reuse", str(cfg["reuse"]), "--shards", str(tmp / "shards")]
+    launcher = [sys.executable] if cfg["ranks"] == 1 else \
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(cfg["ranks"])]
+    src = Path(args.baseline_src).resolve() if cfg["old"] else Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS=str(cfg["threads"]))
+    load_before = load_average()
+    subprocess.run(launcher + train, check=True, stdout=subprocess.DEVNULL, env=env, cwd=src)
+    return {"windows": read_metrics(out)[args.warmup:], "load_before": load_before, "load_after": load_average()}
+
+
+def summarise(cfg: dict, runs: list[dict]) -> dict:
+    windows = [w for r in runs for w in r["windows"]]
+    if not windows:
+        raise SystemExit(f"{cfg['name']}: no metrics windows after warm-up; train longer (--minutes)")
+    row = {k: cfg[k] for k in ("name", "ranks", "threads", "precision", "reuse", "workers", "old")}
+    row["images_per_s"] = round(statistics.median(w["images_per_s"] for w in windows), 2)
+    row["images_per_s_runs"] = [round(statistics.median(w["images_per_s"] for w in r["windows"]), 2)
+                                for r in runs if r["windows"]]
+    row["windows"] = len(windows)
+    row["step_s"] = {c: round(statistics.median(w[c] for w in windows), 4) for c in COMPONENTS if c in windows[0]}
+    row["load"] = [[r["load_before"], r["load_after"]] for r in runs]
+    return row
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--minutes", type=float, default=1.5)
+    ap.add_argument("--minutes", type=float, default=1.5, help="training minutes per run")
+    ap.add_argument("--rounds", type=int, default=1, help="runs per configuration, interleaved round by round")
     ap.add_argument("--size", default="128x96")
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--configs", nargs="*", default=["1x2", "2x1"],
-                    help="RANKSxTHREADS: 1x2 = one process with 2 threads, 2x1 = torchrun with 2 one-thread ranks")
+    ap.add_argument("--batch", type=int, default=4, help="pairs per rank and step")
+    ap.add_argument("--log-every", type=int, default=5, help="steps per metrics window")
+    ap.add_argument("--warmup", type=int, default=2, help="metrics windows skipped at the start of each run")
+    ap.add_argument("--configs", nargs="*", default=["1x2", "2x1", "2x1+bf16", RECOMMENDED],
+                    help="configurations (module docstring); the first is the x1.00 reference")
+    ap.add_argument("--recommended", default=RECOMMENDED, help="the configuration --json reports as images_per_s")
+    ap.add_argument("--baseline-src", metavar="DIR", help="source tree that configurations with +old run")
+    ap.add_argument("--json", metavar="FILE", help="write the results as JSON")
     args = ap.parse_args()
-    rows = []
-    for cfg in args.configs:
-        ranks, threads = (int(v) for v in cfg.split("x"))
-        with tempfile.TemporaryDirectory() as tmp:
-            out = Path(tmp) / "run"
-            train = ["-m", "seqplanes.cli", "train", "--out", str(out), "--phase", "pair", "--preset", args.preset,
-                     "--size", args.size, "--batch", "4", "--steps", "100000", "--warmup", "10",
-                     "--checkpoint-every", "100000", "--log-every", "5", "--workers", "1", "--threads", str(threads),
-                     "--max-minutes", str(args.minutes), "--corr-weight", "1.0", "--mono-weight", "1.0", "-q"]
-            launcher = [sys.executable] if ranks == 1 else \
-                [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(ranks)]
-            subprocess.run(launcher + train, check=True, stdout=subprocess.DEVNULL)
-            lines = read_metrics(out)
-        ips = [m["images_per_s"] for m in lines[2:]] or [m["images_per_s"] for m in lines]
-        rows.append({"config": cfg, "ranks": ranks, "threads": threads, "steps": lines[-1]["step"],
-                     "images_per_s_median": statistics.median(ips)})
-        print(json.dumps(rows[-1]), flush=True)
-    base = rows[0]["images_per_s_median"]
-    for r in rows:
-        print(f"{r['config']:>5}: {r['images_per_s_median']:6.2f} images/s  x{r['images_per_s_median'] / base:.2f}")
+    cfgs = [parse_config(c) for c in args.configs]
+    if any(c["old"] for c in cfgs) and not args.baseline_src:
+        raise SystemExit("+old configurations need --baseline-src DIR")
+    runs: dict[str, list] = {c["name"]: [] for c in cfgs}
+    for r in range(args.rounds):
+        for cfg in cfgs if r % 2 == 0 else cfgs[::-1]:
+            with tempfile.TemporaryDirectory() as tmp:
+                runs[cfg["name"]].append(run_once(cfg, args, Path(tmp)))
+            print(json.dumps({"round": r, "config": cfg["name"], **summarise(cfg, runs[cfg["name"]][-1:])}),
+                  flush=True)
+    rows = [summarise(c, runs[c["name"]]) for c in cfgs]
+    base = rows[0]["images_per_s"]
+    for row in rows:
+        parts = " ".join(f"{k[:-2]} {v * 1000:.0f}" for k, v in row["step_s"].items())
+        print(f"{row['name']:>18}: {row['images_per_s']:6.2f} images/s  x{row['images_per_s'] / base:.2f}  "
+              f"(ms per step: {parts}; load {row['load']})")
+    if args.json:
+        by_name = {r["name"]: r for r in rows}
+        rec = by_name.get(args.recommended)
+        report = {"recommended": args.recommended, "images_per_s": rec["images_per_s"] if rec else None,
+                  "size": args.size, "preset": args.preset, "batch_per_rank": args.batch, "minutes": args.minutes,
+                  "rounds": args.rounds, "cpus": os.cpu_count(), "configs": rows}
+        Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
 
 
 if __name__ == "__main__":
