@@ -1,5 +1,6 @@
-"""`train --precision bf16`: the forward runs under CPU bfloat16 autocast with attention and the pair head kept in
-float32, the losses see float32 outputs close to the float32 forward's, and old runs resume in float32."""
+"""`train --precision bf16`: the forward runs under CPU bfloat16 autocast with attention, the prediction heads and the
+pair head kept in float32, the losses see float32 outputs close to the float32 forward's, and old runs resume in
+float32."""
 
 from __future__ import annotations
 
@@ -40,13 +41,18 @@ def test_bf16_forward_gives_float32_outputs_and_losses_close_to_fp32(one_thread)
     net = Network(ModelConfig.tiny()).train()
     a, b = batch["a"], batch["b"]
     crit = Criterion(LossConfig(w_corr=1.0, mono_weight_in_pairs=1.0))
+    seen = {}
+    net.backbone.register_forward_hook(lambda m, i, o: seen.__setitem__("backbone", o[-1].dtype))
+    net.pixel_decoder.register_forward_hook(lambda m, i, o: seen.__setitem__("pixel_embed", o[1].dtype))
     terms = {}
     for precision in ("fp32", "bf16"):
         with precision_autocast("cpu", precision):
             out = net(a["image"], a["K"], b["image"], b["K"])
         if precision == "bf16":
-            assert out["a"]["mask_logits"].dtype == torch.bfloat16  # the convolutional part did run in bf16
-            assert out["pair"]["corr"].dtype == torch.float32  # the pair head did not
+            # the backbone and pixel decoder ran in bf16; the heads and the pair head in float32
+            assert seen == {"backbone": torch.bfloat16, "pixel_embed": torch.bfloat16}
+            assert out["a"]["mask_logits"].dtype == out["a"]["params"].dtype == torch.float32
+            assert out["pair"]["corr"].dtype == torch.float32
         out = as_float32(out)
         assert all(v.dtype == torch.float32 for v in out["a"].values() if torch.is_tensor(v))
         terms[precision] = crit.pairs(out, batch, torch.Generator().manual_seed(0))

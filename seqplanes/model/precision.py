@@ -6,6 +6,10 @@
   linear layers.
 * The pair head: a few thousand multiply-adds per pair, whose dual softmax in bfloat16 moved the correspondence
   loss of trained weights by 4% (benchmarks/bench_precision.py); in float32 it costs nothing measurable.
+* The prediction heads (class, plane parameters, mask and depth embeddings and their dot products with the pixel
+  embedding): trained from scratch for 100 steps with bfloat16 heads, the plane-parameter and planar-depth terms
+  ran 3-13% above the float32 run on the same data from step 20 on; with float32 heads they stay within 0.5%
+  over the first 40 steps (after that the two runs drift apart as any two runs do).
 
 On other devices autocast is left to decide.
 """
