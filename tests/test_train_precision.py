@@ -1,6 +1,6 @@
-"""`train --precision bf16`: the forward runs under CPU bfloat16 autocast with attention, the prediction heads and the
-pair head kept in float32, the losses see float32 outputs close to the float32 forward's, and old runs resume in
-float32."""
+"""`train --precision bf16` (the default): the forward runs under CPU bfloat16 autocast with attention, the prediction
+heads and the pair head kept in float32, the losses see float32 outputs close to the float32 forward's, and old runs
+resume in float32."""
 
 from __future__ import annotations
 
@@ -70,8 +70,10 @@ def test_precision_option_is_checked_and_old_runs_resume_in_fp32(tmp_path, capsy
     old = TrainConfig().to_dict()
     del old["precision"]
     assert TrainConfig.from_dict(old).precision == "fp32"
-    run = tmp_path / "run"
-    assert main(["train", "--out", str(run), "--phase", "pair", "--preset", "tiny", "--size", "64x64", "--batch", "1",
-                 "--steps", "2", "--threads", "1", "--warmup", "1", "--precision", "bf16", "-q"]) == 0
-    assert json.loads((run / "run.json").read_text())["train"]["precision"] == "bf16"
-    assert "trained to step 2" in capsys.readouterr().out
+    assert TrainConfig().precision == "bf16"  # the measured default (TrainConfig's comment)
+    for flags, want in (([], "bf16"), (["--precision", "fp32"], "fp32")):
+        run = tmp_path / want
+        assert main(["train", "--out", str(run), "--phase", "pair", "--preset", "tiny", "--size", "64x64", "--batch",
+                     "1", "--steps", "2", "--threads", "1", "--warmup", "1", "-q", *flags]) == 0
+        assert json.loads((run / "run.json").read_text())["train"]["precision"] == want
+        assert "trained to step 2" in capsys.readouterr().out

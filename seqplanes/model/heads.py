@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from seqplanes.model.config import HeadConfig
-from seqplanes.model.precision import cpu_float32
+from seqplanes.model.precision import float32_region
 
 
 class MLP(nn.Module):
@@ -50,7 +50,7 @@ class PlaneHeads(nn.Module):
         self.depth_bias = math.log(math.expm1(config.depth_init))
 
     def forward(self, plane_embed: torch.Tensor, pixel_embed: torch.Tensor) -> dict[str, torch.Tensor]:
-        with cpu_float32(plane_embed):  # the predictions themselves stay float32 (model/precision.py)
+        with float32_region(plane_embed):  # the predictions themselves stay float32 (model/precision.py)
             plane_embed, pixel_embed = plane_embed.float(), pixel_embed.float()
             mask_logits = torch.einsum("bnc,bchw->bnhw", self.mask_embed(plane_embed), pixel_embed)
             depth = torch.einsum("bnc,bchw->bnhw", self.depth_embed(plane_embed), pixel_embed)

@@ -11,7 +11,7 @@ from seqplanes.model.config import ModelConfig
 from seqplanes.model.heads import PlaneHeads
 from seqplanes.model.pair_head import PairHead
 from seqplanes.model.pixel_decoder import build_pixel_decoder
-from seqplanes.model.precision import cpu_float32
+from seqplanes.model.precision import float32_region
 from seqplanes.model.query_decoder import MaskedAttentionDecoder
 
 PREDICTION_KEYS = ("logits", "params", "mask_logits", "depth_maps")
@@ -71,7 +71,7 @@ class Network(nn.Module):
         if e_a.shape != e_b.shape or e_a.ndim != 3:
             raise ValueError(f"pair needs two encodings with equal plane_embed [B, N, C], got {tuple(e_a.shape)} "
                              f"and {tuple(e_b.shape)}")
-        with cpu_float32(e_a):  # see model/precision.py
+        with float32_region(e_a):  # see model/precision.py
             return self.pair_head(e_a.float(), e_b.float())
 
     def forward(self, images_a: torch.Tensor, K_a: torch.Tensor, images_b: torch.Tensor | None = None,

@@ -68,8 +68,12 @@ class TrainConfig:
     workers: int = 0  # DataLoader worker processes
     geometric_aug: bool = True  # mono phase only (pairs are never flipped or cropped)
     photometric_aug: bool = False
-    # forward under bfloat16 autocast (attention stays float32 on the CPU; losses and the optimiser are float32)
-    precision: str = "fp32"
+    # "bf16": the forward under bfloat16 autocast (model/precision.py keeps attention on the CPU, the heads and the
+    # pair head float32; losses, gradients and optimiser are float32). Measured on the cpu preset, 128x96, one
+    # thread: 1.12x faster per step (CPU time, interleaved in one process); trained 100 steps from scratch, the
+    # held-out loss is within the spread of two float32 runs; a one-pair overfit reaches the same IoUs and
+    # rotation error (0.11 deg) at an 8% higher loss floor. "fp32": no autocast.
+    precision: str = "bf16"
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self):
@@ -434,7 +438,9 @@ def train(
     step: ``step``, ``time`` (training seconds so far), ``lr``, ``images_per_s``, each loss term, ``total``, and
     window means of the seconds per step spent waiting for data (``data_s``), in the forward (``forward_s``), the
     losses and matching (``loss_s``), the backward (``backward_s``, with DDP's gradient all-reduce) and the
-    clip + optimiser step (``optim_s``), and, for pairs, ``rot_err_deg``),
+    clip + optimiser step (``optim_s``), ``cpu_s`` (CPU seconds per step of this process, its threads included:
+    on a shared machine what the step cost, where the wall-clock figures also hold the waits for a core), and, for
+    pairs, ``rot_err_deg``),
     checkpoints every ``config.checkpoint_every`` steps, and ``weights.safetensors`` at the end.
     With ``resume``, the latest checkpoint of ``run_dir`` restores weights, optimiser, schedule, step and RNG state.
     ``max_minutes`` stops cleanly (final checkpoint) after that much wall time in this call.
@@ -524,7 +530,7 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
           run_info, progress, max_minutes, start_step, elapsed_before, t_start, images_per_step) -> dict:
     """The step loop of :func:`train` (its state set up there)."""
     window: dict[str, float] = {}
-    window_n, window_t0 = 0, time.perf_counter()
+    window_n, window_t0, window_cpu0 = 0, time.perf_counter(), time.process_time()
     last: dict = {}
     step = start_step
     stopped_early = False
@@ -585,6 +591,7 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
             last = {"step": step, "time": round(elapsed_before + time.perf_counter() - t_start, 3),
                     "lr": max(g["lr"] for g in optimizer.param_groups),
                     "images_per_s": round(images_per_step * window_n / dt, 3),
+                    "cpu_s": (time.process_time() - window_cpu0) / window_n,
                     **{k: v / window_n for k, v in window.items()}}
             if dist_info.is_main:
                 with open(run_dir / METRICS_FILE, "a") as fh:
@@ -592,7 +599,7 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix({k: f"{v:.3g}" for k, v in last.items()
                                  if k in ("total", "pose_r", "mask_dice", "images_per_s", "rot_err_deg")})
-            window, window_n, window_t0 = {}, 0, time.perf_counter()
+            window, window_n, window_t0, window_cpu0 = {}, 0, time.perf_counter(), time.process_time()
         if do_ckpt:
             if dist_info.is_main:
                 checkpoint = save_checkpoint(run_dir, network, optimizer, scheduler, state_dict_now(),
