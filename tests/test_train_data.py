@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -214,3 +215,51 @@ def test_train_mix_mode_cli_and_its_errors(tmp_path, capsys):
     assert main(["train", "--out", str(tmp_path / "x"), "--mode", "mix", *args]) == 2
     assert "--video-fraction" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path / "y"), "--video-fraction", "0.3", *args]) == 2
+
+
+def test_shard_options_outside_synthetic_pair_training_are_input_errors(tmp_path, capsys):
+    assert main(["train", "--out", str(tmp_path / "a"), "--data", str(tmp_path), "--reuse", "2", *PLAIN]) == 2
+    assert "synthetic pairs only" in capsys.readouterr().err
+    mono = [a if a != "pair" else "mono" for a in PLAIN]
+    assert main(["train", "--out", str(tmp_path / "b"), "--reuse", "2", *mono]) == 2
+    assert "pair training" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_trainer_killed_outright_leaves_no_producer_behind(tmp_path):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "seqplanes.cli", "train", "--out", str(run), "--steps", "100000", *TINY]
+    proc = subprocess.Popen(cmd, env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=tmp_path)
+    try:
+        deadline = time.time() + 300
+        status = None
+        while status is None:
+            assert proc.poll() is None and time.time() < deadline
+            found = list((run / "shards").glob("producer.*.json")) if (run / "shards").is_dir() else []
+            if found:
+                try:
+                    status = json.loads(found[0].read_text())
+                except ValueError:
+                    pass
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+        pid = int(status["pid"])
+        deadline = time.time() + 60
+        while _alive(pid) and time.time() < deadline:
+            time.sleep(0.2)
+        assert not _alive(pid), "the orphaned producer must end by itself"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (exited, not yet reaped by init) counts as ended
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except FileNotFoundError:
+        return False

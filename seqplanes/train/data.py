@@ -90,12 +90,14 @@ class Producer:
 
 
 def _producer_main(root: str, spec: dict, shard_size: int, num_pairs: int, run: str, first: int, last: int,
-                   ahead: int, keep: bool, nice: int, stop_event) -> None:
+                   ahead: int, keep: bool, nice: int, stop_event, parent: int) -> None:
     torch.set_num_threads(1)
     if nice:
         os.nice(nice)
     store = ShardStore(root, spec, shard_size, num_pairs)
-    produce(store, run, first, last, ahead=ahead, keep=keep, should_stop=stop_event.is_set)
+    # a trainer killed outright (SIGKILL) cannot set the event: the producer then sees itself orphaned and ends
+    produce(store, run, first, last, ahead=ahead, keep=keep,
+            should_stop=lambda: stop_event.is_set() or os.getppid() != parent)
 
 
 def start_producer(data: ShardedPairs, first_pos: int, last_pos: int, *, ahead: int = 2, nice: int = 5) -> Producer:
@@ -112,7 +114,7 @@ def start_producer(data: ShardedPairs, first_pos: int, last_pos: int, *, ahead: 
     proc = ctx.Process(
         target=_producer_main, daemon=True, name="seqplanes-shard-producer",
         args=(str(store.root), store.spec, store.shard_size, store.num_shards * store.shard_size, data.run, first,
-              last, ahead, data.keep, nice, stop_event),
+              last, ahead, data.keep, nice, stop_event, os.getpid()),
     )
     proc.start()
     log.info("shard producer %d: chunks %d..%d into %s (reuse %d)", proc.pid, first, last, store.root, data.reuse)

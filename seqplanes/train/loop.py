@@ -725,6 +725,8 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str
 
         return training_dataset(spec.dataset, spec.data, spec.split, phase, spec.size, max_planes=max_planes)
     if spec.source == "synth":
+        if phase == "mono" and spec.uses_shards:
+            raise InputError("--reuse / --shards apply to pair training (--phase pair) only")
         if phase == "mono":
             # independent random views (several per room) for single-view training
             return (ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random", max_planes=max_planes),
