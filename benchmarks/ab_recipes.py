@@ -2,6 +2,8 @@
 
     python benchmarks/ab_recipes.py --minutes 20 --out runs/ab            # every arm, two at a time
     python benchmarks/ab_recipes.py --minutes 20 --out runs/ab --arms base no_corr
+    # does the faster step buy accuracy per CPU-hour (bf16; pairs made ahead and reused 4 times)?
+    python benchmarks/ab_recipes.py --minutes 60 --out runs/ab_speed --arms base bf16 bf16_reuse4 base_seed1
     # the video / sparse mixture (train --mode mix --video-fraction F), scored on held-out sparse and video pairs
     python benchmarks/ab_recipes.py --minutes 60 --out runs/mix --arms mix_f0 mix_f25 mix_f50 mix_f75 mix_f100 \
         mix_f25_seed1 --eval-modes sparse video --pairs 300 --extra "--precision bf16 --reuse 4 --workers 0"
@@ -35,7 +37,7 @@ from seqplanes.train.loop import read_metrics  # noqa: E402
 COMMON = ["--batch", "4", "--lr", "1e-4", "--warmup", "200", "--backbone-lr-mult", "1.0", "--steps", "1000000",
           "--checkpoint-every", "1000000", "--log-every", "25", "--workers", "1", "--threads", "1", "-q"]
 BASE = {"preset": "cpu", "size": "128x96", "corr": "1.0", "mono": "1.0", "synth_seed": "0", "seed": "0",
-        "mode": "sparse", "video_fraction": None}
+        "mode": "sparse", "video_fraction": None, "train_extra": ""}
 
 # arm -> (description, overrides of BASE, phase split: fraction of the budget spent in phase 1 or None)
 ARMS = {
@@ -53,6 +55,11 @@ for _f in (0, 25, 50, 75, 100):
                           {"mode": "mix", "video_fraction": f"{_f / 100:g}"}, None)
 ARMS["mix_f25_seed1"] = ("as mix_f25, other data and init seeds (noise floor of the mixture arms)",
                          {"mode": "mix", "video_fraction": "0.25", "synth_seed": "7", "seed": "1"}, None)
+# the throughput switches of issue 12: does a faster step buy accuracy per CPU-hour?
+ARMS["bf16"] = ("as base, forward under bfloat16 autocast (--precision bf16)", {"train_extra": "--precision bf16"},
+                None)
+ARMS["bf16_reuse4"] = ("as bf16, pairs rendered ahead into shards and each used 4 times (--reuse 4)",
+                       {"train_extra": "--precision bf16 --reuse 4 --workers 0"}, None)
 DEFAULT_ARMS = ["base", "no_corr", "res256", "tiny", "phase_split", "base_seed1"]
 
 
@@ -67,7 +74,8 @@ def train_cmd(out: Path, arm: dict, phase: str, minutes: float, init: Path | Non
         cmd += ["--corr-weight", arm["corr"], "--mono-weight", arm["mono"], "--mode", arm["mode"]]
         if arm["video_fraction"] is not None:
             cmd += ["--video-fraction", arm["video_fraction"]]
-    return cmd + (["--init", str(init)] if init else ["--preset", arm["preset"]]) + list(extra)
+    return cmd + (["--init", str(init)] if init else ["--preset", arm["preset"]]) + arm["train_extra"].split() + \
+        list(extra)
 
 
 def heldout_file(out: Path, name: str, mode: str) -> Path:
