@@ -42,7 +42,9 @@ class VerifyOptions:
     min_parallax_px: float = 1.0  # median parallax below this: near-pure rotation
     planar_share: float = 0.9  # homography inliers / essential inliers at or above this: planar scene
     min_scale_points: int = 8  # triangulated points needed to take the scale from the network's depth
-    max_scale_ratio: float = 3.0  # a depth scale further than this factor from the network's |t| is not taken
+    max_scale_ratio: float = float("inf")  # a depth scale further than this factor from the network's |t| is not
+    # taken (off by default: measured, it rescued texture-poor sequences with wrong keypoint poses and broke correct
+    # wider-baseline ones, where the network's |t| is what is wrong)
     min_triangulation_deg: float = 0.25  # points seen under a smaller angle give no scale
 
     def __post_init__(self):
@@ -50,7 +52,8 @@ class VerifyOptions:
             raise InputError(f"pose source {self.poses!r} is not one of {', '.join(POSE_MODES)}")
         for name in ("sampson_px", "min_parallax_px", "min_triangulation_deg", "max_disagreement_deg",
                      "max_scale_ratio"):
-            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
+            v = getattr(self, name)
+            if np.isnan(v) or v <= 0 or (np.isinf(v) and name != "max_scale_ratio"):
                 raise InputError(f"verification option {name} must be a positive number, got {getattr(self, name)!r}")
         for name in ("min_inliers", "min_scale_points"):
             v = getattr(self, name)
