@@ -1,37 +1,121 @@
-"""Atomic outputs: write to a temporary sibling, then rename, so a failed run never leaves a partial file."""
+"""Atomic outputs: write to a temporary sibling, then rename, so a failed run never leaves a partial file.
+
+Temporaries are named ``.NAME.pPID-HOST.XXXXXXXX.tmp[.EXT]`` (the writer's process id and a tag of its host), so a
+later run into the same folder can tell a temporary of ours that a killed process left (its process is gone) from
+one being written right now, and removes only the former.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import json
 import os
+import re
 import shutil
+import socket
 import tempfile
+import zlib
 from pathlib import Path
 
 from seqplanes.errors import InputError
 
+# folders created by check_writable_dir inside remove_created_dirs_on_error(), to remove again on failure
+_CREATED: contextvars.ContextVar[list[Path] | None] = contextvars.ContextVar("seqplanes_created_dirs", default=None)
+_HOST = f"{zlib.crc32(socket.gethostname().encode()):08x}"[:6]
+_TEMPORARY = re.compile(r"^\.(?P<name>.+)\.p(?P<pid>[0-9]+)-(?P<host>[0-9a-f]{6})\.[a-z0-9_]{8}\.tmp(?P<ext>\.[^.]*)?$")
+
 
 def check_writable_dir(path: str | os.PathLike, what: str = "output") -> Path:
-    """Create ``path``'s parent folder if needed and check it is writable; raise ``InputError`` otherwise."""
+    """Create ``path``'s parent folder if needed and check it is writable; raise ``InputError`` otherwise.
+
+    Inside :func:`remove_created_dirs_on_error` the folders created here are removed again (when still empty) if
+    the run fails, so a run that stops before writing leaves no empty output folder behind."""
     path = Path(path)
     parent = path.parent if path.parent != Path("") else Path(".")
+    missing = []
+    p = parent
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(
             f"cannot create the folder {parent} for the {what} ({e.strerror}); choose a writable path"
         ) from e
+    created = _CREATED.get()
+    if created is not None:
+        created.extend(reversed(missing))  # outermost first
     if not os.access(parent, os.W_OK):
         raise InputError(f"the folder {parent} for the {what} is not writable; choose a writable path")
     return path
 
 
 @contextlib.contextmanager
+def remove_created_dirs_on_error():
+    """Folders that :func:`check_writable_dir` creates in this block are removed (if empty) when the block raises."""
+    token = _CREATED.set([])
+    try:
+        yield
+    except BaseException:
+        for d in reversed(_CREATED.get()):
+            with contextlib.suppress(OSError):
+                d.rmdir()  # only an empty folder goes; anything with content stays
+        raise
+    finally:
+        _CREATED.reset(token)
+
+
+def _temporary_prefix(name: str) -> str:
+    return f".{name}.p{os.getpid()}-{_HOST}."
+
+
+def _process_alive(pid: int) -> bool:
+    if pid <= 0:
+        return True  # not a process id we wrote: leave the file alone
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True  # another user's live process (or an id the OS cannot hold): keep the file
+    return True
+
+
+def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Remove the temporaries of ours in ``folder`` whose writer process on this host is gone (a killed run's
+    leftovers); returns what was removed. Files of other names, other hosts or live processes are never touched."""
+    removed = []
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    for entry in entries:
+        m = _TEMPORARY.match(entry.name)
+        if not m or m["host"] != _HOST or _process_alive(int(m["pid"])):
+            continue
+        ext = m["ext"] or ""
+        if ext and not m["name"].lower().endswith(ext.lower()):
+            continue  # our files keep the target's suffix: .scene.glb.p1-abcdef.XXXXXXXX.tmp.glb
+        path = Path(entry.path)
+        with contextlib.suppress(OSError):
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+            removed.append(path)
+    return removed
+
+
+@contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, what: str = "output"):
     """Yield a temporary file path beside ``path``; on success it is renamed onto ``path``, on error removed."""
     path = check_writable_dir(path, what)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
+    if path.is_dir():
+        raise InputError(f"the {what} {path} is a folder; give a file name")
+    remove_stale_temporaries(path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=_temporary_prefix(path.name), suffix=".tmp" + path.suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -62,7 +146,8 @@ def atomic_dir(path: str | os.PathLike, what: str = "output folder"):
     path = check_writable_dir(Path(path), what)
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
         raise InputError(f"{path} already exists and is not an empty folder; choose a new output path or remove it")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    remove_stale_temporaries(path.parent)
+    tmp = Path(tempfile.mkdtemp(prefix=_temporary_prefix(path.name), suffix=".tmp", dir=path.parent))
     try:
         yield tmp
         umask = os.umask(0)
