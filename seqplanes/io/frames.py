@@ -7,14 +7,16 @@ Every image header is checked up front (cheap: no pixel decoding), so a bad inpu
 from __future__ import annotations
 
 import json
+import logging
 import math
 import re
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from seqplanes import geometry
+from seqplanes import geometry, validate
 from seqplanes.errors import InputError
 from seqplanes.types import Frames
 
@@ -24,6 +26,7 @@ _EXIF_ORIENTATION = 0x0112
 _COLOUR_MODES = {"RGB", "RGBA", "RGBX", "L", "LA", "P", "PA", "CMYK", "YCbCr"}
 
 Progress = Callable[..., Iterable]
+log = logging.getLogger("seqplanes")
 
 
 def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
@@ -52,11 +55,12 @@ def _decode_rgb(path: Path) -> np.ndarray:
     from PIL import Image, ImageOps
 
     try:
-        with Image.open(path) as im:
+        with warnings.catch_warnings(), Image.open(path) as im:
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # sizes were checked with the header
             im.load()
             # phone JPEGs store portrait shots sideways plus an EXIF orientation: show them as people see them
             rgb = ImageOps.exif_transpose(im).convert("RGB")
-    except (OSError, SyntaxError, ValueError) as e:  # Pillow signals truncated / corrupt data with these
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:  # truncated / corrupt / bomb
         raise InputError(f"cannot decode image {path} ({e}); re-export it as an 8-bit PNG or JPEG or remove it") from e
     return np.array(rgb, dtype=np.uint8)  # a writable copy (np.asarray of a Pillow image is read-only)
 
@@ -105,8 +109,14 @@ class PlaneIdSource(Sequence):
             return [self[j] for j in range(*i.indices(len(self)))]
         from PIL import Image
 
-        with Image.open(self.paths[i]) as im:
-            return np.asarray(im).astype(np.uint16)
+        try:
+            with warnings.catch_warnings(), Image.open(self.paths[i]) as im:
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                if im.width * im.height > validate.MAX_IMAGE_PIXELS:
+                    raise Image.DecompressionBombError(f"{im.width}x{im.height}")
+                return np.asarray(im).astype(np.uint16)
+        except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
+            raise InputError(f"cannot read the plane-id map {self.paths[i]} ({e}); regenerate the sequence") from e
 
 
 def _check_header(path: Path) -> tuple[int, int]:
@@ -114,7 +124,9 @@ def _check_header(path: Path) -> tuple[int, int]:
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(path) as im:
+        with warnings.catch_warnings(), Image.open(path) as im:
+            # our pixel limit is below Pillow's bomb warning (89 MP); its error (179 MP) is reported as ours below
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             size, mode, fmt = im.size, im.mode, im.format
             # JPEG EXIF orientation 5-8 turns the picture by 90 degrees when decoded (PNG: verify must come first)
             if fmt in ("JPEG", "MPO") and im.getexif().get(_EXIF_ORIENTATION, 1) in (5, 6, 7, 8):
@@ -123,6 +135,10 @@ def _check_header(path: Path) -> tuple[int, int]:
                 im.verify()  # walks the chunk CRCs without inflating pixels: catches truncation and corruption
     except UnidentifiedImageError as e:
         raise InputError(f"{path} is not a readable PNG or JPEG image; replace or remove it") from e
+    except Image.DecompressionBombError:
+        raise InputError(f"{path} claims more than {2 * Image.MAX_IMAGE_PIXELS / 1e6:.0f} megapixels, far above the "
+                         f"limit of {validate.MAX_IMAGE_PIXELS / 1e6:.0f} megapixels; downscale it or remove it "
+                         "(docs/formats.md, Limits)") from None
     except (OSError, SyntaxError, ValueError) as e:
         raise InputError(f"{path} is corrupt or truncated ({e}); re-export it or remove it") from e
     if fmt not in ("PNG", "JPEG", "MPO"):
@@ -133,7 +149,7 @@ def _check_header(path: Path) -> tuple[int, int]:
         )
     if size[0] <= 0 or size[1] <= 0:
         raise InputError(f"{path} has an empty image size {size}; replace or remove it")
-    return int(size[0]), int(size[1])
+    return validate.image_size(int(size[0]), int(size[1]), str(path))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -141,84 +157,80 @@ def _check_header(path: Path) -> tuple[int, int]:
 # --------------------------------------------------------------------------------------------------
 
 
-def _finite_matrix(value, n: int, where: str, name: str, form: str) -> np.ndarray:
-    """``value`` as a finite float64 ``[n, n]`` array, or ``InputError`` naming ``where`` and ``name`` and showing
-    ``form`` (how to write it)."""
-    try:
-        m = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: {name} is not a {n}x{n} matrix of numbers; give {form}") from None
-    if m.shape != (n, n) or not np.all(np.isfinite(m)):
-        raise InputError(f"{where}: {name} must be a finite {n}x{n} matrix {form}, got shape {m.shape}")
-    return m
-
-
 def check_intrinsics(K, where: str) -> np.ndarray:
-    """``K`` as a float64 3x3 pinhole matrix, or ``InputError`` naming ``where``."""
-    K = _finite_matrix(K, 3, where, "K", "[[fx,0,cx],[0,fy,cy],[0,0,1]]")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise InputError(f"{where}: focal lengths must be positive, got fx={K[0, 0]:g} fy={K[1, 1]:g}")
-    if not np.allclose(K[2], [0, 0, 1]) or abs(K[1, 0]) > 1e-9 or abs(K[0, 1]) > 1e-6 * K[0, 0]:
-        raise InputError(f"{where}: K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew), got {K.tolist()}")
-    return K
+    """``K`` as a float64 3x3 pinhole matrix, or ``InputError`` naming ``where`` (``validate.intrinsics``)."""
+    return validate.intrinsics(K, where)
+
+
+def _intrinsics_rows(text: str) -> list[list[str]]:
+    """The number tokens of an intrinsics file by row: innermost ``[...]`` groups when the file is written with
+    brackets on one line (``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``), else its lines. ``#`` starts a comment."""
+    lines = [line.split("#", 1)[0] for line in text.splitlines()]
+    lines = [line for line in lines if line.strip()]
+    split = lambda part: [t for t in re.split(r"[\s,;\[\]()]+", part) if t]  # noqa: E731
+    if len(lines) == 1 and re.search(r"[\[(][^\[\]()]*[\])]\s*,?\s*[\[(]", lines[0]):
+        return [split(group) for group in re.findall(r"[\[(]([^\[\]()]*)[\])]", lines[0]) if split(group)]
+    return [split(line) for line in lines if split(line)]
+
+
+def parse_intrinsics_text(text: str, where: str) -> np.ndarray:
+    """``K`` from the text of an intrinsics file: a 3x3 matrix (3 rows of 3, or 9 numbers on one line) or
+    ``fx fy cx cy`` (4 numbers on one line, or one per line). Any other layout is refused, so a 2x2 matrix is
+    never read as ``fx fy cx cy``."""
+    rows = _intrinsics_rows(text)
+    tokens = [t for row in rows for t in row]
+    try:
+        values = [float(t) for t in tokens]
+    except ValueError:
+        raise InputError(
+            f"{where} holds non-numbers ({tokens[:6]}...); write 'fx fy cx cy' or a 3x3 matrix"
+        ) from None
+    lengths = [len(row) for row in rows]
+    if len(values) == 4 and lengths in ([4], [1, 1, 1, 1]):
+        fx, fy, cx, cy = values
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif len(values) == 9 and lengths in ([3, 3, 3], [9], [1] * 9):
+        K = np.array(values).reshape(3, 3)
+    elif len(values) in (4, 9):
+        raise InputError(
+            f"{where} holds {len(values)} numbers in rows of {', '.join(map(str, lengths))}; write 'fx fy cx cy' on "
+            "one line or a 3x3 matrix as 3 rows of 3 (a 2x2 matrix is not an intrinsics matrix)"
+        )
+    else:
+        raise InputError(
+            f"{where} holds {len(values)} numbers; write 4 ('fx fy cx cy') or 9 (a 3x3 matrix)"
+        )
+    return check_intrinsics(K, where)
 
 
 def read_intrinsics_file(path: str | Path) -> np.ndarray:
-    """``K`` from a text file holding a 3x3 matrix (9 numbers) or ``fx fy cx cy`` (4 numbers).
-
-    Numbers may be separated by spaces, commas, brackets or newlines; ``#`` starts a comment.
-    """
+    """``K`` from a text file holding a 3x3 matrix (9 numbers) or ``fx fy cx cy`` (4 numbers), see
+    :func:`parse_intrinsics_text`. Numbers may be separated by spaces, commas, brackets or newlines; ``#`` starts a
+    comment."""
     path = Path(path)
     try:
         text = path.read_text()
     except FileNotFoundError:
         raise InputError(f"intrinsics file {path} does not exist; give a file with fx fy cx cy or a 3x3 K") from None
+    except IsADirectoryError:
+        raise InputError(f"intrinsics file {path} is a folder; give a text file with fx fy cx cy or a 3x3 K") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read intrinsics file {path} ({e}); give a text file with fx fy cx cy") from None
-    body = "\n".join(line.split("#", 1)[0] for line in text.splitlines())
-    tokens = [t for t in re.split(r"[\s,;\[\]()]+", body) if t]
-    try:
-        values = [float(t) for t in tokens]
-    except ValueError:
-        raise InputError(
-            f"intrinsics file {path} holds non-numbers ({tokens[:6]}...); write 'fx fy cx cy' or a 3x3 matrix"
-        ) from None
-    if len(values) == 4:
-        fx, fy, cx, cy = values
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    elif len(values) == 9:
-        K = np.array(values).reshape(3, 3)
-    else:
-        raise InputError(
-            f"intrinsics file {path} holds {len(values)} numbers; write 4 ('fx fy cx cy') or 9 (a 3x3 matrix)"
-        )
-    return check_intrinsics(K, f"intrinsics file {path}")
+    return parse_intrinsics_text(text, f"intrinsics file {path}")
 
 
 def _check_pose(T, where: str) -> np.ndarray:
-    T = _finite_matrix(T, 4, where, "world_from_cam", "[[R, t], [0, 0, 0, 1]]")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise InputError(f"{where}: world_from_cam is not a rigid transform [R t; 0 0 0 1] with R a rotation")
-    T = T.copy()
-    T[:3, :3] = geometry.orthonormalize(R)  # files keep ~6 digits; make R exactly orthonormal
-    return T
+    """``T`` as a finite rigid ``world_from_cam`` (:func:`seqplanes.validate.rigid_pose`)."""
+    return validate.rigid_pose(T, where)
 
 
-def read_tum_poses(path: str | Path) -> dict[float, np.ndarray]:
-    """``{timestamp: world_from_cam [4, 4]}`` from a TUM trajectory file (``t tx ty tz qx qy qz qw`` per line).
-
-    TUM poses are camera-to-world (the camera centre and orientation in the world), i.e. ``world_from_cam``.
-    """
-    path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise InputError(f"pose file {path} does not exist; give a TUM file 'timestamp tx ty tz qx qy qz qw'") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read pose file {path} ({e})") from None
-    poses = {}
-    for lineno, line in enumerate(lines, 1):
+def parse_tum_poses(text: str, where: str) -> dict[float, np.ndarray]:
+    """``{timestamp: world_from_cam [4, 4]}`` from the text of a TUM trajectory (``t tx ty tz qx qy qz qw`` per
+    line, ``#`` comments); a line that is not 8 finite numbers with a unit quaternion, or a repeated timestamp, is
+    refused naming ``where:line``."""
+    poses: dict[float, np.ndarray] = {}
+    first_line: dict[float, int] = {}
+    for lineno, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
@@ -228,14 +240,37 @@ def read_tum_poses(path: str | Path) -> dict[float, np.ndarray]:
         except ValueError:
             values = []
         if len(values) != 8 or not all(map(math.isfinite, values)):
-            raise InputError(f"{path}:{lineno}: expected 'timestamp tx ty tz qx qy qz qw' (8 numbers), got {line!r}")
+            raise InputError(f"{where}:{lineno}: expected 'timestamp tx ty tz qx qy qz qw' (8 finite numbers), "
+                             f"got {line[:120]!r}")
         t, tx, ty, tz, qx, qy, qz, qw = values
-        if abs(math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw) - 1.0) > 1e-2:
-            raise InputError(f"{path}:{lineno}: the quaternion (qx qy qz qw) is not unit length")
+        norm = math.sqrt(sum(v * v for v in (qx, qy, qz, qw))) if max(map(abs, (qx, qy, qz, qw))) < 1e6 else math.inf
+        if abs(norm - 1.0) > 1e-2:
+            raise InputError(f"{where}:{lineno}: the quaternion (qx qy qz qw) is not unit length (norm {norm:.4g})")
+        if t in poses:
+            raise InputError(f"{where}:{lineno}: timestamp {t!r} repeats line {first_line[t]}; give one pose per "
+                             "timestamp")
+        first_line[t] = lineno
         poses[t] = geometry.make_pose(geometry.quat_to_matrix([qx, qy, qz, qw]), [tx, ty, tz])
     if not poses:
-        raise InputError(f"pose file {path} holds no poses; expected lines 'timestamp tx ty tz qx qy qz qw'")
+        raise InputError(f"pose file {where} holds no poses; expected lines 'timestamp tx ty tz qx qy qz qw'")
     return poses
+
+
+def read_tum_poses(path: str | Path) -> dict[float, np.ndarray]:
+    """``{timestamp: world_from_cam [4, 4]}`` from a TUM trajectory file (``t tx ty tz qx qy qz qw`` per line).
+
+    TUM poses are camera-to-world (the camera centre and orientation in the world), i.e. ``world_from_cam``.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"pose file {path} does not exist; give a TUM file 'timestamp tx ty tz qx qy qz qw'") from None
+    except IsADirectoryError:
+        raise InputError(f"pose file {path} is a folder; give a TUM file 'timestamp tx ty tz qx qy qz qw'") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read pose file {path} ({e})") from None
+    return parse_tum_poses(text, str(path))
 
 
 def _tum_poses_for(names: Sequence[str], path: Path, tolerance_s: float = 0.02) -> np.ndarray:
@@ -246,6 +281,8 @@ def _tum_poses_for(names: Sequence[str], path: Path, tolerance_s: float = 0.02) 
     for name in names:
         try:
             t = float(Path(name).stem)
+            if not math.isfinite(t):
+                raise ValueError(t)
         except ValueError:
             raise InputError(
                 f"frame {name}: --gt-poses-tum matches frames by timestamp, but the file name is not one "
@@ -261,22 +298,51 @@ def _tum_poses_for(names: Sequence[str], path: Path, tolerance_s: float = 0.02) 
     return np.stack(out)
 
 
-def _read_cameras_json(path: Path) -> dict:
+def parse_cameras_json(data, where: str, images: Sequence[str]) -> dict:
+    """Validate a cameras.json object (docs/formats.md) against the file names in ``rgb/`` (``images``).
+
+    Returns ``{"width", "height", "K" (as written, checked where used), "poses": {name: world_from_cam}}``.
+    Refused, naming the entry: a missing or non-positive width/height, no K, frames that are not a list of objects
+    with a string ``name``, a name that is not a plain file name in rgb/ (a path, ``..``), a name given twice, a name
+    with no such file in rgb/, and a ``world_from_cam`` that is not a finite rigid transform.
+    """
+    if not isinstance(data, dict) or "K" not in data:
+        raise InputError(f"{where} has no 'K'; it needs width, height, K and frames (see docs/formats.md)")
+    for key in ("width", "height"):
+        value = data.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise InputError(f"{where}: '{key}' must be a positive integer, got {value!r}")
+    frames = data.get("frames", [])
+    if not isinstance(frames, list) or not all(isinstance(f, dict) and isinstance(f.get("name"), str) for f in frames):
+        raise InputError(f"{where}: 'frames' must be a list of {{\"name\": ..., \"world_from_cam\": ...}} objects")
+    on_disk = set(images)
+    poses: dict[str, np.ndarray] = {}
+    seen: dict[str, int] = {}
+    for i, f in enumerate(frames):
+        name = f["name"]
+        tag = f"{where}: frames[{i}] {name!r}"
+        if not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name:
+            raise InputError(f"{tag} is not a file name in rgb/ (no folders, no '..'); name a frame of rgb/")
+        if name in seen:
+            raise InputError(f"{tag} repeats frames[{seen[name]}]; give each frame once")
+        seen[name] = i
+        if name not in on_disk:
+            raise InputError(f"{tag} names no image in rgb/; fix the name or remove the entry")
+        if "world_from_cam" in f:
+            poses[name] = validate.rigid_pose(f["world_from_cam"], f"{where} frame {name}")
+    return {"width": data["width"], "height": data["height"], "K": data["K"], "poses": poses}
+
+
+def _read_cameras_json(path: Path, images: Sequence[str]) -> dict:
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read {path} ({e})") from None
     except json.JSONDecodeError as e:
         raise InputError(f"{path} is not valid JSON ({e}); fix it (see docs/formats.md)") from None
-    if not isinstance(data, dict) or "K" not in data:
-        raise InputError(f"{path} has no 'K'; it needs width, height, K and frames (see docs/formats.md)")
-    for key in ("width", "height"):
-        if not isinstance(data.get(key), int) or data[key] <= 0:
-            raise InputError(f"{path}: '{key}' must be a positive integer, got {data.get(key)!r}")
-    frames = data.get("frames", [])
-    if not isinstance(frames, list) or not all(isinstance(f, dict) and isinstance(f.get("name"), str) for f in frames):
-        raise InputError(f"{path}: 'frames' must be a list of {{\"name\": ..., \"world_from_cam\": ...}} objects")
-    return data
+    except RecursionError:
+        raise InputError(f"{path} is nested too deeply to be a cameras.json (see docs/formats.md)") from None
+    return parse_cameras_json(data, str(path), images)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -340,15 +406,15 @@ def read_frames(
                 "resize the frames to one size"
             )
 
-    cameras = _read_cameras_json(cameras_path) if cameras_path.exists() else None
+    cameras = _read_cameras_json(cameras_path, [p.name for p in all_paths]) if cameras_path.exists() else None
     if intrinsics is not None:
         K = read_intrinsics_file(intrinsics)
-        source = f"--intrinsics {intrinsics}"
+        source, k_where = f"--intrinsics {intrinsics}", f"intrinsics file {intrinsics}"
     elif fov_deg is not None:
         if not (isinstance(fov_deg, int | float) and 1.0 <= float(fov_deg) <= 179.0):
             raise InputError(f"--fov must be a horizontal field of view in degrees between 1 and 179, got {fov_deg!r}")
         K = geometry.intrinsics_from_fov(float(fov_deg), width, height)
-        source = f"--fov {float(fov_deg):g}"
+        source = k_where = f"--fov {float(fov_deg):g}"
     elif cameras is not None:
         K = check_intrinsics(cameras["K"], str(cameras_path))
         if (cameras["width"], cameras["height"]) != (width, height):
@@ -356,20 +422,24 @@ def read_frames(
                 f"{cameras_path} says {cameras['width']}x{cameras['height']} but the frames are {width}x{height}; "
                 "fix width/height and K there"
             )
-        source = "cameras.json"
+        source, k_where = "cameras.json", str(cameras_path)
     else:
         raise InputError(
             f"no intrinsics for the images in {image_dir}: add cameras.json (a sequence folder), or pass "
             "--intrinsics K.txt (3x3 or 'fx fy cx cy') or --fov DEGREES"
         )
+    validate.intrinsics_for_image(K, width, height, k_where)
 
     gt = None
     if gt_poses_tum is not None:
         gt = _tum_poses_for(names, Path(gt_poses_tum))
-    elif cameras is not None:
-        by_name = {f["name"]: f for f in cameras.get("frames", [])}
-        if all("world_from_cam" in by_name.get(n, {}) for n in names):
-            gt = np.stack([_check_pose(by_name[n]["world_from_cam"], f"{cameras_path} frame {n}") for n in names])
+    elif cameras is not None and cameras["poses"]:
+        known = [n for n in names if n in cameras["poses"]]
+        if len(known) == len(names):
+            gt = np.stack([cameras["poses"][n] for n in names])
+        else:
+            log.warning("warning: %s gives world_from_cam for %d of the %d frames used; no ground-truth pose errors "
+                        "are reported (give a pose for every frame, or none)", cameras_path, len(known), len(names))
 
     plane_ids = None
     plane_dir = root / "planes"

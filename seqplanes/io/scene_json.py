@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import write_json_atomic
 from seqplanes.types import PairPrediction, PlaneTrack, Scene
@@ -51,6 +52,8 @@ def scene_to_dict(scene: Scene, *, geometry: bool = True) -> dict:
     n = scene.num_frames
     if np.asarray(scene.world_from_cam).shape != (n, 4, 4):
         raise ValueError(f"scene.world_from_cam must be [{n}, 4, 4], got {np.asarray(scene.world_from_cam).shape}")
+    if not np.all(np.isfinite(scene.world_from_cam)):
+        raise ValueError("scene.world_from_cam has non-finite values; the pipeline must not produce such a scene")
     gt = scene.gt_world_from_cam
     frames = []
     for i, name in enumerate(scene.names):
@@ -113,78 +116,159 @@ def write_scene_json(scene: Scene, path: str | Path) -> Path:
 
 
 def _array(value, shape: tuple, where: str, dtype=np.float64) -> np.ndarray:
+    """``value`` as an array of ``shape`` (-1 = any length), every entry finite (and, for integer dtypes, whole and
+    within the dtype's range), else ``InputError`` naming ``where``."""
     try:
-        a = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError):
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
         raise InputError(f"{where} is not an array of numbers") from None
-    if len(shape) == a.ndim and all(s in (-1, d) for s, d in zip(shape, a.shape)):
-        return a
-    if a.size == 0 and shape[-1] != -1:
-        return a.reshape((0,) + shape[1:])
-    raise InputError(f"{where} has shape {a.shape}, expected {shape} (-1 = any)")
+    if a.size == 0 and len(shape) > 1 and shape[-1] != -1:
+        a = a.reshape((0,) + shape[1:])
+    if not (len(shape) == a.ndim and all(s in (-1, d) for s, d in zip(shape, a.shape))):
+        raise InputError(f"{where} has shape {a.shape}, expected {shape} (-1 = any)")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{where} has non-finite values (NaN or inf)")
+    if np.issubdtype(dtype, np.integer):
+        info = np.iinfo(dtype)
+        if np.any(a != np.round(a)) or np.any(a < info.min) or np.any(a > info.max):
+            raise InputError(f"{where} must hold whole numbers in [{info.min}, {info.max}]")
+        return np.asarray(value, dtype=dtype).reshape(a.shape)
+    return a.astype(dtype)
+
+
+def _int(value, where: str, low: int = 0, high: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low or (high is not None and value > high):
+        span = f"in [{low}, {high}]" if high is not None else f">= {low}"
+        raise InputError(f"{where} must be an integer {span}, got {value!r}")
+    return value
+
+
+def _finite(value, where: str, low: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or (
+            low is not None and value < low):
+        raise InputError(f"{where} must be a finite number{f' >= {low:g}' if low is not None else ''}, got {value!r}")
+    return float(value)
+
+
+def _list(value, where: str) -> list:
+    if not isinstance(value, list):
+        raise InputError(f"{where} must be a list, got {type(value).__name__}")
+    return value
+
+
+def _object(value, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise InputError(f"{where} must be an object, got {type(value).__name__}")
+    return value
+
+
+def _pose(value, where: str) -> np.ndarray:
+    """A finite rigid 4x4 transform, kept exactly as written (a round trip is exact)."""
+    T = _array(value, (4, 4), where)
+    validate.rigid_pose(T, where, name="the pose")
+    return T
 
 
 def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
-    """A :class:`Scene` from a scene.json object (``frame_planes`` is empty: per-pixel planes are not stored)."""
+    """A :class:`Scene` from a scene.json object (``frame_planes`` is empty: per-pixel planes are not stored).
+
+    Validated fully, so nothing invalid reaches an exporter: positive integer width/height, a pinhole K with positive
+    focal lengths, frame indices 0..n-1 with unique non-empty names, finite rigid poses, pairs between existing
+    frames with whole-number matches and finite scores, tracks with finite planes, observations of existing frames
+    and faces that index their vertices. ``InputError`` names the field."""
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         got = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise InputError(f"{where} is not a seqplanes scene (format {got!r}, expected {FORMAT!r}); give a scene.json")
     try:
-        frames = sorted(data["frames"], key=lambda f: int(f["index"]))
-        names = tuple(str(f["name"]) for f in frames)
-        if [int(f["index"]) for f in frames] != list(range(len(frames))):
-            raise InputError(f"{where}: frame indices must run 0..{len(frames) - 1}")
-        poses = np.stack([_array(f["world_from_cam"], (4, 4), f"{where} frame {f['index']} world_from_cam")
+        width = _int(data["width"], f"{where} width", low=1)
+        height = _int(data["height"], f"{where} height", low=1)
+        K = validate.intrinsics(_array(data["K"], (3, 3), f"{where} K"), where)
+        frames = [_object(f, f"{where} frames[{i}]") for i, f in enumerate(_list(data["frames"], f"{where} frames"))]
+        n = len(frames)
+        for i, f in enumerate(frames):
+            _int(f["index"], f"{where} frames[{i}] index", 0, max(n - 1, 0))
+        frames = sorted(frames, key=lambda f: f["index"])
+        if [f["index"] for f in frames] != list(range(n)):
+            raise InputError(f"{where}: frame indices must run 0..{n - 1}, each once")
+        names = []
+        for f in frames:
+            name = f["name"]
+            if not isinstance(name, str) or not name:
+                raise InputError(f"{where} frame {f['index']}: the name must be a non-empty string, got {name!r}")
+            if name in names:
+                raise InputError(f"{where} frame {f['index']}: the name {name!r} repeats frame {names.index(name)}; "
+                                 "frame names must be unique")
+            names.append(name)
+        poses = np.stack([_pose(f["world_from_cam"], f"{where} frame {f['index']} world_from_cam")
                           for f in frames]) if frames else np.zeros((0, 4, 4))
         gt = None
         if frames and all("gt_world_from_cam" in f for f in frames):
-            gt = np.stack([_array(f["gt_world_from_cam"], (4, 4), f"{where} gt_world_from_cam") for f in frames])
-        pairs = tuple(
-            PairPrediction(
-                a=int(p["a"]),
-                b=int(p["b"]),
-                cam_a_from_cam_b=_array(p["cam_a_from_cam_b"], (4, 4), f"{where} pair {p['a']}-{p['b']} pose"),
-                matches=_array(p.get("matches", []), (-1, 2), f"{where} pair matches", np.int64),
-                match_scores=_array(
-                    p.get("match_scores", [1.0] * len(p.get("matches", []))), (-1,), f"{where} pair scores"
-                ),
-            )
-            for p in data["pairs"]
-        )
+            gt = np.stack([_pose(f["gt_world_from_cam"], f"{where} frame {f['index']} gt_world_from_cam")
+                           for f in frames])
+        pairs = []
+        for j, p in enumerate(_list(data["pairs"], f"{where} pairs")):
+            p = _object(p, f"{where} pairs[{j}]")
+            tag = f"{where} pairs[{j}]"
+            a = _int(p["a"], f"{tag} a", 0, n - 1)
+            b = _int(p["b"], f"{tag} b", 0, n - 1)
+            if a == b:
+                raise InputError(f"{tag} pairs frame {a} with itself")
+            matches = _array(p.get("matches", []), (-1, 2), f"{tag} matches", np.int64)
+            if np.any(matches < 0):
+                raise InputError(f"{tag} matches must be plane indices >= 0")
+            scores = _array(p.get("match_scores", [1.0] * len(matches)), (-1,), f"{tag} match_scores")
+            if len(scores) != len(matches):
+                raise InputError(f"{tag} has {len(matches)} matches but {len(scores)} match_scores")
+            pairs.append(PairPrediction(a=a, b=b, cam_a_from_cam_b=_pose(p["cam_a_from_cam_b"], f"{tag} pose"),
+                                        matches=matches, match_scores=scores))
         tracks = []
-        for t in data["tracks"]:
-            tag = f"{where} track {t.get('track_id')}"
+        for j, t in enumerate(_list(data["tracks"], f"{where} tracks")):
+            t = _object(t, f"{where} tracks[{j}]")
+            tag = f"{where} track {t.get('track_id', j)!r}"
+            observations = []
+            for o in _list(t["observations"], f"{tag} observations"):
+                if not isinstance(o, list) or len(o) != 2:
+                    raise InputError(f"{tag} observations must be [frame, plane] pairs, got {o!r}")
+                observations.append((_int(o[0], f"{tag} observation frame", 0, n - 1),
+                                     _int(o[1], f"{tag} observation plane")))
+            vertices = _array(t.get("vertices", []), (-1, 3), f"{tag} vertices")
+            faces = _array(t.get("faces", []), (-1, 3), f"{tag} faces", np.int64)
+            if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+                raise InputError(f"{tag} faces index vertices outside 0..{len(vertices) - 1}")
             vc = t.get("vertex_colors")
+            vc = None if vc is None else _array(vc, (-1, 3), f"{tag} vertex_colors", np.uint8)
+            if vc is not None and len(vc) != len(vertices):
+                raise InputError(f"{tag} has {len(vertices)} vertices but {len(vc)} vertex_colors")
             tracks.append(
                 PlaneTrack(
-                    track_id=int(t["track_id"]),
+                    track_id=_int(t["track_id"], f"{tag} track_id"),
                     normal=_array(t["normal"], (3,), f"{tag} normal"),
-                    offset=float(t["offset"]),
-                    observations=tuple((int(i), int(k)) for i, k in t["observations"]),
-                    vertices=_array(t.get("vertices", []), (-1, 3), f"{tag} vertices"),
-                    faces=_array(t.get("faces", []), (-1, 3), f"{tag} faces", np.int64),
+                    offset=_finite(t["offset"], f"{tag} offset"),
+                    observations=tuple(observations),
+                    vertices=vertices,
+                    faces=faces,
                     color=_array(t.get("color", [200, 200, 200]), (3,), f"{tag} color", np.uint8),
-                    area_m2=float(t["area_m2"]),
-                    vertex_colors=None if vc is None else _array(vc, (-1, 3), f"{tag} vertex_colors", np.uint8),
+                    area_m2=_finite(t["area_m2"], f"{tag} area_m2", low=0.0),
+                    vertex_colors=vc,
                 )
             )
+        if len({t.track_id for t in tracks}) != len(tracks):
+            raise InputError(f"{where}: track ids must be unique")
         return Scene(
-            K=_array(data["K"], (3, 3), f"{where} K"),
-            width=int(data["width"]),
-            height=int(data["height"]),
-            names=names,
+            K=K,
+            width=width,
+            height=height,
+            names=tuple(names),
             world_from_cam=poses,
-            pairs=pairs,
+            pairs=tuple(pairs),
             tracks=tuple(tracks),
             gt_world_from_cam=gt,
-            timings=dict(data.get("timings", {})),
-            info=dict(data.get("info", {})),
+            timings=dict(_object(data.get("timings", {}), f"{where} timings")),
+            info=dict(_object(data.get("info", {}), f"{where} info")),
         )
     except KeyError as e:
         raise InputError(f"{where} lacks the field {e}; it is not a complete seqplanes scene.json") from None
-    except (TypeError, ValueError) as e:
-        if isinstance(e, InputError):
-            raise
+    except TypeError as e:  # a field of the wrong JSON type where an object was indexed
         raise InputError(f"{where} has a malformed field ({e}); regenerate it with seqplanes reconstruct") from None
 
 
@@ -195,8 +279,12 @@ def read_scene_json(path: str | Path) -> Scene:
         data = json.loads(path.read_text())
     except FileNotFoundError:
         raise InputError(f"{path} does not exist; give the scene.json that seqplanes reconstruct wrote") from None
+    except IsADirectoryError:
+        raise InputError(f"{path} is a folder; give the scene.json that seqplanes reconstruct wrote") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read {path} ({e})") from None
     except json.JSONDecodeError as e:
         raise InputError(f"{path} is not valid JSON ({e}); give a scene.json written by seqplanes") from None
+    except RecursionError:
+        raise InputError(f"{path} is nested too deeply to be a scene.json") from None
     return scene_from_dict(data, str(path))

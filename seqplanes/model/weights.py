@@ -73,42 +73,76 @@ def read_metadata(name_or_path: str | os.PathLike) -> dict[str, str]:
             meta = f.metadata() or {}
     except Exception as e:  # noqa: BLE001 - any parse failure means a corrupt or foreign file
         raise InputError(f"{path} is not a readable safetensors file ({e}); re-download or re-export it") from e
-    if meta.get("format") != FORMAT:
-        raise InputError(f"{path} is not a seqplanes weights file (format {meta.get('format')!r}, expected "
-                         f"{FORMAT!r}); export it with seqplanes.model.weights.save")
+    check_metadata(meta, str(path))
     return meta
+
+
+def check_metadata(meta: dict, where: str) -> tuple[ModelConfig, tuple[int, int] | None]:
+    """``(model config, input size or None)`` from a weights file's metadata, every field checked: the format
+    version, the config (JSON of a valid :class:`ModelConfig`), the ``dtype`` and the optional ``input_size``
+    (``"WxH"``, positive multiples of 32). ``InputError`` naming ``where`` otherwise."""
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else None
+        raise InputError(f"{where} is not a seqplanes weights file (format {got!r}, expected "
+                         f"{FORMAT!r}); export it with seqplanes.model.weights.save")
+    try:
+        config = ModelConfig.from_json(meta["config"])
+    except (KeyError, ValueError, TypeError, AttributeError, RecursionError) as e:
+        raise InputError(f"{where} has an invalid model config ({str(e)[:200]}); it was written by an incompatible "
+                         "version") from None
+    if meta.get("dtype", "float32") not in ("float32", "float16"):
+        raise InputError(f"{where} has dtype {meta.get('dtype')!r} in its metadata; expected float32 or float16")
+    return config, _parse_input_size(meta.get("input_size"), where)
+
+
+def _parse_input_size(text, where: str) -> tuple[int, int] | None:
+    if not text:
+        return None
+    try:
+        W, H = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise InputError(f"{where} has a malformed input_size {text!r} in its metadata") from None
+    if W <= 0 or H <= 0 or W % 32 or H % 32:
+        raise InputError(f"{where} has input_size {text!r} in its metadata; expected positive multiples of 32")
+    return W, H
 
 
 def input_size(name_or_path: str | os.PathLike) -> tuple[int, int] | None:
     """The ``(W, H)`` the weights were trained at (metadata ``input_size``, ``"WxH"``), or None if not recorded."""
-    text = read_metadata(name_or_path).get("input_size")
-    if not text:
-        return None
-    try:
-        W, H = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(f"{resolve(name_or_path)} has a malformed input_size {text!r} in its metadata") from None
-    return W, H
+    return _parse_input_size(read_metadata(name_or_path).get("input_size"), str(resolve(name_or_path)))
 
 
 def load(name_or_path: str | os.PathLike = DEFAULT_WEIGHTS, device: str | torch.device = "cpu") -> Network:
     """Rebuild the network from the file's stored config and load its tensors with ``strict=True``
-    (float16 files are cast to float32). Returns the network in eval mode. Never unpickles anything."""
+    (float16 files are cast to float32). Returns the network in eval mode. Never unpickles anything.
+
+    The file's tensor names and shapes are compared with its config on the meta device first (a config that
+    claims a huge model costs nothing), and every tensor must be finite: a NaN or inf (a diverged training run)
+    is refused here, naming the tensor, rather than surfacing as a failure deep in fusion."""
     from safetensors.torch import load_file
 
     path = resolve(name_or_path)
-    meta = read_metadata(path)
-    try:
-        config = ModelConfig.from_json(meta["config"])
-    except (KeyError, ValueError, TypeError) as e:
-        raise InputError(f"{path} has an invalid model config ({e}); it was written by an incompatible version") from e
-    network = Network(config)
+    config, _ = check_metadata(read_metadata(path), str(path))
     try:
         state = load_file(str(path))
     except Exception as e:  # noqa: BLE001
         raise InputError(f"cannot read the tensors of {path} ({e}); the file is corrupt, re-export it") from e
+    with torch.device("meta"):
+        expected = {k: tuple(v.shape) for k, v in Network(config).state_dict().items()}
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong = [k for k in expected if k in state and tuple(state[k].shape) != expected[k]]
+    if missing or unexpected or wrong:
+        detail = "; ".join(f"{label}: {', '.join(keys[:3])}{' ...' if len(keys) > 3 else ''}" for label, keys in
+                           (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)) if keys)
+        raise InputError(f"the tensors of {path} do not match its own config ({detail}); re-export it")
+    for k, v in state.items():
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise InputError(f"{path} holds non-finite values (NaN or inf) in tensor {k!r}: the training diverged or "
+                             "the file is corrupt; use an earlier checkpoint or other weights")
+    network = Network(config)
     target = network.state_dict()
-    state = {k: v.to(target[k].dtype) if k in target else v for k, v in state.items()}
+    state = {k: v.to(target[k].dtype) for k, v in state.items()}
     try:
         network.load_state_dict(state, strict=True)
     except RuntimeError as e:
