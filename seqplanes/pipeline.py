@@ -92,6 +92,15 @@ def _identity_progress(iterable, desc: str = "", total: int | None = None):
     return iterable
 
 
+def _check_finite(what: str, **arrays) -> None:
+    """Predictions entering fusion must be finite: a NaN here (broken weights) would surface as an SVD failure deep in
+    fusion; name the culprit instead."""
+    for name, a in arrays.items():
+        if not np.all(np.isfinite(np.asarray(a, dtype=np.float64))):
+            raise InputError(f"the predictor gave non-finite values (NaN or inf) for {what} ({name}): the weights are "
+                             "probably broken (a diverged training run?); use other weights")
+
+
 def _adjust(world_from_cam, merged, summaries, pairs, options: ReconstructOptions):
     """Global adjustment over the tracks seen at least twice (single observations cannot move a pose)."""
     multi = [(obs, n, d) for obs, n, d in merged if len(obs) >= 2]
@@ -160,6 +169,8 @@ def reconstruct(
         image = frames.images[i]
         t1 = time.perf_counter()
         planes, enc = predictor.encode(i, image, K)
+        _check_finite(f"frame {i}", normals=planes.normals, offsets=planes.offsets, depth=planes.depth,
+                      scores=planes.scores)
         t2 = time.perf_counter()
         summaries.append(summarize_frame(planes, image, options.simplify_px, options.min_outline_px))
         del image  # the only reference: the image is released here
@@ -174,6 +185,7 @@ def reconstruct(
             planes_j, enc_j = recent[j]
             t4 = time.perf_counter()
             pair = predictor.pair(j, enc_j, i, enc, planes_j, planes)
+            _check_finite(f"pair ({j}, {i})", pose=pair.cam_a_from_cam_b, match_scores=pair.match_scores)
             del enc_j  # a stale local would keep frame j's encoding alive into the next frame
             t5 = time.perf_counter()
             timings["pair"] += t5 - t4

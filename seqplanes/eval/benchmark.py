@@ -140,6 +140,8 @@ class SynthPairs(Sequence):
 
         if num_pairs <= 0:
             raise InputError(f"--pairs must be positive, got {num_pairs}")
+        if seed < 0:
+            raise InputError(f"the seed of the synthetic split (--synth-seed) must be >= 0, got {seed}")
         self.seed, self.mode, self.size = int(seed), mode, tuple(size)
         self.dataset = SynthPairDataset(seed=seed, length=num_pairs, size=size, mode=mode, **dataset_options)
         self._n = int(num_pairs)

@@ -108,6 +108,9 @@ def line_plot(
     return Path(path)
 
 
+RECALL_PLOTS = ("depth_recall.png", "normal_recall.png")  # the files plot_recall_curves writes into its folder
+
+
 def plot_recall_curves(recall: dict, out_dir: str | Path, name: str = "seqplanes") -> list[Path]:
     """``depth_recall.png`` and ``normal_recall.png`` (per-pixel and per-plane recall in percent) in ``out_dir``.
 
@@ -116,8 +119,8 @@ def plot_recall_curves(recall: dict, out_dir: str | Path, name: str = "seqplanes
     out_dir = Path(out_dir)
     paths = []
     for kind, xkey, xlabel, fname in (
-        ("depth", "depth_thresholds_m", "depth error threshold (m)", "depth_recall.png"),
-        ("normal", "normal_thresholds_deg", "normal error threshold (deg)", "normal_recall.png"),
+        ("depth", "depth_thresholds_m", "depth error threshold (m)", RECALL_PLOTS[0]),
+        ("normal", "normal_thresholds_deg", "normal error threshold (deg)", RECALL_PLOTS[1]),
     ):
         xs = list(recall[xkey])
         series = [

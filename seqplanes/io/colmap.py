@@ -25,11 +25,12 @@ from seqplanes.types import Frames, Scene
 # --------------------------------------------------------------------------------------------------
 
 
-def quiet_logging() -> None:
-    """Keep only COLMAP's errors on stderr (its glog INFO lines are noisy); the CLI calls this, library code not."""
+def quiet_logging(silent: bool = False) -> None:
+    """Keep only COLMAP's errors on stderr (its glog INFO lines are noisy), or with ``silent`` not even those (only
+    a fatal error, which ends the process); the CLI calls this (``--quiet`` = silent), library code not."""
     import pycolmap
 
-    pycolmap.logging.minloglevel = 2
+    pycolmap.logging.minloglevel = 3 if silent else 2
 
 
 def pinhole_camera(K: np.ndarray, width: int, height: int):

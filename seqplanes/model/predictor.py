@@ -7,7 +7,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from seqplanes import geometry
+from seqplanes import geometry, validate
 from seqplanes.errors import InputError
 from seqplanes.model.network import SIZE_DIVISOR, Network
 from seqplanes.model.postprocess import frame_planes, pair_prediction
@@ -39,6 +39,8 @@ class NetworkPredictor:
                              "(e.g. 256x192 or 640x480)")
         if not 0.0 <= theta < 1.0:
             raise InputError(f"match threshold theta={theta} must be in [0, 1) (paper: 0.17)")
+        if not isinstance(device, torch.device):
+            device = validate.device(device)
         self.network = network.to(device).eval()
         self.device = torch.device(device)
         self.input_size = (W, H)

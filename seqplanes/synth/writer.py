@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.geometry import intrinsics_from_fov, pair_overlap, relative_pose, rotation_angle
 from seqplanes.io.atomic import atomic_dir
@@ -138,7 +139,7 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
         (folder / name).write_text(json.dumps(obj, indent=1) + "\n")
 
 
-def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, int]) -> None:
+def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, int], seed: int = 0) -> None:
     """Raise ``InputError`` naming the bad argument and the fix."""
     if sequences < 1:
         raise InputError(f"--sequences must be at least 1, got {sequences}")
@@ -147,15 +148,18 @@ def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, in
     if mode not in MODES:
         raise InputError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
     w, h = size
-    if w < 8 or h < 8:
-        raise InputError(f"--size must be at least 8x8 pixels, got {w}x{h} (e.g. 256x192 or 640x480)")
+    if w < validate.MIN_IMAGE_SIDE or h < validate.MIN_IMAGE_SIDE:
+        raise InputError(f"--size must be at least {validate.MIN_IMAGE_SIDE}x{validate.MIN_IMAGE_SIDE} pixels, got "
+                         f"{w}x{h} (e.g. 256x192 or 640x480)")
+    validate.image_size(w, h, "--size")
+    validate.integer(seed, "--seed", low=0)
 
 
 def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str, size: tuple[int, int],
                   seed: int = 0, fov_deg: float | None = None, progress: Callable = _identity) -> list[Path]:
     """Write ``out/seq_0000 ...``: ``sequences`` sequences of ``frames`` frames each. ``out`` must not exist or be
     an empty folder; it appears only when every sequence is written (atomically), so a failure leaves nothing."""
-    check_synth_args(sequences, frames, mode, size)
+    check_synth_args(sequences, frames, mode, size, seed)
     out = Path(out)
     with atomic_dir(out, "synth output folder") as tmp:
         for i in progress(range(sequences), desc="sequences", total=sequences):

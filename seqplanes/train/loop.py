@@ -22,9 +22,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.geometry import rotation_angle
-from seqplanes.io.atomic import write_json_atomic
+from seqplanes.io.atomic import check_writable_dir, write_json_atomic
 from seqplanes.train.augment import GeometricAugment, PhotometricAugment
 from seqplanes.train.losses import Criterion, LossConfig, pose_from_prediction
 from seqplanes.train.matcher import MatchCosts
@@ -74,10 +75,17 @@ class TrainConfig:
         if self.phase not in PHASES:
             raise InputError(f"phase must be one of {PHASES}, got {self.phase!r}")
         for name in ("steps", "batch", "checkpoint_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if self.workers < 0:
-            raise InputError(f"--workers must be >= 0, got {self.workers}")
+            validate.integer(getattr(self, name), f"--{name.replace('_', '-')}", low=1)
+        for name, flag in (("workers", "--workers"), ("warmup_steps", "--warmup"), ("seed", "--seed"),
+                           ("keep_checkpoints", "keep_checkpoints")):
+            validate.integer(getattr(self, name), flag, low=0)
+        validate.number(self.lr, "--lr", low=0.0, low_open=True)
+        for name, flag in (("weight_decay", "weight_decay"), ("backbone_lr_mult", "--backbone-lr-mult"),
+                           ("clip_norm", "--clip")):
+            validate.number(getattr(self, name), flag, low=0.0)
+        for name, value in (("warmup_factor", self.warmup_factor), ("decay_gamma", self.decay_gamma),
+                            *(("decay_at", v) for v in self.decay_at)):
+            validate.number(value, name, low=0.0, high=1.0, low_open=True)
 
     @classmethod
     def for_phase(cls, phase: str, **kw) -> TrainConfig:
@@ -386,6 +394,24 @@ def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = N
     return iterable
 
 
+# what a run folder holds; a new run goes only into a folder with nothing else (a crashed start leaves run.json)
+_RUN_CONTENTS = {RUN_FILE, METRICS_FILE, SUMMARY_FILE, WEIGHTS_FILE, CHECKPOINTS}
+
+
+def check_new_run_dir(run_dir: str | os.PathLike) -> None:
+    """A new run's folder must not exist, be empty, or hold only a run that never logged a step; ``InputError``
+    for an earlier run (resume it) or a folder of other files (they would be mixed in)."""
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise InputError(f"{run_dir} is a file; choose a new folder for --out")
+    if (run_dir / METRICS_FILE).exists():
+        raise InputError(f"{run_dir} already holds a training run; pass --resume {run_dir} or choose a new --out")
+    others = sorted(p.name for p in run_dir.iterdir() if p.name not in _RUN_CONTENTS) if run_dir.is_dir() else []
+    if others:
+        raise InputError(f"{run_dir} is not empty and not a seqplanes run folder (it holds {', '.join(others[:3])}"
+                         f"{' ...' if len(others) > 3 else ''}); choose a new or empty folder for --out")
+
+
 def train(
     network: torch.nn.Module,
     dataset: Dataset,
@@ -416,6 +442,8 @@ def train(
     """
     dist_info = dist_info or DistInfo()
     run_dir = Path(run_dir)
+    if max_minutes is not None:
+        validate.number(max_minutes, "--max-minutes", low=0.0, low_open=True)
     t_start = time.perf_counter()
     network.to(device)
     optimizer = build_optimizer(network, config)
@@ -439,10 +467,10 @@ def train(
         if dist_info.is_main:
             _truncate_metrics(run_dir / METRICS_FILE, start_step)
         log.info("resumed %s at step %d", ckpts[-1], start_step)
-    elif dist_info.is_main and (run_dir / METRICS_FILE).exists():
-        raise InputError(f"{run_dir} already holds a training run; pass --resume {run_dir} or choose a new --out")
+    elif dist_info.is_main:
+        check_new_run_dir(run_dir)
     if dist_info.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
+        check_writable_dir(run_dir / RUN_FILE, "run folder")
         info = {"train": config.to_dict(), "model": network.config.to_dict(), **(run_info or {})}
         write_json_atomic(run_dir / RUN_FILE, info)
     _barrier(dist_info)
@@ -610,8 +638,9 @@ class DataSpec:
         W, H = self.size
         if W % 32 or H % 32:
             raise InputError(f"--size {W}x{H}: width and height must be multiples of 32 (e.g. 256x192, 128x96)")
-        if self.num < 1:
-            raise InputError(f"--num must be >= 1, got {self.num}")
+        validate.integer(self.num, "--num", low=1)
+        validate.integer(self.synth_seed, "--synth-seed", low=0)
+        validate.image_size(W, H, "--size")
 
 
 def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19) -> tuple[Dataset, Callable]:
@@ -683,6 +712,7 @@ def run(
     out = Path(out)
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = validate.device(device, "--device")
     dist_info = init_distributed(device)
     if device.startswith("cuda"):
         device = f"cuda:{dist_info.local_rank}"

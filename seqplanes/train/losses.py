@@ -6,11 +6,12 @@ total, so a metrics log shows exactly what the optimiser sees.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
 import torch.nn.functional as F
 
+from seqplanes import validate
 from seqplanes.geometry import (
     invert_torch,
     planar_depth_from_rays_torch,
@@ -55,6 +56,22 @@ class LossConfig:
     num_depth_points: int = 1024  # depth pixels sampled inside each plane target's mask
     max_depth: float = 20.0  # planar depth cap (metres) where a predicted plane misses a ray
     match: MatchCosts = field(default_factory=MatchCosts)
+
+    def __post_init__(self):
+        flags = {"w_corr": "--corr-weight", "mono_weight_in_pairs": "--mono-weight"}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            name = flags.get(f.name, f"loss {f.name}")
+            if f.name in ("deep_supervision", "match"):
+                continue
+            if f.name in ("num_points", "num_depth_points"):
+                validate.integer(value, name, low=1)
+            elif f.name == "importance":
+                validate.number(value, name, low=0.0, high=1.0)
+            elif f.name in ("oversample", "max_depth"):
+                validate.number(value, name, low=0.0, low_open=True)
+            else:
+                validate.number(value, name, low=0.0)
 
 
 # --------------------------------------------------------------------------------------------------
