@@ -7,7 +7,28 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
+
+_MAX_INT = 1 << 16  # no width, count or size of this network comes near; a config from a file may say anything
+_ZERO_ALLOWED = {"PixelDecoderConfig.num_layers"}  # the fpn decoder ignores it
+
+
+def _check_fields(config) -> None:
+    """Every field holds its declared type (ints in [1, 65536], finite floats), so a config read from a file fails
+    here with a ``ValueError`` naming the field, not later inside a layer constructor."""
+    for f in dataclasses.fields(config):
+        value, where = getattr(config, f.name), f"{type(config).__name__}.{f.name}"
+        if f.type == "int" or f.type.startswith("tuple[int"):
+            low = 0 if where in _ZERO_ALLOWED else 1
+            for v in value if f.type.startswith("tuple") else (value,):
+                if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= _MAX_INT:
+                    raise ValueError(f"{where} must be an integer in [{low}, {_MAX_INT}], got {value!r}")
+        elif f.type == "float" and (isinstance(value, bool) or not isinstance(value, int | float)
+                                    or not math.isfinite(value)):
+            raise ValueError(f"{where} must be a finite number, got {value!r}")
+        elif f.type in ("str", "bool") and not isinstance(value, str if f.type == "str" else bool):
+            raise ValueError(f"{where} must be a {f.type}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -19,6 +40,7 @@ class BackboneConfig:
     norm: str = "frozen_bn"  # "frozen_bn" (ImageNet weights, small batches), "bn" or "gn" (from scratch)
 
     def __post_init__(self):
+        _check_fields(self)
         if self.depth not in (18, 34, 50):
             raise ValueError(f"backbone.depth must be 18, 34 or 50, got {self.depth}")
         if self.width < 8 or self.width % 8:
@@ -38,6 +60,7 @@ class PixelDecoderConfig:
     ffn: int = 1024  # encoder feed-forward width
 
     def __post_init__(self):
+        _check_fields(self)
         if self.kind not in ("deformable", "fpn"):
             raise ValueError(f"pixel_decoder.kind must be 'deformable' or 'fpn', got {self.kind!r}")
         if self.kind == "deformable" and self.num_layers < 1:
@@ -54,6 +77,7 @@ class DecoderConfig:
     num_queries: int = 30  # N plane queries (paper: 30 for pairs, 20 single-view)
 
     def __post_init__(self):
+        _check_fields(self)
         if self.num_layers < 1 or self.num_queries < 1:
             raise ValueError(f"decoder needs num_layers >= 1 and num_queries >= 1, got {self}")
 
@@ -66,6 +90,7 @@ class HeadConfig:
     depth_init: float = 2.0  # plane-level depth (metres) the depth head predicts where the dot product is 0
 
     def __post_init__(self):
+        _check_fields(self)
         if self.mlp_layers < 1 or self.depth_init <= 0:
             raise ValueError(f"heads need mlp_layers >= 1 and depth_init > 0, got {self}")
 
@@ -80,7 +105,10 @@ class PairHeadConfig:
     mlp_hidden: tuple[int, ...] = (512, 512)  # hidden widths of the pose MLP
 
     def __post_init__(self):
-        object.__setattr__(self, "mlp_hidden", tuple(int(v) for v in self.mlp_hidden))
+        if not isinstance(self.mlp_hidden, list | tuple):
+            raise ValueError(f"PairHeadConfig.mlp_hidden must be a list of widths, got {self.mlp_hidden!r}")
+        object.__setattr__(self, "mlp_hidden", tuple(self.mlp_hidden))
+        _check_fields(self)
         if self.v_heads < 1 or self.qk_heads not in (1, self.v_heads):
             raise ValueError(f"pair.qk_heads must be 1 or equal to pair.v_heads, got {self.qk_heads}, {self.v_heads}")
 
@@ -107,6 +135,7 @@ class ModelConfig:
     pair: PairHeadConfig = field(default_factory=PairHeadConfig)
 
     def __post_init__(self):
+        _check_fields(self)
         for name in ("decoder", "pair"):
             heads = getattr(self, name).heads if name == "decoder" else self.pair.v_heads
             if self.hidden % heads:
@@ -214,7 +243,7 @@ def _merge(config: ModelConfig, overrides: dict) -> ModelConfig:
                 raise ValueError(f"unknown key(s) {unknown} in config section {key!r}; known: {sorted(known)}")
             changes[key] = dataclasses.replace(getattr(config, key), **value)
         elif key == "hidden":
-            changes[key] = int(value)
+            changes[key] = value  # checked (an integer) by ModelConfig itself
         else:
             known = ["hidden", *_SECTIONS]
             raise ValueError(f"unknown model config key {key!r}; known: {known}")
