@@ -1,15 +1,23 @@
 """The ``seqplanes`` command: argument parsing, logging, threads and progress bars live here and nowhere else.
 
 Each sub-command is a ``_cmd_<name>(args)`` function; library code is imported lazily so ``--help`` is fast.
-A :class:`seqplanes.errors.InputError` becomes a one-line message on stderr and exit code 2.
+Every command runs inside one guard (:func:`main`): a :class:`seqplanes.errors.InputError` becomes a one-line
+message and exit code 2; any other exception is a bug: one line saying so and where its traceback was saved, exit
+code 1 (``--debug`` shows the traceback instead); Ctrl-C exits 130 and SIGTERM 143, both after the temporaries
+of the run are removed.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import logging
+import math
 import os
+import signal
 import sys
+import threading
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -32,21 +40,46 @@ def progress_factory(quiet: bool):
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """``"WxH"`` -> ``(W, H)``, both positive."""
+    """``"WxH"`` -> ``(W, H)``, both positive and within the image limits (docs/formats.md)."""
+    from seqplanes import validate
+
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise InputError(f"size {text!r} is not WxH (e.g. 256x192)") from None
     if w <= 0 or h <= 0:
         raise InputError(f"size {text!r} must have a positive width and height (e.g. 256x192)")
+    validate.image_size(w, h, f"size {text!r}")
     return w, h
 
 
 def set_threads(n: int | None) -> None:
+    """``--threads``: a positive count (torch's own error for 0 or below is a bare RuntimeError)."""
+    if n is None:
+        return
+    from seqplanes import validate
+
+    validate.threads(n, "--threads")
     import torch
 
-    if n:
-        torch.set_num_threads(n)
+    torch.set_num_threads(n)
+
+
+def check_io(args, outputs: dict, folder_outputs: tuple[str, ...] = ()) -> dict:
+    """Check this run's ``outputs`` ({description: path}) against its inputs and each other before any work
+    (:func:`seqplanes.io.paths.check_outputs`). The inputs are every argument that names an existing file or folder
+    and is not one of the command's outputs (its ``outputs`` default), so a new input flag is covered too."""
+    from seqplanes.io.paths import check_outputs
+
+    names = getattr(args, "arg_names", {})
+    inputs = {}
+    for dest, value in vars(args).items():
+        if dest in getattr(args, "outputs", ()) or not isinstance(value, str) or not os.path.lexists(value):
+            continue
+        name = names.get(dest, dest)
+        name = name if name.startswith("-") else dest  # a positional: "input", "scene"
+        inputs[f"{name} {'folder' if os.path.isdir(value) else 'file'}"] = value
+    return check_outputs({k: v for k, v in outputs.items() if v is not None}, inputs, folder_outputs=folder_outputs)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -57,6 +90,8 @@ def set_threads(n: int | None) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="seqplanes", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--debug", action="store_true", help="on an error, show the full traceback (an unexpected "
+                        "error is re-raised instead of being saved to a file)")
     sub = parser.add_subparsers(dest="command", required=True)
     for add in (_add_synth, _add_train, _add_bench, _add_reconstruct, _add_export_colmap, _add_evaluate):
         add(sub)
@@ -79,7 +114,7 @@ def _add_synth(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--fov", type=float, metavar="DEG", help="horizontal field of view (default: drawn from 55-75)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_synth)
+    p.set_defaults(func=_cmd_synth, outputs=("out",))
 
 
 def _cmd_synth(args) -> int:
@@ -88,6 +123,7 @@ def _cmd_synth(args) -> int:
     size = parse_size(args.size)
     if args.fov is not None and not 10.0 <= args.fov <= 150.0:
         raise InputError(f"--fov must be between 10 and 150 degrees, got {args.fov}")
+    check_io(args, {"output folder": args.out}, folder_outputs=("output folder",))
     paths = synth_dataset(args.out, args.sequences, args.frames, args.mode, size, seed=args.seed, fov_deg=args.fov,
                           progress=progress_factory(args.quiet))
     if not args.quiet:
@@ -142,7 +178,7 @@ def _add_train(sub) -> None:
     run.add_argument("--threads", type=int, help="torch CPU threads per process")
     run.add_argument("--device", default="auto", help="auto, cpu or cuda")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_train)
+    p.set_defaults(func=_cmd_train, outputs=("out",))
 
 
 def _cmd_train(args) -> int:
@@ -153,6 +189,8 @@ def _cmd_train(args) -> int:
     if bool(args.out) == bool(args.resume):
         raise InputError("pass either --out DIR (a new run) or --resume DIR (continue one), not both or neither")
     out = args.out or args.resume
+    if args.out:
+        check_io(args, {"--out run folder": args.out}, folder_outputs=("--out run folder",))
     overrides = {"steps": args.steps, "workers": args.workers, "checkpoint_every": args.checkpoint_every,
                  "log_every": args.log_every}
     config = data = None
@@ -188,7 +226,7 @@ def _add_bench(sub) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs per measurement (median)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_bench)
+    p.set_defaults(func=_cmd_bench, outputs=("json",))
 
 
 def _cmd_bench(args) -> int:
@@ -206,6 +244,7 @@ def _cmd_bench(args) -> int:
     if args.repeats < 1:
         raise InputError("--repeats must be at least 1")
     set_threads(args.threads)
+    check_io(args, {"--json report": args.json})
     report = bench(presets, sizes, repeats=args.repeats, progress=progress_factory(args.quiet))
     report["threads"] = args.threads
     print(format_table(report))
@@ -252,18 +291,18 @@ def _add_reconstruct(sub) -> None:
                    "(needs a synthetic sequence with planes/ and planes.json) instead of the network")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars and no summary (for scripts)")
-    p.set_defaults(func=_cmd_reconstruct)
+    p.set_defaults(func=_cmd_reconstruct, outputs=("output", "rrd", "preview"))
 
 
 def _output_paths(args, input_dir: Path) -> dict[str, Path]:
-    """The files this run writes: a .glb output and its siblings, none inside INPUT (checked without touching
-    the file system; writability is checked by ``check_writable_dir`` once the input is known to be good)."""
+    """The files this run writes: a .glb output and its siblings, none of them an input, inside the input folder or
+    another output (checked without writing; writability is checked by ``check_writable_dir`` once the input is
+    known to be good)."""
+    from seqplanes.io.paths import file_name_with_suffix
     from seqplanes.io.rerun_log import display_available
     from seqplanes.io.scene_json import scene_json_path
 
-    out = Path(args.output)
-    if out.suffix.lower() != ".glb":
-        raise InputError(f"output {out} must end in .glb (scene.json is written beside it); e.g. -o out/scene.glb")
+    out = file_name_with_suffix(args.output, ".glb", "output", " (scene.json is written beside it)")
     paths = {"glb": out, "json": scene_json_path(out)}
     if args.rrd:
         paths["rrd"] = Path(args.rrd)
@@ -271,13 +310,8 @@ def _output_paths(args, input_dir: Path) -> dict[str, Path]:
         paths["rrd"] = out.with_suffix(".rrd")
     if args.preview:
         paths["preview"] = Path(args.preview)
-    root = input_dir.resolve()
-    for what, path in paths.items():
-        if path.is_dir():
-            raise InputError(f"{path} is a folder; give a file name for the {what} output")
-        if path.resolve().is_relative_to(root):
-            raise InputError(f"{path} is inside the input folder {input_dir}; write outputs elsewhere so the input "
-                             "stays untouched")
+    labels = {"glb": "output", "json": "scene.json output", "rrd": "recording (--rrd)", "preview": "--preview picture"}
+    check_io(args, {labels[k]: p for k, p in paths.items()})
     return paths
 
 
@@ -362,7 +396,7 @@ def _colmap_report(args, scene, frames, progress) -> dict:
     if args.colmap_model:
         sfm = colmap.read_sequence_model(args.colmap_model, frames.names)
     else:
-        colmap.quiet_logging()
+        colmap.quiet_logging(silent=args.quiet)
         with tempfile.TemporaryDirectory(prefix="seqplanes-colmap-") as work:
             try:
                 sfm = colmap.run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1),
@@ -431,12 +465,13 @@ def _add_export_colmap(sub) -> None:
     p.add_argument("scene", help="scene.json written by seqplanes reconstruct")
     p.add_argument("out", help="new (or empty) folder for cameras/images/points3D/rigs/frames files")
     p.add_argument("--text", action="store_true", help="write .txt files instead of .bin")
-    p.set_defaults(func=_cmd_export_colmap)
+    p.set_defaults(func=_cmd_export_colmap, outputs=("out",))
 
 
 def _cmd_export_colmap(args) -> int:
     from seqplanes.io import colmap, scene_json
 
+    check_io(args, {"COLMAP model folder": args.out}, folder_outputs=("COLMAP model folder",))
     scene = scene_json.read_scene_json(args.scene)
     out = colmap.write_colmap_model(scene, args.out, text=args.text)
     print(f"wrote a COLMAP model of {scene.num_frames} images to {out}")
@@ -492,7 +527,7 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--device", default="cpu", help="torch device of the network (default cpu)")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_evaluate)
+    p.set_defaults(func=_cmd_evaluate, outputs=("json", "plots"))
 
 
 def _cmd_evaluate(args) -> int:
@@ -512,9 +547,12 @@ def _cmd_evaluate(args) -> int:
         args.theta = 0.08 if args.dataset == "mp3d" else 0.17
     if args.colmap_features <= 0:
         raise InputError(f"--colmap-features must be positive, got {args.colmap_features}")
-    for path, what in ((args.json, "JSON output"), (args.plots and Path(args.plots) / "x.png", "plots")):
-        if path:
-            check_writable_dir(path, what)
+    from seqplanes.eval.plots import RECALL_PLOTS
+
+    outputs = {"--json summary": args.json} | ({f"--plots {name}": Path(args.plots) / name for name in RECALL_PLOTS}
+                                               if args.plots else {})
+    for what, path in check_io(args, outputs).items():
+        check_writable_dir(path, what)
     if args.dataset:
         from seqplanes.datasets import sample_kind
 
@@ -534,7 +572,7 @@ def _cmd_evaluate(args) -> int:
     if args.colmap:
         from seqplanes.io import colmap
 
-        colmap.quiet_logging()
+        colmap.quiet_logging(silent=args.quiet)
         estimator = colmap.TwoViewEstimator(max_features=args.colmap_features, num_threads=args.threads or 1)
     acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress_factory(args.quiet))
     config = {"predictor": str(predictor_name), "size": list(size), "theta": args.theta, "colmap": args.colmap,
@@ -628,22 +666,135 @@ def _public_pairs(name: str, root: str | None, split: str, max_pairs: int | None
     return PublicPairs()
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread like KeyboardInterrupt, so every ``finally`` and atomic-write cleanup runs."""
+
+
+@contextlib.contextmanager
+def _signals_raise(received: list[int]):
+    """SIGINT and SIGTERM raise (KeyboardInterrupt / :class:`Terminated`) and are recorded in ``received``: a library
+    that turns the exception into its own (open3d's import gives an ImportError) cannot hide the interruption."""
+
+    def handler(signum, frame):
+        first = not received
+        received.append(signum)
+        if first:  # a second signal during the cleanup does not interrupt the cleanup
+            raise KeyboardInterrupt if signum == signal.SIGINT else Terminated()
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {}
+    for signum, default in ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, signal.SIG_DFL)):
+        if signal.getsignal(signum) is default:  # an ignored signal (nohup, a caller's handler) stays as it was
+            previous[signum] = signal.signal(signum, handler)
+    try:
+        yield
+    finally:
+        for signum, old in previous.items():
+            signal.signal(signum, old)
+
+
+def _arg_names(parser: argparse.ArgumentParser, command: str) -> dict[str, str]:
+    """``{dest: how the user wrote it}`` (``--max-frames``, ``INPUT``) for the messages of one sub-command."""
+    names = {}
+    for action in parser._subparsers._group_actions[0].choices[command]._actions:  # argparse keeps them here
+        names[action.dest] = max(action.option_strings, key=len) if action.option_strings else action.dest.upper()
+    return names
+
+
+def _check_arguments(args) -> None:
+    """Checks every argument of every sub-command gets: no empty value (``""`` would mean the current folder), no
+    non-finite number, no path that is a symlink loop."""
+    from seqplanes.io.paths import is_symlink_loop, resolve
+
+    for dest, value in vars(args).items():
+        name = args.arg_names.get(dest)
+        if name is None:
+            continue
+        if isinstance(value, str) and not value.strip():
+            raise InputError(f"{name} is empty; give a value (an empty path is not the current folder)")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise InputError(f"{name} must be a finite number, got {value}")
+        if isinstance(value, str) and is_symlink_loop(value):
+            resolve(value, f"{name} path")
+
+
+def _save_traceback(argv, error: BaseException) -> Path | None:
+    """The traceback of an unexpected error, with the command line, in a new file of the temp folder."""
+    import platform
+    import tempfile
+    import time
+    import traceback
+
+    import seqplanes
+
+    try:
+        fd, path = tempfile.mkstemp(prefix=f"seqplanes-error-{time.strftime('%Y%m%d-%H%M%S')}-", suffix=".txt")
+        with os.fdopen(fd, "w") as f:
+            f.write(f"seqplanes {seqplanes.__version__}, Python {platform.python_version()}, {platform.platform()}\n")
+            f.write(f"command: seqplanes {' '.join(argv)}\n\n")
+            f.write("".join(traceback.format_exception(error)))
+        return Path(path)
+    except OSError:
+        return None
+
+
+def _fail(args, argv: list[str], error: BaseException, received: list[int]) -> int:
+    """The exit code and the one line for an error that ended a command (see the module docstring)."""
+    import traceback
+
+    prefix = f"seqplanes {args.command}"
+    if received or isinstance(error, KeyboardInterrupt | Terminated):
+        sigterm = (received[0] if received else None) == signal.SIGTERM or isinstance(error, Terminated)
+        print("terminated" if sigterm else "interrupted", file=sys.stderr)
+        return 143 if sigterm else 130
+    if isinstance(error, InputError):
+        if args.debug:
+            traceback.print_exception(error)
+        print(f"{prefix}: error: {error}", file=sys.stderr)
+        return 2
+    if isinstance(error, MemoryError):
+        print(f"{prefix}: error: out of memory; try a smaller --size or fewer frames", file=sys.stderr)
+        return 2
+    if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+        print(f"{prefix}: error: {error.strerror} writing {error.filename or 'an output'}; free space or write "
+              "elsewhere", file=sys.stderr)
+        return 2
+    if args.debug or not isinstance(error, Exception):
+        raise error
+    saved = _save_traceback(argv, error)
+    what = f"{type(error).__name__}: {str(error).splitlines()[0][:200] if str(error) else ''}".rstrip(": ")
+    where = f"the traceback is in {saved}" if saved else "rerun with --debug for the traceback"
+    print(f"{prefix}: internal error ({what}); this is a bug, please report it ({where}; --debug shows it)",
+          file=sys.stderr)
+    return 1
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command: exit 0 on success, 2 for bad input (one line on stderr), 1 for a bug (one line and the path
+    of the saved traceback), 130 on Ctrl-C, 143 on SIGTERM; nothing partial is left behind in any of these."""
     # Before torch loads OpenMP: spinning OpenMP threads steal the cores from each other on a shared machine
     # (training steps measured 10x slower at load 4 on 2 cores than with passive waiting). OMP_WAIT_POLICY=ACTIVE
     # in the environment restores spinning.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from seqplanes.io.atomic import remove_created_dirs_on_error
+
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.arg_names = _arg_names(parser, args.command)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
-    try:
-        return int(args.func(args) or 0)
-    except InputError as e:
-        print(f"seqplanes {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    received: list[int] = []
+    with _signals_raise(received):
+        try:
+            with remove_created_dirs_on_error():  # a run that fails leaves no empty output folder of ours
+                _check_arguments(args)
+                return int(args.func(args) or 0)
+        except BaseException as e:  # noqa: BLE001 - the one place every error of every command is turned into a line
+            if isinstance(e, SystemExit):
+                raise
+            return _fail(args, argv, e, received)
 
 
 if __name__ == "__main__":

@@ -26,8 +26,9 @@ def v1root(tmp_path):
     poses = [g.make_pose(g.so3_exp(np.array([0.05, 0.35, 0.02])), [0.3, 0.1, -0.5]),
              g.make_pose(g.so3_exp(np.array([0.3, -1.2, 0.0])), [-0.4, 0.2, 0.9]),
              g.make_pose(g.so3_exp(np.array([-0.2, 2.4, 0.1])), [0.1, -0.1, 0.3])]
-    write_scannetv1(tmp_path, "val", [render_room(P, K, H, W) for P in poses], ANNOTATED)
-    return tmp_path
+    root = tmp_path / "scannetv1"  # a sub-folder: the CLI refuses outputs inside a folder it reads
+    write_scannetv1(root, "val", [render_room(P, K, H, W) for P in poses], ANNOTATED)
+    return root
 
 
 def _frames(root, max_frames=None):

@@ -734,6 +734,8 @@ def run(
         preset, init = info.get("preset", preset), info.get("init")
         network = Network(ModelConfig.from_dict(info["model"]))
     else:
+        if dist_info.is_main:
+            check_new_run_dir(out)  # before the model and the data are built
         config = config or TrainConfig()
         data = data or DataSpec()
         torch.manual_seed(config.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
