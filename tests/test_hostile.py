@@ -68,7 +68,7 @@ def inputs(tmp_path_factory) -> Inputs:
 
 def snapshot(folder: Path) -> dict[str, tuple]:
     """Everything under ``folder`` (symlinks not followed): ``{relative path: ("dir",) | ("link", target) |
-    ("file", sha256)}``."""
+    ("file", sha256) | ("special", mode)}``."""
     out = {}
     for dirpath, dirnames, filenames in os.walk(folder, followlinks=False):
         for name in dirnames + filenames:
@@ -78,8 +78,10 @@ def snapshot(folder: Path) -> dict[str, tuple]:
                 out[rel] = ("link", os.readlink(p))
             elif p.is_dir():
                 out[rel] = ("dir",)
-            else:
+            elif p.is_file():
                 out[rel] = ("file", hashlib.sha256(p.read_bytes()).hexdigest())
+            else:  # a pipe: reading it would block
+                out[rel] = ("special", p.stat().st_mode)
     return out
 
 
@@ -268,6 +270,9 @@ CASES = [
                           "64x64", "-q"], ("non-finite",), patch=_NO_EVAL),
     Case("non-finite-predictions", "traceback", _rec(_seq), ("non-finite", "frame 0", "normals"),
          patch=_patch("oracle.encode", nan_normals)),
+    Case("intrinsics-is-a-pipe", "traceback",  # reading it would block forever
+         lambda i, t, o: ["reconstruct", str(bare(i, t)), "--oracle", "--intrinsics", str(_fifo(t / "K.txt")), "-o",
+                          str(o / "s.glb"), "-q"], ("K.txt", "not a regular file")),
     Case("reconstruct-threads-negative", "traceback", _rec(_seq, "--threads", "-1"), ("--threads", ">= 1")),
     Case("bench-threads-zero", "traceback",
          lambda i, t, o: ["bench", "--presets", "tiny", "--sizes", "64x64", "--threads", "0", "-q"],
@@ -345,6 +350,13 @@ CASES = [
     Case("train-out-contains-the-data", "overwrite",
          lambda i, t, o: [*_TRAIN, "--data", str(copy_seq(i, t / "runs")), "--out", str(t / "runs")],
          ("contains the --data folder",), patch=_NO_TRAIN),
+    Case("rrd-is-a-pipe", "overwrite",  # a FIFO stands in for a device: the rename would replace even /dev/null
+         lambda i, t, o: ["reconstruct", str(copy_seq(i, t)), "-o", str(o / "s.glb"), "--oracle", "--rrd",
+                          str(_fifo(t / "pipe.rrd")), "-q"], ("device or a pipe",)),
+    Case("rrd-is-a-hard-link-of-the-intrinsics", "overwrite",
+         lambda i, t, o: ["reconstruct", str(bare(i, t)), "--oracle", "--intrinsics",
+                          str(text_file(t, "K.txt", "50 50 32 24")), "-o", str(o / "s.glb"), "--rrd",
+                          str(_hard_link(t / "K.rrd", t / "K.txt")), "-q"], ("--intrinsics file",)),
     # --- outputs silently lost --------------------------------------------------------------------------
     Case("rrd-is-the-scene-json", "lost", _rec(_seq, "--rrd", "OUT/scene.json"), ("same file",)),
     Case("preview-is-the-glb", "lost", _rec(_seq, "--preview", "OUT/scene.glb"), ("same file",)),
@@ -403,6 +415,16 @@ CASES = [
          _rec(lambda i, t: [str(_truncated_frame(copy_seq(i, t))), "--oracle"], out="new/deeper/s.glb"),
          ("000001.png", "cannot decode")),
 ]
+
+
+def _fifo(path: Path) -> Path:
+    os.mkfifo(path)
+    return path
+
+
+def _hard_link(link: Path, target: Path) -> Path:
+    os.link(target, link)
+    return link
 
 
 def _link(link: Path, target: Path) -> Path:

@@ -114,6 +114,8 @@ def atomic_path(path: str | os.PathLike, what: str = "output"):
     path = check_writable_dir(path, what)
     if path.is_dir():
         raise InputError(f"the {what} {path} is a folder; give a file name")
+    if path.exists() and not path.is_file():  # the rename below would replace a device or pipe (even /dev/null)
+        raise InputError(f"the {what} {path} is a device or a pipe, not a file; give a file path")
     remove_stale_temporaries(path.parent)
     fd, tmp = tempfile.mkstemp(prefix=_temporary_prefix(path.name), suffix=".tmp" + path.suffix, dir=path.parent)
     os.close(fd)

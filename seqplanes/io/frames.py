@@ -18,6 +18,7 @@ import numpy as np
 
 from seqplanes import geometry, validate
 from seqplanes.errors import InputError
+from seqplanes.io.paths import refuse_special_file
 from seqplanes.types import Frames
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -208,6 +209,7 @@ def read_intrinsics_file(path: str | Path) -> np.ndarray:
     :func:`parse_intrinsics_text`. Numbers may be separated by spaces, commas, brackets or newlines; ``#`` starts a
     comment."""
     path = Path(path)
+    refuse_special_file(path, "intrinsics file")
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -262,6 +264,7 @@ def read_tum_poses(path: str | Path) -> dict[float, np.ndarray]:
     TUM poses are camera-to-world (the camera centre and orientation in the world), i.e. ``world_from_cam``.
     """
     path = Path(path)
+    refuse_special_file(path, "pose file")
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -334,6 +337,7 @@ def parse_cameras_json(data, where: str, images: Sequence[str]) -> dict:
 
 
 def _read_cameras_json(path: Path, images: Sequence[str]) -> dict:
+    refuse_special_file(path, "cameras file")
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError) as e:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import errno
 import os
+import stat
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -54,9 +55,9 @@ def check_outputs(outputs: Mapping[str, str | os.PathLike], inputs: Mapping[str,
 
     ``outputs`` and ``inputs`` map a description (used in messages, e.g. ``"--rrd recording"``) to a path; outputs
     named in ``folder_outputs`` are folders (the run fills them), the others files. Refused, with ``InputError``:
-    an empty or looping path; a file output that is an existing folder (or a folder output that is a file); an
-    output that is an input file or lies inside an input folder; a folder output that contains an input; two
-    outputs that resolve to one file (one would silently replace the other). Returns the outputs as given (paths).
+    an empty or looping path; a file output that is an existing folder, device or pipe (or a folder output that is a
+    file); an output that is an input file or lies inside an input folder; a folder output that contains an input;
+    two outputs that resolve to one file (one would silently replace the other). Returns the outputs as given.
     """
     outs = {what: (Path(p), resolve(p, what)) for what, p in outputs.items()}
     ins = {what: (Path(p), resolve(p, what)) for what, p in dict(inputs).items()}
@@ -66,6 +67,11 @@ def check_outputs(outputs: Mapping[str, str | os.PathLike], inputs: Mapping[str,
                 raise InputError(f"the {what} {given} is a file; give a folder name")
         elif real.is_dir():
             raise InputError(f"the {what} {given} is a folder; give a file name")
+        elif real.exists() and not real.is_file():
+            # writing goes through a temporary and a rename, which would replace a device or pipe (as root, even
+            # /dev/null) with a plain file
+            raise InputError(f"the {what} {given} is a device or a pipe, not a file; give a file path (to drop an "
+                             "output, leave its option out)")
         for in_what, (in_given, in_real) in ins.items():
             if _same_file(real, in_real):
                 raise InputError(f"the {what} {given} is the {in_what} {in_given}: writing it would destroy the "
@@ -109,3 +115,14 @@ def is_symlink_loop(path: str | os.PathLike) -> bool:
     except ValueError:
         return False
     return False
+
+
+def refuse_special_file(path: str | os.PathLike, what: str) -> None:
+    """``InputError`` if ``path`` exists but is no regular file or folder (a FIFO or a device: reading one blocks
+    or never ends); a missing path is left to the reader's own message."""
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return
+    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+        raise InputError(f"the {what} {path} is not a regular file (a pipe or a device); give a file")

@@ -13,6 +13,7 @@ import numpy as np
 from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import write_json_atomic
+from seqplanes.io.paths import refuse_special_file
 from seqplanes.types import PairPrediction, PlaneTrack, Scene
 
 FORMAT = "seqplanes.scene/1"
@@ -275,6 +276,7 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
 def read_scene_json(path: str | Path) -> Scene:
     """Read a scene.json written by :func:`write_scene_json` (or by hand, per docs/formats.md)."""
     path = Path(path)
+    refuse_special_file(path, "scene file")
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
