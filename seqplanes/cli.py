@@ -65,16 +65,23 @@ def set_threads(n: int | None) -> None:
     torch.set_num_threads(n)
 
 
+# string options that never name a path (a folder "train" in the working folder is not the --split train)
+_NOT_PATHS = {"command", "size", "input_size", "sizes", "presets", "preset", "mode", "split", "name", "device",
+              "dataset", "phase"}
+
+
 def check_io(args, outputs: dict, folder_outputs: tuple[str, ...] = ()) -> dict:
     """Check this run's ``outputs`` ({description: path}) against its inputs and each other before any work
     (:func:`seqplanes.io.paths.check_outputs`). The inputs are every argument that names an existing file or folder
-    and is not one of the command's outputs (its ``outputs`` default), so a new input flag is covered too."""
+    and is neither one of the command's outputs (its ``outputs`` default) nor in ``_NOT_PATHS``, so a new input
+    flag is covered without being listed anywhere."""
     from seqplanes.io.paths import check_outputs
 
     names = getattr(args, "arg_names", {})
     inputs = {}
     for dest, value in vars(args).items():
-        if dest in getattr(args, "outputs", ()) or not isinstance(value, str) or not os.path.lexists(value):
+        if dest in getattr(args, "outputs", ()) or dest in _NOT_PATHS or not isinstance(value, str) \
+                or not os.path.lexists(value):
             continue
         name = names.get(dest, dest)
         name = name if name.startswith("-") else dest  # a positional: "input", "scene"
@@ -676,10 +683,8 @@ def _signals_raise(received: list[int]):
     that turns the exception into its own (open3d's import gives an ImportError) cannot hide the interruption."""
 
     def handler(signum, frame):
-        first = not received
         received.append(signum)
-        if first:  # a second signal during the cleanup does not interrupt the cleanup
-            raise KeyboardInterrupt if signum == signal.SIGINT else Terminated()
+        raise KeyboardInterrupt if signum == signal.SIGINT else Terminated()  # a second Ctrl-C still stops a cleanup
 
     if threading.current_thread() is not threading.main_thread():
         yield

@@ -192,8 +192,7 @@ def _patch(target: str, value) -> Callable[[pytest.MonkeyPatch], None]:
 
             mp.setattr(OraclePredictor, "encode", value(OraclePredictor.encode))
         else:
-            module, _, attr = target.rpartition(".")
-            mp.setattr(module + "." + attr if "." in module else target, value)
+            mp.setattr(target, value)
     return apply
 
 
@@ -605,3 +604,18 @@ def test_non_finite_predictions_are_refused_at_the_pipeline_boundary():
 
     with pytest.raises(InputError, match=r"non-finite .* pair \(0, 1\) \(pose\)"):
         pipeline.reconstruct(frames, Predictor())
+
+
+def test_folders_created_for_outputs_are_removed_when_the_run_fails(tmp_path):
+    from seqplanes.io.atomic import check_writable_dir, remove_created_dirs_on_error
+
+    with pytest.raises(RuntimeError), remove_created_dirs_on_error():
+        check_writable_dir(tmp_path / "a" / "b" / "c" / "out.json")
+        check_writable_dir(tmp_path / "kept" / "x.json")
+        (tmp_path / "kept" / "mine.txt").write_text("not ours to delete")
+        assert (tmp_path / "a" / "b" / "c").is_dir()
+        raise RuntimeError("the run fails before writing")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept"]  # a, a/b, a/b/c removed; kept/ has a file
+    with remove_created_dirs_on_error():
+        check_writable_dir(tmp_path / "ok" / "out.json")
+    assert (tmp_path / "ok").is_dir()  # a run that succeeds keeps its folders
