@@ -619,3 +619,18 @@ def test_folders_created_for_outputs_are_removed_when_the_run_fails(tmp_path):
     with remove_created_dirs_on_error():
         check_writable_dir(tmp_path / "ok" / "out.json")
     assert (tmp_path / "ok").is_dir()  # a run that succeeds keeps its folders
+
+
+def test_device_names_on_a_machine_with_one_gpu(monkeypatch):
+    """validate.device's CUDA branch without a GPU here: torch is told it has exactly one."""
+    from seqplanes import validate
+    from seqplanes.errors import InputError
+
+    monkeypatch.setattr("torch.cuda.is_available", lambda: True)
+    monkeypatch.setattr("torch.cuda.device_count", lambda: 1)
+    assert validate.device("cuda") == "cuda" and validate.device("cuda:0") == "cuda:0"
+    assert validate.device("cpu") == "cpu"
+    with pytest.raises(InputError, match="only 1 CUDA device"):
+        validate.device("cuda:3", "--device")
+    with pytest.raises(InputError, match="not a torch device"):
+        validate.device("cuda:x", "--device")
