@@ -19,7 +19,7 @@ import numpy as np
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import atomic_dir
-from seqplanes.io.keypoints import SiftMatcher, SiftOptions, pinhole_camera
+from seqplanes.io.keypoints import SiftMatcher, SiftOptions, import_pycolmap, pinhole_camera
 from seqplanes.types import Frames, Scene
 
 # --------------------------------------------------------------------------------------------------
@@ -27,11 +27,12 @@ from seqplanes.types import Frames, Scene
 # --------------------------------------------------------------------------------------------------
 
 
-def quiet_logging() -> None:
-    """Keep only COLMAP's errors on stderr (its glog INFO lines are noisy); the CLI calls this, library code not."""
-    import pycolmap
+def quiet_logging(silent: bool = False) -> None:
+    """Keep only COLMAP's errors on stderr (its glog INFO lines are noisy), or with ``silent`` not even those (only
+    a fatal error, which ends the process); the CLI calls this (``--quiet`` = silent), library code not."""
+    pycolmap = import_pycolmap()
 
-    pycolmap.logging.minloglevel = 2
+    pycolmap.logging.minloglevel = 3 if silent else 2
 
 
 # --------------------------------------------------------------------------------------------------
@@ -182,7 +183,7 @@ def run_sequence_sfm(
     ``work_dir`` receives the database and the model (``work_dir/sparse/<k>``); images that live in one folder on
     disk are read in place, in-memory frames are written to ``work_dir/images`` first.
     """
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     progress = progress or (lambda it, desc="", total=None: it)
     work = Path(work_dir)
@@ -255,7 +256,7 @@ def run_sequence_sfm(
 def read_sequence_model(model_dir: str | Path, names) -> SequenceSfM:
     """Poses for ``names`` from an existing COLMAP model: a folder with cameras/images(.bin|.txt), or a ``sparse/``
     folder of numbered models (the one with the most registered images is used). ``InputError`` if unreadable."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     root = Path(model_dir)
     if not root.is_dir():
@@ -290,7 +291,7 @@ def write_colmap_model(scene: Scene, out_dir: str | Path, *, text: bool = False)
     """Our cameras and poses as a COLMAP model in ``out_dir`` (created atomically; it must not hold files):
     one ``PINHOLE`` camera from ``scene.K``, one image per frame (``image_id = index + 1``) with
     ``cam_from_world = inverse(world_from_cam)``, no 3D points. Binary files, or text with ``text=True``."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     rec = pycolmap.Reconstruction()
     camera = pinhole_camera(scene.K, scene.width, scene.height)

@@ -20,6 +20,30 @@ from seqplanes.errors import InputError
 from seqplanes.types import MatchedPixels, TwoViewHypotheses
 
 
+def import_pycolmap():
+    """``pycolmap``, imported without letting it take over the process' signals.
+
+    pycolmap's glog installs a failure-signal handler when it loads, which answers SIGTERM with a stack dump instead
+    of the handler the command installed (clean up, exit 143); the handlers in place before the import are put back.
+    Every module of seqplanes imports pycolmap through this function.
+    """
+    import signal
+    import sys
+
+    if "pycolmap" in sys.modules:
+        return sys.modules["pycolmap"]
+    kept = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGSEGV, signal.SIGABRT)}
+    import pycolmap
+
+    for sig, handler in kept.items():
+        if handler is not None:
+            try:
+                signal.signal(sig, handler)
+            except (ValueError, OSError):  # not the main thread: signals cannot be set here, nor were they changed
+                pass
+    return pycolmap
+
+
 @dataclass(frozen=True)
 class SiftOptions:
     """SIFT extraction and matching settings (defaults chosen by ``benchmarks/bench_keypoints.py``).
@@ -88,7 +112,7 @@ def _grey_uint8(image: np.ndarray) -> np.ndarray:
 
 def pinhole_camera(K: np.ndarray, width: int, height: int):
     """A pycolmap ``PINHOLE`` camera from ``K [3, 3]`` (skew must be 0) and the image size."""
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
@@ -101,7 +125,7 @@ def pinhole_camera(K: np.ndarray, width: int, height: int):
 
 
 def _ransac(max_error_px: float, seed: int):
-    import pycolmap
+    pycolmap = import_pycolmap()
 
     ransac = pycolmap.RANSACOptions()
     ransac.max_error = float(max_error_px)
@@ -117,7 +141,7 @@ class SiftMatcher:
     """
 
     def __init__(self, options: SiftOptions | None = None):
-        import pycolmap
+        pycolmap = import_pycolmap()
 
         self.options = options = options or SiftOptions()
         self._extractors = {}  # first octave -> pycolmap extractor, made when first used
@@ -130,7 +154,7 @@ class SiftMatcher:
         self._matcher = pycolmap.FeatureMatcher.create(mo, pycolmap.Device.cpu)
 
     def _extractor(self, first_octave: int):
-        import pycolmap
+        pycolmap = import_pycolmap()
 
         if first_octave not in self._extractors:
             ext = pycolmap.FeatureExtractionOptions()
@@ -174,7 +198,7 @@ class SiftMatcher:
 
         ``size_*`` are ``(width, height)``. ``None`` when RANSAC finds no model.
         """
-        import pycolmap
+        pycolmap = import_pycolmap()
 
         if len(xy_a) < 5:
             return None
@@ -194,7 +218,7 @@ class SiftMatcher:
     @staticmethod
     def homography_inliers(xy_a: np.ndarray, xy_b: np.ndarray, max_error_px: float = 1.0, seed: int = 0) -> np.ndarray:
         """``[M] bool``: the matches one homography explains (LO-RANSAC); all False when none is found."""
-        import pycolmap
+        pycolmap = import_pycolmap()
 
         if len(xy_a) < 4:
             return np.zeros(len(xy_a), bool)
@@ -209,7 +233,7 @@ class SiftMatcher:
                         max_error_px: float = 1.0, seed: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
         """``(cam_a_from_cam_b [4, 4] with |t| = 1 or None, inliers [M] bool)`` of the homography LO-RANSAC finds,
         decomposed by pycolmap (the most probable of its solutions by cheirality)."""
-        import pycolmap
+        pycolmap = import_pycolmap()
 
         inliers = np.zeros(len(xy_a), bool)
         if len(xy_a) < 4:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.geometry import intrinsics_from_fov, pair_overlap, relative_pose, rotation_angle
 from seqplanes.io.atomic import atomic_dir
@@ -162,7 +163,8 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
         (folder / name).write_text(json.dumps(obj, indent=1) + "\n")
 
 
-def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, int], style: str = "auto") -> None:
+def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, int], style: str = "auto",
+                     seed: int = 0) -> None:
     """Raise ``InputError`` naming the bad argument and the fix."""
     if style not in STYLES:
         raise InputError(f"--style must be one of {', '.join(STYLES)}, got {style!r}")
@@ -173,8 +175,11 @@ def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, in
     if mode not in MODES:
         raise InputError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
     w, h = size
-    if w < 8 or h < 8:
-        raise InputError(f"--size must be at least 8x8 pixels, got {w}x{h} (e.g. 256x192 or 640x480)")
+    if w < validate.MIN_IMAGE_SIDE or h < validate.MIN_IMAGE_SIDE:
+        raise InputError(f"--size must be at least {validate.MIN_IMAGE_SIDE}x{validate.MIN_IMAGE_SIDE} pixels, got "
+                         f"{w}x{h} (e.g. 256x192 or 640x480)")
+    validate.image_size(w, h, "--size")
+    validate.integer(seed, "--seed", low=0)
 
 
 def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str, size: tuple[int, int],
@@ -184,7 +189,7 @@ def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str
     an empty folder; it appears only when every sequence is written (atomically), so a failure leaves nothing.
     ``style`` / ``assets``: see ``furnish.resolve_style`` (``auto``: furnished catalogue rooms when a catalogue is
     installed, else procedural ones)."""
-    check_synth_args(sequences, frames, mode, size, style)
+    check_synth_args(sequences, frames, mode, size, style, seed)
     try:
         style, catalog = resolve_style(style, assets)
     except FileNotFoundError as e:
