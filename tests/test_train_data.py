@@ -218,7 +218,9 @@ def test_train_mix_mode_cli_and_its_errors(tmp_path, capsys):
 
 
 def test_shard_options_outside_synthetic_pair_training_are_input_errors(tmp_path, capsys):
-    assert main(["train", "--out", str(tmp_path / "a"), "--data", str(tmp_path), "--reuse", "2", *PLAIN]) == 2
+    data = tmp_path / "data"  # beside the run folder: an --out inside --data is refused first
+    data.mkdir()
+    assert main(["train", "--out", str(tmp_path / "a"), "--data", str(data), "--reuse", "2", *PLAIN]) == 2
     assert "synthetic pairs only" in capsys.readouterr().err
     mono = [a if a != "pair" else "mono" for a in PLAIN]
     assert main(["train", "--out", str(tmp_path / "b"), "--reuse", "2", *mono]) == 2

@@ -426,8 +426,9 @@ def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = N
     return iterable
 
 
-# what a run folder holds; a new run goes only into a folder with nothing else (a crashed start leaves run.json)
-_RUN_CONTENTS = {RUN_FILE, METRICS_FILE, SUMMARY_FILE, WEIGHTS_FILE, CHECKPOINTS}
+# what a run folder holds; a new run goes only into a folder with nothing else (a crashed start leaves run.json;
+# the default shard store of --reuse, <run>/shards, is made before the run's own files)
+_RUN_CONTENTS = {RUN_FILE, METRICS_FILE, SUMMARY_FILE, WEIGHTS_FILE, CHECKPOINTS, "shards"}
 
 
 def check_new_run_dir(run_dir: str | os.PathLike) -> None:
