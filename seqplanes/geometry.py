@@ -566,23 +566,16 @@ def apply_sim3_to_poses(s: float, R: np.ndarray, t: np.ndarray, world_from_cam: 
 
 
 def absolute_trajectory_error(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray) -> float:
-    """RMSE of camera centres (metres) after Sim(3) alignment of the estimate onto the ground truth.
+    """RMSE of camera centres (metres) after the Sim(3) alignment of the estimate onto the ground truth.
 
-    With fewer than 3 frames (or collinear centres) a translation-and-scale alignment of the centres is used.
+    The alignment is :func:`align_sim3_poses` (Umeyama on the centres; rotation-aware for near-collinear centres or
+    fewer than 3 frames), the one every ATE of seqplanes uses (``io.colmap.compare_trajectories``, scene depth).
     """
-    est = np.asarray(est_world_from_cam)[:, :3, 3]
-    gt = np.asarray(gt_world_from_cam)[:, :3, 3]
-    if len(est) >= 3 and np.linalg.matrix_rank(est - est.mean(0), tol=1e-9) >= 2:
-        s, R, t = umeyama_sim3(est, gt)
-        aligned = s * est @ R.T + t
-    else:
-        # rotations from the first frame make 1-2 frame (or collinear) alignment well defined
-        R = np.asarray(gt_world_from_cam)[0, :3, :3] @ np.asarray(est_world_from_cam)[0, :3, :3].T
-        e = est @ R.T
-        e0, g0 = e - e.mean(0), gt - gt.mean(0)
-        s = float((e0 * g0).sum() / max((e0**2).sum(), 1e-12)) if len(est) > 1 else 1.0
-        aligned = s * e0 + gt.mean(0)
-    return float(np.sqrt(((aligned - gt) ** 2).sum(-1).mean()))
+    est = np.asarray(est_world_from_cam, dtype=np.float64)
+    gt = np.asarray(gt_world_from_cam, dtype=np.float64)
+    s, R, t = align_sim3_poses(est, gt)
+    aligned = apply_sim3_to_poses(s, R, t, est)
+    return float(np.sqrt(((aligned[:, :3, 3] - gt[:, :3, 3]) ** 2).sum(-1).mean()))
 
 
 def align_sim3_poses(src_world_from_cam: np.ndarray, dst_world_from_cam: np.ndarray, min_spread: float = 0.05):

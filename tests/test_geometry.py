@@ -167,3 +167,22 @@ def test_rotation_angle_and_pose_errors():
     t_err, r_err = g.pose_errors(T, np.eye(4))
     assert abs(t_err - 1.0) < 1e-12 and abs(r_err - 10.0) < 1e-9
     assert abs(float(g.rotation_angle(g.so3_exp(np.array([1e-9, 0, 0])))) - 1e-9) < 1e-15
+
+
+def test_one_ate_for_tests_benchmarks_and_users():
+    """Regression (issue 11): the ATE of the tests and benchmarks (geometry) and the one users see (the reconstruct
+    summary, io.colmap.compare_trajectories) were two implementations that differed on near-collinear paths."""
+    from seqplanes.io.colmap import compare_trajectories
+
+    rng = np.random.default_rng(5)
+    for collinear in (False, True):
+        n = 8
+        # near-collinear: a straight walk with millimetres of sway (the roll about the line is left free)
+        centres = np.column_stack([np.linspace(0, 2, n), rng.normal(0, 0.002, n) if collinear
+                                   else rng.uniform(-1, 1, n), rng.normal(0, 0.002, n)])
+        gt = np.stack([g.make_pose(g.so3_exp(rng.normal(0, 0.2, 3)), c) for c in centres])
+        est = gt.copy()
+        est[:, :3, 3] = 0.5 * est[:, :3, 3] + rng.normal(0, 0.02, (n, 3))  # another scale, some noise
+        ours = g.absolute_trajectory_error(est, gt)
+        assert ours == pytest.approx(compare_trajectories(est, gt)["ate"], rel=1e-9)
+        assert 0 < ours < 0.1
