@@ -18,7 +18,7 @@ import numpy as np
 
 from seqplanes import geometry, validate
 from seqplanes.errors import InputError
-from seqplanes.io.paths import refuse_special_file
+from seqplanes.io.paths import read_input_text
 from seqplanes.types import Frames
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -258,16 +258,7 @@ def read_intrinsics_file(path: str | Path) -> np.ndarray:
     """``K`` from a text file holding a 3x3 matrix (9 numbers) or ``fx fy cx cy`` (4 numbers), see
     :func:`parse_intrinsics_text`. Numbers may be separated by spaces, commas, brackets or newlines; ``#`` starts a
     comment."""
-    path = Path(path)
-    refuse_special_file(path, "intrinsics file")
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError(f"intrinsics file {path} does not exist; give a file with fx fy cx cy or a 3x3 K") from None
-    except IsADirectoryError:
-        raise InputError(f"intrinsics file {path} is a folder; give a text file with fx fy cx cy or a 3x3 K") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read intrinsics file {path} ({e}); give a text file with fx fy cx cy") from None
+    text = read_input_text(path, "intrinsics file", "give a text file with fx fy cx cy or a 3x3 K")
     return parse_intrinsics_text(text, f"intrinsics file {path}")
 
 
@@ -313,16 +304,7 @@ def read_tum_poses(path: str | Path) -> dict[float, np.ndarray]:
 
     TUM poses are camera-to-world (the camera centre and orientation in the world), i.e. ``world_from_cam``.
     """
-    path = Path(path)
-    refuse_special_file(path, "pose file")
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError(f"pose file {path} does not exist; give a TUM file 'timestamp tx ty tz qx qy qz qw'") from None
-    except IsADirectoryError:
-        raise InputError(f"pose file {path} is a folder; give a TUM file 'timestamp tx ty tz qx qy qz qw'") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read pose file {path} ({e})") from None
+    text = read_input_text(path, "pose file", "give a TUM file 'timestamp tx ty tz qx qy qz qw'")
     return parse_tum_poses(text, str(path))
 
 
@@ -387,11 +369,9 @@ def parse_cameras_json(data, where: str, images: Sequence[str]) -> dict:
 
 
 def _read_cameras_json(path: Path, images: Sequence[str]) -> dict:
-    refuse_special_file(path, "cameras file")
+    text = read_input_text(path, "cameras file", "give a cameras.json (see docs/formats.md)")
     try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read {path} ({e})") from None
+        data = json.loads(text)
     except json.JSONDecodeError as e:
         raise InputError(f"{path} is not valid JSON ({e}); fix it (see docs/formats.md)") from None
     except RecursionError:

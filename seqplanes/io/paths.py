@@ -126,3 +126,18 @@ def refuse_special_file(path: str | os.PathLike, what: str) -> None:
         return
     if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
         raise InputError(f"the {what} {path} is not a regular file (a pipe or a device); give a file")
+
+
+def read_input_text(path: str | os.PathLike, what: str, hint: str) -> str:
+    """The text of an input file a user named (``what``: e.g. "pose file"); ``InputError`` naming the file and
+    ``hint`` (what to give instead) when it is missing, a folder, a device or pipe, or unreadable."""
+    path = Path(path)
+    refuse_special_file(path, what)
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{what} {path} does not exist; {hint}") from None
+    except IsADirectoryError:
+        raise InputError(f"{what} {path} is a folder; {hint}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read {what} {path} ({e}); {hint}") from None

@@ -13,7 +13,7 @@ import numpy as np
 from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import write_json_atomic
-from seqplanes.io.paths import refuse_special_file
+from seqplanes.io.paths import read_input_text
 from seqplanes.types import PairPrediction, PlaneTrack, PoseEvidence, Scene
 
 FORMAT = "seqplanes.scene/1"
@@ -303,15 +303,9 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
 def read_scene_json(path: str | Path) -> Scene:
     """Read a scene.json written by :func:`write_scene_json` (or by hand, per docs/formats.md)."""
     path = Path(path)
-    refuse_special_file(path, "scene file")
+    text = read_input_text(path, "scene file", "give the scene.json that seqplanes reconstruct wrote")
     try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path} does not exist; give the scene.json that seqplanes reconstruct wrote") from None
-    except IsADirectoryError:
-        raise InputError(f"{path} is a folder; give the scene.json that seqplanes reconstruct wrote") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read {path} ({e})") from None
+        data = json.loads(text)
     except json.JSONDecodeError as e:
         raise InputError(f"{path} is not valid JSON ({e}); give a scene.json written by seqplanes") from None
     except RecursionError:
