@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 THRESHOLDS_DEG = (1.0, 2.0, 5.0, 10.0, 15.0, 30.0)
+NETWORK_SHARE = 0.9  # VerifyOptions().network_share: _pick mirrors fusion.verify.choose_pose's rule
 
 
 def _flatten(image: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -126,7 +127,7 @@ def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement
         if min_inliers < 0:
             return o["kp_rot"]
         if (o["kp_inliers"] >= min_inliers and o["kp_inliers"] >= min_ratio * o["matches"]
-                and o["net_inliers"] < 0.9 * o["kp_inliers"] and o["kp_net_deg"] <= max_disagreement):
+                and o["net_inliers"] < NETWORK_SHARE * o["kp_inliers"] and o["kp_net_deg"] <= max_disagreement):
             return o["kp_rot"]
     return rec["net_rot"]
 

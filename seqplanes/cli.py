@@ -53,6 +53,15 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def colmap_logging(args, needed: bool = True) -> None:
+    """COLMAP's own log lines for this run: errors only, none with ``--quiet``, all with ``--verbose``; pycolmap is
+    imported only when the run uses it (``needed``)."""
+    if needed and not args.verbose:
+        from seqplanes.io import colmap
+
+        colmap.quiet_logging(silent=args.quiet)
+
+
 def set_threads(n: int | None) -> None:
     """``--threads``: a positive count (torch's own error for 0 or below is a bare RuntimeError)."""
     if n is None:
@@ -447,7 +456,7 @@ def _colmap_report(args, scene, frames, progress) -> dict:
     if args.colmap_model:
         sfm = colmap.read_sequence_model(args.colmap_model, frames.names)
     else:
-        colmap.quiet_logging(silent=args.quiet)
+        colmap_logging(args)
         with tempfile.TemporaryDirectory(prefix="seqplanes-colmap-") as work:
             try:
                 sfm = colmap.run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1),
@@ -479,11 +488,10 @@ def _cmd_reconstruct(args) -> int:
         check_writable_dir(path, f"{what} output")
     from seqplanes.fusion.verify import VerifyOptions
 
-    if not args.verbose:
-        colmap.quiet_logging()
+    poses = args.poses or ("network" if args.oracle else "auto")
+    colmap_logging(args, needed=poses != "network")
     options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust,
-                                          verify=VerifyOptions(poses=args.poses or ("network" if args.oracle
-                                                                                    else "auto")))
+                                          verify=VerifyOptions(poses=poses))
     scene = pipeline.reconstruct(frames, predictor, options, progress)
 
     info = dict(scene.info) | {"predictor_name": predictor_name, "input": str(args.input), "stride": args.stride,
@@ -666,18 +674,14 @@ def _cmd_evaluate(args) -> int:
             raise InputError(f"{e}; run `make assets` or give --assets DIR") from None
     predictor, predictor_name = _evaluation_predictor(args, size, pairs=pairs)
     estimator = None
+    poses = args.poses or "network"
+    colmap_logging(args, needed=args.colmap or poses != "network")
     if args.colmap:
         from seqplanes.io import colmap
 
-        colmap.quiet_logging(silent=args.quiet)
         estimator = colmap.TwoViewEstimator(max_features=args.colmap_features, num_threads=args.threads or 1)
     from seqplanes.fusion.verify import VerifyOptions
 
-    if args.poses != "network":
-        from seqplanes.io import colmap
-
-        colmap.quiet_logging()
-    poses = args.poses or "network"
     acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress_factory(args.quiet),
                                    verify=VerifyOptions(poses=poses))
     config = {"predictor": str(predictor_name), "size": list(size), "theta": args.theta, "colmap": args.colmap,
@@ -729,11 +733,9 @@ def _evaluate_scene(args, size: tuple[int, int]) -> int:
     else:
         predictor, predictor_name = _evaluation_predictor(args, size)
     from seqplanes.fusion.verify import VerifyOptions
-    from seqplanes.io import colmap
 
     poses = args.poses or ("network" if args.oracle else "auto")  # as reconstruct: the scene a user gets
-    if poses != "network":
-        colmap.quiet_logging()
+    colmap_logging(args, needed=poses != "network")
     options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust,
                                           verify=VerifyOptions(poses=poses))
     result = sequence.evaluate_sequence(seq, predictor, options, alignment=args.align or "centres",

@@ -34,7 +34,7 @@ from seqplanes.fusion.refine import refine_pair_pose
 from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.tracks import build_tracks
 from seqplanes.fusion.verify import VerifyOptions, choose_pose
-from seqplanes.io.keypoints import SiftMatcher, SiftOptions
+from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
 from seqplanes.types import FramePlanes, Frames, PairPrediction, Scene
 
 
@@ -119,8 +119,8 @@ class FrameFeatures:
 
     def __init__(self, sift: SiftMatcher, image: np.ndarray):
         self._sift = sift
-        self._image = image  # kept only while the frame is in the pairing window
-        self._by_octave = {sift.options.first_octave: sift.extract(image)}
+        self._image = grey_uint8(image)  # kept (grey) only while the frame is in the pairing window
+        self._by_octave = {sift.options.first_octave: sift.extract(self._image)}
 
     def at(self, octave: int):
         if octave not in self._by_octave:

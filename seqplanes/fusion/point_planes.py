@@ -147,6 +147,7 @@ def refit_frame_offsets(summaries: Sequence[FrameSummary], points: Sequence[Plan
     out, refit = [], 0
     for s, pts in zip(summaries, points):
         offsets = np.array(s.offsets, dtype=np.float64)
+        changed = 0
         for k in np.unique(pts.k):
             sel = pts.k == k
             if sel.sum() < min_points or k >= len(offsets):
@@ -154,8 +155,9 @@ def refit_frame_offsets(summaries: Sequence[FrameSummary], points: Sequence[Plan
             d, _ = _robust_offset(s.normals[k], pts.X[sel], max_residual=0.1 * max(offsets[k], 0.5))
             if d > 0 and abs(d - offsets[k]) <= max_offset_change:
                 offsets[k] = d
-                refit += 1
-        out.append(replace(s, offsets=offsets) if refit else s)
+                changed += 1
+        out.append(replace(s, offsets=offsets) if changed else s)
+        refit += changed
     return out, refit
 
 

@@ -99,7 +99,7 @@ class EssentialPose:
     inliers: np.ndarray  # [M] bool over the matches it was estimated from
 
 
-def _grey_uint8(image: np.ndarray) -> np.ndarray:
+def grey_uint8(image: np.ndarray) -> np.ndarray:
     """``[H, W]`` uint8 luminance of an ``[H, W, 3]`` uint8 (or already grey) image; SIFT runs on grey."""
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
@@ -169,7 +169,7 @@ class SiftMatcher:
         """SIFT keypoints of an ``[H, W, 3]`` (or ``[H, W]``) uint8 image, positions in its own pixels; from
         ``first_octave`` (default ``options.first_octave``; -1 doubles the image first: finer, slower)."""
         octave = self.options.first_octave if first_octave is None else first_octave
-        grey = _grey_uint8(image)
+        grey = grey_uint8(image)
         H, W = grey.shape
         scale = min(1.0, self.options.max_image_size / max(H, W))
         if scale < 1.0:
