@@ -33,7 +33,7 @@ from seqplanes.fusion.poses import chain_poses
 from seqplanes.fusion.refine import refine_pair_pose
 from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.tracks import build_tracks
-from seqplanes.fusion.verify import VerifyOptions, choose_pose
+from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions, choose_pose
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
 from seqplanes.types import FramePlanes, Frames, PairPrediction, Scene
 
@@ -352,7 +352,7 @@ def reconstruct(
     }
     if sift is not None:
         sources = [p.evidence.source for p in pairs if p.evidence is not None]
-        info["pose_sources"] = {src: sources.count(src) for src in ("keypoints", "keypoints-rotation", "network")}
+        info["pose_sources"] = {src: sources.count(src) for src in POSE_SOURCES}
         info["scale"] = asdict(scale_report)
     if points is not None:
         info["planes_from_points"] = {"points": int(sum(len(p.k) for p in points)), "frame_planes_refit": frame_refits}

@@ -20,7 +20,7 @@ import numpy as np
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
 from seqplanes.eval import metrics as em
-from seqplanes.fusion.verify import VerifyOptions
+from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions
 from seqplanes.io.keypoints import SiftMatcher
 from seqplanes.pipeline import FrameFeatures, verify_pair
 from seqplanes.types import FramePlanes, PairPrediction
@@ -406,7 +406,7 @@ class Accumulator:
         }
         sources = [r["pose_source"] for r in self.per_pair if "pose_source" in r]
         if sources:
-            out["pose_sources"] = {s: sources.count(s) for s in ("keypoints", "keypoints-rotation", "network")}
+            out["pose_sources"] = {s: sources.count(s) for s in POSE_SOURCES}
         if self.with_colmap:
             r = np.array(self.colmap_r_err)
             failures = int((~np.isfinite(r)).sum())

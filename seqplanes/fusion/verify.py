@@ -26,6 +26,7 @@ from seqplanes.types import FramePlanes, MatchedPixels, PoseEvidence, TwoViewHyp
 
 PoseMode = Literal["auto", "network", "keypoints"]
 POSE_MODES: tuple[str, ...] = ("auto", "network", "keypoints")
+POSE_SOURCES: tuple[str, ...] = ("keypoints", "keypoints-rotation", "network")  # PoseEvidence.source values
 
 
 @dataclass(frozen=True)
