@@ -37,7 +37,7 @@ from seqplanes.train.loop import read_metrics  # noqa: E402
 COMMON = ["--batch", "4", "--lr", "1e-4", "--warmup", "200", "--backbone-lr-mult", "1.0", "--steps", "1000000",
           "--checkpoint-every", "1000000", "--log-every", "25", "--workers", "1", "--threads", "1", "-q"]
 BASE = {"preset": "cpu", "size": "128x96", "corr": "1.0", "mono": "1.0", "synth_seed": "0", "seed": "0",
-        "mode": "sparse", "video_fraction": None, "train_extra": ""}
+        "mode": "sparse", "video_fraction": None, "style": "procedural", "train_extra": ""}
 
 # arm -> (description, overrides of BASE, phase split: fraction of the budget spent in phase 1 or None)
 ARMS = {
@@ -60,6 +60,12 @@ ARMS["bf16"] = ("as base, forward under bfloat16 autocast (--precision bf16)", {
                 None)
 ARMS["bf16_reuse4"] = ("as bf16, pairs rendered ahead into shards and each used 4 times (--reuse 4)",
                        {"train_extra": "--precision bf16 --reuse 4 --workers 0"}, None)
+# realistic rooms (issue 15) against the procedural ones at the same mixture, and the mixture around it; meant to
+# run from trained weights (--init) with a schedule that fits the budget (--extra "--steps N")
+for _style, _short in (("catalogue", "cat"), ("procedural", "proc")):
+    for _f in (20, 50, 80):
+        ARMS[f"{_short}_mix{_f}"] = (f"{_style} rooms, {_f}% video pairs", {"mode": "mix", "style": _style,
+                                     "video_fraction": f"{_f / 100:g}", "synth_seed": "2"}, None)
 DEFAULT_ARMS = ["base", "no_corr", "res256", "tiny", "phase_split", "base_seed1"]
 
 
@@ -71,7 +77,8 @@ def train_cmd(out: Path, arm: dict, phase: str, minutes: float, init: Path | Non
     if phase == "mono":
         cmd[cmd.index("--batch") + 1] = "8"  # the same images per step as 4 pairs
     else:
-        cmd += ["--corr-weight", arm["corr"], "--mono-weight", arm["mono"], "--mode", arm["mode"]]
+        cmd += ["--corr-weight", arm["corr"], "--mono-weight", arm["mono"], "--mode", arm["mode"],
+                "--style", arm["style"]]
         if arm["video_fraction"] is not None:
             cmd += ["--video-fraction", arm["video_fraction"]]
     return cmd + (["--init", str(init)] if init else ["--preset", arm["preset"]]) + arm["train_extra"].split() + \
@@ -93,6 +100,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/ab"))
     ap.add_argument("--eval-modes", nargs="+", default=["sparse"], choices=["sparse", "video"],
                     help="held-out pair modes every arm is scored on")
+    ap.add_argument("--init", type=Path, default=None,
+                    help="every arm starts from these weights (default: from scratch with the arm's preset)")
     ap.add_argument("--extra", default="", help="more `seqplanes train` flags for every arm, e.g. \"--precision bf16\"")
     args = ap.parse_args()
     extra = args.extra.split()
@@ -110,7 +119,7 @@ def main() -> None:
             split = ARMS[name][2]
             plans[name] = [("mono", args.minutes * split), ("pair", args.minutes * (1 - split))] if split else \
                 [("pair", args.minutes)]
-            cmds, init = [], None
+            cmds, init = [], args.init
             for phase, minutes in plans[name]:
                 run_dir = args.out / name / phase
                 cmds.append(train_cmd(run_dir, arms[name], phase, minutes, init, extra))
