@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import errno
 import logging
 import math
@@ -347,42 +348,19 @@ def _add_reconstruct(sub) -> None:
     p.set_defaults(func=_cmd_reconstruct, outputs=("output", "rrd", "preview"))
 
 
-def _output_paths(args, input_dir: Path) -> dict[str, Path]:
-    """The files this run writes: a .glb output and its siblings, none of them an input, inside the input folder or
-    another output (checked without writing; writability is checked by ``check_writable_dir`` once the input is
-    known to be good)."""
-    from seqplanes.io.paths import file_name_with_suffix
+def _output_paths(args):
+    """The files this run writes (:class:`seqplanes.io.export.ScenePaths`): a .glb output and its siblings, none of
+    them an input, inside the input folder or another output (checked without writing; writability is checked once
+    the input is known to be good)."""
+    from seqplanes.io.export import ScenePaths
     from seqplanes.io.rerun_log import display_available
-    from seqplanes.io.scene_json import scene_json_path
 
-    out = file_name_with_suffix(args.output, ".glb", "output", " (scene.json is written beside it)")
-    paths = {"glb": out, "json": scene_json_path(out)}
-    if args.rrd:
-        paths["rrd"] = Path(args.rrd)
-    elif args.rerun and not display_available():
-        paths["rrd"] = out.with_suffix(".rrd")
-    if args.preview:
-        paths["preview"] = Path(args.preview)
-    labels = {"glb": "output", "json": "scene.json output", "rrd": "recording (--rrd)", "preview": "--preview picture"}
-    check_io(args, {labels[k]: p for k, p in paths.items()})
+    rrd = args.rrd or (bool(args.rerun) and not display_available())
+    paths = ScenePaths.beside(args.output, rrd=rrd, preview=args.preview)
+    labels = {"output": "output", "scene.json output": "scene.json output", "recording": "recording (--rrd)",
+              "preview picture": "--preview picture"}
+    check_io(args, {labels[k]: p for k, p in paths.files().items()})
     return paths
-
-
-def _predictor(args, frames):
-    """The ground-truth oracle (``--oracle``) or the network with ``--weights``."""
-    if args.oracle:
-        from seqplanes.synth.oracle import OraclePredictor
-
-        try:
-            return OraclePredictor.from_frames(frames), "oracle"
-        except InputError as e:
-            raise InputError(f"--oracle needs a synthetic sequence: {e}; or drop --oracle") from None
-    from seqplanes.model import weights
-    from seqplanes.model.predictor import NetworkPredictor
-
-    name = args.weights or weights.DEFAULT_WEIGHTS
-    network = weights.load(name)
-    return NetworkPredictor(network, input_size=network_input_size(args.size, name)), str(name)
 
 
 def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
@@ -448,78 +426,37 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
     return "\n".join(lines)
 
 
-def _colmap_report(args, scene, frames, progress) -> dict:
-    import tempfile
-
-    from seqplanes.io import colmap
-
-    if args.colmap_model:
-        sfm = colmap.read_sequence_model(args.colmap_model, frames.names)
-    else:
-        colmap_logging(args)
-        with tempfile.TemporaryDirectory(prefix="seqplanes-colmap-") as work:
-            try:
-                sfm = colmap.run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1),
-                                              progress=progress)
-            except (RuntimeError, ValueError) as e:  # COLMAP gives up on some inputs: report, do not fail the run
-                return {"error": str(e)}
-    return colmap.colmap_report(scene, sfm)
-
-
 def _cmd_reconstruct(args) -> int:
-    import contextlib
-    import dataclasses
     import time
 
-    from seqplanes import pipeline
-    from seqplanes.io import colmap, glb, preview, rerun_log, scene_json
-    from seqplanes.io.atomic import atomic_path, check_writable_dir
-    from seqplanes.io.frames import read_frames
+    from seqplanes import jobs, pipeline
+    from seqplanes.fusion.verify import VerifyOptions
+    from seqplanes.io.rerun_log import display_available
 
     t_start = time.perf_counter()
     set_threads(args.threads)
-    progress = progress_factory(args.quiet)
-    paths = _output_paths(args, Path(args.input))
-    frames = read_frames(args.input, intrinsics=args.intrinsics, fov_deg=args.fov, stride=args.stride,
-                         max_frames=args.max_frames, gt_poses_tum=args.gt_poses_tum, progress=progress)
-    t_read = time.perf_counter() - t_start
-    predictor, predictor_name = _predictor(args, frames)
-    for what, path in paths.items():  # creates missing output folders: only now that the input is good
-        check_writable_dir(path, f"{what} output")
-    from seqplanes.fusion.verify import VerifyOptions
-
+    paths = _output_paths(args)
     poses = args.poses or ("network" if args.oracle else "auto")
-    colmap_logging(args, needed=poses != "network")
+    colmap_logging(args, needed=poses != "network" or bool(args.colmap))
     options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust,
                                           verify=VerifyOptions(poses=poses))
-    scene = pipeline.reconstruct(frames, predictor, options, progress)
-
-    info = dict(scene.info) | {"predictor_name": predictor_name, "input": str(args.input), "stride": args.stride,
-                               "max_frames": args.max_frames}
-    timings = dict(scene.timings) | {"reading": t_read}
-    if frames.gt_world_from_cam is not None:
-        info["pose_errors"] = colmap.compare_trajectories(scene.world_from_cam, frames.gt_world_from_cam)
-    if args.colmap or args.colmap_model:
-        t = time.perf_counter()
-        info["colmap"] = _colmap_report(args, scene, frames, progress)
-        timings["colmap"] = time.perf_counter() - t
-    t = time.perf_counter()
-    scene = dataclasses.replace(scene, info=info, timings=timings)
-    spawn = args.rerun and rerun_log.display_available()
-    # every output goes to a temporary file first; all are renamed only once all were written
-    with contextlib.ExitStack() as stack:
-        tmp = {k: stack.enter_context(atomic_path(p, f"{k} output")) for k, p in paths.items()}
-        glb.write_glb(scene, tmp["glb"])
-        if "rrd" in tmp or spawn:
-            rerun_log.log_scene(scene, frames, tmp.get("rrd"), spawn=spawn, progress=progress)
-        if "preview" in tmp:
-            preview.render_preview(scene, tmp["preview"], first_image=frames.images[0])
-        scene = dataclasses.replace(scene, timings=scene.timings | {"writing": time.perf_counter() - t})
-        scene_json.write_scene_json(scene, tmp["json"])
+    spawn = bool(args.rerun) and display_available()
+    try:
+        scene = jobs.reconstruct_folder(
+            args.input, paths, options=options, weights=args.weights, oracle=args.oracle,
+            input_size=parse_size(args.size) if args.size else None, intrinsics=args.intrinsics, fov_deg=args.fov,
+            stride=args.stride, max_frames=args.max_frames, gt_poses_tum=args.gt_poses_tum, colmap=args.colmap,
+            colmap_model=args.colmap_model, spawn_viewer=spawn, progress=progress_factory(args.quiet))
+    except InputError as e:
+        if str(e).startswith(jobs.ORACLE_NEEDS):  # the library's words for --oracle
+            raise InputError(f"--oracle needs a synthetic sequence: {str(e)[len(jobs.ORACLE_NEEDS):].strip()}; "
+                             "or drop --oracle") from None
+        raise
     if not args.quiet:
-        print(format_summary(scene, paths, time.perf_counter() - t_start))
+        files = {k: v for k, v in dataclasses.asdict(paths).items() if v is not None}
+        print(format_summary(scene, files, time.perf_counter() - t_start))
         if args.rerun and not spawn:
-            print(f"  no display for the rerun viewer; open the recording with: rerun {paths['rrd']}")
+            print(f"  no display for the rerun viewer; open the recording with: rerun {paths.rrd}")
     return 0
 
 

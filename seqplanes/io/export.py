@@ -1,0 +1,73 @@
+"""All of a reconstruction's outputs in one transaction: scene.glb, scene.json, the rerun recording, the preview.
+
+:func:`write_all` writes every file of :class:`ScenePaths` to a temporary sibling first (``io.atomic``) and renames
+them only once all were written, so a run that fails (or is interrupted) half way leaves none of them, and an
+existing scene is never replaced by a partial one. Each exporter (``glb``, ``scene_json``, ``rerun_log``,
+``preview``) knows only the :class:`~seqplanes.types.Scene` (and the frames where it draws images).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from seqplanes.io import glb, preview, rerun_log, scene_json
+from seqplanes.io.atomic import atomic_path, check_writable_dir
+from seqplanes.io.frames import Progress
+from seqplanes.io.paths import file_name_with_suffix
+from seqplanes.types import Frames, Scene
+
+
+@dataclass(frozen=True)
+class ScenePaths:
+    """Where a reconstruction goes: ``glb`` and ``json`` always, a rerun recording and a preview picture if set."""
+
+    glb: Path  # the scene mesh (binary glTF)
+    json: Path  # scene.json beside it (cameras, pairs, tracks, run report)
+    rrd: Path | None = None  # rerun recording
+    preview: Path | None = None  # PNG: bird's-eye and first-camera views
+
+    @classmethod
+    def beside(cls, glb_path: str | os.PathLike, *, rrd: bool | str | os.PathLike = False,
+               preview: str | os.PathLike | None = None) -> ScenePaths:
+        """``glb_path`` (``.glb`` added when missing) with its scene.json beside it; ``rrd=True`` puts the recording
+        beside it too (``scene.rrd``), a path puts it there."""
+        out = file_name_with_suffix(glb_path, ".glb", "output", " (scene.json is written beside it)")
+        rrd_path = out.with_suffix(".rrd") if rrd is True else (Path(rrd) if rrd else None)
+        return cls(glb=out, json=scene_json.scene_json_path(out), rrd=rrd_path,
+                   preview=Path(preview) if preview else None)
+
+    def files(self) -> dict[str, Path]:
+        """``{label: path}`` of the files this run writes, labels as the error messages name them."""
+        labels = {"glb": "output", "json": "scene.json output", "rrd": "recording", "preview": "preview picture"}
+        return {labels[k]: p for k, p in dataclasses.asdict(self).items() if p is not None}
+
+    def prepare(self) -> None:
+        """Create missing output folders and check they are writable (raises ``InputError`` naming the output)."""
+        for what, path in self.files().items():
+            check_writable_dir(path, what)
+
+
+def write_all(scene: Scene, frames: Frames | None, paths: ScenePaths, *, spawn_viewer: bool = False,
+              progress: Progress | None = None) -> Scene:
+    """Write ``scene`` to every file of ``paths`` in one transaction (all or none); ``spawn_viewer`` also streams
+    the recording to a rerun viewer. ``frames`` gives the recording its images and the preview its first frame
+    (None: both without images, e.g. when fusing saved predictions). Returns the scene as written, its
+    ``timings["writing"]`` added."""
+    t = time.perf_counter()
+    files = {k: p for k, p in dataclasses.asdict(paths).items() if p is not None}
+    labels = {v: k for k, v in paths.files().items()}
+    with contextlib.ExitStack() as stack:
+        tmp = {k: stack.enter_context(atomic_path(p, labels[p])) for k, p in files.items()}
+        glb.write_glb(scene, tmp["glb"])
+        if "rrd" in tmp or spawn_viewer:
+            rerun_log.log_scene(scene, frames, tmp.get("rrd"), spawn=spawn_viewer, progress=progress)
+        if "preview" in tmp:
+            preview.render_preview(scene, tmp["preview"], first_image=None if frames is None else frames.images[0])
+        scene = dataclasses.replace(scene, timings=scene.timings | {"writing": time.perf_counter() - t})
+        scene_json.write_scene_json(scene, tmp["json"])
+    return scene

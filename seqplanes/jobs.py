@@ -1,0 +1,141 @@
+"""One library call per job: what each `seqplanes` command does, for Python users (the CLI only parses flags and
+calls these).
+
+    import seqplanes
+    scene = seqplanes.reconstruct_folder("examples/room", "out/scene.glb", rrd=True)
+    print(scene.info["pose_sources"], len(scene.tracks))
+
+* :func:`reconstruct_folder` -- ``seqplanes reconstruct``: read a folder, reconstruct it, compare with ground truth
+  and COLMAP when asked (:func:`report`), write every output in one transaction (``io.export.write_all``).
+* :func:`load_predictor` -- the network with shipped or given weights (or the ground-truth oracle of a synthetic
+  sequence), at the input size recorded in the weights.
+* Evaluation and training have their entry points where they live: ``seqplanes.eval.benchmark.evaluate_pairs``
+  (pair benchmark), ``seqplanes.eval.sequence.evaluate_sequence`` (scene protocol), ``seqplanes.train.loop.run``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+import time
+
+from seqplanes.errors import InputError
+from seqplanes.io.atomic import remove_created_dirs_on_error
+from seqplanes.io.export import ScenePaths, write_all
+from seqplanes.io.frames import Progress, read_frames
+from seqplanes.io.paths import check_outputs
+from seqplanes.pipeline import ReconstructOptions, reconstruct
+from seqplanes.types import Frames, Scene
+
+ORACLE_NEEDS = "the oracle predictor (oracle=True) needs a synthetic sequence:"
+
+
+def load_predictor(weights: str | os.PathLike | None = None, *, input_size: tuple[int, int] | None = None,
+                   oracle_frames: Frames | None = None, theta: float | None = None, device: str | None = None):
+    """``(predictor, name)``: the network with ``weights`` (a shipped name or a .safetensors file; default the
+    shipped default) at ``input_size`` (default: the size the weights were trained at), or, with
+    ``oracle_frames``, the ground truth of that synthetic sequence (testing and diagnostics)."""
+    if oracle_frames is not None:
+        from seqplanes.synth.oracle import OraclePredictor
+
+        return OraclePredictor.from_frames(oracle_frames), "oracle"
+    from seqplanes.model import weights as w
+    from seqplanes.model.predictor import NetworkPredictor
+
+    name = weights or w.DEFAULT_WEIGHTS
+    network = w.load(name)
+    size = tuple(input_size) if input_size else (w.input_size(name) or (256, 192))
+    kwargs = {k: v for k, v in (("theta", theta), ("device", device)) if v is not None}
+    return NetworkPredictor(network, input_size=size, **kwargs), str(name)
+
+
+def report(scene: Scene, frames: Frames, *, colmap: bool = False, colmap_model: str | os.PathLike | None = None,
+           progress: Progress | None = None) -> Scene:
+    """``scene`` with its pose errors against the frames' ground truth (when they have it) and, with ``colmap``
+    (run COLMAP's incremental SfM on the frames) or ``colmap_model`` (an existing model), COLMAP's registration and
+    its trajectory against ours and the ground truth, in ``scene.info`` (``pose_errors``, ``colmap``) and the time
+    taken in ``scene.timings["colmap"]``. A COLMAP failure is reported in ``info["colmap"]["error"]``, not raised."""
+    from seqplanes.io import colmap as colmap_io
+
+    info, timings = dict(scene.info), dict(scene.timings)
+    if frames.gt_world_from_cam is not None:
+        info["pose_errors"] = colmap_io.compare_trajectories(scene.world_from_cam, frames.gt_world_from_cam)
+    if colmap or colmap_model:
+        t = time.perf_counter()
+        info["colmap"] = _colmap_comparison(scene, frames, colmap_model, progress)
+        timings["colmap"] = time.perf_counter() - t
+    return dataclasses.replace(scene, info=info, timings=timings)
+
+
+def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dict:
+    from seqplanes.io import colmap as colmap_io
+
+    if model_dir:
+        sfm = colmap_io.read_sequence_model(model_dir, frames.names)
+    else:
+        with tempfile.TemporaryDirectory(prefix="seqplanes-colmap-") as work:
+            try:
+                sfm = colmap_io.run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1),
+                                                 progress=progress)
+            except (RuntimeError, ValueError) as e:  # COLMAP gives up on some inputs: report, do not fail the run
+                return {"error": str(e)}
+    return colmap_io.colmap_report(scene, sfm)
+
+
+def reconstruct_folder(
+    input: str | os.PathLike,
+    output: str | os.PathLike | ScenePaths,
+    *,
+    options: ReconstructOptions | None = None,
+    weights: str | os.PathLike | None = None,
+    input_size: tuple[int, int] | None = None,
+    oracle: bool = False,
+    intrinsics: str | os.PathLike | None = None,
+    fov_deg: float | None = None,
+    stride: int = 1,
+    max_frames: int | None = None,
+    gt_poses_tum: str | os.PathLike | None = None,
+    colmap: bool = False,
+    colmap_model: str | os.PathLike | None = None,
+    spawn_viewer: bool = False,
+    progress: Progress | None = None,
+) -> Scene:
+    """Reconstruct the frames in ``input`` (a sequence folder, or a folder of images with ``intrinsics`` (a K.txt)
+    or ``fov_deg``) and write the scene to ``output`` (a .glb path, scene.json beside it, or :class:`ScenePaths`
+    for a recording and a preview too). ``options`` default to :class:`~seqplanes.pipeline.ReconstructOptions`
+    (every pair's pose verified by keypoints); with ``oracle`` the ground truth of a synthetic sequence predicts
+    (its poses are exact, so the default options take the network's, i.e. the oracle's, poses). ``colmap`` /
+    ``colmap_model``: compare with COLMAP (:func:`report`). Returns the scene as written.
+
+    Bad input raises ``InputError`` before anything is written; outputs are written all together or not at all,
+    and a folder this call created is removed again when it fails."""
+    paths = output if isinstance(output, ScenePaths) else ScenePaths.beside(output)
+    inputs = {"input": input} | {k: v for k, v in (("intrinsics", intrinsics), ("ground-truth poses", gt_poses_tum),
+                                                 ("COLMAP model", colmap_model)) if v is not None}
+    check_outputs(paths.files(), inputs)
+    t_start = time.perf_counter()
+    with remove_created_dirs_on_error():
+        frames = read_frames(input, intrinsics=intrinsics, fov_deg=fov_deg, stride=stride, max_frames=max_frames,
+                             gt_poses_tum=gt_poses_tum, progress=progress)
+        t_read = time.perf_counter() - t_start
+        if oracle:
+            try:
+                predictor, name = load_predictor(oracle_frames=frames)
+            except InputError as e:
+                raise InputError(f"{ORACLE_NEEDS} {e}") from None
+            if options is None:
+                from seqplanes.fusion.verify import VerifyOptions
+
+                options = ReconstructOptions(verify=VerifyOptions(poses="network"))
+        else:
+            predictor, name = load_predictor(weights, input_size=input_size)
+        paths.prepare()  # creates missing output folders: only now that the input is good
+        scene = reconstruct(frames, predictor, options or ReconstructOptions(), progress)
+        scene = dataclasses.replace(scene, timings=dict(scene.timings) | {"reading": t_read}, info=dict(scene.info) | {
+            "predictor_name": name, "input": str(input), "stride": stride, "max_frames": max_frames})
+        scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
+        return write_all(scene, frames, paths, spawn_viewer=spawn_viewer, progress=progress)
+
+
+__all__ = ["ScenePaths", "load_predictor", "reconstruct_folder", "report", "write_all"]

@@ -1,0 +1,74 @@
+"""The job API (seqplanes.jobs): reconstruct_folder gives a Python user what `seqplanes reconstruct` gives, in one
+call; outputs are written all together or not at all; bad input writes nothing."""
+
+import numpy as np
+import pytest
+
+import seqplanes
+from seqplanes import jobs
+from seqplanes.errors import InputError
+from seqplanes.io import export, glb, scene_json
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    from seqplanes.synth.writer import synth_dataset
+
+    return synth_dataset(tmp_path_factory.mktemp("synth") / "data", sequences=1, frames=3, mode="video",
+                         size=(128, 96), seed=3)[0]
+
+
+def test_package_exports_the_job_api():
+    assert seqplanes.reconstruct_folder is jobs.reconstruct_folder and "reconstruct_folder" in dir(seqplanes)
+    with pytest.raises(AttributeError):
+        seqplanes.no_such_job  # noqa: B018
+
+
+def test_reconstruct_folder_writes_what_it_returns(synthetic, tmp_path):
+    paths = export.ScenePaths.beside(tmp_path / "out" / "scene", rrd=True, preview=tmp_path / "out" / "p.png")
+    assert paths.glb.name == "scene.glb" and paths.json.name == "scene.json" and paths.rrd.name == "scene.rrd"
+    scene = seqplanes.reconstruct_folder(synthetic, paths, oracle=True)
+    for p in (paths.glb, paths.json, paths.rrd, paths.preview):
+        assert p.is_file() and p.stat().st_size > 0
+    back = scene_json.read_scene_json(paths.json)
+    assert back.names == scene.names and len(back.tracks) == len(scene.tracks) > 0
+    np.testing.assert_allclose(back.world_from_cam, scene.world_from_cam, atol=1e-9)
+    # the oracle's poses are exact and the default options then keep them; the report compares with the ground truth
+    assert scene.info["predictor_name"] == "oracle" and scene.info["pose_errors"]["ate"] < 1e-6
+    assert {"reading", "writing", "total"} <= set(scene.timings) and back.timings["writing"] > 0
+    assert len(glb.read_glb(paths.glb).graph.nodes_geometry) > scene.num_frames
+
+
+def test_bad_input_writes_nothing(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError):
+        jobs.reconstruct_folder(tmp_path / "empty", tmp_path / "new" / "scene.glb")
+    assert not (tmp_path / "new").exists()  # the output folder it would have created is gone again
+    with pytest.raises(InputError, match="oracle"):  # a folder of images is no synthetic sequence
+        from PIL import Image
+
+        (tmp_path / "imgs").mkdir()
+        for i in range(2):
+            Image.fromarray(np.full((48, 64, 3), 60 * i, np.uint8)).save(tmp_path / "imgs" / f"{i}.png")
+        jobs.reconstruct_folder(tmp_path / "imgs", tmp_path / "o" / "scene.glb", oracle=True, fov_deg=60)
+    assert not (tmp_path / "o").exists()
+
+
+def test_output_inside_input_is_refused(synthetic):
+    with pytest.raises(InputError):
+        jobs.reconstruct_folder(synthetic, synthetic / "rgb", oracle=True)
+
+
+def test_a_failing_exporter_leaves_the_old_scene(synthetic, tmp_path, monkeypatch):
+    out = tmp_path / "scene.glb"
+    jobs.reconstruct_folder(synthetic, out, oracle=True)
+    before = {p: p.read_bytes() for p in (out, out.with_suffix(".json"))}
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(export.preview, "render_preview", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        jobs.reconstruct_folder(synthetic, export.ScenePaths.beside(out, preview=tmp_path / "p.png"), oracle=True)
+    assert {p: p.read_bytes() for p in before} == before  # neither file was replaced
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["scene.glb", "scene.json"]  # no temporaries left
