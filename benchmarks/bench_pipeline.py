@@ -73,6 +73,8 @@ def _run_one(args) -> None:
     import psutil
     import torch
 
+    from seqplanes.fusion.adjust import AdjustOptions
+    from seqplanes.fusion.refine import RefineOptions
     from seqplanes.io.frames import read_frames
     from seqplanes.pipeline import ReconstructOptions, reconstruct
     from seqplanes.synth.oracle import OraclePredictor
@@ -83,8 +85,8 @@ def _run_one(args) -> None:
         predictor = OraclePredictor.from_frames(frames)
     else:
         predictor = _network_predictor(args.weights, args.preset, _size(args.size))
-    options = ReconstructOptions(keep_frame_planes=not args.drop_frame_planes, refine_poses=args.refine,
-                                 global_adjust=args.adjust)
+    options = ReconstructOptions(keep_frame_planes=not args.drop_frame_planes,
+                                 refine=RefineOptions(enabled=args.refine), adjust=AdjustOptions(enabled=args.adjust))
     proc = psutil.Process()
     rss_before = proc.memory_info().rss
     peak = [rss_before]
@@ -244,11 +246,11 @@ def encode_once(args) -> None:
 # quality table of a trained model on held-out synthetic sequences
 # --------------------------------------------------------------------------------------------------
 
-VARIANTS = {
-    "paper (chain)": dict(),
-    "+ refine": dict(refine_poses=True),
-    "+ adjust": dict(global_adjust=True),
-    "+ refine + adjust": dict(refine_poses=True, global_adjust=True),
+VARIANTS = {  # (refine, adjust)
+    "paper (chain)": (False, False),
+    "+ refine": (True, False),
+    "+ adjust": (False, True),
+    "+ refine + adjust": (True, True),
 }
 
 
@@ -258,6 +260,8 @@ def quality(args) -> None:
     from seqplanes import geometry
     from seqplanes.eval.metrics import relative_pose_errors, rotation_stats, translation_stats
     from seqplanes.eval.scene_depth import scene_depth
+    from seqplanes.fusion.adjust import AdjustOptions
+    from seqplanes.fusion.refine import RefineOptions
     from seqplanes.pipeline import ReconstructOptions, reconstruct
     from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
     from seqplanes.synth.writer import render_sequence
@@ -285,8 +289,9 @@ def quality(args) -> None:
                 plane_noise_deg=args.plane_noise_deg, plane_noise_m=args.plane_noise_m,
                 wrong_match_fraction=args.wrong_matches, seed=s)
             gt_planes_seen = len({int(i) for f in seq.frames for i, a in zip(f.ids, f.areas) if a >= 16})
-            for name, kw in VARIANTS.items():
-                scene = reconstruct(frames, pred, ReconstructOptions(**kw))
+            for name, (refine, adjust) in VARIANTS.items():
+                scene = reconstruct(frames, pred, ReconstructOptions(refine=RefineOptions(enabled=refine),
+                                                                     adjust=AdjustOptions(enabled=adjust)))
                 gt = seq.world_from_cam
                 ate = geometry.absolute_trajectory_error(scene.world_from_cam, gt)
                 adj = [(p.a, p.b) for p in scene.pairs if p.b == p.a + 1]

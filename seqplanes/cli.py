@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="on an error, show the full traceback (an unexpected "
                         "error is re-raised instead of being saved to a file)")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_synth, _add_train, _add_bench, _add_reconstruct, _add_export_colmap, _add_evaluate):
+    for add in (_add_synth, _add_train, _add_bench, _add_reconstruct, _add_fuse, _add_export_colmap, _add_evaluate):
         add(sub)
     return parser
 
@@ -337,14 +337,44 @@ def _add_reconstruct(sub) -> None:
                    "matches and takes the keypoint pose where the rule of docs/architecture.md trusts it; network "
                    "(the paper's pipeline; the default with --oracle, whose poses are exact); keypoints (whenever "
                    "RANSAC finds a pose)")
-    p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (of the pairs whose "
-                   "pose is the network's)")
-    p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
+    _add_fusion_flags(p)
+    p.add_argument("--save-predictions", metavar="FILE.npz", help="also save the network's and the keypoints' "
+                   "predictions, so `seqplanes fuse FILE.npz` can re-run fusion with other options without the network")
     p.add_argument("--oracle", action="store_true", help="testing/diagnostics: use the ground-truth predictor "
                    "(needs a synthetic sequence with planes/ and planes.json) instead of the network")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars and no summary (for scripts)")
-    p.set_defaults(func=_cmd_reconstruct, outputs=("output", "rrd", "preview"))
+    p.set_defaults(func=_cmd_reconstruct, outputs=("output", "rrd", "preview", "save_predictions"))
+
+
+def _add_fusion_flags(p) -> None:
+    """--preset and the fusion flags over it, shared by reconstruct and fuse."""
+    from seqplanes.pipeline import PRESETS
+
+    p.add_argument("--preset", choices=tuple(PRESETS), default="default", help="named option set (default "
+                   "default): fast = the network's poses only, no keypoints (the paper's pipeline); default = "
+                   "keypoint-verified poses on adjacent pairs; accurate = default plus pairs (i, i+2), plane-based "
+                   "refinement and global adjustment (slower). The flags below switch parts on over it")
+    p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (of the pairs whose "
+                   "pose is the network's)")
+    p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
+
+
+def _reconstruct_options(args, poses: str | None = None):
+    """The ``--preset`` option set (default: the defaults) with ``--refine``, ``--adjust`` and ``poses`` over it."""
+    import dataclasses
+
+    from seqplanes.pipeline import ReconstructOptions
+
+    options = ReconstructOptions.preset(getattr(args, "preset", "default"))
+    changes = {}
+    if args.refine:
+        changes["refine"] = dataclasses.replace(options.refine, enabled=True)
+    if args.adjust:
+        changes["adjust"] = dataclasses.replace(options.adjust, enabled=True)
+    if poses is not None:
+        changes["verify"] = dataclasses.replace(options.verify, poses=poses)
+    return dataclasses.replace(options, **changes)
 
 
 def _output_paths(args, input_dir: Path) -> dict[str, Path]:
@@ -357,13 +387,16 @@ def _output_paths(args, input_dir: Path) -> dict[str, Path]:
 
     out = file_name_with_suffix(args.output, ".glb", "output", " (scene.json is written beside it)")
     paths = {"glb": out, "json": scene_json_path(out)}
-    if args.rrd:
+    if getattr(args, "rrd", None):
         paths["rrd"] = Path(args.rrd)
-    elif args.rerun and not display_available():
+    elif getattr(args, "rerun", False) and not display_available():
         paths["rrd"] = out.with_suffix(".rrd")
     if args.preview:
         paths["preview"] = Path(args.preview)
-    labels = {"glb": "output", "json": "scene.json output", "rrd": "recording (--rrd)", "preview": "--preview picture"}
+    if getattr(args, "save_predictions", None):
+        paths["predictions"] = file_name_with_suffix(args.save_predictions, ".npz", "--save-predictions file")
+    labels = {"glb": "output", "json": "scene.json output", "rrd": "recording (--rrd)", "preview": "--preview picture",
+              "predictions": "--save-predictions file"}
     check_io(args, {labels[k]: p for k, p in paths.items()})
     return paths
 
@@ -467,13 +500,12 @@ def _colmap_report(args, scene, frames, progress) -> dict:
 
 
 def _cmd_reconstruct(args) -> int:
-    import contextlib
     import dataclasses
     import time
 
     from seqplanes import pipeline
-    from seqplanes.io import colmap, glb, preview, rerun_log, scene_json
-    from seqplanes.io.atomic import atomic_path, check_writable_dir
+    from seqplanes.io import colmap
+    from seqplanes.io.atomic import check_writable_dir
     from seqplanes.io.frames import read_frames
 
     t_start = time.perf_counter()
@@ -486,13 +518,15 @@ def _cmd_reconstruct(args) -> int:
     predictor, predictor_name = _predictor(args, frames)
     for what, path in paths.items():  # creates missing output folders: only now that the input is good
         check_writable_dir(path, f"{what} output")
-    from seqplanes.fusion.verify import VerifyOptions
+    options = _reconstruct_options(args, args.poses or ("network" if args.oracle else None))
+    colmap_logging(args, needed=options.verify.poses != "network")
+    predictions = pipeline.predict(frames, predictor, options, progress)
+    if "predictions" in paths:
+        from seqplanes.io.predictions import write_predictions
 
-    poses = args.poses or ("network" if args.oracle else "auto")
-    colmap_logging(args, needed=poses != "network")
-    options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust,
-                                          verify=VerifyOptions(poses=poses))
-    scene = pipeline.reconstruct(frames, predictor, options, progress)
+        write_predictions(predictions, paths["predictions"])
+    scene = pipeline.fuse(predictions, options, progress)
+    del predictions
 
     info = dict(scene.info) | {"predictor_name": predictor_name, "input": str(args.input), "stride": args.stride,
                                "max_frames": args.max_frames}
@@ -503,23 +537,77 @@ def _cmd_reconstruct(args) -> int:
         t = time.perf_counter()
         info["colmap"] = _colmap_report(args, scene, frames, progress)
         timings["colmap"] = time.perf_counter() - t
+    _write_scene(args, dataclasses.replace(scene, info=info, timings=timings), paths, t_start, frames=frames,
+                 progress=progress)
+    return 0
+
+
+def _write_scene(args, scene, paths: dict, t_start: float, *, frames=None, progress=None) -> None:
+    """Write the scene's outputs (GLB, scene.json, and the rerun recording and preview where asked; ``frames`` give
+    the recording its images and the preview its first view) and print the summary (reconstruct and fuse)."""
+    import contextlib
+    import dataclasses
+    import time
+
+    from seqplanes.io import glb, preview, rerun_log, scene_json
+    from seqplanes.io.atomic import atomic_path
+
     t = time.perf_counter()
-    scene = dataclasses.replace(scene, info=info, timings=timings)
-    spawn = args.rerun and rerun_log.display_available()
+    spawn = getattr(args, "rerun", False) and rerun_log.display_available()
     # every output goes to a temporary file first; all are renamed only once all were written
     with contextlib.ExitStack() as stack:
-        tmp = {k: stack.enter_context(atomic_path(p, f"{k} output")) for k, p in paths.items()}
+        tmp = {k: stack.enter_context(atomic_path(p, f"{k} output")) for k, p in paths.items() if k != "predictions"}
         glb.write_glb(scene, tmp["glb"])
         if "rrd" in tmp or spawn:
             rerun_log.log_scene(scene, frames, tmp.get("rrd"), spawn=spawn, progress=progress)
         if "preview" in tmp:
-            preview.render_preview(scene, tmp["preview"], first_image=frames.images[0])
+            preview.render_preview(scene, tmp["preview"], first_image=None if frames is None else frames.images[0])
         scene = dataclasses.replace(scene, timings=scene.timings | {"writing": time.perf_counter() - t})
         scene_json.write_scene_json(scene, tmp["json"])
     if not args.quiet:
         print(format_summary(scene, paths, time.perf_counter() - t_start))
-        if args.rerun and not spawn:
+        if getattr(args, "rerun", False) and not spawn:
             print(f"  no display for the rerun viewer; open the recording with: rerun {paths['rrd']}")
+
+
+def _add_fuse(sub) -> None:
+    p = sub.add_parser(
+        "fuse", help="re-run fusion on saved predictions (reconstruct --save-predictions): scene.glb + scene.json",
+        description="Fuse the predictions a `seqplanes reconstruct --save-predictions FILE.npz` run saved (per-frame "
+        "planes, verified pair poses and matches) into a scene again, without the network or the images, with "
+        "other fusion options: --preset (its fusion part: refinement, adjustment, merging; the pairs and their "
+        "verification are the saved ones), --refine, --adjust. Writes OUTPUT (.glb) and scene.json beside it, as "
+        "reconstruct does; nothing is written when the input is bad (exit code 2).",
+    )
+    p.add_argument("predictions", help="predictions file (.npz) written by reconstruct --save-predictions")
+    p.add_argument("-o", "--output", required=True, metavar="SCENE.glb", help="output GLB; SCENE.json goes beside it")
+    p.add_argument("--preview", metavar="PNG", help="write a rendered picture: bird's-eye and first-camera views "
+                   "(without the first image, which the predictions do not keep)")
+    _add_fusion_flags(p)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars and no summary (for scripts)")
+    p.set_defaults(func=_cmd_fuse, outputs=("output", "preview"))
+
+
+def _cmd_fuse(args) -> int:
+    import dataclasses
+    import time
+
+    from seqplanes import pipeline
+    from seqplanes.io import colmap
+    from seqplanes.io.atomic import check_writable_dir
+    from seqplanes.io.predictions import read_predictions
+
+    t_start = time.perf_counter()
+    progress = progress_factory(args.quiet)
+    paths = _output_paths(args, Path(args.predictions).parent)
+    predictions = read_predictions(args.predictions)
+    for what, path in paths.items():  # creates missing output folders: only now that the input is good
+        check_writable_dir(path, f"{what} output")
+    scene = pipeline.fuse(predictions, _reconstruct_options(args), progress)
+    info = dict(scene.info) | {"predictions": str(args.predictions)}
+    if scene.gt_world_from_cam is not None:
+        info["pose_errors"] = colmap.compare_trajectories(scene.world_from_cam, scene.gt_world_from_cam)
+    _write_scene(args, dataclasses.replace(scene, info=info), paths, t_start, progress=progress)
     return 0
 
 
@@ -709,7 +797,6 @@ def _depth_only_sequence(data: str | None) -> bool:
 
 def _evaluate_scene(args, size: tuple[int, int]) -> int:
     """``evaluate --data SEQ --scene``: reconstruct SEQ, then scene depth, single-view planar depth, pose errors."""
-    from seqplanes import pipeline
     from seqplanes.eval import sequence, tables
     from seqplanes.io.atomic import write_json_atomic
 
@@ -732,12 +819,9 @@ def _evaluate_scene(args, size: tuple[int, int]) -> int:
             raise InputError(f"--oracle needs a synthetic sequence: {e}; or drop --oracle") from None
     else:
         predictor, predictor_name = _evaluation_predictor(args, size)
-    from seqplanes.fusion.verify import VerifyOptions
-
     poses = args.poses or ("network" if args.oracle else "auto")  # as reconstruct: the scene a user gets
     colmap_logging(args, needed=poses != "network")
-    options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust,
-                                          verify=VerifyOptions(poses=poses))
+    options = _reconstruct_options(args, poses)
     result = sequence.evaluate_sequence(seq, predictor, options, alignment=args.align or "centres",
                                         progress=progress)
     config = {"predictor": str(predictor_name), "data": str(args.data), "stride": seq.stride,

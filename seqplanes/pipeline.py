@@ -1,28 +1,36 @@
 """``reconstruct(frames, predictor, options) -> Scene``: the one place the stages are chained.
 
-Streams the sequence (each frame read, encoded, paired with its predecessors and released), chains the pair
-poses, builds plane tracks, optionally refines and adjusts, and fuses every track into a world plane with a mesh.
+Two steps: :func:`predict` streams the sequence (each frame read, encoded, summarised, paired with its predecessors
+and released; every pair's pose verified by keypoints as it arrives) into :class:`~seqplanes.types.SequencePredictions`;
+:func:`fuse`, a pure function of those (no network, no images), refines pair poses, chains them, builds plane
+tracks, optionally adjusts, and fuses every track into a world plane with a mesh. ``io/predictions.py`` saves the
+predictions, so fusion can be re-run with other options (``seqplanes fuse``).
 """
 
 from __future__ import annotations
 
 import time
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
 
+from seqplanes import validate
 from seqplanes.errors import InputError
-from seqplanes.fusion.adjust import adjust_poses_and_planes
+from seqplanes.fusion.adjust import AdjustOptions, adjust_poses_and_planes
 from seqplanes.fusion.merge import (
-    FrameSummary,
+    ExtentOptions,
+    MergeOptions,
     merge_track_planes,
     reassociate_tracks,
     summarize_frame,
     track_extents,
 )
 from seqplanes.fusion.point_planes import (
+    PointPlaneOptions,
     frame_points,
     plane_hits,
     refit_frame_offsets,
@@ -30,12 +38,21 @@ from seqplanes.fusion.point_planes import (
     with_keypoint_matches,
 )
 from seqplanes.fusion.poses import chain_poses
-from seqplanes.fusion.refine import refine_pair_pose
+from seqplanes.fusion.refine import RefineOptions, refine_pair_pose
 from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.tracks import build_tracks
 from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions, choose_pose
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
-from seqplanes.types import FramePlanes, Frames, PairPrediction, Scene
+from seqplanes.types import (
+    FramePlanes,
+    Frames,
+    FrameSummary,
+    PairPrediction,
+    PlaneHits,
+    Scene,
+    SequencePredictions,
+    TrackPlane,
+)
 
 
 class Predictor(Protocol):
@@ -47,67 +64,85 @@ class Predictor(Protocol):
              planes_b: FramePlanes) -> PairPrediction: ...
 
 
+# the fields of ReconstructOptions that :func:`predict` uses; :func:`fuse` uses the others
+PREDICTION_FIELDS = ("extra_pairs", "verify", "sift", "simplify_px", "min_outline_px", "keep_frame_planes")
+
+
 @dataclass(frozen=True)
 class ReconstructOptions:
-    """Options of :func:`reconstruct`: adjacent pairs, every pair's pose verified by keypoints (``verify``), no
-    plane-based refinement and no global adjustment. ``verify=VerifyOptions(poses="network")`` is the paper's
-    pipeline (the network's poses only)."""
+    """Options of :func:`reconstruct`, one frozen dataclass per stage, each validated where it is defined.
 
+    Defaults: adjacent pairs, every pair's pose verified by keypoints (``verify``) and keypoint votes for plane
+    correspondences (``point_planes``), no plane-based refinement (``refine``) and no global adjustment
+    (``adjust``). Named sets: :data:`PRESETS` / :meth:`preset` (``reconstruct --preset``). The fields in
+    :data:`PREDICTION_FIELDS` shape the predictions (:func:`predict`); the nested fusion options only :func:`fuse`.
+    """
+
+    # prediction stage (:func:`predict`)
     extra_pairs: tuple[int, ...] = ()  # offsets k >= 2: pair (i, i + k) as extra edges besides (i, i + 1)
     verify: VerifyOptions = field(default_factory=VerifyOptions)  # per-pair keypoint verification (fusion/verify.py)
     sift: SiftOptions = field(default_factory=SiftOptions)  # keypoints of every frame (io/keypoints.py)
-    # with verification (fusion/point_planes.py): keypoint matches vote for plane correspondences; planes refit to
-    # triangulated keypoints is opt-in: on synthetic video it helped where the keypoint poses were right and hurt
-    # where they were not, and lost on average (scene depth, docs/architecture.md)
-    plane_votes: bool = True
-    planes_from_points: bool = False
-    refine_poses: bool = False  # per-pair plane-based pose refinement (fusion/refine.py)
-    global_adjust: bool = False  # joint least squares over poses and track planes (fusion/adjust.py)
-    # track planes (fusion/merge.py): an observation within both limits of the consensus is an inlier
-    merge_max_angle_deg: float = 20.0
-    merge_max_offset_m: float = 0.3
-    split_outliers: bool = True  # rejected observations leave the track and form their own
-    # joining tracks of one plane that the matches left apart (same world plane, overlapping extents)
-    reassociate: bool = True
-    reassociate_max_angle_deg: float = 10.0
-    reassociate_max_offset_m: float = 0.15
-    reassociate_min_overlap: float = 0.5  # share of the smaller extent
-    # extents
-    max_depth_m: float = 10.0  # outlines are clipped where the plane is farther than this from the camera
     simplify_px: float = 1.0  # mask outline tolerance, pixels of the segmentation
     min_outline_px: float = 4.0  # mask parts and holes smaller than this are dropped
-    simplify_m: float = 0.01  # tolerance of the fused world outline, metres
     keep_frame_planes: bool = True  # keep every frame's FramePlanes in Scene.frame_planes (rerun, previews)
-    # refinement
-    refine_sigma_angle_deg: float = 2.0
-    refine_sigma_offset_m: float = 0.05
-    # global adjustment
-    adjust_sigma_normal: float = 0.02  # about 1.1 degrees
-    adjust_sigma_offset_m: float = 0.03
-    adjust_sigma_rel_translation_m: float = 0.1
-    adjust_sigma_rel_rotation_deg: float = 3.0
-    adjust_max_nfev: int = 50
-    adjust_rounds: int = 3  # adjust -> re-merge -> re-associate, repeated while re-association joins tracks
+    # fusion (:func:`fuse`)
+    point_planes: PointPlaneOptions = field(default_factory=PointPlaneOptions)  # keypoints -> planes (with verify)
+    refine: RefineOptions = field(default_factory=RefineOptions)  # per-pair plane-based refinement (fusion/refine.py)
+    merge: MergeOptions = field(default_factory=MergeOptions)  # track planes, re-association (fusion/merge.py)
+    adjust: AdjustOptions = field(default_factory=AdjustOptions)  # joint least squares (fusion/adjust.py)
+    extent: ExtentOptions = field(default_factory=ExtentOptions)  # track outlines and meshes (fusion/merge.py)
 
     def __post_init__(self):
-        if not isinstance(self.verify, VerifyOptions) or not isinstance(self.sift, SiftOptions):
-            raise InputError("options verify and sift must be VerifyOptions and SiftOptions "
-                             f"(got {type(self.verify).__name__}, {type(self.sift).__name__})")
+        kinds = {"verify": VerifyOptions, "sift": SiftOptions, "point_planes": PointPlaneOptions,
+                 "refine": RefineOptions, "merge": MergeOptions, "adjust": AdjustOptions, "extent": ExtentOptions}
+        for name, kind in kinds.items():
+            if not isinstance(getattr(self, name), kind):
+                raise InputError(f"option {name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         ks = tuple(self.extra_pairs)
         if any(isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 2 for k in ks):
             raise InputError(f"extra pairs must be frame offsets >= 2 (e.g. 2 for pairs (i, i+2)), got {ks}")
         object.__setattr__(self, "extra_pairs", tuple(sorted({int(k) for k in ks})))
-        positive = ("merge_max_angle_deg", "merge_max_offset_m", "reassociate_max_angle_deg",
-                    "reassociate_max_offset_m", "reassociate_min_overlap",
-                    "max_depth_m", "refine_sigma_angle_deg", "refine_sigma_offset_m", "adjust_sigma_normal",
-                    "adjust_sigma_offset_m", "adjust_sigma_rel_translation_m", "adjust_sigma_rel_rotation_deg",
-                    "adjust_max_nfev", "adjust_rounds")
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise InputError(f"option {name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("simplify_px", "min_outline_px", "simplify_m"):
-            if not getattr(self, name) >= 0:
-                raise InputError(f"option {name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("simplify_px", "min_outline_px"):
+            validate.number(getattr(self, name), f"option {name}", low=0)
+        validate.flag(self.keep_frame_planes, "option keep_frame_planes")
+
+    @classmethod
+    def preset(cls, name: str) -> ReconstructOptions:
+        """The named option set ``name`` of :data:`PRESETS`."""
+        if name not in PRESETS:
+            raise InputError(f"option set {name!r} is not one of {', '.join(PRESETS)}")
+        return PRESETS[name]
+
+
+# named option sets (``reconstruct --preset NAME``; hloc's ``confs``):
+# - fast: the network's poses only, no keypoints at all (the paper's pipeline; the fastest);
+# - default: ReconstructOptions() (keypoint-verified poses, adjacent pairs);
+# - accurate: the defaults plus pairs (i, i + 2), plane-based refinement of the network-posed pairs and global
+#   adjustment (slower: twice the pair heads, one least squares per adjustment round)
+PRESETS: dict[str, ReconstructOptions] = {
+    "fast": ReconstructOptions(verify=VerifyOptions(poses="network")),
+    "default": ReconstructOptions(),
+    "accurate": ReconstructOptions(extra_pairs=(2,), refine=RefineOptions(enabled=True),
+                                   adjust=AdjustOptions(enabled=True)),
+}
+
+
+class Timings:
+    """Seconds per named stage, summed over every ``with timings.section(name):`` block (the Scene.timings keys)."""
+
+    def __init__(self, seconds: dict | None = None):
+        self.seconds: dict[str, float] = defaultdict(float, seconds or {})
+
+    @contextmanager
+    def section(self, name: str) -> Iterator[None]:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] += time.perf_counter() - t
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self.seconds)
 
 
 def _identity_progress(iterable, desc: str = "", total: int | None = None):
@@ -128,7 +163,7 @@ class FrameFeatures:
         return self._by_octave[octave]
 
 
-def verify_pair(pair: PairPrediction, sift: SiftMatcher, feats_a: FrameFeatures, feats_b: FrameFeatures,
+def verify_pair(pair: PairPrediction, sift: SiftMatcher, *, feats_a: FrameFeatures, feats_b: FrameFeatures,
                 planes_a: FramePlanes, K_a: np.ndarray, K_b: np.ndarray, size_a: tuple[int, int],
                 options: VerifyOptions) -> PairPrediction:
     """The pair with its pose chosen by :func:`~seqplanes.fusion.verify.choose_pose` (``size_a = (W, H)`` of frame
@@ -155,14 +190,131 @@ def _check_finite(what: str, **arrays) -> None:
                              "probably broken (a diverged training run?); use other weights")
 
 
-def _adjust(world_from_cam, merged, summaries, pairs, options: ReconstructOptions):
+@dataclass
+class _Encoded:
+    """A frame while later pairs need it: its planes, its encoding and its keypoints (None without verification)."""
+
+    planes: FramePlanes
+    encoding: object
+    keypoints: FrameFeatures | None
+
+
+def _encode_frame(i: int, frames: Frames, predictor: Predictor, *, K: np.ndarray, sift: SiftMatcher | None,
+                  options: ReconstructOptions, timings: Timings) -> tuple[_Encoded, FrameSummary]:
+    """Read, encode, summarise frame ``i`` and extract its keypoints; the image is released on return."""
+    with timings.section("read"):
+        image = frames.images[i]
+    with timings.section("encode"):
+        planes, enc = predictor.encode(i, image, K)
+        _check_finite(f"frame {i}", normals=planes.normals, offsets=planes.offsets, depth=planes.depth,
+                      scores=planes.scores)
+    with timings.section("summarize"):
+        summary = summarize_frame(planes, image, options.simplify_px, options.min_outline_px)
+    keypoints = None
+    if sift is not None:
+        with timings.section("keypoints"):
+            keypoints = FrameFeatures(sift, image)
+    return _Encoded(planes, enc, keypoints), summary
+
+
+def _predict_pair(j: int, frame_j: _Encoded, i: int, frame_i: _Encoded, predictor: Predictor, *,
+                  sift: SiftMatcher | None, K: np.ndarray, size: tuple[int, int], verify: VerifyOptions,
+                  timings: Timings) -> tuple[PairPrediction, PlaneHits | None]:
+    """The pair head on frames ``(j, i)``, its pose verified by keypoints (with ``sift``), and its plane hits."""
+    with timings.section("pair"):
+        pair = predictor.pair(j, frame_j.encoding, i, frame_i.encoding, frame_j.planes, frame_i.planes)
+        _check_finite(f"pair ({j}, {i})", pose=pair.cam_a_from_cam_b, match_scores=pair.match_scores)
+    if sift is None:
+        return pair, None
+    with timings.section("verify"):
+        pair = verify_pair(pair, sift, feats_a=frame_j.keypoints, feats_b=frame_i.keypoints, planes_a=frame_j.planes,
+                           K_a=K, K_b=K, size_a=size, options=verify)
+        return pair, plane_hits(pair, frame_j.planes, frame_i.planes, size)
+
+
+def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | None = None, progress=None
+            ) -> SequencePredictions:
+    """The network stage of :func:`reconstruct`: per-frame encodes, per-pair heads and keypoint verification.
+
+    Streams: a frame's image is dropped once its planes, outline summary and keypoints are made; encodings,
+    keypoints (and FramePlanes when ``keep_frame_planes`` is off) are kept only as long as a later pair needs them,
+    so memory grows with ``n`` only by the per-frame summaries (and the FramePlanes when kept). Uses only the
+    :data:`PREDICTION_FIELDS` of ``options``.
+    """
+    options = options or ReconstructOptions()
+    progress = progress or _identity_progress
+    n = len(frames)
+    if n == 0:
+        raise InputError("there are no frames to reconstruct; give a folder with at least one image")
+    start = time.perf_counter()
+    K = np.asarray(frames.K, dtype=np.float64)
+    size = (int(frames.width), int(frames.height))
+    offsets = (1, *options.extra_pairs)
+    timings = Timings()
+    sift = SiftMatcher(options.sift) if options.verify.poses != "network" else None
+    summaries: list[FrameSummary] = []
+    kept_planes: list[FramePlanes] = []
+    pairs: list[PairPrediction] = []
+    hits: dict[tuple[int, int], PlaneHits] = {}
+    recent: dict[int, _Encoded] = {}  # the last max(offsets) frames
+    for i in progress(range(n), desc="frames", total=n):
+        current, summary = _encode_frame(i, frames, predictor, K=K, sift=sift, options=options, timings=timings)
+        summaries.append(summary)
+        for j in (i - k for k in offsets if i - k >= 0):
+            pair, hit = _predict_pair(j, recent[j], i, current, predictor, sift=sift, K=K, size=size,
+                                      verify=options.verify, timings=timings)
+            pairs.append(pair)
+            if hit is not None:
+                hits[(j, i)] = hit
+        recent[i] = current
+        recent.pop(i - max(offsets), None)  # frame i - max(offsets) is paired with nothing after i
+        if options.keep_frame_planes:
+            kept_planes.append(current.planes)
+        del current  # the only references left are in `recent`
+    recent.clear()
+    timings.seconds["total"] = time.perf_counter() - start
+    return SequencePredictions(
+        K=K, width=size[0], height=size[1], names=tuple(frames.names), summaries=tuple(summaries),
+        pairs=tuple(sorted(pairs, key=lambda p: (p.a, p.b))), hits=hits, frame_planes=tuple(kept_planes),
+        gt_world_from_cam=frames.gt_world_from_cam, intrinsics_source=frames.intrinsics_source,
+        predictor=type(predictor).__name__, verified=sift is not None,
+        options={name: _plain_option(getattr(options, name)) for name in PREDICTION_FIELDS},
+        timings=timings.as_dict(),
+    )
+
+
+def _plain_option(value):
+    return asdict(value) if hasattr(value, "__dataclass_fields__") else value
+
+
+def _refine_pairs(pairs: list[PairPrediction], summaries, options: RefineOptions, timings: Timings
+                  ) -> tuple[list[PairPrediction], list[dict]]:
+    """Plane-based refinement of the pairs whose pose is the network's, in the order they were predicted."""
+    log = []
+    out = list(pairs)
+    for idx in sorted(range(len(pairs)), key=lambda q: (pairs[q].b, pairs[q].b - pairs[q].a)):
+        pair = pairs[idx]
+        if pair.evidence is not None and pair.evidence.source != "network":
+            continue
+        with timings.section("refine"):
+            r = refine_pair_pose(pair, summaries[pair.a], summaries[pair.b], sigma_angle_deg=options.sigma_angle_deg,
+                                 sigma_offset=options.sigma_offset_m)
+            if r.accepted:
+                out[idx] = replace(pair, cam_a_from_cam_b=r.cam_a_from_cam_b)
+            log.append({"a": pair.a, "b": pair.b, "accepted": r.accepted, "reason": r.reason,
+                        "residual_before": r.residual_before, "residual_after": r.residual_after,
+                        "inliers": r.num_inliers})
+    return out, log
+
+
+def _adjust(world_from_cam, merged: list[TrackPlane], summaries, pairs, options: AdjustOptions):
     """Global adjustment over the tracks seen at least twice (single observations cannot move a pose)."""
-    multi = [(obs, n, d) for obs, n, d in merged if len(obs) >= 2]
+    multi = [t for t in merged if len(t.observations) >= 2]
     if not multi:
         return world_from_cam, {"skipped": "no track seen twice"}
     obs_ft, obs_n, obs_d, obs_w = [], [], [], []
-    for t, (obs, _, _) in enumerate(multi):
-        for f, k in obs:
+    for t, track in enumerate(multi):
+        for f, k in track.observations:
             s = summaries[f]
             obs_ft.append((f, t))
             obs_n.append(s.normals[k])
@@ -170,27 +322,149 @@ def _adjust(world_from_cam, merged, summaries, pairs, options: ReconstructOption
             # a plane covering 2% of the image counts fully; smaller ones (noisier parameters) less
             obs_w.append(np.clip(s.weights[k] / (0.02 * s.width * s.height), 0.05, 1.0))
     res = adjust_poses_and_planes(
-        world_from_cam, np.array(obs_ft), np.array(obs_n), np.array(obs_d), np.array(obs_w),
-        np.stack([n for _, n, _ in multi]), np.array([d for _, _, d in multi]), pairs,
-        sigma_normal=options.adjust_sigma_normal, sigma_offset=options.adjust_sigma_offset_m,
-        sigma_rel_translation=options.adjust_sigma_rel_translation_m,
-        sigma_rel_rotation_deg=options.adjust_sigma_rel_rotation_deg, max_nfev=options.adjust_max_nfev,
+        world_from_cam, observations=np.array(obs_ft), obs_normals=np.array(obs_n), obs_offsets=np.array(obs_d),
+        obs_weights=np.array(obs_w), track_normals=np.stack([t.normal for t in multi]),
+        track_offsets=np.array([t.offset for t in multi]), pairs=pairs,
+        sigma_normal=options.sigma_normal, sigma_offset=options.sigma_offset_m,
+        sigma_rel_translation=options.sigma_rel_translation_m,
+        sigma_rel_rotation_deg=options.sigma_rel_rotation_deg, max_nfev=options.max_nfev,
     )
     info = {"cost_before": res.cost_before, "cost_after": res.cost_after, "nfev": res.nfev,
             "residuals": res.num_residuals, "params": res.num_params, "tracks": len(multi)}
     return res.world_from_cam, info
 
 
+class _Tracks:
+    """Merging and re-association of the tracks with one set of options, counting the joins."""
+
+    def __init__(self, summaries, options: MergeOptions, max_depth_m: float, timings: Timings):
+        self.summaries, self.options, self.max_depth_m, self.timings = summaries, options, max_depth_m, timings
+        self.joined = 0
+
+    def merge(self, tracks, world_from_cam) -> list[TrackPlane]:
+        o = self.options
+        return merge_track_planes(tracks, self.summaries, world_from_cam, max_angle_deg=o.max_angle_deg,
+                                  max_offset=o.max_offset_m, split_outliers=o.split_outliers)
+
+    def reassociate(self, merged, world_from_cam) -> list[TrackPlane]:
+        o = self.options
+        with self.timings.section("reassociate"):
+            merged, stats = reassociate_tracks(
+                merged, self.summaries, world_from_cam, max_angle_deg=o.reassociate_max_angle_deg,
+                max_offset=o.reassociate_max_offset_m, min_overlap=o.reassociate_min_overlap,
+                max_depth=self.max_depth_m, merge_max_angle_deg=o.max_angle_deg, merge_max_offset=o.max_offset_m,
+                split_outliers=o.split_outliers,
+            )
+        self.joined += stats["joined"]
+        return merged
+
+
+def _adjust_rounds(world_from_cam, merged, tracks: _Tracks, pairs, options: AdjustOptions, timings: Timings):
+    """Adjust -> re-merge -> re-associate, repeated while re-association still joins tracks."""
+    rounds = []
+    for _ in range(options.rounds):
+        with timings.section("adjust"):
+            world_from_cam, info = _adjust(world_from_cam, merged, tracks.summaries, pairs, options)
+            rounds.append(info)
+            merged = tracks.merge([t.observations for t in merged], world_from_cam)
+        if not tracks.options.reassociate:
+            break
+        # adjusted poses bring the pieces of a plane that drift had split closer together: join them, and adjust
+        # again only if that changed the tracks
+        before = tracks.joined
+        merged = tracks.reassociate(merged, world_from_cam)
+        if tracks.joined == before:
+            break
+    return world_from_cam, merged, rounds
+
+
+def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = None, progress=None) -> Scene:
+    """The fusion stage of :func:`reconstruct`, a pure function of the predictions (no network, no images).
+
+    Refine the network-posed pairs (``refine``) -> one scale along the keypoint-posed chain -> keypoint plane votes
+    -> chain poses -> frame planes refit to points -> build tracks -> merge track planes -> re-associate ->
+    (``adjust``) adjustment rounds -> track planes refit to points -> extents and meshes. Uses the fusion fields of
+    ``options``; ``Scene.info["options"]`` records them with the prediction fields the predictions were made with.
+    ``Scene.timings`` holds the predictions' timings and fusion's, ``total`` both together.
+    """
+    options = options or ReconstructOptions()
+    progress = progress or _identity_progress
+    start = time.perf_counter()
+    timings = Timings({k: v for k, v in predictions.timings.items() if k != "total"})
+    n = predictions.num_frames
+    K = np.asarray(predictions.K, dtype=np.float64)
+    summaries = list(predictions.summaries)
+    pairs = list(predictions.pairs)
+    extra: dict = {}  # Scene.info's optional entries, in the order they are listed
+    refine_info = None
+    if options.refine.enabled:
+        pairs, refine_log = _refine_pairs(pairs, summaries, options.refine, timings)
+        refine_info = {"accepted": sum(r["accepted"] for r in refine_log), "pairs": refine_log}
+    if predictions.verified:
+        with timings.section("verify"):
+            pairs, scale_report = consistent_scales(pairs, K)
+        sources = [p.evidence.source for p in pairs if p.evidence is not None]
+        extra["pose_sources"] = {src: sources.count(src) for src in POSE_SOURCES}
+        extra["scale"] = asdict(scale_report)
+    with timings.section("chain"):
+        world_from_cam = chain_poses(pairs, n)
+    points = None
+    if predictions.hits and (options.point_planes.plane_votes or options.point_planes.planes_from_points):
+        with timings.section("planes"):
+            if options.point_planes.plane_votes:
+                pairs = [with_keypoint_matches(p, predictions.hits.get((p.a, p.b))) for p in pairs]
+            if options.point_planes.planes_from_points:
+                points = frame_points(pairs, predictions.hits, K, n)
+                summaries, frame_refits = refit_frame_offsets(summaries, points)
+    tracks = _Tracks(summaries, options.merge, options.extent.max_depth_m, timings)
+    with timings.section("tracks"):
+        matched, track_stats = build_tracks([s.num_planes for s in summaries], pairs)
+        merged = tracks.merge(matched, world_from_cam)
+    if options.merge.reassociate:
+        merged = tracks.reassociate(merged, world_from_cam)
+    adjust_info = None
+    if options.adjust.enabled:
+        world_from_cam, merged, adjust_info = _adjust_rounds(world_from_cam, merged, tracks, pairs, options.adjust,
+                                                             timings)
+    if points is not None:
+        with timings.section("planes"):
+            merged, track_refits = refit_track_planes(merged, points, world_from_cam)
+        extra["planes_from_points"] = {"points": int(sum(len(p.k) for p in points)),
+                                      "frame_planes_refit": frame_refits} | track_refits
+    with timings.section("extents"):
+        plane_tracks = track_extents(merged, summaries, world_from_cam, max_depth=options.extent.max_depth_m,
+                                     simplify_m=options.extent.simplify_m, progress=progress)
+    timings.seconds["total"] = predictions.timings.get("total", 0.0) + time.perf_counter() - start
+    info = {
+        "options": asdict(options) | predictions.options,
+        "predictor": predictions.predictor,
+        "num_pairs": len(pairs),
+        "tracks": track_stats | {"from_matches": len(matched), "final": len(merged)}
+        | ({"reassociated": tracks.joined} if options.merge.reassociate else {}),
+        "intrinsics_source": predictions.intrinsics_source,
+    } | extra
+    if refine_info is not None:
+        info["refine"] = refine_info
+    if adjust_info is not None:
+        info["adjust"] = adjust_info
+    return Scene(
+        K=K, width=predictions.width, height=predictions.height, names=predictions.names,
+        world_from_cam=world_from_cam, pairs=tuple(pairs), tracks=tuple(plane_tracks),
+        frame_planes=predictions.frame_planes, gt_world_from_cam=predictions.gt_world_from_cam,
+        timings=timings.as_dict(), info=info,
+    )
+
+
 def reconstruct(
     frames: Frames, predictor: Predictor, options: ReconstructOptions | None = None, progress=None
 ) -> Scene:
-    """Reconstruct a planar scene from a frame sequence.
+    """Reconstruct a planar scene from a frame sequence: :func:`fuse` of :func:`predict`.
 
     Args:
         frames: the input (``frames.images[i]`` is ``[H, W, 3]`` uint8, read lazily), ``frames.K`` its intrinsics.
         predictor: per-frame ``encode`` and per-pair ``pair`` (``model.predictor.NetworkPredictor``, or
             ``synth.oracle.OraclePredictor`` for ground truth).
-        options: :class:`ReconstructOptions`.
+        options: :class:`ReconstructOptions` (or one of :data:`PRESETS`).
         progress: optional ``progress(iterable, desc=, total=)`` wrapper (the CLI passes tqdm).
 
     Returns:
@@ -198,179 +472,7 @@ def reconstruct(
         refined poses where refinement was accepted), the plane tracks with meshes and colours, per-stage
         ``timings`` (seconds) and ``info`` (options, track / refinement / adjustment statistics).
 
-    Memory: a frame's image is dropped once its planes and outline summary are computed; encodings (and
-    FramePlanes when ``keep_frame_planes`` is off) are kept only as long as a later pair needs them, so memory
-    grows with ``n`` only by the per-frame summaries (and the FramePlanes when kept).
+    Memory: see :func:`predict`; fusion keeps the per-frame summaries and the pairs only.
     """
     options = options or ReconstructOptions()
-    progress = progress or _identity_progress
-    n = len(frames)
-    if n == 0:
-        raise InputError("there are no frames to reconstruct; give a folder with at least one image")
-    K = np.asarray(frames.K, dtype=np.float64)
-    offsets = (1, *options.extra_pairs)
-    window = max(offsets)
-    timings: dict[str, float] = defaultdict(float)
-    t_start = time.perf_counter()
-
-    summaries: list[FrameSummary] = []
-    kept_planes: list[FramePlanes] = []
-    recent: dict[int, tuple] = {}  # the last `window` frames: planes, encoding, keypoints
-    pairs: list[PairPrediction] = []
-    refine_log = []
-    sift = SiftMatcher(options.sift) if options.verify.poses != "network" else None
-    hits = {}  # (a, b) -> PlaneHits of the verified pairs
-    size = (int(frames.width), int(frames.height))
-    for i in progress(range(n), desc="frames", total=n):
-        t0 = time.perf_counter()
-        image = frames.images[i]
-        t1 = time.perf_counter()
-        planes, enc = predictor.encode(i, image, K)
-        _check_finite(f"frame {i}", normals=planes.normals, offsets=planes.offsets, depth=planes.depth,
-                      scores=planes.scores)
-        t2 = time.perf_counter()
-        summaries.append(summarize_frame(planes, image, options.simplify_px, options.min_outline_px))
-        t3 = time.perf_counter()
-        keypoints = FrameFeatures(sift, image) if sift is not None else None
-        del image  # the only reference: the image is released here
-        timings["read"] += t1 - t0
-        timings["encode"] += t2 - t1
-        timings["summarize"] += t3 - t2
-        if sift is not None:
-            timings["keypoints"] += time.perf_counter() - t3
-        for k in offsets:
-            j = i - k
-            if j < 0:
-                continue
-            planes_j, enc_j, keypoints_j = recent[j]
-            t4 = time.perf_counter()
-            pair = predictor.pair(j, enc_j, i, enc, planes_j, planes)
-            _check_finite(f"pair ({j}, {i})", pose=pair.cam_a_from_cam_b, match_scores=pair.match_scores)
-            del enc_j  # a stale local would keep frame j's encoding alive into the next frame
-            t5 = time.perf_counter()
-            timings["pair"] += t5 - t4
-            if sift is not None:
-                pair = verify_pair(pair, sift, keypoints_j, keypoints, planes_j, K, K, size, options.verify)
-                if options.plane_votes or options.planes_from_points:
-                    hits[(j, i)] = plane_hits(pair, planes_j, planes, size)
-                t6 = time.perf_counter()
-                timings["verify"] += t6 - t5
-                t5 = t6
-            if options.refine_poses and (pair.evidence is None or pair.evidence.source == "network"):
-                r = refine_pair_pose(pair, planes_j, planes, sigma_angle_deg=options.refine_sigma_angle_deg,
-                                     sigma_offset=options.refine_sigma_offset_m)
-                if r.accepted:
-                    pair = replace(pair, cam_a_from_cam_b=r.cam_a_from_cam_b)
-                refine_log.append({"a": j, "b": i, "accepted": r.accepted, "reason": r.reason,
-                                   "residual_before": r.residual_before, "residual_after": r.residual_after,
-                                   "inliers": r.num_inliers})
-                timings["refine"] += time.perf_counter() - t5
-            pairs.append(pair)
-            del planes_j
-        recent[i] = (planes, enc, keypoints)
-        recent.pop(i - window, None)  # frame i - window is paired with nothing after i
-        if options.keep_frame_planes:
-            kept_planes.append(planes)
-        del planes, enc, keypoints
-    recent.clear()
-    pairs.sort(key=lambda p: (p.a, p.b))
-    scale_report = None
-    if sift is not None:
-        t0 = time.perf_counter()
-        pairs, scale_report = consistent_scales(pairs, K)
-        timings["verify"] += time.perf_counter() - t0
-    t0 = time.perf_counter()
-    world_from_cam = chain_poses(pairs, n)
-    timings["chain"] += time.perf_counter() - t0
-    points = None
-    if hits:
-        t0 = time.perf_counter()
-        if options.plane_votes:
-            pairs = [with_keypoint_matches(p, hits.get((p.a, p.b))) for p in pairs]
-        if options.planes_from_points:
-            points = frame_points(pairs, hits, K, n)
-            summaries, frame_refits = refit_frame_offsets(summaries, points)
-        timings["planes"] += time.perf_counter() - t0
-    t1 = time.perf_counter()
-    tracks, track_stats = build_tracks([s.num_planes for s in summaries], pairs)
-    merge_kw = dict(max_angle_deg=options.merge_max_angle_deg, max_offset=options.merge_max_offset_m,
-                    split_outliers=options.split_outliers)
-    merged = merge_track_planes(tracks, summaries, world_from_cam, **merge_kw)
-    t2 = time.perf_counter()
-    timings["tracks"] += t2 - t1
-    joined = 0
-
-    def reassociate(merged):
-        nonlocal joined
-        t = time.perf_counter()
-        merged, stats = reassociate_tracks(
-            merged, summaries, world_from_cam, options.reassociate_max_angle_deg, options.reassociate_max_offset_m,
-            options.reassociate_min_overlap, options.max_depth_m, options.merge_max_angle_deg,
-            options.merge_max_offset_m, split_outliers=options.split_outliers,
-        )
-        joined += stats["joined"]
-        timings["reassociate"] += time.perf_counter() - t
-        return merged
-
-    if options.reassociate:
-        merged = reassociate(merged)
-    adjust_info = None
-    if options.global_adjust:
-        adjust_info = []
-        for _ in range(options.adjust_rounds):
-            t2 = time.perf_counter()
-            world_from_cam, info = _adjust(world_from_cam, merged, summaries, pairs, options)
-            adjust_info.append(info)
-            merged = merge_track_planes([obs for obs, _, _ in merged], summaries, world_from_cam, **merge_kw)
-            timings["adjust"] += time.perf_counter() - t2
-            if not options.reassociate:
-                break
-            # adjusted poses bring the pieces of a plane that drift had split closer together: join them, and
-            # adjust again only if that changed the tracks
-            before = joined
-            merged = reassociate(merged)
-            if joined == before:
-                break
-    track_refits = None
-    if points is not None:
-        t_p = time.perf_counter()
-        merged, track_refits = refit_track_planes(merged, points, world_from_cam)
-        timings["planes"] += time.perf_counter() - t_p
-    t3 = time.perf_counter()
-    plane_tracks = track_extents(merged, summaries, world_from_cam, options.max_depth_m, options.simplify_m,
-                                 progress)
-    timings["extents"] += time.perf_counter() - t3
-    timings["total"] = time.perf_counter() - t_start
-
-    info = {
-        "options": asdict(options),
-        "predictor": type(predictor).__name__,
-        "num_pairs": len(pairs),
-        "tracks": track_stats | {"from_matches": len(tracks), "final": len(merged)}
-        | ({"reassociated": joined} if options.reassociate else {}),
-        "intrinsics_source": frames.intrinsics_source,
-    }
-    if sift is not None:
-        sources = [p.evidence.source for p in pairs if p.evidence is not None]
-        info["pose_sources"] = {src: sources.count(src) for src in POSE_SOURCES}
-        info["scale"] = asdict(scale_report)
-    if points is not None:
-        info["planes_from_points"] = {"points": int(sum(len(p.k) for p in points)), "frame_planes_refit": frame_refits}
-        info["planes_from_points"] |= track_refits
-    if options.refine_poses:
-        info["refine"] = {"accepted": sum(r["accepted"] for r in refine_log), "pairs": refine_log}
-    if adjust_info is not None:
-        info["adjust"] = adjust_info
-    return Scene(
-        K=K,
-        width=int(frames.width),
-        height=int(frames.height),
-        names=tuple(frames.names),
-        world_from_cam=world_from_cam,
-        pairs=tuple(pairs),
-        tracks=tuple(plane_tracks),
-        frame_planes=tuple(kept_planes),
-        gt_world_from_cam=frames.gt_world_from_cam,
-        timings=dict(timings),
-        info=info,
-    )
+    return fuse(predict(frames, predictor, options, progress), options, progress)

@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+Observation = tuple[int, int]  # (frame index, plane index k in that frame's FramePlanes)
+
 
 @dataclass(frozen=True)
 class Frames:
@@ -130,6 +132,73 @@ class PairPrediction:
     matches: np.ndarray  # [M, 2] int: (k_a, k_b) plane indices of FramePlanes a and b
     match_scores: np.ndarray  # [M] float in [0, 1]: correspondence-matrix values of the matches
     evidence: PoseEvidence | None = None  # how the pose was chosen (None: the predictor's pose, unverified)
+
+
+@dataclass(frozen=True)
+class FrameSummary:
+    """What fusion keeps of one frame after its image and encoding are released (a few kB per frame; output of
+    ``fusion.merge.summarize_frame``)."""
+
+    K: np.ndarray  # [3, 3] intrinsics of the segmentation the outlines come from
+    width: int  # segmentation size
+    height: int
+    normals: np.ndarray  # [P, 3] camera-frame unit normals
+    offsets: np.ndarray  # [P] camera-frame offsets (> 0)
+    weights: np.ndarray  # [P] merge weights: pixel area x plane score
+    outlines: tuple  # P shapely (Multi)Polygons in pixel coordinates (corner of pixel (u, v) at (u, v))
+    colors: np.ndarray  # [P, 3] float mean colour of each plane's pixels in the image (0-255)
+    areas: np.ndarray | None = None  # [P] pixel counts of each plane (the plane-based refinement's weights)
+
+    @property
+    def num_planes(self) -> int:
+        return int(len(self.offsets))
+
+
+@dataclass(frozen=True)
+class PlaneHits:
+    """A verified pair's inlier keypoint matches with the plane each end falls in (-1: no plane there); output of
+    ``fusion.point_planes.plane_hits``."""
+
+    a: int
+    b: int
+    matches: MatchedPixels  # [M] inlier matches, image pixels
+    k_a: np.ndarray  # [M] int plane index in frame a's FramePlanes, -1 = none
+    k_b: np.ndarray  # [M] int in frame b
+
+
+@dataclass(frozen=True)
+class TrackPlane:
+    """A track while fusion works on it: its observations and its world plane (before its extent is made)."""
+
+    observations: tuple[Observation, ...]  # (frame, k) sorted by frame, at most one per frame
+    normal: np.ndarray  # [3] unit normal in the world frame
+    offset: float  # n . X = offset in the world frame (world = camera 0)
+
+
+@dataclass(frozen=True)
+class SequencePredictions:
+    """Everything fusion needs of a sequence, made by the network stage of ``pipeline.reconstruct`` (per-frame
+    encodes, per-pair heads, keypoint verification): ``pipeline.fuse`` turns it into a :class:`Scene` without the
+    network or the images. ``io.predictions`` writes and reads it (docs/formats.md)."""
+
+    K: np.ndarray  # [3, 3] intrinsics of the frames as given
+    width: int  # image size of the frames
+    height: int
+    names: tuple[str, ...]  # [n] frame names, in sequence order
+    summaries: tuple[FrameSummary, ...]  # [n] one per frame
+    pairs: tuple[PairPrediction, ...]  # sorted by (a, b); verified pairs carry their PoseEvidence (with inliers)
+    hits: dict = field(default_factory=dict)  # (a, b) -> PlaneHits of the verified pairs with keypoint inliers
+    frame_planes: tuple[FramePlanes, ...] = ()  # [n] or () (ReconstructOptions.keep_frame_planes)
+    gt_world_from_cam: np.ndarray | None = None  # [n, 4, 4] ground truth if the input had it
+    intrinsics_source: str = "cameras.json"  # Frames.intrinsics_source
+    predictor: str = ""  # class name of the predictor
+    verified: bool = False  # the pairs were verified by keypoints (VerifyOptions.poses != "network")
+    options: dict = field(default_factory=dict)  # the prediction-stage options, as asdict gives them
+    timings: dict = field(default_factory=dict)  # stage name -> seconds of the prediction stage ("total" of it too)
+
+    @property
+    def num_frames(self) -> int:
+        return int(len(self.names))
 
 
 @dataclass(frozen=True)

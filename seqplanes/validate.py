@@ -53,6 +53,13 @@ def integer(value, name: str, *, low: int | None = None, high: int | None = None
     return int(value)
 
 
+def flag(value, name: str) -> bool:
+    """``value`` as a bool (``True`` / ``False``, numpy's too), else ``InputError`` (``1`` or ``"yes"`` is no flag)."""
+    if not isinstance(value, bool | np.bool_):
+        raise InputError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
 def threads(n, name: str = "the thread count") -> int:
     """A torch thread count: a positive integer (torch itself raises a bare RuntimeError on 0 or below)."""
     return integer(n, name, low=1)

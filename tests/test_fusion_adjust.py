@@ -65,6 +65,12 @@ def build(gt, noise_t=0.05, noise_deg=2.0, seed=0):
     return np.array(obs), np.array(on), np.array(od), n0, d0, pairs, chained
 
 
+def planes(observations, obs_normals, obs_offsets, obs_weights, track_normals, track_offsets):
+    """The observation and track arguments of adjust_poses_and_planes (keyword-only) by name."""
+    return dict(observations=observations, obs_normals=obs_normals, obs_offsets=obs_offsets,
+                obs_weights=obs_weights, track_normals=track_normals, track_offsets=track_offsets)
+
+
 def ate(est, gt):
     return geometry.absolute_trajectory_error(est, gt)
 
@@ -72,7 +78,7 @@ def ate(est, gt):
 def test_exact_planes_remove_the_chaining_drift():
     gt = trajectory(12)
     obs, on, od, n0, d0, pairs, chained = build(gt)
-    res = adjust_poses_and_planes(chained, obs, on, od, np.ones(len(obs)), n0, d0, pairs=(),
+    res = adjust_poses_and_planes(chained, **planes(obs, on, od, np.ones(len(obs)), n0, d0), pairs=(),
                                   max_nfev=100)
     gt0 = geometry.invert(gt[0]) @ gt
     before, after = ate(chained, gt), ate(res.world_from_cam, gt)
@@ -82,7 +88,7 @@ def test_exact_planes_remove_the_chaining_drift():
     assert after < 1e-6 and res.cost_after < 1e-12 < res.cost_before
     np.testing.assert_allclose(res.normals, n0, atol=1e-9)
     # with the (noisy) pair priors too the planes dominate
-    res2 = adjust_poses_and_planes(chained, obs, on, od, np.ones(len(obs)), n0, d0, pairs=pairs)
+    res2 = adjust_poses_and_planes(chained, **planes(obs, on, od, np.ones(len(obs)), n0, d0), pairs=pairs)
     assert ate(res2.world_from_cam, gt) < 0.2 * before
 
 
@@ -92,7 +98,7 @@ def test_wrong_observation_is_down_weighted_by_the_robust_loss():
     bad = 4 * len(WORLD_N) + 2  # frame 4's wall 2 is reported 0.6 m off and tilted by 20 degrees
     on[bad] = geometry.so3_exp(np.array([0, np.radians(20), 0])) @ on[bad]
     od[bad] += 0.6
-    res = adjust_poses_and_planes(chained, obs, on, od, np.ones(len(obs)), n0, d0, pairs=pairs)
+    res = adjust_poses_and_planes(chained, **planes(obs, on, od, np.ones(len(obs)), n0, d0), pairs=pairs)
     assert ate(res.world_from_cam, gt) < 0.02
     t4, r4 = geometry.pose_errors(res.world_from_cam[4], geometry.relative_pose(gt[0], gt[4]))
     assert t4 < 0.03 and r4 < 1.0
@@ -106,7 +112,8 @@ def test_frame_without_planes_follows_its_pair_priors():
     pairs[4] = pair(4, 5, geometry.relative_pose(gt[4], gt[5]))
     chained = chain_poses(pairs, 6)
     keep = obs[:, 0] != 5
-    res = adjust_poses_and_planes(chained, obs[keep], on[keep], od[keep], np.ones(keep.sum()), n0, d0, pairs=pairs,
+    res = adjust_poses_and_planes(chained, **planes(obs[keep], on[keep], od[keep], np.ones(keep.sum()), n0, d0),
+                                  pairs=pairs,
                                   sigma_rel_translation=1.0, sigma_rel_rotation_deg=30.0)
     gt0 = geometry.invert(gt[0]) @ gt
     assert np.abs(chained[5] - gt0[5]).max() > 0.05
@@ -115,11 +122,11 @@ def test_frame_without_planes_follows_its_pair_priors():
 
 def test_adjust_rejects_inconsistent_inputs():
     with pytest.raises(ValueError, match="outside"):
-        adjust_poses_and_planes(np.tile(np.eye(4), (2, 1, 1)), np.array([[3, 0]]), np.zeros((1, 3)), np.ones(1),
-                                np.ones(1), np.array([[0, 0, 1.0]]), np.ones(1))
+        adjust_poses_and_planes(np.tile(np.eye(4), (2, 1, 1)), **planes(np.array([[3, 0]]), np.zeros((1, 3)),
+                                np.ones(1), np.ones(1), np.array([[0, 0, 1.0]]), np.ones(1)))
     with pytest.raises(ValueError, match="disagree"):
-        adjust_poses_and_planes(np.tile(np.eye(4), (2, 1, 1)), np.array([[1, 0]]), np.zeros((2, 3)), np.ones(1),
-                                np.ones(1), np.array([[0, 0, 1.0]]), np.ones(1))
+        adjust_poses_and_planes(np.tile(np.eye(4), (2, 1, 1)), **planes(np.array([[1, 0]]), np.zeros((2, 3)),
+                                np.ones(1), np.ones(1), np.array([[0, 0, 1.0]]), np.ones(1)))
 
 
 def test_transform_plane_oriented_batched_keeps_orientation_and_points():

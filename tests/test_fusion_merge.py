@@ -18,6 +18,7 @@ from seqplanes.fusion.merge import (
     track_extents,
     triangulate_extent,
 )
+from seqplanes.types import TrackPlane
 
 W, H = 64, 48
 K = np.array([[50.0, 0, 32.0], [0, 50.0, 24.0], [0, 0, 1]])
@@ -86,7 +87,7 @@ def test_extent_of_a_rectangle_on_a_fronto_parallel_plane_has_the_known_area():
     s = summary(seg, [[0, 0, 1]], [2.0])
     T = geometry.make_pose(geometry.so3_exp(np.array([0.1, -0.2, 0.3])), [0.5, -1.0, 2.0])  # world_from_cam
     n_w, d_w = geometry.transform_plane_oriented(T, np.array([0, 0, 1.0]), 2.0)
-    (track,) = track_extents([(((0, 0),), n_w, d_w)], [s], T[None])
+    (track,) = track_extents([TrackPlane(((0, 0),), n_w, d_w)], [s], T[None])
     assert track.area_m2 == pytest.approx((30 * 2 / 50) * (15 * 2 / 50), rel=1e-9)
     # every vertex lies on the world plane and inside the camera's view of the rectangle
     assert np.abs(track.vertices @ n_w - d_w).max() < 1e-9
@@ -119,7 +120,7 @@ def test_extent_of_a_floor_rectangle_seen_in_perspective():
     n_w, d_w = np.array([0.0, 1.0, 0.0]), 0.0
     n_c, d_c = geometry.transform_plane_oriented(geometry.invert(world_from_cam), n_w, d_w)
     s = summary(seg, [n_c], [d_c], K_=Kb)
-    (track,) = track_extents([(((0, 0),), n_w, d_w)], [s], world_from_cam[None])
+    (track,) = track_extents([TrackPlane(((0, 0),), n_w, d_w)], [s], world_from_cam[None])
     assert track.area_m2 == pytest.approx(0.8, rel=0.03)
     assert np.abs(track.vertices[:, 1]).max() < 1e-9
     assert track.vertices[:, 0].min() == pytest.approx(-0.5, abs=0.02)
@@ -133,14 +134,13 @@ def test_union_of_two_views_and_holes_filled_by_the_other_view():
     seg[20:30, 20:30] = -1
     s = summary(seg, [[0, 0, 1]], [2.0])
     poses = np.stack([np.eye(4), geometry.make_pose(np.eye(3), [0.4, 0, 0])])
-    (track,) = track_extents([(((0, 0), (1, 0)), np.array([0, 0, 1.0]), 2.0)], [s, s], poses)
+    (track,) = track_extents([TrackPlane(((0, 0), (1, 0)), np.array([0, 0, 1.0]), 2.0)], [s, s], poses)
     px = 2.0 / 50  # metres per pixel on the plane
     one, shift = 30 * px, 0.4
     # each hole (10 px = 0.4 m wide, 0.4 m apart) lies on the other view's solid part: the union has no hole
     assert track.area_m2 == pytest.approx((one + shift) * one, rel=1e-9)
-    assert track_extents([(((0, 0),), np.array([0, 0, 1.0]), 2.0)], [s], poses[:1])[0].area_m2 == pytest.approx(
-        one * one - (10 * px) ** 2, rel=1e-9
-    )
+    (single,) = track_extents([TrackPlane(((0, 0),), np.array([0, 0, 1.0]), 2.0)], [s], poses[:1])
+    assert single.area_m2 == pytest.approx(one * one - (10 * px) ** 2, rel=1e-9)
 
 
 def test_outline_reaching_the_horizon_is_clipped_at_max_depth():
@@ -149,12 +149,12 @@ def test_outline_reaching_the_horizon_is_clipped_at_max_depth():
     seg[24:, :] = 0
     n_c, d_c = np.array([0, 1.0, 0]), 1.5
     s = summary(seg, [n_c], [d_c])
-    (t5,) = track_extents([(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], max_depth=5.0)
-    (t10,) = track_extents([(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], max_depth=10.0)
+    (t5,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], max_depth=5.0)
+    (t10,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], max_depth=10.0)
     assert np.isfinite(t5.area_m2) and t5.area_m2 < t10.area_m2
     assert t5.vertices[:, 2].max() == pytest.approx(5.0, rel=1e-6)
     # a camera behind the plane sees nothing of it
-    assert outline_on_plane(s.outlines[0], K, np.eye(4), -n_c, -d_c, plane_basis(-n_c, -d_c)).is_empty
+    assert outline_on_plane(s.outlines[0], K, np.eye(4), -n_c, -d_c, basis=plane_basis(-n_c, -d_c)).is_empty
 
 
 def test_triangulate_extent_square_with_hole():
@@ -194,9 +194,9 @@ def test_wrong_observation_is_split_off_into_its_own_track():
     poses = np.tile(np.eye(4), (3, 1, 1))
     track = ((0, 0), (1, 0), (2, 1))  # frame 2's plane 1 is another plane
     merged = merge_track_planes([track], [s, s, s], poses)
-    assert [m[0] for m in merged] == [((0, 0), (1, 0)), ((2, 1),)]
+    assert [m.observations for m in merged] == [((0, 0), (1, 0)), ((2, 1),)]
     kept = merge_track_planes([track], [s, s, s], poses, split_outliers=False)
-    assert len(kept) == 1 and kept[0][0] == track and kept[0][1] @ [0, 0, 1] > 0.999
+    assert len(kept) == 1 and kept[0].observations == track and kept[0].normal @ [0, 0, 1] > 0.999
 
 
 def test_reassociation_joins_a_plane_seen_again_but_not_coplanar_neighbours():
@@ -213,17 +213,17 @@ def test_reassociation_joins_a_plane_seen_again_but_not_coplanar_neighbours():
     summaries = [s_wall, s_wall, s_wall, s_both, s_both]
     # the panel starts at x = (55 - 32) * 2 / 50 + 0.3 = 1.22 m; frames 0-1 see the wall up to x = 0.82 m, so the
     # panel, though coplanar and seen in other frames than the first wall track, does not overlap it
-    merged = [(((0, 0), (1, 0)), n, 2.0), (((3, 0), (4, 0)), n, 2.0), (((3, 1), (4, 1)), n, 2.0),
-              (((2, 0),), np.array([1.0, 0, 0]), 2.0)]
+    merged = [TrackPlane(((0, 0), (1, 0)), n, 2.0), TrackPlane(((3, 0), (4, 0)), n, 2.0),
+              TrackPlane(((3, 1), (4, 1)), n, 2.0), TrackPlane(((2, 0),), np.array([1.0, 0, 0]), 2.0)]
     out, stats = reassociate_tracks(merged, summaries, poses)
-    obs = sorted(m[0] for m in out)
+    obs = sorted(m.observations for m in out)
     assert ((0, 0), (1, 0), (3, 0), (4, 0)) in obs and ((3, 1), (4, 1)) in obs and ((2, 0),) in obs
     assert stats["joined"] == 1
 
 
 def test_reassociation_keeps_split_outliers_off_when_asked():
     """Regression (issue 11): reassociate_tracks re-merged joined tracks with outlier splitting hard-wired on, so
-    ``ReconstructOptions(split_outliers=False)`` was ignored as soon as re-association ran."""
+    ``MergeOptions(split_outliers=False)`` was ignored as soon as re-association ran."""
     wall = np.full((H, W), -1)
     wall[10:40, 10:50] = 0
     n = np.array([0, 0, 1.0])
@@ -231,10 +231,10 @@ def test_reassociation_keeps_split_outliers_off_when_asked():
     s_off = summary(wall, [n], [2.25])  # within the re-association limit of the first track, an outlier of the merge
     poses = np.stack([geometry.make_pose(np.eye(3), [0.1 * i, 0, 0]) for i in range(4)])
     summaries = [s_wall, s_wall, s_off, s_off]
-    merged = [(((0, 0), (1, 0)), n, 2.0), (((2, 0), (3, 0)), n, 2.14)]
+    merged = [TrackPlane(((0, 0), (1, 0)), n, 2.0), TrackPlane(((2, 0), (3, 0)), n, 2.14)]
     kw = dict(max_offset=0.15, merge_max_offset=0.1)
     split, _ = reassociate_tracks(merged, summaries, poses, **kw)
     kept, stats = reassociate_tracks(merged, summaries, poses, split_outliers=False, **kw)
     assert stats["joined"] == 1
     assert len(split) == 2  # joined, then the merge split frames 2-3 off again
-    assert len(kept) == 1 and len(kept[0][0]) == 4  # joined and kept together
+    assert len(kept) == 1 and len(kept[0].observations) == 4  # joined and kept together

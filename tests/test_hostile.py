@@ -42,6 +42,7 @@ class Inputs:
     weights: Path  # tiny random network
     nan_weights: Path  # the same with every parameter NaN (a diverged run)
     scene: Path  # scene.json of an oracle reconstruction of ``seq``
+    predictions: Path  # the predictions that reconstruction saved (--save-predictions)
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +63,10 @@ def inputs(tmp_path_factory) -> Inputs:
         for p in net.parameters():
             p.fill_(float("nan"))
     nan_w = weights.save(net, root / "nan.safetensors", {"input_size": "64x64"})
-    assert cli.main(["reconstruct", str(seq), "-o", str(root / "scene" / "scene.glb"), "--oracle", "-q"]) == 0
-    return Inputs(seq=seq, weights=w, nan_weights=nan_w, scene=root / "scene" / "scene.json")
+    assert cli.main(["reconstruct", str(seq), "-o", str(root / "scene" / "scene.glb"), "--oracle", "-q",
+                     "--save-predictions", str(root / "scene" / "predictions.npz")]) == 0
+    return Inputs(seq=seq, weights=w, nan_weights=nan_w, scene=root / "scene" / "scene.json",
+                  predictions=root / "scene" / "predictions.npz")
 
 
 def snapshot(folder: Path) -> dict[str, tuple]:
@@ -202,6 +205,37 @@ def _rec(seq_argv: Callable[[Inputs, Path], list[str]], *extra: str, out: str = 
         args = [a.replace("OUT/", f"{out_dir}/").replace("TMP/", f"{tmp}/") for a in extra]
         return ["reconstruct", *seq_argv(inputs, tmp), "-o", str(out_dir / out), *args, "-q"]
     return build
+
+
+def _fuse(predictions: Callable[[Inputs, Path], Path], *extra: str, out: str = "scene.glb"):
+    """fuse ``predictions`` -o OUT/out ``extra`` (OUT/ replaced by the output folder) -q."""
+    def build(inputs, tmp, out_dir):
+        args = [str(out_dir / a[4:]) if a.startswith("OUT/") else a for a in extra]
+        return ["fuse", str(predictions(inputs, tmp)), "-o", str(out_dir / out), *args, "-q"]
+    return build
+
+
+def _npz(tmp: Path, name: str, **arrays) -> Path:
+    np.savez(tmp / name, **arrays)
+    return tmp / name
+
+
+def _predictions_edited(inputs: Inputs, tmp: Path, **changes) -> Path:
+    """A copy of the saved predictions with some arrays replaced (None: removed)."""
+    with np.load(inputs.predictions) as z:
+        arrays = {k: z[k] for k in z.files}
+    for k, v in changes.items():
+        if v is None:
+            arrays.pop(k)
+        else:
+            arrays[k] = v
+    return _npz(tmp, "edited.npz", **arrays)
+
+
+def _meta_format(inputs: Inputs, tmp: Path, fmt: str) -> Path:
+    with np.load(inputs.predictions) as z:
+        meta = json.loads(str(z["meta"][()]))
+    return _predictions_edited(inputs, tmp, meta=np.array(json.dumps(meta | {"format": fmt})))
 
 
 def _seq(inputs, tmp):
@@ -366,6 +400,31 @@ CASES = [
     Case("evaluate-json-is-a-plot", "lost", lambda i, t, o: [*_EVAL, "--plots", str(o), "--json",
                                                              str(o / "depth_recall.png")], ("same file",),
          patch=_NO_EVAL),
+    # --- fuse: predictions files that are not ours ---------------------------------------------------------
+    Case("fuse-missing-file", "smaller", _fuse(lambda i, t: t / "none.npz"), ("none.npz", "does not exist")),
+    Case("fuse-folder", "smaller", _fuse(lambda i, t: t), ("is a folder",)),
+    Case("fuse-not-npz", "traceback", _fuse(lambda i, t: text_file(t, "p.npz", "not a zip")),
+         ("p.npz", "not a predictions file")),
+    Case("fuse-single-npy", "traceback", _fuse(lambda i, t: _npy(t / "p.npz")), ("single .npy array",)),
+    Case("fuse-foreign-npz", "traceback", _fuse(lambda i, t: _npz(t, "other.npz", x=np.zeros(3))),
+         ("other.npz", "no seqplanes predictions format")),
+    Case("fuse-pickled-npz", "traceback",
+         _fuse(lambda i, t: _npz(t, "pickled.npz", meta=np.array([{"format": "x"}], dtype=object))),
+         ("pickled.npz", "no seqplanes predictions format")),
+    Case("fuse-newer-version", "traceback", _fuse(lambda i, t: _meta_format(i, t, "seqplanes.predictions/2")),
+         ("'seqplanes.predictions/2'", "reads 'seqplanes.predictions/1'")),
+    Case("fuse-array-missing", "traceback", _fuse(lambda i, t: _predictions_edited(i, t, pair_matches=None)),
+         ("edited.npz", "damaged or inconsistent", "pair_matches")),
+    Case("fuse-match-out-of-range", "traceback",
+         _fuse(lambda i, t: _predictions_edited(i, t, pair_matches=np.full((len(np.load(i.predictions)[
+             "pair_matches"]), 2), 99))), ("edited.npz", "planes its frames do not have")),
+    Case("fuse-output-is-the-input", "lost", lambda i, t, o: ["fuse", str(shutil.copy(i.predictions, t / "p.glb")),
+                                                              "-o", str(t / "p.glb"), "-q"], ("would destroy the input",)),
+    Case("save-predictions-is-the-glb", "lost", _rec(_seq, "--save-predictions", "OUT/scene.glb"),
+         ("must end in .npz",)),
+    Case("save-predictions-inside-the-input", "lost",
+         lambda i, t, o: ["reconstruct", str(copy_seq(i, t)), "-o", str(o / "scene.glb"), "--oracle",
+                          "--save-predictions", str(t / "seq" / "rgb" / "p.npz"), "-q"], ("inside",)),
     # --- a bad cameras.json entry -----------------------------------------------------------------------
     Case("cameras-entry-not-on-disk", "cameras.json",
          _rec(_bad_cameras(lambda c: c["frames"].append({"name": "000099.png"}))), ("'000099.png'", "no image")),
@@ -414,6 +473,12 @@ CASES = [
          _rec(lambda i, t: [str(_truncated_frame(copy_seq(i, t))), "--oracle"], out="new/deeper/s.glb"),
          ("000001.png", "cannot decode")),
 ]
+
+
+def _npy(path: Path) -> Path:
+    with open(path, "wb") as f:
+        np.save(f, np.zeros(3))
+    return path
 
 
 def _fifo(path: Path) -> Path:
@@ -468,7 +533,7 @@ def test_every_class_and_sub_command_is_covered(inputs, tmp_path):
     for c in CASES:
         (tmp_path / c.id).mkdir()
         commands.add(c.build(inputs, tmp_path / c.id, tmp_path / "out")[0])
-    assert commands == {"synth", "train", "bench", "reconstruct", "export-colmap", "evaluate"}
+    assert commands == {"synth", "train", "bench", "reconstruct", "fuse", "export-colmap", "evaluate"}
 
 
 # ------------------------------------------------------------------------------------------------

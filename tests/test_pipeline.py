@@ -11,6 +11,9 @@ import pytest
 
 from seqplanes import geometry
 from seqplanes.errors import InputError
+from seqplanes.fusion.adjust import AdjustOptions
+from seqplanes.fusion.merge import MergeOptions
+from seqplanes.fusion.refine import RefineOptions
 from seqplanes.fusion.verify import VerifyOptions
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import ReconstructOptions, reconstruct
@@ -68,7 +71,7 @@ def test_oracle_planes_equal_the_renderer_ground_truth(video_sequences):
 
 @pytest.mark.parametrize("options", [
     NetworkPoses(extra_pairs=(2, 3)),
-    NetworkPoses(extra_pairs=(2, 3), refine_poses=True, global_adjust=True),
+    NetworkPoses(extra_pairs=(2, 3), refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)),
 ], ids=["plain", "refine+adjust"])
 def test_oracle_recovers_ground_truth_poses_and_plane_ids(video_sequences, options):
     # GT planes of >= 16 pixels; edges (i, i+2), (i, i+3) bridge planes that vanish behind furniture for a frame
@@ -93,7 +96,7 @@ def test_oracle_recovers_ground_truth_poses_and_plane_ids(video_sequences, optio
             if len(t.vertices):
                 assert np.abs(t.vertices @ t.normal - t.offset).max() < 1e-9
         assert len(scene.pairs) == (n - 1) + (n - 2) + (n - 3)
-        if options.refine_poses:
+        if options.refine.enabled:
             assert scene.info["refine"]["accepted"] == 0  # exact poses leave nothing to improve
 
 
@@ -131,7 +134,7 @@ def test_reassociation_joins_tracks_a_matchless_pair_broke(video_sequences):
     n = len(frames)
     gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
     broken = DroppedPair(oracle, (4, 5))
-    off = track_scores(reconstruct(frames, broken, NetworkPoses(reassociate=False)).tracks, gt_ids)
+    off = track_scores(reconstruct(frames, broken, NetworkPoses(merge=MergeOptions(reassociate=False))).tracks, gt_ids)
     on_scene = reconstruct(frames, broken, NetworkPoses())
     on = track_scores(on_scene.tracks, gt_ids)
     # (planes whose pixels are only specks in every frame have no extent to compare and stay apart)
@@ -171,9 +174,9 @@ def test_noise_refinement_and_global_adjustment_each_reduce_pose_error():
     n = len(frames)
     gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
     results = {}
-    for name, opts in [("chained", NetworkPoses()), ("refine", NetworkPoses(refine_poses=True)),
-                       ("adjust", NetworkPoses(global_adjust=True)),
-                       ("both", NetworkPoses(refine_poses=True, global_adjust=True))]:
+    for name, opts in [("chained", NetworkPoses()), ("refine", NetworkPoses(refine=RefineOptions(enabled=True))),
+                       ("adjust", NetworkPoses(adjust=AdjustOptions(enabled=True))),
+                       ("both", NetworkPoses(refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)))]:
         scene = reconstruct(frames, oracle, opts)
         results[name] = (pose_error(scene, seq), track_scores(scene.tracks, gt_ids))
         for t in scene.tracks:  # the property, on real data: never two planes of one frame
@@ -186,8 +189,8 @@ def test_noise_refinement_and_global_adjustment_each_reduce_pose_error():
     # a wrong match joins two tracks; the robust merge splits the odd observations off again, except between
     # near-coplanar surfaces (a bed side beside its wall), so tracks stay mostly pure
     assert min(r[1]["purity"] for r in results.values()) > 0.85
-    unsplit = reconstruct(frames, oracle, NetworkPoses(split_outliers=False, reassociate=False))
-    split = reconstruct(frames, oracle, NetworkPoses(reassociate=False))
+    unsplit = reconstruct(frames, oracle, NetworkPoses(merge=MergeOptions(split_outliers=False, reassociate=False)))
+    split = reconstruct(frames, oracle, NetworkPoses(merge=MergeOptions(reassociate=False)))
     assert track_scores(split.tracks, gt_ids)["purity"] > track_scores(unsplit.tracks, gt_ids)["purity"]
 
 
@@ -274,7 +277,7 @@ def test_peak_memory_does_not_grow_with_sequence_length(video_sequences):
         oracle = OraclePredictor([ids[i % len(ids)] for i in range(n)], planes, np.stack([poses[i % 10]
                                  for i in range(n)]), K)
         tracemalloc.start()
-        reconstruct(frames, oracle, NetworkPoses(keep_frame_planes=False, reassociate=False))
+        reconstruct(frames, oracle, NetworkPoses(keep_frame_planes=False, merge=MergeOptions(reassociate=False)))
         _, top = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         return top
@@ -304,7 +307,7 @@ def test_single_frame_empty_input_and_bad_options(video_sequences):
     one = Frames(images=frames.images[:1], names=frames.names[:1], K=frames.K, width=frames.width,
                  height=frames.height)
     scene = reconstruct(one, OraclePredictor(args[0][:1], args[1], args[2][:1], args[3]),
-                        NetworkPoses(refine_poses=True, global_adjust=True))
+                        NetworkPoses(refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)))
     np.testing.assert_array_equal(scene.world_from_cam, np.eye(4)[None])
     assert scene.pairs == () and all(len(t.observations) == 1 for t in scene.tracks) and scene.tracks
     # a frame that sees no plane at all (a camera facing a non-planar object) is fine too
@@ -312,16 +315,18 @@ def test_single_frame_empty_input_and_bad_options(video_sequences):
     three = Frames(images=frames.images[:3], names=frames.names[:3], K=frames.K, width=frames.width,
                    height=frames.height)
     scene = reconstruct(three, OraclePredictor(ids, args[1], args[2][:3], args[3]),
-                        NetworkPoses(refine_poses=True, global_adjust=True))
+                        NetworkPoses(refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)))
     assert scene.frame_planes[1].num_planes == 0 and all(f != 1 for t in scene.tracks for f, _ in t.observations)
     assert np.abs(scene.world_from_cam - gt_relative(args[2][:3])).max() < 1e-6
     empty = Frames(images=[], names=(), K=frames.K, width=frames.width, height=frames.height)
     with pytest.raises(InputError, match="no frames"):
         reconstruct(empty, OraclePredictor(*args))
-    for bad in (dict(extra_pairs=(1,)), dict(extra_pairs=(2.5,)), dict(merge_max_angle_deg=0),
-                dict(simplify_px=-1), dict(adjust_sigma_offset_m=-0.1)):
+    for bad in (lambda: ReconstructOptions(extra_pairs=(1,)), lambda: ReconstructOptions(extra_pairs=(2.5,)),
+                lambda: ReconstructOptions(merge=MergeOptions(max_angle_deg=0)),
+                lambda: ReconstructOptions(simplify_px=-1), lambda: AdjustOptions(sigma_offset_m=-0.1),
+                lambda: ReconstructOptions(refine=True)):
         with pytest.raises(InputError):
-            ReconstructOptions(**bad)
+            bad()
     assert ReconstructOptions(extra_pairs=(3, 2, 3)).extra_pairs == (2, 3)
 
 

@@ -10,6 +10,7 @@ from seqplanes.fusion.merge import FrameSummary
 from seqplanes.fusion.point_planes import (
     PlaneHits,
     PlanePoints,
+    PointPlaneOptions,
     refit_frame_offsets,
     refit_track_planes,
     vote_matches,
@@ -23,7 +24,7 @@ from seqplanes.fusion.verify import (
     sampson_distance,
     triangulate,
 )
-from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction, PoseEvidence, TwoViewHypotheses
+from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction, PoseEvidence, TrackPlane, TwoViewHypotheses
 
 W, H = 640, 480
 K = g.intrinsics_from_fov(60.0, W, H)
@@ -230,8 +231,9 @@ def test_plane_refit_recovers_the_ground_truth_offset_from_a_perturbed_start():
     assert refit == 1 and abs(s.offsets[0] - 2.0) < 0.01
     # tracks: offset and, from points spanning the plane, the normal too (start 8 degrees off)
     n_off = rot(8.0, (1, 0, 0)) @ n
-    merged, stats = refit_track_planes([(((0, 0),), n_off, 2.5)], [pts], np.eye(4)[None])
-    (_, n_fit, d_fit), = merged
+    merged, stats = refit_track_planes([TrackPlane(((0, 0),), n_off, 2.5)], [pts], np.eye(4)[None])
+    (fit,) = merged
+    n_fit, d_fit = fit.normal, fit.offset
     assert stats == {"offset_refit": 1, "normal_refit": 1}
     assert np.degrees(np.arccos(n_fit @ n)) < 1.0 and abs(d_fit - 2.0) < 0.02
     # too few points: the prior stays
@@ -322,7 +324,7 @@ def test_reconstruct_verifies_pairs_and_records_the_pose_source(tmp_path):
     # keypoint votes join planes: matches scored above 1 come first in every pair
     assert all(len(p.match_scores) and p.match_scores[0] > 1.0 for p in auto.pairs)
     assert "planes_from_points" not in auto.info  # the refit is opt-in
-    refit = reconstruct(frames, noisy, ReconstructOptions(planes_from_points=True))
+    refit = reconstruct(frames, noisy, ReconstructOptions(point_planes=PointPlaneOptions(planes_from_points=True)))
     assert refit.info["planes_from_points"]["points"] > 0 and refit.info["planes_from_points"]["frame_planes_refit"] > 0
     network = reconstruct(frames, noisy, ReconstructOptions(verify=VerifyOptions(poses="network")))
     assert all(p.evidence is None for p in network.pairs) and min(rot_errors(network)) > 2.0

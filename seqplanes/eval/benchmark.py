@@ -450,8 +450,9 @@ def evaluate_pairs(
         pred = predictor.pair(2 * i, enc_a, 2 * i + 1, enc_b, planes_a, planes_b)
         if sift is not None:
             size_a = (pair.image_a.shape[1], pair.image_a.shape[0])
-            pred = verify_pair(pred, sift, FrameFeatures(sift, pair.image_a), FrameFeatures(sift, pair.image_b),
-                               planes_a, pair.K_a, pair.K_b, size_a, verify)
+            pred = verify_pair(pred, sift, feats_a=FrameFeatures(sift, pair.image_a),
+                               feats_b=FrameFeatures(sift, pair.image_b), planes_a=planes_a, K_a=pair.K_a, K_b=pair.K_b,
+                               size_a=size_a, options=verify)
         acc.predictor_seconds += time.perf_counter() - t0
         planes_a = em.resample_planes(planes_a, pair.gt_a.K, *pair.gt_a.segmentation.shape)
         planes_b = em.resample_planes(planes_b, pair.gt_b.K, *pair.gt_b.segmentation.shape)

@@ -13,8 +13,28 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
-from seqplanes import geometry
+from seqplanes import geometry, validate
 from seqplanes.types import PairPrediction
+
+
+@dataclass(frozen=True)
+class AdjustOptions:
+    """Global adjustment (:func:`adjust_poses_and_planes`) and its rounds in the pipeline."""
+
+    enabled: bool = False  # off by default (``reconstruct --adjust``)
+    sigma_normal: float = 0.02  # about 1.1 degrees
+    sigma_offset_m: float = 0.03
+    sigma_rel_translation_m: float = 0.1
+    sigma_rel_rotation_deg: float = 3.0
+    max_nfev: int = 50
+    rounds: int = 3  # adjust -> re-merge -> re-associate, repeated while re-association joins tracks
+
+    def __post_init__(self):
+        validate.flag(self.enabled, "adjust option enabled")
+        for name in ("sigma_normal", "sigma_offset_m", "sigma_rel_translation_m", "sigma_rel_rotation_deg"):
+            validate.number(getattr(self, name), f"adjust option {name}", low=0, low_open=True)
+        for name in ("max_nfev", "rounds"):
+            validate.integer(getattr(self, name), f"adjust option {name}", low=1)
 
 
 @dataclass(frozen=True)
@@ -39,6 +59,7 @@ def _tangent_bases(normals: np.ndarray) -> np.ndarray:
 
 def adjust_poses_and_planes(
     world_from_cam: np.ndarray,
+    *,
     observations: np.ndarray,
     obs_normals: np.ndarray,
     obs_offsets: np.ndarray,
@@ -46,7 +67,6 @@ def adjust_poses_and_planes(
     track_normals: np.ndarray,
     track_offsets: np.ndarray,
     pairs: Sequence[PairPrediction] = (),
-    *,
     sigma_normal: float = 0.02,
     sigma_offset: float = 0.03,
     sigma_rel_translation: float = 0.1,

@@ -15,31 +15,45 @@ import shapely.affinity
 import trimesh
 from shapely.geometry import MultiPolygon, Polygon
 
-from seqplanes import geometry
+from seqplanes import geometry, validate
 from seqplanes.fusion.tracks import FrameDisjointUnionFind
-from seqplanes.types import FramePlanes, PlaneTrack
-
-Observation = tuple[int, int]
+from seqplanes.types import FramePlanes, FrameSummary, Observation, PlaneTrack, TrackPlane
 
 _EMPTY = Polygon()
 
 
 @dataclass(frozen=True)
-class FrameSummary:
-    """What fusion keeps of one frame after its image and encoding are released (a few kB per frame)."""
+class MergeOptions:
+    """Track planes (:func:`merge_track_planes`) and re-association (:func:`reassociate_tracks`)."""
 
-    K: np.ndarray  # [3, 3] intrinsics of the segmentation the outlines come from
-    width: int  # segmentation size
-    height: int
-    normals: np.ndarray  # [P, 3] camera-frame unit normals
-    offsets: np.ndarray  # [P] camera-frame offsets (> 0)
-    weights: np.ndarray  # [P] merge weights: pixel area x plane score
-    outlines: tuple  # P shapely (Multi)Polygons in pixel coordinates (corner of pixel (u, v) at (u, v))
-    colors: np.ndarray  # [P, 3] float mean colour of each plane's pixels in the image (0-255)
+    # an observation within both limits of the consensus is an inlier
+    max_angle_deg: float = 20.0
+    max_offset_m: float = 0.3
+    split_outliers: bool = True  # rejected observations leave the track and form their own
+    # joining tracks of one plane that the matches left apart (same world plane, overlapping extents)
+    reassociate: bool = True
+    reassociate_max_angle_deg: float = 10.0
+    reassociate_max_offset_m: float = 0.15
+    reassociate_min_overlap: float = 0.5  # share of the smaller extent
 
-    @property
-    def num_planes(self) -> int:
-        return int(len(self.offsets))
+    def __post_init__(self):
+        for name in ("max_angle_deg", "max_offset_m", "reassociate_max_angle_deg", "reassociate_max_offset_m",
+                     "reassociate_min_overlap"):
+            validate.number(getattr(self, name), f"merge option {name}", low=0, low_open=True)
+        for name in ("split_outliers", "reassociate"):
+            validate.flag(getattr(self, name), f"merge option {name}")
+
+
+@dataclass(frozen=True)
+class ExtentOptions:
+    """Track extents (:func:`track_extents`)."""
+
+    max_depth_m: float = 10.0  # outlines are clipped where the plane is farther than this from the camera
+    simplify_m: float = 0.01  # tolerance of the fused world outline, metres
+
+    def __post_init__(self):
+        validate.number(self.max_depth_m, "extent option max_depth_m", low=0, low_open=True)
+        validate.number(self.simplify_m, "extent option simplify_m", low=0)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -152,6 +166,7 @@ def summarize_frame(
         weights=np.asarray(planes.areas, dtype=np.float64) * np.asarray(planes.scores, dtype=np.float64),
         outlines=mask_outlines(planes.segmentation, P, simplify_px, min_area_px),
         colors=plane_colors(image, planes.segmentation, P),
+        areas=np.asarray(planes.areas, dtype=np.int64).reshape(P),
     )
 
 
@@ -161,7 +176,7 @@ def summarize_frame(
 
 
 def robust_plane(
-    normals: np.ndarray, offsets: np.ndarray, weights: np.ndarray, max_angle_deg: float = 20.0,
+    normals: np.ndarray, offsets: np.ndarray, weights: np.ndarray, *, max_angle_deg: float = 20.0,
     max_offset: float = 0.3,
 ) -> tuple[np.ndarray, float, np.ndarray]:
     """Area-weighted consensus plane of several observations of one plane, outliers rejected.
@@ -205,10 +220,10 @@ def robust_plane(
 
 
 def merge_track_planes(
-    tracks: Sequence[tuple[Observation, ...]], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
+    tracks: Sequence[tuple[Observation, ...]], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *,
     max_angle_deg: float = 20.0, max_offset: float = 0.3, split_outliers: bool = True,
-) -> list[tuple[tuple[Observation, ...], np.ndarray, float]]:
-    """World plane of every track: ``[(observations, normal [3], offset), ...]`` ordered by first observation.
+) -> list[TrackPlane]:
+    """World plane of every track: a :class:`~seqplanes.types.TrackPlane` each, ordered by first observation.
 
     Each observation's camera-frame plane is moved into the world by its frame's pose and the track's plane
     is :func:`robust_plane` of them. With ``split_outliers`` the observations it rejects leave the track and
@@ -225,13 +240,13 @@ def merge_track_planes(
         nw, dw = geometry.transform_plane_oriented(world_from_cam[frames], nc, dc)
         idx = np.arange(len(obs))
         while len(idx):
-            n, off, inl = robust_plane(nw[idx], dw[idx], w[idx], max_angle_deg, max_offset)
+            n, off, inl = robust_plane(nw[idx], dw[idx], w[idx], max_angle_deg=max_angle_deg, max_offset=max_offset)
             if not split_outliers:
-                out.append((tuple(obs), n, off))
+                out.append(TrackPlane(tuple(obs), n, off))
                 break
-            out.append((tuple((frames[i], ks[i]) for i in idx[inl]), n, off))
+            out.append(TrackPlane(tuple((frames[i], ks[i]) for i in idx[inl]), n, off))
             idx = idx[~inl]
-    out.sort(key=lambda t: t[0][0])
+    out.sort(key=lambda t: t.observations[0])
     return out
 
 
@@ -273,7 +288,7 @@ def _clip_halfplane(geom, g: np.ndarray, c: float):
 
 
 def outline_on_plane(
-    outline, K: np.ndarray, world_from_cam: np.ndarray, normal: np.ndarray, offset: float,
+    outline, K: np.ndarray, world_from_cam: np.ndarray, normal: np.ndarray, offset: float, *,
     basis: tuple[np.ndarray, np.ndarray, np.ndarray], max_depth: float = 10.0,
 ):
     """Back-project a pixel-coordinate outline onto the world plane ``(normal, offset)``.
@@ -331,14 +346,16 @@ def triangulate_extent(geom, basis: tuple[np.ndarray, np.ndarray, np.ndarray]) -
 
 
 def track_outline(
-    obs: Sequence[Observation], normal: np.ndarray, offset: float, summaries: Sequence[FrameSummary],
-    world_from_cam: np.ndarray, max_depth: float = 10.0, simplify_m: float = 0.01,
+    track: TrackPlane, summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *, max_depth: float = 10.0,
+    simplify_m: float = 0.01,
 ):
-    """``(outline, basis)``: union of the observations' outlines on the plane, in the plane's 2D ``basis``."""
+    """``(outline, basis)``: union of the observations' outlines on the track's plane, in the plane's 2D ``basis``."""
+    normal, offset = track.normal, track.offset
     basis = plane_basis(normal, offset)
     pieces = [
-        outline_on_plane(summaries[f].outlines[k], summaries[f].K, world_from_cam[f], normal, offset, basis, max_depth)
-        for f, k in obs
+        outline_on_plane(summaries[f].outlines[k], summaries[f].K, world_from_cam[f], normal, offset, basis=basis,
+                         max_depth=max_depth)
+        for f, k in track.observations
     ]
     pieces = [p for p in pieces if not p.is_empty]
     union = shapely.union_all(pieces) if pieces else _EMPTY
@@ -354,8 +371,8 @@ def track_color(obs: Sequence[Observation], summaries: Sequence[FrameSummary]) -
 
 
 def track_extents(
-    merged: Sequence[tuple[tuple[Observation, ...], np.ndarray, float]], summaries: Sequence[FrameSummary],
-    world_from_cam: np.ndarray, max_depth: float = 10.0, simplify_m: float = 0.01, progress=None,
+    merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *,
+    max_depth: float = 10.0, simplify_m: float = 0.01, progress=None,
 ) -> list[PlaneTrack]:
     """:class:`PlaneTrack` of every merged track: extent = union of the observations' outlines on its plane.
 
@@ -364,13 +381,14 @@ def track_extents(
     """
     progress = progress or (lambda it, **_: it)
     tracks = []
-    for track_id, (obs, n, off) in enumerate(progress(merged, desc="extents", total=len(merged))):
-        union, basis = track_outline(obs, n, off, summaries, world_from_cam, max_depth, simplify_m)
+    for track_id, track in enumerate(progress(merged, desc="extents", total=len(merged))):
+        union, basis = track_outline(track, summaries, world_from_cam, max_depth=max_depth, simplify_m=simplify_m)
         vertices, faces = triangulate_extent(union, basis)
-        color = track_color(obs, summaries)
+        color = track_color(track.observations, summaries)
         tracks.append(
             PlaneTrack(
-                track_id=track_id, normal=np.asarray(n, dtype=np.float64), offset=float(off), observations=obs,
+                track_id=track_id, normal=np.asarray(track.normal, dtype=np.float64), offset=float(track.offset),
+                observations=track.observations,
                 vertices=vertices, faces=faces, color=np.clip(np.round(color), 0, 255).astype(np.uint8),
                 area_m2=float(union.area),
             )
@@ -379,11 +397,10 @@ def track_extents(
 
 
 def reassociate_tracks(
-    merged: Sequence[tuple[tuple[Observation, ...], np.ndarray, float]], summaries: Sequence[FrameSummary],
-    world_from_cam: np.ndarray, max_angle_deg: float = 10.0, max_offset: float = 0.15, min_overlap: float = 0.5,
-    max_depth: float = 10.0, merge_max_angle_deg: float = 20.0, merge_max_offset: float = 0.3, *,
-    split_outliers: bool = True,
-) -> tuple[list[tuple[tuple[Observation, ...], np.ndarray, float]], dict]:
+    merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *,
+    max_angle_deg: float = 10.0, max_offset: float = 0.15, min_overlap: float = 0.5, max_depth: float = 10.0,
+    merge_max_angle_deg: float = 20.0, merge_max_offset: float = 0.3, split_outliers: bool = True,
+) -> tuple[list[TrackPlane], dict]:
     """Join tracks of one plane that the pair matches left apart (a missed match, a plane seen again later).
 
     Two tracks are joined when they share no frame, their world planes agree (within ``max_angle_deg`` and
@@ -400,10 +417,10 @@ def reassociate_tracks(
     T = len(merged)
     if T < 2:
         return list(merged), {"joined": 0}
-    N = np.stack([n for _, n, _ in merged])
-    D = np.array([d for _, _, d in merged])
+    N = np.stack([t.normal for t in merged])
+    D = np.array([t.offset for t in merged])
     close = (N @ N.T >= np.cos(np.radians(max_angle_deg))) & (np.abs(D[:, None] - D[None, :]) <= max_offset)
-    frame_sets = [{f for f, _ in obs} for obs, _, _ in merged]
+    frame_sets = [{f for f, _ in t.observations} for t in merged]
     cand_i, cand_j = np.nonzero(np.triu(close, 1))
     cand = [(i, j) for i, j in zip(cand_i.tolist(), cand_j.tolist()) if frame_sets[i].isdisjoint(frame_sets[j])]
     if not cand:
@@ -412,8 +429,7 @@ def reassociate_tracks(
 
     def outline(i):
         if i not in outlines:
-            obs, n, d = merged[i]
-            outlines[i] = track_outline(obs, n, d, summaries, world_from_cam, max_depth, simplify_m=0.0)
+            outlines[i] = track_outline(merged[i], summaries, world_from_cam, max_depth=max_depth, simplify_m=0.0)
         return outlines[i]
 
     scored = []
@@ -444,10 +460,10 @@ def reassociate_tracks(
         if len(members) == 1:
             out.append(merged[members[0]])
             continue
-        obs = tuple(sorted(o for i in members for o in merged[i][0]))
-        out.extend(merge_track_planes([obs], summaries, world_from_cam, merge_max_angle_deg, merge_max_offset,
-                                      split_outliers))
-    out.sort(key=lambda t: t[0][0])
+        obs = tuple(sorted(o for i in members for o in merged[i].observations))
+        out.extend(merge_track_planes([obs], summaries, world_from_cam, max_angle_deg=merge_max_angle_deg,
+                                      max_offset=merge_max_offset, split_outliers=split_outliers))
+    out.sort(key=lambda t: t.observations[0])
     return out, {"joined": joined}
 
 

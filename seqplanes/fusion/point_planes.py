@@ -23,20 +23,25 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from seqplanes import geometry as g
-from seqplanes.fusion.merge import FrameSummary
+from seqplanes import validate
 from seqplanes.fusion.verify import triangulate
-from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction
+from seqplanes.types import FramePlanes, FrameSummary, PairPrediction, PlaneHits, TrackPlane
 
 
 @dataclass(frozen=True)
-class PlaneHits:
-    """A pair's inlier keypoint matches with the plane each end falls in (-1: no plane there)."""
+class PointPlaneOptions:
+    """What the verified pairs' keypoint matches do to the planes (this module; only with keypoint verification).
 
-    a: int
-    b: int
-    matches: MatchedPixels  # [M] inlier matches, image pixels
-    k_a: np.ndarray  # [M] int plane index in frame a's FramePlanes, -1 = none
-    k_b: np.ndarray  # [M] int in frame b
+    Votes for plane correspondences are on; planes refit to triangulated keypoints is opt-in: on synthetic video it
+    helped where the keypoint poses were right and hurt where they were not, and lost on average (scene depth,
+    docs/architecture.md)."""
+
+    plane_votes: bool = True  # keypoint matches vote for plane correspondences (:func:`with_keypoint_matches`)
+    planes_from_points: bool = False  # frame and track planes refit to triangulated keypoints
+
+    def __post_init__(self):
+        validate.flag(self.plane_votes, "point-plane option plane_votes")
+        validate.flag(self.planes_from_points, "point-plane option planes_from_points")
 
 
 @dataclass(frozen=True)
@@ -110,7 +115,7 @@ def with_keypoint_matches(pair: PairPrediction, hits: PlaneHits | None, min_vote
 
 
 def frame_points(pairs: Sequence[PairPrediction], hits: dict[tuple[int, int], PlaneHits], K: np.ndarray,
-                 num_frames: int, min_angle_deg: float = 2.0) -> list[PlanePoints]:
+                 num_frames: int, *, min_angle_deg: float = 2.0) -> list[PlanePoints]:
     """Every frame's triangulated keypoints on its planes, from all pairs with hits (their final relative poses)."""
     ks: list[list[np.ndarray]] = [[] for _ in range(num_frames)]
     Xs: list[list[np.ndarray]] = [[] for _ in range(num_frames)]
@@ -161,32 +166,33 @@ def refit_frame_offsets(summaries: Sequence[FrameSummary], points: Sequence[Plan
     return out, refit
 
 
-def refit_track_planes(merged: Sequence[tuple], points: Sequence[PlanePoints], world_from_cam: np.ndarray,
+def refit_track_planes(merged: Sequence[TrackPlane], points: Sequence[PlanePoints], world_from_cam: np.ndarray, *,
                        min_points: int = 3, min_normal_points: int = 12, min_spread_m: float = 0.3,
                        max_normal_change_deg: float = 20.0, max_offset_change: float = 1.5
-                       ) -> tuple[list[tuple], dict]:
+                       ) -> tuple[list[TrackPlane], dict]:
     """Track world planes from the points of all their observations: ``(merged tracks, statistics)``.
 
-    ``merged`` holds ``(observations, normal, offset)`` per track. Tracks with ``min_points`` points get the
+    Tracks with ``min_points`` points get the
     offset along their normal; with ``min_normal_points`` spanning ``min_spread_m`` in both in-plane directions,
     the normal too (least squares on the inliers of the offset fit, kept only within ``max_normal_change_deg``).
     """
     out, n_offset, n_normal = [], 0, 0
-    for obs, n, d in merged:
+    for track in merged:
+        n, d = track.normal, track.offset
         Xw = []
-        for f, k in obs:
+        for f, k in track.observations:
             pts = points[f]
             sel = pts.k == k
             if sel.any():
                 Xw.append(g.transform_points(world_from_cam[f], pts.X[sel]))
         if not Xw or sum(len(x) for x in Xw) < min_points:
-            out.append((obs, n, d))
+            out.append(track)
             continue
         X = np.concatenate(Xw)
         n = np.asarray(n, np.float64)
         d_new, inl = _robust_offset(n, X, max_residual=0.1)
         if abs(d_new - d) > max_offset_change:
-            out.append((obs, n, d))
+            out.append(track)
             continue
         n_offset += 1
         if inl.sum() >= min_normal_points:
@@ -199,5 +205,5 @@ def refit_track_planes(merged: Sequence[tuple], points: Sequence[PlanePoints], w
                     <= max_normal_change_deg:
                 n, d_new = n_fit, float(c @ n_fit)
                 n_normal += 1
-        out.append((obs, n, d_new))
+        out.append(TrackPlane(track.observations, n, d_new))
     return out, {"offset_refit": n_offset, "normal_refit": n_normal}

@@ -11,8 +11,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from seqplanes import geometry
-from seqplanes.types import FramePlanes, PairPrediction
+from seqplanes import geometry, validate
+from seqplanes.types import FramePlanes, FrameSummary, PairPrediction
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """Per-pair plane-based refinement of the pairs whose pose is the network's (:func:`refine_pair_pose`)."""
+
+    enabled: bool = False  # off by default (``reconstruct --refine``)
+    sigma_angle_deg: float = 2.0
+    sigma_offset_m: float = 0.05
+
+    def __post_init__(self):
+        validate.flag(self.enabled, "refine option enabled")
+        for name in ("sigma_angle_deg", "sigma_offset_m"):
+            validate.number(getattr(self, name), f"refine option {name}", low=0, low_open=True)
 
 
 @dataclass(frozen=True)
@@ -28,7 +42,7 @@ class RefineResult:
 
 
 def plane_residuals(
-    cam_a_from_cam_b: np.ndarray, n_a: np.ndarray, d_a: np.ndarray, n_b: np.ndarray, d_b: np.ndarray,
+    cam_a_from_cam_b: np.ndarray, n_a: np.ndarray, d_a: np.ndarray, n_b: np.ndarray, d_b: np.ndarray, *,
     sigma_angle_deg: float = 2.0, sigma_offset: float = 0.05,
 ) -> np.ndarray:
     """Squared, sigma-normalised disagreement ``[M]`` of matched planes after moving b's planes into a.
@@ -63,11 +77,12 @@ def normal_spread(normals: np.ndarray, weights: np.ndarray) -> float:
 
 
 def refine_pair_pose(
-    pair: PairPrediction, planes_a: FramePlanes, planes_b: FramePlanes, *, min_matches: int = 3,
-    min_spread: float = 0.02, sigma_angle_deg: float = 2.0, sigma_offset: float = 0.05, cap: float = 9.0,
+    pair: PairPrediction, planes_a: FramePlanes | FrameSummary, planes_b: FramePlanes | FrameSummary, *,
+    min_matches: int = 3, min_spread: float = 0.02, sigma_angle_deg: float = 2.0,
+    sigma_offset: float = 0.05, cap: float = 9.0,
     max_hypotheses: int = 200, max_change_m: float = 0.3, max_change_deg: float = 10.0, seed: int = 0,
 ) -> RefineResult:
-    """Plane-based refinement of ``pair.cam_a_from_cam_b``.
+    """Plane-based refinement of ``pair.cam_a_from_cam_b`` from the planes (normals, offsets, areas) of its frames.
 
     Hypotheses are fitted to every triple of matches (or ``max_hypotheses`` random ones) whose normals span
     3D, plus the regressed pose itself; each is scored by the truncated mean residual (:func:`plane_residuals`
@@ -84,7 +99,8 @@ def refine_pair_pose(
     w = np.minimum(planes_a.areas[m[:, 0]], planes_b.areas[m[:, 1]]).astype(np.float64) + 1.0
 
     def cost(T):
-        return _truncated_cost(plane_residuals(T, n_a, d_a, n_b, d_b, sigma_angle_deg, sigma_offset), w, cap)
+        return _truncated_cost(plane_residuals(T, n_a, d_a, n_b, d_b, sigma_angle_deg=sigma_angle_deg,
+                                               sigma_offset=sigma_offset), w, cap)
 
     before = cost(T0)
     if len(m) < min_matches:
@@ -105,7 +121,7 @@ def refine_pair_pose(
 
     inl = np.zeros(len(m), dtype=bool)
     for _ in range(2):
-        r2 = plane_residuals(best, n_a, d_a, n_b, d_b, sigma_angle_deg, sigma_offset)
+        r2 = plane_residuals(best, n_a, d_a, n_b, d_b, sigma_angle_deg=sigma_angle_deg, sigma_offset=sigma_offset)
         inl = r2 < cap
         if inl.sum() < 3 or normal_spread(n_a[inl], w[inl]) < min_spread:
             return RefineResult(T0, False, before, float("inf"), int(inl.sum()), "degenerate normals")

@@ -9,9 +9,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from seqplanes.types import PairPrediction
-
-Observation = tuple[int, int]  # (frame index, plane index k in that frame's FramePlanes)
+from seqplanes.types import Observation, PairPrediction
 
 
 def mutual_best_matches(matches: np.ndarray, scores: np.ndarray) -> np.ndarray:
