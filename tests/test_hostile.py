@@ -221,14 +221,14 @@ def _npz(tmp: Path, name: str, **arrays) -> Path:
 
 
 def _predictions_edited(inputs: Inputs, tmp: Path, **changes) -> Path:
-    """A copy of the saved predictions with some arrays replaced (None: removed)."""
+    """A copy of the saved predictions with some arrays replaced (a function: of the old array; None: removed)."""
     with np.load(inputs.predictions) as z:
         arrays = {k: z[k] for k in z.files}
     for k, v in changes.items():
         if v is None:
             arrays.pop(k)
         else:
-            arrays[k] = v
+            arrays[k] = v(arrays[k]) if callable(v) else v
     return _npz(tmp, "edited.npz", **arrays)
 
 
@@ -416,10 +416,11 @@ CASES = [
     Case("fuse-array-missing", "traceback", _fuse(lambda i, t: _predictions_edited(i, t, pair_matches=None)),
          ("edited.npz", "damaged or inconsistent", "pair_matches")),
     Case("fuse-match-out-of-range", "traceback",
-         _fuse(lambda i, t: _predictions_edited(i, t, pair_matches=np.full((len(np.load(i.predictions)[
-             "pair_matches"]), 2), 99))), ("edited.npz", "planes its frames do not have")),
+         _fuse(lambda i, t: _predictions_edited(i, t, pair_matches=lambda m: np.full_like(m, 99))),
+         ("edited.npz", "planes its frames do not have")),
     Case("fuse-output-is-the-input", "lost", lambda i, t, o: ["fuse", str(shutil.copy(i.predictions, t / "p.glb")),
-                                                              "-o", str(t / "p.glb"), "-q"], ("would destroy the input",)),
+                                                              "-o", str(t / "p.glb"), "-q"],
+         ("would destroy the input",)),
     Case("save-predictions-is-the-glb", "lost", _rec(_seq, "--save-predictions", "OUT/scene.glb"),
          ("must end in .npz",)),
     Case("save-predictions-inside-the-input", "lost",

@@ -1,6 +1,7 @@
 """reconstruct() end to end with the ground-truth oracle on synthetic sequences: exact poses and tracks, noise,
 streaming memory, options and edge cases."""
 
+import dataclasses
 import gc
 import json
 import tracemalloc
@@ -12,11 +13,12 @@ import pytest
 from seqplanes import geometry
 from seqplanes.errors import InputError
 from seqplanes.fusion.adjust import AdjustOptions
-from seqplanes.fusion.merge import MergeOptions
+from seqplanes.fusion.merge import ExtentOptions, MergeOptions
+from seqplanes.fusion.point_planes import PointPlaneOptions
 from seqplanes.fusion.refine import RefineOptions
 from seqplanes.fusion.verify import VerifyOptions
 from seqplanes.io.frames import read_frames
-from seqplanes.pipeline import ReconstructOptions, reconstruct
+from seqplanes.pipeline import PRESETS, ReconstructOptions, Timings, fuse, predict, reconstruct
 from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
 from seqplanes.synth.writer import render_sequence, write_sequence
 from seqplanes.types import Frames, PairPrediction
@@ -347,3 +349,122 @@ def test_oracle_noise_is_seeded_and_wrong_matches_are_wrong(video_sequences):
     assert 0 < t_err < 0.3 and 0 < r_err < 12
     with pytest.raises(ValueError, match="encodings"):
         a.pair(1, ea0, 2, ea1, pa0, pa1)
+
+
+# the flat fields of ReconstructOptions before they were nested (issue 11): their defaults and where each lives now
+OLD_FLAT_DEFAULTS = {
+    "extra_pairs": ((), "extra_pairs"), "plane_votes": (True, "point_planes.plane_votes"),
+    "planes_from_points": (False, "point_planes.planes_from_points"), "refine_poses": (False, "refine.enabled"),
+    "global_adjust": (False, "adjust.enabled"), "merge_max_angle_deg": (20.0, "merge.max_angle_deg"),
+    "merge_max_offset_m": (0.3, "merge.max_offset_m"), "split_outliers": (True, "merge.split_outliers"),
+    "reassociate": (True, "merge.reassociate"), "reassociate_max_angle_deg": (10.0, "merge.reassociate_max_angle_deg"),
+    "reassociate_max_offset_m": (0.15, "merge.reassociate_max_offset_m"),
+    "reassociate_min_overlap": (0.5, "merge.reassociate_min_overlap"), "max_depth_m": (10.0, "extent.max_depth_m"),
+    "simplify_px": (1.0, "simplify_px"), "min_outline_px": (4.0, "min_outline_px"),
+    "simplify_m": (0.01, "extent.simplify_m"), "keep_frame_planes": (True, "keep_frame_planes"),
+    "refine_sigma_angle_deg": (2.0, "refine.sigma_angle_deg"), "refine_sigma_offset_m": (0.05, "refine.sigma_offset_m"),
+    "adjust_sigma_normal": (0.02, "adjust.sigma_normal"), "adjust_sigma_offset_m": (0.03, "adjust.sigma_offset_m"),
+    "adjust_sigma_rel_translation_m": (0.1, "adjust.sigma_rel_translation_m"),
+    "adjust_sigma_rel_rotation_deg": (3.0, "adjust.sigma_rel_rotation_deg"), "adjust_max_nfev": (50, "adjust.max_nfev"),
+    "adjust_rounds": (3, "adjust.rounds"),
+}
+
+
+def test_nested_defaults_are_the_old_flat_defaults():
+    options = ReconstructOptions()
+    for old, (default, path) in OLD_FLAT_DEFAULTS.items():
+        value = options
+        for part in path.split("."):
+            value = getattr(value, part)
+        assert value == default and type(value) is type(default), (old, path, value)
+    assert options.verify == VerifyOptions() and options.verify.poses == "auto"
+    # every option field is one of the old ones or a nested set (verify, sift were nested already)
+    leaves = {f"{k}.{kk}" if isinstance(v, dict) else k for k, v in dataclasses.asdict(options).items()
+              for kk in (v if isinstance(v, dict) else [None])}
+    assert {p for _, p in OLD_FLAT_DEFAULTS.values()} == {p for p in leaves if not p.startswith(("verify.", "sift."))}
+
+
+def test_presets_build_and_default_is_the_defaults():
+    assert set(PRESETS) == {"fast", "default", "accurate"}
+    assert ReconstructOptions.preset("default") == ReconstructOptions()
+    fast, accurate = ReconstructOptions.preset("fast"), ReconstructOptions.preset("accurate")
+    assert fast.verify.poses == "network" and not fast.refine.enabled and not fast.adjust.enabled
+    assert accurate.extra_pairs == (2,) and accurate.refine.enabled and accurate.adjust.enabled
+    assert accurate.verify.poses == "auto"
+    with pytest.raises(InputError, match="not one of fast, default, accurate"):
+        ReconstructOptions.preset("best")
+    for bad, field in ((lambda: MergeOptions(max_offset_m=float("nan")), "max_offset_m"),
+                       (lambda: RefineOptions(enabled="yes"), "enabled"),
+                       (lambda: AdjustOptions(rounds=0), "rounds"),
+                       (lambda: ExtentOptions(simplify_m=-1), "simplify_m"),
+                       (lambda: PointPlaneOptions(plane_votes=1), "plane_votes")):
+        with pytest.raises(InputError, match=field):
+            bad()
+
+
+def _as_json(obj) -> str:
+    return json.dumps(obj, sort_keys=True, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+
+
+def _same_scene(a, b):
+    """Two Scenes hold the same reconstruction (timings aside; info compared as scene.json writes it)."""
+    np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
+    np.testing.assert_array_equal(a.K, b.K)
+    assert (a.names, a.width, a.height) == (b.names, b.width, b.height)
+    assert len(a.pairs) == len(b.pairs)
+    for p, q in zip(a.pairs, b.pairs):
+        assert (p.a, p.b) == (q.a, q.b)
+        np.testing.assert_array_equal(p.cam_a_from_cam_b, q.cam_a_from_cam_b)
+        np.testing.assert_array_equal(p.matches, q.matches)
+        np.testing.assert_array_equal(p.match_scores, q.match_scores)
+        assert (p.evidence is None) == (q.evidence is None)
+        if p.evidence is not None:
+            np.testing.assert_equal(dataclasses.asdict(dataclasses.replace(p.evidence, inliers=None)),
+                                    dataclasses.asdict(dataclasses.replace(q.evidence, inliers=None)))
+            np.testing.assert_array_equal(p.evidence.inliers.xy_a, q.evidence.inliers.xy_a)
+    assert len(a.tracks) == len(b.tracks)
+    for s, t in zip(a.tracks, b.tracks):
+        assert (s.track_id, s.observations, s.offset, s.area_m2) == (t.track_id, t.observations, t.offset, t.area_m2)
+        for name in ("normal", "vertices", "faces", "color"):
+            np.testing.assert_array_equal(getattr(s, name), getattr(t, name))
+    assert len(a.frame_planes) == len(b.frame_planes)
+    for f, g in zip(a.frame_planes, b.frame_planes):
+        for name in ("segmentation", "normals", "offsets", "scores", "depth", "K", "query_index", "areas"):
+            np.testing.assert_array_equal(getattr(f, name), getattr(g, name))
+    assert _as_json(a.info) == _as_json(b.info)
+    assert set(a.timings) == set(b.timings)
+
+
+@pytest.mark.parametrize("options", [NetworkPoses(refine=RefineOptions(enabled=True)), ReconstructOptions(),
+                                     ReconstructOptions.preset("accurate")], ids=["network+refine", "default",
+                                                                                   "accurate"])
+def test_fuse_of_saved_predictions_is_the_reconstruction(tmp_path, options):
+    """fuse(read(write(predict(...)))) gives the Scene reconstruct gives (examples/room, oracle with noisy poses:
+    keypoint verification, plane votes, refinement and adjustment all have something to do)."""
+    from seqplanes.io.predictions import read_predictions, write_predictions
+
+    frames = read_frames("examples/room", max_frames=4)
+    noisy = OraclePredictor.from_frames(frames, pose_noise_deg=3.0, pose_noise_m=0.05, seed=2)
+    direct = reconstruct(frames, noisy, options)
+    predictions = predict(frames, noisy, options)
+    path = write_predictions(predictions, tmp_path / "p.npz")
+    again = read_predictions(path)
+    assert again.num_frames == 4 and len(again.hits) == len(predictions.hits)
+    _same_scene(fuse(again, options), direct)
+    _same_scene(fuse(predictions, options), direct)
+    if options.verify.poses != "network":
+        assert predictions.hits and direct.info["pose_sources"]["keypoints"] > 0
+    # other fusion options on the same predictions: no network needed
+    other = fuse(again, dataclasses.replace(options, merge=MergeOptions(reassociate=False)))
+    assert "reassociated" not in other.info["tracks"] and len(other.pairs) == len(direct.pairs)
+
+
+def test_timings_sections_add_up():
+    t = Timings()
+    for _ in range(2):
+        with t.section("a"):
+            pass
+    with pytest.raises(KeyError):
+        with t.section("b"):
+            raise KeyError
+    assert set(t.as_dict()) == {"a", "b"} and all(v >= 0 for v in t.as_dict().values())

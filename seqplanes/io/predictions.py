@@ -222,8 +222,10 @@ def read_predictions(path: str | Path) -> SequencePredictions:
         raise InputError(f"predictions file {path} is a folder; {hint}")
     try:
         z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise InputError(f"{path} is not a predictions file (not a readable .npz: {e}); {hint}") from None
+    except PermissionError:
+        raise InputError(f"predictions file {path} cannot be read (permission denied); {hint}") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # numpy's own words suggest unpickling: not ours
+        raise InputError(f"{path} is not a predictions file (not an .npz archive); {hint}") from None
     if not isinstance(z, np.lib.npyio.NpzFile):
         raise InputError(f"{path} is a single .npy array, not a predictions file; {hint}")
     with z:
