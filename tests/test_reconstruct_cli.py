@@ -291,3 +291,28 @@ def test_shipped_weights_reconstruct_the_example(tmp_path):
     grouped = cli._stage_times(scene["timings"])
     assert set(scene["timings"]) - {"total"} <= {k for keys in cli.STAGE_GROUPS.values() for k in keys}
     assert sum(grouped.values()) == pytest.approx(sum(v for k, v in scene["timings"].items() if k != "total"))
+
+
+def test_fuse_re_runs_fusion_on_saved_predictions(synthetic, tmp_path, capsys):
+    """reconstruct --save-predictions, then fuse: the same scene.json with the same options, other fusion options
+    without the network (--preset accurate's fusion part and --refine)."""
+    out = tmp_path / "out"
+    rc, _, err = _run(["reconstruct", str(synthetic), "-o", str(out / "scene.glb"), "--oracle", "-q",
+                       "--save-predictions", str(out / "pred.npz")], capsys)
+    assert rc == 0, err
+    rc, stdout, err = _run(["fuse", str(out / "pred.npz"), "-o", str(tmp_path / "again" / "scene.glb")], capsys)
+    assert rc == 0, err
+    assert "4 frames" in stdout and "scene.glb" in stdout
+    fused = _check_outputs(tmp_path / "again", 4, rrd=False)
+    direct = json.loads((out / "scene.json").read_text())
+    again = json.loads((tmp_path / "again" / "scene.json").read_text())
+    assert all(again[k] == direct[k] for k in ("frames", "pairs", "tracks", "K"))
+    assert again["info"]["options"] == direct["info"]["options"] and fused.num_frames == 4
+    assert set(again["timings"]) - {"total"} <= {k for keys in cli.STAGE_GROUPS.values() for k in keys}
+    rc, _, err = _run(["fuse", str(out / "pred.npz"), "-o", str(tmp_path / "acc" / "scene.glb"), "--preset",
+                       "accurate", "--refine", "-q"], capsys)
+    assert rc == 0, err
+    acc = json.loads((tmp_path / "acc" / "scene.json").read_text())
+    assert acc["info"]["options"]["refine"]["enabled"] and acc["info"]["options"]["adjust"]["enabled"]
+    assert acc["info"]["options"]["extra_pairs"] == []  # the saved predictions' pairs, not the preset's
+    assert "adjust" in acc["info"] and "refine" in acc["info"]
