@@ -9,7 +9,7 @@ side effects.
 
 __version__ = "0.1.0"
 
-_JOBS = ("ScenePaths", "load_predictor", "reconstruct_folder", "report", "write_all")
+_JOBS = ("ScenePaths", "fuse_predictions", "load_predictor", "reconstruct_folder", "report", "write_all")
 
 
 def __getattr__(name: str):

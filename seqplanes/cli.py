@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="on an error, show the full traceback (an unexpected "
                         "error is re-raised instead of being saved to a file)")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_synth, _add_train, _add_bench, _add_reconstruct, _add_export_colmap, _add_evaluate):
+    for add in (_add_synth, _add_train, _add_bench, _add_reconstruct, _add_fuse, _add_export_colmap, _add_evaluate):
         add(sub)
     return parser
 
@@ -338,14 +338,44 @@ def _add_reconstruct(sub) -> None:
                    "matches and takes the keypoint pose where the rule of docs/architecture.md trusts it; network "
                    "(the paper's pipeline; the default with --oracle, whose poses are exact); keypoints (whenever "
                    "RANSAC finds a pose)")
-    p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (of the pairs whose "
-                   "pose is the network's)")
-    p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
+    _add_fusion_flags(p)
+    p.add_argument("--save-predictions", metavar="FILE.npz", help="also save the network's and the keypoints' "
+                   "predictions, so `seqplanes fuse FILE.npz` can re-run fusion with other options without the network")
     p.add_argument("--oracle", action="store_true", help="testing/diagnostics: use the ground-truth predictor "
                    "(needs a synthetic sequence with planes/ and planes.json) instead of the network")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars and no summary (for scripts)")
-    p.set_defaults(func=_cmd_reconstruct, outputs=("output", "rrd", "preview"))
+    p.set_defaults(func=_cmd_reconstruct, outputs=("output", "rrd", "preview", "save_predictions"))
+
+
+def _add_fusion_flags(p) -> None:
+    """--preset and the fusion flags over it, shared by reconstruct and fuse."""
+    from seqplanes.pipeline import PRESETS
+
+    p.add_argument("--preset", choices=tuple(PRESETS), default="default", help="named option set (default "
+                   "default): fast = the network's poses only, no keypoints (the paper's pipeline); default = "
+                   "keypoint-verified poses on adjacent pairs; accurate = default plus pairs (i, i+2), plane-based "
+                   "refinement and global adjustment (slower). The flags below switch parts on over it")
+    p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (of the pairs whose "
+                   "pose is the network's)")
+    p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
+
+
+def _reconstruct_options(args, poses: str | None = None):
+    """The ``--preset`` option set (default: the defaults) with ``--refine``, ``--adjust`` and ``poses`` over it."""
+    import dataclasses
+
+    from seqplanes.pipeline import ReconstructOptions
+
+    options = ReconstructOptions.preset(getattr(args, "preset", "default"))
+    changes = {}
+    if args.refine:
+        changes["refine"] = dataclasses.replace(options.refine, enabled=True)
+    if args.adjust:
+        changes["adjust"] = dataclasses.replace(options.adjust, enabled=True)
+    if poses is not None:
+        changes["verify"] = dataclasses.replace(options.verify, poses=poses)
+    return dataclasses.replace(options, **changes)
 
 
 def _output_paths(args):
@@ -355,10 +385,11 @@ def _output_paths(args):
     from seqplanes.io.export import ScenePaths
     from seqplanes.io.rerun_log import display_available
 
-    rrd = args.rrd or (bool(args.rerun) and not display_available())
-    paths = ScenePaths.beside(args.output, rrd=rrd, preview=args.preview)
+    rrd = getattr(args, "rrd", None) or (getattr(args, "rerun", False) and not display_available())
+    predictions = getattr(args, "save_predictions", None)
+    paths = ScenePaths.beside(args.output, rrd=rrd, preview=args.preview, predictions=predictions)
     labels = {"output": "output", "scene.json output": "scene.json output", "recording": "recording (--rrd)",
-              "preview picture": "--preview picture"}
+              "preview picture": "--preview picture", "predictions file": "--save-predictions file"}
     check_io(args, {labels[k]: p for k, p in paths.files().items()})
     return paths
 
@@ -429,17 +460,14 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
 def _cmd_reconstruct(args) -> int:
     import time
 
-    from seqplanes import jobs, pipeline
-    from seqplanes.fusion.verify import VerifyOptions
+    from seqplanes import jobs
     from seqplanes.io.rerun_log import display_available
 
     t_start = time.perf_counter()
     set_threads(args.threads)
     paths = _output_paths(args)
-    poses = args.poses or ("network" if args.oracle else "auto")
-    colmap_logging(args, needed=poses != "network" or bool(args.colmap))
-    options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust,
-                                          verify=VerifyOptions(poses=poses))
+    options = _reconstruct_options(args, args.poses or ("network" if args.oracle else None))
+    colmap_logging(args, needed=options.verify.poses != "network" or bool(args.colmap))
     spawn = bool(args.rerun) and display_available()
     try:
         scene = jobs.reconstruct_folder(
@@ -452,11 +480,50 @@ def _cmd_reconstruct(args) -> int:
             raise InputError(f"--oracle needs a synthetic sequence: {str(e)[len(jobs.ORACLE_NEEDS):].strip()}; "
                              "or drop --oracle") from None
         raise
-    if not args.quiet:
-        files = {k: v for k, v in dataclasses.asdict(paths).items() if v is not None}
-        print(format_summary(scene, files, time.perf_counter() - t_start))
-        if args.rerun and not spawn:
-            print(f"  no display for the rerun viewer; open the recording with: rerun {paths.rrd}")
+    _print_summary(args, scene, paths, t_start, spawned=spawn)
+    return 0
+
+
+def _print_summary(args, scene, paths, t_start: float, *, spawned: bool = False) -> None:
+    """The end-of-run summary of reconstruct and fuse (unless --quiet)."""
+    import time
+
+    if args.quiet:
+        return
+    files = {k: v for k, v in dataclasses.asdict(paths).items() if v is not None}
+    print(format_summary(scene, files, time.perf_counter() - t_start))
+    if getattr(args, "rerun", False) and not spawned:
+        print(f"  no display for the rerun viewer; open the recording with: rerun {paths.rrd}")
+
+
+def _add_fuse(sub) -> None:
+    p = sub.add_parser(
+        "fuse", help="re-run fusion on saved predictions (reconstruct --save-predictions): scene.glb + scene.json",
+        description="Fuse the predictions a `seqplanes reconstruct --save-predictions FILE.npz` run saved (per-frame "
+        "planes, verified pair poses and matches) into a scene again, without the network or the images, with "
+        "other fusion options: --preset (its fusion part: refinement, adjustment, merging; the pairs and their "
+        "verification are the saved ones), --refine, --adjust. Writes OUTPUT (.glb) and scene.json beside it, as "
+        "reconstruct does; nothing is written when the input is bad (exit code 2).",
+    )
+    p.add_argument("predictions", help="predictions file (.npz) written by reconstruct --save-predictions")
+    p.add_argument("-o", "--output", required=True, metavar="SCENE.glb", help="output GLB; SCENE.json goes beside it")
+    p.add_argument("--preview", metavar="PNG", help="write a rendered picture: bird's-eye and first-camera views "
+                   "(without the first image, which the predictions do not keep)")
+    _add_fusion_flags(p)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars and no summary (for scripts)")
+    p.set_defaults(func=_cmd_fuse, outputs=("output", "preview"))
+
+
+def _cmd_fuse(args) -> int:
+    import time
+
+    from seqplanes import jobs
+
+    t_start = time.perf_counter()
+    paths = _output_paths(args)
+    scene = jobs.fuse_predictions(args.predictions, paths, options=_reconstruct_options(args),
+                                  progress=progress_factory(args.quiet))
+    _print_summary(args, scene, paths, t_start)
     return 0
 
 
@@ -646,7 +713,6 @@ def _depth_only_sequence(data: str | None) -> bool:
 
 def _evaluate_scene(args, size: tuple[int, int]) -> int:
     """``evaluate --data SEQ --scene``: reconstruct SEQ, then scene depth, single-view planar depth, pose errors."""
-    from seqplanes import pipeline
     from seqplanes.eval import sequence, tables
     from seqplanes.io.atomic import write_json_atomic
 
@@ -669,12 +735,9 @@ def _evaluate_scene(args, size: tuple[int, int]) -> int:
             raise InputError(f"--oracle needs a synthetic sequence: {e}; or drop --oracle") from None
     else:
         predictor, predictor_name = _evaluation_predictor(args, size)
-    from seqplanes.fusion.verify import VerifyOptions
-
     poses = args.poses or ("network" if args.oracle else "auto")  # as reconstruct: the scene a user gets
     colmap_logging(args, needed=poses != "network")
-    options = pipeline.ReconstructOptions(refine_poses=args.refine, global_adjust=args.adjust,
-                                          verify=VerifyOptions(poses=poses))
+    options = _reconstruct_options(args, poses)
     result = sequence.evaluate_sequence(seq, predictor, options, alignment=args.align or "centres",
                                         progress=progress)
     config = {"predictor": str(predictor_name), "data": str(args.data), "stride": seq.stride,

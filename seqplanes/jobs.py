@@ -7,6 +7,7 @@ calls these).
 
 * :func:`reconstruct_folder` -- ``seqplanes reconstruct``: read a folder, reconstruct it, compare with ground truth
   and COLMAP when asked (:func:`report`), write every output in one transaction (``io.export.write_all``).
+* :func:`fuse_predictions` -- ``seqplanes fuse``: fusion again from saved predictions, without the network.
 * :func:`load_predictor` -- the network with shipped or given weights (or the ground-truth oracle of a synthetic
   sequence), at the input size recorded in the weights.
 * Evaluation and training have their entry points where they live: ``seqplanes.eval.benchmark.evaluate_pairs``
@@ -25,7 +26,7 @@ from seqplanes.io.atomic import remove_created_dirs_on_error
 from seqplanes.io.export import ScenePaths, write_all
 from seqplanes.io.frames import Progress, read_frames
 from seqplanes.io.paths import check_outputs
-from seqplanes.pipeline import ReconstructOptions, reconstruct
+from seqplanes.pipeline import ReconstructOptions, fuse, predict
 from seqplanes.types import Frames, Scene
 
 ORACLE_NEEDS = "the oracle predictor (oracle=True) needs a synthetic sequence:"
@@ -50,18 +51,20 @@ def load_predictor(weights: str | os.PathLike | None = None, *, input_size: tupl
     return NetworkPredictor(network, input_size=size, **kwargs), str(name)
 
 
-def report(scene: Scene, frames: Frames, *, colmap: bool = False, colmap_model: str | os.PathLike | None = None,
-           progress: Progress | None = None) -> Scene:
-    """``scene`` with its pose errors against the frames' ground truth (when they have it) and, with ``colmap``
+def report(scene: Scene, frames: Frames | None = None, *, colmap: bool = False,
+           colmap_model: str | os.PathLike | None = None, progress: Progress | None = None) -> Scene:
+    """``scene`` with its pose errors against its ground truth (when the input had it) and, with ``colmap``
     (run COLMAP's incremental SfM on the frames) or ``colmap_model`` (an existing model), COLMAP's registration and
     its trajectory against ours and the ground truth, in ``scene.info`` (``pose_errors``, ``colmap``) and the time
     taken in ``scene.timings["colmap"]``. A COLMAP failure is reported in ``info["colmap"]["error"]``, not raised."""
     from seqplanes.io import colmap as colmap_io
 
     info, timings = dict(scene.info), dict(scene.timings)
-    if frames.gt_world_from_cam is not None:
-        info["pose_errors"] = colmap_io.compare_trajectories(scene.world_from_cam, frames.gt_world_from_cam)
+    if scene.gt_world_from_cam is not None:
+        info["pose_errors"] = colmap_io.compare_trajectories(scene.world_from_cam, scene.gt_world_from_cam)
     if colmap or colmap_model:
+        if frames is None:
+            raise ValueError("report: comparing with COLMAP needs the frames")
         t = time.perf_counter()
         info["colmap"] = _colmap_comparison(scene, frames, colmap_model, progress)
         timings["colmap"] = time.perf_counter() - t
@@ -131,11 +134,37 @@ def reconstruct_folder(
         else:
             predictor, name = load_predictor(weights, input_size=input_size)
         paths.prepare()  # creates missing output folders: only now that the input is good
-        scene = reconstruct(frames, predictor, options or ReconstructOptions(), progress)
+        options = options or ReconstructOptions()
+        predictions = predict(frames, predictor, options, progress)
+        scene = fuse(predictions, options, progress)
         scene = dataclasses.replace(scene, timings=dict(scene.timings) | {"reading": t_read}, info=dict(scene.info) | {
             "predictor_name": name, "input": str(input), "stride": stride, "max_frames": max_frames})
         scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
-        return write_all(scene, frames, paths, spawn_viewer=spawn_viewer, progress=progress)
+        return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
+                         spawn_viewer=spawn_viewer, progress=progress)
 
 
-__all__ = ["ScenePaths", "load_predictor", "reconstruct_folder", "report", "write_all"]
+def fuse_predictions(
+    predictions: str | os.PathLike,
+    output: str | os.PathLike | ScenePaths,
+    *,
+    options: ReconstructOptions | None = None,
+    progress: Progress | None = None,
+) -> Scene:
+    """Fuse the predictions that ``reconstruct_folder(..., ScenePaths(predictions=FILE))`` (``reconstruct
+    --save-predictions``) saved into a scene again, with other fusion ``options`` and without the network, and
+    write it to ``output`` as :func:`reconstruct_folder` does (no recording images: the predictions keep none).
+    The pairs and their verification are the saved ones; only the fusion fields of ``options`` apply."""
+    from seqplanes.io.predictions import read_predictions
+
+    paths = output if isinstance(output, ScenePaths) else ScenePaths.beside(output)
+    check_outputs(paths.files(), {"predictions file": predictions})
+    with remove_created_dirs_on_error():
+        saved = read_predictions(predictions)
+        paths.prepare()
+        scene = fuse(saved, options or ReconstructOptions(), progress)
+        scene = report(dataclasses.replace(scene, info=dict(scene.info) | {"predictions": str(predictions)}))
+        return write_all(scene, None, paths, progress=progress)
+
+
+__all__ = ["ScenePaths", "fuse_predictions", "load_predictor", "reconstruct_folder", "report", "write_all"]

@@ -1,6 +1,7 @@
 """reconstruct() end to end with the ground-truth oracle on synthetic sequences: exact poses and tracks, noise,
 streaming memory, options and edge cases."""
 
+import dataclasses
 import gc
 import json
 import tracemalloc
@@ -11,9 +12,13 @@ import pytest
 
 from seqplanes import geometry
 from seqplanes.errors import InputError
+from seqplanes.fusion.adjust import AdjustOptions
+from seqplanes.fusion.merge import ExtentOptions, MergeOptions
+from seqplanes.fusion.point_planes import PointPlaneOptions
+from seqplanes.fusion.refine import RefineOptions
 from seqplanes.fusion.verify import VerifyOptions
 from seqplanes.io.frames import read_frames
-from seqplanes.pipeline import ReconstructOptions, reconstruct
+from seqplanes.pipeline import PRESETS, ReconstructOptions, Timings, fuse, predict, reconstruct
 from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
 from seqplanes.synth.writer import render_sequence, write_sequence
 from seqplanes.types import Frames, PairPrediction
@@ -68,7 +73,7 @@ def test_oracle_planes_equal_the_renderer_ground_truth(video_sequences):
 
 @pytest.mark.parametrize("options", [
     NetworkPoses(extra_pairs=(2, 3)),
-    NetworkPoses(extra_pairs=(2, 3), refine_poses=True, global_adjust=True),
+    NetworkPoses(extra_pairs=(2, 3), refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)),
 ], ids=["plain", "refine+adjust"])
 def test_oracle_recovers_ground_truth_poses_and_plane_ids(video_sequences, options):
     # GT planes of >= 16 pixels; edges (i, i+2), (i, i+3) bridge planes that vanish behind furniture for a frame
@@ -93,7 +98,7 @@ def test_oracle_recovers_ground_truth_poses_and_plane_ids(video_sequences, optio
             if len(t.vertices):
                 assert np.abs(t.vertices @ t.normal - t.offset).max() < 1e-9
         assert len(scene.pairs) == (n - 1) + (n - 2) + (n - 3)
-        if options.refine_poses:
+        if options.refine.enabled:
             assert scene.info["refine"]["accepted"] == 0  # exact poses leave nothing to improve
 
 
@@ -131,7 +136,7 @@ def test_reassociation_joins_tracks_a_matchless_pair_broke(video_sequences):
     n = len(frames)
     gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
     broken = DroppedPair(oracle, (4, 5))
-    off = track_scores(reconstruct(frames, broken, NetworkPoses(reassociate=False)).tracks, gt_ids)
+    off = track_scores(reconstruct(frames, broken, NetworkPoses(merge=MergeOptions(reassociate=False))).tracks, gt_ids)
     on_scene = reconstruct(frames, broken, NetworkPoses())
     on = track_scores(on_scene.tracks, gt_ids)
     # (planes whose pixels are only specks in every frame have no extent to compare and stay apart)
@@ -171,9 +176,9 @@ def test_noise_refinement_and_global_adjustment_each_reduce_pose_error():
     n = len(frames)
     gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
     results = {}
-    for name, opts in [("chained", NetworkPoses()), ("refine", NetworkPoses(refine_poses=True)),
-                       ("adjust", NetworkPoses(global_adjust=True)),
-                       ("both", NetworkPoses(refine_poses=True, global_adjust=True))]:
+    for name, opts in [("chained", NetworkPoses()), ("refine", NetworkPoses(refine=RefineOptions(enabled=True))),
+                       ("adjust", NetworkPoses(adjust=AdjustOptions(enabled=True))),
+                       ("both", NetworkPoses(refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)))]:
         scene = reconstruct(frames, oracle, opts)
         results[name] = (pose_error(scene, seq), track_scores(scene.tracks, gt_ids))
         for t in scene.tracks:  # the property, on real data: never two planes of one frame
@@ -186,8 +191,8 @@ def test_noise_refinement_and_global_adjustment_each_reduce_pose_error():
     # a wrong match joins two tracks; the robust merge splits the odd observations off again, except between
     # near-coplanar surfaces (a bed side beside its wall), so tracks stay mostly pure
     assert min(r[1]["purity"] for r in results.values()) > 0.85
-    unsplit = reconstruct(frames, oracle, NetworkPoses(split_outliers=False, reassociate=False))
-    split = reconstruct(frames, oracle, NetworkPoses(reassociate=False))
+    unsplit = reconstruct(frames, oracle, NetworkPoses(merge=MergeOptions(split_outliers=False, reassociate=False)))
+    split = reconstruct(frames, oracle, NetworkPoses(merge=MergeOptions(reassociate=False)))
     assert track_scores(split.tracks, gt_ids)["purity"] > track_scores(unsplit.tracks, gt_ids)["purity"]
 
 
@@ -274,7 +279,7 @@ def test_peak_memory_does_not_grow_with_sequence_length(video_sequences):
         oracle = OraclePredictor([ids[i % len(ids)] for i in range(n)], planes, np.stack([poses[i % 10]
                                  for i in range(n)]), K)
         tracemalloc.start()
-        reconstruct(frames, oracle, NetworkPoses(keep_frame_planes=False, reassociate=False))
+        reconstruct(frames, oracle, NetworkPoses(keep_frame_planes=False, merge=MergeOptions(reassociate=False)))
         _, top = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         return top
@@ -304,7 +309,7 @@ def test_single_frame_empty_input_and_bad_options(video_sequences):
     one = Frames(images=frames.images[:1], names=frames.names[:1], K=frames.K, width=frames.width,
                  height=frames.height)
     scene = reconstruct(one, OraclePredictor(args[0][:1], args[1], args[2][:1], args[3]),
-                        NetworkPoses(refine_poses=True, global_adjust=True))
+                        NetworkPoses(refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)))
     np.testing.assert_array_equal(scene.world_from_cam, np.eye(4)[None])
     assert scene.pairs == () and all(len(t.observations) == 1 for t in scene.tracks) and scene.tracks
     # a frame that sees no plane at all (a camera facing a non-planar object) is fine too
@@ -312,16 +317,18 @@ def test_single_frame_empty_input_and_bad_options(video_sequences):
     three = Frames(images=frames.images[:3], names=frames.names[:3], K=frames.K, width=frames.width,
                    height=frames.height)
     scene = reconstruct(three, OraclePredictor(ids, args[1], args[2][:3], args[3]),
-                        NetworkPoses(refine_poses=True, global_adjust=True))
+                        NetworkPoses(refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)))
     assert scene.frame_planes[1].num_planes == 0 and all(f != 1 for t in scene.tracks for f, _ in t.observations)
     assert np.abs(scene.world_from_cam - gt_relative(args[2][:3])).max() < 1e-6
     empty = Frames(images=[], names=(), K=frames.K, width=frames.width, height=frames.height)
     with pytest.raises(InputError, match="no frames"):
         reconstruct(empty, OraclePredictor(*args))
-    for bad in (dict(extra_pairs=(1,)), dict(extra_pairs=(2.5,)), dict(merge_max_angle_deg=0),
-                dict(simplify_px=-1), dict(adjust_sigma_offset_m=-0.1)):
+    for bad in (lambda: ReconstructOptions(extra_pairs=(1,)), lambda: ReconstructOptions(extra_pairs=(2.5,)),
+                lambda: ReconstructOptions(merge=MergeOptions(max_angle_deg=0)),
+                lambda: ReconstructOptions(simplify_px=-1), lambda: AdjustOptions(sigma_offset_m=-0.1),
+                lambda: ReconstructOptions(refine=True)):
         with pytest.raises(InputError):
-            ReconstructOptions(**bad)
+            bad()
     assert ReconstructOptions(extra_pairs=(3, 2, 3)).extra_pairs == (2, 3)
 
 
@@ -342,3 +349,122 @@ def test_oracle_noise_is_seeded_and_wrong_matches_are_wrong(video_sequences):
     assert 0 < t_err < 0.3 and 0 < r_err < 12
     with pytest.raises(ValueError, match="encodings"):
         a.pair(1, ea0, 2, ea1, pa0, pa1)
+
+
+# the flat fields of ReconstructOptions before they were nested (issue 11): their defaults and where each lives now
+OLD_FLAT_DEFAULTS = {
+    "extra_pairs": ((), "extra_pairs"), "plane_votes": (True, "point_planes.plane_votes"),
+    "planes_from_points": (False, "point_planes.planes_from_points"), "refine_poses": (False, "refine.enabled"),
+    "global_adjust": (False, "adjust.enabled"), "merge_max_angle_deg": (20.0, "merge.max_angle_deg"),
+    "merge_max_offset_m": (0.3, "merge.max_offset_m"), "split_outliers": (True, "merge.split_outliers"),
+    "reassociate": (True, "merge.reassociate"), "reassociate_max_angle_deg": (10.0, "merge.reassociate_max_angle_deg"),
+    "reassociate_max_offset_m": (0.15, "merge.reassociate_max_offset_m"),
+    "reassociate_min_overlap": (0.5, "merge.reassociate_min_overlap"), "max_depth_m": (10.0, "extent.max_depth_m"),
+    "simplify_px": (1.0, "simplify_px"), "min_outline_px": (4.0, "min_outline_px"),
+    "simplify_m": (0.01, "extent.simplify_m"), "keep_frame_planes": (True, "keep_frame_planes"),
+    "refine_sigma_angle_deg": (2.0, "refine.sigma_angle_deg"), "refine_sigma_offset_m": (0.05, "refine.sigma_offset_m"),
+    "adjust_sigma_normal": (0.02, "adjust.sigma_normal"), "adjust_sigma_offset_m": (0.03, "adjust.sigma_offset_m"),
+    "adjust_sigma_rel_translation_m": (0.1, "adjust.sigma_rel_translation_m"),
+    "adjust_sigma_rel_rotation_deg": (3.0, "adjust.sigma_rel_rotation_deg"), "adjust_max_nfev": (50, "adjust.max_nfev"),
+    "adjust_rounds": (3, "adjust.rounds"),
+}
+
+
+def test_nested_defaults_are_the_old_flat_defaults():
+    options = ReconstructOptions()
+    for old, (default, path) in OLD_FLAT_DEFAULTS.items():
+        value = options
+        for part in path.split("."):
+            value = getattr(value, part)
+        assert value == default and type(value) is type(default), (old, path, value)
+    assert options.verify == VerifyOptions() and options.verify.poses == "auto"
+    # every option field is one of the old ones or a nested set (verify, sift were nested already)
+    leaves = {f"{k}.{kk}" if isinstance(v, dict) else k for k, v in dataclasses.asdict(options).items()
+              for kk in (v if isinstance(v, dict) else [None])}
+    assert {p for _, p in OLD_FLAT_DEFAULTS.values()} == {p for p in leaves if not p.startswith(("verify.", "sift."))}
+
+
+def test_presets_build_and_default_is_the_defaults():
+    assert set(PRESETS) == {"fast", "default", "accurate"}
+    assert ReconstructOptions.preset("default") == ReconstructOptions()
+    fast, accurate = ReconstructOptions.preset("fast"), ReconstructOptions.preset("accurate")
+    assert fast.verify.poses == "network" and not fast.refine.enabled and not fast.adjust.enabled
+    assert accurate.extra_pairs == (2,) and accurate.refine.enabled and accurate.adjust.enabled
+    assert accurate.verify.poses == "auto"
+    with pytest.raises(InputError, match="not one of fast, default, accurate"):
+        ReconstructOptions.preset("best")
+    for bad, field in ((lambda: MergeOptions(max_offset_m=float("nan")), "max_offset_m"),
+                       (lambda: RefineOptions(enabled="yes"), "enabled"),
+                       (lambda: AdjustOptions(rounds=0), "rounds"),
+                       (lambda: ExtentOptions(simplify_m=-1), "simplify_m"),
+                       (lambda: PointPlaneOptions(plane_votes=1), "plane_votes")):
+        with pytest.raises(InputError, match=field):
+            bad()
+
+
+def _as_json(obj) -> str:
+    return json.dumps(obj, sort_keys=True, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+
+
+def _same_scene(a, b):
+    """Two Scenes hold the same reconstruction (timings aside; info compared as scene.json writes it)."""
+    np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
+    np.testing.assert_array_equal(a.K, b.K)
+    assert (a.names, a.width, a.height) == (b.names, b.width, b.height)
+    assert len(a.pairs) == len(b.pairs)
+    for p, q in zip(a.pairs, b.pairs):
+        assert (p.a, p.b) == (q.a, q.b)
+        np.testing.assert_array_equal(p.cam_a_from_cam_b, q.cam_a_from_cam_b)
+        np.testing.assert_array_equal(p.matches, q.matches)
+        np.testing.assert_array_equal(p.match_scores, q.match_scores)
+        assert (p.evidence is None) == (q.evidence is None)
+        if p.evidence is not None:
+            np.testing.assert_equal(dataclasses.asdict(dataclasses.replace(p.evidence, inliers=None)),
+                                    dataclasses.asdict(dataclasses.replace(q.evidence, inliers=None)))
+            np.testing.assert_array_equal(p.evidence.inliers.xy_a, q.evidence.inliers.xy_a)
+    assert len(a.tracks) == len(b.tracks)
+    for s, t in zip(a.tracks, b.tracks):
+        assert (s.track_id, s.observations, s.offset, s.area_m2) == (t.track_id, t.observations, t.offset, t.area_m2)
+        for name in ("normal", "vertices", "faces", "color"):
+            np.testing.assert_array_equal(getattr(s, name), getattr(t, name))
+    assert len(a.frame_planes) == len(b.frame_planes)
+    for f, g in zip(a.frame_planes, b.frame_planes):
+        for name in ("segmentation", "normals", "offsets", "scores", "depth", "K", "query_index", "areas"):
+            np.testing.assert_array_equal(getattr(f, name), getattr(g, name))
+    assert _as_json(a.info) == _as_json(b.info)
+    assert set(a.timings) == set(b.timings)
+
+
+@pytest.mark.parametrize("options", [NetworkPoses(refine=RefineOptions(enabled=True)), ReconstructOptions(),
+                                     ReconstructOptions.preset("accurate")], ids=["network+refine", "default",
+                                                                                   "accurate"])
+def test_fuse_of_saved_predictions_is_the_reconstruction(tmp_path, options):
+    """fuse(read(write(predict(...)))) gives the Scene reconstruct gives (examples/room, oracle with noisy poses:
+    keypoint verification, plane votes, refinement and adjustment all have something to do)."""
+    from seqplanes.io.predictions import read_predictions, write_predictions
+
+    frames = read_frames("examples/room", max_frames=4)
+    noisy = OraclePredictor.from_frames(frames, pose_noise_deg=3.0, pose_noise_m=0.05, seed=2)
+    direct = reconstruct(frames, noisy, options)
+    predictions = predict(frames, noisy, options)
+    path = write_predictions(predictions, tmp_path / "p.npz")
+    again = read_predictions(path)
+    assert again.num_frames == 4 and len(again.hits) == len(predictions.hits)
+    _same_scene(fuse(again, options), direct)
+    _same_scene(fuse(predictions, options), direct)
+    if options.verify.poses != "network":
+        assert predictions.hits and direct.info["pose_sources"]["keypoints"] > 0
+    # other fusion options on the same predictions: no network needed
+    other = fuse(again, dataclasses.replace(options, merge=MergeOptions(reassociate=False)))
+    assert "reassociated" not in other.info["tracks"] and len(other.pairs) == len(direct.pairs)
+
+
+def test_timings_sections_add_up():
+    t = Timings()
+    for _ in range(2):
+        with t.section("a"):
+            pass
+    with pytest.raises(KeyError):
+        with t.section("b"):
+            raise KeyError
+    assert set(t.as_dict()) == {"a", "b"} and all(v >= 0 for v in t.as_dict().values())
