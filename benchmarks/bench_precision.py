@@ -22,7 +22,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from seqplanes.model import weights  # noqa: E402
-from seqplanes.synth.dataset import SynthPairDataset, collate_pairs  # noqa: E402
+from seqplanes.samples import collate_pairs  # noqa: E402
+from seqplanes.synth.dataset import SynthPairDataset  # noqa: E402
 from seqplanes.train.loop import as_float32, precision_autocast  # noqa: E402
 from seqplanes.train.losses import Criterion, LossConfig  # noqa: E402
 

@@ -6,14 +6,8 @@ import pytest
 import torch
 
 from seqplanes.geometry import pixel_rays
-from seqplanes.synth.dataset import (
-    SequenceFolderDataset,
-    SynthFrameDataset,
-    SynthPairDataset,
-    collate_frames,
-    collate_pairs,
-    frame_sample,
-)
+from seqplanes.samples import collate_frames, collate_pairs, frame_sample
+from seqplanes.synth.dataset import SequenceFolderDataset, SynthFrameDataset, SynthPairDataset
 from seqplanes.synth.writer import synth_dataset
 
 W, H = 128, 96

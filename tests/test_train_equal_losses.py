@@ -12,7 +12,8 @@ import torch
 
 from seqplanes.model.config import ModelConfig
 from seqplanes.model.network import Network
-from seqplanes.synth.dataset import SynthPairDataset, collate_pairs
+from seqplanes.samples import collate_pairs
+from seqplanes.synth.dataset import SynthPairDataset
 from seqplanes.train.losses import Criterion, LossConfig, stack_layers
 from seqplanes.train.matcher import (
     FrameTarget,

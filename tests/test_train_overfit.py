@@ -11,7 +11,8 @@ from seqplanes.geometry import rotation_error_deg
 from seqplanes.model.config import ModelConfig
 from seqplanes.model.network import Network
 from seqplanes.model.postprocess import frame_planes
-from seqplanes.synth.dataset import SynthPairDataset, collate_pairs
+from seqplanes.samples import collate_pairs
+from seqplanes.synth.dataset import SynthPairDataset
 from seqplanes.train.loop import TrainConfig, train
 from seqplanes.train.losses import Criterion, LossConfig, pose_from_prediction
 

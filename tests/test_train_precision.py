@@ -15,7 +15,8 @@ from seqplanes.errors import InputError
 from seqplanes.model.config import ModelConfig
 from seqplanes.model.network import Network
 from seqplanes.model.precision import attend
-from seqplanes.synth.dataset import SynthPairDataset, collate_pairs
+from seqplanes.samples import collate_pairs
+from seqplanes.synth.dataset import SynthPairDataset
 from seqplanes.train.loop import TrainConfig, as_float32, precision_autocast
 from seqplanes.train.losses import Criterion, LossConfig
 

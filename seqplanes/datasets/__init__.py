@@ -60,7 +60,7 @@ def training_dataset(name: str, root: str | os.PathLike, split: str, phase: str,
     """``(dataset, collate)`` for ``seqplanes.train.loop.train``: frame samples for phase ``"mono"`` (a pair
     split's single views, or ScanNetv1's frames), pair samples for phase ``"pair"``, resized to ``size = (w, h)``.
     """
-    from seqplanes.synth.dataset import collate_frames, collate_pairs
+    from seqplanes.samples import collate_frames, collate_pairs
 
     if phase not in ("mono", "pair"):
         raise InputError(f"phase must be 'mono' or 'pair', got {phase!r}")

@@ -15,9 +15,9 @@ from PIL import Image, ImageDraw
 from torch.utils.data import Dataset
 
 from seqplanes import geometry
+from seqplanes import samples as schema
 from seqplanes.datasets import conventions as conv
 from seqplanes.errors import InputError
-from seqplanes.synth import dataset as synth_dataset
 
 # --------------------------------------------------------------------------------------------------
 # Mask formats of the jsons (COCO-style polygons and run-length encodings)
@@ -189,7 +189,7 @@ def frame_sample(
     size: tuple[int, int] | None = None,
     valid: np.ndarray | None = None,
 ) -> dict:
-    """One frame sample (architecture.md), built by the synthetic datasets' own target code.
+    """One frame sample (architecture.md), built by the shared sample code (``seqplanes.samples``).
 
     Args:
         image: ``[H, W, 3]`` uint8 RGB. K: ``[3, 3]`` ours. depth: ``[H, W]`` metres, 0 = invalid.
@@ -199,7 +199,7 @@ def frame_sample(
             and its pixels are not non-plane either.
 
     The masks are painted into a plane-id map (where masks overlap, the later plane wins) and handed to
-    ``synth.dataset.frame_sample``: planes of at least ``min_area`` pixels, largest first, at most
+    ``seqplanes.samples.frame_sample``: planes of at least ``min_area`` pixels, largest first, at most
     ``max_planes``, then one non-plane instance over the valid-depth pixels of no plane.
     """
     H, W = image.shape[:2]
@@ -230,7 +230,7 @@ def frame_sample(
     for k in range(P):
         id_map[plane_masks[k]] = paint[k]
     params = {int(plane_ids[k]): np.asarray(plane_params[k], dtype=np.float64) for k in range(P) if ok[k]}
-    return synth_dataset.frame_sample(image, K, depth, id_map, np.asarray(world_from_cam, dtype=np.float64),
+    return schema.frame_sample(image, K, depth, id_map, np.asarray(world_from_cam, dtype=np.float64),
                                       params, int(max_planes), max(int(min_area), 1))
 
 
@@ -300,7 +300,7 @@ def build_pair(va: dict, vb: dict, corr: np.ndarray, cam_a_from_cam_b: np.ndarra
     if depth_b.shape != fa["depth"].shape:
         raise ValueError(f"the two views differ in size: {tuple(fa['depth'].shape)} and {depth_b.shape}")
     overlap = geometry.pair_overlap(fa["depth"].numpy(), depth_b, fa["K"].double().numpy(), T)
-    return synth_dataset.pair_sample(fa, fb, overlap, T)
+    return schema.pair_sample(fa, fb, overlap, T)
 
 
 def pair_corr_and_pose(pair: dict) -> tuple[np.ndarray, np.ndarray]:

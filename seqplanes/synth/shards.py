@@ -28,7 +28,8 @@ import numpy as np
 from seqplanes.errors import InputError
 from seqplanes.geometry import relative_pose
 from seqplanes.io.atomic import atomic_path, write_json_atomic
-from seqplanes.synth.dataset import SynthPairDataset, frame_sample, pair_sample
+from seqplanes.samples import frame_sample, pair_sample
+from seqplanes.synth.dataset import SynthPairDataset
 
 FORMAT = "seqplanes.pair_shards/1"
 STORE_FILE = "store.json"

@@ -759,6 +759,7 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str
     every target can be matched. Synthetic pairs with shards (``spec.uses_shards``) come from a
     ``train.data.ShardedPairs`` over ``spec.shards`` (default ``run_dir/shards``), read as consumer ``rank``.
     """
+    from seqplanes import samples
     from seqplanes.synth import dataset as ds
 
     if spec.source == "dataset":
@@ -771,23 +772,23 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str
         if phase == "mono":
             # independent random views (several per room) for single-view training
             return (ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random", max_planes=max_planes,
-                                         style=spec.style, assets=spec.assets), ds.collate_frames)
+                                         style=spec.style, assets=spec.assets), samples.collate_frames)
         pairs = ds.SynthPairDataset(spec.synth_seed, spec.num, spec.size, mode=spec.mode, max_planes=max_planes,
                                     style=spec.style, assets=spec.assets, video_fraction=spec.video_fraction,
                                     max_offset=spec.video_max_offset)
         if not spec.uses_shards:
-            return pairs, ds.collate_pairs
+            return pairs, samples.collate_pairs
         from seqplanes.synth.shards import ShardStore
         from seqplanes.train.data import ShardedPairs, run_token
 
         store = ShardStore.for_dataset(spec.shards or Path(run_dir) / "shards", pairs, spec.shard_size)
         return ShardedPairs(store, spec.reuse, max_planes, seed=spec.synth_seed, run=run_token(run_dir),
-                            consumer=str(rank), keep=spec.keep_shards), ds.collate_pairs
+                            consumer=str(rank), keep=spec.keep_shards), samples.collate_pairs
     try:
         folder = ds.SequenceFolderDataset(spec.data, pairs=phase == "pair", size=spec.size, max_planes=max_planes)
     except FileNotFoundError as e:
         raise InputError(f"--data {spec.data}: {e}; pass a sequence folder or a folder of them") from e
-    return folder, ds.collate_pairs if phase == "pair" else ds.collate_frames
+    return folder, samples.collate_pairs if phase == "pair" else samples.collate_frames
 
 
 def build_network(preset: str | None, init: str | None = None):
