@@ -11,6 +11,7 @@ PKG = Path(__file__).resolve().parents[1] / "seqplanes"
 LAYERS = {
     "types": 0, "geometry": 0, "errors": 0, "validate": 0, "samples": 0, "__init__": 0,
     "synth": 1, "datasets": 1, "io.frames": 1, "io.atomic": 1, "io.keypoints": 1, "io.paths": 1,
+    "io.sequence_folder": 1,
     "model": 2,
     "train": 3, "eval.metrics": 3, "eval.plots": 3, "eval.tables": 3, "fusion": 3, "synth.oracle": 3,
     "pipeline": 4,

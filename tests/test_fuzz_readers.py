@@ -101,7 +101,7 @@ CAMERAS = {"width": 64, "height": 48, "K": [[50.0, 0, 32.0], [0, 50.0, 24.0], [0
 @FUZZ
 @given(st.one_of(json_values, mutated(CAMERAS), mutated(CAMERAS, 1)))
 def test_cameras_json(data):
-    from seqplanes.io.frames import parse_cameras_json
+    from seqplanes.io.sequence_folder import parse_cameras_json
 
     parses_or_input_error(parse_cameras_json, data, "cameras.json", IMAGES)
 
@@ -110,19 +110,19 @@ def test_cameras_json(data):
 @given(st.binary(max_size=300) | st.text(max_size=300).map(str.encode)
        | mutated(CAMERAS).map(lambda d: json.dumps(d).encode()))
 def test_cameras_json_file_bytes(raw):
-    from seqplanes.io.frames import _read_cameras_json
+    from seqplanes.io.sequence_folder import read_cameras_json
 
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "cameras.json"
         path.write_bytes(raw)
-        parses_or_input_error(_read_cameras_json, path, IMAGES)
+        parses_or_input_error(read_cameras_json, path, IMAGES)
 
 
 def test_valid_cameras_json_parses():
-    from seqplanes.io.frames import parse_cameras_json
+    from seqplanes.io.sequence_folder import parse_cameras_json
 
     out = parse_cameras_json(CAMERAS, "cameras.json", IMAGES)
-    assert sorted(out["poses"]) == list(IMAGES)
+    assert sorted(out.poses) == list(IMAGES) and out.frame_names == IMAGES
 
 
 # ------------------------------------------------------------------------------------------------

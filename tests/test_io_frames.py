@@ -11,7 +11,8 @@ from PIL import Image
 
 from seqplanes import geometry
 from seqplanes.errors import InputError
-from seqplanes.io.frames import ImageSource, natural_key, read_frames, read_intrinsics_file, read_tum_poses
+from seqplanes.io.frames import ImageSource, read_frames, read_intrinsics_file, read_tum_poses
+from seqplanes.io.sequence_folder import natural_key
 
 TUM = Path(__file__).resolve().parents[1] / "examples" / "tum_fr3_office_17"
 

@@ -12,8 +12,9 @@ import hashlib
 import numpy as np
 import pytest
 
+from seqplanes.io.sequence_folder import depth_to_png
 from seqplanes.synth.scenes import make_room
-from seqplanes.synth.writer import depth_to_png, render_sequence
+from seqplanes.synth.writer import render_sequence
 
 # seed 25: non-Manhattan, sloped ceiling and step; 21: Manhattan with a step; 3: neither
 ROOM_SHA256 = {

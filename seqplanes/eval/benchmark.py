@@ -9,7 +9,6 @@ paths share :class:`FrameMetrics`, the per-frame part (segmentation, recall curv
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ from seqplanes.errors import InputError
 from seqplanes.eval import metrics as em
 from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions
 from seqplanes.io.keypoints import SiftMatcher
+from seqplanes.io.sequence_folder import SequenceFolder
 from seqplanes.pipeline import FrameFeatures, verify_pair
 from seqplanes.types import FramePlanes, PairPrediction
 
@@ -161,20 +161,16 @@ class SynthPairs(Sequence):
 # --- sequence folders ------------------------------------------------------------------------------
 
 
-def _check_sequence_gt(seq: Path) -> int:
-    """Number of frames of a sequence folder that has the ground truth evaluation needs (else ``InputError``)."""
-    missing = [x for x in ("planes.json", "planes", "depth") if not (seq / x).exists()]
-    try:
-        frames = json.loads((seq / "cameras.json").read_text())["frames"]
-    except (OSError, ValueError, KeyError) as e:
-        raise InputError(f"{seq / 'cameras.json'} is unreadable or has no 'frames' ({e})") from e
-    if any("world_from_cam" not in f for f in frames):
-        missing.append("world_from_cam of every frame in cameras.json")
+def _check_sequence_gt(folder: SequenceFolder) -> None:
+    """``InputError`` unless a sequence folder has the ground truth evaluation needs."""
+    present = {"planes.json": folder.has_planes_json, "planes": folder.has_plane_ids, "depth": folder.has_depth,
+               "world_from_cam of every frame in cameras.json": folder.has_all_poses}
+    missing = [what for what, there in present.items() if not there]
     if missing:
         raise InputError(
-            f"{seq} lacks the ground truth evaluation needs ({', '.join(missing)}); generate it with `seqplanes synth`"
+            f"{folder.root} lacks the ground truth evaluation needs ({', '.join(missing)}); generate it with "
+            "`seqplanes synth`"
         )
-    return len(frames)
 
 
 class FolderPairs(Sequence):
@@ -196,16 +192,8 @@ class FolderPairs(Sequence):
                 f"{root} is neither a sequence folder (cameras.json, rgb/, planes/, depth/, planes.json) nor a folder "
                 "of them; make one with `seqplanes synth -o DIR ...`"
             ) from None
-        except (KeyError, TypeError, ValueError) as e:
-            raise InputError(
-                f"{root}: a cameras.json / planes.json / pairs.json is malformed ({type(e).__name__}: {e}); "
-                "regenerate the sequences with `seqplanes synth`"
-            ) from e
-        counts = [_check_sequence_gt(seq) for seq in self.dataset.sequences]
-        for s, a, b, _ in self.dataset.items:
-            if not (0 <= a < counts[s] and 0 <= b < counts[s] and a != b):
-                raise InputError(f"{self.dataset.sequences[s] / 'pairs.json'}: pair ({a}, {b}) is outside its "
-                                 f"{counts[s]} frames")
+        for folder in self.dataset.folders:
+            _check_sequence_gt(folder)
         self._n = len(self.dataset) if max_pairs is None else min(len(self.dataset), int(max_pairs))
         if self._n == 0:
             raise InputError(f"{root} holds no frame pairs (sequences need at least 2 frames)")

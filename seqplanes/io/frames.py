@@ -6,7 +6,6 @@ Every image header is checked up front (cheap: no pixel decoding), so a bad inpu
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import re
@@ -19,9 +18,18 @@ import numpy as np
 from seqplanes import geometry, validate
 from seqplanes.errors import InputError
 from seqplanes.io.paths import read_input_text
+from seqplanes.io.sequence_folder import (
+    CAMERAS_JSON,
+    DEPTH_DIR,
+    PLANE_ID_DIR,
+    RGB_DIR,
+    depth_path,
+    list_images,
+    plane_id_path,
+    read_sequence_folder,
+)
 from seqplanes.types import Frames
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 # Pillow modes we turn into 8-bit RGB; anything else (16-bit, float) is not a colour frame.
 _EXIF_ORIENTATION = 0x0112
 _COLOUR_MODES = {"RGB", "RGBA", "RGBX", "L", "LA", "P", "PA", "CMYK", "YCbCr"}
@@ -32,19 +40,6 @@ log = logging.getLogger("seqplanes")
 
 def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
     return iterable
-
-
-def natural_key(name: str) -> list:
-    """Sort key that orders ``frame2.png`` before ``frame10.png`` (digit runs compare as numbers)."""
-    return [(0, int(part), part) if part.isdigit() else (1, 0, part.lower()) for part in re.split(r"(\d+)", name)]
-
-
-def list_images(folder: Path) -> list[Path]:
-    """PNG/JPEG files of ``folder`` (not recursive, no hidden files) in natural order."""
-    files = [
-        p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
-    ]
-    return sorted(files, key=lambda p: natural_key(p.name))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -147,9 +142,10 @@ class DepthSource(_FileSource):
         return f"DepthSource({len(self)} depth maps, {self.width}x{self.height})"
 
 
-def _depth_source(depth_dir: Path, names: Sequence[str]) -> DepthSource | None:
-    """Depth maps of ``names`` (``depth/<stem>.png``) when every one exists, headers checked; else None."""
-    paths = [depth_dir / (Path(n).stem + ".png") for n in names]
+def _depth_source(root: Path, names: Sequence[str]) -> DepthSource | None:
+    """Depth maps of ``names`` (``root/depth/<stem>.png``) when every one exists, headers checked; else None."""
+    depth_dir = root / DEPTH_DIR
+    paths = [depth_path(root, n) for n in names]
     if not depth_dir.is_dir() or not all(p.is_file() for p in paths):
         return None
     from PIL import Image
@@ -333,52 +329,6 @@ def _tum_poses_for(names: Sequence[str], path: Path, tolerance_s: float = 0.02) 
     return np.stack(out)
 
 
-def parse_cameras_json(data, where: str, images: Sequence[str]) -> dict:
-    """Validate a cameras.json object (docs/formats.md) against the file names in ``rgb/`` (``images``).
-
-    Returns ``{"width", "height", "K" (as written, checked where used), "poses": {name: world_from_cam}}``.
-    Refused, naming the entry: a missing or non-positive width/height, no K, frames that are not a list of objects
-    with a string ``name``, a name that is not a plain file name in rgb/ (a path, ``..``), a name given twice, a name
-    with no such file in rgb/, and a ``world_from_cam`` that is not a finite rigid transform.
-    """
-    if not isinstance(data, dict) or "K" not in data:
-        raise InputError(f"{where} has no 'K'; it needs width, height, K and frames (see docs/formats.md)")
-    for key in ("width", "height"):
-        value = data.get(key)
-        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-            raise InputError(f"{where}: '{key}' must be a positive integer, got {value!r}")
-    frames = data.get("frames", [])
-    if not isinstance(frames, list) or not all(isinstance(f, dict) and isinstance(f.get("name"), str) for f in frames):
-        raise InputError(f"{where}: 'frames' must be a list of {{\"name\": ..., \"world_from_cam\": ...}} objects")
-    on_disk = set(images)
-    poses: dict[str, np.ndarray] = {}
-    seen: dict[str, int] = {}
-    for i, f in enumerate(frames):
-        name = f["name"]
-        tag = f"{where}: frames[{i}] {name!r}"
-        if not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name:
-            raise InputError(f"{tag} is not a file name in rgb/ (no folders, no '..'); name a frame of rgb/")
-        if name in seen:
-            raise InputError(f"{tag} repeats frames[{seen[name]}]; give each frame once")
-        seen[name] = i
-        if name not in on_disk:
-            raise InputError(f"{tag} names no image in rgb/; fix the name or remove the entry")
-        if "world_from_cam" in f:
-            poses[name] = validate.rigid_pose(f["world_from_cam"], f"{where} frame {name}")
-    return {"width": data["width"], "height": data["height"], "K": data["K"], "poses": poses}
-
-
-def _read_cameras_json(path: Path, images: Sequence[str]) -> dict:
-    text = read_input_text(path, "cameras file", "give a cameras.json (see docs/formats.md)")
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path} is not valid JSON ({e}); fix it (see docs/formats.md)") from None
-    except RecursionError:
-        raise InputError(f"{path} is nested too deeply to be a cameras.json (see docs/formats.md)") from None
-    return parse_cameras_json(data, str(path), images)
-
-
 # --------------------------------------------------------------------------------------------------
 # the reader
 # --------------------------------------------------------------------------------------------------
@@ -418,10 +368,10 @@ def read_frames(
     if not root.is_dir():
         raise InputError(f"input {root} is not a folder; give the folder holding the images (or rgb/ + cameras.json)")
 
-    cameras_path = root / "cameras.json"
-    image_dir = root / "rgb" if (root / "rgb").is_dir() else root
+    cameras_path = root / CAMERAS_JSON
+    image_dir = root / RGB_DIR if (root / RGB_DIR).is_dir() else root
     if cameras_path.exists() and image_dir == root:
-        raise InputError(f"{root} has cameras.json but no rgb/ folder; put the frames in {root / 'rgb'}")
+        raise InputError(f"{root} has cameras.json but no rgb/ folder; put the frames in {root / RGB_DIR}")
     all_paths = list_images(image_dir)
     if not all_paths:
         raise InputError(f"no PNG or JPEG images in {image_dir}; give a folder of frames (or a sequence folder)")
@@ -440,7 +390,7 @@ def read_frames(
                 "resize the frames to one size"
             )
 
-    cameras = _read_cameras_json(cameras_path, [p.name for p in all_paths]) if cameras_path.exists() else None
+    cameras = read_sequence_folder(root).cameras if cameras_path.exists() else None
     if intrinsics is not None:
         K = read_intrinsics_file(intrinsics)
         source, k_where = f"--intrinsics {intrinsics}", f"intrinsics file {intrinsics}"
@@ -450,10 +400,10 @@ def read_frames(
         K = geometry.intrinsics_from_fov(float(fov_deg), width, height)
         source = k_where = f"--fov {float(fov_deg):g}"
     elif cameras is not None:
-        K = check_intrinsics(cameras["K"], str(cameras_path))
-        if (cameras["width"], cameras["height"]) != (width, height):
+        K = check_intrinsics(cameras.K_as_written, str(cameras_path))
+        if (cameras.width, cameras.height) != (width, height):
             raise InputError(
-                f"{cameras_path} says {cameras['width']}x{cameras['height']} but the frames are {width}x{height}; "
+                f"{cameras_path} says {cameras.width}x{cameras.height} but the frames are {width}x{height}; "
                 "fix width/height and K there"
             )
         source, k_where = "cameras.json", str(cameras_path)
@@ -467,22 +417,21 @@ def read_frames(
     gt = None
     if gt_poses_tum is not None:
         gt = _tum_poses_for(names, Path(gt_poses_tum))
-    elif cameras is not None and cameras["poses"]:
-        known = [n for n in names if n in cameras["poses"]]
+    elif cameras is not None and cameras.poses:
+        known = [n for n in names if n in cameras.poses]
         if len(known) == len(names):
-            gt = np.stack([cameras["poses"][n] for n in names])
+            gt = np.stack([cameras.poses[n] for n in names])
         else:
             log.warning("warning: %s gives world_from_cam for %d of the %d frames used; no ground-truth pose errors "
                         "are reported (give a pose for every frame, or none)", cameras_path, len(known), len(names))
 
     plane_ids = None
-    plane_dir = root / "planes"
-    if image_dir != root and plane_dir.is_dir():
-        plane_paths = [plane_dir / (Path(n).stem + ".png") for n in names]
+    if image_dir != root and (root / PLANE_ID_DIR).is_dir():
+        plane_paths = [plane_id_path(root, n) for n in names]
         if all(p.is_file() for p in plane_paths):
             plane_ids = PlaneIdSource(plane_paths)
 
-    gt_depth = _depth_source(root / "depth", names) if image_dir != root else None
+    gt_depth = _depth_source(root, names) if image_dir != root else None
 
     return Frames(
         images=ImageSource(paths, width, height),

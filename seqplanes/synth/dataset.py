@@ -6,10 +6,8 @@ Sample format: ``seqplanes.samples`` (docs/architecture.md, "Training / dataset 
 
 from __future__ import annotations
 
-import json
 import os
 from collections import OrderedDict
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -23,6 +21,13 @@ from seqplanes.geometry import (
     relative_pose,
     scale_intrinsics,
     transform_plane,
+)
+from seqplanes.io.sequence_folder import (
+    SequenceFolder,
+    find_sequence_folders,
+    read_pairs_json,
+    read_planes_json,
+    read_sequence_folder,
 )
 from seqplanes.samples import default_min_area, frame_sample, pair_sample
 from seqplanes.synth.furnish import STYLES, build_room, resolve_style
@@ -274,75 +279,59 @@ class SynthPairDataset(_SynthBase):
 # --------------------------------------------------------------------------------------------------
 
 
-def find_sequences(root: str | os.PathLike) -> list[Path]:
-    """``root`` itself if it is a sequence folder (has cameras.json), else its sub-folders that are, sorted."""
-    root = Path(root)
-    if (root / "cameras.json").is_file():
-        return [root]
-    if not root.is_dir():
-        raise FileNotFoundError(f"{root} is not a folder")
-    seqs = sorted(p for p in root.iterdir() if (p / "cameras.json").is_file())
-    if not seqs:
-        raise FileNotFoundError(f"no sequence folders (with cameras.json) in {root}")
-    return seqs
-
-
 class SequenceFolderDataset(torch.utils.data.Dataset):
     """Frames (``pairs=False``) or adjacent frame pairs (``pairs=True``, the pairs of pairs.json when present)
     of sequence folders (docs/formats.md) under ``root``, in the same sample format as the synthetic datasets.
 
     ``size=(W, H)`` resizes (colour bilinear, depth and plane ids nearest, ``K`` scaled); frames without
     depth/ or planes/ get zero depth and no plane targets. Per-frame planes come from planes.json and the
-    frame's ground-truth ``world_from_cam``.
+    frame's ground-truth ``world_from_cam`` (identity where cameras.json gives none). Every folder is read and
+    validated by ``io.sequence_folder`` (``InputError`` naming the file); ``FileNotFoundError`` when ``root`` holds
+    no sequence folder.
     """
 
     def __init__(self, root: str | os.PathLike, pairs: bool = True, size: tuple[int, int] | None = None,
                  max_planes: int = 30, min_area: int | None = None):
-        self.sequences = find_sequences(root)
+        self.sequences = find_sequence_folders(root)
         self.pairs = bool(pairs)
         self.size = None if size is None else (int(size[0]), int(size[1]))
         if self.size is not None:
             _check_common(0, self.size, max_planes)
         self.max_planes = int(max_planes)
         self.min_area = min_area
-        self._meta = []
+        self._meta: list[tuple[SequenceFolder, dict]] = []
         self.items: list[tuple] = []
         for s, seq in enumerate(self.sequences):
-            cams = json.loads((seq / "cameras.json").read_text())
-            planes = {}
-            if (seq / "planes.json").is_file():
-                for p in json.loads((seq / "planes.json").read_text())["planes"]:
-                    planes[int(p["id"])] = (np.asarray(p["normal"], np.float64), float(p["offset"]))
-            overlaps = {}
-            if (seq / "pairs.json").is_file():
-                for p in json.loads((seq / "pairs.json").read_text())["pairs"]:
-                    overlaps[(int(p["a"]), int(p["b"]))] = float(p["overlap"])
-            self._meta.append((cams, planes))
-            n = len(cams["frames"])
+            folder = read_sequence_folder(seq)
+            planes = read_planes_json(folder.root) if folder.has_planes_json else {}
+            overlaps = read_pairs_json(folder) if folder.has_pairs_json else {}
+            self._meta.append((folder, planes))
+            n = len(folder.frame_names)
             if self.pairs:
                 keys = sorted(overlaps) if overlaps else [(i, i + 1) for i in range(n - 1)]
                 self.items += [(s, a, b, overlaps.get((a, b))) for a, b in keys]
             else:
                 self.items += [(s, i) for i in range(n)]
 
+    @property
+    def folders(self) -> tuple[SequenceFolder, ...]:
+        """The validated sequence folders, in the order of ``sequences``."""
+        return tuple(folder for folder, _ in self._meta)
+
     def __len__(self) -> int:
         return len(self.items)
 
     def _frame(self, s: int, i: int) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
-        seq = self.sequences[s]
-        cams, planes = self._meta[s]
-        fr = cams["frames"][i]
-        name = fr["name"]
-        image = np.asarray(Image.open(seq / "rgb" / name).convert("RGB"))
+        folder, planes = self._meta[s]
+        name = folder.frame_names[i]
+        image = np.asarray(Image.open(folder.rgb_path(name)).convert("RGB"))
         H, W = image.shape[:2]
-        K = np.asarray(cams["K"], np.float64)
-        dpath, ppath = seq / "depth" / name, seq / "planes" / name
+        K = folder.K
+        dpath, ppath = folder.depth_path(name), folder.plane_id_path(name)
         depth = np.asarray(Image.open(dpath), np.float64) / 1000.0 if dpath.is_file() else np.zeros((H, W))
         ids = np.asarray(Image.open(ppath)).astype(np.int64) if ppath.is_file() else np.zeros((H, W), np.int64)
-        if "world_from_cam" in fr:
-            world_from_cam = np.asarray(fr["world_from_cam"], np.float64)
-        else:
-            world_from_cam = np.eye(4)
+        pose = folder.world_from_cam(name)
+        world_from_cam = np.eye(4) if pose is None else pose
         if self.size is not None and self.size != (W, H):
             w, h = self.size
             image = np.asarray(Image.fromarray(image).resize((w, h), Image.BILINEAR))

@@ -6,7 +6,6 @@ scoring of plane tracks against ground-truth plane ids (purity, completeness).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -16,23 +15,19 @@ from seqplanes import geometry
 from seqplanes.errors import InputError
 from seqplanes.eval.metrics import mask_iou
 from seqplanes.io.frames import read_frames
+from seqplanes.io.sequence_folder import PLANES_JSON, read_planes_json
 from seqplanes.types import FramePlanes, Frames, PairPrediction, PlaneTrack
 
 
 def _ground_truth_of(frames: Frames):
     """``(plane_ids, planes, world_from_cam, K)`` of frames read from a synthetic sequence folder."""
-    planes_json = Path(frames.root or ".") / "planes.json"
-    if frames.gt_plane_ids is None or frames.gt_world_from_cam is None or not planes_json.is_file():
+    root = Path(frames.root or ".")
+    if frames.gt_plane_ids is None or frames.gt_world_from_cam is None or not (root / PLANES_JSON).is_file():
         raise InputError(
             f"{frames.root} lacks ground truth for the oracle (planes/*.png, planes.json and world_from_cam in "
             "cameras.json); generate a sequence with `seqplanes synth`"
         )
-    try:
-        planes = {int(p["id"]): (np.asarray(p["normal"], dtype=np.float64), float(p["offset"]))
-                  for p in json.loads(planes_json.read_text())["planes"]}
-    except (ValueError, KeyError, TypeError) as e:
-        raise InputError(f"{planes_json} is not a planes.json of FORMATS.md ({e}); regenerate the sequence") from None
-    return frames.gt_plane_ids, planes, frames.gt_world_from_cam, frames.K
+    return frames.gt_plane_ids, read_planes_json(root), frames.gt_world_from_cam, frames.K
 
 
 class OraclePredictor:

@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Callable
@@ -12,12 +11,20 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
 from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.geometry import intrinsics_from_fov, pair_overlap, relative_pose, rotation_angle
 from seqplanes.io.atomic import atomic_dir
+from seqplanes.io.sequence_folder import (
+    CAMERAS_JSON,
+    PAIRS_JSON,
+    PLANES_JSON,
+    frame_name,
+    make_sequence_dirs,
+    write_frame,
+    write_json,
+)
 from seqplanes.synth.assets import Catalog
 from seqplanes.synth.furnish import STYLES, build_room, resolve_style
 from seqplanes.synth.render import CameraDrift, RenderedFrame, RoomRenderer
@@ -107,15 +114,6 @@ def _matrix(T: np.ndarray) -> list[list[float]]:
     return [[float(x) for x in row] for row in np.asarray(T)]
 
 
-def _save_png(arr: np.ndarray, path: Path) -> None:
-    Image.fromarray(arr).save(path, format="PNG", compress_level=6)
-
-
-def depth_to_png(depth: np.ndarray) -> np.ndarray:
-    """Metres ``[H, W]`` -> uint16 millimetres (0 stays 0 = no depth; beyond 65.535 m saturates)."""
-    return np.clip(np.round(np.asarray(depth, np.float64) * 1000.0), 0, 65535).astype(np.uint16)
-
-
 def _info_value(v):
     if isinstance(v, bool | np.bool_):
         return bool(v)
@@ -126,15 +124,11 @@ def _info_value(v):
 
 def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
     """Write ``seq`` into the existing (empty) ``folder`` as a sequence folder (docs/formats.md)."""
-    folder = Path(folder)
-    for sub in ("rgb", "depth", "planes"):
-        (folder / sub).mkdir()
+    make_sequence_dirs(folder)
     frames_json = []
     for i, f in enumerate(seq.frames):
-        name = f"{i:06d}.png"
-        _save_png(f.image, folder / "rgb" / name)
-        _save_png(depth_to_png(f.depth), folder / "depth" / name)
-        _save_png(f.plane_ids.astype(np.uint16), folder / "planes" / name)
+        name = frame_name(i)
+        write_frame(folder, name, image=f.image, depth=f.depth, plane_ids=f.plane_ids)
         frames_json.append({
             "name": name,
             "world_from_cam": _matrix(f.world_from_cam),
@@ -158,9 +152,8 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
                       "translation_m": float(np.linalg.norm(rel[:3, 3])),
                       "cam_a_from_cam_b": _matrix(rel),
                       "plane_ids": [int(k) for k in np.intersect1d(a.ids, b.ids)]})
-    for name, obj in (("cameras.json", cameras), ("planes.json", planes),
-                      ("pairs.json", {"mode": seq.mode, "pairs": pairs})):
-        (folder / name).write_text(json.dumps(obj, indent=1) + "\n")
+    for name, obj in ((CAMERAS_JSON, cameras), (PLANES_JSON, planes), (PAIRS_JSON, {"mode": seq.mode, "pairs": pairs})):
+        write_json(folder, name, obj)
 
 
 def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, int], style: str = "auto",
