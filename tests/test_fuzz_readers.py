@@ -1,9 +1,9 @@
-"""Property-based fuzz of the readers of user files (issue 13): cameras.json, intrinsics files, scene.json, weights
-metadata and TUM pose files. Whatever the input, a reader either parses it or raises our ``InputError``; any other
-exception is a bug this test reports.
+"""Property-based fuzz of the readers of user files (issue 13): cameras.json, planes.json, pairs.json, intrinsics
+files, scene.json, weights metadata and TUM pose files. Whatever the input, a reader either parses it or raises our
+``InputError``; any other exception is a bug this test reports.
 
-Each property draws ``EXAMPLES`` inputs (150 in CI: 6 properties x 150 + 15 weights files = 915 examples, about
-10 s of CPU), some from random text or JSON, most as small mutations of a valid file, which reach the deeper
+Each property draws ``EXAMPLES`` inputs (150 in CI: 9 properties x 150 + 15 weights files = 1365 examples, about
+15 s of CPU), some from random text or JSON, most as small mutations of a valid file, which reach the deeper
 checks. CI runs are repeatable (derandomized); to fuzz harder run
 ``SEQPLANES_FUZZ_EXAMPLES=5000 SEQPLANES_FUZZ_RANDOM=1 pytest tests/test_fuzz_readers.py``.
 """
@@ -123,6 +123,63 @@ def test_valid_cameras_json_parses():
 
     out = parse_cameras_json(CAMERAS, "cameras.json", IMAGES)
     assert sorted(out.poses) == list(IMAGES) and out.frame_names == IMAGES
+
+
+# ------------------------------------------------------------------------------------------------
+# planes.json and pairs.json of a sequence folder (io.sequence_folder: read by the datasets and the oracle)
+# ------------------------------------------------------------------------------------------------
+
+PLANES = {"format": "seqplanes.synth/1",
+          "planes": [{"id": 1, "normal": [0.0, 0.0, 1.0], "offset": 0.0, "kind": "floor"},
+                     {"id": 2, "normal": [0.6, 0.8, 0.0], "offset": 2.5, "kind": "wall", "object": "room"}]}
+PAIRS = {"mode": "video", "pairs": [{"a": 0, "b": 1, "overlap": 0.8, "plane_ids": [1, 2]},
+                                    {"a": 1, "b": 2, "overlap": 0.75}]}
+
+
+def _json_bytes(base: dict):
+    return (st.binary(max_size=300) | st.text(max_size=300).map(str.encode)
+            | mutated(base).map(lambda d: json.dumps(d).encode()))
+
+
+@FUZZ
+@given(st.one_of(json_values, mutated(PLANES), mutated(PLANES, 1)))
+def test_planes_json(data):
+    from seqplanes.io.sequence_folder import parse_planes_json
+
+    parses_or_input_error(parse_planes_json, data, "planes.json")
+
+
+@FUZZ
+@given(st.one_of(json_values, mutated(PAIRS), mutated(PAIRS, 1)))
+def test_pairs_json(data):
+    from seqplanes.io.sequence_folder import parse_pairs_json
+
+    parses_or_input_error(parse_pairs_json, data, "pairs.json", len(IMAGES))
+
+
+@FUZZ
+@given(_json_bytes(PLANES), _json_bytes(PAIRS))
+def test_planes_and_pairs_json_file_bytes(planes_raw, pairs_raw):
+    from seqplanes.io.sequence_folder import read_pairs_json, read_planes_json, read_sequence_folder
+
+    with tempfile.TemporaryDirectory() as d:
+        root = Path(d)
+        (root / "rgb").mkdir()
+        for name in IMAGES:
+            (root / "rgb" / name).write_bytes(b"")
+        (root / "cameras.json").write_text(json.dumps(CAMERAS))
+        (root / "planes.json").write_bytes(planes_raw)
+        (root / "pairs.json").write_bytes(pairs_raw)
+        parses_or_input_error(read_planes_json, root)
+        parses_or_input_error(read_pairs_json, read_sequence_folder(root))
+
+
+def test_valid_planes_and_pairs_json_parse():
+    from seqplanes.io.sequence_folder import parse_pairs_json, parse_planes_json
+
+    planes = parse_planes_json(PLANES, "planes.json")
+    assert sorted(planes) == [1, 2] and planes[2][1] == 2.5 and planes[2][0].tolist() == [0.6, 0.8, 0.0]
+    assert parse_pairs_json(PAIRS, "pairs.json", 3) == {(0, 1): 0.8, (1, 2): 0.75}
 
 
 # ------------------------------------------------------------------------------------------------

@@ -96,6 +96,14 @@ def edit_cameras(seq: Path, edit: Callable[[dict], None]) -> Path:
     return seq
 
 
+def edit_json(seq: Path, name: str, edit: Callable[[dict], None]) -> Path:
+    """``seq`` with its ``name`` (cameras.json, planes.json, pairs.json) changed by ``edit``."""
+    data = json.loads((seq / name).read_text())
+    edit(data)
+    (seq / name).write_text(json.dumps(data))
+    return seq
+
+
 def edit_scene(inputs: Inputs, tmp: Path, edit: Callable[[dict], None]) -> Path:
     data = json.loads(inputs.scene.read_text())
     edit(data)
@@ -218,6 +226,27 @@ def _bad_cameras(edit):
     def argv(inputs, tmp):
         return [str(edit_cameras(copy_seq(inputs, tmp), edit)), "--oracle"]
     return argv
+
+
+def _bad_json(name, edit):
+    """A copy of the sequence with ``name`` edited (no flags: the reader of the sub-command decides)."""
+    def argv(inputs, tmp):
+        return [str(edit_json(copy_seq(inputs, tmp), name, edit))]
+    return argv
+
+
+def _eval_data(seq_argv):
+    """``evaluate --oracle --data SEQ``: read by ``SequenceFolderDataset`` through ``io.sequence_folder``."""
+    def build(inputs, tmp, out_dir):
+        return ["evaluate", "--oracle", "--data", *seq_argv(inputs, tmp), "--size", "64x48", "-q"]
+    return build
+
+
+def _train_data(seq_argv):
+    """``train --data SEQ --phase pair``: the training reader of sequence folders (refused before a step)."""
+    def build(inputs, tmp, out_dir):
+        return [*_TRAIN, "--out", str(out_dir), "--phase", "pair", "--data", *seq_argv(inputs, tmp)]
+    return build
 
 
 def _export(edit):
@@ -379,6 +408,29 @@ CASES = [
          ("000001.png", "non-finite")),
     Case("cameras-K-inf", "cameras.json",
          _rec(_bad_cameras(lambda c: c["K"][0].__setitem__(0, float("inf")))), ("cameras.json", "non-finite")),
+    # --- cameras.json / planes.json / pairs.json read by the datasets and the oracle (io.sequence_folder) ----------
+    Case("evaluate-data-cameras-pose-nan", "sequence-json",
+         _eval_data(_bad_json("cameras.json",
+                              lambda c: c["frames"][1]["world_from_cam"][0].__setitem__(3, float("nan")))),
+         ("cameras.json", "000001.png", "non-finite")),
+    Case("evaluate-data-cameras-entry-not-on-disk", "sequence-json",
+         _eval_data(_bad_json("cameras.json", lambda c: c["frames"].append({"name": "000099.png"}))),
+         ("'000099.png'", "no image")),
+    Case("train-data-cameras-no-K", "sequence-json",
+         _train_data(_bad_json("cameras.json", lambda c: c.pop("K"))), ("cameras.json", "has no 'K'"),
+         patch=_NO_TRAIN),
+    Case("evaluate-data-planes-normal-nan", "sequence-json",
+         _eval_data(_bad_json("planes.json", lambda p: p["planes"][0].__setitem__("normal", [float("nan"), 0, 1]))),
+         ("planes.json", "planes[0]", "normal")),
+    Case("reconstruct-oracle-planes-no-offset", "sequence-json",
+         _rec(lambda i, t: [*_bad_json("planes.json", lambda p: p["planes"][2].pop("offset"))(i, t), "--oracle"]),
+         ("planes.json", "planes[2]", "offset")),
+    Case("evaluate-data-pairs-outside", "sequence-json",
+         _eval_data(_bad_json("pairs.json", lambda p: p["pairs"].append({"a": 1, "b": 7, "overlap": 0.5}))),
+         ("pairs.json", "(1, 7)", "outside")),
+    Case("train-data-pairs-not-a-list", "sequence-json",
+         _train_data(_bad_json("pairs.json", lambda p: p.__setitem__("pairs", {"a": 0}))), ("pairs.json", "'pairs'"),
+         patch=_NO_TRAIN),
     # --- SIGTERM: cleaned up, exit 143 --------------------------------------------------------------------
     Case("sigterm-while-writing-the-recording", "sigterm", _rec(_seq, "--rrd", "OUT/scene.rrd"), ("terminated",),
          code=143, patch=_patch("seqplanes.io.rerun_log.log_scene", sigterm_while_writing)),
@@ -462,8 +514,8 @@ def test_hostile_input(case: Case, inputs, tmp_path, capsys, monkeypatch):
 
 
 def test_every_class_and_sub_command_is_covered(inputs, tmp_path):
-    assert {c.cls for c in CASES} == {"traceback", "overwrite", "lost", "cameras.json", "sigterm", "invalid-written",
-                                      "smaller"}
+    assert {c.cls for c in CASES} == {"traceback", "overwrite", "lost", "cameras.json", "sequence-json", "sigterm",
+                                      "invalid-written", "smaller"}
     commands = set()
     for c in CASES:
         (tmp_path / c.id).mkdir()

@@ -213,8 +213,19 @@ def find_sequence_folders(root: str | os.PathLike) -> list[Path]:
 # --------------------------------------------------------------------------------------------------
 
 
-def _is_number(x) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool)
+def _float_of(x) -> float | None:
+    """``x`` as a float when it is a JSON number a float holds (not a bool, not a 400-digit integer), else None."""
+    if not isinstance(x, int | float) or isinstance(x, bool):
+        return None
+    try:
+        return float(x)
+    except OverflowError:
+        return None
+
+
+def _is_finite_number(x) -> bool:
+    value = _float_of(x)
+    return value is not None and math.isfinite(value)
 
 
 def parse_planes_json(data, where: str) -> dict[int, tuple[np.ndarray, float]]:
@@ -236,13 +247,13 @@ def parse_planes_json(data, where: str) -> dict[int, tuple[np.ndarray, float]]:
             raise refuse(f"planes[{i}]: 'id' must be a positive integer, got {pid!r}")
         if pid in out:
             raise refuse(f"planes[{i}]: id {pid} is given twice")
-        if not (isinstance(normal, list) and len(normal) == 3 and all(map(_is_number, normal))
-                and all(math.isfinite(x) for x in normal)):
+        if not (isinstance(normal, list) and len(normal) == 3 and all(map(_is_finite_number, normal))):
             raise refuse(f"planes[{i}]: 'normal' must be 3 finite numbers")
-        n = np.asarray(normal, dtype=np.float64)
-        if abs(float(np.linalg.norm(n)) - 1.0) > 1e-3:
-            raise refuse(f"planes[{i}]: 'normal' is not unit length (norm {float(np.linalg.norm(n)):.4g})")
-        if not (_is_number(offset) and math.isfinite(offset)):
+        n = np.asarray([float(x) for x in normal], dtype=np.float64)
+        norm = math.sqrt(sum(x * x for x in n)) if np.abs(n).max() < 1e6 else math.inf
+        if abs(norm - 1.0) > 1e-3:
+            raise refuse(f"planes[{i}]: 'normal' is not unit length (norm {norm:.4g})")
+        if not _is_finite_number(offset):
             raise refuse(f"planes[{i}]: 'offset' must be a finite number, got {offset!r}")
         out[pid] = (n, float(offset))
     return out
@@ -265,7 +276,7 @@ def parse_pairs_json(data, where: str, num_frames: int) -> dict[tuple[int, int],
     out: dict[tuple[int, int], float] = {}
     for i, p in enumerate(pairs):
         ok = isinstance(p, dict) and all(isinstance(p.get(k), int) and not isinstance(p.get(k), bool)
-                                         for k in ("a", "b")) and _is_number(p.get("overlap"))
+                                         for k in ("a", "b")) and _float_of(p.get("overlap")) is not None
         if not ok:
             raise InputError(f"{where}: pairs[{i}] is malformed (it needs integer 'a' and 'b' and a number "
                              "'overlap'); regenerate the sequences with `seqplanes synth`")
