@@ -440,6 +440,374 @@ def _furniture_boxes(rng: np.random.Generator, kind: str):
     return s, s * u(0.7, 1.0), s * u(0.6, 1.0), [("box", (-s / 2, -s / 2, 0), (s / 2, s / 2, s), "a")]
 
 
+@dataclass
+class _RoomDraft:
+    """A room while :func:`make_room` builds it: its steps add surfaces and obstacles here, in a fixed order (the
+    order of their random draws is the room of a seed)."""
+
+    rng: np.random.Generator
+    builder: _Builder
+    poly: np.ndarray  # [P, 2] CCW floor plan, world
+    height: float  # of the flat ceiling
+    convex: bool
+    edges: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]] = field(default_factory=list)  # (a, e, m, L)
+    slope: tuple | None = None
+    used_edges: set[int] = field(default_factory=set)  # walls holding the slope or the step
+    obstacles: list[Obstacle] = field(default_factory=list)  # the step's platform
+    wall_items: dict[int, list[tuple[float, float, float, float]]] = field(default_factory=dict)  # (t0, t1, z0, z1)
+    door_zones: list[Obstacle] = field(default_factory=list)  # kept clear for the doors' swing
+    placed: list[Obstacle] = field(default_factory=list)  # furniture footprints
+    tops: list[tuple[np.ndarray, float]] = field(default_factory=list)  # (footprint of a horizontal top, height)
+    furniture: int = 0
+    curved: int = 0
+
+    @property
+    def inner(self) -> np.ndarray:
+        """A point inside the room (floor and ceiling are seen from it)."""
+        centroid = self.poly.mean(axis=0)
+        return np.array([centroid[0], centroid[1], 1.2])
+
+    @property
+    def big(self) -> float:
+        """Longer than the room in any direction (slopes and steps span past the walls)."""
+        return float(np.linalg.norm((self.poly.max(axis=0) + 0.5) - (self.poly.min(axis=0) - 0.5)))
+
+
+def _floor_plan(rng: np.random.Generator) -> np.ndarray:
+    """A CCW floor polygon ``[P, 2]``, general (35%) or Manhattan, turned by a random yaw and shifted: world axes
+    are not the walls' axes."""
+    poly = _plan_general(rng) if rng.random() < 0.35 else _plan_manhattan(rng)
+    if _polygon_area(poly) < 0:
+        poly = poly[::-1].copy()
+    yaw0 = rng.uniform(-np.pi, np.pi)
+    R2 = np.array([[math.cos(yaw0), -math.sin(yaw0)], [math.sin(yaw0), math.cos(yaw0)]])
+    return (poly - poly.mean(axis=0)) @ R2.T + rng.uniform(-1, 1, 2)
+
+
+def _add_walls(d: _RoomDraft) -> None:
+    """One quad per floor-plan edge (an accent wall now and then), recording each edge as ``(a, e, m, L)``."""
+    rng, poly, n_walls = d.rng, d.poly, len(d.poly)
+    wall_mat = sample_material(rng, "wall")
+    for i in range(n_walls):
+        a, b = poly[i], poly[(i + 1) % n_walls]
+        e = b - a
+        L = float(np.linalg.norm(e))
+        e = e / L
+        m = np.array([-e[1], e[0]])  # inward normal (interior on the left of a CCW edge)
+        d.edges.append((a, e, m, L))
+        mat = wall_mat if rng.random() < 0.75 else sample_material(rng, "wall")  # an accent wall now and then
+        viewer = np.array([*(a + e * L / 2 + m * 0.5), 1.0])
+        d.builder.quad("wall", "room", [a[0], a[1], 0.0], [e[0] * L, e[1] * L, 0.0], [0, 0, d.height], mat, viewer)
+    d.wall_items.update({i: [] for i in range(n_walls)})
+
+
+def _add_floor_and_ceiling(d: _RoomDraft) -> None:
+    n_walls = len(d.poly)
+    tris = mapbox_earcut.triangulate_float64(d.poly, np.array([n_walls], np.uint32)).reshape(-1, 3)
+    floor_v = np.concatenate([d.poly, np.zeros((n_walls, 1))], axis=1)
+    d.builder.plane("floor", "room", floor_v, tris, sample_material(d.rng, "floor"), d.inner,
+                    axes=(np.array([1.0, 0, 0]), np.array([0, 1.0, 0])))
+    ceil_v = np.concatenate([d.poly, np.full((n_walls, 1), d.height)], axis=1)
+    d.builder.plane("ceiling", "room", ceil_v, tris, sample_material(d.rng, "ceiling"), d.inner,
+                    axes=(np.array([1.0, 0, 0]), np.array([0, 1.0, 0])))
+
+
+def _add_slope(d: _RoomDraft) -> None:
+    """Sometimes (convex rooms, 25%) a sloped ceiling part along one wall."""
+    rng, H = d.rng, d.height
+    if not (d.convex and rng.random() < 0.25):
+        return
+    i = int(rng.integers(len(d.poly)))
+    a, e, m, L = d.edges[i]
+    h_low = rng.uniform(2.15, max(2.2, H - 0.3))
+    rise = math.tan(math.radians(rng.uniform(20, 40)))
+    w = (H - h_low) / rise
+    if w >= 0.45 * float(np.ptp((d.poly - a) @ m)):
+        return
+    d.slope = (a.copy(), m.copy(), float(h_low), float(rise))
+    d.used_edges.add(i)
+    # spans the whole room along the wall: the parts outside a convex room or above the flat ceiling
+    # are hidden behind walls / ceiling, so the visible slope is exactly the plane clipped by the room
+    big = d.big
+    s0, s1 = -0.05, w + 0.3
+    p0 = np.array([*(a - e * big + m * s0), h_low + s0 * rise])
+    du = np.array([*(e * 3 * big), 0.0])
+    dv = np.array([*(m * (s1 - s0)), (s1 - s0) * rise])
+    axis_v = dv / np.linalg.norm(dv)
+    d.builder.quad("slope", "room", p0, du, dv, sample_material(rng, "ceiling"), d.inner,
+                   axes=(np.array([e[0], e[1], 0.0]), axis_v))
+
+
+def _add_step(d: _RoomDraft) -> None:
+    """Sometimes (convex rooms, 20%) a raised step / platform along a wall the slope does not use."""
+    rng, n_walls = d.rng, len(d.poly)
+    if not (d.convex and rng.random() < 0.2):
+        return
+    cand = [k for k in range(n_walls) if k not in d.used_edges] or list(range(n_walls))
+    i = int(rng.choice(cand))
+    a, e, m, L = d.edges[i]
+    depth = rng.uniform(0.6, 1.4)
+    hs = rng.uniform(0.12, 0.3)
+    if depth >= 0.35 * float(np.ptp((d.poly - a) @ m)):
+        return
+    d.used_edges.add(i)
+    mat = sample_material(rng, "floor")
+    big = d.big
+    e3, m3 = np.array([e[0], e[1], 0.0]), np.array([m[0], m[1], 0.0])
+    base = np.array([a[0], a[1], 0.0]) - e3 * big
+    d.builder.quad("step", "room", base - 0.05 * m3 + [0, 0, hs], e3 * 3 * big, m3 * (depth + 0.05), mat,
+                   np.array([*(a + m * depth / 2), 1.5]), axes=(e3, m3))
+    d.builder.quad("step", "room", base + depth * m3, e3 * 3 * big, [0, 0, hs], mat,
+                   np.array([*(a + m * (depth + 1.0)), hs / 2]), axes=(e3, np.array([0, 0, 1.0])))
+    strip = np.array([a - e * big - m * 0.1, a + e * big * 2 - m * 0.1, a + e * big * 2 + m * depth,
+                      a - e * big + m * depth])
+    d.obstacles.append(Obstacle(strip, top=np.inf))  # cameras and furniture stay off the platform
+
+
+def _footprint_ok(d: _RoomDraft, fp: np.ndarray, top: float, others: list[Obstacle], gap: float = 0.05) -> bool:
+    """Whether a convex footprint ``fp`` up to ``top`` fits: inside the room, below the ceiling, clear of others."""
+    if not np.all(point_in_polygon(fp, d.poly)):
+        return False
+    if np.any(point_in_polygon(d.poly, fp)):  # a reflex corner of the room inside the footprint
+        return False
+    if top > float(np.min(_room_ceiling(fp, d.height, d.slope))) - 0.1:
+        return False
+    return not any(_convex_overlap(fp, o.polygon, gap) for o in others)
+
+
+def _place_on_wall(d: _RoomDraft, kind, width, z0, z1, proud, material, blockers=(), tries=20,
+                   emission=0.0) -> bool:
+    """A flat item (door, picture, board, window) ``proud`` metres in front of a wall (drawn by length), clear of
+    the other items of that wall and of anything standing in front of it higher than its lower edge."""
+    rng = d.rng
+    lengths = np.array([ed[3] for ed in d.edges])
+    for _ in range(tries):
+        i = int(rng.choice(len(d.poly), p=lengths / sum(ed[3] for ed in d.edges)))
+        a, e, m, L = d.edges[i]
+        if L < width + 0.3:
+            continue
+        t0 = rng.uniform(0.15, L - width - 0.15)
+        if any(t0 < b1 + 0.1 and b0 < t0 + width + 0.1 and z0 < c1 + 0.1 and c0 < z1 + 0.1
+               for b0, b1, c0, c1 in d.wall_items[i]):
+            continue
+        seg = np.array([a + e * t0 + m * (proud + 0.02), a + e * (t0 + width) + m * (proud + 0.02)])
+        if z1 > float(np.min(_room_ceiling(seg, d.height, d.slope))) - 0.05:
+            continue
+        # nothing may stand in front of the item higher than its lower edge
+        if any(convex_signed_distance(seg, o.polygon).min() < 0.05 and o.top > z0
+               for o in list(d.obstacles) + list(blockers)):
+            continue
+        d.wall_items[i].append((t0, t0 + width, z0, z1))
+        p0 = np.array([*(a + e * t0 + m * proud), z0])
+        viewer = np.array([*(a + e * (t0 + width / 2) + m * 1.0), (z0 + z1) / 2])
+        name = f"{kind}_{sum(len(v) for v in d.wall_items.values()) - 1}"
+        d.builder.quad(kind, name, p0, [*(e * width), 0.0], [0.0, 0.0, z1 - z0], material, viewer,
+                       axes=(np.array([e[0], e[1], 0.0]), np.array([0, 0, 1.0])), emission=emission)
+        if kind == "door":
+            zone = np.array([a + e * t0, a + e * (t0 + width), a + e * (t0 + width) + m * 0.9, a + e * t0 + m * 0.9])
+            d.door_zones.append(Obstacle(zone, top=0.0))
+        return True
+    return False
+
+
+def _add_doors(d: _RoomDraft) -> None:
+    """1-2 doors, placed first so furniture keeps their swing area clear."""
+    rng = d.rng
+    for _ in range(int(rng.integers(1, 3))):
+        _place_on_wall(d, "door", rng.uniform(0.8, 1.0), 0.0, rng.uniform(2.0, 2.1), rng.uniform(0.01, 0.05),
+                       sample_material(rng, "door"))
+
+
+def _furniture_pose(d: _RoomDraft, w: float, d_depth: float, against: bool):
+    """``(centre [2], yaw)`` of a piece ``w x d_depth``: its back to a wall (drawn by length), or anywhere facing
+    a wall; None when the drawn wall is too short."""
+    rng, n_walls = d.rng, len(d.poly)
+    if against:
+        lengths = np.array([ed[3] for ed in d.edges])
+        i = int(rng.choice(n_walls, p=lengths / lengths.sum()))
+        a, e, m, L = d.edges[i]
+        if L < w + 0.1:
+            return None
+        t = rng.uniform(w / 2 + 0.05, L - w / 2 - 0.05)
+        center = a + e * t + m * (d_depth / 2 + 0.02)
+        return center, math.atan2(m[1], m[0]) - math.pi / 2  # local +y (front) faces into the room
+    center = rng.uniform(d.poly.min(axis=0) + 0.5, d.poly.max(axis=0) - 0.5)
+    a, e, m, L = d.edges[int(rng.integers(n_walls))]
+    return center, math.atan2(m[1], m[0]) - math.pi / 2 + (rng.uniform(-0.4, 0.4) if rng.random() < 0.5 else 0)
+
+
+def _add_furniture_piece(d: _RoomDraft, kind: str) -> None:
+    """One box piece of ``kind``, tried at 25 poses; its horizontal tops become supports for objects."""
+    rng = d.rng
+    w, dp, h, parts = _furniture_boxes(rng, kind)
+    against = rng.random() < (0.3 if kind in ("table", "crate") else 0.9)
+    mats = {"a": sample_material(rng, "furniture"), "b": sample_material(rng, "furniture"),
+            "c": sample_material(rng, "fabric")}
+    if rng.random() < 0.5:
+        mats["b"] = mats["a"]
+    for _try in range(25):
+        pose = _furniture_pose(d, w, dp, against)
+        if pose is None:
+            continue
+        center, yaw = pose
+        fp = _footprint(center, yaw, (-w / 2, -dp / 2), (w / 2, dp / 2))
+        if not _footprint_ok(d, fp, h, d.obstacles + d.placed + d.door_zones):
+            continue
+        name = f"{kind}_{d.furniture}"
+        d.furniture += 1
+        for part, lo, hi, mk in parts:
+            skip = ("back",) if against and lo[1] <= -dp / 2 + 1e-9 else ()
+            d.builder.box(kind, name, center, yaw, lo, hi, mats[mk], skip=skip)
+            if part in ("top", "body", "drawers", "box") and hi[2] - lo[2] < 1.3:
+                d.tops.append((_footprint(center, yaw, lo[:2], hi[:2]), hi[2]))
+        d.placed.append(Obstacle(fp, top=h))
+        return
+
+
+def _add_furniture(d: _RoomDraft, min_furniture: int, max_furniture: int) -> None:
+    """``min_furniture``-``max_furniture`` pieces; after that many attempts (a crowded room) only small pieces are
+    tried, to reach the minimum count."""
+    rng = d.rng
+    n_furn = int(rng.integers(min_furniture, max_furniture + 1))
+    for attempt in range(n_furn + 8):
+        if d.furniture >= n_furn or (attempt >= n_furn and d.furniture >= min_furniture):
+            break
+        kind = str(rng.choice(_FURNITURE, p=[0.17, 0.12, 0.2, 0.17, 0.12, 0.1, 0.12])) if attempt < n_furn \
+            else str(rng.choice(["crate", "cabinet"]))
+        _add_furniture_piece(d, kind)
+
+
+def _add_wall_decor(d: _RoomDraft, blockers: list[Obstacle]) -> None:
+    """Pictures, sometimes a board, and windows (bright, nearly textureless panes) above whatever stands in
+    front of the walls."""
+    rng = d.rng
+    for _ in range(int(rng.integers(1, 5))):
+        wdt = rng.uniform(0.3, 1.2)
+        hgt = wdt * rng.uniform(0.6, 1.4)
+        zc = rng.uniform(1.3, 1.7)
+        _place_on_wall(d, "picture", wdt, zc - hgt / 2, zc + hgt / 2, rng.uniform(0.01, 0.04),
+                       sample_material(rng, "picture"), blockers=blockers)
+    if rng.random() < 0.5:
+        wdt = rng.uniform(1.0, 2.0)
+        z0 = rng.uniform(0.8, 1.0)
+        _place_on_wall(d, "board", wdt, z0, z0 + rng.uniform(0.8, 1.2), rng.uniform(0.01, 0.03),
+                       sample_material(rng, "board"), blockers=blockers)
+    for _ in range(int(rng.choice(3, p=[0.3, 0.5, 0.2]))):
+        sill = rng.uniform(0.8, 1.1)
+        _place_on_wall(d, "window", rng.uniform(0.7, 1.6), sill, min(sill + rng.uniform(0.9, 1.3), d.height - 0.2),
+                       rng.uniform(0.01, 0.03), sample_material(rng, "window"), blockers=blockers,
+                       emission=float(rng.uniform(1.0, 2.5)))
+
+
+def _add_baseboards(d: _RoomDraft) -> None:
+    """Half the rooms: skirting boards along the walls, interrupted by doors."""
+    rng = d.rng
+    if rng.random() >= 0.5:
+        return
+    mat = sample_material(rng, "board")
+    hb, proud = rng.uniform(0.06, 0.12), rng.uniform(0.01, 0.02)
+    for i, (a, e, m, L) in enumerate(d.edges):
+        cuts = sorted((b0, b1) for b0, b1, c0, _ in d.wall_items[i] if c0 < hb)
+        t = 0.0
+        for b0, b1 in cuts + [(L, L)]:
+            if b0 - t > 0.2:
+                d.builder.quad("baseboard", f"baseboard_{i}", [*(a + e * t + m * proud), 0.0], [*(e * (b0 - t)), 0.0],
+                               [0.0, 0.0, hb], mat, np.array([*(a + e * (t + b0) / 2 + m), hb / 2]),
+                               axes=(np.array([e[0], e[1], 0.0]), np.array([0, 0, 1.0])))
+            t = max(t, b1)
+
+
+def _add_cylinder(d: _RoomDraft, name: str, c: np.ndarray, r: float, z_base: float, height: float, mat) -> None:
+    """A vertical cylinder (curved side) with a planar cap."""
+    n_az = 32
+    az = np.linspace(0, 2 * np.pi, n_az, endpoint=False)
+    ring = np.stack([np.cos(az) * r + c[0], np.sin(az) * r + c[1]], -1)
+    V = np.concatenate([np.c_[ring, np.full(n_az, z_base)], np.c_[ring, np.full(n_az, z_base + height)]])
+    T = [[k, (k + 1) % n_az, n_az + (k + 1) % n_az] for k in range(n_az)]
+    T += [[k, n_az + (k + 1) % n_az, n_az + k] for k in range(n_az)]
+    vn = np.c_[np.cos(az), np.sin(az), np.zeros(n_az)]
+    d.builder.curved("cylinder", name, V, T, np.concatenate([vn, vn]), mat, c, r)
+    cap = np.c_[ring, np.full(n_az, z_base + height)]
+    d.builder.plane("cap", name, cap, [[0, k, k + 1] for k in range(1, n_az - 1)], mat,
+                    np.array([c[0], c[1], z_base + height + 1.0]), axes=(np.array([1.0, 0, 0]), np.array([0, 1.0, 0])))
+
+
+def _add_round_object(d: _RoomDraft, shape: str, name: str, c: np.ndarray, r: float, z_base: float, mat) -> None:
+    """A sphere, or a blob (a sphere with low-frequency radial bumps), resting at ``z_base``."""
+    rng = d.rng
+    V, T = _sphere_mesh()
+    if shape == "blob":
+        k = rng.normal(size=(4, 3))
+        ph = rng.uniform(0, 2 * np.pi, 4)
+        bump = sum(np.sin(V @ k[j] * 1.5 + ph[j]) for j in range(4)) / 4
+        V = V * (1 + rng.uniform(0.15, 0.3) * bump)[:, None] * np.array([1.0, rng.uniform(0.7, 1.3), 1])
+    V = V * r
+    V = V + np.array([c[0], c[1], z_base - V[:, 2].min()])
+    d.builder.curved(shape, name, V, T, _vertex_normals(V, T), mat, c, r)
+
+
+def _add_curved_object(d: _RoomDraft, shape: str, obstacles: list[Obstacle]) -> None:
+    """One curved object of ``shape`` on the floor or on a furniture top, tried at 25 places; its footprint is
+    appended to ``obstacles``."""
+    rng = d.rng
+    for _try in range(25):
+        on_top = d.tops and rng.random() < 0.5
+        r = rng.uniform(0.06, 0.18) if on_top else rng.uniform(0.1, 0.35)
+        if on_top:
+            fp_top, z_base = d.tops[int(rng.integers(len(d.tops)))]
+            lo, hi = fp_top.min(axis=0), fp_top.max(axis=0)
+            c = rng.uniform(lo, hi)
+            if convex_signed_distance(c[None], fp_top)[0] > -r:
+                continue
+        else:
+            z_base = 0.0
+            c = rng.uniform(d.poly.min(axis=0), d.poly.max(axis=0))
+        fp = np.array([c + [-r, -r], c + [r, -r], c + [r, r], c + [-r, r]])
+        height = 2 * r if shape != "cylinder" else rng.uniform(0.2, 0.5 if on_top else 1.1)
+        if not on_top and not _footprint_ok(d, fp, height, obstacles + d.door_zones, gap=0.03):
+            continue
+        if z_base + height > float(np.min(_room_ceiling(fp, d.height, d.slope))) - 0.2:
+            continue
+        mat = sample_material(rng, "object")
+        name = f"{shape}_{d.curved}"
+        d.curved += 1
+        if shape == "cylinder":
+            _add_cylinder(d, name, c, r, z_base, height, mat)
+        else:
+            _add_round_object(d, shape, name, c, r, z_base, mat)
+        obstacles.append(Obstacle(fp, top=z_base + height))
+        return
+
+
+def _add_curved_objects(d: _RoomDraft, obstacles: list[Obstacle], max_curved: int) -> None:
+    """1-``max_curved`` curved, non-planar objects (spheres, cylinders, blobs)."""
+    rng = d.rng
+    n_curved = int(rng.integers(1, max_curved + 1))
+    for attempt in range(n_curved + 4):
+        if d.curved >= n_curved or (attempt >= n_curved and d.curved >= 1):
+            break
+        _add_curved_object(d, str(rng.choice(["sphere", "cylinder", "blob"])), obstacles)
+
+
+def _lights(d: _RoomDraft) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(positions [L, 3], rgb [L, 3], ambient [3])``: 1-3 point lights near the ceiling, inside the room."""
+    rng, poly = d.rng, d.poly
+    n_lights = int(rng.integers(1, 4))
+    lights, rgbs = [], []
+    while len(lights) < n_lights:
+        p = rng.uniform(poly.min(axis=0), poly.max(axis=0))
+        if not (point_in_polygon(p[None], poly)[0] and polygon_edge_distance(p[None], poly)[0] > 0.4):
+            continue
+        z = float(_room_ceiling(p[None], d.height, d.slope)[0]) - rng.uniform(0.15, 0.5)
+        lights.append([p[0], p[1], z])
+        warm = rng.uniform(0, 1)
+        tint = np.array([1.0, 0.86, 0.68]) * warm + np.array([0.9, 0.95, 1.0]) * (1 - warm)
+        rgbs.append(tint * rng.uniform(1.5, 4.0) / n_lights)
+    rgbs = np.array(rgbs)
+    ambient = rgbs.mean(axis=0) * rng.uniform(0.08, 0.3) * (0.9 + 0.2 * rng.random(3))
+    return np.array(lights), rgbs, ambient
+
+
 def make_room(seed: int, *, max_furniture: int = 10, min_furniture: int = 2, max_curved: int = 4) -> Room:
     """Build the room of ``seed`` (deterministic: the same seed gives the same room, bit for bit).
 
@@ -448,281 +816,26 @@ def make_room(seed: int, *, max_furniture: int = 10, min_furniture: int = 2, max
     1-5 cm proud of the walls, 1-4 curved objects, 1-3 point lights.
     """
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5EED]))
-    B = _Builder(rng)
-    poly = _plan_general(rng) if rng.random() < 0.35 else _plan_manhattan(rng)
-    if _polygon_area(poly) < 0:
-        poly = poly[::-1].copy()
-    # random world yaw and shift: world axes are not the walls' axes
-    yaw0 = rng.uniform(-np.pi, np.pi)
-    R2 = np.array([[math.cos(yaw0), -math.sin(yaw0)], [math.sin(yaw0), math.cos(yaw0)]])
-    poly = (poly - poly.mean(axis=0)) @ R2.T + rng.uniform(-1, 1, 2)
+    builder = _Builder(rng)
+    poly = _floor_plan(rng)
     manhattan = _is_manhattan(poly)
-    convex = _is_convex(poly)
-    H = rng.uniform(2.4, 3.2)
-    n_walls = len(poly)
-    centroid = poly.mean(axis=0)
-    inner = np.array([centroid[0], centroid[1], 1.2])
-    bbox_lo, bbox_hi = poly.min(axis=0) - 0.5, poly.max(axis=0) + 0.5
-    big = float(np.linalg.norm(bbox_hi - bbox_lo))
-
-    wall_mat = sample_material(rng, "wall")
-    edges = []
-    for i in range(n_walls):
-        a, b = poly[i], poly[(i + 1) % n_walls]
-        e = b - a
-        L = float(np.linalg.norm(e))
-        e = e / L
-        m = np.array([-e[1], e[0]])  # inward normal (interior on the left of a CCW edge)
-        edges.append((a, e, m, L))
-        mat = wall_mat if rng.random() < 0.75 else sample_material(rng, "wall")  # an accent wall now and then
-        viewer = np.array([*(a + e * L / 2 + m * 0.5), 1.0])
-        B.quad("wall", "room", [a[0], a[1], 0.0], [e[0] * L, e[1] * L, 0.0], [0, 0, H], mat, viewer)
-
-    tris = mapbox_earcut.triangulate_float64(poly, np.array([n_walls], np.uint32)).reshape(-1, 3)
-    floor_v = np.concatenate([poly, np.zeros((n_walls, 1))], axis=1)
-    B.plane("floor", "room", floor_v, tris, sample_material(rng, "floor"), inner,
-            axes=(np.array([1.0, 0, 0]), np.array([0, 1.0, 0])))
-    ceil_v = np.concatenate([poly, np.full((n_walls, 1), H)], axis=1)
-    B.plane("ceiling", "room", ceil_v, tris, sample_material(rng, "ceiling"), inner,
-            axes=(np.array([1.0, 0, 0]), np.array([0, 1.0, 0])))
-
-    obstacles: list[Obstacle] = []
-    slope = None
-    used_edges: set[int] = set()
-    if convex and rng.random() < 0.25:  # a sloped ceiling part along one wall
-        i = int(rng.integers(n_walls))
-        a, e, m, L = edges[i]
-        h_low = rng.uniform(2.15, max(2.2, H - 0.3))
-        rise = math.tan(math.radians(rng.uniform(20, 40)))
-        w = (H - h_low) / rise
-        if w < 0.45 * float(np.ptp((poly - a) @ m)):
-            slope = (a.copy(), m.copy(), float(h_low), float(rise))
-            used_edges.add(i)
-            # spans the whole room along the wall: the parts outside a convex room or above the flat ceiling
-            # are hidden behind walls / ceiling, so the visible slope is exactly the plane clipped by the room
-            s0, s1 = -0.05, w + 0.3
-            p0 = np.array([*(a - e * big + m * s0), h_low + s0 * rise])
-            du = np.array([*(e * 3 * big), 0.0])
-            dv = np.array([*(m * (s1 - s0)), (s1 - s0) * rise])
-            axis_v = dv / np.linalg.norm(dv)
-            B.quad("slope", "room", p0, du, dv, sample_material(rng, "ceiling"), inner,
-                   axes=(np.array([e[0], e[1], 0.0]), axis_v))
-    if convex and rng.random() < 0.2:  # a raised step / platform along one wall
-        cand = [k for k in range(n_walls) if k not in used_edges] or list(range(n_walls))
-        i = int(rng.choice(cand))
-        a, e, m, L = edges[i]
-        depth = rng.uniform(0.6, 1.4)
-        hs = rng.uniform(0.12, 0.3)
-        if depth < 0.35 * float(np.ptp((poly - a) @ m)):
-            used_edges.add(i)
-            mat = sample_material(rng, "floor")
-            e3, m3 = np.array([e[0], e[1], 0.0]), np.array([m[0], m[1], 0.0])
-            base = np.array([a[0], a[1], 0.0]) - e3 * big
-            B.quad("step", "room", base - 0.05 * m3 + [0, 0, hs], e3 * 3 * big, m3 * (depth + 0.05), mat,
-                   np.array([*(a + m * depth / 2), 1.5]), axes=(e3, m3))
-            B.quad("step", "room", base + depth * m3, e3 * 3 * big, [0, 0, hs], mat,
-                   np.array([*(a + m * (depth + 1.0)), hs / 2]), axes=(e3, np.array([0, 0, 1.0])))
-            strip = np.array([a - e * big - m * 0.1, a + e * big * 2 - m * 0.1, a + e * big * 2 + m * depth,
-                              a - e * big + m * depth])
-            obstacles.append(Obstacle(strip, top=np.inf))  # cameras and furniture stay off the platform
-
-    def footprint_ok(fp: np.ndarray, top: float, others: list[Obstacle], gap: float = 0.05) -> bool:
-        if not np.all(point_in_polygon(fp, poly)):
-            return False
-        if np.any(point_in_polygon(poly, fp)):  # a reflex corner of the room inside the footprint
-            return False
-        if top > float(np.min(_room_ceiling(fp, H, slope))) - 0.1:
-            return False
-        return not any(_convex_overlap(fp, o.polygon, gap) for o in others)
-
-    # doors first, so furniture keeps their swing area clear
-    wall_items: dict[int, list[tuple[float, float, float, float]]] = {i: [] for i in range(n_walls)}
-    door_zones: list[Obstacle] = []
-
-    def place_on_wall(kind, width, z0, z1, proud, material, blockers=(), tries=20, emission=0.0) -> bool:
-        for _ in range(tries):
-            i = int(rng.choice(n_walls, p=np.array([ed[3] for ed in edges]) / sum(ed[3] for ed in edges)))
-            a, e, m, L = edges[i]
-            if L < width + 0.3:
-                continue
-            t0 = rng.uniform(0.15, L - width - 0.15)
-            if any(t0 < b1 + 0.1 and b0 < t0 + width + 0.1 and z0 < c1 + 0.1 and c0 < z1 + 0.1
-                   for b0, b1, c0, c1 in wall_items[i]):
-                continue
-            seg = np.array([a + e * t0 + m * (proud + 0.02), a + e * (t0 + width) + m * (proud + 0.02)])
-            if z1 > float(np.min(_room_ceiling(seg, H, slope))) - 0.05:
-                continue
-            # nothing may stand in front of the item higher than its lower edge
-            if any(convex_signed_distance(seg, o.polygon).min() < 0.05 and o.top > z0
-                   for o in list(obstacles) + list(blockers)):
-                continue
-            wall_items[i].append((t0, t0 + width, z0, z1))
-            p0 = np.array([*(a + e * t0 + m * proud), z0])
-            viewer = np.array([*(a + e * (t0 + width / 2) + m * 1.0), (z0 + z1) / 2])
-            name = f"{kind}_{sum(len(v) for v in wall_items.values()) - 1}"
-            B.quad(kind, name, p0, [*(e * width), 0.0], [0.0, 0.0, z1 - z0], material, viewer,
-                   axes=(np.array([e[0], e[1], 0.0]), np.array([0, 0, 1.0])), emission=emission)
-            if kind == "door":
-                zone = np.array([a + e * t0, a + e * (t0 + width), a + e * (t0 + width) + m * 0.9,
-                                 a + e * t0 + m * 0.9])
-                door_zones.append(Obstacle(zone, top=0.0))
-            return True
-        return False
-
-    for _ in range(int(rng.integers(1, 3))):
-        place_on_wall("door", rng.uniform(0.8, 1.0), 0.0, rng.uniform(2.0, 2.1), rng.uniform(0.01, 0.05),
-                      sample_material(rng, "door"))
-
-    # furniture
-    n_furn = int(rng.integers(min_furniture, max_furniture + 1))
-    placed: list[Obstacle] = []
-    tops: list[tuple[np.ndarray, float]] = []  # (footprint of a horizontal top, height): supports for objects
-    count = 0
-    for attempt in range(n_furn + 8):
-        if count >= n_furn or (attempt >= n_furn and count >= min_furniture):
-            break
-        # after n_furn attempts (crowded room) only small pieces are tried, to reach the minimum count
-        kind = str(rng.choice(_FURNITURE, p=[0.17, 0.12, 0.2, 0.17, 0.12, 0.1, 0.12])) if attempt < n_furn \
-            else str(rng.choice(["crate", "cabinet"]))
-        w, d, h, parts = _furniture_boxes(rng, kind)
-        against = rng.random() < (0.3 if kind in ("table", "crate") else 0.9)
-        mats = {"a": sample_material(rng, "furniture"), "b": sample_material(rng, "furniture"),
-                "c": sample_material(rng, "fabric")}
-        if rng.random() < 0.5:
-            mats["b"] = mats["a"]
-        for _try in range(25):
-            if against:
-                lengths = np.array([ed[3] for ed in edges])
-                i = int(rng.choice(n_walls, p=lengths / lengths.sum()))
-                a, e, m, L = edges[i]
-                if L < w + 0.1:
-                    continue
-                t = rng.uniform(w / 2 + 0.05, L - w / 2 - 0.05)
-                center = a + e * t + m * (d / 2 + 0.02)
-                yaw = math.atan2(m[1], m[0]) - math.pi / 2  # local +y (front) faces into the room
-            else:
-                center = rng.uniform(poly.min(axis=0) + 0.5, poly.max(axis=0) - 0.5)
-                a, e, m, L = edges[int(rng.integers(n_walls))]
-                yaw = math.atan2(m[1], m[0]) - math.pi / 2 + (rng.uniform(-0.4, 0.4) if rng.random() < 0.5 else 0)
-            fp = _footprint(center, yaw, (-w / 2, -d / 2), (w / 2, d / 2))
-            if not footprint_ok(fp, h, obstacles + placed + door_zones):
-                continue
-            name = f"{kind}_{count}"
-            count += 1
-            for part, lo, hi, mk in parts:
-                skip = ("back",) if against and lo[1] <= -d / 2 + 1e-9 else ()
-                B.box(kind, name, center, yaw, lo, hi, mats[mk], skip=skip)
-                if part in ("top", "body", "drawers", "box") and hi[2] - lo[2] < 1.3:
-                    tops.append((_footprint(center, yaw, lo[:2], hi[:2]), hi[2]))
-            placed.append(Obstacle(fp, top=h))
-            break
-
-    # pictures and boards on the walls, above whatever stands in front of them
-    obstacles_all = obstacles + placed
-    for _ in range(int(rng.integers(1, 5))):
-        wdt = rng.uniform(0.3, 1.2)
-        hgt = wdt * rng.uniform(0.6, 1.4)
-        zc = rng.uniform(1.3, 1.7)
-        place_on_wall("picture", wdt, zc - hgt / 2, zc + hgt / 2, rng.uniform(0.01, 0.04),
-                      sample_material(rng, "picture"), blockers=obstacles_all)
-    if rng.random() < 0.5:
-        wdt = rng.uniform(1.0, 2.0)
-        z0 = rng.uniform(0.8, 1.0)
-        place_on_wall("board", wdt, z0, z0 + rng.uniform(0.8, 1.2), rng.uniform(0.01, 0.03),
-                      sample_material(rng, "board"), blockers=obstacles_all)
-    for _ in range(int(rng.choice(3, p=[0.3, 0.5, 0.2]))):  # windows: bright, nearly textureless panes
-        sill = rng.uniform(0.8, 1.1)
-        place_on_wall("window", rng.uniform(0.7, 1.6), sill, min(sill + rng.uniform(0.9, 1.3), H - 0.2),
-                      rng.uniform(0.01, 0.03), sample_material(rng, "window"), blockers=obstacles_all,
-                      emission=float(rng.uniform(1.0, 2.5)))
-    if rng.random() < 0.5:  # skirting boards along the walls, interrupted by doors
-        mat = sample_material(rng, "board")
-        hb, proud = rng.uniform(0.06, 0.12), rng.uniform(0.01, 0.02)
-        for i, (a, e, m, L) in enumerate(edges):
-            cuts = sorted((b0, b1) for b0, b1, c0, _ in wall_items[i] if c0 < hb)
-            t = 0.0
-            for b0, b1 in cuts + [(L, L)]:
-                if b0 - t > 0.2:
-                    B.quad("baseboard", f"baseboard_{i}", [*(a + e * t + m * proud), 0.0], [*(e * (b0 - t)), 0.0],
-                           [0.0, 0.0, hb], mat, np.array([*(a + e * (t + b0) / 2 + m), hb / 2]),
-                           axes=(np.array([e[0], e[1], 0.0]), np.array([0, 0, 1.0])))
-                t = max(t, b1)
-
-    # curved, non-planar objects on the floor or on furniture tops
-    n_curved = int(rng.integers(1, max_curved + 1))
-    k_obj = 0
-    for attempt in range(n_curved + 4):
-        if k_obj >= n_curved or (attempt >= n_curved and k_obj >= 1):
-            break
-        shape = str(rng.choice(["sphere", "cylinder", "blob"]))
-        for _try in range(25):
-            on_top = tops and rng.random() < 0.5
-            r = rng.uniform(0.06, 0.18) if on_top else rng.uniform(0.1, 0.35)
-            if on_top:
-                fp_top, z_base = tops[int(rng.integers(len(tops)))]
-                lo, hi = fp_top.min(axis=0), fp_top.max(axis=0)
-                c = rng.uniform(lo, hi)
-                if convex_signed_distance(c[None], fp_top)[0] > -r:
-                    continue
-            else:
-                z_base = 0.0
-                c = rng.uniform(poly.min(axis=0), poly.max(axis=0))
-            fp = np.array([c + [-r, -r], c + [r, -r], c + [r, r], c + [-r, r]])
-            height = 2 * r if shape != "cylinder" else rng.uniform(0.2, 0.5 if on_top else 1.1)
-            if not on_top and not footprint_ok(fp, height, obstacles_all + door_zones, gap=0.03):
-                continue
-            if z_base + height > float(np.min(_room_ceiling(fp, H, slope))) - 0.2:
-                continue
-            mat = sample_material(rng, "object")
-            name = f"{shape}_{k_obj}"
-            k_obj += 1
-            if shape == "cylinder":
-                n_az = 32
-                az = np.linspace(0, 2 * np.pi, n_az, endpoint=False)
-                ring = np.stack([np.cos(az) * r + c[0], np.sin(az) * r + c[1]], -1)
-                V = np.concatenate([np.c_[ring, np.full(n_az, z_base)], np.c_[ring, np.full(n_az, z_base + height)]])
-                T = [[k, (k + 1) % n_az, n_az + (k + 1) % n_az] for k in range(n_az)]
-                T += [[k, n_az + (k + 1) % n_az, n_az + k] for k in range(n_az)]
-                vn = np.c_[np.cos(az), np.sin(az), np.zeros(n_az)]
-                B.curved("cylinder", name, V, T, np.concatenate([vn, vn]), mat, c, r)
-                cap = np.c_[ring, np.full(n_az, z_base + height)]
-                B.plane("cap", name, cap, [[0, k, k + 1] for k in range(1, n_az - 1)], mat,
-                        np.array([c[0], c[1], z_base + height + 1.0]),
-                        axes=(np.array([1.0, 0, 0]), np.array([0, 1.0, 0])))
-            else:
-                V, T = _sphere_mesh()
-                if shape == "blob":  # low-frequency radial bumps
-                    k = rng.normal(size=(4, 3))
-                    ph = rng.uniform(0, 2 * np.pi, 4)
-                    bump = sum(np.sin(V @ k[j] * 1.5 + ph[j]) for j in range(4)) / 4
-                    V = V * (1 + rng.uniform(0.15, 0.3) * bump)[:, None] * np.array([1.0, rng.uniform(0.7, 1.3), 1])
-                V = V * r
-                V = V + np.array([c[0], c[1], z_base - V[:, 2].min()])
-                B.curved(shape, name, V, T, _vertex_normals(V, T), mat, c, r)
-            obstacles_all.append(Obstacle(fp, top=z_base + height))
-            break
-
-    # lights near the ceiling, inside the room
-    n_lights = int(rng.integers(1, 4))
-    lights, rgbs = [], []
-    while len(lights) < n_lights:
-        p = rng.uniform(poly.min(axis=0), poly.max(axis=0))
-        if not (point_in_polygon(p[None], poly)[0] and polygon_edge_distance(p[None], poly)[0] > 0.4):
-            continue
-        z = float(_room_ceiling(p[None], H, slope)[0]) - rng.uniform(0.15, 0.5)
-        lights.append([p[0], p[1], z])
-        warm = rng.uniform(0, 1)
-        tint = np.array([1.0, 0.86, 0.68]) * warm + np.array([0.9, 0.95, 1.0]) * (1 - warm)
-        rgbs.append(tint * rng.uniform(1.5, 4.0) / n_lights)
-    lights = np.array(lights)
-    rgbs = np.array(rgbs)
-    ambient = rgbs.mean(axis=0) * rng.uniform(0.08, 0.3) * (0.9 + 0.2 * rng.random(3))
-
-    return Room(seed=int(seed), surfaces=tuple(B.surfaces), floor_polygon=poly, height=float(H),
-                obstacles=tuple(obstacles_all), lights=lights, light_rgb=rgbs, ambient=ambient,
-                manhattan=manhattan, slope=slope,
-                info={"walls": n_walls, "convex": convex, "furniture": count, "curved": k_obj,
-                      "slope": slope is not None, "step": any(s.kind == "step" for s in B.surfaces)})
+    d = _RoomDraft(rng=rng, builder=builder, poly=poly, convex=_is_convex(poly), height=rng.uniform(2.4, 3.2))
+    _add_walls(d)
+    _add_floor_and_ceiling(d)
+    _add_slope(d)
+    _add_step(d)
+    _add_doors(d)
+    _add_furniture(d, min_furniture, max_furniture)
+    obstacles = d.obstacles + d.placed  # what stands in the room; the curved objects join it
+    _add_wall_decor(d, blockers=obstacles)
+    _add_baseboards(d)
+    _add_curved_objects(d, obstacles, max_curved)
+    lights, rgbs, ambient = _lights(d)
+    return Room(seed=int(seed), surfaces=tuple(builder.surfaces), floor_polygon=poly, height=float(d.height),
+                obstacles=tuple(obstacles), lights=lights, light_rgb=rgbs, ambient=ambient,
+                manhattan=manhattan, slope=d.slope,
+                info={"walls": len(poly), "convex": d.convex, "furniture": d.furniture, "curved": d.curved,
+                      "slope": d.slope is not None, "step": any(s.kind == "step" for s in builder.surfaces)})
 
 
 def _room_ceiling(xy: np.ndarray, H: float, slope) -> np.ndarray:
