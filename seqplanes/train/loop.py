@@ -487,62 +487,22 @@ def train(
     network.to(device)
     optimizer = build_optimizer(network, config)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
-    start_step, elapsed_before = 0, 0.0
     if resume:
-        ckpts = checkpoint_dirs(run_dir)
-        if not ckpts:
-            raise InputError(f"--resume {run_dir}: no complete checkpoint under {run_dir / CHECKPOINTS}")
-        from seqplanes.model import weights
-
-        loaded = weights.load(ckpts[-1] / WEIGHTS_FILE)
-        if loaded.config != getattr(network, "config", loaded.config):
-            raise InputError(f"--resume {run_dir}: the checkpoint's model config differs from this run's")
-        network.load_state_dict(loaded.state_dict(), strict=True)
-        state = load_state(ckpts[-1])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        _set_rng_state(state["rng"])
-        start_step, elapsed_before = int(state["step"]), float(state["elapsed"])
+        start_step, elapsed_before = _resume(run_dir, network, optimizer, scheduler, dist_info)
+    else:
+        start_step, elapsed_before = 0, 0.0
         if dist_info.is_main:
-            _truncate_metrics(run_dir / METRICS_FILE, start_step)
-        log.info("resumed %s at step %d", ckpts[-1], start_step)
-    elif dist_info.is_main:
-        check_new_run_dir(run_dir)
+            check_new_run_dir(run_dir)
     if dist_info.is_main:
-        check_writable_dir(run_dir / RUN_FILE, "run folder")
-        info = {"train": config.to_dict(), "model": network.config.to_dict(), **(run_info or {})}
-        write_json_atomic(run_dir / RUN_FILE, info)
+        _write_run_info(run_dir, config, network, run_info)
     _barrier(dist_info)
 
-    model = network
-    if dist_info.world > 1:
-        from torch.nn.parallel import DistributedDataParallel
-
-        # phase 1 never uses the pair head: DDP must then look for unused parameters
-        model = DistributedDataParallel(
-            network, device_ids=[dist_info.local_rank] if device.startswith("cuda") else None,
-            find_unused_parameters=config.phase == "mono",
-        )
+    model = _parallel_model(network, config, device, dist_info)
     model.train()
     criterion = Criterion(config.loss)
-
-    geometric = GeometricAugment() if config.geometric_aug and config.phase == "mono" else None
-    photometric = PhotometricAugment() if config.photometric_aug else None
-    data = AugmentedDataset(dataset, config.phase, geometric, photometric)
-    positional = getattr(dataset, "positional", False)
-    sampler = StepSampler(len(dataset), config.batch, config.steps, start_step, dist_info.rank, dist_info.world,
-                          config.seed, block=getattr(dataset, "views_per_room", 1), positions=positional)
-    loader = DataLoader(data, batch_size=config.batch, sampler=sampler, collate_fn=collate,
-                        num_workers=config.workers, persistent_workers=False,
-                        prefetch_factor=2 if config.workers else None)
-    views = 2 if config.phase == "pair" else 1
-    images_per_step = config.batch * views * dist_info.world
-    producer = None
-    if positional and dist_info.is_main and start_step < config.steps:
-        from seqplanes.train.data import start_producer
-
-        per_step = config.batch * dist_info.world
-        producer = start_producer(dataset, start_step * per_step, config.steps * per_step - 1)
+    loader = _data_loader(dataset, config, collate=collate, start_step=start_step, dist_info=dist_info)
+    images_per_step = config.batch * (2 if config.phase == "pair" else 1) * dist_info.world
+    producer = _shard_producer(dataset, config, start_step, dist_info)
     _barrier(dist_info)
     try:
         return _loop(network=network, model=model, config=config, run_dir=run_dir, loader=loader,
@@ -553,6 +513,75 @@ def train(
     finally:
         if producer is not None:
             producer.stop()
+
+
+def _resume(run_dir: Path, network: torch.nn.Module, optimizer, scheduler, dist_info: DistInfo) -> tuple[int, float]:
+    """Restore weights, optimiser, schedule and RNG state from the latest checkpoint of ``run_dir`` (metrics
+    after it are dropped); ``(step, training seconds so far)``."""
+    ckpts = checkpoint_dirs(run_dir)
+    if not ckpts:
+        raise InputError(f"--resume {run_dir}: no complete checkpoint under {run_dir / CHECKPOINTS}")
+    from seqplanes.model import weights
+
+    loaded = weights.load(ckpts[-1] / WEIGHTS_FILE)
+    if loaded.config != getattr(network, "config", loaded.config):
+        raise InputError(f"--resume {run_dir}: the checkpoint's model config differs from this run's")
+    network.load_state_dict(loaded.state_dict(), strict=True)
+    state = load_state(ckpts[-1])
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    _set_rng_state(state["rng"])
+    start_step, elapsed_before = int(state["step"]), float(state["elapsed"])
+    if dist_info.is_main:
+        _truncate_metrics(run_dir / METRICS_FILE, start_step)
+    log.info("resumed %s at step %d", ckpts[-1], start_step)
+    return start_step, elapsed_before
+
+
+def _write_run_info(run_dir: Path, config: TrainConfig, network: torch.nn.Module, run_info: dict | None) -> None:
+    """``run.json``: the training and model configs and ``run_info``."""
+    check_writable_dir(run_dir / RUN_FILE, "run folder")
+    info = {"train": config.to_dict(), "model": network.config.to_dict(), **(run_info or {})}
+    write_json_atomic(run_dir / RUN_FILE, info)
+
+
+def _parallel_model(network: torch.nn.Module, config: TrainConfig, device: str,
+                    dist_info: DistInfo) -> torch.nn.Module:
+    """``network`` itself, or wrapped in DDP when several ranks train."""
+    if dist_info.world <= 1:
+        return network
+    from torch.nn.parallel import DistributedDataParallel
+
+    # phase 1 never uses the pair head: DDP must then look for unused parameters
+    return DistributedDataParallel(
+        network, device_ids=[dist_info.local_rank] if device.startswith("cuda") else None,
+        find_unused_parameters=config.phase == "mono",
+    )
+
+
+def _data_loader(dataset: Dataset, config: TrainConfig, *, collate: Callable, start_step: int,
+                 dist_info: DistInfo) -> DataLoader:
+    """Augmented batches of this rank for steps ``start_step ..`` (``StepSampler``: resumable, rooms in blocks)."""
+    geometric = GeometricAugment() if config.geometric_aug and config.phase == "mono" else None
+    photometric = PhotometricAugment() if config.photometric_aug else None
+    data = AugmentedDataset(dataset, config.phase, geometric, photometric)
+    sampler = StepSampler(len(dataset), config.batch, config.steps, start_step, dist_info.rank, dist_info.world,
+                          config.seed, block=getattr(dataset, "views_per_room", 1),
+                          positions=getattr(dataset, "positional", False))
+    return DataLoader(data, batch_size=config.batch, sampler=sampler, collate_fn=collate,
+                      num_workers=config.workers, persistent_workers=False,
+                      prefetch_factor=2 if config.workers else None)
+
+
+def _shard_producer(dataset: Dataset, config: TrainConfig, start_step: int, dist_info: DistInfo):
+    """Rank 0 of a run on a positional dataset (shards) starts the producer of the positions still to come;
+    None otherwise."""
+    if not (getattr(dataset, "positional", False) and dist_info.is_main and start_step < config.steps):
+        return None
+    from seqplanes.train.data import start_producer
+
+    per_step = config.batch * dist_info.world
+    return start_producer(dataset, start_step * per_step, config.steps * per_step - 1)
 
 
 def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, criterion, device, dist_info,
@@ -604,12 +633,7 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
         for k, v in terms.items():
             window[k] = window.get(k, 0.0) + float(v.detach())
         if config.phase == "pair":
-            with torch.no_grad():
-                pair = out["pair"]
-                R = pose_from_prediction(pair["translation"], pair["quaternion"])[:, :3, :3]
-                R_err = R.transpose(-1, -2) @ batch["cam_a_from_cam_b"][:, :3, :3]
-                err = rotation_angle(R_err.double().cpu().numpy())
-            window["rot_err_deg"] = window.get("rot_err_deg", 0.0) + float(np.degrees(err).mean())
+            window["rot_err_deg"] = window.get("rot_err_deg", 0.0) + _rotation_error_deg(out, batch)
         window_n += 1
 
         over_time = max_minutes is not None and (time.perf_counter() - t_start) > 60.0 * max_minutes
@@ -641,6 +665,24 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
 
     if hasattr(bar, "close"):
         bar.close()
+    return _finish(network, config, run_dir, dist_info, run_info, step=step, start_step=start_step,
+                   stopped_early=stopped_early, last=last, checkpoint=checkpoint, t_start=t_start)
+
+
+def _rotation_error_deg(out: dict, batch: dict) -> float:
+    """Mean angle (degrees) between the predicted and the true ``cam_a_from_cam_b`` rotations of a pair batch."""
+    with torch.no_grad():
+        pair = out["pair"]
+        R = pose_from_prediction(pair["translation"], pair["quaternion"])[:, :3, :3]
+        R_err = R.transpose(-1, -2) @ batch["cam_a_from_cam_b"][:, :3, :3]
+        err = rotation_angle(R_err.double().cpu().numpy())
+    return float(np.degrees(err).mean())
+
+
+def _finish(network, config, run_dir, dist_info, run_info, *, step, start_step, stopped_early, last, checkpoint,
+            t_start) -> dict:
+    """The end of a run: the summary (with every rank's weight hash), ``weights.safetensors`` and
+    ``summary.json`` (rank 0); ``RuntimeError`` when DDP ranks ended with different weights."""
     # every rank hashes its weights: DDP must have kept them identical (recorded in summary.json)
     digest = state_dict_hash(network)
     hashes = [digest]
