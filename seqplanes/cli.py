@@ -22,16 +22,17 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from seqplanes.errors import InputError
+from seqplanes.progress import Progress, no_progress
 
 log = logging.getLogger("seqplanes")
 
 
-def progress_factory(quiet: bool):
-    """A ``progress(iterable, desc=..., total=...)`` wrapper for library code: tqdm, or a pass-through."""
+def progress_factory(quiet: bool) -> Progress:
+    """The :class:`seqplanes.progress.Progress` library code gets: tqdm, or ``no_progress`` when ``quiet``."""
+    if quiet:
+        return no_progress
 
     def progress(iterable: Iterable, desc: str = "", total: int | None = None):
-        if quiet:
-            return iterable
         from tqdm import tqdm
 
         return tqdm(iterable, desc=desc, total=total, leave=False, dynamic_ncols=True, file=sys.stderr)

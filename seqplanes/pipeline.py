@@ -35,6 +35,7 @@ from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.tracks import build_tracks
 from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions, choose_pose
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
+from seqplanes.progress import Progress, no_progress
 from seqplanes.types import FramePlanes, Frames, PairPrediction, Scene
 
 
@@ -110,10 +111,6 @@ class ReconstructOptions:
                 raise InputError(f"option {name} must be >= 0, got {getattr(self, name)!r}")
 
 
-def _identity_progress(iterable, desc: str = "", total: int | None = None):
-    return iterable
-
-
 class FrameFeatures:
     """A frame's keypoints while later pairs need them: the default ones, and finer ones made on demand."""
 
@@ -182,7 +179,7 @@ def _adjust(world_from_cam, merged, summaries, pairs, options: ReconstructOption
 
 
 def reconstruct(
-    frames: Frames, predictor: Predictor, options: ReconstructOptions | None = None, progress=None
+    frames: Frames, predictor: Predictor, options: ReconstructOptions | None = None, progress: Progress | None = None
 ) -> Scene:
     """Reconstruct a planar scene from a frame sequence.
 
@@ -203,7 +200,7 @@ def reconstruct(
     grows with ``n`` only by the per-frame summaries (and the FramePlanes when kept).
     """
     options = options or ReconstructOptions()
-    progress = progress or _identity_progress
+    progress = progress or no_progress
     n = len(frames)
     if n == 0:
         raise InputError("there are no frames to reconstruct; give a folder with at least one image")

@@ -9,7 +9,7 @@ PKG = Path(__file__).resolve().parents[1] / "seqplanes"
 
 # layer of each top-level piece (docs/architecture.md); a module may import layers <= its own
 LAYERS = {
-    "types": 0, "geometry": 0, "errors": 0, "validate": 0, "__init__": 0,
+    "types": 0, "geometry": 0, "errors": 0, "validate": 0, "progress": 0, "__init__": 0,
     "synth": 1, "datasets": 1, "io.frames": 1, "io.atomic": 1, "io.keypoints": 1, "io.paths": 1,
     "model": 2,
     "train": 3, "eval.metrics": 3, "eval.plots": 3, "eval.tables": 3, "fusion": 3, "synth.oracle": 3,
@@ -70,3 +70,27 @@ def test_import_has_no_side_effects():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def _returns_first_argument(fn: ast.FunctionDef | ast.Lambda) -> bool:
+    args = fn.args.posonlyargs + fn.args.args
+    if not args:
+        return False
+    if isinstance(fn, ast.Lambda):
+        body = fn.body
+    else:  # a docstring, then ``return iterable``
+        statements = [s for s in fn.body if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant))]
+        body = statements[0].value if len(statements) == 1 and isinstance(statements[0], ast.Return) else None
+    return isinstance(body, ast.Name) and body.id == args[0].arg
+
+
+def test_one_progress_identity():
+    """A pass-through ``progress(iterable, desc=, total=)`` is defined once, ``seqplanes.progress.no_progress``."""
+    found = []
+    for path in PKG.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.Lambda) and _returns_first_argument(node):
+                names = {a.arg for a in node.args.args + node.args.kwonlyargs}
+                if {"desc", "total"} & names or node.args.kwarg is not None:
+                    found.append(f"{path.relative_to(PKG)}:{node.lineno}")
+    assert found == ["progress.py:20"], found

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,14 +23,8 @@ from seqplanes.eval import metrics as em
 from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions
 from seqplanes.io.keypoints import SiftMatcher
 from seqplanes.pipeline import FrameFeatures, verify_pair
+from seqplanes.progress import Progress, no_progress
 from seqplanes.types import FramePlanes, PairPrediction
-
-Progress = Callable[..., Iterable]
-
-
-def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
-    return iterable
-
 
 # --------------------------------------------------------------------------------------------------
 # Evaluation pairs
@@ -430,7 +424,7 @@ def evaluate_pairs(
     predictor,
     pairs: Sequence[EvalPair],
     colmap=None,
-    progress: Progress = _identity_progress,
+    progress: Progress = no_progress,
     verify: VerifyOptions | None = None,
 ) -> Accumulator:
     """Run ``predictor`` (and the ``colmap`` two-view estimator, if given) over ``pairs``; return the accumulator.
@@ -503,7 +497,7 @@ class FrameAccumulator:
 def evaluate_frames(
     predictor,
     frames: Sequence[EvalFrame],
-    progress: Progress = _identity_progress,
+    progress: Progress = no_progress,
 ) -> FrameAccumulator:
     """Run ``predictor.encode`` over single ``frames`` (frame ``i`` = index ``i``); return the accumulator.
 

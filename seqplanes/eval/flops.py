@@ -5,19 +5,16 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from seqplanes.model.config import ModelConfig
 from seqplanes.model.network import Network
+from seqplanes.progress import Progress, no_progress
 
 PRESETS = ("paper", "cpu", "tiny")
-
-
-def _identity(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
-    return iterable
 
 
 def median_ms(fn: Callable[[], object], repeats: int = 5, warmup: int = 1) -> float:
@@ -75,7 +72,7 @@ def bench_network(network: Network, size: tuple[int, int], repeats: int = 5) -> 
 
 
 def bench(presets: Sequence[str], sizes: Sequence[tuple[int, int]], repeats: int = 5,
-          progress: Callable = _identity, peak_n: int = 4096) -> dict:
+          progress: Progress = no_progress, peak_n: int = 4096) -> dict:
     """``{"peak_gflops": G, "results": [{"preset", "size", "params", "gflops_encode", "gflops_pair",
     "ms_encode", "ms_pair"}, ...]}`` for every preset x size (randomly initialised networks: cost does not
     depend on the weights). Threads are whatever the caller set (the CLI uses 2); ``peak_n`` is the size of

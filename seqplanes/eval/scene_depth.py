@@ -29,7 +29,7 @@ The protocol:
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,12 +37,11 @@ import numpy as np
 from seqplanes import geometry as g
 from seqplanes.eval.metrics import DepthScores, DepthSummary, depth_scores, summarize_depth
 from seqplanes.io.preview import TrackCaster
+from seqplanes.progress import Progress
 from seqplanes.types import Frames, Scene
 
 MIN_SPREAD_M = 0.05  # RMS distance of the camera centres from their mean below which a trajectory is near-static
 ALIGNMENTS = ("orientations", "centres")
-
-Progress = Callable[..., Iterable]  # progress(iterable, desc=, total=), docs/architecture.md
 
 
 @dataclass(frozen=True)

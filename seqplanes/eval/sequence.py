@@ -24,10 +24,11 @@ import numpy as np
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
 from seqplanes.eval.metrics import DepthScores, DepthSummary, depth_scores, summarize_depth
-from seqplanes.eval.scene_depth import MIN_SPREAD_M, Progress, SceneDepth, scene_depth
+from seqplanes.eval.scene_depth import MIN_SPREAD_M, SceneDepth, scene_depth
 from seqplanes.io.colmap import compare_trajectories
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import Predictor, ReconstructOptions, reconstruct
+from seqplanes.progress import Progress
 from seqplanes.types import FramePlanes, Frames
 
 # --------------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ from shapely.geometry import MultiPolygon, Polygon
 
 from seqplanes import geometry
 from seqplanes.fusion.tracks import FrameDisjointUnionFind
+from seqplanes.progress import Progress, no_progress
 from seqplanes.types import FramePlanes, PlaneTrack
 
 Observation = tuple[int, int]
@@ -355,14 +356,14 @@ def track_color(obs: Sequence[Observation], summaries: Sequence[FrameSummary]) -
 
 def track_extents(
     merged: Sequence[tuple[tuple[Observation, ...], np.ndarray, float]], summaries: Sequence[FrameSummary],
-    world_from_cam: np.ndarray, max_depth: float = 10.0, simplify_m: float = 0.01, progress=None,
+    world_from_cam: np.ndarray, max_depth: float = 10.0, simplify_m: float = 0.01, progress: Progress | None = None,
 ) -> list[PlaneTrack]:
     """:class:`PlaneTrack` of every merged track: extent = union of the observations' outlines on its plane.
 
     ``simplify_m`` is the Douglas-Peucker tolerance (metres) of the union. The colour is the weight-averaged
     mean colour of the observations; ``area_m2`` the area of the union.
     """
-    progress = progress or (lambda it, **_: it)
+    progress = progress or no_progress
     tracks = []
     for track_id, (obs, n, off) in enumerate(progress(merged, desc="extents", total=len(merged))):
         union, basis = track_outline(obs, n, off, summaries, world_from_cam, max_depth, simplify_m)

@@ -10,7 +10,6 @@ seqplanes and ``K`` passes through unchanged as a ``PINHOLE`` camera.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from seqplanes import geometry as g
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import atomic_dir
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, import_pycolmap, pinhole_camera
+from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
 # --------------------------------------------------------------------------------------------------
@@ -175,7 +175,7 @@ def run_sequence_sfm(
     max_features: int = 4096,
     num_threads: int = 1,
     seed: int = 0,
-    progress: Callable[..., Iterable] | None = None,
+    progress: Progress | None = None,
 ) -> SequenceSfM:
     """COLMAP on ``frames`` with their fixed ``K`` (PINHOLE): SIFT on CPU, sequential matching (each frame with
     the next ``overlap``), incremental mapping with focal length and principal point held fixed.
@@ -185,7 +185,7 @@ def run_sequence_sfm(
     """
     pycolmap = import_pycolmap()
 
-    progress = progress or (lambda it, desc="", total=None: it)
+    progress = progress or no_progress
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     names = list(frames.names)

@@ -11,7 +11,7 @@ import logging
 import math
 import re
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +19,7 @@ import numpy as np
 from seqplanes import geometry, validate
 from seqplanes.errors import InputError
 from seqplanes.io.paths import read_input_text
+from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -26,12 +27,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _EXIF_ORIENTATION = 0x0112
 _COLOUR_MODES = {"RGB", "RGBA", "RGBX", "L", "LA", "P", "PA", "CMYK", "YCbCr"}
 
-Progress = Callable[..., Iterable]
 log = logging.getLogger("seqplanes")
-
-
-def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
-    return iterable
 
 
 def natural_key(name: str) -> list:
@@ -405,7 +401,7 @@ def read_frames(
 
     Raises ``InputError`` naming the file and the fix for every problem a user can correct.
     """
-    progress = progress or _identity_progress
+    progress = progress or no_progress
     root = Path(path)
     if intrinsics is not None and fov_deg is not None:
         raise InputError("give either --intrinsics or --fov, not both")

@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import os
 import uuid
-from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,7 @@ from seqplanes import geometry
 from seqplanes.io.atomic import atomic_path
 from seqplanes.io.glb import frustum_depth
 from seqplanes.io.palette import track_color
+from seqplanes.progress import Progress, no_progress
 from seqplanes.types import FramePlanes, Frames, Scene
 
 UNTRACKED = 65535
@@ -44,10 +44,6 @@ KEYPOINT_COLORS = {"keypoints": (0, 220, 255), "keypoints-rotation": (200, 120, 
 def display_available() -> bool:
     """Whether a viewer window can open here (an X11 or Wayland display is set)."""
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
-    return iterable
 
 
 def class_ids(scene: Scene, i: int) -> np.ndarray:
@@ -182,7 +178,7 @@ def log_scene(
     spawn: bool = False,
     jpeg_quality: int | None = 90,
     recording_id: str | None = None,
-    progress: Callable[..., Iterable] | None = None,
+    progress: Progress | None = None,
 ) -> Path | None:
     """Log ``scene`` (and the colour frames, if given) to a recording at ``path`` and/or a spawned viewer.
 
@@ -197,7 +193,7 @@ def log_scene(
         raise ValueError(f"frames has {len(frames)} images but the scene has {n} frames")
     import rerun as rr
 
-    progress = progress or _identity_progress
+    progress = progress or no_progress
     rec = rr.RecordingStream("seqplanes", recording_id=recording_id or str(uuid.uuid4()))
     with atomic_path(path, "rerun recording") if path is not None else contextlib.nullcontext() as tmp:
         try:

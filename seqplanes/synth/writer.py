@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.geometry import intrinsics_from_fov, pair_overlap, relative_pose, rotation_angle
 from seqplanes.io.atomic import atomic_dir
+from seqplanes.progress import Progress, no_progress
 from seqplanes.synth.assets import Catalog
 from seqplanes.synth.furnish import STYLES, build_room, resolve_style
 from seqplanes.synth.render import CameraDrift, RenderedFrame, RoomRenderer
@@ -25,10 +25,6 @@ from seqplanes.synth.scenes import Room
 from seqplanes.synth.trajectories import DEFAULT_TARGETS, MODES, NoUsableView, TrajectoryTargets, make_trajectory
 
 FORMAT = "seqplanes.synth/1"
-
-
-def _identity(iterable, desc: str = "", total: int | None = None):
-    return iterable
 
 
 @dataclass(frozen=True)
@@ -65,7 +61,7 @@ def sequence_rngs(seed: int, index: int) -> tuple[int, np.random.Generator, np.r
 
 def render_sequence(seed: int, index: int, n_frames: int, mode: str, size: tuple[int, int],
                     fov_deg: float | None = None, targets: TrajectoryTargets = DEFAULT_TARGETS,
-                    progress: Callable = _identity, style: str = "procedural", catalog: Catalog | None = None,
+                    progress: Progress = no_progress, style: str = "procedural", catalog: Catalog | None = None,
                     room_attempts: int = 4) -> Sequence:
     """Sequence ``index`` of a run with ``seed``: ``n_frames`` views of one room at ``size = (W, H)``.
 
@@ -183,7 +179,7 @@ def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, in
 
 
 def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str, size: tuple[int, int],
-                  seed: int = 0, fov_deg: float | None = None, progress: Callable = _identity, style: str = "auto",
+                  seed: int = 0, fov_deg: float | None = None, progress: Progress = no_progress, style: str = "auto",
                   assets: str | os.PathLike | None = None) -> list[Path]:
     """Write ``out/seq_0000 ...``: ``sequences`` sequences of ``frames`` frames each. ``out`` must not exist or be
     an empty folder; it appears only when every sequence is written (atomically), so a failure leaves nothing.

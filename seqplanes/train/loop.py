@@ -14,7 +14,7 @@ import os
 import random
 import shutil
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +26,7 @@ from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.geometry import rotation_angle
 from seqplanes.io.atomic import check_writable_dir, write_json_atomic
+from seqplanes.progress import Progress, no_progress
 from seqplanes.train.augment import GeometricAugment, PhotometricAugment
 from seqplanes.train.losses import Criterion, LossConfig, pose_from_prediction
 from seqplanes.train.matcher import MatchCosts
@@ -422,10 +423,6 @@ def _weights_metadata(step: int, phase: str, run_info: dict | None) -> dict:
     return meta
 
 
-def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None):
-    return iterable
-
-
 # what a run folder holds; a new run goes only into a folder with nothing else (a crashed start leaves run.json;
 # the default shard store of --reuse, <run>/shards, is made before the run's own files)
 _RUN_CONTENTS = {RUN_FILE, METRICS_FILE, SUMMARY_FILE, WEIGHTS_FILE, CHECKPOINTS, "shards"}
@@ -457,7 +454,7 @@ def train(
     device: str = "cpu",
     dist_info: DistInfo | None = None,
     run_info: dict | None = None,
-    progress: Callable = _identity_progress,
+    progress: Progress = no_progress,
 ) -> dict:
     """Train ``network`` on ``dataset`` (frame samples for ``mono``, pair samples for ``pair``) into ``run_dir``.
 
@@ -677,7 +674,6 @@ def state_dict_hash(network: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-
 # --------------------------------------------------------------------------------------------------
 # runs as the CLI starts them: model preset, data source, resume from a run folder
 # --------------------------------------------------------------------------------------------------
@@ -820,7 +816,7 @@ def run(
     overrides: dict | None = None,
     max_minutes: float | None = None,
     device: str = "auto",
-    progress: Callable = _identity_progress,
+    progress: Progress = no_progress,
 ) -> dict:
     """Build model and data and :func:`train` into ``out``; under ``torchrun`` every rank calls this.
 
@@ -866,4 +862,4 @@ def run(
     run_info = {"data": dataclasses.asdict(data), "preset": preset, "init": init, "world_size": dist_info.world}
     return train(network, dataset, config, out, collate=collate, resume=resume, max_minutes=max_minutes,
                  device=device, dist_info=dist_info, run_info=run_info,
-                 progress=progress if dist_info.is_main else _identity_progress)
+                 progress=progress if dist_info.is_main else no_progress)
