@@ -17,8 +17,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 SHARED = ROOT.parent / "shared" / "data" / "real"
@@ -66,8 +64,7 @@ def run(setting: dict, seq: dict) -> dict:
         posed += 1
         gt = g.relative_pose(frames.gt_world_from_cam[i], frames.gt_world_from_cam[i + 1])
         rot.append(float(g.rotation_error_deg(est.cam_a_from_cam_b[:3, :3], gt[:3, :3])))
-        tg = gt[:3, 3] / max(np.linalg.norm(gt[:3, 3]), 1e-12)
-        tdir.append(float(np.degrees(np.arccos(np.clip(est.cam_a_from_cam_b[:3, 3] @ tg, -1, 1)))))
+        tdir.append(float(g.translation_angle_error_deg(est.cam_a_from_cam_b[:3, 3], gt[:3, 3])))
     # scale times to a 640x480 frame (extraction is about linear in pixels)
     pixel_ratio = 640 * 480 / (frames.width * frames.height)
     return {

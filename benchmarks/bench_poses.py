@@ -49,7 +49,7 @@ def _errors(scene) -> dict:
         rot.append(float(g.rotation_error_deg(est[:3, :3], T[:3, :3])))
         nt, ne = np.linalg.norm(T[:3, 3]), np.linalg.norm(est[:3, 3])
         if nt > 1e-6 and ne > 1e-9:
-            tdir.append(float(np.degrees(np.arccos(np.clip(est[:3, 3] @ T[:3, 3] / (nt * ne), -1, 1)))))
+            tdir.append(float(g.translation_angle_error_deg(est[:3, 3], T[:3, 3])))
             scale.append(abs(float(np.log(ne / nt))))
     return {"rot": rot, "tdir": tdir, "scale": scale,
             "ate": g.absolute_trajectory_error(scene.world_from_cam, gt) if len(gt) > 1 else 0.0}

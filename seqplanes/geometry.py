@@ -89,6 +89,18 @@ def rotation_error_deg(R_pred: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
     return np.degrees(rotation_angle(np.swapaxes(R_pred, -1, -2) @ R_gt))
 
 
+def translation_angle_error_deg(t_pred: np.ndarray, t_gt: np.ndarray) -> np.ndarray:
+    """Angle (degrees) between two translation directions ``[..., 3]``, scale-free; NaN where either is zero.
+
+    ``atan2(|a x b|, a . b)`` keeps precision near 0 and 180 degrees, where ``arccos`` is flat.
+    """
+    a = np.asarray(t_pred, dtype=np.float64)
+    b = np.asarray(t_gt, dtype=np.float64)
+    angle = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
+    degenerate = (np.linalg.norm(a, axis=-1) < 1e-12) | (np.linalg.norm(b, axis=-1) < 1e-12)
+    return np.where(degenerate, np.nan, angle)
+
+
 def pose_errors(pred_a_from_b: np.ndarray, gt_a_from_b: np.ndarray) -> tuple[float, float]:
     """(translation error in metres, rotation error in degrees) of a relative pose, as the paper reports."""
     pred = np.asarray(pred_a_from_b)

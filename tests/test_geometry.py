@@ -169,6 +169,34 @@ def test_rotation_angle_and_pose_errors():
     assert abs(float(g.rotation_angle(g.so3_exp(np.array([1e-9, 0, 0])))) - 1e-9) < 1e-15
 
 
+@settings(max_examples=30, deadline=None)
+@given(seeds)
+def test_rotation_error_deg_is_the_geodesic_angle_of_the_difference(seed):
+    rng = np.random.default_rng(seed)
+    R_gt = random_pose(rng)[:3, :3]
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = rng.uniform(0.0, math.pi * 0.99)
+    R_pred = R_gt @ g.so3_exp(axis * angle)
+    assert abs(float(g.rotation_error_deg(R_pred, R_gt)) - math.degrees(angle)) < 1e-6
+    batch = g.rotation_error_deg(np.stack([R_pred, R_gt]), np.stack([R_gt, R_gt]))  # [..., 3, 3] broadcast
+    np.testing.assert_allclose(batch, [math.degrees(angle), 0.0], atol=1e-6)
+
+
+def test_translation_angle_error_deg_is_scale_free_and_nan_when_undefined():
+    """One translation-direction error for the benchmark, the trajectory comparison and the bench scripts."""
+    t = np.array([1.0, 0.0, 0.0])
+    assert float(g.translation_angle_error_deg(5.0 * t, t)) == 0.0
+    assert abs(float(g.translation_angle_error_deg([0.0, 2.0, 0.0], t)) - 90.0) < 1e-12
+    assert abs(float(g.translation_angle_error_deg(-t, t)) - 180.0) < 1e-12
+    small = np.array([1.0, 1e-9, 0.0])  # arccos of the cosine would round this to 0
+    assert abs(float(g.translation_angle_error_deg(small, t)) - math.degrees(1e-9)) < 1e-15
+    assert np.isnan(g.translation_angle_error_deg(np.zeros(3), t))
+    assert np.isnan(g.translation_angle_error_deg(t, np.zeros(3)))
+    batch = g.translation_angle_error_deg(np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 3.0]]), np.array([t, t]))
+    np.testing.assert_allclose(batch, [45.0, 90.0], atol=1e-12)
+
+
 def test_one_ate_for_tests_benchmarks_and_users():
     """Regression (issue 11): the ATE of the tests and benchmarks (geometry) and the one users see (the reconstruct
     summary, io.colmap.compare_trajectories) were two implementations that differed on near-collinear paths."""

@@ -366,8 +366,7 @@ class Accumulator:
             if colmap is not None and colmap.success:
                 gt_T = pair.cam_a_from_cam_b
                 re = float(g.rotation_error_deg(colmap.cam_a_from_cam_b[:3, :3], gt_T[:3, :3]))
-                t_gt = gt_T[:3, 3] / max(np.linalg.norm(gt_T[:3, 3]), 1e-12)
-                td = float(np.degrees(np.arccos(np.clip(colmap.cam_a_from_cam_b[:3, 3] @ t_gt, -1.0, 1.0))))
+                td = float(g.translation_angle_error_deg(colmap.cam_a_from_cam_b[:3, 3], gt_T[:3, 3]))
             else:
                 re, td = float("inf"), float("inf")
             self.colmap_r_err.append(re)

@@ -309,13 +309,6 @@ def write_colmap_model(scene: Scene, out_dir: str | Path, *, text: bool = False)
 # --- comparing trajectories ------------------------------------------------------------------------
 
 
-def _direction_error_deg(a: np.ndarray, b: np.ndarray) -> float:
-    na, nb = np.linalg.norm(a), np.linalg.norm(b)
-    if na < 1e-12 or nb < 1e-12:
-        return float("nan")
-    return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / (na * nb), -1.0, 1.0))))
-
-
 def compare_trajectories(est_world_from_cam: np.ndarray, ref_world_from_cam: np.ndarray, *,
                          metric: bool = True) -> dict | None:
     """Errors of a trajectory ``est`` against ``ref`` (``[n, 4, 4]`` each, NaN rows = frame missing).
@@ -346,7 +339,7 @@ def compare_trajectories(est_world_from_cam: np.ndarray, ref_world_from_cam: np.
         e = g.relative_pose(est[i], est[i + 1])
         r = g.relative_pose(ref[i], ref[i + 1])
         rot.append(float(g.rotation_error_deg(e[:3, :3], r[:3, :3])))
-        tdir.append(_direction_error_deg(e[:3, 3], r[:3, 3]))
+        tdir.append(float(g.translation_angle_error_deg(e[:3, 3], r[:3, 3])))
         tm.append(float(np.linalg.norm(scale * e[:3, 3] - r[:3, 3])))
 
     def med(v):

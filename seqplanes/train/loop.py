@@ -24,7 +24,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from seqplanes import validate
 from seqplanes.errors import InputError
-from seqplanes.geometry import rotation_angle
+from seqplanes.geometry import rotation_error_deg
 from seqplanes.io.atomic import check_writable_dir, write_json_atomic
 from seqplanes.progress import Progress, no_progress
 from seqplanes.train.augment import GeometricAugment, PhotometricAugment
@@ -603,10 +603,9 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
         if config.phase == "pair":
             with torch.no_grad():
                 pair = out["pair"]
-                R = pose_from_prediction(pair["translation"], pair["quaternion"])[:, :3, :3]
-                R_err = R.transpose(-1, -2) @ batch["cam_a_from_cam_b"][:, :3, :3]
-                err = rotation_angle(R_err.double().cpu().numpy())
-            window["rot_err_deg"] = window.get("rot_err_deg", 0.0) + float(np.degrees(err).mean())
+                R = pose_from_prediction(pair["translation"], pair["quaternion"])[:, :3, :3].double().cpu().numpy()
+                err = rotation_error_deg(R, batch["cam_a_from_cam_b"][:, :3, :3].double().cpu().numpy())
+            window["rot_err_deg"] = window.get("rot_err_deg", 0.0) + float(err.mean())
         window_n += 1
 
         over_time = max_minutes is not None and (time.perf_counter() - t_start) > 60.0 * max_minutes
