@@ -59,7 +59,7 @@ def _network_predictor(weights: str | None, preset: str, size: tuple[int, int]):
         network = W.load(weights)
     else:
         torch.manual_seed(0)
-        network = Network(getattr(ModelConfig, preset)())
+        network = Network(ModelConfig.preset(preset))
     return NetworkPredictor(network, input_size=size)
 
 

@@ -22,6 +22,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from seqplanes.errors import InputError
+from seqplanes.model.config import PRESETS
 from seqplanes.progress import Progress, no_progress
 
 log = logging.getLogger("seqplanes")
@@ -167,7 +168,7 @@ def _add_train(sub) -> None:
                    help="continue the run in DIR from its latest checkpoint (its configs and data come from DIR)")
     p.add_argument("--phase", choices=("mono", "pair"), default="mono",
                    help="mono = phase 1 (single views), pair = phase 2 (pairs; from --init or from scratch)")
-    p.add_argument("--preset", choices=("tiny", "cpu", "paper"),
+    p.add_argument("--preset", choices=PRESETS,
                    help="model preset (default cpu; with --init, the weights' own config is used)")
     p.add_argument("--init", metavar="WEIGHTS", help="start from these weights (e.g. phase 1's weights.safetensors)")
     src = p.add_argument_group("data (synthetic by default)")
@@ -268,7 +269,7 @@ def _cmd_train(args) -> int:
 
 def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="parameters, GFLOPs and CPU latency of the network per preset and size")
-    p.add_argument("--presets", default="paper,cpu", help="comma-separated presets: paper, cpu, tiny")
+    p.add_argument("--presets", default="paper,cpu", help=f"comma-separated presets: {', '.join(PRESETS)}")
     p.add_argument("--sizes", default="256x192,640x480", help="comma-separated input sizes WxH (multiples of 32)")
     p.add_argument("--json", metavar="FILE", help="also write the report as JSON")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
@@ -278,7 +279,7 @@ def _add_bench(sub) -> None:
 
 
 def _cmd_bench(args) -> int:
-    from seqplanes.eval.flops import PRESETS, bench, format_table
+    from seqplanes.eval.flops import bench, format_table
     from seqplanes.io.atomic import write_json_atomic
 
     presets = [v.strip() for v in args.presets.split(",") if v.strip()]

@@ -61,7 +61,7 @@ def _check_rigid(pair: dict) -> None:
 @pytest.mark.parametrize("size", [(256, 192), (640, 480)])
 def test_output_shapes(preset, size):
     torch.manual_seed(0)
-    net = Network(getattr(ModelConfig, preset)()).eval()
+    net = Network(ModelConfig.preset(preset)).eval()
     W, H = size
     images, K = _inputs(1, W, H)
     with torch.no_grad():
@@ -176,6 +176,20 @@ def test_presets_keep_what_the_caller_passed():
     assert paper.decoder.num_queries == 20 and paper.decoder.num_layers == 9 and paper.hidden == 256
     assert paper.backbone.depth == 50 and paper.pixel_decoder.kind == "deformable"
     assert paper.pair.v_heads == 4 and paper.pair.qk_heads == 1 and paper.pair.mlp_hidden == (512, 512)
+
+
+def test_preset_by_name_is_the_one_lookup_of_the_presets():
+    from seqplanes.errors import InputError
+    from seqplanes.model.config import PRESETS
+
+    assert PRESETS == ("tiny", "cpu", "paper")
+    for name in PRESETS:
+        assert ModelConfig.preset(name) == getattr(ModelConfig, name)()
+    assert ModelConfig.preset("cpu", hidden=64) == ModelConfig.cpu(hidden=64)
+    with pytest.raises(InputError, match=r"unknown model preset 'large'; the presets are tiny, cpu, paper"):
+        ModelConfig.preset("large")
+    with pytest.raises(InputError, match="unknown model preset"):
+        ModelConfig.preset("preset")  # a name of the class that is no preset
 
 
 # -- pair head blocks ----------------------------------------------------------------------------------

@@ -10,11 +10,9 @@ from collections.abc import Callable, Sequence
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from seqplanes.model.config import ModelConfig
+from seqplanes.model.config import PRESETS, ModelConfig
 from seqplanes.model.network import Network
 from seqplanes.progress import Progress, no_progress
-
-PRESETS = ("paper", "cpu", "tiny")
 
 
 def median_ms(fn: Callable[[], object], repeats: int = 5, warmup: int = 1) -> float:
@@ -87,7 +85,7 @@ def bench(presets: Sequence[str], sizes: Sequence[tuple[int, int]], repeats: int
     for preset, size in progress(jobs, desc="bench", total=len(jobs)):
         if preset not in networks:
             torch.manual_seed(0)
-            networks = {preset: Network(getattr(ModelConfig, preset)())}  # one model in memory at a time
+            networks = {preset: Network(ModelConfig.preset(preset))}  # one model in memory at a time
         row = bench_network(networks[preset], size, repeats)
         results.append({"preset": preset, "size": f"{size[0]}x{size[1]}", **row})
     return {"peak_gflops": peak, "results": results}

@@ -9,6 +9,12 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
+from typing import Literal, get_args
+
+from seqplanes.errors import InputError
+
+Preset = Literal["tiny", "cpu", "paper"]
+PRESETS: tuple[str, ...] = get_args(Preset)  # the names ModelConfig.preset takes, smallest first
 
 _MAX_INT = 1 << 16  # no width, count or size of this network comes near; a config from a file may say anything
 _ZERO_ALLOWED = {"PixelDecoderConfig.num_layers"}  # the fpn decoder ignores it
@@ -163,6 +169,14 @@ class ModelConfig:
         return cls.from_dict(json.loads(text))
 
     # -- presets: ``preset(**overrides)``; what the caller passes always wins -----------------------
+
+    @classmethod
+    def preset(cls, name: Preset, **overrides) -> ModelConfig:
+        """The preset called ``name`` (one of :data:`PRESETS`) with ``overrides``; any other name is an
+        ``InputError`` listing the presets."""
+        if name not in PRESETS:
+            raise InputError(f"unknown model preset {name!r}; the presets are {', '.join(PRESETS)}")
+        return getattr(cls, name)(**overrides)
 
     @classmethod
     def paper(cls, **overrides) -> ModelConfig:

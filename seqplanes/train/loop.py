@@ -677,9 +677,6 @@ def state_dict_hash(network: torch.nn.Module) -> str:
 # runs as the CLI starts them: model preset, data source, resume from a run folder
 # --------------------------------------------------------------------------------------------------
 
-PRESETS = ("tiny", "cpu", "paper")
-
-
 @dataclass(frozen=True)
 class DataSpec:
     """Where training samples come from: on-the-fly synthetic scenes from a seed range, or sequence folders."""
@@ -794,14 +791,11 @@ def build_network(preset: str | None, init: str | None = None):
 
     if init:
         network = weights.load(init).train()
-        if preset is not None and network.config != getattr(ModelConfig, preset)():
+        if preset is not None and network.config != ModelConfig.preset(preset):
             raise InputError(f"--init {init} holds a model that is not the {preset!r} preset; drop --preset "
                              "(the weights bring their own config) or pass matching weights")
         return network
-    preset = preset or "cpu"
-    if preset not in PRESETS:
-        raise InputError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
-    return Network(getattr(ModelConfig, preset)())
+    return Network(ModelConfig.preset(preset or "cpu"))
 
 
 def run(
