@@ -105,7 +105,7 @@ def main(argv=None) -> None:
     pycolmap.logging.minloglevel = 2
     torch.set_num_threads(1)
     name = args.weights or W.DEFAULT_WEIGHTS
-    predictor = NetworkPredictor(W.load(name), input_size=W.input_size(name) or (256, 192))
+    predictor = NetworkPredictor(W.load(name), input_size=W.trained_input_size(name))
     groups = {k: SEQUENCES[k] for k in args.sequences.split(",") if k}
     for flag, label in ((args.synth_video, "synth_video"), (args.synth_sparse, "synth_sparse")):
         if flag:

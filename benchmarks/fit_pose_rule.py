@@ -65,7 +65,7 @@ def collect(args) -> None:
     pycolmap.logging.minloglevel = 2
     torch.set_num_threads(1)
     name = args.weights or W.DEFAULT_WEIGHTS
-    predictor = NetworkPredictor(W.load(name), input_size=W.input_size(name) or (256, 192))
+    predictor = NetworkPredictor(W.load(name), input_size=W.trained_input_size(name))
     sift = SiftMatcher(SiftOptions())
     octaves = (SiftOptions().first_octave, SiftOptions().retry_first_octave)
     keypoints_only = VerifyOptions(poses="keypoints")

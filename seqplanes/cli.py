@@ -174,7 +174,8 @@ def _add_train(sub) -> None:
     src = p.add_argument_group("data (synthetic by default)")
     src.add_argument("--synth-seed", type=int, default=0, help="first synthetic scene seed (default 0)")
     src.add_argument("--num", type=int, default=100_000, help="synthetic samples in the seed range (default 100000)")
-    src.add_argument("--size", default="256x192", help="training resolution WxH, multiples of 32 (default 256x192)")
+    src.add_argument("--size", help="training resolution WxH, multiples of 32 (default: with --init the resolution "
+                     "those weights were trained at, else 256x192)")
     src.add_argument("--mode", default="sparse", choices=("sparse", "video", "mix"),
                      help="synthetic pairs: sparse, video, or mix (a --video-fraction of the rooms gives video pairs, "
                      "the rest sparse pairs; default sparse)")
@@ -241,7 +242,7 @@ def _cmd_train(args) -> int:
                  "log_every": args.log_every}
     config = data = None
     if not args.resume:
-        W, H = parse_size(args.size)
+        W, H = network_input_size(args.size, args.init) if args.size or args.init else loop.DataSpec.size
         if args.dataset and args.data:
             raise InputError("pass either --data DIR (sequence folders) or --dataset NAME --root DIR, not both")
         source = "dataset" if args.dataset else ("folder" if args.data else "synth")
@@ -388,12 +389,12 @@ def _predictor(args, frames):
 
 
 def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
-    """``--size`` if given, else the resolution recorded in the weights, else 256x192."""
+    """``--size`` if given, else the resolution recorded in the weights (``weights.trained_input_size``)."""
     if size_arg:
         return parse_size(size_arg)
     from seqplanes.model import weights
 
-    return weights.input_size(weights_name) or (256, 192)
+    return weights.trained_input_size(weights_name)
 
 
 # the pipeline's fine timings (Scene.timings keys) grouped into the stages users see; every key but "total" has one

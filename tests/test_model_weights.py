@@ -153,6 +153,10 @@ def test_input_size_metadata_sets_the_predictor_default(tmp_path):
     assert network_input_size(None, with_size) == (128, 96)
     assert network_input_size(None, without) == (256, 192)
     assert network_input_size("320x224", with_size) == (320, 224)
+    assert weights.trained_input_size(with_size) == (128, 96)
+    assert weights.trained_input_size(without) == weights.FALLBACK_INPUT_SIZE == (256, 192)
+    # the shipped weights record theirs, so nothing that loads them falls back to 256x192
+    assert weights.trained_input_size(weights.DEFAULT_WEIGHTS) == (128, 96)
     bad = weights.save(net, tmp_path / "c.safetensors", {"input_size": "big"})
     with pytest.raises(InputError, match="input_size"):
         weights.input_size(bad)

@@ -129,9 +129,11 @@ def test_pair_phase_from_phase_one_weights(tmp_path):
     mono = tmp_path / "mono"
     assert main(["train", "--out", str(mono), "--steps", "2", *TINY]) == 0
     pair = tmp_path / "pair"
-    args = [a for a in TINY if a not in ("--preset", "tiny")]
+    args = [a for a in TINY if a not in ("--preset", "tiny", "--size", "64x64")]
     assert main(["train", "--out", str(pair), "--phase", "pair", "--init", str(mono / "weights.safetensors"),
                  "--steps", "2", "--log-every", "1", *args]) == 0
+    # without --size, the pair phase trains at the resolution the --init weights record (64x64), not 256x192
+    assert json.loads((pair / "run.json").read_text())["data"]["size"] == [64, 64]
     row = _metrics(pair)[-1]
     assert {"pose_t", "pose_r", "rot_err_deg"} <= set(row)
     mono_terms = ("cls", "mask_bce", "mask_dice", "param_l1", "param_cos", "depth_planar", "depth_plane")

@@ -11,6 +11,7 @@ from seqplanes import geometry, validate
 from seqplanes.errors import InputError
 from seqplanes.model.network import SIZE_DIVISOR, Network
 from seqplanes.model.postprocess import frame_planes, pair_prediction
+from seqplanes.model.weights import FALLBACK_INPUT_SIZE
 from seqplanes.types import FramePlanes, PairPrediction
 
 
@@ -31,7 +32,7 @@ class NetworkPredictor:
     scales ``K`` with it and returns the frame's planes at that resolution plus the plane embeddings as the
     opaque encoding; ``pair`` runs the pair head and extracts matches (``theta``, filter limits)."""
 
-    def __init__(self, network: Network, input_size: tuple[int, int] = (256, 192), theta: float = 0.17,
+    def __init__(self, network: Network, input_size: tuple[int, int] = FALLBACK_INPUT_SIZE, theta: float = 0.17,
                  max_normal_deg: float = 45.0, max_offset_m: float = 1.0, device: str | torch.device = "cpu"):
         W, H = (int(v) for v in input_size)
         if W <= 0 or H <= 0 or W % SIZE_DIVISOR or H % SIZE_DIVISOR:

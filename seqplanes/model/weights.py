@@ -18,6 +18,8 @@ from seqplanes.model.network import Network
 FORMAT = "seqplanes.weights/1"
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 DEFAULT_WEIGHTS = "seqplanes-cpu"
+# the network input size of weights whose metadata records none (files written before training recorded it)
+FALLBACK_INPUT_SIZE = (256, 192)
 
 
 def shipped_weights() -> list[str]:
@@ -110,6 +112,11 @@ def _parse_input_size(text, where: str) -> tuple[int, int] | None:
 def input_size(name_or_path: str | os.PathLike) -> tuple[int, int] | None:
     """The ``(W, H)`` the weights were trained at (metadata ``input_size``, ``"WxH"``), or None if not recorded."""
     return _parse_input_size(read_metadata(name_or_path).get("input_size"), str(resolve(name_or_path)))
+
+
+def trained_input_size(name_or_path: str | os.PathLike) -> tuple[int, int]:
+    """The ``(W, H)`` to feed these weights: their :func:`input_size`, else :data:`FALLBACK_INPUT_SIZE`."""
+    return input_size(name_or_path) or FALLBACK_INPUT_SIZE
 
 
 def load(name_or_path: str | os.PathLike = DEFAULT_WEIGHTS, device: str | torch.device = "cpu") -> Network:

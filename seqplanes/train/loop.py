@@ -26,6 +26,7 @@ from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.geometry import rotation_error_deg
 from seqplanes.io.atomic import check_writable_dir, write_json_atomic
+from seqplanes.model.weights import FALLBACK_INPUT_SIZE
 from seqplanes.progress import Progress, no_progress
 from seqplanes.train.augment import GeometricAugment, PhotometricAugment
 from seqplanes.train.losses import Criterion, LossConfig, pose_from_prediction
@@ -684,7 +685,7 @@ class DataSpec:
     source: str = "synth"  # "synth", "folder" or "dataset" (a public split read by seqplanes.datasets)
     synth_seed: int = 0  # first scene seed; samples use seeds synth_seed .. synth_seed + num - 1
     num: int = 100_000  # number of synthetic samples in the seed range
-    size: tuple[int, int] = (256, 192)  # W, H of the training tensors
+    size: tuple[int, int] = FALLBACK_INPUT_SIZE  # W, H of the training tensors
     mode: str = "sparse"  # synthetic pair sampling mode: sparse, video or mix
     data: str | None = None  # folder of sequence folders (source "folder") or the dataset root (source "dataset")
     dataset: str | None = None  # scannetv2 | mp3d | scannetv1 (source "dataset")
