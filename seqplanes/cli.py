@@ -512,7 +512,7 @@ def _cmd_reconstruct(args) -> int:
     # every output goes to a temporary file first; all are renamed only once all were written
     with contextlib.ExitStack() as stack:
         tmp = {k: stack.enter_context(atomic_path(p, f"{k} output")) for k, p in paths.items()}
-        glb.write_glb(scene, tmp["glb"])
+        glb.write_glb(scene, tmp["glb"], extras=scene_json.scene_to_dict(scene, geometry=False))
         if "rrd" in tmp or spawn:
             rerun_log.log_scene(scene, frames, tmp.get("rrd"), spawn=spawn, progress=progress)
         if "preview" in tmp:

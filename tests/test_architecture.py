@@ -39,6 +39,9 @@ def imports_of(path: Path) -> set[str]:
             base = node.module.removeprefix("seqplanes").lstrip(".")
             if base:
                 out.add(base)
+                # ``from seqplanes.io import glb`` imports the module io.glb
+                package = PKG.joinpath(*base.split("."))
+                out.update(f"{base}.{a.name}" for a in node.names if package.joinpath(f"{a.name}.py").exists())
             else:
                 out.update(a.name for a in node.names)
         elif isinstance(node, ast.Import):
@@ -57,6 +60,19 @@ def test_imports_flow_one_way():
             top, dtop = key.split(".")[0], dkey.split(".")[0]
             if dlevel > level or (top, dtop) in FORBIDDEN:
                 bad.append(f"seqplanes.{mod} (layer {level}) imports seqplanes.{dep} (layer {dlevel})")
+    assert not bad, "\n".join(bad)
+
+# the exporters of a Scene: each depends on Scene (and frames where it draws images), shared bits live in a neutral
+# io helper (io.palette: colours and frustum size), never in another exporter
+EXPORTERS = ("io.glb", "io.scene_json", "io.rerun_log", "io.preview", "io.colmap")
+
+
+def test_exporters_do_not_import_each_other():
+    bad = []
+    for exporter in EXPORTERS:
+        path = PKG.joinpath(*exporter.split(".")).with_suffix(".py")
+        bad += [f"seqplanes.{exporter} imports seqplanes.{dep}" for dep in sorted(imports_of(path))
+                if any(dep == other or dep.startswith(other + ".") for other in EXPORTERS if other != exporter)]
     assert not bad, "\n".join(bad)
 
 

@@ -4,12 +4,12 @@ import numpy as np
 from _io_helpers import room
 
 from seqplanes import geometry
-from seqplanes.io import glb
+from seqplanes.io import glb, palette, scene_json
 
 
 def test_nodes_extras_and_atomic_write(tmp_path):
     scene, _ = room(n_frames=4)
-    path = glb.write_glb(scene, tmp_path / "scene.glb")
+    path = glb.write_glb(scene, tmp_path / "scene.glb", extras=scene_json.scene_to_dict(scene, geometry=False))
     assert [p.name for p in tmp_path.iterdir()] == ["scene.glb"], "temporary file left behind"
     loaded = glb.read_glb(path)
     nodes = set(loaded.graph.nodes_geometry)
@@ -39,7 +39,7 @@ def test_plane_vertices_are_flipped_world_points(tmp_path):
 def test_camera_nodes_sit_at_the_flipped_poses_and_look_forward(tmp_path):
     scene, _ = room(n_frames=3)
     loaded = glb.read_glb(glb.write_glb(scene, tmp_path / "scene.glb"))
-    depth = glb.frustum_depth(scene)
+    depth = palette.frustum_depth(scene)
     for i, world_from_cam in enumerate(scene.world_from_cam):
         T, geom = loaded.graph[f"camera_{i}"]
         np.testing.assert_allclose(T, glb.GL_FROM_CV @ world_from_cam @ glb.GL_FROM_CV, atol=1e-9)

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from seqplanes import geometry
+from seqplanes.io import palette
 from seqplanes.io.atomic import atomic_path
-from seqplanes.io.scene_json import scene_to_dict
 from seqplanes.types import PlaneTrack, Scene
 
 # glTF is y-up with cameras looking along -z (OpenGL); our world is an OpenCV camera frame (y down, z forward).
@@ -27,18 +27,9 @@ AXES_NOTE = (
     "F world_from_cam F with F = diag(1,-1,-1,1)."
 )
 
-CAMERA_COLOR = np.array([40, 90, 220, 255], np.uint8)
-FIRST_CAMERA_COLOR = np.array([220, 40, 40, 255], np.uint8)
-TRAJECTORY_COLOR = np.array([255, 150, 0, 255], np.uint8)
-
-
-def frustum_depth(scene: Scene) -> float:
-    """A frustum size (metres) that reads well: 1/20 of the scene's extent, between 5 cm and 50 cm."""
-    pts = [np.asarray(scene.world_from_cam)[:, :3, 3]]
-    pts += [np.asarray(t.vertices).reshape(-1, 3) for t in scene.tracks]
-    pts = np.concatenate(pts)
-    extent = float(np.linalg.norm(pts.max(0) - pts.min(0))) if len(pts) > 1 else 0.0
-    return float(np.clip(0.05 * extent, 0.05, 0.5)) if extent > 0 else 0.2
+# RGBA of io.palette's colours (opaque)
+_CAMERA_RGBA, _FIRST_CAMERA_RGBA, _TRAJECTORY_RGBA = (np.array([*rgb, 255], np.uint8) for rgb in (
+    palette.CAMERA_COLOR, palette.FIRST_CAMERA_COLOR, palette.TRAJECTORY_COLOR))
 
 
 def frustum_segments_cv(K: np.ndarray, width: int, height: int, depth: float) -> np.ndarray:
@@ -91,13 +82,13 @@ def _path(segments: np.ndarray, color: np.ndarray):
     return path
 
 
-def build_glb_scene(scene: Scene):
+def build_glb_scene(scene: Scene, extras: dict | None = None):
     """The ``trimesh.Scene`` written by :func:`write_glb` (nodes ``plane_<track_id>``, ``camera_<i>``,
-    ``trajectory``; scene extras = the scene.json summary without meshes, plus the axis note)."""
+    ``trajectory``; scene extras = ``extras`` (the CLI passes the scene.json summary without meshes,
+    ``scene_json.scene_to_dict(scene, geometry=False)``) plus the axis note)."""
     import trimesh
 
-    extras = scene_to_dict(scene, geometry=False)
-    extras["axes"] = AXES_NOTE
+    extras = {**(extras or {}), "axes": AXES_NOTE}
     out = trimesh.Scene(metadata=extras)
     for track in scene.tracks:
         if len(track.faces) == 0:
@@ -105,26 +96,27 @@ def build_glb_scene(scene: Scene):
         name = f"plane_{track.track_id}"
         out.add_geometry(_plane_mesh(track), node_name=name, geom_name=name)
 
-    depth = frustum_depth(scene)
+    depth = palette.frustum_depth(scene)
     local = frustum_segments_cv(scene.K, scene.width, scene.height, depth).reshape(-1, 3)
     local_gl = _flip_points(local).reshape(-1, 2, 3)
     poses = np.asarray(scene.world_from_cam, dtype=np.float64)
     for i, world_from_cam in enumerate(poses):
-        color = FIRST_CAMERA_COLOR if i == 0 else CAMERA_COLOR
+        color = _FIRST_CAMERA_RGBA if i == 0 else _CAMERA_RGBA
         node_transform = GL_FROM_CV @ world_from_cam @ GL_FROM_CV
         out.add_geometry(_path(local_gl, color), node_name=f"camera_{i}", geom_name=f"camera_{i}_frustum",
                          transform=node_transform)
     if len(poses) >= 2:
         centres = _flip_points(poses[:, :3, 3])
         segs = np.stack([centres[:-1], centres[1:]], axis=1)
-        out.add_geometry(_path(segs, TRAJECTORY_COLOR), node_name="trajectory", geom_name="trajectory")
+        out.add_geometry(_path(segs, _TRAJECTORY_RGBA), node_name="trajectory", geom_name="trajectory")
     return out
 
 
-def write_glb(scene: Scene, path: str | Path) -> Path:
-    """Write ``scene`` as a GLB at ``path`` atomically (temporary file beside it, then rename)."""
+def write_glb(scene: Scene, path: str | Path, *, extras: dict | None = None) -> Path:
+    """Write ``scene`` as a GLB at ``path`` atomically (temporary file beside it, then rename); ``extras`` go
+    into the glTF scene's extras (see :func:`build_glb_scene`)."""
     path = Path(path)
-    data = build_glb_scene(scene).export(file_type="glb")
+    data = build_glb_scene(scene, extras).export(file_type="glb")
     with atomic_path(path, "scene.glb") as tmp:
         Path(tmp).write_bytes(data)
     return path

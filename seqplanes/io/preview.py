@@ -16,15 +16,17 @@ import numpy as np
 
 from seqplanes import geometry
 from seqplanes.io.atomic import atomic_path
-from seqplanes.io.glb import frustum_depth
-from seqplanes.io.palette import track_color
+from seqplanes.io.palette import (
+    CAMERA_COLOR,
+    FIRST_CAMERA_COLOR,
+    GT_TRAJECTORY_COLOR,
+    TRAJECTORY_COLOR,
+    frustum_depth,
+    track_color,
+)
 from seqplanes.types import Scene
 
 BACKGROUND = (246, 246, 244)
-CAMERA_COLOR = (40, 90, 220)
-FIRST_CAMERA_COLOR = (220, 40, 40)
-TRAJECTORY_COLOR = (255, 140, 0)
-GT_TRAJECTORY_COLOR = (40, 170, 70)
 _MAX_PASSES = 8  # how many back faces a ray may pass through before giving up
 
 

@@ -27,16 +27,13 @@ import numpy as np
 
 from seqplanes import geometry
 from seqplanes.io.atomic import atomic_path
-from seqplanes.io.glb import frustum_depth
-from seqplanes.io.palette import track_color
+from seqplanes.io.palette import GT_TRAJECTORY_COLOR, TRAJECTORY_COLOR, frustum_depth, track_color
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import FramePlanes, Frames, Scene
 
 UNTRACKED = 65535
 NON_PLANE_COLOR = (40, 40, 40)
 UNTRACKED_COLOR = (128, 128, 128)
-TRAJECTORY_COLOR = (255, 150, 0)
-GT_TRAJECTORY_COLOR = (40, 200, 80)
 # keypoint matches of a pair by the source its pose was taken from
 KEYPOINT_COLORS = {"keypoints": (0, 220, 255), "keypoints-rotation": (200, 120, 255), "network": (255, 80, 80)}
 
