@@ -15,6 +15,7 @@ import errno
 import logging
 import math
 import os
+import re
 import signal
 import sys
 import threading
@@ -24,8 +25,38 @@ from pathlib import Path
 from seqplanes.errors import InputError
 from seqplanes.model.config import PRESETS
 from seqplanes.progress import Progress, no_progress
+from seqplanes.synth.options import MODES, STYLES
 
 log = logging.getLogger("seqplanes")
+
+
+# Library messages name a parameter in backticks (`max_frames`, `DatasetFrames.max_frames` where a name alone is
+# ambiguous); the CLI shows the flag that sets it (flag_message). A name not listed keeps its backticks.
+LIBRARY_FLAGS = {
+    # reading frames (reconstruct, evaluate)
+    "intrinsics": "--intrinsics", "fov_deg": "--fov", "stride": "--stride", "max_frames": "--max-frames",
+    "gt_poses_tum": "--gt-poses-tum",
+    # synth
+    "sequences": "--sequences", "frames": "--frames", "mode": "--mode", "size": "--size", "seed": "--seed",
+    "style": "--style", "assets": "--assets",
+    # evaluate
+    "DatasetFrames.max_frames": "--frames", "num_pairs": "--pairs", "SynthPairs.seed": "--synth-seed",
+    # train (TrainConfig, LossConfig, DataSpec, run)
+    "steps": "--steps", "batch": "--batch", "checkpoint_every": "--checkpoint-every", "log_every": "--log-every",
+    "workers": "--workers", "warmup_steps": "--warmup", "lr": "--lr", "backbone_lr_mult": "--backbone-lr-mult",
+    "clip_norm": "--clip", "precision": "--precision", "w_corr": "--corr-weight",
+    "mono_weight_in_pairs": "--mono-weight", "data": "--data", "dataset": "--dataset", "root": "--root",
+    "synth_seed": "--synth-seed", "num": "--num", "video_fraction": "--video-fraction", "max_offset": "--max-offset",
+    "reuse": "--reuse", "shards": "--shards", "shard_size": "--shard-size", "phase": "--phase", "out": "--out",
+    "resume": "--resume", "max_minutes": "--max-minutes", "init": "--init", "preset": "--preset",
+    "device": "--device",
+}
+_PARAMETER = re.compile(r"`([A-Za-z_][\w.]*)`")
+
+
+def flag_message(message: str) -> str:
+    """A library message as the CLI shows it: each backticked parameter name replaced by its flag."""
+    return _PARAMETER.sub(lambda m: LIBRARY_FLAGS.get(m.group(1), m.group(0)), message)
 
 
 def progress_factory(quiet: bool) -> Progress:
@@ -127,14 +158,14 @@ def _add_synth(sub) -> None:
     p.add_argument("-o", "--out", required=True, help="new (or empty) output folder")
     p.add_argument("--sequences", type=int, default=1, help="number of sequences (default 1)")
     p.add_argument("--frames", type=int, default=10, help="frames per sequence (default 10)")
-    p.add_argument("--mode", default="video", help="video (adjacent overlap >= 70%%) or sparse (10-50%%, mean "
-                   "20-30%%, rotations up to 60 deg); default video")
+    p.add_argument("--mode", default="video", choices=MODES, help="video (adjacent overlap >= 70%%) or sparse "
+                   "(10-50%%, mean 20-30%%, rotations up to 60 deg); default video")
     p.add_argument("--size", default="640x480", metavar="WxH", help="image size (default 640x480)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--fov", type=float, metavar="DEG", help="horizontal field of view (default: drawn from 55-75)")
-    p.add_argument("--style", default="auto", help="catalogue (rooms furnished from the Sweet Home 3D catalogue, "
-                   "photographic textures), procedural (box furniture, procedural materials) or auto: catalogue when "
-                   "one is installed (`make assets`), else procedural; default auto")
+    p.add_argument("--style", default="auto", choices=STYLES, help="catalogue (rooms furnished from the Sweet "
+                   "Home 3D catalogue, photographic textures), procedural (box furniture, procedural materials) or "
+                   "auto: catalogue when one is installed (`make assets`), else procedural; default auto")
     p.add_argument("--assets", metavar="DIR", help="folder (or archive) holding the Sweet Home 3D catalogues "
                    "(sweethome3d.jar, *.sh3f); default: $SEQPLANES_ASSETS, then data/assets/, "
                    "~/.cache/seqplanes/assets, /usr/share/sweethome3d")
@@ -191,8 +222,9 @@ def _add_train(sub) -> None:
     src.add_argument("--shard-size", type=int, default=32, help="pairs per shard (default 32)")
     src.add_argument("--keep-shards", action="store_true",
                      help="keep used shards (a --shards folder shared by several runs); default: deleted behind")
-    src.add_argument("--style", default="auto", help="synthetic rooms: catalogue (furnished from the Sweet Home 3D "
-                     "catalogue), procedural, or auto (catalogue when installed, see `make assets`); default auto")
+    src.add_argument("--style", default="auto", choices=STYLES, help="synthetic rooms: catalogue (furnished from "
+                     "the Sweet Home 3D catalogue), procedural, or auto (catalogue when installed, see `make assets`); "
+                     "default auto")
     src.add_argument("--assets", metavar="DIR", help="folder holding the Sweet Home 3D catalogue (see synth --help)")
     src.add_argument("--data", metavar="DIR", help="train on sequence folders under DIR instead")
     src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"),
@@ -245,6 +277,8 @@ def _cmd_train(args) -> int:
         W, H = network_input_size(args.size, args.init) if args.size or args.init else loop.DataSpec.size
         if args.dataset and args.data:
             raise InputError("pass either --data DIR (sequence folders) or --dataset NAME --root DIR, not both")
+        if args.dataset and not args.root:
+            raise InputError("--dataset NAME needs --root DIR (the dataset's folder); see docs/datasets.md")
         source = "dataset" if args.dataset else ("folder" if args.data else "synth")
         data = loop.DataSpec(source=source, synth_seed=args.synth_seed, num=args.num, size=(W, H), mode=args.mode,
                              data=args.root if args.dataset else args.data, dataset=args.dataset, split=args.split,
@@ -918,7 +952,7 @@ def _fail(args, argv: list[str], error: BaseException, received: list[int]) -> i
     if isinstance(error, InputError):
         if args.debug:
             traceback.print_exception(error)
-        print(f"{prefix}: error: {error}", file=sys.stderr)
+        print(f"{prefix}: error: {flag_message(str(error))}", file=sys.stderr)
         return 2
     if isinstance(error, MemoryError):
         print(f"{prefix}: error: out of memory; try a smaller --size or fewer frames", file=sys.stderr)
@@ -948,7 +982,10 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse: --help (0), or a usage error it printed, e.g. a --mode not in its choices (2)
+        return e.code if isinstance(e.code, int) else 2
     args.arg_names = _arg_names(parser, args.command)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
     received: list[int] = []

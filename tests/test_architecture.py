@@ -1,6 +1,7 @@
 """The one-way architecture: a module imports only the layers before it; importing the package has no side effects."""
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -73,6 +74,23 @@ def test_exporters_do_not_import_each_other():
         path = PKG.joinpath(*exporter.split(".")).with_suffix(".py")
         bad += [f"seqplanes.{exporter} imports seqplanes.{dep}" for dep in sorted(imports_of(path))
                 if any(dep == other or dep.startswith(other + ".") for other in EXPORTERS if other != exporter)]
+    assert not bad, "\n".join(bad)
+
+
+def _flag_strings(tree: ast.AST) -> list[tuple[int, str]]:
+    """String constants in ``raise`` statements and ``validate.*(value, name)`` calls that name a ``--flag``."""
+    flag = re.compile(r"(?<![\w-])--[a-z]")
+    roots = [n for n in ast.walk(tree) if isinstance(n, ast.Raise) or (
+        isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and isinstance(n.func.value, ast.Name)
+        and n.func.value.id == "validate")]
+    return [(c.lineno, c.value) for r in roots for c in ast.walk(r)
+            if isinstance(c, ast.Constant) and isinstance(c.value, str) and flag.search(c.value)]
+
+
+def test_library_errors_name_parameters_not_flags():
+    """Outside cli.py an error names the parameter (`max_frames`); cli.flag_message shows users the flag."""
+    bad = [f"{path.relative_to(PKG)}:{line}: {text!r}" for path in PKG.rglob("*.py") if path.name != "cli.py"
+           for line, text in _flag_strings(ast.parse(path.read_text()))]
     assert not bad, "\n".join(bad)
 
 

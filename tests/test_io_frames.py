@@ -141,7 +141,7 @@ def _case(tmp_path: Path, kind: str):
         return dict(path=d, fov_deg=60), "b.png", "mixed resolutions"
     if kind == "no_intrinsics":
         _images(d, ["a.png"])
-        return dict(path=d), str(d), "--intrinsics"
+        return dict(path=d), str(d), "`intrinsics`"
     if kind == "intrinsics_missing":
         _images(d, ["a.png"])
         return dict(path=d, intrinsics=tmp_path / "K.txt"), "K.txt", "does not exist"
@@ -160,10 +160,10 @@ def _case(tmp_path: Path, kind: str):
     if kind == "both_intrinsics":
         _images(d, ["a.png"])
         (tmp_path / "K.txt").write_text("500 500 16 12")
-        return dict(path=d, intrinsics=tmp_path / "K.txt", fov_deg=60), "--fov", "not both"
+        return dict(path=d, intrinsics=tmp_path / "K.txt", fov_deg=60), "`fov_deg`", "not both"
     if kind == "bad_fov":
         _images(d, ["a.png"])
-        return dict(path=d, fov_deg=0.0), "--fov", "between 1 and 179"
+        return dict(path=d, fov_deg=0.0), "`fov_deg`", "between 1 and 179"
     if kind in ("cameras_size", "cameras_json", "cameras_no_rgb"):
         _, frames = room(n_frames=1)
         write_sequence(d, frames)
@@ -181,7 +181,7 @@ def _case(tmp_path: Path, kind: str):
         return dict(path=d), "rgb", "no rgb/ folder"
     if kind == "stride":
         _images(d, ["a.png"])
-        return dict(path=d, fov_deg=60, stride=0), "--stride", "positive"
+        return dict(path=d, fov_deg=60, stride=0), "`stride`", "positive"
     if kind == "tum_unmatched":
         _images(d, ["1341847980.000000.png"])
         return dict(path=d, fov_deg=60, gt_poses_tum=TUM / "poses_at_frames.txt"), "poses_at_frames.txt", "no pose"

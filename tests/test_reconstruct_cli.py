@@ -221,11 +221,25 @@ def _bad(tmp_path: Path, kind: str, synthetic: Path):
     if kind == "oracle_without_ground_truth":
         _png(d / "a.png")
         return [str(d), "--fov", "60", "--oracle"], "--oracle needs"
+    # the library names its parameters (`stride`, `intrinsics`, `fov_deg`); the CLI shows the flags
+    if kind == "stride_zero":
+        return [str(synthetic), "--stride", "0", "--oracle"], "error: --stride must be a positive integer"
     raise AssertionError(kind)
 
 
 BAD = ["missing_folder", "empty_folder", "corrupt_image", "mixed_resolutions", "no_intrinsics", "bad_intrinsics",
-       "weights_missing", "weights_corrupt", "weights_other_format", "oracle_without_ground_truth"]
+       "weights_missing", "weights_corrupt", "weights_other_format", "oracle_without_ground_truth", "stride_zero"]
+
+
+def test_flag_message_maps_library_parameters_to_flags():
+    assert cli.flag_message("`max_frames` must be a positive integer, got 0") == "--max-frames must be a positive " \
+        "integer, got 0"
+    assert cli.flag_message("`DatasetFrames.max_frames` must be positive") == "--frames must be positive"
+    assert cli.flag_message("either `intrinsics` or `fov_deg`") == "either --intrinsics or --fov"
+    # a name without a flag keeps its backticks; backticked commands are no parameter names
+    assert cli.flag_message("`keep_checkpoints` must be >= 0") == "`keep_checkpoints` must be >= 0"
+    assert cli.flag_message("run `make assets` first") == "run `make assets` first"
+    assert all(flag.startswith("--") for flag in cli.LIBRARY_FLAGS.values())
 
 
 @pytest.mark.parametrize("kind", BAD)

@@ -229,5 +229,5 @@ def test_data_spec_resolves_the_room_style(tiny_catalog):
     assert frames.style == pairs.style == "catalogue" and frames.assets == str(tiny_catalog)
     with pytest.raises(InputError, match="make assets"):
         DataSpec(style="catalogue")
-    with pytest.raises(InputError, match="--style"):
+    with pytest.raises(InputError, match="`style` must be one of"):
         DataSpec(style="cartoon")

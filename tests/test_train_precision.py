@@ -65,7 +65,7 @@ def test_bf16_forward_gives_float32_outputs_and_losses_close_to_fp32(one_thread)
 
 
 def test_precision_option_is_checked_and_old_runs_resume_in_fp32(tmp_path, capsys):
-    with pytest.raises(InputError, match="--precision"):
+    with pytest.raises(InputError, match="`precision` must be one of"):
         TrainConfig(precision="fp16")
     old = TrainConfig().to_dict()
     del old["precision"]

@@ -28,7 +28,7 @@ def build_dataset(name: str, root: str | os.PathLike, split: str, *, frames: boo
     if name not in DATASETS:
         raise InputError(f"unknown dataset {name!r}; choose one of {', '.join(DATASETS)}")
     if not os.path.isdir(root):
-        raise InputError(f"dataset root {root} is not a folder; pass --root DIR with the {name} data")
+        raise InputError(f"dataset root {root} is not a folder; pass `root` DIR with the {name} data")
     if name == "scannetv2":
         from seqplanes.datasets.scannetv2 import ScanNetV2Pairs
 
@@ -65,6 +65,6 @@ def training_dataset(name: str, root: str | os.PathLike, split: str, phase: str,
     if phase not in ("mono", "pair"):
         raise InputError(f"phase must be 'mono' or 'pair', got {phase!r}")
     if phase == "pair" and sample_kind(name) != "pair":
-        raise InputError(f"--dataset {name} is single-view; train phase 'pair' needs scannetv2 or mp3d")
+        raise InputError(f"dataset {name!r} is single-view; train phase 'pair' needs scannetv2 or mp3d")
     dataset = build_dataset(name, root, split, frames=phase == "mono", size=tuple(size), **options)
     return dataset, collate_pairs if phase == "pair" else collate_frames

@@ -245,7 +245,7 @@ def find_json(root: Path, name: str, subdir: str) -> Path:
         if path.is_file():
             return path
     raise InputError(
-        f"found neither {root / subdir / name} nor {root / name}; point --root at the dataset folder laid out "
+        f"found neither {root / subdir / name} nor {root / name}; point `root` at the dataset folder laid out "
         "as docs/datasets.md describes"
     )
 

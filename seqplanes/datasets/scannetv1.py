@@ -57,7 +57,7 @@ class ScanNetV1Frames(Dataset):
         found = sorted(self.root.glob(f"scannetv1_plane_len*_{self.split}.json"))
         if not found:
             raise InputError(
-                f"no {self.root}/scannetv1_plane_len<N>_{self.split}.json; point --root at the folder PlaneRecTR's "
+                f"no {self.root}/scannetv1_plane_len<N>_{self.split}.json; point `root` at the folder PlaneRecTR's "
                 "generate_scannetv1_plane_dataset.py wrote (docs/datasets.md)"
             )
         self.json_path = found[-1]

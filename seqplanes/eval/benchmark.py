@@ -113,7 +113,7 @@ class DatasetFrames(Sequence):
 
     def __init__(self, dataset, max_frames: int | None = None):
         if max_frames is not None and max_frames <= 0:
-            raise InputError(f"--frames must be positive, got {max_frames}")
+            raise InputError(f"`DatasetFrames.max_frames` must be positive, got {max_frames}")
         self.dataset = dataset
         self._n = len(dataset) if max_frames is None else min(len(dataset), int(max_frames))
         if self._n == 0:
@@ -136,9 +136,9 @@ class SynthPairs(Sequence):
         from seqplanes.synth.dataset import SynthPairDataset
 
         if num_pairs <= 0:
-            raise InputError(f"--pairs must be positive, got {num_pairs}")
+            raise InputError(f"`num_pairs` must be positive, got {num_pairs}")
         if seed < 0:
-            raise InputError(f"the seed of the synthetic split (--synth-seed) must be >= 0, got {seed}")
+            raise InputError(f"the seed of the synthetic split (`SynthPairs.seed`) must be >= 0, got {seed}")
         self.seed, self.mode, self.size = int(seed), mode, tuple(size)
         self.dataset = SynthPairDataset(seed=seed, length=num_pairs, size=size, mode=mode, **dataset_options)
         self._n = int(num_pairs)
@@ -182,7 +182,7 @@ class FolderPairs(Sequence):
 
         root = Path(root)
         if not root.exists():
-            raise InputError(f"--data {root} does not exist")
+            raise InputError(f"`data` {root} does not exist")
         try:
             self.dataset = SequenceFolderDataset(root, pairs=True, size=size, **dataset_options)
         except FileNotFoundError:

@@ -316,7 +316,7 @@ def _tum_poses_for(names: Sequence[str], path: Path, tolerance_s: float = 0.02) 
                 raise ValueError(t)
         except ValueError:
             raise InputError(
-                f"frame {name}: --gt-poses-tum matches frames by timestamp, but the file name is not one "
+                f"frame {name}: `gt_poses_tum` matches frames by timestamp, but the file name is not one "
                 "(expected e.g. 1341847980.722988.png)"
             ) from None
         j = int(np.argmin(np.abs(stamps - t)))
@@ -404,11 +404,11 @@ def read_frames(
     progress = progress or no_progress
     root = Path(path)
     if intrinsics is not None and fov_deg is not None:
-        raise InputError("give either --intrinsics or --fov, not both")
+        raise InputError("give either `intrinsics` or `fov_deg`, not both")
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-        raise InputError(f"--stride must be a positive integer, got {stride!r}")
+        raise InputError(f"`stride` must be a positive integer, got {stride!r}")
     if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
-        raise InputError(f"--max-frames must be a positive integer, got {max_frames!r}")
+        raise InputError(f"`max_frames` must be a positive integer, got {max_frames!r}")
     if not root.exists():
         raise InputError(f"input folder {root} does not exist; give a sequence folder or a folder of images")
     if not root.is_dir():
@@ -442,9 +442,11 @@ def read_frames(
         source, k_where = f"--intrinsics {intrinsics}", f"intrinsics file {intrinsics}"
     elif fov_deg is not None:
         if not (isinstance(fov_deg, int | float) and 1.0 <= float(fov_deg) <= 179.0):
-            raise InputError(f"--fov must be a horizontal field of view in degrees between 1 and 179, got {fov_deg!r}")
+            raise InputError(f"`fov_deg` must be a horizontal field of view in degrees between 1 and 179, "
+                             f"got {fov_deg!r}")
         K = geometry.intrinsics_from_fov(float(fov_deg), width, height)
-        source = k_where = f"--fov {float(fov_deg):g}"
+        source = f"--fov {float(fov_deg):g}"  # Frames.intrinsics_source, recorded in scene.json
+        k_where = f"`fov_deg` {float(fov_deg):g}"
     elif cameras is not None:
         K = check_intrinsics(cameras["K"], str(cameras_path))
         if (cameras["width"], cameras["height"]) != (width, height):
@@ -456,7 +458,7 @@ def read_frames(
     else:
         raise InputError(
             f"no intrinsics for the images in {image_dir}: add cameras.json (a sequence folder), or pass "
-            "--intrinsics K.txt (3x3 or 'fx fy cx cy') or --fov DEGREES"
+            "`intrinsics` K.txt (3x3 or 'fx fy cx cy') or `fov_deg` DEGREES"
         )
     validate.intrinsics_for_image(K, width, height, k_where)
 

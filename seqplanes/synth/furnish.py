@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import mapbox_earcut
 import numpy as np
 
-from seqplanes.synth import objects
+from seqplanes.synth import objects, options
 from seqplanes.synth.assets import Catalog, CatalogPiece, CatalogTexture
 from seqplanes.synth.materials import Material, image_pyramid, photo_material, sample_material
 from seqplanes.synth.objects import Model, catalog_model, make_model
@@ -1149,10 +1149,10 @@ def _lights(L: _Layout, roles: dict, model_of, rng: np.random.Generator,
 # styles
 # --------------------------------------------------------------------------------------------------
 
-STYLES = ("auto", "procedural", "catalogue")
+STYLES = options.STYLES
 
 
-def resolve_style(style: str = "auto", assets=None) -> tuple[str, Catalog | None]:
+def resolve_style(style: options.Style = "auto", assets=None) -> tuple[str, Catalog | None]:
     """``(style, catalogue)`` to build rooms with: ``procedural`` (scenes.make_room, no catalogue), ``catalogue``
     (furnished rooms; ``FileNotFoundError`` when no catalogue is found) or ``auto`` (catalogue when one is
     installed, else procedural with one warning; see ``assets.find_catalog``)."""

@@ -103,7 +103,7 @@ class ShardStore:
             have = json.loads(path.read_text())
             if have != info:
                 raise InputError(f"{self.root} holds shards of other data ({have}); this run needs {info}: "
-                                 "pass another --shards folder")
+                                 "pass another `shards` folder")
         else:
             self.root.mkdir(parents=True, exist_ok=True)
             write_json_atomic(path, info)

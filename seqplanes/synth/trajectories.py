@@ -12,10 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from seqplanes.geometry import make_pose, pair_overlap, relative_pose, rotation_angle, scale_intrinsics
+from seqplanes.synth import options
 from seqplanes.synth.render import RoomRenderer
 from seqplanes.synth.scenes import Room
 
-MODES = ("video", "sparse")
+MODES = options.MODES
 
 
 @dataclass(frozen=True)
@@ -260,7 +261,7 @@ def sparse_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: 
     return np.stack(poses)
 
 
-def make_trajectory(mode: str, room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int,
+def make_trajectory(mode: options.Mode, room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int,
                     n_frames: int, rng: np.random.Generator,
                     targets: TrajectoryTargets = DEFAULT_TARGETS) -> np.ndarray:
     """``video_trajectory`` or ``sparse_trajectory`` by ``mode``."""

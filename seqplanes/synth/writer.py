@@ -20,6 +20,7 @@ from seqplanes.io.atomic import atomic_dir
 from seqplanes.progress import Progress, no_progress
 from seqplanes.synth.assets import Catalog
 from seqplanes.synth.furnish import STYLES, build_room, resolve_style
+from seqplanes.synth.options import Mode, Style
 from seqplanes.synth.render import CameraDrift, RenderedFrame, RoomRenderer
 from seqplanes.synth.scenes import Room
 from seqplanes.synth.trajectories import DEFAULT_TARGETS, MODES, NoUsableView, TrajectoryTargets, make_trajectory
@@ -159,23 +160,23 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
         (folder / name).write_text(json.dumps(obj, indent=1) + "\n")
 
 
-def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, int], style: str = "auto",
+def check_synth_args(sequences: int, frames: int, mode: Mode, size: tuple[int, int], style: Style = "auto",
                      seed: int = 0) -> None:
     """Raise ``InputError`` naming the bad argument and the fix."""
     if style not in STYLES:
-        raise InputError(f"--style must be one of {', '.join(STYLES)}, got {style!r}")
+        raise InputError(f"`style` must be one of {', '.join(STYLES)}, got {style!r}")
     if sequences < 1:
-        raise InputError(f"--sequences must be at least 1, got {sequences}")
+        raise InputError(f"`sequences` must be at least 1, got {sequences}")
     if frames < 1:
-        raise InputError(f"--frames must be at least 1, got {frames}")
+        raise InputError(f"`frames` must be at least 1, got {frames}")
     if mode not in MODES:
-        raise InputError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
+        raise InputError(f"`mode` must be one of {', '.join(MODES)}, got {mode!r}")
     w, h = size
     if w < validate.MIN_IMAGE_SIDE or h < validate.MIN_IMAGE_SIDE:
-        raise InputError(f"--size must be at least {validate.MIN_IMAGE_SIDE}x{validate.MIN_IMAGE_SIDE} pixels, got "
+        raise InputError(f"`size` must be at least {validate.MIN_IMAGE_SIDE}x{validate.MIN_IMAGE_SIDE} pixels, got "
                          f"{w}x{h} (e.g. 256x192 or 640x480)")
-    validate.image_size(w, h, "--size")
-    validate.integer(seed, "--seed", low=0)
+    validate.image_size(w, h, "`size`")
+    validate.integer(seed, "`seed`", low=0)
 
 
 def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str, size: tuple[int, int],
@@ -189,7 +190,7 @@ def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str
     try:
         style, catalog = resolve_style(style, assets)
     except FileNotFoundError as e:
-        raise InputError(f"{e}; run `make assets` or give --assets DIR (a folder holding sweethome3d.jar)") from None
+        raise InputError(f"{e}; run `make assets` or give `assets` DIR (a folder holding sweethome3d.jar)") from None
     out = Path(out)
     with atomic_dir(out, "synth output folder") as tmp:
         for i in progress(range(sequences), desc="sequences", total=sequences):

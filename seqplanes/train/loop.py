@@ -84,19 +84,17 @@ class TrainConfig:
         if self.phase not in PHASES:
             raise InputError(f"phase must be one of {PHASES}, got {self.phase!r}")
         for name in ("steps", "batch", "checkpoint_every", "log_every"):
-            validate.integer(getattr(self, name), f"--{name.replace('_', '-')}", low=1)
-        for name, flag in (("workers", "--workers"), ("warmup_steps", "--warmup"), ("seed", "--seed"),
-                           ("keep_checkpoints", "keep_checkpoints")):
-            validate.integer(getattr(self, name), flag, low=0)
-        validate.number(self.lr, "--lr", low=0.0, low_open=True)
-        for name, flag in (("weight_decay", "weight_decay"), ("backbone_lr_mult", "--backbone-lr-mult"),
-                           ("clip_norm", "--clip")):
-            validate.number(getattr(self, name), flag, low=0.0)
+            validate.integer(getattr(self, name), f"`{name}`", low=1)
+        for name in ("workers", "warmup_steps", "seed", "keep_checkpoints"):
+            validate.integer(getattr(self, name), f"`{name}`", low=0)
+        validate.number(self.lr, "`lr`", low=0.0, low_open=True)
+        for name in ("weight_decay", "backbone_lr_mult", "clip_norm"):
+            validate.number(getattr(self, name), f"`{name}`", low=0.0)
         for name, value in (("warmup_factor", self.warmup_factor), ("decay_gamma", self.decay_gamma),
                             *(("decay_at", v) for v in self.decay_at)):
             validate.number(value, name, low=0.0, high=1.0, low_open=True)
         if self.precision not in PRECISIONS:
-            raise InputError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+            raise InputError(f"`precision` must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
     @classmethod
     def for_phase(cls, phase: str, **kw) -> TrainConfig:
@@ -136,7 +134,7 @@ class StepSampler(Sampler):
     def __init__(self, size: int, batch: int, steps: int, start_step: int = 0, rank: int = 0, world: int = 1,
                  seed: int = 0, shuffle: bool = True, block: int = 1, positions: bool = False):
         if size < 1:
-            raise InputError("the training set is empty; check --data / --synth-seed and --num")
+            raise InputError("the training set is empty; check `data` / `synth_seed` and `num`")
         self.size, self.batch, self.steps, self.start = size, batch, steps, start_step
         self.rank, self.world, self.seed, self.shuffle = rank, world, seed, shuffle
         self.block = max(1, int(block))
@@ -434,13 +432,13 @@ def check_new_run_dir(run_dir: str | os.PathLike) -> None:
     for an earlier run (resume it) or a folder of other files (they would be mixed in)."""
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
-        raise InputError(f"{run_dir} is a file; choose a new folder for --out")
+        raise InputError(f"{run_dir} is a file; choose a new folder for `out`")
     if (run_dir / METRICS_FILE).exists():
-        raise InputError(f"{run_dir} already holds a training run; pass --resume {run_dir} or choose a new --out")
+        raise InputError(f"{run_dir} already holds a training run; pass `resume` {run_dir} or choose a new `out`")
     others = sorted(p.name for p in run_dir.iterdir() if p.name not in _RUN_CONTENTS) if run_dir.is_dir() else []
     if others:
         raise InputError(f"{run_dir} is not empty and not a seqplanes run folder (it holds {', '.join(others[:3])}"
-                         f"{' ...' if len(others) > 3 else ''}); choose a new or empty folder for --out")
+                         f"{' ...' if len(others) > 3 else ''}); choose a new or empty folder for `out`")
 
 
 def train(
@@ -480,7 +478,7 @@ def train(
     dist_info = dist_info or DistInfo()
     run_dir = Path(run_dir)
     if max_minutes is not None:
-        validate.number(max_minutes, "--max-minutes", low=0.0, low_open=True)
+        validate.number(max_minutes, "`max_minutes`", low=0.0, low_open=True)
     t_start = time.perf_counter()
     network.to(device)
     optimizer = build_optimizer(network, config)
@@ -489,12 +487,12 @@ def train(
     if resume:
         ckpts = checkpoint_dirs(run_dir)
         if not ckpts:
-            raise InputError(f"--resume {run_dir}: no complete checkpoint under {run_dir / CHECKPOINTS}")
+            raise InputError(f"`resume` {run_dir}: no complete checkpoint under {run_dir / CHECKPOINTS}")
         from seqplanes.model import weights
 
         loaded = weights.load(ckpts[-1] / WEIGHTS_FILE)
         if loaded.config != getattr(network, "config", loaded.config):
-            raise InputError(f"--resume {run_dir}: the checkpoint's model config differs from this run's")
+            raise InputError(f"`resume` {run_dir}: the checkpoint's model config differs from this run's")
         network.load_state_dict(loaded.state_dict(), strict=True)
         state = load_state(ckpts[-1])
         optimizer.load_state_dict(state["optimizer"])
@@ -705,35 +703,35 @@ class DataSpec:
             from seqplanes.synth.furnish import STYLES, resolve_style
 
             if self.style not in STYLES:
-                raise InputError(f"--style must be one of {', '.join(STYLES)}, got {self.style!r}")
+                raise InputError(f"`style` must be one of {', '.join(STYLES)}, got {self.style!r}")
             try:  # recorded resolved in run.json, so a resumed run keeps its kind of rooms
                 object.__setattr__(self, "style", resolve_style(self.style, self.assets)[0])
             except FileNotFoundError as e:
-                raise InputError(f"{e}; run `make assets` or give --assets DIR") from None
+                raise InputError(f"{e}; run `make assets` or give `assets` DIR") from None
         if self.source not in ("synth", "folder", "dataset"):
             raise InputError(f"data source must be 'synth', 'folder' or 'dataset', got {self.source!r}")
         if self.source == "folder" and not self.data:
-            raise InputError("--data DIR is needed for sequence-folder training")
+            raise InputError("`data` DIR is needed for sequence-folder training")
         if self.source == "dataset" and not (self.dataset and self.data):
-            raise InputError("--dataset NAME needs --root DIR (the dataset's folder); see docs/datasets.md")
+            raise InputError("`dataset` NAME needs `data` DIR (the dataset's folder); see docs/datasets.md")
         W, H = self.size
         if W % 32 or H % 32:
-            raise InputError(f"--size {W}x{H}: width and height must be multiples of 32 (e.g. 256x192, 128x96)")
-        validate.integer(self.num, "--num", low=1)
-        validate.integer(self.synth_seed, "--synth-seed", low=0)
-        validate.image_size(W, H, "--size")
+            raise InputError(f"`size` {W}x{H}: width and height must be multiples of 32 (e.g. 256x192, 128x96)")
+        validate.integer(self.num, "`num`", low=1)
+        validate.integer(self.synth_seed, "`synth_seed`", low=0)
+        validate.image_size(W, H, "`size`")
         if self.mode not in ("sparse", "video", "mix"):
-            raise InputError(f"--mode must be sparse, video or mix, got {self.mode!r}")
+            raise InputError(f"`mode` must be sparse, video or mix, got {self.mode!r}")
         if (self.mode == "mix") != (self.video_fraction is not None):
-            raise InputError("--video-fraction F is needed with --mode mix, and only there")
+            raise InputError("`video_fraction` F is needed with `mode` mix, and only there")
         if self.video_fraction is not None and not 0.0 <= self.video_fraction <= 1.0:
-            raise InputError(f"--video-fraction must be in [0, 1], got {self.video_fraction}")
+            raise InputError(f"`video_fraction` must be in [0, 1], got {self.video_fraction}")
         if self.max_offset is not None and self.max_offset < 1:
-            raise InputError(f"--max-offset must be >= 1, got {self.max_offset}")
+            raise InputError(f"`max_offset` must be >= 1, got {self.max_offset}")
         if self.reuse < 1 or self.shard_size < 1:
-            raise InputError(f"--reuse and --shard-size must be >= 1, got {self.reuse} and {self.shard_size}")
+            raise InputError(f"`reuse` and `shard_size` must be >= 1, got {self.reuse} and {self.shard_size}")
         if self.uses_shards and self.source != "synth":
-            raise InputError("--reuse / --shards apply to synthetic pairs only")
+            raise InputError("`reuse` / `shards` apply to synthetic pairs only")
 
     @property
     def uses_shards(self) -> bool:
@@ -760,7 +758,7 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str
         return training_dataset(spec.dataset, spec.data, spec.split, phase, spec.size, max_planes=max_planes)
     if spec.source == "synth":
         if phase == "mono" and spec.uses_shards:
-            raise InputError("--reuse / --shards apply to pair training (--phase pair) only")
+            raise InputError("`reuse` / `shards` apply to pair training (`phase` pair) only")
         if phase == "mono":
             # independent random views (several per room) for single-view training
             return (ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random", max_planes=max_planes,
@@ -779,7 +777,7 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str
     try:
         folder = ds.SequenceFolderDataset(spec.data, pairs=phase == "pair", size=spec.size, max_planes=max_planes)
     except FileNotFoundError as e:
-        raise InputError(f"--data {spec.data}: {e}; pass a sequence folder or a folder of them") from e
+        raise InputError(f"`data` {spec.data}: {e}; pass a sequence folder or a folder of them") from e
     return folder, ds.collate_pairs if phase == "pair" else ds.collate_frames
 
 
@@ -793,7 +791,7 @@ def build_network(preset: str | None, init: str | None = None):
     if init:
         network = weights.load(init).train()
         if preset is not None and network.config != ModelConfig.preset(preset):
-            raise InputError(f"--init {init} holds a model that is not the {preset!r} preset; drop --preset "
+            raise InputError(f"`init` {init} holds a model that is not the {preset!r} preset; drop `preset` "
                              "(the weights bring their own config) or pass matching weights")
         return network
     return Network(ModelConfig.preset(preset or "cpu"))
@@ -823,7 +821,7 @@ def run(
     out = Path(out)
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    device = validate.device(device, "--device")
+    device = validate.device(device, "`device`")
     dist_info = init_distributed(device)
     if device.startswith("cuda"):
         device = f"cuda:{dist_info.local_rank}"
@@ -831,13 +829,13 @@ def run(
     if resume:
         info_path = out / RUN_FILE
         if not info_path.is_file():
-            raise InputError(f"--resume {out}: {info_path} not found; pass the --out folder of an earlier run")
+            raise InputError(f"`resume` {out}: {info_path} not found; pass the `out` folder of an earlier run")
         info = json.loads(info_path.read_text())
         tdict = dict(info["train"])
         allowed = {"steps", "workers", "checkpoint_every", "log_every"}
         for k, v in (overrides or {}).items():
             if k not in allowed:
-                raise InputError(f"--resume cannot change {k!r}; only {sorted(allowed)}")
+                raise InputError(f"`resume` cannot change {k!r}; only {sorted(allowed)}")
             if v is not None:
                 tdict[k] = v
         config = TrainConfig.from_dict(tdict)

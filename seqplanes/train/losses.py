@@ -59,7 +59,7 @@ class LossConfig:
     match: MatchCosts = field(default_factory=MatchCosts)
 
     def __post_init__(self):
-        flags = {"w_corr": "--corr-weight", "mono_weight_in_pairs": "--mono-weight"}
+        flags = {"w_corr": "`w_corr`", "mono_weight_in_pairs": "`mono_weight_in_pairs`"}
         for f in fields(self):
             value = getattr(self, f.name)
             name = flags.get(f.name, f"loss {f.name}")
