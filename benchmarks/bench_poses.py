@@ -49,7 +49,7 @@ def _errors(scene) -> dict:
         rot.append(float(g.rotation_error_deg(est[:3, :3], T[:3, :3])))
         nt, ne = np.linalg.norm(T[:3, 3]), np.linalg.norm(est[:3, 3])
         if nt > 1e-6 and ne > 1e-9:
-            tdir.append(float(np.degrees(np.arccos(np.clip(est[:3, 3] @ T[:3, 3] / (nt * ne), -1, 1)))))
+            tdir.append(float(g.translation_angle_error_deg(est[:3, 3], T[:3, 3])))
             scale.append(abs(float(np.log(ne / nt))))
     return {"rot": rot, "tdir": tdir, "scale": scale,
             "ate": g.absolute_trajectory_error(scene.world_from_cam, gt) if len(gt) > 1 else 0.0}
@@ -105,7 +105,7 @@ def main(argv=None) -> None:
     pycolmap.logging.minloglevel = 2
     torch.set_num_threads(1)
     name = args.weights or W.DEFAULT_WEIGHTS
-    predictor = NetworkPredictor(W.load(name), input_size=W.input_size(name) or (256, 192))
+    predictor = NetworkPredictor(W.load(name), input_size=W.trained_input_size(name))
     groups = {k: SEQUENCES[k] for k in args.sequences.split(",") if k}
     for flag, label in ((args.synth_video, "synth_video"), (args.synth_sparse, "synth_sparse")):
         if flag:

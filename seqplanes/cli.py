@@ -16,6 +16,7 @@ import errno
 import logging
 import math
 import os
+import re
 import signal
 import sys
 import threading
@@ -23,16 +24,48 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from seqplanes.errors import InputError
+from seqplanes.model.config import PRESETS
+from seqplanes.progress import Progress, no_progress
+from seqplanes.synth.options import MODES, STYLES
 
 log = logging.getLogger("seqplanes")
 
 
-def progress_factory(quiet: bool):
-    """A ``progress(iterable, desc=..., total=...)`` wrapper for library code: tqdm, or a pass-through."""
+# Library messages name a parameter in backticks (`max_frames`, `DatasetFrames.max_frames` where a name alone is
+# ambiguous); the CLI shows the flag that sets it (flag_message). A name not listed keeps its backticks.
+LIBRARY_FLAGS = {
+    # reading frames (reconstruct, evaluate)
+    "intrinsics": "--intrinsics", "fov_deg": "--fov", "stride": "--stride", "max_frames": "--max-frames",
+    "gt_poses_tum": "--gt-poses-tum",
+    # synth
+    "sequences": "--sequences", "frames": "--frames", "mode": "--mode", "size": "--size", "seed": "--seed",
+    "style": "--style", "assets": "--assets",
+    # evaluate
+    "DatasetFrames.max_frames": "--frames", "num_pairs": "--pairs", "SynthPairs.seed": "--synth-seed",
+    # train (TrainConfig, LossConfig, DataSpec, run)
+    "steps": "--steps", "batch": "--batch", "checkpoint_every": "--checkpoint-every", "log_every": "--log-every",
+    "workers": "--workers", "warmup_steps": "--warmup", "lr": "--lr", "backbone_lr_mult": "--backbone-lr-mult",
+    "clip_norm": "--clip", "precision": "--precision", "w_corr": "--corr-weight",
+    "mono_weight_in_pairs": "--mono-weight", "data": "--data", "dataset": "--dataset", "root": "--root",
+    "synth_seed": "--synth-seed", "num": "--num", "video_fraction": "--video-fraction", "max_offset": "--max-offset",
+    "reuse": "--reuse", "shards": "--shards", "shard_size": "--shard-size", "phase": "--phase", "out": "--out",
+    "resume": "--resume", "max_minutes": "--max-minutes", "init": "--init", "preset": "--preset",
+    "device": "--device",
+}
+_PARAMETER = re.compile(r"`([A-Za-z_][\w.]*)`")
+
+
+def flag_message(message: str) -> str:
+    """A library message as the CLI shows it: each backticked parameter name replaced by its flag."""
+    return _PARAMETER.sub(lambda m: LIBRARY_FLAGS.get(m.group(1), m.group(0)), message)
+
+
+def progress_factory(quiet: bool) -> Progress:
+    """The :class:`seqplanes.progress.Progress` library code gets: tqdm, or ``no_progress`` when ``quiet``."""
+    if quiet:
+        return no_progress
 
     def progress(iterable: Iterable, desc: str = "", total: int | None = None):
-        if quiet:
-            return iterable
         from tqdm import tqdm
 
         return tqdm(iterable, desc=desc, total=total, leave=False, dynamic_ncols=True, file=sys.stderr)
@@ -126,14 +159,14 @@ def _add_synth(sub) -> None:
     p.add_argument("-o", "--out", required=True, help="new (or empty) output folder")
     p.add_argument("--sequences", type=int, default=1, help="number of sequences (default 1)")
     p.add_argument("--frames", type=int, default=10, help="frames per sequence (default 10)")
-    p.add_argument("--mode", default="video", help="video (adjacent overlap >= 70%%) or sparse (10-50%%, mean "
-                   "20-30%%, rotations up to 60 deg); default video")
+    p.add_argument("--mode", default="video", choices=MODES, help="video (adjacent overlap >= 70%%) or sparse "
+                   "(10-50%%, mean 20-30%%, rotations up to 60 deg); default video")
     p.add_argument("--size", default="640x480", metavar="WxH", help="image size (default 640x480)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--fov", type=float, metavar="DEG", help="horizontal field of view (default: drawn from 55-75)")
-    p.add_argument("--style", default="auto", help="catalogue (rooms furnished from the Sweet Home 3D catalogue, "
-                   "photographic textures), procedural (box furniture, procedural materials) or auto: catalogue when "
-                   "one is installed (`make assets`), else procedural; default auto")
+    p.add_argument("--style", default="auto", choices=STYLES, help="catalogue (rooms furnished from the Sweet "
+                   "Home 3D catalogue, photographic textures), procedural (box furniture, procedural materials) or "
+                   "auto: catalogue when one is installed (`make assets`), else procedural; default auto")
     p.add_argument("--assets", metavar="DIR", help="folder (or archive) holding the Sweet Home 3D catalogues "
                    "(sweethome3d.jar, *.sh3f); default: $SEQPLANES_ASSETS, then data/assets/, "
                    "~/.cache/seqplanes/assets, /usr/share/sweethome3d")
@@ -167,13 +200,14 @@ def _add_train(sub) -> None:
                    help="continue the run in DIR from its latest checkpoint (its configs and data come from DIR)")
     p.add_argument("--phase", choices=("mono", "pair"), default="mono",
                    help="mono = phase 1 (single views), pair = phase 2 (pairs; from --init or from scratch)")
-    p.add_argument("--preset", choices=("tiny", "cpu", "paper"),
+    p.add_argument("--preset", choices=PRESETS,
                    help="model preset (default cpu; with --init, the weights' own config is used)")
     p.add_argument("--init", metavar="WEIGHTS", help="start from these weights (e.g. phase 1's weights.safetensors)")
     src = p.add_argument_group("data (synthetic by default)")
     src.add_argument("--synth-seed", type=int, default=0, help="first synthetic scene seed (default 0)")
     src.add_argument("--num", type=int, default=100_000, help="synthetic samples in the seed range (default 100000)")
-    src.add_argument("--size", default="256x192", help="training resolution WxH, multiples of 32 (default 256x192)")
+    src.add_argument("--size", help="training resolution WxH, multiples of 32 (default: with --init the resolution "
+                     "those weights were trained at, else 256x192)")
     src.add_argument("--mode", default="sparse", choices=("sparse", "video", "mix"),
                      help="synthetic pairs: sparse, video, or mix (a --video-fraction of the rooms gives video pairs, "
                      "the rest sparse pairs; default sparse)")
@@ -189,8 +223,9 @@ def _add_train(sub) -> None:
     src.add_argument("--shard-size", type=int, default=32, help="pairs per shard (default 32)")
     src.add_argument("--keep-shards", action="store_true",
                      help="keep used shards (a --shards folder shared by several runs); default: deleted behind")
-    src.add_argument("--style", default="auto", help="synthetic rooms: catalogue (furnished from the Sweet Home 3D "
-                     "catalogue), procedural, or auto (catalogue when installed, see `make assets`); default auto")
+    src.add_argument("--style", default="auto", choices=STYLES, help="synthetic rooms: catalogue (furnished from "
+                     "the Sweet Home 3D catalogue), procedural, or auto (catalogue when installed, see `make assets`); "
+                     "default auto")
     src.add_argument("--assets", metavar="DIR", help="folder holding the Sweet Home 3D catalogue (see synth --help)")
     src.add_argument("--data", metavar="DIR", help="train on sequence folders under DIR instead")
     src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"),
@@ -240,9 +275,11 @@ def _cmd_train(args) -> int:
                  "log_every": args.log_every}
     config = data = None
     if not args.resume:
-        W, H = parse_size(args.size)
+        W, H = network_input_size(args.size, args.init) if args.size or args.init else loop.DataSpec.size
         if args.dataset and args.data:
             raise InputError("pass either --data DIR (sequence folders) or --dataset NAME --root DIR, not both")
+        if args.dataset and not args.root:
+            raise InputError("--dataset NAME needs --root DIR (the dataset's folder); see docs/datasets.md")
         source = "dataset" if args.dataset else ("folder" if args.data else "synth")
         data = loop.DataSpec(source=source, synth_seed=args.synth_seed, num=args.num, size=(W, H), mode=args.mode,
                              data=args.root if args.dataset else args.data, dataset=args.dataset, split=args.split,
@@ -268,7 +305,7 @@ def _cmd_train(args) -> int:
 
 def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="parameters, GFLOPs and CPU latency of the network per preset and size")
-    p.add_argument("--presets", default="paper,cpu", help="comma-separated presets: paper, cpu, tiny")
+    p.add_argument("--presets", default="paper,cpu", help=f"comma-separated presets: {', '.join(PRESETS)}")
     p.add_argument("--sizes", default="256x192,640x480", help="comma-separated input sizes WxH (multiples of 32)")
     p.add_argument("--json", metavar="FILE", help="also write the report as JSON")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
@@ -278,7 +315,7 @@ def _add_bench(sub) -> None:
 
 
 def _cmd_bench(args) -> int:
-    from seqplanes.eval.flops import PRESETS, bench, format_table
+    from seqplanes.eval.flops import bench, format_table
     from seqplanes.io.atomic import write_json_atomic
 
     presets = [v.strip() for v in args.presets.split(",") if v.strip()]
@@ -395,12 +432,12 @@ def _output_paths(args):
 
 
 def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
-    """``--size`` if given, else the resolution recorded in the weights, else 256x192."""
+    """``--size`` if given, else the resolution recorded in the weights (``weights.trained_input_size``)."""
     if size_arg:
         return parse_size(size_arg)
     from seqplanes.model import weights
 
-    return weights.input_size(weights_name) or (256, 192)
+    return weights.trained_input_size(weights_name)
 
 
 # the pipeline's fine timings (Scene.timings keys) grouped into the stages users see; every key but "total" has one
@@ -915,7 +952,7 @@ def _fail(args, argv: list[str], error: BaseException, received: list[int]) -> i
     if isinstance(error, InputError):
         if args.debug:
             traceback.print_exception(error)
-        print(f"{prefix}: error: {error}", file=sys.stderr)
+        print(f"{prefix}: error: {flag_message(str(error))}", file=sys.stderr)
         return 2
     if isinstance(error, MemoryError):
         print(f"{prefix}: error: out of memory; try a smaller --size or fewer frames", file=sys.stderr)
@@ -945,7 +982,10 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse: --help (0), or a usage error it printed, e.g. a --mode not in its choices (2)
+        return e.code if isinstance(e.code, int) else 2
     args.arg_names = _arg_names(parser, args.command)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
     received: list[int] = []

@@ -24,9 +24,10 @@ import time
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import remove_created_dirs_on_error
 from seqplanes.io.export import ScenePaths, write_all
-from seqplanes.io.frames import Progress, read_frames
+from seqplanes.io.frames import read_frames
 from seqplanes.io.paths import check_outputs
 from seqplanes.pipeline import ReconstructOptions, fuse, predict
+from seqplanes.progress import Progress
 from seqplanes.types import Frames, Scene
 
 ORACLE_NEEDS = "the oracle predictor (oracle=True) needs a synthetic sequence:"
@@ -46,7 +47,7 @@ def load_predictor(weights: str | os.PathLike | None = None, *, input_size: tupl
 
     name = weights or w.DEFAULT_WEIGHTS
     network = w.load(name)
-    size = tuple(input_size) if input_size else (w.input_size(name) or (256, 192))
+    size = tuple(input_size) if input_size else w.trained_input_size(name)
     kwargs = {k: v for k, v in (("theta", theta), ("device", device)) if v is not None}
     return NetworkPredictor(network, input_size=size, **kwargs), str(name)
 

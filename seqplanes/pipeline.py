@@ -43,6 +43,7 @@ from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.tracks import build_tracks
 from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions, choose_pose
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
+from seqplanes.progress import Progress, no_progress
 from seqplanes.types import (
     FramePlanes,
     Frames,
@@ -145,10 +146,6 @@ class Timings:
         return dict(self.seconds)
 
 
-def _identity_progress(iterable, desc: str = "", total: int | None = None):
-    return iterable
-
-
 class FrameFeatures:
     """A frame's keypoints while later pairs need them: the default ones, and finer ones made on demand."""
 
@@ -242,7 +239,7 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     :data:`PREDICTION_FIELDS` of ``options``.
     """
     options = options or ReconstructOptions()
-    progress = progress or _identity_progress
+    progress = progress or no_progress
     n = len(frames)
     if n == 0:
         raise InputError("there are no frames to reconstruct; give a folder with at least one image")
@@ -388,7 +385,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
     ``Scene.timings`` holds the predictions' timings and fusion's, ``total`` both together.
     """
     options = options or ReconstructOptions()
-    progress = progress or _identity_progress
+    progress = progress or no_progress
     start = time.perf_counter()
     timings = Timings({k: v for k, v in predictions.timings.items() if k != "total"})
     n = predictions.num_frames
@@ -456,7 +453,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
 
 
 def reconstruct(
-    frames: Frames, predictor: Predictor, options: ReconstructOptions | None = None, progress=None
+    frames: Frames, predictor: Predictor, options: ReconstructOptions | None = None, progress: Progress | None = None
 ) -> Scene:
     """Reconstruct a planar scene from a frame sequence: :func:`fuse` of :func:`predict`.
 

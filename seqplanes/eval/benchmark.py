@@ -10,7 +10,7 @@ paths share :class:`FrameMetrics`, the per-frame part (segmentation, recall curv
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,14 +23,8 @@ from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions
 from seqplanes.io.keypoints import SiftMatcher
 from seqplanes.io.sequence_folder import SequenceFolder
 from seqplanes.pipeline import FrameFeatures, verify_pair
+from seqplanes.progress import Progress, no_progress
 from seqplanes.types import FramePlanes, PairPrediction
-
-Progress = Callable[..., Iterable]
-
-
-def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
-    return iterable
-
 
 # --------------------------------------------------------------------------------------------------
 # Evaluation pairs
@@ -119,7 +113,7 @@ class DatasetFrames(Sequence):
 
     def __init__(self, dataset, max_frames: int | None = None):
         if max_frames is not None and max_frames <= 0:
-            raise InputError(f"--frames must be positive, got {max_frames}")
+            raise InputError(f"`DatasetFrames.max_frames` must be positive, got {max_frames}")
         self.dataset = dataset
         self._n = len(dataset) if max_frames is None else min(len(dataset), int(max_frames))
         if self._n == 0:
@@ -142,9 +136,9 @@ class SynthPairs(Sequence):
         from seqplanes.synth.dataset import SynthPairDataset
 
         if num_pairs <= 0:
-            raise InputError(f"--pairs must be positive, got {num_pairs}")
+            raise InputError(f"`num_pairs` must be positive, got {num_pairs}")
         if seed < 0:
-            raise InputError(f"the seed of the synthetic split (--synth-seed) must be >= 0, got {seed}")
+            raise InputError(f"the seed of the synthetic split (`SynthPairs.seed`) must be >= 0, got {seed}")
         self.seed, self.mode, self.size = int(seed), mode, tuple(size)
         self.dataset = SynthPairDataset(seed=seed, length=num_pairs, size=size, mode=mode, **dataset_options)
         self._n = int(num_pairs)
@@ -184,7 +178,7 @@ class FolderPairs(Sequence):
 
         root = Path(root)
         if not root.exists():
-            raise InputError(f"--data {root} does not exist")
+            raise InputError(f"`data` {root} does not exist")
         try:
             self.dataset = SequenceFolderDataset(root, pairs=True, size=size, **dataset_options)
         except FileNotFoundError:
@@ -360,8 +354,7 @@ class Accumulator:
             if colmap is not None and colmap.success:
                 gt_T = pair.cam_a_from_cam_b
                 re = float(g.rotation_error_deg(colmap.cam_a_from_cam_b[:3, :3], gt_T[:3, :3]))
-                t_gt = gt_T[:3, 3] / max(np.linalg.norm(gt_T[:3, 3]), 1e-12)
-                td = float(np.degrees(np.arccos(np.clip(colmap.cam_a_from_cam_b[:3, 3] @ t_gt, -1.0, 1.0))))
+                td = float(g.translation_angle_error_deg(colmap.cam_a_from_cam_b[:3, 3], gt_T[:3, 3]))
             else:
                 re, td = float("inf"), float("inf")
             self.colmap_r_err.append(re)
@@ -418,7 +411,7 @@ def evaluate_pairs(
     predictor,
     pairs: Sequence[EvalPair],
     colmap=None,
-    progress: Progress = _identity_progress,
+    progress: Progress = no_progress,
     verify: VerifyOptions | None = None,
 ) -> Accumulator:
     """Run ``predictor`` (and the ``colmap`` two-view estimator, if given) over ``pairs``; return the accumulator.
@@ -492,7 +485,7 @@ class FrameAccumulator:
 def evaluate_frames(
     predictor,
     frames: Sequence[EvalFrame],
-    progress: Progress = _identity_progress,
+    progress: Progress = no_progress,
 ) -> FrameAccumulator:
     """Run ``predictor.encode`` over single ``frames`` (frame ``i`` = index ``i``); return the accumulator.
 

@@ -5,19 +5,14 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from seqplanes.model.config import ModelConfig
+from seqplanes.model.config import PRESETS, ModelConfig
 from seqplanes.model.network import Network
-
-PRESETS = ("paper", "cpu", "tiny")
-
-
-def _identity(iterable: Iterable, desc: str = "", total: int | None = None) -> Iterable:
-    return iterable
+from seqplanes.progress import Progress, no_progress
 
 
 def median_ms(fn: Callable[[], object], repeats: int = 5, warmup: int = 1) -> float:
@@ -75,7 +70,7 @@ def bench_network(network: Network, size: tuple[int, int], repeats: int = 5) -> 
 
 
 def bench(presets: Sequence[str], sizes: Sequence[tuple[int, int]], repeats: int = 5,
-          progress: Callable = _identity, peak_n: int = 4096) -> dict:
+          progress: Progress = no_progress, peak_n: int = 4096) -> dict:
     """``{"peak_gflops": G, "results": [{"preset", "size", "params", "gflops_encode", "gflops_pair",
     "ms_encode", "ms_pair"}, ...]}`` for every preset x size (randomly initialised networks: cost does not
     depend on the weights). Threads are whatever the caller set (the CLI uses 2); ``peak_n`` is the size of
@@ -90,7 +85,7 @@ def bench(presets: Sequence[str], sizes: Sequence[tuple[int, int]], repeats: int
     for preset, size in progress(jobs, desc="bench", total=len(jobs)):
         if preset not in networks:
             torch.manual_seed(0)
-            networks = {preset: Network(getattr(ModelConfig, preset)())}  # one model in memory at a time
+            networks = {preset: Network(ModelConfig.preset(preset))}  # one model in memory at a time
         row = bench_network(networks[preset], size, repeats)
         results.append({"preset": preset, "size": f"{size[0]}x{size[1]}", **row})
     return {"peak_gflops": peak, "results": results}

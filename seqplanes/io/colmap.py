@@ -10,7 +10,6 @@ seqplanes and ``K`` passes through unchanged as a ``PINHOLE`` camera.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from seqplanes import geometry as g
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import atomic_dir
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, import_pycolmap, pinhole_camera
+from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
 # --------------------------------------------------------------------------------------------------
@@ -175,7 +175,7 @@ def run_sequence_sfm(
     max_features: int = 4096,
     num_threads: int = 1,
     seed: int = 0,
-    progress: Callable[..., Iterable] | None = None,
+    progress: Progress | None = None,
 ) -> SequenceSfM:
     """COLMAP on ``frames`` with their fixed ``K`` (PINHOLE): SIFT on CPU, sequential matching (each frame with
     the next ``overlap``), incremental mapping with focal length and principal point held fixed.
@@ -185,7 +185,7 @@ def run_sequence_sfm(
     """
     pycolmap = import_pycolmap()
 
-    progress = progress or (lambda it, desc="", total=None: it)
+    progress = progress or no_progress
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     names = list(frames.names)
@@ -309,13 +309,6 @@ def write_colmap_model(scene: Scene, out_dir: str | Path, *, text: bool = False)
 # --- comparing trajectories ------------------------------------------------------------------------
 
 
-def _direction_error_deg(a: np.ndarray, b: np.ndarray) -> float:
-    na, nb = np.linalg.norm(a), np.linalg.norm(b)
-    if na < 1e-12 or nb < 1e-12:
-        return float("nan")
-    return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / (na * nb), -1.0, 1.0))))
-
-
 def compare_trajectories(est_world_from_cam: np.ndarray, ref_world_from_cam: np.ndarray, *,
                          metric: bool = True) -> dict | None:
     """Errors of a trajectory ``est`` against ``ref`` (``[n, 4, 4]`` each, NaN rows = frame missing).
@@ -346,7 +339,7 @@ def compare_trajectories(est_world_from_cam: np.ndarray, ref_world_from_cam: np.
         e = g.relative_pose(est[i], est[i + 1])
         r = g.relative_pose(ref[i], ref[i + 1])
         rot.append(float(g.rotation_error_deg(e[:3, :3], r[:3, :3])))
-        tdir.append(_direction_error_deg(e[:3, 3], r[:3, 3]))
+        tdir.append(float(g.translation_angle_error_deg(e[:3, 3], r[:3, 3])))
         tm.append(float(np.linalg.norm(scale * e[:3, 3] - r[:3, 3])))
 
     def med(v):

@@ -18,9 +18,9 @@ from pathlib import Path
 
 from seqplanes.io import glb, preview, rerun_log, scene_json
 from seqplanes.io.atomic import atomic_path, check_writable_dir
-from seqplanes.io.frames import Progress
 from seqplanes.io.paths import file_name_with_suffix
 from seqplanes.io.predictions import write_predictions
+from seqplanes.progress import Progress
 from seqplanes.types import Frames, Scene, SequencePredictions
 
 
@@ -74,7 +74,7 @@ def write_all(scene: Scene, frames: Frames | None, paths: ScenePaths, *,
         tmp = {k: stack.enter_context(atomic_path(p, labels[p])) for k, p in files.items()}
         if predictions is not None:
             write_predictions(predictions, tmp["predictions"])
-        glb.write_glb(scene, tmp["glb"])
+        glb.write_glb(scene, tmp["glb"], extras=scene_json.scene_to_dict(scene, geometry=False))
         if "rrd" in tmp or spawn_viewer:
             rerun_log.log_scene(scene, frames, tmp.get("rrd"), spawn=spawn_viewer, progress=progress)
         if "preview" in tmp:

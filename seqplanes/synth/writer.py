@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,17 +24,15 @@ from seqplanes.io.sequence_folder import (
     write_frame,
     write_json,
 )
+from seqplanes.progress import Progress, no_progress
 from seqplanes.synth.assets import Catalog
 from seqplanes.synth.furnish import STYLES, build_room, resolve_style
+from seqplanes.synth.options import Mode, Style
 from seqplanes.synth.render import CameraDrift, RenderedFrame, RoomRenderer
 from seqplanes.synth.scenes import Room
 from seqplanes.synth.trajectories import DEFAULT_TARGETS, MODES, NoUsableView, TrajectoryTargets, make_trajectory
 
 FORMAT = "seqplanes.synth/1"
-
-
-def _identity(iterable, desc: str = "", total: int | None = None):
-    return iterable
 
 
 @dataclass(frozen=True)
@@ -72,7 +69,7 @@ def sequence_rngs(seed: int, index: int) -> tuple[int, np.random.Generator, np.r
 
 def render_sequence(seed: int, index: int, n_frames: int, mode: str, size: tuple[int, int],
                     fov_deg: float | None = None, targets: TrajectoryTargets = DEFAULT_TARGETS,
-                    progress: Callable = _identity, style: str = "procedural", catalog: Catalog | None = None,
+                    progress: Progress = no_progress, style: str = "procedural", catalog: Catalog | None = None,
                     room_attempts: int = 4) -> Sequence:
     """Sequence ``index`` of a run with ``seed``: ``n_frames`` views of one room at ``size = (W, H)``.
 
@@ -156,27 +153,27 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
         write_json(folder, name, obj)
 
 
-def check_synth_args(sequences: int, frames: int, mode: str, size: tuple[int, int], style: str = "auto",
+def check_synth_args(sequences: int, frames: int, mode: Mode, size: tuple[int, int], style: Style = "auto",
                      seed: int = 0) -> None:
     """Raise ``InputError`` naming the bad argument and the fix."""
     if style not in STYLES:
-        raise InputError(f"--style must be one of {', '.join(STYLES)}, got {style!r}")
+        raise InputError(f"`style` must be one of {', '.join(STYLES)}, got {style!r}")
     if sequences < 1:
-        raise InputError(f"--sequences must be at least 1, got {sequences}")
+        raise InputError(f"`sequences` must be at least 1, got {sequences}")
     if frames < 1:
-        raise InputError(f"--frames must be at least 1, got {frames}")
+        raise InputError(f"`frames` must be at least 1, got {frames}")
     if mode not in MODES:
-        raise InputError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
+        raise InputError(f"`mode` must be one of {', '.join(MODES)}, got {mode!r}")
     w, h = size
     if w < validate.MIN_IMAGE_SIDE or h < validate.MIN_IMAGE_SIDE:
-        raise InputError(f"--size must be at least {validate.MIN_IMAGE_SIDE}x{validate.MIN_IMAGE_SIDE} pixels, got "
+        raise InputError(f"`size` must be at least {validate.MIN_IMAGE_SIDE}x{validate.MIN_IMAGE_SIDE} pixels, got "
                          f"{w}x{h} (e.g. 256x192 or 640x480)")
-    validate.image_size(w, h, "--size")
-    validate.integer(seed, "--seed", low=0)
+    validate.image_size(w, h, "`size`")
+    validate.integer(seed, "`seed`", low=0)
 
 
 def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str, size: tuple[int, int],
-                  seed: int = 0, fov_deg: float | None = None, progress: Callable = _identity, style: str = "auto",
+                  seed: int = 0, fov_deg: float | None = None, progress: Progress = no_progress, style: str = "auto",
                   assets: str | os.PathLike | None = None) -> list[Path]:
     """Write ``out/seq_0000 ...``: ``sequences`` sequences of ``frames`` frames each. ``out`` must not exist or be
     an empty folder; it appears only when every sequence is written (atomically), so a failure leaves nothing.
@@ -186,7 +183,7 @@ def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str
     try:
         style, catalog = resolve_style(style, assets)
     except FileNotFoundError as e:
-        raise InputError(f"{e}; run `make assets` or give --assets DIR (a folder holding sweethome3d.jar)") from None
+        raise InputError(f"{e}; run `make assets` or give `assets` DIR (a folder holding sweethome3d.jar)") from None
     out = Path(out)
     with atomic_dir(out, "synth output folder") as tmp:
         for i in progress(range(sequences), desc="sequences", total=sequences):

@@ -14,7 +14,7 @@ import os
 import random
 import shutil
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,8 +24,10 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from seqplanes import validate
 from seqplanes.errors import InputError
-from seqplanes.geometry import rotation_angle
+from seqplanes.geometry import rotation_error_deg
 from seqplanes.io.atomic import check_writable_dir, write_json_atomic
+from seqplanes.model.weights import FALLBACK_INPUT_SIZE
+from seqplanes.progress import Progress, no_progress
 from seqplanes.train.augment import GeometricAugment, PhotometricAugment
 from seqplanes.train.losses import Criterion, LossConfig, pose_from_prediction
 from seqplanes.train.matcher import MatchCosts
@@ -82,19 +84,17 @@ class TrainConfig:
         if self.phase not in PHASES:
             raise InputError(f"phase must be one of {PHASES}, got {self.phase!r}")
         for name in ("steps", "batch", "checkpoint_every", "log_every"):
-            validate.integer(getattr(self, name), f"--{name.replace('_', '-')}", low=1)
-        for name, flag in (("workers", "--workers"), ("warmup_steps", "--warmup"), ("seed", "--seed"),
-                           ("keep_checkpoints", "keep_checkpoints")):
-            validate.integer(getattr(self, name), flag, low=0)
-        validate.number(self.lr, "--lr", low=0.0, low_open=True)
-        for name, flag in (("weight_decay", "weight_decay"), ("backbone_lr_mult", "--backbone-lr-mult"),
-                           ("clip_norm", "--clip")):
-            validate.number(getattr(self, name), flag, low=0.0)
+            validate.integer(getattr(self, name), f"`{name}`", low=1)
+        for name in ("workers", "warmup_steps", "seed", "keep_checkpoints"):
+            validate.integer(getattr(self, name), f"`{name}`", low=0)
+        validate.number(self.lr, "`lr`", low=0.0, low_open=True)
+        for name in ("weight_decay", "backbone_lr_mult", "clip_norm"):
+            validate.number(getattr(self, name), f"`{name}`", low=0.0)
         for name, value in (("warmup_factor", self.warmup_factor), ("decay_gamma", self.decay_gamma),
                             *(("decay_at", v) for v in self.decay_at)):
             validate.number(value, name, low=0.0, high=1.0, low_open=True)
         if self.precision not in PRECISIONS:
-            raise InputError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+            raise InputError(f"`precision` must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
     @classmethod
     def for_phase(cls, phase: str, **kw) -> TrainConfig:
@@ -134,7 +134,7 @@ class StepSampler(Sampler):
     def __init__(self, size: int, batch: int, steps: int, start_step: int = 0, rank: int = 0, world: int = 1,
                  seed: int = 0, shuffle: bool = True, block: int = 1, positions: bool = False):
         if size < 1:
-            raise InputError("the training set is empty; check --data / --synth-seed and --num")
+            raise InputError("the training set is empty; check `data` / `synth_seed` and `num`")
         self.size, self.batch, self.steps, self.start = size, batch, steps, start_step
         self.rank, self.world, self.seed, self.shuffle = rank, world, seed, shuffle
         self.block = max(1, int(block))
@@ -422,10 +422,6 @@ def _weights_metadata(step: int, phase: str, run_info: dict | None) -> dict:
     return meta
 
 
-def _identity_progress(iterable: Iterable, desc: str = "", total: int | None = None):
-    return iterable
-
-
 # what a run folder holds; a new run goes only into a folder with nothing else (a crashed start leaves run.json;
 # the default shard store of --reuse, <run>/shards, is made before the run's own files)
 _RUN_CONTENTS = {RUN_FILE, METRICS_FILE, SUMMARY_FILE, WEIGHTS_FILE, CHECKPOINTS, "shards"}
@@ -436,13 +432,13 @@ def check_new_run_dir(run_dir: str | os.PathLike) -> None:
     for an earlier run (resume it) or a folder of other files (they would be mixed in)."""
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
-        raise InputError(f"{run_dir} is a file; choose a new folder for --out")
+        raise InputError(f"{run_dir} is a file; choose a new folder for `out`")
     if (run_dir / METRICS_FILE).exists():
-        raise InputError(f"{run_dir} already holds a training run; pass --resume {run_dir} or choose a new --out")
+        raise InputError(f"{run_dir} already holds a training run; pass `resume` {run_dir} or choose a new `out`")
     others = sorted(p.name for p in run_dir.iterdir() if p.name not in _RUN_CONTENTS) if run_dir.is_dir() else []
     if others:
         raise InputError(f"{run_dir} is not empty and not a seqplanes run folder (it holds {', '.join(others[:3])}"
-                         f"{' ...' if len(others) > 3 else ''}); choose a new or empty folder for --out")
+                         f"{' ...' if len(others) > 3 else ''}); choose a new or empty folder for `out`")
 
 
 def train(
@@ -457,7 +453,7 @@ def train(
     device: str = "cpu",
     dist_info: DistInfo | None = None,
     run_info: dict | None = None,
-    progress: Callable = _identity_progress,
+    progress: Progress = no_progress,
 ) -> dict:
     """Train ``network`` on ``dataset`` (frame samples for ``mono``, pair samples for ``pair``) into ``run_dir``.
 
@@ -482,7 +478,7 @@ def train(
     dist_info = dist_info or DistInfo()
     run_dir = Path(run_dir)
     if max_minutes is not None:
-        validate.number(max_minutes, "--max-minutes", low=0.0, low_open=True)
+        validate.number(max_minutes, "`max_minutes`", low=0.0, low_open=True)
     t_start = time.perf_counter()
     network.to(device)
     optimizer = build_optimizer(network, config)
@@ -520,12 +516,12 @@ def _resume(run_dir: Path, network: torch.nn.Module, optimizer, scheduler, dist_
     after it are dropped); ``(step, training seconds so far)``."""
     ckpts = checkpoint_dirs(run_dir)
     if not ckpts:
-        raise InputError(f"--resume {run_dir}: no complete checkpoint under {run_dir / CHECKPOINTS}")
+        raise InputError(f"`resume` {run_dir}: no complete checkpoint under {run_dir / CHECKPOINTS}")
     from seqplanes.model import weights
 
     loaded = weights.load(ckpts[-1] / WEIGHTS_FILE)
     if loaded.config != getattr(network, "config", loaded.config):
-        raise InputError(f"--resume {run_dir}: the checkpoint's model config differs from this run's")
+        raise InputError(f"`resume` {run_dir}: the checkpoint's model config differs from this run's")
     network.load_state_dict(loaded.state_dict(), strict=True)
     state = load_state(ckpts[-1])
     optimizer.load_state_dict(state["optimizer"])
@@ -673,10 +669,9 @@ def _rotation_error_deg(out: dict, batch: dict) -> float:
     """Mean angle (degrees) between the predicted and the true ``cam_a_from_cam_b`` rotations of a pair batch."""
     with torch.no_grad():
         pair = out["pair"]
-        R = pose_from_prediction(pair["translation"], pair["quaternion"])[:, :3, :3]
-        R_err = R.transpose(-1, -2) @ batch["cam_a_from_cam_b"][:, :3, :3]
-        err = rotation_angle(R_err.double().cpu().numpy())
-    return float(np.degrees(err).mean())
+        R = pose_from_prediction(pair["translation"], pair["quaternion"])[:, :3, :3].double().cpu().numpy()
+        err = rotation_error_deg(R, batch["cam_a_from_cam_b"][:, :3, :3].double().cpu().numpy())
+    return float(err.mean())
 
 
 def _finish(network, config, run_dir, dist_info, run_info, *, step, start_step, stopped_early, last, checkpoint,
@@ -719,13 +714,9 @@ def state_dict_hash(network: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-
 # --------------------------------------------------------------------------------------------------
 # runs as the CLI starts them: model preset, data source, resume from a run folder
 # --------------------------------------------------------------------------------------------------
-
-PRESETS = ("tiny", "cpu", "paper")
-
 
 @dataclass(frozen=True)
 class DataSpec:
@@ -734,7 +725,7 @@ class DataSpec:
     source: str = "synth"  # "synth", "folder" or "dataset" (a public split read by seqplanes.datasets)
     synth_seed: int = 0  # first scene seed; samples use seeds synth_seed .. synth_seed + num - 1
     num: int = 100_000  # number of synthetic samples in the seed range
-    size: tuple[int, int] = (256, 192)  # W, H of the training tensors
+    size: tuple[int, int] = FALLBACK_INPUT_SIZE  # W, H of the training tensors
     mode: str = "sparse"  # synthetic pair sampling mode: sparse, video or mix
     data: str | None = None  # folder of sequence folders (source "folder") or the dataset root (source "dataset")
     dataset: str | None = None  # scannetv2 | mp3d | scannetv1 (source "dataset")
@@ -754,35 +745,35 @@ class DataSpec:
             from seqplanes.synth.furnish import STYLES, resolve_style
 
             if self.style not in STYLES:
-                raise InputError(f"--style must be one of {', '.join(STYLES)}, got {self.style!r}")
+                raise InputError(f"`style` must be one of {', '.join(STYLES)}, got {self.style!r}")
             try:  # recorded resolved in run.json, so a resumed run keeps its kind of rooms
                 object.__setattr__(self, "style", resolve_style(self.style, self.assets)[0])
             except FileNotFoundError as e:
-                raise InputError(f"{e}; run `make assets` or give --assets DIR") from None
+                raise InputError(f"{e}; run `make assets` or give `assets` DIR") from None
         if self.source not in ("synth", "folder", "dataset"):
             raise InputError(f"data source must be 'synth', 'folder' or 'dataset', got {self.source!r}")
         if self.source == "folder" and not self.data:
-            raise InputError("--data DIR is needed for sequence-folder training")
+            raise InputError("`data` DIR is needed for sequence-folder training")
         if self.source == "dataset" and not (self.dataset and self.data):
-            raise InputError("--dataset NAME needs --root DIR (the dataset's folder); see docs/datasets.md")
+            raise InputError("`dataset` NAME needs `data` DIR (the dataset's folder); see docs/datasets.md")
         W, H = self.size
         if W % 32 or H % 32:
-            raise InputError(f"--size {W}x{H}: width and height must be multiples of 32 (e.g. 256x192, 128x96)")
-        validate.integer(self.num, "--num", low=1)
-        validate.integer(self.synth_seed, "--synth-seed", low=0)
-        validate.image_size(W, H, "--size")
+            raise InputError(f"`size` {W}x{H}: width and height must be multiples of 32 (e.g. 256x192, 128x96)")
+        validate.integer(self.num, "`num`", low=1)
+        validate.integer(self.synth_seed, "`synth_seed`", low=0)
+        validate.image_size(W, H, "`size`")
         if self.mode not in ("sparse", "video", "mix"):
-            raise InputError(f"--mode must be sparse, video or mix, got {self.mode!r}")
+            raise InputError(f"`mode` must be sparse, video or mix, got {self.mode!r}")
         if (self.mode == "mix") != (self.video_fraction is not None):
-            raise InputError("--video-fraction F is needed with --mode mix, and only there")
+            raise InputError("`video_fraction` F is needed with `mode` mix, and only there")
         if self.video_fraction is not None and not 0.0 <= self.video_fraction <= 1.0:
-            raise InputError(f"--video-fraction must be in [0, 1], got {self.video_fraction}")
+            raise InputError(f"`video_fraction` must be in [0, 1], got {self.video_fraction}")
         if self.max_offset is not None and self.max_offset < 1:
-            raise InputError(f"--max-offset must be >= 1, got {self.max_offset}")
+            raise InputError(f"`max_offset` must be >= 1, got {self.max_offset}")
         if self.reuse < 1 or self.shard_size < 1:
-            raise InputError(f"--reuse and --shard-size must be >= 1, got {self.reuse} and {self.shard_size}")
+            raise InputError(f"`reuse` and `shard_size` must be >= 1, got {self.reuse} and {self.shard_size}")
         if self.uses_shards and self.source != "synth":
-            raise InputError("--reuse / --shards apply to synthetic pairs only")
+            raise InputError("`reuse` / `shards` apply to synthetic pairs only")
 
     @property
     def uses_shards(self) -> bool:
@@ -810,7 +801,7 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str
         return training_dataset(spec.dataset, spec.data, spec.split, phase, spec.size, max_planes=max_planes)
     if spec.source == "synth":
         if phase == "mono" and spec.uses_shards:
-            raise InputError("--reuse / --shards apply to pair training (--phase pair) only")
+            raise InputError("`reuse` / `shards` apply to pair training (`phase` pair) only")
         if phase == "mono":
             # independent random views (several per room) for single-view training
             return (ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random", max_planes=max_planes,
@@ -829,7 +820,7 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str
     try:
         folder = ds.SequenceFolderDataset(spec.data, pairs=phase == "pair", size=spec.size, max_planes=max_planes)
     except FileNotFoundError as e:
-        raise InputError(f"--data {spec.data}: {e}; pass a sequence folder or a folder of them") from e
+        raise InputError(f"`data` {spec.data}: {e}; pass a sequence folder or a folder of them") from e
     return folder, samples.collate_pairs if phase == "pair" else samples.collate_frames
 
 
@@ -842,14 +833,11 @@ def build_network(preset: str | None, init: str | None = None):
 
     if init:
         network = weights.load(init).train()
-        if preset is not None and network.config != getattr(ModelConfig, preset)():
-            raise InputError(f"--init {init} holds a model that is not the {preset!r} preset; drop --preset "
+        if preset is not None and network.config != ModelConfig.preset(preset):
+            raise InputError(f"`init` {init} holds a model that is not the {preset!r} preset; drop `preset` "
                              "(the weights bring their own config) or pass matching weights")
         return network
-    preset = preset or "cpu"
-    if preset not in PRESETS:
-        raise InputError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
-    return Network(getattr(ModelConfig, preset)())
+    return Network(ModelConfig.preset(preset or "cpu"))
 
 
 def run(
@@ -863,7 +851,7 @@ def run(
     overrides: dict | None = None,
     max_minutes: float | None = None,
     device: str = "auto",
-    progress: Callable = _identity_progress,
+    progress: Progress = no_progress,
 ) -> dict:
     """Build model and data and :func:`train` into ``out``; under ``torchrun`` every rank calls this.
 
@@ -876,7 +864,7 @@ def run(
     out = Path(out)
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    device = validate.device(device, "--device")
+    device = validate.device(device, "`device`")
     dist_info = init_distributed(device)
     if device.startswith("cuda"):
         device = f"cuda:{dist_info.local_rank}"
@@ -884,13 +872,13 @@ def run(
     if resume:
         info_path = out / RUN_FILE
         if not info_path.is_file():
-            raise InputError(f"--resume {out}: {info_path} not found; pass the --out folder of an earlier run")
+            raise InputError(f"`resume` {out}: {info_path} not found; pass the `out` folder of an earlier run")
         info = json.loads(info_path.read_text())
         tdict = dict(info["train"])
         allowed = {"steps", "workers", "checkpoint_every", "log_every"}
         for k, v in (overrides or {}).items():
             if k not in allowed:
-                raise InputError(f"--resume cannot change {k!r}; only {sorted(allowed)}")
+                raise InputError(f"`resume` cannot change {k!r}; only {sorted(allowed)}")
             if v is not None:
                 tdict[k] = v
         config = TrainConfig.from_dict(tdict)
@@ -909,4 +897,4 @@ def run(
     run_info = {"data": dataclasses.asdict(data), "preset": preset, "init": init, "world_size": dist_info.world}
     return train(network, dataset, config, out, collate=collate, resume=resume, max_minutes=max_minutes,
                  device=device, dist_info=dist_info, run_info=run_info,
-                 progress=progress if dist_info.is_main else _identity_progress)
+                 progress=progress if dist_info.is_main else no_progress)
