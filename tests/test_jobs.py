@@ -25,7 +25,7 @@ def test_package_exports_the_job_api():
 
 
 def test_reconstruct_folder_writes_what_it_returns(synthetic, tmp_path):
-    paths = export.ScenePaths.beside(tmp_path / "out" / "scene", rrd=True, preview=tmp_path / "out" / "p.png")
+    paths = export.ScenePaths.beside(tmp_path / "out" / "scene.glb", rrd=True, preview=tmp_path / "out" / "p.png")
     assert paths.glb.name == "scene.glb" and paths.json.name == "scene.json" and paths.rrd.name == "scene.rrd"
     scene = seqplanes.reconstruct_folder(synthetic, paths, oracle=True)
     for p in (paths.glb, paths.json, paths.rrd, paths.preview):
@@ -72,3 +72,16 @@ def test_a_failing_exporter_leaves_the_old_scene(synthetic, tmp_path, monkeypatc
         jobs.reconstruct_folder(synthetic, export.ScenePaths.beside(out, preview=tmp_path / "p.png"), oracle=True)
     assert {p: p.read_bytes() for p in before} == before  # neither file was replaced
     assert sorted(q.name for q in tmp_path.iterdir()) == ["scene.glb", "scene.json"]  # no temporaries left
+
+
+def test_saved_predictions_fuse_to_the_same_scene(synthetic, tmp_path):
+    paths = export.ScenePaths.beside(tmp_path / "a" / "scene.glb", predictions=tmp_path / "a" / "pred.npz")
+    first = jobs.reconstruct_folder(synthetic, paths, oracle=True)
+    assert paths.predictions.is_file()
+    again = seqplanes.fuse_predictions(paths.predictions, tmp_path / "b" / "scene.glb")
+    np.testing.assert_allclose(again.world_from_cam, first.world_from_cam, atol=1e-12)
+    assert [t.observations for t in again.tracks] == [t.observations for t in first.tracks]
+    assert again.info["pose_errors"]["ate"] < 1e-6  # the ground truth travels with the predictions
+    with pytest.raises(InputError):  # the predictions file is an input: it cannot be an output
+        jobs.fuse_predictions(paths.predictions, export.ScenePaths.beside(
+            tmp_path / "c" / "scene.glb", predictions=paths.predictions))

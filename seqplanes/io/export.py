@@ -37,8 +37,8 @@ class ScenePaths:
     @classmethod
     def beside(cls, glb_path: str | os.PathLike, *, rrd: bool | str | os.PathLike = False,
                preview: str | os.PathLike | None = None, predictions: str | os.PathLike | None = None) -> ScenePaths:
-        """``glb_path`` (``.glb`` added when missing) with its scene.json beside it; ``rrd=True`` puts the recording
-        beside it too (``scene.rrd``), a path puts it there; ``predictions`` (``.npz`` added when missing)."""
+        """``glb_path`` (a ``.glb`` file name) with its scene.json beside it; ``rrd=True`` puts the recording beside
+        it too (``scene.rrd``), a path puts it there; ``predictions``: a ``.npz`` file name."""
         out = file_name_with_suffix(glb_path, ".glb", "output", " (scene.json is written beside it)")
         rrd_path = out.with_suffix(".rrd") if rrd is True else (Path(rrd) if rrd else None)
         return cls(glb=out, json=scene_json.scene_json_path(out), rrd=rrd_path,
