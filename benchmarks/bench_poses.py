@@ -77,7 +77,7 @@ def run_group(name: str, specs: list[dict], mode: str, predictor) -> dict:
         scale += e["scale"]
         ates.append(e["ate"])
         tracks.append(len(scene.tracks))
-        for k, v in scene.info.get("pose_sources", {"network": len(scene.pairs)}).items():
+        for k, v in (scene.report.pose_sources or {"network": len(scene.pairs)}).items():
             sources[k] = sources.get(k, 0) + v
     return {"group": name, "mode": mode, "sequences": len(specs), "pairs": len(rot),
             "rot_deg_median": _median(rot), "rot_deg_mean": float(np.mean(rot)) if rot else float("nan"),

@@ -463,19 +463,19 @@ def _pose_line(label: str, r: dict | None, unit: str) -> str:
 
 def format_summary(scene, paths: dict, wall_s: float) -> str:
     """The end-of-run summary: counts, time per stage, pose errors against GT and COLMAP when known."""
-    info = scene.info
-    lines = [f"{scene.num_frames} frames ({scene.width}x{scene.height}, K from {info.get('intrinsics_source', '?')}), "
+    report = scene.report
+    lines = [f"{scene.num_frames} frames ({scene.width}x{scene.height}, K from {report.intrinsics_source or '?'}), "
              f"{len(scene.pairs)} pairs, {len(scene.tracks)} plane tracks "
-             f"[{info.get('predictor_name', info.get('predictor', '?'))}]"]
+             f"[{report.predictor_name or report.predictor_class or '?'}]"]
     if scene.num_frames == 1:
         lines[0] += " (single view)"
-    if "pose_sources" in info:
-        lines.append("  pair poses: " + ", ".join(f"{v} {k}" for k, v in info["pose_sources"].items() if v))
+    if report.pose_sources is not None:
+        lines.append("  pair poses: " + ", ".join(f"{v} {k}" for k, v in report.pose_sources.items() if v))
     times = _stage_times(scene.timings)
     lines.append("  time: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + f", total {wall_s:.2f} s")
-    if "pose_errors" in info:
-        lines.append(_pose_line("ours vs ground truth", info["pose_errors"], "m"))
-    col = info.get("colmap")
+    if scene.gt_world_from_cam is not None:
+        lines.append(_pose_line("ours vs ground truth", report.pose_errors, "m"))
+    col = report.colmap
     if col is not None:
         if "error" in col:
             lines.append(f"  COLMAP failed: {col['error']}")

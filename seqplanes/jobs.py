@@ -3,7 +3,7 @@ calls these).
 
     import seqplanes
     scene = seqplanes.reconstruct_folder("examples/room", "out/scene.glb", rrd=True)
-    print(scene.info["pose_sources"], len(scene.tracks))
+    print(scene.report.pose_sources, len(scene.tracks))
 
 * :func:`reconstruct_folder` -- ``seqplanes reconstruct``: read a folder, reconstruct it, compare with ground truth
   and COLMAP when asked (:func:`report`), write every output in one transaction (``io.export.write_all``).
@@ -56,20 +56,20 @@ def report(scene: Scene, frames: Frames | None = None, *, colmap: bool = False,
            colmap_model: str | os.PathLike | None = None, progress: Progress | None = None) -> Scene:
     """``scene`` with its pose errors against its ground truth (when the input had it) and, with ``colmap``
     (run COLMAP's incremental SfM on the frames) or ``colmap_model`` (an existing model), COLMAP's registration and
-    its trajectory against ours and the ground truth, in ``scene.info`` (``pose_errors``, ``colmap``) and the time
-    taken in ``scene.timings["colmap"]``. A COLMAP failure is reported in ``info["colmap"]["error"]``, not raised."""
+    its trajectory against ours and the ground truth, in ``scene.report`` (``pose_errors``, ``colmap``) and the time
+    taken in ``scene.timings["colmap"]``. A COLMAP failure is reported in ``report.colmap["error"]``, not raised."""
     from seqplanes.io import colmap as colmap_io
 
-    info, timings = dict(scene.info), dict(scene.timings)
+    changes, timings = {}, dict(scene.timings)
     if scene.gt_world_from_cam is not None:
-        info["pose_errors"] = colmap_io.compare_trajectories(scene.world_from_cam, scene.gt_world_from_cam)
+        changes["pose_errors"] = colmap_io.compare_trajectories(scene.world_from_cam, scene.gt_world_from_cam)
     if colmap or colmap_model:
         if frames is None:
             raise ValueError("report: comparing with COLMAP needs the frames")
         t = time.perf_counter()
-        info["colmap"] = _colmap_comparison(scene, frames, colmap_model, progress)
+        changes["colmap"] = _colmap_comparison(scene, frames, colmap_model, progress)
         timings["colmap"] = time.perf_counter() - t
-    return dataclasses.replace(scene, info=info, timings=timings)
+    return dataclasses.replace(scene, report=scene.report.replace(**changes), timings=timings)
 
 
 def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dict:
@@ -138,8 +138,8 @@ def reconstruct_folder(
         options = options or ReconstructOptions()
         predictions = predict(frames, predictor, options, progress)
         scene = fuse(predictions, options, progress)
-        scene = dataclasses.replace(scene, timings=dict(scene.timings) | {"reading": t_read}, info=dict(scene.info) | {
-            "predictor_name": name, "input": str(input), "stride": stride, "max_frames": max_frames})
+        run = scene.report.replace(predictor_name=name, input=str(input), stride=stride, max_frames=max_frames)
+        scene = dataclasses.replace(scene, timings=dict(scene.timings) | {"reading": t_read}, report=run)
         scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
         return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
                          spawn_viewer=spawn_viewer, progress=progress)
@@ -164,7 +164,7 @@ def fuse_predictions(
         saved = read_predictions(predictions)
         paths.prepare()
         scene = fuse(saved, options or ReconstructOptions(), progress)
-        scene = report(dataclasses.replace(scene, info=dict(scene.info) | {"predictions": str(predictions)}))
+        scene = report(dataclasses.replace(scene, report=scene.report.replace(predictions_file=str(predictions))))
         return write_all(scene, None, paths, progress=progress)
 
 

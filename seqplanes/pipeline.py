@@ -50,6 +50,7 @@ from seqplanes.types import (
     FrameSummary,
     PairPrediction,
     PlaneHits,
+    RunReport,
     Scene,
     SequencePredictions,
     TrackPlane,
@@ -381,7 +382,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
     Refine the network-posed pairs (``refine``) -> one scale along the keypoint-posed chain -> keypoint plane votes
     -> chain poses -> frame planes refit to points -> build tracks -> merge track planes -> re-associate ->
     (``adjust``) adjustment rounds -> track planes refit to points -> extents and meshes. Uses the fusion fields of
-    ``options``; ``Scene.info["options"]`` records them with the prediction fields the predictions were made with.
+    ``options``; ``Scene.report.options`` records them with the prediction fields the predictions were made with.
     ``Scene.timings`` holds the predictions' timings and fusion's, ``total`` both together.
     """
     options = options or ReconstructOptions()
@@ -392,7 +393,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
     K = np.asarray(predictions.K, dtype=np.float64)
     summaries = list(predictions.summaries)
     pairs = list(predictions.pairs)
-    extra: dict = {}  # Scene.info's optional entries, in the order they are listed
+    extra: dict = {}  # the RunReport's optional entries
     refine_info = None
     if options.refine.enabled:
         pairs, refine_log = _refine_pairs(pairs, summaries, options.refine, timings)
@@ -432,23 +433,18 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         plane_tracks = track_extents(merged, summaries, world_from_cam, max_depth=options.extent.max_depth_m,
                                      simplify_m=options.extent.simplify_m, progress=progress)
     timings.seconds["total"] = predictions.timings.get("total", 0.0) + time.perf_counter() - start
-    info = {
-        "options": asdict(options) | predictions.options,
-        "predictor": predictions.predictor,
-        "num_pairs": len(pairs),
-        "tracks": track_stats | {"from_matches": len(matched), "final": len(merged)}
+    report = RunReport(
+        predictor_class=predictions.predictor, intrinsics_source=predictions.intrinsics_source,
+        options=asdict(options) | predictions.options, num_pairs=len(pairs),
+        tracks=track_stats | {"from_matches": len(matched), "final": len(merged)}
         | ({"reassociated": tracks.joined} if options.merge.reassociate else {}),
-        "intrinsics_source": predictions.intrinsics_source,
-    } | extra
-    if refine_info is not None:
-        info["refine"] = refine_info
-    if adjust_info is not None:
-        info["adjust"] = adjust_info
+        refine=refine_info, adjust=adjust_info, **extra,
+    )
     return Scene(
         K=K, width=predictions.width, height=predictions.height, names=predictions.names,
         world_from_cam=world_from_cam, pairs=tuple(pairs), tracks=tuple(plane_tracks),
         frame_planes=predictions.frame_planes, gt_world_from_cam=predictions.gt_world_from_cam,
-        timings=timings.as_dict(), info=info,
+        timings=timings.as_dict(), report=report,
     )
 
 

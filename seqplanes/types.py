@@ -5,6 +5,7 @@ Every array field states its shape and the frame it lives in. numpy float64 for 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -217,6 +218,59 @@ class PlaneTrack:
 
 
 @dataclass(frozen=True)
+class RunReport:
+    """How a :class:`Scene` was made and how the run went (scene.json ``"info"``, docs/formats.md).
+
+    Written by ``pipeline.fuse`` (what fusion did) and ``jobs`` (where the input came from, the comparisons with
+    ground truth and COLMAP). The nested diagnostics (``tracks``, ``scale``, ...) are plain JSON-like tables.
+    """
+
+    predictor_name: str = ""  # what predicted: a weights name or path, "oracle", or (from Python) the class name
+    predictor_class: str = ""  # the predictor's class (NetworkPredictor, OraclePredictor, ...)
+    intrinsics_source: str = ""  # where K came from (cameras.json, --intrinsics FILE, --fov DEG, ...)
+    input: str | None = None  # the frames' folder (jobs.reconstruct_folder)
+    stride: int | None = None  # frame stride of the input
+    max_frames: int | None = None
+    predictions_file: str | None = None  # the saved predictions a fuse_predictions run fused
+    options: dict = field(default_factory=dict)  # the ReconstructOptions, as dataclasses.asdict gives them
+    num_pairs: int = 0
+    tracks: dict = field(default_factory=dict)  # track counts: from_matches, final, reassociated, ...
+    pose_sources: dict | None = None  # pairs per pose source (network, keypoints, ...) when verified
+    scale: dict | None = None  # the chain-scale fit (fusion/scale.py) when verified
+    planes_from_points: dict | None = None  # plane refits from triangulated keypoints (opt-in)
+    refine: dict | None = None  # plane-based refinement: accepted count and per-pair log
+    adjust: list | None = None  # global adjustment: one entry per round
+    pose_errors: dict | None = None  # our trajectory against the ground truth (io.colmap.compare_trajectories)
+    colmap: dict | None = None  # the COLMAP comparison (io.colmap.colmap_report), or {"error": ...}
+    extra: dict = field(default_factory=dict)  # entries of other writers, kept as read
+
+    # scene.json keys of fields whose names differ (the file keeps the names it has always had)
+    _KEYS = {"predictor_class": "predictor", "predictions_file": "predictions"}
+
+    def as_dict(self) -> dict:
+        """The scene.json ``"info"`` object: every field that differs from its default, under its file key, then
+        ``extra``."""
+        out = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+            if f.name != "extra" and not (type(value) is type(default) and value == default):
+                out[self._KEYS.get(f.name, f.name)] = value
+        return out | dict(self.extra)
+
+    @classmethod
+    def from_dict(cls, info: dict) -> RunReport:
+        """Read scene.json's ``"info"`` (files of every version: unknown keys go to ``extra``)."""
+        keys = {cls._KEYS.get(name, name): name for name in cls.__dataclass_fields__ if name != "extra"}
+        known = {keys[k]: v for k, v in info.items() if k in keys}
+        return cls(**known, extra={k: v for k, v in info.items() if k not in keys})
+
+    def replace(self, **changes) -> RunReport:
+        """A copy with ``changes`` (a shorthand of ``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
 class Scene:
     """A reconstruction: cameras, pairs with matches, plane tracks (scene.json is its serialised form)."""
 
@@ -230,7 +284,12 @@ class Scene:
     frame_planes: tuple[FramePlanes, ...] = ()  # per-frame planes (kept for rerun and previews; may be empty)
     gt_world_from_cam: np.ndarray | None = None  # [n, 4, 4] ground truth if the input had it
     timings: dict = field(default_factory=dict)  # stage name -> seconds
-    info: dict = field(default_factory=dict)  # free-form extras (weights name, options, intrinsics source)
+    report: RunReport = field(default_factory=RunReport)  # how it was made (scene.json "info")
+
+    @property
+    def info(self) -> dict:
+        """The run report as scene.json's ``"info"`` object (a copy; read :attr:`report` for typed access)."""
+        return self.report.as_dict()
 
     @property
     def num_frames(self) -> int:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from seqplanes import geometry
-from seqplanes.types import FramePlanes, Frames, PairPrediction, PlaneTrack, Scene
+from seqplanes.types import FramePlanes, Frames, PairPrediction, PlaneTrack, RunReport, Scene
 
 # box: x in [-2, 2], y in [-1.2, 1.3] (y down: floor at +1.3), z in [-1, 3]
 X0, X1, Y0, Y1, Z0, Z1 = -2.0, 2.0, -1.2, 1.3, -1.0, 3.0
@@ -146,7 +146,8 @@ def room(n_frames: int = 4, width: int = 64, height: int = 48, world_is_cam0: bo
     names = tuple(f"{i:06d}.png" for i in range(n_frames))
     scene = Scene(K=K, width=width, height=height, names=names, world_from_cam=world_from_cam, pairs=tuple(pairs),
                   tracks=tuple(tracks), frame_planes=tuple(frame_planes), gt_world_from_cam=gt,
-                  timings={"encoding": 0.5, "pairing": 0.25, "fusion": 0.125}, info={"predictor": "hand-built"})
+                  timings={"encoding": 0.5, "pairing": 0.25, "fusion": 0.125},
+                  report=RunReport(predictor_class="hand-built"))
     frames = Frames(images=images, names=names, K=K, width=width, height=height, gt_world_from_cam=gt)
     return scene, frames
 

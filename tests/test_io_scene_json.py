@@ -8,6 +8,7 @@ from _io_helpers import room
 
 from seqplanes.errors import InputError
 from seqplanes.io import scene_json
+from seqplanes.types import RunReport
 
 
 def test_contract_fields_and_frame_count(tmp_path):
@@ -45,7 +46,7 @@ def test_round_trip_is_exact(tmp_path):
         np.testing.assert_array_equal(t.faces, u.faces)
         np.testing.assert_array_equal(t.color, u.color)
         assert (t.vertex_colors is None) == (u.vertex_colors is None)
-    assert back.timings == scene.timings and back.info == scene.info
+    assert back.timings == scene.timings and back.info == scene.info and back.report == scene.report
     # and writing the read-back scene gives the same file
     again = scene_json.write_scene_json(back, tmp_path / "t.json")
     assert again.read_text() == (tmp_path / "s.json").read_text()
@@ -55,7 +56,7 @@ def test_numpy_values_in_info_serialise(tmp_path):
     from dataclasses import replace
 
     scene, _ = room(n_frames=2)
-    scene = replace(scene, info={"ate": np.float32(0.5), "ids": np.arange(3), "nan": float("nan")})
+    scene = replace(scene, report=RunReport(extra={"ate": np.float32(0.5), "ids": np.arange(3), "nan": float("nan")}))
     data = json.loads(scene_json.write_scene_json(scene, tmp_path / "s.json").read_text())
     assert data["info"] == {"ate": 0.5, "ids": [0, 1, 2], "nan": None}
 
@@ -76,3 +77,15 @@ def test_bad_files_raise_input_error(tmp_path, content, needle):
 def test_missing_file(tmp_path):
     with pytest.raises(InputError, match="does not exist"):
         scene_json.read_scene_json(tmp_path / "nope.json")
+
+
+def test_run_report_reads_every_version_of_info():
+    """scene.json's "info" keeps its keys (predictor = the class, predictor_name = what predicted); files of other
+    writers keep their unknown entries; the typed report reads back equal."""
+    old = {"predictor": "NetworkPredictor", "predictor_name": "seqplanes-cpu", "num_pairs": 4,
+           "pose_sources": {"network": 1, "keypoints": 3}, "predictions": "p.npz", "from_the_future": [1, 2]}
+    report = RunReport.from_dict(old)
+    assert report.predictor_class == "NetworkPredictor" and report.predictor_name == "seqplanes-cpu"
+    assert report.pose_sources["keypoints"] == 3 and report.predictions_file == "p.npz"
+    assert report.extra == {"from_the_future": [1, 2]} and report.colmap is None
+    assert report.as_dict() == old  # nothing renamed, nothing lost

@@ -14,7 +14,7 @@ from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import write_json_atomic
 from seqplanes.io.paths import read_input_text
-from seqplanes.types import PairPrediction, PlaneTrack, PoseEvidence, Scene
+from seqplanes.types import PairPrediction, PlaneTrack, PoseEvidence, RunReport, Scene
 
 FORMAT = "seqplanes.scene/1"
 
@@ -125,8 +125,9 @@ def scene_to_dict(scene: Scene, *, geometry: bool = True) -> dict:
     }
     if scene.timings:
         out["timings"] = _plain(scene.timings)
-    if scene.info:
-        out["info"] = _plain(scene.info)
+    info = scene.report.as_dict()
+    if info:
+        out["info"] = _plain(info)
     return out
 
 
@@ -292,7 +293,7 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
             tracks=tuple(tracks),
             gt_world_from_cam=gt,
             timings=dict(_object(data.get("timings", {}), f"{where} timings")),
-            info=dict(_object(data.get("info", {}), f"{where} info")),
+            report=RunReport.from_dict(dict(_object(data.get("info", {}), f"{where} info"))),
         )
     except KeyError as e:
         raise InputError(f"{where} lacks the field {e}; it is not a complete seqplanes scene.json") from None
