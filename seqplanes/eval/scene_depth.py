@@ -9,9 +9,9 @@ The protocol:
   trajectory whose translations are wrong places the scene wrongly. ``alignment="orientations"``
   (``geometry.align_sim3_orientations``: rotation from the camera orientations, scale from the RMS spread of the
   centres, translation matching their centroids) is the diagnostic that judges the planes with the poses' error
-  mostly taken out: with the network's poses on ``examples/room`` (translation directions 85-92 deg off) Umeyama
-  turns every camera by 77-140 deg (delta1 0.12 at stride 1, coverage 0 at stride 2), the orientations alignment
-  does not (0.78).
+  mostly taken out: with the network's poses on ``examples/room`` (the procedural room before issue 15;
+  translation directions 85-92 deg off) Umeyama turns every camera by 77-140 deg (delta1 0.12 at stride 1,
+  coverage 0 at stride 2), the orientations alignment does not (0.78).
 * A single frame, or a near-static trajectory (the centres of the estimate or of the ground truth within
   ``min_spread_m`` RMS of their centroid, 5 cm by default), does not determine a scale: the alignment is then rigid
   (scale 1, the predictor's own metric units, which the network regresses in metres); ``TrajectoryAlignment.mode``
@@ -22,8 +22,8 @@ The protocol:
   *used* views; the others (e.g. the frames ``--stride 2`` left out) are *novel* views, placed by the alignment
   computed from the used ones only.
 * Every valid ground-truth pixel counts, non-planar surfaces too: a planar reconstruction cannot score 1 where the
-  scene is not planar (the ground-truth oracle on ``examples/room`` scores delta1 0.99, its curved object and the
-  simplified mesh outlines being the rest).
+  scene is not planar (the ground-truth oracle on ``examples/room``, the procedural room before issue 15, scored
+  delta1 0.99, its curved object and the simplified mesh outlines being the rest).
 """
 
 from __future__ import annotations
