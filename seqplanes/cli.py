@@ -506,19 +506,28 @@ def _cmd_reconstruct(args) -> int:
     options = _reconstruct_options(args, args.poses or ("network" if args.oracle else None))
     colmap_logging(args, needed=options.verify.poses != "network" or bool(args.colmap))
     spawn = bool(args.rerun) and display_available()
-    try:
+    with _oracle_flag():
         scene = jobs.reconstruct_folder(
             args.input, paths, options=options, weights=args.weights, oracle=args.oracle,
             input_size=parse_size(args.size) if args.size else None, intrinsics=args.intrinsics, fov_deg=args.fov,
             stride=args.stride, max_frames=args.max_frames, gt_poses_tum=args.gt_poses_tum, colmap=args.colmap,
             colmap_model=args.colmap_model, spawn_viewer=spawn, progress=progress_factory(args.quiet))
-    except InputError as e:
-        if str(e).startswith(jobs.ORACLE_NEEDS):  # the library's words for --oracle
-            raise InputError(f"--oracle needs a synthetic sequence: {str(e)[len(jobs.ORACLE_NEEDS):].strip()}; "
-                             "or drop --oracle") from None
-        raise
     _print_summary(args, scene, paths, t_start, spawned=spawn)
     return 0
+
+
+@contextlib.contextmanager
+def _oracle_flag():
+    """The library's words for the oracle (``jobs.ORACLE_NEEDS``) as the CLI's: ``--oracle``."""
+    from seqplanes import jobs
+
+    try:
+        yield
+    except InputError as e:
+        if not str(e).startswith(jobs.ORACLE_NEEDS):
+            raise
+        raise InputError(f"--oracle needs a synthetic sequence: {str(e)[len(jobs.ORACLE_NEEDS):].strip()}; "
+                         "or drop --oracle") from None
 
 
 def _print_summary(args, scene, paths, t_start: float, *, spawned: bool = False) -> None:
@@ -667,6 +676,7 @@ def _add_evaluate(sub) -> None:
 
 
 def _cmd_evaluate(args) -> int:
+    from seqplanes import jobs
     from seqplanes.eval import benchmark, tables
     from seqplanes.io.atomic import check_writable_dir
 
@@ -708,31 +718,21 @@ def _cmd_evaluate(args) -> int:
     elif args.data:
         pairs = benchmark.FolderPairs(args.data, size=size, max_pairs=args.pairs)
     else:
-        try:
-            pairs = benchmark.SynthPairs(args.synth_seed, args.pairs or 300, size, args.mode, style=args.style,
-                                         assets=args.assets)
-        except FileNotFoundError as e:
-            raise InputError(f"{e}; run `make assets` or give --assets DIR") from None
-    predictor, predictor_name = _evaluation_predictor(args, size, pairs=pairs)
-    estimator = None
+        pairs = jobs.synthetic_pairs(args.synth_seed, args.pairs or 300, size, args.mode, style=args.style,
+                                     assets=args.assets)
     poses = args.poses or "network"
     colmap_logging(args, needed=args.colmap or poses != "network")
-    if args.colmap:
-        from seqplanes.io import colmap
-
-        estimator = colmap.TwoViewEstimator(max_features=args.colmap_features, num_threads=args.threads or 1)
-    from seqplanes.fusion.verify import VerifyOptions
-
-    acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress_factory(args.quiet),
-                                   verify=VerifyOptions(poses=poses))
-    config = {"predictor": str(predictor_name), "size": list(size), "theta": args.theta, "colmap": args.colmap,
-              "input_size": list(getattr(predictor, "input_size", size)), "poses": poses}
     if args.dataset:
-        config |= {"dataset": args.dataset, "root": str(args.root), "split": args.split}
+        config = {"dataset": args.dataset, "root": str(args.root), "split": args.split}
     else:
-        config |= {"data": str(args.data)} if args.data else {"synth_seed": args.synth_seed, "mode": args.mode,
-                                                              "style": args.style}
-    summary = acc.summary(config=config)
+        config = {"data": str(args.data)} if args.data else {"synth_seed": args.synth_seed, "mode": args.mode,
+                                                             "style": args.style}
+    summary = jobs.evaluate_pairs(
+        pairs, weights=args.weights, input_size=parse_size(args.input_size) if args.input_size else size,
+        theta=args.theta, oracle=args.oracle, poses=poses, colmap=args.colmap, colmap_features=args.colmap_features,
+        colmap_threads=args.threads or 1, device=args.device, config={"size": list(size)} | config,
+        progress=progress_factory(args.quiet))
+    predictor_name = summary["config"]["predictor"]
     print(tables.format_tables(summary, args.name))
     timing = summary["timing"]
     print(f"\n{summary['pairs']} pairs; {predictor_name}: {timing['predictor_s_per_pair']:.3f} s per pair"
@@ -750,7 +750,7 @@ def _depth_only_sequence(data: str | None) -> bool:
 
 def _evaluate_scene(args, size: tuple[int, int]) -> int:
     """``evaluate --data SEQ --scene``: reconstruct SEQ, then scene depth, single-view planar depth, pose errors."""
-    from seqplanes.eval import sequence, tables
+    from seqplanes.eval import tables
     from seqplanes.io.atomic import write_json_atomic
 
     if not args.data or args.dataset:
@@ -760,28 +760,17 @@ def _evaluate_scene(args, size: tuple[int, int]) -> int:
     if unused:
         raise InputError(f"{', '.join(unused)} belong to the pair benchmark, not to the scene protocol of --data "
                          f"{args.data}")
-    progress = progress_factory(args.quiet)
-    seq = sequence.read_sequence_views(args.data, stride=1 if args.stride is None else args.stride,
-                                       max_frames=args.max_frames, progress=progress)
-    if args.oracle:
-        from seqplanes.synth.oracle import OraclePredictor
+    from seqplanes import jobs
 
-        try:
-            predictor, predictor_name = OraclePredictor.from_frames(seq.used), "oracle (ground truth)"
-        except InputError as e:
-            raise InputError(f"--oracle needs a synthetic sequence: {e}; or drop --oracle") from None
-    else:
-        predictor, predictor_name = _evaluation_predictor(args, size)
     poses = args.poses or ("network" if args.oracle else "auto")  # as reconstruct: the scene a user gets
     colmap_logging(args, needed=poses != "network")
-    options = _reconstruct_options(args, poses)
-    result = sequence.evaluate_sequence(seq, predictor, options, alignment=args.align or "centres",
-                                        progress=progress)
-    config = {"predictor": str(predictor_name), "data": str(args.data), "stride": seq.stride,
-              "max_frames": args.max_frames, "input_size": list(getattr(predictor, "input_size", size)),
-              "theta": args.theta, "refine": args.refine, "adjust": args.adjust, "poses": poses,
-              "align": args.align or "centres"}
-    summary = result.as_dict(config=config)
+    with _oracle_flag():
+        summary = jobs.evaluate_scene(
+            args.data, weights=args.weights, input_size=parse_size(args.input_size) if args.input_size else size,
+            theta=args.theta, oracle=args.oracle, options=_reconstruct_options(args, poses),
+            stride=1 if args.stride is None else args.stride, max_frames=args.max_frames,
+            align=args.align or "centres", device=args.device, progress=progress_factory(args.quiet))
+    predictor_name = summary["config"]["predictor"]
     print(tables.scene_tables(summary, args.name))
     timing = summary["timing"]
     print(f"\nreconstruct {timing['reconstruct_s']:.1f} s, scene depth {timing['scene_depth_s']:.1f} s "
@@ -792,18 +781,16 @@ def _evaluate_scene(args, size: tuple[int, int]) -> int:
     return 0
 
 
-def _evaluation_predictor(args, size: tuple[int, int], *, pairs=None, frames=None):
-    """``(predictor, its name)``: the ground truth of ``pairs`` / ``frames`` with --oracle, else the network."""
+def _evaluation_predictor(args, size: tuple[int, int], *, frames=None):
+    """``(predictor, its name)`` of the single-view protocol: the ground truth of ``frames`` with --oracle, else the
+    network (``jobs.load_predictor``)."""
+    from seqplanes import jobs
     from seqplanes.eval import benchmark
 
     if args.oracle:
-        return benchmark.GroundTruthPredictor(pairs, frames=frames), "oracle (ground truth)"
-    from seqplanes.model import weights
-    from seqplanes.model.predictor import NetworkPredictor
-
-    name = args.weights or weights.DEFAULT_WEIGHTS
+        return benchmark.GroundTruthPredictor(frames=frames), "oracle (ground truth)"
     input_size = parse_size(args.input_size) if args.input_size else size
-    return NetworkPredictor(weights.load(name), input_size=input_size, theta=args.theta, device=args.device), name
+    return jobs.load_predictor(args.weights, input_size=input_size, theta=args.theta, device=args.device)
 
 
 def _write_evaluation(args, summary: dict) -> None:

@@ -10,8 +10,12 @@ calls these).
 * :func:`fuse_predictions` -- ``seqplanes fuse``: fusion again from saved predictions, without the network.
 * :func:`load_predictor` -- the network with shipped or given weights (or the ground-truth oracle of a synthetic
   sequence), at the input size recorded in the weights.
-* Evaluation and training have their entry points where they live: ``seqplanes.eval.benchmark.evaluate_pairs``
-  (pair benchmark), ``seqplanes.eval.sequence.evaluate_sequence`` (scene protocol), ``seqplanes.train.loop.run``.
+* :func:`evaluate_pairs` -- ``seqplanes evaluate`` (pair benchmark) on any pairs, e.g. :func:`synthetic_pairs`
+  (a held-out synthetic split) or ``eval.benchmark.FolderPairs``; returns the summary ``--json`` writes.
+* :func:`evaluate_scene` -- ``seqplanes evaluate --data SEQ --scene``: reconstruct a sequence folder with depth and
+  poses and score scene depth, single-view planar depth and poses.
+* Training: ``seqplanes.train.loop.run(out, data=DataSpec(...), config=TrainConfig.for_phase(...))`` is the call
+  ``seqplanes train`` makes.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from seqplanes.io.export import ScenePaths, write_all
 from seqplanes.io.frames import read_frames
 from seqplanes.io.paths import check_outputs
 from seqplanes.pipeline import ReconstructOptions, fuse, predict
-from seqplanes.progress import Progress
+from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
 ORACLE_NEEDS = "the oracle predictor (oracle=True) needs a synthetic sequence:"
@@ -168,4 +172,98 @@ def fuse_predictions(
         return write_all(scene, None, paths, progress=progress)
 
 
-__all__ = ["ScenePaths", "fuse_predictions", "load_predictor", "reconstruct_folder", "report", "write_all"]
+def synthetic_pairs(seed: int = 1000, num_pairs: int = 300, size: tuple[int, int] = (128, 96), mode: str = "sparse",
+                    *, style: str = "procedural", assets: str | os.PathLike | None = None):
+    """The held-out synthetic split of ``seqplanes evaluate``: pairs ``0 .. num_pairs-1`` of synthetic seed ``seed``
+    (use a seed never used in training) rendered at ``size``; ``style`` catalogue needs the Sweet Home 3D catalogue
+    (``make assets``, or ``assets``)."""
+    from seqplanes.eval import benchmark
+
+    try:
+        return benchmark.SynthPairs(seed, num_pairs, tuple(size), mode, style=style, assets=assets)
+    except FileNotFoundError as e:
+        raise InputError(f"{e}; run `make assets` or give `assets`") from None
+
+
+def evaluate_pairs(
+    pairs,
+    *,
+    weights: str | os.PathLike | None = None,
+    input_size: tuple[int, int] | None = None,
+    theta: float = 0.17,
+    oracle: bool = False,
+    poses: str = "network",
+    colmap: bool = False,
+    colmap_features: int = 4096,
+    colmap_threads: int = 1,
+    device: str | None = None,
+    config: dict | None = None,
+    progress: Progress | None = None,
+) -> dict:
+    """Score the network (``weights``, fed at ``input_size``: default the size they were trained at) on ``pairs``
+    (a sequence of ``eval.benchmark.EvalPair``) with the paper's metrics, and COLMAP's two-view peer beside it
+    (``colmap``); ``poses`` network (the paper's protocol), keypoints or auto (verified as ``reconstruct`` does);
+    ``oracle`` scores the ground truth itself (a check of the benchmark). Returns the summary (``config`` added to
+    what it records)."""
+    from seqplanes.eval import benchmark
+    from seqplanes.fusion.verify import VerifyOptions
+
+    if oracle:
+        predictor, name = benchmark.GroundTruthPredictor(pairs), "oracle (ground truth)"
+    else:
+        predictor, name = load_predictor(weights, input_size=input_size, theta=theta, device=device)
+    estimator = None
+    if colmap:
+        from seqplanes.io import colmap as colmap_io
+
+        estimator = colmap_io.TwoViewEstimator(max_features=colmap_features, num_threads=colmap_threads)
+    acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress or no_progress,
+                                   verify=VerifyOptions(poses=poses))
+    input_size = getattr(predictor, "input_size", None)
+    return acc.summary(config={"predictor": str(name), "theta": theta, "colmap": colmap, "poses": poses,
+                               "input_size": list(input_size) if input_size else None} | (config or {}))
+
+
+def evaluate_scene(
+    data: str | os.PathLike,
+    *,
+    weights: str | os.PathLike | None = None,
+    input_size: tuple[int, int] | None = None,
+    theta: float = 0.17,
+    oracle: bool = False,
+    options: ReconstructOptions | None = None,
+    stride: int = 1,
+    max_frames: int | None = None,
+    align: str = "centres",
+    device: str | None = None,
+    config: dict | None = None,
+    progress: Progress | None = None,
+) -> dict:
+    """The scene protocol on the sequence folder ``data`` (``depth/`` and poses for every frame): reconstruct every
+    ``stride``-th frame (``options``; default: as ``reconstruct`` does, and the network's poses with ``oracle``),
+    then score the fused scene's depth in every view of the span (used and novel), each frame's planar depth and
+    the poses (``eval.sequence``). Returns the summary ``evaluate --scene --json`` writes."""
+    from seqplanes.eval import sequence
+    from seqplanes.fusion.verify import VerifyOptions
+
+    seq = sequence.read_sequence_views(data, stride=stride, max_frames=max_frames, progress=progress)
+    if oracle:
+        try:
+            predictor, name = load_predictor(oracle_frames=seq.used)
+        except InputError as e:
+            raise InputError(f"{ORACLE_NEEDS} {e}") from None
+        name = "oracle (ground truth)"
+        options = options or ReconstructOptions(verify=VerifyOptions(poses="network"))
+    else:
+        predictor, name = load_predictor(weights, input_size=input_size, theta=theta, device=device)
+    options = options or ReconstructOptions()
+    result = sequence.evaluate_sequence(seq, predictor, options, alignment=align, progress=progress)
+    return result.as_dict(config={
+        "predictor": str(name), "data": str(data), "stride": seq.stride, "max_frames": max_frames,
+        "input_size": list(getattr(predictor, "input_size", ())) or None, "theta": theta,
+        "refine": options.refine.enabled, "adjust": options.adjust.enabled, "poses": options.verify.poses,
+        "align": align} | (config or {}))
+
+
+__all__ = ["ScenePaths", "evaluate_pairs", "evaluate_scene", "fuse_predictions", "load_predictor",
+           "reconstruct_folder", "report", "synthetic_pairs", "write_all"]

@@ -85,3 +85,14 @@ def test_saved_predictions_fuse_to_the_same_scene(synthetic, tmp_path):
     with pytest.raises(InputError):  # the predictions file is an input: it cannot be an output
         jobs.fuse_predictions(paths.predictions, export.ScenePaths.beside(
             tmp_path / "c" / "scene.glb", predictions=paths.predictions))
+
+
+def test_evaluate_pairs_and_scene_of_the_ground_truth_are_perfect(synthetic):
+    """The benchmark calls score the oracle perfectly (a check of the benchmark through the library entry points)."""
+    summary = seqplanes.evaluate_pairs(seqplanes.synthetic_pairs(1000, 3, (128, 96), "video"), oracle=True)
+    assert summary["pairs"] == 3 and summary["pose"]["rotation"]["median_deg"] < 1e-6
+    assert summary["config"]["predictor"] == "oracle (ground truth)" and summary["config"]["poses"] == "network"
+    scene = seqplanes.evaluate_scene(synthetic, oracle=True)
+    assert scene["poses"]["rotation_median_deg"] < 1e-6 and scene["single_view_depth"]["delta1_covered"] > 0.99
+    with pytest.raises(InputError, match="`stride`"):  # library errors name the parameter
+        seqplanes.evaluate_scene(synthetic, oracle=True, stride=0)
