@@ -98,8 +98,9 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=100)
     ap.add_argument("--synth-seed", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=Path("runs/ab"))
-    ap.add_argument("--eval-modes", nargs="+", default=["sparse"], choices=["sparse", "video"],
-                    help="held-out pair modes every arm is scored on")
+    ap.add_argument("--eval-modes", nargs="*", default=["sparse"], choices=["sparse", "video"],
+                    help="held-out pair modes every arm is scored on (none: train only, e.g. to score the arms "
+                    "with benchmarks/eval_weights.py)")
     ap.add_argument("--init", type=Path, default=None,
                     help="every arm starts from these weights (default: from scratch with the arm's preset)")
     ap.add_argument("--extra", default="", help="more `seqplanes train` flags for every arm, e.g. \"--precision bf16\"")
@@ -137,7 +138,8 @@ def main() -> None:
                      "--size", size, "--json", str(heldout_file(args.out, name, mode)), "--threads", "1", "-q"]
                     for mode in args.eval_modes]
             evals.append((name, cmds, [args.out / name / "evaluate.log"] * len(cmds)))
-        _run_chains(evals)
+        if args.eval_modes:
+            _run_chains(evals)
         for name in group:
             last = {p: read_metrics(args.out / name / p)[-1] for p, _ in plans[name]}  # each stage's last log line
             results[name] = {
