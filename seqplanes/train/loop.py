@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -34,8 +35,14 @@ from seqplanes.train.matcher import MatchCosts
 
 log = logging.getLogger("seqplanes.train")
 
-PHASES = ("mono", "pair")
-PRECISIONS = ("fp32", "bf16")
+Phase = Literal["mono", "pair"]  # phase 1 (single frames) or phase 2 (pairs)
+Precision = Literal["fp32", "bf16"]
+Source = Literal["synth", "folder", "dataset"]  # where DataSpec's samples come from
+PairMode = Literal["sparse", "video", "mix"]  # synthetic pair sampling (mix: a video fraction of the rooms)
+PHASES: tuple[str, ...] = get_args(Phase)
+PRECISIONS: tuple[str, ...] = get_args(Precision)
+SOURCES: tuple[str, ...] = get_args(Source)
+PAIR_MODES: tuple[str, ...] = get_args(PairMode)
 CHECKPOINTS = "checkpoints"
 WEIGHTS_FILE = "weights.safetensors"
 STATE_FILE = "state.pt"
@@ -53,7 +60,7 @@ SUMMARY_FILE = "summary.json"
 class TrainConfig:
     """Everything that defines a training run besides the model and the data (stored in ``run.json``)."""
 
-    phase: str = "mono"  # "mono" (phase 1, frames) or "pair" (phase 2, pairs)
+    phase: Phase = "mono"  # "mono" (phase 1, frames) or "pair" (phase 2, pairs)
     steps: int = 1000  # optimizer steps in total (a resumed run continues up to this)
     batch: int = 8  # frames (mono) or pairs (pair) per step and per rank
     lr: float = 1e-4
@@ -76,7 +83,7 @@ class TrainConfig:
     # thread: 1.12x faster per step (CPU time, interleaved in one process); trained 100 steps from scratch, the
     # held-out loss is within the spread of two float32 runs; a one-pair overfit reaches the same IoUs and
     # rotation error (0.11 deg) at an 8% higher loss floor. "fp32": no autocast.
-    precision: str = "bf16"
+    precision: Precision = "bf16"
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self):
@@ -722,11 +729,11 @@ def state_dict_hash(network: torch.nn.Module) -> str:
 class DataSpec:
     """Where training samples come from: on-the-fly synthetic scenes from a seed range, or sequence folders."""
 
-    source: str = "synth"  # "synth", "folder" or "dataset" (a public split read by seqplanes.datasets)
+    source: Source = "synth"  # "synth", "folder" or "dataset" (a public split read by seqplanes.datasets)
     synth_seed: int = 0  # first scene seed; samples use seeds synth_seed .. synth_seed + num - 1
     num: int = 100_000  # number of synthetic samples in the seed range
     size: tuple[int, int] = FALLBACK_INPUT_SIZE  # W, H of the training tensors
-    mode: str = "sparse"  # synthetic pair sampling mode: sparse, video or mix
+    mode: PairMode = "sparse"  # synthetic pair sampling mode: sparse, video or mix
     data: str | None = None  # folder of sequence folders (source "folder") or the dataset root (source "dataset")
     dataset: str | None = None  # scannetv2 | mp3d | scannetv1 (source "dataset")
     split: str = "train"  # split of the public dataset
@@ -750,7 +757,7 @@ class DataSpec:
                 object.__setattr__(self, "style", resolve_style(self.style, self.assets)[0])
             except FileNotFoundError as e:
                 raise InputError(f"{e}; run `make assets` or give `assets` DIR") from None
-        if self.source not in ("synth", "folder", "dataset"):
+        if self.source not in SOURCES:
             raise InputError(f"data source must be 'synth', 'folder' or 'dataset', got {self.source!r}")
         if self.source == "folder" and not self.data:
             raise InputError("`data` DIR is needed for sequence-folder training")
@@ -762,7 +769,7 @@ class DataSpec:
         validate.integer(self.num, "`num`", low=1)
         validate.integer(self.synth_seed, "`synth_seed`", low=0)
         validate.image_size(W, H, "`size`")
-        if self.mode not in ("sparse", "video", "mix"):
+        if self.mode not in PAIR_MODES:
             raise InputError(f"`mode` must be sparse, video or mix, got {self.mode!r}")
         if (self.mode == "mix") != (self.video_fraction is not None):
             raise InputError("`video_fraction` F is needed with `mode` mix, and only there")
