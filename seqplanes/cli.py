@@ -349,7 +349,7 @@ def _add_reconstruct(sub) -> None:
         "input is bad (exit code 2), and the input is never modified.",
     )
     p.add_argument("input", help="sequence folder (rgb/ + cameras.json) or a folder of PNG/JPEG images")
-    p.add_argument("-o", "--output", required=True, metavar="SCENE.glb", help="output GLB; SCENE.json goes beside it")
+    _add_scene_output(p)
     p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
                    "(default: the shipped default)")
     p.add_argument("--size", metavar="WxH", help="network input size, multiples of 32 (default: the resolution "
@@ -383,6 +383,11 @@ def _add_reconstruct(sub) -> None:
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars and no summary (for scripts)")
     p.set_defaults(func=_cmd_reconstruct, outputs=("output", "rrd", "preview", "save_predictions"))
+
+
+def _add_scene_output(p) -> None:
+    """-o SCENE.glb of reconstruct and fuse (scene.json goes beside it)."""
+    p.add_argument("-o", "--output", required=True, metavar="SCENE.glb", help="output GLB; SCENE.json goes beside it")
 
 
 def _add_fusion_flags(p) -> None:
@@ -552,7 +557,7 @@ def _add_fuse(sub) -> None:
         "reconstruct does; nothing is written when the input is bad (exit code 2).",
     )
     p.add_argument("predictions", help="predictions file (.npz) written by reconstruct --save-predictions")
-    p.add_argument("-o", "--output", required=True, metavar="SCENE.glb", help="output GLB; SCENE.json goes beside it")
+    _add_scene_output(p)
     p.add_argument("--preview", metavar="PNG", help="write a rendered picture: bird's-eye and first-camera views "
                    "(without the first image, which the predictions do not keep)")
     _add_fusion_flags(p)

@@ -167,3 +167,13 @@ def write_sequence(folder: Path, frames: Frames, with_poses: bool = True) -> Pat
     (folder / "cameras.json").write_text(json.dumps(
         {"width": frames.width, "height": frames.height, "K": frames.K.tolist(), "frames": entries}))
     return folder
+
+
+def assert_same_pairs(a: Scene, b: Scene) -> None:
+    """The pairs of two scenes are the same: frames, poses, plane matches and their scores."""
+    assert len(a.pairs) == len(b.pairs)
+    for p, q in zip(a.pairs, b.pairs):
+        assert (p.a, p.b) == (q.a, q.b)
+        np.testing.assert_array_equal(p.cam_a_from_cam_b, q.cam_a_from_cam_b)
+        np.testing.assert_array_equal(p.matches, q.matches)
+        np.testing.assert_array_equal(p.match_scores, q.match_scores)

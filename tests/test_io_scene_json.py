@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from _io_helpers import room
+from _io_helpers import assert_same_pairs, room
 
 from seqplanes.errors import InputError
 from seqplanes.io import scene_json
@@ -33,12 +33,7 @@ def test_round_trip_is_exact(tmp_path):
     np.testing.assert_array_equal(back.K, scene.K)
     np.testing.assert_array_equal(back.world_from_cam, scene.world_from_cam)
     np.testing.assert_array_equal(back.gt_world_from_cam, scene.gt_world_from_cam)
-    assert len(back.pairs) == len(scene.pairs)
-    for p, q in zip(back.pairs, scene.pairs):
-        assert (p.a, p.b) == (q.a, q.b)
-        np.testing.assert_array_equal(p.cam_a_from_cam_b, q.cam_a_from_cam_b)
-        np.testing.assert_array_equal(p.matches, q.matches)
-        np.testing.assert_array_equal(p.match_scores, q.match_scores)
+    assert_same_pairs(back, scene)
     for t, u in zip(back.tracks, scene.tracks):
         assert t.track_id == u.track_id and t.observations == u.observations and t.offset == u.offset
         np.testing.assert_array_equal(t.normal, u.normal)

@@ -9,6 +9,7 @@ import weakref
 
 import numpy as np
 import pytest
+from _io_helpers import assert_same_pairs
 
 from seqplanes import geometry
 from seqplanes.errors import InputError
@@ -411,12 +412,8 @@ def _same_scene(a, b):
     np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
     np.testing.assert_array_equal(a.K, b.K)
     assert (a.names, a.width, a.height) == (b.names, b.width, b.height)
-    assert len(a.pairs) == len(b.pairs)
+    assert_same_pairs(a, b)
     for p, q in zip(a.pairs, b.pairs):
-        assert (p.a, p.b) == (q.a, q.b)
-        np.testing.assert_array_equal(p.cam_a_from_cam_b, q.cam_a_from_cam_b)
-        np.testing.assert_array_equal(p.matches, q.matches)
-        np.testing.assert_array_equal(p.match_scores, q.match_scores)
         assert (p.evidence is None) == (q.evidence is None)
         if p.evidence is not None:
             np.testing.assert_equal(dataclasses.asdict(dataclasses.replace(p.evidence, inliers=None)),
