@@ -30,6 +30,8 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from learning_curve import heldout_row  # benchmarks/ is on sys.path when this script runs
+
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
 HOLO = REAL / "hololens_office_a"
@@ -69,10 +71,7 @@ def jobs_for(name: str, weights: str, pairs: int, work: Path, room: Path = ROOT 
 def row(test: str, data) -> dict:
     """The headline numbers of one evaluation's JSON."""
     if test in SYNTH:
-        p, ap, corr = data["pose"], data["ap"]["1m_30deg"]["all"], data["correspondence"]["f_score"]
-        return {"rot_median_deg": p["rotation"]["median_deg"], "rot_le_15deg": p["rotation"]["le_15deg"],
-                "trans_median_m": p["translation"]["median_m"], "ap_1m_30deg": ap, "corr_f": corr,
-                "sc": data["segmentation"]["sc"]}
+        return heldout_row(data)
     if test.endswith("_scene"):
         used, poses = data["scene_depth"]["used"], data["poses"]
         return {"scene_delta1": used["delta1"], "scene_abs_rel": used["abs_rel"], "coverage": used["coverage"],

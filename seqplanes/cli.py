@@ -51,6 +51,8 @@ LIBRARY_FLAGS = {
     "reuse": "--reuse", "shards": "--shards", "shard_size": "--shard-size", "phase": "--phase", "out": "--out",
     "resume": "--resume", "max_minutes": "--max-minutes", "init": "--init", "preset": "--preset",
     "device": "--device",
+    # reconstruct, evaluate
+    "oracle": "--oracle",
 }
 _PARAMETER = re.compile(r"`([A-Za-z_][\w.]*)`")
 
@@ -405,7 +407,6 @@ def _add_fusion_flags(p) -> None:
 
 def _reconstruct_options(args, poses: str | None = None):
     """The ``--preset`` option set (default: the defaults) with ``--refine``, ``--adjust`` and ``poses`` over it."""
-    import dataclasses
 
     from seqplanes.pipeline import ReconstructOptions
 
@@ -511,28 +512,13 @@ def _cmd_reconstruct(args) -> int:
     options = _reconstruct_options(args, args.poses or ("network" if args.oracle else None))
     colmap_logging(args, needed=options.verify.poses != "network" or bool(args.colmap))
     spawn = bool(args.rerun) and display_available()
-    with _oracle_flag():
-        scene = jobs.reconstruct_folder(
-            args.input, paths, options=options, weights=args.weights, oracle=args.oracle,
-            input_size=parse_size(args.size) if args.size else None, intrinsics=args.intrinsics, fov_deg=args.fov,
-            stride=args.stride, max_frames=args.max_frames, gt_poses_tum=args.gt_poses_tum, colmap=args.colmap,
-            colmap_model=args.colmap_model, spawn_viewer=spawn, progress=progress_factory(args.quiet))
+    scene = jobs.reconstruct_folder(
+        args.input, paths, options=options, weights=args.weights, oracle=args.oracle,
+        input_size=parse_size(args.size) if args.size else None, intrinsics=args.intrinsics, fov_deg=args.fov,
+        stride=args.stride, max_frames=args.max_frames, gt_poses_tum=args.gt_poses_tum, colmap=args.colmap,
+        colmap_model=args.colmap_model, spawn_viewer=spawn, progress=progress_factory(args.quiet))
     _print_summary(args, scene, paths, t_start, spawned=spawn)
     return 0
-
-
-@contextlib.contextmanager
-def _oracle_flag():
-    """The library's words for the oracle (``jobs.ORACLE_NEEDS``) as the CLI's: ``--oracle``."""
-    from seqplanes import jobs
-
-    try:
-        yield
-    except InputError as e:
-        if not str(e).startswith(jobs.ORACLE_NEEDS):
-            raise
-        raise InputError(f"--oracle needs a synthetic sequence: {str(e)[len(jobs.ORACLE_NEEDS):].strip()}; "
-                         "or drop --oracle") from None
 
 
 def _print_summary(args, scene, paths, t_start: float, *, spawned: bool = False) -> None:
@@ -541,8 +527,7 @@ def _print_summary(args, scene, paths, t_start: float, *, spawned: bool = False)
 
     if args.quiet:
         return
-    files = {k: v for k, v in dataclasses.asdict(paths).items() if v is not None}
-    print(format_summary(scene, files, time.perf_counter() - t_start))
+    print(format_summary(scene, paths.by_field(), time.perf_counter() - t_start))
     if getattr(args, "rerun", False) and not spawned:
         print(f"  no display for the rerun viewer; open the recording with: rerun {paths.rrd}")
 
@@ -769,12 +754,11 @@ def _evaluate_scene(args, size: tuple[int, int]) -> int:
 
     poses = args.poses or ("network" if args.oracle else "auto")  # as reconstruct: the scene a user gets
     colmap_logging(args, needed=poses != "network")
-    with _oracle_flag():
-        summary = jobs.evaluate_scene(
-            args.data, weights=args.weights, input_size=parse_size(args.input_size) if args.input_size else size,
-            theta=args.theta, oracle=args.oracle, options=_reconstruct_options(args, poses),
-            stride=1 if args.stride is None else args.stride, max_frames=args.max_frames,
-            align=args.align or "centres", device=args.device, progress=progress_factory(args.quiet))
+    summary = jobs.evaluate_scene(
+        args.data, weights=args.weights, input_size=parse_size(args.input_size) if args.input_size else size,
+        theta=args.theta, oracle=args.oracle, options=_reconstruct_options(args, poses),
+        stride=1 if args.stride is None else args.stride, max_frames=args.max_frames,
+        align=args.align or "centres", device=args.device, progress=progress_factory(args.quiet))
     predictor_name = summary["config"]["predictor"]
     print(tables.scene_tables(summary, args.name))
     timing = summary["timing"]

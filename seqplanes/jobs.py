@@ -34,8 +34,6 @@ from seqplanes.pipeline import ReconstructOptions, fuse, predict
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
-ORACLE_NEEDS = "the oracle predictor (oracle=True) needs a synthetic sequence:"
-
 
 def load_predictor(weights: str | os.PathLike | None = None, *, input_size: tuple[int, int] | None = None,
                    oracle_frames: Frames | None = None, theta: float | None = None, device: str | None = None):
@@ -45,7 +43,10 @@ def load_predictor(weights: str | os.PathLike | None = None, *, input_size: tupl
     if oracle_frames is not None:
         from seqplanes.synth.oracle import OraclePredictor
 
-        return OraclePredictor.from_frames(oracle_frames), "oracle"
+        try:
+            return OraclePredictor.from_frames(oracle_frames), "oracle"
+        except InputError as e:  # `oracle`: the CLI shows its flag (cli.LIBRARY_FLAGS)
+            raise InputError(f"`oracle` needs a synthetic sequence: {e}; or drop `oracle`") from None
     from seqplanes.model import weights as w
     from seqplanes.model.predictor import NetworkPredictor
 
@@ -128,10 +129,7 @@ def reconstruct_folder(
                              gt_poses_tum=gt_poses_tum, progress=progress)
         t_read = time.perf_counter() - t_start
         if oracle:
-            try:
-                predictor, name = load_predictor(oracle_frames=frames)
-            except InputError as e:
-                raise InputError(f"{ORACLE_NEEDS} {e}") from None
+            predictor, name = load_predictor(oracle_frames=frames)
             if options is None:
                 from seqplanes.fusion.verify import VerifyOptions
 
@@ -248,10 +246,7 @@ def evaluate_scene(
 
     seq = sequence.read_sequence_views(data, stride=stride, max_frames=max_frames, progress=progress)
     if oracle:
-        try:
-            predictor, name = load_predictor(oracle_frames=seq.used)
-        except InputError as e:
-            raise InputError(f"{ORACLE_NEEDS} {e}") from None
+        predictor, name = load_predictor(oracle_frames=seq.used)
         name = "oracle (ground truth)"
         options = options or ReconstructOptions(verify=VerifyOptions(poses="network"))
     else:

@@ -23,6 +23,9 @@ from seqplanes.io.predictions import write_predictions
 from seqplanes.progress import Progress
 from seqplanes.types import Frames, Scene, SequencePredictions
 
+_LABELS = {"glb": "output", "json": "scene.json output", "rrd": "recording", "preview": "preview picture",
+           "predictions": "predictions file"}  # how error messages name each output
+
 
 @dataclass(frozen=True)
 class ScenePaths:
@@ -45,11 +48,13 @@ class ScenePaths:
                    preview=Path(preview) if preview else None,
                    predictions=file_name_with_suffix(predictions, ".npz", "predictions file") if predictions else None)
 
+    def by_field(self) -> dict[str, Path]:
+        """``{field: path}`` of the files this run writes."""
+        return {k: p for k, p in dataclasses.asdict(self).items() if p is not None}
+
     def files(self) -> dict[str, Path]:
         """``{label: path}`` of the files this run writes, labels as the error messages name them."""
-        labels = {"glb": "output", "json": "scene.json output", "rrd": "recording", "preview": "preview picture",
-                  "predictions": "predictions file"}
-        return {labels[k]: p for k, p in dataclasses.asdict(self).items() if p is not None}
+        return {_LABELS[k]: p for k, p in self.by_field().items()}
 
     def prepare(self) -> None:
         """Create missing output folders and check they are writable (raises ``InputError`` naming the output)."""
@@ -68,10 +73,8 @@ def write_all(scene: Scene, frames: Frames | None, paths: ScenePaths, *,
     if (paths.predictions is None) != (predictions is None):
         raise ValueError("write_all: give the predictions together with paths.predictions, or neither")
     t = time.perf_counter()
-    files = {k: p for k, p in dataclasses.asdict(paths).items() if p is not None}
-    labels = {v: k for k, v in paths.files().items()}
     with contextlib.ExitStack() as stack:
-        tmp = {k: stack.enter_context(atomic_path(p, labels[p])) for k, p in files.items()}
+        tmp = {k: stack.enter_context(atomic_path(p, _LABELS[k])) for k, p in paths.by_field().items()}
         if predictions is not None:
             write_predictions(predictions, tmp["predictions"])
         glb.write_glb(scene, tmp["glb"], extras=scene_json.scene_to_dict(scene, geometry=False))
