@@ -7,6 +7,9 @@
     # the video / sparse mixture (train --mode mix --video-fraction F), scored on held-out sparse and video pairs
     python benchmarks/ab_recipes.py --minutes 60 --out runs/mix --arms mix_f0 mix_f25 mix_f50 mix_f75 mix_f100 \
         mix_f25_seed1 --eval-modes sparse video --pairs 300 --extra "--precision bf16 --reuse 4 --workers 0"
+    # model size for the budget: tiny, small and cpu presets from scratch, one at a time beside a training run
+    python benchmarks/ab_recipes.py --minutes 20 --parallel 1 --out runs/size --arms size_small size_cpu size_tiny \
+        --eval-modes sparse video --extra "--precision bf16 --reuse 4 --workers 0"
 
 Each arm trains from scratch for the same wall-clock budget (``--max-minutes``; arms run ``--parallel`` at a time with
 one torch thread each and share the machine, how evenly their CPU seconds say), then its final weights are evaluated
@@ -66,6 +69,11 @@ for _style, _short in (("catalogue", "cat"), ("procedural", "proc")):
     for _f in (20, 50, 80):
         ARMS[f"{_short}_mix{_f}"] = (f"{_style} rooms, {_f}% video pairs", {"mode": "mix", "style": _style,
                                      "video_fraction": f"{_f / 100:g}", "synth_seed": "2"}, None)
+# model size for the budget (issue 12): the three small presets from scratch on the data of the long run
+for _preset in ("tiny", "small", "cpu"):
+    ARMS[f"size_{_preset}"] = (f"{_preset} preset from scratch, catalogue rooms, 80% video pairs",
+                               {"preset": _preset, "mode": "mix", "style": "catalogue", "video_fraction": "0.8",
+                                "synth_seed": "5"}, None)
 DEFAULT_ARMS = ["base", "no_corr", "res256", "tiny", "phase_split", "base_seed1"]
 
 

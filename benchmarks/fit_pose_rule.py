@@ -2,7 +2,12 @@
 
     python benchmarks/fit_pose_rule.py collect --out runs/rule/fit.jsonl --seed 7000 [--sequences 6]
     python benchmarks/fit_pose_rule.py collect --out runs/rule/val.jsonl --seed 7200
-    python benchmarks/fit_pose_rule.py fit runs/rule/fit.jsonl --validate runs/rule/val.jsonl [--json F]
+    python benchmarks/fit_pose_rule.py collect --out runs/rule/fit_sparse.jsonl --seed 7400 --sequences 24 \
+        --modes sparse
+    python benchmarks/fit_pose_rule.py collect --out runs/rule/val_sparse.jsonl --seed 7600 --sequences 24 \
+        --modes sparse
+    python benchmarks/fit_pose_rule.py fit runs/rule/fit.jsonl runs/rule/fit_sparse.jsonl \
+        --validate runs/rule/val.jsonl runs/rule/val_sparse.jsonl [--json F]
 
 ``collect`` renders synthetic sequences (video trajectories, pairs at frame offsets 1-5; sparse trajectories,
 adjacent pairs), each also in a texture-less version (every ground-truth plane flattened to its mean colour), runs
@@ -10,9 +15,10 @@ the shipped network on every frame and pair, and records for each pair and each 
 (the default one and the retry one) the keypoint evidence (matches, Sampson inliers of the keypoint pose and of
 the network's pose on the same matches, parallax) and the rotation errors of both hypotheses against ground truth.
 ``fit`` scores a grid of rules (minimum inliers, minimum inlier ratio, largest rotation disagreement with the
-network) by the rotation error of the pose each rule
-picks, on the fit pairs, and reports the chosen rule on the validation pairs beside network-only and
-keypoints-only, overall and per condition (video / sparse, textured / texture-less).
+network) by the rotation error of the pose each rule picks on the fit pairs, then the inlier count below which a
+pair is verified again with the second octave (``VerifyOptions.retry_below_inliers``); a network veto is kept only
+when it also wins on the validation pairs. It reports the chosen rule on the validation pairs beside network-only
+and keypoints-only, overall and per condition (video / sparse, textured / texture-less).
 """
 
 from __future__ import annotations
@@ -73,7 +79,7 @@ def collect(args) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     size = tuple(int(v) for v in args.size.split("x"))
     with open(out, "w") as fh, tempfile.TemporaryDirectory() as tmp:
-        for mode in ("video", "sparse"):
+        for mode in args.modes:
             for s in range(args.sequences):
                 folder = Path(tmp) / f"{mode}_{s}"
                 folder.mkdir()
@@ -112,15 +118,21 @@ def collect(args) -> None:
                 print(f"{mode} sequence {s}: done", flush=True)
 
 
-def _load(path) -> list[dict]:
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+def _load(paths) -> list[dict]:
+    """The records of one or several collected files, in order."""
+    paths = [paths] if isinstance(paths, str | Path) else paths
+    return [json.loads(line) for path in paths for line in Path(path).read_text().splitlines() if line.strip()]
 
 
-def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement: float = 180.0) -> float:
+def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement: float = 180.0,
+          retry_below: int = 0) -> float:
     """Rotation error of the pose the rule picks (``min_inliers=None``: network only; ``-1``: keypoints whenever
-    RANSAC found a pose), with the pipeline's retry on the second octave."""
+    RANSAC found a pose), with the pipeline's retry on the second octave (``pipeline.verify_pair``): a pair the first
+    octave leaves to the network, or poses on fewer than ``retry_below`` inliers, is verified with the second octave
+    too and keeps the keypoint pose with more inliers (``fusion.verify.stronger``)."""
     if min_inliers is None:
         return rec["net_rot"]
+    taken = None  # (inliers, rotation error) of the keypoint pose kept so far
     for o in rec["octaves"].values():
         if o["kp_rot"] is None:
             continue
@@ -128,8 +140,11 @@ def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement
             return o["kp_rot"]
         if (o["kp_inliers"] >= min_inliers and o["kp_inliers"] >= min_ratio * o["matches"]
                 and o["net_inliers"] < NETWORK_SHARE * o["kp_inliers"] and o["kp_net_deg"] <= max_disagreement):
-            return o["kp_rot"]
-    return rec["net_rot"]
+            if taken is None or o["kp_inliers"] > taken[0]:
+                taken = (o["kp_inliers"], o["kp_rot"])
+        if taken is not None and taken[0] >= retry_below:
+            break
+    return rec["net_rot"] if taken is None else taken[1]
 
 
 def _score(errors: np.ndarray) -> dict:
@@ -145,20 +160,31 @@ def _table(recs, rule) -> dict:
     return out
 
 
+def _objective(recs, rule) -> float:
+    """Mean rotation error clipped at 30 degrees (a wrong pose is wrong, however wrong), over the conditions equally
+    weighted so the many video pairs do not drown the sparse ones."""
+    conds = sorted({(r["mode"], r["texture"]) for r in recs})
+    return float(np.mean([np.mean(np.minimum([_pick(r, *rule) for r in recs if (r["mode"], r["texture"]) == c],
+                                             30.0)) for c in conds]))
+
+
+def _retried(recs, rule) -> float:
+    """Share of the pairs whose second octave the rule's retry computes."""
+    n = 0
+    for r in recs:
+        first = next(iter(r["octaves"].values()))
+        ok = (first["kp_rot"] is not None and first["kp_inliers"] >= rule[0]
+              and first["kp_inliers"] >= rule[1] * first["matches"]
+              and first["net_inliers"] < NETWORK_SHARE * first["kp_inliers"] and first["kp_net_deg"] <= rule[2])
+        n += not (ok and first["kp_inliers"] >= rule[3])
+    return n / max(1, len(recs))
+
+
 def fit(args) -> None:
     recs = _load(args.fit)
-    grid = [(n, r, d) for n in (8, 10, 15, 20, 30, 40, 60, 80) for r in (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
+    grid = [(n, r, d, 0) for n in (8, 10, 15, 20, 30, 40, 60, 80) for r in (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
             for d in (180.0, 60.0, 45.0, 30.0, 20.0)]
-    # objective: mean rotation error clipped at 30 degrees (a wrong pose is wrong, however wrong), over the
-    # conditions equally weighted so the many video pairs do not drown the sparse ones
-    conds = sorted({(r["mode"], r["texture"]) for r in recs})
-
-    def objective(rule):
-        per = [np.mean(np.minimum([_pick(r, *rule) for r in recs if (r["mode"], r["texture"]) == c], 30.0))
-               for c in conds]
-        return float(np.mean(per))
-
-    scored = sorted(((objective(rule), rule) for rule in grid), key=lambda t: t[0])
+    scored = sorted(((_objective(recs, rule), rule) for rule in grid), key=lambda t: t[0])
     # rules within 1% of the best objective are a tie on this much data. Of them: the most inliers required, then
     # the highest inlier ratio (both judge the keypoints by their own evidence), then the loosest agreement with
     # the network: a veto by the network must earn its place by more than noise, because on real frames the
@@ -168,25 +194,53 @@ def fit(args) -> None:
     print("best rules on the fit pairs (objective: mean over conditions of the mean rotation error clipped at 30):")
     for obj, rule in scored[:8]:
         print(f"  min_inliers {rule[0]:3d} min_ratio {rule[1]:.1f} max_disagreement {rule[2]:5.1f}: {obj:.3f}")
-    best = chosen[1]
-    print(f"chosen (within 1% of the best, see the comment above): min_inliers {best[0]} min_ratio {best[1]} "
-          f"max_disagreement {best[2]}: {chosen[0]:.3f}")
+    rule = chosen[1][:3]
+    print(f"chosen (within 1% of the best, see the comment above): min_inliers {rule[0]} min_ratio {rule[1]} "
+          f"max_disagreement {rule[2]}: {chosen[0]:.3f}")
+    # then the retry of weakly posed pairs with the second octave's keypoints: every retry costs a finer extraction
+    # of both frames, so the smallest threshold within 1% of the best objective
+    retry = [(t, _objective(recs, rule + (t,)), _retried(recs, rule + (t,))) for t in (0, 15, 20, 30, 50, 10**6)]
+    best_retry = min(o for _, o, _ in retry)
+    retry_below = min(t for t, o, _ in retry if o <= 1.01 * best_retry)
+    print("retry below N keypoint inliers (0: only network-posed pairs; 1000000: every pair), fit pairs:")
+    for t, o, share in retry:
+        print(f"  N {t:7d}: objective {o:.3f}, second octave on {100 * share:4.1f}% of the pairs")
+    print(f"chosen: retry_below_inliers {retry_below} (the smallest within 1% of the best)")
+    best = rule + (retry_below,)
+    # the network's veto, the rule's one appeal to the network, must also hold on the validation pairs: without a
+    # gain there it stays off (on real frames the network is further off than on any synthetic pair)
+    veto_check = None
+    if args.validate and best[2] < 180.0:
+        val = _load(args.validate)
+        with_veto, without = _objective(val, best), _objective(val, best[:2] + (180.0,) + best[3:])
+        veto_check = {"max_disagreement_deg": best[2], "validation_objective": with_veto,
+                      "validation_objective_without": without}
+        print(f"the veto at {best[2]:g} deg on the validation pairs: objective {with_veto:.3f}, without it "
+              f"{without:.3f}: {'kept' if with_veto < without else 'off (no gain on the validation pairs)'}")
+        if with_veto >= without:
+            best = best[:2] + (180.0,) + best[3:]
+            rule = best[:3]
     report = {"fit_pairs": len(recs),
-              "rule": {"min_inliers": best[0], "min_inlier_ratio": best[1], "max_disagreement_deg": best[2]},
+              "rule": {"min_inliers": best[0], "min_inlier_ratio": best[1], "max_disagreement_deg": best[2],
+                       "retry_below_inliers": best[3]},
               "grid": [{"min_inliers": r[0], "min_inlier_ratio": r[1], "max_disagreement_deg": r[2], "objective": o}
-                       for o, r in scored]}
+                       for o, r in scored],
+              "retry": [{"retry_below_inliers": t, "objective": o, "second_octave_share": share}
+                        for t, o, share in retry],
+              "veto_check": veto_check}
     for label, path in (("fit", args.fit), ("validation", args.validate)):
         if not path:
             continue
         rs = _load(path)
-        rows = {"network": _table(rs, (None, 0.0)), "keypoints": _table(rs, (-1, 0.0)), "auto": _table(rs, best)}
+        rows = {"network": _table(rs, (None, 0.0)), "keypoints": _table(rs, (-1, 0.0)),
+                "auto, retry network-posed only": _table(rs, rule + (0,)), "auto": _table(rs, best)}
         report[label] = rows | {"pairs": len(rs)}
         print(f"\n{label} ({len(rs)} pairs), rotation error:")
         for cond in rows["auto"]:
             print(f"  {cond}")
             for name, tab in rows.items():
                 sc = tab[cond]
-                print(f"    {name:9s} med {sc['median']:6.2f} mean {sc['mean']:6.2f}  " +
+                print(f"    {name:30s} med {sc['median']:6.2f} mean {sc['mean']:6.2f}  " +
                       "  ".join(f"<={t:g}: {100 * sc[f'le_{t:g}']:5.1f}%" for t in THRESHOLDS_DEG))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))
@@ -200,11 +254,13 @@ def main(argv=None) -> None:
     c.add_argument("--seed", type=int, default=7000)
     c.add_argument("--sequences", type=int, default=6)
     c.add_argument("--frames", type=int, default=12)
+    c.add_argument("--modes", nargs="+", default=["video", "sparse"], choices=["video", "sparse"],
+                   help="which trajectories to render (default both)")
     c.add_argument("--size", default="640x480")
     c.add_argument("--weights", default=None)
     f = sub.add_parser("fit")
-    f.add_argument("fit")
-    f.add_argument("--validate")
+    f.add_argument("fit", nargs="+", help="collected files the rule is fitted on")
+    f.add_argument("--validate", nargs="+", help="collected files of other seeds it is validated on")
     f.add_argument("--json")
     args = p.parse_args(argv)
     {"collect": collect, "fit": fit}[args.cmd](args)

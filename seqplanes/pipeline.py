@@ -41,7 +41,7 @@ from seqplanes.fusion.poses import chain_poses
 from seqplanes.fusion.refine import RefineOptions, refine_pair_pose
 from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.tracks import build_tracks
-from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions, choose_pose
+from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions, choose_pose, needs_retry, stronger
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import (
@@ -165,16 +165,19 @@ def verify_pair(pair: PairPrediction, sift: SiftMatcher, *, feats_a: FrameFeatur
                 planes_a: FramePlanes, K_a: np.ndarray, K_b: np.ndarray, size_a: tuple[int, int],
                 options: VerifyOptions) -> PairPrediction:
     """The pair with its pose chosen by :func:`~seqplanes.fusion.verify.choose_pose` (``size_a = (W, H)`` of frame
-    a's image); a pair the default keypoints leave to the network is tried once more with the finer keypoints of
-    ``SiftOptions.retry_first_octave``. The pipeline and ``seqplanes evaluate --poses`` both verify through this."""
+    a's image); a pair the default keypoints leave to the network or pose on few inliers
+    (:func:`~seqplanes.fusion.verify.needs_retry`) is verified once more with the finer keypoints of
+    ``SiftOptions.retry_first_octave`` and keeps the stronger result. The pipeline and ``seqplanes evaluate --poses``
+    both verify through this."""
     octaves = [sift.options.first_octave]
     if sift.options.retry_first_octave is not None and sift.options.retry_first_octave != octaves[0]:
         octaves.append(sift.options.retry_first_octave)
     v = None
     for octave in octaves:
         hyp = sift.hypotheses(feats_a.at(octave), feats_b.at(octave), K_a, K_b, options.sampson_px, seed=pair.a)
-        v = choose_pose(pair.cam_a_from_cam_b, hyp, K_a, K_b, planes_a, size_a, options)
-        if v.evidence.source != "network" or options.poses == "network":
+        tried = choose_pose(pair.cam_a_from_cam_b, hyp, K_a, K_b, planes_a, size_a, options)
+        v = tried if v is None else stronger(v, tried)
+        if not needs_retry(v, options):
             break
     return replace(pair, cam_a_from_cam_b=v.cam_a_from_cam_b, evidence=v.evidence)
 

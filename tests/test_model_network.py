@@ -57,7 +57,7 @@ def _check_rigid(pair: dict) -> None:
     assert torch.allclose(q.norm(dim=-1), torch.ones(len(q)), atol=1e-5) and (q[:, 3] >= 0).all()
 
 
-@pytest.mark.parametrize("preset", ["tiny", "cpu"])
+@pytest.mark.parametrize("preset", ["tiny", "small", "cpu"])
 @pytest.mark.parametrize("size", [(256, 192), (640, 480)])
 def test_output_shapes(preset, size):
     torch.manual_seed(0)
@@ -157,7 +157,7 @@ def test_channels_last_matches_contiguous():
 
 
 def test_config_round_trip_and_unknown_keys():
-    for cfg in (ModelConfig.paper(), ModelConfig.cpu(), ModelConfig.tiny()):
+    for cfg in (ModelConfig.paper(), ModelConfig.cpu(), ModelConfig.small(), ModelConfig.tiny()):
         assert ModelConfig.from_dict(cfg.to_dict()) == cfg
         assert ModelConfig.from_json(cfg.to_json()) == cfg
     with pytest.raises(ValueError, match="unknown"):
@@ -182,11 +182,11 @@ def test_preset_by_name_is_the_one_lookup_of_the_presets():
     from seqplanes.errors import InputError
     from seqplanes.model.config import PRESETS
 
-    assert PRESETS == ("tiny", "cpu", "paper")
+    assert PRESETS == ("tiny", "small", "cpu", "paper")
     for name in PRESETS:
         assert ModelConfig.preset(name) == getattr(ModelConfig, name)()
     assert ModelConfig.preset("cpu", hidden=64) == ModelConfig.cpu(hidden=64)
-    with pytest.raises(InputError, match=r"unknown model preset 'large'; the presets are tiny, cpu, paper"):
+    with pytest.raises(InputError, match=r"unknown model preset 'large'; the presets are tiny, small, cpu, paper"):
         ModelConfig.preset("large")
     with pytest.raises(InputError, match="unknown model preset"):
         ModelConfig.preset("preset")  # a name of the class that is no preset

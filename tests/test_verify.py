@@ -18,10 +18,13 @@ from seqplanes.fusion.point_planes import (
 )
 from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.verify import (
+    VerifiedPose,
     VerifyOptions,
     choose_pose,
+    needs_retry,
     rotation_residual_px,
     sampson_distance,
+    stronger,
     triangulate,
 )
 from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction, PoseEvidence, TrackPlane, TwoViewHypotheses
@@ -184,9 +187,82 @@ def test_planar_scene_takes_the_decomposition_closest_to_the_network(corner):
 
 def test_options_are_validated():
     for bad in (dict(poses="both"), dict(sampson_px=0), dict(min_inliers=2), dict(min_inlier_ratio=1.5),
-                dict(max_disagreement_deg=float("nan"))):
+                dict(max_disagreement_deg=float("nan")), dict(retry_below_inliers=-1),
+                dict(retry_below_inliers=2.5)):
         with pytest.raises(InputError):
             VerifyOptions(**bad)
+
+
+def _verified(source, inliers):
+    return VerifiedPose(np.eye(4), PoseEvidence(source, "", 50, inliers, 0, 5.0, 1.0, "network", 0))
+
+
+def test_weak_keypoint_poses_are_retried_and_the_stronger_one_is_kept():
+    opts = VerifyOptions()  # retry below 20 inliers
+    assert needs_retry(_verified("network", 0), opts)
+    assert needs_retry(_verified("keypoints", 19), opts)
+    assert not needs_retry(_verified("keypoints", 20), opts)
+    assert needs_retry(_verified("keypoints-rotation", 12), opts)
+    assert not needs_retry(_verified("keypoints", 12), VerifyOptions(retry_below_inliers=0))
+    assert not needs_retry(_verified("network", 0), VerifyOptions(poses="network"))
+    weak, strong, net = _verified("keypoints", 12), _verified("keypoints", 40), _verified("network", 0)
+    assert stronger(weak, strong) is strong and stronger(strong, weak) is strong
+    assert stronger(weak, net) is weak and stronger(net, weak) is weak
+    tie = _verified("keypoints", 12)
+    assert stronger(weak, tie) is weak  # the first (coarser, cheaper) keypoints on a tie
+    net2 = _verified("network", 0)
+    assert stronger(net, net2) is net2
+
+
+class _OctaveSift:
+    """Stands in for SiftMatcher in verify_pair: hypotheses by octave, and which octaves were asked for."""
+
+    def __init__(self, by_octave):
+        from seqplanes.io.keypoints import SiftOptions
+
+        self.options = SiftOptions()
+        self.by_octave = by_octave
+        self.asked = []
+
+    def hypotheses(self, kp_a, kp_b, K_a, K_b, max_error_px=1.0, seed=0):
+        self.asked.append(kp_a)
+        return self.by_octave[kp_a]
+
+
+class _Feats:
+    def at(self, octave):
+        return octave
+
+
+def test_verify_pair_retries_a_weak_pose_with_finer_keypoints(corner):
+    """12 clean matches at octave 0 (a weak keypoint pose, 1 deg off), 60 at octave -1 (exact): the retry keeps the
+    octave -1 pose; a strong octave-0 pose is kept without computing the finer keypoints."""
+    from seqplanes.pipeline import verify_pair
+
+    X, planes, gt, m = corner
+    off = g.make_pose(rot(1.0) @ gt[:3, :3], gt[:3, 3])
+    m_off, _ = pair_matches(X, off)
+    few = MatchedPixels(m_off.xy_a[:12], m_off.xy_b[:12])
+    many = MatchedPixels(m.xy_a[:60], m.xy_b[:60])
+    net = g.make_pose(rot(15.0) @ gt[:3, :3], gt[:3, 3])
+    pair = PairPrediction(a=0, b=1, cam_a_from_cam_b=net, matches=np.zeros((0, 2), int), match_scores=np.zeros(0))
+    hyp = {0: TwoViewHypotheses(few, essential=unit(off), essential_inliers=np.ones(12, bool)),
+           -1: TwoViewHypotheses(many, essential=unit(gt), essential_inliers=np.ones(60, bool))}
+    sift = _OctaveSift(hyp)
+    kw = dict(feats_a=_Feats(), feats_b=_Feats(), planes_a=planes, K_a=K, K_b=K, size_a=(W, H))
+    out = verify_pair(pair, sift, options=VerifyOptions(), **kw)
+    assert sift.asked == [0, -1]
+    assert out.evidence.source == "keypoints" and out.evidence.inliers_keypoints >= 55
+    assert g.rotation_error_deg(out.cam_a_from_cam_b[:3, :3], gt[:3, :3]) < 0.05
+    # retrying only network-posed pairs (the old behaviour) keeps the weak octave-0 pose
+    sift = _OctaveSift(hyp)
+    out = verify_pair(pair, sift, options=VerifyOptions(retry_below_inliers=0), **kw)
+    assert sift.asked == [0] and out.evidence.inliers_keypoints == 12
+    assert abs(g.rotation_error_deg(out.cam_a_from_cam_b[:3, :3], gt[:3, :3]) - 1.0) < 0.05
+    # a strong first pose: no retry
+    sift = _OctaveSift({0: hyp[-1], -1: hyp[0]})
+    out = verify_pair(pair, sift, options=VerifyOptions(), **kw)
+    assert sift.asked == [0] and out.evidence.inliers_keypoints >= 55
 
 
 def _evidence(inliers):

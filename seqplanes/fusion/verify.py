@@ -47,6 +47,10 @@ class VerifyOptions:
     # taken (off by default: measured, it rescued texture-poor sequences with wrong keypoint poses and broke correct
     # wider-baseline ones, where the network's |t| is what is wrong)
     min_triangulation_deg: float = 0.25  # points seen under a smaller angle give no scale
+    # a pair whose keypoint pose rests on fewer inliers than this (or that the keypoints leave to the network) is
+    # verified once more with the finer keypoints of SiftOptions.retry_first_octave, and the keypoint pose with more
+    # inliers is kept (fitted with the rule: docs/model/pose_rule.json, "retry"; 0: retry only network-posed pairs)
+    retry_below_inliers: int = 20
 
     def __post_init__(self):
         if self.poses not in POSE_MODES:
@@ -60,6 +64,9 @@ class VerifyOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 5:
                 raise InputError(f"verification option {name} must be an integer >= 5, got {v!r}")
+        v = self.retry_below_inliers
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+            raise InputError(f"verification option retry_below_inliers must be an integer >= 0, got {v!r}")
         for name in ("min_inlier_ratio", "planar_share", "network_share"):
             if not 0 <= getattr(self, name) <= 1:
                 raise InputError(f"verification option {name} must be in [0, 1], got {getattr(self, name)!r}")
@@ -71,6 +78,25 @@ class VerifiedPose:
 
     cam_a_from_cam_b: np.ndarray  # [4, 4] metric
     evidence: PoseEvidence
+
+
+def needs_retry(v: VerifiedPose, options: VerifyOptions) -> bool:
+    """Whether a pair verified with one set of keypoints is worth verifying again with finer ones: the keypoints
+    left it to the network, or their pose rests on fewer than ``options.retry_below_inliers`` inliers."""
+    if options.poses == "network":
+        return False
+    return v.evidence.source == "network" or v.evidence.inliers_keypoints < options.retry_below_inliers
+
+
+def stronger(first: VerifiedPose, second: VerifiedPose) -> VerifiedPose:
+    """Of two verifications of the same pair (two keypoint sets), the keypoint pose with more inliers (the first on
+    a tie); a keypoint pose over the network's; the second when both fell back to the network (its reason names
+    the last keypoints tried)."""
+    if first.evidence.source == "network":
+        return second
+    if second.evidence.source == "network":
+        return first
+    return second if second.evidence.inliers_keypoints > first.evidence.inliers_keypoints else first
 
 
 # --------------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ from typing import Literal, get_args
 
 from seqplanes.errors import InputError
 
-Preset = Literal["tiny", "cpu", "paper"]
+Preset = Literal["tiny", "small", "cpu", "paper"]
 PRESETS: tuple[str, ...] = get_args(Preset)  # the names ModelConfig.preset takes, smallest first
 
 _MAX_INT = 1 << 16  # no width, count or size of this network comes near; a config from a file may say anything
@@ -221,6 +221,21 @@ class ModelConfig:
             "pixel_decoder": {"kind": "deformable", "num_layers": 2, "heads": 8, "points": 4, "ffn": 512},
             "decoder": {"num_layers": 6, "heads": 8, "ffn": 512, "num_queries": 20},
             "pair": {"qk_heads": 1, "v_heads": 4, "cross_embed": True, "mlp_hidden": (512, 512)},
+        }
+        return _merge(_merge(cls(), base), overrides)
+
+    @classmethod
+    def small(cls, **overrides) -> ModelConfig:
+        """Between ``tiny`` and ``cpu``: the cpu preset's half-width ResNet-18 (image features are what planes need)
+        with half its transformer (hidden 64, an FPN pixel decoder, 4 query-decoder layers of FFN 256, 20 queries,
+        pose MLP (256, 256)): more optimizer steps per CPU-hour than ``cpu``, more capacity than ``tiny``. Its
+        matched comparison with both is in the model card (seqplanes-cpu.md, "Model size for the budget")."""
+        base = {
+            "hidden": 64,
+            "backbone": {"depth": 18, "width": 32, "norm": "gn"},
+            "pixel_decoder": {"kind": "fpn", "num_layers": 1, "heads": 4, "points": 4, "ffn": 256},
+            "decoder": {"num_layers": 4, "heads": 4, "ffn": 256, "num_queries": 20},
+            "pair": {"qk_heads": 1, "v_heads": 4, "cross_embed": True, "mlp_hidden": (256, 256)},
         }
         return _merge(_merge(cls(), base), overrides)
 
