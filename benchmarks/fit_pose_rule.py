@@ -119,8 +119,7 @@ def collect(args) -> None:
 
 
 def _load(paths) -> list[dict]:
-    """The records of one or several collected files, in order."""
-    paths = [paths] if isinstance(paths, str | Path) else paths
+    """The records of the collected files, in order."""
     return [json.loads(line) for path in paths for line in Path(path).read_text().splitlines() if line.strip()]
 
 
@@ -132,19 +131,26 @@ def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement
     too and keeps the keypoint pose with more inliers (``fusion.verify.stronger``)."""
     if min_inliers is None:
         return rec["net_rot"]
+    rule = (min_inliers, min_ratio, max_disagreement)
     taken = None  # (inliers, rotation error) of the keypoint pose kept so far
     for o in rec["octaves"].values():
         if o["kp_rot"] is None:
             continue
         if min_inliers < 0:
             return o["kp_rot"]
-        if (o["kp_inliers"] >= min_inliers and o["kp_inliers"] >= min_ratio * o["matches"]
-                and o["net_inliers"] < NETWORK_SHARE * o["kp_inliers"] and o["kp_net_deg"] <= max_disagreement):
+        if _accepted(o, rule):
             if taken is None or o["kp_inliers"] > taken[0]:
                 taken = (o["kp_inliers"], o["kp_rot"])
         if taken is not None and taken[0] >= retry_below:
             break
     return rec["net_rot"] if taken is None else taken[1]
+
+
+def _accepted(o: dict, rule) -> bool:
+    """Whether the rule ``(min_inliers, min_ratio, max_disagreement, ...)`` takes one octave's keypoint pose
+    (mirrors ``fusion.verify.choose_pose``)."""
+    return (o["kp_rot"] is not None and o["kp_inliers"] >= rule[0] and o["kp_inliers"] >= rule[1] * o["matches"]
+            and o["net_inliers"] < NETWORK_SHARE * o["kp_inliers"] and o["kp_net_deg"] <= rule[2])
 
 
 def _score(errors: np.ndarray) -> dict:
@@ -170,18 +176,13 @@ def _objective(recs, rule) -> float:
 
 def _retried(recs, rule) -> float:
     """Share of the pairs whose second octave the rule's retry computes."""
-    n = 0
-    for r in recs:
-        first = next(iter(r["octaves"].values()))
-        ok = (first["kp_rot"] is not None and first["kp_inliers"] >= rule[0]
-              and first["kp_inliers"] >= rule[1] * first["matches"]
-              and first["net_inliers"] < NETWORK_SHARE * first["kp_inliers"] and first["kp_net_deg"] <= rule[2])
-        n += not (ok and first["kp_inliers"] >= rule[3])
-    return n / max(1, len(recs))
+    firsts = [next(iter(r["octaves"].values())) for r in recs]
+    return sum(not (_accepted(o, rule) and o["kp_inliers"] >= rule[3]) for o in firsts) / max(1, len(recs))
 
 
 def fit(args) -> None:
     recs = _load(args.fit)
+    val = _load(args.validate) if args.validate else None
     grid = [(n, r, d, 0) for n in (8, 10, 15, 20, 30, 40, 60, 80) for r in (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
             for d in (180.0, 60.0, 45.0, 30.0, 20.0)]
     scored = sorted(((_objective(recs, rule), rule) for rule in grid), key=lambda t: t[0])
@@ -210,8 +211,7 @@ def fit(args) -> None:
     # the network's veto, the rule's one appeal to the network, must also hold on the validation pairs: without a
     # gain there it stays off (on real frames the network is further off than on any synthetic pair)
     veto_check = None
-    if args.validate and best[2] < 180.0:
-        val = _load(args.validate)
+    if val is not None and best[2] < 180.0:
         with_veto, without = _objective(val, best), _objective(val, best[:2] + (180.0,) + best[3:])
         veto_check = {"max_disagreement_deg": best[2], "validation_objective": with_veto,
                       "validation_objective_without": without}
@@ -228,10 +228,9 @@ def fit(args) -> None:
               "retry": [{"retry_below_inliers": t, "objective": o, "second_octave_share": share}
                         for t, o, share in retry],
               "veto_check": veto_check}
-    for label, path in (("fit", args.fit), ("validation", args.validate)):
-        if not path:
+    for label, rs in (("fit", recs), ("validation", val)):
+        if rs is None:
             continue
-        rs = _load(path)
         rows = {"network": _table(rs, (None, 0.0)), "keypoints": _table(rs, (-1, 0.0)),
                 "auto, retry network-posed only": _table(rs, rule + (0,)), "auto": _table(rs, best)}
         report[label] = rows | {"pairs": len(rs)}

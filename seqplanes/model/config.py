@@ -230,14 +230,13 @@ class ModelConfig:
         with half its transformer (hidden 64, an FPN pixel decoder, 4 query-decoder layers of FFN 256, 20 queries,
         pose MLP (256, 256)): more optimizer steps per CPU-hour than ``cpu``, more capacity than ``tiny``. Its
         matched comparison with both is in the model card (seqplanes-cpu.md, "Model size for the budget")."""
-        base = {
+        half_transformer = {
             "hidden": 64,
-            "backbone": {"depth": 18, "width": 32, "norm": "gn"},
-            "pixel_decoder": {"kind": "fpn", "num_layers": 1, "heads": 4, "points": 4, "ffn": 256},
-            "decoder": {"num_layers": 4, "heads": 4, "ffn": 256, "num_queries": 20},
-            "pair": {"qk_heads": 1, "v_heads": 4, "cross_embed": True, "mlp_hidden": (256, 256)},
+            "pixel_decoder": {"kind": "fpn", "num_layers": 1, "heads": 4, "ffn": 256},
+            "decoder": {"num_layers": 4, "heads": 4, "ffn": 256},
+            "pair": {"mlp_hidden": (256, 256)},
         }
-        return _merge(_merge(cls(), base), overrides)
+        return _merge(cls.cpu(**half_transformer), overrides)
 
     @classmethod
     def tiny(cls, **overrides) -> ModelConfig:
