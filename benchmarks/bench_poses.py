@@ -4,7 +4,8 @@
         [--synth-video DIR] [--synth-sparse DIR] [--weights NAME]
 
 Each sequence is reconstructed by ``seqplanes.pipeline.reconstruct`` with the shipped weights and each ``--poses``
-mode; reported per sequence: adjacent-pair rotation error median (deg), translation direction error median (deg),
+mode; reported per sequence, over consecutive frames of the chained trajectory (the pair poses, or the bridges that
+chaining took around network-posed pairs): rotation error median (deg), translation direction error median (deg),
 scale error median (|log(|t| / |t_gt|)| as a percentage), ATE after Sim(3) alignment (metres of the ground truth),
 frames posed, pose sources, plane tracks and seconds. ``--synth-video DIR`` adds every sequence folder under DIR
 (``seqplanes synth --mode video``, seeds never used in training) as one group, summarised over its pairs.
@@ -41,11 +42,9 @@ def _errors(scene) -> dict:
 
     gt = scene.gt_world_from_cam
     rot, tdir, scale = [], [], []
-    for p in scene.pairs:
-        if p.b != p.a + 1:
-            continue
-        T = g.relative_pose(gt[p.a], gt[p.b])
-        est = np.asarray(p.cam_a_from_cam_b)
+    for a in range(scene.num_frames - 1):  # consecutive frames of the chained trajectory, as users get it
+        T = g.relative_pose(gt[a], gt[a + 1])
+        est = g.relative_pose(scene.world_from_cam[a], scene.world_from_cam[a + 1])
         rot.append(float(g.rotation_error_deg(est[:3, :3], T[:3, :3])))
         nt, ne = np.linalg.norm(T[:3, 3]), np.linalg.norm(est[:3, 3])
         if nt > 1e-6 and ne > 1e-9:
@@ -59,17 +58,18 @@ def _median(v):
     return float(statistics.median(v)) if v else float("nan")
 
 
-def run_group(name: str, specs: list[dict], mode: str, predictor) -> dict:
+def run_group(name: str, specs: list[dict], mode: str, predictor, bridge: bool = True) -> dict:
     from seqplanes import pipeline
     from seqplanes.fusion.verify import VerifyOptions
     from seqplanes.io.frames import read_frames
 
-    rot, tdir, scale, ates, sources, tracks, secs = [], [], [], [], {}, [], []
+    rot, tdir, scale, ates, sources, tracks, secs, bridges = [], [], [], [], {}, [], [], 0
     for spec in specs:
         kw = {k: (str(v) if isinstance(v, Path) else v) for k, v in spec.items() if k != "path"}
         frames = read_frames(str(spec["path"]), **kw)
         t = time.perf_counter()
-        scene = pipeline.reconstruct(frames, predictor, pipeline.ReconstructOptions(verify=VerifyOptions(poses=mode)))
+        options = pipeline.ReconstructOptions(verify=VerifyOptions(poses=mode, bridge=bridge))
+        scene = pipeline.reconstruct(frames, predictor, options)
         secs.append(time.perf_counter() - t)
         e = _errors(scene)
         rot += e["rot"]
@@ -77,6 +77,7 @@ def run_group(name: str, specs: list[dict], mode: str, predictor) -> dict:
         scale += e["scale"]
         ates.append(e["ate"])
         tracks.append(len(scene.tracks))
+        bridges += scene.report.bridges or 0
         for k, v in (scene.report.pose_sources or {"network": len(scene.pairs)}).items():
             sources[k] = sources.get(k, 0) + v
     return {"group": name, "mode": mode, "sequences": len(specs), "pairs": len(rot),
@@ -84,7 +85,7 @@ def run_group(name: str, specs: list[dict], mode: str, predictor) -> dict:
             "rot_le_1deg": float(np.mean(np.array(rot) <= 1.0)) if rot else float("nan"),
             "tdir_deg_median": _median(tdir), "scale_err_pct_median": 100 * (np.exp(_median(scale)) - 1),
             "ate_m_median": _median(ates), "pose_sources": sources, "tracks": tracks,
-            "seconds_median": _median(secs)}
+            "bridges": bridges, "seconds_median": _median(secs)}
 
 
 def main(argv=None) -> None:
@@ -94,6 +95,7 @@ def main(argv=None) -> None:
     p.add_argument("--synth-video", metavar="DIR", help="a folder of synthetic video sequence folders")
     p.add_argument("--synth-sparse", metavar="DIR", help="a folder of synthetic sparse sequence folders")
     p.add_argument("--weights", default=None, help="weights name or file (default: the shipped weights)")
+    p.add_argument("--no-bridge", action="store_true", help="no bridging pairs (i-2, i) around network-posed pairs")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
     import pycolmap
@@ -113,13 +115,14 @@ def main(argv=None) -> None:
     rows = []
     for gname, specs in groups.items():
         for mode in args.modes.split(","):
-            r = run_group(gname, specs, mode, predictor)
+            r = run_group(gname, specs, mode, predictor, bridge=not args.no_bridge)
             rows.append(r)
             tracks = r["tracks"] if len(r["tracks"]) < 3 else _median(r["tracks"])
             print(f"{gname:12s} {mode:9s} pairs {r['pairs']:3d}  R med {r['rot_deg_median']:6.2f} mean "
                   f"{r['rot_deg_mean']:6.2f} <=1deg {100 * r['rot_le_1deg']:5.1f}%  "
                   f"tdir med {r['tdir_deg_median']:5.1f}  scale err med {r['scale_err_pct_median']:5.1f}%  "
-                  f"ATE med {r['ate_m_median']:.3f} m  sources {r['pose_sources']}  tracks {tracks}  "
+                  f"ATE med {r['ate_m_median']:.3f} m  sources {r['pose_sources']}  bridges {r['bridges']}  "
+                  f"tracks {tracks}  "
                   f"{r['seconds_median']:.1f} s", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))

@@ -377,6 +377,9 @@ def _add_reconstruct(sub) -> None:
                    "matches and takes the keypoint pose where the rule of docs/architecture.md trusts it; network "
                    "(the paper's pipeline; the default with --oracle, whose poses are exact); keypoints (whenever "
                    "RANSAC finds a pose)")
+    p.add_argument("--no-bridge", action="store_true", help="do not pose the pairs (i-2, i) that bridge an adjacent "
+                   "pair the keypoints left to the network (by default such a bridge, where keypoints pose it, "
+                   "carries the poses around the network's)")
     _add_fusion_flags(p)
     p.add_argument("--save-predictions", metavar="FILE.npz", help="also save the network's and the keypoints' "
                    "predictions, so `seqplanes fuse FILE.npz` can re-run fusion with other options without the network")
@@ -406,7 +409,8 @@ def _add_fusion_flags(p) -> None:
 
 
 def _reconstruct_options(args, poses: str | None = None):
-    """The ``--preset`` option set (default: the defaults) with ``--refine``, ``--adjust`` and ``poses`` over it."""
+    """The ``--preset`` option set (default: the defaults) with ``--refine``, ``--adjust``, ``--no-bridge`` and
+    ``poses`` over it."""
 
     from seqplanes.pipeline import ReconstructOptions
 
@@ -416,8 +420,11 @@ def _reconstruct_options(args, poses: str | None = None):
         changes["refine"] = dataclasses.replace(options.refine, enabled=True)
     if args.adjust:
         changes["adjust"] = dataclasses.replace(options.adjust, enabled=True)
-    if poses is not None:
-        changes["verify"] = dataclasses.replace(options.verify, poses=poses)
+    verify = {"poses": poses} if poses is not None else {}
+    if getattr(args, "no_bridge", False):
+        verify["bridge"] = False
+    if verify:
+        changes["verify"] = dataclasses.replace(options.verify, **verify)
     return dataclasses.replace(options, **changes)
 
 
@@ -476,7 +483,8 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
     if scene.num_frames == 1:
         lines[0] += " (single view)"
     if report.pose_sources is not None:
-        lines.append("  pair poses: " + ", ".join(f"{v} {k}" for k, v in report.pose_sources.items() if v))
+        bridged = f"; {report.bridges} bridging pairs around network-posed ones" if report.bridges else ""
+        lines.append("  pair poses: " + ", ".join(f"{v} {k}" for k, v in report.pose_sources.items() if v) + bridged)
     times = _stage_times(scene.timings)
     lines.append("  time: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + f", total {wall_s:.2f} s")
     if scene.gt_world_from_cam is not None:

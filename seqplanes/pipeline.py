@@ -41,7 +41,14 @@ from seqplanes.fusion.poses import chain_poses
 from seqplanes.fusion.refine import RefineOptions, refine_pair_pose
 from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.tracks import build_tracks
-from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions, choose_pose, needs_retry, stronger
+from seqplanes.fusion.verify import (
+    POSE_SOURCES,
+    VerifyOptions,
+    choose_pose,
+    keypoint_posed,
+    needs_retry,
+    stronger,
+)
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import (
@@ -257,7 +264,10 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     kept_planes: list[FramePlanes] = []
     pairs: list[PairPrediction] = []
     hits: dict[tuple[int, int], PlaneHits] = {}
-    recent: dict[int, _Encoded] = {}  # the last max(offsets) frames
+    bridging = sift is not None and options.verify.bridge and 2 not in offsets
+    window = max(*offsets, 2 if bridging else 1)
+    network_posed: set[int] = set()  # a such that the adjacent pair (a, a + 1) kept the network's pose
+    recent: dict[int, _Encoded] = {}  # the last `window` frames
     for i in progress(range(n), desc="frames", total=n):
         current, summary = _encode_frame(i, frames, predictor, K=K, sift=sift, options=options, timings=timings)
         summaries.append(summary)
@@ -267,8 +277,17 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
             pairs.append(pair)
             if hit is not None:
                 hits[(j, i)] = hit
+            if j == i - 1 and sift is not None and not keypoint_posed(pair):
+                network_posed.add(j)
+        if bridging and i >= 2 and network_posed & {i - 2, i - 1}:
+            # a bridge (i - 2, i) around a network-posed neighbour pair of frame i - 1, kept where keypoints pose it
+            pair, hit = _predict_pair(i - 2, recent[i - 2], i, current, predictor, sift=sift, K=K, size=size,
+                                      verify=options.verify, timings=timings)
+            if keypoint_posed(pair):
+                pairs.append(pair)
+                hits[(i - 2, i)] = hit
         recent[i] = current
-        recent.pop(i - max(offsets), None)  # frame i - max(offsets) is paired with nothing after i
+        recent.pop(i - window, None)  # frame i - window is paired with nothing after i
         if options.keep_frame_planes:
             kept_planes.append(current.planes)
         del current  # the only references left are in `recent`
@@ -406,6 +425,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
             pairs, scale_report = consistent_scales(pairs, K)
         sources = [p.evidence.source for p in pairs if p.evidence is not None]
         extra["pose_sources"] = {src: sources.count(src) for src in POSE_SOURCES}
+        asked = (1, *predictions.options.get("extra_pairs", ()))
+        extra["bridges"] = sum(p.b - p.a not in asked for p in pairs)
         extra["scale"] = asdict(scale_report)
     with timings.section("chain"):
         world_from_cam = chain_poses(pairs, n)

@@ -236,6 +236,7 @@ class RunReport:
     num_pairs: int = 0
     tracks: dict = field(default_factory=dict)  # track counts: from_matches, final, reassociated, ...
     pose_sources: dict | None = None  # pairs per pose source (network, keypoints, ...) when verified
+    bridges: int | None = None  # keypoint-posed pairs (i - 2, i) added around network-posed pairs, when verified
     scale: dict | None = None  # the chain-scale fit (fusion/scale.py) when verified
     planes_from_points: dict | None = None  # plane refits from triangulated keypoints (opt-in)
     refine: dict | None = None  # plane-based refinement: accepted count and per-pair log

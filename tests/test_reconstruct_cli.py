@@ -330,3 +330,16 @@ def test_fuse_re_runs_fusion_on_saved_predictions(synthetic, tmp_path, capsys):
     assert acc["info"]["options"]["refine"]["enabled"] and acc["info"]["options"]["adjust"]["enabled"]
     assert acc["info"]["options"]["extra_pairs"] == []  # the saved predictions' pairs, not the preset's
     assert "adjust" in acc["info"] and "refine" in acc["info"]
+
+
+def test_no_bridge_flag_turns_the_bridges_off_over_any_preset():
+    import argparse
+
+    def options(**flags):
+        return cli._reconstruct_options(argparse.Namespace(refine=False, adjust=False, **flags))
+
+    assert options(preset="default").verify.bridge
+    off = options(preset="default", no_bridge=True)
+    assert not off.verify.bridge and off.verify.poses == "auto"
+    assert not cli._reconstruct_options(argparse.Namespace(refine=False, adjust=False, no_bridge=True,
+                                                           preset="accurate"), poses="keypoints").verify.bridge

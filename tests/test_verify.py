@@ -291,6 +291,28 @@ def test_consistent_scales_recover_the_ratio_of_consecutive_translations():
     assert {p.evidence.scale_source for p in out} == {"chain"}
 
 
+def test_consistent_scales_tie_a_bridge_to_the_pairs_it_shares_frames_with():
+    """Pairs (0, 1), (1, 2) and the bridge (0, 2), each scale off by its own factor: every two share a frame, so all
+    three ratios are fixed by the shared points."""
+    rng = np.random.default_rng(4)
+    world_from_cam = [np.eye(4), g.make_pose(rot(2.0), np.array([0.2, 0.0, 0.05])),
+                      g.make_pose(rot(4.0), np.array([0.5, 0.01, 0.1]))]
+    X_w = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-1, 1, 300), rng.uniform(3, 6, 300)])
+    pairs = []
+    for (a, b), wrong_scale in (((0, 1), 1.3), ((1, 2), 0.6), ((0, 2), 1.8)):
+        T = g.relative_pose(world_from_cam[a], world_from_cam[b])
+        m, _ = pair_matches(g.transform_points(g.invert(world_from_cam[a]), X_w), T)
+        bad = T.copy()
+        bad[:3, 3] *= wrong_scale
+        pairs.append(PairPrediction(a, b, bad, np.zeros((0, 2), np.int64), np.zeros(0), _evidence(m)))
+    out, report = consistent_scales(pairs, K, sigma_prior=0.3)
+    assert report.pairs == 3 and report.links == 3
+    ratio = [np.linalg.norm(p.cam_a_from_cam_b[:3, 3])
+             / np.linalg.norm(g.relative_pose(world_from_cam[p.a], world_from_cam[p.b])[:3, 3]) for p in out]
+    assert max(ratio) / min(ratio) < 1.01  # one scale for all three
+    assert abs(ratio[0] - (1.3 * 0.6 * 1.8) ** (1 / 3)) < 0.05  # the geometric mean of the priors
+
+
 def _summary(normals, offsets):
     P = len(offsets)
     return FrameSummary(K=K, width=W, height=H, normals=np.asarray(normals, float), offsets=np.asarray(offsets, float),
@@ -410,3 +432,39 @@ def test_reconstruct_verifies_pairs_and_records_the_pose_source(tmp_path):
     for a, b in zip(auto.pairs, back.pairs):
         assert b.evidence.source == a.evidence.source and b.evidence.inliers_keypoints == a.evidence.inliers_keypoints
         assert b.evidence.scale_source == a.evidence.scale_source and b.evidence.inliers is None
+
+
+@pytest.mark.slow
+def test_a_network_posed_pair_is_bridged_by_keypoints(tmp_path):
+    """examples/room, the oracle's poses spoiled by 5 degrees, frame 1 blanked (no keypoints): pairs (0, 1) and (1, 2)
+    keep the network's pose, the bridge (0, 2) is posed by keypoints and carries frame 2 on; without bridging the
+    noise of two network poses stays in the trajectory."""
+    from dataclasses import replace as dc_replace
+
+    from seqplanes.io.frames import read_frames
+    from seqplanes.io.scene_json import read_scene_json, write_scene_json
+    from seqplanes.pipeline import ReconstructOptions, reconstruct
+    from seqplanes.synth.oracle import OraclePredictor
+
+    frames = read_frames("examples/room", max_frames=5)
+    images = [frames.images[i] for i in range(5)]
+    images[1] = np.full_like(images[1], 128)
+    frames = dc_replace(frames, images=images)
+    noisy = OraclePredictor.from_frames(frames, pose_noise_deg=5.0, seed=1)
+    gt = frames.gt_world_from_cam
+
+    def error_0_to(scene, i):
+        est = g.relative_pose(scene.world_from_cam[0], scene.world_from_cam[i])
+        return float(g.rotation_error_deg(est[:3, :3], g.relative_pose(gt[0], gt[i])[:3, :3]))
+
+    bridged = reconstruct(frames, noisy)
+    kinds = {(p.a, p.b): p.evidence.source for p in bridged.pairs}
+    assert kinds[(0, 1)] == kinds[(1, 2)] == "network" and kinds[(0, 2)] == "keypoints"
+    assert (1, 3) not in kinds  # tried around (1, 2), but frame 1 has no keypoints: not kept
+    assert bridged.report.bridges == 1
+    assert max(error_0_to(bridged, i) for i in (2, 3, 4)) < 1.0
+    plain = reconstruct(frames, noisy, ReconstructOptions(verify=VerifyOptions(bridge=False)))
+    assert (0, 2) not in {(p.a, p.b) for p in plain.pairs} and not plain.report.bridges
+    assert min(error_0_to(plain, i) for i in (2, 3, 4)) > 2.0
+    back = read_scene_json(write_scene_json(bridged, tmp_path / "scene.json"))
+    assert back.report.bridges == 1 and (0, 2) in {(p.a, p.b) for p in back.pairs}

@@ -1,35 +1,71 @@
-"""Camera poses of a sequence from its pair predictions: chaining the adjacent relative poses (world = camera 0).
+"""Camera poses of a sequence from its pair predictions (world = camera 0).
+
+Each frame is posed along one path of pairs from frame 0. With keypoint verification a pair's pose is either the
+keypoints' (a fraction of a degree on video) or the network's (degrees); the path a frame takes avoids the
+network-posed pairs wherever keypoint-posed pairs go around them (the bridges ``pipeline.predict`` adds across such a
+pair, or ``extra_pairs``), and otherwise follows the adjacent pairs ``(i, i + 1)``, as plain chaining does.
 
 Refinement of single pairs lives in ``refine.py``, the joint adjustment of all poses and planes in ``adjust.py``.
 """
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Sequence
 
 import numpy as np
 
 from seqplanes import geometry
+from seqplanes.fusion.verify import keypoint_posed
 from seqplanes.types import PairPrediction
 
 
-def chain_poses(pairs: Sequence[PairPrediction], num_frames: int) -> np.ndarray:
-    """``world_from_cam [n, 4, 4]`` from the adjacent pairs ``(i, i+1)``; ``world_from_cam[0] = I``.
+def _edge_cost(pair: PairPrediction) -> tuple[int, float] | None:
+    """``(network-posed pairs, frame span)`` a pair adds to a path; None: not used for chaining. A non-adjacent pair
+    is used only when keypoints posed it, and costs half a frame more than the adjacent pairs it spans, so it is
+    taken only to avoid a network-posed pair."""
+    span = pair.b - pair.a
+    if span == 1:
+        return (0 if keypoint_posed(pair) else 1, 1.0)
+    return (0, span + 0.5) if keypoint_posed(pair) else None
 
-    ``world_from_cam[i+1] = world_from_cam[i] @ cam_a_from_cam_b`` of pair ``(i, i+1)``. Other pairs (extra
-    edges) are ignored here; they enter through the tracks and the global adjustment. Raises ``ValueError``
-    when an adjacent pair is missing.
+
+def chain_poses(pairs: Sequence[PairPrediction], num_frames: int) -> np.ndarray:
+    """``world_from_cam [n, 4, 4]``, ``world_from_cam[0] = I``, each frame posed along its cheapest path of pairs.
+
+    A path's cost is the number of network-posed pairs on it, then its frame span (:func:`_edge_cost`), so with only
+    adjacent pairs, or with every pair keypoint-posed, this is plain chaining:
+    ``world_from_cam[i+1] = world_from_cam[i] @ cam_a_from_cam_b`` of pair ``(i, i+1)``. Pairs are walked in
+    either direction. Other pairs enter through the tracks and the global adjustment. Raises ``ValueError`` when a
+    frame is connected to frame 0 by no pair.
     """
-    adjacent = {p.a: p for p in pairs if p.b == p.a + 1}
-    out = np.tile(np.eye(4), (num_frames, 1, 1))
-    for i in range(num_frames - 1):
-        if i not in adjacent:
-            raise ValueError(f"chain_poses needs the adjacent pair ({i}, {i + 1}); it is missing")
-        T = np.asarray(adjacent[i].cam_a_from_cam_b, dtype=np.float64)
+    edges: dict[int, list[tuple[tuple[int, float], int, np.ndarray]]] = {i: [] for i in range(num_frames)}
+    for p in pairs:
+        cost = _edge_cost(p)
+        if cost is None:
+            continue
+        T = np.asarray(p.cam_a_from_cam_b, dtype=np.float64)
         if T.shape != (4, 4):
-            raise ValueError(f"pair ({i}, {i + 1}) cam_a_from_cam_b must be [4, 4], got {T.shape}")
+            raise ValueError(f"pair ({p.a}, {p.b}) cam_a_from_cam_b must be [4, 4], got {T.shape}")
         # re-projecting onto SO(3) keeps float round-off from accumulating over long chains
         T = geometry.make_pose(geometry.orthonormalize(T[:3, :3]), T[:3, 3])
-        out[i + 1] = geometry.compose(out[i], T)
+        edges[p.a].append((cost, p.b, T))  # world_from_cam[b] = world_from_cam[a] @ T
+        edges[p.b].append((cost, p.a, geometry.invert(T)))
+    out = np.tile(np.eye(4), (num_frames, 1, 1))
+    done = np.zeros(num_frames, bool)
+    heap: list = [((0, 0.0), 0, 0, np.eye(4))]  # (cost, frame, tie-breaker, world_from_cam)
+    count = 1
+    while heap:
+        cost, i, _, pose = heapq.heappop(heap)
+        if done[i]:
+            continue
+        done[i], out[i] = True, pose
+        for (net, span), j, T in edges[i]:
+            if not done[j]:
+                heapq.heappush(heap, ((cost[0] + net, cost[1] + span), j, count, geometry.compose(pose, T)))
+                count += 1
+    if num_frames and not done.all():
+        i = int(np.flatnonzero(~done)[0])
+        raise ValueError(f"frame {i} is connected to frame 0 by no pair: chain_poses needs the adjacent pair "
+                         f"({i - 1}, {i}); it is missing")
     return out
-

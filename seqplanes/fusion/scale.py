@@ -1,11 +1,12 @@
-"""One scale along the sequence: the translations of keypoint-posed adjacent pairs made consistent with each other.
+"""One scale along the sequence: the translations of keypoint-posed pairs made consistent with each other.
 
 Each keypoint pose's metric scale comes from the network's planar depth (``fusion/verify.py``), which is noisy frame
-by frame (tens of percent on real frames), so chained poses would wobble in scale. Consecutive pairs
-``(i - 1, i)`` and ``(i, i + 1)`` see the same keypoints of frame ``i``: their triangulated depths in frame ``i``
-fix the ratio of the two translations to about a percent. One linear least squares in log-scale then combines
-those ratios (tight) with every pair's own network scale (loose prior), as monocular visual odometry does with a
-metric prior: the shape of the trajectory comes from the keypoints, its metres from the network.
+by frame (tens of percent on real frames), so chained poses would wobble in scale. Two pairs that share a frame (the
+consecutive ``(i - 1, i)`` and ``(i, i + 1)``, or a bridge ``(i - 2, i)`` and its neighbours) see the same keypoints
+of that frame: their triangulated depths there fix the ratio of the two translations to about a percent. One linear
+least squares in log-scale then combines those ratios (tight) with every pair's own network scale (loose prior), as
+monocular visual odometry does with a metric prior: the shape of the trajectory comes from the keypoints, its metres
+from the network.
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ KEYPOINT_SOURCES = ("keypoints",)
 class ScaleReport:
     """What :func:`consistent_scales` did: pairs rescaled, links between them, and the factors applied."""
 
-    pairs: int  # keypoint-posed adjacent pairs whose scale was solved
-    links: int  # consecutive pairs tied by shared keypoints
+    pairs: int  # keypoint-posed pairs whose scale was solved
+    links: int  # pairs of them tied by shared keypoints of a common frame
     factors: tuple[float, ...]  # multiplier applied to each solved pair's translation, in pair order
 
 
@@ -44,21 +45,25 @@ def _depths(inliers: MatchedPixels, K: np.ndarray, cam_a_from_cam_b: np.ndarray,
 def consistent_scales(pairs: Sequence[PairPrediction], K: np.ndarray, *, min_points: int = 8,
                       min_angle_deg: float = 0.25, sigma_prior: float = 0.3) -> tuple[list[PairPrediction],
                                                                                           ScaleReport]:
-    """Rescale the translations of the keypoint-posed adjacent pairs (``evidence.source == "keypoints"``).
+    """Rescale the translations of the keypoint-posed pairs (``evidence.source == "keypoints"``, any frame offset).
 
     Unknowns ``x_k = log`` of pair ``k``'s scale factor. Residuals: ``x_k / sigma_prior`` (the network's scale of
-    that pair, loose) and, for consecutive pairs sharing at least ``min_points`` well-triangulated keypoints of
-    their common frame, ``(x_{k+1} - x_k - log rho_k) / sigma_k`` with ``rho_k`` the median ratio of the two
-    depth estimates and ``sigma_k`` its robust standard error. Other pairs are returned unchanged.
+    that pair, loose) and, for two pairs sharing a frame and at least ``min_points`` well-triangulated keypoints of
+    it, ``(x_q - x_p - log rho) / sigma`` with ``rho`` the median ratio of pair ``p``'s depth estimates to pair
+    ``q``'s and ``sigma`` its robust standard error. Other pairs are returned unchanged.
     """
     K = np.asarray(K, np.float64)
     order = sorted(range(len(pairs)), key=lambda i: (pairs[i].a, pairs[i].b))
-    solved = [i for i in order if pairs[i].b == pairs[i].a + 1 and pairs[i].evidence is not None
+    solved = [i for i in order if pairs[i].evidence is not None
               and pairs[i].evidence.source in KEYPOINT_SOURCES and pairs[i].evidence.inliers is not None
               and np.linalg.norm(np.asarray(pairs[i].cam_a_from_cam_b)[:3, 3]) > 0]
     if not solved:
         return list(pairs), ScaleReport(0, 0, ())
-    depths = [_depths(pairs[i].evidence.inliers, K, pairs[i].cam_a_from_cam_b, min_angle_deg) for i in solved]
+    # depths[k][frame]: {xy: depth} of pair k's well-triangulated inliers in that frame
+    depths = []
+    for i in solved:
+        za, zb = _depths(pairs[i].evidence.inliers, K, pairs[i].cam_a_from_cam_b, min_angle_deg)
+        depths.append({pairs[i].a: za, pairs[i].b: zb})
     n = len(solved)
     rows, rhs = [], []
     for k in range(n):
@@ -66,22 +71,26 @@ def consistent_scales(pairs: Sequence[PairPrediction], K: np.ndarray, *, min_poi
         r[k] = 1.0 / sigma_prior
         rows.append(r)
         rhs.append(0.0)
+    by_frame: dict[int, list[int]] = {}
+    for k, i in enumerate(solved):
+        by_frame.setdefault(pairs[i].a, []).append(k)
+        by_frame.setdefault(pairs[i].b, []).append(k)
     links = 0
-    for k in range(n - 1):
-        if pairs[solved[k + 1]].a != pairs[solved[k]].b:
-            continue  # not consecutive: no common frame
-        zb_prev, za_next = depths[k][1], depths[k + 1][0]
-        common = zb_prev.keys() & za_next.keys()
-        if len(common) < min_points:
-            continue
-        logs = np.log([zb_prev[c] / za_next[c] for c in common])
-        med = float(np.median(logs))
-        sigma = max(1.4826 * float(np.median(np.abs(logs - med))) / np.sqrt(len(logs)), 0.005)
-        r = np.zeros(n)
-        r[k + 1], r[k] = 1.0 / sigma, -1.0 / sigma
-        rows.append(r)
-        rhs.append(med / sigma)
-        links += 1
+    for frame, ks in sorted(by_frame.items()):
+        for u, p in enumerate(ks):
+            for q in ks[u + 1:]:
+                zp, zq = depths[p][frame], depths[q][frame]
+                common = zp.keys() & zq.keys()
+                if len(common) < min_points:
+                    continue
+                logs = np.log([zp[c] / zq[c] for c in common])
+                med = float(np.median(logs))
+                sigma = max(1.4826 * float(np.median(np.abs(logs - med))) / np.sqrt(len(logs)), 0.005)
+                r = np.zeros(n)
+                r[q], r[p] = 1.0 / sigma, -1.0 / sigma
+                rows.append(r)
+                rhs.append(med / sigma)
+                links += 1
     x = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
     factors = np.exp(x)
     out = list(pairs)

@@ -21,12 +21,14 @@ from typing import Literal
 import numpy as np
 
 from seqplanes import geometry as g
+from seqplanes import validate
 from seqplanes.errors import InputError
-from seqplanes.types import FramePlanes, MatchedPixels, PoseEvidence, TwoViewHypotheses
+from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction, PoseEvidence, TwoViewHypotheses
 
 PoseMode = Literal["auto", "network", "keypoints"]
 POSE_MODES: tuple[str, ...] = ("auto", "network", "keypoints")
 POSE_SOURCES: tuple[str, ...] = ("keypoints", "keypoints-rotation", "network")  # PoseEvidence.source values
+KEYPOINT_ROTATION_SOURCES: tuple[str, ...] = ("keypoints", "keypoints-rotation")  # sources with a keypoint rotation
 
 
 @dataclass(frozen=True)
@@ -51,8 +53,12 @@ class VerifyOptions:
     # verified once more with the finer keypoints of SiftOptions.retry_first_octave, and the keypoint pose with more
     # inliers is kept (fitted with the rule: docs/model/pose_rule.json, "retry"; 0: retry only network-posed pairs)
     retry_below_inliers: int = 20
+    # a pair left to the network is bridged: the pipeline also poses (i - 2, i) around it, kept where keypoints pose
+    # it, and chaining goes around the network's pose (fusion/poses.py)
+    bridge: bool = True
 
     def __post_init__(self):
+        validate.flag(self.bridge, "verification option bridge")
         if self.poses not in POSE_MODES:
             raise InputError(f"pose source {self.poses!r} is not one of {', '.join(POSE_MODES)}")
         for name in ("sampson_px", "min_parallax_px", "min_triangulation_deg", "max_disagreement_deg",
@@ -78,6 +84,11 @@ class VerifiedPose:
 
     cam_a_from_cam_b: np.ndarray  # [4, 4] metric
     evidence: PoseEvidence
+
+
+def keypoint_posed(pair: PairPrediction) -> bool:
+    """Whether the pair's rotation was verified by keypoints (its evidence)."""
+    return pair.evidence is not None and pair.evidence.source in KEYPOINT_ROTATION_SOURCES
 
 
 def needs_retry(v: VerifiedPose, options: VerifyOptions) -> bool:
