@@ -231,3 +231,26 @@ def test_data_spec_resolves_the_room_style(tiny_catalog):
         DataSpec(style="catalogue")
     with pytest.raises(InputError, match="`style` must be one of"):
         DataSpec(style="cartoon")
+
+
+def test_fused_optimizer_updates_as_the_per_tensor_adamw_does():
+    """build_optimizer's fused AdamW: the same parameters after a few steps as torch's reference per-tensor AdamW
+    with the same groups, within float32 round-off."""
+    torch.manual_seed(0)
+    net, ref = Network(ModelConfig.tiny()), Network(ModelConfig.tiny())
+    ref.load_state_dict(net.state_dict())
+    start = [p.detach().clone() for p in net.parameters()]
+    opt = build_optimizer(net, TrainConfig(lr=1e-3, weight_decay=0.05, backbone_lr_mult=0.1))
+    assert opt.defaults["fused"]
+    twin = dict(zip((id(p) for p in net.parameters()), ref.parameters()))  # same architecture, same order
+    ref_opt = torch.optim.AdamW([g | {"params": [twin[id(p)] for p in g["params"]]} for g in opt.param_groups],
+                                foreach=False)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        for a, b in zip(net.parameters(), ref.parameters()):
+            a.grad = torch.randn(a.shape, generator=gen) * 1e-2
+            b.grad = a.grad.clone()
+        opt.step()
+        ref_opt.step()
+    assert max(float((a - b).detach().abs().max()) for a, b in zip(net.parameters(), ref.parameters())) < 1e-6
+    assert min(float((a.detach() - s).abs().max()) for a, s in zip(net.parameters(), start)) > 1e-4  # all moved

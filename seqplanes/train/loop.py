@@ -283,8 +283,12 @@ def build_optimizer(network: torch.nn.Module, config: TrainConfig) -> torch.opti
             "lr": config.lr * (config.backbone_lr_mult if is_backbone else 1.0),
             "weight_decay": 0.0 if is_nodecay else config.weight_decay,
         })
-    # foreach: one fused update over all tensors (torch defaults to a per-tensor loop on the CPU)
-    return torch.optim.AdamW(param_groups, lr=config.lr, weight_decay=config.weight_decay, foreach=True)
+    # fused: one kernel per parameter group, 3x faster here than foreach or torch's CPU default, a per-tensor loop
+    # (cpu preset: 14.9 / 44.6 / 46.6 ms per step, benchmarks/bench_optimizer.py); foreach where no fused kernel is
+    try:
+        return torch.optim.AdamW(param_groups, lr=config.lr, weight_decay=config.weight_decay, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.AdamW(param_groups, lr=config.lr, weight_decay=config.weight_decay, foreach=True)
 
 
 def lr_factor(step: int, config: TrainConfig) -> float:
