@@ -16,9 +16,11 @@ the shipped network on every frame and pair, and records for each pair and each 
 the network's pose on the same matches, parallax) and the rotation errors of both hypotheses against ground truth.
 ``fit`` scores a grid of rules (minimum inliers, minimum inlier ratio, largest rotation disagreement with the
 network) by the rotation error of the pose each rule picks on the fit pairs, then the inlier count below which a
-pair is verified again with the second octave (``VerifyOptions.retry_below_inliers``); a network veto is kept only
-when it also wins on the validation pairs. It reports the chosen rule on the validation pairs beside network-only
-and keypoints-only, overall and per condition (video / sparse, textured / texture-less).
+pair is verified again with the second octave (``VerifyOptions.retry_below_inliers``), then a veto of weak keypoint
+poses (fewer inliers than ``weak_below_inliers``, further than ``max_weak_disagreement_deg`` from the network's
+rotation); a network veto is kept only when it also wins on the validation pairs. It reports the chosen rule on
+the validation pairs beside network-only and keypoints-only, overall and per condition (video / sparse, textured /
+texture-less).
 """
 
 from __future__ import annotations
@@ -124,14 +126,15 @@ def _load(paths) -> list[dict]:
 
 
 def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement: float = 180.0,
-          retry_below: int = 0) -> float:
+          retry_below: int = 0, weak_below: int = 0, weak_max_deg: float = 180.0) -> float:
     """Rotation error of the pose the rule picks (``min_inliers=None``: network only; ``-1``: keypoints whenever
     RANSAC found a pose), with the pipeline's retry on the second octave (``pipeline.verify_pair``): a pair the first
     octave leaves to the network, or poses on fewer than ``retry_below`` inliers, is verified with the second octave
-    too and keeps the keypoint pose with more inliers (``fusion.verify.stronger``)."""
+    too and keeps the keypoint pose with more inliers (``fusion.verify.stronger``). A keypoint pose on fewer than
+    ``weak_below`` inliers is not taken more than ``weak_max_deg`` from the network's rotation (the weak-pose veto)."""
     if min_inliers is None:
         return rec["net_rot"]
-    rule = (min_inliers, min_ratio, max_disagreement)
+    rule = (min_inliers, min_ratio, max_disagreement, weak_below, weak_max_deg)
     taken = None  # (inliers, rotation error) of the keypoint pose kept so far
     for o in rec["octaves"].values():
         if o["kp_rot"] is None:
@@ -147,10 +150,12 @@ def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement
 
 
 def _accepted(o: dict, rule) -> bool:
-    """Whether the rule ``(min_inliers, min_ratio, max_disagreement, ...)`` takes one octave's keypoint pose
-    (mirrors ``fusion.verify.choose_pose``)."""
+    """Whether the rule ``(min_inliers, min_ratio, max_disagreement[, weak_below, weak_max_deg])`` takes one octave's
+    keypoint pose (mirrors ``fusion.verify.choose_pose``)."""
+    weak_below, weak_max_deg = rule[3:5] if len(rule) >= 5 else (0, 180.0)
     return (o["kp_rot"] is not None and o["kp_inliers"] >= rule[0] and o["kp_inliers"] >= rule[1] * o["matches"]
-            and o["net_inliers"] < NETWORK_SHARE * o["kp_inliers"] and o["kp_net_deg"] <= rule[2])
+            and o["net_inliers"] < NETWORK_SHARE * o["kp_inliers"] and o["kp_net_deg"] <= rule[2]
+            and not (o["kp_inliers"] < weak_below and o["kp_net_deg"] > weak_max_deg))
 
 
 def _score(errors: np.ndarray) -> dict:
@@ -177,7 +182,7 @@ def _objective(recs, rule) -> float:
 def _retried(recs, rule) -> float:
     """Share of the pairs whose second octave the rule's retry computes."""
     firsts = [next(iter(r["octaves"].values())) for r in recs]
-    return sum(not (_accepted(o, rule) and o["kp_inliers"] >= rule[3]) for o in firsts) / max(1, len(recs))
+    return sum(not (_accepted(o, rule[:3]) and o["kp_inliers"] >= rule[3]) for o in firsts) / max(1, len(recs))
 
 
 def fit(args) -> None:
@@ -220,19 +225,48 @@ def fit(args) -> None:
         if with_veto >= without:
             best = best[:2] + (180.0,) + best[3:]
             rule = best[:3]
+    # then the weak-pose veto: a keypoint pose on few inliers that far from the network's rotation is not taken. Of
+    # the vetoes within 1% of the best on the fit pairs, the loosest (fewest inliers, then the widest angle), kept
+    # only when it also wins on the validation pairs (as the unconditional veto above)
+    weak_grid = [(n, d) for n in (0, 12, 15, 20, 30) for d in (20.0, 30.0, 45.0, 60.0, 90.0)]
+    weak = sorted(((_objective(recs, best + w), w) for w in weak_grid), key=lambda t: t[0])
+    weak_ties = [t for t in weak if t[0] <= 1.01 * weak[0][0]]
+    weak_best = min(weak_ties, key=lambda t: (t[1][0], -t[1][1]))[1]
+    print("weak-pose veto (keypoint poses on fewer than N inliers, more than D deg from the network's), fit pairs:")
+    for o, (n, d) in weak[:6]:
+        print(f"  N {n:3d} D {d:5.1f}: objective {o:.3f}")
+    weak_check = None
+    if weak_best[0] > 0:
+        fit_with, fit_without = _objective(recs, best + weak_best), _objective(recs, best)
+        weak_check = {"weak_below_inliers": weak_best[0], "max_weak_disagreement_deg": weak_best[1],
+                      "fit_objective": fit_with, "fit_objective_without": fit_without}
+        if val is not None:
+            with_weak, without = _objective(val, best + weak_best), _objective(val, best)
+            weak_check |= {"validation_objective": with_weak, "validation_objective_without": without}
+            print(f"chosen N {weak_best[0]} D {weak_best[1]:g}: fit {fit_without:.3f} -> {fit_with:.3f}, validation "
+                  f"{without:.3f} -> {with_weak:.3f}: {'kept' if with_weak < without else 'off (no gain there)'}")
+            if with_weak >= without:
+                weak_best = (0, 180.0)
+    best = best + weak_best
+    rule = best[:3]
     report = {"fit_pairs": len(recs),
               "rule": {"min_inliers": best[0], "min_inlier_ratio": best[1], "max_disagreement_deg": best[2],
-                       "retry_below_inliers": best[3]},
+                       "retry_below_inliers": best[3], "weak_below_inliers": best[4],
+                       "max_weak_disagreement_deg": best[5]},
               "grid": [{"min_inliers": r[0], "min_inlier_ratio": r[1], "max_disagreement_deg": r[2], "objective": o}
                        for o, r in scored],
               "retry": [{"retry_below_inliers": t, "objective": o, "second_octave_share": share}
                         for t, o, share in retry],
-              "veto_check": veto_check}
+              "veto_check": veto_check,
+              "weak_grid": [{"weak_below_inliers": w[0], "max_weak_disagreement_deg": w[1], "objective": o}
+                            for o, w in weak],
+              "weak_veto_check": weak_check}
     for label, rs in (("fit", recs), ("validation", val)):
         if rs is None:
             continue
         rows = {"network": _table(rs, (None, 0.0)), "keypoints": _table(rs, (-1, 0.0)),
-                "auto, retry network-posed only": _table(rs, rule + (0,)), "auto": _table(rs, best)}
+                "auto, retry network-posed only": _table(rs, rule + (0,)),
+                "auto without the weak-pose veto": _table(rs, best[:4]), "auto": _table(rs, best)}
         report[label] = rows | {"pairs": len(rs)}
         print(f"\n{label} ({len(rs)} pairs), rotation error:")
         for cond in rows["auto"]:

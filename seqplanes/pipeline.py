@@ -244,6 +244,10 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
             ) -> SequencePredictions:
     """The network stage of :func:`reconstruct`: per-frame encodes, per-pair heads and keypoint verification.
 
+    Frame ``i`` is paired with ``i - 1`` and with ``i - k`` for each ``k`` in ``extra_pairs``; with verification and
+    ``verify.bridge`` also with ``i - 2`` where the adjacent pair before or after frame ``i - 1`` kept the network's
+    pose (a bridge, kept only when keypoints pose it: ``fusion/poses.py`` chains around the network's pose).
+
     Streams: a frame's image is dropped once its planes, outline summary and keypoints are made; encodings,
     keypoints (and FramePlanes when ``keep_frame_planes`` is off) are kept only as long as a later pair needs them,
     so memory grows with ``n`` only by the per-frame summaries (and the FramePlanes when kept). Uses only the

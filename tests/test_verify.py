@@ -146,6 +146,24 @@ def test_rule_falls_back_to_the_network(corner):
     assert never.evidence.source == "network" and never.evidence.inliers_keypoints > 100
 
 
+def test_a_weak_keypoint_pose_far_from_the_network_is_not_taken(corner):
+    """Fewer inliers than weak_below_inliers (12) and more than 30 deg from the network's rotation: the network's
+    pose; the same keypoint pose closer to the network, or on more inliers, is taken."""
+    X, planes, gt, m = corner
+
+    def source(n_matches, net_deg):
+        sub = m.subset(np.arange(len(m)) < n_matches)
+        net = g.make_pose(rot(net_deg) @ gt[:3, :3], gt[:3, 3])
+        hyp = TwoViewHypotheses(sub, essential=unit(gt), essential_inliers=np.ones(len(sub), bool))
+        return choose_pose(net, hyp, K, K, planes, (W, H)).evidence
+
+    weak = source(11, 40.0)
+    assert weak.source == "network" and "weak keypoint pose (11 inliers" in weak.reason
+    assert source(11, 25.0).source == "keypoints"
+    assert source(12, 40.0).source == "keypoints"
+    assert source(200, 90.0).source == "keypoints"
+
+
 def test_pure_rotation_keeps_keypoint_rotation_and_network_translation(corner):
     X, planes, _, _ = corner
     gt = g.make_pose(rot(4.0, (0.2, 1, 0)), np.zeros(3))
@@ -188,7 +206,8 @@ def test_planar_scene_takes_the_decomposition_closest_to_the_network(corner):
 def test_options_are_validated():
     for bad in (dict(poses="both"), dict(sampson_px=0), dict(min_inliers=2), dict(min_inlier_ratio=1.5),
                 dict(max_disagreement_deg=float("nan")), dict(retry_below_inliers=-1),
-                dict(retry_below_inliers=2.5)):
+                dict(retry_below_inliers=2.5), dict(weak_below_inliers=-1), dict(max_weak_disagreement_deg=0),
+                dict(bridge=1)):
         with pytest.raises(InputError):
             VerifyOptions(**bad)
 

@@ -53,6 +53,11 @@ class VerifyOptions:
     # verified once more with the finer keypoints of SiftOptions.retry_first_octave, and the keypoint pose with more
     # inliers is kept (fitted with the rule: docs/model/pose_rule.json, "retry"; 0: retry only network-posed pairs)
     retry_below_inliers: int = 20
+    # a weak keypoint pose (fewer inliers than weak_below_inliers) further than this from the network's rotation is
+    # not taken: on few inliers a wrong essential matrix is likelier than a network that far off (fitted with the
+    # rule and kept because it also won on the validation pairs: docs/model/pose_rule.json, "weak_veto_check")
+    weak_below_inliers: int = 12
+    max_weak_disagreement_deg: float = 30.0
     # a pair left to the network is bridged: the pipeline also poses (i - 2, i) around it, kept where keypoints pose
     # it, and chaining goes around the network's pose (fusion/poses.py)
     bridge: bool = True
@@ -62,7 +67,7 @@ class VerifyOptions:
         if self.poses not in POSE_MODES:
             raise InputError(f"pose source {self.poses!r} is not one of {', '.join(POSE_MODES)}")
         for name in ("sampson_px", "min_parallax_px", "min_triangulation_deg", "max_disagreement_deg",
-                     "max_scale_ratio"):
+                     "max_weak_disagreement_deg", "max_scale_ratio"):
             v = getattr(self, name)
             if np.isnan(v) or v <= 0 or (np.isinf(v) and name != "max_scale_ratio"):
                 raise InputError(f"verification option {name} must be a positive number, got {getattr(self, name)!r}")
@@ -70,9 +75,10 @@ class VerifyOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 5:
                 raise InputError(f"verification option {name} must be an integer >= 5, got {v!r}")
-        v = self.retry_below_inliers
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
-            raise InputError(f"verification option retry_below_inliers must be an integer >= 0, got {v!r}")
+        for name in ("retry_below_inliers", "weak_below_inliers"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+                raise InputError(f"verification option {name} must be an integer >= 0, got {v!r}")
         for name in ("min_inlier_ratio", "planar_share", "network_share"):
             if not 0 <= getattr(self, name) <= 1:
                 raise InputError(f"verification option {name} must be in [0, 1], got {getattr(self, name)!r}")
@@ -268,8 +274,12 @@ def choose_pose(network_pose: np.ndarray, hyp: TwoViewHypotheses, K_a: np.ndarra
             return network(f"keypoint inliers {kp_count}/{len(m)} below {options.min_inlier_ratio:.0%}")
         if int(net_inl.sum()) >= options.network_share * kp_count:
             return network(f"the network's pose explains {int(net_inl.sum())} of the {kp_count} matches")
-        if float(g.rotation_error_deg(kp[:3, :3], net[:3, :3])) > options.max_disagreement_deg:
+        apart = float(g.rotation_error_deg(kp[:3, :3], net[:3, :3]))
+        if apart > options.max_disagreement_deg:
             return network(f"keypoint rotation more than {options.max_disagreement_deg:g} deg from the network's")
+        if kp_count < options.weak_below_inliers and apart > options.max_weak_disagreement_deg:
+            return network(f"a weak keypoint pose ({kp_count} inliers < {options.weak_below_inliers}) "
+                           f"{apart:.0f} deg from the network's")
     if kp_count and parallax < options.min_parallax_px:
         # near-pure rotation: the essential matrix's translation is noise; the rays fix the rotation
         T = g.make_pose(R_rays, net[:3, 3])
