@@ -63,8 +63,6 @@ def parse_config(text: str) -> dict:
             raise SystemExit(f"unknown option {o!r} in configuration {text!r}")
     if cfg["workers"] is None:
         cfg["workers"] = 0 if cfg["shards"] else 1
-    if cfg["old"] and (cfg["precision"] != "fp32" or cfg["shards"]):
-        raise SystemExit(f"{text}: the baseline tree knows neither --precision nor shards")
     return cfg
 
 
@@ -79,10 +77,12 @@ def run_once(cfg: dict, args, tmp: Path, steps: int) -> dict:
              "--checkpoint-every", "100000", "--log-every", str(args.log_every), "--workers", str(cfg["workers"]),
              "--threads", str(cfg["threads"]), "--corr-weight", "1.0", "--mono-weight", "1.0",
              "--backbone-lr-mult", "1.0", "-q"]
-    if not cfg["old"]:
+    # the baseline tree gets the same flags: one from before issue 12 (no --precision, no shards) takes the
+    # configuration without them (plain "old")
+    if not cfg["old"] or cfg["precision"] != "fp32":
         train += ["--precision", cfg["precision"]]
-        if cfg["shards"]:
-            train += ["--reuse", str(cfg["reuse"]), "--shards", str(tmp / "shards")]
+    if cfg["shards"]:
+        train += ["--reuse", str(cfg["reuse"]), "--shards", str(tmp / "shards")]
     launcher = [sys.executable] if cfg["ranks"] == 1 else \
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(cfg["ranks"])]
     src = Path(args.baseline_src).resolve() if cfg["old"] else Path(__file__).resolve().parents[1]
