@@ -141,7 +141,7 @@ def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement
             continue
         if min_inliers < 0:
             return o["kp_rot"]
-        if _accepted(o, rule):
+        if _accepted(o, *rule):
             if taken is None or o["kp_inliers"] > taken[0]:
                 taken = (o["kp_inliers"], o["kp_rot"])
         if taken is not None and taken[0] >= retry_below:
@@ -149,12 +149,11 @@ def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement
     return rec["net_rot"] if taken is None else taken[1]
 
 
-def _accepted(o: dict, rule) -> bool:
-    """Whether the rule ``(min_inliers, min_ratio, max_disagreement[, weak_below, weak_max_deg])`` takes one octave's
-    keypoint pose (mirrors ``fusion.verify.choose_pose``)."""
-    weak_below, weak_max_deg = rule[3:5] if len(rule) >= 5 else (0, 180.0)
-    return (o["kp_rot"] is not None and o["kp_inliers"] >= rule[0] and o["kp_inliers"] >= rule[1] * o["matches"]
-            and o["net_inliers"] < NETWORK_SHARE * o["kp_inliers"] and o["kp_net_deg"] <= rule[2]
+def _accepted(o: dict, min_inliers: int, min_ratio: float, max_disagreement: float, weak_below: int = 0,
+              weak_max_deg: float = 180.0) -> bool:
+    """Whether the rule takes one octave's keypoint pose (mirrors ``fusion.verify.choose_pose``)."""
+    return (o["kp_rot"] is not None and o["kp_inliers"] >= min_inliers and o["kp_inliers"] >= min_ratio * o["matches"]
+            and o["net_inliers"] < NETWORK_SHARE * o["kp_inliers"] and o["kp_net_deg"] <= max_disagreement
             and not (o["kp_inliers"] < weak_below and o["kp_net_deg"] > weak_max_deg))
 
 
@@ -182,7 +181,7 @@ def _objective(recs, rule) -> float:
 def _retried(recs, rule) -> float:
     """Share of the pairs whose second octave the rule's retry computes."""
     firsts = [next(iter(r["octaves"].values())) for r in recs]
-    return sum(not (_accepted(o, rule[:3]) and o["kp_inliers"] >= rule[3]) for o in firsts) / max(1, len(recs))
+    return sum(not (_accepted(o, *rule[:3]) and o["kp_inliers"] >= rule[3]) for o in firsts) / max(1, len(recs))
 
 
 def fit(args) -> None:

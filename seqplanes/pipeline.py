@@ -281,7 +281,7 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
             pairs.append(pair)
             if hit is not None:
                 hits[(j, i)] = hit
-            if j == i - 1 and sift is not None and not keypoint_posed(pair):
+            if bridging and j == i - 1 and not keypoint_posed(pair):
                 network_posed.add(j)
         if bridging and i >= 2 and network_posed & {i - 2, i - 1}:
             # a bridge (i - 2, i) around a network-posed neighbour pair of frame i - 1, kept where keypoints pose it

@@ -11,6 +11,7 @@ from the network.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -40,6 +41,17 @@ def _depths(inliers: MatchedPixels, K: np.ndarray, cam_a_from_cam_b: np.ndarray,
     za = {tuple(p): z for p, z in zip(inliers.xy_a[ok], X[ok, 2])}
     zb = {tuple(p): z for p, z in zip(inliers.xy_b[ok], X_b[ok, 2])}
     return za, zb
+
+
+def _log_depth_ratio(zp: dict, zq: dict, min_points: int) -> tuple[float, float] | None:
+    """``(median log(zp / zq), its robust standard error)`` over the keypoints both depth maps have, or None with
+    fewer than ``min_points`` of them."""
+    common = zp.keys() & zq.keys()
+    if len(common) < min_points:
+        return None
+    logs = np.log([zp[c] / zq[c] for c in common])
+    med = float(np.median(logs))
+    return med, max(1.4826 * float(np.median(np.abs(logs - med))) / np.sqrt(len(logs)), 0.005)
 
 
 def consistent_scales(pairs: Sequence[PairPrediction], K: np.ndarray, *, min_points: int = 8,
@@ -77,20 +89,16 @@ def consistent_scales(pairs: Sequence[PairPrediction], K: np.ndarray, *, min_poi
         by_frame.setdefault(pairs[i].b, []).append(k)
     links = 0
     for frame, ks in sorted(by_frame.items()):
-        for u, p in enumerate(ks):
-            for q in ks[u + 1:]:
-                zp, zq = depths[p][frame], depths[q][frame]
-                common = zp.keys() & zq.keys()
-                if len(common) < min_points:
-                    continue
-                logs = np.log([zp[c] / zq[c] for c in common])
-                med = float(np.median(logs))
-                sigma = max(1.4826 * float(np.median(np.abs(logs - med))) / np.sqrt(len(logs)), 0.005)
-                r = np.zeros(n)
-                r[q], r[p] = 1.0 / sigma, -1.0 / sigma
-                rows.append(r)
-                rhs.append(med / sigma)
-                links += 1
+        for p, q in itertools.combinations(ks, 2):
+            ratio = _log_depth_ratio(depths[p][frame], depths[q][frame], min_points)
+            if ratio is None:
+                continue
+            med, sigma = ratio
+            r = np.zeros(n)
+            r[q], r[p] = 1.0 / sigma, -1.0 / sigma
+            rows.append(r)
+            rhs.append(med / sigma)
+            links += 1
     x = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
     factors = np.exp(x)
     out = list(pairs)
