@@ -48,7 +48,8 @@ LIBRARY_FLAGS = {
     "clip_norm": "--clip", "precision": "--precision", "w_corr": "--corr-weight",
     "mono_weight_in_pairs": "--mono-weight", "data": "--data", "dataset": "--dataset", "root": "--root",
     "synth_seed": "--synth-seed", "num": "--num", "video_fraction": "--video-fraction", "max_offset": "--max-offset",
-    "reuse": "--reuse", "shards": "--shards", "shard_size": "--shard-size", "phase": "--phase", "out": "--out",
+    "reuse": "--reuse", "shards": "--shards", "shutter_samples": "--shutter-samples",
+    "motion_blur_px": "--motion-blur", "shard_size": "--shard-size", "phase": "--phase", "out": "--out",
     "resume": "--resume", "max_minutes": "--max-minutes", "init": "--init", "preset": "--preset",
     "device": "--device",
     # reconstruct, evaluate
@@ -172,19 +173,29 @@ def _add_synth(sub) -> None:
     p.add_argument("--assets", metavar="DIR", help="folder (or archive) holding the Sweet Home 3D catalogues "
                    "(sweethome3d.jar, *.sh3f); default: $SEQPLANES_ASSETS, then data/assets/, "
                    "~/.cache/seqplanes/assets, /usr/share/sweethome3d")
+    p.add_argument("--shutter-samples", type=int, default=1, metavar="N", help="N rays per pixel over the exposure, "
+                   "at stratified sub-pixel positions (anti-aliased edges and texture; default 1: the pixel centre)")
+    p.add_argument("--motion-blur", type=float, default=0.0, metavar="PX", help="half of the frames blurred by a "
+                   "camera turn during the exposure of up to PX pixels (needs --shutter-samples >= 2; default 0)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_synth, outputs=("out",))
 
 
 def _cmd_synth(args) -> int:
+    from seqplanes.synth.render import Shutter
     from seqplanes.synth.writer import synth_dataset
 
     size = parse_size(args.size)
     if args.fov is not None and not 10.0 <= args.fov <= 150.0:
         raise InputError(f"--fov must be between 10 and 150 degrees, got {args.fov}")
+    try:
+        shutter = Shutter(args.shutter_samples, args.motion_blur)
+    except ValueError as e:
+        raise InputError(f"--shutter-samples / --motion-blur: {e}") from None
     check_io(args, {"output folder": args.out}, folder_outputs=("output folder",))
     paths = synth_dataset(args.out, args.sequences, args.frames, args.mode, size, seed=args.seed, fov_deg=args.fov,
-                          progress=progress_factory(args.quiet), style=args.style, assets=args.assets)
+                          progress=progress_factory(args.quiet), style=args.style, assets=args.assets,
+                          shutter=shutter)
     if not args.quiet:
         print(f"wrote {len(paths)} sequence(s) of {args.frames} frames ({args.mode}, {size[0]}x{size[1]}) to "
               f"{args.out}")
@@ -229,6 +240,12 @@ def _add_train(sub) -> None:
                      "the Sweet Home 3D catalogue), procedural, or auto (catalogue when installed, see `make assets`); "
                      "default auto")
     src.add_argument("--assets", metavar="DIR", help="folder holding the Sweet Home 3D catalogue (see synth --help)")
+    src.add_argument("--shutter-samples", type=int, default=1, metavar="N",
+                     help="synthetic frames: N rays per pixel over the exposure, at stratified sub-pixel positions "
+                     "(anti-aliased edges and texture, as a real sensor integrates; default 1: the pixel centre)")
+    src.add_argument("--motion-blur", type=float, default=0.0, metavar="PX",
+                     help="synthetic frames: half of them blurred by a camera turn during the exposure of up to PX "
+                     "pixels at the training size (needs --shutter-samples >= 2; default 0)")
     src.add_argument("--data", metavar="DIR", help="train on sequence folders under DIR instead")
     src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"),
                      help="train on a public split instead (docs/datasets.md); its folder is --root")
@@ -287,7 +304,8 @@ def _cmd_train(args) -> int:
                              data=args.root if args.dataset else args.data, dataset=args.dataset, split=args.split,
                              style=args.style, assets=args.assets,
                              video_fraction=args.video_fraction, max_offset=args.max_offset, reuse=args.reuse,
-                             shards=args.shards, shard_size=args.shard_size, keep_shards=args.keep_shards)
+                             shards=args.shards, shard_size=args.shard_size, keep_shards=args.keep_shards,
+                             shutter_samples=args.shutter_samples, motion_blur_px=args.motion_blur)
         config = loop.TrainConfig.for_phase(
             args.phase, batch=args.batch, lr=args.lr, warmup_steps=args.warmup, clip_norm=args.clip, seed=args.seed,
             backbone_lr_mult=args.backbone_lr_mult, precision=args.precision,

@@ -70,6 +70,9 @@ def test_into_an_existing_empty_folder(tmp_path):
     (["--mode", "walk"], "--mode"),
     (["--fov", "0"], "--fov"),
     (["--style", "cartoon"], "--style"),
+    (["--motion-blur", "2"], "--shutter-samples"),
+    (["--shutter-samples", "0"], "--shutter-samples"),
+    (["--shutter-samples", "4", "--motion-blur", "-1"], "max_blur_px"),
 ])
 def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys, extra, message):
     out = tmp_path / "out"
@@ -95,3 +98,16 @@ def test_existing_output_is_refused_and_kept(tmp_path, capsys):
     assert "already exists" in capsys.readouterr().err
     assert [p.name for p in out.iterdir()] == ["mine.txt"] and (out / "mine.txt").read_text() == "keep me"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporary folder left beside it
+
+
+def test_a_shutter_changes_the_colour_only_and_is_recorded(tmp_path):
+    args = ["synth", "--frames", "3", "--size", "48x36", "--seed", "3", "--style", "procedural", "-q"]
+    assert main(args + ["-o", str(tmp_path / "plain")]) == 0
+    assert main(args + ["-o", str(tmp_path / "shut"), "--shutter-samples", "4", "--motion-blur", "2"]) == 0
+    plain, shut = digest(tmp_path / "plain"), digest(tmp_path / "shut")
+    assert plain.keys() == shut.keys()
+    for name in plain:  # ground truth byte-identical, every colour frame different, cameras.json says why
+        assert (plain[name] != shut[name]) == (name.startswith("seq_0000/rgb/") or name.endswith("cameras.json"))
+    cams = json.loads((tmp_path / "shut" / "seq_0000" / "cameras.json").read_text())
+    assert cams["shutter"] == {"samples": 4, "max_blur_px": 2.0, "blur_prob": 0.5}
+    assert "shutter" not in json.loads((tmp_path / "plain" / "seq_0000" / "cameras.json").read_text())

@@ -31,7 +31,7 @@ from seqplanes.io.sequence_folder import (
 )
 from seqplanes.samples import default_min_area, frame_sample, pair_sample
 from seqplanes.synth.furnish import STYLES, build_room, resolve_style
-from seqplanes.synth.render import CameraDrift, RenderedFrame, RoomRenderer
+from seqplanes.synth.render import CameraDrift, Exposure, RenderedFrame, RoomRenderer, Shutter
 from seqplanes.synth.scenes import Room
 from seqplanes.synth.trajectories import MODES, NoUsableView, TrajectoryTargets, make_trajectory, random_view
 from seqplanes.synth.writer import texel_for
@@ -109,7 +109,7 @@ def _with_room_retries(make, attempts: int = 8):
 class _SynthBase(torch.utils.data.Dataset):
     def __init__(self, seed: int, length: int, size: tuple[int, int], views_per_room: int, max_planes: int,
                  min_area: int | None, photometric: bool, fov_range, nthreads, cache_rooms, probe_width,
-                 style: str = "procedural", assets: str | None = None):
+                 style: str = "procedural", assets: str | None = None, shutter: Shutter | None = None):
         self.width, self.height = _check_common(length, size, max_planes)
         if views_per_room < 1:
             raise ValueError(f"views_per_room must be >= 1, got {views_per_room}")
@@ -124,6 +124,7 @@ class _SynthBase(torch.utils.data.Dataset):
         self.max_planes = int(max_planes)
         self.min_area = default_min_area(self.width, self.height) if min_area is None else int(min_area)
         self.photometric = bool(photometric)
+        self.shutter = Shutter() if shutter is None else shutter
         self.fov_range = (float(fov_range[0]), float(fov_range[1]))
         self.targets = TrajectoryTargets(probe_width=probe_width)
         self._rooms = _RoomCache(cache_rooms, nthreads, self.style, self.assets)
@@ -155,6 +156,14 @@ class _SynthBase(torch.utils.data.Dataset):
         """Catalogue rooms: one drifting camera per sample (a pair's two frames share it); procedural: None."""
         return CameraDrift(rng) if rng is not None and self.style == "catalogue" else None
 
+    def _exposures(self, index: int, K: np.ndarray, n: int) -> list[Exposure | None]:
+        """The shutter's exposure of each of the ``n`` frames of sample ``index`` (its own random stream, so the
+        default single-ray shutter leaves every other draw, and so every earlier dataset, unchanged)."""
+        if self.shutter == Shutter():
+            return [None] * n
+        rng = self._rng(index, 3)
+        return [self.shutter.draw(rng, K) for _ in range(n)]
+
 
 class SynthFrameDataset(_SynthBase):
     """Single frames generated on the fly, deterministic in ``(seed, index)`` (whatever the access order).
@@ -162,15 +171,17 @@ class SynthFrameDataset(_SynthBase):
     Samples ``views_per_room`` consecutive indices share one room (cached, so sequential or block-shuffled
     access is fastest). ``mode``: ``"random"`` independent views of the room, ``"video"`` / ``"sparse"``
     consecutive frames of one trajectory of that mode. ``min_area`` in pixels (default 1% of the image).
-    ``style`` / ``assets``: which rooms (``furnish.resolve_style``: procedural, catalogue, or auto).
+    ``style`` / ``assets``: which rooms (``furnish.resolve_style``: procedural, catalogue, or auto). ``shutter``
+    (``render.Shutter``): rays per pixel and motion blur of each frame (default: one ray through the pixel centre).
     """
 
     def __init__(self, seed: int, length: int, size: tuple[int, int] = (256, 192), max_planes: int = 20,
                  min_area: int | None = None, mode: str = "random", views_per_room: int = 8,
                  fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
-                 cache_rooms: int = 2, probe_width: int = 64, style: str = "procedural", assets: str | None = None):
+                 cache_rooms: int = 2, probe_width: int = 64, style: str = "procedural", assets: str | None = None,
+                 shutter: Shutter | None = None):
         super().__init__(seed, length, size, views_per_room, max_planes, min_area, photometric, fov_range, nthreads,
-                         cache_rooms, probe_width, style, assets)
+                         cache_rooms, probe_width, style, assets, shutter)
         if mode not in ("random",) + MODES:
             raise ValueError(f"mode must be 'random', 'video' or 'sparse', got {mode!r}")
         self.mode = mode
@@ -203,7 +214,8 @@ class SynthFrameDataset(_SynthBase):
         index = self._check_index(index)
         T, K, renderer = self.pose(index)
         rng = self._rng(index, 2) if self.photometric else None
-        return renderer.render(T, K, self.width, self.height, rng, camera=self._camera(rng))
+        return renderer.render(T, K, self.width, self.height, rng, camera=self._camera(rng),
+                               exposure=self._exposures(index, K, 1)[0])
 
     def __getitem__(self, index: int) -> dict:
         return rendered_sample(self.render(index), self.max_planes, self.min_area)
@@ -214,15 +226,15 @@ class SynthPairDataset(_SynthBase):
     trajectory (``sparse``: adjacent views, overlap 10-50%, rotations up to 60 deg; ``video``: frames 0 and ``d``
     of a smooth scan, ``d`` uniform in ``1 .. max_offset``, adjacent overlap >= 70%; ``mix``: a room's pairs are
     video pairs for a fraction ``video_fraction`` of the rooms, sparse pairs otherwise). ``pairs_per_room``
-    consecutive indices share a room; ``style`` / ``assets`` as for ``SynthFrameDataset``."""
+    consecutive indices share a room; ``style`` / ``assets`` / ``shutter`` as for ``SynthFrameDataset``."""
 
     def __init__(self, seed: int, length: int, size: tuple[int, int] = (256, 192), mode: str = "sparse",
                  max_planes: int = 30, min_area: int | None = None, pairs_per_room: int = 4,
                  fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
                  cache_rooms: int = 2, probe_width: int = 64, style: str = "procedural", assets: str | None = None,
-                 video_fraction: float | None = None, max_offset: int = 1):
+                 video_fraction: float | None = None, max_offset: int = 1, shutter: Shutter | None = None):
         super().__init__(seed, length, size, pairs_per_room, max_planes, min_area, photometric, fov_range, nthreads,
-                         cache_rooms, probe_width, style, assets)
+                         cache_rooms, probe_width, style, assets, shutter)
         if mode not in MODES + ("mix",):
             raise ValueError(f"mode must be one of {MODES + ('mix',)}, got {mode!r}")
         if (mode == "mix") != (video_fraction is not None):
@@ -262,8 +274,9 @@ class SynthPairDataset(_SynthBase):
         poses, renderer, K = _with_room_retries(trajectory)
         rng = self._rng(index, 2) if self.photometric else None
         camera = self._camera(rng)
-        fa = renderer.render(poses[0], K, self.width, self.height, rng, camera=camera)
-        fb = renderer.render(poses[1], K, self.width, self.height, rng, camera=camera)
+        ea, eb = self._exposures(index, K, 2)
+        fa = renderer.render(poses[0], K, self.width, self.height, rng, camera=camera, exposure=ea)
+        fb = renderer.render(poses[1], K, self.width, self.height, rng, camera=camera, exposure=eb)
         ov = pair_overlap(fa.depth, fb.depth, K, relative_pose(poses[0], poses[1]))
         return fa, fb, ov
 

@@ -10,7 +10,9 @@ Curved objects are shaded per pixel (smooth normals, their own shadow rays). Mes
 planes (baked as above, their albedo per triangle or from a material) plus non-planar parts whose light is baked
 per triangle corner, on both sides, and interpolated. Surfaces with ``gloss`` add a mild view-dependent highlight
 of the point lights (no shadow test). ``CameraDrift`` is the camera of one video: its exposure follows the scene
-with a lag and its white balance drifts, instead of independent per-frame jitter.
+with a lag and its white balance drifts, instead of independent per-frame jitter. An ``Exposure`` integrates
+several rays per pixel (stratified sub-pixel positions, each at its own instant while the camera turns): anti-aliased
+edges and texture, and the motion blur of a hand-held camera; ``Shutter`` draws one per frame.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from seqplanes.geometry import invert, transform_plane
+from seqplanes.geometry import invert, so3_exp, transform_plane
 from seqplanes.synth.materials import Texture, albedo_map, build_texture, mip_texture, sample_texture, texture_grid
 from seqplanes.synth.scenes import Room
 
@@ -46,6 +48,81 @@ class RenderedFrame:
     def params(self) -> np.ndarray:
         """``p = n / d`` ``[P, 3]`` of the visible planes."""
         return self.normals / self.offsets[:, None]
+
+
+# R2 low-discrepancy sequence (the plastic number): stratified sub-pixel offsets for any sample count
+_R2 = 1.32471795724474602596
+
+
+@dataclass(frozen=True)
+class Exposure:
+    """What one frame's shutter integrates: ``samples`` rays per pixel at stratified sub-pixel offsets (an R2
+    sequence), sample ``k`` at instant ``(k + 0.5) / samples - 0.5`` of the exposure, while the camera turns by
+    ``rotation`` (axis-angle in its own frame, radians, over the whole exposure) about its centre. One sample and no
+    rotation is the single ray through each pixel centre. The ground truth is always that centre ray at mid-exposure.
+    """
+
+    samples: int = 1
+    rotation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        if int(self.samples) < 1:
+            raise ValueError(f"Exposure.samples must be >= 1, got {self.samples}")
+
+    @property
+    def is_single_ray(self) -> bool:
+        return self.samples == 1 and not any(self.rotation)
+
+    def rays(self, world_from_cam: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``(world_from_cam, K)`` of every sample: the pose turned to its instant, the principal point moved so
+        that pixel ``(u, v)`` samples ``(u + dx, v + dy)`` of the mid-exposure camera."""
+        n = int(self.samples)
+        out = []
+        for k in range(n):
+            dx, dy = ((0.5 + (k + 0.5) / _R2) % 1.0) - 0.5, ((0.5 + (k + 0.5) / _R2 ** 2) % 1.0) - 0.5
+            if n == 1:
+                dx = dy = 0.0
+            Kk = np.array(K, np.float64)
+            Kk[0, 2] -= dx
+            Kk[1, 2] -= dy
+            T = np.array(world_from_cam, np.float64)
+            if any(self.rotation):
+                t = (k + 0.5) / n - 0.5
+                T[:3, :3] = T[:3, :3] @ so3_exp(t * np.asarray(self.rotation, np.float64))
+            out.append((T, Kk))
+        return out
+
+
+@dataclass(frozen=True)
+class Shutter:
+    """The distribution a synthetic camera draws each frame's ``Exposure`` from: ``samples`` rays per pixel, and
+    with probability ``blur_prob`` a turn during the exposure that smears the image centre by a length uniform in
+    ``(0, max_blur_px]`` pixels, in a uniform direction, with a little roll. Real hand-held and head-worn video
+    blurs like this (rotation dominates at room distances); the defaults leave rendering as it was."""
+
+    samples: int = 1
+    max_blur_px: float = 0.0
+    blur_prob: float = 0.5
+
+    def __post_init__(self):
+        if int(self.samples) < 1:
+            raise ValueError(f"Shutter.samples must be >= 1, got {self.samples}")
+        if self.max_blur_px < 0 or not 0.0 <= self.blur_prob <= 1.0:
+            raise ValueError(f"Shutter: max_blur_px must be >= 0 and blur_prob in [0, 1], got {self.max_blur_px} "
+                             f"and {self.blur_prob}")
+        if self.max_blur_px > 0 and self.samples < 2:
+            raise ValueError("Shutter: motion blur needs samples >= 2 (the instants of the exposure)")
+
+    def draw(self, rng: np.random.Generator, K: np.ndarray) -> Exposure:
+        """One frame's exposure (always three draws from ``rng``, so the stream does not depend on the outcome)."""
+        u, length, phi = rng.random(), rng.uniform(0.0, 1.0), rng.uniform(0.0, 2 * math.pi)
+        roll = rng.normal(0.0, 0.1)
+        if self.max_blur_px <= 0 or u >= self.blur_prob:
+            return Exposure(int(self.samples))
+        theta = (1.0 - length) * self.max_blur_px / float(K[0, 0])  # (0, max]: 1 - U[0, 1) is never 0
+        # turning about the camera's y axis moves the image along x, about x along y
+        rotation = (theta * math.sin(phi), theta * math.cos(phi), theta * roll)
+        return Exposure(int(self.samples), rotation)
 
 
 class RoomRenderer:
@@ -261,10 +338,12 @@ class RoomRenderer:
 
     def render(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
                rng: np.random.Generator | None = None, shadows: bool = True,
-               camera: CameraDrift | None = None) -> RenderedFrame:
+               camera: CameraDrift | None = None, exposure: Exposure | None = None) -> RenderedFrame:
         """Render colour and ground truth. ``rng`` drives the per-frame camera effects (exposure, white balance,
         noise); ``None`` gives a clean image with fixed exposure. ``camera`` (one per video) replaces the
-        per-frame draws with a camera whose settings drift along the video (then ``rng`` is not used)."""
+        per-frame draws with a camera whose settings drift along the video (then ``rng`` is not used).
+        ``exposure``: several rays per pixel over the exposure (anti-aliasing, motion blur); the colour is their
+        mean radiance, the ground truth the centre ray's."""
         world_from_cam = np.asarray(world_from_cam, np.float64)
         c = self.cast(world_from_cam, K, width, height)
         t = c["t_hit"].reshape(-1)
@@ -273,7 +352,11 @@ class RoomRenderer:
         depth = np.where(hit, t, 0.0).astype(np.float32)
         plane_ids = self.plane_id_of[gid]  # gid -1 indexes the trailing 0
         rays = c["rays"].reshape(-1, 6)
-        radiance = self._shade(rays, t, gid, c["prim"].reshape(-1), c["bary"].reshape(-1, 2), K, shadows)
+        if exposure is None or exposure.is_single_ray:
+            radiance = self._shade(rays, t, gid, c["prim"].reshape(-1), c["bary"].reshape(-1, 2), K, shadows)
+        else:
+            radiance = sum(self.radiance(Tk, Kk, width, height, shadows).reshape(-1, 3)
+                           for Tk, Kk in exposure.rays(world_from_cam, K)) / np.float32(exposure.samples)
         image = _camera_model(radiance.reshape(height, width, 3), rng, camera)
 
         counts = np.bincount(plane_ids, minlength=len(self._plane_offsets))
@@ -286,11 +369,12 @@ class RoomRenderer:
                              world_from_cam=world_from_cam, ids=ids.astype(np.int64), areas=areas.astype(np.int64),
                              normals=normals, offsets=offsets)
 
-    def radiance(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+    def radiance(self, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                 shadows: bool = True) -> np.ndarray:
         """Linear scene radiance ``[H, W, 3]`` float32 before the camera model (view-consistent by design)."""
         c = self.cast(np.asarray(world_from_cam, np.float64), K, width, height)
         rad = self._shade(c["rays"].reshape(-1, 6), c["t_hit"].reshape(-1), c["gid"].reshape(-1),
-                          c["prim"].reshape(-1), c["bary"].reshape(-1, 2), K, True)
+                          c["prim"].reshape(-1), c["bary"].reshape(-1, 2), K, shadows)
         return rad.reshape(height, width, 3)
 
     def _shade(self, rays, t, gid, prim, bary, K, shadows: bool) -> np.ndarray:

@@ -16,6 +16,7 @@ neither side can wait on the other for ever.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -30,6 +31,7 @@ from seqplanes.geometry import relative_pose
 from seqplanes.io.atomic import atomic_path, write_json_atomic
 from seqplanes.samples import frame_sample, pair_sample
 from seqplanes.synth.dataset import SynthPairDataset
+from seqplanes.synth.render import Shutter
 
 FORMAT = "seqplanes.pair_shards/1"
 STORE_FILE = "store.json"
@@ -42,7 +44,12 @@ def dataset_spec(dataset: SynthPairDataset) -> dict:
             "video_fraction": dataset.video_fraction, "max_offset": dataset.max_offset,
             "pairs_per_room": dataset.views_per_room, "fov_range": list(dataset.fov_range),
             "photometric": dataset.photometric, "probe_width": dataset.targets.probe_width,
-            "style": dataset.style, "assets": dataset.assets}
+            "style": dataset.style, "assets": dataset.assets, **_shutter_spec(dataset.shutter)}
+
+
+def _shutter_spec(shutter: Shutter) -> dict:
+    """The shutter's entry of a spec: none for the default single ray, so stores made before it still match."""
+    return {} if shutter == Shutter() else {"shutter": dataclasses.asdict(shutter)}
 
 
 def dataset_from_spec(spec: dict, length: int) -> SynthPairDataset:
@@ -50,7 +57,8 @@ def dataset_from_spec(spec: dict, length: int) -> SynthPairDataset:
                             video_fraction=spec["video_fraction"], max_offset=spec["max_offset"],
                             pairs_per_room=spec["pairs_per_room"], fov_range=tuple(spec["fov_range"]),
                             photometric=spec["photometric"], probe_width=spec["probe_width"],
-                            style=spec.get("style", "procedural"), assets=spec.get("assets"))
+                            style=spec.get("style", "procedural"), assets=spec.get("assets"),
+                            shutter=Shutter(**spec["shutter"]) if "shutter" in spec else None)
 
 
 @dataclass

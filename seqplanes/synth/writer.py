@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from dataclasses import dataclass
@@ -28,7 +29,7 @@ from seqplanes.progress import Progress, no_progress
 from seqplanes.synth.assets import Catalog
 from seqplanes.synth.furnish import STYLES, build_room, resolve_style
 from seqplanes.synth.options import Mode, Style
-from seqplanes.synth.render import CameraDrift, RenderedFrame, RoomRenderer
+from seqplanes.synth.render import CameraDrift, RenderedFrame, RoomRenderer, Shutter
 from seqplanes.synth.scenes import Room
 from seqplanes.synth.trajectories import DEFAULT_TARGETS, MODES, NoUsableView, TrajectoryTargets, make_trajectory
 
@@ -47,6 +48,7 @@ class Sequence:
     mode: str
     frames: tuple[RenderedFrame, ...]
     overlaps: tuple[float, ...]  # adjacent pairs (i, i + 1), measured at full resolution
+    shutter: Shutter = Shutter()  # how the frames integrated light (default: one ray per pixel, no motion blur)
 
     @property
     def world_from_cam(self) -> np.ndarray:
@@ -70,7 +72,7 @@ def sequence_rngs(seed: int, index: int) -> tuple[int, np.random.Generator, np.r
 def render_sequence(seed: int, index: int, n_frames: int, mode: str, size: tuple[int, int],
                     fov_deg: float | None = None, targets: TrajectoryTargets = DEFAULT_TARGETS,
                     progress: Progress = no_progress, style: str = "procedural", catalog: Catalog | None = None,
-                    room_attempts: int = 4) -> Sequence:
+                    room_attempts: int = 4, shutter: Shutter | None = None) -> Sequence:
     """Sequence ``index`` of a run with ``seed``: ``n_frames`` views of one room at ``size = (W, H)``.
 
     The field of view is drawn from 55-75 degrees unless given. ``style``: ``procedural`` rooms
@@ -99,12 +101,17 @@ def render_sequence(seed: int, index: int, n_frames: int, mode: str, size: tuple
             if attempt == room_attempts - 1:
                 raise
     camera = CameraDrift(photo_rng) if style == "catalogue" else None
-    frames = tuple(renderer.render(T, K, width, height, photo_rng, camera=camera)
-                   for T in progress(poses, desc=f"seq {index:04d}", total=len(poses)))
+    if shutter is None or shutter == Shutter():
+        exposures = [None] * len(poses)
+    else:
+        shutter_rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index), 0x5407]))
+        exposures = [shutter.draw(shutter_rng, K) for _ in poses]
+    frames = tuple(renderer.render(T, K, width, height, photo_rng, camera=camera, exposure=e)
+                   for T, e in progress(zip(poses, exposures), desc=f"seq {index:04d}", total=len(poses)))
     overlaps = tuple(pair_overlap(a.depth, b.depth, K, relative_pose(a.world_from_cam, b.world_from_cam))
                      for a, b in zip(frames[:-1], frames[1:]))
     return Sequence(room=room, K=K, width=width, height=height, fov_deg=float(fov_deg), mode=mode, frames=frames,
-                    overlaps=overlaps)
+                    overlaps=overlaps, shutter=shutter or Shutter())
 
 
 def _matrix(T: np.ndarray) -> list[list[float]]:
@@ -135,6 +142,8 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
         })
     cameras = {"width": seq.width, "height": seq.height, "K": _matrix(seq.K), "fov_deg": seq.fov_deg,
                "frames": frames_json}
+    if seq.shutter != Shutter():  # only when asked for: earlier folders stay byte-identical
+        cameras["shutter"] = dataclasses.asdict(seq.shutter)
     room = seq.room
     planes = {"format": FORMAT, "planes": room.plane_table(),
               "room": {"seed": room.seed, "manhattan": room.manhattan, "height": room.height,
@@ -174,11 +183,11 @@ def check_synth_args(sequences: int, frames: int, mode: Mode, size: tuple[int, i
 
 def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str, size: tuple[int, int],
                   seed: int = 0, fov_deg: float | None = None, progress: Progress = no_progress, style: str = "auto",
-                  assets: str | os.PathLike | None = None) -> list[Path]:
+                  assets: str | os.PathLike | None = None, shutter: Shutter | None = None) -> list[Path]:
     """Write ``out/seq_0000 ...``: ``sequences`` sequences of ``frames`` frames each. ``out`` must not exist or be
     an empty folder; it appears only when every sequence is written (atomically), so a failure leaves nothing.
     ``style`` / ``assets``: see ``furnish.resolve_style`` (``auto``: furnished catalogue rooms when a catalogue is
-    installed, else procedural ones)."""
+    installed, else procedural ones); ``shutter``: see ``render_sequence``."""
     check_synth_args(sequences, frames, mode, size, style, seed)
     try:
         style, catalog = resolve_style(style, assets)
@@ -187,7 +196,8 @@ def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str
     out = Path(out)
     with atomic_dir(out, "synth output folder") as tmp:
         for i in progress(range(sequences), desc="sequences", total=sequences):
-            seq = render_sequence(seed, i, frames, mode, size, fov_deg=fov_deg, style=style, catalog=catalog)
+            seq = render_sequence(seed, i, frames, mode, size, fov_deg=fov_deg, style=style, catalog=catalog,
+                                  shutter=shutter)
             d = Path(tmp) / f"seq_{i:04d}"
             d.mkdir()
             write_sequence(seq, d)

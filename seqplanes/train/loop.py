@@ -749,6 +749,8 @@ class DataSpec:
     shards: str | None = None  # shard store folder (default <run>/shards when reuse > 1); set: shards at any reuse
     shard_size: int = 32  # pairs per shard (small: the first one is rendered while the run waits)
     keep_shards: bool = False  # keep used shards (a store shared by several runs); default: delete behind the run
+    shutter_samples: int = 1  # synthetic frames: rays per pixel over the exposure (anti-aliasing; synth.render.Shutter)
+    motion_blur_px: float = 0.0  # synthetic frames: half of them blurred by a camera turn of up to this many pixels
 
     def __post_init__(self):
         object.__setattr__(self, "size", tuple(int(v) for v in self.size))
@@ -785,10 +787,21 @@ class DataSpec:
             raise InputError(f"`reuse` and `shard_size` must be >= 1, got {self.reuse} and {self.shard_size}")
         if self.uses_shards and self.source != "synth":
             raise InputError("`reuse` / `shards` apply to synthetic pairs only")
+        validate.integer(self.shutter_samples, "`shutter_samples`", low=1)
+        if self.motion_blur_px < 0 or (self.motion_blur_px > 0 and self.shutter_samples < 2):
+            raise InputError(f"`motion_blur_px` {self.motion_blur_px}: must be >= 0, and > 0 needs "
+                             "`shutter_samples` >= 2 (the instants the blur is sampled at; 4 is a good choice)")
 
     @property
     def uses_shards(self) -> bool:
         return self.reuse > 1 or self.shards is not None
+
+    @property
+    def shutter(self):
+        """The synthetic camera's ``synth.render.Shutter``."""
+        from seqplanes.synth.render import Shutter
+
+        return Shutter(self.shutter_samples, float(self.motion_blur_px))
 
     @property
     def video_max_offset(self) -> int:
@@ -816,10 +829,11 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str
         if phase == "mono":
             # independent random views (several per room) for single-view training
             return (ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random", max_planes=max_planes,
-                                         style=spec.style, assets=spec.assets), samples.collate_frames)
+                                         style=spec.style, assets=spec.assets, shutter=spec.shutter),
+                    samples.collate_frames)
         pairs = ds.SynthPairDataset(spec.synth_seed, spec.num, spec.size, mode=spec.mode, max_planes=max_planes,
                                     style=spec.style, assets=spec.assets, video_fraction=spec.video_fraction,
-                                    max_offset=spec.video_max_offset)
+                                    max_offset=spec.video_max_offset, shutter=spec.shutter)
         if not spec.uses_shards:
             return pairs, samples.collate_pairs
         from seqplanes.synth.shards import ShardStore
