@@ -22,16 +22,16 @@ import numpy as np
 from seqplanes.geometry import intrinsics_from_fov, pair_overlap, relative_pose, rotation_angle
 from seqplanes.synth.dataset import SynthFrameDataset
 from seqplanes.synth.furnish import build_room, resolve_style
-from seqplanes.synth.render import CameraDrift, RoomRenderer
+from seqplanes.synth.render import CameraDrift, RoomRenderer, Shutter
 from seqplanes.synth.scenes import make_room
 from seqplanes.synth.trajectories import NoUsableView, make_trajectory
 from seqplanes.synth.writer import render_sequence, sequence_rngs, texel_for
 
 
 def steady_fps(size, runs: int, frames: int, seed: int = 0, style: str = "procedural",
-               catalog=None) -> list[tuple[float, float]]:
+               catalog=None, shutter: Shutter | None = None) -> list[tuple[float, float]]:
     """Per run: (frames/s, CPU seconds per frame) of ``renderer.render`` over a prepared video trajectory
-    (textures warm)."""
+    (textures warm); ``shutter``: each frame's exposure drawn from it (rays per pixel, motion blur)."""
     W, H = size
     out = []
     run = 0
@@ -48,9 +48,10 @@ def steady_fps(size, runs: int, frames: int, seed: int = 0, style: str = "proced
         camera = CameraDrift(photo) if style == "catalogue" else None
         for T in poses:  # warm-up: bake the textures this path sees
             r.render(T, K, W, H, photo, camera=camera)
+        exposures = [None if shutter is None else shutter.draw(rng, K) for _ in poses]
         t, c = time.perf_counter(), time.process_time()
-        for T in poses:
-            r.render(T, K, W, H, photo, camera=camera)
+        for T, e in zip(poses, exposures):
+            r.render(T, K, W, H, photo, camera=camera, exposure=e)
         out.append((frames / (time.perf_counter() - t), (time.process_time() - c) / frames))
     return out
 
@@ -115,6 +116,9 @@ def main() -> None:
                     "(default procedural,catalogue; catalogue is left out when no catalogue is installed)")
     ap.add_argument("--sizes", default="256x192,640x480", help="resolutions, comma-separated")
     ap.add_argument("--no-histogram", action="store_true", help="skip the sparse-mode overlap histogram")
+    ap.add_argument("--shutter", type=int, default=0, metavar="N", help="also time rendering with N rays per pixel "
+                    "and motion blur of up to 3 pixels on half of the frames (synth/train --shutter-samples N "
+                    "--motion-blur 3)")
     args = ap.parse_args()
     runs = 2 if args.quick else 5
     print(f"machine: {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at start "
@@ -125,7 +129,7 @@ def main() -> None:
         if resolved != style:
             print(f"{style}: no catalogue installed (make assets), skipped")
             continue
-        bench_style(style, catalog, sizes, runs, args.quick)
+        bench_style(style, catalog, sizes, runs, args.quick, Shutter(args.shutter, 3.0) if args.shutter else None)
     if args.no_histogram:
         return
     n_seq = 6 if args.quick else 20
@@ -139,12 +143,15 @@ def main() -> None:
     print(text_histogram(rots, 0.0, 60.0, 6, fmt="{:.0f}"))
 
 
-def bench_style(style: str, catalog, sizes, runs: int, quick: bool) -> None:
+def bench_style(style: str, catalog, sizes, runs: int, quick: bool, shutter: Shutter | None = None) -> None:
     for size in sizes:
         frames = 20 if size[0] <= 320 else 10
         tag = f"{style} {size[0]}x{size[1]}"
         print(line(f"{tag}: rendering with all ground truth,", steady_fps(size, runs, frames, style=style,
                                                                           catalog=catalog)), flush=True)
+        if shutter is not None:
+            print(line(f"{tag}: the same with {shutter.samples} rays per pixel and motion blur,",
+                       steady_fps(size, runs, frames, style=style, catalog=catalog, shutter=shutter)), flush=True)
         print(line(f"{tag}: end to end (room, textures, trajectory, renders, overlaps), 10-frame video,",
                    sequence_fps(size, runs, 10, "video", style=style, catalog=catalog)), flush=True)
     print(line(f"{style} 256x192: end to end, 10-frame sparse,",
