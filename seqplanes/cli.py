@@ -274,7 +274,8 @@ def _add_train(sub) -> None:
     run.add_argument("--log-every", type=int, help="steps between metrics lines (default 10)")
     run.add_argument("--max-minutes", type=float, help="stop cleanly (final checkpoint) after this many minutes")
     run.add_argument("--workers", type=int, help="DataLoader worker processes (default 0)")
-    run.add_argument("--threads", type=int, help="torch CPU threads per process")
+    run.add_argument("--threads", type=int, help="torch CPU threads per process (not kept by --resume: pass it "
+                     "again; one per rank is the recommended layout)")
     run.add_argument("--device", default="auto", help="auto, cpu or cuda")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train, outputs=("out",))
