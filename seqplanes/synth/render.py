@@ -114,7 +114,7 @@ class Shutter:
             raise ValueError("Shutter: motion blur needs samples >= 2 (the instants of the exposure)")
 
     def draw(self, rng: np.random.Generator, K: np.ndarray) -> Exposure:
-        """One frame's exposure (always three draws from ``rng``, so the stream does not depend on the outcome)."""
+        """One frame's exposure (always the same four draws from ``rng``, whatever the outcome)."""
         u, length, phi = rng.random(), rng.uniform(0.0, 1.0), rng.uniform(0.0, 2 * math.pi)
         roll = rng.normal(0.0, 0.1)
         if self.max_blur_px <= 0 or u >= self.blur_prob:
