@@ -1,8 +1,10 @@
 """Synthetic output pinned bit for bit: the rooms of a few seeds and two rendered 64x48 frames hash to the values
 main's code gave before ``scenes.make_room`` was split into named steps (same seed, same room, same pixels).
 
-The hashes hold on one platform (numpy's float results); a change of numpy or CPU that moves a last bit shows here
-first: then regenerate them deliberately, after checking the output with the other synth tests.
+The hashes hold per platform (numpy's and open3d's float results): a change of numpy or CPU that moves a last bit
+shows here first; then check the output with the other synth tests and the commit before the change on the new
+platform, and add that platform's hash beside the others. A code change moves every platform's hash, so it still
+fails here.
 """
 
 from __future__ import annotations
@@ -22,10 +24,13 @@ ROOM_SHA256 = {
     21: "2ce50e9f9d9fc00789984496e245c4c2907d5f01a454ebbb0648b09fc21d4d2d",
     25: "a94c3c79e391d79cdaa2f46cdd946e4dba77501c701692d65f3620e73fe2e0a7",
 }
-# render_sequence(seed, 0, 2 frames, "video", 64x48, procedural): rgb, depth (mm), plane ids, poses
+# render_sequence(seed, 0, 2 frames, "video", 64x48, procedural): rgb, depth (mm), plane ids, poses; one hash per
+# platform where they differ (Intel Xeon with AMX, sessions 1-6; AMD EPYC, session 7: a boundary pixel of seed 0
+# moves, the same at commit 6968f62 as after it)
 FRAMES_SHA256 = {
-    0: "44cbc79c516b183d5d381efb957a50b44de5d42249a7adde98f8162f736091b2",
-    1: "492858842ac830df35f4748157feacafeb00c6d1469baf2ea526a2ff10921e57",
+    0: {"44cbc79c516b183d5d381efb957a50b44de5d42249a7adde98f8162f736091b2",
+        "2602fe7203536c31bdcc3db2dd5555ed491cfb14ef8ee3832dd16ded9bc0dc10"},
+    1: {"492858842ac830df35f4748157feacafeb00c6d1469baf2ea526a2ff10921e57"},
 }
 
 
@@ -77,7 +82,7 @@ def test_pinned_rooms_cover_slope_step_and_non_manhattan():
 @pytest.mark.parametrize("seed", sorted(FRAMES_SHA256))
 def test_rendered_frames_of_a_seed_are_pinned(seed):
     seq = render_sequence(seed, 0, 2, "video", (64, 48), style="procedural")
-    assert frames_digest(seq) == FRAMES_SHA256[seed]
+    assert frames_digest(seq) in FRAMES_SHA256[seed]
 
 
 def test_digest_sees_a_changed_room():
