@@ -159,10 +159,7 @@ class _SynthBase(torch.utils.data.Dataset):
     def _exposures(self, index: int, K: np.ndarray, n: int) -> list[Exposure | None]:
         """The shutter's exposure of each of the ``n`` frames of sample ``index`` (its own random stream, so the
         default single-ray shutter leaves every other draw, and so every earlier dataset, unchanged)."""
-        if self.shutter == Shutter():
-            return [None] * n
-        rng = self._rng(index, 3)
-        return [self.shutter.draw(rng, K) for _ in range(n)]
+        return self.shutter.exposures(self._rng(index, 3), K, n)
 
 
 class SynthFrameDataset(_SynthBase):

@@ -124,6 +124,16 @@ class Shutter:
         rotation = (theta * math.sin(phi), theta * math.cos(phi), theta * roll)
         return Exposure(int(self.samples), rotation)
 
+    @property
+    def is_default(self) -> bool:
+        """One ray per pixel and no blur: rendering exactly as without a shutter."""
+        return self == Shutter()
+
+    def exposures(self, rng: np.random.Generator, K: np.ndarray, n: int) -> list[Exposure | None]:
+        """The exposures of ``n`` consecutive frames, drawn from ``rng`` (a stream of their own, so other draws
+        never move); ``None`` for each with the default shutter (the plain render, bit for bit)."""
+        return [None] * n if self.is_default else [self.draw(rng, K) for _ in range(n)]
+
 
 class RoomRenderer:
     """Renders views of one room. Textures are built lazily (first time a surface is seen) and cached.

@@ -49,7 +49,7 @@ def dataset_spec(dataset: SynthPairDataset) -> dict:
 
 def _shutter_spec(shutter: Shutter) -> dict:
     """The shutter's entry of a spec: none for the default single ray, so stores made before it still match."""
-    return {} if shutter == Shutter() else {"shutter": dataclasses.asdict(shutter)}
+    return {} if shutter.is_default else {"shutter": dataclasses.asdict(shutter)}
 
 
 def dataset_from_spec(spec: dict, length: int) -> SynthPairDataset:

@@ -101,11 +101,8 @@ def render_sequence(seed: int, index: int, n_frames: int, mode: str, size: tuple
             if attempt == room_attempts - 1:
                 raise
     camera = CameraDrift(photo_rng) if style == "catalogue" else None
-    if shutter is None or shutter == Shutter():
-        exposures = [None] * len(poses)
-    else:
-        shutter_rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index), 0x5407]))
-        exposures = [shutter.draw(shutter_rng, K) for _ in poses]
+    shutter_rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index), 0x5407]))
+    exposures = (shutter or Shutter()).exposures(shutter_rng, K, len(poses))
     frames = tuple(renderer.render(T, K, width, height, photo_rng, camera=camera, exposure=e)
                    for T, e in progress(zip(poses, exposures), desc=f"seq {index:04d}", total=len(poses)))
     overlaps = tuple(pair_overlap(a.depth, b.depth, K, relative_pose(a.world_from_cam, b.world_from_cam))
@@ -142,7 +139,7 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
         })
     cameras = {"width": seq.width, "height": seq.height, "K": _matrix(seq.K), "fov_deg": seq.fov_deg,
                "frames": frames_json}
-    if seq.shutter != Shutter():  # only when asked for: earlier folders stay byte-identical
+    if not seq.shutter.is_default:  # only when asked for: earlier folders stay byte-identical
         cameras["shutter"] = dataclasses.asdict(seq.shutter)
     room = seq.room
     planes = {"format": FORMAT, "planes": room.plane_table(),
