@@ -48,7 +48,7 @@ def steady_fps(size, runs: int, frames: int, seed: int = 0, style: str = "proced
         camera = CameraDrift(photo) if style == "catalogue" else None
         for T in poses:  # warm-up: bake the textures this path sees
             r.render(T, K, W, H, photo, camera=camera)
-        exposures = [None if shutter is None else shutter.draw(rng, K) for _ in poses]
+        exposures = (shutter or Shutter()).exposures(rng, K, len(poses))
         t, c = time.perf_counter(), time.process_time()
         for T, e in zip(poses, exposures):
             r.render(T, K, W, H, photo, camera=camera, exposure=e)

@@ -101,14 +101,15 @@ def render_sequence(seed: int, index: int, n_frames: int, mode: str, size: tuple
             if attempt == room_attempts - 1:
                 raise
     camera = CameraDrift(photo_rng) if style == "catalogue" else None
+    shutter = shutter or Shutter()
     shutter_rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index), 0x5407]))
-    exposures = (shutter or Shutter()).exposures(shutter_rng, K, len(poses))
+    exposures = shutter.exposures(shutter_rng, K, len(poses))
     frames = tuple(renderer.render(T, K, width, height, photo_rng, camera=camera, exposure=e)
                    for T, e in progress(zip(poses, exposures), desc=f"seq {index:04d}", total=len(poses)))
     overlaps = tuple(pair_overlap(a.depth, b.depth, K, relative_pose(a.world_from_cam, b.world_from_cam))
                      for a, b in zip(frames[:-1], frames[1:]))
     return Sequence(room=room, K=K, width=width, height=height, fov_deg=float(fov_deg), mode=mode, frames=frames,
-                    overlaps=overlaps, shutter=shutter or Shutter())
+                    overlaps=overlaps, shutter=shutter)
 
 
 def _matrix(T: np.ndarray) -> list[list[float]]:
