@@ -49,7 +49,8 @@ LIBRARY_FLAGS = {
     "mono_weight_in_pairs": "--mono-weight", "data": "--data", "dataset": "--dataset", "root": "--root",
     "synth_seed": "--synth-seed", "num": "--num", "video_fraction": "--video-fraction", "max_offset": "--max-offset",
     "reuse": "--reuse", "shards": "--shards", "shutter_samples": "--shutter-samples",
-    "motion_blur_px": "--motion-blur", "shard_size": "--shard-size", "phase": "--phase", "out": "--out",
+    "motion_blur_px": "--motion-blur", "near_views": "--near-views", "shard_size": "--shard-size",
+    "phase": "--phase", "out": "--out",
     "resume": "--resume", "max_minutes": "--max-minutes", "init": "--init", "preset": "--preset",
     "device": "--device",
     # reconstruct, evaluate
@@ -177,6 +178,9 @@ def _add_synth(sub) -> None:
                    "at stratified sub-pixel positions (anti-aliased edges and texture; default 1: the pixel centre)")
     p.add_argument("--motion-blur", type=float, default=0.0, metavar="PX", help="half of the frames blurred by a "
                    "camera turn during the exposure of up to PX pixels (needs --shutter-samples >= 2; default 0)")
+    p.add_argument("--near-views", type=float, default=0.0, metavar="F", help="share F of the sequences that start "
+                   "close to a table, desk or shelf top, looking down at it (as at a desk), instead of across the "
+                   "room (default 0)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_synth, outputs=("out",))
 
@@ -192,10 +196,12 @@ def _cmd_synth(args) -> int:
         shutter = Shutter(args.shutter_samples, args.motion_blur)
     except ValueError as e:
         raise InputError(f"--shutter-samples / --motion-blur: {e}") from None
+    if not 0.0 <= args.near_views <= 1.0:
+        raise InputError(f"--near-views must be a share in [0, 1], got {args.near_views}")
     check_io(args, {"output folder": args.out}, folder_outputs=("output folder",))
     paths = synth_dataset(args.out, args.sequences, args.frames, args.mode, size, seed=args.seed, fov_deg=args.fov,
                           progress=progress_factory(args.quiet), style=args.style, assets=args.assets,
-                          shutter=shutter)
+                          shutter=shutter, near_views=args.near_views)
     if not args.quiet:
         print(f"wrote {len(paths)} sequence(s) of {args.frames} frames ({args.mode}, {size[0]}x{size[1]}) to "
               f"{args.out}")
@@ -246,6 +252,9 @@ def _add_train(sub) -> None:
     src.add_argument("--motion-blur", type=float, default=0.0, metavar="PX",
                      help="synthetic frames: half of them blurred by a camera turn during the exposure of up to PX "
                      "pixels at the training size (needs --shutter-samples >= 2; default 0)")
+    src.add_argument("--near-views", type=float, default=0.0, metavar="F",
+                     help="synthetic pairs: share F of the rooms' paths that start close to a table, desk or shelf "
+                     "top, looking down at it, instead of across the room (default 0)")
     src.add_argument("--data", metavar="DIR", help="train on sequence folders under DIR instead")
     src.add_argument("--dataset", choices=("scannetv2", "mp3d", "scannetv1"),
                      help="train on a public split instead (docs/datasets.md); its folder is --root")
@@ -306,7 +315,8 @@ def _cmd_train(args) -> int:
                              style=args.style, assets=args.assets,
                              video_fraction=args.video_fraction, max_offset=args.max_offset, reuse=args.reuse,
                              shards=args.shards, shard_size=args.shard_size, keep_shards=args.keep_shards,
-                             shutter_samples=args.shutter_samples, motion_blur_px=args.motion_blur)
+                             shutter_samples=args.shutter_samples, motion_blur_px=args.motion_blur,
+                             near_views=args.near_views)
         config = loop.TrainConfig.for_phase(
             args.phase, batch=args.batch, lr=args.lr, warmup_steps=args.warmup, clip_norm=args.clip, seed=args.seed,
             backbone_lr_mult=args.backbone_lr_mult, precision=args.precision,

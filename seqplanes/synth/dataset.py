@@ -109,7 +109,8 @@ def _with_room_retries(make, attempts: int = 8):
 class _SynthBase(torch.utils.data.Dataset):
     def __init__(self, seed: int, length: int, size: tuple[int, int], views_per_room: int, max_planes: int,
                  min_area: int | None, photometric: bool, fov_range, nthreads, cache_rooms, probe_width,
-                 style: str = "procedural", assets: str | None = None, shutter: Shutter | None = None):
+                 style: str = "procedural", assets: str | None = None, shutter: Shutter | None = None,
+                 near_views: float = 0.0):
         self.width, self.height = _check_common(length, size, max_planes)
         if views_per_room < 1:
             raise ValueError(f"views_per_room must be >= 1, got {views_per_room}")
@@ -126,7 +127,7 @@ class _SynthBase(torch.utils.data.Dataset):
         self.photometric = bool(photometric)
         self.shutter = Shutter() if shutter is None else shutter
         self.fov_range = (float(fov_range[0]), float(fov_range[1]))
-        self.targets = TrajectoryTargets(probe_width=probe_width)
+        self.targets = TrajectoryTargets(probe_width=probe_width, near_views=float(near_views))
         self._rooms = _RoomCache(cache_rooms, nthreads, self.style, self.assets)
 
     def __len__(self) -> int:
@@ -170,15 +171,17 @@ class SynthFrameDataset(_SynthBase):
     consecutive frames of one trajectory of that mode. ``min_area`` in pixels (default 1% of the image).
     ``style`` / ``assets``: which rooms (``furnish.resolve_style``: procedural, catalogue, or auto). ``shutter``
     (``render.Shutter``): rays per pixel and motion blur of each frame (default: one ray through the pixel centre).
+    ``near_views``: share of the views (random mode) or paths (video, sparse) that start close to a table, desk or
+    shelf top, looking down at it (``trajectories.TrajectoryTargets.near_views``; default 0).
     """
 
     def __init__(self, seed: int, length: int, size: tuple[int, int] = (256, 192), max_planes: int = 20,
                  min_area: int | None = None, mode: str = "random", views_per_room: int = 8,
                  fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
                  cache_rooms: int = 2, probe_width: int = 64, style: str = "procedural", assets: str | None = None,
-                 shutter: Shutter | None = None):
+                 shutter: Shutter | None = None, near_views: float = 0.0):
         super().__init__(seed, length, size, views_per_room, max_planes, min_area, photometric, fov_range, nthreads,
-                         cache_rooms, probe_width, style, assets, shutter)
+                         cache_rooms, probe_width, style, assets, shutter, near_views)
         if mode not in ("random",) + MODES:
             raise ValueError(f"mode must be 'random', 'video' or 'sparse', got {mode!r}")
         self.mode = mode
@@ -223,15 +226,17 @@ class SynthPairDataset(_SynthBase):
     trajectory (``sparse``: adjacent views, overlap 10-50%, rotations up to 60 deg; ``video``: frames 0 and ``d``
     of a smooth scan, ``d`` uniform in ``1 .. max_offset``, adjacent overlap >= 70%; ``mix``: a room's pairs are
     video pairs for a fraction ``video_fraction`` of the rooms, sparse pairs otherwise). ``pairs_per_room``
-    consecutive indices share a room; ``style`` / ``assets`` / ``shutter`` as for ``SynthFrameDataset``."""
+    consecutive indices share a room; ``style`` / ``assets`` / ``shutter`` / ``near_views`` as for
+    ``SynthFrameDataset``."""
 
     def __init__(self, seed: int, length: int, size: tuple[int, int] = (256, 192), mode: str = "sparse",
                  max_planes: int = 30, min_area: int | None = None, pairs_per_room: int = 4,
                  fov_range: tuple[float, float] = (55.0, 75.0), photometric: bool = True, nthreads: int = 1,
                  cache_rooms: int = 2, probe_width: int = 64, style: str = "procedural", assets: str | None = None,
-                 video_fraction: float | None = None, max_offset: int = 1, shutter: Shutter | None = None):
+                 video_fraction: float | None = None, max_offset: int = 1, shutter: Shutter | None = None,
+                 near_views: float = 0.0):
         super().__init__(seed, length, size, pairs_per_room, max_planes, min_area, photometric, fov_range, nthreads,
-                         cache_rooms, probe_width, style, assets, shutter)
+                         cache_rooms, probe_width, style, assets, shutter, near_views)
         if mode not in MODES + ("mix",):
             raise ValueError(f"mode must be one of {MODES + ('mix',)}, got {mode!r}")
         if (mode == "mix") != (video_fraction is not None):

@@ -44,7 +44,8 @@ def dataset_spec(dataset: SynthPairDataset) -> dict:
             "video_fraction": dataset.video_fraction, "max_offset": dataset.max_offset,
             "pairs_per_room": dataset.views_per_room, "fov_range": list(dataset.fov_range),
             "photometric": dataset.photometric, "probe_width": dataset.targets.probe_width,
-            "style": dataset.style, "assets": dataset.assets, **_shutter_spec(dataset.shutter)}
+            "style": dataset.style, "assets": dataset.assets, **_shutter_spec(dataset.shutter),
+            **({"near_views": dataset.targets.near_views} if dataset.targets.near_views else {})}
 
 
 def _shutter_spec(shutter: Shutter) -> dict:
@@ -58,7 +59,8 @@ def dataset_from_spec(spec: dict, length: int) -> SynthPairDataset:
                             pairs_per_room=spec["pairs_per_room"], fov_range=tuple(spec["fov_range"]),
                             photometric=spec["photometric"], probe_width=spec["probe_width"],
                             style=spec.get("style", "procedural"), assets=spec.get("assets"),
-                            shutter=Shutter(**spec["shutter"]) if "shutter" in spec else None)
+                            shutter=Shutter(**spec["shutter"]) if "shutter" in spec else None,
+                            near_views=spec.get("near_views", 0.0))
 
 
 @dataclass

@@ -32,6 +32,13 @@ class TrajectoryTargets:
     max_rotation_deg: float = 58.0  # relative rotation of adjacent sparse views (the target says <= 60)
     height_range: tuple[float, float] = (1.0, 2.0)  # camera height above the floor
     probe_width: int = 96  # depth-only probe renders used to measure overlap
+    # share of the start views that look down at a table, desk, counter or shelf top from close by (0.5-1.3 m
+    # away, the view of a person at a desk) instead of across the room; 0 keeps every earlier trajectory
+    near_views: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.near_views <= 1.0:
+            raise ValueError(f"near_views must be in [0, 1], got {self.near_views}")
 
 
 DEFAULT_TARGETS = TrajectoryTargets()
@@ -75,6 +82,51 @@ def _view_ok(depth: np.ndarray, gid: np.ndarray, strict: bool = True) -> bool:
     return int(np.count_nonzero(counts >= 0.03 * gid.size)) >= 3
 
 
+def _near_view_ok(depth: np.ndarray, gid: np.ndarray) -> bool:
+    """A usable close-up: the room is closed, the nearest surface is not at the lens, and at least three surfaces
+    cover 3% of the view each (a top alone, filling the frame, teaches nothing)."""
+    if not np.all(depth > 0) or float(np.median(depth)) < 0.5 or float(np.mean(depth < 0.35)) > 0.05:
+        return False
+    counts = np.bincount(gid.ravel())
+    return int(np.count_nonzero(counts >= 0.03 * gid.size)) >= 3
+
+
+def support_tops(room: Room, min_area_m2: float = 0.06, z_range: tuple[float, float] = (0.3, 1.6)):
+    """The upward-facing planar faces a person looks down at (table, desk, counter, shelf and cabinet tops):
+    ``[(vertices [V, 3], triangles [T, 3])]`` of plane surfaces with a vertical normal, ``z_range`` above the
+    floor and at least ``min_area_m2``."""
+    tops = []
+    for s in room.surfaces:
+        if not s.is_plane or s.kind in ("floor", "ceiling") or s.normal[2] < 0.97:
+            continue
+        if not z_range[0] <= s.offset / s.normal[2] <= z_range[1]:
+            continue
+        a, b, c = (s.vertices[s.triangles[:, k]] for k in range(3))
+        if 0.5 * float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()) >= min_area_m2:
+            tops.append((s.vertices, s.triangles))
+    return tops
+
+
+def _near_state(room: Room, rng: np.random.Generator, targets: TrajectoryTargets, tops, tries: int = 8):
+    """A camera 0.5-1.3 m (horizontally) from a random point of a random top, 0.35-0.9 m above it (inside
+    ``targets.height_range``), looking at it; ``None`` when no free position turns up."""
+    for _ in range(tries):
+        verts, tris = tops[int(rng.integers(len(tops)))]
+        w = rng.dirichlet(np.ones(3))
+        X = w @ verts[tris[int(rng.integers(len(tris)))]]
+        ang = rng.uniform(-np.pi, np.pi, 16)
+        r = rng.uniform(0.5, 1.3, 16)
+        z = np.clip(X[2] + rng.uniform(0.35, 0.9, 16), *targets.height_range)
+        P = np.c_[X[0] - r * np.cos(ang), X[1] - r * np.sin(ang), z]
+        free = np.flatnonzero(room.free(P))
+        if free.size:
+            k = free[0]
+            pitch = float(np.clip(math.atan2(X[2] - z[k], r[k]) + rng.normal(0, 0.08), -1.0, 0.1))
+            roll = float(np.clip(rng.normal(0, 0.04), -0.12, 0.12))
+            return P[k], float(ang[k]) + rng.normal(0, 0.15), pitch, roll
+    return None
+
+
 def _random_state(room: Room, rng: np.random.Generator, targets: TrajectoryTargets, tries: int = 16):
     lo, hi = room.floor_polygon.min(axis=0), room.floor_polygon.max(axis=0)
     for _ in range(tries):
@@ -98,6 +150,10 @@ def random_view(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, h
     """A random usable ``(world_from_cam, (position, yaw, pitch, roll))`` in free space: the best of
     ``candidates`` usable views, scored by how many surfaces they show and how deep they look into the room."""
     Kp, pw, ph = _probe(K, width, height, targets.probe_width)
+    if targets.near_views > 0 and rng.random() < targets.near_views:  # no draw at 0: earlier paths unchanged
+        near = _near_view(room, renderer, Kp, pw, ph, rng, targets, tries // 2, candidates)
+        if near is not None:
+            return near
     best = None
     found = 0
     for _ in range(tries):
@@ -116,6 +172,32 @@ def random_view(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, h
     if best is None:
         raise NoUsableView(f"room {room.seed}: no usable view found")
     return best[1], best[2]
+
+
+def _near_view(room: Room, renderer: RoomRenderer, Kp: np.ndarray, pw: int, ph: int, rng: np.random.Generator,
+               targets: TrajectoryTargets, tries: int, candidates: int):
+    """``random_view``'s close-up form (``_near_state``, ``_near_view_ok``): the usable candidate showing the most
+    surfaces, or ``None`` (no top in the room, or none seen well) so that the caller looks across the room."""
+    tops = support_tops(room)
+    if not tops:
+        return None
+    best = None
+    found = 0
+    for _ in range(tries):
+        st = _near_state(room, rng, targets, tops)
+        if st is None:
+            continue
+        T = camera_pose(*st)
+        depth, gid = renderer.probe(T, Kp, pw, ph)
+        if not _near_view_ok(depth, gid):
+            continue
+        score = int(np.count_nonzero(np.bincount(gid.ravel()) >= 0.01 * gid.size))
+        if best is None or score > best[0]:
+            best = (score, T, st)
+        found += 1
+        if found >= candidates:
+            break
+    return None if best is None else (best[1], best[2])
 
 
 def _angle_diff(a: float, b: float) -> float:

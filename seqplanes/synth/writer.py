@@ -49,6 +49,7 @@ class Sequence:
     frames: tuple[RenderedFrame, ...]
     overlaps: tuple[float, ...]  # adjacent pairs (i, i + 1), measured at full resolution
     shutter: Shutter = Shutter()  # how the frames integrated light (default: one ray per pixel, no motion blur)
+    near_views: float = 0.0  # the path's TrajectoryTargets.near_views (share of paths starting close to a top)
 
     @property
     def world_from_cam(self) -> np.ndarray:
@@ -109,7 +110,7 @@ def render_sequence(seed: int, index: int, n_frames: int, mode: str, size: tuple
     overlaps = tuple(pair_overlap(a.depth, b.depth, K, relative_pose(a.world_from_cam, b.world_from_cam))
                      for a, b in zip(frames[:-1], frames[1:]))
     return Sequence(room=room, K=K, width=width, height=height, fov_deg=float(fov_deg), mode=mode, frames=frames,
-                    overlaps=overlaps, shutter=shutter)
+                    overlaps=overlaps, shutter=shutter, near_views=targets.near_views)
 
 
 def _matrix(T: np.ndarray) -> list[list[float]]:
@@ -142,6 +143,8 @@ def write_sequence(seq: Sequence, folder: str | os.PathLike) -> None:
                "frames": frames_json}
     if not seq.shutter.is_default:  # only when asked for: earlier folders stay byte-identical
         cameras["shutter"] = dataclasses.asdict(seq.shutter)
+    if seq.near_views:  # likewise
+        cameras["near_views"] = seq.near_views
     room = seq.room
     planes = {"format": FORMAT, "planes": room.plane_table(),
               "room": {"seed": room.seed, "manhattan": room.manhattan, "height": room.height,
@@ -181,11 +184,13 @@ def check_synth_args(sequences: int, frames: int, mode: Mode, size: tuple[int, i
 
 def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str, size: tuple[int, int],
                   seed: int = 0, fov_deg: float | None = None, progress: Progress = no_progress, style: str = "auto",
-                  assets: str | os.PathLike | None = None, shutter: Shutter | None = None) -> list[Path]:
+                  assets: str | os.PathLike | None = None, shutter: Shutter | None = None,
+                  near_views: float = 0.0) -> list[Path]:
     """Write ``out/seq_0000 ...``: ``sequences`` sequences of ``frames`` frames each. ``out`` must not exist or be
     an empty folder; it appears only when every sequence is written (atomically), so a failure leaves nothing.
     ``style`` / ``assets``: see ``furnish.resolve_style`` (``auto``: furnished catalogue rooms when a catalogue is
-    installed, else procedural ones); ``shutter``: see ``render_sequence``."""
+    installed, else procedural ones); ``shutter``: see ``render_sequence``; ``near_views``: share of the paths that
+    start close to a table, desk or shelf top (``trajectories.TrajectoryTargets.near_views``)."""
     check_synth_args(sequences, frames, mode, size, style, seed)
     try:
         style, catalog = resolve_style(style, assets)
@@ -195,7 +200,7 @@ def synth_dataset(out: str | os.PathLike, sequences: int, frames: int, mode: str
     with atomic_dir(out, "synth output folder") as tmp:
         for i in progress(range(sequences), desc="sequences", total=sequences):
             seq = render_sequence(seed, i, frames, mode, size, fov_deg=fov_deg, style=style, catalog=catalog,
-                                  shutter=shutter)
+                                  shutter=shutter, targets=TrajectoryTargets(near_views=near_views))
             d = Path(tmp) / f"seq_{i:04d}"
             d.mkdir()
             write_sequence(seq, d)

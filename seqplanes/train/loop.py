@@ -751,6 +751,7 @@ class DataSpec:
     keep_shards: bool = False  # keep used shards (a store shared by several runs); default: delete behind the run
     shutter_samples: int = 1  # synthetic frames: rays per pixel over the exposure (anti-aliasing; synth.render.Shutter)
     motion_blur_px: float = 0.0  # synthetic frames: half of them blurred by a camera turn of up to this many pixels
+    near_views: float = 0.0  # synthetic paths: share that start close to a table, desk or shelf top, looking down
 
     def __post_init__(self):
         object.__setattr__(self, "size", tuple(int(v) for v in self.size))
@@ -791,6 +792,8 @@ class DataSpec:
         if self.motion_blur_px < 0 or (self.motion_blur_px > 0 and self.shutter_samples < 2):
             raise InputError(f"`motion_blur_px` {self.motion_blur_px}: must be >= 0, and > 0 needs "
                              "`shutter_samples` >= 2 (the instants the blur is sampled at; 4 is a good choice)")
+        if not 0.0 <= self.near_views <= 1.0:
+            raise InputError(f"`near_views` must be a share in [0, 1], got {self.near_views}")
 
     @property
     def uses_shards(self) -> bool:
@@ -829,11 +832,13 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str
         if phase == "mono":
             # independent random views (several per room) for single-view training
             return (ds.SynthFrameDataset(spec.synth_seed, spec.num, spec.size, mode="random", max_planes=max_planes,
-                                         style=spec.style, assets=spec.assets, shutter=spec.shutter),
+                                         style=spec.style, assets=spec.assets, shutter=spec.shutter,
+                                         near_views=spec.near_views),
                     samples.collate_frames)
         pairs = ds.SynthPairDataset(spec.synth_seed, spec.num, spec.size, mode=spec.mode, max_planes=max_planes,
                                     style=spec.style, assets=spec.assets, video_fraction=spec.video_fraction,
-                                    max_offset=spec.video_max_offset, shutter=spec.shutter)
+                                    max_offset=spec.video_max_offset, shutter=spec.shutter,
+                                    near_views=spec.near_views)
         if not spec.uses_shards:
             return pairs, samples.collate_pairs
         from seqplanes.synth.shards import ShardStore
