@@ -78,8 +78,10 @@ def row(test: str, data) -> dict:
                 "rot_median_deg": poses["rotation_median_deg"], "ate_m": poses["ate_m"]}
     if test == "holo":
         sv, poses = data["single_view_depth"], data["poses"]
+        scale = sv.get("scale") or {}  # absent in scores made before the scale diagnostics
         return {"delta1_covered": sv["delta1_covered"], "abs_rel": sv["abs_rel"], "coverage": sv["coverage"],
-                "rot_median_deg": poses["rotation_median_deg"]}
+                "rot_median_deg": poses["rotation_median_deg"], "delta1_scaled": scale.get("delta1_scaled"),
+                "depth_slope": scale.get("depth_slope")}
     return {"rot_median_deg": data[0]["rot_deg_median"], "tdir_median_deg": data[0]["tdir_deg_median"]}
 
 
@@ -121,7 +123,8 @@ def main() -> None:
 
 COLUMNS = (("R med", "rot_median_deg", "6.2f"), ("R<=15", "rot_le_15deg", "6.2f"), ("t med", "trans_median_m", "6.2f"),
            ("AP", "ap_1m_30deg", "5.1f"), ("corrF", "corr_f", "6.3f"), ("SC", "sc", "6.3f"),
-           ("d1cov", "delta1_covered", "6.3f"), ("AbsRel", "abs_rel", "6.3f"), ("scene", "scene_delta1", "6.3f"),
+           ("d1cov", "delta1_covered", "6.3f"), ("AbsRel", "abs_rel", "6.3f"), ("d1scal", "delta1_scaled", "6.3f"),
+           ("slope", "depth_slope", "6.2f"), ("scene", "scene_delta1", "6.3f"),
            ("sAbsRel", "scene_abs_rel", "7.3f"), ("cover", "coverage", "6.3f"), ("ATE", "ate_m", "6.3f"))
 
 

@@ -143,6 +143,40 @@ def test_single_view_depth_of_a_known_offset_error(folder, factor, shrink):
     tol = 0.002 if shrink == 1 else 0.01
     assert sv.summary.abs_rel == pytest.approx(abs(factor - 1), abs=tol)
     assert sv.summary.delta1_covered == pytest.approx(1.0 if max(factor, 1 / factor) < 1.25 else 0.0, abs=tol)
+    # all of that error is the scale: the per-view factor undoes it, and scaled the views agree again
+    sc = sv.scale
+    assert sc.views == len(sv.frames) and sc.ratio_median == pytest.approx(1 / factor, rel=tol)
+    assert sc.ratio_p25 == pytest.approx(1 / factor, rel=tol) and sc.ratio_p75 == pytest.approx(1 / factor, rel=tol)
+    assert sc.delta1_scaled == pytest.approx(1.0, abs=tol)
+    assert sv.as_dict()["scale"]["delta1_scaled"] == sc.delta1_scaled
+
+
+def test_depth_scale_separates_the_factor_from_the_shape():
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(1.0, 4.0, (40, 50))
+    gt[:5] = 0  # invalid ground truth is never scored
+    pred = gt * 0.8
+    pred[:, :10] = 0  # uncovered
+    s = em.depth_scale(pred, gt)
+    assert s.ratio == pytest.approx(1.25) and s.delta1_scaled == 1.0 and s.covered == 35 * 40
+    assert s.pred_median_m == pytest.approx(0.8 * s.gt_median_m)
+    bumpy = pred * np.where(rng.random(pred.shape) < 0.3, 1.6, 1.0)  # 30% of the pixels 1.6x off: shape, not scale
+    assert em.depth_scale(bumpy, gt).delta1_scaled == pytest.approx(0.7, abs=0.03)
+    assert em.depth_scale(np.zeros_like(gt), gt) is None
+    with pytest.raises(ValueError, match="one size"):
+        em.depth_scale(pred[:3], gt)
+
+
+def test_depth_slope_tells_a_prediction_that_follows_the_view_from_one_that_does_not():
+    def view(true_m, pred_m):
+        gt = np.full((8, 8), true_m)
+        return em.depth_scale(np.full((8, 8), pred_m), gt)
+    true = [1.0, 1.5, 2.0, 3.0, 4.0]
+    follows = em.summarize_scale([view(t, 0.9 * t) for t in true])
+    constant = em.summarize_scale([view(t, 2.0) for t in true])
+    assert follows.depth_slope == pytest.approx(1.0) and follows.ratio_median == pytest.approx(1 / 0.9)
+    assert constant.depth_slope == pytest.approx(0.0, abs=1e-9) and constant.delta1_scaled == 1.0
+    assert em.summarize_scale([None]).views == 0 and em.summarize_scale([view(2, 2), view(3, 3)]).depth_slope is None
 
 
 def test_single_view_depth_refuses_mismatched_inputs():
@@ -159,6 +193,7 @@ def test_cli_scene_protocol_on_a_synthetic_folder(folder, tmp_path, capsys):
                  "-q"]) == 0
     text = capsys.readouterr().out
     assert "Scene depth" in text and "novel" in text and "Single-view planar depth" in text and "ATE" in text
+    assert "Single-view scale" in text and "depth slope" in text
     s = json.loads(out.read_text())
     assert s["protocol"] == "scene" and s["stride"] == 2 and s["views"] == N
     assert s["scene_depth"]["novel"]["delta1"] > 0.9 and s["single_view_depth"]["delta1_covered"] == 1.0

@@ -37,7 +37,7 @@ Protocol choices (one reading of the released SparsePlanes / NOPE-SAC / PlaneRec
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -595,6 +595,77 @@ class DepthSummary:
     def as_dict(self) -> dict:
         return {"views": self.views, "coverage": self.coverage, "delta1": self.delta1,
                 "delta1_covered": self.delta1_covered, "abs_rel": self.abs_rel}
+
+
+@dataclass(frozen=True)
+class DepthScale:
+    """A view's predicted depth against ground truth up to one factor, on the covered pixels: how much of the
+    disagreement is the scale of the view and how much its shape."""
+
+    ratio: float  # median of z_gt / z: the factor that best aligns the prediction (> 1: predicted too near)
+    gt_median_m: float  # median ground-truth depth of the covered pixels
+    pred_median_m: float  # median predicted depth of the same pixels
+    within_scaled: int  # covered pixels within DEPTH_DELTA1_RATIO of the ground truth once scaled by ``ratio``
+    covered: int
+
+    @property
+    def delta1_scaled(self) -> float:
+        return self.within_scaled / self.covered
+
+    def as_dict(self) -> dict:
+        return {"scale_ratio": self.ratio, "gt_median_m": self.gt_median_m, "pred_median_m": self.pred_median_m,
+                "delta1_scaled": self.delta1_scaled}
+
+
+def depth_scale(pred_depth: np.ndarray, gt_depth: np.ndarray, ratio: float = DEPTH_DELTA1_RATIO) -> DepthScale | None:
+    """:class:`DepthScale` of ``pred_depth`` against ``gt_depth`` (as :func:`depth_scores`); ``None`` when the
+    prediction covers no valid pixel."""
+    pred = np.asarray(pred_depth, dtype=np.float64)
+    gt = np.asarray(gt_depth, dtype=np.float64)
+    if pred.shape != gt.shape or pred.ndim != 2:
+        raise ValueError(f"depth_scale needs two [H, W] maps of one size, got {pred.shape} and {gt.shape}")
+    covered = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
+    if not covered.any():
+        return None
+    z, z_gt = pred[covered], gt[covered]
+    s = float(np.median(z_gt / z))
+    within = np.maximum(s * z / z_gt, z_gt / (s * z)) < ratio
+    return DepthScale(ratio=s, gt_median_m=float(np.median(z_gt)), pred_median_m=float(np.median(z)),
+                      within_scaled=int(within.sum()), covered=int(covered.sum()))
+
+
+@dataclass(frozen=True)
+class ScaleSummary:
+    """:class:`DepthScale` over views: the spread of the per-view factor, delta1 once each view is scaled (mean over
+    views), and ``depth_slope``, the least-squares slope of log predicted against log true median depth across
+    views (1: the prediction follows how far each view looks; 0: one depth whatever the view; ``None`` with fewer
+    than 3 views or no spread in the true depth)."""
+
+    views: int
+    ratio_median: float | None
+    ratio_p25: float | None
+    ratio_p75: float | None
+    delta1_scaled: float | None
+    depth_slope: float | None
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def summarize_scale(scales) -> ScaleSummary:
+    """:class:`ScaleSummary` of per-view :class:`DepthScale` values (``None`` entries are views without a covered
+    pixel and are left out)."""
+    s = [x for x in scales if x is not None]
+    if not s:
+        return ScaleSummary(0, None, None, None, None, None)
+    r = np.array([x.ratio for x in s])
+    gt, pred = np.log([x.gt_median_m for x in s]), np.log([x.pred_median_m for x in s])
+    slope = None
+    if len(s) >= 3 and np.ptp(gt) > 1e-6:
+        slope = float(np.polyfit(gt, pred, 1)[0])
+    return ScaleSummary(views=len(s), ratio_median=float(np.median(r)), ratio_p25=float(np.percentile(r, 25)),
+                        ratio_p75=float(np.percentile(r, 75)),
+                        delta1_scaled=float(np.mean([x.delta1_scaled for x in s])), depth_slope=slope)
 
 
 def summarize_depth(scores) -> DepthSummary:

@@ -6,7 +6,9 @@ Three figures, each from one run of ``pipeline.reconstruct`` on every ``stride``
 * scene depth (``eval.scene_depth``) on the used views and on the novel views the stride skipped;
 * single-view planar depth: each used frame's ``FramePlanes.depth`` (the predictor's planes at its own working
   resolution, with its ``K``) against the ground-truth depth resampled to that resolution (nearest pixel centre,
-  ``geometry.nearest_resize``); coverage, delta1 on the covered pixels (``delta1_covered``), AbsRel;
+  ``geometry.nearest_resize``); coverage, delta1 on the covered pixels (``delta1_covered``), AbsRel; and how much of
+  the error is each view's scale (``eval.metrics.ScaleSummary``: the per-view factor, delta1 once it is taken out,
+  and whether the predicted depth follows how far the view looks);
 * pose errors of the trajectory against ground truth (``io.colmap.compare_trajectories``): ATE after the Sim(3)
   alignment, per adjacent pair rotation, translation (metres, the estimate's own scale) and translation direction.
 """
@@ -23,7 +25,16 @@ import numpy as np
 
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
-from seqplanes.eval.metrics import DepthScores, DepthSummary, depth_scores, summarize_depth
+from seqplanes.eval.metrics import (
+    DepthScale,
+    DepthScores,
+    DepthSummary,
+    ScaleSummary,
+    depth_scale,
+    depth_scores,
+    summarize_depth,
+    summarize_scale,
+)
 from seqplanes.eval.scene_depth import MIN_SPREAD_M, SceneDepth, scene_depth
 from seqplanes.io.colmap import compare_trajectories
 from seqplanes.io.frames import read_frames
@@ -93,9 +104,11 @@ class FrameDepth:
     name: str
     planes: int
     scores: DepthScores
+    scale: DepthScale | None = None  # None: no covered pixel
 
     def as_dict(self) -> dict:
-        return {"index": self.index, "name": self.name, "planes": self.planes, **self.scores.as_dict()}
+        scale = self.scale.as_dict() if self.scale is not None else {}
+        return {"index": self.index, "name": self.name, "planes": self.planes, **self.scores.as_dict(), **scale}
 
 
 @dataclass(frozen=True)
@@ -109,8 +122,13 @@ class SingleViewDepth:
     def summary(self) -> DepthSummary:
         return summarize_depth(f.scores for f in self.frames)
 
+    @property
+    def scale(self) -> ScaleSummary:
+        """How much of the disagreement is each view's scale (``eval.metrics.ScaleSummary``)."""
+        return summarize_scale(f.scale for f in self.frames)
+
     def as_dict(self, per_frame: bool = True) -> dict:
-        out = {**self.summary.as_dict(), "resolution": list(self.resolution)}
+        out = {**self.summary.as_dict(), "resolution": list(self.resolution), "scale": self.scale.as_dict()}
         if per_frame:
             out["per_frame"] = [f.as_dict() for f in self.frames]
         return out
@@ -129,7 +147,8 @@ def single_view_depth(frame_planes: Sequence[FramePlanes], gt_depth: Sequence[np
         h, w = pred.shape
         resolution = (w, h)
         gt = g.nearest_resize(np.asarray(gt_depth[i]), w, h)
-        frames.append(FrameDepth(index=i, name=names[i], planes=planes.num_planes, scores=depth_scores(pred, gt)))
+        frames.append(FrameDepth(index=i, name=names[i], planes=planes.num_planes, scores=depth_scores(pred, gt),
+                                 scale=depth_scale(pred, gt)))
     return SingleViewDepth(frames=tuple(frames), resolution=resolution)
 
 

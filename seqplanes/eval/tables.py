@@ -157,6 +157,13 @@ def scene_tables(summary: dict, name: str = "seqplanes") -> str:
     out.append(render_table(
         f"Single-view planar depth against ground-truth depth (predictions at {sw}x{sh}, ground truth resampled)",
         [], _DEPTH_HEADER, [_depth_row("used", sv)]))
+    sc = sv.get("scale")
+    if sc and sc["views"]:
+        slope = "n/a" if sc["depth_slope"] is None else f"{sc['depth_slope']:.2f}"
+        out.append(f"Single-view scale: per-view factor (median true / predicted depth) {sc['ratio_median']:.3f} "
+                   f"(quartiles {sc['ratio_p25']:.3f} - {sc['ratio_p75']:.3f}); delta1 (covered) with each view "
+                   f"scaled {sc['delta1_scaled']:.3f}; depth slope {slope} (1: the predicted depth follows how far "
+                   "each view looks, 0: one depth for every view)")
     if poses is None:
         out.append("Poses: a single frame, no pose errors")
     else:
