@@ -9,6 +9,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 # tests never depend on what catalogues this machine has installed: `synth --style auto` is procedural unless a
 # test points SEQPLANES_ASSETS (or --assets) at the tiny catalogue it writes itself (tests/_catalog_fixture.py)
 os.environ["SEQPLANES_ASSETS"] = "none"
+# nor write models into this machine's cache (tests/test_synth_assets.py points it at a temporary folder)
+os.environ["SEQPLANES_MODEL_CACHE"] = "off"
 
 
 @pytest.fixture(scope="session")

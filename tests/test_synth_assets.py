@@ -2,6 +2,7 @@
 the fallback, properties, OBJ / MTL parsing, the default material library, fitting to the catalogue box, textures."""
 
 import logging
+import os
 import zipfile
 
 import numpy as np
@@ -202,3 +203,53 @@ def test_meshes_are_cached_and_read_from_one_open_archive(catalog):
     assert catalog.mesh(p) is catalog.mesh(p)
     assert sum(1 for k in catalog._cache if k[0] == "zip") == 1
     assert catalog.cached(("x",), lambda: [1]) is catalog.cached(("x",), lambda: [2])
+
+
+def _same_model(a, b):
+    assert (a is None) == (b is None)
+    for name in ("vertices", "triangles", "tri_material"):
+        assert np.array_equal(getattr(a.mesh, name), getattr(b.mesh, name))
+    assert np.array_equal(a.regions.labels, b.regions.labels) and np.array_equal(a.albedo, b.albedo)
+    assert len(a.supports) == len(b.supports) and a.source == b.source
+
+
+def test_models_are_made_once_per_machine_and_remade_when_the_catalogue_changes(tiny_catalog, tmp_path,
+                                                                                  monkeypatch):
+    """``Catalog.persisted``: a fresh process (here: a fresh Catalog) reads a piece's model from the disk cache
+    instead of parsing and clustering it again; a changed archive, a corrupt entry or ``off`` make it anew."""
+    import shutil
+
+    from seqplanes.synth import assets, objects
+
+    archive = tmp_path / "cat" / tiny_catalog.name
+    archive.parent.mkdir()
+    shutil.copy2(tiny_catalog, archive)
+    cache = tmp_path / "models"
+    monkeypatch.setenv(assets.MODEL_CACHE_VAR, str(cache))
+    first = Catalog.load(archive.parent)
+    made = objects.catalog_model(first, piece(first, "Table"))
+    assert made is not None and len(list(cache.glob("*.pkl"))) == 1
+
+    parsed = []
+    real_parse = assets.parse_obj
+    monkeypatch.setattr(assets, "parse_obj", lambda *a, **k: parsed.append(1) or real_parse(*a, **k))
+    again = Catalog.load(archive.parent)
+    _same_model(objects.catalog_model(again, piece(again, "Table")), made)
+    assert parsed == []  # from disk: nothing parsed
+
+    entry = next(cache.glob("*.pkl"))
+    entry.write_bytes(b"not a pickle")  # a damaged entry is made again and rewritten
+    third = Catalog.load(archive.parent)
+    _same_model(objects.catalog_model(third, piece(third, "Table")), made)
+    assert parsed == [1] and entry.read_bytes() != b"not a pickle"
+
+    archive.write_bytes(archive.read_bytes())  # same bytes, new modification time: a changed catalogue
+    os.utime(archive, ns=(1, 1))
+    fourth = Catalog.load(archive.parent)
+    objects.catalog_model(fourth, piece(fourth, "Table"))
+    assert parsed == [1, 1] and len(list(cache.glob("*.pkl"))) == 2
+
+    monkeypatch.setenv(assets.MODEL_CACHE_VAR, "off")
+    off = Catalog.load(archive.parent)
+    objects.catalog_model(off, piece(off, "Table"))
+    assert parsed == [1, 1, 1] and len(list(cache.glob("*.pkl"))) == 2 and assets.model_cache_dir() is None

@@ -13,6 +13,12 @@ The assets are Emmanuel Puybaret / eTeks' Sweet Home 3D catalogues, "GNU GPL / C
 (the contributed libraries carry their own licences, named in each catalogue); they are read where installed
 and never copied into this repository.
 
+Models made from a piece (``objects.catalog_model``: parsed, fitted, planes clustered, supports found; ~0.3-0.8 s
+each) are also kept on disk across processes and sessions, so the contributed library's hundreds of models are
+made once per machine: ``SEQPLANES_MODEL_CACHE`` names the folder (default ``~/.cache/seqplanes/models``; ``off``
+keeps them in memory only). An entry is keyed by the archive's path, size and modification time, the piece and the
+code that made it (a hash of its source files), so a changed catalogue or engine never reads a stale model.
+
 Model frame of a loaded piece (``PieceMesh``): metres, x along the width, y along the depth with the piece's front
 at +y, z up; the catalogue box is ``[-w/2, w/2] x [-d/2, d/2] x [0, h]`` (Sweet Home 3D scales a model's bounding
 box to the catalogue size; so do we). Sweet Home 3D's own model frame is y up with the front at +z.
@@ -25,7 +31,9 @@ import hashlib
 import io
 import logging
 import os
+import pickle
 import re
+import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -246,6 +254,58 @@ class Catalog:
         if key not in self._cache:
             self._cache[key] = make()
         return self._cache[key]
+
+    def persisted(self, archive: str, key: tuple, make, version: str):
+        """:meth:`cached`, and kept on disk (module docstring: ``SEQPLANES_MODEL_CACHE``) for every later process:
+        ``make()`` of ``key`` (a tuple of strings) derived from ``archive`` by code identified by ``version``. A
+        cache entry that cannot be read is made again; one that cannot be written is only kept in memory."""
+        if key in self._cache:
+            return self._cache[key]
+        folder = model_cache_dir()
+        path = None
+        if folder is not None:
+            try:
+                st = os.stat(archive)
+                ident = "\0".join((os.path.abspath(archive), str(st.st_size), str(st.st_mtime_ns), version, *key))
+                path = folder / f"{hashlib.sha1(ident.encode()).hexdigest()}.pkl"
+                with open(path, "rb") as f:
+                    self._cache[key] = pickle.load(f)  # our own files, written below
+                return self._cache[key]
+            except FileNotFoundError:
+                pass
+            except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError) as e:
+                log.debug("model cache entry %s unreadable (%s): made again", path, e)
+        value = self._cache[key] = make()
+        if path is not None:
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".pkl")
+                with os.fdopen(fd, "wb") as f:
+                    pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
+                os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
+            except OSError as e:
+                log.debug("model cache %s not writable (%s): kept in memory", folder, e)
+        return value
+
+
+MODEL_CACHE_VAR = "SEQPLANES_MODEL_CACHE"
+
+
+def model_cache_dir() -> Path | None:
+    """Where :meth:`Catalog.persisted` keeps models: ``$SEQPLANES_MODEL_CACHE`` (``off``: nowhere), else
+    ``~/.cache/seqplanes/models``."""
+    env = os.environ.get(MODEL_CACHE_VAR, "").strip()
+    if env.lower() == "off":
+        return None
+    return Path(env) if env else Path.home() / ".cache" / "seqplanes" / "models"
+
+
+def source_version(*modules) -> str:
+    """A short hash of the source files of ``modules``: what identifies the code behind a persisted value."""
+    h = hashlib.sha1()
+    for m in modules:
+        h.update(Path(m.__file__).read_bytes())
+    return h.hexdigest()[:16]
 
 
 # --------------------------------------------------------------------------------------------------

@@ -6,11 +6,13 @@ z up, the box ``[-w/2, w/2] x [-d/2, d/2] x [0, h]``.
 
 from __future__ import annotations
 
+import functools
+import sys
 from dataclasses import dataclass
 
 import numpy as np
 
-from seqplanes.synth.assets import Catalog, CatalogPiece, ObjMaterial, PieceMesh
+from seqplanes.synth.assets import Catalog, CatalogPiece, ObjMaterial, PieceMesh, source_version
 from seqplanes.synth.materials import sample_material
 from seqplanes.synth.planar import PlanarRegions, face_normals_areas, planar_regions
 
@@ -99,8 +101,17 @@ def make_model(mesh: PieceMesh, source: str, albedo: np.ndarray | None = None, p
                  albedo=np.asarray(albedo), plane_area=plane_area, source=source)
 
 
+@functools.lru_cache(maxsize=1)
+def _model_code_version() -> str:
+    """The code that turns a catalogue piece into a :class:`Model` (reader, planes, this module)."""
+    from seqplanes.synth import assets, planar
+
+    return source_version(assets, planar, sys.modules[__name__])
+
+
 def catalog_model(catalog: Catalog, piece: CatalogPiece) -> Model | None:
-    """The (cached) :class:`Model` of a catalogue piece, None when its model cannot be read."""
+    """The :class:`Model` of a catalogue piece, None when its model cannot be read; cached in memory and on disk
+    (``Catalog.persisted``: made once per machine, not once per process)."""
     def make():
         try:
             mesh = catalog.mesh(piece)
@@ -110,7 +121,7 @@ def catalog_model(catalog: Catalog, piece: CatalogPiece) -> Model | None:
                            if m.texture else m.diffuse for m in mesh.materials])
         return make_model(mesh, piece.id, np.clip(albedo, 0.0, 1.0))
 
-    return catalog.cached(("model", piece.archive, piece.id), make)
+    return catalog.persisted(piece.archive, ("model", piece.archive, piece.id), make, _model_code_version())
 
 
 def box_mesh(boxes: list[tuple], n_materials: int, colors: np.ndarray, bottoms: bool = False) -> PieceMesh:
