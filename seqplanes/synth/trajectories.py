@@ -78,8 +78,12 @@ def _view_ok(depth: np.ndarray, gid: np.ndarray, strict: bool = True) -> bool:
         return float(np.mean(depth < 0.6)) < 0.35
     if float(np.mean(depth < 0.8)) > 0.2 or float(np.median(depth)) < 1.3:
         return False
-    counts = np.bincount(gid.ravel())
-    return int(np.count_nonzero(counts >= 0.03 * gid.size)) >= 3
+    return _shows_surfaces(gid)
+
+
+def _shows_surfaces(gid: np.ndarray, count: int = 3, share: float = 0.03) -> bool:
+    """At least ``count`` surfaces cover ``share`` of the view each."""
+    return int(np.count_nonzero(np.bincount(gid.ravel()) >= share * gid.size)) >= count
 
 
 def _near_view_ok(depth: np.ndarray, gid: np.ndarray) -> bool:
@@ -87,8 +91,7 @@ def _near_view_ok(depth: np.ndarray, gid: np.ndarray) -> bool:
     cover 3% of the view each (a top alone, filling the frame, teaches nothing)."""
     if not np.all(depth > 0) or float(np.median(depth)) < 0.5 or float(np.mean(depth < 0.35)) > 0.05:
         return False
-    counts = np.bincount(gid.ravel())
-    return int(np.count_nonzero(counts >= 0.03 * gid.size)) >= 3
+    return _shows_surfaces(gid)
 
 
 def support_tops(room: Room, min_area_m2: float = 0.06, z_range: tuple[float, float] = (0.3, 1.6)):
@@ -148,7 +151,8 @@ def random_view(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, h
                 rng: np.random.Generator, targets: TrajectoryTargets = DEFAULT_TARGETS, tries: int = 200,
                 candidates: int = 6):
     """A random usable ``(world_from_cam, (position, yaw, pitch, roll))`` in free space: the best of
-    ``candidates`` usable views, scored by how many surfaces they show and how deep they look into the room."""
+    ``candidates`` usable views, scored by how many surfaces they show and how deep they look into the room; with
+    probability ``targets.near_views`` a close-up of a support top instead (``_near_view``), when the room has one."""
     Kp, pw, ph = _probe(K, width, height, targets.probe_width)
     if targets.near_views > 0 and rng.random() < targets.near_views:  # no draw at 0: earlier paths unchanged
         near = _near_view(room, renderer, Kp, pw, ph, rng, targets, tries // 2, candidates)
