@@ -277,6 +277,7 @@ class Catalog:
                 log.debug("model cache entry %s unreadable (%s): made again", path, e)
         value = self._cache[key] = make()
         if path is not None:
+            tmp = None
             try:
                 folder.mkdir(parents=True, exist_ok=True)
                 fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".pkl")
@@ -285,6 +286,8 @@ class Catalog:
                 os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
             except OSError as e:
                 log.debug("model cache %s not writable (%s): kept in memory", folder, e)
+                if tmp is not None:
+                    Path(tmp).unlink(missing_ok=True)
         return value
 
 
