@@ -160,3 +160,29 @@ def test_input_size_metadata_sets_the_predictor_default(tmp_path):
     bad = weights.save(net, tmp_path / "c.safetensors", {"input_size": "big"})
     with pytest.raises(InputError, match="input_size"):
         weights.input_size(bad)
+
+
+def test_every_shipped_weights_file_has_a_card_and_sees_the_example_room():
+    """Each shipped file (the default and the alternatives) loads with its trained size, has its model card, and
+    gives planar depth that agrees with the ground truth of examples/room's first frame (measured: coverage 0.93,
+    delta1 on covered pixels 0.73 for v6 and 0.74 for v7; an untrained network covers little of it and is off)."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from seqplanes.eval.metrics import depth_scores
+    from seqplanes.geometry import nearest_resize
+    from seqplanes.io.frames import read_frames
+    from seqplanes.model.predictor import NetworkPredictor
+
+    names = weights.shipped_weights()
+    assert weights.DEFAULT_WEIGHTS in names and "seqplanes-cpu-v7" in names
+    frames = read_frames(Path(__file__).resolve().parents[1] / "examples" / "room", max_frames=1)
+    for name in names:
+        assert (weights.WEIGHTS_DIR / f"{name}.md").is_file(), name
+        size = weights.trained_input_size(name)
+        assert size == (128, 96)
+        planes, _ = NetworkPredictor(weights.load(name), input_size=size).encode(0, frames.images[0], frames.K)
+        gt = nearest_resize(np.asarray(frames.gt_depth[0]), *size)
+        s = depth_scores(np.asarray(planes.depth), gt)
+        assert s.coverage > 0.8 and s.delta1_covered > 0.6, (name, s.coverage, s.delta1_covered)
