@@ -187,6 +187,7 @@ def _add_synth(sub) -> None:
 
 def _cmd_synth(args) -> int:
     from seqplanes.synth.render import Shutter
+    from seqplanes.synth.trajectories import TrajectoryTargets
     from seqplanes.synth.writer import synth_dataset
 
     size = parse_size(args.size)
@@ -196,8 +197,10 @@ def _cmd_synth(args) -> int:
         shutter = Shutter(args.shutter_samples, args.motion_blur)
     except ValueError as e:
         raise InputError(f"--shutter-samples / --motion-blur: {e}") from None
-    if not 0.0 <= args.near_views <= 1.0:
-        raise InputError(f"--near-views must be a share in [0, 1], got {args.near_views}")
+    try:
+        TrajectoryTargets(near_views=args.near_views)
+    except ValueError as e:
+        raise InputError(f"--near-views: {e}") from None
     check_io(args, {"output folder": args.out}, folder_outputs=("output folder",))
     paths = synth_dataset(args.out, args.sequences, args.frames, args.mode, size, seed=args.seed, fov_deg=args.fov,
                           progress=progress_factory(args.quiet), style=args.style, assets=args.assets,
