@@ -568,14 +568,20 @@ class DepthScores:
                 "abs_rel": self.abs_rel, "valid_px": self.valid, "covered_px": self.covered}
 
 
-def depth_scores(pred_depth: np.ndarray, gt_depth: np.ndarray, ratio: float = DEPTH_DELTA1_RATIO) -> DepthScores:
-    """:class:`DepthScores` of ``pred_depth [H, W]`` against ``gt_depth [H, W]`` (z-depth, same units, 0 = none)."""
+def _depth_pair(pred_depth: np.ndarray, gt_depth: np.ndarray, who: str):
+    """``(pred, gt, valid, covered)``: the two ``[H, W]`` maps as float64 and the masks of valid ground truth and
+    of the valid pixels a prediction covers."""
     pred = np.asarray(pred_depth, dtype=np.float64)
     gt = np.asarray(gt_depth, dtype=np.float64)
     if pred.shape != gt.shape or pred.ndim != 2:
-        raise ValueError(f"depth_scores needs two [H, W] maps of one size, got {pred.shape} and {gt.shape}")
+        raise ValueError(f"{who} needs two [H, W] maps of one size, got {pred.shape} and {gt.shape}")
     valid = np.isfinite(gt) & (gt > 0)
-    covered = valid & np.isfinite(pred) & (pred > 0)
+    return pred, gt, valid, valid & np.isfinite(pred) & (pred > 0)
+
+
+def depth_scores(pred_depth: np.ndarray, gt_depth: np.ndarray, ratio: float = DEPTH_DELTA1_RATIO) -> DepthScores:
+    """:class:`DepthScores` of ``pred_depth [H, W]`` against ``gt_depth [H, W]`` (z-depth, same units, 0 = none)."""
+    pred, gt, valid, covered = _depth_pair(pred_depth, gt_depth, "depth_scores")
     z, z_gt = pred[covered], gt[covered]
     within = np.maximum(z / z_gt, z_gt / z) < ratio
     return DepthScores(valid=int(valid.sum()), covered=int(covered.sum()), within=int(within.sum()),
@@ -620,11 +626,7 @@ class DepthScale:
 def depth_scale(pred_depth: np.ndarray, gt_depth: np.ndarray, ratio: float = DEPTH_DELTA1_RATIO) -> DepthScale | None:
     """:class:`DepthScale` of ``pred_depth`` against ``gt_depth`` (as :func:`depth_scores`); ``None`` when the
     prediction covers no valid pixel."""
-    pred = np.asarray(pred_depth, dtype=np.float64)
-    gt = np.asarray(gt_depth, dtype=np.float64)
-    if pred.shape != gt.shape or pred.ndim != 2:
-        raise ValueError(f"depth_scale needs two [H, W] maps of one size, got {pred.shape} and {gt.shape}")
-    covered = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
+    pred, gt, _, covered = _depth_pair(pred_depth, gt_depth, "depth_scale")
     if not covered.any():
         return None
     z, z_gt = pred[covered], gt[covered]

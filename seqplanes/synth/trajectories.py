@@ -158,24 +158,36 @@ def random_view(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, h
         near = _near_view(room, renderer, Kp, pw, ph, rng, targets, tries // 2, candidates)
         if near is not None:
             return near
+    best = _best_view(renderer, Kp, pw, ph, lambda: _random_state(room, rng, targets), _view_ok,
+                      lambda depth, surfaces: surfaces + 2.0 * min(float(np.median(depth)), 3.0), tries, candidates)
+    if best is None:
+        raise NoUsableView(f"room {room.seed}: no usable view found")
+    return best
+
+
+def _best_view(renderer: RoomRenderer, Kp: np.ndarray, pw: int, ph: int, propose, usable, score, tries: int,
+               candidates: int):
+    """The search behind ``random_view``: ``propose()`` camera states (``None``: none this try) until
+    ``candidates`` pass ``usable(depth, gid)`` on the probe render or ``tries`` run out; the one with the highest
+    ``score(depth, surfaces)`` (surfaces: those covering 1% of the view) as ``(world_from_cam, state)``, or
+    ``None``."""
     best = None
     found = 0
     for _ in range(tries):
-        st = _random_state(room, rng, targets)
+        st = propose()
+        if st is None:
+            continue
         T = camera_pose(*st)
         depth, gid = renderer.probe(T, Kp, pw, ph)
-        if not _view_ok(depth, gid):
+        if not usable(depth, gid):
             continue
-        counts = np.bincount(gid.ravel())
-        score = int(np.count_nonzero(counts >= 0.01 * gid.size)) + 2.0 * min(float(np.median(depth)), 3.0)
-        if best is None or score > best[0]:
-            best = (score, T, st)
+        value = score(depth, int(np.count_nonzero(np.bincount(gid.ravel()) >= 0.01 * gid.size)))
+        if best is None or value > best[0]:
+            best = (value, T, st)
         found += 1
         if found >= candidates:
             break
-    if best is None:
-        raise NoUsableView(f"room {room.seed}: no usable view found")
-    return best[1], best[2]
+    return None if best is None else (best[1], best[2])
 
 
 def _near_view(room: Room, renderer: RoomRenderer, Kp: np.ndarray, pw: int, ph: int, rng: np.random.Generator,
@@ -185,23 +197,8 @@ def _near_view(room: Room, renderer: RoomRenderer, Kp: np.ndarray, pw: int, ph: 
     tops = support_tops(room)
     if not tops:
         return None
-    best = None
-    found = 0
-    for _ in range(tries):
-        st = _near_state(room, rng, targets, tops)
-        if st is None:
-            continue
-        T = camera_pose(*st)
-        depth, gid = renderer.probe(T, Kp, pw, ph)
-        if not _near_view_ok(depth, gid):
-            continue
-        score = int(np.count_nonzero(np.bincount(gid.ravel()) >= 0.01 * gid.size))
-        if best is None or score > best[0]:
-            best = (score, T, st)
-        found += 1
-        if found >= candidates:
-            break
-    return None if best is None else (best[1], best[2])
+    return _best_view(renderer, Kp, pw, ph, lambda: _near_state(room, rng, targets, tops), _near_view_ok,
+                      lambda depth, surfaces: surfaces, tries, candidates)
 
 
 def _angle_diff(a: float, b: float) -> float:
