@@ -126,13 +126,14 @@ class ReconstructOptions:
 # named option sets (``reconstruct --preset NAME``; hloc's ``confs``):
 # - fast: the network's poses only, no keypoints at all (the paper's pipeline; the fastest);
 # - default: ReconstructOptions() (keypoint-verified poses, adjacent pairs);
-# - accurate: the defaults plus pairs (i, i + 2), plane-based refinement of the network-posed pairs and global
-#   adjustment (slower: twice the pair heads, one least squares per adjustment round)
+# - accurate: the defaults plus pairs (i, i + 2), SIFT from octave -1 at every image size, plane-based refinement of
+#   the network-posed pairs and global adjustment (slower: twice the pair heads, 3-4x the keypoint work, one least
+#   squares per adjustment round; measured in docs/architecture.md, "Named option sets")
 PRESETS: dict[str, ReconstructOptions] = {
     "fast": ReconstructOptions(verify=VerifyOptions(poses="network")),
     "default": ReconstructOptions(),
-    "accurate": ReconstructOptions(extra_pairs=(2,), refine=RefineOptions(enabled=True),
-                                   adjust=AdjustOptions(enabled=True)),
+    "accurate": ReconstructOptions(extra_pairs=(2,), sift=SiftOptions(first_octave=-1),
+                                   refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)),
 }
 
 
@@ -160,7 +161,8 @@ class FrameFeatures:
     def __init__(self, sift: SiftMatcher, image: np.ndarray):
         self._sift = sift
         self._image = grey_uint8(image)  # kept (grey) only while the frame is in the pairing window
-        self._by_octave = {sift.options.first_octave: sift.extract(self._image)}
+        self.octave = sift.options.octave_for(self._image.shape[1], self._image.shape[0])  # the default keypoints'
+        self._by_octave = {self.octave: sift.extract(self._image, first_octave=self.octave)}
 
     def at(self, octave: int):
         if octave not in self._by_octave:
@@ -176,7 +178,7 @@ def verify_pair(pair: PairPrediction, sift: SiftMatcher, *, feats_a: FrameFeatur
     (:func:`~seqplanes.fusion.verify.needs_retry`) is verified once more with the finer keypoints of
     ``SiftOptions.retry_first_octave`` and keeps the stronger result. The pipeline and ``seqplanes evaluate --poses``
     both verify through this."""
-    octaves = [sift.options.first_octave]
+    octaves = [feats_a.octave]
     if sift.options.retry_first_octave is not None and sift.options.retry_first_octave != octaves[0]:
         octaves.append(sift.options.retry_first_octave)
     v = None
@@ -345,13 +347,13 @@ def _adjust(world_from_cam, merged: list[TrackPlane], summaries, pairs, options:
             obs_d.append(s.offsets[k])
             # a plane covering 2% of the image counts fully; smaller ones (noisier parameters) less
             obs_w.append(np.clip(s.weights[k] / (0.02 * s.width * s.height), 0.05, 1.0))
+    sigma_t, sigma_r = options.pair_sigmas(pairs)
     res = adjust_poses_and_planes(
         world_from_cam, observations=np.array(obs_ft), obs_normals=np.array(obs_n), obs_offsets=np.array(obs_d),
         obs_weights=np.array(obs_w), track_normals=np.stack([t.normal for t in multi]),
         track_offsets=np.array([t.offset for t in multi]), pairs=pairs,
-        sigma_normal=options.sigma_normal, sigma_offset=options.sigma_offset_m,
-        sigma_rel_translation=options.sigma_rel_translation_m,
-        sigma_rel_rotation_deg=options.sigma_rel_rotation_deg, max_nfev=options.max_nfev,
+        sigma_normal=options.sigma_normal, sigma_offset=options.offset_sigmas(obs_d),
+        sigma_rel_translation=sigma_t, sigma_rel_rotation_deg=sigma_r, max_nfev=options.max_nfev,
     )
     info = {"cost_before": res.cost_before, "cost_after": res.cost_after, "nfev": res.nfev,
             "residuals": res.num_residuals, "params": res.num_params, "tracks": len(multi)}

@@ -184,3 +184,64 @@ def test_chain_poses_goes_around_network_posed_pairs_through_keypoint_bridges():
     adjacent[2] = _verified(2, 3, rel[2] @ wrong, "network")
     with_network_bridge = chained(adjacent + [_verified(1, 3, geometry.relative_pose(gt[1], gt[3]), "network")])
     np.testing.assert_allclose(with_network_bridge, chained(adjacent), atol=1e-12)
+
+
+def _evidence(source, T):
+    from seqplanes.types import PoseEvidence
+
+    return PoseEvidence(source=source, reason="test", num_matches=100, inliers_keypoints=90, inliers_network=10,
+                        parallax_px=4.0, scale_m=float(np.linalg.norm(T[:3, 3])), scale_source="depth",
+                        scale_points=40)
+
+
+def test_pair_sigmas_follow_each_pose_source():
+    from dataclasses import replace
+
+    from seqplanes.fusion.adjust import AdjustOptions
+
+    T = geometry.make_pose(np.eye(3), [0.3, 0.0, 0.4])  # |t| = 0.5
+    pairs = [replace(pair(0, 1, T), evidence=_evidence("keypoints", T)),
+             replace(pair(1, 2, T), evidence=_evidence("keypoints-rotation", T)),
+             replace(pair(2, 3, T), evidence=_evidence("network", T)), pair(3, 4, T)]
+    o = AdjustOptions()
+    sigma_t, sigma_r = o.pair_sigmas(pairs)
+    np.testing.assert_allclose(sigma_t, [0.03 * 0.5 + 0.01, 0.1, 0.1, 0.1])  # keypoint-rotation: network translation
+    np.testing.assert_allclose(sigma_r, [0.1, 0.1, 3.0, 3.0])
+    np.testing.assert_allclose(o.offset_sigmas(np.array([1.0, 4.0])), [0.13, 0.43])
+    assert o.pair_sigmas([])[0].shape == (0,)
+    with pytest.raises(Exception, match="sigma_keypoint_rotation_deg"):
+        AdjustOptions(sigma_keypoint_rotation_deg=0)
+
+
+def test_keypoint_poses_are_not_bent_by_planes_with_a_scale_error_per_frame():
+    """Exact keypoint poses and network-like planes (each frame's offsets off by its own factor, 0.8-1.25, normals
+    1 degree off): weighted by source the adjustment keeps the poses; with the network's sigmas for every pair (the
+    old behaviour) the planes bend them."""
+    from dataclasses import replace
+
+    from seqplanes.fusion.adjust import AdjustOptions
+
+    gt = trajectory(10)
+    obs, on, od, _, _, _, _ = build(gt, seed=3)
+    rng = np.random.default_rng(3)
+    scale = np.exp(rng.uniform(np.log(0.8), np.log(1.25), len(gt)))
+    od = od * scale[obs[:, 0]]
+    on = np.stack([geometry.so3_exp(rng.normal(0, np.radians(1.0), 3)) @ v for v in on])
+    pairs = [replace(pair(i, i + 1, geometry.relative_pose(gt[i], gt[i + 1])),
+                     evidence=_evidence("keypoints", geometry.relative_pose(gt[i], gt[i + 1]))) for i in range(9)]
+    chained = chain_poses(pairs, 10)
+    n0, d0 = geometry.transform_plane_oriented(chained[0], on[: len(WORLD_N)], od[: len(WORLD_N)])
+    w = np.ones(len(obs))
+    errors = {}
+    for name, o in (("by source", AdjustOptions()),
+                    ("uniform", AdjustOptions(sigma_offset_rel=0.0, sigma_keypoint_rotation_deg=3.0,
+                                              sigma_keypoint_translation_rel=0.0, sigma_keypoint_translation_m=0.1))):
+        sigma_t, sigma_r = o.pair_sigmas(pairs)
+        res = adjust_poses_and_planes(chained, **planes(obs, on, od, w, n0, d0), pairs=pairs,
+                                      sigma_offset=o.offset_sigmas(od), sigma_rel_translation=sigma_t,
+                                      sigma_rel_rotation_deg=sigma_r)
+        rel = [geometry.pose_errors(geometry.relative_pose(res.world_from_cam[i], res.world_from_cam[i + 1]),
+                                    pairs[i].cam_a_from_cam_b)[1] for i in range(9)]
+        errors[name] = (float(np.median(rel)), ate(res.world_from_cam, gt))
+    assert errors["by source"][0] < 0.1 and errors["by source"][1] < 0.02
+    assert errors["uniform"][0] > 3 * errors["by source"][0] and errors["uniform"][1] > 0.05

@@ -379,10 +379,24 @@ def test_nested_defaults_are_the_old_flat_defaults():
             value = getattr(value, part)
         assert value == default and type(value) is type(default), (old, path, value)
     assert options.verify == VerifyOptions() and options.verify.poses == "auto"
-    # every option field is one of the old ones or a nested set (verify, sift were nested already)
+    # every option field is one of the old ones, one added since (below), or a nested set (verify, sift were nested
+    # already)
     leaves = {f"{k}.{kk}" if isinstance(v, dict) else k for k, v in dataclasses.asdict(options).items()
               for kk in (v if isinstance(v, dict) else [None])}
-    assert {p for _, p in OLD_FLAT_DEFAULTS.values()} == {p for p in leaves if not p.startswith(("verify.", "sift."))}
+    for path, default in ADDED_SINCE.items():
+        value = options
+        for part in path.split("."):
+            value = getattr(value, part)
+        assert value == default, (path, value)
+    assert {p for _, p in OLD_FLAT_DEFAULTS.values()} | set(ADDED_SINCE) == {
+        p for p in leaves if not p.startswith(("verify.", "sift."))}
+
+
+# fusion fields added after the nesting, with their defaults (session 9: the adjustment's priors by pose source)
+ADDED_SINCE = {
+    "adjust.sigma_offset_rel": 0.1, "adjust.sigma_keypoint_rotation_deg": 0.1,
+    "adjust.sigma_keypoint_translation_rel": 0.03, "adjust.sigma_keypoint_translation_m": 0.01,
+}
 
 
 def test_presets_build_and_default_is_the_defaults():
@@ -391,7 +405,7 @@ def test_presets_build_and_default_is_the_defaults():
     fast, accurate = ReconstructOptions.preset("fast"), ReconstructOptions.preset("accurate")
     assert fast.verify.poses == "network" and not fast.refine.enabled and not fast.adjust.enabled
     assert accurate.extra_pairs == (2,) and accurate.refine.enabled and accurate.adjust.enabled
-    assert accurate.verify.poses == "auto"
+    assert accurate.verify.poses == "auto" and accurate.sift.first_octave == -1
     with pytest.raises(InputError, match="not one of fast, default, accurate"):
         ReconstructOptions.preset("best")
     for bad, field in ((lambda: MergeOptions(max_offset_m=float("nan")), "max_offset_m"),

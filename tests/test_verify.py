@@ -249,6 +249,8 @@ class _OctaveSift:
 
 
 class _Feats:
+    octave = 0  # the default keypoints' octave (FrameFeatures.octave)
+
     def at(self, octave):
         return octave
 
@@ -487,3 +489,52 @@ def test_a_network_posed_pair_is_bridged_by_keypoints(tmp_path):
     assert min(error_0_to(plain, i) for i in (2, 3, 4)) > 2.0
     back = read_scene_json(write_scene_json(bridged, tmp_path / "scene.json"))
     assert back.report.bridges == 1 and (0, 2) in {(p.a, p.b) for p in back.pairs}
+
+
+def test_small_images_start_sift_at_octave_minus_one():
+    from seqplanes.io.keypoints import SiftOptions
+
+    o = SiftOptions()
+    assert o.octave_for(256, 192) == -1 and o.octave_for(384, 511) == -1  # longer side under 512
+    assert o.octave_for(640, 480) == 0 and o.octave_for(512, 384) == 0
+    assert o.octave_for(4000, 300) == 0  # SIFT runs at max_image_size (1024) there
+    assert SiftOptions(max_image_size=400).octave_for(1600, 1200) == -1  # ... and here at 400
+    assert SiftOptions(upsample_below_px=0).octave_for(64, 48) == 0
+    assert SiftOptions(first_octave=-1).octave_for(2000, 1500) == -1
+    assert SiftOptions(first_octave=1).octave_for(200, 100) == -1
+    with pytest.raises(InputError, match="upsample_below_px"):
+        SiftOptions(upsample_below_px=-1)
+
+
+def test_verify_pair_on_small_images_starts_from_their_octave(corner):
+    """A frame whose default keypoints are octave -1 (a small image) is verified with them; the retry octave being
+    the same, there is nothing to retry."""
+    from seqplanes.pipeline import verify_pair
+
+    X, planes, gt, m = corner
+    few = MatchedPixels(m.xy_a[:12], m.xy_b[:12])
+    hyp = {-1: TwoViewHypotheses(few, essential=unit(gt), essential_inliers=np.ones(12, bool))}
+    sift = _OctaveSift(hyp)
+    small = _Feats()
+    small.octave = -1
+    pair = PairPrediction(a=0, b=1, cam_a_from_cam_b=gt, matches=np.zeros((0, 2), int), match_scores=np.zeros(0))
+    out = verify_pair(pair, sift, feats_a=small, feats_b=small, planes_a=planes, K_a=K, K_b=K, size_a=(W, H),
+                      options=VerifyOptions())
+    assert sift.asked == [-1] and out.evidence.inliers_keypoints == 12
+
+
+@pytest.mark.slow
+def test_frame_features_of_a_small_image_are_finer():
+    """examples/room frame 0 at 256x192: the default keypoints are octave -1's, at least twice octave 0's count."""
+    from PIL import Image
+
+    from seqplanes.io.frames import read_frames
+    from seqplanes.io.keypoints import SiftMatcher
+    from seqplanes.pipeline import FrameFeatures
+
+    image = np.asarray(Image.fromarray(read_frames("examples/room").images[0]).resize((256, 192)))
+    sift = SiftMatcher()
+    feats = FrameFeatures(sift, image)
+    assert feats.octave == -1
+    assert len(feats.at(-1)) >= 2 * len(feats.at(0)) > 0
+    assert len(sift.extract(image)) == len(feats.at(-1))

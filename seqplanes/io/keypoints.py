@@ -50,13 +50,16 @@ class SiftOptions:
 
     ``first_octave = 0`` starts SIFT at the image's own resolution (COLMAP's default ``-1`` first doubles the image:
     2-4x slower here for features at a scale the pose does not need); ``max_image_size`` downsizes larger images
-    before extraction (keypoints are reported in the input image's pixels).
+    before extraction (keypoints are reported in the input image's pixels). Small images are the exception: one
+    whose longer side is under ``upsample_below_px`` starts at octave -1 (:meth:`octave_for`), as its octave-0
+    features are too few and too coarse to pose a short baseline (docs/architecture.md, "Small images").
     """
 
     max_features: int = 4096
     first_octave: int = 0
     retry_first_octave: int | None = -1  # a pair these keypoints cannot pose is retried with this octave's (or None)
     max_image_size: int = 1024  # the longer image side SIFT runs at; larger images are resized first
+    upsample_below_px: int = 512  # images with a shorter longer side start at octave -1 (0: never)
     max_ratio: float = 0.8  # Lowe's ratio test
     max_distance: float = 0.7  # descriptor distance limit (normalised descriptors)
     cross_check: bool = True
@@ -67,6 +70,9 @@ class SiftOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
                 raise InputError(f"SIFT option {name} must be a positive integer, got {v!r}")
+        v = self.upsample_below_px
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+            raise InputError(f"SIFT option upsample_below_px must be an integer >= 0 (0: never), got {v!r}")
         for name in ("first_octave", "retry_first_octave"):
             v = getattr(self, name)
             if (v is not None or name == "first_octave") and (
@@ -76,6 +82,12 @@ class SiftOptions:
             v = getattr(self, name)
             if not 0 < v <= 1:
                 raise InputError(f"SIFT option {name} must be in (0, 1], got {v!r}")
+
+    def octave_for(self, width: int, height: int) -> int:
+        """The first octave SIFT starts from on a ``width x height`` image: ``first_octave``, or -1 (at most) when
+        the longer side SIFT runs at (after ``max_image_size``) is under ``upsample_below_px``."""
+        longer = min(max(int(width), int(height)), self.max_image_size)
+        return min(self.first_octave, -1) if longer < self.upsample_below_px else self.first_octave
 
 
 @dataclass(frozen=True)
@@ -167,10 +179,10 @@ class SiftMatcher:
 
     def extract(self, image: np.ndarray, first_octave: int | None = None) -> FrameKeypoints:
         """SIFT keypoints of an ``[H, W, 3]`` (or ``[H, W]``) uint8 image, positions in its own pixels; from
-        ``first_octave`` (default ``options.first_octave``; -1 doubles the image first: finer, slower)."""
-        octave = self.options.first_octave if first_octave is None else first_octave
+        ``first_octave`` (default ``options.octave_for`` the image; -1 doubles the image first: finer, slower)."""
         grey = grey_uint8(image)
         H, W = grey.shape
+        octave = self.options.octave_for(W, H) if first_octave is None else first_octave
         scale = min(1.0, self.options.max_image_size / max(H, W))
         if scale < 1.0:
             from PIL import Image
