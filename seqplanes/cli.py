@@ -433,8 +433,9 @@ def _add_fusion_flags(p) -> None:
 
     p.add_argument("--preset", choices=tuple(PRESETS), default="default", help="named option set (default "
                    "default): fast = the network's poses only, no keypoints (the paper's pipeline); default = "
-                   "keypoint-verified poses on adjacent pairs; accurate = default plus pairs (i, i+2), plane-based "
-                   "refinement and global adjustment (slower). The flags below switch parts on over it")
+                   "keypoint-verified poses on adjacent pairs; accurate = default plus pairs (i, i+2), SIFT from "
+                   "octave -1, plane-based refinement and global adjustment (better scenes, 1.4-7x slower). The flags "
+                   "below switch parts on over it")
     p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (of the pairs whose "
                    "pose is the network's)")
     p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
