@@ -179,7 +179,7 @@ class SiftMatcher:
 
     def extract(self, image: np.ndarray, first_octave: int | None = None) -> FrameKeypoints:
         """SIFT keypoints of an ``[H, W, 3]`` (or ``[H, W]``) uint8 image, positions in its own pixels; from
-        ``first_octave`` (default ``options.octave_for`` the image; -1 doubles the image first: finer, slower)."""
+        ``first_octave`` (default: ``options.octave_for`` its size; -1 doubles the image first: finer, slower)."""
         grey = grey_uint8(image)
         H, W = grey.shape
         octave = self.options.octave_for(W, H) if first_octave is None else first_octave
