@@ -3,7 +3,9 @@ quality table of a trained model on held-out synthetic sequences.
 
     python benchmarks/bench_pipeline.py scaling [--predictor oracle|network] [--frames 10,50,200] [--size 256x192]
     python benchmarks/bench_pipeline.py encode-once [--frames 10] [--size 256x192] [--preset cpu]
-    python benchmarks/bench_pipeline.py quality --weights NAME_OR_PATH [--sequences 10] [--frames 20] [--json F]
+    python benchmarks/bench_pipeline.py quality --weights NAME_OR_PATH [--sequences 10] [--frames-min 10]
+        [--frames-max 30] [--modes video,sparse] [--style procedural|catalogue] [--variants "paper (chain),accurate"]
+        [--json F]
 
 ``quality`` reports, beside pose and track scores, the scene depth of every reconstruction on its own views
 (``seqplanes.eval.scene_depth``: the fused meshes ray-cast into the ground-truth views after the trajectory alignment;
@@ -246,12 +248,24 @@ def encode_once(args) -> None:
 # quality table of a trained model on held-out synthetic sequences
 # --------------------------------------------------------------------------------------------------
 
-VARIANTS = {  # (refine, adjust)
+VARIANTS = {  # (refine, adjust) over the defaults, or a named option set (pipeline.PRESETS)
     "paper (chain)": (False, False),
     "+ refine": (True, False),
     "+ adjust": (False, True),
     "+ refine + adjust": (True, True),
+    "accurate": "accurate",
 }
+
+
+def _variant_options(name: str):
+    from seqplanes.fusion.adjust import AdjustOptions
+    from seqplanes.fusion.refine import RefineOptions
+    from seqplanes.pipeline import ReconstructOptions
+
+    v = VARIANTS[name]
+    if isinstance(v, str):
+        return ReconstructOptions.preset(v)
+    return ReconstructOptions(refine=RefineOptions(enabled=v[0]), adjust=AdjustOptions(enabled=v[1]))
 
 
 def quality(args) -> None:
@@ -260,9 +274,8 @@ def quality(args) -> None:
     from seqplanes import geometry
     from seqplanes.eval.metrics import relative_pose_errors, rotation_stats, translation_stats
     from seqplanes.eval.scene_depth import scene_depth
-    from seqplanes.fusion.adjust import AdjustOptions
-    from seqplanes.fusion.refine import RefineOptions
-    from seqplanes.pipeline import ReconstructOptions, reconstruct
+    from seqplanes.pipeline import reconstruct
+    from seqplanes.synth.assets import find_catalog
     from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
     from seqplanes.synth.writer import render_sequence
     from seqplanes.types import Frames
@@ -271,14 +284,21 @@ def quality(args) -> None:
     size = _size(args.size)
     if args.weights == "oracle":
         predictor = None
-    else:
-        predictor = _network_predictor(args.weights, "cpu", size)
+    else:  # the network at the size its weights were trained at, as `reconstruct` runs it (or --input-size)
+        from seqplanes.jobs import load_predictor
+
+        predictor, _ = load_predictor(args.weights, input_size=_size(args.input_size) if args.input_size else None)
+    variants = args.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown --variants {unknown}; choose from {', '.join(VARIANTS)}")
+    catalog = find_catalog(required=True) if args.style == "catalogue" else None
     results = {}
     rng = np.random.default_rng(args.seed)
     for mode in args.modes.split(","):
         for s in range(args.sequences):
             n = int(rng.integers(args.frames_min, args.frames_max + 1))
-            seq = render_sequence(args.seed, 10_000 + s, n, mode, size)
+            seq = render_sequence(args.seed, 10_000 + s, n, mode, size, style=args.style, catalog=catalog)
             frames = Frames(images=[f.image for f in seq.frames], names=tuple(f"{i:06d}.png" for i in range(n)),
                             K=seq.K, width=seq.width, height=seq.height, gt_world_from_cam=seq.world_from_cam,
                             gt_depth=[f.depth for f in seq.frames])
@@ -289,9 +309,8 @@ def quality(args) -> None:
                 plane_noise_deg=args.plane_noise_deg, plane_noise_m=args.plane_noise_m,
                 wrong_match_fraction=args.wrong_matches, seed=s)
             gt_planes_seen = len({int(i) for f in seq.frames for i, a in zip(f.ids, f.areas) if a >= 16})
-            for name, (refine, adjust) in VARIANTS.items():
-                scene = reconstruct(frames, pred, ReconstructOptions(refine=RefineOptions(enabled=refine),
-                                                                     adjust=AdjustOptions(enabled=adjust)))
+            for name in variants:
+                scene = reconstruct(frames, pred, _variant_options(name))
                 gt = seq.world_from_cam
                 ate = geometry.absolute_trajectory_error(scene.world_from_cam, gt)
                 adj = [(p.a, p.b) for p in scene.pairs if p.b == p.a + 1]
@@ -379,6 +398,12 @@ def main(argv=None) -> None:
             s.add_argument("--frames-max", type=int, default=30)
             s.add_argument("--modes", default="video,sparse")
             s.add_argument("--seed", type=int, default=4242)
+            s.add_argument("--input-size", default=None, help="network input WxH (default: the weights' training "
+                           "size, as reconstruct uses; before session 9 the network ran at --size)")
+            s.add_argument("--style", choices=("procedural", "catalogue"), default="procedural",
+                           help="synthetic rooms (catalogue: needs the Sweet Home 3D catalogue, `make assets`)")
+            s.add_argument("--variants", default="paper (chain),+ refine,+ adjust,+ refine + adjust",
+                           help=f"comma-separated, of: {', '.join(VARIANTS)}")
             for flag in ("pose-noise-m", "pose-noise-deg", "plane-noise-m", "plane-noise-deg", "wrong-matches"):
                 s.add_argument(f"--{flag}", type=float, default=0.0, help="oracle noise (with --weights oracle)")
     args = p.parse_args(argv)
