@@ -347,9 +347,10 @@ def _adjust(world_from_cam, merged: list[TrackPlane], summaries, pairs, options:
             obs_d.append(s.offsets[k])
             # a plane covering 2% of the image counts fully; smaller ones (noisier parameters) less
             obs_w.append(np.clip(s.weights[k] / (0.02 * s.width * s.height), 0.05, 1.0))
+    obs_d = np.array(obs_d)
     sigma_t, sigma_r = options.pair_sigmas(pairs)
     res = adjust_poses_and_planes(
-        world_from_cam, observations=np.array(obs_ft), obs_normals=np.array(obs_n), obs_offsets=np.array(obs_d),
+        world_from_cam, observations=np.array(obs_ft), obs_normals=np.array(obs_n), obs_offsets=obs_d,
         obs_weights=np.array(obs_w), track_normals=np.stack([t.normal for t in multi]),
         track_offsets=np.array([t.offset for t in multi]), pairs=pairs,
         sigma_normal=options.sigma_normal, sigma_offset=options.offset_sigmas(obs_d),

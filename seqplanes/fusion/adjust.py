@@ -19,6 +19,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
 from seqplanes import geometry, validate
+from seqplanes.fusion.verify import KEYPOINT_ROTATION_SOURCES, KEYPOINT_TRANSLATION_SOURCES
 from seqplanes.types import PairPrediction
 
 
@@ -61,13 +62,13 @@ class AdjustOptions:
         network translation of a ``keypoints-rotation`` pair keep the ``sigma_rel_*`` of a regressed pose.
         """
         source = [p.evidence.source if p.evidence is not None else "network" for p in pairs]
-        rot = np.array([self.sigma_keypoint_rotation_deg if s.startswith("keypoints") else self.sigma_rel_rotation_deg
-                        for s in source], np.float64)
+        rot = np.array([self.sigma_keypoint_rotation_deg if s in KEYPOINT_ROTATION_SOURCES
+                        else self.sigma_rel_rotation_deg for s in source], np.float64)
         norm = np.array([np.linalg.norm(np.asarray(p.cam_a_from_cam_b, np.float64)[:3, 3]) for p in pairs])
-        trans = np.where(np.array([s == "keypoints" for s in source], bool),
+        trans = np.where(np.array([s in KEYPOINT_TRANSLATION_SOURCES for s in source], bool),
                          self.sigma_keypoint_translation_rel * norm + self.sigma_keypoint_translation_m,
                          self.sigma_rel_translation_m)
-        return trans.reshape(len(pairs)), rot.reshape(len(pairs))
+        return trans, rot
 
 
 @dataclass(frozen=True)

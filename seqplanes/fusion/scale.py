@@ -17,10 +17,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from seqplanes.fusion.verify import triangulate
+from seqplanes.fusion.verify import KEYPOINT_TRANSLATION_SOURCES, triangulate
 from seqplanes.types import MatchedPixels, PairPrediction
-
-KEYPOINT_SOURCES = ("keypoints",)
 
 
 @dataclass(frozen=True)
@@ -67,7 +65,7 @@ def consistent_scales(pairs: Sequence[PairPrediction], K: np.ndarray, *, min_poi
     K = np.asarray(K, np.float64)
     order = sorted(range(len(pairs)), key=lambda i: (pairs[i].a, pairs[i].b))
     solved = [i for i in order if pairs[i].evidence is not None
-              and pairs[i].evidence.source in KEYPOINT_SOURCES and pairs[i].evidence.inliers is not None
+              and pairs[i].evidence.source in KEYPOINT_TRANSLATION_SOURCES and pairs[i].evidence.inliers is not None
               and np.linalg.norm(np.asarray(pairs[i].cam_a_from_cam_b)[:3, 3]) > 0]
     if not solved:
         return list(pairs), ScaleReport(0, 0, ())
