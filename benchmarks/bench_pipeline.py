@@ -273,6 +273,7 @@ def quality(args) -> None:
 
     from seqplanes import geometry
     from seqplanes.eval.metrics import relative_pose_errors, rotation_stats, translation_stats
+    from seqplanes.eval.options import ALIGNMENTS
     from seqplanes.eval.scene_depth import scene_depth
     from seqplanes.pipeline import reconstruct
     from seqplanes.synth.assets import find_catalog
@@ -289,6 +290,9 @@ def quality(args) -> None:
 
         predictor, _ = load_predictor(args.weights, input_size=_size(args.input_size) if args.input_size else None)
     variants = args.variants.split(",")
+    aligns = args.align.split(",")
+    if any(a not in ALIGNMENTS for a in aligns):
+        raise SystemExit(f"unknown --align {aligns}; choose from {', '.join(ALIGNMENTS)}")
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown --variants {unknown}; choose from {', '.join(VARIANTS)}")
@@ -321,10 +325,14 @@ def quality(args) -> None:
                 gt_ids = [gt_ids_by_iou(fp.segmentation, fp.num_planes, seq.frames[i].plane_ids)
                           for i, fp in enumerate(scene.frame_planes)]
                 ts = track_scores(scene.tracks, gt_ids)
-                depth = scene_depth(scene, frames).used
+                by_align = {a: scene_depth(scene, frames, alignment=a).used for a in aligns}
+                depth = by_align[aligns[0]]
                 r = results.setdefault((mode, name), {"ate": [], "t": [], "r": [], "purity": [], "completeness": [],
                                                       "tracks": [], "tracks_multi": [], "gt_planes": [], "time": [],
-                                                      "scene_delta1": [], "scene_coverage": [], "scene_abs_rel": []})
+                                                      "scene_delta1": [], "scene_coverage": [], "scene_abs_rel": [],
+                                                      **{f"scene_delta1_{a}": [] for a in aligns}})
+                for a, d in by_align.items():
+                    r[f"scene_delta1_{a}"].append(d.delta1)
                 r["scene_delta1"].append(depth.delta1)
                 r["scene_coverage"].append(depth.coverage)
                 r["scene_abs_rel"].append(np.nan if depth.abs_rel is None else depth.abs_rel)
@@ -354,13 +362,22 @@ def quality(args) -> None:
                "tracks": float(np.mean(r["tracks"])), "tracks_multi": float(np.mean(r["tracks_multi"])),
                "gt_planes": float(np.mean(r["gt_planes"])), "seconds": float(np.mean(r["time"])),
                "scene_delta1": float(np.mean(r["scene_delta1"])), "scene_coverage": float(np.mean(r["scene_coverage"])),
-               "scene_abs_rel": float(np.nanmean(r["scene_abs_rel"]))}
+               "scene_abs_rel": float(np.nanmean(r["scene_abs_rel"])),
+               **{f"scene_delta1_{a}": float(np.mean(r[f"scene_delta1_{a}"])) for a in aligns},
+               "scene_delta1_per_sequence": {a: [float(v) for v in r[f"scene_delta1_{a}"]] for a in aligns}}
         table[f"{mode}/{name}"] = row
         print(f"| {mode} | {name} | {row['ate_mean']:.3f} / {row['ate_median']:.3f} | {row['median_m']:.3f} | "
               f"{row['median_deg']:.2f} | {100 * row['le_10deg']:.0f}% | {row['purity']:.3f} | "
               f"{row['completeness']:.3f} | {row['tracks']:.1f} ({row['tracks_multi']:.1f}) | {row['gt_planes']:.1f} | "
               f"{row['scene_delta1']:.3f} | {row['scene_coverage']:.3f} | {row['scene_abs_rel']:.3f} | "
               f"{row['seconds']:.1f} |")
+    if len(aligns) > 1:  # the scene figure under each trajectory alignment (eval.scene_depth), per sequence
+        print(f"\n| mode | variant | {' | '.join(f'scene delta1 ({a}): mean, per sequence' for a in aligns)} |")
+        print("|---|---|" + "---|" * len(aligns))
+        for key, row in table.items():
+            cells = [f"{row[f'scene_delta1_{a}']:.3f}: "
+                     + " ".join(f"{v:.2f}" for v in row["scene_delta1_per_sequence"][a]) for a in aligns]
+            print(f"| {' | '.join(key.split('/', 1))} | {' | '.join(cells)} |")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "table": table}, indent=1))
 
@@ -400,6 +417,8 @@ def main(argv=None) -> None:
             s.add_argument("--seed", type=int, default=4242)
             s.add_argument("--input-size", default=None, help="network input WxH (default: the weights' training "
                            "size, as reconstruct uses; before session 9 the network ran at --size)")
+            s.add_argument("--align", default="views", help="trajectory alignment(s) of the scene depth, comma "
+                           "separated (views, orientations, centres); the first one fills the main table")
             s.add_argument("--style", choices=("procedural", "catalogue"), default="procedural",
                            help="synthetic rooms (catalogue: needs the Sweet Home 3D catalogue, `make assets`)")
             s.add_argument("--variants", default="paper (chain),+ refine,+ adjust,+ refine + adjust",

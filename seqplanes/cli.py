@@ -24,6 +24,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from seqplanes.errors import InputError
+from seqplanes.eval.options import ALIGNMENTS, DEFAULT_ALIGNMENT
 from seqplanes.model.config import PRESETS
 from seqplanes.progress import Progress, no_progress
 from seqplanes.synth.options import MODES, STYLES
@@ -681,9 +682,12 @@ def _add_evaluate(sub) -> None:
     sc.add_argument("--stride", type=int, help="reconstruct every S-th frame; the frames in between are the novel "
                     "views of scene depth (default 1: no novel views)")
     sc.add_argument("--max-frames", type=int, metavar="N", help="reconstruct at most N frames (after --stride)")
-    sc.add_argument("--align", choices=("centres", "orientations"), help="how scene depth aligns the trajectory "
-                    "to the ground truth: centres (default: Umeyama on the camera centres, as the ATE) or orientations "
-                    "(diagnostic: rotation from the camera orientations, scale from the spread of the centres)")
+    sc.add_argument("--align", choices=ALIGNMENTS, help=f"how scene depth aligns the trajectory to the ground "
+                    f"truth (default {DEFAULT_ALIGNMENT}): views (scale from the spread of the camera centres, "
+                    "rotation fitting centres and orientations together, an orientation error weighed by the "
+                    "scene's median depth), centres (Umeyama on the camera centres only, as the ATE; its rotation "
+                    "is undetermined about a straight path) or orientations (diagnostic: rotation from the camera "
+                    "orientations alone, scale from the spread of the centres)")
     sc.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (as reconstruct)")
     sc.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes (as "
                     "reconstruct)")
@@ -799,7 +803,7 @@ def _evaluate_scene(args, size: tuple[int, int]) -> int:
         args.data, weights=args.weights, input_size=parse_size(args.input_size) if args.input_size else size,
         theta=args.theta, oracle=args.oracle, options=_reconstruct_options(args, poses),
         stride=1 if args.stride is None else args.stride, max_frames=args.max_frames,
-        align=args.align or "centres", device=args.device, progress=progress_factory(args.quiet))
+        align=args.align or DEFAULT_ALIGNMENT, device=args.device, progress=progress_factory(args.quiet))
     predictor_name = summary["config"]["predictor"]
     print(tables.scene_tables(summary, args.name))
     timing = summary["timing"]

@@ -614,6 +614,35 @@ def align_sim3_poses(src_world_from_cam: np.ndarray, dst_world_from_cam: np.ndar
     return s, R, c_dst.mean(0) - s * R @ c_src.mean(0)
 
 
+def align_sim3_views(src_world_from_cam: np.ndarray, dst_world_from_cam: np.ndarray, depth: float):
+    """Similarity ``(s, R, t)`` taking trajectory ``src`` ``[n, 4, 4]`` onto ``dst`` by the centres and the
+    orientations together: ``s`` is the ratio of the centres' RMS spreads (1 when ``src`` does not move) and ``R``
+    minimises ``sum_i |c_dst_i - (s R c_src_i + t)|^2 + depth^2 / 2 |R_dst_i - R R_src_i|_F^2`` (one SVD), so a camera
+    turned by a small angle ``a`` costs as much as a centre ``depth * a`` away: what either error does to a point
+    ``depth`` in front of the camera. ``t`` matches the centroids.
+
+    Unlike Umeyama on the centres (:func:`align_sim3_poses`) the rotation stays determined when the centres are
+    nearly collinear (the orientations fix the roll about their line), and unlike :func:`align_sim3_orientations`
+    the centres still steer it when they span the room. The scale is the spreads' ratio rather than the least-
+    squares one, which shrinks a trajectory whose shape is wrong (a bent path for a straight one) and the scene
+    with it.
+    """
+    src = np.asarray(src_world_from_cam, dtype=np.float64)
+    dst = np.asarray(dst_world_from_cam, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 3 or src.shape[1:] != (4, 4) or len(src) == 0:
+        raise ValueError(f"align_sim3_views needs two [n, 4, 4] arrays of equal shape, got {src.shape}, {dst.shape}")
+    if not np.isfinite(depth) or depth < 0:
+        raise ValueError(f"align_sim3_views needs a depth >= 0, got {depth}")
+    spread = centre_spread(src)
+    s = centre_spread(dst) / spread if spread > 1e-12 else 1.0
+    e = src[:, :3, 3] - src[:, :3, 3].mean(0)
+    g = dst[:, :3, 3] - dst[:, :3, 3].mean(0)
+    M = s * g.T @ e + 0.5 * depth**2 * np.einsum("nij,nkj->ik", dst[:, :3, :3], src[:, :3, :3])
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+    return float(s), R, dst[:, :3, 3].mean(0) - s * R @ src[:, :3, 3].mean(0)
+
+
 def centre_spread(world_from_cam: np.ndarray) -> float:
     """RMS distance of the camera centres of ``world_from_cam [n, 4, 4]`` from their mean."""
     c = np.asarray(world_from_cam, dtype=np.float64)[:, :3, 3]

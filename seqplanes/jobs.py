@@ -26,6 +26,7 @@ import tempfile
 import time
 
 from seqplanes.errors import InputError
+from seqplanes.eval.options import DEFAULT_ALIGNMENT
 from seqplanes.io.atomic import remove_created_dirs_on_error
 from seqplanes.io.export import ScenePaths, write_all
 from seqplanes.io.frames import read_frames
@@ -232,7 +233,7 @@ def evaluate_scene(
     options: ReconstructOptions | None = None,
     stride: int = 1,
     max_frames: int | None = None,
-    align: str = "centres",
+    align: str = DEFAULT_ALIGNMENT,
     device: str | None = None,
     config: dict | None = None,
     progress: Progress | None = None,

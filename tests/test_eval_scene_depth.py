@@ -138,37 +138,82 @@ def test_a_similarity_of_the_whole_reconstruction_is_aligned_away(seq, oracle):
     assert sd.scene_depth(planes_only, views).used.abs_rel > 0.03
 
 
-def test_the_centres_alignment_is_umeyama_and_agrees_on_an_exact_trajectory(seq, oracle):
-    scene, exact = oracle
-    result = sd.scene_depth(scene, frames_of(seq), alignment="centres")
-    assert result.alignment.method == "centres"
+@pytest.mark.parametrize("method", ["centres", "orientations"])
+def test_every_alignment_agrees_on_an_exact_trajectory(seq, oracle, method):
+    scene, exact = oracle  # exact: the default, views, with the median ground-truth depth of the views
+    assert exact.alignment.method == "views"
+    assert exact.alignment.depth_m == pytest.approx(sd.typical_depth(f.depth for f in seq.frames))
+    result = sd.scene_depth(scene, frames_of(seq), alignment=method)
+    assert result.alignment.method == method
     assert result.used.delta1 == pytest.approx(exact.used.delta1, abs=1e-6)
     with pytest.raises(ValueError, match="alignment method"):
         sd.scene_depth(scene, frames_of(seq), alignment="icp")
 
 
-def test_alignment_orientations_recover_a_similarity_and_centres_can_turn_the_views():
+def turned_deg(a: sd.TrajectoryAlignment, est, gt) -> np.ndarray:
+    """Per-camera rotation error of ``est`` aligned by ``a`` against ``gt`` (degrees)."""
+    return g.rotation_error_deg(g.apply_sim3_to_poses(a.scale, a.R, a.t, est)[:, :3, :3], gt[:, :3, :3])
+
+
+def inverse_similarity(gt, s=0.6, rotvec=(0.5, 1.0, -0.4), t=(0.2, 0.3, -1.0)):
+    """``gt`` moved by the inverse of the similarity ``(s, R, t)``: aligning it back must find ``(s, R, t)``."""
+    R, t = g.so3_exp(np.array(rotvec)), np.array(t)
+    return g.apply_sim3_to_poses(1 / s, R.T, -R.T @ t / s, gt)
+
+
+@pytest.mark.parametrize("method", sd.ALIGNMENTS)
+def test_every_alignment_recovers_an_exact_similarity(method):
     rng = np.random.default_rng(3)
     gt = np.stack([g.make_pose(g.so3_exp(rng.normal(0, 0.2, 3)), rng.normal(0, 1.0, 3)) for _ in range(7)])
-    s, R, t = 0.6, g.so3_exp(np.array([0.5, 1.0, -0.4])), np.array([0.2, 0.3, -1.0])
-    est = g.apply_sim3_to_poses(1 / s, R.T, -R.T @ t / s, gt)  # the inverse similarity
-    a = sd.align_trajectory(est, gt)
-    assert a.mode == "sim3" and a.scale == pytest.approx(s)
-    np.testing.assert_allclose(g.apply_sim3_to_poses(a.scale, a.R, a.t, est), gt, atol=1e-9)
-    # right rotations, translations along a wrong direction: Umeyama on the centres turns every camera, the
-    # orientation alignment keeps them looking where the ground truth looks
+    a = sd.align_trajectory(inverse_similarity(gt), gt, method=method, depth_m=2.0)
+    assert a.mode == "sim3" and a.method == method and a.scale == pytest.approx(0.6)
+    np.testing.assert_allclose(g.apply_sim3_to_poses(a.scale, a.R, a.t, inverse_similarity(gt)), gt, atol=1e-9)
+    assert a.as_dict()["depth_m"] == (2.0 if method == "views" else None)
+
+
+def test_centres_can_turn_the_views_and_orientations_do_not():
+    """Right rotations, translations along a wrong direction: Umeyama on the centres turns every camera, the
+    orientation alignment keeps them looking where the ground truth looks; the views alignment weighs the two (the
+    centres spread over about a metre, the depth is 2 m: the cameras turn by a third of the centres' answer)."""
+    rng = np.random.default_rng(3)
+    gt = np.stack([g.make_pose(g.so3_exp(rng.normal(0, 0.2, 3)), rng.normal(0, 1.0, 3)) for _ in range(7)])
     wrong = gt.copy()
     wrong[:, :3, 3] = gt[:, :3, 3] @ g.so3_exp(np.array([0.0, 0.0, np.pi / 2])).T
-    for method, turned in (("orientations", False), ("centres", True)):
-        a = sd.align_trajectory(wrong, gt, method=method)
-        err = g.rotation_error_deg(g.apply_sim3_to_poses(a.scale, a.R, a.t, wrong)[:, :3, :3], gt[:, :3, :3])
-        assert (np.median(err) > 45) == turned, (method, err)
+    err = {m: np.median(turned_deg(sd.align_trajectory(wrong, gt, method=m, depth_m=2.0), wrong, gt))
+           for m in sd.ALIGNMENTS}
+    assert err["centres"] > 45 and err["orientations"] < 1e-6 and 15 < err["views"] < 45, err
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_views_alignment_keeps_the_roll_of_a_nearly_straight_walk(seed):
+    """Eight frames along a line with a 3 cm wobble (the centres span a plane, barely: Umeyama applies) and 1 cm
+    of noise on the estimated centres: the centres alone turn the cameras about the line by degrees, the views
+    alignment keeps them within a hundredth of a degree and finds the same scale."""
+    rng = np.random.default_rng(seed)
+    gt = np.stack([g.make_pose(g.so3_exp(np.array([0.0, 0.05 * k, 0.0]) + rng.normal(0, 0.02, 3)),
+                               [0.1 * k, 0.03 * np.sin(k), 0.0]) for k in range(8)])
+    est = inverse_similarity(gt)
+    est[:, :3, 3] += rng.normal(0, 0.01, (8, 3))
+    centres = sd.align_trajectory(est, gt, method="centres")
+    views = sd.align_trajectory(est, gt, method="views", depth_m=2.0)
+    assert np.median(turned_deg(centres, est, gt)) > 3
+    assert turned_deg(views, est, gt).max() < 0.05
+    assert views.scale == pytest.approx(centres.scale, rel=0.01) and views.scale == pytest.approx(0.6, rel=0.05)
+
+
+def test_the_views_alignment_needs_a_depth():
+    gt = np.stack([g.make_pose(np.eye(3), [0.5 * k, 0.0, 0.0]) for k in range(3)])
+    for depth in (None, 0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="typical depth"):
+            sd.align_trajectory(gt, gt, method="views", depth_m=depth)
+    assert sd.typical_depth([np.array([[0.0, 1.0], [2.0, 4.0]]), np.array([[3.0]])]) == 2.5
+    assert sd.typical_depth([np.zeros((2, 2))]) == 1.0
 
 
 def test_a_single_frame_or_a_static_trajectory_is_aligned_rigidly(seq):
     gt = np.stack([f.world_from_cam for f in seq.frames])
     est = g.invert(gt[0]) @ gt  # world = camera 0
-    one = sd.align_trajectory(est[:1], gt[:1])
+    one = sd.align_trajectory(est[:1], gt[:1], depth_m=2.0)
     assert one.mode == "rigid: single frame" and one.scale == 1.0
     np.testing.assert_allclose(g.apply_sim3_to_poses(one.scale, one.R, one.t, est[:1]), gt[:1], atol=1e-12)
     # a camera turning on the spot (1 mm jitter): the centres give no scale, even when the estimate's jitter is
@@ -176,10 +221,10 @@ def test_a_single_frame_or_a_static_trajectory_is_aligned_rigidly(seq):
     rot = np.stack([g.make_pose(g.so3_exp(np.array([0.0, 0.1 * k, 0.0])), [1e-3 * k, 0.0, 0.0]) for k in range(4)])
     est_rot = rot.copy()
     est_rot[:, :3, 3] *= 10
-    a = sd.align_trajectory(est_rot, rot)
+    a = sd.align_trajectory(est_rot, rot, depth_m=2.0)
     assert a.mode == "rigid: near-static trajectory" and a.scale == 1.0
     assert a.spread_gt < sd.MIN_SPREAD_M
-    assert sd.align_trajectory(est_rot, rot, min_spread_m=1e-4).mode == "sim3"
+    assert sd.align_trajectory(est_rot, rot, min_spread_m=1e-4, depth_m=2.0).mode == "sim3"
     # a one-frame reconstruction: rigid alignment, the oracle's metric planes score as on the sequence, and a 10%
     # plane scale error is not absorbed by any scale
     scene = oracle_scene(seq, [3])

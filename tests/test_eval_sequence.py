@@ -197,7 +197,7 @@ def test_cli_scene_protocol_on_a_synthetic_folder(folder, tmp_path, capsys):
     s = json.loads(out.read_text())
     assert s["protocol"] == "scene" and s["stride"] == 2 and s["views"] == N
     assert s["scene_depth"]["novel"]["delta1"] > 0.9 and s["single_view_depth"]["delta1_covered"] == 1.0
-    assert s["config"]["predictor"].startswith("oracle") and s["scene_depth"]["alignment"]["method"] == "centres"
+    assert s["config"]["predictor"].startswith("oracle") and s["scene_depth"]["alignment"]["method"] == "views"
     # without --scene the same folder still gets the pair benchmark
     assert main(["evaluate", "--data", str(folder), "--oracle", "--size", "128x96", "--json",
                  str(tmp_path / "pairs.json"), "-q"]) == 0

@@ -4,14 +4,23 @@ compared with their ground-truth depth (coverage, delta1 with misses failing, Ab
 The protocol:
 
 * The estimated trajectory (the reconstruction's ``world_from_cam``, one per used frame) is aligned onto the ground
-  truth of the same frames by the ATE's similarity (``alignment="centres"``, the default: Umeyama on the camera
-  centres, ``geometry.align_sim3_poses``), so the figure judges poses and planes together as a user sees them: a
-  trajectory whose translations are wrong places the scene wrongly. ``alignment="orientations"``
-  (``geometry.align_sim3_orientations``: rotation from the camera orientations, scale from the RMS spread of the
-  centres, translation matching their centroids) is the diagnostic that judges the planes with the poses' error
-  mostly taken out: with the network's poses on ``examples/room`` (the procedural room before issue 15;
-  translation directions 85-92 deg off) Umeyama turns every camera by 77-140 deg (delta1 0.12 at stride 1,
-  coverage 0 at stride 2), the orientations alignment does not (0.78).
+  truth of the same frames by a similarity, so the figure judges poses and planes together as a user sees them: a
+  trajectory whose poses are wrong places the scene wrongly. ``alignment="views"`` (the default,
+  ``geometry.align_sim3_views``) fits the cameras as a whole: scale from the ratio of the centres' RMS spreads,
+  rotation minimising the centres' squared distances plus each orientation's error weighed by the scene's median
+  ground-truth depth in the used views (``typical_depth``: a turn of ``a`` radians costs as much as a centre
+  ``depth * a`` away, what either error does to the surface in front of the camera), translation matching the
+  centroids. ``alignment="centres"`` is the ATE's Umeyama on the centres alone (``geometry.align_sim3_poses``):
+  its rotation about a nearly straight path is set by the centres' noise, and on short clips it turned good
+  reconstructions upside down (v6 on 8 held-out catalogue clips of 5-10 frames at 320x240: delta1 0.24 against
+  0.64 with ``views``, four clips at 0.00, one with every camera turned 178 deg about the path; on 30-frame
+  sequences at 640x480 the two agree, docs/architecture.md "Scene depth, the protocol"). Its least-squares scale
+  also shrinks a trajectory of the wrong shape, and the scene with it. ``alignment="orientations"``
+  (``geometry.align_sim3_orientations``: rotation from the camera orientations alone, the same scale and
+  translation) is the diagnostic that judges the planes with the translations' error mostly taken out: with the
+  network's poses on ``examples/room`` (the procedural room before issue 15; translation directions 85-92 deg
+  off) Umeyama turns every camera by 77-140 deg (delta1 0.12 at stride 1, coverage 0 at stride 2), the
+  orientations alignment does not (0.78).
 * A single frame, or a near-static trajectory (the centres of the estimate or of the ground truth within
   ``min_spread_m`` RMS of their centroid, 5 cm by default), does not determine a scale: the alignment is then rigid
   (scale 1, the predictor's own metric units, which the network regresses in metres); ``TrajectoryAlignment.mode``
@@ -36,12 +45,12 @@ import numpy as np
 
 from seqplanes import geometry as g
 from seqplanes.eval.metrics import DepthScores, DepthSummary, depth_scores, summarize_depth
+from seqplanes.eval.options import ALIGNMENTS, DEFAULT_ALIGNMENT
 from seqplanes.io.preview import TrackCaster
 from seqplanes.progress import Progress
 from seqplanes.types import Frames, Scene
 
 MIN_SPREAD_M = 0.05  # RMS distance of the camera centres from their mean below which a trajectory is near-static
-ALIGNMENTS = ("orientations", "centres")
 
 
 @dataclass(frozen=True)
@@ -51,24 +60,29 @@ class TrajectoryAlignment:
     scale: float
     R: np.ndarray  # [3, 3]
     t: np.ndarray  # [3], ground-truth world units (metres)
-    method: str  # "orientations" (rotation from the camera orientations) or "centres" (Umeyama on the centres)
+    method: str  # one of ALIGNMENTS (module docstring)
     mode: str  # "sim3", or "rigid: single frame" / "rigid: near-static trajectory" (scale fixed to 1)
     frames: int  # frames the alignment was fitted on
     spread_est: float  # RMS distance of the estimated centres from their mean (reconstruction units)
     spread_gt: float  # the same of the ground-truth centres (metres)
+    depth_m: float | None = None  # "views": the depth that weighs an orientation against a centre
 
     def as_dict(self) -> dict:
         return {"method": self.method, "mode": self.mode, "scale": self.scale, "frames": self.frames,
-                "spread_est": self.spread_est, "spread_gt_m": self.spread_gt}
+                "spread_est": self.spread_est, "spread_gt_m": self.spread_gt, "depth_m": self.depth_m}
 
 
 def align_trajectory(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray,
-                     min_spread_m: float = MIN_SPREAD_M, method: str = "centres") -> TrajectoryAlignment:
+                     min_spread_m: float = MIN_SPREAD_M, method: str = DEFAULT_ALIGNMENT,
+                     depth_m: float | None = None) -> TrajectoryAlignment:
     """Align ``est [n, 4, 4]`` onto ``gt [n, 4, 4]`` (same frames; module docstring): a similarity, or a rigid
     transform when the trajectory cannot give a scale (one frame, or either spread below ``min_spread_m``).
-    ``method`` is one of :data:`ALIGNMENTS`."""
+    ``method`` is one of :data:`ALIGNMENTS`; ``"views"`` needs ``depth_m``, the typical depth of the scene in the
+    ground-truth views (metres)."""
     if method not in ALIGNMENTS:
         raise ValueError(f"alignment method must be one of {ALIGNMENTS}, got {method!r}")
+    if method == "views" and (depth_m is None or not np.isfinite(depth_m) or depth_m <= 0):
+        raise ValueError(f"the views alignment needs the scene's typical depth in metres > 0, got {depth_m}")
     est = np.asarray(est_world_from_cam, dtype=np.float64)
     gt = np.asarray(gt_world_from_cam, dtype=np.float64)
     if est.shape != gt.shape or est.ndim != 3 or est.shape[1:] != (4, 4) or len(est) == 0:
@@ -84,11 +98,19 @@ def align_trajectory(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarr
         mode = "sim3"
     if method == "centres" and mode == "sim3":
         s, R, t = g.align_sim3_poses(est, gt)
+    elif method == "views" and mode == "sim3":
+        s, R, t = g.align_sim3_views(est, gt, depth_m)
     else:  # a rigid fit takes its rotation from the orientations either way (one or static centres fix none)
         s, R, t = g.align_sim3_orientations(est, gt, with_scale=mode == "sim3")
     return TrajectoryAlignment(scale=float(s), R=R, t=np.asarray(t, np.float64), method=method, mode=mode,
-                               frames=len(est),
-                               spread_est=spread_est, spread_gt=spread_gt)
+                               frames=len(est), spread_est=spread_est, spread_gt=spread_gt,
+                               depth_m=None if method != "views" else float(depth_m))
+
+
+def typical_depth(depth_maps) -> float:
+    """Median of the valid (> 0) pixels of the ground-truth ``depth_maps`` (metres); 1 when none is valid."""
+    values = np.concatenate([np.asarray(d, np.float64)[np.asarray(d) > 0] for d in depth_maps] or [np.zeros(0)])
+    return float(np.median(values)) if len(values) else 1.0
 
 
 def align_scene(scene: Scene, alignment: TrajectoryAlignment) -> Scene:
@@ -153,7 +175,7 @@ class SceneDepth:
 
 
 def scene_depth(scene: Scene, views: Frames, used: Sequence[int] | None = None, *,
-                alignment: str = "centres", min_spread_m: float = MIN_SPREAD_M,
+                alignment: str = DEFAULT_ALIGNMENT, min_spread_m: float = MIN_SPREAD_M,
                 progress: Progress | None = None) -> SceneDepth:
     """Score ``scene`` in the ground-truth ``views`` (``Frames`` with ``gt_world_from_cam`` and ``gt_depth``).
 
@@ -173,7 +195,8 @@ def scene_depth(scene: Scene, views: Frames, used: Sequence[int] | None = None, 
         j, i = mismatched[0]
         raise ValueError(f"scene frame {j} is {scene.names[j]} but view {i} is {views.names[i]}")
     gt_poses = np.asarray(views.gt_world_from_cam, dtype=np.float64)
-    fit = align_trajectory(scene.world_from_cam, gt_poses[list(used)], min_spread_m, alignment)
+    fit = align_trajectory(scene.world_from_cam, gt_poses[list(used)], min_spread_m, alignment,
+                           depth_m=typical_depth(views.gt_depth[i] for i in used))
     caster = TrackCaster(align_scene(scene, fit))
     used_set = set(used)
     results = []

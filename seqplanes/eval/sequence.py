@@ -35,6 +35,7 @@ from seqplanes.eval.metrics import (
     summarize_depth,
     summarize_scale,
 )
+from seqplanes.eval.options import DEFAULT_ALIGNMENT
 from seqplanes.eval.scene_depth import MIN_SPREAD_M, SceneDepth, scene_depth
 from seqplanes.io.colmap import compare_trajectories
 from seqplanes.io.frames import read_frames
@@ -227,7 +228,7 @@ class _Picked(Sequence):
 
 
 def evaluate_sequence(seq: SequenceViews, predictor: Predictor, options: ReconstructOptions | None = None, *,
-                      alignment: str = "centres", min_spread_m: float = MIN_SPREAD_M,
+                      alignment: str = DEFAULT_ALIGNMENT, min_spread_m: float = MIN_SPREAD_M,
                       progress: Progress | None = None) -> SequenceEvaluation:
     """Reconstruct ``seq.used`` with ``predictor`` and ``options`` (``keep_frame_planes`` is forced on: the single-view
     figure needs each frame's planes) and score it (module docstring; ``alignment`` and ``min_spread_m`` as in
