@@ -248,12 +248,13 @@ def encode_once(args) -> None:
 # quality table of a trained model on held-out synthetic sequences
 # --------------------------------------------------------------------------------------------------
 
-VARIANTS = {  # (refine, adjust) over the defaults, or a named option set (pipeline.PRESETS)
+VARIANTS = {  # (refine, adjust) over the defaults, a named option set (pipeline.PRESETS), or MergeOptions fields
     "paper (chain)": (False, False),
     "+ refine": (True, False),
     "+ adjust": (False, True),
     "+ refine + adjust": (True, True),
     "accurate": "accurate",
+    "keep single-frame planes": {"drop_unconfirmed": False},  # MergeOptions over the defaults
 }
 
 
@@ -265,6 +266,10 @@ def _variant_options(name: str):
     v = VARIANTS[name]
     if isinstance(v, str):
         return ReconstructOptions.preset(v)
+    if isinstance(v, dict):
+        from seqplanes.fusion.merge import MergeOptions
+
+        return ReconstructOptions(merge=MergeOptions(**v))
     return ReconstructOptions(refine=RefineOptions(enabled=v[0]), adjust=AdjustOptions(enabled=v[1]))
 
 

@@ -440,11 +440,18 @@ def _add_fusion_flags(p) -> None:
     p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (of the pairs whose "
                    "pose is the network's)")
     p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
+    _add_keep_single_flag(p)
+
+
+def _add_keep_single_flag(p) -> None:
+    p.add_argument("--keep-single-frame-planes", action="store_true", help="keep the planes only one frame has "
+                   "even where a paired frame sees confirmed surfaces (by default they are left out as spurious; "
+                   "docs/architecture.md, Single-frame planes)")
 
 
 def _reconstruct_options(args, poses: str | None = None):
-    """The ``--preset`` option set (default: the defaults) with ``--refine``, ``--adjust``, ``--no-bridge`` and
-    ``poses`` over it."""
+    """The ``--preset`` option set (default: the defaults) with ``--refine``, ``--adjust``,
+    ``--keep-single-frame-planes``, ``--no-bridge`` and ``poses`` over it."""
 
     from seqplanes.pipeline import ReconstructOptions
 
@@ -454,6 +461,8 @@ def _reconstruct_options(args, poses: str | None = None):
         changes["refine"] = dataclasses.replace(options.refine, enabled=True)
     if args.adjust:
         changes["adjust"] = dataclasses.replace(options.adjust, enabled=True)
+    if getattr(args, "keep_single_frame_planes", False):
+        changes["merge"] = dataclasses.replace(options.merge, drop_unconfirmed=False)
     verify = {"poses": poses} if poses is not None else {}
     if getattr(args, "no_bridge", False):
         verify["bridge"] = False
@@ -689,6 +698,7 @@ def _add_evaluate(sub) -> None:
                     "is undetermined about a straight path) or orientations (diagnostic: rotation from the camera "
                     "orientations alone, scale from the spread of the centres)")
     sc.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (as reconstruct)")
+    _add_keep_single_flag(sc)
     sc.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes (as "
                     "reconstruct)")
     p.add_argument("--theta", type=float, help="correspondence threshold of the pair inference (default the "
@@ -737,7 +747,8 @@ def _cmd_evaluate(args) -> int:
     if args.scene or _depth_only_sequence(args.data):
         return _evaluate_scene(args, size)
     scene_flags = [f for f, v in (("--stride", args.stride is not None), ("--max-frames", args.max_frames is not None),
-                                  ("--align", args.align), ("--refine", args.refine), ("--adjust", args.adjust)) if v]
+                                  ("--align", args.align), ("--refine", args.refine), ("--adjust", args.adjust),
+                                  ("--keep-single-frame-planes", args.keep_single_frame_planes)) if v]
     if scene_flags:
         raise InputError(f"{', '.join(scene_flags)} belong to the scene protocol: add --scene (with --data SEQ)")
     if args.dataset:

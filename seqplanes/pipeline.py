@@ -24,6 +24,7 @@ from seqplanes.fusion.adjust import AdjustOptions, adjust_poses_and_planes
 from seqplanes.fusion.merge import (
     ExtentOptions,
     MergeOptions,
+    drop_unconfirmed,
     merge_track_planes,
     reassociate_tracks,
     summarize_frame,
@@ -40,7 +41,7 @@ from seqplanes.fusion.point_planes import (
 from seqplanes.fusion.poses import chain_poses
 from seqplanes.fusion.refine import RefineOptions, refine_pair_pose
 from seqplanes.fusion.scale import consistent_scales
-from seqplanes.fusion.tracks import build_tracks
+from seqplanes.fusion.tracks import build_tracks, pair_partners
 from seqplanes.fusion.verify import (
     POSE_SOURCES,
     VerifyOptions,
@@ -455,6 +456,12 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
     if options.adjust.enabled:
         world_from_cam, merged, adjust_info = _adjust_rounds(world_from_cam, merged, tracks, pairs, options.adjust,
                                                              timings)
+    unconfirmed = None
+    if options.merge.drop_unconfirmed:
+        with timings.section("tracks"):
+            merged, unconfirmed = drop_unconfirmed(merged, summaries, world_from_cam, pair_partners(pairs),
+                                                   min_share=options.merge.unconfirmed_min_share,
+                                                   depth_ratio=options.merge.unconfirmed_depth_ratio)
     if points is not None:
         with timings.section("planes"):
             merged, track_refits = refit_track_planes(merged, points, world_from_cam)
@@ -468,7 +475,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         predictor_class=predictions.predictor, intrinsics_source=predictions.intrinsics_source,
         options=asdict(options) | predictions.options, num_pairs=len(pairs),
         tracks=track_stats | {"from_matches": len(matched), "final": len(merged)}
-        | ({"reassociated": tracks.joined} if options.merge.reassociate else {}),
+        | ({"reassociated": tracks.joined} if options.merge.reassociate else {})
+        | ({"unconfirmed_dropped": unconfirmed} if unconfirmed is not None else {}),
         refine=refine_info, adjust=adjust_info, **extra,
     )
     return Scene(

@@ -8,6 +8,8 @@ from shapely.geometry import Polygon
 from seqplanes import geometry
 from seqplanes.fusion.merge import (
     FrameSummary,
+    confirmed_cover,
+    drop_unconfirmed,
     mask_outlines,
     merge_track_planes,
     outline_on_plane,
@@ -18,7 +20,8 @@ from seqplanes.fusion.merge import (
     track_extents,
     triangulate_extent,
 )
-from seqplanes.types import TrackPlane
+from seqplanes.fusion.tracks import pair_partners
+from seqplanes.types import PairPrediction, TrackPlane
 
 W, H = 64, 48
 K = np.array([[50.0, 0, 32.0], [0, 50.0, 24.0], [0, 0, 1]])
@@ -238,3 +241,38 @@ def test_reassociation_keeps_split_outliers_off_when_asked():
     assert stats["joined"] == 1
     assert len(split) == 2  # joined, then the merge split frames 2-3 off again
     assert len(kept) == 1 and len(kept[0].observations) == 4  # joined and kept together
+
+
+def test_a_plane_one_frame_has_is_dropped_where_a_partner_sees_confirmed_surfaces():
+    """The wall z = 2 m, seen by frames 0 and 1 (1 m to the right of 0) and confirmed by both. Frame 0 also has
+    planes of its own: A, a panel at z = 1 m where frame 1 sees the wall beyond it (dropped); D, a second copy of
+    the wall 5 cm off that no match joined (dropped); B, a panel outside frame 1's view (kept); C, a plane at
+    z = 3 m that frame 1's wall, much nearer, hides from it (kept). A single-frame plane of a frame without
+    partners is kept."""
+    n = np.array([0, 0, 1.0])
+    seg0 = np.zeros((H, W), int)  # the wall, under everything else
+    seg0[10:30, 52:62] = 1  # A at z = 1: x in [0.4, 0.6] m, inside frame 1's view
+    seg0[10:30, 2:12] = 2  # B at z = 1: x in [-0.6, -0.4] m, left of frame 1's view
+    seg0[32:44, 36:48] = 3  # C at z = 3
+    seg0[0:8, 40:60] = 4  # D at z = 2.05
+    s0 = summary(seg0, [n] * 5, [2.0, 1.0, 1.0, 3.0, 2.05])
+    s1 = summary(np.zeros((H, W), int), [n], [2.0])
+    summaries = [s0, s1, s1]
+    poses = np.stack([np.eye(4), geometry.make_pose(np.eye(3), [1.0, 0, 0]),
+                      geometry.make_pose(np.eye(3), [5.0, 0, 0])])
+    pair = PairPrediction(a=0, b=1, cam_a_from_cam_b=poses[1], matches=np.zeros((0, 2), int), match_scores=np.zeros(0))
+    partners = pair_partners([pair])
+    assert partners == {0: {1}, 1: {0}}
+    wall = TrackPlane(((0, 0), (1, 0)), n, 2.0)
+    A, B, C, D = (TrackPlane(((0, k),), n, d) for k, d in ((1, 1.0), (2, 1.0), (3, 3.0), (4, 2.05)))
+    alone = TrackPlane(((2, 0),), n, 2.0)
+    merged = [wall, A, B, C, D, alone]
+    cover = [confirmed_cover(0, k, summaries, poses, 1, [0]) for k in (1, 2, 3, 4)]
+    assert cover == [1.0, 0.0, 0.0, 1.0]  # B: nothing of it lands in frame 1's view
+    kept, dropped = drop_unconfirmed(merged, summaries, poses, partners)
+    assert dropped == 2 and kept == [wall, B, C, alone]
+    # the partner's wall unconfirmed (a plane of frame 1 alone): nothing confirmed there, A and D are kept
+    lonely = [TrackPlane(((0, 0),), n, 2.0), A, D, TrackPlane(((1, 0),), n, 2.0)]
+    assert drop_unconfirmed(lonely, summaries, poses, partners)[1] == 0
+    # a larger depth ratio lets the wall 2 m away count for C at 3 m too
+    assert drop_unconfirmed(merged, summaries, poses, partners, depth_ratio=1.6)[1] == 3

@@ -72,13 +72,19 @@ def test_oracle_planes_equal_the_renderer_ground_truth(video_sequences):
         np.testing.assert_array_equal(gt_ids_by_iou(planes.segmentation, planes.num_planes, f.plane_ids), ids)
 
 
+KEEP_SINGLES = MergeOptions(drop_unconfirmed=False)
+
+
 @pytest.mark.parametrize("options", [
-    NetworkPoses(extra_pairs=(2, 3)),
-    NetworkPoses(extra_pairs=(2, 3), refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)),
+    NetworkPoses(extra_pairs=(2, 3), merge=KEEP_SINGLES),
+    NetworkPoses(extra_pairs=(2, 3), refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True),
+                 merge=KEEP_SINGLES),
 ], ids=["plain", "refine+adjust"])
 def test_oracle_recovers_ground_truth_poses_and_plane_ids(video_sequences, options):
     # GT planes of >= 16 pixels; edges (i, i+2), (i, i+3) bridge planes that vanish behind furniture for a frame
-    # or two (adjacent pairs alone leave 1-2 % of observations in a second track on these sequences)
+    # or two (adjacent pairs alone leave 1-2 % of observations in a second track on these sequences). Single-frame
+    # planes kept: by default one 16-pixel plane that only frame 5 of the first sequence has is dropped, its
+    # neighbours seeing a surface less than 25% nearer where it would be (test below: the phantom plane)
     for seq in video_sequences:
         frames, args = in_memory(seq)
         oracle = OraclePredictor(*args, min_area=16)
@@ -144,6 +150,48 @@ def test_reassociation_joins_tracks_a_matchless_pair_broke(video_sequences):
     assert off["completeness"] < 0.9 and off["purity"] == 1.0
     assert on["completeness"] > max(0.95, off["completeness"] + 0.05) and on["purity"] >= 0.98
     assert on_scene.info["tracks"]["reassociated"] > 0
+
+
+class PhantomPlane:
+    """The oracle with a phantom plane in one frame: a panel 0.4 m in front of the camera over a block of pixels,
+    which no other frame has (a spurious mask of the kind a network predicts)."""
+
+    def __init__(self, oracle, frame):
+        self.oracle, self.frame = oracle, frame
+
+    def encode(self, index, image, K):
+        planes, enc = self.oracle.encode(index, image, K)
+        if index != self.frame:
+            return planes, enc
+        P = planes.num_planes
+        seg = planes.segmentation.copy()
+        h, w = seg.shape
+        seg[h // 6:h // 2, w // 4:3 * w // 4] = P
+        depth = np.where(seg == P, 0.4, planes.depth).astype(np.float32)  # fronto-parallel: depth = offset
+        return dataclasses.replace(
+            planes, segmentation=seg, normals=np.vstack([planes.normals, [0.0, 0.0, 1.0]]),
+            offsets=np.append(planes.offsets, 0.4), scores=np.append(planes.scores, 0.9), depth=depth,
+            query_index=np.append(planes.query_index, planes.query_index.max(initial=-1) + 1), areas=None), enc
+
+    def pair(self, a, enc_a, b, enc_b, planes_a, planes_b):
+        return self.oracle.pair(a, enc_a, b, enc_b, planes_a, planes_b)
+
+
+def test_a_phantom_plane_in_front_of_confirmed_surfaces_is_dropped(video_sequences):
+    frames, args = in_memory(video_sequences[0])
+    oracle = OraclePredictor(*args, min_area=16)
+    n, phantom = len(frames), PhantomPlane(oracle, 5)
+    P = oracle.encode(5, frames.images[5], frames.K)[0].num_planes
+    kept = reconstruct(frames, phantom, NetworkPoses(merge=MergeOptions(drop_unconfirmed=False)))
+    dropped = reconstruct(frames, phantom, NetworkPoses())  # the default
+    assert ((5, P),) in [t.observations for t in kept.tracks]
+    assert all((5, P) not in t.observations for t in dropped.tracks)
+    assert dropped.info["tracks"]["unconfirmed_dropped"] >= 1 and "unconfirmed_dropped" not in kept.info["tracks"]
+    # the ground-truth planes stay: each frame's planes are in tracks as before, but for the phantom
+    gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
+    scores = track_scores(dropped.tracks, gt_ids)
+    assert scores["purity"] == 1.0 and scores["completeness"] > 0.98
+    assert len(dropped.tracks) >= len(kept.tracks) - 1 - 2  # at most two ground-truth planes seen once are lost
 
 
 def test_oracle_on_a_sequence_folder(tmp_path, video_sequences):
@@ -392,10 +440,12 @@ def test_nested_defaults_are_the_old_flat_defaults():
         p for p in leaves if not p.startswith(("verify.", "sift."))}
 
 
-# fusion fields added after the nesting, with their defaults (session 9: the adjustment's priors by pose source)
+# fusion fields added after the nesting, with their defaults (session 9: the adjustment's priors by pose source;
+# session 11: single-frame planes over confirmed surfaces dropped)
 ADDED_SINCE = {
     "adjust.sigma_offset_rel": 0.1, "adjust.sigma_keypoint_rotation_deg": 0.1,
     "adjust.sigma_keypoint_translation_rel": 0.03, "adjust.sigma_keypoint_translation_m": 0.01,
+    "merge.drop_unconfirmed": True, "merge.unconfirmed_min_share": 0.5, "merge.unconfirmed_depth_ratio": 1.25,
 }
 
 

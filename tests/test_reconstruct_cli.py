@@ -343,3 +343,17 @@ def test_no_bridge_flag_turns_the_bridges_off_over_any_preset():
     assert not off.verify.bridge and off.verify.poses == "auto"
     assert not cli._reconstruct_options(argparse.Namespace(refine=False, adjust=False, no_bridge=True,
                                                            preset="accurate"), poses="keypoints").verify.bridge
+
+
+def test_keep_single_frame_planes_flag_over_any_preset(tmp_path):
+    import argparse
+
+    def options(**flags):
+        return cli._reconstruct_options(argparse.Namespace(refine=False, adjust=False, **flags))
+
+    assert options(preset="default").merge.drop_unconfirmed and options(preset="accurate").merge.drop_unconfirmed
+    kept = options(preset="accurate", keep_single_frame_planes=True)
+    assert not kept.merge.drop_unconfirmed and kept.adjust.enabled and kept.merge.reassociate
+    parsed = cli.build_parser().parse_args(["reconstruct", str(tmp_path), "-o", str(tmp_path / "s.glb"),
+                                            "--keep-single-frame-planes"])
+    assert parsed.keep_single_frame_planes

@@ -36,12 +36,18 @@ class MergeOptions:
     reassociate_max_angle_deg: float = 10.0
     reassociate_max_offset_m: float = 0.15
     reassociate_min_overlap: float = 0.5  # share of the smaller extent
+    # a plane only one frame has, where a frame it was paired with sees confirmed surfaces, is left out
+    # (drop_unconfirmed)
+    drop_unconfirmed: bool = True
+    unconfirmed_min_share: float = 0.5  # share of the plane's mask that must land on the partner's confirmed planes
+    unconfirmed_depth_ratio: float = 1.25  # a partner's surface nearer than 1 / ratio of the depth hides the plane
 
     def __post_init__(self):
         for name in ("max_angle_deg", "max_offset_m", "reassociate_max_angle_deg", "reassociate_max_offset_m",
-                     "reassociate_min_overlap"):
+                     "reassociate_min_overlap", "unconfirmed_min_share"):
             validate.number(getattr(self, name), f"merge option {name}", low=0, low_open=True)
-        for name in ("split_outliers", "reassociate"):
+        validate.number(self.unconfirmed_depth_ratio, "merge option unconfirmed_depth_ratio", low=1.0)
+        for name in ("split_outliers", "reassociate", "drop_unconfirmed"):
             validate.flag(getattr(self, name), f"merge option {name}")
 
 
@@ -466,6 +472,100 @@ def reassociate_tracks(
                                       max_offset=merge_max_offset, split_outliers=split_outliers))
     out.sort(key=lambda t: t.observations[0])
     return out, {"joined": joined}
+
+
+def _sample_outline(outline, count: int) -> np.ndarray:
+    """About ``count`` points ``[m, 2]`` on a grid inside ``outline`` (pixel coordinates); its representative point
+    when the grid misses a sliver, none for an empty outline."""
+    if outline.is_empty:
+        return np.zeros((0, 2))
+    x0, y0, x1, y1 = outline.bounds
+    step = max(np.sqrt(outline.area / max(count, 1)), 1e-6)
+    xs, ys = np.meshgrid(np.arange(x0 + step / 2, x1, step), np.arange(y0 + step / 2, y1, step))
+    xy = np.column_stack([xs.ravel(), ys.ravel()])
+    xy = xy[shapely.contains_xy(outline, xy[:, 0], xy[:, 1])]
+    if len(xy) == 0:
+        pt = outline.representative_point()
+        xy = np.array([[pt.x, pt.y]])
+    return xy
+
+
+def _plane_depth(K: np.ndarray, normal: np.ndarray, offset: float, xy: np.ndarray) -> np.ndarray:
+    """Depth (camera z) of the camera-frame plane ``n . X = offset`` along the rays through pixels ``xy``; inf where
+    the ray does not meet it in front of the camera."""
+    rays = np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(K).T
+    denom = rays @ normal
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = offset / denom
+    return np.where((denom > 1e-9) & (z > 0), z, np.inf)
+
+
+def confirmed_cover(
+    frame: int, k: int, summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, partner: int,
+    confirmed: Sequence[int], *, depth_ratio: float = 1.25, samples: int = 200,
+) -> float:
+    """Share of plane ``k`` of ``frame`` that a ``partner`` frame sees on its ``confirmed`` planes: sample points of
+    its mask, on its plane, moved into the partner's camera, that land on one of those planes no nearer than
+    ``1 / depth_ratio`` of the point's depth (the same surface, or one the partner sees through the point; a much
+    nearer one would hide it from the partner). Counted over the points that land inside the partner's image in
+    front of it; 0 when none does (or the mask has no outline)."""
+    sf, sg = summaries[frame], summaries[partner]
+    xy = _sample_outline(sf.outlines[k], samples)
+    z_f = _plane_depth(sf.K, sf.normals[k], float(sf.offsets[k]), xy)
+    ok = np.isfinite(z_f)
+    if not ok.any():
+        return 0.0
+    rays = np.column_stack([xy[ok], np.ones(int(ok.sum()))]) @ np.linalg.inv(sf.K).T
+    X_g = geometry.transform_points(geometry.invert(world_from_cam[partner]) @ world_from_cam[frame],
+                                    rays * z_f[ok][:, None])
+    z_s = X_g[:, 2]
+    front = z_s > 1e-6
+    uv = (X_g[front] / z_s[front][:, None]) @ np.asarray(sg.K, np.float64).T
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= sg.width) & (uv[:, 1] >= 0) & (uv[:, 1] <= sg.height)
+    if not inside.any():
+        return 0.0
+    uv, z_s = uv[inside, :2], z_s[front][inside]
+    covered = np.zeros(len(uv), dtype=bool)
+    for q in confirmed:
+        on = shapely.contains_xy(sg.outlines[q], uv[:, 0], uv[:, 1])
+        if on.any():
+            z_g = _plane_depth(sg.K, sg.normals[q], float(sg.offsets[q]), uv[on])
+            covered[on] |= np.isfinite(z_g) & (z_g * depth_ratio >= z_s[on])
+    return float(covered.mean())
+
+
+def drop_unconfirmed(
+    merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
+    partners: dict[int, set[int]], *, min_share: float = 0.5, depth_ratio: float = 1.25,
+) -> tuple[list[TrackPlane], int]:
+    """Leave out the planes that only one frame has where a frame it was paired with sees confirmed surfaces.
+
+    A track of one observation (plane ``k`` of frame ``f``) is dropped when, for some frame paired with ``f``
+    (``partners[f]``), at least ``min_share`` of it lands on that frame's planes that other frames confirmed
+    (planes in tracks of two or more frames) at the same depth or beyond (:func:`confirmed_cover`): the partner
+    saw that place and explained it with surfaces the sequence agrees on, and neither its matcher nor
+    re-association (run before) tied the plane to them. Such planes are mostly spurious masks (on held-out
+    synthetic video most single-frame tracks overlap no ground-truth plane), and the first-hit rendering of the
+    scene lets them hide the surfaces behind them. A plane outside the partner's view, hidden from it by a much
+    nearer surface, or where it has no confirmed plane (in sparse pairs a real plane the matcher missed is often
+    a single-frame track in the partner too) is kept. Returns ``(kept tracks, number dropped)``.
+    """
+    sizes = {o: len(t.observations) for t in merged for o in t.observations}
+    confirmed: dict[int, list[int]] = {}
+    for (g, q), size in sizes.items():
+        if size >= 2:
+            confirmed.setdefault(g, []).append(q)
+    kept, dropped = [], 0
+    for t in merged:
+        if len(t.observations) == 1:
+            f, k = t.observations[0]
+            if any(confirmed_cover(f, k, summaries, world_from_cam, g, sorted(confirmed.get(g, ())),
+                                        depth_ratio=depth_ratio) >= min_share
+                   for g in sorted(partners.get(f, ())) if confirmed.get(g)):
+                dropped += 1
+                continue
+        kept.append(t)
+    return kept, dropped
 
 
 def _polygonal(geom):

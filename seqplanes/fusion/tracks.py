@@ -122,3 +122,12 @@ def build_tracks(
     stats = {"matches": len(cand) + not_mutual, "used": len(cand) - refused, "refused_same_frame": refused,
              "dropped_not_mutual": not_mutual}
     return tracks, stats
+
+
+def pair_partners(pairs: Sequence[PairPrediction]) -> dict[int, set[int]]:
+    """``{frame: the frames it was paired with}`` over ``pairs`` (both directions)."""
+    partners: dict[int, set[int]] = {}
+    for p in pairs:
+        partners.setdefault(p.a, set()).add(p.b)
+        partners.setdefault(p.b, set()).add(p.a)
+    return partners
