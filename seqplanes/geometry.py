@@ -422,6 +422,12 @@ def pixel_rays(K: np.ndarray, height: int, width: int) -> np.ndarray:
     return pix @ np.linalg.inv(K).T
 
 
+def rays_through(K: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``K^-1 [x, y, 1]`` ``[M, 3]`` (z = 1) of pixel positions ``xy [M, 2]`` as given (no centre offset added)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    return np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T
+
+
 def planar_depth(p: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
     """Planar depth ``[..., H, W]`` of planes ``p = n/d`` ``[..., 3]``; 0 where the ray misses (dot <= 0)."""
     rays = pixel_rays(K, height, width)

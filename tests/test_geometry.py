@@ -214,3 +214,11 @@ def test_one_ate_for_tests_benchmarks_and_users():
         ours = g.absolute_trajectory_error(est, gt)
         assert ours == pytest.approx(compare_trajectories(est, gt)["ate"], rel=1e-9)
         assert 0 < ours < 0.1
+
+
+def test_rays_through_given_pixels_match_the_pixel_grid_rays():
+    K = np.array([[50.0, 0.3, 31.0], [0.0, 52.0, 23.5], [0.0, 0.0, 1.0]])  # with skew
+    grid = g.pixel_rays(K, 4, 5)
+    xy = np.array([[0.5, 0.5], [4.5, 3.5], [2.5, 1.5]])  # pixel centres (0, 0), (4, 3), (2, 1)
+    np.testing.assert_allclose(g.rays_through(K, xy), [grid[0, 0], grid[3, 4], grid[1, 2]], atol=1e-12)
+    np.testing.assert_allclose(K @ g.rays_through(K, xy).T, np.column_stack([xy, np.ones(3)]).T, atol=1e-12)

@@ -493,8 +493,7 @@ def _sample_outline(outline, count: int) -> np.ndarray:
 def _plane_depth(K: np.ndarray, normal: np.ndarray, offset: float, xy: np.ndarray) -> np.ndarray:
     """Depth (camera z) of the camera-frame plane ``n . X = offset`` along the rays through pixels ``xy``; inf where
     the ray does not meet it in front of the camera."""
-    rays = np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(K).T
-    denom = rays @ normal
+    denom = geometry.rays_through(K, xy) @ normal
     with np.errstate(divide="ignore", invalid="ignore"):
         z = offset / denom
     return np.where((denom > 1e-9) & (z > 0), z, np.inf)
@@ -515,9 +514,8 @@ def confirmed_cover(
     ok = np.isfinite(z_f)
     if not ok.any():
         return 0.0
-    rays = np.column_stack([xy[ok], np.ones(int(ok.sum()))]) @ np.linalg.inv(sf.K).T
     X_g = geometry.transform_points(geometry.invert(world_from_cam[partner]) @ world_from_cam[frame],
-                                    rays * z_f[ok][:, None])
+                                    geometry.rays_through(sf.K, xy[ok]) * z_f[ok][:, None])
     z_s = X_g[:, 2]
     front = z_s > 1e-6
     uv = (X_g[front] / z_s[front][:, None]) @ np.asarray(sg.K, np.float64).T

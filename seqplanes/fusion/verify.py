@@ -123,13 +123,6 @@ def stronger(first: VerifiedPose, second: VerifiedPose) -> VerifiedPose:
 # --------------------------------------------------------------------------------------------------
 
 
-def _rays(K: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """``[M, 3]`` camera-frame rays (z = 1) through pixel positions ``[M, 2]``."""
-    K = np.asarray(K, np.float64)
-    return np.column_stack([(xy[:, 0] - K[0, 2] - K[0, 1] * (xy[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0],
-                            (xy[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(xy))])
-
-
 def fundamental(K_a: np.ndarray, K_b: np.ndarray, cam_a_from_cam_b: np.ndarray) -> np.ndarray:
     """``F [3, 3]`` with ``x_a^T F x_b = 0`` for homogeneous pixels, from ``E = [t]x R`` of ``cam_a_from_cam_b``."""
     T = np.asarray(cam_a_from_cam_b, np.float64)
@@ -155,7 +148,7 @@ def sampson_distance(m: MatchedPixels, K_a: np.ndarray, K_b: np.ndarray, cam_a_f
 def rotation_residual_px(m: MatchedPixels, K_a: np.ndarray, K_b: np.ndarray, R_ab: np.ndarray) -> np.ndarray:
     """``[M]`` pixel distance in frame a between ``x_a`` and ``x_b`` moved by the rotation alone: the parallax
     that the translation has to explain (0 for a pure rotation)."""
-    ray = _rays(K_b, m.xy_b) @ np.asarray(R_ab, np.float64).T
+    ray = g.rays_through(K_b, m.xy_b) @ np.asarray(R_ab, np.float64).T
     with np.errstate(divide="ignore", invalid="ignore"):
         p = ray @ np.asarray(K_a, np.float64).T
         uv = p[:, :2] / p[:, 2:3]
@@ -165,8 +158,8 @@ def rotation_residual_px(m: MatchedPixels, K_a: np.ndarray, K_b: np.ndarray, R_a
 
 def rotation_from_rays(m: MatchedPixels, K_a: np.ndarray, K_b: np.ndarray) -> np.ndarray:
     """``R_ab [3, 3]`` best aligning frame b's unit rays onto frame a's (Kabsch): the pure-rotation pose."""
-    ra = _rays(K_a, m.xy_a)
-    rb = _rays(K_b, m.xy_b)
+    ra = g.rays_through(K_a, m.xy_a)
+    rb = g.rays_through(K_b, m.xy_b)
     ra /= np.linalg.norm(ra, axis=1, keepdims=True)
     rb /= np.linalg.norm(rb, axis=1, keepdims=True)
     return g.kabsch_rotation(rb, ra)
@@ -178,8 +171,8 @@ def triangulate(m: MatchedPixels, K_a: np.ndarray, K_b: np.ndarray, cam_a_from_c
     parallel rays) get NaN coordinates and angle 0."""
     T = np.asarray(cam_a_from_cam_b, np.float64)
     R, t = T[:3, :3], T[:3, 3]
-    ra = _rays(K_a, m.xy_a)
-    rb = _rays(K_b, m.xy_b) @ R.T  # frame b's rays in camera a, from centre t
+    ra = g.rays_through(K_a, m.xy_a)
+    rb = g.rays_through(K_b, m.xy_b) @ R.T  # frame b's rays in camera a, from centre t
     # minimise |la ra - (t + lb rb)|: [ra, -rb] [la, lb]^T = t
     aa = np.einsum("ij,ij->i", ra, ra)
     bb = np.einsum("ij,ij->i", rb, rb)
