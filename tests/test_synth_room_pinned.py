@@ -19,7 +19,7 @@ from seqplanes.synth.scenes import make_room
 from seqplanes.synth.writer import render_sequence
 
 # seed 25: non-Manhattan, sloped ceiling and step; 21: Manhattan with a step; 3: neither. One hash per platform where
-# they differ: AVX-512 machines (Intel Xeon with AMX, sessions 1-6; the AMD EPYC of sessions 7-10), and an AVX2-only
+# they differ: AVX-512 machines (Intel Xeon with AMX, sessions 1-6; the AMD EPYC of sessions 7-9), and an AVX2-only
 # AMD EPYC (Zen 3, session 11: the same hashes at commit 67fe666 as after it, every other synth test passing)
 ROOM_SHA256 = {
     3: {"e9e4a86b0547271b8fc4a711f8c31039905a7b35ebdb76da7a67cba8ca831f5f",
