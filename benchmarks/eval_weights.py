@@ -13,7 +13,10 @@ training issue's targets are stated):
 * what ``reconstruct`` gives users (``--poses auto``) on ``examples/room`` and on the HoloLens frames (every 5th):
   the fused scene's depth in the used views (delta1 with misses failing, AbsRel, coverage), pair rotation, ATE;
 * the real TUM frames (``../shared/data/real/tum_fr3_office_17``): per-pair rotation error of whole
-  reconstructions (``benchmarks/bench_poses.py --modes network``).
+  reconstructions (``benchmarks/bench_poses.py --modes network``);
+* held-out synthetic scenes (``synth_scene``): ``benchmarks/bench_pipeline.py quality`` on 8 catalogue videos of 30
+  frames at 640x480 (seed 2000, never trained on), ``reconstruct`` defaults: mean scene delta1, ATE, pair rotation,
+  tracks.
 
 Every evaluation is its own process with one torch thread; ``--parallel`` run at a time. Results already in
 ``--out`` are kept (the script can be rerun after a stop, or with more weights).
@@ -43,6 +46,11 @@ SYNTH = {  # name -> evaluate flags of a synthetic held-out split
 }
 
 
+# bench_pipeline.py quality: 8 held-out catalogue videos of 30 frames at 640x480 (seed 2000), reconstruct defaults
+SYNTH_SCENE = ["--style", "catalogue", "--seed", "2000", "--sequences", "8", "--frames-min", "30", "--frames-max", "30",
+               "--modes", "video", "--size", "640x480", "--variants", "paper (chain)", "--threads", "1"]
+
+
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "seqplanes.cli", *args]
 
@@ -62,6 +70,9 @@ def jobs_for(name: str, weights: str, pairs: int, work: Path, room: Path = ROOT 
         f = work / f"{name}_{test}.json"  # what reconstruct gives users: keypoint-verified poses (auto)
         out.append((name, test, _cli("evaluate", "--weights", weights, "--data", str(data), "--scene", "--stride",
                                      stride, "--poses", "auto", "--threads", "1", "-q", "--json", str(f)), f))
+    f = work / f"{name}_synth_scene.json"  # held-out synthetic scenes as reconstruct makes them (auto poses)
+    out.append((name, "synth_scene", [sys.executable, str(ROOT / "benchmarks" / "bench_pipeline.py"), "quality",
+                                      "--weights", weights, *SYNTH_SCENE, "--json", str(f)], f))
     f = work / f"{name}_tum.json"
     out.append((name, "tum", [sys.executable, str(ROOT / "benchmarks" / "bench_poses.py"), "--modes", "network",
                               "--sequences", "tum", "--weights", weights, "--json", str(f)], f))
@@ -72,6 +83,10 @@ def row(test: str, data) -> dict:
     """The headline numbers of one evaluation's JSON."""
     if test in SYNTH:
         return heldout_row(data)
+    if test == "synth_scene":
+        r = data["table"]["video/paper (chain)"]
+        return {"scene_delta1": r["scene_delta1"], "scene_abs_rel": r["scene_abs_rel"], "coverage": r["scene_coverage"],
+                "rot_median_deg": r["median_deg"], "ate_m": r["ate_mean"], "tracks": r["tracks"]}
     if test.endswith("_scene"):
         used, poses = data["scene_depth"]["used"], data["poses"]
         return {"scene_delta1": used["delta1"], "scene_abs_rel": used["abs_rel"], "coverage": used["coverage"],
