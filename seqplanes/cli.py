@@ -278,10 +278,12 @@ def _add_train(sub) -> None:
                      help="phase 2: weight of the monocular losses beside the pose loss (paper 0.1, after phase 1; "
                      "from scratch a larger weight lets the plane heads learn)")
     opt.add_argument("--seed", type=int, default=0)
-    opt.add_argument("--precision", choices=("fp32", "bf16"), default="bf16",
-                     help="bf16 (default): the forward under bfloat16 autocast, attention, heads and pair head in "
-                     "float32, losses, gradients and optimiser in float32 (1.12x faster per step on the cpu preset, "
-                     "loss unchanged within run-to-run noise); fp32: no autocast")
+    opt.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                     help="auto (default): bf16 where the device computes in bfloat16 (a CPU with AMX or AVX-512 "
+                     "BF16, a CUDA device that supports it), else fp32; bf16: the forward under bfloat16 autocast, "
+                     "attention, heads and pair head in float32, losses, gradients and optimiser in float32 (1.12x "
+                     "faster per step on the cpu preset with AMX, loss unchanged within run-to-run noise; ~7x slower "
+                     "where bfloat16 is emulated); fp32: no autocast")
     run = p.add_argument_group("running")
     run.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default 500)")
     run.add_argument("--log-every", type=int, help="steps between metrics lines (default 10)")

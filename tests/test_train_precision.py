@@ -1,6 +1,6 @@
-"""`train --precision bf16` (the default): the forward runs under CPU bfloat16 autocast with attention, the prediction
-heads and the pair head kept in float32, the losses see float32 outputs close to the float32 forward's, and old runs
-resume in float32."""
+"""`train --precision bf16` (the default where the CPU computes in bfloat16): the forward runs under CPU bfloat16
+autocast with attention, the prediction heads and the pair head kept in float32, the losses see float32 outputs close
+to the float32 forward's, old runs resume in float32, and `auto` picks bf16 only on hardware with native bfloat16."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from seqplanes.cli import main
 from seqplanes.errors import InputError
 from seqplanes.model.config import ModelConfig
 from seqplanes.model.network import Network
-from seqplanes.model.precision import attend
+from seqplanes.model.precision import attend, native_bf16, resolve_precision
 from seqplanes.samples import collate_pairs
 from seqplanes.synth.dataset import SynthPairDataset
 from seqplanes.train.loop import TrainConfig, as_float32, precision_autocast
@@ -71,10 +71,27 @@ def test_precision_option_is_checked_and_old_runs_resume_in_fp32(tmp_path, capsy
     old = TrainConfig().to_dict()
     del old["precision"]
     assert TrainConfig.from_dict(old).precision == "fp32"
-    assert TrainConfig().precision == "bf16"  # the measured default (TrainConfig's comment)
-    for flags, want in (([], "bf16"), (["--precision", "fp32"], "fp32")):
-        run = tmp_path / want
+    assert TrainConfig().precision == "auto"  # resolved when training starts (TrainConfig's comment)
+    here = resolve_precision("auto", "cpu")
+    assert here == ("bf16" if native_bf16("cpu") else "fp32")
+    for name, flags, want in (("auto", [], here), ("bf16", ["--precision", "bf16"], "bf16"),
+                              ("fp32", ["--precision", "fp32"], "fp32")):
+        run = tmp_path / name
         assert main(["train", "--out", str(run), "--phase", "pair", "--preset", "tiny", "--size", "64x64", "--batch",
                      "1", "--steps", "2", "--threads", "1", "--warmup", "1", "-q", *flags]) == 0
         assert json.loads((run / "run.json").read_text())["train"]["precision"] == want
         assert "trained to step 2" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("flags, native", [
+    ("fpu vme sse2 avx2 fma", False),  # AVX2 only (an AMD EPYC of the Zen 3 kind): bfloat16 emulated
+    ("avx2 avx512f avx512_bf16", True),  # AVX-512 BF16 (AMD Zen 4, Intel Cooper Lake)
+    ("avx2 avx512f amx_bf16 amx_tile", True),  # AMX (Intel Sapphire Rapids)
+])
+def test_auto_precision_follows_the_cpu_flags(flags, native):
+    cpuinfo = f"processor\t: 0\nmodel name\t: x\nflags\t\t: {flags}\n\nprocessor\t: 1\nflags\t\t: {flags}\n"
+    assert native_bf16("cpu", cpuinfo) is native
+    assert resolve_precision("auto", "cpu", cpuinfo) == ("bf16" if native else "fp32")
+    for fixed in ("fp32", "bf16"):
+        assert resolve_precision(fixed, "cpu", cpuinfo) == fixed
+    assert not native_bf16("mps", cpuinfo)

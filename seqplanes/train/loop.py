@@ -27,6 +27,7 @@ from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.geometry import rotation_error_deg
 from seqplanes.io.atomic import check_writable_dir, write_json_atomic
+from seqplanes.model.precision import resolve_precision
 from seqplanes.model.weights import FALLBACK_INPUT_SIZE
 from seqplanes.progress import Progress, no_progress
 from seqplanes.train.augment import GeometricAugment, PhotometricAugment
@@ -36,7 +37,7 @@ from seqplanes.train.matcher import MatchCosts
 log = logging.getLogger("seqplanes.train")
 
 Phase = Literal["mono", "pair"]  # phase 1 (single frames) or phase 2 (pairs)
-Precision = Literal["fp32", "bf16"]
+Precision = Literal["auto", "fp32", "bf16"]  # auto: bf16 where the device computes in it
 Source = Literal["synth", "folder", "dataset"]  # where DataSpec's samples come from
 PairMode = Literal["sparse", "video", "mix"]  # synthetic pair sampling (mix: a video fraction of the rooms)
 PHASES: tuple[str, ...] = get_args(Phase)
@@ -82,8 +83,10 @@ class TrainConfig:
     # pair head float32; losses, gradients and optimiser are float32). Measured on the cpu preset, 128x96, one
     # thread: 1.12x faster per step (CPU time, interleaved in one process); trained 100 steps from scratch, the
     # held-out loss is within the spread of two float32 runs; a one-pair overfit reaches the same IoUs and
-    # rotation error (0.11 deg) at an 8% higher loss floor. "fp32": no autocast.
-    precision: Precision = "bf16"
+    # rotation error (0.11 deg) at an 8% higher loss floor. "fp32": no autocast. "auto" (the default): bf16 where
+    # the device computes in it (model.precision.native_bf16; ~7x slower than fp32 where it is emulated), resolved
+    # when training starts and recorded resolved in run.json.
+    precision: Precision = "auto"
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self):
@@ -491,6 +494,7 @@ def train(
     if max_minutes is not None:
         validate.number(max_minutes, "`max_minutes`", low=0.0, low_open=True)
     t_start = time.perf_counter()
+    config = dataclasses.replace(config, precision=resolve_precision(config.precision, device))
     network.to(device)
     optimizer = build_optimizer(network, config)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
