@@ -176,7 +176,7 @@ def test_every_shipped_weights_file_has_a_card_and_sees_the_example_room():
     from seqplanes.model.predictor import NetworkPredictor
 
     names = weights.shipped_weights()
-    assert weights.DEFAULT_WEIGHTS in names and "seqplanes-cpu-v7" in names
+    assert weights.DEFAULT_WEIGHTS in names and {"seqplanes-cpu-v6", "seqplanes-cpu-v7"} <= set(names)
     frames = read_frames(Path(__file__).resolve().parents[1] / "examples" / "room", max_frames=1)
     for name in names:
         assert (weights.WEIGHTS_DIR / f"{name}.md").is_file(), name
