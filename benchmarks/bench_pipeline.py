@@ -34,6 +34,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from seqplanes.eval.options import ALIGNMENTS, DEFAULT_ALIGNMENT  # noqa: E402  (names only: no torch)
+
 
 def _size(text: str) -> tuple[int, int]:
     w, h = (int(v) for v in text.lower().split("x"))
@@ -278,7 +280,6 @@ def quality(args) -> None:
 
     from seqplanes import geometry
     from seqplanes.eval.metrics import relative_pose_errors, rotation_stats, translation_stats
-    from seqplanes.eval.options import ALIGNMENTS
     from seqplanes.eval.scene_depth import scene_depth
     from seqplanes.pipeline import reconstruct
     from seqplanes.synth.assets import find_catalog
@@ -422,8 +423,8 @@ def main(argv=None) -> None:
             s.add_argument("--seed", type=int, default=4242)
             s.add_argument("--input-size", default=None, help="network input WxH (default: the weights' training "
                            "size, as reconstruct uses; before session 9 the network ran at --size)")
-            s.add_argument("--align", default="views", help="trajectory alignment(s) of the scene depth, comma "
-                           "separated (views, orientations, centres); the first one fills the main table")
+            s.add_argument("--align", default=DEFAULT_ALIGNMENT, help="trajectory alignment(s) of the scene depth, "
+                           f"comma separated ({', '.join(ALIGNMENTS)}); the first one fills the main table")
             s.add_argument("--style", choices=("procedural", "catalogue"), default="procedural",
                            help="synthetic rooms (catalogue: needs the Sweet Home 3D catalogue, `make assets`)")
             s.add_argument("--variants", default="paper (chain),+ refine,+ adjust,+ refine + adjust",
