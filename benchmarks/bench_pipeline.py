@@ -281,7 +281,7 @@ def quality(args) -> None:
     from seqplanes import geometry
     from seqplanes.eval.metrics import relative_pose_errors, rotation_stats, translation_stats
     from seqplanes.eval.scene_depth import scene_depth
-    from seqplanes.pipeline import reconstruct
+    from seqplanes.pipeline import PREDICTION_FIELDS, fuse, predict
     from seqplanes.synth.assets import find_catalog
     from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
     from seqplanes.synth.writer import render_sequence
@@ -319,8 +319,13 @@ def quality(args) -> None:
                 plane_noise_deg=args.plane_noise_deg, plane_noise_m=args.plane_noise_m,
                 wrong_match_fraction=args.wrong_matches, seed=s)
             gt_planes_seen = len({int(i) for f in seq.frames for i, a in zip(f.ids, f.areas) if a >= 16})
+            predicted = {}  # variants that differ in fusion only share one prediction of the sequence
             for name in variants:
-                scene = reconstruct(frames, pred, _variant_options(name))
+                options = _variant_options(name)
+                key = repr([getattr(options, f) for f in PREDICTION_FIELDS])
+                if key not in predicted:
+                    predicted[key] = predict(frames, pred, options)
+                scene = fuse(predicted[key], options)
                 gt = seq.world_from_cam
                 ate = geometry.absolute_trajectory_error(scene.world_from_cam, gt)
                 adj = [(p.a, p.b) for p in scene.pairs if p.b == p.a + 1]

@@ -490,10 +490,10 @@ def _sample_outline(outline, count: int) -> np.ndarray:
     return xy
 
 
-def _plane_depth(K: np.ndarray, normal: np.ndarray, offset: float, xy: np.ndarray) -> np.ndarray:
-    """Depth (camera z) of the camera-frame plane ``n . X = offset`` along the rays through pixels ``xy``; inf where
-    the ray does not meet it in front of the camera."""
-    denom = geometry.rays_through(K, xy) @ normal
+def _plane_depth(rays: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
+    """Depth (camera z) of the camera-frame plane ``n . X = offset`` along ``rays [M, 3]`` (z = 1); inf where a ray
+    does not meet it in front of the camera."""
+    denom = rays @ normal
     with np.errstate(divide="ignore", invalid="ignore"):
         z = offset / denom
     return np.where((denom > 1e-9) & (z > 0), z, np.inf)
@@ -509,13 +509,13 @@ def confirmed_cover(
     nearer one would hide it from the partner). Counted over the points that land inside the partner's image in
     front of it; 0 when none does (or the mask has no outline)."""
     sf, sg = summaries[frame], summaries[partner]
-    xy = _sample_outline(sf.outlines[k], samples)
-    z_f = _plane_depth(sf.K, sf.normals[k], float(sf.offsets[k]), xy)
+    rays = geometry.rays_through(sf.K, _sample_outline(sf.outlines[k], samples))
+    z_f = _plane_depth(rays, sf.normals[k], float(sf.offsets[k]))
     ok = np.isfinite(z_f)
     if not ok.any():
         return 0.0
     X_g = geometry.transform_points(geometry.invert(world_from_cam[partner]) @ world_from_cam[frame],
-                                    geometry.rays_through(sf.K, xy[ok]) * z_f[ok][:, None])
+                                    rays[ok] * z_f[ok][:, None])
     z_s = X_g[:, 2]
     front = z_s > 1e-6
     uv = (X_g[front] / z_s[front][:, None]) @ np.asarray(sg.K, np.float64).T
@@ -523,11 +523,12 @@ def confirmed_cover(
     if not inside.any():
         return 0.0
     uv, z_s = uv[inside, :2], z_s[front][inside]
+    rays_g = geometry.rays_through(sg.K, uv)
     covered = np.zeros(len(uv), dtype=bool)
     for q in confirmed:
         on = shapely.contains_xy(sg.outlines[q], uv[:, 0], uv[:, 1])
         if on.any():
-            z_g = _plane_depth(sg.K, sg.normals[q], float(sg.offsets[q]), uv[on])
+            z_g = _plane_depth(rays_g[on], sg.normals[q], float(sg.offsets[q]))
             covered[on] |= np.isfinite(z_g) & (z_g * depth_ratio >= z_s[on])
     return float(covered.mean())
 
@@ -548,18 +549,17 @@ def drop_unconfirmed(
     nearer surface, or where it has no confirmed plane (in sparse pairs a real plane the matcher missed is often
     a single-frame track in the partner too) is kept. Returns ``(kept tracks, number dropped)``.
     """
-    sizes = {o: len(t.observations) for t in merged for o in t.observations}
-    confirmed: dict[int, list[int]] = {}
-    for (g, q), size in sizes.items():
-        if size >= 2:
-            confirmed.setdefault(g, []).append(q)
+    confirmed: dict[int, list[int]] = {}  # frame -> its planes in tracks of two or more frames
+    for t in merged:
+        if len(t.observations) >= 2:
+            for g, q in t.observations:
+                confirmed.setdefault(g, []).append(q)
     kept, dropped = [], 0
     for t in merged:
         if len(t.observations) == 1:
             f, k = t.observations[0]
-            if any(confirmed_cover(f, k, summaries, world_from_cam, g, sorted(confirmed.get(g, ())),
-                                        depth_ratio=depth_ratio) >= min_share
-                   for g in sorted(partners.get(f, ())) if confirmed.get(g)):
+            if any(confirmed_cover(f, k, summaries, world_from_cam, g, confirmed[g], depth_ratio=depth_ratio)
+                   >= min_share for g in sorted(partners.get(f, ())) if g in confirmed):
                 dropped += 1
                 continue
         kept.append(t)

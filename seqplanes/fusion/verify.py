@@ -28,9 +28,8 @@ from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction, PoseEvid
 PoseMode = Literal["auto", "network", "keypoints"]
 POSE_MODES: tuple[str, ...] = ("auto", "network", "keypoints")
 POSE_SOURCES: tuple[str, ...] = ("keypoints", "keypoints-rotation", "network")  # PoseEvidence.source values
-KEYPOINT_ROTATION_SOURCES = ("keypoints", "keypoints-rotation")  # sources whose rotation is the keypoints'
-KEYPOINT_TRANSLATION_SOURCES = ("keypoints",)  # ... and whose translation direction is
 KEYPOINT_ROTATION_SOURCES: tuple[str, ...] = ("keypoints", "keypoints-rotation")  # sources with a keypoint rotation
+KEYPOINT_TRANSLATION_SOURCES: tuple[str, ...] = ("keypoints",)  # ... and with a keypoint translation direction
 
 
 @dataclass(frozen=True)
