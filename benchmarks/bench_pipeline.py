@@ -250,29 +250,30 @@ def encode_once(args) -> None:
 # quality table of a trained model on held-out synthetic sequences
 # --------------------------------------------------------------------------------------------------
 
-VARIANTS = {  # (refine, adjust) over the defaults, a named option set (pipeline.PRESETS), or MergeOptions fields
-    "paper (chain)": (False, False),
-    "+ refine": (True, False),
-    "+ adjust": (False, True),
-    "+ refine + adjust": (True, True),
+VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions field: its option fields} over defaults
+    "paper (chain)": {},
+    "+ refine": {"refine": {"enabled": True}},
+    "+ adjust": {"adjust": {"enabled": True}},
+    "+ refine + adjust": {"refine": {"enabled": True}, "adjust": {"enabled": True}},
+    "no bundle": {"bundle": {"enabled": False}},
+    "bundle (planes as predicted)": {"bundle": {"rescale_planes": False}},
+    "bundle (one factor per frame)": {"bundle": {"min_plane_points": 0}},
+    "bundle (planes with 5 points rescaled alone)": {"bundle": {"min_plane_points": 5}},
     "accurate": "accurate",
-    "keep single-frame planes": {"drop_unconfirmed": False},  # MergeOptions over the defaults
+    "keep single-frame planes": {"merge": {"drop_unconfirmed": False}},
 }
 
 
 def _variant_options(name: str):
-    from seqplanes.fusion.adjust import AdjustOptions
-    from seqplanes.fusion.refine import RefineOptions
+    import dataclasses
+
     from seqplanes.pipeline import ReconstructOptions
 
     v = VARIANTS[name]
     if isinstance(v, str):
         return ReconstructOptions.preset(v)
-    if isinstance(v, dict):
-        from seqplanes.fusion.merge import MergeOptions
-
-        return ReconstructOptions(merge=MergeOptions(**v))
-    return ReconstructOptions(refine=RefineOptions(enabled=v[0]), adjust=AdjustOptions(enabled=v[1]))
+    base = ReconstructOptions()
+    return dataclasses.replace(base, **{k: dataclasses.replace(getattr(base, k), **f) for k, f in v.items()})
 
 
 def quality(args) -> None:

@@ -58,8 +58,9 @@ def _median(v):
     return float(statistics.median(v)) if v else float("nan")
 
 
-def run_group(name: str, specs: list[dict], mode: str, predictor, bridge: bool = True) -> dict:
+def run_group(name: str, specs: list[dict], mode: str, predictor, bridge: bool = True, bundle: bool = False) -> dict:
     from seqplanes import pipeline
+    from seqplanes.fusion.bundle import BundleOptions
     from seqplanes.fusion.verify import VerifyOptions
     from seqplanes.io.frames import read_frames
 
@@ -68,7 +69,8 @@ def run_group(name: str, specs: list[dict], mode: str, predictor, bridge: bool =
         kw = {k: (str(v) if isinstance(v, Path) else v) for k, v in spec.items() if k != "path"}
         frames = read_frames(str(spec["path"]), **kw)
         t = time.perf_counter()
-        options = pipeline.ReconstructOptions(verify=VerifyOptions(poses=mode, bridge=bridge))
+        options = pipeline.ReconstructOptions(verify=VerifyOptions(poses=mode, bridge=bridge),
+                                              bundle=BundleOptions(enabled=bundle))
         scene = pipeline.reconstruct(frames, predictor, options)
         secs.append(time.perf_counter() - t)
         e = _errors(scene)
@@ -80,7 +82,7 @@ def run_group(name: str, specs: list[dict], mode: str, predictor, bridge: bool =
         bridges += scene.report.bridges or 0
         for k, v in (scene.report.pose_sources or {"network": len(scene.pairs)}).items():
             sources[k] = sources.get(k, 0) + v
-    return {"group": name, "mode": mode, "sequences": len(specs), "pairs": len(rot),
+    return {"group": name, "mode": mode, "bundle": bundle, "sequences": len(specs), "pairs": len(rot),
             "rot_deg_median": _median(rot), "rot_deg_mean": float(np.mean(rot)) if rot else float("nan"),
             "rot_le_1deg": float(np.mean(np.array(rot) <= 1.0)) if rot else float("nan"),
             "tdir_deg_median": _median(tdir), "scale_err_pct_median": 100 * (np.exp(_median(scale)) - 1),
@@ -96,6 +98,8 @@ def main(argv=None) -> None:
     p.add_argument("--synth-sparse", metavar="DIR", help="a folder of synthetic sparse sequence folders")
     p.add_argument("--weights", default=None, help="weights name or file (default: the shipped weights)")
     p.add_argument("--no-bridge", action="store_true", help="no bridging pairs (i-2, i) around network-posed pairs")
+    p.add_argument("--bundle", default="off", help="keypoint bundle adjustment: off, on, or off,on (both, side by "
+                   "side on the same sequences)")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
     import pycolmap
@@ -114,9 +118,12 @@ def main(argv=None) -> None:
             groups[label] = [dict(path=d) for d in sorted(Path(flag).iterdir()) if (d / "cameras.json").exists()]
     rows = []
     for gname, specs in groups.items():
-        for mode in args.modes.split(","):
-            r = run_group(gname, specs, mode, predictor, bridge=not args.no_bridge)
+        for mode, bundle in [(m, b) for m in args.modes.split(",") for b in args.bundle.split(",")]:
+            if bundle not in ("off", "on"):
+                raise SystemExit(f"--bundle takes off, on or off,on; got {args.bundle!r}")
+            r = run_group(gname, specs, mode, predictor, bridge=not args.no_bridge, bundle=bundle == "on")
             rows.append(r)
+            mode = mode + ("+ba" if bundle == "on" else "")
             tracks = r["tracks"] if len(r["tracks"]) < 3 else _median(r["tracks"])
             print(f"{gname:12s} {mode:9s} pairs {r['pairs']:3d}  R med {r['rot_deg_median']:6.2f} mean "
                   f"{r['rot_deg_mean']:6.2f} <=1deg {100 * r['rot_le_1deg']:5.1f}%  "

@@ -442,7 +442,15 @@ def _add_fusion_flags(p) -> None:
     p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (of the pairs whose "
                    "pose is the network's)")
     p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
+    _add_bundle_flag(p)
     _add_keep_single_flag(p)
+
+
+def _add_bundle_flag(p) -> None:
+    p.add_argument("--no-bundle", action="store_true", help="no keypoint bundle adjustment (by default every camera "
+                   "is refined against the keypoint tracks of the whole sequence, metric scale from the network, and "
+                   "each frame's planes are brought to the solved points; docs/architecture.md, Keypoint bundle "
+                   "adjustment)")
 
 
 def _add_keep_single_flag(p) -> None:
@@ -463,6 +471,8 @@ def _reconstruct_options(args, poses: str | None = None):
         changes["refine"] = dataclasses.replace(options.refine, enabled=True)
     if args.adjust:
         changes["adjust"] = dataclasses.replace(options.adjust, enabled=True)
+    if getattr(args, "no_bundle", False):
+        changes["bundle"] = dataclasses.replace(options.bundle, enabled=False)
     if getattr(args, "keep_single_frame_planes", False):
         changes["merge"] = dataclasses.replace(options.merge, drop_unconfirmed=False)
     verify = {"poses": poses} if poses is not None else {}
@@ -501,8 +511,8 @@ def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
 # the pipeline's fine timings (Scene.timings keys) grouped into the stages users see; every key but "total" has one
 STAGE_GROUPS = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "keypoints": ("keypoints",),
                 "pairing": ("pair", "verify", "refine"),
-                "fusion": ("chain", "tracks", "reassociate", "planes", "adjust", "extents"), "colmap": ("colmap",),
-                "writing": ("writing",)}
+                "fusion": ("chain", "bundle", "tracks", "reassociate", "planes", "adjust", "extents"),
+                "colmap": ("colmap",), "writing": ("writing",)}
 
 
 def _stage_times(timings: dict) -> dict[str, float]:
@@ -703,6 +713,7 @@ def _add_evaluate(sub) -> None:
     _add_keep_single_flag(sc)
     sc.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes (as "
                     "reconstruct)")
+    _add_bundle_flag(sc)
     p.add_argument("--theta", type=float, help="correspondence threshold of the pair inference (default the "
                    "paper's: 0.08 with --dataset mp3d, else 0.17 as on ScanNetv2)")
     p.add_argument("--colmap", action="store_true", help="also run COLMAP's two-view peer (SIFT on CPU, matching, "
@@ -750,6 +761,7 @@ def _cmd_evaluate(args) -> int:
         return _evaluate_scene(args, size)
     scene_flags = [f for f, v in (("--stride", args.stride is not None), ("--max-frames", args.max_frames is not None),
                                   ("--align", args.align), ("--refine", args.refine), ("--adjust", args.adjust),
+                                  ("--no-bundle", args.no_bundle),
                                   ("--keep-single-frame-planes", args.keep_single_frame_planes)) if v]
     if scene_flags:
         raise InputError(f"{', '.join(scene_flags)} belong to the scene protocol: add --scene (with --data SEQ)")

@@ -21,6 +21,13 @@ import numpy as np
 from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.fusion.adjust import AdjustOptions, adjust_poses_and_planes
+from seqplanes.fusion.bundle import (
+    BundleOptions,
+    bundle_adjust,
+    frame_depth_scales,
+    rescale_offsets,
+    with_trajectory_poses,
+)
 from seqplanes.fusion.merge import (
     ExtentOptions,
     MergeOptions,
@@ -99,6 +106,7 @@ class ReconstructOptions:
     point_planes: PointPlaneOptions = field(default_factory=PointPlaneOptions)  # keypoints -> planes (with verify)
     refine: RefineOptions = field(default_factory=RefineOptions)  # per-pair plane-based refinement (fusion/refine.py)
     merge: MergeOptions = field(default_factory=MergeOptions)  # track planes, re-association (fusion/merge.py)
+    bundle: BundleOptions = field(default_factory=BundleOptions)  # keypoint bundle adjustment (fusion/bundle.py)
     adjust: AdjustOptions = field(default_factory=AdjustOptions)  # joint least squares (fusion/adjust.py)
     extent: ExtentOptions = field(default_factory=ExtentOptions)  # track outlines and meshes (fusion/merge.py)
 
@@ -406,6 +414,22 @@ def _adjust_rounds(world_from_cam, merged, tracks: _Tracks, pairs, options: Adju
     return world_from_cam, merged, rounds
 
 
+def _bundle(world_from_cam, pairs, predictions: SequencePredictions, summaries, options: BundleOptions):
+    """The keypoint bundle adjustment and (``rescale_planes``) each frame's plane offsets brought to its points:
+    ``(world_from_cam, summaries, report)``."""
+    K = np.asarray(predictions.K, dtype=np.float64)
+    result = bundle_adjust(world_from_cam, pairs, K, options)
+    report = result.report
+    if options.rescale_planes and predictions.hits and result.report.tracks:
+        scales = frame_depth_scales(result, predictions.hits, summaries, K, options.min_scale_points,
+                                    options.min_plane_points)
+        summaries = rescale_offsets(summaries, scales)
+        moved = np.array([np.median(s) for s in scales if len(s) and np.any(s != 1.0)])
+        report = replace(report, frames_rescaled=int(len(moved)), frame_scale_quartiles=tuple(
+            float(q) for q in np.percentile(moved, [25, 50, 75])) if len(moved) else (1.0, 1.0, 1.0))
+    return result.world_from_cam, summaries, report
+
+
 def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = None, progress=None) -> Scene:
     """The fusion stage of :func:`reconstruct`, a pure function of the predictions (no network, no images).
 
@@ -438,6 +462,11 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         extra["scale"] = asdict(scale_report)
     with timings.section("chain"):
         world_from_cam = chain_poses(pairs, n)
+    if options.bundle.enabled and predictions.verified:
+        with timings.section("bundle"):
+            world_from_cam, summaries, bundle_report = _bundle(world_from_cam, pairs, predictions, summaries,
+                                                               options.bundle)
+        extra["bundle"] = asdict(bundle_report)
     points = None
     if predictions.hits and (options.point_planes.plane_votes or options.point_planes.planes_from_points):
         with timings.section("planes"):
@@ -454,7 +483,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         merged = tracks.reassociate(merged, world_from_cam)
     adjust_info = None
     if options.adjust.enabled:
-        world_from_cam, merged, adjust_info = _adjust_rounds(world_from_cam, merged, tracks, pairs, options.adjust,
+        priors = with_trajectory_poses(pairs, world_from_cam) if "bundle" in extra else pairs
+        world_from_cam, merged, adjust_info = _adjust_rounds(world_from_cam, merged, tracks, priors, options.adjust,
                                                              timings)
     unconfirmed = None
     if options.merge.drop_unconfirmed:

@@ -238,6 +238,7 @@ class RunReport:
     pose_sources: dict | None = None  # pairs per pose source (network, keypoints, ...) when verified
     bridges: int | None = None  # keypoint-posed pairs (i - 2, i) added around network-posed pairs, when verified
     scale: dict | None = None  # the chain-scale fit (fusion/scale.py) when verified
+    bundle: dict | None = None  # the keypoint bundle adjustment (fusion/bundle.py) when it ran
     planes_from_points: dict | None = None  # plane refits from triangulated keypoints (opt-in)
     refine: dict | None = None  # plane-based refinement: accepted count and per-pair log
     adjust: list | None = None  # global adjustment: one entry per round

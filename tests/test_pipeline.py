@@ -14,6 +14,7 @@ from _io_helpers import assert_same_pairs
 from seqplanes import geometry
 from seqplanes.errors import InputError
 from seqplanes.fusion.adjust import AdjustOptions
+from seqplanes.fusion.bundle import BundleOptions
 from seqplanes.fusion.merge import ExtentOptions, MergeOptions
 from seqplanes.fusion.point_planes import PointPlaneOptions
 from seqplanes.fusion.refine import RefineOptions
@@ -441,11 +442,15 @@ def test_nested_defaults_are_the_old_flat_defaults():
 
 
 # fusion fields added after the nesting, with their defaults (session 9: the adjustment's priors by pose source;
-# session 11: single-frame planes over confirmed surfaces dropped)
+# session 11: single-frame planes over confirmed surfaces dropped; session 12: the keypoint bundle adjustment)
 ADDED_SINCE = {
     "adjust.sigma_offset_rel": 0.1, "adjust.sigma_keypoint_rotation_deg": 0.1,
     "adjust.sigma_keypoint_translation_rel": 0.03, "adjust.sigma_keypoint_translation_m": 0.01,
     "merge.drop_unconfirmed": True, "merge.unconfirmed_min_share": 0.5, "merge.unconfirmed_depth_ratio": 1.25,
+    "bundle.enabled": True, "bundle.sigma_px": 1.0, "bundle.max_error_px": 4.0, "bundle.min_angle_deg": 0.5,
+    "bundle.sigma_log_scale": 0.3, "bundle.sigma_translation_m": 0.1, "bundle.sigma_rotation_deg": 3.0,
+    "bundle.sigma_keypoint_rotation_deg": 0.1, "bundle.rescale_planes": True, "bundle.min_scale_points": 10,
+    "bundle.min_plane_points": 3, "bundle.max_iterations": 30,
 }
 
 
@@ -462,7 +467,8 @@ def test_presets_build_and_default_is_the_defaults():
                        (lambda: RefineOptions(enabled="yes"), "enabled"),
                        (lambda: AdjustOptions(rounds=0), "rounds"),
                        (lambda: ExtentOptions(simplify_m=-1), "simplify_m"),
-                       (lambda: PointPlaneOptions(plane_votes=1), "plane_votes")):
+                       (lambda: PointPlaneOptions(plane_votes=1), "plane_votes"),
+                       (lambda: BundleOptions(min_plane_points=-1), "min_plane_points")):
         with pytest.raises(InputError, match=field):
             bad()
 

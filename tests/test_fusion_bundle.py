@@ -1,0 +1,245 @@
+"""Keypoint bundle adjustment (fusion/bundle.py): exact synthetic tracks, priors, degenerate inputs, the pipeline."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from seqplanes import geometry as g
+from seqplanes.errors import InputError
+from seqplanes.fusion.bundle import BundleOptions, bundle_adjust, keypoint_tracks
+from seqplanes.fusion.poses import chain_poses
+from seqplanes.types import MatchedPixels, PairPrediction, PoseEvidence
+
+W, H = 640, 480
+K = g.intrinsics_from_fov(60.0, W, H)
+
+
+def _rot(deg, axis=(0, 1, 0)):
+    a = np.asarray(axis, np.float64)
+    return g.so3_exp(np.radians(deg) * a / np.linalg.norm(a))
+
+
+def _walk(n: int) -> np.ndarray:
+    """``world_from_cam [n, 4, 4]``: a curved walk, turning 3 deg and stepping ~0.15 m per frame."""
+    out = []
+    for i in range(n):
+        R = _rot(3.0 * i) @ _rot(1.0 * np.sin(i), (1, 0, 0))
+        out.append(g.make_pose(R, np.array([0.15 * i, 0.02 * np.sin(i), 0.03 * i])))
+    return np.array(out)
+
+
+def _pixels(world_from_cam, X_w, noise_px, rng):
+    """Per frame: pixel of every point (NaN where not seen), computed once so that matches of one point in one frame
+    are the same keypoint in every pair."""
+    out = []
+    for T in world_from_cam:
+        X_c = g.transform_points(g.invert(T), X_w)
+        uv, z = g.project_points(K, X_c)
+        uv = uv + rng.normal(0, noise_px, uv.shape)
+        ok = (z > 0.1) & (uv[:, 0] > 0) & (uv[:, 0] < W) & (uv[:, 1] > 0) & (uv[:, 1] < H)
+        out.append(np.where(ok[:, None], uv, np.nan))
+    return out
+
+
+def _evidence(source, m: MatchedPixels | None, scale_m: float):
+    k = 0 if m is None else len(m.xy_a)
+    return PoseEvidence(source, "", k, k, 0, 5.0, scale_m, "depth", k, m)
+
+
+def _pair(a, b, T, source, pixels):
+    m = None
+    if source == "keypoints":
+        both = ~np.isnan(pixels[a][:, 0]) & ~np.isnan(pixels[b][:, 0])
+        m = MatchedPixels(pixels[a][both], pixels[b][both])
+    return PairPrediction(a, b, T, np.zeros((0, 2), np.int64), np.zeros(0),
+                          _evidence(source, m, float(np.linalg.norm(T[:3, 3]))))
+
+
+def _spoil(T, rng, rot_deg, dir_deg, scale):
+    """``T`` with its rotation turned by ``rot_deg``, its translation direction by ``dir_deg`` and length times
+    ``scale``."""
+    axis = rng.normal(size=3)
+    R = _rot(rot_deg, axis) @ T[:3, :3]
+    t = T[:3, 3]
+    perp = np.cross(t, rng.normal(size=3))
+    t = g.so3_exp(np.radians(dir_deg) * perp / np.linalg.norm(perp)) @ t * scale
+    return g.make_pose(R, t)
+
+
+@pytest.fixture
+def walk():
+    rng = np.random.default_rng(0)
+    gt = _walk(7)
+    X_w = np.column_stack([rng.uniform(-2, 3.5, 600), rng.uniform(-1.2, 1.2, 600), rng.uniform(3, 7, 600)])
+    return rng, gt, _pixels(gt, X_w, 0.2, rng)
+
+
+def _errors(est, gt):
+    rot, ratio = [], []
+    for a in range(len(gt) - 1):
+        E, T = g.relative_pose(est[a], est[a + 1]), g.relative_pose(gt[a], gt[a + 1])
+        rot.append(float(g.rotation_error_deg(E[:3, :3], T[:3, :3])))
+        ratio.append(np.linalg.norm(E[:3, 3]) / np.linalg.norm(T[:3, 3]))
+    return np.array(rot), np.array(ratio)
+
+
+def test_bundle_adjustment_removes_pair_errors_and_keeps_the_mean_metric_scale(walk):
+    """Every pair's keypoint pose spoiled (1 deg rotation, 3 deg direction, its own scale error of -30..+40%):
+    the tracks across frames fix the rotations and the ratios of consecutive baselines, and the trajectory's metres
+    are the geometric mean of the pairs' scales (the network's prior)."""
+    rng, gt, pixels = walk
+    scales = np.array([1.4, 0.7, 1.2, 0.8, 1.3, 0.75])
+    pairs = [_pair(a, a + 1, _spoil(g.relative_pose(gt[a], gt[a + 1]), rng, 1.0, 3.0, s), "keypoints", pixels)
+             for a, s in enumerate(scales)]
+    chained = chain_poses(pairs, len(gt))
+    rot0, ratio0 = _errors(chained, gt)
+    assert rot0.min() > 0.5 and np.ptp(ratio0) > 0.5  # the chain carries each pair's errors
+    res = bundle_adjust(chained, pairs, K, BundleOptions(enabled=True))
+    out, report = res.world_from_cam, res.report
+    rot1, ratio1 = _errors(out, gt)
+    assert rot1.max() < 0.1
+    assert np.ptp(ratio1) / np.mean(ratio1) < 0.02  # one scale along the walk
+    assert abs(np.mean(ratio1) - np.exp(np.mean(np.log(scales)))) < 0.05
+    assert np.allclose(out[0], chained[0])  # camera 0 stays: world = camera 0
+    assert report.multi_view_tracks > 100 and report.rms_px_after < 0.4 < report.rms_px_before
+    assert report.dropped_observations == 0 and report.reason == ""
+
+
+def test_outlier_observations_are_cut(walk):
+    rng, gt, pixels = walk
+    bad = [p.copy() for p in pixels]
+    seen = np.flatnonzero(~np.isnan(bad[3][:, 0]))[:20]
+    bad[3][seen] += 25.0  # 20 keypoints of frame 3 mismatched by 25 px in every pair that has them
+    pairs = [_pair(a, a + 1, g.relative_pose(gt[a], gt[a + 1]), "keypoints", bad) for a in range(len(gt) - 1)]
+    res = bundle_adjust(chain_poses(pairs, len(gt)), pairs, K, BundleOptions(enabled=True))
+    out, report = res.world_from_cam, res.report
+    assert report.dropped_observations >= 20
+    assert _errors(out, gt)[0].max() < 0.1
+
+
+def test_a_pure_rotation_pair_keeps_its_keypoint_rotation(walk):
+    """A near-pure-rotation pair (source keypoints-rotation: no keypoint translation, so no track) is held by its
+    rotation prior; without it that camera would turn freely (seen on a real video: 159 deg)."""
+    rng, gt, pixels = walk
+    pairs = []
+    for a in range(len(gt) - 1):
+        T = g.relative_pose(gt[a], gt[a + 1])
+        source = "keypoints-rotation" if a in (0, 1) else "keypoints"
+        if source == "keypoints-rotation":
+            T = g.make_pose(T[:3, :3], T[:3, 3] * 0.5)  # the network's translation, off
+        pairs.append(_pair(a, a + 1, T, source, pixels))
+    out = bundle_adjust(chain_poses(pairs, len(gt)), pairs, K, BundleOptions(enabled=True)).world_from_cam
+    rot, _ = _errors(out, gt)
+    assert rot.max() < 0.1
+
+
+def test_network_pairs_are_priors_and_nothing_to_adjust_is_reported():
+    gt = _walk(3)
+    pairs = [PairPrediction(a, a + 1, g.relative_pose(gt[a], gt[a + 1]), np.zeros((0, 2), np.int64), np.zeros(0))
+             for a in range(2)]
+    chained = chain_poses(pairs, 3)
+    res = bundle_adjust(chained, pairs, K, BundleOptions(enabled=True))
+    out, report = res.world_from_cam, res.report
+    assert np.allclose(out, chained) and report.reason == "no keypoint-posed pair" and report.tracks == 0
+    res = bundle_adjust(chained[:1], pairs[:0], K)
+    out, report = res.world_from_cam, res.report
+    assert report.reason == "fewer than two frames"
+
+
+def test_keypoint_tracks_join_matches_across_pairs_and_drop_ambiguous_ones():
+    def pair(a, b, xa, xb):
+        m = MatchedPixels(np.array(xa, float), np.array(xb, float))
+        return PairPrediction(a, b, g.make_pose(np.eye(3), np.array([0.1, 0, 0])), np.zeros((0, 2), np.int64),
+                              np.zeros(0), _evidence("keypoints", m, 0.1))
+
+    pairs = [pair(0, 1, [[10, 10], [50, 50]], [[11, 10], [51, 50]]),
+             pair(1, 2, [[11, 10], [51, 50]], [[12, 10], [52, 50]]),
+             # the bridge links (50, 50) of frame 0 to the track's frame-2 keypoint through another frame-0 keypoint
+             pair(0, 2, [[10, 10], [70, 70]], [[12, 10], [52, 50]])]
+    tr = keypoint_tracks(pairs)
+    assert tr.num_points == 1  # the (50, 50) track reaches frame 0 twice: dropped
+    assert sorted(tr.frame.tolist()) == [0, 1, 2]
+    assert np.allclose(tr.xy[np.argsort(tr.frame)], [[10, 10], [11, 10], [12, 10]])
+
+
+def test_options_are_validated():
+    with pytest.raises(InputError, match="sigma_px"):
+        BundleOptions(sigma_px=0)
+    with pytest.raises(InputError, match="max_iterations"):
+        BundleOptions(max_iterations=0)
+
+
+def test_reconstruct_with_bundle_adjustment_records_it():
+    """examples/room with the oracle's poses spoiled by 5 degrees: the keypoint poses, then the bundle adjustment,
+    which brings every consecutive rotation within 0.2 deg and reports what it solved (on by default)."""
+    from seqplanes.io.frames import read_frames
+    from seqplanes.pipeline import ReconstructOptions, reconstruct
+    from seqplanes.synth.oracle import OraclePredictor
+
+    frames = read_frames("examples/room", max_frames=5)
+    noisy = OraclePredictor.from_frames(frames, pose_noise_deg=5.0, seed=1)
+    scene = reconstruct(frames, noisy)
+    info = scene.info["bundle"]
+    assert info["tracks"] > 100 and info["rms_px_after"] < info["rms_px_before"]
+    rot, _ = _errors(scene.world_from_cam, frames.gt_world_from_cam)
+    assert rot.max() < 0.2
+    assert "bundle" not in reconstruct(frames, noisy, ReconstructOptions(bundle=BundleOptions(enabled=False))).info
+
+
+def _summary(normals, offsets):
+    from shapely.geometry import box
+
+    from seqplanes.types import FrameSummary
+
+    P = len(offsets)
+    return FrameSummary(K=K, width=W, height=H, normals=np.asarray(normals, float), offsets=np.asarray(offsets, float),
+                        weights=np.ones(P), outlines=tuple(box(0, 0, W, H) for _ in range(P)), colors=np.zeros((P, 3)))
+
+
+def test_frame_planes_are_rescaled_to_the_solved_points():
+    """Two walls seen by two cameras; the network's offsets of frame 1 are 30% too far on one wall and 10% too near
+    on the other: one factor per frame is the median over its points, a plane with enough points of its own takes
+    its own factor, and a frame without points keeps its planes."""
+    from seqplanes.fusion.bundle import BundleReport, BundleResult, KeypointTracks, frame_depth_scales, rescale_offsets
+    from seqplanes.types import PlaneHits
+
+    rng = np.random.default_rng(5)
+    gt = _walk(3)
+    # wall A: z = 5 (world), left half of the view; wall B: x = 2.5, seen on the right
+    XA = np.column_stack([rng.uniform(-1.5, 0.5, 40), rng.uniform(-1, 1, 40), np.full(40, 5.0)])
+    XB = np.column_stack([np.full(30, 2.5), rng.uniform(-1, 1, 30), rng.uniform(3.5, 4.8, 30)])
+    X = np.concatenate([XA, XB])
+    label = np.r_[np.zeros(40, int), np.ones(30, int)]
+    frames, points, xys, hits = [], [], [], {}
+    for i in (0, 1):
+        X_c = g.transform_points(g.invert(gt[i]), X)
+        uv, _ = g.project_points(K, X_c)
+        frames.append(np.full(len(X), i))
+        points.append(np.arange(len(X)))
+        xys.append(uv)
+    m = MatchedPixels(xys[0], xys[1])
+    hits[(0, 1)] = PlaneHits(0, 1, m, label, label)
+    tracks = KeypointTracks(np.concatenate(frames), np.concatenate(points), np.concatenate(xys), len(X))
+    result = BundleResult(gt, X, tracks, BundleReport(len(X), 2 * len(X), 0, 0, 0.0, 0.0, 0.0, 1.0))
+    summaries = []
+    for i, wrong in ((0, (1.0, 1.0)), (1, (1.3, 0.9)), (2, (1.5, 1.5))):
+        cam_from_world = g.invert(gt[i])
+        planes = [g.transform_plane(cam_from_world, np.array([0, 0, 1.0]), np.array(5.0)),
+                  g.transform_plane(cam_from_world, np.array([1.0, 0, 0]), np.array(2.5))]
+        normals, offsets = [], []
+        for (nrm, off), w in zip(planes, wrong):
+            nrm, off = np.asarray(nrm, float).reshape(3), float(np.asarray(off).reshape(()))
+            if off < 0:
+                nrm, off = -nrm, -off
+            normals.append(nrm)
+            offsets.append(off * w)
+        summaries.append(_summary(normals, offsets))
+    frame = frame_depth_scales(result, hits, summaries, K, min_points=10)
+    assert np.allclose(frame[0], 1.0) and np.allclose(frame[2], 1.0)  # exact planes; frame 2 has no points
+    assert np.allclose(frame[1], 1 / 1.3)  # the median over 40 points on A and 30 on B is A's
+    per_plane = frame_depth_scales(result, hits, summaries, K, min_points=10, min_plane_points=5)
+    assert np.allclose(per_plane[1], [1 / 1.3, 1 / 0.9])
+    out = rescale_offsets(summaries, per_plane)
+    assert np.allclose(out[1].offsets, np.asarray(summaries[1].offsets) * [1 / 1.3, 1 / 0.9])
+    assert out[2] is summaries[2] and np.allclose(out[1].normals, summaries[1].normals)
