@@ -540,6 +540,12 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
     if report.pose_sources is not None:
         bridged = f"; {report.bridges} bridging pairs around network-posed ones" if report.bridges else ""
         lines.append("  pair poses: " + ", ".join(f"{v} {k}" for k, v in report.pose_sources.items() if v) + bridged)
+    b = report.bundle
+    if b is not None:
+        lines.append(f"  bundle adjustment: {b['reason']}" if b.get("reason") else
+                     f"  bundle adjustment: {b['tracks']} keypoint tracks ({b['multi_view_tracks']} in 3+ frames), "
+                     f"reprojection RMS {b['rms_px_before']:.2f} -> {b['rms_px_after']:.2f} px, planes of "
+                     f"{b['frames_rescaled']} frames brought to the points")
     times = _stage_times(scene.timings)
     lines.append("  time: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + f", total {wall_s:.2f} s")
     if scene.gt_world_from_cam is not None:

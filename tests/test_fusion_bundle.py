@@ -184,6 +184,10 @@ def test_reconstruct_with_bundle_adjustment_records_it():
     assert info["tracks"] > 100 and info["rms_px_after"] < info["rms_px_before"]
     rot, _ = _errors(scene.world_from_cam, frames.gt_world_from_cam)
     assert rot.max() < 0.2
+    from seqplanes.cli import format_summary
+
+    line = [x for x in format_summary(scene, {}, 1.0).splitlines() if "bundle adjustment" in x]
+    assert line and f"{info['tracks']} keypoint tracks" in line[0] and "px" in line[0]
     assert "bundle" not in reconstruct(frames, noisy, ReconstructOptions(bundle=BundleOptions(enabled=False))).info
 
 
