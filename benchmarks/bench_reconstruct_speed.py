@@ -2,8 +2,9 @@
 
     python benchmarks/bench_reconstruct_speed.py [--input examples/room] [--repeats 5] [--json F]
 
-Runs the command in fresh subprocesses, alternating ``--poses network`` and the default (``auto``), and reports the
-median wall time of each and their ratio (a shared machine is noisy: compare within one run).
+Runs the command in fresh subprocesses, alternating ``--poses network``, the default (``auto``, with the keypoint
+bundle adjustment) and ``--no-bundle``, and reports the median wall time of each and the ratio of the default to the
+network's (a shared machine is noisy: compare within one run).
 """
 
 from __future__ import annotations
@@ -26,21 +27,23 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json")
     args = p.parse_args(argv)
-    times: dict[str, list[float]] = {"network": [], "auto": []}
+    modes = {"network": ["--poses", "network"], "auto": [], "auto, no bundle": ["--no-bundle"]}
+    times: dict[str, list[float]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.repeats):
             for mode in times:
-                out = Path(tmp) / f"{mode}_{r}" / "scene.glb"
+                out = Path(tmp) / f"{r}_{mode.replace(', ', '_').replace(' ', '_')}" / "scene.glb"
                 cmd = [sys.executable, "-m", "seqplanes.cli", "reconstruct", args.input, "-o", str(out), "-q",
-                       "--poses", mode]
+                       *modes[mode]]
                 t = time.perf_counter()
                 subprocess.run(cmd, check=True, cwd=ROOT)
                 times[mode].append(time.perf_counter() - t)
     med = {k: statistics.median(v) for k, v in times.items()}
     report = {"input": args.input, "repeats": args.repeats, "seconds_median": med,
               "ratio_auto_over_network": med["auto"] / med["network"], "seconds": times}
-    print(f"{args.input}: network {med['network']:.2f} s, auto {med['auto']:.2f} s (median of {args.repeats}), "
-          f"ratio {report['ratio_auto_over_network']:.2f}")
+    print(f"{args.input}: network {med['network']:.2f} s, auto {med['auto']:.2f} s, auto without the bundle "
+          f"adjustment {med['auto, no bundle']:.2f} s (medians of {args.repeats}), "
+          f"ratio auto / network {report['ratio_auto_over_network']:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))
 
