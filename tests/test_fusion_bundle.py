@@ -247,3 +247,23 @@ def test_frame_planes_are_rescaled_to_the_solved_points():
     out = rescale_offsets(summaries, per_plane)
     assert np.allclose(out[1].offsets, np.asarray(summaries[1].offsets) * [1 / 1.3, 1 / 0.9])
     assert out[2] is summaries[2] and np.allclose(out[1].normals, summaries[1].normals)
+
+
+def test_a_keypoint_pair_that_disagrees_with_the_chain_is_left_out(walk):
+    """A bridge (0, 2) with a wrong essential matrix (60 deg off) and the wrong matches it explains: left out of the
+    tracks, so the cameras stay right and the tracks whole; the other pairs all agree with the chain and are kept."""
+    rng, gt, pixels = walk
+    pairs = [_pair(a, a + 1, g.relative_pose(gt[a], gt[a + 1]), "keypoints", pixels) for a in range(len(gt) - 1)]
+    both = np.flatnonzero(~np.isnan(pixels[0][:, 0]) & ~np.isnan(pixels[2][:, 0]))
+    wrong = MatchedPixels(pixels[0][both], pixels[2][rng.permutation(both)])  # matches of the wrong pose
+    T = g.relative_pose(gt[0], gt[2])
+    bridge = PairPrediction(0, 2, g.make_pose(_rot(60.0, (1, 0, 0)) @ T[:3, :3], T[:3, 3]), np.zeros((0, 2), np.int64),
+                            np.zeros(0), _evidence("keypoints", wrong, float(np.linalg.norm(T[:3, 3]))))
+    chained = chain_poses(pairs, len(gt))  # the bridge is not on the cheapest path: chaining ignores it
+    res = bundle_adjust(chained, [*pairs, bridge], K)
+    assert res.report.pairs_left_out == 1
+    assert _errors(res.world_from_cam, gt)[0].max() < 0.05
+    guard_off = bundle_adjust(chained, [*pairs, bridge], K, BundleOptions(max_chain_disagreement_deg=180.0))
+    assert guard_off.report.pairs_left_out == 0
+    assert _errors(guard_off.world_from_cam, gt)[0].max() > _errors(res.world_from_cam, gt)[0].max()
+    assert res.report.tracks > 3 * guard_off.report.tracks  # its matches made most tracks ambiguous (dropped)

@@ -43,6 +43,7 @@ class BundleOptions:
     min_scale_points: int = 10  # points on a frame's planes needed to rescale them
     min_plane_points: int = 3  # a plane with this many points takes their factor, the others the frame's (0: the
     # frame's for all)
+    max_chain_disagreement_deg: float = 5.0  # a keypoint pair this far from the chained trajectory is left out
     max_iterations: int = 30  # Levenberg-Marquardt iterations per solve (two solves: before and after the cut)
 
     def __post_init__(self):
@@ -51,7 +52,7 @@ class BundleOptions:
         validate.integer(self.min_scale_points, "bundle option min_scale_points", low=1)
         validate.integer(self.min_plane_points, "bundle option min_plane_points", low=0)
         for name in ("sigma_px", "max_error_px", "min_angle_deg", "sigma_log_scale", "sigma_translation_m",
-                     "sigma_rotation_deg", "sigma_keypoint_rotation_deg"):
+                     "sigma_rotation_deg", "sigma_keypoint_rotation_deg", "max_chain_disagreement_deg"):
             validate.number(getattr(self, name), f"bundle option {name}", low=0, low_open=True)
         validate.integer(self.max_iterations, "bundle option max_iterations", low=1)
 
@@ -69,6 +70,7 @@ class BundleReport:
     median_px_after: float
     scale_change: float  # mean camera-centre distance from camera 0 after / before
     reason: str = ""  # why nothing was done, when nothing was
+    pairs_left_out: int = 0  # keypoint-posed pairs whose rotation disagreed with the chained trajectory
     frames_rescaled: int = 0  # frames whose plane offsets were rescaled to the points (frame_depth_scales)
     frame_scale_quartiles: tuple[float, float, float] = (1.0, 1.0, 1.0)  # of those frames' scale factors
 
@@ -197,12 +199,36 @@ class _Prior:
     rot_sigma: np.ndarray  # [Q] radians
 
 
+def _keypoint_components(pairs: Sequence[PairPrediction]) -> dict[int, int]:
+    """Frame -> a representative of the frames it is joined to by keypoint-posed pairs (union-find)."""
+    parent: dict[int, int] = {}
+
+    def root(i: int) -> int:
+        parent.setdefault(i, i)
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for p in pairs:
+        root(p.a), root(p.b)
+        if keypoint_posed(p):
+            parent[root(p.b)] = root(p.a)
+    return {i: root(i) for i in list(parent)}
+
+
 def _priors(pairs: Sequence[PairPrediction], options: BundleOptions) -> _Prior:
+    """The pair priors. A network-posed pair whose frames keypoint-posed pairs already join is left out: its pose is
+    degrees off where the keypoints' are a tenth of one (on TUM every 4th frame, the network's bridges (i, i+2) as
+    priors turned the adjusted pairs by 4.7 deg), and chaining takes the same path (``fusion/poses.py``)."""
+    component = _keypoint_components(pairs)
     scale, scale_pairs, trans, trans_pairs, rot, rot_pairs, rot_sigma = [], [], [], [], [], [], []
     for p in pairs:
         T = np.asarray(p.cam_a_from_cam_b, np.float64)
         source = p.evidence.source if p.evidence is not None else "network"
         norm = float(np.linalg.norm(T[:3, 3]))
+        if source == "network" and component[p.a] == component[p.b]:
+            continue
         if source in KEYPOINT_TRANSLATION_SOURCES:
             if norm > 0:
                 scale.append(np.log(norm))
@@ -404,6 +430,17 @@ def _same_point_pairs(point: np.ndarray, num_points: int) -> tuple[np.ndarray, n
     return o1, o2
 
 
+def _agrees_with_chain(pair: PairPrediction, world_from_cam: np.ndarray, max_deg: float) -> bool:
+    """Whether a keypoint-posed pair's rotation is within ``max_deg`` of the chained trajectory's between its frames
+    (always for the pairs the chain went through, and for the network's). A pair the chain did not take that
+    disagrees by more is a wrong essential matrix (a bridge on 18 inliers, 75 deg off, on TUM every 4th frame): its
+    matches would join the tracks of right ones and bend every camera they see."""
+    if not keypoint_posed(pair):
+        return True
+    chained = geometry.relative_pose(world_from_cam[pair.a], world_from_cam[pair.b])
+    return float(geometry.rotation_error_deg(np.asarray(pair.cam_a_from_cam_b)[:3, :3], chained[:3, :3])) <= max_deg
+
+
 def _rms(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(r**2))) if len(r) else float("nan")
 
@@ -424,6 +461,9 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
 
     if n < 2:
         return nothing("fewer than two frames")
+    agreeing = [p for p in pairs if _agrees_with_chain(p, W, options.max_chain_disagreement_deg)]
+    left_out = len(pairs) - len(agreeing)
+    pairs = agreeing
     tracks = keypoint_tracks(pairs)
     if tracks.num_points == 0:
         return nothing("no keypoint-posed pair")
@@ -461,7 +501,7 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
         tracks=int(kept.num_points), observations=int(len(kept.frame)), dropped_observations=int(dropped),
         multi_view_tracks=multi, rms_px_before=before, rms_px_after=_rms(r_px),
         median_px_after=float(np.median(np.linalg.norm(r_px.reshape(-1, 2), axis=1))) if len(r_px) else float("nan"),
-        scale_change=float(change)))
+        scale_change=float(change), pairs_left_out=int(left_out)))
 
 
 def _subset(tracks: KeypointTracks, keep_points: np.ndarray) -> KeypointTracks:
