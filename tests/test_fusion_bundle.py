@@ -141,7 +141,7 @@ def test_network_pairs_are_priors_and_nothing_to_adjust_is_reported():
     chained = chain_poses(pairs, 3)
     res = bundle_adjust(chained, pairs, K, BundleOptions(enabled=True))
     out, report = res.world_from_cam, res.report
-    assert np.allclose(out, chained) and report.reason == "no keypoint-posed pair" and report.tracks == 0
+    assert np.allclose(out, chained) and report.reason.startswith("no keypoint track") and report.tracks == 0
     res = bundle_adjust(chained[:1], pairs[:0], K)
     out, report = res.world_from_cam, res.report
     assert report.reason == "fewer than two frames"

@@ -9,7 +9,9 @@ adjustment does. Metric scale, which keypoints cannot see, stays the network's: 
 ``|t|`` (its depth scale, made consistent along the chain by ``fusion/scale.py``) is a loose prior in log scale, so
 the trajectory's metres are the geometric mean of the pairs' and its shape is the keypoints'. Pairs whose translation
 is the network's (sources ``network`` and ``keypoints-rotation``) enter as relative-pose priors with the network's
-uncertainty, so frames that keypoints do not connect stay posed.
+uncertainty, so frames that keypoints do not connect stay posed. Afterwards each frame's planes are brought to the
+solved points (:func:`frame_depth_scales`): with one scale along the sequence, the network's frame-by-frame depth
+errors would otherwise put one wall at several depths.
 
 Pure numpy (analytic Jacobians of the reprojections, Levenberg-Marquardt on the reduced camera system). Not in
 the paper.
@@ -76,16 +78,6 @@ class BundleReport:
 
 
 @dataclass(frozen=True)
-class BundleResult:
-    """The adjusted trajectory, the solved points and their observations (:func:`bundle_adjust`)."""
-
-    world_from_cam: np.ndarray  # [n, 4, 4], camera 0 unchanged
-    points: np.ndarray  # [P, 3] world positions of the tracks
-    tracks: KeypointTracks  # their observations kept after the outlier cut
-    report: BundleReport
-
-
-@dataclass(frozen=True)
 class KeypointTracks:
     """Keypoint tracks: observation ``o`` is point ``point[o]`` seen in frame ``frame[o]`` at pixel ``xy[o]``."""
 
@@ -93,6 +85,16 @@ class KeypointTracks:
     point: np.ndarray  # [O] int, 0 .. P-1
     xy: np.ndarray  # [O, 2]
     num_points: int
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """The adjusted trajectory, the solved points and their observations (:func:`bundle_adjust`)."""
+
+    world_from_cam: np.ndarray  # [n, 4, 4], camera 0 unchanged
+    points: np.ndarray  # [P, 3] world positions of the tracks
+    tracks: KeypointTracks  # their observations kept after the outlier cut
+    report: BundleReport
 
 
 def keypoint_tracks(pairs: Sequence[PairPrediction]) -> KeypointTracks:
@@ -454,6 +456,7 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     W = np.asarray(world_from_cam, np.float64)
     K = np.asarray(K, np.float64)
     n = len(W)
+
     def nothing(why: str) -> BundleResult:
         return BundleResult(W.copy(), np.zeros((0, 3)), KeypointTracks(np.zeros(0, int), np.zeros(0, int),
                                                                        np.zeros((0, 2)), 0),
@@ -466,7 +469,7 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     pairs = agreeing
     tracks = keypoint_tracks(pairs)
     if tracks.num_points == 0:
-        return nothing("no keypoint-posed pair")
+        return nothing("no keypoint track (no keypoint-posed pair, or only ambiguous tracks)")
     X0, ok = _triangulate_tracks(tracks, K, W, options.min_angle_deg)
     tracks, X0 = _subset(tracks, ok), X0[ok]
     if tracks.num_points == 0:
