@@ -433,8 +433,9 @@ def _bundle(world_from_cam, pairs, predictions: SequencePredictions, summaries, 
 def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = None, progress=None) -> Scene:
     """The fusion stage of :func:`reconstruct`, a pure function of the predictions (no network, no images).
 
-    Refine the network-posed pairs (``refine``) -> one scale along the keypoint-posed chain -> keypoint plane votes
-    -> chain poses -> frame planes refit to points -> build tracks -> merge track planes -> re-associate ->
+    Refine the network-posed pairs (``refine``) -> one scale along the keypoint-posed chain -> chain poses ->
+    (``bundle``, on) keypoint bundle adjustment, frame planes brought to its points -> keypoint plane votes -> frame
+    planes refit to points -> build tracks -> merge track planes -> re-associate ->
     (``adjust``) adjustment rounds -> track planes refit to points -> extents and meshes. Uses the fusion fields of
     ``options``; ``Scene.report.options`` records them with the prediction fields the predictions were made with.
     ``Scene.timings`` holds the predictions' timings and fusion's, ``total`` both together.
