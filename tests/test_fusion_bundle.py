@@ -267,3 +267,19 @@ def test_a_keypoint_pair_that_disagrees_with_the_chain_is_left_out(walk):
     assert guard_off.report.pairs_left_out == 0
     assert _errors(guard_off.world_from_cam, gt)[0].max() > _errors(res.world_from_cam, gt)[0].max()
     assert res.report.tracks > 3 * guard_off.report.tracks  # its matches made most tracks ambiguous (dropped)
+
+
+def test_the_sparse_reduced_system_solves_as_the_dense_one(walk, monkeypatch):
+    """Long sequences solve the reduced camera system sparse (memory grows with the cameras, not their square): the
+    same poses as the dense solve of short ones."""
+    from seqplanes.fusion import bundle
+
+    rng, gt, pixels = walk
+    pairs = [_pair(a, a + 1, _spoil(g.relative_pose(gt[a], gt[a + 1]), rng, 1.0, 3.0, 1.2), "keypoints", pixels)
+             for a in range(len(gt) - 1)]
+    chained = chain_poses(pairs, len(gt))
+    dense = bundle_adjust(chained, pairs, K)
+    monkeypatch.setattr(bundle, "_DENSE_UNKNOWNS", 0)
+    sparse = bundle_adjust(chained, pairs, K)
+    assert np.allclose(dense.world_from_cam, sparse.world_from_cam, atol=1e-8)
+    assert dense.report.tracks == sparse.report.tracks

@@ -13,8 +13,8 @@ uncertainty, so frames that keypoints do not connect stay posed. Afterwards each
 solved points (:func:`frame_depth_scales`): with one scale along the sequence, the network's frame-by-frame depth
 errors would otherwise put one wall at several depths.
 
-Pure numpy (analytic Jacobians of the reprojections, Levenberg-Marquardt on the reduced camera system). Not in
-the paper.
+numpy and scipy.sparse (analytic Jacobians, Levenberg-Marquardt on the reduced camera system, which is sparse for
+video: a camera shares points with its neighbours only). Not in the paper.
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import spsolve
 
 from seqplanes import geometry, validate
 from seqplanes.fusion.verify import KEYPOINT_TRANSLATION_SOURCES, keypoint_posed
@@ -248,6 +250,10 @@ def _priors(pairs: Sequence[PairPrediction], options: BundleOptions) -> _Prior:
                   arr(rot_pairs, (-1, 2)).astype(int), arr(rot_sigma, (-1,)))
 
 
+# the reduced camera system is solved dense up to this many unknowns (6 per camera: 500 cameras, 72 MB), sparse above
+_DENSE_UNKNOWNS = 3000
+
+
 class _Problem:
     """Unknowns: per camera ``i >= 1`` its rotation (cam_from_world ``R_i``, updated as ``exp(w) R_i``) and centre
     ``C_i``; per point its world position. Camera 0 is fixed. Solved by Levenberg-Marquardt on the reduced camera
@@ -290,16 +296,22 @@ class _Problem:
         return float((2.0 * (np.sqrt(1.0 + s) - 1.0)).sum() + (self.prior_residuals(R, C) ** 2).sum())
 
     # one Levenberg-Marquardt step -------------------------------------------------------------------------------
-    def _prior_jacobian(self) -> np.ndarray:
-        """``[m, 6 (n - 1)]``: the priors' derivatives by the camera updates (small-angle forms)."""
+    def _prior_jacobian(self) -> sparse.csr_matrix:
+        """``[m, 6 (n - 1)]`` (sparse: each row touches two cameras): the priors' derivatives by the camera updates
+        (small-angle forms)."""
         o, pr, R, C = self.options, self.priors, self.R, self.C
-        def put(J, r0, cam, block):  # add block [k, rows, 6] at camera `cam` (skipping camera 0)
-            for k, c in enumerate(cam):
-                if c >= 1:
-                    J[r0[k]:r0[k] + block.shape[1], 6 * (c - 1):6 * c] += block[k]
+        rows, cols, vals = [], [], []
+
+        def put(r0, cam, block):  # block [k, h, 6] at rows r0[k] .. r0[k] + h of camera cam[k] (camera 0: none)
+            keep = cam >= 1
+            k, h = int(keep.sum()), block.shape[1]
+            rr = (r0[keep][:, None, None] + np.arange(h)[None, :, None]) * np.ones((1, 1, 6), int)
+            cc = (6 * (cam[keep] - 1))[:, None, None] + np.arange(6)[None, None, :] * np.ones((1, h, 1), int)
+            rows.append(rr.reshape(k * h * 6))
+            cols.append(cc.reshape(k * h * 6))
+            vals.append(block[keep].reshape(k * h * 6))
 
         m = len(pr.scale) + 3 * len(pr.trans) + 3 * len(pr.rot)
-        J = np.zeros((m, 6 * (self.n - 1)))
         r0 = 0
         if len(pr.scale):
             a, b = pr.scale_pairs.T
@@ -307,15 +319,15 @@ class _Problem:
             g = (d / np.maximum((d**2).sum(1), 1e-18)[:, None] / o.sigma_log_scale)[:, None, :]  # [S, 1, 3]
             z = np.zeros_like(g)
             starts = r0 + np.arange(len(a))
-            put(J, starts, b, np.concatenate([z, g], 2))
-            put(J, starts, a, np.concatenate([z, -g], 2))
+            put(starts, b, np.concatenate([z, g], 2))
+            put(starts, a, np.concatenate([z, -g], 2))
             r0 += len(a)
         if len(pr.trans):
             a, b = pr.trans_pairs.T
             t = np.einsum("nij,nj->ni", R[a], C[b] - C[a])
             starts = r0 + 3 * np.arange(len(a))
-            put(J, starts, b, np.concatenate([np.zeros((len(a), 3, 3)), R[a]], 2) / o.sigma_translation_m)
-            put(J, starts, a, np.concatenate([-geometry._skew(t), -R[a]], 2) / o.sigma_translation_m)
+            put(starts, b, np.concatenate([np.zeros((len(a), 3, 3)), R[a]], 2) / o.sigma_translation_m)
+            put(starts, a, np.concatenate([-geometry._skew(t), -R[a]], 2) / o.sigma_translation_m)
             r0 += 3 * len(a)
         if len(pr.rot):
             a, b = pr.rot_pairs.T
@@ -323,13 +335,15 @@ class _Problem:
             E = Mt @ R[a] @ np.transpose(R[b], (0, 2, 1))
             starts = r0 + 3 * np.arange(len(a))
             s = pr.rot_sigma[:, None, None]
-            put(J, starts, a, np.concatenate([Mt, np.zeros((len(a), 3, 3))], 2) / s)
-            put(J, starts, b, np.concatenate([-E, np.zeros((len(a), 3, 3))], 2) / s)
-        return J
+            put(starts, a, np.concatenate([Mt, np.zeros((len(a), 3, 3))], 2) / s)
+            put(starts, b, np.concatenate([-E, np.zeros((len(a), 3, 3))], 2) / s)
+        cat = (lambda x: np.concatenate(x)) if rows else (lambda x: np.zeros(0))  # noqa: E731
+        return sparse.coo_matrix((cat(vals), (cat(rows).astype(int), cat(cols).astype(int))),
+                                 shape=(m, 6 * (self.n - 1))).tocsr()
 
     def normal_equations(self):
-        """Gauss-Newton blocks at the current state: cameras ``H_cc [6N, 6N]``, ``g_c``; points ``H_pp [P, 3, 3]``,
-        ``g_p``; per observation ``H_cp [O, 6, 3]`` (zero for camera 0)."""
+        """Gauss-Newton blocks at the current state: cameras ``H_cc [6N, 6N]`` (sparse), ``g_c``; points
+        ``H_pp [P, 3, 3]``, ``g_p``; per observation ``H_cp [O, 6, 3]`` (zero for camera 0)."""
         tr, K = self.tracks, self.K
         O, N = len(tr.frame), self.n - 1
         R, C, X = self.R, self.C, self.X
@@ -352,7 +366,8 @@ class _Problem:
         Hcc_blocks = np.einsum("oki,okj->oij", wJc, Jc)
         idx = (cam[:, None, None] * 6 + np.arange(6)[None, :, None]) * (6 * N) + cam[:, None, None] * 6 \
             + np.arange(6)[None, None, :]
-        Hcc = np.bincount(idx.ravel(), Hcc_blocks.ravel(), minlength=(6 * N) ** 2).reshape(6 * N, 6 * N)
+        rows, cols = np.divmod(idx.ravel(), 6 * N)
+        Hcc = sparse.coo_matrix((Hcc_blocks.ravel(), (rows, cols)), shape=(6 * N, 6 * N)).tocsr()
         g_c = np.bincount((cam[:, None] * 6 + np.arange(6)).ravel(), np.einsum("oki,ok->oi", wJc, r).ravel(),
                           minlength=6 * N)
         Hcp = np.einsum("oki,okj->oij", wJc, Jp)
@@ -364,7 +379,7 @@ class _Problem:
         base = self.prior_residuals(R, C)
         if len(base):
             Jr = self._prior_jacobian()
-            Hcc += Jr.T @ Jr
+            Hcc = Hcc + (Jr.T @ Jr).tocsr()
             g_c += Jr.T @ base
         return Hcc, g_c, Hpp, g_p, Hcp, cam
 
@@ -372,7 +387,7 @@ class _Problem:
         """The damped update ``(dc [N, 6], dX [P, 3])`` of the reduced camera system."""
         Hcc, g_c, Hpp, g_p, Hcp, cam = eqs
         tr, N = self.tracks, self.n - 1
-        A = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-9 * np.eye(6 * N)
+        A = Hcc + sparse.diags(lam * Hcc.diagonal() + 1e-9)
         Hpp_d = Hpp + lam * Hpp * np.eye(3)[None] + 1e-12 * np.eye(3)[None]
         Hpp_inv = np.linalg.inv(Hpp_d)
         Y = Hcp @ Hpp_inv[tr.point]  # [O, 6, 3]
@@ -380,10 +395,16 @@ class _Problem:
         blocks = Y[o1] @ np.transpose(Hcp[o2], (0, 2, 1))  # [Q, 6, 6]
         idx = (cam[o1][:, None, None] * 6 + np.arange(6)[None, :, None]) * (6 * N) + cam[o2][:, None, None] * 6 \
             + np.arange(6)[None, None, :]
-        S = A - np.bincount(idx.ravel(), blocks.ravel(), minlength=(6 * N) ** 2).reshape(6 * N, 6 * N)
+        if 6 * N <= _DENSE_UNKNOWNS:  # a few hundred cameras: dense is faster than a sparse factorisation here
+            S = A.toarray() - np.bincount(idx.ravel(), blocks.ravel(), minlength=(6 * N) ** 2).reshape(6 * N, 6 * N)
+        else:
+            rows, cols = np.divmod(idx.ravel(), 6 * N)
+            S = (A - sparse.coo_matrix((blocks.ravel(), (rows, cols)), shape=(6 * N, 6 * N))).tocsc()
         rhs = g_c - np.bincount((cam[:, None] * 6 + np.arange(6)).ravel(),
                                 np.einsum("oij,oj->oi", Y, g_p[tr.point]).ravel(), minlength=6 * N)
-        dc = -np.linalg.solve(S, rhs)
+        dc = -(np.linalg.solve(S, rhs) if isinstance(S, np.ndarray) else np.asarray(spsolve(S, rhs)).reshape(-1))
+        if not np.all(np.isfinite(dc)):
+            raise np.linalg.LinAlgError("singular reduced camera system")
         back = np.zeros((self.P, 3))
         np.add.at(back, tr.point, np.einsum("oij,oi->oj", Hcp, dc.reshape(N, 6)[cam]))
         dX = -np.einsum("pij,pj->pi", Hpp_inv, g_p + back)
