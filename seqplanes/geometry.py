@@ -428,6 +428,15 @@ def rays_through(K: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(np.asarray(K, dtype=np.float64)).T
 
 
+def plane_depth_along_rays(rays: np.ndarray, normal: np.ndarray, offset) -> np.ndarray:
+    """``[M]`` depth (camera z) where rays ``[M, 3]`` (z = 1) meet camera-frame planes ``n . X = offset`` (one plane,
+    or one per ray: ``normal [M, 3]``, ``offset [M]``); inf where a ray does not meet its plane in front."""
+    denom = np.einsum("mj,mj->m", rays, np.broadcast_to(np.asarray(normal, np.float64), rays.shape))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.asarray(offset, np.float64) / denom
+    return np.where((denom > 1e-9) & (z > 0), z, np.inf)
+
+
 def planar_depth(p: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
     """Planar depth ``[..., H, W]`` of planes ``p = n/d`` ``[..., 3]``; 0 where the ray misses (dot <= 0)."""
     rays = pixel_rays(K, height, width)

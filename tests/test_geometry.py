@@ -125,6 +125,25 @@ def test_planar_depth_matches_ray_plane_intersection():
     assert (g.planar_depth(-p, K, 48, 64) == 0).all()
 
 
+def test_plane_depth_along_rays_one_plane_and_one_per_ray():
+    K = g.intrinsics_from_fov(60.0, 64, 48)
+    n = np.array([0.1, -0.2, 0.97])
+    n /= np.linalg.norm(n)
+    xy = np.array([[3.5, 7.5], [40.0, 20.0], [63.5, 47.5]])
+    rays = g.rays_through(K, xy)
+    z = g.plane_depth_along_rays(rays, n, 2.5)
+    np.testing.assert_allclose((rays * z[:, None]) @ n, 2.5, atol=1e-12)
+    # the same as the dense planar depth at those pixel centres
+    dense = g.planar_depth(g.plane_to_param(n, 2.5), K, 48, 64)
+    np.testing.assert_allclose(z[0], dense[7, 3], atol=1e-12)
+    # one plane per ray; a plane behind the camera and one parallel to its ray give inf, never a negative depth
+    normals = np.stack([n, -n, [1.0, 0.0, 0.0]])
+    rays_par = rays.copy()
+    rays_par[2] = [0.0, 0.5, 1.0]
+    z2 = g.plane_depth_along_rays(rays_par, normals, np.array([2.5, 2.5, 1.0]))
+    assert np.isfinite(z2[0]) and np.isinf(z2[1]) and np.isinf(z2[2])
+
+
 @settings(max_examples=40, deadline=None)
 @given(seeds, st.booleans())
 def test_umeyama_recovers_similarity(seed, with_noise):

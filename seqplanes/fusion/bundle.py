@@ -24,11 +24,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import sparse
+from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 
 from seqplanes import geometry, validate
-from seqplanes.fusion.verify import KEYPOINT_TRANSLATION_SOURCES, keypoint_posed
-from seqplanes.types import FrameSummary, PairPrediction, PlaneHits
+from seqplanes.fusion.verify import KEYPOINT_TRANSLATION_SOURCES, keypoint_posed, triangulate
+from seqplanes.types import FrameSummary, MatchedPixels, PairPrediction, PlaneHits
 
 
 @dataclass(frozen=True)
@@ -99,48 +100,39 @@ class BundleResult:
     report: BundleReport
 
 
+def _components(num_nodes: int, edges: Sequence[tuple[int, int]]) -> np.ndarray:
+    """``[num_nodes]`` component label of each node of the undirected graph ``edges``."""
+    e = np.asarray(edges, np.int64).reshape(-1, 2)
+    graph = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(num_nodes, num_nodes))
+    return connected_components(graph, directed=False)[1]
+
+
 def keypoint_tracks(pairs: Sequence[PairPrediction]) -> KeypointTracks:
-    """Join the inlier matches of the keypoint-posed pairs into tracks (union of matched keypoints); a track that
+    """Join the inlier matches of the keypoint-posed pairs into tracks (connected matched keypoints); a track that
     reaches one frame at two different keypoints is ambiguous and dropped."""
     index: dict[tuple[int, float, float], int] = {}
-    parent: list[int] = []
-    nodes: list[tuple[int, float, float]] = []
+    edges: list[tuple[int, int]] = []
 
     def node(frame: int, xy) -> int:
-        key = (frame, float(xy[0]), float(xy[1]))
-        k = index.get(key)
-        if k is None:
-            k = index[key] = len(parent)
-            parent.append(k)
-            nodes.append(key)
-        return k
-
-    def root(k: int) -> int:
-        while parent[k] != k:
-            parent[k] = parent[parent[k]]
-            k = parent[k]
-        return k
+        return index.setdefault((frame, float(xy[0]), float(xy[1])), len(index))
 
     for p in pairs:
         ev = p.evidence
         if ev is None or ev.source not in KEYPOINT_TRANSLATION_SOURCES or ev.inliers is None:
             continue
-        for xa, xb in zip(ev.inliers.xy_a, ev.inliers.xy_b):
-            ra, rb = root(node(p.a, xa)), root(node(p.b, xb))
-            if ra != rb:
-                parent[rb] = ra
-    if not nodes:
+        edges += [(node(p.a, xa), node(p.b, xb)) for xa, xb in zip(ev.inliers.xy_a, ev.inliers.xy_b)]
+    if not index:
         return KeypointTracks(np.zeros(0, int), np.zeros(0, int), np.zeros((0, 2)), 0)
-    roots = np.array([root(k) for k in range(len(nodes))])
-    frame = np.array([f for f, _, _ in nodes])
-    xy = np.array([(x, y) for _, x, y in nodes], np.float64)
+    roots = _components(len(index), edges)
+    frame = np.array([f for f, _, _ in index])
+    xy = np.array([(x, y) for _, x, y in index], np.float64)
     # a track must see each frame once and at least two frames
     order = np.lexsort((frame, roots))
     r, f = roots[order], frame[order]
     dup = np.zeros(len(order), bool)
     dup[1:] = (r[1:] == r[:-1]) & (f[1:] == f[:-1])
     bad_roots = set(r[dup].tolist())
-    counts = np.bincount(roots, minlength=len(nodes))
+    counts = np.bincount(roots, minlength=len(index))
     keep = (counts[roots] >= 2) & ~np.isin(roots, list(bad_roots))
     _, point = np.unique(roots[keep], return_inverse=True)
     return KeypointTracks(frame[keep], point.astype(int), xy[keep], int(point.max() + 1) if keep.any() else 0)
@@ -151,37 +143,27 @@ def _project(K: np.ndarray, Xc: np.ndarray) -> np.ndarray:
     return np.stack([K[0, 0] * Xc[:, 0] / z + K[0, 2], K[1, 1] * Xc[:, 1] / z + K[1, 2]], axis=1)
 
 
-def _triangulate_tracks(tracks: KeypointTracks, K: np.ndarray, world_from_cam: np.ndarray, min_angle_deg: float):
-    """``(X [P, 3] world, ok [P])``: each track's mid-point of its first and last frames' rays; ``ok`` where the
-    rays meet in front of every camera of the track under at least ``min_angle_deg``."""
+def _triangulate_tracks(tracks: KeypointTracks, K: np.ndarray, world_from_cam: np.ndarray,
+                        cam_from_world: np.ndarray, min_angle_deg: float):
+    """``(X [P, 3] world, ok [P])``: each track triangulated from its first and last frames
+    (:func:`~seqplanes.fusion.verify.triangulate`, one call per frame pair); ``ok`` where the rays meet under at
+    least ``min_angle_deg`` in front of every camera of the track."""
     P = tracks.num_points
-    first = np.full(P, -1)
-    last = np.full(P, -1)
     order = np.lexsort((tracks.frame, tracks.point))
     pts = tracks.point[order]
     starts = np.r_[0, np.flatnonzero(np.diff(pts)) + 1]
     ends = np.r_[starts[1:], len(pts)] - 1
-    first[pts[starts]] = order[starts]
-    last[pts[ends]] = order[ends]
-    rays = geometry.rays_through(K, tracks.xy)
-    R_w = world_from_cam[:, :3, :3]
-    C_w = world_from_cam[:, :3, 3]
-    ra = np.einsum("nij,nj->ni", R_w[tracks.frame[first]], rays[first])
-    rb = np.einsum("nij,nj->ni", R_w[tracks.frame[last]], rays[last])
-    ca, cb = C_w[tracks.frame[first]], C_w[tracks.frame[last]]
-    d = cb - ca
-    aa, bb, ab = (ra * ra).sum(1), (rb * rb).sum(1), (ra * rb).sum(1)
-    ad, bd = (ra * d).sum(1), (rb * d).sum(1)
-    det = aa * bb - ab**2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        la = (bb * ad - ab * bd) / det
-        lb = (ab * ad - aa * bd) / det
-        cos = ab / np.sqrt(aa * bb)
-    X = 0.5 * (ca + la[:, None] * ra + cb + lb[:, None] * rb)
-    angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
-    ok = (det > 1e-12) & (angle >= min_angle_deg) & np.isfinite(X).all(1)
-    # in front of every camera that sees it
-    cam_from_world = np.linalg.inv(world_from_cam)
+    first, last = np.empty(P, int), np.empty(P, int)
+    first[pts[starts]], last[pts[ends]] = order[starts], order[ends]
+    fa, fb = tracks.frame[first], tracks.frame[last]
+    X = np.full((P, 3), np.nan)
+    angle = np.zeros(P)
+    for a, b in set(zip(fa.tolist(), fb.tolist())):
+        sel = np.flatnonzero((fa == a) & (fb == b))
+        m = MatchedPixels(tracks.xy[first[sel]], tracks.xy[last[sel]])
+        X_a, angle[sel] = triangulate(m, K, K, geometry.relative_pose(world_from_cam[a], world_from_cam[b]))
+        X[sel] = geometry.transform_points(world_from_cam[a], X_a)
+    ok = (angle >= min_angle_deg) & np.isfinite(X).all(1)
     Xc = np.einsum("nij,nj->ni", cam_from_world[tracks.frame, :3, :3], np.nan_to_num(X[tracks.point])) \
         + cam_from_world[tracks.frame, :3, 3]
     behind = np.zeros(P, bool)
@@ -203,22 +185,10 @@ class _Prior:
     rot_sigma: np.ndarray  # [Q] radians
 
 
-def _keypoint_components(pairs: Sequence[PairPrediction]) -> dict[int, int]:
-    """Frame -> a representative of the frames it is joined to by keypoint-posed pairs (union-find)."""
-    parent: dict[int, int] = {}
-
-    def root(i: int) -> int:
-        parent.setdefault(i, i)
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for p in pairs:
-        root(p.a), root(p.b)
-        if keypoint_posed(p):
-            parent[root(p.b)] = root(p.a)
-    return {i: root(i) for i in list(parent)}
+def _keypoint_components(pairs: Sequence[PairPrediction]) -> np.ndarray:
+    """``[n]`` per frame (of the frames ``pairs`` name) a label shared by the frames keypoint-posed pairs join."""
+    n = 1 + max((max(p.a, p.b) for p in pairs), default=-1)
+    return _components(n, [(p.a, p.b) for p in pairs if keypoint_posed(p)])
 
 
 def _priors(pairs: Sequence[PairPrediction], options: BundleOptions) -> _Prior:
@@ -267,11 +237,16 @@ class _Problem:
         self.tracks, self.priors, self.options = tracks, priors, options
 
     # residuals --------------------------------------------------------------------------------------------------
-    def reprojection(self, R, C, X) -> np.ndarray:
-        """``[O, 2]`` reprojection residuals in units of ``sigma_px``."""
+    def _observed(self, R, C, X) -> tuple[np.ndarray, np.ndarray]:
+        """``(Xc [O, 3], r [O, 2])``: each observation's point in its camera and its reprojection residual in units
+        of ``sigma_px``."""
         tr = self.tracks
         Xc = np.einsum("nij,nj->ni", R[tr.frame], X[tr.point] - C[tr.frame])
-        return (_project(self.K, Xc) - tr.xy) / self.options.sigma_px
+        return Xc, (_project(self.K, Xc) - tr.xy) / self.options.sigma_px
+
+    def reprojection(self, R, C, X) -> np.ndarray:
+        """``[O, 2]`` reprojection residuals in units of ``sigma_px``."""
+        return self._observed(R, C, X)[1]
 
     def prior_residuals(self, R, C) -> np.ndarray:
         o, pr = self.options, self.priors
@@ -346,9 +321,8 @@ class _Problem:
         ``H_pp [P, 3, 3]``, ``g_p``; per observation ``H_cp [O, 6, 3]`` (zero for camera 0)."""
         tr, K = self.tracks, self.K
         O, N = len(tr.frame), self.n - 1
-        R, C, X = self.R, self.C, self.X
-        Xc = np.einsum("nij,nj->ni", R[tr.frame], X[tr.point] - C[tr.frame])
-        r = (_project(K, Xc) - tr.xy) / self.options.sigma_px
+        R, C = self.R, self.C
+        Xc, r = self._observed(R, C, self.X)
         w = 1.0 / np.sqrt(1.0 + (r**2).sum(1))  # soft L1 weights
         z = np.maximum(Xc[:, 2], 1e-6)
         dp = np.zeros((O, 2, 3))
@@ -491,11 +465,11 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     tracks = keypoint_tracks(pairs)
     if tracks.num_points == 0:
         return nothing("no keypoint track (no keypoint-posed pair, or only ambiguous tracks)")
-    X0, ok = _triangulate_tracks(tracks, K, W, options.min_angle_deg)
+    cam_from_world = np.linalg.inv(W)
+    X0, ok = _triangulate_tracks(tracks, K, W, cam_from_world, options.min_angle_deg)
     tracks, X0 = _subset(tracks, ok), X0[ok]
     if tracks.num_points == 0:
         return nothing("no keypoint track seen under the minimum angle")
-    cam_from_world = np.linalg.inv(W)
     priors = _priors(pairs, options)
     problem = _Problem(K, cam_from_world[:, :3, :3], W[:, :3, 3], X0, tracks, priors, options)
     O0 = len(tracks.frame)
@@ -569,10 +543,9 @@ def frame_depth_scales(result: BundleResult, hits: Mapping[tuple[int, int], Plan
     rays = geometry.rays_through(np.asarray(K, np.float64), xy)  # z = 1
     normals = np.array([summaries[i].normals[j] for i, j in zip(f.tolist(), k.tolist())])
     offsets = np.array([summaries[i].offsets[j] for i, j in zip(f.tolist(), k.tolist())])
-    cos = np.einsum("nj,nj->n", normals, rays)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = z_point * cos / offsets
-    ok = (cos > 1e-3) & (offsets > 0) & (z_point > 0)
+    z_plane = geometry.plane_depth_along_rays(rays, normals, offsets)
+    ok = np.isfinite(z_plane) & (z_point > 0)
+    ratio = z_point / z_plane
     for i in np.unique(f[ok]):
         sel = ok & (f == i)
         if sel.sum() >= min_points:

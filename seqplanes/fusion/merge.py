@@ -490,15 +490,6 @@ def _sample_outline(outline, count: int) -> np.ndarray:
     return xy
 
 
-def _plane_depth(rays: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
-    """Depth (camera z) of the camera-frame plane ``n . X = offset`` along ``rays [M, 3]`` (z = 1); inf where a ray
-    does not meet it in front of the camera."""
-    denom = rays @ normal
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = offset / denom
-    return np.where((denom > 1e-9) & (z > 0), z, np.inf)
-
-
 def confirmed_cover(
     frame: int, k: int, summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, partner: int,
     confirmed: Sequence[int], *, depth_ratio: float = 1.25, samples: int = 200,
@@ -510,7 +501,7 @@ def confirmed_cover(
     front of it; 0 when none does (or the mask has no outline)."""
     sf, sg = summaries[frame], summaries[partner]
     rays = geometry.rays_through(sf.K, _sample_outline(sf.outlines[k], samples))
-    z_f = _plane_depth(rays, sf.normals[k], float(sf.offsets[k]))
+    z_f = geometry.plane_depth_along_rays(rays, sf.normals[k], float(sf.offsets[k]))
     ok = np.isfinite(z_f)
     if not ok.any():
         return 0.0
@@ -528,7 +519,7 @@ def confirmed_cover(
     for q in confirmed:
         on = shapely.contains_xy(sg.outlines[q], uv[:, 0], uv[:, 1])
         if on.any():
-            z_g = _plane_depth(rays_g[on], sg.normals[q], float(sg.offsets[q]))
+            z_g = geometry.plane_depth_along_rays(rays_g[on], sg.normals[q], float(sg.offsets[q]))
             covered[on] |= np.isfinite(z_g) & (z_g * depth_ratio >= z_s[on])
     return float(covered.mean())
 
