@@ -46,7 +46,7 @@ LIBRARY_FLAGS = {
     # train (TrainConfig, LossConfig, DataSpec, run)
     "steps": "--steps", "batch": "--batch", "checkpoint_every": "--checkpoint-every", "log_every": "--log-every",
     "workers": "--workers", "warmup_steps": "--warmup", "lr": "--lr", "backbone_lr_mult": "--backbone-lr-mult",
-    "clip_norm": "--clip", "precision": "--precision", "w_corr": "--corr-weight",
+    "clip_norm": "--clip", "precision": "--precision", "photometric_preset": "--photometric", "w_corr": "--corr-weight",
     "mono_weight_in_pairs": "--mono-weight", "data": "--data", "dataset": "--dataset", "root": "--root",
     "synth_seed": "--synth-seed", "num": "--num", "video_fraction": "--video-fraction", "max_offset": "--max-offset",
     "reuse": "--reuse", "shards": "--shards", "shutter_samples": "--shutter-samples",
@@ -278,6 +278,9 @@ def _add_train(sub) -> None:
                      help="phase 2: weight of the monocular losses beside the pose loss (paper 0.1, after phase 1; "
                      "from scratch a larger weight lets the plane heads learn)")
     opt.add_argument("--seed", type=int, default=0)
+    opt.add_argument("--photometric", choices=("default", "strong"), default="default",
+                     help="pair-phase colour augmentation: default (jitter, grey, blur), or strong (wider jitter, "
+                     "per-channel white balance, tone curve, sensor noise: domain randomisation for real frames)")
     opt.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                      help="auto (default): bf16 where the device computes in bfloat16 (a CPU with AMX or AVX-512 "
                      "BF16, a CUDA device that supports it), else fp32; bf16: the forward under bfloat16 autocast, "
@@ -325,7 +328,7 @@ def _cmd_train(args) -> int:
                              near_views=args.near_views)
         config = loop.TrainConfig.for_phase(
             args.phase, batch=args.batch, lr=args.lr, warmup_steps=args.warmup, clip_norm=args.clip, seed=args.seed,
-            backbone_lr_mult=args.backbone_lr_mult, precision=args.precision,
+            backbone_lr_mult=args.backbone_lr_mult, precision=args.precision, photometric_preset=args.photometric,
             loss=LossConfig(w_corr=args.corr_weight, mono_weight_in_pairs=args.mono_weight),
             **{k: v for k, v in overrides.items() if v is not None},
         )

@@ -132,3 +132,33 @@ def test_gaussian_blur_preserves_constants_and_smooths():
     torch.testing.assert_close(gaussian_blur(const, 1.2), const)
     noise = torch.rand(3, 20, 30, generator=torch.Generator().manual_seed(0))
     assert gaussian_blur(noise, 1.2).std() < 0.6 * noise.std()
+
+
+def test_photometric_strong_preset_adds_white_balance_tone_and_noise():
+    default = PhotometricAugment.preset("default")
+    assert default == PhotometricAugment()  # the shipped runs' augmentation, random stream unchanged
+    image = torch.full((3, 48, 64), 0.5)
+    # white balance alone: each channel scaled by one factor within 1 +- channel_gain
+    wb = PhotometricAugment(brightness=0, contrast=0, saturation=0, hue=0, grey_prob=0, blur_prob=0,
+                            channel_gain=0.2)
+    y = wb(image, torch.Generator().manual_seed(3))
+    per_channel = y.flatten(1)
+    assert torch.allclose(per_channel.std(1), torch.zeros(3), atol=1e-7)
+    gains = per_channel[:, 0] / 0.5
+    assert ((gains - 1).abs() <= 0.2 + 1e-6).all() and gains.std() > 1e-3
+    # noise alone: zero-mean, with a standard deviation inside the drawn range
+    noisy = PhotometricAugment(brightness=0, contrast=0, saturation=0, hue=0, grey_prob=0, blur_prob=0,
+                               noise_prob=1.0, noise_std=(0.02, 0.03))(image, torch.Generator().manual_seed(4))
+    assert abs(float(noisy.mean()) - 0.5) < 0.003 and 0.018 < float(noisy.std()) < 0.032
+    # the tone curve keeps black and white and moves mid-grey
+    ramp = torch.linspace(0, 1, 64).expand(3, 48, 64).contiguous()
+    tone = PhotometricAugment(brightness=0, contrast=0, saturation=0, hue=0, grey_prob=0, blur_prob=0, gamma=0.5)
+    outs = [tone(ramp, torch.Generator().manual_seed(s)) for s in range(8)]
+    assert all(float(o[..., 0].max()) == 0.0 and abs(float(o[..., -1].min()) - 1.0) < 1e-6 for o in outs)
+    assert max(abs(float(o[0, 0, 32]) - float(ramp[0, 0, 32])) for o in outs) > 0.02
+    strong = PhotometricAugment.preset("strong")
+    a = strong(ramp, torch.Generator().manual_seed(5))
+    assert a.shape == ramp.shape and 0 <= float(a.min()) and float(a.max()) <= 1
+    assert torch.equal(a, strong(ramp, torch.Generator().manual_seed(5)))  # a function of the generator seed
+    with pytest.raises(ValueError, match="strong"):
+        PhotometricAugment.preset("extreme")

@@ -60,6 +60,8 @@ class SiftOptions:
     retry_first_octave: int | None = -1  # a pair these keypoints cannot pose is retried with this octave's (or None)
     max_image_size: int = 1024  # the longer image side SIFT runs at; larger images are resized first
     upsample_below_px: int = 512  # images with a shorter longer side start at octave -1 (0: never)
+    peak_threshold: float = 0.02 / 3  # SIFT's contrast threshold on the difference of Gaussians (COLMAP's default)
+    domain_size_pooling: bool = False  # DSP-SIFT descriptors (COLMAP's option for wider baselines; slower)
     max_ratio: float = 0.8  # Lowe's ratio test
     max_distance: float = 0.7  # descriptor distance limit (normalised descriptors)
     cross_check: bool = True
@@ -78,6 +80,8 @@ class SiftOptions:
             if (v is not None or name == "first_octave") and (
                     isinstance(v, bool) or not isinstance(v, int | np.integer) or not -1 <= v <= 3):
                 raise InputError(f"SIFT option {name} must be an integer in -1 .. 3, got {v!r}")
+        if not 0 < self.peak_threshold < 1:
+            raise InputError(f"SIFT option peak_threshold must be in (0, 1), got {self.peak_threshold!r}")
         for name in ("max_ratio", "max_distance"):
             v = getattr(self, name)
             if not 0 < v <= 1:
@@ -174,6 +178,8 @@ class SiftMatcher:
             ext.num_threads = self.options.num_threads
             ext.sift.max_num_features = self.options.max_features
             ext.sift.first_octave = int(first_octave)
+            ext.sift.peak_threshold = float(self.options.peak_threshold)
+            ext.sift.domain_size_pooling = bool(self.options.domain_size_pooling)
             self._extractors[first_octave] = pycolmap.FeatureExtractor.create(ext, pycolmap.Device.cpu)
         return self._extractors[first_octave]
 

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+PHOTOMETRIC_PRESETS = ("default", "strong")
+
 # Rec. 601 luma, the usual weights for "grey"
 _LUMA = torch.tensor([0.299, 0.587, 0.114])
 
@@ -101,6 +103,25 @@ class PhotometricAugment:
     grey_prob: float = 0.1
     blur_prob: float = 0.2
     blur_sigma: tuple[float, float] = (0.1, 1.5)
+    # the camera differences of a real capture beyond a global jitter (all 0 by default: the random stream of the
+    # default augmentation, and so a resumed run, is unchanged). ``channel_gain``: per-channel white-balance factors
+    # in 1 +- it; ``gamma``: the tone curve x^g with log g uniform in +- log(1 + gamma); ``noise_prob``: share of
+    # images given per-pixel Gaussian noise of a standard deviation drawn from ``noise_std``.
+    channel_gain: float = 0.0
+    gamma: float = 0.0
+    noise_prob: float = 0.0
+    noise_std: tuple[float, float] = (0.005, 0.03)
+
+    @classmethod
+    def preset(cls, name: str) -> PhotometricAugment:
+        """``default`` (the shipped runs' augmentation) or ``strong`` (domain randomisation against the real-frame
+        gap: wider jitter, white balance, tone curve, sensor noise, more blur)."""
+        if name == "default":
+            return cls()
+        if name == "strong":
+            return cls(brightness=0.4, contrast=0.4, saturation=0.4, hue=0.08, grey_prob=0.1, blur_prob=0.3,
+                       blur_sigma=(0.1, 2.0), channel_gain=0.15, gamma=0.4, noise_prob=0.5)
+        raise ValueError(f"photometric preset must be one of {PHOTOMETRIC_PRESETS}, got {name!r}")
 
     def __call__(self, image: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         if image.ndim != 3 or image.shape[0] != 3:
@@ -117,6 +138,13 @@ class PhotometricAugment:
             x = (x * _LUMA.to(x)[:, None, None]).sum(0, keepdim=True).expand(3, -1, -1)
         if float(torch.rand((), generator=g)) < self.blur_prob:
             x = gaussian_blur(x, _uniform(g, *self.blur_sigma))
+        if self.channel_gain > 0:
+            gains = 1 + self.channel_gain * (2 * torch.rand(3, generator=g) - 1)
+            x = x * gains.to(x)[:, None, None]
+        if self.gamma > 0:
+            x = x.clamp(0.0, 1.0) ** math.exp(_uniform(g, -math.log1p(self.gamma), math.log1p(self.gamma)))
+        if self.noise_prob > 0 and float(torch.rand((), generator=g)) < self.noise_prob:
+            x = x + _uniform(g, *self.noise_std) * torch.randn(x.shape, generator=g).to(x)
         return x.clamp(0.0, 1.0).contiguous()
 
 

@@ -30,7 +30,7 @@ from seqplanes.io.atomic import check_writable_dir, write_json_atomic
 from seqplanes.model.precision import resolve_precision
 from seqplanes.model.weights import FALLBACK_INPUT_SIZE
 from seqplanes.progress import Progress, no_progress
-from seqplanes.train.augment import GeometricAugment, PhotometricAugment
+from seqplanes.train.augment import PHOTOMETRIC_PRESETS, GeometricAugment, PhotometricAugment
 from seqplanes.train.losses import Criterion, LossConfig, pose_from_prediction
 from seqplanes.train.matcher import MatchCosts
 
@@ -79,6 +79,7 @@ class TrainConfig:
     workers: int = 0  # DataLoader worker processes
     geometric_aug: bool = True  # mono phase only (pairs are never flipped or cropped)
     photometric_aug: bool = False
+    photometric_preset: str = "default"  # PhotometricAugment.preset: "default" or "strong" (domain randomisation)
     # "bf16": the forward under bfloat16 autocast (model/precision.py keeps attention on the CPU, the heads and the
     # pair head float32; losses, gradients and optimiser are float32). Measured on the cpu preset, 128x96, one
     # thread: 1.12x faster per step (CPU time, interleaved in one process); trained 100 steps from scratch, the
@@ -103,6 +104,9 @@ class TrainConfig:
         for name, value in (("warmup_factor", self.warmup_factor), ("decay_gamma", self.decay_gamma),
                             *(("decay_at", v) for v in self.decay_at)):
             validate.number(value, name, low=0.0, high=1.0, low_open=True)
+        if self.photometric_preset not in PHOTOMETRIC_PRESETS:
+            raise InputError(f"`photometric_preset` must be one of {', '.join(PHOTOMETRIC_PRESETS)}, "
+                             f"got {self.photometric_preset!r}")
         if self.precision not in PRECISIONS:
             raise InputError(f"`precision` must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
@@ -574,7 +578,7 @@ def _data_loader(dataset: Dataset, config: TrainConfig, *, collate: Callable, st
                  dist_info: DistInfo) -> DataLoader:
     """Augmented batches of this rank for steps ``start_step ..`` (``StepSampler``: resumable, rooms in blocks)."""
     geometric = GeometricAugment() if config.geometric_aug and config.phase == "mono" else None
-    photometric = PhotometricAugment() if config.photometric_aug else None
+    photometric = PhotometricAugment.preset(config.photometric_preset) if config.photometric_aug else None
     data = AugmentedDataset(dataset, config.phase, geometric, photometric)
     sampler = StepSampler(len(dataset), config.batch, config.steps, start_step, dist_info.rank, dist_info.world,
                           config.seed, block=getattr(dataset, "views_per_room", 1),
