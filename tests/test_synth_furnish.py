@@ -323,3 +323,95 @@ def test_a_sparse_catalogue_still_gives_closed_rooms(tmp_path):
         X = rays[m] * f.depth[m, None].astype(np.float64)
         res = [abs(planes[int(k)][0] @ x - planes[int(k)][1]) for k, x in zip(f.plane_ids[m], X)]
         assert np.percentile(res, 99) < 1e-3
+
+
+def test_uv_texture_modulation_keeps_the_mean_and_filters_by_footprint():
+    from seqplanes.synth.objects import UvTexture
+
+    y, x = np.mgrid[0:16, 0:16]
+    checker = np.where((((x // 2) + (y // 2)) % 2 == 0)[..., None], [0.8, 0.2, 0.2], [0.2, 0.2, 0.8])
+    tex = UvTexture.from_image(checker)
+    assert [lv.shape[:2] for lv in tex.levels] == [(16, 16), (8, 8), (4, 4), (2, 2), (1, 1)]
+    np.testing.assert_allclose(tex.levels[-1].astype(np.float32).reshape(3), 1.0, atol=2e-3)  # mean 1
+    # at texel centres of level 0 the pattern comes back exactly (over the mean colour 0.5, 0.2, 0.5)
+    uv = np.array([[0.5 / 16, 1 - 0.5 / 16], [2.5 / 16, 1 - 0.5 / 16]])  # row 0: texels (0, 0) and (2, 0)
+    fine = tex.sample(uv, np.ones(2))
+    np.testing.assert_allclose(fine, [[1.6, 1.0, 0.4], [0.4, 1.0, 1.6]], atol=2e-3)
+    np.testing.assert_allclose(tex.sample(uv + 1.0, np.ones(2)), fine, atol=1e-5)  # coordinates wrap
+    # a pixel spanning the whole image sees the mean
+    np.testing.assert_allclose(tex.sample(uv, np.full(2, 20.0)), 1.0, atol=2e-3)
+    big = UvTexture.from_image(np.ones((300, 200, 3)) * 0.3)
+    assert max(big.levels[0].shape[:2]) <= 128
+
+
+def test_uv_textured_catalogue_piece_renders_its_image(tmp_path):
+    """An OBJ piece with texture coordinates and a map_Kd image: the model keeps the image, the placed surfaces
+    carry its uv, and the render shows the pattern on the piece (brighter and darker texels around the same mean
+    as the untextured render, which paints it the image's mean colour)."""
+    import dataclasses
+    import io
+    import zipfile
+
+    from _catalog_fixture import IO, RES, _properties
+    from PIL import Image
+
+    from seqplanes.geometry import intrinsics_from_fov
+    from seqplanes.io.preview import look_at
+    from seqplanes.synth.objects import UvTexture, catalog_model
+
+    # a 1.6 x 0.5 x 0.9 m sideboard-like box whose every face maps the whole image
+    lo, hi = np.array([-80.0, 0.0, -25.0]), np.array([80.0, 90.0, 25.0])
+    corners = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
+    faces = [(0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (2, 3, 7, 6), (1, 2, 6, 5), (0, 4, 7, 3)]
+    lines = ["mtllib box.mtl", "usemtl checker"]
+    lines += [f"v {' '.join(f'{v:.3f}' for v in lo + (hi - lo) * np.array(c))}" for c in corners]
+    lines += ["vt 0 0", "vt 1 0", "vt 1 1", "vt 0 1"]
+    lines += [f"f {' '.join(f'{i + 1}/{k + 1}' for k, i in enumerate(f))}" for f in faces]
+    y, x = np.mgrid[0:64, 0:64]
+    img = np.where((((x // 8) + (y // 8)) % 2 == 0)[..., None], [40, 90, 200], [200, 220, 250]).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")
+    piece = {"id": "s#1", "name": "Sideboard", "category": "Living room", "model": "/" + RES + "box.obj",
+             "width": 160, "depth": 50, "height": 90}
+    path = tmp_path / "uv.zip"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr(IO + "DefaultFurnitureCatalog.properties", _properties([piece], {}))
+        z.writestr(IO + "DefaultTexturesCatalog.properties", _properties([], {}))
+        z.writestr(RES + "box.obj", "\n".join(lines) + "\n")
+        z.writestr(RES + "box.mtl", "newmtl checker\nKd 1 1 1\nmap_Kd checker.png\n")
+        z.writestr(RES + "checker.png", buf.getvalue())
+    cat = Catalog.load(path)
+    model = catalog_model(cat, cat.pieces[0])
+    assert len(model.textures) == 1 and isinstance(model.textures[0], UvTexture)
+    W, H = 96, 72
+    K = intrinsics_from_fov(70, W, H)
+    for seed in range(12):
+        room = make_furnished_room(seed, cat, room_type="living")
+        placed = [p for p in room.placements if p.source == "s#1"]
+        mine = [s for s in room.surfaces if placed and s.obj == placed[0].name]
+        if not mine:
+            continue
+        assert all(s.tri_texture is not None and s.textures and s.tri_uv.shape == (len(s.triangles), 3, 2)
+                   for s in mine if s.tri_albedo is not None)
+        c = np.array([*placed[0].center, 0.45])
+        # look from 1.4 m in front of the piece (its front faces the room: +y turned by its yaw)
+        front = np.array([-np.sin(placed[0].yaw), np.cos(placed[0].yaw), 0.0])
+        eye = c + 1.4 * front + [0, 0, 0.6]
+        T = look_at(eye, c, np.array([0.0, 0.0, 1.0]))
+        textured = RoomRenderer(room, texel=0.02, nthreads=1)
+        plain_room = dataclasses.replace(room, surfaces=tuple(
+            dataclasses.replace(s, tri_texture=None, tri_uv=None, textures=()) for s in room.surfaces))
+        plain = RoomRenderer(plain_room, texel=0.02, nthreads=1)
+        ra, rb = textured.radiance(T, K, W, H), plain.radiance(T, K, W, H)
+        _, gid = textured.probe(T, K, W, H)
+        on = np.isin(gid, [k for k, s in enumerate(room.surfaces) if s.obj == placed[0].name])
+        if on.sum() < 300:
+            continue
+        lum_a, lum_b = ra[on].mean(1), rb[on].mean(1)
+        assert np.std(lum_a / np.maximum(lum_b, 1e-6)) > 0.2  # the checker shows
+        assert abs(lum_a.mean() / lum_b.mean() - 1) < 0.15  # around the same mean colour
+        untouched = (gid >= 0) & ~on
+        np.testing.assert_allclose(ra[untouched], rb[untouched], atol=1e-6)  # nothing else changes
+        break
+    else:
+        pytest.fail("the sideboard was never placed in view")

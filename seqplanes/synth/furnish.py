@@ -427,7 +427,7 @@ class _Surfaces:
 
     def plane(self, kind: str, obj: str, verts: np.ndarray, tris: np.ndarray, material: Material, normal: np.ndarray,
               axes: tuple[np.ndarray, np.ndarray] | None = None, emission: float = 0.0,
-              tri_albedo: np.ndarray | None = None, gloss: float = 0.0) -> None:
+              tri_albedo: np.ndarray | None = None, gloss: float = 0.0, uv: tuple = (None, None, ())) -> None:
         """A planar face whose ``normal`` points from the side it is seen from into it."""
         verts = np.asarray(verts, float)
         n = np.asarray(normal, float)
@@ -436,7 +436,8 @@ class _Surfaces:
         self.surfaces.append(Surface(
             plane_id=self.next_id, kind=kind, obj=obj, vertices=verts, triangles=np.asarray(tris, np.int32),
             material=material, normal=n, offset=float(np.mean(verts @ n)), origin=verts[0].copy(), axis_u=u,
-            axis_v=v, emission=float(emission), tri_albedo=tri_albedo, gloss=float(gloss)))
+            axis_v=v, emission=float(emission), tri_albedo=tri_albedo, gloss=float(gloss), tri_texture=uv[0],
+            tri_uv=uv[1], textures=uv[2]))
         self.next_id += 1
 
     def quad(self, kind, obj, p0, du, dv, material, viewer, axes=None, emission: float = 0.0) -> None:
@@ -455,6 +456,25 @@ class _Surfaces:
         mat = model.mesh.tri_material
         alb = look.albedo[mat]
         reg = model.regions
+        # a textured material keeps its image (uv) unless the look gave it a material of its own
+        textured = np.array([bool(model.textures) and model.textures[k] is not None and look.materials[k] is None
+                             for k in range(len(model.albedo))] + [False])
+        tri_textured = textured[mat]
+        if tri_textured.any():
+            tri_textured &= np.isfinite(model.mesh.corner_uv).all(axis=(1, 2))
+
+        def uv_of(sel: np.ndarray) -> tuple:
+            """``(tri_texture, tri_uv, textures)`` of triangles ``sel`` (Nones where none is textured)."""
+            t = tri_textured[sel]
+            if not t.any():
+                return None, None, ()
+            used = np.unique(mat[sel][t])
+            local = np.full(len(model.albedo), -1, np.int16)
+            local[used] = np.arange(len(used), dtype=np.int16)
+            return (np.where(t, local[mat[sel]], -1).astype(np.int16),
+                    np.nan_to_num(model.mesh.corner_uv[sel]).astype(np.float32),
+                    tuple(model.textures[int(k)] for k in used))
+
         for r in range(reg.count):
             sel = np.flatnonzero(reg.labels == r)
             used = np.unique(mat[sel])
@@ -472,7 +492,8 @@ class _Surfaces:
             # highlights only on large faces (table tops, cabinet doors): they are what one sees shine
             self.plane(p.role, p.name, verts, tris, single if single is not None else _FLAT, normal, axes,
                        tri_albedo=None if single is not None else alb[sel].astype(np.float32),
-                       gloss=float(look.gloss[used].max()) if reg.areas[r] >= 0.25 else 0.0)
+                       gloss=float(look.gloss[used].max()) if reg.areas[r] >= 0.25 else 0.0,
+                       uv=(None, None, ()) if single is not None else uv_of(sel))
         rest = np.flatnonzero(reg.labels < 0)
         if rest.size:
             V = X[T[rest]].reshape(-1, 3)
@@ -483,7 +504,8 @@ class _Surfaces:
             self.surfaces.append(Surface(
                 plane_id=0, kind=p.role, obj=p.name, vertices=V, triangles=np.arange(len(V), dtype=np.int32).reshape(
                     -1, 3), material=_FLAT, normal=np.zeros(3), offset=0.0, origin=np.array([*p.center, 0.0]),
-                axis_u=np.zeros(3), axis_v=np.zeros(3), vertex_normals=N, tri_albedo=alb[rest].astype(np.float32)))
+                axis_u=np.zeros(3), axis_v=np.zeros(3), vertex_normals=N, tri_albedo=alb[rest].astype(np.float32),
+                **dict(zip(("tri_texture", "tri_uv", "textures"), uv_of(rest)))))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -17,6 +17,53 @@ from seqplanes.synth.materials import sample_material
 from seqplanes.synth.planar import PlanarRegions, face_normals_areas, planar_regions
 
 MIN_PLANE_AREA = 0.02  # m^2: coplanar regions of a mesh smaller than this are non-plane
+UV_TEXTURE_PX = 128  # longer side a model's texture image is kept at (mip level 0)
+
+
+@dataclass(frozen=True)
+class UvTexture:
+    """A textured material's image as a modulation of the material's albedo: the image divided by its mean colour
+    (mean 1, so a placed copy keeps its jittered albedo on average and gains the image's pattern), as mip levels
+    ``[h, w, 3]`` float16, finest first, each half the previous (2x2 box filter). Texture coordinates wrap."""
+
+    levels: tuple[np.ndarray, ...]
+
+    @classmethod
+    def from_image(cls, linear_rgb: np.ndarray, max_px: int = UV_TEXTURE_PX) -> UvTexture:
+        """From a linear RGB image ``[h, w, 3]`` (any size: resized so its longer side is at most ``max_px``)."""
+        img = np.asarray(linear_rgb, np.float32)
+        h, w = img.shape[:2]
+        f = max(1, int(np.ceil(max(h, w) / max_px)))
+        if f > 1:  # box-average f x f blocks (crop to a multiple of f first)
+            img = img[: h // f * f, : w // f * f].reshape(h // f, f, w // f, f, 3).mean(axis=(1, 3))
+        mod = img / np.maximum(img.reshape(-1, 3).mean(axis=0), 1e-4)
+        levels = [np.clip(mod, 0.0, 8.0)]
+        while min(levels[-1].shape[:2]) >= 2:
+            a = levels[-1]
+            a = a[: a.shape[0] // 2 * 2, : a.shape[1] // 2 * 2]
+            levels.append(a.reshape(a.shape[0] // 2, 2, a.shape[1] // 2, 2, 3).mean(axis=(1, 3)))
+        return cls(tuple(x.astype(np.float16) for x in levels))
+
+    def sample(self, uv: np.ndarray, texels_per_px: np.ndarray) -> np.ndarray:
+        """``[N, 3]`` float32 modulation at texture coordinates ``uv [N, 2]`` (u right, v up, wrapping), bilinear on
+        the mip level whose texel matches the pixel's footprint (``texels_per_px [N]``: level-0 texels one pixel
+        spans)."""
+        uv = np.asarray(uv, np.float64)
+        lvl = np.clip(np.floor(np.log2(np.maximum(texels_per_px, 1.0)) + 0.5), 0, len(self.levels) - 1).astype(int)
+        out = np.empty((len(uv), 3), np.float32)
+        for k in np.unique(lvl):
+            sel = np.flatnonzero(lvl == k)
+            img = self.levels[k]
+            h, w = img.shape[:2]
+            x = np.mod(uv[sel, 0], 1.0) * w - 0.5
+            y = np.mod(1.0 - uv[sel, 1], 1.0) * h - 0.5  # OBJ's v points up, image rows down
+            x0, y0 = np.floor(x), np.floor(y)
+            fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+            x0, y0 = x0.astype(int) % w, y0.astype(int) % h
+            x1, y1 = (x0 + 1) % w, (y0 + 1) % h
+            out[sel] = ((1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x1])
+                        + fy * ((1 - fx) * img[y1, x0] + fx * img[y1, x1]))
+        return out
 
 
 @dataclass(frozen=True)
@@ -39,6 +86,7 @@ class Model:
     albedo: np.ndarray  # [M, 3] linear albedo per material (a textured material: its image's mean colour)
     plane_area: np.ndarray  # [M] square metres of planar regions drawn with each material
     source: str  # catalogue id or "procedural:<what>"
+    textures: tuple = ()  # [M] UvTexture of each textured material with uv coordinates, else None (empty: none)
 
 
 def _supports(mesh: PieceMesh, regions: PlanarRegions) -> tuple[Support, ...]:
@@ -68,7 +116,7 @@ def _supports(mesh: PieceMesh, regions: PlanarRegions) -> tuple[Support, ...]:
 
 
 def make_model(mesh: PieceMesh, source: str, albedo: np.ndarray | None = None, planar: bool | str = True,
-               supports: bool = True) -> Model:
+               supports: bool = True, textures: tuple = ()) -> Model:
     """A :class:`Model` of a mesh (glass triangles dropped); ``albedo [M, 3]`` overrides the materials' colours.
     ``planar=False``: no planes at all (cloth, whose flat-ish facets are not planes); ``"boxes"``: a mesh of
     ``box_mesh``, each quad its own plane when large enough (no clustering needed); ``supports=False``: no
@@ -98,7 +146,7 @@ def make_model(mesh: PieceMesh, source: str, albedo: np.ndarray | None = None, p
     planar = regions.labels >= 0
     plane_area = np.bincount(mesh.tri_material[planar], weights=areas[planar], minlength=len(mesh.materials))
     return Model(mesh=mesh, regions=regions, supports=_supports(mesh, regions) if supports else (),
-                 albedo=np.asarray(albedo), plane_area=plane_area, source=source)
+                 albedo=np.asarray(albedo), plane_area=plane_area, source=source, textures=tuple(textures))
 
 
 @functools.lru_cache(maxsize=1)
@@ -119,9 +167,27 @@ def catalog_model(catalog: Catalog, piece: CatalogPiece) -> Model | None:
             return None
         albedo = np.stack([catalog.mean_color(piece.archive, m.texture) * np.maximum(m.diffuse, 0.2) / 0.8
                            if m.texture else m.diffuse for m in mesh.materials])
-        return make_model(mesh, piece.id, np.clip(albedo, 0.0, 1.0))
+        return make_model(mesh, piece.id, np.clip(albedo, 0.0, 1.0), textures=_uv_textures(catalog, piece, mesh))
 
     return catalog.persisted(piece.archive, ("model", piece.archive, piece.id), make, _model_code_version())
+
+
+def _uv_textures(catalog: Catalog, piece: CatalogPiece, mesh: PieceMesh) -> tuple:
+    """``[M]`` :class:`UvTexture` per material whose image can be read and whose triangles have texture
+    coordinates (else None); empty when the mesh has none."""
+    if mesh.corner_uv is None:
+        return ()
+    has_uv = np.isfinite(mesh.corner_uv).all(axis=(1, 2))
+    out = []
+    for k, m in enumerate(mesh.materials):
+        tex = None
+        if m.texture and has_uv[mesh.tri_material == k].any():
+            try:
+                tex = UvTexture.from_image(catalog.texture_image(piece.archive, m.texture))
+            except (KeyError, OSError, ValueError):
+                tex = None
+        out.append(tex)
+    return tuple(out) if any(t is not None for t in out) else ()
 
 
 def box_mesh(boxes: list[tuple], n_materials: int, colors: np.ndarray, bottoms: bool = False) -> PieceMesh:

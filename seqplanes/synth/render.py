@@ -167,6 +167,7 @@ class RoomRenderer:
         self.world_normals = np.array([s.normal for s in room.surfaces], np.float64)
         self._textures: dict[int, Texture] = {}
         self._corner_light: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._uv_densities: dict[int, np.ndarray] = {}
         lo, hi = room.floor_polygon.min(axis=0), room.floor_polygon.max(axis=0)
         zs = (0.0, room.height)
         self._room_box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in zs])
@@ -411,7 +412,7 @@ class RoomRenderer:
         for k, a, b in zip(g[starts], starts, ends):
             s = self.room.surfaces[int(k)]
             if s.is_mesh:
-                rad[a:b] = self._shade_mesh(int(k), order[a:b], prim, bary, d[a:b])
+                rad[a:b] = self._shade_mesh(int(k), order[a:b], prim, bary, d[a:b], th[a:b] * dnorm[a:b] / f)
                 continue
             if s.is_plane:
                 cos = np.abs(d[a:b] @ s.normal.astype(np.float32)) / dnorm[a:b]
@@ -429,6 +430,8 @@ class RoomRenderer:
             rad[a:b] = sample_texture(self.texture(int(k)), u, v, footprint)
             if s.tri_albedo is not None:
                 rad[a:b] *= s.tri_albedo[prim[order[a:b]]]
+            if s.tri_texture is not None:
+                rad[a:b] *= self._uv_modulation(int(k), prim[order[a:b]], bary[order[a:b]], footprint)
             if s.gloss > 0:
                 glossy.append((a, b, s))
             if not s.is_plane:
@@ -441,9 +444,41 @@ class RoomRenderer:
         out[order] = rad
         return out
 
-    def _shade_mesh(self, k: int, idx: np.ndarray, prim: np.ndarray, bary: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """Radiance of the pixels ``idx`` on non-planar mesh surface ``k``: triangle albedo x the corner light of
-        the side seen, blended barycentrically."""
+    def _uv_density(self, k: int) -> np.ndarray:
+        """``[T]`` texture-coordinate units per metre of each triangle of uv-textured surface ``k`` (cached)."""
+        dens = self._uv_densities.get(k)
+        if dens is None:
+            s = self.room.surfaces[k]
+            P = np.asarray(s.vertices, np.float64)[s.triangles]
+            world = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
+            e1, e2 = s.tri_uv[:, 1] - s.tri_uv[:, 0], s.tri_uv[:, 2] - s.tri_uv[:, 0]
+            dens = np.sqrt(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) / np.maximum(world, 1e-12))
+            self._uv_densities[k] = dens
+        return dens
+
+    def _uv_modulation(self, k: int, tri: np.ndarray, bary: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+        """``[N, 3]`` texture modulation of the albedo at hits on triangles ``tri [N]`` (barycentric ``bary [N, 2]``)
+        of uv-textured surface ``k``, each filtered to its pixel's ``footprint [N]`` (metres); 1 where untextured."""
+        s = self.room.surfaces[k]
+        out = np.ones((len(tri), 3), np.float32)
+        ti = s.tri_texture[tri]
+        if not (ti >= 0).any():
+            return out
+        w1, w2 = bary[:, 0:1], bary[:, 1:2]
+        c = s.tri_uv[tri]
+        uv = (1 - w1 - w2) * c[:, 0] + w1 * c[:, 1] + w2 * c[:, 2]
+        dens = self._uv_density(k)[tri]
+        for t in np.unique(ti[ti >= 0]):
+            sel = np.flatnonzero(ti == t)
+            tex = s.textures[int(t)]
+            out[sel] = tex.sample(uv[sel], footprint[sel] * dens[sel] * max(tex.levels[0].shape[:2]))
+        return out
+
+    def _shade_mesh(self, k: int, idx: np.ndarray, prim: np.ndarray, bary: np.ndarray, d: np.ndarray,
+                    footprint: np.ndarray) -> np.ndarray:
+        """Radiance of the pixels ``idx`` on non-planar mesh surface ``k``: triangle albedo (x its uv texture,
+        filtered to the pixel ``footprint`` in metres) x the corner light of the side seen, blended
+        barycentrically."""
         s = self.room.surfaces[k]
         front, back, fn = self.corner_light(k)
         tri = prim[idx]
@@ -453,7 +488,10 @@ class RoomRenderer:
         irr = np.where(back_side[:, None],
                        (1 - w1 - w2) * back[c] + w1 * back[c + 1] + w2 * back[c + 2],
                        (1 - w1 - w2) * front[c] + w1 * front[c + 1] + w2 * front[c + 2])
-        return s.tri_albedo[tri] * irr
+        albedo = s.tri_albedo[tri]
+        if s.tri_texture is not None:
+            albedo = albedo * self._uv_modulation(k, tri, bary[idx], footprint)
+        return albedo * irr
 
     def _specular(self, X: np.ndarray, view_dir: np.ndarray, n: np.ndarray, gloss: np.ndarray,
                   shininess: float = 40.0) -> np.ndarray:

@@ -45,6 +45,11 @@ class Surface:
     # then bake light only); a non-planar mesh part also needs vertex_normals [V, 3] per corner (unindexed)
     tri_albedo: np.ndarray | None = None
     gloss: float = 0.0  # strength of a mild specular highlight of the point lights (planes; 0 = matte)
+    # uv-textured meshes: per-triangle index into ``textures`` (objects.UvTexture, a modulation of tri_albedo with
+    # mean 1; -1 = none) and the triangle corners' texture coordinates [T, 3, 2]
+    tri_texture: np.ndarray | None = None
+    tri_uv: np.ndarray | None = None
+    textures: tuple = ()
 
     @property
     def is_plane(self) -> bool:
