@@ -59,6 +59,8 @@ def test_roles_of_catalogue_pieces(catalog):
 def test_room_types_choose_their_furniture(rooms):
     need = {"bedroom": "bed", "living": "sofa", "kitchen": "kitchen_base", "office": "desk"}
     for t, rs in rooms.items():
+        if t == "corridor":
+            continue
         for r in rs:
             roles = collections.Counter(p.role for p in r.placements)
             assert roles[need[t]] >= 1, (t, roles)
@@ -415,3 +417,34 @@ def test_uv_textured_catalogue_piece_renders_its_image(tmp_path):
         break
     else:
         pytest.fail("the sideboard was never placed in view")
+
+
+def test_corridors_are_long_and_narrow_with_several_doors(rooms, catalog):
+    """A corridor: 1.5-2.6 m wide, 5-10 m long (straight or an L), 2-5 doors, a few pieces along its walls; drawn
+    for about a tenth of the seeds on a stream of its own, so the other seeds keep their rooms."""
+    for r in rooms["corridor"]:
+        assert r.info["room_type"] == "corridor"
+        roles = collections.Counter(p.role for p in r.placements)
+        assert roles["door"] >= 2 and roles["window"] <= 1
+        poly = r.floor_polygon
+        assert len(poly) in (4, 6)
+        edges = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)
+        assert 5.0 - 1e-6 <= edges.max() <= 10.0 + 1e-6 and 1.5 - 1e-6 <= edges.min() <= 2.6 + 1e-6
+        assert roles["bed"] == roles["sofa"] == roles["desk"] == 0
+    drawn = [make_furnished_room(s, catalog).info["room_type"] for s in range(40)]
+    assert 1 <= drawn.count("corridor") <= 10
+    # a seed drawn as another type has the room it had before corridors existed: same type as the draw without one
+    from seqplanes.synth import furnish
+
+    kept = [s for s, t in enumerate(drawn) if t != "corridor"][:3]
+    with_corridors = {s: make_furnished_room(s, catalog) for s in kept}
+    old = furnish.CORRIDOR_SHARE
+    try:
+        furnish.CORRIDOR_SHARE = 0.0
+        for s in kept:
+            a, b = with_corridors[s], make_furnished_room(s, catalog)
+            assert a.info["room_type"] == b.info["room_type"] == drawn[s]
+            np.testing.assert_array_equal(a.floor_polygon, b.floor_polygon)
+            assert [p.name for p in a.placements] == [p.name for p in b.placements]
+    finally:
+        furnish.CORRIDOR_SHARE = old

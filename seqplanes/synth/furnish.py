@@ -42,8 +42,9 @@ from seqplanes.synth.scenes import (
     polygon_edge_distance,
 )
 
-ROOM_TYPES = ("bedroom", "living", "kitchen", "office")
-_ROOM_TYPE_P = (0.3, 0.3, 0.2, 0.2)
+ROOM_TYPES = ("bedroom", "living", "kitchen", "office", "corridor")
+_ROOM_TYPE_P = (0.3, 0.3, 0.2, 0.2)  # of the first four; a corridor is drawn first, on its own random stream
+CORRIDOR_SHARE = 0.1  # share of drawn rooms that are corridors (the other seeds keep the rooms they always had)
 MAX_MODEL_BYTES = 1_500_000  # larger OBJ files (over ~30 000 triangles; 5% of the furniture package) are left out
 _FLAT = Material(family="paint", colors=np.full((3, 3), 0.5), scale=1.0, strength=0.0, seed=0)
 _UP = np.array([0.0, 0.0, 1.0])
@@ -544,10 +545,15 @@ def make_furnished_room(seed: int, catalog: Catalog, *, room_type: str | None = 
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xCA7A]))
     roles = catalog_roles(catalog)
     if room_type is None:
-        room_type = ROOM_TYPES[int(rng.choice(len(ROOM_TYPES), p=_ROOM_TYPE_P))]
+        corridor = np.random.default_rng(np.random.SeedSequence([int(seed), 0xC0DD])).random() < CORRIDOR_SHARE
+        room_type = ROOM_TYPES[int(rng.choice(4, p=_ROOM_TYPE_P))]
+        room_type = "corridor" if corridor else room_type
     if room_type not in ROOM_TYPES:
         raise ValueError(f"room_type must be one of {ROOM_TYPES}, got {room_type!r}")
-    poly = _plan_general(rng) if rng.random() < 0.2 else _plan_manhattan(rng)
+    if room_type == "corridor":
+        poly = _plan_corridor(rng)
+    else:
+        poly = _plan_general(rng) if rng.random() < 0.2 else _plan_manhattan(rng)
     if _polygon_area(poly) < 0:
         poly = poly[::-1].copy()
     yaw0 = rng.uniform(-np.pi, np.pi)
@@ -560,7 +566,7 @@ def make_furnished_room(seed: int, catalog: Catalog, *, room_type: str | None = 
     def model_of(piece: CatalogPiece) -> Model | None:
         return catalog_model(catalog, piece)
 
-    _place_openings(L, roles, model_of, rng)
+    _place_openings(L, roles, model_of, rng, corridor=room_type == "corridor")
     wall_mat = surface_material(rng, "wall", catalog)
     for i, (a, e, m, Lw) in enumerate(L.edges):
         ops = [o for o in L.openings if o["wall"] == i]
@@ -623,10 +629,24 @@ def _size(p: CatalogPiece) -> tuple[float, float, float]:
     return (p.width, p.depth, p.height)
 
 
-def _place_openings(L: _Layout, roles: dict, model_of, rng: np.random.Generator) -> None:
-    """Doors (1-2) and windows (0-3) on the walls, not overlapping each other or the room's corners."""
-    plan = [("door", int(rng.choice([1, 2], p=[0.7, 0.3])))]
-    plan.append(("window", int(rng.choice(4, p=[0.12, 0.43, 0.33, 0.12]))))
+def _plan_corridor(rng: np.random.Generator) -> np.ndarray:
+    """A corridor's floor polygon: 1.5-2.6 m wide and 5-10 m long, straight (70%) or turning a corner into a
+    second arm of 2.5-5 m (an L, 6 walls)."""
+    w, length = rng.uniform(1.5, 2.6), rng.uniform(5.0, 10.0)
+    if rng.random() < 0.7:
+        return np.array([[0, 0], [length, 0], [length, w], [0, w]], float)
+    arm = rng.uniform(2.5, 5.0)
+    return np.array([[0, 0], [length, 0], [length, w + arm], [length - w, w + arm], [length - w, w], [0, w]], float)
+
+
+def _place_openings(L: _Layout, roles: dict, model_of, rng: np.random.Generator, corridor: bool = False) -> None:
+    """Doors (1-2) and windows (0-3) on the walls, not overlapping each other or the room's corners; a corridor
+    has 2-5 doors and at most one window."""
+    if corridor:
+        plan = [("door", int(rng.integers(2, 6))), ("window", int(rng.random() < 0.4))]
+    else:
+        plan = [("door", int(rng.choice([1, 2], p=[0.7, 0.3])))]
+        plan.append(("window", int(rng.choice(4, p=[0.12, 0.43, 0.33, 0.12]))))
     for role, n in plan:
         for _ in range(n):
             piece = _choose(rng, roles.get(role, ()))
@@ -766,7 +786,8 @@ def _chairs_around(L: _Layout, table: Placement, chairs: tuple, model_of, rng: n
 _FILL = {"bedroom": ("dresser", "bookcase", "armchair", "plant", "wardrobe", "chair"),
          "living": ("bookcase", "dresser", "armchair", "plant", "chair", "floor_lamp"),
          "kitchen": ("dresser", "chair", "plant", "kitchen_base"),
-         "office": ("bookcase", "dresser", "plant", "chair", "desk", "wardrobe")}
+         "office": ("bookcase", "dresser", "plant", "chair", "desk", "wardrobe"),
+         "corridor": ("dresser", "bookcase", "plant", "chair", "armchair", "wardrobe")}
 
 
 def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.Generator) -> None:
@@ -877,6 +898,10 @@ def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.G
         if u() < 0.7:
             wall_piece("fridge")
         table_with_chairs(max_chairs=int(rng.integers(2, 5)))
+    elif room_type == "corridor":  # a few pieces along the walls: sideboards, a bench or armchair, shelves, plants
+        for role in ("dresser", "bookcase", "plant"):
+            if u() < 0.6:
+                wall_piece(role)
     else:  # office
         for _ in range(int(rng.integers(2, 5))):
             desk_with_chair()
@@ -884,7 +909,7 @@ def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.G
             wall_piece("bookcase")
         if u() < 0.35:
             table_with_chairs(max_chairs=4)
-    target = float(rng.uniform(0.2, 0.4))
+    target = float(rng.uniform(0.05, 0.15)) if room_type == "corridor" else float(rng.uniform(0.2, 0.4))
     fails = 0
     while L.floor_coverage() < target and fails < 10:
         if wall_piece(str(rng.choice(_FILL[room_type]))) is None:
