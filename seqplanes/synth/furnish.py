@@ -43,7 +43,7 @@ from seqplanes.synth.scenes import (
 )
 
 ROOM_TYPES = ("bedroom", "living", "kitchen", "office", "corridor")
-_ROOM_TYPE_P = (0.3, 0.3, 0.2, 0.2)  # of the first four; a corridor is drawn first, on its own random stream
+_ROOM_TYPE_P = (0.3, 0.3, 0.2, 0.2)  # of the first four; whether a room is a corridor is drawn on a stream of its own
 CORRIDOR_SHARE = 0.1  # share of drawn rooms that are corridors (the other seeds keep the rooms they always had)
 MAX_MODEL_BYTES = 1_500_000  # larger OBJ files (over ~30 000 triangles; 5% of the furniture package) are left out
 _FLAT = Material(family="paint", colors=np.full((3, 3), 0.5), scale=1.0, strength=0.0, seed=0)
@@ -428,8 +428,9 @@ class _Surfaces:
 
     def plane(self, kind: str, obj: str, verts: np.ndarray, tris: np.ndarray, material: Material, normal: np.ndarray,
               axes: tuple[np.ndarray, np.ndarray] | None = None, emission: float = 0.0,
-              tri_albedo: np.ndarray | None = None, gloss: float = 0.0, uv: tuple = (None, None, ())) -> None:
-        """A planar face whose ``normal`` points from the side it is seen from into it."""
+              tri_albedo: np.ndarray | None = None, gloss: float = 0.0, uv: dict | None = None) -> None:
+        """A planar face whose ``normal`` points from the side it is seen from into it; ``uv``: the uv-texture
+        fields of :class:`Surface` (``tri_texture``, ``tri_uv``, ``textures``) of a textured mesh face."""
         verts = np.asarray(verts, float)
         n = np.asarray(normal, float)
         n = n / np.linalg.norm(n)
@@ -437,8 +438,7 @@ class _Surfaces:
         self.surfaces.append(Surface(
             plane_id=self.next_id, kind=kind, obj=obj, vertices=verts, triangles=np.asarray(tris, np.int32),
             material=material, normal=n, offset=float(np.mean(verts @ n)), origin=verts[0].copy(), axis_u=u,
-            axis_v=v, emission=float(emission), tri_albedo=tri_albedo, gloss=float(gloss), tri_texture=uv[0],
-            tri_uv=uv[1], textures=uv[2]))
+            axis_v=v, emission=float(emission), tri_albedo=tri_albedo, gloss=float(gloss), **(uv or {})))
         self.next_id += 1
 
     def quad(self, kind, obj, p0, du, dv, material, viewer, axes=None, emission: float = 0.0) -> None:
@@ -464,17 +464,17 @@ class _Surfaces:
         if tri_textured.any():
             tri_textured &= np.isfinite(model.mesh.corner_uv).all(axis=(1, 2))
 
-        def uv_of(sel: np.ndarray) -> tuple:
-            """``(tri_texture, tri_uv, textures)`` of triangles ``sel`` (Nones where none is textured)."""
+        def uv_of(sel: np.ndarray) -> dict:
+            """The :class:`Surface` uv-texture fields of triangles ``sel`` (empty where none is textured)."""
             t = tri_textured[sel]
             if not t.any():
-                return None, None, ()
+                return {}
             used = np.unique(mat[sel][t])
             local = np.full(len(model.albedo), -1, np.int16)
             local[used] = np.arange(len(used), dtype=np.int16)
-            return (np.where(t, local[mat[sel]], -1).astype(np.int16),
-                    np.nan_to_num(model.mesh.corner_uv[sel]).astype(np.float32),
-                    tuple(model.textures[int(k)] for k in used))
+            return {"tri_texture": np.where(t, local[mat[sel]], -1).astype(np.int16),
+                    "tri_uv": np.nan_to_num(model.mesh.corner_uv[sel]).astype(np.float32),
+                    "textures": tuple(model.textures[int(k)] for k in used)}
 
         for r in range(reg.count):
             sel = np.flatnonzero(reg.labels == r)
@@ -494,7 +494,7 @@ class _Surfaces:
             self.plane(p.role, p.name, verts, tris, single if single is not None else _FLAT, normal, axes,
                        tri_albedo=None if single is not None else alb[sel].astype(np.float32),
                        gloss=float(look.gloss[used].max()) if reg.areas[r] >= 0.25 else 0.0,
-                       uv=(None, None, ()) if single is not None else uv_of(sel))
+                       uv=None if single is not None else uv_of(sel))
         rest = np.flatnonzero(reg.labels < 0)
         if rest.size:
             V = X[T[rest]].reshape(-1, 3)
@@ -506,7 +506,7 @@ class _Surfaces:
                 plane_id=0, kind=p.role, obj=p.name, vertices=V, triangles=np.arange(len(V), dtype=np.int32).reshape(
                     -1, 3), material=_FLAT, normal=np.zeros(3), offset=0.0, origin=np.array([*p.center, 0.0]),
                 axis_u=np.zeros(3), axis_v=np.zeros(3), vertex_normals=N, tri_albedo=alb[rest].astype(np.float32),
-                **dict(zip(("tri_texture", "tri_uv", "textures"), uv_of(rest)))))
+                **uv_of(rest)))
 
 
 # --------------------------------------------------------------------------------------------------
