@@ -448,3 +448,26 @@ def test_corridors_are_long_and_narrow_with_several_doors(rooms, catalog):
             assert [p.name for p in a.placements] == [p.name for p in b.placements]
     finally:
         furnish.CORRIDOR_SHARE = old
+
+
+def test_small_objects_of_every_kind_fit_their_limits():
+    """Every kind of small object (bottles with shoulder and neck, cans, cubes among them) is made, inside the
+    size it was given, with one material per part and consistent per-triangle arrays."""
+    from seqplanes.synth.objects import SMALL_KINDS, small_object
+
+    rng = np.random.default_rng(0)
+    seen = collections.Counter()
+    for _ in range(400):
+        made = small_object(rng, 0.4, 0.4, 0.3)
+        if made is None:
+            continue
+        kind, mesh = made
+        seen[kind] += 1
+        ext = mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)
+        assert ext[0] <= 0.4 and ext[1] <= 0.4 and ext[2] <= 0.3 and mesh.vertices[:, 2].min() == 0.0
+        T = len(mesh.triangles)
+        assert len(mesh.tri_material) == len(mesh.tri_group) == len(mesh.corner_normals) == T
+        assert mesh.tri_material.max() < len(mesh.materials) and mesh.triangles.max() < len(mesh.vertices)
+        if kind == "bottle":
+            assert len(mesh.materials) == 3 and 0.23 <= ext[2] <= 0.38  # body, shoulder, neck
+    assert set(seen) == set(SMALL_KINDS)

@@ -45,6 +45,9 @@ from seqplanes.synth.scenes import (
 ROOM_TYPES = ("bedroom", "living", "kitchen", "office", "corridor")
 _ROOM_TYPE_P = (0.3, 0.3, 0.2, 0.2)  # of the first four; whether a room is a corridor is drawn on a stream of its own
 CORRIDOR_SHARE = 0.1  # share of drawn rooms that are corridors (the other seeds keep the rooms they always had)
+# small objects per support surface: Poisson with mean min(max, base + per_m2 x its area); real desks and shelves
+# hold many (bottles, cans, boxes, papers): 1.2 m2 of table gets ~9, a 0.3 m2 shelf board ~3.6
+CLUTTER_BASE, CLUTTER_PER_M2, CLUTTER_MAX = 1.5, 7.0, 9.0
 MAX_MODEL_BYTES = 1_500_000  # larger OBJ files (over ~30 000 triangles; 5% of the furniture package) are left out
 _FLAT = Material(family="paint", colors=np.full((3, 3), 0.5), scale=1.0, strength=0.0, seed=0)
 _UP = np.array([0.0, 0.0, 1.0])
@@ -1077,7 +1080,7 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                               support=support.name, support_z=z, support_clearance=clear)
                 if _fits_on(L, p, tri, support):
                     L.add(p, model=make_model(mesh, f"procedural:{role}", planar="boxes", supports=False))
-        n = int(rng.poisson(min(5.0, 1.0 + 4.0 * area)))
+        n = int(rng.poisson(min(CLUTTER_MAX, CLUTTER_BASE + CLUTTER_PER_M2 * area)))
         lamp = support.role in ("bedside", "desk", "dresser") and rng.random() < 0.4  # one lamp, on these only
         for j in range(n + lamp):
             mesh = None
@@ -1115,8 +1118,8 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                               support_z=z, support_clearance=clear)
                 if _fits_on(L, p, tri, support):
                     if model is None:
-                        model = make_model(mesh, src, planar="boxes" if role in ("stack", "box", "papers") else True,
-                                           supports=False)
+                        boxes = role in ("stack", "box", "papers", "cube")
+                        model = make_model(mesh, src, planar="boxes" if boxes else True, supports=False)
                     L.add(p, model=model)
                     break
 

@@ -6,6 +6,7 @@ z up, the box ``[-w/2, w/2] x [-d/2, d/2] x [0, h]``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import sys
 from dataclasses import dataclass
@@ -278,9 +279,26 @@ def books_mesh(rng: np.random.Generator, length: float, depth: float, max_h: flo
     return box_mesh(boxes, len(colors), np.clip(np.array(colors), 0.01, 0.9))
 
 
+def _on_top(base: PieceMesh, top: PieceMesh, dz: float) -> PieceMesh:
+    """One mesh of ``base`` and ``top`` raised by ``dz`` (a bottle's neck on its body), materials kept apart."""
+    m = len(base.materials)
+    return PieceMesh(vertices=np.concatenate([base.vertices, top.vertices + [0.0, 0.0, dz]]),
+                     triangles=np.concatenate([base.triangles, top.triangles + len(base.vertices)]),
+                     tri_material=np.concatenate([base.tri_material, top.tri_material + m]),
+                     tri_group=np.concatenate([base.tri_group, top.tri_group]),
+                     corner_normals=np.concatenate([base.corner_normals, top.corner_normals]), corner_uv=None,
+                     materials=base.materials + tuple(dataclasses.replace(x, name=f"m{m + i}")
+                                                      for i, x in enumerate(top.materials)), groups=base.groups)
+
+
+SMALL_KINDS = ("stack", "box", "mug", "vase", "papers", "bottle", "can", "cube")
+_SMALL_P = (0.22, 0.14, 0.14, 0.1, 0.12, 0.14, 0.08, 0.06)
+
+
 def small_object(rng: np.random.Generator, max_w: float, max_d: float, max_h: float):
-    """(role, mesh) of a small object made here: a stack of books, a box, a mug or vase, papers."""
-    kind = str(rng.choice(["stack", "box", "mug", "vase", "papers"], p=[0.3, 0.2, 0.2, 0.15, 0.15]))
+    """(role, mesh) of a small object made here: a stack of books, a box, a mug or vase, papers, a bottle (body,
+    shoulder and neck), a can, a small cube (dice, a toy, a tissue box)."""
+    kind = str(rng.choice(SMALL_KINDS, p=_SMALL_P))
     col = lambda: np.clip(sample_material(rng, "object").colors[0], 0.01, 0.9)  # noqa: E731
     if kind == "stack":
         n = int(rng.integers(2, 6))
@@ -296,6 +314,17 @@ def small_object(rng: np.random.Generator, max_w: float, max_d: float, max_h: fl
     elif kind == "box":
         w, d, h = rng.uniform(0.15, 0.5), rng.uniform(0.15, 0.4), rng.uniform(0.08, 0.35)
         mesh = box_mesh([((-w / 2, -d / 2, 0), (w / 2, d / 2, h), 0)], 1, col()[None])
+    elif kind == "bottle":
+        r, h = float(rng.uniform(0.03, 0.045)), float(rng.uniform(0.16, 0.26))
+        body = cylinder_mesh(r, h, col())
+        shoulder = cylinder_mesh(r * 0.6, 0.025, col())
+        neck = cylinder_mesh(float(rng.uniform(0.011, 0.015)), float(rng.uniform(0.05, 0.09)), col())
+        mesh = _on_top(_on_top(body, shoulder, h), neck, h + 0.025)
+    elif kind == "can":
+        mesh = cylinder_mesh(float(rng.uniform(0.03, 0.04)), float(rng.uniform(0.1, 0.16)), col())
+    elif kind == "cube":
+        a = float(rng.uniform(0.05, 0.15))
+        mesh = box_mesh([((-a / 2, -a / 2, 0), (a / 2, a / 2, a * rng.uniform(0.8, 1.2)), 0)], 1, col()[None])
     elif kind == "papers":
         w, d = rng.uniform(0.2, 0.32), rng.uniform(0.28, 0.4)
         c = np.full(3, rng.uniform(0.6, 0.85))
