@@ -24,7 +24,7 @@ import numpy as np
 from seqplanes.synth import objects, options
 from seqplanes.synth.assets import Catalog, CatalogPiece, CatalogTexture
 from seqplanes.synth.materials import Material, image_pyramid, photo_material, sample_material
-from seqplanes.synth.objects import Model, catalog_model, make_model
+from seqplanes.synth.objects import BOX_KINDS, Model, catalog_model, make_model
 from seqplanes.synth.planar import face_normals_areas
 from seqplanes.synth.scenes import (
     Obstacle,
@@ -1118,8 +1118,8 @@ def _clutter(L: _Layout, supports: list, roles: dict, model_of, rng: np.random.G
                               support_z=z, support_clearance=clear)
                 if _fits_on(L, p, tri, support):
                     if model is None:
-                        boxes = role in ("stack", "box", "papers", "cube")
-                        model = make_model(mesh, src, planar="boxes" if boxes else True, supports=False)
+                        model = make_model(mesh, src, planar="boxes" if role in BOX_KINDS else True,
+                                           supports=False)
                     L.add(p, model=model)
                     break
 

@@ -280,7 +280,8 @@ def books_mesh(rng: np.random.Generator, length: float, depth: float, max_h: flo
 
 
 def _on_top(base: PieceMesh, top: PieceMesh, dz: float) -> PieceMesh:
-    """One mesh of ``base`` and ``top`` raised by ``dz`` (a bottle's neck on its body), materials kept apart."""
+    """One mesh of ``base`` and ``top`` raised by ``dz`` (a bottle's neck on its body), materials kept apart; both
+    use the same groups (one unnamed group, as ``cylinder_mesh`` makes)."""
     m = len(base.materials)
     return PieceMesh(vertices=np.concatenate([base.vertices, top.vertices + [0.0, 0.0, dz]]),
                      triangles=np.concatenate([base.triangles, top.triangles + len(base.vertices)]),
@@ -292,6 +293,7 @@ def _on_top(base: PieceMesh, top: PieceMesh, dz: float) -> PieceMesh:
 
 
 SMALL_KINDS = ("stack", "box", "mug", "vase", "papers", "bottle", "can", "cube")
+BOX_KINDS = ("stack", "box", "papers", "cube")  # made of boxes: their planes are the boxes' faces (make_model planar)
 _SMALL_P = (0.22, 0.14, 0.14, 0.1, 0.12, 0.14, 0.08, 0.06)
 
 
@@ -317,9 +319,10 @@ def small_object(rng: np.random.Generator, max_w: float, max_d: float, max_h: fl
     elif kind == "bottle":
         r, h = float(rng.uniform(0.03, 0.045)), float(rng.uniform(0.16, 0.26))
         body = cylinder_mesh(r, h, col())
-        shoulder = cylinder_mesh(r * 0.6, 0.025, col())
+        shoulder_h = 0.025
+        shoulder = cylinder_mesh(r * 0.6, shoulder_h, col())
         neck = cylinder_mesh(float(rng.uniform(0.011, 0.015)), float(rng.uniform(0.05, 0.09)), col())
-        mesh = _on_top(_on_top(body, shoulder, h), neck, h + 0.025)
+        mesh = _on_top(_on_top(body, shoulder, h), neck, h + shoulder_h)
     elif kind == "can":
         mesh = cylinder_mesh(float(rng.uniform(0.03, 0.04)), float(rng.uniform(0.1, 0.16)), col())
     elif kind == "cube":
