@@ -446,6 +446,7 @@ def _add_fusion_flags(p) -> None:
                    "pose is the network's)")
     p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
     _add_bundle_flag(p)
+    _add_multiview_flag(p)
     _add_keep_single_flag(p)
 
 
@@ -454,6 +455,12 @@ def _add_bundle_flag(p) -> None:
                    "is refined against the keypoint tracks of the whole sequence, metric scale from the network, and "
                    "each frame's planes are brought to the solved points; docs/architecture.md, Keypoint bundle "
                    "adjustment)")
+
+
+def _add_multiview_flag(p) -> None:
+    p.add_argument("--no-multiview", action="store_true", help="keep the network's frame planes and segments (by "
+                   "default each is chosen, refined and re-drawn by its agreement with the neighbouring frames' "
+                   "pixels through the plane's homography; docs/architecture.md, Multi-view planes)")
 
 
 def _add_keep_single_flag(p) -> None:
@@ -476,6 +483,8 @@ def _reconstruct_options(args, poses: str | None = None):
         changes["adjust"] = dataclasses.replace(options.adjust, enabled=True)
     if getattr(args, "no_bundle", False):
         changes["bundle"] = dataclasses.replace(options.bundle, enabled=False)
+    if getattr(args, "no_multiview", False):
+        changes["multiview"] = dataclasses.replace(options.multiview, enabled=False)
     if getattr(args, "keep_single_frame_planes", False):
         changes["merge"] = dataclasses.replace(options.merge, drop_unconfirmed=False)
     verify = {"poses": poses} if poses is not None else {}
@@ -515,6 +524,7 @@ def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
 STAGE_GROUPS = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "keypoints": ("keypoints",),
                 "pairing": ("pair", "verify", "refine"),
                 "fusion": ("chain", "bundle", "tracks", "reassociate", "planes", "adjust", "extents"),
+                "multi-view planes": ("multiview",),
                 "colmap": ("colmap",), "writing": ("writing",)}
 
 
@@ -549,6 +559,13 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
                      f"  bundle adjustment: {b['tracks']} keypoint tracks ({b['multi_view_tracks']} in 3+ frames), "
                      f"reprojection RMS {b['rms_px_before']:.2f} -> {b['rms_px_after']:.2f} px, planes of "
                      f"{b['frames_rescaled']} frames brought to the points")
+    mv = report.multiview
+    if mv is not None:
+        lines.append(f"  multi-view planes: {mv['refined']} of {mv['planes']} frame planes refined by the pixels, "
+                     f"{mv['kept_texture']} kept the network's (too little texture), {mv['kept_score']} kept it (no "
+                     f"better hypothesis; {mv['dropped']} of them contradicted and left out), {mv['merged']} merged; "
+                     f"{100 * mv['relabelled']:.0f}% of the pixels re-segmented; median ZNCC "
+                     f"{mv['zncc_before']:.2f} -> {mv['zncc_after']:.2f}")
     times = _stage_times(scene.timings)
     lines.append("  time: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + f", total {wall_s:.2f} s")
     if scene.gt_world_from_cam is not None:
@@ -723,6 +740,7 @@ def _add_evaluate(sub) -> None:
     sc.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes (as "
                     "reconstruct)")
     _add_bundle_flag(sc)
+    _add_multiview_flag(sc)
     p.add_argument("--theta", type=float, help="correspondence threshold of the pair inference (default the "
                    "paper's: 0.08 with --dataset mp3d, else 0.17 as on ScanNetv2)")
     p.add_argument("--colmap", action="store_true", help="also run COLMAP's two-view peer (SIFT on CPU, matching, "

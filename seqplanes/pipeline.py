@@ -37,6 +37,7 @@ from seqplanes.fusion.merge import (
     summarize_frame,
     track_extents,
 )
+from seqplanes.fusion.multiview import MultiviewOptions, multiview_planes
 from seqplanes.fusion.point_planes import (
     PointPlaneOptions,
     frame_points,
@@ -57,6 +58,7 @@ from seqplanes.fusion.verify import (
     needs_retry,
     stronger,
 )
+from seqplanes.fusion.visibility import VisibilityOptions, drop_see_through
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import (
@@ -80,6 +82,10 @@ class Predictor(Protocol):
     def pair(self, a: int, enc_a: object, b: int, enc_b: object, planes_a: FramePlanes,
              planes_b: FramePlanes) -> PairPrediction: ...
 
+
+# predictors whose planes are the ground truth: the multi-view planes leave them as they are (the pixels can only
+# move exact planes by the noise of their own scores)
+GROUND_TRUTH_PREDICTORS = ("OraclePredictor", "GroundTruthPredictor")
 
 # the fields of ReconstructOptions that :func:`predict` uses; :func:`fuse` uses the others
 PREDICTION_FIELDS = ("extra_pairs", "verify", "sift", "simplify_px", "min_outline_px", "keep_frame_planes")
@@ -109,10 +115,15 @@ class ReconstructOptions:
     bundle: BundleOptions = field(default_factory=BundleOptions)  # keypoint bundle adjustment (fusion/bundle.py)
     adjust: AdjustOptions = field(default_factory=AdjustOptions)  # joint least squares (fusion/adjust.py)
     extent: ExtentOptions = field(default_factory=ExtentOptions)  # track outlines and meshes (fusion/merge.py)
+    # frame planes and segments decided by the pixels of neighbouring frames (fusion/multiview.py; needs the frames)
+    multiview: MultiviewOptions = field(default_factory=MultiviewOptions)
+    # tracks that the frames around them see through are dropped (fusion/visibility.py; after the multi-view planes)
+    visibility: VisibilityOptions = field(default_factory=VisibilityOptions)
 
     def __post_init__(self):
         kinds = {"verify": VerifyOptions, "sift": SiftOptions, "point_planes": PointPlaneOptions,
-                 "refine": RefineOptions, "merge": MergeOptions, "adjust": AdjustOptions, "extent": ExtentOptions}
+                 "refine": RefineOptions, "merge": MergeOptions, "adjust": AdjustOptions, "extent": ExtentOptions,
+                 "multiview": MultiviewOptions, "visibility": VisibilityOptions}
         for name, kind in kinds.items():
             if not isinstance(getattr(self, name), kind):
                 raise InputError(f"option {name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
@@ -139,7 +150,7 @@ class ReconstructOptions:
 #   the network-posed pairs and global adjustment (slower: twice the pair heads, 3-4x the keypoint work, one least
 #   squares per adjustment round; measured in docs/architecture.md, "Named option sets")
 PRESETS: dict[str, ReconstructOptions] = {
-    "fast": ReconstructOptions(verify=VerifyOptions(poses="network")),
+    "fast": ReconstructOptions(verify=VerifyOptions(poses="network"), multiview=MultiviewOptions(enabled=False)),
     "default": ReconstructOptions(),
     "accurate": ReconstructOptions(extra_pairs=(2,), sift=SiftOptions(first_octave=-1),
                                    refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)),
@@ -430,8 +441,10 @@ def _bundle(world_from_cam, pairs, predictions: SequencePredictions, summaries, 
     return result.world_from_cam, summaries, report
 
 
-def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = None, progress=None) -> Scene:
-    """The fusion stage of :func:`reconstruct`, a pure function of the predictions (no network, no images).
+def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = None, progress=None,
+         frames: Frames | None = None) -> Scene:
+    """The fusion stage of :func:`reconstruct`, a function of the predictions (no network) and, for the
+    multi-view planes (``multiview``), of the frames' pixels (skipped when ``frames`` is None).
 
     Refine the network-posed pairs (``refine``) -> one scale along the keypoint-posed chain -> chain poses ->
     (``bundle``, on) keypoint bundle adjustment, frame planes brought to its points -> keypoint plane votes -> frame
@@ -468,11 +481,22 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
             world_from_cam, summaries, bundle_report = _bundle(world_from_cam, pairs, predictions, summaries,
                                                                options.bundle)
         extra["bundle"] = asdict(bundle_report)
+    rematched: frozenset = frozenset()
+    if options.multiview.enabled and frames is not None and predictions.predictor not in GROUND_TRUTH_PREDICTORS:
+        with timings.section("multiview"):
+            mv = multiview_planes(
+                summaries, world_from_cam, lambda i: frames.images[i], predictions.K, predictions.width,
+                predictions.height, options.multiview, pairs=pairs,
+                simplify_px=predictions.options.get("simplify_px", 1.0),
+                min_area_px=predictions.options.get("min_outline_px", 4.0), progress=progress)
+        summaries, pairs, rematched = mv.summaries, mv.pairs, mv.rematched
+        extra["multiview"] = asdict(mv.report)
     points = None
     if predictions.hits and (options.point_planes.plane_votes or options.point_planes.planes_from_points):
         with timings.section("planes"):
-            if options.point_planes.plane_votes:
-                pairs = [with_keypoint_matches(p, predictions.hits.get((p.a, p.b))) for p in pairs]
+            if options.point_planes.plane_votes:  # not where the pixels re-drew the matches
+                pairs = [p if idx in rematched else with_keypoint_matches(p, predictions.hits.get((p.a, p.b)))
+                         for idx, p in enumerate(pairs)]
             if options.point_planes.planes_from_points:
                 points = frame_points(pairs, predictions.hits, K, n)
                 summaries, frame_refits = refit_frame_offsets(summaries, points)
@@ -493,6 +517,10 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
             merged, unconfirmed = drop_unconfirmed(merged, summaries, world_from_cam, pair_partners(pairs),
                                                    min_share=options.merge.unconfirmed_min_share,
                                                    depth_ratio=options.merge.unconfirmed_depth_ratio)
+    see_through = None
+    if options.visibility.enabled and "multiview" in extra:
+        with timings.section("tracks"):
+            merged, see_through = drop_see_through(merged, summaries, world_from_cam, options.visibility)
     if points is not None:
         with timings.section("planes"):
             merged, track_refits = refit_track_planes(merged, points, world_from_cam)
@@ -507,14 +535,15 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         options=asdict(options) | predictions.options, num_pairs=len(pairs),
         tracks=track_stats | {"from_matches": len(matched), "final": len(merged)}
         | ({"reassociated": tracks.joined} if options.merge.reassociate else {})
-        | ({"unconfirmed_dropped": unconfirmed} if unconfirmed is not None else {}),
+        | ({"unconfirmed_dropped": unconfirmed} if unconfirmed is not None else {})
+        | ({"seen_through_dropped": see_through} if see_through is not None else {}),
         refine=refine_info, adjust=adjust_info, **extra,
     )
     return Scene(
         K=K, width=predictions.width, height=predictions.height, names=predictions.names,
         world_from_cam=world_from_cam, pairs=tuple(pairs), tracks=tuple(plane_tracks),
         frame_planes=predictions.frame_planes, gt_world_from_cam=predictions.gt_world_from_cam,
-        timings=timings.as_dict(), report=report,
+        timings=timings.as_dict(), frame_summaries=tuple(summaries), report=report,
     )
 
 
@@ -538,4 +567,4 @@ def reconstruct(
     Memory: see :func:`predict`; fusion keeps the per-frame summaries and the pairs only.
     """
     options = options or ReconstructOptions()
-    return fuse(predict(frames, predictor, options, progress), options, progress)
+    return fuse(predict(frames, predictor, options, progress), options, progress, frames=frames)

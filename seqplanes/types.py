@@ -149,6 +149,12 @@ class FrameSummary:
     outlines: tuple  # P shapely (Multi)Polygons in pixel coordinates (corner of pixel (u, v) at (u, v))
     colors: np.ndarray  # [P, 3] float mean colour of each plane's pixels in the image (0-255)
     areas: np.ndarray | None = None  # [P] pixel counts of each plane (the plane-based refinement's weights)
+    # the multi-view stage's evidence (fusion/multiview.py), None before it: [P] bool whether the pixels chose the
+    # plane's parameters, [P] mean ZNCC of the plane on its patches (nan: not scored), and [h', w'] uint8 per-pixel
+    # confidence at half the summary's resolution (0: no plane or no evidence, 1..255: the ZNCC -1..1 of its plane)
+    refined: np.ndarray | None = None
+    plane_zncc: np.ndarray | None = None
+    confidence: np.ndarray | None = None
 
     @property
     def num_planes(self) -> int:
@@ -239,6 +245,7 @@ class RunReport:
     bridges: int | None = None  # keypoint-posed pairs (i - 2, i) added around network-posed pairs, when verified
     scale: dict | None = None  # the chain-scale fit (fusion/scale.py) when verified
     bundle: dict | None = None  # the keypoint bundle adjustment (fusion/bundle.py) when it ran
+    multiview: dict | None = None  # the multi-view planes (fusion/multiview.py) when they ran
     planes_from_points: dict | None = None  # plane refits from triangulated keypoints (opt-in)
     refine: dict | None = None  # plane-based refinement: accepted count and per-pair log
     adjust: list | None = None  # global adjustment: one entry per round
@@ -286,6 +293,9 @@ class Scene:
     frame_planes: tuple[FramePlanes, ...] = ()  # per-frame planes (kept for rerun and previews; may be empty)
     gt_world_from_cam: np.ndarray | None = None  # [n, 4, 4] ground truth if the input had it
     timings: dict = field(default_factory=dict)  # stage name -> seconds
+    # [n] the frame planes fusion used (offsets in the trajectory's units after the bundle adjustment, normals,
+    # offsets and segments as the multi-view stage left them), or () (a Scene read back from scene.json)
+    frame_summaries: tuple[FrameSummary, ...] = ()
     report: RunReport = field(default_factory=RunReport)  # how it was made (scene.json "info")
 
     @property

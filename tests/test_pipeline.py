@@ -16,6 +16,7 @@ from seqplanes.errors import InputError
 from seqplanes.fusion.adjust import AdjustOptions
 from seqplanes.fusion.bundle import BundleOptions
 from seqplanes.fusion.merge import ExtentOptions, MergeOptions
+from seqplanes.fusion.multiview import MultiviewOptions
 from seqplanes.fusion.point_planes import PointPlaneOptions
 from seqplanes.fusion.refine import RefineOptions
 from seqplanes.fusion.verify import VerifyOptions
@@ -29,8 +30,10 @@ SIZE = (128, 96)
 
 
 def NetworkPoses(**kw):
-    """Options that keep the predictor's poses: these tests check fusion of the oracle's exact predictions (keypoint
-    verification of the pairs has its own tests in test_verify.py and below)."""
+    """Options that keep the predictor's poses and planes: these tests check fusion of the oracle's exact predictions
+    (keypoint verification of the pairs has its own tests in test_verify.py and below, the multi-view planes theirs
+    in test_fusion_multiview.py and below)."""
+    kw.setdefault("multiview", MultiviewOptions(enabled=False))
     return ReconstructOptions(verify=VerifyOptions(poses="network"), **kw)
 
 
@@ -437,8 +440,9 @@ def test_nested_defaults_are_the_old_flat_defaults():
         for part in path.split("."):
             value = getattr(value, part)
         assert value == default, (path, value)
+    # (the nested sets added whole since, multiview and visibility, have their own default tests)
     assert {p for _, p in OLD_FLAT_DEFAULTS.values()} | set(ADDED_SINCE) == {
-        p for p in leaves if not p.startswith(("verify.", "sift."))}
+        p for p in leaves if not p.startswith(("verify.", "sift.", "multiview.", "visibility."))}
 
 
 # fusion fields added after the nesting, with their defaults (session 9: the adjustment's priors by pose source;
@@ -535,3 +539,72 @@ def test_timings_sections_add_up():
         with t.section("b"):
             raise KeyError
     assert set(t.as_dict()) == {"a", "b"} and all(v >= 0 for v in t.as_dict().values())
+
+
+class OffsetPlanes:
+    """The oracle with every plane's offset scaled by ``factor`` (a network's wrong metric depth)."""
+
+    def __init__(self, oracle, factor):
+        self.oracle, self.factor = oracle, factor
+
+    def encode(self, index, image, K):
+        planes, enc = self.oracle.encode(index, image, K)
+        return dataclasses.replace(planes, offsets=planes.offsets * self.factor, depth=planes.depth * self.factor), enc
+
+    def pair(self, a, enc_a, b, enc_b, planes_a, planes_b):
+        return self.oracle.pair(a, enc_a, b, enc_b, planes_a, planes_b)
+
+
+@pytest.fixture(scope="module")
+def larger_video():
+    """A video at 256 x 192: the 128 x 96 frames above are too blurred for patches to tell most surfaces apart."""
+    return render_sequence(0, 0, 8, "video", (256, 192))
+
+
+def test_multiview_planes_correct_wrong_offsets_in_the_pipeline(larger_video):
+    """Planes 25% too far, exact poses: the pixels of the neighbouring frames bring the large ones back."""
+    frames, args = in_memory(larger_video)
+    oracle = OraclePredictor(*args, min_area=16)
+    wrong = OffsetPlanes(oracle, 1.25)
+    scene = reconstruct(frames, wrong, ReconstructOptions(verify=VerifyOptions(poses="network")))
+    info = scene.info["multiview"]
+    assert info["frames"] == len(frames) and info["refined"] > 0
+    errors, large = [], 0
+    for i, s in enumerate(scene.frame_summaries):
+        true = oracle.encode(i, frames.images[i], frames.K)[0]
+        for k in np.flatnonzero(true.areas >= 0.1 * true.segmentation.size):
+            large += 1
+            if s.refined[k]:
+                errors.append(abs(s.offsets[k] / true.offsets[k] - 1))
+    assert len(errors) >= 0.7 * large and np.median(errors) < 0.05, (len(errors), large, np.median(errors))
+    # the network-only path keeps them 25% off
+    off = reconstruct(frames, wrong, NetworkPoses())
+    assert "multiview" not in off.info and off.frame_summaries[0].refined is None
+    assert np.allclose(off.frame_summaries[0].offsets, oracle.encode(0, frames.images[0], frames.K)[0].offsets * 1.25)
+
+
+def test_the_recording_and_the_meshes_draw_the_same_fused_planes(larger_video):
+    """What rerun logs per frame (the fused frame planes: bundle-scaled, refined by the pixels) lies on the track
+    planes the GLB's meshes are cut from, within the limits by which the merge takes an observation into its
+    track's plane (the network's planes, unscaled, were off them by the bundle's per-frame factor)."""
+    from seqplanes.io.rerun_log import fused_frame_planes
+
+    frames, args = in_memory(larger_video)
+    options = ReconstructOptions()  # keypoint-verified poses, the bundle adjustment, the multi-view planes
+    scene = reconstruct(frames, OffsetPlanes(OraclePredictor(*args, min_area=16), 1.1), options)
+    assert scene.info["bundle"]["frames_rescaled"] > 0
+    checked = 0
+    cos = np.cos(np.radians(options.merge.max_angle_deg))
+    for t in scene.tracks:
+        for f, k in t.observations:
+            s = scene.frame_summaries[f]
+            n, d = geometry.transform_plane(scene.world_from_cam[f], s.normals[k], np.array(s.offsets[k]))
+            if n @ t.normal < 0:
+                n, d = -n, -d
+            _, _, centroids = fused_frame_planes(s)
+            if np.all(np.isfinite(centroids[k])):  # what the recording draws of this plane lies on its own plane
+                X = geometry.transform_points(scene.world_from_cam[f], centroids[k][None])[0]
+                assert abs(X @ n - d) < 1e-6
+            assert n @ t.normal >= cos - 1e-9 and abs(d - t.offset) <= options.merge.max_offset_m + 1e-9
+            checked += 1
+    assert checked >= 10

@@ -26,10 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from seqplanes import geometry
+from seqplanes.fusion.multiview import rasterize
 from seqplanes.io.atomic import atomic_path
 from seqplanes.io.palette import GT_TRAJECTORY_COLOR, TRAJECTORY_COLOR, frustum_depth, track_color
 from seqplanes.progress import Progress, no_progress
-from seqplanes.types import FramePlanes, Frames, Scene
+from seqplanes.types import FramePlanes, Frames, FrameSummary, Scene
 
 UNTRACKED = 65535
 NON_PLANE_COLOR = (40, 40, 40)
@@ -46,7 +47,7 @@ def display_available() -> bool:
 def class_ids(scene: Scene, i: int) -> np.ndarray:
     """``[P_i + 1]`` lookup table: entry ``k + 1`` is the class id of plane ``k`` of frame ``i``, entry 0 (for
     segmentation value -1) is 0 = non-plane."""
-    P = scene.frame_planes[i].num_planes
+    P = (scene.frame_summaries[i] if scene.frame_summaries else scene.frame_planes[i]).num_planes
     table = np.full(P + 1, UNTRACKED, np.uint16)
     table[0] = 0
     for t in scene.tracks:
@@ -78,6 +79,22 @@ def plane_centroids_cam(fp: FramePlanes) -> np.ndarray:
     return out
 
 
+def fused_frame_planes(summary: FrameSummary) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(segmentation [h, w] int, depth [h, w] float32, centroids [P, 3])`` of a fused frame summary at its own
+    resolution: the planes the meshes were made from (camera frame, trajectory units; nan centroid: no pixels)."""
+    labels = rasterize(summary, (summary.width, summary.height))
+    rays = geometry.pixel_rays(summary.K, summary.height, summary.width)
+    depth = np.zeros(labels.shape, np.float32)
+    centroids = np.full((summary.num_planes, 3), np.nan)
+    for k in range(summary.num_planes):
+        m = labels == k
+        if m.any():
+            z = summary.offsets[k] / np.maximum(rays[m] @ summary.normals[k], 1e-6)
+            depth[m] = z
+            centroids[k] = (rays[m] * z[:, None]).mean(0)
+    return labels, depth, centroids
+
+
 def _annotation_context(rr, scene: Scene):
     infos = [rr.AnnotationInfo(id=0, label="non-plane", color=NON_PLANE_COLOR)]
     infos += [
@@ -101,6 +118,7 @@ def _log_all(rec, rr, scene: Scene, frames: Frames | None, progress, jpeg_qualit
     pair_into = {p.b: p for p in scene.pairs if p.b == p.a + 1}
     track_of = {(f, k): t.track_id for t in scene.tracks for f, k in t.observations}
     has_planes = len(scene.frame_planes) == n
+    fused = len(scene.frame_summaries) == n
     centroids = [None] * n
 
     gt_aligned = None
@@ -118,14 +136,24 @@ def _log_all(rec, rr, scene: Scene, frames: Frames | None, progress, jpeg_qualit
             image = rr.Image(np.asarray(frames.images[i]))
             rec.log("world/camera/rgb", image.compress(jpeg_quality=jpeg_quality) if jpeg_quality else image)
         text = f"frame {i}: {scene.names[i]}"
-        if has_planes:
-            fp = scene.frame_planes[i]
-            seg = class_ids(scene, i)[fp.segmentation.astype(np.int64) + 1]
+        if has_planes or fused:
+            if fused:  # what the meshes were made from: the multi-view segments and planes, bundle-scaled
+                summary = scene.frame_summaries[i]
+                labels, depth, cam_centroids = fused_frame_planes(summary)
+                num_planes = summary.num_planes
+                if summary.confidence is not None:
+                    conf = _upsample_nearest(summary.confidence, scene.height, scene.width)
+                    rec.log("world/camera/confidence", rr.Image(conf))
+            else:
+                fp = scene.frame_planes[i]
+                labels, depth, cam_centroids = fp.segmentation, fp.depth, plane_centroids_cam(fp)
+                num_planes = fp.num_planes
+            seg = class_ids(scene, i)[labels.astype(np.int64) + 1]
             rec.log("world/camera/seg", rr.SegmentationImage(_upsample_nearest(seg, scene.height, scene.width)))
-            depth = _upsample_nearest(np.asarray(fp.depth, dtype=np.float32), scene.height, scene.width)
+            depth = _upsample_nearest(np.asarray(depth, dtype=np.float32), scene.height, scene.width)
             rec.log("world/camera/depth", rr.DepthImage(depth, meter=1.0))
-            centroids[i] = geometry.transform_points(poses[i], plane_centroids_cam(fp))
-            text += f", {fp.num_planes} planes"
+            centroids[i] = geometry.transform_points(poses[i], cam_centroids)
+            text += f", {num_planes} planes"
             pair = pair_into.get(i)
             strips, colors = [], []
             if pair is not None and centroids[i - 1] is not None:

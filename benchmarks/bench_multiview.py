@@ -1,0 +1,161 @@
+"""Multi-view planes against the network's planes, end to end: scene delta1 (used / novel views), tracks and time.
+
+The network and keypoint stage runs once per sequence (``pipeline.predict``); each variant is one ``pipeline.fuse``
+of the same predictions with the frames, then the scene-depth protocol of ``evaluate --scene``
+(``eval.scene_depth``). Variants are named option sets (``VARIANTS``), so a comparison is always matched: same
+predictions, same poses up to the variant's own stages, same views.
+
+    python benchmarks/bench_multiview.py --data examples/room ../shared/data/real/hololens_office_a:2 \
+        --variants network,multiview --json docs/eval/multiview.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from seqplanes import geometry as g
+from seqplanes import jobs
+from seqplanes.eval.metrics import depth_scores
+from seqplanes.eval.scene_depth import align_scene, render_depth, scene_depth
+from seqplanes.eval.sequence import read_sequence_views
+from seqplanes.fusion.merge import MergeOptions
+from seqplanes.fusion.multiview import MultiviewOptions, rasterize
+from seqplanes.fusion.visibility import VisibilityOptions
+from seqplanes.io.predictions import read_predictions, write_predictions
+from seqplanes.io.preview import TrackCaster
+from seqplanes.pipeline import ReconstructOptions, fuse, predict
+
+BASE = ReconstructOptions()
+VARIANTS = {
+    "network": dataclasses.replace(BASE, multiview=MultiviewOptions(enabled=False)),
+    "multiview": BASE,
+    "multiview-no-relabel": dataclasses.replace(BASE, multiview=MultiviewOptions(relabel=False)),
+    "multiview-network-matches": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False)),
+    "multiview-share-only": dataclasses.replace(BASE, multiview=MultiviewOptions(match_deg=180.0, match_offset=100.0)),
+    "multiview-loose": dataclasses.replace(BASE, multiview=MultiviewOptions(match_deg=20.0, match_offset=0.25)),
+    "mv-drop0.2": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False, drop_below=0.2)),
+    "mv-drop0.35": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False, drop_below=0.35)),
+    "mv-none0.6": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False, none_cost=0.6)),
+    "mv-none0.9": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False, none_cost=0.9)),
+    "mv-drop-all-failed": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False, drop_below=1.0)),
+    "mv-no-reassociate": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False),
+                                             merge=MergeOptions(reassociate=False)),
+    "mv-tight-merge": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False),
+                                          merge=MergeOptions(max_angle_deg=8.0, max_offset_m=0.08)),
+    "mv-loose-merge": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False, none_cost=0.6),
+                                          merge=MergeOptions(max_angle_deg=25.0, max_offset_m=0.4,
+                                                             reassociate_max_angle_deg=15.0,
+                                                             reassociate_max_offset_m=0.25)),
+    "mv-fast": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False, none_cost=0.6, width=256,
+                                                                    samples=48)),
+    "mv-no-visibility": dataclasses.replace(BASE, visibility=VisibilityOptions(enabled=False)),
+    "mv-visibility-0.25": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=0.25)),
+    "mv-visibility-0.6": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=0.6)),
+}
+
+
+def frame_delta1(scene, seq, scale: float) -> float:
+    """Mean over used views of delta1 of each frame's own fused planes (``Scene.frame_summaries``, metres through
+    the scene alignment's ``scale``) against its ground-truth depth: what fusion had before tracks and extents."""
+    out = []
+    for i, summary in zip(seq.used_index, scene.frame_summaries, strict=True):
+        gt = np.asarray(seq.views.gt_depth[i], dtype=np.float64)
+        h, w = gt.shape
+        labels = rasterize(summary, (w, h))
+        rays = g.pixel_rays(g.scale_intrinsics(scene.K, w / scene.width, h / scene.height), h, w)
+        depth = np.zeros((h, w))
+        for k in range(summary.num_planes):
+            m = labels == k
+            depth[m] = scale * summary.offsets[k] / np.maximum(rays[m] @ summary.normals[k], 1e-6)
+        valid = gt > 0
+        ratio = np.maximum(depth[valid] / gt[valid], gt[valid] / np.maximum(depth[valid], 1e-9))
+        out.append(float(np.mean((depth[valid] > 0) & (ratio < 1.25))))
+    return float(np.mean(out))
+
+
+def own_tracks_delta1(scene, seq, alignment) -> float:
+    """Mean over used views of scene delta1 with only the tracks that frame observes: the fused planes without
+    the other frames' surfaces in front of them (what the union of tracks costs, against :func:`frame_delta1`)."""
+    aligned = align_scene(scene, alignment)
+    gt_poses = np.asarray(seq.views.gt_world_from_cam, dtype=np.float64)
+    out = []
+    for j, i in enumerate(seq.used_index):
+        own = tuple(t for t in aligned.tracks if any(f == j for f, _ in t.observations) and len(t.faces))
+        gt = np.asarray(seq.views.gt_depth[i], dtype=np.float64)
+        h, w = gt.shape
+        if not own:
+            out.append(0.0)
+            continue
+        caster = TrackCaster(dataclasses.replace(aligned, tracks=own))
+        K = g.scale_intrinsics(seq.views.K, w / seq.views.width, h / seq.views.height)
+        out.append(depth_scores(render_depth(caster, gt_poses[i], K, w, h), gt).delta1)
+    return float(np.mean(out))
+
+
+def _predictions(seq, weights: str | None, cache: str | None, key: str):
+    """The network and keypoint stage of ``seq.used`` (read from / saved to ``cache`` when given)."""
+    predictor, name = jobs.load_predictor(weights)
+    path = Path(cache) / f"{key}.npz" if cache else None
+    if path is not None and path.exists():
+        return read_predictions(path), name, float("nan")
+    t0 = time.perf_counter()
+    predictions = predict(seq.used, predictor, dataclasses.replace(BASE, keep_frame_planes=False))
+    elapsed = time.perf_counter() - t0
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_predictions(predictions, path)
+    return predictions, name, elapsed
+
+
+def run(spec: str, variants: list[str], weights: str | None, cache: str | None = None, diagnose: bool = False
+        ) -> list[dict]:
+    path, _, stride = spec.partition(":")
+    seq = read_sequence_views(path, stride=int(stride or 1))
+    key = f"{Path(path).name}_s{int(stride or 1)}_{Path(weights).stem if weights else 'shipped'}"
+    predictions, name, t_predict = _predictions(seq, weights, cache, key)
+    rows = []
+    for variant in variants:
+        t1 = time.perf_counter()
+        scene = fuse(predictions, VARIANTS[variant], frames=seq.used)
+        t_fuse = time.perf_counter() - t1
+        fit = scene_depth(scene, seq.views, seq.used_index)
+        depth = fit.as_dict()
+        frames_d1 = frame_delta1(scene, seq, depth["alignment"]["scale"])
+        own_d1 = own_tracks_delta1(scene, seq, fit.alignment) if diagnose else None
+        rows.append({
+            "sequence": path, "stride": int(stride or 1), "frames": scene.num_frames, "variant": variant,
+            "weights": name, "used_delta1": depth["used"]["delta1"],
+            "novel_delta1": (depth.get("novel") or {}).get("delta1"), "frame_planes_delta1": frames_d1,
+            "own_tracks_delta1": own_d1, "coverage": depth["used"]["coverage"],
+            "abs_rel": depth["used"]["abs_rel"], "tracks": len(scene.tracks), "predict_s": t_predict,
+            "fuse_s": t_fuse, "multiview": scene.report.multiview,
+        })
+        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in rows[-1].items()
+                          if k not in ("multiview", "sequence", "weights")}), flush=True)
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", nargs="+", required=True, help="sequence folders with depth, each as PATH[:STRIDE]")
+    ap.add_argument("--variants", default="network,multiview", help=f"comma-separated, of {', '.join(VARIANTS)}")
+    ap.add_argument("--weights", default=None, help="weights file (default: the shipped ones)")
+    ap.add_argument("--json", default=None, help="write every row here")
+    ap.add_argument("--cache", default=None, help="keep each sequence's predictions here (re-runs skip the network)")
+    ap.add_argument("--diagnose", action="store_true", help="also score each view with its own tracks only")
+    args = ap.parse_args(argv)
+    rows = [row for spec in args.data
+            for row in run(spec, args.variants.split(","), args.weights, args.cache, args.diagnose)]
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,196 @@
+"""Photometric agreement of a plane between views: the plane-induced homography, patch ZNCC, and the two ways
+:mod:`fusion.multiview` scores planes with them.
+
+A plane ``n . X = d`` of the reference camera (``p = n / d``) maps a reference pixel ``x`` to the source pixel
+``H x`` with ``H = K_src (R + t p^T) K_ref^-1`` for ``src_from_ref = [R | t]`` (docs/conventions.md). Each score
+compares a reference patch with the source pixels the homography sends it to (every patch sample warped, so a
+slanted plane's patch deforms as it does in the image), by zero-mean normalised cross-correlation (ZNCC, in
+[-1, 1], invariant to gain and offset: exposure changes between frames do not matter).
+
+* :func:`sparse_scores` scores many candidate planes at once on a few hundred sampled patches of one segment (the
+  parameter search of a plane);
+* :func:`dense_zncc` scores one plane at every pixel of the image (box-filtered moments; the re-segmentation).
+
+Across several source views a pixel keeps the mean of its best two ZNCCs (:func:`best_two_mean`): a view where the
+pixel is occluded or out of the image does not vote it down.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+INVALID = np.nan  # ZNCC where a patch leaves the source image or has no texture
+
+
+@dataclass(frozen=True)
+class View:
+    """One grey image at the working resolution and its pose: what the scores read of a frame."""
+
+    grey: np.ndarray  # [h, w] float32 in [0, 1]
+    K: np.ndarray  # [3, 3] intrinsics at this resolution
+    world_from_cam: np.ndarray  # [4, 4]
+
+
+def plane_homography(K_ref: np.ndarray, K_src: np.ndarray, src_from_ref: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """``[..., 3, 3]`` homographies (reference pixel -> source pixel) of the planes ``p = n / d`` ``[..., 3]``."""
+    R, t = src_from_ref[:3, :3], src_from_ref[:3, 3]
+    p = np.asarray(p, dtype=np.float64)
+    M = R + t[:, None] * p[..., None, :]  # R + t p^T
+    return K_src @ M @ np.linalg.inv(K_ref)
+
+
+def warp_points(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``[..., N, 2]`` source pixels of reference pixels ``xy [N, 2]`` under ``H [..., 3, 3]`` (nan behind)."""
+    H = np.asarray(H, dtype=np.float32)[..., None, :, :]  # [..., 1, 3, 3] against [N]
+    x, y = (np.asarray(xy[:, c], dtype=np.float32) for c in (0, 1))
+    row = lambda r: H[..., r, 0] * x + H[..., r, 1] * y + H[..., r, 2]  # noqa: E731
+    w = row(2)
+    w = np.where(w > 1e-6, w, np.nan)
+    return np.stack([row(0) / w, row(1) / w], -1)
+
+
+def sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image`` at pixel positions ``xy [..., 2]`` (pixel centres at +0.5; nan outside)."""
+    h, w = image.shape
+    x = xy[..., 0] - np.float32(0.5)
+    y = xy[..., 1] - np.float32(0.5)
+    inside = (x >= 0) & (y >= 0) & (x < w - 1) & (y < h - 1)  # False for nan
+    x = np.where(inside, x, 0)
+    y = np.where(inside, y, 0)
+    x0 = x.astype(np.int32)
+    y0 = y.astype(np.int32)
+    fx, fy = x - x0, y - y0
+    flat = image.reshape(-1)
+    i = y0 * w + x0
+    top = flat[i] + (flat[i + 1] - flat[i]) * fx
+    bottom = flat[i + w] + (flat[i + w + 1] - flat[i + w]) * fx
+    out = top + (bottom - top) * fy
+    out[~inside] = np.nan
+    return out
+
+
+def patch_offsets(radius: int, step: int) -> np.ndarray:
+    """``[(2r + 1)^2, 2]`` offsets of a square patch sampled every ``step`` pixels."""
+    r = np.arange(-radius, radius + 1) * step
+    return np.stack(np.meshgrid(r, r), -1).reshape(-1, 2).astype(np.float64)
+
+
+def zncc(a: np.ndarray, b: np.ndarray, min_std: float) -> np.ndarray:
+    """ZNCC over the last axis of ``a`` and ``b`` (nan where a sample is missing or either side is flat)."""
+    am = a - a.mean(-1, keepdims=True)
+    bm = b - b.mean(-1, keepdims=True)
+    sa = np.sqrt((am * am).mean(-1))
+    sb = np.sqrt((bm * bm).mean(-1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = (am * bm).mean(-1) / (sa * sb)
+    return np.where((sa > min_std) & (sb > min_std * 0.5), np.clip(out, -1.0, 1.0), np.nan)
+
+
+def best_two_mean(scores: np.ndarray) -> np.ndarray:
+    """Mean of the best two of ``scores [V, ...]`` over the views axis, nan-aware (one valid view: that one)."""
+    s = np.where(np.isnan(scores), -np.inf, scores)
+    if len(s) == 1:
+        out = s[0]
+    else:
+        top = -np.sort(-s, axis=0)[:2]
+        out = np.where(np.isinf(top[1]), top[0], top.mean(0))
+    return np.where(np.isinf(out), np.nan, out)
+
+
+class PatchScorer:
+    """Scores candidate planes on fixed reference patches: ``scorer(p [C, 3]) -> [C, M]`` best-two ZNCC.
+
+    What does not depend on the plane is computed once: the reference patches (centred and normalised) and, per
+    source view, ``A = K_src R K_ref^-1`` and ``b = K_src t`` applied to the patch pixels, since the homography of
+    ``p`` is ``A + b (K_ref^-T p)^T``: a candidate costs one dot product per pixel before the sampling.
+    """
+
+    def __init__(self, ref: View, sources: Sequence[View], centres: np.ndarray, *, radius: int, step: int,
+                 min_std: float):
+        offsets = patch_offsets(radius, step)
+        xy = (centres[:, None, :] + offsets[None]).reshape(-1, 2)
+        self.shape = (len(centres), len(offsets))
+        self.xy1 = np.concatenate([xy, np.ones((len(xy), 1))], 1)  # [N, 3]
+        patches = sample(ref.grey, xy).reshape(self.shape)
+        centred = patches - patches.mean(-1, keepdims=True)
+        std = np.sqrt((centred * centred).mean(-1))
+        self.ref = (centred / np.maximum(std, 1e-9)[:, None]).astype(np.float32)
+        self.ref_ok = std > min_std
+        self.min_std = min_std
+        self.Kinv_T = np.linalg.inv(ref.K).T
+        self.sources = []
+        for src in sources:
+            src_from_ref = np.linalg.inv(src.world_from_cam) @ ref.world_from_cam
+            A = src.K @ src_from_ref[:3, :3] @ np.linalg.inv(ref.K)
+            self.sources.append((src.grey, (self.xy1 @ A.T).astype(np.float32),
+                                 (src.K @ src_from_ref[:3, 3]).astype(np.float32)))
+
+    def __call__(self, candidates: np.ndarray) -> np.ndarray:
+        q = np.asarray(candidates, dtype=np.float64).reshape(-1, 3) @ self.Kinv_T.T  # K_ref^-T p
+        s = (self.xy1 @ q.T).T.astype(np.float32)  # [C, N]
+        per_view = []
+        for grey, Ax, b in self.sources:
+            w = Ax[None, :, 2] + b[2] * s
+            w = np.where(w > 1e-6, w, np.nan)
+            xy = np.stack([(Ax[None, :, 0] + b[0] * s) / w, (Ax[None, :, 1] + b[1] * s) / w], -1)
+            per_view.append(self._zncc(sample(grey, xy).reshape(len(q), *self.shape)))
+        return best_two_mean(np.stack(per_view))
+
+    def _zncc(self, warped: np.ndarray) -> np.ndarray:
+        centred = warped - warped.mean(-1, keepdims=True)
+        std = np.sqrt((centred * centred).mean(-1))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = (centred * self.ref[None]).mean(-1) / std
+        ok = self.ref_ok[None] & (std > self.min_std * 0.5)
+        return np.where(ok, np.clip(out, -1.0, 1.0), np.nan)
+
+
+def sparse_scores(ref: View, sources: Sequence[View], centres: np.ndarray, candidates: np.ndarray, *,
+                  radius: int, step: int, min_std: float) -> np.ndarray:
+    """``[C, M]`` best-two ZNCC of candidate planes ``p [C, 3]`` (reference camera) at patch centres ``[M, 2]``."""
+    return PatchScorer(ref, sources, centres, radius=radius, step=step, min_std=min_std)(candidates)
+
+
+def box_moments(a: np.ndarray, b: np.ndarray, size: int) -> np.ndarray:
+    """Windowed ZNCC of two images (box windows of ``size`` pixels; nan where ``b`` is missing or flat)."""
+    valid = np.isfinite(b)
+    b0 = np.where(valid, b, 0.0)
+    f = lambda x: ndimage.uniform_filter(x, size=size, mode="nearest")  # noqa: E731
+    cover = f(valid.astype(np.float32))
+    ma, mb = f(a), f(b0)
+    va = f(a * a) - ma * ma
+    vb = f(b0 * b0) - mb * mb
+    cov = f(a * b0) - ma * mb
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = cov / np.sqrt(np.maximum(va, 1e-12) * np.maximum(vb, 1e-12))
+    return np.where((cover > 0.999) & (vb > 1e-6), np.clip(out, -1.0, 1.0), np.nan)
+
+
+def dense_zncc(ref: View, sources: Sequence[View], p: np.ndarray, *, window: int,
+               box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """``[h, w]`` best-two ZNCC of one plane ``p [3]`` at every reference pixel of ``box = (u0, v0, u1, v1)``
+    (default: the whole image; nan outside it and where there is no evidence)."""
+    h, w = ref.grey.shape
+    u0, v0, u1, v1 = box if box is not None else (0, 0, w, h)
+    u, v = np.meshgrid(np.arange(u0, u1) + 0.5, np.arange(v0, v1) + 0.5)
+    xy = np.stack([u.ravel(), v.ravel()], -1)
+    crop = ref.grey[v0:v1, u0:u1]
+    per_view = []
+    for src in sources:
+        src_from_ref = np.linalg.inv(src.world_from_cam) @ ref.world_from_cam
+        H = plane_homography(ref.K, src.K, src_from_ref, p)
+        warped = sample(src.grey, warp_points(H, xy)).reshape(crop.shape).astype(np.float32)
+        per_view.append(box_moments(crop, warped, window))
+    out = np.full((h, w), np.nan, dtype=np.float32)
+    out[v0:v1, u0:u1] = best_two_mean(np.stack(per_view))
+    return out
+
+
+def texture(grey: np.ndarray, window: int) -> np.ndarray:
+    """``[h, w]`` standard deviation of ``grey`` in box windows (where ZNCC can say anything)."""
+    m = ndimage.uniform_filter(grey, size=window, mode="nearest")
+    return np.sqrt(np.maximum(ndimage.uniform_filter(grey * grey, size=window, mode="nearest") - m * m, 0.0))

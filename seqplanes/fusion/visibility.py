@@ -1,0 +1,107 @@
+"""Free-space consistency of plane tracks: a track that other frames see through is not there.
+
+A frame that looks at a place and sees a surface at depth ``z`` says the space in front of it is empty. A track
+whose plane, moved into that frame, lies well in front of what the frame sees there (nearer than ``z / ratio``)
+contradicts it. Each track's observations are sampled on their masks and their planes, moved into the frames
+around them that do not observe the track, and compared with those frames' own fused planar depth; a track that
+most of those looks contradict is dropped (:func:`drop_see_through`). The first-hit rendering of a scene lets one
+such plane hide every correct surface behind it, so this is where a wrong frame plane costs the most (depth-map
+fusion's visibility test, e.g. Merrell et al., ICCV 2007, applied to planes).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from seqplanes import geometry, validate
+from seqplanes.fusion.merge import _sample_outline
+from seqplanes.fusion.multiview import rasterize
+from seqplanes.types import FrameSummary, TrackPlane
+
+
+@dataclass(frozen=True)
+class VisibilityOptions:
+    """Options of :func:`drop_see_through` (``ReconstructOptions.visibility``)."""
+
+    enabled: bool = True
+    window: int = 8  # frames either side of an observation that judge it
+    ratio: float = 1.25  # a sample nearer than the frame's depth / ratio is seen through
+    max_share: float = 0.4  # a track with at least this share of its judged samples seen through is dropped
+    min_samples: int = 30  # ... when at least this many samples were judged
+    samples: int = 60  # samples per observation
+    grid: int = 4  # the frames' depth maps at 1/grid of their summary's resolution
+
+    def __post_init__(self):
+        validate.flag(self.enabled, "option visibility.enabled")
+        for name in ("window", "min_samples", "samples", "grid"):
+            validate.integer(getattr(self, name), f"option visibility.{name}", low=1)
+        validate.number(self.ratio, "option visibility.ratio", low=1.0)
+        validate.number(self.max_share, "option visibility.max_share", low=0, high=1, low_open=True)
+
+
+def depth_map(summary: FrameSummary, grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(depth [h, w], K)`` of a frame's fused planes on a coarse grid (0: no plane there)."""
+    w, h = max(1, summary.width // grid), max(1, summary.height // grid)
+    labels = rasterize(summary, (w, h))
+    K = geometry.scale_intrinsics(summary.K, w / summary.width, h / summary.height)
+    rays = geometry.pixel_rays(K, h, w)
+    depth = np.zeros((h, w))
+    for k in range(summary.num_planes):
+        m = labels == k
+        if m.any():
+            depth[m] = geometry.plane_depth_along_rays(rays[m], summary.normals[k], float(summary.offsets[k]))
+    return np.nan_to_num(depth, nan=0.0, posinf=0.0), K
+
+
+def _judge(points_world: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+           ratio: float) -> tuple[int, int]:
+    """``(judged, seen through)`` counts of world points against one frame's depth map."""
+    X = geometry.transform_points(cam_from_world, points_world)
+    front = X[:, 2] > 1e-6
+    if not front.any():
+        return 0, 0
+    uv = (X[front] / X[front, 2:3]) @ K.T
+    h, w = depth.shape
+    u, v = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+    inside = (u >= 0) & (v >= 0) & (u < w) & (v < h)
+    z_frame = depth[v[inside], u[inside]]
+    z = X[front][inside, 2]
+    seen = z_frame > 0
+    return int(seen.sum()), int(np.count_nonzero(seen & (z * ratio < z_frame)))
+
+
+def _observation_points(summary: FrameSummary, k: int, world_from_cam: np.ndarray, samples: int) -> np.ndarray:
+    """``[m, 3]`` world points sampled on plane ``k``'s mask of one frame, on its plane."""
+    rays = geometry.rays_through(summary.K, _sample_outline(summary.outlines[k], samples))
+    z = geometry.plane_depth_along_rays(rays, summary.normals[k], float(summary.offsets[k]))
+    ok = np.isfinite(z) & (z > 0)
+    return geometry.transform_points(world_from_cam, rays[ok] * z[ok, None])
+
+
+def drop_see_through(merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
+                     options: VisibilityOptions) -> tuple[list[TrackPlane], int]:
+    """The tracks without those that the frames around them see through (module docstring): ``(kept, dropped)``.
+
+    The judgement is per track, over the samples of all its observations (per observation, dropping only the
+    seen-through ones, measured worse: HoloLens stride 2 scene delta1 0.685 against 0.705)."""
+    n = len(summaries)
+    maps = [depth_map(s, options.grid) for s in summaries]
+    cam_from_world = [geometry.invert(T) for T in world_from_cam]
+    kept, dropped = [], 0
+    for t in merged:
+        frames = {f for f, _ in t.observations}
+        judged = through = 0
+        for f, k in t.observations:
+            X = _observation_points(summaries[f], k, world_from_cam[f], options.samples)
+            for g in range(max(0, f - options.window), min(n, f + options.window + 1)):
+                if g not in frames and len(X):
+                    a, b = _judge(X, *maps[g], cam_from_world[g], options.ratio)
+                    judged, through = judged + a, through + b
+        if judged >= options.min_samples and through >= options.max_share * judged:
+            dropped += 1
+        else:
+            kept.append(t)
+    return kept, dropped

@@ -1,0 +1,210 @@
+"""Multi-view planes (fusion/photometric.py, fusion/multiview.py) on rendered textured planes with exact geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from seqplanes import geometry as g
+from seqplanes.fusion import multiview as mv
+from seqplanes.fusion.merge import mask_outlines
+from seqplanes.fusion.photometric import dense_zncc, plane_homography, sparse_scores, warp_points
+from seqplanes.types import FrameSummary, PairPrediction
+
+W, H = 160, 120
+K = np.array([[140.0, 0, W / 2], [0, 140.0, H / 2], [0, 0, 1]])
+
+
+def _basis(normal):
+    e1 = np.cross(normal, [0.0, 1.0, 0.3])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(normal, e1)
+
+
+def render(world_from_cam, planes, flat=False):
+    """Grey-texture image of world planes ``[(normal, offset), ...]`` (nearest hit), uint8 RGB ``[H, W, 3]``."""
+    rays = g.pixel_rays(K, H, W).reshape(-1, 3)
+    R, C = world_from_cam[:3, :3], world_from_cam[:3, 3]
+    dirs = rays @ R.T
+    best = np.full(len(rays), np.inf)
+    value = np.full(len(rays), 0.5)
+    for idx, (n, d) in enumerate(planes):
+        n = np.asarray(n, float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = (d - n @ C) / (dirs @ n)
+        hit = (lam > 0) & (lam < best)
+        X = C + lam[:, None] * dirs
+        e1, e2 = _basis(n)
+        a, b = X @ e1, X @ e2
+        tex = (0.5 + 0.2 * np.sin(9.1 * a + 1.3 * idx) * np.cos(7.3 * b) + 0.15 * np.sin(23.0 * a + 17.0 * b)
+               + 0.1 * np.cos(31.0 * b - 5.0 * a + idx))
+        value = np.where(hit, 0.5 if flat else tex, value)
+        best = np.where(hit, lam, best)
+    grey = (np.clip(value, 0, 1) * 255).astype(np.uint8).reshape(H, W)
+    return np.repeat(grey[..., None], 3, axis=2)
+
+
+def pose(tx=0.0, ty=0.0, yaw_deg=0.0):
+    return g.make_pose(g.so3_exp(np.array([0.0, np.radians(yaw_deg), 0.0])), np.array([tx, ty, 0.0]))
+
+
+WALL = (np.array([0.0, 0.0, 1.0]), 3.0)  # z = 3 in the world (= camera 0)
+POSES = [pose(), pose(-0.25, 0.02, 2.0), pose(0.25, -0.03, -2.0)]
+
+
+def views(planes, poses=POSES, flat=False):
+    return [mv.to_view(render(T, planes, flat), K, T, (W, H)) for T in poses]
+
+
+def centres_everywhere(step=8):
+    u, v = np.meshgrid(np.arange(12, W - 12, step) + 0.5, np.arange(12, H - 12, step) + 0.5)
+    return np.stack([u.ravel(), v.ravel()], -1)
+
+
+def test_the_plane_homography_maps_plane_points_exactly():
+    n, d = np.array([0.2, -0.3, 0.93]), 2.5
+    n /= np.linalg.norm(n)
+    rng = np.random.default_rng(0)
+    e1, e2 = _basis(n)
+    X = n * d + rng.uniform(-1, 1, (50, 1)) * e1 + rng.uniform(-1, 1, (50, 1)) * e2  # points on the plane
+    src_from_ref = g.invert(POSES[1]) @ POSES[0]
+    xy_ref = g.project_points(K, X)[0]
+    xy_src = g.project_points(K, g.transform_points(src_from_ref, X))[0]
+    Hm = plane_homography(K, K, src_from_ref, n / d)
+    assert np.allclose(warp_points(Hm, xy_ref), xy_src, atol=1e-3)
+    # and the rendered pixels agree through it: ZNCC ~ 1 on the true plane, lower on a wrong one
+    ref, *sources = views([WALL])
+    c = centres_everywhere()
+    true = sparse_scores(ref, sources, c, np.array([[0, 0, 1 / 3.0]]), radius=2, step=2, min_std=0.02)
+    wrong = sparse_scores(ref, sources, c, np.array([[0, 0, 1 / 3.6]]), radius=2, step=2, min_std=0.02)
+    assert np.nanmean(true) > 0.97 and np.nanmean(wrong) < np.nanmean(true) - 0.2
+    assert np.nanmedian(dense_zncc(ref, sources, np.array([0, 0, 1 / 3.0]), window=7)) > 0.97
+
+
+def test_refinement_recovers_a_perturbed_plane():
+    n_true = np.array([0.25, -0.15, 1.0])
+    n_true /= np.linalg.norm(n_true)
+    plane = (n_true, 2.8)
+    ref, *sources = views([plane])
+    tilt = np.radians(10.0)
+    n0 = mv._tilted(n_true, np.array([tilt * 0.6]), np.array([tilt * 0.8]))[0]
+    assert np.degrees(np.arccos(n0 @ n_true)) == pytest.approx(10.0, abs=0.3)
+    fit = mv.refine_plane(ref, sources, centres_everywhere(6), n0, 2.8 * 1.2, mv.MultiviewOptions())
+    assert fit.source == "pixels" and fit.after > fit.before
+    assert abs(fit.offset / 2.8 - 1) < 0.01
+    assert np.degrees(np.arccos(np.clip(fit.normal @ n_true, -1, 1))) < 0.5
+
+
+def test_a_texture_less_segment_keeps_its_prior():
+    ref, *sources = views([WALL], flat=True)
+    textured = mv.texture(ref.grey, 7) > mv.MultiviewOptions().min_std
+    labels = np.zeros((H, W), dtype=np.int64)
+    centres = mv._patch_centres(labels, 0, textured, 100, 4)
+    fit = mv.refine_plane(ref, sources, centres, np.array([0.0, 0.0, 1.0]), 3.6, mv.MultiviewOptions())
+    assert len(centres) == 0 and fit.source == "network" and fit.reason == "texture" and fit.offset == 3.6
+
+
+def _two_walls():
+    """A near wall (z = 2) on the left of x = -0.2 and a far one (z = 4) behind it: the edge in camera 0 lies at
+    column u = W/2 + f * (-0.2 / 2)."""
+    near_n = np.array([0.0, 0.0, 1.0])
+    return [(near_n, 2.0), (near_n, 4.0)], int(round(W / 2 - 140.0 * 0.1))
+
+
+def test_a_boundary_moves_to_the_image_edge_between_two_planes():
+    planes, edge = _two_walls()
+    # the near wall is only the half x < -0.2: a third plane cutting it would complicate rendering, so render the
+    # far wall everywhere and the near one through a mask of the columns left of the edge
+    poses = POSES + [pose(-0.45, 0.0, 3.0), pose(0.45, 0.01, -3.0)]  # two views either side: one sees past the edge
+    imgs = []
+    for T in poses:
+        far, near = render(T, [planes[1]]), render(T, [planes[0]])
+        rays = g.pixel_rays(K, H, W).reshape(-1, 3) @ T[:3, :3].T
+        lam = (2.0 - T[2, 3]) / rays[:, 2]
+        x = T[0, 3] + lam * rays[:, 0]
+        imgs.append(np.where((x < -0.2).reshape(H, W, 1), near, far))
+    vs = [mv.to_view(im, K, T, (W, H)) for im, T in zip(imgs, poses, strict=True)]
+    ref, sources = vs[0], vs[1:]
+    opts = mv.MultiviewOptions()
+    textured = mv.texture(ref.grey, opts.window) > opts.min_std
+    for shift in (12, -12):  # the network's mask puts the boundary 12 px too far right, then left
+        labels = np.where(np.arange(W)[None, :] < edge + shift, 0, 1).repeat(H, 0)
+        walls = np.array([[0.0, 0, 1], [0.0, 0, 1]])
+        new, confidence = mv.relabel(ref, sources, labels, walls, np.array([2.0, 4.0]), textured, opts)
+        boundary = np.array([np.flatnonzero(r == 1)[0] for r in new[20:H - 20]])  # first far-wall column per row
+        assert abs(np.median(boundary) - edge) <= 1, (shift, np.median(boundary), edge)
+        assert np.nanmedian(confidence) > 0.9  # the chosen planes explain their pixels
+
+
+def _summary(labels, normals, offsets):
+    P = len(offsets)
+    areas = np.bincount(labels[labels >= 0].ravel(), minlength=P)
+    return FrameSummary(K=K, width=W, height=H, normals=np.asarray(normals, float), offsets=np.asarray(offsets, float),
+                        weights=areas.astype(float), outlines=mask_outlines(labels, P), colors=np.zeros((P, 3)),
+                        areas=areas)
+
+
+def test_multiview_planes_refines_every_frame_and_keeps_plane_indices():
+    plane = WALL
+    images = [render(T, [plane]) for T in POSES]
+    labels = np.zeros((H, W), dtype=np.int64)
+    # each frame's proposal: the true plane in its camera, offset +25%
+    summaries = []
+    for T in POSES:
+        n_c, d_c = g.transform_plane(g.invert(T), plane[0], np.array(plane[1]))
+        summaries.append(_summary(labels, [n_c], [float(d_c) * 1.25]))
+    world = np.stack(POSES)
+    pairs = [PairPrediction(a=0, b=1, cam_a_from_cam_b=np.eye(4), matches=np.zeros((0, 2), np.int64),
+                            match_scores=np.zeros(0))]
+    result = mv.multiview_planes(summaries, world, lambda i: images[i], K, W, H, mv.MultiviewOptions(rematch=True),
+                                 pairs=pairs)
+    out, report = result.summaries, result.report
+    # the pair's plane match comes from the pixels: the network had none
+    assert result.rematched == {0} and result.pairs[0].matches.tolist() == [[0, 0]]
+    assert result.pairs[0].match_scores[0] > 0.9
+    assert report.frames == 3 and report.refined == 3 and report.sources == {"pixels": 3, "network": 0}
+    for T, s in zip(POSES, out, strict=True):
+        n_c, d_c = g.transform_plane(g.invert(T), plane[0], np.array(plane[1]))
+        assert s.num_planes == 1 and abs(s.offsets[0] / float(d_c) - 1) < 0.01
+        assert s.outlines[0].area > 0.9 * W * H  # the whole frame stays the wall
+
+
+def test_sources_need_a_baseline():
+    world = np.stack([pose(tx=0.02 * i) for i in range(10)])
+    opts = mv.MultiviewOptions(min_baseline=0.03)
+    assert mv.choose_sources(5, world, depth=2.0, options=opts) == [2, 8, 1, 9]  # >= 6 cm at 2 m: 3 frames away
+    assert mv.choose_sources(5, world, depth=0.1, options=opts) == [4, 6, 3, 7]
+
+
+def _pixels(labels, normals, offsets, T):
+    return mv.FramePixels(labels=labels, normals=np.asarray(normals, float), offsets=np.asarray(offsets, float), K=K,
+                          world_from_cam=T)
+
+
+def test_plane_matches_follow_the_pixels_and_the_geometry():
+    """Two walls side by side (z = 2 left of the image centre, z = 4 right); camera 1 is 0.2 m to the right."""
+    left = (np.arange(W)[None, :] < W // 2).repeat(H, 0)
+    labels0 = np.where(left, 0, 1)
+    T1 = pose(0.2)
+    # camera 1's labels: the near wall's edge moves by f * 0.2 / 2 = 14 px to the left, the far one's by 7; give
+    # frame 1 its planes in the other order, so the matching must find the permutation
+    labels1 = np.where(np.arange(W)[None, :] < W // 2 - 14, 1, 0).repeat(H, 0)
+    n = [[0.0, 0, 1], [0.0, 0, 1]]
+    a = _pixels(labels0, n, [2.0, 4.0], np.eye(4))
+    b = _pixels(labels1, n, [4.0, 2.0], T1)
+    m, score = mv.match_planes(a, b, mv.MultiviewOptions())
+    assert sorted(m.tolist()) == [[0, 1], [1, 0]] and np.all(score > 0.8)
+    # the same pixels with a wrong plane (offset 30% off) match nothing there
+    c = _pixels(labels1, n, [4.0, 2.6], T1)
+    m2, _ = mv.match_planes(a, c, mv.MultiviewOptions())
+    assert [0, 1] not in m2.tolist()
+
+
+def test_duplicate_planes_of_one_frame_merge_into_the_larger():
+    labels = np.zeros((H, W), dtype=np.int64)
+    labels[:, 100:] = 1
+    labels[:, 140:] = 2
+    normals = np.array([[0.0, 0, 1], [0.0, 0.02, 1], [1.0, 0, 0]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    new, merged = mv.merge_duplicates(labels, normals, np.array([3.0, 3.05, 3.0]), 4.0, 0.04)
+    assert merged == 1 and set(np.unique(new[:, :140]).tolist()) == {0} and np.all(new[:, 140:] == 2)
