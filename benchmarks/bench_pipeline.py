@@ -261,6 +261,7 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     "bundle (planes with 5 points rescaled alone)": {"bundle": {"min_plane_points": 5}},
     "accurate": "accurate",
     "keep single-frame planes": {"merge": {"drop_unconfirmed": False}},
+    "no multiview": {"multiview": {"enabled": False}},
 }
 
 
@@ -326,7 +327,7 @@ def quality(args) -> None:
                 key = repr([getattr(options, f) for f in PREDICTION_FIELDS])
                 if key not in predicted:
                     predicted[key] = predict(frames, pred, options)
-                scene = fuse(predicted[key], options)
+                scene = fuse(predicted[key], options, frames=frames)
                 gt = seq.world_from_cam
                 ate = geometry.absolute_trajectory_error(scene.world_from_cam, gt)
                 adj = [(p.a, p.b) for p in scene.pairs if p.b == p.a + 1]

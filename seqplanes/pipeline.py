@@ -37,7 +37,7 @@ from seqplanes.fusion.merge import (
     summarize_frame,
     track_extents,
 )
-from seqplanes.fusion.multiview import MultiviewOptions, multiview_planes
+from seqplanes.fusion.multiview import MultiviewOptions, multiview_planes, track_sources
 from seqplanes.fusion.point_planes import (
     PointPlaneOptions,
     frame_points,
@@ -529,6 +529,9 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
     with timings.section("extents"):
         plane_tracks = track_extents(merged, summaries, world_from_cam, max_depth=options.extent.max_depth_m,
                                      simplify_m=options.extent.simplify_m, progress=progress)
+    if "multiview" in extra:
+        plane_tracks = track_sources(plane_tracks, summaries)
+        extra["multiview"]["tracks_from_pixels"] = sum(t.source == "pixels" for t in plane_tracks)
     timings.seconds["total"] = predictions.timings.get("total", 0.0) + time.perf_counter() - start
     report = RunReport(
         predictor_class=predictions.predictor, intrinsics_source=predictions.intrinsics_source,

@@ -221,6 +221,10 @@ class PlaneTrack:
     color: np.ndarray  # [3] uint8 mean colour (or per-vertex colours in vertex_colors)
     area_m2: float
     vertex_colors: np.ndarray | None = None  # [V, 3] uint8 or None
+    # what decided the plane (fusion/multiview.py): "pixels" when any observation's plane was chosen by the
+    # neighbouring frames' pixels, else "network"; and the mean ZNCC of those observations (None: none scored)
+    source: str = "network"
+    zncc: float | None = None
 
 
 @dataclass(frozen=True)

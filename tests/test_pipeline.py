@@ -608,3 +608,17 @@ def test_the_recording_and_the_meshes_draw_the_same_fused_planes(larger_video):
             assert n @ t.normal >= cos - 1e-9 and abs(d - t.offset) <= options.merge.max_offset_m + 1e-9
             checked += 1
     assert checked >= 10
+
+
+def test_plane_sources_reach_scene_json(larger_video, tmp_path):
+    from seqplanes.io.scene_json import read_scene_json, write_scene_json
+
+    frames, args = in_memory(larger_video)
+    scene = reconstruct(frames, OffsetPlanes(OraclePredictor(*args, min_area=16), 1.25),
+                        ReconstructOptions(verify=VerifyOptions(poses="network")))
+    sources = {t.source for t in scene.tracks}
+    assert sources == {"pixels", "network"}  # textured walls refined, blank ones kept
+    assert all((t.zncc is not None) == (t.source == "pixels") for t in scene.tracks)
+    assert scene.info["multiview"]["tracks_from_pixels"] == sum(t.source == "pixels" for t in scene.tracks)
+    back = read_scene_json(write_scene_json(scene, tmp_path / "scene.json"))
+    assert [(t.source, t.zncc) for t in back.tracks] == [(t.source, t.zncc) for t in scene.tracks]

@@ -524,3 +524,14 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
     tally.rematched = len(rematched)
     return MultiviewResult(summaries=out, pairs=new_pairs, rematched=frozenset(rematched), fits=fits,
                            report=tally.report(time.perf_counter() - start))
+
+
+def track_sources(tracks: Sequence, summaries: Sequence[FrameSummary]) -> list:
+    """``PlaneTrack`` s with their ``source`` and ``zncc`` from their observations' multi-view evidence."""
+    out = []
+    for t in tracks:
+        scores = [float(summaries[f].plane_zncc[k]) for f, k in t.observations
+                  if summaries[f].refined is not None and summaries[f].refined[k]]
+        out.append(dataclasses.replace(t, source="pixels" if scores else "network",
+                                       zncc=float(np.mean(scores)) if scores else None))
+    return out

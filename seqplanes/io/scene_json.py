@@ -12,6 +12,7 @@ import numpy as np
 
 from seqplanes import validate
 from seqplanes.errors import InputError
+from seqplanes.fusion.multiview import PLANE_SOURCES
 from seqplanes.io.atomic import write_json_atomic
 from seqplanes.io.paths import read_input_text
 from seqplanes.types import PairPrediction, PlaneTrack, PoseEvidence, RunReport, Scene
@@ -107,7 +108,10 @@ def scene_to_dict(scene: Scene, *, geometry: bool = True) -> dict:
             "observations": [[int(i), int(k)] for i, k in t.observations],
             "area_m2": float(t.area_m2),
             "color": np.asarray(t.color, dtype=np.uint8).reshape(3).tolist(),
+            "source": t.source,
         }
+        if t.zncc is not None:
+            d["zncc"] = float(t.zncc)
         if geometry:
             d["vertices"] = np.asarray(t.vertices, dtype=np.float64).reshape(-1, 3).tolist()
             d["faces"] = np.asarray(t.faces, dtype=np.int64).reshape(-1, 3).tolist()
@@ -197,6 +201,12 @@ def _pose(value, where: str) -> np.ndarray:
     return T
 
 
+def _plane_source(value, tag: str) -> str:
+    if value not in PLANE_SOURCES:
+        raise InputError(f"{tag} source must be one of {', '.join(PLANE_SOURCES)}, got {value!r}")
+    return value
+
+
 def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
     """A :class:`Scene` from a scene.json object (``frame_planes`` is empty: per-pixel planes are not stored).
 
@@ -279,6 +289,8 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
                     color=_array(t.get("color", [200, 200, 200]), (3,), f"{tag} color", np.uint8),
                     area_m2=_finite(t["area_m2"], f"{tag} area_m2", low=0.0),
                     vertex_colors=vc,
+                    source=_plane_source(t.get("source", "network"), tag),
+                    zncc=None if t.get("zncc") is None else _finite(t["zncc"], f"{tag} zncc", low=-1.0),
                 )
             )
         if len({t.track_id for t in tracks}) != len(tracks):
