@@ -447,6 +447,7 @@ def _add_fusion_flags(p) -> None:
     p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
     _add_bundle_flag(p)
     _add_multiview_flag(p)
+    _add_points_flag(p)
     _add_keep_single_flag(p)
 
 
@@ -461,6 +462,12 @@ def _add_multiview_flag(p) -> None:
     p.add_argument("--no-multiview", action="store_true", help="keep the network's frame planes and segments (by "
                    "default each is chosen, refined and re-drawn by its agreement with the neighbouring frames' "
                    "pixels through the plane's homography; docs/architecture.md, Multi-view planes)")
+
+
+def _add_points_flag(p) -> None:
+    p.add_argument("--points", action="store_true", help="also the surfaces no plane explains (sofas, plants) as "
+                   "coloured points from a depth sweep of their pixels: a 'points' node in the GLB and in the "
+                   "recording (slower; needs the multi-view planes)")
 
 
 def _add_keep_single_flag(p) -> None:
@@ -485,6 +492,8 @@ def _reconstruct_options(args, poses: str | None = None):
         changes["bundle"] = dataclasses.replace(options.bundle, enabled=False)
     if getattr(args, "no_multiview", False):
         changes["multiview"] = dataclasses.replace(options.multiview, enabled=False)
+    elif getattr(args, "points", False):
+        changes["multiview"] = dataclasses.replace(options.multiview, points=True)
     if getattr(args, "keep_single_frame_planes", False):
         changes["merge"] = dataclasses.replace(options.merge, drop_unconfirmed=False)
     verify = {"poses": poses} if poses is not None else {}
@@ -741,6 +750,7 @@ def _add_evaluate(sub) -> None:
                     "reconstruct)")
     _add_bundle_flag(sc)
     _add_multiview_flag(sc)
+    _add_points_flag(sc)
     p.add_argument("--theta", type=float, help="correspondence threshold of the pair inference (default the "
                    "paper's: 0.08 with --dataset mp3d, else 0.17 as on ScanNetv2)")
     p.add_argument("--colmap", action="store_true", help="also run COLMAP's two-view peer (SIFT on CPU, matching, "

@@ -482,6 +482,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
                                                                options.bundle)
         extra["bundle"] = asdict(bundle_report)
     rematched: frozenset = frozenset()
+    points_layer = (None, None)
     if options.multiview.enabled and frames is not None and predictions.predictor not in GROUND_TRUTH_PREDICTORS:
         with timings.section("multiview"):
             mv = multiview_planes(
@@ -490,6 +491,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
                 simplify_px=predictions.options.get("simplify_px", 1.0),
                 min_area_px=predictions.options.get("min_outline_px", 4.0), progress=progress)
         summaries, pairs, rematched = mv.summaries, mv.pairs, mv.rematched
+        points_layer = (mv.points, mv.point_colors)
         extra["multiview"] = asdict(mv.report)
     points = None
     if predictions.hits and (options.point_planes.plane_votes or options.point_planes.planes_from_points):
@@ -546,7 +548,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         K=K, width=predictions.width, height=predictions.height, names=predictions.names,
         world_from_cam=world_from_cam, pairs=tuple(pairs), tracks=tuple(plane_tracks),
         frame_planes=predictions.frame_planes, gt_world_from_cam=predictions.gt_world_from_cam,
-        timings=timings.as_dict(), frame_summaries=tuple(summaries), report=report,
+        timings=timings.as_dict(), frame_summaries=tuple(summaries), points=points_layer[0],
+        point_colors=points_layer[1], report=report,
     )
 
 

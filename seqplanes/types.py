@@ -300,6 +300,10 @@ class Scene:
     # [n] the frame planes fusion used (offsets in the trajectory's units after the bundle adjustment, normals,
     # offsets and segments as the multi-view stage left them), or () (a Scene read back from scene.json)
     frame_summaries: tuple[FrameSummary, ...] = ()
+    # surfaces no plane explains (``reconstruct --points``; fusion/multiview.py): [N, 3] float32 world points and
+    # [N, 3] uint8 colours, or None
+    points: np.ndarray | None = None
+    point_colors: np.ndarray | None = None
     report: RunReport = field(default_factory=RunReport)  # how it was made (scene.json "info")
 
     @property

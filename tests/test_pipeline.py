@@ -622,3 +622,33 @@ def test_plane_sources_reach_scene_json(larger_video, tmp_path):
     assert scene.info["multiview"]["tracks_from_pixels"] == sum(t.source == "pixels" for t in scene.tracks)
     back = read_scene_json(write_scene_json(scene, tmp_path / "scene.json"))
     assert [(t.source, t.zncc) for t in back.tracks] == [(t.source, t.zncc) for t in scene.tracks]
+
+
+def test_the_point_layer_holds_the_surfaces_no_plane_explains(larger_video, tmp_path):
+    """Points from the pixels left without a plane lie on the rendered surfaces, and those are the non-planar ones
+    (ground-truth plane id 0: furniture the plane extraction does not cover); they reach the GLB as their own node."""
+    from seqplanes.io.glb import read_glb, write_glb
+
+    frames, args = in_memory(larger_video)
+    options = ReconstructOptions(verify=VerifyOptions(poses="network"), multiview=MultiviewOptions(points=True))
+    scene = reconstruct(frames, OffsetPlanes(OraclePredictor(*args, min_area=16), 1.0), options)
+    X = scene.points
+    assert X is not None and len(X) >= 10 and scene.info["multiview"]["points"] == len(X)
+    assert scene.point_colors.shape == (len(X), 3) and scene.point_colors.dtype == np.uint8
+    on_surface = np.zeros(len(X), bool)
+    non_planar = np.zeros(len(X), bool)
+    gt = gt_relative(larger_video.world_from_cam)
+    for i, f in enumerate(larger_video.frames):
+        uv, z = geometry.project_points(frames.K, geometry.transform_points(geometry.invert(gt[i]), X))
+        h, w = f.depth.shape
+        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        inside = (z > 0) & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+        d = np.zeros(len(X))
+        d[inside] = f.depth[v[inside], u[inside]]
+        hit = inside & (d > 0) & (np.abs(z / np.maximum(d, 1e-9) - 1) < 0.1)  # the sweep steps 6%
+        on_surface |= hit
+        non_planar[hit] |= f.plane_ids[v[hit], u[hit]] == 0
+    assert on_surface.mean() >= 0.6, on_surface.mean()
+    assert non_planar[on_surface].mean() >= 0.8, non_planar[on_surface].mean()
+    glb = read_glb(write_glb(scene, tmp_path / "scene.glb"))
+    assert len(glb.geometry["points"].vertices) == len(X)

@@ -76,6 +76,17 @@ class MultiviewOptions:
     match_share: float = 0.3  # share of a plane's pixels that must land on the other frame's plane
     match_deg: float = 10.0  # and their planes agree within this angle ...
     match_offset: float = 0.1  # ... and this share of the offset
+    # step 5 (``reconstruct --points``): textured pixels no plane explains become coloured points, by a
+    # fronto-parallel sweep of their patches over ``point_depths`` depths across ``point_range`` x the frame's
+    # typical plane depth, kept where the best ZNCC reaches ``point_min_zncc`` inside the range
+    points: bool = False
+    point_step: int = 3  # one candidate pixel per point_step x point_step block of the working resolution
+    point_depths: int = 48
+    point_range: tuple[float, float] = (0.25, 4.0)
+    point_min_zncc: float = 0.7
+    point_unique: int = 3  # depth steps either side of the best ...
+    point_margin: float = 0.15  # ... beyond which no depth may score within this of it
+    point_voxel: float = 0.02  # the points thinned to one per voxel of this size (the trajectory's units)
 
     def __post_init__(self):
         validate.flag(self.enabled, "option multiview.enabled")
@@ -85,6 +96,13 @@ class MultiviewOptions:
         for name in ("max_views", "search_views", "samples", "radius", "step", "min_textured", "window", "smooth"):
             validate.integer(getattr(self, name), f"option multiview.{name}", low=1)
         validate.flag(self.rematch, "option multiview.rematch")
+        validate.flag(self.points, "option multiview.points")
+        validate.integer(self.point_step, "option multiview.point_step", low=1)
+        validate.integer(self.point_depths, "option multiview.point_depths", low=3)
+        validate.number(self.point_min_zncc, "option multiview.point_min_zncc", low=-1, high=1)
+        lo, hi = (validate.number(v, "option multiview.point_range", low=0, low_open=True) for v in self.point_range)
+        if lo >= hi:
+            raise InputError(f"option multiview.point_range must be (near, far), near < far, got {self.point_range}")
         for name in ("min_baseline", "min_std", "min_gain", "none_cost", "leave_cost", "reach", "merge_deg",
                      "merge_offset", "match_share", "match_deg", "match_offset"):
             validate.number(getattr(self, name), f"option multiview.{name}", low=0)
@@ -108,6 +126,7 @@ class MultiviewReport:
     dropped: int = 0  # textured frame planes the pixels contradict (below ``drop_below``): their pixels freed
     merged: int = 0  # frame planes given to a larger plane of their frame that is the same plane
     rematched_pairs: int = 0  # pairs whose plane matches the pixels re-drew
+    points: int = 0  # points of the surfaces no plane explains (MultiviewOptions.points), after thinning
     relabelled: float = 0.0  # share of the working-resolution pixels whose label changed
     to_no_plane: float = 0.0  # share of the pixels moved from a plane to "no plane"
     zncc_before: float = float("nan")  # median over refined planes of the proposal's mean ZNCC
@@ -125,6 +144,8 @@ class MultiviewResult:
     rematched: frozenset  # indices into ``pairs`` of the re-drawn ones
     fits: list  # [n] lists of PlaneFit, one per frame plane
     report: MultiviewReport
+    points: np.ndarray | None = None  # [N, 3] float32 world points no plane explains (MultiviewOptions.points)
+    point_colors: np.ndarray | None = None  # [N, 3] uint8
 
 
 @dataclass(frozen=True)
@@ -350,6 +371,53 @@ def match_planes(a: FramePixels, b: FramePixels, options: MultiviewOptions, step
     return np.stack([ka_idx, kb_idx], 1).astype(np.int64), score[kb_idx, ka_idx]
 
 
+def unexplained_points(ref: View, sources: Sequence[View], labels: np.ndarray, textured: np.ndarray,
+                       depth: float, options: MultiviewOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points ``[N, 3]`` of the textured pixels left without a plane, and their pixels ``[N, 2]``
+    (working resolution), from a fronto-parallel sweep of their patches (``MultiviewOptions.points``)."""
+    h, w = labels.shape
+    margin = options.radius * options.step
+    v, u = np.mgrid[margin:h - margin:options.point_step, margin:w - margin:options.point_step]
+    pick = (labels[v, u] < 0) & textured[v, u]
+    xy = np.stack([u[pick] + 0.5, v[pick] + 0.5], -1).astype(np.float64)
+    if not len(xy) or not sources:
+        return np.zeros((0, 3)), np.zeros((0, 2))
+    z = depth * np.geomspace(*options.point_range, options.point_depths)
+    candidates = np.stack([np.zeros_like(z), np.zeros_like(z), 1.0 / z], 1)  # the planes Z = z
+    scores = PatchScorer(ref, sources, xy, radius=options.radius, step=options.step, min_std=options.min_std)(
+        candidates)  # [Z, M]
+    filled = np.where(np.isfinite(scores), scores, -2.0)
+    best = np.argmax(filled, axis=0)
+    value = filled[best, np.arange(len(xy))]
+    # unique: every depth more than `point_unique` steps from the best scores `point_margin` less (no repeated
+    # texture or aperture along the epipolar line that another depth explains as well)
+    far = np.abs(np.arange(len(z))[:, None] - best[None]) > options.point_unique
+    rival = np.where(far, filled, -2.0).max(0)
+    keep = (value >= options.point_min_zncc) & (best > 0) & (best < len(z) - 1) & (
+        rival <= value - options.point_margin)
+    rays = g.rays_through(ref.K, xy[keep])
+    return rays / rays[:, 2:3] * z[best[keep], None], xy[keep]
+
+
+def _colors_at(image: np.ndarray, xy: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``[N, 3]`` uint8 colours of the frame as given at working-resolution pixel positions ``xy``."""
+    H, W = image.shape[:2]
+    u = np.clip((xy[:, 0] * W / size[0]).astype(np.int64), 0, W - 1)
+    v = np.clip((xy[:, 1] * H / size[1]).astype(np.int64), 0, H - 1)
+    return np.asarray(image)[v, u, :3].astype(np.uint8)
+
+
+def thin_points(points: Sequence[np.ndarray], colors: Sequence[np.ndarray], voxel: float
+                ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """All frames' points, one per ``voxel`` (the first in frame order); ``(None, None)`` without any."""
+    if not points:
+        return None, None
+    X, C = np.concatenate(points), np.concatenate(colors)
+    _, first = np.unique(np.floor(X / voxel).astype(np.int64), axis=0, return_index=True)
+    first = np.sort(first)
+    return X[first], C[first]
+
+
 def encode_confidence(zncc: np.ndarray) -> np.ndarray:
     """``FrameSummary.confidence`` of a per-pixel ZNCC map: half resolution, uint8 (0: none, 1..255: -1..1)."""
     z = np.asarray(zncc, dtype=np.float32)[::2, ::2]
@@ -411,6 +479,7 @@ class _Tally:
     merged: int = 0
     dropped: int = 0
     rematched: int = 0
+    points: int = 0
     changed: int = 0
     to_none: int = 0
     pixels: int = 0
@@ -432,22 +501,26 @@ class _Tally:
         median = lambda x: float(np.median(x)) if x else float("nan")  # noqa: E731
         return MultiviewReport(
             frames=self.frames, planes=self.planes, refined=self.refined, kept_texture=self.texture,
-            kept_score=self.score, dropped=self.dropped, merged=self.merged, rematched_pairs=self.rematched,
+            kept_score=self.score, dropped=self.dropped, merged=self.merged, points=self.points,
+            rematched_pairs=self.rematched,
             relabelled=self.changed / max(self.pixels, 1), to_no_plane=self.to_none / max(self.pixels, 1),
             zncc_before=median(self.before), zncc_after=median(self.after), seconds=seconds,
             sources={"pixels": self.refined, "network": self.planes - self.refined})
 
 
+_NO_POINTS = (np.zeros((0, 3)), np.zeros((0, 2)))
+
+
 def _frame(summary: FrameSummary, ref: View, sources: Sequence[View], size, options: MultiviewOptions,
-           tally: _Tally) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[PlaneFit], np.ndarray]:
+           tally: _Tally) -> tuple:
     """One frame's planes and labels decided by its source views: ``(labels, normals, offsets, fits,
-    confidence)``."""
+    confidence, (points, pixels))``."""
     labels = rasterize(summary, size)
     normals, offsets = summary.normals.copy(), summary.offsets.copy()
     if not sources:
         fits = [PlaneFit(normals[k], float(offsets[k]), "network", "no views", float("nan"), float("nan"))
                 for k in range(summary.num_planes)]
-        return labels, normals, offsets, fits, np.full(labels.shape, np.nan, np.float32)
+        return labels, normals, offsets, fits, np.full(labels.shape, np.nan, np.float32), _NO_POINTS
     tally.frames += 1
     textured = texture(ref.grey, options.window) > options.min_std
     fits = []
@@ -468,7 +541,9 @@ def _frame(summary: FrameSummary, ref: View, sources: Sequence[View], size, opti
     tally.merged += merged
     tally.changed += int(np.count_nonzero(new != labels))
     tally.to_none += int(np.count_nonzero((new < 0) & (labels >= 0)))
-    return new, normals, offsets, fits, confidence
+    points = unexplained_points(ref, sources, new, textured, _typical_depth(summary), options) if (
+        options.points) else _NO_POINTS
+    return new, normals, offsets, fits, confidence, points
 
 
 def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
@@ -498,12 +573,18 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
     rematched: set[int] = set()
     pixels: dict[int, FramePixels] = {}
     out, fits, tally = [], [], _Tally()
+    points: list[np.ndarray] = []
+    colors: list[np.ndarray] = []
     for i in progress(range(n), desc="multi-view planes", total=n):
         summary = summaries[i]
         image, ref = views(i)
         sources = [views(j)[1] for j in choose_sources(i, world_from_cam, _typical_depth(summary), options)]
         views.forget_before(i)
-        labels, normals, offsets, frame_fits, confidence = _frame(summary, ref, sources, size, options, tally)
+        labels, normals, offsets, frame_fits, confidence, (X, xy) = _frame(summary, ref, sources, size, options,
+                                                                            tally)
+        if len(X):
+            points.append(g.transform_points(world_from_cam[i], X).astype(np.float32))
+            colors.append(_colors_at(image, xy, size))
         tally.pixels += labels.size
         if sources:
             pixels[i] = FramePixels(labels, normals, offsets, ref.K, world_from_cam[i])
@@ -522,8 +603,10 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
                                        confidence=encode_confidence(confidence)))
         fits.append(frame_fits)
     tally.rematched = len(rematched)
+    X, C = thin_points(points, colors, options.point_voxel)
+    tally.points = len(X)
     return MultiviewResult(summaries=out, pairs=new_pairs, rematched=frozenset(rematched), fits=fits,
-                           report=tally.report(time.perf_counter() - start))
+                           report=tally.report(time.perf_counter() - start), points=X, point_colors=C)
 
 
 def track_sources(tracks: Sequence, summaries: Sequence[FrameSummary]) -> list:

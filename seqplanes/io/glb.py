@@ -83,9 +83,10 @@ def _path(segments: np.ndarray, color: np.ndarray):
 
 
 def build_glb_scene(scene: Scene, extras: dict | None = None):
-    """The ``trimesh.Scene`` written by :func:`write_glb` (nodes ``plane_<track_id>``, ``camera_<i>``,
-    ``trajectory``; scene extras = ``extras`` (the CLI passes the scene.json summary without meshes,
-    ``scene_json.scene_to_dict(scene, geometry=False)``) plus the axis note)."""
+    """The ``trimesh.Scene`` written by :func:`write_glb`: nodes ``plane_<track_id>``, ``points`` (the coloured
+    points of the surfaces no plane explains, when the scene has them), ``camera_<i>``, ``trajectory``; scene
+    extras = ``extras`` (the CLI passes the scene.json summary without meshes,
+    ``scene_json.scene_to_dict(scene, geometry=False)``) plus the axis note."""
     import trimesh
 
     extras = {**(extras or {}), "axes": AXES_NOTE}
@@ -96,6 +97,10 @@ def build_glb_scene(scene: Scene, extras: dict | None = None):
         name = f"plane_{track.track_id}"
         out.add_geometry(_plane_mesh(track), node_name=name, geom_name=name)
 
+    if scene.points is not None and len(scene.points):
+        cloud = trimesh.PointCloud(_flip_points(scene.points), colors=np.concatenate(
+            [scene.point_colors, np.full((len(scene.points), 1), 255, np.uint8)], axis=1))
+        out.add_geometry(cloud, node_name="points", geom_name="points")
     depth = palette.frustum_depth(scene)
     local = frustum_segments_cv(scene.K, scene.width, scene.height, depth).reshape(-1, 3)
     local_gl = _flip_points(local).reshape(-1, 2, 3)

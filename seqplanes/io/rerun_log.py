@@ -127,6 +127,8 @@ def _log_all(rec, rr, scene: Scene, frames: Frames | None, progress, jpeg_qualit
         gt_aligned = geometry.apply_sim3_to_poses(s, R, t, scene.gt_world_from_cam)
 
     plane_distance = frustum_depth(scene)
+    if scene.points is not None and len(scene.points):
+        rec.log("world/points", rr.Points3D(scene.points, colors=scene.point_colors, radii=0.005), static=True)
     for i in progress(range(n), desc="rerun", total=n):
         rec.set_time("frame", sequence=i)
         rec.log("world/camera", rr.Transform3D(translation=poses[i, :3, 3], mat3x3=poses[i, :3, :3]))
