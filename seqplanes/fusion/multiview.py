@@ -604,7 +604,7 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
         fits.append(frame_fits)
     tally.rematched = len(rematched)
     X, C = thin_points(points, colors, options.point_voxel)
-    tally.points = len(X)
+    tally.points = 0 if X is None else len(X)
     return MultiviewResult(summaries=out, pairs=new_pairs, rematched=frozenset(rematched), fits=fits,
                            report=tally.report(time.perf_counter() - start), points=X, point_colors=C)
 
