@@ -57,6 +57,8 @@ VARIANTS = {
     "mv-no-visibility": dataclasses.replace(BASE, visibility=VisibilityOptions(enabled=False)),
     "mv-visibility-0.25": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=0.25)),
     "mv-visibility-0.6": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=0.6)),
+    "mv-drop0.2-none0.6": dataclasses.replace(BASE, multiview=MultiviewOptions(drop_below=0.2, none_cost=0.6)),
+    "mv-drop0.2-none0.8": dataclasses.replace(BASE, multiview=MultiviewOptions(drop_below=0.2)),
 }
 
 

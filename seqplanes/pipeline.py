@@ -37,7 +37,7 @@ from seqplanes.fusion.merge import (
     summarize_frame,
     track_extents,
 )
-from seqplanes.fusion.multiview import MultiviewOptions, multiview_planes, track_sources
+from seqplanes.fusion.multiview import MultiviewOptions, multiview_planes, track_sources, trusted_links
 from seqplanes.fusion.point_planes import (
     PointPlaneOptions,
     frame_points,
@@ -487,7 +487,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         with timings.section("multiview"):
             mv = multiview_planes(
                 summaries, world_from_cam, lambda i: frames.images[i], predictions.K, predictions.width,
-                predictions.height, options.multiview, pairs=pairs,
+                predictions.height, options.multiview, pairs=pairs, verified=predictions.verified,
                 simplify_px=predictions.options.get("simplify_px", 1.0),
                 min_area_px=predictions.options.get("min_outline_px", 4.0), progress=progress)
         summaries, pairs, rematched = mv.summaries, mv.pairs, mv.rematched
@@ -522,7 +522,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
     see_through = None
     if options.visibility.enabled and "multiview" in extra:
         with timings.section("tracks"):
-            merged, see_through = drop_see_through(merged, summaries, world_from_cam, options.visibility)
+            merged, see_through = drop_see_through(merged, summaries, world_from_cam, options.visibility,
+                                                   trusted_links(pairs, n, predictions.verified))
     if points is not None:
         with timings.section("planes"):
             merged, track_refits = refit_track_planes(merged, points, world_from_cam)

@@ -208,3 +208,55 @@ def test_duplicate_planes_of_one_frame_merge_into_the_larger():
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     new, merged = mv.merge_duplicates(labels, normals, np.array([3.0, 3.05, 3.0]), 4.0, 0.04)
     assert merged == 1 and set(np.unique(new[:, :140]).tolist()) == {0} and np.all(new[:, 140:] == 2)
+
+
+def test_sources_only_through_links_keypoints_posed():
+    from seqplanes.types import PoseEvidence
+
+    def pair(a, b, source):
+        ev = PoseEvidence(source=source, reason="", num_matches=0, inliers_keypoints=0, inliers_network=0,
+                          parallax_px=0.0, scale_m=1.0, scale_source="depth", scale_points=0)
+        return PairPrediction(a=a, b=b, cam_a_from_cam_b=np.eye(4), matches=np.zeros((0, 2), np.int64),
+                              match_scores=np.zeros(0), evidence=ev)
+
+    pairs = [pair(a, a + 1, "network" if a == 5 else "keypoints") for a in range(9)] + [pair(4, 6, "keypoints")]
+    links = mv.trusted_links(pairs, 10, verified=True)
+    assert links.tolist() == [True] * 9  # the bridge (4, 6) carries the network-posed link (5, 6)
+    links = mv.trusted_links(pairs[:9], 10, verified=True)
+    assert links.tolist() == [True] * 5 + [False] + [True] * 3
+    world = np.stack([pose(tx=0.1 * i) for i in range(10)])
+    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions(), links) == [4, 3, 2, 1]  # never across (5, 6)
+    assert mv.trusted_links(pairs[:9], 10, verified=False).all()
+
+
+def test_points_come_from_the_surface_no_plane_explains():
+    """A textured sphere before a textured wall: the network's one plane (the wall) leaves the sphere's pixels without
+    a plane; the points of the sweep lie on the sphere, none on the wall."""
+    centre, radius = np.array([0.1, 0.0, 2.2]), 0.45
+
+    def image(T):
+        wall = render(T, [WALL]).astype(np.float64)
+        rays = g.pixel_rays(K, H, W).reshape(-1, 3) @ T[:3, :3].T
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        oc = T[:3, 3] - centre
+        b = rays @ oc
+        disc = b * b - (oc @ oc - radius ** 2)
+        lam = -b - np.sqrt(np.maximum(disc, 0))
+        X = T[:3, 3] + lam[:, None] * rays
+        tex = 0.5 + 0.25 * np.sin(25 * X[:, 0]) * np.cos(21 * X[:, 1]) + 0.2 * np.sin(31 * X[:, 2] + 17 * X[:, 1])
+        hit = (disc > 0).reshape(H, W)
+        return np.where(hit[..., None], (np.clip(tex, 0, 1) * 255).reshape(H, W, 1), wall).astype(np.uint8), hit
+
+    poses = POSES + [pose(-0.45, 0.0, 3.0), pose(0.45, 0.01, -3.0)]
+    imgs = [image(T) for T in poses]
+    vs = [mv.to_view(im, K, T, (W, H)) for (im, _), T in zip(imgs, poses, strict=True)]
+    sphere = imgs[0][1]
+    labels = np.where(sphere, -1, 0)
+    opts = mv.MultiviewOptions(points=True, point_step=2)
+    textured = mv.texture(vs[0].grey, opts.window) > opts.min_std
+    confidence = np.where(sphere, np.nan, 1.0)
+    X, xy = mv.unexplained_points(vs[0], vs[1:], labels, confidence, textured, 2.5, opts)
+    assert len(X) >= 30
+    on_sphere = np.abs(np.linalg.norm(X - centre, axis=1) - radius) < 0.05
+    assert on_sphere.mean() >= 0.9, on_sphere.mean()
+    assert sphere[xy[:, 1].astype(int), xy[:, 0].astype(int)].all()  # none from the wall's pixels

@@ -52,7 +52,7 @@ class MultiviewOptions:
     offsets: tuple[int, ...] = (1, 2, 3, 4, 6, 8)  # candidate source frames i +- k, nearest first
     max_views: int = 4  # source views per frame (the best two of them vote per pixel)
     min_baseline: float = 0.03  # source baseline / typical plane depth of the frame, at least
-    search_views: int = 2  # of those, the farthest ones score the parameter search (all of them the pixels)
+    search_views: int = 4  # of those, the farthest ones score the parameter search (all of them the pixels)
     samples: int = 64  # patch centres scored per plane in the parameter search
     radius: int = 2  # patch of (2 r + 1)^2 samples ...
     step: int = 2  # ... every `step` pixels (a 9 x 9 footprint by default)
@@ -63,11 +63,13 @@ class MultiviewOptions:
     min_gain: float = 0.03  # ... and its gain over the proposal's
     window: int = 7  # ZNCC window of the per-pixel scores
     smooth: int = 9  # box filter of the per-pixel costs
-    none_cost: float = 0.6  # per-pixel cost of "no plane" (a plane must reach ZNCC 0.4 to keep a pixel)
+    none_cost: float = 0.8  # per-pixel cost of "no plane" (a plane must reach ZNCC 0.2 to keep a pixel)
     leave_cost: float = 0.2  # per-pixel cost of giving a pixel to another plane than the network's
     reach: float = 0.08  # how far (share of the width) a plane may grow beyond its network segment
     relabel: bool = True  # step 3 (off: the network's segments with the refined planes)
-    drop_below: float = 0.2  # a textured plane whose best hypothesis stays below this mean ZNCC loses its pixels
+    # a textured plane whose best hypothesis stays below this mean ZNCC loses its pixels (-1: never; 0.2 freed
+    # 115 of 279 planes at every 10th HoloLens frame, most of them right, where wide baselines defeat the patches)
+    drop_below: float = -1.0
     merge_deg: float = 4.0  # two planes of one frame closer than this and ...
     merge_offset: float = 0.04  # ... this share of their offset are one plane (the smaller's pixels join the larger)
     # step 4 (off by default): the pairs' plane matches from the pixels instead of the network's (measured worse on
@@ -84,6 +86,7 @@ class MultiviewOptions:
     point_depths: int = 48
     point_range: tuple[float, float] = (0.25, 4.0)
     point_min_zncc: float = 0.7
+    point_max_plane_zncc: float = 0.3  # a pixel whose plane scores below this ZNCC there is not explained by it
     point_unique: int = 3  # depth steps either side of the best ...
     point_margin: float = 0.15  # ... beyond which no depth may score within this of it
     point_voxel: float = 0.02  # the points thinned to one per voxel of this size (the trajectory's units)
@@ -190,14 +193,29 @@ def rasterize(summary: FrameSummary, size: tuple[int, int]) -> np.ndarray:
     return labels.reshape(h, w)
 
 
-def choose_sources(i: int, world_from_cam: np.ndarray, depth: float, options: MultiviewOptions) -> list[int]:
-    """Source frames of frame ``i``: nearest first, alternating sides, baseline >= ``min_baseline * depth``."""
+def trusted_links(pairs: Sequence[PairPrediction], n: int, verified: bool) -> np.ndarray:
+    """``[n - 1]`` bool: whether the relative pose of frames ``a`` and ``a + 1`` rests on keypoints (a pair posed by
+    keypoints, rotation and translation, spans it). Photometric evidence through a network-posed link is noise at
+    best (HoloLens every 10th frame, v6: scene delta1 0.23 -> 0.12 when every link was used). Unverified
+    predictions (``--poses network``, the oracle's) trust every link: their poses are all there is."""
+    links = np.full(max(n - 1, 0), not verified)
+    for p in pairs:
+        if p.evidence is not None and p.evidence.source == "keypoints":
+            links[min(p.a, p.b):max(p.a, p.b)] = True
+    return links
+
+
+def choose_sources(i: int, world_from_cam: np.ndarray, depth: float, options: MultiviewOptions,
+                   trusted: np.ndarray | None = None) -> list[int]:
+    """Source frames of frame ``i``: nearest first, alternating sides, baseline >= ``min_baseline * depth``, joined
+    to ``i`` by ``trusted`` links only (default: every link)."""
     n = len(world_from_cam)
     centre = world_from_cam[i, :3, 3]
     picked: list[int] = []
     for k in options.offsets:
         for j in (i - k, i + k):
-            if 0 <= j < n and len(picked) < options.max_views:
+            if 0 <= j < n and len(picked) < options.max_views and (
+                    trusted is None or trusted[min(i, j):max(i, j)].all()):
                 if np.linalg.norm(world_from_cam[j, :3, 3] - centre) >= options.min_baseline * depth:
                     picked.append(j)
     return picked
@@ -371,14 +389,16 @@ def match_planes(a: FramePixels, b: FramePixels, options: MultiviewOptions, step
     return np.stack([ka_idx, kb_idx], 1).astype(np.int64), score[kb_idx, ka_idx]
 
 
-def unexplained_points(ref: View, sources: Sequence[View], labels: np.ndarray, textured: np.ndarray,
-                       depth: float, options: MultiviewOptions) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points ``[N, 3]`` of the textured pixels left without a plane, and their pixels ``[N, 2]``
-    (working resolution), from a fronto-parallel sweep of their patches (``MultiviewOptions.points``)."""
+def unexplained_points(ref: View, sources: Sequence[View], labels: np.ndarray, confidence: np.ndarray,
+                       textured: np.ndarray, depth: float, options: MultiviewOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points ``[N, 3]`` of the textured pixels no plane explains (without a plane, or their plane's
+    ZNCC below ``point_max_plane_zncc``), and their pixels ``[N, 2]`` (working resolution), from a fronto-parallel
+    sweep of their patches (``MultiviewOptions.points``)."""
     h, w = labels.shape
     margin = options.radius * options.step
     v, u = np.mgrid[margin:h - margin:options.point_step, margin:w - margin:options.point_step]
-    pick = (labels[v, u] < 0) & textured[v, u]
+    explained = (labels[v, u] >= 0) & (np.nan_to_num(confidence[v, u], nan=1.0) >= options.point_max_plane_zncc)
+    pick = ~explained & textured[v, u]
     xy = np.stack([u[pick] + 0.5, v[pick] + 0.5], -1).astype(np.float64)
     if not len(xy) or not sources:
         return np.zeros((0, 3)), np.zeros((0, 2))
@@ -541,15 +561,15 @@ def _frame(summary: FrameSummary, ref: View, sources: Sequence[View], size, opti
     tally.merged += merged
     tally.changed += int(np.count_nonzero(new != labels))
     tally.to_none += int(np.count_nonzero((new < 0) & (labels >= 0)))
-    points = unexplained_points(ref, sources, new, textured, _typical_depth(summary), options) if (
+    points = unexplained_points(ref, sources, new, confidence, textured, _typical_depth(summary), options) if (
         options.points) else _NO_POINTS
     return new, normals, offsets, fits, confidence, points
 
 
 def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
                      image_of: Callable[[int], np.ndarray], K: np.ndarray, width: int, height: int,
-                     options: MultiviewOptions, *, pairs: Sequence[PairPrediction] = (), simplify_px: float = 1.0,
-                     min_area_px: float = 4.0, progress=None) -> MultiviewResult:
+                     options: MultiviewOptions, *, pairs: Sequence[PairPrediction] = (), verified: bool = False,
+                     simplify_px: float = 1.0, min_area_px: float = 4.0, progress=None) -> MultiviewResult:
     """Refine every frame's planes and segments by multi-view photometric agreement (module docstring), and
     (``rematch``) match the planes of every pair in ``pairs`` by their pixels.
 
@@ -558,7 +578,9 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
         world_from_cam: ``[n, 4, 4]`` solved poses (the same units as the offsets).
         image_of: ``image_of(i) -> [H, W, 3] uint8`` frame ``i`` as given (read again; a window is cached).
         K, width, height: intrinsics and size of the frames as given.
-        pairs: the pairs whose plane matches the pixels re-draw (both frames with source views).
+        pairs: the pairs of the sequence: a source view is used only through links their keypoints posed
+            (:func:`trusted_links`; all when not ``verified``), and with ``rematch`` their plane matches are re-drawn.
+        verified: the pairs were verified by keypoints (``SequencePredictions.verified``).
     """
     start = time.perf_counter()
     progress = progress or no_progress
@@ -570,6 +592,7 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
     for idx, p in enumerate(pairs):
         by_b.setdefault(max(p.a, p.b), []).append(idx)
     new_pairs = list(pairs)
+    trusted = trusted_links(pairs, n, verified)
     rematched: set[int] = set()
     pixels: dict[int, FramePixels] = {}
     out, fits, tally = [], [], _Tally()
@@ -578,7 +601,8 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
     for i in progress(range(n), desc="multi-view planes", total=n):
         summary = summaries[i]
         image, ref = views(i)
-        sources = [views(j)[1] for j in choose_sources(i, world_from_cam, _typical_depth(summary), options)]
+        sources = [views(j)[1] for j in choose_sources(i, world_from_cam, _typical_depth(summary), options,
+                                                       trusted)]
         views.forget_before(i)
         labels, normals, offsets, frame_fits, confidence, (X, xy) = _frame(summary, ref, sources, size, options,
                                                                             tally)

@@ -82,8 +82,9 @@ def _observation_points(summary: FrameSummary, k: int, world_from_cam: np.ndarra
 
 
 def drop_see_through(merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
-                     options: VisibilityOptions) -> tuple[list[TrackPlane], int]:
+                     options: VisibilityOptions, trusted: np.ndarray | None = None) -> tuple[list[TrackPlane], int]:
     """The tracks without those that the frames around them see through (module docstring): ``(kept, dropped)``.
+    Only frames joined to the observation by ``trusted`` links (``multiview.trusted_links``; default all) judge.
 
     The judgement is per track, over the samples of all its observations (per observation, dropping only the
     seen-through ones, measured worse: HoloLens stride 2 scene delta1 0.685 against 0.705)."""
@@ -97,7 +98,7 @@ def drop_see_through(merged: Sequence[TrackPlane], summaries: Sequence[FrameSumm
         for f, k in t.observations:
             X = _observation_points(summaries[f], k, world_from_cam[f], options.samples)
             for g in range(max(0, f - options.window), min(n, f + options.window + 1)):
-                if g not in frames and len(X):
+                if g not in frames and len(X) and (trusted is None or trusted[min(f, g):max(f, g)].all()):
                     a, b = _judge(X, *maps[g], cam_from_world[g], options.ratio)
                     judged, through = judged + a, through + b
         if judged >= options.min_samples and through >= options.max_share * judged:
