@@ -173,7 +173,7 @@ def test_sources_need_a_baseline():
     world = np.stack([pose(tx=0.02 * i) for i in range(10)])
     opts = mv.MultiviewOptions(min_baseline=0.03)
     assert mv.choose_sources(5, world, depth=2.0, options=opts) == [2, 8, 1, 9]  # >= 6 cm at 2 m: 3 frames away
-    assert mv.choose_sources(5, world, depth=0.1, options=opts) == [4, 6, 3, 7]
+    assert mv.choose_sources(5, world, depth=0.2, options=opts) == [4, 6]  # 6 mm - 3 cm at 0.2 m: the neighbours
 
 
 def _pixels(labels, normals, offsets, T):
@@ -225,7 +225,7 @@ def test_sources_only_through_links_keypoints_posed():
     links = mv.trusted_links(pairs[:9], 10, verified=True)
     assert links.tolist() == [True] * 5 + [False] + [True] * 3
     world = np.stack([pose(tx=0.1 * i) for i in range(10)])
-    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions(), links) == [4, 3, 2, 1]  # never across (5, 6)
+    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions(), links) == [4, 3, 2]  # never across (5, 6)
     assert mv.trusted_links(pairs[:9], 10, verified=False).all()
 
 

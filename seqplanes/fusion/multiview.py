@@ -52,7 +52,8 @@ class MultiviewOptions:
     offsets: tuple[int, ...] = (1, 2, 3, 4, 6, 8)  # candidate source frames i +- k, nearest first
     max_views: int = 4  # source views per frame (the best two of them vote per pixel)
     min_baseline: float = 0.03  # source baseline / typical plane depth of the frame, at least
-    search_views: int = 4  # of those, the farthest ones score the parameter search (all of them the pixels)
+    max_baseline: float = 0.15  # ... and at most this (wider baselines change a patch's look beyond its homography)
+    search_views: int = 2  # of those, the farthest ones score the parameter search (all of them the pixels)
     samples: int = 64  # patch centres scored per plane in the parameter search
     radius: int = 2  # patch of (2 r + 1)^2 samples ...
     step: int = 2  # ... every `step` pixels (a 9 x 9 footprint by default)
@@ -106,7 +107,7 @@ class MultiviewOptions:
         lo, hi = (validate.number(v, "option multiview.point_range", low=0, low_open=True) for v in self.point_range)
         if lo >= hi:
             raise InputError(f"option multiview.point_range must be (near, far), near < far, got {self.point_range}")
-        for name in ("min_baseline", "min_std", "min_gain", "none_cost", "leave_cost", "reach", "merge_deg",
+        for name in ("max_baseline", "min_baseline", "min_std", "min_gain", "none_cost", "leave_cost", "reach", "merge_deg",
                      "merge_offset", "match_share", "match_deg", "match_offset"):
             validate.number(getattr(self, name), f"option multiview.{name}", low=0)
         validate.number(self.min_score, "option multiview.min_score", low=-1, high=1)
@@ -207,8 +208,8 @@ def trusted_links(pairs: Sequence[PairPrediction], n: int, verified: bool) -> np
 
 def choose_sources(i: int, world_from_cam: np.ndarray, depth: float, options: MultiviewOptions,
                    trusted: np.ndarray | None = None) -> list[int]:
-    """Source frames of frame ``i``: nearest first, alternating sides, baseline >= ``min_baseline * depth``, joined
-    to ``i`` by ``trusted`` links only (default: every link)."""
+    """Source frames of frame ``i``: nearest first, alternating sides, baseline within ``[min_baseline,
+    max_baseline] * depth``, joined to ``i`` by ``trusted`` links only (default: every link)."""
     n = len(world_from_cam)
     centre = world_from_cam[i, :3, 3]
     picked: list[int] = []
@@ -216,7 +217,8 @@ def choose_sources(i: int, world_from_cam: np.ndarray, depth: float, options: Mu
         for j in (i - k, i + k):
             if 0 <= j < n and len(picked) < options.max_views and (
                     trusted is None or trusted[min(i, j):max(i, j)].all()):
-                if np.linalg.norm(world_from_cam[j, :3, 3] - centre) >= options.min_baseline * depth:
+                if options.min_baseline * depth <= np.linalg.norm(world_from_cam[j, :3, 3] - centre) <= (
+                        options.max_baseline * depth):
                     picked.append(j)
     return picked
 
