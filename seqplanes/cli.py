@@ -840,13 +840,28 @@ def _evaluate_scene(args, size: tuple[int, int]) -> int:
         align=args.align or DEFAULT_ALIGNMENT, device=args.device, progress=progress_factory(args.quiet))
     predictor_name = summary["config"]["predictor"]
     print(tables.scene_tables(summary, args.name))
+    print(_mesh_3d_line(summary.get("mesh_3d")))
     timing = summary["timing"]
-    print(f"\nreconstruct {timing['reconstruct_s']:.1f} s, scene depth {timing['scene_depth_s']:.1f} s "
-          f"({predictor_name})")
+    print(f"\nreconstruct {timing['reconstruct_s']:.1f} s, scene depth {timing['scene_depth_s']:.1f} s, "
+          f"3D metrics {timing.get('mesh_3d_s', 0.0):.1f} s ({predictor_name})")
     if args.json:
         write_json_atomic(args.json, summary)
         print(f"wrote {args.json}")
     return 0
+
+
+def _mesh_3d_line(mesh: dict | None) -> str:
+    """The summary line of the 3D metrics of ``evaluate --scene`` (``eval.mesh_metrics``)."""
+    if mesh is None or mesh["used_views"] is None:
+        return "\n3D metrics: no valid ground-truth depth"
+    parts = []
+    for name, m in (("used views", mesh["used_views"]), ("all views", mesh["all_views"])):
+        if m is not None:
+            parts.append(f"{name}: F-score {m['fscore']:.3f} (precision {m['precision']:.3f}, recall "
+                         f"{m['recall']:.3f}), accuracy {100 * m['accuracy_m']:.1f} cm, completeness "
+                         f"{100 * m['completeness_m']:.1f} cm, chamfer {100 * m['chamfer_m']:.1f} cm")
+    return (f"\n3D metrics (fused planes against the depth maps fused on a {100 * mesh['voxel_m']:.0f} cm grid, "
+            f"at {100 * mesh['threshold_m']:.0f} cm; AirPlanes' protocol): " + "; ".join(parts))
 
 
 def _evaluation_predictor(args, size: tuple[int, int], *, frames=None):

@@ -4,17 +4,19 @@ a synthetic sequence scores about 1 (its recall short of 1 by the non-planar sur
 10 cm fall, and ``evaluate --scene`` reports the figures over the used views and over all views."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 
 from seqplanes import geometry as g
+from seqplanes.cli import main
 from seqplanes.eval import mesh_metrics as mm
 from seqplanes.eval import scene_depth as sd
 from seqplanes.fusion.verify import VerifyOptions
 from seqplanes.pipeline import ReconstructOptions, reconstruct
 from seqplanes.synth.oracle import OraclePredictor
-from seqplanes.synth.writer import render_sequence
+from seqplanes.synth.writer import render_sequence, write_sequence
 from seqplanes.types import Frames, PlaneTrack
 
 SIZE = (256, 192)
@@ -181,3 +183,21 @@ def test_planes_shifted_by_10_cm_fall(seq, oracle):
     assert exact.used.precision - one.precision > 0.8 * share
     assert one.fscore < exact.used.fscore - 0.4 * share
     assert one.accuracy_m > exact.used.accuracy_m + 0.06 * share  # its points about 10 cm off
+
+
+def test_evaluate_scene_reports_mesh_3d_over_used_and_all_views(seq, tmp_path, capsys):
+    folder = tmp_path / "room"
+    folder.mkdir()
+    write_sequence(seq, folder)
+    out = tmp_path / "scene.json"
+    assert main(["evaluate", "--data", str(folder), "--scene", "--oracle", "--stride", "2", "--json", str(out),
+                 "-q"]) == 0
+    text = capsys.readouterr().out
+    assert "3D metrics" in text and "F-score" in text and "all views" in text
+    m = json.loads(out.read_text())["mesh_3d"]
+    assert (m["threshold_m"], m["voxel_m"], m["max_dist_m"], m["cull_margin_m"]) == (0.05, 0.02, 1.0, 0.3)
+    used, every = m["used_views"], m["all_views"]
+    assert used["fscore"] > 0.95 and every["fscore"] > 0.9 and used["precision"] > 0.99
+    # the novel views add ground truth (and with it what the used frames never saw)
+    assert every["points_gt"] > used["points_gt"] and every["recall"] <= used["recall"] + 0.01
+    assert json.loads(out.read_text())["timing"]["mesh_3d_s"] > 0

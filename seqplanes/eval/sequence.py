@@ -10,7 +10,10 @@ Three figures, each from one run of ``pipeline.reconstruct`` on every ``stride``
   the error is each view's scale (``eval.metrics.ScaleSummary``: the per-view factor, delta1 once it is taken out,
   and whether the predicted depth follows how far the view looks);
 * pose errors of the trajectory against ground truth (``io.colmap.compare_trajectories``): ATE after the Sim(3)
-  alignment, per adjacent pair rotation, translation (metres, the estimate's own scale) and translation direction.
+  alignment, per adjacent pair rotation, translation (metres, the estimate's own scale) and translation direction;
+* 3D metrics (``eval.mesh_metrics``): the fused meshes, moved into the ground-truth world by the alignment scene
+  depth fitted, against the depth maps fused into a point cloud (accuracy, completeness, chamfer, precision /
+  recall / F-score at 5 cm, AirPlanes' protocol) over the used views and over all views.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import numpy as np
 
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
+from seqplanes.eval.mesh_metrics import MeshMetricOptions, MeshMetrics, mesh_metrics
 from seqplanes.eval.metrics import (
     DepthScale,
     DepthScores,
@@ -36,7 +40,7 @@ from seqplanes.eval.metrics import (
     summarize_scale,
 )
 from seqplanes.eval.options import DEFAULT_ALIGNMENT
-from seqplanes.eval.scene_depth import MIN_SPREAD_M, SceneDepth, scene_depth
+from seqplanes.eval.scene_depth import MIN_SPREAD_M, SceneDepth, align_scene, scene_depth
 from seqplanes.io.colmap import compare_trajectories
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import Predictor, ReconstructOptions, reconstruct
@@ -196,7 +200,8 @@ class SequenceEvaluation:
     scene_depth: SceneDepth
     single_view: SingleViewDepth
     poses: PoseErrors | None  # None with a single frame
-    timing: dict  # "reconstruct_s", "scene_depth_s"
+    timing: dict  # "reconstruct_s", "scene_depth_s", "single_view_s", "mesh_3d_s"
+    mesh_3d: MeshMetrics | None = None
 
     def as_dict(self, config: dict | None = None, per_view: bool = True) -> dict:
         """The JSON of ``seqplanes evaluate --scene``: shares as fractions in [0, 1], AbsRel as a fraction, metres,
@@ -207,6 +212,7 @@ class SequenceEvaluation:
             "scene_depth": self.scene_depth.as_dict(per_view=per_view),
             "single_view_depth": self.single_view.as_dict(per_frame=per_view),
             "poses": None if self.poses is None else self.poses.as_dict(),
+            "mesh_3d": None if self.mesh_3d is None else self.mesh_3d.as_dict(),
             "timing": dict(self.timing),
         }
         if config is not None:
@@ -229,10 +235,11 @@ class _Picked(Sequence):
 
 def evaluate_sequence(seq: SequenceViews, predictor: Predictor, options: ReconstructOptions | None = None, *,
                       alignment: str = DEFAULT_ALIGNMENT, min_spread_m: float = MIN_SPREAD_M,
+                      mesh_options: MeshMetricOptions | None = None,
                       progress: Progress | None = None) -> SequenceEvaluation:
     """Reconstruct ``seq.used`` with ``predictor`` and ``options`` (``keep_frame_planes`` is forced on: the single-view
     figure needs each frame's planes) and score it (module docstring; ``alignment`` and ``min_spread_m`` as in
-    ``eval.scene_depth.scene_depth``)."""
+    ``eval.scene_depth.scene_depth``, ``mesh_options`` as in ``eval.mesh_metrics.mesh_metrics``)."""
     options = dataclasses.replace(options or ReconstructOptions(), keep_frame_planes=True)
     t0 = time.perf_counter()
     scene = reconstruct(seq.used, predictor, options, progress)
@@ -241,8 +248,13 @@ def evaluate_sequence(seq: SequenceViews, predictor: Predictor, options: Reconst
                         progress=progress)
     t2 = time.perf_counter()
     single = single_view_depth(scene.frame_planes, _Picked(seq.views.gt_depth, seq.used_index), scene.names)
+    t3 = time.perf_counter()
+    aligned = align_scene(scene, depth.alignment)
+    mesh_3d = mesh_metrics(aligned.tracks, seq.views, seq.used_index, mesh_options, progress=progress)
     return SequenceEvaluation(
         root=str(seq.used.root), stride=seq.stride, frames_used=scene.num_frames, tracks=len(scene.tracks),
         scene_depth=depth, single_view=single, poses=pose_errors(scene.world_from_cam, seq.used.gt_world_from_cam),
-        timing={"reconstruct_s": t1 - t0, "scene_depth_s": t2 - t1, "single_view_s": time.perf_counter() - t2},
+        timing={"reconstruct_s": t1 - t0, "scene_depth_s": t2 - t1, "single_view_s": t3 - t2,
+                "mesh_3d_s": time.perf_counter() - t3},
+        mesh_3d=mesh_3d,
     )
