@@ -123,6 +123,11 @@ def test_a_view_sees_what_lies_in_its_frustum_up_to_the_margin_behind_the_depth(
     assert seen.tolist() == [True, True, False, False, False, False]
     world = mm.depth_points_world(depth, K, pose)
     assert len(world) == 80 * 100 and np.allclose(world[:, 2], 2.0) and world[:, 0].min() > 1 - 0.6
+    # at any pose, the points of geometry.depth_to_points moved into the world
+    turned = g.make_pose(g.so3_exp(np.array([0.3, -0.5, 0.2])), [0.5, -1.0, 2.0])
+    depth[40:, 50:] = 3.5
+    np.testing.assert_allclose(mm.depth_points_world(depth, K, turned),
+                               g.transform_points(turned, g.depth_to_points(depth, K)[depth > 0]), atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------------

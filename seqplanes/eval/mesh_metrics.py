@@ -149,17 +149,17 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return voxel_sums(points, voxel_m).points
 
 
-def depth_points_world(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
-                       rays: np.ndarray | None = None) -> np.ndarray:
+def depth_points_world(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
     """``[N, 3]`` world points of the valid (> 0) pixels of the z-depth map ``depth [H, W]`` (``K`` of its
-    resolution; ``rays``: ``geometry.pixel_rays(K, H, W)`` when the caller has them)."""
+    resolution; pixel centres at ``u + 0.5``, as ``geometry.pixel_rays``)."""
     depth = np.asarray(depth, np.float64)
-    h, w = depth.shape
-    rays = g.pixel_rays(K, h, w) if rays is None else rays
-    valid = depth > 0
-    X = (rays[valid] * depth[valid][:, None]).T  # [3, N]: the 3 x 3 product below stays off BLAS's threads
+    K = np.asarray(K, np.float64)
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u]
+    x = (u + 0.5 - K[0, 2]) * (z / K[0, 0])  # elementwise: ~3x faster than a ray table and a 3 x 3 product
+    y = (v + 0.5 - K[1, 2]) * (z / K[1, 1])
     T = np.asarray(world_from_cam, np.float64)
-    return (T[:3, :3] @ X + T[:3, 3:]).T
+    return np.stack([T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3] for r in range(3)], axis=1)
 
 
 def sample_tracks(tracks: Sequence[PlaneTrack], density: float, seed: int = 0,
@@ -283,7 +283,6 @@ def mesh_metrics(tracks: Sequence[PlaneTrack], views: Frames, used: Sequence[int
     seen_used, seen_all = np.zeros(len(pred), bool), np.zeros(len(pred), bool)
     gt_used, gt_all = [], []
     poses = np.asarray(views.gt_world_from_cam, np.float64)
-    rays = {}  # (h, w) -> pixel rays of K scaled to that size
     index = range(len(views))
     if progress is not None:
         index = progress(index, desc="3D metrics", total=len(views))
@@ -291,9 +290,7 @@ def mesh_metrics(tracks: Sequence[PlaneTrack], views: Frames, used: Sequence[int
         depth = np.asarray(views.gt_depth[i], np.float64)
         h, w = depth.shape
         K = g.scale_intrinsics(views.K, w / views.width, h / views.height)
-        if (h, w) not in rays:
-            rays[h, w] = g.pixel_rays(K, h, w)
-        fused = voxel_sums(depth_points_world(depth, K, poses[i], rays[h, w]), options.voxel_m)
+        fused = voxel_sums(depth_points_world(depth, K, poses[i]), options.voxel_m)
         gt_all.append(fused)
         if i in used_set:  # only the points no view has seen yet are tested
             gt_used.append(fused)
