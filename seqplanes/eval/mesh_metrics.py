@@ -292,13 +292,14 @@ def mesh_metrics(tracks: Sequence[PlaneTrack], views: Frames, used: Sequence[int
         K = g.scale_intrinsics(views.K, w / views.width, h / views.height)
         fused = voxel_sums(depth_points_world(depth, K, poses[i]), options.voxel_m)
         gt_all.append(fused)
-        if i in used_set:  # only the points no view has seen yet are tested
+        # only the points no view (no used view) has seen yet are tested; seen_used implies seen_all, so a used
+        # view's test covers every point all views still lack
+        if i in used_set:
             gt_used.append(fused)
-            todo = np.flatnonzero(~seen_used)
-            hit = todo[seen_in_view(pred_3n[:, todo], depth, K, poses[i], options.cull_margin_m)]
-            seen_used[hit] = seen_all[hit] = True
-        todo = np.flatnonzero(~seen_all)
-        seen_all[todo[seen_in_view(pred_3n[:, todo], depth, K, poses[i], options.cull_margin_m)]] = True
+        seen = seen_used if i in used_set else seen_all
+        todo = np.flatnonzero(~seen)
+        hit = todo[seen_in_view(pred_3n[:, todo], depth, K, poses[i], options.cull_margin_m)]
+        seen[hit] = seen_all[hit] = True
 
     def scores(parts, seen) -> PointCloudScores | None:
         gt = merge_voxel_sums(parts).points
