@@ -112,6 +112,18 @@ def test_mesh_samples_are_uniform_by_area_and_on_the_meshes():
     assert mm.sample_tracks([], density=10)[0].shape == (0, 3)
 
 
+def test_sampled_voxels_hold_one_point_per_voxel_the_meshes_cross():
+    # planes through the middle of a voxel layer (one on a layer boundary would fill two with rounding)
+    tracks = [rectangle(0, [0, 0, 0.01], [1, 0, 0], [0, 1, 0]), rectangle(1, [5.01, 0, 0], [0, 2, 0], [0, 0, 1])]
+    # 1 + 2 m2 on 2 cm voxels: 7500 voxels, each empty with probability exp(-4) at 4 samples per voxel face
+    for chunk in (1000, mm.SAMPLE_CHUNK):  # drawn in chunks or at once: the same density
+        points = mm.sampled_voxels(tracks, 0.02, chunk=chunk)
+        assert 7500 * (1 - np.exp(-4)) - 60 < len(points) <= 7500
+        on_plane = np.minimum(np.abs(points[:, 2] - 0.01), np.abs(points[:, 0] - 5.01))
+        assert on_plane.max() < 1e-9
+    assert mm.sampled_voxels([], 0.02).shape == (0, 3)
+
+
 def test_a_view_sees_what_lies_in_its_frustum_up_to_the_margin_behind_the_depth():
     K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
     depth = np.full((100, 100), 2.0)

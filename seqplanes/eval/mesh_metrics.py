@@ -55,7 +55,8 @@ THRESHOLD_M = 0.05
 MAX_DIST_M = 1.0
 CULL_MARGIN_M = 0.3
 SAMPLES_PER_VOXEL_AREA = 4  # mesh samples per voxel_m**2 of area before the voxel grid thins them
-MAX_SAMPLES = 4_000_000  # a cap on the mesh samples (a wrongly scaled scene of huge planes is sampled more sparsely)
+MAX_SAMPLES = 20_000_000  # a cap on the mesh samples (2000 m2 at 2 cm; a wrongly scaled scene is sampled sparser)
+SAMPLE_CHUNK = 1_000_000  # mesh samples drawn and thinned at a time
 _KEY_BITS = 21  # bits of each voxel index in the packed key: +-2**20 voxels, 21 km at 2 cm
 
 
@@ -162,31 +163,55 @@ def depth_points_world(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndar
     return np.stack([T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3] for r in range(3)], axis=1)
 
 
+def _triangles(tracks: Sequence[PlaneTrack]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tracks' mesh triangles ``[F, 3, 3]``, the track index of each ``[F]`` and their areas ``[F]``."""
+    triangles, owner = [np.zeros((0, 3, 3))], [np.zeros(0, np.int64)]
+    for i, track in enumerate(tracks):
+        faces = np.asarray(track.faces, np.int64).reshape(-1, 3)
+        triangles.append(np.asarray(track.vertices, np.float64).reshape(-1, 3)[faces])
+        owner.append(np.full(len(faces), i, np.int64))
+    tri = np.concatenate(triangles)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return tri, np.concatenate(owner), area
+
+
+def _draw(tri: np.ndarray, p: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` points uniformly on the triangles ``tri`` picked with probabilities ``p``: (points, triangle index)."""
+    pick = rng.choice(len(tri), size=n, p=p)
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)  # uniform on a triangle (Osada et al. 2002)
+    t = tri[pick]
+    return (1 - r1)[:, None] * t[:, 0] + (r1 * (1 - r2))[:, None] * t[:, 1] + (r1 * r2)[:, None] * t[:, 2], pick
+
+
+def _sample_count(area: np.ndarray, density: float, rng: np.random.Generator, max_samples: int) -> int:
+    total = float(area.sum())
+    return int(min(max_samples, rng.poisson(total * density))) if total > 0 else 0
+
+
 def sample_tracks(tracks: Sequence[PlaneTrack], density: float, seed: int = 0,
                   max_samples: int = MAX_SAMPLES) -> tuple[np.ndarray, np.ndarray]:
     """Points uniformly by area on the tracks' meshes, ``density`` per square metre in expectation (lower when
     that would exceed ``max_samples``): ``([N, 3] points, [N] index of the track each lies on)``."""
-    triangles, owner = [], []
-    for i, track in enumerate(tracks):
-        faces = np.asarray(track.faces, np.int64).reshape(-1, 3)
-        if len(faces):
-            triangles.append(np.asarray(track.vertices, np.float64).reshape(-1, 3)[faces])
-            owner.append(np.full(len(faces), i))
-    if not triangles:
-        return np.zeros((0, 3)), np.zeros(0, np.int64)
-    tri = np.concatenate(triangles)  # [F, 3, 3]
-    owner = np.concatenate(owner)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    total = float(area.sum())
-    if not total > 0:
-        return np.zeros((0, 3)), np.zeros(0, np.int64)
+    tri, owner, area = _triangles(tracks)
     rng = np.random.default_rng(seed)
-    n = int(min(max_samples, rng.poisson(total * density)))
-    pick = rng.choice(len(tri), size=n, p=area / total)
-    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)  # uniform on a triangle (Osada et al. 2002)
-    t = tri[pick]
-    points = (1 - r1)[:, None] * t[:, 0] + (r1 * (1 - r2))[:, None] * t[:, 1] + (r1 * r2)[:, None] * t[:, 2]
+    n = _sample_count(area, density, rng, max_samples)
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros(0, np.int64)
+    points, pick = _draw(tri, area / area.sum(), n, rng)
     return points, owner[pick]
+
+
+def sampled_voxels(tracks: Sequence[PlaneTrack], voxel_m: float, seed: int = 0,
+                   max_samples: int = MAX_SAMPLES, chunk: int = SAMPLE_CHUNK) -> np.ndarray:
+    """``[M, 3]`` the tracks' meshes sampled by area at ``SAMPLES_PER_VOXEL_AREA / voxel_m**2`` points per square
+    metre and thinned on the voxel grid (the mean sample of each occupied voxel), drawn ``chunk`` samples at a
+    time so memory stays bounded."""
+    tri, _, area = _triangles(tracks)
+    rng = np.random.default_rng(seed)
+    n = _sample_count(area, SAMPLES_PER_VOXEL_AREA / voxel_m ** 2, rng, max_samples)
+    parts = [voxel_sums(_draw(tri, area / area.sum(), min(chunk, n - start), rng)[0], voxel_m)
+             for start in range(0, n, chunk)]
+    return merge_voxel_sums(parts).points
 
 
 def seen_in_view(points_3n: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
@@ -277,8 +302,7 @@ def mesh_metrics(tracks: Sequence[PlaneTrack], views: Frames, used: Sequence[int
     used_set = set(range(len(views)) if used is None else (int(i) for i in used))
     if not used_set or not all(0 <= i < len(views) for i in used_set):
         raise ValueError(f"used must name views of the {len(views)} given, got {sorted(used_set)}")
-    samples, _ = sample_tracks(tracks, SAMPLES_PER_VOXEL_AREA / options.voxel_m ** 2, options.seed)
-    pred = voxel_downsample(samples, options.voxel_m)
+    pred = sampled_voxels(tracks, options.voxel_m, options.seed)
     pred_3n = np.ascontiguousarray(pred.T)
     seen_used, seen_all = np.zeros(len(pred), bool), np.zeros(len(pred), bool)
     gt_used, gt_all = [], []
