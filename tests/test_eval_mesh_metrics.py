@@ -122,6 +122,11 @@ def test_sampled_voxels_hold_one_point_per_voxel_the_meshes_cross():
         on_plane = np.minimum(np.abs(points[:, 2] - 0.01), np.abs(points[:, 0] - 5.01))
         assert on_plane.max() < 1e-9
     assert mm.sampled_voxels([], 0.02).shape == (0, 3)
+    # a plane kilometres away (a degenerate scene) is beyond the grid: left out, the rest kept
+    far = rectangle(2, [30_000, 0, 0], [0, 1, 0], [0, 0, 1])
+    assert len(mm.sampled_voxels(tracks + [far], 0.02)) == pytest.approx(len(points), rel=0.02)
+    with pytest.raises(ValueError, match="beyond"):
+        mm.voxel_sums(far.vertices, 0.02)
 
 
 def test_a_view_sees_what_lies_in_its_frustum_up_to_the_margin_behind_the_depth():

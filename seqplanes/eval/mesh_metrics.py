@@ -209,8 +209,11 @@ def sampled_voxels(tracks: Sequence[PlaneTrack], voxel_m: float, seed: int = 0,
     tri, _, area = _triangles(tracks)
     rng = np.random.default_rng(seed)
     n = _sample_count(area, SAMPLES_PER_VOXEL_AREA / voxel_m ** 2, rng, max_samples)
-    parts = [voxel_sums(_draw(tri, area / area.sum(), min(chunk, n - start), rng)[0], voxel_m)
-             for start in range(0, n, chunk)]
+    reach = 0.99 * (1 << (_KEY_BITS - 1)) * voxel_m  # samples beyond the grid's keys (km away) are never judged
+    parts = []
+    for start in range(0, n, chunk):
+        points = _draw(tri, area / area.sum(), min(chunk, n - start), rng)[0]
+        parts.append(voxel_sums(points[np.abs(points).max(axis=1) < reach], voxel_m))
     return merge_voxel_sums(parts).points
 
 
