@@ -147,6 +147,19 @@ def test_a_view_sees_what_lies_in_its_frustum_up_to_the_margin_behind_the_depth(
                                g.transform_points(turned, g.depth_to_points(depth, K)[depth > 0]), atol=1e-12)
 
 
+def test_point_blocks_pass_over_only_what_the_frustum_cannot_see():
+    K = np.array([[100.0, 0, 40], [0, 100, 30], [0, 0, 1]])
+    pose = g.make_pose(g.so3_exp(np.array([0.2, 0.4, -0.1])), [1.0, 2.0, -1.0])
+    points = np.random.default_rng(3).uniform(-4, 4, (40000, 3)) + pose[:3, 3]
+    depth = np.full((60, 80), 3.0)
+    seen = mm.seen_in_view(points.T, depth, K, pose, margin_m=0.3)
+    blocks = mm.PointBlocks.of(points, 0.5)
+    keep = blocks.in_frustum(K, pose, 80, 60, far_m=3.3)
+    assert seen.sum() > 100 and not np.any(seen & ~keep)  # conservative: nothing a view sees is passed over
+    assert keep.mean() < 0.2  # and most of what it cannot see is
+    np.testing.assert_allclose(blocks.centres[blocks.of_point], np.floor(points / 0.5) * 0.5 + 0.25)
+
+
 # --------------------------------------------------------------------------------------------------
 # The oracle of a synthetic sequence, and planes moved off the truth
 # --------------------------------------------------------------------------------------------------

@@ -57,6 +57,7 @@ CULL_MARGIN_M = 0.3
 SAMPLES_PER_VOXEL_AREA = 4  # mesh samples per voxel_m**2 of area before the voxel grid thins them
 MAX_SAMPLES = 20_000_000  # a cap on the mesh samples (2000 m2 at 2 cm; a wrongly scaled scene is sampled sparser)
 SAMPLE_CHUNK = 1_000_000  # mesh samples drawn and thinned at a time
+BLOCK_M = 0.5  # side of the cubes a view's frustum test passes over whole (a speed-up only: the same figures)
 _KEY_BITS = 21  # bits of each voxel index in the packed key: +-2**20 voxels, 21 km at 2 cm
 
 
@@ -237,6 +238,33 @@ def seen_in_view(points_3n: np.ndarray, depth: np.ndarray, K: np.ndarray, world_
     return seen
 
 
+@dataclass(frozen=True)
+class PointBlocks:
+    """Points grouped in cubes of side ``side_m``, so a view can pass over the cubes outside its frustum whole."""
+
+    of_point: np.ndarray  # [N] index of each point's cube
+    centres: np.ndarray  # [B, 3] cube centres
+    radius: float  # of the sphere about a centre that holds its cube
+
+    @staticmethod
+    def of(points: np.ndarray, side_m: float) -> PointBlocks:
+        keys = np.floor(np.asarray(points, np.float64).reshape(-1, 3) / side_m).astype(np.int64)
+        unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+        return PointBlocks(inverse.reshape(-1), (unique + 0.5) * side_m, float(side_m * np.sqrt(3) / 2))
+
+    def in_frustum(self, K: np.ndarray, world_from_cam: np.ndarray, width: int, height: int,
+                   far_m: float) -> np.ndarray:
+        """``[N]`` bool, conservative: False only for points whose cube lies wholly outside the view's frustum
+        (the image's four side planes, in front of the camera, nearer than ``far_m``)."""
+        c = g.transform_points(g.invert(np.asarray(world_from_cam, np.float64)), self.centres)
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        sides = np.array([[1, 0, cx / fx], [-1, 0, (width - cx) / fx], [0, 1, cy / fy], [0, -1, (height - cy) / fy]])
+        sides /= np.linalg.norm(sides, axis=1, keepdims=True)  # inward unit normals through the camera centre
+        r = self.radius
+        inside = (c[:, 2] > -r) & (c[:, 2] < far_m + r) & np.all(c @ sides.T > -r, axis=1)
+        return inside[self.of_point]
+
+
 # --------------------------------------------------------------------------------------------------
 # The metrics
 # --------------------------------------------------------------------------------------------------
@@ -307,6 +335,7 @@ def mesh_metrics(tracks: Sequence[PlaneTrack], views: Frames, used: Sequence[int
         raise ValueError(f"used must name views of the {len(views)} given, got {sorted(used_set)}")
     pred = sampled_voxels(tracks, options.voxel_m, options.seed)
     pred_3n = np.ascontiguousarray(pred.T)
+    blocks = PointBlocks.of(pred, BLOCK_M)
     seen_used, seen_all = np.zeros(len(pred), bool), np.zeros(len(pred), bool)
     gt_used, gt_all = [], []
     poses = np.asarray(views.gt_world_from_cam, np.float64)
@@ -324,7 +353,8 @@ def mesh_metrics(tracks: Sequence[PlaneTrack], views: Frames, used: Sequence[int
         if i in used_set:
             gt_used.append(fused)
         seen = seen_used if i in used_set else seen_all
-        todo = np.flatnonzero(~seen)
+        far = float(depth.max()) + options.cull_margin_m
+        todo = np.flatnonzero(~seen & blocks.in_frustum(K, poses[i], w, h, far))
         hit = todo[seen_in_view(pred_3n[:, todo], depth, K, poses[i], options.cull_margin_m)]
         seen[hit] = seen_all[hit] = True
 
