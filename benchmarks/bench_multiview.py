@@ -60,6 +60,8 @@ VARIANTS = {
     "mv-drop0.2-none0.6": dataclasses.replace(BASE, multiview=MultiviewOptions(drop_below=0.2, none_cost=0.6)),
     "mv-drop0.2-none0.8": dataclasses.replace(BASE, multiview=MultiviewOptions(drop_below=0.2)),
     "mv-search4-nomax": dataclasses.replace(BASE, multiview=MultiviewOptions(search_views=4, max_baseline=1e9)),
+    "mv-A": dataclasses.replace(BASE, multiview=MultiviewOptions(drop_below=0.2, none_cost=0.6, max_baseline=1e9)),
+    "mv-A-max": dataclasses.replace(BASE, multiview=MultiviewOptions(drop_below=0.2, none_cost=0.6)),
 }
 
 

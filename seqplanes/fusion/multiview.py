@@ -64,13 +64,12 @@ class MultiviewOptions:
     min_gain: float = 0.03  # ... and its gain over the proposal's
     window: int = 7  # ZNCC window of the per-pixel scores
     smooth: int = 9  # box filter of the per-pixel costs
-    none_cost: float = 0.8  # per-pixel cost of "no plane" (a plane must reach ZNCC 0.2 to keep a pixel)
+    none_cost: float = 0.6  # per-pixel cost of "no plane" (a plane must reach ZNCC 0.4 to keep a pixel)
     leave_cost: float = 0.2  # per-pixel cost of giving a pixel to another plane than the network's
     reach: float = 0.08  # how far (share of the width) a plane may grow beyond its network segment
     relabel: bool = True  # step 3 (off: the network's segments with the refined planes)
-    # a textured plane whose best hypothesis stays below this mean ZNCC loses its pixels (-1: never; 0.2 freed
-    # 115 of 279 planes at every 10th HoloLens frame, most of them right, where wide baselines defeat the patches)
-    drop_below: float = -1.0
+    # a textured plane whose best hypothesis stays below this mean ZNCC loses its pixels (-1: never)
+    drop_below: float = 0.2
     merge_deg: float = 4.0  # two planes of one frame closer than this and ...
     merge_offset: float = 0.04  # ... this share of their offset are one plane (the smaller's pixels join the larger)
     # step 4 (off by default): the pairs' plane matches from the pixels instead of the network's (measured worse on
