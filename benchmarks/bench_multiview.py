@@ -62,6 +62,7 @@ VARIANTS = {
     "mv-search4-nomax": dataclasses.replace(BASE, multiview=MultiviewOptions(search_views=4, max_baseline=1e9)),
     "mv-A": dataclasses.replace(BASE, multiview=MultiviewOptions(drop_below=0.2, none_cost=0.6, max_baseline=1e9)),
     "mv-A-max": dataclasses.replace(BASE, multiview=MultiviewOptions(drop_below=0.2, none_cost=0.6)),
+    "mv-2views": dataclasses.replace(BASE, multiview=MultiviewOptions(min_views=2)),
 }
 
 

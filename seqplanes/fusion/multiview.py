@@ -51,6 +51,7 @@ class MultiviewOptions:
     width: int = 320  # working resolution (pixels across; the height follows the aspect)
     offsets: tuple[int, ...] = (1, 2, 3, 4, 6, 8)  # candidate source frames i +- k, nearest first
     max_views: int = 4  # source views per frame (the best two of them vote per pixel)
+    min_views: int = 1  # a frame with fewer keeps its network planes
     min_baseline: float = 0.03  # source baseline / typical plane depth of the frame, at least
     max_baseline: float = 0.15  # ... and at most this (wider baselines change a patch's look beyond its homography)
     search_views: int = 2  # of those, the farthest ones score the parameter search (all of them the pixels)
@@ -96,7 +97,7 @@ class MultiviewOptions:
         validate.flag(self.relabel, "option multiview.relabel")
         validate.integer(self.width, "option multiview.width", low=32)
         validate.integer(self.margin, "option multiview.margin", low=0)
-        for name in ("max_views", "search_views", "samples", "radius", "step", "min_textured", "window", "smooth"):
+        for name in ("max_views", "min_views", "search_views", "samples", "radius", "step", "min_textured", "window", "smooth"):
             validate.integer(getattr(self, name), f"option multiview.{name}", low=1)
         validate.flag(self.rematch, "option multiview.rematch")
         validate.flag(self.points, "option multiview.points")
@@ -538,7 +539,7 @@ def _frame(summary: FrameSummary, ref: View, sources: Sequence[View], size, opti
     confidence, (points, pixels))``."""
     labels = rasterize(summary, size)
     normals, offsets = summary.normals.copy(), summary.offsets.copy()
-    if not sources:
+    if len(sources) < options.min_views:
         fits = [PlaneFit(normals[k], float(offsets[k]), "network", "no views", float("nan"), float("nan"))
                 for k in range(summary.num_planes)]
         return labels, normals, offsets, fits, np.full(labels.shape, np.nan, np.float32), _NO_POINTS
