@@ -210,6 +210,9 @@ def robust_plane(
         return (N @ n >= cos_thr) & (np.abs(d - off) <= max_offset)
 
     ok = (N @ N.T >= cos_thr) & (np.abs(d[:, None] - d[None, :]) <= max_offset)  # [m, m]: i inlier of hypothesis j
+    # each hypothesis has its own observation at least (a zero or NaN normal is within no angle, not even of itself),
+    # so the consensus is never empty and merge_track_planes' loop always shrinks its set
+    ok[np.diag_indices(len(N))] = True
     # consensus counts observations (one large but wrong observation must not outvote several agreeing ones);
     # the inlier weight only breaks ties
     support = ok.sum(0) + (w @ ok) / (w.sum() * 1.001)
@@ -246,13 +249,15 @@ def merge_track_planes(
         w = np.array([summaries[f].weights[k] for f, k in obs])
         nw, dw = geometry.transform_plane_oriented(world_from_cam[frames], nc, dc)
         idx = np.arange(len(obs))
-        while len(idx):
+        for _ in range(len(obs)):  # each round takes at least one observation (robust_plane's inliers are never empty)
             n, off, inl = robust_plane(nw[idx], dw[idx], w[idx], max_angle_deg=max_angle_deg, max_offset=max_offset)
             if not split_outliers:
                 out.append(TrackPlane(tuple(obs), n, off))
                 break
             out.append(TrackPlane(tuple((frames[i], ks[i]) for i in idx[inl]), n, off))
             idx = idx[~inl]
+            if not len(idx):
+                break
     out.sort(key=lambda t: t.observations[0])
     return out
 
