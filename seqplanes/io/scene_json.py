@@ -12,7 +12,7 @@ import numpy as np
 
 from seqplanes import validate
 from seqplanes.errors import InputError
-from seqplanes.io.atomic import write_json_atomic
+from seqplanes.io.atomic import write_bytes_atomic
 from seqplanes.io.paths import read_input_text
 from seqplanes.types import PairPrediction, PlaneTrack, PoseEvidence, RunReport, Scene
 
@@ -44,8 +44,13 @@ def _plain(obj):
     return str(obj)
 
 
-def _matrix(T: np.ndarray) -> list:
-    return np.asarray(T, dtype=np.float64).tolist()
+def _matrix(T: np.ndarray, what: str = "a matrix") -> list:
+    """``T`` as nested lists; ``ValueError`` (a bug: inputs are validated before fusion) if any entry is not finite,
+    so scene.json is always valid JSON (no NaN or Infinity)."""
+    T = np.asarray(T, dtype=np.float64)
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"scene.json: {what} has non-finite values; the pipeline must not produce such a scene")
+    return T.tolist()
 
 
 _EVIDENCE_FIELDS = ("source", "reason", "num_matches", "inliers_keypoints", "inliers_network", "parallax_px",
@@ -92,9 +97,9 @@ def scene_to_dict(scene: Scene, *, geometry: bool = True) -> dict:
         {
             "a": int(p.a),
             "b": int(p.b),
-            "cam_a_from_cam_b": _matrix(p.cam_a_from_cam_b),
+            "cam_a_from_cam_b": _matrix(p.cam_a_from_cam_b, f"pair ({p.a}, {p.b})'s pose"),
             "matches": np.asarray(p.matches, dtype=np.int64).reshape(-1, 2).tolist(),
-            "match_scores": np.asarray(p.match_scores, dtype=np.float64).reshape(-1).tolist(),
+            "match_scores": _matrix(np.asarray(p.match_scores).reshape(-1), f"pair ({p.a}, {p.b})'s match scores"),
         } | ({} if p.evidence is None else {"pose": _evidence_to_dict(p.evidence)})
         for p in scene.pairs
     ]
@@ -102,21 +107,21 @@ def scene_to_dict(scene: Scene, *, geometry: bool = True) -> dict:
     for t in scene.tracks:
         d = {
             "track_id": int(t.track_id),
-            "normal": np.asarray(t.normal, dtype=np.float64).tolist(),
-            "offset": float(t.offset),
+            "normal": _matrix(t.normal, f"track {t.track_id}'s normal"),
+            "offset": _matrix(t.offset, f"track {t.track_id}'s offset"),
             "observations": [[int(i), int(k)] for i, k in t.observations],
-            "area_m2": float(t.area_m2),
+            "area_m2": _matrix(t.area_m2, f"track {t.track_id}'s area"),
             "color": np.asarray(t.color, dtype=np.uint8).reshape(3).tolist(),
         }
         if geometry:
-            d["vertices"] = np.asarray(t.vertices, dtype=np.float64).reshape(-1, 3).tolist()
+            d["vertices"] = _matrix(np.asarray(t.vertices).reshape(-1, 3), f"track {t.track_id}'s vertices")
             d["faces"] = np.asarray(t.faces, dtype=np.int64).reshape(-1, 3).tolist()
             if t.vertex_colors is not None:
                 d["vertex_colors"] = np.asarray(t.vertex_colors, dtype=np.uint8).reshape(-1, 3).tolist()
         tracks.append(d)
     out = {
         "format": FORMAT,
-        "K": _matrix(scene.K),
+        "K": _matrix(scene.K, "K"),
         "width": int(scene.width),
         "height": int(scene.height),
         "frames": frames,
@@ -132,9 +137,9 @@ def scene_to_dict(scene: Scene, *, geometry: bool = True) -> dict:
 
 
 def write_scene_json(scene: Scene, path: str | Path) -> Path:
-    """Write ``scene`` to ``path`` atomically; returns the path."""
+    """Write ``scene`` to ``path`` atomically; returns the path. Strict JSON: ``ValueError`` rather than a NaN."""
     path = Path(path)
-    write_json_atomic(path, scene_to_dict(scene))
+    write_bytes_atomic(path, (json.dumps(scene_to_dict(scene), indent=1, allow_nan=False) + "\n").encode())
     return path
 
 
@@ -208,8 +213,8 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
         got = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise InputError(f"{where} is not a seqplanes scene (format {got!r}, expected {FORMAT!r}); give a scene.json")
     try:
-        width = _int(data["width"], f"{where} width", low=1)
-        height = _int(data["height"], f"{where} height", low=1)
+        width = _int(data["width"], f"{where} width", low=1, high=validate.MAX_IMAGE_PIXELS)
+        height = _int(data["height"], f"{where} height", low=1, high=validate.MAX_IMAGE_PIXELS)
         K = validate.intrinsics(_array(data["K"], (3, 3), f"{where} K"), where)
         frames = [_object(f, f"{where} frames[{i}]") for i, f in enumerate(_list(data["frames"], f"{where} frames"))]
         n = len(frames)
@@ -218,15 +223,15 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
         frames = sorted(frames, key=lambda f: f["index"])
         if [f["index"] for f in frames] != list(range(n)):
             raise InputError(f"{where}: frame indices must run 0..{n - 1}, each once")
-        names = []
+        first: dict[str, int] = {}  # name -> its frame: one look-up per frame (a list's `in` made this quadratic)
         for f in frames:
             name = f["name"]
             if not isinstance(name, str) or not name:
                 raise InputError(f"{where} frame {f['index']}: the name must be a non-empty string, got {name!r}")
-            if name in names:
-                raise InputError(f"{where} frame {f['index']}: the name {name!r} repeats frame {names.index(name)}; "
+            if first.setdefault(name, f["index"]) != f["index"]:
+                raise InputError(f"{where} frame {f['index']}: the name {name!r} repeats frame {first[name]}; "
                                  "frame names must be unique")
-            names.append(name)
+        names = list(first)
         poses = np.stack([_pose(f["world_from_cam"], f"{where} frame {f['index']} world_from_cam")
                           for f in frames]) if frames else np.zeros((0, 4, 4))
         gt = None
@@ -307,7 +312,7 @@ def read_scene_json(path: str | Path) -> Scene:
     text = read_input_text(path, "scene file", "give the scene.json that seqplanes reconstruct wrote")
     try:
         data = json.loads(text)
-    except json.JSONDecodeError as e:
+    except ValueError as e:  # JSONDecodeError, or an integer of more than 4300 digits
         raise InputError(f"{path} is not valid JSON ({e}); give a scene.json written by seqplanes") from None
     except RecursionError:
         raise InputError(f"{path} is nested too deeply to be a scene.json") from None
