@@ -1,9 +1,9 @@
 """Property-based fuzz of the readers of user files (issue 13): cameras.json, planes.json, pairs.json, intrinsics
-files, scene.json, weights metadata and TUM pose files. Whatever the input, a reader either parses it or raises our
-``InputError``; any other exception is a bug this test reports.
+files, scene.json, weights metadata and TUM pose files; and (issue 28) saved predictions files. Whatever the input, a
+reader either parses it or raises our ``InputError``; any other exception is a bug this test reports.
 
-Each property draws ``EXAMPLES`` inputs (150 in CI: 9 properties x 150 + 15 weights files = 1365 examples, about
-15 s of CPU), some from random text or JSON, most as small mutations of a valid file, which reach the deeper
+Each property draws ``EXAMPLES`` inputs (150 in CI: 10 properties x 150 + 15 weights files + 30 fused predictions =
+1545 examples), some from random text or JSON, most as small mutations of a valid file, which reach the deeper
 checks. CI runs are repeatable (derandomized); to fuzz harder run
 ``SEQPLANES_FUZZ_EXAMPLES=5000 SEQPLANES_FUZZ_RANDOM=1 pytest tests/test_fuzz_readers.py``.
 """
@@ -363,3 +363,135 @@ def test_tum_poses(text):
     for t, T in poses.items():
         assert math.isfinite(t) and T.shape == (4, 4) and np.all(np.isfinite(T))
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------
+# saved predictions (seqplanes fuse FILE.npz), issue 28
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def saved_predictions(tmp_path_factory) -> Path:
+    """The predictions file of an oracle reconstruction of 3 synthetic 64x48 frames (kept frame planes, ground-truth
+    poses)."""
+    from seqplanes import cli
+    from seqplanes.synth.writer import synth_dataset
+
+    root = tmp_path_factory.mktemp("fuzz_predictions")
+    seq = synth_dataset(root / "data", sequences=1, frames=3, mode="video", size=(64, 48), seed=3)[0]
+    out = root / "scene" / "predictions.npz"
+    assert cli.main(["reconstruct", str(seq), "-o", str(root / "scene" / "scene.glb"), "--oracle", "-q",
+                     "--save-predictions", str(out)]) == 0
+    return out
+
+
+def _alarm(signum, frame):
+    raise TimeoutError("the reader or fusion did not answer within 120 s")
+
+
+def read_or_refuse(path: Path, fuse: bool = False):
+    """``read_predictions(path)`` (then ``pipeline.fuse`` when ``fuse``): a result or an ``InputError`` of one line
+    naming the file, within 120 s; anything else fails the property."""
+    import signal
+
+    from seqplanes import pipeline
+    from seqplanes.io.predictions import read_predictions
+
+    previous = signal.signal(signal.SIGALRM, _alarm)
+    signal.alarm(120)
+    try:
+        predictions = read_predictions(path)
+        if fuse:
+            pipeline.fuse(predictions)
+    except InputError as e:
+        assert "\n" not in str(e) and str(path) in str(e), str(e)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+@st.composite
+def damaged_bytes(draw, raw: bytes) -> bytes:
+    """``raw`` truncated, or with 1-8 bytes changed (anywhere: local headers, compressed data, the directory)."""
+    data = bytearray(raw)
+    if draw(st.booleans()):
+        return bytes(data[: draw(st.integers(0, len(data) - 1))])
+    for _ in range(draw(st.integers(1, 8))):
+        at = draw(st.integers(0, len(data) - 1) | st.integers(max(0, len(data) - 200), len(data) - 1))
+        data[at] = draw(st.integers(0, 255))
+    return bytes(data)
+
+
+def test_predictions_file_bytes(saved_predictions):
+    raw = saved_predictions.read_bytes()
+
+    @FUZZ
+    @given(damaged_bytes(raw))
+    def check(damaged):
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / "p.npz"
+            path.write_bytes(damaged)
+            read_or_refuse(path)
+
+    check()
+
+
+_SPECIAL = st.sampled_from([0.0, -1.0, 0.5, np.nan, np.inf, -np.inf, 1e308, -1e308, 1e-300, 2**62, 255.0, 1e9])
+
+
+@st.composite
+def edited_arrays(draw, arrays: dict) -> dict:
+    """The decoded arrays with one or two edits: an entry set to a special value, an array cut, reshaped, recast,
+    pickled or removed, or the metadata JSON mutated."""
+    arrays = dict(arrays)
+    for _ in range(draw(st.integers(1, 2))):
+        key = draw(st.sampled_from(sorted(arrays)))
+        a = arrays[key]
+        action = draw(st.sampled_from(["value", "value", "value", "cut", "reshape", "recast", "pickle", "remove",
+                                       "meta", "meta"]))
+        if action == "meta" or key == "meta":
+            meta = json.loads(str(arrays["meta"][()]))
+            arrays["meta"] = np.array(json.dumps(draw(mutated(meta, 2))))
+        elif action == "value" and a.size:
+            a = a.astype(np.float64) if a.dtype.kind in "iub" and draw(st.booleans()) else a.copy()
+            value = draw(_SPECIAL) if a.dtype.kind == "f" else draw(st.integers(-2, 2**40))
+            with np.errstate(all="ignore"):
+                a.reshape(-1)[draw(st.integers(0, a.size - 1))] = np.array(value).astype(a.dtype)  # wraps
+            arrays[key] = a
+        elif action == "cut" and a.ndim:
+            arrays[key] = a[: draw(st.integers(0, max(len(a) - 1, 0)))]
+        elif action == "reshape":
+            arrays[key] = a.reshape(-1) if a.ndim != 1 else a.reshape(1, -1)
+        elif action == "recast":
+            with np.errstate(all="ignore"):
+                arrays[key] = a.astype(draw(st.sampled_from([np.float32, np.int8, np.bool_, np.complex64, "U3"])))
+        elif action == "pickle":
+            arrays[key] = np.array([a], dtype=object)
+        elif action == "remove":
+            del arrays[key]
+    return arrays
+
+
+def test_predictions_arrays(saved_predictions):
+    """Edited arrays written back as an .npz: read, and what reads is fused (no hang, no error but InputError)."""
+    with np.load(saved_predictions) as z:
+        arrays = {k: z[k] for k in z.files}
+
+    @settings(FUZZ, max_examples=max(10, EXAMPLES // 5))
+    @given(edited_arrays(arrays))
+    def check(edited):
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / "p.npz"
+            np.savez_compressed(path, **edited)  # pickles allowed here: the reader must refuse them
+            read_or_refuse(path, fuse=True)
+
+    check()
+
+
+def test_the_saved_predictions_read_and_fuse(saved_predictions):
+    """The base of the two properties above is valid: it reads and fuses."""
+    from seqplanes import pipeline
+    from seqplanes.io.predictions import read_predictions
+
+    scene = pipeline.fuse(read_predictions(saved_predictions))
+    assert scene.num_frames == 3 and scene.tracks

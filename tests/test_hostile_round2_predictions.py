@@ -214,13 +214,13 @@ CASES = [
 
 
 def _alarm(signum, frame):
-    raise TimeoutError("no answer in 300 s: a loop without a bound")
+    raise TimeoutError("no answer in time: a loop without a bound")
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_hostile_input_round2(case, inputs, tmp_path, capsys, monkeypatch):
     previous = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(300)  # the code before issue 28 never returned on the "hang" cases
+    signal.alarm(120)  # the code before issue 28 never returned on the "hang" cases
     try:
         th.test_hostile_input(case, inputs, tmp_path, capsys, monkeypatch)
     finally:

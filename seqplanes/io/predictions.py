@@ -422,7 +422,9 @@ def _finite(path: Path, what: str, a, low: float | None = None, high: float | No
 
 def _unit(path: Path, what: str, normals: np.ndarray) -> None:
     _finite(path, what, normals)
-    if len(normals) and np.abs(np.linalg.norm(normals, axis=1) - 1.0).max() > 1e-3:
+    with np.errstate(over="ignore"):  # 1e308 squared is inf: not a unit vector either
+        norms = np.linalg.norm(normals, axis=1)
+    if len(normals) and np.abs(norms - 1.0).max() > 1e-3:
         raise _refused(path, f"{what} are not unit vectors (a zero or scaled normal)", _AGAIN)
 
 
