@@ -204,15 +204,16 @@ def _pairs(z, evidence: list) -> tuple[tuple[PairPrediction, ...], dict]:
 _HINT = "give a .npz written by seqplanes reconstruct --save-predictions"
 _AGAIN = "write it again with seqplanes reconstruct --save-predictions"
 # Unpacked, a predictions file may be at most this many times its size on disk (or _MIN_UNPACKED_LIMIT): ours
-# unpack to 2-5 times their size (the segmentations compress ~40x, their depth barely); deflate reaches ~1000x on
-# a zip bomb. Checked from the zip directory before anything is decompressed; a member never unpacks beyond what
-# the directory says (zipfile stops there and checks the CRC).
+# unpack to about twice their size (3 synthetic frames with kept planes: 98 kB in 44 kB; the segmentations compress
+# ~40x, their depth and the summaries 1-5x); deflate reaches ~1000x on a zip bomb. Checked from the zip directory
+# before anything is decompressed; a member never unpacks beyond what the directory says (zipfile stops there and
+# checks the CRC), so memory follows the file, not the bomb.
 MAX_UNPACKED_RATIO = 100
-_MIN_UNPACKED_LIMIT = 256 * 2**20
+_MIN_UNPACKED_LIMIT = 256_000_000
 # The metadata JSON nests 3 levels deep (meta -> options -> verify); this leaves room for new options.
 MAX_META_DEPTH = 32
 # A translation, plane offset or coordinate beyond this (a million km) is no scene we fuse: such values overflow
-# in fusion's products and squares (a pair translation of 1e308 once hung the track-plane fit).
+# to inf and NaN in fusion's products and squares (issue 28: a pair translation of 1e308).
 MAX_METRES = 1e9
 _MEMBER = re.compile(r"[A-Za-z0-9_]{1,64}\.npy")
 _JSON_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
