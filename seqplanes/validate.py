@@ -134,14 +134,20 @@ def rigid_pose(T, where: str, name: str = "world_from_cam") -> np.ndarray:
     """``T`` as a finite rigid 4x4 transform ``[R t; 0 0 0 1]`` (R a rotation to 1e-4), with R re-orthonormalised
     (files keep ~6 digits), or ``InputError``."""
     T = finite_matrix(T, (4, 4), where, name, "[[R, t], [0, 0, 0, 1]]")
-    R = T[:3, :3]
-    with np.errstate(all="ignore"):  # huge entries overflow to inf, which the test below refuses
-        rigid = np.allclose(R.T @ R, np.eye(3), atol=1e-4) and np.linalg.det(R) > 0 and np.allclose(T[3], [0, 0, 0, 1])
-    if not rigid:
+    if not are_rigid(T[None])[0]:
         raise InputError(f"{where}: {name} is not a rigid transform [R t; 0 0 0 1] with R a rotation")
     T = T.copy()
-    T[:3, :3] = geometry.orthonormalize(R)
+    T[:3, :3] = geometry.orthonormalize(T[:3, :3])
     return T
+
+
+def are_rigid(T: np.ndarray) -> np.ndarray:
+    """``[n]`` bool: which of the finite ``[n, 4, 4]`` transforms are rigid as :func:`rigid_pose` requires (``R^T R =
+    I`` to 1e-4, ``det R > 0``, last row ``0 0 0 1``); batched, for readers of many poses."""
+    R = T[:, :3, :3]
+    with np.errstate(all="ignore"):  # huge entries overflow to inf, which the tests below refuse
+        orthonormal = np.isclose(np.swapaxes(R, 1, 2) @ R, np.eye(3), atol=1e-4).all(axis=(1, 2))
+        return orthonormal & (np.linalg.det(R) > 0) & np.isclose(T[:, 3], [0, 0, 0, 1]).all(axis=1)
 
 
 def device(name: str, what: str = "the device") -> str:

@@ -202,6 +202,19 @@ def _pose(value, where: str) -> np.ndarray:
     return T
 
 
+def _poses(frames: list[dict], key: str, where: str) -> np.ndarray:
+    """The frames' ``key`` poses ``[n, 4, 4]``, checked all at once (one :func:`_pose` per frame cost 0.2 ms); when
+    one fails, the frames are checked one by one for the message naming the first bad one."""
+    try:
+        T = np.asarray([f[key] for f in frames], dtype=np.float64)
+        if T.shape == (len(frames), 4, 4) and np.isfinite(T).all() and validate.are_rigid(T).all():
+            return T
+    except (TypeError, ValueError, OverflowError):  # ragged, not numbers: told apart below
+        pass
+    return np.stack([_pose(f[key], f"{where} frame {f['index']} {key}") for f in frames]) if frames else \
+        np.zeros((0, 4, 4))
+
+
 def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
     """A :class:`Scene` from a scene.json object (``frame_planes`` is empty: per-pixel planes are not stored).
 
@@ -232,12 +245,10 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
                 raise InputError(f"{where} frame {f['index']}: the name {name!r} repeats frame {first[name]}; "
                                  "frame names must be unique")
         names = list(first)
-        poses = np.stack([_pose(f["world_from_cam"], f"{where} frame {f['index']} world_from_cam")
-                          for f in frames]) if frames else np.zeros((0, 4, 4))
+        poses = _poses(frames, "world_from_cam", where)
         gt = None
         if frames and all("gt_world_from_cam" in f for f in frames):
-            gt = np.stack([_pose(f["gt_world_from_cam"], f"{where} frame {f['index']} gt_world_from_cam")
-                           for f in frames])
+            gt = _poses(frames, "gt_world_from_cam", where)
         pairs = []
         for j, p in enumerate(_list(data["pairs"], f"{where} pairs")):
             p = _object(p, f"{where} pairs[{j}]")
