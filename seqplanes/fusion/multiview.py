@@ -97,7 +97,8 @@ class MultiviewOptions:
         validate.flag(self.relabel, "option multiview.relabel")
         validate.integer(self.width, "option multiview.width", low=32)
         validate.integer(self.margin, "option multiview.margin", low=0)
-        for name in ("max_views", "min_views", "search_views", "samples", "radius", "step", "min_textured", "window", "smooth"):
+        for name in ("max_views", "min_views", "search_views", "samples", "radius", "step", "min_textured", "window",
+                     "smooth"):
             validate.integer(getattr(self, name), f"option multiview.{name}", low=1)
         validate.flag(self.rematch, "option multiview.rematch")
         validate.flag(self.points, "option multiview.points")
@@ -107,8 +108,8 @@ class MultiviewOptions:
         lo, hi = (validate.number(v, "option multiview.point_range", low=0, low_open=True) for v in self.point_range)
         if lo >= hi:
             raise InputError(f"option multiview.point_range must be (near, far), near < far, got {self.point_range}")
-        for name in ("max_baseline", "min_baseline", "min_std", "min_gain", "none_cost", "leave_cost", "reach", "merge_deg",
-                     "merge_offset", "match_share", "match_deg", "match_offset"):
+        for name in ("max_baseline", "min_baseline", "min_std", "min_gain", "none_cost", "leave_cost", "reach",
+                     "merge_deg", "merge_offset", "match_share", "match_deg", "match_offset"):
             validate.number(getattr(self, name), f"option multiview.{name}", low=0)
         validate.number(self.min_score, "option multiview.min_score", low=-1, high=1)
         validate.number(self.drop_below, "option multiview.drop_below", low=-1, high=1)
