@@ -51,7 +51,7 @@ class MultiviewOptions:
     width: int = 320  # working resolution (pixels across; the height follows the aspect)
     offsets: tuple[int, ...] = (1, 2, 3, 4, 6, 8)  # candidate source frames i +- k, nearest first
     max_views: int = 4  # source views per frame (the best two of them vote per pixel)
-    min_views: int = 1  # a frame with fewer keeps its network planes
+    min_views: int = 2  # a frame with fewer keeps its network planes (one view cannot outvote an occlusion)
     min_baseline: float = 0.03  # source baseline / typical plane depth of the frame, at least
     max_baseline: float = 0.15  # ... and at most this (wider baselines change a patch's look beyond its homography)
     search_views: int = 2  # of those, the farthest ones score the parameter search (all of them the pixels)
