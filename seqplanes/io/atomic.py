@@ -3,26 +3,40 @@
 Temporaries are named ``.NAME.pPID-HOST.XXXXXXXX.tmp[.EXT]`` (the writer's process id and a tag of its host), so a
 later run into the same folder can tell a temporary of ours that a killed process left (its process is gone) from
 one being written right now, and removes only the former.
+
+A group of outputs (a reconstruction's scene.glb, scene.json, recording, preview: :func:`atomic_group`) is committed
+as one transaction: its renames happen while the writer holds an exclusive lock (``flock``) of every output folder,
+so two runs writing the same group never interleave; the run that commits last wins whole, and a writer waits at
+most :data:`LOCK_WAIT_S` for another's commit before it fails with an ``InputError``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import contextvars
+import errno
+import fcntl
 import json
+import logging
 import os
 import re
 import shutil
 import socket
 import tempfile
+import time
 import zlib
+from collections.abc import Mapping
 from pathlib import Path
 
 from seqplanes.errors import InputError
 
+log = logging.getLogger("seqplanes")
+
 # folders created by check_writable_dir inside remove_created_dirs_on_error(), to remove again on failure
 _CREATED: contextvars.ContextVar[list[Path] | None] = contextvars.ContextVar("seqplanes_created_dirs", default=None)
 _HOST = f"{zlib.crc32(socket.gethostname().encode()):08x}"[:6]
+# how long a writer waits for another run's commit into the same folder (a commit is renames only: milliseconds)
+LOCK_WAIT_S = 60.0
 _TEMPORARY = re.compile(r"^\.(?P<name>.+)\.p(?P<pid>[0-9]+)-(?P<host>[0-9a-f]{6})\.[a-z0-9_]{8}\.tmp(?P<ext>\.[^.]*)?$")
 
 
@@ -108,9 +122,8 @@ def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
     return removed
 
 
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, what: str = "output"):
-    """Yield a temporary file path beside ``path``; on success it is renamed onto ``path``, on error removed."""
+def _temporary(path: Path, what: str) -> Path:
+    """A new empty temporary file beside ``path`` (checked to be a writable file location), named as ours."""
     path = check_writable_dir(path, what)
     if path.is_dir():
         raise InputError(f"the {what} {path} is a folder; give a file name")
@@ -119,17 +132,92 @@ def atomic_path(path: str | os.PathLike, what: str = "output"):
     remove_stale_temporaries(path.parent)
     fd, tmp = tempfile.mkstemp(prefix=_temporary_prefix(path.name), suffix=".tmp" + path.suffix, dir=path.parent)
     os.close(fd)
+    return Path(tmp)
+
+
+def _commit(tmp: Path, path: Path) -> None:
+    """Rename the finished temporary ``tmp`` onto ``path``."""
+    # mkstemp creates 0600; give the result the permissions a plain open() would (umask applied)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, what: str = "output"):
+    """Yield a temporary file path beside ``path``; on success it is renamed onto ``path``, on error removed."""
+    tmp = _temporary(Path(path), what)
     try:
-        yield Path(tmp)
-        # mkstemp creates 0600; give the result the permissions a plain open() would (umask applied)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
+        yield tmp
+        _commit(tmp, Path(path))
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def _lock_folder(folder: str) -> int | None:
+    """An open descriptor of ``folder`` holding its exclusive ``flock`` (None where the file system has no locks),
+    waited for at most :data:`LOCK_WAIT_S`; closing the descriptor releases the lock."""
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    deadline = time.monotonic() + LOCK_WAIT_S
+    try:
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return fd
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise InputError(f"another run has been writing its outputs into {folder} for over "
+                                     f"{LOCK_WAIT_S:.0f} s (it holds the folder's lock); wait until it ends or "
+                                     "write elsewhere") from None
+                time.sleep(0.02)
+            except OSError as e:
+                if e.errno not in (errno.ENOLCK, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EINVAL):
+                    raise
+                log.debug("no file locks in %s (%s): its outputs are committed unlocked", folder, e.strerror)
+                os.close(fd)
+                return None
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+@contextlib.contextmanager
+def folder_locks(folders):
+    """Hold the exclusive lock of every folder in ``folders`` (taken in one order, so two writers cannot deadlock)."""
+    fds = []
+    try:
+        for folder in sorted({os.path.realpath(f) for f in folders}):
+            fds.append(_lock_folder(folder))
+        yield
+    finally:
+        for fd in fds:
+            if fd is not None:
+                os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_group(paths: Mapping[str, str | os.PathLike], labels: Mapping[str, str] | None = None):
+    """Yield ``{key: temporary path}`` beside each of ``paths`` (``{key: path}``, ``labels[key]`` naming it in error
+    messages); when the block succeeds, every temporary is renamed onto its path under :func:`folder_locks` of the
+    output folders (one transaction: a concurrent run's group is committed wholly before or after this one); when it
+    fails, every temporary is removed and no output changes."""
+    labels = labels or {}
+    targets = {key: Path(p) for key, p in paths.items()}
+    temporaries: dict[str, Path] = {}
+    try:
+        for key, path in targets.items():
+            temporaries[key] = _temporary(path, labels.get(key, "output"))
+        yield dict(temporaries)
+        with folder_locks(path.parent for path in targets.values()):
+            for key, path in targets.items():
+                _commit(temporaries.pop(key), path)
+    finally:  # what is left was not committed: the block or the commit failed
+        for tmp in temporaries.values():
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:

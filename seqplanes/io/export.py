@@ -2,14 +2,14 @@
 and the saved predictions.
 
 :func:`write_all` writes every file of :class:`ScenePaths` to a temporary sibling first (``io.atomic``) and renames
-them only once all were written, so a run that fails (or is interrupted) half way leaves none of them, and an
-existing scene is never replaced by a partial one. Each exporter (``glb``, ``scene_json``, ``rerun_log``,
+them only once all were written (``io.atomic.atomic_group``: under a lock of the output folders, so two runs
+writing the same scene never mix their files), so a run that fails (or is interrupted) half way leaves none of them,
+and an existing scene is never replaced by a partial one. Each exporter (``glb``, ``scene_json``, ``rerun_log``,
 ``preview``) knows only the :class:`~seqplanes.types.Scene` (and the frames where it draws images).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
 import time
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from seqplanes.io import glb, preview, rerun_log, scene_json
-from seqplanes.io.atomic import atomic_path, check_writable_dir
+from seqplanes.io.atomic import atomic_group, check_writable_dir
 from seqplanes.io.paths import file_name_with_suffix
 from seqplanes.io.predictions import write_predictions
 from seqplanes.progress import Progress
@@ -73,8 +73,7 @@ def write_all(scene: Scene, frames: Frames | None, paths: ScenePaths, *,
     if (paths.predictions is None) != (predictions is None):
         raise ValueError("write_all: give the predictions together with paths.predictions, or neither")
     t = time.perf_counter()
-    with contextlib.ExitStack() as stack:
-        tmp = {k: stack.enter_context(atomic_path(p, _LABELS[k])) for k, p in paths.by_field().items()}
+    with atomic_group(paths.by_field(), _LABELS) as tmp:
         if predictions is not None:
             write_predictions(predictions, tmp["predictions"])
         glb.write_glb(scene, tmp["glb"], extras=scene_json.scene_to_dict(scene, geometry=False))

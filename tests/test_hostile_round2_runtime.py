@@ -1,0 +1,167 @@
+"""Hostile input, round 2 (issue 28), the run-time classes: concurrent writers of one output group, long inputs,
+the progress bar under an error line, frames that give no keypoints.
+
+Each test fails on the code before issue 28 (each says how). The table cases reuse ``tests/test_hostile.py``'s
+``Case``, ``snapshot`` and module fixture ``inputs``; the cases that need more than a table (two processes, a fake
+terminal, a long folder) follow the table.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from test_hostile import Case, copy_seq, inputs, snapshot  # noqa: F401  (inputs: the module fixture)
+
+from seqplanes import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ------------------------------------------------------------------------------------------------
+# the table
+# ------------------------------------------------------------------------------------------------
+
+
+_HELD: list[int] = []  # descriptors holding a folder's lock for the case running now (closed after it)
+
+
+def _locked_output(given, tmp: Path, out_dir: Path) -> list[str]:
+    """reconstruct into a folder whose lock another (stuck) writer holds."""
+    out_dir.mkdir()
+    fd = os.open(out_dir, os.O_RDONLY | os.O_DIRECTORY)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    _HELD.append(fd)
+    return ["reconstruct", str(copy_seq(given, tmp)), "-o", str(out_dir / "scene.glb"), "--oracle", "-q"]
+
+
+def _short_lock_wait(mp: pytest.MonkeyPatch) -> None:
+    from seqplanes.io import atomic
+
+    mp.setattr(atomic, "LOCK_WAIT_S", 0.3, raising=False)  # raising=False: the old code has no lock to wait for
+
+
+CASES = [
+    # old code: exit 0, scene.glb and scene.json written beside the other writer's (no lock, no wait)
+    Case("writer-waits-for-a-stuck-commit-then-fails", "concurrent-writers", _locked_output,
+         ("another run", "lock", "out"), patch=_short_lock_wait),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_hostile_input_round2(case: Case, inputs, tmp_path, capsys, monkeypatch):  # noqa: F811
+    case_dir = tmp_path / "case"
+    case_dir.mkdir()
+    out_dir = tmp_path / "out"
+    try:
+        argv = case.build(inputs, case_dir, out_dir)
+        if case.patch:
+            case.patch(monkeypatch)
+        monkeypatch.chdir(case_dir)
+        before = snapshot(tmp_path)
+        rc = cli.main(argv)
+    finally:
+        while _HELD:
+            os.close(_HELD.pop())
+    out, err = capsys.readouterr()
+    assert rc == case.code, (argv, out, err)
+    for word in case.words:
+        assert word in err, (word, err)
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert snapshot(tmp_path) == before, "an input changed or an output, temporary or folder was left behind"
+
+
+# ------------------------------------------------------------------------------------------------
+# concurrent writers: two real processes, one delayed between its renames
+# ------------------------------------------------------------------------------------------------
+
+_WRITER = r"""
+import os, sys, time
+from pathlib import Path
+from seqplanes import cli
+from seqplanes.io import glb
+role, seq, out, n, sync = sys.argv[1:6]
+sync = Path(sync)
+
+def wait_for(name):
+    deadline = time.monotonic() + 120
+    while not (sync / name).exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+if role == "A":  # delayed after the first rename onto an output, until B is writing its own and 2 s more
+    real_replace = os.replace
+    def replace(src, dst, *args, **kwargs):
+        real_replace(src, dst, *args, **kwargs)
+        if not Path(dst).name.startswith(".") and not (sync / "A-renamed").exists():
+            (sync / "A-renamed").touch()
+            wait_for("B-writing")
+            time.sleep(2)
+    os.replace = replace
+else:  # B writes its outputs only once A has renamed its first one
+    real_write_glb = glb.write_glb
+    def write_glb(*args, **kwargs):
+        wait_for("A-renamed")
+        result = real_write_glb(*args, **kwargs)
+        (sync / "B-writing").touch()
+        return result
+    glb.write_glb = write_glb
+sys.exit(cli.main(["reconstruct", seq, "-o", out, "--oracle", "--max-frames", n, "-q"]))
+"""
+
+
+def _cameras_in_glb(path: Path) -> int:
+    from seqplanes.io.glb import read_glb
+
+    return sum(1 for node in read_glb(path).graph.nodes if str(node).startswith("camera_"))
+
+
+def test_two_writers_of_one_output_group_never_mix(inputs, tmp_path):  # noqa: F811
+    """Writer A (3 frames) is held after its first rename until writer B (2 frames) is writing: before issue 28
+    B's scene.json and scene.glb went in between A's two renames (scene.json of B, scene.glb of A, both exit 0).
+    Now A's commit holds the folder's lock, so B's whole group lands after it: both files are B's."""
+    seq = copy_seq(inputs, tmp_path)
+    out = tmp_path / "out" / "scene.glb"
+    sync = tmp_path / "sync"
+    sync.mkdir()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    procs = {role: subprocess.Popen([sys.executable, "-c", _WRITER, role, str(seq), str(out), n, str(sync)],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+             for role, n in (("A", "3"), ("B", "2"))}
+    try:
+        results = {role: p.communicate(timeout=300) for role, p in procs.items()}
+    finally:
+        for p in procs.values():
+            p.kill()
+    for role, p in procs.items():
+        assert p.returncode == 0, (role, results[role])
+    assert (sync / "A-renamed").exists() and (sync / "B-writing").exists(), "the writers did not overlap"
+    scene = json.loads(out.with_suffix(".json").read_text())
+    assert len(scene["frames"]) == 2, "scene.json is not the later writer's"
+    assert _cameras_in_glb(out) == 2, "scene.glb and scene.json come from different runs"
+    assert not [p.name for p in out.parent.iterdir() if ".tmp" in p.name], "temporaries left behind"
+
+
+def test_an_output_group_is_committed_whole_or_not_at_all(tmp_path):
+    """A failure in the block leaves no file and no temporary; a commit writes every file of the group."""
+    from seqplanes.io.atomic import atomic_group
+
+    paths = {"a": tmp_path / "x" / "a.txt", "b": tmp_path / "b.txt"}
+    (tmp_path / "x").mkdir()
+    with pytest.raises(RuntimeError), atomic_group(paths) as tmp:
+        for key, p in tmp.items():
+            p.write_text(key)
+        raise RuntimeError("stop")
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == []
+    with atomic_group(paths) as tmp:
+        for key, p in tmp.items():
+            p.write_text(key)
+    assert {k: p.read_text() for k, p in paths.items()} == {"a": "a", "b": "b"}
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == ["a.txt", "b.txt"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert {p.stat().st_mode & 0o777 for p in paths.values()} == {0o666 & ~umask}, "mkstemp's 0600 kept"
