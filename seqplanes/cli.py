@@ -20,6 +20,7 @@ import re
 import signal
 import sys
 import threading
+import weakref
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -65,6 +66,9 @@ def flag_message(message: str) -> str:
     return _PARAMETER.sub(lambda m: LIBRARY_FLAGS.get(m.group(1), m.group(0)), message)
 
 
+_BARS: weakref.WeakSet = weakref.WeakSet()  # the progress bars progress_factory made (closed ones go with them)
+
+
 def progress_factory(quiet: bool) -> Progress:
     """The :class:`seqplanes.progress.Progress` library code gets: tqdm, or ``no_progress`` when ``quiet``."""
     if quiet:
@@ -73,9 +77,39 @@ def progress_factory(quiet: bool) -> Progress:
     def progress(iterable: Iterable, desc: str = "", total: int | None = None):
         from tqdm import tqdm
 
-        return tqdm(iterable, desc=desc, total=total, leave=False, dynamic_ncols=True, file=sys.stderr)
+        bar = tqdm(iterable, desc=desc, total=total, leave=False, dynamic_ncols=True, file=sys.stderr)
+        _BARS.add(bar)
+        return bar
 
     return progress
+
+
+def _bars_drawn() -> bool:
+    return any(not bar.disable for bar in list(_BARS))
+
+
+def end_progress_lines() -> None:
+    """Close the progress bars still drawn (each clears its line), so the line printed next starts at column 0
+    instead of after a bar's text."""
+    for bar in list(_BARS):
+        bar.close()
+
+
+class LineSafeHandler(logging.StreamHandler):
+    """The log lines of a run on stderr, never written onto a progress bar's line: while bars are drawn each line
+    goes through ``tqdm.write`` (bars cleared, the line written, bars drawn again below it)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if not _bars_drawn():
+            super().emit(record)
+            return
+        from tqdm import tqdm
+
+        try:
+            tqdm.write(self.format(record), file=self.stream)
+            self.flush()
+        except Exception:  # noqa: BLE001 - logging's own contract: a failing handler reports, never raises
+            self.handleError(record)
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -1000,6 +1034,7 @@ def _fail(args, argv: list[str], error: BaseException, received: list[int]) -> i
     import traceback
 
     prefix = f"seqplanes {args.command}"
+    end_progress_lines()  # the line below starts a line of its own, not the rest of a bar's
     if received or isinstance(error, KeyboardInterrupt | Terminated):
         sigterm = (received[0] if received else None) == signal.SIGTERM or isinstance(error, Terminated)
         print("terminated" if sigterm else "interrupted", file=sys.stderr)
@@ -1042,7 +1077,8 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # argparse: --help (0), or a usage error it printed, e.g. a --mode not in its choices (2)
         return e.code if isinstance(e.code, int) else 2
     args.arg_names = _arg_names(parser, args.command)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s",
+                        handlers=[LineSafeHandler()])
     received: list[int] = []
     with _signals_raise(received):
         try:

@@ -9,6 +9,7 @@ terminal, a long folder) follow the table.
 from __future__ import annotations
 
 import fcntl
+import io
 import json
 import os
 import subprocess
@@ -165,3 +166,60 @@ def test_an_output_group_is_committed_whole_or_not_at_all(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert {p.stat().st_mode & 0o777 for p in paths.values()} == {0o666 & ~umask}, "mkstemp's 0600 kept"
+
+
+# ------------------------------------------------------------------------------------------------
+# the progress bar's line: error and warning lines start a line of their own
+# ------------------------------------------------------------------------------------------------
+
+
+class FakeTty(io.StringIO):
+    """stderr as a terminal: what the progress bars write to it stays in order with everything else."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def screen_lines(text: str) -> list[str]:
+    """The lines a terminal shows for ``text``: ``\\r`` goes back to column 0 and what follows overwrites."""
+    lines = []
+    for raw in text.split("\n"):
+        line = ""
+        for part in raw.split("\r"):
+            line = part + line[len(part):]
+        lines.append(line.rstrip())
+    return [line for line in lines if line]
+
+
+def _with_a_corrupt_second_frame(given, tmp: Path) -> Path:
+    """The second frame's PNG signature broken: refused by the header check, inside the "reading" bar's loop (a list
+    comprehension, whose frame the traceback keeps, bar included)."""
+    seq = copy_seq(given, tmp)
+    p = seq / "rgb" / "000001.png"
+    p.write_bytes(b"not a PNG" + p.read_bytes()[9:])
+    return seq
+
+
+def as_terminal(monkeypatch) -> FakeTty:
+    """sys.stderr a fake terminal and the CLI's own log handler in place (pytest's capture handlers set aside); call
+    it in the test itself (pytest sets sys.stderr again between a fixture and the test)."""
+    import logging
+
+    tty = FakeTty()
+    monkeypatch.setattr(sys, "stderr", tty)
+    monkeypatch.setattr(logging.root, "handlers", [])
+    monkeypatch.setattr(logging.root, "level", logging.WARNING)
+    return tty
+
+
+def test_an_error_during_a_progress_bar_starts_its_own_line(inputs, tmp_path, monkeypatch):  # noqa: F811
+    """Before issue 28 the error came right after the bar's text: 'reading:  33%|... seqplanes reconstruct: error'."""
+    seq = _with_a_corrupt_second_frame(inputs, tmp_path)
+    terminal = as_terminal(monkeypatch)
+    rc = cli.main(["reconstruct", str(seq), "-o", str(tmp_path / "out" / "scene.glb"), "--oracle"])
+    text = terminal.getvalue()
+    assert rc == 2, text
+    assert "reading:" in text, "no progress bar was drawn: the case tests nothing"
+    errors = [line for line in screen_lines(text) if "error" in line]
+    assert len(errors) == 1 and errors[0].startswith("seqplanes reconstruct: error: "), text
+    assert "is not a readable PNG or JPEG image" in errors[0], text
