@@ -97,7 +97,11 @@ def end_progress_lines() -> None:
 
 class LineSafeHandler(logging.StreamHandler):
     """The log lines of a run on stderr, never written onto a progress bar's line: while bars are drawn each line
-    goes through ``tqdm.write`` (bars cleared, the line written, bars drawn again below it)."""
+    goes through ``tqdm.write`` (bars cleared, the line written, bars drawn again below it). Parameter names in
+    backticks become the flags that set them (:func:`flag_message`), as in error lines."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return flag_message(super().format(record))
 
     def emit(self, record: logging.LogRecord) -> None:
         if not _bars_drawn():

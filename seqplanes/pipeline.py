@@ -9,6 +9,7 @@ predictions, so fusion can be re-run with other options (``seqplanes fuse``).
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import defaultdict
 from collections.abc import Iterator
@@ -70,6 +71,11 @@ from seqplanes.types import (
     SequencePredictions,
     TrackPlane,
 )
+
+log = logging.getLogger("seqplanes")
+# an input of more frames than this gets a warning with its expected time, measured on its first _RATE_FRAMES frames
+LONG_INPUT_FRAMES = 2000
+_RATE_FRAMES = 20
 
 
 class Predictor(Protocol):
@@ -178,6 +184,11 @@ class FrameFeatures:
             self._by_octave[octave] = self._sift.extract(self._image, first_octave=octave)
         return self._by_octave[octave]
 
+    @property
+    def count(self) -> int:
+        """How many default keypoints the frame gave."""
+        return len(self._by_octave[self.octave])
+
 
 def verify_pair(pair: PairPrediction, sift: SiftMatcher, *, feats_a: FrameFeatures, feats_b: FrameFeatures,
                 planes_a: FramePlanes, K_a: np.ndarray, K_b: np.ndarray, size_a: tuple[int, int],
@@ -251,6 +262,51 @@ def _predict_pair(j: int, frame_j: _Encoded, i: int, frame_i: _Encoded, predicto
         return pair, plane_hits(pair, frame_j.planes, frame_i.planes, size)
 
 
+def _duration(seconds: float) -> str:
+    if seconds >= 5400:
+        return f"{seconds / 3600:.1f} hours"
+    return f"{seconds / 60:.0f} minutes" if seconds >= 90 else f"{seconds:.0f} s"
+
+
+class _StreamNotes:
+    """What :func:`predict` tells the user as it streams (log warnings): the expected time of a very long input,
+    measured on its first frames, and the frames keypoints give nothing for (their planes are the network's alone)."""
+
+    def __init__(self, names, verified: bool):
+        self.names, self.verified = names, verified
+        self.no_keypoints = np.zeros(len(names), dtype=bool)
+        self.paired = np.zeros(len(names), dtype=bool)
+        self.matched = np.zeros(len(names), dtype=bool)
+        self.t_first = 0.0
+
+    def frame(self, i: int, encoded: _Encoded) -> None:
+        if encoded.keypoints is not None and encoded.keypoints.count == 0:
+            self.no_keypoints[i] = True
+        n = len(self.names)
+        if i == 0:
+            self.t_first = time.perf_counter()
+        elif i == _RATE_FRAMES and n > LONG_INPUT_FRAMES:
+            rate = _RATE_FRAMES / max(time.perf_counter() - self.t_first, 1e-9)
+            log.warning("warning: %d frames: at the %.1f frames/s of its first frames the network and keypoint stage "
+                        "alone takes about %s (fusion comes after it); `stride` or `max_frames` shorten the run", n,
+                        rate, _duration(n / rate))
+
+    def pair(self, pair: PairPrediction) -> None:
+        self.paired[[pair.a, pair.b]] = True
+        if pair.evidence is not None and pair.evidence.num_matches > 0:
+            self.matched[[pair.a, pair.b]] = True
+
+    def finish(self) -> None:
+        if not self.verified:
+            return  # no keypoints were asked for: nothing to say about them
+        alone = np.flatnonzero(self.no_keypoints | (self.paired & ~self.matched))
+        if len(alone):
+            names = ", ".join(self.names[i] for i in alone[:5]) + (", ..." if len(alone) > 5 else "")
+            log.warning("warning: %d of %d frames give no keypoints, or none that match a neighbour's (%s: black, "
+                        "flat-colour, blurred or noise frames?); their planes and poses are the network's alone, "
+                        "unconfirmed", len(alone), len(self.names), names)
+
+
 def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | None = None, progress=None
             ) -> SequencePredictions:
     """The network stage of :func:`reconstruct`: per-frame encodes, per-pair heads and keypoint verification.
@@ -283,13 +339,16 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     window = max(*offsets, 2 if bridging else 1)
     network_posed: set[int] = set()  # a such that the adjacent pair (a, a + 1) kept the network's pose
     recent: dict[int, _Encoded] = {}  # the last `window` frames
+    notes = _StreamNotes(tuple(frames.names), verified=sift is not None)
     for i in progress(range(n), desc="frames", total=n):
         current, summary = _encode_frame(i, frames, predictor, K=K, sift=sift, options=options, timings=timings)
         summaries.append(summary)
+        notes.frame(i, current)
         for j in (i - k for k in offsets if i - k >= 0):
             pair, hit = _predict_pair(j, recent[j], i, current, predictor, sift=sift, K=K, size=size,
                                       verify=options.verify, timings=timings)
             pairs.append(pair)
+            notes.pair(pair)
             if hit is not None:
                 hits[(j, i)] = hit
             if bridging and j == i - 1 and not keypoint_posed(pair):
@@ -300,6 +359,7 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
                                       verify=options.verify, timings=timings)
             if keypoint_posed(pair):
                 pairs.append(pair)
+                notes.pair(pair)
                 hits[(i - 2, i)] = hit
         recent[i] = current
         recent.pop(i - window, None)  # frame i - window is paired with nothing after i
@@ -307,6 +367,7 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
             kept_planes.append(current.planes)
         del current  # the only references left are in `recent`
     recent.clear()
+    notes.finish()
     timings.seconds["total"] = time.perf_counter() - start
     return SequencePredictions(
         K=K, width=size[0], height=size[1], names=tuple(frames.names), summaries=tuple(summaries),

@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_hostile import Case, copy_seq, inputs, snapshot  # noqa: F401  (inputs: the module fixture)
 
@@ -223,3 +224,67 @@ def test_an_error_during_a_progress_bar_starts_its_own_line(inputs, tmp_path, mo
     errors = [line for line in screen_lines(text) if "error" in line]
     assert len(errors) == 1 and errors[0].startswith("seqplanes reconstruct: error: "), text
     assert "is not a readable PNG or JPEG image" in errors[0], text
+
+
+# ------------------------------------------------------------------------------------------------
+# long inputs: a warning with the expected time, on its own line under the bar
+# ------------------------------------------------------------------------------------------------
+
+
+def test_a_very_long_input_warns_with_its_expected_time_on_a_line_of_its_own(inputs, tmp_path, monkeypatch):  # noqa: F811
+    """The threshold (2000 frames) and the frames the rate is measured on (20) lowered to fit a 3-frame sequence;
+    before issue 28 a 100 000-frame folder ran for hours without a word."""
+    from seqplanes import pipeline
+
+    monkeypatch.setattr(pipeline, "LONG_INPUT_FRAMES", 2, raising=False)
+    monkeypatch.setattr(pipeline, "_RATE_FRAMES", 1, raising=False)
+    seq = copy_seq(inputs, tmp_path)
+    terminal = as_terminal(monkeypatch)
+    rc = cli.main(["reconstruct", str(seq), "-o", str(tmp_path / "out" / "scene.glb"), "--oracle"])
+    text = terminal.getvalue()
+    assert rc == 0, text
+    assert "frames:" in text, "no progress bar was drawn: the case tests nothing"
+    warnings = [line for line in screen_lines(text) if "warning" in line]
+    assert len(warnings) == 1 and warnings[0].startswith("warning: 3 frames: at the "), text
+    assert "frames/s" in warnings[0] and "takes about" in warnings[0], text
+    assert "--stride" in warnings[0] and "--max-frames" in warnings[0], "the flags, not the library's names"
+
+
+# ------------------------------------------------------------------------------------------------
+# frames that give no keypoints: their planes are the network's alone
+# ------------------------------------------------------------------------------------------------
+
+
+def _second_frame(kind: str):
+    def fill(rgb: np.ndarray) -> np.ndarray:
+        if kind == "black":
+            return np.zeros_like(rgb)
+        if kind == "flat":
+            return np.full_like(rgb, (120, 160, 90))
+        return np.random.default_rng(0).integers(0, 256, rgb.shape).astype(np.uint8)  # noise
+    return fill
+
+
+@pytest.mark.parametrize("kind", ["black", "flat", "noise"])
+def test_a_frame_without_keypoints_is_named_in_a_warning(inputs, tmp_path, capsys, caplog, kind):  # noqa: F811
+    """Before issue 28 such frames got the network's (here the oracle's) planes and no word; --poses auto asks for
+    keypoints (the oracle's default is its own poses, no keypoints: then nothing is said)."""
+    from PIL import Image
+
+    seq = copy_seq(inputs, tmp_path)
+    p = seq / "rgb" / "000001.png"
+    Image.fromarray(_second_frame(kind)(np.asarray(Image.open(p).convert("RGB")))).save(p)
+    with caplog.at_level("WARNING", logger="seqplanes"):
+        rc = cli.main(["reconstruct", str(seq), "-o", str(tmp_path / "out" / "scene.glb"), "--oracle", "--poses",
+                       "auto", "-q"])
+    assert rc == 0, capsys.readouterr().err
+    said = [r.getMessage() for r in caplog.records if "no keypoints" in r.getMessage()]
+    assert len(said) == 1 and "000001.png" in said[0] and "the network's alone" in said[0], said
+
+
+def test_frames_with_keypoints_get_no_such_warning(inputs, tmp_path, capsys, caplog):  # noqa: F811
+    with caplog.at_level("WARNING", logger="seqplanes"):
+        rc = cli.main(["reconstruct", str(copy_seq(inputs, tmp_path)), "-o", str(tmp_path / "out" / "scene.glb"),
+                       "--oracle", "--poses", "auto", "-q"])
+    assert rc == 0, capsys.readouterr().err
+    assert not [r for r in caplog.records if "no keypoints" in r.getMessage()]
