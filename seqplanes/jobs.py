@@ -93,6 +93,14 @@ def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dic
     return colmap_io.colmap_report(scene, sfm)
 
 
+def _frame_planes_for(options: ReconstructOptions, paths: ScenePaths, spawn_viewer: bool) -> ReconstructOptions:
+    """``options`` keeping every frame's per-pixel planes (``keep_frame_planes``) only where an output uses them (the
+    recording draws them, the predictions file saves them): kept for nothing, they grew memory by ~8 bytes per
+    network pixel and frame, so a long input ran out of memory (issue 28)."""
+    used = paths.rrd is not None or paths.predictions is not None or spawn_viewer
+    return options if used or not options.keep_frame_planes else dataclasses.replace(options, keep_frame_planes=False)
+
+
 def reconstruct_folder(
     input: str | os.PathLike,
     output: str | os.PathLike | ScenePaths,
@@ -119,7 +127,8 @@ def reconstruct_folder(
     ``colmap_model``: compare with COLMAP (:func:`report`). Returns the scene as written.
 
     Bad input raises ``InputError`` before anything is written; outputs are written all together or not at all,
-    and a folder this call created is removed again when it fails."""
+    and a folder this call created is removed again when it fails. Memory: the scene's ``frame_planes`` are kept
+    only when the recording or the predictions file uses them (else the returned scene has none)."""
     paths = output if isinstance(output, ScenePaths) else ScenePaths.beside(output)
     inputs = {"input": input} | {k: v for k, v in (("intrinsics", intrinsics), ("ground-truth poses", gt_poses_tum),
                                                  ("COLMAP model", colmap_model)) if v is not None}
@@ -138,7 +147,7 @@ def reconstruct_folder(
         else:
             predictor, name = load_predictor(weights, input_size=input_size)
         paths.prepare()  # creates missing output folders: only now that the input is good
-        options = options or ReconstructOptions()
+        options = _frame_planes_for(options or ReconstructOptions(), paths, spawn_viewer)
         predictions = predict(frames, predictor, options, progress)
         scene = fuse(predictions, options, progress)
         run = scene.report.replace(predictor_name=name, input=str(input), stride=stride, max_frames=max_frames)

@@ -288,3 +288,39 @@ def test_frames_with_keypoints_get_no_such_warning(inputs, tmp_path, capsys, cap
                        "--oracle", "--poses", "auto", "-q"])
     assert rc == 0, capsys.readouterr().err
     assert not [r for r in caplog.records if "no keypoints" in r.getMessage()]
+
+
+def test_per_pixel_planes_do_not_outlive_the_streaming_window(inputs, tmp_path, capsys, monkeypatch):  # noqa: F811
+    """Before issue 28 every frame's FramePlanes (segmentation and depth: ~8 bytes per network pixel) stayed alive
+    for the whole run whatever the outputs, ~0.2 MB a frame; now, with no recording or predictions file to use
+    them, none is alive when fusion starts (and with a recording all are, which it draws)."""
+    import gc
+    import weakref
+
+    from seqplanes import jobs
+    from seqplanes.synth.oracle import OraclePredictor
+
+    made = []  # weak references to every FramePlanes the predictor made (a frozen dataclass: not hashable)
+    encode = OraclePredictor.encode
+
+    def tracked(self, index, image, K):
+        planes, enc = encode(self, index, image, K)
+        made.append(weakref.ref(planes))
+        return planes, enc
+
+    alive_at_fusion = []
+    fuse = jobs.fuse
+
+    def counting_fuse(predictions, *args, **kwargs):
+        gc.collect()
+        alive_at_fusion.append(sum(ref() is not None for ref in made))
+        made.clear()
+        return fuse(predictions, *args, **kwargs)
+
+    monkeypatch.setattr(OraclePredictor, "encode", tracked)
+    monkeypatch.setattr(jobs, "fuse", counting_fuse)
+    seq = copy_seq(inputs, tmp_path)
+    for extra in ([], ["--rrd", str(tmp_path / "out" / "scene.rrd")]):
+        rc = cli.main(["reconstruct", str(seq), "-o", str(tmp_path / "out" / "scene.glb"), "--oracle", "-q", *extra])
+        assert rc == 0, capsys.readouterr().err
+    assert alive_at_fusion == [0, 3], alive_at_fusion
