@@ -11,9 +11,12 @@ pipeline keeps per frame, not a model.
 ``--stage stream``: ``read_frames`` + ``pipeline.predict`` (the streaming stage; FramePlanes kept only with
 ``--keep-frame-planes``, which is what ``reconstruct`` did before issue 28 whatever its outputs). ``--stage full``:
 the whole ``seqplanes reconstruct SEQ -o OUT/scene.glb --oracle -q`` (fusion and writing included). Each length is
-a fresh subprocess; its peak RSS is its ``ru_maxrss`` (``os.wait4``), its baseline the RSS after the imports.
+a fresh subprocess; its peak RSS is its ``ru_maxrss`` (``os.wait4``), its baseline the RSS after the imports, its
+end the RSS once the stage returned (for ``stream``, with the predictions still alive: what the stage keeps; a
+transient peak early in the run hides that growth from the peak at small lengths).
 ``--code DIR`` runs the children on another checkout (e.g. the code before issue 28) for a before / after table.
-The per-frame slope is the peak's growth between consecutive lengths divided by the frames added.
+The per-frame slopes are the growth of the peak and of the end RSS between consecutive lengths divided by the frames
+added.
 """
 
 from __future__ import annotations
@@ -44,11 +47,12 @@ t = time.perf_counter()
 if stage == "stream":
     frames = read_frames(seq)
     options = ReconstructOptions(verify=VerifyOptions(poses="network"), keep_frame_planes=keep == "keep")
-    predict(frames, OraclePredictor.from_frames(frames), options)
+    result = predict(frames, OraclePredictor.from_frames(frames), options)  # alive below: what the stage keeps
     rc = 0
 else:
     rc = cli.main(["reconstruct", seq, "-o", out, "--oracle", "-q"])
-print(json.dumps({"rc": rc, "baseline_mb": base / 2**20, "wall_s": time.perf_counter() - t}))
+end = psutil.Process().memory_info().rss
+print(json.dumps({"rc": rc, "baseline_mb": base / 2**20, "end_mb": end / 2**20, "wall_s": time.perf_counter() - t}))
 """
 
 
@@ -106,8 +110,9 @@ def main() -> None:
     base_seq = next(p for p in base.iterdir() if (p / "cameras.json").is_file())
     print(f"# stage {args.stage}, {w}x{h} frames tiled from {base_seq}, code {args.code}"
           + (", FramePlanes kept" if args.stage == "stream" and args.keep_frame_planes else ""))
-    print("| frames | wall s | frames / s | RSS after imports MB | peak RSS MB | slope kB / frame |")
-    print("|---|---|---|---|---|---|")
+    print("| frames | wall s | frames / s | RSS after imports MB | peak RSS MB | end RSS MB | peak slope kB / frame "
+          "| end slope kB / frame |")
+    print("|---|---|---|---|---|---|---|---|")
     rows = []
     for n in (int(v) for v in args.frames.split(",")):
         t = time.perf_counter()
@@ -115,11 +120,11 @@ def main() -> None:
         made = time.perf_counter() - t
         row = measure(args.stage, seq, data / f"out_{n}" / "scene.glb", args.keep_frame_planes, Path(args.code))
         row |= {"frames": n, "tiling_s": made}
-        slope = "" if not rows else \
-            f"{(row['peak_mb'] - rows[-1]['peak_mb']) * 1024 / (n - rows[-1]['frames']):.2f}"
+        slopes = ["" if not rows else f"{(row[k] - rows[-1][k]) * 1024 / (n - rows[-1]['frames']):.1f}"
+                  for k in ("peak_mb", "end_mb")]
         rows.append(row)
         print(f"| {n} | {row['wall_s']:.1f} | {n / row['wall_s']:.1f} | {row['baseline_mb']:.0f} | "
-              f"{row['peak_mb']:.0f} | {slope} |", flush=True)
+              f"{row['peak_mb']:.0f} | {row['end_mb']:.0f} | {slopes[0]} | {slopes[1]} |", flush=True)
         shutil.rmtree(seq)
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1))
