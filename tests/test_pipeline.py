@@ -568,7 +568,7 @@ def test_multiview_planes_correct_wrong_offsets_in_the_pipeline(larger_video):
     wrong = OffsetPlanes(oracle, 1.25)
     scene = reconstruct(frames, wrong, ReconstructOptions(verify=VerifyOptions(poses="network")))
     info = scene.info["multiview"]
-    assert info["frames"] == len(frames) and info["refined"] > 0
+    assert info["frames"] >= len(frames) - 2 and info["refined"] > 0  # an end frame may lack two source views
     errors, large = [], 0
     for i, s in enumerate(scene.frame_summaries):
         true = oracle.encode(i, frames.images[i], frames.K)[0]
