@@ -287,12 +287,54 @@ def read_sequence_model(model_dir: str | Path, names) -> SequenceSfM:
     return result
 
 
-def write_colmap_model(scene: Scene, out_dir: str | Path, *, text: bool = False) -> Path:
+_COLMAP_INT_MAX = 2**31 - 1  # COLMAP keeps a camera's width and height in a C int
+_TEXT_NAME_BREAKS = " \t\n\r\v\f"  # COLMAP's images.txt ends a name at ASCII white space (its reader splits there)
+
+
+def check_colmap_names(names, *, text: bool, where: str = "the COLMAP model") -> None:
+    """``InputError`` naming the first frame whose name COLMAP's files cannot hold as it is: a NUL (the binary
+    files end a name there), a character UTF-8 cannot encode (a lone surrogate), or, in the text files, ASCII white
+    space (``images.txt`` would give it back cut at the first space, tab or newline: ``frame one.png`` as ``frame``)."""
+    for i, name in enumerate(names):
+        problem = None
+        if "\0" in name:
+            problem = "holds a NUL character, where COLMAP's files end a name; rename the frame"
+        elif not _utf8(name):
+            problem = "is not valid Unicode (a lone surrogate), which UTF-8 names cannot hold; rename the frame"
+        elif text and any(c in _TEXT_NAME_BREAKS for c in name):
+            problem = ("holds white space, where COLMAP's images.txt ends a name (it would be read back as "
+                       f"{name.split()[0] if name.split() else ''!r}); write the binary model (not text) or rename "
+                       "the frame")
+        if problem:
+            raise InputError(f"cannot write {where}: frame {i}'s name {name!r} {problem}")
+
+
+def _utf8(name: str) -> bool:
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def _check_camera_size(width: int, height: int, where: str) -> None:
+    for what, v in (("width", width), ("height", height)):
+        if not 1 <= int(v) <= _COLMAP_INT_MAX:
+            raise InputError(f"cannot write {where}: the image {what} {v:.4g} is not in COLMAP's range "
+                             f"1 .. {_COLMAP_INT_MAX}")
+
+
+def write_colmap_model(scene: Scene, out_dir: str | Path, *, text: bool = False, source: str | None = None) -> Path:
     """Our cameras and poses as a COLMAP model in ``out_dir`` (created atomically; it must not hold files):
     one ``PINHOLE`` camera from ``scene.K``, one image per frame (``image_id = index + 1``) with
-    ``cam_from_world = inverse(world_from_cam)``, no 3D points. Binary files, or text with ``text=True``."""
+    ``cam_from_world = inverse(world_from_cam)``, no 3D points. Binary files, or text with ``text=True``.
+    Every name is written as it is or refused (``InputError``, :func:`check_colmap_names`); ``source`` (the scene
+    file) is named in the message."""
     pycolmap = import_pycolmap()
 
+    where = f"the COLMAP model {out_dir}" + (f" from {source}" if source else "")
+    check_colmap_names(scene.names, text=text, where=where)
+    _check_camera_size(scene.width, scene.height, where)
     rec = pycolmap.Reconstruction()
     camera = pinhole_camera(scene.K, scene.width, scene.height)
     camera.camera_id = 1
