@@ -45,8 +45,8 @@ def main(argv=None) -> None:
         for label in ("cold cache", "warm cache"):
             out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True).stdout
             r = json.loads(out.strip().splitlines()[-1])
-            files = list(Path(cache).glob("*.pkl"))
-            size = sum(f.stat().st_size for f in files) / 2**20
+            files = list(Path(cache).glob("*.json"))  # one index (+ its .npz) per model
+            size = sum(f.stat().st_size for f in Path(cache).iterdir()) / 2**20
             print(f"{label}: {r['cpu_s_per_room']:.2f} CPU s per room ({len(rooms)} rooms; cache {len(files)} "
                   f"models, {size:.0f} MB)", flush=True)
 

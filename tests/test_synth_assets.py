@@ -228,7 +228,7 @@ def test_models_are_made_once_per_machine_and_remade_when_the_catalogue_changes(
     monkeypatch.setenv(assets.MODEL_CACHE_VAR, str(cache))
     first = Catalog.load(archive.parent)
     made = objects.catalog_model(first, piece(first, "Table"))
-    assert made is not None and len(list(cache.glob("*.pkl"))) == 1
+    assert made is not None and len(list(cache.glob("*.json"))) == 1
 
     parsed = []
     real_parse = assets.parse_obj
@@ -237,7 +237,7 @@ def test_models_are_made_once_per_machine_and_remade_when_the_catalogue_changes(
     _same_model(objects.catalog_model(again, piece(again, "Table")), made)
     assert parsed == []  # from disk: nothing parsed
 
-    entry = next(cache.glob("*.pkl"))
+    entry = next(cache.glob("*.npz"))
     entry.write_bytes(b"not a pickle")  # a damaged entry is made again and rewritten
     third = Catalog.load(archive.parent)
     _same_model(objects.catalog_model(third, piece(third, "Table")), made)
@@ -247,9 +247,9 @@ def test_models_are_made_once_per_machine_and_remade_when_the_catalogue_changes(
     os.utime(archive, ns=(1, 1))
     fourth = Catalog.load(archive.parent)
     objects.catalog_model(fourth, piece(fourth, "Table"))
-    assert parsed == [1, 1] and len(list(cache.glob("*.pkl"))) == 2
+    assert parsed == [1, 1] and len(list(cache.glob("*.json"))) == 2
 
     monkeypatch.setenv(assets.MODEL_CACHE_VAR, "off")
     off = Catalog.load(archive.parent)
     objects.catalog_model(off, piece(off, "Table"))
-    assert parsed == [1, 1, 1] and len(list(cache.glob("*.pkl"))) == 2 and assets.model_cache_dir() is None
+    assert parsed == [1, 1, 1] and len(list(cache.glob("*.json"))) == 2 and assets.model_cache_dir() is None

@@ -17,7 +17,9 @@ Models made from a piece (``objects.catalog_model``: parsed, fitted, planes clus
 each) are also kept on disk across processes and sessions, so the contributed library's hundreds of models are
 made once per machine: ``SEQPLANES_MODEL_CACHE`` names the folder (default ``~/.cache/seqplanes/models``; ``off``
 keeps them in memory only). An entry is keyed by the archive's path, size and modification time, the piece and the
-code that made it (a hash of its source files), so a changed catalogue or engine never reads a stale model.
+code that made it (a hash of its source files), so a changed catalogue or engine never reads a stale model; it is
+stored without pickle (arrays in ``.npz``, structure and sha256 in a JSON index), so a planted file cannot run
+code, and one that fails a check is made again.
 
 Model frame of a loaded piece (``PieceMesh``): metres, x along the width, y along the depth with the piece's front
 at +y, z up; the catalogue box is ``[-w/2, w/2] x [-d/2, d/2] x [0, h]`` (Sweet Home 3D scales a model's bounding
@@ -26,13 +28,15 @@ box to the catalogue size; so do we). Sweet Home 3D's own model frame is y up wi
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import io
+import json
 import logging
 import os
-import pickle
 import re
+import sys
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -257,37 +261,28 @@ class Catalog:
 
     def persisted(self, archive: str, key: tuple, make, version: str):
         """:meth:`cached`, and kept on disk (module docstring: ``SEQPLANES_MODEL_CACHE``) for every later process:
-        ``make()`` of ``key`` (a tuple of strings) derived from ``archive`` by code identified by ``version``. A
-        cache entry that cannot be read is made again; one that cannot be written is only kept in memory."""
+        ``make()`` of ``key`` (a tuple of strings) derived from ``archive`` by code identified by ``version``. The
+        value is stored without pickle (:func:`write_cache_entry`); an entry that fails its checks is made again and
+        rewritten, one that cannot be written is only kept in memory."""
         if key in self._cache:
             return self._cache[key]
         folder = model_cache_dir()
-        path = None
+        stem = None
         if folder is not None:
             try:
                 st = os.stat(archive)
+            except OSError:
+                folder = None
+            else:
                 ident = "\0".join((os.path.abspath(archive), str(st.st_size), str(st.st_mtime_ns), version, *key))
-                path = folder / f"{hashlib.sha1(ident.encode()).hexdigest()}.pkl"
-                with open(path, "rb") as f:
-                    self._cache[key] = pickle.load(f)  # our own files, written below
-                return self._cache[key]
-            except FileNotFoundError:
-                pass
-            except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError) as e:
-                log.debug("model cache entry %s unreadable (%s): made again", path, e)
+                stem = folder / hashlib.sha1(ident.encode()).hexdigest()
+                found = read_cache_entry(stem)
+                if found is not _MISSING:
+                    self._cache[key] = found
+                    return found
         value = self._cache[key] = make()
-        if path is not None:
-            tmp = None
-            try:
-                folder.mkdir(parents=True, exist_ok=True)
-                fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".pkl")
-                with os.fdopen(fd, "wb") as f:
-                    pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
-                os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
-            except OSError as e:
-                log.debug("model cache %s not writable (%s): kept in memory", folder, e)
-                if tmp is not None:
-                    Path(tmp).unlink(missing_ok=True)
+        if stem is not None:
+            write_cache_entry(stem, value)
         return value
 
 
@@ -309,6 +304,144 @@ def source_version(*modules) -> str:
     for m in modules:
         h.update(Path(m.__file__).read_bytes())
     return h.hexdigest()[:16]
+
+
+
+# --------------------------------------------------------------------------------------------------
+# the model cache's files: no pickle
+# --------------------------------------------------------------------------------------------------
+# An entry is two files: ``<stem>.npz`` (the value's arrays, read with allow_pickle=False) and its index
+# ``<stem>.json``: the format, the sha256 and size of the .npz, each array's dtype and shape and the value's structure
+# as a JSON tree (None, bools, numbers, strings, lists, tuples, str-keyed dicts, numpy arrays and scalars, and
+# dataclasses of seqplanes' own, by module and name). Reading one builds nothing but those: whoever can write to
+# the folder can make a room look odd, never run code. The .pkl entries of earlier versions are never read.
+
+CACHE_FORMAT = "seqplanes.model-cache/1"
+_CACHE_MAX_BYTES = 1 << 30  # an entry larger than this is not ours (the largest models take a few MB)
+_MISSING = object()  # read_cache_entry: no usable entry
+
+
+def write_cache_entry(stem: Path, value) -> bool:
+    """Store ``value`` as ``stem.npz`` + ``stem.json`` (each written to a temporary and renamed, the index last);
+    False (logged at debug level) when the value holds a type the format cannot or the folder is not writable."""
+    arrays: list[np.ndarray] = []
+    try:
+        tree = _encode(value, arrays)
+    except TypeError as e:
+        log.debug("model cache: %s kept in memory only (%s)", stem.name, e)
+        return False
+    buf = io.BytesIO()
+    np.savez(buf, **{f"a{k}": a for k, a in enumerate(arrays)})
+    data = buf.getvalue()
+    index = {"format": CACHE_FORMAT, "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+             "arrays": [[a.dtype.str, list(a.shape)] for a in arrays], "tree": tree}
+    try:
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        _replace_file(stem.with_suffix(".npz"), data)
+        _replace_file(stem.with_suffix(".json"), json.dumps(index, allow_nan=False).encode())
+    except OSError as e:
+        log.debug("model cache %s not writable (%s): kept in memory", stem.parent, e)
+        return False
+    return True
+
+
+def read_cache_entry(stem: Path):
+    """The value :func:`write_cache_entry` stored at ``stem``, or ``_MISSING`` when there is none or it fails a
+    check (format, size, sha256, dtypes and shapes, structure): the caller then makes it again."""
+    try:
+        index = json.loads(_read_limited(stem.with_suffix(".json"), 64 << 20))
+        if not isinstance(index, dict) or index.get("format") != CACHE_FORMAT:
+            raise ValueError(f"not a {CACHE_FORMAT} index")
+        data = _read_limited(stem.with_suffix(".npz"), _CACHE_MAX_BYTES)
+        if len(data) != index["bytes"] or hashlib.sha256(data).hexdigest() != index["sha256"]:
+            raise ValueError("the arrays' file does not match its sha256")
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            arrays = [z[f"a{k}"] for k in range(len(index["arrays"]))]
+        for a, (dtype, shape) in zip(arrays, index["arrays"], strict=True):
+            if a.dtype.str != dtype or list(a.shape) != shape:
+                raise ValueError(f"an array is {a.dtype.str} {list(a.shape)}, its index says {dtype} {shape}")
+        return _decode(index["tree"], arrays)
+    except FileNotFoundError:
+        return _MISSING
+    except Exception as e:  # noqa: BLE001 - whatever is wrong with an entry, it is made again (never trusted)
+        log.debug("model cache entry %s unusable (%s: %s): made again", stem, type(e).__name__, e)
+        return _MISSING
+
+
+def _read_limited(path: Path, limit: int) -> bytes:
+    with open(path, "rb") as f:
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise ValueError(f"{path.name} is larger than {limit} bytes")
+    return data
+
+
+def _replace_file(path: Path, data: bytes) -> None:
+    """``path`` holding ``data``, atomically: a concurrent reader sees the old file or the new, whole."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _encode(v, arrays: list[np.ndarray]):
+    """``v`` as a JSON tree, its arrays appended to ``arrays`` (``TypeError`` for a type the format has not)."""
+    if v is None or isinstance(v, bool | str):
+        return v
+    if isinstance(v, int | float) and not isinstance(v, np.generic):
+        return v if isinstance(v, int) or np.isfinite(v) else {"float": repr(float(v))}
+    if isinstance(v, np.ndarray | np.generic):
+        a = np.asarray(v)
+        if a.dtype.kind not in "biufc":
+            raise TypeError(f"arrays of dtype {a.dtype} are not stored")
+        arrays.append(a)
+        return {"array": len(arrays) - 1, "scalar": isinstance(v, np.generic)}
+    if isinstance(v, tuple | list):
+        return {type(v).__name__: [_encode(x, arrays) for x in v]}
+    if isinstance(v, dict) and all(isinstance(k, str) for k in v):
+        return {"dict": {k: _encode(x, arrays) for k, x in v.items()}}
+    if dataclasses.is_dataclass(v) and not isinstance(v, type) and type(v).__module__.startswith("seqplanes."):
+        return {"dataclass": f"{type(v).__module__}:{type(v).__qualname__}",
+                "fields": {f.name: _encode(getattr(v, f.name), arrays) for f in dataclasses.fields(v)}}
+    raise TypeError(f"a {type(v).__name__} is not stored")
+
+
+def _decode(t, arrays: list[np.ndarray]):
+    """The value :func:`_encode` turned into ``t``; ``ValueError`` for anything it would not have written."""
+    if t is None or isinstance(t, bool | int | float | str):
+        return t
+    if not isinstance(t, dict):
+        raise ValueError(f"unexpected node {str(t)[:60]}")
+    if "array" in t:
+        a = arrays[int(t["array"])]
+        return a[()] if t.get("scalar") else a
+    if "dataclass" in t:
+        cls = _cached_dataclass(t["dataclass"])
+        return cls(**{str(k): _decode(x, arrays) for k, x in t["fields"].items()})
+    (kind, body), = t.items()  # ValueError unless one item
+    if kind == "float":
+        return float(body)
+    if kind in ("tuple", "list"):
+        items = [_decode(x, arrays) for x in body]
+        return tuple(items) if kind == "tuple" else items
+    if kind == "dict":
+        return {str(k): _decode(x, arrays) for k, x in body.items()}
+    raise ValueError(f"unexpected node kind {kind!r}")
+
+
+def _cached_dataclass(name: str) -> type:
+    """The dataclass ``module:qualname`` of an already imported ``seqplanes`` module (nothing is imported)."""
+    module, _, qualname = str(name).partition(":")
+    cls = sys.modules.get(module) if module.startswith("seqplanes.") else None
+    for part in qualname.split("."):
+        cls = getattr(cls, part, None)
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+        raise ValueError(f"{name!r} is not a dataclass of seqplanes")
+    return cls
 
 
 # --------------------------------------------------------------------------------------------------
