@@ -11,6 +11,7 @@ import dataclasses
 import json
 import logging
 import os
+import pickle
 import random
 import shutil
 import time
@@ -241,21 +242,17 @@ def init_distributed(device: str = "cpu") -> DistInfo:
     return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
 
 
-def _all_true(flag: bool, dist_info: DistInfo) -> bool:
-    """Whether ``flag`` holds on every rank (ranks must agree on when to stop)."""
+def _any_each(flags: tuple[bool, ...], dist_info: DistInfo) -> tuple[bool, ...]:
+    """For each flag, whether it holds on any rank (one all-reduce for all of them)."""
     if dist_info.world == 1:
-        return flag
+        return tuple(flags)
     import torch.distributed as dist
 
-    t = torch.tensor([0 if flag else 1], dtype=torch.int64)
+    t = torch.tensor([int(f) for f in flags], dtype=torch.int64)
     if dist.get_backend() == "nccl":
         t = t.cuda()
     dist.all_reduce(t)
-    return int(t.item()) == 0
-
-
-def _any_true(flag: bool, dist_info: DistInfo) -> bool:
-    return not _all_true(not flag, dist_info)
+    return tuple(bool(v) for v in t.tolist())
 
 
 def _barrier(dist_info: DistInfo) -> None:
@@ -347,8 +344,48 @@ def save_checkpoint(run_dir: Path, network: torch.nn.Module, optimizer, schedule
     return final
 
 
+_STATE_KEYS = ("step", "elapsed", "train", "optimizer", "scheduler", "rng")
+
+
 def load_state(checkpoint: Path) -> dict:
-    return torch.load(checkpoint / STATE_FILE, map_location="cpu", weights_only=True)
+    """A checkpoint's ``state.pt`` (tensors and plain containers only: never unpickles code), checked for the keys
+    and types :func:`save_checkpoint` writes; ``InputError`` naming the file when it is unreadable, cut short or not
+    one of ours."""
+    path = checkpoint / STATE_FILE
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise InputError(f"{path} holds Python objects other than tensors and plain containers: not a seqplanes "
+                         "checkpoint state (refused: unpickling it could run code)") from None
+    except Exception as e:  # noqa: BLE001 - torch's reader fails in many ways on a damaged or foreign file
+        reason = str(e).splitlines()[0][:120] if str(e) else type(e).__name__
+        raise InputError(f"{path} cannot be read ({reason}): it is cut short, damaged or not a seqplanes "
+                         "checkpoint state") from None
+    problem = _state_problem(state, checkpoint)
+    if problem:
+        raise InputError(f"{path} is not a seqplanes checkpoint state ({problem})")
+    return state
+
+
+def _state_problem(state, checkpoint: Path) -> str | None:
+    """What is wrong with a loaded ``state.pt`` (None: nothing)."""
+    if not isinstance(state, dict):
+        return f"a {type(state).__name__}, not a dict"
+    missing = [k for k in _STATE_KEYS if k not in state]
+    if missing:
+        return f"no {', '.join(map(repr, missing))}"
+    step, elapsed = state["step"], state["elapsed"]
+    if not isinstance(step, int) or isinstance(step, bool) or f"step_{step:08d}" != checkpoint.name:
+        return f"step {step!r} is not its folder's {checkpoint.name}"
+    if not isinstance(elapsed, int | float) or not 0 <= elapsed < float("inf"):
+        return f"elapsed {elapsed!r} is not a time"
+    if not all(isinstance(state[k], dict) for k in ("train", "optimizer", "scheduler", "rng")):
+        return "train, optimizer, scheduler and rng must be dicts"
+    rng = state["rng"]
+    if not (isinstance(rng.get("torch"), torch.Tensor) and isinstance(rng.get("python"), tuple | list)
+            and isinstance(rng.get("numpy"), dict)):
+        return "its random-number state is not torch / python / numpy"
+    return None
 
 
 def _rng_state() -> dict:
@@ -373,30 +410,66 @@ def _set_rng_state(rng: dict) -> None:
 
 
 def read_metrics(run_dir: str | os.PathLike) -> list[dict]:
-    """The lines of a run's ``metrics.jsonl`` (oldest first; a line cut by a kill is skipped)."""
-    rows = []
-    for line in (Path(run_dir) / METRICS_FILE).read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except ValueError:
+    """The records of a run's ``metrics.jsonl`` (oldest first; a last line cut by a kill is skipped);
+    ``InputError`` naming the file when any other line is not a record (the file is damaged or not ours)."""
+    path = Path(run_dir) / METRICS_FILE
+    return [row for _, row in _metrics_records(path)]
+
+
+def _metrics_records(path: Path) -> list[tuple[bytes, dict]]:
+    """``(line, record)`` of each complete line of ``path`` (a JSON object with an integer ``step``)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return []
+    except OSError as e:
+        raise InputError(f"{path} cannot be read ({e.strerror})") from None
+    lines = data.rstrip(b"\0").split(b"\n")  # trailing NULs: what a crash can leave after the last write
+    out = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
             continue
-    return rows
+        row = _metrics_row(line)
+        if row is None:
+            if n == len(lines) and line.startswith(b"{") and _utf8(line):
+                continue  # the last line, cut by a kill while it was written
+            raise InputError(f"{path} line {n} is not a metrics record (a JSON object with a step): the file is "
+                             "damaged or not a seqplanes metrics log; restore it or start a new run")
+        out.append((line, row))
+    return out
+
+
+def _metrics_row(line: bytes) -> dict | None:
+    try:
+        row = json.loads(line.decode("utf-8"))
+    except (ValueError, RecursionError):
+        return None
+    ok = isinstance(row, dict) and isinstance(row.get("step"), int) and not isinstance(row.get("step"), bool)
+    return row if ok else None
+
+
+def _utf8(data: bytes) -> bool:
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    return True
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
     """Drop log lines written after the checkpoint we resume from (they will be recomputed)."""
     if not path.exists():
         return
-    kept = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line)["step"] <= step:
-                kept.append(line)
-        except (ValueError, KeyError):
-            continue  # a line cut by the kill
+    kept = [line for line, row in _metrics_records(path) if row["step"] <= step]
     tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(s + "\n" for s in kept))
+    tmp.write_bytes(b"".join(line + b"\n" for line in kept))
     os.replace(tmp, path)
+
+
+def _last_metrics(run_dir: Path, step: int) -> dict:
+    """The last record of the run's log at or before ``step`` (empty when there is none)."""
+    rows = [r for r in read_metrics(run_dir) if r["step"] <= step]
+    return rows[-1] if rows else {}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -531,26 +604,61 @@ def train(
 
 
 def _resume(run_dir: Path, network: torch.nn.Module, optimizer, scheduler, dist_info: DistInfo) -> tuple[int, float]:
-    """Restore weights, optimiser, schedule and RNG state from the latest checkpoint of ``run_dir`` (metrics
-    after it are dropped); ``(step, training seconds so far)``."""
+    """Restore weights, optimiser, schedule and RNG state from the newest checkpoint of ``run_dir`` that reads
+    whole (a newer one that does not, e.g. cut short by a full disk, is named in a warning and passed over; metrics
+    after the one used are dropped); ``(step, training seconds so far)``."""
     ckpts = checkpoint_dirs(run_dir)
     if not ckpts:
         raise InputError(f"`resume` {run_dir}: no complete checkpoint under {run_dir / CHECKPOINTS}")
-    from seqplanes.model import weights
-
-    loaded = weights.load(ckpts[-1] / WEIGHTS_FILE)
-    if loaded.config != getattr(network, "config", loaded.config):
-        raise InputError(f"`resume` {run_dir}: the checkpoint's model config differs from this run's")
-    network.load_state_dict(loaded.state_dict(), strict=True)
-    state = load_state(ckpts[-1])
-    optimizer.load_state_dict(state["optimizer"])
-    scheduler.load_state_dict(state["scheduler"])
-    _set_rng_state(state["rng"])
+    errors = []
+    for ckpt in reversed(ckpts):
+        try:
+            state = _restore(ckpt, network, optimizer, scheduler)
+            break
+        except InputError as e:
+            errors.append(e)
+    else:
+        older = f" (nor can the {len(ckpts) - 1} older ones)" if len(ckpts) > 1 else ""
+        raise InputError(f"`resume` {run_dir}: {errors[0]}{older}") from None
+    for e in errors:
+        log.warning("passed over a checkpoint that cannot be used: %s", e)
+    if errors:
+        log.warning("resuming from the newest checkpoint that reads whole, %s", ckpt.name)
     start_step, elapsed_before = int(state["step"]), float(state["elapsed"])
     if dist_info.is_main:
         _truncate_metrics(run_dir / METRICS_FILE, start_step)
-    log.info("resumed %s at step %d", ckpts[-1], start_step)
+    log.info("resumed %s at step %d", ckpt, start_step)
     return start_step, elapsed_before
+
+
+def _restore(ckpt: Path, network: torch.nn.Module, optimizer, scheduler) -> dict:
+    """Load checkpoint ``ckpt`` into the network, optimiser, schedule and RNGs (both files read and checked first;
+    one that fails while it is applied leaves an older checkpoint to overwrite it all); its state. ``InputError``
+    naming the file that does not fit."""
+    from seqplanes.model import weights
+
+    loaded = weights.load(ckpt / WEIGHTS_FILE)
+    if loaded.config != getattr(network, "config", loaded.config):
+        raise InputError(f"{ckpt / WEIGHTS_FILE}: the checkpoint's model config differs from this run's")
+    state = load_state(ckpt)
+    try:
+        network.load_state_dict(loaded.state_dict(), strict=True)
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        _set_rng_state(state["rng"])
+        _check_optimizer_state(optimizer)
+    except (ValueError, TypeError, KeyError, IndexError, RuntimeError, AttributeError) as e:
+        raise InputError(f"{ckpt / STATE_FILE} does not fit this run ({str(e)[:160]})") from None
+    return state
+
+
+def _check_optimizer_state(optimizer) -> None:
+    """``ValueError`` when a loaded moment does not have its parameter's shape (torch checks only the groups)."""
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            for name, t in optimizer.state.get(p, {}).items():
+                if isinstance(t, torch.Tensor) and t.ndim and t.shape != p.shape:
+                    raise ValueError(f"optimizer {name} of shape {tuple(t.shape)} for a {tuple(p.shape)} parameter")
 
 
 def _write_run_info(run_dir: Path, config: TrainConfig, network: torch.nn.Module, run_info: dict | None) -> None:
@@ -652,7 +760,12 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
         window_n += 1
 
         over_time = max_minutes is not None and (time.perf_counter() - t_start) > 60.0 * max_minutes
-        stop = _any_true(over_time, dist_info) and step < config.steps
+        loss = float(terms["total"].detach())
+        over_time, diverged = _any_each((over_time, not bool(np.isfinite(loss))), dist_info)
+        if diverged:  # before anything of this step is logged or saved
+            _close(bar)
+            raise _diverged(run_dir, step, f"the loss is {loss}", dist_info)
+        stop = over_time and step < config.steps
         do_ckpt = step % config.checkpoint_every == 0 or step == config.steps or stop
         if step % config.log_every == 0 or do_ckpt:
             dt = max(time.perf_counter() - window_t0, 1e-9)
@@ -669,6 +782,9 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
                                  if k in ("total", "pose_r", "mask_dice", "images_per_s", "rot_err_deg")})
             window, window_n, window_t0, window_cpu0 = {}, 0, time.perf_counter(), time.process_time()
         if do_ckpt:
+            if not _finite_weights(network):  # every rank holds the same weights: all stop here together
+                _close(bar)
+                raise _diverged(run_dir, step, "its weights are not finite", dist_info)
             if dist_info.is_main:
                 checkpoint = save_checkpoint(run_dir, network, optimizer, scheduler, state_dict_now(),
                                              config.keep_checkpoints)
@@ -678,10 +794,39 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
             log.info("stopping after %d steps: --max-minutes %.3g reached", step, max_minutes)
             break
 
-    if hasattr(bar, "close"):
-        bar.close()
+    _close(bar)
     return _finish(network, config, run_dir, dist_info, run_info, step=step, start_step=start_step,
                    stopped_early=stopped_early, last=last, checkpoint=checkpoint, t_start=t_start)
+
+
+def _close(bar) -> None:
+    if hasattr(bar, "close"):
+        bar.close()
+
+
+def _finite_weights(network: torch.nn.Module) -> bool:
+    return all(bool(torch.isfinite(p).all()) for p in network.parameters() if p.is_floating_point())
+
+
+class TrainingDiverged(InputError):
+    """The loss or the weights stopped being finite (too high a learning rate, most often): the run stops, and
+    what it saved before is kept."""
+
+
+def _diverged(run_dir: Path, step: int, what: str, dist_info: DistInfo) -> TrainingDiverged:
+    """The error for a run that diverged at ``step``; a run with no checkpoint yet has its ``run.json`` and
+    ``metrics.jsonl`` removed (rank 0), so the folder takes a new run again."""
+    ckpts = checkpoint_dirs(run_dir)
+    if ckpts:
+        kept = (f"the last good checkpoint, {ckpts[-1]}, is kept (a new run can start from its weights with `init` "
+                f"{ckpts[-1] / WEIGHTS_FILE})")
+    else:
+        kept = "no checkpoint had been written yet"
+        if dist_info.is_main:
+            for name in (METRICS_FILE, RUN_FILE):
+                (run_dir / name).unlink(missing_ok=True)
+    return TrainingDiverged(f"training diverged at step {step}: {what}, so nothing of that step was saved; {kept}; "
+                            "train again with a lower `lr` (or a smaller `clip_norm`)")
 
 
 def _rotation_error_deg(out: dict, batch: dict) -> float:
@@ -698,6 +843,8 @@ def _finish(network, config, run_dir, dist_info, run_info, *, step, start_step, 
     """The end of a run: the summary (with every rank's weight hash), ``weights.safetensors`` and
     ``summary.json`` (rank 0); ``RuntimeError`` when DDP ranks ended with different weights."""
     # every rank hashes its weights: DDP must have kept them identical (recorded in summary.json)
+    if step == start_step and not last:  # nothing trained in this call (a finished run resumed): keep what it logged
+        last = _last_metrics(run_dir, step)
     digest = state_dict_hash(network)
     hashes = [digest]
     if dist_info.world > 1:
@@ -862,6 +1009,38 @@ def build_dataset(spec: DataSpec, phase: str, max_planes: int = 19, run_dir: str
     return folder, samples.collate_pairs if phase == "pair" else samples.collate_frames
 
 
+def read_run_info(path: Path) -> dict:
+    """A run's ``run.json``: a JSON object with ``train``, ``model`` and ``data`` objects; ``InputError`` naming
+    the file otherwise (empty, cut short, binary, edited into something else)."""
+    try:
+        info = json.loads(path.read_bytes().decode("utf-8"))
+    except (ValueError, RecursionError) as e:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+        raise InputError(f"{path} is not valid JSON ({str(e)[:120]}): it is damaged or not a seqplanes run.json; "
+                         "restore it or start a new run") from None
+    except OSError as e:
+        raise InputError(f"{path} cannot be read ({e.strerror})") from None
+    if not isinstance(info, dict) or not all(isinstance(info.get(k), dict) for k in ("train", "model", "data")):
+        raise InputError(f"{path} is not a seqplanes run.json (it needs the objects 'train', 'model' and 'data'); "
+                         "restore it or start a new run")
+    return info
+
+
+def _run_configs(info: dict, path: Path, changes: dict):
+    """``(TrainConfig, DataSpec, ModelConfig)`` of a run's ``run.json`` (``changes`` applied to the training
+    config); ``InputError`` naming the file when a value is not one these take."""
+    from seqplanes.model.config import ModelConfig
+
+    try:
+        config = TrainConfig.from_dict({**info["train"], **changes})
+        data = DataSpec(**info["data"])
+        return config, data, ModelConfig.from_dict(info["model"])
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from None
+    except (TypeError, ValueError, KeyError, AttributeError) as e:
+        raise InputError(f"{path} holds a configuration this version cannot use ({str(e)[:160]}); restore it or "
+                         "start a new run") from None
+
+
 def build_network(preset: str | None, init: str | None = None):
     """A fresh network of ``preset`` (``tiny``, ``cpu``, ``paper``; default ``cpu``), or the weights ``init``
     (with their own config, which must then equal ``preset`` if one is given)."""
@@ -896,7 +1075,6 @@ def run(
     With ``resume``, model, data and training configs come from ``out/run.json``; ``overrides`` may change
     ``steps``, ``workers``, ``checkpoint_every`` and ``log_every`` there (a changed ``steps`` moves the decay steps).
     """
-    from seqplanes.model.config import ModelConfig
     from seqplanes.model.network import Network
 
     out = Path(out)
@@ -911,18 +1089,15 @@ def run(
         info_path = out / RUN_FILE
         if not info_path.is_file():
             raise InputError(f"`resume` {out}: {info_path} not found; pass the `out` folder of an earlier run")
-        info = json.loads(info_path.read_text())
-        tdict = dict(info["train"])
+        info = read_run_info(info_path)
         allowed = {"steps", "workers", "checkpoint_every", "log_every"}
-        for k, v in (overrides or {}).items():
+        for k in overrides or {}:
             if k not in allowed:
                 raise InputError(f"`resume` cannot change {k!r}; only {sorted(allowed)}")
-            if v is not None:
-                tdict[k] = v
-        config = TrainConfig.from_dict(tdict)
-        data = DataSpec(**info["data"])
+        changes = {k: v for k, v in (overrides or {}).items() if v is not None}
+        config, data, model_config = _run_configs(info, info_path, changes)
         preset, init = info.get("preset", preset), info.get("init")
-        network = Network(ModelConfig.from_dict(info["model"]))
+        network = Network(model_config)
     else:
         if dist_info.is_main:
             check_new_run_dir(out)  # before the model and the data are built
