@@ -234,13 +234,17 @@ class Catalog:
         return self._cache[key]
 
     def texture_image(self, archive: str, entry: str) -> np.ndarray:
-        """``[h, w, 3]`` float32 linear RGB of an image entry (sRGB decoded; cached)."""
+        """``[h, w, 3]`` float32 linear RGB of an image entry (sRGB decoded, at most ``TEXTURE_MAX_SIDE`` pixels
+        a side; cached). An image that cannot be decoded or is larger than ``TEXTURE_MAX_PIXELS`` is named in a
+        warning and drawn in a flat colour (a uniform mid grey); ``KeyError`` when the archive has no ``entry``."""
         key = ("image", archive, entry)
         if key not in self._cache:
-            from PIL import Image
-
-            img = Image.open(io.BytesIO(self.read(archive, entry))).convert("RGB")
-            self._cache[key] = srgb_to_linear(np.asarray(img, np.float32) / 255.0)
+            data = self.read(archive, entry)
+            try:
+                self._cache[key] = decode_texture(data)
+            except TextureError as e:
+                log.warning("catalogue texture %s in %s %s: drawn in a flat colour", entry, archive, e)
+                self._cache[key] = np.full((8, 8, 3), 0.5, np.float32)
         return self._cache[key]
 
     def mean_color(self, archive: str, entry: str) -> np.ndarray:
@@ -284,6 +288,45 @@ class Catalog:
         if stem is not None:
             write_cache_entry(stem, value)
         return value
+
+
+TEXTURE_MAX_PIXELS = 64 * 2**20  # larger texture images are not decoded (12000 x 12000 took 10.5 GB as float32)
+TEXTURE_MAX_SIDE = 2048  # longer ones are decoded smaller (JPEG at 1/2 .. 1/8 scale), then reduced to this
+
+
+class TextureError(ValueError):
+    """A catalogue texture image that is not decoded (what is wrong, as the end of a sentence naming it)."""
+
+
+def decode_texture(data: bytes) -> np.ndarray:
+    """``[h, w, 3]`` float32 linear RGB of an encoded image, its longer side at most ``TEXTURE_MAX_SIDE``;
+    ``TextureError`` when it cannot be decoded or has more than ``TEXTURE_MAX_PIXELS`` (checked on the header,
+    before anything is decoded)."""
+    import warnings
+
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # our own limit is lower
+            im = Image.open(io.BytesIO(data))
+        with im:
+            im.draft("RGB", (TEXTURE_MAX_SIDE, TEXTURE_MAX_SIDE))  # JPEG: decode at a reduced scale
+            w, h = im.size
+            if w * h > TEXTURE_MAX_PIXELS:
+                raise TextureError(f"is {w}x{h} pixels, more than the {TEXTURE_MAX_PIXELS // 2**20} megapixels a "
+                                   "texture may have")
+            rgb = im.convert("RGB")
+            factor = -(-max(w, h) // TEXTURE_MAX_SIDE)
+            if factor > 1:
+                rgb = rgb.reduce(factor)
+            return srgb_to_linear(np.asarray(rgb, np.float32) / 255.0)
+    except TextureError:
+        raise
+    except Image.UnidentifiedImageError:
+        raise TextureError("is not an image file Pillow reads (PNG, JPEG, ...)") from None
+    except Exception as e:  # noqa: BLE001 - Pillow fails in many ways on a damaged file (OSError, SyntaxError, ...)
+        raise TextureError(f"cannot be decoded ({type(e).__name__}: {str(e)[:100]})") from None
 
 
 MODEL_CACHE_VAR = "SEQPLANES_MODEL_CACHE"
@@ -586,10 +629,19 @@ def _join(folder: str, name: str) -> str:
 
 
 def _float(props: dict, key: str, default: float | None = None) -> float | None:
+    """A finite number of the properties, else ``default`` (``nan`` and ``inf`` are read as missing)."""
     try:
-        return float(props[key])
+        v = float(props[key])
     except (KeyError, ValueError):
         return default
+    return v if np.isfinite(v) else default
+
+
+_SIZE_CM = (0.01, 1e5)  # usable sizes of a piece or a texture, centimetres (0.1 mm .. 1 km)
+
+
+def _sizes_ok(*cm: float | None) -> bool:
+    return all(v is not None and _SIZE_CM[0] <= v <= _SIZE_CM[1] for v in cm)
 
 
 def _indices(props: dict, field_name: str) -> list[int]:
@@ -611,7 +663,11 @@ def _pieces_of(props: dict, archive: str, names: dict[str, int]) -> list[Catalog
         g = lambda k, d=None: props.get(f"{k}#{i}", d)  # noqa: B023 - used inside this iteration only
         model = _entry(g("model", ""))
         w, d, h = (_float(props, f"{k}#{i}") for k in ("width", "depth", "height"))
-        if model not in names or not w or not d or not h or w <= 0 or d <= 0 or h <= 0:
+        if model not in names or None in (w, d, h):
+            continue
+        if not _sizes_ok(w, d, h):
+            log.warning("catalogue piece %s in %s has an unusable size %s x %s x %s cm: left out",
+                        g("id", f"#{i}"), archive, w, d, h)
             continue
         rot = None
         if g("modelRotation"):
@@ -645,7 +701,11 @@ def _textures_of(props: dict, archive: str, names: set[str]) -> list[CatalogText
     for i in _indices(props, "image"):
         image = _entry(props.get(f"image#{i}", ""))
         w, h = _float(props, f"width#{i}"), _float(props, f"height#{i}")
-        if image not in names or not w or not h or w <= 0 or h <= 0:
+        if image not in names or None in (w, h):
+            continue
+        if not _sizes_ok(w, h):
+            log.warning("catalogue texture %s in %s has an unusable size %s x %s cm: left out",
+                        props.get(f"id#{i}", f"#{i}"), archive, w, h)
             continue
         out.append(CatalogTexture(id=props.get(f"id#{i}", f"{Path(archive).name}#{i}"), name=props.get(f"name#{i}", ""),
                                   category=props.get(f"category#{i}", ""), image=image, archive=archive,
