@@ -122,7 +122,7 @@ CASES = [
     Case("resume-run-json-wrong-type", "training",
          _resume(lambda r: (r / "run.json").write_text(json.dumps(
              json.loads((r / "run.json").read_text()) | {"train": {"steps": "two"}}))),
-         ("run.json", "configuration")),
+         ("run.json: steps must be",)),
     Case("resume-metrics-binary", "training", _resume(_write("metrics.jsonl", b"\x00\xff\xfe" * 300 + b"\n\x01")),
          ("metrics.jsonl", "line 1", "not a metrics record")),
     Case("resume-state-wrong-keys", "training", _resume(_wrong_keys, keep_checkpoints=1),
@@ -356,7 +356,7 @@ def test_a_texture_is_refused_on_its_header_and_a_large_one_decoded_small(tmp_pa
     buf = io.BytesIO()
     Image.new("RGB", (5000, 1200), (128, 64, 32)).save(buf, format="PNG")
     img = assets.decode_texture(buf.getvalue())
-    assert img.shape == (480, 2000, 3) and img.dtype == np.float32  # reduced by 3: the longer side <= 2048
+    assert img.shape == (400, 1667, 3) and img.dtype == np.float32  # reduced by 3: the longer side <= 2048
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1034,8 +1034,8 @@ def _run_configs(info: dict, path: Path, changes: dict):
         config = TrainConfig.from_dict({**info["train"], **changes})
         data = DataSpec(**info["data"])
         return config, data, ModelConfig.from_dict(info["model"])
-    except InputError as e:
-        raise InputError(f"{path}: {e}") from None
+    except InputError as e:  # a value of the file, not an option of this call: its name without backticks
+        raise InputError(f"{path}: {str(e).replace('`', '')}") from None
     except (TypeError, ValueError, KeyError, AttributeError) as e:
         raise InputError(f"{path} holds a configuration this version cannot use ({str(e)[:160]}); restore it or "
                          "start a new run") from None
