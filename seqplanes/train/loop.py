@@ -347,6 +347,11 @@ def save_checkpoint(run_dir: Path, network: torch.nn.Module, optimizer, schedule
 _STATE_KEYS = ("step", "elapsed", "train", "optimizer", "scheduler", "rng")
 
 
+def _one_line(error, limit: int = 160) -> str:
+    """An exception's text for a one-line message: line breaks escaped (a key of a damaged file may hold them)."""
+    return str(error).replace("\r", "\\r").replace("\n", "\\n")[:limit]
+
+
 def load_state(checkpoint: Path) -> dict:
     """A checkpoint's ``state.pt`` (tensors and plain containers only: never unpickles code), checked for the keys
     and types :func:`save_checkpoint` writes; ``InputError`` naming the file when it is unreadable, cut short or not
@@ -358,7 +363,7 @@ def load_state(checkpoint: Path) -> dict:
         raise InputError(f"{path} holds Python objects other than tensors and plain containers: not a seqplanes "
                          "checkpoint state (refused: unpickling it could run code)") from None
     except Exception as e:  # noqa: BLE001 - torch's reader fails in many ways on a damaged or foreign file
-        reason = str(e).splitlines()[0][:120] if str(e) else type(e).__name__
+        reason = _one_line(e, 120) if str(e) else type(e).__name__
         raise InputError(f"{path} cannot be read ({reason}): it is cut short, damaged or not a seqplanes "
                          "checkpoint state") from None
     problem = _state_problem(state, checkpoint)
@@ -648,7 +653,7 @@ def _restore(ckpt: Path, network: torch.nn.Module, optimizer, scheduler) -> dict
         _set_rng_state(state["rng"])
         _check_optimizer_state(optimizer)
     except (ValueError, TypeError, KeyError, IndexError, RuntimeError, AttributeError) as e:
-        raise InputError(f"{ckpt / STATE_FILE} does not fit this run ({str(e)[:160]})") from None
+        raise InputError(f"{ckpt / STATE_FILE} does not fit this run ({_one_line(e)})") from None
     return state
 
 
@@ -1015,7 +1020,7 @@ def read_run_info(path: Path) -> dict:
     try:
         info = json.loads(path.read_bytes().decode("utf-8"))
     except (ValueError, RecursionError) as e:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
-        raise InputError(f"{path} is not valid JSON ({str(e)[:120]}): it is damaged or not a seqplanes run.json; "
+        raise InputError(f"{path} is not valid JSON ({_one_line(e, 120)}): it is damaged or not a seqplanes run.json; "
                          "restore it or start a new run") from None
     except OSError as e:
         raise InputError(f"{path} cannot be read ({e.strerror})") from None
@@ -1035,9 +1040,9 @@ def _run_configs(info: dict, path: Path, changes: dict):
         data = DataSpec(**info["data"])
         return config, data, ModelConfig.from_dict(info["model"])
     except InputError as e:  # a value of the file, not an option of this call: its name without backticks
-        raise InputError(f"{path}: {str(e).replace('`', '')}") from None
+        raise InputError(f"{path}: {_one_line(str(e).replace('`', ''), 300)}") from None
     except (TypeError, ValueError, KeyError, AttributeError) as e:
-        raise InputError(f"{path} holds a configuration this version cannot use ({str(e)[:160]}); restore it or "
+        raise InputError(f"{path} holds a configuration this version cannot use ({_one_line(e)}); restore it or "
                          "start a new run") from None
 
 
