@@ -117,11 +117,13 @@ def write_predictions(predictions: SequencePredictions, path: str | Path) -> Pat
     """Write ``predictions`` to ``path`` (``.npz``, compressed) atomically; returns the path."""
     p = predictions
     pair_arrays, evidence = _pair_arrays(p.pairs, p.hits)
+    track_arrays, track_evidence = _pair_arrays(p.track_pairs, {})
     meta = {"format": FORMAT, "names": list(p.names), "width": int(p.width), "height": int(p.height),
             "intrinsics_source": p.intrinsics_source, "predictor": p.predictor, "verified": bool(p.verified),
-            "options": p.options, "timings": {k: float(v) for k, v in p.timings.items()}, "evidence": evidence}
+            "options": p.options, "timings": {k: float(v) for k, v in p.timings.items()}, "evidence": evidence,
+            "track_evidence": track_evidence}
     arrays = {"meta": np.array(json.dumps(meta)), "K": np.asarray(p.K, np.float64),
-              **_summary_arrays(p.summaries), **pair_arrays}
+              **_summary_arrays(p.summaries), **pair_arrays, **{f"track_{k}": v for k, v in track_arrays.items()}}
     if p.frame_planes:
         arrays |= _planes_arrays(p.frame_planes)
     if p.gt_world_from_cam is not None:
@@ -240,13 +242,16 @@ def read_predictions(path: str | Path) -> SequencePredictions:
         try:
             names = tuple(str(v) for v in meta["names"])
             pairs, hits = _pairs(z, list(meta["evidence"]))
+            # the bundle adjustment's track pairs (files written before them have none)
+            track_pairs = _pairs({k.removeprefix("track_"): z[k] for k in z.files if k.startswith("track_")},
+                                 list(meta["track_evidence"]))[0] if "track_evidence" in meta else ()
             gt = z["gt_world_from_cam"] if "gt_world_from_cam" in z else None
             predictions = SequencePredictions(
                 K=z["K"].reshape(3, 3), width=int(meta["width"]), height=int(meta["height"]), names=names,
                 summaries=_summaries(z, len(names)), pairs=pairs, hits=hits, frame_planes=_frame_planes(z),
                 gt_world_from_cam=gt, intrinsics_source=str(meta["intrinsics_source"]),
                 predictor=str(meta["predictor"]), verified=bool(meta["verified"]), options=dict(meta["options"]),
-                timings={str(k): float(v) for k, v in dict(meta["timings"]).items()},
+                timings={str(k): float(v) for k, v in dict(meta["timings"]).items()}, track_pairs=track_pairs,
             )
             if not names:
                 raise ValueError("no frames")
