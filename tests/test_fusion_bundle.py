@@ -349,3 +349,32 @@ def test_track_pair_of_two_room_frames_is_their_essential_matrix():
     assert np.isclose(np.linalg.norm(pair.cam_a_from_cam_b[:3, 3]), 1.0) and pair.evidence.scale_m == 0.0
     blank = sift.extract(np.zeros((frames.height, frames.width, 3), np.uint8))
     assert sift.track_pair(0, kp[0], 1, blank, frames.K, frames.K) is None
+
+
+def test_track_pairs_are_predicted_saved_and_read_back(tmp_path):
+    """predict matches frame i with i - 2 .. i - track_window for the tracks (examples/room, 4 frames: (0, 2),
+    (1, 3), (0, 3)); the predictions file keeps them, a file whose track pair names a frame it lacks is refused, and
+    track_window 1 makes none."""
+    import dataclasses
+
+    from seqplanes.io.frames import read_frames
+    from seqplanes.io.keypoints import SiftOptions
+    from seqplanes.io.predictions import read_predictions, write_predictions
+    from seqplanes.pipeline import ReconstructOptions, predict
+    from seqplanes.synth.oracle import OraclePredictor
+
+    frames = read_frames("examples/room", max_frames=4)
+    oracle = OraclePredictor.from_frames(frames, pose_noise_deg=2.0, seed=3)
+    pred = predict(frames, oracle)
+    assert sorted((p.a, p.b) for p in pred.track_pairs) == [(0, 2), (0, 3), (1, 3)]
+    for p in pred.track_pairs:
+        T = g.relative_pose(frames.gt_world_from_cam[p.a], frames.gt_world_from_cam[p.b])
+        assert g.rotation_error_deg(p.cam_a_from_cam_b[:3, :3], T[:3, :3]) < 0.5
+    again = read_predictions(write_predictions(pred, tmp_path / "p.npz"))
+    assert [(p.a, p.b) for p in again.track_pairs] == [(p.a, p.b) for p in pred.track_pairs]
+    assert all(np.array_equal(p.evidence.inliers.xy_a, q.evidence.inliers.xy_a)
+               for p, q in zip(again.track_pairs, pred.track_pairs))
+    bad = dataclasses.replace(pred, track_pairs=(replace(pred.track_pairs[0], b=7),))
+    with pytest.raises(InputError, match="track pair"):
+        read_predictions(write_predictions(bad, tmp_path / "bad.npz"))
+    assert predict(frames, oracle, ReconstructOptions(sift=SiftOptions(track_window=1))).track_pairs == ()

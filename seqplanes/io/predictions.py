@@ -202,6 +202,10 @@ def _check(p: SequencePredictions) -> None:
             raise ValueError(f"pair ({pair.a}, {pair.b}) matches planes its frames do not have")
         if not np.isfinite(pair.cam_a_from_cam_b).all() or not np.isfinite(pair.match_scores).all():
             raise ValueError(f"pair ({pair.a}, {pair.b}) has non-finite values")
+    for pair in p.track_pairs:
+        if not (0 <= pair.a < pair.b < n) or not np.isfinite(pair.cam_a_from_cam_b).all():
+            raise ValueError(f"track pair ({pair.a}, {pair.b}) does not name two frames of {n} in order, or is not "
+                             "finite")
     for (a, b), h in p.hits.items():
         if (h.k_a >= planes[a]).any() or (h.k_b >= planes[b]).any():
             raise ValueError(f"the plane hits of pair ({a}, {b}) name planes its frames do not have")
