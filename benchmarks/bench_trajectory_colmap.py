@@ -37,7 +37,7 @@ KEYS = ("ate", "rel_rot_deg_median", "rel_tdir_deg_median", "frames")
 
 def _errors(world_from_cam, gt) -> dict:
     r = compare_trajectories(world_from_cam, gt)
-    return {k: r[k] for k in KEYS} if r else {k: float("nan") for k in KEYS}
+    return {k: r[k] for k in KEYS} if r else {k: float("nan") for k in KEYS} | {"frames": 0}
 
 
 def run(path: str, *, stride: int = 1, max_frames: int | None = None, intrinsics: str | None = None,
@@ -97,10 +97,10 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     result = run(args.input, stride=args.stride, max_frames=args.max_frames, intrinsics=args.intrinsics,
                  gt_poses_tum=args.gt_poses_tum, colmap=not args.no_colmap)
-    print(table(result))
-    print(json.dumps(result, indent=1, default=str))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1, default=str))
+    print(json.dumps(result, indent=1, default=str))
+    print(table(result))
 
 
 if __name__ == "__main__":
