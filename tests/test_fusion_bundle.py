@@ -121,9 +121,10 @@ def test_outlier_observations_are_cut(walk):
 
 
 def test_a_pure_rotation_pair_keeps_its_keypoint_rotation(walk):
-    """A near-pure-rotation pair (source keypoints-rotation: the network's translation, here half the true one):
-    its inlier matches join the tracks, so the cameras it links are solved as the others are (without them that
-    camera would turn freely: seen on a real video, 159 deg) and its network translation does not bend the path."""
+    """Near-pure-rotation pairs (source keypoints-rotation: keypoint rotation, the network's translation, here half
+    the true one) give no track: frames 0-1 are no group of three frames the tracks join, so they keep their chained
+    poses, their keypoint rotations (without them a camera would turn freely: seen on a real video, 159 deg), while
+    the frames the keypoint pairs join are adjusted and placed by the chain through those pairs."""
     rng, gt, pixels = walk
     pairs = []
     for a in range(len(gt) - 1):
@@ -132,12 +133,10 @@ def test_a_pure_rotation_pair_keeps_its_keypoint_rotation(walk):
         if source == "keypoints-rotation":
             T = g.make_pose(T[:3, :3], T[:3, 3] * 0.5)  # the network's translation, off
         pairs.append(_pair(a, a + 1, T, source, pixels))
-        if source == "keypoints-rotation":
-            pairs[-1] = replace(pairs[-1], evidence=replace(pairs[-1].evidence, inliers=_matches(pixels, a, a + 1)))
-    out = bundle_adjust(chain_poses(pairs, len(gt)), pairs, K, BundleOptions(enabled=True)).world_from_cam
-    rot, ratio = _errors(out, gt)
-    assert rot.max() < 0.1
-    assert np.ptp(ratio) / np.mean(ratio) < 0.02  # pair (0, 1) is no shorter than the others: one scale
+    res = bundle_adjust(chain_poses(pairs, len(gt)), pairs, K, BundleOptions(enabled=True))
+    rot, _ = _errors(res.world_from_cam, gt)
+    assert rot.max() < 0.1 and res.report.groups == 1
+    assert np.allclose(g.relative_pose(res.world_from_cam[0], res.world_from_cam[1]), pairs[0].cam_a_from_cam_b)
 
 
 def _matches(pixels, a, b) -> MatchedPixels:

@@ -32,12 +32,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
 from seqplanes import geometry, validate
-from seqplanes.fusion.verify import (
-    KEYPOINT_ROTATION_SOURCES,
-    KEYPOINT_TRANSLATION_SOURCES,
-    keypoint_posed,
-    triangulate,
-)
+from seqplanes.fusion.verify import KEYPOINT_TRANSLATION_SOURCES, keypoint_posed, triangulate
 from seqplanes.types import FrameSummary, MatchedPixels, PairPrediction, PlaneHits
 
 
@@ -50,6 +45,9 @@ class BundleOptions:
     max_error_px: float = 4.0  # observations further than this after the first solve are dropped, then solved again
     min_angle_deg: float = 0.5  # a track's first and last rays must meet under at least this angle to be used
     min_frame_observations: int = 10  # a frame with fewer track observations is not adjusted (the chain places it)
+    min_multi_view_tracks: int = 20  # a group with fewer points seen in 3+ frames keeps its chained poses (too weak)
+    min_group_frames: int = 3  # a group of fewer frames the tracks join keeps its chained poses (two views: the
+    # verified pair pose is their two-view solution already, and the network's translation of a near-pure rotation)
     rescale_planes: bool = True  # each frame's plane offsets scaled to its solved points (frame_depth_scales)
     min_scale_points: int = 10  # points on a frame's planes needed to rescale them
     min_plane_points: int = 3  # a plane with this many points takes their factor, the others the frame's (0: the
@@ -63,6 +61,8 @@ class BundleOptions:
         validate.integer(self.min_scale_points, "bundle option min_scale_points", low=1)
         validate.integer(self.min_plane_points, "bundle option min_plane_points", low=0)
         validate.integer(self.min_frame_observations, "bundle option min_frame_observations", low=1)
+        validate.integer(self.min_group_frames, "bundle option min_group_frames", low=2)
+        validate.integer(self.min_multi_view_tracks, "bundle option min_multi_view_tracks", low=0)
         for name in ("sigma_px", "max_error_px", "min_angle_deg", "max_chain_disagreement_deg"):
             validate.number(getattr(self, name), f"bundle option {name}", low=0, low_open=True)
         validate.integer(self.max_iterations, "bundle option max_iterations", low=1)
@@ -215,7 +215,7 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     kept_pairs = [p for p, ok in zip(pairs, agree) if ok]
     kept_tracks = [p for p, ok in zip(track_pairs, agree[len(pairs):]) if ok]
     left_out = len(agree) - sum(agree)
-    tracks = keypoint_tracks([*kept_pairs, *kept_tracks], KEYPOINT_ROTATION_SOURCES)
+    tracks = keypoint_tracks([*kept_pairs, *kept_tracks])
     if tracks.num_points == 0:
         return nothing("no keypoint track (no keypoint-posed pair, or only ambiguous tracks)")
     cam_from_world = np.linalg.inv(W)
@@ -224,8 +224,21 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     tracks, X0 = _enough_per_frame(tracks, X0, n, options.min_frame_observations)
     if tracks.num_points == 0:
         return nothing("no keypoint track seen under the minimum angle")
-    before = _rms(_reprojection(K, cam_from_world, X0, tracks).ravel())
     group = _track_groups(tracks, n)
+    views = np.bincount(tracks.point, minlength=tracks.num_points)
+    point_group = np.zeros(tracks.num_points, int)
+    point_group[tracks.point] = group[tracks.frame]
+    multi = np.bincount(point_group[views >= 3], minlength=n)  # per group label: its points seen in 3+ frames
+    small = (np.bincount(group, minlength=n)[group] < options.min_group_frames) \
+        | (multi[group] < options.min_multi_view_tracks)  # [n] frames of groups too small or too weakly tied
+    if small[tracks.frame].any():
+        big = ~_points_of(tracks, small[tracks.frame])
+        tracks, X0 = _subset(tracks, big), X0[big]
+        group = _track_groups(tracks, n)
+    if tracks.num_points == 0:
+        return nothing(f"no group of {options.min_group_frames} frames or more joined by "
+                       f"{options.min_multi_view_tracks} tracks of 3+ frames")
+    before = _rms(_reprojection(K, cam_from_world, X0, tracks).ravel())
     solved = W.copy()
     X = np.zeros_like(X0)
     keep = np.zeros(len(tracks.frame), bool)
