@@ -2,8 +2,8 @@
 
 The chained trajectory (``fusion/poses.py``) strings pair poses together, each from its own two views: an error of
 one pair's rotation, translation direction or scale is never corrected by its neighbours. Here the inlier matches of
-every keypoint-verified pair (``keypoints`` and ``keypoints-rotation``) and of the track pairs (frame ``i`` matched
-with ``i - 2 .. i - SiftOptions.track_window`` for this stage alone, as COLMAP's sequential matcher does) are joined
+every keypoint-posed pair (source ``keypoints``) and of the track pairs (frame ``i`` matched with
+``i - 2 .. i - SiftOptions.track_window`` for this stage alone, as COLMAP's sequential matcher does) are joined
 into tracks across frames, triangulated with the chained poses, and COLMAP's bundle adjustment (Ceres, soft-L1 loss:
 ``io.keypoints.ceres_bundle_adjust``) moves all cameras and points to minimise the reprojection errors, once, then
 again without the observations further than ``max_error_px``.
@@ -11,8 +11,10 @@ again without the observations further than ``max_error_px``.
 Keypoints see no metric scale: each group of frames the tracks join (one for a video) is solved in its own gauge,
 then brought to metres by the geometric mean of its keypoint-posed pairs' baselines ``|t|`` (their depth scale, made
 consistent along the chain by ``fusion/scale.py``) and placed where the chain puts its first frame. Groups that the
-tracks do not join, and frames without tracks, are placed by the pairs between them (the network's), as the chain
-places them: the network's poses remain the fallback on sparse or texture-less input. Afterwards each frame's
+tracks do not join, groups too weakly tied to be solved (fewer than ``min_group_frames`` frames or
+``min_multi_view_tracks`` points seen in three frames or more), and frames without tracks keep their chained poses and
+are placed by the pairs between them (the network's where keypoints failed), as the chain places them: the network's
+poses remain the fallback on sparse or texture-less input. Afterwards each frame's
 planes are brought to the solved points (:func:`frame_depth_scales`): with one scale along the sequence, the
 network's frame-by-frame depth errors would otherwise put one wall at several depths.
 
