@@ -137,7 +137,7 @@ CASES = [
     Case("export-text-name-with-tab", "names", _export(_frame_name("frame\tone.png"), "--text"), ("white space",)),
     Case("export-binary-name-with-nul", "names", _export(_frame_name("frame\0two.png")), ("NUL",)),
     Case("export-name-lone-surrogate", "names", _export(_frame_name("a\ud800b.png")), ("lone surrogate",)),
-    Case("export-width-10-to-the-30", "names", _export(_width_10_to_the_30), ("width", "COLMAP's range")),
+    Case("export-width-10-to-the-30", "names", _export(_width_10_to_the_30), ("width", "must be an integer in")),
 ]
 
 
