@@ -149,7 +149,7 @@ def reconstruct_folder(
         paths.prepare()  # creates missing output folders: only now that the input is good
         options = _frame_planes_for(options or ReconstructOptions(), paths, spawn_viewer)
         predictions = predict(frames, predictor, options, progress)
-        scene = fuse(predictions, options, progress)
+        scene = fuse(predictions, options, progress, frames=frames)  # the frames again: the multi-view planes
         run = scene.report.replace(predictor_name=name, input=str(input), stride=stride, max_frames=max_frames)
         scene = dataclasses.replace(scene, timings=dict(scene.timings) | {"reading": t_read}, report=run)
         scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)

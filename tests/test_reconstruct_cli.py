@@ -300,6 +300,9 @@ def test_shipped_weights_reconstruct_the_example(tmp_path):
     # the default verifies every pair by keypoints: the poses are the keypoints', within a degree of the truth
     assert [p["pose"]["source"] for p in scene["pairs"]] == ["keypoints", "keypoints"]
     assert scene["info"]["pose_errors"]["rel_rot_deg_median"] < 1.0
+    # the command reads the frames again for the multi-view planes (it did not before this test said so)
+    assert scene["info"]["multiview"]["frames"] >= 1 and scene["info"]["multiview"]["planes"] > 0
+    assert {t["source"] for t in scene["tracks"]} <= {"pixels", "network"}
     # every stage the pipeline timed is in one of the groups the summary prints (a missing group made the
     # printed stage times not add up to the total: issue 11)
     grouped = cli._stage_times(scene["timings"])
