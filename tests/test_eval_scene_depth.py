@@ -275,3 +275,50 @@ def test_depth_scores_count_misses_as_failures():
     assert summary.views == 3 and summary.delta1 == pytest.approx((3 / 7 + 1.0) / 2)
     with pytest.raises(ValueError, match="one size"):
         em.depth_scores(np.zeros((2, 3)), np.zeros((3, 2)))
+
+
+
+def _gt_points(seq, factor: float = 1.0) -> np.ndarray:
+    """World points (ground-truth world) of every view's valid depth pixels, ``factor`` times as far along the rays."""
+    out = []
+    for f in seq.frames:
+        X = g.depth_to_points(f.depth * factor, seq.K).reshape(-1, 3)[(f.depth > 0).reshape(-1)]
+        out.append(g.transform_points(f.world_from_cam, X))
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("similarity", [False, True])
+def test_the_point_layer_fills_what_the_planes_leave_and_moves_with_the_alignment(seq, oracle, similarity):
+    scene, _ = oracle
+    biggest = int(np.argmax([t.area_m2 for t in scene.tracks]))  # a missing wall: what the planes leave
+    scene = dataclasses.replace(scene, tracks=scene.tracks[:biggest] + scene.tracks[biggest + 1:])
+    planes_only = sd.scene_depth(scene, frames_of(seq))
+    assert planes_only.with_points is None and "with_points" not in planes_only.as_dict()
+    assert planes_only.used.delta1 < 0.9
+    fit = planes_only.alignment  # scene world -> ground-truth world
+    to_scene = lambda X: (X - fit.t) @ fit.R / fit.scale  # noqa: E731
+    if similarity:  # the whole reconstruction, points too, in another gauge: the alignment undoes it
+        s, R, t = 2.0, g.so3_exp(np.array([0.3, -0.2, 0.5])), np.array([1.0, -2.0, 0.5])
+        scene = dataclasses.replace(scene, world_from_cam=g.apply_sim3_to_poses(s, R, t, scene.world_from_cam),
+                                    tracks=tuple(dataclasses.replace(
+                                        tr, normal=R @ tr.normal, offset=float(s * tr.offset + (R @ tr.normal) @ t),
+                                        vertices=s * np.asarray(tr.vertices) @ R.T + t) for tr in scene.tracks))
+        to_scene = (lambda f: lambda X: s * f(X) @ R.T + t)(to_scene)
+    points = to_scene(_gt_points(seq))
+    result = sd.scene_depth(dataclasses.replace(scene, points=points), frames_of(seq))
+    both = result.with_points["used"]
+    assert result.points == len(points)
+    assert both.coverage > 0.99 and both.delta1 > 0.98, both
+    assert result.used.delta1 == pytest.approx(planes_only.used.delta1, abs=1e-9)  # the planes alone unchanged
+    # points in the wrong place do not help: 1.5 times as far is outside delta1's factor 1.25 (and behind planes)
+    far = sd.scene_depth(dataclasses.replace(scene, points=to_scene(_gt_points(seq, 1.5))), frames_of(seq))
+    assert far.with_points["used"].delta1 == pytest.approx(planes_only.used.delta1, abs=0.01)
+    assert "with_points" in result.as_dict() and "with_points" in result.as_dict()["per_view"][0]
+
+
+def test_points_behind_the_camera_or_outside_the_view_are_not_drawn():
+    K = np.array([[50.0, 0, 20], [0, 50.0, 15], [0, 0, 1]])
+    pts = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, -2.0], [100.0, 0.0, 1.0], [0.0, 0.0, 3.0]])
+    depth = sd.render_points(pts, np.eye(4), K, 40, 30, splat_px=3)
+    assert depth[15, 20] == 2.0  # the nearer of the two on the axis
+    assert (depth > 0).sum() == 9 and set(np.unique(depth[depth > 0])) == {2.0}

@@ -30,6 +30,10 @@ The protocol:
   ground-truth pose, at the resolution of its depth map (``K`` scaled to it). Views of the reconstruction are
   *used* views; the others (e.g. the frames ``--stride 2`` left out) are *novel* views, placed by the alignment
   computed from the used ones only.
+* With a point layer (``Scene.points``, ``reconstruct --points``) the figure is reported twice: for the planes
+  alone, and with the points (:func:`render_points`: each point splatted as a square of ``POINT_SPLAT_PX`` pixels
+  at its depth, the nearer of plane and point kept per pixel), so what the points add is visible beside what the
+  planes do.
 * Every valid ground-truth pixel counts, non-planar surfaces too: a planar reconstruction cannot score 1 where the
   scene is not planar (the ground-truth oracle on ``examples/room``, the procedural room before issue 15, scored
   delta1 0.99, its curved object and the simplified mesh outlines being the rest).
@@ -50,6 +54,7 @@ from seqplanes.io.preview import TrackCaster
 from seqplanes.progress import Progress
 from seqplanes.types import Frames, Scene
 
+POINT_SPLAT_PX = 3  # side of the square each point of the point layer covers in a ground-truth depth map
 MIN_SPREAD_M = 0.05  # RMS distance of the camera centres from their mean below which a trajectory is near-static
 
 
@@ -114,8 +119,8 @@ def typical_depth(depth_maps) -> float:
 
 
 def align_scene(scene: Scene, alignment: TrajectoryAlignment) -> Scene:
-    """``scene`` moved into the ground-truth world: poses, track meshes and track planes (``n' = R n``,
-    ``d' = s d + n' . t``)."""
+    """``scene`` moved into the ground-truth world: poses, track meshes, track planes (``n' = R n``,
+    ``d' = s d + n' . t``) and the point layer."""
     s, R, t = alignment.scale, alignment.R, alignment.t
     tracks = []
     for track in scene.tracks:
@@ -124,7 +129,10 @@ def align_scene(scene: Scene, alignment: TrajectoryAlignment) -> Scene:
         tracks.append(dataclasses.replace(
             track, normal=normal, offset=float(s * track.offset + normal @ t), vertices=s * vertices @ R.T + t,
             area_m2=float(track.area_m2) * s * s))
-    return dataclasses.replace(scene, tracks=tuple(tracks),
+    points = scene.points
+    if points is not None:
+        points = s * np.asarray(points, np.float64).reshape(-1, 3) @ R.T + t
+    return dataclasses.replace(scene, tracks=tuple(tracks), points=points,
                                world_from_cam=g.apply_sim3_to_poses(s, R, t, scene.world_from_cam))
 
 
@@ -134,6 +142,33 @@ def render_depth(caster: TrackCaster, world_from_cam: np.ndarray, K: np.ndarray,
     return caster.cast(world_from_cam, K, width, height, cull_back=False).depth
 
 
+def render_points(points: np.ndarray, world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                  splat_px: int = POINT_SPLAT_PX) -> np.ndarray:
+    """``[H, W]`` z-depth of world ``points [N, 3]`` seen from ``world_from_cam``, each covering a ``splat_px``
+    square around its pixel, the nearest kept (0 = no point)."""
+    from scipy.ndimage import minimum_filter
+
+    z_buffer = np.full((height, width), np.inf)
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(P):
+        Xc = g.transform_points(np.linalg.inv(np.asarray(world_from_cam, np.float64)), P)
+        front = Xc[:, 2] > 1e-6
+        Xc = Xc[front]
+        u = np.floor(K[0, 0] * Xc[:, 0] / Xc[:, 2] + K[0, 2]).astype(np.int64)
+        v = np.floor(K[1, 1] * Xc[:, 1] / Xc[:, 2] + K[1, 2]).astype(np.int64)
+        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        np.minimum.at(z_buffer, (v[inside], u[inside]), Xc[inside, 2])
+        if splat_px > 1:
+            z_buffer = minimum_filter(z_buffer, size=int(splat_px), mode="constant", cval=np.inf)
+    return np.where(np.isfinite(z_buffer), z_buffer, 0.0)
+
+
+def nearer_depth(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per pixel the nearer of two depth maps (0 = nothing), what a viewer of both layers sees."""
+    both = (a > 0) & (b > 0)
+    return np.where(both, np.minimum(a, b), np.maximum(a, b))
+
+
 @dataclass(frozen=True)
 class ViewDepth:
     """One ground-truth view's scene-depth scores."""
@@ -141,10 +176,14 @@ class ViewDepth:
     index: int  # index into the ground-truth views
     name: str
     used: bool  # a frame of the reconstruction (else a novel view)
-    scores: DepthScores
+    scores: DepthScores  # the planes alone
+    with_points: DepthScores | None = None  # planes and the point layer (None: the scene has no points)
 
     def as_dict(self) -> dict:
-        return {"index": self.index, "name": self.name, "used": self.used, **self.scores.as_dict()}
+        out = {"index": self.index, "name": self.name, "used": self.used, **self.scores.as_dict()}
+        if self.with_points is not None:
+            out["with_points"] = self.with_points.as_dict()
+        return out
 
 
 @dataclass(frozen=True)
@@ -155,6 +194,7 @@ class SceneDepth:
     views: tuple[ViewDepth, ...]
     tracks: int  # tracks with a mesh that were ray-cast
     resolution: tuple[int, int]  # (W, H) of the ground-truth depth maps
+    points: int = 0  # points of the point layer splatted beside the planes (0: planes alone)
 
     @property
     def used(self) -> DepthSummary:
@@ -166,9 +206,23 @@ class SceneDepth:
         novel = [v.scores for v in self.views if not v.used]
         return summarize_depth(novel) if novel else None
 
+    @property
+    def with_points(self) -> dict | None:
+        """``{"used": DepthSummary, "novel": DepthSummary | None}`` of planes and points, ``None`` without points."""
+        if not self.views or self.views[0].with_points is None:
+            return None
+        novel = [v.with_points for v in self.views if not v.used]
+        return {"used": summarize_depth(v.with_points for v in self.views if v.used),
+                "novel": summarize_depth(novel) if novel else None}
+
     def as_dict(self, per_view: bool = True) -> dict:
         out = {"used": self.used.as_dict(), "novel": None if self.novel is None else self.novel.as_dict(),
                "alignment": self.alignment.as_dict(), "tracks": self.tracks, "resolution": list(self.resolution)}
+        both = self.with_points
+        if both is not None:
+            out["with_points"] = {"used": both["used"].as_dict(),
+                                  "novel": None if both["novel"] is None else both["novel"].as_dict(),
+                                  "points": self.points}
         if per_view:
             out["per_view"] = [v.as_dict() for v in self.views]
         return out
@@ -197,7 +251,9 @@ def scene_depth(scene: Scene, views: Frames, used: Sequence[int] | None = None, 
     gt_poses = np.asarray(views.gt_world_from_cam, dtype=np.float64)
     fit = align_trajectory(scene.world_from_cam, gt_poses[list(used)], min_spread_m, alignment,
                            depth_m=typical_depth(views.gt_depth[i] for i in used))
-    caster = TrackCaster(align_scene(scene, fit))
+    aligned = align_scene(scene, fit)
+    caster = TrackCaster(aligned)
+    points = None if aligned.points is None or not len(aligned.points) else np.asarray(aligned.points, np.float64)
     used_set = set(used)
     results = []
     resolution = None
@@ -210,7 +266,10 @@ def scene_depth(scene: Scene, views: Frames, used: Sequence[int] | None = None, 
         resolution = resolution or (w, h)
         K = g.scale_intrinsics(views.K, w / views.width, h / views.height)
         pred = render_depth(caster, gt_poses[i], K, w, h)
-        results.append(ViewDepth(index=i, name=views.names[i], used=i in used_set, scores=depth_scores(pred, gt)))
+        both = None if points is None else depth_scores(nearer_depth(pred, render_points(points, gt_poses[i], K, w, h)),
+                                                        gt)
+        results.append(ViewDepth(index=i, name=views.names[i], used=i in used_set, scores=depth_scores(pred, gt),
+                                 with_points=both))
     return SceneDepth(alignment=fit, views=tuple(results), tracks=sum(1 for t in scene.tracks if len(t.faces)),
-                      resolution=resolution or (0, 0))
+                      resolution=resolution or (0, 0), points=0 if points is None else len(points))
 

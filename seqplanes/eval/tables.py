@@ -148,6 +148,10 @@ def scene_tables(summary: dict, name: str = "seqplanes") -> str:
     al = sd["alignment"]
     w, h = sd["resolution"]
     rows = [_depth_row("used", sd["used"])] + ([_depth_row("novel", sd["novel"])] if sd["novel"] else [])
+    both = sd.get("with_points")
+    if both:
+        rows += [_depth_row("used, planes + points", both["used"])] + (
+            [_depth_row("novel, planes + points", both["novel"])] if both["novel"] else [])
     title = (f"Scene depth of {name} ({summary['frames_used']} of {summary['views']} views used, stride "
              f"{summary['stride']}; {sd['tracks']} plane meshes ray-cast at {w}x{h}; alignment {al['mode']} by "
              f"{al['method']}, scale {al['scale']:.3f})\ndelta1: share of the valid ground-truth pixels within a "
