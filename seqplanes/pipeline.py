@@ -347,7 +347,10 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     pairs: list[PairPrediction] = []
     hits: dict[tuple[int, int], PlaneHits] = {}
     bridging = sift is not None and options.verify.bridge and 2 not in offsets
-    window = max(*offsets, 2 if bridging else 1)
+    # offsets k of the keypoint-only pairs (i - k, i) that feed the bundle adjustment's tracks (SiftOptions)
+    track_offsets = [k for k in range(2, options.sift.track_window + 1) if k not in offsets] if sift else []
+    track_pairs: list[PairPrediction] = []
+    window = max(*offsets, 2 if bridging else 1, *track_offsets)
     network_posed: set[int] = set()  # a such that the adjacent pair (a, a + 1) kept the network's pose
     recent: dict[int, _Encoded] = {}  # the last `window` frames
     notes = _StreamNotes(tuple(frames.names), verified=sift is not None)
@@ -372,6 +375,12 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
                 pairs.append(pair)
                 notes.pair(pair)
                 hits[(i - 2, i)] = hit
+        for j in (i - k for k in track_offsets if i - k >= 0):
+            with timings.section("track_pairs"):
+                track = sift.track_pair(j, recent[j].keypoints.at(recent[j].keypoints.octave), i,
+                                        current.keypoints.at(current.keypoints.octave), K, K, options.verify.sampson_px)
+            if track is not None:
+                track_pairs.append(track)
         recent[i] = current
         recent.pop(i - window, None)  # frame i - window is paired with nothing after i
         if options.keep_frame_planes:
@@ -386,7 +395,7 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
         gt_world_from_cam=frames.gt_world_from_cam, intrinsics_source=frames.intrinsics_source,
         predictor=type(predictor).__name__, verified=sift is not None,
         options={name: _plain_option(getattr(options, name)) for name in PREDICTION_FIELDS},
-        timings=timings.as_dict(),
+        timings=timings.as_dict(), track_pairs=tuple(track_pairs),
     )
 
 
@@ -490,7 +499,7 @@ def _bundle(world_from_cam, pairs, predictions: SequencePredictions, summaries, 
     """The keypoint bundle adjustment and (``rescale_planes``) each frame's plane offsets brought to its points:
     ``(world_from_cam, summaries, report)``."""
     K = np.asarray(predictions.K, dtype=np.float64)
-    result = bundle_adjust(world_from_cam, pairs, K, options)
+    result = bundle_adjust(world_from_cam, pairs, K, options, track_pairs=predictions.track_pairs)
     report = result.report
     if options.rescale_planes and predictions.hits and result.report.tracks:
         scales = frame_depth_scales(result, predictions.hits, summaries, K, options.min_scale_points,

@@ -202,6 +202,9 @@ class SequencePredictions:
     verified: bool = False  # the pairs were verified by keypoints (VerifyOptions.poses != "network")
     options: dict = field(default_factory=dict)  # the prediction-stage options, as asdict gives them
     timings: dict = field(default_factory=dict)  # stage name -> seconds of the prediction stage ("total" of it too)
+    # keypoint-only pairs (i - k, i), 2 <= k <= SiftOptions.track_window, that only feed the bundle adjustment's
+    # tracks: the essential matrix's pose (|t| = 1) and its inliers as evidence (io.keypoints.SiftMatcher.track_pair)
+    track_pairs: tuple[PairPrediction, ...] = ()
 
     @property
     def num_frames(self) -> int:

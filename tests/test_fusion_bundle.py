@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -119,8 +121,10 @@ def test_outlier_observations_are_cut(walk):
 
 
 def test_a_pure_rotation_pair_keeps_its_keypoint_rotation(walk):
-    """A near-pure-rotation pair (source keypoints-rotation: no keypoint translation, so no track) is held by its
-    rotation prior; without it that camera would turn freely (seen on a real video: 159 deg)."""
+    """Near-pure-rotation pairs (source keypoints-rotation: keypoint rotation, the network's translation, here half
+    the true one) give no track: frames 0-1 are no group of three frames the tracks join, so they keep their chained
+    poses, their keypoint rotations (without them a camera would turn freely: seen on a real video, 159 deg), while
+    the frames the keypoint pairs join are adjusted and placed by the chain through those pairs."""
     rng, gt, pixels = walk
     pairs = []
     for a in range(len(gt) - 1):
@@ -129,9 +133,68 @@ def test_a_pure_rotation_pair_keeps_its_keypoint_rotation(walk):
         if source == "keypoints-rotation":
             T = g.make_pose(T[:3, :3], T[:3, 3] * 0.5)  # the network's translation, off
         pairs.append(_pair(a, a + 1, T, source, pixels))
-    out = bundle_adjust(chain_poses(pairs, len(gt)), pairs, K, BundleOptions(enabled=True)).world_from_cam
-    rot, _ = _errors(out, gt)
-    assert rot.max() < 0.1
+    res = bundle_adjust(chain_poses(pairs, len(gt)), pairs, K, BundleOptions(enabled=True))
+    rot, _ = _errors(res.world_from_cam, gt)
+    assert rot.max() < 0.1 and res.report.groups == 1
+    assert np.allclose(g.relative_pose(res.world_from_cam[0], res.world_from_cam[1]), pairs[0].cam_a_from_cam_b)
+
+
+def _matches(pixels, a, b) -> MatchedPixels:
+    both = ~np.isnan(pixels[a][:, 0]) & ~np.isnan(pixels[b][:, 0])
+    return MatchedPixels(pixels[a][both], pixels[b][both])
+
+
+def test_track_pairs_join_two_view_matches_into_long_tracks(walk):
+    """Adjacent pairs that each match other points (every track two frames long, so nothing ties one baseline's
+    length to the next) and pair scales off by -30..+40%: the track pairs (i, i + 2), (i, i + 3) (their essential
+    matrices' unit-length poses, no scale) join the matches into tracks over several frames, and the adjusted
+    trajectory has one scale, the geometric mean of the pairs'."""
+    rng, gt, pixels = walk
+    scales = np.array([1.4, 0.7, 1.2, 0.8, 1.3, 0.75])
+    pairs = []
+    for a, s in enumerate(scales):
+        ids = np.flatnonzero(~np.isnan(pixels[a][:, 0]) & ~np.isnan(pixels[a + 1][:, 0]))
+        m = MatchedPixels(pixels[a][ids], pixels[a + 1][ids])
+        own = ids % 3 == a % 3  # a third of the common points: no point in two adjacent pairs
+        T = g.relative_pose(gt[a], gt[a + 1])
+        pair = _pair(a, a + 1, g.make_pose(T[:3, :3], T[:3, 3] * s), "keypoints", pixels)
+        pairs.append(replace(pair, evidence=replace(pair.evidence, inliers=m.subset(own))))
+    res = bundle_adjust(chain_poses(pairs, len(gt)), pairs, K)
+    assert res.report.multi_view_tracks == 0  # alone: two-view tracks
+    tracks = []
+    for a in range(len(gt)):
+        for k in (2, 3):
+            if a + k < len(gt):
+                T = g.relative_pose(gt[a], gt[a + k])
+                unit = g.make_pose(T[:3, :3], T[:3, 3] / np.linalg.norm(T[:3, 3]))
+                tracks.append(replace(_pair(a, a + k, unit, "keypoints", pixels),
+                                      evidence=replace(_evidence("keypoints", _matches(pixels, a, a + k), 0.0))))
+    res = bundle_adjust(chain_poses(pairs, len(gt)), pairs, K, track_pairs=tracks)
+    rot, ratio = _errors(res.world_from_cam, gt)
+    assert res.report.track_pairs == len(tracks) and res.report.multi_view_tracks > 100
+    assert rot.max() < 0.05 and np.ptp(ratio) / np.mean(ratio) < 0.02
+    assert abs(np.mean(ratio) - np.exp(np.mean(np.log(scales)))) < 0.03
+    assert np.allclose(res.world_from_cam[0], np.eye(4))
+
+
+def test_groups_the_tracks_do_not_join_are_placed_by_the_network_pair_between_them(walk):
+    """Frames 0-3 and 4-6 share no keypoints (the pair (3, 4) is the network's): each group is solved on its own and
+    scaled by its own keypoint pairs, and the second is placed where the network's pose of (3, 4) puts it."""
+    rng, gt, pixels = walk
+    pairs = []
+    for a in range(len(gt) - 1):
+        T = g.relative_pose(gt[a], gt[a + 1])
+        if a == 3:
+            net = g.make_pose(_rot(2.0, (0, 0, 1)) @ T[:3, :3], T[:3, 3] * 1.1)  # the network's: 2 deg, 10% off
+            pairs.append(PairPrediction(3, 4, net, np.zeros((0, 2), np.int64), np.zeros(0),
+                                        _evidence("network", None, float(np.linalg.norm(net[:3, 3])))))
+        else:
+            pairs.append(_pair(a, a + 1, _spoil(T, rng, 0.5, 2.0, 1.0), "keypoints", pixels))
+    res = bundle_adjust(chain_poses(pairs, len(gt)), pairs, K)
+    assert res.report.groups == 2
+    rot, _ = _errors(res.world_from_cam, gt)
+    assert np.delete(rot, 3).max() < 0.1  # inside the groups
+    assert np.allclose(g.relative_pose(res.world_from_cam[3], res.world_from_cam[4]), pairs[3].cam_a_from_cam_b)
 
 
 def test_network_pairs_are_priors_and_nothing_to_adjust_is_reported():
@@ -269,17 +332,48 @@ def test_a_keypoint_pair_that_disagrees_with_the_chain_is_left_out(walk):
     assert res.report.tracks > 3 * guard_off.report.tracks  # its matches made most tracks ambiguous (dropped)
 
 
-def test_the_sparse_reduced_system_solves_as_the_dense_one(walk, monkeypatch):
-    """Long sequences solve the reduced camera system sparse (memory grows with the cameras, not their square): the
-    same poses as the dense solve of short ones."""
-    from seqplanes.fusion import bundle
+def test_track_pair_of_two_room_frames_is_their_essential_matrix():
+    """SiftMatcher.track_pair on examples/room frames 0 and 2: inliers of one essential matrix, its rotation the
+    true one; no evidence of a scale (|t| = 1, scale_m 0)."""
+    from seqplanes.io.frames import read_frames
+    from seqplanes.io.keypoints import SiftMatcher
 
-    rng, gt, pixels = walk
-    pairs = [_pair(a, a + 1, _spoil(g.relative_pose(gt[a], gt[a + 1]), rng, 1.0, 3.0, 1.2), "keypoints", pixels)
-             for a in range(len(gt) - 1)]
-    chained = chain_poses(pairs, len(gt))
-    dense = bundle_adjust(chained, pairs, K)
-    monkeypatch.setattr(bundle, "_DENSE_UNKNOWNS", 0)
-    sparse = bundle_adjust(chained, pairs, K)
-    assert np.allclose(dense.world_from_cam, sparse.world_from_cam, atol=1e-8)
-    assert dense.report.tracks == sparse.report.tracks
+    frames = read_frames("examples/room", max_frames=3)
+    sift = SiftMatcher()
+    kp = [sift.extract(np.asarray(frames.images[i])) for i in (0, 2)]
+    pair = sift.track_pair(0, kp[0], 2, kp[1], frames.K, frames.K)
+    T = g.relative_pose(frames.gt_world_from_cam[0], frames.gt_world_from_cam[2])
+    assert pair is not None and (pair.a, pair.b) == (0, 2) and len(pair.evidence.inliers) >= 15
+    assert g.rotation_error_deg(pair.cam_a_from_cam_b[:3, :3], T[:3, :3]) < 0.5
+    assert np.isclose(np.linalg.norm(pair.cam_a_from_cam_b[:3, 3]), 1.0) and pair.evidence.scale_m == 0.0
+    blank = sift.extract(np.zeros((frames.height, frames.width, 3), np.uint8))
+    assert sift.track_pair(0, kp[0], 1, blank, frames.K, frames.K) is None
+
+
+def test_track_pairs_are_predicted_saved_and_read_back(tmp_path):
+    """predict matches frame i with i - 2 .. i - track_window for the tracks (examples/room, 4 frames: (0, 2),
+    (1, 3), (0, 3)); the predictions file keeps them, a file whose track pair names a frame it lacks is refused, and
+    track_window 1 makes none."""
+    import dataclasses
+
+    from seqplanes.io.frames import read_frames
+    from seqplanes.io.keypoints import SiftOptions
+    from seqplanes.io.predictions import read_predictions, write_predictions
+    from seqplanes.pipeline import ReconstructOptions, predict
+    from seqplanes.synth.oracle import OraclePredictor
+
+    frames = read_frames("examples/room", max_frames=4)
+    oracle = OraclePredictor.from_frames(frames, pose_noise_deg=2.0, seed=3)
+    pred = predict(frames, oracle)
+    assert sorted((p.a, p.b) for p in pred.track_pairs) == [(0, 2), (0, 3), (1, 3)]
+    for p in pred.track_pairs:
+        T = g.relative_pose(frames.gt_world_from_cam[p.a], frames.gt_world_from_cam[p.b])
+        assert g.rotation_error_deg(p.cam_a_from_cam_b[:3, :3], T[:3, :3]) < 0.5
+    again = read_predictions(write_predictions(pred, tmp_path / "p.npz"))
+    assert [(p.a, p.b) for p in again.track_pairs] == [(p.a, p.b) for p in pred.track_pairs]
+    assert all(np.array_equal(p.evidence.inliers.xy_a, q.evidence.inliers.xy_a)
+               for p, q in zip(again.track_pairs, pred.track_pairs))
+    bad = dataclasses.replace(pred, track_pairs=(replace(pred.track_pairs[0], b=7),))
+    with pytest.raises(InputError, match="track pair"):
+        read_predictions(write_predictions(bad, tmp_path / "bad.npz"))
+    assert predict(frames, oracle, ReconstructOptions(sift=SiftOptions(track_window=1))).track_pairs == ()

@@ -452,9 +452,9 @@ ADDED_SINCE = {
     "adjust.sigma_keypoint_translation_rel": 0.03, "adjust.sigma_keypoint_translation_m": 0.01,
     "merge.drop_unconfirmed": True, "merge.unconfirmed_min_share": 0.5, "merge.unconfirmed_depth_ratio": 1.25,
     "bundle.enabled": True, "bundle.sigma_px": 1.0, "bundle.max_error_px": 4.0, "bundle.min_angle_deg": 0.5,
-    "bundle.sigma_log_scale": 0.3, "bundle.sigma_translation_m": 0.1, "bundle.sigma_rotation_deg": 3.0,
-    "bundle.sigma_keypoint_rotation_deg": 0.1, "bundle.rescale_planes": True, "bundle.min_scale_points": 10,
-    "bundle.min_plane_points": 3, "bundle.max_chain_disagreement_deg": 5.0, "bundle.max_iterations": 30,
+    "bundle.min_frame_observations": 10, "bundle.min_multi_view_tracks": 20, "bundle.min_group_frames": 3,
+    "bundle.rescale_planes": True, "bundle.min_scale_points": 10,
+    "bundle.min_plane_points": 3, "bundle.max_chain_disagreement_deg": 5.0, "bundle.max_iterations": 100,
 }
 
 

@@ -2,19 +2,26 @@
 
 The chained trajectory (``fusion/poses.py``) strings pair poses together, each from its own two views: an error of
 one pair's rotation, translation direction or scale is never corrected by its neighbours. Here the inlier matches of
-every keypoint-posed pair are joined into tracks across frames (a keypoint of frame ``i`` matched into ``i - 1`` and
-``i + 1`` is one 3D point), triangulated with the chained poses, and one robust least squares moves all cameras
-(frame 0 fixed: world = camera 0) and points to minimise the reprojection errors, as incremental SfM's global bundle
-adjustment does. Metric scale, which keypoints cannot see, stays the network's: each keypoint-posed pair's baseline
-``|t|`` (its depth scale, made consistent along the chain by ``fusion/scale.py``) is a loose prior in log scale, so
-the trajectory's metres are the geometric mean of the pairs' and its shape is the keypoints'. Pairs whose translation
-is the network's (sources ``network`` and ``keypoints-rotation``) enter as relative-pose priors with the network's
-uncertainty, so frames that keypoints do not connect stay posed. Afterwards each frame's planes are brought to the
-solved points (:func:`frame_depth_scales`): with one scale along the sequence, the network's frame-by-frame depth
-errors would otherwise put one wall at several depths.
+every keypoint-posed pair (source ``keypoints``) and of the track pairs (frame ``i`` matched with
+``i - 2 .. i - SiftOptions.track_window`` for this stage alone, as COLMAP's sequential matcher does) are joined
+into tracks across frames, triangulated with the chained poses, and COLMAP's bundle adjustment (Ceres, soft-L1 loss:
+``io.keypoints.ceres_bundle_adjust``) moves all cameras and points to minimise the reprojection errors, once, then
+again without the observations further than ``max_error_px``.
 
-numpy and scipy.sparse (analytic Jacobians, Levenberg-Marquardt on the reduced camera system, which is sparse for
-video: a camera shares points with its neighbours only). Not in the paper.
+Keypoints see no metric scale: each group of frames the tracks join (one for a video) is solved in its own gauge,
+then brought to metres by the geometric mean of its keypoint-posed pairs' baselines ``|t|`` (their depth scale, made
+consistent along the chain by ``fusion/scale.py``) and placed where the chain puts its first frame. Groups that the
+tracks do not join, groups too weakly tied to be solved (fewer than ``min_group_frames`` frames or
+``min_multi_view_tracks`` points seen in three frames or more), and frames without tracks keep their chained poses and
+are placed by the pairs between them (the network's where keypoints failed), as the chain places them: the network's
+poses remain the fallback on sparse or texture-less input. Afterwards each frame's
+planes are brought to the solved points (:func:`frame_depth_scales`): with one scale along the sequence, the
+network's frame-by-frame depth errors would otherwise put one wall at several depths.
+
+Why tracks beyond adjacent pairs (docs/architecture.md, "Bundle adjustment"): a track made of adjacent matches only
+breaks wherever one match is missed, so the reprojections barely tie the length of one baseline to the next; the
+earlier solver needed a prior on every pair's network scale, and that prior bent the path (HoloLens, 60 frames: ATE
+0.177 m against COLMAP's 0.024 m; with the track pairs 0.03 m). Not in the paper.
 """
 
 from __future__ import annotations
@@ -25,7 +32,6 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import spsolve
 
 from seqplanes import geometry, validate
 from seqplanes.fusion.verify import KEYPOINT_TRANSLATION_SOURCES, keypoint_posed, triangulate
@@ -37,27 +43,29 @@ class BundleOptions:
     """Keypoint bundle adjustment (:func:`bundle_adjust`)."""
 
     enabled: bool = True  # on by default (``reconstruct --no-bundle`` turns it off); only with keypoint verification
-    sigma_px: float = 1.0  # reprojection residual scale (the verification's Sampson inlier threshold)
+    sigma_px: float = 1.0  # scale of the robust (soft-L1) reprojection loss (the verification's Sampson threshold)
     max_error_px: float = 4.0  # observations further than this after the first solve are dropped, then solved again
     min_angle_deg: float = 0.5  # a track's first and last rays must meet under at least this angle to be used
-    sigma_log_scale: float = 0.3  # prior on each keypoint-posed pair's baseline |t|, in log scale (the network's)
-    sigma_translation_m: float = 0.1  # priors of network translations (sources network, keypoints-rotation)
-    sigma_rotation_deg: float = 3.0  # prior of network rotations (source network)
-    sigma_keypoint_rotation_deg: float = 0.1  # prior of the rotations of near-pure-rotation pairs (keypoints-rotation)
+    min_frame_observations: int = 10  # a frame with fewer track observations is not adjusted (the chain places it)
+    min_multi_view_tracks: int = 20  # a group with fewer points seen in 3+ frames keeps its chained poses (too weak)
+    min_group_frames: int = 3  # a group of fewer frames the tracks join keeps its chained poses (two views: the
+    # verified pair pose is their two-view solution already, and the network's translation of a near-pure rotation)
     rescale_planes: bool = True  # each frame's plane offsets scaled to its solved points (frame_depth_scales)
     min_scale_points: int = 10  # points on a frame's planes needed to rescale them
     min_plane_points: int = 3  # a plane with this many points takes their factor, the others the frame's (0: the
     # frame's for all)
     max_chain_disagreement_deg: float = 5.0  # a keypoint pair this far from the chained trajectory is left out
-    max_iterations: int = 30  # Levenberg-Marquardt iterations per solve (two solves: before and after the cut)
+    max_iterations: int = 100  # Ceres iterations per solve (two solves: before and after the cut)
 
     def __post_init__(self):
         validate.flag(self.enabled, "bundle option enabled")
         validate.flag(self.rescale_planes, "bundle option rescale_planes")
         validate.integer(self.min_scale_points, "bundle option min_scale_points", low=1)
         validate.integer(self.min_plane_points, "bundle option min_plane_points", low=0)
-        for name in ("sigma_px", "max_error_px", "min_angle_deg", "sigma_log_scale", "sigma_translation_m",
-                     "sigma_rotation_deg", "sigma_keypoint_rotation_deg", "max_chain_disagreement_deg"):
+        validate.integer(self.min_frame_observations, "bundle option min_frame_observations", low=1)
+        validate.integer(self.min_group_frames, "bundle option min_group_frames", low=2)
+        validate.integer(self.min_multi_view_tracks, "bundle option min_multi_view_tracks", low=0)
+        for name in ("sigma_px", "max_error_px", "min_angle_deg", "max_chain_disagreement_deg"):
             validate.number(getattr(self, name), f"bundle option {name}", low=0, low_open=True)
         validate.integer(self.max_iterations, "bundle option max_iterations", low=1)
 
@@ -78,6 +86,8 @@ class BundleReport:
     pairs_left_out: int = 0  # keypoint-posed pairs whose rotation disagreed with the chained trajectory
     frames_rescaled: int = 0  # frames whose plane offsets were rescaled to the points (frame_depth_scales)
     frame_scale_quartiles: tuple[float, float, float] = (1.0, 1.0, 1.0)  # of those frames' scale factors
+    groups: int = 0  # groups of frames the tracks join, each solved in its own gauge and scaled to metres
+    track_pairs: int = 0  # track pairs (SequencePredictions.track_pairs) whose matches joined the tracks
 
 
 @dataclass(frozen=True)
@@ -107,7 +117,7 @@ def _components(num_nodes: int, edges: Sequence[tuple[int, int]]) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
-def keypoint_tracks(pairs: Sequence[PairPrediction]) -> KeypointTracks:
+def keypoint_tracks(pairs: Sequence[PairPrediction], sources=KEYPOINT_TRANSLATION_SOURCES) -> KeypointTracks:
     """Join the inlier matches of the keypoint-posed pairs into tracks (connected matched keypoints); a track that
     reaches one frame at two different keypoints is ambiguous and dropped."""
     index: dict[tuple[int, float, float], int] = {}
@@ -118,7 +128,7 @@ def keypoint_tracks(pairs: Sequence[PairPrediction]) -> KeypointTracks:
 
     for p in pairs:
         ev = p.evidence
-        if ev is None or ev.source not in KEYPOINT_TRANSLATION_SOURCES or ev.inliers is None:
+        if ev is None or ev.source not in sources or ev.inliers is None:
             continue
         edges += [(node(p.a, xa), node(p.b, xb)) for xa, xb in zip(ev.inliers.xy_a, ev.inliers.xy_b)]
     if not index:
@@ -171,262 +181,6 @@ def _triangulate_tracks(tracks: KeypointTracks, K: np.ndarray, world_from_cam: n
     return X, ok & ~behind
 
 
-@dataclass(frozen=True)
-class _Prior:
-    """Pair priors: log-scale of |C_b - C_a| (keypoint translations), translation (3; network translations) and
-    rotation (3; network rotations and the keypoint rotations of near-pure-rotation pairs, which give no track)."""
-
-    scale: np.ndarray  # [S] log |t| for kind 0
-    scale_pairs: np.ndarray  # [S, 2]
-    trans: np.ndarray  # [T, 3] t_ab (cam a) of network translations
-    trans_pairs: np.ndarray  # [T, 2]
-    rot: np.ndarray  # [Q, 3, 3] R_ab of network rotations
-    rot_pairs: np.ndarray  # [Q, 2]
-    rot_sigma: np.ndarray  # [Q] radians
-
-
-def _keypoint_components(pairs: Sequence[PairPrediction]) -> np.ndarray:
-    """``[n]`` per frame (of the frames ``pairs`` name) a label shared by the frames keypoint-posed pairs join."""
-    n = 1 + max((max(p.a, p.b) for p in pairs), default=-1)
-    return _components(n, [(p.a, p.b) for p in pairs if keypoint_posed(p)])
-
-
-def _priors(pairs: Sequence[PairPrediction], options: BundleOptions) -> _Prior:
-    """The pair priors. A network-posed pair whose frames keypoint-posed pairs already join is left out: its pose is
-    degrees off where the keypoints' are a tenth of one (on TUM every 4th frame, the network's bridges (i, i+2) as
-    priors turned the adjusted pairs by 4.7 deg), and chaining takes the same path (``fusion/poses.py``)."""
-    component = _keypoint_components(pairs)
-    scale, scale_pairs, trans, trans_pairs, rot, rot_pairs, rot_sigma = [], [], [], [], [], [], []
-    for p in pairs:
-        T = np.asarray(p.cam_a_from_cam_b, np.float64)
-        source = p.evidence.source if p.evidence is not None else "network"
-        norm = float(np.linalg.norm(T[:3, 3]))
-        if source == "network" and component[p.a] == component[p.b]:
-            continue
-        if source in KEYPOINT_TRANSLATION_SOURCES:
-            if norm > 0:
-                scale.append(np.log(norm))
-                scale_pairs.append((p.a, p.b))
-        else:
-            trans.append(T[:3, 3])
-            trans_pairs.append((p.a, p.b))
-            rot.append(T[:3, :3])
-            rot_pairs.append((p.a, p.b))
-            rot_sigma.append(np.radians(options.sigma_rotation_deg if source == "network"
-                                        else options.sigma_keypoint_rotation_deg))
-    arr = lambda x, shape: np.array(x, np.float64).reshape(shape)  # noqa: E731
-    return _Prior(arr(scale, (-1,)), arr(scale_pairs, (-1, 2)).astype(int),
-                  arr(trans, (-1, 3)), arr(trans_pairs, (-1, 2)).astype(int), arr(rot, (-1, 3, 3)),
-                  arr(rot_pairs, (-1, 2)).astype(int), arr(rot_sigma, (-1,)))
-
-
-# the reduced camera system is solved dense up to this many unknowns (6 per camera: 500 cameras, 72 MB), sparse above
-_DENSE_UNKNOWNS = 3000
-
-
-class _Problem:
-    """Unknowns: per camera ``i >= 1`` its rotation (cam_from_world ``R_i``, updated as ``exp(w) R_i``) and centre
-    ``C_i``; per point its world position. Camera 0 is fixed. Solved by Levenberg-Marquardt on the reduced camera
-    system (the points' 3x3 blocks eliminated by the Schur complement, as every bundle adjuster does), the robust
-    loss by iteratively reweighted least squares (soft L1 on each observation's reprojection, in units of
-    ``sigma_px``; the pair priors are quadratic)."""
-
-    def __init__(self, K, R, C, X, tracks: KeypointTracks, priors: _Prior, options: BundleOptions):
-        self.K, self.R, self.C, self.X = K, R.copy(), C.copy(), X.copy()
-        self.n, self.P = len(R), len(X)
-        self.tracks, self.priors, self.options = tracks, priors, options
-
-    # residuals --------------------------------------------------------------------------------------------------
-    def _observed(self, R, C, X) -> tuple[np.ndarray, np.ndarray]:
-        """``(Xc [O, 3], r [O, 2])``: each observation's point in its camera and its reprojection residual in units
-        of ``sigma_px``."""
-        tr = self.tracks
-        Xc = np.einsum("nij,nj->ni", R[tr.frame], X[tr.point] - C[tr.frame])
-        return Xc, (_project(self.K, Xc) - tr.xy) / self.options.sigma_px
-
-    def reprojection(self, R, C, X) -> np.ndarray:
-        """``[O, 2]`` reprojection residuals in units of ``sigma_px``."""
-        return self._observed(R, C, X)[1]
-
-    def prior_residuals(self, R, C) -> np.ndarray:
-        o, pr = self.options, self.priors
-        out = []
-        if len(pr.scale):
-            a, b = pr.scale_pairs.T
-            out.append((np.log(np.maximum(np.linalg.norm(C[b] - C[a], axis=1), 1e-9)) - pr.scale) / o.sigma_log_scale)
-        if len(pr.trans):
-            a, b = pr.trans_pairs.T
-            t = np.einsum("nij,nj->ni", R[a], C[b] - C[a])
-            out.append(((t - pr.trans) / o.sigma_translation_m).ravel())
-        if len(pr.rot):
-            a, b = pr.rot_pairs.T
-            E = np.transpose(pr.rot, (0, 2, 1)) @ R[a] @ np.transpose(R[b], (0, 2, 1))
-            vee = 0.5 * np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], 1)
-            out.append((vee / pr.rot_sigma[:, None]).ravel())
-        return np.concatenate(out) if out else np.zeros(0)
-
-    def cost(self, R, C, X) -> float:
-        r = self.reprojection(R, C, X)
-        s = (r**2).sum(1)
-        return float((2.0 * (np.sqrt(1.0 + s) - 1.0)).sum() + (self.prior_residuals(R, C) ** 2).sum())
-
-    # one Levenberg-Marquardt step -------------------------------------------------------------------------------
-    def _prior_jacobian(self) -> sparse.csr_matrix:
-        """``[m, 6 (n - 1)]`` (sparse: each row touches two cameras): the priors' derivatives by the camera updates
-        (small-angle forms)."""
-        o, pr, R, C = self.options, self.priors, self.R, self.C
-        rows, cols, vals = [], [], []
-
-        def put(r0, cam, block):  # block [k, h, 6] at rows r0[k] .. r0[k] + h of camera cam[k] (camera 0: none)
-            keep = cam >= 1
-            k, h = int(keep.sum()), block.shape[1]
-            rr = (r0[keep][:, None, None] + np.arange(h)[None, :, None]) * np.ones((1, 1, 6), int)
-            cc = (6 * (cam[keep] - 1))[:, None, None] + np.arange(6)[None, None, :] * np.ones((1, h, 1), int)
-            rows.append(rr.reshape(k * h * 6))
-            cols.append(cc.reshape(k * h * 6))
-            vals.append(block[keep].reshape(k * h * 6))
-
-        m = len(pr.scale) + 3 * len(pr.trans) + 3 * len(pr.rot)
-        r0 = 0
-        if len(pr.scale):
-            a, b = pr.scale_pairs.T
-            d = C[b] - C[a]
-            g = (d / np.maximum((d**2).sum(1), 1e-18)[:, None] / o.sigma_log_scale)[:, None, :]  # [S, 1, 3]
-            z = np.zeros_like(g)
-            starts = r0 + np.arange(len(a))
-            put(starts, b, np.concatenate([z, g], 2))
-            put(starts, a, np.concatenate([z, -g], 2))
-            r0 += len(a)
-        if len(pr.trans):
-            a, b = pr.trans_pairs.T
-            t = np.einsum("nij,nj->ni", R[a], C[b] - C[a])
-            starts = r0 + 3 * np.arange(len(a))
-            put(starts, b, np.concatenate([np.zeros((len(a), 3, 3)), R[a]], 2) / o.sigma_translation_m)
-            put(starts, a, np.concatenate([-geometry._skew(t), -R[a]], 2) / o.sigma_translation_m)
-            r0 += 3 * len(a)
-        if len(pr.rot):
-            a, b = pr.rot_pairs.T
-            Mt = np.transpose(pr.rot, (0, 2, 1))
-            E = Mt @ R[a] @ np.transpose(R[b], (0, 2, 1))
-            starts = r0 + 3 * np.arange(len(a))
-            s = pr.rot_sigma[:, None, None]
-            put(starts, a, np.concatenate([Mt, np.zeros((len(a), 3, 3))], 2) / s)
-            put(starts, b, np.concatenate([-E, np.zeros((len(a), 3, 3))], 2) / s)
-        cat = (lambda x: np.concatenate(x)) if rows else (lambda x: np.zeros(0))  # noqa: E731
-        return sparse.coo_matrix((cat(vals), (cat(rows).astype(int), cat(cols).astype(int))),
-                                 shape=(m, 6 * (self.n - 1))).tocsr()
-
-    def normal_equations(self):
-        """Gauss-Newton blocks at the current state: cameras ``H_cc [6N, 6N]`` (sparse), ``g_c``; points
-        ``H_pp [P, 3, 3]``, ``g_p``; per observation ``H_cp [O, 6, 3]`` (zero for camera 0)."""
-        tr, K = self.tracks, self.K
-        O, N = len(tr.frame), self.n - 1
-        R, C = self.R, self.C
-        Xc, r = self._observed(R, C, self.X)
-        w = 1.0 / np.sqrt(1.0 + (r**2).sum(1))  # soft L1 weights
-        z = np.maximum(Xc[:, 2], 1e-6)
-        dp = np.zeros((O, 2, 3))
-        dp[:, 0, 0] = K[0, 0] / z
-        dp[:, 0, 2] = -K[0, 0] * Xc[:, 0] / z**2
-        dp[:, 1, 1] = K[1, 1] / z
-        dp[:, 1, 2] = -K[1, 1] * Xc[:, 1] / z**2
-        dp /= self.options.sigma_px
-        Rf = R[tr.frame]
-        Jc = np.concatenate([-dp @ geometry._skew(Xc), -dp @ Rf], axis=2)  # [O, 2, 6]: d / d(w, C)
-        Jp = dp @ Rf  # [O, 2, 3]
-        Jc[tr.frame == 0] = 0.0
-        cam = np.maximum(tr.frame - 1, 0)
-        wJc = w[:, None, None] * Jc
-        Hcc_blocks = np.einsum("oki,okj->oij", wJc, Jc)
-        idx = (cam[:, None, None] * 6 + np.arange(6)[None, :, None]) * (6 * N) + cam[:, None, None] * 6 \
-            + np.arange(6)[None, None, :]
-        rows, cols = np.divmod(idx.ravel(), 6 * N)
-        Hcc = sparse.coo_matrix((Hcc_blocks.ravel(), (rows, cols)), shape=(6 * N, 6 * N)).tocsr()
-        g_c = np.bincount((cam[:, None] * 6 + np.arange(6)).ravel(), np.einsum("oki,ok->oi", wJc, r).ravel(),
-                          minlength=6 * N)
-        Hcp = np.einsum("oki,okj->oij", wJc, Jp)
-        wJp = w[:, None, None] * Jp
-        Hpp = np.zeros((self.P, 3, 3))
-        np.add.at(Hpp, tr.point, np.einsum("oki,okj->oij", wJp, Jp))
-        g_p = np.zeros((self.P, 3))
-        np.add.at(g_p, tr.point, np.einsum("oki,ok->oi", wJp, r))
-        base = self.prior_residuals(R, C)
-        if len(base):
-            Jr = self._prior_jacobian()
-            Hcc = Hcc + (Jr.T @ Jr).tocsr()
-            g_c += Jr.T @ base
-        return Hcc, g_c, Hpp, g_p, Hcp, cam
-
-    def step(self, lam: float, eqs):
-        """The damped update ``(dc [N, 6], dX [P, 3])`` of the reduced camera system."""
-        Hcc, g_c, Hpp, g_p, Hcp, cam = eqs
-        tr, N = self.tracks, self.n - 1
-        A = Hcc + sparse.diags(lam * Hcc.diagonal() + 1e-9)
-        Hpp_d = Hpp + lam * Hpp * np.eye(3)[None] + 1e-12 * np.eye(3)[None]
-        Hpp_inv = np.linalg.inv(Hpp_d)
-        Y = Hcp @ Hpp_inv[tr.point]  # [O, 6, 3]
-        o1, o2 = _same_point_pairs(tr.point, self.P)
-        blocks = Y[o1] @ np.transpose(Hcp[o2], (0, 2, 1))  # [Q, 6, 6]
-        idx = (cam[o1][:, None, None] * 6 + np.arange(6)[None, :, None]) * (6 * N) + cam[o2][:, None, None] * 6 \
-            + np.arange(6)[None, None, :]
-        if 6 * N <= _DENSE_UNKNOWNS:  # a few hundred cameras: dense is faster than a sparse factorisation here
-            S = A.toarray() - np.bincount(idx.ravel(), blocks.ravel(), minlength=(6 * N) ** 2).reshape(6 * N, 6 * N)
-        else:
-            rows, cols = np.divmod(idx.ravel(), 6 * N)
-            S = (A - sparse.coo_matrix((blocks.ravel(), (rows, cols)), shape=(6 * N, 6 * N))).tocsc()
-        rhs = g_c - np.bincount((cam[:, None] * 6 + np.arange(6)).ravel(),
-                                np.einsum("oij,oj->oi", Y, g_p[tr.point]).ravel(), minlength=6 * N)
-        dc = -(np.linalg.solve(S, rhs) if isinstance(S, np.ndarray) else np.asarray(spsolve(S, rhs)).reshape(-1))
-        if not np.all(np.isfinite(dc)):
-            raise np.linalg.LinAlgError("singular reduced camera system")
-        back = np.zeros((self.P, 3))
-        np.add.at(back, tr.point, np.einsum("oij,oi->oj", Hcp, dc.reshape(N, 6)[cam]))
-        dX = -np.einsum("pij,pj->pi", Hpp_inv, g_p + back)
-        return dc.reshape(N, 6), dX
-
-    def apply(self, dc, dX):
-        R, C = self.R.copy(), self.C.copy()
-        R[1:] = geometry.so3_exp(dc[:, :3]) @ R[1:]
-        C[1:] = C[1:] + dc[:, 3:]
-        return R, C, self.X + dX
-
-    def solve(self, max_iterations: int) -> None:
-        """Levenberg-Marquardt until the cost stops falling (relative change < 1e-4) or ``max_iterations``."""
-        lam = 1e-3
-        cost = self.cost(self.R, self.C, self.X)
-        for _ in range(max_iterations):
-            eqs = self.normal_equations()
-            for _ in range(10):
-                try:
-                    R, C, X = self.apply(*self.step(lam, eqs))
-                    new = self.cost(R, C, X)
-                except np.linalg.LinAlgError:
-                    new = np.inf
-                if new < cost:
-                    break
-                lam *= 10.0
-            else:
-                return
-            self.R, self.C, self.X = R, C, X
-            lam = max(lam / 10.0, 1e-7)
-            done = cost - new < 1e-4 * cost
-            cost = new
-            if done:
-                return
-
-
-def _same_point_pairs(point: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every ordered pair ``(o1, o2)`` of observations of one point (``o1 == o2`` included)."""
-    order = np.argsort(point, kind="stable")
-    counts = np.bincount(point, minlength=num_points)
-    start = np.cumsum(counts) - counts
-    k = counts[point[order]]
-    o1 = np.repeat(order, k)
-    offs = np.arange(int(k.sum())) - np.repeat(np.cumsum(k) - k, k)
-    o2 = order[np.repeat(start[point[order]], k) + offs]
-    return o1, o2
-
-
 def _agrees_with_chain(pair: PairPrediction, world_from_cam: np.ndarray, max_deg: float) -> bool:
     """Whether a keypoint-posed pair's rotation is within ``max_deg`` of the chained trajectory's between its frames
     (always for the pairs the chain went through, and for the network's). A pair the chain did not take that
@@ -443,10 +197,10 @@ def _rms(r: np.ndarray) -> float:
 
 
 def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K: np.ndarray,
-                  options: BundleOptions | None = None) -> BundleResult:
-    """The chained poses ``world_from_cam [n, 4, 4]`` refined against the keypoint tracks of ``pairs``
-    (module docstring); camera 0 stays where it is. Returns the input unchanged (with ``report.reason``) when the
-    keypoints give no track of two frames seen under ``min_angle_deg``."""
+                  options: BundleOptions | None = None, track_pairs: Sequence[PairPrediction] = ()) -> BundleResult:
+    """The chained poses ``world_from_cam [n, 4, 4]`` refined against the keypoint tracks of ``pairs`` and
+    ``track_pairs`` (module docstring); camera 0 stays where it is. Returns the input unchanged (with
+    ``report.reason``) when the keypoints give no track of two frames seen under ``min_angle_deg``."""
     options = options or BundleOptions()
     W = np.asarray(world_from_cam, np.float64)
     K = np.asarray(K, np.float64)
@@ -459,47 +213,169 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
 
     if n < 2:
         return nothing("fewer than two frames")
-    agreeing = [p for p in pairs if _agrees_with_chain(p, W, options.max_chain_disagreement_deg)]
-    left_out = len(pairs) - len(agreeing)
-    pairs = agreeing
-    tracks = keypoint_tracks(pairs)
+    agree = [_agrees_with_chain(p, W, options.max_chain_disagreement_deg) for p in [*pairs, *track_pairs]]
+    kept_pairs = [p for p, ok in zip(pairs, agree) if ok]
+    kept_tracks = [p for p, ok in zip(track_pairs, agree[len(pairs):]) if ok]
+    left_out = len(agree) - sum(agree)
+    tracks = keypoint_tracks([*kept_pairs, *kept_tracks])
     if tracks.num_points == 0:
         return nothing("no keypoint track (no keypoint-posed pair, or only ambiguous tracks)")
     cam_from_world = np.linalg.inv(W)
     X0, ok = _triangulate_tracks(tracks, K, W, cam_from_world, options.min_angle_deg)
     tracks, X0 = _subset(tracks, ok), X0[ok]
+    tracks, X0 = _enough_per_frame(tracks, X0, n, options.min_frame_observations)
     if tracks.num_points == 0:
         return nothing("no keypoint track seen under the minimum angle")
-    priors = _priors(pairs, options)
-    problem = _Problem(K, cam_from_world[:, :3, :3], W[:, :3, 3], X0, tracks, priors, options)
-    O0 = len(tracks.frame)
-    before = _rms(problem.reprojection(problem.R, problem.C, problem.X) * options.sigma_px)
-    problem.solve(options.max_iterations)
-    # cut the outliers (the points keep their solved positions) and solve again
-    err = np.linalg.norm(problem.reprojection(problem.R, problem.C, problem.X), axis=1) * options.sigma_px
-    keep_obs = err <= options.max_error_px
-    kept = KeypointTracks(tracks.frame[keep_obs], tracks.point[keep_obs], tracks.xy[keep_obs], tracks.num_points)
+    group = _track_groups(tracks, n)
+    views = np.bincount(tracks.point, minlength=tracks.num_points)
+    point_group = np.zeros(tracks.num_points, int)
+    point_group[tracks.point] = group[tracks.frame]
+    multi = np.bincount(point_group[views >= 3], minlength=n)  # per group label: its points seen in 3+ frames
+    small = (np.bincount(group, minlength=n)[group] < options.min_group_frames) \
+        | (multi[group] < options.min_multi_view_tracks)  # [n] frames of groups too small or too weakly tied
+    if small[tracks.frame].any():
+        big = ~_points_of(tracks, small[tracks.frame])
+        tracks, X0 = _subset(tracks, big), X0[big]
+        group = _track_groups(tracks, n)
+    if tracks.num_points == 0:
+        return nothing(f"no group of {options.min_group_frames} frames or more joined by "
+                       f"{options.min_multi_view_tracks} tracks of 3+ frames")
+    before = _rms(_reprojection(K, cam_from_world, X0, tracks).ravel())
+    solved = W.copy()
+    X = np.zeros_like(X0)
+    keep = np.zeros(len(tracks.frame), bool)
+    for label in np.unique(group[tracks.frame]):
+        obs = group[tracks.frame] == label
+        frames_w, X[_points_of(tracks, obs)], keep[obs] = _solve_group(W, cam_from_world, X0, tracks, obs,
+                                                                       kept_pairs, K, options)
+        solved[group == label] = frames_w[group == label]
+    final = _placed(solved, group, [*kept_pairs, *kept_tracks], pairs, n)
+    # each group moved rigidly by the placement: its points with it
+    move = final @ np.linalg.inv(solved)
+    any_frame = np.zeros(tracks.num_points, int)
+    any_frame[tracks.point] = tracks.frame
+    X = np.einsum("pij,pj->pi", move[any_frame, :3, :3], X) + move[any_frame, :3, 3]
+    kept = KeypointTracks(tracks.frame[keep], tracks.point[keep], tracks.xy[keep], tracks.num_points)
     views = np.bincount(kept.point, minlength=kept.num_points)
-    kept = _subset(kept, views >= 2)
-    dropped = O0 - len(kept.frame)
+    kept, X = _subset(kept, views >= 2), X[views >= 2]
     if not kept.num_points:
         return nothing("every observation was an outlier")
-    problem = _Problem(K, problem.R, problem.C, problem.X[views >= 2], kept, priors, options)
-    problem.solve(options.max_iterations)
-    R, C = problem.R, problem.C
-    r_px = problem.reprojection(problem.R, problem.C, problem.X).ravel() * options.sigma_px
-    out = np.tile(np.eye(4), (n, 1, 1))
-    out[:, :3, :3] = np.transpose(R, (0, 2, 1))
-    out[:, :3, 3] = C
-    out[0] = W[0]
+    r_px = _reprojection(K, np.linalg.inv(final), X, kept)
     spread = lambda M: float(np.mean(np.linalg.norm(M[:, :3, 3] - M[0, :3, 3], axis=1)))  # noqa: E731
-    change = spread(out) / spread(W) if spread(W) > 0 else 1.0
-    multi = int((np.bincount(kept.point, minlength=kept.num_points) >= 3).sum())
-    return BundleResult(out, problem.X, kept, BundleReport(
-        tracks=int(kept.num_points), observations=int(len(kept.frame)), dropped_observations=int(dropped),
-        multi_view_tracks=multi, rms_px_before=before, rms_px_after=_rms(r_px),
-        median_px_after=float(np.median(np.linalg.norm(r_px.reshape(-1, 2), axis=1))) if len(r_px) else float("nan"),
-        scale_change=float(change), pairs_left_out=int(left_out)))
+    change = spread(final) / spread(W) if spread(W) > 0 else 1.0
+    return BundleResult(final, X, kept, BundleReport(
+        tracks=int(kept.num_points), observations=int(len(kept.frame)),
+        dropped_observations=int(len(tracks.frame) - len(kept.frame)),
+        multi_view_tracks=int((np.bincount(kept.point, minlength=kept.num_points) >= 3).sum()),
+        rms_px_before=before, rms_px_after=_rms(r_px.ravel()),
+        median_px_after=float(np.median(np.linalg.norm(r_px, axis=1))),
+        scale_change=float(change), pairs_left_out=int(left_out),
+        groups=int(len(np.unique(group[kept.frame]))), track_pairs=len(kept_tracks)))
+
+
+def _reprojection(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, tracks: KeypointTracks) -> np.ndarray:
+    """``[O, 2]`` reprojection residuals (pixels) of the observations of ``tracks``."""
+    Xc = np.einsum("nij,nj->ni", cam_from_world[tracks.frame, :3, :3], X[tracks.point]) \
+        + cam_from_world[tracks.frame, :3, 3]
+    return _project(K, Xc) - tracks.xy
+
+
+def _enough_per_frame(tracks: KeypointTracks, X: np.ndarray, n: int, min_obs: int):
+    """The tracks without the observations of frames that have fewer than ``min_obs`` (too few to pose a camera),
+    and without the points then seen once: ``(tracks, X)``."""
+    for _ in range(3):  # dropping points can leave another frame short
+        per_frame = np.bincount(tracks.frame, minlength=n)
+        obs = per_frame[tracks.frame] >= min_obs
+        if obs.all():
+            break
+        thin = KeypointTracks(tracks.frame[obs], tracks.point[obs], tracks.xy[obs], tracks.num_points)
+        views = np.bincount(thin.point, minlength=thin.num_points) >= 2
+        tracks, X = _subset(thin, views), X[views]
+    return tracks, X
+
+
+def _track_groups(tracks: KeypointTracks, n: int) -> np.ndarray:
+    """``[n]`` label per frame: frames that share a track have one label (a frame without tracks its own)."""
+    order = np.lexsort((tracks.frame, tracks.point))
+    f, p = tracks.frame[order], tracks.point[order]
+    same = p[1:] == p[:-1]
+    return _components(n, list(zip(f[:-1][same].tolist(), f[1:][same].tolist())))
+
+
+def _points_of(tracks: KeypointTracks, obs: np.ndarray) -> np.ndarray:
+    """``[P] bool``: the points observed by the observations ``obs``."""
+    out = np.zeros(tracks.num_points, bool)
+    out[tracks.point[obs]] = True
+    return out
+
+
+def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray, pairs, K, options: BundleOptions):
+    """One group of frames (the observations ``obs``): Ceres, the outlier cut, Ceres again, then the similarity
+    that puts its first frame where the chain has it and gives it the metres of its keypoint pairs. Returns
+    ``(world_from_cam [n, 4, 4] (the group's frames solved), X [P_group, 3], keep [O_group] bool)``."""
+    from seqplanes.io.keypoints import ceres_bundle_adjust
+
+    sel = _points_of(tracks, obs)
+    sub = _subset(tracks, sel)
+    solve = lambda cfw, X, t: ceres_bundle_adjust(  # noqa: E731
+        K, cfw, X, t.frame, t.point, t.xy, loss_scale_px=options.sigma_px, max_iterations=options.max_iterations)
+    first = solve(cam_from_world, X0[sel], sub)
+    err = np.linalg.norm(_reprojection(K, first.cam_from_world, first.points, sub), axis=1)
+    keep = err <= options.max_error_px
+    views = np.bincount(sub.point[keep], minlength=sub.num_points)
+    keep &= views[sub.point] >= 2
+    cut = KeypointTracks(sub.frame[keep], sub.point[keep], sub.xy[keep], sub.num_points)
+    second = solve(first.cam_from_world, first.points, cut) if keep.any() else first
+    # what the second solve left far off (or behind a camera) is not a point of the solution either
+    Xc_z = np.einsum("oj,oj->o", second.cam_from_world[sub.frame, 2, :3], second.points[sub.point]) \
+        + second.cam_from_world[sub.frame, 2, 3]
+    keep &= (np.linalg.norm(_reprojection(K, second.cam_from_world, second.points, sub), axis=1)
+             <= options.max_error_px) & (Xc_z > 0)
+    Wb = np.linalg.inv(second.cam_from_world)
+    frames = np.unique(sub.frame)
+    in_group = np.zeros(len(W), bool)
+    in_group[frames] = True
+    s = _metric_scale(Wb, W, pairs, in_group)
+    f0 = int(frames[0])
+    R = W[f0, :3, :3] @ Wb[f0, :3, :3].T
+    t = W[f0, :3, 3] - s * R @ Wb[f0, :3, 3]
+    out = W.copy()
+    out[frames, :3, :3] = R @ Wb[frames, :3, :3]
+    out[frames, :3, 3] = s * Wb[frames, :3, 3] @ R.T + t
+    return out, s * second.points @ R.T + t, keep
+
+
+def _metric_scale(solved: np.ndarray, chained: np.ndarray, pairs, in_group: np.ndarray) -> float:
+    """Factor taking the group's solved trajectory (gauge of the solver) to metres: the geometric mean over its
+    keypoint-posed pairs of their baseline ``|t|`` over the solved one; without such a pair, the chain's."""
+    logs = []
+    for p in pairs:
+        t = float(np.linalg.norm(np.asarray(p.cam_a_from_cam_b)[:3, 3]))
+        solved_t = float(np.linalg.norm(solved[p.b, :3, 3] - solved[p.a, :3, 3]))
+        if (p.evidence is not None and p.evidence.source in KEYPOINT_TRANSLATION_SOURCES and in_group[p.a]
+                and in_group[p.b] and t > 0 and solved_t > 0):
+            logs.append(np.log(t / solved_t))
+    if logs:
+        return float(np.exp(np.mean(logs)))
+    idx = np.flatnonzero(in_group)
+    chain = np.linalg.norm(chained[idx, :3, 3] - chained[idx[0], :3, 3], axis=1).sum()
+    mine = np.linalg.norm(solved[idx, :3, 3] - solved[idx[0], :3, 3], axis=1).sum()
+    return float(chain / mine) if mine > 0 else 1.0
+
+
+def _placed(solved: np.ndarray, group: np.ndarray, keypoint_pairs, pairs, n: int) -> np.ndarray:
+    """The trajectory chained again with every pair inside a group posed as the solution has it: frame 0 and its
+    group stay, the other groups and the frames without tracks are placed by the pairs that join them (the
+    network's), as :func:`~seqplanes.fusion.poses.chain_poses` places them."""
+    from seqplanes.fusion.poses import chain_poses
+
+    inside = lambda p: group[p.a] == group[p.b]  # noqa: E731
+    posed = [replace(p, cam_a_from_cam_b=geometry.relative_pose(solved[p.a], solved[p.b])) if inside(p) else p
+             for p in pairs]
+    seen = {(p.a, p.b) for p in pairs}
+    posed += [replace(p, cam_a_from_cam_b=geometry.relative_pose(solved[p.a], solved[p.b]))
+              for p in keypoint_pairs if inside(p) and (p.a, p.b) not in seen]
+    return chain_poses(posed, n)
 
 
 def _subset(tracks: KeypointTracks, keep_points: np.ndarray) -> KeypointTracks:
@@ -571,3 +447,4 @@ def with_trajectory_poses(pairs: Sequence[PairPrediction], world_from_cam: np.nd
     W = np.asarray(world_from_cam, np.float64)
     return [replace(p, cam_a_from_cam_b=geometry.relative_pose(W[p.a], W[p.b])) if keypoint_posed(p) else p
             for p in pairs]
+

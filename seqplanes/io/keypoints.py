@@ -17,7 +17,7 @@ import numpy as np
 
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
-from seqplanes.types import MatchedPixels, TwoViewHypotheses
+from seqplanes.types import MatchedPixels, PairPrediction, PoseEvidence, TwoViewHypotheses
 
 
 def import_pycolmap():
@@ -66,9 +66,13 @@ class SiftOptions:
     max_distance: float = 0.7  # descriptor distance limit (normalised descriptors)
     cross_check: bool = True
     num_threads: int = 1
+    # frame i is also matched with frames i - 2 .. i - track_window for the tracks of the bundle adjustment (matches
+    # and an essential matrix only, no pose choice: fusion/bundle.py); 1: adjacent pairs only
+    track_window: int = 5
+    track_min_inliers: int = 15  # a track pair with fewer essential-matrix inliers gives no matches
 
     def __post_init__(self):
-        for name in ("max_features", "max_image_size", "num_threads"):
+        for name in ("max_features", "max_image_size", "num_threads", "track_window", "track_min_inliers"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
                 raise InputError(f"SIFT option {name} must be a positive integer, got {v!r}")
@@ -140,12 +144,16 @@ def pinhole_camera(K: np.ndarray, width: int, height: int):
     )
 
 
-def _ransac(max_error_px: float, seed: int):
+def _ransac(max_error_px: float, seed: int, min_trials: int | None = None):
+    """pycolmap's RANSAC options; ``min_trials`` lowers its floor of 1000 hypotheses (77 ms a pair of 50 matches,
+    7.5 ms at 100: the dynamic stopping rule at 99.99% confidence still decides how many are drawn)."""
     pycolmap = import_pycolmap()
 
     ransac = pycolmap.RANSACOptions()
     ransac.max_error = float(max_error_px)
     ransac.random_seed = int(seed)
+    if min_trials is not None:
+        ransac.min_num_trials = int(min_trials)
     return ransac
 
 
@@ -211,7 +219,8 @@ class SiftMatcher:
 
     @staticmethod
     def relative_pose(xy_a: np.ndarray, xy_b: np.ndarray, K_a: np.ndarray, K_b: np.ndarray, size_a: tuple[int, int],
-                      size_b: tuple[int, int], max_error_px: float = 1.0, seed: int = 0) -> EssentialPose | None:
+                      size_b: tuple[int, int], max_error_px: float = 1.0, seed: int = 0,
+                      min_trials: int | None = None) -> EssentialPose | None:
         """Calibrated relative pose of b in a from matched pixels ``[M, 2]`` (five-point LO-RANSAC, cheirality).
 
         ``size_*`` are ``(width, height)``. ``None`` when RANSAC finds no model.
@@ -222,7 +231,7 @@ class SiftMatcher:
             return None
         est = pycolmap.estimate_relative_pose(pinhole_camera(K_a, *size_a), np.asarray(xy_a, np.float64),
                                               pinhole_camera(K_b, *size_b), np.asarray(xy_b, np.float64),
-                                              _ransac(max_error_px, seed))
+                                              _ransac(max_error_px, seed, min_trials))
         if est is None:
             return None
         b_from_a = np.eye(4)
@@ -276,6 +285,28 @@ class SiftMatcher:
         a_from_b[:3, 3] /= norm
         return a_from_b, inliers
 
+    def track_pair(self, a: int, kp_a: FrameKeypoints, b: int, kp_b: FrameKeypoints, K_a: np.ndarray,
+                   K_b: np.ndarray, max_error_px: float = 1.0) -> PairPrediction | None:
+        """Frames ``a``, ``b`` matched for the bundle adjustment's tracks only (``SiftOptions.track_window``): the
+        essential matrix's pose (``|t| = 1``) and its inlier matches as the evidence (source ``keypoints``,
+        ``scale_m`` 0: no metric scale, no plane matches), or ``None`` below ``track_min_inliers`` inliers. Faster
+        than :meth:`hypotheses`: no homography, RANSAC from 100 hypotheses up, no pose choice."""
+        m = self.match(kp_a, kp_b)
+        if len(m) < self.options.track_min_inliers:
+            return None
+        xy_a, xy_b = kp_a.xy[m[:, 0]], kp_b.xy[m[:, 1]]
+        est = self.relative_pose(xy_a, xy_b, K_a, K_b, (kp_a.width, kp_a.height), (kp_b.width, kp_b.height),
+                                 max_error_px, seed=a, min_trials=100)
+        count = 0 if est is None else int(est.inliers.sum())
+        if count < self.options.track_min_inliers:
+            return None
+        evidence = PoseEvidence(source="keypoints", reason="track matches", num_matches=len(m),
+                                inliers_keypoints=count, inliers_network=0, parallax_px=float("nan"), scale_m=0.0,
+                                scale_source="none", scale_points=0,
+                                inliers=MatchedPixels(xy_a[est.inliers], xy_b[est.inliers]))
+        return PairPrediction(a=int(a), b=int(b), cam_a_from_cam_b=est.cam_a_from_cam_b,
+                              matches=np.zeros((0, 2), np.int64), match_scores=np.zeros(0), evidence=evidence)
+
     def hypotheses(self, kp_a: FrameKeypoints, kp_b: FrameKeypoints, K_a: np.ndarray, K_b: np.ndarray,
                    max_error_px: float = 1.0, seed: int = 0) -> TwoViewHypotheses:
         """Match two frames and fit both two-view models on the matches (the input of ``fusion.verify``)."""
@@ -290,3 +321,69 @@ class SiftMatcher:
         hom, hom_inliers = self.homography_pose(pix.xy_a, pix.xy_b, K_a, K_b, max_error_px, seed)
         return TwoViewHypotheses(pix, essential=ess.cam_a_from_cam_b, essential_inliers=ess.inliers,
                                  homography=hom, homography_inliers=hom_inliers)
+
+
+@dataclass(frozen=True)
+class CeresBundle:
+    """What :func:`ceres_bundle_adjust` returns: the refined poses and points, and how the solve ended."""
+
+    cam_from_world: np.ndarray  # [n, 4, 4]
+    points: np.ndarray  # [P, 3] world
+    usable: bool  # Ceres' verdict on the solution
+    iterations_report: str  # Ceres' one-line report
+
+
+def ceres_bundle_adjust(K: np.ndarray, cam_from_world: np.ndarray, points: np.ndarray, frame: np.ndarray,
+                        point: np.ndarray, xy: np.ndarray, *, loss_scale_px: float = 1.0, max_iterations: int = 100,
+                        num_threads: int = 1) -> CeresBundle:
+    """COLMAP's bundle adjustment (Ceres, robust soft-L1 loss of scale ``loss_scale_px``) of the cameras
+    ``cam_from_world [n, 4, 4]`` and points ``[P, 3]`` against the observations (point ``point[o]`` seen in frame
+    ``frame[o]`` at pixel ``xy[o]``), ``K`` fixed (one ``PINHOLE`` camera); frames without observations are left
+    as they are. The gauge is COLMAP's ``TWO_CAMS_FROM_WORLD`` (one camera and the distance to a second held): the
+    caller brings the result to its own frame and scale."""
+    pycolmap = import_pycolmap()
+
+    K = np.asarray(K, np.float64)
+    n = len(cam_from_world)
+    rec = pycolmap.Reconstruction()
+    camera = pinhole_camera(K, max(1, round(2 * K[0, 2])), max(1, round(2 * K[1, 2])))
+    camera.camera_id = 1
+    rec.add_camera_with_trivial_rig(camera)
+    frame, point, xy = np.asarray(frame, np.int64), np.asarray(point, np.int64), np.asarray(xy, np.float64)
+    order = np.argsort(frame, kind="stable")
+    counts = np.bincount(frame, minlength=n)
+    starts = np.cumsum(counts) - counts
+    index_in_frame = np.empty(len(frame), np.int64)
+    index_in_frame[order] = np.arange(len(frame)) - np.repeat(starts, counts)
+    observed = np.flatnonzero(counts)
+    for i in observed:
+        image = pycolmap.Image(name=str(i), keypoints=xy[order[starts[i]:starts[i] + counts[i]]], camera_id=1,
+                               image_id=int(i) + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(cam_from_world[i], np.float64)[:3, :4]))
+    by_point = np.argsort(point, kind="stable")
+    pcounts = np.bincount(point, minlength=len(points))
+    pstarts = np.cumsum(pcounts) - pcounts
+    ids = []
+    for p in range(len(points)):
+        obs = by_point[pstarts[p]:pstarts[p] + pcounts[p]]
+        track = pycolmap.Track()
+        track.add_elements([pycolmap.TrackElement(int(frame[o]) + 1, int(index_in_frame[o])) for o in obs])
+        ids.append(rec.add_point3D(np.asarray(points[p], np.float64), track))
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
+    options.print_summary = False
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+    options.ceres.loss_function_scale = float(loss_scale_px)
+    options.ceres.solver_options.max_num_iterations = int(max_iterations)
+    options.ceres.solver_options.num_threads = int(num_threads)
+    config = pycolmap.BundleAdjustmentConfig()
+    for i in observed:
+        config.add_image(int(i) + 1)
+    config.set_constant_cam_intrinsics(1)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+    out = np.array(cam_from_world, np.float64, copy=True)
+    for i in observed:
+        out[i, :3, :4] = rec.image(int(i) + 1).cam_from_world().matrix()
+    X = np.array([rec.point3D(pid).xyz for pid in ids], np.float64).reshape(-1, 3)
+    return CeresBundle(out, X, bool(summary.is_solution_usable()), str(summary.brief_report()))

@@ -124,11 +124,13 @@ def write_predictions(predictions: SequencePredictions, path: str | Path) -> Pat
     """Write ``predictions`` to ``path`` (``.npz``, compressed) atomically; returns the path."""
     p = predictions
     pair_arrays, evidence = _pair_arrays(p.pairs, p.hits)
+    track_arrays, track_evidence = _pair_arrays(p.track_pairs, {})
     meta = {"format": FORMAT, "names": list(p.names), "width": int(p.width), "height": int(p.height),
             "intrinsics_source": p.intrinsics_source, "predictor": p.predictor, "verified": bool(p.verified),
-            "options": p.options, "timings": {k: float(v) for k, v in p.timings.items()}, "evidence": evidence}
+            "options": p.options, "timings": {k: float(v) for k, v in p.timings.items()}, "evidence": evidence,
+            "track_evidence": track_evidence}
     arrays = {"meta": np.array(json.dumps(meta)), "K": np.asarray(p.K, np.float64),
-              **_summary_arrays(p.summaries), **pair_arrays}
+              **_summary_arrays(p.summaries), **pair_arrays, **{f"track_{k}": v for k, v in track_arrays.items()}}
     if p.frame_planes:
         arrays |= _planes_arrays(p.frame_planes)
     if p.gt_world_from_cam is not None:
@@ -347,6 +349,35 @@ def _typed(arrays: dict[str, np.ndarray], n: int, path: Path) -> dict[str, np.nd
     return out
 
 
+_PAIR_KEYS = ("pair_ab", "pair_pose", "pair_match_count", "pair_matches", "pair_scores", "evidence_int",
+              "evidence_float", "inlier_count", "inliers_a", "inliers_b", "hit_pairs", "hit_k_a", "hit_k_b")
+
+
+def _track_pairs(raw: dict[str, np.ndarray], meta: dict, n: int, path: Path) -> tuple:
+    """The bundle adjustment's track pairs (``track_`` + the pair arrays, ``meta["track_evidence"]``; files written
+    before them have none), typed and shaped as the pairs are."""
+    if "track_evidence" not in meta:
+        return ()
+    if not isinstance(meta["track_evidence"], list):
+        raise _refused(path, "the metadata's track_evidence must be a list")
+    sub = {k: raw.get(f"track_{k}") for k in _PAIR_KEYS}
+    missing = [f"track_{k}" for k, v in sub.items() if v is None]
+    if missing:
+        raise _refused(path, f"it is damaged or inconsistent (the arrays {', '.join(missing)} are missing)", _AGAIN)
+    m = len(sub["pair_ab"]) if sub["pair_ab"].ndim else -1
+    typed = {}
+    for key in _PAIR_KEYS:
+        dtype, shape = _SCHEMA[key]
+        a = sub[key]
+        want = tuple({"m": m, "n": n}.get(d, d) for d in shape)
+        if a.ndim != len(want) or any(w is not None and w != d for w, d in zip(want, a.shape)):
+            raise _refused(path, f"the array track_{key} has shape {a.shape}", _AGAIN)
+        if not np.can_cast(a.dtype, dtype, "safe"):
+            raise _refused(path, f"the array track_{key} is {a.dtype}, expected {np.dtype(dtype)}")
+        typed[key] = a.astype(dtype, copy=False)
+    return _pairs(typed, list(meta["track_evidence"]))[0]
+
+
 def _read_arrays(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
     """``(metadata, arrays)`` of the archive, the metadata's format checked first."""
     try:
@@ -370,7 +401,8 @@ def _read_arrays(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
             with contextlib.suppress(InputError):  # a pickled or foreign array: no metadata of ours
                 meta = _parse_npy(buf, "meta.npy", path)
         meta = _meta(meta, path)
-        known = (_SCHEMA.keys() | _OPTIONAL.keys()) & members.keys()  # newer optional arrays are left alone
+        known = (_SCHEMA.keys() | _OPTIONAL.keys() | {f"track_{k}" for k in _PAIR_KEYS}) & members.keys()
+        # (newer optional arrays are left alone)
         return meta, {k: _parse_npy(_unpack(zf, members[k], path), members[k].filename, path)
                       for k in sorted(known)}
 
@@ -488,6 +520,14 @@ def _check_pairs(p: SequencePredictions, path: Path) -> None:
             _finite(path, f"{tag}'s evidence", floats[~np.isnan(floats)], 0.0)  # NaN: not measured
             if e.inliers is not None:
                 _finite(path, f"{tag}'s inliers", [e.inliers.xy_a, e.inliers.xy_b], -MAX_METRES, MAX_METRES)
+    for pair in p.track_pairs:
+        if not (0 <= pair.a < pair.b < n):
+            raise _refused(path, f"track pair ({pair.a}, {pair.b}) does not name two frames of {n} in order", _AGAIN)
+        _pose(path, f"track pair ({pair.a}, {pair.b})'s pose", pair.cam_a_from_cam_b)
+        e = pair.evidence
+        if e is not None and e.inliers is not None:
+            _finite(path, f"track pair ({pair.a}, {pair.b})'s inliers", [e.inliers.xy_a, e.inliers.xy_b], -MAX_METRES,
+                    MAX_METRES)
     for (a, b), h in p.hits.items():
         if (h.k_a < -1).any() or (h.k_b < -1).any() or (h.k_a >= planes[a]).any() or (h.k_b >= planes[b]).any():
             raise _refused(path, f"the plane hits of pair ({a}, {b}) name planes its frames do not have", _AGAIN)
@@ -517,6 +557,7 @@ def read_predictions(path: str | Path) -> SequencePredictions:
             gt_world_from_cam=z.get("gt_world_from_cam"), intrinsics_source=meta["intrinsics_source"],
             predictor=meta["predictor"], verified=meta["verified"], options=meta["options"],
             timings={k: float(v) for k, v in meta["timings"].items()},
+            track_pairs=_track_pairs(raw, meta, len(names), path),
         )
     except (ValueError, IndexError, ShapelyError) as e:
         raise _refused(path, f"it is damaged or inconsistent ({type(e).__name__}: {e})", _AGAIN) from None

@@ -1,0 +1,107 @@
+"""Our trajectory (default, and without the bundle adjustment) beside COLMAP's incremental SfM, on the same frames
+with the same K, against the ground-truth poses.
+
+    python benchmarks/bench_trajectory_colmap.py DIR [--stride S] [--max-frames N] [--intrinsics K.txt]
+        [--gt-poses-tum POSES.txt] [--no-colmap] [--json F]
+
+One process: the frames are read once; ours is ``pipeline.predict`` then ``pipeline.fuse`` with the default
+options, and ``fuse`` again on the same predictions with ``bundle.enabled = False`` (so the two differ only by the
+bundle adjustment); COLMAP is ``io.colmap.run_sequence_sfm`` (what ``reconstruct --colmap`` runs: SIFT on CPU,
+sequential matching, incremental mapping, K fixed). Per method: ATE after the Sim(3) alignment (metres of the
+ground truth), median rotation and translation-direction errors of the adjacent pairs, frames posed, seconds.
+Ours' seconds are predict + fuse (no file writing); without the bundle adjustment, predict + that fuse. Where our
+time goes: the stage timings of the default run. A shared machine is noisy: compare within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from seqplanes.io.colmap import compare_trajectories, quiet_logging, run_sequence_sfm  # noqa: E402
+from seqplanes.io.frames import read_frames  # noqa: E402
+from seqplanes.jobs import load_predictor  # noqa: E402
+from seqplanes.pipeline import ReconstructOptions, fuse, predict  # noqa: E402
+
+KEYS = ("ate", "rel_rot_deg_median", "rel_tdir_deg_median", "frames")
+
+
+def _errors(world_from_cam, gt) -> dict:
+    r = compare_trajectories(world_from_cam, gt)
+    return {k: r[k] for k in KEYS} if r else {k: float("nan") for k in KEYS} | {"frames": 0}
+
+
+def run(path: str, *, stride: int = 1, max_frames: int | None = None, intrinsics: str | None = None,
+        gt_poses_tum: str | None = None, colmap: bool = True) -> dict:
+    frames = read_frames(path, intrinsics=intrinsics, stride=stride, max_frames=max_frames, gt_poses_tum=gt_poses_tum)
+    gt = frames.gt_world_from_cam
+    if gt is None:
+        raise SystemExit(f"{path} has no ground-truth poses (give --gt-poses-tum for a folder of images)")
+    predictor, _ = load_predictor()
+    options = ReconstructOptions()
+    t = time.perf_counter()
+    predictions = predict(frames, predictor, options)
+    t_predict = time.perf_counter() - t
+    t = time.perf_counter()
+    scene = fuse(predictions, options)
+    t_fuse = time.perf_counter() - t
+    no_bundle = dataclasses.replace(options, bundle=dataclasses.replace(options.bundle, enabled=False))
+    t = time.perf_counter()
+    plain = fuse(predictions, no_bundle)
+    t_plain = time.perf_counter() - t
+    out = {"input": path, "stride": stride, "max_frames": max_frames, "frames": len(frames),
+           "ours": _errors(scene.world_from_cam, gt) | {"seconds": t_predict + t_fuse},
+           "ours_no_bundle": _errors(plain.world_from_cam, gt) | {"seconds": t_predict + t_plain},
+           "ours_stages": {k: round(v, 2) for k, v in scene.timings.items()},
+           "ours_bundle": scene.info.get("bundle")}
+    if colmap:
+        quiet_logging(silent=True)
+        with tempfile.TemporaryDirectory(prefix="bench-colmap-") as work:
+            t = time.perf_counter()
+            sfm = run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1))
+            seconds = time.perf_counter() - t
+        out["colmap"] = _errors(sfm.world_from_cam, gt) | {"seconds": seconds, "registered": sfm.num_registered,
+                                                           "stages": {k: round(v, 2) for k, v in sfm.timings.items()}}
+    return out
+
+
+def table(result: dict) -> str:
+    rows = [f"{result['input']} stride {result['stride']}, {result['frames']} frames",
+            f"{'method':16s} {'ATE m':>8s} {'rot deg':>8s} {'tdir deg':>9s} {'frames':>7s} {'seconds':>8s}"]
+    for name in ("ours", "ours_no_bundle", "colmap"):
+        if name in result:
+            r = result[name]
+            rows.append(f"{name:16s} {r['ate']:8.4f} {r['rel_rot_deg_median']:8.3f} {r['rel_tdir_deg_median']:9.2f} "
+                        f"{r['frames']:7d} {r['seconds']:8.1f}")
+    return "\n".join(rows)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("input")
+    p.add_argument("--stride", type=int, default=1)
+    p.add_argument("--max-frames", type=int)
+    p.add_argument("--intrinsics")
+    p.add_argument("--gt-poses-tum")
+    p.add_argument("--no-colmap", action="store_true")
+    p.add_argument("--json")
+    args = p.parse_args(argv)
+    result = run(args.input, stride=args.stride, max_frames=args.max_frames, intrinsics=args.intrinsics,
+                 gt_poses_tum=args.gt_poses_tum, colmap=not args.no_colmap)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1, default=str))
+    print(json.dumps(result, indent=1, default=str))
+    print(table(result))
+
+
+if __name__ == "__main__":
+    main()
