@@ -569,7 +569,7 @@ def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
 
 # the pipeline's fine timings (Scene.timings keys) grouped into the stages users see; every key but "total" has one
 STAGE_GROUPS = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "keypoints": ("keypoints",),
-                "pairing": ("pair", "verify", "refine"),
+                "pairing": ("pair", "verify", "refine", "track_pairs"),
                 "fusion": ("chain", "bundle", "tracks", "reassociate", "planes", "adjust", "extents"),
                 "multi-view planes": ("multiview",),
                 "colmap": ("colmap",), "writing": ("writing",)}

@@ -351,9 +351,9 @@ def test_track_pair_of_two_room_frames_is_their_essential_matrix():
 
 
 def test_track_pairs_are_predicted_saved_and_read_back(tmp_path):
-    """predict matches frame i with i - 2 .. i - track_window for the tracks (examples/room, 4 frames: (0, 2),
-    (1, 3), (0, 3)); the predictions file keeps them, a file whose track pair names a frame it lacks is refused, and
-    track_window 1 makes none."""
+    """predict matches frame i with i - 2 .. i - track_window for the tracks (examples/room, 4 frames, window 3:
+    (0, 2), (1, 3), (0, 3); the default window 2: (0, 2), (1, 3)); the predictions file keeps them, a file whose
+    track pair names a frame it lacks is refused, and track_window 1 makes none."""
     import dataclasses
 
     from seqplanes.io.frames import read_frames
@@ -364,7 +364,8 @@ def test_track_pairs_are_predicted_saved_and_read_back(tmp_path):
 
     frames = read_frames("examples/room", max_frames=4)
     oracle = OraclePredictor.from_frames(frames, pose_noise_deg=2.0, seed=3)
-    pred = predict(frames, oracle)
+    assert sorted((p.a, p.b) for p in predict(frames, oracle).track_pairs) == [(0, 2), (1, 3)]
+    pred = predict(frames, oracle, ReconstructOptions(sift=SiftOptions(track_window=3)))
     assert sorted((p.a, p.b) for p in pred.track_pairs) == [(0, 2), (0, 3), (1, 3)]
     for p in pred.track_pairs:
         T = g.relative_pose(frames.gt_world_from_cam[p.a], frames.gt_world_from_cam[p.b])

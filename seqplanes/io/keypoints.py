@@ -68,7 +68,7 @@ class SiftOptions:
     num_threads: int = 1
     # frame i is also matched with frames i - 2 .. i - track_window for the tracks of the bundle adjustment (matches
     # and an essential matrix only, no pose choice: fusion/bundle.py); 1: adjacent pairs only
-    track_window: int = 5
+    track_window: int = 2
     track_min_inliers: int = 15  # a track pair with fewer essential-matrix inliers gives no matches
 
     def __post_init__(self):
