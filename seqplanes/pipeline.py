@@ -59,7 +59,7 @@ from seqplanes.fusion.verify import (
     needs_retry,
     stronger,
 )
-from seqplanes.fusion.visibility import VisibilityOptions, drop_see_through
+from seqplanes.fusion.visibility import VisibilityOptions, drop_see_through, drop_single_frame
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import (
@@ -589,11 +589,13 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
             merged, unconfirmed = drop_unconfirmed(merged, summaries, world_from_cam, pair_partners(pairs),
                                                    min_share=options.merge.unconfirmed_min_share,
                                                    depth_ratio=options.merge.unconfirmed_depth_ratio)
-    see_through = None
+    see_through = single_dropped = None
     if options.visibility.enabled and "multiview" in extra:
         with timings.section("tracks"):
             merged, see_through = drop_see_through(merged, summaries, world_from_cam, options.visibility,
                                                    trusted_links(pairs, n, predictions.verified))
+            if options.visibility.drop_single_frame:
+                merged, single_dropped = drop_single_frame(merged, summaries)
     if points is not None:
         with timings.section("planes"):
             merged, track_refits = refit_track_planes(merged, points, world_from_cam)
@@ -612,7 +614,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         tracks=track_stats | {"from_matches": len(matched), "final": len(merged)}
         | ({"reassociated": tracks.joined} if options.merge.reassociate else {})
         | ({"unconfirmed_dropped": unconfirmed} if unconfirmed is not None else {})
-        | ({"seen_through_dropped": see_through} if see_through is not None else {}),
+        | ({"seen_through_dropped": see_through} if see_through is not None else {})
+        | ({"single_frame_dropped": single_dropped} if single_dropped is not None else {}),
         refine=refine_info, adjust=adjust_info, **extra,
     )
     return Scene(

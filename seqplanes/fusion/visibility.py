@@ -4,7 +4,9 @@ A frame that looks at a place and sees a surface at depth ``z`` says the space i
 whose plane, moved into that frame, lies well in front of what the frame sees there (nearer than ``z / ratio``)
 contradicts it. Each track's observations are sampled on their masks and their planes, moved into the frames
 around them that do not observe the track, and compared with those frames' own fused planar depth; a track that
-most of those looks contradict is dropped (:func:`drop_see_through`). The first-hit rendering of a scene lets one
+most of those looks contradict is dropped (:func:`drop_see_through`). And a plane that only one frame has, where the
+multi-view stage compared that frame's planes with the pixels of its neighbours, is one that the neighbours saw
+and did not confirm: it is dropped too (:func:`drop_single_frame`). The first-hit rendering of a scene lets one
 such plane hide every correct surface behind it, so this is where a wrong frame plane costs the most (depth-map
 fusion's visibility test, e.g. Merrell et al., ICCV 2007, applied to planes).
 """
@@ -33,9 +35,12 @@ class VisibilityOptions:
     min_samples: int = 30  # ... when at least this many samples were judged
     samples: int = 60  # samples per observation
     grid: int = 4  # the frames' depth maps at 1/grid of their summary's resolution
+    # a track of one observation is dropped when the multi-view stage scored its frame against neighbouring frames
+    drop_single_frame: bool = True
 
     def __post_init__(self):
         validate.flag(self.enabled, "option visibility.enabled")
+        validate.flag(self.drop_single_frame, "option visibility.drop_single_frame")
         for name in ("window", "min_samples", "samples", "grid"):
             validate.integer(getattr(self, name), f"option visibility.{name}", low=1)
         validate.number(self.ratio, "option visibility.ratio", low=1.0)
@@ -106,3 +111,22 @@ def drop_see_through(merged: Sequence[TrackPlane], summaries: Sequence[FrameSumm
         else:
             kept.append(t)
     return kept, dropped
+
+
+def _scored(summary: FrameSummary) -> bool:
+    """Whether the multi-view stage scored any of the frame's planes against neighbouring frames."""
+    return summary.plane_zncc is not None and bool(np.isfinite(np.asarray(summary.plane_zncc, np.float64)).any())
+
+
+def drop_single_frame(merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary]
+                      ) -> tuple[list[TrackPlane], int]:
+    """The tracks without those of a single observation in a frame that the multi-view stage scored against its
+    neighbours (module docstring): ``(kept, dropped)``. A frame the stage could not pair with a neighbour (no
+    trusted link, too short or too long a baseline) keeps its single-frame planes: nothing judged them.
+
+    Measured (session 16, v8, Ceres bundle adjustment; scene delta1 of the used views / tracks): HoloLens stride 2
+    0.596 / 599 -> 0.608 / 198 (dropping every single-frame track: 0.611 / 166), stride 10 0.155 / 174 unchanged
+    (no frame there is scored; dropping every single-frame track: 0.089), ``examples/room`` 0.917 / 43 ->
+    0.917 / 37."""
+    kept = [t for t in merged if len(t.observations) > 1 or not _scored(summaries[t.observations[0][0]])]
+    return kept, len(merged) - len(kept)

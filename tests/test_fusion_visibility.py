@@ -1,0 +1,72 @@
+"""The visibility rules of fusion/visibility.py on exact geometry: a plane that the frames around it see through is
+dropped and the surface they see is kept; a plane only one frame has is dropped where the multi-view stage compared
+that frame with its neighbours, and kept where nothing judged it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from seqplanes import geometry as g
+from seqplanes.fusion.merge import mask_outlines
+from seqplanes.fusion.visibility import VisibilityOptions, drop_see_through, drop_single_frame
+from seqplanes.types import FrameSummary, TrackPlane
+
+W, H = 64, 48
+K = np.array([[60.0, 0, W / 2], [0, 60.0, H / 2], [0, 0, 1]])
+POSES = np.stack([g.make_pose(np.eye(3), np.array([0.1 * i, 0.0, 0.0])) for i in range(5)])
+WALL = (np.array([0.0, 0.0, 1.0]), 3.0)  # z = 3 in the world: n . X = d, d > 0 from every camera
+
+
+def _frame(planes, zncc=None):
+    """A frame summary whose planes ``[(camera normal, offset, [u0, u1) columns)]`` cover those image columns."""
+    labels = np.full((H, W), -1)
+    for k, (_, _, (u0, u1)) in enumerate(planes):
+        labels[:, u0:u1] = k
+    P = len(planes)
+    areas = np.bincount(labels[labels >= 0].ravel(), minlength=P)
+    return FrameSummary(K=K, width=W, height=H, normals=np.array([p[0] for p in planes], float),
+                        offsets=np.array([p[1] for p in planes], float), weights=areas.astype(float),
+                        outlines=mask_outlines(labels, P), colors=np.zeros((P, 3)), areas=areas,
+                        plane_zncc=None if zncc is None else np.asarray(zncc, float))
+
+
+def _in_camera(world_plane, world_from_cam):
+    n, d = world_plane
+    R, t = world_from_cam[:3, :3], world_from_cam[:3, 3]
+    return R.T @ n, d - n @ t  # n_c . X_c = d_c
+
+
+def test_a_plane_the_neighbours_see_through_is_dropped_and_the_wall_behind_it_kept():
+    ghost = (np.array([0.0, 0.0, 1.0]), 1.5)  # a plane at z = 1.5 that only frame 2 has, in front of the wall
+    summaries = []
+    for i, T in enumerate(POSES):
+        wall = _in_camera(WALL, T)
+        planes = [(*wall, (0, W))] if i != 2 else [(*wall, (0, W // 2)), (*_in_camera(ghost, T), (W // 2, W))]
+        summaries.append(_frame(planes))
+    wall_track = TrackPlane(tuple((i, 0) for i in range(5)), WALL[0], WALL[1])
+    ghost_track = TrackPlane(((2, 1),), ghost[0], ghost[1])
+    kept, dropped = drop_see_through([wall_track, ghost_track], summaries, POSES, VisibilityOptions())
+    assert dropped == 1 and kept == [wall_track]
+    # the same plane where it really is (on the wall) is seen, not seen through
+    on_wall = TrackPlane(((2, 1),), WALL[0], WALL[1])
+    summaries[2] = _frame([(*_in_camera(WALL, POSES[2]), (0, W // 2)), (*_in_camera(WALL, POSES[2]), (W // 2, W))])
+    kept, dropped = drop_see_through([wall_track, on_wall], summaries, POSES, VisibilityOptions())
+    assert dropped == 0 and len(kept) == 2
+
+
+def test_a_single_frame_plane_is_dropped_only_where_the_neighbours_judged_its_frame():
+    wall = [_in_camera(WALL, T) for T in POSES]
+    scored = [_frame([(*wall[i], (0, W))], zncc=[0.8]) for i in range(5)]
+    unscored = [_frame([(*wall[i], (0, W))], zncc=[np.nan]) for i in range(5)]
+    never = [_frame([(*wall[i], (0, W))]) for i in range(5)]  # no multi-view stage at all
+    long_track = TrackPlane(((0, 0), (1, 0)), WALL[0], WALL[1])
+    single = TrackPlane(((3, 0),), WALL[0], WALL[1])
+    assert drop_single_frame([long_track, single], scored) == ([long_track], 1)
+    assert drop_single_frame([long_track, single], unscored) == ([long_track, single], 0)
+    assert drop_single_frame([long_track, single], never) == ([long_track, single], 0)
+    # a frame of which one plane was scored counts as judged
+    partly = list(unscored)
+    partly[3] = dataclasses.replace(unscored[3], plane_zncc=np.array([0.1]))
+    assert drop_single_frame([single], partly) == ([], 1)
