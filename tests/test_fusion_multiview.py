@@ -95,6 +95,21 @@ def test_refinement_recovers_a_perturbed_plane():
     assert np.degrees(np.arccos(np.clip(fit.normal @ n_true, -1, 1))) < 0.5
 
 
+def test_a_normal_beyond_the_tilt_search_is_found_among_the_frames_other_normals():
+    n_true = np.array([0.25, -0.15, 1.0])
+    n_true /= np.linalg.norm(n_true)
+    ref, *sources = views([(n_true, 2.8)])
+    n0 = mv._tilted(n_true, np.array([np.radians(30.0)]), np.array([0.0]))[0]  # 30 deg off: the tilts reach 15.5
+    alone = mv.refine_plane(ref, sources, centres_everywhere(6), n0, 2.8, mv.MultiviewOptions())
+    assert np.degrees(np.arccos(np.clip(alone.normal @ n_true, -1, 1))) > 10.0
+    others = np.array([[0.0, 1.0, 0.0], n_true])  # a floor seen edge-on is skipped; the true normal is another plane's
+    fit = mv.refine_plane(ref, sources, centres_everywhere(6), n0, 2.8, mv.MultiviewOptions(), others)
+    assert fit.source == "pixels" and abs(fit.offset / 2.8 - 1) < 0.01
+    assert np.degrees(np.arccos(np.clip(fit.normal @ n_true, -1, 1))) < 0.5
+    off = mv.refine_plane(ref, sources, centres_everywhere(6), n0, 2.8, mv.MultiviewOptions(alt_steps=0), others)
+    assert off.normal @ alone.normal == pytest.approx(1.0) and off.offset == pytest.approx(alone.offset)
+
+
 def test_a_texture_less_segment_keeps_its_prior():
     ref, *sources = views([WALL], flat=True)
     textured = mv.texture(ref.grey, 7) > mv.MultiviewOptions().min_std

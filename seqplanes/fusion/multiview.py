@@ -91,6 +91,10 @@ class MultiviewOptions:
     point_unique: int = 3  # depth steps either side of the best ...
     point_margin: float = 0.15  # ... beyond which no depth may score within this of it
     point_voxel: float = 0.02  # the points thinned to one per voxel of this size (the trajectory's units)
+    # the frame's other planes' normals (more than ``alt_min_deg`` from a plane's own) are hypotheses of its plane
+    # too, each with an offset sweep of ``alt_steps`` steps (0: only the plane's own normal; docs/architecture.md)
+    alt_steps: int = 7
+    alt_min_deg: float = 15.0
 
     def __post_init__(self):
         validate.flag(self.enabled, "option multiview.enabled")
@@ -101,6 +105,8 @@ class MultiviewOptions:
                      "smooth"):
             validate.integer(getattr(self, name), f"option multiview.{name}", low=1)
         validate.flag(self.rematch, "option multiview.rematch")
+        validate.integer(self.alt_steps, "option multiview.alt_steps", low=0)
+        validate.number(self.alt_min_deg, "option multiview.alt_min_deg", low=0, high=180)
         validate.flag(self.points, "option multiview.points")
         validate.integer(self.point_step, "option multiview.point_step", low=1)
         validate.integer(self.point_depths, "option multiview.point_depths", low=3)
@@ -258,7 +264,7 @@ def _mean_scores(scores: np.ndarray) -> np.ndarray:
 
 
 def refine_plane(ref: View, sources: Sequence[View], centres: np.ndarray, normal: np.ndarray, offset: float,
-                 options: MultiviewOptions) -> PlaneFit:
+                 options: MultiviewOptions, alternatives: np.ndarray | None = None) -> PlaneFit:
     """Choose and refine one plane (``n . X = offset``, reference camera) by its patches ``centres [M, 2]``."""
     normal = np.asarray(normal, dtype=np.float64)
     if len(centres) < options.min_textured:
@@ -267,6 +273,20 @@ def refine_plane(ref: View, sources: Sequence[View], centres: np.ndarray, normal
     score = lambda N, D: _mean_scores(scorer(N / D[:, None]))  # noqa: E731
     before = float(score(normal[None], np.array([offset]))[0])
     best_n, best_d, best = normal, float(offset), before
+    if alternatives is not None and len(alternatives) and options.alt_steps > 0:
+        # the offset each alternative normal gives the segment's proposal depth at the centres' mean ray
+        ray = np.append((centres.mean(0) - ref.K[:2, 2]) / np.diag(ref.K)[:2], 1.0)
+        z = offset / max(float(normal @ ray), 1e-6)
+        alt = [(n, float(n @ ray) * z) for n in alternatives if float(n @ ray) * z > 0 and float(n @ ray) > 0.05]
+        if alt:
+            span = _ROUNDS[0][0]
+            S = np.linspace(-span, span, options.alt_steps)
+            N = np.concatenate([np.repeat(n[None], len(S), 0) for n, _ in alt])
+            D = np.concatenate([d * np.exp(S) for _, d in alt])
+            s_alt = score(N, D)
+            k = int(np.argmax(s_alt))
+            if s_alt[k] > best:
+                best_n, best_d, best = N[k], float(D[k]), float(s_alt[k])
     for span_s, steps_s, span_deg, steps_t in _ROUNDS:
         N, D = _grid(best_n, best_d, span_s, steps_s, span_deg, steps_t)
         s = score(N, D)
@@ -549,7 +569,10 @@ def _frame(summary: FrameSummary, ref: View, sources: Sequence[View], size, opti
     fits = []
     for k in range(summary.num_planes):
         centres = _patch_centres(labels, k, textured, options.samples, options.radius * options.step + options.margin)
-        fit = refine_plane(ref, sources[-options.search_views:], centres, normals[k], offsets[k], options)
+        others = [summary.normals[j] for j in range(summary.num_planes) if j != k and float(
+            summary.normals[j] @ summary.normals[k]) < np.cos(np.radians(options.alt_min_deg))]
+        fit = refine_plane(ref, sources[-options.search_views:], centres, normals[k], offsets[k], options,
+                           np.array(others).reshape(-1, 3))
         fits.append(fit)
         tally.add_fit(fit)
         normals[k], offsets[k] = fit.normal, fit.offset
