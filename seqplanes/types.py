@@ -22,11 +22,14 @@ class Frames:
 
     images: object  # Sequence[np.ndarray [H, W, 3] uint8] or an ImageSource with __len__ / __getitem__
     names: tuple[str, ...]  # file names, in sequence order (natural sort)
-    K: np.ndarray  # [3, 3] intrinsics of the images as given
+    # [3, 3] intrinsics of the images as given; None only between io.frames.read_frames(..., intrinsics_required=
+    # False) and calibration.with_intrinsics, for frames that carry none
+    K: np.ndarray | None
     width: int
     height: int
     gt_world_from_cam: np.ndarray | None = None  # [n, 4, 4] ground truth, or None
-    intrinsics_source: str = "cameras.json"  # how K was obtained: cameras.json | --intrinsics FILE | --fov DEG
+    # how K was obtained: cameras.json | --intrinsics FILE | --fov DEG | exif FocalLengthIn35mmFilm=26 | estimated ...
+    intrinsics_source: str = "cameras.json"
     root: str | None = None  # folder the frames came from
     gt_plane_ids: object | None = None  # optional lazy [n] of [H, W] uint16 ground-truth plane id maps (synthetic)
     # optional lazy [n] of [h, w] float32 ground-truth z-depth in metres, 0 = invalid (depth/*.png: synthetic or a

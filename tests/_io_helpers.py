@@ -177,3 +177,36 @@ def assert_same_pairs(a: Scene, b: Scene) -> None:
         np.testing.assert_array_equal(p.cam_a_from_cam_b, q.cam_a_from_cam_b)
         np.testing.assert_array_equal(p.matches, q.matches)
         np.testing.assert_array_equal(p.match_scores, q.match_scores)
+
+
+# EXIF tags of the focal length and orientation, for writing test images (io.frames reads them)
+EXIF_TAGS = {"ORIENTATION": 0x0112, "FOCAL_LENGTH": 0x920A, "FOCAL_35MM": 0xA405, "PLANE_X": 0xA20E,
+             "PLANE_Y": 0xA20F, "PLANE_UNIT": 0xA210, "PIXEL_X": 0xA002, "PIXEL_Y": 0xA003}
+
+
+def exif_bytes(orientation: int = 1, **tags) -> bytes:
+    """EXIF for ``Image.save(..., exif=)``: the orientation in IFD0, ``tags`` (``EXIF_TAGS`` names) in the Exif IFD."""
+    from PIL import Image
+
+    ex = Image.Exif()
+    ex[EXIF_TAGS["ORIENTATION"]] = orientation
+    ifd = ex.get_ifd(0x8769)
+    for name, value in tags.items():
+        ifd[EXIF_TAGS[name]] = value
+    return ex.tobytes()
+
+
+def pixel_blocks(size, seed=0) -> np.ndarray:
+    """``[h, w, 3]`` uint8 random colour blocks of 8 x 8 pixels (what JPEG and HEIC keep nearly exactly)."""
+    w, h = size
+    cells = np.random.default_rng(seed).integers(0, 255, (h // 8, w // 8, 3))
+    return np.kron(cells, np.ones((8, 8, 1))).astype(np.uint8)
+
+
+def exif_jpeg(path: Path, size=(64, 48), seed=0, orientation: int = 1, **tags) -> np.ndarray:
+    """Write a JPEG of :func:`pixel_blocks` with :func:`exif_bytes`; returns its pixels as stored."""
+    from PIL import Image
+
+    pixels = pixel_blocks(size, seed)
+    Image.fromarray(pixels).save(path, exif=exif_bytes(orientation, **tags), quality=95)
+    return pixels

@@ -1,16 +1,19 @@
 """Read and validate the input of ``seqplanes reconstruct``: a sequence folder (``rgb/`` + ``cameras.json``) or a
-bare folder of images, with intrinsics, optional ground-truth poses and plane-id maps, as lazy ``types.Frames``.
+bare folder of images (PNG, JPEG, HEIC), with intrinsics (given, or the focal length a camera wrote in EXIF),
+optional ground-truth poses and plane-id maps, as lazy ``types.Frames``.
 
 Every image header is checked up front (cheap: no pixel decoding), so a bad input fails before anything is written.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import re
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,13 +34,29 @@ from seqplanes.io.sequence_folder import (
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames
 
-# Pillow modes we turn into 8-bit RGB; anything else (16-bit, float) is not a colour frame.
 _EXIF_ORIENTATION = 0x0112
+# EXIF tags of the focal length (CIPA DC-008): the Exif sub-IFD and what it holds
+_EXIF_IFD = 0x8769
+_FOCAL_LENGTH, _FOCAL_35MM = 0x920A, 0xA405
+_FOCAL_PLANE_X, _FOCAL_PLANE_Y, _FOCAL_PLANE_UNIT = 0xA20E, 0xA20F, 0xA210
+_PIXEL_X, _PIXEL_Y = 0xA002, 0xA003
+# FocalPlaneResolutionUnit -> millimetres per unit (2 inch, 3 cm; 4 mm and 5 um are written by some cameras)
+_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 1e-3}
+FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)  # 43.27 mm: the 35 mm film frame (36 x 24 mm)
+# Pillow modes we turn into 8-bit RGB; anything else (16-bit, float) is not a colour frame.
 _COLOUR_MODES = {"RGB", "RGBA", "RGBX", "L", "LA", "P", "PA", "CMYK", "YCbCr"}
+_FORMATS = ("PNG", "JPEG", "MPO", "HEIF")
 
 log = logging.getLogger("seqplanes")
 
 
+@functools.cache
+def _register_heif() -> None:
+    """Let Pillow open HEIC/HEIF (pillow-heif), once, when the first image is opened (not at import: importing the
+    package fills no registries)."""
+    from pillow_heif import register_heif_opener
+
+    register_heif_opener()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -48,6 +67,7 @@ log = logging.getLogger("seqplanes")
 def _decode_rgb(path: Path) -> np.ndarray:
     from PIL import Image, ImageOps
 
+    _register_heif()
     try:
         with warnings.catch_warnings(), Image.open(path) as im:
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # sizes were checked with the header
@@ -164,29 +184,94 @@ def _depth_source(root: Path, names: Sequence[str]) -> DepthSource | None:
     return DepthSource(paths, width, height)
 
 
-def _check_header(path: Path) -> tuple[int, int]:
-    """``(width, height)`` of an image, reading the header only (PNG chunks are CRC-checked, JPEG markers parsed)."""
+@dataclass(frozen=True)
+class ExifFocal:
+    """The focal length in pixels an image's EXIF gives, in the image as shown (after its EXIF orientation)."""
+
+    fx: float
+    fy: float
+    tags: str  # what gave it, for Frames.intrinsics_source: "FocalLengthIn35mmFilm=26"
+
+
+def _positive(value) -> float | None:
+    """An EXIF number (int or rational) as a positive finite float, else None (0 means 'unknown' in EXIF)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    return v if math.isfinite(v) and v > 0 else None
+
+
+def exif_focal(exif, width: int, height: int, turned: bool) -> ExifFocal | None:
+    """The focal length in pixels that an image's EXIF (a Pillow ``Image.Exif``) gives for a ``width x height``
+    image as shown (``turned``: its orientation turns the stored image by 90 degrees), or None.
+
+    ``FocalLengthIn35mmFilm`` first, with the diagonal convention: the 35 mm-equivalent focal length is the one that
+    gives a 36 x 24 mm frame (diagonal 43.27 mm) the image's diagonal field of view, so
+    ``f_px = f35 * hypot(W, H) / 43.27``. Phones write it so (an iPhone 8 at 4032 x 3024: 3.99 mm on a 4.92 x 3.69
+    mm sensor, 28 written; the 36 mm width convention would give 29), and the two conventions agree on 3:2 images.
+    The tag is whole millimetres, so K is exact only to +-0.5 / f35 (2% at 26 mm). Else ``FocalLength`` with
+    ``FocalPlaneX/YResolution`` (pixels per ``FocalPlaneResolutionUnit`` on the sensor, for an image of
+    ``PixelX/YDimension``; rescaled to this image's size)."""
+    ifd = exif.get_ifd(_EXIF_IFD)
+    f35 = _positive(ifd.get(_FOCAL_35MM))
+    if f35 is not None:
+        f = f35 * math.hypot(width, height) / FULL_FRAME_DIAGONAL_MM
+        return ExifFocal(f, f, f"FocalLengthIn35mmFilm={f35:g}")
+    f_mm = _positive(ifd.get(_FOCAL_LENGTH))
+    res_x, res_y = _positive(ifd.get(_FOCAL_PLANE_X)), _positive(ifd.get(_FOCAL_PLANE_Y))
+    unit = _UNIT_MM.get(ifd.get(_FOCAL_PLANE_UNIT, 2))  # the tag's default unit is the inch
+    if f_mm is None or res_x is None or unit is None:
+        return None
+    res_y = res_y or res_x
+    stored_w, stored_h = (height, width) if turned else (width, height)
+    # the resolutions are of the sensor's full image; a resized copy says its original size in PixelX/YDimension
+    scale_x = stored_w / (_positive(ifd.get(_PIXEL_X)) or stored_w)
+    scale_y = stored_h / (_positive(ifd.get(_PIXEL_Y)) or stored_h)
+    fx, fy = f_mm * res_x / unit * scale_x, f_mm * res_y / unit * scale_y
+    if turned:
+        fx, fy = fy, fx
+    unit_name = {2: "inch", 3: "cm", 4: "mm", 5: "um"}[ifd.get(_FOCAL_PLANE_UNIT, 2)]
+    return ExifFocal(fx, fy, f"FocalLength={f_mm:g}mm FocalPlaneXResolution={res_x:g}/{unit_name}")
+
+
+@dataclass(frozen=True)
+class _Header:
+    size: tuple[int, int]  # (width, height) as shown, after the EXIF orientation
+    focal: ExifFocal | None  # what the image's EXIF says of the focal length
+
+
+def _check_header(path: Path) -> _Header:
+    """An image's size (reading the header only: PNG chunks are CRC-checked, JPEG markers parsed) and EXIF focal
+    length."""
     from PIL import Image, UnidentifiedImageError
 
+    _register_heif()
+    focal = None
     try:
         with warnings.catch_warnings(), Image.open(path) as im:
             # our pixel limit is below Pillow's bomb warning (89 MP); its error (179 MP) is reported as ours below
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             size, mode, fmt = im.size, im.mode, im.format
-            # JPEG EXIF orientation 5-8 turns the picture by 90 degrees when decoded (PNG: verify must come first)
-            if fmt in ("JPEG", "MPO") and im.getexif().get(_EXIF_ORIENTATION, 1) in (5, 6, 7, 8):
-                size = size[::-1]
+            if fmt in ("JPEG", "MPO", "HEIF"):
+                exif = im.getexif()
+                # JPEG EXIF orientation 5-8 turns the picture by 90 degrees when decoded (pillow-heif has applied
+                # a HEIF's rotation already and reports the size as shown)
+                turned = fmt != "HEIF" and exif.get(_EXIF_ORIENTATION, 1) in (5, 6, 7, 8)
+                if turned:
+                    size = size[::-1]
+                focal = exif_focal(exif, size[0], size[1], turned)
             if fmt == "PNG":
                 im.verify()  # walks the chunk CRCs without inflating pixels: catches truncation and corruption
     except UnidentifiedImageError as e:
-        raise InputError(f"{path} is not a readable PNG or JPEG image; replace or remove it") from e
+        raise InputError(f"{path} is not a readable PNG or JPEG image (nor HEIC); replace or remove it") from e
     except Image.DecompressionBombError:
         raise InputError(f"{path} claims more than {2 * Image.MAX_IMAGE_PIXELS / 1e6:.0f} megapixels, far above the "
                          f"limit of {validate.MAX_IMAGE_PIXELS / 1e6:.0f} megapixels; downscale it or remove it "
                          "(docs/formats.md, Limits)") from None
     except (OSError, SyntaxError, ValueError) as e:
         raise InputError(f"{path} is corrupt or truncated ({e}); re-export it or remove it") from e
-    if fmt not in ("PNG", "JPEG", "MPO"):
+    if fmt not in _FORMATS:
         raise InputError(f"{path} is a {fmt} file with an image suffix; convert it to PNG or JPEG")
     if mode not in _COLOUR_MODES:
         raise InputError(
@@ -194,7 +279,34 @@ def _check_header(path: Path) -> tuple[int, int]:
         )
     if size[0] <= 0 or size[1] <= 0:
         raise InputError(f"{path} has an empty image size {size}; replace or remove it")
-    return validate.image_size(int(size[0]), int(size[1]), str(path))
+    return _Header(validate.image_size(int(size[0]), int(size[1]), str(path)), focal)
+
+
+def _exif_intrinsics(paths: Sequence[Path], headers: Sequence[_Header], width: int,
+                     height: int) -> tuple[np.ndarray, str] | None:
+    """``(K, source)`` from the frames' EXIF focal length (principal point at the centre), or None when no frame
+    carries one. Frames whose focal lengths differ by more than 1% (a zoom between shots) are refused; frames
+    without one beside frames with one are used with a warning; a focal length no camera has (field of view outside
+    the limits) is ignored with a warning."""
+    known = [(p, h.focal) for p, h in zip(paths, headers) if h.focal is not None]
+    if not known:
+        return None
+    p0, f0 = known[0]
+    for p, f in known[1:]:
+        if abs(math.log(f.fx / f0.fx)) > 0.01 or abs(math.log(f.fy / f0.fy)) > 0.01:
+            raise InputError(f"the frames' EXIF focal lengths differ: {p0.name} says {f0.tags} ({f0.fx:.1f} px), "
+                             f"{p.name} {f.tags} ({f.fx:.1f} px): zoomed between shots? Give frames of one camera "
+                             "setting, or the intrinsics (`intrinsics` K.txt or `fov_deg`)")
+    if len(known) < len(paths):
+        log.warning("warning: %d of the %d frames carry an EXIF focal length (%s); it is used for all of them",
+                    len(known), len(paths), f0.tags)
+    K = np.array([[f0.fx, 0.0, width / 2.0], [0.0, f0.fy, height / 2.0], [0.0, 0.0, 1.0]])
+    try:
+        validate.intrinsics_for_image(K, width, height, f"the EXIF focal length of {p0.name}")
+    except InputError as e:
+        log.warning("warning: ignoring it: %s", e)
+        return None
+    return K, f"exif {f0.tags}"
 
 
 # --------------------------------------------------------------------------------------------------
@@ -340,13 +452,17 @@ def read_frames(
     stride: int = 1,
     max_frames: int | None = None,
     gt_poses_tum: str | Path | None = None,
+    intrinsics_required: bool = True,
     progress: Progress | None = None,
 ) -> Frames:
     """Read a sequence folder or a bare folder of images into lazy :class:`~seqplanes.types.Frames`.
 
-    ``path`` is a sequence folder (``rgb/`` + ``cameras.json``, docs/formats.md) or a folder of PNG/JPEG files.
-    Intrinsics come from ``intrinsics`` (a file: 3x3 or ``fx fy cx cy``), else ``fov_deg`` (horizontal field of
-    view), else ``cameras.json``; ``Frames.intrinsics_source`` records which. Frames are taken in natural order,
+    ``path`` is a sequence folder (``rgb/`` + ``cameras.json``, docs/formats.md) or a folder of PNG/JPEG/HEIC
+    files. Intrinsics come from ``intrinsics`` (a file: 3x3 or ``fx fy cx cy``), else ``fov_deg`` (horizontal field
+    of view), else ``cameras.json``, else the focal length in the images' EXIF (:func:`exif_focal`; principal point
+    at the centre); ``Frames.intrinsics_source`` records which. With none of them the frames are refused, unless
+    ``intrinsics_required`` is False: then ``Frames.K`` is None and ``intrinsics_source`` empty, for
+    ``calibration.with_intrinsics`` to estimate. Frames are taken in natural order,
     every ``stride``-th, at most ``max_frames``. Ground-truth poses come from ``cameras.json`` (when every kept
     frame has one) or ``gt_poses_tum`` (TUM file, frames matched by timestamp = file stem). Every kept image's
     header is verified here; pixels are decoded lazily by ``Frames.images[i]``.
@@ -372,14 +488,16 @@ def read_frames(
         raise InputError(f"{root} has cameras.json but no rgb/ folder; put the frames in {root / RGB_DIR}")
     all_paths = list_images(image_dir)
     if not all_paths:
-        raise InputError(f"no PNG or JPEG images in {image_dir}; give a folder of frames (or a sequence folder)")
+        raise InputError(f"no PNG or JPEG images (nor HEIC) in {image_dir}; give a folder of frames (or a sequence "
+                         "folder)")
     paths = all_paths[::stride]
     if max_frames is not None:
         paths = paths[:max_frames]
     names = tuple(p.name for p in paths)
 
     # headers first: nothing is decoded and nothing written before every file is known to be sound
-    sizes = [_check_header(p) for p in progress(paths, desc="reading", total=len(paths))]
+    headers = [_check_header(p) for p in progress(paths, desc="reading", total=len(paths))]
+    sizes = [h.size for h in headers]
     width, height = sizes[0]
     for p, size in zip(paths, sizes):
         if size != (width, height):
@@ -407,12 +525,17 @@ def read_frames(
                 "fix width/height and K there"
             )
         source, k_where = "cameras.json", str(cameras_path)
+    elif (from_exif := _exif_intrinsics(paths, headers, width, height)) is not None:
+        (K, source), k_where = from_exif, "the EXIF focal length"
+    elif not intrinsics_required:
+        K, source, k_where = None, "", ""
     else:
         raise InputError(
-            f"no intrinsics for the images in {image_dir}: add cameras.json (a sequence folder), or pass "
-            "`intrinsics` K.txt (3x3 or 'fx fy cx cy') or `fov_deg` DEGREES"
+            f"no intrinsics for the images in {image_dir} (and no focal length in their EXIF): add cameras.json (a "
+            "sequence folder), or pass `intrinsics` K.txt (3x3 or 'fx fy cx cy') or `fov_deg` DEGREES"
         )
-    validate.intrinsics_for_image(K, width, height, k_where)
+    if K is not None:
+        validate.intrinsics_for_image(K, width, height, k_where)
 
     gt = None
     if gt_poses_tum is not None:

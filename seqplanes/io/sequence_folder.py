@@ -20,7 +20,7 @@ from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.io.paths import read_input_text
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".heic", ".heif")  # HEIC/HEIF through pillow-heif
 CAMERAS_JSON, PLANES_JSON, PAIRS_JSON = "cameras.json", "planes.json", "pairs.json"
 RGB_DIR, DEPTH_DIR, PLANE_ID_DIR = "rgb", "depth", "planes"
 
@@ -31,7 +31,7 @@ def natural_key(name: str) -> list:
 
 
 def list_images(folder: Path) -> list[Path]:
-    """PNG/JPEG files of ``folder`` (not recursive, no hidden files) in natural order."""
+    """PNG/JPEG/HEIC files of ``folder`` (not recursive, no hidden files) in natural order."""
     files = [
         p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
     ]
