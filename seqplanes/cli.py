@@ -568,7 +568,8 @@ def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
 
 
 # the pipeline's fine timings (Scene.timings keys) grouped into the stages users see; every key but "total" has one
-STAGE_GROUPS = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "keypoints": ("keypoints",),
+STAGE_GROUPS = {"reading": ("reading", "read"), "calibration": ("calibration",), "encoding": ("encode", "summarize"),
+                "keypoints": ("keypoints",),
                 "pairing": ("pair", "verify", "refine"),
                 "fusion": ("chain", "bundle", "tracks", "reassociate", "planes", "adjust", "extents"),
                 "multi-view planes": ("multiview",),
@@ -592,7 +593,9 @@ def _pose_line(label: str, r: dict | None, unit: str) -> str:
 def format_summary(scene, paths: dict, wall_s: float) -> str:
     """The end-of-run summary: counts, time per stage, pose errors against GT and COLMAP when known."""
     report = scene.report
-    lines = [f"{scene.num_frames} frames ({scene.width}x{scene.height}, K from {report.intrinsics_source or '?'}), "
+    K = scene.K
+    lines = [f"{scene.num_frames} frames ({scene.width}x{scene.height}, K from {report.intrinsics_source or '?'}: "
+             f"fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f}), "
              f"{len(scene.pairs)} pairs, {len(scene.tracks)} plane tracks "
              f"[{report.predictor_name or report.predictor_class or '?'}]"]
     if scene.num_frames == 1:

@@ -25,6 +25,7 @@ import os
 import tempfile
 import time
 
+from seqplanes import calibration
 from seqplanes.errors import InputError
 from seqplanes.eval.options import DEFAULT_ALIGNMENT
 from seqplanes.io.atomic import remove_created_dirs_on_error
@@ -93,6 +94,13 @@ def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dic
     return colmap_io.colmap_report(scene, sfm)
 
 
+def intrinsics_report(K, source: str, estimate: calibration.FocalEstimate | None = None) -> dict:
+    """scene.json's ``info.intrinsics``: where K came from and its values, with the estimate's details when the
+    focal length was estimated from the frames."""
+    out = {"source": source, "fx": float(K[0][0]), "fy": float(K[1][1]), "cx": float(K[0][2]), "cy": float(K[1][2])}
+    return out | ({"estimate": estimate.as_dict()} if estimate is not None else {})
+
+
 def _frame_planes_for(options: ReconstructOptions, paths: ScenePaths, spawn_viewer: bool) -> ReconstructOptions:
     """``options`` keeping every frame's per-pixel planes (``keep_frame_planes``) only where an output uses them (the
     recording draws them, the predictions file saves them): kept for nothing, they grew memory by ~8 bytes per
@@ -119,8 +127,9 @@ def reconstruct_folder(
     spawn_viewer: bool = False,
     progress: Progress | None = None,
 ) -> Scene:
-    """Reconstruct the frames in ``input`` (a sequence folder, or a folder of images with ``intrinsics`` (a K.txt)
-    or ``fov_deg``) and write the scene to ``output`` (a .glb path, scene.json beside it, or :class:`ScenePaths`
+    """Reconstruct the frames in ``input`` (a sequence folder, or a folder of images: K from ``intrinsics`` (a K.txt),
+    ``fov_deg``, the images' EXIF focal length, else estimated from the frames, ``calibration.with_intrinsics``)
+    and write the scene to ``output`` (a .glb path, scene.json beside it, or :class:`ScenePaths`
     for a recording and a preview too). ``options`` default to :class:`~seqplanes.pipeline.ReconstructOptions`
     (every pair's pose verified by keypoints); with ``oracle`` the ground truth of a synthetic sequence predicts
     (its poses are exact, so the default options take the network's, i.e. the oracle's, poses). ``colmap`` /
@@ -136,8 +145,10 @@ def reconstruct_folder(
     t_start = time.perf_counter()
     with remove_created_dirs_on_error():
         frames = read_frames(input, intrinsics=intrinsics, fov_deg=fov_deg, stride=stride, max_frames=max_frames,
-                             gt_poses_tum=gt_poses_tum, progress=progress)
+                             gt_poses_tum=gt_poses_tum, intrinsics_required=False, progress=progress)
         t_read = time.perf_counter() - t_start
+        frames, estimate = calibration.with_intrinsics(frames, progress=progress)  # no K given nor in EXIF
+        t_calibration = time.perf_counter() - t_start - t_read
         if oracle:
             predictor, name = load_predictor(oracle_frames=frames)
             if options is None:
@@ -150,8 +161,10 @@ def reconstruct_folder(
         options = _frame_planes_for(options or ReconstructOptions(), paths, spawn_viewer)
         predictions = predict(frames, predictor, options, progress)
         scene = fuse(predictions, options, progress, frames=frames)  # the frames again: the multi-view planes
-        run = scene.report.replace(predictor_name=name, input=str(input), stride=stride, max_frames=max_frames)
-        scene = dataclasses.replace(scene, timings=dict(scene.timings) | {"reading": t_read}, report=run)
+        run = scene.report.replace(predictor_name=name, input=str(input), stride=stride, max_frames=max_frames,
+                                   intrinsics=intrinsics_report(frames.K, frames.intrinsics_source, estimate))
+        timings = {"reading": t_read} | ({"calibration": t_calibration} if estimate is not None else {})
+        scene = dataclasses.replace(scene, timings=dict(scene.timings) | timings, report=run)
         scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
         return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
                          spawn_viewer=spawn_viewer, progress=progress)
@@ -176,7 +189,9 @@ def fuse_predictions(
         saved = read_predictions(predictions)
         paths.prepare()
         scene = fuse(saved, options or ReconstructOptions(), progress)
-        scene = report(dataclasses.replace(scene, report=scene.report.replace(predictions_file=str(predictions))))
+        run = scene.report.replace(predictions_file=str(predictions),
+                                   intrinsics=intrinsics_report(scene.K, scene.report.intrinsics_source))
+        scene = report(dataclasses.replace(scene, report=run))
         return write_all(scene, None, paths, progress=progress)
 
 

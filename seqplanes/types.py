@@ -240,7 +240,10 @@ class RunReport:
 
     predictor_name: str = ""  # what predicted: a weights name or path, "oracle", or (from Python) the class name
     predictor_class: str = ""  # the predictor's class (NetworkPredictor, OraclePredictor, ...)
-    intrinsics_source: str = ""  # where K came from (cameras.json, --intrinsics FILE, --fov DEG, ...)
+    intrinsics_source: str = ""  # where K came from (cameras.json, --intrinsics FILE, --fov DEG, exif ..., estimated)
+    # K's source and values {source, fx, fy, cx, cy} and, when estimated from the frames, {estimate: {method, frames,
+    # pairs, spread_percent, sweep_focal_px, registered, seconds}} (jobs.intrinsics_report)
+    intrinsics: dict | None = None
     input: str | None = None  # the frames' folder (jobs.reconstruct_folder)
     stride: int | None = None  # frame stride of the input
     max_frames: int | None = None

@@ -78,7 +78,8 @@ def test_oracle_end_to_end(synthetic, tmp_path, capsys):
     errors = scene.info["pose_errors"]
     assert errors["ate"] < 1e-6 and errors["rel_rot_deg_median"] < 1e-6 and errors["rel_t_median"] < 1e-6
     assert len(scene.pairs) == 3 and len(scene.tracks) > 0
-    assert "4 frames (128x96, K from cameras.json), 3 pairs" in stdout and "ours vs ground truth: ATE 0.000 m" in stdout
+    assert "4 frames (128x96, K from cameras.json: fx " in stdout and "), 3 pairs" in stdout
+    assert "ours vs ground truth: ATE 0.000 m" in stdout
     for stage in ("reading", "encoding", "pairing", "fusion", "writing"):
         assert stage in stdout
     with Image.open(out / "scene.png") as im:
