@@ -11,7 +11,9 @@ over the sequence) feed each method:
 * ``sweep + BA`` (what ships): the sweep, then COLMAP's incremental mapper with focal refinement started there,
   kept where it registers most frames and stays near the sweep;
 * ``BA from prior``: the mapper alone, started at COLMAP's prior 1.2 x the longer side;
-* ``view-graph calibration``: pycolmap's ``calibrate_view_graph`` (GLOMAP's Fetzer focal calibration) from the prior.
+* ``view-graph calibration``: pycolmap's ``calibrate_view_graph`` (GLOMAP's Fetzer focal calibration) from the prior;
+* ``EXIF``: not an estimate: the first 3 frames written as JPEGs carrying only ``FocalLengthIn35mmFilm`` (the true
+  focal as a phone would write it, rounded to whole millimetres) and read back by ``io.frames``.
 
 Times are wall seconds of each method on top of the shared keypoints and pairs (reported on their own); the machine
 is shared, so they vary with its load.
@@ -25,6 +27,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -100,10 +104,25 @@ def run(name: str, spec: dict, settings: dict) -> dict:
         f, registered = cal.mapper_focal(keypoints, pairs, prior, W, H, options.seed)
         return f, f"registered {registered}/{len(chosen)}"
 
+    def exif():
+        from PIL import Image
+
+        from seqplanes.io.frames import FULL_FRAME_DIAGONAL_MM
+
+        f35 = round(true_f * FULL_FRAME_DIAGONAL_MM / np.hypot(W, H))
+        ex = Image.Exif()
+        ex.get_ifd(0x8769)[0xA405] = f35  # FocalLengthIn35mmFilm
+        with tempfile.TemporaryDirectory() as tmp:
+            for i in range(3):
+                Image.fromarray(frames.images[i]).save(Path(tmp) / f"{i}.jpg", exif=ex.tobytes(), quality=95)
+            read = read_frames(tmp)
+        return float(read.K[0, 0]), read.intrinsics_source
+
     record("sweep", sweep)
     record("sweep + BA (shipped; time includes its own keypoints)", shipped)
     record("BA from prior", mapper_from_prior)
     record("view-graph calibration", lambda: (_view_graph_focal(keypoints, pairs, prior, W, H, options.seed), ""))
+    record("EXIF (not an estimate)", exif)
     return out
 
 
