@@ -12,6 +12,7 @@ bootstrap over the pairs says how well the frames determine it. COLMAP's increme
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tempfile
 import time
@@ -278,7 +279,8 @@ def mapper_focal(keypoints: Sequence[FrameKeypoints], pairs: Sequence[GeneralPai
 
 def _no_estimate(why: str) -> InputError:
     return InputError(f"cannot estimate the focal length from the frames: {why}; give the field of view "
-                      "(`fov_deg`, e.g. 60 for most phones' main camera in landscape) or a K file (`intrinsics`)")
+                      "(`fov_deg`, about 65 for a phone's main camera held landscape, 50 portrait) or a K file "
+                      "(`intrinsics`)")
 
 
 def estimate_intrinsics(images, width: int, height: int, options: CalibrationOptions | None = None,
@@ -334,8 +336,6 @@ def with_intrinsics(frames: Frames, options: CalibrationOptions | None = None,
     """``frames`` with ``K`` estimated (:func:`estimate_intrinsics`) when they carry none (``frames.K is None``,
     as ``io.frames.read_frames(..., intrinsics_required=False)`` leaves them), and the estimate; frames that have
     a ``K`` come back unchanged with ``None``."""
-    import dataclasses
-
     if frames.K is not None:
         return frames, None
     estimate = estimate_intrinsics(frames.images, frames.width, frames.height, options, progress)

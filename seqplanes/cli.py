@@ -426,7 +426,8 @@ def _add_reconstruct(sub) -> None:
         "folder of images. Writes OUTPUT (.glb) and scene.json beside it (same stem); nothing is written when the "
         "input is bad (exit code 2), and the input is never modified.",
     )
-    p.add_argument("input", help="sequence folder (rgb/ + cameras.json) or a folder of PNG/JPEG images")
+    p.add_argument("input", help="sequence folder (rgb/ + cameras.json) or a folder of PNG/JPEG/HEIC images (no K: "
+                   "the EXIF focal length, else estimated from the frames)")
     _add_scene_output(p)
     p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
                    "(default: the shipped default)")

@@ -90,6 +90,30 @@ def test_heic_is_a_readable_input_with_its_exif(tmp_path):
     assert np.abs(f.images[1].astype(int) - pixels).mean() < 6  # lossy, but the same picture
 
 
+def test_truncated_or_fake_heic_is_refused_with_one_line(tmp_path):
+    from pillow_heif import register_heif_opener
+
+    register_heif_opener()
+    Image.fromarray(_blocks((64, 48))).save(tmp_path / "full.heic")
+    data = (tmp_path / "full.heic").read_bytes()
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "a.heic").write_bytes(data[:-10])  # the header holds, the pixels are cut
+    with pytest.raises(InputError, match="cannot decode image .*a.heic") as e:
+        read_frames(tmp_path / "cut", fov_deg=60).images[0]
+    assert "\n" not in str(e.value)
+    (tmp_path / "fake").mkdir()
+    (tmp_path / "fake" / "a.heic").write_bytes(bytes(300))
+    with pytest.raises(InputError, match="a.heic is not a readable PNG or JPEG image"):
+        read_frames(tmp_path / "fake", fov_deg=60)
+
+
+def test_corrupt_exif_holds_no_focal_and_warns_nothing(tmp_path, recwarn):
+    good = _exif(FOCAL_35MM=26)
+    Image.fromarray(_blocks((64, 48))).save(tmp_path / "a.jpg", exif=good[: len(good) - 6])  # cut inside the tag
+    f = read_frames(tmp_path, intrinsics_required=False)
+    assert f.K is None and not [w for w in recwarn if "EXIF" in str(w.message)]
+
+
 def test_zoom_between_shots_is_refused(tmp_path):
     _jpeg(tmp_path / "a.jpg", FOCAL_35MM=26)
     _jpeg(tmp_path / "b.jpg", FOCAL_35MM=52)

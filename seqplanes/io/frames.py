@@ -75,7 +75,9 @@ def _decode_rgb(path: Path) -> np.ndarray:
             # phone JPEGs store portrait shots sideways plus an EXIF orientation: show them as people see them
             rgb = ImageOps.exif_transpose(im).convert("RGB")
     except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:  # truncated / corrupt / bomb
-        raise InputError(f"cannot decode image {path} ({e}); re-export it as an 8-bit PNG or JPEG or remove it") from e
+        why = " ".join(str(e).split())  # one line (libheif ends its messages with a newline)
+        raise InputError(f"cannot decode image {path} ({why}); re-export it as an 8-bit PNG or JPEG or remove "
+                         "it") from e
     return np.array(rgb, dtype=np.uint8)  # a writable copy (np.asarray of a Pillow image is read-only)
 
 
@@ -254,6 +256,7 @@ def _check_header(path: Path) -> _Header:
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             size, mode, fmt = im.size, im.mode, im.format
             if fmt in ("JPEG", "MPO", "HEIF"):
+                warnings.simplefilter("ignore", UserWarning)  # Pillow's "Corrupt EXIF data": then it holds no focal
                 exif = im.getexif()
                 # JPEG EXIF orientation 5-8 turns the picture by 90 degrees when decoded (pillow-heif has applied
                 # a HEIF's rotation already and reports the size as shown)
