@@ -22,11 +22,14 @@ class Frames:
 
     images: object  # Sequence[np.ndarray [H, W, 3] uint8] or an ImageSource with __len__ / __getitem__
     names: tuple[str, ...]  # file names, in sequence order (natural sort)
-    K: np.ndarray  # [3, 3] intrinsics of the images as given
+    # [3, 3] intrinsics of the images as given; None only between io.frames.read_frames(..., intrinsics_required=
+    # False) and calibration.with_intrinsics, for frames that carry none
+    K: np.ndarray | None
     width: int
     height: int
     gt_world_from_cam: np.ndarray | None = None  # [n, 4, 4] ground truth, or None
-    intrinsics_source: str = "cameras.json"  # how K was obtained: cameras.json | --intrinsics FILE | --fov DEG
+    # how K was obtained: cameras.json | --intrinsics FILE | --fov DEG | exif FocalLengthIn35mmFilm=26 | estimated ...
+    intrinsics_source: str = "cameras.json"
     root: str | None = None  # folder the frames came from
     gt_plane_ids: object | None = None  # optional lazy [n] of [H, W] uint16 ground-truth plane id maps (synthetic)
     # optional lazy [n] of [h, w] float32 ground-truth z-depth in metres, 0 = invalid (depth/*.png: synthetic or a
@@ -240,7 +243,10 @@ class RunReport:
 
     predictor_name: str = ""  # what predicted: a weights name or path, "oracle", or (from Python) the class name
     predictor_class: str = ""  # the predictor's class (NetworkPredictor, OraclePredictor, ...)
-    intrinsics_source: str = ""  # where K came from (cameras.json, --intrinsics FILE, --fov DEG, ...)
+    intrinsics_source: str = ""  # where K came from (cameras.json, --intrinsics FILE, --fov DEG, exif ..., estimated)
+    # K's source and values {source, fx, fy, cx, cy} and, when estimated from the frames, {estimate: {method, frames,
+    # pairs, spread_percent, sweep_focal_px, registered, seconds}} (jobs.intrinsics_report)
+    intrinsics: dict | None = None
     input: str | None = None  # the frames' folder (jobs.reconstruct_folder)
     stride: int | None = None  # frame stride of the input
     max_frames: int | None = None
