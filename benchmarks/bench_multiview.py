@@ -62,6 +62,7 @@ VARIANTS = {
     "mv-search4-nomax": dataclasses.replace(BASE, multiview=MultiviewOptions(search_views=4, max_baseline=1e9)),
     "mv-A": dataclasses.replace(BASE, multiview=MultiviewOptions(drop_below=0.2, none_cost=0.6, max_baseline=1e9)),
     "mv-A-max": dataclasses.replace(BASE, multiview=MultiviewOptions(drop_below=0.2, none_cost=0.6)),
+    "mv-vis-all-frames": dataclasses.replace(BASE, visibility=VisibilityOptions(scored_only=False)),
     "mv-no-alt": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_steps=0)),
     "mv-merge12": dataclasses.replace(BASE, merge=MergeOptions(max_angle_deg=12.0, max_offset_m=0.15)),
     "mv-merge8": dataclasses.replace(BASE, merge=MergeOptions(max_angle_deg=8.0, max_offset_m=0.08)),

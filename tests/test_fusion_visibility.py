@@ -44,14 +44,21 @@ def test_a_plane_the_neighbours_see_through_is_dropped_and_the_wall_behind_it_ke
     for i, T in enumerate(POSES):
         wall = _in_camera(WALL, T)
         planes = [(*wall, (0, W))] if i != 2 else [(*wall, (0, W // 2)), (*_in_camera(ghost, T), (W // 2, W))]
-        summaries.append(_frame(planes))
+        summaries.append(_frame(planes, zncc=[0.5] * len(planes)))  # the multi-view stage scored every frame
     wall_track = TrackPlane(tuple((i, 0) for i in range(5)), WALL[0], WALL[1])
     ghost_track = TrackPlane(((2, 1),), ghost[0], ghost[1])
     kept, dropped = drop_see_through([wall_track, ghost_track], summaries, POSES, VisibilityOptions())
     assert dropped == 1 and kept == [wall_track]
+    # a frame the multi-view stage found no source views for is not judged: its pose is too uncertain to condemn it
+    unscored = list(summaries)
+    unscored[2] = dataclasses.replace(summaries[2], plane_zncc=np.full(2, np.nan))
+    assert drop_see_through([wall_track, ghost_track], unscored, POSES, VisibilityOptions())[1] == 0
+    off = VisibilityOptions(scored_only=False)
+    assert drop_see_through([wall_track, ghost_track], unscored, POSES, off) == ([wall_track], 1)
     # the same plane where it really is (on the wall) is seen, not seen through
     on_wall = TrackPlane(((2, 1),), WALL[0], WALL[1])
-    summaries[2] = _frame([(*_in_camera(WALL, POSES[2]), (0, W // 2)), (*_in_camera(WALL, POSES[2]), (W // 2, W))])
+    summaries[2] = _frame([(*_in_camera(WALL, POSES[2]), (0, W // 2)), (*_in_camera(WALL, POSES[2]), (W // 2, W))],
+                          zncc=[0.5, 0.5])
     kept, dropped = drop_see_through([wall_track, on_wall], summaries, POSES, VisibilityOptions())
     assert dropped == 0 and len(kept) == 2
 

@@ -37,10 +37,14 @@ class VisibilityOptions:
     grid: int = 4  # the frames' depth maps at 1/grid of their summary's resolution
     # a track of one observation is dropped when the multi-view stage scored its frame against neighbouring frames
     drop_single_frame: bool = True
+    # the free-space test judges only the observations of frames the multi-view stage scored: where it found no
+    # source views, the poses are too uncertain to condemn a plane (HoloLens stride 10: 0.155 -> 0.172)
+    scored_only: bool = True
 
     def __post_init__(self):
         validate.flag(self.enabled, "option visibility.enabled")
         validate.flag(self.drop_single_frame, "option visibility.drop_single_frame")
+        validate.flag(self.scored_only, "option visibility.scored_only")
         for name in ("window", "min_samples", "samples", "grid"):
             validate.integer(getattr(self, name), f"option visibility.{name}", low=1)
         validate.number(self.ratio, "option visibility.ratio", low=1.0)
@@ -94,6 +98,8 @@ def drop_see_through(merged: Sequence[TrackPlane], summaries: Sequence[FrameSumm
     The judgement is per track, over the samples of all its observations (per observation, dropping only the
     seen-through ones, measured worse: HoloLens stride 2 scene delta1 0.685 against 0.705)."""
     n = len(summaries)
+    if options.scored_only:
+        scored = np.array([_scored(s) for s in summaries])
     maps = [depth_map(s, options.grid) for s in summaries]
     cam_from_world = [geometry.invert(T) for T in world_from_cam]
     kept, dropped = [], 0
@@ -101,6 +107,8 @@ def drop_see_through(merged: Sequence[TrackPlane], summaries: Sequence[FrameSumm
         frames = {f for f, _ in t.observations}
         judged = through = 0
         for f, k in t.observations:
+            if options.scored_only and not scored[f]:
+                continue
             X = _observation_points(summaries[f], k, world_from_cam[f], options.samples)
             for g in range(max(0, f - options.window), min(n, f + options.window + 1)):
                 if g not in frames and len(X) and (trusted is None or trusted[min(f, g):max(f, g)].all()):
