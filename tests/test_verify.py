@@ -334,6 +334,27 @@ def test_consistent_scales_tie_a_bridge_to_the_pairs_it_shares_frames_with():
     assert abs(ratio[0] - (1.3 * 0.6 * 1.8) ** (1 / 3)) < 0.05  # the geometric mean of the priors
 
 
+def test_consistent_scales_leave_an_unlinked_pair_its_own_scale_and_source():
+    """Regression (issue 27): once any two pairs were linked, every solved pair was labelled ``"chain"``, also one
+    sharing no frame with another (its scale is its own depth scale, untouched)."""
+    rng = np.random.default_rng(3)
+    world_from_cam = [np.eye(4), g.make_pose(rot(2.0), np.array([0.2, 0.0, 0.05])),
+                      g.make_pose(rot(4.0), np.array([0.5, 0.01, 0.1])), g.make_pose(rot(6.0), np.array([0.8, 0, 0.1])),
+                      g.make_pose(rot(8.0), np.array([1.1, 0.02, 0.1]))]
+    X_w = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-1, 1, 300), rng.uniform(3, 6, 300)])
+    pairs = []
+    for (a, b), wrong_scale in (((0, 1), 1.3), ((1, 2), 0.6), ((3, 4), 1.2)):  # (3, 4) shares no frame
+        T = g.relative_pose(world_from_cam[a], world_from_cam[b])
+        m, _ = pair_matches(g.transform_points(g.invert(world_from_cam[a]), X_w), T)
+        bad = T.copy()
+        bad[:3, 3] *= wrong_scale
+        pairs.append(PairPrediction(a, b, bad, np.zeros((0, 2), np.int64), np.zeros(0), _evidence(m)))
+    out, report = consistent_scales(pairs, K, sigma_prior=0.3)
+    assert report.pairs == 3 and report.links == 1 and report.factors[2] == 1.0
+    assert [p.evidence.scale_source for p in out] == ["chain", "chain", "depth"]
+    assert out[2] is pairs[2]  # pose and evidence as they were
+
+
 def _summary(normals, offsets):
     P = len(offsets)
     return FrameSummary(K=K, width=W, height=H, normals=np.asarray(normals, float), offsets=np.asarray(offsets, float),

@@ -60,7 +60,9 @@ def consistent_scales(pairs: Sequence[PairPrediction], K: np.ndarray, *, min_poi
     Unknowns ``x_k = log`` of pair ``k``'s scale factor. Residuals: ``x_k / sigma_prior`` (the network's scale of
     that pair, loose) and, for two pairs sharing a frame and at least ``min_points`` well-triangulated keypoints of
     it, ``(x_q - x_p - log rho) / sigma`` with ``rho`` the median ratio of pair ``p``'s depth estimates to pair
-    ``q``'s and ``sigma`` its robust standard error. Other pairs are returned unchanged.
+    ``q``'s and ``sigma`` its robust standard error. A rescaled pair's ``scale_source`` becomes ``"chain"``; a
+    keypoint-posed pair tied to no other (no shared frame, or too few shared points) and every other pair are
+    returned unchanged, with the scale source they had.
     """
     K = np.asarray(K, np.float64)
     order = sorted(range(len(pairs)), key=lambda i: (pairs[i].a, pairs[i].b))
@@ -86,6 +88,7 @@ def consistent_scales(pairs: Sequence[PairPrediction], K: np.ndarray, *, min_poi
         by_frame.setdefault(pairs[i].a, []).append(k)
         by_frame.setdefault(pairs[i].b, []).append(k)
     links = 0
+    linked = np.zeros(n, dtype=bool)  # pairs tied to another by shared keypoints: the chain scales them
     for frame, ks in sorted(by_frame.items()):
         for p, q in itertools.combinations(ks, 2):
             ratio = _log_depth_ratio(depths[p][frame], depths[q][frame], min_points)
@@ -97,14 +100,17 @@ def consistent_scales(pairs: Sequence[PairPrediction], K: np.ndarray, *, min_poi
             rows.append(r)
             rhs.append(med / sigma)
             links += 1
+            linked[[p, q]] = True
     x = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
-    factors = np.exp(x)
+    # a pair with no link has its prior alone (x = 0): it keeps its own scale, and the source that gave it
+    factors = np.where(linked, np.exp(x), 1.0)
     out = list(pairs)
     for k, i in enumerate(solved):
+        if not linked[k]:
+            continue
         p = pairs[i]
         T = np.array(p.cam_a_from_cam_b, dtype=np.float64)
         T[:3, 3] *= factors[k]
-        ev = replace(p.evidence, scale_m=float(np.linalg.norm(T[:3, 3])),
-                     scale_source="chain" if links else p.evidence.scale_source)
+        ev = replace(p.evidence, scale_m=float(np.linalg.norm(T[:3, 3])), scale_source="chain")
         out[i] = replace(p, cam_a_from_cam_b=T, evidence=ev)
     return out, ScaleReport(n, links, tuple(float(f) for f in factors))
