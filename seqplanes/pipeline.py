@@ -374,7 +374,8 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
             if keypoint_posed(pair):
                 pairs.append(pair)
                 notes.pair(pair)
-                hits[(i - 2, i)] = hit
+                if hit is not None:  # None: posed on no inliers (`poses` keypoints takes any RANSAC pose)
+                    hits[(i - 2, i)] = hit
         for j in (i - k for k in track_offsets if i - k >= 0):
             with timings.section("track_pairs"):
                 track = sift.track_pair(j, recent[j].keypoints.at(recent[j].keypoints.octave), i,

@@ -530,6 +530,41 @@ def test_fuse_of_saved_predictions_is_the_reconstruction(tmp_path, options):
     assert "reassociated" not in other.info["tracks"] and len(other.pairs) == len(direct.pairs)
 
 
+def test_a_bridge_posed_on_no_inliers_under_keypoint_poses_stores_no_plane_hits(video_sequences, tmp_path,
+                                                                                  monkeypatch):
+    """Regression (issue 27): under ``poses="keypoints"`` a bridge whose RANSAC pose explains none of the matches is
+    kept (keypoint-posed), and its plane hits, ``None`` without inliers, were stored unguarded: ``hits`` then held a
+    ``None`` that the bundle adjustment and the predictions file read as a PlaneHits (``reconstruct`` exit 1)."""
+    import seqplanes.pipeline as pipeline
+    from seqplanes.fusion.verify import choose_pose
+    from seqplanes.io.predictions import read_predictions, write_predictions
+    from seqplanes.types import MatchedPixels, PlaneHits, TwoViewHypotheses
+
+    xy = np.column_stack([np.linspace(10, 110, 20), np.linspace(10, 80, 20)])
+    matches = MatchedPixels(xy, xy + [0.0, 15.0])  # 15 px off every horizontal epipolar line below
+
+    def verify_pair(pair, sift, *, feats_a, feats_b, planes_a, K_a, K_b, size_a, options):
+        if pair.b - pair.a == 2:  # the bridge: RANSAC's pose (a sideways step) explains none of the matches
+            hyp = TwoViewHypotheses(matches, essential=geometry.make_pose(np.eye(3), [1.0, 0.0, 0.0]),
+                                    essential_inliers=np.zeros(len(matches), bool))
+        else:  # an adjacent pair RANSAC finds no pose for: the network's stays, so a bridge is tried around it
+            hyp = TwoViewHypotheses(matches)
+        v = choose_pose(pair.cam_a_from_cam_b, hyp, K_a, K_b, planes_a, size_a, options)
+        return dataclasses.replace(pair, cam_a_from_cam_b=v.cam_a_from_cam_b, evidence=v.evidence)
+
+    monkeypatch.setattr(pipeline, "verify_pair", verify_pair)
+    frames, args = in_memory(video_sequences[0])
+    frames = dataclasses.replace(frames, images=frames.images[:3], names=frames.names[:3],
+                                 gt_world_from_cam=frames.gt_world_from_cam[:3])
+    options = ReconstructOptions(verify=VerifyOptions(poses="keypoints"), multiview=MultiviewOptions(enabled=False))
+    predictions = predict(frames, OraclePredictor(*args), options)
+    bridge = [p for p in predictions.pairs if (p.a, p.b) == (0, 2)]
+    assert bridge and bridge[0].evidence.source == "keypoints" and bridge[0].evidence.inliers_keypoints == 0
+    assert all(isinstance(h, PlaneHits) for h in predictions.hits.values()), predictions.hits
+    scene = fuse(read_predictions(write_predictions(predictions, tmp_path / "p.npz")), options)
+    assert len(scene.pairs) == 3 and np.isfinite(scene.world_from_cam).all()
+
+
 def test_timings_sections_add_up():
     t = Timings()
     for _ in range(2):
