@@ -2,7 +2,7 @@
 calls these).
 
     import seqplanes
-    scene = seqplanes.reconstruct_folder("examples/room", "out/scene.glb", rrd=True)
+    scene = seqplanes.reconstruct_folder("examples/room", seqplanes.ScenePaths.beside("out/scene.glb", rrd=True))
     print(scene.report.pose_sources, len(scene.tracks))
 
 * :func:`reconstruct_folder` -- ``seqplanes reconstruct``: read a folder, reconstruct it, compare with ground truth

@@ -24,6 +24,58 @@ def test_package_exports_the_job_api():
         seqplanes.no_such_job  # noqa: B018
 
 
+def _documented_snippets() -> dict[str, str]:
+    """The Python a user copies: the code of the package's and the job module's docstrings (indented lines) and
+    the README's python blocks."""
+    import inspect
+    import re
+    from pathlib import Path
+
+    snippets = {}
+    for name, doc in (("seqplanes", seqplanes.__doc__), ("seqplanes.jobs", jobs.__doc__)):
+        snippets[name] = inspect.cleandoc("\n".join(line for line in doc.splitlines() if line.startswith("    ")))
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    for i, block in enumerate(re.findall(r"```python\n(.*?)```", readme, re.S)):
+        snippets[f"README.md block {i}"] = block
+    return snippets
+
+
+def test_documented_calls_bind_to_the_signatures():
+    """Regression (issue 27): the jobs docstring called ``reconstruct_folder(..., rrd=True)``, a TypeError. Every
+    call of a seqplanes function in the documented snippets binds to that function's signature."""
+    import ast
+    import inspect
+
+    bound = set()
+    for where, code in _documented_snippets().items():
+        tree = ast.parse(code)
+        namespace: dict = {}
+        for node in tree.body:  # the snippet's imports only: nothing else is run
+            if isinstance(node, ast.Import | ast.ImportFrom):
+                exec(compile(ast.Module([node], []), where, "exec"), namespace)
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Call):
+                continue
+            parts, f = [], node.func
+            while isinstance(f, ast.Attribute):
+                parts.insert(0, f.attr)
+                f = f.value
+            if not isinstance(f, ast.Name) or f.id not in namespace:
+                continue  # print(...), or a method of a value the snippet made
+            obj = namespace[f.id]
+            for part in parts:
+                obj = getattr(obj, part)
+            if not getattr(obj, "__module__", "").startswith("seqplanes"):
+                continue
+            call = ast.unparse(node)
+            try:
+                inspect.signature(obj).bind(*node.args, **{k.arg: k.value for k in node.keywords})
+            except TypeError as e:
+                raise AssertionError(f"{where}: {call}: {e}") from None
+            bound.add(".".join([f.id, *parts]))
+    assert {"seqplanes.reconstruct_folder", "seqplanes.ScenePaths.beside", "jobs.load_predictor", "fuse"} <= bound
+
+
 def test_reconstruct_folder_writes_what_it_returns(synthetic, tmp_path):
     paths = export.ScenePaths.beside(tmp_path / "out" / "scene.glb", rrd=True, preview=tmp_path / "out" / "p.png")
     assert paths.glb.name == "scene.glb" and paths.json.name == "scene.json" and paths.rrd.name == "scene.rrd"
