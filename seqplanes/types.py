@@ -134,8 +134,12 @@ class PairPrediction:
     b: int
     cam_a_from_cam_b: np.ndarray  # [4, 4]
     matches: np.ndarray  # [M, 2] int: (k_a, k_b) plane indices of FramePlanes a and b
-    match_scores: np.ndarray  # [M] float in [0, 1]: correspondence-matrix values of the matches
+    match_scores: np.ndarray  # [M] float in [0, 1]: correspondence-matrix values of the matches (of a voted match:
+    # the smaller share of its two planes' keypoint matches that voted for it)
     evidence: PoseEvidence | None = None  # how the pose was chosen (None: the predictor's pose, unverified)
+    # [M] bool: the matches the pair's inlier keypoints voted for (fusion.point_planes.with_keypoint_matches), joined
+    # into tracks ahead of every other match (fusion.tracks.match_ranks); None: no voted match
+    match_voted: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -170,13 +170,16 @@ def write_sequence(folder: Path, frames: Frames, with_poses: bool = True) -> Pat
 
 
 def assert_same_pairs(a: Scene, b: Scene) -> None:
-    """The pairs of two scenes are the same: frames, poses, plane matches and their scores."""
+    """The pairs of two scenes are the same: frames, poses, plane matches, their scores and votes."""
     assert len(a.pairs) == len(b.pairs)
     for p, q in zip(a.pairs, b.pairs):
         assert (p.a, p.b) == (q.a, q.b)
         np.testing.assert_array_equal(p.cam_a_from_cam_b, q.cam_a_from_cam_b)
         np.testing.assert_array_equal(p.matches, q.matches)
         np.testing.assert_array_equal(p.match_scores, q.match_scores)
+        assert (p.match_voted is None) == (q.match_voted is None)
+        if p.match_voted is not None:
+            np.testing.assert_array_equal(p.match_voted, q.match_voted)
 
 
 # EXIF tags of the focal length and orientation, for writing test images (io.frames reads them)

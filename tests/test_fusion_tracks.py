@@ -1,5 +1,7 @@
 """Plane tracks from pair matches: union-find joins, same-frame conflicts resolved by score, property tests."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -39,6 +41,21 @@ def test_same_frame_conflict_keeps_the_stronger_match():
     tracks, stats = build_tracks([1, 1, 2], chain + [pair(0, 2, [[0, 1]], [0.95])])
     assert ((0, 0), (1, 0), (2, 1)) in tracks and ((2, 0),) in tracks
     assert stats["refused_same_frame"] == 1
+
+
+def test_voted_matches_join_before_any_network_match():
+    """A match the keypoints voted for (``match_voted``, its score a share in [0, 1]) wins a same-frame conflict
+    against a network match of a higher score: voted matches join first."""
+    chain = [pair(0, 1, [[0, 0]], [0.9]), pair(1, 2, [[0, 0]], [0.95])]
+    voted = PairPrediction(a=0, b=2, cam_a_from_cam_b=np.eye(4), matches=np.array([[0, 1]]),
+                           match_scores=np.array([0.6]), match_voted=np.array([True]))
+    tracks, stats = build_tracks([1, 1, 2], [*chain, voted])
+    assert tracks == [((0, 0), (2, 1)), ((1, 0), (2, 0))] and stats["refused_same_frame"] == 1  # (0, 1) lost
+    # the same match unvoted is the weakest, and it is the one refused
+    tracks, _ = build_tracks([1, 1, 2], [*chain, dataclasses.replace(voted, match_voted=None)])
+    assert tracks == [((0, 0), (1, 0), (2, 0)), ((2, 1),)]
+    with pytest.raises(ValueError, match="match_voted"):
+        build_tracks([1, 1, 2], [*chain, dataclasses.replace(voted, match_voted=np.array([True, False]))])
 
 
 def test_mutual_best_keeps_one_to_one_matches_by_score():

@@ -47,6 +47,34 @@ def test_round_trip_is_exact(tmp_path):
     assert again.read_text() == (tmp_path / "s.json").read_text()
 
 
+def test_voted_matches_round_trip_and_older_scores_above_one_read_as_votes(tmp_path):
+    """Scores stay in [0, 1] (types.PairPrediction); which matches keypoints voted for is ``match_voted``. Files
+    written before it (issue 27) scored a voted match 1 + its share: read back as the share, voted."""
+    import dataclasses
+
+    scene, _ = room(n_frames=3)
+    first = scene.pairs[0]
+    voted = np.arange(len(first.matches)) == 0
+    scene = dataclasses.replace(scene, pairs=(dataclasses.replace(first, match_voted=voted), *scene.pairs[1:]))
+    path = scene_json.write_scene_json(scene, tmp_path / "s.json")
+    back = scene_json.read_scene_json(path)
+    assert_same_pairs(back, scene)
+    data = json.loads(path.read_text())
+    assert "match_voted" not in data["pairs"][1]  # written only where a pair has votes
+    old = data["pairs"][0]
+    del old["match_voted"]
+    old["match_scores"] = [1.0 + old["match_scores"][0], *old["match_scores"][1:]]
+    path.write_text(json.dumps(data))
+    back = scene_json.read_scene_json(path)
+    assert back.pairs[0].match_voted.tolist() == voted.tolist()
+    np.testing.assert_allclose(back.pairs[0].match_scores, first.match_scores, atol=1e-12)
+    assert back.pairs[1].match_voted is None
+    data["pairs"][0]["match_voted"] = [True]
+    path.write_text(json.dumps(data))
+    with pytest.raises(InputError, match="match_voted"):
+        scene_json.read_scene_json(path)
+
+
 def test_numpy_values_in_info_serialise(tmp_path):
     from dataclasses import replace
 

@@ -392,9 +392,11 @@ def test_keypoint_votes_join_planes_the_network_did_not_match():
     np.testing.assert_allclose(share, [11 / 12, 1.0])
     net = PairPrediction(0, 1, np.eye(4), np.array([[0, 0], [2, 2], [1, 3]]), np.array([0.9, 0.4, 0.3]))
     joined = with_keypoint_matches(net, hits)
-    # keypoint votes first, then the network's matches that touch none of their planes
+    # keypoint votes first (marked voted, scored by their share: scores stay in [0, 1], issue 27), then the
+    # network's matches that touch none of their planes
     assert joined.matches.tolist() == [[0, 3], [1, 1], [2, 2]]
-    assert joined.match_scores[0] > 1.0 and joined.match_scores[2] == 0.4
+    np.testing.assert_allclose(joined.match_scores, [11 / 12, 1.0, 0.4])
+    assert joined.match_voted.tolist() == [True, True, False]
 
 
 @pytest.mark.slow
@@ -461,8 +463,9 @@ def test_reconstruct_verifies_pairs_and_records_the_pose_source(tmp_path):
     auto = reconstruct(frames, noisy)
     assert auto.info["pose_sources"]["keypoints"] == 4 and max(rot_errors(auto)) < 1.0
     assert all(p.evidence.inliers_keypoints >= 20 and p.evidence.scale_m > 0 for p in auto.pairs)
-    # keypoint votes join planes: matches scored above 1 come first in every pair
-    assert all(len(p.match_scores) and p.match_scores[0] > 1.0 for p in auto.pairs)
+    # keypoint votes join planes: voted matches come first in every pair, scored in [0, 1] like the others
+    assert all(p.match_voted is not None and p.match_voted[0] for p in auto.pairs)
+    assert all(0.0 <= p.match_scores.min() and p.match_scores.max() <= 1.0 for p in auto.pairs)
     assert "planes_from_points" not in auto.info  # the refit is opt-in
     refit = reconstruct(frames, noisy, ReconstructOptions(point_planes=PointPlaneOptions(planes_from_points=True)))
     assert refit.info["planes_from_points"]["points"] > 0 and refit.info["planes_from_points"]["frame_planes_refit"] > 0
@@ -472,6 +475,7 @@ def test_reconstruct_verifies_pairs_and_records_the_pose_source(tmp_path):
     path = write_scene_json(auto, tmp_path / "scene.json")
     back = read_scene_json(path)
     for a, b in zip(auto.pairs, back.pairs):
+        assert b.match_voted.tolist() == a.match_voted.tolist()
         assert b.evidence.source == a.evidence.source and b.evidence.inliers_keypoints == a.evidence.inliers_keypoints
         assert b.evidence.scale_source == a.evidence.scale_source and b.evidence.inliers is None
 

@@ -642,7 +642,7 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
             p = pairs[idx]
             if p.a in pixels and p.b in pixels:
                 m, sc = match_planes(pixels[p.a], pixels[p.b], options)
-                new_pairs[idx] = dataclasses.replace(p, matches=m, match_scores=sc)
+                new_pairs[idx] = dataclasses.replace(p, matches=m, match_scores=sc, match_voted=None)
                 rematched.add(idx)
         for j in [j for j in pixels if j < i - keep]:
             del pixels[j]

@@ -98,8 +98,8 @@ def vote_matches(hits: PlaneHits, min_votes: int = 5, min_share: float = 0.5) ->
 
 
 def with_keypoint_matches(pair: PairPrediction, hits: PlaneHits | None, min_votes: int = 5) -> PairPrediction:
-    """The pair's plane matches with the keypoint-voted ones first (score 1 + share, so they join tracks before any
-    network match), then the network's matches that touch neither of their planes."""
+    """The pair's plane matches with the keypoint-voted ones first (``match_voted``, so they join tracks before any
+    network match; their score is the vote share), then the network's matches that touch neither of their planes."""
     if hits is None:
         return pair
     kp, share = vote_matches(hits, min_votes)
@@ -109,9 +109,9 @@ def with_keypoint_matches(pair: PairPrediction, hits: PlaneHits | None, min_vote
     net = np.asarray(pair.matches, np.int64).reshape(-1, 2)
     keep = np.array([a not in used_a and b not in used_b for a, b in net.tolist()], bool)
     matches = np.concatenate([kp, net[keep]]) if keep.any() else kp
-    scores = np.concatenate([1.0 + share, np.asarray(pair.match_scores, np.float64)[keep]]) if keep.any() \
-        else 1.0 + share
-    return replace(pair, matches=matches, match_scores=np.minimum(scores, 2.0))
+    scores = np.concatenate([share, np.asarray(pair.match_scores, np.float64)[keep]]) if keep.any() else share
+    voted = np.arange(len(matches)) < len(kp)
+    return replace(pair, matches=matches, match_scores=scores, match_voted=voted)
 
 
 def frame_points(pairs: Sequence[PairPrediction], hits: dict[tuple[int, int], PlaneHits], K: np.ndarray,

@@ -36,6 +36,19 @@ def mutual_best_matches(matches: np.ndarray, scores: np.ndarray) -> np.ndarray:
     return np.sort(np.asarray(keep, dtype=np.int64))
 
 
+def match_ranks(pair: PairPrediction) -> np.ndarray:
+    """``[M]`` the order in which the pair's matches join tracks, highest first: the score, plus 1 for a match the
+    keypoints voted for (``match_voted``), so every voted match comes before every network match."""
+    scores = np.asarray(pair.match_scores, dtype=np.float64).reshape(-1)
+    if pair.match_voted is None:
+        return scores
+    voted = np.asarray(pair.match_voted, dtype=bool).reshape(-1)
+    if len(voted) != len(scores):
+        raise ValueError(f"pair ({pair.a}, {pair.b}): match_voted {voted.shape} and match_scores {scores.shape} "
+                         "disagree in length")
+    return scores + voted
+
+
 class FrameDisjointUnionFind:
     """Union-find whose sets remember the frames they hold, so a union of overlapping frame sets is refused.
 
@@ -83,15 +96,16 @@ def build_tracks(
         single-observation tracks); a track's observations are ``(frame, k)`` sorted by frame, at most one per
         frame; tracks are ordered by their first observation. ``stats`` counts used and refused matches.
 
-    Matches of all pairs are joined in order of decreasing score (ties: pair order, then match order), so when
-    two matches would put two planes of one frame into a track, the weaker one is the one refused.
+    Matches of all pairs are joined in order of decreasing rank (:func:`match_ranks`: keypoint-voted first, then by
+    score; ties: pair order, then match order), so when two matches would put two planes of one frame into a track,
+    the weaker one is the one refused.
     """
     num_planes = [int(p) for p in num_planes]
     n = len(num_planes)
     base = np.concatenate([[0], np.cumsum(num_planes)]).astype(np.int64)
     frame_of_node = np.repeat(np.arange(n), num_planes)
 
-    cand = []  # (score, pair order, match order, node_a, node_b)
+    cand = []  # (rank, pair order, match order, node_a, node_b)
     not_mutual = 0
     for p_idx, pair in enumerate(pairs):
         if not (0 <= pair.a < n and 0 <= pair.b < n) or pair.a == pair.b:
@@ -105,10 +119,11 @@ def build_tracks(
                 f"pair ({pair.a}, {pair.b}) matches plane indices outside [0, {num_planes[pair.a]}) x "
                 f"[0, {num_planes[pair.b]})"
             )
-        keep = mutual_best_matches(m, pair.match_scores)
+        rank = match_ranks(pair)
+        keep = mutual_best_matches(m, rank)
         not_mutual += len(m) - len(keep)
         for j in keep:
-            cand.append((float(pair.match_scores[j]), p_idx, int(j), base[pair.a] + m[j, 0], base[pair.b] + m[j, 1]))
+            cand.append((float(rank[j]), p_idx, int(j), base[pair.a] + m[j, 0], base[pair.b] + m[j, 1]))
     cand.sort(key=lambda c: (-c[0], c[1], c[2]))
 
     uf = FrameDisjointUnionFind([{int(f)} for f in frame_of_node])

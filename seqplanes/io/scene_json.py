@@ -101,7 +101,8 @@ def scene_to_dict(scene: Scene, *, geometry: bool = True) -> dict:
             "cam_a_from_cam_b": _matrix(p.cam_a_from_cam_b, f"pair ({p.a}, {p.b})'s pose"),
             "matches": np.asarray(p.matches, dtype=np.int64).reshape(-1, 2).tolist(),
             "match_scores": _matrix(np.asarray(p.match_scores).reshape(-1), f"pair ({p.a}, {p.b})'s match scores"),
-        } | ({} if p.evidence is None else {"pose": _evidence_to_dict(p.evidence)})
+        } | ({} if p.match_voted is None else {"match_voted": np.asarray(p.match_voted, bool).reshape(-1).tolist()})
+        | ({} if p.evidence is None else {"pose": _evidence_to_dict(p.evidence)})
         for p in scene.pairs
     ]
     tracks = []
@@ -150,6 +151,19 @@ def write_scene_json(scene: Scene, path: str | Path) -> Path:
 # --------------------------------------------------------------------------------------------------
 # reader
 # --------------------------------------------------------------------------------------------------
+
+
+def _scores_and_votes(scores: np.ndarray, voted, tag: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """A pair's ``(match_scores, match_voted)``. Older files have no ``"match_voted"`` and wrote a keypoint-voted
+    match's score as 1 + its vote share (up to 2): read as that share, voted (docs/formats.md)."""
+    if voted is None:
+        old_votes = scores > 1.0
+        if not old_votes.any():
+            return scores, None
+        return np.where(old_votes, scores - 1.0, scores), old_votes
+    if not isinstance(voted, list) or not all(isinstance(v, bool) for v in voted) or len(voted) != len(scores):
+        raise InputError(f"{tag} match_voted must be {len(scores)} true/false values, one per match")
+    return scores, np.array(voted, dtype=bool)
 
 
 def _array(value, shape: tuple, where: str, dtype=np.float64) -> np.ndarray:
@@ -273,8 +287,9 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
             scores = _array(p.get("match_scores", [1.0] * len(matches)), (-1,), f"{tag} match_scores")
             if len(scores) != len(matches):
                 raise InputError(f"{tag} has {len(matches)} matches but {len(scores)} match_scores")
+            scores, voted = _scores_and_votes(scores, p.get("match_voted"), tag)
             pairs.append(PairPrediction(a=a, b=b, cam_a_from_cam_b=_pose(p["cam_a_from_cam_b"], f"{tag} pose"),
-                                        matches=matches, match_scores=scores,
+                                        matches=matches, match_scores=scores, match_voted=voted,
                                         evidence=_evidence_from_dict(p.get("pose"), f"{tag} pose")))
         tracks = []
         for j, t in enumerate(_list(data["tracks"], f"{where} tracks")):
