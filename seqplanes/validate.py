@@ -130,23 +130,57 @@ def intrinsics_for_image(K: np.ndarray, width: int, height: int, where: str) -> 
     return K
 
 
-def rigid_pose(T, where: str, name: str = "world_from_cam") -> np.ndarray:
-    """``T`` as a finite rigid 4x4 transform ``[R t; 0 0 0 1]`` (R a rotation to 1e-4), with R re-orthonormalised
-    (files keep ~6 digits), or ``InputError``."""
+# R^T R of a pose's rotation equals the identity to RIGID_ATOL in every file seqplanes writes (the digits a file keeps).
+RIGID_ATOL = 1e-4
+# Poses a SLAM system wrote drift further off orthonormal (4e-4 in a public RGB-D dataset): a reader of such poses
+# (cameras.json) accepts up to this, projects each rotation onto the nearest one and says so once per file.
+MAX_REORTHONORMALIZE = 1e-2
+
+
+def rotation_deviation(T: np.ndarray) -> np.ndarray:
+    """``[n]`` (or a float for one ``[4, 4]``): the largest entry of ``|R^T R - I|`` of each finite transform."""
+    T = np.asarray(T, dtype=np.float64)
+    R = T[..., :3, :3]
+    with np.errstate(all="ignore"):
+        return np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-1, -2))
+
+
+def rigid_pose(T, where: str, name: str = "world_from_cam", *, max_deviation: float = RIGID_ATOL) -> np.ndarray:
+    """``T`` as a finite rigid 4x4 transform ``[R t; 0 0 0 1]`` (R a rotation: ``R^T R = I`` to ``max_deviation``,
+    :data:`RIGID_ATOL` by default), with R re-orthonormalised (SVD projection onto SO(3)), or ``InputError`` saying
+    what is wrong."""
     T = finite_matrix(T, (4, 4), where, name, "[[R, t], [0, 0, 0, 1]]")
-    if not are_rigid(T[None])[0]:
-        raise InputError(f"{where}: {name} is not a rigid transform [R t; 0 0 0 1] with R a rotation")
+    if not are_rigid(T[None], max_deviation)[0]:
+        deviation = float(rotation_deviation(T))
+        if not deviation <= max_deviation:  # NaN too: entries so large that R^T R overflows
+            why = f"R^T R is off the identity by {deviation:.1e}, more than the {max_deviation:g} accepted"
+        elif np.linalg.det(T[:3, :3]) <= 0:
+            why = "det R <= 0, a reflection"
+        else:
+            why = "the last row is not 0 0 0 1"
+        raise InputError(f"{where}: {name} is not a rigid transform [R t; 0 0 0 1] with R a rotation ({why})")
     T = T.copy()
     T[:3, :3] = geometry.orthonormalize(T[:3, :3])
     return T
 
 
-def are_rigid(T: np.ndarray) -> np.ndarray:
+def note_reorthonormalized(where: str, deviations, what: str = "world_from_cam") -> None:
+    """One warning for a file whose rotations (``deviations``: :func:`rotation_deviation` of each, as read) were
+    projected onto SO(3) from further off than :data:`RIGID_ATOL`; nothing when none was."""
+    deviations = np.asarray(deviations, dtype=np.float64).reshape(-1)
+    off = deviations > RIGID_ATOL
+    if off.any():
+        log.warning("warning: %s: %d of %d %s rotations are off orthonormal by up to %.1e (largest |R^T R - I|; "
+                    "files seqplanes writes are within %g): each was replaced by the nearest rotation (SVD)", where,
+                    int(off.sum()), len(deviations), what, float(deviations.max()), RIGID_ATOL)
+
+
+def are_rigid(T: np.ndarray, max_deviation: float = RIGID_ATOL) -> np.ndarray:
     """``[n]`` bool: which of the finite ``[n, 4, 4]`` transforms are rigid as :func:`rigid_pose` requires (``R^T R =
-    I`` to 1e-4, ``det R > 0``, last row ``0 0 0 1``); batched, for readers of many poses."""
+    I`` to ``max_deviation``, ``det R > 0``, last row ``0 0 0 1``); batched, for readers of many poses."""
     R = T[:, :3, :3]
     with np.errstate(all="ignore"):  # huge entries overflow to inf, which the tests below refuse
-        orthonormal = np.isclose(np.swapaxes(R, 1, 2) @ R, np.eye(3), atol=1e-4).all(axis=(1, 2))
+        orthonormal = np.isclose(np.swapaxes(R, 1, 2) @ R, np.eye(3), atol=max_deviation).all(axis=(1, 2))
         return orthonormal & (np.linalg.det(R) > 0) & np.isclose(T[:, 3], [0, 0, 0, 1]).all(axis=1)
 
 

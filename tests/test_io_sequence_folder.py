@@ -67,6 +67,42 @@ def test_dataset_of_folders_refuses_a_non_rigid_pose(written, tmp_path):
         SequenceFolderDataset(root)
 
 
+def _drift_rotations(root, factor):
+    """Every frame's rotation scaled by ``factor``: R^T R = factor^2 I, off the identity by about 2 (factor - 1)."""
+    def edit(cameras):
+        for f in cameras["frames"]:
+            T = np.array(f["world_from_cam"])
+            T[:3, :3] *= factor
+            f["world_from_cam"] = T.tolist()
+    _edit(root, "cameras.json", edit)
+
+
+def test_poses_slightly_off_orthonormal_are_reorthonormalised_with_one_warning(written, tmp_path, caplog):
+    """Regression (issue 27): a public RGB-D dataset's SLAM poses, R^T R off the identity by 4e-4, were refused as
+    not rigid (tolerance 1e-4). Up to 1e-2 they are projected onto SO(3), with one warning naming the file and the
+    largest deviation; further off they are still refused, saying by how much."""
+    from seqplanes.io.frames import read_frames
+
+    seq, src = written
+    root = _copy(src, tmp_path)
+    _drift_rotations(root, 1.0002)
+    with caplog.at_level("WARNING", logger="seqplanes"):
+        frames = read_frames(root)
+    warnings = [r.getMessage() for r in caplog.records if "orthonormal" in r.getMessage()]
+    assert len(warnings) == 1 and str(root / "cameras.json") in warnings[0], warnings
+    assert "3 of 3" in warnings[0] and "4.0e-04" in warnings[0]
+    for T, f in zip(frames.gt_world_from_cam, seq.frames):
+        np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(T, f.world_from_cam, atol=1e-9)  # the nearest rotation is the one drifted from
+    caplog.clear()
+    read_frames(src)  # poses within 1e-4: no warning
+    assert not [r for r in caplog.records if "orthonormal" in r.getMessage()]
+    _drift_rotations(root, 1.01 / 1.0002)
+    with pytest.raises(InputError, match=r"frame 000000.png: world_from_cam is not a rigid transform .* off the "
+                                         r"identity by 2.0e-02, more than the 0.01 accepted"):
+        read_frames(root)
+
+
 def test_dataset_of_folders_refuses_a_frame_missing_from_rgb(written, tmp_path):
     root = _copy(written[1], tmp_path)
     (root / "rgb" / "000002.png").unlink()

@@ -59,7 +59,9 @@ def parse_cameras_json(data, where: str, images) -> Cameras:
 
     Refused, naming the entry: a missing or non-positive width/height, no K, frames that are not a list of objects
     with a string ``name``, a name that is not a plain file name in rgb/ (a path, ``..``), a name given twice, a name
-    with no such file in rgb/, and a ``world_from_cam`` that is not a finite rigid transform.
+    with no such file in rgb/, and a ``world_from_cam`` that is not a finite rigid transform: a rotation up to
+    ``validate.MAX_REORTHONORMALIZE`` off orthonormal (a SLAM system's poses) is projected onto the nearest one, with
+    one warning for the file naming the largest deviation.
     """
     if not isinstance(data, dict) or "K" not in data:
         raise InputError(f"{where} has no 'K'; it needs width, height, K and frames (see docs/formats.md)")
@@ -72,6 +74,7 @@ def parse_cameras_json(data, where: str, images) -> Cameras:
         raise InputError(f"{where}: 'frames' must be a list of {{\"name\": ..., \"world_from_cam\": ...}} objects")
     on_disk = set(images)
     poses: dict[str, np.ndarray] = {}
+    deviations: list[float] = []  # of the rotations as written: a SLAM system's drift off orthonormal
     seen: dict[str, int] = {}
     for i, f in enumerate(frames):
         name = f["name"]
@@ -84,7 +87,10 @@ def parse_cameras_json(data, where: str, images) -> Cameras:
         if name not in on_disk:
             raise InputError(f"{tag} names no image in rgb/; fix the name or remove the entry")
         if "world_from_cam" in f:
-            poses[name] = validate.rigid_pose(f["world_from_cam"], f"{where} frame {name}")
+            poses[name] = validate.rigid_pose(f["world_from_cam"], f"{where} frame {name}",
+                                              max_deviation=validate.MAX_REORTHONORMALIZE)
+            deviations.append(float(validate.rotation_deviation(np.asarray(f["world_from_cam"], dtype=np.float64))))
+    validate.note_reorthonormalized(where, deviations)
     return Cameras(width=data["width"], height=data["height"], K_as_written=data["K"], frame_names=tuple(seen),
                    poses=poses)
 
