@@ -131,12 +131,12 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def colmap_logging(args, needed: bool = True) -> None:
-    """COLMAP's own log lines for this run: errors only, none with ``--quiet``, all with ``--verbose``; pycolmap is
-    imported only when the run uses it (``needed``)."""
-    if needed and not args.verbose:
-        from seqplanes.io import colmap
+    """COLMAP's own log lines for this run: errors only (the library's default), none with ``--quiet``, all with
+    ``--verbose``; pycolmap is imported only when the run uses it (``needed``)."""
+    if needed:
+        from seqplanes.io.keypoints import set_colmap_log
 
-        colmap.quiet_logging(silent=args.quiet)
+        set_colmap_log("all" if args.verbose else "none" if args.quiet else "errors")
 
 
 def set_threads(n: int | None) -> None:

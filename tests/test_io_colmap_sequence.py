@@ -43,7 +43,6 @@ def test_export_refuses_a_non_empty_folder(tmp_path):
 
 def test_colmap_registers_a_textured_synthetic_sequence(tmp_path):
     scene, frames = room(n_frames=6, width=256, height=192, textured=True)
-    colmap.quiet_logging()
     sfm = colmap.run_sequence_sfm(frames, tmp_path / "work")
     assert sfm.num_registered == 6 and sfm.unregistered == ()
     # intrinsics held fixed: exactly ours

@@ -23,19 +23,6 @@ from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
 # --------------------------------------------------------------------------------------------------
-# Shared helpers
-# --------------------------------------------------------------------------------------------------
-
-
-def quiet_logging(silent: bool = False) -> None:
-    """Keep only COLMAP's errors on stderr (its glog INFO lines are noisy), or with ``silent`` not even those (only
-    a fatal error, which ends the process); the CLI calls this (``--quiet`` = silent), library code not."""
-    pycolmap = import_pycolmap()
-
-    pycolmap.logging.minloglevel = 3 if silent else 2
-
-
-# --------------------------------------------------------------------------------------------------
 # Two-view relative pose (the classical peer of the pair model, like the paper's SuperGlue row)
 # --------------------------------------------------------------------------------------------------
 
