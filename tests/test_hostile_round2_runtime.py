@@ -117,9 +117,9 @@ sys.exit(cli.main(["reconstruct", seq, "-o", out, "--oracle", "--max-frames", n,
 
 
 def _cameras_in_glb(path: Path) -> int:
-    from seqplanes.io.glb import read_glb
+    import trimesh
 
-    return sum(1 for node in read_glb(path).graph.nodes if str(node).startswith("camera_"))
+    return sum(1 for node in trimesh.load_scene(path, file_type="glb").graph.nodes if str(node).startswith("camera_"))
 
 
 def test_two_writers_of_one_output_group_never_mix(inputs, tmp_path):  # noqa: F811

@@ -1,6 +1,7 @@
 """scene.glb: node names, the OpenCV-to-OpenGL flip, frustum geometry, colours and extras survive trimesh loading."""
 
 import numpy as np
+import trimesh
 from _io_helpers import room
 
 from seqplanes import geometry
@@ -11,7 +12,7 @@ def test_nodes_extras_and_atomic_write(tmp_path):
     scene, _ = room(n_frames=4)
     path = glb.write_glb(scene, tmp_path / "scene.glb", extras=scene_json.scene_to_dict(scene, geometry=False))
     assert [p.name for p in tmp_path.iterdir()] == ["scene.glb"], "temporary file left behind"
-    loaded = glb.read_glb(path)
+    loaded = trimesh.load_scene(path, file_type="glb")
     nodes = set(loaded.graph.nodes_geometry)
     expected = {f"plane_{t.track_id}" for t in scene.tracks} | {f"camera_{i}" for i in range(4)} | {"trajectory"}
     assert nodes == expected
@@ -23,7 +24,7 @@ def test_nodes_extras_and_atomic_write(tmp_path):
 
 def test_plane_vertices_are_flipped_world_points(tmp_path):
     scene, _ = room(n_frames=3)
-    loaded = glb.read_glb(glb.write_glb(scene, tmp_path / "scene.glb"))
+    loaded = trimesh.load_scene(glb.write_glb(scene, tmp_path / "scene.glb"), file_type="glb")
     for t in scene.tracks:
         name = f"plane_{t.track_id}"
         T, geom = loaded.graph[name]
@@ -38,7 +39,7 @@ def test_plane_vertices_are_flipped_world_points(tmp_path):
 
 def test_camera_nodes_sit_at_the_flipped_poses_and_look_forward(tmp_path):
     scene, _ = room(n_frames=3)
-    loaded = glb.read_glb(glb.write_glb(scene, tmp_path / "scene.glb"))
+    loaded = trimesh.load_scene(glb.write_glb(scene, tmp_path / "scene.glb"), file_type="glb")
     depth = palette.frustum_depth(scene)
     for i, world_from_cam in enumerate(scene.world_from_cam):
         T, geom = loaded.graph[f"camera_{i}"]
@@ -58,7 +59,7 @@ def test_camera_nodes_sit_at_the_flipped_poses_and_look_forward(tmp_path):
 
 def test_single_frame_scene_has_no_trajectory(tmp_path):
     scene, _ = room(n_frames=1)
-    loaded = glb.read_glb(glb.write_glb(scene, tmp_path / "one.glb"))
+    loaded = trimesh.load_scene(glb.write_glb(scene, tmp_path / "one.glb"), file_type="glb")
     assert "trajectory" not in set(loaded.graph.nodes_geometry)
     assert "camera_0" in set(loaded.graph.nodes_geometry)
 

@@ -3,11 +3,12 @@ call; outputs are written all together or not at all; bad input writes nothing."
 
 import numpy as np
 import pytest
+import trimesh
 
 import seqplanes
 from seqplanes import jobs
 from seqplanes.errors import InputError
-from seqplanes.io import export, glb, scene_json
+from seqplanes.io import export, scene_json
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +89,7 @@ def test_reconstruct_folder_writes_what_it_returns(synthetic, tmp_path):
     # the oracle's poses are exact and the default options then keep them; the report compares with the ground truth
     assert scene.info["predictor_name"] == "oracle" and scene.info["pose_errors"]["ate"] < 1e-6
     assert {"reading", "writing", "total"} <= set(scene.timings) and back.timings["writing"] > 0
-    assert len(glb.read_glb(paths.glb).graph.nodes_geometry) > scene.num_frames
+    assert len(trimesh.load_scene(paths.glb, file_type="glb").graph.nodes_geometry) > scene.num_frames
 
 
 def test_bad_input_writes_nothing(tmp_path):

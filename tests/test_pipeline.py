@@ -662,7 +662,9 @@ def test_plane_sources_reach_scene_json(larger_video, tmp_path):
 def test_the_point_layer_holds_the_surfaces_no_plane_explains(larger_video, tmp_path):
     """Points from the pixels no plane explains lie on the rendered surfaces and reach the GLB as their own node
     (that they are the non-planar ones: test_fusion_multiview.py, on a sphere before a wall)."""
-    from seqplanes.io.glb import read_glb, write_glb
+    import trimesh
+
+    from seqplanes.io.glb import write_glb
 
     frames, args = in_memory(larger_video)
     options = ReconstructOptions(verify=VerifyOptions(poses="network"), multiview=MultiviewOptions(points=True))
@@ -682,5 +684,5 @@ def test_the_point_layer_holds_the_surfaces_no_plane_explains(larger_video, tmp_
         hit = inside & (d > 0) & (np.abs(z / np.maximum(d, 1e-9) - 1) < 0.1)  # the sweep steps 6%
         on_surface |= hit
     assert on_surface.mean() >= 0.4, on_surface.mean()  # 0.5 here: blurred 256 x 192 frames, a 6% sweep step
-    glb = read_glb(write_glb(scene, tmp_path / "scene.glb"))
+    glb = trimesh.load_scene(write_glb(scene, tmp_path / "scene.glb"), file_type="glb")
     assert len(glb.geometry["points"].vertices) == len(X)

@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 from PIL import Image
 
 from seqplanes import cli
-from seqplanes.io import glb, rerun_log, scene_json
+from seqplanes.io import rerun_log, scene_json
 
 TUM = Path(__file__).resolve().parents[1] / "examples" / "tum_fr3_office_17"
 
@@ -49,7 +50,7 @@ def _run(argv, capsys):
 
 
 def _check_outputs(out: Path, n_frames: int, rrd: bool = True):
-    loaded = glb.read_glb(out / "scene.glb")
+    loaded = trimesh.load_scene(out / "scene.glb", file_type="glb")
     nodes = set(loaded.graph.nodes_geometry)
     scene = scene_json.read_scene_json(out / "scene.json")
     assert scene.num_frames == n_frames

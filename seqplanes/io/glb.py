@@ -126,9 +126,3 @@ def write_glb(scene: Scene, path: str | Path, *, extras: dict | None = None) -> 
         Path(tmp).write_bytes(data)
     return path
 
-
-def read_glb(path: str | Path):
-    """The ``trimesh.Scene`` of a GLB (for tests and tools: node names, geometry, extras)."""
-    import trimesh
-
-    return trimesh.load_scene(str(path), file_type="glb")
