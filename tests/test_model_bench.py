@@ -16,8 +16,20 @@ def test_counted_gflops_of_a_matmul_is_2mnk():
     assert counted_gflops(lambda: a @ b) == pytest.approx(2 * 64 * 32 * 16 / 1e9)
 
 
-def test_median_ms_is_positive():
-    assert median_ms(lambda: sum(range(1000)), repeats=3) > 0
+def test_median_ms_is_the_median_of_the_timed_runs(monkeypatch):
+    """Runs of 5, 1 and 9 ms after a 100 ms warm-up (a fake clock): the median is 5 ms, the warm-up not counted."""
+    from types import SimpleNamespace
+
+    import seqplanes.eval.flops as flops
+
+    durations = iter([0.100, 0.005, 0.001, 0.009])
+    clock = [0.0]
+
+    def run():
+        clock[0] += next(durations)
+
+    monkeypatch.setattr(flops, "time", SimpleNamespace(perf_counter=lambda: clock[0]))  # this module's clock
+    assert median_ms(run, repeats=3, warmup=1) == pytest.approx(5.0)
 
 
 def test_bench_report_layout_for_tiny():
