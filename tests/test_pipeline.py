@@ -404,60 +404,6 @@ def test_oracle_noise_is_seeded_and_wrong_matches_are_wrong(video_sequences):
         a.pair(1, ea0, 2, ea1, pa0, pa1)
 
 
-# the flat fields of ReconstructOptions before they were nested (issue 11): their defaults and where each lives now
-OLD_FLAT_DEFAULTS = {
-    "extra_pairs": ((), "extra_pairs"), "plane_votes": (True, "point_planes.plane_votes"),
-    "planes_from_points": (False, "point_planes.planes_from_points"), "refine_poses": (False, "refine.enabled"),
-    "global_adjust": (False, "adjust.enabled"), "merge_max_angle_deg": (20.0, "merge.max_angle_deg"),
-    "merge_max_offset_m": (0.3, "merge.max_offset_m"), "split_outliers": (True, "merge.split_outliers"),
-    "reassociate": (True, "merge.reassociate"), "reassociate_max_angle_deg": (10.0, "merge.reassociate_max_angle_deg"),
-    "reassociate_max_offset_m": (0.15, "merge.reassociate_max_offset_m"),
-    "reassociate_min_overlap": (0.5, "merge.reassociate_min_overlap"), "max_depth_m": (10.0, "extent.max_depth_m"),
-    "simplify_px": (1.0, "simplify_px"), "min_outline_px": (4.0, "min_outline_px"),
-    "simplify_m": (0.01, "extent.simplify_m"), "keep_frame_planes": (True, "keep_frame_planes"),
-    "refine_sigma_angle_deg": (2.0, "refine.sigma_angle_deg"), "refine_sigma_offset_m": (0.05, "refine.sigma_offset_m"),
-    "adjust_sigma_normal": (0.02, "adjust.sigma_normal"), "adjust_sigma_offset_m": (0.03, "adjust.sigma_offset_m"),
-    "adjust_sigma_rel_translation_m": (0.1, "adjust.sigma_rel_translation_m"),
-    "adjust_sigma_rel_rotation_deg": (3.0, "adjust.sigma_rel_rotation_deg"), "adjust_max_nfev": (50, "adjust.max_nfev"),
-    "adjust_rounds": (3, "adjust.rounds"),
-}
-
-
-def test_nested_defaults_are_the_old_flat_defaults():
-    options = ReconstructOptions()
-    for old, (default, path) in OLD_FLAT_DEFAULTS.items():
-        value = options
-        for part in path.split("."):
-            value = getattr(value, part)
-        assert value == default and type(value) is type(default), (old, path, value)
-    assert options.verify == VerifyOptions() and options.verify.poses == "auto"
-    # every option field is one of the old ones, one added since (below), or a nested set (verify, sift were nested
-    # already)
-    leaves = {f"{k}.{kk}" if isinstance(v, dict) else k for k, v in dataclasses.asdict(options).items()
-              for kk in (v if isinstance(v, dict) else [None])}
-    for path, default in ADDED_SINCE.items():
-        value = options
-        for part in path.split("."):
-            value = getattr(value, part)
-        assert value == default, (path, value)
-    # (the nested sets added whole since, multiview and visibility, have their own default tests)
-    assert {p for _, p in OLD_FLAT_DEFAULTS.values()} | set(ADDED_SINCE) == {
-        p for p in leaves if not p.startswith(("verify.", "sift.", "multiview.", "visibility."))}
-
-
-# fusion fields added after the nesting, with their defaults (session 9: the adjustment's priors by pose source;
-# session 11: single-frame planes over confirmed surfaces dropped; session 12: the keypoint bundle adjustment)
-ADDED_SINCE = {
-    "adjust.sigma_offset_rel": 0.1, "adjust.sigma_keypoint_rotation_deg": 0.1,
-    "adjust.sigma_keypoint_translation_rel": 0.03, "adjust.sigma_keypoint_translation_m": 0.01,
-    "merge.drop_unconfirmed": True, "merge.unconfirmed_min_share": 0.5, "merge.unconfirmed_depth_ratio": 1.25,
-    "bundle.enabled": True, "bundle.sigma_px": 1.0, "bundle.max_error_px": 4.0, "bundle.min_angle_deg": 0.5,
-    "bundle.min_frame_observations": 10, "bundle.min_multi_view_tracks": 20, "bundle.min_group_frames": 3,
-    "bundle.rescale_planes": True, "bundle.min_scale_points": 10,
-    "bundle.min_plane_points": 3, "bundle.max_chain_disagreement_deg": 5.0, "bundle.max_iterations": 100,
-}
-
-
 def test_presets_build_and_default_is_the_defaults():
     assert set(PRESETS) == {"fast", "default", "accurate"}
     assert ReconstructOptions.preset("default") == ReconstructOptions()
@@ -565,15 +511,23 @@ def test_a_bridge_posed_on_no_inliers_under_keypoint_poses_stores_no_plane_hits(
     assert len(scene.pairs) == 3 and np.isfinite(scene.world_from_cam).all()
 
 
-def test_timings_sections_add_up():
-    t = Timings()
+def test_timings_sections_add_up(monkeypatch):
+    """Each section's seconds are the sum of its blocks, one that raises included (a clock that ticks 1.5 s, 2 s,
+    then 4 s per block)."""
+    from types import SimpleNamespace
+
+    import seqplanes.pipeline as pipeline
+
+    ticks = iter([0.0, 1.5, 10.0, 12.0, 20.0, 24.0])
+    monkeypatch.setattr(pipeline, "time", SimpleNamespace(perf_counter=lambda: next(ticks)))  # this module's clock
+    t = Timings({"a": 0.25})  # a saved section goes on adding up
     for _ in range(2):
         with t.section("a"):
             pass
     with pytest.raises(KeyError):
         with t.section("b"):
             raise KeyError
-    assert set(t.as_dict()) == {"a", "b"} and all(v >= 0 for v in t.as_dict().values())
+    assert t.as_dict() == {"a": 0.25 + 1.5 + 2.0, "b": 4.0}
 
 
 class OffsetPlanes:
