@@ -337,6 +337,21 @@ def test_fuse_re_runs_fusion_on_saved_predictions(synthetic, tmp_path, capsys):
     assert "adjust" in acc["info"] and "refine" in acc["info"]
 
 
+def test_the_cli_runs_the_library_defaults_without_flags(tmp_path):
+    """``reconstruct``, ``fuse`` and ``evaluate --scene`` without fusion flags run ``ReconstructOptions()``: a CLI
+    default drifting from the library's (an argparse default, a flag mapped the wrong way) fails here."""
+    from seqplanes.pipeline import ReconstructOptions
+
+    parser = cli.build_parser()
+    out = str(tmp_path / "s.glb")
+    reconstruct = parser.parse_args(["reconstruct", str(tmp_path), "-o", out])
+    assert cli._reconstruct_options(reconstruct, reconstruct.poses) == ReconstructOptions()
+    assert cli._reconstruct_options(parser.parse_args(["fuse", "p.npz", "-o", out])) == ReconstructOptions()
+    scene = parser.parse_args(["evaluate", "--data", str(tmp_path), "--scene"])
+    assert cli._reconstruct_options(scene, "auto") == ReconstructOptions()
+    assert cli._reconstruct_options(reconstruct, "network") != ReconstructOptions()  # the comparison can fail
+
+
 def test_no_bridge_flag_turns_the_bridges_off_over_any_preset():
     import argparse
 
