@@ -8,6 +8,7 @@ warnings, COLMAP's own log lines, the bug report) follow it.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -560,6 +561,18 @@ def _truncated_frame(seq: Path) -> Path:
     return seq
 
 
+@contextlib.contextmanager
+def started_from_a_terminal():
+    """SIGINT as in a command started from a terminal (Python's KeyboardInterrupt handler), whatever the suite was
+    started with: a background start (``make test &`` from a script) inherits SIGINT ignored, which the CLI rightly
+    leaves ignored (test_an_ignored_sigint_stays_ignored), so a Ctrl-C case would see no Ctrl-C."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_hostile_input(case: Case, inputs, tmp_path, capsys, monkeypatch):
     case_dir = tmp_path / "case"
@@ -570,7 +583,8 @@ def test_hostile_input(case: Case, inputs, tmp_path, capsys, monkeypatch):
         case.patch(monkeypatch)
     monkeypatch.chdir(case_dir)
     before = snapshot(tmp_path)
-    rc = cli.main(argv)
+    with started_from_a_terminal():
+        rc = cli.main(argv)
     out, err = capsys.readouterr()
     assert rc == case.code, (argv, out, err)
     for word in case.words:
@@ -592,6 +606,36 @@ def test_every_class_and_sub_command_is_covered(inputs, tmp_path):
 # ------------------------------------------------------------------------------------------------
 # beyond the table
 # ------------------------------------------------------------------------------------------------
+
+
+def test_an_ignored_sigint_stays_ignored(monkeypatch):
+    """A command started with SIGINT ignored (a background job of a script, whose shell ignores SIGINT so that a Ctrl-C
+    at the terminal leaves it running) keeps it ignored while it runs and after, as the caller chose."""
+    seen = []
+    monkeypatch.setattr(cli, "build_parser", lambda: _parser_running(lambda args: seen.append(
+        signal.getsignal(signal.SIGINT))))
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        assert cli.main(["probe"]) == 0
+        assert seen == [signal.SIG_IGN] and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    with started_from_a_terminal():  # from a terminal: the CLI's own handler while it runs, Python's after
+        assert cli.main(["probe"]) == 0
+        assert seen[1] not in (signal.SIG_IGN, signal.default_int_handler)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def _parser_running(func):
+    """A parser with one sub-command, ``probe``, that runs ``func(args)``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="seqplanes")
+    parser.add_argument("--verbose", action="store_true")
+    parser.add_argument("--debug", action="store_true")
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("probe").set_defaults(func=func)
+    return parser
 
 
 def test_sigterm_in_a_real_process_cleans_up_and_exits_143(inputs, tmp_path):
