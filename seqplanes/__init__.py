@@ -9,8 +9,8 @@ side effects.
 
 __version__ = "0.1.0"
 
-_JOBS = ("ScenePaths", "evaluate_pairs", "evaluate_scene", "fuse_predictions", "load_predictor", "reconstruct_folder",
-         "report", "synthetic_pairs", "write_all")
+_JOBS = ("ScenePaths", "evaluate_frames", "evaluate_pairs", "evaluate_scene", "fuse_predictions", "load_predictor",
+         "public_pairs", "reconstruct_folder", "report", "synthetic_pairs", "write_all")
 
 
 def __getattr__(name: str):

@@ -25,7 +25,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from seqplanes.errors import InputError
-from seqplanes.eval.options import ALIGNMENTS, DEFAULT_ALIGNMENT
+from seqplanes.eval.options import ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_THETA, THETA_BY_DATASET
 from seqplanes.model.config import PRESETS
 from seqplanes.progress import Progress, no_progress
 from seqplanes.synth.options import MODES, STYLES
@@ -794,7 +794,8 @@ def _add_evaluate(sub) -> None:
     _add_multiview_flag(sc)
     _add_points_flag(sc)
     p.add_argument("--theta", type=float, help="correspondence threshold of the pair inference (default the "
-                   "paper's: 0.08 with --dataset mp3d, else 0.17 as on ScanNetv2)")
+                   "paper's for the split: " + ", ".join(f"{v:g} with --dataset {k}" for k, v in
+                                                         THETA_BY_DATASET.items()) + f", else {DEFAULT_THETA:g})")
     p.add_argument("--colmap", action="store_true", help="also run COLMAP's two-view peer (SIFT on CPU, matching, "
                    "essential matrix with the known K) on the same pairs; failures count as failures")
     p.add_argument("--colmap-features", type=int, default=4096, help="SIFT features per image (default 4096)")
@@ -826,8 +827,6 @@ def _cmd_evaluate(args) -> int:
         size = network_input_size(args.size, args.weights or weights.DEFAULT_WEIGHTS)
     if args.pairs is not None and args.pairs <= 0:
         raise InputError(f"--pairs must be positive, got {args.pairs}")
-    if args.theta is None:
-        args.theta = 0.08 if args.dataset == "mp3d" else 0.17
     if args.colmap_features <= 0:
         raise InputError(f"--colmap-features must be positive, got {args.colmap_features}")
     from seqplanes.eval.plots import RECALL_PLOTS
@@ -853,7 +852,7 @@ def _cmd_evaluate(args) -> int:
         raise InputError("--frames counts the frames of a single-view split (--dataset scannetv1); count pairs "
                          "with --pairs")
     if args.dataset:
-        pairs = _public_pairs(args.dataset, args.root, args.split, args.pairs)
+        pairs = jobs.public_pairs(args.dataset, args.root, args.split, args.pairs)
     elif args.data:
         pairs = benchmark.FolderPairs(args.data, size=size, max_pairs=args.pairs)
     else:
@@ -934,18 +933,6 @@ def _mesh_3d_line(mesh: dict | None) -> str:
             f"at {100 * mesh['threshold_m']:.0f} cm; AirPlanes' protocol): " + "; ".join(parts))
 
 
-def _evaluation_predictor(args, size: tuple[int, int], *, frames=None):
-    """``(predictor, its name)`` of the single-view protocol: the ground truth of ``frames`` with --oracle, else the
-    network (``jobs.load_predictor``)."""
-    from seqplanes import jobs
-    from seqplanes.eval import benchmark
-
-    if args.oracle:
-        return benchmark.GroundTruthPredictor(frames=frames), "oracle (ground truth)"
-    input_size = parse_size(args.input_size) if args.input_size else size
-    return jobs.load_predictor(args.weights, input_size=input_size, theta=args.theta, device=args.device)
-
-
 def _write_evaluation(args, summary: dict) -> None:
     """The --json summary and the --plots recall curves of an evaluation."""
     from seqplanes.eval import plots
@@ -960,52 +947,24 @@ def _write_evaluation(args, summary: dict) -> None:
 
 
 def _evaluate_frames(args, size: tuple[int, int]) -> int:
-    """``evaluate`` on a single-view split (ScanNetv1): PlaneRecTR's protocol over its frames, at their resolution."""
-    from seqplanes.datasets import build_dataset
-    from seqplanes.eval import benchmark, tables
+    """``evaluate`` on a single-view split (ScanNetv1): PlaneRecTR's protocol (``jobs.evaluate_frames``)."""
+    from seqplanes import jobs
+    from seqplanes.eval import tables
 
-    if not args.root:
-        raise InputError(f"--dataset {args.dataset} needs --root DIR, the folder of its files (docs/datasets.md)")
     if args.pairs is not None:
         raise InputError(f"--dataset {args.dataset} is single-view: limit the frames with --frames N, not --pairs")
     if args.colmap:
         raise InputError(f"--colmap is a two-view peer; --dataset {args.dataset} is single-view")
-    frames = benchmark.DatasetFrames(build_dataset(args.dataset, args.root, args.split), args.frames)
-    predictor, predictor_name = _evaluation_predictor(args, size, frames=frames)
-    acc = benchmark.evaluate_frames(predictor, frames, progress=progress_factory(args.quiet))
-    config = {"predictor": str(predictor_name), "size": list(size), "dataset": args.dataset, "root": str(args.root),
-              "split": args.split, "protocol": "single-view"}
-    summary = acc.summary(config=config)
+    summary = jobs.evaluate_frames(
+        args.dataset, args.root, args.split, max_frames=args.frames, weights=args.weights,
+        input_size=parse_size(args.input_size) if args.input_size else size, theta=args.theta, oracle=args.oracle,
+        device=args.device, config={"size": list(size)}, progress=progress_factory(args.quiet))
+    predictor_name = summary["config"]["predictor"]
     print(tables.format_tables(summary, args.name))
     print(f"\n{summary['frames']} frames; {predictor_name}: {summary['timing']['predictor_s_per_frame']:.3f} s "
           "per frame")
     _write_evaluation(args, summary)
     return 0
-
-
-def _public_pairs(name: str, root: str | None, split: str, max_pairs: int | None):
-    """Evaluation pairs (lazy ``EvalPair`` sequence) of a public two-view split, at its own resolution."""
-    from collections.abc import Sequence
-
-    from seqplanes.datasets import build_dataset, sample_kind
-    from seqplanes.eval.benchmark import pair_from_sample
-
-    if not root:
-        raise InputError(f"--dataset {name} needs --root DIR, the folder of its files (docs/datasets.md)")
-    if sample_kind(name) != "pair":
-        raise ValueError(f"--dataset {name} is single-view; _cmd_evaluate sends it to _evaluate_frames")
-    dataset = build_dataset(name, root, split)
-
-    class PublicPairs(Sequence):
-        def __len__(self) -> int:
-            return len(dataset) if max_pairs is None else min(len(dataset), max_pairs)
-
-        def __getitem__(self, i: int):
-            if not 0 <= i < len(self):
-                raise IndexError(i)
-            return pair_from_sample(dataset[i], dataset.pair_id(i))
-
-    return PublicPairs()
 
 
 class Terminated(BaseException):

@@ -11,7 +11,9 @@ calls these).
 * :func:`load_predictor` -- the network with shipped or given weights (or the ground-truth oracle of a synthetic
   sequence), at the input size recorded in the weights.
 * :func:`evaluate_pairs` -- ``seqplanes evaluate`` (pair benchmark) on any pairs, e.g. :func:`synthetic_pairs`
-  (a held-out synthetic split) or ``eval.benchmark.FolderPairs``; returns the summary ``--json`` writes.
+  (a held-out synthetic split), :func:`public_pairs` (ScanNetv2, Matterport3D: each at its own threshold theta,
+  ``eval.options.THETA_BY_DATASET``) or ``eval.benchmark.FolderPairs``; returns the summary ``--json`` writes.
+* :func:`evaluate_frames` -- ``seqplanes evaluate --dataset scannetv1``: PlaneRecTR's single-view protocol.
 * :func:`evaluate_scene` -- ``seqplanes evaluate --data SEQ --scene``: reconstruct a sequence folder with depth and
   poses and score scene depth, single-view planar depth and poses.
 * Training: ``seqplanes.train.loop.run(out, data=DataSpec(...), config=TrainConfig.for_phase(...))`` is the call
@@ -27,7 +29,7 @@ import time
 
 from seqplanes import calibration
 from seqplanes.errors import InputError
-from seqplanes.eval.options import DEFAULT_ALIGNMENT
+from seqplanes.eval.options import DEFAULT_ALIGNMENT, DEFAULT_THETA, theta_for
 from seqplanes.io.atomic import remove_created_dirs_on_error
 from seqplanes.io.export import ScenePaths, write_all
 from seqplanes.io.frames import read_frames
@@ -208,12 +210,74 @@ def synthetic_pairs(seed: int = 1000, num_pairs: int = 300, size: tuple[int, int
         raise InputError(f"{e}; run `make assets` or give `assets`") from None
 
 
+def public_pairs(dataset: str, root: str | os.PathLike | None, split: str = "test", max_pairs: int | None = None):
+    """The evaluation pairs of a public two-view split (``scannetv2``, ``mp3d``; docs/datasets.md) under ``root``, at
+    their own resolution (``eval.benchmark.PublicPairs``; :func:`evaluate_pairs` scores them at the split's theta)."""
+    from seqplanes.datasets import build_dataset, sample_kind
+    from seqplanes.eval.benchmark import PublicPairs
+
+    _check_root(dataset, root)
+    if sample_kind(dataset) != "pair":
+        raise InputError(f"`dataset` {dataset} is single-view: score its frames with evaluate_frames")
+    return PublicPairs(build_dataset(dataset, root, split), dataset, max_pairs)
+
+
+def _check_root(dataset: str, root) -> None:
+    if not root:
+        raise InputError(f"`dataset` {dataset} needs `root`, the folder of its files (docs/datasets.md)")
+
+
+def _evaluation_predictor(oracle: bool, *, pairs=None, frames=None, weights=None, input_size=None, theta=None,
+                          device=None):
+    """``(predictor, name)`` of the benchmarks: the ground truth of ``pairs`` or ``frames`` with ``oracle`` (a check of
+    the benchmark), else the network (:func:`load_predictor`)."""
+    if oracle:
+        from seqplanes.eval import benchmark
+
+        return benchmark.GroundTruthPredictor(pairs, frames=frames), "oracle (ground truth)"
+    return load_predictor(weights, input_size=input_size, theta=theta, device=device)
+
+
+def evaluate_frames(
+    dataset: str,
+    root: str | os.PathLike | None,
+    split: str = "test",
+    *,
+    max_frames: int | None = None,
+    weights: str | os.PathLike | None = None,
+    input_size: tuple[int, int] | None = None,
+    theta: float | None = None,
+    oracle: bool = False,
+    device: str | None = None,
+    config: dict | None = None,
+    progress: Progress | None = None,
+) -> dict:
+    """PlaneRecTR's single-view protocol (segmentation VI / RI / SC, depth and normal recall, plane parameter
+    errors) over the first ``max_frames`` (default all) frames of the public single-view split ``dataset``
+    (``scannetv1``) under ``root``, at their own resolution; the network (``weights`` at ``input_size``, default the
+    size they were trained at; ``theta`` default the split's, ``eval.options.theta_for``) or with ``oracle`` the
+    ground truth. Returns the summary ``evaluate --json`` writes (``config`` added to what it records)."""
+    from seqplanes.datasets import build_dataset, sample_kind
+    from seqplanes.eval import benchmark
+
+    _check_root(dataset, root)
+    if sample_kind(dataset) != "frame":
+        raise InputError(f"`dataset` {dataset} is a pair split: score it with evaluate_pairs(public_pairs(...))")
+    frames = benchmark.DatasetFrames(build_dataset(dataset, root, split), max_frames)
+    theta = theta_for(dataset) if theta is None else theta
+    predictor, name = _evaluation_predictor(oracle, frames=frames, weights=weights, input_size=input_size,
+                                            theta=theta, device=device)
+    acc = benchmark.evaluate_frames(predictor, frames, progress=progress or no_progress)
+    return acc.summary(config={"predictor": str(name)} | (config or {}) | {
+        "dataset": dataset, "root": str(root), "split": split, "protocol": "single-view"})
+
+
 def evaluate_pairs(
     pairs,
     *,
     weights: str | os.PathLike | None = None,
     input_size: tuple[int, int] | None = None,
-    theta: float = 0.17,
+    theta: float | None = None,
     oracle: bool = False,
     poses: str = "network",
     colmap: bool = False,
@@ -225,16 +289,16 @@ def evaluate_pairs(
 ) -> dict:
     """Score the network (``weights``, fed at ``input_size``: default the size they were trained at) on ``pairs``
     (a sequence of ``eval.benchmark.EvalPair``) with the paper's metrics, and COLMAP's two-view peer beside it
-    (``colmap``); ``poses`` network (the paper's protocol), keypoints or auto (verified as ``reconstruct`` does);
-    ``oracle`` scores the ground truth itself (a check of the benchmark). Returns the summary (``config`` added to
-    what it records)."""
+    (``colmap``); ``theta``: the correspondence threshold, by default the split's for :func:`public_pairs`
+    (Matterport3D 0.08), else 0.17 (``eval.options.theta_for``); ``poses`` network (the paper's protocol), keypoints
+    or auto (verified as ``reconstruct`` does); ``oracle`` scores the ground truth itself (a check of the benchmark).
+    Returns the summary (``config`` added to what it records)."""
     from seqplanes.eval import benchmark
     from seqplanes.fusion.verify import VerifyOptions
 
-    if oracle:
-        predictor, name = benchmark.GroundTruthPredictor(pairs), "oracle (ground truth)"
-    else:
-        predictor, name = load_predictor(weights, input_size=input_size, theta=theta, device=device)
+    theta = theta_for(getattr(pairs, "dataset_name", None)) if theta is None else theta
+    predictor, name = _evaluation_predictor(oracle, pairs=pairs, weights=weights, input_size=input_size, theta=theta,
+                                            device=device)
     estimator = None
     if colmap:
         from seqplanes.io import colmap as colmap_io
@@ -252,7 +316,7 @@ def evaluate_scene(
     *,
     weights: str | os.PathLike | None = None,
     input_size: tuple[int, int] | None = None,
-    theta: float = 0.17,
+    theta: float | None = None,
     oracle: bool = False,
     options: ReconstructOptions | None = None,
     stride: int = 1,
@@ -269,6 +333,7 @@ def evaluate_scene(
     from seqplanes.eval import sequence
     from seqplanes.fusion.verify import VerifyOptions
 
+    theta = DEFAULT_THETA if theta is None else theta
     seq = sequence.read_sequence_views(data, stride=stride, max_frames=max_frames, progress=progress)
     if oracle:
         predictor, name = load_predictor(oracle_frames=seq.used)
@@ -285,5 +350,5 @@ def evaluate_scene(
         "align": align} | (config or {}))
 
 
-__all__ = ["ScenePaths", "evaluate_pairs", "evaluate_scene", "fuse_predictions", "load_predictor",
-           "reconstruct_folder", "report", "synthetic_pairs", "write_all"]
+__all__ = ["ScenePaths", "evaluate_frames", "evaluate_pairs", "evaluate_scene", "fuse_predictions", "load_predictor",
+           "public_pairs", "reconstruct_folder", "report", "synthetic_pairs", "write_all"]

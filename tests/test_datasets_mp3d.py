@@ -125,3 +125,28 @@ def test_errors_name_the_problem(tmp_path):
         p.write_bytes(b"\x80\x04cos\nsystem\n.")  # a pickle that names os.system
     with pytest.raises(InputError, match="os.system.*not allowed"):
         build_dataset("mp3d", tmp_path, "test")[0]
+
+
+def test_the_library_evaluates_mp3d_at_its_own_theta(tmp_path, monkeypatch):
+    """Regression (issue 27): Matterport3D's correspondence threshold (0.08, the paper's) was set in cli.py alone,
+    so ``jobs.evaluate_pairs`` on its pairs ran the network at ScanNetv2's 0.17. The split's pairs now carry it."""
+    from seqplanes import jobs
+    from seqplanes.eval import benchmark
+
+    _write(tmp_path)
+    pairs = jobs.public_pairs("mp3d", tmp_path, "test")
+    assert len(pairs) == 1 and pairs[0].name == f"{HOUSE}_0_3_40__{HOUSE}_0_3_12"
+    thetas = []
+
+    def load_predictor(weights=None, *, theta=None, **kwargs):  # the network, as the ground truth answers
+        thetas.append(theta)
+        return benchmark.GroundTruthPredictor(pairs), "network"
+
+    monkeypatch.setattr(jobs, "load_predictor", load_predictor)
+    assert jobs.evaluate_pairs(pairs)["config"]["theta"] == 0.08 and thetas == [0.08]
+    assert jobs.evaluate_pairs(pairs, theta=0.3)["config"]["theta"] == 0.3 and thetas[-1] == 0.3  # given: it wins
+    assert jobs.evaluate_pairs(list(pairs))["config"]["theta"] == 0.17  # pairs of no public split
+    with pytest.raises(InputError, match="`root`"):
+        jobs.public_pairs("mp3d", None)
+    with pytest.raises(InputError, match="single-view"):
+        jobs.public_pairs("scannetv1", tmp_path)

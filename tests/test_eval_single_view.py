@@ -12,6 +12,7 @@ from seqplanes import geometry as g
 from seqplanes.cli import main
 from seqplanes.datasets import build_dataset
 from seqplanes.datasets import conventions as conv
+from seqplanes.errors import InputError
 from seqplanes.eval import benchmark as eb
 from seqplanes.eval import metrics as em
 
@@ -60,6 +61,20 @@ def test_library_oracle_scores_perfectly(v1root):
     assert [r["name"] for r in summary["per_frame"]] == FRAME_IDS
     assert all(r["planes"] == r["gt_planes"] > 0 and r["vi"] == 0.0 for r in summary["per_frame"])
     assert summary["timing"]["predictor_s_per_frame"] >= 0.0
+
+
+def test_jobs_evaluate_frames_is_what_the_cli_runs(v1root):
+    """``jobs.evaluate_frames``: the single-view protocol as a library call (it was orchestrated in cli.py)."""
+    from seqplanes import jobs
+
+    summary = jobs.evaluate_frames("scannetv1", v1root, "test", max_frames=2, oracle=True, config={"run": 1})
+    _assert_perfect(summary, 2)
+    assert summary["config"] == {"predictor": "oracle (ground truth)", "run": 1, "dataset": "scannetv1",
+                                 "root": str(v1root), "split": "test", "protocol": "single-view"}
+    with pytest.raises(InputError, match="`root`"):
+        jobs.evaluate_frames("scannetv1", None)
+    with pytest.raises(InputError, match="pair split"):
+        jobs.evaluate_frames("mp3d", v1root)
 
 
 class OffsetShift:

@@ -91,6 +91,26 @@ def pair_from_sample(sample: dict, name: str) -> EvalPair:
     return EvalPair(name, img_a, img_b, K_a, K_b, gt_a, gt_b, T, corr, overlap)
 
 
+class PublicPairs(Sequence):
+    """The first ``max_pairs`` (default all) pair samples of a public two-view split (``dataset``, from
+    ``datasets.build_dataset``) as :class:`EvalPair`, at their own resolution, converted on access; ``dataset_name``
+    (``scannetv2``, ``mp3d``) picks the split's evaluation defaults (``eval.options.theta_for``)."""
+
+    def __init__(self, dataset, dataset_name: str, max_pairs: int | None = None):
+        if max_pairs is not None and max_pairs <= 0:
+            raise InputError(f"`num_pairs` must be positive, got {max_pairs}")
+        self.dataset, self.dataset_name = dataset, dataset_name
+        self._n = len(dataset) if max_pairs is None else min(len(dataset), int(max_pairs))
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> EvalPair:
+        if not 0 <= i < self._n:
+            raise IndexError(i)
+        return pair_from_sample(self.dataset[i], self.dataset.pair_id(i))
+
+
 @dataclass(frozen=True)
 class EvalFrame:
     """One view with its ground truth, for the single-view protocol (numpy, float64 geometry)."""
