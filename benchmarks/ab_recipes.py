@@ -89,7 +89,7 @@ def train_cmd(out: Path, arm: dict, phase: str, minutes: float, init: Path | Non
                 "--style", arm["style"]]
         if arm["video_fraction"] is not None:
             cmd += ["--video-fraction", arm["video_fraction"]]
-    return cmd + (["--init", str(init)] if init else ["--preset", arm["preset"]]) + arm["train_extra"].split() + \
+    return cmd + (["--init", str(init)] if init else ["--model-size", arm["preset"]]) + arm["train_extra"].split() + \
         list(extra)
 
 

@@ -72,7 +72,7 @@ def load_average() -> float:
 
 def run_once(cfg: dict, args, tmp: Path, steps: int) -> dict:
     out = tmp / "run"
-    train = ["-m", "seqplanes.cli", "train", "--out", str(out), "--phase", "pair", "--preset", args.preset,
+    train = ["-m", "seqplanes.cli", "train", "--out", str(out), "--phase", "pair", "--model-size", args.preset,
              "--size", args.size, "--batch", str(args.batch), "--steps", str(steps), "--warmup", "10",
              "--checkpoint-every", "100000", "--log-every", str(args.log_every), "--workers", str(cfg["workers"]),
              "--threads", str(cfg["threads"]), "--corr-weight", "1.0", "--mono-weight", "1.0",

@@ -53,7 +53,7 @@ LIBRARY_FLAGS = {
     "reuse": "--reuse", "shards": "--shards", "shutter_samples": "--shutter-samples",
     "motion_blur_px": "--motion-blur", "near_views": "--near-views", "shard_size": "--shard-size",
     "phase": "--phase", "out": "--out",
-    "resume": "--resume", "max_minutes": "--max-minutes", "init": "--init", "preset": "--preset",
+    "resume": "--resume", "max_minutes": "--max-minutes", "init": "--init", "preset": "--model-size",
     "device": "--device",
     # reconstruct, evaluate
     "oracle": "--oracle",
@@ -152,8 +152,8 @@ def set_threads(n: int | None) -> None:
 
 
 # string options that never name a path (a folder "train" in the working folder is not the --split train)
-_NOT_PATHS = {"command", "size", "input_size", "sizes", "presets", "preset", "mode", "split", "name", "device",
-              "dataset", "phase"}
+_NOT_PATHS = {"command", "size", "input_size", "sizes", "presets", "preset", "model_size", "old_preset", "mode",
+              "split", "name", "device", "dataset", "phase"}
 
 
 def check_io(args, outputs: dict, folder_outputs: tuple[str, ...] = ()) -> dict:
@@ -261,8 +261,10 @@ def _add_train(sub) -> None:
                    help="continue the run in DIR from its latest checkpoint (its configs and data come from DIR)")
     p.add_argument("--phase", choices=("mono", "pair"), default="mono",
                    help="mono = phase 1 (single views), pair = phase 2 (pairs; from --init or from scratch)")
-    p.add_argument("--preset", choices=PRESETS,
-                   help="model preset (default cpu; with --init, the weights' own config is used)")
+    p.add_argument("--model-size", choices=PRESETS,
+                   help="network size (default cpu; with --init, the weights' own config is used)")
+    # the spelling before --model-size (reconstruct --preset names fusion options): kept one release, with a warning
+    p.add_argument("--preset", dest="old_preset", choices=PRESETS, help=argparse.SUPPRESS)
     p.add_argument("--init", metavar="WEIGHTS", help="start from these weights (e.g. phase 1's weights.safetensors)")
     src = p.add_argument_group("data (synthetic by default)")
     src.add_argument("--synth-seed", type=int, default=0, help="first synthetic scene seed (default 0)")
@@ -337,11 +339,23 @@ def _add_train(sub) -> None:
     p.set_defaults(func=_cmd_train, outputs=("out",))
 
 
+def _model_size(args) -> str | None:
+    """``--model-size``, or its old spelling ``train --preset`` (accepted for one release, with a warning)."""
+    if args.old_preset is None:
+        return args.model_size
+    if args.model_size is not None and args.model_size != args.old_preset:
+        raise InputError(f"--preset {args.old_preset} and --model-size {args.model_size} disagree; give --model-size")
+    log.warning("warning: train --preset is deprecated and goes in the next release; it is --model-size now "
+                "(reconstruct --preset names fusion options)")
+    return args.old_preset
+
+
 def _cmd_train(args) -> int:
     from seqplanes.train import loop
     from seqplanes.train.losses import LossConfig
 
     set_threads(args.threads)
+    model_size = _model_size(args)
     if bool(args.out) == bool(args.resume):
         raise InputError("pass either --out DIR (a new run) or --resume DIR (continue one), not both or neither")
     out = args.out or args.resume
@@ -370,7 +384,7 @@ def _cmd_train(args) -> int:
             loss=LossConfig(w_corr=args.corr_weight, mono_weight_in_pairs=args.mono_weight),
             **{k: v for k, v in overrides.items() if v is not None},
         )
-    summary = loop.run(out, preset=args.preset, init=args.init, data=data, config=config, resume=bool(args.resume),
+    summary = loop.run(out, preset=model_size, init=args.init, data=data, config=config, resume=bool(args.resume),
                        overrides=overrides, max_minutes=args.max_minutes, device=args.device,
                        progress=progress_factory(args.quiet))
     last = summary["last"]

@@ -19,7 +19,7 @@ def test_mix_ratio_arms_train_and_score_both_pair_modes(tmp_path):
     out = tmp_path / "mix"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "ab_recipes.py"), "--minutes", "0.05", "--out", str(out),
            "--arms", "mix_f0", "mix_f75", "--eval-modes", "sparse", "video", "--pairs", "2",
-           "--extra", "--preset tiny --size 64x64 --reuse 2 --shard-size 4 --workers 0"]
+           "--extra", "--model-size tiny --size 64x64 --reuse 2 --shard-size 4 --workers 0"]
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
     res = subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]

@@ -40,7 +40,7 @@ def test_train_cli_reads_a_public_split(tmp_path, monkeypatch):
 
     root = tmp_path / "scannet"
     write_nopesac_room(root, monkeypatch, split="train")
-    rc = main(["train", "--out", str(tmp_path / "run"), "--phase", "pair", "--preset", "tiny", "--dataset",
+    rc = main(["train", "--out", str(tmp_path / "run"), "--phase", "pair", "--model-size", "tiny", "--dataset",
                "scannetv2", "--root", str(root), "--size", "64x64", "--steps", "2", "--batch", "1", "--warmup", "1",
                "--threads", "1", "-q"])
     assert rc == 0

@@ -302,7 +302,7 @@ def _scaled_pose(d):
     d["frames"][1]["world_from_cam"] = T.tolist()
 
 
-_TRAIN = ["train", "--preset", "tiny", "--steps", "1", "--size", "64x64", "--batch", "1", "-q"]
+_TRAIN = ["train", "--model-size", "tiny", "--steps", "1", "--size", "64x64", "--batch", "1", "-q"]
 _EVAL = ["evaluate", "--oracle", "--pairs", "1", "--size", "64x64", "-q"]
 _NO_TRAIN = _patch("seqplanes.train.loop.train", must_not_run("training"))
 _NO_EVAL = _patch("seqplanes.eval.benchmark.evaluate_pairs", must_not_run("the evaluation"))

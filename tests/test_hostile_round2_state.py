@@ -25,7 +25,7 @@ from seqplanes import cli
 
 inputs = th.inputs  # the first round's module fixture (a sequence, a tiny network, an oracle scene)
 
-_TRAIN = ["train", "--preset", "tiny", "--size", "64x64", "--batch", "1", "-q", "--threads", "1"]
+_TRAIN = ["train", "--model-size", "tiny", "--size", "64x64", "--batch", "1", "-q", "--threads", "1"]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -124,7 +124,7 @@ def test_producer_stays_ahead_deletes_behind_and_consumers_follow(tmp_path, one_
     assert store.producer_next("run") is None
 
 
-PLAIN = ["--phase", "pair", "--preset", "tiny", "--size", "64x64", "--batch", "2", "--threads", "1", "--warmup",
+PLAIN = ["--phase", "pair", "--model-size", "tiny", "--size", "64x64", "--batch", "2", "--threads", "1", "--warmup",
          "2", "-q"]
 TINY = [*PLAIN, "--reuse", "2", "--shard-size", "4"]
 

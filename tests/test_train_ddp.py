@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_two_cpu_ranks_end_with_identical_weights(tmp_path, phase):
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "seqplanes.cli", "train", "--out", str(run), "--phase", phase, "--preset", "tiny",
+           "-m", "seqplanes.cli", "train", "--out", str(run), "--phase", phase, "--model-size", "tiny",
            "--size", "64x64", "--batch", "1", "--steps", "3", "--checkpoint-every", "2", "--log-every", "1",
            "--threads", "1", "--warmup", "1", "--device", "cpu", "-q"]
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")

@@ -29,7 +29,7 @@ from seqplanes.train.loop import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--preset", "tiny", "--size", "64x64", "--batch", "2", "--threads", "1", "--warmup", "2", "-q"]
+TINY = ["--model-size", "tiny", "--size", "64x64", "--batch", "2", "--threads", "1", "--warmup", "2", "-q"]
 
 
 def _metrics(run: Path) -> list[dict]:
@@ -125,11 +125,39 @@ def test_train_writes_checkpoints_metrics_and_loadable_weights(tmp_path, capsys)
     assert main(["train", "--out", str(run), "--steps", "4", *TINY]) == 2
 
 
+@pytest.mark.parametrize("spelling", ["--model-size", "--preset"])
+def test_model_size_and_its_old_spelling(spelling, tmp_path, monkeypatch, capsys, caplog):
+    """``train --model-size`` names the network size (``reconstruct --preset`` names fusion options, issue 27); the
+    old spelling ``train --preset`` works for one release, with a deprecation warning; both given must agree."""
+    from seqplanes.train import loop
+
+    runs = []
+
+    def run(out, *, preset=None, **kwargs):
+        runs.append(preset)
+        return {"last": {}, "step": 0, "stopped_early": False, "wall_s": 0.0}
+
+    monkeypatch.setattr(loop, "run", run)
+    with caplog.at_level("WARNING", logger="seqplanes"):
+        assert main(["train", "--out", str(tmp_path / "run"), spelling, "tiny", "--steps", "1", "-q"]) == 0
+    assert runs == ["tiny"]
+    warned = [r.getMessage() for r in caplog.records if "deprecated" in r.getMessage()]
+    assert len(warned) == (spelling == "--preset") and all("--model-size" in w for w in warned), warned
+    assert main(["train", "--out", str(tmp_path / "run2"), "--preset", "tiny", "--model-size", "cpu", "-q"]) == 2
+    assert "disagree" in capsys.readouterr().err and runs == ["tiny"]
+    assert "--model-size" in _train_help(capsys) and "--preset" not in _train_help(capsys)  # the old one unlisted
+
+
+def _train_help(capsys) -> str:
+    assert main(["train", "--help"]) == 0
+    return capsys.readouterr().out
+
+
 def test_pair_phase_from_phase_one_weights(tmp_path):
     mono = tmp_path / "mono"
     assert main(["train", "--out", str(mono), "--steps", "2", *TINY]) == 0
     pair = tmp_path / "pair"
-    args = [a for a in TINY if a not in ("--preset", "tiny", "--size", "64x64")]
+    args = [a for a in TINY if a not in ("--model-size", "tiny", "--size", "64x64")]
     assert main(["train", "--out", str(pair), "--phase", "pair", "--init", str(mono / "weights.safetensors"),
                  "--steps", "2", "--log-every", "1", *args]) == 0
     # without --size, the pair phase trains at the resolution the --init weights record (64x64), not 256x192
@@ -138,9 +166,9 @@ def test_pair_phase_from_phase_one_weights(tmp_path):
     assert {"pose_t", "pose_r", "rot_err_deg"} <= set(row)
     mono_terms = ("cls", "mask_bce", "mask_dice", "param_l1", "param_cos", "depth_planar", "depth_plane")
     assert row["total"] == pytest.approx(sum(row[k] for k in (*mono_terms, "pose_t", "pose_r")), rel=1e-5)
-    # --init with a contradicting --preset is a clear error
+    # --init with a contradicting --model-size is a clear error
     assert main(["train", "--out", str(tmp_path / "x"), "--phase", "pair", "--init", str(mono / "weights.safetensors"),
-                 "--preset", "cpu", "--steps", "1", "-q"]) == 2
+                 "--model-size", "cpu", "--steps", "1", "-q"]) == 2
 
 
 def test_max_minutes_stops_cleanly_with_a_final_checkpoint(tmp_path):

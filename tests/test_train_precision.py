@@ -77,8 +77,8 @@ def test_precision_option_is_checked_and_old_runs_resume_in_fp32(tmp_path, capsy
     for name, flags, want in (("auto", [], here), ("bf16", ["--precision", "bf16"], "bf16"),
                               ("fp32", ["--precision", "fp32"], "fp32")):
         run = tmp_path / name
-        assert main(["train", "--out", str(run), "--phase", "pair", "--preset", "tiny", "--size", "64x64", "--batch",
-                     "1", "--steps", "2", "--threads", "1", "--warmup", "1", "-q", *flags]) == 0
+        assert main(["train", "--out", str(run), "--phase", "pair", "--model-size", "tiny", "--size", "64x64",
+                     "--batch", "1", "--steps", "2", "--threads", "1", "--warmup", "1", "-q", *flags]) == 0
         assert json.loads((run / "run.json").read_text())["train"]["precision"] == want
         assert "trained to step 2" in capsys.readouterr().out
 
