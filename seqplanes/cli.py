@@ -180,8 +180,28 @@ def check_io(args, outputs: dict, folder_outputs: tuple[str, ...] = ()) -> dict:
 # --------------------------------------------------------------------------------------------------
 
 
+DESCRIPTION = """\
+Turn an unposed RGB image sequence of an indoor scene into a planar 3D scene:
+a network finds each frame's planes and each pair's relative pose, SIFT
+keypoints verify the poses, and fusion joins the frames' planes into one set
+of plane meshes with the camera trajectory (scene.glb, and scene.json beside
+it; a rerun recording and a preview picture on request).
+
+The main commands: reconstruct (images -> scene), fuse (the scene again from
+saved predictions, with other options), evaluate (the paper's metrics on
+held-out pairs, public benchmark splits or a sequence with depth), synth
+(synthetic sequences with exact ground truth) and train (the network)."""
+
+EPILOG = """\
+example:
+  seqplanes reconstruct examples/room -o out/scene.glb --rrd out/scene.rrd
+
+Each command has its own options: seqplanes COMMAND --help."""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="seqplanes", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="seqplanes", description=DESCRIPTION, epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("--debug", action="store_true", help="on an error, show the full traceback (an unexpected "
                         "error is re-raised instead of being saved to a file)")

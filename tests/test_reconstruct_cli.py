@@ -337,6 +337,19 @@ def test_fuse_re_runs_fusion_on_saved_predictions(synthetic, tmp_path, capsys):
     assert "adjust" in acc["info"] and "refine" in acc["info"]
 
 
+def test_program_help_says_what_seqplanes_does(capsys):
+    """``seqplanes --help`` describes the program to a user (issue 27: it printed a developer note, "argument parsing,
+    logging, threads and progress bars live here and nowhere else"): what it does, its main commands, an example."""
+    assert cli.main(["--help"]) == 0
+    text = capsys.readouterr().out
+    description = text.split("positional arguments:")[0]
+    assert "planar 3D scene" in description and "nowhere else" not in text
+    words = " ".join(description.split())
+    assert all(f"{command} (" in words for command in ("reconstruct", "fuse", "evaluate", "synth", "train"))
+    assert "example:\n  seqplanes reconstruct examples/room -o out/scene.glb" in text
+    assert max(len(line) for line in description.splitlines()) <= 80
+
+
 def test_the_cli_runs_the_library_defaults_without_flags(tmp_path):
     """``reconstruct``, ``fuse`` and ``evaluate --scene`` without fusion flags run ``ReconstructOptions()``: a CLI
     default drifting from the library's (an argparse default, a flag mapped the wrong way) fails here."""
