@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 from PIL import Image
 
 from seqplanes import cli
-from seqplanes.io import glb, rerun_log, scene_json
+from seqplanes.io import rerun_log, scene_json
 
 TUM = Path(__file__).resolve().parents[1] / "examples" / "tum_fr3_office_17"
 
@@ -49,7 +50,7 @@ def _run(argv, capsys):
 
 
 def _check_outputs(out: Path, n_frames: int, rrd: bool = True):
-    loaded = glb.read_glb(out / "scene.glb")
+    loaded = trimesh.load_scene(out / "scene.glb", file_type="glb")
     nodes = set(loaded.graph.nodes_geometry)
     scene = scene_json.read_scene_json(out / "scene.json")
     assert scene.num_frames == n_frames
@@ -334,6 +335,34 @@ def test_fuse_re_runs_fusion_on_saved_predictions(synthetic, tmp_path, capsys):
     assert acc["info"]["options"]["refine"]["enabled"] and acc["info"]["options"]["adjust"]["enabled"]
     assert acc["info"]["options"]["extra_pairs"] == []  # the saved predictions' pairs, not the preset's
     assert "adjust" in acc["info"] and "refine" in acc["info"]
+
+
+def test_program_help_says_what_seqplanes_does(capsys):
+    """``seqplanes --help`` describes the program to a user (issue 27: it printed a developer note, "argument parsing,
+    logging, threads and progress bars live here and nowhere else"): what it does, its main commands, an example."""
+    assert cli.main(["--help"]) == 0
+    text = capsys.readouterr().out
+    description = text.split("positional arguments:")[0]
+    assert "planar 3D scene" in description and "nowhere else" not in text
+    words = " ".join(description.split())
+    assert all(f"{command} (" in words for command in ("reconstruct", "fuse", "evaluate", "synth", "train"))
+    assert "example:\n  seqplanes reconstruct examples/room -o out/scene.glb" in text
+    assert max(len(line) for line in description.splitlines()) <= 80
+
+
+def test_the_cli_runs_the_library_defaults_without_flags(tmp_path):
+    """``reconstruct``, ``fuse`` and ``evaluate --scene`` without fusion flags run ``ReconstructOptions()``: a CLI
+    default drifting from the library's (an argparse default, a flag mapped the wrong way) fails here."""
+    from seqplanes.pipeline import ReconstructOptions
+
+    parser = cli.build_parser()
+    out = str(tmp_path / "s.glb")
+    reconstruct = parser.parse_args(["reconstruct", str(tmp_path), "-o", out])
+    assert cli._reconstruct_options(reconstruct, reconstruct.poses) == ReconstructOptions()
+    assert cli._reconstruct_options(parser.parse_args(["fuse", "p.npz", "-o", out])) == ReconstructOptions()
+    scene = parser.parse_args(["evaluate", "--data", str(tmp_path), "--scene"])
+    assert cli._reconstruct_options(scene, "auto") == ReconstructOptions()
+    assert cli._reconstruct_options(reconstruct, "network") != ReconstructOptions()  # the comparison can fail
 
 
 def test_no_bridge_flag_turns_the_bridges_off_over_any_preset():

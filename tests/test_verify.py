@@ -334,6 +334,27 @@ def test_consistent_scales_tie_a_bridge_to_the_pairs_it_shares_frames_with():
     assert abs(ratio[0] - (1.3 * 0.6 * 1.8) ** (1 / 3)) < 0.05  # the geometric mean of the priors
 
 
+def test_consistent_scales_leave_an_unlinked_pair_its_own_scale_and_source():
+    """Regression (issue 27): once any two pairs were linked, every solved pair was labelled ``"chain"``, also one
+    sharing no frame with another (its scale is its own depth scale, untouched)."""
+    rng = np.random.default_rng(3)
+    world_from_cam = [np.eye(4), g.make_pose(rot(2.0), np.array([0.2, 0.0, 0.05])),
+                      g.make_pose(rot(4.0), np.array([0.5, 0.01, 0.1])), g.make_pose(rot(6.0), np.array([0.8, 0, 0.1])),
+                      g.make_pose(rot(8.0), np.array([1.1, 0.02, 0.1]))]
+    X_w = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-1, 1, 300), rng.uniform(3, 6, 300)])
+    pairs = []
+    for (a, b), wrong_scale in (((0, 1), 1.3), ((1, 2), 0.6), ((3, 4), 1.2)):  # (3, 4) shares no frame
+        T = g.relative_pose(world_from_cam[a], world_from_cam[b])
+        m, _ = pair_matches(g.transform_points(g.invert(world_from_cam[a]), X_w), T)
+        bad = T.copy()
+        bad[:3, 3] *= wrong_scale
+        pairs.append(PairPrediction(a, b, bad, np.zeros((0, 2), np.int64), np.zeros(0), _evidence(m)))
+    out, report = consistent_scales(pairs, K, sigma_prior=0.3)
+    assert report.pairs == 3 and report.links == 1 and report.factors[2] == 1.0
+    assert [p.evidence.scale_source for p in out] == ["chain", "chain", "depth"]
+    assert out[2] is pairs[2]  # pose and evidence as they were
+
+
 def _summary(normals, offsets):
     P = len(offsets)
     return FrameSummary(K=K, width=W, height=H, normals=np.asarray(normals, float), offsets=np.asarray(offsets, float),
@@ -371,9 +392,11 @@ def test_keypoint_votes_join_planes_the_network_did_not_match():
     np.testing.assert_allclose(share, [11 / 12, 1.0])
     net = PairPrediction(0, 1, np.eye(4), np.array([[0, 0], [2, 2], [1, 3]]), np.array([0.9, 0.4, 0.3]))
     joined = with_keypoint_matches(net, hits)
-    # keypoint votes first, then the network's matches that touch none of their planes
+    # keypoint votes first (marked voted, scored by their share: scores stay in [0, 1], issue 27), then the
+    # network's matches that touch none of their planes
     assert joined.matches.tolist() == [[0, 3], [1, 1], [2, 2]]
-    assert joined.match_scores[0] > 1.0 and joined.match_scores[2] == 0.4
+    np.testing.assert_allclose(joined.match_scores, [11 / 12, 1.0, 0.4])
+    assert joined.match_voted.tolist() == [True, True, False]
 
 
 @pytest.mark.slow
@@ -440,8 +463,9 @@ def test_reconstruct_verifies_pairs_and_records_the_pose_source(tmp_path):
     auto = reconstruct(frames, noisy)
     assert auto.info["pose_sources"]["keypoints"] == 4 and max(rot_errors(auto)) < 1.0
     assert all(p.evidence.inliers_keypoints >= 20 and p.evidence.scale_m > 0 for p in auto.pairs)
-    # keypoint votes join planes: matches scored above 1 come first in every pair
-    assert all(len(p.match_scores) and p.match_scores[0] > 1.0 for p in auto.pairs)
+    # keypoint votes join planes: voted matches come first in every pair, scored in [0, 1] like the others
+    assert all(p.match_voted is not None and p.match_voted[0] for p in auto.pairs)
+    assert all(0.0 <= p.match_scores.min() and p.match_scores.max() <= 1.0 for p in auto.pairs)
     assert "planes_from_points" not in auto.info  # the refit is opt-in
     refit = reconstruct(frames, noisy, ReconstructOptions(point_planes=PointPlaneOptions(planes_from_points=True)))
     assert refit.info["planes_from_points"]["points"] > 0 and refit.info["planes_from_points"]["frame_planes_refit"] > 0
@@ -451,6 +475,7 @@ def test_reconstruct_verifies_pairs_and_records_the_pose_source(tmp_path):
     path = write_scene_json(auto, tmp_path / "scene.json")
     back = read_scene_json(path)
     for a, b in zip(auto.pairs, back.pairs):
+        assert b.match_voted.tolist() == a.match_voted.tolist()
         assert b.evidence.source == a.evidence.source and b.evidence.inliers_keypoints == a.evidence.inliers_keypoints
         assert b.evidence.scale_source == a.evidence.scale_source and b.evidence.inliers is None
 
