@@ -95,6 +95,7 @@ class MultiviewOptions:
     # too, each with an offset sweep of ``alt_steps`` steps (0: only the plane's own normal; docs/architecture.md)
     alt_steps: int = 7
     alt_min_deg: float = 15.0
+    alt_margin: float = 0.05  # ... taken when its best offset scores this much above the own normal's best offset
 
     def __post_init__(self):
         validate.flag(self.enabled, "option multiview.enabled")
@@ -107,6 +108,7 @@ class MultiviewOptions:
         validate.flag(self.rematch, "option multiview.rematch")
         validate.integer(self.alt_steps, "option multiview.alt_steps", low=0)
         validate.number(self.alt_min_deg, "option multiview.alt_min_deg", low=0, high=180)
+        validate.number(self.alt_margin, "option multiview.alt_margin", low=0)
         validate.flag(self.points, "option multiview.points")
         validate.integer(self.point_step, "option multiview.point_step", low=1)
         validate.integer(self.point_depths, "option multiview.point_depths", low=3)
@@ -273,29 +275,41 @@ def refine_plane(ref: View, sources: Sequence[View], centres: np.ndarray, normal
     score = lambda N, D: _mean_scores(scorer(N / D[:, None]))  # noqa: E731
     before = float(score(normal[None], np.array([offset]))[0])
     best_n, best_d, best = normal, float(offset), before
-    if alternatives is not None and len(alternatives) and options.alt_steps > 0:
-        # the offset each alternative normal gives the segment's proposal depth at the centres' mean ray
-        ray = np.append((centres.mean(0) - ref.K[:2, 2]) / np.diag(ref.K)[:2], 1.0)
-        z = offset / max(float(normal @ ray), 1e-6)
-        alt = [(n, float(n @ ray) * z) for n in alternatives if float(n @ ray) * z > 0 and float(n @ ray) > 0.05]
-        if alt:
-            span = _ROUNDS[0][0]
-            S = np.linspace(-span, span, options.alt_steps)
-            N = np.concatenate([np.repeat(n[None], len(S), 0) for n, _ in alt])
-            D = np.concatenate([d * np.exp(S) for _, d in alt])
-            s_alt = score(N, D)
-            k = int(np.argmax(s_alt))
-            if s_alt[k] > best:
-                best_n, best_d, best = N[k], float(D[k]), float(s_alt[k])
-    for span_s, steps_s, span_deg, steps_t in _ROUNDS:
+    for r, (span_s, steps_s, span_deg, steps_t) in enumerate(_ROUNDS):
         N, D = _grid(best_n, best_d, span_s, steps_s, span_deg, steps_t)
         s = score(N, D)
         k = int(np.argmax(s))
         if s[k] > best:
             best_n, best_d, best = N[k], float(D[k]), float(s[k])
+        if r == 0 and alternatives is not None and len(alternatives) and options.alt_steps > 0:
+            alt_n, alt_d, alt = _alternative(score, ref, centres, normal, offset, alternatives, options,
+                                             (best_n, best_d, best))
+            if alt > best:  # an alternative normal won: its offsets swept as finely as the own normal's were
+                N, D = _grid(alt_n, alt_d, span_s, steps_s, span_deg, steps_t)
+                s = score(N, D)
+                k = int(np.argmax(s))
+                best_n, best_d, best = (N[k], float(D[k]), float(s[k])) if s[k] > alt else (alt_n, alt_d, alt)
     if best >= options.min_score and best >= before + options.min_gain:
         return PlaneFit(best_n, best_d, "pixels", "refined", before, best)
     return PlaneFit(normal, float(offset), "network", "score", before, best)
+
+
+def _alternative(score, ref: View, centres: np.ndarray, normal: np.ndarray, offset: float, alternatives: np.ndarray,
+                 options: MultiviewOptions, best: tuple) -> tuple:
+    """The search's state after the offset sweep, ``best = (normal, offset, score)``, or an alternative normal's
+    best offset where it scores more than ``alt_margin`` above it. Each alternative's offsets are swept around the
+    depth the proposal has at the centres' mean ray."""
+    ray = np.append((centres.mean(0) - ref.K[:2, 2]) / np.diag(ref.K)[:2], 1.0)
+    z = offset / max(float(normal @ ray), 1e-6)
+    alt = [(n, float(n @ ray) * z) for n in alternatives if float(n @ ray) > 0.05]
+    if not alt:
+        return best
+    S = np.linspace(-_ROUNDS[0][0], _ROUNDS[0][0], options.alt_steps)
+    N = np.concatenate([np.repeat(n[None], len(S), 0) for n, _ in alt])
+    D = np.concatenate([d * np.exp(S) for _, d in alt])
+    s = score(N, D)
+    k = int(np.argmax(s))
+    return (N[k], float(D[k]), float(s[k])) if s[k] > best[2] + options.alt_margin else best
 
 
 def _patch_centres(labels: np.ndarray, k: int, textured: np.ndarray, count: int, margin: int) -> np.ndarray:
