@@ -225,6 +225,18 @@ class PlaneTrack:
     # neighbouring frames' pixels, else "network"; and the mean ZNCC of those observations (None: none scored)
     source: str = "network"
     zncc: float | None = None
+    # [V, 2] float texture coordinates of each vertex in the scene's TextureAtlas ((0, 0) the atlas image's top-left
+    # corner, (1, 1) its bottom-right; fusion/texture.py), or None (not textured)
+    uv: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class TextureAtlas:
+    """The planes' textures packed into one image (output of ``fusion.texture.texture_planes``): track ``t``'s
+    texture is the rectangle ``rects[t.track_id]`` of ``image``, and ``t.uv`` places its vertices in ``image``."""
+
+    image: np.ndarray  # [H, W, 3] uint8, row 0 at the top
+    rects: dict  # track_id -> (x, y, w, h) pixels of its texture in image (padding included)
 
 
 @dataclass(frozen=True)
@@ -250,6 +262,7 @@ class RunReport:
     scale: dict | None = None  # the chain-scale fit (fusion/scale.py) when verified
     bundle: dict | None = None  # the keypoint bundle adjustment (fusion/bundle.py) when it ran
     multiview: dict | None = None  # the multi-view planes (fusion/multiview.py) when they ran
+    texture: dict | None = None  # the plane textures (fusion/texture.py) when they were made
     planes_from_points: dict | None = None  # plane refits from triangulated keypoints (opt-in)
     refine: dict | None = None  # plane-based refinement: accepted count and per-pair log
     adjust: list | None = None  # global adjustment: one entry per round
@@ -305,6 +318,7 @@ class Scene:
     points: np.ndarray | None = None
     point_colors: np.ndarray | None = None
     report: RunReport = field(default_factory=RunReport)  # how it was made (scene.json "info")
+    texture: TextureAtlas | None = None  # the planes' texture atlas (tracks' uv index it), or None: flat colours
 
     @property
     def info(self) -> dict:

@@ -1,0 +1,449 @@
+"""Textures of the plane tracks from the frames that see them, packed into one atlas image per scene.
+
+Each track with a mesh gets a texture in its plane's own 2D frame (``merge.plane_basis``, turned in the plane to the
+mesh's minimum-area bounding rectangle): that rectangle, sampled at a texel density (pixels per metre, or per scene
+unit) of ``oversample`` times what the best observing frame resolves (``f / distance``), at most ``max_px_per_m``. A
+texel centre is a point on the plane; it is projected into every frame that observes the track, the image is sampled
+bilinearly there, and the texel keeps a blend of its best ``views`` samples by a score of the view
+(:func:`view_weights`: ``cos(view angle) / distance``, the frame's sharpness against its neighbours, and a feather
+towards the image border), skipping frames whose segmentation holds another plane at the texel (the frame saw
+something else there; where the segments are not known, a z-test against the depth of the scene's meshes rendered
+into the frame). The blend weights ``w_j - w_(views+1)`` fall to zero as a frame leaves the best ``views``, so the
+choice of frames changes without seams. Texels no frame saw take the colour of the nearest texel that one did (or
+the track's mean colour). The rectangles are shelf-packed into one atlas of at most ``max_size`` x ``max_size`` (the
+density of all planes is lowered together until they fit); each vertex gets its texture coordinates in the atlas.
+
+The frames are read once each, in order (``images[i]`` decodes frame ``i``); memory is ~28 bytes per texel.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy import ndimage
+
+from seqplanes import geometry, validate
+from seqplanes.errors import InputError
+from seqplanes.fusion.merge import plane_basis
+from seqplanes.fusion.multiview import rasterize
+from seqplanes.fusion.photometric import sample
+from seqplanes.progress import Progress, no_progress
+from seqplanes.types import FrameSummary, PlaneTrack, TextureAtlas
+
+VISIBILITY = ("labels", "depth", "none")
+SHARPNESS_WINDOW = 5  # a frame's sharpness is judged against the median of itself and the 4 frames before it
+
+
+@dataclass(frozen=True)
+class TextureOptions:
+    """Options of :func:`texture_planes` (``ReconstructOptions.texture``)."""
+
+    enabled: bool = True
+    max_size: int = 4096  # the atlas is at most max_size x max_size pixels
+    max_px_per_m: float = 200.0  # texel density cap (texels per metre, or per unit of the scene)
+    # texels per pixel of the best view (f / distance of the nearest observing camera to the chart's centre): sampling
+    # the frames finer than they resolve keeps the texture from blurring them twice (rendered-back error of the box
+    # room at 320x240: 2.10 at 1x, 1.72 at 1.5x, 1.56 at 2x, 1.53 at 3x)
+    oversample: float = 1.5
+    max_plane_px: int = 2048  # a plane's texture is at most this many texels on a side
+    views: int = 3  # frames blended per texel
+    # which frames see a texel: "labels" (the frame's own segmentation has the track's plane there; a z-test where
+    # the scene has no frame summaries), "depth" (no other mesh of the scene in front of it), "none" (every frame)
+    visibility: str = "labels"
+    visibility_scale: float = 0.5  # resolution of the label and depth maps, relative to the images
+    padding: int = 2  # texels around each plane's rectangle (so mipmaps and bilinear lookups do not bleed)
+
+    def __post_init__(self):
+        validate.flag(self.enabled, "option texture.enabled")
+        if self.visibility not in VISIBILITY:
+            raise InputError(f"option texture.visibility must be one of {', '.join(VISIBILITY)}, got "
+                             f"{self.visibility!r}")
+        validate.integer(self.max_size, "`texture.max_size`", low=16, high=16384)
+        validate.integer(self.max_plane_px, "option texture.max_plane_px", low=1)
+        validate.integer(self.views, "option texture.views", low=1, high=8)
+        validate.integer(self.padding, "option texture.padding", low=0, high=16)
+        validate.number(self.max_px_per_m, "option texture.max_px_per_m", low=0, low_open=True)
+        validate.number(self.oversample, "option texture.oversample", low=0, low_open=True)
+        validate.number(self.visibility_scale, "option texture.visibility_scale", low=0, high=1, low_open=True)
+
+
+@dataclass(frozen=True)
+class TextureReport:
+    """What :func:`texture_planes` did (scene.json ``info.texture``)."""
+
+    planes: int  # tracks with a texture
+    atlas: tuple[int, int]  # (width, height) of the atlas
+    texels: int  # texels inside the planes' meshes
+    seen: float  # share of them that a frame saw (the rest copy their nearest seen texel)
+    visibility: str  # how the frames that see a texel were told (TextureOptions.visibility, as it ran)
+    px_per_m_median: float  # median texel density over the planes
+    fill: float  # share of the atlas's pixels that lie on a plane's mesh
+    scale: float  # how much the densities were lowered to fit the atlas (1: not at all)
+    frames: int  # frames read
+    seconds: float
+
+
+@dataclass
+class _Chart:
+    """One track's texture while it is being filled."""
+
+    index: int  # position of the track in the list
+    basis: tuple[np.ndarray, np.ndarray, np.ndarray]  # (origin, e1, e2) of plane_basis
+    lo: np.ndarray  # [2] plane coordinates of the rectangle's corner
+    size_m: np.ndarray  # [2] extent of the mesh in the plane
+    native: float  # pixels per unit the best frame resolves
+    density: float = 0.0  # texels per unit
+    shape: tuple[int, int] = (0, 0)  # (h, w) texels, padding included
+    at: tuple[int, int] = (0, 0)  # (x, y) of the rectangle in the atlas
+    cells: np.ndarray | None = None  # [T] flat texel indices that are sampled
+    inside: np.ndarray | None = None  # [h, w] bool: texel centre on the mesh
+    weights: np.ndarray | None = None  # [views + 1, T] float32, sorted descending
+    colors: np.ndarray | None = None  # [views + 1, T, 3] uint8
+
+
+def sharpness(image: np.ndarray) -> float:
+    """Variance of the Laplacian of the grey image (higher: sharper)."""
+    grey = np.asarray(image, dtype=np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+    lap = grey[1:-1, :-2] + grey[1:-1, 2:] + grey[:-2, 1:-1] + grey[2:, 1:-1] - 4 * grey[1:-1, 1:-1]
+    return float(lap.var())
+
+
+def sharpness_factor(value: float, recent: Sequence[float]) -> float:
+    """A frame's weight for its sharpness: 1 when it is as sharp as the median of ``recent`` frames (itself included),
+    falling with the square of the ratio when it is blurrier (a blurred frame of a video loses to its neighbours)."""
+    ref = float(np.median(recent)) if len(recent) else value
+    if ref <= 0:
+        return 1.0
+    return float(np.clip(value / ref, 0.1, 1.0) ** 2)
+
+
+def view_weights(X_cam: np.ndarray, d_cam: float, uv: np.ndarray, width: int, height: int,
+                 feather_px: float) -> np.ndarray:
+    """``[T]`` score of a view of texels at camera-frame points ``X_cam [3, T]`` on a plane at distance ``d_cam`` from
+    the camera, seen at pixels ``uv [2, T]``: ``cos(view angle) / distance = d_cam / |X|^2``, times a ramp from 0 at
+    the image border to 1 at ``feather_px`` inside it (0 outside the image or behind the camera)."""
+    r2 = np.einsum("it,it->t", X_cam, X_cam)
+    border = np.minimum(np.minimum(uv[0], width - uv[0]), np.minimum(uv[1], height - uv[1]))
+    ramp = np.clip(border / feather_px, 0.0, 1.0)
+    w = np.where((X_cam[2] > 1e-6) & (r2 > 0), abs(d_cam) / np.maximum(r2, 1e-12), 0.0) * ramp
+    return np.nan_to_num(w, nan=0.0).astype(np.float32)
+
+
+def blend(weights: np.ndarray, colors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(rgb [T, 3] float, seen [T] bool)`` of texels with their best ``k + 1`` samples (``weights [k + 1, T]``
+    sorted descending, ``colors [k + 1, T, 3]``): the best ``k`` blended with weights ``w_j - w_k`` (continuous as
+    frames enter and leave the best ``k``; plain ``w_j`` where they tie)."""
+    k = len(weights) - 1
+    w = weights[:k] - weights[k:]
+    total = w.sum(0)
+    tie = (total <= 1e-9 * np.maximum(weights[0], 1e-30)) & (weights[0] > 0)
+    w = np.where(tie[None], weights[:k], w)
+    total = w.sum(0)
+    seen = total > 0
+    rgb = np.einsum("kt,ktc->tc", w, colors[:k].astype(np.float32)) / np.maximum(total, 1e-30)[:, None]
+    return rgb, seen
+
+
+def shelf_pack(sizes: Sequence[tuple[int, int]], width: int) -> tuple[list[tuple[int, int]], int]:
+    """``(positions, height)``: rectangles ``(w, h)`` placed in shelves of an atlas ``width`` wide (tallest first,
+    left to right, a new shelf when a row is full); ``positions[i]`` is the ``(x, y)`` of rectangle ``i``."""
+    order = sorted(range(len(sizes)), key=lambda i: (-sizes[i][1], -sizes[i][0]))
+    positions = [(0, 0)] * len(sizes)
+    x = y = shelf = 0
+    for i in order:
+        w, h = sizes[i]
+        if w > width:
+            raise ValueError(f"rectangle {w} wide does not fit an atlas {width} wide")
+        if x + w > width:
+            x, y, shelf = 0, y + shelf, 0
+        positions[i] = (x, y)
+        x += w
+        shelf = max(shelf, h)
+    return positions, y + shelf
+
+
+def _aligned_basis(track: PlaneTrack) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``plane_basis`` of the track's plane turned in the plane so that ``e1`` runs along the longest side of the
+    mesh's minimum-area bounding rectangle: the chart's rectangle then wastes least of the atlas (a diagonal strip
+    in an axis-aligned box wastes most of it)."""
+    import shapely
+
+    origin, e1, e2 = plane_basis(track.normal, track.offset)
+    rel = np.asarray(track.vertices, dtype=np.float64) - origin
+    P = np.column_stack([rel @ e1, rel @ e2])
+    box = shapely.minimum_rotated_rectangle(shapely.MultiPoint(P))
+    if box.geom_type != "Polygon":  # degenerate (a line or a point): keep the basis
+        return origin, e1, e2
+    corners = np.asarray(box.exterior.coords)[:3]
+    edges = np.diff(corners, axis=0)
+    d = edges[int(np.argmax(np.linalg.norm(edges, axis=1)))]
+    c, s = d / max(np.linalg.norm(d), 1e-12)
+    return origin, c * e1 + s * e2, -s * e1 + c * e2
+
+
+def _charts(tracks: Sequence[PlaneTrack], world_from_cam: np.ndarray, K: np.ndarray) -> list[_Chart]:
+    focal = float(np.sqrt(K[0, 0] * K[1, 1]))
+    charts = []
+    for idx, t in enumerate(tracks):
+        if len(t.faces) == 0 or not t.observations:
+            continue
+        basis = _aligned_basis(t)
+        origin, e1, e2 = basis
+        P = np.column_stack([(t.vertices - origin) @ e1, (t.vertices - origin) @ e2])
+        lo, hi = P.min(0), P.max(0)
+        centre = origin + (lo + hi) @ np.stack([e1, e2]) / 2
+        dist = [np.linalg.norm(centre - world_from_cam[f][:3, 3]) for f, _ in t.observations]
+        charts.append(_Chart(index=idx, basis=basis, lo=lo, size_m=hi - lo, native=focal / max(min(dist), 1e-6)))
+    return charts
+
+
+def _layout(charts: list[_Chart], options: TextureOptions) -> tuple[tuple[int, int], float]:
+    """Densities, shapes and atlas positions of the charts; returns ``((width, height), scale)`` of the atlas."""
+    pad, cap = options.padding, options.max_size
+    side_cap = min(options.max_plane_px, cap) - 2 * pad
+    if side_cap < 1:
+        raise ValueError(f"texture padding {pad} leaves no room in a {cap} px atlas")
+    base = [min(options.max_px_per_m, options.oversample * c.native) for c in charts]
+
+    def shapes(scale):
+        out = []
+        for c, b in zip(charts, base):
+            density = b * scale
+            longest = float(max(c.size_m.max(), 1e-9))
+            density = min(density, side_cap / longest)
+            w, h = (max(1, math.ceil(s * density)) for s in c.size_m)
+            out.append((density, (w + 2 * pad, h + 2 * pad)))
+        return out
+
+    area = sum(w * h for _, (w, h) in shapes(1.0))
+    scale = min(1.0, math.sqrt(0.9 * cap * cap / max(area, 1)))
+    for _ in range(200):
+        layout = shapes(scale)
+        sizes = [s for _, s in layout]
+        total = sum(w * h for w, h in sizes)
+        width = min(cap, max(max(w for w, _ in sizes), math.ceil(math.sqrt(total * 1.15))))
+        width = min(cap, -(-width // 4) * 4)
+        positions, height = shelf_pack(sizes, width)
+        if height <= cap:
+            break
+        scale *= 0.93
+    else:  # pragma: no cover - every chart shrinks to 1 texel plus padding long before
+        raise ValueError("the plane textures do not fit the atlas")
+    for c, (density, (w, h)), at in zip(charts, layout, positions):
+        c.density, c.shape, c.at = density, (h, w), at
+    return (width, -(-height // 4) * 4), scale
+
+
+def _mesh_mask(track: PlaneTrack, chart: _Chart, pad: int) -> np.ndarray:
+    """``[h, w]`` bool: texels whose centre lies on the track's mesh."""
+    from PIL import Image, ImageDraw
+
+    h, w = chart.shape
+    xy = _texel_xy(track.vertices, chart, pad)
+    img = Image.new("L", (w, h), 0)
+    draw = ImageDraw.Draw(img)
+    for f in np.asarray(track.faces, dtype=np.int64):
+        # PIL's polygon coordinates put pixel centres at integers
+        draw.polygon([tuple(p) for p in xy[f] - 0.5], fill=1, outline=1)
+    return np.asarray(img, dtype=bool)
+
+
+def _texel_xy(points: np.ndarray, chart: _Chart, pad: int) -> np.ndarray:
+    """``[N, 2]`` texel coordinates (x right, y down, texel centres at +0.5) of world points on the chart's plane."""
+    origin, e1, e2 = chart.basis
+    rel = np.asarray(points, dtype=np.float64) - origin
+    return (np.column_stack([rel @ e1, rel @ e2]) - chart.lo) * chart.density + pad
+
+
+def _cam_from_texel(chart: _Chart, cam_from_world: np.ndarray, pad: int) -> np.ndarray:
+    """``[3, 3]`` map of homogeneous texel coordinates ``(a, b, 1)`` (integer a, b: the texel's column and row) to
+    the camera-frame point of the texel's centre."""
+    origin, e1, e2 = chart.basis
+    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    plane_from_texel = np.array([[1 / chart.density, 0, chart.lo[0] + (0.5 - pad) / chart.density],
+                                 [0, 1 / chart.density, chart.lo[1] + (0.5 - pad) / chart.density],
+                                 [0, 0, 1]])
+    return np.column_stack([R @ e1, R @ e2, R @ origin + t]) @ plane_from_texel
+
+
+class _Visibility:
+    """Which texels a frame sees: its segmentation has the observation's plane there (``labels``), or no mesh of the
+    scene lies in front of them (``depth``: open3d ray casting of the meshes), on maps at ``scale`` of the images."""
+
+    def __init__(self, mode: str, tracks: Sequence[PlaneTrack], summaries: Sequence[FrameSummary] | None,
+                 K: np.ndarray, width: int, height: int, scale: float):
+        self.mode = "depth" if mode == "labels" and not summaries else mode
+        self.summaries = summaries
+        self.w, self.h = max(1, round(width * scale)), max(1, round(height * scale))
+        self.sx, self.sy = self.w / width, self.h / height
+        if self.mode == "depth":
+            import open3d as o3d
+
+            self.o3d = o3d
+            self.scene = o3d.t.geometry.RaycastingScene()
+            for t in tracks:
+                if len(t.faces):
+                    self.scene.add_triangles(o3d.core.Tensor(np.asarray(t.vertices, np.float32)),
+                                             o3d.core.Tensor(np.asarray(t.faces, np.uint32)))
+            self.K = geometry.scale_intrinsics(K, self.sx, self.sy)
+
+    def frame(self, i: int, cam_from_world: np.ndarray) -> np.ndarray | None:
+        """Frame ``i``'s map: ``[h, w]`` plane index (labels) or z-depth (depth, inf where nothing), None for none."""
+        if self.mode == "labels":
+            return rasterize(self.summaries[i], (self.w, self.h))
+        if self.mode == "depth":
+            rays = self.o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+                self.o3d.core.Tensor(self.K), self.o3d.core.Tensor(cam_from_world), self.w, self.h)
+            return self.scene.cast_rays(rays)["t_hit"].numpy()  # z-depth: the rays have unit z
+        return None
+
+    def visible(self, frame_map: np.ndarray | None, k: int, uv: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+        """``[T]`` bool for texels at pixels ``uv [2, T]`` and depth ``z`` of observation ``k`` (None: all)."""
+        if frame_map is None:
+            return None
+        u = np.clip(np.nan_to_num(uv[0] * self.sx, nan=-1).astype(np.int64), 0, self.w - 1)
+        v = np.clip(np.nan_to_num(uv[1] * self.sy, nan=-1).astype(np.int64), 0, self.h - 1)
+        if self.mode == "labels":
+            return frame_map[v, u] == k
+        return z <= frame_map[v, u] * 1.05 + 0.01  # 5% + 1 cm: a slanted plane's depth varies within a map pixel
+
+
+def _insert(chart: _Chart, cand_w: np.ndarray, cand_rgb: np.ndarray) -> None:
+    """Put new samples among the chart's best ``views + 1`` per texel (sorted descending)."""
+    better = np.flatnonzero(cand_w > chart.weights[-1])
+    if not len(better):
+        return
+    W = np.concatenate([chart.weights[:, better], cand_w[None, better]])
+    C = np.concatenate([chart.colors[:, better], cand_rgb[None, better]])
+    order = np.argsort(-W, axis=0, kind="stable")[:-1]
+    chart.weights[:, better] = np.take_along_axis(W, order, 0)
+    chart.colors[:, better] = np.take_along_axis(C, order[..., None], 0)
+
+
+def _fill(chart: _Chart, track: PlaneTrack) -> tuple[np.ndarray, int, int]:
+    """``(rgb [h, w, 3] uint8, texels on the mesh, of them seen)`` of a filled chart."""
+    h, w = chart.shape
+    rgb, seen = blend(chart.weights, chart.colors)
+    image = np.zeros((h * w, 3), np.float32)
+    known = np.zeros(h * w, bool)
+    image[chart.cells[seen]] = rgb[seen]
+    known[chart.cells[seen]] = True
+    image, known = image.reshape(h, w, 3), known.reshape(h, w)
+    if known.any():
+        if not known.all():
+            _, (rows, cols) = ndimage.distance_transform_edt(~known, return_indices=True)
+            image = image[rows, cols]
+    else:
+        image[:] = np.asarray(track.color, np.float32)
+    inside = chart.inside
+    return np.clip(np.round(image), 0, 255).astype(np.uint8), int(inside.sum()), int((inside & known).sum())
+
+
+def texture_planes(
+    tracks: Sequence[PlaneTrack], world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int, images,
+    options: TextureOptions | None = None, *, summaries: Sequence[FrameSummary] | None = None,
+    progress: Progress | None = None,
+) -> tuple[list[PlaneTrack], TextureAtlas | None, TextureReport]:
+    """Texture every track with a mesh from the frames that observe it.
+
+    Args:
+        tracks: the scene's plane tracks (world frame; ``observations`` name the frames that see each).
+        world_from_cam: ``[n, 4, 4]`` poses of the frames; ``K`` ``[3, 3]`` their intrinsics at ``width x height``.
+        images: ``images[i]`` is frame ``i`` as ``[height, width, 3]`` uint8 (``Frames.images``: decoded lazily).
+        options: :class:`TextureOptions`.
+        summaries: the frame summaries the tracks were made from (``Scene.frame_summaries``; their segments decide
+            which texels a frame sees), or None (a z-test against the meshes decides).
+
+    Returns:
+        ``(tracks, atlas, report)``: the tracks with ``uv`` (``[V, 2]`` texture coordinates of each vertex in the
+        atlas, (0, 0) its top-left corner, (1, 1) its bottom-right), the :class:`~seqplanes.types.TextureAtlas`
+        (None when no track has a mesh) and a :class:`TextureReport`.
+    """
+    options = options or TextureOptions()
+    progress = progress or no_progress
+    start = time.perf_counter()
+    world_from_cam = np.asarray(world_from_cam, dtype=np.float64)
+    K = np.asarray(K, dtype=np.float64)
+    tracks = list(tracks)
+    charts = _charts(tracks, world_from_cam, K)
+    if not charts:
+        return tracks, None, TextureReport(0, (0, 0), 0, 0.0, options.visibility, 0.0, 0.0, 1.0, 0,
+                                           time.perf_counter() - start)
+    (atlas_w, atlas_h), scale = _layout(charts, options)
+    pad, k = options.padding, options.views
+    for c in charts:
+        c.inside = _mesh_mask(tracks[c.index], c, pad)
+        region = ndimage.binary_dilation(c.inside, iterations=pad + 1)
+        c.cells = np.flatnonzero(region).astype(np.int64)
+        c.weights = np.zeros((k + 1, len(c.cells)), np.float32)
+        c.colors = np.zeros((k + 1, len(c.cells), 3), np.uint8)
+
+    by_frame: dict[int, list[tuple[_Chart, int]]] = {}
+    for c in charts:
+        for f, obs_k in tracks[c.index].observations:
+            by_frame.setdefault(int(f), []).append((c, int(obs_k)))
+    if summaries is not None and len(summaries) != len(world_from_cam):
+        raise ValueError(f"{len(summaries)} frame summaries for {len(world_from_cam)} frames")
+    seer = _Visibility(options.visibility, tracks, summaries, K, width, height, options.visibility_scale)
+    feather = 0.05 * min(width, height)
+    recent: list[float] = []
+    for i in progress(sorted(by_frame), desc="texture", total=len(by_frame)):
+        image = np.asarray(images[i])
+        value = sharpness(image)
+        recent = (recent + [value])[-SHARPNESS_WINDOW:]
+        sharp = sharpness_factor(value, recent)
+        channels = [np.ascontiguousarray(image[..., ch], dtype=np.float32) for ch in range(3)]
+        cam_from_world = geometry.invert(world_from_cam[i])
+        frame_map = seer.frame(i, cam_from_world)
+        for c, obs_k in by_frame[i]:
+            t = tracks[c.index]
+            n_c, d_c = geometry.transform_plane(cam_from_world, t.normal, t.offset)
+            if d_c <= 0:  # the camera sees the plane's back
+                continue
+            h, w = c.shape
+            rows, cols = np.divmod(c.cells, w)
+            X = _cam_from_texel(c, cam_from_world, pad) @ np.stack([cols, rows, np.ones_like(cols)]).astype(
+                np.float64)
+            z = X[2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = (K[:2] @ X) / z
+            weight = view_weights(X, d_c, uv, width, height, feather) * sharp
+            seen_here = seer.visible(frame_map, obs_k, uv, z)
+            if seen_here is not None:
+                weight[~seen_here] = 0
+            live = np.flatnonzero(weight > c.weights[-1])
+            if not len(live):
+                continue
+            xy = uv[:, live].T.astype(np.float32)
+            rgb = np.stack([sample(ch, xy) for ch in channels], -1)
+            ok = np.all(np.isfinite(rgb), axis=1)
+            cand_w = np.zeros(len(c.cells), np.float32)
+            cand_rgb = np.zeros((len(c.cells), 3), np.uint8)
+            cand_w[live[ok]] = weight[live[ok]]
+            cand_rgb[live[ok]] = np.clip(np.round(rgb[ok]), 0, 255).astype(np.uint8)
+            _insert(c, cand_w, cand_rgb)
+
+    atlas = np.zeros((atlas_h, atlas_w, 3), np.uint8)
+    rects, out = {}, list(tracks)
+    texels = seen = 0
+    for c in charts:
+        t = tracks[c.index]
+        rgb, inside, seen_c = _fill(c, t)
+        texels, seen = texels + inside, seen + seen_c
+        h, w = c.shape
+        x, y = c.at
+        atlas[y:y + h, x:x + w] = rgb
+        rects[int(t.track_id)] = (int(x), int(y), int(w), int(h))
+        xy = _texel_xy(t.vertices, c, pad) + np.array([x, y])
+        out[c.index] = replace(t, uv=(xy / np.array([atlas_w, atlas_h])).astype(np.float64))
+        c.weights = c.colors = None  # free as we go
+    report = TextureReport(
+        planes=len(charts), atlas=(atlas_w, atlas_h), texels=texels, seen=seen / max(texels, 1), visibility=seer.mode,
+        px_per_m_median=float(np.median([c.density for c in charts])), fill=texels / (atlas_w * atlas_h),
+        scale=float(scale), frames=len(by_frame),
+        seconds=time.perf_counter() - start)
+    return out, TextureAtlas(image=atlas, rects=rects), report
