@@ -54,7 +54,7 @@ LIBRARY_FLAGS = {
     "motion_blur_px": "--motion-blur", "near_views": "--near-views", "shard_size": "--shard-size",
     "phase": "--phase", "out": "--out",
     "resume": "--resume", "max_minutes": "--max-minutes", "init": "--init", "preset": "--preset",
-    "device": "--device",
+    "device": "--device", "texture.max_size": "--texture-size",
     # reconstruct, evaluate
     "oracle": "--oracle",
 }
@@ -457,6 +457,7 @@ def _add_reconstruct(sub) -> None:
                    "pair the keypoints left to the network (by default such a bridge, where keypoints pose it, "
                    "carries the poses around the network's)")
     _add_fusion_flags(p)
+    _add_texture_flags(p)
     p.add_argument("--save-predictions", metavar="FILE.npz", help="also save the network's and the keypoints' "
                    "predictions, so `seqplanes fuse FILE.npz` can re-run fusion with other options without the network")
     p.add_argument("--oracle", action="store_true", help="testing/diagnostics: use the ground-truth predictor "
@@ -508,6 +509,14 @@ def _add_points_flag(p) -> None:
                    "recording (slower; needs the multi-view planes)")
 
 
+def _add_texture_flags(p) -> None:
+    t = p.add_mutually_exclusive_group()
+    t.add_argument("--texture-size", type=int, metavar="N", help="the planes' texture atlas is at most N x N pixels "
+                   "(default 4096); each plane is textured from the frames that see it best (docs/architecture.md, "
+                   "Textured planes)")
+    t.add_argument("--no-texture", action="store_true", help="flat colours: one mean colour per plane, no texture")
+
+
 def _add_keep_single_flag(p) -> None:
     p.add_argument("--keep-single-frame-planes", action="store_true", help="keep the planes only one frame has "
                    "even where a paired frame sees confirmed surfaces (by default they are left out as spurious; "
@@ -532,6 +541,10 @@ def _reconstruct_options(args, poses: str | None = None):
         changes["multiview"] = dataclasses.replace(options.multiview, enabled=False)
     elif getattr(args, "points", False):
         changes["multiview"] = dataclasses.replace(options.multiview, points=True)
+    if getattr(args, "no_texture", False):
+        changes["texture"] = dataclasses.replace(options.texture, enabled=False)
+    elif getattr(args, "texture_size", None) is not None:
+        changes["texture"] = dataclasses.replace(options.texture, max_size=args.texture_size)
     if getattr(args, "keep_single_frame_planes", False):
         changes["merge"] = dataclasses.replace(options.merge, drop_unconfirmed=False)
     verify = {"poses": poses} if poses is not None else {}
@@ -571,7 +584,7 @@ def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
 STAGE_GROUPS = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "keypoints": ("keypoints",),
                 "pairing": ("pair", "verify", "refine"),
                 "fusion": ("chain", "bundle", "tracks", "reassociate", "planes", "adjust", "extents"),
-                "multi-view planes": ("multiview",),
+                "multi-view planes": ("multiview",), "texture": ("texture",),
                 "colmap": ("colmap",), "writing": ("writing",)}
 
 
@@ -613,6 +626,10 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
                      f"better hypothesis; {mv['dropped']} of them contradicted and left out), {mv['merged']} merged; "
                      f"{100 * mv['relabelled']:.0f}% of the pixels re-segmented; median ZNCC "
                      f"{mv['zncc_before']:.2f} -> {mv['zncc_after']:.2f}")
+    tex = report.texture
+    if tex is not None and tex["planes"]:
+        lines.append(f"  textures: {tex['planes']} planes in a {tex['atlas'][0]}x{tex['atlas'][1]} atlas, median "
+                     f"{tex['px_per_m_median']:.0f} px/m, {100 * tex['seen']:.0f}% of the texels seen by a frame")
     times = _stage_times(scene.timings)
     lines.append("  time: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + f", total {wall_s:.2f} s")
     if scene.gt_world_from_cam is not None:

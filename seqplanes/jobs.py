@@ -31,7 +31,7 @@ from seqplanes.io.atomic import remove_created_dirs_on_error
 from seqplanes.io.export import ScenePaths, write_all
 from seqplanes.io.frames import read_frames
 from seqplanes.io.paths import check_outputs
-from seqplanes.pipeline import ReconstructOptions, fuse, predict
+from seqplanes.pipeline import ReconstructOptions, fuse, predict, texture
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
@@ -153,6 +153,7 @@ def reconstruct_folder(
         run = scene.report.replace(predictor_name=name, input=str(input), stride=stride, max_frames=max_frames)
         scene = dataclasses.replace(scene, timings=dict(scene.timings) | {"reading": t_read}, report=run)
         scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
+        scene = texture(scene, frames, options.texture, progress)
         return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
                          spawn_viewer=spawn_viewer, progress=progress)
 

@@ -50,6 +50,7 @@ from seqplanes.fusion.point_planes import (
 from seqplanes.fusion.poses import chain_poses
 from seqplanes.fusion.refine import RefineOptions, refine_pair_pose
 from seqplanes.fusion.scale import consistent_scales
+from seqplanes.fusion.texture import TextureOptions, texture_planes
 from seqplanes.fusion.tracks import build_tracks, pair_partners
 from seqplanes.fusion.verify import (
     POSE_SOURCES,
@@ -125,11 +126,13 @@ class ReconstructOptions:
     multiview: MultiviewOptions = field(default_factory=MultiviewOptions)
     # tracks that the frames around them see through are dropped (fusion/visibility.py; after the multi-view planes)
     visibility: VisibilityOptions = field(default_factory=VisibilityOptions)
+    # the planes' textures from the frames (fusion/texture.py; :func:`texture`, run by the jobs that write a scene)
+    texture: TextureOptions = field(default_factory=TextureOptions)
 
     def __post_init__(self):
         kinds = {"verify": VerifyOptions, "sift": SiftOptions, "point_planes": PointPlaneOptions,
                  "refine": RefineOptions, "merge": MergeOptions, "adjust": AdjustOptions, "extent": ExtentOptions,
-                 "multiview": MultiviewOptions, "visibility": VisibilityOptions}
+                 "multiview": MultiviewOptions, "visibility": VisibilityOptions, "texture": TextureOptions}
         for name, kind in kinds.items():
             if not isinstance(getattr(self, name), kind):
                 raise InputError(f"option {name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
@@ -613,6 +616,25 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         timings=timings.as_dict(), frame_summaries=tuple(summaries), points=points_layer[0],
         point_colors=points_layer[1], report=report,
     )
+
+
+def texture(scene: Scene, frames: Frames, options: TextureOptions | None = None, progress=None) -> Scene:
+    """``scene`` with its planes textured from ``frames`` (the frames it was reconstructed from): ``Scene.texture``
+    the atlas, each track's ``uv``, ``report.texture`` what was done and ``timings["texture"]`` (fusion/texture.py).
+    The geometry is left as it is, so it runs after :func:`fuse` on what is written (``jobs.reconstruct_folder``);
+    with ``options.enabled`` False the scene is returned as it is (flat colours)."""
+    options = options or TextureOptions()
+    if not options.enabled:
+        return scene
+    if len(frames) != scene.num_frames:
+        raise ValueError(f"texture: {len(frames)} frames for a scene of {scene.num_frames}")
+    start = time.perf_counter()
+    tracks, atlas, report = texture_planes(scene.tracks, scene.world_from_cam, scene.K, scene.width, scene.height,
+                                           frames.images, options, summaries=scene.frame_summaries or None,
+                                           progress=progress)
+    timings = dict(scene.timings) | {"texture": time.perf_counter() - start}
+    return replace(scene, tracks=tuple(tracks), texture=atlas, timings=timings,
+                   report=scene.report.replace(texture=asdict(report)))
 
 
 def reconstruct(
