@@ -27,6 +27,9 @@ AXES_NOTE = (
     "F world_from_cam F with F = diag(1,-1,-1,1)."
 )
 
+# the texture atlas is a photograph: JPEG at this quality is ~1/10 of its PNG (docs/architecture.md, Textured planes)
+JPEG_QUALITY = 90
+
 # RGBA of io.palette's colours (opaque)
 _CAMERA_RGBA, _FIRST_CAMERA_RGBA, _TRAJECTORY_RGBA = (np.array([*rgb, 255], np.uint8) for rgb in (
     palette.CAMERA_COLOR, palette.FIRST_CAMERA_COLOR, palette.TRAJECTORY_COLOR))
@@ -47,23 +50,57 @@ def _flip_points(X_cv: np.ndarray) -> np.ndarray:
     return np.asarray(X_cv, dtype=np.float64).reshape(-1, 3) * GL_FROM_CV.diagonal()[:3]
 
 
-def _plane_mesh(track: PlaneTrack):
+def _atlas_material(scene: Scene, image_format: str, jpeg_quality: int):
+    """The one PBR material of the textured planes: the scene's atlas as base colour, or None (no atlas)."""
+    from PIL import Image
+    from trimesh.visual.material import PBRMaterial
+
+    if scene.texture is None:
+        return None
+
+    class AtlasMaterial(PBRMaterial):
+        # trimesh hashes a material's image bytes once per mesh to find duplicates (~1 s per plane for a 4096 px
+        # atlas); every plane shares this one, so hash it once
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            self._hash = super().__hash__()
+
+        def __hash__(self):
+            return self._hash
+
+    image = Image.fromarray(np.ascontiguousarray(scene.texture.image, dtype=np.uint8))
+    if image_format == "jpeg":  # trimesh writes an image that says it is a JPEG as image/jpeg, with its encoderinfo
+        image.format = "JPEG"
+        image.encoderinfo = {"quality": int(jpeg_quality)}
+    return AtlasMaterial(baseColorTexture=image, baseColorFactor=[255, 255, 255, 255], metallicFactor=0.0,
+                         roughnessFactor=1.0, doubleSided=True, name="atlas")
+
+
+def _plane_mesh(track: PlaneTrack, atlas=None):
+    """The glTF mesh of one track: textured with ``atlas`` (the material of :func:`_atlas_material`) where the track
+    has texture coordinates, else its vertex colours."""
     import trimesh
     from trimesh.visual.material import PBRMaterial
 
     V = _flip_points(track.vertices)
     F = np.asarray(track.faces, dtype=np.int64).reshape(-1, 3)
-    if track.vertex_colors is not None and len(track.vertex_colors) == len(V):
-        rgb = np.asarray(track.vertex_colors, dtype=np.uint8).reshape(-1, 3)
-    else:
-        rgb = np.tile(np.asarray(track.color, dtype=np.uint8).reshape(1, 3), (len(V), 1))
     mesh = trimesh.Trimesh(V, F, process=False)
-    # a plane is seen from both sides (rooms are looked into from outside): double-sided, matte, white base so the
-    # vertex colours are what shows
-    material = PBRMaterial(baseColorFactor=[255, 255, 255, 255], metallicFactor=0.0, roughnessFactor=1.0,
-                           doubleSided=True, name=f"plane_{track.track_id}")
-    mesh.visual = trimesh.visual.TextureVisuals(material=material)
-    mesh.visual.vertex_attributes["color"] = np.concatenate([rgb, np.full((len(V), 1), 255, np.uint8)], axis=1)
+    if atlas is not None and track.uv is not None and len(track.uv) == len(V):
+        # trimesh's texture coordinates start at the image's bottom-left (it writes glTF's, from the top-left, as
+        # 1 - v); ours start at the top-left
+        uv = np.asarray(track.uv, dtype=np.float64).reshape(-1, 2) * [1.0, -1.0] + [0.0, 1.0]
+        mesh.visual = trimesh.visual.TextureVisuals(uv=uv, material=atlas)
+    else:
+        if track.vertex_colors is not None and len(track.vertex_colors) == len(V):
+            rgb = np.asarray(track.vertex_colors, dtype=np.uint8).reshape(-1, 3)
+        else:
+            rgb = np.tile(np.asarray(track.color, dtype=np.uint8).reshape(1, 3), (len(V), 1))
+        # a plane is seen from both sides (rooms are looked into from outside): double-sided, matte, white base so
+        # the vertex colours are what shows
+        material = PBRMaterial(baseColorFactor=[255, 255, 255, 255], metallicFactor=0.0, roughnessFactor=1.0,
+                               doubleSided=True, name=f"plane_{track.track_id}")
+        mesh.visual = trimesh.visual.TextureVisuals(material=material)
+        mesh.visual.vertex_attributes["color"] = np.concatenate([rgb, np.full((len(V), 1), 255, np.uint8)], axis=1)
     mesh.metadata.update(
         track_id=int(track.track_id),
         normal_world_cv=np.asarray(track.normal, dtype=float).tolist(),
@@ -82,20 +119,26 @@ def _path(segments: np.ndarray, color: np.ndarray):
     return path
 
 
-def build_glb_scene(scene: Scene, extras: dict | None = None):
-    """The ``trimesh.Scene`` written by :func:`write_glb`: nodes ``plane_<track_id>``, ``points`` (the coloured
+def build_glb_scene(scene: Scene, extras: dict | None = None, *, image_format: str = "jpeg",
+                    jpeg_quality: int = JPEG_QUALITY):
+    """The ``trimesh.Scene`` written by :func:`write_glb`: nodes ``plane_<track_id>`` (textured from the scene's
+    atlas, one material ``atlas`` for all, where the scene has one; else vertex colours), ``points`` (the coloured
     points of the surfaces no plane explains, when the scene has them), ``camera_<i>``, ``trajectory``; scene
     extras = ``extras`` (the CLI passes the scene.json summary without meshes,
-    ``scene_json.scene_to_dict(scene, geometry=False)``) plus the axis note."""
+    ``scene_json.scene_to_dict(scene, geometry=False)``) plus the axis note. The atlas is embedded as
+    ``image_format`` ``jpeg`` (at ``jpeg_quality``) or ``png``."""
     import trimesh
 
+    if image_format not in ("jpeg", "png"):
+        raise ValueError(f"image_format must be jpeg or png, got {image_format!r}")
     extras = {**(extras or {}), "axes": AXES_NOTE}
     out = trimesh.Scene(metadata=extras)
+    atlas = _atlas_material(scene, image_format, jpeg_quality)
     for track in scene.tracks:
         if len(track.faces) == 0:
             continue  # glTF has no empty meshes; the track is still listed in the extras
         name = f"plane_{track.track_id}"
-        out.add_geometry(_plane_mesh(track), node_name=name, geom_name=name)
+        out.add_geometry(_plane_mesh(track, atlas), node_name=name, geom_name=name)
 
     if scene.points is not None and len(scene.points):
         cloud = trimesh.PointCloud(_flip_points(scene.points), colors=np.concatenate(
@@ -117,11 +160,13 @@ def build_glb_scene(scene: Scene, extras: dict | None = None):
     return out
 
 
-def write_glb(scene: Scene, path: str | Path, *, extras: dict | None = None) -> Path:
+def write_glb(scene: Scene, path: str | Path, *, extras: dict | None = None, image_format: str = "jpeg",
+              jpeg_quality: int = JPEG_QUALITY) -> Path:
     """Write ``scene`` as a GLB at ``path`` atomically (temporary file beside it, then rename); ``extras`` go
-    into the glTF scene's extras (see :func:`build_glb_scene`)."""
+    into the glTF scene's extras, the texture atlas as ``image_format`` (see :func:`build_glb_scene`)."""
     path = Path(path)
-    data = build_glb_scene(scene, extras).export(file_type="glb")
+    data = build_glb_scene(scene, extras, image_format=image_format, jpeg_quality=jpeg_quality).export(
+        file_type="glb")
     with atomic_path(path, "scene.glb") as tmp:
         Path(tmp).write_bytes(data)
     return path
