@@ -11,7 +11,8 @@ Entity layout (stable paths, conventions logged once as static):
   ``world/camera/seg`` (class ids as above), ``world/camera/depth`` (planar depth, metres, 0 = none), all at the
   input resolution (segmentation and depth are upsampled nearest-neighbour from the predictor's resolution).
 * ``world/matches``: per frame, 3D segments between the centroids of the planes matched to the previous frame.
-* ``world/planes/plane_<track_id>``: the track's mesh, logged at the frame where the track is first seen.
+* ``world/planes/plane_<track_id>``: the track's mesh, logged at the frame where the track is first seen, with its
+  texture (its own rectangle of the scene's atlas as ``albedo_texture``) when the scene is textured.
 * ``world/trajectory`` (and ``world/gt_trajectory``, Sim(3)-aligned to ours, when ground truth is known): the
   camera path up to the current frame. ``log``: one line of text per frame.
 """
@@ -30,7 +31,7 @@ from seqplanes.fusion.multiview import rasterize
 from seqplanes.io.atomic import atomic_path
 from seqplanes.io.palette import GT_TRAJECTORY_COLOR, TRAJECTORY_COLOR, frustum_depth, track_color
 from seqplanes.progress import Progress, no_progress
-from seqplanes.types import FramePlanes, Frames, FrameSummary, Scene
+from seqplanes.types import FramePlanes, Frames, FrameSummary, PlaneTrack, Scene
 
 UNTRACKED = 65535
 NON_PLANE_COLOR = (40, 40, 40)
@@ -103,6 +104,32 @@ def _annotation_context(rr, scene: Scene):
     ]
     infos.append(rr.AnnotationInfo(id=UNTRACKED, label="untracked plane", color=UNTRACKED_COLOR))
     return rr.AnnotationContext(infos)
+
+
+def plane_texture(track: PlaneTrack, scene: Scene) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(image [h, w, 3] uint8, texcoords [V, 2])`` of a textured track: its rectangle of the scene's atlas and its
+    vertices' coordinates in that rectangle (top-left origin, as rerun's); None for an untextured track."""
+    atlas = scene.texture
+    if atlas is None or track.uv is None or int(track.track_id) not in atlas.rects:
+        return None
+    x, y, w, h = atlas.rects[int(track.track_id)]
+    H, W = atlas.image.shape[:2]
+    texcoords = (np.asarray(track.uv, dtype=np.float64) * [W, H] - [x, y]) / [w, h]
+    return atlas.image[y:y + h, x:x + w], texcoords.astype(np.float32)
+
+
+def _plane_mesh(rr, track: PlaneTrack, scene: Scene):
+    """A track's ``Mesh3D``: its texture where it has one (each plane carries only its own rectangle of the atlas),
+    else the track's palette colour (as its segmentation class)."""
+    V = np.asarray(track.vertices, dtype=np.float32)
+    F = np.asarray(track.faces, dtype=np.uint32)
+    texture = plane_texture(track, scene)
+    if texture is not None:
+        image, texcoords = texture
+        return rr.Mesh3D(vertex_positions=V, triangle_indices=F, vertex_texcoords=texcoords,
+                         albedo_texture=np.ascontiguousarray(image))
+    return rr.Mesh3D(vertex_positions=V, triangle_indices=F, vertex_colors=np.tile(track_color(track.track_id),
+                                                                                   (len(V), 1)))
 
 
 def _log_all(rec, rr, scene: Scene, frames: Frames | None, progress, jpeg_quality: int | None) -> None:
@@ -185,10 +212,7 @@ def _log_all(rec, rr, scene: Scene, frames: Frames | None, progress, jpeg_qualit
             text += (f", pose from {ev.source} ({ev.inliers_keypoints}/{ev.num_matches} keypoint inliers, network "
                      f"{ev.inliers_network}; {ev.reason})")
         for t in first_seen.get(i, []):
-            V = np.asarray(t.vertices, dtype=np.float32)
-            rec.log(f"world/planes/plane_{t.track_id}", rr.Mesh3D(
-                vertex_positions=V, triangle_indices=np.asarray(t.faces, dtype=np.uint32),
-                vertex_colors=np.tile(track_color(t.track_id), (len(V), 1))))
+            rec.log(f"world/planes/plane_{t.track_id}", _plane_mesh(rr, t, scene))
         if i >= 1:
             rec.log("world/trajectory", rr.LineStrips3D([poses[: i + 1, :3, 3]], colors=[TRAJECTORY_COLOR]))
             if gt_aligned is not None:
