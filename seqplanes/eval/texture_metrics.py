@@ -1,0 +1,87 @@
+"""How well a textured scene shows its frames: the scene's meshes rendered with their atlas into a frame's camera
+(first hit of the meshes, the atlas sampled bilinearly) against the frame itself.
+
+:func:`render_textured` draws one view; :func:`rendered_error` is the mean absolute difference (0-255, over the
+three channels) on the pixels a textured plane covers, optionally only where a mask (e.g. the ground-truth planes)
+allows. On exact ground truth it measures the texturing alone (sampling, blending, visibility); on a reconstruction
+it also pays for the geometry's and poses' errors (a wall in the wrong place shows the wrong pixels).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from seqplanes import geometry
+from seqplanes.fusion.photometric import sample
+from seqplanes.types import Scene
+
+
+def uv_map(vertices: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """``[4, 2]`` affine map of a planar mesh's world points ``[x, y, z, 1]`` to its texture coordinates (fit to its
+    vertices; exact for texture coordinates that are an affine function of the plane's points, as
+    ``fusion.texture`` makes them)."""
+    A = np.column_stack([np.asarray(vertices, dtype=np.float64), np.ones(len(vertices))])
+    M, *_ = np.linalg.lstsq(A, np.asarray(uv, dtype=np.float64), rcond=None)
+    return M
+
+
+def render_textured(scene: Scene, i: int, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(rgb [h, w, 3] float32, track [h, w] int)`` of frame ``i``'s view of the textured meshes at ``scale`` of
+    its size: each pixel's first hit (``track`` its track id, -1 where no mesh or an untextured one) and the atlas
+    colour there (nan where ``track`` is -1)."""
+    import open3d as o3d
+
+    if scene.texture is None:
+        raise ValueError("render_textured: the scene has no texture")
+    tracks = [t for t in scene.tracks if len(t.faces) and t.uv is not None]
+    w, h = max(1, round(scene.width * scale)), max(1, round(scene.height * scale))
+    K = geometry.scale_intrinsics(scene.K, w / scene.width, h / scene.height)
+    rs = o3d.t.geometry.RaycastingScene()
+    for t in tracks:
+        rs.add_triangles(o3d.core.Tensor(np.asarray(t.vertices, np.float32)),
+                         o3d.core.Tensor(np.asarray(t.faces, np.uint32)))
+    world_from_cam = np.asarray(scene.world_from_cam[i], dtype=np.float64)
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor(K), o3d.core.Tensor(geometry.invert(world_from_cam)), w, h)
+    hit = rs.cast_rays(rays)
+    gid = hit["geometry_ids"].numpy().astype(np.int64)
+    gid[gid == o3d.t.geometry.RaycastingScene.INVALID_ID] = -1
+    z = hit["t_hit"].numpy()
+    X = geometry.transform_points(world_from_cam, geometry.pixel_rays(K, h, w) * np.where(gid >= 0, z, 0)[..., None])
+    image = scene.texture.image
+    H, W = image.shape[:2]
+    channels = [np.ascontiguousarray(image[..., c], dtype=np.float32) for c in range(3)]
+    rgb = np.full((h, w, 3), np.nan, np.float32)
+    track = np.full((h, w), -1, np.int64)
+    for g, t in enumerate(tracks):
+        m = gid == g
+        if not m.any():
+            continue
+        uv = np.column_stack([X[m], np.ones(int(m.sum()))]) @ uv_map(t.vertices, t.uv)
+        xy = (uv * [W, H]).astype(np.float32)
+        rgb[m] = np.stack([sample(c, xy) for c in channels], -1)
+        track[m] = t.track_id
+    track[np.isnan(rgb).any(-1)] = -1
+    return rgb, track
+
+
+def rendered_error(scene: Scene, images, frames=None, *, mask=None, scale: float = 1.0) -> dict:
+    """Mean absolute error (0-255) of the textured meshes rendered into each frame of ``frames`` (default all)
+    against ``images[i]``, over the pixels a textured plane covers (and ``mask(i)`` allows: ``[H, W]`` bool at the
+    image size, e.g. the ground-truth plane pixels). Returns ``{"mae", "per_frame", "coverage"}`` (coverage: the
+    share of the allowed pixels the textured planes cover)."""
+    frames = range(scene.num_frames) if frames is None else frames
+    total = count = allowed = 0
+    per_frame = {}
+    for i in frames:
+        rgb, track = render_textured(scene, i, scale)
+        h, w = track.shape
+        image = np.asarray(images[i], dtype=np.float32)
+        image = geometry.nearest_resize(image, w, h) if image.shape[:2] != (h, w) else image
+        ok = track >= 0
+        allow = np.ones_like(ok) if mask is None else geometry.nearest_resize(np.asarray(mask(i)), w, h).astype(bool)
+        ok &= allow
+        err = np.abs(rgb[ok] - image[ok]).mean(-1)
+        per_frame[int(i)] = float(err.mean()) if len(err) else float("nan")
+        total, count, allowed = total + float(err.sum()), count + int(ok.sum()), allowed + int(allow.sum())
+    return {"mae": total / max(count, 1), "per_frame": per_frame, "coverage": count / max(allowed, 1)}
