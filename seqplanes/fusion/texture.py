@@ -30,7 +30,6 @@ from seqplanes import geometry, validate
 from seqplanes.errors import InputError
 from seqplanes.fusion.merge import plane_basis
 from seqplanes.fusion.multiview import rasterize
-from seqplanes.fusion.photometric import sample
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import FrameSummary, PlaneTrack, TextureAtlas
 
@@ -100,9 +99,11 @@ class _Chart:
     shape: tuple[int, int] = (0, 0)  # (h, w) texels, padding included
     at: tuple[int, int] = (0, 0)  # (x, y) of the rectangle in the atlas
     cells: np.ndarray | None = None  # [T] flat texel indices that are sampled
+    rows: np.ndarray | None = None  # [T] float32 their rows and columns
+    cols: np.ndarray | None = None
     inside: np.ndarray | None = None  # [h, w] bool: texel centre on the mesh
-    weights: np.ndarray | None = None  # [views + 1, T] float32, sorted descending
-    colors: np.ndarray | None = None  # [views + 1, T, 3] uint8
+    weights: np.ndarray | None = None  # [T, views + 1] float32, each row sorted descending
+    colors: np.ndarray | None = None  # [T, views + 1, 3] uint8
 
 
 def sharpness(image: np.ndarray) -> float:
@@ -312,22 +313,38 @@ class _Visibility:
         return z <= frame_map[v, u] * 1.05 + 0.01  # 5% + 1 cm: a slanted plane's depth varies within a map pixel
 
 
-def _insert(chart: _Chart, cand_w: np.ndarray, cand_rgb: np.ndarray) -> None:
-    """Put new samples among the chart's best ``views + 1`` per texel (sorted descending)."""
-    better = np.flatnonzero(cand_w > chart.weights[-1])
-    if not len(better):
-        return
-    W = np.concatenate([chart.weights[:, better], cand_w[None, better]])
-    C = np.concatenate([chart.colors[:, better], cand_rgb[None, better]])
-    order = np.argsort(-W, axis=0, kind="stable")[:-1]
-    chart.weights[:, better] = np.take_along_axis(W, order, 0)
-    chart.colors[:, better] = np.take_along_axis(C, order[..., None], 0)
+def _insert(chart: _Chart, cells: np.ndarray, cand_w: np.ndarray, cand_rgb: np.ndarray) -> None:
+    """Put new samples (``cand_w [M]``, ``cand_rgb [M, 3]`` at the chart's texels ``cells [M]``, each better than
+    that texel's last kept one) among the chart's best ``views + 1`` per texel, kept sorted descending."""
+    W, C = chart.weights[cells], chart.colors[cells]  # texel-major: one gather of contiguous rows
+    pos = (W > cand_w[:, None]).sum(1)  # where the sample goes; the last entry falls off
+    for j in range(W.shape[1] - 1, -1, -1):
+        shift = pos < j
+        W[shift, j], C[shift, j] = W[shift, j - 1], C[shift, j - 1]
+        here = pos == j
+        W[here, j], C[here, j] = cand_w[here], cand_rgb[here]
+    chart.weights[cells], chart.colors[cells] = W, C
+
+
+def _sample_rgb(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``[N, 3]`` bilinear samples of ``image [H, W, 3]`` float32 at pixels ``xy [N, 2]`` (centres at +0.5; every
+    ``xy`` at least half a pixel inside the image)."""
+    h, w = image.shape[:2]
+    x = np.clip(xy[:, 0] - 0.5, 0, w - 1.001)
+    y = np.clip(xy[:, 1] - 0.5, 0, h - 1.001)
+    x0, y0 = x.astype(np.int64), y.astype(np.int64)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    flat = image.reshape(-1, 3)
+    i = y0 * w + x0
+    top = flat[i] + (flat[i + 1] - flat[i]) * fx
+    bottom = flat[i + w] + (flat[i + w + 1] - flat[i + w]) * fx
+    return top + (bottom - top) * fy
 
 
 def _fill(chart: _Chart, track: PlaneTrack) -> tuple[np.ndarray, int, int]:
     """``(rgb [h, w, 3] uint8, texels on the mesh, of them seen)`` of a filled chart."""
     h, w = chart.shape
-    rgb, seen = blend(chart.weights, chart.colors)
+    rgb, seen = blend(chart.weights.T, chart.colors.transpose(1, 0, 2))
     image = np.zeros((h * w, 3), np.float32)
     known = np.zeros(h * w, bool)
     image[chart.cells[seen]] = rgb[seen]
@@ -379,8 +396,10 @@ def texture_planes(
         c.inside = _mesh_mask(tracks[c.index], c, pad)
         region = ndimage.binary_dilation(c.inside, iterations=pad + 1)
         c.cells = np.flatnonzero(region).astype(np.int64)
-        c.weights = np.zeros((k + 1, len(c.cells)), np.float32)
-        c.colors = np.zeros((k + 1, len(c.cells), 3), np.uint8)
+        rows, cols = np.divmod(c.cells, c.shape[1])
+        c.rows, c.cols = rows.astype(np.float32), cols.astype(np.float32)
+        c.weights = np.zeros((len(c.cells), k + 1), np.float32)
+        c.colors = np.zeros((len(c.cells), k + 1, 3), np.uint8)
 
     by_frame: dict[int, list[tuple[_Chart, int]]] = {}
     for c in charts:
@@ -396,7 +415,7 @@ def texture_planes(
         value = sharpness(image)
         recent = (recent + [value])[-SHARPNESS_WINDOW:]
         sharp = sharpness_factor(value, recent)
-        channels = [np.ascontiguousarray(image[..., ch], dtype=np.float32) for ch in range(3)]
+        image_f = np.asarray(image, dtype=np.float32)
         cam_from_world = geometry.invert(world_from_cam[i])
         frame_map = seer.frame(i, cam_from_world)
         for c, obs_k in by_frame[i]:
@@ -404,28 +423,19 @@ def texture_planes(
             n_c, d_c = geometry.transform_plane(cam_from_world, t.normal, t.offset)
             if d_c <= 0:  # the camera sees the plane's back
                 continue
-            h, w = c.shape
-            rows, cols = np.divmod(c.cells, w)
-            X = _cam_from_texel(c, cam_from_world, pad) @ np.stack([cols, rows, np.ones_like(cols)]).astype(
-                np.float64)
+            G = _cam_from_texel(c, cam_from_world, pad).astype(np.float32)
+            X = G[:, :1] * c.cols + G[:, 1:2] * c.rows + G[:, 2:]  # [3, T] camera-frame texel centres
             z = X[2]
             with np.errstate(divide="ignore", invalid="ignore"):
-                uv = (K[:2] @ X) / z
+                uv = (K[:2].astype(np.float32) @ X) / z
             weight = view_weights(X, d_c, uv, width, height, feather) * sharp
             seen_here = seer.visible(frame_map, obs_k, uv, z)
             if seen_here is not None:
                 weight[~seen_here] = 0
-            live = np.flatnonzero(weight > c.weights[-1])
-            if not len(live):
-                continue
-            xy = uv[:, live].T.astype(np.float32)
-            rgb = np.stack([sample(ch, xy) for ch in channels], -1)
-            ok = np.all(np.isfinite(rgb), axis=1)
-            cand_w = np.zeros(len(c.cells), np.float32)
-            cand_rgb = np.zeros((len(c.cells), 3), np.uint8)
-            cand_w[live[ok]] = weight[live[ok]]
-            cand_rgb[live[ok]] = np.clip(np.round(rgb[ok]), 0, 255).astype(np.uint8)
-            _insert(c, cand_w, cand_rgb)
+            live = np.flatnonzero(weight > c.weights[:, -1])  # > 0: inside the image, in front, seen
+            if len(live):
+                rgb = _sample_rgb(image_f, uv[:, live].T)
+                _insert(c, live, weight[live], np.clip(np.round(rgb), 0, 255).astype(np.uint8))
 
     atlas = np.zeros((atlas_h, atlas_w, 3), np.uint8)
     rects, out = {}, list(tracks)
@@ -440,7 +450,7 @@ def texture_planes(
         rects[int(t.track_id)] = (int(x), int(y), int(w), int(h))
         xy = _texel_xy(t.vertices, c, pad) + np.array([x, y])
         out[c.index] = replace(t, uv=(xy / np.array([atlas_w, atlas_h])).astype(np.float64))
-        c.weights = c.colors = None  # free as we go
+        c.weights = c.colors = c.rows = c.cols = None  # free as we go
     report = TextureReport(
         planes=len(charts), atlas=(atlas_w, atlas_h), texels=texels, seen=seen / max(texels, 1), visibility=seer.mode,
         px_per_m_median=float(np.median([c.density for c in charts])), fill=texels / (atlas_w * atlas_h),
