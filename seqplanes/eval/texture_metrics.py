@@ -1,5 +1,5 @@
 """How well a textured scene shows its frames: the scene's meshes rendered with their atlas into a frame's camera
-(first hit of the meshes, the atlas sampled bilinearly) against the frame itself.
+(first hit of the meshes, both sides: ``io.preview.TrackCaster``; the atlas sampled bilinearly) against the frame.
 
 :func:`render_textured` draws one view; :func:`rendered_error` is the mean absolute difference (0-255, over the
 three channels) on the pixels a textured plane covers, optionally only where a mask (e.g. the ground-truth planes)
@@ -13,6 +13,7 @@ import numpy as np
 
 from seqplanes import geometry
 from seqplanes.fusion.photometric import sample
+from seqplanes.io.preview import TrackCaster
 from seqplanes.types import Scene
 
 
@@ -25,37 +26,26 @@ def uv_map(vertices: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return M
 
 
-def render_textured(scene: Scene, i: int, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def render_textured(scene: Scene, i: int, scale: float = 1.0, caster: TrackCaster | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """``(rgb [h, w, 3] float32, track [h, w] int)`` of frame ``i``'s view of the textured meshes at ``scale`` of
     its size: each pixel's first hit (``track`` its track id, -1 where no mesh or an untextured one) and the atlas
-    colour there (nan where ``track`` is -1)."""
-    import open3d as o3d
-
+    colour there (nan where ``track`` is -1). ``caster``: the scene's ``TrackCaster`` (built here if not given)."""
     if scene.texture is None:
         raise ValueError("render_textured: the scene has no texture")
-    tracks = [t for t in scene.tracks if len(t.faces) and t.uv is not None]
     w, h = max(1, round(scene.width * scale)), max(1, round(scene.height * scale))
     K = geometry.scale_intrinsics(scene.K, w / scene.width, h / scene.height)
-    rs = o3d.t.geometry.RaycastingScene()
-    for t in tracks:
-        rs.add_triangles(o3d.core.Tensor(np.asarray(t.vertices, np.float32)),
-                         o3d.core.Tensor(np.asarray(t.faces, np.uint32)))
     world_from_cam = np.asarray(scene.world_from_cam[i], dtype=np.float64)
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor(K), o3d.core.Tensor(geometry.invert(world_from_cam)), w, h)
-    hit = rs.cast_rays(rays)
-    gid = hit["geometry_ids"].numpy().astype(np.int64)
-    gid[gid == o3d.t.geometry.RaycastingScene.INVALID_ID] = -1
-    z = hit["t_hit"].numpy()
-    X = geometry.transform_points(world_from_cam, geometry.pixel_rays(K, h, w) * np.where(gid >= 0, z, 0)[..., None])
+    hits = (caster or TrackCaster(scene)).cast(world_from_cam, K, w, h, cull_back=False)
+    X = geometry.transform_points(world_from_cam, geometry.pixel_rays(K, h, w) * hits.depth[..., None])
     image = scene.texture.image
     H, W = image.shape[:2]
     channels = [np.ascontiguousarray(image[..., c], dtype=np.float32) for c in range(3)]
     rgb = np.full((h, w, 3), np.nan, np.float32)
     track = np.full((h, w), -1, np.int64)
-    for g, t in enumerate(tracks):
-        m = gid == g
-        if not m.any():
+    for g, t in enumerate(scene.tracks):
+        m = hits.track == g
+        if t.uv is None or not m.any():
             continue
         uv = np.column_stack([X[m], np.ones(int(m.sum()))]) @ uv_map(t.vertices, t.uv)
         xy = (uv * [W, H]).astype(np.float32)
@@ -73,8 +63,9 @@ def rendered_error(scene: Scene, images, frames=None, *, mask=None, scale: float
     frames = range(scene.num_frames) if frames is None else frames
     total = count = allowed = 0
     per_frame = {}
+    caster = TrackCaster(scene)
     for i in frames:
-        rgb, track = render_textured(scene, i, scale)
+        rgb, track = render_textured(scene, i, scale, caster)
         h, w = track.shape
         image = np.asarray(images[i], dtype=np.float32)
         image = geometry.nearest_resize(image, w, h) if image.shape[:2] != (h, w) else image
