@@ -440,9 +440,9 @@ def test_nested_defaults_are_the_old_flat_defaults():
         for part in path.split("."):
             value = getattr(value, part)
         assert value == default, (path, value)
-    # (the nested sets added whole since, multiview and visibility, have their own default tests)
+    # (the nested sets added whole since, multiview, visibility and texture, have their own default tests)
     assert {p for _, p in OLD_FLAT_DEFAULTS.values()} | set(ADDED_SINCE) == {
-        p for p in leaves if not p.startswith(("verify.", "sift.", "multiview.", "visibility."))}
+        p for p in leaves if not p.startswith(("verify.", "sift.", "multiview.", "visibility.", "texture."))}
 
 
 # fusion fields added after the nesting, with their defaults (session 9: the adjustment's priors by pose source;

@@ -19,7 +19,7 @@ from seqplanes.fusion.texture import TextureOptions, blend, shelf_pack, texture_
 from seqplanes.io import glb, rerun_log
 from seqplanes.io.export import ScenePaths
 from seqplanes.io.frames import read_frames
-from seqplanes.pipeline import texture
+from seqplanes.pipeline import ReconstructOptions, texture
 from seqplanes.types import Frames, PlaneTrack, Scene
 
 
@@ -143,6 +143,12 @@ def test_atlas_keeps_its_size_cap_and_packs_without_overlap(textured_room):
         TextureOptions(max_size=8)
     with pytest.raises(InputError, match="visibility"):
         TextureOptions(visibility="sometimes")
+
+
+def test_texture_defaults():
+    o = ReconstructOptions().texture
+    assert o == TextureOptions() and o.enabled and o.max_size == 4096 and o.views == 3 and o.visibility == "labels"
+    assert o.max_px_per_m == 200.0 and o.oversample == 1.5 and o.max_plane_px == 2048 and o.padding == 2
 
 
 def test_shelf_pack_places_every_rectangle_inside_its_width():
