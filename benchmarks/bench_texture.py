@@ -60,9 +60,9 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     for size, visibility in ((s, v) for s in args.sizes for v in args.visibility):
         options = TextureOptions(max_size=size, visibility=visibility, views=args.views)
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         scene = texture(base, frames, options)
-        seconds = time.perf_counter() - t
+        seconds, cpu = time.perf_counter() - t, time.process_time() - cpu
         mask = None
         if frames.gt_plane_ids is not None:  # synthetic: judge the ground-truth plane pixels only
             mask = lambda i: np.asarray(frames.gt_plane_ids[i]) > 0  # noqa: E731
@@ -72,6 +72,7 @@ def main() -> None:
             t = time.perf_counter()
             glb.write_glb(scene, path, extras=scene_json.scene_to_dict(scene, geometry=False), image_format=fmt)
             row = {"scene": args.scene, "size": size, "format": fmt, "texture_s": round(seconds, 2),
+                   "texture_cpu_s": round(cpu, 2),
                    "glb_write_s": round(time.perf_counter() - t, 2), "glb_bytes": path.stat().st_size,
                    "planes": len(scene.tracks), "views": options.views, "render_mae": round(error["mae"], 2),
                    "render_coverage": round(error["coverage"], 3)}
