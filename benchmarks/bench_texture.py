@@ -7,13 +7,15 @@ frames it was made from, textured again (``pipeline.texture``) with each atlas s
 
 writes ``OUT/scene_<size>_<visibility>_<format>.glb`` (and ``--rrd`` a recording per size) and prints one JSON line
 per run: texturing seconds, GLB bytes, atlas size, texel density, share of texels seen, and the mean absolute error
-of the textured meshes rendered into every frame against the frame (``eval.texture_metrics``; on the ground-truth
-plane pixels of a synthetic sequence). No network: the planes and poses are those of the scene or predictions.
+of the textured meshes rendered into every frame against the frame (and of the same meshes in flat colours)
+(``eval.texture_metrics``; on the ground-truth plane pixels of a synthetic sequence). No network: the planes and
+poses are those of the scene or predictions.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -26,6 +28,16 @@ from seqplanes.io import glb, rerun_log, scene_json
 from seqplanes.io.frames import read_frames
 from seqplanes.io.predictions import read_predictions
 from seqplanes.pipeline import ReconstructOptions, fuse, texture
+
+
+def flat_colours(scene):
+    """``scene`` with each plane's chart painted its mean colour: what --no-texture shows, rendered the same way."""
+    image = scene.texture.image.copy()
+    for t in scene.tracks:
+        if t.track_id in scene.texture.rects:
+            x, y, w, h = scene.texture.rects[t.track_id]
+            image[y:y + h, x:x + w] = t.color
+    return dataclasses.replace(scene, texture=dataclasses.replace(scene.texture, image=image))
 
 
 def main() -> None:
@@ -67,6 +79,7 @@ def main() -> None:
         if frames.gt_plane_ids is not None:  # synthetic: judge the ground-truth plane pixels only
             mask = lambda i: np.asarray(frames.gt_plane_ids[i]) > 0  # noqa: E731
         error = rendered_error(scene, frames.images, mask=mask, scale=args.render_scale)
+        flat = rendered_error(flat_colours(scene), frames.images, mask=mask, scale=args.render_scale)
         for fmt in args.formats:
             path = out / f"scene_{size}_{visibility}_{fmt}.glb"
             t = time.perf_counter()
@@ -75,6 +88,7 @@ def main() -> None:
                    "texture_cpu_s": round(cpu, 2),
                    "glb_write_s": round(time.perf_counter() - t, 2), "glb_bytes": path.stat().st_size,
                    "planes": len(scene.tracks), "views": options.views, "render_mae": round(error["mae"], 2),
+                   "flat_render_mae": round(flat["mae"], 2),
                    "render_coverage": round(error["coverage"], 3)}
             row.update({k: scene.report.texture[k] for k in ("planes", "atlas", "texels", "seen", "visibility",
                                                              "px_per_m_median", "fill", "scale", "frames")})
