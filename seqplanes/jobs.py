@@ -124,7 +124,8 @@ def reconstruct_folder(
     for a recording and a preview too). ``options`` default to :class:`~seqplanes.pipeline.ReconstructOptions`
     (every pair's pose verified by keypoints); with ``oracle`` the ground truth of a synthetic sequence predicts
     (its poses are exact, so the default options take the network's, i.e. the oracle's, poses). ``colmap`` /
-    ``colmap_model``: compare with COLMAP (:func:`report`). Returns the scene as written.
+    ``colmap_model``: compare with COLMAP (:func:`report`). The planes are textured from the frames before
+    anything is written (``options.texture``, :func:`~seqplanes.pipeline.texture`). Returns the scene as written.
 
     Bad input raises ``InputError`` before anything is written; outputs are written all together or not at all,
     and a folder this call created is removed again when it fails. Memory: the scene's ``frame_planes`` are kept
