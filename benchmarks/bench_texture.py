@@ -52,6 +52,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=TextureOptions.views)
     ap.add_argument("--render-scale", type=float, default=0.5, help="resolution of the re-rendered views that judge "
                     "the textures (render_mae: mean absolute error, 0-255, against the frames)")
+    ap.add_argument("--holdout", type=int, default=0, metavar="K", help="also texture without every K-th frame "
+                    "and judge the textures in those frames only (novel views: holdout_render_mae)")
     ap.add_argument("--rrd", action="store_true", help="also write a rerun recording per size (with the frames)")
     ap.add_argument("-o", "--out", required=True, help="output folder")
     args = ap.parse_args()
@@ -75,11 +77,23 @@ def main() -> None:
         t, cpu = time.perf_counter(), time.process_time()
         scene = texture(base, frames, options)
         seconds, cpu = time.perf_counter() - t, time.process_time() - cpu
+        held = None
+        if args.holdout:  # textured without every holdout-th frame, judged in those frames only (novel views)
+            held = [i for i in range(base.num_frames) if i % args.holdout == 0]
+            kept = dataclasses.replace(base, tracks=tuple(dataclasses.replace(tr, observations=tuple(
+                o for o in tr.observations if o[0] % args.holdout)) for tr in base.tracks))
+            novel = texture(kept, frames, options)
+            novel = dataclasses.replace(novel, tracks=tuple(
+                dataclasses.replace(tr, uv=nv.uv) for tr, nv in zip(scene.tracks, novel.tracks)))
         mask = None
         if frames.gt_plane_ids is not None:  # synthetic: judge the ground-truth plane pixels only
             mask = lambda i: np.asarray(frames.gt_plane_ids[i]) > 0  # noqa: E731
         error = rendered_error(scene, frames.images, mask=mask, scale=args.render_scale)
         flat = rendered_error(flat_colours(scene), frames.images, mask=mask, scale=args.render_scale)
+        if held:
+            novel_error = rendered_error(novel, frames.images, held, mask=mask, scale=args.render_scale)["mae"]
+            novel_flat = rendered_error(flat_colours(novel), frames.images, held, mask=mask,
+                                        scale=args.render_scale)["mae"]
         for fmt in args.formats:
             path = out / f"scene_{size}_{visibility}_{fmt}.glb"
             t = time.perf_counter()
@@ -93,6 +107,9 @@ def main() -> None:
             row.update({k: scene.report.texture[k] for k in ("planes", "atlas", "texels", "seen", "visibility",
                                                              "px_per_m_median", "fill", "scale", "frames")})
             row["textured_planes"] = row.pop("planes")
+            if held:
+                row |= {"holdout_render_mae": round(novel_error, 2), "holdout_flat_render_mae": round(novel_flat, 2),
+                        "holdout_frames": len(held)}
             print(json.dumps(row), flush=True)
         if args.rrd:
             path = rerun_log.log_scene(scene, frames, out / f"scene_{size}_{visibility}.rrd")
