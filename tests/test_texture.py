@@ -35,7 +35,7 @@ def synthetic(tmp_path_factory):
     from seqplanes.synth.writer import synth_dataset
 
     root = tmp_path_factory.mktemp("synth")
-    return synth_dataset(root / "data", sequences=1, frames=4, mode="video", size=(128, 96), seed=1)[0]
+    return synth_dataset(root / "data", sequences=1, frames=4, mode="video", size=(256, 192), seed=1)[0]
 
 
 @pytest.fixture(scope="module")
@@ -64,15 +64,41 @@ def test_texture_rendered_into_each_frame_shows_its_pixels(textured_room):
     assert scene.report.texture["planes"] == len(scene.tracks) and "texture" in scene.timings
 
 
-def test_texture_of_a_furnished_room_matches_its_frames(oracle_scene):
-    """Ground-truth planes of a furnished synthetic room (furniture in front of walls): the frames' segments decide
-    visibility; the textured scene rendered into each frame matches it on the ground-truth plane pixels."""
+@pytest.mark.parametrize("visibility", ["depth", "labels", "both"])
+def test_texture_of_a_furnished_room_matches_its_frames(oracle_scene, visibility):
+    """Ground-truth planes of a furnished synthetic room (furniture in front of walls): each way of telling which
+    frames see a texel (the default z-test, the frames' own segments, both) gives a texture that, rendered into each
+    frame, matches it on the ground-truth plane pixels."""
     scene, frames, _ = oracle_scene
-    assert scene.report.texture["visibility"] == "labels" and scene.report.texture["seen"] > 0.9
+    assert scene.report.texture["visibility"] == "depth" and scene.report.texture["seen"] > 0.9  # as written
+    if visibility != "depth":
+        scene = texture(replace(scene, texture=None), frames, TextureOptions(visibility=visibility))
+        assert scene.report.texture["visibility"] == visibility
     got = rendered_error(scene, frames.images, mask=_gt_planes(frames))
-    flat = rendered_error(replace(scene, texture=replace(scene.texture, image=np.full_like(
-        scene.texture.image, 128))), frames.images, mask=_gt_planes(frames))
-    assert got["coverage"] > 0.8 and got["mae"] < 0.4 * flat["mae"], (got, flat)
+    flat = rendered_error(_flat_colours(scene), frames.images, mask=_gt_planes(frames))
+    shifted = rendered_error(replace(scene, texture=replace(scene.texture, image=np.roll(
+        scene.texture.image, 3, axis=0))), frames.images, mask=_gt_planes(frames))
+    # measured at 256x192 (0-255): 4.40-4.45 with each mode; the flat colours --no-texture shows 9.6, the atlas
+    # shifted by 3 texels 6.3-6.4
+    assert got["coverage"] > 0.95 and got["mae"] < 5.5 and got["mae"] < 0.55 * flat["mae"], (got, flat)
+    assert shifted["mae"] > 1.3 * got["mae"], shifted
+
+
+def _flat_colours(scene):
+    """``scene`` with every plane's chart painted its mean colour (what the flat GLB shows)."""
+    image = scene.texture.image.copy()
+    for t in scene.tracks:
+        if t.track_id in scene.texture.rects:
+            x, y, w, h = scene.texture.rects[t.track_id]
+            image[y:y + h, x:x + w] = t.color
+    return replace(scene, texture=replace(scene.texture, image=image))
+
+
+def test_segment_visibility_falls_back_to_the_z_test_without_frame_summaries(textured_room):
+    scene, frames = textured_room  # the hand-built room has no frame summaries
+    assert scene.report.texture["visibility"] == "depth"
+    for visibility in ("labels", "both"):
+        assert texture(scene, frames, TextureOptions(visibility=visibility)).report.texture["visibility"] == "depth"
 
 
 def _occluded_wall(visibility: str):
@@ -147,7 +173,7 @@ def test_atlas_keeps_its_size_cap_and_packs_without_overlap(textured_room):
 
 def test_texture_defaults():
     o = ReconstructOptions().texture
-    assert o == TextureOptions() and o.enabled and o.max_size == 4096 and o.views == 3 and o.visibility == "labels"
+    assert o == TextureOptions() and o.enabled and o.max_size == 4096 and o.views == 3 and o.visibility == "depth"
     assert o.max_px_per_m == 200.0 and o.oversample == 1.5 and o.max_plane_px == 2048 and o.padding == 2
 
 

@@ -6,9 +6,9 @@ unit) of ``oversample`` times what the best observing frame resolves (``f / dist
 texel centre is a point on the plane; it is projected into every frame that observes the track, the image is sampled
 bilinearly there, and the texel keeps a blend of its best ``views`` samples by a score of the view
 (:func:`view_weights`: ``cos(view angle) / distance``, the frame's sharpness against its neighbours, and a feather
-towards the image border), skipping frames whose segmentation holds another plane at the texel (the frame saw
-something else there; where the segments are not known, a z-test against the depth of the scene's meshes rendered
-into the frame). The blend weights ``w_j - w_(views+1)`` fall to zero as a frame leaves the best ``views``, so the
+towards the image border), skipping frames where a mesh of the scene lies in front of the texel (a z-test against
+the depth of the meshes rendered into the frame; or, as options, where the frame's own segmentation holds another
+plane there). The blend weights ``w_j - w_(views+1)`` fall to zero as a frame leaves the best ``views``, so the
 choice of frames changes without seams. Texels no frame saw take the colour of the nearest texel that one did (or
 the track's mean colour). The rectangles are shelf-packed into one atlas of at most ``max_size`` x ``max_size`` (the
 density of all planes is lowered together until they fit); each vertex gets its texture coordinates in the atlas.
@@ -33,7 +33,8 @@ from seqplanes.fusion.multiview import rasterize
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import FrameSummary, PlaneTrack, TextureAtlas
 
-VISIBILITY = ("labels", "depth", "none")
+VISIBILITY = ("labels", "depth", "both", "none")
+LABEL_MISS = 0.1  # visibility "both": a frame whose segment holds another plane at a texel counts this much
 SHARPNESS_WINDOW = 5  # a frame's sharpness is judged against the median of itself and the 4 frames before it
 
 
@@ -50,9 +51,11 @@ class TextureOptions:
     oversample: float = 1.5
     max_plane_px: int = 2048  # a plane's texture is at most this many texels on a side
     views: int = 3  # frames blended per texel
-    # which frames see a texel: "labels" (the frame's own segmentation has the track's plane there; a z-test where
-    # the scene has no frame summaries), "depth" (no other mesh of the scene in front of it), "none" (every frame)
-    visibility: str = "labels"
+    # which frames see a texel: "depth" (no mesh of the scene in front of it: a z-test), "labels" (the frame's own
+    # segmentation has the track's plane there), "both" (the z-test, and a frame whose segment is another plane counts
+    # a tenth), "none" (every frame); "labels" and "both" need the frame summaries (else the z-test). Measured on
+    # novel views (docs/architecture.md, Textured planes): depth best on the network's scenes, labels on exact planes
+    visibility: str = "depth"
     visibility_scale: float = 0.5  # resolution of the label and depth maps, relative to the images
     padding: int = 2  # texels around each plane's rectangle (so mipmaps and bilinear lookups do not bleed)
 
@@ -216,7 +219,8 @@ def _layout(charts: list[_Chart], options: TextureOptions) -> tuple[tuple[int, i
             density = b * scale
             longest = float(max(c.size_m.max(), 1e-9))
             density = min(density, side_cap / longest)
-            w, h = (max(1, math.ceil(s * density)) for s in c.size_m)
+            # (at most side_cap: the product can round a hair above it)
+            w, h = (min(side_cap, max(1, math.ceil(s * density - 1e-9))) for s in c.size_m)
             out.append((density, (w + 2 * pad, h + 2 * pad)))
         return out
 
@@ -272,16 +276,18 @@ def _cam_from_texel(chart: _Chart, cam_from_world: np.ndarray, pad: int) -> np.n
 
 
 class _Visibility:
-    """Which texels a frame sees: its segmentation has the observation's plane there (``labels``), or no mesh of the
-    scene lies in front of them (``depth``: open3d ray casting of the meshes), on maps at ``scale`` of the images."""
+    """How much a frame counts at each texel: its segmentation has the observation's plane there (``labels``), no
+    mesh of the scene lies in front of it (``depth``: open3d ray casting of the meshes), both (``both``: the z-test
+    decides, and a frame whose segment there is another plane counts ``LABEL_MISS`` as much), or every frame fully
+    (``none``); on maps at ``scale`` of the images."""
 
     def __init__(self, mode: str, tracks: Sequence[PlaneTrack], summaries: Sequence[FrameSummary] | None,
                  K: np.ndarray, width: int, height: int, scale: float):
-        self.mode = "depth" if mode == "labels" and not summaries else mode
+        self.mode = "depth" if mode in ("labels", "both") and not summaries else mode
         self.summaries = summaries
         self.w, self.h = max(1, round(width * scale)), max(1, round(height * scale))
         self.sx, self.sy = self.w / width, self.h / height
-        if self.mode == "depth":
+        if self.mode in ("depth", "both"):
             import open3d as o3d
 
             self.o3d = o3d
@@ -292,25 +298,32 @@ class _Visibility:
                                              o3d.core.Tensor(np.asarray(t.faces, np.uint32)))
             self.K = geometry.scale_intrinsics(K, self.sx, self.sy)
 
-    def frame(self, i: int, cam_from_world: np.ndarray) -> np.ndarray | None:
-        """Frame ``i``'s map: ``[h, w]`` plane index (labels) or z-depth (depth, inf where nothing), None for none."""
-        if self.mode == "labels":
-            return rasterize(self.summaries[i], (self.w, self.h))
-        if self.mode == "depth":
+    def frame(self, i: int, cam_from_world: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Frame ``i``'s maps: ``([h, w]`` plane index or None, ``[h, w]`` z-depth of the meshes (inf where none) or
+        None), as the mode needs them."""
+        labels = depth = None
+        if self.mode in ("labels", "both"):
+            labels = rasterize(self.summaries[i], (self.w, self.h))
+        if self.mode in ("depth", "both"):
             rays = self.o3d.t.geometry.RaycastingScene.create_rays_pinhole(
                 self.o3d.core.Tensor(self.K), self.o3d.core.Tensor(cam_from_world), self.w, self.h)
-            return self.scene.cast_rays(rays)["t_hit"].numpy()  # z-depth: the rays have unit z
-        return None
+            depth = self.scene.cast_rays(rays)["t_hit"].numpy()  # z-depth: the rays have unit z
+        return labels, depth
 
-    def visible(self, frame_map: np.ndarray | None, k: int, uv: np.ndarray, z: np.ndarray) -> np.ndarray | None:
-        """``[T]`` bool for texels at pixels ``uv [2, T]`` and depth ``z`` of observation ``k`` (None: all)."""
-        if frame_map is None:
+    def factor(self, maps, k: int, uv: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+        """``[T]`` weight factor in [0, 1] of texels at pixels ``uv [2, T]`` and depth ``z`` of observation ``k``
+        (None: 1 everywhere)."""
+        labels, depth = maps
+        if labels is None and depth is None:
             return None
         u = np.clip(np.nan_to_num(uv[0] * self.sx, nan=-1).astype(np.int64), 0, self.w - 1)
         v = np.clip(np.nan_to_num(uv[1] * self.sy, nan=-1).astype(np.int64), 0, self.h - 1)
-        if self.mode == "labels":
-            return frame_map[v, u] == k
-        return z <= frame_map[v, u] * 1.05 + 0.01  # 5% + 1 cm: a slanted plane's depth varies within a map pixel
+        out = np.ones(len(z), np.float32)
+        if depth is not None:  # 5% + 1 cm: a slanted plane's depth varies within a map pixel
+            out[z > depth[v, u] * 1.05 + 0.01] = 0
+        if labels is not None:
+            out[labels[v, u] != k] *= 0 if depth is None else LABEL_MISS
+        return out
 
 
 def _insert(chart: _Chart, cells: np.ndarray, cand_w: np.ndarray, cand_rgb: np.ndarray) -> None:
@@ -429,9 +442,9 @@ def texture_planes(
             with np.errstate(divide="ignore", invalid="ignore"):
                 uv = (K[:2].astype(np.float32) @ X) / z
             weight = view_weights(X, d_c, uv, width, height, feather) * sharp
-            seen_here = seer.visible(frame_map, obs_k, uv, z)
-            if seen_here is not None:
-                weight[~seen_here] = 0
+            factor = seer.factor(frame_map, obs_k, uv, z)
+            if factor is not None:
+                weight *= factor
             live = np.flatnonzero(weight > c.weights[:, -1])  # > 0: inside the image, in front, seen
             if len(live):
                 rgb = _sample_rgb(image_f, uv[:, live].T)
