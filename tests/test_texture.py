@@ -64,14 +64,14 @@ def test_texture_rendered_into_each_frame_shows_its_pixels(textured_room):
     assert scene.report.texture["planes"] == len(scene.tracks) and "texture" in scene.timings
 
 
-@pytest.mark.parametrize("visibility", ["depth", "labels", "both"])
+@pytest.mark.parametrize("visibility", ["both", "depth", "labels"])
 def test_texture_of_a_furnished_room_matches_its_frames(oracle_scene, visibility):
     """Ground-truth planes of a furnished synthetic room (furniture in front of walls): each way of telling which
-    frames see a texel (the default z-test, the frames' own segments, both) gives a texture that, rendered into each
-    frame, matches it on the ground-truth plane pixels."""
+    frames see a texel (the default z-test and segments, the z-test alone, the segments alone) gives a texture that,
+    rendered into each frame, matches it on the ground-truth plane pixels."""
     scene, frames, _ = oracle_scene
-    assert scene.report.texture["visibility"] == "depth" and scene.report.texture["seen"] > 0.9  # as written
-    if visibility != "depth":
+    assert scene.report.texture["visibility"] == "both" and scene.report.texture["seen"] > 0.9  # as written
+    if visibility != "both":
         scene = texture(replace(scene, texture=None), frames, TextureOptions(visibility=visibility))
         assert scene.report.texture["visibility"] == visibility
     got = rendered_error(scene, frames.images, mask=_gt_planes(frames))
@@ -173,7 +173,7 @@ def test_atlas_keeps_its_size_cap_and_packs_without_overlap(textured_room):
 
 def test_texture_defaults():
     o = ReconstructOptions().texture
-    assert o == TextureOptions() and o.enabled and o.max_size == 4096 and o.views == 3 and o.visibility == "depth"
+    assert o == TextureOptions() and o.enabled and o.max_size == 4096 and o.views == 3 and o.visibility == "both"
     assert o.max_px_per_m == 200.0 and o.oversample == 1.5 and o.max_plane_px == 2048 and o.padding == 2
 
 

@@ -7,8 +7,8 @@ texel centre is a point on the plane; it is projected into every frame that obse
 bilinearly there, and the texel keeps a blend of its best ``views`` samples by a score of the view
 (:func:`view_weights`: ``cos(view angle) / distance``, the frame's sharpness against its neighbours, and a feather
 towards the image border), skipping frames where a mesh of the scene lies in front of the texel (a z-test against
-the depth of the meshes rendered into the frame; or, as options, where the frame's own segmentation holds another
-plane there). The blend weights ``w_j - w_(views+1)`` fall to zero as a frame leaves the best ``views``, so the
+the depth of the meshes rendered into the frame) and counting a tenth those whose own segmentation holds another
+plane there. The blend weights ``w_j - w_(views+1)`` fall to zero as a frame leaves the best ``views``, so the
 choice of frames changes without seams. Texels no frame saw take the colour of the nearest texel that one did (or
 the track's mean colour). The rectangles are shelf-packed into one atlas of at most ``max_size`` x ``max_size`` (the
 density of all planes is lowered together until they fit); each vertex gets its texture coordinates in the atlas.
@@ -51,11 +51,12 @@ class TextureOptions:
     oversample: float = 1.5
     max_plane_px: int = 2048  # a plane's texture is at most this many texels on a side
     views: int = 3  # frames blended per texel
-    # which frames see a texel: "depth" (no mesh of the scene in front of it: a z-test), "labels" (the frame's own
-    # segmentation has the track's plane there), "both" (the z-test, and a frame whose segment is another plane counts
-    # a tenth), "none" (every frame); "labels" and "both" need the frame summaries (else the z-test). Measured on
-    # novel views (docs/architecture.md, Textured planes): depth best on the network's scenes, labels on exact planes
-    visibility: str = "depth"
+    # which frames see a texel: "both" (no mesh of the scene in front of it, a z-test, and a frame whose own
+    # segmentation holds another plane there counts a tenth), "depth" (the z-test only), "labels" (the segmentation
+    # only), "none" (every frame); "labels" and "both" need the frame summaries (else the z-test). Measured on novel
+    # views (docs/architecture.md, Textured planes): within 1-4% of the best of the four on the network's scenes,
+    # 6% of it on exact planes, and the furniture's legs stay off the floor (the z-test alone paints them on it)
+    visibility: str = "both"
     visibility_scale: float = 0.5  # resolution of the label and depth maps, relative to the images
     padding: int = 2  # texels around each plane's rectangle (so mipmaps and bilinear lookups do not bleed)
 
