@@ -34,7 +34,7 @@ from seqplanes.io.atomic import remove_created_dirs_on_error
 from seqplanes.io.export import ScenePaths, write_all
 from seqplanes.io.frames import read_frames
 from seqplanes.io.paths import check_outputs
-from seqplanes.pipeline import ReconstructOptions, fuse, predict
+from seqplanes.pipeline import ReconstructOptions, fuse, predict, texture
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
@@ -135,7 +135,8 @@ def reconstruct_folder(
     for a recording and a preview too). ``options`` default to :class:`~seqplanes.pipeline.ReconstructOptions`
     (every pair's pose verified by keypoints); with ``oracle`` the ground truth of a synthetic sequence predicts
     (its poses are exact, so the default options take the network's, i.e. the oracle's, poses). ``colmap`` /
-    ``colmap_model``: compare with COLMAP (:func:`report`). Returns the scene as written.
+    ``colmap_model``: compare with COLMAP (:func:`report`). The planes are textured from the frames before
+    anything is written (``options.texture``, :func:`~seqplanes.pipeline.texture`). Returns the scene as written.
 
     Bad input raises ``InputError`` before anything is written; outputs are written all together or not at all,
     and a folder this call created is removed again when it fails. Memory: the scene's ``frame_planes`` are kept
@@ -168,6 +169,7 @@ def reconstruct_folder(
         timings = {"reading": t_read} | ({"calibration": t_calibration} if estimate is not None else {})
         scene = dataclasses.replace(scene, timings=dict(scene.timings) | timings, report=run)
         scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
+        scene = texture(scene, frames, options.texture, progress)
         return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
                          spawn_viewer=spawn_viewer, progress=progress)
 
