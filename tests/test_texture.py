@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import trimesh
 from _io_helpers import room
 from rerun.chunk import RrdReader
 
@@ -216,7 +217,7 @@ def test_textured_glb_round_trips_through_trimesh(textured_room, tmp_path, image
     assert [i["mimeType"] for i in tree["images"]] == [f"image/{image_format}"]  # one atlas for all planes
     used = {m["primitives"][0]["material"] for m in tree["meshes"] if m["name"].startswith("plane_")}
     assert len(used) == 1 and tree["materials"][used.pop()]["name"] == "atlas"  # one material for all planes
-    loaded = glb.read_glb(path)
+    loaded = trimesh.load_scene(path)
     for t in scene.tracks:
         T, name = loaded.graph[f"plane_{t.track_id}"]
         mesh = loaded.geometry[name]
@@ -261,7 +262,7 @@ def test_reconstruct_writes_textures_and_no_texture_keeps_flat_colours(synthetic
     scene, _, out = oracle_scene
     tree = _glb_json(out)
     assert len(tree["images"]) == 1 and tree["images"][0]["mimeType"] == "image/jpeg"
-    loaded = glb.read_glb(out)
+    loaded = trimesh.load_scene(out)
     planes = [g for n, g in loaded.geometry.items() if n.startswith("plane_")]
     assert planes and all(g.visual.uv is not None and g.visual.material.baseColorTexture is not None for g in planes)
     # the recording beside it has the textures too
@@ -274,7 +275,7 @@ def test_reconstruct_writes_textures_and_no_texture_keeps_flat_colours(synthetic
     assert "images" not in _glb_json(flat)
     info = json.loads(flat.with_suffix(".json").read_text())["info"]
     assert "texture" not in info and info["options"]["texture"]["enabled"] is False
-    loaded = glb.read_glb(flat)
+    loaded = trimesh.load_scene(flat)
     for t in scene.tracks:
         if len(t.faces):
             mesh = loaded.geometry[f"plane_{t.track_id}"]
@@ -283,7 +284,7 @@ def test_reconstruct_writes_textures_and_no_texture_keeps_flat_colours(synthetic
 
     small = tmp_path / "small" / "scene.glb"
     assert cli.main(["reconstruct", str(synthetic), "--oracle", "-o", str(small), "--texture-size", "64", "-q"]) == 0
-    image = glb.read_glb(small).geometry[f"plane_{scene.tracks[0].track_id}"].visual.material.baseColorTexture
+    image = trimesh.load_scene(small).geometry[f"plane_{scene.tracks[0].track_id}"].visual.material.baseColorTexture
     assert max(image.size) <= 64
     capsys.readouterr()
     assert cli.main(["reconstruct", str(synthetic), "--oracle", "-o", str(tmp_path / "bad" / "s.glb"),
