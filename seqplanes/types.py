@@ -14,6 +14,33 @@ Observation = tuple[int, int]  # (frame index, plane index k in that frame's Fra
 
 
 @dataclass(frozen=True)
+class FrameSource:
+    """Where a frame of a video input came from (``io.video``; scene.json ``video_frame`` and ``time_s``)."""
+
+    video_frame: int  # 0-based index in the decoded stream
+    time_s: float  # presentation time in seconds: pts * time_base
+
+
+@dataclass(frozen=True)
+class VideoInput:
+    """How the frames of a video input were chosen (``io.video.read_video``; scene.json ``info.video``)."""
+
+    file: str
+    rule: str  # content (keyframes.KeyframeOptions) | stride | fps
+    decoded: int  # frames decoded
+    kept: int
+    dropped: dict  # reason (keyframes: moving, duplicate, blurred, skipped) -> frames
+    rotation_deg: int  # counter-clockwise quarter turns applied to show the frames upright
+    frame_rate: float | None  # the stream's average frame rate
+    duration_s: float | None
+    seconds: float  # decoding and selection
+    options: dict = field(default_factory=dict)  # the selection's thresholds or stride / fps
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
 class Frames:
     """An input image sequence as read and validated by ``io.frames``.
 
@@ -32,6 +59,8 @@ class Frames:
     # optional lazy [n] of [h, w] float32 ground-truth z-depth in metres, 0 = invalid (depth/*.png: synthetic or a
     # depth sensor); h x w may differ from the images' (then K scales with it)
     gt_depth: object | None = None
+    sources: tuple[FrameSource, ...] = ()  # [n] for a video input (io.video), () for images (names are the files)
+    video: VideoInput | None = None  # how a video input's frames were chosen
 
     def __len__(self) -> int:
         return len(self.names)
@@ -255,6 +284,7 @@ class RunReport:
     adjust: list | None = None  # global adjustment: one entry per round
     pose_errors: dict | None = None  # our trajectory against the ground truth (io.colmap.compare_trajectories)
     colmap: dict | None = None  # the COLMAP comparison (io.colmap.colmap_report), or {"error": ...}
+    video: dict | None = None  # a video input: how its frames were chosen (VideoInput.as_dict)
     extra: dict = field(default_factory=dict)  # entries of other writers, kept as read
 
     # scene.json keys of fields whose names differ (the file keeps the names it has always had)
@@ -305,6 +335,7 @@ class Scene:
     points: np.ndarray | None = None
     point_colors: np.ndarray | None = None
     report: RunReport = field(default_factory=RunReport)  # how it was made (scene.json "info")
+    frame_sources: tuple[FrameSource, ...] = ()  # [n] a video input's frame indices and times, or () (images)
 
     @property
     def info(self) -> dict:

@@ -6,6 +6,7 @@ Every image header is checked up front (cheap: no pixel decoding), so a bad inpu
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import re
@@ -256,6 +257,29 @@ def read_intrinsics_file(path: str | Path) -> np.ndarray:
     return parse_intrinsics_text(text, f"intrinsics file {path}")
 
 
+def user_intrinsics(intrinsics: str | Path | None, fov_deg: float | None, width: int,
+                    height: int) -> tuple[np.ndarray, str] | None:
+    """``(K, source)`` from what the user gave for images of ``width x height``: an intrinsics file, else a
+    horizontal field of view in degrees (principal point at the centre); None when neither was given. ``source`` is
+    what ``Frames.intrinsics_source`` records (``--intrinsics FILE``, ``--fov DEG``)."""
+    if intrinsics is not None and fov_deg is not None:
+        raise InputError("give either `intrinsics` or `fov_deg`, not both")
+    if intrinsics is not None:
+        K = read_intrinsics_file(intrinsics)
+        source, k_where = f"--intrinsics {intrinsics}", f"intrinsics file {intrinsics}"
+    elif fov_deg is not None:
+        if not (isinstance(fov_deg, int | float) and 1.0 <= float(fov_deg) <= 179.0):
+            raise InputError(f"`fov_deg` must be a horizontal field of view in degrees between 1 and 179, "
+                             f"got {fov_deg!r}")
+        K = geometry.intrinsics_from_fov(float(fov_deg), width, height)
+        source = f"--fov {float(fov_deg):g}"  # Frames.intrinsics_source, recorded in scene.json
+        k_where = f"`fov_deg` {float(fov_deg):g}"
+    else:
+        return None
+    validate.intrinsics_for_image(K, width, height, k_where)
+    return K, source
+
+
 def _check_pose(T, where: str) -> np.ndarray:
     """``T`` as a finite rigid ``world_from_cam`` (:func:`seqplanes.validate.rigid_pose`)."""
     return validate.rigid_pose(T, where)
@@ -304,9 +328,7 @@ def read_tum_poses(path: str | Path) -> dict[float, np.ndarray]:
 
 def _tum_poses_for(names: Sequence[str], path: Path, tolerance_s: float = 0.02) -> np.ndarray:
     """Poses for frames whose file stem is a timestamp, matched to the nearest line within ``tolerance_s``."""
-    poses = read_tum_poses(path)
-    stamps = np.array(sorted(poses))
-    out = []
+    times = []
     for name in names:
         try:
             t = float(Path(name).stem)
@@ -317,6 +339,16 @@ def _tum_poses_for(names: Sequence[str], path: Path, tolerance_s: float = 0.02) 
                 f"frame {name}: `gt_poses_tum` matches frames by timestamp, but the file name is not one "
                 "(expected e.g. 1341847980.722988.png)"
             ) from None
+        times.append(t)
+    return _tum_poses_at(names, times, path, tolerance_s)
+
+
+def _tum_poses_at(names: Sequence[str], times: Sequence[float], path: Path, tolerance_s: float = 0.02) -> np.ndarray:
+    """Poses at the frames' ``times`` (seconds), each the nearest line of the TUM file within ``tolerance_s``."""
+    poses = read_tum_poses(path)
+    stamps = np.array(sorted(poses))
+    out = []
+    for name, t in zip(names, times):
         j = int(np.argmin(np.abs(stamps - t)))
         if abs(stamps[j] - t) > tolerance_s:
             raise InputError(
@@ -337,14 +369,16 @@ def read_frames(
     *,
     intrinsics: str | Path | None = None,
     fov_deg: float | None = None,
-    stride: int = 1,
+    stride: int | None = None,
     max_frames: int | None = None,
     gt_poses_tum: str | Path | None = None,
+    fps: float | None = None,
     progress: Progress | None = None,
 ) -> Frames:
-    """Read a sequence folder or a bare folder of images into lazy :class:`~seqplanes.types.Frames`.
+    """Read a sequence folder, a bare folder of images or a video file into lazy :class:`~seqplanes.types.Frames`.
 
-    ``path`` is a sequence folder (``rgb/`` + ``cameras.json``, docs/formats.md) or a folder of PNG/JPEG files.
+    ``path`` is a sequence folder (``rgb/`` + ``cameras.json``, docs/formats.md) or a folder of PNG/JPEG files, or
+    a video (``io.video.read_video``: frames chosen by content, or every ``stride``-th, or ``fps`` per second).
     Intrinsics come from ``intrinsics`` (a file: 3x3 or ``fx fy cx cy``), else ``fov_deg`` (horizontal field of
     view), else ``cameras.json``; ``Frames.intrinsics_source`` records which. Frames are taken in natural order,
     every ``stride``-th, at most ``max_frames``. Ground-truth poses come from ``cameras.json`` (when every kept
@@ -357,6 +391,15 @@ def read_frames(
     root = Path(path)
     if intrinsics is not None and fov_deg is not None:
         raise InputError("give either `intrinsics` or `fov_deg`, not both")
+    if not root.is_dir():
+        from seqplanes.io.video import is_video_file
+
+        if is_video_file(root):
+            return _read_video(root, intrinsics=intrinsics, fov_deg=fov_deg, stride=stride, max_frames=max_frames,
+                               gt_poses_tum=gt_poses_tum, fps=fps, progress=progress)
+    if fps is not None:
+        raise InputError(f"`fps` chooses frames of a video by their timestamps; {root} is not a video (give `stride`)")
+    stride = 1 if stride is None else stride
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
         raise InputError(f"`stride` must be a positive integer, got {stride!r}")
     if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
@@ -364,7 +407,8 @@ def read_frames(
     if not root.exists():
         raise InputError(f"input folder {root} does not exist; give a sequence folder or a folder of images")
     if not root.is_dir():
-        raise InputError(f"input {root} is not a folder; give the folder holding the images (or rgb/ + cameras.json)")
+        raise InputError(f"input {root} is not a folder or a video; give the folder holding the images (or rgb/ + "
+                         "cameras.json), or a video file (mp4, mov, mkv, webm)")
 
     cameras_path = root / CAMERAS_JSON
     image_dir = root / RGB_DIR if (root / RGB_DIR).is_dir() else root
@@ -389,16 +433,9 @@ def read_frames(
             )
 
     cameras = read_sequence_folder(root).cameras if cameras_path.exists() else None
-    if intrinsics is not None:
-        K = read_intrinsics_file(intrinsics)
-        source, k_where = f"--intrinsics {intrinsics}", f"intrinsics file {intrinsics}"
-    elif fov_deg is not None:
-        if not (isinstance(fov_deg, int | float) and 1.0 <= float(fov_deg) <= 179.0):
-            raise InputError(f"`fov_deg` must be a horizontal field of view in degrees between 1 and 179, "
-                             f"got {fov_deg!r}")
-        K = geometry.intrinsics_from_fov(float(fov_deg), width, height)
-        source = f"--fov {float(fov_deg):g}"  # Frames.intrinsics_source, recorded in scene.json
-        k_where = f"`fov_deg` {float(fov_deg):g}"
+    given = user_intrinsics(intrinsics, fov_deg, width, height)
+    if given is not None:
+        K, source = given
     elif cameras is not None:
         K = check_intrinsics(cameras.K_as_written, str(cameras_path))
         if (cameras.width, cameras.height) != (width, height):
@@ -406,13 +443,13 @@ def read_frames(
                 f"{cameras_path} says {cameras.width}x{cameras.height} but the frames are {width}x{height}; "
                 "fix width/height and K there"
             )
-        source, k_where = "cameras.json", str(cameras_path)
+        source = "cameras.json"
+        validate.intrinsics_for_image(K, width, height, str(cameras_path))
     else:
         raise InputError(
             f"no intrinsics for the images in {image_dir}: add cameras.json (a sequence folder), or pass "
             "`intrinsics` K.txt (3x3 or 'fx fy cx cy') or `fov_deg` DEGREES"
         )
-    validate.intrinsics_for_image(K, width, height, k_where)
 
     gt = None
     if gt_poses_tum is not None:
@@ -445,3 +482,20 @@ def read_frames(
         gt_plane_ids=plane_ids,
         gt_depth=gt_depth,
     )
+
+
+def _read_video(path: Path, *, intrinsics, fov_deg, stride, max_frames, gt_poses_tum, fps, progress) -> Frames:
+    """A video input (``io.video``); ground-truth poses from a TUM file are matched to the frames' timestamps."""
+    from seqplanes.io.video import read_video
+    from seqplanes.keyframes import KeyframeOptions
+
+    frames = read_video(path, intrinsics=intrinsics, fov_deg=fov_deg, progress=progress,
+                              keyframes=KeyframeOptions(stride=stride, fps=fps, max_frames=max_frames))
+    if gt_poses_tum is None:
+        return frames
+    try:
+        gt = _tum_poses_at(frames.names, [s.time_s for s in frames.sources], Path(gt_poses_tum))
+    except BaseException:
+        frames.images.close()
+        raise
+    return dataclasses.replace(frames, gt_world_from_cam=gt)
