@@ -38,7 +38,7 @@ log = logging.getLogger("seqplanes")
 LIBRARY_FLAGS = {
     # reading frames (reconstruct, evaluate)
     "intrinsics": "--intrinsics", "fov_deg": "--fov", "stride": "--stride", "max_frames": "--max-frames",
-    "gt_poses_tum": "--gt-poses-tum",
+    "gt_poses_tum": "--gt-poses-tum", "fps": "--fps",
     # synth
     "sequences": "--sequences", "frames": "--frames", "mode": "--mode", "size": "--size", "seed": "--seed",
     "style": "--style", "assets": "--assets",
@@ -421,12 +421,15 @@ def _cmd_bench(args) -> int:
 
 def _add_reconstruct(sub) -> None:
     p = sub.add_parser(
-        "reconstruct", help="planar 3D scene from an image sequence: scene.glb + scene.json (+ .rrd, preview, COLMAP)",
-        description="Reconstruct planes and camera poses from a sequence folder (rgb/ + cameras.json) or a bare "
-        "folder of images. Writes OUTPUT (.glb) and scene.json beside it (same stem); nothing is written when the "
-        "input is bad (exit code 2), and the input is never modified.",
+        "reconstruct", help="planar 3D scene from an image sequence or a video: scene.glb + scene.json (+ .rrd, "
+        "preview, COLMAP)",
+        description="Reconstruct planes and camera poses from a sequence folder (rgb/ + cameras.json), a bare "
+        "folder of images or a video file (mp4, mov, mkv, webm: frames chosen where the view has moved, blurred and "
+        "repeated frames skipped). Writes OUTPUT (.glb) and scene.json beside it (same stem); nothing is written "
+        "when the input is bad (exit code 2), and the input is never modified.",
     )
-    p.add_argument("input", help="sequence folder (rgb/ + cameras.json) or a folder of PNG/JPEG images")
+    p.add_argument("input", help="sequence folder (rgb/ + cameras.json), a folder of PNG/JPEG images, or a video "
+                   "(mp4, mov, mkv, webm; needs --intrinsics or --fov)")
     _add_scene_output(p)
     p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
                    "(default: the shipped default)")
@@ -437,11 +440,16 @@ def _add_reconstruct(sub) -> None:
                    "cameras.json)")
     k.add_argument("--fov", type=float, metavar="DEG", help="horizontal field of view in degrees (principal point "
                    "at the centre)")
-    p.add_argument("--stride", type=int, default=1, help="use every S-th frame (default 1)")
-    p.add_argument("--max-frames", type=int, metavar="N", help="use at most N frames (after --stride)")
+    p.add_argument("--stride", type=int, help="use every S-th frame (default 1; a video: every S-th decoded frame "
+                   "instead of the frames chosen by content)")
+    p.add_argument("--fps", type=float, metavar="F", help="a video: at most F frames per second of its timestamps "
+                   "instead of the frames chosen by content")
+    p.add_argument("--max-frames", type=int, metavar="N", help="use at most N frames (after --stride / --fps)")
     p.add_argument("--gt-poses-tum", metavar="FILE", help="ground-truth poses in TUM format (timestamp tx ty tz qx "
-                   "qy qz qw, camera-to-world), matched to frames by timestamp = file stem; pose errors are reported")
-    p.add_argument("--rrd", metavar="PATH", help="write a rerun recording (frame timeline)")
+                   "qy qz qw, camera-to-world), matched to frames by timestamp = file stem (a video: the frame's time "
+                   "in seconds); pose errors are reported")
+    p.add_argument("--rrd", metavar="PATH", help="write a rerun recording (frame timeline; a video also has a time "
+                   "timeline in seconds)")
     p.add_argument("--rerun", action="store_true", help="open the rerun viewer when a display exists (else write "
                    "SCENE.rrd and say how to open it)")
     p.add_argument("--preview", metavar="PNG", help="write a rendered picture: bird's-eye and first-camera views")
@@ -589,6 +597,16 @@ def _pose_line(label: str, r: dict | None, unit: str) -> str:
             f"translation direction {r['rel_tdir_deg_median']:.1f} deg")
 
 
+def _video_line(video: dict) -> str:
+    """How a video's frames were chosen (``RunReport.video``), one line of the summary."""
+    rule = {"content": "where the view moved", "stride": f"--stride {video['options'].get('stride')}",
+            "fps": f"--fps {video['options'].get('fps'):g}"}.get(video["rule"], video["rule"])
+    dropped = ", ".join(f"{v} {k}" for k, v in video["dropped"].items() if v and k in ("duplicate", "blurred"))
+    turned = f", turned {video['rotation_deg']} deg upright" if video["rotation_deg"] else ""
+    return (f"  video: {video['kept']} of {video['decoded']} decoded frames kept ({rule}"
+            f"{'; dropped ' + dropped if dropped else ''}){turned}, {video['seconds']:.1f} s")
+
+
 def format_summary(scene, paths: dict, wall_s: float) -> str:
     """The end-of-run summary: counts, time per stage, pose errors against GT and COLMAP when known."""
     report = scene.report
@@ -597,6 +615,8 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
              f"[{report.predictor_name or report.predictor_class or '?'}]"]
     if scene.num_frames == 1:
         lines[0] += " (single view)"
+    if report.video is not None:
+        lines.append(_video_line(report.video))
     if report.pose_sources is not None:
         bridged = f"; {report.bridges} bridging pairs around network-posed ones" if report.bridges else ""
         lines.append("  pair poses: " + ", ".join(f"{v} {k}" for k, v in report.pose_sources.items() if v) + bridged)
@@ -651,8 +671,8 @@ def _cmd_reconstruct(args) -> int:
     scene = jobs.reconstruct_folder(
         args.input, paths, options=options, weights=args.weights, oracle=args.oracle,
         input_size=parse_size(args.size) if args.size else None, intrinsics=args.intrinsics, fov_deg=args.fov,
-        stride=args.stride, max_frames=args.max_frames, gt_poses_tum=args.gt_poses_tum, colmap=args.colmap,
-        colmap_model=args.colmap_model, spawn_viewer=spawn, progress=progress_factory(args.quiet))
+        stride=args.stride, max_frames=args.max_frames, fps=args.fps, gt_poses_tum=args.gt_poses_tum,
+        colmap=args.colmap, colmap_model=args.colmap_model, spawn_viewer=spawn, progress=progress_factory(args.quiet))
     _print_summary(args, scene, paths, t_start, spawned=spawn)
     return 0
 

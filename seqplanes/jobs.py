@@ -111,20 +111,24 @@ def reconstruct_folder(
     oracle: bool = False,
     intrinsics: str | os.PathLike | None = None,
     fov_deg: float | None = None,
-    stride: int = 1,
+    stride: int | None = None,
     max_frames: int | None = None,
+    fps: float | None = None,
     gt_poses_tum: str | os.PathLike | None = None,
     colmap: bool = False,
     colmap_model: str | os.PathLike | None = None,
     spawn_viewer: bool = False,
     progress: Progress | None = None,
 ) -> Scene:
-    """Reconstruct the frames in ``input`` (a sequence folder, or a folder of images with ``intrinsics`` (a K.txt)
-    or ``fov_deg``) and write the scene to ``output`` (a .glb path, scene.json beside it, or :class:`ScenePaths`
-    for a recording and a preview too). ``options`` default to :class:`~seqplanes.pipeline.ReconstructOptions`
-    (every pair's pose verified by keypoints); with ``oracle`` the ground truth of a synthetic sequence predicts
-    (its poses are exact, so the default options take the network's, i.e. the oracle's, poses). ``colmap`` /
-    ``colmap_model``: compare with COLMAP (:func:`report`). Returns the scene as written.
+    """Reconstruct the frames in ``input`` (a sequence folder, or a folder of images or a video file with
+    ``intrinsics`` (a K.txt) or ``fov_deg``) and write the scene to ``output`` (a .glb path, scene.json beside it,
+    or :class:`ScenePaths` for a recording and a preview too). ``options`` default to
+    :class:`~seqplanes.pipeline.ReconstructOptions` (every pair's pose verified by keypoints); with ``oracle`` the
+    ground truth of a synthetic sequence predicts (its poses are exact, so the default options take the network's,
+    i.e. the oracle's, poses). ``colmap`` / ``colmap_model``: compare with COLMAP (:func:`report`). A video's frames
+    are chosen by content unless ``stride`` (every S-th decoded frame) or ``fps`` is given
+    (``io.video.read_video``); ``max_frames`` caps them in every case.
+    Returns the scene as written.
 
     Bad input raises ``InputError`` before anything is written; outputs are written all together or not at all,
     and a folder this call created is removed again when it fails. Memory: the scene's ``frame_planes`` are kept
@@ -136,25 +140,41 @@ def reconstruct_folder(
     t_start = time.perf_counter()
     with remove_created_dirs_on_error():
         frames = read_frames(input, intrinsics=intrinsics, fov_deg=fov_deg, stride=stride, max_frames=max_frames,
-                             gt_poses_tum=gt_poses_tum, progress=progress)
-        t_read = time.perf_counter() - t_start
-        if oracle:
-            predictor, name = load_predictor(oracle_frames=frames)
-            if options is None:
-                from seqplanes.fusion.verify import VerifyOptions
+                             fps=fps, gt_poses_tum=gt_poses_tum, progress=progress)
+        try:
+            return _reconstruct_frames(frames, paths, options=options, weights=weights, input_size=input_size,
+                                       oracle=oracle, colmap=colmap, colmap_model=colmap_model,
+                                       spawn_viewer=spawn_viewer, progress=progress,
+                                       run={"input": str(input), "stride": stride if frames.video else stride or 1,
+                                            "max_frames": max_frames},
+                                       t_read=time.perf_counter() - t_start)
+        finally:
+            close = getattr(frames.images, "close", None)  # a video's cached frames (io.video.VideoFrameSource)
+            if close is not None:
+                close()
 
-                options = ReconstructOptions(verify=VerifyOptions(poses="network"))
-        else:
-            predictor, name = load_predictor(weights, input_size=input_size)
-        paths.prepare()  # creates missing output folders: only now that the input is good
-        options = _frame_planes_for(options or ReconstructOptions(), paths, spawn_viewer)
-        predictions = predict(frames, predictor, options, progress)
-        scene = fuse(predictions, options, progress, frames=frames)  # the frames again: the multi-view planes
-        run = scene.report.replace(predictor_name=name, input=str(input), stride=stride, max_frames=max_frames)
-        scene = dataclasses.replace(scene, timings=dict(scene.timings) | {"reading": t_read}, report=run)
-        scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
-        return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
-                         spawn_viewer=spawn_viewer, progress=progress)
+
+def _reconstruct_frames(frames: Frames, paths: ScenePaths, *, options, weights, input_size, oracle, colmap,
+                        colmap_model, spawn_viewer, progress, run: dict, t_read: float) -> Scene:
+    """The part of :func:`reconstruct_folder` after the frames are read: predict, fuse, compare, write."""
+    if oracle:
+        predictor, name = load_predictor(oracle_frames=frames)
+        if options is None:
+            from seqplanes.fusion.verify import VerifyOptions
+
+            options = ReconstructOptions(verify=VerifyOptions(poses="network"))
+    else:
+        predictor, name = load_predictor(weights, input_size=input_size)
+    paths.prepare()  # creates missing output folders: only now that the input is good
+    options = _frame_planes_for(options or ReconstructOptions(), paths, spawn_viewer)
+    predictions = predict(frames, predictor, options, progress)
+    scene = fuse(predictions, options, progress, frames=frames)  # the frames again: the multi-view planes
+    made = scene.report.replace(predictor_name=name, video=frames.video.as_dict() if frames.video else None, **run)
+    scene = dataclasses.replace(scene, timings=dict(scene.timings) | {"reading": t_read}, report=made,
+                                frame_sources=frames.sources)
+    scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
+    return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
+                     spawn_viewer=spawn_viewer, progress=progress)
 
 
 def fuse_predictions(

@@ -1,5 +1,6 @@
 """A ``types.Scene`` as a rerun recording on a ``frame`` timeline (camera, image, plane segmentation, planar depth,
-matches, plane meshes, trajectory); every rerun call of the project lives here.
+matches, plane meshes, trajectory), and for a video input a ``time`` timeline beside it (the frames' timestamps,
+seconds); every rerun call of the project lives here.
 
 Entity layout (stable paths, conventions logged once as static):
 
@@ -129,8 +130,11 @@ def _log_all(rec, rr, scene: Scene, frames: Frames | None, progress, jpeg_qualit
     plane_distance = frustum_depth(scene)
     if scene.points is not None and len(scene.points):
         rec.log("world/points", rr.Points3D(scene.points, colors=scene.point_colors, radii=0.005), static=True)
+    times = [s.time_s for s in scene.frame_sources] if len(scene.frame_sources) == n else None
     for i in progress(range(n), desc="rerun", total=n):
         rec.set_time("frame", sequence=i)
+        if times is not None:  # a video: its own clock beside the frame index
+            rec.set_time("time", duration=times[i])
         rec.log("world/camera", rr.Transform3D(translation=poses[i, :3, 3], mat3x3=poses[i, :3, :3]))
         rec.log("world/camera", rr.Pinhole(image_from_camera=scene.K, resolution=[scene.width, scene.height],
                                            camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=plane_distance))

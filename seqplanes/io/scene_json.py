@@ -15,7 +15,7 @@ from seqplanes.errors import InputError
 from seqplanes.fusion.multiview import PLANE_SOURCES
 from seqplanes.io.atomic import write_bytes_atomic
 from seqplanes.io.paths import read_input_text
-from seqplanes.types import PairPrediction, PlaneTrack, PoseEvidence, RunReport, Scene
+from seqplanes.types import FrameSource, PairPrediction, PlaneTrack, PoseEvidence, RunReport, Scene
 
 FORMAT = "seqplanes.scene/1"
 
@@ -88,11 +88,17 @@ def scene_to_dict(scene: Scene, *, geometry: bool = True) -> dict:
     if not np.all(np.isfinite(scene.world_from_cam)):
         raise ValueError("scene.world_from_cam has non-finite values; the pipeline must not produce such a scene")
     gt = scene.gt_world_from_cam
+    sources = scene.frame_sources
+    if sources and len(sources) != n:
+        raise ValueError(f"scene.frame_sources has {len(sources)} entries for {n} frames")
     frames = []
     for i, name in enumerate(scene.names):
         f = {"index": i, "name": name, "world_from_cam": _matrix(scene.world_from_cam[i])}
         if gt is not None and np.all(np.isfinite(gt[i])):
             f["gt_world_from_cam"] = _matrix(gt[i])
+        if sources:  # a video input: where in the decoded stream the frame is, and when
+            f["video_frame"] = int(sources[i].video_frame)
+            f["time_s"] = _matrix(sources[i].time_s, f"frame {i}'s time_s")
         frames.append(f)
     pairs = [
         {
@@ -225,6 +231,19 @@ def _poses(frames: list[dict], key: str, where: str) -> np.ndarray:
         np.zeros((0, 4, 4))
 
 
+def _frame_sources(frames: list[dict], where: str) -> tuple[FrameSource, ...]:
+    """The frames' ``video_frame`` and ``time_s`` (a video input; added in 0.4): all or none (older files, images)."""
+    given = ["video_frame" in f or "time_s" in f for f in frames]
+    if not any(given):
+        return ()
+    if not all(given):
+        raise InputError(f"{where}: frame {given.index(False)} has no video_frame / time_s but others do; give both "
+                         "for every frame or for none")
+    return tuple(FrameSource(video_frame=_int(f.get("video_frame"), f"{where} frame {f['index']} video_frame"),
+                             time_s=_finite(f.get("time_s"), f"{where} frame {f['index']} time_s"))
+                 for f in frames)
+
+
 def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
     """A :class:`Scene` from a scene.json object (``frame_planes`` is empty: per-pixel planes are not stored).
 
@@ -259,6 +278,7 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
         gt = None
         if frames and all("gt_world_from_cam" in f for f in frames):
             gt = _poses(frames, "gt_world_from_cam", where)
+        sources = _frame_sources(frames, where)
         pairs = []
         for j, p in enumerate(_list(data["pairs"], f"{where} pairs")):
             p = _object(p, f"{where} pairs[{j}]")
@@ -322,6 +342,7 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
             gt_world_from_cam=gt,
             timings=dict(_object(data.get("timings", {}), f"{where} timings")),
             report=RunReport.from_dict(dict(_object(data.get("info", {}), f"{where} info"))),
+            frame_sources=sources,
         )
     except KeyError as e:
         raise InputError(f"{where} lacks the field {e}; it is not a complete seqplanes scene.json") from None
