@@ -600,7 +600,7 @@ def _pose_line(label: str, r: dict | None, unit: str) -> str:
 def _video_line(video: dict) -> str:
     """How a video's frames were chosen (``RunReport.video``), one line of the summary."""
     rule = {"content": "where the view moved", "stride": f"--stride {video['options'].get('stride')}",
-            "fps": f"--fps {video['options'].get('fps'):g}"}.get(video["rule"], video["rule"])
+            "fps": f"--fps {video['options'].get('fps')}"}.get(video["rule"], video["rule"])
     dropped = ", ".join(f"{v} {k}" for k, v in video["dropped"].items() if v and k in ("duplicate", "blurred"))
     turned = f", turned {video['rotation_deg']} deg upright" if video["rotation_deg"] else ""
     return (f"  video: {video['kept']} of {video['decoded']} decoded frames kept ({rule}"

@@ -140,8 +140,8 @@ def decode_frames(path: str | Path, container=None) -> Iterator[DecodedFrame]:
                 yield DecodedFrame(index=index, time_s=float(t), frame=frame)
                 index, last_time = index + 1, float(t)
         except (av.FFmpegError, OSError) as e:
-            raise InputError(f"{path}: decoding failed after {index} frames ({_reason(e)}): the file is damaged; "
-                             "re-export it, or cut it before that point") from None
+            raise InputError(f"{path}: cannot decode frame {index} ({_reason(e)}): the file is truncated or "
+                             "damaged; re-copy or re-export it") from None
     finally:
         if own:
             container.close()
@@ -157,9 +157,10 @@ class VideoInfo:
     frame_rate: float | None  # the stream's average rate (frames per second), None when unknown
     duration_s: float | None
     frame_count: int | None  # from the container, or duration x rate; None when neither is known
+    indexed_frames: int | None = None  # the frame count the container's index lists (mp4, mov), None without one
 
 
-def _stream_estimates(container) -> tuple[float | None, float | None, int | None]:
+def _stream_estimates(container) -> tuple[float | None, float | None, int | None, int | None]:
     stream = container.streams.video[0]
     rate = float(stream.average_rate) if stream.average_rate else None
     duration = None
@@ -167,10 +168,11 @@ def _stream_estimates(container) -> tuple[float | None, float | None, int | None
         duration = float(stream.duration * stream.time_base)
     elif container.duration is not None:
         duration = container.duration / 1_000_000  # AV_TIME_BASE
-    count = int(stream.frames) if stream.frames else None
+    indexed = int(stream.frames) if stream.frames else None
+    count = indexed
     if count is None and duration is not None and rate:
         count = int(round(duration * rate))
-    return rate, duration, count
+    return rate, duration, count, indexed
 
 
 def probe_video(path: str | Path) -> VideoInfo:
@@ -178,7 +180,7 @@ def probe_video(path: str | Path) -> VideoInfo:
     ``InputError`` for a file that is not a readable video or has no decodable frame."""
     path = Path(path)
     with _open(path) as container:
-        rate, duration, count = _stream_estimates(container)
+        rate, duration, count, indexed = _stream_estimates(container)
         first = next(decode_frames(path, container), None)
         if first is None:
             raise InputError(f"{path} holds no decodable video frame: it is empty or damaged; re-export it")
@@ -188,7 +190,7 @@ def probe_video(path: str | Path) -> VideoInfo:
         w, h = h, w
     w, h = validate.image_size(int(w), int(h), str(path))
     return VideoInfo(width=w, height=h, rotation_deg=rotation, frame_rate=rate, duration_s=duration,
-                     frame_count=count)
+                     frame_count=count, indexed_frames=indexed)
 
 
 def _grey(frame, long_side: int) -> np.ndarray:
@@ -276,6 +278,8 @@ def read_video(
                 break
         if not paths:
             raise InputError(f"{path} holds no decodable video frame: it is empty or damaged; re-export it")
+        if not selector.done:
+            _check_complete(path, decoded, info.indexed_frames)
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
@@ -295,6 +299,14 @@ def read_video(
         sources=tuple(sources),
         video=video,
     )
+
+
+def _check_complete(path: Path, decoded: int, indexed: int | None) -> None:
+    """``InputError`` when the data ends long before the frames the container's index lists (a copy cut short:
+    FFmpeg decodes what is there and stops without an error)."""
+    if indexed is not None and decoded < indexed - max(2, indexed // 100):
+        raise InputError(f"{path} is truncated: its index lists {indexed} frames but only {decoded} decode; re-copy "
+                         "the file, or re-export it")
 
 
 def _selection_options(options: KeyframeOptions) -> dict:
