@@ -100,7 +100,7 @@ def _pyramid(gray: np.ndarray, levels: int) -> list[np.ndarray]:
     return out
 
 
-def corners(gray: np.ndarray, *, cell: int = 12, max_points: int = 300, min_strength: float = 20.0) -> np.ndarray:
+def corners(gray: np.ndarray, *, cell: int = 12, max_points: int = 100, min_strength: float = 20.0) -> np.ndarray:
     """``[P, 2]`` (x, y) positions of the strongest corner of each ``cell x cell`` block of ``gray`` (Shi-Tomasi:
     the smaller eigenvalue of the structure tensor, Gaussian window sigma 1.5), those at least ``min_strength``
     (grey levels squared per pixel) and a tenth of the strongest, at most ``max_points``, away from the border."""
@@ -125,18 +125,31 @@ def corners(gray: np.ndarray, *, cell: int = 12, max_points: int = 300, min_stre
     return np.column_stack([xs[keep][order], ys[keep][order]]).astype(np.float64)
 
 
-def _sample(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``image`` at (x, y) (arrays of one shape), clamped to the border."""
-    h, w = image.shape
-    x = np.clip(x, 0, w - 1.001)
-    y = np.clip(y, 0, h - 1.001)
-    x0, y0 = x.astype(np.int64), y.astype(np.int64)
-    fx, fy = x - x0, y - y0
-    flat = image.ravel()
-    i = y0 * w + x0
-    top = flat[i] * (1 - fx) + flat[i + 1] * fx
-    bottom = flat[i + w] * (1 - fx) + flat[i + w + 1] * fx
-    return top * (1 - fy) + bottom * fy
+class _Windows:
+    """Bilinear samples of one grey image in ``(2 radius + 1)^2`` windows around points (integer offsets from a
+    sub-pixel centre), gathered as one ``(2 radius + 2)^2`` patch per point; the image is padded by its edge so a
+    window may reach past the border."""
+
+    def __init__(self, image: np.ndarray, radius: int):
+        self.radius, self.pad = radius, radius + 2
+        self.image = np.pad(np.asarray(image, np.float32), self.pad, mode="edge")
+        n = 2 * radius + 2
+        self.rows = np.arange(n)[None, :, None] * self.image.shape[1]
+        self.cols = np.arange(n)[None, None, :]
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """``[P, (2 radius + 1)^2]`` samples around the centres ``x, y [P]``."""
+        h, w = self.image.shape
+        n = 2 * self.radius + 2
+        xs = np.clip(x - self.radius + self.pad, 0, w - n - 1e-3)
+        ys = np.clip(y - self.radius + self.pad, 0, h - n - 1e-3)
+        x0, y0 = np.floor(xs).astype(np.int64), np.floor(ys).astype(np.int64)
+        fx = (xs - x0).astype(np.float32)[:, None, None]
+        fy = (ys - y0).astype(np.float32)[:, None, None]
+        patch = self.image.ravel()[(y0 * w + x0)[:, None, None] + self.rows + self.cols]
+        top = patch[:, :-1, :-1] * (1 - fx) + patch[:, :-1, 1:] * fx
+        bottom = patch[:, 1:, :-1] * (1 - fx) + patch[:, 1:, 1:] * fx
+        return (top * (1 - fy) + bottom * fy).reshape(len(x), -1)
 
 
 def global_shift(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -164,25 +177,23 @@ def track_points(prev: np.ndarray, curr: np.ndarray, points: np.ndarray, *, radi
     if P == 0:
         return np.zeros((0, 2)), np.zeros(0, bool)
     pyr_a, pyr_b = _pyramid(prev, levels), _pyramid(curr, levels)
-    offs = np.arange(-radius, radius + 1, dtype=np.float64)
-    ox, oy = np.meshgrid(offs, offs)
-    ox, oy = ox.ravel()[None], oy.ravel()[None]
     d = np.zeros((P, 2)) + (0.0 if guess is None else np.asarray(guess, np.float64).reshape(1, 2))
     ok = np.ones(P, bool)
     for level in range(levels - 1, -1, -1):
         a, b = pyr_a[level], pyr_b[level]
         scale = 2.0 ** level
-        px, py = points[:, :1] / scale + ox, points[:, 1:] / scale + oy
-        template = _sample(a, px, py)
+        px, py = points[:, 0] / scale, points[:, 1] / scale
         gy, gx = np.gradient(a)
-        ix, iy = _sample(gx, px, py), _sample(gy, px, py)
+        template = _Windows(a, radius)(px, py)
+        ix, iy = _Windows(gx, radius)(px, py), _Windows(gy, radius)(px, py)
         gxx, gyy, gxy = (ix * ix).sum(1), (iy * iy).sum(1), (ix * iy).sum(1)
         det = gxx * gyy - gxy * gxy
         flat = det <= 1e-6 * np.maximum(gxx + gyy, 1e-12) ** 2
         det = np.where(flat, 1.0, det)
         ok &= ~flat
+        windows_b = _Windows(b, radius)
         for _ in range(iterations):
-            e = _sample(b, px + d[:, :1] / scale, py + d[:, 1:] / scale) - template
+            e = windows_b(px + d[:, 0] / scale, py + d[:, 1] / scale) - template
             bx, by = (e * ix).sum(1), (e * iy).sum(1)
             step = np.column_stack([gyy * bx - gxy * by, gxx * by - gxy * bx]) / det[:, None]
             d -= step * scale
@@ -191,8 +202,8 @@ def track_points(prev: np.ndarray, curr: np.ndarray, points: np.ndarray, *, radi
     h, w = prev.shape
     new = points + d
     # a window that no longer looks like itself (zero-mean normalised cross-correlation): occluded or drifted
-    ta = _sample(pyr_a[0], points[:, :1] + ox, points[:, 1:] + oy)
-    tb = _sample(pyr_b[0], new[:, :1] + ox, new[:, 1:] + oy)
+    ta = _Windows(pyr_a[0], radius)(points[:, 0], points[:, 1])
+    tb = _Windows(pyr_b[0], radius)(new[:, 0], new[:, 1])
     ta, tb = ta - ta.mean(1, keepdims=True), tb - tb.mean(1, keepdims=True)
     zncc = (ta * tb).sum(1) / np.sqrt((ta * ta).sum(1) * (tb * tb).sum(1) + 1e-9)
     inside = (new[:, 0] >= 0) & (new[:, 0] <= w - 1) & (new[:, 1] >= 0) & (new[:, 1] <= h - 1)
