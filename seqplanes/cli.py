@@ -38,7 +38,7 @@ log = logging.getLogger("seqplanes")
 LIBRARY_FLAGS = {
     # reading frames (reconstruct, evaluate)
     "intrinsics": "--intrinsics", "fov_deg": "--fov", "stride": "--stride", "max_frames": "--max-frames",
-    "gt_poses_tum": "--gt-poses-tum", "fps": "--fps",
+    "gt_poses_tum": "--gt-poses-tum", "fps": "--fps", "video": "--video",
     # synth
     "sequences": "--sequences", "frames": "--frames", "mode": "--mode", "size": "--size", "seed": "--seed",
     "style": "--style", "assets": "--assets",
@@ -796,6 +796,10 @@ def _add_evaluate(sub) -> None:
     sc.add_argument("--stride", type=int, help="reconstruct every S-th frame; the frames in between are the novel "
                     "views of scene depth (default 1: no novel views)")
     sc.add_argument("--max-frames", type=int, metavar="N", help="reconstruct at most N frames (after --stride)")
+    sc.add_argument("--video", metavar="FILE", help="reconstruct the frames chosen from FILE, a video of SEQ's frames "
+                    "(decoded frame k = SEQ's k-th frame), as reconstruct chooses them (by content, or --stride / "
+                    "--fps), matched to SEQ's ground truth by video_frame")
+    sc.add_argument("--fps", type=float, metavar="F", help="with --video: at most F frames per second")
     sc.add_argument("--align", choices=ALIGNMENTS, help=f"how scene depth aligns the trajectory to the ground "
                     f"truth (default {DEFAULT_ALIGNMENT}): views (scale from the spread of the camera centres, "
                     "rotation fitting centres and orientations together, an orientation error weighed by the "
@@ -855,6 +859,7 @@ def _cmd_evaluate(args) -> int:
     if args.scene or _depth_only_sequence(args.data):
         return _evaluate_scene(args, size)
     scene_flags = [f for f, v in (("--stride", args.stride is not None), ("--max-frames", args.max_frames is not None),
+                                  ("--video", args.video), ("--fps", args.fps is not None),
                                   ("--align", args.align), ("--refine", args.refine), ("--adjust", args.adjust),
                                   ("--no-bundle", args.no_bundle),
                                   ("--keep-single-frame-planes", args.keep_single_frame_planes)) if v]
@@ -922,7 +927,7 @@ def _evaluate_scene(args, size: tuple[int, int]) -> int:
     summary = jobs.evaluate_scene(
         args.data, weights=args.weights, input_size=parse_size(args.input_size) if args.input_size else size,
         theta=args.theta, oracle=args.oracle, options=_reconstruct_options(args, poses),
-        stride=1 if args.stride is None else args.stride, max_frames=args.max_frames,
+        stride=args.stride, max_frames=args.max_frames, video=args.video, fps=args.fps,
         align=args.align or DEFAULT_ALIGNMENT, device=args.device, progress=progress_factory(args.quiet))
     predictor_name = summary["config"]["predictor"]
     print(tables.scene_tables(summary, args.name))

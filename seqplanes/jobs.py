@@ -141,12 +141,13 @@ def reconstruct_folder(
     with remove_created_dirs_on_error():
         frames = read_frames(input, intrinsics=intrinsics, fov_deg=fov_deg, stride=stride, max_frames=max_frames,
                              fps=fps, gt_poses_tum=gt_poses_tum, progress=progress)
+        if stride is None and frames.video is None:
+            stride = 1  # what a folder's run has always recorded
         try:
             return _reconstruct_frames(frames, paths, options=options, weights=weights, input_size=input_size,
                                        oracle=oracle, colmap=colmap, colmap_model=colmap_model,
                                        spawn_viewer=spawn_viewer, progress=progress,
-                                       run={"input": str(input), "stride": stride if frames.video else stride or 1,
-                                            "max_frames": max_frames},
+                                       run={"input": str(input), "stride": stride, "max_frames": max_frames},
                                        t_read=time.perf_counter() - t_start)
         finally:
             close = getattr(frames.images, "close", None)  # a video's cached frames (io.video.VideoFrameSource)
@@ -260,8 +261,10 @@ def evaluate_scene(
     theta: float = 0.17,
     oracle: bool = False,
     options: ReconstructOptions | None = None,
-    stride: int = 1,
+    stride: int | None = None,
     max_frames: int | None = None,
+    video: str | os.PathLike | None = None,
+    fps: float | None = None,
     align: str = DEFAULT_ALIGNMENT,
     device: str | None = None,
     config: dict | None = None,
@@ -270,11 +273,34 @@ def evaluate_scene(
     """The scene protocol on the sequence folder ``data`` (``depth/`` and poses for every frame): reconstruct every
     ``stride``-th frame (``options``; default: as ``reconstruct`` does, and the network's poses with ``oracle``),
     then score the fused scene's depth in every view of the span (used and novel), each frame's planar depth and
-    the poses (``eval.sequence``). Returns the summary ``evaluate --scene --json`` writes."""
+    the poses (``eval.sequence``). With ``video`` (the folder's frames as a video), the frames are those
+    ``reconstruct`` chooses from the video (by content, or ``stride`` / ``fps``), matched to the folder's ground
+    truth by ``video_frame``. Returns the summary ``evaluate --scene --json`` writes."""
+    from seqplanes.eval import sequence
+
+    if video is not None:
+        seq = sequence.read_video_views(data, video, stride=stride, fps=fps, max_frames=max_frames, progress=progress)
+    elif fps is not None:
+        raise InputError("`fps` chooses frames of a video: give `video` too")
+    else:
+        seq = sequence.read_sequence_views(data, stride=1 if stride is None else stride, max_frames=max_frames,
+                                           progress=progress)
+    try:
+        return _evaluate_views(seq, data, weights=weights, input_size=input_size, theta=theta, oracle=oracle,
+                               options=options, max_frames=max_frames, align=align, device=device,
+                               config=(config or {}) | ({"video": str(video)} if video is not None else {}),
+                               progress=progress)
+    finally:
+        close = getattr(seq.used.images, "close", None)  # a video's cached frames
+        if close is not None:
+            close()
+
+
+def _evaluate_views(seq, data, *, weights, input_size, theta, oracle, options, max_frames, align, device, config,
+                    progress) -> dict:
     from seqplanes.eval import sequence
     from seqplanes.fusion.verify import VerifyOptions
 
-    seq = sequence.read_sequence_views(data, stride=stride, max_frames=max_frames, progress=progress)
     if oracle:
         predictor, name = load_predictor(oracle_frames=seq.used)
         name = "oracle (ground truth)"

@@ -335,3 +335,23 @@ def test_scene_json_without_video_fields_still_reads_and_half_given_is_refused(t
     data["frames"][1]["video_frame"], data["frames"][1]["time_s"] = 3, 0.1
     with pytest.raises(InputError, match="frame 0 has no video_frame"):
         scene_json.scene_from_dict(data)
+
+
+def test_evaluate_a_video_of_a_sequence_matches_its_frames_by_video_frame(tmp_path, capsys):
+    from seqplanes.synth.writer import synth_dataset
+
+    seq = synth_dataset(tmp_path / "data", sequences=1, frames=7, mode="video", size=(128, 96), seed=3)[0]
+    frames = read_frames(seq)
+    clip = write_video(tmp_path / "seq.mp4", (frames.images[i] for i in range(len(frames))))
+    out = tmp_path / "eval.json"
+    rc = cli.main(["evaluate", "--data", str(seq), "--scene", "--video", str(clip), "--stride", "3", "--oracle",
+                   "--size", "128x96", "--json", str(out), "-q"])
+    assert rc == 0, capsys.readouterr().err
+    summary = json.loads(out.read_text())
+    assert summary["frames_used"] == 3 and summary["stride"] is None and summary["config"]["video"] == str(clip)
+    names = [f["name"] for f in summary["single_view_depth"]["per_frame"]]
+    assert names == [frames.names[i] for i in (0, 3, 6)]
+    assert summary["poses"]["ate_m"] < 1e-6  # the oracle's exact poses, against the frames it was given
+    assert summary["single_view_depth"]["delta1_covered"] > 0.99
+    rc = cli.main(["evaluate", "--data", str(seq), "--scene", "--fps", "5", "--oracle", "--size", "128x96", "-q"])
+    assert rc == 2 and "--fps chooses frames of a video: give --video too" in capsys.readouterr().err

@@ -58,8 +58,8 @@ class SequenceViews:
 
     used: Frames  # every stride-th frame (at most max_frames): what reconstruct sees
     views: Frames  # every frame from the first used one to the last one the stride skipped after the last used one
-    used_index: tuple[int, ...]  # index into views of used frame j (= j * stride)
-    stride: int
+    used_index: tuple[int, ...]  # index into views of used frame j (= j * stride; a video's: its video_frame)
+    stride: int | None  # None: the frames were chosen from a video of the folder (read_video_views)
 
     @property
     def novel_index(self) -> tuple[int, ...]:
@@ -82,6 +82,47 @@ def read_sequence_views(path: str | Path, *, stride: int = 1, max_frames: int | 
     Raises ``InputError`` naming what is missing."""
     used = read_frames(path, stride=stride, max_frames=max_frames, progress=progress)
     views = read_frames(path, max_frames=len(used) * stride, progress=progress)
+    _check_ground_truth(path, views)
+    used_index = tuple(j * stride for j in range(len(used)))
+    if any(views.names[i] != used.names[j] for j, i in enumerate(used_index)):
+        raise ValueError("the strided and the full reading of one folder disagree on the frame order")
+    return SequenceViews(used=used, views=views, used_index=used_index, stride=int(stride))
+
+
+def read_video_views(path: str | Path, video: str | Path, *, stride: int | None = None, fps: float | None = None,
+                     max_frames: int | None = None, progress: Progress | None = None) -> SequenceViews:
+    """The scene protocol on a video of the sequence folder ``path`` (decoded frame ``k`` = the folder's ``k``-th
+    frame, e.g. ``io.video.write_video`` of its ``rgb/``): the frames ``reconstruct`` would choose from ``video``
+    (by content, or ``stride`` / ``fps``, at most ``max_frames``; with the folder's K), matched to the folder's
+    ground truth by ``video_frame``; the views are the folder's frames up to the last one used. The used frames
+    carry the folder's names, poses, depth and plane ids. Close ``used.images`` when done (the frame cache)."""
+    from seqplanes.io.video import read_video
+    from seqplanes.keyframes import KeyframeOptions
+
+    folder = read_frames(path, progress=progress)
+    _check_ground_truth(path, folder)
+    used = read_video(video, K=folder.K, keyframes=KeyframeOptions(stride=stride, fps=fps, max_frames=max_frames),
+                      progress=progress)
+    try:
+        index = [s.video_frame for s in used.sources]
+        if (used.width, used.height) != (folder.width, folder.height):
+            raise InputError(f"{video} is {used.width}x{used.height} but the frames of {path} are {folder.width}x"
+                             f"{folder.height}; give the video made from that folder")
+        if index[-1] >= len(folder):
+            raise InputError(f"{video} uses its frame {index[-1]} but {path} has {len(folder)} frames; give the video "
+                             "made from that folder")
+        views = read_frames(path, max_frames=index[-1] + 1, progress=progress)
+        plane_ids = None if views.gt_plane_ids is None else _Picked(views.gt_plane_ids, index)
+        used = dataclasses.replace(used, names=tuple(views.names[i] for i in index), root=views.root,
+                                   gt_world_from_cam=views.gt_world_from_cam[index],
+                                   gt_depth=_Picked(views.gt_depth, index), gt_plane_ids=plane_ids)
+    except BaseException:
+        used.images.close()
+        raise
+    return SequenceViews(used=used, views=views, used_index=tuple(index), stride=None)
+
+
+def _check_ground_truth(path, views: Frames) -> None:
     missing = []
     if views.gt_depth is None:
         missing.append("depth/ maps (16-bit PNG, millimetres) for every frame")
@@ -90,10 +131,6 @@ def read_sequence_views(path: str | Path, *, stride: int = 1, max_frames: int | 
     if missing:
         raise InputError(f"{path} lacks the ground truth the scene evaluation needs: {' and '.join(missing)} "
                          "(docs/formats.md)")
-    used_index = tuple(j * stride for j in range(len(used)))
-    if any(views.names[i] != used.names[j] for j, i in enumerate(used_index)):
-        raise ValueError("the strided and the full reading of one folder disagree on the frame order")
-    return SequenceViews(used=used, views=views, used_index=used_index, stride=int(stride))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -194,7 +231,7 @@ class SequenceEvaluation:
     """What the scene protocol measured on one sequence folder."""
 
     root: str
-    stride: int
+    stride: int | None
     frames_used: int
     tracks: int
     scene_depth: SceneDepth

@@ -148,8 +148,9 @@ def scene_tables(summary: dict, name: str = "seqplanes") -> str:
     al = sd["alignment"]
     w, h = sd["resolution"]
     rows = [_depth_row("used", sd["used"])] + ([_depth_row("novel", sd["novel"])] if sd["novel"] else [])
-    title = (f"Scene depth of {name} ({summary['frames_used']} of {summary['views']} views used, stride "
-             f"{summary['stride']}; {sd['tracks']} plane meshes ray-cast at {w}x{h}; alignment {al['mode']} by "
+    spacing = "frames chosen from the video" if summary["stride"] is None else f"stride {summary['stride']}"
+    title = (f"Scene depth of {name} ({summary['frames_used']} of {summary['views']} views used, {spacing}; "
+             f"{sd['tracks']} plane meshes ray-cast at {w}x{h}; alignment {al['mode']} by "
              f"{al['method']}, scale {al['scale']:.3f})\ndelta1: share of the valid ground-truth pixels within a "
              "factor 1.25 (misses fail); delta1 (covered) and AbsRel: on the pixels a plane covers")
     out = [render_table(title, [], _DEPTH_HEADER, rows)]

@@ -232,7 +232,7 @@ def _poses(frames: list[dict], key: str, where: str) -> np.ndarray:
 
 
 def _frame_sources(frames: list[dict], where: str) -> tuple[FrameSource, ...]:
-    """The frames' ``video_frame`` and ``time_s`` (a video input; added in 0.4): all or none (older files, images)."""
+    """The frames' ``video_frame`` and ``time_s`` (a video input, issue 26): all or none (older files, images)."""
     given = ["video_frame" in f or "time_s" in f for f in frames]
     if not any(given):
         return ()

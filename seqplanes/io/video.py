@@ -232,6 +232,7 @@ def read_video(
     *,
     intrinsics: str | Path | None = None,
     fov_deg: float | None = None,
+    K: np.ndarray | None = None,
     keyframes: KeyframeOptions | None = None,
     progress: Progress | None = None,
 ) -> Frames:
@@ -239,7 +240,8 @@ def read_video(
     (:class:`~seqplanes.keyframes.KeyframeOptions`: by content by default, or every ``stride``-th frame, or
     ``fps`` per second), upright, as lazy :class:`~seqplanes.types.Frames` whose ``sources`` give each frame's
     index in the decoded stream and timestamp. Intrinsics (of the upright frames) come from ``intrinsics`` or
-    ``fov_deg``. Bad input raises ``InputError`` before anything is written (the cache folder is removed again)."""
+    ``fov_deg``, or ``K`` itself (``[3, 3]``: a sequence folder's, for the evaluation). Bad input raises
+    ``InputError`` before anything is written (the cache folder is removed again)."""
     from PIL import Image
 
     path = Path(path)
@@ -247,6 +249,8 @@ def read_video(
     options = keyframes or KeyframeOptions()
     info = probe_video(path)
     found = user_intrinsics(intrinsics, fov_deg, info.width, info.height)
+    if found is None and K is not None:
+        found = validate.intrinsics_for_image(validate.intrinsics(K, "`K`"), info.width, info.height, "`K`"), "K"
     if found is None:
         raise InputError(f"no intrinsics for the video {path}: pass `intrinsics` K.txt (3x3 or 'fx fy cx cy') or "
                          "`fov_deg` DEGREES (the horizontal field of view)")
