@@ -259,9 +259,10 @@ def read_video(
     folder = _cache_folder()
     paths, sources = [], []
     t0 = time.perf_counter()
+    stream = decode_frames(path)
     try:
         decoded = 0
-        for item in progress(decode_frames(path), desc="decoding video", total=info.frame_count):
+        for item in progress(stream, desc="decoding video", total=info.frame_count):
             decoded += 1
             track = sharp = None
             if options.needs_images:
@@ -287,6 +288,8 @@ def read_video(
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
+    finally:
+        stream.close()  # the container, also when max_frames stopped the pass early
     counts = dict(selector.counts)
     video = VideoInput(file=str(path), rule=options.rule, decoded=decoded, kept=len(paths),
                        dropped={k: v for k, v in counts.items() if k != "kept"}, rotation_deg=info.rotation_deg,
