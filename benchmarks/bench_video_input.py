@@ -58,8 +58,12 @@ def main(argv=None) -> int:
     ap.add_argument("sequence", help="a sequence folder with a world_from_cam for every frame")
     ap.add_argument("--out", required=True, help="working folder (videos and scenes)")
     ap.add_argument("--folder-stride", type=int, default=2)
+    ap.add_argument("--video-stride", action="store_true", help="also the video at --folder-stride (the folder run's "
+                    "frames, through the codec)")
     ap.add_argument("--rotate", type=int, choices=(90, 180, 270), help="also a rotation-tagged copy of the video")
     ap.add_argument("--max-frames", type=int, help="passed to every run")
+    ap.add_argument("--crf", type=int, default=18, help="H.264 constant rate factor of the videos (default 18; lower "
+                    "is better quality: 10 gave a PSNR of 39.4 dB on the HoloLens frames, 18 36.2 dB)")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
     out = Path(args.out)
@@ -70,20 +74,24 @@ def main(argv=None) -> int:
     gt = seq.gt_world_from_cam
     K_file = out / "K.txt"
     K_file.write_text(" ".join(repr(float(v)) for v in (seq.K[0, 0], seq.K[1, 1], seq.K[0, 2], seq.K[1, 2])) + "\n")
-    clips = {"video": write_video(out / "clip.mp4", (seq.images[i] for i in range(len(seq))), fps=30)}
+    clips = {"video": write_video(out / "clip.mp4", (seq.images[i] for i in range(len(seq))), fps=30, crf=args.crf)}
     if args.rotate:
         k = -args.rotate // 90
         clips[f"video, rotated {args.rotate}"] = write_video(
             out / f"clip_r{args.rotate}.mp4", (np.rot90(seq.images[i], k) for i in range(len(seq))), fps=30,
-            rotation_deg=args.rotate)
+            rotation_deg=args.rotate, crf=args.crf)
     cap = ["--max-frames", str(args.max_frames)] if args.max_frames else []
     runs = {}
     scene, seconds = reconstruct(Path(args.sequence), out / "folder", K_file,
                                  ["--stride", str(args.folder_stride), *cap])
     runs[f"folder, stride {args.folder_stride}"] = {"seconds": seconds, "kept": len(scene["frames"]),
                                                     **ate_by_name(scene, seq.names, gt)}
-    for label, clip in clips.items():
-        scene, seconds = reconstruct(clip, out / clip.stem, K_file, cap)
+    jobs = [(label, clip, clip.stem, cap) for label, clip in clips.items()]
+    if args.video_stride:
+        jobs.append((f"video, stride {args.folder_stride}", clips["video"], "clip_stride",
+                     ["--stride", str(args.folder_stride), *cap]))
+    for label, clip, name, extra in jobs:
+        scene, seconds = reconstruct(clip, out / name, K_file, extra)
         video = scene["info"]["video"]
         runs[label] = {"seconds": seconds, "kept": len(scene["frames"]), "decoded": video["decoded"],
                        "dropped": video["dropped"], "rotation_deg": video["rotation_deg"],
@@ -95,7 +103,8 @@ def main(argv=None) -> int:
                  f"{r['size'][0]}x{r['size'][1]})" if "decoded" in r else ""))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"sequence": args.sequence, "runs": runs}, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps({"sequence": args.sequence, "crf": args.crf, "runs": runs}, indent=1)
+                                   + "\n")
         print(f"wrote {args.json}")
     return 0
 

@@ -29,7 +29,7 @@ log = logging.getLogger("seqplanes")
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".webm", ".avi")
 # kept frames are cached as JPEG at this quality: 0.6-1.0 grey levels of mean error (below the codec's own), 4-5x
 # smaller and 10-45x faster to write than PNG (docs/architecture.md, "Frames of a video")
-CACHE_QUALITY = 95
+CACHE_SUFFIX, CACHE_QUALITY = ".jpg", 95
 _HINT = "give an mp4, mov, mkv or webm video (or a folder of images)"
 
 
@@ -275,8 +275,8 @@ def read_video(
             if image.shape[:2] != (info.height, info.width):
                 raise InputError(f"{path}: frame {item.index} is {image.shape[1]}x{image.shape[0]} but the video "
                                  f"starts at {info.width}x{info.height}; re-encode it at one size")
-            name = f"{item.index:06d}.jpg"
-            Image.fromarray(image).save(folder / name, quality=CACHE_QUALITY)
+            name = f"{item.index:06d}{CACHE_SUFFIX}"
+            Image.fromarray(image).save(folder / name, quality=CACHE_QUALITY, compress_level=1)
             paths.append(folder / name)
             sources.append(FrameSource(video_frame=item.index, time_s=item.time_s))
             if selector.done:
