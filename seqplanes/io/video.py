@@ -20,6 +20,7 @@ from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.io.frames import ImageSource, user_intrinsics
 from seqplanes.io.paths import refuse_special_file
+from seqplanes.io.sequence_folder import IMAGE_SUFFIXES
 from seqplanes.keyframes import KeyframeOptions, KeyframeSelector
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, FrameSource, VideoInput
@@ -62,11 +63,7 @@ def is_video_file(path: str | Path) -> bool:
     path = Path(path)
     if path.suffix.lower() in VIDEO_SUFFIXES:
         return not path.is_dir()
-    if not path.is_file():
-        return False
-    from seqplanes.io.sequence_folder import IMAGE_SUFFIXES
-
-    if path.suffix.lower() in IMAGE_SUFFIXES:
+    if not path.is_file() or path.suffix.lower() in IMAGE_SUFFIXES:
         return False
     av = _import_av()
     try:
@@ -348,6 +345,9 @@ def write_video(path: str | Path, frames, *, fps: float = 30.0, rotation_deg: in
                 stream.options = {"crf": str(crf)}
                 stream.codec_context.time_base = time_base
                 if rotation_deg:
+                    if not hasattr(stream, "set_display_rotation"):
+                        raise RuntimeError("write_video: tagging a rotation needs a PyAV with "
+                                           "VideoStream.set_display_rotation (18.1 has it)")
                     stream.set_display_rotation(float(rotation_deg))
             frame = av.VideoFrame.from_ndarray(image, format="rgb24")
             t = i / fps if times_s is None else float(times_s[i])
