@@ -62,6 +62,7 @@ def main(argv=None) -> int:
                     "frames, through the codec)")
     ap.add_argument("--rotate", type=int, choices=(90, 180, 270), help="also a rotation-tagged copy of the video")
     ap.add_argument("--max-frames", type=int, help="passed to every run")
+    ap.add_argument("--no-folder", action="store_true", help="skip the folder run (it does not depend on --crf)")
     ap.add_argument("--crf", type=int, default=18, help="H.264 constant rate factor of the videos (default 18; lower "
                     "is better quality: 10 gave a PSNR of 39.4 dB on the HoloLens frames, 18 36.2 dB)")
     ap.add_argument("--json", help="write the figures here")
@@ -82,10 +83,11 @@ def main(argv=None) -> int:
             rotation_deg=args.rotate, crf=args.crf)
     cap = ["--max-frames", str(args.max_frames)] if args.max_frames else []
     runs = {}
-    scene, seconds = reconstruct(Path(args.sequence), out / "folder", K_file,
-                                 ["--stride", str(args.folder_stride), *cap])
-    runs[f"folder, stride {args.folder_stride}"] = {"seconds": seconds, "kept": len(scene["frames"]),
-                                                    **ate_by_name(scene, seq.names, gt)}
+    if not args.no_folder:
+        scene, seconds = reconstruct(Path(args.sequence), out / "folder", K_file,
+                                     ["--stride", str(args.folder_stride), *cap])
+        runs[f"folder, stride {args.folder_stride}"] = {"seconds": seconds, "kept": len(scene["frames"]),
+                                                        **ate_by_name(scene, seq.names, gt)}
     jobs = [(label, clip, clip.stem, cap) for label, clip in clips.items()]
     if args.video_stride:
         jobs.append((f"video, stride {args.folder_stride}", clips["video"], "clip_stride",

@@ -1,6 +1,7 @@
 """Video files as input (mp4, mov, mkv, webm, ...): every PyAV call of the project. One streaming pass decodes the
-video, lets ``keyframes.KeyframeSelector`` choose frames, and writes only the kept ones, upright, to a temporary
-folder that a lazy image source reads (removed by ``close()``, or when the source is collected or the process ends).
+video, lets ``keyframes.KeyframeSelector`` choose frames, and writes only the kept ones, upright and lossless, to a
+temporary folder that a lazy image source reads (removed by ``close()``, or when the source is collected or the
+process ends).
 """
 
 from __future__ import annotations
@@ -28,9 +29,10 @@ from seqplanes.types import Frames, FrameSource, VideoInput
 log = logging.getLogger("seqplanes")
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".webm", ".avi")
-# kept frames are cached as JPEG at this quality: 0.6-1.0 grey levels of mean error (below the codec's own), 4-5x
-# smaller and 10-45x faster to write than PNG (docs/architecture.md, "Frames of a video")
-CACHE_SUFFIX, CACHE_QUALITY = ".jpg", 95
+# kept frames are cached losslessly, as PNG with the fastest compression: 110 / 60 ms of CPU to write / read a 1080p
+# frame, 1.5 MB; JPEG q95 (7 / 21 ms, 0.3 MB) added 0.6-1.1 grey levels of error, and that moved the HoloLens ATE
+# from 0.103 to 0.166 m (docs/architecture.md, "Frames of a video")
+CACHE_SUFFIX, CACHE_LEVEL = ".png", 1
 _HINT = "give an mp4, mov, mkv or webm video (or a folder of images)"
 
 
@@ -199,7 +201,7 @@ def _grey(frame, long_side: int) -> np.ndarray:
 
 
 class VideoFrameSource(ImageSource):
-    """The kept frames of a video, cached as JPEG files in a temporary folder and decoded lazily like a folder of
+    """The kept frames of a video, cached as PNG files in a temporary folder and decoded lazily like a folder of
     images; :meth:`close` removes the folder (also run when the source is collected or the process exits)."""
 
     def __init__(self, paths, width: int, height: int, folder: Path):
@@ -273,7 +275,7 @@ def read_video(
                 raise InputError(f"{path}: frame {item.index} is {image.shape[1]}x{image.shape[0]} but the video "
                                  f"starts at {info.width}x{info.height}; re-encode it at one size")
             name = f"{item.index:06d}{CACHE_SUFFIX}"
-            Image.fromarray(image).save(folder / name, quality=CACHE_QUALITY, compress_level=1)
+            Image.fromarray(image).save(folder / name, compress_level=CACHE_LEVEL)
             paths.append(folder / name)
             sources.append(FrameSource(video_frame=item.index, time_s=item.time_s))
             if selector.done:
