@@ -30,8 +30,7 @@ log = logging.getLogger("seqplanes")
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".webm", ".avi")
 # kept frames are cached losslessly, as PNG with the fastest compression: 110 / 60 ms of CPU to write / read a 1080p
-# frame, 1.5 MB; JPEG q95 (7 / 21 ms, 0.3 MB) added 0.6-1.1 grey levels of error, and that moved the HoloLens ATE
-# from 0.103 to 0.166 m (docs/architecture.md, "Frames of a video")
+# frame, 1.5 MB (JPEG q95: 7 / 21 ms, 0.3 MB, 0.6-1.1 grey levels of error; docs/architecture.md, "Frames of a video")
 CACHE_SUFFIX, CACHE_LEVEL = ".png", 1
 _HINT = "give an mp4, mov, mkv or webm video (or a folder of images)"
 
