@@ -25,7 +25,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from seqplanes.errors import InputError
-from seqplanes.eval.options import ALIGNMENTS, DEFAULT_ALIGNMENT
+from seqplanes.eval.options import ALIGNMENTS, DEFAULT_ALIGNMENT, DEFAULT_THETA, THETA_BY_DATASET
 from seqplanes.model.config import PRESETS
 from seqplanes.progress import Progress, no_progress
 from seqplanes.synth.options import MODES, STYLES
@@ -53,8 +53,8 @@ LIBRARY_FLAGS = {
     "reuse": "--reuse", "shards": "--shards", "shutter_samples": "--shutter-samples",
     "motion_blur_px": "--motion-blur", "near_views": "--near-views", "shard_size": "--shard-size",
     "phase": "--phase", "out": "--out",
-    "resume": "--resume", "max_minutes": "--max-minutes", "init": "--init", "preset": "--preset",
-    "device": "--device",
+    "resume": "--resume", "max_minutes": "--max-minutes", "init": "--init", "preset": "--model-size",
+    "device": "--device", "texture.max_size": "--texture-size",
     # reconstruct, evaluate
     "oracle": "--oracle",
 }
@@ -131,12 +131,12 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def colmap_logging(args, needed: bool = True) -> None:
-    """COLMAP's own log lines for this run: errors only, none with ``--quiet``, all with ``--verbose``; pycolmap is
-    imported only when the run uses it (``needed``)."""
-    if needed and not args.verbose:
-        from seqplanes.io import colmap
+    """COLMAP's own log lines for this run: errors only (the library's default), none with ``--quiet``, all with
+    ``--verbose``; pycolmap is imported only when the run uses it (``needed``)."""
+    if needed:
+        from seqplanes.io.keypoints import set_colmap_log
 
-        colmap.quiet_logging(silent=args.quiet)
+        set_colmap_log("all" if args.verbose else "none" if args.quiet else "errors")
 
 
 def set_threads(n: int | None) -> None:
@@ -152,8 +152,8 @@ def set_threads(n: int | None) -> None:
 
 
 # string options that never name a path (a folder "train" in the working folder is not the --split train)
-_NOT_PATHS = {"command", "size", "input_size", "sizes", "presets", "preset", "mode", "split", "name", "device",
-              "dataset", "phase"}
+_NOT_PATHS = {"command", "size", "input_size", "sizes", "presets", "preset", "model_size", "old_preset", "mode",
+              "split", "name", "device", "dataset", "phase"}
 
 
 def check_io(args, outputs: dict, folder_outputs: tuple[str, ...] = ()) -> dict:
@@ -180,8 +180,28 @@ def check_io(args, outputs: dict, folder_outputs: tuple[str, ...] = ()) -> dict:
 # --------------------------------------------------------------------------------------------------
 
 
+DESCRIPTION = """\
+Turn an unposed RGB image sequence of an indoor scene into a planar 3D scene:
+a network finds each frame's planes and each pair's relative pose, SIFT
+keypoints verify the poses, and fusion joins the frames' planes into one set
+of plane meshes with the camera trajectory (scene.glb, and scene.json beside
+it; a rerun recording and a preview picture on request).
+
+The main commands: reconstruct (images -> scene), fuse (the scene again from
+saved predictions, with other options), evaluate (the paper's metrics on
+held-out pairs, public benchmark splits or a sequence with depth), synth
+(synthetic sequences with exact ground truth) and train (the network)."""
+
+EPILOG = """\
+example:
+  seqplanes reconstruct examples/room -o out/scene.glb --rrd out/scene.rrd
+
+Each command has its own options: seqplanes COMMAND --help."""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="seqplanes", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="seqplanes", description=DESCRIPTION, epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("--debug", action="store_true", help="on an error, show the full traceback (an unexpected "
                         "error is re-raised instead of being saved to a file)")
@@ -261,8 +281,10 @@ def _add_train(sub) -> None:
                    help="continue the run in DIR from its latest checkpoint (its configs and data come from DIR)")
     p.add_argument("--phase", choices=("mono", "pair"), default="mono",
                    help="mono = phase 1 (single views), pair = phase 2 (pairs; from --init or from scratch)")
-    p.add_argument("--preset", choices=PRESETS,
-                   help="model preset (default cpu; with --init, the weights' own config is used)")
+    p.add_argument("--model-size", choices=PRESETS,
+                   help="network size (default cpu; with --init, the weights' own config is used)")
+    # the spelling before --model-size (reconstruct --preset names fusion options): kept one release, with a warning
+    p.add_argument("--preset", dest="old_preset", choices=PRESETS, help=argparse.SUPPRESS)
     p.add_argument("--init", metavar="WEIGHTS", help="start from these weights (e.g. phase 1's weights.safetensors)")
     src = p.add_argument_group("data (synthetic by default)")
     src.add_argument("--synth-seed", type=int, default=0, help="first synthetic scene seed (default 0)")
@@ -337,11 +359,23 @@ def _add_train(sub) -> None:
     p.set_defaults(func=_cmd_train, outputs=("out",))
 
 
+def _model_size(args) -> str | None:
+    """``--model-size``, or its old spelling ``train --preset`` (accepted for one release, with a warning)."""
+    if args.old_preset is None:
+        return args.model_size
+    if args.model_size is not None and args.model_size != args.old_preset:
+        raise InputError(f"--preset {args.old_preset} and --model-size {args.model_size} disagree; give --model-size")
+    log.warning("warning: train --preset is deprecated and goes in the next release; it is --model-size now "
+                "(reconstruct --preset names fusion options)")
+    return args.old_preset
+
+
 def _cmd_train(args) -> int:
     from seqplanes.train import loop
     from seqplanes.train.losses import LossConfig
 
     set_threads(args.threads)
+    model_size = _model_size(args)
     if bool(args.out) == bool(args.resume):
         raise InputError("pass either --out DIR (a new run) or --resume DIR (continue one), not both or neither")
     out = args.out or args.resume
@@ -370,7 +404,7 @@ def _cmd_train(args) -> int:
             loss=LossConfig(w_corr=args.corr_weight, mono_weight_in_pairs=args.mono_weight),
             **{k: v for k, v in overrides.items() if v is not None},
         )
-    summary = loop.run(out, preset=args.preset, init=args.init, data=data, config=config, resume=bool(args.resume),
+    summary = loop.run(out, preset=model_size, init=args.init, data=data, config=config, resume=bool(args.resume),
                        overrides=overrides, max_minutes=args.max_minutes, device=args.device,
                        progress=progress_factory(args.quiet))
     last = summary["last"]
@@ -428,8 +462,8 @@ def _add_reconstruct(sub) -> None:
         "repeated frames skipped). Writes OUTPUT (.glb) and scene.json beside it (same stem); nothing is written "
         "when the input is bad (exit code 2), and the input is never modified.",
     )
-    p.add_argument("input", help="sequence folder (rgb/ + cameras.json), a folder of PNG/JPEG images, or a video "
-                   "(mp4, mov, mkv, webm; needs --intrinsics or --fov)")
+    p.add_argument("input", help="sequence folder (rgb/ + cameras.json), a folder of PNG/JPEG/HEIC images, or a video "
+                   "(mp4, mov, mkv, webm); no K: the EXIF focal length, else estimated from the frames")
     _add_scene_output(p)
     p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
                    "(default: the shipped default)")
@@ -465,6 +499,7 @@ def _add_reconstruct(sub) -> None:
                    "pair the keypoints left to the network (by default such a bridge, where keypoints pose it, "
                    "carries the poses around the network's)")
     _add_fusion_flags(p)
+    _add_texture_flags(p)
     p.add_argument("--save-predictions", metavar="FILE.npz", help="also save the network's and the keypoints' "
                    "predictions, so `seqplanes fuse FILE.npz` can re-run fusion with other options without the network")
     p.add_argument("--oracle", action="store_true", help="testing/diagnostics: use the ground-truth predictor "
@@ -516,6 +551,14 @@ def _add_points_flag(p) -> None:
                    "recording (slower; needs the multi-view planes)")
 
 
+def _add_texture_flags(p) -> None:
+    t = p.add_mutually_exclusive_group()
+    t.add_argument("--texture-size", type=int, metavar="N", help="the planes' texture atlas is at most N x N pixels "
+                   "(default 4096); each plane is textured from the frames that see it best (docs/architecture.md, "
+                   "Textured planes)")
+    t.add_argument("--no-texture", action="store_true", help="flat colours: one mean colour per plane, no texture")
+
+
 def _add_keep_single_flag(p) -> None:
     p.add_argument("--keep-single-frame-planes", action="store_true", help="keep the planes only one frame has "
                    "even where a paired frame sees confirmed surfaces (by default they are left out as spurious; "
@@ -540,6 +583,10 @@ def _reconstruct_options(args, poses: str | None = None):
         changes["multiview"] = dataclasses.replace(options.multiview, enabled=False)
     elif getattr(args, "points", False):
         changes["multiview"] = dataclasses.replace(options.multiview, points=True)
+    if getattr(args, "no_texture", False):
+        changes["texture"] = dataclasses.replace(options.texture, enabled=False)
+    elif getattr(args, "texture_size", None) is not None:
+        changes["texture"] = dataclasses.replace(options.texture, max_size=args.texture_size)
     if getattr(args, "keep_single_frame_planes", False):
         changes["merge"] = dataclasses.replace(options.merge, drop_unconfirmed=False)
     verify = {"poses": poses} if poses is not None else {}
@@ -576,10 +623,11 @@ def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
 
 
 # the pipeline's fine timings (Scene.timings keys) grouped into the stages users see; every key but "total" has one
-STAGE_GROUPS = {"reading": ("reading", "read"), "encoding": ("encode", "summarize"), "keypoints": ("keypoints",),
-                "pairing": ("pair", "verify", "refine"),
+STAGE_GROUPS = {"reading": ("reading", "read"), "calibration": ("calibration",), "encoding": ("encode", "summarize"),
+                "keypoints": ("keypoints",),
+                "pairing": ("pair", "verify", "refine", "track_pairs"),
                 "fusion": ("chain", "bundle", "tracks", "reassociate", "planes", "adjust", "extents"),
-                "multi-view planes": ("multiview",),
+                "multi-view planes": ("multiview",), "texture": ("texture",),
                 "colmap": ("colmap",), "writing": ("writing",)}
 
 
@@ -610,7 +658,9 @@ def _video_line(video: dict) -> str:
 def format_summary(scene, paths: dict, wall_s: float) -> str:
     """The end-of-run summary: counts, time per stage, pose errors against GT and COLMAP when known."""
     report = scene.report
-    lines = [f"{scene.num_frames} frames ({scene.width}x{scene.height}, K from {report.intrinsics_source or '?'}), "
+    K = scene.K
+    lines = [f"{scene.num_frames} frames ({scene.width}x{scene.height}, K from {report.intrinsics_source or '?'}: "
+             f"fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f}), "
              f"{len(scene.pairs)} pairs, {len(scene.tracks)} plane tracks "
              f"[{report.predictor_name or report.predictor_class or '?'}]"]
     if scene.num_frames == 1:
@@ -633,6 +683,10 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
                      f"better hypothesis; {mv['dropped']} of them contradicted and left out), {mv['merged']} merged; "
                      f"{100 * mv['relabelled']:.0f}% of the pixels re-segmented; median ZNCC "
                      f"{mv['zncc_before']:.2f} -> {mv['zncc_after']:.2f}")
+    tex = report.texture
+    if tex is not None and tex["planes"]:
+        lines.append(f"  textures: {tex['planes']} planes in a {tex['atlas'][0]}x{tex['atlas'][1]} atlas, median "
+                     f"{tex['px_per_m_median']:.0f} px/m, {100 * tex['seen']:.0f}% of the texels seen by a frame")
     times = _stage_times(scene.timings)
     lines.append("  time: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + f", total {wall_s:.2f} s")
     if scene.gt_world_from_cam is not None:
@@ -814,7 +868,8 @@ def _add_evaluate(sub) -> None:
     _add_multiview_flag(sc)
     _add_points_flag(sc)
     p.add_argument("--theta", type=float, help="correspondence threshold of the pair inference (default the "
-                   "paper's: 0.08 with --dataset mp3d, else 0.17 as on ScanNetv2)")
+                   "paper's for the split: " + ", ".join(f"{v:g} with --dataset {k}" for k, v in
+                                                         THETA_BY_DATASET.items()) + f", else {DEFAULT_THETA:g})")
     p.add_argument("--colmap", action="store_true", help="also run COLMAP's two-view peer (SIFT on CPU, matching, "
                    "essential matrix with the known K) on the same pairs; failures count as failures")
     p.add_argument("--colmap-features", type=int, default=4096, help="SIFT features per image (default 4096)")
@@ -846,8 +901,6 @@ def _cmd_evaluate(args) -> int:
         size = network_input_size(args.size, args.weights or weights.DEFAULT_WEIGHTS)
     if args.pairs is not None and args.pairs <= 0:
         raise InputError(f"--pairs must be positive, got {args.pairs}")
-    if args.theta is None:
-        args.theta = 0.08 if args.dataset == "mp3d" else 0.17
     if args.colmap_features <= 0:
         raise InputError(f"--colmap-features must be positive, got {args.colmap_features}")
     from seqplanes.eval.plots import RECALL_PLOTS
@@ -874,7 +927,7 @@ def _cmd_evaluate(args) -> int:
         raise InputError("--frames counts the frames of a single-view split (--dataset scannetv1); count pairs "
                          "with --pairs")
     if args.dataset:
-        pairs = _public_pairs(args.dataset, args.root, args.split, args.pairs)
+        pairs = jobs.public_pairs(args.dataset, args.root, args.split, args.pairs)
     elif args.data:
         pairs = benchmark.FolderPairs(args.data, size=size, max_pairs=args.pairs)
     else:
@@ -955,18 +1008,6 @@ def _mesh_3d_line(mesh: dict | None) -> str:
             f"at {100 * mesh['threshold_m']:.0f} cm; AirPlanes' protocol): " + "; ".join(parts))
 
 
-def _evaluation_predictor(args, size: tuple[int, int], *, frames=None):
-    """``(predictor, its name)`` of the single-view protocol: the ground truth of ``frames`` with --oracle, else the
-    network (``jobs.load_predictor``)."""
-    from seqplanes import jobs
-    from seqplanes.eval import benchmark
-
-    if args.oracle:
-        return benchmark.GroundTruthPredictor(frames=frames), "oracle (ground truth)"
-    input_size = parse_size(args.input_size) if args.input_size else size
-    return jobs.load_predictor(args.weights, input_size=input_size, theta=args.theta, device=args.device)
-
-
 def _write_evaluation(args, summary: dict) -> None:
     """The --json summary and the --plots recall curves of an evaluation."""
     from seqplanes.eval import plots
@@ -981,52 +1022,24 @@ def _write_evaluation(args, summary: dict) -> None:
 
 
 def _evaluate_frames(args, size: tuple[int, int]) -> int:
-    """``evaluate`` on a single-view split (ScanNetv1): PlaneRecTR's protocol over its frames, at their resolution."""
-    from seqplanes.datasets import build_dataset
-    from seqplanes.eval import benchmark, tables
+    """``evaluate`` on a single-view split (ScanNetv1): PlaneRecTR's protocol (``jobs.evaluate_frames``)."""
+    from seqplanes import jobs
+    from seqplanes.eval import tables
 
-    if not args.root:
-        raise InputError(f"--dataset {args.dataset} needs --root DIR, the folder of its files (docs/datasets.md)")
     if args.pairs is not None:
         raise InputError(f"--dataset {args.dataset} is single-view: limit the frames with --frames N, not --pairs")
     if args.colmap:
         raise InputError(f"--colmap is a two-view peer; --dataset {args.dataset} is single-view")
-    frames = benchmark.DatasetFrames(build_dataset(args.dataset, args.root, args.split), args.frames)
-    predictor, predictor_name = _evaluation_predictor(args, size, frames=frames)
-    acc = benchmark.evaluate_frames(predictor, frames, progress=progress_factory(args.quiet))
-    config = {"predictor": str(predictor_name), "size": list(size), "dataset": args.dataset, "root": str(args.root),
-              "split": args.split, "protocol": "single-view"}
-    summary = acc.summary(config=config)
+    summary = jobs.evaluate_frames(
+        args.dataset, args.root, args.split, max_frames=args.frames, weights=args.weights,
+        input_size=parse_size(args.input_size) if args.input_size else size, theta=args.theta, oracle=args.oracle,
+        device=args.device, config={"size": list(size)}, progress=progress_factory(args.quiet))
+    predictor_name = summary["config"]["predictor"]
     print(tables.format_tables(summary, args.name))
     print(f"\n{summary['frames']} frames; {predictor_name}: {summary['timing']['predictor_s_per_frame']:.3f} s "
           "per frame")
     _write_evaluation(args, summary)
     return 0
-
-
-def _public_pairs(name: str, root: str | None, split: str, max_pairs: int | None):
-    """Evaluation pairs (lazy ``EvalPair`` sequence) of a public two-view split, at its own resolution."""
-    from collections.abc import Sequence
-
-    from seqplanes.datasets import build_dataset, sample_kind
-    from seqplanes.eval.benchmark import pair_from_sample
-
-    if not root:
-        raise InputError(f"--dataset {name} needs --root DIR, the folder of its files (docs/datasets.md)")
-    if sample_kind(name) != "pair":
-        raise ValueError(f"--dataset {name} is single-view; _cmd_evaluate sends it to _evaluate_frames")
-    dataset = build_dataset(name, root, split)
-
-    class PublicPairs(Sequence):
-        def __len__(self) -> int:
-            return len(dataset) if max_pairs is None else min(len(dataset), max_pairs)
-
-        def __getitem__(self, i: int):
-            if not 0 <= i < len(self):
-                raise IndexError(i)
-            return pair_from_sample(dataset[i], dataset.pair_id(i))
-
-    return PublicPairs()
 
 
 class Terminated(BaseException):

@@ -2,7 +2,7 @@
 calls these).
 
     import seqplanes
-    scene = seqplanes.reconstruct_folder("examples/room", "out/scene.glb", rrd=True)
+    scene = seqplanes.reconstruct_folder("examples/room", seqplanes.ScenePaths.beside("out/scene.glb", rrd=True))
     print(scene.report.pose_sources, len(scene.tracks))
 
 * :func:`reconstruct_folder` -- ``seqplanes reconstruct``: read a folder, reconstruct it, compare with ground truth
@@ -11,7 +11,9 @@ calls these).
 * :func:`load_predictor` -- the network with shipped or given weights (or the ground-truth oracle of a synthetic
   sequence), at the input size recorded in the weights.
 * :func:`evaluate_pairs` -- ``seqplanes evaluate`` (pair benchmark) on any pairs, e.g. :func:`synthetic_pairs`
-  (a held-out synthetic split) or ``eval.benchmark.FolderPairs``; returns the summary ``--json`` writes.
+  (a held-out synthetic split), :func:`public_pairs` (ScanNetv2, Matterport3D: each at its own threshold theta,
+  ``eval.options.THETA_BY_DATASET``) or ``eval.benchmark.FolderPairs``; returns the summary ``--json`` writes.
+* :func:`evaluate_frames` -- ``seqplanes evaluate --dataset scannetv1``: PlaneRecTR's single-view protocol.
 * :func:`evaluate_scene` -- ``seqplanes evaluate --data SEQ --scene``: reconstruct a sequence folder with depth and
   poses and score scene depth, single-view planar depth and poses.
 * Training: ``seqplanes.train.loop.run(out, data=DataSpec(...), config=TrainConfig.for_phase(...))`` is the call
@@ -25,13 +27,14 @@ import os
 import tempfile
 import time
 
+from seqplanes import calibration
 from seqplanes.errors import InputError
-from seqplanes.eval.options import DEFAULT_ALIGNMENT
+from seqplanes.eval.options import DEFAULT_ALIGNMENT, DEFAULT_THETA, theta_for
 from seqplanes.io.atomic import remove_created_dirs_on_error
 from seqplanes.io.export import ScenePaths, write_all
 from seqplanes.io.frames import read_frames
 from seqplanes.io.paths import check_outputs
-from seqplanes.pipeline import ReconstructOptions, fuse, predict
+from seqplanes.pipeline import ReconstructOptions, fuse, predict, texture
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
@@ -93,6 +96,13 @@ def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dic
     return colmap_io.colmap_report(scene, sfm)
 
 
+def intrinsics_report(K, source: str, estimate: calibration.FocalEstimate | None = None) -> dict:
+    """scene.json's ``info.intrinsics``: where K came from and its values, with the estimate's details when the
+    focal length was estimated from the frames."""
+    out = {"source": source, "fx": float(K[0][0]), "fy": float(K[1][1]), "cx": float(K[0][2]), "cy": float(K[1][2])}
+    return out | ({"estimate": estimate.as_dict()} if estimate is not None else {})
+
+
 def _frame_planes_for(options: ReconstructOptions, paths: ScenePaths, spawn_viewer: bool) -> ReconstructOptions:
     """``options`` keeping every frame's per-pixel planes (``keep_frame_planes``) only where an output uses them (the
     recording draws them, the predictions file saves them): kept for nothing, they grew memory by ~8 bytes per
@@ -120,15 +130,16 @@ def reconstruct_folder(
     spawn_viewer: bool = False,
     progress: Progress | None = None,
 ) -> Scene:
-    """Reconstruct the frames in ``input`` (a sequence folder, or a folder of images or a video file with
-    ``intrinsics`` (a K.txt) or ``fov_deg``) and write the scene to ``output`` (a .glb path, scene.json beside it,
-    or :class:`ScenePaths` for a recording and a preview too). ``options`` default to
+    """Reconstruct the frames in ``input`` (a sequence folder, a folder of images or a video file: K from
+    ``intrinsics`` (a K.txt), ``fov_deg``, the images' EXIF focal length, else estimated from the frames,
+    ``calibration.with_intrinsics``) and write the scene to ``output`` (a .glb path, scene.json beside it, or
+    :class:`ScenePaths` for a recording and a preview too). ``options`` default to
     :class:`~seqplanes.pipeline.ReconstructOptions` (every pair's pose verified by keypoints); with ``oracle`` the
     ground truth of a synthetic sequence predicts (its poses are exact, so the default options take the network's,
-    i.e. the oracle's, poses). ``colmap`` / ``colmap_model``: compare with COLMAP (:func:`report`). A video's frames
-    are chosen by content unless ``stride`` (every S-th decoded frame) or ``fps`` is given
-    (``io.video.read_video``); ``max_frames`` caps them in every case.
-    Returns the scene as written.
+    i.e. the oracle's, poses). ``colmap`` / ``colmap_model``: compare with COLMAP (:func:`report`). The planes are
+    textured from the frames before anything is written (``options.texture``, :func:`~seqplanes.pipeline.texture`).
+    A video's frames are chosen by content unless ``stride`` (every S-th decoded frame) or ``fps`` is given
+    (``io.video.read_video``); ``max_frames`` caps them in every case. Returns the scene as written.
 
     Bad input raises ``InputError`` before anything is written; outputs are written all together or not at all,
     and a folder this call created is removed again when it fails. Memory: the scene's ``frame_planes`` are kept
@@ -140,7 +151,7 @@ def reconstruct_folder(
     t_start = time.perf_counter()
     with remove_created_dirs_on_error():
         frames = read_frames(input, intrinsics=intrinsics, fov_deg=fov_deg, stride=stride, max_frames=max_frames,
-                             fps=fps, gt_poses_tum=gt_poses_tum, progress=progress)
+                             fps=fps, gt_poses_tum=gt_poses_tum, intrinsics_required=False, progress=progress)
         if stride is None and frames.video is None:
             stride = 1  # what a folder's run has always recorded
         try:
@@ -148,7 +159,7 @@ def reconstruct_folder(
                                        oracle=oracle, colmap=colmap, colmap_model=colmap_model,
                                        spawn_viewer=spawn_viewer, progress=progress,
                                        run={"input": str(input), "stride": stride, "max_frames": max_frames},
-                                       t_read=time.perf_counter() - t_start)
+                                       t_start=t_start)
         finally:
             close = getattr(frames.images, "close", None)  # a video's cached frames (io.video.VideoFrameSource)
             if close is not None:
@@ -156,8 +167,12 @@ def reconstruct_folder(
 
 
 def _reconstruct_frames(frames: Frames, paths: ScenePaths, *, options, weights, input_size, oracle, colmap,
-                        colmap_model, spawn_viewer, progress, run: dict, t_read: float) -> Scene:
-    """The part of :func:`reconstruct_folder` after the frames are read: predict, fuse, compare, write."""
+                        colmap_model, spawn_viewer, progress, run: dict, t_start: float) -> Scene:
+    """The part of :func:`reconstruct_folder` after the frames are read: K where none was given, predict, fuse,
+    compare, texture, write."""
+    t_read = time.perf_counter() - t_start
+    frames, estimate = calibration.with_intrinsics(frames, progress=progress)  # no K given nor in EXIF
+    t_calibration = time.perf_counter() - t_start - t_read
     if oracle:
         predictor, name = load_predictor(oracle_frames=frames)
         if options is None:
@@ -170,10 +185,13 @@ def _reconstruct_frames(frames: Frames, paths: ScenePaths, *, options, weights, 
     options = _frame_planes_for(options or ReconstructOptions(), paths, spawn_viewer)
     predictions = predict(frames, predictor, options, progress)
     scene = fuse(predictions, options, progress, frames=frames)  # the frames again: the multi-view planes
-    made = scene.report.replace(predictor_name=name, video=frames.video.as_dict() if frames.video else None, **run)
-    scene = dataclasses.replace(scene, timings=dict(scene.timings) | {"reading": t_read}, report=made,
+    made = scene.report.replace(predictor_name=name, video=frames.video.as_dict() if frames.video else None,
+                                intrinsics=intrinsics_report(frames.K, frames.intrinsics_source, estimate), **run)
+    timings = {"reading": t_read} | ({"calibration": t_calibration} if estimate is not None else {})
+    scene = dataclasses.replace(scene, timings=dict(scene.timings) | timings, report=made,
                                 frame_sources=frames.sources)
     scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
+    scene = texture(scene, frames, options.texture, progress)
     return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
                      spawn_viewer=spawn_viewer, progress=progress)
 
@@ -197,7 +215,9 @@ def fuse_predictions(
         saved = read_predictions(predictions)
         paths.prepare()
         scene = fuse(saved, options or ReconstructOptions(), progress)
-        scene = report(dataclasses.replace(scene, report=scene.report.replace(predictions_file=str(predictions))))
+        run = scene.report.replace(predictions_file=str(predictions),
+                                   intrinsics=intrinsics_report(scene.K, scene.report.intrinsics_source))
+        scene = report(dataclasses.replace(scene, report=run))
         return write_all(scene, None, paths, progress=progress)
 
 
@@ -214,12 +234,74 @@ def synthetic_pairs(seed: int = 1000, num_pairs: int = 300, size: tuple[int, int
         raise InputError(f"{e}; run `make assets` or give `assets`") from None
 
 
+def public_pairs(dataset: str, root: str | os.PathLike | None, split: str = "test", max_pairs: int | None = None):
+    """The evaluation pairs of a public two-view split (``scannetv2``, ``mp3d``; docs/datasets.md) under ``root``, at
+    their own resolution (``eval.benchmark.PublicPairs``; :func:`evaluate_pairs` scores them at the split's theta)."""
+    from seqplanes.datasets import build_dataset, sample_kind
+    from seqplanes.eval.benchmark import PublicPairs
+
+    _check_root(dataset, root)
+    if sample_kind(dataset) != "pair":
+        raise InputError(f"`dataset` {dataset} is single-view: score its frames with evaluate_frames")
+    return PublicPairs(build_dataset(dataset, root, split), dataset, max_pairs)
+
+
+def _check_root(dataset: str, root) -> None:
+    if not root:
+        raise InputError(f"`dataset` {dataset} needs `root`, the folder of its files (docs/datasets.md)")
+
+
+def _evaluation_predictor(oracle: bool, *, pairs=None, frames=None, weights=None, input_size=None, theta=None,
+                          device=None):
+    """``(predictor, name)`` of the benchmarks: the ground truth of ``pairs`` or ``frames`` with ``oracle`` (a check of
+    the benchmark), else the network (:func:`load_predictor`)."""
+    if oracle:
+        from seqplanes.eval import benchmark
+
+        return benchmark.GroundTruthPredictor(pairs, frames=frames), "oracle (ground truth)"
+    return load_predictor(weights, input_size=input_size, theta=theta, device=device)
+
+
+def evaluate_frames(
+    dataset: str,
+    root: str | os.PathLike | None,
+    split: str = "test",
+    *,
+    max_frames: int | None = None,
+    weights: str | os.PathLike | None = None,
+    input_size: tuple[int, int] | None = None,
+    theta: float | None = None,
+    oracle: bool = False,
+    device: str | None = None,
+    config: dict | None = None,
+    progress: Progress | None = None,
+) -> dict:
+    """PlaneRecTR's single-view protocol (segmentation VI / RI / SC, depth and normal recall, plane parameter
+    errors) over the first ``max_frames`` (default all) frames of the public single-view split ``dataset``
+    (``scannetv1``) under ``root``, at their own resolution; the network (``weights`` at ``input_size``, default the
+    size they were trained at; ``theta`` default the split's, ``eval.options.theta_for``) or with ``oracle`` the
+    ground truth. Returns the summary ``evaluate --json`` writes (``config`` added to what it records)."""
+    from seqplanes.datasets import build_dataset, sample_kind
+    from seqplanes.eval import benchmark
+
+    _check_root(dataset, root)
+    if sample_kind(dataset) != "frame":
+        raise InputError(f"`dataset` {dataset} is a pair split: score it with evaluate_pairs(public_pairs(...))")
+    frames = benchmark.DatasetFrames(build_dataset(dataset, root, split), max_frames)
+    theta = theta_for(dataset) if theta is None else theta
+    predictor, name = _evaluation_predictor(oracle, frames=frames, weights=weights, input_size=input_size,
+                                            theta=theta, device=device)
+    acc = benchmark.evaluate_frames(predictor, frames, progress=progress or no_progress)
+    return acc.summary(config={"predictor": str(name)} | (config or {}) | {
+        "dataset": dataset, "root": str(root), "split": split, "protocol": "single-view"})
+
+
 def evaluate_pairs(
     pairs,
     *,
     weights: str | os.PathLike | None = None,
     input_size: tuple[int, int] | None = None,
-    theta: float = 0.17,
+    theta: float | None = None,
     oracle: bool = False,
     poses: str = "network",
     colmap: bool = False,
@@ -231,16 +313,16 @@ def evaluate_pairs(
 ) -> dict:
     """Score the network (``weights``, fed at ``input_size``: default the size they were trained at) on ``pairs``
     (a sequence of ``eval.benchmark.EvalPair``) with the paper's metrics, and COLMAP's two-view peer beside it
-    (``colmap``); ``poses`` network (the paper's protocol), keypoints or auto (verified as ``reconstruct`` does);
-    ``oracle`` scores the ground truth itself (a check of the benchmark). Returns the summary (``config`` added to
-    what it records)."""
+    (``colmap``); ``theta``: the correspondence threshold, by default the split's for :func:`public_pairs`
+    (Matterport3D 0.08), else 0.17 (``eval.options.theta_for``); ``poses`` network (the paper's protocol), keypoints
+    or auto (verified as ``reconstruct`` does); ``oracle`` scores the ground truth itself (a check of the benchmark).
+    Returns the summary (``config`` added to what it records)."""
     from seqplanes.eval import benchmark
     from seqplanes.fusion.verify import VerifyOptions
 
-    if oracle:
-        predictor, name = benchmark.GroundTruthPredictor(pairs), "oracle (ground truth)"
-    else:
-        predictor, name = load_predictor(weights, input_size=input_size, theta=theta, device=device)
+    theta = theta_for(getattr(pairs, "dataset_name", None)) if theta is None else theta
+    predictor, name = _evaluation_predictor(oracle, pairs=pairs, weights=weights, input_size=input_size, theta=theta,
+                                            device=device)
     estimator = None
     if colmap:
         from seqplanes.io import colmap as colmap_io
@@ -258,7 +340,7 @@ def evaluate_scene(
     *,
     weights: str | os.PathLike | None = None,
     input_size: tuple[int, int] | None = None,
-    theta: float = 0.17,
+    theta: float | None = None,
     oracle: bool = False,
     options: ReconstructOptions | None = None,
     stride: int | None = None,
@@ -301,6 +383,7 @@ def _evaluate_views(seq, data, *, weights, input_size, theta, oracle, options, m
     from seqplanes.eval import sequence
     from seqplanes.fusion.verify import VerifyOptions
 
+    theta = DEFAULT_THETA if theta is None else theta
     if oracle:
         predictor, name = load_predictor(oracle_frames=seq.used)
         name = "oracle (ground truth)"
@@ -316,5 +399,5 @@ def _evaluate_views(seq, data, *, weights, input_size, theta, oracle, options, m
         "align": align} | (config or {}))
 
 
-__all__ = ["ScenePaths", "evaluate_pairs", "evaluate_scene", "fuse_predictions", "load_predictor",
-           "reconstruct_folder", "report", "synthetic_pairs", "write_all"]
+__all__ = ["ScenePaths", "evaluate_frames", "evaluate_pairs", "evaluate_scene", "fuse_predictions", "load_predictor",
+           "public_pairs", "reconstruct_folder", "report", "synthetic_pairs", "write_all"]

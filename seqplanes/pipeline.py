@@ -50,6 +50,7 @@ from seqplanes.fusion.point_planes import (
 from seqplanes.fusion.poses import chain_poses
 from seqplanes.fusion.refine import RefineOptions, refine_pair_pose
 from seqplanes.fusion.scale import consistent_scales
+from seqplanes.fusion.texture import TextureOptions, texture_planes
 from seqplanes.fusion.tracks import build_tracks, pair_partners
 from seqplanes.fusion.verify import (
     POSE_SOURCES,
@@ -59,7 +60,7 @@ from seqplanes.fusion.verify import (
     needs_retry,
     stronger,
 )
-from seqplanes.fusion.visibility import VisibilityOptions, drop_see_through
+from seqplanes.fusion.visibility import VisibilityOptions, drop_see_through, drop_single_frame
 from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import (
@@ -125,11 +126,13 @@ class ReconstructOptions:
     multiview: MultiviewOptions = field(default_factory=MultiviewOptions)
     # tracks that the frames around them see through are dropped (fusion/visibility.py; after the multi-view planes)
     visibility: VisibilityOptions = field(default_factory=VisibilityOptions)
+    # the planes' textures from the frames (fusion/texture.py; :func:`texture`, run by the jobs that write a scene)
+    texture: TextureOptions = field(default_factory=TextureOptions)
 
     def __post_init__(self):
         kinds = {"verify": VerifyOptions, "sift": SiftOptions, "point_planes": PointPlaneOptions,
                  "refine": RefineOptions, "merge": MergeOptions, "adjust": AdjustOptions, "extent": ExtentOptions,
-                 "multiview": MultiviewOptions, "visibility": VisibilityOptions}
+                 "multiview": MultiviewOptions, "visibility": VisibilityOptions, "texture": TextureOptions}
         for name, kind in kinds.items():
             if not isinstance(getattr(self, name), kind):
                 raise InputError(f"option {name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
@@ -347,7 +350,10 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     pairs: list[PairPrediction] = []
     hits: dict[tuple[int, int], PlaneHits] = {}
     bridging = sift is not None and options.verify.bridge and 2 not in offsets
-    window = max(*offsets, 2 if bridging else 1)
+    # offsets k of the keypoint-only pairs (i - k, i) that feed the bundle adjustment's tracks (SiftOptions)
+    track_offsets = [k for k in range(2, options.sift.track_window + 1) if k not in offsets] if sift else []
+    track_pairs: list[PairPrediction] = []
+    window = max(*offsets, 2 if bridging else 1, *track_offsets)
     network_posed: set[int] = set()  # a such that the adjacent pair (a, a + 1) kept the network's pose
     recent: dict[int, _Encoded] = {}  # the last `window` frames
     notes = _StreamNotes(tuple(frames.names), verified=sift is not None)
@@ -371,7 +377,14 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
             if keypoint_posed(pair):
                 pairs.append(pair)
                 notes.pair(pair)
-                hits[(i - 2, i)] = hit
+                if hit is not None:  # None: posed on no inliers (`poses` keypoints takes any RANSAC pose)
+                    hits[(i - 2, i)] = hit
+        for j in (i - k for k in track_offsets if i - k >= 0):
+            with timings.section("track_pairs"):
+                track = sift.track_pair(j, recent[j].keypoints.at(recent[j].keypoints.octave), i,
+                                        current.keypoints.at(current.keypoints.octave), K, K, options.verify.sampson_px)
+            if track is not None:
+                track_pairs.append(track)
         recent[i] = current
         recent.pop(i - window, None)  # frame i - window is paired with nothing after i
         if options.keep_frame_planes:
@@ -386,7 +399,7 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
         gt_world_from_cam=frames.gt_world_from_cam, intrinsics_source=frames.intrinsics_source,
         predictor=type(predictor).__name__, verified=sift is not None,
         options={name: _plain_option(getattr(options, name)) for name in PREDICTION_FIELDS},
-        timings=timings.as_dict(),
+        timings=timings.as_dict(), track_pairs=tuple(track_pairs),
     )
 
 
@@ -490,7 +503,7 @@ def _bundle(world_from_cam, pairs, predictions: SequencePredictions, summaries, 
     """The keypoint bundle adjustment and (``rescale_planes``) each frame's plane offsets brought to its points:
     ``(world_from_cam, summaries, report)``."""
     K = np.asarray(predictions.K, dtype=np.float64)
-    result = bundle_adjust(world_from_cam, pairs, K, options)
+    result = bundle_adjust(world_from_cam, pairs, K, options, track_pairs=predictions.track_pairs)
     report = result.report
     if options.rescale_planes and predictions.hits and result.report.tracks:
         scales = frame_depth_scales(result, predictions.hits, summaries, K, options.min_scale_points,
@@ -580,11 +593,13 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
             merged, unconfirmed = drop_unconfirmed(merged, summaries, world_from_cam, pair_partners(pairs),
                                                    min_share=options.merge.unconfirmed_min_share,
                                                    depth_ratio=options.merge.unconfirmed_depth_ratio)
-    see_through = None
+    see_through = single_dropped = None
     if options.visibility.enabled and "multiview" in extra:
         with timings.section("tracks"):
             merged, see_through = drop_see_through(merged, summaries, world_from_cam, options.visibility,
                                                    trusted_links(pairs, n, predictions.verified))
+            if options.visibility.drop_single_frame:
+                merged, single_dropped = drop_single_frame(merged, summaries)
     if points is not None:
         with timings.section("planes"):
             merged, track_refits = refit_track_planes(merged, points, world_from_cam)
@@ -603,7 +618,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         tracks=track_stats | {"from_matches": len(matched), "final": len(merged)}
         | ({"reassociated": tracks.joined} if options.merge.reassociate else {})
         | ({"unconfirmed_dropped": unconfirmed} if unconfirmed is not None else {})
-        | ({"seen_through_dropped": see_through} if see_through is not None else {}),
+        | ({"seen_through_dropped": see_through} if see_through is not None else {})
+        | ({"single_frame_dropped": single_dropped} if single_dropped is not None else {}),
         refine=refine_info, adjust=adjust_info, **extra,
     )
     return Scene(
@@ -613,6 +629,25 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         timings=timings.as_dict(), frame_summaries=tuple(summaries), points=points_layer[0],
         point_colors=points_layer[1], report=report,
     )
+
+
+def texture(scene: Scene, frames: Frames, options: TextureOptions | None = None, progress=None) -> Scene:
+    """``scene`` with its planes textured from ``frames`` (the frames it was reconstructed from): ``Scene.texture``
+    the atlas, each track's ``uv``, ``report.texture`` what was done and ``timings["texture"]`` (fusion/texture.py).
+    The geometry is left as it is, so it runs after :func:`fuse` on what is written (``jobs.reconstruct_folder``);
+    with ``options.enabled`` False the scene is returned as it is (flat colours)."""
+    options = options or TextureOptions()
+    if not options.enabled:
+        return scene
+    if len(frames) != scene.num_frames:
+        raise ValueError(f"texture: {len(frames)} frames for a scene of {scene.num_frames}")
+    start = time.perf_counter()
+    tracks, atlas, report = texture_planes(scene.tracks, scene.world_from_cam, scene.K, scene.width, scene.height,
+                                           frames.images, options, summaries=scene.frame_summaries or None,
+                                           progress=progress)
+    timings = dict(scene.timings) | {"texture": time.perf_counter() - start}
+    return replace(scene, tracks=tuple(tracks), texture=atlas, timings=timings,
+                   report=scene.report.replace(texture=asdict(report)))
 
 
 def reconstruct(

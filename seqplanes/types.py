@@ -49,11 +49,14 @@ class Frames:
 
     images: object  # Sequence[np.ndarray [H, W, 3] uint8] or an ImageSource with __len__ / __getitem__
     names: tuple[str, ...]  # file names, in sequence order (natural sort)
-    K: np.ndarray  # [3, 3] intrinsics of the images as given
+    # [3, 3] intrinsics of the images as given; None only between io.frames.read_frames(..., intrinsics_required=
+    # False) and calibration.with_intrinsics, for frames that carry none
+    K: np.ndarray | None
     width: int
     height: int
     gt_world_from_cam: np.ndarray | None = None  # [n, 4, 4] ground truth, or None
-    intrinsics_source: str = "cameras.json"  # how K was obtained: cameras.json | --intrinsics FILE | --fov DEG
+    # how K was obtained: cameras.json | --intrinsics FILE | --fov DEG | exif FocalLengthIn35mmFilm=26 | estimated ...
+    intrinsics_source: str = "cameras.json"
     root: str | None = None  # folder the frames came from
     gt_plane_ids: object | None = None  # optional lazy [n] of [H, W] uint16 ground-truth plane id maps (synthetic)
     # optional lazy [n] of [h, w] float32 ground-truth z-depth in metres, 0 = invalid (depth/*.png: synthetic or a
@@ -160,8 +163,12 @@ class PairPrediction:
     b: int
     cam_a_from_cam_b: np.ndarray  # [4, 4]
     matches: np.ndarray  # [M, 2] int: (k_a, k_b) plane indices of FramePlanes a and b
-    match_scores: np.ndarray  # [M] float in [0, 1]: correspondence-matrix values of the matches
+    match_scores: np.ndarray  # [M] float in [0, 1]: correspondence-matrix values of the matches (of a voted match:
+    # the smaller share of its two planes' keypoint matches that voted for it)
     evidence: PoseEvidence | None = None  # how the pose was chosen (None: the predictor's pose, unverified)
+    # [M] bool: the matches the pair's inlier keypoints voted for (fusion.point_planes.with_keypoint_matches), joined
+    # into tracks ahead of every other match (fusion.tracks.match_ranks); None: no voted match
+    match_voted: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -231,6 +238,9 @@ class SequencePredictions:
     verified: bool = False  # the pairs were verified by keypoints (VerifyOptions.poses != "network")
     options: dict = field(default_factory=dict)  # the prediction-stage options, as asdict gives them
     timings: dict = field(default_factory=dict)  # stage name -> seconds of the prediction stage ("total" of it too)
+    # keypoint-only pairs (i - k, i), 2 <= k <= SiftOptions.track_window, that only feed the bundle adjustment's
+    # tracks: the essential matrix's pose (|t| = 1) and its inliers as evidence (io.keypoints.SiftMatcher.track_pair)
+    track_pairs: tuple[PairPrediction, ...] = ()
 
     @property
     def num_frames(self) -> int:
@@ -254,6 +264,18 @@ class PlaneTrack:
     # neighbouring frames' pixels, else "network"; and the mean ZNCC of those observations (None: none scored)
     source: str = "network"
     zncc: float | None = None
+    # [V, 2] float texture coordinates of each vertex in the scene's TextureAtlas ((0, 0) the atlas image's top-left
+    # corner, (1, 1) its bottom-right; fusion/texture.py), or None (not textured)
+    uv: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class TextureAtlas:
+    """The planes' textures packed into one image (output of ``fusion.texture.texture_planes``): track ``t``'s
+    texture is the rectangle ``rects[t.track_id]`` of ``image``, and ``t.uv`` places its vertices in ``image``."""
+
+    image: np.ndarray  # [H, W, 3] uint8, row 0 at the top
+    rects: dict  # track_id -> (x, y, w, h) pixels of its texture in image (padding included)
 
 
 @dataclass(frozen=True)
@@ -266,7 +288,10 @@ class RunReport:
 
     predictor_name: str = ""  # what predicted: a weights name or path, "oracle", or (from Python) the class name
     predictor_class: str = ""  # the predictor's class (NetworkPredictor, OraclePredictor, ...)
-    intrinsics_source: str = ""  # where K came from (cameras.json, --intrinsics FILE, --fov DEG, ...)
+    intrinsics_source: str = ""  # where K came from (cameras.json, --intrinsics FILE, --fov DEG, exif ..., estimated)
+    # K's source and values {source, fx, fy, cx, cy} and, when estimated from the frames, {estimate: {method, frames,
+    # pairs, spread_percent, sweep_focal_px, registered, seconds}} (jobs.intrinsics_report)
+    intrinsics: dict | None = None
     input: str | None = None  # the frames' folder (jobs.reconstruct_folder)
     stride: int | None = None  # frame stride of the input
     max_frames: int | None = None
@@ -279,6 +304,7 @@ class RunReport:
     scale: dict | None = None  # the chain-scale fit (fusion/scale.py) when verified
     bundle: dict | None = None  # the keypoint bundle adjustment (fusion/bundle.py) when it ran
     multiview: dict | None = None  # the multi-view planes (fusion/multiview.py) when they ran
+    texture: dict | None = None  # the plane textures (fusion/texture.py) when they were made
     planes_from_points: dict | None = None  # plane refits from triangulated keypoints (opt-in)
     refine: dict | None = None  # plane-based refinement: accepted count and per-pair log
     adjust: list | None = None  # global adjustment: one entry per round
@@ -335,6 +361,7 @@ class Scene:
     points: np.ndarray | None = None
     point_colors: np.ndarray | None = None
     report: RunReport = field(default_factory=RunReport)  # how it was made (scene.json "info")
+    texture: TextureAtlas | None = None  # the planes' texture atlas (tracks' uv index it), or None: flat colours
     frame_sources: tuple[FrameSource, ...] = ()  # [n] a video input's frame indices and times, or () (images)
 
     @property

@@ -170,10 +170,46 @@ def write_sequence(folder: Path, frames: Frames, with_poses: bool = True) -> Pat
 
 
 def assert_same_pairs(a: Scene, b: Scene) -> None:
-    """The pairs of two scenes are the same: frames, poses, plane matches and their scores."""
+    """The pairs of two scenes are the same: frames, poses, plane matches, their scores and votes."""
     assert len(a.pairs) == len(b.pairs)
     for p, q in zip(a.pairs, b.pairs):
         assert (p.a, p.b) == (q.a, q.b)
         np.testing.assert_array_equal(p.cam_a_from_cam_b, q.cam_a_from_cam_b)
         np.testing.assert_array_equal(p.matches, q.matches)
         np.testing.assert_array_equal(p.match_scores, q.match_scores)
+        assert (p.match_voted is None) == (q.match_voted is None)
+        if p.match_voted is not None:
+            np.testing.assert_array_equal(p.match_voted, q.match_voted)
+
+
+# EXIF tags of the focal length and orientation, for writing test images (io.frames reads them)
+EXIF_TAGS = {"ORIENTATION": 0x0112, "FOCAL_LENGTH": 0x920A, "FOCAL_35MM": 0xA405, "PLANE_X": 0xA20E,
+             "PLANE_Y": 0xA20F, "PLANE_UNIT": 0xA210, "PIXEL_X": 0xA002, "PIXEL_Y": 0xA003}
+
+
+def exif_bytes(orientation: int = 1, **tags) -> bytes:
+    """EXIF for ``Image.save(..., exif=)``: the orientation in IFD0, ``tags`` (``EXIF_TAGS`` names) in the Exif IFD."""
+    from PIL import Image
+
+    ex = Image.Exif()
+    ex[EXIF_TAGS["ORIENTATION"]] = orientation
+    ifd = ex.get_ifd(0x8769)
+    for name, value in tags.items():
+        ifd[EXIF_TAGS[name]] = value
+    return ex.tobytes()
+
+
+def pixel_blocks(size, seed=0) -> np.ndarray:
+    """``[h, w, 3]`` uint8 random colour blocks of 8 x 8 pixels (what JPEG and HEIC keep nearly exactly)."""
+    w, h = size
+    cells = np.random.default_rng(seed).integers(0, 255, (h // 8, w // 8, 3))
+    return np.kron(cells, np.ones((8, 8, 1))).astype(np.uint8)
+
+
+def exif_jpeg(path: Path, size=(64, 48), seed=0, orientation: int = 1, **tags) -> np.ndarray:
+    """Write a JPEG of :func:`pixel_blocks` with :func:`exif_bytes`; returns its pixels as stored."""
+    from PIL import Image
+
+    pixels = pixel_blocks(size, seed)
+    Image.fromarray(pixels).save(path, exif=exif_bytes(orientation, **tags), quality=95)
+    return pixels

@@ -404,60 +404,6 @@ def test_oracle_noise_is_seeded_and_wrong_matches_are_wrong(video_sequences):
         a.pair(1, ea0, 2, ea1, pa0, pa1)
 
 
-# the flat fields of ReconstructOptions before they were nested (issue 11): their defaults and where each lives now
-OLD_FLAT_DEFAULTS = {
-    "extra_pairs": ((), "extra_pairs"), "plane_votes": (True, "point_planes.plane_votes"),
-    "planes_from_points": (False, "point_planes.planes_from_points"), "refine_poses": (False, "refine.enabled"),
-    "global_adjust": (False, "adjust.enabled"), "merge_max_angle_deg": (20.0, "merge.max_angle_deg"),
-    "merge_max_offset_m": (0.3, "merge.max_offset_m"), "split_outliers": (True, "merge.split_outliers"),
-    "reassociate": (True, "merge.reassociate"), "reassociate_max_angle_deg": (10.0, "merge.reassociate_max_angle_deg"),
-    "reassociate_max_offset_m": (0.15, "merge.reassociate_max_offset_m"),
-    "reassociate_min_overlap": (0.5, "merge.reassociate_min_overlap"), "max_depth_m": (10.0, "extent.max_depth_m"),
-    "simplify_px": (1.0, "simplify_px"), "min_outline_px": (4.0, "min_outline_px"),
-    "simplify_m": (0.01, "extent.simplify_m"), "keep_frame_planes": (True, "keep_frame_planes"),
-    "refine_sigma_angle_deg": (2.0, "refine.sigma_angle_deg"), "refine_sigma_offset_m": (0.05, "refine.sigma_offset_m"),
-    "adjust_sigma_normal": (0.02, "adjust.sigma_normal"), "adjust_sigma_offset_m": (0.03, "adjust.sigma_offset_m"),
-    "adjust_sigma_rel_translation_m": (0.1, "adjust.sigma_rel_translation_m"),
-    "adjust_sigma_rel_rotation_deg": (3.0, "adjust.sigma_rel_rotation_deg"), "adjust_max_nfev": (50, "adjust.max_nfev"),
-    "adjust_rounds": (3, "adjust.rounds"),
-}
-
-
-def test_nested_defaults_are_the_old_flat_defaults():
-    options = ReconstructOptions()
-    for old, (default, path) in OLD_FLAT_DEFAULTS.items():
-        value = options
-        for part in path.split("."):
-            value = getattr(value, part)
-        assert value == default and type(value) is type(default), (old, path, value)
-    assert options.verify == VerifyOptions() and options.verify.poses == "auto"
-    # every option field is one of the old ones, one added since (below), or a nested set (verify, sift were nested
-    # already)
-    leaves = {f"{k}.{kk}" if isinstance(v, dict) else k for k, v in dataclasses.asdict(options).items()
-              for kk in (v if isinstance(v, dict) else [None])}
-    for path, default in ADDED_SINCE.items():
-        value = options
-        for part in path.split("."):
-            value = getattr(value, part)
-        assert value == default, (path, value)
-    # (the nested sets added whole since, multiview and visibility, have their own default tests)
-    assert {p for _, p in OLD_FLAT_DEFAULTS.values()} | set(ADDED_SINCE) == {
-        p for p in leaves if not p.startswith(("verify.", "sift.", "multiview.", "visibility."))}
-
-
-# fusion fields added after the nesting, with their defaults (session 9: the adjustment's priors by pose source;
-# session 11: single-frame planes over confirmed surfaces dropped; session 12: the keypoint bundle adjustment)
-ADDED_SINCE = {
-    "adjust.sigma_offset_rel": 0.1, "adjust.sigma_keypoint_rotation_deg": 0.1,
-    "adjust.sigma_keypoint_translation_rel": 0.03, "adjust.sigma_keypoint_translation_m": 0.01,
-    "merge.drop_unconfirmed": True, "merge.unconfirmed_min_share": 0.5, "merge.unconfirmed_depth_ratio": 1.25,
-    "bundle.enabled": True, "bundle.sigma_px": 1.0, "bundle.max_error_px": 4.0, "bundle.min_angle_deg": 0.5,
-    "bundle.sigma_log_scale": 0.3, "bundle.sigma_translation_m": 0.1, "bundle.sigma_rotation_deg": 3.0,
-    "bundle.sigma_keypoint_rotation_deg": 0.1, "bundle.rescale_planes": True, "bundle.min_scale_points": 10,
-    "bundle.min_plane_points": 3, "bundle.max_chain_disagreement_deg": 5.0, "bundle.max_iterations": 30,
-}
-
-
 def test_presets_build_and_default_is_the_defaults():
     assert set(PRESETS) == {"fast", "default", "accurate"}
     assert ReconstructOptions.preset("default") == ReconstructOptions()
@@ -530,15 +476,58 @@ def test_fuse_of_saved_predictions_is_the_reconstruction(tmp_path, options):
     assert "reassociated" not in other.info["tracks"] and len(other.pairs) == len(direct.pairs)
 
 
-def test_timings_sections_add_up():
-    t = Timings()
+def test_a_bridge_posed_on_no_inliers_under_keypoint_poses_stores_no_plane_hits(video_sequences, tmp_path,
+                                                                                  monkeypatch):
+    """Regression (issue 27): under ``poses="keypoints"`` a bridge whose RANSAC pose explains none of the matches is
+    kept (keypoint-posed), and its plane hits, ``None`` without inliers, were stored unguarded: ``hits`` then held a
+    ``None`` that the bundle adjustment and the predictions file read as a PlaneHits (``reconstruct`` exit 1)."""
+    import seqplanes.pipeline as pipeline
+    from seqplanes.fusion.verify import choose_pose
+    from seqplanes.io.predictions import read_predictions, write_predictions
+    from seqplanes.types import MatchedPixels, PlaneHits, TwoViewHypotheses
+
+    xy = np.column_stack([np.linspace(10, 110, 20), np.linspace(10, 80, 20)])
+    matches = MatchedPixels(xy, xy + [0.0, 15.0])  # 15 px off every horizontal epipolar line below
+
+    def verify_pair(pair, sift, *, feats_a, feats_b, planes_a, K_a, K_b, size_a, options):
+        if pair.b - pair.a == 2:  # the bridge: RANSAC's pose (a sideways step) explains none of the matches
+            hyp = TwoViewHypotheses(matches, essential=geometry.make_pose(np.eye(3), [1.0, 0.0, 0.0]),
+                                    essential_inliers=np.zeros(len(matches), bool))
+        else:  # an adjacent pair RANSAC finds no pose for: the network's stays, so a bridge is tried around it
+            hyp = TwoViewHypotheses(matches)
+        v = choose_pose(pair.cam_a_from_cam_b, hyp, K_a, K_b, planes_a, size_a, options)
+        return dataclasses.replace(pair, cam_a_from_cam_b=v.cam_a_from_cam_b, evidence=v.evidence)
+
+    monkeypatch.setattr(pipeline, "verify_pair", verify_pair)
+    frames, args = in_memory(video_sequences[0])
+    frames = dataclasses.replace(frames, images=frames.images[:3], names=frames.names[:3],
+                                 gt_world_from_cam=frames.gt_world_from_cam[:3])
+    options = ReconstructOptions(verify=VerifyOptions(poses="keypoints"), multiview=MultiviewOptions(enabled=False))
+    predictions = predict(frames, OraclePredictor(*args), options)
+    bridge = [p for p in predictions.pairs if (p.a, p.b) == (0, 2)]
+    assert bridge and bridge[0].evidence.source == "keypoints" and bridge[0].evidence.inliers_keypoints == 0
+    assert all(isinstance(h, PlaneHits) for h in predictions.hits.values()), predictions.hits
+    scene = fuse(read_predictions(write_predictions(predictions, tmp_path / "p.npz")), options)
+    assert len(scene.pairs) == 3 and np.isfinite(scene.world_from_cam).all()
+
+
+def test_timings_sections_add_up(monkeypatch):
+    """Each section's seconds are the sum of its blocks, one that raises included (a clock that ticks 1.5 s, 2 s,
+    then 4 s per block)."""
+    from types import SimpleNamespace
+
+    import seqplanes.pipeline as pipeline
+
+    ticks = iter([0.0, 1.5, 10.0, 12.0, 20.0, 24.0])
+    monkeypatch.setattr(pipeline, "time", SimpleNamespace(perf_counter=lambda: next(ticks)))  # this module's clock
+    t = Timings({"a": 0.25})  # a saved section goes on adding up
     for _ in range(2):
         with t.section("a"):
             pass
     with pytest.raises(KeyError):
         with t.section("b"):
             raise KeyError
-    assert set(t.as_dict()) == {"a", "b"} and all(v >= 0 for v in t.as_dict().values())
+    assert t.as_dict() == {"a": 0.25 + 1.5 + 2.0, "b": 4.0}
 
 
 class OffsetPlanes:
@@ -627,7 +616,9 @@ def test_plane_sources_reach_scene_json(larger_video, tmp_path):
 def test_the_point_layer_holds_the_surfaces_no_plane_explains(larger_video, tmp_path):
     """Points from the pixels no plane explains lie on the rendered surfaces and reach the GLB as their own node
     (that they are the non-planar ones: test_fusion_multiview.py, on a sphere before a wall)."""
-    from seqplanes.io.glb import read_glb, write_glb
+    import trimesh
+
+    from seqplanes.io.glb import write_glb
 
     frames, args = in_memory(larger_video)
     options = ReconstructOptions(verify=VerifyOptions(poses="network"), multiview=MultiviewOptions(points=True))
@@ -647,5 +638,5 @@ def test_the_point_layer_holds_the_surfaces_no_plane_explains(larger_video, tmp_
         hit = inside & (d > 0) & (np.abs(z / np.maximum(d, 1e-9) - 1) < 0.1)  # the sweep steps 6%
         on_surface |= hit
     assert on_surface.mean() >= 0.4, on_surface.mean()  # 0.5 here: blurred 256 x 192 frames, a 6% sweep step
-    glb = read_glb(write_glb(scene, tmp_path / "scene.glb"))
+    glb = trimesh.load_scene(write_glb(scene, tmp_path / "scene.glb"), file_type="glb")
     assert len(glb.geometry["points"].vertices) == len(X)

@@ -231,6 +231,7 @@ def read_video(
     intrinsics: str | Path | None = None,
     fov_deg: float | None = None,
     K: np.ndarray | None = None,
+    intrinsics_required: bool = True,
     keyframes: KeyframeOptions | None = None,
     progress: Progress | None = None,
 ) -> Frames:
@@ -238,8 +239,10 @@ def read_video(
     (:class:`~seqplanes.keyframes.KeyframeOptions`: by content by default, or every ``stride``-th frame, or
     ``fps`` per second), upright, as lazy :class:`~seqplanes.types.Frames` whose ``sources`` give each frame's
     index in the decoded stream and timestamp. Intrinsics (of the upright frames) come from ``intrinsics`` or
-    ``fov_deg``, or ``K`` itself (``[3, 3]``: a sequence folder's, for the evaluation). Bad input raises
-    ``InputError`` before anything is written (the cache folder is removed again)."""
+    ``fov_deg``, or ``K`` itself (``[3, 3]``: a sequence folder's, for the evaluation); with none of them the video
+    is refused, unless ``intrinsics_required`` is False: then ``Frames.K`` is None for
+    ``calibration.with_intrinsics`` to estimate from the kept frames. Bad input raises ``InputError`` before
+    anything is written (the cache folder is removed again)."""
     from PIL import Image
 
     path = Path(path)
@@ -249,10 +252,10 @@ def read_video(
     found = user_intrinsics(intrinsics, fov_deg, info.width, info.height)
     if found is None and K is not None:
         found = validate.intrinsics_for_image(validate.intrinsics(K, "`K`"), info.width, info.height, "`K`"), "K"
-    if found is None:
+    if found is None and intrinsics_required:
         raise InputError(f"no intrinsics for the video {path}: pass `intrinsics` K.txt (3x3 or 'fx fy cx cy') or "
                          "`fov_deg` DEGREES (the horizontal field of view)")
-    K, k_source = found
+    K, k_source = found if found is not None else (None, "")
     selector = KeyframeSelector(options)
     folder = _cache_folder()
     paths, sources = [], []
