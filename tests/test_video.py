@@ -262,11 +262,24 @@ def test_a_bad_video_is_refused_in_one_line_and_nothing_is_written(bad_videos, k
     assert path.read_bytes() == before
 
 
-def test_a_video_needs_intrinsics_and_fps_needs_a_video(tmp_path, capsys):
-    path = write_video(tmp_path / "clip.mp4", pan(4, 1.0))
-    rc = cli.main(["reconstruct", str(path), "-o", str(tmp_path / "out" / "scene.glb"), "-q"])
+def test_without_k_a_video_gets_its_focal_length_from_the_frames(tmp_path, capsys):
+    from seqplanes import calibration
+
+    room = read_frames(ROOM)
+    clip = write_video(tmp_path / "room.mp4", (room.images[i] for i in range(len(room))), fps=10)
+    frames = read_frames(clip, stride=1, intrinsics_required=False)
+    assert frames.K is None and frames.intrinsics_source == ""
+    estimated, estimate = calibration.with_intrinsics(frames)
+    assert estimate is not None and estimated.K[0, 0] == pytest.approx(room.K[0, 0], rel=0.05)
+    assert estimated.K[0, 2] == pytest.approx(320) and estimated.K[1, 2] == pytest.approx(240)
+    frames.images.close()
+    with pytest.raises(InputError, match="no intrinsics for the video"):  # where K is required (the evaluation)
+        read_frames(clip, stride=1)
+    # a pan too short to estimate from: one line asking for the field of view, nothing written
+    short = write_video(tmp_path / "short.mp4", pan(4, 1.0))
+    rc = cli.main(["reconstruct", str(short), "-o", str(tmp_path / "out" / "scene.glb"), "-q"])
     err = capsys.readouterr().err
-    assert rc == 2 and "no intrinsics for the video" in err and "--intrinsics" in err and "--fov" in err
+    assert rc == 2 and "cannot estimate the focal length" in err and "--fov" in err and len(err.splitlines()) == 1
     rc = cli.main(["reconstruct", str(ROOM), "--fps", "5", "-o", str(tmp_path / "out" / "scene.glb"), "-q"])
     err = capsys.readouterr().err
     assert rc == 2 and "--fps chooses frames of a video" in err
