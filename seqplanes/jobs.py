@@ -121,22 +121,25 @@ def reconstruct_folder(
     oracle: bool = False,
     intrinsics: str | os.PathLike | None = None,
     fov_deg: float | None = None,
-    stride: int = 1,
+    stride: int | None = None,
     max_frames: int | None = None,
+    fps: float | None = None,
     gt_poses_tum: str | os.PathLike | None = None,
     colmap: bool = False,
     colmap_model: str | os.PathLike | None = None,
     spawn_viewer: bool = False,
     progress: Progress | None = None,
 ) -> Scene:
-    """Reconstruct the frames in ``input`` (a sequence folder, or a folder of images: K from ``intrinsics`` (a K.txt),
-    ``fov_deg``, the images' EXIF focal length, else estimated from the frames, ``calibration.with_intrinsics``)
-    and write the scene to ``output`` (a .glb path, scene.json beside it, or :class:`ScenePaths`
-    for a recording and a preview too). ``options`` default to :class:`~seqplanes.pipeline.ReconstructOptions`
-    (every pair's pose verified by keypoints); with ``oracle`` the ground truth of a synthetic sequence predicts
-    (its poses are exact, so the default options take the network's, i.e. the oracle's, poses). ``colmap`` /
-    ``colmap_model``: compare with COLMAP (:func:`report`). The planes are textured from the frames before
-    anything is written (``options.texture``, :func:`~seqplanes.pipeline.texture`). Returns the scene as written.
+    """Reconstruct the frames in ``input`` (a sequence folder, a folder of images or a video file: K from
+    ``intrinsics`` (a K.txt), ``fov_deg``, the images' EXIF focal length, else estimated from the frames,
+    ``calibration.with_intrinsics``) and write the scene to ``output`` (a .glb path, scene.json beside it, or
+    :class:`ScenePaths` for a recording and a preview too). ``options`` default to
+    :class:`~seqplanes.pipeline.ReconstructOptions` (every pair's pose verified by keypoints); with ``oracle`` the
+    ground truth of a synthetic sequence predicts (its poses are exact, so the default options take the network's,
+    i.e. the oracle's, poses). ``colmap`` / ``colmap_model``: compare with COLMAP (:func:`report`). The planes are
+    textured from the frames before anything is written (``options.texture``, :func:`~seqplanes.pipeline.texture`).
+    A video's frames are chosen by content unless ``stride`` (every S-th decoded frame) or ``fps`` is given
+    (``io.video.read_video``); ``max_frames`` caps them in every case. Returns the scene as written.
 
     Bad input raises ``InputError`` before anything is written; outputs are written all together or not at all,
     and a folder this call created is removed again when it fails. Memory: the scene's ``frame_planes`` are kept
@@ -148,30 +151,49 @@ def reconstruct_folder(
     t_start = time.perf_counter()
     with remove_created_dirs_on_error():
         frames = read_frames(input, intrinsics=intrinsics, fov_deg=fov_deg, stride=stride, max_frames=max_frames,
-                             gt_poses_tum=gt_poses_tum, intrinsics_required=False, progress=progress)
-        t_read = time.perf_counter() - t_start
-        frames, estimate = calibration.with_intrinsics(frames, progress=progress)  # no K given nor in EXIF
-        t_calibration = time.perf_counter() - t_start - t_read
-        if oracle:
-            predictor, name = load_predictor(oracle_frames=frames)
-            if options is None:
-                from seqplanes.fusion.verify import VerifyOptions
+                             fps=fps, gt_poses_tum=gt_poses_tum, intrinsics_required=False, progress=progress)
+        if stride is None and frames.video is None:
+            stride = 1  # what a folder's run has always recorded
+        try:
+            return _reconstruct_frames(frames, paths, options=options, weights=weights, input_size=input_size,
+                                       oracle=oracle, colmap=colmap, colmap_model=colmap_model,
+                                       spawn_viewer=spawn_viewer, progress=progress,
+                                       run={"input": str(input), "stride": stride, "max_frames": max_frames},
+                                       t_start=t_start)
+        finally:
+            close = getattr(frames.images, "close", None)  # a video's cached frames (io.video.VideoFrameSource)
+            if close is not None:
+                close()
 
-                options = ReconstructOptions(verify=VerifyOptions(poses="network"))
-        else:
-            predictor, name = load_predictor(weights, input_size=input_size)
-        paths.prepare()  # creates missing output folders: only now that the input is good
-        options = _frame_planes_for(options or ReconstructOptions(), paths, spawn_viewer)
-        predictions = predict(frames, predictor, options, progress)
-        scene = fuse(predictions, options, progress, frames=frames)  # the frames again: the multi-view planes
-        run = scene.report.replace(predictor_name=name, input=str(input), stride=stride, max_frames=max_frames,
-                                   intrinsics=intrinsics_report(frames.K, frames.intrinsics_source, estimate))
-        timings = {"reading": t_read} | ({"calibration": t_calibration} if estimate is not None else {})
-        scene = dataclasses.replace(scene, timings=dict(scene.timings) | timings, report=run)
-        scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
-        scene = texture(scene, frames, options.texture, progress)
-        return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
-                         spawn_viewer=spawn_viewer, progress=progress)
+
+def _reconstruct_frames(frames: Frames, paths: ScenePaths, *, options, weights, input_size, oracle, colmap,
+                        colmap_model, spawn_viewer, progress, run: dict, t_start: float) -> Scene:
+    """The part of :func:`reconstruct_folder` after the frames are read: K where none was given, predict, fuse,
+    compare, texture, write."""
+    t_read = time.perf_counter() - t_start
+    frames, estimate = calibration.with_intrinsics(frames, progress=progress)  # no K given nor in EXIF
+    t_calibration = time.perf_counter() - t_start - t_read
+    if oracle:
+        predictor, name = load_predictor(oracle_frames=frames)
+        if options is None:
+            from seqplanes.fusion.verify import VerifyOptions
+
+            options = ReconstructOptions(verify=VerifyOptions(poses="network"))
+    else:
+        predictor, name = load_predictor(weights, input_size=input_size)
+    paths.prepare()  # creates missing output folders: only now that the input is good
+    options = _frame_planes_for(options or ReconstructOptions(), paths, spawn_viewer)
+    predictions = predict(frames, predictor, options, progress)
+    scene = fuse(predictions, options, progress, frames=frames)  # the frames again: the multi-view planes
+    made = scene.report.replace(predictor_name=name, video=frames.video.as_dict() if frames.video else None,
+                                intrinsics=intrinsics_report(frames.K, frames.intrinsics_source, estimate), **run)
+    timings = {"reading": t_read} | ({"calibration": t_calibration} if estimate is not None else {})
+    scene = dataclasses.replace(scene, timings=dict(scene.timings) | timings, report=made,
+                                frame_sources=frames.sources)
+    scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
+    scene = texture(scene, frames, options.texture, progress)
+    return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
+                     spawn_viewer=spawn_viewer, progress=progress)
 
 
 def fuse_predictions(
@@ -321,8 +343,10 @@ def evaluate_scene(
     theta: float | None = None,
     oracle: bool = False,
     options: ReconstructOptions | None = None,
-    stride: int = 1,
+    stride: int | None = None,
     max_frames: int | None = None,
+    video: str | os.PathLike | None = None,
+    fps: float | None = None,
     align: str = DEFAULT_ALIGNMENT,
     device: str | None = None,
     config: dict | None = None,
@@ -331,12 +355,35 @@ def evaluate_scene(
     """The scene protocol on the sequence folder ``data`` (``depth/`` and poses for every frame): reconstruct every
     ``stride``-th frame (``options``; default: as ``reconstruct`` does, and the network's poses with ``oracle``),
     then score the fused scene's depth in every view of the span (used and novel), each frame's planar depth and
-    the poses (``eval.sequence``). Returns the summary ``evaluate --scene --json`` writes."""
+    the poses (``eval.sequence``). With ``video`` (the folder's frames as a video), the frames are those
+    ``reconstruct`` chooses from the video (by content, or ``stride`` / ``fps``), matched to the folder's ground
+    truth by ``video_frame``. Returns the summary ``evaluate --scene --json`` writes."""
+    from seqplanes.eval import sequence
+
+    if video is not None:
+        seq = sequence.read_video_views(data, video, stride=stride, fps=fps, max_frames=max_frames, progress=progress)
+    elif fps is not None:
+        raise InputError("`fps` chooses frames of a video: give `video` too")
+    else:
+        seq = sequence.read_sequence_views(data, stride=1 if stride is None else stride, max_frames=max_frames,
+                                           progress=progress)
+    try:
+        return _evaluate_views(seq, data, weights=weights, input_size=input_size, theta=theta, oracle=oracle,
+                               options=options, max_frames=max_frames, align=align, device=device,
+                               config=(config or {}) | ({"video": str(video)} if video is not None else {}),
+                               progress=progress)
+    finally:
+        close = getattr(seq.used.images, "close", None)  # a video's cached frames
+        if close is not None:
+            close()
+
+
+def _evaluate_views(seq, data, *, weights, input_size, theta, oracle, options, max_frames, align, device, config,
+                    progress) -> dict:
     from seqplanes.eval import sequence
     from seqplanes.fusion.verify import VerifyOptions
 
     theta = DEFAULT_THETA if theta is None else theta
-    seq = sequence.read_sequence_views(data, stride=stride, max_frames=max_frames, progress=progress)
     if oracle:
         predictor, name = load_predictor(oracle_frames=seq.used)
         name = "oracle (ground truth)"
