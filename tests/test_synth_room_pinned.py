@@ -20,14 +20,18 @@ from seqplanes.synth.writer import render_sequence
 
 # seed 25: non-Manhattan, sloped ceiling and step; 21: Manhattan with a step; 3: neither. One hash per platform where
 # they differ: AVX-512 machines (Intel Xeon with AMX, sessions 1-6; the AMD EPYC of sessions 7-9), and an AVX2-only
-# AMD EPYC (Zen 3, session 11: the same hashes at commit 67fe666 as after it, every other synth test passing)
+# AMD EPYC (Zen 3, session 11: the same hashes at commit 67fe666 as after it, every other synth test passing), an
+# AVX-512 AMD EPYC (Zen 5, family 26, numpy 2.4.6, session 17: the same hashes at commit 779ce6f as at a978ce8)
 ROOM_SHA256 = {
     3: {"e9e4a86b0547271b8fc4a711f8c31039905a7b35ebdb76da7a67cba8ca831f5f",
-        "ad81ce16dfb8d5330d4c62e6da949af9c2e47321594dd49f62c0d26c828e0093"},
+        "ad81ce16dfb8d5330d4c62e6da949af9c2e47321594dd49f62c0d26c828e0093",
+        "dbf63fbd8c7f050216e9bcc2dc74ace935c73caeb8c41a50a6c8f2ba8eb2d773"},
     21: {"2ce50e9f9d9fc00789984496e245c4c2907d5f01a454ebbb0648b09fc21d4d2d",
-         "16c24e6f68fb61290a15c068d5be1e6ed34bf348bfc2e79965d47d5e232ed0ab"},
+         "16c24e6f68fb61290a15c068d5be1e6ed34bf348bfc2e79965d47d5e232ed0ab",
+         "80b0e5b1f1ccd9c729b0b7e698017d4d61e6e4aea5cdfaf81e2f79064046028b"},
     25: {"a94c3c79e391d79cdaa2f46cdd946e4dba77501c701692d65f3620e73fe2e0a7",
-         "2678aed7dfa225e810d15e72f59309eeb813278b4539af73c63601030aaf5cc7"},
+         "2678aed7dfa225e810d15e72f59309eeb813278b4539af73c63601030aaf5cc7",
+         "d671d3286be5eabf2ffee0cc3bce18fabf28fd6c43deb3e87118fab51ac25d70"},
 }
 # render_sequence(seed, 0, 2 frames, "video", 64x48, procedural): rgb, depth (mm), plane ids, poses; one hash per
 # platform where they differ (Intel Xeon with AMX, sessions 1-6; AMD EPYC, session 7: a boundary pixel of seed 0

@@ -1,0 +1,24 @@
+"""Every benchmark script imports: a rename in the package that a script still uses fails here, not in the next
+session's measurement."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCHMARKS = sorted((Path(__file__).resolve().parents[1] / "benchmarks").glob("*.py"))
+
+
+def test_there_are_benchmarks():
+    assert len(BENCHMARKS) >= 10
+
+
+@pytest.mark.parametrize("path", BENCHMARKS, ids=lambda p: p.stem)
+def test_benchmark_script_imports(path, monkeypatch):
+    monkeypatch.setattr(sys, "argv", [str(path), "--help"])
+    monkeypatch.syspath_prepend(str(path.parent))  # as when the script runs: its folder is on sys.path
+    spec = importlib.util.spec_from_file_location(f"_bench_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)  # runs the imports; main() is behind ``if __name__ == "__main__"``
+    assert callable(getattr(module, "main", None)), f"{path.name} has no main()"
