@@ -7,7 +7,8 @@ Writes ``OUT/clip.mp4`` (H.264, 30 fps, every frame of SEQ/rgb in order) and, wi
 (the frames stored turned by -R degrees and tagged with a display rotation of R: how a phone stores portrait video;
 read back upright, they are SEQ's frames again), then runs ``seqplanes reconstruct`` with the true K
 (``--intrinsics``) on the folder every ``--folder-stride``-th frame and on each video with the default frame
-selection. The ATE (Sim(3)-aligned camera centres, ``io.colmap.compare_trajectories``) of each run is taken against
+selection (with ``--estimate-k``: each video without ``--intrinsics``, its K estimated as for a user's phone
+video). The ATE (Sim(3)-aligned camera centres, ``io.colmap.compare_trajectories``) of each run is taken against
 ``SEQ/cameras.json``'s poses of the frames it used: by name for the folder, by ``video_frame`` (the frame's index in
 the decoded stream = its index in SEQ/rgb) for a video.
 """
@@ -45,9 +46,11 @@ def ate_by_name(scene: dict, names: tuple[str, ...], gt: np.ndarray) -> dict:
     return compare_trajectories(est, gt[chosen]) | {"chosen": chosen}
 
 
-def reconstruct(input_path: Path, out: Path, K_file: Path, extra: list[str]) -> tuple[dict, float]:
+def reconstruct(input_path: Path, out: Path, K_file: Path | None, extra: list[str]) -> tuple[dict, float]:
+    """``seqplanes reconstruct`` with the true K (``K_file``), or with none (the video's K estimated)."""
+    k = ["--intrinsics", str(K_file)] if K_file is not None else []
     cmd = [sys.executable, "-c", "from seqplanes.cli import main; raise SystemExit(main())", "reconstruct",
-           str(input_path), "--intrinsics", str(K_file), "-o", str(out / "scene.glb"), "-q", *extra]
+           str(input_path), *k, "-o", str(out / "scene.glb"), "-q", *extra]
     t = time.perf_counter()
     subprocess.run(cmd, check=True, cwd=ROOT)
     return json.loads((out / "scene.json").read_text()), time.perf_counter() - t
@@ -65,6 +68,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-folder", action="store_true", help="skip the folder run (it does not depend on --crf)")
     ap.add_argument("--crf", type=int, default=18, help="H.264 constant rate factor of the videos (default 18; lower "
                     "is better quality: 10 gave a PSNR of 39.4 dB on the HoloLens frames, 18 36.2 dB)")
+    ap.add_argument("--estimate-k", action="store_true", help="run the videos without --intrinsics (as a user with "
+                    "nothing else would: K estimated from the kept frames) and report the focal length's error")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
     out = Path(args.out)
@@ -93,16 +98,20 @@ def main(argv=None) -> int:
         jobs.append((f"video, stride {args.folder_stride}", clips["video"], "clip_stride",
                      ["--stride", str(args.folder_stride), *cap]))
     for label, clip, name, extra in jobs:
-        scene, seconds = reconstruct(clip, out / name, K_file, extra)
+        scene, seconds = reconstruct(clip, out / name, None if args.estimate_k else K_file, extra)
         video = scene["info"]["video"]
+        fx = float(np.asarray(scene["K"])[0, 0])
         runs[label] = {"seconds": seconds, "kept": len(scene["frames"]), "decoded": video["decoded"],
                        "dropped": video["dropped"], "rotation_deg": video["rotation_deg"],
-                       "size": [scene["width"], scene["height"]], **ate_by_video_frame(scene, gt)}
+                       "size": [scene["width"], scene["height"]], "fx": fx,
+                       "fx_error": fx / float(seq.K[0, 0]) - 1, "K_source": scene["info"].get("intrinsics"),
+                       **ate_by_video_frame(scene, gt)}
     for label, r in runs.items():
         print(f"{label}: {r['kept']} frames, ATE {r['ate']:.3f} m, rotation median {r['abs_rot_deg_median']:.2f} deg, "
               f"pair rotation median {r['rel_rot_deg_median']:.2f} deg, {r['seconds']:.0f} s"
               + (f" (of {r['decoded']} decoded; dropped {r['dropped']}; turned {r['rotation_deg']} deg; "
-                 f"{r['size'][0]}x{r['size'][1]})" if "decoded" in r else ""))
+                 f"{r['size'][0]}x{r['size'][1]}; fx {r['fx']:.1f}, {100 * r['fx_error']:+.1f}%)" if "decoded" in r
+                 else ""))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"sequence": args.sequence, "crf": args.crf, "runs": runs}, indent=1)

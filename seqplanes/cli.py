@@ -659,8 +659,11 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
     """The end-of-run summary: counts, time per stage, pose errors against GT and COLMAP when known."""
     report = scene.report
     K = scene.K
-    lines = [f"{scene.num_frames} frames ({scene.width}x{scene.height}, K from {report.intrinsics_source or '?'}: "
-             f"fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f}), "
+    bundle = report.bundle or {}
+    refined = (f", focal refined by the bundle adjustment from {bundle['focal_px_before']:.1f}"
+               if bundle.get("focal_px_before") is not None else "")
+    lines = [f"{scene.num_frames} frames ({scene.width}x{scene.height}, K from {report.intrinsics_source or '?'}"
+             f"{refined}: fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f}), "
              f"{len(scene.pairs)} pairs, {len(scene.tracks)} plane tracks "
              f"[{report.predictor_name or report.predictor_class or '?'}]"]
     if scene.num_frames == 1:

@@ -96,10 +96,14 @@ def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dic
     return colmap_io.colmap_report(scene, sfm)
 
 
-def intrinsics_report(K, source: str, estimate: calibration.FocalEstimate | None = None) -> dict:
-    """scene.json's ``info.intrinsics``: where K came from and its values, with the estimate's details when the
-    focal length was estimated from the frames."""
+def intrinsics_report(K, source: str, estimate: calibration.FocalEstimate | None = None,
+                      bundle: dict | None = None) -> dict:
+    """scene.json's ``info.intrinsics``: where K came from and the values used (after the bundle adjustment where it
+    refined the focal length: ``refined_from_px``, the value before), with the estimate's details when the focal
+    length was estimated from the frames."""
     out = {"source": source, "fx": float(K[0][0]), "fy": float(K[1][1]), "cx": float(K[0][2]), "cy": float(K[1][2])}
+    if bundle and bundle.get("focal_px_before") is not None:
+        out["refined_from_px"] = float(bundle["focal_px_before"])
     return out | ({"estimate": estimate.as_dict()} if estimate is not None else {})
 
 
@@ -186,7 +190,8 @@ def _reconstruct_frames(frames: Frames, paths: ScenePaths, *, options, weights, 
     predictions = predict(frames, predictor, options, progress)
     scene = fuse(predictions, options, progress, frames=frames)  # the frames again: the multi-view planes
     made = scene.report.replace(predictor_name=name, video=frames.video.as_dict() if frames.video else None,
-                                intrinsics=intrinsics_report(frames.K, frames.intrinsics_source, estimate), **run)
+                                intrinsics=intrinsics_report(scene.K, frames.intrinsics_source, estimate,
+                                                             scene.report.bundle), **run)
     timings = {"reading": t_read} | ({"calibration": t_calibration} if estimate is not None else {})
     scene = dataclasses.replace(scene, timings=dict(scene.timings) | timings, report=made,
                                 frame_sources=frames.sources)

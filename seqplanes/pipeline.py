@@ -501,10 +501,12 @@ def _adjust_rounds(world_from_cam, merged, tracks: _Tracks, pairs, options: Adju
 
 def _bundle(world_from_cam, pairs, predictions: SequencePredictions, summaries, options: BundleOptions):
     """The keypoint bundle adjustment and (``rescale_planes``) each frame's plane offsets brought to its points:
-    ``(world_from_cam, summaries, report)``."""
-    K = np.asarray(predictions.K, dtype=np.float64)
-    result = bundle_adjust(world_from_cam, pairs, K, options, track_pairs=predictions.track_pairs)
-    report = result.report
+    ``(world_from_cam, summaries, report, K)``, ``K`` with the focal length refined where the options refine it
+    for where the predictions' K came from."""
+    result = bundle_adjust(world_from_cam, pairs, np.asarray(predictions.K, dtype=np.float64), options,
+                           track_pairs=predictions.track_pairs,
+                           refine_focal=options.refines_focal(predictions.intrinsics_source))
+    report, K = result.report, result.K
     if options.rescale_planes and predictions.hits and result.report.tracks:
         scales = frame_depth_scales(result, predictions.hits, summaries, K, options.min_scale_points,
                                     options.min_plane_points)
@@ -512,7 +514,7 @@ def _bundle(world_from_cam, pairs, predictions: SequencePredictions, summaries, 
         moved = np.array([np.median(s) for s in scales if len(s) and np.any(s != 1.0)])
         report = replace(report, frames_rescaled=int(len(moved)), frame_scale_quartiles=tuple(
             float(q) for q in np.percentile(moved, [25, 50, 75])) if len(moved) else (1.0, 1.0, 1.0))
-    return result.world_from_cam, summaries, report
+    return result.world_from_cam, summaries, report, K
 
 
 def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = None, progress=None,
@@ -552,15 +554,15 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         world_from_cam = chain_poses(pairs, n)
     if options.bundle.enabled and predictions.verified:
         with timings.section("bundle"):
-            world_from_cam, summaries, bundle_report = _bundle(world_from_cam, pairs, predictions, summaries,
-                                                               options.bundle)
+            world_from_cam, summaries, bundle_report, K = _bundle(world_from_cam, pairs, predictions, summaries,
+                                                                  options.bundle)
         extra["bundle"] = asdict(bundle_report)
     rematched: frozenset = frozenset()
     points_layer = (None, None)
     if options.multiview.enabled and frames is not None and predictions.predictor not in GROUND_TRUTH_PREDICTORS:
         with timings.section("multiview"):
             mv = multiview_planes(
-                summaries, world_from_cam, lambda i: frames.images[i], predictions.K, predictions.width,
+                summaries, world_from_cam, lambda i: frames.images[i], K, predictions.width,
                 predictions.height, options.multiview, pairs=pairs, verified=predictions.verified,
                 simplify_px=predictions.options.get("simplify_px", 1.0),
                 min_area_px=predictions.options.get("min_outline_px", 4.0), progress=progress)

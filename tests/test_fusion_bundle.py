@@ -231,6 +231,41 @@ def test_options_are_validated():
         BundleOptions(sigma_px=0)
     with pytest.raises(InputError, match="max_iterations"):
         BundleOptions(max_iterations=0)
+    with pytest.raises(InputError, match="refine_focal must be one of estimated, always, never"):
+        BundleOptions(refine_focal="sometimes")
+
+
+@pytest.mark.parametrize("factor", [0.96, 1.05])
+def test_a_wrong_focal_length_is_refined_from_the_tracks(walk, factor):
+    """Tracks made with the true K, the adjustment started from a focal length 4% short or 5% long: refined to within
+    0.3% (and the rotations still right); held, it stays as given; and a refinement beyond ``max_focal_change`` is
+    refused (the focal given, the trajectory solved with it)."""
+    rng, gt, pixels = walk
+    pairs = [_pair(a, a + 1, _spoil(g.relative_pose(gt[a], gt[a + 1]), rng, 0.5, 2.0, 1.0), "keypoints", pixels)
+             for a in range(len(gt) - 1)]
+    chained = chain_poses(pairs, len(gt))
+    K_wrong = K.copy()
+    K_wrong[0, 0] *= factor
+    K_wrong[1, 1] *= factor
+    res = bundle_adjust(chained, pairs, K_wrong, BundleOptions(), refine_focal=True)
+    assert abs(res.K[0, 0] / K[0, 0] - 1) < 0.003 and res.K[0, 0] == res.K[1, 1]
+    assert np.allclose(res.K[:2, 2], K[:2, 2])  # the principal point is held
+    assert res.report.focal_px_before == pytest.approx(K_wrong[0, 0]) and res.report.focal_px_after == res.K[0, 0]
+    assert _errors(res.world_from_cam, gt)[0].max() < 0.1
+    held = bundle_adjust(chained, pairs, K_wrong, BundleOptions())
+    assert np.array_equal(held.K, K_wrong) and held.report.focal_px_before is None
+    refused = bundle_adjust(chained, pairs, K_wrong, BundleOptions(max_focal_change=0.01), refine_focal=True)
+    assert np.array_equal(refused.K, K_wrong) and refused.report.focal_px_after == K_wrong[0, 0]
+    assert np.allclose(refused.world_from_cam, held.world_from_cam, atol=1e-6)
+
+
+def test_the_focal_length_is_refined_only_where_it_was_estimated():
+    options = BundleOptions()
+    assert options.refines_focal("estimated from 30 frames (12 pairs, bundle adjustment, spread 0.9%)")
+    for source in ("cameras.json", "--intrinsics K.txt", "--fov 60", "exif FocalLengthIn35mmFilm=26"):
+        assert not options.refines_focal(source)
+    assert BundleOptions(refine_focal="always").refines_focal("cameras.json")
+    assert not BundleOptions(refine_focal="never").refines_focal("estimated from 3 frames")
 
 
 def test_reconstruct_with_bundle_adjustment_records_it():
@@ -288,7 +323,7 @@ def test_frame_planes_are_rescaled_to_the_solved_points():
     m = MatchedPixels(xys[0], xys[1])
     hits[(0, 1)] = PlaneHits(0, 1, m, label, label)
     tracks = KeypointTracks(np.concatenate(frames), np.concatenate(points), np.concatenate(xys), len(X))
-    result = BundleResult(gt, X, tracks, BundleReport(len(X), 2 * len(X), 0, 0, 0.0, 0.0, 0.0, 1.0))
+    result = BundleResult(gt, X, tracks, BundleReport(len(X), 2 * len(X), 0, 0, 0.0, 0.0, 0.0, 1.0), K)
     summaries = []
     for i, wrong in ((0, (1.0, 1.0)), (1, (1.3, 0.9)), (2, (1.5, 1.5))):
         cam_from_world = g.invert(gt[i])

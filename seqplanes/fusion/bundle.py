@@ -18,6 +18,11 @@ poses remain the fallback on sparse or texture-less input. Afterwards each frame
 planes are brought to the solved points (:func:`frame_depth_scales`): with one scale along the sequence, the
 network's frame-by-frame depth errors would otherwise put one wall at several depths.
 
+Where the focal length was estimated from the frames (``calibration``: a video, images without EXIF),
+``refine_focal`` lets the largest group's solve refine it (one focal for both axes, the principal point held): the
+whole sequence's tracks determine it better than the estimate's sample of frames, and the rest of fusion uses the
+refined K. A K the user or the data gave is held (refining a right K made the HoloLens trajectory worse).
+
 Why tracks beyond adjacent pairs (docs/architecture.md, "Bundle adjustment"): a track made of adjacent matches only
 breaks wherever one match is missed, so the reprojections barely tie the length of one baseline to the next; the
 earlier solver needed a prior on every pair's network scale, and that prior bent the path (HoloLens, 60 frames: ATE
@@ -34,6 +39,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
 from seqplanes import geometry, validate
+from seqplanes.errors import InputError
 from seqplanes.fusion.verify import KEYPOINT_TRANSLATION_SOURCES, keypoint_posed, triangulate
 from seqplanes.types import FrameSummary, MatchedPixels, PairPrediction, PlaneHits
 
@@ -56,6 +62,9 @@ class BundleOptions:
     # frame's for all)
     max_chain_disagreement_deg: float = 5.0  # a keypoint pair this far from the chained trajectory is left out
     max_iterations: int = 100  # Ceres iterations per solve (two solves: before and after the cut)
+    # refine the focal length: "estimated" where calibration estimated K from the frames, "always", "never"
+    refine_focal: str = "estimated"
+    max_focal_change: float = 0.1  # a refined focal further than this (relative) from the given one is not used
 
     def __post_init__(self):
         validate.flag(self.enabled, "bundle option enabled")
@@ -68,6 +77,19 @@ class BundleOptions:
         for name in ("sigma_px", "max_error_px", "min_angle_deg", "max_chain_disagreement_deg"):
             validate.number(getattr(self, name), f"bundle option {name}", low=0, low_open=True)
         validate.integer(self.max_iterations, "bundle option max_iterations", low=1)
+        if self.refine_focal not in REFINE_FOCAL:
+            raise InputError(f"bundle option refine_focal must be one of {', '.join(REFINE_FOCAL)}, got "
+                             f"{self.refine_focal!r}")
+        validate.number(self.max_focal_change, "bundle option max_focal_change", low=0, low_open=True)
+
+    def refines_focal(self, intrinsics_source: str) -> bool:
+        """Whether the focal length of frames whose K came from ``intrinsics_source`` (``Frames.intrinsics_source``)
+        is refined."""
+        return self.refine_focal == "always" or (self.refine_focal == "estimated"
+                                                 and intrinsics_source.startswith("estimated"))
+
+
+REFINE_FOCAL = ("estimated", "always", "never")
 
 
 @dataclass(frozen=True)
@@ -88,6 +110,8 @@ class BundleReport:
     frame_scale_quartiles: tuple[float, float, float] = (1.0, 1.0, 1.0)  # of those frames' scale factors
     groups: int = 0  # groups of frames the tracks join, each solved in its own gauge and scaled to metres
     track_pairs: int = 0  # track pairs (SequencePredictions.track_pairs) whose matches joined the tracks
+    focal_px_before: float | None = None  # with refine_focal: the focal length given (mean of fx, fy) ...
+    focal_px_after: float | None = None  # ... and the one used after (the given one where the refinement was refused)
 
 
 @dataclass(frozen=True)
@@ -108,6 +132,7 @@ class BundleResult:
     points: np.ndarray  # [P, 3] world positions of the tracks
     tracks: KeypointTracks  # their observations kept after the outlier cut
     report: BundleReport
+    K: np.ndarray  # [3, 3] the intrinsics of the solution (the input's unless the focal length was refined)
 
 
 def _components(num_nodes: int, edges: Sequence[tuple[int, int]]) -> np.ndarray:
@@ -197,10 +222,13 @@ def _rms(r: np.ndarray) -> float:
 
 
 def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K: np.ndarray,
-                  options: BundleOptions | None = None, track_pairs: Sequence[PairPrediction] = ()) -> BundleResult:
+                  options: BundleOptions | None = None, track_pairs: Sequence[PairPrediction] = (),
+                  refine_focal: bool = False) -> BundleResult:
     """The chained poses ``world_from_cam [n, 4, 4]`` refined against the keypoint tracks of ``pairs`` and
-    ``track_pairs`` (module docstring); camera 0 stays where it is. Returns the input unchanged (with
-    ``report.reason``) when the keypoints give no track of two frames seen under ``min_angle_deg``."""
+    ``track_pairs`` (module docstring); camera 0 stays where it is. With ``refine_focal`` the largest group's solve
+    also refines the focal length (``BundleResult.K``; the other groups are solved with it). Returns the input
+    unchanged (with ``report.reason``) when the keypoints give no track of two frames seen under
+    ``min_angle_deg``."""
     options = options or BundleOptions()
     W = np.asarray(world_from_cam, np.float64)
     K = np.asarray(K, np.float64)
@@ -209,7 +237,7 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     def nothing(why: str) -> BundleResult:
         return BundleResult(W.copy(), np.zeros((0, 3)), KeypointTracks(np.zeros(0, int), np.zeros(0, int),
                                                                        np.zeros((0, 2)), 0),
-                            BundleReport(0, 0, 0, 0, float("nan"), float("nan"), float("nan"), 1.0, why))
+                            BundleReport(0, 0, 0, 0, float("nan"), float("nan"), float("nan"), 1.0, why), K.copy())
 
     if n < 2:
         return nothing("fewer than two frames")
@@ -244,10 +272,20 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     solved = W.copy()
     X = np.zeros_like(X0)
     keep = np.zeros(len(tracks.frame), bool)
-    for label in np.unique(group[tracks.frame]):
+    labels, sizes = np.unique(group[tracks.frame], return_counts=True)
+    focal = {}
+    for i, label in enumerate(labels[np.argsort(-sizes, kind="stable")]):  # the largest group first
         obs = group[tracks.frame] == label
-        frames_w, X[_points_of(tracks, obs)], keep[obs] = _solve_group(W, cam_from_world, X0, tracks, obs,
-                                                                       kept_pairs, K, options)
+        solution = _solve_group(W, cam_from_world, X0, tracks, obs, kept_pairs, K, options,
+                                refine_focal=refine_focal and i == 0)
+        if refine_focal and i == 0:
+            f0, f1 = 0.5 * (K[0, 0] + K[1, 1]), float(solution[3][0, 0])
+            if abs(f1 / f0 - 1) <= options.max_focal_change:
+                K = solution[3]
+            else:  # refused: solved again with the focal given
+                solution = _solve_group(W, cam_from_world, X0, tracks, obs, kept_pairs, K, options)
+            focal = {"focal_px_before": float(f0), "focal_px_after": float(K[0, 0])}
+        frames_w, X[_points_of(tracks, obs)], keep[obs], _ = solution
         solved[group == label] = frames_w[group == label]
     final = _placed(solved, group, [*kept_pairs, *kept_tracks], pairs, n)
     # each group moved rigidly by the placement: its points with it
@@ -270,7 +308,8 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
         rms_px_before=before, rms_px_after=_rms(r_px.ravel()),
         median_px_after=float(np.median(np.linalg.norm(r_px, axis=1))),
         scale_change=float(change), pairs_left_out=int(left_out),
-        groups=int(len(np.unique(group[kept.frame]))), track_pairs=len(kept_tracks)))
+        groups=int(len(np.unique(group[kept.frame]))), track_pairs=len(kept_tracks),
+        **focal), K)
 
 
 def _reprojection(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, tracks: KeypointTracks) -> np.ndarray:
@@ -309,23 +348,28 @@ def _points_of(tracks: KeypointTracks, obs: np.ndarray) -> np.ndarray:
     return out
 
 
-def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray, pairs, K, options: BundleOptions):
+def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray, pairs, K, options: BundleOptions,
+                 refine_focal: bool = False):
     """One group of frames (the observations ``obs``): Ceres, the outlier cut, Ceres again, then the similarity
     that puts its first frame where the chain has it and gives it the metres of its keypoint pairs. Returns
-    ``(world_from_cam [n, 4, 4] (the group's frames solved), X [P_group, 3], keep [O_group] bool)``."""
+    ``(world_from_cam [n, 4, 4] (the group's frames solved), X [P_group, 3], keep [O_group] bool, K)``, ``K``
+    refined by both solves with ``refine_focal``."""
     from seqplanes.io.keypoints import ceres_bundle_adjust
 
     sel = _points_of(tracks, obs)
     sub = _subset(tracks, sel)
-    solve = lambda cfw, X, t: ceres_bundle_adjust(  # noqa: E731
-        K, cfw, X, t.frame, t.point, t.xy, loss_scale_px=options.sigma_px, max_iterations=options.max_iterations)
-    first = solve(cam_from_world, X0[sel], sub)
+    solve = lambda K, cfw, X, t: ceres_bundle_adjust(  # noqa: E731
+        K, cfw, X, t.frame, t.point, t.xy, loss_scale_px=options.sigma_px, max_iterations=options.max_iterations,
+        refine_focal=refine_focal)
+    first = solve(K, cam_from_world, X0[sel], sub)
+    K = first.K
     err = np.linalg.norm(_reprojection(K, first.cam_from_world, first.points, sub), axis=1)
     keep = err <= options.max_error_px
     views = np.bincount(sub.point[keep], minlength=sub.num_points)
     keep &= views[sub.point] >= 2
     cut = KeypointTracks(sub.frame[keep], sub.point[keep], sub.xy[keep], sub.num_points)
-    second = solve(first.cam_from_world, first.points, cut) if keep.any() else first
+    second = solve(K, first.cam_from_world, first.points, cut) if keep.any() else first
+    K = second.K
     # what the second solve left far off (or behind a camera) is not a point of the solution either
     Xc_z = np.einsum("oj,oj->o", second.cam_from_world[sub.frame, 2, :3], second.points[sub.point]) \
         + second.cam_from_world[sub.frame, 2, 3]
@@ -342,7 +386,7 @@ def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray,
     out = W.copy()
     out[frames, :3, :3] = R @ Wb[frames, :3, :3]
     out[frames, :3, 3] = s * Wb[frames, :3, 3] @ R.T + t
-    return out, s * second.points @ R.T + t, keep
+    return out, s * second.points @ R.T + t, keep, K
 
 
 def _metric_scale(solved: np.ndarray, chained: np.ndarray, pairs, in_group: np.ndarray) -> float:

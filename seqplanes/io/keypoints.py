@@ -350,22 +350,27 @@ class CeresBundle:
     points: np.ndarray  # [P, 3] world
     usable: bool  # Ceres' verdict on the solution
     iterations_report: str  # Ceres' one-line report
+    K: np.ndarray  # [3, 3] the intrinsics of the solution: the input's, or with the focal length refined
 
 
 def ceres_bundle_adjust(K: np.ndarray, cam_from_world: np.ndarray, points: np.ndarray, frame: np.ndarray,
                         point: np.ndarray, xy: np.ndarray, *, loss_scale_px: float = 1.0, max_iterations: int = 100,
-                        num_threads: int = 1) -> CeresBundle:
+                        num_threads: int = 1, refine_focal: bool = False) -> CeresBundle:
     """COLMAP's bundle adjustment (Ceres, robust soft-L1 loss of scale ``loss_scale_px``) of the cameras
     ``cam_from_world [n, 4, 4]`` and points ``[P, 3]`` against the observations (point ``point[o]`` seen in frame
-    ``frame[o]`` at pixel ``xy[o]``), ``K`` fixed (one ``PINHOLE`` camera); frames without observations are left
-    as they are. The gauge is COLMAP's ``TWO_CAMS_FROM_WORLD`` (one camera and the distance to a second held): the
-    caller brings the result to its own frame and scale."""
+    ``frame[o]`` at pixel ``xy[o]``), ``K`` fixed (one ``PINHOLE`` camera), or with ``refine_focal`` one focal
+    length shared by both axes refined (a ``SIMPLE_PINHOLE`` camera from the mean of ``K``'s two, principal point
+    held); frames without observations are left as they are. The gauge is COLMAP's ``TWO_CAMS_FROM_WORLD`` (one
+    camera and the distance to a second held): the caller brings the result to its own frame and scale."""
     pycolmap = import_pycolmap()
 
     K = np.asarray(K, np.float64)
     n = len(cam_from_world)
     rec = pycolmap.Reconstruction()
-    camera = pinhole_camera(K, max(1, round(2 * K[0, 2])), max(1, round(2 * K[1, 2])))
+    size = max(1, round(2 * K[0, 2])), max(1, round(2 * K[1, 2]))
+    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=size[0], height=size[1],
+                             params=[0.5 * (K[0, 0] + K[1, 1]), K[0, 2], K[1, 2]]) if refine_focal \
+        else pinhole_camera(K, *size)
     camera.camera_id = 1
     rec.add_camera_with_trivial_rig(camera)
     frame, point, xy = np.asarray(frame, np.int64), np.asarray(point, np.int64), np.asarray(xy, np.float64)
@@ -389,7 +394,8 @@ def ceres_bundle_adjust(K: np.ndarray, cam_from_world: np.ndarray, points: np.nd
         track.add_elements([pycolmap.TrackElement(int(frame[o]) + 1, int(index_in_frame[o])) for o in obs])
         ids.append(rec.add_point3D(np.asarray(points[p], np.float64), track))
     options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
+    options.refine_focal_length = bool(refine_focal)
+    options.refine_principal_point = options.refine_extra_params = False
     options.print_summary = False
     options.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
     options.ceres.loss_function_scale = float(loss_scale_px)
@@ -398,11 +404,15 @@ def ceres_bundle_adjust(K: np.ndarray, cam_from_world: np.ndarray, points: np.nd
     config = pycolmap.BundleAdjustmentConfig()
     for i in observed:
         config.add_image(int(i) + 1)
-    config.set_constant_cam_intrinsics(1)
+    if not refine_focal:
+        config.set_constant_cam_intrinsics(1)
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
     out = np.array(cam_from_world, np.float64, copy=True)
     for i in observed:
         out[i, :3, :4] = rec.image(int(i) + 1).cam_from_world().matrix()
     X = np.array([rec.point3D(pid).xyz for pid in ids], np.float64).reshape(-1, 3)
-    return CeresBundle(out, X, bool(summary.is_solution_usable()), str(summary.brief_report()))
+    K_out = K.copy()
+    if refine_focal:
+        K_out[0, 0] = K_out[1, 1] = float(rec.camera(1).params[0])
+    return CeresBundle(out, X, bool(summary.is_solution_usable()), str(summary.brief_report()), K_out)
