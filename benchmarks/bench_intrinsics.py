@@ -4,8 +4,8 @@
         [--max-homography-share 0.9] [--max-features 1024] [SEQ ...]
 
 For each sequence (``examples/room``, the shared TUM frames, the shared HoloLens office; K known, hidden from the
-estimators) the same keypoints and general pairs (``seqplanes.calibration``, at most ``--max-frames`` frames spread
-over the sequence) feed each method:
+estimators) the same keypoints and general pairs (``seqplanes.features.calibration``, at most ``--max-frames`` frames
+spread over the sequence) feed each method:
 
 * ``sweep``: the Mendonca-Cipolla essential criterion summed over the pairs' fundamental matrices, swept over f;
 * ``sweep + BA`` (what ships): the sweep, then COLMAP's incremental mapper with focal refinement started there,
@@ -45,8 +45,8 @@ SEQUENCES = {
 
 
 def _view_graph_focal(keypoints, pairs, prior, width, height, seed):
-    from seqplanes.calibration import write_database
-    from seqplanes.io.keypoints import import_pycolmap
+    from seqplanes.features.calibration import write_database
+    from seqplanes.features.sift import import_pycolmap
 
     pycolmap = import_pycolmap()
     with tempfile.TemporaryDirectory() as tmp:
@@ -62,9 +62,9 @@ def _view_graph_focal(keypoints, pairs, prior, width, height, seed):
 
 
 def run(name: str, spec: dict, settings: dict) -> dict:
-    from seqplanes import calibration as cal
+    from seqplanes.features import calibration as cal
+    from seqplanes.features.sift import SiftMatcher, import_pycolmap
     from seqplanes.io.frames import read_frames
-    from seqplanes.io.keypoints import SiftMatcher, import_pycolmap
 
     pycolmap = import_pycolmap()
     pycolmap.logging.minloglevel = 2
@@ -127,7 +127,7 @@ def run(name: str, spec: dict, settings: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    from seqplanes.io.keypoints import SiftOptions
+    from seqplanes.features.sift import SiftOptions
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("sequences", nargs="*", help=f"of {sorted(SEQUENCES)} (default: all)")

@@ -41,8 +41,8 @@ SETTINGS = {
 
 def run(setting: dict, seq: dict) -> dict:
     from seqplanes import geometry as g
+    from seqplanes.features.sift import SiftMatcher, SiftOptions
     from seqplanes.io.frames import read_frames
-    from seqplanes.io.keypoints import SiftMatcher, SiftOptions
 
     opts = {k: v for k, v in seq.items() if k != "path"}
     frames = read_frames(seq["path"], **{k: (str(v) if isinstance(v, Path) else v) for k, v in opts.items()})

@@ -38,10 +38,10 @@ import json, sys, time
 import psutil
 stage, seq, out, keep = sys.argv[1:5]
 from seqplanes import cli
-from seqplanes.fusion.verify import VerifyOptions
+from seqplanes.features.verify import VerifyOptions
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import ReconstructOptions, predict
-from seqplanes.synth.oracle import OraclePredictor
+from seqplanes.predictors.oracle import OraclePredictor
 base = psutil.Process().memory_info().rss
 t = time.perf_counter()
 if stage == "stream":

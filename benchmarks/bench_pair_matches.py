@@ -26,8 +26,8 @@ sys.path.insert(0, str(ROOT))
 def pair_rows(frames, options) -> list[dict]:
     """One row per adjacent pair of ``frames`` (``types.Frames`` with ground truth)."""
     from seqplanes import geometry as g
-    from seqplanes.fusion import verify
-    from seqplanes.io.keypoints import SiftMatcher
+    from seqplanes.features import verify
+    from seqplanes.features.sift import SiftMatcher
 
     sift = SiftMatcher(options)
     octave = options.octave_for(frames.width, frames.height)
@@ -50,8 +50,8 @@ def pair_rows(frames, options) -> list[dict]:
 
 
 def main() -> None:
+    from seqplanes.features.sift import SiftOptions
     from seqplanes.io.frames import read_frames
-    from seqplanes.io.keypoints import SiftOptions
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sequence", type=Path, help="a sequence folder with poses, or a folder of images")

@@ -57,7 +57,7 @@ def _network_predictor(weights: str | None, preset: str, size: tuple[int, int]):
     from seqplanes.model import weights as W
     from seqplanes.model.config import ModelConfig
     from seqplanes.model.network import Network
-    from seqplanes.model.predictor import NetworkPredictor
+    from seqplanes.predictors.network import NetworkPredictor
 
     if weights:
         network = W.load(weights)
@@ -81,7 +81,7 @@ def _run_one(args) -> None:
     from seqplanes.fusion.refine import RefineOptions
     from seqplanes.io.frames import read_frames
     from seqplanes.pipeline import ReconstructOptions, reconstruct
-    from seqplanes.synth.oracle import OraclePredictor
+    from seqplanes.predictors.oracle import OraclePredictor
 
     torch.set_num_threads(args.threads)
     frames = read_frames(args.seq, max_frames=args.n)
@@ -180,7 +180,7 @@ def encode_once(args) -> None:
 
     from seqplanes import geometry
     from seqplanes.io.frames import read_frames
-    from seqplanes.model.predictor import resize_image
+    from seqplanes.predictors.network import resize_image
 
     torch.set_num_threads(args.threads)
     size = _size(args.size)
@@ -286,8 +286,8 @@ def quality(args) -> None:
     from seqplanes.eval.metrics import relative_pose_errors, rotation_stats, translation_stats
     from seqplanes.eval.scene_depth import scene_depth
     from seqplanes.pipeline import PREDICTION_FIELDS, fuse, predict
+    from seqplanes.predictors.oracle import OraclePredictor, gt_ids_by_iou, track_scores
     from seqplanes.synth.assets import find_catalog
-    from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
     from seqplanes.synth.writer import render_sequence
     from seqplanes.types import Frames
 

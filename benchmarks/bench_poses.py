@@ -60,8 +60,8 @@ def _median(v):
 
 def run_group(name: str, specs: list[dict], mode: str, predictor, bridge: bool = True, bundle: bool = False) -> dict:
     from seqplanes import pipeline
+    from seqplanes.features.verify import VerifyOptions
     from seqplanes.fusion.bundle import BundleOptions
-    from seqplanes.fusion.verify import VerifyOptions
     from seqplanes.io.frames import read_frames
 
     rot, tdir, scale, ates, sources, tracks, secs, bridges = [], [], [], [], {}, [], [], 0
@@ -106,7 +106,7 @@ def main(argv=None) -> None:
     import torch
 
     from seqplanes.model import weights as W
-    from seqplanes.model.predictor import NetworkPredictor
+    from seqplanes.predictors.network import NetworkPredictor
 
     pycolmap.logging.minloglevel = 2
     torch.set_num_threads(1)

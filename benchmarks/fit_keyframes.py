@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from seqplanes import geometry as g  # noqa: E402
 from seqplanes.io.frames import read_frames  # noqa: E402
-from seqplanes.keyframes import KeyframeOptions, MotionTracker, mean_difference, sharpness  # noqa: E402
+from seqplanes.io.keyframes import KeyframeOptions, MotionTracker, mean_difference, sharpness  # noqa: E402
 
 OPTIONS = KeyframeOptions()
 

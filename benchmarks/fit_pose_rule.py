@@ -1,4 +1,4 @@
-"""Fit and validate the pose choice rule of ``seqplanes.fusion.verify`` on synthetic pairs (never on real frames).
+"""Fit and validate the pose choice rule of ``seqplanes.features.verify`` on synthetic pairs (never on real frames).
 
     python benchmarks/fit_pose_rule.py collect --out runs/rule/fit.jsonl --seed 7000 [--sequences 6]
     python benchmarks/fit_pose_rule.py collect --out runs/rule/val.jsonl --seed 7200
@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 THRESHOLDS_DEG = (1.0, 2.0, 5.0, 10.0, 15.0, 30.0)
-NETWORK_SHARE = 0.9  # VerifyOptions().network_share: _pick mirrors fusion.verify.choose_pose's rule
+NETWORK_SHARE = 0.9  # VerifyOptions().network_share: _pick mirrors features.verify.choose_pose's rule
 
 
 def _flatten(image: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -63,11 +63,11 @@ def collect(args) -> None:
     import torch
 
     from seqplanes import geometry as g
-    from seqplanes.fusion.verify import VerifyOptions, choose_pose
+    from seqplanes.features.sift import SiftMatcher, SiftOptions
+    from seqplanes.features.verify import VerifyOptions, choose_pose
     from seqplanes.io.frames import read_frames
-    from seqplanes.io.keypoints import SiftMatcher, SiftOptions
     from seqplanes.model import weights as W
-    from seqplanes.model.predictor import NetworkPredictor
+    from seqplanes.predictors.network import NetworkPredictor
     from seqplanes.synth.writer import render_sequence, write_sequence
 
     pycolmap.logging.minloglevel = 2
@@ -130,7 +130,7 @@ def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement
     """Rotation error of the pose the rule picks (``min_inliers=None``: network only; ``-1``: keypoints whenever
     RANSAC found a pose), with the pipeline's retry on the second octave (``pipeline.verify_pair``): a pair the first
     octave leaves to the network, or poses on fewer than ``retry_below`` inliers, is verified with the second octave
-    too and keeps the keypoint pose with more inliers (``fusion.verify.stronger``). A keypoint pose on fewer than
+    too and keeps the keypoint pose with more inliers (``features.verify.stronger``). A keypoint pose on fewer than
     ``weak_below`` inliers is not taken more than ``weak_max_deg`` from the network's rotation (the weak-pose veto)."""
     if min_inliers is None:
         return rec["net_rot"]
@@ -151,7 +151,7 @@ def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement
 
 def _accepted(o: dict, min_inliers: int, min_ratio: float, max_disagreement: float, weak_below: int = 0,
               weak_max_deg: float = 180.0) -> bool:
-    """Whether the rule takes one octave's keypoint pose (mirrors ``fusion.verify.choose_pose``)."""
+    """Whether the rule takes one octave's keypoint pose (mirrors ``features.verify.choose_pose``)."""
     return (o["kp_rot"] is not None and o["kp_inliers"] >= min_inliers and o["kp_inliers"] >= min_ratio * o["matches"]
             and o["net_inliers"] < NETWORK_SHARE * o["kp_inliers"] and o["kp_net_deg"] <= max_disagreement
             and not (o["kp_inliers"] < weak_below and o["kp_net_deg"] > weak_max_deg))

@@ -44,7 +44,7 @@ def main() -> None:
 
     from seqplanes.eval import benchmark, plots
     from seqplanes.model import weights
-    from seqplanes.model.predictor import NetworkPredictor
+    from seqplanes.predictors.network import NetworkPredictor
     from seqplanes.train.loop import checkpoint_dirs, read_metrics
 
     torch.set_num_threads(args.threads)

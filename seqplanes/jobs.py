@@ -27,9 +27,9 @@ import os
 import tempfile
 import time
 
-from seqplanes import calibration
 from seqplanes.errors import InputError
 from seqplanes.eval.options import DEFAULT_ALIGNMENT, DEFAULT_THETA, theta_for
+from seqplanes.features import calibration
 from seqplanes.io.atomic import remove_created_dirs_on_error
 from seqplanes.io.export import ScenePaths, write_all
 from seqplanes.io.frames import read_frames
@@ -45,14 +45,14 @@ def load_predictor(weights: str | os.PathLike | None = None, *, input_size: tupl
     shipped default) at ``input_size`` (default: the size the weights were trained at), or, with
     ``oracle_frames``, the ground truth of that synthetic sequence (testing and diagnostics)."""
     if oracle_frames is not None:
-        from seqplanes.synth.oracle import OraclePredictor
+        from seqplanes.predictors.oracle import OraclePredictor
 
         try:
             return OraclePredictor.from_frames(oracle_frames), "oracle"
         except InputError as e:  # `oracle`: the CLI shows its flag (cli.LIBRARY_FLAGS)
             raise InputError(f"`oracle` needs a synthetic sequence: {e}; or drop `oracle`") from None
     from seqplanes.model import weights as w
-    from seqplanes.model.predictor import NetworkPredictor
+    from seqplanes.predictors.network import NetworkPredictor
 
     name = weights or w.DEFAULT_WEIGHTS
     network = w.load(name)
@@ -176,7 +176,7 @@ def _reconstruct_frames(frames: Frames, paths: ScenePaths, *, options, weights, 
     if oracle:
         predictor, name = load_predictor(oracle_frames=frames)
         if options is None:
-            from seqplanes.fusion.verify import VerifyOptions
+            from seqplanes.features.verify import VerifyOptions
 
             options = ReconstructOptions(verify=VerifyOptions(poses="network"))
     else:
@@ -318,7 +318,7 @@ def evaluate_pairs(
     or auto (verified as ``reconstruct`` does); ``oracle`` scores the ground truth itself (a check of the benchmark).
     Returns the summary (``config`` added to what it records)."""
     from seqplanes.eval import benchmark
-    from seqplanes.fusion.verify import VerifyOptions
+    from seqplanes.features.verify import VerifyOptions
 
     theta = theta_for(getattr(pairs, "dataset_name", None)) if theta is None else theta
     predictor, name = _evaluation_predictor(oracle, pairs=pairs, weights=weights, input_size=input_size, theta=theta,
@@ -381,7 +381,7 @@ def evaluate_scene(
 def _evaluate_views(seq, data, *, weights, input_size, theta, oracle, options, max_frames, align, device, config,
                     progress) -> dict:
     from seqplanes.eval import sequence
-    from seqplanes.fusion.verify import VerifyOptions
+    from seqplanes.features.verify import VerifyOptions
 
     theta = DEFAULT_THETA if theta is None else theta
     if oracle:

@@ -21,6 +21,15 @@ import numpy as np
 
 from seqplanes import validate
 from seqplanes.errors import InputError
+from seqplanes.features.sift import SiftMatcher, SiftOptions, grey_uint8
+from seqplanes.features.verify import (
+    POSE_SOURCES,
+    VerifyOptions,
+    choose_pose,
+    keypoint_posed,
+    needs_retry,
+    stronger,
+)
 from seqplanes.fusion.adjust import AdjustOptions, adjust_poses_and_planes
 from seqplanes.fusion.bundle import (
     BundleOptions,
@@ -52,16 +61,7 @@ from seqplanes.fusion.refine import RefineOptions, refine_pair_pose
 from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.texture import TextureOptions, texture_planes
 from seqplanes.fusion.tracks import build_tracks, pair_partners
-from seqplanes.fusion.verify import (
-    POSE_SOURCES,
-    VerifyOptions,
-    choose_pose,
-    keypoint_posed,
-    needs_retry,
-    stronger,
-)
 from seqplanes.fusion.visibility import VisibilityOptions, drop_see_through, drop_single_frame
-from seqplanes.io.keypoints import SiftMatcher, SiftOptions, grey_uint8
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import (
     FramePlanes,
@@ -110,8 +110,8 @@ class ReconstructOptions:
 
     # prediction stage (:func:`predict`)
     extra_pairs: tuple[int, ...] = ()  # offsets k >= 2: pair (i, i + k) as extra edges besides (i, i + 1)
-    verify: VerifyOptions = field(default_factory=VerifyOptions)  # per-pair keypoint verification (fusion/verify.py)
-    sift: SiftOptions = field(default_factory=SiftOptions)  # keypoints of every frame (io/keypoints.py)
+    verify: VerifyOptions = field(default_factory=VerifyOptions)  # per-pair keypoint verification (features/verify.py)
+    sift: SiftOptions = field(default_factory=SiftOptions)  # keypoints of every frame (features/sift.py)
     simplify_px: float = 1.0  # mask outline tolerance, pixels of the segmentation
     min_outline_px: float = 4.0  # mask parts and holes smaller than this are dropped
     keep_frame_planes: bool = True  # keep every frame's FramePlanes in Scene.frame_planes (rerun, previews)
@@ -207,9 +207,9 @@ class FrameFeatures:
 def verify_pair(pair: PairPrediction, sift: SiftMatcher, *, feats_a: FrameFeatures, feats_b: FrameFeatures,
                 planes_a: FramePlanes, K_a: np.ndarray, K_b: np.ndarray, size_a: tuple[int, int],
                 options: VerifyOptions) -> PairPrediction:
-    """The pair with its pose chosen by :func:`~seqplanes.fusion.verify.choose_pose` (``size_a = (W, H)`` of frame
+    """The pair with its pose chosen by :func:`~seqplanes.features.verify.choose_pose` (``size_a = (W, H)`` of frame
     a's image); a pair the default keypoints leave to the network or pose on few inliers
-    (:func:`~seqplanes.fusion.verify.needs_retry`) is verified once more with the finer keypoints of
+    (:func:`~seqplanes.features.verify.needs_retry`) is verified once more with the finer keypoints of
     ``SiftOptions.retry_first_octave`` and keeps the stronger result. The pipeline and ``seqplanes evaluate --poses``
     both verify through this."""
     octaves = [feats_a.octave]
@@ -657,8 +657,8 @@ def reconstruct(
 
     Args:
         frames: the input (``frames.images[i]`` is ``[H, W, 3]`` uint8, read lazily), ``frames.K`` its intrinsics.
-        predictor: per-frame ``encode`` and per-pair ``pair`` (``model.predictor.NetworkPredictor``, or
-            ``synth.oracle.OraclePredictor`` for ground truth).
+        predictor: per-frame ``encode`` and per-pair ``pair`` (``predictors.network.NetworkPredictor``, or
+            ``predictors.oracle.OraclePredictor`` for ground truth).
         options: :class:`ReconstructOptions` (or one of :data:`PRESETS`).
         progress: optional ``progress(iterable, desc=, total=)`` wrapper (the CLI passes tqdm).
 

@@ -125,7 +125,7 @@ class MatchedPixels:
 
 @dataclass(frozen=True)
 class TwoViewHypotheses:
-    """What keypoints say about a pair (output of ``io.keypoints.SiftMatcher.hypotheses``), frames a then b.
+    """What keypoints say about a pair (output of ``features.sift.SiftMatcher.hypotheses``), frames a then b.
 
     Poses have a unit-norm translation (a calibrated two-view geometry fixes its direction only); ``None`` where
     RANSAC found no model (too few matches, texture-less views).
@@ -140,7 +140,7 @@ class TwoViewHypotheses:
 
 @dataclass(frozen=True)
 class PoseEvidence:
-    """Why a pair has the pose it has (``fusion.verify.choose_pose``); recorded per pair in scene.json."""
+    """Why a pair has the pose it has (``features.verify.choose_pose``); recorded per pair in scene.json."""
 
     source: str  # network | keypoints | keypoints-rotation (keypoint rotation, network translation)
     reason: str  # one short phrase
@@ -239,7 +239,7 @@ class SequencePredictions:
     options: dict = field(default_factory=dict)  # the prediction-stage options, as asdict gives them
     timings: dict = field(default_factory=dict)  # stage name -> seconds of the prediction stage ("total" of it too)
     # keypoint-only pairs (i - k, i), 2 <= k <= SiftOptions.track_window, that only feed the bundle adjustment's
-    # tracks: the essential matrix's pose (|t| = 1) and its inliers as evidence (io.keypoints.SiftMatcher.track_pair)
+    # tracks: the essential matrix's pose (|t| = 1) and its inliers as evidence (features.sift.SiftMatcher.track_pair)
     track_pairs: tuple[PairPrediction, ...] = ()
 
     @property

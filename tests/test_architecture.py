@@ -12,10 +12,10 @@ PKG = Path(__file__).resolve().parents[1] / "seqplanes"
 LAYERS = {
     "types": 0, "geometry": 0, "errors": 0, "validate": 0, "samples": 0, "progress": 0,
     "__init__": 6,  # the package only re-exports the job API (seqplanes.reconstruct_folder), lazily
-    "synth": 1, "datasets": 1, "io.frames": 1, "io.atomic": 1, "io.keypoints": 1, "io.paths": 1,
-    "io.sequence_folder": 1, "calibration": 1, "io.video": 1, "keyframes": 1,
+    "synth": 1, "datasets": 1, "io.frames": 1, "io.atomic": 1, "features": 1, "io.paths": 1,
+    "io.sequence_folder": 1, "io.video": 1, "io.keyframes": 1,
     "model": 2,
-    "train": 3, "eval.metrics": 3, "eval.plots": 3, "eval.tables": 3, "fusion": 3, "synth.oracle": 3,
+    "train": 3, "eval.metrics": 3, "eval.plots": 3, "eval.tables": 3, "fusion": 3, "predictors": 3,
     "pipeline": 4,
     "io": 5, "eval": 5,
     "jobs": 6,  # one library call per job (reconstruct_folder, ...), what the CLI calls

@@ -13,9 +13,9 @@ from seqplanes import geometry as g
 from seqplanes.cli import main
 from seqplanes.eval import mesh_metrics as mm
 from seqplanes.eval import scene_depth as sd
-from seqplanes.fusion.verify import VerifyOptions
+from seqplanes.features.verify import VerifyOptions
 from seqplanes.pipeline import ReconstructOptions, reconstruct
-from seqplanes.synth.oracle import OraclePredictor
+from seqplanes.predictors.oracle import OraclePredictor
 from seqplanes.synth.writer import render_sequence, write_sequence
 from seqplanes.types import Frames, PlaneTrack
 

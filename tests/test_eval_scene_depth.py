@@ -11,9 +11,9 @@ import pytest
 from seqplanes import geometry as g
 from seqplanes.eval import metrics as em
 from seqplanes.eval import scene_depth as sd
-from seqplanes.fusion.verify import VerifyOptions
+from seqplanes.features.verify import VerifyOptions
 from seqplanes.pipeline import ReconstructOptions, reconstruct
-from seqplanes.synth.oracle import OraclePredictor
+from seqplanes.predictors.oracle import OraclePredictor
 from seqplanes.synth.render import RoomRenderer
 from seqplanes.synth.writer import render_sequence, texel_for
 from seqplanes.types import Frames

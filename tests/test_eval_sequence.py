@@ -16,10 +16,10 @@ from seqplanes.cli import main
 from seqplanes.errors import InputError
 from seqplanes.eval import metrics as em
 from seqplanes.eval import sequence as es
-from seqplanes.fusion.verify import VerifyOptions
+from seqplanes.features.verify import VerifyOptions
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import ReconstructOptions
-from seqplanes.synth.oracle import OraclePredictor
+from seqplanes.predictors.oracle import OraclePredictor
 from seqplanes.synth.writer import render_sequence, write_sequence
 
 SIZE = (128, 96)

@@ -238,7 +238,7 @@ def test_reconstruct_with_bundle_adjustment_records_it():
     which brings every consecutive rotation within 0.2 deg and reports what it solved (on by default)."""
     from seqplanes.io.frames import read_frames
     from seqplanes.pipeline import ReconstructOptions, reconstruct
-    from seqplanes.synth.oracle import OraclePredictor
+    from seqplanes.predictors.oracle import OraclePredictor
 
     frames = read_frames("examples/room", max_frames=5)
     noisy = OraclePredictor.from_frames(frames, pose_noise_deg=5.0, seed=1)
@@ -335,8 +335,8 @@ def test_a_keypoint_pair_that_disagrees_with_the_chain_is_left_out(walk):
 def test_track_pair_of_two_room_frames_is_their_essential_matrix():
     """SiftMatcher.track_pair on examples/room frames 0 and 2: inliers of one essential matrix, its rotation the
     true one; no evidence of a scale (|t| = 1, scale_m 0)."""
+    from seqplanes.features.sift import SiftMatcher
     from seqplanes.io.frames import read_frames
-    from seqplanes.io.keypoints import SiftMatcher
 
     frames = read_frames("examples/room", max_frames=3)
     sift = SiftMatcher()
@@ -356,11 +356,11 @@ def test_track_pairs_are_predicted_saved_and_read_back(tmp_path):
     track pair names a frame it lacks is refused, and track_window 1 makes none."""
     import dataclasses
 
+    from seqplanes.features.sift import SiftOptions
     from seqplanes.io.frames import read_frames
-    from seqplanes.io.keypoints import SiftOptions
     from seqplanes.io.predictions import read_predictions, write_predictions
     from seqplanes.pipeline import ReconstructOptions, predict
-    from seqplanes.synth.oracle import OraclePredictor
+    from seqplanes.predictors.oracle import OraclePredictor
 
     frames = read_frames("examples/room", max_frames=4)
     oracle = OraclePredictor.from_frames(frames, pose_noise_deg=2.0, seed=3)

@@ -200,7 +200,7 @@ class Case:
 def _patch(target: str, value) -> Callable[[pytest.MonkeyPatch], None]:
     def apply(mp: pytest.MonkeyPatch) -> None:
         if target == "oracle.encode":
-            from seqplanes.synth.oracle import OraclePredictor
+            from seqplanes.predictors.oracle import OraclePredictor
 
             mp.setattr(OraclePredictor, "encode", value(OraclePredictor.encode))
         else:

@@ -298,7 +298,7 @@ def test_per_pixel_planes_do_not_outlive_the_streaming_window(inputs, tmp_path, 
     import weakref
 
     from seqplanes import jobs
-    from seqplanes.synth.oracle import OraclePredictor
+    from seqplanes.predictors.oracle import OraclePredictor
 
     made = []  # weak references to every FramePlanes the predictor made (a frozen dataclass: not hashable)
     encode = OraclePredictor.encode

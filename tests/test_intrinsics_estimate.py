@@ -13,10 +13,10 @@ from _io_helpers import exif_bytes as _exif
 from _io_helpers import exif_jpeg as _jpeg
 from PIL import Image
 
-from seqplanes import calibration, cli, geometry
 from seqplanes.errors import InputError
+from seqplanes.features import calibration, cli, geometry
+from seqplanes.features.sift import SiftOptions
 from seqplanes.io.frames import FULL_FRAME_DIAGONAL_MM, read_frames
-from seqplanes.io.keypoints import SiftOptions
 
 ROOM = Path(__file__).resolve().parents[1] / "examples" / "room"
 

@@ -145,7 +145,7 @@ def test_frames_without_exif_beside_frames_with_it(tmp_path, caplog):
 
 
 # --------------------------------------------------------------------------------------------------
-# the order of the sources: --intrinsics > --fov > cameras.json > EXIF > estimated (calibration.py)
+# the order of the sources: --intrinsics > --fov > cameras.json > EXIF > estimated (features/calibration.py)
 # --------------------------------------------------------------------------------------------------
 
 

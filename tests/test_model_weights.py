@@ -13,7 +13,7 @@ from seqplanes.errors import InputError
 from seqplanes.model import weights
 from seqplanes.model.config import ModelConfig
 from seqplanes.model.network import Network
-from seqplanes.model.predictor import NetworkPredictor, resize_image
+from seqplanes.predictors.network import NetworkPredictor, resize_image
 
 
 def _net(seed: int = 0, **overrides) -> Network:
@@ -173,7 +173,7 @@ def test_every_shipped_weights_file_has_a_card_and_sees_the_example_room():
     from seqplanes.eval.metrics import depth_scores
     from seqplanes.geometry import nearest_resize
     from seqplanes.io.frames import read_frames
-    from seqplanes.model.predictor import NetworkPredictor
+    from seqplanes.predictors.network import NetworkPredictor
 
     names = weights.shipped_weights()
     assert weights.DEFAULT_WEIGHTS in names and {"seqplanes-cpu-v6", "seqplanes-cpu-v7"} <= set(names)

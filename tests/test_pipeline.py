@@ -13,16 +13,16 @@ from _io_helpers import assert_same_pairs
 
 from seqplanes import geometry
 from seqplanes.errors import InputError
+from seqplanes.features.verify import VerifyOptions
 from seqplanes.fusion.adjust import AdjustOptions
 from seqplanes.fusion.bundle import BundleOptions
 from seqplanes.fusion.merge import ExtentOptions, MergeOptions
 from seqplanes.fusion.multiview import MultiviewOptions
 from seqplanes.fusion.point_planes import PointPlaneOptions
 from seqplanes.fusion.refine import RefineOptions
-from seqplanes.fusion.verify import VerifyOptions
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import PRESETS, ReconstructOptions, Timings, fuse, predict, reconstruct
-from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
+from seqplanes.predictors.oracle import OraclePredictor, gt_ids_by_iou, track_scores
 from seqplanes.synth.writer import render_sequence, write_sequence
 from seqplanes.types import Frames, PairPrediction
 
@@ -482,7 +482,7 @@ def test_a_bridge_posed_on_no_inliers_under_keypoint_poses_stores_no_plane_hits(
     kept (keypoint-posed), and its plane hits, ``None`` without inliers, were stored unguarded: ``hits`` then held a
     ``None`` that the bundle adjustment and the predictions file read as a PlaneHits (``reconstruct`` exit 1)."""
     import seqplanes.pipeline as pipeline
-    from seqplanes.fusion.verify import choose_pose
+    from seqplanes.features.verify import choose_pose
     from seqplanes.io.predictions import read_predictions, write_predictions
     from seqplanes.types import MatchedPixels, PlaneHits, TwoViewHypotheses
 

@@ -6,6 +6,16 @@ import pytest
 
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
+from seqplanes.features.verify import (
+    VerifiedPose,
+    VerifyOptions,
+    choose_pose,
+    needs_retry,
+    rotation_residual_px,
+    sampson_distance,
+    stronger,
+    triangulate,
+)
 from seqplanes.fusion.merge import FrameSummary
 from seqplanes.fusion.point_planes import (
     PlaneHits,
@@ -17,16 +27,6 @@ from seqplanes.fusion.point_planes import (
     with_keypoint_matches,
 )
 from seqplanes.fusion.scale import consistent_scales
-from seqplanes.fusion.verify import (
-    VerifiedPose,
-    VerifyOptions,
-    choose_pose,
-    needs_retry,
-    rotation_residual_px,
-    sampson_distance,
-    stronger,
-    triangulate,
-)
 from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction, PoseEvidence, TrackPlane, TwoViewHypotheses
 
 W, H = 640, 480
@@ -237,7 +237,7 @@ class _OctaveSift:
     """Stands in for SiftMatcher in verify_pair: hypotheses by octave, and which octaves were asked for."""
 
     def __init__(self, by_octave):
-        from seqplanes.io.keypoints import SiftOptions
+        from seqplanes.features.sift import SiftOptions
 
         self.options = SiftOptions()
         self.by_octave = by_octave
@@ -405,8 +405,8 @@ def test_keypoint_pose_on_rendered_frames_and_a_textureless_pair():
     mean colour (texture-less walls) and a blank pair."""
     from PIL import Image
 
+    from seqplanes.features.sift import SiftMatcher
     from seqplanes.io.frames import read_frames
-    from seqplanes.io.keypoints import SiftMatcher
 
     frames = read_frames("examples/room")
     sift = SiftMatcher()
@@ -450,7 +450,7 @@ def test_reconstruct_verifies_pairs_and_records_the_pose_source(tmp_path):
     from seqplanes.io.frames import read_frames
     from seqplanes.io.scene_json import read_scene_json, write_scene_json
     from seqplanes.pipeline import ReconstructOptions, reconstruct
-    from seqplanes.synth.oracle import OraclePredictor
+    from seqplanes.predictors.oracle import OraclePredictor
 
     frames = read_frames("examples/room", max_frames=5)
     noisy = OraclePredictor.from_frames(frames, pose_noise_deg=5.0, seed=1)
@@ -490,7 +490,7 @@ def test_a_network_posed_pair_is_bridged_by_keypoints(tmp_path):
     from seqplanes.io.frames import read_frames
     from seqplanes.io.scene_json import read_scene_json, write_scene_json
     from seqplanes.pipeline import ReconstructOptions, reconstruct
-    from seqplanes.synth.oracle import OraclePredictor
+    from seqplanes.predictors.oracle import OraclePredictor
 
     frames = read_frames("examples/room", max_frames=5)
     images = [frames.images[i] for i in range(5)]
@@ -517,7 +517,7 @@ def test_a_network_posed_pair_is_bridged_by_keypoints(tmp_path):
 
 
 def test_small_images_start_sift_at_octave_minus_one():
-    from seqplanes.io.keypoints import SiftOptions
+    from seqplanes.features.sift import SiftOptions
 
     o = SiftOptions()
     assert o.octave_for(256, 192) == -1 and o.octave_for(384, 511) == -1  # longer side under 512
@@ -553,8 +553,8 @@ def test_frame_features_of_a_small_image_are_finer():
     """examples/room frame 0 at 256x192: the default keypoints are octave -1's, at least twice octave 0's count."""
     from PIL import Image
 
+    from seqplanes.features.sift import SiftMatcher
     from seqplanes.io.frames import read_frames
-    from seqplanes.io.keypoints import SiftMatcher
     from seqplanes.pipeline import FrameFeatures
 
     image = np.asarray(Image.fromarray(read_frames("examples/room").images[0]).resize((256, 192)))
@@ -568,8 +568,8 @@ def test_frame_features_of_a_small_image_are_finer():
 def test_sift_peak_threshold_and_dsp_reach_the_extractor():
     """A lower SIFT contrast threshold finds more keypoints on the same image (the option reaches pycolmap); DSP
     descriptors keep the keypoints; bad values are refused."""
+    from seqplanes.features.sift import SiftMatcher, SiftOptions
     from seqplanes.io.frames import read_frames
-    from seqplanes.io.keypoints import SiftMatcher, SiftOptions
 
     image = read_frames("examples/room").images[0]
     n_default = len(SiftMatcher().extract(image))

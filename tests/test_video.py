@@ -14,8 +14,8 @@ from seqplanes import cli
 from seqplanes.errors import InputError
 from seqplanes.io import scene_json
 from seqplanes.io.frames import read_frames
+from seqplanes.io.keyframes import BLURRED, DUPLICATE, KeyframeOptions, KeyframeSelector, MotionTracker, sharpness
 from seqplanes.io.video import _display_rotation, decode_frames, is_video_file, probe_video, write_video
-from seqplanes.keyframes import BLURRED, DUPLICATE, KeyframeOptions, KeyframeSelector, MotionTracker, sharpness
 
 ROOM = Path(__file__).resolve().parents[1] / "examples" / "room"
 
@@ -263,7 +263,7 @@ def test_a_bad_video_is_refused_in_one_line_and_nothing_is_written(bad_videos, k
 
 
 def test_without_k_a_video_gets_its_focal_length_from_the_frames(tmp_path, capsys):
-    from seqplanes import calibration
+    from seqplanes.features import calibration
 
     room = read_frames(ROOM)
     clip = write_video(tmp_path / "room.mp4", (room.images[i] for i in range(len(room))), fps=10)

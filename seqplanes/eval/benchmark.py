@@ -19,8 +19,8 @@ import numpy as np
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
 from seqplanes.eval import metrics as em
-from seqplanes.fusion.verify import POSE_SOURCES, VerifyOptions
-from seqplanes.io.keypoints import SiftMatcher
+from seqplanes.features.sift import SiftMatcher
+from seqplanes.features.verify import POSE_SOURCES, VerifyOptions
 from seqplanes.io.sequence_folder import SequenceFolder
 from seqplanes.pipeline import FrameFeatures, verify_pair
 from seqplanes.progress import Progress, no_progress

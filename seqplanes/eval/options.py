@@ -11,7 +11,7 @@ Alignment = Literal["views", "orientations", "centres"]
 ALIGNMENTS: tuple[str, ...] = get_args(Alignment)
 DEFAULT_ALIGNMENT: Alignment = "views"
 
-# The correspondence threshold theta of the pair inference (``model.predictor.NetworkPredictor.theta``) each public
+# The correspondence threshold theta of the pair inference (``predictors.network.NetworkPredictor.theta``) each public
 # split is evaluated at, the paper's: Matterport3D 0.08, ScanNetv2 0.17; every other input (synthetic pairs, sequence
 # folders, ScanNetv1's single views, the scene protocol) the ScanNetv2 value, NetworkPredictor's default.
 THETA_BY_DATASET: dict[str, float] = {"scannetv2": 0.17, "mp3d": 0.08}

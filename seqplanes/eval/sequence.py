@@ -96,8 +96,8 @@ def read_video_views(path: str | Path, video: str | Path, *, stride: int | None 
     (by content, or ``stride`` / ``fps``, at most ``max_frames``; with the folder's K), matched to the folder's
     ground truth by ``video_frame``; the views are the folder's frames up to the last one used. The used frames
     carry the folder's names, poses, depth and plane ids. Close ``used.images`` when done (the frame cache)."""
+    from seqplanes.io.keyframes import KeyframeOptions
     from seqplanes.io.video import read_video
-    from seqplanes.keyframes import KeyframeOptions
 
     folder = read_frames(path, progress=progress)
     _check_ground_truth(path, folder)

@@ -19,7 +19,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
 from seqplanes import geometry, validate
-from seqplanes.fusion.verify import KEYPOINT_ROTATION_SOURCES, KEYPOINT_TRANSLATION_SOURCES
+from seqplanes.features.verify import KEYPOINT_ROTATION_SOURCES, KEYPOINT_TRANSLATION_SOURCES
 from seqplanes.types import PairPrediction
 
 

@@ -5,7 +5,7 @@ one pair's rotation, translation direction or scale is never corrected by its ne
 every keypoint-posed pair (source ``keypoints``) and of the track pairs (frame ``i`` matched with
 ``i - 2 .. i - SiftOptions.track_window`` for this stage alone, as COLMAP's sequential matcher does) are joined
 into tracks across frames, triangulated with the chained poses, and COLMAP's bundle adjustment (Ceres, soft-L1 loss:
-``io.keypoints.ceres_bundle_adjust``) moves all cameras and points to minimise the reprojection errors, once, then
+``features.sift.ceres_bundle_adjust``) moves all cameras and points to minimise the reprojection errors, once, then
 again without the observations further than ``max_error_px``.
 
 Keypoints see no metric scale: each group of frames the tracks join (one for a video) is solved in its own gauge,
@@ -34,7 +34,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
 from seqplanes import geometry, validate
-from seqplanes.fusion.verify import KEYPOINT_TRANSLATION_SOURCES, keypoint_posed, triangulate
+from seqplanes.features.verify import KEYPOINT_TRANSLATION_SOURCES, keypoint_posed, triangulate
 from seqplanes.types import FrameSummary, MatchedPixels, PairPrediction, PlaneHits
 
 
@@ -156,7 +156,7 @@ def _project(K: np.ndarray, Xc: np.ndarray) -> np.ndarray:
 def _triangulate_tracks(tracks: KeypointTracks, K: np.ndarray, world_from_cam: np.ndarray,
                         cam_from_world: np.ndarray, min_angle_deg: float):
     """``(X [P, 3] world, ok [P])``: each track triangulated from its first and last frames
-    (:func:`~seqplanes.fusion.verify.triangulate`, one call per frame pair); ``ok`` where the rays meet under at
+    (:func:`~seqplanes.features.verify.triangulate`, one call per frame pair); ``ok`` where the rays meet under at
     least ``min_angle_deg`` in front of every camera of the track."""
     P = tracks.num_points
     order = np.lexsort((tracks.frame, tracks.point))
@@ -313,7 +313,7 @@ def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray,
     """One group of frames (the observations ``obs``): Ceres, the outlier cut, Ceres again, then the similarity
     that puts its first frame where the chain has it and gives it the metres of its keypoint pairs. Returns
     ``(world_from_cam [n, 4, 4] (the group's frames solved), X [P_group, 3], keep [O_group] bool)``."""
-    from seqplanes.io.keypoints import ceres_bundle_adjust
+    from seqplanes.features.sift import ceres_bundle_adjust
 
     sel = _points_of(tracks, obs)
     sub = _subset(tracks, sel)

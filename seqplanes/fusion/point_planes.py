@@ -24,7 +24,7 @@ import numpy as np
 
 from seqplanes import geometry as g
 from seqplanes import validate
-from seqplanes.fusion.verify import triangulate
+from seqplanes.features.verify import triangulate
 from seqplanes.types import FramePlanes, FrameSummary, PairPrediction, PlaneHits, TrackPlane
 
 

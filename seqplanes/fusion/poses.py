@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from seqplanes import geometry
-from seqplanes.fusion.verify import keypoint_posed
+from seqplanes.features.verify import keypoint_posed
 from seqplanes.types import PairPrediction
 
 

@@ -1,6 +1,6 @@
 """One scale along the sequence: the translations of keypoint-posed pairs made consistent with each other.
 
-Each keypoint pose's metric scale comes from the network's planar depth (``fusion/verify.py``), which is noisy frame
+Each keypoint pose's metric scale comes from the network's planar depth (``features/verify.py``), which is noisy frame
 by frame (tens of percent on real frames), so chained poses would wobble in scale. Two pairs that share a frame (the
 consecutive ``(i - 1, i)`` and ``(i, i + 1)``, or a bridge ``(i - 2, i)`` and its neighbours) see the same keypoints
 of that frame: their triangulated depths there fix the ratio of the two translations to about a percent. One linear
@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from seqplanes.fusion.verify import KEYPOINT_TRANSLATION_SOURCES, triangulate
+from seqplanes.features.verify import KEYPOINT_TRANSLATION_SOURCES, triangulate
 from seqplanes.types import MatchedPixels, PairPrediction
 
 

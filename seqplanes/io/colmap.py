@@ -1,4 +1,4 @@
-"""COLMAP for seqplanes: the classical two-view peer of the evaluation (built on ``io/keypoints.py``, which owns the
+"""COLMAP for seqplanes: the classical two-view peer of the evaluation (built on ``features/sift.py``, which owns the
 feature, matching and two-view RANSAC calls) and, in its own section below, whole-sequence structure from motion and
 COLMAP model files.
 
@@ -17,8 +17,8 @@ import numpy as np
 
 from seqplanes import geometry as g
 from seqplanes.errors import InputError
+from seqplanes.features.sift import SiftMatcher, SiftOptions, import_pycolmap, pinhole_camera
 from seqplanes.io.atomic import atomic_dir
-from seqplanes.io.keypoints import SiftMatcher, SiftOptions, import_pycolmap, pinhole_camera
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
@@ -51,7 +51,7 @@ class TwoViewEstimator:
     and its decomposition was 100x less accurate on a rendered test pair (2.9 vs 0.03 degrees).
     A pair fails when there are fewer than ``min_inliers`` keypoints, matches or inliers. RANSAC is seeded, so a run
     is repeatable. The peer keeps COLMAP's own SIFT defaults (first octave -1, full resolution); the pipeline's
-    verification uses :class:`seqplanes.io.keypoints.SiftMatcher` with its faster defaults.
+    verification uses :class:`seqplanes.features.sift.SiftMatcher` with its faster defaults.
     """
 
     def __init__(

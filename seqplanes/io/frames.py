@@ -615,8 +615,8 @@ def read_frames(
 def _read_video(path: Path, *, intrinsics, fov_deg, stride, max_frames, gt_poses_tum, fps, intrinsics_required,
                 progress) -> Frames:
     """A video input (``io.video``); ground-truth poses from a TUM file are matched to the frames' timestamps."""
+    from seqplanes.io.keyframes import KeyframeOptions
     from seqplanes.io.video import read_video
-    from seqplanes.keyframes import KeyframeOptions
 
     frames = read_video(path, intrinsics=intrinsics, fov_deg=fov_deg, intrinsics_required=intrinsics_required,
                         progress=progress, keyframes=KeyframeOptions(stride=stride, fps=fps, max_frames=max_frames))

@@ -20,9 +20,9 @@ import numpy as np
 from seqplanes import validate
 from seqplanes.errors import InputError
 from seqplanes.io.frames import ImageSource, user_intrinsics
+from seqplanes.io.keyframes import KeyframeOptions, KeyframeSelector
 from seqplanes.io.paths import refuse_special_file
 from seqplanes.io.sequence_folder import IMAGE_SUFFIXES
-from seqplanes.keyframes import KeyframeOptions, KeyframeSelector
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, FrameSource, VideoInput
 
@@ -236,7 +236,7 @@ def read_video(
     progress: Progress | None = None,
 ) -> Frames:
     """Decode the video ``path`` in one streaming pass and keep the frames ``keyframes`` chooses
-    (:class:`~seqplanes.keyframes.KeyframeOptions`: by content by default, or every ``stride``-th frame, or
+    (:class:`~seqplanes.io.keyframes.KeyframeOptions`: by content by default, or every ``stride``-th frame, or
     ``fps`` per second), upright, as lazy :class:`~seqplanes.types.Frames` whose ``sources`` give each frame's
     index in the decoded stream and timestamp. Intrinsics (of the upright frames) come from ``intrinsics`` or
     ``fov_deg``, or ``K`` itself (``[3, 3]``: a sequence folder's, for the evaluation); with none of them the video

@@ -1,6 +1,6 @@
 """The focal length of frames that carry no intrinsics (no K file, no EXIF), estimated from the frames themselves.
 
-Up to ``CalibrationOptions.max_frames`` frames spread over the sequence are matched with SIFT (``io.keypoints``);
+Up to ``CalibrationOptions.max_frames`` frames spread over the sequence are matched with SIFT (``features.sift``);
 each pair whose matches a general (non-planar, non-rotational) epipolar geometry explains gives a fundamental matrix
 ``F``. With square pixels and the principal point at the image centre, ``E(f) = K(f)^T F K(f)`` is an essential
 matrix (two equal singular values) only at the true focal length ``f``: a sweep over ``f`` minimises the summed
@@ -24,7 +24,7 @@ import numpy as np
 
 from seqplanes import validate
 from seqplanes.errors import InputError
-from seqplanes.io.keypoints import FrameKeypoints, SiftMatcher, SiftOptions, import_pycolmap
+from seqplanes.features.sift import FrameKeypoints, SiftMatcher, SiftOptions, import_pycolmap
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames
 

@@ -328,7 +328,7 @@ class SiftMatcher:
 
     def hypotheses(self, kp_a: FrameKeypoints, kp_b: FrameKeypoints, K_a: np.ndarray, K_b: np.ndarray,
                    max_error_px: float = 1.0, seed: int = 0) -> TwoViewHypotheses:
-        """Match two frames and fit both two-view models on the matches (the input of ``fusion.verify``)."""
+        """Match two frames and fit both two-view models on the matches (the input of ``features.verify``)."""
         m = self.match(kp_a, kp_b)
         pix = MatchedPixels(kp_a.xy[m[:, 0]], kp_b.xy[m[:, 1]])
         if len(pix) < 5:

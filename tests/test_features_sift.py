@@ -1,4 +1,4 @@
-"""io.keypoints: COLMAP's log is kept to errors on the library path as on the CLI's (what reaches fd 2 of a fresh
+"""features.sift: COLMAP's log is kept to errors on the library path as on the CLI's (what reaches fd 2 of a fresh
 process)."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # SIFT on one textured frame and a match of it with itself, as the pipeline's keypoint verification does
 _SIFT = """
 import numpy as np
-from seqplanes.io import keypoints
+from seqplanes.features import sift as keypoints
 {before}
 sift = keypoints.SiftMatcher()
 image = (np.random.default_rng(0).random((96, 128)) * 255).astype(np.uint8)
@@ -46,7 +46,7 @@ def test_all_colmap_lines_when_asked():
 
 
 def test_unknown_level_is_refused():
-    from seqplanes.io.keypoints import set_colmap_log
+    from seqplanes.features.sift import set_colmap_log
 
     with pytest.raises(ValueError, match="not one of all, errors, none"):
         set_colmap_log("info")

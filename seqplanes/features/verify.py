@@ -1,6 +1,6 @@
 """Per-pair keypoint verification: two pose hypotheses (the network's and the essential matrix's), one choice.
 
-Pure numpy geometry (no pycolmap here: ``io/keypoints.py`` matches and runs RANSAC, the pipeline hands the matched
+Pure numpy geometry (no pycolmap here: ``features/sift.py`` matches and runs RANSAC, the pipeline hands the matched
 pixels in). For a pair ``(a, b)`` with matched pixels ``xy_a``, ``xy_b``:
 
 1. both hypotheses are scored on the same matches: inliers under a Sampson threshold (pixels);
