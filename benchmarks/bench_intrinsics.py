@@ -45,8 +45,8 @@ SEQUENCES = {
 
 
 def _view_graph_focal(keypoints, pairs, prior, width, height, seed):
+    from seqplanes.colmap_runtime import import_pycolmap
     from seqplanes.features.calibration import write_database
-    from seqplanes.features.sift import import_pycolmap
 
     pycolmap = import_pycolmap()
     with tempfile.TemporaryDirectory() as tmp:
@@ -62,8 +62,9 @@ def _view_graph_focal(keypoints, pairs, prior, width, height, seed):
 
 
 def run(name: str, spec: dict, settings: dict) -> dict:
+    from seqplanes.colmap_runtime import import_pycolmap
     from seqplanes.features import calibration as cal
-    from seqplanes.features.sift import SiftMatcher, import_pycolmap
+    from seqplanes.features.sift import SiftMatcher
     from seqplanes.io.frames import read_frames
 
     pycolmap = import_pycolmap()

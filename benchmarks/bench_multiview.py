@@ -25,7 +25,7 @@ from seqplanes.eval.metrics import depth_scores
 from seqplanes.eval.scene_depth import align_scene, render_depth, scene_depth
 from seqplanes.eval.sequence import read_sequence_views
 from seqplanes.fusion.merge import MergeOptions
-from seqplanes.fusion.multiview import MultiviewOptions, rasterize
+from seqplanes.fusion.multiview import MultiviewOptions
 from seqplanes.fusion.visibility import VisibilityOptions
 from seqplanes.io.predictions import read_predictions, write_predictions
 from seqplanes.io.preview import TrackCaster
@@ -77,7 +77,7 @@ def frame_delta1(scene, seq, scale: float) -> float:
     for i, summary in zip(seq.used_index, scene.frame_summaries, strict=True):
         gt = np.asarray(seq.views.gt_depth[i], dtype=np.float64)
         h, w = gt.shape
-        labels = rasterize(summary, (w, h))
+        labels = summary.rasterize((w, h))
         rays = g.pixel_rays(g.scale_intrinsics(scene.K, w / scene.width, h / scene.height), h, w)
         depth = np.zeros((h, w))
         for k in range(summary.num_planes):

@@ -285,8 +285,10 @@ def quality(args) -> None:
     from seqplanes import geometry
     from seqplanes.eval.metrics import relative_pose_errors, rotation_stats, translation_stats
     from seqplanes.eval.scene_depth import scene_depth
+    from seqplanes.eval.tracks import gt_ids_by_iou, track_scores
+    from seqplanes.eval.trajectory import compare_trajectories
     from seqplanes.pipeline import PREDICTION_FIELDS, fuse, predict
-    from seqplanes.predictors.oracle import OraclePredictor, gt_ids_by_iou, track_scores
+    from seqplanes.predictors.oracle import OraclePredictor
     from seqplanes.synth.assets import find_catalog
     from seqplanes.synth.writer import render_sequence
     from seqplanes.types import Frames
@@ -331,7 +333,7 @@ def quality(args) -> None:
                     predicted[key] = predict(frames, pred, options)
                 scene = fuse(predicted[key], options, frames=frames)
                 gt = seq.world_from_cam
-                ate = geometry.absolute_trajectory_error(scene.world_from_cam, gt)
+                ate = compare_trajectories(scene.world_from_cam, gt)["ate"]
                 adj = [(p.a, p.b) for p in scene.pairs if p.b == p.a + 1]
                 est_rel = np.stack([geometry.relative_pose(scene.world_from_cam[a], scene.world_from_cam[b])
                                     for a, b in adj])

@@ -39,6 +39,7 @@ SEQUENCES = {
 
 def _errors(scene) -> dict:
     from seqplanes import geometry as g
+    from seqplanes.eval.trajectory import compare_trajectories
 
     gt = scene.gt_world_from_cam
     rot, tdir, scale = [], [], []
@@ -51,7 +52,7 @@ def _errors(scene) -> dict:
             tdir.append(float(g.translation_angle_error_deg(est[:3, 3], T[:3, 3])))
             scale.append(abs(float(np.log(ne / nt))))
     return {"rot": rot, "tdir": tdir, "scale": scale,
-            "ate": g.absolute_trajectory_error(scene.world_from_cam, gt) if len(gt) > 1 else 0.0}
+            "ate": compare_trajectories(scene.world_from_cam, gt)["ate"] if len(gt) > 1 else 0.0}
 
 
 def _median(v):

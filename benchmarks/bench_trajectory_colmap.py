@@ -27,7 +27,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from seqplanes.io.colmap import compare_trajectories, quiet_logging, run_sequence_sfm  # noqa: E402
+from seqplanes.colmap_runtime import set_colmap_log  # noqa: E402
+from seqplanes.eval.trajectory import compare_trajectories  # noqa: E402
+from seqplanes.io.colmap import run_sequence_sfm  # noqa: E402
 from seqplanes.io.frames import read_frames  # noqa: E402
 from seqplanes.jobs import load_predictor  # noqa: E402
 from seqplanes.pipeline import ReconstructOptions, fuse, predict  # noqa: E402
@@ -64,7 +66,7 @@ def run(path: str, *, stride: int = 1, max_frames: int | None = None, intrinsics
            "ours_stages": {k: round(v, 2) for k, v in scene.timings.items()},
            "ours_bundle": scene.info.get("bundle")}
     if colmap:
-        quiet_logging(silent=True)
+        set_colmap_log("none")
         with tempfile.TemporaryDirectory(prefix="bench-colmap-") as work:
             t = time.perf_counter()
             sfm = run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1))

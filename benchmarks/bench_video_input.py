@@ -7,9 +7,9 @@ Writes ``OUT/clip.mp4`` (H.264, 30 fps, every frame of SEQ/rgb in order) and, wi
 (the frames stored turned by -R degrees and tagged with a display rotation of R: how a phone stores portrait video;
 read back upright, they are SEQ's frames again), then runs ``seqplanes reconstruct`` with the true K
 (``--intrinsics``) on the folder every ``--folder-stride``-th frame and on each video with the default frame
-selection. The ATE (Sim(3)-aligned camera centres, ``io.colmap.compare_trajectories``) of each run is taken against
-``SEQ/cameras.json``'s poses of the frames it used: by name for the folder, by ``video_frame`` (the frame's index in
-the decoded stream = its index in SEQ/rgb) for a video.
+selection. The ATE (Sim(3)-aligned camera centres, ``eval.trajectory.compare_trajectories``) of each run is taken
+against ``SEQ/cameras.json``'s poses of the frames it used: by name for the folder, by ``video_frame`` (the frame's
+index in the decoded stream = its index in SEQ/rgb) for a video.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from seqplanes.io.colmap import compare_trajectories  # noqa: E402
+from seqplanes.eval.trajectory import compare_trajectories  # noqa: E402
 from seqplanes.io.frames import read_frames  # noqa: E402
 from seqplanes.io.video import write_video  # noqa: E402
 

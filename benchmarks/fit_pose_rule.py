@@ -128,10 +128,11 @@ def _load(paths) -> list[dict]:
 def _pick(rec: dict, min_inliers: int | None, min_ratio: float, max_disagreement: float = 180.0,
           retry_below: int = 0, weak_below: int = 0, weak_max_deg: float = 180.0) -> float:
     """Rotation error of the pose the rule picks (``min_inliers=None``: network only; ``-1``: keypoints whenever
-    RANSAC found a pose), with the pipeline's retry on the second octave (``pipeline.verify_pair``): a pair the first
-    octave leaves to the network, or poses on fewer than ``retry_below`` inliers, is verified with the second octave
-    too and keeps the keypoint pose with more inliers (``features.verify.stronger``). A keypoint pose on fewer than
-    ``weak_below`` inliers is not taken more than ``weak_max_deg`` from the network's rotation (the weak-pose veto)."""
+    RANSAC found a pose), with the pipeline's retry on the second octave (``features.verify.verify_pair``): a pair the
+    first octave leaves to the network, or poses on fewer than ``retry_below`` inliers, is verified with the second
+    octave too and keeps the keypoint pose with more inliers (``features.verify.stronger``). A keypoint pose on fewer
+    than ``weak_below`` inliers is not taken more than ``weak_max_deg`` from the network's rotation (the weak-pose
+    veto)."""
     if min_inliers is None:
         return rec["net_rot"]
     rule = (min_inliers, min_ratio, max_disagreement, weak_below, weak_max_deg)

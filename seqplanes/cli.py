@@ -134,7 +134,7 @@ def colmap_logging(args, needed: bool = True) -> None:
     """COLMAP's own log lines for this run: errors only (the library's default), none with ``--quiet``, all with
     ``--verbose``; pycolmap is imported only when the run uses it (``needed``)."""
     if needed:
-        from seqplanes.features.sift import set_colmap_log
+        from seqplanes.colmap_runtime import set_colmap_log
 
         set_colmap_log("all" if args.verbose else "none" if args.quiet else "errors")
 

@@ -592,19 +592,6 @@ def apply_sim3_to_poses(s: float, R: np.ndarray, t: np.ndarray, world_from_cam: 
     return out
 
 
-def absolute_trajectory_error(est_world_from_cam: np.ndarray, gt_world_from_cam: np.ndarray) -> float:
-    """RMSE of camera centres (metres) after the Sim(3) alignment of the estimate onto the ground truth.
-
-    The alignment is :func:`align_sim3_poses` (Umeyama on the centres; rotation-aware for near-collinear centres or
-    fewer than 3 frames), the one every ATE of seqplanes uses (``io.colmap.compare_trajectories``, scene depth).
-    """
-    est = np.asarray(est_world_from_cam, dtype=np.float64)
-    gt = np.asarray(gt_world_from_cam, dtype=np.float64)
-    s, R, t = align_sim3_poses(est, gt)
-    aligned = apply_sim3_to_poses(s, R, t, est)
-    return float(np.sqrt(((aligned[:, :3, 3] - gt[:, :3, 3]) ** 2).sum(-1).mean()))
-
-
 def align_sim3_poses(src_world_from_cam: np.ndarray, dst_world_from_cam: np.ndarray, min_spread: float = 0.05):
     """Similarity ``(s, R, t)`` taking trajectory ``src`` ``[n, 4, 4]`` onto ``dst`` (``dst ~ s R src + t``).
 

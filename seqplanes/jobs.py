@@ -67,11 +67,11 @@ def report(scene: Scene, frames: Frames | None = None, *, colmap: bool = False,
     (run COLMAP's incremental SfM on the frames) or ``colmap_model`` (an existing model), COLMAP's registration and
     its trajectory against ours and the ground truth, in ``scene.report`` (``pose_errors``, ``colmap``) and the time
     taken in ``scene.timings["colmap"]``. A COLMAP failure is reported in ``report.colmap["error"]``, not raised."""
-    from seqplanes.io import colmap as colmap_io
+    from seqplanes.eval.trajectory import compare_trajectories
 
     changes, timings = {}, dict(scene.timings)
     if scene.gt_world_from_cam is not None:
-        changes["pose_errors"] = colmap_io.compare_trajectories(scene.world_from_cam, scene.gt_world_from_cam)
+        changes["pose_errors"] = compare_trajectories(scene.world_from_cam, scene.gt_world_from_cam)
     if colmap or colmap_model:
         if frames is None:
             raise ValueError("report: comparing with COLMAP needs the frames")
@@ -82,6 +82,7 @@ def report(scene: Scene, frames: Frames | None = None, *, colmap: bool = False,
 
 
 def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dict:
+    from seqplanes.eval.trajectory import colmap_report
     from seqplanes.io import colmap as colmap_io
 
     if model_dir:
@@ -93,7 +94,7 @@ def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dic
                                                  progress=progress)
             except (RuntimeError, ValueError) as e:  # COLMAP gives up on some inputs: report, do not fail the run
                 return {"error": str(e)}
-    return colmap_io.colmap_report(scene, sfm)
+    return colmap_report(scene, sfm)
 
 
 def intrinsics_report(K, source: str, estimate: calibration.FocalEstimate | None = None) -> dict:
@@ -256,9 +257,9 @@ def _evaluation_predictor(oracle: bool, *, pairs=None, frames=None, weights=None
     """``(predictor, name)`` of the benchmarks: the ground truth of ``pairs`` or ``frames`` with ``oracle`` (a check of
     the benchmark), else the network (:func:`load_predictor`)."""
     if oracle:
-        from seqplanes.eval import benchmark
+        from seqplanes.predictors.ground_truth import GroundTruthPredictor
 
-        return benchmark.GroundTruthPredictor(pairs, frames=frames), "oracle (ground truth)"
+        return GroundTruthPredictor(pairs, frames=frames), "oracle (ground truth)"
     return load_predictor(weights, input_size=input_size, theta=theta, device=device)
 
 
@@ -325,9 +326,9 @@ def evaluate_pairs(
                                             device=device)
     estimator = None
     if colmap:
-        from seqplanes.io import colmap as colmap_io
+        from seqplanes.features.two_view import TwoViewEstimator
 
-        estimator = colmap_io.TwoViewEstimator(max_features=colmap_features, num_threads=colmap_threads)
+        estimator = TwoViewEstimator(max_features=colmap_features, num_threads=colmap_threads)
     acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress or no_progress,
                                    verify=VerifyOptions(poses=poses))
     input_size = getattr(predictor, "input_size", None)

@@ -21,14 +21,13 @@ import numpy as np
 
 from seqplanes import validate
 from seqplanes.errors import InputError
-from seqplanes.features.sift import SiftMatcher, SiftOptions, grey_uint8
+from seqplanes.features.sift import SiftMatcher, SiftOptions
 from seqplanes.features.verify import (
     POSE_SOURCES,
+    FrameFeatures,
     VerifyOptions,
-    choose_pose,
     keypoint_posed,
-    needs_retry,
-    stronger,
+    verify_pair,
 )
 from seqplanes.fusion.adjust import AdjustOptions, adjust_poses_and_planes
 from seqplanes.fusion.bundle import (
@@ -38,15 +37,9 @@ from seqplanes.fusion.bundle import (
     rescale_offsets,
     with_trajectory_poses,
 )
-from seqplanes.fusion.merge import (
-    ExtentOptions,
-    MergeOptions,
-    drop_unconfirmed,
-    merge_track_planes,
-    reassociate_tracks,
-    summarize_frame,
-    track_extents,
-)
+from seqplanes.fusion.confirm import drop_unconfirmed
+from seqplanes.fusion.extents import ExtentOptions, track_extents
+from seqplanes.fusion.merge import MergeOptions, merge_track_planes, reassociate_tracks
 from seqplanes.fusion.multiview import MultiviewOptions, multiview_planes, track_sources, trusted_links
 from seqplanes.fusion.point_planes import (
     PointPlaneOptions,
@@ -59,6 +52,7 @@ from seqplanes.fusion.point_planes import (
 from seqplanes.fusion.poses import chain_poses
 from seqplanes.fusion.refine import RefineOptions, refine_pair_pose
 from seqplanes.fusion.scale import consistent_scales
+from seqplanes.fusion.summary import summarize_frame
 from seqplanes.fusion.texture import TextureOptions, texture_planes
 from seqplanes.fusion.tracks import build_tracks, pair_partners
 from seqplanes.fusion.visibility import VisibilityOptions, drop_see_through, drop_single_frame
@@ -121,7 +115,7 @@ class ReconstructOptions:
     merge: MergeOptions = field(default_factory=MergeOptions)  # track planes, re-association (fusion/merge.py)
     bundle: BundleOptions = field(default_factory=BundleOptions)  # keypoint bundle adjustment (fusion/bundle.py)
     adjust: AdjustOptions = field(default_factory=AdjustOptions)  # joint least squares (fusion/adjust.py)
-    extent: ExtentOptions = field(default_factory=ExtentOptions)  # track outlines and meshes (fusion/merge.py)
+    extent: ExtentOptions = field(default_factory=ExtentOptions)  # track outlines and meshes (fusion/extents.py)
     # frame planes and segments decided by the pixels of neighbouring frames (fusion/multiview.py; needs the frames)
     multiview: MultiviewOptions = field(default_factory=MultiviewOptions)
     # tracks that the frames around them see through are dropped (fusion/visibility.py; after the multi-view planes)
@@ -182,47 +176,6 @@ class Timings:
 
     def as_dict(self) -> dict[str, float]:
         return dict(self.seconds)
-
-
-class FrameFeatures:
-    """A frame's keypoints while later pairs need them: the default ones, and finer ones made on demand."""
-
-    def __init__(self, sift: SiftMatcher, image: np.ndarray):
-        self._sift = sift
-        self._image = grey_uint8(image)  # kept (grey) only while the frame is in the pairing window
-        self.octave = sift.options.octave_for(self._image.shape[1], self._image.shape[0])  # the default keypoints'
-        self._by_octave = {self.octave: sift.extract(self._image, first_octave=self.octave)}
-
-    def at(self, octave: int):
-        if octave not in self._by_octave:
-            self._by_octave[octave] = self._sift.extract(self._image, first_octave=octave)
-        return self._by_octave[octave]
-
-    @property
-    def count(self) -> int:
-        """How many default keypoints the frame gave."""
-        return len(self._by_octave[self.octave])
-
-
-def verify_pair(pair: PairPrediction, sift: SiftMatcher, *, feats_a: FrameFeatures, feats_b: FrameFeatures,
-                planes_a: FramePlanes, K_a: np.ndarray, K_b: np.ndarray, size_a: tuple[int, int],
-                options: VerifyOptions) -> PairPrediction:
-    """The pair with its pose chosen by :func:`~seqplanes.features.verify.choose_pose` (``size_a = (W, H)`` of frame
-    a's image); a pair the default keypoints leave to the network or pose on few inliers
-    (:func:`~seqplanes.features.verify.needs_retry`) is verified once more with the finer keypoints of
-    ``SiftOptions.retry_first_octave`` and keeps the stronger result. The pipeline and ``seqplanes evaluate --poses``
-    both verify through this."""
-    octaves = [feats_a.octave]
-    if sift.options.retry_first_octave is not None and sift.options.retry_first_octave != octaves[0]:
-        octaves.append(sift.options.retry_first_octave)
-    v = None
-    for octave in octaves:
-        hyp = sift.hypotheses(feats_a.at(octave), feats_b.at(octave), K_a, K_b, options.sampson_px, seed=pair.a)
-        tried = choose_pose(pair.cam_a_from_cam_b, hyp, K_a, K_b, planes_a, size_a, options)
-        v = tried if v is None else stronger(v, tried)
-        if not needs_retry(v, options):
-            break
-    return replace(pair, cam_a_from_cam_b=v.cam_a_from_cam_b, evidence=v.evidence)
 
 
 def _check_finite(what: str, **arrays) -> None:

@@ -174,7 +174,7 @@ class PairPrediction:
 @dataclass(frozen=True)
 class FrameSummary:
     """What fusion keeps of one frame after its image and encoding are released (a few kB per frame; output of
-    ``fusion.merge.summarize_frame``)."""
+    ``fusion.summary.summarize_frame``)."""
 
     K: np.ndarray  # [3, 3] intrinsics of the segmentation the outlines come from
     width: int  # segmentation size
@@ -195,6 +195,22 @@ class FrameSummary:
     @property
     def num_planes(self) -> int:
         return int(len(self.offsets))
+
+    def rasterize(self, size: tuple[int, int]) -> np.ndarray:
+        """``[h, w]`` int plane index of each pixel of a ``size = (w, h)`` grid over the frame, from the outlines
+        (-1: none; the first outline holding a pixel centre wins)."""
+        import shapely
+
+        w, h = size
+        sx, sy = self.width / w, self.height / h
+        u, v = np.meshgrid((np.arange(w) + 0.5) * sx, (np.arange(h) + 0.5) * sy)
+        labels = np.full(h * w, -1, dtype=np.int64)
+        for k, geom in enumerate(self.outlines):
+            if geom is None or geom.is_empty:
+                continue
+            inside = shapely.contains_xy(geom, u.ravel(), v.ravel())
+            labels[inside & (labels < 0)] = k
+        return labels.reshape(h, w)
 
 
 @dataclass(frozen=True)
@@ -245,6 +261,9 @@ class SequencePredictions:
     @property
     def num_frames(self) -> int:
         return int(len(self.names))
+
+
+PLANE_SOURCES = ("pixels", "network")  # what decided a plane's parameters (PlaneTrack.source)
 
 
 @dataclass(frozen=True)
@@ -308,8 +327,8 @@ class RunReport:
     planes_from_points: dict | None = None  # plane refits from triangulated keypoints (opt-in)
     refine: dict | None = None  # plane-based refinement: accepted count and per-pair log
     adjust: list | None = None  # global adjustment: one entry per round
-    pose_errors: dict | None = None  # our trajectory against the ground truth (io.colmap.compare_trajectories)
-    colmap: dict | None = None  # the COLMAP comparison (io.colmap.colmap_report), or {"error": ...}
+    pose_errors: dict | None = None  # our trajectory against the ground truth (eval.trajectory.compare_trajectories)
+    colmap: dict | None = None  # the COLMAP comparison (eval.trajectory.colmap_report), or {"error": ...}
     video: dict | None = None  # a video input: how its frames were chosen (VideoInput.as_dict)
     extra: dict = field(default_factory=dict)  # entries of other writers, kept as read
 

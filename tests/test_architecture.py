@@ -8,30 +8,39 @@ from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "seqplanes"
 
-# layer of each top-level piece (docs/architecture.md); a module may import layers <= its own
+# layer of each package and top-level module (docs/architecture.md, "Layers"): a module may import the layers up to
+# its own; one entry per package, no module of a package has a layer of its own
 LAYERS = {
-    "types": 0, "geometry": 0, "errors": 0, "validate": 0, "samples": 0, "progress": 0,
-    "__init__": 6,  # the package only re-exports the job API (seqplanes.reconstruct_folder), lazily
-    "synth": 1, "datasets": 1, "io.frames": 1, "io.atomic": 1, "features": 1, "io.paths": 1,
-    "io.sequence_folder": 1, "io.video": 1, "io.keyframes": 1,
-    "model": 2,
-    "train": 3, "eval.metrics": 3, "eval.plots": 3, "eval.tables": 3, "fusion": 3, "predictors": 3,
-    "pipeline": 4,
-    "io": 5, "eval": 5,
-    "jobs": 6,  # one library call per job (reconstruct_folder, ...), what the CLI calls
-    "cli": 7,
+    # the vocabulary: data types, geometry, errors, checks, the progress protocol, the sample schema, pycolmap's import
+    "types": 0, "geometry": 0, "errors": 0, "validate": 0, "samples": 0, "progress": 0, "colmap_runtime": 0,
+    "io": 1,  # readers and writers of every file format (frames, videos, sequence folders, scenes, predictions)
+    "features": 1,  # keypoints: SIFT, matching, two-view hypotheses, the pose rule, the focal length from matches
+    "synth": 2, "datasets": 2,  # training and evaluation data: the synthetic engine, the public benchmarks
+    "model": 2,  # the network
+    "fusion": 3,  # pair predictions -> poses, plane tracks, world planes, meshes
+    "train": 3,
+    "pipeline": 4,  # predict -> fuse: the one place the stages are chained
+    "eval": 5,  # metrics, benchmarks, trajectory errors
+    "predictors": 6,  # what answers the Predictor protocol: the network, the oracle, the ground truth
+    "jobs": 7,  # one library call per job (reconstruct_folder, ...), what the CLI calls
+    "__init__": 7,  # the package only re-exports the job API (seqplanes.reconstruct_folder), lazily
+    "cli": 8,
 }
-# pieces at the same layer that must not see each other
-FORBIDDEN = {("fusion", "model"), ("fusion", "train"), ("fusion", "synth"), ("model", "synth"),
-             ("model", "train"), ("pipeline", "train"), ("synth", "model")}
+# pairs the layers allow that must not see each other: the two first stages, the data sources and the network, and
+# what keeps fusion and the pipeline pure functions of predictions (no files, no network, no training data)
+FORBIDDEN = {("io", "features"), ("features", "io"),
+             ("synth", "model"), ("model", "synth"), ("datasets", "model"), ("model", "datasets"),
+             ("synth", "datasets"), ("datasets", "synth"),
+             ("fusion", "model"), ("fusion", "train"), ("fusion", "synth"), ("fusion", "datasets"), ("fusion", "io"),
+             ("train", "fusion"),
+             ("pipeline", "train"), ("pipeline", "model"), ("pipeline", "synth"), ("pipeline", "datasets"),
+             ("pipeline", "io")}
 
 
 def layer_of(mod: str) -> tuple[str, int]:
-    parts = mod.split(".")
-    for n in range(len(parts), 0, -1):
-        key = ".".join(parts[:n])
-        if key in LAYERS:
-            return key, LAYERS[key]
+    key = mod.split(".")[0]
+    if key in LAYERS:
+        return key, LAYERS[key]
     raise AssertionError(f"module seqplanes.{mod} has no layer in tests/test_architecture.py")
 
 
@@ -61,8 +70,7 @@ def test_imports_flow_one_way():
         key, level = layer_of(mod)
         for dep in imports_of(path):
             dkey, dlevel = layer_of(dep)
-            top, dtop = key.split(".")[0], dkey.split(".")[0]
-            if dlevel > level or (top, dtop) in FORBIDDEN:
+            if dlevel > level or (key, dkey) in FORBIDDEN:
                 bad.append(f"seqplanes.{mod} (layer {level}) imports seqplanes.{dep} (layer {dlevel})")
     assert not bad, "\n".join(bad)
 
@@ -131,3 +139,11 @@ def test_one_progress_identity():
                 if {"desc", "total"} & names or node.args.kwarg is not None:
                     found.append(f"{path.relative_to(PKG)}:{node.lineno}")
     assert found == ["progress.py:20"], found
+
+
+def test_layers_are_by_package():
+    """``LAYERS`` names packages and top-level modules only (no module of a package has a layer of its own), each of
+    them exists, and every one of them has a layer."""
+    pieces = {p.stem for p in PKG.glob("*.py")} | {p.name for p in PKG.iterdir() if (p / "__init__.py").is_file()}
+    assert all("." not in key for key in LAYERS), sorted(k for k in LAYERS if "." in k)
+    assert set(LAYERS) == pieces, (sorted(set(LAYERS) - pieces), sorted(pieces - set(LAYERS)))

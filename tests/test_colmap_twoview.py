@@ -9,7 +9,8 @@ import pytest
 from PIL import Image
 
 from seqplanes import geometry as g
-from seqplanes.io.colmap import TwoViewEstimator, pinhole_camera, two_view_pose
+from seqplanes.colmap_runtime import pinhole_camera
+from seqplanes.features.two_view import TwoViewEstimator, two_view_pose
 
 TUM = Path(__file__).resolve().parents[1] / "examples" / "tum_fr3_office_17"
 

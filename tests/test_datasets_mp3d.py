@@ -18,6 +18,7 @@ from seqplanes.datasets import build_dataset
 from seqplanes.datasets import conventions as conv
 from seqplanes.datasets.mp3d import MP3DPairs, semantic_masks
 from seqplanes.errors import InputError
+from seqplanes.predictors.ground_truth import GroundTruthPredictor
 
 HOUSE = "17DRP5sb8fy"
 ANNOTATED = {1, 3, 4, 5, 6}
@@ -131,7 +132,6 @@ def test_the_library_evaluates_mp3d_at_its_own_theta(tmp_path, monkeypatch):
     """Regression (issue 27): Matterport3D's correspondence threshold (0.08, the paper's) was set in cli.py alone,
     so ``jobs.evaluate_pairs`` on its pairs ran the network at ScanNetv2's 0.17. The split's pairs now carry it."""
     from seqplanes import jobs
-    from seqplanes.eval import benchmark
 
     _write(tmp_path)
     pairs = jobs.public_pairs("mp3d", tmp_path, "test")
@@ -140,7 +140,7 @@ def test_the_library_evaluates_mp3d_at_its_own_theta(tmp_path, monkeypatch):
 
     def load_predictor(weights=None, *, theta=None, **kwargs):  # the network, as the ground truth answers
         thetas.append(theta)
-        return benchmark.GroundTruthPredictor(pairs), "network"
+        return GroundTruthPredictor(pairs), "network"
 
     monkeypatch.setattr(jobs, "load_predictor", load_predictor)
     assert jobs.evaluate_pairs(pairs)["config"]["theta"] == 0.08 and thetas == [0.08]

@@ -94,7 +94,8 @@ def test_reads_the_pair_in_our_conventions(room):
 
 
 def test_gt_as_prediction_scores_perfectly(room):
-    from seqplanes.eval.benchmark import GroundTruthPredictor, evaluate_pairs, pair_from_sample
+    from seqplanes.eval.benchmark import evaluate_pairs, pair_from_sample
+    from seqplanes.predictors.ground_truth import GroundTruthPredictor
 
     root, _, _ = room
     ds = build_dataset("scannetv2", root, "test")

@@ -12,6 +12,7 @@ from PIL import Image
 from seqplanes import geometry as g
 from seqplanes.eval import benchmark as eb
 from seqplanes.eval import metrics as em
+from seqplanes.predictors.ground_truth import GroundTruthPredictor, planes_from_gt
 from seqplanes.types import PairPrediction
 
 W, H = 64, 48
@@ -137,7 +138,7 @@ def assert_perfect(summary, n):
 
 
 def test_ground_truth_as_prediction_scores_perfectly(pairs):
-    acc = eb.evaluate_pairs(eb.GroundTruthPredictor(pairs), pairs)
+    acc = eb.evaluate_pairs(GroundTruthPredictor(pairs), pairs)
     assert_perfect(acc.summary(), len(pairs))
 
 
@@ -145,7 +146,7 @@ class RotatedPredictor:
     """The ground truth with every relative rotation off by ``deg`` about x and translation off by ``dt``."""
 
     def __init__(self, pairs, deg, dt):
-        self.gt = eb.GroundTruthPredictor(pairs)
+        self.gt = GroundTruthPredictor(pairs)
         self.dR = g.so3_exp(np.array([1.0, 0.0, 0.0]) * math.radians(deg))
         self.dt = np.asarray(dt, float)
 
@@ -184,7 +185,7 @@ class FixedTwoView:
         self.pairs, self.i = pairs, 0
 
     def estimate(self, image_a, image_b, K_a, K_b):
-        from seqplanes.io.colmap import TwoViewPose
+        from seqplanes.features.two_view import TwoViewPose
 
         p = self.pairs[self.i]
         self.i += 1
@@ -196,7 +197,7 @@ class FixedTwoView:
 
 
 def test_colmap_failures_count_as_failures(pairs):
-    summary = eb.evaluate_pairs(eb.GroundTruthPredictor(pairs), pairs, colmap=FixedTwoView(pairs)).summary()
+    summary = eb.evaluate_pairs(GroundTruthPredictor(pairs), pairs, colmap=FixedTwoView(pairs)).summary()
     c = summary["colmap"]
     assert c["failures"] == 1 and c["failure_rate"] == pytest.approx(1 / 3)
     assert c["rotation"]["le_30deg"] == pytest.approx(2 / 3)
@@ -207,7 +208,7 @@ def test_colmap_failures_count_as_failures(pairs):
 
 def test_real_colmap_in_the_benchmark(pairs):
     """The COLMAP peer on the same pair re-rendered at 256x192 recovers the rotation; a flat pair fails."""
-    from seqplanes.io.colmap import TwoViewEstimator
+    from seqplanes.features.two_view import TwoViewEstimator
 
     K_big = g.scale_intrinsics(K, 4.0, 4.0)
     wa, wb = POSES[0]
@@ -218,7 +219,7 @@ def test_real_colmap_in_the_benchmark(pairs):
     flat = eb.EvalPair("flat", np.full_like(img_a, 90), np.full_like(img_b, 90), K_big, K_big, p.gt_a, p.gt_b,
                        p.cam_a_from_cam_b, p.corr)
     two = [big, flat]
-    summary = eb.evaluate_pairs(eb.GroundTruthPredictor(two), two, colmap=TwoViewEstimator()).summary()
+    summary = eb.evaluate_pairs(GroundTruthPredictor(two), two, colmap=TwoViewEstimator()).summary()
     assert summary["colmap"]["failures"] == 1
     assert summary["per_pair"][0]["colmap_r_err_deg"] < 1.0
     assert summary["per_pair"][1]["colmap_r_err_deg"] is None
@@ -227,7 +228,7 @@ def test_real_colmap_in_the_benchmark(pairs):
 
 
 def test_summary_json_layout_is_the_issues(pairs):
-    summary = eb.evaluate_pairs(eb.GroundTruthPredictor(pairs), pairs, colmap=FixedTwoView(pairs)).summary()
+    summary = eb.evaluate_pairs(GroundTruthPredictor(pairs), pairs, colmap=FixedTwoView(pairs)).summary()
     text = json.dumps(summary, allow_nan=False)
     s = json.loads(text)
     assert set(s["pose"]) == {"translation", "rotation"}
@@ -246,7 +247,7 @@ def test_summary_json_layout_is_the_issues(pairs):
 def test_resampled_prediction_keeps_scores(pairs):
     """A predictor at half resolution: labels upsampled by nearest neighbour, depth recomputed with the GT K."""
     p = pairs[1]
-    planes = eb.planes_from_gt(p.gt_a)
+    planes = planes_from_gt(p.gt_a)
     K_half = g.scale_intrinsics(p.K_a, 0.5, 0.5)
     half = em.resample_planes(planes, K_half, H // 2, W // 2)
     assert half.segmentation.shape == (H // 2, W // 2)
@@ -289,7 +290,7 @@ def test_folder_pairs_ground_truth_scores_perfectly(tmp_path):
     write_sequence(tmp_path / "seq_b", [POSES[2][0], POSES[2][1]], with_pairs_json=False)
     pairs = eb.FolderPairs(tmp_path)
     assert len(pairs) == 3
-    summary = eb.evaluate_pairs(eb.GroundTruthPredictor(pairs), pairs).summary()
+    summary = eb.evaluate_pairs(GroundTruthPredictor(pairs), pairs).summary()
     # mm depth PNGs: depth errors stay below a millimetre, poses are exact
     assert_perfect(summary, 3)
 
@@ -397,7 +398,7 @@ def test_cli_evaluate_bad_arguments_exit_2(argv, message, capsys):
 
 def test_ground_truth_on_the_synthetic_pair_dataset_scores_perfectly():
     pairs = eb.SynthPairs(seed=12345, num_pairs=3, size=(128, 96), mode="sparse")
-    summary = eb.evaluate_pairs(eb.GroundTruthPredictor(pairs), pairs).summary()
+    summary = eb.evaluate_pairs(GroundTruthPredictor(pairs), pairs).summary()
     assert_perfect(summary, 3)
     assert all(0.05 <= p["overlap"] <= 0.6 for p in summary["per_pair"])
 

@@ -15,6 +15,7 @@ from seqplanes.datasets import conventions as conv
 from seqplanes.errors import InputError
 from seqplanes.eval import benchmark as eb
 from seqplanes.eval import metrics as em
+from seqplanes.predictors.ground_truth import GroundTruthPredictor
 
 W, H = 64, 48
 ANNOTATED = {1, 3, 4, 5, 6}  # the ceiling (2) is non-plane (label 20) in the files
@@ -56,7 +57,7 @@ def test_library_oracle_scores_perfectly(v1root):
     # the ground truth of the files: planes 0 .. P-1 of the npz, label 20 (the ceiling) outside the planar region
     gt = frames[0].gt
     assert gt.segmentation.shape == (H, W) and gt.num_planes == len(np.unique(gt.segmentation[gt.segmentation >= 0]))
-    summary = eb.evaluate_frames(eb.GroundTruthPredictor(frames=frames), frames).summary()
+    summary = eb.evaluate_frames(GroundTruthPredictor(frames=frames), frames).summary()
     _assert_perfect(summary, 3)
     assert [r["name"] for r in summary["per_frame"]] == FRAME_IDS
     assert all(r["planes"] == r["gt_planes"] > 0 and r["vi"] == 0.0 for r in summary["per_frame"])
@@ -81,7 +82,7 @@ class OffsetShift:
     """The ground truth with every plane offset ``d`` moved by ``delta`` metres (normals and masks exact)."""
 
     def __init__(self, frames, delta: float):
-        self.gt = eb.GroundTruthPredictor(frames=frames)
+        self.gt = GroundTruthPredictor(frames=frames)
         self.delta = delta
 
     def encode(self, index, image, K):

@@ -15,6 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # SIFT on one textured frame and a match of it with itself, as the pipeline's keypoint verification does
 _SIFT = """
 import numpy as np
+from seqplanes import colmap_runtime
 from seqplanes.features import sift as keypoints
 {before}
 sift = keypoints.SiftMatcher()
@@ -42,11 +43,11 @@ def test_the_library_path_prints_no_colmap_info_lines(before):
 
 def test_all_colmap_lines_when_asked():
     """``set_colmap_log("all")`` (the CLI's ``--verbose``) shows them: the check above can see them."""
-    assert "Creating SIFT CPU feature extractor" in _stderr_of("keypoints.set_colmap_log('all')")
+    assert "Creating SIFT CPU feature extractor" in _stderr_of("colmap_runtime.set_colmap_log('all')")
 
 
 def test_unknown_level_is_refused():
-    from seqplanes.features.sift import set_colmap_log
+    from seqplanes.colmap_runtime import set_colmap_log
 
     with pytest.raises(ValueError, match="not one of all, errors, none"):
         set_colmap_log("info")

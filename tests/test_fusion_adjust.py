@@ -72,7 +72,9 @@ def planes(observations, obs_normals, obs_offsets, obs_weights, track_normals, t
 
 
 def ate(est, gt):
-    return geometry.absolute_trajectory_error(est, gt)
+    from seqplanes.eval.trajectory import compare_trajectories
+
+    return compare_trajectories(est, gt)["ate"]
 
 
 def test_exact_planes_remove_the_chaining_drift():

@@ -6,22 +6,12 @@ import shapely
 from shapely.geometry import Polygon
 
 from seqplanes import geometry
-from seqplanes.fusion.merge import (
-    FrameSummary,
-    confirmed_cover,
-    drop_unconfirmed,
-    mask_outlines,
-    merge_track_planes,
-    outline_on_plane,
-    plane_basis,
-    plane_colors,
-    reassociate_tracks,
-    robust_plane,
-    track_extents,
-    triangulate_extent,
-)
+from seqplanes.fusion.confirm import confirmed_cover, drop_unconfirmed
+from seqplanes.fusion.extents import outline_on_plane, plane_basis, track_extents, triangulate_extent
+from seqplanes.fusion.merge import merge_track_planes, reassociate_tracks, robust_plane
+from seqplanes.fusion.summary import mask_outlines, plane_colors
 from seqplanes.fusion.tracks import pair_partners
-from seqplanes.types import PairPrediction, TrackPlane
+from seqplanes.types import FrameSummary, PairPrediction, TrackPlane
 
 W, H = 64, 48
 K = np.array([[50.0, 0, 32.0], [0, 50.0, 24.0], [0, 0, 1]])

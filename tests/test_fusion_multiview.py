@@ -7,8 +7,8 @@ import pytest
 
 from seqplanes import geometry as g
 from seqplanes.fusion import multiview as mv
-from seqplanes.fusion.merge import mask_outlines
 from seqplanes.fusion.photometric import dense_zncc, plane_homography, sparse_scores, warp_points
+from seqplanes.fusion.summary import mask_outlines
 from seqplanes.types import FrameSummary, PairPrediction
 
 W, H = 160, 120

@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 
 from seqplanes import geometry as g
-from seqplanes.fusion.merge import mask_outlines
+from seqplanes.fusion.summary import mask_outlines
 from seqplanes.fusion.visibility import VisibilityOptions, drop_see_through, drop_single_frame
 from seqplanes.types import FrameSummary, TrackPlane
 

@@ -13,8 +13,9 @@ from _io_helpers import exif_bytes as _exif
 from _io_helpers import exif_jpeg as _jpeg
 from PIL import Image
 
+from seqplanes import cli, geometry
 from seqplanes.errors import InputError
-from seqplanes.features import calibration, cli, geometry
+from seqplanes.features import calibration
 from seqplanes.features.sift import SiftOptions
 from seqplanes.io.frames import FULL_FRAME_DIAGONAL_MM, read_frames
 

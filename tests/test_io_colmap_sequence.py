@@ -1,5 +1,5 @@
 """COLMAP sequence check: our poses exported as a COLMAP model read back exactly; COLMAP (fixed K) registers a
-small textured synthetic sequence with small rotation error; trajectory comparison and Sim(3) alignment."""
+small textured synthetic sequence with small rotation error (compared by eval.trajectory); Sim(3) alignment."""
 
 import numpy as np
 import pytest
@@ -7,6 +7,7 @@ from _io_helpers import room
 
 from seqplanes import geometry
 from seqplanes.errors import InputError
+from seqplanes.eval.trajectory import colmap_report
 from seqplanes.io import colmap
 
 
@@ -47,7 +48,7 @@ def test_colmap_registers_a_textured_synthetic_sequence(tmp_path):
     assert sfm.num_registered == 6 and sfm.unregistered == ()
     # intrinsics held fixed: exactly ours
     np.testing.assert_allclose(sfm.camera_params, [scene.K[0, 0], scene.K[1, 1], scene.K[0, 2], scene.K[1, 2]])
-    report = colmap.colmap_report(scene, sfm)
+    report = colmap_report(scene, sfm)
     gt = report["vs_gt"]
     assert gt["frames"] == 6 and gt["pairs"] == 5
     assert gt["rel_rot_deg_max"] < 0.5 and gt["abs_rot_deg_median"] < 0.5 and gt["rel_tdir_deg_median"] < 2.0
@@ -83,24 +84,6 @@ def test_model_of_other_images_is_an_error(tmp_path):
     out = colmap.write_colmap_model(scene, tmp_path / "model")
     with pytest.raises(InputError, match="none of the input frames"):
         colmap.read_sequence_model(out, ("other.png",))
-
-
-def test_compare_trajectories_is_invariant_to_a_similarity():
-    rng = np.random.default_rng(3)
-    ref = np.stack([_random_pose(rng) for _ in range(6)])
-    S = (2.5, geometry.so3_exp(rng.normal(size=3)), rng.normal(size=3))
-    est = geometry.apply_sim3_to_poses(*S, ref)
-    r = colmap.compare_trajectories(est, ref, metric=False)
-    assert r["frames"] == 6 and r["pairs"] == 5
-    assert r["ate"] < 1e-9 and r["rel_rot_deg_median"] < 1e-6 and r["rel_tdir_deg_median"] < 1e-5
-    assert r["rel_t_median"] < 1e-9 and abs(r["sim3_scale"] - 1 / 2.5) < 1e-9
-    # metric=True keeps est's own (wrong) scale in the translation errors
-    assert colmap.compare_trajectories(est, ref, metric=True)["rel_t_median"] > 0.1
-    # a frame missing from est is skipped, with its pairs
-    est[2] = np.nan
-    r = colmap.compare_trajectories(est, ref)
-    assert r["frames"] == 5 and r["pairs"] == 3
-    assert colmap.compare_trajectories(est[:1], ref[:1]) is None
 
 
 def test_align_sim3_poses_fixes_the_roll_of_collinear_centres():

@@ -13,16 +13,18 @@ from _io_helpers import assert_same_pairs
 
 from seqplanes import geometry
 from seqplanes.errors import InputError
+from seqplanes.eval.tracks import gt_ids_by_iou, track_scores
 from seqplanes.features.verify import VerifyOptions
 from seqplanes.fusion.adjust import AdjustOptions
 from seqplanes.fusion.bundle import BundleOptions
-from seqplanes.fusion.merge import ExtentOptions, MergeOptions
+from seqplanes.fusion.extents import ExtentOptions
+from seqplanes.fusion.merge import MergeOptions
 from seqplanes.fusion.multiview import MultiviewOptions
 from seqplanes.fusion.point_planes import PointPlaneOptions
 from seqplanes.fusion.refine import RefineOptions
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import PRESETS, ReconstructOptions, Timings, fuse, predict, reconstruct
-from seqplanes.predictors.oracle import OraclePredictor, gt_ids_by_iou, track_scores
+from seqplanes.predictors.oracle import OraclePredictor
 from seqplanes.synth.writer import render_sequence, write_sequence
 from seqplanes.types import Frames, PairPrediction
 
@@ -216,7 +218,9 @@ def test_oracle_on_a_sequence_folder(tmp_path, video_sequences):
 
 
 def pose_error(scene, seq):
-    return geometry.absolute_trajectory_error(scene.world_from_cam, seq.world_from_cam)
+    from seqplanes.eval.trajectory import compare_trajectories
+
+    return compare_trajectories(scene.world_from_cam, seq.world_from_cam)["ate"]
 
 
 @pytest.mark.slow

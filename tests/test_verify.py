@@ -16,7 +16,6 @@ from seqplanes.features.verify import (
     stronger,
     triangulate,
 )
-from seqplanes.fusion.merge import FrameSummary
 from seqplanes.fusion.point_planes import (
     PlaneHits,
     PlanePoints,
@@ -27,7 +26,15 @@ from seqplanes.fusion.point_planes import (
     with_keypoint_matches,
 )
 from seqplanes.fusion.scale import consistent_scales
-from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction, PoseEvidence, TrackPlane, TwoViewHypotheses
+from seqplanes.types import (
+    FramePlanes,
+    FrameSummary,
+    MatchedPixels,
+    PairPrediction,
+    PoseEvidence,
+    TrackPlane,
+    TwoViewHypotheses,
+)
 
 W, H = 640, 480
 K = g.intrinsics_from_fov(60.0, W, H)
@@ -258,7 +265,7 @@ class _Feats:
 def test_verify_pair_retries_a_weak_pose_with_finer_keypoints(corner):
     """12 clean matches at octave 0 (a weak keypoint pose, 1 deg off), 60 at octave -1 (exact): the retry keeps the
     octave -1 pose; a strong octave-0 pose is kept without computing the finer keypoints."""
-    from seqplanes.pipeline import verify_pair
+    from seqplanes.features.verify import verify_pair
 
     X, planes, gt, m = corner
     off = g.make_pose(rot(1.0) @ gt[:3, :3], gt[:3, 3])
@@ -534,7 +541,7 @@ def test_small_images_start_sift_at_octave_minus_one():
 def test_verify_pair_on_small_images_starts_from_their_octave(corner):
     """A frame whose default keypoints are octave -1 (a small image) is verified with them; the retry octave being
     the same, there is nothing to retry."""
-    from seqplanes.pipeline import verify_pair
+    from seqplanes.features.verify import verify_pair
 
     X, planes, gt, m = corner
     few = MatchedPixels(m.xy_a[:12], m.xy_b[:12])
@@ -554,8 +561,8 @@ def test_frame_features_of_a_small_image_are_finer():
     from PIL import Image
 
     from seqplanes.features.sift import SiftMatcher
+    from seqplanes.features.verify import FrameFeatures
     from seqplanes.io.frames import read_frames
-    from seqplanes.pipeline import FrameFeatures
 
     image = np.asarray(Image.fromarray(read_frames("examples/room").images[0]).resize((256, 192)))
     sift = SiftMatcher()

@@ -20,9 +20,8 @@ from seqplanes import geometry as g
 from seqplanes.errors import InputError
 from seqplanes.eval import metrics as em
 from seqplanes.features.sift import SiftMatcher
-from seqplanes.features.verify import POSE_SOURCES, VerifyOptions
+from seqplanes.features.verify import POSE_SOURCES, FrameFeatures, VerifyOptions, verify_pair
 from seqplanes.io.sequence_folder import SequenceFolder
-from seqplanes.pipeline import FrameFeatures, verify_pair
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import FramePlanes, PairPrediction
 
@@ -223,59 +222,6 @@ class FolderPairs(Sequence):
 
 
 # --------------------------------------------------------------------------------------------------
-# The ground truth as a predictor (checks the benchmark: every metric must come out perfect)
-# --------------------------------------------------------------------------------------------------
-
-
-def planes_from_gt(gt: em.FrameGT) -> FramePlanes:
-    """The ground truth of a frame as ``FramePlanes`` (score 1, planar depth from the plane parameters)."""
-    H, W = gt.segmentation.shape
-    return FramePlanes(
-        segmentation=gt.segmentation.astype(np.int32),
-        normals=gt.normals.copy(),
-        offsets=gt.offsets.copy(),
-        scores=np.ones(gt.num_planes),
-        depth=em.planar_depth_map(gt.segmentation, gt.params, gt.K).astype(np.float32),
-        K=gt.K.copy(),
-        query_index=np.arange(gt.num_planes),
-    )
-
-
-class GroundTruthPredictor:
-    """``Predictor`` answering from the ground truth: exact planes, and for pairs the true pose and the true
-    correspondences. Built on ``pairs``, frame ``2 i`` / ``2 i + 1`` is view a / b of pair ``i``; built on
-    ``frames`` (single-view evaluation), frame ``i`` is ``frames[i]`` and there is no pair head. Keeps the last
-    item it loaded."""
-
-    def __init__(self, pairs: Sequence[EvalPair] | None = None, *, frames: Sequence[EvalFrame] | None = None):
-        if (pairs is None) == (frames is None):
-            raise ValueError("GroundTruthPredictor needs either pairs or frames")
-        self.items = pairs if pairs is not None else frames
-        self.views_per_item = 2 if pairs is not None else 1
-        self._cached: tuple[int, EvalPair | EvalFrame] | None = None
-
-    def _item(self, i: int) -> EvalPair | EvalFrame:
-        if self._cached is None or self._cached[0] != i:
-            self._cached = (i, self.items[i])
-        return self._cached[1]
-
-    def encode(self, index: int, image: np.ndarray, K: np.ndarray) -> tuple[FramePlanes, object]:
-        item = self._item(index // self.views_per_item)
-        if self.views_per_item == 1:
-            return planes_from_gt(item.gt), index
-        return planes_from_gt(item.gt_a if index % 2 == 0 else item.gt_b), index
-
-    def pair(self, a: int, enc_a: object, b: int, enc_b: object, planes_a: FramePlanes,
-             planes_b: FramePlanes) -> PairPrediction:
-        if self.views_per_item != 2:
-            raise ValueError("GroundTruthPredictor built on single frames has no pairs")
-        if (a // 2, a % 2, b) != (b // 2, 0, a + 1):
-            raise ValueError(f"GroundTruthPredictor pairs frames 2i and 2i+1, got ({a}, {b})")
-        p = self._item(a // 2)
-        return PairPrediction(a, b, p.cam_a_from_cam_b.copy(), p.corr.copy(), np.ones(len(p.corr)))
-
-
-# --------------------------------------------------------------------------------------------------
 # Accumulating the metrics
 # --------------------------------------------------------------------------------------------------
 
@@ -346,7 +292,8 @@ class Accumulator:
 
     def add(self, pair: EvalPair, planes_a: FramePlanes, planes_b: FramePlanes, pred: PairPrediction,
             colmap=None) -> dict:
-        """Score one pair (``planes_*`` at the GT resolution, ``colmap`` a ``TwoViewPose`` or None)."""
+        """Score one pair (``planes_*`` at the GT resolution, ``colmap`` a ``features.two_view.TwoViewPose`` or
+        None)."""
         t_err, r_err = em.relative_pose_errors(pred.cam_a_from_cam_b[None], pair.cam_a_from_cam_b[None])
         self.t_err.append(float(t_err[0]))
         self.r_err.append(float(r_err[0]))
@@ -437,9 +384,9 @@ def evaluate_pairs(
     """Run ``predictor`` (and the ``colmap`` two-view estimator, if given) over ``pairs``; return the accumulator.
 
     With ``verify`` (``VerifyOptions(poses="auto" | "keypoints")``) every pair's pose is chosen as the pipeline
-    chooses it (:func:`seqplanes.pipeline.verify_pair`); the default scores the network's pose, the paper's protocol.
-    Predictions at another resolution than the ground truth are resampled to it (nearest-neighbour labels, planar
-    depth recomputed from the plane parameters with the GT ``K``).
+    chooses it (:func:`seqplanes.features.verify.verify_pair`); the default scores the network's pose, the paper's
+    protocol. Predictions at another resolution than the ground truth are resampled to it (nearest-neighbour labels,
+    planar depth recomputed from the plane parameters with the GT ``K``).
     """
     acc = Accumulator(with_colmap=colmap is not None)
     sift = SiftMatcher() if verify is not None and verify.poses != "network" else None

@@ -9,7 +9,7 @@ Three figures, each from one run of ``pipeline.reconstruct`` on every ``stride``
   ``geometry.nearest_resize``); coverage, delta1 on the covered pixels (``delta1_covered``), AbsRel; and how much of
   the error is each view's scale (``eval.metrics.ScaleSummary``: the per-view factor, delta1 once it is taken out,
   and whether the predicted depth follows how far the view looks);
-* pose errors of the trajectory against ground truth (``io.colmap.compare_trajectories``): ATE after the Sim(3)
+* pose errors of the trajectory against ground truth (``eval.trajectory.compare_trajectories``): ATE after the Sim(3)
   alignment, per adjacent pair rotation, translation (metres, the estimate's own scale) and translation direction;
 * 3D metrics (``eval.mesh_metrics``): the fused meshes, moved into the ground-truth world by the alignment scene
   depth fitted, against the depth maps fused into a point cloud (accuracy, completeness, chamfer, precision /
@@ -41,7 +41,7 @@ from seqplanes.eval.metrics import (
 )
 from seqplanes.eval.options import DEFAULT_ALIGNMENT
 from seqplanes.eval.scene_depth import MIN_SPREAD_M, SceneDepth, align_scene, scene_depth
-from seqplanes.io.colmap import compare_trajectories
+from seqplanes.eval.trajectory import compare_trajectories
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import Predictor, ReconstructOptions, reconstruct
 from seqplanes.progress import Progress
@@ -201,7 +201,8 @@ def single_view_depth(frame_planes: Sequence[FramePlanes], gt_depth: Sequence[np
 
 @dataclass(frozen=True)
 class PoseErrors:
-    """The trajectory against ground truth (``io.colmap.compare_trajectories``, the estimate's scale for metres)."""
+    """The trajectory against ground truth (``eval.trajectory.compare_trajectories``, the estimate's scale for
+    metres)."""
 
     frames: int
     pairs: int

@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from seqplanes import validate
+from seqplanes.colmap_runtime import import_pycolmap
 from seqplanes.errors import InputError
-from seqplanes.features.sift import FrameKeypoints, SiftMatcher, SiftOptions, import_pycolmap
+from seqplanes.features.sift import FrameKeypoints, SiftMatcher, SiftOptions
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames
 

@@ -1,8 +1,8 @@
 """Keypoints of seqplanes: SIFT per frame, descriptor matching, calibrated relative pose and homography by LO-RANSAC.
 
-The pycolmap feature calls of the whole package (``io/colmap.py`` keeps whole-sequence SfM and model files, and
-builds its two-view peer on this module). Layer 1, beside ``io/frames.py``, so the pipeline can verify every pair
-with keypoints without importing the exporters.
+The pycolmap feature calls of the whole package (pycolmap itself comes through ``colmap_runtime``; ``io/colmap.py``
+keeps COLMAP models and whole-sequence SfM, ``features/two_view.py`` builds the evaluation's two-view peer on this
+module). Layer 1, the stage after reading: the pipeline verifies every pair with it (``features/verify.py``).
 
 Conventions converted here and nowhere else: pycolmap's ``cam2_from_cam1`` is our ``cam_b_from_cam_a``; COLMAP's
 pixel origin is the corner of the top-left pixel, so keypoint coordinates use seqplanes' pixel centres at +0.5 and
@@ -16,51 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from seqplanes import geometry as g
+from seqplanes.colmap_runtime import import_pycolmap, pinhole_camera
 from seqplanes.errors import InputError
 from seqplanes.types import MatchedPixels, PairPrediction, PoseEvidence, TwoViewHypotheses
-
-
-def import_pycolmap():
-    """``pycolmap``, imported without letting it take over the process' signals, its log set to errors only.
-
-    pycolmap's glog installs a failure-signal handler when it loads, which answers SIGTERM with a stack dump instead
-    of the handler the command installed (clean up, exit 143); the handlers in place before the import are put back.
-    Its INFO lines on stderr ("Creating SIFT CPU feature extractor", ...) are noise to a user of seqplanes, library
-    or CLI: the first call keeps COLMAP's log to errors (:func:`set_colmap_log` changes that). Every module of
-    seqplanes imports pycolmap through this function.
-    """
-    import signal
-    import sys
-
-    pycolmap = sys.modules.get("pycolmap")
-    if pycolmap is None:
-        kept = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGSEGV, signal.SIGABRT)}
-        import pycolmap
-
-        for sig, handler in kept.items():
-            if handler is not None:
-                try:
-                    signal.signal(sig, handler)
-                except (ValueError, OSError):  # not the main thread: signals cannot be set here, nor were they changed
-                    pass
-    if _colmap_log is None:
-        set_colmap_log("errors")
-    return pycolmap
-
-
-COLMAP_LOG_LEVELS = {"all": 0, "errors": 2, "none": 3}  # glog's minloglevel: INFO, ERROR, FATAL only
-_colmap_log: str | None = None  # the level set_colmap_log last set; None: not set yet
-
-
-def set_colmap_log(level: str = "errors") -> None:
-    """Which of COLMAP's own log lines reach stderr: ``"errors"`` (what seqplanes sets when it first uses pycolmap),
-    ``"none"`` (only a fatal error, which ends the process) or ``"all"`` (its INFO lines too). The CLI passes
-    ``none`` with ``--quiet`` and ``all`` with ``--verbose``."""
-    global _colmap_log
-    if level not in COLMAP_LOG_LEVELS:
-        raise ValueError(f"COLMAP log level {level!r} is not one of {', '.join(COLMAP_LOG_LEVELS)}")
-    _colmap_log = level
-    import_pycolmap().logging.minloglevel = COLMAP_LOG_LEVELS[level]
 
 
 @dataclass(frozen=True)
@@ -147,20 +105,6 @@ def grey_uint8(image: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(image)
     grey = image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
     return np.ascontiguousarray(np.clip(np.rint(grey), 0, 255).astype(np.uint8))
-
-
-def pinhole_camera(K: np.ndarray, width: int, height: int):
-    """A pycolmap ``PINHOLE`` camera from ``K [3, 3]`` (skew must be 0) and the image size."""
-    pycolmap = import_pycolmap()
-
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"K must be [3, 3], got {K.shape}")
-    if abs(K[0, 1]) > 1e-9:
-        raise ValueError(f"K has skew {K[0, 1]}; COLMAP's PINHOLE model has none")
-    return pycolmap.Camera(
-        model="PINHOLE", width=int(width), height=int(height), params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
-    )
 
 
 def _ransac(max_error_px: float, seed: int, min_trials: int | None = None):
@@ -340,69 +284,3 @@ class SiftMatcher:
         hom, hom_inliers = self.homography_pose(pix.xy_a, pix.xy_b, K_a, K_b, max_error_px, seed)
         return TwoViewHypotheses(pix, essential=ess.cam_a_from_cam_b, essential_inliers=ess.inliers,
                                  homography=hom, homography_inliers=hom_inliers)
-
-
-@dataclass(frozen=True)
-class CeresBundle:
-    """What :func:`ceres_bundle_adjust` returns: the refined poses and points, and how the solve ended."""
-
-    cam_from_world: np.ndarray  # [n, 4, 4]
-    points: np.ndarray  # [P, 3] world
-    usable: bool  # Ceres' verdict on the solution
-    iterations_report: str  # Ceres' one-line report
-
-
-def ceres_bundle_adjust(K: np.ndarray, cam_from_world: np.ndarray, points: np.ndarray, frame: np.ndarray,
-                        point: np.ndarray, xy: np.ndarray, *, loss_scale_px: float = 1.0, max_iterations: int = 100,
-                        num_threads: int = 1) -> CeresBundle:
-    """COLMAP's bundle adjustment (Ceres, robust soft-L1 loss of scale ``loss_scale_px``) of the cameras
-    ``cam_from_world [n, 4, 4]`` and points ``[P, 3]`` against the observations (point ``point[o]`` seen in frame
-    ``frame[o]`` at pixel ``xy[o]``), ``K`` fixed (one ``PINHOLE`` camera); frames without observations are left
-    as they are. The gauge is COLMAP's ``TWO_CAMS_FROM_WORLD`` (one camera and the distance to a second held): the
-    caller brings the result to its own frame and scale."""
-    pycolmap = import_pycolmap()
-
-    K = np.asarray(K, np.float64)
-    n = len(cam_from_world)
-    rec = pycolmap.Reconstruction()
-    camera = pinhole_camera(K, max(1, round(2 * K[0, 2])), max(1, round(2 * K[1, 2])))
-    camera.camera_id = 1
-    rec.add_camera_with_trivial_rig(camera)
-    frame, point, xy = np.asarray(frame, np.int64), np.asarray(point, np.int64), np.asarray(xy, np.float64)
-    order = np.argsort(frame, kind="stable")
-    counts = np.bincount(frame, minlength=n)
-    starts = np.cumsum(counts) - counts
-    index_in_frame = np.empty(len(frame), np.int64)
-    index_in_frame[order] = np.arange(len(frame)) - np.repeat(starts, counts)
-    observed = np.flatnonzero(counts)
-    for i in observed:
-        image = pycolmap.Image(name=str(i), keypoints=xy[order[starts[i]:starts[i] + counts[i]]], camera_id=1,
-                               image_id=int(i) + 1)
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(cam_from_world[i], np.float64)[:3, :4]))
-    by_point = np.argsort(point, kind="stable")
-    pcounts = np.bincount(point, minlength=len(points))
-    pstarts = np.cumsum(pcounts) - pcounts
-    ids = []
-    for p in range(len(points)):
-        obs = by_point[pstarts[p]:pstarts[p] + pcounts[p]]
-        track = pycolmap.Track()
-        track.add_elements([pycolmap.TrackElement(int(frame[o]) + 1, int(index_in_frame[o])) for o in obs])
-        ids.append(rec.add_point3D(np.asarray(points[p], np.float64), track))
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
-    options.print_summary = False
-    options.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
-    options.ceres.loss_function_scale = float(loss_scale_px)
-    options.ceres.solver_options.max_num_iterations = int(max_iterations)
-    options.ceres.solver_options.num_threads = int(num_threads)
-    config = pycolmap.BundleAdjustmentConfig()
-    for i in observed:
-        config.add_image(int(i) + 1)
-    config.set_constant_cam_intrinsics(1)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    summary = pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
-    out = np.array(cam_from_world, np.float64, copy=True)
-    for i in observed:
-        out[i, :3, :4] = rec.image(int(i) + 1).cam_from_world().matrix()
-    X = np.array([rec.point3D(pid).xyz for pid in ids], np.float64).reshape(-1, 3)
-    return CeresBundle(out, X, bool(summary.is_solution_usable()), str(summary.brief_report()))

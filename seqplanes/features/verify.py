@@ -1,7 +1,8 @@
 """Per-pair keypoint verification: two pose hypotheses (the network's and the essential matrix's), one choice.
 
-Pure numpy geometry (no pycolmap here: ``features/sift.py`` matches and runs RANSAC, the pipeline hands the matched
-pixels in). For a pair ``(a, b)`` with matched pixels ``xy_a``, ``xy_b``:
+The rule is numpy geometry on matched pixels (``features/sift.py`` matches and runs RANSAC); :func:`verify_pair`
+runs both on one pair, with :class:`FrameFeatures` keeping each frame's keypoints while its pairs need them. For a
+pair ``(a, b)`` with matched pixels ``xy_a``, ``xy_b``:
 
 1. both hypotheses are scored on the same matches: inliers under a Sampson threshold (pixels);
 2. the rule (:func:`choose_pose`, documented in docs/architecture.md, fitted by ``benchmarks/fit_pose_rule.py``)
@@ -15,7 +16,7 @@ pixels in). For a pair ``(a, b)`` with matched pixels ``xy_a``, ``xy_b``:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -23,6 +24,7 @@ import numpy as np
 from seqplanes import geometry as g
 from seqplanes import validate
 from seqplanes.errors import InputError
+from seqplanes.features.sift import SiftMatcher, grey_uint8
 from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction, PoseEvidence, TwoViewHypotheses
 
 PoseMode = Literal["auto", "network", "keypoints"]
@@ -290,3 +292,49 @@ def choose_pose(network_pose: np.ndarray, hyp: TwoViewHypotheses, K_a: np.ndarra
     T[:3, 3] = T[:3, 3] * scale
     return verified(T, "keypoints", f"{kp_count}/{len(m)} inliers (network {int(net_inl.sum())})", scale_source,
                     used if scale_source == "depth" else 0, inl)
+
+
+# --------------------------------------------------------------------------------------------------
+# Verifying a pair with keypoints (the pipeline's and the evaluation's one path)
+# --------------------------------------------------------------------------------------------------
+
+
+class FrameFeatures:
+    """A frame's keypoints while later pairs need them: the default ones, and finer ones made on demand."""
+
+    def __init__(self, sift: SiftMatcher, image: np.ndarray):
+        self._sift = sift
+        self._image = grey_uint8(image)  # kept (grey) only while the frame is in the pairing window
+        self.octave = sift.options.octave_for(self._image.shape[1], self._image.shape[0])  # the default keypoints'
+        self._by_octave = {self.octave: sift.extract(self._image, first_octave=self.octave)}
+
+    def at(self, octave: int):
+        if octave not in self._by_octave:
+            self._by_octave[octave] = self._sift.extract(self._image, first_octave=octave)
+        return self._by_octave[octave]
+
+    @property
+    def count(self) -> int:
+        """How many default keypoints the frame gave."""
+        return len(self._by_octave[self.octave])
+
+
+def verify_pair(pair: PairPrediction, sift: SiftMatcher, *, feats_a: FrameFeatures, feats_b: FrameFeatures,
+                planes_a: FramePlanes, K_a: np.ndarray, K_b: np.ndarray, size_a: tuple[int, int],
+                options: VerifyOptions) -> PairPrediction:
+    """The pair with its pose chosen by :func:`choose_pose` (``size_a = (W, H)`` of frame
+    a's image); a pair the default keypoints leave to the network or pose on few inliers
+    (:func:`needs_retry`) is verified once more with the finer keypoints of
+    ``SiftOptions.retry_first_octave`` and keeps the stronger result. The pipeline and ``seqplanes evaluate --poses``
+    both verify through this."""
+    octaves = [feats_a.octave]
+    if sift.options.retry_first_octave is not None and sift.options.retry_first_octave != octaves[0]:
+        octaves.append(sift.options.retry_first_octave)
+    v = None
+    for octave in octaves:
+        hyp = sift.hypotheses(feats_a.at(octave), feats_b.at(octave), K_a, K_b, options.sampson_px, seed=pair.a)
+        tried = choose_pose(pair.cam_a_from_cam_b, hyp, K_a, K_b, planes_a, size_a, options)
+        v = tried if v is None else stronger(v, tried)
+        if not needs_retry(v, options):
+            break
+    return replace(pair, cam_a_from_cam_b=v.cam_a_from_cam_b, evidence=v.evidence)

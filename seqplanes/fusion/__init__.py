@@ -1,5 +1,9 @@
 """Sequence fusion: pair predictions -> camera poses, plane tracks and per-track world planes with extents.
 
-``poses`` (chaining), ``tracks`` (union-find over matches), ``merge`` (robust track planes, re-association,
-outlines and meshes), ``refine`` (per-pair plane-based pose refinement), ``adjust`` (global least squares).
+In the order ``pipeline.fuse`` runs them: ``summary`` (each frame's planes as outlines and colours, made while
+predicting), ``refine`` (per-pair plane-based pose refinement), ``scale`` (one scale along the chain), ``poses``
+(chaining), ``bundle`` with ``ceres`` (keypoint bundle adjustment, frame planes brought to its points), ``multiview``
+(planes decided by the pixels; ``photometric``), ``point_planes`` (opt-in refits from points), ``tracks`` (union-find
+over matches), ``merge`` (robust track planes, re-association), ``adjust`` (global least squares), ``confirm`` and
+``visibility`` (planes left out), ``extents`` (outlines and meshes), ``texture``.
 """

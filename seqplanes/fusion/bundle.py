@@ -5,7 +5,7 @@ one pair's rotation, translation direction or scale is never corrected by its ne
 every keypoint-posed pair (source ``keypoints``) and of the track pairs (frame ``i`` matched with
 ``i - 2 .. i - SiftOptions.track_window`` for this stage alone, as COLMAP's sequential matcher does) are joined
 into tracks across frames, triangulated with the chained poses, and COLMAP's bundle adjustment (Ceres, soft-L1 loss:
-``features.sift.ceres_bundle_adjust``) moves all cameras and points to minimise the reprojection errors, once, then
+``fusion.ceres.ceres_bundle_adjust``) moves all cameras and points to minimise the reprojection errors, once, then
 again without the observations further than ``max_error_px``.
 
 Keypoints see no metric scale: each group of frames the tracks join (one for a video) is solved in its own gauge,
@@ -313,7 +313,7 @@ def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray,
     """One group of frames (the observations ``obs``): Ceres, the outlier cut, Ceres again, then the similarity
     that puts its first frame where the chain has it and gives it the metres of its keypoint pairs. Returns
     ``(world_from_cam [n, 4, 4] (the group's frames solved), X [P_group, 3], keep [O_group] bool)``."""
-    from seqplanes.features.sift import ceres_bundle_adjust
+    from seqplanes.fusion.ceres import ceres_bundle_adjust
 
     sel = _points_of(tracks, obs)
     sub = _subset(tracks, sel)

@@ -29,18 +29,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-import shapely
 from scipy import ndimage
 
 from seqplanes import geometry as g
 from seqplanes import validate
 from seqplanes.errors import InputError
-from seqplanes.fusion.merge import mask_outlines, plane_colors
 from seqplanes.fusion.photometric import PatchScorer, View, dense_zncc, plane_homography, texture, warp_points
+from seqplanes.fusion.summary import mask_outlines, plane_colors
 from seqplanes.progress import no_progress
 from seqplanes.types import FrameSummary, PairPrediction
-
-PLANE_SOURCES = ("pixels", "network")  # what decided a frame plane's parameters
 
 
 @dataclass(frozen=True)
@@ -145,7 +142,7 @@ class MultiviewReport:
     zncc_before: float = float("nan")  # median over refined planes of the proposal's mean ZNCC
     zncc_after: float = float("nan")  # ... and the chosen plane's
     seconds: float = 0.0
-    sources: dict = field(default_factory=dict)  # PLANE_SOURCES -> count
+    sources: dict = field(default_factory=dict)  # types.PLANE_SOURCES -> count
 
 
 @dataclass(frozen=True)
@@ -187,20 +184,6 @@ def to_view(image: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray, size: 
     grey = np.asarray(Image.fromarray(np.asarray(image, dtype=np.uint8)).convert("L").resize(size, Image.BOX),
                       dtype=np.float32) / 255.0
     return View(grey=grey, K=g.scale_intrinsics(K, size[0] / W, size[1] / H), world_from_cam=world_from_cam)
-
-
-def rasterize(summary: FrameSummary, size: tuple[int, int]) -> np.ndarray:
-    """``[h, w]`` int plane index of each working-resolution pixel from the summary's outlines (-1: none)."""
-    w, h = size
-    sx, sy = summary.width / w, summary.height / h
-    u, v = np.meshgrid((np.arange(w) + 0.5) * sx, (np.arange(h) + 0.5) * sy)
-    labels = np.full(h * w, -1, dtype=np.int64)
-    for k, geom in enumerate(summary.outlines):
-        if geom is None or geom.is_empty:
-            continue
-        inside = shapely.contains_xy(geom, u.ravel(), v.ravel())
-        labels[inside & (labels < 0)] = k
-    return labels.reshape(h, w)
 
 
 def trusted_links(pairs: Sequence[PairPrediction], n: int, verified: bool) -> np.ndarray:
@@ -572,7 +555,7 @@ def _frame(summary: FrameSummary, ref: View, sources: Sequence[View], size, opti
            tally: _Tally) -> tuple:
     """One frame's planes and labels decided by its source views: ``(labels, normals, offsets, fits,
     confidence, (points, pixels))``."""
-    labels = rasterize(summary, size)
+    labels = summary.rasterize(size)
     normals, offsets = summary.normals.copy(), summary.offsets.copy()
     if len(sources) < options.min_views:
         fits = [PlaneFit(normals[k], float(offsets[k]), "network", "no views", float("nan"), float("nan"))

@@ -1,6 +1,6 @@
 """Textures of the plane tracks from the frames that see them, packed into one atlas image per scene.
 
-Each track with a mesh gets a texture in its plane's own 2D frame (``merge.plane_basis``, turned in the plane to the
+Each track with a mesh gets a texture in its plane's own 2D frame (``extents.plane_basis``, turned in the plane to the
 mesh's minimum-area bounding rectangle): that rectangle, sampled at a texel density (pixels per metre, or per scene
 unit) of ``oversample`` times what the best observing frame resolves (``f / distance``), at most ``max_px_per_m``. A
 texel centre is a point on the plane; it is projected into every frame that observes the track, the image is sampled
@@ -28,8 +28,7 @@ from scipy import ndimage
 
 from seqplanes import geometry, validate
 from seqplanes.errors import InputError
-from seqplanes.fusion.merge import plane_basis
-from seqplanes.fusion.multiview import rasterize
+from seqplanes.fusion.extents import plane_basis
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import FrameSummary, PlaneTrack, TextureAtlas
 
@@ -304,7 +303,7 @@ class _Visibility:
         None), as the mode needs them."""
         labels = depth = None
         if self.mode in ("labels", "both"):
-            labels = rasterize(self.summaries[i], (self.w, self.h))
+            labels = self.summaries[i].rasterize((self.w, self.h))
         if self.mode in ("depth", "both"):
             rays = self.o3d.t.geometry.RaycastingScene.create_rays_pinhole(
                 self.o3d.core.Tensor(self.K), self.o3d.core.Tensor(cam_from_world), self.w, self.h)

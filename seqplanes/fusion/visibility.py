@@ -19,8 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from seqplanes import geometry, validate
-from seqplanes.fusion.merge import _sample_outline
-from seqplanes.fusion.multiview import rasterize
+from seqplanes.fusion.summary import sample_outline
 from seqplanes.types import FrameSummary, TrackPlane
 
 
@@ -54,7 +53,7 @@ class VisibilityOptions:
 def depth_map(summary: FrameSummary, grid: int) -> tuple[np.ndarray, np.ndarray]:
     """``(depth [h, w], K)`` of a frame's fused planes on a coarse grid (0: no plane there)."""
     w, h = max(1, summary.width // grid), max(1, summary.height // grid)
-    labels = rasterize(summary, (w, h))
+    labels = summary.rasterize((w, h))
     K = geometry.scale_intrinsics(summary.K, w / summary.width, h / summary.height)
     rays = geometry.pixel_rays(K, h, w)
     depth = np.zeros((h, w))
@@ -84,7 +83,7 @@ def _judge(points_world: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_
 
 def _observation_points(summary: FrameSummary, k: int, world_from_cam: np.ndarray, samples: int) -> np.ndarray:
     """``[m, 3]`` world points sampled on plane ``k``'s mask of one frame, on its plane."""
-    rays = geometry.rays_through(summary.K, _sample_outline(summary.outlines[k], samples))
+    rays = geometry.rays_through(summary.K, sample_outline(summary.outlines[k], samples))
     z = geometry.plane_depth_along_rays(rays, summary.normals[k], float(summary.offsets[k]))
     ok = np.isfinite(z) & (z > 0)
     return geometry.transform_points(world_from_cam, rays[ok] * z[ok, None])

@@ -16,89 +16,17 @@ from pathlib import Path
 import numpy as np
 
 from seqplanes import geometry as g
+from seqplanes.colmap_runtime import import_pycolmap, pinhole_camera
 from seqplanes.errors import InputError
-from seqplanes.features.sift import SiftMatcher, SiftOptions, import_pycolmap, pinhole_camera
 from seqplanes.io.atomic import atomic_dir
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
 # --------------------------------------------------------------------------------------------------
-# Two-view relative pose (the classical peer of the pair model, like the paper's SuperGlue row)
-# --------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TwoViewPose:
-    """Result of the classical two-view estimate for frames a then b.
-
-    ``cam_a_from_cam_b`` has a unit-norm translation: a calibrated two-view geometry fixes its direction only.
-    """
-
-    success: bool
-    cam_a_from_cam_b: np.ndarray | None  # [4, 4] or None on failure
-    num_keypoints: tuple[int, int]
-    num_matches: int
-    num_inliers: int
-    reason: str = ""  # why it failed; empty on success
-
-
-class TwoViewEstimator:
-    """SIFT (CPU) + brute-force matching (ratio test, cross check) + calibrated relative pose by LO-RANSAC.
-
-    The pose comes from COLMAP's essential-matrix LO-RANSAC on the matched keypoints with the known ``K`` (five-point
-    minimal solver, cheirality check), the protocol of the paper's SuperGlue row. COLMAP's full two-view geometry
-    (``estimate_calibrated_two_view_geometry``) is not used: at indoor baselines it often prefers the homography
-    and its decomposition was 100x less accurate on a rendered test pair (2.9 vs 0.03 degrees).
-    A pair fails when there are fewer than ``min_inliers`` keypoints, matches or inliers. RANSAC is seeded, so a run
-    is repeatable. The peer keeps COLMAP's own SIFT defaults (first octave -1, full resolution); the pipeline's
-    verification uses :class:`seqplanes.features.sift.SiftMatcher` with its faster defaults.
-    """
-
-    def __init__(
-        self, max_features: int = 4096, num_threads: int = 1, min_inliers: int = 15, max_error_px: float = 1.0,
-        seed: int = 0,
-    ):
-        if max_features <= 0 or num_threads <= 0 or min_inliers <= 0 or max_error_px <= 0:
-            raise ValueError(
-                f"max_features ({max_features}), num_threads ({num_threads}), min_inliers ({min_inliers}) and "
-                f"max_error_px ({max_error_px}) must be positive"
-            )
-        self._sift = SiftMatcher(SiftOptions(max_features=max_features, first_octave=-1, retry_first_octave=None,
-                                             max_image_size=100_000,
-                                             num_threads=num_threads))
-        self._max_error_px, self._seed = max_error_px, seed
-        self._min_inliers = min_inliers
-
-    def estimate(self, image_a: np.ndarray, image_b: np.ndarray, K_a: np.ndarray, K_b: np.ndarray) -> TwoViewPose:
-        """Relative pose of ``image_b`` in ``image_a``'s camera (``[H, W, 3]`` uint8 images, their ``K``)."""
-        pinhole_camera(K_a, image_a.shape[1], image_a.shape[0])  # checks K (shape, no skew) before the work
-        pinhole_camera(K_b, image_b.shape[1], image_b.shape[0])
-        kp_a, kp_b = self._sift.extract(image_a), self._sift.extract(image_b)
-        counts = (len(kp_a), len(kp_b))
-        if min(counts) < self._min_inliers:
-            return TwoViewPose(False, None, counts, 0, 0, f"too few SIFT keypoints {counts}")
-        matches = self._sift.match(kp_a, kp_b)
-        if len(matches) < self._min_inliers:
-            return TwoViewPose(False, None, counts, len(matches), 0, f"only {len(matches)} matches")
-        est = self._sift.relative_pose(kp_a.xy[matches[:, 0]], kp_b.xy[matches[:, 1]], K_a, K_b,
-                                       (kp_a.width, kp_a.height), (kp_b.width, kp_b.height), self._max_error_px,
-                                       self._seed)
-        inliers = 0 if est is None else int(est.inliers.sum())
-        if est is None or inliers < self._min_inliers:
-            return TwoViewPose(False, None, counts, len(matches), inliers, f"no relative pose ({inliers} inliers)")
-        return TwoViewPose(True, est.cam_a_from_cam_b, counts, len(matches), inliers)
-
-
-def two_view_pose(image_a: np.ndarray, image_b: np.ndarray, K_a: np.ndarray, K_b: np.ndarray, **options) -> TwoViewPose:
-    """One-off :meth:`TwoViewEstimator.estimate` (builds the estimator each call; reuse one for many pairs)."""
-    return TwoViewEstimator(**options).estimate(image_a, image_b, K_a, K_b)
-
-
-# --------------------------------------------------------------------------------------------------
 # Whole-sequence structure from motion
 # --------------------------------------------------------------------------------------------------
-# (owned by the reconstruct CLI: run_sequence_sfm / read_sequence_model / write_colmap_model and the trajectory
-# comparison used by `seqplanes reconstruct --colmap` and `seqplanes export-colmap`)
+# (run_sequence_sfm / read_sequence_model / write_colmap_model, used by `seqplanes reconstruct --colmap` and
+# `seqplanes export-colmap`; eval/trajectory.py compares the trajectories)
 
 
 @dataclass(frozen=True)
@@ -333,79 +261,3 @@ def write_colmap_model(scene: Scene, out_dir: str | Path, *, text: bool = False,
     with atomic_dir(out_dir, "COLMAP model folder") as tmp:
         rec.write_text(str(tmp)) if text else rec.write(str(tmp))
     return Path(out_dir)
-
-
-# --- comparing trajectories ------------------------------------------------------------------------
-
-
-def compare_trajectories(est_world_from_cam: np.ndarray, ref_world_from_cam: np.ndarray, *,
-                         metric: bool = True) -> dict | None:
-    """Errors of a trajectory ``est`` against ``ref`` (``[n, 4, 4]`` each, NaN rows = frame missing).
-
-    * ``ate``: RMSE of camera centres after the Sim(3) alignment of ``est`` onto ``ref``
-      (:func:`seqplanes.geometry.align_sim3_poses`, rotation-aware for near-collinear centres), in ``ref``'s units;
-      ``abs_rot_deg_median``: median rotation error after that alignment.
-    * per adjacent pair (i, i+1) with both present: relative rotation error (deg), translation-direction error
-      (deg, scale-free), and translation error in ``ref``'s units: ``est``'s own scale if ``metric``, else after
-      the alignment's scale (for COLMAP, whose scale is arbitrary).
-
-    Returns None when fewer than 2 frames are present in both.
-    """
-    est = np.asarray(est_world_from_cam, dtype=np.float64)
-    ref = np.asarray(ref_world_from_cam, dtype=np.float64)
-    if est.shape != ref.shape or est.ndim != 3 or est.shape[1:] != (4, 4):
-        raise ValueError(f"compare_trajectories needs two [n, 4, 4] arrays, got {est.shape} and {ref.shape}")
-    ok = np.all(np.isfinite(est), axis=(1, 2)) & np.all(np.isfinite(ref), axis=(1, 2))
-    if ok.sum() < 2:
-        return None
-    s, R, t = g.align_sim3_poses(est[ok], ref[ok])
-    aligned = g.apply_sim3_to_poses(s, R, t, est[ok])
-    centre_err = np.linalg.norm(aligned[:, :3, 3] - ref[ok][:, :3, 3], axis=1)
-    abs_rot = g.rotation_error_deg(aligned[:, :3, :3], ref[ok][:, :3, :3])
-    scale = 1.0 if metric else s
-    rot, tdir, tm = [], [], []
-    for i in np.flatnonzero(ok[:-1] & ok[1:]):
-        e = g.relative_pose(est[i], est[i + 1])
-        r = g.relative_pose(ref[i], ref[i + 1])
-        rot.append(float(g.rotation_error_deg(e[:3, :3], r[:3, :3])))
-        tdir.append(float(g.translation_angle_error_deg(e[:3, 3], r[:3, 3])))
-        tm.append(float(np.linalg.norm(scale * e[:3, 3] - r[:3, 3])))
-
-    def med(v):
-        v = np.asarray(v, dtype=np.float64)
-        v = v[np.isfinite(v)]
-        return float(np.median(v)) if len(v) else float("nan")
-
-    return {
-        "frames": int(ok.sum()),
-        "pairs": len(rot),
-        "ate": float(np.sqrt(np.mean(centre_err**2))),
-        "sim3_scale": float(s),
-        "abs_rot_deg_median": float(np.median(abs_rot)),
-        "rel_rot_deg_median": med(rot),
-        "rel_rot_deg_max": float(np.max(rot)) if rot else float("nan"),
-        "rel_tdir_deg_median": med(tdir),
-        "rel_t_median": med(tm),
-        "rel_rot_deg": rot,
-        "rel_tdir_deg": tdir,
-    }
-
-
-def colmap_report(scene: Scene, sfm: SequenceSfM) -> dict:
-    """COLMAP against ground truth (when the scene has it) and against our poses, plus what it registered."""
-    report = {
-        "registered": sfm.num_registered,
-        "frames": len(sfm.names),
-        "unregistered": list(sfm.unregistered),
-        "num_points": sfm.num_points,
-        "mean_reprojection_error_px": sfm.mean_reprojection_error_px,
-        "num_models": sfm.num_models,
-        "camera_params": list(sfm.camera_params),
-        "timings": dict(sfm.timings),
-        "vs_ours": compare_trajectories(sfm.world_from_cam, scene.world_from_cam, metric=False),
-    }
-    if sfm.model_dir:
-        report["model_dir"] = sfm.model_dir
-    if scene.gt_world_from_cam is not None:
-        report["vs_gt"] = compare_trajectories(sfm.world_from_cam, scene.gt_world_from_cam, metric=False)
-    return report

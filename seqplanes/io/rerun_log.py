@@ -28,7 +28,6 @@ from pathlib import Path
 import numpy as np
 
 from seqplanes import geometry
-from seqplanes.fusion.multiview import rasterize
 from seqplanes.io.atomic import atomic_path
 from seqplanes.io.palette import GT_TRAJECTORY_COLOR, TRAJECTORY_COLOR, frustum_depth, track_color
 from seqplanes.progress import Progress, no_progress
@@ -84,7 +83,7 @@ def plane_centroids_cam(fp: FramePlanes) -> np.ndarray:
 def fused_frame_planes(summary: FrameSummary) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(segmentation [h, w] int, depth [h, w] float32, centroids [P, 3])`` of a fused frame summary at its own
     resolution: the planes the meshes were made from (camera frame, trajectory units; nan centroid: no pixels)."""
-    labels = rasterize(summary, (summary.width, summary.height))
+    labels = summary.rasterize((summary.width, summary.height))
     rays = geometry.pixel_rays(summary.K, summary.height, summary.width)
     depth = np.zeros(labels.shape, np.float32)
     centroids = np.full((summary.num_planes, 3), np.nan)

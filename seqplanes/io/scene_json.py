@@ -12,10 +12,9 @@ import numpy as np
 
 from seqplanes import validate
 from seqplanes.errors import InputError
-from seqplanes.fusion.multiview import PLANE_SOURCES
 from seqplanes.io.atomic import write_bytes_atomic
 from seqplanes.io.paths import read_input_text
-from seqplanes.types import FrameSource, PairPrediction, PlaneTrack, PoseEvidence, RunReport, Scene
+from seqplanes.types import PLANE_SOURCES, FrameSource, PairPrediction, PlaneTrack, PoseEvidence, RunReport, Scene
 
 FORMAT = "seqplanes.scene/1"
 

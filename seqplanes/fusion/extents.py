@@ -1,0 +1,179 @@
+"""Track extents and meshes: a track's outlines back-projected onto its world plane, their union clipped and
+simplified in the plane's 2D frame, triangulated into the mesh the exporters draw; its mean colour.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+import trimesh
+from shapely.geometry import MultiPolygon, Polygon
+
+from seqplanes import geometry, validate
+from seqplanes.fusion.summary import EMPTY
+from seqplanes.progress import Progress, no_progress
+from seqplanes.types import FrameSummary, Observation, PlaneTrack, TrackPlane
+
+
+@dataclass(frozen=True)
+class ExtentOptions:
+    """Track extents (:func:`track_extents`)."""
+
+    max_depth_m: float = 10.0  # outlines are clipped where the plane is farther than this from the camera
+    simplify_m: float = 0.01  # tolerance of the fused world outline, metres
+
+    def __post_init__(self):
+        validate.number(self.max_depth_m, "extent option max_depth_m", low=0, low_open=True)
+        validate.number(self.simplify_m, "extent option simplify_m", low=0)
+
+
+def plane_basis(normal: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(origin [3], e1 [3], e2 [3])`` of plane ``n . X = offset``: the foot of the world origin and an
+    orthonormal basis with ``e1 x e2 = n``, chosen deterministically from ``n``."""
+    n = np.asarray(normal, dtype=np.float64)
+    helper = np.eye(3)[int(np.argmin(np.abs(n)))]
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1)
+    return n * offset, e1, np.cross(n, e1)
+
+
+def _clip_halfplane(geom, g: np.ndarray, c: float):
+    """``geom`` intersected with ``{(x, y): g0 x + g1 y + g2 >= c}`` (Sutherland-Hodgman on its bounding box)."""
+    if geom.is_empty:
+        return geom
+    x0, y0, x1, y1 = geom.bounds
+    box = [(x0 - 1, y0 - 1), (x1 + 1, y0 - 1), (x1 + 1, y1 + 1), (x0 - 1, y1 + 1)]
+    val = [g[0] * x + g[1] * y + g[2] - c for x, y in box]
+    if min(val) >= 0:
+        return geom
+    clipped = []
+    for i in range(4):
+        (p, vp), (q, vq) = (box[i], val[i]), (box[(i + 1) % 4], val[(i + 1) % 4])
+        if vp >= 0:
+            clipped.append(p)
+        if (vp >= 0) != (vq >= 0):
+            s = vp / (vp - vq)
+            clipped.append((p[0] + s * (q[0] - p[0]), p[1] + s * (q[1] - p[1])))
+    if len(clipped) < 3:
+        return EMPTY
+    return geom.intersection(Polygon(clipped))
+
+
+def outline_on_plane(
+    outline, K: np.ndarray, world_from_cam: np.ndarray, normal: np.ndarray, offset: float, *,
+    basis: tuple[np.ndarray, np.ndarray, np.ndarray], max_depth: float = 10.0,
+):
+    """Back-project a pixel-coordinate outline onto the world plane ``(normal, offset)``.
+
+    The rays through the outline's vertices are intersected with the plane (a homography, so straight edges
+    stay straight) and expressed in the plane's 2D ``basis`` (see :func:`plane_basis`), in metres. The part of
+    the outline whose depth on the plane is beyond ``max_depth`` (or behind the camera) is clipped first, so a
+    mask reaching the plane's horizon does not become an unbounded polygon. Returns a shapely geometry
+    (empty when the camera sees the plane's back).
+    """
+    n_c, d_c = geometry.transform_plane_oriented(geometry.invert(world_from_cam), normal, offset)
+    if outline.is_empty or d_c <= 1e-9:
+        return EMPTY
+    Kinv = np.linalg.inv(np.asarray(K, dtype=np.float64))
+    g = Kinv.T @ n_c  # n_c . ray(x, y) = g . [x, y, 1]; depth = d_c / that
+    geom = _clip_halfplane(outline, g, d_c / max_depth)
+    if geom.is_empty:
+        return EMPTY
+    origin, e1, e2 = basis
+    R, t = world_from_cam[:3, :3], world_from_cam[:3, 3]
+
+    def to_plane(xy: np.ndarray) -> np.ndarray:
+        rays = np.column_stack([xy, np.ones(len(xy))]) @ Kinv.T
+        X_w = (rays * (d_c / (rays @ n_c))[:, None]) @ R.T + t - origin
+        return np.column_stack([X_w @ e1, X_w @ e2])
+
+    return shapely.make_valid(shapely.transform(geom, to_plane))
+
+
+def triangulate_extent(geom, basis: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles of a plane-coordinate (Multi)Polygon with holes, lifted to 3D.
+
+    Returns ``(vertices [V, 3], faces [F, 3] int64)``; faces are wound so their normal is ``-e1 x e2`` (it
+    faces the cameras, which look along ``+normal``).
+    """
+    origin, e1, e2 = basis
+    parts = [p for p in getattr(geom, "geoms", [geom]) if isinstance(p, Polygon) and not p.is_empty]
+    verts, faces, base = [], [], 0
+    for part in parts:
+        v2, f = trimesh.creation.triangulate_polygon(part)
+        if len(f) == 0:
+            continue
+        # earcut keeps each ring's closing vertex twice; merge exact duplicates
+        v2, inverse = np.unique(np.asarray(v2, dtype=np.float64), axis=0, return_inverse=True)
+        f = inverse.reshape(-1)[np.asarray(f)]
+        a, b, c = v2[f[:, 0]], v2[f[:, 1]], v2[f[:, 2]]
+        ccw = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]) > 0
+        f = np.where(ccw[:, None], f[:, ::-1], f)
+        verts.append(origin + v2[:, :1] * e1 + v2[:, 1:] * e2)
+        faces.append(f + base)
+        base += len(v2)
+    if not faces:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    return np.concatenate(verts), np.concatenate(faces).astype(np.int64)
+
+
+def track_outline(
+    track: TrackPlane, summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *, max_depth: float = 10.0,
+    simplify_m: float = 0.01,
+):
+    """``(outline, basis)``: union of the observations' outlines on the track's plane, in the plane's 2D ``basis``."""
+    normal, offset = track.normal, track.offset
+    basis = plane_basis(normal, offset)
+    pieces = [
+        outline_on_plane(summaries[f].outlines[k], summaries[f].K, world_from_cam[f], normal, offset, basis=basis,
+                         max_depth=max_depth)
+        for f, k in track.observations
+    ]
+    pieces = [p for p in pieces if not p.is_empty]
+    union = shapely.union_all(pieces) if pieces else EMPTY
+    if simplify_m > 0 and not union.is_empty:
+        union = union.simplify(simplify_m, preserve_topology=True)
+    return _polygonal(union), basis
+
+
+def track_color(obs: Sequence[Observation], summaries: Sequence[FrameSummary]) -> np.ndarray:
+    """Mean colour ``[3]`` (float, 0-255) of a track: its observations' colours weighted like its plane."""
+    w = np.array([summaries[f].weights[k] for f, k in obs]) + 1e-12
+    return np.stack([summaries[f].colors[k] for f, k in obs]).T @ w / w.sum()
+
+
+def track_extents(
+    merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *,
+    max_depth: float = 10.0, simplify_m: float = 0.01, progress: Progress | None = None,
+) -> list[PlaneTrack]:
+    """:class:`PlaneTrack` of every merged track: extent = union of the observations' outlines on its plane.
+
+    ``simplify_m`` is the Douglas-Peucker tolerance (metres) of the union. The colour is the weight-averaged
+    mean colour of the observations; ``area_m2`` the area of the union.
+    """
+    progress = progress or no_progress
+    tracks = []
+    for track_id, track in enumerate(progress(merged, desc="extents", total=len(merged))):
+        union, basis = track_outline(track, summaries, world_from_cam, max_depth=max_depth, simplify_m=simplify_m)
+        vertices, faces = triangulate_extent(union, basis)
+        color = track_color(track.observations, summaries)
+        tracks.append(
+            PlaneTrack(
+                track_id=track_id, normal=np.asarray(track.normal, dtype=np.float64), offset=float(track.offset),
+                observations=track.observations,
+                vertices=vertices, faces=faces, color=np.clip(np.round(color), 0, 255).astype(np.uint8),
+                area_m2=float(union.area),
+            )
+        )
+    return tracks
+
+
+def _polygonal(geom):
+    """Only the polygon parts of a geometry (``make_valid`` and unions can leave lines and points behind)."""
+    if geom.is_empty or isinstance(geom, Polygon | MultiPolygon):
+        return geom
+    polys = [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon | MultiPolygon)]
+    return shapely.union_all(polys) if polys else EMPTY
