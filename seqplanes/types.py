@@ -369,7 +369,9 @@ class Scene:
     world_from_cam: np.ndarray  # [n, 4, 4], world = camera 0
     pairs: tuple[PairPrediction, ...]
     tracks: tuple[PlaneTrack, ...]
-    frame_planes: tuple[FramePlanes, ...] = ()  # per-frame planes (kept for rerun and previews; may be empty)
+    # the network's own per-frame planes (single-view scores; may be empty); what the scene draws of a frame is
+    # fused_planes(i) on the segments of frame_summaries
+    frame_planes: tuple[FramePlanes, ...] = ()
     gt_world_from_cam: np.ndarray | None = None  # [n, 4, 4] ground truth if the input had it
     timings: dict = field(default_factory=dict)  # stage name -> seconds
     # [n] the frame planes fusion used (offsets in the trajectory's units after the bundle adjustment, normals,
@@ -391,3 +393,25 @@ class Scene:
     @property
     def num_frames(self) -> int:
         return int(len(self.names))
+
+    def fused_planes(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(normals [P, 3], offsets [P])`` of frame ``i``'s planes in its camera as the scene fused them: a plane in
+        a track is its track's world plane seen from the frame (the plane the GLB's mesh is cut from), any other
+        keeps the frame's own (``frame_summaries``: bundle-scaled, refined by the pixels; the network's
+        ``frame_planes`` where the scene has no summaries). None when it has neither. What the recording draws."""
+        own = self.frame_summaries if len(self.frame_summaries) == self.num_frames else (
+            self.frame_planes if len(self.frame_planes) == self.num_frames else None)
+        if own is None:
+            return None
+        from seqplanes import geometry  # (lazily: geometry imports torch, a reader of types need not)
+
+        normals = np.array(own[i].normals, dtype=np.float64).reshape(-1, 3)
+        offsets = np.array(own[i].offsets, dtype=np.float64).reshape(-1)
+        cam_from_world = geometry.invert(np.asarray(self.world_from_cam[i], dtype=np.float64))
+        for t in self.tracks:
+            for f, k in t.observations:
+                if f == i and 0 <= k < len(offsets):
+                    n, d = geometry.transform_plane(cam_from_world, np.asarray(t.normal, np.float64),
+                                                    np.asarray(t.offset, np.float64))
+                    normals[k], offsets[k] = n, d
+        return normals, offsets

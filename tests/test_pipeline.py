@@ -577,10 +577,11 @@ def test_multiview_planes_correct_wrong_offsets_in_the_pipeline(larger_video):
 
 
 def test_the_recording_and_the_meshes_draw_the_same_fused_planes(larger_video):
-    """What rerun logs per frame (the fused frame planes: bundle-scaled, refined by the pixels) lies on the track
-    planes the GLB's meshes are cut from, within the limits by which the merge takes an observation into its
-    track's plane (the network's planes, unscaled, were off them by the bundle's per-frame factor)."""
-    from seqplanes.io.rerun_log import fused_frame_planes
+    """What rerun logs per frame lies on the track planes the GLB's meshes are cut from; the frame summaries the
+    tracks were merged from (bundle-scaled, refined by the pixels) are within the limits by which the merge takes an
+    observation into its track's plane (the network's planes, unscaled, were off them by the bundle's per-frame
+    factor). test_scene_consistency.py checks the same on the written .rrd and .glb."""
+    from seqplanes.io.rerun_log import frame_planes_drawn
 
     frames, args = in_memory(larger_video)
     options = ReconstructOptions()  # keypoint-verified poses, the bundle adjustment, the multi-view planes
@@ -594,10 +595,10 @@ def test_the_recording_and_the_meshes_draw_the_same_fused_planes(larger_video):
             n, d = geometry.transform_plane(scene.world_from_cam[f], s.normals[k], np.array(s.offsets[k]))
             if n @ t.normal < 0:
                 n, d = -n, -d
-            _, _, centroids = fused_frame_planes(s)
-            if np.all(np.isfinite(centroids[k])):  # what the recording draws of this plane lies on its own plane
+            _, _, centroids = frame_planes_drawn(scene, f)
+            if np.all(np.isfinite(centroids[k])):  # what the recording draws of this plane lies on its track's plane
                 X = geometry.transform_points(scene.world_from_cam[f], centroids[k][None])[0]
-                assert abs(X @ n - d) < 1e-6
+                assert abs(X @ t.normal - t.offset) < 1e-6
             assert n @ t.normal >= cos - 1e-9 and abs(d - t.offset) <= options.merge.max_offset_m + 1e-9
             checked += 1
     assert checked >= 10

@@ -10,7 +10,9 @@ Entity layout (stable paths, conventions logged once as static):
   colour in every frame and in 3D.
 * ``world/camera``: ``Transform3D`` (world_from_cam) + ``Pinhole`` (RDF), per frame; ``world/camera/rgb``,
   ``world/camera/seg`` (class ids as above), ``world/camera/depth`` (planar depth, metres, 0 = none), all at the
-  input resolution (segmentation and depth are upsampled nearest-neighbour from the predictor's resolution).
+  input resolution (segmentation and depth are upsampled nearest-neighbour from the fused summaries' resolution).
+  They draw the scene's fused planes (:func:`frame_planes_drawn`): a tracked plane's pixels on its track's plane,
+  so what the recording shows of a plane lies on its mesh in the GLB.
 * ``world/matches``: per frame, 3D segments between the centroids of the planes matched to the previous frame.
 * ``world/planes/plane_<track_id>``: the track's mesh, logged at the frame where the track is first seen, with its
   texture (its own rectangle of the scene's atlas as ``albedo_texture``) when the scene is textured.
@@ -31,7 +33,7 @@ from seqplanes import geometry
 from seqplanes.io.atomic import atomic_path
 from seqplanes.io.palette import GT_TRAJECTORY_COLOR, TRAJECTORY_COLOR, frustum_depth, track_color
 from seqplanes.progress import Progress, no_progress
-from seqplanes.types import FramePlanes, Frames, FrameSummary, PlaneTrack, Scene
+from seqplanes.types import Frames, PlaneTrack, Scene
 
 UNTRACKED = 65535
 NON_PLANE_COLOR = (40, 40, 40)
@@ -68,31 +70,30 @@ def _upsample_nearest(a: np.ndarray, height: int, width: int) -> np.ndarray:
     return a[rows[:, None], cols[None, :]]
 
 
-def plane_centroids_cam(fp: FramePlanes) -> np.ndarray:
-    """``[P, 3]`` camera-frame centroids of each plane's pixels on its plane (NaN for a plane with no pixels)."""
-    X = geometry.depth_to_points(fp.depth, fp.K)
-    seg = fp.segmentation
-    out = np.full((fp.num_planes, 3), np.nan)
-    for k in range(fp.num_planes):
-        m = (seg == k) & (fp.depth > 0)
-        if m.any():
-            out[k] = X[m].mean(0)
-    return out
-
-
-def fused_frame_planes(summary: FrameSummary) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(segmentation [h, w] int, depth [h, w] float32, centroids [P, 3])`` of a fused frame summary at its own
-    resolution: the planes the meshes were made from (camera frame, trajectory units; nan centroid: no pixels)."""
-    labels = summary.rasterize((summary.width, summary.height))
-    rays = geometry.pixel_rays(summary.K, summary.height, summary.width)
+def frame_planes_drawn(scene: Scene, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(segmentation [h, w] int, depth [h, w] float32, centroids [P, 3])`` of frame ``i`` as the recording draws
+    it, in the frame's camera: the segments of its fused summary (at the summary's resolution; the network's
+    segmentation where the scene has no summaries) on the planes of :meth:`Scene.fused_planes` (a tracked plane on
+    its track's plane, the one its mesh is cut from). Depth 0 and a nan centroid where a plane has no pixels."""
+    n = scene.num_frames
+    if len(scene.frame_summaries) == n:
+        summary = scene.frame_summaries[i]
+        labels, K = summary.rasterize((summary.width, summary.height)), summary.K
+    else:
+        fp = scene.frame_planes[i]
+        labels, K = np.asarray(fp.segmentation), fp.K
+    normals, offsets = scene.fused_planes(i)
+    rays = geometry.pixel_rays(K, *labels.shape)
     depth = np.zeros(labels.shape, np.float32)
-    centroids = np.full((summary.num_planes, 3), np.nan)
-    for k in range(summary.num_planes):
+    centroids = np.full((len(offsets), 3), np.nan)
+    for k in range(len(offsets)):
         m = labels == k
         if m.any():
-            z = summary.offsets[k] / np.maximum(rays[m] @ summary.normals[k], 1e-6)
+            z = geometry.plane_depth_along_rays(rays[m], normals[k], offsets[k])
+            z = np.where(np.isfinite(z), z, 0.0)
             depth[m] = z
-            centroids[k] = (rays[m] * z[:, None]).mean(0)
+            if (z > 0).any():
+                centroids[k] = (rays[m][z > 0] * z[z > 0, None]).mean(0)
     return labels, depth, centroids
 
 
@@ -169,17 +170,12 @@ def _log_all(rec, rr, scene: Scene, frames: Frames | None, progress, jpeg_qualit
             rec.log("world/camera/rgb", image.compress(jpeg_quality=jpeg_quality) if jpeg_quality else image)
         text = f"frame {i}: {scene.names[i]}"
         if has_planes or fused:
-            if fused:  # what the meshes were made from: the multi-view segments and planes, bundle-scaled
-                summary = scene.frame_summaries[i]
-                labels, depth, cam_centroids = fused_frame_planes(summary)
-                num_planes = summary.num_planes
-                if summary.confidence is not None:
-                    conf = _upsample_nearest(summary.confidence, scene.height, scene.width)
-                    rec.log("world/camera/confidence", rr.Image(conf))
-            else:
-                fp = scene.frame_planes[i]
-                labels, depth, cam_centroids = fp.segmentation, fp.depth, plane_centroids_cam(fp)
-                num_planes = fp.num_planes
+            # the fused planes: segments of the fused summary on its tracks' planes, what the meshes were cut from
+            labels, depth, cam_centroids = frame_planes_drawn(scene, i)
+            num_planes = len(cam_centroids)
+            if fused and scene.frame_summaries[i].confidence is not None:
+                conf = _upsample_nearest(scene.frame_summaries[i].confidence, scene.height, scene.width)
+                rec.log("world/camera/confidence", rr.Image(conf))
             seg = class_ids(scene, i)[labels.astype(np.int64) + 1]
             rec.log("world/camera/seg", rr.SegmentationImage(_upsample_nearest(seg, scene.height, scene.width)))
             depth = _upsample_nearest(np.asarray(depth, dtype=np.float32), scene.height, scene.width)
