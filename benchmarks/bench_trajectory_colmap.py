@@ -27,9 +27,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from seqplanes.io.colmap import compare_trajectories, run_sequence_sfm  # noqa: E402
+from seqplanes.colmap_runtime import set_colmap_log  # noqa: E402
+from seqplanes.eval.trajectory import compare_trajectories  # noqa: E402
+from seqplanes.io.colmap import run_sequence_sfm  # noqa: E402
 from seqplanes.io.frames import read_frames  # noqa: E402
-from seqplanes.io.keypoints import set_colmap_log  # noqa: E402
 from seqplanes.jobs import load_predictor  # noqa: E402
 from seqplanes.pipeline import ReconstructOptions, fuse, predict  # noqa: E402
 

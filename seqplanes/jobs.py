@@ -27,9 +27,9 @@ import os
 import tempfile
 import time
 
-from seqplanes import calibration
 from seqplanes.errors import InputError
 from seqplanes.eval.options import DEFAULT_ALIGNMENT, DEFAULT_THETA, theta_for
+from seqplanes.features import calibration
 from seqplanes.io.atomic import remove_created_dirs_on_error
 from seqplanes.io.export import ScenePaths, write_all
 from seqplanes.io.frames import read_frames
@@ -45,14 +45,14 @@ def load_predictor(weights: str | os.PathLike | None = None, *, input_size: tupl
     shipped default) at ``input_size`` (default: the size the weights were trained at), or, with
     ``oracle_frames``, the ground truth of that synthetic sequence (testing and diagnostics)."""
     if oracle_frames is not None:
-        from seqplanes.synth.oracle import OraclePredictor
+        from seqplanes.predictors.oracle import OraclePredictor
 
         try:
             return OraclePredictor.from_frames(oracle_frames), "oracle"
         except InputError as e:  # `oracle`: the CLI shows its flag (cli.LIBRARY_FLAGS)
             raise InputError(f"`oracle` needs a synthetic sequence: {e}; or drop `oracle`") from None
     from seqplanes.model import weights as w
-    from seqplanes.model.predictor import NetworkPredictor
+    from seqplanes.predictors.network import NetworkPredictor
 
     name = weights or w.DEFAULT_WEIGHTS
     network = w.load(name)
@@ -67,11 +67,11 @@ def report(scene: Scene, frames: Frames | None = None, *, colmap: bool = False,
     (run COLMAP's incremental SfM on the frames) or ``colmap_model`` (an existing model), COLMAP's registration and
     its trajectory against ours and the ground truth, in ``scene.report`` (``pose_errors``, ``colmap``) and the time
     taken in ``scene.timings["colmap"]``. A COLMAP failure is reported in ``report.colmap["error"]``, not raised."""
-    from seqplanes.io import colmap as colmap_io
+    from seqplanes.eval.trajectory import compare_trajectories
 
     changes, timings = {}, dict(scene.timings)
     if scene.gt_world_from_cam is not None:
-        changes["pose_errors"] = colmap_io.compare_trajectories(scene.world_from_cam, scene.gt_world_from_cam)
+        changes["pose_errors"] = compare_trajectories(scene.world_from_cam, scene.gt_world_from_cam)
     if colmap or colmap_model:
         if frames is None:
             raise ValueError("report: comparing with COLMAP needs the frames")
@@ -82,6 +82,7 @@ def report(scene: Scene, frames: Frames | None = None, *, colmap: bool = False,
 
 
 def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dict:
+    from seqplanes.eval.trajectory import colmap_report
     from seqplanes.io import colmap as colmap_io
 
     if model_dir:
@@ -93,7 +94,7 @@ def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dic
                                                  progress=progress)
             except (RuntimeError, ValueError) as e:  # COLMAP gives up on some inputs: report, do not fail the run
                 return {"error": str(e)}
-    return colmap_io.colmap_report(scene, sfm)
+    return colmap_report(scene, sfm)
 
 
 def intrinsics_report(K, source: str, estimate: calibration.FocalEstimate | None = None,
@@ -180,7 +181,7 @@ def _reconstruct_frames(frames: Frames, paths: ScenePaths, *, options, weights, 
     if oracle:
         predictor, name = load_predictor(oracle_frames=frames)
         if options is None:
-            from seqplanes.fusion.verify import VerifyOptions
+            from seqplanes.features.verify import VerifyOptions
 
             options = ReconstructOptions(verify=VerifyOptions(poses="network"))
     else:
@@ -261,9 +262,9 @@ def _evaluation_predictor(oracle: bool, *, pairs=None, frames=None, weights=None
     """``(predictor, name)`` of the benchmarks: the ground truth of ``pairs`` or ``frames`` with ``oracle`` (a check of
     the benchmark), else the network (:func:`load_predictor`)."""
     if oracle:
-        from seqplanes.eval import benchmark
+        from seqplanes.predictors.ground_truth import GroundTruthPredictor
 
-        return benchmark.GroundTruthPredictor(pairs, frames=frames), "oracle (ground truth)"
+        return GroundTruthPredictor(pairs, frames=frames), "oracle (ground truth)"
     return load_predictor(weights, input_size=input_size, theta=theta, device=device)
 
 
@@ -323,16 +324,16 @@ def evaluate_pairs(
     or auto (verified as ``reconstruct`` does); ``oracle`` scores the ground truth itself (a check of the benchmark).
     Returns the summary (``config`` added to what it records)."""
     from seqplanes.eval import benchmark
-    from seqplanes.fusion.verify import VerifyOptions
+    from seqplanes.features.verify import VerifyOptions
 
     theta = theta_for(getattr(pairs, "dataset_name", None)) if theta is None else theta
     predictor, name = _evaluation_predictor(oracle, pairs=pairs, weights=weights, input_size=input_size, theta=theta,
                                             device=device)
     estimator = None
     if colmap:
-        from seqplanes.io import colmap as colmap_io
+        from seqplanes.features.two_view import TwoViewEstimator
 
-        estimator = colmap_io.TwoViewEstimator(max_features=colmap_features, num_threads=colmap_threads)
+        estimator = TwoViewEstimator(max_features=colmap_features, num_threads=colmap_threads)
     acc = benchmark.evaluate_pairs(predictor, pairs, colmap=estimator, progress=progress or no_progress,
                                    verify=VerifyOptions(poses=poses))
     input_size = getattr(predictor, "input_size", None)
@@ -386,7 +387,7 @@ def evaluate_scene(
 def _evaluate_views(seq, data, *, weights, input_size, theta, oracle, options, max_frames, align, device, config,
                     progress) -> dict:
     from seqplanes.eval import sequence
-    from seqplanes.fusion.verify import VerifyOptions
+    from seqplanes.features.verify import VerifyOptions
 
     theta = DEFAULT_THETA if theta is None else theta
     if oracle:

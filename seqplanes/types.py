@@ -125,7 +125,7 @@ class MatchedPixels:
 
 @dataclass(frozen=True)
 class TwoViewHypotheses:
-    """What keypoints say about a pair (output of ``io.keypoints.SiftMatcher.hypotheses``), frames a then b.
+    """What keypoints say about a pair (output of ``features.sift.SiftMatcher.hypotheses``), frames a then b.
 
     Poses have a unit-norm translation (a calibrated two-view geometry fixes its direction only); ``None`` where
     RANSAC found no model (too few matches, texture-less views).
@@ -140,7 +140,7 @@ class TwoViewHypotheses:
 
 @dataclass(frozen=True)
 class PoseEvidence:
-    """Why a pair has the pose it has (``fusion.verify.choose_pose``); recorded per pair in scene.json."""
+    """Why a pair has the pose it has (``features.verify.choose_pose``); recorded per pair in scene.json."""
 
     source: str  # network | keypoints | keypoints-rotation (keypoint rotation, network translation)
     reason: str  # one short phrase
@@ -174,7 +174,7 @@ class PairPrediction:
 @dataclass(frozen=True)
 class FrameSummary:
     """What fusion keeps of one frame after its image and encoding are released (a few kB per frame; output of
-    ``fusion.merge.summarize_frame``)."""
+    ``fusion.summary.summarize_frame``)."""
 
     K: np.ndarray  # [3, 3] intrinsics of the segmentation the outlines come from
     width: int  # segmentation size
@@ -195,6 +195,22 @@ class FrameSummary:
     @property
     def num_planes(self) -> int:
         return int(len(self.offsets))
+
+    def rasterize(self, size: tuple[int, int]) -> np.ndarray:
+        """``[h, w]`` int plane index of each pixel of a ``size = (w, h)`` grid over the frame, from the outlines
+        (-1: none; the first outline holding a pixel centre wins)."""
+        import shapely
+
+        w, h = size
+        sx, sy = self.width / w, self.height / h
+        u, v = np.meshgrid((np.arange(w) + 0.5) * sx, (np.arange(h) + 0.5) * sy)
+        labels = np.full(h * w, -1, dtype=np.int64)
+        for k, geom in enumerate(self.outlines):
+            if geom is None or geom.is_empty:
+                continue
+            inside = shapely.contains_xy(geom, u.ravel(), v.ravel())
+            labels[inside & (labels < 0)] = k
+        return labels.reshape(h, w)
 
 
 @dataclass(frozen=True)
@@ -239,12 +255,15 @@ class SequencePredictions:
     options: dict = field(default_factory=dict)  # the prediction-stage options, as asdict gives them
     timings: dict = field(default_factory=dict)  # stage name -> seconds of the prediction stage ("total" of it too)
     # keypoint-only pairs (i - k, i), 2 <= k <= SiftOptions.track_window, that only feed the bundle adjustment's
-    # tracks: the essential matrix's pose (|t| = 1) and its inliers as evidence (io.keypoints.SiftMatcher.track_pair)
+    # tracks: the essential matrix's pose (|t| = 1) and its inliers as evidence (features.sift.SiftMatcher.track_pair)
     track_pairs: tuple[PairPrediction, ...] = ()
 
     @property
     def num_frames(self) -> int:
         return int(len(self.names))
+
+
+PLANE_SOURCES = ("pixels", "network")  # what decided a plane's parameters (PlaneTrack.source)
 
 
 @dataclass(frozen=True)
@@ -308,8 +327,8 @@ class RunReport:
     planes_from_points: dict | None = None  # plane refits from triangulated keypoints (opt-in)
     refine: dict | None = None  # plane-based refinement: accepted count and per-pair log
     adjust: list | None = None  # global adjustment: one entry per round
-    pose_errors: dict | None = None  # our trajectory against the ground truth (io.colmap.compare_trajectories)
-    colmap: dict | None = None  # the COLMAP comparison (io.colmap.colmap_report), or {"error": ...}
+    pose_errors: dict | None = None  # our trajectory against the ground truth (eval.trajectory.compare_trajectories)
+    colmap: dict | None = None  # the COLMAP comparison (eval.trajectory.colmap_report), or {"error": ...}
     video: dict | None = None  # a video input: how its frames were chosen (VideoInput.as_dict)
     extra: dict = field(default_factory=dict)  # entries of other writers, kept as read
 
@@ -350,7 +369,9 @@ class Scene:
     world_from_cam: np.ndarray  # [n, 4, 4], world = camera 0
     pairs: tuple[PairPrediction, ...]
     tracks: tuple[PlaneTrack, ...]
-    frame_planes: tuple[FramePlanes, ...] = ()  # per-frame planes (kept for rerun and previews; may be empty)
+    # the network's own per-frame planes (single-view scores; may be empty); what the scene draws of a frame is
+    # fused_planes(i) on the segments of frame_summaries
+    frame_planes: tuple[FramePlanes, ...] = ()
     gt_world_from_cam: np.ndarray | None = None  # [n, 4, 4] ground truth if the input had it
     timings: dict = field(default_factory=dict)  # stage name -> seconds
     # [n] the frame planes fusion used (offsets in the trajectory's units after the bundle adjustment, normals,
@@ -372,3 +393,25 @@ class Scene:
     @property
     def num_frames(self) -> int:
         return int(len(self.names))
+
+    def fused_planes(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(normals [P, 3], offsets [P])`` of frame ``i``'s planes in its camera as the scene fused them: a plane in
+        a track is its track's world plane seen from the frame (the plane the GLB's mesh is cut from), any other
+        keeps the frame's own (``frame_summaries``: bundle-scaled, refined by the pixels; the network's
+        ``frame_planes`` where the scene has no summaries). None when it has neither. What the recording draws."""
+        own = self.frame_summaries if len(self.frame_summaries) == self.num_frames else (
+            self.frame_planes if len(self.frame_planes) == self.num_frames else None)
+        if own is None:
+            return None
+        from seqplanes import geometry  # (lazily: geometry imports torch, a reader of types need not)
+
+        normals = np.array(own[i].normals, dtype=np.float64).reshape(-1, 3)
+        offsets = np.array(own[i].offsets, dtype=np.float64).reshape(-1)
+        cam_from_world = geometry.invert(np.asarray(self.world_from_cam[i], dtype=np.float64))
+        for t in self.tracks:
+            for f, k in t.observations:
+                if f == i and 0 <= k < len(offsets):
+                    n, d = geometry.transform_plane(cam_from_world, np.asarray(t.normal, np.float64),
+                                                    np.asarray(t.offset, np.float64))
+                    normals[k], offsets[k] = n, d
+        return normals, offsets

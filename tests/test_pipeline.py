@@ -13,16 +13,18 @@ from _io_helpers import assert_same_pairs
 
 from seqplanes import geometry
 from seqplanes.errors import InputError
+from seqplanes.eval.tracks import gt_ids_by_iou, track_scores
+from seqplanes.features.verify import VerifyOptions
 from seqplanes.fusion.adjust import AdjustOptions
 from seqplanes.fusion.bundle import BundleOptions
-from seqplanes.fusion.merge import ExtentOptions, MergeOptions
+from seqplanes.fusion.extents import ExtentOptions
+from seqplanes.fusion.merge import MergeOptions
 from seqplanes.fusion.multiview import MultiviewOptions
 from seqplanes.fusion.point_planes import PointPlaneOptions
 from seqplanes.fusion.refine import RefineOptions
-from seqplanes.fusion.verify import VerifyOptions
 from seqplanes.io.frames import read_frames
 from seqplanes.pipeline import PRESETS, ReconstructOptions, Timings, fuse, predict, reconstruct
-from seqplanes.synth.oracle import OraclePredictor, gt_ids_by_iou, track_scores
+from seqplanes.predictors.oracle import OraclePredictor
 from seqplanes.synth.writer import render_sequence, write_sequence
 from seqplanes.types import Frames, PairPrediction
 
@@ -216,7 +218,9 @@ def test_oracle_on_a_sequence_folder(tmp_path, video_sequences):
 
 
 def pose_error(scene, seq):
-    return geometry.absolute_trajectory_error(scene.world_from_cam, seq.world_from_cam)
+    from seqplanes.eval.trajectory import compare_trajectories
+
+    return compare_trajectories(scene.world_from_cam, seq.world_from_cam)["ate"]
 
 
 @pytest.mark.slow
@@ -482,7 +486,7 @@ def test_a_bridge_posed_on_no_inliers_under_keypoint_poses_stores_no_plane_hits(
     kept (keypoint-posed), and its plane hits, ``None`` without inliers, were stored unguarded: ``hits`` then held a
     ``None`` that the bundle adjustment and the predictions file read as a PlaneHits (``reconstruct`` exit 1)."""
     import seqplanes.pipeline as pipeline
-    from seqplanes.fusion.verify import choose_pose
+    from seqplanes.features.verify import choose_pose
     from seqplanes.io.predictions import read_predictions, write_predictions
     from seqplanes.types import MatchedPixels, PlaneHits, TwoViewHypotheses
 
@@ -573,10 +577,11 @@ def test_multiview_planes_correct_wrong_offsets_in_the_pipeline(larger_video):
 
 
 def test_the_recording_and_the_meshes_draw_the_same_fused_planes(larger_video):
-    """What rerun logs per frame (the fused frame planes: bundle-scaled, refined by the pixels) lies on the track
-    planes the GLB's meshes are cut from, within the limits by which the merge takes an observation into its
-    track's plane (the network's planes, unscaled, were off them by the bundle's per-frame factor)."""
-    from seqplanes.io.rerun_log import fused_frame_planes
+    """What rerun logs per frame lies on the track planes the GLB's meshes are cut from; the frame summaries the
+    tracks were merged from (bundle-scaled, refined by the pixels) are within the limits by which the merge takes an
+    observation into its track's plane (the network's planes, unscaled, were off them by the bundle's per-frame
+    factor). test_scene_consistency.py checks the same on the written .rrd and .glb."""
+    from seqplanes.io.rerun_log import frame_planes_drawn
 
     frames, args = in_memory(larger_video)
     options = ReconstructOptions()  # keypoint-verified poses, the bundle adjustment, the multi-view planes
@@ -590,10 +595,10 @@ def test_the_recording_and_the_meshes_draw_the_same_fused_planes(larger_video):
             n, d = geometry.transform_plane(scene.world_from_cam[f], s.normals[k], np.array(s.offsets[k]))
             if n @ t.normal < 0:
                 n, d = -n, -d
-            _, _, centroids = fused_frame_planes(s)
-            if np.all(np.isfinite(centroids[k])):  # what the recording draws of this plane lies on its own plane
+            _, _, centroids = frame_planes_drawn(scene, f)
+            if np.all(np.isfinite(centroids[k])):  # what the recording draws of this plane lies on its track's plane
                 X = geometry.transform_points(scene.world_from_cam[f], centroids[k][None])[0]
-                assert abs(X @ n - d) < 1e-6
+                assert abs(X @ t.normal - t.offset) < 1e-6
             assert n @ t.normal >= cos - 1e-9 and abs(d - t.offset) <= options.merge.max_offset_m + 1e-9
             checked += 1
     assert checked >= 10
