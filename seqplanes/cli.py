@@ -465,8 +465,9 @@ def _add_reconstruct(sub) -> None:
     p.add_argument("input", help="sequence folder (rgb/ + cameras.json), a folder of PNG/JPEG/HEIC images, or a video "
                    "(mp4, mov, mkv, webm); no K: the EXIF focal length, else estimated from the frames")
     _add_scene_output(p)
-    p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
-                   "(default: the shipped default)")
+    p.add_argument("--weights", metavar="NAME|PATH", help="weights name (the shipped seqplanes-cpu; in a "
+                   "checkout also the earlier releases in weights/, e.g. v7) or a .safetensors file (default: "
+                   "seqplanes-cpu)")
     p.add_argument("--size", metavar="WxH", help="network input size, multiples of 32 (default: the resolution "
                    "the weights were trained at, else 256x192); K is scaled with the images")
     k = p.add_mutually_exclusive_group()
@@ -813,8 +814,9 @@ def _add_evaluate(sub) -> None:
         "skipped), single-view planar depth against the ground-truth depth, and pose errors (ATE, per-pair "
         "rotation / translation).",
     )
-    p.add_argument("--weights", metavar="NAME|PATH", help="shipped weights name or a .safetensors file "
-                   "(default: the shipped default)")
+    p.add_argument("--weights", metavar="NAME|PATH", help="weights name (the shipped seqplanes-cpu; in a "
+                   "checkout also the earlier releases in weights/, e.g. v7) or a .safetensors file (default: "
+                   "seqplanes-cpu)")
     p.add_argument("--oracle", action="store_true", help="score the ground truth itself (a check of the benchmark: "
                    "every metric must come out perfect; in the scene protocol about 1, the non-planar surfaces and "
                    "what no used frame saw being the rest)")

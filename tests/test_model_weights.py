@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -162,10 +163,11 @@ def test_input_size_metadata_sets_the_predictor_default(tmp_path):
         weights.input_size(bad)
 
 
-def test_every_shipped_weights_file_has_a_card_and_sees_the_example_room():
-    """Each shipped file (the default and the alternatives) loads with its trained size, has its model card, and
-    gives planar depth that agrees with the ground truth of examples/room's first frame (measured: coverage 0.93,
-    delta1 on covered pixels 0.73 for v6 and 0.74 for v7; an untrained network covers little of it and is off)."""
+def test_every_weights_file_has_a_card_and_sees_the_example_room():
+    """Each weights file (the shipped default and, in a checkout, the earlier releases) loads with its trained size,
+    has its model card beside it, and gives planar depth that agrees with the ground truth of examples/room's first
+    frame (measured: coverage 0.93, delta1 on covered pixels 0.73 for v6 and 0.74 for v7; an untrained network covers
+    little of it and is off)."""
     from pathlib import Path
 
     import numpy as np
@@ -175,14 +177,65 @@ def test_every_shipped_weights_file_has_a_card_and_sees_the_example_room():
     from seqplanes.io.frames import read_frames
     from seqplanes.model.predictor import NetworkPredictor
 
-    names = weights.shipped_weights()
-    assert weights.DEFAULT_WEIGHTS in names and {"seqplanes-cpu-v6", "seqplanes-cpu-v7"} <= set(names)
+    assert weights.shipped_weights() == [weights.DEFAULT_WEIGHTS]
+    assert weights.release_weights() == sorted(weights.RELEASES)
     frames = read_frames(Path(__file__).resolve().parents[1] / "examples" / "room", max_frames=1)
-    for name in names:
-        assert (weights.WEIGHTS_DIR / f"{name}.md").is_file(), name
+    for name in weights.shipped_weights() + weights.release_weights():
+        assert weights.resolve(name).with_suffix(".md").is_file(), name
         size = weights.trained_input_size(name)
         assert size == (128, 96)
         planes, _ = NetworkPredictor(weights.load(name), input_size=size).encode(0, frames.images[0], frames.K)
         gt = nearest_resize(np.asarray(frames.gt_depth[0]), *size)
         s = depth_scores(np.asarray(planes.depth), gt)
         assert s.coverage > 0.8 and s.delta1_covered > 0.6, (name, s.coverage, s.delta1_covered)
+
+
+def test_the_wheel_ships_one_weights_file():
+    """pyproject's package data names exactly one .safetensors, the default, and the package's weights folder holds
+    only it and its card (what the wheel packs); the earlier releases sit in the repository's weights/ folder."""
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
+    root = Path(__file__).resolve().parents[1]
+    patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    shipped = [f for f in patterns["seqplanes"] if f.endswith(".safetensors")]
+    assert shipped == [f"weights/{weights.DEFAULT_WEIGHTS}.safetensors"]
+    assert not any("*" in f for f in patterns["seqplanes"] if f.startswith("weights/"))
+    assert sorted(p.name for p in weights.WEIGHTS_DIR.iterdir() if not p.name.startswith(".")) == [
+        f"{weights.DEFAULT_WEIGHTS}.md", f"{weights.DEFAULT_WEIGHTS}.safetensors"]
+    assert weights.RELEASES_DIR == root / "weights"
+    for name in weights.RELEASES:
+        assert (root / "weights" / f"{name}.safetensors").is_file(), name
+
+
+@pytest.mark.parametrize("name", ["seqplanes-cpu-v7", "v7", "seqplanes-cpu-v6", "v6"])
+def test_an_earlier_release_resolves_by_name_from_the_release_folder(name):
+    path = weights.resolve(name)
+    assert path.parent == weights.RELEASES_DIR and path.name == f"{weights.ALIASES.get(name, name)}.safetensors"
+    assert weights.read_metadata(name)["version"] == name[-1]
+    assert weights.resolve("v8") == weights.WEIGHTS_DIR / f"{weights.DEFAULT_WEIGHTS}.safetensors"
+
+
+def test_a_release_missing_from_the_install_says_where_to_get_it(tmp_path, monkeypatch):
+    """An installed wheel holds no release folder: a release name is then a one-line error naming the file and
+    where it lives; an unknown name lists the names there are."""
+    monkeypatch.setattr(weights, "RELEASES_DIR", tmp_path / "absent")
+    for name in ("v7", "seqplanes-cpu-v7"):
+        with pytest.raises(InputError, match="earlier release that this install does not hold") as e:
+            weights.resolve(name)
+        assert "seqplanes-cpu-v7.safetensors" in str(e.value) and "weights/ folder" in str(e.value)
+        assert "\n" not in str(e.value)
+    with pytest.raises(InputError, match=r"available: seqplanes-cpu\)") as e:
+        weights.resolve("v5")
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("name, says", [("no-such-weights", "neither an existing file"),
+                                        ("v7", "earlier release that this install does not hold")])
+def test_a_weights_name_that_is_not_there_exits_2_through_the_cli(name, says, tmp_path, monkeypatch, capsys):
+    from seqplanes.cli import main
+
+    monkeypatch.setattr(weights, "RELEASES_DIR", tmp_path / "absent")
+    rc = main(["reconstruct", str(Path(__file__).resolve().parents[1] / "examples" / "room"), "-o",
+               str(tmp_path / "s.glb"), "--weights", name, "-q"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and says in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "s.glb").exists()

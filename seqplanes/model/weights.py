@@ -1,5 +1,7 @@
 """Network weights as safetensors files that carry their own model config (metadata), so a file rebuilds
-its model; shipped weights live in ``seqplanes/weights/<name>.safetensors`` (model card ``<name>.md``)."""
+its model. The package ships one file, the default (``seqplanes/weights/seqplanes-cpu.safetensors``, model card
+``seqplanes-cpu.md``); earlier releases live in the repository's ``weights/`` folder, which a checkout finds by
+name (``--weights seqplanes-cpu-v7`` or ``--weights v7``) and an installed wheel does not hold."""
 
 from __future__ import annotations
 
@@ -17,29 +19,47 @@ from seqplanes.model.network import Network
 
 FORMAT = "seqplanes.weights/1"
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+# earlier releases, kept in the repository (not package data): <repository>/weights/<name>.safetensors
+RELEASES_DIR = Path(__file__).resolve().parents[2] / "weights"
 DEFAULT_WEIGHTS = "seqplanes-cpu"
+# names of the earlier releases in RELEASES_DIR, and the short names (their training round) that also pick them
+RELEASES: tuple[str, ...] = ("seqplanes-cpu-v6", "seqplanes-cpu-v7")
+ALIASES = {"v6": "seqplanes-cpu-v6", "v7": "seqplanes-cpu-v7", "v8": DEFAULT_WEIGHTS}
+RELEASES_WHERE = "the weights/ folder of a seqplanes repository checkout"
 # the network input size of weights whose metadata records none (files written before training recorded it)
 FALLBACK_INPUT_SIZE = (256, 192)
 
 
 def shipped_weights() -> list[str]:
-    """Names of the weights shipped with the package."""
+    """Names of the weights shipped with the package (package data)."""
     return sorted(p.stem for p in WEIGHTS_DIR.glob("*.safetensors")) if WEIGHTS_DIR.is_dir() else []
 
 
+def release_weights() -> list[str]:
+    """Names of the earlier releases found in :data:`RELEASES_DIR` (none in an installed wheel)."""
+    return sorted(p.stem for p in RELEASES_DIR.glob("*.safetensors")) if RELEASES_DIR.is_dir() else []
+
+
 def resolve(name_or_path: str | os.PathLike) -> Path:
-    """A file path as given if it exists, else a shipped weights name; ``InputError`` naming both options."""
+    """A file path as given if it exists, else a weights name: shipped (package data), then an earlier release
+    (:data:`RELEASES_DIR`), short names of :data:`ALIASES` included; ``InputError`` (one line) naming the options,
+    or, for a release this install does not hold, where to get its file."""
     path = Path(name_or_path)
     if path.is_file():
         return path
     text = str(name_or_path)
     if re.fullmatch(r"[\w.-]+", text) and not text.endswith(".safetensors"):
-        shipped = WEIGHTS_DIR / f"{text}.safetensors"
-        if shipped.is_file():
-            return shipped
-    names = ", ".join(shipped_weights()) or "none installed"
-    raise InputError(f"weights {text!r} is neither an existing file nor a shipped weights name "
-                     f"(shipped: {names}); pass a .safetensors path written by seqplanes")
+        name = ALIASES.get(text, text)
+        for folder in (WEIGHTS_DIR, RELEASES_DIR):
+            found = folder / f"{name}.safetensors"
+            if found.is_file():
+                return found
+        if name in RELEASES:
+            raise InputError(f"weights {text!r} ({name}) is an earlier release that this install does not hold: get "
+                             f"{name}.safetensors from {RELEASES_WHERE} and pass its path")
+    names = ", ".join(shipped_weights() + release_weights()) or "none installed"
+    raise InputError(f"weights {text!r} is neither an existing file nor a shipped or released weights name "
+                     f"(available: {names}); pass a .safetensors path written by seqplanes")
 
 
 def save(network: Network, path: str | os.PathLike, metadata: dict | None = None, fp16: bool = False) -> Path:
