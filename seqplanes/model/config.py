@@ -229,7 +229,7 @@ class ModelConfig:
         """Between ``tiny`` and ``cpu``: the cpu preset's half-width ResNet-18 (image features are what planes need)
         with half its transformer (hidden 64, an FPN pixel decoder, 4 query-decoder layers of FFN 256, 20 queries,
         pose MLP (256, 256)): more optimizer steps per CPU-hour than ``cpu``, more capacity than ``tiny``. Its
-        matched comparison with both is in the model card (seqplanes-cpu.md, "Model size for the budget")."""
+        matched comparison with both is in docs/model/history.md, "Model size for the budget"."""
         half_transformer = {
             "hidden": 64,
             "pixel_decoder": {"kind": "fpn", "num_layers": 1, "heads": 4, "ffn": 256},
