@@ -53,7 +53,7 @@ def time_limit(seconds: int = LIMIT_S):
 def run_dir(tmp_path_factory) -> Path:
     """A run folder as ``train`` leaves it after two steps: run.json, metrics.jsonl and checkpoints/step_00000002
     (written by the loop's own functions, without training: an optimiser step on zero gradients)."""
-    from seqplanes.train import loop
+    from seqplanes.train import loop, run_files
 
     run = tmp_path_factory.mktemp("fuzz_state") / "run"
     run.mkdir()
@@ -63,7 +63,7 @@ def run_dir(tmp_path_factory) -> Path:
     optimizer.step()
     scheduler.step()
     spec = loop.DataSpec(size=(64, 64), num=8)
-    loop._write_run_info(run, config, network, {"data": dataclasses.asdict(spec), "preset": "tiny",
+    run_files.write_run_info(run, config, network, {"data": dataclasses.asdict(spec), "preset": "tiny",
                                                 "init": None, "world_size": 1})
     (run / loop.METRICS_FILE).write_text("".join(json.dumps({"step": s, "total": 10.0 - s, "lr": 1e-4}) + "\n"
                                                  for s in (1, 2)))
@@ -165,7 +165,7 @@ def test_run_json_values(run_dir, tmp_path_factory, section, key, value):
 @FUZZ
 @given(st.data())
 def test_metrics_mutations(run_dir, tmp_path_factory, data):
-    from seqplanes.train import loop
+    from seqplanes.train import loop, run_files
 
     run = tmp_path_factory.mktemp("m")
     raw = data.draw(mutated((run_dir / "metrics.jsonl").read_bytes()) | st.binary(max_size=300))
@@ -173,7 +173,7 @@ def test_metrics_mutations(run_dir, tmp_path_factory, data):
 
     def read():
         loop.read_metrics(run)
-        loop._truncate_metrics(run / "metrics.jsonl", 1)
+        run_files.truncate_metrics(run / "metrics.jsonl", 1)
 
     _works_or_input_error(read)
 
@@ -199,7 +199,7 @@ def parts():
 @FUZZ_SLOW
 @given(st.data())
 def test_state_mutations(run_dir, tmp_path_factory, parts, data):
-    from seqplanes.train import loop
+    from seqplanes.train import checkpoints, loop
 
     ckpt_dir = loop.checkpoint_dirs(run_dir)[-1]
     original = (ckpt_dir / "state.pt").read_bytes()
@@ -208,14 +208,14 @@ def test_state_mutations(run_dir, tmp_path_factory, parts, data):
     (ckpt / "weights.safetensors").symlink_to(ckpt_dir / "weights.safetensors")
     (ckpt / "state.pt").write_bytes(data.draw(mutated(original, hot=_pickle_span(ckpt_dir / "state.pt"))))
     network, optimizer, scheduler, _ = parts
-    _works_or_input_error(lambda: loop._restore(ckpt, network, optimizer, scheduler))
+    _works_or_input_error(lambda: checkpoints.restore(ckpt, network, optimizer, scheduler))
 
 
 def test_the_unmutated_state_restores(run_dir, parts):
     """The fuzzed files are sound to begin with (so the mutations are what the readers see)."""
-    from seqplanes.train import loop
+    from seqplanes.train import checkpoints, loop
 
     _read_run(run_dir)
     assert [r["step"] for r in loop.read_metrics(run_dir)] == [1, 2]
-    state = loop._restore(loop.checkpoint_dirs(run_dir)[-1], *parts[:3])
+    state = checkpoints.restore(loop.checkpoint_dirs(run_dir)[-1], *parts[:3])
     assert state["step"] == 2 and parts[1].state  # the optimiser holds its moments again
