@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mapbox_earcut
@@ -793,142 +794,190 @@ _FILL = {"bedroom": ("dresser", "bookcase", "armchair", "plant", "wardrobe", "ch
          "corridor": ("dresser", "bookcase", "plant", "chair", "armchair", "wardrobe")}
 
 
-def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.Generator) -> None:
-    """Furniture of the room type, most constrained pieces first, then more until the floor is covered."""
-    R = lambda role: roles.get(role, ())  # noqa: E731
-    u = rng.random
+@dataclass
+class _Furnisher:
+    """What placing furniture needs: the layout, the catalogue pieces by role, their models and the room's random
+    stream; the placements that several room types share."""
 
-    def wall_piece(role, fit=None, **kw):
-        piece = _choose(rng, R(role), fit)
-        model = model_of(piece) if piece is not None else None
+    L: _Layout
+    roles: dict
+    model_of: Callable[[CatalogPiece], Model | None]
+    rng: np.random.Generator
+
+    def R(self, role: str) -> tuple:
+        return self.roles.get(role, ())
+
+    def u(self) -> float:
+        return self.rng.random()
+
+    def wall_piece(self, role: str, fit=None, **kw) -> Placement | None:
+        piece = _choose(self.rng, self.R(role), fit)
+        model = self.model_of(piece) if piece is not None else None
         if model is None:
             return None
         z0 = piece.elevation if role in ("kitchen_upper", "radiator") else 0.0
-        p = L.against_wall(role, piece.id, _size(piece), z0=z0, **kw)
+        p = self.L.against_wall(role, piece.id, _size(piece), z0=z0, **kw)
         if p is not None:
-            L.add(p, model=model)
+            self.L.add(p, model=model)
         return p
 
-    def table_with_chairs(role="table", max_chairs=4):
-        piece = _choose(rng, R(role))
-        model = model_of(piece) if piece is not None else None
+    def table_with_chairs(self, role: str = "table", max_chairs: int = 4) -> Placement | None:
+        piece = _choose(self.rng, self.R(role))
+        model = self.model_of(piece) if piece is not None else None
         if model is None:
             return None
-        p = L.free_standing(role, piece.id, _size(piece), margin=0.6 + piece.depth / 2)
+        p = self.L.free_standing(role, piece.id, _size(piece), margin=0.6 + piece.depth / 2)
         if p is not None:
-            L.add(p, model=model)
-            _chairs_around(L, p, R("chair"), model_of, rng, max_chairs)
+            self.L.add(p, model=model)
+            _chairs_around(self.L, p, self.R("chair"), self.model_of, self.rng, max_chairs)
         return p
 
-    def desk_with_chair():
-        desk = wall_piece("desk") or wall_piece("table")
+    def desk_with_chair(self) -> Placement | None:
+        desk = self.wall_piece("desk") or self.wall_piece("table")
         if desk is not None:
-            _chair_at_desk(L, desk, R("chair"), model_of, rng)
+            _chair_at_desk(self.L, desk, self.R("chair"), self.model_of, self.rng)
         return desk
 
-    if room_type == "bedroom":
-        bed = wall_piece("bed")
-        if bed is not None:
-            side = _choose(rng, R("bedside"))
-            if side is not None and model_of(side) is not None:
-                a, e, m, _ = _nearest_wall(L, bed)
-                for sgn in (-1, 1):
-                    if u() < 0.75:
-                        c = np.asarray(bed.center) + (sgn * (bed.size[0] / 2 + side.width / 2 + 0.03)) * e + \
-                            m * (side.depth / 2 - bed.size[1] / 2)
-                        q = Placement(L.name("bedside"), "bedside", side.id, (float(c[0]), float(c[1])), bed.yaw, 0.0,
-                                      _size(side))
-                        if L.fits(q.footprint(), 0.0, side.height):
-                            L.add(q, model=model_of(side))
-        for _ in range(int(rng.integers(1, 3))):
-            wall_piece("wardrobe")
-        if u() < 0.5:
-            desk_with_chair()
-    elif room_type == "living":
-        sofa = wall_piece("sofa")
-        if sofa is not None:
-            _, _, m, _ = _nearest_wall(L, sofa)
-            ct = _choose(rng, R("coffee_table"))
-            if ct is not None and model_of(ct) is not None and u() < 0.85:
-                c = np.asarray(sofa.center) + m * (sofa.size[1] / 2 + 0.4 + ct.depth / 2)
-                q = Placement(L.name("coffee_table"), "coffee_table", ct.id, (float(c[0]), float(c[1])), sofa.yaw,
-                              0.0, _size(ct))
-                if L.fits(q.footprint(), 0.0, ct.height):
-                    L.add(q, model=model_of(ct))
-            if u() < 0.8:  # a TV unit on the wall facing the sofa
-                opposite = int(np.argmin([ed[2] @ m for ed in L.edges]))
-                tvu = wall_piece("tv_unit", wall=opposite)
-                if tvu is not None:
-                    tv = _choose(rng, R("tv"), lambda p: p.width <= tvu.size[0] and p.depth <= tvu.size[1] + 0.05)
-                    if tv is not None and model_of(tv) is not None:
-                        q = Placement(L.name("tv"), "tv", tv.id, tvu.center, tvu.yaw, tvu.z1, _size(tv),
-                                      support=tvu.name, support_z=tvu.z1, support_clearance=L.H - tvu.z1)
-                        if L.fits(q.footprint(), q.z0, q.z1, ignore=(tvu.name,)):
-                            L.add(q, model=model_of(tv))
-        for _ in range(int(rng.integers(1, 3))):
-            wall_piece("armchair")
-        if u() < 0.45:
-            table_with_chairs()
-    elif room_type == "kitchen":
-        walls = np.argsort([-ed[3] for ed in L.edges])[: 1 + int(u() < 0.5)]  # one or two runs (an L)
-        for i in walls:
-            if L.edges[i][3] < 1.5:
-                continue
-            base = R("kitchen_base")
-            if not base:
-                break
-            run = [base[int(rng.integers(len(base)))] for _ in range(12)]
-            models = [model_of(p) for p in run]
-            run, models = [p for p, m in zip(run, models) if m is not None], [m for m in models if m is not None]
-            placed = _run_along_wall(L, run, models, int(i), float(rng.uniform(0.02, 0.4)))
-            uppers = R("kitchen_upper")
-            cab = _choose(rng, uppers, lambda q: "hood" not in q.name.lower())
-            hood = _choose(rng, uppers, lambda q: "hood" in q.name.lower())
-            if placed and (cab or hood) and u() < 0.8:  # wall cabinets above the run, a hood above a cooker
-                by_id = {q.id: q for q in base}
-                a, e, m, _ = L.edges[i]
-                z0 = max(placed[0].z1 + 0.55, 1.4)
-                for q in placed:
-                    cooker = re.search(r"cooker|stove|hob", by_id[q.source].name.lower()) is not None
-                    up = hood if cooker and hood is not None else cab
-                    if up is None or model_of(up) is None or up.width > q.size[0] + 1e-9:
-                        continue
-                    t0 = float((np.asarray(q.center) - a) @ e - q.size[0] / 2)
-                    n_up = int((q.size[0] + 1e-9) // up.width)
-                    _run_along_wall(L, [up] * n_up, [model_of(up)] * n_up, int(i), t0,
-                                    z0=max(up.elevation, z0) if "hood" not in up.name.lower() else z0 + 0.1,
-                                    role="kitchen_upper")
-        if u() < 0.7:
-            wall_piece("fridge")
-        table_with_chairs(max_chairs=int(rng.integers(2, 5)))
-    elif room_type == "corridor":  # a few pieces along the walls: sideboards, a bench or armchair, shelves, plants
-        for role in ("dresser", "bookcase", "plant"):
-            if u() < 0.6:
-                wall_piece(role)
-    else:  # office
-        for _ in range(int(rng.integers(2, 5))):
-            desk_with_chair()
-        for _ in range(int(rng.integers(1, 3))):
-            wall_piece("bookcase")
-        if u() < 0.35:
-            table_with_chairs(max_chairs=4)
-    target = float(rng.uniform(0.05, 0.15)) if room_type == "corridor" else float(rng.uniform(0.2, 0.4))
+    def beside(self, anchor: Placement, piece: CatalogPiece, role: str, c: np.ndarray) -> None:
+        """``piece`` at ``c`` (near ``anchor``), turned as ``anchor``, where it fits."""
+        q = Placement(self.L.name(role), role, piece.id, (float(c[0]), float(c[1])), anchor.yaw, 0.0, _size(piece))
+        if self.L.fits(q.footprint(), 0.0, piece.height):
+            self.L.add(q, model=self.model_of(piece))
+
+
+def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.Generator) -> None:
+    """Furniture of the room type, most constrained pieces first, then more until the floor is covered."""
+    f = _Furnisher(L, roles, model_of, rng)
+    _ROOM_FURNISHERS.get(room_type, _furnish_office)(f)
+    _fill_floor(f, room_type)
+    if f.u() < 0.6:
+        _radiators_under_windows(f)
+
+
+def _furnish_bedroom(f: _Furnisher) -> None:
+    bed = f.wall_piece("bed")
+    if bed is not None:
+        side = _choose(f.rng, f.R("bedside"))
+        if side is not None and f.model_of(side) is not None:
+            a, e, m, _ = _nearest_wall(f.L, bed)
+            for sgn in (-1, 1):
+                if f.u() < 0.75:
+                    c = np.asarray(bed.center) + (sgn * (bed.size[0] / 2 + side.width / 2 + 0.03)) * e + \
+                        m * (side.depth / 2 - bed.size[1] / 2)
+                    f.beside(bed, side, "bedside", c)
+    for _ in range(int(f.rng.integers(1, 3))):
+        f.wall_piece("wardrobe")
+    if f.u() < 0.5:
+        f.desk_with_chair()
+
+
+def _furnish_living(f: _Furnisher) -> None:
+    sofa = f.wall_piece("sofa")
+    if sofa is not None:
+        _, _, m, _ = _nearest_wall(f.L, sofa)
+        ct = _choose(f.rng, f.R("coffee_table"))
+        if ct is not None and f.model_of(ct) is not None and f.u() < 0.85:
+            f.beside(sofa, ct, "coffee_table", np.asarray(sofa.center) + m * (sofa.size[1] / 2 + 0.4 + ct.depth / 2))
+        if f.u() < 0.8:  # a TV unit on the wall facing the sofa
+            _tv_on_unit(f, opposite=int(np.argmin([ed[2] @ m for ed in f.L.edges])))
+    for _ in range(int(f.rng.integers(1, 3))):
+        f.wall_piece("armchair")
+    if f.u() < 0.45:
+        f.table_with_chairs()
+
+
+def _tv_on_unit(f: _Furnisher, opposite: int) -> None:
+    """A TV unit against wall ``opposite`` and, where one fits on it, a TV."""
+    tvu = f.wall_piece("tv_unit", wall=opposite)
+    if tvu is None:
+        return
+    tv = _choose(f.rng, f.R("tv"), lambda p: p.width <= tvu.size[0] and p.depth <= tvu.size[1] + 0.05)
+    if tv is not None and f.model_of(tv) is not None:
+        q = Placement(f.L.name("tv"), "tv", tv.id, tvu.center, tvu.yaw, tvu.z1, _size(tv),
+                      support=tvu.name, support_z=tvu.z1, support_clearance=f.L.H - tvu.z1)
+        if f.L.fits(q.footprint(), q.z0, q.z1, ignore=(tvu.name,)):
+            f.L.add(q, model=f.model_of(tv))
+
+
+def _furnish_kitchen(f: _Furnisher) -> None:
+    walls = np.argsort([-ed[3] for ed in f.L.edges])[: 1 + int(f.u() < 0.5)]  # one or two runs (an L)
+    for i in walls:
+        if f.L.edges[i][3] < 1.5:
+            continue
+        base = f.R("kitchen_base")
+        if not base:
+            break
+        run = [base[int(f.rng.integers(len(base)))] for _ in range(12)]
+        models = [f.model_of(p) for p in run]
+        run, models = [p for p, m in zip(run, models) if m is not None], [m for m in models if m is not None]
+        placed = _run_along_wall(f.L, run, models, int(i), float(f.rng.uniform(0.02, 0.4)))
+        uppers = f.R("kitchen_upper")
+        cab = _choose(f.rng, uppers, lambda q: "hood" not in q.name.lower())
+        hood = _choose(f.rng, uppers, lambda q: "hood" in q.name.lower())
+        if placed and (cab or hood) and f.u() < 0.8:  # wall cabinets above the run, a hood above a cooker
+            _kitchen_uppers(f, int(i), {q.id: q for q in base}, placed, cab, hood)
+    if f.u() < 0.7:
+        f.wall_piece("fridge")
+    f.table_with_chairs(max_chairs=int(f.rng.integers(2, 5)))
+
+
+def _kitchen_uppers(f: _Furnisher, i: int, by_id: dict, placed: list[Placement], cab: CatalogPiece | None,
+                    hood: CatalogPiece | None) -> None:
+    """Wall cabinets ``cab`` above the base units ``placed`` along wall ``i``, a ``hood`` above a cooker."""
+    a, e, m, _ = f.L.edges[i]
+    z0 = max(placed[0].z1 + 0.55, 1.4)
+    for q in placed:
+        cooker = re.search(r"cooker|stove|hob", by_id[q.source].name.lower()) is not None
+        up = hood if cooker and hood is not None else cab
+        if up is None or f.model_of(up) is None or up.width > q.size[0] + 1e-9:
+            continue
+        t0 = float((np.asarray(q.center) - a) @ e - q.size[0] / 2)
+        n_up = int((q.size[0] + 1e-9) // up.width)
+        _run_along_wall(f.L, [up] * n_up, [f.model_of(up)] * n_up, i, t0,
+                        z0=max(up.elevation, z0) if "hood" not in up.name.lower() else z0 + 0.1, role="kitchen_upper")
+
+
+def _furnish_corridor(f: _Furnisher) -> None:
+    """A few pieces along the walls: sideboards, a bench or armchair, shelves, plants."""
+    for role in ("dresser", "bookcase", "plant"):
+        if f.u() < 0.6:
+            f.wall_piece(role)
+
+
+def _furnish_office(f: _Furnisher) -> None:
+    for _ in range(int(f.rng.integers(2, 5))):
+        f.desk_with_chair()
+    for _ in range(int(f.rng.integers(1, 3))):
+        f.wall_piece("bookcase")
+    if f.u() < 0.35:
+        f.table_with_chairs(max_chairs=4)
+
+
+_ROOM_FURNISHERS: dict[str, Callable[[_Furnisher], None]] = {
+    "bedroom": _furnish_bedroom, "living": _furnish_living, "kitchen": _furnish_kitchen,
+    "corridor": _furnish_corridor, "office": _furnish_office}
+
+
+def _fill_floor(f: _Furnisher, room_type: str) -> None:
+    """More pieces of the room type against the walls until the floor coverage drawn for it (10 failures stop)."""
+    target = float(f.rng.uniform(0.05, 0.15)) if room_type == "corridor" else float(f.rng.uniform(0.2, 0.4))
     fails = 0
-    while L.floor_coverage() < target and fails < 10:
-        if wall_piece(str(rng.choice(_FILL[room_type]))) is None:
+    while f.L.floor_coverage() < target and fails < 10:
+        if f.wall_piece(str(f.rng.choice(_FILL[room_type]))) is None:
             fails += 1
-    if u() < 0.6:  # radiators under windows
-        rad = _choose(rng, R("radiator"))
-        for o in L.openings:
-            if rad is None or o["role"] != "window" or model_of(rad) is None or u() < 0.3:
-                continue
-            t = (o["t0"] + o["t1"]) / 2
-            if rad.width < o["t1"] - o["t0"] and 0.12 + rad.height < o["z0"] - 0.03:
-                c, yaw = L.wall_pose(o["wall"], t, rad.depth, gap=0.04)
-                p = Placement(L.name("radiator"), "radiator", rad.id, (float(c[0]), float(c[1])), yaw, 0.12,
-                              _size(rad))
-                if L.fits(p.footprint(), p.z0, p.z1, ignore=(o["placement"],)):
-                    L.add(p, model=model_of(rad))
+
+
+def _radiators_under_windows(f: _Furnisher) -> None:
+    rad = _choose(f.rng, f.R("radiator"))
+    for o in f.L.openings:
+        if rad is None or o["role"] != "window" or f.model_of(rad) is None or f.u() < 0.3:
+            continue
+        t = (o["t0"] + o["t1"]) / 2
+        if rad.width < o["t1"] - o["t0"] and 0.12 + rad.height < o["z0"] - 0.03:
+            c, yaw = f.L.wall_pose(o["wall"], t, rad.depth, gap=0.04)
+            p = Placement(f.L.name("radiator"), "radiator", rad.id, (float(c[0]), float(c[1])), yaw, 0.12, _size(rad))
+            if f.L.fits(p.footprint(), p.z0, p.z1, ignore=(o["placement"],)):
+                f.L.add(p, model=f.model_of(rad))
 
 
 def _nearest_wall(L: _Layout, p: Placement):
