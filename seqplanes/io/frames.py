@@ -518,6 +518,36 @@ def read_frames(
             return _read_video(root, intrinsics=intrinsics, fov_deg=fov_deg, stride=stride, max_frames=max_frames,
                                gt_poses_tum=gt_poses_tum, fps=fps, intrinsics_required=intrinsics_required,
                                progress=progress)
+    stride = _check_folder_selection(root, stride, max_frames, fps)
+    image_dir, paths = _select_images(root, stride, max_frames)
+    names = tuple(p.name for p in paths)
+
+    # headers first: nothing is decoded and nothing written before every file is known to be sound
+    headers = [_check_header(p) for p in progress(paths, desc="reading", total=len(paths))]
+    width, height = _one_size(paths, headers)
+    cameras_path = root / CAMERAS_JSON
+    cameras = read_sequence_folder(root).cameras if cameras_path.exists() else None
+    K, source = _folder_intrinsics(intrinsics, fov_deg, cameras, cameras_path, image_dir, paths, headers, width,
+                                   height, intrinsics_required)
+    gt = _folder_gt_poses(names, gt_poses_tum, cameras, cameras_path)
+    with_ground_truth = image_dir != root  # a sequence folder (rgb/): planes/ and depth/ may sit beside it
+    return Frames(
+        images=ImageSource(paths, width, height),
+        names=names,
+        K=K,
+        width=width,
+        height=height,
+        gt_world_from_cam=gt,
+        intrinsics_source=source,
+        root=str(root),
+        gt_plane_ids=_plane_id_source(root, names) if with_ground_truth else None,
+        gt_depth=_depth_source(root, names) if with_ground_truth else None,
+    )
+
+
+def _check_folder_selection(root: Path, stride, max_frames, fps) -> int:
+    """The stride (default 1) of a folder input, with ``max_frames`` checked and ``fps`` refused; ``InputError``
+    for a folder that does not exist or a path that is neither a folder nor a video."""
     if fps is not None:
         raise InputError(f"`fps` chooses frames of a video by their timestamps; {root} is not a video (give `stride`)")
     stride = 1 if stride is None else stride
@@ -530,7 +560,12 @@ def read_frames(
     if not root.is_dir():
         raise InputError(f"input {root} is not a folder or a video; give the folder holding the images (or rgb/ + "
                          "cameras.json), or a video file (mp4, mov, mkv, webm)")
+    return stride
 
+
+def _select_images(root: Path, stride: int, max_frames: int | None) -> tuple[Path, list[Path]]:
+    """``(image folder, kept image paths)``: ``rgb/`` of a sequence folder or the folder itself, every ``stride``-th
+    image in natural order, at most ``max_frames``."""
     cameras_path = root / CAMERAS_JSON
     image_dir = root / RGB_DIR if (root / RGB_DIR).is_dir() else root
     if cameras_path.exists() and image_dir == root:
@@ -542,10 +577,11 @@ def read_frames(
     paths = all_paths[::stride]
     if max_frames is not None:
         paths = paths[:max_frames]
-    names = tuple(p.name for p in paths)
+    return image_dir, paths
 
-    # headers first: nothing is decoded and nothing written before every file is known to be sound
-    headers = [_check_header(p) for p in progress(paths, desc="reading", total=len(paths))]
+
+def _one_size(paths: list[Path], headers: list) -> tuple[int, int]:
+    """The ``(width, height)`` every image has; ``InputError`` naming the first that differs."""
     sizes = [h.size for h in headers]
     width, height = sizes[0]
     for p, size in zip(paths, sizes):
@@ -554,62 +590,59 @@ def read_frames(
                 f"mixed resolutions: {p} is {size[0]}x{size[1]} but {paths[0].name} is {width}x{height}; "
                 "resize the frames to one size"
             )
+    return width, height
 
-    cameras = read_sequence_folder(root).cameras if cameras_path.exists() else None
+
+def _folder_intrinsics(intrinsics, fov_deg, cameras, cameras_path: Path, image_dir: Path, paths: list[Path],
+                       headers: list, width: int, height: int,
+                       intrinsics_required: bool) -> tuple[np.ndarray | None, str]:
+    """``(K, source)`` of a folder input: ``intrinsics`` / ``fov_deg``, else ``cameras.json``, else the EXIF focal
+    length, else ``(None, "")`` where none is required; ``InputError`` otherwise."""
     given = user_intrinsics(intrinsics, fov_deg, width, height)
     if given is not None:
-        K, source = given
-    elif cameras is not None:
+        return given
+    if cameras is not None:
         K = check_intrinsics(cameras.K_as_written, str(cameras_path))
         if (cameras.width, cameras.height) != (width, height):
             raise InputError(
                 f"{cameras_path} says {cameras.width}x{cameras.height} but the frames are {width}x{height}; "
                 "fix width/height and K there"
             )
-        source = "cameras.json"
         validate.intrinsics_for_image(K, width, height, str(cameras_path))
-    elif (from_exif := _exif_intrinsics(paths, headers, width, height)) is not None:
+        return K, "cameras.json"
+    if (from_exif := _exif_intrinsics(paths, headers, width, height)) is not None:
         K, source = from_exif
         validate.intrinsics_for_image(K, width, height, "the EXIF focal length")
-    elif not intrinsics_required:
-        K, source = None, ""
-    else:
-        raise InputError(
-            f"no intrinsics for the images in {image_dir} (and no focal length in their EXIF): add cameras.json (a "
-            "sequence folder), or pass `intrinsics` K.txt (3x3 or 'fx fy cx cy') or `fov_deg` DEGREES"
-        )
-
-    gt = None
-    if gt_poses_tum is not None:
-        gt = _tum_poses_for(names, Path(gt_poses_tum))
-    elif cameras is not None and cameras.poses:
-        known = [n for n in names if n in cameras.poses]
-        if len(known) == len(names):
-            gt = np.stack([cameras.poses[n] for n in names])
-        else:
-            log.warning("warning: %s gives world_from_cam for %d of the %d frames used; no ground-truth pose errors "
-                        "are reported (give a pose for every frame, or none)", cameras_path, len(known), len(names))
-
-    plane_ids = None
-    if image_dir != root and (root / PLANE_ID_DIR).is_dir():
-        plane_paths = [plane_id_path(root, n) for n in names]
-        if all(p.is_file() for p in plane_paths):
-            plane_ids = PlaneIdSource(plane_paths)
-
-    gt_depth = _depth_source(root, names) if image_dir != root else None
-
-    return Frames(
-        images=ImageSource(paths, width, height),
-        names=names,
-        K=K,
-        width=width,
-        height=height,
-        gt_world_from_cam=gt,
-        intrinsics_source=source,
-        root=str(root),
-        gt_plane_ids=plane_ids,
-        gt_depth=gt_depth,
+        return K, source
+    if not intrinsics_required:
+        return None, ""
+    raise InputError(
+        f"no intrinsics for the images in {image_dir} (and no focal length in their EXIF): add cameras.json (a "
+        "sequence folder), or pass `intrinsics` K.txt (3x3 or 'fx fy cx cy') or `fov_deg` DEGREES"
     )
+
+
+def _folder_gt_poses(names: tuple[str, ...], gt_poses_tum, cameras, cameras_path: Path) -> np.ndarray | None:
+    """Ground-truth ``world_from_cam`` of the kept frames: from the TUM file ``gt_poses_tum``, else from
+    ``cameras.json`` when it gives every kept frame one (a warning when it gives only some), else None."""
+    if gt_poses_tum is not None:
+        return _tum_poses_for(names, Path(gt_poses_tum))
+    if cameras is None or not cameras.poses:
+        return None
+    known = [n for n in names if n in cameras.poses]
+    if len(known) == len(names):
+        return np.stack([cameras.poses[n] for n in names])
+    log.warning("warning: %s gives world_from_cam for %d of the %d frames used; no ground-truth pose errors "
+                "are reported (give a pose for every frame, or none)", cameras_path, len(known), len(names))
+    return None
+
+
+def _plane_id_source(root: Path, names: tuple[str, ...]) -> PlaneIdSource | None:
+    """The ``planes/`` maps of a sequence folder when every kept frame has one."""
+    if not (root / PLANE_ID_DIR).is_dir():
+        return None
+    plane_paths = [plane_id_path(root, n) for n in names]
+    return PlaneIdSource(plane_paths) if all(p.is_file() for p in plane_paths) else None
 
 
 def _read_video(path: Path, *, intrinsics, fov_deg, stride, max_frames, gt_poses_tum, fps, intrinsics_required,
