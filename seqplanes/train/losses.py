@@ -115,10 +115,46 @@ def stacked_layer_losses(
     if len(indices) != L or any(len(row) != B for row in indices) or targets.num_frames != B:
         raise ValueError(f"losses: {L} layers x {B} frames of predictions, {targets.num_frames} targets and "
                          f"indices for {[len(r) for r in indices]} frames per layer")
-    dev = logits.device
     zero = logits.sum() * 0.0  # keeps the graph connected when a batch has no targets
+    rows = _matched_rows(indices, targets, logits.device)
+    cls = _class_loss(logits, rows, targets, config)
+    if not rows.count:
+        terms = dict.fromkeys(MONO_TERMS, zero)
+        terms["cls"] = config.w_class * cls
+        return terms
+    if rows.count % L:
+        raise ValueError("losses: every layer must match the same number of queries")
+    bce, dice = _mask_losses(mask_logits, rows, targets, config, generator, L)
+    l1, cos, d_planar, d_plane = _plane_losses(params, depth_maps, rows, targets, config, L, zero)
+    return {
+        "cls": config.w_class * cls,
+        "mask_bce": config.w_bce * bce,
+        "mask_dice": config.w_dice * dice,
+        "param_l1": config.w_param_l1 * l1,
+        "param_cos": config.w_param_cos * cos,
+        "depth_planar": config.w_depth_planar * d_planar,
+        "depth_plane": config.w_depth_plane * d_plane,
+    }
 
-    # matched rows, layer-major, then frame, then query (the order of the per-layer code, so draws line up)
+
+@dataclass(frozen=True)
+class _MatchedRows:
+    """The matched (query, target) rows of all layers and frames, layer-major, then frame, then query (the order of
+    the per-layer code, so random draws line up): each row's ``layer``, ``frame``, ``query`` and ``target`` (an index
+    into the batch's concatenated targets), ``[R]`` long tensors on the predictions' device."""
+
+    layer: torch.Tensor
+    frame: torch.Tensor
+    query: torch.Tensor
+    target: torch.Tensor
+
+    @property
+    def count(self) -> int:
+        return len(self.layer)
+
+
+def _matched_rows(indices: list[list[tuple[torch.Tensor, torch.Tensor]]], targets: TargetBatch,
+                  dev: torch.device) -> _MatchedRows:
     lidx, bidx, qidx, gidx = [], [], [], []
     for layer, row in enumerate(indices):
         for b, (q, k) in enumerate(row):
@@ -127,29 +163,33 @@ def stacked_layer_losses(
                 bidx.append(torch.full((len(q),), b, dtype=torch.long))
                 qidx.append(q.long().cpu())
                 gidx.append(k.long().cpu() + int(targets.offsets[b]))
-    if lidx:
-        lidx, bidx, qidx, gidx = (torch.cat(v).to(dev) for v in (lidx, bidx, qidx, gidx))
-    R = len(lidx)
+    if not lidx:
+        empty = torch.zeros(0, dtype=torch.long, device=dev)
+        return _MatchedRows(empty, empty, empty, empty)
+    return _MatchedRows(*(torch.cat(v).to(dev) for v in (lidx, bidx, qidx, gidx)))
 
-    # class: matched queries take their target's label, all others no-object; a weighted mean per layer
+
+def _class_loss(logits: torch.Tensor, rows: _MatchedRows, targets: TargetBatch, config: LossConfig) -> torch.Tensor:
+    """Matched queries take their target's label, all others no-object; a weighted mean per layer, summed."""
+    L, B, N, _ = logits.shape
+    dev = logits.device
     tgt_cls = torch.full((L, B, N), NO_OBJECT, dtype=torch.long, device=dev)
-    if R:
-        tgt_cls[lidx, bidx, qidx] = targets.labels_cat[gidx].to(dev)
+    if rows.count:
+        tgt_cls[rows.layer, rows.frame, rows.query] = targets.labels_cat[rows.target].to(dev)
     weight = torch.ones(3, dtype=torch.float32, device=dev)
     weight[NO_OBJECT] = config.no_object_weight
     nll = F.cross_entropy(logits.reshape(L * B * N, 3).float(), tgt_cls.reshape(-1), weight=weight,
                           reduction="none").view(L, B * N)
-    cls = (nll.sum(1) / weight[tgt_cls.view(L, B * N)].sum(1)).sum()
-    if not R:
-        terms = dict.fromkeys(MONO_TERMS, zero)
-        terms["cls"] = config.w_class * cls
-        return terms
-    if R % L:
-        raise ValueError("losses: every layer must match the same number of queries")
-    num_masks = max(R // L, 1)
+    return (nll.sum(1) / weight[tgt_cls.view(L, B * N)].sum(1)).sum()
 
-    # masks: importance-sampled points on the matched predictions, ground truth sampled at the same points
-    src = mask_logits[lidx, bidx, qidx]  # [R, h, w]
+
+def _mask_losses(mask_logits: torch.Tensor, rows: _MatchedRows, targets: TargetBatch, config: LossConfig,
+                 generator: torch.Generator | None, L: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(bce, dice)`` on importance-sampled points of the matched predictions, the ground truth sampled at the same
+    points, normalised by the number of matched masks per layer."""
+    lidx, gidx = rows.layer, rows.target
+    num_masks = max(rows.count // L, 1)
+    src = mask_logits[lidx, rows.frame, rows.query]  # [R, h, w]
     # no more points than the prediction has cells: at low training resolutions more would only cost time
     num_points = min(config.num_points, src.shape[-2] * src.shape[-1])
     pts = uncertain_points(src, num_points, config.oversample, config.importance, generator, groups=L)
@@ -166,36 +206,34 @@ def stacked_layer_losses(
     bce = F.binary_cross_entropy_with_logits(src_pts, tgt_pts, reduction="none").mean(1).sum() / num_masks
     x = src_pts.sigmoid()
     dice = (1.0 - (2.0 * (x * tgt_pts).sum(1) + 1.0) / (x.sum(1) + tgt_pts.sum(1) + 1.0)).sum() / num_masks
+    return bce, dice
 
-    # plane parameters and depths: plane targets only, each layer normalised by its own number of planes
+
+def _plane_losses(params: torch.Tensor, depth_maps: torch.Tensor, rows: _MatchedRows, targets: TargetBatch,
+                  config: LossConfig, L: int, zero: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``(param_l1, param_cos, depth_planar, depth_plane)`` on plane targets only, each layer normalised by its own
+    number of planes (``zero`` for a batch without planes or without depth)."""
     l1 = cos = d_planar = d_plane = zero
-    plane = targets.plane_cat[gidx]
-    if bool(plane.any()):
-        lp, bp, qp, gp = lidx[plane], bidx[plane], qidx[plane], gidx[plane]
-        n_planes = torch.bincount(lp, minlength=L).clamp_min(1).to(torch.float32)
-        p_pred, p_gt = params[lp, bp, qp].float(), targets.params_cat[gp]
-        l1 = (_per_layer_sum((p_pred - p_gt).abs().sum(1), lp, L) / n_planes).sum()
-        cos = (_per_layer_sum(1.0 - F.cosine_similarity(p_pred, p_gt, dim=-1, eps=1e-8), lp, L) / n_planes).sum()
-        ok = targets.depth_ok_cat[gp]
-        if bool(ok.any()):
-            ld, gd = lp[ok], gp[ok]
-            u, v, gt = targets.depth_u_cat[gd], targets.depth_v_cat[gd], targets.depth_gt_cat[gd]  # [m, P]
-            # each matched query against its own target's pixels: a batch of m single-plane frames
-            z = planar_depth_from_rays_torch(p_pred[ok][:, None], targets.depth_rays_cat[gd], 1.0 / config.max_depth)
-            d_planar = (_per_layer_sum((z[:, 0] - gt).abs().mean(1), ld, L) / n_planes).sum()
-            H, W = targets.masks_cat.shape[-2:]
-            coords = torch.stack([(u.float() + 0.5) / W, (v.float() + 0.5) / H], -1)  # [m, P, 2]
-            dm = point_sample(depth_maps[ld, bp[ok], qp[ok]][:, None].float(), coords)[:, 0]  # [m, P]
-            d_plane = (_per_layer_sum((dm - gt).abs().mean(1), ld, L) / n_planes).sum()
-    return {
-        "cls": config.w_class * cls,
-        "mask_bce": config.w_bce * bce,
-        "mask_dice": config.w_dice * dice,
-        "param_l1": config.w_param_l1 * l1,
-        "param_cos": config.w_param_cos * cos,
-        "depth_planar": config.w_depth_planar * d_planar,
-        "depth_plane": config.w_depth_plane * d_plane,
-    }
+    plane = targets.plane_cat[rows.target]
+    if not bool(plane.any()):
+        return l1, cos, d_planar, d_plane
+    lp, bp, qp, gp = rows.layer[plane], rows.frame[plane], rows.query[plane], rows.target[plane]
+    n_planes = torch.bincount(lp, minlength=L).clamp_min(1).to(torch.float32)
+    p_pred, p_gt = params[lp, bp, qp].float(), targets.params_cat[gp]
+    l1 = (_per_layer_sum((p_pred - p_gt).abs().sum(1), lp, L) / n_planes).sum()
+    cos = (_per_layer_sum(1.0 - F.cosine_similarity(p_pred, p_gt, dim=-1, eps=1e-8), lp, L) / n_planes).sum()
+    ok = targets.depth_ok_cat[gp]
+    if bool(ok.any()):
+        ld, gd = lp[ok], gp[ok]
+        u, v, gt = targets.depth_u_cat[gd], targets.depth_v_cat[gd], targets.depth_gt_cat[gd]  # [m, P]
+        # each matched query against its own target's pixels: a batch of m single-plane frames
+        z = planar_depth_from_rays_torch(p_pred[ok][:, None], targets.depth_rays_cat[gd], 1.0 / config.max_depth)
+        d_planar = (_per_layer_sum((z[:, 0] - gt).abs().mean(1), ld, L) / n_planes).sum()
+        H, W = targets.masks_cat.shape[-2:]
+        coords = torch.stack([(u.float() + 0.5) / W, (v.float() + 0.5) / H], -1)  # [m, P, 2]
+        dm = point_sample(depth_maps[ld, bp[ok], qp[ok]][:, None].float(), coords)[:, 0]  # [m, P]
+        d_plane = (_per_layer_sum((dm - gt).abs().mean(1), ld, L) / n_planes).sum()
+    return l1, cos, d_planar, d_plane
 
 
 def layer_losses(
