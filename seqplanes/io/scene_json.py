@@ -272,78 +272,17 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
         width = _int(data["width"], f"{where} width", low=1, high=validate.MAX_IMAGE_PIXELS)
         height = _int(data["height"], f"{where} height", low=1, high=validate.MAX_IMAGE_PIXELS)
         K = validate.intrinsics(_array(data["K"], (3, 3), f"{where} K"), where)
-        frames = [_object(f, f"{where} frames[{i}]") for i, f in enumerate(_list(data["frames"], f"{where} frames"))]
+        frames = _frames_in_order(data, where)
         n = len(frames)
-        for i, f in enumerate(frames):
-            _int(f["index"], f"{where} frames[{i}] index", 0, max(n - 1, 0))
-        frames = sorted(frames, key=lambda f: f["index"])
-        if [f["index"] for f in frames] != list(range(n)):
-            raise InputError(f"{where}: frame indices must run 0..{n - 1}, each once")
-        first: dict[str, int] = {}  # name -> its frame: one look-up per frame (a list's `in` made this quadratic)
-        for f in frames:
-            name = f["name"]
-            if not isinstance(name, str) or not name:
-                raise InputError(f"{where} frame {f['index']}: the name must be a non-empty string, got {name!r}")
-            if first.setdefault(name, f["index"]) != f["index"]:
-                raise InputError(f"{where} frame {f['index']}: the name {name!r} repeats frame {first[name]}; "
-                                 "frame names must be unique")
-        names = list(first)
+        names = _frame_names(frames, where)
         poses = _poses(frames, "world_from_cam", where)
         gt = None
         if frames and all("gt_world_from_cam" in f for f in frames):
             gt = _poses(frames, "gt_world_from_cam", where)
         sources = _frame_sources(frames, where)
-        pairs = []
-        for j, p in enumerate(_list(data["pairs"], f"{where} pairs")):
-            p = _object(p, f"{where} pairs[{j}]")
-            tag = f"{where} pairs[{j}]"
-            a = _int(p["a"], f"{tag} a", 0, n - 1)
-            b = _int(p["b"], f"{tag} b", 0, n - 1)
-            if a == b:
-                raise InputError(f"{tag} pairs frame {a} with itself")
-            matches = _array(p.get("matches", []), (-1, 2), f"{tag} matches", np.int64)
-            if np.any(matches < 0):
-                raise InputError(f"{tag} matches must be plane indices >= 0")
-            scores = _array(p.get("match_scores", [1.0] * len(matches)), (-1,), f"{tag} match_scores")
-            if len(scores) != len(matches):
-                raise InputError(f"{tag} has {len(matches)} matches but {len(scores)} match_scores")
-            scores, voted = _scores_and_votes(scores, p.get("match_voted"), tag)
-            pairs.append(PairPrediction(a=a, b=b, cam_a_from_cam_b=_pose(p["cam_a_from_cam_b"], f"{tag} pose"),
-                                        matches=matches, match_scores=scores, match_voted=voted,
-                                        evidence=_evidence_from_dict(p.get("pose"), f"{tag} pose")))
-        tracks = []
-        for j, t in enumerate(_list(data["tracks"], f"{where} tracks")):
-            t = _object(t, f"{where} tracks[{j}]")
-            tag = f"{where} track {t.get('track_id', j)!r}"
-            observations = []
-            for o in _list(t["observations"], f"{tag} observations"):
-                if not isinstance(o, list) or len(o) != 2:
-                    raise InputError(f"{tag} observations must be [frame, plane] pairs, got {o!r}")
-                observations.append((_int(o[0], f"{tag} observation frame", 0, n - 1),
-                                     _int(o[1], f"{tag} observation plane")))
-            vertices = _array(t.get("vertices", []), (-1, 3), f"{tag} vertices")
-            faces = _array(t.get("faces", []), (-1, 3), f"{tag} faces", np.int64)
-            if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
-                raise InputError(f"{tag} faces index vertices outside 0..{len(vertices) - 1}")
-            vc = t.get("vertex_colors")
-            vc = None if vc is None else _array(vc, (-1, 3), f"{tag} vertex_colors", np.uint8)
-            if vc is not None and len(vc) != len(vertices):
-                raise InputError(f"{tag} has {len(vertices)} vertices but {len(vc)} vertex_colors")
-            tracks.append(
-                PlaneTrack(
-                    track_id=_int(t["track_id"], f"{tag} track_id"),
-                    normal=_array(t["normal"], (3,), f"{tag} normal"),
-                    offset=_finite(t["offset"], f"{tag} offset"),
-                    observations=tuple(observations),
-                    vertices=vertices,
-                    faces=faces,
-                    color=_array(t.get("color", [200, 200, 200]), (3,), f"{tag} color", np.uint8),
-                    area_m2=_finite(t["area_m2"], f"{tag} area_m2", low=0.0),
-                    vertex_colors=vc,
-                    source=_plane_source(t.get("source", "network"), tag),
-                    zncc=None if t.get("zncc") is None else _finite(t["zncc"], f"{tag} zncc", low=-1.0),
-                )
-            )
+        pairs = [_pair_from_dict(p, f"{where} pairs[{j}]", n)
+                 for j, p in enumerate(_list(data["pairs"], f"{where} pairs"))]
+        tracks = [_track_from_dict(t, j, n, where) for j, t in enumerate(_list(data["tracks"], f"{where} tracks"))]
         if len({t.track_id for t in tracks}) != len(tracks):
             raise InputError(f"{where}: track ids must be unique")
         return Scene(
@@ -363,6 +302,84 @@ def scene_from_dict(data: dict, where: str = "scene.json") -> Scene:
         raise InputError(f"{where} lacks the field {e}; it is not a complete seqplanes scene.json") from None
     except TypeError as e:  # a field of the wrong JSON type where an object was indexed
         raise InputError(f"{where} has a malformed field ({e}); regenerate it with seqplanes reconstruct") from None
+
+
+def _frames_in_order(data: dict, where: str) -> list[dict]:
+    """The frame objects sorted by ``index``, which must run 0..n-1, each once."""
+    frames = [_object(f, f"{where} frames[{i}]") for i, f in enumerate(_list(data["frames"], f"{where} frames"))]
+    n = len(frames)
+    for i, f in enumerate(frames):
+        _int(f["index"], f"{where} frames[{i}] index", 0, max(n - 1, 0))
+    frames = sorted(frames, key=lambda f: f["index"])
+    if [f["index"] for f in frames] != list(range(n)):
+        raise InputError(f"{where}: frame indices must run 0..{n - 1}, each once")
+    return frames
+
+
+def _frame_names(frames: list[dict], where: str) -> list[str]:
+    """The frames' names, non-empty strings, unique."""
+    first: dict[str, int] = {}  # name -> its frame: one look-up per frame (a list's `in` made this quadratic)
+    for f in frames:
+        name = f["name"]
+        if not isinstance(name, str) or not name:
+            raise InputError(f"{where} frame {f['index']}: the name must be a non-empty string, got {name!r}")
+        if first.setdefault(name, f["index"]) != f["index"]:
+            raise InputError(f"{where} frame {f['index']}: the name {name!r} repeats frame {first[name]}; "
+                             "frame names must be unique")
+    return list(first)
+
+
+def _pair_from_dict(p, tag: str, n: int) -> PairPrediction:
+    """One ``pairs[j]`` object (named ``tag``) between two of the ``n`` frames."""
+    p = _object(p, tag)
+    a = _int(p["a"], f"{tag} a", 0, n - 1)
+    b = _int(p["b"], f"{tag} b", 0, n - 1)
+    if a == b:
+        raise InputError(f"{tag} pairs frame {a} with itself")
+    matches = _array(p.get("matches", []), (-1, 2), f"{tag} matches", np.int64)
+    if np.any(matches < 0):
+        raise InputError(f"{tag} matches must be plane indices >= 0")
+    scores = _array(p.get("match_scores", [1.0] * len(matches)), (-1,), f"{tag} match_scores")
+    if len(scores) != len(matches):
+        raise InputError(f"{tag} has {len(matches)} matches but {len(scores)} match_scores")
+    scores, voted = _scores_and_votes(scores, p.get("match_voted"), tag)
+    return PairPrediction(a=a, b=b, cam_a_from_cam_b=_pose(p["cam_a_from_cam_b"], f"{tag} pose"),
+                          matches=matches, match_scores=scores, match_voted=voted,
+                          evidence=_evidence_from_dict(p.get("pose"), f"{tag} pose"))
+
+
+def _track_from_dict(t, j: int, n: int, where: str) -> PlaneTrack:
+    """One ``tracks[j]`` object: a finite plane, observations of the ``n`` frames, a mesh whose faces index its
+    vertices."""
+    t = _object(t, f"{where} tracks[{j}]")
+    tag = f"{where} track {t.get('track_id', j)!r}"
+    observations = []
+    for o in _list(t["observations"], f"{tag} observations"):
+        if not isinstance(o, list) or len(o) != 2:
+            raise InputError(f"{tag} observations must be [frame, plane] pairs, got {o!r}")
+        observations.append((_int(o[0], f"{tag} observation frame", 0, n - 1),
+                             _int(o[1], f"{tag} observation plane")))
+    vertices = _array(t.get("vertices", []), (-1, 3), f"{tag} vertices")
+    faces = _array(t.get("faces", []), (-1, 3), f"{tag} faces", np.int64)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise InputError(f"{tag} faces index vertices outside 0..{len(vertices) - 1}")
+    vc = t.get("vertex_colors")
+    vc = None if vc is None else _array(vc, (-1, 3), f"{tag} vertex_colors", np.uint8)
+    if vc is not None and len(vc) != len(vertices):
+        raise InputError(f"{tag} has {len(vertices)} vertices but {len(vc)} vertex_colors")
+    return PlaneTrack(
+        track_id=_int(t["track_id"], f"{tag} track_id"),
+        normal=_array(t["normal"], (3,), f"{tag} normal"),
+        offset=_finite(t["offset"], f"{tag} offset"),
+        observations=tuple(observations),
+        vertices=vertices,
+        faces=faces,
+        color=_array(t.get("color", [200, 200, 200]), (3,), f"{tag} color", np.uint8),
+        area_m2=_finite(t["area_m2"], f"{tag} area_m2", low=0.0),
+        vertex_colors=vc,
+        source=_plane_source(t.get("source", "network"), tag),
+        zncc=None if t.get("zncc") is None else _finite(t["zncc"], f"{tag} zncc", low=-1.0),
+    )
 
 
 def read_scene_json(path: str | Path) -> Scene:
