@@ -217,11 +217,62 @@ def _shard_producer(dataset: Dataset, config: TrainConfig, start_step: int, dist
     return start_producer(dataset, start_step * per_step, config.steps * per_step - 1)
 
 
+class _Window:
+    """The loss terms and per-step timings summed since the last logged step, and the record they log."""
+
+    def __init__(self):
+        self.sums: dict[str, float] = {}
+        self.n = 0
+        self.t0, self.cpu0 = time.perf_counter(), time.process_time()
+
+    def add(self, name: str, value: float) -> None:
+        self.sums[name] = self.sums.get(name, 0.0) + value
+
+    def clock(self, name: str, since: float) -> float:
+        """Add the seconds since ``since`` to ``name``; now."""
+        now = time.perf_counter()
+        self.sums[name] = self.sums.get(name, 0.0) + now - since
+        return now
+
+    def record(self, step: int, elapsed: float, lr: float, images_per_step: int) -> dict:
+        """The metrics record of the window ending at ``step``: per-step means."""
+        dt = max(time.perf_counter() - self.t0, 1e-9)
+        return {"step": step, "time": round(elapsed, 3), "lr": lr,
+                "images_per_s": round(images_per_step * self.n / dt, 3),
+                "cpu_s": (time.process_time() - self.cpu0) / self.n,
+                **{k: v / self.n for k, v in self.sums.items()}}
+
+
+def _step(model, network, batch, *, config, criterion, optimizer, scheduler, device, gen, window: _Window,
+          since: float):
+    """One optimiser step on ``batch`` (already on the device), each part timed into ``window`` (the forward from
+    ``since``); ``(outputs, loss terms)``."""
+    t = since
+    with precision_autocast(device, config.precision):
+        if config.phase == "mono":
+            out = model(batch["image"], batch["K"])
+        else:
+            a, b = batch["a"], batch["b"]
+            out = model(a["image"], a["K"], b["image"], b["K"])
+    out = as_float32(out)
+    t = window.clock("forward_s", t)
+    terms = criterion.frames(out, batch, gen) if config.phase == "mono" else criterion.pairs(out, batch, gen)
+    t = window.clock("loss_s", t)
+    optimizer.zero_grad(set_to_none=True)
+    terms["total"].backward()
+    t = window.clock("backward_s", t)
+    if config.clip_norm > 0:
+        torch.nn.utils.clip_grad_norm_(network.parameters(), config.clip_norm)
+    optimizer.step()
+    scheduler.step()
+    window.clock("optim_s", t)
+    return out, terms
+
+
 def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, criterion, device, dist_info,
           run_info, progress, max_minutes, start_step, elapsed_before, t_start, images_per_step) -> dict:
     """The step loop of :func:`train` (its state set up there)."""
-    window: dict[str, float] = {}
-    window_n, window_t0, window_cpu0 = 0, time.perf_counter(), time.process_time()
+    window = _Window()
     last: dict = {}
     step = start_step
     stopped_early = False
@@ -233,41 +284,20 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
     def state_dict_now() -> dict:
         return {"step": step, "elapsed": elapsed_before + time.perf_counter() - t_start, "train": config.to_dict()}
 
-    def clock(name: str, since: float) -> float:
-        now = time.perf_counter()
-        window[name] = window.get(name, 0.0) + now - since
-        return now
-
     for _ in bar:
         t = time.perf_counter()
         batch = to_device(next(batches), device)
-        t = clock("data_s", t)
+        t = window.clock("data_s", t)
         gen = torch.Generator().manual_seed((config.seed * 1_000_003 + step) * 64 + dist_info.rank)
-        with precision_autocast(device, config.precision):
-            if config.phase == "mono":
-                out = model(batch["image"], batch["K"])
-            else:
-                a, b = batch["a"], batch["b"]
-                out = model(a["image"], a["K"], b["image"], b["K"])
-        out = as_float32(out)
-        t = clock("forward_s", t)
-        terms = criterion.frames(out, batch, gen) if config.phase == "mono" else criterion.pairs(out, batch, gen)
-        t = clock("loss_s", t)
-        optimizer.zero_grad(set_to_none=True)
-        terms["total"].backward()
-        t = clock("backward_s", t)
-        if config.clip_norm > 0:
-            torch.nn.utils.clip_grad_norm_(network.parameters(), config.clip_norm)
-        optimizer.step()
-        scheduler.step()
-        clock("optim_s", t)
+        out, terms = _step(model, network, batch, config=config, criterion=criterion, optimizer=optimizer,
+                           scheduler=scheduler, device=device, gen=gen, window=window, since=t)
         step += 1
 
         for k, v in terms.items():
-            window[k] = window.get(k, 0.0) + float(v.detach())
+            window.add(k, float(v.detach()))
         if config.phase == "pair":
-            window["rot_err_deg"] = window.get("rot_err_deg", 0.0) + _rotation_error_deg(out, batch)
-        window_n += 1
+            window.add("rot_err_deg", _rotation_error_deg(out, batch))
+        window.n += 1
 
         over_time = max_minutes is not None and (time.perf_counter() - t_start) > 60.0 * max_minutes
         loss = float(terms["total"].detach())
@@ -278,19 +308,15 @@ def _loop(*, network, model, config, run_dir, loader, optimizer, scheduler, crit
         stop = over_time and step < config.steps
         do_ckpt = step % config.checkpoint_every == 0 or step == config.steps or stop
         if step % config.log_every == 0 or do_ckpt:
-            dt = max(time.perf_counter() - window_t0, 1e-9)
-            last = {"step": step, "time": round(elapsed_before + time.perf_counter() - t_start, 3),
-                    "lr": max(g["lr"] for g in optimizer.param_groups),
-                    "images_per_s": round(images_per_step * window_n / dt, 3),
-                    "cpu_s": (time.process_time() - window_cpu0) / window_n,
-                    **{k: v / window_n for k, v in window.items()}}
+            last = window.record(step, elapsed_before + time.perf_counter() - t_start,
+                                 max(g["lr"] for g in optimizer.param_groups), images_per_step)
             if dist_info.is_main:
                 with open(run_dir / METRICS_FILE, "a") as fh:
                     fh.write(json.dumps(last) + "\n")
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix({k: f"{v:.3g}" for k, v in last.items()
                                  if k in ("total", "pose_r", "mask_dice", "images_per_s", "rot_err_deg")})
-            window, window_n, window_t0, window_cpu0 = {}, 0, time.perf_counter(), time.process_time()
+            window = _Window()
         if do_ckpt:
             if not _finite_weights(network):  # every rank holds the same weights: all stop here together
                 _close(bar)
