@@ -804,14 +804,16 @@ class _Furnisher:
     model_of: Callable[[CatalogPiece], Model | None]
     rng: np.random.Generator
 
-    def R(self, role: str) -> tuple:
+    def pieces(self, role: str) -> tuple:
+        """The catalogue pieces of ``role``."""
         return self.roles.get(role, ())
 
     def u(self) -> float:
+        """A uniform draw in [0, 1) from the room's stream."""
         return self.rng.random()
 
     def wall_piece(self, role: str, fit=None, **kw) -> Placement | None:
-        piece = _choose(self.rng, self.R(role), fit)
+        piece = _choose(self.rng, self.pieces(role), fit)
         model = self.model_of(piece) if piece is not None else None
         if model is None:
             return None
@@ -822,20 +824,20 @@ class _Furnisher:
         return p
 
     def table_with_chairs(self, role: str = "table", max_chairs: int = 4) -> Placement | None:
-        piece = _choose(self.rng, self.R(role))
+        piece = _choose(self.rng, self.pieces(role))
         model = self.model_of(piece) if piece is not None else None
         if model is None:
             return None
         p = self.L.free_standing(role, piece.id, _size(piece), margin=0.6 + piece.depth / 2)
         if p is not None:
             self.L.add(p, model=model)
-            _chairs_around(self.L, p, self.R("chair"), self.model_of, self.rng, max_chairs)
+            _chairs_around(self.L, p, self.pieces("chair"), self.model_of, self.rng, max_chairs)
         return p
 
     def desk_with_chair(self) -> Placement | None:
         desk = self.wall_piece("desk") or self.wall_piece("table")
         if desk is not None:
-            _chair_at_desk(self.L, desk, self.R("chair"), self.model_of, self.rng)
+            _chair_at_desk(self.L, desk, self.pieces("chair"), self.model_of, self.rng)
         return desk
 
     def beside(self, anchor: Placement, piece: CatalogPiece, role: str, c: np.ndarray) -> None:
@@ -857,7 +859,7 @@ def _furnish(L: _Layout, roles: dict, room_type: str, model_of, rng: np.random.G
 def _furnish_bedroom(f: _Furnisher) -> None:
     bed = f.wall_piece("bed")
     if bed is not None:
-        side = _choose(f.rng, f.R("bedside"))
+        side = _choose(f.rng, f.pieces("bedside"))
         if side is not None and f.model_of(side) is not None:
             a, e, m, _ = _nearest_wall(f.L, bed)
             for sgn in (-1, 1):
@@ -875,7 +877,7 @@ def _furnish_living(f: _Furnisher) -> None:
     sofa = f.wall_piece("sofa")
     if sofa is not None:
         _, _, m, _ = _nearest_wall(f.L, sofa)
-        ct = _choose(f.rng, f.R("coffee_table"))
+        ct = _choose(f.rng, f.pieces("coffee_table"))
         if ct is not None and f.model_of(ct) is not None and f.u() < 0.85:
             f.beside(sofa, ct, "coffee_table", np.asarray(sofa.center) + m * (sofa.size[1] / 2 + 0.4 + ct.depth / 2))
         if f.u() < 0.8:  # a TV unit on the wall facing the sofa
@@ -891,7 +893,7 @@ def _tv_on_unit(f: _Furnisher, opposite: int) -> None:
     tvu = f.wall_piece("tv_unit", wall=opposite)
     if tvu is None:
         return
-    tv = _choose(f.rng, f.R("tv"), lambda p: p.width <= tvu.size[0] and p.depth <= tvu.size[1] + 0.05)
+    tv = _choose(f.rng, f.pieces("tv"), lambda p: p.width <= tvu.size[0] and p.depth <= tvu.size[1] + 0.05)
     if tv is not None and f.model_of(tv) is not None:
         q = Placement(f.L.name("tv"), "tv", tv.id, tvu.center, tvu.yaw, tvu.z1, _size(tv),
                       support=tvu.name, support_z=tvu.z1, support_clearance=f.L.H - tvu.z1)
@@ -904,14 +906,14 @@ def _furnish_kitchen(f: _Furnisher) -> None:
     for i in walls:
         if f.L.edges[i][3] < 1.5:
             continue
-        base = f.R("kitchen_base")
+        base = f.pieces("kitchen_base")
         if not base:
             break
         run = [base[int(f.rng.integers(len(base)))] for _ in range(12)]
         models = [f.model_of(p) for p in run]
         run, models = [p for p, m in zip(run, models) if m is not None], [m for m in models if m is not None]
         placed = _run_along_wall(f.L, run, models, int(i), float(f.rng.uniform(0.02, 0.4)))
-        uppers = f.R("kitchen_upper")
+        uppers = f.pieces("kitchen_upper")
         cab = _choose(f.rng, uppers, lambda q: "hood" not in q.name.lower())
         hood = _choose(f.rng, uppers, lambda q: "hood" in q.name.lower())
         if placed and (cab or hood) and f.u() < 0.8:  # wall cabinets above the run, a hood above a cooker
@@ -968,7 +970,7 @@ def _fill_floor(f: _Furnisher, room_type: str) -> None:
 
 
 def _radiators_under_windows(f: _Furnisher) -> None:
-    rad = _choose(f.rng, f.R("radiator"))
+    rad = _choose(f.rng, f.pieces("radiator"))
     for o in f.L.openings:
         if rad is None or o["role"] != "window" or f.model_of(rad) is None or f.u() < 0.3:
             continue
