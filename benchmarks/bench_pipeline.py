@@ -77,7 +77,6 @@ def _run_one(args) -> None:
     import psutil
     import torch
 
-    from seqplanes.fusion.adjust import AdjustOptions
     from seqplanes.fusion.refine import RefineOptions
     from seqplanes.io.frames import read_frames
     from seqplanes.pipeline import ReconstructOptions, reconstruct
@@ -90,7 +89,7 @@ def _run_one(args) -> None:
     else:
         predictor = _network_predictor(args.weights, args.preset, _size(args.size))
     options = ReconstructOptions(keep_frame_planes=not args.drop_frame_planes,
-                                 refine=RefineOptions(enabled=args.refine), adjust=AdjustOptions(enabled=args.adjust))
+                                 refine=RefineOptions(enabled=args.refine))
     proc = psutil.Process()
     rss_before = proc.memory_info().rss
     peak = [rss_before]
@@ -128,9 +127,8 @@ def _subprocess(args, n: int, seq: Path, tracemalloc: bool, drop: bool) -> dict:
     cmd += ["--tracemalloc"] if tracemalloc else []
     cmd += ["--drop-frame-planes"] if drop else []
     cmd += ["--refine"] if args.refine else []
-    cmd += ["--adjust"] if args.adjust else []
     # BLAS threads as many as torch threads: OpenBLAS spinning on a loaded 2-core machine slowed scipy's lsmr
-    # (the global adjustment) tenfold in our runs
+    # (the global adjustment, since removed) tenfold in our runs
     env = os.environ | {v: str(args.threads) for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
     res = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT, env=env)
     return json.loads(res.stdout.strip().splitlines()[-1])
@@ -146,7 +144,7 @@ def scaling(args) -> None:
     print(f"# sequence {seq} ({max(ns)} frames, {size[0]}x{size[1]}, video) ready in {time.perf_counter() - t0:.1f} s")
     print(f"# predictor {args.predictor}" + (f" ({args.weights or 'random ' + args.preset})"
                                             if args.predictor == "network" else "")
-          + f", {args.threads} torch threads, refine={args.refine}, adjust={args.adjust}")
+          + f", {args.threads} torch threads, refine={args.refine}")
     print("| frames | wall s | s / frame | read s | encode s | summarize s | pair s | fusion s | tracks "
           "| RSS before MB | RSS peak MB (FramePlanes kept) | RSS peak MB (not kept, traced run) "
           "| traced peak MB (kept) | traced peak MB (not kept) |")
@@ -157,7 +155,7 @@ def scaling(args) -> None:
         traced = {} if args.no_trace else _subprocess(args, n, seq, tracemalloc=True, drop=False)
         traced_drop = {} if args.no_trace else _subprocess(args, n, seq, tracemalloc=True, drop=True)
         tm = timed["timings"]
-        fusion = sum(tm.get(k, 0.0) for k in ("chain", "tracks", "reassociate", "adjust", "extents"))
+        fusion = sum(tm.get(k, 0.0) for k in ("chain", "tracks", "reassociate", "extents"))
         rows.append({"timed": timed, "traced": traced, "traced_drop": traced_drop})
         pair = tm.get("pair", 0) + tm.get("refine", 0)
         nan = float("nan")
@@ -253,8 +251,6 @@ def encode_once(args) -> None:
 VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions field: its option fields} over defaults
     "paper (chain)": {},
     "+ refine": {"refine": {"enabled": True}},
-    "+ adjust": {"adjust": {"enabled": True}},
-    "+ refine + adjust": {"refine": {"enabled": True}, "adjust": {"enabled": True}},
     "no bundle": {"bundle": {"enabled": False}},
     "bundle (planes as predicted)": {"bundle": {"rescale_planes": False}},
     "bundle (one factor per frame)": {"bundle": {"min_plane_points": 0}},
@@ -414,7 +410,6 @@ def main(argv=None) -> None:
         if name in ("scaling", "_run"):
             s.add_argument("--predictor", choices=("oracle", "network"), default="oracle")
             s.add_argument("--refine", action="store_true")
-            s.add_argument("--adjust", action="store_true")
         if name == "scaling":
             s.add_argument("--frames", default="10,50,200")
             s.add_argument("--no-trace", action="store_true", help="skip the tracemalloc runs")
@@ -438,7 +433,7 @@ def main(argv=None) -> None:
                            f"comma separated ({', '.join(ALIGNMENTS)}); the first one fills the main table")
             s.add_argument("--style", choices=("procedural", "catalogue"), default="procedural",
                            help="synthetic rooms (catalogue: needs the Sweet Home 3D catalogue, `make assets`)")
-            s.add_argument("--variants", default="paper (chain),+ refine,+ adjust,+ refine + adjust",
+            s.add_argument("--variants", default="paper (chain),+ refine,accurate",
                            help=f"comma-separated, of: {', '.join(VARIANTS)}")
             for flag in ("pose-noise-m", "pose-noise-deg", "plane-noise-m", "plane-noise-deg", "wrong-matches"):
                 s.add_argument(f"--{flag}", type=float, default=0.0, help="oracle noise (with --weights oracle)")

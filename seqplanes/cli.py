@@ -522,15 +522,20 @@ def _add_fusion_flags(p) -> None:
     p.add_argument("--preset", choices=tuple(PRESETS), default="default", help="named option set (default "
                    "default): fast = the network's poses only, no keypoints (the paper's pipeline); default = "
                    "keypoint-verified poses on adjacent pairs; accurate = default plus pairs (i, i+2), SIFT from "
-                   "octave -1, plane-based refinement and global adjustment (better scenes, 1.4-7x slower). The flags "
+                   "octave -1 and plane-based refinement (better scenes, 1.4-7x slower). The flags "
                    "below switch parts on over it")
     p.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (of the pairs whose "
                    "pose is the network's)")
-    p.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes")
+    _add_adjust_flag(p)
     _add_bundle_flag(p)
     _add_multiview_flag(p)
     _add_points_flag(p)
     _add_keep_single_flag(p)
+
+
+def _add_adjust_flag(p) -> None:
+    """``--adjust``, unlisted: accepted for one release and ignored with a warning (:func:`_reconstruct_options`)."""
+    p.add_argument("--adjust", action="store_true", help=argparse.SUPPRESS)
 
 
 def _add_bundle_flag(p) -> None:
@@ -567,7 +572,7 @@ def _add_keep_single_flag(p) -> None:
 
 
 def _reconstruct_options(args, poses: str | None = None):
-    """The ``--preset`` option set (default: the defaults) with ``--refine``, ``--adjust``,
+    """The ``--preset`` option set (default: the defaults) with ``--refine``,
     ``--keep-single-frame-planes``, ``--no-bridge`` and ``poses`` over it."""
 
     from seqplanes.pipeline import ReconstructOptions
@@ -576,8 +581,10 @@ def _reconstruct_options(args, poses: str | None = None):
     changes = {}
     if args.refine:
         changes["refine"] = dataclasses.replace(options.refine, enabled=True)
-    if args.adjust:
-        changes["adjust"] = dataclasses.replace(options.adjust, enabled=True)
+    if getattr(args, "adjust", False):
+        log.warning("warning: --adjust is deprecated and does nothing; it goes in the next release (the global "
+                    "adjustment was removed: on top of the keypoint bundle adjustment it did not improve the poses "
+                    "or the scenes; docs/architecture.md, Global adjustment)")
     if getattr(args, "no_bundle", False):
         changes["bundle"] = dataclasses.replace(options.bundle, enabled=False)
     if getattr(args, "no_multiview", False):
@@ -627,7 +634,7 @@ def network_input_size(size_arg: str | None, weights_name) -> tuple[int, int]:
 STAGE_GROUPS = {"reading": ("reading", "read"), "calibration": ("calibration",), "encoding": ("encode", "summarize"),
                 "keypoints": ("keypoints",),
                 "pairing": ("pair", "verify", "refine", "track_pairs"),
-                "fusion": ("chain", "bundle", "tracks", "reassociate", "planes", "adjust", "extents"),
+                "fusion": ("chain", "bundle", "tracks", "reassociate", "planes", "extents"),
                 "multi-view planes": ("multiview",), "texture": ("texture",),
                 "colmap": ("colmap",), "writing": ("writing",)}
 
@@ -751,8 +758,8 @@ def _add_fuse(sub) -> None:
         "fuse", help="re-run fusion on saved predictions (reconstruct --save-predictions): scene.glb + scene.json",
         description="Fuse the predictions a `seqplanes reconstruct --save-predictions FILE.npz` run saved (per-frame "
         "planes, verified pair poses and matches) into a scene again, without the network or the images, with "
-        "other fusion options: --preset (its fusion part: refinement, adjustment, merging; the pairs and their "
-        "verification are the saved ones), --refine, --adjust. Writes OUTPUT (.glb) and scene.json beside it, as "
+        "other fusion options: --preset (its fusion part: refinement, merging; the pairs and their verification are "
+        "the saved ones), --refine, --no-bundle, --no-multiview. Writes OUTPUT (.glb) and scene.json beside it, as "
         "reconstruct does; nothing is written when the input is bad (exit code 2).",
     )
     p.add_argument("predictions", help="predictions file (.npz) written by reconstruct --save-predictions")
@@ -867,8 +874,7 @@ def _add_evaluate(sub) -> None:
                     "orientations alone, scale from the spread of the centres)")
     sc.add_argument("--refine", action="store_true", help="per-pair plane-based pose refinement (as reconstruct)")
     _add_keep_single_flag(sc)
-    sc.add_argument("--adjust", action="store_true", help="global least-squares over poses and planes (as "
-                    "reconstruct)")
+    _add_adjust_flag(sc)
     _add_bundle_flag(sc)
     _add_multiview_flag(sc)
     _add_points_flag(sc)

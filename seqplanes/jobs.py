@@ -401,7 +401,7 @@ def _evaluate_views(seq, data, *, weights, input_size, theta, oracle, options, m
     return result.as_dict(config={
         "predictor": str(name), "data": str(data), "stride": seq.stride, "max_frames": max_frames,
         "input_size": list(getattr(predictor, "input_size", ())) or None, "theta": theta,
-        "refine": options.refine.enabled, "adjust": options.adjust.enabled, "poses": options.verify.poses,
+        "refine": options.refine.enabled, "poses": options.verify.poses,
         "align": align} | (config or {}))
 
 

@@ -3,7 +3,7 @@
 Two steps: :func:`predict` streams the sequence (each frame read, encoded, summarised, paired with its predecessors
 and released; every pair's pose verified by keypoints as it arrives) into :class:`~seqplanes.types.SequencePredictions`;
 :func:`fuse`, a pure function of those (no network, no images), refines pair poses, chains them, builds plane
-tracks, optionally adjusts, and fuses every track into a world plane with a mesh. ``io/predictions.py`` saves the
+tracks, and fuses every track into a world plane with a mesh. ``io/predictions.py`` saves the
 predictions, so fusion can be re-run with other options (``seqplanes fuse``).
 """
 
@@ -29,13 +29,11 @@ from seqplanes.features.verify import (
     keypoint_posed,
     verify_pair,
 )
-from seqplanes.fusion.adjust import AdjustOptions, adjust_poses_and_planes
 from seqplanes.fusion.bundle import (
     BundleOptions,
     bundle_adjust,
     frame_depth_scales,
     rescale_offsets,
-    with_trajectory_poses,
 )
 from seqplanes.fusion.confirm import drop_unconfirmed
 from seqplanes.fusion.extents import ExtentOptions, track_extents
@@ -97,8 +95,8 @@ class ReconstructOptions:
     """Options of :func:`reconstruct`, one frozen dataclass per stage, each validated where it is defined.
 
     Defaults: adjacent pairs, every pair's pose verified by keypoints (``verify``) and keypoint votes for plane
-    correspondences (``point_planes``), no plane-based refinement (``refine``) and no global adjustment
-    (``adjust``). Named sets: :data:`PRESETS` / :meth:`preset` (``reconstruct --preset``). The fields in
+    correspondences (``point_planes``), the keypoint bundle adjustment (``bundle``), no plane-based refinement
+    (``refine``). Named sets: :data:`PRESETS` / :meth:`preset` (``reconstruct --preset``). The fields in
     :data:`PREDICTION_FIELDS` shape the predictions (:func:`predict`); the nested fusion options only :func:`fuse`.
     """
 
@@ -114,7 +112,6 @@ class ReconstructOptions:
     refine: RefineOptions = field(default_factory=RefineOptions)  # per-pair plane-based refinement (fusion/refine.py)
     merge: MergeOptions = field(default_factory=MergeOptions)  # track planes, re-association (fusion/merge.py)
     bundle: BundleOptions = field(default_factory=BundleOptions)  # keypoint bundle adjustment (fusion/bundle.py)
-    adjust: AdjustOptions = field(default_factory=AdjustOptions)  # joint least squares (fusion/adjust.py)
     extent: ExtentOptions = field(default_factory=ExtentOptions)  # track outlines and meshes (fusion/extents.py)
     # frame planes and segments decided by the pixels of neighbouring frames (fusion/multiview.py; needs the frames)
     multiview: MultiviewOptions = field(default_factory=MultiviewOptions)
@@ -125,7 +122,7 @@ class ReconstructOptions:
 
     def __post_init__(self):
         kinds = {"verify": VerifyOptions, "sift": SiftOptions, "point_planes": PointPlaneOptions,
-                 "refine": RefineOptions, "merge": MergeOptions, "adjust": AdjustOptions, "extent": ExtentOptions,
+                 "refine": RefineOptions, "merge": MergeOptions, "bundle": BundleOptions, "extent": ExtentOptions,
                  "multiview": MultiviewOptions, "visibility": VisibilityOptions, "texture": TextureOptions}
         for name, kind in kinds.items():
             if not isinstance(getattr(self, name), kind):
@@ -150,13 +147,13 @@ class ReconstructOptions:
 # - fast: the network's poses only, no keypoints at all (the paper's pipeline; the fastest);
 # - default: ReconstructOptions() (keypoint-verified poses, adjacent pairs);
 # - accurate: the defaults plus pairs (i, i + 2), SIFT from octave -1 at every image size, plane-based refinement of
-#   the network-posed pairs and global adjustment (slower: twice the pair heads, 3-4x the keypoint work, one least
-#   squares per adjustment round; measured in docs/architecture.md, "Named option sets")
+#   the network-posed pairs (slower: twice the pair heads, 3-4x the keypoint work; measured in docs/architecture.md,
+#   "Named option sets")
 PRESETS: dict[str, ReconstructOptions] = {
     "fast": ReconstructOptions(verify=VerifyOptions(poses="network"), multiview=MultiviewOptions(enabled=False)),
     "default": ReconstructOptions(),
     "accurate": ReconstructOptions(extra_pairs=(2,), sift=SiftOptions(first_octave=-1),
-                                   refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)),
+                                   refine=RefineOptions(enabled=True)),
 }
 
 
@@ -380,34 +377,6 @@ def _refine_pairs(pairs: list[PairPrediction], summaries, options: RefineOptions
     return out, log
 
 
-def _adjust(world_from_cam, merged: list[TrackPlane], summaries, pairs, options: AdjustOptions):
-    """Global adjustment over the tracks seen at least twice (single observations cannot move a pose)."""
-    multi = [t for t in merged if len(t.observations) >= 2]
-    if not multi:
-        return world_from_cam, {"skipped": "no track seen twice"}
-    obs_ft, obs_n, obs_d, obs_w = [], [], [], []
-    for t, track in enumerate(multi):
-        for f, k in track.observations:
-            s = summaries[f]
-            obs_ft.append((f, t))
-            obs_n.append(s.normals[k])
-            obs_d.append(s.offsets[k])
-            # a plane covering 2% of the image counts fully; smaller ones (noisier parameters) less
-            obs_w.append(np.clip(s.weights[k] / (0.02 * s.width * s.height), 0.05, 1.0))
-    obs_d = np.array(obs_d)
-    sigma_t, sigma_r = options.pair_sigmas(pairs)
-    res = adjust_poses_and_planes(
-        world_from_cam, observations=np.array(obs_ft), obs_normals=np.array(obs_n), obs_offsets=obs_d,
-        obs_weights=np.array(obs_w), track_normals=np.stack([t.normal for t in multi]),
-        track_offsets=np.array([t.offset for t in multi]), pairs=pairs,
-        sigma_normal=options.sigma_normal, sigma_offset=options.offset_sigmas(obs_d),
-        sigma_rel_translation=sigma_t, sigma_rel_rotation_deg=sigma_r, max_nfev=options.max_nfev,
-    )
-    info = {"cost_before": res.cost_before, "cost_after": res.cost_after, "nfev": res.nfev,
-            "residuals": res.num_residuals, "params": res.num_params, "tracks": len(multi)}
-    return res.world_from_cam, info
-
-
 class _Tracks:
     """Merging and re-association of the tracks with one set of options, counting the joins."""
 
@@ -431,25 +400,6 @@ class _Tracks:
             )
         self.joined += stats["joined"]
         return merged
-
-
-def _adjust_rounds(world_from_cam, merged, tracks: _Tracks, pairs, options: AdjustOptions, timings: Timings):
-    """Adjust -> re-merge -> re-associate, repeated while re-association still joins tracks."""
-    rounds = []
-    for _ in range(options.rounds):
-        with timings.section("adjust"):
-            world_from_cam, info = _adjust(world_from_cam, merged, tracks.summaries, pairs, options)
-            rounds.append(info)
-            merged = tracks.merge([t.observations for t in merged], world_from_cam)
-        if not tracks.options.reassociate:
-            break
-        # adjusted poses bring the pieces of a plane that drift had split closer together: join them, and adjust
-        # again only if that changed the tracks
-        before = tracks.joined
-        merged = tracks.reassociate(merged, world_from_cam)
-        if tracks.joined == before:
-            break
-    return world_from_cam, merged, rounds
 
 
 def _bundle(world_from_cam, pairs, predictions: SequencePredictions, summaries, options: BundleOptions):
@@ -477,10 +427,10 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
 
     Refine the network-posed pairs (``refine``) -> one scale along the keypoint-posed chain -> chain poses ->
     (``bundle``, on) keypoint bundle adjustment, frame planes brought to its points -> keypoint plane votes -> frame
-    planes refit to points -> build tracks -> merge track planes -> re-associate ->
-    (``adjust``) adjustment rounds -> track planes refit to points -> extents and meshes. Uses the fusion fields of
-    ``options``; ``Scene.report.options`` records them with the prediction fields the predictions were made with.
-    ``Scene.timings`` holds the predictions' timings and fusion's, ``total`` both together.
+    planes refit to points -> build tracks -> merge track planes -> re-associate -> track planes refit to points ->
+    extents and meshes. Uses the fusion fields of ``options``; ``Scene.report.options`` records them with the
+    prediction fields the predictions were made with. ``Scene.timings`` holds the predictions' timings and
+    fusion's, ``total`` both together.
     """
     options = options or ReconstructOptions()
     progress = progress or no_progress
@@ -537,11 +487,6 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         merged = tracks.merge(matched, world_from_cam)
     if options.merge.reassociate:
         merged = tracks.reassociate(merged, world_from_cam)
-    adjust_info = None
-    if options.adjust.enabled:
-        priors = with_trajectory_poses(pairs, world_from_cam) if "bundle" in extra else pairs
-        world_from_cam, merged, adjust_info = _adjust_rounds(world_from_cam, merged, tracks, priors, options.adjust,
-                                                             timings)
     unconfirmed = None
     if options.merge.drop_unconfirmed:
         with timings.section("tracks"):
@@ -575,7 +520,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         | ({"unconfirmed_dropped": unconfirmed} if unconfirmed is not None else {})
         | ({"seen_through_dropped": see_through} if see_through is not None else {})
         | ({"single_frame_dropped": single_dropped} if single_dropped is not None else {}),
-        refine=refine_info, adjust=adjust_info, **extra,
+        refine=refine_info, **extra,
     )
     return Scene(
         K=K, width=predictions.width, height=predictions.height, names=predictions.names,
@@ -620,7 +565,7 @@ def reconstruct(
     Returns:
         a :class:`~seqplanes.types.Scene`: ``world_from_cam [n, 4, 4]`` (world = camera 0), the pairs (with
         refined poses where refinement was accepted), the plane tracks with meshes and colours, per-stage
-        ``timings`` (seconds) and ``info`` (options, track / refinement / adjustment statistics).
+        ``timings`` (seconds) and ``info`` (options, track / refinement / bundle adjustment statistics).
 
     Memory: see :func:`predict`; fusion keeps the per-frame summaries and the pairs only.
     """

@@ -326,7 +326,6 @@ class RunReport:
     texture: dict | None = None  # the plane textures (fusion/texture.py) when they were made
     planes_from_points: dict | None = None  # plane refits from triangulated keypoints (opt-in)
     refine: dict | None = None  # plane-based refinement: accepted count and per-pair log
-    adjust: list | None = None  # global adjustment: one entry per round
     pose_errors: dict | None = None  # our trajectory against the ground truth (eval.trajectory.compare_trajectories)
     colmap: dict | None = None  # the COLMAP comparison (eval.trajectory.colmap_report), or {"error": ...}
     video: dict | None = None  # a video input: how its frames were chosen (VideoInput.as_dict)

@@ -15,7 +15,6 @@ from seqplanes import geometry
 from seqplanes.errors import InputError
 from seqplanes.eval.tracks import gt_ids_by_iou, track_scores
 from seqplanes.features.verify import VerifyOptions
-from seqplanes.fusion.adjust import AdjustOptions
 from seqplanes.fusion.bundle import BundleOptions
 from seqplanes.fusion.extents import ExtentOptions
 from seqplanes.fusion.merge import MergeOptions
@@ -83,9 +82,8 @@ KEEP_SINGLES = MergeOptions(drop_unconfirmed=False)
 
 @pytest.mark.parametrize("options", [
     NetworkPoses(extra_pairs=(2, 3), merge=KEEP_SINGLES),
-    NetworkPoses(extra_pairs=(2, 3), refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True),
-                 merge=KEEP_SINGLES),
-], ids=["plain", "refine+adjust"])
+    NetworkPoses(extra_pairs=(2, 3), refine=RefineOptions(enabled=True), merge=KEEP_SINGLES),
+], ids=["plain", "refine"])
 def test_oracle_recovers_ground_truth_poses_and_plane_ids(video_sequences, options):
     # GT planes of >= 16 pixels; edges (i, i+2), (i, i+3) bridge planes that vanish behind furniture for a frame
     # or two (adjacent pairs alone leave 1-2 % of observations in a second track on these sequences). Single-frame
@@ -224,7 +222,7 @@ def pose_error(scene, seq):
 
 
 @pytest.mark.slow
-def test_noise_refinement_and_global_adjustment_each_reduce_pose_error():
+def test_noise_refinement_reduces_pose_error():
     """GT predictions with 1 deg / 3 cm pose noise per pair and 15 % wrong matches (report: -s)."""
     seq = render_sequence(0, 3, 20, "video", SIZE)
     frames, args = in_memory(seq)
@@ -233,9 +231,7 @@ def test_noise_refinement_and_global_adjustment_each_reduce_pose_error():
     n = len(frames)
     gt_ids = [oracle.frame_plane_ids(i) for i in range(n)]
     results = {}
-    for name, opts in [("chained", NetworkPoses()), ("refine", NetworkPoses(refine=RefineOptions(enabled=True))),
-                       ("adjust", NetworkPoses(adjust=AdjustOptions(enabled=True))),
-                       ("both", NetworkPoses(refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)))]:
+    for name, opts in [("chained", NetworkPoses()), ("refine", NetworkPoses(refine=RefineOptions(enabled=True)))]:
         scene = reconstruct(frames, oracle, opts)
         results[name] = (pose_error(scene, seq), track_scores(scene.tracks, gt_ids))
         for t in scene.tracks:  # the property, on real data: never two planes of one frame
@@ -243,8 +239,6 @@ def test_noise_refinement_and_global_adjustment_each_reduce_pose_error():
     print({k: (round(v[0], 4), round(v[1]["purity"], 3), round(v[1]["completeness"], 3)) for k, v in results.items()})
     base = results["chained"][0]
     assert results["refine"][0] < 0.5 * base
-    assert results["adjust"][0] < 0.5 * base
-    assert results["both"][0] < 0.5 * base
     # a wrong match joins two tracks; the robust merge splits the odd observations off again, except between
     # near-coplanar surfaces (a bed side beside its wall), so tracks stay mostly pure
     assert min(r[1]["purity"] for r in results.values()) > 0.85
@@ -366,7 +360,7 @@ def test_single_frame_empty_input_and_bad_options(video_sequences):
     one = Frames(images=frames.images[:1], names=frames.names[:1], K=frames.K, width=frames.width,
                  height=frames.height)
     scene = reconstruct(one, OraclePredictor(args[0][:1], args[1], args[2][:1], args[3]),
-                        NetworkPoses(refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)))
+                        NetworkPoses(refine=RefineOptions(enabled=True)))
     np.testing.assert_array_equal(scene.world_from_cam, np.eye(4)[None])
     assert scene.pairs == () and all(len(t.observations) == 1 for t in scene.tracks) and scene.tracks
     # a frame that sees no plane at all (a camera facing a non-planar object) is fine too
@@ -374,7 +368,7 @@ def test_single_frame_empty_input_and_bad_options(video_sequences):
     three = Frames(images=frames.images[:3], names=frames.names[:3], K=frames.K, width=frames.width,
                    height=frames.height)
     scene = reconstruct(three, OraclePredictor(ids, args[1], args[2][:3], args[3]),
-                        NetworkPoses(refine=RefineOptions(enabled=True), adjust=AdjustOptions(enabled=True)))
+                        NetworkPoses(refine=RefineOptions(enabled=True)))
     assert scene.frame_planes[1].num_planes == 0 and all(f != 1 for t in scene.tracks for f, _ in t.observations)
     assert np.abs(scene.world_from_cam - gt_relative(args[2][:3])).max() < 1e-6
     empty = Frames(images=[], names=(), K=frames.K, width=frames.width, height=frames.height)
@@ -382,8 +376,8 @@ def test_single_frame_empty_input_and_bad_options(video_sequences):
         reconstruct(empty, OraclePredictor(*args))
     for bad in (lambda: ReconstructOptions(extra_pairs=(1,)), lambda: ReconstructOptions(extra_pairs=(2.5,)),
                 lambda: ReconstructOptions(merge=MergeOptions(max_angle_deg=0)),
-                lambda: ReconstructOptions(simplify_px=-1), lambda: AdjustOptions(sigma_offset_m=-0.1),
-                lambda: ReconstructOptions(refine=True)):
+                lambda: ReconstructOptions(simplify_px=-1), lambda: ReconstructOptions(refine=True),
+                lambda: ReconstructOptions(bundle=False)):
         with pytest.raises(InputError):
             bad()
     assert ReconstructOptions(extra_pairs=(3, 2, 3)).extra_pairs == (2, 3)
@@ -412,14 +406,13 @@ def test_presets_build_and_default_is_the_defaults():
     assert set(PRESETS) == {"fast", "default", "accurate"}
     assert ReconstructOptions.preset("default") == ReconstructOptions()
     fast, accurate = ReconstructOptions.preset("fast"), ReconstructOptions.preset("accurate")
-    assert fast.verify.poses == "network" and not fast.refine.enabled and not fast.adjust.enabled
-    assert accurate.extra_pairs == (2,) and accurate.refine.enabled and accurate.adjust.enabled
+    assert fast.verify.poses == "network" and not fast.refine.enabled and not fast.multiview.enabled
+    assert accurate.extra_pairs == (2,) and accurate.refine.enabled and accurate.bundle.enabled
     assert accurate.verify.poses == "auto" and accurate.sift.first_octave == -1
     with pytest.raises(InputError, match="not one of fast, default, accurate"):
         ReconstructOptions.preset("best")
     for bad, field in ((lambda: MergeOptions(max_offset_m=float("nan")), "max_offset_m"),
                        (lambda: RefineOptions(enabled="yes"), "enabled"),
-                       (lambda: AdjustOptions(rounds=0), "rounds"),
                        (lambda: ExtentOptions(simplify_m=-1), "simplify_m"),
                        (lambda: PointPlaneOptions(plane_votes=1), "plane_votes"),
                        (lambda: BundleOptions(min_plane_points=-1), "min_plane_points")):
@@ -461,7 +454,7 @@ def _same_scene(a, b):
                                                                                    "accurate"])
 def test_fuse_of_saved_predictions_is_the_reconstruction(tmp_path, options):
     """fuse(read(write(predict(...)))) gives the Scene reconstruct gives (examples/room, oracle with noisy poses:
-    keypoint verification, plane votes, refinement and adjustment all have something to do)."""
+    keypoint verification, plane votes, refinement and the bundle adjustment all have something to do)."""
     from seqplanes.io.predictions import read_predictions, write_predictions
 
     frames = read_frames("examples/room", max_frames=4)

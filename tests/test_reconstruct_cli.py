@@ -332,9 +332,9 @@ def test_fuse_re_runs_fusion_on_saved_predictions(synthetic, tmp_path, capsys):
                        "accurate", "--refine", "-q"], capsys)
     assert rc == 0, err
     acc = json.loads((tmp_path / "acc" / "scene.json").read_text())
-    assert acc["info"]["options"]["refine"]["enabled"] and acc["info"]["options"]["adjust"]["enabled"]
+    assert acc["info"]["options"]["refine"]["enabled"] and "adjust" not in acc["info"]["options"]
     assert acc["info"]["options"]["extra_pairs"] == []  # the saved predictions' pairs, not the preset's
-    assert "adjust" in acc["info"] and "refine" in acc["info"]
+    assert "refine" in acc["info"] and "adjust" not in acc["info"]
 
 
 def test_program_help_says_what_seqplanes_does(capsys):
@@ -365,6 +365,33 @@ def test_the_cli_runs_the_library_defaults_without_flags(tmp_path):
     assert cli._reconstruct_options(reconstruct, "network") != ReconstructOptions()  # the comparison can fail
 
 
+@pytest.mark.parametrize("command", [["reconstruct", "IN", "-o", "OUT.glb"], ["fuse", "p.npz", "-o", "OUT.glb"],
+                                     ["evaluate", "--data", "IN", "--scene"]])
+def test_adjust_flag_is_a_deprecated_no_op(command, caplog, capsys):
+    """``--adjust`` (the global adjustment, removed: it did not improve on the keypoint bundle adjustment,
+    docs/architecture.md) is accepted for one release: the same options as without it, a deprecation warning, and
+    no longer in the help."""
+    parser = cli.build_parser()
+    poses = "auto" if command[0] != "fuse" else None
+    without = cli._reconstruct_options(parser.parse_args(command), poses)
+    with caplog.at_level("WARNING", logger="seqplanes"):
+        for preset in ("default", "accurate"):
+            flagged = parser.parse_args([*command, "--adjust", "--preset", preset] if command[0] != "evaluate"
+                                        else [*command, "--adjust"])
+            assert flagged.adjust
+            wanted = without if command[0] == "evaluate" else cli._reconstruct_options(
+                parser.parse_args([*command, "--preset", preset]), poses)
+            assert cli._reconstruct_options(flagged, poses) == wanted
+    warned = [r.getMessage() for r in caplog.records if "deprecated" in r.getMessage()]
+    assert warned and all("--adjust" in w and "does nothing" in w for w in warned), warned
+    caplog.clear()
+    cli._reconstruct_options(parser.parse_args(command), poses)
+    assert not [r for r in caplog.records if "deprecated" in r.getMessage()]  # no warning without the flag
+    with pytest.raises(SystemExit):
+        parser.parse_args([command[0], "--help"])
+    assert "--adjust" not in capsys.readouterr().out
+
+
 def test_no_bridge_flag_turns_the_bridges_off_over_any_preset():
     import argparse
 
@@ -386,7 +413,7 @@ def test_keep_single_frame_planes_flag_over_any_preset(tmp_path):
 
     assert options(preset="default").merge.drop_unconfirmed and options(preset="accurate").merge.drop_unconfirmed
     kept = options(preset="accurate", keep_single_frame_planes=True)
-    assert not kept.merge.drop_unconfirmed and kept.adjust.enabled and kept.merge.reassociate
+    assert not kept.merge.drop_unconfirmed and kept.refine.enabled and kept.merge.reassociate
     parsed = cli.build_parser().parse_args(["reconstruct", str(tmp_path), "-o", str(tmp_path / "s.glb"),
                                             "--keep-single-frame-planes"])
     assert parsed.keep_single_frame_planes

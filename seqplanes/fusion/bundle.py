@@ -482,13 +482,3 @@ def rescale_offsets(summaries: Sequence[FrameSummary], scales: Sequence[np.ndarr
     """The summaries with frame ``i``'s plane offsets times ``scales[i]`` (normals and outlines unchanged)."""
     return [s if np.all(scales[i] == 1.0) else replace(s, offsets=np.asarray(s.offsets, np.float64) * scales[i])
             for i, s in enumerate(summaries)]
-
-
-def with_trajectory_poses(pairs: Sequence[PairPrediction], world_from_cam: np.ndarray) -> list[PairPrediction]:
-    """The pairs with the keypoint-verified ones posed as the adjusted trajectory places their frames (what a later
-    stage that takes pair poses as priors, the plane adjustment, must start from: the pairs' own poses would pull
-    the cameras back to the chain); the network's pairs unchanged."""
-    W = np.asarray(world_from_cam, np.float64)
-    return [replace(p, cam_a_from_cam_b=geometry.relative_pose(W[p.a], W[p.b])) if keypoint_posed(p) else p
-            for p in pairs]
-

@@ -5,7 +5,8 @@ keypoints' (a fraction of a degree on video) or the network's (degrees); the pat
 network-posed pairs wherever keypoint-posed pairs go around them (the bridges ``pipeline.predict`` adds across such a
 pair, or ``extra_pairs``), and otherwise follows the adjacent pairs ``(i, i + 1)``, as plain chaining does.
 
-Refinement of single pairs lives in ``refine.py``, the joint adjustment of all poses and planes in ``adjust.py``.
+Refinement of single pairs lives in ``refine.py``, the joint adjustment of all poses against keypoint tracks in
+``bundle.py``.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def chain_poses(pairs: Sequence[PairPrediction], num_frames: int) -> np.ndarray:
     A path's cost is the number of network-posed pairs on it, then its frame span (:func:`_edge_cost`), so with only
     adjacent pairs, or with every pair keypoint-posed, this is plain chaining:
     ``world_from_cam[i+1] = world_from_cam[i] @ cam_a_from_cam_b`` of pair ``(i, i+1)``. Pairs are walked in
-    either direction. Other pairs enter through the tracks and the global adjustment. Raises ``ValueError`` when a
+    either direction. Other pairs enter through the tracks and the bundle adjustment. Raises ``ValueError`` when a
     frame is connected to frame 0 by no pair.
     """
     edges: dict[int, list[tuple[tuple[int, float], int, np.ndarray]]] = {i: [] for i in range(num_frames)}
