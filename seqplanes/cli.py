@@ -584,7 +584,7 @@ def _reconstruct_options(args, poses: str | None = None):
     if getattr(args, "adjust", False):
         log.warning("warning: --adjust is deprecated and does nothing; it goes in the next release (the global "
                     "adjustment was removed: on top of the keypoint bundle adjustment it did not improve the poses "
-                    "or the scenes; docs/architecture.md, Global adjustment)")
+                    "or the scenes it was measured on; docs/architecture.md, Global adjustment)")
     if getattr(args, "no_bundle", False):
         changes["bundle"] = dataclasses.replace(options.bundle, enabled=False)
     if getattr(args, "no_multiview", False):

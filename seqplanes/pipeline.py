@@ -2,9 +2,10 @@
 
 Two steps: :func:`predict` streams the sequence (each frame read, encoded, summarised, paired with its predecessors
 and released; every pair's pose verified by keypoints as it arrives) into :class:`~seqplanes.types.SequencePredictions`;
-:func:`fuse`, a pure function of those (no network, no images), refines pair poses, chains them, builds plane
-tracks, and fuses every track into a world plane with a mesh. ``io/predictions.py`` saves the
-predictions, so fusion can be re-run with other options (``seqplanes fuse``).
+:func:`fuse`, a pure function of those (no network, no images), refines pair poses, chains them, adjusts the
+cameras to the keypoint tracks (Ceres bundle adjustment), builds plane tracks, and fuses every track into a world
+plane with a mesh. ``io/predictions.py`` saves the predictions, so fusion can be re-run with other options
+(``seqplanes fuse``).
 """
 
 from __future__ import annotations
