@@ -67,6 +67,9 @@ VARIANTS = {
     "mv-merge12": dataclasses.replace(BASE, merge=MergeOptions(max_angle_deg=12.0, max_offset_m=0.15)),
     "mv-merge8": dataclasses.replace(BASE, merge=MergeOptions(max_angle_deg=8.0, max_offset_m=0.08)),
     "mv-2views": dataclasses.replace(BASE, multiview=MultiviewOptions(min_views=2)),
+    "mv-reach0.15": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.15)),
+    "mv-reach0.2": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.2)),
+    "mv-reach0.25": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.25)),
 }
 
 

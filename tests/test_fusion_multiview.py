@@ -151,6 +151,32 @@ def test_a_boundary_moves_to_the_image_edge_between_two_planes():
         assert np.nanmedian(confidence) > 0.9  # the chosen planes explain their pixels
 
 
+def test_a_plane_grows_back_as_far_as_its_reach_into_pixels_the_network_left_without_a_plane():
+    """The network's mask of the near wall stops 20 px (an eighth of the width) short of the edge, the pixels between
+    left without a plane: with ``MultiviewOptions.reach`` 0.15 of the width the near wall grows back to the edge and
+    the far wall keeps the rest; with the default 0.08 (13 px) it stops 7 px short."""
+    planes, edge = _two_walls()
+    poses = POSES + [pose(-0.45, 0.0, 3.0), pose(0.45, 0.01, -3.0)]
+    imgs = []
+    for T in poses:
+        far, near = render(T, [planes[1]]), render(T, [planes[0]])
+        rays = g.pixel_rays(K, H, W).reshape(-1, 3) @ T[:3, :3].T
+        x = T[0, 3] + (2.0 - T[2, 3]) / rays[:, 2] * rays[:, 0]
+        imgs.append(np.where((x < -0.2).reshape(H, W, 1), near, far))
+    vs = [mv.to_view(im, K, T, (W, H)) for im, T in zip(imgs, poses, strict=True)]
+    cols = np.arange(W)[None, :].repeat(H, 0)
+    labels = np.where(cols < edge - 20, 0, np.where(cols < edge, -1, 1))
+    walls = np.array([[0.0, 0, 1], [0.0, 0, 1]])
+    last_near = {}
+    for reach in (0.15, mv.MultiviewOptions().reach):
+        opts = mv.MultiviewOptions(reach=reach)
+        textured = mv.texture(vs[0].grey, opts.window) > opts.min_std
+        new, _ = mv.relabel(vs[0], vs[1:], labels, walls, np.array([2.0, 4.0]), textured, opts)
+        last_near[reach] = np.median([np.flatnonzero(r == 0)[-1] for r in new[20:H - 20]]) + 1  # near wall's end
+    assert abs(last_near[0.15] - edge) <= 1, (last_near, edge)
+    assert edge - 9 <= last_near[0.08] <= edge - 5, (last_near, edge)  # 13 px of growth from edge - 20
+
+
 def _summary(labels, normals, offsets):
     P = len(offsets)
     areas = np.bincount(labels[labels >= 0].ravel(), minlength=P)
