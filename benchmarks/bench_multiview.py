@@ -68,6 +68,13 @@ VARIANTS = {
     "mv-merge8": dataclasses.replace(BASE, merge=MergeOptions(max_angle_deg=8.0, max_offset_m=0.08)),
     "mv-2views": dataclasses.replace(BASE, multiview=MultiviewOptions(min_views=2)),
     "mv-reach0.15": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.15)),
+    "vis-share0.3": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=0.3)),
+    "no-carve": dataclasses.replace(BASE, visibility=VisibilityOptions(carve=False)),  # before session 17
+    "carve-cell0.1": dataclasses.replace(BASE, visibility=VisibilityOptions(carve=True, carve_cell_m=0.1)),
+    "carve-views3": dataclasses.replace(BASE, visibility=VisibilityOptions(carve=True, carve_min_views=3)),
+    "vis-share0.2": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=0.2)),
+    "vis-window16": dataclasses.replace(BASE, visibility=VisibilityOptions(window=16)),
+    "vis-ratio1.15": dataclasses.replace(BASE, visibility=VisibilityOptions(ratio=1.15)),
     "mv-reach0.2": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.2)),
     "mv-reach0.25": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.25)),
 }

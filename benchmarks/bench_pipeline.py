@@ -259,6 +259,7 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     "keep single-frame planes": {"merge": {"drop_unconfirmed": False}},
     "no multiview": {"multiview": {"enabled": False}},
     "multiview reach 0.15": {"multiview": {"reach": 0.15}},
+    "no carving": {"visibility": {"carve": False}},
     "multiview reach 0.2": {"multiview": {"reach": 0.2}},
     "track window 1": {"sift": {"track_window": 1}},
     "no bundle, no multiview": {"bundle": {"enabled": False}, "multiview": {"enabled": False}},

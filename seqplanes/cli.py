@@ -694,6 +694,11 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
                      f"better hypothesis; {mv['dropped']} of them contradicted and left out), {mv['merged']} merged; "
                      f"{100 * mv['relabelled']:.0f}% of the pixels re-segmented; median ZNCC "
                      f"{mv['zncc_before']:.2f} -> {mv['zncc_after']:.2f}")
+        tr = report.tracks or {}
+        if "carved" in tr:
+            lines.append(f"  free space: {tr.get('seen_through_dropped', 0)} plane tracks the frames around them see "
+                         f"through left out; {tr['carved']} cut where they are seen through "
+                         f"({100 * tr['carved_area_share']:.0f}% of their area, {tr['carved_away']} cut whole)")
     tex = report.texture
     if tex is not None and tex["planes"]:
         lines.append(f"  textures: {tex['planes']} planes in a {tex['atlas'][0]}x{tex['atlas'][1]} atlas, median "

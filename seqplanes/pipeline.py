@@ -54,7 +54,7 @@ from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.summary import summarize_frame
 from seqplanes.fusion.texture import TextureOptions, texture_planes
 from seqplanes.fusion.tracks import build_tracks, pair_partners
-from seqplanes.fusion.visibility import VisibilityOptions, drop_see_through, drop_single_frame
+from seqplanes.fusion.visibility import Carver, VisibilityOptions, drop_see_through, drop_single_frame
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import (
     FramePlanes,
@@ -507,8 +507,13 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         extra["planes_from_points"] = {"points": int(sum(len(p.k) for p in points)),
                                       "frame_planes_refit": frame_refits} | track_refits
     with timings.section("extents"):
+        carve = Carver(summaries, world_from_cam, options.visibility, trusted_links(pairs, n, predictions.verified)) \
+            if options.visibility.enabled and options.visibility.carve and "multiview" in extra else None
         plane_tracks = track_extents(merged, summaries, world_from_cam, max_depth=options.extent.max_depth_m,
-                                     simplify_m=options.extent.simplify_m, progress=progress)
+                                     simplify_m=options.extent.simplify_m, progress=progress, carve=carve)
+        if carve is not None and carve.emptied:  # seen through wherever it was: not there
+            plane_tracks = [replace(t, track_id=i) for i, t in enumerate(
+                t for t in plane_tracks if tuple(t.observations) not in carve.emptied)]
     if "multiview" in extra:
         plane_tracks = track_sources(plane_tracks, summaries)
         extra["multiview"]["tracks_from_pixels"] = sum(t.source == "pixels" for t in plane_tracks)
@@ -516,7 +521,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
     report = RunReport(
         predictor_class=predictions.predictor, intrinsics_source=predictions.intrinsics_source,
         options=asdict(options) | predictions.options, num_pairs=len(pairs),
-        tracks=track_stats | {"from_matches": len(matched), "final": len(merged)}
+        tracks=track_stats | {"from_matches": len(matched), "final": len(plane_tracks)}
+        | (carve.report() if carve is not None else {})
         | ({"reassociated": tracks.joined} if options.merge.reassociate else {})
         | ({"unconfirmed_dropped": unconfirmed} if unconfirmed is not None else {})
         | ({"seen_through_dropped": see_through} if see_through is not None else {})

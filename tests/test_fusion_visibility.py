@@ -77,3 +77,50 @@ def test_a_single_frame_plane_is_dropped_only_where_the_neighbours_judged_its_fr
     partly = list(unscored)
     partly[3] = dataclasses.replace(unscored[3], plane_zncc=np.array([0.1]))
     assert drop_single_frame([single], partly) == ([], 1)
+
+
+def _columns(x0, x1, z, T):
+    """Image columns ``[u0, u1)`` where the world strip ``x0 <= x < x1`` at depth ``z`` lies in camera ``T``
+    (cameras translated along x only)."""
+    u = lambda x: int(round(K[0, 0] * (x - T[0, 3]) / z + K[0, 2]))  # noqa: E731
+    return max(0, u(x0)), min(W, u(x1))
+
+
+def test_carving_cuts_the_part_of_an_extent_the_other_frames_see_through():
+    """A box front (z = 1.5) really spans x in [0, 0.3]; frame 2's segment of it strays to x = 0.8, over the wall
+    behind (z = 3), so the union extent reaches there. The other frames see the wall through the stray part: it is
+    cut, the box front is kept (``Carver``); without carving the extent keeps the stray part."""
+    import shapely
+
+    from seqplanes.fusion.extents import plane_basis
+    from seqplanes.fusion.visibility import Carver
+
+    box = (np.array([0.0, 0.0, 1.0]), 1.5)
+    summaries = []
+    for i, T in enumerate(POSES):
+        u0, u1 = _columns(0.0, 0.8 if i == 2 else 0.3, box[1], T)
+        planes = [(*_in_camera(box, T), (u0, u1)), (*_in_camera(WALL, T), (u1, W))]
+        if u0 > 0:
+            planes.append((*_in_camera(WALL, T), (0, u0)))
+        summaries.append(_frame(planes, zncc=[0.5] * len(planes)))
+    basis = plane_basis(*box)
+    origin, e1, e2 = basis
+
+    def region(x0, x1):
+        corners = np.array([[x0, -0.3, 1.5], [x1, -0.3, 1.5], [x1, 0.3, 1.5], [x0, 0.3, 1.5]]) - origin
+        return shapely.Polygon(np.column_stack([corners @ e1, corners @ e2]))
+
+    extent, true_part, stray = region(0.0, 0.8), region(0.0, 0.3), region(0.3, 0.8)
+    carved = Carver(summaries, POSES, VisibilityOptions(carve=True))(((2, 0),), extent, basis)
+    assert carved.intersection(true_part).area >= 0.9 * true_part.area
+    assert carved.intersection(stray).area <= 0.1 * stray.area
+    # frames the multi-view stage did not score do not judge: nothing is cut
+    unscored = [dataclasses.replace(s, plane_zncc=np.full(s.num_planes, np.nan)) for s in summaries]
+    assert Carver(unscored, POSES, VisibilityOptions(carve=True))(((2, 0),), extent, basis).equals(extent)
+    # and the track on the wall where the wall is, is seen everywhere: kept whole
+    wall_basis = plane_basis(*WALL)
+    o, a, b = wall_basis
+    wall_corners = np.array([[0.0, -0.3, 3.0], [0.8, -0.3, 3.0], [0.8, 0.3, 3.0], [0.0, 0.3, 3.0]]) - o
+    wall_extent = shapely.Polygon(np.column_stack([wall_corners @ a, wall_corners @ b]))
+    kept = Carver(summaries, POSES, VisibilityOptions(carve=True))(((0, 1),), wall_extent, wall_basis)
+    assert kept.area >= 0.99 * wall_extent.area

@@ -305,6 +305,14 @@ def test_shipped_weights_reconstruct_the_example(tmp_path):
     # the command reads the frames again for the multi-view planes (it did not before this test said so)
     assert scene["info"]["multiview"]["frames"] >= 1 and scene["info"]["multiview"]["planes"] > 0
     assert {t["source"] for t in scene["tracks"]} <= {"pixels", "network"}
+    # the extents were judged against free space (fusion/visibility.Carver) and scene.json says what was cut
+    tracks = scene["info"]["tracks"]
+    assert {"carved", "carved_away", "carved_area_share"} <= set(tracks) and 0 <= tracks["carved_area_share"] < 1
+    assert tracks["final"] == len(scene["tracks"])
+    from seqplanes.io.scene_json import read_scene_json
+
+    summary = cli.format_summary(read_scene_json(out.with_suffix(".json")), {}, 1.0)
+    assert f"{tracks['carved']} cut where they are seen through" in summary
     # every stage the pipeline timed is in one of the groups the summary prints (a missing group made the
     # printed stage times not add up to the total: issue 11)
     grouped = cli._stage_times(scene["timings"])

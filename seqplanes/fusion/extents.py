@@ -147,17 +147,20 @@ def track_color(obs: Sequence[Observation], summaries: Sequence[FrameSummary]) -
 
 def track_extents(
     merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *,
-    max_depth: float = 10.0, simplify_m: float = 0.01, progress: Progress | None = None,
+    max_depth: float = 10.0, simplify_m: float = 0.01, progress: Progress | None = None, carve=None,
 ) -> list[PlaneTrack]:
     """:class:`PlaneTrack` of every merged track: extent = union of the observations' outlines on its plane.
 
     ``simplify_m`` is the Douglas-Peucker tolerance (metres) of the union. The colour is the weight-averaged
-    mean colour of the observations; ``area_m2`` the area of the union.
+    mean colour of the observations; ``area_m2`` the area of the union. ``carve(observations, union, basis)``, when
+    given, returns the union with what must go cut out (``fusion.visibility.Carver``).
     """
     progress = progress or no_progress
     tracks = []
     for track_id, track in enumerate(progress(merged, desc="extents", total=len(merged))):
         union, basis = track_outline(track, summaries, world_from_cam, max_depth=max_depth, simplify_m=simplify_m)
+        if carve is not None:
+            union = _polygonal(carve(track.observations, union, basis))
         vertices, faces = triangulate_extent(union, basis)
         color = track_color(track.observations, summaries)
         tracks.append(

@@ -1,4 +1,5 @@
-"""Free-space consistency of plane tracks: a track that other frames see through is not there.
+"""Free-space consistency of plane tracks: a track that other frames see through is not there, and the part of a
+track's extent that they see through is cut from it.
 
 A frame that looks at a place and sees a surface at depth ``z`` says the space in front of it is empty. A track
 whose plane, moved into that frame, lies well in front of what the frame sees there (nearer than ``z / ratio``)
@@ -39,11 +40,21 @@ class VisibilityOptions:
     # the free-space test judges only the observations of frames the multi-view stage scored: where it found no
     # source views, the poses are too uncertain to condemn a plane (HoloLens stride 10: 0.155 -> 0.172)
     scored_only: bool = True
+    # cut from each track's extent the parts the frames around it see through (:class:`Carver`): cells of
+    # ``carve_cell_m`` on the plane, cut where at least ``carve_min_views`` frames see through a cell and more see
+    # through it than see it there (session 17: HoloLens stride 2 / 1 scene delta1 0.651 / 0.606 -> 0.710 / 0.713,
+    # examples/room 0.912 -> 0.931, held-out synthetic videos 0.745 -> 0.783)
+    carve: bool = True
+    carve_cell_m: float = 0.05
+    carve_min_views: int = 2
 
     def __post_init__(self):
         validate.flag(self.enabled, "option visibility.enabled")
         validate.flag(self.drop_single_frame, "option visibility.drop_single_frame")
         validate.flag(self.scored_only, "option visibility.scored_only")
+        validate.flag(self.carve, "option visibility.carve")
+        validate.number(self.carve_cell_m, "option visibility.carve_cell_m", low=0, low_open=True)
+        validate.integer(self.carve_min_views, "option visibility.carve_min_views", low=1)
         for name in ("window", "min_samples", "samples", "grid"):
             validate.integer(getattr(self, name), f"option visibility.{name}", low=1)
         validate.number(self.ratio, "option visibility.ratio", low=1.0)
@@ -137,3 +148,88 @@ def drop_single_frame(merged: Sequence[TrackPlane], summaries: Sequence[FrameSum
     0.917 / 37."""
     kept = [t for t in merged if len(t.observations) > 1 or not _scored(summaries[t.observations[0][0]])]
     return kept, len(merged) - len(kept)
+
+
+class Carver:
+    """Cuts from a track's extent (an outline on its plane) the cells that the frames around its observations see
+    through: the per-region form of :func:`drop_see_through`. A track's extent is the union of its observations'
+    outlines moved onto the track's plane, so a segment that strays over another surface, or a frame plane off the
+    track's, leaves a piece of the plane in front of what other frames see; the first-hit rendering lets that piece
+    hide the true surface behind it."""
+
+    def __init__(self, summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, options: VisibilityOptions,
+                 trusted: np.ndarray | None = None):
+        self.options = options
+        self.maps = [depth_map(s, options.grid) for s in summaries]
+        self.cam_from_world = np.array([geometry.invert(T) for T in world_from_cam])
+        self.scored = np.array([_scored(s) for s in summaries]) if options.scored_only else None
+        self.trusted = trusted
+        self.n = len(summaries)
+        self.cut = 0  # tracks with cells cut
+        self.emptied: set = set()  # observations of the tracks whose whole extent was cut
+        self.area = [0.0, 0.0]  # extent area before / after, summed over the tracks judged
+
+    def report(self) -> dict:
+        """What was cut (scene.json ``info.tracks``)."""
+        before, after = self.area
+        return {"carved": self.cut, "carved_away": len(self.emptied),
+                "carved_area_share": round(1.0 - after / before, 4) if before > 0 else 0.0}
+
+    def judges(self, observations) -> list[int]:
+        """The frames that judge a track of these observations: within ``window`` of a (scored) observation, joined
+        to it by trusted links."""
+        out = set()
+        for f, _ in observations:
+            if self.scored is not None and not self.scored[f]:
+                continue
+            for g in range(max(0, f - self.options.window), min(self.n, f + self.options.window + 1)):
+                if self.trusted is None or self.trusted[min(f, g):max(f, g)].all():
+                    out.add(g)
+        return sorted(out)
+
+    def __call__(self, observations, outline, basis):
+        """``outline`` (plane coordinates of ``basis``) without the cells seen through."""
+        import shapely
+
+        frames = self.judges(observations)
+        if outline.is_empty or not frames:
+            return outline
+        cell = self.options.carve_cell_m
+        x0, y0, x1, y1 = outline.bounds
+        xs, ys = np.meshgrid(np.arange(x0 + cell / 2, x1, cell), np.arange(y0 + cell / 2, y1, cell))
+        uv = np.column_stack([xs.ravel(), ys.ravel()])
+        uv = uv[shapely.contains_xy(outline, uv[:, 0], uv[:, 1])]
+        if not len(uv):
+            return outline
+        origin, e1, e2 = basis
+        X = origin + uv[:, :1] * e1 + uv[:, 1:] * e2
+        through = np.zeros(len(X), int)
+        seen = np.zeros(len(X), int)
+        for g in frames:
+            depth, K = self.maps[g]
+            Xc = X @ self.cam_from_world[g][:3, :3].T + self.cam_from_world[g][:3, 3]
+            z = Xc[:, 2]
+            front = z > 1e-6
+            pix = (Xc[front] / z[front, None]) @ K.T
+            u, v = np.floor(pix[:, 0]).astype(np.int64), np.floor(pix[:, 1]).astype(np.int64)
+            h, w = depth.shape
+            inside = (u >= 0) & (v >= 0) & (u < w) & (v < h)
+            idx = np.flatnonzero(front)[inside]
+            zf = depth[v[inside], u[inside]]
+            has = zf > 0
+            ratio = self.options.ratio
+            through[idx[has & (z[idx] * ratio < zf)]] += 1
+            seen[idx[has & (z[idx] * ratio >= zf) & (z[idx] <= zf * ratio)]] += 1
+        cut = (through >= self.options.carve_min_views) & (through > seen)
+        self.area[0] += outline.area
+        if not cut.any():
+            self.area[1] += outline.area
+            return outline
+        half = cell / 2
+        boxes = shapely.box(uv[cut, 0] - half, uv[cut, 1] - half, uv[cut, 0] + half, uv[cut, 1] + half)
+        carved = outline.difference(shapely.union_all(boxes))
+        self.cut += 1
+        self.area[1] += carved.area
+        if carved.area <= 1e-9:
+            self.emptied.add(tuple(observations))
+        return carved
