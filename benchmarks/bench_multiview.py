@@ -72,6 +72,8 @@ VARIANTS = {
     "no-carve": dataclasses.replace(BASE, visibility=VisibilityOptions(carve=False)),  # before session 17
     "carve-cell0.1": dataclasses.replace(BASE, visibility=VisibilityOptions(carve=True, carve_cell_m=0.1)),
     "carve-views3": dataclasses.replace(BASE, visibility=VisibilityOptions(carve=True, carve_min_views=3)),
+    "carve-views1": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_min_views=1)),
+    "carve-cell0.03": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_cell_m=0.03)),
     "vis-share0.2": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=0.2)),
     "vis-window16": dataclasses.replace(BASE, visibility=VisibilityOptions(window=16)),
     "vis-ratio1.15": dataclasses.replace(BASE, visibility=VisibilityOptions(ratio=1.15)),
