@@ -42,11 +42,13 @@ class VisibilityOptions:
     scored_only: bool = True
     # cut from each track's extent the parts the frames around it see through (:class:`Carver`): cells of
     # ``carve_cell_m`` on the plane, cut where at least ``carve_min_views`` frames see through a cell and more see
-    # through it than see it there (session 17: HoloLens stride 2 / 1 scene delta1 0.651 / 0.606 -> 0.710 / 0.713,
-    # examples/room 0.912 -> 0.931, held-out synthetic videos 0.745 -> 0.783)
+    # through it than see it there (session 17: HoloLens stride 2 / 1 scene delta1 0.651 / 0.606 -> 0.736 / 0.747,
+    # examples/room 0.912 -> 0.944, held-out synthetic videos 0.745 -> 0.798; docs/architecture.md)
     carve: bool = True
     carve_cell_m: float = 0.05
     carve_min_views: int = 2
+    carve_ratio: float = 1.1  # a cell nearer than a frame's depth / this is seen through by it (1.25-1.05 measured)
+    carve_window: int = 8  # frames either side of an observation that judge its track's cells
 
     def __post_init__(self):
         validate.flag(self.enabled, "option visibility.enabled")
@@ -55,6 +57,8 @@ class VisibilityOptions:
         validate.flag(self.carve, "option visibility.carve")
         validate.number(self.carve_cell_m, "option visibility.carve_cell_m", low=0, low_open=True)
         validate.integer(self.carve_min_views, "option visibility.carve_min_views", low=1)
+        validate.number(self.carve_ratio, "option visibility.carve_ratio", low=1.0)
+        validate.integer(self.carve_window, "option visibility.carve_window", low=1)
         for name in ("window", "min_samples", "samples", "grid"):
             validate.integer(getattr(self, name), f"option visibility.{name}", low=1)
         validate.number(self.ratio, "option visibility.ratio", low=1.0)
@@ -182,7 +186,7 @@ class Carver:
         for f, _ in observations:
             if self.scored is not None and not self.scored[f]:
                 continue
-            for g in range(max(0, f - self.options.window), min(self.n, f + self.options.window + 1)):
+            for g in range(max(0, f - self.options.carve_window), min(self.n, f + self.options.carve_window + 1)):
                 if self.trusted is None or self.trusted[min(f, g):max(f, g)].all():
                     out.add(g)
         return sorted(out)
@@ -217,7 +221,7 @@ class Carver:
             idx = np.flatnonzero(front)[inside]
             zf = depth[v[inside], u[inside]]
             has = zf > 0
-            ratio = self.options.ratio
+            ratio = self.options.carve_ratio
             through[idx[has & (z[idx] * ratio < zf)]] += 1
             seen[idx[has & (z[idx] * ratio >= zf) & (z[idx] <= zf * ratio)]] += 1
         cut = (through >= self.options.carve_min_views) & (through > seen)
