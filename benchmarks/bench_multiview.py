@@ -76,6 +76,8 @@ VARIANTS = {
     "carve-ratio1.15": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_ratio=1.15)),
     "carve-ratio1.1": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_ratio=1.1)),
     "carve-ratio1.05": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_ratio=1.05)),
+    "carve-drop0.5": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_drop_share=0.5)),
+    "carve-drop0.3": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_drop_share=0.3)),
     "carve-window16": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_window=16)),
     "carve-window30": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_window=30)),
     "carve-cell0.03": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_cell_m=0.03)),

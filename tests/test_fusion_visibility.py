@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from seqplanes import geometry as g
 from seqplanes.fusion.summary import mask_outlines
@@ -111,9 +112,16 @@ def test_carving_cuts_the_part_of_an_extent_the_other_frames_see_through():
         return shapely.Polygon(np.column_stack([corners @ e1, corners @ e2]))
 
     extent, true_part, stray = region(0.0, 0.8), region(0.0, 0.3), region(0.3, 0.8)
-    carved = Carver(summaries, POSES, VisibilityOptions(carve=True))(((2, 0),), extent, basis)
+    carver = Carver(summaries, POSES, VisibilityOptions(carve=True))
+    carved = carver(((2, 0),), extent, basis)
     assert carved.intersection(true_part).area >= 0.9 * true_part.area
     assert carved.intersection(stray).area <= 0.1 * stray.area
+    assert carver.cut == 1 and not carver.emptied  # cut, not cut whole: the track stays
+    assert carver.report()["carved_area_share"] == pytest.approx(stray.area / extent.area, abs=0.08)
+    # a track with more than carve_drop_share of its extent cut is dropped whole (5/8 of this one)
+    strict = Carver(summaries, POSES, VisibilityOptions(carve_drop_share=0.5))
+    strict(((2, 0),), extent, basis)
+    assert strict.emptied == {((2, 0),)}
     # frames the multi-view stage did not score do not judge: nothing is cut
     unscored = [dataclasses.replace(s, plane_zncc=np.full(s.num_planes, np.nan)) for s in summaries]
     assert Carver(unscored, POSES, VisibilityOptions(carve=True))(((2, 0),), extent, basis).equals(extent)

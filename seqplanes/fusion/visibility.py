@@ -49,6 +49,7 @@ class VisibilityOptions:
     carve_min_views: int = 2
     carve_ratio: float = 1.1  # a cell nearer than a frame's depth / this is seen through by it (1.25-1.05 measured)
     carve_window: int = 8  # frames either side of an observation that judge its track's cells
+    carve_drop_share: float = 1.0  # a track with at least this share of its extent cut is dropped whole
 
     def __post_init__(self):
         validate.flag(self.enabled, "option visibility.enabled")
@@ -59,6 +60,7 @@ class VisibilityOptions:
         validate.integer(self.carve_min_views, "option visibility.carve_min_views", low=1)
         validate.number(self.carve_ratio, "option visibility.carve_ratio", low=1.0)
         validate.integer(self.carve_window, "option visibility.carve_window", low=1)
+        validate.number(self.carve_drop_share, "option visibility.carve_drop_share", low=0, high=1, low_open=True)
         for name in ("window", "min_samples", "samples", "grid"):
             validate.integer(getattr(self, name), f"option visibility.{name}", low=1)
         validate.number(self.ratio, "option visibility.ratio", low=1.0)
@@ -234,6 +236,6 @@ class Carver:
         carved = outline.difference(shapely.union_all(boxes))
         self.cut += 1
         self.area[1] += carved.area
-        if carved.area <= 1e-9:
+        if carved.area <= 1e-9 or carved.area <= (1.0 - self.options.carve_drop_share) * outline.area:
             self.emptied.add(tuple(observations))
         return carved
