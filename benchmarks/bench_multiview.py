@@ -69,6 +69,8 @@ VARIANTS = {
     "mv-2views": dataclasses.replace(BASE, multiview=MultiviewOptions(min_views=2)),
     "mv-reach0.15": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.15)),
     "vis-share0.3": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=0.3)),
+    "vis-share0.6": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=0.6)),
+    "vis-share1.0": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=1.0)),
     "no-carve": dataclasses.replace(BASE, visibility=VisibilityOptions(carve=False)),  # before session 17
     "carve-cell0.1": dataclasses.replace(BASE, visibility=VisibilityOptions(carve=True, carve_cell_m=0.1)),
     "carve-views3": dataclasses.replace(BASE, visibility=VisibilityOptions(carve=True, carve_min_views=3)),

@@ -260,6 +260,8 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     "no multiview": {"multiview": {"enabled": False}},
     "multiview reach 0.15": {"multiview": {"reach": 0.15}},
     "no carving": {"visibility": {"carve": False}},
+    "see-through share 0.6": {"visibility": {"max_share": 0.6}},
+    "see-through share 1": {"visibility": {"max_share": 1.0}},
     "carve ratio 1.25": {"visibility": {"carve_ratio": 1.25}},
     "carve ratio 1.05": {"visibility": {"carve_ratio": 1.05}},
     "multiview reach 0.2": {"multiview": {"reach": 0.2}},

@@ -31,7 +31,8 @@ class VisibilityOptions:
     enabled: bool = True
     window: int = 8  # frames either side of an observation that judge it
     ratio: float = 1.25  # a sample nearer than the frame's depth / ratio is seen through
-    max_share: float = 0.4  # a track with at least this share of its judged samples seen through is dropped
+    max_share: float = 0.6  # a track with at least this share of its judged samples seen through is dropped (0.4
+    # before the carving, which now cuts what is seen through cell by cell: 0.6 measured best, docs/architecture.md)
     min_samples: int = 30  # ... when at least this many samples were judged
     samples: int = 60  # samples per observation
     grid: int = 4  # the frames' depth maps at 1/grid of their summary's resolution
