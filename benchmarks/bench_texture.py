@@ -22,22 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from seqplanes.eval.texture_metrics import rendered_error
+from seqplanes.eval.texture_metrics import flat_colours, rendered_error
 from seqplanes.fusion.texture import VISIBILITY, TextureOptions
 from seqplanes.io import glb, rerun_log, scene_json
 from seqplanes.io.frames import read_frames
 from seqplanes.io.predictions import read_predictions
 from seqplanes.pipeline import ReconstructOptions, fuse, texture
-
-
-def flat_colours(scene):
-    """``scene`` with each plane's chart painted its mean colour: what --no-texture shows, rendered the same way."""
-    image = scene.texture.image.copy()
-    for t in scene.tracks:
-        if t.track_id in scene.texture.rects:
-            x, y, w, h = scene.texture.rects[t.track_id]
-            image[y:y + h, x:x + w] = t.color
-    return dataclasses.replace(scene, texture=dataclasses.replace(scene.texture, image=image))
 
 
 def main() -> None:

@@ -54,7 +54,7 @@ from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.summary import summarize_frame
 from seqplanes.fusion.texture import TextureOptions, texture_planes
 from seqplanes.fusion.tracks import build_tracks, pair_partners
-from seqplanes.fusion.visibility import Carver, VisibilityOptions, drop_see_through, drop_single_frame
+from seqplanes.fusion.visibility import Carver, VisibilityOptions, depth_map, drop_see_through, drop_single_frame
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import (
     FramePlanes,
@@ -495,10 +495,13 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
                                                    min_share=options.merge.unconfirmed_min_share,
                                                    depth_ratio=options.merge.unconfirmed_depth_ratio)
     see_through = single_dropped = None
-    if options.visibility.enabled and "multiview" in extra:
+    free_space = options.visibility.enabled and "multiview" in extra
+    if free_space:  # the frames' depth maps and trusted links, for the free-space test and the carving
+        trusted = trusted_links(pairs, n, predictions.verified)
+        maps = [depth_map(s, options.visibility.grid) for s in summaries]
         with timings.section("tracks"):
-            merged, see_through = drop_see_through(merged, summaries, world_from_cam, options.visibility,
-                                                   trusted_links(pairs, n, predictions.verified))
+            merged, see_through = drop_see_through(merged, summaries, world_from_cam, options.visibility, trusted,
+                                                   maps=maps)
             if options.visibility.drop_single_frame:
                 merged, single_dropped = drop_single_frame(merged, summaries)
     if points is not None:
@@ -507,8 +510,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         extra["planes_from_points"] = {"points": int(sum(len(p.k) for p in points)),
                                       "frame_planes_refit": frame_refits} | track_refits
     with timings.section("extents"):
-        carve = Carver(summaries, world_from_cam, options.visibility, trusted_links(pairs, n, predictions.verified)) \
-            if options.visibility.enabled and options.visibility.carve and "multiview" in extra else None
+        carve = Carver(summaries, world_from_cam, options.visibility, trusted, maps=maps) \
+            if free_space and options.visibility.carve else None
         plane_tracks = track_extents(merged, summaries, world_from_cam, max_depth=options.extent.max_depth_m,
                                      simplify_m=options.extent.simplify_m, progress=progress, carve=carve)
         if carve is not None and carve.emptied:  # seen through wherever it was: not there

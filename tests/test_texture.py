@@ -15,7 +15,7 @@ from rerun.chunk import RrdReader
 
 from seqplanes import cli, geometry, jobs
 from seqplanes.errors import InputError
-from seqplanes.eval.texture_metrics import rendered_error, uv_map
+from seqplanes.eval.texture_metrics import flat_colours, rendered_error, uv_map
 from seqplanes.fusion.texture import TextureOptions, blend, shelf_pack, texture_planes
 from seqplanes.io import glb, rerun_log
 from seqplanes.io.export import ScenePaths
@@ -76,23 +76,13 @@ def test_texture_of_a_furnished_room_matches_its_frames(oracle_scene, visibility
         scene = texture(replace(scene, texture=None), frames, TextureOptions(visibility=visibility))
         assert scene.report.texture["visibility"] == visibility
     got = rendered_error(scene, frames.images, mask=_gt_planes(frames))
-    flat = rendered_error(_flat_colours(scene), frames.images, mask=_gt_planes(frames))
+    flat = rendered_error(flat_colours(scene), frames.images, mask=_gt_planes(frames))
     shifted = rendered_error(replace(scene, texture=replace(scene.texture, image=np.roll(
         scene.texture.image, 3, axis=0))), frames.images, mask=_gt_planes(frames))
     # measured at 256x192 (0-255): 4.40-4.45 with each mode; the flat colours --no-texture shows 9.6, the atlas
     # shifted by 3 texels 6.3-6.4
     assert got["coverage"] > 0.95 and got["mae"] < 5.5 and got["mae"] < 0.55 * flat["mae"], (got, flat)
     assert shifted["mae"] > 1.3 * got["mae"], shifted
-
-
-def _flat_colours(scene):
-    """``scene`` with every plane's chart painted its mean colour (what the flat GLB shows)."""
-    image = scene.texture.image.copy()
-    for t in scene.tracks:
-        if t.track_id in scene.texture.rects:
-            x, y, w, h = scene.texture.rects[t.track_id]
-            image[y:y + h, x:x + w] = t.color
-    return replace(scene, texture=replace(scene.texture, image=image))
 
 
 def test_segment_visibility_falls_back_to_the_z_test_without_frame_summaries(textured_room):

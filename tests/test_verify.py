@@ -319,6 +319,19 @@ def test_consistent_scales_recover_the_ratio_of_consecutive_translations():
     assert {p.evidence.scale_source for p in out} == {"chain"}
 
 
+
+def _misscaled_pairs(world_from_cam, X_w, spec):
+    """Keypoint pairs ``(a, b)`` of ``spec`` matched on the points ``X_w``, each pose's translation times its wrong
+    scale (what each pair's own depth scale gives)."""
+    pairs = []
+    for (a, b), wrong_scale in spec:
+        T = g.relative_pose(world_from_cam[a], world_from_cam[b])
+        m, _ = pair_matches(g.transform_points(g.invert(world_from_cam[a]), X_w), T)
+        bad = T.copy()
+        bad[:3, 3] *= wrong_scale
+        pairs.append(PairPrediction(a, b, bad, np.zeros((0, 2), np.int64), np.zeros(0), _evidence(m)))
+    return pairs
+
 def test_consistent_scales_tie_a_bridge_to_the_pairs_it_shares_frames_with():
     """Pairs (0, 1), (1, 2) and the bridge (0, 2), each scale off by its own factor: every two share a frame, so all
     three ratios are fixed by the shared points."""
@@ -326,13 +339,7 @@ def test_consistent_scales_tie_a_bridge_to_the_pairs_it_shares_frames_with():
     world_from_cam = [np.eye(4), g.make_pose(rot(2.0), np.array([0.2, 0.0, 0.05])),
                       g.make_pose(rot(4.0), np.array([0.5, 0.01, 0.1]))]
     X_w = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-1, 1, 300), rng.uniform(3, 6, 300)])
-    pairs = []
-    for (a, b), wrong_scale in (((0, 1), 1.3), ((1, 2), 0.6), ((0, 2), 1.8)):
-        T = g.relative_pose(world_from_cam[a], world_from_cam[b])
-        m, _ = pair_matches(g.transform_points(g.invert(world_from_cam[a]), X_w), T)
-        bad = T.copy()
-        bad[:3, 3] *= wrong_scale
-        pairs.append(PairPrediction(a, b, bad, np.zeros((0, 2), np.int64), np.zeros(0), _evidence(m)))
+    pairs = _misscaled_pairs(world_from_cam, X_w, (((0, 1), 1.3), ((1, 2), 0.6), ((0, 2), 1.8)))
     out, report = consistent_scales(pairs, K, sigma_prior=0.3)
     assert report.pairs == 3 and report.links == 3
     ratio = [np.linalg.norm(p.cam_a_from_cam_b[:3, 3])
@@ -349,13 +356,7 @@ def test_consistent_scales_leave_an_unlinked_pair_its_own_scale_and_source():
                       g.make_pose(rot(4.0), np.array([0.5, 0.01, 0.1])), g.make_pose(rot(6.0), np.array([0.8, 0, 0.1])),
                       g.make_pose(rot(8.0), np.array([1.1, 0.02, 0.1]))]
     X_w = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-1, 1, 300), rng.uniform(3, 6, 300)])
-    pairs = []
-    for (a, b), wrong_scale in (((0, 1), 1.3), ((1, 2), 0.6), ((3, 4), 1.2)):  # (3, 4) shares no frame
-        T = g.relative_pose(world_from_cam[a], world_from_cam[b])
-        m, _ = pair_matches(g.transform_points(g.invert(world_from_cam[a]), X_w), T)
-        bad = T.copy()
-        bad[:3, 3] *= wrong_scale
-        pairs.append(PairPrediction(a, b, bad, np.zeros((0, 2), np.int64), np.zeros(0), _evidence(m)))
+    pairs = _misscaled_pairs(world_from_cam, X_w, (((0, 1), 1.3), ((1, 2), 0.6), ((3, 4), 1.2)))  # (3, 4) alone
     out, report = consistent_scales(pairs, K, sigma_prior=0.3)
     assert report.pairs == 3 and report.links == 1 and report.factors[2] == 1.0
     assert [p.evidence.scale_source for p in out] == ["chain", "chain", "depth"]

@@ -9,6 +9,8 @@ it also pays for the geometry's and poses' errors (a wall in the wrong place sho
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from seqplanes import geometry
@@ -76,3 +78,14 @@ def rendered_error(scene: Scene, images, frames=None, *, mask=None, scale: float
         per_frame[int(i)] = float(err.mean()) if len(err) else float("nan")
         total, count, allowed = total + float(err.sum()), count + int(ok.sum()), allowed + int(allow.sum())
     return {"mae": total / max(count, 1), "per_frame": per_frame, "coverage": count / max(allowed, 1)}
+
+
+def flat_colours(scene: Scene) -> Scene:
+    """``scene`` with each plane's chart of its atlas painted the plane's mean colour: what ``--no-texture`` shows,
+    rendered the same way (the baseline the textures are scored against)."""
+    image = scene.texture.image.copy()
+    for t in scene.tracks:
+        if t.track_id in scene.texture.rects:
+            x, y, w, h = scene.texture.rects[t.track_id]
+            image[y:y + h, x:x + w] = t.color
+    return dataclasses.replace(scene, texture=dataclasses.replace(scene.texture, image=image))

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from seqplanes import geometry, validate
 from seqplanes.fusion.summary import sample_outline
@@ -108,16 +109,18 @@ def _observation_points(summary: FrameSummary, k: int, world_from_cam: np.ndarra
 
 
 def drop_see_through(merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
-                     options: VisibilityOptions, trusted: np.ndarray | None = None) -> tuple[list[TrackPlane], int]:
+                     options: VisibilityOptions, trusted: np.ndarray | None = None, maps=None
+                     ) -> tuple[list[TrackPlane], int]:
     """The tracks without those that the frames around them see through (module docstring): ``(kept, dropped)``.
     Only frames joined to the observation by ``trusted`` links (``multiview.trusted_links``; default all) judge.
+    ``maps``: the frames' :func:`depth_map` at ``options.grid`` when the caller has them (the carving uses them too).
 
     The judgement is per track, over the samples of all its observations (per observation, dropping only the
     seen-through ones, measured worse: HoloLens stride 2 scene delta1 0.685 against 0.705)."""
     n = len(summaries)
     if options.scored_only:
         scored = np.array([_scored(s) for s in summaries])
-    maps = [depth_map(s, options.grid) for s in summaries]
+    maps = maps if maps is not None else [depth_map(s, options.grid) for s in summaries]
     cam_from_world = [geometry.invert(T) for T in world_from_cam]
     kept, dropped = [], 0
     for t in merged:
@@ -165,9 +168,9 @@ class Carver:
     hide the true surface behind it."""
 
     def __init__(self, summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, options: VisibilityOptions,
-                 trusted: np.ndarray | None = None):
+                 trusted: np.ndarray | None = None, maps=None):
         self.options = options
-        self.maps = [depth_map(s, options.grid) for s in summaries]
+        self.maps = maps if maps is not None else [depth_map(s, options.grid) for s in summaries]
         self.cam_from_world = np.array([geometry.invert(T) for T in world_from_cam])
         self.scored = np.array([_scored(s) for s in summaries]) if options.scored_only else None
         self.trusted = trusted
@@ -196,8 +199,6 @@ class Carver:
 
     def __call__(self, observations, outline, basis):
         """``outline`` (plane coordinates of ``basis``) without the cells seen through."""
-        import shapely
-
         frames = self.judges(observations)
         if outline.is_empty or not frames:
             return outline
