@@ -24,6 +24,9 @@ from seqplanes import jobs
 from seqplanes.eval.metrics import depth_scores
 from seqplanes.eval.scene_depth import align_scene, render_depth, scene_depth
 from seqplanes.eval.sequence import read_sequence_views
+from seqplanes.eval.trajectory import compare_trajectories
+from seqplanes.fusion.bundle import BundleOptions
+from seqplanes.fusion.extents import ExtentOptions
 from seqplanes.fusion.merge import MergeOptions
 from seqplanes.fusion.multiview import MultiviewOptions
 from seqplanes.fusion.visibility import VisibilityOptions
@@ -35,6 +38,10 @@ BASE = ReconstructOptions()
 VARIANTS = {
     "network": dataclasses.replace(BASE, multiview=MultiviewOptions(enabled=False)),
     "multiview": BASE,
+    "no-rotation-tracks": dataclasses.replace(BASE, bundle=BundleOptions(rotation_tracks=False)),
+    "scale-from-depth": dataclasses.replace(BASE, bundle=BundleOptions(scale_from="depth")),
+    "rotation-run-6": dataclasses.replace(BASE, bundle=BundleOptions(rotation_run=6)),
+    **{f"min-area-{a}": dataclasses.replace(BASE, extent=ExtentOptions(min_area_m2=a)) for a in (0.05, 0.1, 0.15, 0.2)},
     "multiview-no-relabel": dataclasses.replace(BASE, multiview=MultiviewOptions(relabel=False)),
     "multiview-network-matches": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False)),
     "multiview-share-only": dataclasses.replace(BASE, multiview=MultiviewOptions(match_deg=180.0, match_offset=100.0)),
@@ -148,7 +155,8 @@ def run(spec: str, variants: list[str], weights: str | None, cache: str | None =
         ) -> list[dict]:
     path, _, stride = spec.partition(":")
     seq = read_sequence_views(path, stride=int(stride or 1))
-    key = f"{Path(path).name}_s{int(stride or 1)}_{Path(weights).stem if weights else 'shipped'}"
+    where = Path(path).resolve()  # the parent's name too: generated folders are all called seq_0000
+    key = f"{where.parent.name}_{where.name}_s{int(stride or 1)}_{Path(weights).stem if weights else 'shipped'}"
     predictions, name, t_predict = _predictions(seq, weights, cache, key)
     rows = []
     for variant in variants:
@@ -159,12 +167,14 @@ def run(spec: str, variants: list[str], weights: str | None, cache: str | None =
         depth = fit.as_dict()
         frames_d1 = frame_delta1(scene, seq, depth["alignment"]["scale"])
         own_d1 = own_tracks_delta1(scene, seq, fit.alignment) if diagnose else None
+        gt_poses = np.asarray(seq.views.gt_world_from_cam, dtype=np.float64)[list(seq.used_index)]
+        ate = compare_trajectories(scene.world_from_cam, gt_poses)["ate"]
         rows.append({
             "sequence": path, "stride": int(stride or 1), "frames": scene.num_frames, "variant": variant,
             "weights": name, "used_delta1": depth["used"]["delta1"],
             "novel_delta1": (depth.get("novel") or {}).get("delta1"), "frame_planes_delta1": frames_d1,
             "own_tracks_delta1": own_d1, "coverage": depth["used"]["coverage"],
-            "abs_rel": depth["used"]["abs_rel"], "tracks": len(scene.tracks), "predict_s": t_predict,
+            "abs_rel": depth["used"]["abs_rel"], "ate_m": ate, "tracks": len(scene.tracks), "predict_s": t_predict,
             "fuse_s": t_fuse, "multiview": scene.report.multiview,
         })
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in rows[-1].items()

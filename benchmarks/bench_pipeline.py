@@ -266,6 +266,10 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     "carve ratio 1.05": {"visibility": {"carve_ratio": 1.05}},
     "multiview reach 0.2": {"multiview": {"reach": 0.2}},
     "track window 1": {"sift": {"track_window": 1}},
+    "no rotation tracks": {"bundle": {"rotation_tracks": False}},
+    "scale from depth": {"bundle": {"scale_from": "depth"}},
+    "rotation run 6": {"bundle": {"rotation_run": 6}},
+    **{f"min area {a}": {"extent": {"min_area_m2": a}} for a in (0.05, 0.1, 0.15, 0.2)},
     "no bundle, no multiview": {"bundle": {"enabled": False}, "multiview": {"enabled": False}},
 }
 

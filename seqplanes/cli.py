@@ -222,8 +222,9 @@ def _add_synth(sub) -> None:
     p.add_argument("-o", "--out", required=True, help="new (or empty) output folder")
     p.add_argument("--sequences", type=int, default=1, help="number of sequences (default 1)")
     p.add_argument("--frames", type=int, default=10, help="frames per sequence (default 10)")
-    p.add_argument("--mode", default="video", choices=MODES, help="video (adjacent overlap >= 70%%) or sparse "
-                   "(10-50%%, mean 20-30%%, rotations up to 60 deg); default video")
+    p.add_argument("--mode", default="video", choices=MODES, help="video (adjacent overlap >= 70%%), sparse "
+                   "(10-50%%, mean 20-30%%, rotations up to 60 deg) or pan (a slow hand-held pan, about 1 cm and "
+                   "0.5 deg per frame); default video")
     p.add_argument("--size", default="640x480", metavar="WxH", help="image size (default 640x480)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--fov", type=float, metavar="DEG", help="horizontal field of view (default: drawn from 55-75)")
@@ -686,7 +687,9 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
         lines.append(f"  bundle adjustment: {b['reason']}" if b.get("reason") else
                      f"  bundle adjustment: {b['tracks']} keypoint tracks ({b['multi_view_tracks']} in 3+ frames), "
                      f"reprojection RMS {b['rms_px_before']:.2f} -> {b['rms_px_after']:.2f} px, planes of "
-                     f"{b['frames_rescaled']} frames brought to the points")
+                     f"{b['frames_rescaled']} frames brought to the points"
+                     + (f"; {b['slow_pairs']} near-pure rotation pairs of slow motion solved from their tracks"
+                        if b.get("slow_pairs") else ""))
     mv = report.multiview
     if mv is not None:
         lines.append(f"  multi-view planes: {mv['refined']} of {mv['planes']} frame planes refined by the pixels, "

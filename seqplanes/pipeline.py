@@ -405,11 +405,13 @@ class _Tracks:
 
 def _bundle(world_from_cam, pairs, predictions: SequencePredictions, summaries, options: BundleOptions):
     """The keypoint bundle adjustment and (``rescale_planes``) each frame's plane offsets brought to its points:
-    ``(world_from_cam, summaries, report, K)``, ``K`` with the focal length refined where the options refine it
-    for where the predictions' K came from."""
+    ``(world_from_cam, summaries, report, K, solved_links)``, ``K`` with the focal length refined where the options
+    refine it for where the predictions' K came from, ``solved_links`` the links solved together
+    (``BundleResult.solved_links``)."""
     result = bundle_adjust(world_from_cam, pairs, np.asarray(predictions.K, dtype=np.float64), options,
                            track_pairs=predictions.track_pairs,
-                           refine_focal=options.refines_focal(predictions.intrinsics_source))
+                           refine_focal=options.refines_focal(predictions.intrinsics_source),
+                           hits=predictions.hits, summaries=summaries)
     report, K = result.report, result.K
     if options.rescale_planes and predictions.hits and result.report.tracks:
         scales = frame_depth_scales(result, predictions.hits, summaries, K, options.min_scale_points,
@@ -418,7 +420,7 @@ def _bundle(world_from_cam, pairs, predictions: SequencePredictions, summaries, 
         moved = np.array([np.median(s) for s in scales if len(s) and np.any(s != 1.0)])
         report = replace(report, frames_rescaled=int(len(moved)), frame_scale_quartiles=tuple(
             float(q) for q in np.percentile(moved, [25, 50, 75])) if len(moved) else (1.0, 1.0, 1.0))
-    return result.world_from_cam, summaries, report, K
+    return result.world_from_cam, summaries, report, K, result.solved_links
 
 
 def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = None, progress=None,
@@ -456,10 +458,11 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         extra["scale"] = asdict(scale_report)
     with timings.section("chain"):
         world_from_cam = chain_poses(pairs, n)
+    solved_links = None  # links the bundle adjustment solved (trusted by the multi-view stage and the free space)
     if options.bundle.enabled and predictions.verified:
         with timings.section("bundle"):
-            world_from_cam, summaries, bundle_report, K = _bundle(world_from_cam, pairs, predictions, summaries,
-                                                                  options.bundle)
+            world_from_cam, summaries, bundle_report, K, solved_links = _bundle(world_from_cam, pairs, predictions,
+                                                                                summaries, options.bundle)
         extra["bundle"] = asdict(bundle_report)
     rematched: frozenset = frozenset()
     points_layer = (None, None)
@@ -469,7 +472,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
                 summaries, world_from_cam, lambda i: frames.images[i], K, predictions.width,
                 predictions.height, options.multiview, pairs=pairs, verified=predictions.verified,
                 simplify_px=predictions.options.get("simplify_px", 1.0),
-                min_area_px=predictions.options.get("min_outline_px", 4.0), progress=progress)
+                min_area_px=predictions.options.get("min_outline_px", 4.0), progress=progress,
+                trusted=trusted_links(pairs, n, predictions.verified, solved_links))
         summaries, pairs, rematched = mv.summaries, mv.pairs, mv.rematched
         points_layer = (mv.points, mv.point_colors)
         extra["multiview"] = asdict(mv.report)
@@ -497,7 +501,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
     see_through = single_dropped = None
     free_space = options.visibility.enabled and "multiview" in extra
     if free_space:  # the frames' depth maps and trusted links, for the free-space test and the carving
-        trusted = trusted_links(pairs, n, predictions.verified)
+        trusted = trusted_links(pairs, n, predictions.verified, solved_links)
         maps = [depth_map(s, options.visibility.grid) for s in summaries]
         with timings.section("tracks"):
             merged, see_through = drop_see_through(merged, summaries, world_from_cam, options.visibility, trusted,
@@ -517,6 +521,11 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         if carve is not None and carve.emptied:  # seen through wherever it was: not there
             plane_tracks = [replace(t, track_id=i) for i, t in enumerate(
                 t for t in plane_tracks if tuple(t.observations) not in carve.emptied)]
+    small_dropped = None
+    if "multiview" in extra and options.extent.min_area_m2 > 0:  # fragments the pixels left too small to trust
+        kept = [t for t in plane_tracks if t.area_m2 >= options.extent.min_area_m2]
+        small_dropped = len(plane_tracks) - len(kept)
+        plane_tracks = [replace(t, track_id=i) for i, t in enumerate(kept)]
     if "multiview" in extra:
         plane_tracks = track_sources(plane_tracks, summaries)
         extra["multiview"]["tracks_from_pixels"] = sum(t.source == "pixels" for t in plane_tracks)
@@ -529,7 +538,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         | ({"reassociated": tracks.joined} if options.merge.reassociate else {})
         | ({"unconfirmed_dropped": unconfirmed} if unconfirmed is not None else {})
         | ({"seen_through_dropped": see_through} if see_through is not None else {})
-        | ({"single_frame_dropped": single_dropped} if single_dropped is not None else {}),
+        | ({"single_frame_dropped": single_dropped} if single_dropped is not None else {})
+        | ({"small_dropped": small_dropped} if small_dropped is not None else {}),
         refine=refine_info, **extra,
     )
     return Scene(

@@ -413,3 +413,68 @@ def test_track_pairs_are_predicted_saved_and_read_back(tmp_path):
     with pytest.raises(InputError, match="track pair"):
         read_predictions(write_predictions(bad, tmp_path / "bad.npz"))
     assert predict(frames, oracle, ReconstructOptions(sift=SiftOptions(track_window=1))).track_pairs == ()
+
+
+def test_a_slow_pan_of_near_pure_rotations_is_solved_from_the_tracks_and_the_planes_depth():
+    """A slow hand-held pan (1 cm and 0.3 deg per frame, two walls 2.5-4 m away): every adjacent pair is a near-pure
+    rotation (source keypoints-rotation) whose translation is the network's guess, ten times the true one in a random
+    direction. The rotation pairs' matches make tracks, the solve starts from no translation with the points at the
+    network planes' depth, and the trajectory comes out right in shape and in metres (the planes' depth); without
+    that (``rotation_tracks`` off) nothing is solved and the chain is the network's guesses."""
+    from seqplanes.eval.trajectory import compare_trajectories
+    from seqplanes.types import PlaneHits
+
+    rng = np.random.default_rng(11)
+    n = 12
+    gt = np.array([g.make_pose(_rot(0.3 * i) @ _rot(0.1 * np.sin(i), (1, 0, 0)),
+                               np.array([0.01 * i, 0.002 * np.sin(i), 0.003 * i])) for i in range(n)])
+    # wall A: z = 4 (world), wall B: x = -1.2, both with keypoints
+    XA = np.column_stack([rng.uniform(-1.0, 2.0, 300), rng.uniform(-1.2, 1.2, 300), np.full(300, 4.0)])
+    XB = np.column_stack([np.full(200, -1.2), rng.uniform(-1.2, 1.2, 200), rng.uniform(2.5, 4.0, 200)])
+    X = np.concatenate([XA, XB])
+    label = np.r_[np.zeros(300, int), np.ones(200, int)]
+    pixels = _pixels(gt, X, 0.2, rng)
+    pairs, hits, summaries = [], {}, []
+    for i in range(n):
+        cam_from_world = g.invert(gt[i])
+        planes = [g.transform_plane(cam_from_world, np.array([0, 0, 1.0]), np.array(4.0)),
+                  g.transform_plane(cam_from_world, np.array([-1.0, 0, 0]), np.array(1.2))]
+        normals, offsets = zip(*[(np.asarray(nrm, float).reshape(3), float(np.asarray(off).reshape(())))
+                                 for nrm, off in planes])
+        summaries.append(_summary(normals, offsets))
+    for a in range(n - 1):
+        T = g.relative_pose(gt[a], gt[a + 1])
+        guess = rng.normal(size=3)
+        T = g.make_pose(T[:3, :3], 0.1 * guess / np.linalg.norm(guess))  # the network's: 10 cm, any direction
+        both = ~np.isnan(pixels[a][:, 0]) & ~np.isnan(pixels[a + 1][:, 0])
+        m = MatchedPixels(pixels[a][both], pixels[a + 1][both])
+        pairs.append(PairPrediction(a, a + 1, T, np.zeros((0, 2), np.int64), np.zeros(0),
+                                    _evidence("keypoints-rotation", m, 0.1)))
+        hits[(a, a + 1)] = PlaneHits(a, a + 1, m, label[both], label[both])
+    chained = chain_poses(pairs, n)
+    before = compare_trajectories(chained, gt)["ate"]
+    res = bundle_adjust(chained, pairs, K, BundleOptions(), hits=hits, summaries=summaries)
+    after = compare_trajectories(res.world_from_cam, gt)
+    path = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+    assert before > 0.2 * path and after["ate"] < 0.05 * path
+    assert res.report.groups == 1 and res.report.multi_view_tracks > 100
+    length = float(np.linalg.norm(np.diff(res.world_from_cam[:, :3, 3], axis=0), axis=1).sum())
+    assert abs(length / path - 1) < 0.1  # metres from the planes' depth (no pair has a keypoint translation)
+    old = bundle_adjust(chained, pairs, K, BundleOptions(rotation_tracks=False), hits=hits, summaries=summaries)
+    assert old.report.tracks == 0 and np.allclose(old.world_from_cam, chained)
+
+
+def test_only_runs_of_near_pure_rotations_are_slow_stretches():
+    """A slow stretch is a run of at least ``rotation_run`` consecutive adjacent near-pure rotation pairs; an
+    isolated one (a pause between pairs that carry the translation) and non-adjacent pairs are not."""
+    from seqplanes.fusion.bundle import _slow_stretches
+
+    def pair(a, b, source):
+        return PairPrediction(a, b, np.eye(4), np.zeros((0, 2), np.int64), np.zeros(0), _evidence(source, None, 0.0))
+
+    sources = ["keypoints-rotation", "keypoints", "keypoints-rotation", "keypoints-rotation", "keypoints-rotation",
+               "network", "keypoints-rotation", "keypoints-rotation"]
+    pairs = [pair(a, a + 1, src) for a, src in enumerate(sources)] + [pair(1, 3, "keypoints-rotation")]
+    assert _slow_stretches(pairs, 3) == {(2, 3), (3, 4), (4, 5)}
+    assert _slow_stretches(pairs, 2) == {(2, 3), (3, 4), (4, 5), (6, 7), (7, 8)}
+    assert _slow_stretches(pairs, 4) == set()

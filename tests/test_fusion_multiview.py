@@ -301,3 +301,22 @@ def test_points_come_from_the_surface_no_plane_explains():
     on_sphere = np.abs(np.linalg.norm(X - centre, axis=1) - radius) < 0.05
     assert on_sphere.mean() >= 0.9, on_sphere.mean()
     assert sphere[xy[:, 1].astype(int), xy[:, 0].astype(int)].all()  # none from the wall's pixels
+
+
+def test_links_the_bundle_adjustment_solved_are_trusted():
+    """A link is trusted where a keypoint pair (rotation and translation) spans it, or where the bundle adjustment
+    solved both frames together (a slow pan's near-pure rotations get their translations there); a near-pure
+    rotation pair alone, or a network pair, is not."""
+    from seqplanes.fusion.multiview import trusted_links
+    from seqplanes.types import PairPrediction, PoseEvidence
+
+    def pair(a, b, source):
+        ev = PoseEvidence(source, "", 0, 0, 0, 0.0, 0.0, "network", 0, None)
+        return PairPrediction(a, b, np.eye(4), np.zeros((0, 2), np.int64), np.zeros(0), ev)
+
+    pairs = [pair(0, 1, "keypoints"), pair(1, 2, "keypoints-rotation"), pair(2, 3, "keypoints-rotation"),
+             pair(3, 4, "network")]
+    assert trusted_links(pairs, 5, verified=True).tolist() == [True, False, False, False]
+    solved = np.array([True, True, False, False])
+    assert trusted_links(pairs, 5, verified=True, solved=solved).tolist() == [True, True, False, False]
+    assert trusted_links(pairs, 5, verified=False).all()

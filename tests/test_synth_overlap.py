@@ -86,6 +86,18 @@ def test_video_mode_overlap_and_smoothness():
         assert np.linalg.norm(np.diff(c, axis=0), axis=1).max() < 0.25
 
 
+def test_pan_mode_is_a_slow_hand_held_pan():
+    """The slow pan (a person filming a room slowly, ``TrajectoryTargets.pan_pace``): about 1 cm and half a degree
+    between frames, a smooth path through free space, the video path's walk slowed down."""
+    ovs, rots, rooms_poses = _trajectory_overlaps("pan", 3, 12, seed=2)
+    steps = np.concatenate([np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) for _, poses in rooms_poses])
+    assert ovs.min() >= 0.9
+    assert 0.004 <= np.median(steps) <= 0.016 and steps.max() < 0.025, steps
+    assert rots.max() < 1.0 and np.median(rots) > 0.05, rots
+    for room, poses in rooms_poses:
+        assert room.free(poses[:, :3, 3]).all()
+
+
 @pytest.mark.slow
 def test_sparse_mode_overlap_statistics_over_200_pairs():
     ovs, rots, rooms_poses = _trajectory_overlaps("sparse", 20, 11, seed=7)

@@ -18,6 +18,16 @@ poses remain the fallback on sparse or texture-less input. Afterwards each frame
 planes are brought to the solved points (:func:`frame_depth_scales`): with one scale along the sequence, the
 network's frame-by-frame depth errors would otherwise put one wall at several depths.
 
+Slow hand-held motion (about 1 cm between frames at 2 m) makes most adjacent pairs near-pure rotations (source
+``keypoints-rotation``: the keypoint rotation, the network's translation, which is then several times the true
+baseline in a random direction). In a slow stretch (``rotation_run`` or more such pairs in a row) their matches join
+the tracks too (those the rotation alone moves within ``rotation_max_px``), a track the chained poses cannot
+triangulate starts at the network planes' depth, and the solve runs from two starts, the chain with those pairs
+moved by their rotation alone and the chain as it is, keeping the solution that explains the tracks better
+(:func:`_better`); a group made mostly of slow stretches takes its metres from the network planes' depth at its
+points, as the baselines are too short for the pairs' own scale. An isolated near-pure rotation (a pause between
+pairs that carry the translation) is left out as before.
+
 Where the focal length was estimated from the frames (``calibration``: a video, images without EXIF),
 ``refine_focal`` lets the largest group's solve refine it (one focal for both axes, the principal point held): the
 whole sequence's tracks determine it better than the estimate's sample of frames, and the rest of fusion uses the
@@ -40,7 +50,13 @@ from scipy.sparse.csgraph import connected_components
 
 from seqplanes import geometry, validate
 from seqplanes.errors import InputError
-from seqplanes.features.verify import KEYPOINT_TRANSLATION_SOURCES, keypoint_posed, triangulate
+from seqplanes.features.verify import (
+    KEYPOINT_ROTATION_SOURCES,
+    KEYPOINT_TRANSLATION_SOURCES,
+    keypoint_posed,
+    rotation_residual_px,
+    triangulate,
+)
 from seqplanes.types import FrameSummary, MatchedPixels, PairPrediction, PlaneHits
 
 
@@ -65,16 +81,37 @@ class BundleOptions:
     # refine the focal length: "estimated" where calibration estimated K from the frames, "always", "never"
     refine_focal: str = "estimated"
     max_focal_change: float = 0.1  # a refined focal further than this (relative) from the given one is not used
+    # near-pure rotations (slow hand-held motion): their matches join the tracks, they start the solve with no
+    # translation instead of the network's, and a track too narrow to triangulate with the chained poses starts
+    # at the network planes' depth (seen in at least prior_min_views frames); False: as before
+    rotation_tracks: bool = True
+    rotation_run: int = 3  # ... in runs of at least this many consecutive adjacent ones (a slow stretch)
+    rotation_max_px: float = 3.0  # ... their matches that the rotation alone moves within this of each other
+    prior_min_views: int = 3
+    # with a slow stretch the solve runs from two starts: the chain's start is kept only when its poses explain the
+    # tracks with a median error below this times the other's (a tie keeps the start with no translation there)
+    restart_margin: float = 0.95
+    # a group's metres: "pairs" (the geometric mean of its keypoint pairs' |t|; the planes' depth at its points for
+    # a group without such pairs or one mostly of slow stretches, whose short baselines keypoints cannot measure), or
+    # "depth" (the planes' depth at its points for every group)
+    scale_from: str = "pairs"
 
     def __post_init__(self):
         validate.flag(self.enabled, "bundle option enabled")
         validate.flag(self.rescale_planes, "bundle option rescale_planes")
+        validate.flag(self.rotation_tracks, "bundle option rotation_tracks")
+        validate.integer(self.prior_min_views, "bundle option prior_min_views", low=2)
+        validate.integer(self.rotation_run, "bundle option rotation_run", low=1)
+        validate.number(self.restart_margin, "bundle option restart_margin", low=0, low_open=True)
+        if self.scale_from not in SCALE_FROM:
+            raise InputError(f"bundle option scale_from must be one of {', '.join(SCALE_FROM)}, got "
+                             f"{self.scale_from!r}")
         validate.integer(self.min_scale_points, "bundle option min_scale_points", low=1)
         validate.integer(self.min_plane_points, "bundle option min_plane_points", low=0)
         validate.integer(self.min_frame_observations, "bundle option min_frame_observations", low=1)
         validate.integer(self.min_group_frames, "bundle option min_group_frames", low=2)
         validate.integer(self.min_multi_view_tracks, "bundle option min_multi_view_tracks", low=0)
-        for name in ("sigma_px", "max_error_px", "min_angle_deg", "max_chain_disagreement_deg"):
+        for name in ("sigma_px", "max_error_px", "min_angle_deg", "max_chain_disagreement_deg", "rotation_max_px"):
             validate.number(getattr(self, name), f"bundle option {name}", low=0, low_open=True)
         validate.integer(self.max_iterations, "bundle option max_iterations", low=1)
         if self.refine_focal not in REFINE_FOCAL:
@@ -90,6 +127,7 @@ class BundleOptions:
 
 
 REFINE_FOCAL = ("estimated", "always", "never")
+SCALE_FROM = ("pairs", "depth")
 
 
 @dataclass(frozen=True)
@@ -112,6 +150,8 @@ class BundleReport:
     track_pairs: int = 0  # track pairs (SequencePredictions.track_pairs) whose matches joined the tracks
     focal_px_before: float | None = None  # with refine_focal: the focal length given (mean of fx, fy) ...
     focal_px_after: float | None = None  # ... and the one used after (the given one where the refinement was refused)
+    slow_pairs: int = 0  # near-pure rotation pairs in slow stretches whose matches joined the tracks
+    start: str = "chain"  # where the kept solve started: "chain", or "still" (slow stretches moved by rotation alone)
 
 
 @dataclass(frozen=True)
@@ -133,6 +173,9 @@ class BundleResult:
     tracks: KeypointTracks  # their observations kept after the outlier cut
     report: BundleReport
     K: np.ndarray  # [3, 3] the intrinsics of the solution (the input's unless the focal length was refined)
+    # [n - 1] bool: frames a and a + 1 were solved together, in one group, so their relative pose rests on the
+    # keypoint tracks whatever posed their pair (multiview.trusted_links adds these links)
+    solved_links: np.ndarray | None = None
 
 
 def _components(num_nodes: int, edges: Sequence[tuple[int, int]]) -> np.ndarray:
@@ -206,6 +249,102 @@ def _triangulate_tracks(tracks: KeypointTracks, K: np.ndarray, world_from_cam: n
     return X, ok & ~behind
 
 
+def _slow_stretches(pairs: Sequence[PairPrediction], min_run: int) -> set[tuple[int, int]]:
+    """``(a, a + 1)`` of the adjacent near-pure rotation pairs (source ``keypoints-rotation``) that lie in a run of at
+    least ``min_run`` consecutive ones: a stretch of slow motion, where no pair gives a translation and the tracks
+    through the rotation pairs are all there is. An isolated one (a pause, a turn on the spot) lies between pairs
+    that carry the translation already, and its essential-matrix inliers are the least reliable matches."""
+    rotation = sorted(p.a for p in pairs if p.b == p.a + 1 and p.evidence is not None
+                      and p.evidence.source == "keypoints-rotation")
+    out: set[tuple[int, int]] = set()
+    run: list[int] = []
+    for a in [*rotation, None]:
+        if a is not None and run and a == run[-1] + 1:
+            run.append(a)
+            continue
+        if len(run) >= min_run:
+            out |= {(b, b + 1) for b in run}
+        run = [] if a is None else [a]
+    return out
+
+
+def _rotation_matches(pair: PairPrediction, K: np.ndarray, max_px: float) -> PairPrediction:
+    """A near-pure rotation pair with only the inlier matches its rotation moves within ``max_px`` of each other:
+    with almost no translation the essential matrix's epipolar lines let a wrong match slide along them and still
+    count as an inlier; the rotation alone does not."""
+    m = pair.evidence.inliers
+    if m is None or not len(m):
+        return pair
+    near = rotation_residual_px(m, K, K, np.asarray(pair.cam_a_from_cam_b, np.float64)[:3, :3]) <= max_px
+    return replace(pair, evidence=replace(pair.evidence, inliers=m.subset(near)))
+
+
+def _without_rotation_translations(pairs: Sequence[PairPrediction], n: int, which: set[tuple[int, int]]
+                                   ) -> np.ndarray:
+    """The chain with the near-pure rotation pairs ``which`` moved by their rotation alone: the solve's start. Such a
+    pair's translation is the network's guess, and on slow hand-held motion (about 1 cm between frames) that guess is
+    ten times the true baseline in a random direction; no translation is much nearer."""
+    from seqplanes.fusion.poses import chain_poses
+
+    def still(p: PairPrediction) -> PairPrediction:
+        if (p.a, p.b) not in which:
+            return p
+        T = np.array(p.cam_a_from_cam_b, np.float64)
+        T[:3, 3] = 0.0
+        return replace(p, cam_a_from_cam_b=T)
+
+    return chain_poses([still(p) for p in pairs], n)
+
+
+def keypoint_plane_depths(frame: np.ndarray, xy: np.ndarray, hits: Mapping[tuple[int, int], PlaneHits],
+                          summaries: Sequence[FrameSummary], K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(z [O], k [O])``: the depth of the frame plane each keypoint observation ``(frame[o], xy[o])`` falls in
+    (its pair's plane hits; the network's, or the frame's planes as they are now) and that plane's index; NaN and
+    -1 where the keypoint is on no plane."""
+    plane_of: dict[tuple[int, float, float], int] = {}
+    for h in hits.values():
+        for f, pix, k in ((h.a, h.matches.xy_a, h.k_a), (h.b, h.matches.xy_b, h.k_b)):
+            for (x, y), kk in zip(pix.tolist(), np.asarray(k).tolist()):
+                if kk >= 0:
+                    plane_of[(f, x, y)] = kk
+    k = np.array([plane_of.get((f, x, y), -1) for f, (x, y) in zip(np.asarray(frame).tolist(),
+                                                                    np.asarray(xy).tolist())], int)
+    z = np.full(len(k), np.nan)
+    on = np.flatnonzero(k >= 0)
+    if len(on):
+        f = np.asarray(frame)[on]
+        normals = np.array([summaries[i].normals[j] for i, j in zip(f.tolist(), k[on].tolist())])
+        offsets = np.array([summaries[i].offsets[j] for i, j in zip(f.tolist(), k[on].tolist())])
+        zp = geometry.plane_depth_along_rays(geometry.rays_through(np.asarray(K, np.float64), np.asarray(xy)[on]),
+                                             normals, offsets)
+        z[on] = np.where(np.isfinite(zp), zp, np.nan)
+    return z, k
+
+
+def _prior_points(tracks: KeypointTracks, X: np.ndarray, ok: np.ndarray, world_from_cam: np.ndarray, K: np.ndarray,
+                  hits, summaries, min_views: int, where: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks of ``where [P]`` (those seen in a slow stretch) that the chained poses cannot triangulate (rays under
+    the minimum angle: slow motion, a start with no translation) but seen in ``min_views`` frames or more start at
+    the network planes' depth: the median over their observations of each keypoint's ray taken to its plane.
+    Returns ``(X, ok)`` with those added."""
+    views = np.bincount(tracks.point, minlength=tracks.num_points)
+    want = ~ok & (views >= min_views) & where
+    obs = want[tracks.point]
+    if not obs.any():
+        return X, ok
+    z, _ = keypoint_plane_depths(tracks.frame[obs], tracks.xy[obs], hits, summaries, K)
+    Xc = geometry.rays_through(K, tracks.xy[obs]) * z[:, None]
+    f = tracks.frame[obs]
+    Xw = np.einsum("oij,oj->oi", world_from_cam[f, :3, :3], Xc) + world_from_cam[f, :3, 3]
+    X, ok = X.copy(), ok.copy()
+    pts = tracks.point[obs]
+    good = np.isfinite(Xw).all(1)
+    for p in np.unique(pts[good]):
+        X[p] = np.median(Xw[good & (pts == p)], axis=0)
+        ok[p] = True
+    return X, ok
+
+
 def _agrees_with_chain(pair: PairPrediction, world_from_cam: np.ndarray, max_deg: float) -> bool:
     """Whether a keypoint-posed pair's rotation is within ``max_deg`` of the chained trajectory's between its frames
     (always for the pairs the chain went through, and for the network's). A pair the chain did not take that
@@ -223,7 +362,8 @@ def _rms(r: np.ndarray) -> float:
 
 def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K: np.ndarray,
                   options: BundleOptions | None = None, track_pairs: Sequence[PairPrediction] = (),
-                  refine_focal: bool = False) -> BundleResult:
+                  refine_focal: bool = False, hits: Mapping[tuple[int, int], PlaneHits] | None = None,
+                  summaries: Sequence[FrameSummary] | None = None) -> BundleResult:
     """The chained poses ``world_from_cam [n, 4, 4]`` refined against the keypoint tracks of ``pairs`` and
     ``track_pairs`` (module docstring); camera 0 stays where it is. With ``refine_focal`` the largest group's solve
     also refines the focal length (``BundleResult.K``; the other groups are solved with it). Returns the input
@@ -234,10 +374,7 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     K = np.asarray(K, np.float64)
     n = len(W)
 
-    def nothing(why: str) -> BundleResult:
-        return BundleResult(W.copy(), np.zeros((0, 3)), KeypointTracks(np.zeros(0, int), np.zeros(0, int),
-                                                                       np.zeros((0, 2)), 0),
-                            BundleReport(0, 0, 0, 0, float("nan"), float("nan"), float("nan"), 1.0, why), K.copy())
+    nothing = lambda why: _nothing(W, K, why)  # noqa: E731
 
     if n < 2:
         return nothing("fewer than two frames")
@@ -245,15 +382,73 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     kept_pairs = [p for p, ok in zip(pairs, agree) if ok]
     kept_tracks = [p for p, ok in zip(track_pairs, agree[len(pairs):]) if ok]
     left_out = len(agree) - sum(agree)
-    tracks = keypoint_tracks([*kept_pairs, *kept_tracks])
+    slow = _slow_stretches(pairs, options.rotation_run) if options.rotation_tracks else set()
+    joined = [p if p.evidence is None or p.evidence.source != "keypoints-rotation"
+              else _rotation_matches(p, K, options.rotation_max_px)
+              for p in [*kept_pairs, *kept_tracks]
+              if p.evidence is None or p.evidence.source != "keypoints-rotation" or (p.a, p.b) in slow]
+    tracks = keypoint_tracks(joined, KEYPOINT_ROTATION_SOURCES)
     if tracks.num_points == 0:
         return nothing("no keypoint track (no keypoint-posed pair, or only ambiguous tracks)")
-    cam_from_world = np.linalg.inv(W)
-    X0, ok = _triangulate_tracks(tracks, K, W, cam_from_world, options.min_angle_deg)
+    if not slow:
+        return _adjust_from(W, W, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal, hits, summaries,
+                            slow, left_out)
+    # a slow stretch: the solve starts from no translation there (the network's guess is ten times the baseline on
+    # slow motion) with the tracks it cannot triangulate at the planes' depth, and from the chain as it is with the
+    # tracks it triangulates; the start whose solution explains the tracks better is kept
+    still = _adjust_from(W, _without_rotation_translations(pairs, n, slow), tracks, pairs, kept_pairs, kept_tracks,
+                         K, options, refine_focal, hits, summaries, slow, left_out)
+    chained = _adjust_from(W, W, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal, hits, summaries,
+                           slow, left_out, prior_points=False)
+    best = _better(still, chained, tracks, K, options)
+    return replace(best, report=replace(best.report, slow_pairs=len(slow),
+                                        start="still" if best is still else "chain"))
+
+
+def _better(a: BundleResult, b: BundleResult, tracks: KeypointTracks, K: np.ndarray, options: BundleOptions
+            ) -> BundleResult:
+    """Of two solutions, the one whose poses explain the same tracks better: every track of ``tracks`` triangulated
+    with each solution's poses (first and last frames, as the solve starts), and the median reprojection error over
+    the observations of the tracks both triangulate: ``b`` (the chain's start) must be lower than
+    ``restart_margin`` times ``a``'s (the start with no translation in the slow stretches), a tie keeps ``a``: where
+    the pixels cannot tell (a camera standing still), no motion is the better guess than the network's. With fewer
+    than ``min_multi_view_tracks`` tracks in common, the one that triangulates more."""
+    def fit(result: BundleResult):
+        W = result.world_from_cam
+        X, ok = _triangulate_tracks(tracks, K, W, np.linalg.inv(W), options.min_angle_deg)
+        err = np.linalg.norm(_reprojection(K, np.linalg.inv(W), np.nan_to_num(X), tracks), axis=1)
+        return ok, err
+
+    if not b.report.tracks:
+        return a
+    if not a.report.tracks:
+        return b
+    ok_a, err_a = fit(a)
+    ok_b, err_b = fit(b)
+    common = (ok_a & ok_b)[tracks.point]
+    if (ok_a & ok_b).sum() < options.min_multi_view_tracks:
+        return a if ok_a.sum() >= ok_b.sum() else b
+    return b if np.median(err_b[common]) < options.restart_margin * np.median(err_a[common]) else a
+
+
+def _adjust_from(W: np.ndarray, W0: np.ndarray, tracks: KeypointTracks, pairs, kept_pairs, kept_tracks, K, options,
+                 refine_focal: bool, hits, summaries, slow: set[tuple[int, int]], left_out: int,
+                 prior_points: bool = True) -> BundleResult:
+    """:func:`bundle_adjust` from the start ``W0`` (the chain ``W``, or the chain with the slow stretches' rotation
+    pairs moved by their rotation alone) once its tracks are made; ``prior_points``: the slow stretches' tracks that
+    ``W0`` cannot triangulate start at the planes' depth (else they are left out)."""
+    n = len(W)
+    cam_from_world = np.linalg.inv(W0)
+    X0, ok = _triangulate_tracks(tracks, K, W0, cam_from_world, options.min_angle_deg)
+    if slow and prior_points and hits and summaries is not None:
+        in_slow = np.zeros(n, bool)
+        in_slow[[f for pair in slow for f in pair]] = True
+        X0, ok = _prior_points(tracks, X0, ok, W0, K, hits, summaries, options.prior_min_views,
+                               _points_of(tracks, in_slow[tracks.frame]))
     tracks, X0 = _subset(tracks, ok), X0[ok]
     tracks, X0 = _enough_per_frame(tracks, X0, n, options.min_frame_observations)
     if tracks.num_points == 0:
-        return nothing("no keypoint track seen under the minimum angle")
+        return _nothing(W, K, "no keypoint track seen under the minimum angle")
     group = _track_groups(tracks, n)
     views = np.bincount(tracks.point, minlength=tracks.num_points)
     point_group = np.zeros(tracks.num_points, int)
@@ -266,8 +461,10 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
         tracks, X0 = _subset(tracks, big), X0[big]
         group = _track_groups(tracks, n)
     if tracks.num_points == 0:
-        return nothing(f"no group of {options.min_group_frames} frames or more joined by "
+        return _nothing(W, K, f"no group of {options.min_group_frames} frames or more joined by "
                        f"{options.min_multi_view_tracks} tracks of 3+ frames")
+    prior_z = (keypoint_plane_depths(tracks.frame, tracks.xy, hits, summaries, K)[0]
+               if hits and summaries is not None else None)
     before = _rms(_reprojection(K, cam_from_world, X0, tracks).ravel())
     solved = W.copy()
     X = np.zeros_like(X0)
@@ -276,14 +473,18 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     focal = {}
     for i, label in enumerate(labels[np.argsort(-sizes, kind="stable")]):  # the largest group first
         obs = group[tracks.frame] == label
+        inside = np.flatnonzero((group[:-1] == label) & (group[1:] == label))
+        depth_first = options.scale_from == "depth" or (
+            len(inside) > 0 and sum((a, a + 1) in slow for a in inside.tolist()) > 0.5 * len(inside))
         solution = _solve_group(W, cam_from_world, X0, tracks, obs, kept_pairs, K, options,
-                                refine_focal=refine_focal and i == 0)
+                                refine_focal=refine_focal and i == 0, prior_z=prior_z, depth_first=depth_first)
         if refine_focal and i == 0:
             f0, f1 = 0.5 * (K[0, 0] + K[1, 1]), float(solution[3][0, 0])
             if abs(f1 / f0 - 1) <= options.max_focal_change:
                 K = solution[3]
             else:  # refused: solved again with the focal given
-                solution = _solve_group(W, cam_from_world, X0, tracks, obs, kept_pairs, K, options)
+                solution = _solve_group(W, cam_from_world, X0, tracks, obs, kept_pairs, K, options, prior_z=prior_z,
+                                        depth_first=depth_first)
             focal = {"focal_px_before": float(f0), "focal_px_after": float(K[0, 0])}
         frames_w, X[_points_of(tracks, obs)], keep[obs], _ = solution
         solved[group == label] = frames_w[group == label]
@@ -297,7 +498,9 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     views = np.bincount(kept.point, minlength=kept.num_points)
     kept, X = _subset(kept, views >= 2), X[views >= 2]
     if not kept.num_points:
-        return nothing("every observation was an outlier")
+        return _nothing(W, K, "every observation was an outlier")
+    solved_frame = np.bincount(kept.frame, minlength=n) > 0
+    links = solved_frame[:-1] & solved_frame[1:] & (group[:-1] == group[1:])
     r_px = _reprojection(K, np.linalg.inv(final), X, kept)
     spread = lambda M: float(np.mean(np.linalg.norm(M[:, :3, 3] - M[0, :3, 3], axis=1)))  # noqa: E731
     change = spread(final) / spread(W) if spread(W) > 0 else 1.0
@@ -309,7 +512,14 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
         median_px_after=float(np.median(np.linalg.norm(r_px, axis=1))),
         scale_change=float(change), pairs_left_out=int(left_out),
         groups=int(len(np.unique(group[kept.frame]))), track_pairs=len(kept_tracks),
-        **focal), K)
+        **focal), K, links)
+
+
+def _nothing(W: np.ndarray, K: np.ndarray, why: str) -> BundleResult:
+    """The input unchanged, with why nothing was adjusted."""
+    return BundleResult(W.copy(), np.zeros((0, 3)), KeypointTracks(np.zeros(0, int), np.zeros(0, int),
+                                                                   np.zeros((0, 2)), 0),
+                        BundleReport(0, 0, 0, 0, float("nan"), float("nan"), float("nan"), 1.0, why), K.copy())
 
 
 def _reprojection(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray, tracks: KeypointTracks) -> np.ndarray:
@@ -349,9 +559,11 @@ def _points_of(tracks: KeypointTracks, obs: np.ndarray) -> np.ndarray:
 
 
 def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray, pairs, K, options: BundleOptions,
-                 refine_focal: bool = False):
+                 refine_focal: bool = False, prior_z: np.ndarray | None = None, depth_first: bool = False):
     """One group of frames (the observations ``obs``): Ceres, the outlier cut, Ceres again, then the similarity
-    that puts its first frame where the chain has it and gives it the metres of its keypoint pairs. Returns
+    that puts its first frame where the chain has it and gives it the metres of its keypoint pairs (with
+    ``depth_first``, or without such a pair, of the network planes' depth ``prior_z [O]`` at its observations, where
+    given). Returns
     ``(world_from_cam [n, 4, 4] (the group's frames solved), X [P_group, 3], keep [O_group] bool, K)``, ``K``
     refined by both solves with ``refine_focal``."""
     from seqplanes.fusion.ceres import ceres_bundle_adjust
@@ -379,7 +591,12 @@ def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray,
     frames = np.unique(sub.frame)
     in_group = np.zeros(len(W), bool)
     in_group[frames] = True
-    s = _metric_scale(Wb, W, pairs, in_group)
+    ratio = None
+    if prior_z is not None:
+        z = prior_z[sel[tracks.point]]
+        ok = keep & np.isfinite(z) & (Xc_z > 0)
+        ratio = float(np.median(z[ok] / Xc_z[ok])) if ok.sum() >= options.min_scale_points else None
+    s = ratio if depth_first and ratio is not None and ratio > 0 else _metric_scale(Wb, W, pairs, in_group, ratio)
     f0 = int(frames[0])
     R = W[f0, :3, :3] @ Wb[f0, :3, :3].T
     t = W[f0, :3, 3] - s * R @ Wb[f0, :3, 3]
@@ -389,9 +606,12 @@ def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray,
     return out, s * second.points @ R.T + t, keep, K
 
 
-def _metric_scale(solved: np.ndarray, chained: np.ndarray, pairs, in_group: np.ndarray) -> float:
+def _metric_scale(solved: np.ndarray, chained: np.ndarray, pairs, in_group: np.ndarray,
+                  depth_ratio: float | None = None) -> float:
     """Factor taking the group's solved trajectory (gauge of the solver) to metres: the geometric mean over its
-    keypoint-posed pairs of their baseline ``|t|`` over the solved one; without such a pair, the chain's."""
+    keypoint-posed pairs of their baseline ``|t|`` over the solved one; without such a pair, ``depth_ratio`` (the
+    network planes' depth over the solved points' at their keypoints) where given, else the chain's (whose
+    translations are then the network's)."""
     logs = []
     for p in pairs:
         t = float(np.linalg.norm(np.asarray(p.cam_a_from_cam_b)[:3, 3]))
@@ -401,6 +621,8 @@ def _metric_scale(solved: np.ndarray, chained: np.ndarray, pairs, in_group: np.n
             logs.append(np.log(t / solved_t))
     if logs:
         return float(np.exp(np.mean(logs)))
+    if depth_ratio is not None and np.isfinite(depth_ratio) and depth_ratio > 0:
+        return float(depth_ratio)
     idx = np.flatnonzero(in_group)
     chain = np.linalg.norm(chained[idx, :3, 3] - chained[idx[0], :3, 3], axis=1).sum()
     mine = np.linalg.norm(solved[idx, :3, 3] - solved[idx[0], :3, 3], axis=1).sum()
@@ -446,24 +668,14 @@ def frame_depth_scales(result: BundleResult, hits: Mapping[tuple[int, int], Plan
     tr = result.tracks
     if not len(tr.frame):
         return scales
-    plane_of: dict[tuple[int, float, float], int] = {}
-    for h in hits.values():
-        for frame, xy, k in ((h.a, h.matches.xy_a, h.k_a), (h.b, h.matches.xy_b, h.k_b)):
-            for (x, y), kk in zip(xy.tolist(), np.asarray(k).tolist()):
-                if kk >= 0:
-                    plane_of[(frame, x, y)] = kk
-    k = np.array([plane_of.get((f, x, y), -1) for f, (x, y) in zip(tr.frame.tolist(), tr.xy.tolist())], int)
+    z_plane, k = keypoint_plane_depths(tr.frame, tr.xy, hits, summaries, K)
     on = k >= 0
     if not on.any():
         return scales
-    f, k, xy = tr.frame[on], k[on], tr.xy[on]
+    f, k, z_plane = tr.frame[on], k[on], z_plane[on]
     cam_from_world = np.linalg.inv(result.world_from_cam)
     X = result.points[tr.point[on]]
     z_point = np.einsum("nj,nj->n", cam_from_world[f, 2, :3], X) + cam_from_world[f, 2, 3]
-    rays = geometry.rays_through(np.asarray(K, np.float64), xy)  # z = 1
-    normals = np.array([summaries[i].normals[j] for i, j in zip(f.tolist(), k.tolist())])
-    offsets = np.array([summaries[i].offsets[j] for i, j in zip(f.tolist(), k.tolist())])
-    z_plane = geometry.plane_depth_along_rays(rays, normals, offsets)
     ok = np.isfinite(z_plane) & (z_point > 0)
     ratio = z_point / z_plane
     for i in np.unique(f[ok]):

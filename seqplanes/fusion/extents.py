@@ -24,10 +24,14 @@ class ExtentOptions:
 
     max_depth_m: float = 10.0  # outlines are clipped where the plane is farther than this from the camera
     simplify_m: float = 0.01  # tolerance of the fused world outline, metres
+    # a track whose extent (after the carving) is smaller than this is left out where the pixels were compared
+    # (the multi-view stage ran): such fragments were mostly wrong surfaces (docs/architecture.md); 0: all kept
+    min_area_m2: float = 0.0
 
     def __post_init__(self):
         validate.number(self.max_depth_m, "extent option max_depth_m", low=0, low_open=True)
         validate.number(self.simplify_m, "extent option simplify_m", low=0)
+        validate.number(self.min_area_m2, "extent option min_area_m2", low=0)
 
 
 def plane_basis(normal: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

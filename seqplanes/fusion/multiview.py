@@ -186,15 +186,20 @@ def to_view(image: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray, size: 
     return View(grey=grey, K=g.scale_intrinsics(K, size[0] / W, size[1] / H), world_from_cam=world_from_cam)
 
 
-def trusted_links(pairs: Sequence[PairPrediction], n: int, verified: bool) -> np.ndarray:
+def trusted_links(pairs: Sequence[PairPrediction], n: int, verified: bool,
+                  solved: np.ndarray | None = None) -> np.ndarray:
     """``[n - 1]`` bool: whether the relative pose of frames ``a`` and ``a + 1`` rests on keypoints (a pair posed by
-    keypoints, rotation and translation, spans it). Photometric evidence through a network-posed link is noise at
-    best (HoloLens every 10th frame, v6: scene delta1 0.23 -> 0.12 when every link was used). Unverified
-    predictions (``--poses network``, the oracle's) trust every link: their poses are all there is."""
+    keypoints, rotation and translation, spans it, or the bundle adjustment solved both frames together: ``solved``,
+    ``BundleResult.solved_links``; a slow pan's near-pure rotations get their translations there). Photometric
+    evidence through a network-posed link is noise at best (HoloLens every 10th frame, v6: scene delta1 0.23 -> 0.12
+    when every link was used). Unverified predictions (``--poses network``, the oracle's) trust every link: their
+    poses are all there is."""
     links = np.full(max(n - 1, 0), not verified)
     for p in pairs:
         if p.evidence is not None and p.evidence.source == "keypoints":
             links[min(p.a, p.b):max(p.a, p.b)] = True
+    if solved is not None and len(solved) == len(links):
+        links |= np.asarray(solved, bool)
     return links
 
 
@@ -592,7 +597,8 @@ def _frame(summary: FrameSummary, ref: View, sources: Sequence[View], size, opti
 def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
                      image_of: Callable[[int], np.ndarray], K: np.ndarray, width: int, height: int,
                      options: MultiviewOptions, *, pairs: Sequence[PairPrediction] = (), verified: bool = False,
-                     simplify_px: float = 1.0, min_area_px: float = 4.0, progress=None) -> MultiviewResult:
+                     simplify_px: float = 1.0, min_area_px: float = 4.0, progress=None,
+                     trusted: np.ndarray | None = None) -> MultiviewResult:
     """Refine every frame's planes and segments by multi-view photometric agreement (module docstring), and
     (``rematch``) match the planes of every pair in ``pairs`` by their pixels.
 
@@ -604,6 +610,8 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
         pairs: the pairs of the sequence: a source view is used only through links their keypoints posed
             (:func:`trusted_links`; all when not ``verified``), and with ``rematch`` their plane matches are re-drawn.
         verified: the pairs were verified by keypoints (``SequencePredictions.verified``).
+        trusted: ``[n - 1]`` the links source views may be reached through (default: :func:`trusted_links` of
+            ``pairs``).
     """
     start = time.perf_counter()
     progress = progress or no_progress
@@ -615,7 +623,7 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
     for idx, p in enumerate(pairs):
         by_b.setdefault(max(p.a, p.b), []).append(idx)
     new_pairs = list(pairs)
-    trusted = trusted_links(pairs, n, verified)
+    trusted = trusted_links(pairs, n, verified) if trusted is None else np.asarray(trusted, bool)
     rematched: set[int] = set()
     pixels: dict[int, FramePixels] = {}
     out, fits, tally = [], [], _Tally()

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 from typing import Literal, get_args
 
-Mode = Literal["video", "sparse"]  # trajectories.make_trajectory: adjacent overlap >= 70%, or 10-50%
+# trajectories.make_trajectory: adjacent overlap >= 70%, 10-50%, or a slow hand-held pan (about 1 cm per frame)
+Mode = Literal["video", "sparse", "pan"]
 MODES: tuple[str, ...] = get_args(Mode)
 
 Style = Literal["auto", "procedural", "catalogue"]  # furnish.resolve_style: auto = catalogue when installed

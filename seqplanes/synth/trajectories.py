@@ -35,10 +35,15 @@ class TrajectoryTargets:
     # share of the start views that look down at a table, desk, counter or shelf top from close by (0.5-1.3 m
     # away, the view of a person at a desk) instead of across the room; 0 keeps every earlier trajectory
     near_views: float = 0.0
+    # the slow hand-held pan (mode "pan"): the video path's step (6-20 cm), turn rates (5 deg) and drift of the
+    # point of interest scaled by this, about 1 cm and 0.5 deg per frame, as a person filming a room slowly
+    pan_pace: float = 0.08
 
     def __post_init__(self):
         if not 0.0 <= self.near_views <= 1.0:
             raise ValueError(f"near_views must be in [0, 1], got {self.near_views}")
+        if not 0.0 < self.pan_pace <= 1.0:
+            raise ValueError(f"pan_pace must be in (0, 1], got {self.pan_pace}")
 
 
 DEFAULT_TARGETS = TrajectoryTargets()
@@ -206,11 +211,13 @@ def _angle_diff(a: float, b: float) -> float:
 
 
 def video_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int, n_frames: int,
-                     rng: np.random.Generator, targets: TrajectoryTargets = DEFAULT_TARGETS) -> np.ndarray:
+                     rng: np.random.Generator, targets: TrajectoryTargets = DEFAULT_TARGETS,
+                     pace: float = 1.0) -> np.ndarray:
     """A smooth hand-held scan ``[n, 4, 4]`` (world_from_cam): the camera walks with momentum through free space
     while looking at a slowly drifting point of interest inside the room (as a person scanning a room does);
     heading and tilt turn at bounded rates, and the step shrinks until the adjacent probe overlap is at least
-    ``targets.video_min_overlap``."""
+    ``targets.video_min_overlap``. ``pace`` scales the step, the turn rates and the drift of the point of interest
+    (``targets.pan_pace`` for a slow pan; 1 draws exactly the paths it always drew)."""
     Kp, pw, ph = _probe(K, width, height, targets.probe_width)
     T, (p, yaw, pitch, roll) = random_view(room, renderer, K, width, height, rng, targets)
     poses = [T]
@@ -220,8 +227,8 @@ def video_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: i
     centre = np.array([*poly.mean(axis=0), 1.0])
     look = p + fwd * min(2.5, float(np.median(depth_prev)) * 0.7)  # the point of interest
     move_dir = yaw + rng.choice([-1, 1]) * rng.uniform(0.5, 2.0)  # walk across the view, not into it
-    speed = rng.uniform(0.06, 0.2)
-    max_turn = 0.09  # rad per frame
+    speed = rng.uniform(0.06, 0.2) * pace
+    max_turn = 0.09 * pace  # rad per frame
     while len(poses) < n_frames:
         accepted = False
         scale = 1.0
@@ -233,12 +240,12 @@ def video_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: i
             p2 = p + np.array([math.cos(md) * step, math.sin(md) * step, rng.normal(0, 0.005)])
             p2[2] = np.clip(p2[2], *targets.height_range)
             # the point of interest drifts, pulled gently towards the middle of the room
-            look2 = look + rng.normal(0, 0.06, 3) * scale + 0.03 * (centre - look)
+            look2 = look + rng.normal(0, 0.06, 3) * scale * pace + 0.03 * pace * (centre - look)
             to = look2 - p2
             want_yaw = math.atan2(to[1], to[0])
             want_pitch = float(np.clip(math.atan2(to[2], float(np.linalg.norm(to[:2]))), -0.6, 0.2))
             y2 = yaw + float(np.clip(_angle_diff(want_yaw, yaw), -max_turn, max_turn)) * scale
-            pi2 = pitch + float(np.clip(want_pitch - pitch, -0.04, 0.04)) * scale
+            pi2 = pitch + float(np.clip(want_pitch - pitch, -0.04 * pace, 0.04 * pace)) * scale
             r2 = float(np.clip(0.9 * roll + rng.normal(0, 0.005), -0.12, 0.12))
             if not room.free(p2[None])[0]:
                 scale = max(scale * 0.7, 0.2)
@@ -260,7 +267,7 @@ def video_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: i
             break
         if not accepted:  # cornered: turn on the spot a little (still smooth, overlap checked)
             for _ in range(20):
-                y2 = yaw + rng.uniform(-0.08, 0.08)
+                y2 = yaw + rng.uniform(-0.08, 0.08) * pace
                 T2 = camera_pose(p, y2, pitch, roll)
                 d2 = renderer.probe(T2, Kp, pw, ph)
                 ov = pair_overlap(depth_prev, d2[0], Kp, relative_pose(poses[-1], T2))
@@ -347,9 +354,11 @@ def sparse_trajectory(room: Room, renderer: RoomRenderer, K: np.ndarray, width: 
 def make_trajectory(mode: options.Mode, room: Room, renderer: RoomRenderer, K: np.ndarray, width: int, height: int,
                     n_frames: int, rng: np.random.Generator,
                     targets: TrajectoryTargets = DEFAULT_TARGETS) -> np.ndarray:
-    """``video_trajectory`` or ``sparse_trajectory`` by ``mode``."""
+    """``video_trajectory`` (``pan``: at ``targets.pan_pace``) or ``sparse_trajectory`` by ``mode``."""
     if mode == "video":
         return video_trajectory(room, renderer, K, width, height, n_frames, rng, targets)
+    if mode == "pan":
+        return video_trajectory(room, renderer, K, width, height, n_frames, rng, targets, pace=targets.pan_pace)
     if mode == "sparse":
         return sparse_trajectory(room, renderer, K, width, height, n_frames, rng, targets)
     raise ValueError(f"trajectory mode must be one of {MODES}, got {mode!r}")
