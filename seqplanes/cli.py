@@ -701,7 +701,9 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
         if "carved" in tr:
             lines.append(f"  free space: {tr.get('seen_through_dropped', 0)} plane tracks the frames around them see "
                          f"through left out; {tr['carved']} cut where they are seen through "
-                         f"({100 * tr['carved_area_share']:.0f}% of their area, {tr['carved_away']} cut whole)")
+                         f"({100 * tr['carved_area_share']:.0f}% of their area, {tr['carved_away']} cut whole)"
+                         + (f"; {tr['small_dropped']} fragments under the minimum area left out"
+                            if tr.get("small_dropped") else ""))
     tex = report.texture
     if tex is not None and tex["planes"]:
         lines.append(f"  textures: {tex['planes']} planes in a {tex['atlas'][0]}x{tex['atlas'][1]} atlas, median "

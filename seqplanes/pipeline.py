@@ -54,7 +54,14 @@ from seqplanes.fusion.scale import consistent_scales
 from seqplanes.fusion.summary import summarize_frame
 from seqplanes.fusion.texture import TextureOptions, texture_planes
 from seqplanes.fusion.tracks import build_tracks, pair_partners
-from seqplanes.fusion.visibility import Carver, VisibilityOptions, depth_map, drop_see_through, drop_single_frame
+from seqplanes.fusion.visibility import (
+    Carver,
+    VisibilityOptions,
+    depth_map,
+    drop_see_through,
+    drop_single_frame,
+    drop_small,
+)
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import (
     FramePlanes,
@@ -523,9 +530,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
                 t for t in plane_tracks if tuple(t.observations) not in carve.emptied)]
     small_dropped = None
     if "multiview" in extra and options.extent.min_area_m2 > 0:  # fragments the pixels left too small to trust
-        kept = [t for t in plane_tracks if t.area_m2 >= options.extent.min_area_m2]
-        small_dropped = len(plane_tracks) - len(kept)
-        plane_tracks = [replace(t, track_id=i) for i, t in enumerate(kept)]
+        plane_tracks, small_dropped = drop_small(plane_tracks, summaries, options.extent.min_area_m2)
     if "multiview" in extra:
         plane_tracks = track_sources(plane_tracks, summaries)
         extra["multiview"]["tracks_from_pixels"] = sum(t.source == "pixels" for t in plane_tracks)

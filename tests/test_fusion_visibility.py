@@ -132,3 +132,24 @@ def test_carving_cuts_the_part_of_an_extent_the_other_frames_see_through():
     wall_extent = shapely.Polygon(np.column_stack([wall_corners @ a, wall_corners @ b]))
     kept = Carver(summaries, POSES, VisibilityOptions(carve=True))(((0, 1),), wall_extent, wall_basis)
     assert kept.area >= 0.99 * wall_extent.area
+
+
+def test_small_tracks_are_dropped_only_where_the_pixels_judged_them():
+    """A track whose extent is under ``min_area_m2`` goes when one of its frames was scored by the multi-view stage;
+    a large one stays, and so does a small one seen only in frames nothing judged (the kept are renumbered)."""
+    from seqplanes.fusion.visibility import drop_small
+    from seqplanes.types import PlaneTrack
+
+    wall = [_in_camera(WALL, POSES[i]) for i in range(5)]
+    frames = [_frame([(*wall[i], (0, W))], zncc=[0.8] if i < 3 else None) for i in range(5)]
+
+    def track(i, obs, area):
+        return PlaneTrack(i, WALL[0], WALL[1], obs, np.zeros((3, 3)), np.array([[0, 1, 2]]), np.zeros(3, np.uint8),
+                          area)
+
+    big, small, unjudged = track(0, ((0, 0), (1, 0)), 2.0), track(1, ((1, 0), (4, 0)), 0.05), \
+        track(2, ((3, 0), (4, 0)), 0.05)
+    kept, dropped = drop_small([big, small, unjudged], frames, 0.1)
+    assert dropped == 1 and [t.observations for t in kept] == [big.observations, unjudged.observations]
+    assert [t.track_id for t in kept] == [0, 1]
+    assert drop_small([big, small, unjudged], frames, 0.01) == ([big, small, unjudged], 0)

@@ -24,9 +24,10 @@ class ExtentOptions:
 
     max_depth_m: float = 10.0  # outlines are clipped where the plane is farther than this from the camera
     simplify_m: float = 0.01  # tolerance of the fused world outline, metres
-    # a track whose extent (after the carving) is smaller than this is left out where the pixels were compared
-    # (the multi-view stage ran): such fragments were mostly wrong surfaces (docs/architecture.md); 0: all kept
-    min_area_m2: float = 0.0
+    # a track whose extent (after the carving) is smaller than this is left out where the multi-view stage scored one
+    # of its frames (fusion.visibility.drop_small): such fragments were mostly wrong surfaces in front of others
+    # (docs/architecture.md, "Small tracks"); 0: all kept
+    min_area_m2: float = 0.1
 
     def __post_init__(self):
         validate.number(self.max_depth_m, "extent option max_depth_m", low=0, low_open=True)

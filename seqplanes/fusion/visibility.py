@@ -15,14 +15,14 @@ fusion's visibility test, e.g. Merrell et al., ICCV 2007, applied to planes).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
 
 from seqplanes import geometry, validate
 from seqplanes.fusion.summary import sample_outline
-from seqplanes.types import FrameSummary, TrackPlane
+from seqplanes.types import FrameSummary, PlaneTrack, TrackPlane
 
 
 @dataclass(frozen=True)
@@ -158,6 +158,17 @@ def drop_single_frame(merged: Sequence[TrackPlane], summaries: Sequence[FrameSum
     0.917 / 37."""
     kept = [t for t in merged if len(t.observations) > 1 or not _scored(summaries[t.observations[0][0]])]
     return kept, len(merged) - len(kept)
+
+
+def drop_small(tracks: Sequence[PlaneTrack], summaries: Sequence[FrameSummary], min_area_m2: float
+               ) -> tuple[list[PlaneTrack], int]:
+    """The tracks (with their extents, after the carving) without those smaller than ``min_area_m2`` that have an
+    observation in a frame the multi-view stage scored: fragments its pixels were compared with and left that small
+    were mostly wrong surfaces in front of others (docs/architecture.md). Where no frame was scored (poses too
+    uncertain) nothing judged them, and they stay. ``(kept, dropped)``, the kept renumbered."""
+    kept = [t for t in tracks if t.area_m2 >= min_area_m2
+            or not any(_scored(summaries[f]) for f, _ in t.observations)]
+    return [replace(t, track_id=i) for i, t in enumerate(kept)], len(tracks) - len(kept)
 
 
 class Carver:
