@@ -269,6 +269,7 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     "no rotation tracks": {"bundle": {"rotation_tracks": False}},
     "scale from depth": {"bundle": {"scale_from": "depth"}},
     "rotation run 6": {"bundle": {"rotation_run": 6}},
+    "multiview offsets 16": {"multiview": {"offsets": (1, 2, 3, 4, 6, 8, 12, 16)}},
     **{f"min area {a}": {"extent": {"min_area_m2": a}} for a in (0, 0.05, 0.1, 0.15, 0.2)},
     "no bundle, no multiview": {"bundle": {"enabled": False}, "multiview": {"enabled": False}},
 }

@@ -46,7 +46,8 @@ class MultiviewOptions:
 
     enabled: bool = True
     width: int = 320  # working resolution (pixels across; the height follows the aspect)
-    offsets: tuple[int, ...] = (1, 2, 3, 4, 6, 8)  # candidate source frames i +- k, nearest first
+    # candidate source frames i +- k, nearest first (12 and 16: a slow pan's nearer frames are under min_baseline)
+    offsets: tuple[int, ...] = (1, 2, 3, 4, 6, 8, 12, 16)
     max_views: int = 4  # source views per frame (the best two of them vote per pixel)
     min_views: int = 2  # a frame with fewer keeps its network planes (one view cannot outvote an occlusion)
     min_baseline: float = 0.03  # source baseline / typical plane depth of the frame, at least
