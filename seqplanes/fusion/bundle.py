@@ -22,9 +22,10 @@ Slow hand-held motion (about 1 cm between frames at 2 m) makes most adjacent pai
 ``keypoints-rotation``: the keypoint rotation, the network's translation, which is then several times the true
 baseline in a random direction). In a slow stretch (``rotation_run`` or more such pairs in a row) their matches join
 the tracks too (those the rotation alone moves within ``rotation_max_px``), a track the chained poses cannot
-triangulate starts at the network planes' depth, and the solve runs from two starts, the chain with those pairs
-moved by their rotation alone and the chain as it is, keeping the solution that explains the tracks better
-(:func:`_better`); a group made mostly of slow stretches takes its metres from the network planes' depth at its
+triangulate may start at the network planes' depth, and the solve runs from three starts, the chain with those
+pairs moved by their rotation alone (without and with those prior points) and the chain as it is, keeping the one
+with the fewest assumptions unless another explains the tracks clearly better (:func:`_better`); a group made
+mostly of slow stretches takes its metres from the network planes' depth at its
 points, as the baselines are too short for the pairs' own scale. An isolated near-pure rotation (a pause between
 pairs that carry the translation) is left out as before.
 
@@ -88,8 +89,9 @@ class BundleOptions:
     rotation_run: int = 3  # ... in runs of at least this many consecutive adjacent ones (a slow stretch)
     rotation_max_px: float = 3.0  # ... their matches that the rotation alone moves within this of each other
     prior_min_views: int = 3
-    # with a slow stretch the solve runs from two starts: the chain's start is kept only when its poses explain the
-    # tracks with a median error below this times the other's (a tie keeps the start with no translation there)
+    # with a slow stretch the solve runs from three starts: a later one (with prior points, then the chain's) is kept
+    # only when its poses explain the tracks with a median error below this times the one before (a tie keeps the
+    # start with no translation there and no prior points)
     restart_margin: float = 0.95
     # a group's metres: "pairs" (the geometric mean of its keypoint pairs' |t|; the planes' depth at its points for
     # a group without such pairs or one mostly of slow stretches, whose short baselines keypoints cannot measure), or
@@ -151,7 +153,9 @@ class BundleReport:
     focal_px_before: float | None = None  # with refine_focal: the focal length given (mean of fx, fy) ...
     focal_px_after: float | None = None  # ... and the one used after (the given one where the refinement was refused)
     slow_pairs: int = 0  # near-pure rotation pairs in slow stretches whose matches joined the tracks
-    start: str = "chain"  # where the kept solve started: "chain", or "still" (slow stretches moved by rotation alone)
+    # where the kept solve started: "chain", "still" (slow stretches moved by rotation alone) or "still+depth" (the
+    # same, the tracks it cannot triangulate at the planes' depth)
+    start: str = "chain"
 
 
 @dataclass(frozen=True)
@@ -394,25 +398,33 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
         return _adjust_from(W, W, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal, hits, summaries,
                             slow, left_out)
     # a slow stretch: the solve starts from no translation there (the network's guess is ten times the baseline on
-    # slow motion) with the tracks it cannot triangulate at the planes' depth, and from the chain as it is with the
-    # tracks it triangulates; the start whose solution explains the tracks better is kept
-    still = _adjust_from(W, _without_rotation_translations(pairs, n, slow), tracks, pairs, kept_pairs, kept_tracks,
-                         K, options, refine_focal, hits, summaries, slow, left_out)
-    chained = _adjust_from(W, W, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal, hits, summaries,
-                           slow, left_out, prior_points=False)
-    best = _better(still, chained, tracks, K, options)
-    return replace(best, report=replace(best.report, slow_pairs=len(slow),
-                                        start="still" if best is still else "chain"))
+    # slow motion), once with the tracks that start cannot triangulate at the planes' depth, and from the chain as it
+    # is; the fewest assumptions are kept unless another start explains the tracks clearly better
+    W_still = _without_rotation_translations(pairs, n, slow)
+    starts = {
+        "still": _adjust_from(W, W_still, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal, hits,
+                              summaries, slow, left_out, prior_points=False),
+        "still+depth": _adjust_from(W, W_still, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal,
+                                    hits, summaries, slow, left_out),
+        "chain": _adjust_from(W, W, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal, hits,
+                              summaries, slow, left_out, prior_points=False),
+    }
+    name = "still"  # in this order, each later start must explain the tracks clearly better to be kept
+    for other in ("still+depth", "chain"):
+        if _better(starts[name], starts[other], tracks, K, options) is starts[other]:
+            name = other
+    best = starts[name]
+    return replace(best, report=replace(best.report, slow_pairs=len(slow), start=name))
 
 
 def _better(a: BundleResult, b: BundleResult, tracks: KeypointTracks, K: np.ndarray, options: BundleOptions
             ) -> BundleResult:
     """Of two solutions, the one whose poses explain the same tracks better: every track of ``tracks`` triangulated
     with each solution's poses (first and last frames, as the solve starts), and the median reprojection error over
-    the observations of the tracks both triangulate: ``b`` (the chain's start) must be lower than
-    ``restart_margin`` times ``a``'s (the start with no translation in the slow stretches), a tie keeps ``a``: where
-    the pixels cannot tell (a camera standing still), no motion is the better guess than the network's. With fewer
-    than ``min_multi_view_tracks`` tracks in common, the one that triangulates more."""
+    the observations of the tracks both triangulate: ``b`` (the start with more assumptions: prior points, or the
+    network's translations) must be lower than ``restart_margin`` times ``a``'s, a tie keeps ``a``: where the pixels
+    cannot tell (a camera standing still), no motion and no invented depth are the better guess. With fewer than
+    ``min_multi_view_tracks`` tracks in common, the one that triangulates more."""
     def fit(result: BundleResult):
         W = result.world_from_cam
         X, ok = _triangulate_tracks(tracks, K, W, np.linalg.inv(W), options.min_angle_deg)
