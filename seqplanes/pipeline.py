@@ -471,6 +471,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
             world_from_cam, summaries, bundle_report, K, solved_links = _bundle(world_from_cam, pairs, predictions,
                                                                                 summaries, options.bundle)
         extra["bundle"] = asdict(bundle_report)
+    # the links whose relative pose rests on keypoints (the multi-view stage's source views and the free space's judges)
+    trusted = trusted_links(pairs, n, predictions.verified, solved_links)
     rematched: frozenset = frozenset()
     points_layer = (None, None)
     if options.multiview.enabled and frames is not None and predictions.predictor not in GROUND_TRUTH_PREDICTORS:
@@ -479,8 +481,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
                 summaries, world_from_cam, lambda i: frames.images[i], K, predictions.width,
                 predictions.height, options.multiview, pairs=pairs, verified=predictions.verified,
                 simplify_px=predictions.options.get("simplify_px", 1.0),
-                min_area_px=predictions.options.get("min_outline_px", 4.0), progress=progress,
-                trusted=trusted_links(pairs, n, predictions.verified, solved_links))
+                min_area_px=predictions.options.get("min_outline_px", 4.0), progress=progress, trusted=trusted)
         summaries, pairs, rematched = mv.summaries, mv.pairs, mv.rematched
         points_layer = (mv.points, mv.point_colors)
         extra["multiview"] = asdict(mv.report)
@@ -507,8 +508,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
                                                    depth_ratio=options.merge.unconfirmed_depth_ratio)
     see_through = single_dropped = None
     free_space = options.visibility.enabled and "multiview" in extra
-    if free_space:  # the frames' depth maps and trusted links, for the free-space test and the carving
-        trusted = trusted_links(pairs, n, predictions.verified, solved_links)
+    if free_space:  # the frames' depth maps, for the free-space test and the carving
         maps = [depth_map(s, options.visibility.grid) for s in summaries]
         with timings.section("tracks"):
             merged, see_through = drop_see_through(merged, summaries, world_from_cam, options.visibility, trusted,

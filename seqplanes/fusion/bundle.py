@@ -300,33 +300,40 @@ def _without_rotation_translations(pairs: Sequence[PairPrediction], n: int, whic
     return chain_poses([still(p) for p in pairs], n)
 
 
-def keypoint_plane_depths(frame: np.ndarray, xy: np.ndarray, hits: Mapping[tuple[int, int], PlaneHits],
-                          summaries: Sequence[FrameSummary], K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(z [O], k [O])``: the depth of the frame plane each keypoint observation ``(frame[o], xy[o])`` falls in
-    (its pair's plane hits; the network's, or the frame's planes as they are now) and that plane's index; NaN and
-    -1 where the keypoint is on no plane."""
-    plane_of: dict[tuple[int, float, float], int] = {}
-    for h in hits.values():
-        for f, pix, k in ((h.a, h.matches.xy_a, h.k_a), (h.b, h.matches.xy_b, h.k_b)):
-            for (x, y), kk in zip(pix.tolist(), np.asarray(k).tolist()):
-                if kk >= 0:
-                    plane_of[(f, x, y)] = kk
-    k = np.array([plane_of.get((f, x, y), -1) for f, (x, y) in zip(np.asarray(frame).tolist(),
-                                                                    np.asarray(xy).tolist())], int)
-    z = np.full(len(k), np.nan)
-    on = np.flatnonzero(k >= 0)
-    if len(on):
-        f = np.asarray(frame)[on]
-        normals = np.array([summaries[i].normals[j] for i, j in zip(f.tolist(), k[on].tolist())])
-        offsets = np.array([summaries[i].offsets[j] for i, j in zip(f.tolist(), k[on].tolist())])
-        zp = geometry.plane_depth_along_rays(geometry.rays_through(np.asarray(K, np.float64), np.asarray(xy)[on]),
-                                             normals, offsets)
-        z[on] = np.where(np.isfinite(zp), zp, np.nan)
-    return z, k
+class PlaneDepths:
+    """The depth of the frame plane each keypoint falls in (its pairs' plane hits; the network's planes, or the
+    frames' planes as given in ``summaries``). The keypoint-to-plane table is made once, on the first call."""
+
+    def __init__(self, hits: Mapping[tuple[int, int], PlaneHits], summaries: Sequence[FrameSummary],
+                 K: np.ndarray):
+        self.hits, self.summaries, self.K = hits, summaries, np.asarray(K, np.float64)
+        self._plane_of: dict[tuple[int, float, float], int] | None = None
+
+    def __call__(self, frame: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(z [O], k [O])`` of the observations ``(frame[o], xy[o])``: the depth of the plane each falls in and
+        that plane's index; NaN and -1 where the keypoint is on no plane."""
+        if self._plane_of is None:
+            self._plane_of = {}
+            for h in self.hits.values():
+                for f, pix, k in ((h.a, h.matches.xy_a, h.k_a), (h.b, h.matches.xy_b, h.k_b)):
+                    for (x, y), kk in zip(pix.tolist(), np.asarray(k).tolist()):
+                        if kk >= 0:
+                            self._plane_of[(f, x, y)] = kk
+        k = np.array([self._plane_of.get((f, x, y), -1) for f, (x, y) in zip(np.asarray(frame).tolist(),
+                                                                              np.asarray(xy).tolist())], int)
+        z = np.full(len(k), np.nan)
+        on = np.flatnonzero(k >= 0)
+        if len(on):
+            f = np.asarray(frame)[on]
+            normals = np.array([self.summaries[i].normals[j] for i, j in zip(f.tolist(), k[on].tolist())])
+            offsets = np.array([self.summaries[i].offsets[j] for i, j in zip(f.tolist(), k[on].tolist())])
+            zp = geometry.plane_depth_along_rays(geometry.rays_through(self.K, np.asarray(xy)[on]), normals, offsets)
+            z[on] = np.where(np.isfinite(zp), zp, np.nan)
+        return z, k
 
 
 def _prior_points(tracks: KeypointTracks, X: np.ndarray, ok: np.ndarray, world_from_cam: np.ndarray, K: np.ndarray,
-                  hits, summaries, min_views: int, where: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                  depths: PlaneDepths, min_views: int, where: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Tracks of ``where [P]`` (those seen in a slow stretch) that the chained poses cannot triangulate (rays under
     the minimum angle: slow motion, a start with no translation) but seen in ``min_views`` frames or more start at
     the network planes' depth: the median over their observations of each keypoint's ray taken to its plane.
@@ -336,7 +343,7 @@ def _prior_points(tracks: KeypointTracks, X: np.ndarray, ok: np.ndarray, world_f
     obs = want[tracks.point]
     if not obs.any():
         return X, ok
-    z, _ = keypoint_plane_depths(tracks.frame[obs], tracks.xy[obs], hits, summaries, K)
+    z, _ = depths(tracks.frame[obs], tracks.xy[obs])
     Xc = geometry.rays_through(K, tracks.xy[obs]) * z[:, None]
     f = tracks.frame[obs]
     Xw = np.einsum("oij,oj->oi", world_from_cam[f, :3, :3], Xc) + world_from_cam[f, :3, 3]
@@ -387,75 +394,105 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     kept_tracks = [p for p, ok in zip(track_pairs, agree[len(pairs):]) if ok]
     left_out = len(agree) - sum(agree)
     slow = _slow_stretches(pairs, options.rotation_run) if options.rotation_tracks else set()
-    joined = [p if p.evidence is None or p.evidence.source != "keypoints-rotation"
-              else _rotation_matches(p, K, options.rotation_max_px)
-              for p in [*kept_pairs, *kept_tracks]
-              if p.evidence is None or p.evidence.source != "keypoints-rotation" or (p.a, p.b) in slow]
-    tracks = keypoint_tracks(joined, KEYPOINT_ROTATION_SOURCES)
+    tracks = keypoint_tracks(_track_sources([*kept_pairs, *kept_tracks], slow, K, options.rotation_max_px),
+                             KEYPOINT_ROTATION_SOURCES)
     if tracks.num_points == 0:
         return nothing("no keypoint track (no keypoint-posed pair, or only ambiguous tracks)")
+    problem = _Problem(W, K, options, tracks, tuple(pairs), tuple(kept_pairs), tuple(kept_tracks), refine_focal,
+                       PlaneDepths(hits, summaries, K) if hits and summaries is not None else None, slow, left_out)
     if not slow:
-        return _adjust_from(W, W, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal, hits, summaries,
-                            slow, left_out)
+        return _adjust_from(problem, W)
     # a slow stretch: the solve starts from no translation there (the network's guess is ten times the baseline on
     # slow motion), once with the tracks that start cannot triangulate at the planes' depth, and from the chain as it
     # is; the fewest assumptions are kept unless another start explains the tracks clearly better
     W_still = _without_rotation_translations(pairs, n, slow)
-    starts = {
-        "still": _adjust_from(W, W_still, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal, hits,
-                              summaries, slow, left_out, prior_points=False),
-        "still+depth": _adjust_from(W, W_still, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal,
-                                    hits, summaries, slow, left_out),
-        "chain": _adjust_from(W, W, tracks, pairs, kept_pairs, kept_tracks, K, options, refine_focal, hits,
-                              summaries, slow, left_out, prior_points=False),
-    }
+    starts = {"still": _adjust_from(problem, W_still, prior_points=False),
+              "still+depth": _adjust_from(problem, W_still),
+              "chain": _adjust_from(problem, W, prior_points=False)}
+    fits = {name: _fit(problem, result) for name, result in starts.items()}
     name = "still"  # in this order, each later start must explain the tracks clearly better to be kept
     for other in ("still+depth", "chain"):
-        if _better(starts[name], starts[other], tracks, K, options) is starts[other]:
+        if _better(problem, fits[name], fits[other]):
             name = other
     best = starts[name]
     return replace(best, report=replace(best.report, slow_pairs=len(slow), start=name))
 
 
-def _better(a: BundleResult, b: BundleResult, tracks: KeypointTracks, K: np.ndarray, options: BundleOptions
-            ) -> BundleResult:
-    """Of two solutions, the one whose poses explain the same tracks better: every track of ``tracks`` triangulated
-    with each solution's poses (first and last frames, as the solve starts), and the median reprojection error over
-    the observations of the tracks both triangulate: ``b`` (the start with more assumptions: prior points, or the
-    network's translations) must be lower than ``restart_margin`` times ``a``'s, a tie keeps ``a``: where the pixels
-    cannot tell (a camera standing still), no motion and no invented depth are the better guess. With fewer than
-    ``min_multi_view_tracks`` tracks in common, the one that triangulates more."""
-    def fit(result: BundleResult):
-        W = result.world_from_cam
-        X, ok = _triangulate_tracks(tracks, K, W, np.linalg.inv(W), options.min_angle_deg)
-        err = np.linalg.norm(_reprojection(K, np.linalg.inv(W), np.nan_to_num(X), tracks), axis=1)
-        return ok, err
-
-    if not b.report.tracks:
-        return a
-    if not a.report.tracks:
-        return b
-    ok_a, err_a = fit(a)
-    ok_b, err_b = fit(b)
-    common = (ok_a & ok_b)[tracks.point]
-    if (ok_a & ok_b).sum() < options.min_multi_view_tracks:
-        return a if ok_a.sum() >= ok_b.sum() else b
-    return b if np.median(err_b[common]) < options.restart_margin * np.median(err_a[common]) else a
+def _track_sources(pairs: Sequence[PairPrediction], slow: set[tuple[int, int]], K: np.ndarray, max_px: float
+                   ) -> list[PairPrediction]:
+    """The pairs whose matches make the tracks: the keypoint-posed and track pairs, and the near-pure rotation pairs
+    of the slow stretches ``slow`` with their matches the rotation explains (:func:`_rotation_matches`)."""
+    out = []
+    for p in pairs:
+        if p.evidence is None or p.evidence.source != "keypoints-rotation":
+            out.append(p)
+        elif (p.a, p.b) in slow:
+            out.append(_rotation_matches(p, K, max_px))
+    return out
 
 
-def _adjust_from(W: np.ndarray, W0: np.ndarray, tracks: KeypointTracks, pairs, kept_pairs, kept_tracks, K, options,
-                 refine_focal: bool, hits, summaries, slow: set[tuple[int, int]], left_out: int,
-                 prior_points: bool = True) -> BundleResult:
-    """:func:`bundle_adjust` from the start ``W0`` (the chain ``W``, or the chain with the slow stretches' rotation
-    pairs moved by their rotation alone) once its tracks are made; ``prior_points``: the slow stretches' tracks that
-    ``W0`` cannot triangulate start at the planes' depth (else they are left out)."""
+@dataclass(frozen=True)
+class _Problem:
+    """What every start of one bundle adjustment shares (:func:`bundle_adjust`)."""
+
+    W: np.ndarray  # [n, 4, 4] the chained poses (where groups are placed, and the chain's start)
+    K: np.ndarray
+    options: BundleOptions
+    tracks: KeypointTracks  # all tracks, before a start's triangulation keeps its own
+    pairs: tuple[PairPrediction, ...]
+    kept_pairs: tuple[PairPrediction, ...]  # the pairs that agree with the chain
+    kept_tracks: tuple[PairPrediction, ...]  # the track pairs that do
+    refine_focal: bool
+    depths: PlaneDepths | None  # the network planes' depth at keypoints (None: no plane hits given)
+    slow: set[tuple[int, int]]  # the pairs of the slow stretches
+    left_out: int  # pairs left out for disagreeing with the chain
+
+
+def _fit(problem: _Problem, result: BundleResult) -> tuple[np.ndarray, np.ndarray] | None:
+    """How a solution's poses explain all tracks of ``problem``: ``(ok [P], error [O] px)``, each track triangulated
+    from its first and last frames with those poses (as a start does); None for a solution that solved nothing."""
+    if not result.report.tracks:
+        return None
+    cam_from_world = np.linalg.inv(result.world_from_cam)
+    tracks, K = problem.tracks, problem.K
+    X, ok = _triangulate_tracks(tracks, K, result.world_from_cam, cam_from_world, problem.options.min_angle_deg)
+    return ok, np.linalg.norm(_reprojection(K, cam_from_world, np.nan_to_num(X), tracks), axis=1)
+
+
+def _better(problem: _Problem, a, b) -> bool:
+    """Whether the solution of fit ``b`` (:func:`_fit`; the start with more assumptions: prior points, or the
+    network's translations) explains the same tracks better than that of ``a``: the median reprojection error over
+    the observations of the tracks both triangulate must be lower than ``restart_margin`` times ``a``'s, so a tie
+    keeps ``a``: where the pixels cannot tell (a camera standing still), no motion and no invented depth are the
+    better guess. With fewer than ``min_multi_view_tracks`` tracks in common, the one that triangulates more wins
+    (``a`` on a tie); a solution that solved nothing loses."""
+    if b is None:
+        return False
+    if a is None:
+        return True
+    (ok_a, err_a), (ok_b, err_b) = a, b
+    both = ok_a & ok_b
+    if both.sum() < problem.options.min_multi_view_tracks:
+        return ok_b.sum() > ok_a.sum()
+    common = both[problem.tracks.point]
+    return bool(np.median(err_b[common]) < problem.options.restart_margin * np.median(err_a[common]))
+
+
+def _adjust_from(problem: _Problem, W0: np.ndarray, prior_points: bool = True) -> BundleResult:
+    """:func:`bundle_adjust` of ``problem`` from the start ``W0`` (the chain, or the chain with the slow stretches'
+    rotation pairs moved by their rotation alone); ``prior_points``: the slow stretches' tracks that ``W0`` cannot
+    triangulate start at the planes' depth (else they are left out)."""
+    W, K, options, tracks, slow = problem.W, problem.K, problem.options, problem.tracks, problem.slow
+    kept_pairs, kept_tracks, pairs, refine_focal = problem.kept_pairs, problem.kept_tracks, problem.pairs, \
+        problem.refine_focal
+    left_out, depths = problem.left_out, problem.depths
     n = len(W)
     cam_from_world = np.linalg.inv(W0)
     X0, ok = _triangulate_tracks(tracks, K, W0, cam_from_world, options.min_angle_deg)
-    if slow and prior_points and hits and summaries is not None:
+    if slow and prior_points and problem.depths is not None:
         in_slow = np.zeros(n, bool)
         in_slow[[f for pair in slow for f in pair]] = True
-        X0, ok = _prior_points(tracks, X0, ok, W0, K, hits, summaries, options.prior_min_views,
+        X0, ok = _prior_points(tracks, X0, ok, W0, K, problem.depths, options.prior_min_views,
                                _points_of(tracks, in_slow[tracks.frame]))
     tracks, X0 = _subset(tracks, ok), X0[ok]
     tracks, X0 = _enough_per_frame(tracks, X0, n, options.min_frame_observations)
@@ -475,8 +512,6 @@ def _adjust_from(W: np.ndarray, W0: np.ndarray, tracks: KeypointTracks, pairs, k
     if tracks.num_points == 0:
         return _nothing(W, K, f"no group of {options.min_group_frames} frames or more joined by "
                        f"{options.min_multi_view_tracks} tracks of 3+ frames")
-    prior_z = (keypoint_plane_depths(tracks.frame, tracks.xy, hits, summaries, K)[0]
-               if hits and summaries is not None else None)
     before = _rms(_reprojection(K, cam_from_world, X0, tracks).ravel())
     solved = W.copy()
     X = np.zeros_like(X0)
@@ -489,13 +524,13 @@ def _adjust_from(W: np.ndarray, W0: np.ndarray, tracks: KeypointTracks, pairs, k
         depth_first = options.scale_from == "depth" or (
             len(inside) > 0 and sum((a, a + 1) in slow for a in inside.tolist()) > 0.5 * len(inside))
         solution = _solve_group(W, cam_from_world, X0, tracks, obs, kept_pairs, K, options,
-                                refine_focal=refine_focal and i == 0, prior_z=prior_z, depth_first=depth_first)
+                                refine_focal=refine_focal and i == 0, depths=depths, depth_first=depth_first)
         if refine_focal and i == 0:
             f0, f1 = 0.5 * (K[0, 0] + K[1, 1]), float(solution[3][0, 0])
             if abs(f1 / f0 - 1) <= options.max_focal_change:
                 K = solution[3]
             else:  # refused: solved again with the focal given
-                solution = _solve_group(W, cam_from_world, X0, tracks, obs, kept_pairs, K, options, prior_z=prior_z,
+                solution = _solve_group(W, cam_from_world, X0, tracks, obs, kept_pairs, K, options, depths=depths,
                                         depth_first=depth_first)
             focal = {"focal_px_before": float(f0), "focal_px_after": float(K[0, 0])}
         frames_w, X[_points_of(tracks, obs)], keep[obs], _ = solution
@@ -571,11 +606,11 @@ def _points_of(tracks: KeypointTracks, obs: np.ndarray) -> np.ndarray:
 
 
 def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray, pairs, K, options: BundleOptions,
-                 refine_focal: bool = False, prior_z: np.ndarray | None = None, depth_first: bool = False):
+                 refine_focal: bool = False, depths: PlaneDepths | None = None, depth_first: bool = False):
     """One group of frames (the observations ``obs``): Ceres, the outlier cut, Ceres again, then the similarity
     that puts its first frame where the chain has it and gives it the metres of its keypoint pairs (with
-    ``depth_first``, or without such a pair, of the network planes' depth ``prior_z [O]`` at its observations, where
-    given). Returns
+    ``depth_first``, or without such a pair, of the network planes' ``depths`` at its points, where given; else the
+    chain's). Returns
     ``(world_from_cam [n, 4, 4] (the group's frames solved), X [P_group, 3], keep [O_group] bool, K)``, ``K``
     refined by both solves with ``refine_focal``."""
     from seqplanes.fusion.ceres import ceres_bundle_adjust
@@ -603,12 +638,14 @@ def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray,
     frames = np.unique(sub.frame)
     in_group = np.zeros(len(W), bool)
     in_group[frames] = True
-    ratio = None
-    if prior_z is not None:
-        z = prior_z[sel[tracks.point]]
-        ok = keep & np.isfinite(z) & (Xc_z > 0)
-        ratio = float(np.median(z[ok] / Xc_z[ok])) if ok.sum() >= options.min_scale_points else None
-    s = ratio if depth_first and ratio is not None and ratio > 0 else _metric_scale(Wb, W, pairs, in_group, ratio)
+    ratio = lambda: _depth_ratio(depths, sub, keep, Xc_z, options.min_scale_points)  # noqa: E731
+    s = ratio() if depth_first else None
+    if s is None:
+        s = _pair_scale(Wb, pairs, in_group)
+    if s is None and not depth_first:
+        s = ratio()
+    if s is None:
+        s = _chain_scale(Wb, W, in_group)
     f0 = int(frames[0])
     R = W[f0, :3, :3] @ Wb[f0, :3, :3].T
     t = W[f0, :3, 3] - s * R @ Wb[f0, :3, 3]
@@ -618,12 +655,24 @@ def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray,
     return out, s * second.points @ R.T + t, keep, K
 
 
-def _metric_scale(solved: np.ndarray, chained: np.ndarray, pairs, in_group: np.ndarray,
-                  depth_ratio: float | None = None) -> float:
-    """Factor taking the group's solved trajectory (gauge of the solver) to metres: the geometric mean over its
-    keypoint-posed pairs of their baseline ``|t|`` over the solved one; without such a pair, ``depth_ratio`` (the
-    network planes' depth over the solved points' at their keypoints) where given, else the chain's (whose
-    translations are then the network's)."""
+def _depth_ratio(depths: PlaneDepths | None, sub: KeypointTracks, keep: np.ndarray, z_solved: np.ndarray,
+                 min_points: int) -> float | None:
+    """Factor taking a group's solved points (gauge of the solver) to metres by the network planes' depth at their
+    kept observations ``keep`` (their solved depths ``z_solved``): the median ratio, or None without ``depths`` or
+    with fewer than ``min_points`` observations on a plane."""
+    if depths is None:
+        return None
+    z = depths(sub.frame, sub.xy)[0]
+    ok = keep & np.isfinite(z) & (z_solved > 0)
+    if ok.sum() < min_points:
+        return None
+    ratio = float(np.median(z[ok] / z_solved[ok]))
+    return ratio if np.isfinite(ratio) and ratio > 0 else None
+
+
+def _pair_scale(solved: np.ndarray, pairs, in_group: np.ndarray) -> float | None:
+    """Factor taking the group's solved trajectory to metres: the geometric mean over its keypoint-posed pairs of
+    their baseline ``|t|`` over the solved one; None without such a pair."""
     logs = []
     for p in pairs:
         t = float(np.linalg.norm(np.asarray(p.cam_a_from_cam_b)[:3, 3]))
@@ -631,10 +680,11 @@ def _metric_scale(solved: np.ndarray, chained: np.ndarray, pairs, in_group: np.n
         if (p.evidence is not None and p.evidence.source in KEYPOINT_TRANSLATION_SOURCES and in_group[p.a]
                 and in_group[p.b] and t > 0 and solved_t > 0):
             logs.append(np.log(t / solved_t))
-    if logs:
-        return float(np.exp(np.mean(logs)))
-    if depth_ratio is not None and np.isfinite(depth_ratio) and depth_ratio > 0:
-        return float(depth_ratio)
+    return float(np.exp(np.mean(logs))) if logs else None
+
+
+def _chain_scale(solved: np.ndarray, chained: np.ndarray, in_group: np.ndarray) -> float:
+    """The last resort: the length of the group's path in the chain (the network's translations) over the solved."""
     idx = np.flatnonzero(in_group)
     chain = np.linalg.norm(chained[idx, :3, 3] - chained[idx[0], :3, 3], axis=1).sum()
     mine = np.linalg.norm(solved[idx, :3, 3] - solved[idx[0], :3, 3], axis=1).sum()
@@ -680,7 +730,7 @@ def frame_depth_scales(result: BundleResult, hits: Mapping[tuple[int, int], Plan
     tr = result.tracks
     if not len(tr.frame):
         return scales
-    z_plane, k = keypoint_plane_depths(tr.frame, tr.xy, hits, summaries, K)
+    z_plane, k = PlaneDepths(hits, summaries, K)(tr.frame, tr.xy)
     on = k >= 0
     if not on.any():
         return scales
