@@ -97,6 +97,10 @@ VARIANTS = {
     "vis-ratio1.15": dataclasses.replace(BASE, visibility=VisibilityOptions(ratio=1.15)),
     "mv-reach0.2": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.2)),
     "mv-reach0.25": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.25)),
+    # session 19, speed: fewer patch centres per plane, a coarser working resolution
+    "mv-samples-32": dataclasses.replace(BASE, multiview=MultiviewOptions(samples=32)),
+    "mv-samples-48": dataclasses.replace(BASE, multiview=MultiviewOptions(samples=48)),
+    "mv-width-256": dataclasses.replace(BASE, multiview=MultiviewOptions(width=256)),
 }
 
 

@@ -203,14 +203,21 @@ class FrameSummary:
 
         w, h = size
         sx, sy = self.width / w, self.height / h
-        u, v = np.meshgrid((np.arange(w) + 0.5) * sx, (np.arange(h) + 0.5) * sy)
-        labels = np.full(h * w, -1, dtype=np.int64)
+        us, vs = (np.arange(w) + 0.5) * sx, (np.arange(h) + 0.5) * sy
+        labels = np.full((h, w), -1, dtype=np.int64)
         for k, geom in enumerate(self.outlines):
             if geom is None or geom.is_empty:
                 continue
-            inside = shapely.contains_xy(geom, u.ravel(), v.ravel())
-            labels[inside & (labels < 0)] = k
-        return labels.reshape(h, w)
+            x0, y0, x1, y1 = geom.bounds  # only the centres in its bounding box are tested
+            c0, c1 = np.searchsorted(us, x0), np.searchsorted(us, x1, side="right")
+            r0, r1 = np.searchsorted(vs, y0), np.searchsorted(vs, y1, side="right")
+            if c0 >= c1 or r0 >= r1:
+                continue
+            u, v = np.meshgrid(us[c0:c1], vs[r0:r1])
+            inside = shapely.contains_xy(geom, u.ravel(), v.ravel()).reshape(u.shape)
+            box = labels[r0:r1, c0:c1]
+            box[inside & (box < 0)] = k
+        return labels
 
 
 @dataclass(frozen=True)

@@ -320,3 +320,45 @@ def test_links_the_bundle_adjustment_solved_are_trusted():
     solved = np.array([True, True, False, False])
     assert trusted_links(pairs, 5, verified=True, solved=solved).tolist() == [True, True, False, False]
     assert trusted_links(pairs, 5, verified=False).all()
+
+
+def test_frames_in_worker_threads_give_the_same_planes_as_one_at_a_time():
+    planes, edge = _two_walls()
+    poses = POSES + [pose(-0.45, 0.0, 3.0), pose(0.45, 0.01, -3.0)]
+    images = []
+    for T in poses:  # the near wall only left of x = -0.2, as in the boundary test
+        far, near = render(T, [planes[1]]), render(T, [planes[0]])
+        rays = g.pixel_rays(K, H, W).reshape(-1, 3) @ T[:3, :3].T
+        x = T[0, 3] + (2.0 - T[2, 3]) / rays[:, 2] * rays[:, 0]
+        images.append(np.where((x < -0.2).reshape(H, W, 1), near, far))
+    labels = np.where(np.arange(W)[None, :] < edge + 12, 0, 1).repeat(H, 0)  # the boundary 12 px off
+    summaries = []
+    for T in poses:  # each frame's proposals 20% off
+        fr = [g.transform_plane(g.invert(T), n, np.array(d)) for n, d in planes]
+        summaries.append(_summary(labels, [n for n, _ in fr], [float(d) * 1.2 for _, d in fr]))
+    one, many = (mv.multiview_planes(summaries, np.stack(poses), lambda i: images[i], K, W, H,
+                                     mv.MultiviewOptions(workers=w)) for w in (1, 3))
+    assert one.report.refined == many.report.refined > 0 and one.report.relabelled == many.report.relabelled > 0
+    assert one.report.zncc_after == many.report.zncc_after
+    for a, b in zip(one.summaries, many.summaries, strict=True):
+        assert np.array_equal(a.normals, b.normals) and np.array_equal(a.offsets, b.offsets)
+        assert np.array_equal(a.confidence, b.confidence)
+        assert all(x.equals(y) for x, y in zip(a.outlines, b.outlines, strict=True))
+
+
+def test_bilinear_samples_match_scipy_inside_and_are_nan_outside():
+    from scipy import ndimage
+
+    from seqplanes.fusion.photometric import sample
+
+    rng = np.random.default_rng(3)
+    image = rng.random((20, 30)).astype(np.float32)
+    xy = np.concatenate([rng.uniform(-3, 33, (500, 2)), [[0.5, 0.5], [29.5, 19.5], [29.49, 10.0], [0.49, 5.0],
+                                                         [np.nan, 4.0], [1e9, 5.0], [-1e9, 5.0]]])
+    got = sample(image, xy)
+    x, y = xy[:, 0] - 0.5, xy[:, 1] - 0.5
+    inside = (x >= 0) & (y >= 0) & (x < 29) & (y < 19)
+    ref = ndimage.map_coordinates(image.astype(np.float64), [np.nan_to_num(y), np.nan_to_num(x)], order=1)
+    assert np.array_equal(np.isnan(got), ~inside)
+    assert np.allclose(got[inside], ref[inside], atol=1e-6)
+    assert got[-7] == image[0, 0] and np.isnan(got[-6])  # the last pixel centre has no cell to its right

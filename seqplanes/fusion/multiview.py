@@ -24,8 +24,11 @@ matches stay valid) at the working resolution, and a :class:`MultiviewReport`.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,12 +97,15 @@ class MultiviewOptions:
     alt_steps: int = 7
     alt_min_deg: float = 15.0
     alt_margin: float = 0.05  # ... taken when its best offset scores this much above the own normal's best offset
+    # frames processed at once, in threads (0: one per CPU core, at most 4); the results do not depend on it
+    workers: int = 0
 
     def __post_init__(self):
         validate.flag(self.enabled, "option multiview.enabled")
         validate.flag(self.relabel, "option multiview.relabel")
         validate.integer(self.width, "option multiview.width", low=32)
         validate.integer(self.margin, "option multiview.margin", low=0)
+        validate.integer(self.workers, "option multiview.workers", low=0)
         for name in ("max_views", "min_views", "search_views", "samples", "radius", "step", "min_textured", "window",
                      "smooth"):
             validate.integer(getattr(self, name), f"option multiview.{name}", low=1)
@@ -532,6 +538,15 @@ class _Tally:
     before: list = field(default_factory=list)
     after: list = field(default_factory=list)
 
+    def add(self, other: _Tally) -> None:
+        """Count ``other`` (one frame's tally) in as well."""
+        for f in dataclasses.fields(self):
+            mine = getattr(self, f.name)
+            if isinstance(mine, list):
+                mine.extend(getattr(other, f.name))
+            else:
+                setattr(self, f.name, mine + getattr(other, f.name))
+
     def add_fit(self, fit: PlaneFit) -> None:
         self.planes += 1
         if fit.source == "pixels":
@@ -595,6 +610,38 @@ def _frame(summary: FrameSummary, ref: View, sources: Sequence[View], size, opti
     return new, normals, offsets, fits, confidence, points
 
 
+@dataclass(frozen=True)
+class _Decided:
+    """One frame as :func:`_decide_frame` leaves it."""
+
+    summary: FrameSummary  # at the working resolution, with ``refined``, ``plane_zncc`` and ``confidence``
+    labels: np.ndarray
+    normals: np.ndarray
+    offsets: np.ndarray
+    K: np.ndarray
+    fits: list
+    scored: bool  # the frame had source views
+    points: np.ndarray  # [N, 3] camera-frame points no plane explains
+    point_colors: np.ndarray  # [N, 3] uint8
+    tally: _Tally
+
+
+def _decide_frame(summary: FrameSummary, image: np.ndarray, ref: View, sources: Sequence[View], size,
+                  options: MultiviewOptions, simplify_px: float, min_area_px: float) -> _Decided:
+    """Everything of one frame that depends only on it and its source views (runs in a worker thread; the
+    simplification and minimum area in pixels of the summary)."""
+    tally = _Tally()
+    labels, normals, offsets, frame_fits, confidence, (X, xy) = _frame(summary, ref, sources, size, options, tally)
+    tally.pixels += labels.size
+    scale = size[0] / summary.width
+    new = _new_summary(summary, labels, image, ref.K, normals, offsets, simplify_px * scale, min_area_px * scale ** 2)
+    new = dataclasses.replace(new, refined=np.array([f.source == "pixels" for f in frame_fits], bool),
+                              plane_zncc=np.array([f.after for f in frame_fits], np.float64),
+                              confidence=encode_confidence(confidence))
+    return _Decided(summary=new, labels=labels, normals=normals, offsets=offsets, K=ref.K, fits=frame_fits,
+                    scored=bool(sources), points=X, point_colors=_colors_at(image, xy, size), tally=tally)
+
+
 def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
                      image_of: Callable[[int], np.ndarray], K: np.ndarray, width: int, height: int,
                      options: MultiviewOptions, *, pairs: Sequence[PairPrediction] = (), verified: bool = False,
@@ -619,6 +666,7 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
     n = len(summaries)
     size = working_size(width, height, options.width)
     keep = max([*options.offsets, *(p.b - p.a for p in pairs)])
+    workers = options.workers or min(os.cpu_count() or 1, 4)
     views = _Views(image_of, np.asarray(K, dtype=np.float64), world_from_cam, size, keep=keep)
     by_b: dict[int, list[int]] = {}
     for idx, p in enumerate(pairs):
@@ -630,34 +678,40 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
     out, fits, tally = [], [], _Tally()
     points: list[np.ndarray] = []
     colors: list[np.ndarray] = []
-    for i in progress(range(n), desc="multi-view planes", total=n):
-        summary = summaries[i]
+
+    def submit(pool, i: int):
+        # the frames are read here, in order, on the calling thread (a video's decoder is not thread-safe)
         image, ref = views(i)
-        sources = [views(j)[1] for j in choose_sources(i, world_from_cam, _typical_depth(summary), options,
+        sources = [views(j)[1] for j in choose_sources(i, world_from_cam, _typical_depth(summaries[i]), options,
                                                        trusted)]
         views.forget_before(i)
-        labels, normals, offsets, frame_fits, confidence, (X, xy) = _frame(summary, ref, sources, size, options,
-                                                                            tally)
-        if len(X):
-            points.append(g.transform_points(world_from_cam[i], X).astype(np.float32))
-            colors.append(_colors_at(image, xy, size))
-        tally.pixels += labels.size
-        if sources:
-            pixels[i] = FramePixels(labels, normals, offsets, ref.K, world_from_cam[i])
-        for idx in by_b.get(i, []) if options.rematch else []:
-            p = pairs[idx]
-            if p.a in pixels and p.b in pixels:
-                m, sc = match_planes(pixels[p.a], pixels[p.b], options)
-                new_pairs[idx] = dataclasses.replace(p, matches=m, match_scores=sc, match_voted=None)
-                rematched.add(idx)
-        for j in [j for j in pixels if j < i - keep]:
-            del pixels[j]
-        new = _new_summary(summary, labels, image, ref.K, normals, offsets, simplify_px * size[0] / summary.width,
-                           min_area_px * (size[0] / summary.width) ** 2)
-        out.append(dataclasses.replace(new, refined=np.array([f.source == "pixels" for f in frame_fits], bool),
-                                       plane_zncc=np.array([f.after for f in frame_fits], np.float64),
-                                       confidence=encode_confidence(confidence)))
-        fits.append(frame_fits)
+        return pool.submit(_decide_frame, summaries[i], image, ref, sources, size, options, simplify_px,
+                           min_area_px)
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        pending: deque = deque()
+        ahead = iter(range(n))
+        for i in progress(range(n), desc="multi-view planes", total=n):
+            while len(pending) < workers + 1 and (j := next(ahead, None)) is not None:
+                pending.append((j, submit(pool, j)))
+            _, job = pending.popleft()  # frame i: the jobs are queued in order
+            frame = job.result()
+            tally.add(frame.tally)
+            if len(frame.points):
+                points.append(g.transform_points(world_from_cam[i], frame.points).astype(np.float32))
+                colors.append(frame.point_colors)
+            if frame.scored:
+                pixels[i] = FramePixels(frame.labels, frame.normals, frame.offsets, frame.K, world_from_cam[i])
+            for idx in by_b.get(i, []) if options.rematch else []:
+                p = pairs[idx]
+                if p.a in pixels and p.b in pixels:
+                    m, sc = match_planes(pixels[p.a], pixels[p.b], options)
+                    new_pairs[idx] = dataclasses.replace(p, matches=m, match_scores=sc, match_voted=None)
+                    rematched.add(idx)
+            for k in [k for k in pixels if k < i - keep]:
+                del pixels[k]
+            out.append(frame.summary)
+            fits.append(frame.fits)
     tally.rematched = len(rematched)
     X, C = thin_points(points, colors, options.point_voxel)
     tally.points = 0 if X is None else len(X)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
@@ -33,6 +34,11 @@ class View:
     grey: np.ndarray  # [h, w] float32 in [0, 1]
     K: np.ndarray  # [3, 3] intrinsics at this resolution
     world_from_cam: np.ndarray  # [4, 4]
+
+    @cached_property
+    def bilinear(self) -> Bilinear:
+        """The grey image's sampler (made once per view)."""
+        return Bilinear(self.grey)
 
 
 def plane_homography(K_ref: np.ndarray, K_src: np.ndarray, src_from_ref: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -53,24 +59,44 @@ def warp_points(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return np.stack([row(0) / w, row(1) / w], -1)
 
 
+class Bilinear:
+    """Bilinear samples of one image at pixel positions (pixel centres at +0.5; nan outside the centres' hull).
+
+    The image is kept padded by one nan pixel on each side, once per image: a position is clamped into the pad and
+    every sample that touches it is nan, so no per-sample inside test is needed (the same values as a test would
+    give: a sample is valid where ``0 <= x - 0.5 < w - 1`` and ``0 <= y - 0.5 < h - 1``).
+    """
+
+    def __init__(self, image: np.ndarray):
+        h, w = image.shape
+        padded = np.full((h + 2, w + 2), np.nan, dtype=np.float32)
+        padded[1:-1, 1:-1] = image
+        flat = padded.reshape(-1)
+        self.stride = w + 2
+        # the four corners of each cell, as four arrays read with one index
+        self.corners = (flat, flat[1:].copy(), flat[self.stride:].copy(), flat[self.stride + 1:].copy())
+        self.limit = (np.float32(w - 0.5), np.float32(h - 0.5))
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Samples at ``(x, y)`` (arrays of one shape, float32 or float64; nan positions give nan)."""
+        half = np.float32(0.5)
+        x, y = x - half, y - half  # the pixel grid's coordinates
+        # each position's cell, clamped to the pad's (fmax maps nan there too)
+        x0 = np.floor(np.fmin(np.fmax(x, np.float32(-1)), self.limit[0])).astype(np.int32)
+        y0 = np.floor(np.fmin(np.fmax(y, np.float32(-1)), self.limit[1])).astype(np.int32)
+        fx, fy = x - x0, y - y0  # float64 (an int32 array in the difference), as the scores were measured
+        i = (y0 + 1) * self.stride + (x0 + 1)
+        a, b, c, d = (corner[i] for corner in self.corners)
+        top = a + (b - a) * fx
+        bottom = c + (d - c) * fx
+        return top + (bottom - top) * fy
+
+
 def sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``image`` at pixel positions ``xy [..., 2]`` (pixel centres at +0.5; nan outside)."""
-    h, w = image.shape
-    x = xy[..., 0] - np.float32(0.5)
-    y = xy[..., 1] - np.float32(0.5)
-    inside = (x >= 0) & (y >= 0) & (x < w - 1) & (y < h - 1)  # False for nan
-    x = np.where(inside, x, 0)
-    y = np.where(inside, y, 0)
-    x0 = x.astype(np.int32)
-    y0 = y.astype(np.int32)
-    fx, fy = x - x0, y - y0
-    flat = image.reshape(-1)
-    i = y0 * w + x0
-    top = flat[i] + (flat[i + 1] - flat[i]) * fx
-    bottom = flat[i + w] + (flat[i + w + 1] - flat[i + w]) * fx
-    out = top + (bottom - top) * fy
-    out[~inside] = np.nan
-    return out
+    xy = np.asarray(xy)
+    with np.errstate(invalid="ignore"):
+        return Bilinear(image)(xy[..., 0], xy[..., 1])
 
 
 def patch_offsets(radius: int, step: int) -> np.ndarray:
@@ -96,8 +122,10 @@ def best_two_mean(scores: np.ndarray) -> np.ndarray:
     if len(s) == 1:
         out = s[0]
     else:
-        top = -np.sort(-s, axis=0)[:2]
-        out = np.where(np.isinf(top[1]), top[0], top.mean(0))
+        # the best two in either order (their mean does not depend on it): a partition, not a sort
+        two = s if len(s) == 2 else -np.partition(-s, 1, axis=0)[:2]
+        first, second = np.maximum(two[0], two[1]), np.minimum(two[0], two[1])
+        out = np.where(np.isinf(second), first, (first + second) / 2)
     return np.where(np.isinf(out), np.nan, out)
 
 
@@ -126,18 +154,19 @@ class PatchScorer:
         for src in sources:
             src_from_ref = np.linalg.inv(src.world_from_cam) @ ref.world_from_cam
             A = src.K @ src_from_ref[:3, :3] @ np.linalg.inv(ref.K)
-            self.sources.append((src.grey, (self.xy1 @ A.T).astype(np.float32),
+            self.sources.append((src.bilinear, (self.xy1 @ A.T).astype(np.float32),
                                  (src.K @ src_from_ref[:3, 3]).astype(np.float32)))
 
     def __call__(self, candidates: np.ndarray) -> np.ndarray:
         q = np.asarray(candidates, dtype=np.float64).reshape(-1, 3) @ self.Kinv_T.T  # K_ref^-T p
         s = (self.xy1 @ q.T).T.astype(np.float32)  # [C, N]
         per_view = []
-        for grey, Ax, b in self.sources:
+        for bilinear, Ax, b in self.sources:
             w = Ax[None, :, 2] + b[2] * s
             w = np.where(w > 1e-6, w, np.nan)
-            xy = np.stack([(Ax[None, :, 0] + b[0] * s) / w, (Ax[None, :, 1] + b[1] * s) / w], -1)
-            per_view.append(self._zncc(sample(grey, xy).reshape(len(q), *self.shape)))
+            with np.errstate(invalid="ignore"):
+                warped = bilinear((Ax[None, :, 0] + b[0] * s) / w, (Ax[None, :, 1] + b[1] * s) / w)
+            per_view.append(self._zncc(warped.reshape(len(q), *self.shape)))
         return best_two_mean(np.stack(per_view))
 
     def _zncc(self, warped: np.ndarray) -> np.ndarray:
@@ -183,7 +212,9 @@ def dense_zncc(ref: View, sources: Sequence[View], p: np.ndarray, *, window: int
     for src in sources:
         src_from_ref = np.linalg.inv(src.world_from_cam) @ ref.world_from_cam
         H = plane_homography(ref.K, src.K, src_from_ref, p)
-        warped = sample(src.grey, warp_points(H, xy)).reshape(crop.shape).astype(np.float32)
+        q = warp_points(H, xy)
+        with np.errstate(invalid="ignore"):
+            warped = src.bilinear(q[:, 0], q[:, 1]).reshape(crop.shape).astype(np.float32)
         per_view.append(box_moments(crop, warped, window))
     out = np.full((h, w), np.nan, dtype=np.float32)
     out[v0:v1, u0:u1] = best_two_mean(np.stack(per_view))
