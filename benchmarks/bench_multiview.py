@@ -101,6 +101,11 @@ VARIANTS = {
     "mv-samples-32": dataclasses.replace(BASE, multiview=MultiviewOptions(samples=32)),
     "mv-samples-48": dataclasses.replace(BASE, multiview=MultiviewOptions(samples=48)),
     "mv-width-256": dataclasses.replace(BASE, multiview=MultiviewOptions(width=256)),
+    # session 19: an alternative normal that wins the offset sweep, against the own normal refined to the end too
+    "alt-greedy": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_choice="greedy")),
+    "alt-margin": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_choice="margin")),
+    "alt-max": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_choice="max")),
+    "alt-max-samples-48": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_choice="max", samples=48)),
 }
 
 

@@ -175,6 +175,13 @@ def test_track_pairs_join_two_view_matches_into_long_tracks(walk):
     assert rot.max() < 0.05 and np.ptp(ratio) / np.mean(ratio) < 0.02
     assert abs(np.mean(ratio) - np.exp(np.mean(np.log(scales)))) < 0.03
     assert np.allclose(res.world_from_cam[0], np.eye(4))
+    # a track pair whose frames the chain turns by more than max_track_rotation_deg is left out
+    turns = np.array([g.rotation_error_deg(g.relative_pose(gt[t.a], gt[t.b])[:3, :3], np.eye(3)) for t in tracks])
+    limit = float(np.median(turns))
+    narrow = bundle_adjust(chain_poses(pairs, len(gt)), pairs, K, BundleOptions(max_track_rotation_deg=limit),
+                           track_pairs=tracks)
+    assert 0 < narrow.report.track_pairs_wide == int((turns > limit).sum())
+    assert narrow.report.track_pairs == len(tracks) - narrow.report.track_pairs_wide
 
 
 def test_groups_the_tracks_do_not_join_are_placed_by_the_network_pair_between_them(walk):

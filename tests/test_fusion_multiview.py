@@ -362,3 +362,37 @@ def test_bilinear_samples_match_scipy_inside_and_are_nan_outside():
     assert np.array_equal(np.isnan(got), ~inside)
     assert np.allclose(got[inside], ref[inside], atol=1e-6)
     assert got[-7] == image[0, 0] and np.isnan(got[-6])  # the last pixel centre has no cell to its right
+
+
+def test_an_alternative_normal_that_wins_the_coarse_sweep_must_also_win_after_refinement(monkeypatch):
+    """The search's scores from a stand-in: a sharp peak at the true plane (0.9) and a broad one at another plane's
+    normal (0.8). The proposal's normal is 12 deg off the true one, so its offset sweep scores little and the other
+    normal wins the coarse sweep; refined to the end, the proposal's own normal finds the true plane and scores more.
+    The default keeps that (``alt_choice`` "max"); the search before session 19 ("greedy") followed the other
+    normal and stopped at its 0.8."""
+    n_a, d_a = np.array([0.0, 0.0, 1.0]), 3.0
+    n_b = mv._tilted(n_a, np.radians([40.0]), np.radians([0.0]))[0]
+    d_b = 2.5
+
+    class Peaks:
+        def __init__(self, ref, sources, centres, **_):
+            self.m = len(centres)
+
+        def __call__(self, p):
+            p = np.asarray(p, float).reshape(-1, 3)
+            d = 1.0 / np.linalg.norm(p, axis=1)
+            n = p * d[:, None]
+            deg = lambda u: np.degrees(np.arccos(np.clip(n @ u, -1, 1)))  # noqa: E731
+            s = np.maximum(0.9 * np.exp(-(deg(n_a) / 6.0) ** 2 - (np.log(d / d_a) / 0.1) ** 2),
+                           0.8 * np.exp(-(deg(n_b) / 20.0) ** 2 - (np.log(d / d_b) / 0.3) ** 2))
+            return np.repeat(s[:, None], self.m, 1)
+
+    monkeypatch.setattr(mv, "PatchScorer", Peaks)
+    n0 = mv._tilted(n_a, np.radians([12.0]), np.radians([0.0]))[0]
+    ref = mv.View(np.zeros((H, W), np.float32), K, np.eye(4))
+    fits = {c: mv.refine_plane(ref, [ref], centres_everywhere(), n0, d_a, mv.MultiviewOptions(alt_choice=c), n_b[None])
+            for c in ("max", "greedy", "margin")}
+    angle = {c: np.degrees(np.arccos(np.clip(f.normal @ n_a, -1, 1))) for c, f in fits.items()}
+    assert fits["max"].after > 0.85 and angle["max"] < 1.0 and abs(fits["max"].offset / d_a - 1) < 0.01
+    assert fits["margin"].after == fits["max"].after  # the alternative never came within its margin
+    assert fits["greedy"].after < 0.81 and np.degrees(np.arccos(np.clip(fits["greedy"].normal @ n_b, -1, 1))) < 3.0

@@ -78,6 +78,10 @@ class BundleOptions:
     min_plane_points: int = 3  # a plane with this many points takes their factor, the others the frame's (0: the
     # frame's for all)
     max_chain_disagreement_deg: float = 5.0  # a keypoint pair this far from the chained trajectory is left out
+    # a track pair (SequencePredictions.track_pairs) whose frames the chain turns by more than this is left out (180:
+    # none). With SiftOptions.track_window 4 and 15 deg the HoloLens stride-1 ATE fell by 12-22%, but the scenes of
+    # stride 2 and of the synthetic videos lost 0.01-0.03 (docs/architecture.md, "The track pairs"): opt-in
+    max_track_rotation_deg: float = 180.0
     max_iterations: int = 100  # Ceres iterations per solve (two solves: before and after the cut)
     # refine the focal length: "estimated" where calibration estimated K from the frames, "always", "never"
     refine_focal: str = "estimated"
@@ -113,7 +117,8 @@ class BundleOptions:
         validate.integer(self.min_frame_observations, "bundle option min_frame_observations", low=1)
         validate.integer(self.min_group_frames, "bundle option min_group_frames", low=2)
         validate.integer(self.min_multi_view_tracks, "bundle option min_multi_view_tracks", low=0)
-        for name in ("sigma_px", "max_error_px", "min_angle_deg", "max_chain_disagreement_deg", "rotation_max_px"):
+        for name in ("sigma_px", "max_error_px", "min_angle_deg", "max_chain_disagreement_deg", "rotation_max_px",
+                     "max_track_rotation_deg"):
             validate.number(getattr(self, name), f"bundle option {name}", low=0, low_open=True)
         validate.integer(self.max_iterations, "bundle option max_iterations", low=1)
         if self.refine_focal not in REFINE_FOCAL:
@@ -150,6 +155,7 @@ class BundleReport:
     frame_scale_quartiles: tuple[float, float, float] = (1.0, 1.0, 1.0)  # of those frames' scale factors
     groups: int = 0  # groups of frames the tracks join, each solved in its own gauge and scaled to metres
     track_pairs: int = 0  # track pairs (SequencePredictions.track_pairs) whose matches joined the tracks
+    track_pairs_wide: int = 0  # ... left out: their frames more than max_track_rotation_deg apart
     focal_px_before: float | None = None  # with refine_focal: the focal length given (mean of fx, fy) ...
     focal_px_after: float | None = None  # ... and the one used after (the given one where the refinement was refused)
     slow_pairs: int = 0  # near-pure rotation pairs in slow stretches whose matches joined the tracks
@@ -367,6 +373,12 @@ def _agrees_with_chain(pair: PairPrediction, world_from_cam: np.ndarray, max_deg
     return float(geometry.rotation_error_deg(np.asarray(pair.cam_a_from_cam_b)[:3, :3], chained[:3, :3])) <= max_deg
 
 
+def _chain_rotation_deg(pair: PairPrediction, world_from_cam: np.ndarray) -> float:
+    """The chained trajectory's rotation between a pair's frames, degrees."""
+    chained = geometry.relative_pose(world_from_cam[pair.a], world_from_cam[pair.b])
+    return float(geometry.rotation_error_deg(chained[:3, :3], np.eye(3)))
+
+
 def _rms(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(r**2))) if len(r) else float("nan")
 
@@ -389,17 +401,21 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
 
     if n < 2:
         return nothing("fewer than two frames")
+    near = [_chain_rotation_deg(p, W) <= options.max_track_rotation_deg for p in track_pairs]
+    track_pairs = [p for p, ok in zip(track_pairs, near) if ok]
     agree = [_agrees_with_chain(p, W, options.max_chain_disagreement_deg) for p in [*pairs, *track_pairs]]
     kept_pairs = [p for p, ok in zip(pairs, agree) if ok]
     kept_tracks = [p for p, ok in zip(track_pairs, agree[len(pairs):]) if ok]
     left_out = len(agree) - sum(agree)
+    wide = len(near) - sum(near)
     slow = _slow_stretches(pairs, options.rotation_run) if options.rotation_tracks else set()
     tracks = keypoint_tracks(_track_sources([*kept_pairs, *kept_tracks], slow, K, options.rotation_max_px),
                              KEYPOINT_ROTATION_SOURCES)
     if tracks.num_points == 0:
         return nothing("no keypoint track (no keypoint-posed pair, or only ambiguous tracks)")
     problem = _Problem(W, K, options, tracks, tuple(pairs), tuple(kept_pairs), tuple(kept_tracks), refine_focal,
-                       PlaneDepths(hits, summaries, K) if hits and summaries is not None else None, slow, left_out)
+                       PlaneDepths(hits, summaries, K) if hits and summaries is not None else None, slow, left_out,
+                       wide)
     if not slow:
         return _adjust_from(problem, W)
     # a slow stretch: the solve starts from no translation there (the network's guess is ten times the baseline on
@@ -446,6 +462,7 @@ class _Problem:
     depths: PlaneDepths | None  # the network planes' depth at keypoints (None: no plane hits given)
     slow: set[tuple[int, int]]  # the pairs of the slow stretches
     left_out: int  # pairs left out for disagreeing with the chain
+    wide: int  # track pairs left out for a turn wider than max_track_rotation_deg
 
 
 def _fit(problem: _Problem, result: BundleResult) -> tuple[np.ndarray, np.ndarray] | None:
@@ -559,7 +576,7 @@ def _adjust_from(problem: _Problem, W0: np.ndarray, prior_points: bool = True) -
         median_px_after=float(np.median(np.linalg.norm(r_px, axis=1))),
         scale_change=float(change), pairs_left_out=int(left_out),
         groups=int(len(np.unique(group[kept.frame]))), track_pairs=len(kept_tracks),
-        **focal), K, links)
+        track_pairs_wide=int(problem.wide), **focal), K, links)
 
 
 def _nothing(W: np.ndarray, K: np.ndarray, why: str) -> BundleResult:

@@ -97,6 +97,9 @@ class MultiviewOptions:
     alt_steps: int = 7
     alt_min_deg: float = 15.0
     alt_margin: float = 0.05  # ... taken when its best offset scores this much above the own normal's best offset
+    # ... and then: "max" both refined to the end, the better kept; "margin" the alternative kept only alt_margin
+    # above the refined own normal; "greedy" the alternative alone refined (before session 19)
+    alt_choice: str = "max"
     # frames processed at once, in threads (0: one per CPU core, at most 4); the results do not depend on it
     workers: int = 0
 
@@ -113,6 +116,8 @@ class MultiviewOptions:
         validate.integer(self.alt_steps, "option multiview.alt_steps", low=0)
         validate.number(self.alt_min_deg, "option multiview.alt_min_deg", low=0, high=180)
         validate.number(self.alt_margin, "option multiview.alt_margin", low=0)
+        if self.alt_choice not in ("max", "margin", "greedy"):
+            raise InputError(f"option multiview.alt_choice must be max, margin or greedy, got {self.alt_choice!r}")
         validate.flag(self.points, "option multiview.points")
         validate.integer(self.point_step, "option multiview.point_step", low=1)
         validate.integer(self.point_depths, "option multiview.point_depths", low=3)
@@ -260,6 +265,19 @@ def _mean_scores(scores: np.ndarray) -> np.ndarray:
     return np.where(count >= 0.5 * scores.shape[1], mean, -1.0)
 
 
+def _descend(score, start: tuple, rounds) -> tuple:
+    """``(normal, offset, score)`` after the coarse-to-fine ``rounds`` from ``start``, each round's grid around the
+    best so far."""
+    best_n, best_d, best = start
+    for span_s, steps_s, span_deg, steps_t in rounds:
+        N, D = _grid(best_n, best_d, span_s, steps_s, span_deg, steps_t)
+        s = score(N, D)
+        k = int(np.argmax(s))
+        if s[k] > best:
+            best_n, best_d, best = N[k], float(D[k]), float(s[k])
+    return best_n, best_d, best
+
+
 def refine_plane(ref: View, sources: Sequence[View], centres: np.ndarray, normal: np.ndarray, offset: float,
                  options: MultiviewOptions, alternatives: np.ndarray | None = None) -> PlaneFit:
     """Choose and refine one plane (``n . X = offset``, reference camera) by its patches ``centres [M, 2]``."""
@@ -269,21 +287,15 @@ def refine_plane(ref: View, sources: Sequence[View], centres: np.ndarray, normal
     scorer = PatchScorer(ref, sources, centres, radius=options.radius, step=options.step, min_std=options.min_std)
     score = lambda N, D: _mean_scores(scorer(N / D[:, None]))  # noqa: E731
     before = float(score(normal[None], np.array([offset]))[0])
-    best_n, best_d, best = normal, float(offset), before
-    for r, (span_s, steps_s, span_deg, steps_t) in enumerate(_ROUNDS):
-        N, D = _grid(best_n, best_d, span_s, steps_s, span_deg, steps_t)
-        s = score(N, D)
-        k = int(np.argmax(s))
-        if s[k] > best:
-            best_n, best_d, best = N[k], float(D[k]), float(s[k])
-        if r == 0 and alternatives is not None and len(alternatives) and options.alt_steps > 0:
-            alt_n, alt_d, alt = _alternative(score, ref, centres, normal, offset, alternatives, options,
-                                             (best_n, best_d, best))
-            if alt > best:  # an alternative normal won: its offsets swept as finely as the own normal's were
-                N, D = _grid(alt_n, alt_d, span_s, steps_s, span_deg, steps_t)
-                s = score(N, D)
-                k = int(np.argmax(s))
-                best_n, best_d, best = (N[k], float(D[k]), float(s[k])) if s[k] > alt else (alt_n, alt_d, alt)
+    start = _descend(score, (normal, float(offset), before), _ROUNDS[:1])
+    best_n, best_d, best = _descend(score, start, _ROUNDS[1:])
+    if alternatives is not None and len(alternatives) and options.alt_steps > 0:
+        alt = _alternative(score, ref, centres, normal, offset, alternatives, options, start)
+        if alt is not start:  # an alternative normal won the offset sweep: refined as the own normal was
+            alt = _descend(score, alt, _ROUNDS)
+            if options.alt_choice == "greedy" or alt[2] > best + (options.alt_margin if options.alt_choice == "margin"
+                                                                   else 0.0):
+                best_n, best_d, best = alt
     if best >= options.min_score and best >= before + options.min_gain:
         return PlaneFit(best_n, best_d, "pixels", "refined", before, best)
     return PlaneFit(normal, float(offset), "network", "score", before, best)

@@ -1,0 +1,87 @@
+"""Track pairs of the bundle adjustment: window and turn limit, on the same predictions, against the ground truth.
+
+    python benchmarks/bench_track_window.py --data examples/room ../shared/data/real/hololens_office_a:2
+        ../shared/data/real/hololens_office_a:1:60 [--variants 2/180,4/15] [--cache DIR]
+
+Each sequence (``PATH[:STRIDE[:MAX_FRAMES]]``) is predicted once with ``SiftOptions.track_window`` 5 (every track
+pair up to 5 frames apart; kept in ``--cache``), then fused (multi-view planes on) per variant ``W/R``: the track
+pairs at most ``W`` frames apart, with ``BundleOptions.max_track_rotation_deg`` ``R``. So the variants differ in
+the track pairs alone: scene delta1 of the used (and novel) views, ATE after Sim(3) and the pairs' median rotation
+error, tracks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from seqplanes.eval.scene_depth import scene_depth  # noqa: E402
+from seqplanes.eval.sequence import read_sequence_views  # noqa: E402
+from seqplanes.eval.trajectory import compare_trajectories  # noqa: E402
+from seqplanes.io.predictions import read_predictions, write_predictions  # noqa: E402
+from seqplanes.jobs import load_predictor  # noqa: E402
+from seqplanes.pipeline import ReconstructOptions, fuse, predict  # noqa: E402
+
+WIDEST = 5
+
+
+def run(spec: str, variants: list[tuple[int, float]], cache: str | None) -> list[dict]:
+    parts = spec.split(":")
+    path, stride = parts[0], int(parts[1]) if len(parts) > 1 else 1
+    max_frames = int(parts[2]) if len(parts) > 2 else None
+    where = Path(path).resolve()
+    key = f"{where.parent.name}_{where.name}_s{stride}" + (f"_m{max_frames}" if max_frames else "") + f"_w{WIDEST}"
+    seq = read_sequence_views(path, stride=stride, max_frames=max_frames)
+    base = ReconstructOptions()
+    file = Path(cache) / f"{key}.npz" if cache else None
+    if file is not None and file.exists():
+        predictions = read_predictions(file)
+    else:
+        wide = dataclasses.replace(base, sift=dataclasses.replace(base.sift, track_window=WIDEST),
+                                   keep_frame_planes=False)
+        predictions = predict(seq.used, load_predictor()[0], wide)
+        if file is not None:
+            file.parent.mkdir(parents=True, exist_ok=True)
+            write_predictions(predictions, file)
+    gt = np.asarray(seq.views.gt_world_from_cam, np.float64)[list(seq.used_index)]
+    rows = []
+    for window, turn in variants:
+        kept = tuple(t for t in predictions.track_pairs if abs(t.b - t.a) <= window)
+        options = dataclasses.replace(base, bundle=dataclasses.replace(base.bundle, max_track_rotation_deg=turn))
+        scene = fuse(dataclasses.replace(predictions, track_pairs=kept), options, frames=seq.used)
+        depth = scene_depth(scene, seq.views, seq.used_index).as_dict()
+        traj = compare_trajectories(scene.world_from_cam, gt)
+        rows.append({"sequence": spec, "window": window, "max_turn_deg": turn, "used_delta1": depth["used"]["delta1"],
+                     "novel_delta1": (depth.get("novel") or {}).get("delta1"), "ate_m": traj["ate"],
+                     "rel_rot_deg_median": traj["rel_rot_deg_median"], "tracks": len(scene.tracks),
+                     "track_pairs": scene.info["bundle"]["track_pairs"],
+                     "track_pairs_wide": scene.info["bundle"]["track_pairs_wide"]})
+        print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in rows[-1].items()}), flush=True)
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", nargs="+", required=True, help="PATH[:STRIDE[:MAX_FRAMES]] folders with depth")
+    ap.add_argument("--variants", default="2/180,4/15", help="comma-separated WINDOW/MAX_TURN_DEG")
+    ap.add_argument("--cache", default=None, help="keep each sequence's predictions here")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    variants = [(int(w), float(r)) for w, r in (v.split("/") for v in args.variants.split(","))]
+    if any(w < 1 or w > WIDEST for w, _ in variants):
+        raise SystemExit(f"a window must be 1..{WIDEST}")
+    rows = [row for spec in args.data for row in run(spec, variants, args.cache)]
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
