@@ -106,6 +106,8 @@ VARIANTS = {
     "alt-margin": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_choice="margin")),
     "alt-max": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_choice="max")),
     "alt-max-samples-48": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_choice="max", samples=48)),
+    "alt-max-margin-0": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_margin=0.0)),
+    "alt-max-margin-0.02": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_margin=0.02)),
 }
 
 
