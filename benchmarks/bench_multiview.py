@@ -6,7 +6,12 @@ of the same predictions with the frames, then the scene-depth protocol of ``eval
 predictions, same poses up to the variant's own stages, same views.
 
     python benchmarks/bench_multiview.py --data examples/room ../shared/data/real/hololens_office_a:2 \
-        --variants network,multiview --json docs/eval/multiview.json
+        --variants network,multiview --json docs/eval/multiview.json [--perturb 6]
+
+One run's scene delta1 on a real sequence moves by up to 0.04 under a change that should not matter (session 19,
+docs/architecture.md "How far one run's figure moves"). ``--perturb K`` also fuses each variant K more times with
+the multi-view search's patch centres changed slightly (``PERTURBED_SAMPLES``) and reports the mean and the standard
+deviation over those runs beside the single run: compare variants by those means.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from seqplanes.io.preview import TrackCaster
 from seqplanes.pipeline import ReconstructOptions, fuse, predict
 
 BASE = ReconstructOptions()
+PERTURBED_SAMPLES = (60, 68, 62, 66, 63, 65)  # patch centres of the perturbed runs (64 by default), in this order
 VARIANTS = {
     "network": dataclasses.replace(BASE, multiview=MultiviewOptions(enabled=False)),
     "multiview": BASE,
@@ -166,8 +172,12 @@ def _predictions(seq, weights: str | None, cache: str | None, key: str):
     return predictions, name, elapsed
 
 
-def run(spec: str, variants: list[str], weights: str | None, cache: str | None = None, diagnose: bool = False
-        ) -> list[dict]:
+def _perturbed(options: ReconstructOptions, samples: int) -> ReconstructOptions:
+    return dataclasses.replace(options, multiview=dataclasses.replace(options.multiview, samples=samples))
+
+
+def run(spec: str, variants: list[str], weights: str | None, cache: str | None = None, diagnose: bool = False,
+        perturb: int = 0) -> list[dict]:
     path, _, stride = spec.partition(":")
     seq = read_sequence_views(path, stride=int(stride or 1))
     where = Path(path).resolve()  # the parent's name too: generated folders are all called seq_0000
@@ -192,6 +202,12 @@ def run(spec: str, variants: list[str], weights: str | None, cache: str | None =
             "abs_rel": depth["used"]["abs_rel"], "ate_m": ate, "tracks": len(scene.tracks), "predict_s": t_predict,
             "fuse_s": t_fuse, "multiview": scene.report.multiview,
         })
+        if perturb:
+            runs = [scene_depth(fuse(predictions, _perturbed(VARIANTS[variant], k), frames=seq.used), seq.views,
+                                seq.used_index).as_dict(per_view=False)["used"]["delta1"]
+                    for k in PERTURBED_SAMPLES[:perturb]]
+            rows[-1] |= {"perturbed_delta1": runs, "perturbed_mean": float(np.mean(runs)),
+                         "perturbed_sd": float(np.std(runs, ddof=1)) if len(runs) > 1 else 0.0}
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in rows[-1].items()
                           if k not in ("multiview", "sequence", "weights")}), flush=True)
     return rows
@@ -205,9 +221,12 @@ def main(argv=None) -> None:
     ap.add_argument("--json", default=None, help="write every row here")
     ap.add_argument("--cache", default=None, help="keep each sequence's predictions here (re-runs skip the network)")
     ap.add_argument("--diagnose", action="store_true", help="also score each view with its own tracks only")
+    ap.add_argument("--perturb", type=int, default=0,
+                    help=f"also K runs with slightly changed patch centres (K <= {len(PERTURBED_SAMPLES)}): mean, sd")
     args = ap.parse_args(argv)
     rows = [row for spec in args.data
-            for row in run(spec, args.variants.split(","), args.weights, args.cache, args.diagnose)]
+            for row in run(spec, args.variants.split(","), args.weights, args.cache, args.diagnose,
+                           min(max(args.perturb, 0), len(PERTURBED_SAMPLES)))]
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
