@@ -104,10 +104,7 @@ VARIANTS = {
     "mv-reach0.2": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.2)),
     "mv-reach0.25": dataclasses.replace(BASE, multiview=MultiviewOptions(reach=0.25)),
     # session 19, speed: fewer patch centres per plane, a coarser working resolution
-    **{f"mv-samples-{n}": dataclasses.replace(BASE, multiview=MultiviewOptions(samples=n))
-       for n in (32, 48, 60, 62, 63, 65, 66, 68)},  # 60-68: how far the figures move under a small perturbation
-    **{f"alt-greedy-samples-{n}": dataclasses.replace(BASE, multiview=MultiviewOptions(samples=n, alt_choice="greedy"))
-       for n in (60, 62, 63, 65, 66, 68)},
+    **{f"mv-samples-{n}": dataclasses.replace(BASE, multiview=MultiviewOptions(samples=n)) for n in (32, 48)},
     "mv-width-256": dataclasses.replace(BASE, multiview=MultiviewOptions(width=256)),
     # session 19: an alternative normal that wins the offset sweep, against the own normal refined to the end too
     "alt-greedy": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_choice="greedy")),

@@ -506,10 +506,10 @@ def _adjust_from(problem: _Problem, W0: np.ndarray, prior_points: bool = True) -
     n = len(W)
     cam_from_world = np.linalg.inv(W0)
     X0, ok = _triangulate_tracks(tracks, K, W0, cam_from_world, options.min_angle_deg)
-    if slow and prior_points and problem.depths is not None:
+    if slow and prior_points and depths is not None:
         in_slow = np.zeros(n, bool)
         in_slow[[f for pair in slow for f in pair]] = True
-        X0, ok = _prior_points(tracks, X0, ok, W0, K, problem.depths, options.prior_min_views,
+        X0, ok = _prior_points(tracks, X0, ok, W0, K, depths, options.prior_min_views,
                                _points_of(tracks, in_slow[tracks.frame]))
     tracks, X0 = _subset(tracks, ok), X0[ok]
     tracks, X0 = _enough_per_frame(tracks, X0, n, options.min_frame_observations)

@@ -143,7 +143,8 @@ class PatchScorer:
         xy = (centres[:, None, :] + offsets[None]).reshape(-1, 2)
         self.shape = (len(centres), len(offsets))
         self.xy1 = np.concatenate([xy, np.ones((len(xy), 1))], 1)  # [N, 3]
-        patches = sample(ref.grey, xy).reshape(self.shape)
+        with np.errstate(invalid="ignore"):
+            patches = ref.bilinear(xy[:, 0], xy[:, 1]).reshape(self.shape)  # the view's padded image, made once
         centred = patches - patches.mean(-1, keepdims=True)
         std = np.sqrt((centred * centred).mean(-1))
         self.ref = (centred / np.maximum(std, 1e-9)[:, None]).astype(np.float32)

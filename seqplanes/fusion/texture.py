@@ -317,9 +317,8 @@ class _Visibility:
         if labels is None and depth is None:
             return None
         # nan and infinite positions (texels at the camera's depth 0) to the first pixel; their weight is 0
-        u = np.clip(np.nan_to_num(uv[0] * self.sx, nan=-1, posinf=-1, neginf=-1), -1, self.w).astype(np.int64)
-        v = np.clip(np.nan_to_num(uv[1] * self.sy, nan=-1, posinf=-1, neginf=-1), -1, self.h).astype(np.int64)
-        u, v = np.clip(u, 0, self.w - 1), np.clip(v, 0, self.h - 1)
+        u = np.clip(np.nan_to_num(uv[0] * self.sx, nan=0, posinf=0, neginf=0), 0, self.w - 1).astype(np.int64)
+        v = np.clip(np.nan_to_num(uv[1] * self.sy, nan=0, posinf=0, neginf=0), 0, self.h - 1).astype(np.int64)
         out = np.ones(len(z), np.float32)
         if depth is not None:  # 5% + 1 cm: a slanted plane's depth varies within a map pixel
             out[z > depth[v, u] * 1.05 + 0.01] = 0
