@@ -97,6 +97,8 @@ VARIANTS = {
     "carve-drop0.3": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_drop_share=0.3)),
     "carve-window16": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_window=16)),
     "carve-window30": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_window=30)),
+    # every frame joined by trusted links judges (the default since session 20); 8 frames before
+    "carve-window8": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_window=8)),
     "carve-cell0.03": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_cell_m=0.03)),
     "vis-share0.2": dataclasses.replace(BASE, visibility=VisibilityOptions(max_share=0.2)),
     "vis-window16": dataclasses.replace(BASE, visibility=VisibilityOptions(window=16)),
@@ -169,7 +171,8 @@ def _predictions(seq, weights: str | None, cache: str | None, key: str):
     return predictions, name, elapsed
 
 
-def _perturbed(options: ReconstructOptions, samples: int) -> ReconstructOptions:
+def perturbed(options: ReconstructOptions, samples: int) -> ReconstructOptions:
+    """``options`` with the multi-view search on ``samples`` patch centres (a change that should change nothing)."""
     return dataclasses.replace(options, multiview=dataclasses.replace(options.multiview, samples=samples))
 
 
@@ -200,7 +203,7 @@ def run(spec: str, variants: list[str], weights: str | None, cache: str | None =
             "fuse_s": t_fuse, "multiview": scene.report.multiview,
         })
         if perturb:
-            runs = [scene_depth(fuse(predictions, _perturbed(VARIANTS[variant], k), frames=seq.used), seq.views,
+            runs = [scene_depth(fuse(predictions, perturbed(VARIANTS[variant], k), frames=seq.used), seq.views,
                                 seq.used_index).as_dict(per_view=False)["used"]["delta1"]
                     for k in PERTURBED_SAMPLES[:perturb]]
             rows[-1] |= {"perturbed_delta1": runs, "perturbed_mean": float(np.mean(runs)),

@@ -266,7 +266,7 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     "carve ratio 1.05": {"visibility": {"carve_ratio": 1.05}},
     "multiview reach 0.2": {"multiview": {"reach": 0.2}},
     "track window 1": {"sift": {"track_window": 1}},
-    "track window 4, turns <= 15 deg": {"sift": {"track_window": 4}, "bundle": {"max_track_rotation_deg": 15.0}},
+    "track window 4 turn 15": {"sift": {"track_window": 4}, "bundle": {"max_track_rotation_deg": 15.0}},
     "no rotation tracks": {"bundle": {"rotation_tracks": False}},
     "scale from depth": {"bundle": {"scale_from": "depth"}},
     "rotation run 6": {"bundle": {"rotation_run": 6}},
@@ -276,6 +276,9 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     **{f"multiview alternative {c}": {"multiview": {"alt_choice": c}} for c in ("greedy", "margin", "max")},
     **{f"min area {a}": {"extent": {"min_area_m2": a}} for a in (0, 0.05, 0.1, 0.15, 0.2)},
     "no bundle, no multiview": {"bundle": {"enabled": False}, "multiview": {"enabled": False}},
+    **{f"carve window {w}": {"visibility": {"carve_window": n}} for w, n in (("8", 8), ("16", 16), ("all", None))},
+    # SIFT's contrast threshold (SiftOptions.peak_threshold, benchmarks/bench_sift_threshold.py)
+    **{f"sift peak {t}": {"sift": {"peak_threshold": float(t)}} for t in ("6.67e-3", "3.33e-3", "2.22e-3")},
 }
 
 

@@ -1,13 +1,15 @@
 """Track pairs of the bundle adjustment: window and turn limit, on the same predictions, against the ground truth.
 
     python benchmarks/bench_track_window.py --data examples/room ../shared/data/real/hololens_office_a:2
-        ../shared/data/real/hololens_office_a:1:60 [--variants 2/180,4/15] [--cache DIR]
+        ../shared/data/real/hololens_office_a:1:60 [--variants 2/180,4/15] [--cache DIR] [--perturb K]
 
 Each sequence (``PATH[:STRIDE[:MAX_FRAMES]]``) is predicted once with ``SiftOptions.track_window`` 5 (every track
 pair up to 5 frames apart; kept in ``--cache``), then fused (multi-view planes on) per variant ``W/R``: the track
 pairs at most ``W`` frames apart, with ``BundleOptions.max_track_rotation_deg`` ``R``. So the variants differ in
 the track pairs alone: scene delta1 of the used (and novel) views, ATE after Sim(3) and the pairs' median rotation
-error, tracks.
+error, tracks. ``--perturb K`` also fuses each variant K more times with the multi-view search's patch centres
+changed slightly (as ``bench_multiview.py --perturb``) and reports the mean and standard deviation of the scene and
+trajectory figures over all K + 1 runs: one run's scene figure moves by up to 0.05 (docs/architecture.md).
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_multiview import PERTURBED_SAMPLES, perturbed  # noqa: E402
+
 from seqplanes.eval.scene_depth import scene_depth  # noqa: E402
 from seqplanes.eval.sequence import read_sequence_views  # noqa: E402
 from seqplanes.eval.trajectory import compare_trajectories  # noqa: E402
@@ -33,7 +37,7 @@ from seqplanes.pipeline import ReconstructOptions, fuse, predict  # noqa: E402
 WIDEST = 5
 
 
-def run(spec: str, variants: list[tuple[int, float]], cache: str | None) -> list[dict]:
+def run(spec: str, variants: list[tuple[int, float]], cache: str | None, perturb: int = 0) -> list[dict]:
     parts = spec.split(":")
     path, stride = parts[0], int(parts[1]) if len(parts) > 1 else 1
     max_frames = int(parts[2]) if len(parts) > 2 else None
@@ -56,15 +60,28 @@ def run(spec: str, variants: list[tuple[int, float]], cache: str | None) -> list
     for window, turn in variants:
         kept = tuple(t for t in predictions.track_pairs if abs(t.b - t.a) <= window)
         options = dataclasses.replace(base, bundle=dataclasses.replace(base.bundle, max_track_rotation_deg=turn))
-        scene = fuse(dataclasses.replace(predictions, track_pairs=kept), options, frames=seq.used)
-        depth = scene_depth(scene, seq.views, seq.used_index).as_dict()
-        traj = compare_trajectories(scene.world_from_cam, gt)
-        rows.append({"sequence": spec, "window": window, "max_turn_deg": turn, "used_delta1": depth["used"]["delta1"],
-                     "novel_delta1": (depth.get("novel") or {}).get("delta1"), "ate_m": traj["ate"],
-                     "rel_rot_deg_median": traj["rel_rot_deg_median"], "tracks": len(scene.tracks),
-                     "track_pairs": scene.info["bundle"]["track_pairs"],
-                     "track_pairs_wide": scene.info["bundle"]["track_pairs_wide"]})
-        print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in rows[-1].items()}), flush=True)
+        runs = []
+        for samples in (None, *PERTURBED_SAMPLES[:perturb]):
+            scene = fuse(dataclasses.replace(predictions, track_pairs=kept),
+                         options if samples is None else perturbed(options, samples), frames=seq.used)
+            depth = scene_depth(scene, seq.views, seq.used_index).as_dict(per_view=False)
+            traj = compare_trajectories(scene.world_from_cam, gt)
+            runs.append({"used_delta1": depth["used"]["delta1"],
+                         "novel_delta1": (depth.get("novel") or {}).get("delta1"),
+                         "ate_m": traj["ate"], "rel_rot_deg_median": traj["rel_rot_deg_median"],
+                         "tracks": len(scene.tracks)})
+        row = {"sequence": spec, "window": window, "max_turn_deg": turn} | runs[0] | {
+            "track_pairs": scene.info["bundle"]["track_pairs"],
+            "track_pairs_wide": scene.info["bundle"]["track_pairs_wide"]}
+        if perturb:
+            for name in ("used_delta1", "ate_m", "tracks"):
+                values = [r[name] for r in runs]
+                row[f"{name}_runs"] = values
+                row[f"{name}_mean"] = float(np.mean(values))
+                row[f"{name}_sd"] = float(np.std(values, ddof=1))
+        rows.append(row)
+        print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()
+                          if not k.endswith("_runs")}), flush=True)
     return rows
 
 
@@ -73,12 +90,15 @@ def main(argv=None) -> None:
     ap.add_argument("--data", nargs="+", required=True, help="PATH[:STRIDE[:MAX_FRAMES]] folders with depth")
     ap.add_argument("--variants", default="2/180,4/15", help="comma-separated WINDOW/MAX_TURN_DEG")
     ap.add_argument("--cache", default=None, help="keep each sequence's predictions here")
+    ap.add_argument("--perturb", type=int, default=0,
+                    help=f"also K runs with slightly changed patch centres (K <= {len(PERTURBED_SAMPLES)}): mean, sd")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     variants = [(int(w), float(r)) for w, r in (v.split("/") for v in args.variants.split(","))]
     if any(w < 1 or w > WIDEST for w, _ in variants):
         raise SystemExit(f"a window must be 1..{WIDEST}")
-    rows = [row for spec in args.data for row in run(spec, variants, args.cache)]
+    perturb = min(max(args.perturb, 0), len(PERTURBED_SAMPLES))
+    rows = [row for spec in args.data for row in run(spec, variants, args.cache, perturb)]
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 

@@ -134,6 +134,42 @@ def test_carving_cuts_the_part_of_an_extent_the_other_frames_see_through():
     assert kept.area >= 0.99 * wall_extent.area
 
 
+def test_carving_judges_are_the_frames_in_the_window_joined_by_trusted_links(monkeypatch):
+    """``Carver.judges``: every frame within ``carve_window`` of a scored observation, where no link between the two
+    rests on the network's pose alone; the votes are the same however many judges are batched together."""
+    import shapely
+
+    from seqplanes.fusion import visibility
+    from seqplanes.fusion.extents import plane_basis
+    from seqplanes.fusion.visibility import Carver
+
+    summaries = [_frame([(*_in_camera(WALL, T), (0, W))], zncc=[0.5]) for T in POSES]
+    assert Carver(summaries, POSES, VisibilityOptions(carve_window=1)).judges(((2, 0),)) == [1, 2, 3]
+    assert Carver(summaries, POSES, VisibilityOptions(carve_window=2)).judges(((2, 0),)) == [0, 1, 2, 3, 4]
+    assert Carver(summaries, POSES, VisibilityOptions()).judges(((0, 0),)) == [0, 1, 2, 3, 4]  # every frame
+    with pytest.raises(ValueError, match="carve_window"):
+        VisibilityOptions(carve_window=0)
+    trusted = np.array([True, False, True, True])  # the link (1, 2) rests on the network's pose
+    assert Carver(summaries, POSES, VisibilityOptions(), trusted).judges(((2, 0),)) == [2, 3, 4]
+    assert Carver(summaries, POSES, VisibilityOptions(), trusted).judges(((0, 0), (4, 0))) == [0, 1, 2, 3, 4]
+    # a ghost in front of the wall that every frame sees through: cut whole, in batches of one judge or of all
+    ghost = (np.array([0.0, 0.0, 1.0]), 1.5)
+    basis = plane_basis(*ghost)
+    origin, e1, e2 = basis
+    corners = np.array([[0.1, -0.2, 1.5], [0.4, -0.2, 1.5], [0.4, 0.2, 1.5], [0.1, 0.2, 1.5]]) - origin
+    extent = shapely.Polygon(np.column_stack([corners @ e1, corners @ e2]))
+    whole = Carver(summaries, POSES, VisibilityOptions())
+    assert whole(((2, 0),), extent, basis).area <= 0.05 * extent.area and whole.emptied == {((2, 0),)}
+    monkeypatch.setattr(visibility, "_JUDGES_PER_BATCH", 1)
+    monkeypatch.setattr(visibility, "_NEAR_FRAMES", 0)  # the other frames are far: looked at by probes first
+    one_by_one = Carver(summaries, POSES, VisibilityOptions())
+    assert one_by_one(((2, 0),), extent, basis).equals(whole(((2, 0),), extent, basis))
+    # a ghost beside every view is judged by none of them
+    aside = np.array([[5.1, -0.2, 1.5], [5.4, -0.2, 1.5], [5.4, 0.2, 1.5], [5.1, 0.2, 1.5]]) - origin
+    aside = shapely.Polygon(np.column_stack([aside @ e1, aside @ e2]))
+    assert one_by_one(((2, 0),), aside, basis).equals(aside)
+
+
 def test_small_tracks_are_dropped_only_where_the_pixels_judged_them():
     """A track whose extent is under ``min_area_m2`` goes when one of its frames was scored by the multi-view stage;
     a large one stays, and so does a small one seen only in frames nothing judged (the kept are renumbered)."""

@@ -50,7 +50,10 @@ class VisibilityOptions:
     carve_cell_m: float = 0.05
     carve_min_views: int = 2
     carve_ratio: float = 1.1  # a cell nearer than a frame's depth / this is seen through by it (1.25-1.05 measured)
-    carve_window: int = 8  # frames either side of an observation that judge its track's cells
+    # frames either side of an observation that judge its track's cells; None: every frame joined to it by trusted
+    # links (session 20, same predictions, means over 6 perturbed runs: HoloLens stride 1 / 2 0.764 / 0.731 with 8 ->
+    # 0.789 / 0.748, examples/room and the held-out synthetic videos unchanged within 0.002; docs/architecture.md)
+    carve_window: int | None = None
     carve_drop_share: float = 1.0  # a track with at least this share of its extent cut is dropped whole
 
     def __post_init__(self):
@@ -61,7 +64,8 @@ class VisibilityOptions:
         validate.number(self.carve_cell_m, "option visibility.carve_cell_m", low=0, low_open=True)
         validate.integer(self.carve_min_views, "option visibility.carve_min_views", low=1)
         validate.number(self.carve_ratio, "option visibility.carve_ratio", low=1.0)
-        validate.integer(self.carve_window, "option visibility.carve_window", low=1)
+        if self.carve_window is not None:
+            validate.integer(self.carve_window, "option visibility.carve_window", low=1)
         validate.number(self.carve_drop_share, "option visibility.carve_drop_share", low=0, high=1, low_open=True)
         for name in ("window", "min_samples", "samples", "grid"):
             validate.integer(getattr(self, name), f"option visibility.{name}", low=1)
@@ -171,6 +175,13 @@ def drop_small(tracks: Sequence[PlaneTrack], summaries: Sequence[FrameSummary], 
     return [replace(t, track_id=i) for i, t in enumerate(kept)], len(tracks) - len(kept)
 
 
+_JUDGES_PER_BATCH = 32  # frames whose votes on one track's cells are computed together (memory: 32 x cells x 3)
+# judges further than _NEAR_FRAMES from every observation of a track (a wide carve_window) vote only when one of
+# _PROBES of its cells lies in their view: most of them look elsewhere
+_NEAR_FRAMES = 8
+_PROBES = 64
+
+
 class Carver:
     """Cuts from a track's extent (an outline on its plane) the cells that the frames around its observations see
     through: the per-region form of :func:`drop_see_through`. A track's extent is the union of its observations'
@@ -181,10 +192,18 @@ class Carver:
     def __init__(self, summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, options: VisibilityOptions,
                  trusted: np.ndarray | None = None, maps=None):
         self.options = options
-        self.maps = maps if maps is not None else [depth_map(s, options.grid) for s in summaries]
+        maps = maps if maps is not None else [depth_map(s, options.grid) for s in summaries]
+        shapes = {depth.shape for depth, _ in maps}
+        if len(shapes) > 1:
+            raise ValueError(f"Carver: the frames' depth maps differ in size ({sorted(shapes)}); one sequence has one")
+        # stacked, so that one track's cells are judged by all its frames in a few batched look-ups
+        self.depth = np.stack([depth for depth, _ in maps]) if maps else np.zeros((0, 1, 1))
+        self.K = np.stack([K for _, K in maps]) if maps else np.zeros((0, 3, 3))
         self.cam_from_world = np.array([geometry.invert(T) for T in world_from_cam])
         self.scored = np.array([_scored(s) for s in summaries]) if options.scored_only else None
-        self.trusted = trusted
+        # untrusted links before each frame: frames f < g are joined by trusted links when the counts agree
+        self.untrusted_before = None if trusted is None else np.concatenate(
+            [[0], np.cumsum(~np.asarray(trusted, dtype=bool))])
         self.n = len(summaries)
         self.cut = 0  # tracks with cells cut
         self.emptied: set = set()  # observations of the tracks whose whole extent was cut
@@ -197,16 +216,48 @@ class Carver:
                 "carved_area_share": round(1.0 - after / before, 4) if before > 0 else 0.0}
 
     def judges(self, observations) -> list[int]:
-        """The frames that judge a track of these observations: within ``window`` of a (scored) observation, joined
-        to it by trusted links."""
+        """The frames that judge a track of these observations: within ``carve_window`` of a (scored) observation (any
+        frame where it is None), joined to it by trusted links."""
         out = set()
         for f, _ in observations:
             if self.scored is not None and not self.scored[f]:
                 continue
-            for g in range(max(0, f - self.options.carve_window), min(self.n, f + self.options.carve_window + 1)):
-                if self.trusted is None or self.trusted[min(f, g):max(f, g)].all():
-                    out.add(g)
+            window = self.n if self.options.carve_window is None else self.options.carve_window
+            g = np.arange(max(0, f - window), min(self.n, f + window + 1))
+            if self.untrusted_before is not None:  # no untrusted link between f and g
+                g = g[self.untrusted_before[np.maximum(f, g)] == self.untrusted_before[np.minimum(f, g)]]
+            out.update(g.tolist())
         return sorted(out)
+
+    def _project(self, X: np.ndarray, frames: np.ndarray):
+        """``(z, u, v, inside)``, each ``[J, N]``: the world points ``X [N, 3]`` in the depth maps of ``frames``."""
+        T = self.cam_from_world[frames]
+        Xc = X[None] @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3]  # [J, N, 3]
+        z = Xc[..., 2]
+        front = z > 1e-6
+        pix = (Xc / np.where(front, z, 1.0)[..., None]) @ np.swapaxes(self.K[frames], 1, 2)
+        u, v = np.floor(pix[..., 0]).astype(np.int64), np.floor(pix[..., 1]).astype(np.int64)
+        _, h, w = self.depth.shape
+        return z, u, v, front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+
+    def _votes(self, X: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(seen through, seen)`` counts ``[N]`` of the world points ``X [N, 3]`` over the judging ``frames``."""
+        z, u, v, inside = self._project(X, frames)
+        zf = np.zeros_like(z)
+        j, n = np.nonzero(inside)
+        zf[j, n] = self.depth[frames[j], v[j, n], u[j, n]]
+        has = zf > 0  # inside the frame, on one of its planes
+        ratio = self.options.carve_ratio
+        through = has & (z * ratio < zf)
+        seen = has & (z * ratio >= zf) & (z <= zf * ratio)
+        return through.sum(0), seen.sum(0)
+
+    def _looking(self, X: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """The ``frames`` that see any of up to ``_PROBES`` of the points ``X`` (a cheap test before the votes)."""
+        probes = X[:: max(1, len(X) // _PROBES)]
+        return np.concatenate([frames[c:c + _JUDGES_PER_BATCH][
+            self._project(probes, frames[c:c + _JUDGES_PER_BATCH])[3].any(axis=1)]
+            for c in range(0, len(frames), _JUDGES_PER_BATCH)])
 
     def __call__(self, observations, outline, basis):
         """``outline`` (plane coordinates of ``basis``) without the cells seen through."""
@@ -224,21 +275,15 @@ class Carver:
         X = origin + uv[:, :1] * e1 + uv[:, 1:] * e2
         through = np.zeros(len(X), int)
         seen = np.zeros(len(X), int)
-        for g in frames:
-            depth, K = self.maps[g]
-            Xc = X @ self.cam_from_world[g][:3, :3].T + self.cam_from_world[g][:3, 3]
-            z = Xc[:, 2]
-            front = z > 1e-6
-            pix = (Xc[front] / z[front, None]) @ K.T
-            u, v = np.floor(pix[:, 0]).astype(np.int64), np.floor(pix[:, 1]).astype(np.int64)
-            h, w = depth.shape
-            inside = (u >= 0) & (v >= 0) & (u < w) & (v < h)
-            idx = np.flatnonzero(front)[inside]
-            zf = depth[v[inside], u[inside]]
-            has = zf > 0
-            ratio = self.options.carve_ratio
-            through[idx[has & (z[idx] * ratio < zf)]] += 1
-            seen[idx[has & (z[idx] * ratio >= zf) & (z[idx] <= zf * ratio)]] += 1
+        frames = np.asarray(frames)
+        seen_at = np.array([f for f, _ in observations])
+        far = np.abs(frames[:, None] - seen_at[None, :]).min(axis=1) > _NEAR_FRAMES
+        if far.any():  # a wide window: most far frames look elsewhere
+            frames = np.concatenate([frames[~far], self._looking(X, frames[far])])
+        for chunk in range(0, len(frames), _JUDGES_PER_BATCH):
+            t, s = self._votes(X, frames[chunk:chunk + _JUDGES_PER_BATCH])
+            through += t
+            seen += s
         cut = (through >= self.options.carve_min_views) & (through > seen)
         self.area[0] += outline.area
         if not cut.any():
