@@ -25,70 +25,33 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_multiview import PERTURBED_SAMPLES, perturbed  # noqa: E402
+from bench_multiview import PERTURBED_SAMPLES  # noqa: E402
+from bench_track_window import cached_predictions, fused_runs, print_row, read_spec, with_spread  # noqa: E402
 
-from seqplanes.eval.scene_depth import scene_depth  # noqa: E402
-from seqplanes.eval.sequence import read_sequence_views  # noqa: E402
-from seqplanes.eval.trajectory import compare_trajectories  # noqa: E402
 from seqplanes.features.sift import SiftOptions  # noqa: E402
-from seqplanes.io.predictions import read_predictions, write_predictions  # noqa: E402
-from seqplanes.jobs import load_predictor  # noqa: E402
-from seqplanes.pipeline import ReconstructOptions, fuse, predict  # noqa: E402
-
-
-def _predictions(seq, key: str, options: ReconstructOptions, cache: str | None):
-    file = Path(cache) / f"{key}.npz" if cache else None
-    if file is not None and file.exists():
-        return read_predictions(file)
-    predictions = predict(seq.used, load_predictor()[0], dataclasses.replace(options, keep_frame_planes=False))
-    if file is not None:
-        file.parent.mkdir(parents=True, exist_ok=True)
-        write_predictions(predictions, file)
-    return predictions
+from seqplanes.pipeline import ReconstructOptions  # noqa: E402
 
 
 def run(spec: str, thresholds: list[float], cache: str | None, perturb: int = 0) -> list[dict]:
-    parts = spec.split(":")
-    path, stride = parts[0], int(parts[1]) if len(parts) > 1 else 1
-    max_frames = int(parts[2]) if len(parts) > 2 else None
-    where = Path(path).resolve()
-    seq = read_sequence_views(path, stride=stride, max_frames=max_frames)
-    has_depth = seq.views.gt_depth is not None
-    gt = np.asarray(seq.views.gt_world_from_cam, np.float64)[list(seq.used_index)]
+    seq, key = read_spec(spec)
     rows = []
     for peak in thresholds:
         base = ReconstructOptions()
         options = dataclasses.replace(base, sift=dataclasses.replace(base.sift, peak_threshold=peak))
-        key = (f"{where.parent.name}_{where.name}_s{stride}" + (f"_m{max_frames}" if max_frames else "")
-               + f"_peak{peak:.3e}")
-        predictions = _predictions(seq, key, options, cache)
+        predictions = cached_predictions(seq, f"{key}_peak{peak:.3e}", options, cache)
         adjacent = [p for p in predictions.pairs if p.b - p.a == 1]
         posed = [p for p in adjacent if p.evidence is not None and p.evidence.source == "keypoints"]
-        runs = []
-        for samples in (None, *(PERTURBED_SAMPLES[:perturb] if has_depth else ())):
-            scene = fuse(predictions, options if samples is None else perturbed(options, samples), frames=seq.used)
-            traj = compare_trajectories(scene.world_from_cam, gt)
-            run_ = {"ate_m": traj["ate"], "rel_rot_deg_median": traj["rel_rot_deg_median"], "tracks": len(scene.tracks)}
-            if has_depth:
-                depth = scene_depth(scene, seq.views, seq.used_index).as_dict(per_view=False)
-                run_ |= {"used_delta1": depth["used"]["delta1"],
-                         "novel_delta1": (depth.get("novel") or {}).get("delta1")}
-            runs.append(run_)
+        runs, scene = fused_runs(predictions, options, seq, perturb)
+        bundle = scene.info.get("bundle") or {}
         row = {"sequence": spec, "peak_threshold": peak} | runs[0] | {
             "adjacent_keypoint_posed": f"{len(posed)}/{len(adjacent)}",
             "inliers_median": float(np.median([p.evidence.inliers_keypoints for p in posed])) if posed else 0.0,
             "keypoints_s": predictions.timings.get("keypoints", 0.0),
             "verify_s": predictions.timings.get("verify", 0.0),
             "track_pairs_s": predictions.timings.get("track_pairs", 0.0),
-            "bundle_points": (scene.info.get("bundle") or {}).get("tracks"),
-            "bundle_multi_view_points": (scene.info.get("bundle") or {}).get("multi_view_tracks")}
-        if len(runs) > 1:
-            values = [r["used_delta1"] for r in runs]
-            row |= {"used_delta1_runs": values, "used_delta1_mean": float(np.mean(values)),
-                    "used_delta1_sd": float(np.std(values, ddof=1))}
-        rows.append(row)
-        print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()
-                          if not k.endswith("_runs")}), flush=True)
+            "bundle_points": bundle.get("tracks"), "bundle_multi_view_points": bundle.get("multi_view_tracks")}
+        rows.append(with_spread(row, runs, ("used_delta1",)))
+        print_row(rows[-1])
     return rows
 
 

@@ -37,51 +37,78 @@ from seqplanes.pipeline import ReconstructOptions, fuse, predict  # noqa: E402
 WIDEST = 5
 
 
-def run(spec: str, variants: list[tuple[int, float]], cache: str | None, perturb: int = 0) -> list[dict]:
+def read_spec(spec: str):
+    """``(sequence views, cache key prefix)`` of ``PATH[:STRIDE[:MAX_FRAMES]]``."""
     parts = spec.split(":")
     path, stride = parts[0], int(parts[1]) if len(parts) > 1 else 1
     max_frames = int(parts[2]) if len(parts) > 2 else None
     where = Path(path).resolve()
-    key = f"{where.parent.name}_{where.name}_s{stride}" + (f"_m{max_frames}" if max_frames else "") + f"_w{WIDEST}"
-    seq = read_sequence_views(path, stride=stride, max_frames=max_frames)
-    base = ReconstructOptions()
+    key = f"{where.parent.name}_{where.name}_s{stride}" + (f"_m{max_frames}" if max_frames else "")
+    return read_sequence_views(path, stride=stride, max_frames=max_frames), key
+
+
+def cached_predictions(seq, key: str, options: ReconstructOptions, cache: str | None):
+    """``predict`` on the used frames with ``options``, read from / kept in ``cache/KEY.npz`` when given."""
     file = Path(cache) / f"{key}.npz" if cache else None
     if file is not None and file.exists():
-        predictions = read_predictions(file)
-    else:
-        wide = dataclasses.replace(base, sift=dataclasses.replace(base.sift, track_window=WIDEST),
-                                   keep_frame_planes=False)
-        predictions = predict(seq.used, load_predictor()[0], wide)
-        if file is not None:
-            file.parent.mkdir(parents=True, exist_ok=True)
-            write_predictions(predictions, file)
+        return read_predictions(file)
+    predictions = predict(seq.used, load_predictor()[0], dataclasses.replace(options, keep_frame_planes=False))
+    if file is not None:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        write_predictions(predictions, file)
+    return predictions
+
+
+def fused_runs(predictions, options: ReconstructOptions, seq, perturb: int) -> tuple[list[dict], object]:
+    """``(figures of each run, the default run's scene)``: the default fusion and ``perturb`` runs with slightly
+    changed patch centres (none without ground-truth depth), each with its trajectory against the ground truth and,
+    with depth, its scene delta1."""
     gt = np.asarray(seq.views.gt_world_from_cam, np.float64)[list(seq.used_index)]
+    has_depth = seq.views.gt_depth is not None
+    runs, first = [], None
+    for samples in (None, *(PERTURBED_SAMPLES[:perturb] if has_depth else ())):
+        scene = fuse(predictions, options if samples is None else perturbed(options, samples), frames=seq.used)
+        if first is None:
+            first = scene
+        traj = compare_trajectories(scene.world_from_cam, gt)
+        run_ = {"ate_m": traj["ate"], "rel_rot_deg_median": traj["rel_rot_deg_median"], "tracks": len(scene.tracks)}
+        if has_depth:
+            depth = scene_depth(scene, seq.views, seq.used_index).as_dict(per_view=False)
+            run_ |= {"used_delta1": depth["used"]["delta1"], "novel_delta1": (depth.get("novel") or {}).get("delta1")}
+        runs.append(run_)
+    return runs, first
+
+
+def with_spread(row: dict, runs: list[dict], names) -> dict:
+    """``row`` with each figure of ``names`` over the runs, their mean and standard deviation (two runs or more)."""
+    if len(runs) > 1:
+        for name in names:
+            values = [r[name] for r in runs]
+            row |= {f"{name}_runs": values, f"{name}_mean": float(np.mean(values)),
+                    f"{name}_sd": float(np.std(values, ddof=1))}
+    return row
+
+
+def print_row(row: dict) -> None:
+    print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()
+                      if not k.endswith("_runs")}), flush=True)
+
+
+def run(spec: str, variants: list[tuple[int, float]], cache: str | None, perturb: int = 0) -> list[dict]:
+    seq, key = read_spec(spec)
+    base = ReconstructOptions()
+    wide = dataclasses.replace(base, sift=dataclasses.replace(base.sift, track_window=WIDEST))
+    predictions = cached_predictions(seq, f"{key}_w{WIDEST}", wide, cache)
     rows = []
     for window, turn in variants:
         kept = tuple(t for t in predictions.track_pairs if abs(t.b - t.a) <= window)
         options = dataclasses.replace(base, bundle=dataclasses.replace(base.bundle, max_track_rotation_deg=turn))
-        runs = []
-        for samples in (None, *PERTURBED_SAMPLES[:perturb]):
-            scene = fuse(dataclasses.replace(predictions, track_pairs=kept),
-                         options if samples is None else perturbed(options, samples), frames=seq.used)
-            depth = scene_depth(scene, seq.views, seq.used_index).as_dict(per_view=False)
-            traj = compare_trajectories(scene.world_from_cam, gt)
-            runs.append({"used_delta1": depth["used"]["delta1"],
-                         "novel_delta1": (depth.get("novel") or {}).get("delta1"),
-                         "ate_m": traj["ate"], "rel_rot_deg_median": traj["rel_rot_deg_median"],
-                         "tracks": len(scene.tracks)})
+        runs, scene = fused_runs(dataclasses.replace(predictions, track_pairs=kept), options, seq, perturb)
         row = {"sequence": spec, "window": window, "max_turn_deg": turn} | runs[0] | {
             "track_pairs": scene.info["bundle"]["track_pairs"],
             "track_pairs_wide": scene.info["bundle"]["track_pairs_wide"]}
-        if perturb:
-            for name in ("used_delta1", "ate_m", "tracks"):
-                values = [r[name] for r in runs]
-                row[f"{name}_runs"] = values
-                row[f"{name}_mean"] = float(np.mean(values))
-                row[f"{name}_sd"] = float(np.std(values, ddof=1))
-        rows.append(row)
-        print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()
-                          if not k.endswith("_runs")}), flush=True)
+        rows.append(with_spread(row, runs, ("used_delta1", "ate_m", "tracks")))
+        print_row(rows[-1])
     return rows
 
 
