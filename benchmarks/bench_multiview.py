@@ -115,6 +115,9 @@ VARIANTS = {
     "alt-max-samples-48": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_choice="max", samples=48)),
     "alt-max-margin-0": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_margin=0.0)),
     "alt-max-margin-0.02": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_margin=0.02)),
+    # session 21, speed: other planes' normals within 5 / 15 deg of one already taken are one hypothesis
+    **{f"alt-unique{a}": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_unique_deg=float(a)))
+       for a in (0, 5, 15)},
 }
 
 

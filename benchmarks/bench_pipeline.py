@@ -280,6 +280,9 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     "carve views 3": {"visibility": {"carve_min_views": 3}},
     # SIFT's contrast threshold (SiftOptions.peak_threshold, benchmarks/bench_sift_threshold.py)
     **{f"sift peak {t}": {"sift": {"peak_threshold": float(t)}} for t in ("6.67e-3", "3.33e-3", "2.22e-3")},
+    # the frame's other normals within 15 deg of one already taken are one hypothesis of the multi-view search
+    "multiview unique normals 15": {"multiview": {"alt_unique_deg": 15.0}},
+    "multiview all normals": {"multiview": {"alt_unique_deg": 0.0}},
 }
 
 

@@ -1,7 +1,7 @@
 """End-to-end time of ``seqplanes reconstruct`` on a sequence, per option set, beside COLMAP on the same frames.
 
     python benchmarks/bench_reconstruct_speed.py [--input examples/room] [--max-frames N] [--repeats 5]
-        [--modes network,auto,no-bundle] [--json F]
+        [--modes network,auto,no-bundle] [--baseline DIR] [--json F]
 
 Each mode runs in a fresh subprocess, the modes alternating within each repeat, and the median wall time of each
 is reported with its ratio to the first mode. A mode is one of
@@ -12,6 +12,9 @@ is reported with its ratio to the first mode. A mode is one of
 * ``colmap``: COLMAP's incremental SfM on the same frames with the same fixed K, in a subprocess of its own
   (``io.colmap.run_sequence_sfm``, what ``reconstruct --colmap`` runs: SIFT on CPU, sequential matching,
   incremental mapping, threads = CPU cores), imports and reading included.
+
+``--baseline DIR`` also runs each of our modes on another checkout (e.g. a worktree of the commit before a change),
+as ``MODE@base``, alternating with the others: a before / after ratio from one run.
 
 Where the time of each of our modes goes: the median per-stage seconds of its scene.json (``Scene.timings``). A shared
 machine is noisy: compare within one run.
@@ -47,6 +50,7 @@ print(sfm.num_registered, len(frames))
 
 
 def _command(mode: str, source: str, out: Path, max_frames: int | None) -> list[str]:
+    mode = mode.removesuffix("@base")
     if mode == "colmap":
         return [sys.executable, "-c", COLMAP, source, str(max_frames)]
     limit = ["--max-frames", str(max_frames)] if max_frames else []
@@ -60,12 +64,16 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--modes", default="network,auto,no-bundle",
                    help=f"comma-separated, the first the reference of the ratios: {', '.join([*FLAGS, 'colmap'])}")
+    p.add_argument("--baseline", help="a checkout to run our modes on as well, as MODE@base")
     p.add_argument("--json")
     args = p.parse_args(argv)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     unknown = [m for m in modes if m not in FLAGS and m != "colmap"]
     if unknown:
         raise SystemExit(f"unknown modes {unknown}: choose from {', '.join([*FLAGS, 'colmap'])}")
+    if args.baseline:
+        modes += [f"{m}@base" for m in modes if m != "colmap"]
+    source = str(Path(args.input).resolve())
     times: dict[str, list[float]] = {m: [] for m in modes}
     stages: dict[str, list[dict]] = {m: [] for m in modes if m != "colmap"}
     with tempfile.TemporaryDirectory() as tmp:
@@ -73,8 +81,9 @@ def main(argv=None) -> None:
             for mode in modes:
                 out = Path(tmp) / f"{r}_{mode}" / "scene.glb"
                 t = time.perf_counter()
-                subprocess.run(_command(mode, args.input, out, args.max_frames), check=True, cwd=ROOT,
-                               stdout=subprocess.DEVNULL)
+                # ``python -m`` imports seqplanes from its working directory: the baseline's checkout or ours
+                subprocess.run(_command(mode, source, out, args.max_frames), check=True,
+                               cwd=args.baseline if mode.endswith("@base") else ROOT, stdout=subprocess.DEVNULL)
                 times[mode].append(time.perf_counter() - t)
                 if mode in stages:
                     info = json.loads(out.with_suffix(".json").read_text())

@@ -1174,6 +1174,8 @@ def main(argv: list[str] | None = None) -> int:
     # (training steps measured 10x slower at load 4 on 2 cores than with passive waiting). OMP_WAIT_POLICY=ACTIVE
     # in the environment restores spinning.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from seqplanes.allocator import keep_freed_memory
+    keep_freed_memory()  # numpy arrays freed and made again many times a second are not faulted in each time
     from seqplanes.io.atomic import remove_created_dirs_on_error
 
     argv = list(sys.argv[1:] if argv is None else argv)

@@ -14,6 +14,7 @@ import logging
 import time
 from collections import defaultdict
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from typing import Protocol
@@ -201,21 +202,29 @@ class _Encoded:
     keypoints: FrameFeatures | None
 
 
+def _keypoints(sift: SiftMatcher, image: np.ndarray, timings: Timings) -> FrameFeatures:
+    with timings.section("keypoints"):
+        return FrameFeatures(sift, image)
+
+
 def _encode_frame(i: int, frames: Frames, predictor: Predictor, *, K: np.ndarray, sift: SiftMatcher | None,
-                  options: ReconstructOptions, timings: Timings) -> tuple[_Encoded, FrameSummary]:
-    """Read, encode, summarise frame ``i`` and extract its keypoints; the image is released on return."""
+                  options: ReconstructOptions, timings: Timings, keypoint_thread: ThreadPoolExecutor | None = None
+                  ) -> tuple[_Encoded, FrameSummary]:
+    """Read, encode, summarise frame ``i`` and extract its keypoints (in ``keypoint_thread`` while the network
+    encodes, when given: SIFT runs on one core and releases the GIL); the image is released on return."""
     with timings.section("read"):
         image = frames.images[i]
+    keypoints = None
+    if sift is not None and keypoint_thread is not None:
+        keypoints = keypoint_thread.submit(_keypoints, sift, image, timings)
     with timings.section("encode"):
         planes, enc = predictor.encode(i, image, K)
         _check_finite(f"frame {i}", normals=planes.normals, offsets=planes.offsets, depth=planes.depth,
                       scores=planes.scores)
     with timings.section("summarize"):
         summary = summarize_frame(planes, image, options.simplify_px, options.min_outline_px)
-    keypoints = None
     if sift is not None:
-        with timings.section("keypoints"):
-            keypoints = FrameFeatures(sift, image)
+        keypoints = keypoints.result() if keypoints is not None else _keypoints(sift, image, timings)
     return _Encoded(planes, enc, keypoints), summary
 
 
@@ -298,11 +307,22 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     if n == 0:
         raise InputError("there are no frames to reconstruct; give a folder with at least one image")
     start = time.perf_counter()
+    sift = SiftMatcher(options.sift) if options.verify.poses != "network" else None
+    keypoint_thread = ThreadPoolExecutor(1, thread_name_prefix="keypoints") if (
+        sift is not None and options.sift.beside_encoding) else None
+    try:
+        return _predict_frames(frames, predictor, options, progress, sift, keypoint_thread, start)
+    finally:
+        if keypoint_thread is not None:
+            keypoint_thread.shutdown(wait=True)
+
+
+def _predict_frames(frames, predictor, options, progress, sift, keypoint_thread, start) -> SequencePredictions:
+    n = len(frames)
     K = np.asarray(frames.K, dtype=np.float64)
     size = (int(frames.width), int(frames.height))
     offsets = (1, *options.extra_pairs)
     timings = Timings()
-    sift = SiftMatcher(options.sift) if options.verify.poses != "network" else None
     summaries: list[FrameSummary] = []
     kept_planes: list[FramePlanes] = []
     pairs: list[PairPrediction] = []
@@ -316,7 +336,8 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     recent: dict[int, _Encoded] = {}  # the last `window` frames
     notes = _StreamNotes(tuple(frames.names), verified=sift is not None)
     for i in progress(range(n), desc="frames", total=n):
-        current, summary = _encode_frame(i, frames, predictor, K=K, sift=sift, options=options, timings=timings)
+        current, summary = _encode_frame(i, frames, predictor, K=K, sift=sift, options=options, timings=timings,
+                                         keypoint_thread=keypoint_thread)
         summaries.append(summary)
         notes.frame(i, current)
         for j in (i - k for k in offsets if i - k >= 0):

@@ -11,8 +11,10 @@ PKG = Path(__file__).resolve().parents[1] / "seqplanes"
 # layer of each package and top-level module (docs/architecture.md, "Layers"): a module may import the layers up to
 # its own; one entry per package, no module of a package has a layer of its own
 LAYERS = {
-    # the vocabulary: data types, geometry, errors, checks, the progress protocol, the sample schema, pycolmap's import
+    # the vocabulary: data types, geometry, errors, checks, the progress protocol, the sample schema, pycolmap's import,
+    # the allocator's settings
     "types": 0, "geometry": 0, "errors": 0, "validate": 0, "samples": 0, "progress": 0, "colmap_runtime": 0,
+    "allocator": 0,  # the C allocator's thresholds, set by the command line only
     "io": 1,  # readers and writers of every file format (frames, videos, sequence folders, scenes, predictions)
     "features": 1,  # keypoints: SIFT, matching, two-view hypotheses, the pose rule, the focal length from matches
     "synth": 2, "datasets": 2,  # training and evaluation data: the synthetic engine, the public benchmarks

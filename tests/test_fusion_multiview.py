@@ -362,6 +362,10 @@ def test_bilinear_samples_match_scipy_inside_and_are_nan_outside():
     assert np.array_equal(np.isnan(got), ~inside)
     assert np.allclose(got[inside], ref[inside], atol=1e-6)
     assert got[-7] == image[0, 0] and np.isnan(got[-6])  # the last pixel centre has no cell to its right
+    # float32 positions in any shape give the same float64 samples (the search's [candidates, samples] grids)
+    grid = sample(image, xy[:500].astype(np.float32).reshape(20, 25, 2))
+    assert grid.shape == (20, 25) and grid.dtype == np.float64
+    assert np.array_equal(grid.ravel(), sample(image, xy[:500].astype(np.float32)), equal_nan=True)
 
 
 def test_an_alternative_normal_that_wins_the_coarse_sweep_must_also_win_after_refinement(monkeypatch):
@@ -396,3 +400,56 @@ def test_an_alternative_normal_that_wins_the_coarse_sweep_must_also_win_after_re
     assert fits["max"].after > 0.85 and angle["max"] < 1.0 and abs(fits["max"].offset / d_a - 1) < 0.01
     assert fits["margin"].after == fits["max"].after  # the alternative never came within its margin
     assert fits["greedy"].after < 0.81 and np.degrees(np.arccos(np.clip(fits["greedy"].normal @ n_b, -1, 1))) < 3.0
+
+
+def test_other_normals_within_the_unique_angle_are_one_hypothesis():
+    """``alt_unique_deg``: the frame's other normals are taken in order and one within the angle of a normal already
+    taken adds nothing (two segments of one wall sweep the same candidates); 0 keeps them all."""
+    up = np.array([0.0, 0.0, 1.0])
+    near = mv._tilted(up, np.radians([3.0]), np.radians([0.0]))[0]
+    side = mv._tilted(up, np.radians([40.0]), np.radians([0.0]))[0]
+    side_near = mv._tilted(side, np.radians([0.0]), np.radians([4.0]))[0]
+    normals = [up, near, side, side_near, up]
+    assert [list(n) for n in mv.distinct_normals(normals, 5.0)] == [list(up), list(side)]
+    assert len(mv.distinct_normals(normals, 2.0)) == 4  # 3 and 4 deg apart are kept; the repeat of up is not
+    assert len(mv.distinct_normals(normals, 0.0)) == 5
+
+
+def test_the_search_finds_the_same_plane_with_near_duplicate_other_normals_left_out(monkeypatch):
+    """A stand-in score peaked at the true plane (0.9) and at another normal (0.8): refined with that other normal
+    given three times, 2-3 deg apart, or once, the search ends at the same plane and scores the deduplicated
+    alternatives on a third of the candidates."""
+    n_a, d_a = np.array([0.0, 0.0, 1.0]), 3.0
+    n_b = mv._tilted(n_a, np.radians([40.0]), np.radians([0.0]))[0]
+    others = np.array([n_b, mv._tilted(n_b, np.radians([2.0]), np.radians([0.0]))[0],
+                       mv._tilted(n_b, np.radians([0.0]), np.radians([-3.0]))[0]])
+    calls = []
+
+    class Peaks:
+        def __init__(self, ref, sources, centres, **_):
+            self.m = len(centres)
+
+        def __call__(self, p):
+            p = np.asarray(p, float).reshape(-1, 3)
+            calls.append(len(p))
+            d = 1.0 / np.linalg.norm(p, axis=1)
+            n = p * d[:, None]
+            deg = lambda u: np.degrees(np.arccos(np.clip(n @ u, -1, 1)))  # noqa: E731
+            s = np.maximum(0.9 * np.exp(-(deg(n_a) / 6.0) ** 2 - (np.log(d / d_a) / 0.1) ** 2),
+                           0.8 * np.exp(-(deg(n_b) / 20.0) ** 2 - (np.log(d / d_b) / 0.3) ** 2))
+            return np.repeat(s[:, None], self.m, 1)
+
+    d_b = 2.5
+    monkeypatch.setattr(mv, "PatchScorer", Peaks)
+    n0 = mv._tilted(n_a, np.radians([12.0]), np.radians([0.0]))[0]
+    ref = mv.View(np.zeros((H, W), np.float32), K, np.eye(4))
+    options = mv.MultiviewOptions()
+    fits, sweeps = [], []
+    for alternatives in (others, np.array(mv.distinct_normals(list(others), 5.0))):
+        calls.clear()
+        fits.append(mv.refine_plane(ref, [ref], centres_everywhere(), n0, d_a, options, alternatives))
+        sweeps.append(calls[6])  # the proposal, its offset sweep, four tilt rounds, then the alternatives'
+    assert len(mv.distinct_normals(list(others), 5.0)) == 1
+    assert sweeps == [3 * options.alt_steps, options.alt_steps]
+    assert fits[0].after == fits[1].after and np.allclose(fits[0].normal, fits[1].normal)
+    assert fits[1].after > 0.85 and abs(fits[1].offset / d_a - 1) < 0.01

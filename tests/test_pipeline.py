@@ -473,6 +473,25 @@ def test_fuse_of_saved_predictions_is_the_reconstruction(tmp_path, options):
     assert "reassociated" not in other.info["tracks"] and len(other.pairs) == len(direct.pairs)
 
 
+def test_keypoints_beside_the_encoding_are_the_keypoints_after_it():
+    """``SiftOptions.beside_encoding`` (default): a frame's keypoints extracted in a thread while the network encodes
+    it give the same predictions and the same scene as extracted one after the other."""
+    frames = read_frames("examples/room", max_frames=4)
+    noisy = OraclePredictor.from_frames(frames, pose_noise_deg=3.0, pose_noise_m=0.05, seed=2)
+    base = ReconstructOptions(multiview=dataclasses.replace(ReconstructOptions().multiview, enabled=False))
+    after = dataclasses.replace(base, sift=dataclasses.replace(base.sift, beside_encoding=False))
+    a, b = predict(frames, noisy, base), predict(frames, noisy, after)
+    assert base.sift.beside_encoding and a.timings["keypoints"] > 0
+    assert [(p.a, p.b) for p in a.pairs] == [(p.a, p.b) for p in b.pairs]
+    for p, q in zip(a.pairs, b.pairs, strict=True):
+        np.testing.assert_array_equal(p.cam_a_from_cam_b, q.cam_a_from_cam_b)
+        assert (p.evidence.source, p.evidence.num_matches, p.evidence.inliers_keypoints) == (
+            q.evidence.source, q.evidence.num_matches, q.evidence.inliers_keypoints)
+    assert [(t.a, t.b) for t in a.track_pairs] == [(t.a, t.b) for t in b.track_pairs]
+    assert any(p.evidence.source == "keypoints" for p in a.pairs)
+    _same_scene(fuse(a, base), fuse(dataclasses.replace(b, options=a.options), base))  # options: the flag itself
+
+
 def test_a_bridge_posed_on_no_inliers_under_keypoint_poses_stores_no_plane_hits(video_sequences, tmp_path,
                                                                                   monkeypatch):
     """Regression (issue 27): under ``poses="keypoints"`` a bridge whose RANSAC pose explains none of the matches is

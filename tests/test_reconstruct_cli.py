@@ -425,3 +425,31 @@ def test_keep_single_frame_planes_flag_over_any_preset(tmp_path):
     parsed = cli.build_parser().parse_args(["reconstruct", str(tmp_path), "-o", str(tmp_path / "s.glb"),
                                             "--keep-single-frame-planes"])
     assert parsed.keep_single_frame_planes
+
+
+_CHURN = """
+import resource, sys
+import numpy as np
+from seqplanes.allocator import keep_freed_memory
+print(keep_freed_memory())
+for round_ in range(2):  # the first round makes the heap; the second is counted
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):  # arrays of 1.6 MB made and freed, as the multi-view search does
+        a = [np.ones(200_000) for _ in range(8)]
+        del a
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_the_command_line_keeps_freed_memory_for_reuse():
+    """``keep_freed_memory`` (called by ``seqplanes.cli.main``): arrays made and freed again are not faulted in page
+    by page each time (the default thresholds give ~400 faults per array); a user's MALLOC_* setting wins."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    kept = subprocess.run([sys.executable, "-c", _CHURN], capture_output=True, text=True, env=env, check=True)
+    assert kept.stdout.split()[0] == "True" and int(kept.stdout.split()[1]) < 1000
+    theirs = subprocess.run([sys.executable, "-c", _CHURN], capture_output=True, text=True, check=True,
+                            env=env | {"MALLOC_TRIM_THRESHOLD_": "131072", "MALLOC_MMAP_THRESHOLD_": "131072"})
+    assert theirs.stdout.split()[0] == "False" and int(theirs.stdout.split()[1]) > 20 * 8 * 300

@@ -43,6 +43,9 @@ class SiftOptions:
     max_distance: float = 0.7  # descriptor distance limit (normalised descriptors)
     cross_check: bool = True
     num_threads: int = 1
+    # a frame's keypoints are extracted in a thread of their own while the network encodes the frame (the same
+    # keypoints; off: one after the other)
+    beside_encoding: bool = True
     # frame i is also matched with frames i - 2 .. i - track_window for the tracks of the bundle adjustment (matches
     # and an essential matrix only, no pose choice: fusion/bundle.py); 1: adjacent pairs only
     track_window: int = 2
@@ -53,6 +56,8 @@ class SiftOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
                 raise InputError(f"SIFT option {name} must be a positive integer, got {v!r}")
+        if not isinstance(self.beside_encoding, bool):
+            raise InputError(f"SIFT option beside_encoding must be true or false, got {self.beside_encoding!r}")
         v = self.upsample_below_px
         if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
             raise InputError(f"SIFT option upsample_below_px must be an integer >= 0 (0: never), got {v!r}")

@@ -96,6 +96,9 @@ class MultiviewOptions:
     # too, each with an offset sweep of ``alt_steps`` steps (0: only the plane's own normal; docs/architecture.md)
     alt_steps: int = 7
     alt_min_deg: float = 15.0
+    # other normals within this angle of one already taken are one hypothesis (the first in the frame's plane order;
+    # 0: every other plane's normal): planes of one wall or floor split by the network sweep the same candidates
+    alt_unique_deg: float = 0.0
     alt_margin: float = 0.05  # ... taken when its best offset scores this much above the own normal's best offset
     # ... and then: "max" both refined to the end, the better kept; "margin" the alternative kept only alt_margin
     # above the refined own normal; "greedy" the alternative alone refined (before session 19)
@@ -115,6 +118,7 @@ class MultiviewOptions:
         validate.flag(self.rematch, "option multiview.rematch")
         validate.integer(self.alt_steps, "option multiview.alt_steps", low=0)
         validate.number(self.alt_min_deg, "option multiview.alt_min_deg", low=0, high=180)
+        validate.number(self.alt_unique_deg, "option multiview.alt_unique_deg", low=0, high=90)
         validate.number(self.alt_margin, "option multiview.alt_margin", low=0)
         if self.alt_choice not in ("max", "margin", "greedy"):
             raise InputError(f"option multiview.alt_choice must be max, margin or greedy, got {self.alt_choice!r}")
@@ -317,6 +321,18 @@ def _alternative(score, ref: View, centres: np.ndarray, normal: np.ndarray, offs
     s = score(N, D)
     k = int(np.argmax(s))
     return (N[k], float(D[k]), float(s[k])) if s[k] > best[2] + options.alt_margin else best
+
+
+def distinct_normals(normals: Sequence[np.ndarray], within_deg: float) -> list[np.ndarray]:
+    """``normals`` in order, each left out where it lies within ``within_deg`` of one kept before it (0: all)."""
+    if within_deg <= 0:
+        return list(normals)
+    cos = np.cos(np.radians(within_deg))
+    kept: list[np.ndarray] = []
+    for n in normals:
+        if all(float(n @ m) < cos for m in kept):
+            kept.append(n)
+    return kept
 
 
 def _patch_centres(labels: np.ndarray, k: int, textured: np.ndarray, count: int, margin: int) -> np.ndarray:
@@ -599,8 +615,9 @@ def _frame(summary: FrameSummary, ref: View, sources: Sequence[View], size, opti
     fits = []
     for k in range(summary.num_planes):
         centres = _patch_centres(labels, k, textured, options.samples, options.radius * options.step + options.margin)
-        others = [summary.normals[j] for j in range(summary.num_planes) if j != k and float(
-            summary.normals[j] @ summary.normals[k]) < np.cos(np.radians(options.alt_min_deg))]
+        others = distinct_normals([summary.normals[j] for j in range(summary.num_planes) if j != k and float(
+            summary.normals[j] @ summary.normals[k]) < np.cos(np.radians(options.alt_min_deg))],
+            options.alt_unique_deg)
         fit = refine_plane(ref, sources[-options.search_views:], centres, normals[k], offsets[k], options,
                            np.array(others).reshape(-1, 3))
         fits.append(fit)

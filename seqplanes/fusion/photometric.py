@@ -73,23 +73,44 @@ class Bilinear:
         padded[1:-1, 1:-1] = image
         flat = padded.reshape(-1)
         self.stride = w + 2
-        # the four corners of each cell, as four arrays read with one index
-        self.corners = (flat, flat[1:].copy(), flat[self.stride:].copy(), flat[self.stride + 1:].copy())
+        # per cell (index of its top-left corner): the top-left and bottom-left corners and the float32 differences
+        # to their right-hand neighbours, so a sample reads four arrays with one index and interpolates in float64
+        # exactly as ``a + (b - a) fx`` does
+        right = np.full_like(flat, np.nan)
+        right[:-1] = flat[1:] - flat[:-1]
+        self.top = flat
+        self.top_dx = right
+        self.bottom = np.full_like(flat, np.nan)
+        self.bottom[:-self.stride] = flat[self.stride:]
+        self.bottom_dx = np.full_like(flat, np.nan)
+        self.bottom_dx[:-self.stride] = right[self.stride:]
         self.limit = (np.float32(w - 0.5), np.float32(h - 0.5))
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Samples at ``(x, y)`` (arrays of one shape, float32 or float64; nan positions give nan)."""
+        """Float64 samples at ``(x, y)`` (arrays of one shape, float32 or float64; nan positions give nan)."""
         half = np.float32(0.5)
         x, y = x - half, y - half  # the pixel grid's coordinates
         # each position's cell, clamped to the pad's (fmax maps nan there too)
         x0 = np.floor(np.fmin(np.fmax(x, np.float32(-1)), self.limit[0])).astype(np.int32)
         y0 = np.floor(np.fmin(np.fmax(y, np.float32(-1)), self.limit[1])).astype(np.int32)
-        fx, fy = x - x0, y - y0  # float64 (an int32 array in the difference), as the scores were measured
-        i = (y0 + 1) * self.stride + (x0 + 1)
-        a, b, c, d = (corner[i] for corner in self.corners)
-        top = a + (b - a) * fx
-        bottom = c + (d - c) * fx
-        return top + (bottom - top) * fy
+        fx = x.astype(np.float64)  # in float64, as the scores were measured
+        fx -= x0
+        fy = y.astype(np.float64)
+        fy -= y0
+        i = y0 * self.stride
+        i += x0
+        i += self.stride + 1
+        # in place, in one dtype: the same values as top + (bottom - top) fy, several times faster
+        top = np.take(self.top_dx, i).astype(np.float64)
+        top *= fx
+        top += np.take(self.top, i)
+        out = np.take(self.bottom_dx, i).astype(np.float64)
+        out *= fx
+        out += np.take(self.bottom, i)
+        out -= top
+        out *= fy
+        out += top
+        return out
 
 
 def sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
