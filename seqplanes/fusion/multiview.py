@@ -97,8 +97,9 @@ class MultiviewOptions:
     alt_steps: int = 7
     alt_min_deg: float = 15.0
     # other normals within this angle of one already taken are one hypothesis (the first in the frame's plane order;
-    # 0: every other plane's normal): planes of one wall or floor split by the network sweep the same candidates
-    alt_unique_deg: float = 0.0
+    # 0: every other plane's normal, before session 21): planes of one wall or floor split by the network swept the
+    # same candidates; the tilt rounds reach 15.5 deg around the winner (docs/architecture.md, "Speed")
+    alt_unique_deg: float = 15.0
     alt_margin: float = 0.05  # ... taken when its best offset scores this much above the own normal's best offset
     # ... and then: "max" both refined to the end, the better kept; "margin" the alternative kept only alt_margin
     # above the refined own normal; "greedy" the alternative alone refined (before session 19)
