@@ -709,6 +709,9 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
         lines.append(f"  textures: {tex['planes']} planes in a {tex['atlas'][0]}x{tex['atlas'][1]} atlas, median "
                      f"{tex['px_per_m_median']:.0f} px/m, {100 * tex['seen']:.0f}% of the texels seen by a frame")
     times = _stage_times(scene.timings)
+    if "keypoints" in times and ((scene.info.get("options") or {}).get("sift") or {}).get("beside_encoding"):
+        # their seconds overlap the encoding's, so the stages add up to more than the total
+        times = {("keypoints (beside the encoding)" if k == "keypoints" else k): v for k, v in times.items()}
     lines.append("  time: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + f", total {wall_s:.2f} s")
     if scene.gt_world_from_cam is not None:
         lines.append(_pose_line("ours vs ground truth", report.pose_errors, "m"))

@@ -111,6 +111,8 @@ def test_real_tum_frames_bare_folder(random_weights, tmp_path, capsys):
     scene = _check_outputs(out, 3)
     assert scene.names == ("1341847980.722988.png", "1341847982.730674.png", "1341847984.743352.png")
     assert f"K from --intrinsics {TUM / 'K.txt'}" in stdout and "ours vs ground truth" in stdout
+    # keypoints run beside the network's encoding by default, and the time line says so (the stages overlap)
+    assert "keypoints (beside the encoding) " in stdout and scene.info["options"]["sift"]["beside_encoding"]
     np.testing.assert_allclose(scene.K, [[535.4, 0, 320.1], [0, 539.2, 247.6], [0, 0, 1]])
     assert scene.gt_world_from_cam is not None and scene.gt_world_from_cam.shape == (3, 4, 4)
 
