@@ -73,17 +73,14 @@ class Bilinear:
         padded[1:-1, 1:-1] = image
         flat = padded.reshape(-1)
         self.stride = w + 2
-        # per cell (index of its top-left corner): the top-left and bottom-left corners and the float32 differences
-        # to their right-hand neighbours, so a sample reads four arrays with one index and interpolates in float64
-        # exactly as ``a + (b - a) fx`` does
+        # per cell (index of its top-left corner): the top-left corner, the float32 difference to its right-hand
+        # neighbour, the bottom-left corner and its difference, packed as one 16-byte item: a sample reads them with
+        # one gather and interpolates in float64 exactly as ``a + (b - a) fx`` does
         right = np.full_like(flat, np.nan)
         right[:-1] = flat[1:] - flat[:-1]
-        self.top = flat
-        self.top_dx = right
-        self.bottom = np.full_like(flat, np.nan)
-        self.bottom[:-self.stride] = flat[self.stride:]
-        self.bottom_dx = np.full_like(flat, np.nan)
-        self.bottom_dx[:-self.stride] = right[self.stride:]
+        below = np.full((len(flat), 2), np.nan, np.float32)
+        below[:-self.stride] = np.stack([flat[self.stride:], right[self.stride:]], -1)
+        self.cells = np.ascontiguousarray(np.column_stack([flat, right, below])).view("V16").reshape(-1)
         self.limit = (np.float32(w - 0.5), np.float32(h - 0.5))
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -101,12 +98,13 @@ class Bilinear:
         i += x0
         i += self.stride + 1
         # in place, in one dtype: the same values as top + (bottom - top) fy, several times faster
-        top = np.take(self.top_dx, i).astype(np.float64)
+        corners = np.take(self.cells, i).view(np.float32).reshape(*i.shape, 4)
+        top = corners[..., 1].astype(np.float64)
         top *= fx
-        top += np.take(self.top, i)
-        out = np.take(self.bottom_dx, i).astype(np.float64)
+        top += corners[..., 0]
+        out = corners[..., 3].astype(np.float64)
         out *= fx
-        out += np.take(self.bottom, i)
+        out += corners[..., 2]
         out -= top
         out *= fy
         out += top
