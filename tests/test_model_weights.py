@@ -88,6 +88,27 @@ def test_bad_files_are_input_errors(tmp_path):
         weights.load(tmp_path / "badcfg.safetensors")
 
 
+def test_a_preset_is_built_directly_and_any_other_config_on_the_meta_device(tmp_path):
+    """Loading the shipped weights (the ``cpu`` preset) builds the network once, without the meta-device check
+    whose random initialisers import ``torch._dynamo`` (~2 s of every command's start); a preset's file whose
+    tensors do not fit it is still refused, and so is a custom config's (checked on the meta device)."""
+    import subprocess
+    import sys
+
+    from safetensors.torch import save_file
+
+    code = ("import sys; from seqplanes.model import weights; net = weights.load(); "
+            "print(net.config == weights.ModelConfig.cpu(), 'torch._dynamo' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["True", "False"]
+    state = {k: v.contiguous() for k, v in _net().state_dict().items()}  # a tiny network's tensors ...
+    for config in (ModelConfig.cpu(), ModelConfig.tiny(hidden=48)):  # ... under a preset's and a custom config
+        save_file(state, str(tmp_path / "w.safetensors"), metadata={"format": weights.FORMAT,
+                                                                   "config": config.to_json()})
+        with pytest.raises(InputError, match="do not match its own config"):
+            weights.load(tmp_path / "w.safetensors")
+
+
 def test_shipped_names_resolve(tmp_path, monkeypatch):
     monkeypatch.setattr(weights, "WEIGHTS_DIR", tmp_path)
     weights.save(_net(), tmp_path / "mine.safetensors")

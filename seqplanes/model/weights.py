@@ -14,7 +14,7 @@ import torch
 
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import atomic_path
-from seqplanes.model.config import ModelConfig
+from seqplanes.model.config import PRESETS, ModelConfig
 from seqplanes.model.network import Network
 
 FORMAT = "seqplanes.weights/1"
@@ -144,8 +144,9 @@ def load(name_or_path: str | os.PathLike = DEFAULT_WEIGHTS, device: str | torch.
     (float16 files are cast to float32). Returns the network in eval mode. Never unpickles anything.
 
     The file's tensor names and shapes are compared with its config on the meta device first (a config that
-    claims a huge model costs nothing), and every tensor must be finite: a NaN or inf (a diverged training run)
-    is refused here, naming the tensor, rather than surfacing as a failure deep in fusion."""
+    claims a huge model costs nothing; one of the presets is built directly), and every tensor must be finite: a
+    NaN or inf (a diverged training run) is refused here, naming the tensor, rather than surfacing as a failure deep
+    in fusion."""
     from safetensors.torch import load_file
 
     path = resolve(name_or_path)
@@ -154,8 +155,14 @@ def load(name_or_path: str | os.PathLike = DEFAULT_WEIGHTS, device: str | torch.
         state = load_file(str(path))
     except Exception as e:  # noqa: BLE001
         raise InputError(f"cannot read the tensors of {path} ({e}); the file is corrupt, re-export it") from e
-    with torch.device("meta"):
-        expected = {k: tuple(v.shape) for k, v in Network(config).state_dict().items()}
+    # a preset's size is known, so it is built as it is (on the meta device a build imports torch._dynamo for its
+    # random initialisers: ~2 s of every command's start); any other config is checked on the meta device first
+    network = Network(config) if any(config == ModelConfig.preset(name) for name in PRESETS) else None
+    if network is None:
+        with torch.device("meta"):
+            expected = {k: tuple(v.shape) for k, v in Network(config).state_dict().items()}
+    else:
+        expected = {k: tuple(v.shape) for k, v in network.state_dict().items()}
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     wrong = [k for k in expected if k in state and tuple(state[k].shape) != expected[k]]
@@ -167,7 +174,7 @@ def load(name_or_path: str | os.PathLike = DEFAULT_WEIGHTS, device: str | torch.
         if v.is_floating_point() and not bool(torch.isfinite(v).all()):
             raise InputError(f"{path} holds non-finite values (NaN or inf) in tensor {k!r}: the training diverged or "
                              "the file is corrupt; use an earlier checkpoint or other weights")
-    network = Network(config)
+    network = network or Network(config)
     target = network.state_dict()
     state = {k: v.to(target[k].dtype) for k, v in state.items()}
     try:
