@@ -317,7 +317,11 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
             keypoint_thread.shutdown(wait=True)
 
 
-def _predict_frames(frames, predictor, options, progress, sift, keypoint_thread, start) -> SequencePredictions:
+def _predict_frames(frames: Frames, predictor: Predictor, options: ReconstructOptions, progress: Progress,
+                    sift: SiftMatcher | None, keypoint_thread: ThreadPoolExecutor | None, start: float
+                    ) -> SequencePredictions:
+    """:func:`predict`'s frame loop, with its keypoint matcher and (``SiftOptions.beside_encoding``) the thread the
+    keypoints are extracted in; ``start`` is when the stage began (its ``timings["total"]``)."""
     n = len(frames)
     K = np.asarray(frames.K, dtype=np.float64)
     size = (int(frames.width), int(frames.height))
