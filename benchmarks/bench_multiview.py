@@ -118,6 +118,8 @@ VARIANTS = {
     # session 21, speed: other planes' normals within 5 / 15 deg of one already taken are one hypothesis
     **{f"alt-unique{a}": dataclasses.replace(BASE, multiview=MultiviewOptions(alt_unique_deg=float(a)))
        for a in (0, 5, 15)},
+    # session 21, speed: the tilt rounds of 4 deg and finer try the tilts about each axis alone
+    "tilt-cross5": dataclasses.replace(BASE, multiview=MultiviewOptions(cross_below_deg=5.0)),
     # session 21, the track count: two planes of one frame within a wider angle / offset share are one
     **{f"mv-merge{a}": dataclasses.replace(BASE, multiview=MultiviewOptions(merge_deg=float(a), merge_offset=a / 100))
        for a in (6, 10)},

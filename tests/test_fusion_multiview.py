@@ -81,7 +81,10 @@ def test_the_plane_homography_maps_plane_points_exactly():
     assert np.nanmedian(dense_zncc(ref, sources, np.array([0, 0, 1 / 3.0]), window=7)) > 0.97
 
 
-def test_refinement_recovers_a_perturbed_plane():
+@pytest.mark.parametrize("cross_below_deg", [0.0, 5.0], ids=["tilt-grid", "tilt-cross"])
+def test_refinement_recovers_a_perturbed_plane(cross_below_deg):
+    """Offset +20% and normal 10 deg off, recovered to 1% / 0.5 deg, with the fine tilt rounds as 3 x 3 grids (the
+    default) or as the tilts about each axis alone (``cross_below_deg``)."""
     n_true = np.array([0.25, -0.15, 1.0])
     n_true /= np.linalg.norm(n_true)
     plane = (n_true, 2.8)
@@ -89,7 +92,8 @@ def test_refinement_recovers_a_perturbed_plane():
     tilt = np.radians(10.0)
     n0 = mv._tilted(n_true, np.array([tilt * 0.6]), np.array([tilt * 0.8]))[0]
     assert np.degrees(np.arccos(n0 @ n_true)) == pytest.approx(10.0, abs=0.3)
-    fit = mv.refine_plane(ref, sources, centres_everywhere(6), n0, 2.8 * 1.2, mv.MultiviewOptions())
+    fit = mv.refine_plane(ref, sources, centres_everywhere(6), n0, 2.8 * 1.2,
+                          mv.MultiviewOptions(cross_below_deg=cross_below_deg))
     assert fit.source == "pixels" and fit.after > fit.before
     assert abs(fit.offset / 2.8 - 1) < 0.01
     assert np.degrees(np.arccos(np.clip(fit.normal @ n_true, -1, 1))) < 0.5

@@ -100,6 +100,9 @@ class MultiviewOptions:
     # 0: every other plane's normal, before session 21): planes of one wall or floor split by the network swept the
     # same candidates; the tilt rounds reach 15.5 deg around the winner (docs/architecture.md, "Speed")
     alt_unique_deg: float = 15.0
+    # tilt rounds whose span is below this try the tilts about each axis alone (5 instead of 9; 0: every round a
+    # 3 x 3 grid of tilts, the default)
+    cross_below_deg: float = 0.0
     alt_margin: float = 0.05  # ... taken when its best offset scores this much above the own normal's best offset
     # ... and then: "max" both refined to the end, the better kept; "margin" the alternative kept only alt_margin
     # above the refined own normal; "greedy" the alternative alone refined (before session 19)
@@ -120,6 +123,7 @@ class MultiviewOptions:
         validate.integer(self.alt_steps, "option multiview.alt_steps", low=0)
         validate.number(self.alt_min_deg, "option multiview.alt_min_deg", low=0, high=180)
         validate.number(self.alt_unique_deg, "option multiview.alt_unique_deg", low=0, high=90)
+        validate.number(self.cross_below_deg, "option multiview.cross_below_deg", low=0)
         validate.number(self.alt_margin, "option multiview.alt_margin", low=0)
         if self.alt_choice not in ("max", "margin", "greedy"):
             raise InputError(f"option multiview.alt_choice must be max, margin or greedy, got {self.alt_choice!r}")
@@ -253,10 +257,16 @@ def _tilted(normal: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 _ROUNDS = ((0.7, 15, 0.0, 1), (0.15, 3, 10.0, 3), (0.05, 3, 4.0, 3), (0.015, 3, 1.5, 3), (0.005, 3, 0.5, 3))
 
 
-def _grid(normal, offset, span_s, steps_s, span_deg, steps_t):
+def _grid(normal, offset, span_s, steps_s, span_deg, steps_t, cross: bool = False):
     s = np.linspace(-span_s, span_s, steps_s) if steps_s > 1 else np.zeros(1)
     t = np.radians(np.linspace(-span_deg, span_deg, steps_t)) if steps_t > 1 else np.zeros(1)
-    S, A, B = (x.ravel() for x in np.meshgrid(s, t, t, indexing="ij"))
+    if cross and steps_t > 1:  # the tilts along each axis alone: 2 (steps - 1) + 1 instead of steps^2
+        tilts = np.unique(np.concatenate([np.stack([t, np.zeros_like(t)], 1), np.stack([np.zeros_like(t), t], 1)]),
+                          axis=0)
+        S = np.repeat(s, len(tilts))
+        A, B = np.tile(tilts[:, 0], len(s)), np.tile(tilts[:, 1], len(s))
+    else:
+        S, A, B = (x.ravel() for x in np.meshgrid(s, t, t, indexing="ij"))
     normals = _tilted(normal, A, B)
     offsets = offset * np.exp(S)
     return normals, offsets
@@ -270,12 +280,12 @@ def _mean_scores(scores: np.ndarray) -> np.ndarray:
     return np.where(count >= 0.5 * scores.shape[1], mean, -1.0)
 
 
-def _descend(score, start: tuple, rounds) -> tuple:
+def _descend(score, start: tuple, rounds, cross_below_deg: float = 0.0) -> tuple:
     """``(normal, offset, score)`` after the coarse-to-fine ``rounds`` from ``start``, each round's grid around the
-    best so far."""
+    best so far (a round whose tilt span is below ``cross_below_deg``: the tilts about each axis alone)."""
     best_n, best_d, best = start
     for span_s, steps_s, span_deg, steps_t in rounds:
-        N, D = _grid(best_n, best_d, span_s, steps_s, span_deg, steps_t)
+        N, D = _grid(best_n, best_d, span_s, steps_s, span_deg, steps_t, cross=span_deg < cross_below_deg)
         s = score(N, D)
         k = int(np.argmax(s))
         if s[k] > best:
@@ -293,11 +303,11 @@ def refine_plane(ref: View, sources: Sequence[View], centres: np.ndarray, normal
     score = lambda N, D: _mean_scores(scorer(N / D[:, None]))  # noqa: E731
     before = float(score(normal[None], np.array([offset]))[0])
     start = _descend(score, (normal, float(offset), before), _ROUNDS[:1])
-    best_n, best_d, best = _descend(score, start, _ROUNDS[1:])
+    best_n, best_d, best = _descend(score, start, _ROUNDS[1:], options.cross_below_deg)
     if alternatives is not None and len(alternatives) and options.alt_steps > 0:
         alt = _alternative(score, ref, centres, normal, offset, alternatives, options, start)
         if alt is not start:  # an alternative normal won the offset sweep: refined as the own normal was
-            alt = _descend(score, alt, _ROUNDS)
+            alt = _descend(score, alt, _ROUNDS, options.cross_below_deg)
             if options.alt_choice == "greedy" or alt[2] > best + (options.alt_margin if options.alt_choice == "margin"
                                                                    else 0.0):
                 best_n, best_d, best = alt
