@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -26,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench_multiview import PERTURBED_SAMPLES  # noqa: E402
-from bench_track_window import cached_predictions, fused_runs, print_row, read_spec, with_spread  # noqa: E402
+from bench_track_window import cached_predictions, fused_runs, print_row, read_spec, run_all, with_spread  # noqa: E402
 
 from seqplanes.features.sift import SiftOptions  # noqa: E402
 from seqplanes.pipeline import ReconstructOptions  # noqa: E402
@@ -66,10 +65,7 @@ def main(argv=None) -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     thresholds = [SiftOptions().peak_threshold if v == "default" else float(v) for v in args.variants.split(",")]
-    perturb = min(max(args.perturb, 0), len(PERTURBED_SAMPLES))
-    rows = [row for spec in args.data for row in run(spec, thresholds, args.cache, perturb)]
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
+    run_all(args, thresholds, run)
 
 
 if __name__ == "__main__":

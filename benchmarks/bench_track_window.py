@@ -124,10 +124,16 @@ def main(argv=None) -> None:
     variants = [(int(w), float(r)) for w, r in (v.split("/") for v in args.variants.split(","))]
     if any(w < 1 or w > WIDEST for w, _ in variants):
         raise SystemExit(f"a window must be 1..{WIDEST}")
+    run_all(args, variants, run)
+
+
+def run_all(args, variants, run_one) -> list[dict]:
+    """``run_one(spec, variants, cache, perturb)`` on every ``--data`` sequence, the rows written to ``--json``."""
     perturb = min(max(args.perturb, 0), len(PERTURBED_SAMPLES))
-    rows = [row for spec in args.data for row in run(spec, variants, args.cache, perturb)]
+    rows = [row for spec in args.data for row in run_one(spec, variants, args.cache, perturb)]
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
+    return rows
 
 
 if __name__ == "__main__":

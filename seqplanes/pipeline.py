@@ -15,7 +15,7 @@ import time
 from collections import defaultdict
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from typing import Protocol
 
@@ -214,17 +214,15 @@ def _encode_frame(i: int, frames: Frames, predictor: Predictor, *, K: np.ndarray
     encodes, when given: SIFT runs on one core and releases the GIL); the image is released on return."""
     with timings.section("read"):
         image = frames.images[i]
-    keypoints = None
-    if sift is not None and keypoint_thread is not None:
-        keypoints = keypoint_thread.submit(_keypoints, sift, image, timings)
+    pending = keypoint_thread.submit(_keypoints, sift, image, timings) if (
+        sift is not None and keypoint_thread is not None) else None
     with timings.section("encode"):
         planes, enc = predictor.encode(i, image, K)
         _check_finite(f"frame {i}", normals=planes.normals, offsets=planes.offsets, depth=planes.depth,
                       scores=planes.scores)
     with timings.section("summarize"):
         summary = summarize_frame(planes, image, options.simplify_px, options.min_outline_px)
-    if sift is not None:
-        keypoints = keypoints.result() if keypoints is not None else _keypoints(sift, image, timings)
+    keypoints = None if sift is None else pending.result() if pending is not None else _keypoints(sift, image, timings)
     return _Encoded(planes, enc, keypoints), summary
 
 
@@ -307,26 +305,11 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     if n == 0:
         raise InputError("there are no frames to reconstruct; give a folder with at least one image")
     start = time.perf_counter()
-    sift = SiftMatcher(options.sift) if options.verify.poses != "network" else None
-    keypoint_thread = ThreadPoolExecutor(1, thread_name_prefix="keypoints") if (
-        sift is not None and options.sift.beside_encoding) else None
-    try:
-        return _predict_frames(frames, predictor, options, progress, sift, keypoint_thread, start)
-    finally:
-        if keypoint_thread is not None:
-            keypoint_thread.shutdown(wait=True)
-
-
-def _predict_frames(frames: Frames, predictor: Predictor, options: ReconstructOptions, progress: Progress,
-                    sift: SiftMatcher | None, keypoint_thread: ThreadPoolExecutor | None, start: float
-                    ) -> SequencePredictions:
-    """:func:`predict`'s frame loop, with its keypoint matcher and (``SiftOptions.beside_encoding``) the thread the
-    keypoints are extracted in; ``start`` is when the stage began (its ``timings["total"]``)."""
-    n = len(frames)
     K = np.asarray(frames.K, dtype=np.float64)
     size = (int(frames.width), int(frames.height))
     offsets = (1, *options.extra_pairs)
     timings = Timings()
+    sift = SiftMatcher(options.sift) if options.verify.poses != "network" else None
     summaries: list[FrameSummary] = []
     kept_planes: list[FramePlanes] = []
     pairs: list[PairPrediction] = []
@@ -339,40 +322,45 @@ def _predict_frames(frames: Frames, predictor: Predictor, options: ReconstructOp
     network_posed: set[int] = set()  # a such that the adjacent pair (a, a + 1) kept the network's pose
     recent: dict[int, _Encoded] = {}  # the last `window` frames
     notes = _StreamNotes(tuple(frames.names), verified=sift is not None)
-    for i in progress(range(n), desc="frames", total=n):
-        current, summary = _encode_frame(i, frames, predictor, K=K, sift=sift, options=options, timings=timings,
-                                         keypoint_thread=keypoint_thread)
-        summaries.append(summary)
-        notes.frame(i, current)
-        for j in (i - k for k in offsets if i - k >= 0):
-            pair, hit = _predict_pair(j, recent[j], i, current, predictor, sift=sift, K=K, size=size,
-                                      verify=options.verify, timings=timings)
-            pairs.append(pair)
-            notes.pair(pair)
-            if hit is not None:
-                hits[(j, i)] = hit
-            if bridging and j == i - 1 and not keypoint_posed(pair):
-                network_posed.add(j)
-        if bridging and i >= 2 and network_posed & {i - 2, i - 1}:
-            # a bridge (i - 2, i) around a network-posed neighbour pair of frame i - 1, kept where keypoints pose it
-            pair, hit = _predict_pair(i - 2, recent[i - 2], i, current, predictor, sift=sift, K=K, size=size,
-                                      verify=options.verify, timings=timings)
-            if keypoint_posed(pair):
+    # a frame's keypoints are extracted in a thread while the network encodes it (SiftOptions.beside_encoding)
+    keypoint_pool = ThreadPoolExecutor(1, thread_name_prefix="keypoints") if (
+        sift is not None and options.sift.beside_encoding) else nullcontext()
+    with keypoint_pool as keypoint_thread:
+        for i in progress(range(n), desc="frames", total=n):
+            current, summary = _encode_frame(i, frames, predictor, K=K, sift=sift, options=options, timings=timings,
+                                             keypoint_thread=keypoint_thread)
+            summaries.append(summary)
+            notes.frame(i, current)
+            for j in (i - k for k in offsets if i - k >= 0):
+                pair, hit = _predict_pair(j, recent[j], i, current, predictor, sift=sift, K=K, size=size,
+                                          verify=options.verify, timings=timings)
                 pairs.append(pair)
                 notes.pair(pair)
-                if hit is not None:  # None: posed on no inliers (`poses` keypoints takes any RANSAC pose)
-                    hits[(i - 2, i)] = hit
-        for j in (i - k for k in track_offsets if i - k >= 0):
-            with timings.section("track_pairs"):
-                track = sift.track_pair(j, recent[j].keypoints.at(recent[j].keypoints.octave), i,
-                                        current.keypoints.at(current.keypoints.octave), K, K, options.verify.sampson_px)
-            if track is not None:
-                track_pairs.append(track)
-        recent[i] = current
-        recent.pop(i - window, None)  # frame i - window is paired with nothing after i
-        if options.keep_frame_planes:
-            kept_planes.append(current.planes)
-        del current  # the only references left are in `recent`
+                if hit is not None:
+                    hits[(j, i)] = hit
+                if bridging and j == i - 1 and not keypoint_posed(pair):
+                    network_posed.add(j)
+            if bridging and i >= 2 and network_posed & {i - 2, i - 1}:
+                # a bridge (i - 2, i) around a network-posed neighbour pair of frame i - 1, kept where keypoints pose it
+                pair, hit = _predict_pair(i - 2, recent[i - 2], i, current, predictor, sift=sift, K=K, size=size,
+                                          verify=options.verify, timings=timings)
+                if keypoint_posed(pair):
+                    pairs.append(pair)
+                    notes.pair(pair)
+                    if hit is not None:  # None: posed on no inliers (`poses` keypoints takes any RANSAC pose)
+                        hits[(i - 2, i)] = hit
+            for j in (i - k for k in track_offsets if i - k >= 0):
+                with timings.section("track_pairs"):
+                    track = sift.track_pair(j, recent[j].keypoints.at(recent[j].keypoints.octave), i,
+                                            current.keypoints.at(current.keypoints.octave), K, K,
+                                            options.verify.sampson_px)
+                if track is not None:
+                    track_pairs.append(track)
+            recent[i] = current
+            recent.pop(i - window, None)  # frame i - window is paired with nothing after i
+            if options.keep_frame_planes:
+                kept_planes.append(current.planes)
+            del current  # the only references left are in `recent`
     recent.clear()
     notes.finish()
     timings.seconds["total"] = time.perf_counter() - start

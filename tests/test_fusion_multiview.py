@@ -372,15 +372,14 @@ def test_bilinear_samples_match_scipy_inside_and_are_nan_outside():
     assert np.array_equal(grid.ravel(), sample(image, xy[:500].astype(np.float32)), equal_nan=True)
 
 
-def test_an_alternative_normal_that_wins_the_coarse_sweep_must_also_win_after_refinement(monkeypatch):
-    """The search's scores from a stand-in: a sharp peak at the true plane (0.9) and a broad one at another plane's
-    normal (0.8). The proposal's normal is 12 deg off the true one, so its offset sweep scores little and the other
-    normal wins the coarse sweep; refined to the end, the proposal's own normal finds the true plane and scores more.
-    The default keeps that (``alt_choice`` "max"); the search before session 19 ("greedy") followed the other
-    normal and stopped at its 0.8."""
-    n_a, d_a = np.array([0.0, 0.0, 1.0]), 3.0
-    n_b = mv._tilted(n_a, np.radians([40.0]), np.radians([0.0]))[0]
-    d_b = 2.5
+_PEAK_A = (np.array([0.0, 0.0, 1.0]), 3.0)  # the true plane: a sharp peak of 0.9
+_PEAK_B = (mv._tilted(_PEAK_A[0], np.radians([40.0]), np.radians([0.0]))[0], 2.5)  # another normal: a broad 0.8
+
+
+def _two_peaks(calls: list | None = None):
+    """A stand-in for ``PatchScorer``: every patch scores the larger of a sharp peak (0.9) at ``_PEAK_A`` and a broad
+    one (0.8) at ``_PEAK_B``; the size of each batch of candidates is appended to ``calls``."""
+    (n_a, d_a), (n_b, d_b) = _PEAK_A, _PEAK_B
 
     class Peaks:
         def __init__(self, ref, sources, centres, **_):
@@ -388,6 +387,8 @@ def test_an_alternative_normal_that_wins_the_coarse_sweep_must_also_win_after_re
 
         def __call__(self, p):
             p = np.asarray(p, float).reshape(-1, 3)
+            if calls is not None:
+                calls.append(len(p))
             d = 1.0 / np.linalg.norm(p, axis=1)
             n = p * d[:, None]
             deg = lambda u: np.degrees(np.arccos(np.clip(n @ u, -1, 1)))  # noqa: E731
@@ -395,7 +396,17 @@ def test_an_alternative_normal_that_wins_the_coarse_sweep_must_also_win_after_re
                            0.8 * np.exp(-(deg(n_b) / 20.0) ** 2 - (np.log(d / d_b) / 0.3) ** 2))
             return np.repeat(s[:, None], self.m, 1)
 
-    monkeypatch.setattr(mv, "PatchScorer", Peaks)
+    return Peaks
+
+
+def test_an_alternative_normal_that_wins_the_coarse_sweep_must_also_win_after_refinement(monkeypatch):
+    """The search's scores from a stand-in: a sharp peak at the true plane (0.9) and a broad one at another plane's
+    normal (0.8). The proposal's normal is 12 deg off the true one, so its offset sweep scores little and the other
+    normal wins the coarse sweep; refined to the end, the proposal's own normal finds the true plane and scores more.
+    The default keeps that (``alt_choice`` "max"); the search before session 19 ("greedy") followed the other
+    normal and stopped at its 0.8."""
+    n_a, d_a, n_b = _PEAK_A[0], _PEAK_A[1], _PEAK_B[0]
+    monkeypatch.setattr(mv, "PatchScorer", _two_peaks())
     n0 = mv._tilted(n_a, np.radians([12.0]), np.radians([0.0]))[0]
     ref = mv.View(np.zeros((H, W), np.float32), K, np.eye(4))
     fits = {c: mv.refine_plane(ref, [ref], centres_everywhere(), n0, d_a, mv.MultiviewOptions(alt_choice=c), n_b[None])
@@ -423,28 +434,11 @@ def test_the_search_finds_the_same_plane_with_near_duplicate_other_normals_left_
     """A stand-in score peaked at the true plane (0.9) and at another normal (0.8): refined with that other normal
     given three times, 2-3 deg apart, or once, the search ends at the same plane and scores the deduplicated
     alternatives on a third of the candidates."""
-    n_a, d_a = np.array([0.0, 0.0, 1.0]), 3.0
-    n_b = mv._tilted(n_a, np.radians([40.0]), np.radians([0.0]))[0]
+    n_a, d_a, n_b = _PEAK_A[0], _PEAK_A[1], _PEAK_B[0]
     others = np.array([n_b, mv._tilted(n_b, np.radians([2.0]), np.radians([0.0]))[0],
                        mv._tilted(n_b, np.radians([0.0]), np.radians([-3.0]))[0]])
     calls = []
-
-    class Peaks:
-        def __init__(self, ref, sources, centres, **_):
-            self.m = len(centres)
-
-        def __call__(self, p):
-            p = np.asarray(p, float).reshape(-1, 3)
-            calls.append(len(p))
-            d = 1.0 / np.linalg.norm(p, axis=1)
-            n = p * d[:, None]
-            deg = lambda u: np.degrees(np.arccos(np.clip(n @ u, -1, 1)))  # noqa: E731
-            s = np.maximum(0.9 * np.exp(-(deg(n_a) / 6.0) ** 2 - (np.log(d / d_a) / 0.1) ** 2),
-                           0.8 * np.exp(-(deg(n_b) / 20.0) ** 2 - (np.log(d / d_b) / 0.3) ** 2))
-            return np.repeat(s[:, None], self.m, 1)
-
-    d_b = 2.5
-    monkeypatch.setattr(mv, "PatchScorer", Peaks)
+    monkeypatch.setattr(mv, "PatchScorer", _two_peaks(calls))
     n0 = mv._tilted(n_a, np.radians([12.0]), np.radians([0.0]))[0]
     ref = mv.View(np.zeros((H, W), np.float32), K, np.eye(4))
     options = mv.MultiviewOptions()

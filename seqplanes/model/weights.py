@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import re
+from contextlib import nullcontext
 from pathlib import Path
 
 import torch
@@ -158,11 +159,9 @@ def load(name_or_path: str | os.PathLike = DEFAULT_WEIGHTS, device: str | torch.
     # a preset's size is known, so it is built as it is (on the meta device a build imports torch._dynamo for its
     # random initialisers: ~2 s of every command's start); any other config is checked on the meta device first
     network = Network(config) if any(config == ModelConfig.preset(name) for name in PRESETS) else None
-    if network is None:
-        with torch.device("meta"):
-            expected = {k: tuple(v.shape) for k, v in Network(config).state_dict().items()}
-    else:
-        expected = {k: tuple(v.shape) for k, v in network.state_dict().items()}
+    with torch.device("meta") if network is None else nullcontext():
+        probe = Network(config) if network is None else network
+    expected = {k: tuple(v.shape) for k, v in probe.state_dict().items()}
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     wrong = [k for k in expected if k in state and tuple(state[k].shape) != expected[k]]
@@ -174,7 +173,7 @@ def load(name_or_path: str | os.PathLike = DEFAULT_WEIGHTS, device: str | torch.
         if v.is_floating_point() and not bool(torch.isfinite(v).all()):
             raise InputError(f"{path} holds non-finite values (NaN or inf) in tensor {k!r}: the training diverged or "
                              "the file is corrupt; use an earlier checkpoint or other weights")
-    network = network or Network(config)
+    network = Network(config) if network is None else network
     target = network.state_dict()
     state = {k: v.to(target[k].dtype) for k, v in state.items()}
     try:
