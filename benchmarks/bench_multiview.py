@@ -123,6 +123,13 @@ VARIANTS = {
     # session 21, the track count: two planes of one frame within a wider angle / offset share are one
     **{f"mv-merge{a}": dataclasses.replace(BASE, multiview=MultiviewOptions(merge_deg=float(a), merge_offset=a / 100))
        for a in (6, 10)},
+    # session 22: a frame with fewer than two source views within 15% takes them within 20 / 25% (0: never, before)
+    **{f"wide-baseline{a}": dataclasses.replace(BASE, multiview=MultiviewOptions(wide_baseline=a / 100))
+       for a in (0, 20, 25)},
+    # session 22: the finished tracks of one surface joined (planes within a deg and a cm, extents within 10 / 15 cm)
+    **{f"join-coplanar{a}": dataclasses.replace(BASE, merge=MergeOptions(
+        join_max_angle_deg=float(a), join_max_offset_m=a / 100, join_max_gap_m=0.1 if a < 10 else 0.15))
+       for a in (0, 8, 10, 12)},
 }
 
 
@@ -186,10 +193,14 @@ def perturbed(options: ReconstructOptions, samples: int) -> ReconstructOptions:
 
 def run(spec: str, variants: list[str], weights: str | None, cache: str | None = None, diagnose: bool = False,
         perturb: int = 0) -> list[dict]:
-    path, _, stride = spec.partition(":")
-    seq = read_sequence_views(path, stride=int(stride or 1))
+    parts = spec.split(":")  # PATH[:STRIDE[:MAX_FRAMES]]
+    path = parts[0]
+    stride = int(parts[1]) if len(parts) > 1 and parts[1] else 1
+    max_frames = int(parts[2]) if len(parts) > 2 else None
+    seq = read_sequence_views(path, stride=stride, max_frames=max_frames)
     where = Path(path).resolve()  # the parent's name too: generated folders are all called seq_0000
-    key = f"{where.parent.name}_{where.name}_s{int(stride or 1)}_{Path(weights).stem if weights else 'shipped'}"
+    key = (f"{where.parent.name}_{where.name}_s{stride}" + (f"_m{max_frames}" if max_frames else "")
+           + f"_{Path(weights).stem if weights else 'shipped'}")
     predictions, name, t_predict = _predictions(seq, weights, cache, key)
     rows = []
     for variant in variants:
@@ -203,8 +214,8 @@ def run(spec: str, variants: list[str], weights: str | None, cache: str | None =
         gt_poses = np.asarray(seq.views.gt_world_from_cam, dtype=np.float64)[list(seq.used_index)]
         ate = compare_trajectories(scene.world_from_cam, gt_poses)["ate"]
         rows.append({
-            "sequence": path, "stride": int(stride or 1), "frames": scene.num_frames, "variant": variant,
-            "weights": name, "used_delta1": depth["used"]["delta1"],
+            "sequence": path, "stride": stride, "max_frames": max_frames, "frames": scene.num_frames,
+            "variant": variant, "weights": name, "used_delta1": depth["used"]["delta1"],
             "novel_delta1": (depth.get("novel") or {}).get("delta1"), "frame_planes_delta1": frames_d1,
             "own_tracks_delta1": own_d1, "coverage": depth["used"]["coverage"],
             "abs_rel": depth["used"]["abs_rel"], "ate_m": ate, "tracks": len(scene.tracks), "predict_s": t_predict,
@@ -223,7 +234,8 @@ def run(spec: str, variants: list[str], weights: str | None, cache: str | None =
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", nargs="+", required=True, help="sequence folders with depth, each as PATH[:STRIDE]")
+    ap.add_argument("--data", nargs="+", required=True,
+                    help="sequence folders with depth, each as PATH[:STRIDE[:MAX_FRAMES]]")
     ap.add_argument("--variants", default="network,multiview", help=f"comma-separated, of {', '.join(VARIANTS)}")
     ap.add_argument("--weights", default=None, help="weights file (default: the shipped ones)")
     ap.add_argument("--json", default=None, help="write every row here")

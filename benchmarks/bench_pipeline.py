@@ -283,6 +283,11 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     # the frame's other normals within 15 deg of one already taken are one hypothesis of the multi-view search
     "multiview unique normals 15": {"multiview": {"alt_unique_deg": 15.0}},
     "multiview all normals": {"multiview": {"alt_unique_deg": 0.0}},
+    # a frame with fewer than two source views within 15% of its depth takes them within 20% (0: never)
+    **{f"multiview wide baseline {a}": {"multiview": {"wide_baseline": a / 100}} for a in (0, 20)},
+    # the finished tracks of one surface joined (MergeOptions.join_max_angle_deg; 0: never)
+    **{f"join coplanar {a}": {"merge": {"join_max_angle_deg": float(a), "join_max_offset_m": a / 100,
+                                        "join_max_gap_m": 0.1 if a < 10 else 0.15}} for a in (0, 8, 10)},
 }
 
 

@@ -673,8 +673,10 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
                if bundle.get("focal_px_before") is not None else "")
     lines = [f"{scene.num_frames} frames ({scene.width}x{scene.height}, K from {report.intrinsics_source or '?'}"
              f"{refined}: fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f}), "
-             f"{len(scene.pairs)} pairs, {len(scene.tracks)} plane tracks "
-             f"[{report.predictor_name or report.predictor_class or '?'}]"]
+             f"{len(scene.pairs)} pairs, {len(scene.tracks)} plane tracks"
+             + (f" ({no_extent} without an extent left out)" if (no_extent := (report.tracks or {}).get(
+                 "no_extent_dropped")) else "")
+             + f" [{report.predictor_name or report.predictor_class or '?'}]"]
     if scene.num_frames == 1:
         lines[0] += " (single view)"
     if report.video is not None:
@@ -703,7 +705,9 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
                          f"through left out; {tr['carved']} cut where they are seen through "
                          f"({100 * tr['carved_area_share']:.0f}% of their area, {tr['carved_away']} cut whole)"
                          + (f"; {tr['small_dropped']} fragments under the minimum area left out"
-                            if tr.get("small_dropped") else ""))
+                            if tr.get("small_dropped") else "")
+                         + (f"; {tr['coplanar_joined']} joined to a track of the same surface beside them"
+                            if tr.get("coplanar_joined") else ""))
     tex = report.texture
     if tex is not None and tex["planes"]:
         lines.append(f"  textures: {tex['planes']} planes in a {tex['atlas'][0]}x{tex['atlas'][1]} atlas, median "

@@ -38,8 +38,8 @@ from seqplanes.fusion.bundle import (
     rescale_offsets,
 )
 from seqplanes.fusion.confirm import drop_unconfirmed
-from seqplanes.fusion.extents import ExtentOptions, track_extents
-from seqplanes.fusion.merge import MergeOptions, merge_track_planes, reassociate_tracks
+from seqplanes.fusion.extents import ExtentOptions, drawable, track_extents
+from seqplanes.fusion.merge import MergeOptions, join_coplanar, merge_track_planes, reassociate_tracks
 from seqplanes.fusion.multiview import MultiviewOptions, multiview_planes, track_sources, trusted_links
 from seqplanes.fusion.point_planes import (
     PointPlaneOptions,
@@ -538,12 +538,18 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
             if free_space and options.visibility.carve else None
         plane_tracks = track_extents(merged, summaries, world_from_cam, max_depth=options.extent.max_depth_m,
                                      simplify_m=options.extent.simplify_m, progress=progress, carve=carve)
-        if carve is not None and carve.emptied:  # seen through wherever it was: not there
-            plane_tracks = [replace(t, track_id=i) for i, t in enumerate(
-                t for t in plane_tracks if tuple(t.observations) not in carve.emptied)]
+        # seen through wherever it was, or nothing to draw: not a plane of the scene
+        plane_tracks, no_extent = drawable(plane_tracks, carve.emptied if carve is not None else frozenset())
     small_dropped = None
     if "multiview" in extra and options.extent.min_area_m2 > 0:  # fragments the pixels left too small to trust
         plane_tracks, small_dropped = drop_small(plane_tracks, summaries, options.extent.min_area_m2)
+    coplanar_joined = None
+    if "multiview" in extra and options.merge.join_max_angle_deg > 0:  # one surface's tracks side by side
+        with timings.section("extents"):
+            plane_tracks, coplanar_joined = join_coplanar(
+                plane_tracks, summaries, max_angle_deg=options.merge.join_max_angle_deg,
+                max_offset=options.merge.join_max_offset_m, max_gap=options.merge.join_max_gap_m,
+                simplify_m=options.extent.simplify_m)
     if "multiview" in extra:
         plane_tracks = track_sources(plane_tracks, summaries)
         extra["multiview"]["tracks_from_pixels"] = sum(t.source == "pixels" for t in plane_tracks)
@@ -557,7 +563,9 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         | ({"unconfirmed_dropped": unconfirmed} if unconfirmed is not None else {})
         | ({"seen_through_dropped": see_through} if see_through is not None else {})
         | ({"single_frame_dropped": single_dropped} if single_dropped is not None else {})
-        | ({"small_dropped": small_dropped} if small_dropped is not None else {}),
+        | ({"small_dropped": small_dropped} if small_dropped is not None else {})
+        | ({"no_extent_dropped": no_extent} if no_extent else {})
+        | ({"coplanar_joined": coplanar_joined} if coplanar_joined is not None else {}),
         refine=refine_info, **extra,
     )
     return Scene(

@@ -7,11 +7,11 @@ from shapely.geometry import Polygon
 
 from seqplanes import geometry
 from seqplanes.fusion.confirm import confirmed_cover, drop_unconfirmed
-from seqplanes.fusion.extents import outline_on_plane, plane_basis, track_extents, triangulate_extent
-from seqplanes.fusion.merge import merge_track_planes, reassociate_tracks, robust_plane
+from seqplanes.fusion.extents import drawable, outline_on_plane, plane_basis, track_extents, triangulate_extent
+from seqplanes.fusion.merge import join_coplanar, merge_track_planes, reassociate_tracks, robust_plane
 from seqplanes.fusion.summary import mask_outlines, plane_colors
 from seqplanes.fusion.tracks import pair_partners
-from seqplanes.types import FrameSummary, PairPrediction, TrackPlane
+from seqplanes.types import FrameSummary, PairPrediction, PlaneTrack, TrackPlane
 
 W, H = 64, 48
 K = np.array([[50.0, 0, 32.0], [0, 50.0, 24.0], [0, 0, 1]])
@@ -150,6 +150,26 @@ def test_outline_reaching_the_horizon_is_clipped_at_max_depth():
     assert outline_on_plane(s.outlines[0], K, np.eye(4), -n_c, -d_c, basis=plane_basis(-n_c, -d_c)).is_empty
 
 
+def test_tracks_without_an_extent_or_cut_whole_are_left_out_and_renumbered():
+    # frame 0 looks at the plane z = 2; a track on it has an extent, one whose plane lies behind the camera
+    # (z = -2) has none, and one that the carving cut whole is left out whatever its extent
+    seg = np.full((H, W), -1)
+    seg[10:40, 10:40] = 0
+    seg[10:20, 45:60] = 1
+    s = summary(seg, [[0, 0, 1], [0, 0, 1]], [2.0, 2.0])
+    z = np.array([0, 0, 1.0])
+    tracks = track_extents([TrackPlane(((0, 1),), z, 2.0), TrackPlane(((0, 0),), -z, 2.0),
+                            TrackPlane(((0, 0),), z, 2.0)], [s], np.eye(4)[None])
+    assert [len(t.faces) > 0 for t in tracks] == [True, False, True]
+    kept, no_extent = drawable(tracks, emptied={((0, 1),)})
+    assert no_extent == 1
+    assert [t.track_id for t in kept] == [0]
+    assert kept[0].observations == ((0, 0),) and kept[0].offset == 2.0 and kept[0].area_m2 > 0
+    kept, no_extent = drawable(tracks)
+    assert no_extent == 1 and [t.observations for t in kept] == [((0, 1),), ((0, 0),)]
+    assert [t.track_id for t in kept] == [0, 1]
+
+
 def test_triangulate_extent_square_with_hole():
     basis = plane_basis(np.array([0, 0, 1.0]), 1.0)
     poly = Polygon([(0, 0), (4, 0), (4, 3), (0, 3)], holes=[[(1, 1), (2, 1), (2, 2), (1, 2)]])
@@ -266,3 +286,74 @@ def test_a_plane_one_frame_has_is_dropped_where_a_partner_sees_confirmed_surface
     assert drop_unconfirmed(lonely, summaries, poses, partners)[1] == 0
     # a larger depth ratio lets the wall 2 m away count for C at 3 m too
     assert drop_unconfirmed(merged, summaries, poses, partners, depth_ratio=1.6)[1] == 3
+
+
+def _plane_track(normal, offset, box, observations, color=(100, 100, 100)):
+    """A finished track: the rectangle ``box = (x0, y0, x1, y1)`` (metres, the plane's own 2D basis) on a plane."""
+    normal = np.asarray(normal, float) / np.linalg.norm(normal)
+    basis = plane_basis(normal, offset)
+    geom = shapely.box(*box)
+    vertices, faces = triangulate_extent(geom, basis)
+    return PlaneTrack(track_id=0, normal=normal, offset=float(offset), observations=tuple(observations),
+                      vertices=vertices, faces=faces, color=np.array(color, np.uint8), area_m2=float(geom.area))
+
+
+def _tilted(deg):
+    return [0.0, np.sin(np.radians(deg)), np.cos(np.radians(deg))]
+
+
+def _frames(n=4):
+    # frame f has two planes: plane 0 of 300 pixels, plane 1 of 100 (the weights the joined track chooses by)
+    seg = np.full((H, W), -1)
+    seg[0:10, 0:30] = 0
+    seg[20:30, 0:10] = 1
+    return [summary(seg, [[0, 0, 1], [0, 0, 1]], [1.0, 1.0]) for _ in range(n)]
+
+
+def test_one_floor_split_in_two_tracks_side_by_side_is_joined():
+    # the floor z = 1 as two tracks 3 deg apart, touching along x = 0, both seen in frame 1 (its planes 0 and 1)
+    a = _plane_track([0, 0, 1], 1.0, (-2, -1, 0, 1), [(0, 1), (1, 0)], color=(100, 0, 0))
+    b = _plane_track(_tilted(3), 1.0, (0, -1, 2, 1), [(1, 1), (2, 0)], color=(0, 0, 200))
+    table = _plane_track([0, 0, 1], 1.4, (-2, -1, 0, 1), [(3, 0)])  # parallel, 40 cm away: another surface
+    far = _plane_track([0, 0, 1], 1.0, (5, -1, 6, 1), [(3, 1)])  # the same plane, 5 m away: not touching
+    out, joined = join_coplanar([a, b, table, far], _frames(), max_angle_deg=8, max_offset=0.08, max_gap=0.1)
+    assert joined == 1 and len(out) == 3 and [t.track_id for t in out] == [0, 1, 2]
+    floor = out[0]
+    assert floor.observations == ((0, 1), (1, 0), (2, 0))  # frame 1 keeps its larger plane (300 px against 100)
+    assert floor.area_m2 == pytest.approx(8.0, rel=0.01)  # the two 2 x 2 m halves
+    tilt = np.degrees(np.arccos(floor.normal @ np.array([0, 0, 1.0])))
+    assert 1.0 < tilt < 2.0  # between the two, equal areas
+    assert np.allclose(floor.vertices @ floor.normal, floor.offset)  # on its plane
+    assert floor.color.tolist() == [50, 0, 100]
+    assert out[1].offset == 1.4 and out[2].observations == ((3, 1),)
+
+
+def _strip(y0, y1, z0, tilt_deg, observations):
+    """A finished track: the rectangle x in [-1, 1], y in [y0, y1] on the plane through (., y0, z0) rising by
+    ``tilt_deg`` along y."""
+    t = np.radians(tilt_deg)
+    z1 = z0 + (y1 - y0) * np.tan(t)
+    vertices = np.array([[-1, y0, z0], [1, y0, z0], [1, y1, z1], [-1, y1, z1]], float)
+    normal = np.array([0.0, -np.sin(t), np.cos(t)])
+    return PlaneTrack(track_id=0, normal=normal, offset=float(vertices[0] @ normal), observations=tuple(observations),
+                      vertices=vertices, faces=np.array([[0, 2, 1], [0, 3, 2]]), color=np.array([9, 9, 9], np.uint8),
+                      area_m2=float(2 * (y1 - y0) / np.cos(t)))
+
+
+def test_joining_stops_where_a_chain_drifts_from_the_group_plane():
+    # a bent surface of four strips hinged edge to edge, each 6 deg steeper than the last (the last twice as
+    # long): neighbours agree within 8 deg, but the group's plane is ~11 deg from the first strip, which leaves,
+    # and the other three stay within 8 deg of theirs
+    strips, z = [], 0.0
+    for i, length in enumerate((1.0, 1.0, 1.0, 2.0)):
+        strips.append(_strip(float(i), i + length, z, 6.0 * i, [(i, 0)]))
+        z += length * np.tan(np.radians(6.0 * i))
+    out, joined = join_coplanar(strips, _frames(), max_angle_deg=8, max_offset=0.5, max_gap=0.05)
+    assert joined == 2 and len(out) == 2
+    assert out[0].observations == ((0, 0),) and out[0].normal.tolist() == strips[0].normal.tolist()
+    assert out[1].observations == ((1, 0), (2, 0), (3, 0))
+    tilt = np.degrees(np.arccos(out[1].normal @ np.array([0, 0, 1.0])))
+    assert 12 < tilt < 16  # areas 2, 2, 4 m^2 at 6, 12, 18 deg
+    out, joined = join_coplanar(strips, _frames(), max_angle_deg=5, max_offset=0.5, max_gap=0.05)
+    assert joined == 0 and len(out) == 4  # no two within 5 deg
+    assert join_coplanar(strips, _frames(), max_angle_deg=0)[1] == 0  # 0 deg: off

@@ -221,6 +221,25 @@ def test_sources_need_a_baseline():
     assert mv.choose_sources(5, world, depth=0.2, options=opts) == [4, 6]  # 6 mm - 3 cm at 0.2 m: the neighbours
 
 
+def test_fast_motion_takes_its_sources_within_the_wider_baseline():
+    # 35 cm between frames at 2 m: 17.5% of the depth, beyond max_baseline (15%) from the first neighbour on
+    world = np.stack([pose(tx=0.35 * i) for i in range(10)])
+    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions(wide_baseline=0.0)) == []
+    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions()) == [4, 6]  # within 20%: the neighbours
+    # one side within 15% is not enough (min_views 2): both come from the wider tier, nearest first
+    world[6:, 0, 3] -= 0.1  # frame 6 is 25 cm away (12.5%), frame 4 still 35 cm
+    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions(wide_baseline=0.0)) == [6]
+    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions()) == [4, 6]
+    # in the wider tier a neighbour turned by more than wide_max_turn_deg is not taken
+    world = np.stack([pose(tx=0.35 * i, yaw_deg=25.0 * i) for i in range(10)])
+    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions()) == []
+    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions(wide_max_turn_deg=30.0)) == [4, 6]
+    # two within 15% are enough: the frames two away (25%), within a wider tier of 30%, are not taken
+    world = np.stack([pose(tx=0.25 * i) for i in range(10)])
+    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions(wide_baseline=0.3)) == [4, 6]
+    assert mv.choose_sources(5, world, 2.0, mv.MultiviewOptions(max_baseline=0.3)) == [4, 6, 3, 7]
+
+
 def _pixels(labels, normals, offsets, T):
     return mv.FramePixels(labels=labels, normals=np.asarray(normals, float), offsets=np.asarray(offsets, float), K=K,
                           world_from_cam=T)

@@ -311,6 +311,9 @@ def test_shipped_weights_reconstruct_the_example(tmp_path):
     tracks = scene["info"]["tracks"]
     assert {"carved", "carved_away", "carved_area_share"} <= set(tracks) and 0 <= tracks["carved_area_share"] < 1
     assert tracks["final"] == len(scene["tracks"])
+    # every track written has an extent to draw, and the join of one surface's tracks ran (MergeOptions.join_*)
+    assert all(len(t["faces"]) > 0 and t["area_m2"] > 0 for t in scene["tracks"])
+    assert tracks["coplanar_joined"] >= 0
     from seqplanes.io.scene_json import read_scene_json
 
     summary = cli.format_summary(read_scene_json(out.with_suffix(".json")), {}, 1.0)

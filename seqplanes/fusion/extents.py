@@ -4,8 +4,8 @@ simplified in the plane's 2D frame, triangulated into the mesh the exporters dra
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Collection, Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
@@ -177,6 +177,39 @@ def track_extents(
             )
         )
     return tracks
+
+
+def extent_on_plane(track: PlaneTrack, basis: tuple[np.ndarray, np.ndarray, np.ndarray]):
+    """The track's mesh as a shapely geometry in a plane's 2D ``basis`` (:func:`plane_basis`): its triangles moved
+    onto that plane along its normal and unioned (empty without faces)."""
+    faces = np.asarray(track.faces, np.int64).reshape(-1, 3)
+    if not len(faces):
+        return EMPTY
+    origin, e1, e2 = basis
+    rel = np.asarray(track.vertices, np.float64).reshape(-1, 3) - origin
+    uv = np.column_stack([rel @ e1, rel @ e2])
+    return _polygonal(shapely.make_valid(shapely.union_all(shapely.polygons(uv[faces]))))
+
+
+def mesh_centroid(track: PlaneTrack) -> np.ndarray:
+    """``[3]`` area-weighted centroid of the track's triangles (the mean vertex without faces)."""
+    V = np.asarray(track.vertices, np.float64).reshape(-1, 3)
+    F = np.asarray(track.faces, np.int64).reshape(-1, 3)
+    if not len(F):
+        return V.mean(0) if len(V) else np.zeros(3)
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    w = np.linalg.norm(np.cross(b - a, c - a), axis=1) + 1e-18
+    return ((a + b + c) / 3.0).T @ w / w.sum()
+
+
+def drawable(tracks: Sequence[PlaneTrack], emptied: Collection = frozenset()) -> tuple[list[PlaneTrack], int]:
+    """``(kept, without an extent)``: the tracks with an extent to draw, renumbered. Left out are those whose
+    observations are in ``emptied`` (cut whole by the carving, ``fusion.visibility.Carver.emptied``) and those with
+    no faces: no outline of theirs lands on their plane in front of the cameras and within the depth limit, so the
+    scene has nothing of them (counted apart from ``emptied``)."""
+    no_extent = sum(1 for t in tracks if not len(t.faces) and tuple(t.observations) not in emptied)
+    kept = [t for t in tracks if len(t.faces) and tuple(t.observations) not in emptied]
+    return [replace(t, track_id=i) for i, t in enumerate(kept)], no_extent
 
 
 def _polygonal(geom):

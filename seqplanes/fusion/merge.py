@@ -1,25 +1,27 @@
 """Track planes: the robust merge of a track's observations into one world plane (observations that disagree leave
-the track), and the re-association of tracks of one plane that the pair matches left apart.
+the track), the re-association of tracks of one plane that the pair matches left apart, and the join of finished
+tracks of one surface that lie side by side.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
 import shapely.affinity
 
 from seqplanes import geometry, validate
-from seqplanes.fusion.extents import track_outline
+from seqplanes.fusion.extents import extent_on_plane, mesh_centroid, plane_basis, track_outline, triangulate_extent
 from seqplanes.fusion.tracks import FrameDisjointUnionFind
-from seqplanes.types import FrameSummary, Observation, TrackPlane
+from seqplanes.types import FrameSummary, Observation, PlaneTrack, TrackPlane
 
 
 @dataclass(frozen=True)
 class MergeOptions:
-    """Track planes (:func:`merge_track_planes`) and re-association (:func:`reassociate_tracks`)."""
+    """Track planes (:func:`merge_track_planes`), re-association (:func:`reassociate_tracks`) and the join of one
+    surface's finished tracks (:func:`join_coplanar`)."""
 
     # an observation within both limits of the consensus is an inlier
     max_angle_deg: float = 20.0
@@ -30,6 +32,12 @@ class MergeOptions:
     reassociate_max_angle_deg: float = 10.0
     reassociate_max_offset_m: float = 0.15
     reassociate_min_overlap: float = 0.5  # share of the smaller extent
+    # joining the finished tracks (extents carved) whose planes agree within these limits and whose extents touch or
+    # overlap, frames shared or not: the network splits one floor or wall into several segments, and their tracks
+    # lie side by side a few degrees apart (join_coplanar; 0 degrees: never)
+    join_max_angle_deg: float = 8.0
+    join_max_offset_m: float = 0.08
+    join_max_gap_m: float = 0.1
     # a plane only one frame has, where a frame it was paired with sees confirmed surfaces, is left out
     # (drop_unconfirmed)
     drop_unconfirmed: bool = True
@@ -40,6 +48,9 @@ class MergeOptions:
         for name in ("max_angle_deg", "max_offset_m", "reassociate_max_angle_deg", "reassociate_max_offset_m",
                      "reassociate_min_overlap", "unconfirmed_min_share"):
             validate.number(getattr(self, name), f"merge option {name}", low=0, low_open=True)
+        validate.number(self.join_max_angle_deg, "merge option join_max_angle_deg", low=0, high=90)
+        for name in ("join_max_offset_m", "join_max_gap_m"):
+            validate.number(getattr(self, name), f"merge option {name}", low=0)
         validate.number(self.unconfirmed_depth_ratio, "merge option unconfirmed_depth_ratio", low=1.0)
         for name in ("split_outliers", "reassociate", "drop_unconfirmed"):
             validate.flag(getattr(self, name), f"merge option {name}")
@@ -194,3 +205,102 @@ def reassociate_tracks(
                                       max_offset=merge_max_offset, split_outliers=split_outliers))
     out.sort(key=lambda t: t.observations[0])
     return out, {"joined": joined}
+
+
+
+def join_coplanar(tracks: Sequence[PlaneTrack], summaries: Sequence[FrameSummary], *, max_angle_deg: float = 8.0,
+                  max_offset: float = 0.08, max_gap: float = 0.1, simplify_m: float = 0.01
+                  ) -> tuple[list[PlaneTrack], int]:
+    """Finished tracks (extents made and carved) of one surface joined into one: ``(tracks, joined)``, renumbered.
+
+    Two tracks belong together when their planes agree within ``max_angle_deg`` and ``max_offset`` (the offsets'
+    difference) and their extents, on the plane, lie within ``max_gap`` of each other (touch or overlap). The network
+    splits one floor or wall into several segments, so its tracks end side by side a few degrees apart, and since
+    those segments can share frames, :func:`reassociate_tracks` (frames disjoint, extents overlapping by half) does
+    not join them. A group (chained pairs) keeps a member only while it stays within the limits of the group's
+    plane (:func:`_group_plane`). The joined extent is the union of the members' extents moved onto that plane; a
+    frame that has a plane in two members keeps the observation of the larger (a track has one observation per
+    frame); the colour is the members' area-weighted mean.
+    """
+    T = len(tracks)
+    if T < 2 or max_angle_deg <= 0:
+        return list(tracks), 0
+    N = np.stack([np.asarray(t.normal, np.float64) for t in tracks])
+    D = np.array([t.offset for t in tracks], np.float64)
+    close = (N @ N.T >= np.cos(np.radians(max_angle_deg))) & (np.abs(D[:, None] - D[None, :]) <= max_offset)
+    parent = list(range(T))
+
+    def root(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for i, j in zip(*np.nonzero(np.triu(close, 1)), strict=True):
+        if len(tracks[i].faces) and len(tracks[j].faces) and root(i) != root(j):
+            basis = plane_basis(N[i], D[i])
+            if extent_on_plane(tracks[i], basis).distance(extent_on_plane(tracks[j], basis)) <= max_gap:
+                parent[root(i)] = root(j)
+    groups: dict[int, list[int]] = {}
+    for i in range(T):
+        groups.setdefault(root(i), []).append(i)
+    out: list[tuple[int, PlaneTrack]] = []  # (first member's index, track): the tracks' order is kept
+    joined = 0
+    for members in groups.values():
+        kept = _group_members(tracks, members, max_angle_deg, max_offset) if len(members) > 1 else []
+        if len(kept) > 1:
+            out.append((kept[0], _joined(tracks, kept, summaries, simplify_m)))
+            joined += len(kept) - 1
+        out.extend((i, tracks[i]) for i in members if i not in kept or len(kept) < 2)
+    out.sort(key=lambda it: it[0])
+    return [replace(t, track_id=k) for k, (_, t) in enumerate(out)], joined
+
+
+def _group_plane(tracks: Sequence[PlaneTrack], members: Sequence[int]) -> tuple[np.ndarray, float]:
+    """``(normal, offset)`` of a group of tracks: the members' normals and their extents' centroids weighted by
+    their areas."""
+    w = np.array([max(tracks[i].area_m2, 1e-12) for i in members])
+    normal = sum(wi * np.asarray(tracks[i].normal, np.float64) for wi, i in zip(w, members, strict=True))
+    normal = normal / np.linalg.norm(normal)
+    centres = np.stack([mesh_centroid(tracks[i]) for i in members])
+    return normal, float(w @ (centres @ normal) / w.sum())
+
+
+def _group_members(tracks: Sequence[PlaneTrack], members: Sequence[int], max_angle_deg: float,
+                   max_offset: float) -> list[int]:
+    """The members (sorted) that stay within the limits of the group's plane: the farthest one beyond them leaves
+    and the plane is made again, until all are within (or one is left)."""
+    members = sorted(members)
+    while len(members) > 1:
+        normal, offset = _group_plane(tracks, members)
+        angle = [np.degrees(np.arccos(np.clip(float(tracks[i].normal @ normal), -1.0, 1.0))) / max_angle_deg
+                 for i in members]
+        gap = [abs(float(mesh_centroid(tracks[i]) @ normal) - offset) / max(max_offset, 1e-12) for i in members]
+        worst = int(np.argmax(np.maximum(angle, gap)))
+        if max(angle[worst], gap[worst]) <= 1.0:
+            break
+        members.pop(worst)
+    return members
+
+
+def _joined(tracks: Sequence[PlaneTrack], members: Sequence[int], summaries: Sequence[FrameSummary],
+            simplify_m: float) -> PlaneTrack:
+    """One track of ``members`` on their group's plane (:func:`join_coplanar`)."""
+    normal, offset = _group_plane(tracks, members)
+    basis = plane_basis(normal, offset)
+    union = shapely.union_all([extent_on_plane(tracks[i], basis) for i in members])
+    if simplify_m > 0:
+        union = union.simplify(simplify_m, preserve_topology=True)
+    vertices, faces = triangulate_extent(union, basis)
+    best: dict[int, tuple[float, int]] = {}  # frame -> (weight, plane) of its largest observation
+    for i in members:
+        for f, k in tracks[i].observations:
+            w = float(summaries[f].weights[k])
+            if f not in best or w > best[f][0]:
+                best[f] = (w, k)
+    areas = np.array([max(tracks[i].area_m2, 1e-12) for i in members])
+    color = np.stack([np.asarray(tracks[i].color, np.float64) for i in members]).T @ areas / areas.sum()
+    first = tracks[members[0]]
+    return replace(first, normal=normal, offset=offset, observations=tuple((f, k) for f, (_, k) in sorted(
+        best.items())), vertices=vertices, faces=faces, color=np.clip(np.round(color), 0, 255).astype(np.uint8),
+        area_m2=float(union.area), vertex_colors=None)

@@ -55,6 +55,11 @@ class MultiviewOptions:
     min_views: int = 2  # a frame with fewer keeps its network planes (one view cannot outvote an occlusion)
     min_baseline: float = 0.03  # source baseline / typical plane depth of the frame, at least
     max_baseline: float = 0.15  # ... and at most this (wider baselines change a patch's look beyond its homography)
+    # a frame that finds fewer than min_views within max_baseline takes them within this (fast motion: its nearest
+    # frames are already 15-20% of the depth away; 0: never), from frames turned by at most wide_max_turn_deg (wide
+    # turns leave little overlap: every 10th HoloLens frame turns by 20-70 deg)
+    wide_baseline: float = 0.2
+    wide_max_turn_deg: float = 20.0
     search_views: int = 2  # of those, the farthest ones score the parameter search (all of them the pixels)
     samples: int = 64  # patch centres scored per plane in the parameter search
     radius: int = 2  # patch of (2 r + 1)^2 samples ...
@@ -123,6 +128,7 @@ class MultiviewOptions:
         validate.integer(self.alt_steps, "option multiview.alt_steps", low=0)
         validate.number(self.alt_min_deg, "option multiview.alt_min_deg", low=0, high=180)
         validate.number(self.alt_unique_deg, "option multiview.alt_unique_deg", low=0, high=90)
+        validate.number(self.wide_max_turn_deg, "option multiview.wide_max_turn_deg", low=0, high=180)
         validate.number(self.cross_below_deg, "option multiview.cross_below_deg", low=0)
         validate.number(self.alt_margin, "option multiview.alt_margin", low=0)
         if self.alt_choice not in ("max", "margin", "greedy"):
@@ -134,8 +140,8 @@ class MultiviewOptions:
         lo, hi = (validate.number(v, "option multiview.point_range", low=0, low_open=True) for v in self.point_range)
         if lo >= hi:
             raise InputError(f"option multiview.point_range must be (near, far), near < far, got {self.point_range}")
-        for name in ("max_baseline", "min_baseline", "min_std", "min_gain", "none_cost", "leave_cost", "reach",
-                     "merge_deg", "merge_offset", "match_share", "match_deg", "match_offset"):
+        for name in ("max_baseline", "wide_baseline", "min_baseline", "min_std", "min_gain", "none_cost", "leave_cost",
+                     "reach", "merge_deg", "merge_offset", "match_share", "match_deg", "match_offset"):
             validate.number(getattr(self, name), f"option multiview.{name}", low=0)
         validate.number(self.min_score, "option multiview.min_score", low=-1, high=1)
         validate.number(self.drop_below, "option multiview.drop_below", low=-1, high=1)
@@ -227,18 +233,35 @@ def trusted_links(pairs: Sequence[PairPrediction], n: int, verified: bool,
 def choose_sources(i: int, world_from_cam: np.ndarray, depth: float, options: MultiviewOptions,
                    trusted: np.ndarray | None = None) -> list[int]:
     """Source frames of frame ``i``: nearest first, alternating sides, baseline within ``[min_baseline,
-    max_baseline] * depth``, joined to ``i`` by ``trusted`` links only (default: every link)."""
+    max_baseline] * depth``, joined to ``i`` by ``trusted`` links only (default: every link); where fewer than
+    ``min_views`` are found so, those within ``wide_baseline * depth`` and turned by at most ``wide_max_turn_deg``
+    instead."""
+    picked = _sources_within(i, world_from_cam, options.max_baseline * depth, None, options, depth, trusted)
+    if len(picked) < options.min_views and options.wide_baseline > options.max_baseline:
+        picked = _sources_within(i, world_from_cam, options.wide_baseline * depth, options.wide_max_turn_deg,
+                                 options, depth, trusted)
+    return picked
+
+
+def _sources_within(i: int, world_from_cam: np.ndarray, farthest: float, max_turn_deg: float | None,
+                    options: MultiviewOptions, depth: float, trusted: np.ndarray | None) -> list[int]:
     n = len(world_from_cam)
     centre = world_from_cam[i, :3, 3]
+    min_cos = None if max_turn_deg is None else np.cos(np.radians(max_turn_deg))
     picked: list[int] = []
     for k in options.offsets:
         for j in (i - k, i + k):
             if 0 <= j < n and len(picked) < options.max_views and (
                     trusted is None or trusted[min(i, j):max(i, j)].all()):
-                if options.min_baseline * depth <= np.linalg.norm(world_from_cam[j, :3, 3] - centre) <= (
-                        options.max_baseline * depth):
+                if options.min_baseline * depth <= np.linalg.norm(world_from_cam[j, :3, 3] - centre) <= farthest and (
+                        min_cos is None or _turn_cos(world_from_cam[i], world_from_cam[j]) >= min_cos):
                     picked.append(j)
     return picked
+
+
+def _turn_cos(a: np.ndarray, b: np.ndarray) -> float:
+    """Cosine of the angle of the rotation between two poses' orientations."""
+    return float(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
 
 
 def _tilted(normal: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
