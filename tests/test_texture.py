@@ -280,3 +280,27 @@ def test_reconstruct_writes_textures_and_no_texture_keeps_flat_colours(synthetic
     assert cli.main(["reconstruct", str(synthetic), "--oracle", "-o", str(tmp_path / "bad" / "s.glb"),
                      "--texture-size", "8"]) == 2
     assert "--texture-size" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_tiles_out_of_view_hold_no_texel_a_frame_would_weigh():
+    # a 200 x 150 texel chart on a floor, seen by cameras turned every way (some of it behind them): every texel that
+    # view_weights gives a weight lies in a tile that _tiles_in_view keeps, and tiles are skipped
+    from seqplanes.fusion import texture as tx
+
+    rows, cols = (a.ravel().astype(np.float32) for a in np.mgrid[0:150, 0:200])
+    tile, corners = tx._tiles(rows.astype(np.int64), cols.astype(np.int64))
+    K = np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]])
+    rng = np.random.default_rng(3)
+    skipped = 0
+    for _ in range(40):
+        # texel (a, b) -> the floor point (a, b) cm, 1.5 m below the camera's origin, then a random rotation
+        R = geometry.so3_exp(rng.normal(0, 1.2, 3))
+        G = (R @ np.array([[0.01, 0, -1.0], [0, 0.01, -0.75], [0, 0, 1.5]])).astype(np.float32)
+        X = G[:, :1] * cols + G[:, 1:2] * rows + G[:, 2:]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (K[:2].astype(np.float32) @ X) / X[2]
+        weight = tx.view_weights(X, 1.5, uv, 160, 120, 6.0)
+        near = tx._tiles_in_view(G, K, 160, 120, corners)
+        assert near[tile[weight > 0]].all()
+        skipped += int((~near).sum())
+    assert skipped > 0

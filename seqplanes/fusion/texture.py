@@ -107,6 +107,8 @@ class _Chart:
     inside: np.ndarray | None = None  # [h, w] bool: texel centre on the mesh
     weights: np.ndarray | None = None  # [T, views + 1] float32, each row sorted descending
     colors: np.ndarray | None = None  # [T, views + 1, 3] uint8
+    tile: np.ndarray | None = None  # [T] the tile (TILE x TILE texels) of each sampled texel
+    tile_corners: np.ndarray | None = None  # [2, 4 * tiles] float32 (col, row) of each tile's texel bounding box
 
 
 def sharpness(image: np.ndarray) -> float:
@@ -327,17 +329,49 @@ class _Visibility:
         return out
 
 
+TILE = 16  # texels a side of the tiles that are tested against a frame's view as a whole
+_OUTSIDE_PX = 1.0  # a tile counts as out of view only this far beyond the image (float32 rounding inside a tile)
+
+
+def _tiles(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(tile [T], corners [2, 4 * tiles])``: the TILE x TILE tile of each texel (``rows``, ``cols``: integer
+    positions) and, per tile, the (col, row) corners of its square (which holds its texels)."""
+    key = (rows // TILE) * (int(cols.max()) // TILE + 1) + cols // TILE
+    keys, tile = np.unique(key, return_inverse=True)
+    r0 = (keys // (int(cols.max()) // TILE + 1)) * TILE
+    c0 = (keys % (int(cols.max()) // TILE + 1)) * TILE
+    r1, c1 = r0 + TILE - 1, c0 + TILE - 1
+    corners = np.stack([np.concatenate([c0, c1, c0, c1]), np.concatenate([r0, r0, r1, r1])])
+    return tile.reshape(-1), corners.astype(np.float32)
+
+
+def _tiles_in_view(G: np.ndarray, K: np.ndarray, width: int, height: int, corners: np.ndarray) -> np.ndarray:
+    """``[tiles]`` bool: False where no texel of the tile can have a weight in this frame, since its bounding box
+    (a convex patch of the plane) lies behind the camera or, wholly in front, projects beyond one side of the image
+    (:func:`view_weights` is 0 there); True where it may be in view."""
+    X = G[:, :2] @ corners + G[:, 2:]  # [3, 4 * tiles] camera-frame corners
+    n = corners.shape[1] // 4
+    z = X[2].reshape(4, n)
+    front = (z > 1e-3).all(0)
+    behind = (z < -1e-3).all(0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = ((K[:2].astype(np.float32) @ X) / X[2]).reshape(2, 4, n)
+    out = front & ((u < -_OUTSIDE_PX).all(0) | (u > width + _OUTSIDE_PX).all(0) | (v < -_OUTSIDE_PX).all(0)
+                   | (v > height + _OUTSIDE_PX).all(0))
+    return ~(behind | out)
+
+
 def _insert(chart: _Chart, cells: np.ndarray, cand_w: np.ndarray, cand_rgb: np.ndarray) -> None:
     """Put new samples (``cand_w [M]``, ``cand_rgb [M, 3]`` at the chart's texels ``cells [M]``, each better than
     that texel's last kept one) among the chart's best ``views + 1`` per texel, kept sorted descending."""
     W, C = chart.weights[cells], chart.colors[cells]  # texel-major: one gather of contiguous rows
-    pos = (W > cand_w[:, None]).sum(1)  # where the sample goes; the last entry falls off
-    for j in range(W.shape[1] - 1, -1, -1):
-        shift = pos < j
-        W[shift, j], C[shift, j] = W[shift, j - 1], C[shift, j - 1]
-        here = pos == j
-        W[here, j], C[here, j] = cand_w[here], cand_rgb[here]
-    chart.weights[cells], chart.colors[cells] = W, C
+    pos = (W > cand_w[:, None]).sum(1)[:, None]  # where the sample goes; the last entry falls off
+    slot = np.arange(W.shape[1])
+    after, here = pos < slot, pos == slot  # [M, k + 1]: the entries that move one down, the new one's place
+    W_up = np.concatenate([W[:, :1], W[:, :-1]], 1)  # each entry's upper neighbour (the first: never used)
+    C_up = np.concatenate([C[:, :1], C[:, :-1]], 1)
+    chart.weights[cells] = np.where(after, W_up, np.where(here, cand_w[:, None], W))
+    chart.colors[cells] = np.where(after[..., None], C_up, np.where(here[..., None], cand_rgb[:, None], C))
 
 
 def _sample_rgb(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -416,6 +450,7 @@ def texture_planes(
         c.rows, c.cols = rows.astype(np.float32), cols.astype(np.float32)
         c.weights = np.zeros((len(c.cells), k + 1), np.float32)
         c.colors = np.zeros((len(c.cells), k + 1, 3), np.uint8)
+        c.tile, c.tile_corners = _tiles(rows, cols)
 
     by_frame: dict[int, list[tuple[_Chart, int]]] = {}
     for c in charts:
@@ -440,7 +475,12 @@ def texture_planes(
             if d_c <= 0:  # the camera sees the plane's back
                 continue
             G = _cam_from_texel(c, cam_from_world, pad).astype(np.float32)
-            X = G[:, :1] * c.cols + G[:, 1:2] * c.rows + G[:, 2:]  # [3, T] camera-frame texel centres
+            # the texels of the tiles that may be in view (the others' weight is 0: the same samples, less work)
+            near = _tiles_in_view(G, K, width, height, c.tile_corners)
+            if not near.any():
+                continue
+            at = np.flatnonzero(near[c.tile]) if not near.all() else np.arange(len(c.cells))
+            X = G[:, :1] * c.cols[at] + G[:, 1:2] * c.rows[at] + G[:, 2:]  # [3, T] camera-frame texel centres
             z = X[2]
             with np.errstate(divide="ignore", invalid="ignore"):
                 uv = (K[:2].astype(np.float32) @ X) / z
@@ -448,10 +488,11 @@ def texture_planes(
             factor = seer.factor(frame_map, obs_k, uv, z)
             if factor is not None:
                 weight *= factor
-            live = np.flatnonzero(weight > c.weights[:, -1])  # > 0: inside the image, in front, seen
+            keep = np.flatnonzero(weight > c.weights[at, -1])  # > 0: inside the image, in front, seen
+            live, weight, uv = at[keep], weight[keep], uv[:, keep]
             if len(live):
-                rgb = _sample_rgb(image_f, uv[:, live].T)
-                _insert(c, live, weight[live], np.clip(np.round(rgb), 0, 255).astype(np.uint8))
+                rgb = _sample_rgb(image_f, uv.T)
+                _insert(c, live, weight, np.clip(np.round(rgb), 0, 255).astype(np.uint8))
 
     atlas = np.zeros((atlas_h, atlas_w, 3), np.uint8)
     rects, out = {}, list(tracks)
@@ -466,7 +507,7 @@ def texture_planes(
         rects[int(t.track_id)] = (int(x), int(y), int(w), int(h))
         xy = _texel_xy(t.vertices, c, pad) + np.array([x, y])
         out[c.index] = replace(t, uv=(xy / np.array([atlas_w, atlas_h])).astype(np.float64))
-        c.weights = c.colors = c.rows = c.cols = None  # free as we go
+        c.weights = c.colors = c.rows = c.cols = c.tile = c.tile_corners = None  # free as we go
     report = TextureReport(
         planes=len(charts), atlas=(atlas_w, atlas_h), texels=texels, seen=seen / max(texels, 1), visibility=seer.mode,
         px_per_m_median=float(np.median([c.density for c in charts])), fill=texels / (atlas_w * atlas_h),
