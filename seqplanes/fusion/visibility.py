@@ -48,7 +48,10 @@ class VisibilityOptions:
     # examples/room 0.912 -> 0.944, held-out synthetic videos 0.745 -> 0.798; docs/architecture.md)
     carve: bool = True
     carve_cell_m: float = 0.05
-    carve_min_views: int = 2
+    # three votes since session 22 (two before): with the join of one surface's tracks and the wider source views,
+    # 6 of 6 runs gained on HoloLens stride 2 and its first 60 frames (means +0.006), the room +0.0004, the held-out
+    # videos the same (docs/architecture.md, "Carving the extents by free space")
+    carve_min_views: int = 3
     carve_ratio: float = 1.1  # a cell nearer than a frame's depth / this is seen through by it (1.25-1.05 measured)
     # frames either side of an observation that judge its track's cells; None: every frame joined to it by trusted
     # links (session 20, same predictions, means over 6 perturbed runs: HoloLens stride 1 / 2 0.764 / 0.731 with 8 ->
