@@ -277,7 +277,7 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     **{f"min area {a}": {"extent": {"min_area_m2": a}} for a in (0, 0.05, 0.1, 0.15, 0.2)},
     "no bundle, no multiview": {"bundle": {"enabled": False}, "multiview": {"enabled": False}},
     **{f"carve window {w}": {"visibility": {"carve_window": n}} for w, n in (("8", 8), ("16", 16), ("all", None))},
-    "carve views 3": {"visibility": {"carve_min_views": 3}},
+    **{f"carve views {k}": {"visibility": {"carve_min_views": k}} for k in (2, 3)},
     # SIFT's contrast threshold (SiftOptions.peak_threshold, benchmarks/bench_sift_threshold.py)
     **{f"sift peak {t}": {"sift": {"peak_threshold": float(t)}} for t in ("6.67e-3", "3.33e-3", "2.22e-3")},
     # the frame's other normals within 15 deg of one already taken are one hypothesis of the multi-view search
