@@ -207,9 +207,9 @@ def drawable(tracks: Sequence[PlaneTrack], emptied: Collection = frozenset()) ->
     observations are in ``emptied`` (cut whole by the carving, ``fusion.visibility.Carver.emptied``) and those with
     no faces: no outline of theirs lands on their plane in front of the cameras and within the depth limit, so the
     scene has nothing of them (counted apart from ``emptied``)."""
-    no_extent = sum(1 for t in tracks if not len(t.faces) and tuple(t.observations) not in emptied)
-    kept = [t for t in tracks if len(t.faces) and tuple(t.observations) not in emptied]
-    return [replace(t, track_id=i) for i, t in enumerate(kept)], no_extent
+    standing = [t for t in tracks if tuple(t.observations) not in emptied]
+    kept = [t for t in standing if len(t.faces)]
+    return [replace(t, track_id=i) for i, t in enumerate(kept)], len(standing) - len(kept)
 
 
 def _polygonal(geom):

@@ -11,6 +11,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import shapely
 import shapely.affinity
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from seqplanes import geometry, validate
 from seqplanes.fusion.extents import extent_on_plane, mesh_centroid, plane_basis, track_outline, triangulate_extent
@@ -207,7 +209,6 @@ def reassociate_tracks(
     return out, {"joined": joined}
 
 
-
 def join_coplanar(tracks: Sequence[PlaneTrack], summaries: Sequence[FrameSummary], *, max_angle_deg: float = 8.0,
                   max_offset: float = 0.08, max_gap: float = 0.1, simplify_m: float = 0.01
                   ) -> tuple[list[PlaneTrack], int]:
@@ -228,54 +229,53 @@ def join_coplanar(tracks: Sequence[PlaneTrack], summaries: Sequence[FrameSummary
     N = np.stack([np.asarray(t.normal, np.float64) for t in tracks])
     D = np.array([t.offset for t in tracks], np.float64)
     close = (N @ N.T >= np.cos(np.radians(max_angle_deg))) & (np.abs(D[:, None] - D[None, :]) <= max_offset)
-    parent = list(range(T))
-
-    def root(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for i, j in zip(*np.nonzero(np.triu(close, 1)), strict=True):
-        if len(tracks[i].faces) and len(tracks[j].faces) and root(i) != root(j):
-            basis = plane_basis(N[i], D[i])
-            if extent_on_plane(tracks[i], basis).distance(extent_on_plane(tracks[j], basis)) <= max_gap:
-                parent[root(i)] = root(j)
-    groups: dict[int, list[int]] = {}
-    for i in range(T):
-        groups.setdefault(root(i), []).append(i)
+    touching = [(i, j) for i, j in zip(*np.nonzero(np.triu(close, 1)), strict=True)
+                if _gap(tracks[i], tracks[j], plane_basis(N[i], D[i])) <= max_gap]
+    if not touching:
+        return list(tracks), 0
+    i, j = np.array(touching).T
+    _, label = connected_components(coo_matrix((np.ones(len(i)), (i, j)), shape=(T, T)), directed=False)
+    centres = np.stack([mesh_centroid(t) for t in tracks])
     out: list[tuple[int, PlaneTrack]] = []  # (first member's index, track): the tracks' order is kept
     joined = 0
-    for members in groups.values():
-        kept = _group_members(tracks, members, max_angle_deg, max_offset) if len(members) > 1 else []
+    for group in range(int(label.max()) + 1):
+        members = np.flatnonzero(label == group).tolist()
+        kept = _group_members(tracks, centres, members, max_angle_deg, max_offset) if len(members) > 1 else []
         if len(kept) > 1:
-            out.append((kept[0], _joined(tracks, kept, summaries, simplify_m)))
+            out.append((kept[0], _joined(tracks, centres, kept, summaries, simplify_m)))
             joined += len(kept) - 1
         out.extend((i, tracks[i]) for i in members if i not in kept or len(kept) < 2)
     out.sort(key=lambda it: it[0])
     return [replace(t, track_id=k) for k, (_, t) in enumerate(out)], joined
 
 
-def _group_plane(tracks: Sequence[PlaneTrack], members: Sequence[int]) -> tuple[np.ndarray, float]:
-    """``(normal, offset)`` of a group of tracks: the members' normals and their extents' centroids weighted by
-    their areas."""
+def _gap(a: PlaneTrack, b: PlaneTrack, basis: tuple[np.ndarray, np.ndarray, np.ndarray]) -> float:
+    """Distance between two tracks' extents on the plane of ``basis`` (inf where either has none)."""
+    if not (len(a.faces) and len(b.faces)):
+        return float("inf")
+    return float(extent_on_plane(a, basis).distance(extent_on_plane(b, basis)))
+
+
+def _group_plane(tracks: Sequence[PlaneTrack], centres: np.ndarray, members: Sequence[int]
+                 ) -> tuple[np.ndarray, float]:
+    """``(normal, offset)`` of a group of tracks: the members' normals and their extents' centroids (``centres``,
+    one per track) weighted by their areas."""
     w = np.array([max(tracks[i].area_m2, 1e-12) for i in members])
     normal = sum(wi * np.asarray(tracks[i].normal, np.float64) for wi, i in zip(w, members, strict=True))
     normal = normal / np.linalg.norm(normal)
-    centres = np.stack([mesh_centroid(tracks[i]) for i in members])
-    return normal, float(w @ (centres @ normal) / w.sum())
+    return normal, float(w @ (centres[members] @ normal) / w.sum())
 
 
-def _group_members(tracks: Sequence[PlaneTrack], members: Sequence[int], max_angle_deg: float,
+def _group_members(tracks: Sequence[PlaneTrack], centres: np.ndarray, members: Sequence[int], max_angle_deg: float,
                    max_offset: float) -> list[int]:
     """The members (sorted) that stay within the limits of the group's plane: the farthest one beyond them leaves
     and the plane is made again, until all are within (or one is left)."""
     members = sorted(members)
     while len(members) > 1:
-        normal, offset = _group_plane(tracks, members)
+        normal, offset = _group_plane(tracks, centres, members)
         angle = [np.degrees(np.arccos(np.clip(float(tracks[i].normal @ normal), -1.0, 1.0))) / max_angle_deg
                  for i in members]
-        gap = [abs(float(mesh_centroid(tracks[i]) @ normal) - offset) / max(max_offset, 1e-12) for i in members]
+        gap = [abs(float(centres[i] @ normal) - offset) / max(max_offset, 1e-12) for i in members]
         worst = int(np.argmax(np.maximum(angle, gap)))
         if max(angle[worst], gap[worst]) <= 1.0:
             break
@@ -283,10 +283,10 @@ def _group_members(tracks: Sequence[PlaneTrack], members: Sequence[int], max_ang
     return members
 
 
-def _joined(tracks: Sequence[PlaneTrack], members: Sequence[int], summaries: Sequence[FrameSummary],
-            simplify_m: float) -> PlaneTrack:
+def _joined(tracks: Sequence[PlaneTrack], centres: np.ndarray, members: Sequence[int],
+            summaries: Sequence[FrameSummary], simplify_m: float) -> PlaneTrack:
     """One track of ``members`` on their group's plane (:func:`join_coplanar`)."""
-    normal, offset = _group_plane(tracks, members)
+    normal, offset = _group_plane(tracks, centres, members)
     basis = plane_basis(normal, offset)
     union = shapely.union_all([extent_on_plane(tracks[i], basis) for i in members])
     if simplify_m > 0:

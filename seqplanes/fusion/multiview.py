@@ -247,21 +247,16 @@ def _sources_within(i: int, world_from_cam: np.ndarray, farthest: float, max_tur
                     options: MultiviewOptions, depth: float, trusted: np.ndarray | None) -> list[int]:
     n = len(world_from_cam)
     centre = world_from_cam[i, :3, 3]
-    min_cos = None if max_turn_deg is None else np.cos(np.radians(max_turn_deg))
     picked: list[int] = []
     for k in options.offsets:
         for j in (i - k, i + k):
             if 0 <= j < n and len(picked) < options.max_views and (
                     trusted is None or trusted[min(i, j):max(i, j)].all()):
                 if options.min_baseline * depth <= np.linalg.norm(world_from_cam[j, :3, 3] - centre) <= farthest and (
-                        min_cos is None or _turn_cos(world_from_cam[i], world_from_cam[j]) >= min_cos):
+                        max_turn_deg is None or g.rotation_error_deg(world_from_cam[i, :3, :3],
+                                                                     world_from_cam[j, :3, :3]) <= max_turn_deg):
                     picked.append(j)
     return picked
-
-
-def _turn_cos(a: np.ndarray, b: np.ndarray) -> float:
-    """Cosine of the angle of the rotation between two poses' orientations."""
-    return float(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
 
 
 def _tilted(normal: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -108,7 +108,7 @@ class _Chart:
     weights: np.ndarray | None = None  # [T, views + 1] float32, each row sorted descending
     colors: np.ndarray | None = None  # [T, views + 1, 3] uint8
     tile: np.ndarray | None = None  # [T] the tile (TILE x TILE texels) of each sampled texel
-    tile_corners: np.ndarray | None = None  # [2, 4 * tiles] float32 (col, row) of each tile's texel bounding box
+    tile_corners: np.ndarray | None = None  # [2, 4 * tiles] float32 (col, row) of each tile's square's corners
 
 
 def sharpness(image: np.ndarray) -> float:
@@ -336,18 +336,17 @@ _OUTSIDE_PX = 1.0  # a tile counts as out of view only this far beyond the image
 def _tiles(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(tile [T], corners [2, 4 * tiles])``: the TILE x TILE tile of each texel (``rows``, ``cols``: integer
     positions) and, per tile, the (col, row) corners of its square (which holds its texels)."""
-    key = (rows // TILE) * (int(cols.max()) // TILE + 1) + cols // TILE
-    keys, tile = np.unique(key, return_inverse=True)
-    r0 = (keys // (int(cols.max()) // TILE + 1)) * TILE
-    c0 = (keys % (int(cols.max()) // TILE + 1)) * TILE
+    per_row = int(cols.max()) // TILE + 1  # tiles in a row of the chart
+    keys, tile = np.unique((rows // TILE) * per_row + cols // TILE, return_inverse=True)
+    r0, c0 = (keys // per_row) * TILE, (keys % per_row) * TILE
     r1, c1 = r0 + TILE - 1, c0 + TILE - 1
     corners = np.stack([np.concatenate([c0, c1, c0, c1]), np.concatenate([r0, r0, r1, r1])])
     return tile.reshape(-1), corners.astype(np.float32)
 
 
 def _tiles_in_view(G: np.ndarray, K: np.ndarray, width: int, height: int, corners: np.ndarray) -> np.ndarray:
-    """``[tiles]`` bool: False where no texel of the tile can have a weight in this frame, since its bounding box
-    (a convex patch of the plane) lies behind the camera or, wholly in front, projects beyond one side of the image
+    """``[tiles]`` bool: False where no texel of the tile can have a weight in this frame, since its square (a
+    convex patch of the plane) lies behind the camera or, wholly in front, projects beyond one side of the image
     (:func:`view_weights` is 0 there); True where it may be in view."""
     X = G[:, :2] @ corners + G[:, 2:]  # [3, 4 * tiles] camera-frame corners
     n = corners.shape[1] // 4
