@@ -191,16 +191,25 @@ def perturbed(options: ReconstructOptions, samples: int) -> ReconstructOptions:
     return dataclasses.replace(options, multiview=dataclasses.replace(options.multiview, samples=samples))
 
 
+def parse_spec(spec: str) -> tuple[str, int, int | None]:
+    """``(path, stride, max_frames)`` of ``PATH[:STRIDE[:MAX_FRAMES]]``."""
+    parts = spec.split(":")
+    return parts[0], int(parts[1]) if len(parts) > 1 and parts[1] else 1, int(parts[2]) if len(parts) > 2 else None
+
+
+def read_spec(spec: str):
+    """``(sequence views, cache key prefix)`` of ``PATH[:STRIDE[:MAX_FRAMES]]``."""
+    path, stride, max_frames = parse_spec(spec)
+    where = Path(path).resolve()  # the parent's name too: generated folders are all called seq_0000
+    key = f"{where.parent.name}_{where.name}_s{stride}" + (f"_m{max_frames}" if max_frames else "")
+    return read_sequence_views(path, stride=stride, max_frames=max_frames), key
+
+
 def run(spec: str, variants: list[str], weights: str | None, cache: str | None = None, diagnose: bool = False,
         perturb: int = 0) -> list[dict]:
-    parts = spec.split(":")  # PATH[:STRIDE[:MAX_FRAMES]]
-    path = parts[0]
-    stride = int(parts[1]) if len(parts) > 1 and parts[1] else 1
-    max_frames = int(parts[2]) if len(parts) > 2 else None
-    seq = read_sequence_views(path, stride=stride, max_frames=max_frames)
-    where = Path(path).resolve()  # the parent's name too: generated folders are all called seq_0000
-    key = (f"{where.parent.name}_{where.name}_s{stride}" + (f"_m{max_frames}" if max_frames else "")
-           + f"_{Path(weights).stem if weights else 'shipped'}")
+    seq, key = read_spec(spec)
+    path, stride, max_frames = parse_spec(spec)
+    key += f"_{Path(weights).stem if weights else 'shipped'}"
     predictions, name, t_predict = _predictions(seq, weights, cache, key)
     rows = []
     for variant in variants:

@@ -24,8 +24,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_multiview import PERTURBED_SAMPLES  # noqa: E402
-from bench_track_window import cached_predictions, fused_runs, print_row, read_spec, run_all, with_spread  # noqa: E402
+from bench_multiview import PERTURBED_SAMPLES, read_spec  # noqa: E402
+from bench_track_window import cached_predictions, fused_runs, print_row, run_all, with_spread  # noqa: E402
 
 from seqplanes.features.sift import SiftOptions  # noqa: E402
 from seqplanes.pipeline import ReconstructOptions  # noqa: E402

@@ -25,26 +25,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_multiview import PERTURBED_SAMPLES, perturbed  # noqa: E402
+from bench_multiview import PERTURBED_SAMPLES, perturbed, read_spec  # noqa: E402
 
 from seqplanes.eval.scene_depth import scene_depth  # noqa: E402
-from seqplanes.eval.sequence import read_sequence_views  # noqa: E402
 from seqplanes.eval.trajectory import compare_trajectories  # noqa: E402
 from seqplanes.io.predictions import read_predictions, write_predictions  # noqa: E402
 from seqplanes.jobs import load_predictor  # noqa: E402
 from seqplanes.pipeline import ReconstructOptions, fuse, predict  # noqa: E402
 
 WIDEST = 5
-
-
-def read_spec(spec: str):
-    """``(sequence views, cache key prefix)`` of ``PATH[:STRIDE[:MAX_FRAMES]]``."""
-    parts = spec.split(":")
-    path, stride = parts[0], int(parts[1]) if len(parts) > 1 else 1
-    max_frames = int(parts[2]) if len(parts) > 2 else None
-    where = Path(path).resolve()
-    key = f"{where.parent.name}_{where.name}_s{stride}" + (f"_m{max_frames}" if max_frames else "")
-    return read_sequence_views(path, stride=stride, max_frames=max_frames), key
 
 
 def cached_predictions(seq, key: str, options: ReconstructOptions, cache: str | None):
