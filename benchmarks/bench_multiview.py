@@ -44,6 +44,8 @@ PERTURBED_SAMPLES = (60, 68, 62, 66, 63, 65)  # patch centres of the perturbed r
 VARIANTS = {
     "network": dataclasses.replace(BASE, multiview=MultiviewOptions(enabled=False)),
     "multiview": BASE,
+    **{f"search-fallback{k}": dataclasses.replace(BASE, multiview=MultiviewOptions(search_fallback=bool(k)))
+       for k in (0, 1)},
     "no-rotation-tracks": dataclasses.replace(BASE, bundle=BundleOptions(rotation_tracks=False)),
     "scale-from-depth": dataclasses.replace(BASE, bundle=BundleOptions(scale_from="depth")),
     "rotation-run-6": dataclasses.replace(BASE, bundle=BundleOptions(rotation_run=6)),

@@ -114,6 +114,23 @@ def test_a_normal_beyond_the_tilt_search_is_found_among_the_frames_other_normals
     assert off.normal @ alone.normal == pytest.approx(1.0) and off.offset == pytest.approx(alone.offset)
 
 
+def test_the_search_falls_back_to_the_nearer_views_where_the_farthest_miss_the_segment():
+    """The two farthest source views look away from the segment (turned 70 deg): searched against them alone every
+    candidate loses its patches and the proposal is kept blind (``before`` -1); with the fallback the nearer views
+    recover the plane."""
+    plane = (np.array([0.0, 0.0, 1.0]), 3.0)
+    poses = [pose(), pose(-0.25, 0.02, 2.0), pose(0.25, -0.03, -2.0), pose(0.4, 0.0, 70.0), pose(-0.4, 0.0, -70.0)]
+    ref, *sources = views([plane], poses)
+    blind = mv.refine_plane(ref, sources, centres_everywhere(6), plane[0], 3.6, mv.MultiviewOptions())
+    assert blind.source == "network" and blind.before == -1.0 and blind.offset == 3.6  # the default: off
+    on = mv.MultiviewOptions(search_fallback=True)
+    fit = mv.refine_plane(ref, sources, centres_everywhere(6), plane[0], 3.6, on)
+    assert fit.source == "pixels" and abs(fit.offset / 3.0 - 1) < 0.01
+    # two source views are the search views themselves: nothing to fall back to, the same as before
+    two = mv.refine_plane(ref, sources[2:], centres_everywhere(6), plane[0], 3.6, on)
+    assert two.source == "network" and two.before == -1.0
+
+
 def test_a_texture_less_segment_keeps_its_prior():
     ref, *sources = views([WALL], flat=True)
     textured = mv.texture(ref.grey, 7) > mv.MultiviewOptions().min_std

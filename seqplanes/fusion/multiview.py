@@ -61,6 +61,7 @@ class MultiviewOptions:
     wide_baseline: float = 0.2
     wide_max_turn_deg: float = 20.0
     search_views: int = 2  # of those, the farthest ones score the parameter search (all of them the pixels)
+    search_fallback: bool = False  # ... all of them where the farthest miss half the segment's patches (measured: off)
     samples: int = 64  # patch centres scored per plane in the parameter search
     radius: int = 2  # patch of (2 r + 1)^2 samples ...
     step: int = 2  # ... every `step` pixels (a 9 x 9 footprint by default)
@@ -313,13 +314,24 @@ def _descend(score, start: tuple, rounds, cross_below_deg: float = 0.0) -> tuple
 
 def refine_plane(ref: View, sources: Sequence[View], centres: np.ndarray, normal: np.ndarray, offset: float,
                  options: MultiviewOptions, alternatives: np.ndarray | None = None) -> PlaneFit:
-    """Choose and refine one plane (``n . X = offset``, reference camera) by its patches ``centres [M, 2]``."""
+    """Choose and refine one plane (``n . X = offset``, reference camera) by its patches ``centres [M, 2]``.
+
+    ``sources`` are ordered nearest first; the last ``search_views`` (the widest baselines) score the search. Where
+    they lose half of the patches even for the proposal (the segment lies beyond their image: a fast move, a turn),
+    all the sources score it instead (``search_fallback``)."""
     normal = np.asarray(normal, dtype=np.float64)
     if len(centres) < options.min_textured:
         return PlaneFit(normal, float(offset), "network", "texture", float("nan"), float("nan"))
-    scorer = PatchScorer(ref, sources, centres, radius=options.radius, step=options.step, min_std=options.min_std)
-    score = lambda N, D: _mean_scores(scorer(N / D[:, None]))  # noqa: E731
+
+    def scorer_of(views):
+        scorer = PatchScorer(ref, views, centres, radius=options.radius, step=options.step, min_std=options.min_std)
+        return lambda N, D: _mean_scores(scorer(N / D[:, None]))
+
+    score = scorer_of(sources[-options.search_views:])
     before = float(score(normal[None], np.array([offset]))[0])
+    if before == -1.0 and options.search_fallback and len(sources) > options.search_views:
+        score = scorer_of(sources)  # the farthest views miss most of the segment: the nearer ones see it
+        before = float(score(normal[None], np.array([offset]))[0])
     start = _descend(score, (normal, float(offset), before), _ROUNDS[:1])
     best_n, best_d, best = _descend(score, start, _ROUNDS[1:], options.cross_below_deg)
     if alternatives is not None and len(alternatives) and options.alt_steps > 0:
@@ -647,7 +659,7 @@ def _frame(summary: FrameSummary, ref: View, sources: Sequence[View], size, opti
         others = distinct_normals([summary.normals[j] for j in range(summary.num_planes) if j != k and float(
             summary.normals[j] @ summary.normals[k]) < np.cos(np.radians(options.alt_min_deg))],
             options.alt_unique_deg)
-        fit = refine_plane(ref, sources[-options.search_views:], centres, normals[k], offsets[k], options,
+        fit = refine_plane(ref, sources, centres, normals[k], offsets[k], options,
                            np.array(others).reshape(-1, 3))
         fits.append(fit)
         tally.add_fit(fit)
