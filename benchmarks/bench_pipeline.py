@@ -287,6 +287,8 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     **{f"multiview wide baseline {a}": {"multiview": {"wide_baseline": a / 100}} for a in (0, 20)},
     # a plane whose two farthest source views miss half its patches searched against all of them (0: kept as it is)
     **{f"search fallback {k}": {"multiview": {"search_fallback": bool(k)}} for k in (0, 1)},
+    # a run of network-posed pairs spanned by a keypoint pair from the frames before it (VerifyOptions.gap_*)
+    **{f"gap bridge {k}": {"verify": {"gap_bridge_frames": k}} for k in (0, 16)},
     # the finished tracks of one surface joined (MergeOptions.join_max_angle_deg; 0: never)
     **{f"join coplanar {a}": {"merge": {"join_max_angle_deg": float(a), "join_max_offset_m": a / 100,
                                         "join_max_gap_m": 0.1 if a < 10 else 0.15}} for a in (0, 8, 10)},

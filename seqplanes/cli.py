@@ -498,8 +498,8 @@ def _add_reconstruct(sub) -> None:
                    "(the paper's pipeline; the default with --oracle, whose poses are exact); keypoints (whenever "
                    "RANSAC finds a pose)")
     p.add_argument("--no-bridge", action="store_true", help="do not pose the pairs (i-2, i) that bridge an adjacent "
-                   "pair the keypoints left to the network (by default such a bridge, where keypoints pose it, "
-                   "carries the poses around the network's)")
+                   "pair the keypoints left to the network, nor the pairs that span a run of such pairs on video (by "
+                   "default such a bridge, where keypoints pose it, carries the poses around the network's)")
     _add_fusion_flags(p)
     _add_texture_flags(p)
     p.add_argument("--save-predictions", metavar="FILE.npz", help="also save the network's and the keypoints' "
@@ -601,6 +601,7 @@ def _reconstruct_options(args, poses: str | None = None):
     verify = {"poses": poses} if poses is not None else {}
     if getattr(args, "no_bridge", False):
         verify["bridge"] = False
+        verify["gap_bridge_frames"] = 0
     if verify:
         changes["verify"] = dataclasses.replace(options.verify, **verify)
     return dataclasses.replace(options, **changes)

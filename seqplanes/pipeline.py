@@ -286,6 +286,53 @@ class _StreamNotes:
                         "unconfirmed", len(alone), len(self.names), names)
 
 
+class _Gap:
+    """A run of network-posed adjacent pairs while :func:`predict` streams the frames (``VerifyOptions.gap_*``).
+
+    A run opens where keypoints posed the adjacent pair before it, on video (at least ``gap_min_posed`` adjacent pairs
+    so far, ``gap_posed_share`` of them posed by keypoints): the frames before the run are kept (anchors).
+    Once keypoints pose an adjacent pair again, each new frame is offered as the far end of a pair from the anchors,
+    until keypoints pose one on enough inliers or the run is ``gap_bridge_frames`` long. On sparse input, where
+    keypoints leave many adjacent pairs to the network, no run opens.
+    """
+
+    def __init__(self, options: VerifyOptions):
+        self.options = options
+        self.start: int | None = None  # the first frame of the open run: its pair (start, start + 1) is the network's
+        self.anchors: dict[int, _Encoded] = {}
+        self.last_posed = False  # keypoints posed the last adjacent pair
+        self.back = False  # ... and the run is open: its far side is posed again
+        self.posed = self.seen = 0  # adjacent pairs so far, and how many of them keypoints posed
+
+    def adjacent(self, pair: PairPrediction, recent: dict) -> None:
+        """The adjacent pair ``(i - 1, i)`` was predicted (``recent``: the frames still held)."""
+        posed = keypoint_posed(pair)
+        video = self.seen >= self.options.gap_min_posed and self.posed >= self.options.gap_posed_share * self.seen
+        self.seen, self.posed = self.seen + 1, self.posed + posed
+        if self.start is None and not posed and self.last_posed and video:
+            self.start = pair.a
+            self.anchors = {j: recent[j] for j in range(pair.a - self.options.gap_anchors + 1, pair.a + 1)
+                            if j in recent}
+        self.back = self.start is not None and posed
+        self.last_posed = posed
+
+    def candidates(self, i: int) -> list[tuple[int, _Encoded]]:
+        """The anchors to pose frame ``i`` against, nearest first: none while the run goes on or beyond its reach
+        (the pair ``(i - 2, i)`` is the short bridge's)."""
+        if self.start is not None and i - self.start > self.options.gap_bridge_frames:
+            self.start, self.anchors, self.back = None, {}, False
+        if self.start is None or not self.back:
+            return []
+        return [(j, a) for j, a in sorted(self.anchors.items(), reverse=True) if i - j > 2]
+
+    def spans(self, pair: PairPrediction) -> bool:
+        """Whether ``pair`` (from an anchor) is posed by keypoints on enough inliers; if so, the run is closed."""
+        ok = keypoint_posed(pair) and pair.evidence.inliers_keypoints >= self.options.gap_bridge_min_inliers
+        if ok:
+            self.start, self.anchors, self.back = None, {}, False
+        return ok
+
+
 def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | None = None, progress=None
             ) -> SequencePredictions:
     """The network stage of :func:`reconstruct`: per-frame encodes, per-pair heads and keypoint verification.
@@ -320,6 +367,7 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     track_pairs: list[PairPrediction] = []
     window = max(*offsets, 2 if bridging else 1, *track_offsets)
     network_posed: set[int] = set()  # a such that the adjacent pair (a, a + 1) kept the network's pose
+    gap = _Gap(options.verify) if sift is not None and options.verify.gap_bridge_frames > 0 else None
     recent: dict[int, _Encoded] = {}  # the last `window` frames
     notes = _StreamNotes(tuple(frames.names), verified=sift is not None)
     # a frame's keypoints are extracted in a thread while the network encodes it (SiftOptions.beside_encoding)
@@ -340,6 +388,8 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
                     hits[(j, i)] = hit
                 if bridging and j == i - 1 and not keypoint_posed(pair):
                     network_posed.add(j)
+                if gap is not None and j == i - 1:
+                    gap.adjacent(pair, recent)
             if bridging and i >= 2 and network_posed & {i - 2, i - 1}:
                 # a bridge (i - 2, i) around a network-posed neighbour pair of frame i - 1, kept where keypoints pose it
                 pair, hit = _predict_pair(i - 2, recent[i - 2], i, current, predictor, sift=sift, K=K, size=size,
@@ -349,6 +399,16 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
                     notes.pair(pair)
                     if hit is not None:  # None: posed on no inliers (`poses` keypoints takes any RANSAC pose)
                         hits[(i - 2, i)] = hit
+            for j, anchor in gap.candidates(i) if gap is not None else ():
+                # a pair across a run of network-posed pairs, kept where keypoints pose it on enough inliers
+                pair, hit = _predict_pair(j, anchor, i, current, predictor, sift=sift, K=K, size=size,
+                                          verify=options.verify, timings=timings)
+                if gap.spans(pair):
+                    pairs.append(pair)
+                    notes.pair(pair)
+                    if hit is not None:
+                        hits[(j, i)] = hit
+                    break
             for j in (i - k for k in track_offsets if i - k >= 0):
                 with timings.section("track_pairs"):
                     track = sift.track_pair(j, recent[j].keypoints.at(recent[j].keypoints.octave), i,

@@ -657,3 +657,73 @@ def test_the_point_layer_holds_the_surfaces_no_plane_explains(larger_video, tmp_
     assert on_surface.mean() >= 0.4, on_surface.mean()  # 0.5 here: blurred 256 x 192 frames, a 6% sweep step
     glb = trimesh.load_scene(write_glb(scene, tmp_path / "scene.glb"), file_type="glb")
     assert len(glb.geometry["points"].vertices) == len(X)
+
+
+def _blank_stretch_verifier(gt, blank, inliers=40):
+    """A ``verify_pair`` for :func:`predict` under which keypoints pose no pair that touches a frame of ``blank`` (a
+    blank wall: the network's pose stays) and every other pair exactly, on ``inliers`` inliers."""
+    from seqplanes.types import PoseEvidence
+
+    def verify_pair(pair, sift, *, feats_a, feats_b, planes_a, K_a, K_b, size_a, options):
+        if {pair.a, pair.b} & set(blank):
+            ev = PoseEvidence("network", "no keypoint pose", 3, 0, 0, float("nan"), 0.1, "network", 0)
+            return dataclasses.replace(pair, evidence=ev)
+        T = geometry.invert(gt[pair.a]) @ gt[pair.b]
+        ev = PoseEvidence("keypoints", "test", inliers, inliers, 0, 5.0, float(np.linalg.norm(T[:3, 3])), "depth", 20)
+        return dataclasses.replace(pair, cam_a_from_cam_b=T, evidence=ev)
+
+    return verify_pair
+
+
+@pytest.mark.parametrize("reach", [0, 8], ids=["off", "on"])
+def test_a_run_of_network_posed_pairs_is_spanned_by_a_keypoint_pair_across_it(video_sequences, monkeypatch, reach):
+    """Frames 5-7 face a blank wall: no keypoint pose touches them, so the pairs (4, 5) .. (7, 8) and the bridges
+    (i - 2, i) keep the network's (noisy) poses. With ``gap_bridge_frames`` the run's first frame 4 is posed against
+    frame 9, the first frame whose adjacent pair keypoints pose again, and the chain carries frames 8 and 9 on that
+    pair: exact again, where without it they inherit the network's error."""
+    import seqplanes.pipeline as pipeline
+
+    frames, args = in_memory(video_sequences[0])
+    gt = frames.gt_world_from_cam
+    monkeypatch.setattr(pipeline, "verify_pair", _blank_stretch_verifier(gt, blank=(5, 6, 7)))
+    noisy = OraclePredictor(*args, pose_noise_deg=4.0, pose_noise_m=0.05, seed=3)
+    options = ReconstructOptions(verify=VerifyOptions(gap_bridge_frames=reach, gap_min_posed=4),
+                                 bundle=BundleOptions(enabled=False), multiview=MultiviewOptions(enabled=False))
+    predictions = predict(frames, noisy, options)
+    long = [p for p in predictions.pairs if p.b - p.a > 2]
+    poses = fuse(predictions, options).world_from_cam
+    for a, b in ((4, 9), (4, 8)):
+        rel = geometry.invert(poses[a]) @ poses[b]
+        err = geometry.rotation_error_deg(rel[:3, :3], (geometry.invert(gt[a]) @ gt[b])[:3, :3])
+        assert (err < 1e-6) if reach else (err > 0.5), (a, b, err)
+    if reach:
+        assert [(p.a, p.b) for p in long] == [(4, 9)] and long[0].evidence.source == "keypoints"
+    else:
+        assert long == []
+
+
+@pytest.mark.parametrize("share, reach, expected", [(0.8, 8, []), (0.0, 8, [(6, 9)]), (0.0, 2, [])],
+                         ids=["sparse-input", "any-input", "beyond-reach"])
+def test_a_run_is_spanned_only_on_video_and_within_its_reach(video_sequences, monkeypatch, share, reach, expected):
+    """Frames 1, 3 and 7 blank: four of the first six adjacent pairs are the network's, so by the default share of
+    keypoint-posed pairs (0.8; four pairs seen at least, in this short test) the input is not video and the run at
+    frames 6-8 opens nothing. Allowed on any input,
+    frame 9 (its pair (8, 9) posed again) is posed against the anchors 6, 5, 4, the nearest first, and the first
+    pose kept; with a reach of 2 frames, frame 9 is too far past the run's start and nothing is tried."""
+    import seqplanes.pipeline as pipeline
+
+    frames, args = in_memory(video_sequences[0])
+    monkeypatch.setattr(pipeline, "verify_pair", _blank_stretch_verifier(frames.gt_world_from_cam, blank=(1, 3, 7)))
+    tried = []
+    real = pipeline._predict_pair
+
+    def counting(j, frame_j, i, frame_i, *a, **kw):
+        tried.append((j, i))
+        return real(j, frame_j, i, frame_i, *a, **kw)
+
+    monkeypatch.setattr(pipeline, "_predict_pair", counting)
+    verify = VerifyOptions(gap_bridge_frames=reach, gap_posed_share=share, gap_min_posed=4)
+    predictions = predict(frames, OraclePredictor(*args), ReconstructOptions(
+        verify=verify, multiview=MultiviewOptions(enabled=False)))
+    assert [(j, i) for j, i in tried if i - j > 2] == expected
+    assert [(p.a, p.b) for p in predictions.pairs if p.b - p.a > 2] == expected

@@ -411,9 +411,10 @@ def test_no_bridge_flag_turns_the_bridges_off_over_any_preset():
     def options(**flags):
         return cli._reconstruct_options(argparse.Namespace(refine=False, adjust=False, **flags))
 
-    assert options(preset="default").verify.bridge
+    on = options(preset="default").verify
+    assert on.bridge and on.gap_bridge_frames == 16
     off = options(preset="default", no_bridge=True)
-    assert not off.verify.bridge and off.verify.poses == "auto"
+    assert not off.verify.bridge and off.verify.gap_bridge_frames == 0 and off.verify.poses == "auto"
     assert not cli._reconstruct_options(argparse.Namespace(refine=False, adjust=False, no_bridge=True,
                                                            preset="accurate"), poses="keypoints").verify.bridge
 

@@ -64,9 +64,23 @@ class VerifyOptions:
     # a pair left to the network is bridged: the pipeline also poses (i - 2, i) around it, kept where keypoints pose
     # it, and chaining goes around the network's pose (fusion/poses.py)
     bridge: bool = True
+    # a run of network-posed adjacent pairs on video (a blank wall, a fast turn) is spanned: once keypoints pose an
+    # adjacent pair again, each new frame up to gap_bridge_frames past the run's first frame is also posed against
+    # that frame and the gap_anchors - 1 before it, and the first pair keypoints pose on gap_bridge_min_inliers
+    # inliers is kept (0 frames: never; held-out synthetic video 3: scene 0.14 -> 0.97, docs/architecture.md)
+    gap_bridge_frames: int = 16
+    gap_anchors: int = 3
+    gap_bridge_min_inliers: int = 30
+    gap_min_posed: int = 8  # ... only on video: at least this many adjacent pairs before the run, ...
+    gap_posed_share: float = 0.8  # ... this share of them posed by keypoints
 
     def __post_init__(self):
         validate.flag(self.bridge, "verification option bridge")
+        validate.integer(self.gap_bridge_frames, "verification option gap_bridge_frames", low=0)
+        validate.integer(self.gap_anchors, "verification option gap_anchors", low=1)
+        validate.integer(self.gap_bridge_min_inliers, "verification option gap_bridge_min_inliers", low=5)
+        validate.integer(self.gap_min_posed, "verification option gap_min_posed", low=0)
+        validate.number(self.gap_posed_share, "verification option gap_posed_share", low=0.0, high=1.0)
         if self.poses not in POSE_MODES:
             raise InputError(f"pose source {self.poses!r} is not one of {', '.join(POSE_MODES)}")
         for name in ("sampson_px", "min_parallax_px", "min_triangulation_deg", "max_disagreement_deg",
