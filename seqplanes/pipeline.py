@@ -326,8 +326,10 @@ class _Gap:
         return [(j, a) for j, a in sorted(self.anchors.items(), reverse=True) if i - j > 2]
 
     def spans(self, pair: PairPrediction) -> bool:
-        """Whether ``pair`` (from an anchor) is posed by keypoints on enough inliers; if so, the run is closed."""
-        ok = keypoint_posed(pair) and pair.evidence.inliers_keypoints >= self.options.gap_bridge_min_inliers
+        """Whether ``pair`` (from an anchor) has the keypoints' whole pose (not only their rotation: a near-pure
+        rotation keeps the network's translation) on enough inliers; if so, the run is closed."""
+        ok = pair.evidence is not None and pair.evidence.source == "keypoints" and (
+            pair.evidence.inliers_keypoints >= self.options.gap_bridge_min_inliers)
         if ok:
             self.start, self.anchors, self.back = None, {}, False
         return ok

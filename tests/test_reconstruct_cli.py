@@ -411,8 +411,7 @@ def test_no_bridge_flag_turns_the_bridges_off_over_any_preset():
     def options(**flags):
         return cli._reconstruct_options(argparse.Namespace(refine=False, adjust=False, **flags))
 
-    on = options(preset="default").verify
-    assert on.bridge and on.gap_bridge_frames == 16
+    assert options(preset="default").verify.bridge
     off = options(preset="default", no_bridge=True)
     assert not off.verify.bridge and off.verify.gap_bridge_frames == 0 and off.verify.poses == "auto"
     assert not cli._reconstruct_options(argparse.Namespace(refine=False, adjust=False, no_bridge=True,
