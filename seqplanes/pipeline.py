@@ -300,8 +300,7 @@ class _Gap:
         self.options = options
         self.start: int | None = None  # the first frame of the open run: its pair (start, start + 1) is the network's
         self.anchors: dict[int, _Encoded] = {}
-        self.last_posed = False  # keypoints posed the last adjacent pair
-        self.back = False  # ... and the run is open: its far side is posed again
+        self.last_posed = False  # keypoints posed the last adjacent pair (in an open run: its far side is posed again)
         self.posed = self.seen = 0  # adjacent pairs so far, and how many of them keypoints posed
 
     def adjacent(self, pair: PairPrediction, recent: dict) -> None:
@@ -313,15 +312,17 @@ class _Gap:
             self.start = pair.a
             self.anchors = {j: recent[j] for j in range(pair.a - self.options.gap_anchors + 1, pair.a + 1)
                             if j in recent}
-        self.back = self.start is not None and posed
         self.last_posed = posed
+
+    def _close(self) -> None:
+        self.start, self.anchors = None, {}
 
     def candidates(self, i: int) -> list[tuple[int, _Encoded]]:
         """The anchors to pose frame ``i`` against, nearest first: none while the run goes on or beyond its reach
         (the pair ``(i - 2, i)`` is the short bridge's)."""
         if self.start is not None and i - self.start > self.options.gap_bridge_frames:
-            self.start, self.anchors, self.back = None, {}, False
-        if self.start is None or not self.back:
+            self._close()
+        if self.start is None or not self.last_posed:
             return []
         return [(j, a) for j, a in sorted(self.anchors.items(), reverse=True) if i - j > 2]
 
@@ -331,7 +332,7 @@ class _Gap:
         ok = pair.evidence is not None and pair.evidence.source == "keypoints" and (
             pair.evidence.inliers_keypoints >= self.options.gap_bridge_min_inliers)
         if ok:
-            self.start, self.anchors, self.back = None, {}, False
+            self._close()
         return ok
 
 
@@ -373,6 +374,15 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     recent: dict[int, _Encoded] = {}  # the last `window` frames
     notes = _StreamNotes(tuple(frames.names), verified=sift is not None)
     # a frame's keypoints are extracted in a thread while the network encodes it (SiftOptions.beside_encoding)
+
+    def keep(pair: PairPrediction, hit: PlaneHits | None) -> None:
+        """A bridge keypoints posed joins the pairs (its hits: None where it was posed on no inliers, as `poses`
+        keypoints takes any RANSAC pose)."""
+        pairs.append(pair)
+        notes.pair(pair)
+        if hit is not None:
+            hits[(pair.a, pair.b)] = hit
+
     keypoint_pool = ThreadPoolExecutor(1, thread_name_prefix="keypoints") if (
         sift is not None and options.sift.beside_encoding) else nullcontext()
     with keypoint_pool as keypoint_thread:
@@ -397,19 +407,13 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
                 pair, hit = _predict_pair(i - 2, recent[i - 2], i, current, predictor, sift=sift, K=K, size=size,
                                           verify=options.verify, timings=timings)
                 if keypoint_posed(pair):
-                    pairs.append(pair)
-                    notes.pair(pair)
-                    if hit is not None:  # None: posed on no inliers (`poses` keypoints takes any RANSAC pose)
-                        hits[(i - 2, i)] = hit
+                    keep(pair, hit)
             for j, anchor in gap.candidates(i) if gap is not None else ():
                 # a pair across a run of network-posed pairs, kept where keypoints pose it on enough inliers
                 pair, hit = _predict_pair(j, anchor, i, current, predictor, sift=sift, K=K, size=size,
                                           verify=options.verify, timings=timings)
                 if gap.spans(pair):
-                    pairs.append(pair)
-                    notes.pair(pair)
-                    if hit is not None:
-                        hits[(j, i)] = hit
+                    keep(pair, hit)
                     break
             for j in (i - k for k in track_offsets if i - k >= 0):
                 with timings.section("track_pairs"):
