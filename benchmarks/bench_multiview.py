@@ -49,6 +49,9 @@ VARIANTS = {
     "no-rotation-tracks": dataclasses.replace(BASE, bundle=BundleOptions(rotation_tracks=False)),
     "scale-from-depth": dataclasses.replace(BASE, bundle=BundleOptions(scale_from="depth")),
     "rotation-run-6": dataclasses.replace(BASE, bundle=BundleOptions(rotation_run=6)),
+    # the bundle adjustment's start rotations averaged (BundleOptions.average_rotations)
+    **{f"average-rotations-{m}": dataclasses.replace(BASE, bundle=BundleOptions(average_rotations=m))
+       for m in ("never", "slow", "always")},
     "offsets-16": dataclasses.replace(BASE, multiview=MultiviewOptions(offsets=(1, 2, 3, 4, 6, 8, 12, 16))),
     **{f"min-area-{a}": dataclasses.replace(BASE, extent=ExtentOptions(min_area_m2=a))
        for a in (0, 0.05, 0.1, 0.15, 0.2)},

@@ -270,6 +270,8 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     "no rotation tracks": {"bundle": {"rotation_tracks": False}},
     "scale from depth": {"bundle": {"scale_from": "depth"}},
     "rotation run 6": {"bundle": {"rotation_run": 6}},
+    # the bundle adjustment's start rotations averaged (BundleOptions.average_rotations)
+    **{f"average rotations {m}": {"bundle": {"average_rotations": m}} for m in ("never", "slow", "always")},
     "multiview offsets 16": {"multiview": {"offsets": (1, 2, 3, 4, 6, 8, 12, 16)}},
     **{f"multiview samples {n}": {"multiview": {"samples": n}} for n in (32, 48)},
     "multiview width 256": {"multiview": {"width": 256}},

@@ -286,14 +286,23 @@ class _StreamNotes:
                         "unconfirmed", len(alone), len(self.names), names)
 
 
+def _whole_keypoint_pose(pair: PairPrediction) -> bool:
+    """Whether keypoints posed ``pair`` whole (not only its rotation: a near-pure rotation keeps the network's
+    translation)."""
+    return pair.evidence is not None and pair.evidence.source == "keypoints"
+
+
 class _Gap:
     """A run of network-posed adjacent pairs while :func:`predict` streams the frames (``VerifyOptions.gap_*``).
 
     A run opens where keypoints posed the adjacent pair before it, on video (at least ``gap_min_posed`` adjacent pairs
-    so far, ``gap_posed_share`` of them posed by keypoints): the frames before the run are kept (anchors).
+    so far, ``gap_posed_share`` of them posed whole by keypoints, rotation and translation): the frames before the run
+    are kept (anchors).
     Once keypoints pose an adjacent pair again, each new frame is offered as the far end of a pair from the anchors,
     until keypoints pose one on enough inliers or the run is ``gap_bridge_frames`` long. On sparse input, where
-    keypoints leave many adjacent pairs to the network, no run opens.
+    keypoints leave many adjacent pairs to the network, no run opens, nor on slow motion, where most adjacent pairs
+    are near-pure rotations (their translation the network's), whose poses the bundle adjustment's slow stretches
+    solve from their tracks.
     """
 
     def __init__(self, options: VerifyOptions):
@@ -301,13 +310,13 @@ class _Gap:
         self.start: int | None = None  # the first frame of the open run: its pair (start, start + 1) is the network's
         self.anchors: dict[int, _Encoded] = {}
         self.last_posed = False  # keypoints posed the last adjacent pair (in an open run: its far side is posed again)
-        self.posed = self.seen = 0  # adjacent pairs so far, and how many of them keypoints posed
+        self.whole = self.seen = 0  # adjacent pairs so far, and how many of them keypoints posed whole
 
     def adjacent(self, pair: PairPrediction, recent: dict) -> None:
         """The adjacent pair ``(i - 1, i)`` was predicted (``recent``: the frames still held)."""
         posed = keypoint_posed(pair)
-        video = self.seen >= self.options.gap_min_posed and self.posed >= self.options.gap_posed_share * self.seen
-        self.seen, self.posed = self.seen + 1, self.posed + posed
+        video = self.seen >= self.options.gap_min_posed and self.whole >= self.options.gap_posed_share * self.seen
+        self.seen, self.whole = self.seen + 1, self.whole + _whole_keypoint_pose(pair)
         if self.start is None and not posed and self.last_posed and video:
             self.start = pair.a
             self.anchors = {j: recent[j] for j in range(pair.a - self.options.gap_anchors + 1, pair.a + 1)
@@ -327,10 +336,9 @@ class _Gap:
         return [(j, a) for j, a in sorted(self.anchors.items(), reverse=True) if i - j > 2]
 
     def spans(self, pair: PairPrediction) -> bool:
-        """Whether ``pair`` (from an anchor) has the keypoints' whole pose (not only their rotation: a near-pure
-        rotation keeps the network's translation) on enough inliers; if so, the run is closed."""
-        ok = pair.evidence is not None and pair.evidence.source == "keypoints" and (
-            pair.evidence.inliers_keypoints >= self.options.gap_bridge_min_inliers)
+        """Whether ``pair`` (from an anchor) has the keypoints' whole pose on enough inliers; if so, the run is
+        closed."""
+        ok = _whole_keypoint_pose(pair) and pair.evidence.inliers_keypoints >= self.options.gap_bridge_min_inliers
         if ok:
             self._close()
         return ok

@@ -485,3 +485,54 @@ def test_only_runs_of_near_pure_rotations_are_slow_stretches():
     assert _slow_stretches(pairs, 3) == {(2, 3), (3, 4), (4, 5)}
     assert _slow_stretches(pairs, 2) == {(2, 3), (3, 4), (4, 5), (6, 7), (7, 8)}
     assert _slow_stretches(pairs, 4) == set()
+
+
+def test_a_slow_pan_whose_rotation_pairs_drift_starts_from_averaged_rotations():
+    """A slow pan of 30 frames, each point tracked over 6 of them, whose every near-pure rotation pair is 0.35 deg
+    off in the same sense (the rotation absorbs the parallax of the 1 cm step): the chain's rotations drift 10 deg.
+    Started from there (``average_rotations`` "never") the solve ends 0.8 deg off, ATE 5% of the path; started from
+    the rotations averaged with the tracks' frames 4 apart ("slow", the default) every frame is within 0.15 deg and
+    the ATE under 2% of the path. The report says how many frames were averaged."""
+    from seqplanes.eval.trajectory import compare_trajectories
+    from seqplanes.types import PlaneHits
+
+    rng = np.random.default_rng(5)
+    n = 30
+    gt = np.array([g.make_pose(_rot(0.4 * i) @ _rot(0.2 * np.sin(0.3 * i), (1, 0, 0)),
+                               np.array([0.01 * i, 0.002 * np.sin(i), 0.004 * i])) for i in range(n)])
+    X = np.column_stack([rng.uniform(-2.5, 3.5, 900), rng.uniform(-1.2, 1.2, 900), rng.uniform(2.0, 5.0, 900)])
+    pixels = _pixels(gt, X, 0.2, rng)
+    first = rng.integers(-5, n, len(X))  # each point tracked over 6 frames (SIFT loses it)
+    for i in range(n):
+        pixels[i][(i < first) | (i >= first + 6)] = np.nan
+    summaries = []
+    for i in range(n):  # the network's plane: one wall at z = 3.5 (the points lie 2-5 m away)
+        normal, offset = g.transform_plane(g.invert(gt[i]), np.array([0, 0, 1.0]), np.array(3.5))
+        summaries.append(_summary([np.asarray(normal, float).reshape(3)], [float(np.asarray(offset).reshape(()))]))
+    pairs, hits = [], {}
+    for a in range(n - 1):
+        T = g.relative_pose(gt[a], gt[a + 1])
+        guess = rng.normal(size=3)
+        T = g.make_pose(_rot(0.35, (0, 1, 0.3)) @ T[:3, :3], 0.1 * guess / np.linalg.norm(guess))
+        both = ~np.isnan(pixels[a][:, 0]) & ~np.isnan(pixels[a + 1][:, 0])
+        m = MatchedPixels(pixels[a][both], pixels[a + 1][both])
+        pairs.append(PairPrediction(a, a + 1, T, np.zeros((0, 2), np.int64), np.zeros(0),
+                                    _evidence("keypoints-rotation", m, 0.1)))
+        hits[(a, a + 1)] = PlaneHits(a, a + 1, m, np.zeros(len(m), int), np.zeros(len(m), int))
+    chained = chain_poses(pairs, n)
+
+    def max_rotation_error(W):
+        return max(float(g.rotation_error_deg(W[i, :3, :3], g.relative_pose(gt[0], gt[i])[:3, :3]))
+                   for i in range(n))
+
+    assert max_rotation_error(chained) > 5.0
+    res = bundle_adjust(chained, pairs, K, BundleOptions(), hits=hits, summaries=summaries)
+    path = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+    assert max_rotation_error(res.world_from_cam) < 0.15
+    assert compare_trajectories(res.world_from_cam, gt)["ate"] < 0.02 * path
+    assert res.report.rotations_averaged == n and res.report.relative_rotations_from_tracks > 0
+    assert res.report.rotation_change_deg > 5.0
+    never = bundle_adjust(chained, pairs, K, BundleOptions(average_rotations="never"), hits=hits, summaries=summaries)
+    assert max_rotation_error(never.world_from_cam) > 0.5
+    assert compare_trajectories(never.world_from_cam, gt)["ate"] > 0.04 * path
+    assert never.report.rotations_averaged == 0

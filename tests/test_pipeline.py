@@ -659,9 +659,11 @@ def test_the_point_layer_holds_the_surfaces_no_plane_explains(larger_video, tmp_
     assert len(glb.geometry["points"].vertices) == len(X)
 
 
-def _blank_stretch_verifier(gt, blank, inliers=40):
+def _blank_stretch_verifier(gt, blank, inliers=40, rotation=()):
     """A ``verify_pair`` for :func:`predict` under which keypoints pose no pair that touches a frame of ``blank`` (a
-    blank wall: the network's pose stays) and every other pair exactly, on ``inliers`` inliers."""
+    blank wall: the network's pose stays) and every other pair exactly, on ``inliers`` inliers; the adjacent pairs
+    ``(a, a + 1)`` for ``a`` in ``rotation`` as near-pure rotations (slow motion: the keypoints' rotation, the
+    network's translation)."""
     from seqplanes.types import PoseEvidence
 
     def verify_pair(pair, sift, *, feats_a, feats_b, planes_a, K_a, K_b, size_a, options):
@@ -669,6 +671,10 @@ def _blank_stretch_verifier(gt, blank, inliers=40):
             ev = PoseEvidence("network", "no keypoint pose", 3, 0, 0, float("nan"), 0.1, "network", 0)
             return dataclasses.replace(pair, evidence=ev)
         T = geometry.invert(gt[pair.a]) @ gt[pair.b]
+        if pair.b == pair.a + 1 and pair.a in rotation:
+            ev = PoseEvidence("keypoints-rotation", "test", inliers, inliers, 0, 0.3, 0.1, "network", 0)
+            return dataclasses.replace(pair, cam_a_from_cam_b=geometry.make_pose(
+                T[:3, :3], np.asarray(pair.cam_a_from_cam_b)[:3, 3]), evidence=ev)
         ev = PoseEvidence("keypoints", "test", inliers, inliers, 0, 5.0, float(np.linalg.norm(T[:3, 3])), "depth", 20)
         return dataclasses.replace(pair, cam_a_from_cam_b=T, evidence=ev)
 
@@ -702,18 +708,23 @@ def test_a_run_of_network_posed_pairs_is_spanned_by_a_keypoint_pair_across_it(vi
         assert long == []
 
 
-@pytest.mark.parametrize("share, reach, expected", [(0.8, 8, []), (0.0, 8, [(6, 9)]), (0.0, 2, [])],
-                         ids=["sparse-input", "any-input", "beyond-reach"])
-def test_a_run_is_spanned_only_on_video_and_within_its_reach(video_sequences, monkeypatch, share, reach, expected):
+@pytest.mark.parametrize("blank, rotation, share, reach, expected", [
+    ((1, 3, 7), (), 0.8, 8, []), ((7,), (0, 1, 2, 4), 0.8, 8, []), ((7,), (0, 1, 2, 4), 0.0, 8, [(6, 9)]),
+    ((1, 3, 7), (), 0.0, 8, [(6, 9)]), ((1, 3, 7), (), 0.0, 2, [])],
+    ids=["sparse-input", "slow-motion", "slow-motion-any-input", "any-input", "beyond-reach"])
+def test_a_run_is_spanned_only_on_video_and_within_its_reach(video_sequences, monkeypatch, blank, rotation, share,
+                                                             reach, expected):
     """Frames 1, 3 and 7 blank: four of the first six adjacent pairs are the network's, so by the default share of
-    keypoint-posed pairs (0.8; four pairs seen at least, in this short test) the input is not video and the run at
-    frames 6-8 opens nothing. Allowed on any input,
-    frame 9 (its pair (8, 9) posed again) is posed against the anchors 6, 5, 4, the nearest first, and the first
-    pose kept; with a reach of 2 frames, frame 9 is too far past the run's start and nothing is tried."""
+    pairs keypoints posed whole (0.8; four pairs seen at least, in this short test) the input is not video and the run
+    at frames 6-8 opens nothing. Only frame 7 blank but four of the first six adjacent pairs near-pure rotations
+    (slow motion): no run opens either. Allowed on any input, frame 9 (its pair (8, 9) posed again) is posed against
+    the anchors 6, 5, 4, the nearest first, and the first pose kept; with a reach of 2 frames, frame 9 is too far past
+    the run's start and nothing is tried."""
     import seqplanes.pipeline as pipeline
 
     frames, args = in_memory(video_sequences[0])
-    monkeypatch.setattr(pipeline, "verify_pair", _blank_stretch_verifier(frames.gt_world_from_cam, blank=(1, 3, 7)))
+    monkeypatch.setattr(pipeline, "verify_pair", _blank_stretch_verifier(frames.gt_world_from_cam, blank=blank,
+                                                                         rotation=rotation))
     tried = []
     real = pipeline._predict_pair
 

@@ -67,13 +67,13 @@ class VerifyOptions:
     # a run of network-posed adjacent pairs on video (a blank wall, a fast turn) is spanned: once keypoints pose an
     # adjacent pair again, each new frame up to gap_bridge_frames past the run's first frame is also posed against
     # that frame and the gap_anchors - 1 before it, and the first pair keypoints pose on gap_bridge_min_inliers
-    # inliers is kept (0 frames: never, the default). Measured (docs/architecture.md, "Gap bridges"): held-out
-    # synthetic video 3 0.14 -> 0.97 with 16, but one held-out synthetic pan 0.98 -> 0.06, so it is opt-in
-    gap_bridge_frames: int = 0
+    # inliers is kept (0 frames: never). Measured (docs/architecture.md, "Gap bridges"): held-out synthetic videos
+    # 0.805 -> 0.909 with 16 (video 3 0.14 -> 0.97), pans and sparse sequences unchanged
+    gap_bridge_frames: int = 16
     gap_anchors: int = 3
     gap_bridge_min_inliers: int = 30
     gap_min_posed: int = 8  # ... only on video: at least this many adjacent pairs before the run, ...
-    gap_posed_share: float = 0.8  # ... this share of them posed by keypoints
+    gap_posed_share: float = 0.8  # ... this share of them posed whole by keypoints (not near-pure rotations)
 
     def __post_init__(self):
         validate.flag(self.bridge, "verification option bridge")

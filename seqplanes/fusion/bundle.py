@@ -58,6 +58,7 @@ from seqplanes.features.verify import (
     rotation_residual_px,
     triangulate,
 )
+from seqplanes.fusion.rotations import AveragedRotations, average_rotations, pair_rotations, span_rotations
 from seqplanes.types import FrameSummary, MatchedPixels, PairPrediction, PlaneHits
 
 
@@ -101,6 +102,11 @@ class BundleOptions:
     # a group without such pairs or one mostly of slow stretches, whose short baselines keypoints cannot measure), or
     # "depth" (the planes' depth at its points for every group)
     scale_from: str = "pairs"
+    # the solve's start takes its rotations from rotation averaging (fusion/rotations.py) of the keypoint pairs and
+    # of the tracks' frames rotations.SPANS apart: "slow" on a slow capture (most adjacent pairs in slow stretches,
+    # whose near-pure rotations drift), "always", or "never" (the chain's rotations). Always: HoloLens first 60
+    # frames ATE 0.0345 -> 0.082 m (docs/architecture.md, "Rotation averaging")
+    average_rotations: str = "slow"
 
     def __post_init__(self):
         validate.flag(self.enabled, "bundle option enabled")
@@ -109,6 +115,9 @@ class BundleOptions:
         validate.integer(self.prior_min_views, "bundle option prior_min_views", low=2)
         validate.integer(self.rotation_run, "bundle option rotation_run", low=1)
         validate.number(self.restart_margin, "bundle option restart_margin", low=0, low_open=True)
+        if self.average_rotations not in AVERAGE_ROTATIONS:
+            raise InputError(f"bundle option average_rotations must be one of {', '.join(AVERAGE_ROTATIONS)}, got "
+                             f"{self.average_rotations!r}")
         if self.scale_from not in SCALE_FROM:
             raise InputError(f"bundle option scale_from must be one of {', '.join(SCALE_FROM)}, got "
                              f"{self.scale_from!r}")
@@ -135,6 +144,7 @@ class BundleOptions:
 
 REFINE_FOCAL = ("estimated", "always", "never")
 SCALE_FROM = ("pairs", "depth")
+AVERAGE_ROTATIONS = ("slow", "always", "never")
 
 
 @dataclass(frozen=True)
@@ -162,6 +172,12 @@ class BundleReport:
     # where the kept solve started: "chain", "still" (slow stretches moved by rotation alone) or "still+depth" (the
     # same, the tracks it cannot triangulate at the planes' depth)
     start: str = "chain"
+    # with BundleOptions.average_rotations: frames whose start rotation was averaged (fusion/rotations.py), the
+    # relative rotations averaged (of them from the tracks' frames rotations.SPANS apart), the largest change
+    rotations_averaged: int = 0
+    relative_rotations: int = 0
+    relative_rotations_from_tracks: int = 0
+    rotation_change_deg: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -416,22 +432,49 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
     problem = _Problem(W, K, options, tracks, tuple(pairs), tuple(kept_pairs), tuple(kept_tracks), refine_focal,
                        PlaneDepths(hits, summaries, K) if hits and summaries is not None else None, slow, left_out,
                        wide)
+    averaged = None
+    if options.average_rotations == "always" or (options.average_rotations == "slow" and len(slow) > 0.5 * (n - 1)):
+        averaged = _averaged_rotations(W, [*kept_pairs, *kept_tracks], tracks, K)
+    def rotations(M: np.ndarray) -> np.ndarray:  # a start with the averaged rotations, its own camera centres
+        return M if averaged is None else _with_rotations(M, averaged.world_from_cam)
+
     if not slow:
-        return _adjust_from(problem, W)
-    # a slow stretch: the solve starts from no translation there (the network's guess is ten times the baseline on
-    # slow motion), once with the tracks that start cannot triangulate at the planes' depth, and from the chain as it
-    # is; the fewest assumptions are kept unless another start explains the tracks clearly better
-    W_still = _without_rotation_translations(pairs, n, slow)
-    starts = {"still": _adjust_from(problem, W_still, prior_points=False),
-              "still+depth": _adjust_from(problem, W_still),
-              "chain": _adjust_from(problem, W, prior_points=False)}
-    fits = {name: _fit(problem, result) for name, result in starts.items()}
-    name = "still"  # in this order, each later start must explain the tracks clearly better to be kept
-    for other in ("still+depth", "chain"):
-        if _better(problem, fits[name], fits[other]):
-            name = other
-    best = starts[name]
-    return replace(best, report=replace(best.report, slow_pairs=len(slow), start=name))
+        best, name = _adjust_from(problem, rotations(W)), "chain"
+    else:
+        # a slow stretch: the solve starts from no translation there (the network's guess is ten times the baseline
+        # on slow motion), once with the tracks that start cannot triangulate at the planes' depth, and from the
+        # chain as it is; the fewest assumptions are kept unless another start explains the tracks clearly better
+        W_still = rotations(_without_rotation_translations(pairs, n, slow))
+        starts = {"still": _adjust_from(problem, W_still, prior_points=False),
+                  "still+depth": _adjust_from(problem, W_still),
+                  "chain": _adjust_from(problem, rotations(W), prior_points=False)}
+        fits = {name: _fit(problem, result) for name, result in starts.items()}
+        name = "still"  # in this order, each later start must explain the tracks clearly better to be kept
+        for other in ("still+depth", "chain"):
+            if _better(problem, fits[name], fits[other]):
+                name = other
+        best = starts[name]
+    report = replace(best.report, slow_pairs=len(slow), start=name)
+    if averaged is not None:
+        report = replace(report, rotations_averaged=averaged.frames, relative_rotations=averaged.relative,
+                         relative_rotations_from_tracks=averaged.from_tracks,
+                         rotation_change_deg=averaged.change_deg)
+    return replace(best, report=report)
+
+
+def _averaged_rotations(W: np.ndarray, pairs: Sequence[PairPrediction], tracks: KeypointTracks, K: np.ndarray
+                        ) -> AveragedRotations:
+    """The chain ``W`` with its rotations averaged from the keypoint rotations of ``pairs`` and from the tracks'
+    frames ``rotations.SPANS`` apart (``fusion/rotations.py``)."""
+    from_tracks = span_rotations(tracks.frame, tracks.point, tracks.xy, K, len(W))
+    return average_rotations(W, [*pair_rotations(pairs), *from_tracks], from_tracks=len(from_tracks))
+
+
+def _with_rotations(W: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """``W [n, 4, 4]`` with the rotations of ``rotations [n, 4, 4]`` and its own camera centres."""
+    out = np.array(W, np.float64)
+    out[:, :3, :3] = rotations[:, :3, :3]
+    return out
 
 
 def _track_sources(pairs: Sequence[PairPrediction], slow: set[tuple[int, int]], K: np.ndarray, max_px: float
