@@ -692,7 +692,11 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
                      f"reprojection RMS {b['rms_px_before']:.2f} -> {b['rms_px_after']:.2f} px, planes of "
                      f"{b['frames_rescaled']} frames brought to the points"
                      + (f"; {b['slow_pairs']} near-pure rotation pairs of slow motion solved from their tracks"
-                        if b.get("slow_pairs") else ""))
+                        if b.get("slow_pairs") else "")
+                     + (f", started from rotations of {b['rotations_averaged']} frames averaged over "
+                        f"{b['relative_rotations']} relative ones ({b['relative_rotations_from_tracks']} from frames 4 "
+                        f"and 8 apart; up to {b['rotation_change_deg']:.1f} deg from the chain's)"
+                        if b.get("rotations_averaged") else ""))
     mv = report.multiview
     if mv is not None:
         lines.append(f"  multi-view planes: {mv['refined']} of {mv['planes']} frame planes refined by the pixels, "

@@ -277,7 +277,9 @@ def test_the_focal_length_is_refined_only_where_it_was_estimated():
 
 def test_reconstruct_with_bundle_adjustment_records_it():
     """examples/room with the oracle's poses spoiled by 5 degrees: the keypoint poses, then the bundle adjustment,
-    which brings every consecutive rotation within 0.2 deg and reports what it solved (on by default)."""
+    which brings every consecutive rotation within 0.2 deg and reports what it solved (on by default); from averaged
+    start rotations (``average_rotations`` "always"; not a slow capture, so not by default) the same, and the
+    summary says so."""
     from seqplanes.io.frames import read_frames
     from seqplanes.pipeline import ReconstructOptions, reconstruct
     from seqplanes.predictors.oracle import OraclePredictor
@@ -293,6 +295,12 @@ def test_reconstruct_with_bundle_adjustment_records_it():
 
     line = [x for x in format_summary(scene, {}, 1.0).splitlines() if "bundle adjustment" in x]
     assert line and f"{info['tracks']} keypoint tracks" in line[0] and "px" in line[0]
+    assert info["rotations_averaged"] == 0 and "averaged" not in line[0]  # not a slow capture
+    averaged = reconstruct(frames, noisy, ReconstructOptions(bundle=BundleOptions(average_rotations="always")))
+    assert averaged.info["bundle"]["rotations_averaged"] == 5
+    assert _errors(averaged.world_from_cam, frames.gt_world_from_cam)[0].max() < 0.2
+    line = [x for x in format_summary(averaged, {}, 1.0).splitlines() if "bundle adjustment" in x]
+    assert "started from rotations of 5 frames averaged over" in line[0]
     assert "bundle" not in reconstruct(frames, noisy, ReconstructOptions(bundle=BundleOptions(enabled=False))).info
 
 
