@@ -27,7 +27,10 @@ pairs moved by their rotation alone (without and with those prior points) and th
 with the fewest assumptions unless another explains the tracks clearly better (:func:`_better`); a group made
 mostly of slow stretches takes its metres from the network planes' depth at its
 points, as the baselines are too short for the pairs' own scale. An isolated near-pure rotation (a pause between
-pairs that carry the translation) is left out as before.
+pairs that carry the translation) is left out as before. On a slow capture (most adjacent pairs in slow
+stretches) the chain's rotations drift (each near-pure rotation absorbs the parallax of its step), so every start
+takes its rotations from rotation averaging with the poses of frames several apart on the tracks
+(``fusion/rotations.py``, ``average_rotations``).
 
 Where the focal length was estimated from the frames (``calibration``: a video, images without EXIF),
 ``refine_focal`` lets the largest group's solve refine it (one focal for both axes, the principal point held): the
