@@ -52,6 +52,8 @@ VARIANTS = {
     # the bundle adjustment's start rotations averaged (BundleOptions.average_rotations)
     **{f"average-rotations-{m}": dataclasses.replace(BASE, bundle=BundleOptions(average_rotations=m))
        for m in ("never", "slow", "always")},
+    # a later start of a slow stretch's solve kept when its median error is below this times the one kept so far
+    **{f"restart-margin-{m}": dataclasses.replace(BASE, bundle=BundleOptions(restart_margin=m)) for m in (0.95, 1.0)},
     "offsets-16": dataclasses.replace(BASE, multiview=MultiviewOptions(offsets=(1, 2, 3, 4, 6, 8, 12, 16))),
     **{f"min-area-{a}": dataclasses.replace(BASE, extent=ExtentOptions(min_area_m2=a))
        for a in (0, 0.05, 0.1, 0.15, 0.2)},

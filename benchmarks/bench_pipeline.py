@@ -272,6 +272,7 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     "rotation run 6": {"bundle": {"rotation_run": 6}},
     # the bundle adjustment's start rotations averaged (BundleOptions.average_rotations)
     **{f"average rotations {m}": {"bundle": {"average_rotations": m}} for m in ("never", "slow", "always")},
+    **{f"restart margin {m}": {"bundle": {"restart_margin": m}} for m in (0.95, 1.0)},
     "multiview offsets 16": {"multiview": {"offsets": (1, 2, 3, 4, 6, 8, 12, 16)}},
     **{f"multiview samples {n}": {"multiview": {"samples": n}} for n in (32, 48)},
     "multiview width 256": {"multiview": {"width": 256}},

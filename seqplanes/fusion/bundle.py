@@ -99,8 +99,10 @@ class BundleOptions:
     prior_min_views: int = 3
     # with a slow stretch the solve runs from three starts: a later one (with prior points, then the chain's) is kept
     # only when its poses explain the tracks with a median error below this times the one before (a tie keeps the
-    # start with no translation there and no prior points)
-    restart_margin: float = 0.95
+    # start with no translation there and no prior points). 0.95 before session 24: 1.0 (the better fit wins) took
+    # the HoloLens first 60 frames' ATE from 0.0345 to 0.0318 m and changed nothing else by more than its noise
+    # (docs/architecture.md, "Which start")
+    restart_margin: float = 1.0
     # a group's metres: "pairs" (the geometric mean of its keypoint pairs' |t|; the planes' depth at its points for
     # a group without such pairs or one mostly of slow stretches, whose short baselines keypoints cannot measure), or
     # "depth" (the planes' depth at its points for every group)
