@@ -29,6 +29,7 @@ from seqplanes.features.verify import (
     FrameFeatures,
     VerifyOptions,
     keypoint_posed,
+    keypoint_posed_whole,
     verify_pair,
 )
 from seqplanes.fusion.bundle import (
@@ -286,12 +287,6 @@ class _StreamNotes:
                         "unconfirmed", len(alone), len(self.names), names)
 
 
-def _whole_keypoint_pose(pair: PairPrediction) -> bool:
-    """Whether keypoints posed ``pair`` whole (not only its rotation: a near-pure rotation keeps the network's
-    translation)."""
-    return pair.evidence is not None and pair.evidence.source == "keypoints"
-
-
 class _Gap:
     """A run of network-posed adjacent pairs while :func:`predict` streams the frames (``VerifyOptions.gap_*``).
 
@@ -316,7 +311,7 @@ class _Gap:
         """The adjacent pair ``(i - 1, i)`` was predicted (``recent``: the frames still held)."""
         posed = keypoint_posed(pair)
         video = self.seen >= self.options.gap_min_posed and self.whole >= self.options.gap_posed_share * self.seen
-        self.seen, self.whole = self.seen + 1, self.whole + _whole_keypoint_pose(pair)
+        self.seen, self.whole = self.seen + 1, self.whole + keypoint_posed_whole(pair)
         if self.start is None and not posed and self.last_posed and video:
             self.start = pair.a
             self.anchors = {j: recent[j] for j in range(pair.a - self.options.gap_anchors + 1, pair.a + 1)
@@ -338,7 +333,7 @@ class _Gap:
     def spans(self, pair: PairPrediction) -> bool:
         """Whether ``pair`` (from an anchor) has the keypoints' whole pose on enough inliers; if so, the run is
         closed."""
-        ok = _whole_keypoint_pose(pair) and pair.evidence.inliers_keypoints >= self.options.gap_bridge_min_inliers
+        ok = keypoint_posed_whole(pair) and pair.evidence.inliers_keypoints >= self.options.gap_bridge_min_inliers
         if ok:
             self._close()
         return ok

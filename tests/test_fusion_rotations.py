@@ -3,17 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+from test_fusion_bundle import H, K, W, _rot
 
 from seqplanes import geometry as g
 from seqplanes.fusion.rotations import RelativeRotation, average_rotations, span_rotations
-
-W, H = 640, 480
-K = g.intrinsics_from_fov(60.0, W, H)
-
-
-def _rot(deg, axis=(0, 1, 0)):
-    a = np.asarray(axis, np.float64)
-    return g.so3_exp(np.radians(deg) * a / np.linalg.norm(a))
 
 
 def _pan(n: int) -> np.ndarray:

@@ -115,6 +115,12 @@ def keypoint_posed(pair: PairPrediction) -> bool:
     return pair.evidence is not None and pair.evidence.source in KEYPOINT_ROTATION_SOURCES
 
 
+def keypoint_posed_whole(pair: PairPrediction) -> bool:
+    """Whether keypoints posed the pair whole, rotation and translation direction (not a near-pure rotation, whose
+    translation is the network's)."""
+    return pair.evidence is not None and pair.evidence.source in KEYPOINT_TRANSLATION_SOURCES
+
+
 def needs_retry(v: VerifiedPose, options: VerifyOptions) -> bool:
     """Whether a pair verified with one set of keypoints is worth verifying again with finer ones: the keypoints
     left it to the network, or their pose rests on fewer than ``options.retry_below_inliers`` inliers."""

@@ -59,11 +59,11 @@ def span_rotations(frame: np.ndarray, point: np.ndarray, xy: np.ndarray, K: np.n
     them (essential matrix, Sampson ``max_error_px``) with as many inliers."""
     seen = sparse.csr_matrix((np.arange(1, len(frame) + 1), (frame, point)), shape=(n, int(point.max(initial=-1)) + 1))
     size = (int(np.ceil(2 * K[0, 2])), int(np.ceil(2 * K[1, 2])))  # a PINHOLE camera's size: only K matters
+    rows = [seen.getrow(i) for i in range(n)]
     out = []
     for span in spans:
         for a in range(n - span):
-            b = a + span
-            row_a, row_b = seen.getrow(a), seen.getrow(b)
+            row_a, row_b = rows[a], rows[a + span]
             common = np.intersect1d(row_a.indices, row_b.indices, assume_unique=True)
             if len(common) < min_points:
                 continue
@@ -72,7 +72,7 @@ def span_rotations(frame: np.ndarray, point: np.ndarray, xy: np.ndarray, K: np.n
             est = SiftMatcher.relative_pose(xy[obs_a], xy[obs_b], K, K, size, size, max_error_px, seed=a,
                                             min_trials=100)
             if est is not None and est.inliers.sum() >= min_points:
-                out.append(RelativeRotation(a, b, est.cam_a_from_cam_b[:3, :3], int(est.inliers.sum())))
+                out.append(RelativeRotation(a, a + span, est.cam_a_from_cam_b[:3, :3], int(est.inliers.sum())))
     return out
 
 
