@@ -1,7 +1,7 @@
 """SIFT's contrast threshold (``SiftOptions.peak_threshold``) end to end: trajectory and scene on real sequences.
 
     python benchmarks/bench_sift_threshold.py --data ../shared/data/real/hololens_office_a:1:60
-        ../shared/data/real/hololens_office_a:2 examples/room [--variants default,3.33e-3,2.22e-3] [--cache DIR]
+        ../shared/data/real/hololens_office_a:2 examples/room [--variants 6.67e-3,3.33e-3,default] [--cache DIR]
         [--perturb K] [--json F]
 
 Each sequence (``PATH[:STRIDE[:MAX_FRAMES]]``, a sequence folder with ground-truth poses; depth for the scene
@@ -57,8 +57,9 @@ def run(spec: str, thresholds: list[float], cache: str | None, perturb: int = 0)
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", nargs="+", required=True, help="PATH[:STRIDE[:MAX_FRAMES]] sequence folders")
-    ap.add_argument("--variants", default="default,3.33e-3,2.22e-3",
-                    help="comma-separated peak thresholds ('default': SiftOptions' own, 0.02 / 3)")
+    ap.add_argument("--variants", default="6.67e-3,3.33e-3,default",
+                    help="comma-separated peak thresholds ('default': SiftOptions' own, 2.22e-3 since session 25; "
+                         "COLMAP's is 0.02 / 3)")
     ap.add_argument("--cache", default=None, help="keep each sequence's predictions here")
     ap.add_argument("--perturb", type=int, default=0,
                     help=f"also K runs with slightly changed patch centres (K <= {len(PERTURBED_SAMPLES)}): mean, sd")

@@ -25,7 +25,7 @@ import numpy as np
 from seqplanes import validate
 from seqplanes.colmap_runtime import import_pycolmap
 from seqplanes.errors import InputError
-from seqplanes.features.sift import FrameKeypoints, SiftMatcher, SiftOptions
+from seqplanes.features.sift import COLMAP_PEAK_THRESHOLD, FrameKeypoints, SiftMatcher, SiftOptions
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames
 
@@ -58,7 +58,9 @@ class CalibrationOptions:
     max_homography_share: float = 0.9
     seed: int = 0
     # 1024 keypoints: matching is quadratic in them (2048 took 4x as long) and F needs far fewer
-    sift: SiftOptions = field(default_factory=lambda: SiftOptions(max_features=1024, num_threads=2))
+    # COLMAP's contrast threshold, with which the focal estimate was measured (bench_intrinsics.py)
+    sift: SiftOptions = field(default_factory=lambda: SiftOptions(max_features=1024, num_threads=2,
+                                                                  peak_threshold=COLMAP_PEAK_THRESHOLD))
 
     def __post_init__(self):
         for name in ("max_frames", "window", "min_inliers", "min_pairs"):

@@ -20,6 +20,8 @@ from seqplanes.colmap_runtime import import_pycolmap, pinhole_camera
 from seqplanes.errors import InputError
 from seqplanes.types import MatchedPixels, PairPrediction, PoseEvidence, TwoViewHypotheses
 
+COLMAP_PEAK_THRESHOLD = 0.02 / 3  # COLMAP's own SIFT contrast threshold (its peers and calibration keep it)
+
 
 @dataclass(frozen=True)
 class SiftOptions:
@@ -37,7 +39,10 @@ class SiftOptions:
     retry_first_octave: int | None = -1  # a pair these keypoints cannot pose is retried with this octave's (or None)
     max_image_size: int = 1024  # the longer image side SIFT runs at; larger images are resized first
     upsample_below_px: int = 512  # images with a shorter longer side start at octave -1 (0: never)
-    peak_threshold: float = 0.02 / 3  # SIFT's contrast threshold on the difference of Gaussians (COLMAP's default)
+    # SIFT's contrast threshold on the difference of Gaussians: a third of COLMAP's 0.02 / 3 since session 25 (more
+    # keypoints at octave 0: the HoloLens ATE 15-20% lower on every subset, the scenes within their spread;
+    # docs/architecture.md, "SIFT's contrast threshold")
+    peak_threshold: float = 2.22e-3
     domain_size_pooling: bool = False  # DSP-SIFT descriptors (COLMAP's option for wider baselines; slower)
     max_ratio: float = 0.8  # Lowe's ratio test
     max_distance: float = 0.7  # descriptor distance limit (normalised descriptors)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from seqplanes.colmap_runtime import pinhole_camera
-from seqplanes.features.sift import SiftMatcher, SiftOptions
+from seqplanes.features.sift import COLMAP_PEAK_THRESHOLD, SiftMatcher, SiftOptions
 
 # --------------------------------------------------------------------------------------------------
 # Two-view relative pose (the classical peer of the pair model, like the paper's SuperGlue row)
@@ -39,8 +39,8 @@ class TwoViewEstimator:
     (``estimate_calibrated_two_view_geometry``) is not used: at indoor baselines it often prefers the homography
     and its decomposition was 100x less accurate on a rendered test pair (2.9 vs 0.03 degrees).
     A pair fails when there are fewer than ``min_inliers`` keypoints, matches or inliers. RANSAC is seeded, so a run
-    is repeatable. The peer keeps COLMAP's own SIFT defaults (first octave -1, full resolution); the pipeline's
-    verification uses :class:`seqplanes.features.sift.SiftMatcher` with its faster defaults.
+    is repeatable. The peer keeps COLMAP's own SIFT defaults (first octave -1, full resolution, its contrast
+    threshold); the pipeline's verification uses :class:`seqplanes.features.sift.SiftMatcher` with its own defaults.
     """
 
     def __init__(
@@ -53,7 +53,7 @@ class TwoViewEstimator:
                 f"max_error_px ({max_error_px}) must be positive"
             )
         self._sift = SiftMatcher(SiftOptions(max_features=max_features, first_octave=-1, retry_first_octave=None,
-                                             max_image_size=100_000,
+                                             max_image_size=100_000, peak_threshold=COLMAP_PEAK_THRESHOLD,
                                              num_threads=num_threads))
         self._max_error_px, self._seed = max_error_px, seed
         self._min_inliers = min_inliers
