@@ -357,3 +357,43 @@ def test_joining_stops_where_a_chain_drifts_from_the_group_plane():
     out, joined = join_coplanar(strips, _frames(), max_angle_deg=5, max_offset=0.5, max_gap=0.05)
     assert joined == 0 and len(out) == 4  # no two within 5 deg
     assert join_coplanar(strips, _frames(), max_angle_deg=0)[1] == 0  # 0 deg: off
+
+
+def test_union_of_a_real_meshs_degenerate_triangles_does_not_fail():
+    """A joined track's mesh on a real HoloLens run (stride 1, v2's planes) projected onto its neighbour's plane:
+    2643 triangles, 2339 of them slivers of ~0 area, on which GEOS's plain union raises a TopologyException. The
+    union is the mesh's area: its triangles do not overlap."""
+    from pathlib import Path
+
+    from seqplanes.fusion.extents import union_triangles
+
+    triangles = np.load(Path(__file__).parent / "data" / "degenerate_triangles.npz")["triangles"]
+    area = shapely.area(shapely.polygons(triangles)).sum()
+    union = union_triangles(triangles)
+    assert union.is_valid and union.area == pytest.approx(area, rel=1e-9) and area > 1.0
+
+
+def test_union_of_triangles_retries_where_the_overlay_fails(monkeypatch):
+    """Where GEOS fails, the retry leaves the zero-area triangles out and still gives the union; where the plain
+    union works its result is returned as it is (two unit squares, each as two triangles, side by side, and a sliver
+    along their shared edge)."""
+    from seqplanes.fusion import extents
+
+    squares = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]],
+                        [[1, 0], [2, 0], [2, 1]], [[1, 0], [2, 1], [1, 1]],
+                        [[1, 0], [1, 0.5], [1, 1]]], float)
+    plain = extents.union_triangles(squares)
+    assert plain.area == pytest.approx(2.0) and plain.equals(shapely.box(0, 0, 2, 1))
+    real_union = shapely.union_all
+    calls = []
+
+    def failing_once(geoms, **kwargs):
+        calls.append(len(geoms))
+        if len(calls) == 1:
+            raise shapely.errors.GEOSException("TopologyException: found non-noded intersection")
+        return real_union(geoms, **kwargs)
+
+    monkeypatch.setattr(extents.shapely, "union_all", failing_once)
+    retried = extents.union_triangles(squares)
+    assert calls == [5, 4]  # the sliver is left out of the retry
+    assert retried.area == pytest.approx(2.0) and retried.equals(shapely.box(0, 0, 2, 1))

@@ -188,7 +188,28 @@ def extent_on_plane(track: PlaneTrack, basis: tuple[np.ndarray, np.ndarray, np.n
     origin, e1, e2 = basis
     rel = np.asarray(track.vertices, np.float64).reshape(-1, 3) - origin
     uv = np.column_stack([rel @ e1, rel @ e2])
-    return _polygonal(shapely.make_valid(shapely.union_all(shapely.polygons(uv[faces]))))
+    return _polygonal(shapely.make_valid(union_triangles(uv[faces])))
+
+
+DEGENERATE_M2 = 1e-12  # a triangle of less area than this (a micrometre squared) is a line: left out of a retry
+
+
+def union_triangles(triangles: np.ndarray):
+    """The union of 2D triangles ``[T, 3, 2]``. GEOS's overlay can fail on a mesh's zero-area slivers (a
+    TopologyException, "non-noded intersection", where nearly collinear edges overlap: seen on a real HoloLens
+    sequence, ``tests/data/degenerate_triangles.npz``); then the triangles of any area are made valid and unioned
+    again, and if that fails too, unioned on a 1e-9 grid (snap rounding). Where the plain union succeeds its result
+    is returned as it is."""
+    polys = shapely.polygons(np.asarray(triangles, np.float64).reshape(-1, 3, 2))
+    try:
+        return shapely.union_all(polys)
+    except shapely.errors.GEOSException:
+        pass
+    kept = shapely.make_valid(polys[shapely.area(polys) > DEGENERATE_M2])
+    try:
+        return shapely.union_all(kept)
+    except shapely.errors.GEOSException:
+        return shapely.union_all(kept, grid_size=1e-9)
 
 
 def mesh_centroid(track: PlaneTrack) -> np.ndarray:
