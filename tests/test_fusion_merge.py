@@ -365,15 +365,15 @@ def test_union_of_a_real_meshs_degenerate_triangles_does_not_fail():
     union is the mesh's area: its triangles do not overlap."""
     from pathlib import Path
 
-    from seqplanes.fusion.extents import union_triangles
+    from seqplanes.fusion.extents import union_polygons
 
     triangles = np.load(Path(__file__).parent / "data" / "degenerate_triangles.npz")["triangles"]
     area = shapely.area(shapely.polygons(triangles)).sum()
-    union = union_triangles(triangles)
+    union = union_polygons(shapely.polygons(triangles))
     assert union.is_valid and union.area == pytest.approx(area, rel=1e-9) and area > 1.0
 
 
-def test_union_of_triangles_retries_where_the_overlay_fails(monkeypatch):
+def test_union_of_polygons_retries_where_the_overlay_fails(monkeypatch):
     """Where GEOS fails, the retry leaves the zero-area triangles out and still gives the union; where the plain
     union works its result is returned as it is (two unit squares, each as two triangles, side by side, and a sliver
     along their shared edge)."""
@@ -382,7 +382,7 @@ def test_union_of_triangles_retries_where_the_overlay_fails(monkeypatch):
     squares = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]],
                         [[1, 0], [2, 0], [2, 1]], [[1, 0], [2, 1], [1, 1]],
                         [[1, 0], [1, 0.5], [1, 1]]], float)
-    plain = extents.union_triangles(squares)
+    plain = extents.union_polygons(shapely.polygons(squares))
     assert plain.area == pytest.approx(2.0) and plain.equals(shapely.box(0, 0, 2, 1))
     real_union = shapely.union_all
     calls = []
@@ -394,6 +394,6 @@ def test_union_of_triangles_retries_where_the_overlay_fails(monkeypatch):
         return real_union(geoms, **kwargs)
 
     monkeypatch.setattr(extents.shapely, "union_all", failing_once)
-    retried = extents.union_triangles(squares)
+    retried = extents.union_polygons(shapely.polygons(squares))
     assert calls == [5, 4]  # the sliver is left out of the retry
     assert retried.area == pytest.approx(2.0) and retried.equals(shapely.box(0, 0, 2, 1))

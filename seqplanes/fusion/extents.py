@@ -138,7 +138,7 @@ def track_outline(
         for f, k in track.observations
     ]
     pieces = [p for p in pieces if not p.is_empty]
-    union = shapely.union_all(pieces) if pieces else EMPTY
+    union = union_polygons(pieces) if pieces else EMPTY
     if simplify_m > 0 and not union.is_empty:
         union = union.simplify(simplify_m, preserve_topology=True)
     return _polygonal(union), basis
@@ -188,19 +188,19 @@ def extent_on_plane(track: PlaneTrack, basis: tuple[np.ndarray, np.ndarray, np.n
     origin, e1, e2 = basis
     rel = np.asarray(track.vertices, np.float64).reshape(-1, 3) - origin
     uv = np.column_stack([rel @ e1, rel @ e2])
-    return _polygonal(shapely.make_valid(union_triangles(uv[faces])))
+    return _polygonal(shapely.make_valid(union_polygons(shapely.polygons(uv[faces]))))
 
 
-DEGENERATE_M2 = 1e-12  # a triangle of less area than this (a micrometre squared) is a line: left out of a retry
+DEGENERATE_M2 = 1e-12  # a polygon of less area than this (a micrometre squared) is a line: left out of a retry
 
 
-def union_triangles(triangles: np.ndarray):
-    """The union of 2D triangles ``[T, 3, 2]``. GEOS's overlay can fail on a mesh's zero-area slivers (a
-    TopologyException, "non-noded intersection", where nearly collinear edges overlap: seen on a real HoloLens
-    sequence, ``tests/data/degenerate_triangles.npz``); then the triangles of any area are made valid and unioned
-    again, and if that fails too, unioned on a 1e-9 grid (snap rounding). Where the plain union succeeds its result
-    is returned as it is."""
-    polys = shapely.polygons(np.asarray(triangles, np.float64).reshape(-1, 3, 2))
+def union_polygons(polygons):
+    """The union of shapely polygons (a list or array). GEOS's overlay can fail on slivers of zero area (a
+    TopologyException, "non-noded intersection", where nearly collinear edges overlap: a mesh's triangles on a real
+    HoloLens sequence, ``tests/data/degenerate_triangles.npz``); then the polygons of any area are made valid and
+    unioned again, and if that fails too, unioned on a 1e-9 grid (snap rounding). Where the plain union succeeds its
+    result is returned as it is."""
+    polys = np.asarray(polygons, dtype=object).reshape(-1)
     try:
         return shapely.union_all(polys)
     except shapely.errors.GEOSException:

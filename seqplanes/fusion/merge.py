@@ -15,7 +15,14 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from seqplanes import geometry, validate
-from seqplanes.fusion.extents import extent_on_plane, mesh_centroid, plane_basis, track_outline, triangulate_extent
+from seqplanes.fusion.extents import (
+    extent_on_plane,
+    mesh_centroid,
+    plane_basis,
+    track_outline,
+    triangulate_extent,
+    union_polygons,
+)
 from seqplanes.fusion.tracks import FrameDisjointUnionFind
 from seqplanes.types import FrameSummary, Observation, PlaneTrack, TrackPlane
 
@@ -288,7 +295,7 @@ def _joined(tracks: Sequence[PlaneTrack], centres: np.ndarray, members: Sequence
     """One track of ``members`` on their group's plane (:func:`join_coplanar`)."""
     normal, offset = _group_plane(tracks, centres, members)
     basis = plane_basis(normal, offset)
-    union = shapely.union_all([extent_on_plane(tracks[i], basis) for i in members])
+    union = union_polygons([extent_on_plane(tracks[i], basis) for i in members])
     if simplify_m > 0:
         union = union.simplify(simplify_m, preserve_topology=True)
     vertices, faces = triangulate_extent(union, basis)
