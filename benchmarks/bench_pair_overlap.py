@@ -55,6 +55,17 @@ def pair_rows(spec: str, sift: SiftOptions | None = None) -> list[dict]:
     return rows
 
 
+def _field(item: str) -> tuple[str, object]:
+    """``FIELD=VALUE`` as ``(field, value)``: true / false, an integer, or a number."""
+    key, _, text = item.partition("=")
+    if text.lower() in ("true", "false"):
+        return key, text.lower() == "true"
+    try:
+        return key, int(text)
+    except ValueError:
+        return key, float(text)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("data", nargs="+", help="PATH[:STRIDE[:MAX_FRAMES]] sequence folders with depth and poses")
@@ -62,12 +73,7 @@ def main(argv=None) -> None:
     ap.add_argument("--sift", nargs="*", default=[], metavar="FIELD=VALUE",
                     help="SiftOptions fields (numbers or true / false), e.g. first_octave=-1 domain_size_pooling=true")
     args = ap.parse_args(argv)
-    fields = {}
-    for item in args.sift:
-        key, _, value = item.partition("=")
-        fields[key] = value.lower() == "true" if value.lower() in ("true", "false") else float(value) \
-            if "." in value or "e" in value else int(value)
-    options = SiftOptions(**fields)
+    options = SiftOptions(**dict(_field(item) for item in args.sift))
     out = {}
     for spec in args.data:
         rows = out[spec] = pair_rows(spec, options)

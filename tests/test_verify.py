@@ -577,13 +577,13 @@ def test_sift_peak_threshold_and_dsp_reach_the_extractor():
     """A lower SIFT contrast threshold finds more keypoints on the same image (the option reaches pycolmap): the
     default, a third of COLMAP's, finds more than COLMAP's own; DSP descriptors keep the keypoints; bad values are
     refused."""
-    from seqplanes.features.sift import SiftMatcher, SiftOptions
+    from seqplanes.features.sift import COLMAP_PEAK_THRESHOLD, SiftMatcher, SiftOptions
     from seqplanes.io.frames import read_frames
 
     image = read_frames("examples/room").images[0]
     n_default = len(SiftMatcher().extract(image))
-    n_colmap = len(SiftMatcher(SiftOptions(peak_threshold=0.02 / 3)).extract(image))
-    assert SiftOptions().peak_threshold < 0.02 / 3
+    n_colmap = len(SiftMatcher(SiftOptions(peak_threshold=COLMAP_PEAK_THRESHOLD)).extract(image))
+    assert SiftOptions().peak_threshold < COLMAP_PEAK_THRESHOLD
     assert n_default > 1.2 * n_colmap > 0
     assert len(SiftMatcher(SiftOptions(domain_size_pooling=True)).extract(image)) > 0.5 * n_default
     for bad in (0.0, 1.5):
