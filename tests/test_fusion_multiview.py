@@ -487,3 +487,29 @@ def test_the_search_finds_the_same_plane_with_near_duplicate_other_normals_left_
     assert sweeps == [3 * options.alt_steps, options.alt_steps]
     assert fits[0].after == fits[1].after and np.allclose(fits[0].normal, fits[1].normal)
     assert fits[1].after > 0.85 and abs(fits[1].offset / d_a - 1) < 0.01
+
+
+def test_dilation_and_erosion_inside_the_bounding_box_equal_scipys_on_the_whole_image():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    for t in range(120):
+        h, w = (int(v) for v in rng.integers(4, 60, 2))
+        mask = ndimage.uniform_filter(rng.random((h, w)), 5) > rng.uniform(0.4, 0.75)
+        if t < 2:
+            mask[:] = bool(t)  # empty and full
+        steps = int(rng.integers(1, 30))
+        assert np.array_equal(mv._grow(mask, steps), ndimage.binary_dilation(mask, iterations=steps))
+        assert np.array_equal(mv._shrink(mask, steps), ndimage.binary_erosion(mask, iterations=steps))
+
+
+def test_the_dense_score_with_shared_reference_moments_is_the_one_made_per_view():
+    from seqplanes.fusion.photometric import box_moments, window_moments
+
+    rng = np.random.default_rng(4)
+    a = rng.random((40, 50)).astype(np.float32)
+    b = (0.7 * a + 0.3 * rng.random((40, 50))).astype(np.float32)
+    b[5:9, 10:30] = np.nan
+    shared = box_moments(a, b, 7, window_moments(a, 7))
+    assert np.array_equal(shared, box_moments(a, b, 7), equal_nan=True)
+    assert np.isnan(shared[7, 20]) and np.nanmin(shared) > 0.3  # the missing samples say nothing; the rest agree

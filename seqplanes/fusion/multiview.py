@@ -378,7 +378,7 @@ def distinct_normals(normals: Sequence[np.ndarray], within_deg: float) -> list[n
 
 def _patch_centres(labels: np.ndarray, k: int, textured: np.ndarray, count: int, margin: int) -> np.ndarray:
     """Up to ``count`` textured pixel centres of plane ``k`` (evenly spread, deterministic), ``[M, 2]``."""
-    mask = ndimage.binary_erosion(labels == k, iterations=margin) & textured
+    mask = _shrink(labels == k, margin) & textured
     v, u = np.nonzero(mask)
     if len(v) > count:
         pick = np.linspace(0, len(v) - 1, count).round().astype(np.int64)
@@ -396,6 +396,24 @@ def _bounds(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
             min(rows[-1] + 1 + margin, h))
 
 
+def _grow(mask: np.ndarray, steps: int) -> np.ndarray:
+    """``ndimage.binary_dilation(mask, iterations=steps)``, made inside the mask's bounding box grown by ``steps``
+    (nothing beyond it can be reached): the same pixels, a fraction of the work for a small segment."""
+    u0, v0, u1, v1 = _bounds(mask, steps)
+    out = np.zeros_like(mask)
+    out[v0:v1, u0:u1] = ndimage.binary_dilation(mask[v0:v1, u0:u1], iterations=steps)
+    return out
+
+
+def _shrink(mask: np.ndarray, steps: int) -> np.ndarray:
+    """``ndimage.binary_erosion(mask, iterations=steps)`` (the image's border erodes), made inside the mask's
+    bounding box grown by one pixel: the same pixels."""
+    u0, v0, u1, v1 = _bounds(mask, 1)
+    out = np.zeros_like(mask)
+    out[v0:v1, u0:u1] = ndimage.binary_erosion(mask[v0:v1, u0:u1], iterations=steps)
+    return out
+
+
 def relabel(ref: View, sources: Sequence[View], labels: np.ndarray, normals: np.ndarray, offsets: np.ndarray,
             textured: np.ndarray, options: MultiviewOptions) -> tuple[np.ndarray, np.ndarray]:
     """``([h, w]`` new plane label per pixel (-1: no plane) by the filtered per-pixel photometric costs, ``[h, w]``
@@ -410,13 +428,18 @@ def relabel(ref: View, sources: Sequence[View], labels: np.ndarray, normals: np.
     cost = np.empty((len(present) + 1, h, w), dtype=np.float32)
     zs = np.full((len(present) + 1, h, w), np.nan, dtype=np.float32)
     for c, k in enumerate(present):
-        region = ndimage.binary_dilation(labels == k, iterations=reach) & (rays @ normals[k] > 0.05)
-        box = _bounds(region, options.window + options.smooth)
+        region = _grow(labels == k, reach) & (rays @ normals[k] > 0.05)
+        u0, v0, u1, v1 = box = _bounds(region, options.window + options.smooth)
         z = zs[c] = dense_zncc(ref, sources, normals[k] / offsets[k], window=options.window, box=box)
-        data = np.where(np.isfinite(z), 1.0 - z, options.none_cost)
-        data = np.where(textured, data, 0.5)  # no texture: the pixels say nothing, the label prior decides
-        data = data + options.leave_cost * (labels != k)
-        cost[c] = np.where(region, ndimage.uniform_filter(data.astype(np.float32), options.smooth), np.inf)
+        # the costs inside the box alone: the filtered cost of a region pixel reaches smooth / 2 pixels, well inside
+        inside = (slice(v0, v1), slice(u0, u1))
+        zc = z[inside]
+        data = np.where(np.isfinite(zc), 1.0 - zc, options.none_cost)
+        data = np.where(textured[inside], data, 0.5)  # no texture: the pixels say nothing, the label prior decides
+        data = data + options.leave_cost * (labels[inside] != k)
+        cost[c] = np.inf
+        cost[c][inside] = np.where(region[inside], ndimage.uniform_filter(data.astype(np.float32), options.smooth),
+                                   np.inf)
     none = np.where(textured, options.none_cost, 0.5) + options.leave_cost * (labels >= 0)
     cost[-1] = ndimage.uniform_filter(none.astype(np.float32), options.smooth)
     choice = np.argmin(cost, axis=0)

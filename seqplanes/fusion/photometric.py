@@ -204,16 +204,28 @@ def sparse_scores(ref: View, sources: Sequence[View], centres: np.ndarray, candi
     return PatchScorer(ref, sources, centres, radius=radius, step=step, min_std=min_std)(candidates)
 
 
-def box_moments(a: np.ndarray, b: np.ndarray, size: int) -> np.ndarray:
-    """Windowed ZNCC of two images (box windows of ``size`` pixels; nan where ``b`` is missing or flat)."""
+def _box(x: np.ndarray, size: int) -> np.ndarray:
+    return ndimage.uniform_filter(x, size=size, mode="nearest")
+
+
+def window_moments(a: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(mean, variance)`` of ``a`` in box windows of ``size`` pixels (what :func:`box_moments` needs of its first
+    image: computed once when one image is compared with several)."""
+    m = _box(a, size)
+    return m, _box(a * a, size) - m * m
+
+
+def box_moments(a: np.ndarray, b: np.ndarray, size: int,
+                a_moments: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Windowed ZNCC of two images (box windows of ``size`` pixels; nan where ``b`` is missing or flat);
+    ``a_moments``: :func:`window_moments` of ``a``, when already made."""
     valid = np.isfinite(b)
     b0 = np.where(valid, b, 0.0)
-    f = lambda x: ndimage.uniform_filter(x, size=size, mode="nearest")  # noqa: E731
-    cover = f(valid.astype(np.float32))
-    ma, mb = f(a), f(b0)
-    va = f(a * a) - ma * ma
-    vb = f(b0 * b0) - mb * mb
-    cov = f(a * b0) - ma * mb
+    cover = _box(valid.astype(np.float32), size)
+    ma, va = a_moments if a_moments is not None else window_moments(a, size)
+    mb = _box(b0, size)
+    vb = _box(b0 * b0, size) - mb * mb
+    cov = _box(a * b0, size) - ma * mb
     with np.errstate(invalid="ignore", divide="ignore"):
         out = cov / np.sqrt(np.maximum(va, 1e-12) * np.maximum(vb, 1e-12))
     return np.where((cover > 0.999) & (vb > 1e-6), np.clip(out, -1.0, 1.0), np.nan)
@@ -228,6 +240,7 @@ def dense_zncc(ref: View, sources: Sequence[View], p: np.ndarray, *, window: int
     u, v = np.meshgrid(np.arange(u0, u1) + 0.5, np.arange(v0, v1) + 0.5)
     xy = np.stack([u.ravel(), v.ravel()], -1)
     crop = ref.grey[v0:v1, u0:u1]
+    moments = window_moments(crop, window)  # the reference's, shared by every source view
     per_view = []
     for src in sources:
         src_from_ref = np.linalg.inv(src.world_from_cam) @ ref.world_from_cam
@@ -235,7 +248,7 @@ def dense_zncc(ref: View, sources: Sequence[View], p: np.ndarray, *, window: int
         q = warp_points(H, xy)
         with np.errstate(invalid="ignore"):
             warped = src.bilinear(q[:, 0], q[:, 1]).reshape(crop.shape).astype(np.float32)
-        per_view.append(box_moments(crop, warped, window))
+        per_view.append(box_moments(crop, warped, window, moments))
     out = np.full((h, w), np.nan, dtype=np.float32)
     out[v0:v1, u0:u1] = best_two_mean(np.stack(per_view))
     return out
@@ -243,5 +256,4 @@ def dense_zncc(ref: View, sources: Sequence[View], p: np.ndarray, *, window: int
 
 def texture(grey: np.ndarray, window: int) -> np.ndarray:
     """``[h, w]`` standard deviation of ``grey`` in box windows (where ZNCC can say anything)."""
-    m = ndimage.uniform_filter(grey, size=window, mode="nearest")
-    return np.sqrt(np.maximum(ndimage.uniform_filter(grey * grey, size=window, mode="nearest") - m * m, 0.0))
+    return np.sqrt(np.maximum(window_moments(grey, window)[1], 0.0))
