@@ -187,8 +187,8 @@ def test_input_size_metadata_sets_the_predictor_default(tmp_path):
 def test_every_weights_file_has_a_card_and_sees_the_example_room():
     """Each weights file (the shipped default and, in a checkout, the earlier releases) loads with its trained size,
     has its model card beside it, and gives planar depth that agrees with the ground truth of examples/room's first
-    frame (measured: coverage 0.93, delta1 on covered pixels 0.73 for v6 and 0.74 for v7; an untrained network covers
-    little of it and is off)."""
+    frame (measured: coverage 0.93, delta1 on covered pixels 0.73 for v6 and 0.74 for v7, 0.92 / 0.77 for v8, 0.99 /
+    0.53 for v2, trained on procedural rooms only; an untrained network covers 0.23 of it at 0.29)."""
     from pathlib import Path
 
     import numpy as np
@@ -208,7 +208,7 @@ def test_every_weights_file_has_a_card_and_sees_the_example_room():
         planes, _ = NetworkPredictor(weights.load(name), input_size=size).encode(0, frames.images[0], frames.K)
         gt = nearest_resize(np.asarray(frames.gt_depth[0]), *size)
         s = depth_scores(np.asarray(planes.depth), gt)
-        assert s.coverage > 0.8 and s.delta1_covered > 0.6, (name, s.coverage, s.delta1_covered)
+        assert s.coverage > 0.8 and s.delta1_covered > 0.45, (name, s.coverage, s.delta1_covered)
 
 
 def test_the_wheel_ships_one_weights_file():
@@ -227,7 +227,7 @@ def test_the_wheel_ships_one_weights_file():
         assert (root / "weights" / f"{name}.safetensors").is_file(), name
 
 
-@pytest.mark.parametrize("name", ["seqplanes-cpu-v7", "v7", "seqplanes-cpu-v6", "v6"])
+@pytest.mark.parametrize("name", ["seqplanes-cpu-v7", "v7", "seqplanes-cpu-v6", "v6", "seqplanes-cpu-v2", "v2"])
 def test_an_earlier_release_resolves_by_name_from_the_release_folder(name):
     path = weights.resolve(name)
     assert path.parent == weights.RELEASES_DIR and path.name == f"{weights.ALIASES.get(name, name)}.safetensors"

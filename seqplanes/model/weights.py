@@ -24,8 +24,8 @@ WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 RELEASES_DIR = Path(__file__).resolve().parents[2] / "weights"
 DEFAULT_WEIGHTS = "seqplanes-cpu"
 # names of the earlier releases in RELEASES_DIR, and the short names (their training round) that also pick them
-RELEASES: tuple[str, ...] = ("seqplanes-cpu-v6", "seqplanes-cpu-v7")
-ALIASES = {"v6": "seqplanes-cpu-v6", "v7": "seqplanes-cpu-v7", "v8": DEFAULT_WEIGHTS}
+RELEASES: tuple[str, ...] = ("seqplanes-cpu-v2", "seqplanes-cpu-v6", "seqplanes-cpu-v7")
+ALIASES = {"v2": "seqplanes-cpu-v2", "v6": "seqplanes-cpu-v6", "v7": "seqplanes-cpu-v7", "v8": DEFAULT_WEIGHTS}
 RELEASES_WHERE = "the weights/ folder of a seqplanes repository checkout"
 # the network input size of weights whose metadata records none (files written before training recorded it)
 FALLBACK_INPUT_SIZE = (256, 192)
