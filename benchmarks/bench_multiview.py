@@ -137,6 +137,9 @@ VARIANTS = {
     **{f"join-coplanar{a}": dataclasses.replace(BASE, merge=MergeOptions(
         join_max_angle_deg=float(a), join_max_offset_m=a / 100, join_max_gap_m=0.1 if a < 10 else 0.15))
        for a in (0, 8, 10, 12)},
+    # the whole-track free-space drop also needs this many seeing-through frames per observing frame (session 26)
+    **{f"through-frames-{r:g}": dataclasses.replace(BASE, visibility=VisibilityOptions(through_frames=r))
+       for r in (0.0, 0.5, 1.0)},
 }
 
 

@@ -295,6 +295,8 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     # the finished tracks of one surface joined (MergeOptions.join_max_angle_deg; 0: never)
     **{f"join coplanar {a}": {"merge": {"join_max_angle_deg": float(a), "join_max_offset_m": a / 100,
                                         "join_max_gap_m": 0.1 if a < 10 else 0.15}} for a in (0, 8, 10)},
+    # the whole-track free-space drop also needs as many seeing-through frames as observing ones (0: the samples)
+    **{f"through frames {r:g}": {"visibility": {"through_frames": r}} for r in (0.0, 1.0)},
 }
 
 

@@ -64,6 +64,24 @@ def test_a_plane_the_neighbours_see_through_is_dropped_and_the_wall_behind_it_ke
     assert dropped == 0 and len(kept) == 2
 
 
+def test_a_wall_most_frames_agree_on_is_kept_where_fewer_frames_put_it_too_far():
+    # frames 0-3 see the wall where it is (their track); frame 4 has it twice as far, so it sees through every
+    # sample of the track, and with the samples alone the wall is dropped
+    summaries = [_frame([(*_in_camera(WALL, POSES[i]), (0, W))], zncc=[0.9]) for i in range(4)]
+    far = (WALL[0], 2.0 * WALL[1])
+    summaries.append(_frame([(*_in_camera(far, POSES[4]), (0, W))], zncc=[0.9]))
+    wall_track = TrackPlane(tuple((i, 0) for i in range(4)), WALL[0], WALL[1])
+    far_track = TrackPlane(((4, 0),), far[0], far[1])
+    by_samples = VisibilityOptions(through_frames=0.0)
+    assert drop_see_through([wall_track, far_track], summaries, POSES, by_samples) == ([far_track], 1)
+    by_frames = VisibilityOptions()  # the default: one frame's votes against four
+    assert drop_see_through([wall_track, far_track], summaries, POSES, by_frames) == ([wall_track, far_track], 0)
+    # a ghost that one frame has and the four others see through is still dropped when frames are counted
+    ghost = TrackPlane(((4, 0),), WALL[0], 0.5 * WALL[1])
+    ghost_frames = summaries[:4] + [_frame([(*_in_camera((ghost.normal, ghost.offset), POSES[4]), (0, W))],
+                                           zncc=[0.9])]
+    assert drop_see_through([ghost], ghost_frames, POSES, by_frames) == ([], 1)
+
 def test_a_single_frame_plane_is_dropped_only_where_the_neighbours_judged_its_frame():
     wall = [_in_camera(WALL, T) for T in POSES]
     scored = [_frame([(*wall[i], (0, W))], zncc=[0.8]) for i in range(5)]

@@ -36,6 +36,11 @@ class VisibilityOptions:
     # before the carving, which now cuts what is seen through cell by cell: 0.6 measured best, docs/architecture.md)
     min_samples: int = 30  # ... when at least this many samples were judged
     samples: int = 60  # samples per observation
+    # ... and when the frames that see through it (each at least max_share of the samples it judged) number at least
+    # this times the frames that observe it: a wall that ten frames agree on is not dropped because two frames put
+    # it too far (0: the samples alone decide, before session 26; HoloLens frames 90-149 0.686 -> 0.738 over 3 runs,
+    # held-out synthetic videos 0.881 -> 0.908; docs/architecture.md, "Counting frames")
+    through_frames: float = 1.0
     grid: int = 4  # the frames' depth maps at 1/grid of their summary's resolution
     # a track of one observation is dropped when the multi-view stage scored its frame against neighbouring frames
     drop_single_frame: bool = True
@@ -74,6 +79,7 @@ class VisibilityOptions:
             validate.integer(getattr(self, name), f"option visibility.{name}", low=1)
         validate.number(self.ratio, "option visibility.ratio", low=1.0)
         validate.number(self.max_share, "option visibility.max_share", low=0, high=1, low_open=True)
+        validate.number(self.through_frames, "option visibility.through_frames", low=0)
 
 
 def depth_map(summary: FrameSummary, grid: int) -> tuple[np.ndarray, np.ndarray]:
@@ -132,16 +138,19 @@ def drop_see_through(merged: Sequence[TrackPlane], summaries: Sequence[FrameSumm
     kept, dropped = [], 0
     for t in merged:
         frames = {f for f, _ in t.observations}
-        judged = through = 0
+        votes = np.zeros((n, 2), np.int64)  # per judging frame: samples judged, seen through
         for f, k in t.observations:
             if options.scored_only and not scored[f]:
                 continue
             X = _observation_points(summaries[f], k, world_from_cam[f], options.samples)
             for g in range(max(0, f - options.window), min(n, f + options.window + 1)):
                 if g not in frames and len(X) and (trusted is None or trusted[min(f, g):max(f, g)].all()):
-                    a, b = _judge(X, *maps[g], cam_from_world[g], options.ratio)
-                    judged, through = judged + a, through + b
-        if judged >= options.min_samples and through >= options.max_share * judged:
+                    votes[g] += _judge(X, *maps[g], cam_from_world[g], options.ratio)
+        judged, through = (int(v) for v in votes.sum(0))
+        judges = votes[votes[:, 0] > 0]
+        through_frames = int(np.count_nonzero(judges[:, 1] >= options.max_share * judges[:, 0]))
+        if (judged >= options.min_samples and through >= options.max_share * judged
+                and through_frames >= options.through_frames * len(frames)):
             dropped += 1
         else:
             kept.append(t)
