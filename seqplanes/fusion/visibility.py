@@ -5,11 +5,11 @@ A frame that looks at a place and sees a surface at depth ``z`` says the space i
 whose plane, moved into that frame, lies well in front of what the frame sees there (nearer than ``z / ratio``)
 contradicts it. Each track's observations are sampled on their masks and their planes, moved into the frames
 around them that do not observe the track, and compared with those frames' own fused planar depth; a track that
-most of those looks contradict is dropped (:func:`drop_see_through`). And a plane that only one frame has, where the
-multi-view stage compared that frame's planes with the pixels of its neighbours, is one that the neighbours saw
-and did not confirm: it is dropped too (:func:`drop_single_frame`). The first-hit rendering of a scene lets one
-such plane hide every correct surface behind it, so this is where a wrong frame plane costs the most (depth-map
-fusion's visibility test, e.g. Merrell et al., ICCV 2007, applied to planes).
+most of those looks contradict, from at least as many frames as observe it, is dropped (:func:`drop_see_through`).
+And a plane that only one frame has, where the multi-view stage compared that frame's planes with the pixels of its
+neighbours, is one that the neighbours saw and did not confirm: it is dropped too (:func:`drop_single_frame`). The
+first-hit rendering of a scene lets one such plane hide every correct surface behind it, so this is where a wrong
+frame plane costs the most (depth-map fusion's visibility test, e.g. Merrell et al., ICCV 2007, applied to planes).
 """
 
 from __future__ import annotations
@@ -35,12 +35,12 @@ class VisibilityOptions:
     max_share: float = 0.6  # a track with at least this share of its judged samples seen through is dropped (0.4
     # before the carving, which now cuts what is seen through cell by cell: 0.6 measured best, docs/architecture.md)
     min_samples: int = 30  # ... when at least this many samples were judged
-    samples: int = 60  # samples per observation
     # ... and when the frames that see through it (each at least max_share of the samples it judged) number at least
     # this times the frames that observe it: a wall that ten frames agree on is not dropped because two frames put
     # it too far (0: the samples alone decide, before session 26; HoloLens frames 90-149 0.686 -> 0.738 over 3 runs,
     # held-out synthetic videos 0.881 -> 0.908; docs/architecture.md, "Counting frames")
     through_frames: float = 1.0
+    samples: int = 60  # samples per observation
     grid: int = 4  # the frames' depth maps at 1/grid of their summary's resolution
     # a track of one observation is dropped when the multi-view stage scored its frame against neighbouring frames
     drop_single_frame: bool = True
@@ -129,7 +129,9 @@ def drop_see_through(merged: Sequence[TrackPlane], summaries: Sequence[FrameSumm
     ``maps``: the frames' :func:`depth_map` at ``options.grid`` when the caller has them (the carving uses them too).
 
     The judgement is per track, over the samples of all its observations (per observation, dropping only the
-    seen-through ones, measured worse: HoloLens stride 2 scene delta1 0.685 against 0.705)."""
+    seen-through ones, measured worse: HoloLens stride 2 scene delta1 0.685 against 0.705), and it also counts the
+    judging frames: a track goes only when the frames that see through it number ``through_frames`` times the frames
+    that observe it, so a few frames that put the same surface too far do not outvote the frames that agree on it."""
     n = len(summaries)
     if options.scored_only:
         scored = np.array([_scored(s) for s in summaries])
