@@ -396,22 +396,24 @@ def _bounds(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
             min(rows[-1] + 1 + margin, h))
 
 
-def _grow(mask: np.ndarray, steps: int) -> np.ndarray:
-    """``ndimage.binary_dilation(mask, iterations=steps)``, made inside the mask's bounding box grown by ``steps``
-    (nothing beyond it can be reached): the same pixels, a fraction of the work for a small segment."""
-    u0, v0, u1, v1 = _bounds(mask, steps)
+def _in_box(morphology, mask: np.ndarray, margin: int, steps: int) -> np.ndarray:
+    """``morphology(mask, iterations=steps)`` made inside the mask's bounding box grown by ``margin`` (the rest of
+    the image stays False): the same pixels, a fraction of the work for a small segment."""
+    u0, v0, u1, v1 = _bounds(mask, margin)
     out = np.zeros_like(mask)
-    out[v0:v1, u0:u1] = ndimage.binary_dilation(mask[v0:v1, u0:u1], iterations=steps)
+    out[v0:v1, u0:u1] = morphology(mask[v0:v1, u0:u1], iterations=steps)
     return out
+
+
+def _grow(mask: np.ndarray, steps: int) -> np.ndarray:
+    """``ndimage.binary_dilation(mask, iterations=steps)`` (nothing beyond ``steps`` of the box can be reached)."""
+    return _in_box(ndimage.binary_dilation, mask, steps, steps)
 
 
 def _shrink(mask: np.ndarray, steps: int) -> np.ndarray:
-    """``ndimage.binary_erosion(mask, iterations=steps)`` (the image's border erodes), made inside the mask's
-    bounding box grown by one pixel: the same pixels."""
-    u0, v0, u1, v1 = _bounds(mask, 1)
-    out = np.zeros_like(mask)
-    out[v0:v1, u0:u1] = ndimage.binary_erosion(mask[v0:v1, u0:u1], iterations=steps)
-    return out
+    """``ndimage.binary_erosion(mask, iterations=steps)`` (the image's border erodes; a pixel of margin keeps the
+    box's own border False, as the image around it is)."""
+    return _in_box(ndimage.binary_erosion, mask, 1, steps)
 
 
 def relabel(ref: View, sources: Sequence[View], labels: np.ndarray, normals: np.ndarray, offsets: np.ndarray,

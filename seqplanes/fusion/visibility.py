@@ -140,17 +140,16 @@ def drop_see_through(merged: Sequence[TrackPlane], summaries: Sequence[FrameSumm
     kept, dropped = [], 0
     for t in merged:
         frames = {f for f, _ in t.observations}
-        votes = np.zeros((n, 2), np.int64)  # per judging frame: samples judged, seen through
+        votes: dict[int, np.ndarray] = {}  # judging frame -> (samples judged, seen through)
         for f, k in t.observations:
             if options.scored_only and not scored[f]:
                 continue
             X = _observation_points(summaries[f], k, world_from_cam[f], options.samples)
             for g in range(max(0, f - options.window), min(n, f + options.window + 1)):
                 if g not in frames and len(X) and (trusted is None or trusted[min(f, g):max(f, g)].all()):
-                    votes[g] += _judge(X, *maps[g], cam_from_world[g], options.ratio)
-        judged, through = (int(v) for v in votes.sum(0))
-        judges = votes[votes[:, 0] > 0]
-        through_frames = int(np.count_nonzero(judges[:, 1] >= options.max_share * judges[:, 0]))
+                    votes[g] = votes.get(g, 0) + np.array(_judge(X, *maps[g], cam_from_world[g], options.ratio))
+        judged, through = (int(v) for v in sum(votes.values(), np.zeros(2, np.int64)))
+        through_frames = sum(1 for a, b in votes.values() if a > 0 and b >= options.max_share * a)
         if (judged >= options.min_samples and through >= options.max_share * judged
                 and through_frames >= options.through_frames * len(frames)):
             dropped += 1
