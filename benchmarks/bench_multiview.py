@@ -140,6 +140,8 @@ VARIANTS = {
     # the whole-track free-space drop also needs this many seeing-through frames per observing frame (session 26)
     **{f"through-frames-{r:g}": dataclasses.replace(BASE, visibility=VisibilityOptions(through_frames=r))
        for r in (0.0, 0.5, 1.0)},
+    # session 27: the bundle adjustment's gauge held by the first frame and the farthest one, Ceres' cost tolerance
+    "bundle-gauge-far": dataclasses.replace(BASE, bundle=BundleOptions(gauge="farthest", function_tolerance=1e-6)),
 }
 
 

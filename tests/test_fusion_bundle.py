@@ -108,6 +108,30 @@ def test_bundle_adjustment_removes_pair_errors_and_keeps_the_mean_metric_scale(w
     assert report.dropped_observations == 0 and report.reason == ""
 
 
+def test_the_gauge_held_by_the_farthest_frame_solves_the_walk_as_the_next_one_does(walk):
+    """The two cameras that hold the solve's gauge (the first frame and the next, COLMAP's choice, or the farthest)
+    change no well-posed solution, nor does Ceres' cost tolerance."""
+    from seqplanes.fusion.ceres import gauge_order
+
+    rng, gt, pixels = walk
+    cam_from_world = np.linalg.inv(gt)
+    assert gauge_order(cam_from_world, np.arange(7)).tolist() == [0, 6, 1, 2, 3, 4, 5]
+    assert gauge_order(cam_from_world, np.array([2, 3, 4])).tolist() == [2, 4, 3]
+    assert gauge_order(cam_from_world, np.array([1, 5])).tolist() == [1, 5]
+    pairs = [_pair(a, a + 1, _spoil(g.relative_pose(gt[a], gt[a + 1]), rng, 1.0, 3.0, 1.0), "keypoints", pixels)
+             for a in range(len(gt) - 1)]
+    chained = chain_poses(pairs, len(gt))
+    results = [bundle_adjust(chained, pairs, K, BundleOptions(gauge=gauge, function_tolerance=tol))
+               for gauge, tol in (("next", 0.0), ("farthest", 0.0), ("farthest", 1e-6))]
+    for res in results:
+        rot, ratio = _errors(res.world_from_cam, gt)
+        assert rot.max() < 0.1 and np.ptp(ratio) / np.mean(ratio) < 0.02
+        assert res.report.rms_px_after < 0.4
+    centres = [res.world_from_cam[:, :3, 3] for res in results]
+    path = np.linalg.norm(gt[-1, :3, 3] - gt[0, :3, 3])
+    assert max(np.abs(c - centres[0]).max() for c in centres[1:]) < 0.005 * path
+
+
 def test_outlier_observations_are_cut(walk):
     rng, gt, pixels = walk
     bad = [p.copy() for p in pixels]
@@ -240,6 +264,10 @@ def test_options_are_validated():
         BundleOptions(max_iterations=0)
     with pytest.raises(InputError, match="refine_focal must be one of estimated, always, never"):
         BundleOptions(refine_focal="sometimes")
+    with pytest.raises(InputError, match="gauge must be one of farthest, next"):
+        BundleOptions(gauge="first")
+    with pytest.raises(InputError, match="function_tolerance"):
+        BundleOptions(function_tolerance=-1e-6)
 
 
 @pytest.mark.parametrize("factor", [0.96, 1.05])

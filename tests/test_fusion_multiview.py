@@ -362,7 +362,16 @@ def test_links_the_bundle_adjustment_solved_are_trusted():
     assert trusted_links(pairs, 5, verified=False).all()
 
 
-def test_frames_in_worker_threads_give_the_same_planes_as_one_at_a_time():
+def test_frames_run_in_forked_processes_unless_off_or_one_worker():
+    from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+
+    for workers, processes, kind in ((2, True, ProcessPoolExecutor), (2, False, ThreadPoolExecutor),
+                                     (1, True, ThreadPoolExecutor)):
+        with mv._pool(workers, processes) as pool:
+            assert isinstance(pool, kind) and pool.submit(int, "7").result() == 7
+
+
+def test_frames_in_worker_threads_and_processes_give_the_same_planes_as_one_at_a_time():
     planes, edge = _two_walls()
     poses = POSES + [pose(-0.45, 0.0, 3.0), pose(0.45, 0.01, -3.0)]
     images = []
@@ -376,14 +385,17 @@ def test_frames_in_worker_threads_give_the_same_planes_as_one_at_a_time():
     for T in poses:  # each frame's proposals 20% off
         fr = [g.transform_plane(g.invert(T), n, np.array(d)) for n, d in planes]
         summaries.append(_summary(labels, [n for n, _ in fr], [float(d) * 1.2 for _, d in fr]))
-    one, many = (mv.multiview_planes(summaries, np.stack(poses), lambda i: images[i], K, W, H,
-                                     mv.MultiviewOptions(workers=w)) for w in (1, 3))
-    assert one.report.refined == many.report.refined > 0 and one.report.relabelled == many.report.relabelled > 0
-    assert one.report.zncc_after == many.report.zncc_after
-    for a, b in zip(one.summaries, many.summaries, strict=True):
-        assert np.array_equal(a.normals, b.normals) and np.array_equal(a.offsets, b.offsets)
-        assert np.array_equal(a.confidence, b.confidence)
-        assert all(x.equals(y) for x, y in zip(a.outlines, b.outlines, strict=True))
+    one, threads, processes = (mv.multiview_planes(summaries, np.stack(poses), lambda i: images[i], K, W, H,
+                                                   mv.MultiviewOptions(workers=w, processes=p))
+                               for w, p in ((1, True), (3, False), (2, True)))
+    for many in (threads, processes):
+        assert one.report.refined == many.report.refined > 0
+        assert one.report.relabelled == many.report.relabelled > 0
+        assert one.report.zncc_after == many.report.zncc_after
+        for a, b in zip(one.summaries, many.summaries, strict=True):
+            assert np.array_equal(a.normals, b.normals) and np.array_equal(a.offsets, b.offsets)
+            assert np.array_equal(a.confidence, b.confidence)
+            assert all(x.equals(y) for x, y in zip(a.outlines, b.outlines, strict=True))
 
 
 def test_bilinear_samples_match_scipy_inside_and_are_nan_outside():

@@ -87,6 +87,14 @@ class BundleOptions:
     # stride 2 and of the synthetic videos lost 0.01-0.03 (docs/architecture.md, "The track pairs"): opt-in
     max_track_rotation_deg: float = 180.0
     max_iterations: int = 100  # Ceres iterations per solve (two solves: before and after the cut)
+    # a solve also ends when an iteration lowers the cost by less than this share of it (0, as COLMAP sets it: only
+    # max_iterations or the gradient ends it; Ceres' own default is 1e-6)
+    function_tolerance: float = 0.0
+    # the two cameras that hold the gauge (fusion/ceres.py): "next" (the group's first frame and the next one, COLMAP's
+    # own choice) or "farthest" (the first and the frame farthest from it). "farthest" with function_tolerance 1e-6
+    # halves the solves' time (HoloLens 150 frames: 22 -> 11 s), but its scenes lose ~0.01 (docs/architecture.md,
+    # "The gauge of the solves", session 27): both opt-in
+    gauge: str = "next"
     # refine the focal length: "estimated" where calibration estimated K from the frames, "always", "never"
     refine_focal: str = "estimated"
     max_focal_change: float = 0.1  # a refined focal further than this (relative) from the given one is not used
@@ -135,6 +143,9 @@ class BundleOptions:
                      "max_track_rotation_deg"):
             validate.number(getattr(self, name), f"bundle option {name}", low=0, low_open=True)
         validate.integer(self.max_iterations, "bundle option max_iterations", low=1)
+        validate.number(self.function_tolerance, "bundle option function_tolerance", low=0, high=1)
+        if self.gauge not in GAUGES:
+            raise InputError(f"bundle option gauge must be one of {', '.join(GAUGES)}, got {self.gauge!r}")
         if self.refine_focal not in REFINE_FOCAL:
             raise InputError(f"bundle option refine_focal must be one of {', '.join(REFINE_FOCAL)}, got "
                              f"{self.refine_focal!r}")
@@ -150,6 +161,7 @@ class BundleOptions:
 REFINE_FOCAL = ("estimated", "always", "never")
 SCALE_FROM = ("pairs", "depth")
 AVERAGE_ROTATIONS = ("slow", "always", "never")
+GAUGES = ("farthest", "next")
 
 
 @dataclass(frozen=True)
@@ -684,7 +696,7 @@ def _solve_group(W, cam_from_world, X0, tracks: KeypointTracks, obs: np.ndarray,
     sub = _subset(tracks, sel)
     solve = lambda K, cfw, X, t: ceres_bundle_adjust(  # noqa: E731
         K, cfw, X, t.frame, t.point, t.xy, loss_scale_px=options.sigma_px, max_iterations=options.max_iterations,
-        refine_focal=refine_focal)
+        function_tolerance=options.function_tolerance, gauge=options.gauge, refine_focal=refine_focal)
     first = solve(K, cam_from_world, X0[sel], sub)
     K = first.K
     err = np.linalg.norm(_reprojection(K, first.cam_from_world, first.points, sub), axis=1)

@@ -24,11 +24,12 @@ matches stay valid) at the working resolution, and a :class:`MultiviewReport`.
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import os
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -113,8 +114,11 @@ class MultiviewOptions:
     # ... and then: "max" both refined to the end, the better kept; "margin" the alternative kept only alt_margin
     # above the refined own normal; "greedy" the alternative alone refined (before session 19)
     alt_choice: str = "max"
-    # frames processed at once, in threads (0: one per CPU core, at most 4); the results do not depend on it
+    # frames processed at once (0: one per CPU core, at most 4); the results do not depend on it
     workers: int = 0
+    # ... in worker processes (the GIL is held between numpy calls on arrays of ~40k samples, so threads share it),
+    # else in threads of this process
+    processes: bool = True
 
     def __post_init__(self):
         validate.flag(self.enabled, "option multiview.enabled")
@@ -122,6 +126,7 @@ class MultiviewOptions:
         validate.integer(self.width, "option multiview.width", low=32)
         validate.integer(self.margin, "option multiview.margin", low=0)
         validate.integer(self.workers, "option multiview.workers", low=0)
+        validate.flag(self.processes, "option multiview.processes")
         for name in ("max_views", "min_views", "search_views", "samples", "radius", "step", "min_textured", "window",
                      "smooth"):
             validate.integer(getattr(self, name), f"option multiview.{name}", low=1)
@@ -723,7 +728,7 @@ class _Decided:
 
 def _decide_frame(summary: FrameSummary, image: np.ndarray, ref: View, sources: Sequence[View], size,
                   options: MultiviewOptions, simplify_px: float, min_area_px: float) -> _Decided:
-    """Everything of one frame that depends only on it and its source views (runs in a worker thread; the
+    """Everything of one frame that depends only on it and its source views (runs in a worker process or thread; the
     simplification and minimum area in pixels of the summary)."""
     tally = _Tally()
     labels, normals, offsets, frame_fits, confidence, (X, xy) = _frame(summary, ref, sources, size, options, tally)
@@ -735,6 +740,18 @@ def _decide_frame(summary: FrameSummary, image: np.ndarray, ref: View, sources: 
                               confidence=encode_confidence(confidence))
     return _Decided(summary=new, labels=labels, normals=normals, offsets=offsets, K=ref.K, fits=frame_fits,
                     scored=bool(sources), points=X, point_colors=_colors_at(image, xy, size), tally=tally)
+
+
+def _pool(workers: int, processes: bool):
+    """The executor of the frames' jobs: ``workers`` forked processes (each job's inputs and result are pickled; the
+    children run numpy and scipy only), or threads where ``processes`` is off, where this platform cannot fork, or
+    where this process may have no children (a daemon process); one worker runs the jobs in a thread."""
+    if workers > 1 and processes and "fork" in multiprocessing.get_all_start_methods() \
+            and not multiprocessing.current_process().daemon:
+        # "fork", not "forkserver" or "spawn": those run the caller's main script again in each child, which a
+        # user's script without a main guard cannot survive; the executor forks all its workers at the first job
+        return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"))
+    return ThreadPoolExecutor(max_workers=workers)
 
 
 def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
@@ -783,7 +800,7 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
         return pool.submit(_decide_frame, summaries[i], image, ref, sources, size, options, simplify_px,
                            min_area_px)
 
-    with ThreadPoolExecutor(max_workers=workers) as pool:
+    with _pool(workers, options.processes) as pool:
         pending: deque = deque()
         ahead = iter(range(n))
         for i in progress(range(n), desc="multi-view planes", total=n):

@@ -13,7 +13,7 @@ choice of frames changes without seams. Texels no frame saw take the colour of t
 the track's mean colour). The rectangles are shelf-packed into one atlas of at most ``max_size`` x ``max_size`` (the
 density of all planes is lowered together until they fit); each vertex gets its texture coordinates in the atlas.
 
-The frames are read once each, in order (``images[i]`` decodes frame ``i``); memory is ~28 bytes per texel.
+The frames are read once each, in order (``images[i]`` decodes frame ``i``); memory is ~32 bytes per texel.
 """
 
 from __future__ import annotations
@@ -105,8 +105,7 @@ class _Chart:
     rows: np.ndarray | None = None  # [T] float32 their rows and columns
     cols: np.ndarray | None = None
     inside: np.ndarray | None = None  # [h, w] bool: texel centre on the mesh
-    weights: np.ndarray | None = None  # [T, views + 1] float32, each row sorted descending
-    colors: np.ndarray | None = None  # [T, views + 1, 3] uint8
+    samples: np.ndarray | None = None  # [T, views + 1] uint64 (_pack: weight and colour), rows sorted descending
     tile: np.ndarray | None = None  # [T] the tile (TILE x TILE texels) of each sampled texel
     tile_corners: np.ndarray | None = None  # [2, 4 * tiles] float32 (col, row) of each tile's square's corners
 
@@ -360,17 +359,33 @@ def _tiles_in_view(G: np.ndarray, K: np.ndarray, width: int, height: int, corner
     return ~(behind | out)
 
 
-def _insert(chart: _Chart, cells: np.ndarray, cand_w: np.ndarray, cand_rgb: np.ndarray) -> None:
-    """Put new samples (``cand_w [M]``, ``cand_rgb [M, 3]`` at the chart's texels ``cells [M]``, each better than
-    that texel's last kept one) among the chart's best ``views + 1`` per texel, kept sorted descending."""
-    W, C = chart.weights[cells], chart.colors[cells]  # texel-major: one gather of contiguous rows
-    pos = (W > cand_w[:, None]).sum(1)[:, None]  # where the sample goes; the last entry falls off
-    slot = np.arange(W.shape[1])
-    after, here = pos < slot, pos == slot  # [M, k + 1]: the entries that move one down, the new one's place
-    W_up = np.concatenate([W[:, :1], W[:, :-1]], 1)  # each entry's upper neighbour (the first: never used)
-    C_up = np.concatenate([C[:, :1], C[:, :-1]], 1)
-    chart.weights[cells] = np.where(after, W_up, np.where(here, cand_w[:, None], W))
-    chart.colors[cells] = np.where(after[..., None], C_up, np.where(here[..., None], cand_rgb[:, None], C))
+def _pack(weights: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """``[M]`` uint64 samples: a float32 weight (>= 0) in the high 32 bits, its ``rgb [M, 3]`` uint8 colour in the
+    low 24. The bits of non-negative float32 values sort as the values do, so the items sort by weight."""
+    rgb = np.asarray(rgb, np.uint8).astype(np.uint32)
+    colour = rgb[:, 0] | (rgb[:, 1] << 8) | (rgb[:, 2] << 16)
+    return (np.asarray(weights, np.float32).view(np.uint32).astype(np.uint64) << np.uint64(32)) | colour
+
+
+def _weights(samples: np.ndarray) -> np.ndarray:
+    """The float32 weights of :func:`_pack` ed samples (any shape)."""
+    return (samples >> np.uint64(32)).astype(np.uint32).view(np.float32)
+
+
+def _colours(samples: np.ndarray) -> np.ndarray:
+    """``[..., 3]`` uint8 colours of :func:`_pack` ed samples."""
+    return (samples & np.uint64(0xFFFFFF)).astype(np.uint32)[..., None].view(np.uint8)[..., :3]
+
+
+def _insert(chart: _Chart, cells: np.ndarray, samples: np.ndarray) -> None:
+    """Put new :func:`_pack` ed samples (``[M]`` at the chart's texels ``cells [M]``, each weighing more than that
+    texel's last kept one) among the chart's best ``views + 1`` per texel, kept sorted descending by weight."""
+    kept = chart.samples[cells]  # texel-major: one gather of contiguous rows
+    weights = samples >> np.uint64(32)
+    pos = ((kept >> np.uint64(32)) > weights[:, None]).sum(1)[:, None]  # where it goes; the last entry falls off
+    slot = np.arange(kept.shape[1])
+    up = np.concatenate([kept[:, :1], kept[:, :-1]], 1)  # each entry's upper neighbour (the first: never used)
+    chart.samples[cells] = np.where(pos < slot, up, np.where(pos == slot, samples[:, None], kept))
 
 
 def _sample_rgb(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -393,7 +408,7 @@ def _sample_rgb(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
 def _fill(chart: _Chart, track: PlaneTrack) -> tuple[np.ndarray, int, int]:
     """``(rgb [h, w, 3] uint8, texels on the mesh, of them seen)`` of a filled chart."""
     h, w = chart.shape
-    rgb, seen = blend(chart.weights.T, chart.colors.transpose(1, 0, 2))
+    rgb, seen = blend(_weights(chart.samples).T, _colours(chart.samples).transpose(1, 0, 2))
     image = np.zeros((h * w, 3), np.float32)
     known = np.zeros(h * w, bool)
     image[chart.cells[seen]] = rgb[seen]
@@ -447,8 +462,7 @@ def texture_planes(
         c.cells = np.flatnonzero(region).astype(np.int64)
         rows, cols = np.divmod(c.cells, c.shape[1])
         c.rows, c.cols = rows.astype(np.float32), cols.astype(np.float32)
-        c.weights = np.zeros((len(c.cells), k + 1), np.float32)
-        c.colors = np.zeros((len(c.cells), k + 1, 3), np.uint8)
+        c.samples = np.zeros((len(c.cells), k + 1), np.uint64)
         c.tile, c.tile_corners = _tiles(rows, cols)
 
     by_frame: dict[int, list[tuple[_Chart, int]]] = {}
@@ -487,11 +501,11 @@ def texture_planes(
             factor = seer.factor(frame_map, obs_k, uv, z)
             if factor is not None:
                 weight *= factor
-            keep = np.flatnonzero(weight > c.weights[at, -1])  # > 0: inside the image, in front, seen
+            keep = np.flatnonzero(weight > _weights(c.samples[at, -1]))  # > 0: inside the image, in front, seen
             live, weight, uv = at[keep], weight[keep], uv[:, keep]
             if len(live):
                 rgb = _sample_rgb(image_f, uv.T)
-                _insert(c, live, weight, np.clip(np.round(rgb), 0, 255).astype(np.uint8))
+                _insert(c, live, _pack(weight, np.clip(np.round(rgb), 0, 255).astype(np.uint8)))
 
     atlas = np.zeros((atlas_h, atlas_w, 3), np.uint8)
     rects, out = {}, list(tracks)
@@ -506,7 +520,7 @@ def texture_planes(
         rects[int(t.track_id)] = (int(x), int(y), int(w), int(h))
         xy = _texel_xy(t.vertices, c, pad) + np.array([x, y])
         out[c.index] = replace(t, uv=(xy / np.array([atlas_w, atlas_h])).astype(np.float64))
-        c.weights = c.colors = c.rows = c.cols = c.tile = c.tile_corners = None  # free as we go
+        c.samples = c.rows = c.cols = c.tile = c.tile_corners = None  # free as we go
     report = TextureReport(
         planes=len(charts), atlas=(atlas_w, atlas_h), texels=texels, seen=seen / max(texels, 1), visibility=seer.mode,
         px_per_m_median=float(np.median([c.density for c in charts])), fill=texels / (atlas_w * atlas_h),
