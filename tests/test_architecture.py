@@ -15,6 +15,7 @@ LAYERS = {
     # the allocator's settings
     "types": 0, "geometry": 0, "errors": 0, "validate": 0, "samples": 0, "progress": 0, "colmap_runtime": 0,
     "allocator": 0,  # the C allocator's thresholds, set by the command line only
+    "parallel": 0,  # a stage's independent jobs in forked processes (or threads)
     "io": 1,  # readers and writers of every file format (frames, videos, sequence folders, scenes, predictions)
     "features": 1,  # keypoints: SIFT, matching, two-view hypotheses, the pose rule, the focal length from matches
     "synth": 2, "datasets": 2,  # training and evaluation data: the synthetic engine, the public benchmarks

@@ -503,6 +503,10 @@ def test_a_slow_pan_of_near_pure_rotations_is_solved_from_the_tracks_and_the_pla
     assert res.report.groups == 1 and res.report.multi_view_tracks > 100
     length = float(np.linalg.norm(np.diff(res.world_from_cam[:, :3, 3], axis=0), axis=1).sum())
     assert abs(length / path - 1) < 0.1  # metres from the planes' depth (no pair has a keypoint translation)
+    # the three starts solved one by one give the same poses and points as in forked processes
+    serial = bundle_adjust(chained, pairs, K, BundleOptions(processes=False), hits=hits, summaries=summaries)
+    assert serial.report == res.report and np.array_equal(serial.world_from_cam, res.world_from_cam)
+    assert np.array_equal(serial.points, res.points)
     old = bundle_adjust(chained, pairs, K, BundleOptions(rotation_tracks=False), hits=hits, summaries=summaries)
     assert old.report.tracks == 0 and np.allclose(old.world_from_cam, chained)
 

@@ -362,15 +362,6 @@ def test_links_the_bundle_adjustment_solved_are_trusted():
     assert trusted_links(pairs, 5, verified=False).all()
 
 
-def test_frames_run_in_forked_processes_unless_off_or_one_worker():
-    from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
-
-    for workers, processes, kind in ((2, True, ProcessPoolExecutor), (2, False, ThreadPoolExecutor),
-                                     (1, True, ThreadPoolExecutor)):
-        with mv._pool(workers, processes) as pool:
-            assert isinstance(pool, kind) and pool.submit(int, "7").result() == 7
-
-
 def test_frames_in_worker_threads_and_processes_give_the_same_planes_as_one_at_a_time():
     planes, edge = _two_walls()
     poses = POSES + [pose(-0.45, 0.0, 3.0), pose(0.45, 0.01, -3.0)]

@@ -52,7 +52,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
-from seqplanes import geometry, validate
+from seqplanes import geometry, parallel, validate
 from seqplanes.errors import InputError
 from seqplanes.features.verify import (
     KEYPOINT_ROTATION_SOURCES,
@@ -95,6 +95,8 @@ class BundleOptions:
     # halves the solves' time (HoloLens 150 frames: 22 -> 11 s), but its scenes lose ~0.01 (docs/architecture.md,
     # "The gauge of the solves", session 27): both opt-in
     gauge: str = "next"
+    # the starts of a slow capture's solve in forked processes at once (seqplanes/parallel.py), else one by one
+    processes: bool = True
     # refine the focal length: "estimated" where calibration estimated K from the frames, "always", "never"
     refine_focal: str = "estimated"
     max_focal_change: float = 0.1  # a refined focal further than this (relative) from the given one is not used
@@ -144,6 +146,7 @@ class BundleOptions:
             validate.number(getattr(self, name), f"bundle option {name}", low=0, low_open=True)
         validate.integer(self.max_iterations, "bundle option max_iterations", low=1)
         validate.number(self.function_tolerance, "bundle option function_tolerance", low=0, high=1)
+        validate.flag(self.processes, "bundle option processes")
         if self.gauge not in GAUGES:
             raise InputError(f"bundle option gauge must be one of {', '.join(GAUGES)}, got {self.gauge!r}")
         if self.refine_focal not in REFINE_FOCAL:
@@ -462,9 +465,11 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
         # on slow motion), once with the tracks that start cannot triangulate at the planes' depth, and from the
         # chain as it is; the fewest assumptions are kept unless another start explains the tracks clearly better
         W_still = rotations(_without_rotation_translations(pairs, n, slow))
-        starts = {"still": _adjust_from(problem, W_still, prior_points=False),
-                  "still+depth": _adjust_from(problem, W_still),
-                  "chain": _adjust_from(problem, rotations(W), prior_points=False)}
+        jobs = {"still": (W_still, False), "still+depth": (W_still, True), "chain": (rotations(W), False)}
+        # the three starts are independent solves: at once, in forked processes (pycolmap's solve holds the GIL)
+        with parallel.executor(min(len(jobs), parallel.cpu_cores()) if options.processes else 1) as pool:
+            futures = {name: pool.submit(_adjust_from, problem, W0, prior) for name, (W0, prior) in jobs.items()}
+            starts = {name: future.result() for name, future in futures.items()}
         fits = {name: _fit(problem, result) for name, result in starts.items()}
         name = "still"  # in this order, each later start must explain the tracks clearly better to be kept
         for other in ("still+depth", "chain"):

@@ -24,19 +24,16 @@ matches stay valid) at the working resolution, and a :class:`MultiviewReport`.
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing
-import os
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
 
 from seqplanes import geometry as g
-from seqplanes import validate
+from seqplanes import parallel, validate
 from seqplanes.errors import InputError
 from seqplanes.fusion.photometric import PatchScorer, View, dense_zncc, plane_homography, texture, warp_points
 from seqplanes.fusion.summary import mask_outlines, plane_colors
@@ -116,8 +113,8 @@ class MultiviewOptions:
     alt_choice: str = "max"
     # frames processed at once (0: one per CPU core, at most 4); the results do not depend on it
     workers: int = 0
-    # ... in worker processes (the GIL is held between numpy calls on arrays of ~40k samples, so threads share it),
-    # else in threads of this process
+    # ... in forked worker processes (seqplanes/parallel.py: threads share the GIL between numpy calls on arrays of
+    # ~40k samples), else in threads of this process
     processes: bool = True
 
     def __post_init__(self):
@@ -742,18 +739,6 @@ def _decide_frame(summary: FrameSummary, image: np.ndarray, ref: View, sources: 
                     scored=bool(sources), points=X, point_colors=_colors_at(image, xy, size), tally=tally)
 
 
-def _pool(workers: int, processes: bool):
-    """The executor of the frames' jobs: ``workers`` forked processes (each job's inputs and result are pickled; the
-    children run numpy and scipy only), or threads where ``processes`` is off, where this platform cannot fork, or
-    where this process may have no children (a daemon process); one worker runs the jobs in a thread."""
-    if workers > 1 and processes and "fork" in multiprocessing.get_all_start_methods() \
-            and not multiprocessing.current_process().daemon:
-        # "fork", not "forkserver" or "spawn": those run the caller's main script again in each child, which a
-        # user's script without a main guard cannot survive; the executor forks all its workers at the first job
-        return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"))
-    return ThreadPoolExecutor(max_workers=workers)
-
-
 def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarray,
                      image_of: Callable[[int], np.ndarray], K: np.ndarray, width: int, height: int,
                      options: MultiviewOptions, *, pairs: Sequence[PairPrediction] = (), verified: bool = False,
@@ -778,7 +763,7 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
     n = len(summaries)
     size = working_size(width, height, options.width)
     keep = max([*options.offsets, *(p.b - p.a for p in pairs)])
-    workers = options.workers or min(os.cpu_count() or 1, 4)
+    workers = options.workers or min(parallel.cpu_cores(), 4)
     views = _Views(image_of, np.asarray(K, dtype=np.float64), world_from_cam, size, keep=keep)
     by_b: dict[int, list[int]] = {}
     for idx, p in enumerate(pairs):
@@ -800,7 +785,7 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
         return pool.submit(_decide_frame, summaries[i], image, ref, sources, size, options, simplify_px,
                            min_area_px)
 
-    with _pool(workers, options.processes) as pool:
+    with parallel.executor(workers, options.processes) as pool:
         pending: deque = deque()
         ahead = iter(range(n))
         for i in progress(range(n), desc="multi-view planes", total=n):

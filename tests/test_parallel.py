@@ -1,0 +1,37 @@
+"""A stage's independent jobs in forked processes or threads (seqplanes/parallel.py)."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+
+from seqplanes import parallel
+
+
+def test_jobs_run_in_forked_processes_unless_off_or_one_worker():
+    for workers, processes, kind in ((2, True, ProcessPoolExecutor), (2, False, ThreadPoolExecutor),
+                                     (1, True, ThreadPoolExecutor)):
+        with parallel.executor(workers, processes) as pool:
+            assert isinstance(pool, kind)
+            pids = {pool.submit(os.getpid).result() for _ in range(4)}
+            assert (os.getpid() not in pids) == (kind is ProcessPoolExecutor)
+
+
+def _kind_in_daemon(queue) -> None:
+    with parallel.executor(2) as pool:
+        queue.put(type(pool).__name__ + ":" + str(pool.submit(sum, [1, 2]).result()))
+
+
+def test_a_daemon_process_runs_its_jobs_in_threads():
+    """A daemon process (a worker of the caller's own pool) may not have children: threads instead."""
+    context = multiprocessing.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_kind_in_daemon, args=(queue,), daemon=True)
+    child.start()
+    child.join(30)
+    assert queue.get(timeout=5) == "ThreadPoolExecutor:3"
+
+
+def test_cpu_cores_counts_the_cores_this_process_may_use():
+    assert 1 <= parallel.cpu_cores() <= (os.cpu_count() or 1)
