@@ -304,3 +304,27 @@ def test_tiles_out_of_view_hold_no_texel_a_frame_would_weigh():
         assert near[tile[weight > 0]].all()
         skipped += int((~near).sum())
     assert skipped > 0
+
+
+@pytest.mark.parametrize("workers", [2, 3])
+def test_charts_filled_in_worker_processes_and_split_between_them_give_the_same_atlas(oracle_scene, workers):
+    """The charts filled in forked processes (the larger ones split into parts of whole tiles, their samples put
+    back together) give the atlas and texture coordinates of one worker byte for byte."""
+    from seqplanes.fusion import texture as tx
+
+    scene, frames, _ = oracle_scene
+    one, many = (texture(replace(scene, texture=None), frames, TextureOptions(workers=w)) for w in (1, workers))
+    assert np.array_equal(one.texture.image, many.texture.image)
+    assert all(np.array_equal(a.uv, b.uv) for a, b in zip(one.tracks, many.tracks, strict=True))
+    charts = tx._charts(list(scene.tracks), scene.world_from_cam, scene.K)
+    tx._layout(charts, TextureOptions())
+    c = max(charts, key=lambda c: c.shape[0] * c.shape[1])
+    rows, cols = np.divmod(np.arange(c.shape[0] * c.shape[1]), c.shape[1])
+    c.cells, c.rows, c.cols = np.arange(len(rows)), rows.astype(np.float32), cols.astype(np.float32)
+    c.tile, c.tile_corners = tx._tiles(rows, cols)
+    c.samples = np.arange(len(rows), dtype=np.uint64)
+    parts = tx._split(c, 3)
+    assert len(parts) == 3 and np.array_equal(np.sort(np.concatenate([p.part for p in parts])), c.cells)
+    for p in parts:  # each part is whole tiles with their own corners
+        assert np.array_equal(p.samples, c.samples[p.part])
+        assert p.tile_corners.shape[1] == 4 * (p.tile.max() + 1)

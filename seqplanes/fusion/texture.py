@@ -21,12 +21,12 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
 
-from seqplanes import geometry, validate
+from seqplanes import geometry, parallel, validate
 from seqplanes.errors import InputError
 from seqplanes.fusion.extents import plane_basis
 from seqplanes.progress import Progress, no_progress
@@ -58,6 +58,10 @@ class TextureOptions:
     visibility: str = "both"
     visibility_scale: float = 0.5  # resolution of the label and depth maps, relative to the images
     padding: int = 2  # texels around each plane's rectangle (so mipmaps and bilinear lookups do not bleed)
+    # the charts are filled in this many groups at once, each but the first in a forked process fed the frames and
+    # visibility maps by this one (0: one per CPU core, at most 4; seqplanes/parallel.py); the atlas does not depend
+    # on it
+    workers: int = 0
 
     def __post_init__(self):
         validate.flag(self.enabled, "option texture.enabled")
@@ -68,6 +72,7 @@ class TextureOptions:
         validate.integer(self.max_plane_px, "option texture.max_plane_px", low=1)
         validate.integer(self.views, "option texture.views", low=1, high=8)
         validate.integer(self.padding, "option texture.padding", low=0, high=16)
+        validate.integer(self.workers, "option texture.workers", low=0)
         validate.number(self.max_px_per_m, "option texture.max_px_per_m", low=0, low_open=True)
         validate.number(self.oversample, "option texture.oversample", low=0, low_open=True)
         validate.number(self.visibility_scale, "option texture.visibility_scale", low=0, high=1, low_open=True)
@@ -108,6 +113,9 @@ class _Chart:
     samples: np.ndarray | None = None  # [T, views + 1] uint64 (_pack: weight and colour), rows sorted descending
     tile: np.ndarray | None = None  # [T] the tile (TILE x TILE texels) of each sampled texel
     tile_corners: np.ndarray | None = None  # [2, 4 * tiles] float32 (col, row) of each tile's square's corners
+    frames: dict[int, list[int]] = field(default_factory=dict)  # frame -> the track's planes of it (observations)
+    pad: int = 0  # texels of padding around the rectangle
+    part: np.ndarray | None = None  # a part of a chart split between workers: its cells' positions in the chart's
 
 
 def sharpness(image: np.ndarray) -> float:
@@ -424,6 +432,156 @@ def _fill(chart: _Chart, track: PlaneTrack) -> tuple[np.ndarray, int, int]:
     return np.clip(np.round(image), 0, 255).astype(np.uint8), int(inside.sum()), int((inside & known).sum())
 
 
+@dataclass(frozen=True)
+class _Frame:
+    """One frame as the charts are sampled from it."""
+
+    index: int
+    image: np.ndarray  # [H, W, 3] uint8
+    cam_from_world: np.ndarray  # [4, 4]
+    sharp: float  # sharpness_factor of the frame
+
+
+def _sample_frame(frame: _Frame, frame_map, charts: Sequence[_Chart], tracks: Sequence[PlaneTrack], K: np.ndarray,
+                  width: int, height: int, factor) -> None:
+    """Sample ``frame`` into those of ``charts`` whose tracks it observes, keeping each texel's best samples
+    (``frame_map`` and ``factor``: :class:`_Visibility`'s maps of the frame and its weight factor)."""
+    image_f = None
+    feather = 0.05 * min(width, height)
+    K32 = K[:2].astype(np.float32)
+    for c, obs_k in ((chart, k) for chart in charts for k in chart.frames.get(frame.index, ())):
+        t = tracks[c.index]
+        n_c, d_c = geometry.transform_plane(frame.cam_from_world, t.normal, t.offset)
+        if d_c <= 0:  # the camera sees the plane's back
+            continue
+        G = _cam_from_texel(c, frame.cam_from_world, c.pad).astype(np.float32)
+        # the texels of the tiles that may be in view (the others' weight is 0: the same samples, less work)
+        near = _tiles_in_view(G, K, width, height, c.tile_corners)
+        if not near.any():
+            continue
+        at = np.flatnonzero(near[c.tile]) if not near.all() else np.arange(len(c.cells))
+        X = G[:, :1] * c.cols[at] + G[:, 1:2] * c.rows[at] + G[:, 2:]  # [3, T] camera-frame texel centres
+        z = X[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (K32 @ X) / z
+        weight = view_weights(X, d_c, uv, width, height, feather) * frame.sharp
+        f = factor(frame_map, obs_k, uv, z)
+        if f is not None:
+            weight *= f
+        keep = np.flatnonzero(weight > _weights(c.samples[at, -1]))  # > 0: inside the image, in front, seen
+        live, weight, uv = at[keep], weight[keep], uv[:, keep]
+        if len(live):
+            if image_f is None:
+                image_f = np.asarray(frame.image, dtype=np.float32)
+            rgb = _sample_rgb(image_f, uv.T)
+            _insert(c, live, _pack(weight, np.clip(np.round(rgb), 0, 255).astype(np.uint8)))
+
+
+def _fill_all(charts: Sequence[_Chart], tracks: Sequence[PlaneTrack]) -> dict:
+    """``{chart index: _fill(...)}`` of the whole ``charts``, each chart's samples freed once it is filled, and
+    ``{(chart index, first cell): samples}`` of the parts of split charts (filled once put together)."""
+    out = {}
+    for c in charts:
+        if c.part is None:
+            out[c.index] = _fill(c, tracks[c.index])
+        else:
+            out[(c.index, int(c.part[0]))] = c.samples
+        c.samples = c.rows = c.cols = c.tile = c.tile_corners = None
+    return out
+
+
+def _split(c: _Chart, parts: int) -> list[_Chart]:
+    """``c`` as ``parts`` charts of about equal numbers of texels, whole tiles each (a texel's samples depend on that
+    texel alone; :func:`_join` puts the parts' samples back)."""
+    cumulative = np.cumsum(np.bincount(c.tile))
+    cuts = [0, *np.searchsorted(cumulative, len(c.cells) * np.arange(1, parts) / parts, side="right").tolist(),
+            len(cumulative)]
+    corners = c.tile_corners.reshape(2, 4, -1)
+    out = []
+    for t0, t1 in zip(cuts[:-1], cuts[1:]):
+        sel = np.flatnonzero((c.tile >= t0) & (c.tile < t1))
+        if len(sel):
+            out.append(replace(c, cells=c.cells[sel], rows=c.rows[sel], cols=c.cols[sel], samples=c.samples[sel],
+                               tile=c.tile[sel] - t0, tile_corners=corners[:, :, t0:t1].reshape(2, -1), part=sel))
+    return out
+
+
+def _join(charts: Sequence[_Chart], groups: Sequence[Sequence[_Chart]], filled: dict) -> None:
+    """The samples of the split charts' parts (``filled[(index, first cell)]``) put back in their ``charts``."""
+    by_index = {c.index: c for c in charts}
+    for part in (p for group in groups for p in group if p.part is not None):
+        by_index[part.index].samples[part.part] = filled.pop((part.index, int(part.part[0])))
+
+
+def _groups(charts: list[_Chart], workers: int) -> list[list[_Chart]]:
+    """The charts in ``workers`` groups of about equal work (texels times observing frames), a chart with more than
+    a group's share split into parts (:func:`_split`); one group where this platform cannot fork."""
+    workers = workers if parallel.can_fork() else 1
+    if workers <= 1:
+        return [list(charts)]
+    load = lambda c: len(c.cells) * len(c.frames)  # noqa: E731
+    share = sum(load(c) for c in charts) / workers
+    pieces = [p for c in charts for p in (_split(c, math.ceil(load(c) / share)) if load(c) > share else [c])]
+    groups: list[list[_Chart]] = [[] for _ in range(workers)]
+    totals = [0] * workers
+    for c in sorted(pieces, key=lambda c: -load(c)):
+        j = int(np.argmin(totals))
+        groups[j].append(c)
+        totals[j] += load(c)
+    return [g for g in groups if g] or [[]]
+
+
+class _Helper:
+    """A forked process that fills one group of charts from the frames this process sends it (images, poses and
+    visibility maps: the ray casting and the label maps stay here), and sends back each chart's filled texture."""
+
+    def __init__(self, charts: list[_Chart], tracks: Sequence[PlaneTrack], K: np.ndarray, width: int, height: int,
+                 factor):
+        import multiprocessing
+
+        context = multiprocessing.get_context("fork")
+        self.conn, child = context.Pipe()
+        self.frames = set().union(*(c.frames for c in charts))
+        self.process = context.Process(target=_helper_main, args=(child, charts, tracks, K, width, height, factor),
+                                       daemon=True)
+        self.process.start()
+        child.close()
+
+    def send(self, frame: _Frame, frame_map) -> None:
+        if frame.index in self.frames:
+            self.conn.send((frame, frame_map))
+
+    def result(self) -> dict:
+        self.conn.send(None)
+        try:
+            out = self.conn.recv()
+        except EOFError:
+            raise RuntimeError("a texture worker process ended without its result (out of memory?)") from None
+        if isinstance(out, BaseException):
+            raise out
+        return out
+
+    def close(self) -> None:
+        self.conn.close()
+        self.process.join(5)
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join()
+
+
+def _helper_main(conn, charts, tracks, K, width, height, factor) -> None:
+    """A :class:`_Helper` 's process: sample every frame it is sent, then send the filled charts (or the error)."""
+    try:
+        while (item := conn.recv()) is not None:
+            frame, frame_map = item
+            _sample_frame(frame, frame_map, charts, tracks, K, width, height, factor)
+        conn.send(_fill_all(charts, tracks))
+    except BaseException as error:  # noqa: BLE001 - sent to the parent, which raises it
+        conn.send(error)
+    finally:
+        conn.close()
+
+
 def texture_planes(
     tracks: Sequence[PlaneTrack], world_from_cam: np.ndarray, K: np.ndarray, width: int, height: int, images,
     options: TextureOptions | None = None, *, summaries: Sequence[FrameSummary] | None = None,
@@ -465,54 +623,46 @@ def texture_planes(
         c.samples = np.zeros((len(c.cells), k + 1), np.uint64)
         c.tile, c.tile_corners = _tiles(rows, cols)
 
-    by_frame: dict[int, list[tuple[_Chart, int]]] = {}
     for c in charts:
+        c.pad = pad
         for f, obs_k in tracks[c.index].observations:
-            by_frame.setdefault(int(f), []).append((c, int(obs_k)))
+            c.frames.setdefault(int(f), []).append(int(obs_k))
+    observing = sorted(set().union(*(c.frames for c in charts)))
     if summaries is not None and len(summaries) != len(world_from_cam):
         raise ValueError(f"{len(summaries)} frame summaries for {len(world_from_cam)} frames")
     seer = _Visibility(options.visibility, tracks, summaries, K, width, height, options.visibility_scale)
-    feather = 0.05 * min(width, height)
-    recent: list[float] = []
-    for i in progress(sorted(by_frame), desc="texture", total=len(by_frame)):
-        image = np.asarray(images[i])
-        value = sharpness(image)
-        recent = (recent + [value])[-SHARPNESS_WINDOW:]
-        sharp = sharpness_factor(value, recent)
-        image_f = np.asarray(image, dtype=np.float32)
-        cam_from_world = geometry.invert(world_from_cam[i])
-        frame_map = seer.frame(i, cam_from_world)
-        for c, obs_k in by_frame[i]:
-            t = tracks[c.index]
-            n_c, d_c = geometry.transform_plane(cam_from_world, t.normal, t.offset)
-            if d_c <= 0:  # the camera sees the plane's back
-                continue
-            G = _cam_from_texel(c, cam_from_world, pad).astype(np.float32)
-            # the texels of the tiles that may be in view (the others' weight is 0: the same samples, less work)
-            near = _tiles_in_view(G, K, width, height, c.tile_corners)
-            if not near.any():
-                continue
-            at = np.flatnonzero(near[c.tile]) if not near.all() else np.arange(len(c.cells))
-            X = G[:, :1] * c.cols[at] + G[:, 1:2] * c.rows[at] + G[:, 2:]  # [3, T] camera-frame texel centres
-            z = X[2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                uv = (K[:2].astype(np.float32) @ X) / z
-            weight = view_weights(X, d_c, uv, width, height, feather) * sharp
-            factor = seer.factor(frame_map, obs_k, uv, z)
-            if factor is not None:
-                weight *= factor
-            keep = np.flatnonzero(weight > _weights(c.samples[at, -1]))  # > 0: inside the image, in front, seen
-            live, weight, uv = at[keep], weight[keep], uv[:, keep]
-            if len(live):
-                rgb = _sample_rgb(image_f, uv.T)
-                _insert(c, live, _pack(weight, np.clip(np.round(rgb), 0, 255).astype(np.uint8)))
+    groups = _groups(charts, options.workers or min(parallel.cpu_cores(), 4))
+    # each group in a forked process where there are several (this one reads the frames and makes the maps)
+    helpers = [_Helper(group, tracks, K, width, height, seer.factor) for group in groups] if len(groups) > 1 else []
+    try:
+        recent: list[float] = []
+        for i in progress(observing, desc="texture", total=len(observing)):
+            image = np.asarray(images[i])
+            value = sharpness(image)
+            recent = (recent + [value])[-SHARPNESS_WINDOW:]
+            frame = _Frame(i, image, geometry.invert(world_from_cam[i]), sharpness_factor(value, recent))
+            frame_map = seer.frame(i, frame.cam_from_world)
+            for helper in helpers:
+                helper.send(frame, frame_map)
+            if not helpers:
+                _sample_frame(frame, frame_map, groups[0], tracks, K, width, height, seer.factor)
+        filled = _fill_all(groups[0], tracks) if not helpers else {}
+        for helper in helpers:
+            filled |= helper.result()
+        _join(charts, groups, filled)
+        for c in charts:  # the charts split between the workers
+            if c.index not in filled:
+                filled[c.index] = _fill(c, tracks[c.index])
+    finally:
+        for helper in helpers:
+            helper.close()
 
     atlas = np.zeros((atlas_h, atlas_w, 3), np.uint8)
     rects, out = {}, list(tracks)
     texels = seen = 0
     for c in charts:
         t = tracks[c.index]
-        rgb, inside, seen_c = _fill(c, t)
+        rgb, inside, seen_c = filled[c.index]
         texels, seen = texels + inside, seen + seen_c
         h, w = c.shape
         x, y = c.at
@@ -520,10 +670,9 @@ def texture_planes(
         rects[int(t.track_id)] = (int(x), int(y), int(w), int(h))
         xy = _texel_xy(t.vertices, c, pad) + np.array([x, y])
         out[c.index] = replace(t, uv=(xy / np.array([atlas_w, atlas_h])).astype(np.float64))
-        c.samples = c.rows = c.cols = c.tile = c.tile_corners = None  # free as we go
     report = TextureReport(
         planes=len(charts), atlas=(atlas_w, atlas_h), texels=texels, seen=seen / max(texels, 1), visibility=seer.mode,
         px_per_m_median=float(np.median([c.density for c in charts])), fill=texels / (atlas_w * atlas_h),
-        scale=float(scale), frames=len(by_frame),
+        scale=float(scale), frames=len(observing),
         seconds=time.perf_counter() - start)
     return out, TextureAtlas(image=atlas, rects=rects), report
