@@ -328,3 +328,21 @@ def test_charts_filled_in_worker_processes_and_split_between_them_give_the_same_
     for p in parts:  # each part is whole tiles with their own corners
         assert np.array_equal(p.samples, c.samples[p.part])
         assert p.tile_corners.shape[1] == 4 * (p.tile.max() + 1)
+
+
+def test_an_error_in_a_texture_worker_process_is_raised_here(oracle_scene, monkeypatch):
+    import os
+
+    from seqplanes.fusion import texture as tx
+
+    scene, frames, _ = oracle_scene
+    parent, sample = os.getpid(), tx._sample_frame
+
+    def failing(*args):
+        if os.getpid() != parent:
+            raise ValueError("no texture here")
+        return sample(*args)
+
+    monkeypatch.setattr(tx, "_sample_frame", failing)
+    with pytest.raises(ValueError, match="no texture here"):
+        texture(replace(scene, texture=None), frames, TextureOptions(workers=2))

@@ -58,9 +58,8 @@ class TextureOptions:
     visibility: str = "both"
     visibility_scale: float = 0.5  # resolution of the label and depth maps, relative to the images
     padding: int = 2  # texels around each plane's rectangle (so mipmaps and bilinear lookups do not bleed)
-    # the charts are filled in this many groups at once, each but the first in a forked process fed the frames and
-    # visibility maps by this one (0: one per CPU core, at most 4; seqplanes/parallel.py); the atlas does not depend
-    # on it
+    # the charts are filled in this many groups at once, each in a forked process that this one feeds the frames and
+    # visibility maps (0: one per CPU core, at most 4; seqplanes/parallel.py); the atlas does not depend on it
     workers: int = 0
 
     def __post_init__(self):
@@ -115,7 +114,8 @@ class _Chart:
     tile_corners: np.ndarray | None = None  # [2, 4 * tiles] float32 (col, row) of each tile's square's corners
     frames: dict[int, list[int]] = field(default_factory=dict)  # frame -> the track's planes of it (observations)
     pad: int = 0  # texels of padding around the rectangle
-    part: np.ndarray | None = None  # a part of a chart split between workers: its cells' positions in the chart's
+    part: np.ndarray | None = None  # a part of a chart split between workers: its cells' positions among the whole
+    # chart's cells (None: a whole chart)
 
 
 def sharpness(image: np.ndarray) -> float:
@@ -549,17 +549,30 @@ class _Helper:
 
     def send(self, frame: _Frame, frame_map) -> None:
         if frame.index in self.frames:
-            self.conn.send((frame, frame_map))
+            try:
+                self.conn.send((frame, frame_map))
+            except OSError:  # the process has ended: with the error it sent, where it did
+                self._failed()
 
     def result(self) -> dict:
-        self.conn.send(None)
+        try:
+            self.conn.send(None)
+        except OSError:
+            self._failed()
+        return self._receive()
+
+    def _receive(self) -> dict:
         try:
             out = self.conn.recv()
-        except EOFError:
+        except (EOFError, OSError):
             raise RuntimeError("a texture worker process ended without its result (out of memory?)") from None
         if isinstance(out, BaseException):
             raise out
         return out
+
+    def _failed(self) -> None:
+        self._receive()
+        raise RuntimeError("a texture worker process ended early")
 
     def close(self) -> None:
         self.conn.close()
