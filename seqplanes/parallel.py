@@ -32,8 +32,7 @@ def can_fork() -> bool:
 
 
 def executor(workers: int, processes: bool = True) -> Executor:
-    """An executor of ``workers`` forked processes (``processes`` and :func:`can_fork`), else of ``workers`` threads
-    (one worker: a thread, the jobs one after another)."""
-    if workers > 1 and processes and can_fork():
+    """An executor of ``workers`` forked processes (``processes`` and :func:`can_fork`), else of ``workers`` threads."""
+    if processes and can_fork():
         return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"))
     return ThreadPoolExecutor(max_workers=max(1, workers))

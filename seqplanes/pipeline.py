@@ -13,21 +13,22 @@ from __future__ import annotations
 import logging
 import time
 from collections import defaultdict
-from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor
 from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
 
-from seqplanes import validate
+from seqplanes import parallel, validate
 from seqplanes.errors import InputError
-from seqplanes.features.sift import SiftMatcher, SiftOptions
+from seqplanes.features.sift import SiftMatcher, SiftOptions, grey_uint8
 from seqplanes.features.verify import (
     POSE_SOURCES,
     FrameFeatures,
     VerifyOptions,
+    default_keypoints,
     keypoint_posed,
     keypoint_posed_whole,
     verify_pair,
@@ -208,22 +209,34 @@ def _keypoints(sift: SiftMatcher, image: np.ndarray, timings: Timings) -> FrameF
         return FrameFeatures(sift, image)
 
 
+def _beside(sift: SiftMatcher, image: np.ndarray, pool) -> Callable[[Timings], FrameFeatures]:
+    """The frame's keypoints extracted in ``pool`` (a worker process, or a thread where the platform cannot fork)
+    while the caller goes on: call the result for them (the time the worker took goes to ``keypoints``)."""
+    job = pool.submit(default_keypoints, sift.options, grey_uint8(image))
+
+    def result(timings: Timings) -> FrameFeatures:
+        keypoints, seconds = job.result()
+        timings.seconds["keypoints"] += seconds
+        return FrameFeatures(sift, image, keypoints=keypoints)
+
+    return result
+
+
 def _encode_frame(i: int, frames: Frames, predictor: Predictor, *, K: np.ndarray, sift: SiftMatcher | None,
-                  options: ReconstructOptions, timings: Timings, keypoint_thread: ThreadPoolExecutor | None = None
+                  options: ReconstructOptions, timings: Timings, keypoint_pool: Executor | None = None
                   ) -> tuple[_Encoded, FrameSummary]:
-    """Read, encode, summarise frame ``i`` and extract its keypoints (in ``keypoint_thread`` while the network
+    """Read, encode, summarise frame ``i`` and extract its keypoints (in ``keypoint_pool`` while the network
     encodes, when given: SIFT runs on one core and releases the GIL); the image is released on return."""
     with timings.section("read"):
         image = frames.images[i]
-    pending = keypoint_thread.submit(_keypoints, sift, image, timings) if (
-        sift is not None and keypoint_thread is not None) else None
+    pending = _beside(sift, image, keypoint_pool) if sift is not None and keypoint_pool is not None else None
     with timings.section("encode"):
         planes, enc = predictor.encode(i, image, K)
         _check_finite(f"frame {i}", normals=planes.normals, offsets=planes.offsets, depth=planes.depth,
                       scores=planes.scores)
     with timings.section("summarize"):
         summary = summarize_frame(planes, image, options.simplify_px, options.min_outline_px)
-    keypoints = None if sift is None else pending.result() if pending is not None else _keypoints(sift, image, timings)
+    keypoints = None if sift is None else pending(timings) if pending is not None else _keypoints(sift, image, timings)
     return _Encoded(planes, enc, keypoints), summary
 
 
@@ -386,12 +399,11 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
         if hit is not None:
             hits[(pair.a, pair.b)] = hit
 
-    keypoint_pool = ThreadPoolExecutor(1, thread_name_prefix="keypoints") if (
-        sift is not None and options.sift.beside_encoding) else nullcontext()
-    with keypoint_pool as keypoint_thread:
+    keypoint_pool = parallel.executor(1) if sift is not None and options.sift.beside_encoding else nullcontext()
+    with keypoint_pool as keypoint_worker:
         for i in progress(range(n), desc="frames", total=n):
             current, summary = _encode_frame(i, frames, predictor, K=K, sift=sift, options=options, timings=timings,
-                                             keypoint_thread=keypoint_thread)
+                                             keypoint_pool=keypoint_worker)
             summaries.append(summary)
             notes.frame(i, current)
             for j in (i - k for k in offsets if i - k >= 0):

@@ -9,9 +9,9 @@ from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from seqplanes import parallel
 
 
-def test_jobs_run_in_forked_processes_unless_off_or_one_worker():
+def test_jobs_run_in_forked_processes_unless_off():
     for workers, processes, kind in ((2, True, ProcessPoolExecutor), (2, False, ThreadPoolExecutor),
-                                     (1, True, ThreadPoolExecutor)):
+                                     (1, True, ProcessPoolExecutor), (1, False, ThreadPoolExecutor)):
         with parallel.executor(workers, processes) as pool:
             assert isinstance(pool, kind)
             pids = {pool.submit(os.getpid).result() for _ in range(4)}

@@ -474,8 +474,8 @@ def test_fuse_of_saved_predictions_is_the_reconstruction(tmp_path, options):
 
 
 def test_keypoints_beside_the_encoding_are_the_keypoints_after_it():
-    """``SiftOptions.beside_encoding`` (default): a frame's keypoints extracted in a thread while the network encodes
-    it give the same predictions and the same scene as extracted one after the other."""
+    """``SiftOptions.beside_encoding`` (default): a frame's keypoints extracted in a worker process while the network
+    encodes it give the same predictions and the same scene as extracted one after the other."""
     frames = read_frames("examples/room", max_frames=4)
     noisy = OraclePredictor.from_frames(frames, pose_noise_deg=3.0, pose_noise_m=0.05, seed=2)
     base = ReconstructOptions(multiview=dataclasses.replace(ReconstructOptions().multiview, enabled=False))

@@ -589,3 +589,29 @@ def test_sift_peak_threshold_and_dsp_reach_the_extractor():
     for bad in (0.0, 1.5):
         with pytest.raises(InputError, match="peak_threshold"):
             SiftOptions(peak_threshold=bad)
+
+
+def test_keypoints_made_in_a_worker_process_match_as_those_made_here():
+    """The default keypoints pickle (their descriptors alone serve the matcher), so a forked worker can extract them:
+    the same positions and descriptors, and the same matches as keypoints extracted in this process."""
+    import pickle
+    from pathlib import Path
+
+    from PIL import Image
+
+    from seqplanes import parallel
+    from seqplanes.features import sift as keypoints
+    from seqplanes.features.verify import FrameFeatures, default_keypoints
+
+    room = [np.asarray(Image.open(p).convert("RGB")) for p in sorted(Path("examples/room/rgb").glob("*"))[:2]]
+    sift = keypoints.SiftMatcher()
+    here = [FrameFeatures(sift, im) for im in room]
+    with parallel.executor(1) as pool:
+        there = [pool.submit(default_keypoints, sift.options, keypoints.grey_uint8(im)).result()[0] for im in room]
+    for a, b in zip(here, there, strict=True):
+        np.testing.assert_array_equal(a.at(a.octave).xy, b.xy)
+        np.testing.assert_array_equal(a.at(a.octave).native.data, b.native.data)
+    assert len(here[0].at(here[0].octave)) > 100
+    again = pickle.loads(pickle.dumps(there[1]))
+    m_here = sift.match(here[0].at(here[0].octave), here[1].at(here[1].octave))
+    assert len(m_here) > 50 and np.array_equal(m_here, sift.match(there[0], again))

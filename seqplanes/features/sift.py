@@ -48,8 +48,8 @@ class SiftOptions:
     max_distance: float = 0.7  # descriptor distance limit (normalised descriptors)
     cross_check: bool = True
     num_threads: int = 1
-    # a frame's keypoints are extracted in a thread of their own while the network encodes the frame (the same
-    # keypoints; off: one after the other)
+    # a frame's keypoints are extracted in a worker process of their own (seqplanes/parallel.py; a thread where the
+    # platform cannot fork) while the network encodes the frame (the same keypoints; off: one after the other)
     beside_encoding: bool = True
     # frame i is also matched with frames i - 2 .. i - track_window for the tracks of the bundle adjustment (matches
     # and an essential matrix only, no pose choice: fusion/bundle.py); 1: adjacent pairs only
@@ -92,7 +92,9 @@ class FrameKeypoints:
     xy: np.ndarray  # [N, 2] float64 pixel coordinates of the input image (pixel centres at +0.5)
     width: int  # input image size
     height: int
-    native: object = None  # pycolmap (keypoints, descriptors) at the extraction resolution, for matching
+    # pycolmap's descriptors, for matching (its brute-force matcher needs no keypoints: the same matches without them;
+    # kept so, the keypoints pickle, e.g. from the worker process that extracts them beside the encoding)
+    native: object = None
 
     def __len__(self) -> int:
         return int(len(self.xy))
@@ -181,14 +183,13 @@ class SiftMatcher:
             sx = sy = 1.0
         keypoints, descriptors = self._extractor(octave).extract_from_uint8_array(np.ascontiguousarray(grey))
         xy = np.array([[k.x, k.y] for k in keypoints], dtype=np.float64).reshape(-1, 2) * [sx, sy]
-        return FrameKeypoints(xy=xy, width=int(W), height=int(H), native=(keypoints, descriptors))
+        return FrameKeypoints(xy=xy, width=int(W), height=int(H), native=descriptors)
 
     def match(self, kp_a: FrameKeypoints, kp_b: FrameKeypoints) -> np.ndarray:
         """``[M, 2]`` int64 index pairs (into ``kp_a.xy``, ``kp_b.xy``) of mutually consistent descriptor matches."""
         if len(kp_a) == 0 or len(kp_b) == 0:
             return np.zeros((0, 2), np.int64)
-        (ka, da), (kb, db) = kp_a.native, kp_b.native
-        return np.asarray(self._matcher.match(ka, da, kb, db), dtype=np.int64).reshape(-1, 2)
+        return np.asarray(self._matcher.match(None, kp_a.native, None, kp_b.native), dtype=np.int64).reshape(-1, 2)
 
     @staticmethod
     def relative_pose(xy_a: np.ndarray, xy_b: np.ndarray, K_a: np.ndarray, K_b: np.ndarray, size_a: tuple[int, int],

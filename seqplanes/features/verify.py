@@ -16,6 +16,8 @@ pair ``(a, b)`` with matched pixels ``xy_a``, ``xy_b``:
 
 from __future__ import annotations
 
+import os
+import time
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -24,7 +26,7 @@ import numpy as np
 from seqplanes import geometry as g
 from seqplanes import validate
 from seqplanes.errors import InputError
-from seqplanes.features.sift import SiftMatcher, grey_uint8
+from seqplanes.features.sift import FrameKeypoints, SiftMatcher, SiftOptions, grey_uint8
 from seqplanes.types import FramePlanes, MatchedPixels, PairPrediction, PoseEvidence, TwoViewHypotheses
 
 PoseMode = Literal["auto", "network", "keypoints"]
@@ -323,11 +325,15 @@ def choose_pose(network_pose: np.ndarray, hyp: TwoViewHypotheses, K_a: np.ndarra
 class FrameFeatures:
     """A frame's keypoints while later pairs need them: the default ones, and finer ones made on demand."""
 
-    def __init__(self, sift: SiftMatcher, image: np.ndarray):
+    def __init__(self, sift: SiftMatcher, image: np.ndarray, keypoints: FrameKeypoints | None = None):
+        """``keypoints``: the image's default keypoints where they were extracted already (:func:`default_keypoints`,
+        e.g. in another process), else extracted here."""
         self._sift = sift
         self._image = grey_uint8(image)  # kept (grey) only while the frame is in the pairing window
         self.octave = sift.options.octave_for(self._image.shape[1], self._image.shape[0])  # the default keypoints'
-        self._by_octave = {self.octave: sift.extract(self._image, first_octave=self.octave)}
+        if keypoints is None:
+            keypoints = sift.extract(self._image, first_octave=self.octave)
+        self._by_octave = {self.octave: keypoints}
 
     def at(self, octave: int):
         if octave not in self._by_octave:
@@ -338,6 +344,21 @@ class FrameFeatures:
     def count(self) -> int:
         """How many default keypoints the frame gave."""
         return len(self._by_octave[self.octave])
+
+
+_SIFT_OF_PROCESS: dict = {}  # (process id, options) -> the SiftMatcher default_keypoints made in that process
+
+
+def default_keypoints(options: SiftOptions, grey: np.ndarray) -> tuple[FrameKeypoints, float]:
+    """``(keypoints, seconds)``: the default keypoints of a grey uint8 image (as :class:`FrameFeatures` makes them),
+    with a matcher of ``options`` made once per process; for a worker process beside the network's encoding."""
+    start = time.perf_counter()
+    key = (os.getpid(), options)
+    if key not in _SIFT_OF_PROCESS:
+        _SIFT_OF_PROCESS[key] = SiftMatcher(options)
+    sift = _SIFT_OF_PROCESS[key]
+    octave = options.octave_for(grey.shape[1], grey.shape[0])
+    return sift.extract(grey, first_octave=octave), time.perf_counter() - start
 
 
 def verify_pair(pair: PairPrediction, sift: SiftMatcher, *, feats_a: FrameFeatures, feats_b: FrameFeatures,

@@ -467,7 +467,8 @@ def bundle_adjust(world_from_cam: np.ndarray, pairs: Sequence[PairPrediction], K
         W_still = rotations(_without_rotation_translations(pairs, n, slow))
         jobs = {"still": (W_still, False), "still+depth": (W_still, True), "chain": (rotations(W), False)}
         # the three starts are independent solves: at once, in forked processes (pycolmap's solve holds the GIL)
-        with parallel.executor(min(len(jobs), parallel.cpu_cores()) if options.processes else 1) as pool:
+        workers = min(len(jobs), parallel.cpu_cores())
+        with parallel.executor(workers, options.processes and workers > 1) as pool:
             futures = {name: pool.submit(_adjust_from, problem, W0, prior) for name, (W0, prior) in jobs.items()}
             starts = {name: future.result() for name, future in futures.items()}
         fits = {name: _fit(problem, result) for name, result in starts.items()}

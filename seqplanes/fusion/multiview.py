@@ -785,7 +785,7 @@ def multiview_planes(summaries: Sequence[FrameSummary], world_from_cam: np.ndarr
         return pool.submit(_decide_frame, summaries[i], image, ref, sources, size, options, simplify_px,
                            min_area_px)
 
-    with parallel.executor(workers, options.processes) as pool:
+    with parallel.executor(workers, options.processes and workers > 1) as pool:
         pending: deque = deque()
         ahead = iter(range(n))
         for i in progress(range(n), desc="multi-view planes", total=n):
