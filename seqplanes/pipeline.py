@@ -389,7 +389,7 @@ def predict(frames: Frames, predictor: Predictor, options: ReconstructOptions | 
     gap = _Gap(options.verify) if sift is not None and options.verify.gap_bridge_frames > 0 else None
     recent: dict[int, _Encoded] = {}  # the last `window` frames
     notes = _StreamNotes(tuple(frames.names), verified=sift is not None)
-    # a frame's keypoints are extracted in a thread while the network encodes it (SiftOptions.beside_encoding)
+    # a frame's keypoints are extracted in a worker process while the network encodes it (SiftOptions.beside_encoding)
 
     def keep(pair: PairPrediction, hit: PlaneHits | None) -> None:
         """A bridge keypoints posed joins the pairs (its hits: None where it was posed on no inliers, as `poses`
