@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 
 
@@ -31,8 +32,15 @@ def can_fork() -> bool:
     return "fork" in multiprocessing.get_all_start_methods() and not multiprocessing.current_process().daemon
 
 
+def ignore_interrupts() -> None:
+    """In a worker process: Ctrl-C is the calling process's to handle (it stops the workers), not a traceback from
+    each worker."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def executor(workers: int, processes: bool = True) -> Executor:
     """An executor of ``workers`` forked processes (``processes`` and :func:`can_fork`), else of ``workers`` threads."""
     if processes and can_fork():
-        return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"))
+        return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
+                                   initializer=ignore_interrupts)
     return ThreadPoolExecutor(max_workers=max(1, workers))

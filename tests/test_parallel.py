@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 
 from seqplanes import parallel
@@ -35,3 +36,12 @@ def test_a_daemon_process_runs_its_jobs_in_threads():
 
 def test_cpu_cores_counts_the_cores_this_process_may_use():
     assert 1 <= parallel.cpu_cores() <= (os.cpu_count() or 1)
+
+
+def _sigint_ignored() -> bool:
+    return signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+
+
+def test_worker_processes_leave_ctrl_c_to_the_calling_process():
+    with parallel.executor(1) as pool:
+        assert pool.submit(_sigint_ignored).result()

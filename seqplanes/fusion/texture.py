@@ -584,6 +584,7 @@ class _Helper:
 
 def _helper_main(conn, charts, tracks, K, width, height, factor) -> None:
     """A :class:`_Helper` 's process: sample every frame it is sent, then send the filled charts (or the error)."""
+    parallel.ignore_interrupts()
     try:
         while (item := conn.recv()) is not None:
             frame, frame_map = item
