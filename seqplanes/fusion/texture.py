@@ -542,6 +542,7 @@ class _Helper:
         context = multiprocessing.get_context("fork")
         self.conn, child = context.Pipe()
         self.frames = set().union(*(c.frames for c in charts))
+        self.received = False  # the process has sent its result (or its error)
         self.process = context.Process(target=_helper_main, args=(child, charts, tracks, K, width, height, factor),
                                        daemon=True)
         self.process.start()
@@ -566,6 +567,7 @@ class _Helper:
             out = self.conn.recv()
         except (EOFError, OSError):
             raise RuntimeError("a texture worker process ended without its result (out of memory?)") from None
+        self.received = True
         if isinstance(out, BaseException):
             raise out
         return out
@@ -575,11 +577,14 @@ class _Helper:
         raise RuntimeError("a texture worker process ended early")
 
     def close(self) -> None:
+        """Stop the process: it has ended after sending its result, else (an error or an interrupt here) it is
+        terminated (the other processes forked since hold this pipe too, so it would not see the pipe close)."""
         self.conn.close()
-        self.process.join(5)
+        if self.received:
+            self.process.join(5)
         if self.process.is_alive():
             self.process.terminate()
-            self.process.join()
+        self.process.join()
 
 
 def _helper_main(conn, charts, tracks, K, width, height, factor) -> None:
