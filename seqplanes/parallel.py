@@ -1,13 +1,13 @@
-"""Independent jobs of one stage run at once: in forked worker processes where this platform can fork, else threads.
+"""Independent jobs of one stage run at once: in forked worker processes on Linux, else in threads.
 
 numpy releases the GIL only inside each call, so on arrays of tens of thousands of elements threads mostly wait for
-one another (the multi-view stage on 2 cores: 1.1x from two threads, 1.6x from two processes), and pycolmap's bundle
-adjuster holds the GIL for a whole solve. A job's inputs and result are pickled.
+one another (the multi-view stage on 2 cores: 1.1x from two threads, 1.6x from two processes); pycolmap's bundle
+adjuster holds the GIL for a whole solve, its SIFT extraction for much of one. A job's inputs and result are pickled.
 
 "fork", not "forkserver" or "spawn": those run the caller's main script again in each child, which a user's script
 without a ``if __name__ == "__main__"`` guard cannot survive. The executor forks all its workers at its first job,
-before its own management thread starts. The children run numpy, scipy, shapely and pycolmap only: never torch,
-whose thread pool a fork does not copy.
+before its own management thread starts. The children run numpy, scipy, shapely and pycolmap only: never torch or
+open3d, whose thread pools a fork does not copy.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import sys
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 
 
@@ -27,9 +28,11 @@ def cpu_cores() -> int:
 
 
 def can_fork() -> bool:
-    """Whether jobs can run in forked processes here: the platform forks and this process may have children (a
-    daemon process, e.g. a worker of the caller's own pool, may not)."""
-    return "fork" in multiprocessing.get_all_start_methods() and not multiprocessing.current_process().daemon
+    """Whether jobs can run in forked processes here: on Linux (macOS can fork, but its system libraries are not safe
+    to use in a forked child, which is why Python spawns there), where this process may have children (a daemon
+    process, e.g. a worker of the caller's own pool, may not)."""
+    return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods() \
+        and not multiprocessing.current_process().daemon
 
 
 def ignore_interrupts() -> None:

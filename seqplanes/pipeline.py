@@ -210,7 +210,7 @@ def _keypoints(sift: SiftMatcher, image: np.ndarray, timings: Timings) -> FrameF
 
 
 def _beside(sift: SiftMatcher, image: np.ndarray, pool) -> Callable[[Timings], FrameFeatures]:
-    """The frame's keypoints extracted in ``pool`` (a worker process, or a thread where the platform cannot fork)
+    """The frame's keypoints extracted in ``pool`` (a worker process, or a thread where it cannot fork)
     while the caller goes on: call the result for them (the time the worker took goes to ``keypoints``)."""
     job = pool.submit(default_keypoints, sift.options, grey_uint8(image))
 

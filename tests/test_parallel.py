@@ -45,3 +45,11 @@ def _sigint_ignored() -> bool:
 def test_worker_processes_leave_ctrl_c_to_the_calling_process():
     with parallel.executor(1) as pool:
         assert pool.submit(_sigint_ignored).result()
+
+
+def test_jobs_run_in_threads_where_forking_is_unsafe(monkeypatch):
+    """macOS can fork, but its system libraries are not safe in a forked child: threads there."""
+    monkeypatch.setattr(parallel.sys, "platform", "darwin")
+    assert not parallel.can_fork()
+    with parallel.executor(2) as pool:
+        assert isinstance(pool, ThreadPoolExecutor)

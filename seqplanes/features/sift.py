@@ -49,7 +49,8 @@ class SiftOptions:
     cross_check: bool = True
     num_threads: int = 1
     # a frame's keypoints are extracted in a worker process of their own (seqplanes/parallel.py; a thread where the
-    # platform cannot fork) while the network encodes the frame (the same keypoints; off: one after the other)
+    # process cannot fork: parallel.can_fork) while the network encodes the frame (the same keypoints; off: one after
+    # the other)
     beside_encoding: bool = True
     # frame i is also matched with frames i - 2 .. i - track_window for the tracks of the bundle adjustment (matches
     # and an essential matrix only, no pose choice: fusion/bundle.py); 1: adjacent pairs only

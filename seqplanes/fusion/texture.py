@@ -515,7 +515,7 @@ def _join(charts: Sequence[_Chart], groups: Sequence[Sequence[_Chart]], filled: 
 
 def _groups(charts: list[_Chart], workers: int) -> list[list[_Chart]]:
     """The charts in ``workers`` groups of about equal work (texels times observing frames), a chart with more than
-    a group's share split into parts (:func:`_split`); one group where this platform cannot fork."""
+    a group's share split into parts (:func:`_split`); one group where jobs cannot fork (parallel.can_fork)."""
     workers = workers if parallel.can_fork() else 1
     if workers <= 1:
         return [list(charts)]
