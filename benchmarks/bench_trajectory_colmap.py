@@ -2,12 +2,14 @@
 with the same K, against the ground-truth poses.
 
     python benchmarks/bench_trajectory_colmap.py DIR [--stride S] [--max-frames N] [--intrinsics K.txt]
-        [--gt-poses-tum POSES.txt] [--no-colmap] [--json F]
+        [--gt-poses-tum POSES.txt] [--no-colmap] [--bundle KEY=VALUE ...] [--json F]
 
 One process: the frames are read once; ours is ``pipeline.predict`` then ``pipeline.fuse`` with the default
 options, and ``fuse`` again on the same predictions with ``bundle.enabled = False`` (so the two differ only by the
-bundle adjustment); COLMAP is ``io.colmap.run_sequence_sfm`` (what ``reconstruct --colmap`` runs: SIFT on CPU,
-sequential matching, incremental mapping, K fixed). Per method: ATE after the Sim(3) alignment (metres of the
+bundle adjustment), and with ``--bundle`` once more with those ``BundleOptions`` changed (``ours_variant``, e.g.
+``--bundle gauge=farthest --bundle function_tolerance=1e-6``: docs/architecture.md "The gauge of the solves");
+COLMAP is ``io.colmap.run_sequence_sfm`` (what ``reconstruct --colmap`` runs: SIFT on CPU, sequential matching,
+incremental mapping, K fixed). Per method: ATE after the Sim(3) alignment (metres of the
 ground truth), median rotation and translation-direction errors of the adjacent pairs, frames posed, seconds.
 Ours' seconds are predict + fuse (no file writing); without the bundle adjustment, predict + that fuse. Where our
 time goes: the stage timings of the default run. A shared machine is noisy: compare within one run.
@@ -42,8 +44,22 @@ def _errors(world_from_cam, gt) -> dict:
     return {k: r[k] for k in KEYS} if r else {k: float("nan") for k in KEYS} | {"frames": 0}
 
 
+def bundle_changes(pairs: list[str]) -> dict:
+    """``{option: value}`` of ``KEY=VALUE`` strings (values as JSON where they parse, else strings)."""
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--bundle takes KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
 def run(path: str, *, stride: int = 1, max_frames: int | None = None, intrinsics: str | None = None,
-        gt_poses_tum: str | None = None, colmap: bool = True) -> dict:
+        gt_poses_tum: str | None = None, colmap: bool = True, bundle: dict | None = None) -> dict:
     frames = read_frames(path, intrinsics=intrinsics, stride=stride, max_frames=max_frames, gt_poses_tum=gt_poses_tum)
     gt = frames.gt_world_from_cam
     if gt is None:
@@ -65,6 +81,14 @@ def run(path: str, *, stride: int = 1, max_frames: int | None = None, intrinsics
            "ours_no_bundle": _errors(plain.world_from_cam, gt) | {"seconds": t_predict + t_plain},
            "ours_stages": {k: round(v, 2) for k, v in scene.timings.items()},
            "ours_bundle": scene.info.get("bundle")}
+    if bundle:
+        variant = dataclasses.replace(options, bundle=dataclasses.replace(options.bundle, **bundle))
+        t = time.perf_counter()
+        other = fuse(predictions, variant)
+        out["ours_variant"] = _errors(other.world_from_cam, gt) | {"seconds": t_predict + time.perf_counter() - t,
+                                                                   "bundle": bundle,
+                                                                   "bundle_s": round(other.timings["bundle"], 2)}
+        out["ours"]["bundle_s"] = round(scene.timings["bundle"], 2)
     if colmap:
         set_colmap_log("none")
         with tempfile.TemporaryDirectory(prefix="bench-colmap-") as work:
@@ -79,7 +103,7 @@ def run(path: str, *, stride: int = 1, max_frames: int | None = None, intrinsics
 def table(result: dict) -> str:
     rows = [f"{result['input']} stride {result['stride']}, {result['frames']} frames",
             f"{'method':16s} {'ATE m':>8s} {'rot deg':>8s} {'tdir deg':>9s} {'frames':>7s} {'seconds':>8s}"]
-    for name in ("ours", "ours_no_bundle", "colmap"):
+    for name in ("ours", "ours_no_bundle", "ours_variant", "colmap"):
         if name in result:
             r = result[name]
             rows.append(f"{name:16s} {r['ate']:8.4f} {r['rel_rot_deg_median']:8.3f} {r['rel_tdir_deg_median']:9.2f} "
@@ -95,10 +119,12 @@ def main(argv=None) -> None:
     p.add_argument("--intrinsics")
     p.add_argument("--gt-poses-tum")
     p.add_argument("--no-colmap", action="store_true")
+    p.add_argument("--bundle", action="append", default=[], metavar="KEY=VALUE",
+                   help="also fuse with this BundleOptions field changed (repeatable): the ours_variant row")
     p.add_argument("--json")
     args = p.parse_args(argv)
     result = run(args.input, stride=args.stride, max_frames=args.max_frames, intrinsics=args.intrinsics,
-                 gt_poses_tum=args.gt_poses_tum, colmap=not args.no_colmap)
+                 gt_poses_tum=args.gt_poses_tum, colmap=not args.no_colmap, bundle=bundle_changes(args.bundle))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1, default=str))
     print(json.dumps(result, indent=1, default=str))

@@ -22,3 +22,14 @@ def test_benchmark_script_imports(path, monkeypatch):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)  # runs the imports; main() is behind ``if __name__ == "__main__"``
     assert callable(getattr(module, "main", None)), f"{path.name} has no main()"
+
+
+def test_trajectory_bench_reads_bundle_option_changes():
+    path = next(p for p in BENCHMARKS if p.stem == "bench_trajectory_colmap")
+    spec = importlib.util.spec_from_file_location("_bench_trajectory", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.bundle_changes(["gauge=farthest", "function_tolerance=1e-6", "processes=false"]) == {
+        "gauge": "farthest", "function_tolerance": 1e-6, "processes": False}
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        module.bundle_changes(["gauge"])
