@@ -212,12 +212,13 @@ def _keypoints(sift: SiftMatcher, image: np.ndarray, timings: Timings) -> FrameF
 def _beside(sift: SiftMatcher, image: np.ndarray, pool) -> Callable[[Timings], FrameFeatures]:
     """The frame's keypoints extracted in ``pool`` (a worker process, or a thread where it cannot fork)
     while the caller goes on: call the result for them (the time the worker took goes to ``keypoints``)."""
-    job = pool.submit(default_keypoints, sift.options, grey_uint8(image))
+    grey = grey_uint8(image)  # made once: the worker's input and what FrameFeatures keeps
+    job = pool.submit(default_keypoints, sift.options, grey)
 
     def result(timings: Timings) -> FrameFeatures:
         keypoints, seconds = job.result()
         timings.seconds["keypoints"] += seconds
-        return FrameFeatures(sift, image, keypoints=keypoints)
+        return FrameFeatures(sift, grey, keypoints=keypoints)
 
     return result
 
@@ -225,8 +226,8 @@ def _beside(sift: SiftMatcher, image: np.ndarray, pool) -> Callable[[Timings], F
 def _encode_frame(i: int, frames: Frames, predictor: Predictor, *, K: np.ndarray, sift: SiftMatcher | None,
                   options: ReconstructOptions, timings: Timings, keypoint_pool: Executor | None = None
                   ) -> tuple[_Encoded, FrameSummary]:
-    """Read, encode, summarise frame ``i`` and extract its keypoints (in ``keypoint_pool`` while the network
-    encodes, when given: SIFT runs on one core and releases the GIL); the image is released on return."""
+    """Read, encode, summarise frame ``i`` and extract its keypoints (in ``keypoint_pool``, a worker process, while
+    the network encodes, when given); the image is released on return."""
     with timings.section("read"):
         image = frames.images[i]
     pending = _beside(sift, image, keypoint_pool) if sift is not None and keypoint_pool is not None else None

@@ -16,6 +16,7 @@ pair ``(a, b)`` with matched pixels ``xy_a``, ``xy_b``:
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from dataclasses import dataclass, replace
@@ -346,19 +347,18 @@ class FrameFeatures:
         return len(self._by_octave[self.octave])
 
 
-_SIFT_OF_PROCESS: dict = {}  # (process id, options) -> the SiftMatcher default_keypoints made in that process
+@functools.cache
+def _process_sift(pid: int, options: SiftOptions) -> SiftMatcher:
+    """One SiftMatcher of ``options`` per process (``pid``: a forked child does not use its parent's)."""
+    return SiftMatcher(options)
 
 
 def default_keypoints(options: SiftOptions, grey: np.ndarray) -> tuple[FrameKeypoints, float]:
     """``(keypoints, seconds)``: the default keypoints of a grey uint8 image (as :class:`FrameFeatures` makes them),
     with a matcher of ``options`` made once per process; for a worker process beside the network's encoding."""
     start = time.perf_counter()
-    key = (os.getpid(), options)
-    if key not in _SIFT_OF_PROCESS:
-        _SIFT_OF_PROCESS[key] = SiftMatcher(options)
-    sift = _SIFT_OF_PROCESS[key]
-    octave = options.octave_for(grey.shape[1], grey.shape[0])
-    return sift.extract(grey, first_octave=octave), time.perf_counter() - start
+    keypoints = _process_sift(os.getpid(), options).extract(grey)
+    return keypoints, time.perf_counter() - start
 
 
 def verify_pair(pair: PairPrediction, sift: SiftMatcher, *, feats_a: FrameFeatures, feats_b: FrameFeatures,

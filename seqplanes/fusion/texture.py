@@ -641,8 +641,6 @@ def texture_planes(
         c.rows, c.cols = rows.astype(np.float32), cols.astype(np.float32)
         c.samples = np.zeros((len(c.cells), k + 1), np.uint64)
         c.tile, c.tile_corners = _tiles(rows, cols)
-
-    for c in charts:
         c.pad = pad
         for f, obs_k in tracks[c.index].observations:
             c.frames.setdefault(int(f), []).append(int(obs_k))
