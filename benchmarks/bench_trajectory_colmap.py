@@ -2,17 +2,19 @@
 with the same K, against the ground-truth poses.
 
     python benchmarks/bench_trajectory_colmap.py DIR [--stride S] [--max-frames N] [--intrinsics K.txt]
-        [--gt-poses-tum POSES.txt] [--no-colmap] [--bundle KEY=VALUE ...] [--json F]
+        [--gt-poses-tum POSES.txt] [--no-colmap] [--colmap-seeds 0,1,2] [--bundle KEY=VALUE ...] [--json F]
 
 One process: the frames are read once; ours is ``pipeline.predict`` then ``pipeline.fuse`` with the default
 options, and ``fuse`` again on the same predictions with ``bundle.enabled = False`` (so the two differ only by the
 bundle adjustment), and with ``--bundle`` once more with those ``BundleOptions`` changed (``ours_variant``, e.g.
 ``--bundle gauge=farthest --bundle function_tolerance=1e-6``: docs/architecture.md "The gauge of the solves");
 COLMAP is ``io.colmap.run_sequence_sfm`` (what ``reconstruct --colmap`` runs: SIFT on CPU, sequential matching,
-incremental mapping, K fixed). Per method: ATE after the Sim(3) alignment (metres of the
-ground truth), median rotation and translation-direction errors of the adjacent pairs, frames posed, seconds.
-Ours' seconds are predict + fuse (no file writing); without the bundle adjustment, predict + that fuse. Where our
-time goes: the stage timings of the default run. A shared machine is noisy: compare within one run.
+incremental mapping, K fixed), once per ``--colmap-seeds`` seed: its row is the run of median ATE, every run in
+``colmap_runs`` (a run now and then breaks: docs/architecture.md, "COLMAP's own spread"). Per method: ATE after
+the Sim(3) alignment (metres of the ground truth), median rotation and translation-direction errors of the
+adjacent pairs, frames posed, seconds. Ours' seconds are predict + fuse (no file writing); without the bundle
+adjustment, predict + that fuse. Where our time goes: the stage timings of the default run. A shared machine is
+noisy: compare within one run.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -59,7 +63,8 @@ def bundle_changes(pairs: list[str]) -> dict:
 
 
 def run(path: str, *, stride: int = 1, max_frames: int | None = None, intrinsics: str | None = None,
-        gt_poses_tum: str | None = None, colmap: bool = True, bundle: dict | None = None) -> dict:
+        gt_poses_tum: str | None = None, colmap: bool = True, bundle: dict | None = None,
+        colmap_seeds: tuple[int, ...] = (0,)) -> dict:
     frames = read_frames(path, intrinsics=intrinsics, stride=stride, max_frames=max_frames, gt_poses_tum=gt_poses_tum)
     gt = frames.gt_world_from_cam
     if gt is None:
@@ -91,13 +96,27 @@ def run(path: str, *, stride: int = 1, max_frames: int | None = None, intrinsics
         out["ours"]["bundle_s"] = round(scene.timings["bundle"], 2)
     if colmap:
         set_colmap_log("none")
-        with tempfile.TemporaryDirectory(prefix="bench-colmap-") as work:
-            t = time.perf_counter()
-            sfm = run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1))
-            seconds = time.perf_counter() - t
-        out["colmap"] = _errors(sfm.world_from_cam, gt) | {"seconds": seconds, "registered": sfm.num_registered,
-                                                           "stages": {k: round(v, 2) for k, v in sfm.timings.items()}}
+        runs = []
+        for seed in colmap_seeds:
+            with tempfile.TemporaryDirectory(prefix="bench-colmap-") as work:
+                t = time.perf_counter()
+                sfm = run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1), seed=seed)
+                seconds = time.perf_counter() - t
+            runs.append(_errors(sfm.world_from_cam, gt) | {
+                "seed": seed, "seconds": seconds, "registered": sfm.num_registered,
+                "stages": {k: round(v, 2) for k, v in sfm.timings.items()}})
+        out["colmap"] = median_run(runs)
+        if len(runs) > 1:
+            out["colmap_runs"] = runs
     return out
+
+
+def median_run(runs: list[dict]) -> dict:
+    """The run of median ATE (the lower middle one of an even count): COLMAP's incremental mapper depends on its
+    seed and, with more than one thread, on the order its threads finish; a run now and then breaks (the first 60
+    HoloLens frames: 0.024 m with seed 0, 0.87 m with seed 1), so one run is not its figure."""
+    ate = [r["ate"] if np.isfinite(r["ate"]) else np.inf for r in runs]
+    return runs[int(np.argsort(ate, kind="stable")[(len(runs) - 1) // 2])]
 
 
 def table(result: dict) -> str:
@@ -106,6 +125,8 @@ def table(result: dict) -> str:
     for name in ("ours", "ours_no_bundle", "ours_variant", "colmap"):
         if name in result:
             r = result[name]
+            if name == "colmap" and "colmap_runs" in result:
+                name = f"colmap (median of {len(result['colmap_runs'])})"
             rows.append(f"{name:16s} {r['ate']:8.4f} {r['rel_rot_deg_median']:8.3f} {r['rel_tdir_deg_median']:9.2f} "
                         f"{r['frames']:7d} {r['seconds']:8.1f}")
     return "\n".join(rows)
@@ -121,10 +142,13 @@ def main(argv=None) -> None:
     p.add_argument("--no-colmap", action="store_true")
     p.add_argument("--bundle", action="append", default=[], metavar="KEY=VALUE",
                    help="also fuse with this BundleOptions field changed (repeatable): the ours_variant row")
+    p.add_argument("--colmap-seeds", default="0", metavar="S[,S...]",
+                   help="run COLMAP once per seed; its row is the run of median ATE, every run in colmap_runs")
     p.add_argument("--json")
     args = p.parse_args(argv)
     result = run(args.input, stride=args.stride, max_frames=args.max_frames, intrinsics=args.intrinsics,
-                 gt_poses_tum=args.gt_poses_tum, colmap=not args.no_colmap, bundle=bundle_changes(args.bundle))
+                 gt_poses_tum=args.gt_poses_tum, colmap=not args.no_colmap, bundle=bundle_changes(args.bundle),
+                 colmap_seeds=tuple(int(v) for v in args.colmap_seeds.split(",")))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1, default=str))
     print(json.dumps(result, indent=1, default=str))
