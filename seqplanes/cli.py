@@ -492,6 +492,9 @@ def _add_reconstruct(sub) -> None:
     p.add_argument("--colmap", action="store_true", help="also run COLMAP (pycolmap, SIFT on CPU, same fixed K) and "
                    "compare its poses with ours and with ground truth")
     p.add_argument("--colmap-model", metavar="DIR", help="compare with an existing COLMAP model instead of running it")
+    p.add_argument("--colmap-runs", type=int, default=3, metavar="N",
+                   help="with --colmap: run COLMAP's mapper N times (seeds 0 .. N-1) on the same features and report "
+                   "the run most like the others, and whether they agree (default 3; one run now and then breaks)")
     p.add_argument("--poses", choices=("auto", "network", "keypoints"),
                    help="pair poses: auto (default) verifies the network's pose of every pair against SIFT keypoint "
                    "matches and takes the keypoint pose where the rule of docs/architecture.md trusts it; network "
@@ -739,8 +742,22 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
             if "vs_gt" in col:
                 lines.append("  " + _pose_line("COLMAP vs ground truth", col["vs_gt"], "m"))
             lines.append("  " + _pose_line("COLMAP vs ours", col["vs_ours"], "(our units)"))
+            if "runs" in col:
+                lines.append(_colmap_runs_line(col))
     lines.append("  wrote " + ", ".join(str(p) for p in paths.values()))
     return "\n".join(lines)
+
+
+def _colmap_runs_line(col: dict) -> str:
+    """How COLMAP's runs with different seeds agree (``eval.trajectory.colmap_report``)."""
+    seeds = ", ".join(str(r["seed"]) for r in col["runs"])
+    line = (f"  COLMAP's mapper with seeds {seeds}: the run of seed {col['seed']} is shown (the one most like the "
+            f"others); they differ by up to {100 * col['runs_disagreement']:.1f}% of its path")
+    if not col["consistent"]:
+        ours = ", ".join(f"seed {r['seed']} {r['ate_vs_ours']:.3g}" for r in col["runs"])
+        line += (f"\n  warning: COLMAP's runs disagree, so COLMAP is no reliable reference on these frames (its ATE "
+                 f"against ours, our units: {ours})")
+    return line
 
 
 def _cmd_reconstruct(args) -> int:
@@ -750,6 +767,8 @@ def _cmd_reconstruct(args) -> int:
     from seqplanes.io.rerun_log import display_available
 
     t_start = time.perf_counter()
+    if args.colmap_runs < 1:
+        raise InputError(f"--colmap-runs must be at least 1, got {args.colmap_runs}")
     set_threads(args.threads)
     paths = _output_paths(args)
     options = _reconstruct_options(args, args.poses or ("network" if args.oracle else None))
@@ -759,7 +778,8 @@ def _cmd_reconstruct(args) -> int:
         args.input, paths, options=options, weights=args.weights, oracle=args.oracle,
         input_size=parse_size(args.size) if args.size else None, intrinsics=args.intrinsics, fov_deg=args.fov,
         stride=args.stride, max_frames=args.max_frames, fps=args.fps, gt_poses_tum=args.gt_poses_tum,
-        colmap=args.colmap, colmap_model=args.colmap_model, spawn_viewer=spawn, progress=progress_factory(args.quiet))
+        colmap=args.colmap, colmap_model=args.colmap_model, colmap_runs=args.colmap_runs, spawn_viewer=spawn,
+        progress=progress_factory(args.quiet))
     _print_summary(args, scene, paths, t_start, spawned=spawn)
     return 0
 

@@ -38,6 +38,11 @@ from seqplanes.pipeline import ReconstructOptions, fuse, predict, texture
 from seqplanes.progress import Progress, no_progress
 from seqplanes.types import Frames, Scene
 
+# COLMAP's mapper runs this many times (seeds 0, 1, 2) in a COLMAP check: one run now and then breaks (the first 60
+# HoloLens frames: 0.024 m with seed 0, 0.87 and 0.20 m with seeds 1 and 2), and three show which run the others
+# back and whether COLMAP is a reference at all on the frames (docs/architecture.md, "COLMAP's mapper on our matches")
+COLMAP_RUNS = 3
+
 
 def load_predictor(weights: str | os.PathLike | None = None, *, input_size: tuple[int, int] | None = None,
                    oracle_frames: Frames | None = None, theta: float | None = None, device: str | None = None):
@@ -62,11 +67,14 @@ def load_predictor(weights: str | os.PathLike | None = None, *, input_size: tupl
 
 
 def report(scene: Scene, frames: Frames | None = None, *, colmap: bool = False,
-           colmap_model: str | os.PathLike | None = None, progress: Progress | None = None) -> Scene:
+           colmap_model: str | os.PathLike | None = None, progress: Progress | None = None,
+           colmap_runs: int = COLMAP_RUNS) -> Scene:
     """``scene`` with its pose errors against its ground truth (when the input had it) and, with ``colmap``
     (run COLMAP's incremental SfM on the frames) or ``colmap_model`` (an existing model), COLMAP's registration and
     its trajectory against ours and the ground truth, in ``scene.report`` (``pose_errors``, ``colmap``) and the time
-    taken in ``scene.timings["colmap"]``. A COLMAP failure is reported in ``report.colmap["error"]``, not raised."""
+    taken in ``scene.timings["colmap"]``. COLMAP's mapper runs ``colmap_runs`` times (seeds 0, 1, ...) on the same
+    features and matches and the run most like the others is reported, with whether they agree
+    (``eval.trajectory.colmap_report``). A COLMAP failure is reported in ``report.colmap["error"]``, not raised."""
     from seqplanes.eval.trajectory import compare_trajectories
 
     changes, timings = {}, dict(scene.timings)
@@ -76,12 +84,12 @@ def report(scene: Scene, frames: Frames | None = None, *, colmap: bool = False,
         if frames is None:
             raise ValueError("report: comparing with COLMAP needs the frames")
         t = time.perf_counter()
-        changes["colmap"] = _colmap_comparison(scene, frames, colmap_model, progress)
+        changes["colmap"] = _colmap_comparison(scene, frames, colmap_model, progress, colmap_runs)
         timings["colmap"] = time.perf_counter() - t
     return dataclasses.replace(scene, report=scene.report.replace(**changes), timings=timings)
 
 
-def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dict:
+def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress, runs: int = 1) -> dict:
     from seqplanes.eval.trajectory import colmap_report
     from seqplanes.io import colmap as colmap_io
 
@@ -91,7 +99,7 @@ def _colmap_comparison(scene: Scene, frames: Frames, model_dir, progress) -> dic
         with tempfile.TemporaryDirectory(prefix="seqplanes-colmap-") as work:
             try:
                 sfm = colmap_io.run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1),
-                                                 progress=progress)
+                                                 more_seeds=range(1, max(1, int(runs))), progress=progress)
             except (RuntimeError, ValueError) as e:  # COLMAP gives up on some inputs: report, do not fail the run
                 return {"error": str(e)}
     return colmap_report(scene, sfm)
@@ -132,6 +140,7 @@ def reconstruct_folder(
     gt_poses_tum: str | os.PathLike | None = None,
     colmap: bool = False,
     colmap_model: str | os.PathLike | None = None,
+    colmap_runs: int = COLMAP_RUNS,
     spawn_viewer: bool = False,
     progress: Progress | None = None,
 ) -> Scene:
@@ -141,7 +150,8 @@ def reconstruct_folder(
     :class:`ScenePaths` for a recording and a preview too). ``options`` default to
     :class:`~seqplanes.pipeline.ReconstructOptions` (every pair's pose verified by keypoints); with ``oracle`` the
     ground truth of a synthetic sequence predicts (its poses are exact, so the default options take the network's,
-    i.e. the oracle's, poses). ``colmap`` / ``colmap_model``: compare with COLMAP (:func:`report`). The planes are
+    i.e. the oracle's, poses). ``colmap`` / ``colmap_model``: compare with COLMAP (:func:`report`; its
+    mapper run ``colmap_runs`` times). The planes are
     textured from the frames before anything is written (``options.texture``, :func:`~seqplanes.pipeline.texture`).
     A video's frames are chosen by content unless ``stride`` (every S-th decoded frame) or ``fps`` is given
     (``io.video.read_video``); ``max_frames`` caps them in every case. Returns the scene as written.
@@ -162,7 +172,7 @@ def reconstruct_folder(
         try:
             return _reconstruct_frames(frames, paths, options=options, weights=weights, input_size=input_size,
                                        oracle=oracle, colmap=colmap, colmap_model=colmap_model,
-                                       spawn_viewer=spawn_viewer, progress=progress,
+                                       colmap_runs=colmap_runs, spawn_viewer=spawn_viewer, progress=progress,
                                        run={"input": str(input), "stride": stride, "max_frames": max_frames},
                                        t_start=t_start)
         finally:
@@ -172,7 +182,7 @@ def reconstruct_folder(
 
 
 def _reconstruct_frames(frames: Frames, paths: ScenePaths, *, options, weights, input_size, oracle, colmap,
-                        colmap_model, spawn_viewer, progress, run: dict, t_start: float) -> Scene:
+                        colmap_model, colmap_runs, spawn_viewer, progress, run: dict, t_start: float) -> Scene:
     """The part of :func:`reconstruct_folder` after the frames are read: K where none was given, predict, fuse,
     compare, texture, write."""
     t_read = time.perf_counter() - t_start
@@ -196,7 +206,8 @@ def _reconstruct_frames(frames: Frames, paths: ScenePaths, *, options, weights, 
     timings = {"reading": t_read} | ({"calibration": t_calibration} if estimate is not None else {})
     scene = dataclasses.replace(scene, timings=dict(scene.timings) | timings, report=made,
                                 frame_sources=frames.sources)
-    scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress)
+    scene = report(scene, frames, colmap=colmap, colmap_model=colmap_model, progress=progress,
+                   colmap_runs=colmap_runs)
     scene = texture(scene, frames, options.texture, progress)
     return write_all(scene, frames, paths, predictions=predictions if paths.predictions else None,
                      spawn_viewer=spawn_viewer, progress=progress)

@@ -337,6 +337,8 @@ CASES = [
          lambda i, t, o: ["reconstruct", str(bare(i, t)), "--oracle", "--intrinsics", str(_fifo(t / "K.txt")), "-o",
                           str(o / "s.glb"), "-q"], ("K.txt", "not a regular file")),
     Case("reconstruct-threads-negative", "traceback", _rec(_seq, "--threads", "-1"), ("--threads", ">= 1")),
+    Case("reconstruct-colmap-runs-zero", "traceback", _rec(_seq, "--colmap", "--colmap-runs", "0"),
+         ("--colmap-runs", "at least 1")),
     Case("bench-threads-zero", "traceback",
          lambda i, t, o: ["bench", "--presets", "tiny", "--sizes", "64x64", "--threads", "0", "-q"],
          ("--threads",), patch=_NO_BENCH),

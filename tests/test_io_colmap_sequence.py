@@ -100,3 +100,72 @@ def test_align_sim3_poses_fixes_the_roll_of_collinear_centres():
     est2 = geometry.apply_sim3_to_poses(s, R, t, ref2)
     np.testing.assert_allclose(geometry.apply_sim3_to_poses(*geometry.align_sim3_poses(est2, ref2), est2), ref2,
                                atol=1e-9)
+
+
+def test_colmap_runs_of_other_seeds_agree_on_a_textured_sequence(tmp_path):
+    scene, frames = room(n_frames=6, width=256, height=192, textured=True)
+    sfm = colmap.run_sequence_sfm(frames, tmp_path / "work", more_seeds=(1, 2))
+    assert sfm.seed == 0 and [r.seed for r in sfm.other_runs] == [1, 2]
+    assert all(r.num_registered == 6 for r in sfm.other_runs)
+    assert (tmp_path / "work" / "sparse_seed2").is_dir()
+    assert "colmap_mapping_other_seeds" in sfm.timings and "colmap_features" in sfm.timings
+    report = colmap_report(scene, sfm)
+    assert [r["seed"] for r in report["runs"]] == [0, 1, 2]
+    assert report["consistent"] and report["runs_disagreement"] < 0.01
+    assert all(r["ate_vs_gt"] < 0.01 for r in report["runs"])
+    assert report["vs_gt"]["ate"] < 0.01
+
+
+def _sfm(world_from_cam, seed):
+    n = len(world_from_cam)
+    return colmap.SequenceSfM(names=tuple(f"{i}.png" for i in range(n)), world_from_cam=world_from_cam,
+                              registered=np.isfinite(world_from_cam).all(axis=(1, 2)), camera_params=(),
+                              num_points=0, mean_reprojection_error_px=float("nan"), num_models=1, timings={},
+                              seed=seed)
+
+
+def _walk(n=12, seed=0):
+    rng = np.random.default_rng(seed)
+    centres = np.cumsum(rng.normal(scale=0.1, size=(n, 3)) + [0.1, 0, 0], axis=0)
+    return np.stack([geometry.make_pose(geometry.so3_exp(rng.normal(scale=0.05, size=3)), c) for c in centres])
+
+
+def test_colmap_report_flags_runs_that_disagree():
+    from dataclasses import replace
+
+    scene, _ = room(n_frames=2)
+    W = _walk()
+    scene = replace(scene, names=tuple(f"{i}.png" for i in range(len(W))), world_from_cam=W, gt_world_from_cam=W)
+    similar = geometry.make_pose(geometry.so3_exp(np.array([0.3, -0.2, 0.1])), np.array([1.0, 2.0, 3.0]))
+    moved = similar @ W  # the same trajectory in another world frame, scaled below
+    moved[:, :3, 3] *= 2.5
+    broken = W.copy()
+    broken[6:, :3, 3] = W[6, :3, 3] + 4.0 * (W[6:, :3, 3] - W[6, :3, 3])  # the scale jumps halfway
+    good = colmap_report(scene, replace(_sfm(moved, 0), other_runs=(_sfm(W, 1),)))
+    assert good["consistent"] and good["runs_disagreement"] < 1e-6
+    bad = colmap_report(scene, replace(_sfm(broken, 0), other_runs=(_sfm(moved, 1), _sfm(W, 2))))
+    assert not bad["consistent"] and bad["runs_disagreement"] > 0.2
+    assert bad["seed"] in (1, 2)  # the two that agree outvote the broken run, which is the first one here
+    assert bad["vs_gt"]["ate"] < 1e-6
+    assert [r["seed"] for r in bad["runs"]] == [0, 1, 2] and bad["runs"][0]["ate_vs_gt"] > 0.05
+
+
+def test_run_disagreement_needs_three_common_frames():
+    from seqplanes.eval.trajectory import run_disagreement
+
+    W = _walk()
+    assert run_disagreement(W, W) < 1e-9
+    few = np.full_like(W, np.nan)
+    few[:2] = W[:2]
+    assert run_disagreement(few, W) == float("inf")
+
+
+def test_colmap_runs_line_warns_when_the_runs_disagree():
+    from seqplanes.cli import _colmap_runs_line
+
+    col = {"seed": 2, "runs_disagreement": 0.31, "consistent": False,
+           "runs": [{"seed": 0, "ate_vs_ours": 0.9}, {"seed": 1, "ate_vs_ours": 0.02}, {"seed": 2, "ate_vs_ours": 0.2}]}
+    text = _colmap_runs_line(col)
+    assert "seeds 0, 1, 2" in text and "seed 2 is shown" in text and "31.0%" in text
+    assert "no reliable reference" in text and "seed 1 0.02" in text
+    assert "warning" not in _colmap_runs_line(col | {"consistent": True, "runs_disagreement": 0.01})

@@ -177,6 +177,9 @@ def test_colmap_on_the_real_frames(random_weights, tmp_path, capsys):
     # COLMAP on real frames ~1 s apart: relative rotations within a degree of the motion capture
     assert col["vs_gt"]["rel_rot_deg_median"] < 1.0, col["vs_gt"]
     assert "COLMAP vs ground truth" in stdout
+    # the mapper ran three times (seeds 0, 1, 2) on the same features; the summary says how they agree
+    assert [r["seed"] for r in col["runs"]] == [0, 1, 2] and col["seed"] in (0, 1, 2)
+    assert isinstance(col["consistent"], bool) and "COLMAP's mapper with seeds 0, 1, 2" in stdout
 
 
 # ------------------------------------------------------------------------------------------------

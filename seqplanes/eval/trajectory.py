@@ -68,8 +68,26 @@ def compare_trajectories(est_world_from_cam: np.ndarray, ref_world_from_cam: np.
     }
 
 
-def colmap_report(scene: Scene, sfm: SequenceSfM) -> dict:
-    """COLMAP against ground truth (when the scene has it) and against our poses, plus what it registered."""
+# COLMAP's runs with different seeds agree on a working input to ~1% of the path (HoloLens windows: 0.018-0.020 m
+# against the ground truth over ~1 m of path); a broken run is off by tens of percent (0.2-0.9 m)
+RUNS_AGREE = 0.05
+
+
+def run_disagreement(a: np.ndarray, b: np.ndarray) -> float:
+    """How far trajectory ``a [n, 4, 4]`` is from ``b`` (NaN rows: frame missing) as a share of ``b``'s size: the
+    ATE of ``a`` aligned onto ``b`` (Sim(3)) over the RMS distance of ``b``'s camera centres from their centroid, on
+    the frames both have; inf with fewer than 3 of them (or a trajectory that does not move)."""
+    both = np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=(1, 2))
+    if both.sum() < 3:
+        return float("inf")
+    centres = b[both, :3, 3]
+    size = float(np.sqrt(np.mean(np.sum((centres - centres.mean(axis=0)) ** 2, axis=1))))
+    errors = compare_trajectories(a, b, metric=False)
+    return float(errors["ate"] / size) if size > 0 else float("inf")
+
+
+def _run_report(scene: Scene, sfm: SequenceSfM) -> dict:
+    """One COLMAP run against ours and against the ground truth (when the scene has it)."""
     report = {
         "registered": sfm.num_registered,
         "frames": len(sfm.names),
@@ -86,3 +104,36 @@ def colmap_report(scene: Scene, sfm: SequenceSfM) -> dict:
     if scene.gt_world_from_cam is not None:
         report["vs_gt"] = compare_trajectories(sfm.world_from_cam, scene.gt_world_from_cam, metric=False)
     return report
+
+
+def colmap_report(scene: Scene, sfm: SequenceSfM) -> dict:
+    """COLMAP against ground truth (when the scene has it) and against our poses, plus what it registered.
+
+    With runs of other seeds (``sfm.other_runs``) the report is of the run most like the others (the least sum of
+    :func:`run_disagreement` both ways), with ``seed`` (its seed), ``runs`` (each run's seed, frames registered,
+    ATE against ours and the ground truth), ``runs_disagreement`` (the largest disagreement of the reported run with
+    another) and ``consistent`` (that disagreement at most ``RUNS_AGREE``: where it is not, COLMAP is no reliable
+    reference on these frames)."""
+    runs = (sfm, *sfm.other_runs)
+    if len(runs) == 1:
+        return _run_report(scene, sfm) | ({"seed": sfm.seed} if sfm.seed is not None else {})
+    d = np.array([[0.0 if i == j else 0.5 * (run_disagreement(a.world_from_cam, b.world_from_cam)
+                                             + run_disagreement(b.world_from_cam, a.world_from_cam))
+                   for j, b in enumerate(runs)] for i, a in enumerate(runs)])
+    chosen = int(np.argmin(np.where(np.isfinite(d), d, 1e9).sum(axis=1)))
+    report = _run_report(scene, runs[chosen])
+    report["timings"] = dict(sfm.timings)  # the whole job's: features, matching and every mapping
+    spread = float(np.max(np.delete(d[chosen], chosen)))
+    report |= {"seed": runs[chosen].seed, "runs_disagreement": spread, "consistent": bool(spread <= RUNS_AGREE),
+               "runs": [_run_summary(scene, r) for r in runs]}
+    return report
+
+
+def _run_summary(scene: Scene, sfm: SequenceSfM) -> dict:
+    """A run's seed, frames registered and ATE against ours (and the ground truth) for ``colmap_report``'s ``runs``."""
+    def ate(reference: np.ndarray) -> float:
+        errors = compare_trajectories(sfm.world_from_cam, reference, metric=False)
+        return float(errors["ate"]) if errors else float("nan")
+
+    out = {"seed": sfm.seed, "registered": sfm.num_registered, "ate_vs_ours": ate(scene.world_from_cam)}
+    return out | ({"ate_vs_gt": ate(scene.gt_world_from_cam)} if scene.gt_world_from_cam is not None else {})

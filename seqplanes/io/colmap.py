@@ -10,7 +10,8 @@ seqplanes and ``K`` passes through unchanged as a ``PINHOLE`` camera.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +47,11 @@ class SequenceSfM:
     num_models: int
     timings: dict  # stage -> seconds
     model_dir: str | None = None  # where the model was read from (``--colmap-model``), else None
+    seed: int | None = None  # the mapper's random seed (None: a model read from disk)
+    # the mapper run again with other seeds on the same features and matches (run_sequence_sfm's more_seeds): its
+    # result depends on the seed, and now and then one run breaks (docs/architecture.md, "COLMAP's mapper on our
+    # matches"), so the runs are compared (eval.trajectory.colmap_report)
+    other_runs: tuple[SequenceSfM, ...] = ()
 
     @property
     def num_registered(self) -> int:
@@ -70,7 +76,8 @@ def _poses_of(rec, names) -> tuple[np.ndarray, np.ndarray]:
     return poses, registered
 
 
-def _sfm_result(rec, names, num_models: int, timings: dict, model_dir: str | None) -> SequenceSfM:
+def _sfm_result(rec, names, num_models: int, timings: dict, model_dir: str | None,
+                seed: int | None = None) -> SequenceSfM:
     poses, registered = _poses_of(rec, names)
     camera_ids = {rec.images[i].camera_id for i in rec.reg_image_ids()} if rec.num_reg_images() else set()
     params = tuple(float(v) for v in rec.cameras[min(camera_ids)].params) if camera_ids else ()
@@ -78,7 +85,15 @@ def _sfm_result(rec, names, num_models: int, timings: dict, model_dir: str | Non
         names=tuple(names), world_from_cam=poses, registered=registered, camera_params=params,
         num_points=int(rec.num_points3D()),
         mean_reprojection_error_px=float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan"),
-        num_models=num_models, timings=timings, model_dir=model_dir,
+        num_models=num_models, timings=timings, model_dir=model_dir, seed=seed,
+    )
+
+
+def _no_model(names, timings: dict, seed: int | None) -> SequenceSfM:
+    return SequenceSfM(
+        names=tuple(names), world_from_cam=np.full((len(names), 4, 4), np.nan), registered=np.zeros(len(names), bool),
+        camera_params=(), num_points=0, mean_reprojection_error_px=float("nan"), num_models=0, timings=timings,
+        seed=seed,
     )
 
 
@@ -90,13 +105,17 @@ def run_sequence_sfm(
     max_features: int = 4096,
     num_threads: int = 1,
     seed: int = 0,
+    more_seeds: Sequence[int] = (),
     progress: Progress | None = None,
 ) -> SequenceSfM:
     """COLMAP on ``frames`` with their fixed ``K`` (PINHOLE): SIFT on CPU, sequential matching (each frame with
-    the next ``overlap``), incremental mapping with focal length and principal point held fixed.
+    the next ``overlap``), incremental mapping with focal length and principal point held fixed, its random seed
+    ``seed``; then the mapping again on the same features and matches once per seed of ``more_seeds``
+    (``SequenceSfM.other_runs``).
 
-    ``work_dir`` receives the database and the model (``work_dir/sparse/<k>``); images that live in one folder on
-    disk are read in place, in-memory frames are written to ``work_dir/images`` first.
+    ``work_dir`` receives the database and the model (``work_dir/sparse/<k>``; another seed's in
+    ``work_dir/sparse_seed<s>/<k>``); images that live in one folder on disk are read in place, in-memory frames are
+    written to ``work_dir/images`` first.
     """
     pycolmap = import_pycolmap()
 
@@ -137,35 +156,42 @@ def run_sequence_sfm(
     mapping.mapper.abs_pose_refine_focal_length = False
     mapping.mapper.abs_pose_refine_extra_params = False
     mapping.num_threads = num_threads
-    mapping.random_seed = seed
     # short sequences are the point of the check: accept a model of 3+ frames (the default asks for 10)
     mapping.min_model_size = min(3, len(names))
-    pycolmap.set_random_seed(seed)
     timings["colmap_prepare"] = time.perf_counter() - t0
-    models: dict = {}
-    for stage in progress(("features", "matching", "mapping"), desc="colmap", total=3):
+    seeds = [int(seed), *(int(s) for s in more_seeds if int(s) != int(seed))]
+    stages = ("features", "matching", *(("mapping", s) for s in seeds))
+    runs = []
+    for stage in progress(stages, desc="colmap", total=len(stages)):
         t = time.perf_counter()
         if stage == "features":
             pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                                       reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+            timings["colmap_features"] = time.perf_counter() - t
         elif stage == "matching":
             pairing = pycolmap.SequentialPairingOptions()
             pairing.overlap = max(1, int(overlap))
             pairing.loop_detection = False
             pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
                                       device=pycolmap.Device.cpu)
+            timings["colmap_matching"] = time.perf_counter() - t
         else:
-            (work / "sparse").mkdir(exist_ok=True)
-            models = pycolmap.incremental_mapping(database, image_dir, work / "sparse", options=mapping)
-        timings[f"colmap_{stage}"] = time.perf_counter() - t
-    if not models:
-        return SequenceSfM(
-            names=tuple(names), world_from_cam=np.full((len(names), 4, 4), np.nan),
-            registered=np.zeros(len(names), bool),
-            camera_params=(), num_points=0, mean_reprojection_error_px=float("nan"), num_models=0, timings=timings,
-        )
-    best = max(models.values(), key=lambda r: r.num_reg_images())
-    return _sfm_result(best, names, len(models), timings, None)
+            run_seed = stage[1]
+            mapping.random_seed = run_seed
+            pycolmap.set_random_seed(run_seed)
+            out = work / ("sparse" if run_seed == seeds[0] else f"sparse_seed{run_seed}")
+            out.mkdir(exist_ok=True)
+            models = pycolmap.incremental_mapping(database, image_dir, out, options=mapping)
+            run_timings = {"colmap_mapping": time.perf_counter() - t}
+            if not runs:  # the first run's timings are the whole job's
+                run_timings = timings | run_timings
+            runs.append(_sfm_result(max(models.values(), key=lambda r: r.num_reg_images()), names, len(models),
+                                    run_timings, None, run_seed) if models else _no_model(names, run_timings, run_seed))
+    first, *others = runs
+    if others:
+        first = replace(first, timings=first.timings | {
+            "colmap_mapping_other_seeds": sum(r.timings["colmap_mapping"] for r in others)}, other_runs=tuple(others))
+    return first
 
 
 def read_sequence_model(model_dir: str | Path, names) -> SequenceSfM:
