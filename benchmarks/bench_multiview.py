@@ -57,6 +57,8 @@ VARIANTS = {
     "offsets-16": dataclasses.replace(BASE, multiview=MultiviewOptions(offsets=(1, 2, 3, 4, 6, 8, 12, 16))),
     **{f"min-area-{a}": dataclasses.replace(BASE, extent=ExtentOptions(min_area_m2=a))
        for a in (0, 0.05, 0.1, 0.15, 0.2)},
+    **{f"min-area-unscored-{a}": dataclasses.replace(BASE, extent=ExtentOptions(min_area_unscored_m2=a))
+       for a in (0, 0.02, 0.05)},
     "multiview-no-relabel": dataclasses.replace(BASE, multiview=MultiviewOptions(relabel=False)),
     "multiview-network-matches": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False)),
     "multiview-share-only": dataclasses.replace(BASE, multiview=MultiviewOptions(match_deg=180.0, match_offset=100.0)),

@@ -624,7 +624,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         plane_tracks, no_extent = drawable(plane_tracks, carve.emptied if carve is not None else frozenset())
     small_dropped = None
     if "multiview" in extra and options.extent.min_area_m2 > 0:  # fragments the pixels left too small to trust
-        plane_tracks, small_dropped = drop_small(plane_tracks, summaries, options.extent.min_area_m2)
+        plane_tracks, small_dropped = drop_small(plane_tracks, summaries, options.extent.min_area_m2,
+                                                 options.extent.min_area_unscored_m2)
     coplanar_joined = None
     if "multiview" in extra and options.merge.join_max_angle_deg > 0:  # one surface's tracks side by side
         with timings.section("extents"):

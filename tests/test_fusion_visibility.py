@@ -207,3 +207,8 @@ def test_small_tracks_are_dropped_only_where_the_pixels_judged_them():
     assert dropped == 1 and [t.observations for t in kept] == [big.observations, unjudged.observations]
     assert [t.track_id for t in kept] == [0, 1]
     assert drop_small([big, small, unjudged], frames, 0.01) == ([big, small, unjudged], 0)
+    # min_area_unscored_m2: a smaller track goes even where nothing judged it; one above it stays
+    kept, dropped = drop_small([big, small, unjudged], frames, 0.1, min_area_unscored_m2=0.06)
+    assert dropped == 2 and [t.observations for t in kept] == [big.observations]
+    kept, dropped = drop_small([big, small, unjudged], frames, 0.1, min_area_unscored_m2=0.04)
+    assert dropped == 1 and [t.observations for t in kept] == [big.observations, unjudged.observations]

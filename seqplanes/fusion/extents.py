@@ -28,11 +28,16 @@ class ExtentOptions:
     # of its frames (fusion.visibility.drop_small): such fragments were mostly wrong surfaces in front of others
     # (docs/architecture.md, "Small tracks"); 0: all kept
     min_area_m2: float = 0.1
+    # ... and one smaller than this (about a 14 cm square: a few of the multi-view search's patches at 2.5 m) is left
+    # out even where no frame of it was scored: HoloLens stride 2 0.756 -> 0.760, 123 -> 118 tracks, stride 10 0.177 ->
+    # 0.172, every other input the same (docs/architecture.md, "Small tracks", session 28); 0: such tracks all kept
+    min_area_unscored_m2: float = 0.02
 
     def __post_init__(self):
         validate.number(self.max_depth_m, "extent option max_depth_m", low=0, low_open=True)
         validate.number(self.simplify_m, "extent option simplify_m", low=0)
         validate.number(self.min_area_m2, "extent option min_area_m2", low=0)
+        validate.number(self.min_area_unscored_m2, "extent option min_area_unscored_m2", low=0)
 
 
 def plane_basis(normal: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

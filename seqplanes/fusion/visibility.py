@@ -177,14 +177,15 @@ def drop_single_frame(merged: Sequence[TrackPlane], summaries: Sequence[FrameSum
     return kept, len(merged) - len(kept)
 
 
-def drop_small(tracks: Sequence[PlaneTrack], summaries: Sequence[FrameSummary], min_area_m2: float
-               ) -> tuple[list[PlaneTrack], int]:
+def drop_small(tracks: Sequence[PlaneTrack], summaries: Sequence[FrameSummary], min_area_m2: float,
+               min_area_unscored_m2: float = 0.0) -> tuple[list[PlaneTrack], int]:
     """The tracks (with their extents, after the carving) without those smaller than ``min_area_m2`` that have an
     observation in a frame the multi-view stage scored: fragments its pixels were compared with and left that small
     were mostly wrong surfaces in front of others (docs/architecture.md). Where no frame was scored (poses too
-    uncertain) nothing judged them, and they stay. ``(kept, dropped)``, the kept renumbered."""
+    uncertain) nothing judged them, and they stay unless smaller than ``min_area_unscored_m2``. ``(kept,
+    dropped)``, the kept renumbered."""
     kept = [t for t in tracks if t.area_m2 >= min_area_m2
-            or not any(_scored(summaries[f]) for f, _ in t.observations)]
+            or (t.area_m2 >= min_area_unscored_m2 and not any(_scored(summaries[f]) for f, _ in t.observations))]
     return [replace(t, track_id=i) for i, t in enumerate(kept)], len(tracks) - len(kept)
 
 
