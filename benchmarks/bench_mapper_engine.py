@@ -7,10 +7,11 @@
 One process: the frames are predicted once with the default options. Then, on those predictions:
 - ``ours``: ``pipeline.fuse`` with the default options, without the frames (so without the multi-view planes,
   which come after the poses and do not change them);
-- ``mapper``: a COLMAP database written from the predictions alone: one PINHOLE camera of the frames' K, each
-  frame's keypoints (those that any verified pair kept as inliers), and as each pair's verified two-view geometry
-  the inlier matches of the keypoint-posed pairs (the matches ``bundle.keypoint_tracks`` joins into tracks), then
-  ``pycolmap.incremental_mapping`` with the intrinsics held, as ``io.colmap.run_sequence_sfm`` runs it;
+- ``mapper``: a COLMAP database written from the predictions alone (``io.colmap.write_match_database``: one PINHOLE
+  camera of the frames' K, each frame's keypoints those that any verified pair kept as inliers, and as each pair's
+  verified two-view geometry the inlier matches of the keypoint-posed pairs, the matches ``bundle.keypoint_tracks``
+  joins into tracks), then ``pycolmap.incremental_mapping`` with the intrinsics held, as
+  ``io.colmap.run_sequence_sfm`` runs it;
 - ``mapper+track pairs``: the same with the track pairs' inlier matches too (``SiftOptions.track_window``).
 Per method: ATE after the Sim(3) alignment on the frames it posed, median rotation and translation-direction errors
 of the adjacent pairs, frames posed, 3D points, seconds (ours: fuse; the mapper: the mapping call).
@@ -34,6 +35,7 @@ from bench_trajectory_colmap import _errors  # noqa: E402
 
 from seqplanes.colmap_runtime import import_pycolmap, set_colmap_log  # noqa: E402
 from seqplanes.features.verify import KEYPOINT_ROTATION_SOURCES  # noqa: E402
+from seqplanes.io.colmap import write_match_database  # noqa: E402
 from seqplanes.io.frames import read_frames  # noqa: E402
 from seqplanes.jobs import load_predictor  # noqa: E402
 from seqplanes.pipeline import ReconstructOptions, fuse, predict  # noqa: E402
@@ -47,53 +49,15 @@ def matched_pairs(predictions: SequencePredictions, track_pairs: bool) -> list:
     return pairs + (list(predictions.track_pairs) if track_pairs else [])
 
 
-def write_database(predictions: SequencePredictions, pairs, path: Path) -> None:
-    """A COLMAP database of the predictions' keypoints and the inlier matches of ``pairs`` as verified geometries."""
-    pycolmap = import_pycolmap()
-    n = predictions.num_frames
-    keypoints: list[dict] = [{} for _ in range(n)]
-
-    def index(frame: int, xy) -> int:
-        return keypoints[frame].setdefault((float(xy[0]), float(xy[1])), len(keypoints[frame]))
-
-    matches = {(p.a, p.b): np.array([(index(p.a, xa), index(p.b, xb)) for xa, xb in
-                                     zip(p.evidence.inliers.xy_a, p.evidence.inliers.xy_b)], np.uint32).reshape(-1, 2)
-               for p in pairs}
-    K = np.asarray(predictions.K, np.float64)
-    db = pycolmap.Database.open(str(path))
-    camera_id = db.write_camera(pycolmap.Camera(model="PINHOLE", width=predictions.width, height=predictions.height,
-                                                params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]))
-    sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
-    rig = pycolmap.Rig()
-    rig.add_ref_sensor(sensor)
-    rig_id = db.write_rig(rig)
-    image_ids = []
-    for i in range(n):
-        image_id = db.write_image(pycolmap.Image(name=predictions.names[i], camera_id=camera_id))
-        frame = pycolmap.Frame()
-        frame.rig_id = rig_id
-        frame.add_data_id(pycolmap.data_t(sensor, image_id))
-        db.write_frame(frame)
-        xy = np.array(list(keypoints[i]), np.float32).reshape(-1, 2)
-        affine = np.tile(np.array([1, 0, 0, 1], np.float32), (len(xy), 1))  # scale 1, no orientation
-        db.write_keypoints(image_id, np.hstack([xy, affine]))
-        image_ids.append(image_id)
-    for (a, b), m in matches.items():
-        db.write_matches(image_ids[a], image_ids[b], m)
-        geometry = pycolmap.TwoViewGeometry()
-        geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
-        geometry.inlier_matches = m
-        db.write_two_view_geometry(image_ids[a], image_ids[b], geometry)
-    db.close()
-
-
 def run_mapper(predictions: SequencePredictions, track_pairs: bool, work: Path) -> dict:
     """COLMAP's incremental mapper on the predictions' matches: ``{world_from_cam [n, 4, 4] (NaN where not
     posed), points, seconds}``."""
     pycolmap = import_pycolmap()
     database = work / "database.db"
     database.unlink(missing_ok=True)
-    write_database(predictions, matched_pairs(predictions, track_pairs), database)
+    write_match_database(database, predictions.K, (predictions.width, predictions.height), predictions.names,
+                         {(p.a, p.b): (p.evidence.inliers.xy_a, p.evidence.inliers.xy_b)
+                          for p in matched_pairs(predictions, track_pairs)})
     options = pycolmap.IncrementalPipelineOptions()
     options.ba_refine_focal_length = options.ba_refine_principal_point = options.ba_refine_extra_params = False
     options.mapper.abs_pose_refine_focal_length = options.mapper.abs_pose_refine_extra_params = False

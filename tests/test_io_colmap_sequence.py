@@ -169,3 +169,22 @@ def test_colmap_runs_line_warns_when_the_runs_disagree():
     assert "seeds 0, 1, 2" in text and "seed 2 is shown" in text and "31.0%" in text
     assert "no reliable reference" in text and "seed 1 0.02" in text
     assert "warning" not in _colmap_runs_line(col | {"consistent": True, "runs_disagreement": 0.01})
+
+
+def test_match_database_is_written_once(tmp_path):
+    import pycolmap
+
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    xy = np.random.default_rng(0).uniform(0, 200, (40, 2))
+    path = tmp_path / "database.db"
+    colmap.write_match_database(path, K, (320, 240), ("a.png", "b.png", "c.png"),
+                                {(0, 1): (xy, xy + 1), (1, 2): (xy + 1, xy + 2)})
+    db = pycolmap.Database.open(str(path))
+    try:
+        assert db.num_images() == 3 and db.num_verified_image_pairs() == 2
+        assert db.num_keypoints_for_image(2) == 40  # frame b's keypoints: the pixels both its pairs use, once
+        np.testing.assert_allclose(db.read_keypoints(2)[:, :2], xy + 1, atol=1e-4)
+    finally:
+        db.close()
+    with pytest.raises(ValueError, match="exists"):
+        colmap.write_match_database(path, K, (320, 240), ("a.png",), {})
