@@ -751,8 +751,10 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
 def _colmap_runs_line(col: dict) -> str:
     """How COLMAP's runs with different seeds agree (``eval.trajectory.colmap_report``)."""
     seeds = ", ".join(str(r["seed"]) for r in col["runs"])
+    spread = col["runs_disagreement"]
     line = (f"  COLMAP's mapper with seeds {seeds}: the run of seed {col['seed']} is shown (the one most like the "
-            f"others); they differ by up to {100 * col['runs_disagreement']:.1f}% of its path")
+            "others); " + (f"they differ by up to {100 * spread:.1f}% of its path" if spread is not None else
+                           "some of them share too few posed frames to be compared"))
     if not col["consistent"]:
         ours = ", ".join(f"seed {r['seed']} {r['ate_vs_ours']:.3g}" for r in col["runs"])
         line += (f"\n  warning: COLMAP's runs disagree, so COLMAP is no reliable reference on these frames (its ATE "

@@ -169,6 +169,21 @@ def test_colmap_runs_line_warns_when_the_runs_disagree():
     assert "seeds 0, 1, 2" in text and "seed 2 is shown" in text and "31.0%" in text
     assert "no reliable reference" in text and "seed 1 0.02" in text
     assert "warning" not in _colmap_runs_line(col | {"consistent": True, "runs_disagreement": 0.01})
+    assert "too few posed frames" in _colmap_runs_line(col | {"runs_disagreement": None})
+
+
+def test_colmap_report_with_a_run_that_posed_nothing():
+    import json
+    from dataclasses import replace
+
+    scene, _ = room(n_frames=2)
+    W = _walk()
+    scene = replace(scene, names=tuple(f"{i}.png" for i in range(len(W))), world_from_cam=W, gt_world_from_cam=None)
+    report = colmap_report(scene, replace(_sfm(W, 0), other_runs=(_sfm(np.full_like(W, np.nan), 1), _sfm(W, 2))))
+    assert report["seed"] in (0, 2) and not report["consistent"] and report["runs_disagreement"] is None
+    assert report["runs"][1]["registered"] == 0
+    json.dumps(report, allow_nan=True)  # scene.json takes it (no infinity)
+    assert "Infinity" not in json.dumps(report)
 
 
 def test_match_database_is_written_once(tmp_path):

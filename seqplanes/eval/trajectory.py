@@ -112,8 +112,8 @@ def colmap_report(scene: Scene, sfm: SequenceSfM) -> dict:
     With runs of other seeds (``sfm.other_runs``) the report is of the run most like the others (the least sum of
     :func:`run_disagreement` both ways), with ``seed`` (its seed), ``runs`` (each run's seed, frames registered,
     ATE against ours and the ground truth), ``runs_disagreement`` (the largest disagreement of the reported run with
-    another) and ``consistent`` (that disagreement at most ``RUNS_AGREE``: where it is not, COLMAP is no reliable
-    reference on these frames)."""
+    another; None where a run shares fewer than 3 posed frames with it) and ``consistent`` (that disagreement at
+    most ``RUNS_AGREE``: where it is not, COLMAP is no reliable reference on these frames)."""
     runs = (sfm, *sfm.other_runs)
     if len(runs) == 1:
         return _run_report(scene, sfm) | ({"seed": sfm.seed} if sfm.seed is not None else {})
@@ -123,9 +123,9 @@ def colmap_report(scene: Scene, sfm: SequenceSfM) -> dict:
     chosen = int(np.argmin(np.where(np.isfinite(d), d, 1e9).sum(axis=1)))
     report = _run_report(scene, runs[chosen])
     report["timings"] = dict(sfm.timings)  # the whole job's: features, matching and every mapping
-    spread = float(np.max(np.delete(d[chosen], chosen)))
-    report |= {"seed": runs[chosen].seed, "runs_disagreement": spread, "consistent": bool(spread <= RUNS_AGREE),
-               "runs": [_run_summary(scene, r) for r in runs]}
+    spread = float(np.max(np.delete(d[chosen], chosen)))  # inf: a run posed fewer than 3 of the frames it did
+    report |= {"seed": runs[chosen].seed, "runs_disagreement": spread if np.isfinite(spread) else None,
+               "consistent": bool(spread <= RUNS_AGREE), "runs": [_run_summary(scene, r) for r in runs]}
     return report
 
 
