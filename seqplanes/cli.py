@@ -751,10 +751,13 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
 def _colmap_runs_line(col: dict) -> str:
     """How COLMAP's runs with different seeds agree (``eval.trajectory.colmap_report``)."""
     seeds = ", ".join(str(r["seed"]) for r in col["runs"])
+    if max(r["registered"] for r in col["runs"]) < 3:
+        return f"  COLMAP's mapper with seeds {seeds}: no run posed 3 frames or more"
     spread = col["runs_disagreement"]
     line = (f"  COLMAP's mapper with seeds {seeds}: the run of seed {col['seed']} is shown (the one most like the "
-            "others); " + (f"they differ by up to {100 * spread:.1f}% of its path" if spread is not None else
-                           "some of them share too few posed frames to be compared"))
+            "others); " + ("some of them share too few posed frames to be compared" if spread is None else
+                           "they differ by under 0.1% of its path" if spread < 0.001 else
+                           f"they differ by up to {100 * spread:.1f}% of its path"))
     if not col["consistent"]:
         ours = ", ".join(f"seed {r['seed']} {r['ate_vs_ours']:.3g}" for r in col["runs"])
         line += (f"\n  warning: COLMAP's runs disagree, so COLMAP is no reliable reference on these frames (its ATE "

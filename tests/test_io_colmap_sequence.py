@@ -164,12 +164,17 @@ def test_colmap_runs_line_warns_when_the_runs_disagree():
     from seqplanes.cli import _colmap_runs_line
 
     col = {"seed": 2, "runs_disagreement": 0.31, "consistent": False,
-           "runs": [{"seed": 0, "ate_vs_ours": 0.9}, {"seed": 1, "ate_vs_ours": 0.02}, {"seed": 2, "ate_vs_ours": 0.2}]}
+           "runs": [{"seed": 0, "registered": 9, "ate_vs_ours": 0.9}, {"seed": 1, "registered": 9, "ate_vs_ours": 0.02},
+                    {"seed": 2, "registered": 9, "ate_vs_ours": 0.2}]}
     text = _colmap_runs_line(col)
     assert "seeds 0, 1, 2" in text and "seed 2 is shown" in text and "31.0%" in text
     assert "no reliable reference" in text and "seed 1 0.02" in text
     assert "warning" not in _colmap_runs_line(col | {"consistent": True, "runs_disagreement": 0.01})
     assert "too few posed frames" in _colmap_runs_line(col | {"runs_disagreement": None})
+    assert "under 0.1%" in _colmap_runs_line(col | {"consistent": True, "runs_disagreement": 0.0004})
+    nothing = [dict(r, registered=0, ate_vs_ours=float("nan")) for r in col["runs"]]
+    assert _colmap_runs_line(col | {"runs": nothing, "runs_disagreement": None}) == (
+        "  COLMAP's mapper with seeds 0, 1, 2: no run posed 3 frames or more")
 
 
 def test_colmap_report_with_a_run_that_posed_nothing():
