@@ -9,12 +9,13 @@ options, and ``fuse`` again on the same predictions with ``bundle.enabled = Fals
 bundle adjustment), and with ``--bundle`` once more with those ``BundleOptions`` changed (``ours_variant``, e.g.
 ``--bundle gauge=farthest --bundle function_tolerance=1e-6``: docs/architecture.md "The gauge of the solves");
 COLMAP is ``io.colmap.run_sequence_sfm`` (what ``reconstruct --colmap`` runs: SIFT on CPU, sequential matching,
-incremental mapping, K fixed), once per ``--colmap-seeds`` seed: its row is the run of median ATE, every run in
-``colmap_runs`` (a run now and then breaks: docs/architecture.md, "COLMAP's own spread"). Per method: ATE after
-the Sim(3) alignment (metres of the ground truth), median rotation and translation-direction errors of the
-adjacent pairs, frames posed, seconds. Ours' seconds are predict + fuse (no file writing); without the bundle
-adjustment, predict + that fuse. Where our time goes: the stage timings of the default run. A shared machine is
-noisy: compare within one run.
+incremental mapping, K fixed), its mapping once per ``--colmap-seeds`` seed on the same features and matches (a
+run's seconds: those and its mapping): its row is the run of median ATE, every run in ``colmap_runs`` (a run now
+and then breaks: docs/architecture.md, "COLMAP's mapper on our matches"). Per method: ATE after the Sim(3)
+alignment (metres of the ground truth), median rotation and translation-direction errors of the adjacent pairs,
+frames posed, seconds. Ours' seconds are predict + fuse (no file writing); without the bundle adjustment, predict +
+that fuse. Where our time goes: the stage timings of the default run. A shared machine is noisy: compare within one
+run.
 """
 
 from __future__ import annotations
@@ -96,15 +97,14 @@ def run(path: str, *, stride: int = 1, max_frames: int | None = None, intrinsics
         out["ours"]["bundle_s"] = round(scene.timings["bundle"], 2)
     if colmap:
         set_colmap_log("none")
-        runs = []
-        for seed in colmap_seeds:
-            with tempfile.TemporaryDirectory(prefix="bench-colmap-") as work:
-                t = time.perf_counter()
-                sfm = run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1), seed=seed)
-                seconds = time.perf_counter() - t
-            runs.append(_errors(sfm.world_from_cam, gt) | {
-                "seed": seed, "seconds": seconds, "registered": sfm.num_registered,
-                "stages": {k: round(v, 2) for k, v in sfm.timings.items()}})
+        with tempfile.TemporaryDirectory(prefix="bench-colmap-") as work:
+            # the features and matches once, the mapping once per seed (run_sequence_sfm's more_seeds)
+            first = run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1), seed=colmap_seeds[0],
+                                     more_seeds=colmap_seeds[1:])
+        shared = first.timings.get("colmap_features", 0.0) + first.timings.get("colmap_matching", 0.0)
+        runs = [_errors(sfm.world_from_cam, gt) | {
+            "seed": sfm.seed, "seconds": shared + sfm.timings["colmap_mapping"], "registered": sfm.num_registered,
+            "stages": {k: round(v, 2) for k, v in sfm.timings.items()}} for sfm in (first, *first.other_runs)]
         out["colmap"] = median_run(runs)
         if len(runs) > 1:
             out["colmap_runs"] = runs

@@ -2,9 +2,10 @@
 
 Every module that calls pycolmap (``features/sift.py``: SIFT, matching, two-view RANSAC; ``features/calibration.py``;
 ``fusion/ceres.py``: the bundle adjuster; ``io/colmap.py``: COLMAP models and whole-sequence SfM) gets it from
-:func:`import_pycolmap`. Layer 0, so the stages and the readers use pycolmap without importing each other.
-COLMAP's pixel origin is the corner of the top-left pixel, as seqplanes', so ``K`` passes through unchanged as a
-``PINHOLE`` camera.
+:func:`import_pycolmap`; :func:`write_database` writes the one kind of COLMAP database that both the focal-length
+estimate and ``io.colmap.write_match_database`` hand to COLMAP's mapper. Layer 0, so the stages and the readers use
+pycolmap without importing each other. COLMAP's pixel origin is the corner of the top-left pixel, as seqplanes', so
+``K`` passes through unchanged as a ``PINHOLE`` camera.
 """
 
 from __future__ import annotations
@@ -67,3 +68,35 @@ def pinhole_camera(K: np.ndarray, width: int, height: int):
     return pycolmap.Camera(
         model="PINHOLE", width=int(width), height=int(height), params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
     )
+
+
+def write_database(path, camera, names, keypoints, pairs) -> None:
+    """A COLMAP database at ``path`` for COLMAP's mapper: ``camera`` (a pycolmap camera) under one trivial rig, one
+    image (and frame) per name with its keypoints (``keypoints[i]``: ``[K, 2]``, or ``[K, 6]`` with the affine
+    shape), and per pair ``(a, b, matches [M, 2] uint32, geometry)`` of image indices its matches and its verified
+    ``TwoViewGeometry``."""
+    pycolmap = import_pycolmap()
+
+    db = pycolmap.Database.open(str(path))
+    try:
+        camera_id = db.write_camera(camera)
+        sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
+        rig = pycolmap.Rig()
+        rig.add_ref_sensor(sensor)
+        rig_id = db.write_rig(rig)
+        ids = []
+        for name, xy in zip(names, keypoints):
+            image_id = db.write_image(pycolmap.Image(name=name, camera_id=camera_id))
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_id
+            frame.add_data_id(pycolmap.data_t(sensor, image_id))
+            image = db.read_image(image_id)
+            image.frame_id = db.write_frame(frame)
+            db.update_image(image)
+            db.write_keypoints(image_id, np.asarray(xy, np.float32))
+            ids.append(image_id)
+        for a, b, matches, geometry in pairs:
+            db.write_matches(ids[a], ids[b], matches)
+            db.write_two_view_geometry(ids[a], ids[b], geometry)
+    finally:
+        db.close()

@@ -117,9 +117,10 @@ def colmap_report(scene: Scene, sfm: SequenceSfM) -> dict:
     runs = (sfm, *sfm.other_runs)
     if len(runs) == 1:
         return _run_report(scene, sfm) | ({"seed": sfm.seed} if sfm.seed is not None else {})
-    d = np.array([[0.0 if i == j else 0.5 * (run_disagreement(a.world_from_cam, b.world_from_cam)
-                                             + run_disagreement(b.world_from_cam, a.world_from_cam))
-                   for j, b in enumerate(runs)] for i, a in enumerate(runs)])
+    d = np.zeros((len(runs), len(runs)))  # symmetric: each pair's disagreement both ways, averaged
+    for i, j in zip(*np.triu_indices(len(runs), 1)):
+        a, b = runs[i].world_from_cam, runs[j].world_from_cam
+        d[i, j] = d[j, i] = 0.5 * (run_disagreement(a, b) + run_disagreement(b, a))
     chosen = int(np.argmin(np.where(np.isfinite(d), d, 1e9).sum(axis=1)))
     report = _run_report(scene, runs[chosen])
     report["timings"] = dict(sfm.timings)  # the whole job's: features, matching and every mapping

@@ -24,6 +24,7 @@ import numpy as np
 
 from seqplanes import validate
 from seqplanes.colmap_runtime import import_pycolmap
+from seqplanes.colmap_runtime import write_database as colmap_database
 from seqplanes.errors import InputError
 from seqplanes.features.sift import COLMAP_PEAK_THRESHOLD, FrameKeypoints, SiftMatcher, SiftOptions
 from seqplanes.progress import Progress, no_progress
@@ -213,32 +214,11 @@ def write_database(path: str | Path, keypoints: Sequence[FrameKeypoints], pairs:
     one image per keypoint set (named ``000000.png`` ...) and the pairs' matches and two-view geometries."""
     pycolmap = import_pycolmap()
 
-    db = pycolmap.Database.open(str(path))
-    try:
-        camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=width, height=height,
-                                 params=[focal, width / 2, height / 2])
-        camera.has_prior_focal_length = False
-        camera_id = db.write_camera(camera)
-        sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
-        rig = pycolmap.Rig()
-        rig.add_ref_sensor(sensor)
-        rig_id = db.write_rig(rig)
-        ids = []
-        for i, kp in enumerate(keypoints):
-            image_id = db.write_image(pycolmap.Image(name=f"{i:06d}.png", camera_id=camera_id))
-            frame = pycolmap.Frame()
-            frame.rig_id = rig_id
-            frame.add_data_id(pycolmap.data_t(sensor, image_id))
-            image = db.read_image(image_id)
-            image.frame_id = db.write_frame(frame)
-            db.update_image(image)
-            db.write_keypoints(image_id, np.asarray(kp.xy, np.float32).reshape(-1, 2))
-            ids.append(image_id)
-        for p in pairs:
-            db.write_matches(ids[p.a], ids[p.b], p.matches)
-            db.write_two_view_geometry(ids[p.a], ids[p.b], p.geometry)
-    finally:
-        db.close()
+    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=width, height=height, params=[focal, width / 2, height / 2])
+    camera.has_prior_focal_length = False
+    colmap_database(path, camera, [f"{i:06d}.png" for i in range(len(keypoints))],
+                    [np.asarray(kp.xy, np.float32).reshape(-1, 2) for kp in keypoints],
+                    [(p.a, p.b, p.matches, p.geometry) for p in pairs])
 
 
 def mapper_focal(keypoints: Sequence[FrameKeypoints], pairs: Sequence[GeneralPair], focal: float, width: int,

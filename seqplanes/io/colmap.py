@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from seqplanes import geometry as g
-from seqplanes.colmap_runtime import import_pycolmap, pinhole_camera
+from seqplanes.colmap_runtime import import_pycolmap, pinhole_camera, write_database
 from seqplanes.errors import InputError
 from seqplanes.io.atomic import atomic_dir
 from seqplanes.progress import Progress, no_progress
@@ -201,7 +201,7 @@ def write_match_database(path: str | Path, K: np.ndarray, size: tuple[int, int],
     ``pycolmap.incremental_mapping``: one PINHOLE camera of ``K`` and ``size`` (width, height), one image per name,
     and per pair ``(a, b)`` of frame indices its matched pixels ``(xy_a [M, 2], xy_b [M, 2])`` as the pair's
     matches and its verified (calibrated) two-view geometry. A frame's keypoints are the distinct pixels its matches
-    use (no orientation, scale 1)."""
+    use (COLMAP's default shape: no orientation, scale 1)."""
     pycolmap = import_pycolmap()
 
     path = Path(path)
@@ -212,34 +212,15 @@ def write_match_database(path: str | Path, K: np.ndarray, size: tuple[int, int],
     def index(frame: int, xy) -> int:
         return keypoints[frame].setdefault((float(xy[0]), float(xy[1])), len(keypoints[frame]))
 
-    pairs = {(a, b): np.array([(index(a, p), index(b, q)) for p, q in zip(xy_a, xy_b)], np.uint32).reshape(-1, 2)
-             for (a, b), (xy_a, xy_b) in matches.items()}
-    K = np.asarray(K, np.float64)
-    db = pycolmap.Database.open(str(path))
-    try:
-        camera_id = db.write_camera(pinhole_camera(K, *size))
-        sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
-        rig = pycolmap.Rig()
-        rig.add_ref_sensor(sensor)
-        rig_id = db.write_rig(rig)
-        image_ids = []
-        for i, name in enumerate(names):
-            image_id = db.write_image(pycolmap.Image(name=name, camera_id=camera_id))
-            frame = pycolmap.Frame()
-            frame.rig_id = rig_id
-            frame.add_data_id(pycolmap.data_t(sensor, image_id))
-            db.write_frame(frame)
-            xy = np.array(list(keypoints[i]), np.float32).reshape(-1, 2)
-            db.write_keypoints(image_id, np.hstack([xy, np.tile(np.array([1, 0, 0, 1], np.float32), (len(xy), 1))]))
-            image_ids.append(image_id)
-        for (a, b), m in pairs.items():
-            db.write_matches(image_ids[a], image_ids[b], m)
-            geometry = pycolmap.TwoViewGeometry()
-            geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
-            geometry.inlier_matches = m
-            db.write_two_view_geometry(image_ids[a], image_ids[b], geometry)
-    finally:
-        db.close()
+    pairs = []
+    for (a, b), (xy_a, xy_b) in matches.items():
+        geometry = pycolmap.TwoViewGeometry()
+        geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+        geometry.inlier_matches = np.array([(index(a, p), index(b, q)) for p, q in zip(xy_a, xy_b)],
+                                           np.uint32).reshape(-1, 2)
+        pairs.append((a, b, geometry.inlier_matches, geometry))
+    write_database(path, pinhole_camera(K, *size), names, [np.array(list(k)).reshape(-1, 2) for k in keypoints],
+                   pairs)
 
 
 def read_sequence_model(model_dir: str | Path, names) -> SequenceSfM:
