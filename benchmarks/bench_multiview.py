@@ -59,6 +59,9 @@ VARIANTS = {
        for a in (0, 0.05, 0.1, 0.15, 0.2)},
     **{f"min-area-unscored-{a}": dataclasses.replace(BASE, extent=ExtentOptions(min_area_unscored_m2=a))
        for a in (0, 0.02, 0.05)},
+    # a searched plane taken when it beats the proposal by this much mean ZNCC (0 by default, 0.03 before session 29)
+    **{f"min-gain-{m}": dataclasses.replace(BASE, multiview=MultiviewOptions(min_gain=m))
+       for m in (0.0, 0.01, 0.02, 0.03)},
     "multiview-no-relabel": dataclasses.replace(BASE, multiview=MultiviewOptions(relabel=False)),
     "multiview-network-matches": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False)),
     "multiview-share-only": dataclasses.replace(BASE, multiview=MultiviewOptions(match_deg=180.0, match_offset=100.0)),
@@ -104,6 +107,8 @@ VARIANTS = {
     "carve-ratio1.05": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_ratio=1.05)),
     "carve-drop0.5": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_drop_share=0.5)),
     "carve-drop0.3": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_drop_share=0.3)),
+    "carve-drop0.7": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_drop_share=0.7)),
+    "carve-drop0.9": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_drop_share=0.9)),
     "carve-window16": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_window=16)),
     "carve-window30": dataclasses.replace(BASE, visibility=VisibilityOptions(carve_window=30)),
     # every frame joined by trusted links judges (the default since session 20); 8 frames before

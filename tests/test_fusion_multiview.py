@@ -456,6 +456,42 @@ def test_an_alternative_normal_that_wins_the_coarse_sweep_must_also_win_after_re
     assert fits["greedy"].after < 0.81 and np.degrees(np.arccos(np.clip(fits["greedy"].normal @ n_b, -1, 1))) < 3.0
 
 
+def _flat_landscape(peak: float):
+    """A stand-in for ``PatchScorer`` on a glossy segment: every plane scores 0.97, the true one (a fronto-parallel
+    wall at 1.5) ``peak`` at most, falling off over 10% of the offset and 5 deg."""
+
+    class Flat:
+        def __init__(self, ref, sources, centres, **_):
+            self.m = len(centres)
+
+        def __call__(self, p):
+            p = np.asarray(p, float).reshape(-1, 3)
+            d = 1.0 / np.linalg.norm(p, axis=1)
+            deg = np.degrees(np.arccos(np.clip(p[:, 2] * d, -1, 1)))
+            s = 0.97 + (peak - 0.97) * np.exp(-(np.log(d / 1.5) / 0.1) ** 2 - (deg / 5.0) ** 2)
+            return np.repeat(s[:, None], self.m, 1)
+
+    return Flat
+
+
+def test_a_flat_score_landscape_takes_the_winner_however_small_its_gain(monkeypatch):
+    """A glossy segment: the network's plane twice too far already scores 0.97 and the true one 0.99. Any gain takes
+    the winner (the default since session 29), which lands on the true plane; the margin of 0.03 before kept the
+    proposal. Where nothing scores above the proposal, it is kept and recorded as such."""
+    ref = mv.View(np.zeros((H, W), np.float32), K, np.eye(4))
+    wall = np.array([0.0, 0.0, 1.0])
+    monkeypatch.setattr(mv, "PatchScorer", _flat_landscape(0.99))
+    fit = mv.refine_plane(ref, [ref, ref], centres_everywhere(), wall, 3.0, mv.MultiviewOptions())
+    assert mv.MultiviewOptions().min_gain == 0.0
+    assert fit.source == "pixels" and fit.reason == "refined" and fit.before == pytest.approx(0.97)
+    assert abs(fit.offset / 1.5 - 1) < 0.01 and fit.after > 0.985
+    margin = mv.refine_plane(ref, [ref, ref], centres_everywhere(), wall, 3.0, mv.MultiviewOptions(min_gain=0.03))
+    assert margin.source == "network" and margin.reason == "score" and margin.offset == 3.0
+    monkeypatch.setattr(mv, "PatchScorer", _flat_landscape(0.97))  # no plane better than the proposal
+    flat = mv.refine_plane(ref, [ref, ref], centres_everywhere(), wall, 3.0, mv.MultiviewOptions())
+    assert flat.source == "network" and flat.reason == "score" and flat.offset == 3.0 and flat.after == flat.before
+
+
 def test_other_normals_within_the_unique_angle_are_one_hypothesis():
     """``alt_unique_deg``: the frame's other normals are taken in order and one within the angle of a normal already
     taken adds nothing (two segments of one wall sweep the same candidates); 0 keeps them all."""

@@ -8,9 +8,10 @@ working resolution (``MultiviewOptions.width``):
 2. **Plane parameters** (:func:`refine_plane`): for each plane of the frame with enough textured pixels, patches
    sampled in its segment are scored by ZNCC against the source views through the plane-induced homography
    (:mod:`fusion.photometric`) over hypotheses around the proposal, coarse to fine: a sweep of the offset, then of
-   the offset and the normal's tilt together, narrowing each round. The winner replaces the proposal only when it
-   agrees with the pixels (mean ZNCC ``min_score``) clearly better than the proposal does (``min_gain``); a segment
-   with too little texture keeps its network / keypoint plane, recorded as such.
+   the offset and the normal's tilt together, narrowing each round. The winner replaces the proposal when it
+   agrees with the pixels (mean ZNCC ``min_score``) better than the proposal does (by ``min_gain``, 0 by default: a
+   glossy or smooth segment scores nearly alike at every depth, and its network plane may be twice too far); a
+   segment with too little texture keeps its network / keypoint plane, recorded as such.
 3. **Pixels** (:func:`relabel`): every pixel is given to the plane (or to "no plane") whose homography explains it
    best: cost ``1 - ZNCC`` per plane, a constant for "no plane", a penalty for leaving the network's label, the
    costs box-filtered (cost-volume filtering) and the cheapest kept; pixels without texture keep their network
@@ -67,7 +68,9 @@ class MultiviewOptions:
     min_std: float = 0.02  # grey-level standard deviation (0-1) below which a patch has no texture
     min_textured: int = 30  # textured pixels a segment needs for its plane to be searched
     min_score: float = 0.35  # mean ZNCC a searched plane must reach to be taken
-    min_gain: float = 0.03  # ... and its gain over the proposal's
+    # ... and beat the proposal's by more than this (0.03 before session 29: a segment whose scores are nearly flat
+    # over depth, glossy cabinets or smooth walls, kept a network plane up to 2x too far; docs/architecture.md)
+    min_gain: float = 0.0
     window: int = 7  # ZNCC window of the per-pixel scores
     smooth: int = 9  # box filter of the per-pixel costs
     none_cost: float = 0.6  # per-pixel cost of "no plane" (a plane must reach ZNCC 0.4 to keep a pixel)
@@ -343,7 +346,7 @@ def refine_plane(ref: View, sources: Sequence[View], centres: np.ndarray, normal
             if options.alt_choice == "greedy" or alt[2] > best + (options.alt_margin if options.alt_choice == "margin"
                                                                    else 0.0):
                 best_n, best_d, best = alt
-    if best >= options.min_score and best >= before + options.min_gain:
+    if best >= options.min_score and best > before and best >= before + options.min_gain:
         return PlaneFit(best_n, best_d, "pixels", "refined", before, best)
     return PlaneFit(normal, float(offset), "network", "score", before, best)
 
