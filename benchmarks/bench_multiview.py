@@ -62,6 +62,11 @@ VARIANTS = {
     # a searched plane taken when it beats the proposal by this much mean ZNCC (0 by default, 0.03 before session 29)
     **{f"min-gain-{m}": dataclasses.replace(BASE, multiview=MultiviewOptions(min_gain=m))
        for m in (0.0, 0.01, 0.02, 0.03)},
+    # the mean ZNCC a searched plane must reach to be taken (0.35 by default)
+    **{f"min-score-{m}": dataclasses.replace(BASE, multiview=MultiviewOptions(min_score=m)) for m in (0.25, 0.45)},
+    # outlines clipped deeper than this times the camera's distance to the plane (ExtentOptions.max_depth_ratio)
+    **{f"depth-ratio-{r:g}": dataclasses.replace(BASE, extent=ExtentOptions(max_depth_ratio=r))
+       for r in (0.0, 3.0, 4.0, 6.0)},
     "multiview-no-relabel": dataclasses.replace(BASE, multiview=MultiviewOptions(relabel=False)),
     "multiview-network-matches": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False)),
     "multiview-share-only": dataclasses.replace(BASE, multiview=MultiviewOptions(match_deg=180.0, match_offset=100.0)),

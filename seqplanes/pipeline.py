@@ -483,8 +483,8 @@ def _refine_pairs(pairs: list[PairPrediction], summaries, options: RefineOptions
 class _Tracks:
     """Merging and re-association of the tracks with one set of options, counting the joins."""
 
-    def __init__(self, summaries, options: MergeOptions, max_depth_m: float, timings: Timings):
-        self.summaries, self.options, self.max_depth_m, self.timings = summaries, options, max_depth_m, timings
+    def __init__(self, summaries, options: MergeOptions, extent: ExtentOptions, timings: Timings):
+        self.summaries, self.options, self.extent, self.timings = summaries, options, extent, timings
         self.joined = 0
 
     def merge(self, tracks, world_from_cam) -> list[TrackPlane]:
@@ -498,8 +498,8 @@ class _Tracks:
             merged, stats = reassociate_tracks(
                 merged, self.summaries, world_from_cam, max_angle_deg=o.reassociate_max_angle_deg,
                 max_offset=o.reassociate_max_offset_m, min_overlap=o.reassociate_min_overlap,
-                max_depth=self.max_depth_m, merge_max_angle_deg=o.max_angle_deg, merge_max_offset=o.max_offset_m,
-                split_outliers=o.split_outliers,
+                max_depth=self.extent.max_depth_m, max_depth_ratio=self.extent.max_depth_ratio,
+                merge_max_angle_deg=o.max_angle_deg, merge_max_offset=o.max_offset_m, split_outliers=o.split_outliers,
             )
         self.joined += stats["joined"]
         return merged
@@ -589,7 +589,10 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
             if options.point_planes.planes_from_points:
                 points = frame_points(pairs, predictions.hits, K, n)
                 summaries, frame_refits = refit_frame_offsets(summaries, points)
-    tracks = _Tracks(summaries, options.merge, options.extent.max_depth_m, timings)
+    # the grazing clip of the outlines only where the planes were estimated and judged by the pixels (exact planes'
+    # extents are right at any angle; the network-only path stays as it was)
+    extent = options.extent if "multiview" in extra else replace(options.extent, max_depth_ratio=0.0)
+    tracks = _Tracks(summaries, options.merge, extent, timings)
     with timings.section("tracks"):
         matched, track_stats = build_tracks([s.num_planes for s in summaries], pairs)
         merged = tracks.merge(matched, world_from_cam)
@@ -619,6 +622,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
         carve = Carver(summaries, world_from_cam, options.visibility, trusted, maps=maps) \
             if free_space and options.visibility.carve else None
         plane_tracks = track_extents(merged, summaries, world_from_cam, max_depth=options.extent.max_depth_m,
+                                     max_depth_ratio=extent.max_depth_ratio,
                                      simplify_m=options.extent.simplify_m, progress=progress, carve=carve)
         # seen through wherever it was, or nothing to draw: not a plane of the scene
         plane_tracks, no_extent = drawable(plane_tracks, carve.emptied if carve is not None else frozenset())

@@ -6,8 +6,16 @@ import shapely
 from shapely.geometry import Polygon
 
 from seqplanes import geometry
+from seqplanes.errors import InputError
 from seqplanes.fusion.confirm import confirmed_cover, drop_unconfirmed
-from seqplanes.fusion.extents import drawable, outline_on_plane, plane_basis, track_extents, triangulate_extent
+from seqplanes.fusion.extents import (
+    ExtentOptions,
+    drawable,
+    outline_on_plane,
+    plane_basis,
+    track_extents,
+    triangulate_extent,
+)
 from seqplanes.fusion.merge import join_coplanar, merge_track_planes, reassociate_tracks, robust_plane
 from seqplanes.fusion.summary import mask_outlines, plane_colors
 from seqplanes.fusion.tracks import pair_partners
@@ -148,6 +156,26 @@ def test_outline_reaching_the_horizon_is_clipped_at_max_depth():
     assert t5.vertices[:, 2].max() == pytest.approx(5.0, rel=1e-6)
     # a camera behind the plane sees nothing of it
     assert outline_on_plane(s.outlines[0], K, np.eye(4), -n_c, -d_c, basis=plane_basis(-n_c, -d_c)).is_empty
+
+
+def test_a_grazing_outline_is_clipped_at_a_multiple_of_the_cameras_distance_to_the_plane():
+    """``max_depth_ratio``: a desk top 0.5 m below a level camera reaches its horizon in the image; at ratio 4 its
+    extent ends 2 m deep, while a wall 2 m in front, whose every ray meets it steeply, keeps all of its extent."""
+    seg = np.full((H, W), -1)
+    seg[24:, :] = 0
+    n_c, d_c = np.array([0, 1.0, 0]), 0.5
+    s = summary(seg, [n_c], [d_c])
+    (clipped,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], max_depth_ratio=4.0)
+    (whole,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None])
+    assert clipped.vertices[:, 2].max() == pytest.approx(4.0 * d_c, rel=1e-6)
+    assert whole.vertices[:, 2].max() == pytest.approx(10.0, rel=1e-6) and clipped.area_m2 < whole.area_m2 / 3
+    wall = summary(np.zeros((H, W), np.int64), [[0, 0, 1.0]], [2.0])
+    (w4,) = track_extents([TrackPlane(((0, 0),), np.array([0, 0, 1.0]), 2.0)], [wall], np.eye(4)[None],
+                          max_depth_ratio=4.0)
+    (w0,) = track_extents([TrackPlane(((0, 0),), np.array([0, 0, 1.0]), 2.0)], [wall], np.eye(4)[None])
+    assert w4.area_m2 == pytest.approx(w0.area_m2, rel=1e-9)
+    with pytest.raises(InputError, match="max_depth_ratio"):
+        ExtentOptions(max_depth_ratio=-1.0)
 
 
 def test_tracks_without_an_extent_or_cut_whole_are_left_out_and_renumbered():

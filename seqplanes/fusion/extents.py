@@ -23,6 +23,10 @@ class ExtentOptions:
     """Track extents (:func:`track_extents`)."""
 
     max_depth_m: float = 10.0  # outlines are clipped where the plane is farther than this from the camera
+    # ... and, where the multi-view stage judged the planes, where it is farther than this times the camera's distance
+    # to the plane (0: never, before session 29): a segment seen at a grazing angle, a counter top from 0.7 m above,
+    # reached 5-10 m across on its plane (docs/architecture.md, "Grazing outlines")
+    max_depth_ratio: float = 4.0
     simplify_m: float = 0.01  # tolerance of the fused world outline, metres
     # a track whose extent (after the carving) is smaller than this is left out where the multi-view stage scored one
     # of its frames (fusion.visibility.drop_small): such fragments were mostly wrong surfaces in front of others
@@ -35,6 +39,7 @@ class ExtentOptions:
 
     def __post_init__(self):
         validate.number(self.max_depth_m, "extent option max_depth_m", low=0, low_open=True)
+        validate.number(self.max_depth_ratio, "extent option max_depth_ratio", low=0)
         validate.number(self.simplify_m, "extent option simplify_m", low=0)
         validate.number(self.min_area_m2, "extent option min_area_m2", low=0)
         validate.number(self.min_area_unscored_m2, "extent option min_area_unscored_m2", low=0)
@@ -74,22 +79,24 @@ def _clip_halfplane(geom, g: np.ndarray, c: float):
 
 def outline_on_plane(
     outline, K: np.ndarray, world_from_cam: np.ndarray, normal: np.ndarray, offset: float, *,
-    basis: tuple[np.ndarray, np.ndarray, np.ndarray], max_depth: float = 10.0,
+    basis: tuple[np.ndarray, np.ndarray, np.ndarray], max_depth: float = 10.0, max_depth_ratio: float = 0.0,
 ):
     """Back-project a pixel-coordinate outline onto the world plane ``(normal, offset)``.
 
     The rays through the outline's vertices are intersected with the plane (a homography, so straight edges
     stay straight) and expressed in the plane's 2D ``basis`` (see :func:`plane_basis`), in metres. The part of
     the outline whose depth on the plane is beyond ``max_depth`` (or behind the camera) is clipped first, so a
-    mask reaching the plane's horizon does not become an unbounded polygon. Returns a shapely geometry
-    (empty when the camera sees the plane's back).
+    mask reaching the plane's horizon does not become an unbounded polygon; with ``max_depth_ratio`` > 0, also the
+    part deeper than that times the camera's distance to the plane (the depth of a plane point is ``d_c / (n_c .
+    ray)`` for a ray of unit depth, so this is one more half-plane of the image: the rays within a grazing angle of
+    the plane). Returns a shapely geometry (empty when the camera sees the plane's back).
     """
     n_c, d_c = geometry.transform_plane_oriented(geometry.invert(world_from_cam), normal, offset)
     if outline.is_empty or d_c <= 1e-9:
         return EMPTY
     Kinv = np.linalg.inv(np.asarray(K, dtype=np.float64))
     g = Kinv.T @ n_c  # n_c . ray(x, y) = g . [x, y, 1]; depth = d_c / that
-    geom = _clip_halfplane(outline, g, d_c / max_depth)
+    geom = _clip_halfplane(outline, g, max(d_c / max_depth, 1.0 / max_depth_ratio if max_depth_ratio > 0 else 0.0))
     if geom.is_empty:
         return EMPTY
     origin, e1, e2 = basis
@@ -132,14 +139,14 @@ def triangulate_extent(geom, basis: tuple[np.ndarray, np.ndarray, np.ndarray]) -
 
 def track_outline(
     track: TrackPlane, summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *, max_depth: float = 10.0,
-    simplify_m: float = 0.01,
+    simplify_m: float = 0.01, max_depth_ratio: float = 0.0,
 ):
     """``(outline, basis)``: union of the observations' outlines on the track's plane, in the plane's 2D ``basis``."""
     normal, offset = track.normal, track.offset
     basis = plane_basis(normal, offset)
     pieces = [
         outline_on_plane(summaries[f].outlines[k], summaries[f].K, world_from_cam[f], normal, offset, basis=basis,
-                         max_depth=max_depth)
+                         max_depth=max_depth, max_depth_ratio=max_depth_ratio)
         for f, k in track.observations
     ]
     pieces = [p for p in pieces if not p.is_empty]
@@ -158,6 +165,7 @@ def track_color(obs: Sequence[Observation], summaries: Sequence[FrameSummary]) -
 def track_extents(
     merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *,
     max_depth: float = 10.0, simplify_m: float = 0.01, progress: Progress | None = None, carve=None,
+    max_depth_ratio: float = 0.0,
 ) -> list[PlaneTrack]:
     """:class:`PlaneTrack` of every merged track: extent = union of the observations' outlines on its plane.
 
@@ -168,7 +176,8 @@ def track_extents(
     progress = progress or no_progress
     tracks = []
     for track_id, track in enumerate(progress(merged, desc="extents", total=len(merged))):
-        union, basis = track_outline(track, summaries, world_from_cam, max_depth=max_depth, simplify_m=simplify_m)
+        union, basis = track_outline(track, summaries, world_from_cam, max_depth=max_depth, simplify_m=simplify_m,
+                                     max_depth_ratio=max_depth_ratio)
         if carve is not None:
             union = _polygonal(carve(track.observations, union, basis))
         vertices, faces = triangulate_extent(union, basis)
