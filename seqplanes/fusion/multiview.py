@@ -165,7 +165,7 @@ class MultiviewReport:
     planes: int = 0  # frame planes considered
     refined: int = 0  # planes whose parameters the pixels chose
     kept_texture: int = 0  # kept the proposal: too little texture in the segment
-    kept_score: int = 0  # kept the proposal: no hypothesis agreed clearly better
+    kept_score: int = 0  # kept the proposal: no hypothesis scored above it and reached min_score
     dropped: int = 0  # textured frame planes the pixels contradict (below ``drop_below``): their pixels freed
     merged: int = 0  # frame planes given to a larger plane of their frame that is the same plane
     rematched_pairs: int = 0  # pairs whose plane matches the pixels re-drew
