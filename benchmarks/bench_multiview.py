@@ -64,6 +64,9 @@ VARIANTS = {
        for m in (0.0, 0.01, 0.02, 0.03)},
     # the mean ZNCC a searched plane must reach to be taken (0.35 by default)
     **{f"min-score-{m}": dataclasses.replace(BASE, multiview=MultiviewOptions(min_score=m)) for m in (0.25, 0.45)},
+    # textured patch centres a segment needs to be searched (30 by default) and the texture floor (0.02 by default)
+    "min-textured-20": dataclasses.replace(BASE, multiview=MultiviewOptions(min_textured=20)),
+    "min-std-0.015": dataclasses.replace(BASE, multiview=MultiviewOptions(min_std=0.015)),
     # outlines clipped deeper than this times the camera's distance to the plane (ExtentOptions.max_depth_ratio)
     **{f"depth-ratio-{r:g}": dataclasses.replace(BASE, extent=ExtentOptions(max_depth_ratio=r))
        for r in (0.0, 3.0, 4.0, 6.0)},
