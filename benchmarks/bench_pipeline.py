@@ -279,6 +279,7 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     **{f"multiview alternative {c}": {"multiview": {"alt_choice": c}} for c in ("greedy", "margin", "max")},
     **{f"min area {a}": {"extent": {"min_area_m2": a}} for a in (0, 0.05, 0.1, 0.15, 0.2)},
     **{f"min area unscored {a}": {"extent": {"min_area_unscored_m2": a}} for a in (0, 0.02, 0.05)},
+    **{f"min std {m:g}": {"multiview": {"min_std": m}} for m in (0.015, 0.02)},
     **{f"depth ratio {r:g}": {"extent": {"max_depth_ratio": r}} for r in (0.0, 3.0, 4.0, 6.0)},
     **{f"min gain {m}": {"multiview": {"min_gain": m}} for m in (0.0, 0.01, 0.03)},
     "no bundle, no multiview": {"bundle": {"enabled": False}, "multiview": {"enabled": False}},

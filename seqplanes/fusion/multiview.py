@@ -65,7 +65,9 @@ class MultiviewOptions:
     radius: int = 2  # patch of (2 r + 1)^2 samples ...
     step: int = 2  # ... every `step` pixels (a 9 x 9 footprint by default)
     margin: int = 2  # patches keep this many pixels beyond their footprint off the segment's edge (blur, halos)
-    min_std: float = 0.02  # grey-level standard deviation (0-1) below which a patch has no texture
+    # grey-level standard deviation (0-1) below which a patch has no texture (0.02 before session 29: the dark carpet
+    # and the smooth walls of the HoloLens frames kept network planes the pixels can judge; docs/architecture.md)
+    min_std: float = 0.015
     min_textured: int = 30  # textured pixels a segment needs for its plane to be searched
     min_score: float = 0.35  # mean ZNCC a searched plane must reach to be taken
     # ... and beat the proposal's by more than this (0.03 before session 29: a segment whose scores are nearly flat
