@@ -40,7 +40,7 @@ from seqplanes.fusion.bundle import (
     rescale_offsets,
 )
 from seqplanes.fusion.confirm import drop_unconfirmed
-from seqplanes.fusion.extents import ExtentOptions, drawable, track_extents
+from seqplanes.fusion.extents import DepthClip, ExtentOptions, drawable, track_extents
 from seqplanes.fusion.merge import MergeOptions, join_coplanar, merge_track_planes, reassociate_tracks
 from seqplanes.fusion.multiview import MultiviewOptions, multiview_planes, track_sources, trusted_links
 from seqplanes.fusion.point_planes import (
@@ -483,8 +483,8 @@ def _refine_pairs(pairs: list[PairPrediction], summaries, options: RefineOptions
 class _Tracks:
     """Merging and re-association of the tracks with one set of options, counting the joins."""
 
-    def __init__(self, summaries, options: MergeOptions, extent: ExtentOptions, timings: Timings):
-        self.summaries, self.options, self.extent, self.timings = summaries, options, extent, timings
+    def __init__(self, summaries, options: MergeOptions, clip: DepthClip, timings: Timings):
+        self.summaries, self.options, self.clip, self.timings = summaries, options, clip, timings
         self.joined = 0
 
     def merge(self, tracks, world_from_cam) -> list[TrackPlane]:
@@ -498,7 +498,7 @@ class _Tracks:
             merged, stats = reassociate_tracks(
                 merged, self.summaries, world_from_cam, max_angle_deg=o.reassociate_max_angle_deg,
                 max_offset=o.reassociate_max_offset_m, min_overlap=o.reassociate_min_overlap,
-                max_depth=self.extent.max_depth_m, max_depth_ratio=self.extent.max_depth_ratio,
+                clip=self.clip,
                 merge_max_angle_deg=o.max_angle_deg, merge_max_offset=o.max_offset_m, split_outliers=o.split_outliers,
             )
         self.joined += stats["joined"]
@@ -591,8 +591,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
                 summaries, frame_refits = refit_frame_offsets(summaries, points)
     # the grazing clip of the outlines only where the planes were estimated and judged by the pixels (exact planes'
     # extents are right at any angle; the network-only path stays as it was)
-    extent = options.extent if "multiview" in extra else replace(options.extent, max_depth_ratio=0.0)
-    tracks = _Tracks(summaries, options.merge, extent, timings)
+    clip = options.extent.clip if "multiview" in extra else replace(options.extent.clip, max_ratio=0.0)
+    tracks = _Tracks(summaries, options.merge, clip, timings)
     with timings.section("tracks"):
         matched, track_stats = build_tracks([s.num_planes for s in summaries], pairs)
         merged = tracks.merge(matched, world_from_cam)
@@ -621,8 +621,7 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
     with timings.section("extents"):
         carve = Carver(summaries, world_from_cam, options.visibility, trusted, maps=maps) \
             if free_space and options.visibility.carve else None
-        plane_tracks = track_extents(merged, summaries, world_from_cam, max_depth=options.extent.max_depth_m,
-                                     max_depth_ratio=extent.max_depth_ratio,
+        plane_tracks = track_extents(merged, summaries, world_from_cam, clip=clip,
                                      simplify_m=options.extent.simplify_m, progress=progress, carve=carve)
         # seen through wherever it was, or nothing to draw: not a plane of the scene
         plane_tracks, no_extent = drawable(plane_tracks, carve.emptied if carve is not None else frozenset())

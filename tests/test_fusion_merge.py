@@ -9,6 +9,7 @@ from seqplanes import geometry
 from seqplanes.errors import InputError
 from seqplanes.fusion.confirm import confirmed_cover, drop_unconfirmed
 from seqplanes.fusion.extents import (
+    DepthClip,
     ExtentOptions,
     drawable,
     outline_on_plane,
@@ -150,8 +151,8 @@ def test_outline_reaching_the_horizon_is_clipped_at_max_depth():
     seg[24:, :] = 0
     n_c, d_c = np.array([0, 1.0, 0]), 1.5
     s = summary(seg, [n_c], [d_c])
-    (t5,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], max_depth=5.0)
-    (t10,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], max_depth=10.0)
+    (t5,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], clip=DepthClip(max_m=5.0))
+    (t10,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], clip=DepthClip(max_m=10.0))
     assert np.isfinite(t5.area_m2) and t5.area_m2 < t10.area_m2
     assert t5.vertices[:, 2].max() == pytest.approx(5.0, rel=1e-6)
     # a camera behind the plane sees nothing of it
@@ -159,19 +160,22 @@ def test_outline_reaching_the_horizon_is_clipped_at_max_depth():
 
 
 def test_a_grazing_outline_is_clipped_at_a_multiple_of_the_cameras_distance_to_the_plane():
-    """``max_depth_ratio``: a desk top 0.5 m below a level camera reaches its horizon in the image; at ratio 4 its
-    extent ends 2 m deep, while a wall 2 m in front, whose every ray meets it steeply, keeps all of its extent."""
+    """``DepthClip.max_ratio`` (``ExtentOptions.max_depth_ratio``): a desk top 0.5 m below a level camera reaches its
+    horizon in the image; at ratio 4 its extent ends 2 m deep, while a wall 2 m in front, whose every ray meets it
+    steeply, keeps all of its extent."""
     seg = np.full((H, W), -1)
     seg[24:, :] = 0
     n_c, d_c = np.array([0, 1.0, 0]), 0.5
     s = summary(seg, [n_c], [d_c])
-    (clipped,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], max_depth_ratio=4.0)
+    clip = DepthClip(max_ratio=4.0)
+    assert ExtentOptions().clip == clip  # the default of the options, where the multi-view stage ran
+    (clipped,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None], clip=clip)
     (whole,) = track_extents([TrackPlane(((0, 0),), n_c, d_c)], [s], np.eye(4)[None])
     assert clipped.vertices[:, 2].max() == pytest.approx(4.0 * d_c, rel=1e-6)
     assert whole.vertices[:, 2].max() == pytest.approx(10.0, rel=1e-6) and clipped.area_m2 < whole.area_m2 / 3
     wall = summary(np.zeros((H, W), np.int64), [[0, 0, 1.0]], [2.0])
     (w4,) = track_extents([TrackPlane(((0, 0),), np.array([0, 0, 1.0]), 2.0)], [wall], np.eye(4)[None],
-                          max_depth_ratio=4.0)
+                          clip=DepthClip(max_ratio=4.0))
     (w0,) = track_extents([TrackPlane(((0, 0),), np.array([0, 0, 1.0]), 2.0)], [wall], np.eye(4)[None])
     assert w4.area_m2 == pytest.approx(w0.area_m2, rel=1e-9)
     with pytest.raises(InputError, match="max_depth_ratio"):

@@ -19,6 +19,28 @@ from seqplanes.types import FrameSummary, Observation, PlaneTrack, TrackPlane
 
 
 @dataclass(frozen=True)
+class DepthClip:
+    """How deep on its plane an outline reaches from a camera before it is clipped (:func:`outline_on_plane`): at most
+    ``max_m`` from the camera and, with ``max_ratio`` > 0, at most ``max_ratio`` times the camera's distance to the
+    plane (the rays within a grazing angle of it)."""
+
+    max_m: float = 10.0
+    max_ratio: float = 0.0  # 0: no grazing clip
+
+    def __post_init__(self):
+        validate.number(self.max_m, "extent option max_depth_m", low=0, low_open=True)
+        validate.number(self.max_ratio, "extent option max_depth_ratio", low=0)
+
+    def min_ray_dot(self, distance: float) -> float:
+        """The least ``n_c . ray`` (a ray of unit depth) an outline point keeps on a plane ``distance`` from the
+        camera: its depth ``distance / (n_c . ray)`` stays within both limits."""
+        return max(distance / self.max_m, 1.0 / self.max_ratio if self.max_ratio > 0 else 0.0)
+
+
+FAR_CLIP = DepthClip()  # the functions' default: 10 m from the camera, no grazing clip
+
+
+@dataclass(frozen=True)
 class ExtentOptions:
     """Track extents (:func:`track_extents`)."""
 
@@ -38,11 +60,15 @@ class ExtentOptions:
     min_area_unscored_m2: float = 0.02
 
     def __post_init__(self):
-        validate.number(self.max_depth_m, "extent option max_depth_m", low=0, low_open=True)
-        validate.number(self.max_depth_ratio, "extent option max_depth_ratio", low=0)
+        DepthClip(self.max_depth_m, self.max_depth_ratio)  # validates the two limits
         validate.number(self.simplify_m, "extent option simplify_m", low=0)
         validate.number(self.min_area_m2, "extent option min_area_m2", low=0)
         validate.number(self.min_area_unscored_m2, "extent option min_area_unscored_m2", low=0)
+
+    @property
+    def clip(self) -> DepthClip:
+        """The outlines' depth clip these options give (:func:`outline_on_plane`)."""
+        return DepthClip(self.max_depth_m, self.max_depth_ratio)
 
 
 def plane_basis(normal: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -79,24 +105,25 @@ def _clip_halfplane(geom, g: np.ndarray, c: float):
 
 def outline_on_plane(
     outline, K: np.ndarray, world_from_cam: np.ndarray, normal: np.ndarray, offset: float, *,
-    basis: tuple[np.ndarray, np.ndarray, np.ndarray], max_depth: float = 10.0, max_depth_ratio: float = 0.0,
+    basis: tuple[np.ndarray, np.ndarray, np.ndarray], clip: DepthClip = FAR_CLIP,
 ):
     """Back-project a pixel-coordinate outline onto the world plane ``(normal, offset)``.
 
     The rays through the outline's vertices are intersected with the plane (a homography, so straight edges
     stay straight) and expressed in the plane's 2D ``basis`` (see :func:`plane_basis`), in metres. The part of
-    the outline whose depth on the plane is beyond ``max_depth`` (or behind the camera) is clipped first, so a
-    mask reaching the plane's horizon does not become an unbounded polygon; with ``max_depth_ratio`` > 0, also the
+    the outline whose depth on the plane is beyond ``clip.max_m`` (or behind the camera) is clipped first, so a
+    mask reaching the plane's horizon does not become an unbounded polygon; with ``clip.max_ratio`` > 0, also the
     part deeper than that times the camera's distance to the plane (the depth of a plane point is ``d_c / (n_c .
-    ray)`` for a ray of unit depth, so this is one more half-plane of the image: the rays within a grazing angle of
-    the plane). Returns a shapely geometry (empty when the camera sees the plane's back).
+    ray)`` for a ray of unit depth, so each limit is a half-plane of the image, and the two are one: the rays within
+    a grazing angle of the plane go with the far ones). Returns a shapely geometry (empty when the camera sees the
+    plane's back).
     """
     n_c, d_c = geometry.transform_plane_oriented(geometry.invert(world_from_cam), normal, offset)
     if outline.is_empty or d_c <= 1e-9:
         return EMPTY
     Kinv = np.linalg.inv(np.asarray(K, dtype=np.float64))
     g = Kinv.T @ n_c  # n_c . ray(x, y) = g . [x, y, 1]; depth = d_c / that
-    geom = _clip_halfplane(outline, g, max(d_c / max_depth, 1.0 / max_depth_ratio if max_depth_ratio > 0 else 0.0))
+    geom = _clip_halfplane(outline, g, clip.min_ray_dot(d_c))
     if geom.is_empty:
         return EMPTY
     origin, e1, e2 = basis
@@ -138,15 +165,15 @@ def triangulate_extent(geom, basis: tuple[np.ndarray, np.ndarray, np.ndarray]) -
 
 
 def track_outline(
-    track: TrackPlane, summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *, max_depth: float = 10.0,
-    simplify_m: float = 0.01, max_depth_ratio: float = 0.0,
+    track: TrackPlane, summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *, clip: DepthClip = FAR_CLIP,
+    simplify_m: float = 0.01,
 ):
     """``(outline, basis)``: union of the observations' outlines on the track's plane, in the plane's 2D ``basis``."""
     normal, offset = track.normal, track.offset
     basis = plane_basis(normal, offset)
     pieces = [
         outline_on_plane(summaries[f].outlines[k], summaries[f].K, world_from_cam[f], normal, offset, basis=basis,
-                         max_depth=max_depth, max_depth_ratio=max_depth_ratio)
+                         clip=clip)
         for f, k in track.observations
     ]
     pieces = [p for p in pieces if not p.is_empty]
@@ -164,20 +191,19 @@ def track_color(obs: Sequence[Observation], summaries: Sequence[FrameSummary]) -
 
 def track_extents(
     merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *,
-    max_depth: float = 10.0, simplify_m: float = 0.01, progress: Progress | None = None, carve=None,
-    max_depth_ratio: float = 0.0,
+    clip: DepthClip = FAR_CLIP, simplify_m: float = 0.01, progress: Progress | None = None, carve=None,
 ) -> list[PlaneTrack]:
     """:class:`PlaneTrack` of every merged track: extent = union of the observations' outlines on its plane.
 
-    ``simplify_m`` is the Douglas-Peucker tolerance (metres) of the union. The colour is the weight-averaged
+    ``clip`` limits each outline's depth on the plane (:func:`outline_on_plane`); ``simplify_m`` is the
+    Douglas-Peucker tolerance (metres) of the union. The colour is the weight-averaged
     mean colour of the observations; ``area_m2`` the area of the union. ``carve(observations, union, basis)``, when
     given, returns the union with what must go cut out (``fusion.visibility.Carver``).
     """
     progress = progress or no_progress
     tracks = []
     for track_id, track in enumerate(progress(merged, desc="extents", total=len(merged))):
-        union, basis = track_outline(track, summaries, world_from_cam, max_depth=max_depth, simplify_m=simplify_m,
-                                     max_depth_ratio=max_depth_ratio)
+        union, basis = track_outline(track, summaries, world_from_cam, clip=clip, simplify_m=simplify_m)
         if carve is not None:
             union = _polygonal(carve(track.observations, union, basis))
         vertices, faces = triangulate_extent(union, basis)

@@ -16,6 +16,8 @@ from scipy.sparse.csgraph import connected_components
 
 from seqplanes import geometry, validate
 from seqplanes.fusion.extents import (
+    FAR_CLIP,
+    DepthClip,
     extent_on_plane,
     mesh_centroid,
     plane_basis,
@@ -147,9 +149,8 @@ def merge_track_planes(
 
 def reassociate_tracks(
     merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], world_from_cam: np.ndarray, *,
-    max_angle_deg: float = 10.0, max_offset: float = 0.15, min_overlap: float = 0.5, max_depth: float = 10.0,
+    max_angle_deg: float = 10.0, max_offset: float = 0.15, min_overlap: float = 0.5, clip: DepthClip = FAR_CLIP,
     merge_max_angle_deg: float = 20.0, merge_max_offset: float = 0.3, split_outliers: bool = True,
-    max_depth_ratio: float = 0.0,
 ) -> tuple[list[TrackPlane], dict]:
     """Join tracks of one plane that the pair matches left apart (a missed match, a plane seen again later).
 
@@ -179,8 +180,7 @@ def reassociate_tracks(
 
     def outline(i):
         if i not in outlines:
-            outlines[i] = track_outline(merged[i], summaries, world_from_cam, max_depth=max_depth, simplify_m=0.0,
-                                        max_depth_ratio=max_depth_ratio)
+            outlines[i] = track_outline(merged[i], summaries, world_from_cam, clip=clip, simplify_m=0.0)
         return outlines[i]
 
     scored = []
