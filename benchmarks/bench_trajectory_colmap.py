@@ -4,18 +4,19 @@ with the same K, against the ground-truth poses.
     python benchmarks/bench_trajectory_colmap.py DIR [--stride S] [--max-frames N] [--intrinsics K.txt]
         [--gt-poses-tum POSES.txt] [--no-colmap] [--colmap-seeds 0,1,2] [--bundle KEY=VALUE ...] [--json F]
 
-One process: the frames are read once; ours is ``pipeline.predict`` then ``pipeline.fuse`` with the default
-options, and ``fuse`` again on the same predictions with ``bundle.enabled = False`` (so the two differ only by the
-bundle adjustment), and with ``--bundle`` once more with those ``BundleOptions`` changed (``ours_variant``, e.g.
-``--bundle gauge=farthest --bundle function_tolerance=1e-6``: docs/architecture.md "The gauge of the solves");
-COLMAP is ``io.colmap.run_sequence_sfm`` (what ``reconstruct --colmap`` runs: SIFT on CPU, sequential matching,
-incremental mapping, K fixed), its mapping once per ``--colmap-seeds`` seed on the same features and matches (a
-run's seconds: those and its mapping): its row is the run of median ATE, every run in ``colmap_runs`` (a run now
-and then breaks: docs/architecture.md, "COLMAP's mapper on our matches"). Per method: ATE after the Sim(3)
-alignment (metres of the ground truth), median rotation and translation-direction errors of the adjacent pairs,
-frames posed, seconds. Ours' seconds are predict + fuse (no file writing); without the bundle adjustment, predict +
-that fuse. Where our time goes: the stage timings of the default run. A shared machine is noisy: compare within one
-run.
+One process: the frames are read once; ours is ``pipeline.predict`` then ``pipeline.fuse`` with the default options,
+and ``fuse`` again on the same predictions with ``bundle.enabled = False`` (so the two differ only by the bundle
+adjustment), and with ``--bundle`` once more with those ``BundleOptions`` changed (``ours_variant``, e.g. ``--bundle
+gauge=farthest --bundle function_tolerance=1e-6``: docs/architecture.md "The gauge of the solves"); COLMAP is
+``io.colmap.run_sequence_sfm`` (what ``reconstruct --colmap`` runs: SIFT on CPU, sequential matching, incremental
+mapping, K fixed), its mapping once per ``--colmap-seeds`` seed on the same features and matches (a run's seconds:
+those and its mapping): its row is the run of median ATE, every run in ``colmap_runs`` (a run now and then breaks:
+docs/architecture.md, "COLMAP's mapper on our matches"), and ``colmap_shown`` the run that ``reconstruct --colmap``
+reports (``eval.trajectory.best_run``: the most frames, the lowest reprojection error). Per method: ATE after the
+Sim(3) alignment (metres of the ground truth), median rotation and translation-direction errors of the adjacent
+pairs, frames posed, seconds. Ours' seconds are predict + fuse (no file writing); without the bundle adjustment,
+predict + that fuse. Where our time goes: the stage timings of the default run. A shared machine is noisy: compare
+within one run.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from seqplanes.colmap_runtime import set_colmap_log  # noqa: E402
-from seqplanes.eval.trajectory import compare_trajectories  # noqa: E402
+from seqplanes.eval.trajectory import best_run, compare_trajectories  # noqa: E402
 from seqplanes.io.colmap import run_sequence_sfm  # noqa: E402
 from seqplanes.io.frames import read_frames  # noqa: E402
 from seqplanes.jobs import load_predictor  # noqa: E402
@@ -102,12 +103,15 @@ def run(path: str, *, stride: int = 1, max_frames: int | None = None, intrinsics
             first = run_sequence_sfm(frames, work, num_threads=max(1, os.cpu_count() or 1), seed=colmap_seeds[0],
                                      more_seeds=colmap_seeds[1:])
         shared = first.timings.get("colmap_features", 0.0) + first.timings.get("colmap_matching", 0.0)
+        sfms = (first, *first.other_runs)
         runs = [_errors(sfm.world_from_cam, gt) | {
             "seed": sfm.seed, "seconds": shared + sfm.timings["colmap_mapping"], "registered": sfm.num_registered,
-            "stages": {k: round(v, 2) for k, v in sfm.timings.items()}} for sfm in (first, *first.other_runs)]
+            "mean_reprojection_error_px": sfm.mean_reprojection_error_px,
+            "stages": {k: round(v, 2) for k, v in sfm.timings.items()}} for sfm in sfms]
         out["colmap"] = median_run(runs)
         if len(runs) > 1:
             out["colmap_runs"] = runs
+            out["colmap_shown"] = runs[best_run(sfms)]
     return out
 
 
@@ -122,11 +126,13 @@ def median_run(runs: list[dict]) -> dict:
 def table(result: dict) -> str:
     rows = [f"{result['input']} stride {result['stride']}, {result['frames']} frames",
             f"{'method':16s} {'ATE m':>8s} {'rot deg':>8s} {'tdir deg':>9s} {'frames':>7s} {'seconds':>8s}"]
-    for name in ("ours", "ours_no_bundle", "ours_variant", "colmap"):
+    for name in ("ours", "ours_no_bundle", "ours_variant", "colmap", "colmap_shown"):
         if name in result:
             r = result[name]
             if name == "colmap" and "colmap_runs" in result:
                 name = f"colmap (median of {len(result['colmap_runs'])})"
+            elif name == "colmap_shown":
+                name = f"colmap (seed {r['seed']}, shown)"
             rows.append(f"{name:16s} {r['ate']:8.4f} {r['rel_rot_deg_median']:8.3f} {r['rel_tdir_deg_median']:9.2f} "
                         f"{r['frames']:7d} {r['seconds']:8.1f}")
     return "\n".join(rows)

@@ -494,7 +494,8 @@ def _add_reconstruct(sub) -> None:
     p.add_argument("--colmap-model", metavar="DIR", help="compare with an existing COLMAP model instead of running it")
     p.add_argument("--colmap-runs", type=int, default=3, metavar="N",
                    help="with --colmap: run COLMAP's mapper N times (seeds 0 .. N-1) on the same features and report "
-                   "the run most like the others, and whether they agree (default 3; one run now and then breaks)")
+                   "the run of the most frames registered and the lowest reprojection error, and whether they agree "
+                   "(default 3; one run now and then breaks)")
     p.add_argument("--poses", choices=("auto", "network", "keypoints"),
                    help="pair poses: auto (default) verifies the network's pose of every pair against SIFT keypoint "
                    "matches and takes the keypoint pose where the rule of docs/architecture.md trusts it; network "
@@ -754,14 +755,19 @@ def _colmap_runs_line(col: dict) -> str:
     if max(r["registered"] for r in col["runs"]) < 3:
         return f"  COLMAP's mapper with seeds {seeds}: no run posed 3 frames or more"
     spread = col["runs_disagreement"]
-    line = (f"  COLMAP's mapper with seeds {seeds}: the run of seed {col['seed']} is shown (the one most like the "
-            "others); " + ("some of them share too few posed frames to be compared" if spread is None else
-                           "they differ by under 0.1% of its path" if spread < 0.001 else
-                           f"they differ by up to {100 * spread:.1f}% of its path"))
+    agree = ("some of them share too few posed frames to be compared" if spread is None else
+             "they differ by under 0.1% of its path" if spread < 0.001 else
+             f"they differ by up to {100 * spread:.1f}% of its path")
+    line = (f"  COLMAP's mapper with seeds {seeds}: the run of seed {col['seed']} is shown (of those that registered "
+            f"the most frames, the one of the lowest reprojection error); {agree}")
     if not col["consistent"]:
-        ours = ", ".join(f"seed {r['seed']} {r['ate_vs_ours']:.3g}" for r in col["runs"])
+        def run(r):
+            px = r.get("mean_reprojection_error_px", float("nan"))
+            return f"seed {r['seed']} {r['ate_vs_ours']:.3g}" + (f" ({px:.2f} px)" if px == px else "")
+
+        ours = ", ".join(run(r) for r in col["runs"])
         line += (f"\n  warning: COLMAP's runs disagree, so COLMAP is no reliable reference on these frames (its ATE "
-                 f"against ours, our units: {ours})")
+                 f"against ours, our units, and its reprojection error: {ours})")
     return line
 
 

@@ -73,8 +73,9 @@ def report(scene: Scene, frames: Frames | None = None, *, colmap: bool = False,
     (run COLMAP's incremental SfM on the frames) or ``colmap_model`` (an existing model), COLMAP's registration and
     its trajectory against ours and the ground truth, in ``scene.report`` (``pose_errors``, ``colmap``) and the time
     taken in ``scene.timings["colmap"]``. COLMAP's mapper runs ``colmap_runs`` times (seeds 0, 1, ...) on the same
-    features and matches and the run most like the others is reported, with whether they agree
-    (``eval.trajectory.colmap_report``). A COLMAP failure is reported in ``report.colmap["error"]``, not raised."""
+    features and matches and the run of the most frames and the lowest reprojection error is reported, with whether
+    they agree (``eval.trajectory.colmap_report``). A COLMAP failure is reported in ``report.colmap["error"]``, not
+    raised."""
     from seqplanes.eval.trajectory import compare_trajectories
 
     changes, timings = {}, dict(scene.timings)

@@ -116,12 +116,12 @@ def test_colmap_runs_of_other_seeds_agree_on_a_textured_sequence(tmp_path):
     assert report["vs_gt"]["ate"] < 0.01
 
 
-def _sfm(world_from_cam, seed):
+def _sfm(world_from_cam, seed, reprojection_px=float("nan")):
     n = len(world_from_cam)
     return colmap.SequenceSfM(names=tuple(f"{i}.png" for i in range(n)), world_from_cam=world_from_cam,
                               registered=np.isfinite(world_from_cam).all(axis=(1, 2)), camera_params=(),
-                              num_points=0, mean_reprojection_error_px=float("nan"), num_models=1, timings={},
-                              seed=seed)
+                              num_points=0 if np.isnan(reprojection_px) else 100,
+                              mean_reprojection_error_px=reprojection_px, num_models=1, timings={}, seed=seed)
 
 
 def _walk(n=12, seed=0):
@@ -143,11 +143,35 @@ def test_colmap_report_flags_runs_that_disagree():
     broken[6:, :3, 3] = W[6, :3, 3] + 4.0 * (W[6:, :3, 3] - W[6, :3, 3])  # the scale jumps halfway
     good = colmap_report(scene, replace(_sfm(moved, 0), other_runs=(_sfm(W, 1),)))
     assert good["consistent"] and good["runs_disagreement"] < 1e-6
-    bad = colmap_report(scene, replace(_sfm(broken, 0), other_runs=(_sfm(moved, 1), _sfm(W, 2))))
+    bad = colmap_report(scene, replace(_sfm(broken, 0, 0.56), other_runs=(_sfm(moved, 1, 0.45), _sfm(W, 2, 0.46))))
     assert not bad["consistent"] and bad["runs_disagreement"] > 0.2
-    assert bad["seed"] in (1, 2)  # the two that agree outvote the broken run, which is the first one here
+    assert bad["seed"] == 1  # the broken run, the first one here, fits the matches worse
     assert bad["vs_gt"]["ate"] < 1e-6
     assert [r["seed"] for r in bad["runs"]] == [0, 1, 2] and bad["runs"][0]["ate_vs_gt"] > 0.05
+    assert [r["mean_reprojection_error_px"] for r in bad["runs"]] == [0.56, 0.45, 0.46]
+
+
+def test_colmap_report_shows_the_good_run_where_two_broken_runs_agree():
+    """The first 60 HoloLens frames: seeds 1 and 2 break alike (0.87 m against the ground truth, 0.56 px), seed 0
+    does not (0.025 m, 0.45 px). The two broken runs are the most like each other; the reprojection error picks seed
+    0, and the disagreement still warns."""
+    from dataclasses import replace
+
+    scene, _ = room(n_frames=2)
+    W = _walk()
+    scene = replace(scene, names=tuple(f"{i}.png" for i in range(len(W))), world_from_cam=W, gt_world_from_cam=W)
+    broken = W.copy()
+    broken[6:, :3, 3] = W[6, :3, 3] + 4.0 * (W[6:, :3, 3] - W[6, :3, 3])
+    alike = broken.copy()
+    alike[:, :3, 3] += 1e-4
+    report = colmap_report(scene, replace(_sfm(broken, 0, 0.557), other_runs=(_sfm(W, 1, 0.451),
+                                                                            _sfm(alike, 2, 0.559))))
+    assert report["seed"] == 1 and report["vs_gt"]["ate"] < 1e-6 and not report["consistent"]
+    # a run that registered fewer frames is not shown, however well it fits what it has
+    fewer = W.copy()
+    fewer[:2] = np.nan
+    report = colmap_report(scene, replace(_sfm(broken, 0, 0.557), other_runs=(_sfm(fewer, 1, 0.3),)))
+    assert report["seed"] == 0
 
 
 def test_run_disagreement_needs_three_common_frames():
@@ -164,11 +188,12 @@ def test_colmap_runs_line_warns_when_the_runs_disagree():
     from seqplanes.cli import _colmap_runs_line
 
     col = {"seed": 2, "runs_disagreement": 0.31, "consistent": False,
-           "runs": [{"seed": 0, "registered": 9, "ate_vs_ours": 0.9}, {"seed": 1, "registered": 9, "ate_vs_ours": 0.02},
+           "runs": [{"seed": 0, "registered": 9, "ate_vs_ours": 0.9},
+                    {"seed": 1, "registered": 9, "ate_vs_ours": 0.02, "mean_reprojection_error_px": 0.451},
                     {"seed": 2, "registered": 9, "ate_vs_ours": 0.2}]}
     text = _colmap_runs_line(col)
     assert "seeds 0, 1, 2" in text and "seed 2 is shown" in text and "31.0%" in text
-    assert "no reliable reference" in text and "seed 1 0.02" in text
+    assert "no reliable reference" in text and "seed 1 0.02 (0.45 px)" in text and "seed 0 0.9," in text
     assert "warning" not in _colmap_runs_line(col | {"consistent": True, "runs_disagreement": 0.01})
     assert "too few posed frames" in _colmap_runs_line(col | {"runs_disagreement": None})
     assert "under 0.1%" in _colmap_runs_line(col | {"consistent": True, "runs_disagreement": 0.0004})

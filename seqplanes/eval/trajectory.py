@@ -106,25 +106,38 @@ def _run_report(scene: Scene, sfm: SequenceSfM) -> dict:
     return report
 
 
+def best_run(runs) -> int:
+    """Which of COLMAP's runs on one set of features and matches (``SequenceSfM``s of other seeds) to report: of
+    those that registered the most frames, the one of the lowest mean reprojection error (ties: the first).
+
+    The runs fit the same observations, so the error compares their minima of one cost: a run whose scale jumps or
+    whose path folds fits them worse. On the HoloLens inputs (5 seeds each, docs/architecture.md, "Which of COLMAP's
+    runs") the broken runs had 0.56 px against 0.45 px and 0.67 px against 0.54 px with every frame registered, and
+    two broken runs of three agree with each other, so the run most like the others can be a broken one."""
+    most = max(r.num_registered for r in runs)
+    errors = [r.mean_reprojection_error_px if r.num_registered == most and np.isfinite(r.mean_reprojection_error_px)
+              else np.inf for r in runs]
+    return int(np.argmin(errors))  # all inf (no points): the first
+
+
 def colmap_report(scene: Scene, sfm: SequenceSfM) -> dict:
     """COLMAP against ground truth (when the scene has it) and against our poses, plus what it registered.
 
-    With runs of other seeds (``sfm.other_runs``) the report is of the run most like the others (the least sum of
-    :func:`run_disagreement` both ways), with ``seed`` (its seed), ``runs`` (each run's seed, frames registered,
-    ATE against ours and the ground truth), ``runs_disagreement`` (the largest disagreement of the reported run with
-    another; None where a run shares fewer than 3 posed frames with it) and ``consistent`` (that disagreement at
-    most ``RUNS_AGREE``: where it is not, COLMAP is no reliable reference on these frames)."""
+    With runs of other seeds (``sfm.other_runs``) the report is of :func:`best_run`'s run, with ``seed`` (its seed),
+    ``runs`` (each run's seed, frames registered, mean reprojection error, ATE against ours and the ground truth),
+    ``runs_disagreement`` (the largest disagreement of the reported run with another, :func:`run_disagreement` both
+    ways; None where a run shares fewer than 3 posed frames with it) and ``consistent`` (that disagreement at most
+    ``RUNS_AGREE``: where it is not, COLMAP is no reliable reference on these frames)."""
     runs = (sfm, *sfm.other_runs)
     if len(runs) == 1:
         return _run_report(scene, sfm) | ({"seed": sfm.seed} if sfm.seed is not None else {})
-    d = np.zeros((len(runs), len(runs)))  # symmetric: each pair's disagreement both ways, averaged
-    for i, j in zip(*np.triu_indices(len(runs), 1)):
-        a, b = runs[i].world_from_cam, runs[j].world_from_cam
-        d[i, j] = d[j, i] = 0.5 * (run_disagreement(a, b) + run_disagreement(b, a))
-    chosen = int(np.argmin(np.where(np.isfinite(d), d, 1e9).sum(axis=1)))
+    chosen = best_run(runs)
     report = _run_report(scene, runs[chosen])
     report["timings"] = dict(sfm.timings)  # the whole job's: features, matching and every mapping
-    spread = float(np.max(np.delete(d[chosen], chosen)))  # inf: a run posed fewer than 3 of the frames it did
+    d = [0.5 * (run_disagreement(runs[chosen].world_from_cam, r.world_from_cam)
+                + run_disagreement(r.world_from_cam, runs[chosen].world_from_cam))
+         for i, r in enumerate(runs) if i != chosen]
+    spread = float(max(d))  # inf: a run posed fewer than 3 of the frames it did
     report |= {"seed": runs[chosen].seed, "runs_disagreement": spread if np.isfinite(spread) else None,
                "consistent": bool(spread <= RUNS_AGREE), "runs": [_run_summary(scene, r) for r in runs]}
     return report
@@ -136,5 +149,6 @@ def _run_summary(scene: Scene, sfm: SequenceSfM) -> dict:
         errors = compare_trajectories(sfm.world_from_cam, reference, metric=False)
         return float(errors["ate"]) if errors else float("nan")
 
-    out = {"seed": sfm.seed, "registered": sfm.num_registered, "ate_vs_ours": ate(scene.world_from_cam)}
+    out = {"seed": sfm.seed, "registered": sfm.num_registered,
+           "mean_reprojection_error_px": sfm.mean_reprojection_error_px, "ate_vs_ours": ate(scene.world_from_cam)}
     return out | ({"ate_vs_gt": ate(scene.gt_world_from_cam)} if scene.gt_world_from_cam is not None else {})
