@@ -281,6 +281,7 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     **{f"min area unscored {a}": {"extent": {"min_area_unscored_m2": a}} for a in (0, 0.02, 0.05)},
     **{f"min std {m:g}": {"multiview": {"min_std": m}} for m in (0.015, 0.02)},
     **{f"depth ratio {r:g}": {"extent": {"max_depth_ratio": r}} for r in (0.0, 3.0, 4.0, 6.0)},
+    "single frame between kept": {"visibility": {"single_frame_between_scored": False}},
     **{f"min gain {m}": {"multiview": {"min_gain": m}} for m in (0.0, 0.01, 0.03)},
     "no bundle, no multiview": {"bundle": {"enabled": False}, "multiview": {"enabled": False}},
     **{f"carve window {w}": {"visibility": {"carve_window": n}} for w, n in (("8", 8), ("16", 16), ("all", None))},

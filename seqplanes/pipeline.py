@@ -612,7 +612,8 @@ def fuse(predictions: SequencePredictions, options: ReconstructOptions | None = 
             merged, see_through = drop_see_through(merged, summaries, world_from_cam, options.visibility, trusted,
                                                    maps=maps)
             if options.visibility.drop_single_frame:
-                merged, single_dropped = drop_single_frame(merged, summaries)
+                merged, single_dropped = drop_single_frame(
+                    merged, summaries, between_scored=options.visibility.single_frame_between_scored)
     if points is not None:
         with timings.section("planes"):
             merged, track_refits = refit_track_planes(merged, points, world_from_cam)

@@ -212,3 +212,19 @@ def test_small_tracks_are_dropped_only_where_the_pixels_judged_them():
     assert dropped == 2 and [t.observations for t in kept] == [big.observations]
     kept, dropped = drop_small([big, small, unjudged], frames, 0.1, min_area_unscored_m2=0.04)
     assert dropped == 1 and [t.observations for t in kept] == [big.observations, unjudged.observations]
+
+
+def test_a_single_frame_plane_of_an_unjudged_frame_between_judged_ones_is_dropped():
+    """A blurred frame in a fast turn found too few source views, but the frames either side of it were scored: its
+    plane that no neighbour matched is unconfirmed. An unjudged frame at the end of a judged stretch, or beside
+    another unjudged one, keeps its single-frame planes."""
+    wall = [_in_camera(WALL, T) for T in POSES]
+    zncc = [0.8, 0.8, np.nan, 0.8, np.nan]  # frame 2 between judged frames; frame 4 the last, after a judged one
+    frames = [_frame([(*wall[i], (0, W))], zncc=[z]) for i, z in enumerate(zncc)]
+    middle, last = TrackPlane(((2, 0),), WALL[0], WALL[1]), TrackPlane(((4, 0),), WALL[0], WALL[1])
+    assert drop_single_frame([middle, last], frames, between_scored=True) == ([last], 1)
+    assert drop_single_frame([middle, last], frames) == ([middle, last], 0)  # the rule before session 30
+    beside = list(frames)
+    beside[3] = _frame([(*wall[3], (0, W))], zncc=[np.nan])  # frames 2, 3 and 4 unjudged
+    assert drop_single_frame([middle, last], beside, between_scored=True) == ([middle, last], 0)
+    assert VisibilityOptions().single_frame_between_scored

@@ -44,6 +44,9 @@ class VisibilityOptions:
     grid: int = 4  # the frames' depth maps at 1/grid of their summary's resolution
     # a track of one observation is dropped when the multi-view stage scored its frame against neighbouring frames
     drop_single_frame: bool = True
+    # ... and when it could not score that frame but scored the frames on both sides of it (a blurred frame in a fast
+    # turn, whose few source views the baseline and turn limits left out; session 30, docs/architecture.md)
+    single_frame_between_scored: bool = True
     # the free-space test judges only the observations of frames the multi-view stage scored: where it found no
     # source views, the poses are too uncertain to condemn a plane (HoloLens stride 10: 0.155 -> 0.172)
     scored_only: bool = True
@@ -67,6 +70,7 @@ class VisibilityOptions:
     def __post_init__(self):
         validate.flag(self.enabled, "option visibility.enabled")
         validate.flag(self.drop_single_frame, "option visibility.drop_single_frame")
+        validate.flag(self.single_frame_between_scored, "option visibility.single_frame_between_scored")
         validate.flag(self.scored_only, "option visibility.scored_only")
         validate.flag(self.carve, "option visibility.carve")
         validate.number(self.carve_cell_m, "option visibility.carve_cell_m", low=0, low_open=True)
@@ -163,17 +167,24 @@ def _scored(summary: FrameSummary) -> bool:
     return summary.plane_zncc is not None and bool(np.isfinite(np.asarray(summary.plane_zncc, np.float64)).any())
 
 
-def drop_single_frame(merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary]
-                      ) -> tuple[list[TrackPlane], int]:
+def drop_single_frame(merged: Sequence[TrackPlane], summaries: Sequence[FrameSummary], *,
+                      between_scored: bool = False) -> tuple[list[TrackPlane], int]:
     """The tracks without those of a single observation in a frame that the multi-view stage scored against its
     neighbours (module docstring): ``(kept, dropped)``. A frame the stage could not pair with a neighbour (no
-    trusted link, too short or too long a baseline) keeps its single-frame planes: nothing judged them.
+    trusted link, too short or too long a baseline) keeps its single-frame planes: nothing judged them, unless
+    (``between_scored``) the frames before and after it were scored. Then the frame is one left out inside a
+    stretch the stage judged (on HoloLens stride 2, a frame blurred in a turn of 25 deg a frame, whose only source
+    view within the limits was 8 frames away), its neighbours saw the place, and a plane of its own that no
+    neighbour's matches is unconfirmed.
 
     Measured (session 16, v8, Ceres bundle adjustment; scene delta1 of the used views / tracks): HoloLens stride 2
     0.596 / 599 -> 0.608 / 198 (dropping every single-frame track: 0.611 / 166), stride 10 0.155 / 174 unchanged
     (no frame there is scored; dropping every single-frame track: 0.089), ``examples/room`` 0.917 / 43 ->
     0.917 / 37."""
-    kept = [t for t in merged if len(t.observations) > 1 or not _scored(summaries[t.observations[0][0]])]
+    scored = [_scored(s) for s in summaries]
+    judged = [scored[i] or (between_scored and 0 < i < len(scored) - 1 and scored[i - 1] and scored[i + 1])
+              for i in range(len(scored))]
+    kept = [t for t in merged if len(t.observations) > 1 or not judged[t.observations[0][0]]]
     return kept, len(merged) - len(kept)
 
 
