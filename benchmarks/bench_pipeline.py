@@ -266,6 +266,7 @@ VARIANTS = {  # a named option set (pipeline.PRESETS), or {ReconstructOptions fi
     "carve ratio 1.05": {"visibility": {"carve_ratio": 1.05}},
     "multiview reach 0.2": {"multiview": {"reach": 0.2}},
     "track window 1": {"sift": {"track_window": 1}},
+    "track window 3": {"sift": {"track_window": 3}},
     "track window 4 turn 15": {"sift": {"track_window": 4}, "bundle": {"max_track_rotation_deg": 15.0}},
     "no rotation tracks": {"bundle": {"rotation_tracks": False}},
     "scale from depth": {"bundle": {"scale_from": "depth"}},
