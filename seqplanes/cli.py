@@ -711,7 +711,10 @@ def format_summary(scene, paths: dict, wall_s: float) -> str:
         tr = report.tracks or {}
         if "carved" in tr:
             lines.append(f"  free space: {tr.get('seen_through_dropped', 0)} plane tracks the frames around them see "
-                         f"through left out; {tr['carved']} cut where they are seen through "
+                         f"through left out"
+                         + (f", {tr['single_frame_dropped']} single-frame planes their neighbours did not confirm"
+                            if tr.get("single_frame_dropped") else "")
+                         + f"; {tr['carved']} cut where they are seen through "
                          f"({100 * tr['carved_area_share']:.0f}% of their area, {tr['carved_away']} cut whole)"
                          + (f"; {tr['small_dropped']} fragments under the minimum area left out"
                             if tr.get("small_dropped") else "")

@@ -321,6 +321,8 @@ def test_shipped_weights_reconstruct_the_example(tmp_path):
 
     summary = cli.format_summary(read_scene_json(out.with_suffix(".json")), {}, 1.0)
     assert f"{tracks['carved']} cut where they are seen through" in summary
+    single = tracks["single_frame_dropped"]  # said where there are any (VisibilityOptions.drop_single_frame)
+    assert (f"{single} single-frame planes their neighbours did not confirm" in summary) == (single > 0)
     # every stage the pipeline timed is in one of the groups the summary prints (a missing group made the
     # printed stage times not add up to the total: issue 11)
     grouped = cli._stage_times(scene["timings"])
