@@ -68,11 +68,11 @@ VARIANTS = {
     "min-textured-20": dataclasses.replace(BASE, multiview=MultiviewOptions(min_textured=20)),
     "min-std-0.015": dataclasses.replace(BASE, multiview=MultiviewOptions(min_std=0.015)),
     # outlines clipped deeper than this times the camera's distance to the plane (ExtentOptions.max_depth_ratio)
+    **{f"depth-ratio-{r:g}": dataclasses.replace(BASE, extent=ExtentOptions(max_depth_ratio=r))
+       for r in (0.0, 3.0, 4.0, 6.0)},
     # single-frame tracks of an unjudged frame between judged ones kept (VisibilityOptions.single_frame_between_scored)
     "single-frame-between-kept": dataclasses.replace(BASE, visibility=dataclasses.replace(
         BASE.visibility, single_frame_between_scored=False)),
-    **{f"depth-ratio-{r:g}": dataclasses.replace(BASE, extent=ExtentOptions(max_depth_ratio=r))
-       for r in (0.0, 3.0, 4.0, 6.0)},
     "multiview-no-relabel": dataclasses.replace(BASE, multiview=MultiviewOptions(relabel=False)),
     "multiview-network-matches": dataclasses.replace(BASE, multiview=MultiviewOptions(rematch=False)),
     "multiview-share-only": dataclasses.replace(BASE, multiview=MultiviewOptions(match_deg=180.0, match_offset=100.0)),

@@ -764,11 +764,9 @@ def _colmap_runs_line(col: dict) -> str:
     line = (f"  COLMAP's mapper with seeds {seeds}: the run of seed {col['seed']} is shown (of those that registered "
             f"the most frames, the one of the lowest reprojection error); {agree}")
     if not col["consistent"]:
-        def run(r):
-            px = r.get("mean_reprojection_error_px", float("nan"))
-            return f"seed {r['seed']} {r['ate_vs_ours']:.3g}" + (f" ({px:.2f} px)" if px == px else "")
-
-        ours = ", ".join(run(r) for r in col["runs"])
+        px = [r.get("mean_reprojection_error_px", math.nan) for r in col["runs"]]
+        ours = ", ".join(f"seed {r['seed']} {r['ate_vs_ours']:.3g}" + ("" if math.isnan(e) else f" ({e:.2f} px)")
+                         for r, e in zip(col["runs"], px))
         line += (f"\n  warning: COLMAP's runs disagree, so COLMAP is no reliable reference on these frames (its ATE "
                  f"against ours, our units, and its reprojection error: {ours})")
     return line
